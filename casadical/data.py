@@ -1,0 +1,221 @@
+"""Measurement CSV files.
+
+Schema: a header row; ``q1..qn`` joint values (degrees for revolute joints,
+mm for prismatic ones) in the order of the model's active elements; ``x, y, z``
+measured tool position in mm; optionally ``r11..r33``, the row-major rotation
+of the measured tool frame. Other columns (e.g. ``pose``) are ignored.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .model import RobotModel
+
+__all__ = ["Measurements", "DataError", "load_measurements", "write_measurements",
+           "ORTHO_WARN", "ORTHO_REJECT"]
+
+#: max |RᵀR − I| above which a measured rotation loads with a warning
+ORTHO_WARN = 1e-4
+#: max |RᵀR − I| above which a measured rotation is rejected
+ORTHO_REJECT = 0.05
+
+_ROT_COLS = [f"r{i}{j}" for i in range(1, 4) for j in range(1, 4)]
+
+
+class DataError(ValueError):
+    """A measurement file is malformed; the message names file, row and column."""
+
+
+@dataclass
+class Measurements:
+    """Joint values and measured tool poses.
+
+    Attributes
+    ----------
+    q : ndarray (M, n)
+        Joint values in file units (deg for revolute, mm for prismatic).
+    p : ndarray (M, 3) or None
+        Measured tool positions in mm (None for a candidate set without them).
+    R : ndarray (M, 3, 3) or None
+        Measured tool rotations, if the file has ``r11..r33``.
+    pose : ndarray (M,)
+        Pose labels (the ``pose`` column, else 1..M).
+    source : str
+    """
+
+    q: np.ndarray
+    p: np.ndarray | None
+    R: np.ndarray | None = None
+    pose: np.ndarray | None = None
+    source: str = "<data>"
+
+    def __post_init__(self) -> None:
+        self.q = np.atleast_2d(np.asarray(self.q, dtype=float))
+        if self.p is not None:
+            self.p = np.asarray(self.p, dtype=float).reshape(-1, 3)
+        if self.pose is None:
+            self.pose = np.arange(1, len(self.q) + 1)
+
+    @property
+    def M(self) -> int:
+        return self.q.shape[0]
+
+    @property
+    def n_joints(self) -> int:
+        return self.q.shape[1]
+
+    @property
+    def has_orientation(self) -> bool:
+        return self.R is not None
+
+    @property
+    def T(self) -> np.ndarray:
+        """Measured poses (M, 4, 4); rotation is identity if absent."""
+        T = np.tile(np.eye(4), (self.M, 1, 1))
+        if self.R is not None:
+            T[:, :3, :3] = self.R
+        T[:, :3, 3] = self.p
+        return T
+
+    def q_internal(self, model: RobotModel) -> np.ndarray:
+        """Joint values in internal units (rad / mm) for ``model``."""
+        self.check_model(model)
+        return model.joints_to_internal(self.q)
+
+    def check_model(self, model: RobotModel) -> None:
+        if self.n_joints != model.n_joints:
+            raise DataError(f"{self.source}: the data has {self.n_joints} joint columns (q1..q{self.n_joints}) "
+                            f"but the model {model.source} has {model.n_joints} joints; "
+                            "use data measured on this robot")
+
+    def subset(self, idx) -> "Measurements":
+        idx = np.asarray(idx)
+        return Measurements(self.q[idx], None if self.p is None else self.p[idx],
+                            None if self.R is None else self.R[idx], self.pose[idx], self.source)
+
+
+def load_measurements(path: str | os.PathLike, model: RobotModel | None = None,
+                      require_positions: bool = True) -> Measurements:
+    """Load and validate a measurement CSV.
+
+    Parameters
+    ----------
+    path : path-like
+    model : RobotModel, optional
+        If given, the joint count must match it.
+    require_positions : bool
+        If False, ``x, y, z`` may be absent (candidate pose sets).
+
+    Raises
+    ------
+    DataError
+        Naming file, row and column, for: empty file, duplicate headers,
+        missing columns, a joint count that does not match the model,
+        non-numeric cells, NaN/inf, rotations far from orthonormal.
+    """
+    path = Path(path)
+    src = str(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise DataError(f"{src}: measurement file not found") from None
+    rows = [r for r in csv.reader(text.splitlines()) if any(c.strip() for c in r)]
+    if not rows:
+        raise DataError(f"{src}: the file is empty; expected a header row 'q1,...,qn,x,y,z' and one row per pose")
+    header = [h.strip().lower() for h in rows[0]]
+    seen: dict[str, int] = {}
+    for j, h in enumerate(header):
+        if h in seen:
+            raise DataError(f"{src}: row 1: duplicate column header {h!r} (columns {seen[h] + 1} and {j + 1}); "
+                            "rename or remove one")
+        seen[h] = j
+    qcols = []
+    k = 1
+    while f"q{k}" in seen:
+        qcols.append(f"q{k}")
+        k += 1
+    stray = sorted(h for h in seen if h.startswith("q") and h[1:].isdigit() and h not in qcols)
+    if stray:
+        raise DataError(f"{src}: row 1: joint columns must be q1..qn without gaps; found {stray} "
+                        f"but only {qcols or 'none'} in sequence")
+    if not qcols:
+        raise DataError(f"{src}: row 1: missing joint columns q1..qn (header is {rows[0]})")
+    if model is not None and len(qcols) != model.n_joints:
+        raise DataError(f"{src}: row 1: the file has {len(qcols)} joint columns (q1..q{len(qcols)}) "
+                        f"but the model {model.source} has {model.n_joints} joints; "
+                        "use data measured on this robot or the matching model")
+    pcols = ["x", "y", "z"]
+    missing = [c for c in pcols if c not in seen]
+    has_p = not missing
+    if missing and (require_positions or len(missing) < 3):
+        raise DataError(f"{src}: row 1: missing column(s) {missing}; positions x,y,z in mm are required")
+    rot_present = [c for c in _ROT_COLS if c in seen]
+    if rot_present and len(rot_present) != 9:
+        raise DataError(f"{src}: row 1: rotation columns incomplete: missing "
+                        f"{[c for c in _ROT_COLS if c not in seen]} (give all of r11..r33 or none)")
+    has_r = len(rot_present) == 9
+    body = rows[1:]
+    if not body:
+        raise DataError(f"{src}: the file has a header but no data rows")
+    wanted = qcols + (pcols if has_p else []) + (_ROT_COLS if has_r else [])
+    arr = np.empty((len(body), len(wanted)))
+    for i, row in enumerate(body, start=2):
+        if len(row) < len(header):
+            raise DataError(f"{src}: row {i}: has {len(row)} cells, the header has {len(header)}")
+        for j, col in enumerate(wanted):
+            cell = row[seen[col]].strip()
+            try:
+                v = float(cell)
+            except ValueError:
+                raise DataError(f"{src}: row {i}, column {col!r}: {cell!r} is not a number") from None
+            if not math.isfinite(v):
+                raise DataError(f"{src}: row {i}, column {col!r}: {cell!r} is not finite (NaN/inf); "
+                                "remove the pose or fix the value")
+            arr[i - 2, j] = v
+    n = len(qcols)
+    q = arr[:, :n]
+    p = arr[:, n:n + 3] if has_p else None
+    R = None
+    if has_r:
+        R = arr[:, n + (3 if has_p else 0):].reshape(-1, 3, 3)
+        dev = np.abs(np.einsum("mji,mjk->mik", R, R) - np.eye(3)).max(axis=(1, 2))
+        worst = int(np.argmax(dev))
+        if dev[worst] > ORTHO_REJECT:
+            raise DataError(f"{src}: row {worst + 2}, columns r11..r33: the rotation is far from orthonormal "
+                            f"(max |RᵀR − I| = {dev[worst]:.3g} > {ORTHO_REJECT}); check the row order of the matrix")
+        if dev[worst] > ORTHO_WARN:
+            warnings.warn(f"{src}: {int((dev > ORTHO_WARN).sum())} measured rotation(s) slightly non-orthonormal "
+                          f"(worst row {worst + 2}: max |RᵀR − I| = {dev[worst]:.2g}); loaded as given",
+                          stacklevel=2)
+    pose = arr_pose = None
+    if "pose" in seen:
+        try:
+            arr_pose = np.array([int(float(r[seen["pose"]])) for r in body])
+        except ValueError:
+            arr_pose = None
+    pose = arr_pose if arr_pose is not None else np.arange(1, len(body) + 1)
+    return Measurements(q, p, R, pose, src)
+
+
+def write_measurements(meas: Measurements, path: str | os.PathLike) -> None:
+    """Write measurements in the CSV schema (degrees, mm)."""
+    import pandas as pd
+
+    cols = {"pose": meas.pose}
+    for j in range(meas.n_joints):
+        cols[f"q{j + 1}"] = meas.q[:, j]
+    if meas.p is not None:
+        for j, c in enumerate("xyz"):
+            cols[c] = meas.p[:, j]
+    if meas.R is not None:
+        for k, c in enumerate(_ROT_COLS):
+            cols[c] = meas.R[:, k // 3, k % 3]
+    pd.DataFrame(cols).to_csv(path, index=False, float_format="%.10g")

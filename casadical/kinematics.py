@@ -1,0 +1,223 @@
+"""Symbolic kinematics in CasADi SX: forward solution and the R·t = P factorisation.
+
+The factorisation of eq. 4.1–4.2 is built *structurally*: walking the chain
+from base to tool we keep the rotation product so far, ``Rot``. An identified
+translation along axis a contributes the column ``Rot · e_a`` to R, a known
+translation its vector ``Rot · e_a · value`` to c, and a prismatic joint its
+vector ``Rot · e_a · q`` to c. Hence ``p = R(r, q) · t + c(r, q)`` with R and c
+functions of the rotational parameters r and the joints q only: r never
+multiplies t, by construction.
+
+All inputs are in internal units: radians for rotations, millimetres for
+lengths.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+
+import casadi as ca
+import numpy as np
+
+from .model import RobotModel
+
+__all__ = ["Kinematics", "rotation_matrix", "pose_error_vector"]
+
+
+def _exact_trig(deg: float) -> tuple[float, float] | None:
+    """cos/sin of a multiple of 90° exactly (keeps orthogonal rotations exact and sparse)."""
+    k = deg / 90.0
+    if abs(k - round(k)) < 1e-12:
+        return [(1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0)][int(round(k)) % 4]
+    return None
+
+
+def rotation_matrix(axis: int, c, s):
+    """Elementary rotation (appendix A) from cos/sin values (SX or float)."""
+    if axis == 0:
+        rows = [[1, 0, 0], [0, c, -s], [0, s, c]]
+    elif axis == 1:
+        rows = [[c, 0, s], [0, 1, 0], [-s, 0, c]]
+    else:
+        rows = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    return ca.vertcat(*[ca.horzcat(*r) for r in rows])
+
+
+def _walk(model: RobotModel, q, r, t=None):
+    """Walk the chain. Returns (Rot, Rcols, c): p = Rcols @ t + c.
+
+    ``q``, ``r`` are SX vectors; if ``t`` is given the returned c includes
+    nothing from t either way (R·t is formed by the caller).
+    """
+    Rot = ca.SX.eye(3)
+    cols = []
+    c = ca.SX.zeros(3, 1)
+    ir = it = iq = 0
+    for e in model.elements:
+        a = e.axis_index
+        if e.kind == "R":
+            if e.is_active:
+                ang = q[iq]
+                iq += 1
+                Rot = ca.mtimes(Rot, rotation_matrix(a, ca.cos(ang), ca.sin(ang)))
+            elif e.is_identified:
+                ang = r[ir]
+                ir += 1
+                Rot = ca.mtimes(Rot, rotation_matrix(a, ca.cos(ang), ca.sin(ang)))
+            else:
+                ex = _exact_trig(e.value)
+                cs = ex if ex is not None else (math.cos(e.internal_value), math.sin(e.internal_value))
+                Rot = ca.mtimes(Rot, rotation_matrix(a, *cs))
+        else:
+            col = Rot[:, a]
+            if e.is_active:
+                c = c + col * q[iq]
+                iq += 1
+            elif e.is_identified:
+                cols.append(col)
+                it += 1
+            else:
+                c = c + col * e.value
+    Rcols = ca.horzcat(*cols) if cols else ca.SX.zeros(3, 0)
+    return Rot, Rcols, c
+
+
+def pose_error_vector(T_c, T_m):
+    """Error of eq. 2.6: ``T_c⁻¹ T_m − I`` → (dx, dy, dz, δφx, δφy, δφz).
+
+    The rotational part is the skew-symmetric part of the 3×3 block (the
+    average of its two estimates), which is robust to slightly
+    non-orthonormal measured rotations.
+    """
+    Rc = T_c[:3, :3]
+    pc = T_c[:3, 3]
+    Rm = T_m[:3, :3]
+    pm = T_m[:3, 3]
+    D = ca.mtimes(Rc.T, Rm) - ca.SX.eye(3) if isinstance(T_c, ca.SX) else Rc.T @ Rm - np.eye(3)
+    d = ca.mtimes(Rc.T, pm - pc) if isinstance(T_c, ca.SX) else Rc.T @ (pm - pc)
+    phi = [(D[2, 1] - D[1, 2]) / 2, (D[0, 2] - D[2, 0]) / 2, (D[1, 0] - D[0, 1]) / 2]
+    if isinstance(T_c, ca.SX):
+        return ca.vertcat(d, *phi)
+    return np.concatenate([np.ravel(d), phi])
+
+
+class Kinematics:
+    """Named CasADi Functions for one robot model.
+
+    Attributes
+    ----------
+    fk : casadi.Function
+        ``fk(q, eta) → T`` (4×4, mm).
+    position : casadi.Function
+        ``position(q, eta) → p`` (3).
+    position_jacobian : casadi.Function
+        ``position_jacobian(q, eta) → (p, ∂p/∂eta)`` (3, 3×N).
+    rc : casadi.Function
+        ``rc(r, q) → (R, c)``: the factorisation ``p = R t + c`` (3×N_T, 3).
+    drc : casadi.Function
+        ``drc(r, t, q) → ∂(R t + c)/∂r`` (3×N_R), exact by AD.
+    pose_error : casadi.Function
+        ``pose_error(q, eta, Tm) → e`` (6), eq. 2.6, and
+        ``pose_error_jacobian(q, eta, Tm) → (e, ∂e/∂eta)``.
+    """
+
+    def __init__(self, model: RobotModel):
+        self.model = model
+        n, N, NR, NT = model.n_joints, model.n_params, model.n_rot, model.n_trans
+        q = ca.SX.sym("q", n)
+        eta = ca.SX.sym("eta", N)
+        r = ca.SX.sym("r", NR)
+        t = ca.SX.sym("t", NT)
+        Tm = ca.SX.sym("Tm", 4, 4)
+
+        # factorised form in (r, t)
+        Rot_r, R, c = _walk(model, q, r)
+        p_rt = ca.mtimes(R, t) + c
+        self.rc = ca.Function("rc", [r, q], [R, c], ["r", "q"], ["R", "c"])
+        self.drc = ca.Function("drc", [r, t, q], [ca.jacobian(p_rt, r)], ["r", "t", "q"], ["dp_dr"])
+        self.p_rt = ca.Function("p_rt", [r, t, q], [p_rt], ["r", "t", "q"], ["p"])
+
+        # the same expressions in eta (eta = [r; t] scattered in chain order)
+        r_of_eta = eta[list(model.rot_index)] if NR else ca.SX.zeros(0, 1)
+        t_of_eta = eta[list(model.trans_index)] if NT else ca.SX.zeros(0, 1)
+        Rot, Re, ce = _walk(model, q, r_of_eta)
+        p = ca.mtimes(Re, t_of_eta) + ce
+        T = ca.vertcat(ca.horzcat(Rot, p), ca.horzcat(ca.SX.zeros(1, 3), ca.SX.ones(1, 1)))
+        self.fk = ca.Function("fk", [q, eta], [T], ["q", "eta"], ["T"])
+        self.position = ca.Function("position", [q, eta], [p], ["q", "eta"], ["p"])
+        self.position_jacobian = ca.Function("position_jacobian", [q, eta], [p, ca.jacobian(p, eta)],
+                                             ["q", "eta"], ["p", "J"])
+        e6 = pose_error_vector(T, Tm)
+        self.pose_error = ca.Function("pose_error", [q, eta, Tm], [e6], ["q", "eta", "Tm"], ["e"])
+        self.pose_error_jacobian = ca.Function("pose_error_jacobian", [q, eta, Tm],
+                                               [e6, ca.jacobian(e6, eta)], ["q", "eta", "Tm"], ["e", "J"])
+        self._maps: dict[tuple[str, int], ca.Function] = {}
+
+    # --- batched numeric evaluation --------------------------------------
+    def mapped(self, name: str, M: int) -> ca.Function:
+        """``getattr(self, name).map(M)``, cached."""
+        key = (name, M)
+        f = self._maps.get(key)
+        if f is None:
+            f = getattr(self, name).map(M)
+            self._maps[key] = f
+        return f
+
+    @staticmethod
+    def _q(Q: np.ndarray) -> np.ndarray:
+        Q = np.atleast_2d(np.asarray(Q, dtype=float))
+        return Q.T  # n × M
+
+    def fk_batch(self, eta, Q) -> np.ndarray:
+        """Poses (M, 4, 4) for joint values Q (M, n) in internal units."""
+        Qt = self._q(Q)
+        M = Qt.shape[1]
+        out = self.mapped("fk", M)(Qt, np.asarray(eta, float)).full()  # 4 × 4M
+        return out.reshape(4, M, 4).transpose(1, 0, 2)
+
+    def positions(self, eta, Q) -> np.ndarray:
+        """Tool positions (M, 3) in mm."""
+        Qt = self._q(Q)
+        return self.mapped("position", Qt.shape[1])(Qt, np.asarray(eta, float)).full().T
+
+    def jacobian_batch(self, eta, Q) -> tuple[np.ndarray, np.ndarray]:
+        """Stacked positions (3M,) and position Jacobian J (3M × N), eq. 2.10/2.12."""
+        Qt = self._q(Q)
+        M = Qt.shape[1]
+        p, J = self.mapped("position_jacobian", M)(Qt, np.asarray(eta, float))
+        N = self.model.n_params
+        return p.full().T.ravel(), _stack_blocks(J.full(), M, N)
+
+    def rc_batch(self, r, Q) -> tuple[np.ndarray, np.ndarray]:
+        """R_B (3M × N_T) and c_B (3M,) of eq. 4.3 (with known translations in c)."""
+        Qt = self._q(Q)
+        M = Qt.shape[1]
+        R, c = self.mapped("rc", M)(np.asarray(r, float), Qt)
+        return _stack_blocks(R.full(), M, self.model.n_trans), c.full().T.ravel()
+
+    def drc_batch(self, r, t, Q) -> np.ndarray:
+        """∂(R_B t + c_B)/∂r (3M × N_R)."""
+        Qt = self._q(Q)
+        M = Qt.shape[1]
+        D = self.mapped("drc", M)(np.asarray(r, float), np.asarray(t, float), Qt)
+        return _stack_blocks(D.full(), M, self.model.n_rot)
+
+    def pose_errors(self, eta, Q, Tm) -> tuple[np.ndarray, np.ndarray]:
+        """Stacked 6-row errors of eq. 2.6 (6M,) and their Jacobian (6M × N).
+
+        ``Tm`` has shape (M, 4, 4).
+        """
+        Qt = self._q(Q)
+        M = Qt.shape[1]
+        Tm_h = np.asarray(Tm, float).transpose(1, 0, 2).reshape(4, 4 * M)
+        e, J = self.mapped("pose_error_jacobian", M)(Qt, np.asarray(eta, float), Tm_h)
+        return e.full().T.ravel(), _stack_blocks(J.full(), M, self.model.n_params)
+
+
+def _stack_blocks(A: np.ndarray, M: int, ncol: int) -> np.ndarray:
+    """Horizontally mapped blocks (rows × ncol·M) → vertically stacked (rows·M × ncol)."""
+    rows = A.shape[0]
+    if ncol == 0:
+        return np.zeros((rows * M, 0))
+    return A.reshape(rows, M, ncol).transpose(1, 0, 2).reshape(rows * M, ncol)
