@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "casadical.cli_calibrate",
     "casadical.cli_codegen",
     "casadical.cli_analysis",
+    "casadical.cli_compare",
     "casadical.cli_studies",
 )
 

@@ -1,0 +1,94 @@
+"""IPOPT (via CasADi ``nlpsol``) on the full, unseparated problem.
+
+minimise ½ Σᵢ ‖pᵢ,meas − p(η, qᵢ)‖² over all free parameters at once. The
+Hessian is CasADi's exact one by default; ``hessian='gauss-newton'``
+supplies JᵀJ through Ipopt's ``hess_lag`` option.
+"""
+
+from __future__ import annotations
+
+import time
+
+import casadi as ca
+import numpy as np
+
+from ..result import Status
+from .common import Options, Prepared, finish
+
+__all__ = ["solve_ipopt", "build_ipopt"]
+
+_SOLVERS: dict = {}
+
+
+def build_ipopt(prep: Prepared, opts: Options, hessian: str = "exact", print_level: int = 0):
+    """Build (and cache) the IPOPT solver for a prepared problem."""
+    key = (id(prep.kin), prep.M, hashable(prep.y), hessian, opts.max_iter, opts.xtol, print_level)
+    hit = _SOLVERS.get(key)
+    if hit is not None:
+        return hit
+    fm, kin = prep.free_model, prep.kin
+    N, M = fm.n_params, prep.M
+    eta = ca.MX.sym("eta", N)
+    pos = kin.mapped("position", M)(ca.DM(prep.Q.T), eta)            # 3 × M
+    e = ca.reshape(ca.DM(prep.P.T) - pos, 3 * M, 1)
+    f = 0.5 * ca.sumsqr(e)
+    nlp = {"x": eta, "f": f}
+    o = {"print_time": False, "ipopt": {"print_level": print_level, "max_iter": opts.max_iter,
+                                         "tol": 1e-12, "acceptable_tol": 1e-10, "sb": "yes"}}
+    if hessian == "gauss-newton":
+        lam_f = ca.MX.sym("lam_f")
+        lam_g = ca.MX.sym("lam_g", 0, 1)
+        p = ca.MX.sym("p", 0, 1)
+        Je = ca.jacobian(e, eta)
+        H = lam_f * ca.mtimes(Je.T, Je)
+        o["hess_lag"] = ca.Function("nlp_hess_l", [eta, p, lam_f, lam_g], [ca.triu(H)],
+                                    ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
+    elif hessian != "exact":
+        raise ValueError(f"hessian must be 'exact' or 'gauss-newton', got {hessian!r}")
+    solver = ca.nlpsol("calib_ipopt", "ipopt", nlp, o)
+    if len(_SOLVERS) > 32:
+        _SOLVERS.clear()
+    _SOLVERS[key] = solver
+    return solver
+
+
+def hashable(a: np.ndarray) -> int:
+    return hash(np.ascontiguousarray(a).tobytes())
+
+
+def solve_ipopt(prep: Prepared, opts: Options, hessian: str = "exact", print_level: int = 0):
+    """Run IPOPT on a prepared problem."""
+    t_build = time.perf_counter()
+    solver = build_ipopt(prep, opts, hessian, print_level)
+    t_build = time.perf_counter() - t_build
+    t0 = time.perf_counter()
+    try:
+        sol = solver(x0=prep.eta0)
+        eta = sol["x"].full().ravel()
+    except RuntimeError as exc:  # Ipopt raises on evaluation errors (e.g. NaN)
+        eta = prep.eta0.copy()
+        stats = {"return_status": f"error: {exc}", "iter_count": 0, "success": False}
+    else:
+        stats = solver.stats()
+    dt = time.perf_counter() - t0
+    rs = str(stats.get("return_status", "unknown"))
+    ok = bool(stats.get("success", False)) or rs in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    if ok and np.all(np.isfinite(eta)):
+        status, message = Status.CONVERGED, f"Ipopt: {rs}"
+    elif not np.all(np.isfinite(eta)):
+        status, message, eta = Status.NONFINITE, f"Ipopt: {rs} (non-finite result)", prep.eta0.copy()
+    elif rs == "Maximum_Iterations_Exceeded":
+        status, message = Status.MAX_ITER, f"Ipopt: {rs}"
+    else:
+        status, message = Status.FAILED, f"Ipopt: {rs}"
+    it = int(stats.get("iter_count", 0))
+    hist = []
+    it_stats = stats.get("iterations") or {}
+    for k, (obj, du) in enumerate(zip(it_stats.get("obj", []), it_stats.get("inf_du", []))):
+        hist.append({"iteration": k, "cost": float(obj), "step_norm": float("nan"), "inf_du": float(du)})
+    nfev = int(stats.get("n_call_nlp_f", 0))
+    njev = int(stats.get("n_call_nlp_grad_f", 0))
+    res = finish(prep, "ipopt", eta, status, message, it, hist, dt, nfev=nfev, njev=njev,
+                 options={"hessian": hessian}, extra={"return_status": rs})
+    res.timings["build_s"] = t_build
+    return res

@@ -1,0 +1,63 @@
+"""``scipy.optimize.least_squares(method='lm')`` on the full problem — the
+baseline a user would write by hand — with the CasADi Jacobian."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from ..result import Status
+from .common import Options, Prepared, finish
+
+__all__ = ["solve_scipy_lm"]
+
+
+def solve_scipy_lm(prep: Prepared, opts: Options, x_scale="jac"):
+    """Run MINPACK's Levenberg–Marquardt (via scipy) on a prepared problem.
+
+    Parameters
+    ----------
+    x_scale : 'jac' or float or array
+        Passed to ``least_squares`` (``'jac'`` = Moré's scaling, MINPACK's default).
+    """
+    kin, Q, y = prep.kin, prep.Q, prep.y
+    cache = {}
+
+    def fun(x):
+        p, J = kin.jacobian_batch(x, Q)
+        cache["x"], cache["J"] = x.copy(), J
+        return p - y
+
+    def jac(x):
+        if "x" in cache and np.array_equal(cache["x"], x):
+            return cache["J"]
+        return kin.jacobian_batch(x, Q)[1]
+
+    t0 = time.perf_counter()
+    history = []
+    try:
+        sol = least_squares(fun, prep.eta0, jac=jac, method="lm", xtol=max(opts.xtol, 1e-15),
+                            ftol=max(opts.ftol, 1e-15), gtol=max(opts.gtol, 1e-15),
+                            max_nfev=100 * max(opts.max_iter, 1), x_scale=x_scale)
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        dt = time.perf_counter() - t0
+        return finish(prep, "scipy-lm", prep.eta0.copy(), Status.FAILED, f"scipy least_squares failed: {exc}",
+                      0, history, dt)
+    dt = time.perf_counter() - t0
+    eta = sol.x
+    if not np.all(np.isfinite(eta)):
+        status, message, eta = Status.NONFINITE, "non-finite result", prep.eta0.copy()
+    elif sol.status > 0:
+        status = {1: Status.CONVERGED_GRAD, 2: Status.CONVERGED_COST, 3: Status.CONVERGED_STEP,
+                  4: Status.CONVERGED}.get(sol.status, Status.CONVERGED)
+        message = f"scipy-lm: {sol.message}"
+    elif sol.status == 0:
+        status, message = Status.MAX_ITER, f"scipy-lm: {sol.message}"
+    else:
+        status, message = Status.FAILED, f"scipy-lm: {sol.message}"
+    history.append({"iteration": int(sol.nfev), "cost": float(sol.cost), "step_norm": float("nan")})
+    njev = int(sol.njev) if sol.njev is not None else 0
+    return finish(prep, "scipy-lm", eta, status, message, njev, history, dt, nfev=int(sol.nfev), njev=njev,
+                  options={"x_scale": x_scale})

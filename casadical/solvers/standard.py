@@ -1,0 +1,161 @@
+"""The standard method (Ives 1995, sec. 2.3): Gauss–Newton on all parameters at once.
+
+Rows are the position errors (eq. 2.12) or, with orientation data and a
+model whose first line says so, the six rows per pose of eq. 2.6
+(``T_c⁻¹ T_m − I``). Each iteration solves ``E = −J Δη`` (eq. 2.10) in the
+least-squares sense, optionally with the columns of J scaled:
+
+* ``scaling='none'`` — as is;
+* ``'thesis'`` — translational columns × Σ|t| (sec. 3.2.1.2);
+* ``'column-norm'`` — unit-norm columns;
+* ``'optimal'`` — the SDP-optimal diagonal scaling of
+  :func:`casadical.conditioning.optimal_scaling`, computed once.
+
+``linear_solver='qr'`` uses an orthogonal factorisation;
+``'normal'`` forms JᵀJ and solves it by Gaussian elimination with partial
+pivoting, as 1995 codes did. ``precision='float32'`` does that linear algebra
+in single precision, to study the thesis's numerics.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+
+import numpy as np
+import scipy.linalg as sla
+
+from ..conditioning import column_norm_scaling, thesis_scaling
+from ..result import Status
+from .common import RANK_RTOL, Options, Prepared, _kinematics, finish, is_diverged
+
+__all__ = ["solve_standard", "SCALINGS", "LINEAR_SOLVERS", "PRECISIONS"]
+
+SCALINGS = ("none", "thesis", "column-norm", "optimal")
+LINEAR_SOLVERS = ("qr", "normal")
+PRECISIONS = ("float64", "float32")
+
+
+def _with_orientation(prep: Prepared) -> Prepared:
+    """The prepared problem extended by the tool rotations, for 6-row pose errors."""
+    orient = prep.extra.get("orientation_params", [])
+    if not orient or prep.Tm is None:
+        return prep
+    model = prep.model
+    free = prep.free | np.isin(model.names, orient)
+    fm = model.with_known([n for n, f in zip(model.names, free) if not f])
+    return replace(prep, free=free, free_model=fm, kin=_kinematics(fm))
+
+
+def _solve_step(A: np.ndarray, b: np.ndarray, linear_solver: str, dtype) -> tuple[np.ndarray, int, str]:
+    """Least-squares A z ≈ b; minimum-norm when A is rank-deficient. Returns (z, rank, how)."""
+    A = A.astype(dtype, copy=False)
+    b = b.astype(dtype, copy=False)
+    s = np.linalg.svd(A, compute_uv=False)
+    rank = int(np.sum(s > RANK_RTOL * s[0])) if s.size else 0
+    if rank < A.shape[1]:
+        z = np.linalg.lstsq(A, b, rcond=RANK_RTOL)[0]
+        return z.astype(float), rank, "min-norm"
+    if linear_solver == "normal":
+        N = A.T @ A
+        try:
+            z = sla.solve(N, A.T @ b, assume_a="gen", check_finite=True)
+        except (np.linalg.LinAlgError, ValueError):
+            z = np.linalg.lstsq(A, b, rcond=RANK_RTOL)[0]
+            return z.astype(float), rank, "min-norm (normal equations singular)"
+        return z.astype(float), rank, "normal"
+    Qf, Rf = np.linalg.qr(A)
+    z = sla.solve_triangular(Rf, Qf.T @ b)
+    return z.astype(float), rank, "qr"
+
+
+def solve_standard(prep: Prepared, opts: Options, scaling: str = "none", linear_solver: str = "qr",
+                   precision: str = "float64", use_orientation: bool = True):
+    """Run the standard method on a prepared problem."""
+    if scaling not in SCALINGS:
+        raise ValueError(f"scaling must be one of {SCALINGS}, got {scaling!r}")
+    if linear_solver not in LINEAR_SOLVERS:
+        raise ValueError(f"linear_solver must be one of {LINEAR_SOLVERS}, got {linear_solver!r}")
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    dtype = np.float32 if precision == "float32" else np.float64
+    xtol, ftol = opts.xtol, opts.ftol
+    if dtype is np.float32:  # single precision cannot resolve steps below ~1e-6 relative
+        xtol, ftol = max(xtol, 1e-6), max(ftol, 1e-6)
+    p = _with_orientation(prep) if use_orientation else prep
+    pose_rows = p is not prep
+    fm, kin, Q = p.free_model, p.kin, p.Q
+
+    def residual_jac(eta):
+        if pose_rows:
+            e, Je = kin.pose_errors(eta, Q, p.Tm)
+            return e, Je
+        pos, J = kin.jacobian_batch(eta, Q)
+        return p.y - pos, -J
+
+    t0 = time.perf_counter()
+    eta = p.eta0.copy()
+    e, Je = residual_jac(eta)
+    cost = cost0 = 0.5 * float(e @ e)
+    history = [{"iteration": 0, "cost": cost, "step_norm": 0.0}]
+    nfev = njev = 1
+    D_opt = None
+    status, message = Status.MAX_ITER, f"iteration limit {opts.max_iter} reached"
+    it = 0
+    last_D = np.ones(fm.n_params)
+    for it in range(1, opts.max_iter + 1):
+        if scaling == "none":
+            D = np.ones(fm.n_params)
+        elif scaling == "thesis":
+            D = thesis_scaling(fm, eta)
+        elif scaling == "column-norm":
+            D = column_norm_scaling(Je)
+        else:
+            if D_opt is None:
+                from ..conditioning import optimal_scaling
+                D_try, info = optimal_scaling(Je)
+                if not info.get("singular", False):
+                    D_opt = D_try
+                D = D_try
+            else:
+                D = D_opt
+        last_D = D
+        z, rank, how = _solve_step(Je * D, -e, linear_solver, dtype)
+        d_eta = D * z
+        eta_new = eta + d_eta
+        if not np.all(np.isfinite(eta_new)):
+            status, message = Status.NONFINITE, f"non-finite step at iteration {it} ({how} solve)"
+            history.append({"iteration": it, "cost": float("nan"), "step_norm": float("nan"), "solve": how})
+            break
+        e_new, Je_new = residual_jac(eta_new)
+        nfev += 1
+        njev += 1
+        cost_new = 0.5 * float(e_new @ e_new)
+        step = float(np.linalg.norm(d_eta))
+        history.append({"iteration": it, "cost": cost_new, "step_norm": step, "rank": rank, "solve": how})
+        bad = is_diverged(cost_new, cost0, eta_new, opts)
+        if bad:
+            status, message = bad, f"diverged at iteration {it} (cost {cost_new:.3g} from {cost0:.3g})"
+            break
+        dc = cost - cost_new
+        eta, e, Je, cost = eta_new, e_new, Je_new, cost_new
+        if step <= xtol * (1.0 + np.linalg.norm(eta)):
+            status, message = Status.CONVERGED_STEP, f"step ‖Δη‖ = {step:.2e} below tolerance after {it} iterations"
+            break
+        if 0 <= dc <= ftol * max(cost, 1e-300):
+            status, message = Status.CONVERGED_COST, f"relative cost change below tolerance after {it} iterations"
+            break
+    extra = {"rows": "pose (eq. 2.6)" if pose_rows else "position (eq. 2.12)"}
+    if pose_rows:
+        extra["pose_cost"] = cost
+    res = finish(p, "standard", eta, status, message, it, history, time.perf_counter() - t0, nfev=nfev,
+                 njev=njev, options={"scaling": scaling, "linear_solver": linear_solver, "precision": precision},
+                 extra=extra, scaling=None if scaling == "none" else _pos_scaling(p, last_D, pose_rows))
+    return res
+
+
+def _pos_scaling(p: Prepared, D: np.ndarray, pose_rows: bool) -> np.ndarray | None:
+    """The scale vector restricted to the position-free parameters (for cond_J_scaled)."""
+    if not pose_rows:
+        return D
+    return None

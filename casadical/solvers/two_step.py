@@ -1,0 +1,77 @@
+"""The thesis's new method (Ives 1995, sec. 4.1–4.3): the default solver.
+
+Each iteration
+1. solves the translational parameters in closed form, ``R_B t = P_B − c_B``
+   by least squares (eq. 4.3);
+2. forms the pseudo-Jacobian ``J_p = ∂R_B/∂r·t + R_B·∂t/∂r`` (eq. 4.8) with
+   ``R_B ∂t/∂r = −∂R_B/∂r·t`` solved by least squares (eq. 4.9) — which is
+   ``J_p = (I − R_B R_B⁺)·∂(R_B t + c_B)/∂r``, Kaufman's variable-projection
+   Jacobian — and takes the Gauss–Newton step ``J_p Δr = E_N`` (eq. 4.5).
+
+``∂R_B/∂r`` is exact (CasADi AD of the symbolic factorisation). Undamped,
+like the thesis; a rank-deficient J_p (singular start) gets the minimum-norm
+step.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..result import Status
+from .common import Options, Prepared, finish, is_diverged, min_norm_lstsq, pseudo_jacobian, separable_pieces
+
+__all__ = ["solve_two_step"]
+
+
+def solve_two_step(prep: Prepared, opts: Options, backend: str = "dense", chunk: int = 20000):
+    """Run the two-step method on a prepared problem.
+
+    Parameters
+    ----------
+    backend : {'dense', 'gram'}
+        ``dense`` stacks R_B (3M × N_T) and uses QR; ``gram`` accumulates the
+        small Gram matrices pose-chunk by pose-chunk (memory independent of M).
+    """
+    if backend == "gram":
+        from .streaming import two_step_gram
+        return two_step_gram(prep, opts, chunk=chunk)
+    fm, kin, Q, y = prep.free_model, prep.kin, prep.Q, prep.y
+    t0 = time.perf_counter()
+    r, t = fm.split(prep.eta0)
+    history = []
+    status, message = Status.MAX_ITER, f"iteration limit {opts.max_iter} reached"
+    sp = separable_pieces(kin, fm, r, Q, y)
+    cost = 0.5 * float(sp["rho"] @ sp["rho"])
+    cost0 = cost
+    history.append({"iteration": 0, "cost": cost, "step_norm": 0.0})
+    nfev = njev = 1
+    it = 0
+    for it in range(1, opts.max_iter + 1):
+        Dm = kin.drc_batch(r, sp["t"], Q)
+        njev += 1
+        Jp = pseudo_jacobian(Dm, sp["Q"])
+        dr, rank = min_norm_lstsq(Jp, sp["rho"])
+        r_new = r + dr
+        sp_new = separable_pieces(kin, fm, r_new, Q, y)
+        nfev += 1
+        cost_new = 0.5 * float(sp_new["rho"] @ sp_new["rho"])
+        step = float(np.linalg.norm(dr))
+        history.append({"iteration": it, "cost": cost_new, "step_norm": step, "rank_Jp": rank})
+        bad = is_diverged(cost_new, cost0, r_new, opts)
+        if bad:
+            status, message = bad, f"diverged at iteration {it} (cost {cost_new:.3g} from {cost0:.3g})"
+            break
+        r, sp = r_new, sp_new
+        dc = cost - cost_new
+        cost = cost_new
+        if step <= opts.xtol * (1.0 + np.linalg.norm(r)):
+            status, message = Status.CONVERGED_STEP, f"step ‖Δr‖ = {step:.2e} below tolerance after {it} iterations"
+            break
+        if abs(dc) <= opts.ftol * max(cost, 1e-300) and dc >= 0:
+            status, message = Status.CONVERGED_COST, f"relative cost change {abs(dc) / max(cost, 1e-300):.2e} below tolerance after {it} iterations"
+            break
+    eta = fm.join(r, sp["t"])
+    return finish(prep, "two-step", eta, status, message, it, history, time.perf_counter() - t0,
+                  nfev=nfev, njev=njev, options={"backend": backend})
