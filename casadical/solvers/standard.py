@@ -20,6 +20,7 @@ in single precision, to study the thesis's numerics.
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import replace
 
 import numpy as np
@@ -59,7 +60,11 @@ def _solve_step(A: np.ndarray, b: np.ndarray, linear_solver: str, dtype) -> tupl
     if linear_solver == "normal":
         N = A.T @ A
         try:
-            z = sla.solve(N, A.T @ b, assume_a="gen", check_finite=True)
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always", sla.LinAlgWarning)
+                z = sla.solve(N, A.T @ b, assume_a="gen", check_finite=True)
+            if caught:  # Gaussian elimination went ahead on an ill-conditioned JᵀJ, as 1995 codes did
+                return z.astype(float), rank, "normal (ill-conditioned)"
         except (np.linalg.LinAlgError, ValueError):
             z = np.linalg.lstsq(A, b, rcond=RANK_RTOL)[0]
             return z.astype(float), rank, "min-norm (normal equations singular)"

@@ -1,0 +1,237 @@
+"""Every solver on every test problem (one parametrised suite, like scipy's mixins)."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+import casadical as cc
+from casadical.model import parse_model
+from casadical.solvers import METHODS, Options, calibrate, prepare, solve_prepared
+from casadical.solvers.common import pseudo_jacobian, separable_pieces
+from casadical.solvers.varpro import golub_pereyra_jacobian, kaufman_jacobian
+from casadical.synthetic import simulate_measurements
+
+# every solver configuration that must reach the optimum on the test problems
+CONFIGS = [
+    ("two-step", {}),
+    ("standard", {}),
+    ("standard", {"scaling": "thesis"}),
+    ("standard", {"scaling": "column-norm"}),
+    ("standard", {"linear_solver": "normal"}),
+    ("varpro", {}),
+    ("varpro", {"jacobian": "kaufman"}),
+    ("ipopt", {}),
+    ("ipopt", {"hessian": "gauss-newton"}),
+    ("scipy-lm", {}),
+]
+IDS = [m + "".join(f"-{v}" for v in o.values()) for m, o in CONFIGS]
+
+
+@pytest.fixture(scope="module")
+def gmf_clean():
+    return cc.gmf_theoretical(M=30, seed=1)
+
+
+@pytest.fixture(scope="module")
+def gmf_noisy():
+    return cc.gmf_theoretical(M=40, seed=2, noise_mm=0.2)
+
+
+@pytest.fixture(scope="module")
+def puma():
+    return cc.puma560()
+
+
+@pytest.fixture(scope="module")
+def references(gmf_noisy, puma):
+    """Reference optima by the damped varpro solver with tight tolerances."""
+    return {"gmf": calibrate(gmf_noisy.model, gmf_noisy.data, "varpro"),
+            "puma": calibrate(puma.model, puma.data, "varpro")}
+
+
+@pytest.mark.parametrize("method,opts", CONFIGS, ids=IDS)
+class TestEverySolver:
+    def test_gmf_noise_free_recovers_truth(self, gmf_clean, method, opts):
+        res = calibrate(gmf_clean.model, gmf_clean.data, method, **opts)
+        assert res.success, res.message
+        err = np.abs(res.eta - gmf_clean.eta_true)
+        assert err.max() < 1e-8, dict(zip(res.names, err))
+        assert res.cost < 1e-12
+
+    def test_gmf_noisy_same_optimum(self, gmf_noisy, references, method, opts):
+        ref = references["gmf"]
+        res = calibrate(gmf_noisy.model, gmf_noisy.data, method, **opts)
+        assert res.success, res.message
+        assert abs(res.cost - ref.cost) <= 1e-9 * ref.cost
+        assert np.max(np.abs(res.eta - ref.eta)) < 1e-6
+
+    def test_puma_same_cost(self, puma, references, method, opts):
+        ref = references["puma"]
+        res = calibrate(puma.model, puma.data, method, **opts)
+        assert res.success, res.message
+        assert abs(res.cost - ref.cost) <= 1e-8 * ref.cost
+        # the calibrated model is far better than the nominal one (13-35 mm)
+        assert np.sqrt(2 * res.cost / puma.data.M) < 1.0
+
+    def test_result_fields(self, gmf_clean, method, opts):
+        res = calibrate(gmf_clean.model, gmf_clean.data, method, **opts)
+        assert res.method == method
+        assert res.iterations > 0 and res.time_s > 0 and res.nfev > 0
+        assert res.history and "cost" in res.history[0]
+        for k in ("cond_J", "cond_Jp", "cond_RB", "cond_J_eig", "cond_Jp_eig", "cond_RB_eig"):
+            assert np.isfinite(res.conditioning[k]), k
+        assert np.isclose(res.conditioning["cond_J_eig"], res.conditioning["cond_J"] ** 2, rtol=1e-6)
+        assert len(res.eta) == len(res.names) == gmf_clean.model.n_params
+
+
+def test_conditioning_ordering(puma, references):
+    c = references["puma"].conditioning
+    assert c["cond_RB"] < c["cond_Jp"] < c["cond_J"]
+    assert 1 <= c["cond_RB"] < 20
+
+
+def test_two_step_pseudo_jacobian_is_kaufman(gmf_noisy):
+    """J_p of eq. 4.7–4.9, built literally, equals (minus) Kaufman's projected Jacobian."""
+    m = gmf_noisy.model
+    prep = prepare(m, gmf_noisy.data, Options())
+    kin, Q, y = prep.kin, prep.Q, prep.y
+    r, _ = m.split(m.eta_nominal)
+    sp = separable_pieces(kin, m, r, Q, y)
+    RB, t = sp["RB"], sp["t"]
+    Dm = kin.drc_batch(r, t, Q)          # ∂R_B/∂r t + ∂c_B/∂r
+    dt_dr = np.linalg.lstsq(RB, -Dm, rcond=None)[0]  # eq. 4.9
+    Jp_literal = Dm + RB @ dt_dr          # eq. 4.8
+    JK, _ = kaufman_jacobian(kin, r, Q, y)
+    np.testing.assert_allclose(Jp_literal, -JK, rtol=1e-9, atol=1e-9 * np.abs(JK).max())
+    np.testing.assert_allclose(pseudo_jacobian(Dm, sp["Q"]), Jp_literal, atol=1e-9 * np.abs(JK).max())
+
+
+def test_golub_pereyra_matches_finite_differences(gmf_noisy):
+    """The full GP Jacobian is the exact derivative of the projected residual."""
+    m = gmf_noisy.model
+    prep = prepare(m, gmf_noisy.data, Options())
+    kin, Q, y = prep.kin, prep.Q, prep.y
+    r, _ = m.split(m.eta_nominal)
+    J, _ = golub_pereyra_jacobian(kin, r, Q, y)
+    h = 1e-6
+    fd = np.empty_like(J)
+    for j in range(len(r)):
+        e = np.zeros_like(r)
+        e[j] = h
+        fd[:, j] = (separable_pieces(kin, m, r + e, Q, y)["rho"] - separable_pieces(kin, m, r - e, Q, y)["rho"]) / (2 * h)
+    np.testing.assert_allclose(J, fd, atol=1e-6 * np.abs(fd).max())
+    JK, _ = kaufman_jacobian(kin, r, Q, y)
+    assert np.abs(J - JK).max() > 1e-6 * np.abs(J).max()  # the extra GP term is not negligible here
+
+
+def _redundant_puma_text() -> str:
+    """PUMA model with an extra identified translation along joint 3's axis (redundant)."""
+    text = (cc.problems.problems_dir() / "puma560" / "model.txt").read_text().splitlines()
+    i = next(k for k, l in enumerate(text) if l.strip() == "! joint three")
+    return "\n".join(text[:i + 1] + ["t,c,i,z", "5.0"] + text[i + 1:]) + "\n"
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_redundant_model_calibrates(method, puma):
+    m = parse_model(_redundant_puma_text(), "redundant_puma.txt")
+    assert m.n_params == 28
+    with pytest.warns(UserWarning, match="unidentifiable"):
+        res = calibrate(m, puma.data, method)
+    assert res.success, res.message
+    assert len(res.fixed) == 1
+    assert any("unidentifiable" in w for w in res.warnings)
+    ref = calibrate(puma.model, puma.data, "varpro")
+    assert abs(res.cost - ref.cost) <= 1e-7 * ref.cost
+
+
+def test_singular_start_is_not_unidentifiable(puma):
+    prep = prepare(puma.model, puma.data, Options())
+    assert prep.singular_start
+    assert prep.fixed == []
+    assert any("singular start" in s for s in prep.messages)
+
+
+@pytest.mark.parametrize("method", ["two-step", "standard"])
+def test_diverging_start_reported(method):
+    """A start 60° / 2 m away: undamped Gauss–Newton must say it did not converge, not crash."""
+    true = cc.load_model(cc.problems.problems_dir() / "gmf_sr110" / "nominal.txt")
+    data = simulate_measurements(true, 30, seed=3)
+    rng = np.random.default_rng(0)
+    eta = true.eta_nominal.copy()
+    eta[true.rot_index] += rng.choice([-1, 1], true.n_rot) * np.radians(60)
+    eta[true.trans_index] += rng.choice([-1, 1], true.n_trans) * 2000.0
+    start = true.with_parameters(eta)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = calibrate(start, data, method, max_iter=30)
+    if res.success:  # converged somewhere: then it must be a genuine (local) optimum, not a lie
+        assert res.cost <= 0.5 * np.sum((data.p - cc.Kinematics(start).positions(start.eta_nominal, data.q_internal(start))) ** 2)
+    else:
+        assert res.status.startswith(("diverged", "not converged", "failed"))
+        assert res.message
+
+
+def test_nonfinite_data_never_raises_in_solver():
+    """Blow-up detection: a tiny blowup threshold forces the diverged status."""
+    pr = cc.gmf_theoretical(M=20, seed=4)
+    res = calibrate(pr.model, pr.data, "two-step", blowup=1e-30)
+    assert not res.success
+    assert res.status.startswith("diverged")
+
+
+def test_tool_orientation_identified_with_orientation_data():
+    """With a,a,a flags and r11..r33, the tool rotations are found in a separate step (sec. 4.3)."""
+    text = (cc.problems.problems_dir() / "gmf_sr110" / "nominal.txt").read_text()
+    text = text.replace("n,n,n,a,a,a", "a,a,a,a,a,a")
+    # tool rotations after the tool translations (eq. 2.3): positions do not depend on them
+    text = text.replace("! the end", "r,c,i,x\n0\nr,c,i,y\n0\nr,c,i,z\n0\n! the end")
+    true = parse_model(text, "gmf_orient.txt")
+    assert true.tool_rotation_names[-3:] == ['tool.rx', 'tool.ry', 'tool.rz']
+    names = true.tool_rotation_names[-3:]
+    eta = true.eta_nominal.copy()
+    for n, v in zip(names, (0.01, -0.02, 0.015)):
+        eta[true.names.index(n)] = v
+    data = simulate_measurements(true, 30, seed=5, eta=eta)
+    start = true  # tool rotations start at 0
+    for method in ("two-step", "standard"):
+        res = calibrate(start, data, method)
+        assert res.success, res.message
+        for n, v in zip(names, (0.01, -0.02, 0.015)):
+            assert abs(res.parameter(n) - v) < 1e-8, (method, n)
+    # without orientation data they stay at nominal, with a message
+    pos_only = cc.Measurements(data.q, data.p, None, None, "pos-only")
+    res = calibrate(start, pos_only, "two-step")
+    assert res.success
+    assert all(res.parameter(n) == 0.0 for n in names)
+    assert any("cannot be identified from positions" in w for w in res.warnings)
+
+
+def test_float32_standard_reports_honestly(puma):
+    """float32 normal equations on the PUMA: either converge to near the optimum or say they did not."""
+    ref = calibrate(puma.model, puma.data, "varpro")
+    res = calibrate(puma.model, puma.data, "standard", linear_solver="normal", precision="float32", max_iter=50)
+    if res.success:
+        assert res.cost <= 1.01 * ref.cost
+    else:
+        assert res.status and res.message
+
+
+def test_unknown_method_and_options():
+    pr = cc.gmf_theoretical(M=10, seed=0)
+    with pytest.raises(ValueError, match="unknown method"):
+        calibrate(pr.model, pr.data, "newton")
+    with pytest.raises(ValueError, match="scaling"):
+        calibrate(pr.model, pr.data, "standard", scaling="weird")
+    with pytest.raises(cc.DataError, match="joint"):
+        other = cc.load_model(cc.problems.problems_dir() / "arm7" / "model.txt")
+        calibrate(other, pr.data, "two-step")
+
+
+def test_solve_prepared_reuse(gmf_clean):
+    prep = prepare(gmf_clean.model, gmf_clean.data, Options())
+    a = solve_prepared(prep, "two-step")
+    b = solve_prepared(prep, "two-step")
+    np.testing.assert_array_equal(a.eta, b.eta)
