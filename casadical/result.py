@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -57,7 +57,8 @@ class CalibrationResult:
     conditioning : dict
         Condition numbers at the solution, each in both conventions:
         ``cond_J``, ``cond_J_scaled``, ``cond_Jp``, ``cond_RB`` as σmax/σmin
-        and ``cond_J_eig`` … as λmax/λmin of the normal matrix.
+        and ``cond_J_eig`` … as λmax/λmin of the normal matrix. Computed on
+        first access (it costs more than a small calibration itself).
     fixed : list of str
         Parameters held at nominal (unidentifiable or tool orientation).
     warnings : list of str
@@ -79,11 +80,25 @@ class CalibrationResult:
     history: list[dict] = field(default_factory=list)
     time_s: float = 0.0
     timings: dict[str, float] = field(default_factory=dict)
-    conditioning: dict[str, float] = field(default_factory=dict)
+    conditioning_fn: Callable[[], dict] | None = field(default=None, repr=False)
     fixed: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     options: dict[str, Any] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
+
+    _cond: dict | None = field(default=None, repr=False, init=False)
+
+    @property
+    def conditioning(self) -> dict[str, float]:
+        if self._cond is None:
+            self._cond = dict(self.conditioning_fn()) if self.conditioning_fn is not None else {}
+            self.conditioning_fn = None
+        return self._cond
+
+    @conditioning.setter
+    def conditioning(self, value: dict[str, float]) -> None:
+        self._cond = dict(value)
+        self.conditioning_fn = None
 
     @property
     def x(self) -> np.ndarray:

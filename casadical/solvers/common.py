@@ -21,6 +21,8 @@ __all__ = ["Options", "Prepared", "prepare", "min_norm_lstsq", "finish", "is_div
 
 #: relative singular-value tolerance (of the column-normalised J) for rank decisions
 RANK_RTOL = 1e-9
+#: at most this many poses (a fixed random subset) are used for rank decisions
+RANK_POSES = 2000
 
 
 @dataclass
@@ -196,10 +198,12 @@ def prepare(model: RobotModel, meas: Measurements, opts: Options, use_orientatio
         orient = []
     Q = meas.q_internal(model)
     eta0 = model.eta_nominal
+    # rank decisions need only a few hundred poses: use a fixed subsample for large M
+    Qr = Q if len(Q) <= RANK_POSES else Q[np.sort(np.random.default_rng(0).choice(len(Q), RANK_POSES, replace=False))]
     not_pos = set(fixed) | set(orient)
     sub = model.with_known([n for n in model.names if n in not_pos]) if not_pos else model
     sub_kin = _kinematics(sub)
-    dep, descr = structural_dependent(sub_kin, sub, Q, sub.eta_nominal)
+    dep, descr = structural_dependent(sub_kin, sub, Qr, sub.eta_nominal)
     if dep:
         names = [sub.names[i] for i in dep]
         if opts.fix_unidentifiable:
@@ -215,7 +219,7 @@ def prepare(model: RobotModel, meas: Measurements, opts: Options, use_orientatio
     free_model = model.with_known([n for n in model.names if n in not_pos]) if not_pos else model
     kin = _kinematics(free_model)
     # a singular start is not an unidentifiable model
-    _, J0 = kin.jacobian_batch(free_model.eta_nominal, Q)
+    _, J0 = kin.jacobian_batch(free_model.eta_nominal, Qr)
     s0, _ = _normalised_svd(J0)
     singular_start = bool(s0.size and s0[-1] <= RANK_RTOL * s0[0]) and not dep
     if singular_start:
@@ -271,24 +275,24 @@ def pseudo_jacobian(Dm: np.ndarray, Qf: np.ndarray) -> np.ndarray:
 def finish(prep: Prepared, method: str, eta_free: np.ndarray, status: str, message: str,
            iterations: int, history: list[dict], t_solve: float, nfev: int = 0, njev: int = 0,
            options: dict | None = None, extra: dict | None = None,
-           scaling: np.ndarray | None = None, conditioning: bool = True) -> CalibrationResult:
+           scaling: np.ndarray | None = None, conditioning: bool = True,
+           cost: float | None = None) -> CalibrationResult:
     """Assemble a :class:`CalibrationResult` (with conditioning at the solution)."""
     eta_full = prep.full_eta(eta_free)
     success = status.startswith("converged")
-    cost = prep.cost(eta_free) if np.all(np.isfinite(eta_free)) else float("nan")
-    cond = {}
+    if cost is None:
+        cost = prep.cost(eta_free) if np.all(np.isfinite(eta_free)) else float("nan")
+    cond_fn = None
     if conditioning and np.all(np.isfinite(eta_free)):
-        try:
-            cond = conditioning_at(prep, eta_free, scaling)
-        except np.linalg.LinAlgError:  # pragma: no cover - defensive
-            cond = {}
+        x = np.array(eta_free, dtype=float)
+        cond_fn = lambda: conditioning_at(prep, x, scaling)  # noqa: E731 - computed on first access
     msgs = list(prep.messages)
     full_msg = message if not msgs else message + " | " + " | ".join(msgs)
     return CalibrationResult(
         method=method, success=success, status=status, message=full_msg, eta=eta_full,
         eta0=prep.eta0_full.copy(), names=list(prep.model.names), cost=cost, iterations=iterations,
         nfev=nfev, njev=njev, history=history, time_s=t_solve,
-        timings={"setup_s": prep.setup_s, "solve_s": t_solve}, conditioning=cond,
+        timings={"setup_s": prep.setup_s, "solve_s": t_solve}, conditioning_fn=cond_fn,
         fixed=list(prep.fixed), warnings=msgs, options=dict(options or {}), extra=dict(extra or {}))
 
 

@@ -25,18 +25,25 @@ from .common import Options, Prepared, finish, is_diverged, min_norm_lstsq, pseu
 __all__ = ["solve_two_step"]
 
 
-def solve_two_step(prep: Prepared, opts: Options, backend: str = "dense", chunk: int = 20000):
+def solve_two_step(prep: Prepared, opts: Options, backend: str = "auto", chunk: int = 4096,
+                   workers: int | None = None, warm_start: int | None = 20000):
     """Run the two-step method on a prepared problem.
 
     Parameters
     ----------
-    backend : {'dense', 'gram'}
+    backend : {'auto', 'dense', 'gram'}
         ``dense`` stacks R_B (3M × N_T) and uses QR; ``gram`` accumulates the
-        small Gram matrices pose-chunk by pose-chunk (memory independent of M).
+        small Gram matrices pose-chunk by pose-chunk in compiled kernels
+        (memory independent of M; see :mod:`.streaming`); ``auto`` uses
+        ``gram`` above 20 000 poses.
+    chunk, workers, warm_start
+        Options of the gram backend (:func:`.streaming.two_step_gram`).
     """
-    if backend == "gram":
+    if backend not in ("auto", "dense", "gram"):
+        raise ValueError(f"backend must be 'auto', 'dense' or 'gram', got {backend!r}")
+    if backend == "gram" or (backend == "auto" and prep.M > 20000):
         from .streaming import two_step_gram
-        return two_step_gram(prep, opts, chunk=chunk)
+        return two_step_gram(prep, opts, chunk=chunk, workers=workers, warm_start=warm_start)
     fm, kin, Q, y = prep.free_model, prep.kin, prep.Q, prep.y
     t0 = time.perf_counter()
     r, t = fm.split(prep.eta0)
@@ -74,4 +81,4 @@ def solve_two_step(prep: Prepared, opts: Options, backend: str = "dense", chunk:
             break
     eta = fm.join(r, sp["t"])
     return finish(prep, "two-step", eta, status, message, it, history, time.perf_counter() - t0,
-                  nfev=nfev, njev=njev, options={"backend": backend})
+                  nfev=nfev, njev=njev, options={"backend": "dense"})

@@ -68,7 +68,7 @@ def golub_pereyra_jacobian(kin, r, Q, y, sp=None):
 
 
 def solve_varpro(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", damping: str = "lm",
-                 lam0: float = 1e-3):
+                 lam0: float = 1e-3, backend: str = "auto", chunk: int = 4096, workers: int | None = None):
     """Variable projection on a prepared problem.
 
     Parameters
@@ -79,9 +79,17 @@ def solve_varpro(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra",
         the two-step method).
     lam0 : float
         Initial damping relative to max(diag(JᵀJ)).
+    backend : {'auto', 'dense', 'gram'}
+        ``gram``: chunked Gram matrices in compiled kernels (LM damping only);
+        ``auto`` uses it above 20 000 poses.
     """
     if jacobian not in ("golub-pereyra", "kaufman"):
         raise ValueError(f"jacobian must be 'golub-pereyra' or 'kaufman', got {jacobian!r}")
+    if backend not in ("auto", "dense", "gram"):
+        raise ValueError(f"backend must be 'auto', 'dense' or 'gram', got {backend!r}")
+    if damping == "lm" and (backend == "gram" or (backend == "auto" and prep.M > 20000)):
+        from .streaming import varpro_gram
+        return varpro_gram(prep, opts, jacobian=jacobian, chunk=chunk, workers=workers, lam0=lam0)
     fm, kin, Q, y = prep.free_model, prep.kin, prep.Q, prep.y
     t0 = time.perf_counter()
     r, _ = fm.split(prep.eta0)

@@ -1,0 +1,419 @@
+"""Two-step and variable projection from small Gram matrices, accumulated in chunks.
+
+Every quantity an iteration needs is a sum over poses of small products:
+
+* pass A at r:      G_RR = Σ RᵢᵀRᵢ, g_Ry = Σ Rᵢᵀyᵢ, Σ yᵢᵀyᵢ        (yᵢ = pᵢ − cᵢ)
+  → t = G_RR⁻¹ g_Ry                                              (eq. 4.3)
+* pass B at (r, t): Σ DᵢᵀDᵢ, Σ RᵢᵀDᵢ, Σ Dᵢᵀeᵢ, Σ Rᵢᵀeᵢ, Σ eᵢᵀeᵢ and
+  (for Golub–Pereyra) Σ (∂Rᵢ/∂r)ᵀeᵢ                               (eᵢ = yᵢ − Rᵢ t)
+  → J_pᵀJ_p = ΣDᵀD − (ΣRᵀD)ᵀ G_RR⁻¹ (ΣRᵀD),  J_pᵀρ = ΣDᵀe − (ΣRᵀD)ᵀ G_RR⁻¹ ΣRᵀe.
+
+So memory is independent of the number of poses M. The normal equations
+are safe here because the separable matrices are well conditioned (cond R_B
+≈ 8, so cond(G_RR) ≈ 64; cond J_p ≈ 10³), which is exactly the thesis's
+point — the standard method's J (10⁵–10⁹) would lose everything.
+
+The per-pose kernels are CasADi Functions mapped over a chunk with
+``reduce_out`` and compiled to native code where a compiler is present; for
+large M the chunks are spread over the machine's cores with forked workers.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import time
+
+import casadi as ca
+import numpy as np
+import scipy.linalg as sla
+
+from ..compile import compiled, native
+from ..result import Status
+from .common import Options, Prepared, finish, is_diverged
+
+__all__ = ["GramKernels", "two_step_gram", "varpro_gram", "kernels_for"]
+
+_KERNELS: dict = {}
+_WORK: dict = {}  # data shared with forked workers
+
+
+class GramKernels:
+    """Chunked evaluators of the pass-A and pass-B sums for one model."""
+
+    def __init__(self, kin, chunk: int = 4096, compile: bool = True, golub_pereyra: bool = False):
+        fm = kin.model
+        self.NR, self.NT, self.n = fm.n_rot, fm.n_trans, fm.n_joints
+        self.chunk = int(chunk)
+        r = ca.SX.sym("r", self.NR)
+        t = ca.SX.sym("t", self.NT)
+        q = ca.SX.sym("q", self.n)
+        p = ca.SX.sym("p", 3)
+        w = ca.SX.sym("w")
+        R, c = kin.rc(r, q)
+        y = p - c
+        fA = ca.Function("gram_a", [r, q, p, w],
+                         [w * ca.mtimes(R.T, R), w * ca.mtimes(R.T, y), w * ca.dot(y, y)])
+        e = y - ca.mtimes(R, t)
+        D = ca.jacobian(ca.mtimes(R, t) + c, r)
+        ef = ca.SX.sym("ef", 3)
+        G = ca.substitute(ca.jacobian(ca.mtimes(R.T, ef), r), ef, e)  # Σ (∂R/∂r_j)ᵀ e, e held fixed
+        outs = [w * ca.mtimes(D.T, D), w * ca.mtimes(R.T, D), w * ca.mtimes(D.T, e),
+                w * ca.mtimes(R.T, e), w * ca.dot(e, e)]
+        if golub_pereyra:
+            outs.append(w * G)
+        self.gp = golub_pereyra
+        fB = ca.Function("gram_bg" if golub_pereyra else "gram_b", [r, t, q, p, w], outs)
+        C = self.chunk
+        A = fA.map("gram_a_map", "serial", C, [0], [0, 1, 2])
+        B = fB.map(fB.name() + "_map", "serial", C, [0, 1], list(range(len(outs))))
+        self.native = False
+        if compile:
+            nA, nB = native(A), native(B)
+            if nA is not None and nB is not None:
+                self.A, self.B, self.native = nA, nB, True
+            else:
+                A, B = compiled(A), compiled(B)
+        if not self.native:
+            self.A = lambda *x, _f=A: [v.full() for v in _f(*x)]
+            self.B = lambda *x, _f=B: [v.full() for v in _f(*x)]
+        self._ones = np.ones((1, C))
+        self.n_workers = 1
+
+    def _chunks(self, Q, P, start, stop):
+        """(q, p, w) per chunk; Q (M, n) and P (M, 3) C-ordered, so Q[a:b] is the n×C
+        column-major block the kernels expect (no copy)."""
+        C = self.chunk
+        for a in range(start, stop, C):
+            b = min(a + C, stop)
+            if b - a == C:
+                yield Q[a:b], P[a:b], self._ones
+            else:  # pad the last chunk with zero-weight poses
+                Qc = np.zeros((C, self.n))
+                Pc = np.zeros((C, 3))
+                W = np.zeros((1, C))
+                Qc[:b - a] = Q[a:b]
+                Pc[:b - a] = P[a:b]
+                W[0, :b - a] = 1.0
+                yield Qc, Pc, W
+
+    def _qp(self, Qc, Pc):
+        if self.native:
+            return Qc, Pc
+        return Qc.T, Pc.T
+
+    def pass_a(self, r, Q, P, start=0, stop=None):
+        stop = Q.shape[0] if stop is None else stop
+        RR = np.zeros((self.NT, self.NT))
+        Ry = np.zeros(self.NT)
+        yy = 0.0
+        r = np.asarray(r, float)
+        for Qc, Pc, W in self._chunks(Q, P, start, stop):
+            a, b, c = self.A(r, *self._qp(Qc, Pc), W)
+            RR += a
+            Ry += b.ravel()
+            yy += float(c.ravel()[0])
+        return RR, Ry, yy
+
+    def pass_b(self, r, t, Q, P, start=0, stop=None):
+        stop = Q.shape[0] if stop is None else stop
+        NR, NT = self.NR, self.NT
+        out = [np.zeros((NR, NR)), np.zeros((NT, NR)), np.zeros(NR), np.zeros(NT), 0.0, np.zeros((NT, NR))]
+        if not self.gp:
+            out[5] = None
+        r = np.asarray(r, float)
+        t = np.asarray(t, float)
+        for Qc, Pc, W in self._chunks(Q, P, start, stop):
+            res = self.B(r, t, *self._qp(Qc, Pc), W)
+            out[0] += res[0]
+            out[1] += res[1]
+            out[2] += res[2].ravel()
+            out[3] += res[3].ravel()
+            out[4] += float(res[4].ravel()[0])
+            if self.gp:
+                out[5] += res[5]
+        return out
+
+
+def kernels_for(kin, chunk: int = 4096, golub_pereyra: bool = False) -> GramKernels:
+    key = (id(kin), chunk, golub_pereyra)
+    k = _KERNELS.get(key)
+    if k is None:
+        k = GramKernels(kin, chunk, golub_pereyra=golub_pereyra)
+        _KERNELS[key] = k
+    return k
+
+
+# --- parallel passes over forked workers -------------------------------------------
+
+def _worker(args):
+    which, r, t, a, b = args
+    k, Q, P = _WORK["k"], _WORK["Q"], _WORK["P"]
+    if which == "A":
+        return k.pass_a(r, Q, P, a, b)
+    return k.pass_b(r, t, Q, P, a, b)
+
+
+class _Passes:
+    """Runs passes serially or over a pool of forked workers (for large M)."""
+
+    def __init__(self, k: GramKernels, Q, P, workers: int):
+        self.k, self.Q, self.P = k, Q, P
+        M = Q.shape[0]
+        self.pool = None
+        if workers > 1 and M >= 4 * k.chunk and "fork" in mp.get_all_start_methods():
+            _WORK.update(k=k, Q=Q, P=P)
+            self.pool = mp.get_context("fork").Pool(workers)
+            edges = np.linspace(0, M, workers + 1).astype(int)
+            # chunk-aligned ranges so padding happens once per worker at most
+            edges = [int(round(e / k.chunk)) * k.chunk for e in edges[:-1]] + [M]
+            self.ranges = [(edges[i], edges[i + 1]) for i in range(workers) if edges[i + 1] > edges[i]]
+
+    def _run(self, which, r, t):
+        if self.pool is None:
+            return self.k.pass_a(r, self.Q, self.P) if which == "A" else self.k.pass_b(r, t, self.Q, self.P)
+        parts = self.pool.map(_worker, [(which, r, t, a, b) for a, b in self.ranges])
+        tot = list(parts[0])
+        for p in parts[1:]:
+            for i, v in enumerate(p):
+                tot[i] = None if v is None else tot[i] + v
+        return tuple(tot)
+
+    def a(self, r):
+        return self._run("A", r, None)
+
+    def b(self, r, t):
+        return self._run("B", r, t)
+
+    def close(self):
+        if self.pool is not None:
+            self.pool.close()
+            self.pool.join()
+            _WORK.clear()
+
+
+def _t_from_a(RR, Ry):
+    """t = G_RR⁻¹ g_Ry; G_RR is SPD with cond ≈ cond(R_B)² (≈ 64 for the PUMA)."""
+    np.linalg.cholesky(RR)  # raises LinAlgError if not positive definite
+    return np.linalg.solve(RR, Ry), RR
+
+
+def _projected_normal(cf, B):
+    DD, RD, De, Re, ee, G = B
+    X = np.linalg.solve(cf, np.column_stack([RD, Re]))
+    X, XRe = X[:, :-1], X[:, -1]                 # G_RR⁻¹ ΣRᵀD
+    JtJ = DD - RD.T @ X                       # J_pᵀJ_p
+    Jtr = De - RD.T @ XRe                     # J_pᵀρ
+    return JtJ, Jtr, 0.5 * ee
+
+
+def _gp_extra(cf, G):
+    """Golub–Pereyra addition to JᵀJ: Gᵀ G_RR⁻¹ G (the cross terms vanish since P⊥R_B = 0)."""
+    return G.T @ np.linalg.solve(cf, G)
+
+
+def _damped_solve(A, b, lam_rel: float = 1e-13):
+    """Solve A x = b for symmetric PSD A; minimum-norm-like damping if A is (near) singular."""
+    d = np.diag(A)
+    scale = max(float(d.max(initial=0.0)), 1e-300)
+    try:
+        Ad = A + lam_rel * scale * np.eye(len(b))
+        np.linalg.cholesky(Ad)  # positive definite check
+        return np.linalg.solve(Ad, b)
+    except np.linalg.LinAlgError:
+        return np.linalg.lstsq(A, b, rcond=1e-12)[0]
+
+
+def _setup(prep: Prepared, chunk: int, workers: int | None, golub_pereyra: bool = False):
+    kin = prep.kin
+    k = kernels_for(kin, min(chunk, prep.M), golub_pereyra)
+    Q = np.ascontiguousarray(prep.Q, dtype=float)
+    P = np.ascontiguousarray(prep.P, dtype=float)
+    if workers is None:
+        workers = os.cpu_count() or 1
+    return k, _Passes(k, Q, P, workers), Q, P
+
+
+def two_step_gram(prep: Prepared, opts: Options, chunk: int = 4096, workers: int | None = None,
+                  warm_start: int | None = 20000):
+    """The two-step method (sec. 4) from chunked Gram matrices.
+
+    Parameters
+    ----------
+    chunk : int
+        Poses per kernel call.
+    workers : int, optional
+        Processes for large M (default: all cores).
+    warm_start : int or None
+        If M exceeds 5× this, first iterate on a fixed random subsample of
+        this many poses (seed 0), then continue on all poses: the result is
+        the full-data optimum, reached with fewer full passes.
+    """
+    t0 = time.perf_counter()
+    fm = prep.free_model
+    r, _ = fm.split(prep.eta0)
+    history: list[dict] = []
+    extra: dict = {"backend": "gram", "chunk": chunk}
+    M = prep.M
+    if warm_start and M > 5 * warm_start:
+        idx = np.sort(np.random.default_rng(0).choice(M, warm_start, replace=False))
+        sub = _SubPrep(prep, idx)
+        res_sub = two_step_gram(sub, opts, chunk=chunk, workers=1, warm_start=None)
+        r, _ = fm.split(res_sub.eta[prep.free])
+        extra["warm_start"] = {"poses": warm_start, "iterations": res_sub.iterations, "status": res_sub.status}
+        history.extend({**h, "phase": "subsample"} for h in res_sub.history)
+    k, passes, _, _ = _setup(prep, chunk, workers)
+    status, message = Status.MAX_ITER, f"iteration limit {opts.max_iter} reached"
+    it = 0
+    nfev = njev = 0
+    cost_final = None
+    try:
+        RR, Ry, yy = passes.a(r)
+        nfev += 1
+        t, cf = _t_from_a(RR, Ry)
+        cost0 = None
+        for it in range(1, opts.max_iter + 1):
+            B = passes.b(r, t)
+            njev += 1
+            JtJ, Jtr, cost = _projected_normal(cf, B)
+            if cost0 is None:
+                cost0 = cost
+                history.append({"iteration": 0, "cost": cost, "step_norm": 0.0, "phase": "full"})
+            dr = _damped_solve(JtJ, Jtr)
+            step = float(np.linalg.norm(dr))
+            if step <= opts.xtol * (1.0 + np.linalg.norm(r)):
+                status, message = Status.CONVERGED_STEP, f"step ‖Δr‖ = {step:.2e} below tolerance after {it} iterations"
+                history.append({"iteration": it, "cost": cost, "step_norm": step, "phase": "full"})
+                cost_final = cost  # eᵀe summed pose by pose at (r, t): accurate
+                break
+            r_new = r + dr
+            RR, Ry, yy = passes.a(r_new)
+            nfev += 1
+            if not (np.all(np.isfinite(RR)) and np.all(np.isfinite(r_new))):
+                status, message = Status.NONFINITE, f"non-finite values at iteration {it}"
+                break
+            t_new, cf_new = _t_from_a(RR, Ry)
+            cost_new = 0.5 * max(yy - float(Ry @ t_new), 0.0)  # ρᵀρ at the LS solution (estimate)
+            bad = is_diverged(cost_new, cost0, r_new, opts)
+            history.append({"iteration": it, "cost": cost_new, "step_norm": step, "phase": "full"})
+            if bad:
+                status, message = bad, f"diverged at iteration {it}"
+                break
+            r, t, cf = r_new, t_new, cf_new
+    except np.linalg.LinAlgError as exc:
+        status, message = Status.FAILED, f"Gram matrix not positive definite: {exc}"
+        t = np.full(fm.n_trans, np.nan) if "t" not in locals() else t
+    finally:
+        passes.close()
+    eta = fm.join(r, t)
+    if cost_final is None and M > 200_000:
+        cost_final = history[-1]["cost"] if history else float("nan")
+    res = finish(prep, "two-step", eta, status, message, it, history, time.perf_counter() - t0, nfev=nfev,
+                 njev=njev, options={"backend": "gram"}, extra=extra, conditioning=M <= 200_000,
+                 cost=cost_final)
+    return res
+
+
+def varpro_gram(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", chunk: int = 4096,
+                workers: int | None = None, lam0: float = 1e-3):
+    """Variable projection with LM damping from chunked Gram matrices."""
+    t0 = time.perf_counter()
+    fm = prep.free_model
+    r, _ = fm.split(prep.eta0)
+    k, passes, _, _ = _setup(prep, chunk, workers, golub_pereyra=(jacobian == "golub-pereyra"))
+    history: list[dict] = []
+    status, message = Status.MAX_ITER, f"iteration limit {opts.max_iter} reached"
+    it = 0
+    nfev = njev = 0
+    try:
+        RR, Ry, yy = passes.a(r)
+        nfev += 1
+        t, cf = _t_from_a(RR, Ry)
+        B = passes.b(r, t)
+        njev += 1
+        JtJ, Jtr, cost = _projected_normal(cf, B)
+        if jacobian == "golub-pereyra":
+            JtJ = JtJ + _gp_extra(cf, B[5])
+        cost0 = cost
+        history.append({"iteration": 0, "cost": cost, "step_norm": 0.0})
+        dscale = np.zeros(fm.n_rot)
+        lam, nu = lam0, 2.0
+        for it in range(1, opts.max_iter + 1):
+            if np.max(np.abs(Jtr), initial=0.0) <= opts.gtol:
+                status, message = Status.CONVERGED_GRAD, "gradient below tolerance"
+                it -= 1
+                break
+            dscale = np.maximum(dscale, np.diag(JtJ))
+            Dm = np.diag(np.where(dscale > 0, dscale, 1.0))
+            accepted = False
+            while True:
+                dr = _damped_solve(JtJ + lam * Dm, Jtr, 0.0)
+                r_new = r + dr
+                cost_new, B_new, t_new, cf_new = float("inf"), None, None, None
+                if np.all(np.isfinite(r_new)):
+                    RR, Ry, yy = passes.a(r_new)
+                    nfev += 1
+                    try:
+                        t_new, cf_new = _t_from_a(RR, Ry)
+                        B_new = passes.b(r_new, t_new)  # accurate ½Σeᵀe, and J if accepted
+                        njev += 1
+                        cost_new = 0.5 * B_new[4]
+                    except np.linalg.LinAlgError:
+                        pass
+                pred = cost - float(dr @ Jtr) + 0.5 * float(dr @ JtJ @ dr)
+                gain = (cost - cost_new) / max(cost - pred, 1e-300)
+                if np.isfinite(cost_new) and gain > 0:
+                    accepted = True
+                    lam *= max(1 / 3, 1 - (2 * min(gain, 1.0) - 1) ** 3)
+                    nu = 2.0
+                    break
+                lam *= nu
+                nu *= 2
+                if lam > 1e16:
+                    break
+            step = float(np.linalg.norm(dr))
+            if not accepted:
+                status, message = Status.CONVERGED_COST, "no decrease possible along the damped step"
+                break
+            r, t, cf = r_new, t_new, cf_new
+            JtJ, Jtr, cost_b = _projected_normal(cf, B_new)
+            if jacobian == "golub-pereyra":
+                JtJ = JtJ + _gp_extra(cf, B_new[5])
+            dc = cost - cost_b
+            cost = cost_b
+            history.append({"iteration": it, "cost": cost, "step_norm": step, "lambda": lam})
+            if step <= opts.xtol * (1.0 + np.linalg.norm(r)):
+                status, message = Status.CONVERGED_STEP, f"step below tolerance after {it} iterations"
+                break
+            if 0 <= dc <= opts.ftol * max(cost, 1e-300):
+                status, message = Status.CONVERGED_COST, f"relative cost change below tolerance after {it} iterations"
+                break
+            if is_diverged(cost, cost0, r, opts):
+                status, message = Status.DIVERGED, f"diverged at iteration {it}"
+                break
+    except np.linalg.LinAlgError as exc:
+        status, message = Status.FAILED, f"Gram matrix not positive definite: {exc}"
+    finally:
+        passes.close()
+    eta = fm.join(r, t)
+    return finish(prep, "varpro", eta, status, message, it, history, time.perf_counter() - t0, nfev=nfev,
+                  njev=njev, options={"backend": "gram", "jacobian": jacobian}, conditioning=prep.M <= 200_000,
+                  cost=cost if prep.M > 200_000 else None)
+
+
+class _SubPrep:
+    """A view of a Prepared problem restricted to some poses (for warm starts)."""
+
+    def __init__(self, prep: Prepared, idx: np.ndarray):
+        self.__dict__.update(prep.__dict__)
+        self.Q = prep.Q[idx]
+        self.P = prep.P[idx]
+        self.y = self.P.ravel()
+        self._prep = prep
+
+    M = property(lambda self: self.Q.shape[0])
+    eta0 = property(lambda self: self.eta0_full[self.free])
+    full_eta = Prepared.full_eta
+    cost = Prepared.cost
+    residual = Prepared.residual
+    jacobian = Prepared.jacobian
