@@ -3,16 +3,42 @@
 The thesis (eq. 3.2) defines cond(A) = λmax/λmin but quotes numbers that
 look like σmax/σmin for some matrices: every function here reports both
 conventions, ``sigma`` = σmax/σmin of A and ``eig`` = λmax/λmin of AᵀA
-(= sigma²).
+(= sigma²). The thesis's "after the least squares method was applied"
+numbers are of AᵀA, i.e. the ``eig`` convention.
+
+Beyond the thesis (which left "the optimal scale factor" as further
+research, sec. 6) :func:`optimal_scaling` computes the diagonal column
+scaling that minimises cond(J·diag(D)) exactly, by a semidefinite program.
+
+Conventions
+-----------
+A scaling is a vector ``D`` of column factors: the scaled matrix is
+``J * D`` (= J·diag(D)). Multiplying the columns of the translational
+parameters by L is the same as expressing those parameters in units of
+L mm, which is what the thesis's sec. 3.2.1.2 scaling does with L = Σ|t|.
 """
 
 from __future__ import annotations
+
+import math
+import warnings
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from .model import RobotModel
 
-__all__ = ["condition_numbers", "thesis_scaling", "column_norm_scaling", "rank_info"]
+if TYPE_CHECKING:  # pragma: no cover
+    from .kinematics import Kinematics
+
+__all__ = [
+    "condition_numbers", "thesis_scaling", "column_norm_scaling", "rank_info",
+    "optimal_scaling", "SINGULAR_RTOL", "pseudo_jacobian", "characteristic_length_scaling",
+    "characteristic_lengths", "best_characteristic_length", "scaling_summary", "conditioning_report",
+]
+
+#: σmin/σmax of the column-normalised J below which J is treated as singular
+SINGULAR_RTOL = 1e-10
 
 
 def condition_numbers(A: np.ndarray) -> dict[str, float]:
@@ -52,7 +78,7 @@ def column_norm_scaling(J: np.ndarray) -> np.ndarray:
 
 
 def rank_info(A: np.ndarray, rtol: float | None = None) -> dict:
-    """Numerical rank of A by SVD with tolerance ``rtol·σmax`` (default max(m, n)·eps·1e3 ... see code).
+    """Numerical rank of A by SVD with tolerance ``rtol·σmax`` (default rtol = 1e-9).
 
     Returns dict with ``rank``, ``tol``, ``singular_values`` and ``null_space``
     (columns spanning the numerically-null right singular subspace).
@@ -64,3 +90,293 @@ def rank_info(A: np.ndarray, rtol: float | None = None) -> dict:
     tol = rtol * (s[0] if s.size else 0.0)
     rank = int(np.sum(s > tol))
     return {"rank": rank, "tol": tol, "singular_values": s, "null_space": Vt[rank:].T}
+
+
+# ---------------------------------------------------------------------------
+# optimal scaling by semidefinite programming
+
+def _sdp_weights(R: np.ndarray, solver: str) -> tuple[np.ndarray | None, float, str]:
+    """min s s.t. I ⪯ R diag(w) Rᵀ ⪯ s I; returns (w, s, status)."""
+    import cvxpy as cp
+
+    n = R.shape[1]
+    w = cp.Variable(n)
+    s = cp.Variable()
+    M = R @ cp.diag(w) @ R.T
+    M = (M + M.T) / 2  # symmetric by construction; makes it explicit for cvxpy
+    I = np.eye(R.shape[0])
+    prob = cp.Problem(cp.Minimize(s), [M - I >> 0, s * I - M >> 0, w >= 0])
+    kw: dict[str, Any] = {}
+    if solver == "SCS":
+        kw = {"eps": 1e-9, "max_iters": 20000}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "solution may be inaccurate": we check the result by SVD
+        prob.solve(solver=solver, **kw)
+    if w.value is None or s.value is None:
+        return None, float("inf"), str(prob.status)
+    return np.maximum(np.asarray(w.value, float).ravel(), 0.0), float(s.value), str(prob.status)
+
+
+def _solver_list(solver: str | None) -> list[str]:
+    import cvxpy as cp
+
+    installed = set(cp.installed_solvers())
+    if solver is not None:
+        s = solver.upper()
+        if s not in installed:
+            raise ValueError(f"SDP solver {solver!r} is not installed; installed: {sorted(installed)}")
+        return [s]
+    return [s for s in ("CLARABEL", "SCS") if s in installed]
+
+
+def optimal_scaling(J: np.ndarray, solver: str | None = None, rtol: float = SINGULAR_RTOL,
+                    refine: int = 2) -> tuple[np.ndarray, dict]:
+    """Column scaling D minimising cond(J·diag(D)) (2-norm), by an SDP.
+
+    Method: precondition J by unit-norm columns (A = J·diag(d0)); take the
+    n×n R of a QR of A, so that A·diag(D') and R·diag(D') have the same
+    singular values and cond(A D')² = λmax/λmin of R diag(w) Rᵀ with
+    w = D'². Minimise s over (w, s) subject to I ⪯ R diag(w) Rᵀ ⪯ s·I
+    (homogeneous, so λmin ≥ 1 fixes the scale): a linear SDP. Then
+    D = d0·√w and the optimal cond is √s. The SDP is re-solved ``refine``
+    times with the current D as preconditioner (this recovers digits the
+    interior-point solver loses when cond is large); the best D measured by
+    SVD is kept.
+
+    Parameters
+    ----------
+    J : ndarray (m, n), m ≥ n
+    solver : {'CLARABEL', 'SCS'}, optional
+        Default: Clarabel, falling back to SCS if Clarabel fails.
+    rtol : float
+        J is treated as singular when σmin/σmax of the column-normalised
+        J is below ``rtol``.
+    refine : int
+        Extra SDP passes with the current solution as preconditioner.
+
+    Returns
+    -------
+    D : ndarray (n,)
+        Column factors, normalised so that their geometric mean is 1
+        (cond is invariant to a common factor). For a singular J the
+        column-norm scaling is returned.
+    info : dict
+        ``cond_opt`` (σ ratio of J·diag(D), measured by SVD),
+        ``cond_opt_eig`` (its square, λ ratio), ``cond_sdp`` (√s reported by
+        the solver), ``cond_before`` (σ ratio of J), ``cond_colnorm``,
+        ``solver``, ``status``, ``singular``, ``message``, ``passes``.
+
+    Notes
+    -----
+    The optimal D need not be unique (the SDP optimum can be degenerate);
+    the optimal cond is. Column-norm scaling is within a factor √n of the
+    optimum (van der Sluis, 1969).
+    """
+    J = np.asarray(J, dtype=float)
+    if J.ndim != 2 or J.shape[1] == 0:
+        raise ValueError(f"J must be a 2-D matrix with at least one column, got shape {J.shape}")
+    m, n = J.shape
+    d0 = column_norm_scaling(J)
+    A = J * d0
+    before = condition_numbers(J)["sigma"] if m >= n else float("inf")
+    info: dict[str, Any] = {"cond_before": before, "cond_colnorm": float("inf"), "cond_opt": float("inf"),
+                            "cond_opt_eig": float("inf"), "cond_sdp": float("inf"), "solver": None,
+                            "status": "not solved", "singular": False, "message": "", "passes": 0}
+    sv = np.linalg.svd(A, compute_uv=False) if m >= n else np.zeros(n)
+    zero_cols = np.linalg.norm(J, axis=0) == 0
+    if m < n or zero_cols.any() or sv[-1] <= rtol * sv[0]:
+        why = (f"J has fewer rows ({m}) than columns ({n})" if m < n else
+               f"J has zero column(s) {np.flatnonzero(zero_cols).tolist()}" if zero_cols.any() else
+               f"σmin/σmax of the column-normalised J is {sv[-1] / sv[0]:.3g} ≤ {rtol:g}")
+        info.update(singular=True, status="singular",
+                    message=f"J is (numerically) singular ({why}): no scaling makes it regular; "
+                            "returned the column-norm scaling. Check identifiability "
+                            "(casadical identifiability) or evaluate J at non-degenerate parameters.")
+        return d0, info
+    info["cond_colnorm"] = float(sv[0] / sv[-1])
+
+    best_D, best_c = d0.copy(), info["cond_colnorm"]
+    errors = []
+    for name in _solver_list(solver):
+        pre = d0.copy()
+        for _ in range(1 + max(0, int(refine))):
+            R = np.linalg.qr(J * pre, mode="r")
+            try:
+                w, s, status = _sdp_weights(R, name)
+            except Exception as exc:  # solver crash: try the next one
+                errors.append(f"{name}: {exc}")
+                break
+            if w is None or not np.all(np.isfinite(w)) or not np.all(w > 0):
+                errors.append(f"{name}: status {status}")
+                break
+            info["passes"] += 1
+            D = pre * np.sqrt(w)
+            c = condition_numbers(J * D)["sigma"]
+            if info["solver"] is None:
+                info.update(solver=name, status=status)
+            improved = c < best_c * (1 - 1e-7)
+            if c < best_c:
+                best_D, best_c = D, c
+                info["cond_sdp"] = math.sqrt(max(s, 0.0))
+            if not improved and info["passes"] > 1:
+                break
+            pre = best_D / np.exp(np.mean(np.log(best_D)))
+        if info["solver"] is not None:
+            break
+    if info["solver"] is None:
+        info["message"] = ("SDP failed (" + "; ".join(errors) + "); returned the column-norm scaling")
+        info["status"] = "failed"
+    best_D = best_D / np.exp(np.mean(np.log(best_D)))
+    info["cond_opt"] = float(best_c)
+    info["cond_opt_eig"] = float(best_c) ** 2
+    if not info["message"]:
+        info["message"] = (f"optimal cond {best_c:.6g} (σ ratio) vs {before:.6g} unscaled and "
+                           f"{info['cond_colnorm']:.6g} column-normalised ({info['solver']})")
+    return best_D, info
+
+
+# ---------------------------------------------------------------------------
+# two-step matrices
+
+def pseudo_jacobian(kin: "Kinematics", r: np.ndarray, t: np.ndarray, Q: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Two-step pseudo-Jacobian J_p (eq. 4.8) and R_B, c_B (eq. 4.3).
+
+    J_p = D + R_B·∂t/∂r with R_B·∂t/∂r = −D (eq. 4.9 solved by least
+    squares), i.e. J_p = (I − R_B R_B⁺)·D with D = ∂(R_B t + c_B)/∂r: the
+    variable-projection Jacobian of Kaufman (1975).
+
+    Parameters
+    ----------
+    kin : Kinematics
+    r, t : ndarray
+        Rotational and translational parameters (rad, mm).
+    Q : ndarray (M, n)
+        Joint values, internal units.
+
+    Returns
+    -------
+    J_p : ndarray (3M, N_R)
+    R_B : ndarray (3M, N_T)
+    c_B : ndarray (3M,)
+    """
+    D = kin.drc_batch(r, t, Q)
+    R_B, c_B = kin.rc_batch(r, Q)
+    if R_B.shape[1] == 0:
+        return D, R_B, c_B
+    X = np.linalg.lstsq(R_B, D, rcond=None)[0]
+    return D - R_B @ X, R_B, c_B
+
+
+# ---------------------------------------------------------------------------
+# simple rules: one characteristic length for all translations
+
+def characteristic_length_scaling(model: RobotModel, L: float) -> np.ndarray:
+    """Rotational columns × 1, translational columns × L (translations in units of L mm)."""
+    D = np.ones(model.n_params)
+    D[model.trans_index] = float(L)
+    return D
+
+
+def characteristic_lengths(model: RobotModel, eta: np.ndarray, positions: np.ndarray | None = None
+                           ) -> dict[str, float]:
+    """Candidate characteristic lengths L (mm) of simple scaling rules.
+
+    Returns
+    -------
+    dict
+        ``thesis_sum_abs_t``: Σ|t| over the identified translations (sec. 3.2.1.2);
+        ``mean_link_length``: mean over joint groups (and the tool) of the
+        Euclidean length of the group's translations (identified and known),
+        groups of zero length left out;
+        ``rms_tool_distance``: RMS distance of the tool point from the base
+        over the poses (needs ``positions`` (M, 3) in mm).
+    """
+    eta = np.asarray(eta, float)
+    out = {"thesis_sum_abs_t": float(np.sum(np.abs(eta[model.trans_index])))}
+    vals = dict(zip(model.names, eta))
+    groups: dict[str, np.ndarray] = {}
+    for e in model.elements:
+        if e.kind != "T" or e.is_active:
+            continue
+        v = vals.get(e.name, e.value) if e.is_identified else e.value
+        vec = groups.setdefault(e.group, np.zeros(3))
+        vec[e.axis_index] += v
+    lengths = [float(np.linalg.norm(v)) for v in groups.values() if np.linalg.norm(v) > 0]
+    out["mean_link_length"] = float(np.mean(lengths)) if lengths else float("nan")
+    if positions is not None:
+        P = np.asarray(positions, float).reshape(-1, 3)
+        out["rms_tool_distance"] = float(np.sqrt(np.mean(np.sum(P ** 2, axis=1))))
+    return out
+
+
+def best_characteristic_length(J: np.ndarray, model: RobotModel, bounds_mm: tuple[float, float] = (1e-2, 1e6)
+                               ) -> tuple[float, float]:
+    """The single L minimising cond(J·diag(1 | L)) (1-D search in log L).
+
+    Returns
+    -------
+    (L_mm, cond_sigma)
+    """
+    from scipy.optimize import minimize_scalar
+
+    def f(logL: float) -> float:
+        return math.log(condition_numbers(J * characteristic_length_scaling(model, math.exp(logL)))["sigma"])
+
+    lo, hi = math.log(bounds_mm[0]), math.log(bounds_mm[1])
+    grid = np.linspace(lo, hi, 61)
+    vals = [f(g) for g in grid]
+    k = int(np.argmin(vals))
+    a, b = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
+    res = minimize_scalar(f, bounds=(a, b), method="bounded", options={"xatol": 1e-6})
+    x = float(res.x) if res.fun <= vals[k] else float(grid[k])
+    return math.exp(x), math.exp(min(res.fun, vals[k]))
+
+
+def scaling_summary(D: np.ndarray, model: RobotModel) -> dict[str, float]:
+    """Geometric means of D over rotational and translational columns.
+
+    Their ratio (translational / rotational) is the characteristic length
+    L (mm per rad) of an equivalent two-group scaling.
+    """
+    D = np.asarray(D, float)
+    g_r = float(np.exp(np.mean(np.log(D[model.rot_index])))) if model.n_rot else float("nan")
+    g_t = float(np.exp(np.mean(np.log(D[model.trans_index])))) if model.n_trans else float("nan")
+    return {"geomean_rot": g_r, "geomean_trans": g_t, "L_equivalent_mm": g_t / g_r}
+
+
+def conditioning_report(kin: "Kinematics", model: RobotModel, eta: np.ndarray, Q: np.ndarray,
+                        solver: str | None = None, optimal: bool = True) -> dict[str, Any]:
+    """Condition numbers of J and of the two-step matrices at ``eta``.
+
+    Returns
+    -------
+    dict
+        ``cond_J``, ``cond_J_thesis``, ``cond_J_colnorm``, ``cond_J_optimal``,
+        ``cond_Jp``, ``cond_Jp_colnorm``, ``cond_RB`` as σmax/σmin and the
+        same keys with suffix ``_eig`` as λmax/λmin of the normal matrix;
+        ``D_optimal`` (scale factors), ``optimal_info``.
+    """
+    eta = np.asarray(eta, float)
+    _, J = kin.jacobian_batch(eta, Q)
+    r, t = model.split(eta)
+    Jp, RB, _ = pseudo_jacobian(kin, r, t, Q)
+    mats = {
+        "J": J,
+        "J_thesis": J * thesis_scaling(model, eta),
+        "J_colnorm": J * column_norm_scaling(J),
+        "Jp": Jp,
+        "Jp_colnorm": Jp * column_norm_scaling(Jp),
+        "RB": RB,
+    }
+    out: dict[str, Any] = {}
+    if optimal:
+        D, info = optimal_scaling(J, solver=solver)
+        mats["J_optimal"] = J * D
+        out["D_optimal"] = D
+        out["optimal_info"] = info
+    for k, A in mats.items():
+        c = condition_numbers(A)
+        out[f"cond_{k}"] = c["sigma"]
+        out[f"cond_{k}_eig"] = c["eig"]
+    return out

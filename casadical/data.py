@@ -124,17 +124,23 @@ def load_measurements(path: str | os.PathLike, model: RobotModel | None = None,
     path = Path(path)
     src = str(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8-sig")  # tolerate a byte-order mark (spreadsheet exports)
     except FileNotFoundError:
         raise DataError(f"{src}: measurement file not found") from None
-    rows = [r for r in csv.reader(text.splitlines()) if any(c.strip() for c in r)]
+    reader = csv.reader(text.splitlines())
+    rows, line_of = [], []  # non-blank rows and their row numbers in the file
+    for r in reader:
+        if any(c.strip() for c in r):
+            rows.append(r)
+            line_of.append(reader.line_num)
     if not rows:
         raise DataError(f"{src}: the file is empty; expected a header row 'q1,...,qn,x,y,z' and one row per pose")
     header = [h.strip().lower() for h in rows[0]]
+    hrow = line_of[0]
     seen: dict[str, int] = {}
     for j, h in enumerate(header):
         if h in seen:
-            raise DataError(f"{src}: row 1: duplicate column header {h!r} (columns {seen[h] + 1} and {j + 1}); "
+            raise DataError(f"{src}: row {hrow}: duplicate column header {h!r} (columns {seen[h] + 1} and {j + 1}); "
                             "rename or remove one")
         seen[h] = j
     qcols = []
@@ -144,22 +150,22 @@ def load_measurements(path: str | os.PathLike, model: RobotModel | None = None,
         k += 1
     stray = sorted(h for h in seen if h.startswith("q") and h[1:].isdigit() and h not in qcols)
     if stray:
-        raise DataError(f"{src}: row 1: joint columns must be q1..qn without gaps; found {stray} "
+        raise DataError(f"{src}: row {hrow}: joint columns must be q1..qn without gaps; found {stray} "
                         f"but only {qcols or 'none'} in sequence")
     if not qcols:
-        raise DataError(f"{src}: row 1: missing joint columns q1..qn (header is {rows[0]})")
+        raise DataError(f"{src}: row {hrow}: missing joint columns q1..qn (header is {rows[0]})")
     if model is not None and len(qcols) != model.n_joints:
-        raise DataError(f"{src}: row 1: the file has {len(qcols)} joint columns (q1..q{len(qcols)}) "
+        raise DataError(f"{src}: row {hrow}: the file has {len(qcols)} joint columns (q1..q{len(qcols)}) "
                         f"but the model {model.source} has {model.n_joints} joints; "
                         "use data measured on this robot or the matching model")
     pcols = ["x", "y", "z"]
     missing = [c for c in pcols if c not in seen]
     has_p = not missing
     if missing and (require_positions or len(missing) < 3):
-        raise DataError(f"{src}: row 1: missing column(s) {missing}; positions x,y,z in mm are required")
+        raise DataError(f"{src}: row {hrow}: missing column(s) {missing}; positions x,y,z in mm are required")
     rot_present = [c for c in _ROT_COLS if c in seen]
     if rot_present and len(rot_present) != 9:
-        raise DataError(f"{src}: row 1: rotation columns incomplete: missing "
+        raise DataError(f"{src}: row {hrow}: rotation columns incomplete: missing "
                         f"{[c for c in _ROT_COLS if c not in seen]} (give all of r11..r33 or none)")
     has_r = len(rot_present) == 9
     body = rows[1:]
@@ -167,7 +173,8 @@ def load_measurements(path: str | os.PathLike, model: RobotModel | None = None,
         raise DataError(f"{src}: the file has a header but no data rows")
     wanted = qcols + (pcols if has_p else []) + (_ROT_COLS if has_r else [])
     arr = np.empty((len(body), len(wanted)))
-    for i, row in enumerate(body, start=2):
+    for k, row in enumerate(body):
+        i = line_of[k + 1]
         if len(row) < len(header):
             raise DataError(f"{src}: row {i}: has {len(row)} cells, the header has {len(header)}")
         for j, col in enumerate(wanted):
@@ -179,7 +186,7 @@ def load_measurements(path: str | os.PathLike, model: RobotModel | None = None,
             if not math.isfinite(v):
                 raise DataError(f"{src}: row {i}, column {col!r}: {cell!r} is not finite (NaN/inf); "
                                 "remove the pose or fix the value")
-            arr[i - 2, j] = v
+            arr[k, j] = v
     n = len(qcols)
     q = arr[:, :n]
     p = arr[:, n:n + 3] if has_p else None
@@ -189,11 +196,11 @@ def load_measurements(path: str | os.PathLike, model: RobotModel | None = None,
         dev = np.abs(np.einsum("mji,mjk->mik", R, R) - np.eye(3)).max(axis=(1, 2))
         worst = int(np.argmax(dev))
         if dev[worst] > ORTHO_REJECT:
-            raise DataError(f"{src}: row {worst + 2}, columns r11..r33: the rotation is far from orthonormal "
+            raise DataError(f"{src}: row {line_of[worst + 1]}, columns r11..r33: the rotation is far from orthonormal "
                             f"(max |RᵀR − I| = {dev[worst]:.3g} > {ORTHO_REJECT}); check the row order of the matrix")
         if dev[worst] > ORTHO_WARN:
             warnings.warn(f"{src}: {int((dev > ORTHO_WARN).sum())} measured rotation(s) slightly non-orthonormal "
-                          f"(worst row {worst + 2}: max |RᵀR − I| = {dev[worst]:.2g}); loaded as given",
+                          f"(worst row {line_of[worst + 1]}: max |RᵀR − I| = {dev[worst]:.2g}); loaded as given",
                           stacklevel=2)
     pose = arr_pose = None
     if "pose" in seen:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -319,10 +320,10 @@ def parse_model(text: str, source: str = "<string>") -> RobotModel:
     lines = [(i + 1, _strip(raw)) for i, raw in enumerate(text.splitlines())]
     content = [(n, s) for n, s in lines if s]
     if not content:
-        raise ModelError(f"{source}: the file is empty (no flag line and no T matrices). "
+        raise ModelError(f"{source}:{len(lines) or 1}: the file is empty (no flag line and no T matrices). "
                          "Start with a line of six a/n flags such as 'n,n,n,a,a,a'.")
     n0, first = content[0]
-    toks = [t.strip() for t in first.rstrip(".").replace(" ", ",").split(",") if t.strip()]
+    toks = [t for t in re.split(r"[,\s]+", first.rstrip(".")) if t]
     if len(toks) != 6 or any(t.lower() not in ("a", "n") for t in toks):
         raise ModelError(f"{source}:{n0}: the first line must hold six a/n flags "
                          f"(orientation x,y,z then translation x,y,z), e.g. 'n,n,n,a,a,a'; got {first!r}")
@@ -370,7 +371,8 @@ def parse_model(text: str, source: str = "<string>") -> RobotModel:
         elements.append(Element(kind, mode, status, axis, value, line=ln))
         i += 2
     if not any(e.is_active for e in elements):
-        raise ModelError(f"{source}: the model has no joints; mark each joint's T matrix as active, e.g. 'r,a,k,z'")
+        raise ModelError(f"{source}:{content[-1][0]}: the model has no joints (end of file reached); "
+                         "mark each joint's T matrix as active, e.g. 'r,a,k,z'")
     return RobotModel(flags, tuple(elements), source)
 
 

@@ -1,0 +1,164 @@
+"""``casadical identifiability`` and ``casadical design``.
+
+``identifiability MODEL DATA.csv`` prints the singular values of J, of the
+column-normalised J and of the pseudo-Jacobian J_p, the observability
+indices O1–O5, the numerical and structural rank and the unidentifiable
+directions; ``--out`` writes them as a long CSV (one row per quantity, with
+its unit).
+
+``design MODEL CANDIDATES.csv -k K`` chooses K poses of the candidate file
+by D-optimal design and writes those rows (same columns as the input).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+from pathlib import Path
+
+
+from .data import DataError, load_measurements
+from .kinematics import Kinematics
+from .model import load_model
+
+__all__ = ["register", "cmd_identifiability", "cmd_design"]
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.6g}"
+
+
+def cmd_identifiability(args: argparse.Namespace) -> int:
+    """Run ``casadical identifiability``."""
+    from .identifiability import NULL_RTOL, identifiability_report, random_near_nominal
+
+    model = load_model(args.model)
+    meas = load_measurements(args.data, model, require_positions=False)
+    if model.n_params == 0:
+        raise ValueError(f"{model.source}: the model has no identified parameters (no 'i' T matrices)")
+    kin = Kinematics(model)
+    Q = meas.q_internal(model)
+    eta = model.eta_nominal
+    if args.at == "random":
+        eta = random_near_nominal(model, eta, seed=args.seed)
+    rtol = NULL_RTOL if args.rtol is None else args.rtol
+    rep = identifiability_report(kin, model, Q, eta, rtol=rtol, seed=args.seed)
+    st = rep.structural
+    where = "the model's values" if args.at == "nominal" else f"a random point near them (seed {args.seed})"
+    print(f"model: {model.source}; data: {meas.source}")
+    print(f"{rep.M} poses, {3 * rep.M} position equations, {model.n_params} parameters; J evaluated at {where}")
+    if 3 * rep.M < model.n_params:
+        print(f"warning: fewer equations ({3 * rep.M}) than parameters ({model.n_params}): "
+              "J cannot have full rank; measure more poses")
+    print("\nsingular values (largest first)")
+    print(f"  {'i':>3}  {'J [mixed]':>12}  {'J col-norm [1]':>14}  {'J_p [mm/rad]':>13}")
+    for i in range(model.n_params):
+        p = rep.sv_Jp[i] if i < rep.sv_Jp.size else float("nan")
+        print(f"  {i + 1:>3}  {rep.sv_J[i]:12.5g}  {rep.sv_J_scaled[i]:14.5g}  "
+              f"{'' if math.isnan(p) else f'{p:13.5g}'}")
+    print("\nobservability indices (m = number of poses = %d)" % rep.M)
+    mats = [k for k in ("J", "J_scaled", "Jp") if k in rep.indices]
+    print("  " + f"{'index':<6}" + "".join(f"{k:>14}" for k in mats))
+    for idx in ("O1", "O2", "O3", "O4", "O5"):
+        print("  " + f"{idx:<6}" + "".join(f"{rep.indices[k][idx]:14.5g}" for k in mats))
+    print(f"\nrank of the column-normalised J (tolerance {rtol:g}·σmax): {st.rank_at_eta} of {st.n_params}; "
+          f"at {len(st.ranks_random)} random points near these values: {st.ranks_random}")
+    print(st.verdict)
+    if st.directions_at_eta:
+        print("\nunidentifiable directions at these values (δη in rad and mm leaving every position unchanged):")
+        for d in st.directions_at_eta:
+            print(f"  {d.text}    (σ/σmax = {d.sigma_rel:.2g})")
+    if st.directions_structural:
+        print("\nstructurally unidentifiable directions (at a random point near these values):")
+        for d in st.directions_structural:
+            print(f"  {d.text}    (σ/σmax = {d.sigma_rel:.2g})")
+    if args.out:
+        rep.table().to_csv(args.out, index=False, float_format="%.10g")
+        print(f"\nwrote {args.out}")
+    return 0
+
+
+def cmd_design(args: argparse.Namespace) -> int:
+    """Run ``casadical design``."""
+    from .design import design_poses
+
+    model = load_model(args.model)
+    cand = load_measurements(args.candidates, model, require_positions=False)
+    if model.n_params == 0:
+        raise ValueError(f"{model.source}: the model has no identified parameters (no 'i' T matrices)")
+    kin = Kinematics(model)
+    at = "given" if args.at == "nominal" else "random"
+    res = design_poses(kin, model, cand.q_internal(model), args.k, at=at, polish=args.polish,
+                       seed=args.seed, solver=args.solver)
+    for msg in res.messages:
+        print(f"note: {msg}")
+    rows = _raw_rows(Path(args.candidates))
+    header, body = rows[0], rows[1:]
+    if len(body) != cand.M:  # pragma: no cover - load_measurements and the reader skip the same blank rows
+        raise DataError(f"{args.candidates}: could not match the candidate rows to the loaded poses")
+    chosen = [body[i] for i in res.indices]
+    print(f"chose {res.K} of {cand.M} candidate poses (D-optimal relaxation with {res.solver}, "
+          f"rounding{', exchange polish: %d swaps' % res.swaps if args.polish else ''})")
+    print(f"log det of the column-normalised information matrix: {res.logdet:.6g} "
+          f"(relaxation bound {res.logdet_relaxation:.6g}, after rounding {res.logdet_rounded:.6g}); "
+          f"D-efficiency ≥ {res.efficiency:.4f}")
+    print("poses (candidate file rows, 1 = first data row): "
+          + ", ".join(str(int(i) + 1) for i in res.indices))
+    if args.out:
+        with open(args.out, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(header)
+            w.writerows(chosen)
+        print(f"wrote {args.out}")
+    return 0
+
+
+def _raw_rows(path: Path) -> list[list[str]]:
+    """Header and non-blank rows of a CSV, cells as written."""
+    rows = [r for r in csv.reader(path.read_text().splitlines()) if any(c.strip() for c in r)]
+    return rows
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number of poses, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"the number of poses must be at least 1, got {v}")
+    return v
+
+
+def register(sub) -> None:
+    """Add the ``identifiability`` and ``design`` subcommands."""
+    p = sub.add_parser("identifiability", help="singular values, observability indices, unidentifiable directions",
+                       description="Identifiability of the model's parameters from a pose set: singular values "
+                                   "of J, of the column-normalised J and of J_p, observability indices O1-O5 "
+                                   "(m = number of poses), numerical and structural rank, null directions.")
+    p.add_argument("model", help="model file (appendix B.1 format)")
+    p.add_argument("data", help="measurement or candidate CSV (q1..qn; x,y,z optional)")
+    p.add_argument("--out", help="write the table (one row per singular value / index, with units) to this CSV")
+    p.add_argument("--at", choices=("nominal", "random"), default="nominal",
+                   help="evaluate J at the model's values (default) or at a random point near them "
+                        "(rotations σ 1e-2 rad, translations σ 1 mm)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random points (default 0)")
+    p.add_argument("--rtol", type=float, default=None,
+                   help="rank tolerance relative to σmax of the column-normalised J (default 1e-8)")
+    p.set_defaults(func=cmd_identifiability)
+
+    d = sub.add_parser("design", help="choose K poses of a candidate set by D-optimal design",
+                       description="D-optimal pose selection: convex relaxation (cvxpy), rounding to the K "
+                                   "largest weights and optional exchange polish. Writes the chosen rows of "
+                                   "the candidate CSV unchanged.")
+    d.add_argument("model", help="model file (appendix B.1 format); its values are where J is evaluated")
+    d.add_argument("candidates", help="candidate CSV in the measurement schema (x,y,z may be absent)")
+    d.add_argument("-k", "--k", type=_positive_int, required=True, help="number of poses to choose")
+    d.add_argument("--out", help="write the chosen rows to this CSV")
+    d.add_argument("--polish", action="store_true", help="improve the rounded design by exchanges")
+    d.add_argument("--at", choices=("nominal", "random"), default="nominal",
+                   help="evaluate J at the model's values (default; a singular point is replaced by a random "
+                        "point near it) or at a random point near them")
+    d.add_argument("--seed", type=int, default=0, help="seed of the random point (default 0)")
+    d.add_argument("--solver", choices=("CLARABEL", "SCS"), default=None, help="cvxpy solver of the relaxation")
+    d.set_defaults(func=cmd_design)

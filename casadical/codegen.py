@@ -1,0 +1,749 @@
+"""Export self-contained C code for a (calibrated) robot with CasADi's CodeGenerator.
+
+:func:`export_c` writes ``NAME.c`` and ``NAME.h`` (depending only on libm)
+with the functions
+
+* ``NAME_fk(q) → T``: the forward solution with the parameters baked in;
+* ``NAME_fk_eta(q, eta) → T``: the same with all identified parameters as input;
+* ``NAME_position_residual(eta, q, p_measured) → e = p_measured − p(q, eta)``;
+* ``NAME_jacobian(eta, q) → ∂p/∂eta`` (3×N);
+* ``NAME_rc(r, q) → (R, c)`` and ``NAME_drc(r, t, q) → ∂(R t + c)/∂r``: the
+  separable pieces ``p = R(r, q)·t + c(r, q)`` of eq. 4.1–4.2;
+
+and ``NAME_example.c``, a command-line program that reads joint angles from a
+CSV and prints the calibrated poses.
+
+All functions use CasADi's C calling convention
+``int f(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem)``
+and work in internal units (rad, mm); matrices are dense and column-major.
+
+CasADi 3.8 has no code-generation option that silences ``-Wunused-parameter``
+(its functions always take ``iw``, ``w`` and ``mem``), so the generated source
+is post-processed to mark parameters a function does not use with
+``(void)name;``. The code then compiles with :data:`CFLAGS`
+(``-std=c99 -Wall -Wextra -Werror -pedantic -O2``).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import re
+import shlex
+import subprocess
+from pathlib import Path
+from typing import Sequence
+
+import casadi as ca
+import numpy as np
+
+from .kinematics import Kinematics
+from .model import RobotModel
+
+__all__ = ["CFLAGS", "FUNCTIONS", "ParameterFileError", "sanitize_identifier", "default_prefix",
+           "check_prefix", "estimate_column", "read_parameters_csv", "codegen_functions", "export_c",
+           "build_commands", "compile_command", "build_c", "mark_unused_parameters"]
+
+#: warning and language flags the generated code is guaranteed to compile with
+CFLAGS: tuple[str, ...] = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2")
+
+#: suffixes of the exported functions, in the order they appear in the files
+FUNCTIONS: tuple[str, ...] = ("fk", "fk_eta", "position_residual", "jacobian", "rc", "drc")
+
+_C_KEYWORDS = frozenset("""auto break case char const continue default do double else enum extern float for goto
+if inline int long register restrict return short signed sizeof static struct switch typedef union unsigned
+void volatile while _Bool _Complex _Imaginary""".split())
+
+
+class ParameterFileError(ValueError):
+    """A parameters.csv file does not fit the model; the message names the file and the fix."""
+
+
+# ---------------------------------------------------------------------------
+# names
+
+def sanitize_identifier(text: str) -> str:
+    """Turn ``text`` into a C identifier CasADi accepts as a function-name prefix.
+
+    Non-alphanumeric characters become ``_``, runs of ``_`` collapse, leading
+    and trailing ``_`` are dropped and a name not starting with a letter gets
+    ``robot_`` in front (``"7dof arm" → "robot_7dof_arm"``).
+
+    Parameters
+    ----------
+    text : str
+
+    Returns
+    -------
+    str
+    """
+    s = re.sub(r"[^A-Za-z0-9]+", "_", text).strip("_")
+    s = re.sub(r"_+", "_", s)
+    if not s:
+        return "robot"
+    if not s[0].isalpha():
+        s = "robot_" + s
+    return s
+
+
+def default_prefix(model_path: str | os.PathLike) -> str:
+    """Default prefix: the model file's parent folder name, sanitised (``problems/puma560/model.txt → puma560``)."""
+    parent = Path(model_path).resolve().parent.name
+    return sanitize_identifier(parent)
+
+
+def check_prefix(prefix: str) -> str:
+    """Validate a user-given prefix; return it unchanged.
+
+    Raises
+    ------
+    ValueError
+        If it is not a C identifier CasADi accepts (letters, digits and single
+        underscores, starting with a letter, not ending with ``_``).
+    """
+    if (not re.fullmatch(r"[A-Za-z][A-Za-z0-9_]*", prefix or "") or "__" in prefix or prefix.endswith("_")
+            or not ca.Function.check_name(prefix)):
+        raise ValueError(f"--prefix {prefix!r} is not a usable C identifier: use letters, digits and single "
+                         f"underscores, starting with a letter and not ending with '_' "
+                         f"(e.g. {sanitize_identifier(prefix or 'robot')!r})")
+    return prefix
+
+
+# ---------------------------------------------------------------------------
+# parameters.csv
+
+def estimate_column(header: Sequence[str], method: str | None, source: str = "<parameters>") -> str:
+    """Pick the estimate column of a parameters.csv header.
+
+    Parameters
+    ----------
+    header : sequence of str
+        Column names (compared case-insensitively, surrounding blanks ignored).
+    method : str or None
+        ``two-step`` selects ``estimate_two-step`` (``estimate_two-step`` and
+        ``estimate`` are accepted verbatim too). ``None``: ``estimate`` if
+        present, else ``estimate_two-step``, else the only ``estimate_*`` column.
+    source : str
+        File name for messages.
+
+    Returns
+    -------
+    str
+        The column name as spelled in ``header``.
+
+    Raises
+    ------
+    ParameterFileError
+        Naming the file and the available estimate columns.
+    """
+    cols = {h.strip().lower(): h for h in header}
+    available = [h for k, h in cols.items() if k == "estimate" or k.startswith("estimate_")]
+    methods = [h.strip()[len("estimate_"):] for h in available if h.strip().lower().startswith("estimate_")]
+    avail_txt = (f"available estimate columns: {', '.join(available)}" if available
+                 else f"it has no estimate column (columns: {', '.join(h.strip() for h in header)})")
+    if method is not None:
+        m = method.strip().lower()
+        for key in (m, f"estimate_{m}"):
+            if key in cols and (key == "estimate" or key.startswith("estimate_")):
+                return cols[key]
+        hint = f"; use --method {' or --method '.join(methods)}" if methods else ""
+        raise ParameterFileError(f"{source}: no estimate column for method {method!r} "
+                                 f"(looked for 'estimate_{m}'); {avail_txt}{hint}")
+    if "estimate" in cols:
+        return cols["estimate"]
+    if "estimate_two-step" in cols:
+        return cols["estimate_two-step"]
+    if len(available) == 1:
+        return available[0]
+    if available:
+        raise ParameterFileError(f"{source}: several estimate columns and none is 'estimate' or "
+                                 f"'estimate_two-step'; choose one with --method ({', '.join(methods)}); "
+                                 f"{avail_txt}")
+    raise ParameterFileError(f"{source}: {avail_txt}; expected 'estimate' or 'estimate_<method>' "
+                             "as written by 'casadical calibrate'")
+
+
+def read_parameters_csv(path: str | os.PathLike, model: RobotModel, method: str | None = None) -> np.ndarray:
+    """Read identified parameters from a ``parameters.csv`` written by ``casadical calibrate``.
+
+    Parameters
+    ----------
+    path : path-like
+        The CSV (or a folder holding ``parameters.csv``). Columns ``name, kind,
+        axis, unit, nominal, estimate, change[, std_error]`` with values in file
+        units (deg for rotations, mm for translations); several methods give
+        one ``estimate_<method>`` column each.
+    model : RobotModel
+        Its :attr:`~RobotModel.names` must be exactly the file's names.
+    method : str, optional
+        Which estimate column; see :func:`estimate_column`.
+
+    Returns
+    -------
+    ndarray (N,)
+        eta in internal units (rad, mm), in model order.
+
+    Raises
+    ------
+    ParameterFileError
+        For a missing/empty file, missing columns, duplicate, missing or
+        extra names, units that contradict the model and non-numeric or
+        non-finite values; the message names the file, row and column.
+    """
+    path = Path(path)
+    if path.is_dir():
+        path = path / "parameters.csv"
+    src = str(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ParameterFileError(f"{src}: parameters file not found "
+                                 "(write one with 'casadical calibrate' or omit --params)") from None
+    rows = [r for r in csv.reader(text.splitlines()) if any(c.strip() for c in r)]
+    if not rows:
+        raise ParameterFileError(f"{src}: the file is empty; expected a header row "
+                                 "'name,kind,axis,unit,nominal,estimate,change' and one row per parameter")
+    header = [h.strip() for h in rows[0]]
+    index = {h.lower(): j for j, h in enumerate(header)}
+    if "name" not in index:
+        raise ParameterFileError(f"{src}: row 1: missing column 'name' (header is {header})")
+    col = estimate_column(header, method, src)
+    jv, jn = index[col.strip().lower()], index["name"]
+    ju = index.get("unit")
+    expected_unit = {e.name: e.unit for e in model.parameters}
+    values: dict[str, float] = {}
+    first_row: dict[str, int] = {}
+    for i, row in enumerate(rows[1:], start=2):
+        if len(row) <= max(jv, jn):
+            raise ParameterFileError(f"{src}: row {i}: has {len(row)} cells, the header has {len(header)}")
+        name = row[jn].strip()
+        if name in first_row:
+            raise ParameterFileError(f"{src}: row {i}: parameter {name!r} appears twice "
+                                     f"(rows {first_row[name]} and {i}); keep one")
+        first_row[name] = i
+        if ju is not None and ju < len(row) and name in expected_unit:
+            unit = row[ju].strip().lower()
+            if unit and unit != expected_unit[name]:
+                raise ParameterFileError(f"{src}: row {i}, column 'unit': {name} is in {row[ju].strip()!r} but "
+                                         f"the model expects {expected_unit[name]!r} (deg for rotations, "
+                                         "mm for translations); convert the values")
+        cell = row[jv].strip()
+        try:
+            v = float(cell)
+        except ValueError:
+            raise ParameterFileError(f"{src}: row {i}, column {col!r}: {cell!r} is not a number") from None
+        if not math.isfinite(v):
+            raise ParameterFileError(f"{src}: row {i}, column {col!r}: {cell!r} is not finite")
+        values[name] = v
+    names = model.names
+    missing = [n for n in names if n not in values]
+    extra = [n for n in values if n not in expected_unit]
+    if missing or extra:
+        parts = []
+        if missing:
+            parts.append(f"missing parameter(s) {missing}")
+        if extra:
+            parts.append(f"name(s) not identified parameters of the model {extra}")
+        raise ParameterFileError(f"{src}: does not match the model {model.source}: {'; '.join(parts)}. "
+                                 "The names must be exactly the model's identified parameters "
+                                 "(see 'casadical info MODEL'); use the parameters.csv calibrated with this model")
+    return model.eta_from_file_units([values[n] for n in names])
+
+
+# ---------------------------------------------------------------------------
+# CasADi Functions
+
+def codegen_functions(model: RobotModel, eta: Sequence[float] | None, prefix: str,
+                      kin: Kinematics | None = None) -> dict[str, ca.Function]:
+    """The Functions :func:`export_c` generates, named ``<prefix>_<suffix>``.
+
+    Parameters
+    ----------
+    model : RobotModel
+    eta : array-like (N,) or None
+        Parameters baked into ``<prefix>_fk`` (internal units); nominal if None.
+    prefix : str
+        C identifier prefix.
+    kin : Kinematics, optional
+        Reused if given.
+
+    Returns
+    -------
+    dict
+        Suffix (see :data:`FUNCTIONS`) → :class:`casadi.Function` with dense outputs:
+        ``fk(q) → T``, ``fk_eta(q, eta) → T``,
+        ``position_residual(eta, q, p_measured) → e = p_measured − p``,
+        ``jacobian(eta, q) → J = ∂p/∂eta``, ``rc(r, q) → (R, c)``,
+        ``drc(r, t, q) → dp_dr``.
+    """
+    kin = kin or Kinematics(model)
+    eta_num = model.eta_nominal if eta is None else np.asarray(eta, dtype=float).ravel()
+    if eta_num.size != model.n_params:
+        raise ValueError(f"eta has {eta_num.size} entries, the model {model.source} has {model.n_params} parameters")
+    n, N, NR, NT = model.n_joints, model.n_params, model.n_rot, model.n_trans
+    q = ca.SX.sym("q", n)
+    e = ca.SX.sym("eta", N)
+    r = ca.SX.sym("r", NR)
+    t = ca.SX.sym("t", NT)
+    pm = ca.SX.sym("p_measured", 3)
+    d = ca.densify
+    R, c = kin.rc(r, q)
+    _, J = kin.position_jacobian(q, e)
+    specs = {
+        "fk": ([q], [d(kin.fk(q, ca.DM(eta_num)))], ["q"], ["T"]),
+        "fk_eta": ([q, e], [d(kin.fk(q, e))], ["q", "eta"], ["T"]),
+        "position_residual": ([e, q, pm], [d(pm - kin.position(q, e))], ["eta", "q", "p_measured"], ["e"]),
+        "jacobian": ([e, q], [d(J)], ["eta", "q"], ["J"]),
+        "rc": ([r, q], [d(R), d(c)], ["r", "q"], ["R", "c"]),
+        "drc": ([r, t, q], [d(kin.drc(r, t, q))], ["r", "t", "q"], ["dp_dr"]),
+    }
+    return {k: ca.Function(f"{prefix}_{k}", *specs[k]) for k in FUNCTIONS}
+
+
+# ---------------------------------------------------------------------------
+# C post-processing
+
+_FUNC_DEF = re.compile(r"^(?![#\s])[A-Za-z_][\w \t\*]*?\b([A-Za-z_]\w*)\s*\(([^()]*)\)\s*\{", re.M)
+
+
+def _skip_to_matching_brace(src: str, start: int) -> int:
+    """Index just past the ``}`` matching the ``{`` at ``start`` (skips comments and literals)."""
+    depth, i, n = 0, start, len(src)
+    while i < n:
+        ch = src[i]
+        if src.startswith("/*", i):
+            i = src.index("*/", i + 2) + 2
+            continue
+        if src.startswith("//", i):
+            i = src.find("\n", i)
+            i = n if i < 0 else i
+            continue
+        if ch in "\"'":
+            j = i + 1
+            while src[j] != ch:
+                j += 2 if src[j] == "\\" else 1
+            i = j + 1
+            continue
+        if ch == "{":
+            depth += 1
+        elif ch == "}":
+            depth -= 1
+            if depth == 0:
+                return i + 1
+        i += 1
+    raise ValueError("unbalanced braces in generated C code")
+
+
+def mark_unused_parameters(src: str) -> str:
+    """Insert ``(void)p;`` for every parameter ``p`` a function body does not use.
+
+    Makes CasADi's generated code compile with ``-Wextra -Werror``
+    (``-Wunused-parameter``) without weakening the flags.
+    """
+    out = []
+    pos = 0
+    for m in _FUNC_DEF.finditer(src):
+        if m.start() < pos or m.group(1) in _C_KEYWORDS:
+            continue
+        brace = m.end() - 1
+        end = _skip_to_matching_brace(src, brace)
+        body = src[brace + 1:end - 1]
+        params = []
+        for p in m.group(2).split(","):
+            p = p.strip()
+            if not p or p == "void":
+                continue
+            name = re.findall(r"[A-Za-z_]\w*", p)[-1]
+            params.append(name)
+        unused = [p for p in params if not re.search(rf"\b{re.escape(p)}\b", body)]
+        out.append(src[pos:brace + 1])
+        if unused:
+            sep = " " if "\n" not in body else "\n  "
+            out.append(sep + " ".join(f"(void){p};" for p in unused))
+        out.append(body + "}")
+        pos = end
+    out.append(src[pos:])
+    return "".join(out)
+
+
+# ---------------------------------------------------------------------------
+# compile helpers
+
+def compile_command(sources: Sequence[str | os.PathLike], output: str | os.PathLike, shared: bool = False,
+                    extra: Sequence[str] = (), cc: str = "gcc") -> list[str]:
+    """The gcc command line used for generated code (:data:`CFLAGS`, ``-lm`` last).
+
+    Parameters
+    ----------
+    sources : sequence of path-like
+    output : path-like
+    shared : bool
+        Build a shared library (``-fPIC -shared``) instead of a program.
+    extra : sequence of str
+        Further flags placed before the sources (e.g. ``-D_POSIX_C_SOURCE=199309L``).
+    cc : str
+        Compiler executable.
+
+    Returns
+    -------
+    list of str
+    """
+    cmd = [cc, *CFLAGS]
+    if shared:
+        cmd += ["-fPIC", "-shared"]
+    cmd += list(extra)
+    cmd += ["-o", str(output), *(str(s) for s in sources), "-lm"]
+    return cmd
+
+
+def build_c(sources: Sequence[str | os.PathLike], output: str | os.PathLike, shared: bool = False,
+            extra: Sequence[str] = (), cc: str = "gcc", cwd: str | os.PathLike | None = None) -> Path:
+    """Run :func:`compile_command`; return the output path.
+
+    Raises
+    ------
+    RuntimeError
+        With the command and the compiler's messages if it fails.
+    FileNotFoundError
+        If the compiler is not installed.
+    """
+    cmd = compile_command(sources, output, shared, extra, cc)
+    res = subprocess.run(cmd, capture_output=True, text=True, cwd=cwd)
+    if res.returncode != 0:
+        raise RuntimeError(f"compilation failed ({shlex.join(cmd)}):\n{res.stderr}{res.stdout}")
+    out = Path(output)
+    return out if out.is_absolute() or cwd is None else Path(cwd) / out
+
+
+# ---------------------------------------------------------------------------
+# export
+
+def build_commands(prefix: str) -> dict[str, str]:
+    """Shell commands that build the exported files, to run in the output folder.
+
+    Returns
+    -------
+    dict
+        ``'shared'``: ``libNAME.so`` from ``NAME.c``; ``'example'``: the
+        ``NAME_example`` program from ``NAME_example.c`` and ``NAME.c``.
+    """
+    return {
+        "shared": shlex.join(compile_command([f"{prefix}.c"], f"lib{prefix}.so", shared=True)),
+        "example": shlex.join(compile_command([f"{prefix}_example.c", f"{prefix}.c"], f"{prefix}_example")),
+    }
+
+
+def _fmt(v: float) -> str:
+    return repr(float(v))
+
+
+def _header_comment(model: RobotModel, eta: np.ndarray, prefix: str, params_source: str,
+                    commands: dict[str, str]) -> str:
+    n, N, NR, NT = model.n_joints, model.n_params, model.n_rot, model.n_trans
+    joints = ", ".join(f"q{j + 1} ({'revolute, rad' if e.kind == 'R' else 'prismatic, mm'})"
+                       for j, e in enumerate(model.joints))
+    P = prefix
+    lines = [
+        f"{P}.h: calibrated kinematics of {model.source}",
+        "",
+        "Generated by casadical export-c (CasADi CodeGenerator); the code depends only on libm.",
+        f"Parameters baked into {P}_fk: {params_source}",
+        "",
+        "Build:",
+        f"  shared library:  {commands['shared']}",
+        f"  example program: {commands['example']}",
+        "",
+        "UNITS: every input and output is in internal units: angles in radians, lengths in",
+        "millimetres (joint angles in RADIANS, not degrees; prismatic joints in mm).",
+        "STORAGE: all arguments are dense; matrices are column-major, M[i + rows*j] = M(i, j);",
+        "T is the 4x4 homogeneous tool pose: T[0..2 + 4*j] is column j of the rotation,",
+        "T[12], T[13], T[14] the position x, y, z in mm.",
+        "",
+        f"Joints (n = {n}): {joints}.",
+        f"eta (N = {N}): the identified parameters in chain order, the order of parameters.csv",
+        f"and of 'casadical info'; r = the N_R = {NR} rotations (rad), t = the N_T = {NT} translations (mm):",
+        "",
+        "  eta  name          kind  slot   value baked into _fk (internal)   (file units)",
+    ]
+    r_slot = {int(i): k for k, i in enumerate(model.rot_index)}
+    t_slot = {int(i): k for k, i in enumerate(model.trans_index)}
+    for i, e in enumerate(model.parameters):
+        slot = f"r[{r_slot[i]}]" if e.kind == "R" else f"t[{t_slot[i]}]"
+        unit = "rad" if e.kind == "R" else "mm"
+        file_v = math.degrees(eta[i]) if e.kind == "R" else eta[i]
+        lines.append(f"  {i:3d}  {e.name:<12}  {'rot' if e.kind == 'R' else 'tr':<4}  {slot:<5}  "
+                     f"{_fmt(eta[i]):>24} {unit:<3}   ({file_v:.9g} {e.unit})")
+    lines += [
+        "",
+        "Functions (CasADi calling convention, return 0 on success):",
+        "  int f(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);",
+        "with arg[k] pointing at input k, res[k] at output k (NULL: not computed), work arrays of",
+        "f_SZ_IW and f_SZ_W elements (see the macros below; pass mem = 0).",
+        "",
+        f"  {P}_fk(q[{n}]) -> T[4x4]                    calibrated forward solution (eta baked in)",
+        f"  {P}_fk_eta(q[{n}], eta[{N}]) -> T[4x4]          forward solution for any eta",
+        f"  {P}_position_residual(eta[{N}], q[{n}], p_measured[3]) -> e[3]",
+        "        e = p_measured - p_model(q, eta)   (measured minus model, mm)",
+        f"  {P}_jacobian(eta[{N}], q[{n}]) -> J[3x{N}]        J = d p_model / d eta",
+        "        (so d e / d eta = -J)",
+        f"  {P}_rc(r[{NR}], q[{n}]) -> R[3x{NT}], c[3]          p_model = R t + c  (eq. 4.1-4.2)",
+        f"  {P}_drc(r[{NR}], t[{NT}], q[{n}]) -> dp_dr[3x{NR}]    d (R t + c) / d r",
+        "",
+        "Example:",
+        f"  double q[{n}] = {{0}}, T[16];",
+        f"  const casadi_real* arg[{P}_fk_SZ_ARG]; casadi_real* res[{P}_fk_SZ_RES];",
+        f"  casadi_int iw[{P}_fk_SZ_IW + 1]; casadi_real w[{P}_fk_SZ_W + 1];",
+        f"  arg[0] = q; res[0] = T;",
+        f"  if ({P}_fk(arg, res, iw, w, 0) != 0) return 1;",
+        "  then the tool position is T[12], T[13], T[14] (mm) and the rotation R(i,j) = T[i + 4*j].",
+    ]
+    return "/*\n" + "\n".join((" * " + s).rstrip() for s in lines) + "\n */\n"
+
+
+_EXAMPLE_C = r"""/*
+ * @P@_example.c: calibrated forward solutions of @SOURCE@
+ * for the joint values in a CSV file, using @P@_fk from @P@.c.
+ *
+ * Build:  @BUILD@
+ * Usage:  ./@P@_example joints.csv      (or '-' to read standard input)
+ *
+ * Input:  a CSV with a header row holding the columns q1..q@N@ (any case, any order;
+ *         other columns are ignored, a 'pose' column labels the rows).
+ *         Joint values in DEGREES for revolute joints, mm for prismatic joints:
+ *         @JOINTS@
+ *         Plain comma-separated values, no quoted fields.
+ * Output: CSV on standard output, one line per pose:
+ *         pose,x_mm,y_mm,z_mm,r11,r12,r13,r21,r22,r23,r31,r32,r33
+ *         (tool position in mm and the row-major tool rotation).
+ */
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <ctype.h>
+#include <math.h>
+
+#include "@P@.h"
+
+#define N_JOINTS @N@
+#define MAX_LINE 65536
+#define MAX_FIELDS 4096
+
+static const int joint_is_revolute[N_JOINTS] = {@REVOLUTE@};
+static const double DEG_TO_RAD = 3.14159265358979323846 / 180.0;
+
+/* strip blanks (and the CR of CRLF files) at both ends, in place */
+static char *trim(char *s) {
+  char *end;
+  while (*s && isspace((unsigned char)*s)) s++;
+  end = s + strlen(s);
+  while (end > s && isspace((unsigned char)end[-1])) *--end = '\0';
+  return s;
+}
+
+/* case-insensitive string equality */
+static int same_name(const char *a, const char *b) {
+  while (*a && *b) {
+    if (tolower((unsigned char)*a) != tolower((unsigned char)*b)) return 0;
+    a++;
+    b++;
+  }
+  return *a == *b;
+}
+
+/* split a line at commas in place; returns the number of fields */
+static int split(char *line, char **fields, int max_fields) {
+  int n = 0;
+  char *p = line;
+  for (;;) {
+    char *comma = strchr(p, ',');
+    if (n == max_fields) return -1;
+    if (comma) *comma = '\0';
+    fields[n++] = trim(p);
+    if (!comma) break;
+    p = comma + 1;
+  }
+  return n;
+}
+
+static int blank(const char *s) {
+  while (*s) {
+    if (!isspace((unsigned char)*s)) return 0;
+    s++;
+  }
+  return 1;
+}
+
+int main(int argc, char **argv) {
+  static char line[MAX_LINE];
+  static char *fields[MAX_FIELDS];
+  int qcol[N_JOINTS], pose_col = -1, n_header, nf, j, lineno = 0, n_poses = 0;
+  double q[N_JOINTS], T[16];
+  const casadi_real *arg[@P@_fk_SZ_ARG];
+  casadi_real *res[@P@_fk_SZ_RES];
+  casadi_int iw[@P@_fk_SZ_IW + 1];
+  casadi_real w[@P@_fk_SZ_W + 1];
+  FILE *in;
+  const char *path;
+
+  if (argc != 2) {
+    fprintf(stderr, "usage: %s JOINTS.csv   (columns q1..q%d in deg/mm; '-' reads stdin)\n",
+            argv[0], N_JOINTS);
+    return 2;
+  }
+  path = argv[1];
+  in = strcmp(path, "-") == 0 ? stdin : fopen(path, "r");
+  if (!in) {
+    fprintf(stderr, "%s: cannot open the file\n", path);
+    return 1;
+  }
+
+  /* header row: locate q1..qn and pose */
+  do {
+    if (!fgets(line, sizeof line, in)) {
+      fprintf(stderr, "%s: empty file; expected a header row with q1..q%d\n", path, N_JOINTS);
+      return 1;
+    }
+    lineno++;
+  } while (blank(line));
+  n_header = split(line, fields, MAX_FIELDS);
+  if (n_header < 0) {
+    fprintf(stderr, "%s: row 1: more than %d columns\n", path, MAX_FIELDS);
+    return 1;
+  }
+  for (j = 0; j < N_JOINTS; j++) {
+    char want[32];
+    int k;
+    sprintf(want, "q%d", j + 1);
+    qcol[j] = -1;
+    for (k = 0; k < n_header; k++) {
+      if (same_name(fields[k], want)) qcol[j] = k;
+    }
+    if (qcol[j] < 0) {
+      fprintf(stderr, "%s: row 1: missing joint column %s (the robot has %d joints q1..q%d)\n",
+              path, want, N_JOINTS, N_JOINTS);
+      return 1;
+    }
+  }
+  for (j = 0; j < n_header; j++) {
+    if (same_name(fields[j], "pose")) pose_col = j;
+  }
+
+  arg[0] = q;
+  res[0] = T;
+  printf("pose,x_mm,y_mm,z_mm,r11,r12,r13,r21,r22,r23,r31,r32,r33\n");
+  while (fgets(line, sizeof line, in)) {
+    int r, c;
+    lineno++;
+    if (strchr(line, '\n') == NULL && !feof(in)) {
+      fprintf(stderr, "%s: row %d: longer than %d characters\n", path, lineno, MAX_LINE - 2);
+      return 1;
+    }
+    if (blank(line)) continue;
+    nf = split(line, fields, MAX_FIELDS);
+    if (nf < n_header) {
+      fprintf(stderr, "%s: row %d: has %d cells, the header has %d\n", path, lineno, nf, n_header);
+      return 1;
+    }
+    for (j = 0; j < N_JOINTS; j++) {
+      char *end;
+      const char *cell = fields[qcol[j]];
+      double v = strtod(cell, &end);
+      if (end == cell || *end != '\0' || v != v || v - v != 0.0) {
+        fprintf(stderr, "%s: row %d, column q%d: '%s' is not a finite number\n", path, lineno, j + 1, cell);
+        return 1;
+      }
+      q[j] = joint_is_revolute[j] ? v * DEG_TO_RAD : v;
+    }
+    if (@P@_fk(arg, res, iw, w, 0) != 0) {
+      fprintf(stderr, "%s: row %d: @P@_fk failed\n", path, lineno);
+      return 1;
+    }
+    n_poses++;
+    if (pose_col >= 0) {
+      printf("%s", fields[pose_col]);
+    } else {
+      printf("%d", n_poses);
+    }
+    printf(",%.9f,%.9f,%.9f", T[12], T[13], T[14]);
+    for (r = 0; r < 3; r++) {
+      for (c = 0; c < 3; c++) printf(",%.12f", T[r + 4 * c]);
+    }
+    printf("\n");
+  }
+  if (in != stdin) fclose(in);
+  return 0;
+}
+"""
+
+
+def _example_source(model: RobotModel, prefix: str, build: str) -> str:
+    joints = ", ".join(f"q{j + 1} {'deg' if e.kind == 'R' else 'mm'}" for j, e in enumerate(model.joints))
+    rev = ", ".join("1" if e.kind == "R" else "0" for e in model.joints)
+    src = _EXAMPLE_C
+    for key, val in (("@P@", prefix), ("@SOURCE@", model.source.replace("*/", "* /")), ("@BUILD@", build),
+                     ("@N@", str(model.n_joints)), ("@JOINTS@", joints), ("@REVOLUTE@", rev)):
+        src = src.replace(key, val)
+    return src
+
+
+def export_c(model: RobotModel, eta: Sequence[float] | None, out_dir: str | os.PathLike, prefix: str,
+             params_source: str | None = None, kin: Kinematics | None = None) -> dict[str, Path]:
+    """Generate ``NAME.c``, ``NAME.h`` and ``NAME_example.c`` in ``out_dir``.
+
+    Parameters
+    ----------
+    model : RobotModel
+    eta : array-like (N,) or None
+        Identified parameters in internal units (rad, mm) baked into
+        ``NAME_fk``; the model's nominal values if None.
+    out_dir : path-like
+        Created if needed.
+    prefix : str
+        ``NAME``: file names and the prefix of every C symbol.
+    params_source : str, optional
+        Where ``eta`` came from, for the header comment.
+    kin : Kinematics, optional
+        Reused if given.
+
+    Returns
+    -------
+    dict
+        ``{'c': path, 'h': path, 'example': path}``. The compile commands
+        (to run inside ``out_dir``) are :func:`build_commands`.
+    """
+    check_prefix(prefix)
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: exists and is not a folder; give a folder for the generated files")
+    out.mkdir(parents=True, exist_ok=True)
+    eta_num = model.eta_nominal if eta is None else np.asarray(eta, dtype=float).ravel()
+    funcs = codegen_functions(model, eta_num, prefix, kin)
+    cg = ca.CodeGenerator(prefix, {"with_header": True, "casadi_real": "double", "casadi_int": "long long int",
+                                   "with_export": True, "verbose": True})
+    for k in FUNCTIONS:
+        cg.add(funcs[k])
+    cg.generate(str(out) + os.sep)
+    c_path, h_path, ex_path = out / f"{prefix}.c", out / f"{prefix}.h", out / f"{prefix}_example.c"
+
+    commands = build_commands(prefix)
+    source = params_source or "the nominal values of the model file"
+    doc = _header_comment(model, eta_num, prefix, source, commands)
+
+    c_src = mark_unused_parameters(c_path.read_text())
+    c_path.write_text(f"/* {prefix}.c: generated by casadical export-c for {model.source};\n"
+                      f" * see {prefix}.h for the functions, units and build commands. */\n" + c_src)
+
+    h_src = h_path.read_text()
+    guard = f"{prefix.upper()}_H_INCLUDED"
+    sizes = (f"/* sizes */\n#define {prefix}_N_JOINTS {model.n_joints}\n#define {prefix}_N_ETA {model.n_params}\n"
+             f"#define {prefix}_N_R {model.n_rot}\n#define {prefix}_N_T {model.n_trans}\n\n")
+    marker = '#ifdef __cplusplus\nextern "C" {\n#endif\n'
+    if marker in h_src:
+        h_src = h_src.replace(marker, marker + "\n" + sizes, 1)
+    else:  # pragma: no cover - CasADi layout changed
+        h_src = sizes + h_src
+    h_path.write_text(doc + f"#ifndef {guard}\n#define {guard}\n\n" + h_src + f"\n#endif /* {guard} */\n")
+
+    ex_path.write_text(_example_source(model, prefix, commands["example"]))
+    return {"c": c_path, "h": h_path, "example": ex_path}

@@ -1,0 +1,42 @@
+"""Shared fixtures: paths of the repository's problems and their models."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from casadical.model import load_model
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+PROBLEMS = REPO_ROOT / "problems"
+
+
+@pytest.fixture(scope="session")
+def repo_root() -> Path:
+    """The repository root (the folder holding ``casadical/`` and ``problems/``)."""
+    return REPO_ROOT
+
+
+@pytest.fixture(scope="session")
+def problems_path() -> Path:
+    """The repository's ``problems/`` folder."""
+    return PROBLEMS
+
+
+@pytest.fixture(scope="session")
+def puma_model():
+    """The PUMA 560 model of appendix B.3."""
+    return load_model(PROBLEMS / "puma560" / "model.txt")
+
+
+@pytest.fixture(scope="session")
+def gmf_model():
+    """The perturbed GMF SR-110 model of appendix B.2."""
+    return load_model(PROBLEMS / "gmf_sr110" / "model.txt")
+
+
+@pytest.fixture(scope="session")
+def arm7_model():
+    """The 7-joint arm defined for casadical."""
+    return load_model(PROBLEMS / "arm7" / "model.txt")

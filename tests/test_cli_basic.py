@@ -1,0 +1,139 @@
+"""``casadical info`` and ``casadical fk``."""
+
+from __future__ import annotations
+
+import re
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from casadical.cli import main
+from casadical.cli_basic import fk_table, info_table
+from casadical.data import load_measurements
+from casadical.kinematics import Kinematics
+
+ROOT = Path(__file__).resolve().parents[1]
+PROBLEMS = ROOT / "problems"
+PUMA_MODEL = PROBLEMS / "puma560" / "model.txt"
+PUMA_CAL = PROBLEMS / "puma560" / "calibration.csv"
+
+
+@pytest.mark.parametrize("robot", ["puma560", "gmf_sr110"])
+def test_info_thesis_robots(capsys, robot):
+    path = PROBLEMS / robot / "model.txt"
+    assert main(["info", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert f"model: {path}" in out
+    assert "identified parameters: 27 (N_R = 12 rotational, N_T = 15 translational)" in out
+    assert "joints: 6 (6 revolute, 0 prismatic)" in out
+    assert "= 27: 27 identifiable from this data matches" in out
+    assert "orientation no" in out
+    for name in ("j1.rx", "j4.ty", "tool.tz", "q6"):
+        assert re.search(rf"^\s*{re.escape(name)}\s", out, re.M), name
+
+
+def test_info_arm7(capsys):
+    assert main(["info", str(PROBLEMS / "arm7" / "model.txt")]) == 0
+    out = capsys.readouterr().out
+    assert "identified parameters: 31 (N_R = 14 rotational, N_T = 17 translational)" in out
+    assert "joints: 7 (7 revolute, 0 prismatic)" in out
+
+
+def test_info_tool_rotation_note(tmp_path, capsys):
+    path = tmp_path / "m.txt"
+    path.write_text("n,n,n,a,a,a\nr,a,k,z\n0\nt,c,i,x\n100\nr,c,i,x\n0\n")
+    assert main(["info", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "identified parameters: 2 (N_R = 1 rotational, N_T = 1 translational)" in out
+    assert "note: tool rotations ['tool.rx'] cannot be identified from positions" in out
+
+
+def test_info_table_columns(puma_model):
+    df = info_table(puma_model)
+    assert list(df.columns) == ["name", "group", "role", "kind", "axis", "unit", "nominal", "line"]
+    row = df.set_index("name").loc["j5.ty"]
+    assert (row["role"], row["unit"], row["nominal"]) == ("identified", "mm", -433.0)
+    assert (df["role"] == "identified").sum() == 27
+    assert (df["role"] == "joint").sum() == 6
+
+
+def test_fk_writes_csv_and_mean_error(tmp_path, capsys, puma_model):
+    out_csv = tmp_path / "fk.csv"
+    assert main(["fk", str(PUMA_MODEL), str(PUMA_CAL), "--out", str(out_csv)]) == 0
+    cap = capsys.readouterr()
+    df = pd.read_csv(out_csv)
+    for col in ("pose", "q1_deg", "q6_deg", "x_pred_mm", "y_pred_mm", "z_pred_mm", "dx_mm", "dy_mm", "dz_mm",
+                "error_mm"):
+        assert col in df.columns, col
+    assert len(df) == 24
+    assert df["pose"].tolist() == list(range(1, 25))
+    # the table agrees with the library
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        meas = load_measurements(PUMA_CAL, puma_model)
+    P = Kinematics(puma_model).positions(puma_model.eta_nominal, meas.q_internal(puma_model))
+    np.testing.assert_allclose(df[["x_pred_mm", "y_pred_mm", "z_pred_mm"]].to_numpy(), P, atol=1e-5)
+    np.testing.assert_allclose(df["error_mm"].to_numpy(), np.linalg.norm(meas.p - P, axis=1), atol=1e-5)
+    assert df["error_mm"].between(10, 40).all()
+    # the mean error is printed
+    m = re.search(r"position error over 24 poses: mean ([0-9.]+) mm, rms ([0-9.]+) mm, max ([0-9.]+) mm \(pose (\d+)\)",
+                  cap.out)
+    assert m, cap.out[-400:]
+    assert float(m.group(1)) == pytest.approx(df["error_mm"].mean(), abs=1e-4)
+    assert float(m.group(3)) == pytest.approx(df["error_mm"].max(), abs=1e-4)
+    assert int(m.group(4)) == int(df["pose"][df["error_mm"].idxmax()])
+    assert f"wrote {out_csv}" in cap.out
+    # the slightly non-orthonormal thesis rotations are reported, not fatal
+    assert "slightly non-orthonormal" in cap.err
+
+
+def test_fk_without_positions(tmp_path, capsys):
+    data = tmp_path / "cand.csv"
+    data.write_text("q1,q2,q3,q4,q5,q6\n0,0,0,0,0,0\n10,20,30,40,50,60\n")
+    assert main(["fk", str(PUMA_MODEL), str(data)]) == 0
+    out = capsys.readouterr().out
+    assert "x_pred_mm" in out and "error_mm" not in out and "position error" not in out
+
+
+def test_fk_table_matches_positions(puma_model):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        meas = load_measurements(PUMA_CAL, puma_model).subset([0, 1])
+    eta = puma_model.eta_nominal.copy()
+    eta[puma_model.names.index("tool.tz")] += 10.0
+    df = fk_table(puma_model, meas, eta)
+    P = Kinematics(puma_model).positions(eta, meas.q_internal(puma_model))
+    np.testing.assert_allclose(df[["x_pred_mm", "y_pred_mm", "z_pred_mm"]].to_numpy(), P, atol=1e-9)
+
+
+def test_bad_model_gives_exit_code_1(tmp_path, capsys):
+    bad = tmp_path / "bad_model.txt"
+    bad.write_text("n,n,n,a,a,a\nr,c,i,w\n0\nr,a,k,z\n0\n")
+    assert main(["info", str(bad)]) == 1
+    cap = capsys.readouterr()
+    assert f"{bad}:2: unknown axis" in cap.err
+    assert cap.err.startswith("casadical info: error:")
+    assert main(["fk", str(bad), str(PUMA_CAL)]) == 1
+    assert f"casadical fk: error: {bad}:2:" in capsys.readouterr().err
+
+
+def test_missing_model_gives_exit_code_1(tmp_path, capsys):
+    missing = tmp_path / "missing.txt"
+    assert main(["info", str(missing)]) == 1
+    assert f"{missing}: model file not found" in capsys.readouterr().err
+
+
+def test_bad_data_gives_exit_code_1(tmp_path, capsys):
+    data = tmp_path / "five.csv"
+    data.write_text("q1,q2,q3,q4,q5,x,y,z\n0,0,0,0,0,1,2,3\n")
+    assert main(["fk", str(PUMA_MODEL), str(data)]) == 1
+    err = capsys.readouterr().err
+    assert f"{data}: row 1: the file has 5 joint columns" in err
+
+
+def test_no_command_prints_help(capsys):
+    assert main([]) == 2
+    assert "info" in capsys.readouterr().out

@@ -1,0 +1,129 @@
+"""Observability indices, unidentifiable directions, singular start vs structural rank, CLI."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from casadical.cli import main as cli_main
+from casadical.identifiability import (
+    identifiability_report, observability_indices, structural_rank, unidentifiable_directions)
+from casadical.kinematics import Kinematics
+from casadical.model import parse_model
+from casadical.problems import gmf_theoretical, puma560
+
+
+def test_observability_indices_on_a_diagonal_matrix():
+    s = np.array([8.0, 4.0, 2.0, 0.5])
+    m = 4
+    J = np.vstack([np.diag(s), np.zeros((2, 4))])  # 6 × 4, singular values s
+    sv = np.linalg.svd(J, compute_uv=False)
+    ind = observability_indices(sv, m)
+    assert ind["O1"] == pytest.approx((8 * 4 * 2 * 0.5) ** 0.25 / 2.0)
+    assert ind["O2"] == pytest.approx(0.5 / 8)
+    assert ind["O3"] == pytest.approx(0.5)
+    assert ind["O4"] == pytest.approx(0.25 / 8)
+    assert ind["O5"] == pytest.approx(1 / (1 / 8 + 1 / 4 + 1 / 2 + 2))
+    assert observability_indices([3.0, 0.0], 2) == {k: 0.0 for k in ("O1", "O2", "O3", "O4", "O5")}
+    with pytest.raises(ValueError):
+        observability_indices([1.0], 0)
+
+
+def test_directions_of_a_known_null_space():
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(10, 3))
+    J = np.column_stack([A, A[:, 0] * 2.0 - A[:, 1] * 0.5])  # col3 = 2 col0 − 0.5 col1
+    dirs = unidentifiable_directions(J, ["a", "b", "c", "d"])
+    assert len(dirs) == 1
+    v = dirs[0].vector
+    assert np.linalg.norm(J @ v) < 1e-10 * np.linalg.norm(v)
+    names = [n for n, _ in dirs[0].terms]
+    assert set(names) == {"a", "b", "d"}
+    assert unidentifiable_directions(A, ["a", "b", "c"]) == []
+
+
+@pytest.fixture(scope="module")
+def puma():
+    pb = puma560()
+    return pb, Kinematics(pb.model), pb.data.q_internal(pb.model)
+
+
+def test_puma_nominal_is_a_singular_start_not_structural(puma):
+    pb, kin, Q = puma
+    st = structural_rank(kin, pb.model, Q)
+    assert st.rank_at_eta == pb.model.n_params - 2
+    assert st.ranks_random == [pb.model.n_params] * 3
+    assert st.structurally_identifiable and st.singular_at_eta
+    assert "singular start" in st.verdict
+    assert len(st.directions_at_eta) == 2 and st.directions_structural == []
+    named = {n for d in st.directions_at_eta for n, _ in d.terms}
+    assert named <= {"j6.rx", "j6.ry", "j6.tx", "j6.ty"}
+    _, J0 = kin.jacobian_batch(pb.model.eta_nominal, Q)
+    for d in st.directions_at_eta:  # δη along each leaves every position unchanged (first order)
+        assert np.linalg.norm(J0 @ d.vector) < 1e-9 * np.linalg.norm(J0, 2) * np.linalg.norm(d.vector)
+
+
+def _redundant_puma_text() -> str:
+    """PUMA model with an extra identified translation along joint 3's axis (t,c,i,z before its r,a,k,z)."""
+    from casadical.problems import problems_dir
+
+    lines = (problems_dir() / "puma560" / "model.txt").read_text().splitlines()
+    joints = [i for i, ln in enumerate(lines) if ln.strip().lower().startswith("r,a,k,z")]
+    k = joints[2]
+    return "\n".join(lines[:k] + ["t,c,i,z", "0"] + lines[k:]) + "\n"
+
+
+def test_redundant_model_direction_is_named(puma):
+    pb, _, Q = puma
+    m = parse_model(_redundant_puma_text(), "puma_redundant")
+    assert "j3.tz" in m.names
+    kin = Kinematics(m)
+    st = structural_rank(kin, m, Q)
+    assert not st.structurally_identifiable
+    assert st.rank == m.n_params - 1
+    assert "structurally unidentifiable" in st.verdict
+    (d,) = st.directions_structural
+    coef = dict(d.terms)
+    # translation along joint 3's axis is the next group's y translation (the axis after its x rotations)
+    assert set(coef) >= {"j3.tz", "j4.ty"}
+    assert abs(abs(coef["j3.tz"] / coef["j4.ty"]) - 1.0) < 0.05
+    assert "j3.tz" in d.text and "j4.ty" in d.text
+
+
+def test_identifiable_model_and_report_table():
+    pb = gmf_theoretical(M=15)
+    kin = Kinematics(pb.true_model)
+    Q = pb.data.q_internal(pb.true_model)
+    rep = identifiability_report(kin, pb.true_model, Q)
+    st = rep.structural
+    assert st.structurally_identifiable and not st.singular_at_eta and "identifiable" in st.verdict
+    assert rep.M == 15 and rep.sv_J.size == 27 and rep.sv_Jp.size == 12
+    assert rep.indices["J_scaled"]["O2"] == pytest.approx(rep.sv_J_scaled[-1] / rep.sv_J_scaled[0])
+    df = rep.table()
+    assert list(df.columns) == ["matrix", "quantity", "value", "unit", "definition"]
+    assert df["unit"].notna().all()
+    assert {"O1", "O2", "O3", "O4", "O5", "sigma_1", "structural_rank"} <= set(df.quantity)
+
+
+def test_cli_identifiability(tmp_path, problems_path, capsys):
+    out = tmp_path / "ident.csv"
+    rc = cli_main(["identifiability", str(problems_path / "puma560" / "model.txt"),
+                   str(problems_path / "puma560" / "calibration.csv"), "--out", str(out)])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "singular start" in text and "j6." in text and "O5" in text
+    df = pd.read_csv(out)
+    assert (df.quantity == "null_direction_2").any()
+    rc = cli_main(["identifiability", str(problems_path / "puma560" / "model.txt"),
+                   str(problems_path / "puma560" / "calibration.csv"), "--at", "random"])
+    assert rc == 0
+    assert "identifiable: J has full rank" in capsys.readouterr().out
+
+
+def test_cli_identifiability_bad_input(tmp_path, problems_path, capsys):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("q1,q2\n1,2\n")
+    rc = cli_main(["identifiability", str(problems_path / "puma560" / "model.txt"), str(bad)])
+    assert rc == 1
+    assert "joint columns" in capsys.readouterr().err
