@@ -44,11 +44,13 @@ def rotation_matrix(axis: int, c, s):
     return ca.vertcat(*[ca.horzcat(*r) for r in rows])
 
 
-def _walk(model: RobotModel, q, r, t=None):
+def _walk(model: RobotModel, q, r, trig=None):
     """Walk the chain. Returns (Rot, Rcols, c): p = Rcols @ t + c.
 
-    ``q``, ``r`` are SX vectors; if ``t`` is given the returned c includes
-    nothing from t either way (R·t is formed by the caller).
+    ``q``, ``r`` are SX vectors. If ``trig = (cq, sq, cr, sr)`` is given, the
+    cosines and sines of the joints and rotational parameters are taken from
+    it instead of being formed from q and r (kernels that get them
+    precomputed); q is then used only for prismatic joints.
     """
     Rot = ca.SX.eye(3)
     cols = []
@@ -58,13 +60,13 @@ def _walk(model: RobotModel, q, r, t=None):
         a = e.axis_index
         if e.kind == "R":
             if e.is_active:
-                ang = q[iq]
+                cs = (trig[0][iq], trig[1][iq]) if trig else (ca.cos(q[iq]), ca.sin(q[iq]))
                 iq += 1
-                Rot = ca.mtimes(Rot, rotation_matrix(a, ca.cos(ang), ca.sin(ang)))
+                Rot = ca.mtimes(Rot, rotation_matrix(a, *cs))
             elif e.is_identified:
-                ang = r[ir]
+                cs = (trig[2][ir], trig[3][ir]) if trig else (ca.cos(r[ir]), ca.sin(r[ir]))
                 ir += 1
-                Rot = ca.mtimes(Rot, rotation_matrix(a, ca.cos(ang), ca.sin(ang)))
+                Rot = ca.mtimes(Rot, rotation_matrix(a, *cs))
             else:
                 ex = _exact_trig(e.value)
                 cs = ex if ex is not None else (math.cos(e.internal_value), math.sin(e.internal_value))

@@ -30,6 +30,7 @@ import scipy.linalg as sla
 
 from ..compile import compiled, native
 from ..result import Status
+from ..kinematics import _walk
 from .common import Options, Prepared, finish, is_diverged
 
 __all__ = ["GramKernels", "two_step_gram", "varpro_gram", "kernels_for"]
@@ -45,25 +46,34 @@ class GramKernels:
         fm = kin.model
         self.NR, self.NT, self.n = fm.n_rot, fm.n_trans, fm.n_joints
         self.chunk = int(chunk)
-        r = ca.SX.sym("r", self.NR)
-        t = ca.SX.sym("t", self.NT)
-        q = ca.SX.sym("q", self.n)
+        NR, NT, n = self.NR, self.NT, self.n
+        # parameters: cos/sin of r; per pose: cos/sin of the joints and q (for prismatic
+        # joints), precomputed once per solve — trig is most of a pose's cost otherwise
+        cs = ca.SX.sym("cs", 2 * NR)
+        cr, sr = cs[:NR], cs[NR:]
+        t = ca.SX.sym("t", NT)
+        x = ca.SX.sym("x", 3 * n)
+        cq, sq, q = x[:n], x[n:2 * n], x[2 * n:]
         p = ca.SX.sym("p", 3)
         w = ca.SX.sym("w")
-        R, c = kin.rc(r, q)
+        _, R, c = _walk(fm, q, None, (cq, sq, cr, sr))
         y = p - c
-        fA = ca.Function("gram_a", [r, q, p, w],
-                         [w * ca.mtimes(R.T, R), w * ca.mtimes(R.T, y), w * ca.dot(y, y)])
+        RR = ca.mtimes(R.T, R)
+        fA = ca.Function("gram_a", [cs, x, p, w],
+                         [w * ca.triu(RR), w * ca.mtimes(R.T, y), w * ca.dot(y, y)])
         e = y - ca.mtimes(R, t)
-        D = ca.jacobian(ca.mtimes(R, t) + c, r)
-        ef = ca.SX.sym("ef", 3)
-        G = ca.substitute(ca.jacobian(ca.mtimes(R.T, ef), r), ef, e)  # Σ (∂R/∂r_j)ᵀ e, e held fixed
-        outs = [w * ca.mtimes(D.T, D), w * ca.mtimes(R.T, D), w * ca.mtimes(D.T, e),
+        pt = ca.mtimes(R, t) + c
+        # chain rule through (cos r, sin r): ∂/∂r = −sin r ∂/∂cos r + cos r ∂/∂sin r
+        D = ca.mtimes(ca.jacobian(pt, cr), ca.diag(-sr)) + ca.mtimes(ca.jacobian(pt, sr), ca.diag(cr))
+        outs = [w * ca.triu(ca.mtimes(D.T, D)), w * ca.mtimes(R.T, D), w * ca.mtimes(D.T, e),
                 w * ca.mtimes(R.T, e), w * ca.dot(e, e)]
         if golub_pereyra:
-            outs.append(w * G)
+            ef = ca.SX.sym("ef", 3)
+            Rte = ca.mtimes(R.T, ef)
+            G = ca.mtimes(ca.jacobian(Rte, cr), ca.diag(-sr)) + ca.mtimes(ca.jacobian(Rte, sr), ca.diag(cr))
+            outs.append(w * ca.substitute(G, ef, e))  # Σ (∂R/∂r_j)ᵀ e, e held fixed
         self.gp = golub_pereyra
-        fB = ca.Function("gram_bg" if golub_pereyra else "gram_b", [r, t, q, p, w], outs)
+        fB = ca.Function("gram_bg" if golub_pereyra else "gram_b", [cs, t, x, p, w], outs)
         C = self.chunk
         A = fA.map("gram_a_map", "serial", C, [0], [0, 1, 2])
         B = fB.map(fB.name() + "_map", "serial", C, [0, 1], list(range(len(outs))))
@@ -89,7 +99,7 @@ class GramKernels:
             if b - a == C:
                 yield Q[a:b], P[a:b], self._ones
             else:  # pad the last chunk with zero-weight poses
-                Qc = np.zeros((C, self.n))
+                Qc = np.zeros((C, Q.shape[1]))
                 Pc = np.zeros((C, 3))
                 W = np.zeros((1, C))
                 Qc[:b - a] = Q[a:b]
@@ -107,13 +117,13 @@ class GramKernels:
         RR = np.zeros((self.NT, self.NT))
         Ry = np.zeros(self.NT)
         yy = 0.0
-        r = np.asarray(r, float)
+        cs = _cs(r)
         for Qc, Pc, W in self._chunks(Q, P, start, stop):
-            a, b, c = self.A(r, *self._qp(Qc, Pc), W)
+            a, b, c = self.A(cs, *self._qp(Qc, Pc), W)
             RR += a
             Ry += b.ravel()
             yy += float(c.ravel()[0])
-        return RR, Ry, yy
+        return _sym(RR), Ry, yy
 
     def pass_b(self, r, t, Q, P, start=0, stop=None):
         stop = Q.shape[0] if stop is None else stop
@@ -121,10 +131,10 @@ class GramKernels:
         out = [np.zeros((NR, NR)), np.zeros((NT, NR)), np.zeros(NR), np.zeros(NT), 0.0, np.zeros((NT, NR))]
         if not self.gp:
             out[5] = None
-        r = np.asarray(r, float)
+        cs = _cs(r)
         t = np.asarray(t, float)
         for Qc, Pc, W in self._chunks(Q, P, start, stop):
-            res = self.B(r, t, *self._qp(Qc, Pc), W)
+            res = self.B(cs, t, *self._qp(Qc, Pc), W)
             out[0] += res[0]
             out[1] += res[1]
             out[2] += res[2].ravel()
@@ -132,7 +142,24 @@ class GramKernels:
             out[4] += float(res[4].ravel()[0])
             if self.gp:
                 out[5] += res[5]
+        out[0] = _sym(out[0])
         return out
+
+
+def _cs(r) -> np.ndarray:
+    r = np.asarray(r, float)
+    return np.concatenate([np.cos(r), np.sin(r)])
+
+
+def _sym(U: np.ndarray) -> np.ndarray:
+    """Full symmetric matrix from its upper triangle."""
+    return U + np.triu(U, 1).T
+
+
+def joint_features(model, Q: np.ndarray) -> np.ndarray:
+    """Per-pose kernel input [cos q, sin q, q] (M, 3n), C-ordered."""
+    Q = np.asarray(Q, float)
+    return np.ascontiguousarray(np.hstack([np.cos(Q), np.sin(Q), Q]))
 
 
 def kernels_for(kin, chunk: int = 4096, golub_pereyra: bool = False) -> GramKernels:
@@ -217,8 +244,7 @@ def _damped_solve(A, b, lam_rel: float = 1e-13):
     d = np.diag(A)
     scale = max(float(d.max(initial=0.0)), 1e-300)
     try:
-        Ad = A + lam_rel * scale * np.eye(len(b))
-        np.linalg.cholesky(Ad)  # positive definite check
+        Ad = A + (lam_rel * scale) * np.eye(len(b))
         return np.linalg.solve(Ad, b)
     except np.linalg.LinAlgError:
         return np.linalg.lstsq(A, b, rcond=1e-12)[0]
@@ -227,7 +253,7 @@ def _damped_solve(A, b, lam_rel: float = 1e-13):
 def _setup(prep: Prepared, chunk: int, workers: int | None, golub_pereyra: bool = False):
     kin = prep.kin
     k = kernels_for(kin, min(chunk, prep.M), golub_pereyra)
-    Q = np.ascontiguousarray(prep.Q, dtype=float)
+    Q = joint_features(prep.free_model, prep.Q)
     P = np.ascontiguousarray(prep.P, dtype=float)
     if workers is None:
         workers = os.cpu_count() or 1
@@ -308,6 +334,8 @@ def two_step_gram(prep: Prepared, opts: Options, chunk: int = 4096, workers: int
     eta = fm.join(r, t)
     if cost_final is None and M > 200_000:
         cost_final = history[-1]["cost"] if history else float("nan")
+    if not np.all(np.isfinite(r)):
+        cost_final = None
     res = finish(prep, "two-step", eta, status, message, it, history, time.perf_counter() - t0, nfev=nfev,
                  njev=njev, options={"backend": "gram"}, extra=extra, conditioning=M <= 200_000,
                  cost=cost_final)
