@@ -156,22 +156,25 @@ def test_singular_start_is_not_unidentifiable(puma):
 
 @pytest.mark.parametrize("method", ["two-step", "standard"])
 def test_diverging_start_reported(method):
-    """A start 60° / 2 m away: undamped Gauss–Newton must say it did not converge, not crash."""
+    """A start far away: undamped Gauss–Newton must say it did not converge, not crash."""
     true = cc.load_model(cc.problems.problems_dir() / "gmf_sr110" / "nominal.txt")
     data = simulate_measurements(true, 30, seed=3)
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(3)  # a start 120° / 5 m off from which undamped Gauss–Newton fails
     eta = true.eta_nominal.copy()
-    eta[true.rot_index] += rng.choice([-1, 1], true.n_rot) * np.radians(60)
-    eta[true.trans_index] += rng.choice([-1, 1], true.n_trans) * 2000.0
+    eta[true.rot_index] += rng.choice([-1, 1], true.n_rot) * np.radians(120)
+    eta[true.trans_index] += rng.choice([-1, 1], true.n_trans) * 5000.0
     start = true.with_parameters(eta)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        res = calibrate(start, data, method, max_iter=30)
-    if res.success:  # converged somewhere: then it must be a genuine (local) optimum, not a lie
-        assert res.cost <= 0.5 * np.sum((data.p - cc.Kinematics(start).positions(start.eta_nominal, data.q_internal(start))) ** 2)
-    else:
-        assert res.status.startswith(("diverged", "not converged", "failed"))
-        assert res.message
+        res = calibrate(start, data, method, max_iter=50)
+    assert not res.success
+    assert res.status.startswith(("diverged", "not converged"))
+    assert res.message
+    # the damped method gets there from the same start
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ok = calibrate(start, data, "varpro", max_iter=200)
+    assert ok.success and ok.cost < 1e-12
 
 
 def test_nonfinite_data_never_raises_in_solver():
