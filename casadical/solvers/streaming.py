@@ -77,6 +77,9 @@ class GramKernels:
         C = self.chunk
         A = fA.map("gram_a_map", "serial", C, [0], [0, 1, 2])
         B = fB.map(fB.name() + "_map", "serial", C, [0, 1], list(range(len(outs))))
+        self._A_sym, self._B_sym = A, B
+        self._fused = None
+        self._compile = compile
         self.native = False
         if compile:
             nA, nB = native(A), native(B)
@@ -89,6 +92,40 @@ class GramKernels:
             self.B = lambda *x, _f=B: [v.full() for v in _f(*x)]
         self._ones = np.ones((1, C))
         self.n_workers = 1
+
+    def fused(self):
+        """One native call per iteration for a single chunk: r → (JᵀJ, Jᵀρ, ½Σeᵀe, t).
+
+        Pass A, the solve for t (QR), pass B and the projection onto the
+        normal equations of J_p (plus the Golub–Pereyra term if the kernels
+        have it) in one generated function; None if it cannot be compiled.
+        """
+        if self._fused is None:
+            self._fused = False
+            if self._compile and self.native:
+                NR, NT, C = self.NR, self.NT, self.chunk
+                r = ca.MX.sym("r", NR)
+                X = ca.MX.sym("X", 3 * self.n, C)
+                P = ca.MX.sym("P", 3, C)
+                W = ca.MX.sym("W", 1, C)
+                cs = ca.vertcat(ca.cos(r), ca.sin(r))
+                RRu, Ry, _ = self._A_sym(cs, X, P, W)
+                RR = RRu + ca.triu(RRu, False).T
+                t = ca.solve(RR, Ry, "qr")
+                outs = self._B_sym(cs, t, X, P, W)
+                DDu, RD, De, Re, ee = outs[:5]
+                DD = DDu + ca.triu(DDu, False).T
+                Xs = ca.solve(RR, ca.horzcat(RD, Re), "qr")
+                JtJ = DD - ca.mtimes(RD.T, Xs[:, :NR])
+                Jtr = De - ca.mtimes(RD.T, Xs[:, NR])
+                if self.gp:
+                    G = outs[5]
+                    JtJ = JtJ + ca.mtimes(G.T, ca.solve(RR, G, "qr"))
+                f = ca.Function("gram_fused" + ("_gp" if self.gp else ""), [r, X, P, W], [JtJ, Jtr, 0.5 * ee, t])
+                nf = native(f)
+                if nf is not None:
+                    self._fused = nf
+        return self._fused or None
 
     def _chunks(self, Q, P, start, stop):
         """(q, p, w) per chunk; Q (M, n) and P (M, 3) C-ordered, so Q[a:b] is the n×C
@@ -251,18 +288,45 @@ def _damped_solve(A, b, lam_rel: float = 1e-13):
 
 
 def _setup(prep: Prepared, chunk: int, workers: int | None, golub_pereyra: bool = False):
+    """Kernels, passes and an evaluator ``r → (JᵀJ, Jᵀρ, cost, t)`` for a prepared problem."""
     kin = prep.kin
     k = kernels_for(kin, min(chunk, prep.M), golub_pereyra)
     Q = joint_features(prep.free_model, prep.Q)
     P = np.ascontiguousarray(prep.P, dtype=float)
     if workers is None:
         workers = os.cpu_count() or 1
-    return k, _Passes(k, Q, P, workers), Q, P
+    passes = _Passes(k, Q, P, workers)
+    fused = k.fused() if prep.M == k.chunk else None
+    counts = {"passes": 0}
+
+    if fused is not None:
+        W = np.ones((1, k.chunk))
+
+        def evaluate(r):
+            counts["passes"] += 2
+            JtJ, Jtr, c, t = fused(r, Q, P, W)
+            return JtJ, Jtr.ravel(), float(c.ravel()[0]), t.ravel()
+    else:
+        def evaluate(r):
+            counts["passes"] += 2
+            RR, Ry, _ = passes.a(r)
+            t, cf = _t_from_a(RR, Ry)
+            B = passes.b(r, t)
+            JtJ, Jtr, c = _projected_normal(cf, B)
+            if golub_pereyra:
+                JtJ = JtJ + _gp_extra(cf, B[5])
+            return JtJ, Jtr, c, t
+    return passes, evaluate, counts, fused is not None
 
 
 def two_step_gram(prep: Prepared, opts: Options, chunk: int = 4096, workers: int | None = None,
                   warm_start: int | None = 20000):
     """The two-step method (sec. 4) from chunked Gram matrices.
+
+    Each iteration: t from G_RR t = g_Ry (eq. 4.3), then the Gauss–Newton
+    step J_pᵀJ_p Δr = J_pᵀρ (eq. 4.5, normal equations of the
+    pseudo-Jacobian). A (near-)singular J_pᵀJ_p — the PUMA's nominal start —
+    gets a tiny Levenberg damping (10⁻¹⁰ of its largest diagonal entry).
 
     Parameters
     ----------
@@ -288,80 +352,63 @@ def two_step_gram(prep: Prepared, opts: Options, chunk: int = 4096, workers: int
         r, _ = fm.split(res_sub.eta[prep.free])
         extra["warm_start"] = {"poses": warm_start, "iterations": res_sub.iterations, "status": res_sub.status}
         history.extend({**h, "phase": "subsample"} for h in res_sub.history)
-    k, passes, _, _ = _setup(prep, chunk, workers)
+    passes, evaluate, counts, fused = _setup(prep, chunk, workers)
+    extra["fused"] = fused
     status, message = Status.MAX_ITER, f"iteration limit {opts.max_iter} reached"
     it = 0
-    nfev = njev = 0
-    cost_final = None
+    t = np.full(fm.n_trans, np.nan)
+    cost = float("nan")
     try:
-        RR, Ry, yy = passes.a(r)
-        nfev += 1
-        t, cf = _t_from_a(RR, Ry)
-        cost0 = None
+        JtJ, Jtr, cost, t = evaluate(r)
+        cost0 = cost
+        history.append({"iteration": 0, "cost": cost, "step_norm": 0.0, "phase": "full"})
         for it in range(1, opts.max_iter + 1):
-            B = passes.b(r, t)
-            njev += 1
-            JtJ, Jtr, cost = _projected_normal(cf, B)
-            if cost0 is None:
-                cost0 = cost
-                history.append({"iteration": 0, "cost": cost, "step_norm": 0.0, "phase": "full"})
-            dr = _damped_solve(JtJ, Jtr)
+            dr = _damped_solve(JtJ, Jtr, 1e-10)
             step = float(np.linalg.norm(dr))
             if step <= opts.xtol * (1.0 + np.linalg.norm(r)):
                 status, message = Status.CONVERGED_STEP, f"step ‖Δr‖ = {step:.2e} below tolerance after {it} iterations"
                 history.append({"iteration": it, "cost": cost, "step_norm": step, "phase": "full"})
-                cost_final = cost  # eᵀe summed pose by pose at (r, t): accurate
                 break
             r_new = r + dr
-            RR, Ry, yy = passes.a(r_new)
-            nfev += 1
-            if not (np.all(np.isfinite(RR)) and np.all(np.isfinite(r_new))):
-                status, message = Status.NONFINITE, f"non-finite values at iteration {it}"
+            if not np.all(np.isfinite(r_new)):
+                status, message = Status.NONFINITE, f"non-finite step at iteration {it}"
                 break
-            t_new, cf_new = _t_from_a(RR, Ry)
-            cost_new = 0.5 * max(yy - float(Ry @ t_new), 0.0)  # ρᵀρ at the LS solution (estimate)
-            bad = is_diverged(cost_new, cost0, r_new, opts)
-            history.append({"iteration": it, "cost": cost_new, "step_norm": step, "phase": "full"})
+            JtJ_n, Jtr_n, cost_n, t_n = evaluate(r_new)
+            history.append({"iteration": it, "cost": cost_n, "step_norm": step, "phase": "full"})
+            bad = is_diverged(cost_n, cost0, t_n, opts)
             if bad:
-                status, message = bad, f"diverged at iteration {it}"
+                status, message = bad, f"diverged at iteration {it} (cost {cost_n:.3g} from {cost0:.3g})"
                 break
-            r, t, cf = r_new, t_new, cf_new
+            r, JtJ, Jtr, cost, t = r_new, JtJ_n, Jtr_n, cost_n, t_n
     except np.linalg.LinAlgError as exc:
         status, message = Status.FAILED, f"Gram matrix not positive definite: {exc}"
-        t = np.full(fm.n_trans, np.nan) if "t" not in locals() else t
     finally:
         passes.close()
     eta = fm.join(r, t)
-    if cost_final is None and M > 200_000:
-        cost_final = history[-1]["cost"] if history else float("nan")
-    if not np.all(np.isfinite(r)):
-        cost_final = None
-    res = finish(prep, "two-step", eta, status, message, it, history, time.perf_counter() - t0, nfev=nfev,
-                 njev=njev, options={"backend": "gram"}, extra=extra, conditioning=M <= 200_000,
-                 cost=cost_final)
-    return res
+    ok = np.all(np.isfinite(eta))
+    return finish(prep, "two-step", eta, status, message, it, history, time.perf_counter() - t0,
+                  nfev=counts["passes"] // 2, njev=counts["passes"] // 2, options={"backend": "gram"}, extra=extra,
+                  conditioning=M <= 200_000, cost=cost if ok and np.isfinite(cost) else None)
 
 
 def varpro_gram(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", chunk: int = 4096,
                 workers: int | None = None, lam0: float = 1e-3):
-    """Variable projection with LM damping from chunked Gram matrices."""
+    """Variable projection with Levenberg–Marquardt damping from chunked Gram matrices.
+
+    JᵀJ of the Golub–Pereyra Jacobian is J_pᵀJ_p + Gᵀ G_RR⁻¹ G with
+    G = Σ(∂Rᵢ/∂r)ᵀeᵢ (the cross terms vanish since P⊥R_B = 0), and Jᵀρ = −J_pᵀρ.
+    """
     t0 = time.perf_counter()
     fm = prep.free_model
     r, _ = fm.split(prep.eta0)
-    k, passes, _, _ = _setup(prep, chunk, workers, golub_pereyra=(jacobian == "golub-pereyra"))
+    passes, evaluate, counts, fused = _setup(prep, chunk, workers, golub_pereyra=(jacobian == "golub-pereyra"))
     history: list[dict] = []
     status, message = Status.MAX_ITER, f"iteration limit {opts.max_iter} reached"
     it = 0
-    nfev = njev = 0
+    t = np.full(fm.n_trans, np.nan)
+    cost = float("nan")
     try:
-        RR, Ry, yy = passes.a(r)
-        nfev += 1
-        t, cf = _t_from_a(RR, Ry)
-        B = passes.b(r, t)
-        njev += 1
-        JtJ, Jtr, cost = _projected_normal(cf, B)
-        if jacobian == "golub-pereyra":
-            JtJ = JtJ + _gp_extra(cf, B[5])
+        JtJ, Jtr, cost, t = evaluate(r)
         cost0 = cost
         history.append({"iteration": 0, "cost": cost, "step_norm": 0.0})
         dscale = np.zeros(fm.n_rot)
@@ -377,17 +424,13 @@ def varpro_gram(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", 
             while True:
                 dr = _damped_solve(JtJ + lam * Dm, Jtr, 0.0)
                 r_new = r + dr
-                cost_new, B_new, t_new, cf_new = float("inf"), None, None, None
+                new = None
                 if np.all(np.isfinite(r_new)):
-                    RR, Ry, yy = passes.a(r_new)
-                    nfev += 1
                     try:
-                        t_new, cf_new = _t_from_a(RR, Ry)
-                        B_new = passes.b(r_new, t_new)  # accurate ½Σeᵀe, and J if accepted
-                        njev += 1
-                        cost_new = 0.5 * B_new[4]
+                        new = evaluate(r_new)
                     except np.linalg.LinAlgError:
-                        pass
+                        new = None
+                cost_new = new[2] if new is not None and np.isfinite(new[2]) else float("inf")
                 pred = cost - float(dr @ Jtr) + 0.5 * float(dr @ JtJ @ dr)
                 gain = (cost - cost_new) / max(cost - pred, 1e-300)
                 if np.isfinite(cost_new) and gain > 0:
@@ -403,12 +446,9 @@ def varpro_gram(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", 
             if not accepted:
                 status, message = Status.CONVERGED_COST, "no decrease possible along the damped step"
                 break
-            r, t, cf = r_new, t_new, cf_new
-            JtJ, Jtr, cost_b = _projected_normal(cf, B_new)
-            if jacobian == "golub-pereyra":
-                JtJ = JtJ + _gp_extra(cf, B_new[5])
-            dc = cost - cost_b
-            cost = cost_b
+            dc = cost - cost_new
+            r = r_new
+            JtJ, Jtr, cost, t = new
             history.append({"iteration": it, "cost": cost, "step_norm": step, "lambda": lam})
             if step <= opts.xtol * (1.0 + np.linalg.norm(r)):
                 status, message = Status.CONVERGED_STEP, f"step below tolerance after {it} iterations"
@@ -424,9 +464,11 @@ def varpro_gram(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", 
     finally:
         passes.close()
     eta = fm.join(r, t)
-    return finish(prep, "varpro", eta, status, message, it, history, time.perf_counter() - t0, nfev=nfev,
-                  njev=njev, options={"backend": "gram", "jacobian": jacobian}, conditioning=prep.M <= 200_000,
-                  cost=cost if prep.M > 200_000 else None)
+    ok = np.all(np.isfinite(eta))
+    return finish(prep, "varpro", eta, status, message, it, history, time.perf_counter() - t0,
+                  nfev=counts["passes"] // 2, njev=counts["passes"] // 2,
+                  options={"backend": "gram", "jacobian": jacobian}, extra={"fused": fused},
+                  conditioning=prep.M <= 200_000, cost=cost if ok and np.isfinite(cost) else None)
 
 
 class _SubPrep:
