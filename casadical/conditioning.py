@@ -3,8 +3,10 @@
 The thesis (eq. 3.2) defines cond(A) = λmax/λmin but quotes numbers that
 look like σmax/σmin for some matrices: every function here reports both
 conventions, ``sigma`` = σmax/σmin of A and ``eig`` = λmax/λmin of AᵀA
-(= sigma²). The thesis's "after the least squares method was applied"
-numbers are of AᵀA, i.e. the ``eig`` convention.
+(= sigma²). Which one the thesis's numbers are is an empirical question:
+its PUMA values for J_p (1606) and R_B (8) match ``sigma`` at the nominal
+start (see results/REPORT.md), although its eq. 3.2 and the phrase "after
+the least squares method was applied" suggest ``eig``.
 
 Beyond the thesis (which left "the optimal scale factor" as further
 research, sec. 6) :func:`optimal_scaling` computes the diagonal column

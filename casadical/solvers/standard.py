@@ -14,7 +14,16 @@ least-squares sense, optionally with the columns of J scaled:
 ``linear_solver='qr'`` uses an orthogonal factorisation;
 ``'normal'`` forms JᵀJ and solves it by Gaussian elimination with partial
 pivoting, as 1995 codes did. ``precision='float32'`` does that linear algebra
-in single precision, to study the thesis's numerics.
+in single precision, to study the thesis's numerics (residuals and Jacobians
+are still evaluated in double precision). Since single precision cannot
+resolve relative steps below ~10⁻⁶, float32 also raises ``xtol`` and
+``ftol`` to at least 10⁻⁶ — so a float32 run stops earlier than a float64
+one by design, not only because of its arithmetic.
+
+Every iteration checks the rank of the (scaled) J by SVD; a rank-deficient
+J (e.g. the PUMA's singular nominal start) gets the minimum-norm step.
+The step test ‖Δη‖ ≤ xtol·(1 + ‖η‖) mixes radians and lengths, so it
+depends mildly on the length unit.
 """
 
 from __future__ import annotations
