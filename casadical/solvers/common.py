@@ -108,10 +108,13 @@ _KIN_CACHE: dict[int, tuple[RobotModel, Kinematics]] = {}
 
 
 def _kinematics(model: RobotModel) -> Kinematics:
-    """Kinematics for a model, cached by the model's structure and values."""
-    from ..model import format_model
+    """Kinematics for a model, cached by its structure and known values.
 
-    key = hash((format_model(model), model.flags))
+    Identified values are inputs of the Functions, so models that differ only
+    in them (different start guesses) share one Kinematics.
+    """
+    key = hash((model.flags, tuple((e.kind, e.mode, e.status, e.axis, 0.0 if e.is_identified else e.value)
+                                   for e in model.elements)))
     hit = _KIN_CACHE.get(key)
     if hit is None:
         if len(_KIN_CACHE) > 64:

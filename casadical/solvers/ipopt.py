@@ -20,9 +20,17 @@ __all__ = ["solve_ipopt", "build_ipopt"]
 _SOLVERS: dict = {}
 
 
-def build_ipopt(prep: Prepared, opts: Options, hessian: str = "exact", print_level: int = 0):
-    """Build (and cache) the IPOPT solver for a prepared problem."""
-    key = (id(prep.kin), prep.M, hashable(prep.y), hessian, opts.max_iter, opts.xtol, print_level)
+def build_ipopt(prep: Prepared, opts: Options, hessian: str = "exact", print_level: int = 0,
+                expand: bool | None = None):
+    """Build (and cache) the IPOPT solver for a prepared problem.
+
+    ``expand`` (default: True up to 5000 poses) expands the MX graph to SX,
+    which makes each Hessian evaluation several times faster at the price
+    of a longer build; for more poses the expansion itself gets too big.
+    """
+    if expand is None:
+        expand = prep.M <= 5000
+    key = (id(prep.kin), prep.M, hashable(prep.y), hessian, opts.max_iter, opts.xtol, print_level, expand)
     hit = _SOLVERS.get(key)
     if hit is not None:
         return hit
@@ -33,7 +41,7 @@ def build_ipopt(prep: Prepared, opts: Options, hessian: str = "exact", print_lev
     e = ca.reshape(ca.DM(prep.P.T) - pos, 3 * M, 1)
     f = 0.5 * ca.sumsqr(e)
     nlp = {"x": eta, "f": f}
-    o = {"print_time": False, "ipopt": {"print_level": print_level, "max_iter": opts.max_iter,
+    o = {"print_time": False, "expand": bool(expand), "ipopt": {"print_level": print_level, "max_iter": opts.max_iter,
                                          "tol": 1e-12, "acceptable_tol": 1e-10, "sb": "yes"}}
     if hessian == "gauss-newton":
         lam_f = ca.MX.sym("lam_f")
@@ -56,10 +64,11 @@ def hashable(a: np.ndarray) -> int:
     return hash(np.ascontiguousarray(a).tobytes())
 
 
-def solve_ipopt(prep: Prepared, opts: Options, hessian: str = "exact", print_level: int = 0):
-    """Run IPOPT on a prepared problem."""
+def solve_ipopt(prep: Prepared, opts: Options, hessian: str = "exact", print_level: int = 0,
+                expand: bool | None = None):
+    """Run IPOPT on a prepared problem (see :func:`build_ipopt` for ``expand``)."""
     t_build = time.perf_counter()
-    solver = build_ipopt(prep, opts, hessian, print_level)
+    solver = build_ipopt(prep, opts, hessian, print_level, expand)
     t_build = time.perf_counter() - t_build
     t0 = time.perf_counter()
     try:
@@ -89,6 +98,7 @@ def solve_ipopt(prep: Prepared, opts: Options, hessian: str = "exact", print_lev
     nfev = int(stats.get("n_call_nlp_f", 0))
     njev = int(stats.get("n_call_nlp_grad_f", 0))
     res = finish(prep, "ipopt", eta, status, message, it, hist, dt, nfev=nfev, njev=njev,
-                 options={"hessian": hessian}, extra={"return_status": rs})
+                 options={"hessian": hessian, "expand": expand if expand is not None else prep.M <= 5000},
+                 extra={"return_status": rs})
     res.timings["build_s"] = t_build
     return res

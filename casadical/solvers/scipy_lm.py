@@ -21,6 +21,9 @@ def solve_scipy_lm(prep: Prepared, opts: Options, x_scale="jac"):
     ----------
     x_scale : 'jac' or float or array
         Passed to ``least_squares`` (``'jac'`` = Moré's scaling, MINPACK's default).
+
+    ``opts.max_iter`` bounds the residual evaluations (``max_nfev``), so
+    scipy-lm never takes more iterations than the other solvers.
     """
     kin, Q, y = prep.kin, prep.Q, prep.y
     cache = {}
@@ -40,7 +43,7 @@ def solve_scipy_lm(prep: Prepared, opts: Options, x_scale="jac"):
     try:
         sol = least_squares(fun, prep.eta0, jac=jac, method="lm", xtol=max(opts.xtol, 1e-15),
                             ftol=max(opts.ftol, 1e-15), gtol=max(opts.gtol, 1e-15),
-                            max_nfev=100 * max(opts.max_iter, 1), x_scale=x_scale)
+                            max_nfev=max(opts.max_iter, 1), x_scale=x_scale)
     except (ValueError, np.linalg.LinAlgError) as exc:
         dt = time.perf_counter() - t0
         return finish(prep, "scipy-lm", prep.eta0.copy(), Status.FAILED, f"scipy least_squares failed: {exc}",

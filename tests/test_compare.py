@@ -1,0 +1,164 @@
+"""The solver comparison harness (casadical.compare, casadical compare, scripts/compare_solvers.py)."""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from casadical import compare as C
+from casadical.model import load_model
+from casadical.problems import problems_dir
+from casadical.progress import Progress, format_duration
+
+METHODS = ("two-step", "varpro-kaufman", "scipy-lm")
+
+
+def tiny_design(methods=METHODS, robot="gmf") -> C.Design:
+    """1 robot, 2 error levels, 1 condition, 1 replicate."""
+    return C.Design("tiny", (robot,), C._levels("joint", ((1.0, 10.0), (15.0, 100.0))),
+                    conditions=((0.02, 30),), centre=(0.02, 30), replicates=1, methods=tuple(methods),
+                    max_iter=100)
+
+
+@pytest.fixture(scope="module")
+def tiny_df() -> pd.DataFrame:
+    return C.run_study(tiny_design(), jobs=1, progress=False)
+
+
+def test_tiny_study_runs_and_writes_documented_columns(tiny_df, tmp_path):
+    df = tiny_df
+    assert len(df) == 2 * len(METHODS)
+    assert list(df.columns) == list(C.COLUMNS)
+    assert set(df.method) == set(METHODS)
+    assert (df.status != "error").all(), df.error.tolist()
+    # at 1°/10 mm every method reaches the optimum of this easy problem
+    assert df[df.level == 0].reached_global.all()
+    files = C.write_outputs(df, tmp_path, tiny_design())
+    names = {f.name for f in files}
+    assert {"solver_comparison.csv", "convergence_basin.png", "solver_times.png", "solver_comparison.md"} <= names
+    back = pd.read_csv(tmp_path / "solver_comparison.csv")
+    assert list(back.columns) == list(C.COLUMNS)
+    for col in ("time_ms", "cost_mm2", "max_rot_err_deg", "max_trans_err_mm", "init_rot_err_deg",
+                "init_trans_err_mm", "noise_mm"):
+        assert col in back.columns  # units in the names
+    md = (tmp_path / "solver_comparison.md").read_text()
+    assert "Reached the global optimum" in md and "Median solve time" in md
+    for m in METHODS:
+        assert m in md
+
+
+def test_seeds_reproduce_identical_results(tiny_df):
+    again = C.run_study(tiny_design(), jobs=1, progress=False)
+    np.testing.assert_array_equal(tiny_df.seed, again.seed)
+    np.testing.assert_array_equal(tiny_df.cost_mm2.to_numpy(), again.cost_mm2.to_numpy())
+    np.testing.assert_array_equal(tiny_df.iterations.to_numpy(), again.iterations.to_numpy())
+    # one start alone (--only-seed) gives the same rows
+    seed = int(tiny_df.seed.iloc[-1])
+    alone = C.run_study(tiny_design(), jobs=1, progress=False, only_seed=seed)
+    ref = tiny_df[tiny_df.seed == seed].reset_index(drop=True)
+    assert len(alone) == len(METHODS)
+    np.testing.assert_array_equal(alone.cost_mm2.to_numpy(), ref.cost_mm2.to_numpy())
+    with pytest.raises(ValueError, match="not a run"):
+        C.run_study(tiny_design(), jobs=1, progress=False, only_seed=12345)
+
+
+def test_seed_depends_on_every_factor():
+    base = C.stable_seed("start", "gmf", "joint", 1.0, 10.0, 0.02, 30, 0)
+    assert base == C.stable_seed("start", "gmf", "joint", 1.0, 10.0, 0.02, 30, 0)
+    others = {C.stable_seed("start", "puma", "joint", 1.0, 10.0, 0.02, 30, 0),
+              C.stable_seed("start", "gmf", "joint", 5.0, 10.0, 0.02, 30, 0),
+              C.stable_seed("start", "gmf", "joint", 1.0, 10.0, 0.2, 30, 0),
+              C.stable_seed("start", "gmf", "joint", 1.0, 10.0, 0.02, 100, 0),
+              C.stable_seed("start", "gmf", "joint", 1.0, 10.0, 0.02, 30, 1)}
+    assert base not in others and len(others) == 5
+
+
+def _task(robot, rot, trans, methods, seeds=(1,), noise=0.02, M=30):
+    starts = [(C.Level("joint", i, rot, trans), s) for i, s in enumerate(seeds)]
+    return C.DatasetTask(robot, noise, M, 0, C.stable_seed("data", robot, noise, M, 0), starts, tuple(methods))
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.02])
+def test_start_from_true_parameters_reaches_global(noise):
+    rows = C.run_dataset(_task("puma", 0.0, 0.0, ("standard-none", "two-step", "scipy-lm"), noise=noise))
+    assert [r["error"] for r in rows] == ["", "", ""]
+    assert all(r["reached_global"] for r in rows), [(r["method"], r["cost_mm2"], r["ref_cost_mm2"]) for r in rows]
+
+
+def test_terrible_start_for_undamped_standard_is_recorded_not_raised():
+    rows = C.run_dataset(_task("puma", 45.0, 1000.0, ("standard-none",), seeds=(11, 12, 13)))
+    assert len(rows) == 3
+    assert all(r["error"] == "" and r["status"] != "error" for r in rows)
+    # the start is hopeless for undamped Gauss–Newton: not every run may claim the optimum
+    assert not all(r["success"] and r["reached_global"] for r in rows)
+    bad = [r for r in rows if not r["reached_global"]]
+    assert bad and all(r["cost_mm2"] > 1e3 * r["ref_cost_mm2"] or not np.isfinite(r["cost_mm2"]) for r in bad)
+
+
+def test_exception_in_a_run_is_recorded(monkeypatch):
+    monkeypatch.setitem(C.METHOD_SPECS, "broken", ("standard", {"scaling": "no-such-scaling"}))
+    rows = C.run_dataset(_task("gmf", 1.0, 10.0, ("broken", "two-step")))
+    assert rows[0]["status"] == "error" and "no-such-scaling" in rows[0]["error"]
+    assert rows[0]["reached_global"] is False and rows[0]["success"] is False
+    assert rows[1]["status"] != "error" and rows[1]["reached_global"]
+
+
+def test_reached_global_rule():
+    assert C.reached_global(1.0, 1.0, 30)
+    assert C.reached_global(1.0 + 0.9e-6, 1.0, 30)
+    assert not C.reached_global(1.0 + 1e-5, 1.0, 30)
+    # noise-free data: absolute floor 1e-12·M mm²
+    assert C.reached_global(2e-11, 0.0, 30)
+    assert not C.reached_global(1e-9, 0.0, 30)
+    assert not C.reached_global(float("nan"), 0.0, 30)
+
+
+def test_start_parameters_have_the_requested_size():
+    model = C.true_model("arm7")
+    eta = model.eta_nominal
+    e0 = C.start_parameters(model, eta, 5.0, 100.0, seed=3)
+    np.testing.assert_allclose(np.degrees(np.abs(e0 - eta)[model.rot_index]), 5.0)
+    np.testing.assert_allclose(np.abs(e0 - eta)[model.trans_index], 100.0)
+    np.testing.assert_array_equal(e0, C.start_parameters(model, eta, 5.0, 100.0, seed=3))
+    # the synthetic true robots are fixed perturbations of their nominal models
+    nominal = load_model(problems_dir() / "arm7" / "model.txt")
+    d = model.eta_nominal - nominal.eta_nominal
+    assert 0 < np.degrees(np.abs(d[model.rot_index])).max() < 3
+    assert 0 < np.abs(d[model.trans_index]).max() < 10
+
+
+def test_parallel_matches_sequential():
+    design = dataclasses.replace(tiny_design(("two-step",)), conditions=((0.0, 30), (0.02, 30)))
+    assert len(C.build_tasks(design)) == 2
+    seq = C.run_study(design, jobs=1, progress=False)
+    par = C.run_study(design, jobs=2, progress=False)
+    assert list(par.method) == list(seq.method) and list(par.noise_mm) == list(seq.noise_mm)
+    np.testing.assert_array_equal(par.cost_mm2.to_numpy(), seq.cost_mm2.to_numpy())
+
+
+def test_cli_compare_only_seed(capsys, tiny_df):
+    from casadical.cli import build_parser, main
+
+    args = build_parser().parse_args(["compare", "--quick", "--jobs", "1"])
+    assert args.quick and args.jobs == 1 and args.func is not None
+    seed = int(C.build_tasks(C.quick_design(("two-step",), ("gmf",)))[0].starts[0][1])
+    rc = main(["compare", "--quick", "--jobs", "1", "--robots", "gmf", "--methods", "two-step",
+               "--only-seed", str(seed), "--no-progress"])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "two-step" in out and "gmf" in out
+
+
+def test_progress_bar_non_tty():
+    buf = io.StringIO()
+    with Progress(3, "runs", stream=buf, log_interval=0.0) as bar:
+        for _ in range(3):
+            bar.update()
+    text = buf.getvalue()
+    assert "3/3" in text and "100.0%" in text and "ETA" in text
+    assert format_duration(75) == "1:15" and format_duration(3725) == "1:02:05"
+    assert format_duration(float("nan")) == "--:--"
