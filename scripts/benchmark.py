@@ -168,7 +168,7 @@ def main(argv=None) -> None:
                     slow.add(method)
                     continue
                 rows.append(rec)
-                if rec["median_s"] > 20 and method in ("ipopt", "scipy-lm"):
+                if rec["median_s"] > 6 and method in ("ipopt", "scipy-lm"):
                     slow.add(method)  # the next size (10×) would exceed a minute
             dense = Path(tmp) / f"eta_two-step-dense_{M}.npy"
             if dense.exists():

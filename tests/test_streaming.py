@@ -57,10 +57,11 @@ def test_gram_equals_dense_many_poses(synth, chunk, workers, warm):
     assert np.abs(gram.eta - eta_true).max() < 0.05
 
 
-def test_varpro_gram_equals_dense_many_poses(synth):
+@pytest.mark.parametrize("warm", [None, 300])
+def test_varpro_gram_equals_dense_many_poses(synth, warm):
     prep, _ = synth
     dense = solve_prepared(prep, "varpro", backend="dense")
-    gram = solve_prepared(prep, "varpro", backend="gram", chunk=800, workers=1)
+    gram = solve_prepared(prep, "varpro", backend="gram", chunk=800, workers=1, warm_start=warm)
     assert abs(gram.cost / dense.cost - 1) < 1e-11
     np.testing.assert_allclose(gram.eta, dense.eta, atol=1e-8)
 

@@ -128,18 +128,22 @@ class GramKernels:
         return self._fused or None
 
     def _chunks(self, Q, P, start, stop):
-        """(q, p, w) per chunk; Q (M, n) and P (M, 3) C-ordered, so Q[a:b] is the n×C
-        column-major block the kernels expect (no copy)."""
+        """(x, p, w) per chunk. P (M, 3) is C-ordered, so P[a:b] is the 3×C column-major
+        block the kernels expect (no copy). Q is either the joint values (M, n), whose
+        features [cos q, sin q, q] are then formed chunk by chunk (memory independent
+        of M), or the features themselves (M, 3n)."""
         C = self.chunk
+        raw = Q.shape[1] == self.n
         for a in range(start, stop, C):
             b = min(a + C, stop)
+            Qa = joint_features(None, Q[a:b]) if raw else Q[a:b]
             if b - a == C:
-                yield Q[a:b], P[a:b], self._ones
+                yield Qa, P[a:b], self._ones
             else:  # pad the last chunk with zero-weight poses
-                Qc = np.zeros((C, Q.shape[1]))
                 Pc = np.zeros((C, 3))
                 W = np.zeros((1, C))
-                Qc[:b - a] = Q[a:b]
+                Qc = np.zeros((C, 3 * self.n))
+                Qc[:b - a] = Qa
                 Pc[:b - a] = P[a:b]
                 W[0, :b - a] = 1.0
                 yield Qc, Pc, W
@@ -291,12 +295,14 @@ def _setup(prep: Prepared, chunk: int, workers: int | None, golub_pereyra: bool 
     """Kernels, passes and an evaluator ``r → (JᵀJ, Jᵀρ, cost, t)`` for a prepared problem."""
     kin = prep.kin
     k = kernels_for(kin, min(chunk, prep.M), golub_pereyra)
-    Q = joint_features(prep.free_model, prep.Q)
+    Q = np.ascontiguousarray(prep.Q, dtype=float)
     P = np.ascontiguousarray(prep.P, dtype=float)
     if workers is None:
         workers = os.cpu_count() or 1
     passes = _Passes(k, Q, P, workers)
     fused = k.fused() if prep.M == k.chunk else None
+    if fused is not None:
+        Q = joint_features(prep.free_model, Q)  # one chunk: form the features once
     counts = {"passes": 0}
 
     if fused is not None:
@@ -392,17 +398,27 @@ def two_step_gram(prep: Prepared, opts: Options, chunk: int = 4096, workers: int
 
 
 def varpro_gram(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", chunk: int = 4096,
-                workers: int | None = None, lam0: float = 1e-3):
+                workers: int | None = None, lam0: float = 1e-3, warm_start: int | None = 20000):
     """Variable projection with Levenberg–Marquardt damping from chunked Gram matrices.
 
     JᵀJ of the Golub–Pereyra Jacobian is J_pᵀJ_p + Gᵀ G_RR⁻¹ G with
     G = Σ(∂Rᵢ/∂r)ᵀeᵢ (the cross terms vanish since P⊥R_B = 0), and Jᵀρ = −J_pᵀρ.
+    ``warm_start`` as in :func:`two_step_gram`.
     """
     t0 = time.perf_counter()
     fm = prep.free_model
     r, _ = fm.split(prep.eta0)
-    passes, evaluate, counts, fused = _setup(prep, chunk, workers, golub_pereyra=(jacobian == "golub-pereyra"))
     history: list[dict] = []
+    extra: dict = {}
+    if warm_start and prep.M > 5 * warm_start:
+        idx = np.sort(np.random.default_rng(0).choice(prep.M, warm_start, replace=False))
+        res_sub = varpro_gram(_SubPrep(prep, idx), opts, jacobian, chunk, 1, lam0, None)
+        r, _ = fm.split(res_sub.eta[prep.free])
+        lam0 = 1e-6  # near the optimum: start almost undamped
+        extra["warm_start"] = {"poses": warm_start, "iterations": res_sub.iterations, "status": res_sub.status}
+        history.extend({**h, "phase": "subsample"} for h in res_sub.history)
+    passes, evaluate, counts, fused = _setup(prep, chunk, workers, golub_pereyra=(jacobian == "golub-pereyra"))
+    extra["fused"] = fused
     status, message = Status.MAX_ITER, f"iteration limit {opts.max_iter} reached"
     it = 0
     t = np.full(fm.n_trans, np.nan)
@@ -467,7 +483,7 @@ def varpro_gram(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", 
     ok = np.all(np.isfinite(eta))
     return finish(prep, "varpro", eta, status, message, it, history, time.perf_counter() - t0,
                   nfev=counts["passes"] // 2, njev=counts["passes"] // 2,
-                  options={"backend": "gram", "jacobian": jacobian}, extra={"fused": fused},
+                  options={"backend": "gram", "jacobian": jacobian}, extra=extra,
                   conditioning=prep.M <= 200_000, cost=cost if ok and np.isfinite(cost) else None)
 
 

@@ -68,7 +68,8 @@ def golub_pereyra_jacobian(kin, r, Q, y, sp=None):
 
 
 def solve_varpro(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", damping: str = "lm",
-                 lam0: float = 1e-3, backend: str = "auto", chunk: int = 4096, workers: int | None = None):
+                 lam0: float = 1e-3, backend: str = "auto", chunk: int = 4096, workers: int | None = None,
+                 warm_start: int | None = 20000):
     """Variable projection on a prepared problem.
 
     Parameters
@@ -89,7 +90,8 @@ def solve_varpro(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra",
         raise ValueError(f"backend must be 'auto', 'dense' or 'gram', got {backend!r}")
     if damping == "lm" and (backend == "gram" or (backend == "auto" and prep.M > 20000)):
         from .streaming import varpro_gram
-        return varpro_gram(prep, opts, jacobian=jacobian, chunk=chunk, workers=workers, lam0=lam0)
+        return varpro_gram(prep, opts, jacobian=jacobian, chunk=chunk, workers=workers, lam0=lam0,
+                           warm_start=warm_start)
     fm, kin, Q, y = prep.free_model, prep.kin, prep.Q, prep.y
     t0 = time.perf_counter()
     r, _ = fm.split(prep.eta0)
