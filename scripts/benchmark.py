@@ -136,7 +136,13 @@ def main(argv=None) -> None:
     ap.add_argument("--quick", action="store_true", help="PUMA and 10³ poses (no IPOPT there), < 1 minute")
     ap.add_argument("--out", default=str(ROOT / "results"))
     ap.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
+    ap.add_argument("--replot", action="store_true", help="only redraw the figure from OUT/benchmark.csv")
     a = ap.parse_args(argv)
+    if a.replot:
+        df = pd.read_csv(Path(a.out) / "benchmark.csv")
+        plot(df, Path(a.out) / "benchmark_scaling.png")
+        write_summary(df, Path(a.out) / "benchmark.md")
+        return
     if a.child:
         child(int(a.child[0]), a.child[1], int(a.child[2]), a.child[3])
         return
@@ -187,6 +193,7 @@ def main(argv=None) -> None:
     df = df.reindex(columns=cols)
     df.to_csv(out / "benchmark.csv", index=False, float_format="%.6g")
     plot(df, out / "benchmark_scaling.png")
+    write_summary(df, out / "benchmark.md")
     print(df[["method", "poses", "median_s", "peak_mib", "ratio_vs_ipopt", "ratio_vs_scipy_lm"]].to_string(index=False),
           file=sys.stderr)
     print(f"total {time.perf_counter() - t_all:.1f} s; wrote {out / 'benchmark.csv'}", file=sys.stderr)
@@ -196,22 +203,57 @@ def main(argv=None) -> None:
           f"ratio_vs_scipy_lm={p.loc['two-step', 'ratio_vs_scipy_lm']:.1f}")
 
 
+def write_summary(df: pd.DataFrame, path: Path) -> None:
+    """A short markdown summary, every number taken from ``df``."""
+    def get(method, M, col):
+        r = df[(df["method"] == method) & (df["poses"] == M)]
+        return float(r[col].iloc[0]) if len(r) else float("nan")
+
+    L = ["# Calibration speed (written by scripts/benchmark.py)", "",
+         "Medians over the repeats in `benchmark.csv`; ratios against IPOPT and scipy-lm measured in the same run. "
+         "`two-step`/`varpro` are the Gram-kernel backends (compiled), `*-dense` the QR reference implementations.", "",
+         "| target | measured | met |", "|---|---|---|"]
+    t24 = get("two-step", 24, "median_s") * 1e3
+    v24 = get("varpro", 24, "median_s") * 1e3
+    L.append(f"| PUMA (24 poses) two-step ≤ 5 ms | {t24:.2f} ms | {'yes' if t24 <= 5 else 'no'} |")
+    L.append(f"| PUMA (24 poses) varpro ≤ 5 ms | {v24:.2f} ms | {'yes' if v24 <= 5 else 'no'} |")
+    ri = get("two-step", 24, "ratio_vs_ipopt")
+    L.append(f"| ≥ 5× faster than IPOPT (PUMA) | two-step {ri:.1f}×, varpro {get('varpro', 24, 'ratio_vs_ipopt'):.1f}× | "
+             f"{'yes' if ri >= 5 else 'no'} |")
+    L.append(f"| far faster than scipy-lm | PUMA {get('two-step', 24, 'ratio_vs_scipy_lm'):.1f}×, 10³ poses "
+             f"{get('two-step', 1000, 'ratio_vs_scipy_lm'):.1f}×, 10⁵ poses {get('two-step', 100000, 'ratio_vs_scipy_lm'):.1f}× | — |")
+    t6 = get("two-step", 1_000_000, "median_s")
+    m6 = get("two-step", 1_000_000, "peak_mib")
+    L.append(f"| 10⁶ poses ≤ 10 s | {t6:.2f} s | {'yes' if t6 <= 10 else 'no'} |")
+    L.append(f"| 10⁶ poses peak memory ≤ 1 GiB | {m6:.0f} MiB (input arrays {get('two-step', 1_000_000, 'data_mib'):.0f} MiB) | "
+             f"{'yes' if m6 <= 1024 else 'no'} |")
+    L += ["", "Peak memory of the two-step solve by number of poses (whole process, MiB): " +
+          ", ".join(f"{int(M)}: {get('two-step', M, 'peak_mib'):.0f}" for M in sorted(df['poses'].unique()) if M > 24) + ".",
+          "", "Accuracy of the Gram-matrix solve against the dense QR solve (max |Δη|, rad/mm): " +
+          ", ".join(f"{int(M)} poses {get('two-step', M, 'max_abs_diff_vs_dense'):.1e}"
+                    for M in sorted(df['poses'].unique()) if np.isfinite(get('two-step', M, 'max_abs_diff_vs_dense'))) + ".", ""]
+    path.write_text("\n".join(L))
+
+
 def plot(df: pd.DataFrame, path: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    labels = {"two-step": "two-step (Gram kernels, compiled)", "varpro": "varpro GP + LM (Gram kernels, compiled)",
+              "two-step-dense": "two-step (dense QR, reference)", "varpro-dense": "varpro (dense)",
+              "standard": "standard (dense QR)", "ipopt": "IPOPT (full problem)", "scipy-lm": "scipy least_squares lm"}
+    fig, ax = plt.subplots(figsize=(8, 5))
     for method, g in df.groupby("method"):
         g = g.sort_values("poses")
-        ax.loglog(g["poses"], g["median_s"], "o-", label=method)
+        ax.loglog(g["poses"], g["median_s"], "o-", label=labels.get(method, method))
     ax.axhline(10, color="grey", ls=":", lw=1)
     ax.text(30, 11, "10 s target (10⁶ poses)", color="grey", fontsize=8)
     ax.axhline(5e-3, color="grey", ls="--", lw=1)
     ax.text(30, 5.5e-3, "5 ms target (PUMA, 24 poses)", color="grey", fontsize=8)
     ax.set_xlabel("number of poses M")
     ax.set_ylabel("median wall time per calibration [s]")
-    ax.set_title("Calibration time vs number of poses (PUMA-geometry robot, 27 parameters)")
+    ax.set_title("Calibration time vs number of poses\n(PUMA-geometry robot, 27 parameters; medians, same machine)", fontsize=10)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
