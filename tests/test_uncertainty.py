@@ -38,7 +38,7 @@ def test_fixed_parameters_get_nan_and_flags(tmp_path):
     np.testing.assert_allclose(mask.std_error, u.std_error, equal_nan=True)
     path = tmp_path / "corr.csv"
     write_correlations_csv(u, path)
-    rows = list(csv.DictReader(path.open()))
+    rows = list(csv.DictReader(path.read_text().splitlines()))
     assert len(rows) == 3 and set(rows[0]) == {"name_a", "name_b", "correlation_1", "abs_gt_threshold", "threshold_1"}
     assert rows[0]["abs_gt_threshold"] == "1" and {rows[0]["name_a"], rows[0]["name_b"]} == {"a", "d"}
     with pytest.raises(KeyError):
