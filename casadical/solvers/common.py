@@ -16,7 +16,7 @@ from ..kinematics import Kinematics
 from ..model import RobotModel
 from ..result import CalibrationResult, Status
 
-__all__ = ["Options", "Prepared", "prepare", "min_norm_lstsq", "finish", "is_diverged",
+__all__ = ["Options", "Prepared", "prepare", "min_norm_lstsq", "finish", "is_diverged", "nielsen_update",
            "RANK_RTOL", "separable_pieces", "pseudo_jacobian"]
 
 #: relative singular-value tolerance (of the column-normalised J) for rank decisions
@@ -246,6 +246,17 @@ def min_norm_lstsq(A: np.ndarray, b: np.ndarray, rtol: float = 1e-12) -> tuple[n
     keep = s > rtol * s[0]
     x = Vt[keep].T @ ((U[:, keep].T @ b) / s[keep])
     return x, int(keep.sum())
+
+
+def nielsen_update(lam: float, nu: float, gain: float, accepted: bool) -> tuple[float, float]:
+    """Levenberg–Marquardt damping update of Nielsen (1999): (λ, ν) after a trial step.
+
+    Accepted (gain ratio > 0): λ ← λ·max(1/3, 1 − (2·min(gain, 1) − 1)³), ν ← 2;
+    rejected: λ ← λ·ν, ν ← 2ν.
+    """
+    if accepted:
+        return lam * max(1.0 / 3.0, 1.0 - (2.0 * min(gain, 1.0) - 1.0) ** 3), 2.0
+    return lam * nu, 2.0 * nu
 
 
 def is_diverged(cost: float, cost0: float, x: np.ndarray, opts: Options) -> str | None:

@@ -31,7 +31,7 @@ import scipy.linalg as sla
 from ..compile import compiled, native
 from ..result import Status
 from ..kinematics import _walk
-from .common import Options, Prepared, finish, is_diverged
+from .common import Options, Prepared, finish, is_diverged, nielsen_update
 
 __all__ = ["GramKernels", "two_step_gram", "varpro_gram", "kernels_for"]
 
@@ -352,12 +352,8 @@ def two_step_gram(prep: Prepared, opts: Options, chunk: int = 4096, workers: int
     extra: dict = {"backend": "gram", "chunk": chunk}
     M = prep.M
     if warm_start and M > 5 * warm_start:
-        idx = np.sort(np.random.default_rng(0).choice(M, warm_start, replace=False))
-        sub = _SubPrep(prep, idx)
-        res_sub = two_step_gram(sub, opts, chunk=chunk, workers=1, warm_start=None)
-        r, _ = fm.split(res_sub.eta[prep.free])
-        extra["warm_start"] = {"poses": warm_start, "iterations": res_sub.iterations, "status": res_sub.status}
-        history.extend({**h, "phase": "subsample"} for h in res_sub.history)
+        r = _warm_start(prep, warm_start, lambda sub: two_step_gram(sub, opts, chunk=chunk, workers=1,
+                                                                   warm_start=None), history, extra)
     passes, evaluate, counts, fused = _setup(prep, chunk, workers)
     extra["fused"] = fused
     status, message = Status.MAX_ITER, f"iteration limit {opts.max_iter} reached"
@@ -411,12 +407,9 @@ def varpro_gram(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", 
     history: list[dict] = []
     extra: dict = {}
     if warm_start and prep.M > 5 * warm_start:
-        idx = np.sort(np.random.default_rng(0).choice(prep.M, warm_start, replace=False))
-        res_sub = varpro_gram(_SubPrep(prep, idx), opts, jacobian, chunk, 1, lam0, None)
-        r, _ = fm.split(res_sub.eta[prep.free])
+        r = _warm_start(prep, warm_start, lambda sub: varpro_gram(sub, opts, jacobian, chunk, 1, lam0, None),
+                        history, extra)
         lam0 = 1e-6  # near the optimum: start almost undamped
-        extra["warm_start"] = {"poses": warm_start, "iterations": res_sub.iterations, "status": res_sub.status}
-        history.extend({**h, "phase": "subsample"} for h in res_sub.history)
     passes, evaluate, counts, fused = _setup(prep, chunk, workers, golub_pereyra=(jacobian == "golub-pereyra"))
     extra["fused"] = fused
     status, message = Status.MAX_ITER, f"iteration limit {opts.max_iter} reached"
@@ -449,14 +442,9 @@ def varpro_gram(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", 
                 cost_new = new[2] if new is not None and np.isfinite(new[2]) else float("inf")
                 pred = cost - float(dr @ Jtr) + 0.5 * float(dr @ JtJ @ dr)
                 gain = (cost - cost_new) / max(cost - pred, 1e-300)
-                if np.isfinite(cost_new) and gain > 0:
-                    accepted = True
-                    lam *= max(1 / 3, 1 - (2 * min(gain, 1.0) - 1) ** 3)
-                    nu = 2.0
-                    break
-                lam *= nu
-                nu *= 2
-                if lam > 1e16:
+                accepted = bool(np.isfinite(cost_new) and gain > 0)
+                lam, nu = nielsen_update(lam, nu, gain, accepted)
+                if accepted or lam > 1e16:
                     break
             step = float(np.linalg.norm(dr))
             if not accepted:
@@ -485,6 +473,16 @@ def varpro_gram(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", 
                   nfev=counts["passes"] // 2, njev=counts["passes"] // 2,
                   options={"backend": "gram", "jacobian": jacobian}, extra=extra,
                   conditioning=prep.M <= 200_000, cost=cost if ok and np.isfinite(cost) else None)
+
+
+def _warm_start(prep: Prepared, n: int, solve_sub, history: list, extra: dict) -> np.ndarray:
+    """Solve on a fixed random subsample of ``n`` poses (seed 0); the r to continue from."""
+    idx = np.sort(np.random.default_rng(0).choice(prep.M, n, replace=False))
+    res_sub = solve_sub(_SubPrep(prep, idx))
+    extra["warm_start"] = {"poses": n, "iterations": res_sub.iterations, "status": res_sub.status}
+    history.extend({**h, "phase": "subsample"} for h in res_sub.history)
+    r, _ = prep.free_model.split(res_sub.eta[prep.free])
+    return r
 
 
 class _SubPrep:

@@ -21,7 +21,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from ..result import Status
-from .common import Options, Prepared, finish, is_diverged, pseudo_jacobian, separable_pieces
+from .common import Options, Prepared, finish, is_diverged, nielsen_update, pseudo_jacobian, separable_pieces
 
 __all__ = ["solve_varpro", "golub_pereyra_jacobian", "kaufman_jacobian"]
 
@@ -133,11 +133,9 @@ def solve_varpro(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra",
             if damping != "lm" or (not bad and rho_gain > 0):
                 accepted = True
                 if damping == "lm":
-                    lam *= max(1.0 / 3.0, 1.0 - (2.0 * min(rho_gain, 1.0) - 1.0) ** 3)
-                    nu = 2.0
+                    lam, nu = nielsen_update(lam, nu, rho_gain, True)
                 break
-            lam *= nu
-            nu *= 2.0
+            lam, nu = nielsen_update(lam, nu, rho_gain, False)
             if lam > 1e16:
                 break
         step = float(np.linalg.norm(dr))
