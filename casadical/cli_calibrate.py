@@ -66,7 +66,7 @@ def run_calibration(model_path: str, data_path: str, methods: list[str], validat
     return model, results, tables, uncs
 
 
-def _write_atomically(out: Path, tables: dict, uncs: dict, names: list[str]) -> None:
+def _write_atomically(out: Path, tables: dict, uncs: dict) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".casadical-", dir=out.parent))
     try:
@@ -108,7 +108,7 @@ def _cmd_calibrate(args) -> int:
               "or try --method varpro, which is damped, or a better start model)", file=sys.stderr)
         return 3
     out = Path(args.out)
-    _write_atomically(out, tables, uncs, model.names)
+    _write_atomically(out, tables, uncs)
     if len(results) > 1:
         v = tables["summary"]["val_mean_mm"].to_numpy()
         if np.all(np.isfinite(v)):

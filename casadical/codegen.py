@@ -494,7 +494,7 @@ def _header_comment(model: RobotModel, eta: np.ndarray, prefix: str, params_sour
         f"  double q[{n}] = {{0}}, T[16];",
         f"  const casadi_real* arg[{P}_fk_SZ_ARG]; casadi_real* res[{P}_fk_SZ_RES];",
         f"  casadi_int iw[{P}_fk_SZ_IW + 1]; casadi_real w[{P}_fk_SZ_W + 1];",
-        f"  arg[0] = q; res[0] = T;",
+        "  arg[0] = q; res[0] = T;",
         f"  if ({P}_fk(arg, res, iw, w, 0) != 0) return 1;",
         "  then the tool position is T[12], T[13], T[14] (mm) and the rotation R(i,j) = T[i + 4*j].",
     ]

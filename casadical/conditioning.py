@@ -35,7 +35,7 @@ if TYPE_CHECKING:  # pragma: no cover
 
 __all__ = [
     "condition_numbers", "thesis_scaling", "column_norm_scaling", "rank_info",
-    "optimal_scaling", "SINGULAR_RTOL", "pseudo_jacobian", "characteristic_length_scaling",
+    "optimal_scaling", "SINGULAR_RTOL", "pseudo_jacobian", "calibration_matrices", "characteristic_length_scaling",
     "characteristic_lengths", "best_characteristic_length", "scaling_summary", "conditioning_report",
 ]
 
@@ -240,6 +240,13 @@ def optimal_scaling(J: np.ndarray, solver: str | None = None, rtol: float = SING
 # ---------------------------------------------------------------------------
 # two-step matrices
 
+def _project_out(D: np.ndarray, R_B: np.ndarray) -> np.ndarray:
+    """(I − R_B R_B⁺)·D: D with its component in the range of R_B removed."""
+    if R_B.shape[1] == 0:
+        return D
+    return D - R_B @ np.linalg.lstsq(R_B, D, rcond=None)[0]
+
+
 def pseudo_jacobian(kin: "Kinematics", r: np.ndarray, t: np.ndarray, Q: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Two-step pseudo-Jacobian J_p (eq. 4.8) and R_B, c_B (eq. 4.3).
@@ -262,12 +269,31 @@ def pseudo_jacobian(kin: "Kinematics", r: np.ndarray, t: np.ndarray, Q: np.ndarr
     R_B : ndarray (3M, N_T)
     c_B : ndarray (3M,)
     """
-    D = kin.drc_batch(r, t, Q)
     R_B, c_B = kin.rc_batch(r, Q)
-    if R_B.shape[1] == 0:
-        return D, R_B, c_B
-    X = np.linalg.lstsq(R_B, D, rcond=None)[0]
-    return D - R_B @ X, R_B, c_B
+    return _project_out(kin.drc_batch(r, t, Q), R_B), R_B, c_B
+
+
+def calibration_matrices(kin: "Kinematics", model: RobotModel, eta: np.ndarray, Q: np.ndarray,
+                         y: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """The matrices whose conditioning the thesis discusses, at ``eta``.
+
+    Returns ``J`` (∂p/∂eta, 3M × N), ``J_thesis`` and ``J_colnorm`` (J with
+    the thesis's and with unit-norm column scaling), and — if the model has
+    both kinds of parameters — ``Jp`` (eq. 4.8) and ``RB`` (eq. 4.3). With
+    measured positions ``y`` (3M,), J_p is taken at t(r) = R_B⁺(y − c_B),
+    the point where the two-step method evaluates it; otherwise at eta's t.
+    """
+    eta = np.asarray(eta, float)
+    _, J = kin.jacobian_batch(eta, Q)
+    mats = {"J": J, "J_thesis": J * thesis_scaling(model, eta), "J_colnorm": J * column_norm_scaling(J)}
+    if model.n_rot and model.n_trans:
+        r, t = model.split(eta)
+        R_B, c_B = kin.rc_batch(r, Q)
+        if y is not None:
+            t = np.linalg.lstsq(R_B, np.asarray(y, float) - c_B, rcond=None)[0]
+        mats["Jp"] = _project_out(kin.drc_batch(r, t, Q), R_B)
+        mats["RB"] = R_B
+    return mats
 
 
 # ---------------------------------------------------------------------------
@@ -359,18 +385,10 @@ def conditioning_report(kin: "Kinematics", model: RobotModel, eta: np.ndarray, Q
         same keys with suffix ``_eig`` as λmax/λmin of the normal matrix;
         ``D_optimal`` (scale factors), ``optimal_info``.
     """
-    eta = np.asarray(eta, float)
-    _, J = kin.jacobian_batch(eta, Q)
-    r, t = model.split(eta)
-    Jp, RB, _ = pseudo_jacobian(kin, r, t, Q)
-    mats = {
-        "J": J,
-        "J_thesis": J * thesis_scaling(model, eta),
-        "J_colnorm": J * column_norm_scaling(J),
-        "Jp": Jp,
-        "Jp_colnorm": Jp * column_norm_scaling(Jp),
-        "RB": RB,
-    }
+    mats = calibration_matrices(kin, model, eta, Q)
+    J = mats["J"]
+    if "Jp" in mats:
+        mats["Jp_colnorm"] = mats["Jp"] * column_norm_scaling(mats["Jp"])
     out: dict[str, Any] = {}
     if optimal:
         D, info = optimal_scaling(J, solver=solver)

@@ -15,7 +15,6 @@ lengths.
 from __future__ import annotations
 
 import math
-from functools import lru_cache
 
 import casadi as ca
 import numpy as np

@@ -40,7 +40,7 @@ import numpy as np
 import pandas as pd
 import scipy.linalg as sla
 
-from .conditioning import column_norm_scaling, condition_numbers, thesis_scaling
+from .conditioning import calibration_matrices, column_norm_scaling, condition_numbers, thesis_scaling
 from .data import Measurements
 from .kinematics import Kinematics
 from .model import RobotModel
@@ -442,15 +442,8 @@ _KEY = {"J": "J", "J_thesis": "J_thesis", "J_colnorm": "J_colnorm", "J_p": "Jp",
 
 
 def _matrices_at(prep: Prepared, eta_free: np.ndarray) -> dict[str, np.ndarray]:
-    from .solvers.common import pseudo_jacobian, separable_pieces
-
-    fm = prep.free_model
-    _, J = prep.kin.jacobian_batch(eta_free, prep.Q)
-    r, _ = fm.split(eta_free)
-    sp = separable_pieces(prep.kin, fm, r, prep.Q, prep.y)
-    Dm = prep.kin.drc_batch(r, sp["t"], prep.Q)
-    return {"J": J, "J_thesis": J * thesis_scaling(fm, eta_free), "J_colnorm": J * column_norm_scaling(J),
-            "J_p": pseudo_jacobian(Dm, sp["Q"]), "R_B": sp["RB"]}
+    mats = calibration_matrices(prep.kin, prep.free_model, eta_free, prep.Q, prep.y)
+    return {{"Jp": "J_p", "RB": "R_B"}.get(k, k): A for k, A in mats.items()}
 
 
 def _cond_rows(robot: str, prep: Prepared, eta_free: np.ndarray, where: str, thesis: dict[str, float],
@@ -760,7 +753,7 @@ def precision_study(cfg: ReproduceConfig, gmf: dict[str, Any], puma: dict[str, A
 def _varpro_checks(puma: dict[str, Any]) -> dict[str, float]:
     """At the PUMA solution: J_p = −(Kaufman Jacobian); size of the Golub–Pereyra extra term;
     two-step = undamped Gauss–Newton with Kaufman's Jacobian."""
-    from .solvers.common import pseudo_jacobian, separable_pieces
+    from .solvers.common import project_out, separable_pieces
     from .solvers.varpro import golub_pereyra_jacobian, kaufman_jacobian
 
     pu = puma["problem"]
@@ -769,7 +762,7 @@ def _varpro_checks(puma: dict[str, Any]) -> dict[str, float]:
     eta = puma["results"]["two-step"].eta[prep.free]
     r, _ = fm.split(eta)
     sp = separable_pieces(prep.kin, fm, r, prep.Q, prep.y)
-    Jp = pseudo_jacobian(prep.kin.drc_batch(r, sp["t"], prep.Q), sp["Q"])
+    Jp = project_out(prep.kin.drc_batch(r, sp["t"], prep.Q), sp["Q"])
     JK, _ = kaufman_jacobian(prep.kin, r, prep.Q, prep.y, sp)
     JG, _ = golub_pereyra_jacobian(prep.kin, r, prep.Q, prep.y, sp)
     gn = _quiet_calibrate(pu.model, pu.data, "varpro", jacobian="kaufman", damping="none")
@@ -879,8 +872,8 @@ def write_report(rep: Reproduction) -> Path:
     """
     cfg, T, F = rep.config, rep.tables, rep.facts
     nf, ny = T["gmf_noise_free"], T["gmf_noisy"]
-    val, summ, stop = T["puma_validation_errors"], T["puma_summary"], T["puma_stopping"]
-    cond, sens, prec = T["conditioning"], T["conditioning_sensitivity"], T["precision_study"]
+    summ, stop = T["puma_summary"], T["puma_stopping"]
+    cond, prec = T["conditioning"], T["precision_study"]
     inv = F["unit_invariance"]
     vp = F["varpro"]
     half = F["gmf_range_half"]
@@ -966,7 +959,7 @@ def write_report(rep: Reproduction) -> Path:
                   ["method", "converged", "iterations", "final cost (mm²)", "largest rot. param. error (°)",
                    "largest transl. param. error (mm)", "max position diff. to exact model, fresh poses (mm)"]))
     add("")
-    add(f"### 5.1.2 With measurement error (`gmf_noisy.csv`)")
+    add("### 5.1.2 With measurement error (`gmf_noisy.csv`)")
     add("")
     add(f"Artificial error: each of x, y, z of every pose independently **uniform in ±{_g(cfg.noise_mm)} mm** "
         f"(largest drawn |component| {_g(F['noise_max_abs'])} mm, largest error vector length "
@@ -1436,7 +1429,6 @@ def _facts(rep: Reproduction, gmf: dict[str, Any], puma: dict[str, Any]) -> None
 def _claims(rep: Reproduction) -> list[dict[str, str]]:
     cfg, T, F = rep.config, rep.tables, rep.facts
     nf = T["gmf_noise_free"].set_index("method")
-    ny = T["gmf_noisy"].set_index("method")
     summ = T["puma_summary"].set_index("method")
     cond = T["conditioning"]
     prec = T["precision_study"]

@@ -7,7 +7,6 @@ nominal values are not printed, so we remove the perturbations by the rule of
 within ±5 mm → 0, larger translations → nearest multiple of 10 mm.
 """
 from dataclasses import replace
-from pathlib import Path
 
 from casadical.model import RobotModel, load_model, write_model
 from casadical.problems import gmf_nominal_rule, problems_dir

@@ -10,7 +10,7 @@ import pytest
 import casadical as cc
 from casadical.model import parse_model
 from casadical.solvers import METHODS, Options, calibrate, prepare, solve_prepared
-from casadical.solvers.common import pseudo_jacobian, separable_pieces
+from casadical.solvers.common import project_out, separable_pieces
 from casadical.solvers.varpro import golub_pereyra_jacobian, kaufman_jacobian
 from casadical.synthetic import simulate_measurements
 
@@ -106,7 +106,7 @@ def test_two_step_pseudo_jacobian_is_kaufman(gmf_noisy):
     Jp_literal = Dm + RB @ dt_dr          # eq. 4.8
     JK, _ = kaufman_jacobian(kin, r, Q, y)
     np.testing.assert_allclose(Jp_literal, -JK, rtol=1e-9, atol=1e-9 * np.abs(JK).max())
-    np.testing.assert_allclose(pseudo_jacobian(Dm, sp["Q"]), Jp_literal, atol=1e-9 * np.abs(JK).max())
+    np.testing.assert_allclose(project_out(Dm, sp["Q"]), Jp_literal, atol=1e-9 * np.abs(JK).max())
 
 
 def test_golub_pereyra_matches_finite_differences(gmf_noisy):

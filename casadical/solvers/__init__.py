@@ -14,7 +14,6 @@ from __future__ import annotations
 import dataclasses
 import time
 
-import numpy as np
 
 from ..data import Measurements
 from ..model import RobotModel

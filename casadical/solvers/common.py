@@ -10,14 +10,15 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg as sla
 
-from ..conditioning import column_norm_scaling, condition_numbers, thesis_scaling
+from ..conditioning import calibration_matrices, condition_numbers
 from ..data import Measurements
+from ..identifiability import structural_rank
 from ..kinematics import Kinematics
 from ..model import RobotModel
 from ..result import CalibrationResult, Status
 
 __all__ = ["Options", "Prepared", "prepare", "min_norm_lstsq", "finish", "is_diverged", "nielsen_update",
-           "RANK_RTOL", "separable_pieces", "pseudo_jacobian"]
+           "RANK_RTOL", "separable_pieces", "project_out"]
 
 #: relative singular-value tolerance (of the column-normalised J) for rank decisions
 RANK_RTOL = 1e-9
@@ -124,42 +125,6 @@ def _kinematics(model: RobotModel) -> Kinematics:
     return hit[1]
 
 
-def _normalised_svd(J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    D = column_norm_scaling(J)
-    s = np.linalg.svd(J * D, compute_uv=False)
-    return s, D
-
-
-def structural_dependent(kin: Kinematics, model: RobotModel, Q: np.ndarray, eta: np.ndarray,
-                         seed: int = 12345, n_points: int = 2) -> tuple[list[int], list[str]]:
-    """Parameters that are unidentifiable for every parameter value (not just at ``eta``).
-
-    J is evaluated at ``n_points`` random points near ``eta`` (rotations
-    ±0.02 rad, translations ±2 mm); a column is dependent only if it is
-    dependent at all of them. The choice of which column of a dependent set
-    to drop comes from pivoted QR of the column-normalised J.
-    """
-    rng = np.random.default_rng(seed)
-    scale = np.where(np.isin(np.arange(model.n_params), model.rot_index), 0.02, 2.0)
-    dep_sets = []
-    descr = []
-    for _ in range(n_points):
-        e = eta + rng.uniform(-1, 1, eta.size) * scale
-        _, J = kin.jacobian_batch(e, Q)
-        Jn = J * column_norm_scaling(J)
-        _, Rq, piv = sla.qr(Jn, mode="economic", pivoting=True)
-        d = np.abs(np.diag(Rq))
-        rank = int(np.sum(d > RANK_RTOL * d[0])) if d.size else 0
-        dep_sets.append(set(piv[rank:].tolist()))
-        if rank < J.shape[1]:
-            _, s, Vt = np.linalg.svd(Jn)
-            for v in Vt[rank:]:
-                big = np.argsort(-np.abs(v))[:4]
-                descr.append(" + ".join(f"{v[i]:+.2f}·{model.names[i]}" for i in big if abs(v[i]) > 0.05))
-    dep = sorted(set.intersection(*dep_sets)) if dep_sets else []
-    return dep, descr
-
-
 def orientation_only(model: RobotModel) -> list[str]:
     """Identified rotations after the chain's last translation: positions do not
     depend on them, only orientation data can identify them (sec. 2.3.2, 4.3)."""
@@ -205,30 +170,29 @@ def prepare(model: RobotModel, meas: Measurements, opts: Options, use_orientatio
     Qr = Q if len(Q) <= RANK_POSES else Q[np.sort(np.random.default_rng(0).choice(len(Q), RANK_POSES, replace=False))]
     not_pos = set(fixed) | set(orient)
     sub = model.with_known([n for n in model.names if n in not_pos]) if not_pos else model
-    sub_kin = _kinematics(sub)
-    dep, descr = structural_dependent(sub_kin, sub, Qr, sub.eta_nominal)
+    # rank at the start and at random points near it: structural deficiency vs a singular start
+    sr = structural_rank(_kinematics(sub), sub, Qr, rtol=RANK_RTOL)
+    dep = [d.terms[0][0] for d in sr.directions_structural]  # each direction's own leading parameter
     if dep:
-        names = [sub.names[i] for i in dep]
+        descr = "; ".join(d.text for d in sr.directions_structural)
         if opts.fix_unidentifiable:
-            fixed += names
-            not_pos |= set(names)
-            msg = (f"unidentifiable from this data and model: {names} (null directions: {'; '.join(descr[:len(dep)])}); "
+            fixed += dep
+            not_pos |= set(dep)
+            msg = (f"unidentifiable from this data and model: {dep} (null directions: {descr}); "
                    f"fixed at nominal (rank tolerance {RANK_RTOL:g} of the column-normalised J)")
             warnings.warn(msg, stacklevel=3)
         else:
-            msg = f"unidentifiable parameters {names} left free (minimum-norm steps)"
+            msg = f"unidentifiable parameters {dep} left free (minimum-norm steps; null directions: {descr})"
         msgs.append(msg)
     free = np.array([n not in not_pos for n in model.names])
     free_model = model.with_known([n for n in model.names if n in not_pos]) if not_pos else model
     kin = _kinematics(free_model)
-    # a singular start is not an unidentifiable model
-    _, J0 = kin.jacobian_batch(free_model.eta_nominal, Qr)
-    s0, _ = _normalised_svd(J0)
-    singular_start = bool(s0.size and s0[-1] <= RANK_RTOL * s0[0]) and not dep
+    singular_start = bool(sr.singular_at_eta)
     if singular_start:
-        k = int(np.sum(s0 <= RANK_RTOL * s0[0]))
-        msgs.append(f"singular start: J at the start parameters has {k} null direction(s) although the model is "
-                    "identifiable (e.g. the nominal tool point on the last joint axis); first step is minimum-norm/damped")
+        where = "" if dep else f" ({'; '.join(d.text for d in sr.directions_at_eta)})"
+        msgs.append(f"singular start: J at the start parameters has {sr.rank - sr.rank_at_eta} null direction(s) "
+                    f"more than at random points near them{where}, so the model is identifiable there "
+                    "(e.g. the nominal tool point on the last joint axis); first step is minimum-norm/damped")
     Tm = meas.T if use_orientation else None
     return Prepared(model, free_model, kin, Q, meas.p.copy(), meas.p.ravel().copy(), free, fixed, msgs,
                     eta0, Tm, singular_start, time.perf_counter() - t0,
@@ -281,8 +245,9 @@ def separable_pieces(kin: Kinematics, model: RobotModel, r: np.ndarray, Q: np.nd
     return {"RB": RB, "cB": cB, "t": t, "rho": rho, "Q": Qf, "R": Rf}
 
 
-def pseudo_jacobian(Dm: np.ndarray, Qf: np.ndarray) -> np.ndarray:
-    """J_p = (I − R_B R_B⁺) D (eq. 4.8 with ∂t/∂r from eq. 4.9), given D = ∂(R_B t + c_B)/∂r."""
+def project_out(Dm: np.ndarray, Qf: np.ndarray) -> np.ndarray:
+    """J_p = (I − R_B R_B⁺) D (eq. 4.8 with ∂t/∂r from eq. 4.9), given D = ∂(R_B t + c_B)/∂r
+    and the orthonormal factor Qf of R_B's QR (reused from the solve for t)."""
     return Dm - Qf @ (Qf.T @ Dm)
 
 
@@ -317,17 +282,8 @@ def conditioning_at(prep: Prepared, eta_free: np.ndarray, scaling: np.ndarray | 
     ``cond_J_scaled`` uses ``scaling`` if given, else the thesis scaling.
     """
     fm = prep.free_model
-    _, J = prep.kin.jacobian_batch(eta_free, prep.Q)
-    D_th = thesis_scaling(fm, eta_free)
-    D_cn = column_norm_scaling(J)
-    mats = {"J": J, "J_scaled": J * (scaling if scaling is not None else D_th),
-            "J_thesis": J * D_th, "J_colnorm": J * D_cn}
-    r, _ = fm.split(eta_free)
-    if fm.n_rot and fm.n_trans:
-        sp = separable_pieces(prep.kin, fm, r, prep.Q, prep.y)
-        Dm = prep.kin.drc_batch(r, sp["t"], prep.Q)
-        mats["Jp"] = pseudo_jacobian(Dm, sp["Q"])
-        mats["RB"] = sp["RB"]
+    mats = calibration_matrices(prep.kin, fm, eta_free, prep.Q, prep.y)
+    mats["J_scaled"] = mats["J"] * scaling if scaling is not None else mats["J_thesis"]
     out = {}
     for k, A in mats.items():
         c = condition_numbers(A)

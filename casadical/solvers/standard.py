@@ -164,12 +164,5 @@ def solve_standard(prep: Prepared, opts: Options, scaling: str = "none", linear_
         extra["pose_cost"] = cost
     res = finish(p, "standard", eta, status, message, it, history, time.perf_counter() - t0, nfev=nfev,
                  njev=njev, options={"scaling": scaling, "linear_solver": linear_solver, "precision": precision},
-                 extra=extra, scaling=None if scaling == "none" else _pos_scaling(p, last_D, pose_rows))
+                 extra=extra, scaling=None if (scaling == "none" or pose_rows) else last_D)
     return res
-
-
-def _pos_scaling(p: Prepared, D: np.ndarray, pose_rows: bool) -> np.ndarray | None:
-    """The scale vector restricted to the position-free parameters (for cond_J_scaled)."""
-    if not pose_rows:
-        return D
-    return None

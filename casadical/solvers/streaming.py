@@ -20,13 +20,13 @@ large M the chunks are spread over the machine's cores with forked workers.
 
 from __future__ import annotations
 
+import dataclasses
 import multiprocessing as mp
 import os
 import time
 
 import casadi as ca
 import numpy as np
-import scipy.linalg as sla
 
 from ..compile import compiled, native
 from ..result import Status
@@ -91,7 +91,6 @@ class GramKernels:
             self.A = lambda *x, _f=A: [v.full() for v in _f(*x)]
             self.B = lambda *x, _f=B: [v.full() for v in _f(*x)]
         self._ones = np.ones((1, C))
-        self.n_workers = 1
 
     def fused(self):
         """One native call per iteration for a single chunk: r → (JᵀJ, Jᵀρ, ½Σeᵀe, t).
@@ -103,7 +102,7 @@ class GramKernels:
         if self._fused is None:
             self._fused = False
             if self._compile and self.native:
-                NR, NT, C = self.NR, self.NT, self.chunk
+                NR, C = self.NR, self.chunk
                 r = ca.MX.sym("r", NR)
                 X = ca.MX.sym("X", 3 * self.n, C)
                 P = ca.MX.sym("P", 3, C)
@@ -478,26 +477,9 @@ def varpro_gram(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", 
 def _warm_start(prep: Prepared, n: int, solve_sub, history: list, extra: dict) -> np.ndarray:
     """Solve on a fixed random subsample of ``n`` poses (seed 0); the r to continue from."""
     idx = np.sort(np.random.default_rng(0).choice(prep.M, n, replace=False))
-    res_sub = solve_sub(_SubPrep(prep, idx))
+    P = prep.P[idx]
+    res_sub = solve_sub(dataclasses.replace(prep, Q=prep.Q[idx], P=P, y=P.ravel()))
     extra["warm_start"] = {"poses": n, "iterations": res_sub.iterations, "status": res_sub.status}
     history.extend({**h, "phase": "subsample"} for h in res_sub.history)
     r, _ = prep.free_model.split(res_sub.eta[prep.free])
     return r
-
-
-class _SubPrep:
-    """A view of a Prepared problem restricted to some poses (for warm starts)."""
-
-    def __init__(self, prep: Prepared, idx: np.ndarray):
-        self.__dict__.update(prep.__dict__)
-        self.Q = prep.Q[idx]
-        self.P = prep.P[idx]
-        self.y = self.P.ravel()
-        self._prep = prep
-
-    M = property(lambda self: self.Q.shape[0])
-    eta0 = property(lambda self: self.eta0_full[self.free])
-    full_eta = Prepared.full_eta
-    cost = Prepared.cost
-    residual = Prepared.residual
-    jacobian = Prepared.jacobian

@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from ..result import Status
-from .common import Options, Prepared, finish, is_diverged, min_norm_lstsq, pseudo_jacobian, separable_pieces
+from .common import Options, Prepared, finish, is_diverged, min_norm_lstsq, project_out, separable_pieces
 
 __all__ = ["solve_two_step"]
 
@@ -58,7 +58,7 @@ def solve_two_step(prep: Prepared, opts: Options, backend: str = "auto", chunk: 
     for it in range(1, opts.max_iter + 1):
         Dm = kin.drc_batch(r, sp["t"], Q)
         njev += 1
-        Jp = pseudo_jacobian(Dm, sp["Q"])
+        Jp = project_out(Dm, sp["Q"])
         dr, rank = min_norm_lstsq(Jp, sp["rho"])
         r_new = r + dr
         sp_new = separable_pieces(kin, fm, r_new, Q, y)

@@ -21,7 +21,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from ..result import Status
-from .common import Options, Prepared, finish, is_diverged, nielsen_update, pseudo_jacobian, separable_pieces
+from .common import Options, Prepared, finish, is_diverged, nielsen_update, project_out, separable_pieces
 
 __all__ = ["solve_varpro", "golub_pereyra_jacobian", "kaufman_jacobian"]
 
@@ -47,7 +47,7 @@ def kaufman_jacobian(kin, r, Q, y, sp=None):
     if sp is None:
         sp = separable_pieces(kin, kin.model, r, Q, y)
     Dm = kin.drc_batch(r, sp["t"], Q)
-    return -pseudo_jacobian(Dm, sp["Q"]), sp
+    return -project_out(Dm, sp["Q"]), sp
 
 
 def golub_pereyra_jacobian(kin, r, Q, y, sp=None):
