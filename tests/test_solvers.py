@@ -212,14 +212,15 @@ def test_tool_orientation_identified_with_orientation_data():
     assert any("cannot be identified from positions" in w for w in res.warnings)
 
 
-def test_float32_standard_reports_honestly(puma):
-    """float32 normal equations on the PUMA: either converge to near the optimum or say they did not."""
+def test_float32_standard_converges_to_single_precision_level(puma):
+    """float32 normal equations (residuals still in double) on the PUMA: Gauss–Newton's
+    self-correction reaches the optimum to the float32 stopping level (xtol = ftol = 1e-6)."""
     ref = calibrate(puma.model, puma.data, "varpro")
     res = calibrate(puma.model, puma.data, "standard", linear_solver="normal", precision="float32", max_iter=50)
-    if res.success:
-        assert res.cost <= 1.01 * ref.cost
-    else:
-        assert res.status and res.message
+    assert res.success, res.message
+    assert res.options["precision"] == "float32"
+    assert abs(res.cost / ref.cost - 1) < 1e-6
+    assert any(h.get("solve", "").startswith("normal") for h in res.history[1:])
 
 
 def test_unknown_method_and_options():

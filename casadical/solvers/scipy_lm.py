@@ -63,4 +63,4 @@ def solve_scipy_lm(prep: Prepared, opts: Options, x_scale="jac"):
     history.append({"iteration": int(sol.nfev), "cost": float(sol.cost), "step_norm": float("nan")})
     njev = int(sol.njev) if sol.njev is not None else 0
     return finish(prep, "scipy-lm", eta, status, message, njev, history, dt, nfev=int(sol.nfev), njev=njev,
-                  options={"x_scale": x_scale})
+                  options={"x_scale": x_scale}, cost=float(sol.cost) if eta is sol.x else None)

@@ -164,5 +164,6 @@ def solve_standard(prep: Prepared, opts: Options, scaling: str = "none", linear_
         extra["pose_cost"] = cost
     res = finish(p, "standard", eta, status, message, it, history, time.perf_counter() - t0, nfev=nfev,
                  njev=njev, options={"scaling": scaling, "linear_solver": linear_solver, "precision": precision},
-                 extra=extra, scaling=None if (scaling == "none" or pose_rows) else last_D)
+                 extra=extra, scaling=None if (scaling == "none" or pose_rows) else last_D,
+                 cost=None if pose_rows else cost)  # position rows: ½eᵀe at eta is the common cost
     return res

@@ -81,4 +81,5 @@ def solve_two_step(prep: Prepared, opts: Options, backend: str = "auto", chunk: 
             break
     eta = fm.join(r, sp["t"])
     return finish(prep, "two-step", eta, status, message, it, history, time.perf_counter() - t0,
-                  nfev=nfev, njev=njev, options={"backend": "dense"})
+                  nfev=nfev, njev=njev, options={"backend": "dense"},
+                  cost=0.5 * float(sp["rho"] @ sp["rho"]))  # ρ is the residual at (r, t(r))

@@ -161,4 +161,5 @@ def solve_varpro(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra",
             break
     eta = fm.join(r, sp["t"])
     return finish(prep, "varpro", eta, status, message, it, history, time.perf_counter() - t0,
-                  nfev=nfev, njev=njev, options={"jacobian": jacobian, "damping": damping})
+                  nfev=nfev, njev=njev, options={"jacobian": jacobian, "damping": damping},
+                  cost=0.5 * float(sp["rho"] @ sp["rho"]))
