@@ -34,7 +34,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from .kinematics import Kinematics
 
 __all__ = [
-    "condition_numbers", "thesis_scaling", "column_norm_scaling", "rank_info",
+    "condition_numbers", "thesis_scaling", "column_norm_scaling",
     "optimal_scaling", "SINGULAR_RTOL", "pseudo_jacobian", "calibration_matrices", "characteristic_length_scaling",
     "characteristic_lengths", "best_characteristic_length", "scaling_summary", "conditioning_report",
 ]
@@ -77,21 +77,6 @@ def column_norm_scaling(J: np.ndarray) -> np.ndarray:
     """Scale factors making every column of J D unit-norm (zero columns → 1)."""
     n = np.linalg.norm(np.asarray(J, float), axis=0)
     return np.where(n > 0, 1.0 / np.where(n > 0, n, 1.0), 1.0)
-
-
-def rank_info(A: np.ndarray, rtol: float | None = None) -> dict:
-    """Numerical rank of A by SVD with tolerance ``rtol·σmax`` (default rtol = 1e-9).
-
-    Returns dict with ``rank``, ``tol``, ``singular_values`` and ``null_space``
-    (columns spanning the numerically-null right singular subspace).
-    """
-    A = np.asarray(A, dtype=float)
-    U, s, Vt = np.linalg.svd(A, full_matrices=True)
-    if rtol is None:
-        rtol = 1e-9
-    tol = rtol * (s[0] if s.size else 0.0)
-    rank = int(np.sum(s > tol))
-    return {"rank": rank, "tol": tol, "singular_values": s, "null_space": Vt[rank:].T}
 
 
 # ---------------------------------------------------------------------------

@@ -177,7 +177,8 @@ def unidentifiable_directions(J: np.ndarray, names: Sequence[str], rtol: float =
         raise ValueError(f"J has {J.shape[1]} columns but {len(names)} names were given")
     d = column_norm_scaling(J)
     A = J * d
-    _, s, Vt = np.linalg.svd(A, full_matrices=True)
+    # only V is needed: the full U of a tall J (3M × 3M) would cost O(M²) memory
+    _, s, Vt = np.linalg.svd(A, full_matrices=A.shape[0] < A.shape[1])
     N = J.shape[1]
     sv = np.zeros(N)
     sv[:s.size] = s[:N]

@@ -30,7 +30,7 @@ def build_ipopt(prep: Prepared, opts: Options, hessian: str = "exact", print_lev
     """
     if expand is None:
         expand = prep.M <= 5000
-    key = (id(prep.kin), prep.M, hashable(prep.y), hessian, opts.max_iter, opts.xtol, print_level, expand)
+    key = (prep.kin, prep.M, hashable(prep.y), hessian, opts.max_iter, opts.xtol, print_level, expand)
     hit = _SOLVERS.get(key)
     if hit is not None:
         return hit

@@ -203,7 +203,7 @@ def joint_features(model, Q: np.ndarray) -> np.ndarray:
 
 
 def kernels_for(kin, chunk: int = 4096, golub_pereyra: bool = False) -> GramKernels:
-    key = (id(kin), chunk, golub_pereyra)
+    key = (kin, chunk, golub_pereyra)  # the object, not id(): a freed id can be reused
     k = _KERNELS.get(key)
     if k is None:
         k = GramKernels(kin, chunk, golub_pereyra=golub_pereyra)

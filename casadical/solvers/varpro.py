@@ -25,12 +25,12 @@ from .common import Options, Prepared, finish, is_diverged, nielsen_update, proj
 
 __all__ = ["solve_varpro", "golub_pereyra_jacobian", "kaufman_jacobian"]
 
-_GP_CACHE: dict[int, ca.Function] = {}
+_GP_CACHE: dict = {}  # Kinematics → rtw Function (keyed by the object: ids of freed objects are reused)
 
 
 def _rtw_function(kin) -> ca.Function:
     """``rtw(r, q, w) → ∂(R(r,q)ᵀ w)/∂r`` (N_T × N_R), for the Golub–Pereyra term."""
-    f = _GP_CACHE.get(id(kin))
+    f = _GP_CACHE.get(kin)
     if f is None:
         fm = kin.model
         r = ca.SX.sym("r", fm.n_rot)
@@ -38,7 +38,7 @@ def _rtw_function(kin) -> ca.Function:
         w = ca.SX.sym("w", 3)
         R, _ = kin.rc(r, q)
         f = ca.Function("rtw", [r, q, w], [ca.jacobian(ca.mtimes(R.T, w), r)], ["r", "q", "w"], ["G"])
-        _GP_CACHE[id(kin)] = f
+        _GP_CACHE[kin] = f
     return f
 
 
