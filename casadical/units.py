@@ -9,7 +9,7 @@ standard method's Jacobian J (∂p/∂t is dimensionless, ∂p/∂r is a length)
 hence cond(J) — the thesis's sec. 3.2.1.1 remark that converting the PUMA's
 millimetres to inches "makes it converge" is a statement about that.
 :func:`rescale_lengths` builds the rescaled problem so that this can be
-tested (see :mod:`casadical.reproduce`).
+tested (see :mod:`casadical.studies.reproduce`).
 
 Rotations (degrees in files, radians inside) are never touched.
 """

@@ -7,7 +7,7 @@ solver_times.png and solver_comparison.md (the same as ``casadical compare``)::
     python scripts/compare_solvers.py --quick    # CI-sized, < 1 min, into results/quick/
     python scripts/compare_solvers.py --only-seed 123456789   # repeat one start alone
 
-See casadical/compare.py for the design and the global-optimum rule.
+See casadical/studies/compare.py for the design and the global-optimum rule.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import sys
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-from casadical.cli_compare import main  # noqa: E402
+from casadical.cli.compare import main  # noqa: E402
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -11,7 +11,7 @@ import pandas as pd
 import pytest
 
 from casadical.cli import main
-from casadical.cli_basic import fk_table, info_table
+from casadical.cli.basic import fk_table, info_table
 from casadical.data import load_measurements
 from casadical.kinematics import Kinematics
 

@@ -1,4 +1,4 @@
-"""The solver comparison harness (casadical.compare, casadical compare, scripts/compare_solvers.py)."""
+"""The solver comparison harness (casadical.studies.compare, casadical compare, scripts/compare_solvers.py)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from casadical import compare as C
+from casadical.studies import compare as C
 from casadical.model import load_model
 from casadical.problems import problems_dir
 from casadical.progress import Progress, format_duration

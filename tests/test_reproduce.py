@@ -1,4 +1,4 @@
-"""The reproduction of the thesis's sec. 5 (casadical.reproduce, casadical.units, ``casadical reproduce``)."""
+"""The reproduction of the thesis's sec. 5 (casadical.studies.reproduce, casadical.units, ``casadical reproduce``)."""
 
 from __future__ import annotations
 

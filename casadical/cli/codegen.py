@@ -6,8 +6,8 @@ import argparse
 import shlex
 from pathlib import Path
 
-from .codegen import build_commands, check_prefix, default_prefix, export_c, read_parameters_csv
-from .model import load_model
+from ..codegen import build_commands, check_prefix, default_prefix, export_c, read_parameters_csv
+from ..model import load_model
 
 __all__ = ["register"]
 

@@ -18,9 +18,9 @@ import math
 from pathlib import Path
 
 
-from .data import DataError, load_measurements
-from .kinematics import Kinematics
-from .model import load_model
+from ..data import DataError, load_measurements
+from ..kinematics import Kinematics
+from ..model import load_model
 
 __all__ = ["register", "cmd_identifiability", "cmd_design"]
 
@@ -31,7 +31,7 @@ def _fmt(v: float) -> str:
 
 def cmd_identifiability(args: argparse.Namespace) -> int:
     """Run ``casadical identifiability``."""
-    from .identifiability import NULL_RTOL, identifiability_report, random_near_nominal
+    from ..identifiability import NULL_RTOL, identifiability_report, random_near_nominal
 
     model = load_model(args.model)
     meas = load_measurements(args.data, model, require_positions=False)
@@ -81,7 +81,7 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
 
 def cmd_design(args: argparse.Namespace) -> int:
     """Run ``casadical design``."""
-    from .design import design_poses
+    from ..design import design_poses
 
     model = load_model(args.model)
     cand = load_measurements(args.candidates, model, require_positions=False)

@@ -15,12 +15,12 @@ __all__ = ["main", "build_parser"]
 
 #: modules providing subcommands, in the order shown by ``--help``
 COMMAND_MODULES = (
-    "casadical.cli_basic",
-    "casadical.cli_calibrate",
-    "casadical.cli_codegen",
-    "casadical.cli_analysis",
-    "casadical.cli_compare",
-    "casadical.cli_studies",
+    "casadical.cli.basic",
+    "casadical.cli.calibrate",
+    "casadical.cli.codegen",
+    "casadical.cli.analysis",
+    "casadical.cli.compare",
+    "casadical.cli.reproduce",
 )
 
 
@@ -45,8 +45,8 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         ap.print_help()
         return 2
-    from .data import DataError
-    from .model import ModelError
+    from ..data import DataError
+    from ..model import ModelError
 
     def _show(msg, category, filename, lineno, file=None, line=None):
         print(f"warning: {msg}", file=sys.stderr)

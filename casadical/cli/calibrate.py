@@ -11,11 +11,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .data import load_measurements
-from .model import load_model
-from .report import format_result, format_summary, parameters_table, residual_table, summary_table
-from .solvers import METHODS, Options, prepare, solve_prepared
-from .solvers.common import _kinematics
+from ..data import load_measurements
+from ..model import load_model
+from ..report import format_result, format_summary, parameters_table, residual_table, summary_table
+from ..solvers import METHODS, Options, prepare, solve_prepared
+from ..solvers.common import _kinematics
 
 __all__ = ["register", "run_calibration"]
 
@@ -23,7 +23,7 @@ __all__ = ["register", "run_calibration"]
 def _std_errors(prep, res):
     """Standard errors (file units) of the identified parameters, NaN where fixed/not computable."""
     try:
-        from .uncertainty import parameter_uncertainty
+        from ..uncertainty import parameter_uncertainty
     except ImportError:  # pragma: no cover - module optional during development
         return None, None
     eta_free = res.eta[prep.free]
@@ -74,7 +74,7 @@ def _write_atomically(out: Path, tables: dict, uncs: dict) -> None:
             df.to_csv(tmp / f"{k}.csv", index=False, float_format="%.10g")
         if uncs:
             try:
-                from .uncertainty import write_correlations_csv
+                from ..uncertainty import write_correlations_csv
                 first = next(iter(uncs))
                 write_correlations_csv(uncs[first], tmp / "correlations.csv")
             except ImportError:  # pragma: no cover

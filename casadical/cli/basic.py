@@ -7,9 +7,9 @@ import argparse
 import numpy as np
 import pandas as pd
 
-from .data import load_measurements
-from .kinematics import Kinematics
-from .model import load_model
+from ..data import load_measurements
+from ..kinematics import Kinematics
+from ..model import load_model
 
 __all__ = ["register", "info_table", "fk_table"]
 

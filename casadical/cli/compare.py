@@ -1,7 +1,7 @@
 """``casadical compare``: Monte Carlo comparison of the solvers (convergence basin and speed).
 
 The same code runs as ``python scripts/compare_solvers.py``; both call
-:mod:`casadical.compare`.
+:mod:`casadical.studies.compare`.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ __all__ = ["register", "add_arguments", "run", "main"]
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The options of the comparison (shared by the subcommand and the script)."""
-    from .compare import DEFAULT_METHODS, ROBOTS
+    from ..studies.compare import DEFAULT_METHODS, ROBOTS
 
     p.add_argument("--quick", action="store_true",
                    help="tiny design for CI (2 error levels, 1 condition, 1 replicate; < 60 s on 2 cores); "
@@ -43,8 +43,8 @@ def run(args: argparse.Namespace) -> int:
     """Run the comparison described by parsed ``args``."""
     import pandas as pd
 
-    from .compare import full_design, load_results, quick_design, run_study, write_outputs
-    from .progress import format_duration
+    from ..studies.compare import full_design, load_results, quick_design, run_study, write_outputs
+    from ..progress import format_duration
 
     if args.quick:
         design = quick_design(args.methods, args.robots, args.max_iter)

@@ -1,6 +1,6 @@
 """``casadical reproduce``: regenerate the thesis's results section (sec. 5) into a folder.
 
-See :mod:`casadical.reproduce` for what is computed and written.
+See :mod:`casadical.studies.reproduce` for what is computed and written.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ __all__ = ["register"]
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
-    from .reproduce import reproduce
+    from ..studies.reproduce import reproduce
 
     progress = None if args.quiet else (lambda line: print(line, file=sys.stderr))
     rep = reproduce(args.out, quick=args.quick, progress=progress)

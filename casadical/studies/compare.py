@@ -58,12 +58,12 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 import pandas as pd
 
-from .data import Measurements
-from .model import RobotModel, load_model
-from .problems import problems_dir
-from .progress import Progress, format_duration
-from .solvers import Options, Prepared, prepare, solve_prepared
-from .synthetic import simulate_measurements
+from ..data import Measurements
+from ..model import RobotModel, load_model
+from ..problems import problems_dir
+from ..progress import Progress, format_duration
+from ..solvers import Options, Prepared, prepare, solve_prepared
+from ..synthetic import simulate_measurements
 
 __all__ = [
     "METHOD_SPECS", "DEFAULT_METHODS", "REFERENCE_METHODS", "ROBOTS", "COLUMNS", "COLUMN_DOC",
