@@ -7,11 +7,12 @@ this module only assembles them.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import sys
 import warnings
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "install_signal_handlers", "Terminated", "os_error_message"]
 
 #: modules providing subcommands, in the order shown by ``--help``
 COMMAND_MODULES = (
@@ -39,7 +40,61 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+class Terminated(BaseException):
+    """Raised in the main thread by SIGTERM/SIGHUP so that ``finally`` blocks (temporary outputs) run."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _raise_terminated(signum, frame):  # pragma: no cover - exercised in subprocess tests
+    raise Terminated(signum)
+
+
+def install_signal_handlers() -> None:
+    """SIGTERM and SIGHUP unwind like Ctrl-C (outputs roll back) instead of killing the process outright."""
+    import signal
+
+    for name in ("SIGTERM", "SIGHUP"):
+        sig = getattr(signal, name, None)
+        if sig is not None:
+            signal.signal(sig, _raise_terminated)
+
+
+#: longest line of an error message echoed to the terminal (input text is cut earlier, to ~80 characters)
+MAX_LINE = 400
+
+
+def _one_line(text: str) -> str:
+    lines = str(text).splitlines() or [""]
+    return "\n".join(ln if len(ln) <= MAX_LINE else ln[:MAX_LINE] + " [...]" for ln in lines[:20])
+
+
+def os_error_message(exc: OSError) -> str:
+    """``PATH: reason`` for an operating-system error, with a hint for the common ones."""
+    import errno
+
+    what = exc.filename if exc.filename is not None else ""
+    reason = exc.strerror or str(exc)
+    hints = {
+        errno.EACCES: "check the file's permissions",
+        errno.EPERM: "check the file's permissions",
+        errno.ENOSPC: "free some space or write elsewhere",
+        errno.EFBIG: "the file size limit (ulimit -f) was reached; raise it or write elsewhere",
+        errno.ELOOP: "a symbolic link loop; fix the link",
+        errno.EISDIR: "give a file, not a folder",
+        errno.ENOTDIR: "a part of the path is not a folder",
+        errno.EROFS: "the file system is read-only; write elsewhere",
+    }
+    hint = hints.get(exc.errno)
+    return f"{what}{': ' if what else ''}{reason}" + (f" ({hint})" if hint else "")
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run the command line; returns the exit status (0 ok, 1 error, 2 usage, 130 Ctrl-C)."""
+    import os
+
     ap = build_parser()
     args = ap.parse_args(argv)
     if not getattr(args, "func", None):
@@ -47,16 +102,49 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     from ..data import DataError
     from ..model import ModelError
+    from ..outputs import OutputError
 
     def _show(msg, category, filename, lineno, file=None, line=None):
-        print(f"warning: {msg}", file=sys.stderr)
+        print(f"warning: {_one_line(msg)}", file=sys.stderr)
 
     warnings.showwarning = _show
+    install_signal_handlers()
+    prog = f"casadical {args.command}"
+
+    def fail(msg: str, code: int = 1) -> int:
+        with contextlib.suppress(Exception):
+            print(f"{prog}: error: {_one_line(msg)}", file=sys.stderr)
+        return code
+
     try:
         return int(args.func(args) or 0)
-    except (ModelError, DataError, FileNotFoundError, ValueError) as exc:
-        print(f"casadical {args.command}: error: {exc}", file=sys.stderr)
-        return 1
+    except (ModelError, DataError, OutputError, FileNotFoundError, ValueError, TypeError, OverflowError) as exc:
+        return fail(str(exc) if not isinstance(exc, OSError) or exc.filename is None else os_error_message(exc))
+    except KeyboardInterrupt:
+        with contextlib.suppress(Exception):
+            print(f"\n{prog}: interrupted; nothing written by the unfinished step", file=sys.stderr)
+        return 130
+    except Terminated as exc:
+        with contextlib.suppress(Exception):
+            print(f"{prog}: terminated by signal {exc.signum}; nothing written by the unfinished step",
+                  file=sys.stderr)
+        return 128 + exc.signum
+    except BrokenPipeError:
+        # the reader of our stdout went away (``| head``): stop quietly
+        with contextlib.suppress(Exception):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
+    except MemoryError:
+        return fail("out of memory; use a smaller input (fewer poses or candidates)")
+    except RecursionError:
+        return fail("input too deeply nested or too large")
+    except OSError as exc:
+        return fail(os_error_message(exc))
+    except Exception as exc:  # never a traceback: one line, and how to get the details
+        if os.environ.get("CASADICAL_DEBUG"):
+            raise
+        return fail(f"internal error {type(exc).__name__}: {exc} (set CASADICAL_DEBUG=1 for the traceback "
+                    "and please report it)", code=70)
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ from pathlib import Path
 from ..data import DataError, load_measurements
 from ..kinematics import Kinematics
 from ..model import load_model
+from ..outputs import atomic_file, atomic_write_csv, preflight
 
 __all__ = ["register", "cmd_identifiability", "cmd_design"]
 
@@ -33,6 +34,8 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
     """Run ``casadical identifiability``."""
     from ..identifiability import NULL_RTOL, identifiability_report, random_near_nominal
 
+    if args.out is not None:
+        preflight(args.out, [args.model, args.data], folder=False)
     model = load_model(args.model)
     meas = load_measurements(args.data, model, require_positions=False)
     if model.n_params == 0:
@@ -74,7 +77,7 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
         for d in st.directions_structural:
             print(f"  {d.text}    (σ/σmax = {d.sigma_rel:.2g})")
     if args.out:
-        rep.table().to_csv(args.out, index=False, float_format="%.10g")
+        atomic_write_csv(args.out, rep.table(), [args.model, args.data], float_format="%.10g")
         print(f"\nwrote {args.out}")
     return 0
 
@@ -83,6 +86,8 @@ def cmd_design(args: argparse.Namespace) -> int:
     """Run ``casadical design``."""
     from ..design import design_poses
 
+    if args.out is not None:
+        preflight(args.out, [args.model, args.candidates], folder=False)
     model = load_model(args.model)
     cand = load_measurements(args.candidates, model, require_positions=False)
     if model.n_params == 0:
@@ -106,7 +111,7 @@ def cmd_design(args: argparse.Namespace) -> int:
     print("poses (candidate file rows, 1 = first data row): "
           + ", ".join(str(int(i) + 1) for i in res.indices))
     if args.out:
-        with open(args.out, "w", newline="") as fh:
+        with atomic_file(args.out, [args.model, args.candidates]) as tmp, open(tmp, "w", newline="") as fh:
             w = csv.writer(fh)
             w.writerow(header)
             w.writerows(chosen)

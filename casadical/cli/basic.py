@@ -10,6 +10,7 @@ import pandas as pd
 from ..data import load_measurements
 from ..kinematics import Kinematics
 from ..model import load_model
+from ..outputs import atomic_write_csv, preflight
 
 __all__ = ["register", "info_table", "fk_table"]
 
@@ -62,11 +63,13 @@ def _cmd_info(args) -> int:
 
 
 def _cmd_fk(args) -> int:
+    if args.out is not None:
+        preflight(args.out, [args.model, args.data], folder=False)
     m = load_model(args.model)
     meas = load_measurements(args.data, m, require_positions=False)
     df = fk_table(m, meas)
-    if args.out:
-        df.to_csv(args.out, index=False, float_format="%.6f")
+    if args.out is not None:
+        atomic_write_csv(args.out, df, [args.model, args.data], float_format="%.6f")
         print(f"wrote {args.out}")
     with pd.option_context("display.max_rows", None, "display.width", 160):
         cols = ["pose"] + [c for c in df.columns if c.endswith("_pred_mm") or c.startswith("d") or c == "error_mm"]

@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import argparse
-import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -13,6 +11,7 @@ import numpy as np
 
 from ..data import load_measurements
 from ..model import load_model
+from ..outputs import preflight
 from ..report import format_result, format_summary, parameters_table, residual_table, summary_table
 from ..solvers import METHODS, Options, prepare, solve_prepared
 from ..solvers.common import _kinematics
@@ -66,30 +65,25 @@ def run_calibration(model_path: str, data_path: str, methods: list[str], validat
     return model, results, tables, uncs
 
 
-def _write_atomically(out: Path, tables: dict, uncs: dict) -> None:
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".casadical-", dir=out.parent))
-    try:
+def write_outputs(out: Path, tables: dict, uncs: dict, inputs=()) -> list[Path]:
+    """Write the calibration tables (and correlations) into ``out`` as one atomic set."""
+    from ..outputs import OutputSet
+
+    with OutputSet(out, command="calibrate", inputs=inputs) as o:
         for k, df in tables.items():
-            df.to_csv(tmp / f"{k}.csv", index=False, float_format="%.10g")
+            o.write_csv(f"{k}.csv", df, float_format="%.10g")
         if uncs:
-            try:
-                from ..uncertainty import write_correlations_csv
-                first = next(iter(uncs))
-                write_correlations_csv(uncs[first], tmp / "correlations.csv")
-            except ImportError:  # pragma: no cover
-                pass
-        out.mkdir(parents=True, exist_ok=True)
-        for f in tmp.iterdir():
-            f.replace(out / f.name)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+            from ..uncertainty import write_correlations_csv
+            write_correlations_csv(uncs[next(iter(uncs))], o.path("correlations.csv"))
+    return o.committed
 
 
 def _cmd_calibrate(args) -> int:
     methods = list(METHODS) if args.method == "all" else [args.method]
     mo = {"standard": {"scaling": args.scaling, "linear_solver": args.linear_solver, "precision": args.precision}}
     opts = Options(max_iter=args.max_iter)
+    inputs = [args.model, args.data] + ([args.validate] if args.validate else [])
+    preflight(args.out, inputs)
     t0 = time.perf_counter()
     model, results, tables, uncs = run_calibration(
         args.model, args.data, methods, args.validate, mo, opts,
@@ -108,7 +102,7 @@ def _cmd_calibrate(args) -> int:
               "or try --method varpro, which is damped, or a better start model)", file=sys.stderr)
         return 3
     out = Path(args.out)
-    _write_atomically(out, tables, uncs)
+    write_outputs(out, tables, uncs, inputs)
     if len(results) > 1:
         v = tables["summary"]["val_mean_mm"].to_numpy()
         if np.all(np.isfinite(v)):

@@ -24,7 +24,8 @@ def _cmd_export_c(args: argparse.Namespace) -> int:
         source = f"{p} ({'method ' + args.method if args.method else 'default estimate column'})"
     else:
         eta, source = None, None
-    paths = export_c(model, eta, args.out, prefix, params_source=source)
+    paths = export_c(model, eta, args.out, prefix, params_source=source,
+                     inputs=[args.model] + ([args.params] if args.params else []))
     for key in ("c", "h", "example"):
         print(f"wrote {paths[key]}")
     print(f"parameters baked into {prefix}_fk: {source or 'nominal values of ' + model.source}")

@@ -1,0 +1,401 @@
+"""Atomic output sets: every command writes its files as one set, or not at all.
+
+A command writes into a private temporary directory beside its target
+folder; on success the files are moved in (with SIGINT/SIGTERM/SIGHUP held
+back while the renames run, so an interrupt cannot leave a mixed set), the
+files this command wrote last time but not now are removed, and the
+manifest ``DIR/.casadical-outputs`` is rewritten.  On an exception, or after
+:meth:`OutputSet.discard`, nothing in the target changes and the temporary
+directory is removed.  Only files listed in the manifest are ever replaced
+or removed; a lock beside the target refuses a concurrent run into it.
+
+Typical use::
+
+    with OutputSet(out, command="calibrate", inputs=[model_path, data_path]) as o:
+        o.write_csv("summary.csv", df, index=False)
+        fig.savefig(o.path("figure.png"))
+
+Batch commands call :meth:`OutputSet.checkpoint` after each finished run to
+commit what is done so far (an interrupted batch keeps it).  Single files
+(``fk --out``, ``design --out``) use :func:`atomic_file`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import json
+import os
+import shutil
+import signal
+import stat
+import tempfile
+import threading
+from pathlib import Path
+from typing import Iterable, Iterator
+
+__all__ = ["OutputError", "OutputSet", "atomic_file", "atomic_write_text", "atomic_write_csv",
+           "check_input_file", "preflight", "MANIFEST"]
+
+#: name of the manifest inside an output folder (JSON: file name → command that wrote it)
+MANIFEST = ".casadical-outputs"
+_TMP_PREFIX = ".casadical-tmp-"
+_LOCK_PREFIX = ".casadical-lock-"
+
+
+class OutputError(Exception):
+    """An output target that cannot be written safely (the message says why and what to do)."""
+
+
+def check_input_file(path: str | os.PathLike, what: str = "file") -> Path:
+    """Return ``Path(path)`` if it names an existing regular file (after symlinks), else raise.
+
+    FIFOs, devices and directories are refused before anything opens them
+    (a FIFO would block forever).  Raises :class:`FileNotFoundError` for a
+    missing file and :class:`OutputError`-free :class:`ValueError` otherwise.
+    """
+    p = Path(path)
+    if str(path) == "":
+        raise ValueError(f"empty {what} name")
+    try:
+        st = p.stat()
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{p}: {what} not found") from None
+    except OSError as exc:
+        raise ValueError(f"{p}: cannot read the {what}: {exc.strerror or exc}") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise ValueError(f"{p}: is a directory, expected a {what}")
+    if not stat.S_ISREG(st.st_mode):
+        raise ValueError(f"{p}: is not a regular file (a FIFO, socket or device); give a regular {what}")
+    return p
+
+
+# --------------------------------------------------------------------------------------------- helpers
+
+@contextlib.contextmanager
+def _signals_held() -> Iterator[None]:
+    """Hold back SIGINT/SIGTERM/SIGHUP while a short critical section (the renames) runs."""
+    sigs = {signal.SIGINT, signal.SIGTERM, signal.SIGHUP}
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def _fsync_dir(d: Path) -> None:
+    with contextlib.suppress(OSError):
+        fd = os.open(d, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def _is_within(child: Path, parent: Path) -> bool:
+    try:
+        child.relative_to(parent)
+        return True
+    except ValueError:
+        return False
+
+
+def _check_not_input(target: Path, inputs: Iterable, what: str) -> None:
+    t = target.resolve()
+    for inp in inputs or ():
+        if inp is None or str(inp) == "":
+            continue
+        ip = Path(inp).resolve()
+        if ip == t or _is_within(ip, t):
+            raise OutputError(f"{what} {target} contains the input {inp}; outputs could overwrite it; "
+                              "choose another output location")
+
+
+def _check_target_kind(target: Path, want_dir: bool, what: str) -> None:
+    try:
+        st = target.stat()
+    except FileNotFoundError:
+        if target.is_symlink():
+            raise OutputError(f"{what} {target} is a dangling symbolic link; remove it or choose another") from None
+        return
+    except OSError as exc:
+        raise OutputError(f"{what} {target}: {exc.strerror or exc}") from None
+    if want_dir and not stat.S_ISDIR(st.st_mode):
+        kind = "a regular file" if stat.S_ISREG(st.st_mode) else "a FIFO, socket or device"
+        raise OutputError(f"{what} {target} exists and is {kind}, not a folder; choose a folder")
+    if not want_dir and not stat.S_ISREG(st.st_mode):
+        kind = "a folder" if stat.S_ISDIR(st.st_mode) else "a FIFO, socket or device"
+        raise OutputError(f"{what} {target} exists and is {kind}, not a regular file; "
+                          "it is never replaced: choose a file name")
+
+
+class _Lock:
+    """An exclusive ``flock`` on ``DIR/../.casadical-lock-NAME``; released when the process dies."""
+
+    def __init__(self, target: Path):
+        self.path = target.parent / f"{_LOCK_PREFIX}{target.name}"
+        self.fd: int | None = None
+
+    def acquire(self, what: str) -> None:
+        import fcntl
+
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o600)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as exc:
+                os.close(fd)
+                if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                    raise OutputError(f"another casadical run is writing {what} (lock {self.path}); "
+                                      "wait for it to finish or choose another output") from None
+                raise
+            # the holder before us may have unlinked the file after we opened it: retry on a fresh inode
+            try:
+                same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                self.fd = fd
+                return
+            os.close(fd)
+
+    def release(self) -> None:
+        if self.fd is None:
+            return
+        with contextlib.suppress(OSError):
+            os.unlink(self.path)
+        os.close(self.fd)
+        self.fd = None
+
+
+def _umask() -> int:
+    old = os.umask(0o022)
+    os.umask(old)
+    return old
+
+
+def _remove_stale_tmp(parent: Path, name: str) -> None:
+    """Temporary folders of earlier runs into the same target that were killed (we hold its lock)."""
+    prefix = f"{_TMP_PREFIX}{name}-"
+    with contextlib.suppress(OSError):
+        for entry in parent.iterdir():
+            if entry.name.startswith(prefix) and entry.is_dir() and not entry.is_symlink():
+                shutil.rmtree(entry, ignore_errors=True)
+
+
+def preflight(out_dir: str | os.PathLike, inputs: Iterable = (), folder: bool = True) -> None:
+    """Refuse a bad output target before any work is done (same checks as entering the set)."""
+    if out_dir is None or str(out_dir).strip() == "":
+        raise OutputError("the output name is empty; give --out")
+    what = "output folder" if folder else "output file"
+    _check_target_kind(Path(out_dir), folder, what)
+    (_check_not_input if folder else _check_not_input_file)(Path(out_dir), inputs, what)
+
+
+# ---------------------------------------------------------------------------------------------- OutputSet
+
+class OutputSet:
+    """Write a command's output files into ``out_dir`` as one atomic set.
+
+    Parameters
+    ----------
+    out_dir
+        Target folder (created with its parents if needed).
+    command
+        Name of the writing command; the manifest records it per file, so
+        stale files are removed only among those this command wrote.
+    inputs
+        Input paths of the command; an ``out_dir`` containing one is refused.
+    adopt
+        Allow replacing existing files that the manifest does not list (by
+        default that is refused, since casadical did not write them).
+    """
+
+    def __init__(self, out_dir: str | os.PathLike, command: str, inputs: Iterable = (), adopt: bool = False):
+        if out_dir is None or str(out_dir).strip() == "":
+            raise OutputError("the output folder name is empty; give --out DIR")
+        self.out = Path(out_dir)
+        self.command = command
+        self.inputs = list(inputs or ())
+        self.adopt = adopt
+        self.tmp: Path | None = None
+        self._lock = _Lock(self.out.absolute())
+        self._written: set[str] = set()     # every name written in this session (including checkpoints)
+        self._pending: set[str] = set()     # names in tmp not yet moved in
+        self._discarded = False
+        self.committed: list[Path] = []
+
+    # -- context protocol
+    def __enter__(self) -> "OutputSet":
+        what = "output folder"
+        _check_target_kind(self.out, True, what)
+        _check_not_input(self.out, self.inputs, what)
+        parent = self.out.absolute().parent
+        try:
+            parent.mkdir(parents=True, exist_ok=True)
+        except FileExistsError:
+            raise OutputError(f"cannot create {self.out}: {parent} is not a folder") from None
+        self._lock.acquire(str(self.out))
+        try:
+            _remove_stale_tmp(parent, self.out.name)
+            self.tmp = Path(tempfile.mkdtemp(prefix=f"{_TMP_PREFIX}{self.out.name}-", dir=parent))
+        except BaseException:
+            self._lock.release()
+            raise
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        try:
+            if exc_type is None and not self._discarded:
+                self._commit(final=True)
+        finally:
+            if self.tmp is not None:
+                shutil.rmtree(self.tmp, ignore_errors=True)
+                self.tmp = None
+            self._lock.release()
+        return False
+
+    # -- writing
+    def path(self, name: str) -> Path:
+        """Path in the temporary folder to write the output ``name`` (relative, may contain '/')."""
+        if self.tmp is None:
+            raise RuntimeError("OutputSet.path() outside its 'with' block")
+        rel = Path(name)
+        if rel.is_absolute() or ".." in rel.parts or not rel.parts or name == MANIFEST:
+            raise ValueError(f"output name {name!r} must be a relative path inside the output folder")
+        p = self.tmp / rel
+        p.parent.mkdir(parents=True, exist_ok=True)
+        key = rel.as_posix()
+        self._written.add(key)
+        self._pending.add(key)
+        return p
+
+    def write_text(self, name: str, text: str, encoding: str = "utf-8") -> Path:
+        """Write ``text`` as the output ``name``; returns its final path."""
+        self.path(name).write_text(text, encoding=encoding)
+        return self.out / name
+
+    def write_bytes(self, name: str, data: bytes) -> Path:
+        """Write ``data`` as the output ``name``; returns its final path."""
+        self.path(name).write_bytes(data)
+        return self.out / name
+
+    def write_csv(self, name: str, df, **kw) -> Path:
+        """``df.to_csv`` into the output ``name`` (``index=False`` unless given); returns its final path."""
+        kw.setdefault("index", False)
+        df.to_csv(self.path(name), **kw)
+        return self.out / name
+
+    def discard(self) -> None:
+        """Write nothing: the target stays as it was when the block ends."""
+        self._discarded = True
+
+    def checkpoint(self) -> list[Path]:
+        """Move the files written so far into the target now (batch commands, after each finished run)."""
+        return self._commit(final=False)
+
+    # -- commit
+    def _read_manifest(self) -> dict[str, str]:
+        m = self.out / MANIFEST
+        try:
+            data = json.loads(m.read_text(encoding="utf-8"))
+            files = data.get("files", {})
+            return {str(k): str(v) for k, v in files.items()} if isinstance(files, dict) else {}
+        except FileNotFoundError:
+            return {}
+        except (OSError, ValueError, AttributeError):
+            raise OutputError(f"{m}: unreadable manifest; remove it (and the files casadical wrote) "
+                              "or choose another output folder") from None
+
+    def _commit(self, final: bool) -> list[Path]:
+        assert self.tmp is not None
+        manifest = self._read_manifest() if self.out.is_dir() else {}
+        names = sorted(self._pending)
+        for n in names:
+            if not (self.tmp / n).is_file():
+                raise OutputError(f"output {n} was announced but not written")
+            dest = self.out / n
+            if n not in manifest and not self.adopt and (dest.exists() or dest.is_symlink()):
+                raise OutputError(f"{dest} exists and was not written by casadical (not in {MANIFEST}); "
+                                  "move it away or choose another output folder")
+            if dest.is_symlink() or (dest.exists() and not dest.is_file()):
+                raise OutputError(f"{dest} is not a regular file; it is never replaced: remove it")
+        stale = [n for n, cmd in manifest.items()
+                 if final and cmd == self.command and n not in self._written]
+        new_manifest = {n: c for n, c in manifest.items() if n not in stale}
+        new_manifest.update({n: self.command for n in names})
+        mtmp = self.tmp / (MANIFEST + ".new")
+        mtmp.write_text(json.dumps({"format": "casadical-outputs 1", "files": dict(sorted(new_manifest.items()))},
+                                   indent=1) + "\n", encoding="utf-8")
+        self.out.mkdir(parents=True, exist_ok=True)
+        moved = []
+        with _signals_held():
+            for n in names:
+                dest = self.out / n
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                os.replace(self.tmp / n, dest)
+                moved.append(dest)
+            for n in stale:
+                with contextlib.suppress(FileNotFoundError):
+                    (self.out / n).unlink()
+            os.replace(mtmp, self.out / MANIFEST)
+            _fsync_dir(self.out)
+        self._pending.clear()
+        self.committed.extend(moved)
+        return moved
+
+
+# ------------------------------------------------------------------------------------------ single files
+
+@contextlib.contextmanager
+def atomic_file(path: str | os.PathLike, inputs: Iterable = (), what: str = "output file") -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; on success it replaces ``path``, on error it is removed.
+
+    An existing ``path`` that is not a regular file (a FIFO, a device such as
+    ``/dev/full``, a folder) is refused, never renamed over; so is a path
+    that is one of ``inputs``.
+    """
+    if path is None or str(path).strip() == "":
+        raise OutputError(f"the {what} name is empty")
+    target = Path(path)
+    _check_target_kind(target, False, what)
+    _check_not_input_file(target, inputs, what)
+    parent = target.absolute().parent
+    if not parent.is_dir():
+        raise OutputError(f"{what} {target}: folder {parent} does not exist")
+    fd, tmp = tempfile.mkstemp(prefix=f"{_TMP_PREFIX}{target.name}-", dir=parent)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp makes 0600; outputs get the usual mode
+    try:
+        yield tmp_path
+        with _signals_held():
+            os.replace(tmp_path, target)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            tmp_path.unlink()
+
+
+def _check_not_input_file(target: Path, inputs: Iterable, what: str) -> None:
+    t = target.resolve()
+    for inp in inputs or ():
+        if inp is not None and str(inp) != "" and Path(inp).resolve() == t:
+            raise OutputError(f"{what} {target} is also an input; choose another file name")
+
+
+def atomic_write_text(path: str | os.PathLike, text: str, inputs: Iterable = ()) -> Path:
+    """Replace ``path`` by ``text`` atomically (batch tables rewritten after each run)."""
+    with atomic_file(path, inputs) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    return Path(path)
+
+
+def atomic_write_csv(path: str | os.PathLike, df, inputs: Iterable = (), **kw) -> Path:
+    """``df.to_csv`` to ``path`` atomically (``index=False`` unless given)."""
+    kw.setdefault("index", False)
+    with atomic_file(path, inputs) as tmp:
+        df.to_csv(tmp, **kw)
+    return Path(path)
