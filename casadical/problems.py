@@ -2,10 +2,16 @@
 
 Like CasADi's ``hs071()`` problems: each :class:`Problem` carries a start
 model, data (or a way to make it) and, where one exists, the true parameters.
+
+The files are package data: ``casadical/problem_data`` is a symbolic link to
+the top-level ``problems/`` folder, so the one copy in ``problems/`` serves a
+source checkout, an editable install and a wheel (the build copies the files
+through the link), all read through :mod:`importlib.resources`.
 """
 
 from __future__ import annotations
 
+import importlib.resources
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,16 +22,63 @@ from .data import Measurements, load_measurements
 from .model import RobotModel, load_model
 from .synthetic import simulate_measurements
 
-__all__ = ["Problem", "problems_dir", "puma560", "gmf_theoretical", "gmf_nominal_rule", "PROBLEM_NAMES",
+__all__ = ["Problem", "problems_dir", "builtin_problems", "resolve_model", "puma560", "gmf_theoretical", "gmf_nominal_rule", "PROBLEM_NAMES",
            "get_problem"]
 
 
 def problems_dir() -> Path:
-    """The ``problems/`` folder (``$CASADICAL_PROBLEMS`` overrides)."""
+    """The folder of the built-in problems (``$CASADICAL_PROBLEMS`` overrides).
+
+    Returns
+    -------
+    pathlib.Path
+        ``casadical/problem_data`` of the installed package (in a checkout: a
+        link to ``problems/``), holding ``puma560/``, ``gmf_sr110/``, ``arm7/``.
+
+    Raises
+    ------
+    FileNotFoundError
+        If the package was installed without its data (e.g. from a zip, or a
+        build that dropped ``problem_data``).
+    """
     env = os.environ.get("CASADICAL_PROBLEMS")
     if env:
         return Path(env)
-    return Path(__file__).resolve().parents[1] / "problems"
+    root = importlib.resources.files("casadical") / "problem_data"
+    if not isinstance(root, Path) or not (root / "puma560" / "model.txt").is_file():
+        raise FileNotFoundError(
+            f"casadical's built-in problems are missing ({root}): reinstall casadical from a wheel or "
+            "source tree that includes casadical/problem_data, or set CASADICAL_PROBLEMS to a copy of "
+            "the repository's problems/ folder")
+    return root
+
+
+def builtin_problems() -> dict[str, Path]:
+    """Name → model file of each built-in problem folder (``puma560``, ``gmf_sr110``, ``arm7``)."""
+    root = problems_dir()
+    return {d.name: d / "model.txt" for d in sorted(root.iterdir()) if (d / "model.txt").is_file()}
+
+
+def resolve_model(name_or_path: str | os.PathLike) -> Path:
+    """A model file path, or a built-in problem's name (``puma560``) → its ``model.txt``.
+
+    An existing path wins over a built-in name.
+
+    Raises
+    ------
+    FileNotFoundError
+        For a bare name that is neither a file nor a built-in problem (the message lists them).
+    """
+    p = Path(name_or_path)
+    if p.exists():
+        return p
+    known = builtin_problems()
+    if str(name_or_path) in known:
+        return known[str(name_or_path)]
+    if len(p.parts) == 1 and not p.suffix:
+        raise FileNotFoundError(f"{name_or_path}: no such model file, and not a built-in problem "
+                                f"(built-in: {', '.join(known)})")
+    return p
 
 
 @dataclass

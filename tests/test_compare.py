@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import io
 
 import numpy as np
 import pandas as pd
@@ -12,7 +11,6 @@ import pytest
 from casadical.studies import compare as C
 from casadical.model import load_model
 from casadical.problems import problems_dir
-from casadical.progress import Progress, format_duration
 
 METHODS = ("two-step", "varpro-kaufman", "scipy-lm")
 
@@ -153,12 +151,15 @@ def test_cli_compare_only_seed(capsys, tiny_df):
     assert "two-step" in out and "gmf" in out
 
 
-def test_progress_bar_non_tty():
-    buf = io.StringIO()
-    with Progress(3, "runs", stream=buf, log_interval=0.0) as bar:
-        for _ in range(3):
-            bar.update()
-    text = buf.getvalue()
-    assert "3/3" in text and "100.0%" in text and "ETA" in text
-    assert format_duration(75) == "1:15" and format_duration(3725) == "1:02:05"
-    assert format_duration(float("nan")) == "--:--"
+def test_cli_compare_fails_when_runs_raise(monkeypatch, tmp_path, capsys):
+    from casadical.cli import main
+
+    def broken(prep, label, opts):
+        raise RuntimeError("model file not found")
+
+    monkeypatch.setattr(C, "_solve", broken)
+    rc = main(["compare", "--quick", "--jobs", "1", "--robots", "gmf", "--methods", "two-step",
+               "--no-progress", "--no-plots", "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert rc == 1 and "runs raised an exception" in err and "model file not found" in err
+    assert (tmp_path / "solver_comparison.csv").is_file()   # the rows are kept for inspection

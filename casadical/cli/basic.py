@@ -40,8 +40,30 @@ def fk_table(model, meas, eta=None, kin=None) -> pd.DataFrame:
     return df
 
 
+def _installation_info() -> int:
+    """``casadical info`` without a model: versions and where the built-in problems are."""
+    import platform
+
+    import casadi
+
+    from .. import __version__
+    from ..problems import builtin_problems, problems_dir
+
+    print(f"casadical {__version__} (python {platform.python_version()}, casadi {casadi.__version__}, "
+          f"numpy {np.__version__})")
+    print(f"built-in problems: {problems_dir()}")
+    for name, path in builtin_problems().items():
+        print(f"  {name:<10} {path}")
+    print("run `casadical info NAME` or `casadical info MODEL.txt` for a model's parameter table")
+    return 0
+
+
 def _cmd_info(args) -> int:
-    m = load_model(args.model)
+    if args.model is None:
+        return _installation_info()
+    from ..problems import resolve_model
+
+    m = load_model(resolve_model(args.model))
     df = info_table(m)
     with pd.option_context("display.max_rows", None, "display.width", 120):
         print(f"model: {m.source}")
@@ -82,8 +104,10 @@ def _cmd_fk(args) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("info", help="print a model's parameter table and counts")
-    p.add_argument("model", help="model file (appendix B.1 format)")
+    p = sub.add_parser("info", help="print a model's parameter table and counts (no model: the installation)")
+    p.add_argument("model", nargs="?", default=None,
+                   help="model file (appendix B.1 format) or a built-in problem's name (e.g. puma560); "
+                        "omitted: versions and the built-in problems")
     p.set_defaults(func=_cmd_info)
     p = sub.add_parser("fk", help="forward solutions for a measurement file and their errors")
     p.add_argument("model")

@@ -71,6 +71,11 @@ def run(args: argparse.Namespace) -> int:
     n_err = int((df.status == "error").sum())
     print(f"{len(df)} runs in {format_duration(df.attrs['runtime_s'])} ({n_err} raised); wrote "
           + ", ".join(str(f) for f in files))
+    if n_err:  # a run that raised is a defect (a failing solver returns a result), not a study outcome
+        first = df.loc[df.status == "error", "error"].iloc[0]
+        print(f"compare: error: {n_err} of {len(df)} runs raised an exception (first: {first}); "
+              "see the 'error' column of the CSV", file=sys.stderr)
+        return 1
     return 0
 
 

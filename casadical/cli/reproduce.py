@@ -14,7 +14,9 @@ __all__ = ["register"]
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from ..studies.reproduce import reproduce
 
-    progress = None if args.quiet else (lambda line: print(line, file=sys.stderr))
+    from ..progress import enabled
+
+    progress = None if args.quiet or not enabled() else (lambda line: print(line, file=sys.stderr))
     rep = reproduce(args.out, quick=args.quick, progress=progress)
     for name, path in sorted(rep.paths.items()):
         print(path)
