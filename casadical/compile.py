@@ -1,11 +1,26 @@
 """Compile CasADi Functions to native code where a C compiler is present.
 
-:func:`compiled` generates C with ``casadi.CodeGenerator``, builds a shared
-library with the system compiler (``$CC`` or ``gcc``/``cc``) and loads it
-with ``casadi.external``. Libraries are cached by a hash of the generated
-source in ``$CASADICAL_CACHE`` (default ``~/.cache/casadical``). Without a
-compiler, or if compilation fails, the original Function (CasADi's virtual
-machine) is returned, with the reason in :data:`LAST_FALLBACK`.
+:func:`compiled` (one Function) and :func:`compiled_library` (several in one
+shared library, one compiler run) generate C with ``casadi.CodeGenerator``,
+build it with the system compiler (``$CC`` or ``gcc``/``cc``/``clang``) and
+load it with ``casadi.external``. Without a compiler, or if compilation
+fails, the original Functions (CasADi's virtual machine) are returned, with
+the reason in :data:`LAST_FALLBACK`.
+
+The kernel cache is an attack surface — a library in it is loaded into the
+process — so it is guarded:
+
+* the cache directory (``$CASADICAL_CACHE``, default ``~/.cache/casadical``)
+  must be a real directory owned by the user; it is made (or tightened to)
+  mode 0700. If that is not possible, a private temporary directory is used
+  for this process instead (reason in :data:`CACHE_NOTE`);
+* libraries are built under unique temporary names and renamed into place,
+  so concurrent first runs never see a half-written file;
+* the SHA-256 of each library is recorded beside it (``.so.sha256``) after a
+  successful build and checked before every load; a mismatch (truncated
+  file, another model's kernel under the expected name) means a rebuild,
+  at most once per library and process;
+* a file owned by someone else or writable by group/others is never loaded.
 """
 
 from __future__ import annotations
@@ -13,18 +28,25 @@ from __future__ import annotations
 import hashlib
 import os
 import shutil
+import stat
 import subprocess
 import tempfile
 from pathlib import Path
 
 import casadi as ca
+import numpy as np
 
-__all__ = ["compiled", "native", "NativeFunction", "compiler", "cache_dir", "LAST_FALLBACK"]
+__all__ = ["compiled", "compiled_library", "native", "NativeFunction", "compiler", "cache_dir",
+           "LAST_FALLBACK", "CACHE_NOTE"]
 
 #: reason of the most recent fallback to the virtual machine ('' if none)
 LAST_FALLBACK = ""
+#: why the configured cache directory was not used ('' if it was)
+CACHE_NOTE = ""
 
-_LOADED: dict[str, ca.Function] = {}
+_LOADED: dict[str, dict[str, ca.Function]] = {}   # key → {name: external Function}
+_REBUILT: set[str] = set()                        # keys rebuilt after a digest mismatch
+_PRIVATE: list[Path] = []                         # this process's fallback cache dir
 
 
 def compiler() -> str | None:
@@ -37,135 +59,214 @@ def compiler() -> str | None:
     return None
 
 
+def _private_dir(reason: str) -> Path:
+    global CACHE_NOTE
+    if not _PRIVATE:
+        _PRIVATE.append(Path(tempfile.mkdtemp(prefix="casadical-cache-")))  # mkdtemp: mode 0700
+    CACHE_NOTE = f"{reason}; using the private directory {_PRIVATE[0]} for this process"
+    return _PRIVATE[0]
+
+
+def _owned_private(st: os.stat_result) -> bool:
+    return st.st_uid == os.getuid() and not (st.st_mode & (stat.S_IWGRP | stat.S_IWOTH))
+
+
 def cache_dir() -> Path:
-    d = Path(os.environ.get("CASADICAL_CACHE", Path.home() / ".cache" / "casadical"))
-    d.mkdir(parents=True, exist_ok=True)
+    """The kernel cache directory: owned by the user, mode 0700 (else a private temp dir)."""
+    global CACHE_NOTE
+    d = Path(os.environ.get("CASADICAL_CACHE") or Path.home() / ".cache" / "casadical")
+    try:
+        d.mkdir(mode=0o700, parents=True, exist_ok=True)
+        st = os.lstat(d)
+        if not stat.S_ISDIR(st.st_mode):
+            return _private_dir(f"kernel cache {d} is not a directory (or is a symbolic link)")
+        if st.st_uid != os.getuid():
+            return _private_dir(f"kernel cache {d} is owned by another user (uid {st.st_uid})")
+        if stat.S_IMODE(st.st_mode) != 0o700:
+            os.chmod(d, 0o700)  # ours: tighten (group/others could plant or swap libraries)
+    except OSError as exc:
+        return _private_dir(f"kernel cache {d} unusable ({exc})")
+    CACHE_NOTE = ""
     return d
 
 
-def compiled(f: ca.Function, flags: tuple[str, ...] = ("-O2",), enable: bool | None = None) -> ca.Function:
-    """A natively compiled equivalent of ``f`` (or ``f`` itself if that is not possible).
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _verified(so: Path) -> bool:
+    """True if ``so`` is ours, not writable by others, and matches its recorded digest."""
+    dig = so.with_name(so.name + ".sha256")
+    try:
+        st, sd = os.lstat(so), os.lstat(dig)
+    except OSError:
+        return False
+    if not (stat.S_ISREG(st.st_mode) and stat.S_ISREG(sd.st_mode) and _owned_private(st) and _owned_private(sd)):
+        return False
+    return dig.read_text().strip() == _sha256(so)
+
+
+def _build(cc: str, src: str, flags: tuple[str, ...], so: Path) -> None:
+    """Compile ``src`` into ``so``: unique temporary names, digest first, then rename."""
+    d = so.parent
+    fd, c_tmp = tempfile.mkstemp(prefix=f".{so.stem}.", suffix=".c", dir=d)
+    so_tmp = c_tmp[:-2] + ".so"
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(src)
+        subprocess.run([cc, *flags, "-shared", "-fPIC", c_tmp, "-o", so_tmp, "-lm"],
+                       check=True, capture_output=True, timeout=600)
+        os.chmod(so_tmp, 0o700)
+        # the digest goes in before the library: a reader never sees a new library without it
+        _atomic_write(so.with_name(so.name + ".sha256"), _sha256(Path(so_tmp)).encode())
+        os.replace(so_tmp, so)
+    finally:
+        Path(c_tmp).unlink(missing_ok=True)
+        Path(so_tmp).unlink(missing_ok=True)
+
+
+def compiled_library(functions: list[ca.Function], name: str, flags: tuple[str, ...] = ("-O2",),
+                     enable: bool | None = None) -> dict[str, ca.Function]:
+    """Compile several Functions into one cached shared library.
 
     Parameters
     ----------
-    f : casadi.Function
+    functions : list of casadi.Function
+        Distinct names; dependencies shared between them are generated once.
+    name : str
+        Prefix of the library's file name.
     flags : tuple of str
         Extra compiler flags.
     enable : bool, optional
         Force on/off; default on unless ``$CASADICAL_NO_COMPILE`` is set.
+
+    Returns
+    -------
+    dict
+        Function name → native Function; the inputs themselves (VM) if
+        compilation is not possible (reason in :data:`LAST_FALLBACK`).
     """
     global LAST_FALLBACK
+    vm = {f.name(): f for f in functions}
     if enable is None:
         enable = not os.environ.get("CASADICAL_NO_COMPILE")
     if not enable:
         LAST_FALLBACK = "compilation disabled"
-        return f
+        return vm
     cc = compiler()
     if cc is None:
         LAST_FALLBACK = "no C compiler found"
-        return f
-    name = f.name()
+        return vm
     try:
         with tempfile.TemporaryDirectory() as tmp:
             cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-            cg.add(f)
+            for f in functions:
+                cg.add(f)
             cg.generate(tmp + os.sep)
             src = Path(tmp, f"{name}.c").read_text()
-        key = hashlib.sha1((src + " ".join(flags) + cc).encode()).hexdigest()[:16]
+        key = hashlib.sha256("\0".join([src, " ".join(flags), cc, ca.__version__]).encode()).hexdigest()[:20]
         hit = _LOADED.get(key)
         if hit is not None:
             return hit
-        d = cache_dir()
-        so = d / f"{name}_{key}.so"
-        if not so.exists():
-            c = d / f"{name}_{key}.c"
-            c.write_text(src)
-            tmp_so = d / f".{name}_{key}.{os.getpid()}.so"
-            subprocess.run([cc, *flags, "-shared", "-fPIC", str(c), "-o", str(tmp_so), "-lm"],
-                           check=True, capture_output=True, timeout=600)
-            tmp_so.replace(so)
-        g = ca.external(name, str(so))
-        g._casadical_so = str(so)  # for NativeFunction
-        _LOADED[key] = g
+        so = cache_dir() / f"{name}_{key}.so"
+        if not _verified(so):
+            if so.exists() and key in _REBUILT:
+                raise RuntimeError(f"{so} does not match its digest even after a rebuild")
+            if so.exists():
+                _REBUILT.add(key)
+            _build(cc, src, flags, so)
+            if not _verified(so):
+                raise RuntimeError(f"{so} does not match its digest after building it")
+        lib = {}
+        for f in functions:
+            g = ca.external(f.name(), str(so))
+            g._casadical_so = str(so)
+            lib[f.name()] = g
+        _LOADED[key] = lib
         LAST_FALLBACK = ""
-        return g
+        return lib
     except (OSError, subprocess.SubprocessError, RuntimeError) as exc:
         LAST_FALLBACK = f"compilation failed: {exc}"
-        return f
+        return vm
+
+
+def compiled(f: ca.Function, flags: tuple[str, ...] = ("-O2",), enable: bool | None = None) -> ca.Function:
+    """A natively compiled equivalent of ``f`` (or ``f`` itself if that is not possible)."""
+    return compiled_library([f], f.name(), flags, enable)[f.name()]
 
 
 class NativeFunction:
-    """Call a compiled CasADi Function through ctypes with numpy buffers.
+    """Evaluate a CasADi Function through ``Function.buffer()`` on numpy arrays.
 
-    Skips the DM conversions of CasADi's Python wrapper, which dominate the
-    cost of small calls (tens of µs). Inputs must be dense; outputs are
-    returned as dense numpy arrays (column-major storage is respected).
+    The buffer call skips the DM conversions of CasADi's Python wrapper, which
+    dominate small calls: on a trivial compiled Function 0.12 µs per call
+    against 4.6 µs through a hand-written ctypes caller and ~150 µs for the
+    PUMA's fused iteration through ``Function.__call__`` (measured by
+    ``scripts/benchmark.py``, rows ``call:*``). Inputs must be dense; each
+    input's memory is read in CasADi's column-major order, so a C-ordered
+    ``(C, 3)`` array serves as a ``3 × C`` input without a copy.
 
     Parameters
     ----------
     f : casadi.Function
-        The Function (used for names and sparsities).
-    so : path
-        Shared library built from ``f``'s generated code.
+        Any Function (usually a native one from :func:`compiled`).
     """
 
-    def __init__(self, f: ca.Function, so: str | os.PathLike):
-        import ctypes
-
-        import numpy as np
-
-        self._np = np
+    def __init__(self, f: ca.Function, so: str | os.PathLike | None = None):
+        self.f = f
         self.name = f.name()
-        self.lib = ctypes.CDLL(str(so))
-        self.fn = getattr(self.lib, self.name)
-        self.fn.restype = ctypes.c_int
-        work = getattr(self.lib, self.name + "_work")
-        sz = [ctypes.c_longlong() for _ in range(4)]
-        if work(*[ctypes.byref(s) for s in sz]):
-            raise RuntimeError(f"{self.name}_work failed")
-        n_arg, n_res, n_iw, n_w = (s.value for s in sz)
-        for nm in ("_incref", "_checkout"):
-            h = getattr(self.lib, self.name + nm, None)
-            if h is not None:
-                h()
-        self.iw = np.zeros(max(n_iw, 1), dtype=np.int64)
-        self.w = np.zeros(max(n_w, 1))
-        self.arg = (ctypes.c_void_p * max(n_arg, 1))()
-        self.res = (ctypes.c_void_p * max(n_res, 1))()
-        self.in_shapes = []
+        self.buf, self._eval = f.buffer()
+        self.in_sizes = []
         for i in range(f.n_in()):
             sp = f.sparsity_in(i)
             if not sp.is_dense():
                 raise ValueError(f"{self.name}: input {i} is sparse; NativeFunction needs dense inputs")
-            self.in_shapes.append((sp.size1(), sp.size2()))
+            self.in_sizes.append((sp.size1(), sp.size2()))
         self.out = []
         for i in range(f.n_out()):
             sp = f.sparsity_out(i)
             buf = np.zeros(max(sp.nnz(), 1))
-            self.res[i] = buf.ctypes.data
+            self.buf.set_res(i, memoryview(buf))
             rows = np.asarray(sp.row(), dtype=int)
             cols = np.repeat(np.arange(sp.size2()), np.diff(np.asarray(sp.colind(), dtype=int)))
             self.out.append((buf, sp.is_dense(), (sp.size1(), sp.size2()), rows, cols, sp.nnz()))
-        self._keep = []
-        self._c_iw = self.iw.ctypes.data_as(ctypes.POINTER(ctypes.c_longlong))
-        self._c_w = self.w.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
-        self.fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int]
+        self._keep: list = [None] * f.n_in()
 
-    def __call__(self, *inputs):
-        np = self._np
-        keep = []
-        for i, (x, shp) in enumerate(zip(inputs, self.in_shapes)):
-            a = np.asarray(x, dtype=float)
+    def raw(self, *inputs) -> list[np.ndarray]:
+        """Evaluate; the output buffers themselves (nonzeros, column-major), valid until the next call."""
+        for i, (x, shp) in enumerate(zip(inputs, self.in_sizes)):
+            a = x if isinstance(x, np.ndarray) and x.dtype == np.float64 else np.asarray(x, dtype=float)
             if a.size != shp[0] * shp[1]:
                 raise ValueError(f"{self.name}: input {i} has {a.size} entries, expected {shp}")
-            if a.ndim == 2 and a.shape == shp and not a.flags.f_contiguous:
-                a = np.asfortranarray(a)
-            elif not (a.flags.c_contiguous or a.flags.f_contiguous):
+            if a.ndim == 2 and a.shape == shp:
+                a = (a if a.flags.f_contiguous else np.asfortranarray(a)).T  # column-major memory, as a C view
+            elif not a.flags.c_contiguous:
                 a = np.ascontiguousarray(a)
-            keep.append(a)
-            self.arg[i] = a.ctypes.data
-        if self.fn(self.arg, self.res, self._c_iw, self._c_w, 0):
+            self._keep[i] = a  # the buffer holds only a pointer
+            self.buf.set_arg(i, memoryview(a))
+        self._eval()
+        if self.buf.ret():
             raise RuntimeError(f"{self.name}: evaluation failed")
+        return [o[0] for o in self.out]
+
+    def __call__(self, *inputs) -> list[np.ndarray]:
+        """Evaluate; dense output arrays (copies) of the Function's output shapes."""
+        self.raw(*inputs)
         outs = []
         for buf, dense, shp, rows, cols, nnz in self.out:
             if dense:
@@ -179,15 +280,12 @@ class NativeFunction:
 
 def native(f: ca.Function, flags: tuple[str, ...] = ("-O2",)) -> NativeFunction | None:
     """Compile ``f`` and wrap it as a :class:`NativeFunction`, or None if not possible."""
+    global LAST_FALLBACK
     g = compiled(f, flags)
     if g is f:
         return None
-    so = getattr(g, "_casadical_so", None)
-    if so is None:
-        return None
     try:
-        return NativeFunction(f, so)
-    except (OSError, AttributeError, RuntimeError, ValueError) as exc:
-        global LAST_FALLBACK
+        return NativeFunction(g)
+    except (AttributeError, RuntimeError, ValueError) as exc:
         LAST_FALLBACK = f"native wrapper failed: {exc}"
         return None

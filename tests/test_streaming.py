@@ -112,3 +112,23 @@ def test_compile_disabled_falls_back(monkeypatch):
     assert compiled(kin.fk) is kin.fk
     assert "disabled" in cmp.LAST_FALLBACK
     assert native(kin.fk) is None
+
+
+@pytest.mark.parametrize("method", ["two-step", "varpro"])
+def test_one_library_serves_every_pose_count(synth, method):
+    """Fused (≤ 64 poses), small-chunk and padded passes agree with dense QR, and no pose count compiles anew."""
+    import casadical.compile as cmp
+
+    prep, _ = synth
+    n_before = None
+    for M in (13, 24, 64, 65, 300, 1031):
+        sub = prep.__class__(**{**prep.__dict__, "Q": prep.Q[:M], "P": prep.P[:M], "y": prep.P[:M].ravel()})
+        gram = solve_prepared(sub, method, backend="gram", workers=1)
+        dense = solve_prepared(sub, method, backend="dense")
+        assert gram.success and dense.success, (M, gram.message)
+        assert gram.extra["fused"] == (M <= 64)
+        assert abs(gram.cost / dense.cost - 1) < 1e-9, M
+        np.testing.assert_allclose(gram.eta, dense.eta, atol=1e-6)
+        if n_before is None:
+            n_before = len(cmp._LOADED)
+        assert len(cmp._LOADED) == n_before, f"M={M} built another library"

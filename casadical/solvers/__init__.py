@@ -18,6 +18,7 @@ import time
 from ..data import Measurements
 from ..model import RobotModel
 from ..result import CalibrationResult
+from ..threads import SMALL_PROBLEM_POSES, single_thread
 from .common import Options, Prepared, prepare
 from .ipopt import solve_ipopt
 from .orientation import orientation_step
@@ -47,12 +48,13 @@ def solve_prepared(prep: Prepared, method: str = "two-step", opts: Options | Non
     if method not in _SOLVE:
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     opts = opts or Options()
-    res = _SOLVE[method](prep, opts, **method_options)
-    orient = prep.extra.get("orientation_params", [])
-    if orient and prep.Tm is not None and not (method == "standard" and method_options.get("use_orientation", True)):
-        t0 = time.perf_counter()
-        res = orientation_step(prep, res, opts)
-        res.time_s += time.perf_counter() - t0
+    with single_thread(prep.M <= SMALL_PROBLEM_POSES):  # small matrices: BLAS threads cost more than they gain
+        res = _SOLVE[method](prep, opts, **method_options)
+        orient = prep.extra.get("orientation_params", [])
+        if orient and prep.Tm is not None and not (method == "standard" and method_options.get("use_orientation", True)):
+            t0 = time.perf_counter()
+            res = orientation_step(prep, res, opts)
+            res.time_s += time.perf_counter() - t0
     return res
 
 

@@ -28,7 +28,7 @@ import time
 import casadi as ca
 import numpy as np
 
-from ..compile import compiled, native
+from ..compile import NativeFunction
 from ..result import Status
 from ..kinematics import _walk
 from .common import Options, Prepared, finish, is_diverged, nielsen_update
@@ -39,14 +39,56 @@ _KERNELS: dict = {}
 _WORK: dict = {}  # data shared with forked workers
 
 
+#: poses per call of the small kernels (and the padding unit of the fused iteration)
+SMALL = 8
+#: poses per call between SMALL and ``chunk`` (fewer Python-level calls for a few thousand poses)
+MID = 256
+#: the fused one-call iteration is compiled for these pose capacities (multiples of SMALL)
+FUSED_CAPACITIES = tuple(range(SMALL, 65, SMALL))
+
+
 class GramKernels:
-    """Chunked evaluators of the pass-A and pass-B sums for one model."""
+    """Chunked evaluators of the pass-A and pass-B sums for one model.
+
+    One shared library per model (and Jacobian kind) serves every number of
+    poses: maps over ``chunk`` poses (the bulk) and over :data:`SMALL`
+    poses (the rest, the last call padded with zero-weight poses), and the
+    fused iteration (:meth:`fused`) for up to 64 poses.
+    """
 
     def __init__(self, kin, chunk: int = 4096, compile: bool = True, golub_pereyra: bool = False):
         fm = kin.model
         self.NR, self.NT, self.n = fm.n_rot, fm.n_trans, fm.n_joints
         self.chunk = int(chunk)
-        NR, NT, n = self.NR, self.NT, self.n
+        self.gp = golub_pereyra
+        fA, fB = self._pose_functions(fm, golub_pereyra)
+        self._nB = fB.n_out()
+        sizes = sorted({SMALL, MID, self.chunk}) if self.chunk > MID else sorted({SMALL, self.chunk})
+        self.sizes = sizes[::-1]
+        maps = {}
+        for C in sizes:
+            maps[f"A{C}"] = fA.map(f"gram_a_{C}", "serial", C, [0], [0, 1, 2])
+            maps[f"B{C}"] = fB.map(f"{fB.name()}_{C}", "serial", C, [0, 1], list(range(self._nB)))
+        fused = {F: self._fused_function(fA, fB, F) for F in FUSED_CAPACITIES}
+        funcs = list(maps.values()) + list(fused.values())
+        self._compile = compile
+        lib = {}
+        if compile:
+            from ..compile import compiled_library
+            lib = compiled_library(funcs, "gram_gp" if golub_pereyra else "gram")
+        self.native = bool(lib) and all(lib[f.name()] is not f for f in funcs)
+        if self.native:
+            self._calls = {k: NativeFunction(lib[f.name()]) for k, f in maps.items()}
+            self._fused = {F: NativeFunction(lib[f.name()]) for F, f in fused.items()}
+        else:
+            self._calls = {k: _VMCall(f) for k, f in maps.items()}
+            self._fused = {F: _VMCall(f) for F, f in fused.items()}
+        self._ones = {C: np.ones((1, C)) for C in sizes}
+
+    @staticmethod
+    def _pose_functions(fm, golub_pereyra: bool):
+        """Per-pose pass-A and pass-B sums as SX Functions of (cos/sin r, [t], features, p, w)."""
+        NR, NT, n = fm.n_rot, fm.n_trans, fm.n_joints
         # parameters: cos/sin of r; per pose: cos/sin of the joints and q (for prismatic
         # joints), precomputed once per solve — trig is most of a pose's cost otherwise
         cs = ca.SX.sym("cs", 2 * NR)
@@ -58,99 +100,93 @@ class GramKernels:
         w = ca.SX.sym("w")
         _, R, c = _walk(fm, q, None, (cq, sq, cr, sr))
         y = p - c
-        RR = ca.mtimes(R.T, R)
         fA = ca.Function("gram_a", [cs, x, p, w],
-                         [w * ca.triu(RR), w * ca.mtimes(R.T, y), w * ca.dot(y, y)])
+                         [w * ca.triu(ca.mtimes(R.T, R)), w * ca.mtimes(R.T, y), w * ca.dot(y, y)])
         e = y - ca.mtimes(R, t)
-        pt = ca.mtimes(R, t) + c
-        # chain rule through (cos r, sin r): ∂/∂r = −sin r ∂/∂cos r + cos r ∂/∂sin r
-        D = ca.mtimes(ca.jacobian(pt, cr), ca.diag(-sr)) + ca.mtimes(ca.jacobian(pt, sr), ca.diag(cr))
+        # ∂/∂r at the given cos/sin: walk the chain at r + δ to first order,
+        # cos(r+δ) ≈ cos r − δ sin r, sin(r+δ) ≈ sin r + δ cos r, and differentiate at δ = 0
+        # (half the work of differentiating by cos r and sin r separately)
+        dl = ca.SX.sym("dl", NR)
+        _, Rd, cd = _walk(fm, q, None, (cq, sq, cr - dl * sr, sr + dl * cr))
+        zero = ca.DM.zeros(NR)
+        D = ca.substitute(ca.jacobian(ca.mtimes(Rd, t) + cd, dl), dl, zero)
         outs = [w * ca.triu(ca.mtimes(D.T, D)), w * ca.mtimes(R.T, D), w * ca.mtimes(D.T, e),
                 w * ca.mtimes(R.T, e), w * ca.dot(e, e)]
         if golub_pereyra:
             ef = ca.SX.sym("ef", 3)
-            Rte = ca.mtimes(R.T, ef)
-            G = ca.mtimes(ca.jacobian(Rte, cr), ca.diag(-sr)) + ca.mtimes(ca.jacobian(Rte, sr), ca.diag(cr))
-            outs.append(w * ca.substitute(G, ef, e))  # Σ (∂R/∂r_j)ᵀ e, e held fixed
-        self.gp = golub_pereyra
+            G = ca.substitute(ca.jacobian(ca.mtimes(Rd.T, ef), dl), ca.vertcat(dl, ef), ca.vertcat(zero, e))
+            outs.append(w * G)  # Σ (∂R/∂r_j)ᵀ e, e held fixed
         fB = ca.Function("gram_bg" if golub_pereyra else "gram_b", [cs, t, x, p, w], outs)
-        C = self.chunk
-        A = fA.map("gram_a_map", "serial", C, [0], [0, 1, 2])
-        B = fB.map(fB.name() + "_map", "serial", C, [0, 1], list(range(len(outs))))
-        self._A_sym, self._B_sym = A, B
-        self._fused = None
-        self._compile = compile
-        self.native = False
-        if compile:
-            nA, nB = native(A), native(B)
-            if nA is not None and nB is not None:
-                self.A, self.B, self.native = nA, nB, True
-            else:
-                A, B = compiled(A), compiled(B)
-        if not self.native:
-            self.A = lambda *x, _f=A: [v.full() for v in _f(*x)]
-            self.B = lambda *x, _f=B: [v.full() for v in _f(*x)]
-        self._ones = np.ones((1, C))
+        return fA, fB
 
-    def fused(self):
-        """One native call per iteration for a single chunk: r → (JᵀJ, Jᵀρ, ½Σeᵀe, t).
+    def _fused_function(self, fA, fB, F: int) -> ca.Function:
+        """One call per iteration for up to F poses: r → (JᵀJ, Jᵀρ, ½Σeᵀe, t, Δr).
 
-        Pass A, the solve for t (QR), pass B and the projection onto the
-        normal equations of J_p (plus the Golub–Pereyra term if the kernels
-        have it) in one generated function; None if it cannot be compiled.
+        Pass A, the solve for t (QR), pass B, the projection onto the normal
+        equations of J_p (plus the Golub–Pereyra term if the kernels have
+        it) and the Gauss–Newton step with the damping of
+        :func:`_damped_solve` (10⁻¹⁰ of the largest diagonal entry), all in
+        generated code: the per-call overhead of small numpy linear algebra
+        is most of a small solve's time otherwise.
         """
-        if self._fused is None:
-            self._fused = False
-            if self._compile and self.native:
-                NR, C = self.NR, self.chunk
-                r = ca.MX.sym("r", NR)
-                X = ca.MX.sym("X", 3 * self.n, C)
-                P = ca.MX.sym("P", 3, C)
-                W = ca.MX.sym("W", 1, C)
-                cs = ca.vertcat(ca.cos(r), ca.sin(r))
-                RRu, Ry, _ = self._A_sym(cs, X, P, W)
-                RR = RRu + ca.triu(RRu, False).T
-                t = ca.solve(RR, Ry, "qr")
-                outs = self._B_sym(cs, t, X, P, W)
-                DDu, RD, De, Re, ee = outs[:5]
-                DD = DDu + ca.triu(DDu, False).T
-                Xs = ca.solve(RR, ca.horzcat(RD, Re), "qr")
-                JtJ = DD - ca.mtimes(RD.T, Xs[:, :NR])
-                Jtr = De - ca.mtimes(RD.T, Xs[:, NR])
-                if self.gp:
-                    G = outs[5]
-                    JtJ = JtJ + ca.mtimes(G.T, ca.solve(RR, G, "qr"))
-                f = ca.Function("gram_fused" + ("_gp" if self.gp else ""), [r, X, P, W], [JtJ, Jtr, 0.5 * ee, t])
-                nf = native(f)
-                if nf is not None:
-                    self._fused = nf
-        return self._fused or None
+        NR = self.NR
+        A = fA.map(f"gram_a_f{F}", "serial", F, [0], [0, 1, 2])
+        B = fB.map(f"{fB.name()}_f{F}", "serial", F, [0, 1], list(range(fB.n_out())))
+        r = ca.MX.sym("r", NR)
+        X = ca.MX.sym("X", 3 * self.n, F)
+        P = ca.MX.sym("P", 3, F)
+        W = ca.MX.sym("W", 1, F)
+        cs = ca.vertcat(ca.cos(r), ca.sin(r))
+        RRu, Ry, _ = A(cs, X, P, W)
+        RR = RRu + ca.triu(RRu, False).T
+        t = ca.solve(RR, Ry, "qr")
+        outs = B(cs, t, X, P, W)
+        DDu, RD, De, Re, ee = outs[:5]
+        DD = DDu + ca.triu(DDu, False).T
+        Xs = ca.solve(RR, ca.horzcat(RD, Re), "qr")
+        JtJ = DD - ca.mtimes(RD.T, Xs[:, :NR])
+        Jtr = De - ca.mtimes(RD.T, Xs[:, NR])
+        if self.gp:
+            G = outs[5]
+            JtJ = JtJ + ca.mtimes(G.T, ca.solve(RR, G, "qr"))
+        lam = 1e-10 * ca.mmax(ca.diag(JtJ))
+        dr = ca.solve(JtJ + lam * ca.MX.eye(NR), Jtr, "qr")
+        return ca.Function(f"gram_fused{'_gp' if self.gp else ''}_{F}", [r, X, P, W],
+                           [JtJ, Jtr, 0.5 * ee, t, dr])
+
+    def fused(self, M: int):
+        """The fused iteration for M poses (padded to a multiple of SMALL), or None if M > 64."""
+        F = -(-M // SMALL) * SMALL
+        return self._fused.get(F)
 
     def _chunks(self, Q, P, start, stop):
-        """(x, p, w) per chunk. P (M, 3) is C-ordered, so P[a:b] is the 3×C column-major
-        block the kernels expect (no copy). Q is either the joint values (M, n), whose
-        features [cos q, sin q, q] are then formed chunk by chunk (memory independent
-        of M), or the features themselves (M, 3n)."""
-        C = self.chunk
+        """(key, x, p, w) per kernel call over poses start..stop.
+
+        P (M, 3) is C-ordered, so P[a:b] is the 3×C column-major block the
+        kernels expect (no copy). Q is either the joint values (M, n), whose
+        features [cos q, sin q, q] are then formed call by call (memory
+        independent of M), or the features themselves (M, 3n). Whole
+        ``chunk``-pose calls first, then SMALL-pose calls; only the last one
+        is padded with zero-weight poses.
+        """
+        S = SMALL
         raw = Q.shape[1] == self.n
-        for a in range(start, stop, C):
-            b = min(a + C, stop)
+        a = start
+        while a < stop:
+            C_ = next((C for C in self.sizes if stop - a >= C), S)
+            b = min(a + C_, stop)
             Qa = joint_features(None, Q[a:b]) if raw else Q[a:b]
-            if b - a == C:
-                yield Qa, P[a:b], self._ones
-            else:  # pad the last chunk with zero-weight poses
-                Pc = np.zeros((C, 3))
-                W = np.zeros((1, C))
-                Qc = np.zeros((C, 3 * self.n))
+            if b - a == C_:
+                yield C_, Qa, P[a:b], self._ones[C_]
+            else:
+                Qc = np.zeros((S, 3 * self.n))
+                Pc = np.zeros((S, 3))
+                W = np.zeros((1, S))
                 Qc[:b - a] = Qa
                 Pc[:b - a] = P[a:b]
                 W[0, :b - a] = 1.0
-                yield Qc, Pc, W
-
-    def _qp(self, Qc, Pc):
-        if self.native:
-            return Qc, Pc
-        return Qc.T, Pc.T
+                yield S, Qc, Pc, W
+            a = b
 
     def pass_a(self, r, Q, P, start=0, stop=None):
         stop = Q.shape[0] if stop is None else stop
@@ -158,8 +194,8 @@ class GramKernels:
         Ry = np.zeros(self.NT)
         yy = 0.0
         cs = _cs(r)
-        for Qc, Pc, W in self._chunks(Q, P, start, stop):
-            a, b, c = self.A(cs, *self._qp(Qc, Pc), W)
+        for C, Qc, Pc, W in self._chunks(Q, P, start, stop):
+            a, b, c = self._calls[f"A{C}"](cs, Qc, Pc, W)
             RR += a
             Ry += b.ravel()
             yy += float(c.ravel()[0])
@@ -173,8 +209,8 @@ class GramKernels:
             out[5] = None
         cs = _cs(r)
         t = np.asarray(t, float)
-        for Qc, Pc, W in self._chunks(Q, P, start, stop):
-            res = self.B(cs, t, *self._qp(Qc, Pc), W)
+        for C, Qc, Pc, W in self._chunks(Q, P, start, stop):
+            res = self._calls[f"B{C}"](cs, t, Qc, Pc, W)
             out[0] += res[0]
             out[1] += res[1]
             out[2] += res[2].ravel()
@@ -184,6 +220,24 @@ class GramKernels:
                 out[5] += res[5]
         out[0] = _sym(out[0])
         return out
+
+
+class _VMCall:
+    """The interface of :class:`NativeFunction` on CasADi's virtual machine (no compiler)."""
+
+    def __init__(self, f: ca.Function):
+        self.f = f
+        self.shapes = [(f.size1_in(i), f.size2_in(i)) for i in range(f.n_in())]
+
+    def __call__(self, *inputs):
+        args = []
+        for x, shp in zip(inputs, self.shapes):
+            a = np.asarray(x, float)
+            args.append(a if a.shape == shp else a.ravel().reshape(shp, order="F"))
+        return [np.asarray(v.full()) for v in self.f(*args)]
+
+    def raw(self, *inputs):
+        return [v.ravel(order="F") for v in self(*inputs)]
 
 
 def _cs(r) -> np.ndarray:
@@ -203,6 +257,7 @@ def joint_features(model, Q: np.ndarray) -> np.ndarray:
 
 
 def kernels_for(kin, chunk: int = 4096, golub_pereyra: bool = False) -> GramKernels:
+    """The kernels of a model, built (and compiled) once per process; independent of the pose count."""
     key = (kin, chunk, golub_pereyra)  # the object, not id(): a freed id can be reused
     k = _KERNELS.get(key)
     if k is None:
@@ -291,37 +346,46 @@ def _damped_solve(A, b, lam_rel: float = 1e-13):
 
 
 def _setup(prep: Prepared, chunk: int, workers: int | None, golub_pereyra: bool = False):
-    """Kernels, passes and an evaluator ``r → (JᵀJ, Jᵀρ, cost, t)`` for a prepared problem."""
-    kin = prep.kin
-    k = kernels_for(kin, min(chunk, prep.M), golub_pereyra)
+    """Kernels, passes and an evaluator ``r → (JᵀJ, Jᵀρ, cost, t, Δr or None)`` for a prepared problem.
+
+    Up to 64 poses, one call of the fused kernel per iteration (Δr is the
+    damped Gauss–Newton step); above, chunked passes and numpy (Δr None).
+    """
+    k = kernels_for(prep.kin, chunk, golub_pereyra)
     Q = np.ascontiguousarray(prep.Q, dtype=float)
     P = np.ascontiguousarray(prep.P, dtype=float)
     if workers is None:
         workers = os.cpu_count() or 1
-    passes = _Passes(k, Q, P, workers)
-    fused = k.fused() if prep.M == k.chunk else None
-    if fused is not None:
-        Q = joint_features(prep.free_model, Q)  # one chunk: form the features once
+    fused = k.fused(prep.M)
     counts = {"passes": 0}
-
     if fused is not None:
-        W = np.ones((1, k.chunk))
+        F = -(-prep.M // SMALL) * SMALL
+        X = np.zeros((F, 3 * k.n))
+        X[:prep.M] = joint_features(prep.free_model, Q)  # features once; padded poses get zero weight
+        Pp = np.zeros((F, 3))
+        Pp[:prep.M] = P
+        W = np.zeros((1, F))
+        W[0, :prep.M] = 1.0
+        NR = k.NR
 
         def evaluate(r):
             counts["passes"] += 2
-            JtJ, Jtr, c, t = fused(r, Q, P, W)
-            return JtJ, Jtr.ravel(), float(c.ravel()[0]), t.ravel()
-    else:
-        def evaluate(r):
-            counts["passes"] += 2
-            RR, Ry, _ = passes.a(r)
-            t, cf = _t_from_a(RR, Ry)
-            B = passes.b(r, t)
-            JtJ, Jtr, c = _projected_normal(cf, B)
-            if golub_pereyra:
-                JtJ = JtJ + _gp_extra(cf, B[5])
-            return JtJ, Jtr, c, t
-    return passes, evaluate, counts, fused is not None
+            JtJ, Jtr, c, t, dr = fused.raw(r, X, Pp, W)
+            return JtJ.reshape(NR, NR).copy(), Jtr.copy(), float(c[0]), t.copy(), dr.copy()
+        return _Passes(k, Q, P, 1), evaluate, counts, True
+
+    passes = _Passes(k, Q, P, workers)
+
+    def evaluate(r):
+        counts["passes"] += 2
+        RR, Ry, _ = passes.a(r)
+        t, cf = _t_from_a(RR, Ry)
+        B = passes.b(r, t)
+        JtJ, Jtr, c = _projected_normal(cf, B)
+        if golub_pereyra:
+            JtJ = JtJ + _gp_extra(cf, B[5])
+        return JtJ, Jtr, c, t, None
+    return passes, evaluate, counts, False
 
 
 def two_step_gram(prep: Prepared, opts: Options, chunk: int = 4096, workers: int | None = None,
@@ -360,11 +424,12 @@ def two_step_gram(prep: Prepared, opts: Options, chunk: int = 4096, workers: int
     t = np.full(fm.n_trans, np.nan)
     cost = float("nan")
     try:
-        JtJ, Jtr, cost, t = evaluate(r)
+        JtJ, Jtr, cost, t, dr = evaluate(r)
         cost0 = cost
         history.append({"iteration": 0, "cost": cost, "step_norm": 0.0, "phase": "full"})
         for it in range(1, opts.max_iter + 1):
-            dr = _damped_solve(JtJ, Jtr, 1e-10)
+            if dr is None or not np.all(np.isfinite(dr)):  # no fused step, or QR of a singular JᵀJ
+                dr = _damped_solve(JtJ, Jtr, 1e-10)
             step = float(np.linalg.norm(dr))
             if step <= opts.xtol * (1.0 + np.linalg.norm(r)):
                 status, message = Status.CONVERGED_STEP, f"step ‖Δr‖ = {step:.2e} below tolerance after {it} iterations"
@@ -374,13 +439,18 @@ def two_step_gram(prep: Prepared, opts: Options, chunk: int = 4096, workers: int
             if not np.all(np.isfinite(r_new)):
                 status, message = Status.NONFINITE, f"non-finite step at iteration {it}"
                 break
-            JtJ_n, Jtr_n, cost_n, t_n = evaluate(r_new)
+            JtJ_n, Jtr_n, cost_n, t_n, dr_n = evaluate(r_new)
             history.append({"iteration": it, "cost": cost_n, "step_norm": step, "phase": "full"})
             bad = is_diverged(cost_n, cost0, t_n, opts)
             if bad:
                 status, message = bad, f"diverged at iteration {it} (cost {cost_n:.3g} from {cost0:.3g})"
                 break
-            r, JtJ, Jtr, cost, t = r_new, JtJ_n, Jtr_n, cost_n, t_n
+            dc = cost - cost_n
+            r, JtJ, Jtr, cost, t, dr = r_new, JtJ_n, Jtr_n, cost_n, t_n, dr_n
+            if 0 <= dc <= opts.ftol * max(cost, 1e-300):  # the dense backend's cost test
+                status, message = Status.CONVERGED_COST, (f"relative cost change {dc / max(cost, 1e-300):.2e} "
+                                                          f"below tolerance after {it} iterations")
+                break
     except np.linalg.LinAlgError as exc:
         status, message = Status.FAILED, f"Gram matrix not positive definite: {exc}"
     finally:
@@ -416,7 +486,7 @@ def varpro_gram(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", 
     t = np.full(fm.n_trans, np.nan)
     cost = float("nan")
     try:
-        JtJ, Jtr, cost, t = evaluate(r)
+        JtJ, Jtr, cost, t, _ = evaluate(r)
         cost0 = cost
         history.append({"iteration": 0, "cost": cost, "step_norm": 0.0})
         dscale = np.zeros(fm.n_rot)
@@ -451,7 +521,7 @@ def varpro_gram(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", 
                 break
             dc = cost - cost_new
             r = r_new
-            JtJ, Jtr, cost, t = new
+            JtJ, Jtr, cost, t, _ = new
             history.append({"iteration": it, "cost": cost, "step_norm": step, "lambda": lam})
             if step <= opts.xtol * (1.0 + np.linalg.norm(r)):
                 status, message = Status.CONVERGED_STEP, f"step below tolerance after {it} iterations"

@@ -34,14 +34,15 @@ def solve_two_step(prep: Prepared, opts: Options, backend: str = "auto", chunk: 
     backend : {'auto', 'dense', 'gram'}
         ``dense`` stacks R_B (3M × N_T) and uses QR; ``gram`` accumulates the
         small Gram matrices pose-chunk by pose-chunk in compiled kernels
-        (memory independent of M; see :mod:`.streaming`); ``auto`` uses
-        ``gram`` above 20 000 poses.
+        (memory independent of M; one compiled library per model serves
+        every pose count; see :mod:`.streaming`); ``auto`` (the default)
+        is ``gram``.
     chunk, workers, warm_start
         Options of the gram backend (:func:`.streaming.two_step_gram`).
     """
     if backend not in ("auto", "dense", "gram"):
         raise ValueError(f"backend must be 'auto', 'dense' or 'gram', got {backend!r}")
-    if backend == "gram" or (backend == "auto" and prep.M > 20000):
+    if backend in ("gram", "auto"):
         from .streaming import two_step_gram
         return two_step_gram(prep, opts, chunk=chunk, workers=workers, warm_start=warm_start)
     fm, kin, Q, y = prep.free_model, prep.kin, prep.Q, prep.y

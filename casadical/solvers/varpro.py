@@ -82,13 +82,13 @@ def solve_varpro(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra",
         Initial damping relative to max(diag(JᵀJ)).
     backend : {'auto', 'dense', 'gram'}
         ``gram``: chunked Gram matrices in compiled kernels (LM damping only);
-        ``auto`` uses it above 20 000 poses.
+        ``auto`` (the default) is ``gram`` with LM damping, ``dense`` without.
     """
     if jacobian not in ("golub-pereyra", "kaufman"):
         raise ValueError(f"jacobian must be 'golub-pereyra' or 'kaufman', got {jacobian!r}")
     if backend not in ("auto", "dense", "gram"):
         raise ValueError(f"backend must be 'auto', 'dense' or 'gram', got {backend!r}")
-    if damping == "lm" and (backend == "gram" or (backend == "auto" and prep.M > 20000)):
+    if damping == "lm" and backend in ("gram", "auto"):
         from .streaming import varpro_gram
         return varpro_gram(prep, opts, jacobian=jacobian, chunk=chunk, workers=workers, lam0=lam0,
                            warm_start=warm_start)

@@ -1,0 +1,39 @@
+"""BLAS thread limiting for small solves.
+
+Multithreaded BLAS costs more than it gains on the small matrices of a small
+calibration (wake-ups of idle threads per call). :func:`single_thread` holds
+BLAS/OpenMP at one thread for the duration of a ``with`` block. The
+``threadpoolctl.ThreadpoolController`` is created once and cached: creating
+it (and so ``with threadpool_limits(1)``) inspects the loaded libraries,
+about 0.7 ms a time, while ``controller.limit(limits=1)`` on the cached
+controller costs about 16 µs.
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+__all__ = ["single_thread", "SMALL_PROBLEM_POSES"]
+
+#: calibrations with at most this many poses run with BLAS at one thread
+SMALL_PROBLEM_POSES = 20_000
+
+_CONTROLLER: list = []
+
+
+def _controller():
+    if not _CONTROLLER:
+        try:
+            from threadpoolctl import ThreadpoolController
+            _CONTROLLER.append(ThreadpoolController())
+        except Exception:  # noqa: BLE001 - threadpoolctl missing or unable to inspect: no limiting
+            _CONTROLLER.append(None)
+    return _CONTROLLER[0]
+
+
+def single_thread(enable: bool = True):
+    """Context manager limiting BLAS/OpenMP thread pools to one thread (no-op if not ``enable``)."""
+    c = _controller() if enable else None
+    if c is None:
+        return contextlib.nullcontext()
+    return c.limit(limits=1)

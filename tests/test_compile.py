@@ -1,0 +1,168 @@
+"""The kernel cache: permissions, digests, atomic and concurrent builds (casadical.compile)."""
+
+from __future__ import annotations
+
+import os
+import stat
+import subprocess
+import sys
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+
+import casadical.compile as cmp
+from casadical.compile import NativeFunction, cache_dir, compiled, compiler
+
+REPO = Path(__file__).resolve().parents[1]
+needs_cc = pytest.mark.skipif(compiler() is None, reason="no C compiler")
+
+
+def _fn(name="sq", k=2.0):
+    x = ca.SX.sym("x", 3)
+    return ca.Function(name, [x], [k * x * x])
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    d = tmp_path / "cache"
+    monkeypatch.setenv("CASADICAL_CACHE", str(d))
+    monkeypatch.setattr(cmp, "_LOADED", {})
+    monkeypatch.setattr(cmp, "_REBUILT", set())
+    return d
+
+
+def _so(d: Path, name: str) -> Path:
+    (so,) = [p for p in d.glob(f"{name}_*.so")]
+    return so
+
+
+def test_cache_dir_made_private(cache):
+    cache.mkdir(mode=0o755)
+    os.chmod(cache, 0o755)
+    assert cache_dir() == cache
+    assert stat.S_IMODE(os.stat(cache).st_mode) == 0o700
+    assert cmp.CACHE_NOTE == ""
+
+
+def test_cache_dir_of_another_user_is_not_used(cache, monkeypatch):
+    cache.mkdir()
+    real = os.getuid()
+    monkeypatch.setattr(os, "getuid", lambda: real + 12345)
+    d = cache_dir()
+    assert d != cache and "owned by another user" in cmp.CACHE_NOTE
+    assert stat.S_IMODE(os.stat(d).st_mode) == 0o700
+
+
+def test_cache_path_that_is_a_file_or_symlink(cache, tmp_path):
+    cache.write_text("not a directory")
+    assert cache_dir() != cache and str(cache) in cmp.CACHE_NOTE
+    cache.unlink()
+    real = tmp_path / "real"
+    real.mkdir()
+    cache.symlink_to(real)
+    assert cache_dir() != cache
+
+
+@needs_cc
+def test_build_records_digest_and_loads(cache):
+    g = compiled(_fn())
+    so = _so(cache, "sq")
+    assert g._casadical_so == str(so)
+    assert (so.parent / (so.name + ".sha256")).read_text() == cmp._sha256(so)
+    assert stat.S_IMODE(os.stat(so).st_mode) & 0o077 == 0
+    assert not [p for p in cache.iterdir() if p.name.startswith(".")]  # no temporary files left
+    np.testing.assert_allclose(g([1, 2, 3]).full().ravel(), [2, 8, 18])
+
+
+@needs_cc
+@pytest.mark.parametrize("damage", ["truncate", "other-model", "world-writable", "no-digest"])
+def test_damaged_library_is_rebuilt_not_loaded(cache, damage):
+    compiled(_fn("other", 5.0))
+    compiled(_fn())
+    so = _so(cache, "sq")
+
+    def replace(data: bytes):  # a new file (never rewrite a library this process has mapped)
+        tmp = so.with_name("damaged")
+        tmp.write_bytes(data)
+        os.replace(tmp, so)
+
+    if damage == "truncate":
+        replace(so.read_bytes()[:100])
+    elif damage == "other-model":  # another kernel under the expected name (its own digest left beside it)
+        replace(_so(cache, "other").read_bytes())
+    elif damage == "world-writable":
+        os.chmod(so, 0o777)
+    else:
+        (so.parent / (so.name + ".sha256")).unlink()
+    assert not cmp._verified(so)
+    cmp._LOADED.clear()  # a new process
+    g = compiled(_fn())
+    assert cmp.LAST_FALLBACK == ""
+    np.testing.assert_allclose(g([1, 2, 3]).full().ravel(), [2, 8, 18])
+    assert cmp._verified(so)
+
+
+@needs_cc
+def test_persistent_mismatch_falls_back_to_vm(cache, monkeypatch):
+    f = _fn()
+    compiled(f)
+    cmp._LOADED.clear()
+    monkeypatch.setattr(cmp, "_verified", lambda so: False)  # e.g. a file swapped after every build
+    g = compiled(f)
+    assert g is f and "digest" in cmp.LAST_FALLBACK
+
+
+@needs_cc
+def test_concurrent_first_runs(cache):
+    """Several processes building the same new kernel at once all get a valid library."""
+    code = ("import casadi as ca, numpy as np; from casadical.compile import compiled, LAST_FALLBACK; "
+            "import casadical.compile as c; x = ca.SX.sym('x', 3); "
+            "g = compiled(ca.Function('race', [x], [ca.sin(x) * 7])); "
+            "assert c.LAST_FALLBACK == '', c.LAST_FALLBACK; "
+            "print(float(g([1, 2, 3]).full()[1, 0]))")
+    env = dict(os.environ, PYTHONPATH=str(REPO), CASADICAL_CACHE=str(cache))
+    procs = [subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True) for _ in range(3)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    for p, (o, e) in zip(procs, outs):
+        assert p.returncode == 0, e
+        assert abs(float(o.strip()) - 7 * np.sin(2)) < 1e-12
+    assert cmp._verified(_so(cache, "race"))
+
+
+def test_unprivileged_user_does_not_use_a_foreign_cache(cache):
+    """As another user (privileges dropped), a cache owned by root is never used."""
+    if os.getuid() != 0:
+        pytest.skip("needs root to drop privileges")
+    cache.mkdir()
+    code = ("import casadical.compile as c; d = c.cache_dir(); "
+            "assert str(d) != %r, d; print(c.CACHE_NOTE)" % str(cache))
+    env = dict(os.environ, PYTHONPATH=str(REPO), CASADICAL_CACHE=str(cache), HOME="/tmp")
+    try:
+        subprocess.run([sys.executable, "-c", "pass"], user=65534, check=True, capture_output=True, timeout=60)
+    except (subprocess.CalledProcessError, PermissionError, OSError):
+        pytest.skip("the interpreter is not accessible to an unprivileged user here")
+    p = subprocess.run([sys.executable, "-c", code], user=65534, env=env, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert "private directory" in p.stdout
+
+
+@needs_cc
+def test_native_function_buffer_layouts(cache):
+    x = ca.SX.sym("x", 2, 3)
+    y = ca.SX.sym("y", 3)
+    f = ca.Function("lay", [x, y], [ca.mtimes(x, y), x.T])
+    nf = NativeFunction(compiled(f))
+    rng = np.random.default_rng(0)
+    X, Y = rng.normal(size=(2, 3)), rng.normal(size=3)
+    for Xin in (X, np.asfortranarray(X), X[:, ::1]):
+        a, b = nf(Xin, Y)
+        np.testing.assert_allclose(a.ravel(), X @ Y, rtol=1e-14)
+        np.testing.assert_allclose(b, X.T, rtol=1e-14)
+    # a C-ordered (3, 2) array is read as the 2 × 3 column-major input (the kernels' chunk layout)
+    a, _ = nf(np.ascontiguousarray(X.T), Y)
+    np.testing.assert_allclose(a.ravel(), X @ Y, rtol=1e-14)
+    with pytest.raises(ValueError, match="entries"):
+        nf(np.zeros(5), Y)
