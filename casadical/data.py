@@ -3,7 +3,11 @@
 Schema: a header row; ``q1..qn`` joint values (degrees for revolute joints,
 mm for prismatic ones) in the order of the model's active elements; ``x, y, z``
 measured tool position in mm; optionally ``r11..r33``, the row-major rotation
-of the measured tool frame. Other columns (e.g. ``pose``) are ignored.
+of the measured tool frame; optionally measurement standard deviations per row,
+``sigma_pos_mm`` (all three axes) or ``sigma_x_mm, sigma_y_mm, sigma_z_mm``, and
+``sigma_rot_deg`` or ``sigma_rx_deg, sigma_ry_deg, sigma_rz_deg`` (per axis of the
+rotation residual log(R_predᵀR_meas), tool frame). Other columns (e.g. ``pose``)
+are ignored.
 """
 
 from __future__ import annotations
@@ -28,6 +32,9 @@ ORTHO_WARN = 1e-4
 ORTHO_REJECT = 0.05
 
 _ROT_COLS = [f"r{i}{j}" for i in range(1, 4) for j in range(1, 4)]
+#: per-row standard deviations: (one column for all axes, per-axis columns)
+_SIGMA_COLS = {"pos": ("sigma_pos_mm", ["sigma_x_mm", "sigma_y_mm", "sigma_z_mm"]),
+               "rot": ("sigma_rot_deg", ["sigma_rx_deg", "sigma_ry_deg", "sigma_rz_deg"])}
 
 
 class DataError(ValueError):
@@ -49,6 +56,11 @@ class Measurements:
     pose : ndarray (M,)
         Pose labels (the ``pose`` column, else 1..M).
     source : str
+    sigma_pos : ndarray (M, 3) or None
+        Standard deviations of x, y, z in mm (columns ``sigma_*_mm``), if given.
+    sigma_rot : ndarray (M, 3) or None
+        Standard deviations of the rotation residual's axes in degrees
+        (columns ``sigma_*_deg``), if given.
     """
 
     q: np.ndarray
@@ -56,6 +68,8 @@ class Measurements:
     R: np.ndarray | None = None
     pose: np.ndarray | None = None
     source: str = "<data>"
+    sigma_pos: np.ndarray | None = None
+    sigma_rot: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.q = np.atleast_2d(np.asarray(self.q, dtype=float))
@@ -98,8 +112,9 @@ class Measurements:
 
     def subset(self, idx) -> "Measurements":
         idx = np.asarray(idx)
-        return Measurements(self.q[idx], None if self.p is None else self.p[idx],
-                            None if self.R is None else self.R[idx], self.pose[idx], self.source)
+        pick = lambda a: None if a is None else a[idx]  # noqa: E731
+        return Measurements(self.q[idx], pick(self.p), pick(self.R), self.pose[idx], self.source,
+                            pick(self.sigma_pos), pick(self.sigma_rot))
 
 
 def load_measurements(path: str | os.PathLike, model: RobotModel | None = None,
@@ -209,7 +224,35 @@ def load_measurements(path: str | os.PathLike, model: RobotModel | None = None,
         except ValueError:
             arr_pose = None
     pose = arr_pose if arr_pose is not None else np.arange(1, len(body) + 1)
-    return Measurements(q, p, R, pose, src)
+    sig = {k: _sigma_columns(src, seen, body, line_of, hrow, k) for k in _SIGMA_COLS}
+    return Measurements(q, p, R, pose, src, sig["pos"], sig["rot"])
+
+
+def _sigma_columns(src: str, seen: dict, body: list, line_of: list, hrow: int, kind: str) -> np.ndarray | None:
+    """Per-row standard deviations (M, 3) from ``sigma_pos_mm``/``sigma_rot_deg`` or per-axis columns."""
+    one, axes = _SIGMA_COLS[kind]
+    present = [c for c in axes if c in seen]
+    if one in seen and present:
+        raise DataError(f"{src}: row {hrow}: give either {one!r} or the per-axis columns {axes}, not both")
+    if present and len(present) != 3:
+        raise DataError(f"{src}: row {hrow}: per-axis columns incomplete: missing "
+                        f"{[c for c in axes if c not in seen]} (give all three or use {one!r})")
+    cols = [one] * 3 if one in seen else (axes if present else None)
+    if cols is None:
+        return None
+    out = np.empty((len(body), 3))
+    for k, row in enumerate(body):
+        for j, col in enumerate(cols):
+            cell = row[seen[col]].strip()
+            try:
+                v = float(cell)
+            except ValueError:
+                raise DataError(f"{src}: row {line_of[k + 1]}, column {col!r}: {cell!r} is not a number") from None
+            if not (math.isfinite(v) and v > 0):
+                raise DataError(f"{src}: row {line_of[k + 1]}, column {col!r}: a standard deviation must be "
+                                f"finite and > 0, got {cell!r}")
+            out[k, j] = v
+    return out
 
 
 def write_measurements(meas: Measurements, path: str | os.PathLike) -> None:
@@ -225,4 +268,8 @@ def write_measurements(meas: Measurements, path: str | os.PathLike) -> None:
     if meas.R is not None:
         for k, c in enumerate(_ROT_COLS):
             cols[c] = meas.R[:, k // 3, k % 3]
+    for kind, arr in (("pos", meas.sigma_pos), ("rot", meas.sigma_rot)):
+        if arr is not None:
+            for j, c in enumerate(_SIGMA_COLS[kind][1]):
+                cols[c] = arr[:, j]
     pd.DataFrame(cols).to_csv(path, index=False, float_format="%.10g")

@@ -20,6 +20,7 @@ import casadi as ca
 import numpy as np
 
 from .model import RobotModel
+from .rotations import so3_log_sx
 
 __all__ = ["Kinematics", "rotation_matrix", "pose_error_vector"]
 
@@ -154,6 +155,46 @@ class Kinematics:
         self.pose_error_jacobian = ca.Function("pose_error_jacobian", [q, eta, Tm],
                                                [e6, ca.jacobian(e6, eta)], ["q", "eta", "Tm"], ["e", "J"])
         self._maps: dict[tuple[str, int], ca.Function] = {}
+        self._rot_sym = (q, eta, r, Rot, Rot_r)  # for the rotation-log Functions, built on first use
+        self._rot_fns: dict[str, ca.Function] = {}
+
+    def rot_log_function(self, wrt: str = "eta", jacobian: bool = True) -> ca.Function:
+        """Rotation residual ``φ = log(R_predᵀ R_m)`` (3, rad) and optionally ``∂φ/∂wrt``.
+
+        ``wrt='eta'``: ``rot_log(q, eta, Rm)``; ``wrt='r'``: ``rot_log_r(r, q, Rm)``
+        (the factorised parameters: φ depends on r only, never on t).
+        Built on first use (most problems have no orientation data).
+        """
+        key = f"{wrt}{int(jacobian)}"
+        f = self._rot_fns.get(key)
+        if f is None:
+            q, eta, r, Rot, Rot_r = self._rot_sym
+            Rm = ca.SX.sym("Rm", 3, 3)
+            x, R = (eta, Rot) if wrt == "eta" else (r, Rot_r)
+            phi = so3_log_sx(R, Rm)
+            outs, onames = ([phi, ca.jacobian(phi, x)], ["phi", "J"]) if jacobian else ([phi], ["phi"])
+            name = "rot_log" if wrt == "eta" else "rot_log_r"
+            ins, inames = ([q, eta, Rm], ["q", "eta", "Rm"]) if wrt == "eta" else ([r, q, Rm], ["r", "q", "Rm"])
+            f = ca.Function(name + ("_jac" if jacobian else ""), ins, outs, inames, onames)
+            self._rot_fns[key] = f
+        return f
+
+    def rot_log_batch(self, x, Q, Rm, wrt: str = "eta") -> tuple[np.ndarray, np.ndarray]:
+        """Stacked rotation residuals (3M,) rad and their Jacobian (3M × len(x)).
+
+        ``x`` is eta (``wrt='eta'``) or r (``wrt='r'``); ``Rm`` (M, 3, 3) the measured rotations.
+        """
+        Qt = self._q(Q)
+        M = Qt.shape[1]
+        key = (f"rot_log_{wrt}", M)
+        fmap = self._maps.get(key)
+        if fmap is None:
+            fmap = self.rot_log_function(wrt).map(M)
+            self._maps[key] = fmap
+        Rm_h = np.asarray(Rm, float).transpose(1, 0, 2).reshape(3, 3 * M)
+        x = np.asarray(x, float)
+        phi, J = fmap(Qt, x, Rm_h) if wrt == "eta" else fmap(x, Qt, Rm_h)
+        return phi.full().T.ravel(), _stack_blocks(J.full(), M, x.size)
 
     # --- batched numeric evaluation --------------------------------------
     def mapped(self, name: str, M: int) -> ca.Function:

@@ -28,7 +28,7 @@ def random_joint_angles(model: RobotModel, M: int, rng: np.random.Generator,
 def simulate_measurements(model: RobotModel, M: int, seed: int = 0, noise_mm: float = 0.0,
                           noise: str = "uniform", eta=None, q_deg: np.ndarray | None = None,
                           joint_range_deg: tuple[float, float] = DEFAULT_JOINT_RANGE_DEG,
-                          kin: Kinematics | None = None) -> Measurements:
+                          kin: Kinematics | None = None, noise_rot_deg: float = 0.0) -> Measurements:
     """Theoretical measurements: forward solutions of ``model`` at random joints.
 
     Parameters
@@ -48,6 +48,10 @@ def simulate_measurements(model: RobotModel, M: int, seed: int = 0, noise_mm: fl
         Parameters (internal units); default the model's values.
     q_deg : array (M, n), optional
         Joint values to use instead of random ones.
+    noise_rot_deg : float
+        Size of the rotation error: the measured frame is R·exp([φ]×) with each
+        component of φ (tool frame) drawn like the position noise, in degrees.
+        Drawn after the position noise, so position-only runs are unchanged.
     """
     rng = np.random.default_rng(seed)
     kin = kin or Kinematics(model)
@@ -62,4 +66,11 @@ def simulate_measurements(model: RobotModel, M: int, seed: int = 0, noise_mm: fl
             p += rng.normal(0.0, noise_mm, p.shape)
         else:
             raise ValueError(f"noise must be 'uniform' or 'gaussian', got {noise!r}")
-    return Measurements(q, p, T[:, :3, :3].copy(), None, f"<simulated {model.source} M={M} seed={seed}>")
+    R = T[:, :3, :3].copy()
+    if noise_rot_deg > 0:
+        from scipy.spatial.transform import Rotation
+
+        s = np.radians(noise_rot_deg)
+        phi = rng.uniform(-s, s, (M, 3)) if noise == "uniform" else rng.normal(0.0, s, (M, 3))
+        R = R @ Rotation.from_rotvec(phi).as_matrix()
+    return Measurements(q, p, R, None, f"<simulated {model.source} M={M} seed={seed}>")

@@ -14,12 +14,16 @@ from __future__ import annotations
 import dataclasses
 import time
 
+import numpy as np
+
 
 from ..data import Measurements
 from ..model import RobotModel
 from ..result import CalibrationResult
 from ..threads import SMALL_PROBLEM_POSES, single_thread
 from .common import Options, Prepared, prepare
+from .robust import irls, normalize_loss
+from .rows import estimate_joint_sigmas, fit_statistics
 from .ipopt import solve_ipopt
 from .orientation import orientation_step
 from .scipy_lm import solve_scipy_lm
@@ -27,7 +31,7 @@ from .standard import solve_standard
 from .two_step import solve_two_step
 from .varpro import solve_varpro
 
-__all__ = ["calibrate", "METHODS", "Options", "prepare", "Prepared", "solve_prepared"]
+__all__ = ["calibrate", "METHODS", "Options", "prepare", "Prepared", "solve_prepared", "refit_without_outliers"]
 
 METHODS = ("two-step", "standard", "varpro", "ipopt", "scipy-lm")
 
@@ -42,24 +46,48 @@ _SOLVE = {
 _OPTION_FIELDS = {f.name for f in dataclasses.fields(Options)}
 
 
+def _solve_one(prep: Prepared, method: str, opts: Options, **method_options) -> CalibrationResult:
+    res = _SOLVE[method](prep, opts, **method_options)
+    orient = prep.extra.get("orientation_params", [])
+    if orient and prep.Tm is not None:  # --orientation separate: the sec. 4.3 step
+        t0 = time.perf_counter()
+        res = orientation_step(prep, res, opts)
+        res.time_s += time.perf_counter() - t0
+    return res
+
+
 def solve_prepared(prep: Prepared, method: str = "two-step", opts: Options | None = None,
-                   **method_options) -> CalibrationResult:
-    """Solve an already prepared problem (reuse ``prep`` to time solves alone)."""
+                   loss: str = "linear", f_scale: float | None = None, **method_options) -> CalibrationResult:
+    """Solve an already prepared problem (reuse ``prep`` to time solves alone).
+
+    ``loss`` (linear | huber | soft_l1 | cauchy) and ``f_scale`` select a
+    robust fit (:mod:`.robust`): IRLS around the method, except scipy-lm,
+    which uses scipy's own loss. Joint orientation rows without σ get the
+    mm/rad ratio estimated first (:func:`.rows.estimate_joint_sigmas`).
+    """
     if method not in _SOLVE:
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     opts = opts or Options()
+    loss = normalize_loss(loss)
     with single_thread(prep.M <= SMALL_PROBLEM_POSES):  # small matrices: BLAS threads cost more than they gain
-        res = _SOLVE[method](prep, opts, **method_options)
-        orient = prep.extra.get("orientation_params", [])
-        if orient and prep.Tm is not None and not (method == "standard" and method_options.get("use_orientation", True)):
-            t0 = time.perf_counter()
-            res = orientation_step(prep, res, opts)
-            res.time_s += time.perf_counter() - t0
+        if prep.rows is not None and prep.rows.needs_estimate:
+            estimate_joint_sigmas(prep, lambda p: _solve_one(p, "two-step", opts), robust=loss != "linear")
+        if loss == "linear":
+            res = _solve_one(prep, method, opts, **method_options)
+        elif method == "scipy-lm":
+            from .robust import DEFAULT_F_SCALE
+            res = _solve_one(prep, method, opts, loss=loss,
+                             f_scale=DEFAULT_F_SCALE if f_scale is None else f_scale, **method_options)
+        else:
+            res = irls(prep, lambda p: _solve_one(p, method, opts, **method_options), loss, f_scale)
+        res.extra.update(fit_statistics(prep, res))
     return res
 
 
 def calibrate(model: RobotModel, meas: Measurements, method: str = "two-step", *,
               fixed: list[str] | None = None, use_orientation: bool | None = None,
+              orientation: str | None = None, sigma_pos: float | None = None, sigma_rot: float | None = None,
+              loss: str = "linear", f_scale: float | None = None, reject_outliers: bool = False,
               **options) -> CalibrationResult:
     """Calibrate ``model`` (its values are the start) on measurements ``meas``.
 
@@ -72,7 +100,17 @@ def calibrate(model: RobotModel, meas: Measurements, method: str = "two-step", *
     fixed : list of str, optional
         Parameters to hold at their model values.
     use_orientation : bool, optional
-        Use r11..r33 if the model's first line and the data allow (default).
+        False: ignore r11..r33 (same as ``orientation='none'``).
+    orientation : {'joint', 'separate', 'none'}, optional
+        Default joint when the model's first line marks orientation as
+        measured and the data has r11..r33, else none (:mod:`.rows`).
+    sigma_pos, sigma_rot : float, optional
+        Measurement standard deviations, mm and deg (else the data's sigma
+        columns); the cost is then Σ(e/σ)²/2.
+    loss, f_scale : str, float
+        Robust loss (:mod:`.robust`).
+    reject_outliers : bool
+        Refit once without the poses flagged as outliers, with the same loss.
     **options
         :class:`Options` fields (``max_iter``, ``xtol``, ``ftol``, ``gtol``,
         ``blowup``, ``fix_unidentifiable``) and method options:
@@ -93,5 +131,27 @@ def calibrate(model: RobotModel, meas: Measurements, method: str = "two-step", *
     common = {k: v for k, v in options.items() if k in _OPTION_FIELDS}
     specific = {k: v for k, v in options.items() if k not in _OPTION_FIELDS}
     opts = Options(**common)
-    prep = prepare(model, meas, opts, use_orientation=use_orientation, fixed=fixed)
-    return solve_prepared(prep, method, opts, **specific)
+    pkw = dict(use_orientation=use_orientation, fixed=fixed, orientation=orientation,
+               sigma_pos=sigma_pos, sigma_rot=sigma_rot)
+    prep = prepare(model, meas, opts, **pkw)
+    res = solve_prepared(prep, method, opts, loss=loss, f_scale=f_scale, **specific)
+    if reject_outliers:
+        res = refit_without_outliers(model, meas, res, lambda m: prepare(model, m, opts, **pkw),
+                                     lambda p: solve_prepared(p, method, opts, loss=loss, f_scale=f_scale,
+                                                              **specific))
+    return res
+
+
+def refit_without_outliers(model: RobotModel, meas: Measurements, res: CalibrationResult, prepare_fn, solve_fn):
+    """Refit on ``meas`` without the poses flagged in ``res.extra['outliers']`` (same loss)."""
+    flags = np.asarray(res.extra.get("outliers", np.zeros(meas.M, bool)), bool)
+    if not flags.any() or flags.all():
+        res.extra["rejected_poses"] = []
+        return res
+    new = solve_fn(prepare_fn(meas.subset(np.flatnonzero(~flags))))
+    new.extra["rejected_poses"] = [int(p) for p in meas.pose[flags]]
+    new.extra["outliers"] = flags  # flags over the full calibration set, from the first fit
+    msg = f"refitted without {int(flags.sum())} outlier pose(s) {new.extra['rejected_poses']}"
+    new.warnings.append(msg)
+    new.message += " | " + msg
+    return new

@@ -16,6 +16,7 @@ from ..identifiability import structural_rank
 from ..kinematics import Kinematics
 from ..model import RobotModel
 from ..result import CalibrationResult, Status
+from .rows import Rows, build_rows, decide_orientation, rows_active, weighted_residual
 
 __all__ = ["Options", "Prepared", "prepare", "min_norm_lstsq", "finish", "is_diverged", "nielsen_update",
            "RANK_RTOL", "separable_pieces", "project_out"]
@@ -77,6 +78,7 @@ class Prepared:
     singular_start: bool = False
     setup_s: float = 0.0
     extra: dict = field(default_factory=dict)
+    rows: "Rows | None" = None  # weights and orientation rows (solvers/rows.py); None = plain positions
 
     @property
     def M(self) -> int:
@@ -96,7 +98,8 @@ class Prepared:
         return self.y - self.kin.positions(eta_free, self.Q).ravel()
 
     def cost(self, eta_free: np.ndarray) -> float:
-        e = self.residual(eta_free)
+        """½‖e‖² of the (weighted, stacked) residual: mm² for plain position rows."""
+        e = weighted_residual(self, eta_free) if rows_active(self) else self.residual(eta_free)
         return 0.5 * float(e @ e)
 
     def jacobian(self, eta_free: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -134,7 +137,8 @@ def orientation_only(model: RobotModel) -> list[str]:
 
 
 def prepare(model: RobotModel, meas: Measurements, opts: Options, use_orientation: bool | None = None,
-            fixed: list[str] | None = None) -> Prepared:
+            fixed: list[str] | None = None, orientation: str | None = None,
+            sigma_pos: float | None = None, sigma_rot: float | None = None) -> Prepared:
     """Check data against the model, decide which parameters are free, build the Functions.
 
     The position solvers see ``free_model``: every parameter not free for the
@@ -144,6 +148,13 @@ def prepare(model: RobotModel, meas: Measurements, opts: Options, use_orientatio
     standard step (sec. 4.3), without it they stay at nominal (sec. 2.3.2).
     Structurally unidentifiable parameters are fixed at nominal (with a
     warning) unless ``opts.fix_unidentifiable`` is False.
+
+    ``orientation`` ('joint' | 'separate' | 'none'; default joint when the
+    model's first line marks orientation as measured and the data has
+    r11..r33, else none; ``use_orientation=False`` means none) and the
+    standard deviations ``sigma_pos`` (mm) / ``sigma_rot`` (deg) — or the
+    data's sigma columns — define ``prep.rows`` (:mod:`.rows`). In joint
+    mode the tool rotations are free parameters of every solver.
     """
     t0 = time.perf_counter()
     meas.check_model(model)
@@ -154,8 +165,8 @@ def prepare(model: RobotModel, meas: Measurements, opts: Options, use_orientatio
     unknown = set(fixed) - set(model.names)
     if unknown:
         raise ValueError(f"cannot fix {sorted(unknown)}: not parameters of {model.source}")
-    has_R = meas.R is not None and model.has_orientation
-    use_orientation = has_R if use_orientation is None else bool(use_orientation and has_R)
+    mode = decide_orientation(model, meas, "none" if use_orientation is False else orientation)
+    use_orientation = mode != "none"
     orient = [n for n in orientation_only(model) if n not in fixed]
     if orient and not use_orientation:
         why = ("the model's first line says no orientation data" if not model.has_orientation
@@ -194,9 +205,17 @@ def prepare(model: RobotModel, meas: Measurements, opts: Options, use_orientatio
                     f"more than at random points near them{where}, so the model is identifiable there "
                     "(e.g. the nominal tool point on the last joint axis); first step is minimum-norm/damped")
     Tm = meas.T if use_orientation else None
+    rows = build_rows(meas, mode, sigma_pos, sigma_rot)
+    extra = {"orientation_params": orient, "orientation": mode}
+    if mode == "joint" and orient:  # tool rotations join every solver's parameters (orientation rows see them)
+        free = free | np.isin(model.names, orient)
+        free_model = model.with_known([n for n, f in zip(model.names, free) if not f])
+        kin = _kinematics(free_model)
+        extra = {"orientation_params": [], "joint_orientation_params": orient, "orientation": mode}
+    if rows.sigma_note:
+        msgs.append(rows.sigma_note)
     return Prepared(model, free_model, kin, Q, meas.p.copy(), meas.p.ravel().copy(), free, fixed, msgs,
-                    eta0, Tm, singular_start, time.perf_counter() - t0,
-                    extra={"orientation_params": orient})
+                    eta0, Tm, singular_start, time.perf_counter() - t0, extra=extra, rows=rows)
 
 
 def min_norm_lstsq(A: np.ndarray, b: np.ndarray, rtol: float = 1e-12) -> tuple[np.ndarray, int]:
@@ -281,6 +300,9 @@ def conditioning_at(prep: Prepared, eta_free: np.ndarray, scaling: np.ndarray | 
     Each as σmax/σmin (``cond_X``) and λmax/λmin of the normal matrix (``cond_X_eig``).
     ``cond_J_scaled`` uses ``scaling`` if given, else the thesis scaling.
     """
+    if rows_active(prep):
+        from .rows import conditioning_rows
+        return conditioning_rows(prep, eta_free, scaling)
     fm = prep.free_model
     mats = calibration_matrices(prep.kin, fm, eta_free, prep.Q, prep.y)
     mats["J_scaled"] = mats["J"] * scaling if scaling is not None else mats["J_thesis"]

@@ -14,6 +14,7 @@ import numpy as np
 
 from ..result import Status
 from .common import Options, Prepared, finish
+from .rows import rows_active
 
 __all__ = ["solve_ipopt", "build_ipopt"]
 
@@ -30,7 +31,8 @@ def build_ipopt(prep: Prepared, opts: Options, hessian: str = "exact", print_lev
     """
     if expand is None:
         expand = prep.M <= 5000
-    key = (prep.kin, prep.M, hashable(prep.y), hessian, opts.max_iter, opts.xtol, print_level, expand)
+    key = (prep.kin, prep.M, hashable(prep.y), hessian, opts.max_iter, opts.xtol, print_level, expand,
+           _rows_key(prep))
     hit = _SOLVERS.get(key)
     if hit is not None:
         return hit
@@ -39,6 +41,7 @@ def build_ipopt(prep: Prepared, opts: Options, hessian: str = "exact", print_lev
     eta = ca.MX.sym("eta", N)
     pos = kin.mapped("position", M)(ca.DM(prep.Q.T), eta)            # 3 × M
     e = ca.reshape(ca.DM(prep.P.T) - pos, 3 * M, 1)
+    e = _weighted_rows(prep, eta, e)
     f = 0.5 * ca.sumsqr(e)
     nlp = {"x": eta, "f": f}
     o = {"print_time": False, "expand": bool(expand), "ipopt": {"print_level": print_level, "max_iter": opts.max_iter,
@@ -58,6 +61,30 @@ def build_ipopt(prep: Prepared, opts: Options, hessian: str = "exact", print_lev
         _SOLVERS.clear()
     _SOLVERS[key] = solver
     return solver
+
+
+def _rows_key(prep: Prepared):
+    if not rows_active(prep):
+        return None
+    rows = prep.rows
+    return tuple(None if a is None else hashable(a) for a in (rows.pos_w(), rows.rot_w() if rows.joint else None,
+                                                              rows.Rm if rows.joint else None))
+
+
+def _weighted_rows(prep: Prepared, eta, e):
+    """The stacked rows of :mod:`.rows` as an MX expression: W_p e_pos, then W_r log(R_predᵀR_m)."""
+    if not rows_active(prep):
+        return e
+    rows, M = prep.rows, prep.M
+    w = rows.pos_w()
+    if w is not None:
+        e = ca.DM(w) * e
+    if rows.joint:
+        f = prep.kin.rot_log_function("eta", jacobian=False).map(M)
+        Rm_h = np.asarray(rows.Rm, float).transpose(1, 0, 2).reshape(3, 3 * M)
+        phi = ca.reshape(f(ca.DM(prep.Q.T), eta, ca.DM(Rm_h)), 3 * M, 1)
+        e = ca.vertcat(e, ca.DM(rows.rot_w()) * phi)
+    return e
 
 
 def hashable(a: np.ndarray) -> int:

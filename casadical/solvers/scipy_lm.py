@@ -10,11 +10,12 @@ from scipy.optimize import least_squares
 
 from ..result import Status
 from .common import Options, Prepared, finish
+from .rows import residual_jacobian, rows_active
 
 __all__ = ["solve_scipy_lm"]
 
 
-def solve_scipy_lm(prep: Prepared, opts: Options, x_scale="jac"):
+def solve_scipy_lm(prep: Prepared, opts: Options, x_scale="jac", loss: str = "linear", f_scale: float = 1.0):
     """Run MINPACK's Levenberg–Marquardt (via scipy) on a prepared problem.
 
     Parameters
@@ -22,13 +23,23 @@ def solve_scipy_lm(prep: Prepared, opts: Options, x_scale="jac"):
     x_scale : 'jac' or float or array
         Passed to ``least_squares`` (``'jac'`` = Moré's scaling, MINPACK's default).
 
+    loss, f_scale : str, float
+        A robust loss (scipy's own, per residual component; ``f_scale`` in
+        the units of the weighted rows). MINPACK's lm takes only the linear
+        loss, so a robust loss runs ``least_squares(method='trf')``.
+
     ``opts.max_iter`` bounds the residual evaluations (``max_nfev``), so
     scipy-lm never takes more iterations than the other solvers.
     """
     kin, Q, y = prep.kin, prep.Q, prep.y
     cache = {}
+    weighted = rows_active(prep)
 
     def fun(x):
+        if weighted:
+            e, Je = residual_jacobian(prep, x)
+            cache["x"], cache["J"] = x.copy(), -Je
+            return -e
         p, J = kin.jacobian_batch(x, Q)
         cache["x"], cache["J"] = x.copy(), J
         return p - y
@@ -36,14 +47,15 @@ def solve_scipy_lm(prep: Prepared, opts: Options, x_scale="jac"):
     def jac(x):
         if "x" in cache and np.array_equal(cache["x"], x):
             return cache["J"]
-        return kin.jacobian_batch(x, Q)[1]
+        return -residual_jacobian(prep, x)[1] if weighted else kin.jacobian_batch(x, Q)[1]
 
     t0 = time.perf_counter()
     history = []
     try:
-        sol = least_squares(fun, prep.eta0, jac=jac, method="lm", xtol=max(opts.xtol, 1e-15),
+        robust = {} if loss == "linear" else {"loss": loss, "f_scale": float(f_scale)}
+        sol = least_squares(fun, prep.eta0, jac=jac, method="trf" if robust else "lm", xtol=max(opts.xtol, 1e-15),
                             ftol=max(opts.ftol, 1e-15), gtol=max(opts.gtol, 1e-15),
-                            max_nfev=max(opts.max_iter, 1), x_scale=x_scale)
+                            max_nfev=max(opts.max_iter, 1), x_scale=x_scale, **robust)
     except (ValueError, np.linalg.LinAlgError) as exc:
         dt = time.perf_counter() - t0
         return finish(prep, "scipy-lm", prep.eta0.copy(), Status.FAILED, f"scipy least_squares failed: {exc}",
@@ -63,4 +75,4 @@ def solve_scipy_lm(prep: Prepared, opts: Options, x_scale="jac"):
     history.append({"iteration": int(sol.nfev), "cost": float(sol.cost), "step_norm": float("nan")})
     njev = int(sol.njev) if sol.njev is not None else 0
     return finish(prep, "scipy-lm", eta, status, message, njev, history, dt, nfev=int(sol.nfev), njev=njev,
-                  options={"x_scale": x_scale}, cost=float(sol.cost) if eta is sol.x else None)
+                  options={"x_scale": x_scale, "loss": loss}, cost=float(sol.cost) if eta is sol.x else None)

@@ -1,8 +1,8 @@
 """The standard method (Ives 1995, sec. 2.3): Gauss–Newton on all parameters at once.
 
-Rows are the position errors (eq. 2.12) or, with orientation data and a
-model whose first line says so, the six rows per pose of eq. 2.6
-(``T_c⁻¹ T_m − I``). Each iteration solves ``E = −J Δη`` (eq. 2.10) in the
+Rows are the position errors (eq. 2.12), weighted by 1/σ when σ is given,
+and with orientation rows (``--orientation joint``) also the rotation
+residuals log(R_predᵀR_meas) / σ_rot (:mod:`.rows`). Each iteration solves ``E = −J Δη`` (eq. 2.10) in the
 least-squares sense, optionally with the columns of J scaled:
 
 * ``scaling='none'`` — as is;
@@ -37,24 +37,14 @@ import scipy.linalg as sla
 
 from ..conditioning import column_norm_scaling, thesis_scaling
 from ..result import Status
-from .common import RANK_RTOL, Options, Prepared, _kinematics, finish, is_diverged
+from .common import RANK_RTOL, Options, Prepared, finish, is_diverged
+from .rows import residual_jacobian, rows_active
 
 __all__ = ["solve_standard", "SCALINGS", "LINEAR_SOLVERS", "PRECISIONS"]
 
 SCALINGS = ("none", "thesis", "column-norm", "optimal")
 LINEAR_SOLVERS = ("qr", "normal")
 PRECISIONS = ("float64", "float32")
-
-
-def _with_orientation(prep: Prepared) -> Prepared:
-    """The prepared problem extended by the tool rotations, for 6-row pose errors."""
-    orient = prep.extra.get("orientation_params", [])
-    if not orient or prep.Tm is None:
-        return prep
-    model = prep.model
-    free = prep.free | np.isin(model.names, orient)
-    fm = model.with_known([n for n, f in zip(model.names, free) if not f])
-    return replace(prep, free=free, free_model=fm, kin=_kinematics(fm))
 
 
 def _solve_step(A: np.ndarray, b: np.ndarray, linear_solver: str, dtype) -> tuple[np.ndarray, int, str]:
@@ -84,8 +74,8 @@ def _solve_step(A: np.ndarray, b: np.ndarray, linear_solver: str, dtype) -> tupl
 
 
 def solve_standard(prep: Prepared, opts: Options, scaling: str = "none", linear_solver: str = "qr",
-                   precision: str = "float64", use_orientation: bool = True):
-    """Run the standard method on a prepared problem."""
+                   precision: str = "float64"):
+    """Run the standard method on a prepared problem (rows as in ``prep.rows``)."""
     if scaling not in SCALINGS:
         raise ValueError(f"scaling must be one of {SCALINGS}, got {scaling!r}")
     if linear_solver not in LINEAR_SOLVERS:
@@ -96,14 +86,13 @@ def solve_standard(prep: Prepared, opts: Options, scaling: str = "none", linear_
     xtol, ftol = opts.xtol, opts.ftol
     if dtype is np.float32:  # single precision cannot resolve steps below ~1e-6 relative
         xtol, ftol = max(xtol, 1e-6), max(ftol, 1e-6)
-    p = _with_orientation(prep) if use_orientation else prep
-    pose_rows = p is not prep
+    p = prep
+    pose_rows = rows_active(prep)
     fm, kin, Q = p.free_model, p.kin, p.Q
 
     def residual_jac(eta):
         if pose_rows:
-            e, Je = kin.pose_errors(eta, Q, p.Tm)
-            return e, Je
+            return residual_jacobian(p, eta)
         pos, J = kin.jacobian_batch(eta, Q)
         return p.y - pos, -J
 
@@ -159,11 +148,11 @@ def solve_standard(prep: Prepared, opts: Options, scaling: str = "none", linear_
         if 0 <= dc <= ftol * max(cost, 1e-300):
             status, message = Status.CONVERGED_COST, f"relative cost change below tolerance after {it} iterations"
             break
-    extra = {"rows": "pose (eq. 2.6)" if pose_rows else "position (eq. 2.12)"}
-    if pose_rows:
-        extra["pose_cost"] = cost
+    joint = pose_rows and prep.rows.joint
+    extra = {"rows": ("weighted position + orientation" if joint else "weighted position") if pose_rows
+             else "position (eq. 2.12)"}
     res = finish(p, "standard", eta, status, message, it, history, time.perf_counter() - t0, nfev=nfev,
                  njev=njev, options={"scaling": scaling, "linear_solver": linear_solver, "precision": precision},
-                 extra=extra, scaling=None if (scaling == "none" or pose_rows) else last_D,
-                 cost=None if pose_rows else cost)  # position rows: ½eᵀe at eta is the common cost
+                 extra=extra, scaling=None if scaling == "none" else last_D,
+                 cost=cost)  # ½eᵀe of the rows solved, at eta
     return res

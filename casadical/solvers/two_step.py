@@ -20,7 +20,8 @@ import time
 import numpy as np
 
 from ..result import Status
-from .common import Options, Prepared, finish, is_diverged, min_norm_lstsq, project_out, separable_pieces
+from .common import Options, Prepared, finish, is_diverged, min_norm_lstsq, project_out
+from .rows import gram_fallback_note, separable, stacked_drc
 
 __all__ = ["solve_two_step"]
 
@@ -42,7 +43,10 @@ def solve_two_step(prep: Prepared, opts: Options, backend: str = "auto", chunk: 
     """
     if backend not in ("auto", "dense", "gram"):
         raise ValueError(f"backend must be 'auto', 'dense' or 'gram', got {backend!r}")
-    if backend in ("gram", "auto"):
+    want_gram = backend in ("gram", "auto")
+    # weighted/orientation rows: dense for now (auto chooses it; an explicit gram request gets a note)
+    note = gram_fallback_note(prep) if backend == "gram" else None
+    if want_gram and gram_fallback_note(prep) is None:
         from .streaming import two_step_gram
         return two_step_gram(prep, opts, chunk=chunk, workers=workers, warm_start=warm_start)
     fm, kin, Q, y = prep.free_model, prep.kin, prep.Q, prep.y
@@ -50,19 +54,19 @@ def solve_two_step(prep: Prepared, opts: Options, backend: str = "auto", chunk: 
     r, t = fm.split(prep.eta0)
     history = []
     status, message = Status.MAX_ITER, f"iteration limit {opts.max_iter} reached"
-    sp = separable_pieces(kin, fm, r, Q, y)
+    sp = separable(prep, r)
     cost = 0.5 * float(sp["rho"] @ sp["rho"])
     cost0 = cost
     history.append({"iteration": 0, "cost": cost, "step_norm": 0.0})
     nfev = njev = 1
     it = 0
     for it in range(1, opts.max_iter + 1):
-        Dm = kin.drc_batch(r, sp["t"], Q)
+        Dm = stacked_drc(prep, r, sp)
         njev += 1
         Jp = project_out(Dm, sp["Q"])
         dr, rank = min_norm_lstsq(Jp, sp["rho"])
         r_new = r + dr
-        sp_new = separable_pieces(kin, fm, r_new, Q, y)
+        sp_new = separable(prep, r_new)
         nfev += 1
         cost_new = 0.5 * float(sp_new["rho"] @ sp_new["rho"])
         step = float(np.linalg.norm(dr))
@@ -81,6 +85,10 @@ def solve_two_step(prep: Prepared, opts: Options, backend: str = "auto", chunk: 
             status, message = Status.CONVERGED_COST, f"relative cost change {abs(dc) / max(cost, 1e-300):.2e} below tolerance after {it} iterations"
             break
     eta = fm.join(r, sp["t"])
-    return finish(prep, "two-step", eta, status, message, it, history, time.perf_counter() - t0,
-                  nfev=nfev, njev=njev, options={"backend": "dense"},
-                  cost=0.5 * float(sp["rho"] @ sp["rho"]))  # ρ is the residual at (r, t(r))
+    res = finish(prep, "two-step", eta, status, message, it, history, time.perf_counter() - t0,
+                 nfev=nfev, njev=njev, options={"backend": "dense"},
+                 cost=0.5 * float(sp["rho"] @ sp["rho"]))  # ρ is the residual at (r, t(r))
+    if note:
+        res.warnings.append(note)
+        res.message += " | " + note
+    return res

@@ -22,6 +22,7 @@ import scipy.linalg as sla
 
 from ..result import Status
 from .common import Options, Prepared, finish, is_diverged, nielsen_update, project_out, separable_pieces
+from .rows import gram_fallback_note, separable, stacked_drc
 
 __all__ = ["solve_varpro", "golub_pereyra_jacobian", "kaufman_jacobian"]
 
@@ -42,17 +43,24 @@ def _rtw_function(kin) -> ca.Function:
     return f
 
 
-def kaufman_jacobian(kin, r, Q, y, sp=None):
-    """Kaufman's projected Jacobian of ρ(r) = −J_p, with the separable pieces."""
+def kaufman_jacobian(kin, r, Q, y, sp=None, prep=None):
+    """Kaufman's projected Jacobian of ρ(r) = −J_p, with the separable pieces.
+
+    With ``prep`` the weighted/orientation rows of ``prep.rows`` are used (:mod:`.rows`).
+    """
     if sp is None:
-        sp = separable_pieces(kin, kin.model, r, Q, y)
-    Dm = kin.drc_batch(r, sp["t"], Q)
+        sp = separable(prep, r) if prep is not None else separable_pieces(kin, kin.model, r, Q, y)
+    Dm = stacked_drc(prep, r, sp) if prep is not None else kin.drc_batch(r, sp["t"], Q)
     return -project_out(Dm, sp["Q"]), sp
 
 
-def golub_pereyra_jacobian(kin, r, Q, y, sp=None):
-    """Full Golub–Pereyra Jacobian of ρ(r) and the separable pieces."""
-    JK, sp = kaufman_jacobian(kin, r, Q, y, sp)
+def golub_pereyra_jacobian(kin, r, Q, y, sp=None, prep=None):
+    """Full Golub–Pereyra Jacobian of ρ(r) and the separable pieces.
+
+    The second term involves only the position rows (the orientation rows have
+    no t-coefficients): Σᵢ ∂(R_iᵀ wᵢ)/∂r with wᵢ = W_p ρ_pos,i.
+    """
+    JK, sp = kaufman_jacobian(kin, r, Q, y, sp, prep)
     M = Q.shape[0]
     f = _rtw_function(kin)
     key = ("rtw_map", M)
@@ -60,7 +68,7 @@ def golub_pereyra_jacobian(kin, r, Q, y, sp=None):
     if fmap is None:
         fmap = f.map(M)
         kin._maps[key] = fmap
-    G = fmap(np.asarray(r, float), Q.T, sp["rho"].reshape(M, 3).T).full()  # N_T × (N_R·M)
+    G = fmap(np.asarray(r, float), Q.T, sp.get("wrho_pos", sp["rho"])[:3 * M].reshape(M, 3).T).full()  # N_T × (N_R·M)
     NT, NR = kin.model.n_trans, kin.model.n_rot
     G = G.reshape(NT, M, NR).sum(axis=1)                     # Σ_i (∂R_iᵀ/∂r) ρ_i
     second = sp["Q"] @ sla.solve_triangular(sp["R"], G, trans="T")  # (R_B⁺)ᵀ G
@@ -88,14 +96,18 @@ def solve_varpro(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra",
         raise ValueError(f"jacobian must be 'golub-pereyra' or 'kaufman', got {jacobian!r}")
     if backend not in ("auto", "dense", "gram"):
         raise ValueError(f"backend must be 'auto', 'dense' or 'gram', got {backend!r}")
-    if damping == "lm" and backend in ("gram", "auto"):
+    want_gram = damping == "lm" and backend in ("gram", "auto")
+    # weighted/orientation rows: dense for now (auto chooses it; an explicit gram request gets a note)
+    note = gram_fallback_note(prep) if backend == "gram" else None
+    if want_gram and gram_fallback_note(prep) is None:
         from .streaming import varpro_gram
         return varpro_gram(prep, opts, jacobian=jacobian, chunk=chunk, workers=workers, lam0=lam0,
                            warm_start=warm_start)
     fm, kin, Q, y = prep.free_model, prep.kin, prep.Q, prep.y
     t0 = time.perf_counter()
     r, _ = fm.split(prep.eta0)
-    jfun = golub_pereyra_jacobian if jacobian == "golub-pereyra" else kaufman_jacobian
+    jf = golub_pereyra_jacobian if jacobian == "golub-pereyra" else kaufman_jacobian
+    jfun = lambda kin, r, Q, y, sp=None: jf(kin, r, Q, y, sp, prep)  # noqa: E731 - the prepared rows
     J, sp = jfun(kin, r, Q, y)
     cost = cost0 = 0.5 * float(sp["rho"] @ sp["rho"])
     history = [{"iteration": 0, "cost": cost, "step_norm": 0.0, "lambda": 0.0}]
@@ -124,7 +136,7 @@ def solve_varpro(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra",
             else:
                 dr = np.linalg.lstsq(J, -sp["rho"], rcond=1e-12)[0]
             r_new = r + dr
-            sp_new = separable_pieces(kin, fm, r_new, Q, y) if np.all(np.isfinite(r_new)) else None
+            sp_new = separable(prep, r_new) if np.all(np.isfinite(r_new)) else None
             nfev += 1
             cost_new = 0.5 * float(sp_new["rho"] @ sp_new["rho"]) if sp_new is not None else float("nan")
             bad = is_diverged(cost_new, cost0, r_new, opts)
@@ -160,6 +172,10 @@ def solve_varpro(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra",
             status, message = Status.CONVERGED_COST, f"relative cost change below tolerance after {it} iterations"
             break
     eta = fm.join(r, sp["t"])
-    return finish(prep, "varpro", eta, status, message, it, history, time.perf_counter() - t0,
-                  nfev=nfev, njev=njev, options={"jacobian": jacobian, "damping": damping},
-                  cost=0.5 * float(sp["rho"] @ sp["rho"]))
+    res = finish(prep, "varpro", eta, status, message, it, history, time.perf_counter() - t0,
+                 nfev=nfev, njev=njev, options={"jacobian": jacobian, "damping": damping},
+                 cost=0.5 * float(sp["rho"] @ sp["rho"]))
+    if note:
+        res.warnings.append(note)
+        res.message += " | " + note
+    return res

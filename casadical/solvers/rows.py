@@ -1,0 +1,378 @@
+"""Weighted measurement rows: positions and orientations in one least-squares problem.
+
+For M poses the residual is the stack
+
+    e(r, t) = [ W_p (y − R_B(r) t − c_B(r)) ]      3M position rows (1/σ_pos, per axis)
+              [ W_r φ(r)                    ]      3M orientation rows, φ = log(R_predᵀ R_meas)
+
+with W = diag(1/σ) and the cost Σ(e/σ)² / 2. The orientation rows depend on
+r only, so the problem stays separable: they are rows of the separable
+system whose t-coefficients are zero. ``t(r)`` is the weighted least-squares
+solution of the position rows, the projection P⊥ acts on the position rows
+only, and the orientation rows join the projected residual and J_p as they
+are. Written as "prediction" rows, the orientation block has A = 0 and
+c = −W_r φ(r), so the solvers' formulas (ρ = y − A t − c, J_p = P⊥ ∂(A t + c)/∂r)
+hold unchanged for the whole stack once the orthonormal factor of A is padded
+with zero rows.
+
+Without weights, robust weights or orientation rows every function here
+returns exactly what the position-only code returns (bit-identical results).
+Robust (IRLS) weights multiply a pose's rows by √w_i.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+import scipy.linalg as sla
+
+from ..data import Measurements
+from ..model import RobotModel
+
+__all__ = ["ORIENTATION_MODES", "Rows", "decide_orientation", "build_rows", "rows_active", "separable",
+           "stacked_drc", "residual_jacobian", "weighted_residual", "block_residuals", "mad_sigma",
+           "gram_fallback_note", "StackedKinematics", "DEFAULT_ANALYSIS_SIGMA"]
+
+ORIENTATION_MODES = ("joint", "separate", "none")
+#: σ (mm, rad) used by identifiability/design to combine rows when none is given:
+#: 1 mm ≙ 1 mrad, i.e. a 1 m lever arm
+DEFAULT_ANALYSIS_SIGMA = (1.0, 1e-3)
+
+
+@dataclass
+class Rows:
+    """The measurement model of a prepared problem.
+
+    Attributes
+    ----------
+    mode : {'joint', 'separate', 'none'}
+        How orientation data is used.
+    sp : ndarray (M, 3) or None
+        σ of the position rows, mm (None: unit weights, residuals in mm).
+    sr : ndarray (M, 3) or None
+        σ of the orientation rows, rad (joint/separate with orientation data).
+    Rm : ndarray (M, 3, 3) or None
+        Measured rotations (joint/separate).
+    sigma_given : bool
+        σ came from the user (flags or CSV columns); else estimated or absent.
+    sigma_note : str
+        Where σ came from, for messages.
+    robust : ndarray (M,) or None
+        √ of the IRLS weights per pose.
+    """
+
+    mode: str = "none"
+    sp: np.ndarray | None = None
+    sr: np.ndarray | None = None
+    Rm: np.ndarray | None = None
+    sigma_given: bool = False
+    sigma_note: str = ""
+    robust: np.ndarray | None = None
+
+    @property
+    def joint(self) -> bool:
+        return self.mode == "joint" and self.Rm is not None
+
+    @property
+    def needs_estimate(self) -> bool:
+        """Joint rows without σ: the mm/rad ratio must be estimated before solving."""
+        return self.joint and self.sr is None
+
+    def pos_w(self) -> np.ndarray | None:
+        """Effective position row weights (3M,) or None for unit weights."""
+        if self.sp is None and self.robust is None:
+            return None
+        w = np.ones((self.robust.size, 3)) if self.sp is None else 1.0 / self.sp
+        if self.robust is not None:
+            w = w * self.robust[:, None]
+        return w.ravel()
+
+    def rot_w(self) -> np.ndarray:
+        """Effective orientation row weights (3M,), joint mode."""
+        w = 1.0 / self.sr
+        if self.robust is not None:
+            w = w * self.robust[:, None]
+        return w.ravel()
+
+
+def rows_active(prep) -> bool:
+    """True if the problem has weights, robust weights or orientation rows."""
+    rows = getattr(prep, "rows", None)
+    return rows is not None and (rows.sp is not None or rows.robust is not None or rows.joint)
+
+
+def gram_fallback_note(prep) -> str | None:
+    """A note if a gram backend was asked for but the rows need the dense path."""
+    if not rows_active(prep):
+        return None
+    return ("the gram backend does not take weighted or orientation rows yet; solved with the dense backend")
+
+
+def decide_orientation(model: RobotModel, meas: Measurements, orientation: str | None) -> str:
+    """The orientation mode: ``joint`` by default when the model's measurement line marks
+    orientation as measured and the data has r11..r33, else ``none``."""
+    if orientation is None:
+        return "joint" if (model.has_orientation and meas.R is not None) else "none"
+    o = str(orientation).lower()
+    if o not in ORIENTATION_MODES:
+        raise ValueError(f"orientation must be one of {ORIENTATION_MODES}, got {orientation!r}")
+    if o != "none" and meas.R is None:
+        raise ValueError(f"{meas.source}: --orientation {o} needs measured rotations (columns r11..r33); "
+                         "the file has none: use --orientation none")
+    return o
+
+
+def _sigma(given_flag: float | None, per_row: np.ndarray | None, M: int, to_internal) -> tuple:
+    if given_flag is not None:
+        if not (np.isfinite(given_flag) and given_flag > 0):
+            raise ValueError(f"a standard deviation must be finite and > 0, got {given_flag!r}")
+        return to_internal(np.full((M, 3), float(given_flag))), "flag"
+    if per_row is not None:
+        return to_internal(np.asarray(per_row, float)), "columns"
+    return None, None
+
+
+def build_rows(meas: Measurements, mode: str, sigma_pos_mm: float | None = None,
+               sigma_rot_deg: float | None = None) -> Rows:
+    """Rows for ``meas``: σ from the flags (they win) or the CSV columns, in internal units."""
+    M = meas.M
+    sp, src_p = _sigma(sigma_pos_mm, meas.sigma_pos, M, lambda a: a)
+    sr, src_r = (None, None)
+    Rm = None
+    if mode != "none":
+        sr, src_r = _sigma(sigma_rot_deg, meas.sigma_rot, M, np.radians)
+        Rm = np.asarray(meas.R, float)
+    if mode == "joint" and (sp is None) != (sr is None):
+        raise ValueError("joint position and orientation rows need both σ_pos and σ_rot (or neither, "
+                         "to estimate their ratio from the data): give --sigma-pos MM and --sigma-rot DEG "
+                         "or the columns sigma_pos_mm and sigma_rot_deg")
+    given = sp is not None and (mode == "none" or sr is not None)
+    note = ""
+    if src_p or src_r:
+        note = f"σ from the {src_p or src_r} ({'per row' if (src_p or src_r) == 'columns' else 'all rows'})"
+    return Rows(mode, sp, sr, Rm, given, note)
+
+
+# ---------------------------------------------------------------------------
+# the separable pieces of the weighted stack
+
+def separable(prep, r: np.ndarray) -> dict:
+    """t(r) and the pieces of eq. 4.3–4.9 for the weighted stack (see the module docstring).
+
+    Keys: ``RB``/``cB`` (unweighted), ``t``, ``rho`` (whole stacked residual),
+    ``Q`` (orthonormal factor of W_p R_B padded with zero orientation rows),
+    ``R``, ``wrho_pos`` (W_p ρ_pos, for the Golub–Pereyra term) and, with
+    orientation rows, ``D_rot`` (their block of ∂(A t + c)/∂r).
+    """
+    from .common import separable_pieces
+
+    kin, Q, y = prep.kin, prep.Q, prep.y
+    if not rows_active(prep):
+        sp = separable_pieces(kin, prep.free_model, r, Q, y)
+        sp["wrho_pos"] = sp["rho"]
+        return sp
+    rows = prep.rows
+    RB, cB = kin.rc_batch(r, Q)
+    w = rows.pos_w()
+    A = RB if w is None else RB * w[:, None]
+    rhs = (y - cB) if w is None else w * (y - cB)
+    Qf, Rf = np.linalg.qr(A)
+    t = sla.solve_triangular(Rf, Qf.T @ rhs)
+    rho = rhs - A @ t
+    out = {"RB": RB, "cB": cB, "t": t, "rho": rho, "Q": Qf, "R": Rf, "wrho_pos": rho if w is None else w * rho}
+    if rows.joint:
+        phi, Jr = kin.rot_log_batch(r, Q, rows.Rm, wrt="r")
+        wr = rows.rot_w()
+        out["rho"] = np.concatenate([rho, wr * phi])
+        out["Q"] = np.vstack([Qf, np.zeros((phi.size, Qf.shape[1]))])
+        out["D_rot"] = -(wr[:, None] * Jr)
+    return out
+
+
+def stacked_drc(prep, r: np.ndarray, sp: dict) -> np.ndarray:
+    """∂(A t + c)/∂r of the weighted stack at (r, sp['t']) (position rows then orientation rows)."""
+    D = prep.kin.drc_batch(r, sp["t"], prep.Q)
+    if not rows_active(prep):
+        return D
+    w = prep.rows.pos_w()
+    if w is not None:
+        D = D * w[:, None]
+    if "D_rot" in sp:
+        D = np.vstack([D, sp["D_rot"]])
+    return D
+
+
+def residual_jacobian(prep, eta_free: np.ndarray, rows: Rows | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted stacked residual e (y − prediction) and ∂e/∂η over the free parameters."""
+    rows = prep.rows if rows is None else rows
+    p, J = prep.kin.jacobian_batch(eta_free, prep.Q)
+    e, Je = prep.y - p, -J
+    if rows is None:
+        return e, Je
+    w = rows.pos_w()
+    if w is not None:
+        e, Je = w * e, Je * w[:, None]
+    if rows.joint:
+        phi, Jphi = prep.kin.rot_log_batch(eta_free, prep.Q, rows.Rm)
+        wr = rows.rot_w()
+        e = np.concatenate([e, wr * phi])
+        Je = np.vstack([Je, wr[:, None] * Jphi])
+    return e, Je
+
+
+def weighted_residual(prep, eta_free: np.ndarray) -> np.ndarray:
+    """Weighted stacked residual without the Jacobian."""
+    e = prep.y - prep.kin.positions(eta_free, prep.Q).ravel()
+    rows = getattr(prep, "rows", None)
+    if rows is None:
+        return e
+    w = rows.pos_w()
+    if w is not None:
+        e = w * e
+    if rows.joint:
+        from ..rotations import so3_log
+        R = prep.kin.fk_batch(eta_free, prep.Q)[:, :3, :3]
+        e = np.concatenate([e, rows.rot_w() * so3_log(R, rows.Rm).ravel()])
+    return e
+
+
+def block_residuals(kin, model: RobotModel, eta: np.ndarray, meas: Measurements,
+                    with_rot: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """Unweighted per-pose residuals: positions (M, 3) mm and rotation vectors (M, 3) rad."""
+    from ..rotations import so3_log
+
+    Q = meas.q_internal(model)
+    T = kin.fk_batch(eta, Q)
+    ep = meas.p - T[:, :3, 3]
+    er = so3_log(T[:, :3, :3], meas.R) if (with_rot and meas.R is not None) else None
+    return ep, er
+
+
+def mad_sigma(e: np.ndarray) -> float:
+    """Robust σ of residual components: 1.4826 · median |e − median(e)|."""
+    e = np.asarray(e, float).ravel()
+    return float(1.4826 * np.median(np.abs(e - np.median(e)))) if e.size else float("nan")
+
+
+def with_rows(prep, rows: Rows, eta0_full: np.ndarray | None = None):
+    """A shallow copy of ``prep`` with other rows (and optionally another start)."""
+    kw = {"rows": rows}
+    if eta0_full is not None:
+        kw["eta0_full"] = np.asarray(eta0_full, float).copy()
+    return replace(prep, **kw)
+
+
+# ---------------------------------------------------------------------------
+# analysis: stacked rows for identifiability and design
+
+class StackedKinematics:
+    """A :class:`~casadical.kinematics.Kinematics` look-alike whose ``jacobian_batch``
+    returns weighted position and orientation rows, interleaved per pose (6 rows).
+
+    The orientation rows are the Jacobian of log(R(η)ᵀ R_m) at R_m = R(η), the
+    tool-frame angular Jacobian; they need no measured rotations, so candidate
+    sets work too. Everything else is delegated to the wrapped Kinematics.
+    """
+
+    def __init__(self, kin, sigma_pos_mm: float, sigma_rot_rad: float):
+        self._kin = kin
+        self.sigma = (float(sigma_pos_mm), float(sigma_rot_rad))
+        self.rows_per_pose = 6
+
+    def __getattr__(self, name):
+        return getattr(self._kin, name)
+
+    def jacobian_batch(self, eta, Q) -> tuple[np.ndarray, np.ndarray]:
+        p, J = self._kin.jacobian_batch(eta, Q)
+        R = self._kin.fk_batch(eta, Q)[:, :3, :3]
+        phi, Jr = self._kin.rot_log_batch(eta, Q, R)
+        M, N = R.shape[0], J.shape[1]
+        sp, sr = self.sigma
+        Js = np.concatenate([J.reshape(M, 3, N) / sp, Jr.reshape(M, 3, N) / sr], axis=1)
+        ps = np.concatenate([p.reshape(M, 3) / sp, phi.reshape(M, 3) / sr], axis=1)
+        return ps.ravel(), Js.reshape(6 * M, N)
+
+
+def conditioning_rows(prep, eta_free: np.ndarray, scaling: np.ndarray | None = None) -> dict[str, float]:
+    """Condition numbers (as :func:`~.common.conditioning_at`) of the weighted stacked rows."""
+    from ..conditioning import column_norm_scaling, condition_numbers, thesis_scaling
+    from .common import project_out
+
+    fm = prep.free_model
+    _, Je = residual_jacobian(prep, eta_free)
+    mats = {"J": Je, "J_thesis": Je * thesis_scaling(fm, eta_free), "J_colnorm": Je * column_norm_scaling(Je)}
+    if fm.n_rot and fm.n_trans:
+        r, _ = fm.split(eta_free)
+        sp = separable(prep, r)
+        mats["Jp"] = project_out(stacked_drc(prep, r, sp), sp["Q"])
+        w = prep.rows.pos_w()
+        mats["RB"] = sp["RB"] if w is None else sp["RB"] * w[:, None]
+    mats["J_scaled"] = Je * scaling if scaling is not None else mats["J_thesis"]
+    out = {}
+    for k, A in mats.items():
+        c = condition_numbers(A)
+        out[f"cond_{k}"] = c["sigma"]
+        out[f"cond_{k}_eig"] = c["eig"]
+    return out
+
+
+# ---------------------------------------------------------------------------
+# σ estimation and fit statistics
+
+#: floors of estimated σ (exact data would otherwise give zero weights' inverses)
+_SIGMA_FLOOR = (1e-9, 1e-12)
+
+
+def estimate_joint_sigmas(prep, solve_fn, robust: bool = False, rounds: int = 2) -> None:
+    """Joint rows without σ: estimate σ_pos and σ_rot from the residuals of joint fits.
+
+    Starts from 1 mm ≙ 1 mrad and re-estimates twice (variance components:
+    σ̂²_k = ‖e_k‖²/(m_k (1 − n/m)) per block k, or 1.4826·MAD for a robust
+    loss). Sets ``prep.rows.sp``/``sr`` in place, so every method solved on
+    this ``prep`` uses the same weights.
+    """
+    rows, M = prep.rows, prep.M
+    sp, sr = DEFAULT_ANALYSIS_SIGMA
+    for _ in range(rounds):
+        trial = replace(rows, sp=np.full((M, 3), sp), sr=np.full((M, 3), sr))
+        res = solve_fn(with_rows(prep, trial))
+        eta = res.eta[prep.free]
+        ep = prep.y - prep.kin.positions(eta, prep.Q).ravel()
+        from ..rotations import so3_log
+        er = so3_log(prep.kin.fk_batch(eta, prep.Q)[:, :3, :3], rows.Rm).ravel()
+        if robust:
+            sp, sr = mad_sigma(ep), mad_sigma(er)
+        else:
+            f = max(1.0 - prep.free.sum() / (6.0 * M), 1e-3)
+            sp, sr = float(np.sqrt(np.mean(ep ** 2) / f)), float(np.sqrt(np.mean(er ** 2) / f))
+        sp, sr = max(sp, _SIGMA_FLOOR[0]), max(sr, _SIGMA_FLOOR[1])
+    rows.sp, rows.sr = np.full((M, 3), sp), np.full((M, 3), sr)
+    rows.sigma_note = (f"σ not given: estimated from the residuals of the joint fit, σ_pos {sp:.3g} mm, "
+                       f"σ_rot {np.degrees(sr):.3g}° ({'1.4826·MAD' if robust else 'variance components'}); "
+                       "give --sigma-pos/--sigma-rot to fix them")
+    prep.messages.append(rows.sigma_note)
+
+
+def fit_statistics(prep, res) -> dict:
+    """χ² of the weighted rows at the solution, dof, χ²/dof (σ given) and outlier flags per pose."""
+    from .common import _kinematics
+    from .robust import flag_outliers
+    from ..rotations import so3_log
+
+    rows = prep.rows if prep.rows is not None else Rows()
+    out: dict = {}
+    if not np.all(np.isfinite(res.eta)):
+        return out
+    e = weighted_residual(with_rows(prep, replace(rows, robust=None)), res.eta[prep.free])
+    dof = int(e.size - prep.free.sum())
+    out.update(chi2=float(e @ e), dof=dof,
+               chi2_per_dof=float(e @ e) / dof if (rows.sigma_given and dof > 0) else float("nan"))
+    kin = _kinematics(prep.model)
+    T = kin.fk_batch(res.eta, prep.Q)
+    ep = prep.P - T[:, :3, 3]
+    er = so3_log(T[:, :3, :3], rows.Rm) if rows.Rm is not None else None
+    given = rows.sigma_given or rows.sp is not None
+    flags, info = flag_outliers(ep, er, rows.sp if given else None, rows.sr if given else None)
+    out.update(outliers=flags, n_outliers=int(flags.sum()), outlier_sigma=info)
+    return out
