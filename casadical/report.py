@@ -19,18 +19,36 @@ def position_errors(kin: Kinematics, model: RobotModel, eta: np.ndarray, meas: M
     return meas.p - kin.positions(eta, meas.q_internal(model))
 
 
-def _rot_errors_deg(kin: Kinematics, model: RobotModel, eta: np.ndarray, meas: Measurements) -> np.ndarray:
+def _rot_errors(kin: Kinematics, model: RobotModel, eta: np.ndarray, meas: Measurements) -> np.ndarray:
+    """Rotation residuals log(R_predᵀR_meas) (M, 3), rad."""
+    from .rotations import so3_log
     T = kin.fk_batch(eta, meas.q_internal(model))
-    Rrel = np.einsum("mji,mjk->mik", T[:, :3, :3], meas.R)
-    c = np.clip((np.trace(Rrel, axis1=1, axis2=2) - 1) / 2, -1, 1)
-    return np.degrees(np.arccos(c))
+    return so3_log(T[:, :3, :3], meas.R)
+
+
+def _sigma_rows(meas: Measurements, sigma_pos: float | None, sigma_rot: float | None):
+    sp = np.full((meas.M, 3), sigma_pos) if sigma_pos is not None else meas.sigma_pos
+    sr = np.full((meas.M, 3), sigma_rot) if sigma_rot is not None else meas.sigma_rot
+    return sp, (None if sr is None else np.radians(sr))
 
 
 def residual_table(results: list[CalibrationResult], model: RobotModel, kin: Kinematics,
-                   sets: dict[str, Measurements]) -> pd.DataFrame:
-    """Per-pose errors: method, set, pose, dx_mm, dy_mm, dz_mm, error_mm (and rot_error_deg)."""
+                   sets: dict[str, Measurements], sigma_pos: float | None = None,
+                   sigma_rot: float | None = None) -> pd.DataFrame:
+    """Per-pose errors: method, set, pose, dx_mm, dy_mm, dz_mm, error_mm, outlier (and rot_error_deg).
+
+    ``rot_error_deg`` is the geodesic angle of R_predᵀR_meas (atan2, accurate
+    near zero), present when the set has rotations and they were used (or the
+    model marks them as measured). ``outlier``: ‖e‖/σ̂ > √χ²₃(0.999) per pose
+    (:func:`casadical.solvers.robust.flag_outliers`), σ̂ = σ (flags ``sigma_pos`` mm /
+    ``sigma_rot`` deg or the set's sigma columns) else 1.4826·MAD; for the
+    calibration set the flags of the fit itself.
+    """
+    from .solvers.robust import flag_outliers
+
     frames = []
     for res in results:
+        use_rot = res.extra.get("orientation", "none") != "none" or model.has_orientation
         for name, meas in sets.items():
             if meas is None:
                 continue
@@ -38,8 +56,14 @@ def residual_table(results: list[CalibrationResult], model: RobotModel, kin: Kin
             df = pd.DataFrame({"method": res.method, "set": name, "pose": meas.pose,
                                "dx_mm": d[:, 0], "dy_mm": d[:, 1], "dz_mm": d[:, 2],
                                "error_mm": np.linalg.norm(d, axis=1)})
-            if meas.R is not None and model.has_orientation:
-                df["rot_error_deg"] = _rot_errors_deg(kin, model, res.eta, meas)
+            er = _rot_errors(kin, model, res.eta, meas) if (meas.R is not None and use_rot) else None
+            if er is not None:
+                df["rot_error_deg"] = np.degrees(np.linalg.norm(er, axis=1))  # = geodesic angle (atan2)
+            flags = res.extra.get("outliers") if name == "calibration" else None
+            if flags is None or len(flags) != meas.M:
+                sp, sr = _sigma_rows(meas, sigma_pos, sigma_rot)
+                flags, _ = flag_outliers(d, er, sp, sr if er is not None else None)
+            df["outlier"] = np.asarray(flags, bool)
             frames.append(df)
     return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
 
@@ -59,12 +83,20 @@ def summary_table(results: list[CalibrationResult], residuals: pd.DataFrame) -> 
         val = r[r["set"] == "validation"]["error_mm"].to_numpy() if len(r) else np.array([])
         cm, cr, cx = _stats(cal)
         vm, vr, vx = _stats(val)
+        rot = {}
+        for sname, key in (("calibration", "cal"), ("validation", "val")):
+            col = r[r["set"] == sname]["rot_error_deg"].dropna().to_numpy() if "rot_error_deg" in r else np.array([])
+            mean, _, mx = _stats(col)
+            rot[f"{key}_rot_mean_deg"], rot[f"{key}_rot_max_deg"] = mean, mx
+        n_out = int(r[r["set"] == "calibration"]["outlier"].sum()) if "outlier" in r else 0
         c = res.conditioning
         rows.append({
             "method": res.method, "scaling": res.options.get("scaling", "none"), "success": res.success,
             "status": res.status, "iterations": res.iterations, "cost_mm2": res.cost,
             "cal_mean_mm": cm, "cal_rms_mm": cr, "cal_max_mm": cx,
-            "val_mean_mm": vm, "val_rms_mm": vr, "val_max_mm": vx,
+            "val_mean_mm": vm, "val_rms_mm": vr, "val_max_mm": vx, **rot,
+            "orientation": res.extra.get("orientation", "none"), "loss": res.options.get("loss", "linear"),
+            "chi2_per_dof": res.extra.get("chi2_per_dof", np.nan), "n_outliers": n_out,
             "cond_J": c.get("cond_J", np.nan), "cond_J_scaled": c.get("cond_J_scaled", np.nan),
             "cond_Jp": c.get("cond_Jp", np.nan), "cond_RB": c.get("cond_RB", np.nan),
             "cond_J_eig": c.get("cond_J_eig", np.nan), "cond_J_scaled_eig": c.get("cond_J_scaled_eig", np.nan),

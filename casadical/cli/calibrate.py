@@ -13,7 +13,7 @@ from ..data import load_measurements
 from ..model import load_model
 from ..outputs import preflight
 from ..report import format_result, format_summary, parameters_table, residual_table, summary_table
-from ..solvers import METHODS, Options, prepare, solve_prepared
+from ..solvers import METHODS, Options, prepare, refit_without_outliers, solve_prepared
 from ..solvers.common import _kinematics
 
 __all__ = ["register", "run_calibration"]
@@ -25,38 +25,58 @@ def _std_errors(prep, res):
         from ..uncertainty import parameter_uncertainty
     except ImportError:  # pragma: no cover - module optional during development
         return None, None
-    eta_free = res.eta[prep.free]
-    e, J = prep.jacobian(eta_free)
-    unc = parameter_uncertainty(J, e, prep.free_model.names)
+    from ..solvers.rows import uncertainty_rows
+    e, J, free, names = uncertainty_rows(prep, res)  # weighted rows: every parameter, tool rotations too
+    unc = parameter_uncertainty(J, e, names)
     se = np.full(prep.model.n_params, np.nan)
-    se[prep.free] = np.asarray(unc.std_error, float)
+    se[free] = np.asarray(unc.std_error, float)
     se[prep.model.rot_index] = np.degrees(se[prep.model.rot_index])
     return se, unc
 
 
 def run_calibration(model_path: str, data_path: str, methods: list[str], validate: str | None = None,
-                    method_options: dict | None = None, opts: Options | None = None, progress=None):
-    """Calibrate with each method; returns (model, results, tables dict, uncertainties)."""
+                    method_options: dict | None = None, opts: Options | None = None, progress=None,
+                    fit: dict | None = None):
+    """Calibrate with each method; returns (model, results, tables dict, uncertainties).
+
+    ``fit``: ``orientation``, ``sigma_pos`` (mm), ``sigma_rot`` (deg), ``loss``,
+    ``f_scale``, ``reject_outliers`` (see :func:`casadical.solvers.calibrate`).
+    """
+    fit = dict(fit or {})
+    reject = bool(fit.pop("reject_outliers", False))
+    solve_kw = {k: fit.pop(k) for k in ("loss", "f_scale") if k in fit}
     model = load_model(model_path)
     cal = load_measurements(data_path, model)
     val = None
     if validate:
         val = load_measurements(validate, model)
     opts = opts or Options()
-    prep = prepare(model, cal, opts)
+    prep = prepare(model, cal, opts, **fit)
     kin = _kinematics(model)
+    subsets: dict = {}
     results, stderr, uncs = [], {}, {}
     for m in methods:
         if progress:
             progress(f"calibrating with {m} ...")
         kw = dict((method_options or {}).get(m, {}))
-        res = solve_prepared(prep, m, opts, **kw)
+        res = solve_prepared(prep, m, opts, **solve_kw, **kw)
+        used = prep
+        if reject:
+            def _prep(meas):
+                key = tuple(meas.pose)
+                if key not in subsets:
+                    subsets[key] = prepare(model, meas, opts, **fit)
+                return subsets[key]
+            res = refit_without_outliers(model, cal, res, _prep, lambda p: solve_prepared(p, m, opts, **solve_kw, **kw))
+            if res.extra.get("rejected_poses"):
+                used = subsets[tuple(cal.pose[~np.asarray(res.extra["outliers"], bool)])]
         results.append(res)
-        se, unc = _std_errors(prep, res) if res.success else (None, None)
+        se, unc = _std_errors(used, res) if res.success else (None, None)
         if se is not None:
             stderr[m] = se
             uncs[m] = unc
-    residuals = residual_table(results, model, kin, {"calibration": cal, "validation": val})
+    residuals = residual_table(results, model, kin, {"calibration": cal, "validation": val},
+                               sigma_pos=fit.get("sigma_pos"), sigma_rot=fit.get("sigma_rot"))
     tables = {
         "parameters": parameters_table(model, results, stderr),
         "residuals": residuals,
@@ -85,9 +105,11 @@ def _cmd_calibrate(args) -> int:
     inputs = [args.model, args.data] + ([args.validate] if args.validate else [])
     preflight(args.out, inputs)
     t0 = time.perf_counter()
+    fit = {"orientation": args.orientation, "sigma_pos": args.sigma_pos, "sigma_rot": args.sigma_rot,
+           "loss": args.loss, "f_scale": args.f_scale, "reject_outliers": args.reject_outliers}
     model, results, tables, uncs = run_calibration(
         args.model, args.data, methods, args.validate, mo, opts,
-        progress=lambda s: print(s, file=sys.stderr, flush=True))
+        progress=lambda s: print(s, file=sys.stderr, flush=True), fit=fit)
     print(f"model {model.source}: {model.n_params} parameters (N_R = {model.n_rot}, N_T = {model.n_trans}); "
           f"data {args.data}")
     for r in results:
@@ -126,4 +148,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="casadical_out", metavar="DIR", help="output folder (default: casadical_out)")
     p.add_argument("--max-iter", type=int, default=100)
     p.add_argument("--allow-failure", action="store_true", help="write results even if a method did not converge")
+    add_fit_arguments(p)
+    p.add_argument("--loss", default="linear", choices=["linear", "huber", "soft_l1", "soft-l1", "cauchy"],
+                   help="robust loss (IRLS in the separable solvers; scipy-lm uses scipy's own)")
+    p.add_argument("--f-scale", type=float, default=None, metavar="F",
+                   help="loss scale: σ units when σ is given, mm otherwise (default 2.5 σ̂)")
+    p.add_argument("--reject-outliers", action="store_true",
+                   help="refit without the poses flagged as outliers (‖e‖/σ̂ > 4.03), same loss")
     p.set_defaults(func=_cmd_calibrate)
+
+
+def add_fit_arguments(p: argparse.ArgumentParser) -> None:
+    """--orientation, --sigma-pos, --sigma-rot (calibrate, identifiability, design)."""
+    p.add_argument("--orientation", default=None, choices=["joint", "separate", "none"],
+                   help="use measured rotations r11..r33 jointly with positions (default when the model's first "
+                        "line marks orientation as measured and the data has them), in the separate sec. 4.3 "
+                        "step, or not at all (default otherwise)")
+    p.add_argument("--sigma-pos", type=float, default=None, metavar="MM",
+                   help="standard deviation of x, y, z (mm); default: column sigma_pos_mm or unit weights")
+    p.add_argument("--sigma-rot", type=float, default=None, metavar="DEG",
+                   help="standard deviation of each axis of the rotation residual log(R_predᵀR_meas) (deg)")

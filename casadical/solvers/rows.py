@@ -361,7 +361,7 @@ def fit_statistics(prep, res) -> dict:
     from ..rotations import so3_log
 
     rows = prep.rows if prep.rows is not None else Rows()
-    out: dict = {}
+    out: dict = {"orientation": prep.extra.get("orientation", "none"), "sigma_note": rows.sigma_note}
     if not np.all(np.isfinite(res.eta)):
         return out
     e = weighted_residual(with_rows(prep, replace(rows, robust=None)), res.eta[prep.free])
@@ -376,3 +376,35 @@ def fit_statistics(prep, res) -> dict:
     flags, info = flag_outliers(ep, er, rows.sp if given else None, rows.sr if given else None)
     out.update(outliers=flags, n_outliers=int(flags.sum()), outlier_sigma=info)
     return out
+
+
+def uncertainty_rows(prep, res) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
+    """Weighted rows (e, ∂e/∂η), free mask over the model and free names at ``res``, for standard errors.
+
+    Uses the final robust weights, and in separate mode adds the orientation
+    rows and the tool rotations (σ as given, else each block's RMS residual),
+    so every identified parameter, the tool rotations included, gets one.
+    """
+    from .common import _kinematics
+
+    rows = prep.rows if prep.rows is not None else Rows()
+    w = res.extra.get("robust", {}).get("weights")
+    rows_u = replace(rows, robust=None if w is None else np.sqrt(w))
+    orient = prep.extra.get("orientation_params", [])
+    p = with_rows(prep, rows_u)
+    if orient and rows.Rm is not None:
+        model = prep.model
+        free = prep.free | np.isin(model.names, orient)
+        fm = model.with_known([n for n, f in zip(model.names, free) if not f])
+        kin = _kinematics(fm)
+        sp, sr = rows.sp, rows.sr
+        if sp is None or sr is None:
+            T = kin.fk_batch(res.eta[free], prep.Q)
+            from ..rotations import so3_log
+            ep = prep.P - T[:, :3, 3]
+            er = so3_log(T[:, :3, :3], rows.Rm)
+            sp = np.full((prep.M, 3), max(float(np.sqrt(np.mean(ep ** 2))), _SIGMA_FLOOR[0])) if sp is None else sp
+            sr = np.full((prep.M, 3), max(float(np.sqrt(np.mean(er ** 2))), _SIGMA_FLOOR[1])) if sr is None else sr
+        p = replace(prep, free=free, free_model=fm, kin=kin, rows=replace(rows_u, mode="joint", sp=sp, sr=sr))
+    e, J = residual_jacobian(p, res.eta[p.free])
+    return e, J, p.free, list(p.free_model.names)
