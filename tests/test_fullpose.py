@@ -1,0 +1,228 @@
+"""Full-pose, weighted and robust identification (issue 14)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import warnings
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy.spatial.transform import Rotation
+
+import casadical as cc
+from casadical.rotations import geodesic_angle, so3_log
+from casadical.solvers import METHODS, Options, calibrate, prepare
+from casadical.solvers.robust import OUTLIER_THRESHOLD, flag_outliers, loss_rho
+from casadical.synthetic import simulate_measurements
+
+MODEL = cc.problems.problems_dir() / "puma560" / "model_orientation.txt"
+
+
+def _truth(model, seed=1):
+    rng = np.random.default_rng(seed)
+    eta = model.eta_nominal.copy()
+    eta[model.rot_index] += rng.normal(0, np.radians(0.1), model.n_rot)
+    eta[model.trans_index] += rng.normal(0, 0.5, model.n_trans)
+    return eta
+
+
+@pytest.fixture(scope="module")
+def arm():
+    model = cc.load_model(MODEL)
+    return model, _truth(model)
+
+
+def _quiet(fn, *a, **k):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return fn(*a, **k)
+
+
+def test_geodesic_angle_of_a_tiny_rotation_is_exact():
+    theta_deg = 1e-4
+    axis = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    R = Rotation.from_rotvec(np.radians(theta_deg) * axis).as_matrix()
+    base = Rotation.from_euler("xyz", [10, -40, 75], degrees=True).as_matrix()
+    got = np.degrees(geodesic_angle(base, base @ R))
+    assert abs(got - theta_deg) < 1e-9
+    np.testing.assert_allclose(so3_log(base, base @ R), np.radians(theta_deg) * axis, rtol=1e-7, atol=1e-20)
+    # the arccos formula it replaces is off by far more at this angle
+    c = (np.trace(base.T @ base @ R) - 1) / 2
+    assert abs(np.degrees(np.arccos(min(c, 1.0))) - theta_deg) > 1e-9
+    # large angles too
+    R2 = Rotation.from_rotvec([0.0, 2.5, 0.0]).as_matrix()
+    assert abs(geodesic_angle(np.eye(3), R2) - 2.5) < 1e-13
+
+
+def test_rotation_log_jacobian_matches_finite_differences(arm):
+    model, eta = arm
+    kin = cc.Kinematics(model)
+    rng = np.random.default_rng(3)
+    Q = model.joints_to_internal(rng.uniform(-90, 90, (4, model.n_joints)))
+    Rm = kin.fk_batch(eta, Q)[:, :3, :3] @ Rotation.from_rotvec(rng.normal(0, 0.01, (4, 3))).as_matrix()
+    x = eta + rng.normal(0, 1e-3, eta.size)
+    phi, J = kin.rot_log_batch(x, Q, Rm)
+    np.testing.assert_allclose(phi, so3_log(kin.fk_batch(x, Q)[:, :3, :3], Rm).ravel(), atol=1e-14)
+    h = 1e-6
+    fd = np.column_stack([(kin.rot_log_batch(x + h * e, Q, Rm)[0] - kin.rot_log_batch(x - h * e, Q, Rm)[0]) / (2 * h)
+                          for e in np.eye(x.size)])
+    assert np.abs(fd - J).max() < 1e-8
+    assert np.any(np.abs(J[:, model.rot_index]) > 1e-3)
+    # at R_m = R_pred (θ = 0) values and derivatives stay finite
+    phi0, J0 = kin.rot_log_batch(x, Q, kin.fk_batch(x, Q)[:, :3, :3])
+    assert np.all(np.isfinite(J0)) and np.abs(phi0).max() < 1e-14
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_noise_free_full_pose_recovers_truth(arm, method):
+    model, eta = arm
+    data = simulate_measurements(model, 30, seed=2, eta=eta)
+    res = _quiet(calibrate, model, data, method, sigma_pos=0.02, sigma_rot=0.005)
+    assert res.success, res.message
+    assert res.extra["orientation"] == "joint"
+    err = model.eta_to_file_units(res.eta) - model.eta_to_file_units(eta)
+    assert np.abs(err).max() < 1e-8, (method, np.abs(err).max())
+    for n in model.tool_rotation_names:  # the 100° tool-frame offset and its perturbation
+        assert abs(res.parameter(n) - eta[model.names.index(n)]) < 1e-10
+
+
+def test_noisy_full_pose_all_methods_same_weighted_optimum(arm):
+    model, eta = arm
+    data = simulate_measurements(model, 60, seed=4, eta=eta, noise_mm=0.02, noise_rot_deg=0.005, noise="gaussian")
+    prep = _quiet(prepare, model, data, Options(), sigma_pos=0.02, sigma_rot=0.005)
+    from casadical.solvers import solve_prepared
+    res = {m: _quiet(solve_prepared, prep, m) for m in METHODS}
+    ref = res["varpro"]
+    for m, r in res.items():
+        assert r.success, (m, r.message)
+        assert abs(r.cost / ref.cost - 1) < 1e-8, (m, r.cost, ref.cost)
+        assert np.abs(r.eta - ref.eta).max() < 1e-6, m
+    # statistically consistent: χ²/dof near 1 with the true σ (dof ≈ 330)
+    assert 0.75 < ref.extra["chi2_per_dof"] < 1.3
+    # joint weighted beats position-only on the parameters
+    pos = _quiet(calibrate, model, data, "two-step", orientation="none")
+    sep = _quiet(calibrate, model, data, "two-step", orientation="separate", sigma_pos=0.02, sigma_rot=0.005)
+    rot = model.rot_index[:-3]  # joint rotations (the tool ones are not seen by positions)
+    e_joint = np.abs(ref.eta - eta)[rot].max()
+    assert e_joint < np.abs(pos.eta - eta)[rot].max()
+    assert np.abs(sep.eta - eta)[rot].max() == pytest.approx(np.abs(pos.eta - eta)[rot].max(), rel=1e-6)
+
+
+def test_weights_are_row_scaling_and_columns_load(tmp_path, arm):
+    model, eta = arm
+    data = simulate_measurements(model, 25, seed=6, eta=eta, noise_mm=0.02, noise_rot_deg=0.005, noise="gaussian")
+    data.sigma_pos = np.full((25, 3), 0.02)
+    data.sigma_pos[:5] = 0.2  # five poses ten times noisier
+    data.sigma_rot = np.full((25, 3), 0.005)
+    path = tmp_path / "d.csv"
+    cc.write_measurements(data, path)
+    back = cc.load_measurements(path, model)
+    np.testing.assert_allclose(back.sigma_pos, data.sigma_pos)
+    a = _quiet(calibrate, model, back, "two-step")
+    assert "columns" in " ".join(a.warnings)
+    b = _quiet(calibrate, model, back, "standard")
+    assert abs(a.cost / b.cost - 1) < 1e-9
+    flat = _quiet(calibrate, model, back, "two-step", sigma_pos=0.02, sigma_rot=0.005)  # flags win over columns
+    assert abs(flat.cost / a.cost - 1) > 1e-3
+    bad = path.read_text().replace("sigma_x_mm", "sigma_pos_mm", 1)
+    path.write_text(bad)
+    with pytest.raises(cc.DataError, match="not both"):
+        cc.load_measurements(path, model)
+
+
+def test_joint_without_sigma_estimates_the_ratio(arm):
+    model, eta = arm
+    data = simulate_measurements(model, 60, seed=8, eta=eta, noise_mm=0.02, noise_rot_deg=0.005, noise="gaussian")
+    res = _quiet(calibrate, model, data, "two-step")
+    note = [w for w in res.warnings if "estimated" in w]
+    assert note and np.isnan(res.extra["chi2_per_dof"])
+    with pytest.raises(ValueError, match="both"):
+        calibrate(model, data, "two-step", sigma_pos=0.02)
+
+
+def _gross(data, frac, seed):
+    rng = np.random.default_rng(seed)
+    M = data.M
+    idx = np.sort(rng.choice(M, max(1, int(round(frac * M))), replace=False))
+    d = rng.normal(size=(idx.size, 3))
+    d *= (rng.uniform(5, 20, idx.size) / np.linalg.norm(d, axis=1))[:, None]
+    bad = cc.Measurements(data.q, data.p.copy(), data.R, None, "gross")
+    bad.p[idx] += d
+    return bad, idx
+
+
+def test_robust_losses_with_five_percent_gross_errors():
+    model = cc.load_model(cc.problems.problems_dir() / "puma560" / "model.txt")
+    eta = _truth(model, 5)
+    clean = simulate_measurements(model, 80, seed=11, eta=eta, noise_mm=0.02, noise="gaussian")
+    val = simulate_measurements(model, 200, seed=12, eta=eta)
+    bad, idx = _gross(clean, 0.05, 13)
+    kin = cc.Kinematics(model)
+
+    def val_err(res):
+        return float(np.mean(np.linalg.norm(val.p - kin.positions(res.eta, val.q_internal(model)), axis=1)))
+
+    ref = val_err(_quiet(calibrate, model, clean, "two-step"))
+    lin = _quiet(calibrate, model, bad, "two-step")
+    assert val_err(lin) > 3 * ref  # the gross errors do spoil a plain fit
+    for loss in ("huber", "cauchy"):
+        for method in ("two-step", "varpro"):
+            res = _quiet(calibrate, model, bad, method, loss=loss, sigma_pos=0.02)
+            assert res.success, res.message
+            assert val_err(res) < 1.2 * ref, (loss, method, val_err(res), ref)
+            assert list(np.flatnonzero(res.extra["outliers"])) == list(idx), (loss, method)
+    # without σ the MAD scale finds them too; rejection refits without them
+    res = _quiet(calibrate, model, bad, "two-step", loss="soft-l1", reject_outliers=True)
+    assert res.extra["rejected_poses"] == [int(p) for p in bad.pose[idx]]
+    assert val_err(res) < 1.2 * ref
+
+
+def test_loss_and_flag_helpers():
+    z = np.array([0.0, 0.5, 4.0])
+    r, d = loss_rho(z, "huber")
+    np.testing.assert_allclose(r, [0, 0.5, 3.0])
+    np.testing.assert_allclose(d, [1, 1, 0.5])
+    assert abs(OUTLIER_THRESHOLD - 4.03) < 0.01
+    ep = np.zeros((10, 3))
+    ep[3] = [0.0, 0.0, 0.5]
+    flags, info = flag_outliers(ep + 1e-3 * np.arange(30).reshape(10, 3) % 0.003, None, np.full((10, 3), 0.01))
+    assert list(np.flatnonzero(flags)) == [3]
+    with pytest.raises(ValueError, match="loss"):
+        calibrate(cc.gmf_theoretical(M=10, seed=0).model, cc.gmf_theoretical(M=10, seed=0).data, loss="l2")
+
+
+def test_gram_backend_falls_back_to_dense_with_a_note(arm):
+    model, eta = arm
+    data = simulate_measurements(model, 20, seed=9, eta=eta)
+    res = _quiet(calibrate, model, data, "two-step", backend="gram", sigma_pos=0.02, sigma_rot=0.005)
+    assert res.success and any("dense backend" in w for w in res.warnings)
+
+
+def test_cli_full_pose_outputs(tmp_path, arm, cli_env=None):
+    model, eta = arm
+    cal = simulate_measurements(model, 30, seed=21, eta=eta, noise_mm=0.02, noise_rot_deg=0.005, noise="gaussian")
+    val = simulate_measurements(model, 20, seed=22, eta=eta)
+    cc.write_measurements(cal, tmp_path / "cal.csv")
+    cc.write_measurements(val, tmp_path / "val.csv")
+    import os
+    env = dict(os.environ, PYTHONPATH=str(cc.problems.problems_dir().parent))
+    for orient in ("joint", "separate"):
+        out = tmp_path / orient
+        p = subprocess.run([sys.executable, "-m", "casadical", "calibrate", str(MODEL), str(tmp_path / "cal.csv"),
+                            "--validate", str(tmp_path / "val.csv"), "--method", "all", "--orientation", orient,
+                            "--sigma-pos", "0.02", "--sigma-rot", "0.005", "--out", str(out)],
+                           capture_output=True, text=True, env=env)
+        assert p.returncode == 0, p.stderr
+        s = pd.read_csv(out / "summary.csv")
+        for c in ("cal_rot_mean_deg", "cal_rot_max_deg", "val_rot_mean_deg", "val_rot_max_deg",
+                  "chi2_per_dof", "n_outliers"):
+            assert c in s and s[c].notna().all(), c
+        assert np.isfinite(s["cond_J"]).all()
+        r = pd.read_csv(out / "residuals.csv")
+        assert r["outlier"].dtype == bool and "rot_error_deg" in r
+        par = pd.read_csv(out / "parameters.csv")
+        se = [c for c in par if c.startswith("std_error")]
+        tool = par[par["name"].isin(model.tool_rotation_names)]
+        assert np.isfinite(tool[se].to_numpy()).all() and (tool[se].to_numpy() > 0).all()
