@@ -40,3 +40,15 @@ def gmf_model():
 def arm7_model():
     """The 7-joint arm defined for casadical."""
     return load_model(PROBLEMS / "arm7" / "model.txt")
+
+
+@pytest.fixture(scope="session")
+def dask_cluster():
+    """A Dask ``LocalCluster`` with 2 worker processes (1 thread each), shared by the tests that need one."""
+    distributed = pytest.importorskip("distributed")
+    cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                       dashboard_address=None, silence_logs=40)
+    try:
+        yield cluster
+    finally:
+        cluster.close()

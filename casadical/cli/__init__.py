@@ -18,6 +18,7 @@ __all__ = ["main", "build_parser", "install_signal_handlers", "Terminated", "os_
 COMMAND_MODULES = (
     "casadical.cli.basic",
     "casadical.cli.calibrate",
+    "casadical.cli.fleet",
     "casadical.cli.codegen",
     "casadical.cli.analysis",
     "casadical.cli.compare",

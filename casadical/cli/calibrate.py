@@ -16,7 +16,7 @@ from ..report import format_result, format_summary, parameters_table, residual_t
 from ..solvers import METHODS, Options, prepare, refit_without_outliers, solve_prepared
 from ..solvers.common import _kinematics
 
-__all__ = ["register", "run_calibration"]
+__all__ = ["register", "run_calibration", "calibration_tables", "write_outputs"]
 
 
 def _std_errors(prep, res):
@@ -50,6 +50,17 @@ def run_calibration(model_path: str, data_path: str, methods: list[str], validat
     val = None
     if validate:
         val = load_measurements(validate, model)
+    results, tables, uncs = calibration_tables(model, cal, val, methods, method_options, opts, progress)
+    return model, results, tables, uncs
+
+
+def calibration_tables(model, cal, val, methods: list[str], method_options: dict | None = None,
+                       opts: Options | None = None, progress=None):
+    """Calibrate loaded ``model`` on ``cal`` with each method; returns (results, tables dict, uncertainties).
+
+    The computation of ``calibrate`` without file reading, so ``calibrate-many``
+    can run it on a worker with data sent by value.
+    """
     opts = opts or Options()
     prep = prepare(model, cal, opts, **fit)
     kin = _kinematics(model)
@@ -82,7 +93,7 @@ def run_calibration(model_path: str, data_path: str, methods: list[str], validat
         "residuals": residuals,
         "summary": summary_table(results, residuals),
     }
-    return model, results, tables, uncs
+    return results, tables, uncs
 
 
 def write_outputs(out: Path, tables: dict, uncs: dict, inputs=()) -> list[Path]:

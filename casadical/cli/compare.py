@@ -37,6 +37,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--replot", action="store_true",
                    help="do not run: redo the plots and solver_comparison.md from the CSV in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                   help="run on a Dask cluster (tcp://HOST:PORT; needs casadical[distributed]) "
+                        "instead of local processes")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -59,7 +62,8 @@ def run(args: argparse.Namespace) -> int:
         print("rewrote " + ", ".join(str(f) for f in files))
         return 0
     print(design.describe(), file=sys.stderr)
-    df = run_study(design, jobs=args.jobs, progress=not args.no_progress, only_seed=args.only_seed)
+    df = run_study(design, jobs=args.jobs, progress=not args.no_progress, only_seed=args.only_seed,
+                   scheduler=args.scheduler)
     if args.only_seed is not None:
         cols = ["robot", "arm", "init_rot_err_deg", "init_trans_err_mm", "noise_mm", "n_poses", "replicate",
                 "method", "reached_global", "success", "status", "iterations", "cost_mm2", "ref_cost_mm2",

@@ -61,6 +61,7 @@ import pandas as pd
 from ..data import Measurements
 from ..model import RobotModel, load_model
 from ..problems import problems_dir
+from ..executor import run_unordered
 from ..progress import Progress, format_duration
 from ..solvers import Options, Prepared, prepare, solve_prepared
 from ..synthetic import simulate_measurements
@@ -518,7 +519,7 @@ def limit_blas_threads(n: int = 1) -> bool:
 
 
 def run_study(design: Design, jobs: int = -1, progress: bool = True, only_seed: int | None = None,
-              stream=None) -> pd.DataFrame:
+              stream=None, scheduler=None) -> pd.DataFrame:
     """Run a design; one row per (data set, start, method).
 
     Parameters
@@ -530,6 +531,8 @@ def run_study(design: Design, jobs: int = -1, progress: bool = True, only_seed: 
         Show a progress bar on ``stream`` (default stderr).
     only_seed : int, optional
         Run only the start(s) with this seed (see the ``seed`` column).
+    scheduler : str or distributed.Client, optional
+        Run on this Dask cluster instead of local processes (:mod:`casadical.executor`).
 
     Returns
     -------
@@ -545,18 +548,11 @@ def run_study(design: Design, jobs: int = -1, progress: bool = True, only_seed: 
     rows: list[dict[str, Any]] = []
     bar = Progress(total, f"compare ({design.name})", stream=stream, enabled=progress)
     try:
-        if jobs == 1 or len(tasks) <= 1:
-            for t in tasks:
-                out = run_dataset(t)
-                rows.extend(out)
-                bar.update(len(out))
-        else:
-            from joblib import Parallel, delayed
-
-            par = Parallel(n_jobs=jobs, return_as="generator_unordered", batch_size=1, pre_dispatch="all")
-            for out in par(delayed(run_dataset)(t) for t in tasks):
-                rows.extend(out)
-                bar.update(len(out))
+        for done in run_unordered(run_dataset, tasks, jobs=jobs, scheduler=scheduler):
+            if done.error:  # the executor lost the task (run_dataset itself never raises)
+                raise RuntimeError(f"data set {done.index} of the {design.name} design was lost: {done.error}")
+            rows.extend(done.value)
+            bar.update(len(done.value))
     finally:
         bar.close()
     df = pd.DataFrame(rows, columns=list(COLUMNS))

@@ -1,0 +1,426 @@
+"""Fleet calibration: many robots, each with its own model and measurements, in one batch.
+
+A manifest CSV has one row per robot::
+
+    robot_id,model,calibration,validation,method,options
+    cell1-r01,r01/model.txt,r01/cal.csv,r01/val.csv,,
+    cell1-r02,r02/model.txt,r02/cal.csv,,varpro,max_iter=50;jacobian=kaufman
+
+Paths are absolute or relative to the manifest's folder; ``validation``,
+``method`` (default: the command's ``--method``) and ``options``
+(``key=value;key=value`` with calibrate's option names) may be empty or
+absent. :func:`run_fleet` writes ``DIR/fleet_summary.csv`` (one row per robot)
+and ``DIR/<robot_id>/`` laid out as ``casadical calibrate`` lays out its folder,
+plus ``fleet.json``: the hash of the robot's inputs, options and casadical
+version, with its summary row. A rerun skips every robot whose ``fleet.json``
+matches (``force=True`` redoes them), so an interrupted batch resumes.
+
+One robot's failure (bad data, no convergence, a crash) is a row saying why;
+the batch goes on. The files are read here, once, and the loaded model and
+measurements travel to the workers by value (:mod:`casadical.executor`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import inspect
+import json
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from .data import Measurements, load_measurements, write_measurements
+from .model import RobotModel, load_model, write_model
+
+__all__ = ["FleetError", "RobotEntry", "read_manifest", "run_fleet", "calibrate_robot", "parse_options",
+           "SUMMARY_COLUMNS", "write_synthetic_fleet"]
+
+#: columns of fleet_summary.csv
+SUMMARY_COLUMNS = ("robot_id", "method", "success", "status", "iterations", "cal_rms_mm", "val_mean_mm",
+                   "val_max_mm", "warnings", "message", "time_s", "run")
+RECORD = "fleet.json"
+_SAFE_ID = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
+_REQUIRED = ("robot_id", "model", "calibration")
+_OPTIONAL = ("validation", "method", "options")
+
+
+class FleetError(ValueError):
+    """A manifest that cannot be run; the message names the file, line and column."""
+
+
+@dataclass(frozen=True)
+class RobotEntry:
+    """One manifest row, paths resolved."""
+
+    robot_id: str
+    model: Path
+    calibration: Path
+    validation: Path | None
+    method: str
+    options: dict[str, Any]
+    line: int
+
+    @property
+    def inputs(self) -> list[Path]:
+        return [self.model, self.calibration] + ([self.validation] if self.validation else [])
+
+    def digest(self) -> str:
+        """Hash of the input files' bytes, the method, the options and casadical's version."""
+        from . import __version__
+
+        h = hashlib.sha256()
+        h.update(json.dumps({"casadical": __version__, "robot_id": self.robot_id, "method": self.method,
+                             "options": self.options}, sort_keys=True, default=str).encode())
+        for p in (self.model, self.calibration, self.validation):
+            h.update(b"\0" + (hashlib.sha256(p.read_bytes()).digest() if p else b"-"))
+        return h.hexdigest()
+
+
+@dataclass
+class RobotTask:
+    """What a worker needs for one robot: everything by value, no paths to re-read."""
+
+    robot_id: str
+    model: RobotModel
+    cal: Measurements
+    val: Measurements | None
+    method: str
+    options: dict[str, Any]
+
+
+@dataclass
+class RobotOutcome:
+    """A worker's answer: the summary row, and calibrate's tables when it converged."""
+
+    row: dict[str, Any]
+    tables: dict[str, pd.DataFrame] | None = None
+    uncs: dict = field(default_factory=dict)
+
+
+# ------------------------------------------------------------------------------------------------ manifest
+
+def _value(text: str) -> Any:
+    low = text.strip().lower()
+    if low in ("true", "false"):
+        return low == "true"
+    for conv in (int, float):
+        try:
+            return conv(text)
+        except ValueError:
+            pass
+    return text.strip()
+
+
+def _accepted_options(method: str) -> set[str]:
+    from .solvers import _SOLVE, Options
+
+    params = inspect.signature(_SOLVE[method]).parameters
+    own = {n for n, p in params.items() if p.kind == p.KEYWORD_ONLY or (p.default is not p.empty)}
+    return own | {f.name for f in dataclasses.fields(Options)}
+
+
+def parse_options(text: str, method: str, where: str = "options") -> dict[str, Any]:
+    """``key=value;key=value`` (calibrate's option names, ``-`` or ``_``) → dict, checked against ``method``."""
+    out: dict[str, Any] = {}
+    accepted = _accepted_options(method)
+    for part in filter(None, (p.strip() for p in str(text or "").split(";"))):
+        key, eq, val = part.partition("=")
+        key = key.strip().replace("-", "_")
+        if not eq or not key:
+            raise FleetError(f"{where}: {part!r} is not key=value (separate options with ';')")
+        if key not in accepted:
+            raise FleetError(f"{where}: {key!r} is not an option of method {method} "
+                             f"(known: {', '.join(sorted(accepted))})")
+        out[key] = _value(val)
+    return out
+
+
+def _resolve(base: Path, text: str) -> Path:
+    p = Path(text.strip()).expanduser()
+    return p if p.is_absolute() else base / p
+
+
+def read_manifest(path: str | Path, default_method: str = "two-step") -> list[RobotEntry]:
+    """Read and check a fleet manifest (see the module docstring).
+
+    Raises
+    ------
+    FleetError
+        A missing column, an unsafe or repeated ``robot_id``, an unknown method
+        or option, or an empty required cell; the message gives line and column.
+    """
+    from .solvers import METHODS
+
+    path = Path(path)
+    try:
+        df = pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True)
+    except FileNotFoundError:
+        raise FleetError(f"{path}: manifest not found") from None
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+        raise FleetError(f"{path}: not a readable CSV manifest ({exc})") from None
+    df.columns = [c.strip() for c in df.columns]
+    missing = [c for c in _REQUIRED if c not in df.columns]
+    if missing:
+        raise FleetError(f"{path}: missing column(s) {', '.join(missing)}; a manifest has the header "
+                         "robot_id,model,calibration,validation[,method,options]")
+    unknown = [c for c in df.columns if c not in _REQUIRED + _OPTIONAL]
+    if unknown:
+        raise FleetError(f"{path}: unknown column(s) {', '.join(unknown)} "
+                         f"(known: {', '.join(_REQUIRED + _OPTIONAL)})")
+    if df.empty:
+        raise FleetError(f"{path}: the manifest lists no robot")
+    base, seen, entries = path.parent, {}, []
+    for i, row in enumerate(df.to_dict("records")):
+        line = i + 2
+        where = lambda col: f"{path}, line {line}, column {col}"  # noqa: E731
+        rid = row["robot_id"].strip()
+        if not _SAFE_ID.match(rid) or rid in (".", ".."):
+            raise FleetError(f"{where('robot_id')}: {rid!r} is not a safe folder name "
+                             "(letters, digits, '_', '.', '-'; no '/', not '..')")
+        if rid in seen:
+            raise FleetError(f"{where('robot_id')}: {rid!r} repeats line {seen[rid]}")
+        seen[rid] = line
+        for col in ("model", "calibration"):
+            if not row[col].strip():
+                raise FleetError(f"{where(col)}: empty; give the {col} file of {rid}")
+        method = (row.get("method") or "").strip() or default_method
+        if method not in METHODS:
+            raise FleetError(f"{where('method')}: unknown method {method!r}; choose one of {', '.join(METHODS)}")
+        val = (row.get("validation") or "").strip()
+        entries.append(RobotEntry(rid, _resolve(base, row["model"]), _resolve(base, row["calibration"]),
+                                  _resolve(base, val) if val else None, method,
+                                  parse_options(row.get("options", ""), method, where("options")), line))
+    return entries
+
+
+# -------------------------------------------------------------------------------------------- one robot
+
+def _row(robot_id: str, method: str, **kw) -> dict[str, Any]:
+    row = dict.fromkeys(SUMMARY_COLUMNS, np.nan)
+    row.update(robot_id=robot_id, method=method, success=False, status="error", iterations=0, warnings="",
+               message="", run="new")
+    row.update(kw)
+    return row
+
+
+def calibrate_robot(task: RobotTask) -> RobotOutcome:
+    """Calibrate one robot (runs on a worker); never raises: a failure is a row saying why."""
+    from .cli.calibrate import calibration_tables
+    from .solvers import Options
+
+    t0 = time.perf_counter()
+    fields = {f.name for f in dataclasses.fields(Options)}
+    common = {k: v for k, v in task.options.items() if k in fields}
+    specific = {k: v for k, v in task.options.items() if k not in fields}
+    try:
+        results, tables, uncs = calibration_tables(task.model, task.cal, task.val, [task.method],
+                                                   {task.method: specific}, Options(**common))
+    except Exception as exc:  # noqa: BLE001 - one robot's failure must not end the batch
+        return RobotOutcome(_row(task.robot_id, task.method, message=f"{type(exc).__name__}: {exc}"[:500],
+                                 time_s=time.perf_counter() - t0))
+    res, s = results[0], tables["summary"].iloc[0]
+    row = _row(task.robot_id, task.method, success=bool(res.success), status=str(res.status),
+               iterations=int(res.iterations), cal_rms_mm=float(s["cal_rms_mm"]),
+               val_mean_mm=float(s["val_mean_mm"]), val_max_mm=float(s["val_max_mm"]),
+               warnings="; ".join(getattr(res, "warnings", []) or []),
+               message="" if res.success else str(res.message)[:500], time_s=time.perf_counter() - t0)
+    return RobotOutcome(row, tables if res.success else None, uncs)
+
+
+def _load(entry: RobotEntry) -> RobotTask:
+    model = load_model(entry.model)
+    cal = load_measurements(entry.calibration, model)
+    val = load_measurements(entry.validation, model) if entry.validation else None
+    return RobotTask(entry.robot_id, model, cal, val, entry.method, entry.options)
+
+
+# ------------------------------------------------------------------------------------------------ records
+
+def _stored_row(folder: Path, digest: str) -> dict[str, Any] | None:
+    """The summary row of a complete, up-to-date earlier run of this robot, else None."""
+    try:
+        rec = json.loads((folder / RECORD).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if not isinstance(rec, dict) or rec.get("hash") != digest:
+        return None
+    if not all((folder / f).is_file() for f in rec.get("files", [])):
+        return None
+    return rec.get("row")
+
+
+def _write_robot(out: Path, entry: RobotEntry, digest: str, outcome: RobotOutcome) -> None:
+    """Write a finished robot's folder: calibrate's files (if it converged), then ``fleet.json``.
+
+    The record goes last, so a robot interrupted in between is redone on resume.
+    """
+    from . import __version__
+    from .cli.calibrate import write_outputs
+    from .outputs import OutputSet
+
+    folder = out / entry.robot_id
+    if outcome.tables is not None:
+        written = write_outputs(folder, outcome.tables, outcome.uncs, inputs=entry.inputs)
+        files = sorted(p.relative_to(folder).as_posix() for p in written)
+    else:
+        with OutputSet(folder, command="calibrate", inputs=entry.inputs):
+            files = []   # like calibrate, a failed robot gets no tables (and loses older ones)
+    rec = {"format": "casadical-fleet 1", "hash": digest, "casadical": __version__,
+           "inputs": [str(p) for p in entry.inputs], "files": files, "row": _jsonable(outcome.row)}
+    with OutputSet(folder, command="calibrate-many", inputs=entry.inputs) as o:
+        o.write_text(RECORD, json.dumps(rec, indent=1) + "\n")
+
+
+def _jsonable(row: dict[str, Any]) -> dict[str, Any]:
+    return {k: (None if isinstance(v, float) and not np.isfinite(v) else
+                v.item() if isinstance(v, np.generic) else v) for k, v in row.items()}
+
+
+def _table(rows: dict[str, dict], order: list[str]) -> pd.DataFrame:
+    df = pd.DataFrame([rows[r] for r in order if r in rows], columns=list(SUMMARY_COLUMNS))
+    df["success"] = df["success"].astype(bool)
+    return df
+
+
+# ------------------------------------------------------------------------------------------------- batch
+
+def _prepare_batch(entries: list[RobotEntry], out: Path, force: bool, rows: dict, write) -> list[tuple]:
+    """Skip up-to-date robots, load the others here (once); returns [(entry, digest, task)] to run."""
+    from .data import DataError
+    from .model import ModelError
+
+    todo = []
+    for e in entries:
+        try:
+            digest = e.digest()
+        except OSError as exc:   # a missing input: a row, no record (a rerun tries again)
+            rows[e.robot_id] = _row(e.robot_id, e.method, message=f"cannot read an input: {exc}")
+            continue
+        stored = None if force else _stored_row(out / e.robot_id, digest)
+        if stored is not None:
+            rows[e.robot_id] = {**stored, "run": "resumed"}
+            continue
+        try:
+            task = _load(e)
+        except (ModelError, DataError, OSError, ValueError) as exc:
+            outcome = RobotOutcome(_row(e.robot_id, e.method, message=str(exc)[:500]))
+            write(e, digest, outcome)
+            rows[e.robot_id] = outcome.row
+            continue
+        todo.append((e, digest, task))
+    return todo
+
+
+def run_fleet(manifest: str | Path, out: str | Path, jobs: int = -1, scheduler: Any = None, force: bool = False,
+              default_method: str = "two-step", progress: bool = True, flush_s: float = 1.0) -> pd.DataFrame:
+    """Calibrate every robot of ``manifest`` into ``out``; returns the fleet summary table.
+
+    Parameters
+    ----------
+    manifest : path
+        Fleet manifest CSV (see the module docstring).
+    out : path
+        Output folder: ``fleet_summary.csv`` and one folder per robot.
+    jobs, scheduler
+        Where the robots run (:func:`casadical.executor.run_unordered`).
+    force : bool
+        Redo robots whose outputs are up to date.
+    default_method : str
+        Method of rows that name none.
+    progress : bool
+        Progress bar on stderr (on a terminal only).
+    flush_s : float
+        ``fleet_summary.csv`` is rewritten at most this often while robots finish (and at the end).
+
+    Returns
+    -------
+    pandas.DataFrame
+        Columns :data:`SUMMARY_COLUMNS`, in manifest order; ``run`` is ``new`` or ``resumed``.
+
+    Raises
+    ------
+    FleetError
+        If the manifest cannot be run (nothing is written then).
+    """
+    from .executor import run_unordered
+    from .outputs import OutputSet, preflight
+    from .progress import Progress
+
+    entries = read_manifest(manifest, default_method)
+    out = Path(out)
+    inputs = [Path(manifest)] + [p for e in entries for p in e.inputs]
+    preflight(out, inputs)
+    order = [e.robot_id for e in entries]
+    rows: dict[str, dict] = {}
+    with OutputSet(out, command="calibrate-many", inputs=inputs) as o:
+        def flush(commit: bool = True) -> None:
+            o.write_csv("fleet_summary.csv", _table(rows, order), float_format="%.6g")
+            if commit:
+                o.checkpoint()
+
+        todo = _prepare_batch(entries, out, force, rows, lambda e, d, oc: _write_robot(out, e, d, oc))
+        flush()
+        last = time.monotonic()
+        with Progress(len(todo), "calibrate-many", enabled=progress, unit="robot") as bar:
+            for done in run_unordered(calibrate_robot, [t for _, _, t in todo], jobs=jobs, scheduler=scheduler):
+                e, digest, _ = todo[done.index]
+                if done.error:  # lost by the executor: a row, no record, so a rerun retries it
+                    rows[e.robot_id] = _row(e.robot_id, e.method, message=f"run lost: {done.error}")
+                else:
+                    _write_robot(out, e, digest, done.value)
+                    rows[e.robot_id] = done.value.row
+                bar.update()
+                if time.monotonic() - last >= flush_s:
+                    flush()
+                    last = time.monotonic()
+        flush(commit=False)   # the set's normal exit commits it
+    return _table(rows, order)
+
+
+# --------------------------------------------------------------------------------------- synthetic fleet
+
+def write_synthetic_fleet(folder: str | Path, n_robots: int, base: str = "puma560", n_poses: int = 30,
+                          noise_mm: float = 0.02, seed: int = 0, bad: tuple[int, ...] = ()) -> Path:
+    """Write ``n_robots`` simulated robots and their manifest into ``folder``; returns the manifest path.
+
+    Robot ``k`` is the built-in ``base`` model with its parameters perturbed
+    (0.5° and 2 mm standard deviation, seed ``seed + k``), measured at
+    ``n_poses`` random poses (uniform noise ``noise_mm``) for calibration and
+    as many for validation. The start model of every robot is the nominal one.
+    Robots listed in ``bad`` get a calibration file with a non-numeric cell.
+    """
+    from .problems import builtin_problems
+    from .synthetic import simulate_measurements
+
+    folder = Path(folder)
+    nominal = load_model(builtin_problems()[base])
+    folder.mkdir(parents=True, exist_ok=True)
+    write_model(nominal, folder / "nominal.txt", title=f"{base} nominal (start model of every robot)")
+    lines = ["robot_id,model,calibration,validation"]
+    for k in range(n_robots):
+        rng = np.random.default_rng(seed + k)
+        eta = nominal.eta_nominal.copy()
+        eta[nominal.rot_index] += np.radians(0.5) * rng.standard_normal(nominal.n_rot)
+        eta[nominal.trans_index] += 2.0 * rng.standard_normal(nominal.n_trans)
+        true = nominal.with_parameters(eta)
+        rid = f"robot{k:04d}"
+        d = folder / rid
+        d.mkdir(exist_ok=True)
+        write_measurements(simulate_measurements(true, n_poses, seed=seed + k, noise_mm=noise_mm), d / "cal.csv")
+        write_measurements(simulate_measurements(true, n_poses, seed=seed + 10_000 + k, noise_mm=noise_mm),
+                           d / "val.csv")
+        if k in bad:
+            text = (d / "cal.csv").read_text().splitlines()
+            cells = text[3].split(",")
+            cells[-1] = "n/a"
+            text[3] = ",".join(cells)
+            (d / "cal.csv").write_text("\n".join(text) + "\n")
+        lines.append(f"{rid},nominal.txt,{rid}/cal.csv,{rid}/val.csv")
+    (folder / "manifest.csv").write_text("\n".join(lines) + "\n")
+    return folder / "manifest.csv"

@@ -1,0 +1,121 @@
+"""``casadical calibrate-many``: manifest checks, one row per robot, resume by hash, local vs Dask."""
+
+from __future__ import annotations
+
+import json
+
+import pandas as pd
+import pytest
+
+from casadical import fleet as F
+from casadical.cli import main
+
+BAD = 7   # the robot with a non-numeric cell in its calibration file
+
+
+@pytest.fixture(scope="module")
+def manifest(tmp_path_factory):
+    return F.write_synthetic_fleet(tmp_path_factory.mktemp("fleet"), 20, n_poses=30, bad=(BAD,))
+
+
+@pytest.fixture(scope="module")
+def local(manifest, tmp_path_factory):
+    out = tmp_path_factory.mktemp("local") / "out"
+    return out, F.run_fleet(manifest, out, jobs=1, progress=False)
+
+
+def _stable(df):
+    return df.drop(columns=["time_s", "run"]).reset_index(drop=True)
+
+
+def test_twenty_robots_nineteen_converge_one_says_why(local):
+    out, df = local
+    assert list(df.columns) == list(F.SUMMARY_COLUMNS) and len(df) == 20
+    assert df.success.sum() == 19 and (df.iterations[df.success] > 0).all()
+    assert (df.cal_rms_mm[df.success] < 0.05).all() and (df.val_max_mm[df.success] < 0.2).all()
+    bad = df.iloc[BAD]
+    assert not bad.success and bad.status == "error"
+    assert "robot0007/cal.csv" in bad.message and "not a number" in bad.message
+    on_disk = pd.read_csv(out / "fleet_summary.csv", keep_default_na=False, na_values=[""])
+    assert list(on_disk.robot_id) == list(df.robot_id) and on_disk.success.sum() == 19
+
+
+def test_robot_folders_are_laid_out_like_calibrate(local):
+    out, df = local
+    good = out / "robot0000"
+    for name in ("parameters.csv", "residuals.csv", "summary.csv", "fleet.json"):
+        assert (good / name).is_file(), name
+    rec = json.loads((good / "fleet.json").read_text())
+    assert len(rec["hash"]) == 64 and rec["row"]["success"] is True
+    assert sorted(p.name for p in (out / f"robot{BAD:04d}").iterdir() if not p.name.startswith(".")) == ["fleet.json"]
+
+
+def test_resume_skips_up_to_date_robots_and_redoes_changed_ones(local, manifest, tmp_path):
+    out, df = local
+    again = F.run_fleet(manifest, out, jobs=1, progress=False)
+    assert (again.run == "resumed").all()
+    pd.testing.assert_frame_equal(_stable(again), _stable(df), check_dtype=False)
+    cal = manifest.parent / "robot0003" / "cal.csv"
+    keep = cal.read_text()
+    try:
+        cal.write_text(keep + "\n")   # same data, other bytes: the hash changes
+        third = F.run_fleet(manifest, out, jobs=1, progress=False)
+        assert list(third.robot_id[third.run == "new"]) == ["robot0003"]
+    finally:
+        cal.write_text(keep)
+    forced = F.run_fleet(manifest, out, jobs=1, progress=False, force=True)
+    assert (forced.run == "new").all()
+
+
+def test_cli_exit_code_zero_with_a_failed_robot(manifest, tmp_path, capsys):
+    assert main(["calibrate-many", str(manifest), "--out", str(tmp_path / "o"), "--jobs", "2",
+                 "--no-progress"]) == 0
+    cap = capsys.readouterr()
+    assert "19 calibrated, 1 failed" in cap.out and "robot0007" in cap.err
+
+
+def test_same_table_on_a_dask_cluster(local, manifest, tmp_path, dask_cluster):
+    _, df = local
+    dist = F.run_fleet(manifest, tmp_path / "dist", scheduler=dask_cluster.scheduler_address, progress=False)
+    pd.testing.assert_frame_equal(_stable(dist), _stable(df))
+
+
+def test_manifest_options_and_method_per_row(manifest, tmp_path):
+    text = manifest.read_text().splitlines()
+    rows = [text[0] + ",method,options",
+            text[1] + ",varpro,jacobian=kaufman;max-iter=50",
+            text[2] + ",,max_iter=1"]
+    m = manifest.parent / "options.csv"
+    m.write_text("\n".join(rows) + "\n")
+    df = F.run_fleet(m, tmp_path / "o", jobs=1, progress=False)
+    assert list(df.method) == ["varpro", "two-step"]
+    assert df.success[0] and not df.success[1] and df.iterations[1] <= 1 and df.message[1]
+
+
+@pytest.mark.parametrize("body, match", [
+    ("robot_id,model,calibration\n../x,m.txt,c.csv\n", r"line 2, column robot_id: '\.\./x' is not a safe"),
+    ("robot_id,model,calibration\na/b,m.txt,c.csv\n", r"line 2, column robot_id"),
+    ("robot_id,model,calibration\nr1,m.txt,c.csv\nr1,m.txt,c.csv\n", r"line 3.*'r1' repeats line 2"),
+    ("robot_id,model\nr1,m.txt\n", r"missing column\(s\) calibration"),
+    ("robot_id,model,calibration,method\nr1,m.txt,c.csv,newton\n", r"line 2, column method: unknown method"),
+    ("robot_id,model,calibration,options\nr1,m.txt,c.csv,max_iter\n", r"column options: 'max_iter' is not key"),
+    ("robot_id,model,calibration,options\nr1,m.txt,c.csv,tolerance=3\n", r"'tolerance' is not an option"),
+    ("robot_id,model,calibration,colour\nr1,m.txt,c.csv,red\n", r"unknown column\(s\) colour"),
+    ("robot_id,model,calibration\nr1,,c.csv\n", r"line 2, column model: empty"),
+])
+def test_bad_manifest_is_refused_with_line_and_column(tmp_path, body, match, capsys):
+    m = tmp_path / "manifest.csv"
+    m.write_text(body)
+    with pytest.raises(F.FleetError, match=match):
+        F.read_manifest(m)
+    assert main(["calibrate-many", str(m), "--out", str(tmp_path / "o")]) == 1
+    assert "manifest.csv" in capsys.readouterr().err and not (tmp_path / "o").exists()
+
+
+def test_relative_and_absolute_paths(manifest, tmp_path):
+    entries = F.read_manifest(manifest)
+    assert entries[0].model == manifest.parent / "nominal.txt" and entries[0].validation.name == "val.csv"
+    m = tmp_path / "abs.csv"
+    m.write_text(f"robot_id,model,calibration,validation\nr1,{entries[0].model},{entries[0].calibration},\n")
+    (e,) = F.read_manifest(m)
+    assert e.model == entries[0].model and e.validation is None
