@@ -18,6 +18,7 @@ from .result import CalibrationResult, Status
 from .solvers import METHODS, Options, calibrate
 from .synthetic import simulate_measurements
 from .uncertainty import UncertaintyResult, parameter_uncertainty, write_correlations_csv
+from .urdf import URDFError, export_urdf, import_urdf
 
 __version__ = "0.1.0"
 
@@ -35,6 +36,7 @@ __all__ = [
     "Problem",
     "RobotModel",
     "Status",
+    "URDFError",
     "UncertaintyResult",
     "calibrate",
     "column_norm_scaling",
@@ -42,10 +44,12 @@ __all__ = [
     "conditioning_report",
     "design_poses",
     "export_c",
+    "export_urdf",
     "format_model",
     "get_problem",
     "gmf_theoretical",
     "identifiability_report",
+    "import_urdf",
     "load_measurements",
     "load_model",
     "observability_indices",

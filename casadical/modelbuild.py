@@ -17,6 +17,7 @@ URDF origins and DH rows.
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -26,7 +27,8 @@ from .model import Element, ModelError, RobotModel
 
 __all__ = ["ChainBuilder", "Reduction", "reduce_identifiable", "format_annotated", "element_matrix",
            "rot", "trans", "rpy_matrix", "origin_matrix", "matrix_to_rpy", "segments", "segment_matrix",
-           "alignment", "header_options", "inverse"]
+           "alignment", "header_options", "inverse", "source_notes",
+           "calibrated_model_text"]
 
 _AX = "XYZ"
 
@@ -218,7 +220,7 @@ class Reduction:
     model : RobotModel
         The model with the dependent parameters turned known.
     kept, fixed : list of str
-        Parameter names kept identified / fixed at their values.
+        Names (in the reduced model) of the parameters kept identified / fixed at their values.
     rank : int
         Rank of the full candidate Jacobian (= len(kept)).
     """
@@ -291,8 +293,10 @@ def reduce_identifiable(model: RobotModel, priority: dict[str, float] | None = N
             fixed.append(names[i])
     fixed_set = set(fixed)
     reduced = model.with_known(fixed_set) if fixed else model
-    return Reduction(reduced, [n for n in names if n not in fixed_set], [n for n in names if n in fixed_set],
-                     len(kept))
+    # names change when a parameter becomes known (j1.tx → j1.ktx): report the reduced model's names
+    new = {old.name: e.name for old, e in zip(model.elements, reduced.elements)}
+    return Reduction(reduced, [new[n] for n in names if n not in fixed_set],
+                     [new[n] for n in names if n in fixed_set], len(kept))
 
 
 # ---------------------------------------------------------------------------
@@ -312,10 +316,44 @@ def format_annotated(model: RobotModel, notes: Sequence[str], header: Sequence[s
             group = e.group
             out.append("! tool" if group == "tool" else f"! joint {group[1:]}")
         out.append(f"{e.kind.lower()},{e.mode.lower()},{e.status.lower()},{e.axis.lower()}"
-                   f"    ! {e.name}: {note}")
+                   f"    ! {e.name}" + (f": {note}" if note else ""))
         out.append(_fmt(e.value))
     out.append("! the end")
     return "\n".join(out) + "\n"
+
+
+def source_notes(model: RobotModel, text: str) -> tuple[list[str], list[str]]:
+    """(leading comment lines, per-element notes) of the file ``model`` was parsed from.
+
+    A note is the trailing comment of an element's type line without a
+    leading ``name:`` (as written by :func:`format_annotated`).
+    """
+    lines = text.splitlines()
+    header = []
+    for ln in lines:
+        s = ln.strip()
+        if s and not s.startswith("!"):
+            break
+        if s:
+            header.append(s[1:].strip())
+    notes = []
+    for e in model.elements:
+        raw = lines[e.line - 1] if 0 < e.line <= len(lines) else ""
+        c = raw.split("!", 1)[1].strip() if "!" in raw else ""
+        c = re.sub(r"^[\w.]+:\s*", "", c) if re.match(r"^[\w.]+:", c) else ("" if re.fullmatch(r"[\w.]+", c) else c)
+        notes.append(c)
+    return header, notes
+
+
+def calibrated_model_text(model: RobotModel, eta: Sequence[float], source_text: str, title: str) -> str:
+    """The model file with the calibrated values as start values (17 significant digits).
+
+    ``i`` flags, the header comment lines of the source (e.g. the ``urdf:``
+    options of an imported model) and each element's note are kept; ``title``
+    is added below the header.
+    """
+    header, notes = source_notes(model, source_text)
+    return format_annotated(model.with_parameters(eta), notes, header + [title])
 
 
 def header_options(text: str, key: str) -> dict[str, str]:

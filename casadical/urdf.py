@@ -218,14 +218,8 @@ def _check_cycles(robot: URDFRobot) -> None:
         done.update(seen)
 
 
-def find_chain(robot: URDFRobot, base: str, tip: str) -> list[URDFJoint]:
-    """Joints from ``base`` down to ``tip`` (base first).
-
-    Raises
-    ------
-    URDFError
-        Unknown link, tip not below base, or a mimic/floating/planar joint in the chain.
-    """
+def _path(robot: URDFRobot, base: str, tip: str) -> list[URDFJoint]:
+    """Joints from ``base`` down to ``tip``, unchecked."""
     for what, link in (("--base", base), ("--tip", tip)):
         if link not in robot.links:
             raise URDFError(f"{robot.path}: {what} {link!r} is not a link of the URDF{_close(link, robot.links)}")
@@ -241,6 +235,18 @@ def find_chain(robot: URDFRobot, base: str, tip: str) -> list[URDFJoint]:
         chain.append(j)
         cur = j.parent
     chain.reverse()
+    return chain
+
+
+def find_chain(robot: URDFRobot, base: str, tip: str) -> list[URDFJoint]:
+    """Joints from ``base`` down to ``tip`` (base first).
+
+    Raises
+    ------
+    URDFError
+        Unknown link, tip not below base, or a mimic/floating/planar joint in the chain.
+    """
+    chain = _path(robot, base, tip)
     for j in chain:
         if j.mimic:
             raise URDFError(f"{robot.path}:{j.line}: joint {j.name!r} is a mimic joint; mimic joints are not "
@@ -494,7 +500,8 @@ def calibrated_origins(robot: URDFRobot, model: RobotModel, eta: Sequence[float]
 
 
 def _fmt(v: float) -> str:
-    return repr(float(v)) if v != 0 else "0"
+    v = float(v)
+    return "0" if abs(v) < 1e-15 else repr(v)  # below 1e-15 m / rad is rounding noise of the products
 
 
 def _origin_attrs(T_mm: np.ndarray, old: URDFJoint | None = None) -> dict[str, str]:
@@ -595,7 +602,7 @@ def export_urdf(template: str | os.PathLike, model: RobotModel, eta: Sequence[fl
     if include_base and n_base:
         roots = robot.root_links
         root_link = roots[0]
-        path = find_chain(robot, root_link, base) if base != root_link else []
+        path = _path(robot, root_link, base)
         moving = [j.name for j in path if j.type != "fixed"]
         if moving:
             raise URDFError(f"{robot.path}: between the root link {root_link!r} and --base {base!r} there are "

@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "casadical.cli.calibrate",
     "casadical.cli.fleet",
     "casadical.cli.codegen",
+    "casadical.cli.modelio",
     "casadical.cli.analysis",
     "casadical.cli.compare",
     "casadical.cli.reproduce",

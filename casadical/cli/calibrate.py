@@ -96,13 +96,37 @@ def calibration_tables(model, cal, val, methods: list[str], method_options: dict
     return results, tables, uncs
 
 
-def write_outputs(out: Path, tables: dict, uncs: dict, inputs=()) -> list[Path]:
-    """Write the calibration tables (and correlations) into ``out`` as one atomic set."""
+def calibrated_models(model, results, model_path: str, data_path: str) -> dict[str, str]:
+    """``model.txt`` (one method) or ``model_<method>.txt`` (several) for each converged method.
+
+    B.1 format with the calibrated values as start values (17 significant
+    digits), the ``i`` flags and the source file's comments kept, so
+    ``fk``, ``identifiability``, ``design``, ``export-c`` and ``export-urdf``
+    take it directly.
+    """
+    from ..modelbuild import calibrated_model_text
+
+    text = Path(model_path).read_text()
+    out = {}
+    for r in results:
+        if not r.success:
+            continue
+        name = "model.txt" if len(results) == 1 else f"model_{r.method}.txt"
+        out[name] = calibrated_model_text(model, r.eta, text,
+                                          f"calibrated by casadical calibrate --method {r.method} on "
+                                          f"{Path(data_path).name}")
+    return out
+
+
+def write_outputs(out: Path, tables: dict, uncs: dict, inputs=(), models: dict | None = None) -> list[Path]:
+    """Write the calibration tables (and correlations, calibrated models) into ``out`` as one atomic set."""
     from ..outputs import OutputSet
 
     with OutputSet(out, command="calibrate", inputs=inputs) as o:
         for k, df in tables.items():
             o.write_csv(f"{k}.csv", df, float_format="%.10g")
+        for name, text in (models or {}).items():
+            o.write_text(name, text)
         if uncs:
             from ..uncertainty import write_correlations_csv
             write_correlations_csv(uncs[next(iter(uncs))], o.path("correlations.csv"))
@@ -135,13 +159,14 @@ def _cmd_calibrate(args) -> int:
               "or try --method varpro, which is damped, or a better start model)", file=sys.stderr)
         return 3
     out = Path(args.out)
-    write_outputs(out, tables, uncs, inputs)
+    models = calibrated_models(model, results, args.model, args.data)
+    write_outputs(out, tables, uncs, inputs, models)
     if len(results) > 1:
         v = tables["summary"]["val_mean_mm"].to_numpy()
         if np.all(np.isfinite(v)):
             print(f"\nvalidation mean error spread across methods: {np.ptp(v):.3g} mm")
     print(f"wrote {out}/parameters.csv, residuals.csv, summary.csv"
-          + (", correlations.csv" if uncs else "") + f" ({time.perf_counter() - t0:.2f} s)")
+          + (", correlations.csv" if uncs else "") + "".join(f", {m}" for m in models) + f" ({time.perf_counter() - t0:.2f} s)")
     return 0
 
 

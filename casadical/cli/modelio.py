@@ -1,0 +1,139 @@
+"""``casadical import-urdf|export-urdf|import-dh|export-dh``: robot descriptions in and out."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from ..model import ModelError, load_model
+from ..outputs import atomic_write_text, check_input_file
+
+__all__ = ["register", "parse_tool"]
+
+
+def parse_tool(text: str | None, what: str = "--tool") -> tuple[float, float, float]:
+    """``X,Y,Z`` (mm) → floats, with an error naming the option."""
+    if text is None:
+        return (0.0, 0.0, 0.0)
+    parts = [p for p in text.replace(" ", ",").split(",") if p]
+    try:
+        v = tuple(float(p) for p in parts)
+    except ValueError:
+        v = ()
+    if len(v) != 3 or not all(np.isfinite(v)):
+        raise ValueError(f"{what} {text!r}: give three finite numbers in mm, e.g. {what} 0,0,120")
+    return v  # type: ignore[return-value]
+
+
+def _eta(model, params: str | None, method: str | None):
+    """Parameters from a parameters.csv (or the model's own values)."""
+    if method and not params:
+        raise ValueError("--method selects a method's estimates in --params; give --params DIR/parameters.csv too")
+    if not params:
+        return model.eta_nominal, f"the values of {model.source}"
+    from ..codegen import read_parameters_csv
+
+    return read_parameters_csv(params, model, method=method), f"{params}" + (f" (method {method})" if method else "")
+
+
+def _print_import(im, out: str) -> None:
+    m = im.model
+    red = im.reduction
+    print(f"wrote {out}: {m.n_joints} joints ({m.n_revolute} revolute, {m.n_prismatic} prismatic), "
+          f"{m.n_params} identified parameters (N_R = {m.n_rot}, N_T = {m.n_trans}), "
+          f"measurement line {','.join('a' if f else 'n' for f in m.flags)}")
+    if red.fixed:
+        print(f"structural identifiability: {len(red.fixed)} parameter(s) depend on those before them "
+              f"(base, tool, then the chain) and were fixed at their values:")
+        for d in im.describe_fixed():
+            print(f"  {d}")
+    else:
+        print("structural identifiability: every candidate parameter is identifiable")
+
+
+def _cmd_import_urdf(args) -> int:
+    from ..urdf import import_urdf
+
+    check_input_file(args.urdf, "URDF file")
+    im = import_urdf(args.urdf, args.base, args.tip, parse_tool(args.tool), args.identify, args.measure)
+    atomic_write_text(args.out, im.text, inputs=[args.urdf])
+    _print_import(im, args.out)
+    return 0
+
+
+def _urdf_links(args, text: str) -> tuple[str, str, int]:
+    from ..urdf import urdf_options
+
+    opts = urdf_options(text)
+    base = args.base or opts.get("base")
+    tip = args.tip or opts.get("tip")
+    if not base or not tip:
+        raise ModelError(f"{args.model}: no '! urdf: base=... tip=...' line (the model was not written by "
+                         "import-urdf, or its comments were removed); give --base and --tip")
+    try:
+        n_base = int(opts.get("base-block", "6"))
+    except ValueError:
+        raise ModelError(f"{args.model}: 'base-block={opts.get('base-block')}' in the urdf line is not a number") from None
+    return base, tip, n_base
+
+
+def _cmd_export_urdf(args) -> int:
+    from ..urdf import export_urdf
+
+    check_input_file(args.template, "template URDF")
+    model = load_model(args.model)
+    base, tip, n_base = _urdf_links(args, Path(args.model).read_text())
+    eta, source = _eta(model, args.params, args.method)
+    text = export_urdf(args.template, model, eta, base, tip, n_base, include_base=not args.no_base)
+    inputs = [args.template, args.model] + ([args.params] if args.params else [])
+    atomic_write_text(args.out, text, inputs=inputs)
+    print(f"wrote {args.out}: {args.template} with the calibrated origins of the joints {base} -> {tip} "
+          f"from {source}; added calibrated_tool_joint"
+          + ("" if args.no_base or not n_base else " and calibrated_base_joint (root measurement_frame)"))
+    return 0
+
+
+def _common_import(p) -> None:
+    p.add_argument("--tool", metavar="X,Y,Z", help="tool point in mm in the last frame (identified; default 0,0,0)")
+    p.add_argument("--measure", default="position", choices=["position", "pose"],
+                   help="measurement line of the model: positions only (default) or full poses")
+    p.add_argument("--out", required=True, metavar="MODEL.txt", help="model file to write (appendix B.1 format)")
+
+
+def _common_export(p) -> None:
+    p.add_argument("model", help="model file from import-urdf/import-dh, or DIR/model.txt from calibrate")
+    p.add_argument("--params", metavar="CSV",
+                   help="parameters.csv from 'casadical calibrate' (or its folder); default: the model's values")
+    p.add_argument("--method", metavar="NAME", help="which method's estimates when --params holds several")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``import-urdf``, ``export-urdf``, ``import-dh`` and ``export-dh``."""
+    p = sub.add_parser("import-urdf", help="a URDF's base→tip chain as a model file",
+                       description="Write the chain BASE -> TIP of an expanded URDF (not xacro) as a model file: "
+                                   "each joint origin xyz, then rpy (Rz·Ry·Rx), then the joint; fixed joints merged "
+                                   "into the next origin; a base transform (measurement frame -> BASE) and the tool "
+                                   "point identified; reduced to a structurally identifiable set.")
+    p.add_argument("urdf", help="URDF file")
+    p.add_argument("--base", required=True, metavar="LINK", help="first link of the chain (robot base)")
+    p.add_argument("--tip", required=True, metavar="LINK", help="last link (the tool point is in its frame)")
+    p.add_argument("--identify", default="full", choices=["full", "joint-offsets", "dh"],
+                   help="full: all origins (6 per joint); joint-offsets: joint zero offsets; dh: 4 DH-like "
+                        "parameters per joint, Hayati's beta for parallel axes (default: full)")
+    _common_import(p)
+    p.set_defaults(func=_cmd_import_urdf)
+
+    p = sub.add_parser("export-urdf", help="the template URDF with calibrated joint origins",
+                       description="Write the template URDF with the calibrated origins of the chain's joints, "
+                                   "a fixed joint calibrated_tool_joint to a link calibrated_tool and (unless "
+                                   "--no-base) calibrated_base_joint from a new root link measurement_frame. "
+                                   "Nothing else in the file changes.")
+    _common_export(p)
+    p.add_argument("--template", required=True, metavar="ROBOT.urdf", help="the URDF the model was imported from")
+    p.add_argument("--no-base", action="store_true", help="leave out calibrated_base_joint and measurement_frame")
+    p.add_argument("--base", metavar="LINK", help="base link (default: from the model file's urdf line)")
+    p.add_argument("--tip", metavar="LINK", help="tip link (default: from the model file's urdf line)")
+    p.add_argument("--out", required=True, metavar="CALIBRATED.urdf")
+    p.set_defaults(func=_cmd_export_urdf)

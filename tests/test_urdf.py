@@ -1,0 +1,440 @@
+"""URDF import/export against Pinocchio (an independent FK) on example-robot-data's UR5 and Panda.
+
+Pinocchio (``pin``) and ``example-robot-data`` are in the ``test`` extra; the
+tests that need them are skipped (with the reason) where they are missing.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from casadical.data import Measurements, write_measurements
+from casadical.kinematics import Kinematics
+from casadical.model import load_model
+from casadical.urdf import URDFError, export_urdf, find_chain, import_urdf, read_urdf
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _erd_robots() -> Path | None:
+    import sysconfig
+
+    for base in {sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]}:
+        p = Path(base) / "cmeel.prefix" / "share" / "example-robot-data" / "robots"
+        if p.is_dir():
+            return p
+    return None
+
+
+ROBOTS = _erd_robots()
+needs_erd = pytest.mark.skipif(ROBOTS is None, reason="example-robot-data (test extra) not installed")
+UR5 = (ROBOTS / "ur_description/urdf/ur5_robot.urdf") if ROBOTS else None
+PANDA = (ROBOTS / "panda_description/urdf/panda.urdf") if ROBOTS else None
+
+
+def _pin():
+    return pytest.importorskip("pinocchio", reason="pin (Pinocchio, test extra) not installed")
+
+
+def pin_fk(urdf: Path, joints: list[str], Q: np.ndarray, frame_from: str, frame_to: str,
+           tool_mm=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """Poses (M, 4, 4), mm, of ``frame_to`` (with the tool point) in ``frame_from`` by Pinocchio.
+
+    ``Q`` in internal units (rad, mm); Pinocchio takes metres for prismatic joints.
+    """
+    pin = _pin()
+    types = {j.name: j.type for j in read_urdf(urdf).joints.values()}
+    pm = pin.buildModelFromUrdf(str(urdf))
+    d = pm.createData()
+    fa, fb = pm.getFrameId(frame_from), pm.getFrameId(frame_to)
+    out = np.zeros((len(Q), 4, 4))
+    for n, qrow in enumerate(Q):
+        q = pin.neutral(pm)
+        for name, v in zip(joints, qrow):
+            jm = pm.joints[pm.getJointId(name)]
+            if jm.nq == 2:  # continuous joint: (cos, sin)
+                q[jm.idx_q], q[jm.idx_q + 1] = math.cos(v), math.sin(v)
+            else:
+                q[jm.idx_q] = v / 1000.0 if types[name] == "prismatic" else v
+        pin.framesForwardKinematics(pm, d, q)
+        X = d.oMf[fa].inverse() * d.oMf[fb]
+        out[n, :3, :3] = X.rotation
+        out[n, :3, 3] = X.rotation @ (np.asarray(tool_mm) / 1000.0) * 1000.0 + X.translation * 1000.0
+        out[n, 3, 3] = 1.0
+    return out
+
+
+def moving_joints(urdf: Path, base: str, tip: str) -> list[str]:
+    return [j.name for j in find_chain(read_urdf(urdf), base, tip) if j.type != "fixed"]
+
+
+def random_q(n: int, M: int, seed: int) -> np.ndarray:
+    return np.random.default_rng(seed).uniform(-math.pi, math.pi, (M, n))
+
+
+def fk_mismatch(urdf: Path, base: str, tip: str, tool, identify: str, measure: str = "position",
+                M: int = 1000) -> float:
+    """max |p_casadical − p_pinocchio| (mm) and rotation entries ×1000 mm, on M random configurations."""
+    im = import_urdf(urdf, base, tip, tool, identify, measure)
+    m = im.model
+    Q = random_q(m.n_joints, M, 1)
+    T = Kinematics(m).fk_batch(m.eta_nominal, Q)
+    P = pin_fk(urdf, moving_joints(urdf, base, tip), Q, base, tip, tool)
+    return float(max(np.abs(T[:, :3, 3] - P[:, :3, 3]).max(), 1000.0 * np.abs(T[:, :3, :3] - P[:, :3, :3]).max()))
+
+
+# ---------------------------------------------------------------------------
+# FK agreement
+
+@needs_erd
+@pytest.mark.parametrize("robot,base,tip,tool", [
+    ("ur5", "base_link", "tool0", (10.0, 20.0, 30.0)),
+    ("panda", "panda_link0", "panda_hand_tcp", (0.0, 0.0, 0.0)),
+])
+def test_fk_agrees_with_pinocchio_1000_configurations(robot, base, tip, tool):
+    urdf = UR5 if robot == "ur5" else PANDA
+    err = fk_mismatch(urdf, base, tip, tool, "full", "pose", M=1000)
+    print(f"{robot}: max FK difference to Pinocchio over 1000 configurations {err:.3g} mm")
+    assert err < 1e-9
+
+
+@needs_erd
+@pytest.mark.parametrize("identify", ["joint-offsets", "dh"])
+def test_fk_agrees_for_every_identify_mode(identify):
+    assert fk_mismatch(UR5, "base_link", "tool0", (5.0, 0.0, 50.0), identify, M=100) < 1e-9
+    assert fk_mismatch(PANDA, "panda_link0", "panda_hand_tcp", (0.0, 0.0, 0.0), identify, M=100) < 1e-9
+
+
+@needs_erd
+def test_prismatic_finger_chain_agrees():
+    assert fk_mismatch(PANDA, "panda_link0", "panda_leftfinger", (0.0, 0.0, 20.0), "full", M=100) < 1e-9
+
+
+@needs_erd
+def test_identified_counts_match_the_thesis_count():
+    # 4R + 2P + 6 with poses, + 3 with positions (the tool point off the last axis)
+    assert import_urdf(UR5, "base_link", "tool0", (10, 20, 30)).model.n_params == 4 * 6 + 3
+    assert import_urdf(UR5, "base_link", "tool0", (10, 20, 30), measure="pose").model.n_params == 4 * 6 + 6
+    assert import_urdf(PANDA, "panda_link0", "panda_hand_tcp", (30, 0, 0), "dh").model.n_params == 4 * 7 + 3
+    im = import_urdf(UR5, "base_link", "tool0", (10, 20, 30), "joint-offsets")
+    # the base absorbs the first offset; the tool point absorbs the last (positions only)
+    assert len(im.reduction.fixed) == 2 and im.model.n_params == 6 + 4 + 3
+
+
+# ---------------------------------------------------------------------------
+# a synthetic URDF: arbitrary and negative axes, continuous and prismatic joints, fixed joints, comments
+
+SYNTH = """<?xml version="1.0"?>
+<!-- a comment before the root element -->
+<robot name="synth">
+  <!-- links -->
+  <link name="world"/>
+  <link name="base"><inertial><mass value="1.0"/><inertia ixx="1" ixy="0" ixz="0" iyy="1" iyz="0" izz="1"/></inertial></link>
+  <link name="l1"/>
+  <link name="l1b"/>
+  <link name="l2"><visual><origin xyz="0 0 0.1" rpy="0 0 0"/><geometry><mesh filename="package://x/l2.stl"/></geometry></visual></link>
+  <link name="l3"/>
+  <link name="l4"/>
+  <link name="tip"/>
+  <joint name="world_fixed" type="fixed"><parent link="world"/><child link="base"/><origin xyz="0.1 0 0.02" rpy="0 0 0.3"/></joint>
+  <joint name="j1" type="revolute">
+    <parent link="base"/><child link="l1"/>
+    <origin xyz="0 0 0.3" rpy="0.1 -0.2 0.3"/>
+    <axis xyz="0 0 -1"/>
+    <limit lower="-3" upper="3" effort="1" velocity="1"/>
+  </joint>
+  <joint name="f1" type="fixed"><parent link="l1"/><child link="l1b"/><origin xyz="0.05 0.01 0" rpy="0 1.5707963267948966 0"/></joint>
+  <joint name="j2" type="continuous">
+    <parent link="l1b"/><child link="l2"/>
+    <origin xyz="0.02 0.4 -0.01" rpy="0.3 0.2 -0.1"/>
+    <axis xyz="0.6 0 0.8"/>
+  </joint>
+  <joint name="j3" type="prismatic">
+    <parent link="l2"/><child link="l3"/>
+    <origin xyz="0.1 0 0.2"/>
+    <axis xyz="1 1 1"/>
+    <limit lower="0" upper="0.3" effort="1" velocity="1"/>
+  </joint>
+  <joint name="j4" type="revolute">
+    <parent link="l3"/><child link="l4"/>
+    <axis xyz="0 -1 0"/>
+    <limit lower="-3" upper="3" effort="1" velocity="1"/>
+  </joint>
+  <joint name="ftip" type="fixed"><parent link="l4"/><child link="tip"/><origin xyz="0 0 0.12" rpy="0 0 0.7"/></joint>
+</robot>
+<!-- a comment after it -->
+"""
+
+
+@pytest.fixture
+def synth(tmp_path) -> Path:
+    p = tmp_path / "synth.urdf"
+    p.write_text(SYNTH)
+    return p
+
+
+@pytest.mark.parametrize("identify", ["full", "joint-offsets", "dh"])
+def test_synthetic_urdf_agrees_with_pinocchio(synth, identify):
+    _pin()
+    assert fk_mismatch(synth, "world", "tip", (10.0, -5.0, 30.0), identify, "pose", M=200) < 1e-9
+
+
+def _check_diff_only_origins(template: str, out: str) -> None:
+    """Every template line is kept except lines holding a changed <origin>; the rest are added lines."""
+    a, b = template.splitlines(), out.splitlines()
+    import difflib
+
+    for tag, i1, i2, j1, j2 in difflib.SequenceMatcher(None, a, b, autojunk=False).get_opcodes():
+        if tag in ("replace", "delete"):
+            for ln in a[i1:i2]:
+                assert "<origin" in ln, f"template line changed: {ln!r}"
+            if tag == "replace":
+                for ln in b[j1:j2]:
+                    assert "<origin" in ln or "calibrated_" in ln or "measurement_frame" in ln or \
+                        re.fullmatch(r"\s*(</joint>|<link name=\"\w+\"/>|<parent .*|<child .*)", ln), ln
+
+
+def test_export_changes_only_origins_and_keeps_comments(synth, tmp_path):
+    _pin()
+    im = import_urdf(synth, "base", "tip", (0, 0, 50), "full")
+    m = im.model
+    rng = np.random.default_rng(3)
+    eta = m.eta_nominal.copy()
+    eta[m.trans_index] += rng.uniform(-2, 2, m.n_trans)
+    eta[m.rot_index] += np.radians(rng.uniform(-0.3, 0.3, m.n_rot))
+    text = export_urdf(synth, m, eta, "base", "tip")
+    out = tmp_path / "out.urdf"
+    out.write_text(text)
+    _check_diff_only_origins(SYNTH, text)
+    for keep in ("<!-- a comment before the root element -->", "<!-- a comment after it -->", "<!-- links -->",
+                 'package://x/l2.stl', 'ixx="1"', '<limit lower="0" upper="0.3"'):
+        assert keep in text
+    # FK of the exported URDF from its new root equals the calibrated model's
+    Q = random_q(m.n_joints, 50, 4)
+    T = Kinematics(m).fk_batch(eta, Q)
+    P = pin_fk(out, moving_joints(synth, "base", "tip"), Q, "measurement_frame", "calibrated_tool")
+    assert np.abs(T[:, :3, 3] - P[:, :3, 3]).max() < 1e-9
+    assert np.abs(T[:, :3, :3] - P[:, :3, :3]).max() < 1e-12
+    # --no-base: from the template's root, the base transform left out
+    text_nb = export_urdf(synth, m, eta, "base", "tip", include_base=False)
+    assert "measurement_frame" not in text_nb and "calibrated_tool_joint" in text_nb
+
+
+# ---------------------------------------------------------------------------
+# round trip and end to end through the command line
+
+def _cli(*args, cwd=None):
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    r = subprocess.run([sys.executable, "-m", "casadical", *map(str, args)], capture_output=True, text=True,
+                       env=env, cwd=cwd)
+    return r
+
+
+@needs_erd
+def test_round_trip_nominal_export_has_the_same_fk(tmp_path):
+    _pin()
+    model_txt, out = tmp_path / "ur5.txt", tmp_path / "ur5_rt.urdf"
+    r = _cli("import-urdf", UR5, "--base", "base_link", "--tip", "tool0", "--tool", "0,0,100", "--out", model_txt)
+    assert r.returncode == 0, r.stderr
+    assert "were fixed" in r.stdout and "j1.ktx (shoulder_pan_joint origin x)" in r.stdout
+    r = _cli("export-urdf", model_txt, "--template", UR5, "--out", out)
+    assert r.returncode == 0, r.stderr
+    _check_diff_only_origins(UR5.read_text(), out.read_text())
+    joints = moving_joints(UR5, "base_link", "tool0")
+    Q = random_q(6, 200, 5)
+    P0 = pin_fk(UR5, joints, Q, "base_link", "tool0", (0, 0, 100))
+    P1 = pin_fk(out, joints, Q, "measurement_frame", "calibrated_tool")
+    assert np.abs(P0 - P1).max() < 1e-9
+
+
+def _perturbed_urdf(src: Path, dst: Path, joints: list[str], seed: int) -> None:
+    """Every moving joint's origin moved by U(±2 mm) and turned by U(±0.3°) about x, y, z."""
+    rng = np.random.default_rng(seed)
+    robot = read_urdf(src)
+    from casadical.modelbuild import matrix_to_rpy, origin_matrix, rpy_matrix
+
+    text = src.read_bytes()
+    patches = []
+    for name in joints:
+        j = robot.joints[name]
+        T = origin_matrix(j.xyz * 1000 + rng.uniform(-2, 2, 3), j.rpy)
+        T = T @ rpy_matrix(np.radians(rng.uniform(-0.3, 0.3, 3)))
+        org = j.node.find("origin")
+        end = text.index(b">", org.start) + 1
+        new = (f'<origin xyz="{" ".join(repr(float(v)) for v in T[:3, 3] / 1000)}" '
+               f'rpy="{" ".join(repr(float(v)) for v in matrix_to_rpy(T))}"/>').encode()
+        patches.append((org.start, end, new))
+    out = bytearray()
+    pos = 0
+    for s, e, rep in sorted(patches):
+        out += text[pos:s] + rep
+        pos = e
+    dst.write_bytes(bytes(out + text[pos:]))
+
+
+@needs_erd
+def test_end_to_end_perturbed_ur5_calibrated_urdf_matches_to_noise(tmp_path):
+    """Perturb UR5 origins (±2 mm, ±0.3°), measure with Pinocchio + 0.01 mm noise, import the unperturbed
+    URDF, calibrate, export; on fresh poses the exported URDF matches the perturbed robot to the noise level."""
+    _pin()
+    from casadical.modelbuild import origin_matrix
+
+    joints = moving_joints(UR5, "base_link", "tool0")
+    true_urdf = tmp_path / "ur5_true.urdf"
+    _perturbed_urdf(UR5, true_urdf, joints, seed=11)
+    tool = np.array([20.0, -10.0, 120.0])
+    base_true = origin_matrix([3.0, -2.0, 1.5], np.radians([0.4, -0.2, 0.5]))  # instrument frame → base_link
+    rng = np.random.default_rng(12)
+    noise = 0.01
+
+    def measure(Q):
+        T = pin_fk(true_urdf, joints, Q, "base_link", "tool0", tool)
+        T = np.einsum("ij,mjk->mik", base_true, T)
+        return T
+
+    Q = rng.uniform(-math.pi, math.pi, (80, 6))
+    T = measure(Q)
+    p = T[:, :3, 3] + rng.normal(0, noise, (80, 3))
+    data = tmp_path / "cal.csv"
+    write_measurements(Measurements(np.degrees(Q), p, None), data)
+
+    model_txt = tmp_path / "ur5.txt"
+    r = _cli("import-urdf", UR5, "--base", "base_link", "--tip", "tool0", "--tool", "20,-10,118",
+             "--out", model_txt)
+    assert r.returncode == 0, r.stderr
+    r = _cli("calibrate", model_txt, data, "--out", tmp_path / "cal")
+    assert r.returncode == 0, r.stdout + r.stderr
+    cal_model = tmp_path / "cal" / "model.txt"
+    assert cal_model.exists()
+    out = tmp_path / "ur5_cal.urdf"
+    r = _cli("export-urdf", model_txt, "--params", tmp_path / "cal" / "parameters.csv", "--template", UR5,
+             "--out", out)
+    assert r.returncode == 0, r.stderr
+    # DIR/model.txt (17 digits) exports the same robot as parameters.csv (10 digits) up to that rounding
+    out2 = tmp_path / "ur5_cal2.urdf"
+    assert _cli("export-urdf", cal_model, "--template", UR5, "--out", out2).returncode == 0
+
+    Qf = np.random.default_rng(13).uniform(-math.pi, math.pi, (500, 6))
+    truth = measure(Qf)[:, :3, 3]
+    got = pin_fk(out, joints, Qf, "measurement_frame", "calibrated_tool")[:, :3, 3]
+    got2 = pin_fk(out2, joints, Qf, "measurement_frame", "calibrated_tool")[:, :3, 3]
+    assert np.abs(got - got2).max() < 1e-5
+    nominal = pin_fk(UR5, joints, Qf, "base_link", "tool0", tool)[:, :3, 3]
+    err = np.linalg.norm(got - truth, axis=1)
+    err0 = np.linalg.norm(nominal - truth, axis=1)
+    print(f"end to end: fresh-pose error nominal {err0.mean():.3f} mm mean, calibrated URDF "
+          f"{err.mean():.4f} mm mean / {err.max():.4f} mm max (noise σ = {noise} mm per coordinate)")
+    assert err0.mean() > 1.0
+    # at the noise level: the estimate's own error, ~σ·sqrt(N/M) per coordinate, well below 3σ·√3
+    assert err.mean() < 3 * noise and err.max() < 10 * noise
+
+
+# ---------------------------------------------------------------------------
+# bad input
+
+def _write(tmp_path, body: str) -> Path:
+    p = tmp_path / "bad.urdf"
+    p.write_text(f'<?xml version="1.0"?>\n<robot name="bad">\n{body}\n</robot>\n')
+    return p
+
+
+J = '<joint name="{n}" type="{t}"><parent link="{p}"/><child link="{c}"/><axis xyz="0 0 1"/>{x}</joint>'
+
+
+def test_unknown_link_is_named(synth):
+    with pytest.raises(URDFError, match=r"--tip 'tpi' is not a link.*did you mean 'tip'"):
+        import_urdf(synth, "base", "tpi")
+    with pytest.raises(URDFError, match=r"--base 'nope' is not a link"):
+        import_urdf(synth, "nope", "tip")
+
+
+def test_joint_to_missing_link(tmp_path):
+    p = _write(tmp_path, '<link name="a"/>' + J.format(n="j", t="revolute", p="a", c="b", x=""))
+    with pytest.raises(URDFError, match=r"bad.urdf:3: joint 'j': child link 'b' is not a <link>"):
+        read_urdf(p)
+
+
+def test_cycle_is_named(tmp_path):
+    body = ('<link name="a"/><link name="b"/>\n' + J.format(n="ab", t="revolute", p="a", c="b", x="") + "\n"
+            + J.format(n="ba", t="revolute", p="b", c="a", x=""))
+    with pytest.raises(URDFError, match=r"form a cycle"):
+        read_urdf(_write(tmp_path, body))
+
+
+@needs_erd
+def test_mimic_joint_is_named():
+    with pytest.raises(URDFError, match=r"joint 'panda_finger_joint2' is a mimic joint"):
+        import_urdf(PANDA, "panda_link0", "panda_rightfinger")
+
+
+def test_floating_and_planar_joints_are_named(tmp_path):
+    for t in ("floating", "planar"):
+        body = '<link name="a"/><link name="b"/>\n' + J.format(n="jf", t=t, p="a", c="b", x="")
+        with pytest.raises(URDFError, match=rf"joint 'jf' has type '{t}'"):
+            import_urdf(_write(tmp_path, body), "a", "b")
+
+
+def test_tip_not_below_base(synth):
+    with pytest.raises(URDFError, match=r"tip 'l1' is not below base 'l3'.*choose a base among"):
+        import_urdf(synth, "l3", "l1")
+
+
+def test_xacro_or_broken_xml(tmp_path):
+    p = tmp_path / "x.urdf"
+    p.write_text('<robot name="x"><xacro:macro name="m"></robot>')
+    with pytest.raises(URDFError, match=r"x.urdf:1: not well-formed XML.*xacro"):
+        read_urdf(p)
+
+
+def test_cli_errors_are_one_line(synth, tmp_path):
+    r = _cli("import-urdf", synth, "--base", "base", "--tip", "nowhere", "--out", tmp_path / "m.txt")
+    assert r.returncode != 0 and "is not a link" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "m.txt").exists()
+    r = _cli("import-urdf", synth, "--base", "base", "--tip", "tip", "--tool", "1,2", "--out", tmp_path / "m.txt")
+    assert r.returncode != 0 and "--tool '1,2'" in r.stderr
+
+
+def test_export_with_another_template_is_refused(synth, tmp_path):
+    im = import_urdf(synth, "base", "tip")
+    other = _write(tmp_path, '<link name="base"/><link name="tip"/>\n'
+                   + J.format(n="only", t="revolute", p="base", c="tip", x=""))
+    with pytest.raises(URDFError, match=r"the model has 4 joints but the template's chain"):
+        export_urdf(other, im.model, im.model.eta_nominal, "base", "tip")
+
+
+# ---------------------------------------------------------------------------
+# calibrate writes the calibrated model, which the other commands take
+
+def test_calibrate_writes_model_txt_that_other_commands_accept(tmp_path):
+    puma = REPO / "problems" / "puma560"
+    r = _cli("calibrate", puma / "model.txt", puma / "calibration.csv", "--out", tmp_path / "one")
+    assert r.returncode == 0, r.stderr
+    cal = tmp_path / "one" / "model.txt"
+    text = cal.read_text()
+    assert "Puma Model" in text.splitlines()[0] and "calibrated by casadical calibrate --method two-step" in text
+    src, new = load_model(puma / "model.txt"), load_model(cal)
+    assert [e.name for e in new.elements] == [e.name for e in src.elements]  # i flags kept
+    from casadical.codegen import read_parameters_csv
+
+    eta_csv = read_parameters_csv(tmp_path / "one" / "parameters.csv", src)
+    assert np.allclose(new.eta_nominal, eta_csv, rtol=1e-9, atol=1e-9)  # csv holds 10 digits
+    # 17 significant digits: the values are the solver's to the last bit
+    vals = [ln for ln in text.splitlines() if re.fullmatch(r"-?\d+\.\d+(e-?\d+)?", ln.strip())]
+    assert any(len(re.sub(r"[-.]|e.*", "", v).lstrip("0")) >= 15 for v in vals)
+    for args in (("fk", cal, puma / "validation.csv"), ("identifiability", cal, puma / "validation.csv"),
+                 ("design", cal, puma / "validation.csv", "-k", "10"), ("export-c", cal, "--out", tmp_path / "c")):
+        r = _cli(*args)
+        assert r.returncode == 0, (args, r.stderr)
+    # several methods: one file each
+    r = _cli("calibrate", puma / "model.txt", puma / "calibration.csv", "--method", "all", "--out", tmp_path / "all")
+    assert r.returncode == 0, r.stderr
+    names = sorted(p.name for p in (tmp_path / "all").glob("model*.txt"))
+    assert names == sorted(f"model_{m}.txt" for m in ("two-step", "standard", "varpro", "ipopt", "scipy-lm"))
