@@ -42,25 +42,26 @@ def run_calibration(model_path: str, data_path: str, methods: list[str], validat
     ``fit``: ``orientation``, ``sigma_pos`` (mm), ``sigma_rot`` (deg), ``loss``,
     ``f_scale``, ``reject_outliers`` (see :func:`casadical.solvers.calibrate`).
     """
-    fit = dict(fit or {})
-    reject = bool(fit.pop("reject_outliers", False))
-    solve_kw = {k: fit.pop(k) for k in ("loss", "f_scale") if k in fit}
     model = load_model(model_path)
     cal = load_measurements(data_path, model)
     val = None
     if validate:
         val = load_measurements(validate, model)
-    results, tables, uncs = calibration_tables(model, cal, val, methods, method_options, opts, progress)
+    results, tables, uncs = calibration_tables(model, cal, val, methods, method_options, opts, progress, fit)
     return model, results, tables, uncs
 
 
 def calibration_tables(model, cal, val, methods: list[str], method_options: dict | None = None,
-                       opts: Options | None = None, progress=None):
+                       opts: Options | None = None, progress=None, fit: dict | None = None):
     """Calibrate loaded ``model`` on ``cal`` with each method; returns (results, tables dict, uncertainties).
 
-    The computation of ``calibrate`` without file reading, so ``calibrate-many``
-    can run it on a worker with data sent by value.
+    The computation of ``calibrate`` without file reading (arguments as
+    :func:`run_calibration`), so ``calibrate-many`` can run it on a worker
+    with data sent by value.
     """
+    fit = dict(fit or {})
+    reject = bool(fit.pop("reject_outliers", False))
+    solve_kw = {k: fit.pop(k) for k in ("loss", "f_scale") if k in fit}
     opts = opts or Options()
     prep = prepare(model, cal, opts, **fit)
     kin = _kinematics(model)
