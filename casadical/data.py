@@ -138,6 +138,10 @@ def load_measurements(path: str | os.PathLike, model: RobotModel | None = None,
     """
     path = Path(path)
     src = str(path)
+    from .tabular import read_fast  # large CSVs and Parquet: pyarrow (None → the careful reader below)
+    fast = read_fast(path, model, require_positions)
+    if fast is not None:
+        return fast
     try:
         text = path.read_text(encoding="utf-8-sig")  # tolerate a byte-order mark (spreadsheet exports)
     except FileNotFoundError:

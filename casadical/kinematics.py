@@ -220,8 +220,11 @@ class Kinematics:
 
     def positions(self, eta, Q) -> np.ndarray:
         """Tool positions (M, 3) in mm."""
-        Qt = self._q(Q)
-        return self.mapped("position", Qt.shape[1])(Qt, np.asarray(eta, float)).full().T
+        Q = np.atleast_2d(np.asarray(Q, dtype=float))
+        if Q.shape[0] > 256:  # compiled fixed-size chunks: linear in M (map(M) is not)
+            from .batch import pose_map
+            return pose_map(self.position)(Q, np.asarray(eta, float))[0]
+        return self.mapped("position", Q.shape[0])(Q.T, np.asarray(eta, float)).full().T
 
     def jacobian_batch(self, eta, Q) -> tuple[np.ndarray, np.ndarray]:
         """Stacked positions (3M,) and position Jacobian J (3M × N), eq. 2.10/2.12."""

@@ -1,8 +1,11 @@
-"""BLAS thread limiting for small solves.
+"""BLAS thread limiting for calibration work.
 
-Multithreaded BLAS costs more than it gains on the small matrices of a small
-calibration (wake-ups of idle threads per call). :func:`single_thread` holds
-BLAS/OpenMP at one thread for the duration of a ``with`` block. The
+Multithreaded BLAS costs more than it gains on the tall, thin matrices of a
+calibration: an SVD of a 6000 × 27 matrix took 1.7 ms on one OpenBLAS thread
+and 0.36 s on two on this 2-core machine under load (spinning threads
+competing with other processes; the Gram passes run in forked workers
+already). :func:`single_thread` holds BLAS/OpenMP at one thread for the
+duration of a ``with`` block. The
 ``threadpoolctl.ThreadpoolController`` is created once and cached: creating
 it (and so ``with threadpool_limits(1)``) inspects the loaded libraries,
 about 0.7 ms a time, while ``controller.limit(limits=1)`` on the cached
@@ -13,10 +16,7 @@ from __future__ import annotations
 
 import contextlib
 
-__all__ = ["single_thread", "SMALL_PROBLEM_POSES"]
-
-#: calibrations with at most this many poses run with BLAS at one thread
-SMALL_PROBLEM_POSES = 20_000
+__all__ = ["single_thread"]
 
 _CONTROLLER: list = []
 

@@ -17,7 +17,6 @@ the mixed units (mm/rad and mm/mm) do not cost accuracy.
 
 from __future__ import annotations
 
-import csv
 import os
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -27,11 +26,13 @@ import numpy as np
 from .conditioning import column_norm_scaling
 from .model import RobotModel
 
-__all__ = ["UncertaintyResult", "parameter_uncertainty", "std_error_file_units", "write_correlations_csv",
-           "CORRELATION_FLAG"]
+__all__ = ["UncertaintyResult", "parameter_uncertainty", "uncertainty_from_gram", "uncertainty_at",
+           "std_error_file_units", "write_correlations_csv", "correlations_table", "CORRELATION_FLAG", "DENSE_POSES"]
 
 #: |ρ| above which a pair of parameters is flagged as strongly correlated
 CORRELATION_FLAG = 0.9
+#: above this many poses the uncertainty comes from the Gram matrix, not the SVD of J
+DENSE_POSES = 20_000
 
 
 @dataclass
@@ -157,24 +158,36 @@ def parameter_uncertainty(J: np.ndarray, residuals: np.ndarray, names: Sequence[
     if nf:
         Jf = J[:, idx]
         d = column_norm_scaling(Jf)
-        U, s, Vt = np.linalg.svd(Jf * d, full_matrices=False)
-        tol = rcond * (s[0] if s.size else 0.0)
-        keep = s > tol
-        rank = int(keep.sum())
-        inv_s2 = np.where(keep, 1.0 / np.where(keep, s, 1.0) ** 2, 0.0)
-        C = (Vt.T * inv_s2) @ Vt  # (Aᵀ A)⁺ for A = J_f D
-        C = sigma2 * (d[:, None] * C * d[None, :])
-        if rank < nf:
-            # parameters with a component in the null space are not determined
-            Vnull = Vt[~keep].T
-            bad = np.abs(Vnull).max(axis=1) > 1e-6 if Vnull.size else np.zeros(nf, bool)
-            for j in np.flatnonzero(bad):
-                C[j, :] = np.where(np.arange(nf) == j, np.inf, np.nan)
-                C[:, j] = np.where(np.arange(nf) == j, np.inf, np.nan)
-            msgs.append(f"J of the free parameters is rank deficient ({rank} < {nf}); "
-                        f"parameters {[names[idx[j]] for j in np.flatnonzero(bad)]} are not determined "
-                        "(infinite standard error)")
-        cov[np.ix_(idx, idx)] = C
+        _, s, Vt = np.linalg.svd(Jf * d, full_matrices=False)  # only s and V: U (m × n) is not needed
+        cov, rank = _covariance(cov, idx, d, s, Vt, sigma2, rcond, names, msgs)
+    return _assemble(names, mask, idx, sigma2, dof, cov, threshold, rank, msgs)
+
+
+def _covariance(cov, idx, d, s, Vt, sigma2, rcond, names, msgs):
+    """σ² D (AᵀA)⁺ D from the SVD A = U diag(s) Vt of the column-normalised J_f (A = J_f D)."""
+    nf = idx.size
+    tol = rcond * (s[0] if s.size else 0.0)
+    keep = s > tol
+    rank = int(keep.sum())
+    inv_s2 = np.where(keep, 1.0 / np.where(keep, s, 1.0) ** 2, 0.0)
+    C = (Vt.T * inv_s2) @ Vt  # (Aᵀ A)⁺ for A = J_f D
+    C = sigma2 * (d[:, None] * C * d[None, :])
+    if rank < nf:
+        # parameters with a component in the null space are not determined
+        Vnull = Vt[~keep].T
+        bad = np.abs(Vnull).max(axis=1) > 1e-6 if Vnull.size else np.zeros(nf, bool)
+        for j in np.flatnonzero(bad):
+            C[j, :] = np.where(np.arange(nf) == j, np.inf, np.nan)
+            C[:, j] = np.where(np.arange(nf) == j, np.inf, np.nan)
+        msgs.append(f"J of the free parameters is rank deficient ({rank} < {nf}); "
+                    f"parameters {[names[idx[j]] for j in np.flatnonzero(bad)]} are not determined "
+                    "(infinite standard error)")
+    cov[np.ix_(idx, idx)] = C
+    return cov, rank
+
+
+def _assemble(names, mask, idx, sigma2, dof, cov, threshold, rank, msgs) -> UncertaintyResult:
+    nf = idx.size
     var = np.diag(cov).copy()
     std = np.sqrt(var)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -194,6 +207,62 @@ def parameter_uncertainty(J: np.ndarray, residuals: np.ndarray, names: Sequence[
     return UncertaintyResult(names, mask, sigma2, dof, cov, std, corr, flagged, threshold, rank, msgs)
 
 
+def uncertainty_from_gram(G: np.ndarray, sse: float, m: int, names: Sequence[str],
+                          threshold: float = CORRELATION_FLAG, rcond: float = 1e-7) -> UncertaintyResult:
+    """Covariance, standard errors and correlations from the normal matrix G = JᵀJ (N × N).
+
+    The same quantities as :func:`parameter_uncertainty`, with memory and time
+    independent of the number of residuals m: the column-normalised
+    A = J D has AᵀA = D G D, whose eigenvalues are the squared singular
+    values of A. ``sse`` is ‖e‖² (mm²). Forming G squares the condition
+    number, so the rank tolerance ``rcond`` (on singular values) is 10⁻⁷
+    here (eigenvalues resolved to about 10⁻¹⁴ of the largest); the
+    column-normalised J of a calibration is far better conditioned than that.
+    All parameters are free (pass the free parameters' G).
+    """
+    G = np.asarray(G, float)
+    names = list(names)
+    N = G.shape[0]
+    if G.shape != (N, N) or len(names) != N:
+        raise ValueError(f"G must be square with one row per name ({len(names)} names, G {G.shape})")
+    msgs: list[str] = []
+    dof = int(m) - N
+    if dof <= 0:
+        msgs.append(f"no degrees of freedom: {m} residuals for {N} free parameters; σ² is undefined")
+        sigma2 = float("nan")
+    else:
+        sigma2 = float(sse) / dof
+    mask = np.ones(N, bool)
+    idx = np.arange(N)
+    cov = np.full((N, N), np.nan)
+    rank = 0
+    if N:
+        dg = np.diag(G)
+        d = np.where(dg > 0, 1.0 / np.sqrt(np.where(dg > 0, dg, 1.0)), 1.0)
+        lam, V = np.linalg.eigh(d[:, None] * G * d[None, :])
+        order = np.argsort(lam)[::-1]
+        s = np.sqrt(np.clip(lam[order], 0.0, None))
+        cov, rank = _covariance(cov, idx, d, s, V[:, order].T, sigma2, rcond, names, msgs)
+    return _assemble(names, mask, idx, sigma2, dof, cov, threshold, rank, msgs)
+
+
+def uncertainty_at(prep, eta_free: np.ndarray, threshold: float = CORRELATION_FLAG) -> UncertaintyResult:
+    """Uncertainty of the free parameters of a prepared problem at ``eta_free``.
+
+    Up to :data:`DENSE_POSES` poses from the SVD of J (exact); above, from
+    the normal matrix accumulated pose-chunk by pose-chunk in the compiled
+    Gram kernels (:func:`casadical.solvers.streaming.gram_at`), never
+    holding J. Names are the free model's.
+    """
+    names = prep.free_model.names
+    if prep.M <= DENSE_POSES or not (prep.free_model.n_rot and prep.free_model.n_trans):
+        e, J = prep.jacobian(eta_free)
+        return parameter_uncertainty(J, e, names, threshold=threshold)
+    from .solvers.streaming import gram_at
+    g = gram_at(prep, eta_free)
+    return uncertainty_from_gram(g["G"], g["sse"], 3 * prep.M, names, threshold=threshold)
+
+
 def std_error_file_units(result: UncertaintyResult, model: RobotModel) -> np.ndarray:
     """Standard errors in file units: degrees for rotations, mm for translations."""
     if list(model.names) != list(result.names):
@@ -201,24 +270,28 @@ def std_error_file_units(result: UncertaintyResult, model: RobotModel) -> np.nda
     return model.eta_to_file_units(result.std_error)
 
 
-def write_correlations_csv(result: UncertaintyResult, path: str | os.PathLike) -> None:
-    """Write every pair of free parameters (i < j): ``name_a, name_b, correlation_1, abs_gt_threshold``.
+def correlations_table(result: UncertaintyResult):
+    """Every pair of free parameters (i < j) as a DataFrame, sorted by decreasing |ρ|.
 
-    ``correlation_1`` is dimensionless (unit 1); ``abs_gt_threshold`` is 1
-    if |ρ| exceeds the threshold (also in the ``threshold_1`` column).
-    Pairs are sorted by decreasing |ρ|.
+    Columns ``name_a, name_b, correlation_1`` (dimensionless), ``abs_gt_threshold``
+    (1 if |ρ| exceeds the threshold) and ``threshold_1``.
     """
+    import pandas as pd
+
     idx = np.flatnonzero(result.free)
     rows = []
     for a in range(idx.size):
         for b in range(a + 1, idx.size):
             i, j = idx[a], idx[b]
-            rho = float(result.correlation[i, j])
-            rows.append((result.names[i], result.names[j], rho))
+            rows.append((result.names[i], result.names[j], float(result.correlation[i, j])))
     rows.sort(key=lambda r: -(abs(r[2]) if np.isfinite(r[2]) else -1.0))
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["name_a", "name_b", "correlation_1", "abs_gt_threshold", "threshold_1"])
-        for a, b, rho in rows:
-            flag = int(np.isfinite(rho) and abs(rho) > result.threshold)
-            w.writerow([a, b, f"{rho:.6f}" if np.isfinite(rho) else "nan", flag, result.threshold])
+    return pd.DataFrame({
+        "name_a": [r[0] for r in rows], "name_b": [r[1] for r in rows],
+        "correlation_1": [round(r[2], 6) if np.isfinite(r[2]) else np.nan for r in rows],
+        "abs_gt_threshold": [int(np.isfinite(r[2]) and abs(r[2]) > result.threshold) for r in rows],
+        "threshold_1": result.threshold})
+
+
+def write_correlations_csv(result: UncertaintyResult, path: str | os.PathLike) -> None:
+    """Write :func:`correlations_table` as CSV (``nan`` where undefined)."""
+    correlations_table(result).to_csv(path, index=False, na_rep="nan")

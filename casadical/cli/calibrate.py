@@ -15,6 +15,7 @@ from ..outputs import preflight
 from ..report import format_result, format_summary, parameters_table, residual_table, summary_table
 from ..solvers import METHODS, Options, prepare, refit_without_outliers, solve_prepared
 from ..solvers.common import _kinematics
+from ..threads import single_thread
 
 __all__ = ["register", "run_calibration", "calibration_tables", "write_outputs"]
 
@@ -25,9 +26,15 @@ def _std_errors(prep, res):
         from ..uncertainty import parameter_uncertainty
     except ImportError:  # pragma: no cover - module optional during development
         return None, None
-    from ..solvers.rows import uncertainty_rows
-    e, J, free, names = uncertainty_rows(prep, res)  # weighted rows: every parameter, tool rotations too
-    unc = parameter_uncertainty(J, e, names)
+    from ..solvers.rows import rows_active, uncertainty_rows
+    from ..uncertainty import DENSE_POSES, uncertainty_at
+    plain = not (rows_active(prep) or res.extra.get("robust", {}).get("weights") is not None
+                 or prep.extra.get("orientation_params"))
+    if plain and prep.M > DENSE_POSES:  # many plain position rows: from the Gram matrix, never a 3M-row J
+        unc, free = uncertainty_at(prep, res.eta[prep.free]), prep.free
+    else:
+        e, J, free, names = uncertainty_rows(prep, res)  # weighted rows: every parameter, tool rotations too
+        unc = parameter_uncertainty(J, e, names)
     se = np.full(prep.model.n_params, np.nan)
     se[free] = np.asarray(unc.std_error, float)
     se[prep.model.rot_index] = np.degrees(se[prep.model.rot_index])
@@ -47,6 +54,8 @@ def run_calibration(model_path: str, data_path: str, methods: list[str], validat
     val = None
     if validate:
         val = load_measurements(validate, model)
+    if progress:
+        progress(f"loaded {cal.M} poses" + (f" and {val.M} validation poses" if val else ""))
     results, tables, uncs = calibration_tables(model, cal, val, methods, method_options, opts, progress, fit)
     return model, results, tables, uncs
 
@@ -87,6 +96,8 @@ def calibration_tables(model, cal, val, methods: list[str], method_options: dict
         if se is not None:
             stderr[m] = se
             uncs[m] = unc
+        if progress:
+            progress(f"{m}: {res.iterations} iterations, {res.status} ({res.time_s:.2f} s solve)")
     residuals = residual_table(results, model, kin, {"calibration": cal, "validation": val},
                                sigma_pos=fit.get("sigma_pos"), sigma_rot=fit.get("sigma_rot"))
     tables = {
@@ -119,19 +130,65 @@ def calibrated_models(model, results, model_path: str, data_path: str) -> dict[s
     return out
 
 
-def write_outputs(out: Path, tables: dict, uncs: dict, inputs=(), models: dict | None = None) -> list[Path]:
-    """Write the calibration tables (and correlations, calibrated models) into ``out`` as one atomic set."""
-    from ..outputs import OutputSet
+#: above this many calibration poses ``--residuals`` defaults to ``summary``
+RESIDUALS_ALL_MAX = 100_000
 
+
+def residual_summary(residuals):
+    """Per method and set: poses and error statistics (mm) — ``residuals_summary`` for huge data."""
+    import pandas as pd
+
+    rows = []
+    for (m, st), g in residuals.groupby(["method", "set"], sort=False, observed=True):
+        e = g["error_mm"].to_numpy()
+        q = np.percentile(e, [50, 95, 99]) if e.size else [np.nan] * 3
+        rows.append({"method": m, "set": st, "poses": int(e.size), "mean_mm": float(e.mean()),
+                     "rms_mm": float(np.sqrt(np.mean(e ** 2))), "p50_mm": q[0], "p95_mm": q[1], "p99_mm": q[2],
+                     "max_mm": float(e.max())})
+    return pd.DataFrame(rows)
+
+
+def write_outputs(out: Path, tables: dict, uncs: dict, inputs=(), models: dict | None = None, fmt: str = "csv",
+                  residuals: str = "all") -> list[Path]:
+    """Write the calibration tables (and correlations, calibrated models) into ``out`` as one atomic set.
+
+    ``fmt`` is ``csv`` or ``parquet``; ``residuals`` is ``all`` (every pose),
+    ``summary`` (``residuals_summary``: statistics per method and set) or ``none``.
+    """
+    from ..outputs import OutputSet
+    from ..uncertainty import correlations_table
+
+    tabs = dict(tables)
+    res = tabs.pop("residuals", None)
+    if res is not None and residuals == "all":
+        tabs["residuals"] = res
+    elif res is not None and residuals == "summary":
+        tabs["residuals_summary"] = residual_summary(res)
+    if uncs:
+        tabs["correlations"] = correlations_table(uncs[next(iter(uncs))])
     with OutputSet(out, command="calibrate", inputs=inputs) as o:
-        for k, df in tables.items():
-            o.write_csv(f"{k}.csv", df, float_format="%.10g")
+        for k, df in tabs.items():
+            _write_table(o, k, df, fmt)
         for name, text in (models or {}).items():
             o.write_text(name, text)
-        if uncs:
-            from ..uncertainty import write_correlations_csv
-            write_correlations_csv(uncs[next(iter(uncs))], o.path("correlations.csv"))
     return o.committed
+
+
+def _write_table(o, name: str, df, fmt: str) -> None:
+    try:
+        import pyarrow as pa
+        import pyarrow.csv as pcsv
+    except ImportError:
+        pa = None
+    if fmt == "parquet":
+        if pa is None:
+            raise ValueError("--format parquet needs pyarrow: pip install 'casadical[large]'")
+        df.to_parquet(o.path(f"{name}.parquet"), index=False)
+    elif len(df) > 10_000 and pa is not None:  # pyarrow's writer: ~10× pandas' (0.09 s vs 0.9 s, 10⁵ rows)
+        pcsv.write_csv(pa.Table.from_pandas(df, preserve_index=False), o.path(f"{name}.csv"),
+                       pcsv.WriteOptions(quoting_style="needed"))
+    else:
+        o.write_csv(f"{name}.csv", df, float_format="%.10g")
 
 
 def _cmd_calibrate(args) -> int:
@@ -143,9 +200,11 @@ def _cmd_calibrate(args) -> int:
     t0 = time.perf_counter()
     fit = {"orientation": args.orientation, "sigma_pos": args.sigma_pos, "sigma_rot": args.sigma_rot,
            "loss": args.loss, "f_scale": args.f_scale, "reject_outliers": args.reject_outliers}
-    model, results, tables, uncs = run_calibration(
-        args.model, args.data, methods, args.validate, mo, opts,
-        progress=lambda s: print(s, file=sys.stderr, flush=True), fit=fit)
+    with single_thread():  # BLAS threads cost more than they gain here (casadical.threads)
+        model, results, tables, uncs = run_calibration(
+            args.model, args.data, methods, args.validate, mo, opts,
+            progress=lambda s: print(f"{s} [{time.perf_counter() - t0:.1f} s]", file=sys.stderr, flush=True),
+            fit=fit)
     print(f"model {model.source}: {model.n_params} parameters (N_R = {model.n_rot}, N_T = {model.n_trans}); "
           f"data {args.data}")
     for r in results:
@@ -161,13 +220,20 @@ def _cmd_calibrate(args) -> int:
         return 3
     out = Path(args.out)
     models = calibrated_models(model, results, args.model, args.data)
-    write_outputs(out, tables, uncs, inputs, models)
+    resid = args.residuals
+    if resid is None:
+        n_rows = len(tables["residuals"]) // max(len(results), 1)  # poses (calibration + validation) per method
+        resid = "all" if n_rows <= RESIDUALS_ALL_MAX else "summary"
+        if resid == "summary":
+            print(f"casadical calibrate: note: more than {RESIDUALS_ALL_MAX} poses: writing residuals_summary "
+                  "instead of every pose's residual (--residuals all writes them)", file=sys.stderr)
+    written = write_outputs(out, tables, uncs, inputs, models, fmt=args.format, residuals=resid)
     if len(results) > 1:
         v = tables["summary"]["val_mean_mm"].to_numpy()
         if np.all(np.isfinite(v)):
             print(f"\nvalidation mean error spread across methods: {np.ptp(v):.3g} mm")
-    print(f"wrote {out}/parameters.csv, residuals.csv, summary.csv"
-          + (", correlations.csv" if uncs else "") + "".join(f", {m}" for m in models) + f" ({time.perf_counter() - t0:.2f} s)")
+    print(f"wrote {out}/" + ", ".join(sorted(Path(p).name for p in written if not Path(p).name.startswith(".")))
+          + f" ({time.perf_counter() - t0:.2f} s)")
     return 0
 
 
@@ -192,6 +258,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="loss scale: σ units when σ is given, mm otherwise (default 2.5 σ̂)")
     p.add_argument("--reject-outliers", action="store_true",
                    help="refit without the poses flagged as outliers (‖e‖/σ̂ > 4.03), same loss")
+    p.add_argument("--residuals", choices=["all", "summary", "none"], default=None,
+                   help="per-pose residuals: all, a summary per method and set, or none "
+                        f"(default: all up to {RESIDUALS_ALL_MAX} poses, summary above)")
+    p.add_argument("--format", choices=["csv", "parquet"], default="csv", help="format of the output tables")
     p.set_defaults(func=_cmd_calibrate)
 
 

@@ -20,7 +20,7 @@ import numpy as np
 from ..data import Measurements
 from ..model import RobotModel
 from ..result import CalibrationResult
-from ..threads import SMALL_PROBLEM_POSES, single_thread
+from ..threads import single_thread
 from .common import Options, Prepared, prepare
 from .robust import irls, normalize_loss
 from .rows import estimate_joint_sigmas, fit_statistics
@@ -69,7 +69,7 @@ def solve_prepared(prep: Prepared, method: str = "two-step", opts: Options | Non
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     opts = opts or Options()
     loss = normalize_loss(loss)
-    with single_thread(prep.M <= SMALL_PROBLEM_POSES):  # small matrices: BLAS threads cost more than they gain
+    with single_thread():  # BLAS threads cost more than they gain on these matrices (casadical.threads)
         if prep.rows is not None and prep.rows.needs_estimate:
             estimate_joint_sigmas(prep, lambda p: _solve_one(p, "two-step", opts), robust=loss != "linear")
         if loss == "linear":
@@ -133,12 +133,13 @@ def calibrate(model: RobotModel, meas: Measurements, method: str = "two-step", *
     opts = Options(**common)
     pkw = dict(use_orientation=use_orientation, fixed=fixed, orientation=orientation,
                sigma_pos=sigma_pos, sigma_rot=sigma_rot)
-    prep = prepare(model, meas, opts, **pkw)
-    res = solve_prepared(prep, method, opts, loss=loss, f_scale=f_scale, **specific)
-    if reject_outliers:
-        res = refit_without_outliers(model, meas, res, lambda m: prepare(model, m, opts, **pkw),
-                                     lambda p: solve_prepared(p, method, opts, loss=loss, f_scale=f_scale,
-                                                              **specific))
+    with single_thread():
+        prep = prepare(model, meas, opts, **pkw)
+        res = solve_prepared(prep, method, opts, loss=loss, f_scale=f_scale, **specific)
+        if reject_outliers:
+            res = refit_without_outliers(model, meas, res, lambda m: prepare(model, m, opts, **pkw),
+                                         lambda p: solve_prepared(p, method, opts, loss=loss, f_scale=f_scale,
+                                                                  **specific))
     return res
 
 

@@ -23,6 +23,8 @@ __all__ = ["Options", "Prepared", "prepare", "min_norm_lstsq", "finish", "is_div
 
 #: relative singular-value tolerance (of the column-normalised J) for rank decisions
 RANK_RTOL = 1e-9
+#: above this many poses, conditioning at the solution comes from the Gram matrices (streaming.gram_conditioning)
+DENSE_POSES = 20_000
 #: at most this many poses (a fixed random subset) are used for rank decisions
 RANK_POSES = 2000
 
@@ -304,6 +306,9 @@ def conditioning_at(prep: Prepared, eta_free: np.ndarray, scaling: np.ndarray | 
         from .rows import conditioning_rows
         return conditioning_rows(prep, eta_free, scaling)
     fm = prep.free_model
+    if prep.M > DENSE_POSES and fm.n_rot and fm.n_trans:  # from Gram matrices: no 3M × N matrix
+        from .streaming import gram_conditioning
+        return gram_conditioning(prep, eta_free, scaling)
     mats = calibration_matrices(prep.kin, fm, eta_free, prep.Q, prep.y)
     mats["J_scaled"] = mats["J"] * scaling if scaling is not None else mats["J_thesis"]
     out = {}

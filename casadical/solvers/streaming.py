@@ -459,7 +459,7 @@ def two_step_gram(prep: Prepared, opts: Options, chunk: int = 4096, workers: int
     ok = np.all(np.isfinite(eta))
     return finish(prep, "two-step", eta, status, message, it, history, time.perf_counter() - t0,
                   nfev=counts["passes"] // 2, njev=counts["passes"] // 2, options={"backend": "gram"}, extra=extra,
-                  conditioning=M <= 200_000, cost=cost if ok and np.isfinite(cost) else None)
+                  conditioning=True, cost=cost if ok and np.isfinite(cost) else None)
 
 
 def varpro_gram(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", chunk: int = 4096,
@@ -541,7 +541,7 @@ def varpro_gram(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", 
     return finish(prep, "varpro", eta, status, message, it, history, time.perf_counter() - t0,
                   nfev=counts["passes"] // 2, njev=counts["passes"] // 2,
                   options={"backend": "gram", "jacobian": jacobian}, extra=extra,
-                  conditioning=prep.M <= 200_000, cost=cost if ok and np.isfinite(cost) else None)
+                  conditioning=True, cost=cost if ok and np.isfinite(cost) else None)
 
 
 def _warm_start(prep: Prepared, n: int, solve_sub, history: list, extra: dict) -> np.ndarray:
@@ -553,3 +553,74 @@ def _warm_start(prep: Prepared, n: int, solve_sub, history: list, extra: dict) -
     history.extend({**h, "phase": "subsample"} for h in res_sub.history)
     r, _ = prep.free_model.split(res_sub.eta[prep.free])
     return r
+
+
+def gram_at(prep: Prepared, eta_free: np.ndarray, chunk: int = 4096, workers: int | None = None) -> dict:
+    """Normal matrices at ``eta_free`` from one pass A and one pass B over all poses.
+
+    Returns ``G`` = JᵀJ of the position Jacobian (free-model parameter
+    order; J = [∂p/∂r, ∂p/∂t] = [D, R_B]), ``sse`` = ‖e‖² (mm²), ``JtJp``
+    = J_pᵀJ_p at t(r) (eq. 4.8) and ``RR`` = R_BᵀR_B — memory independent of M.
+    """
+    fm = prep.free_model
+    eta_free = np.asarray(eta_free, float)
+    hit = prep.extra.get("gram_at")
+    if hit is not None and hit[0] == eta_free.tobytes():  # standard errors and conditioning share it
+        return hit[1]
+    r, t = fm.split(eta_free)
+    k = kernels_for(prep.kin, chunk, False)
+    Q = np.ascontiguousarray(prep.Q, dtype=float)
+    P = np.ascontiguousarray(prep.P, dtype=float)
+    passes = _Passes(k, Q, P, (os.cpu_count() or 1) if workers is None else workers)
+    try:
+        RR, Ry, _ = passes.a(r)
+        DD, RD, _, _, ee, _ = passes.b(r, t)
+        t_r = np.linalg.solve(RR, Ry)
+        DDr, RDr = passes.b(r, t_r)[:2] if np.max(np.abs(t_r - t), initial=0.0) > 1e-12 * (1 + np.abs(t).max()) \
+            else (DD, RD)
+    finally:
+        passes.close()
+    ri, ti = fm.rot_index, fm.trans_index
+    G = np.empty((fm.n_params, fm.n_params))
+    G[np.ix_(ri, ri)] = DD
+    G[np.ix_(ti, ri)] = RD
+    G[np.ix_(ri, ti)] = RD.T
+    G[np.ix_(ti, ti)] = RR
+    JtJp = DDr - RDr.T @ np.linalg.solve(RR, RDr)
+    out = {"G": G, "sse": float(ee), "JtJp": 0.5 * (JtJp + JtJp.T), "RR": RR}
+    prep.extra["gram_at"] = (eta_free.tobytes(), out)
+    return out
+
+
+def _cond_eig(A: np.ndarray) -> tuple[float, float]:
+    """(σmax/σmin, λmax/λmin) of the matrix whose normal matrix is A."""
+    lam = np.linalg.eigvalsh(0.5 * (A + A.T))
+    if lam.size == 0:
+        return float("nan"), float("nan")
+    if lam[0] <= 0:
+        return float("inf"), float("inf")
+    e = float(lam[-1] / lam[0])
+    return float(np.sqrt(e)), e
+
+
+def gram_conditioning(prep: Prepared, eta_free: np.ndarray, scaling: np.ndarray | None = None) -> dict[str, float]:
+    """The condition numbers of :func:`casadical.solvers.common.conditioning_at` from normal matrices.
+
+    Same keys; for many poses (no 3M × N matrix is formed). The eigenvalues
+    of a normal matrix resolve about 10⁻¹⁴ of the largest, so σ ratios
+    above ~10⁷ are approximate.
+    """
+    from ..conditioning import thesis_scaling
+
+    g = gram_at(prep, eta_free)
+    G = g["G"]
+    dg = np.diag(G)
+    cn = np.where(dg > 0, 1.0 / np.sqrt(np.where(dg > 0, dg, 1.0)), 1.0)
+    th = thesis_scaling(prep.free_model, eta_free)
+    sc = scaling if scaling is not None else th
+    mats = {"J": G, "J_thesis": th[:, None] * G * th[None, :], "J_colnorm": cn[:, None] * G * cn[None, :],
+            "Jp": g["JtJp"], "RB": g["RR"], "J_scaled": sc[:, None] * G * sc[None, :]}
+    out = {}
+    for k, A in mats.items():
+        out[f"cond_{k}"], out[f"cond_{k}_eig"] = _cond_eig(A)
+    return out

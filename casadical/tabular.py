@@ -1,0 +1,140 @@
+"""Fast reading of large measurement tables (pyarrow), and Parquet input.
+
+:func:`casadical.data.load_measurements` parses CSVs with the ``csv``
+module, which names the row and column of every problem but takes about
+16 s for 10⁶ poses. For large files it first tries :func:`read_fast`:
+pyarrow's multithreaded CSV reader (about 10× faster) on the needed
+columns only. Any irregularity — a header problem, a non-numeric or
+non-finite cell, a short row, rotations that need a warning — makes it
+return None, and the careful parser then produces its exact message (so
+errors cost a second read, correct files do not). Parquet files
+(``.parquet``/``.pq``) are always read here, with errors naming file,
+column and row.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["read_fast", "is_parquet", "FAST_MIN_BYTES"]
+
+#: CSV files smaller than this are parsed by the careful reader only
+FAST_MIN_BYTES = 1 << 20
+
+_ROT = [f"r{i}{j}" for i in range(1, 4) for j in range(1, 4)]
+
+
+def is_parquet(path: str | os.PathLike) -> bool:
+    return Path(path).suffix.lower() in (".parquet", ".pq")
+
+
+def _columns(names: list[str], n_model: int | None, require_positions: bool):
+    """Raw column names to read (q…, x y z, r…, pose) or None if the header needs the careful reader."""
+    low = [h.strip().lower() for h in names]
+    if len(set(low)) != len(low):
+        return None
+    seen = dict(zip(low, names))
+    q = []
+    while f"q{len(q) + 1}" in seen:
+        q.append(f"q{len(q) + 1}")
+    stray = [h for h in seen if h.startswith("q") and h[1:].isdigit() and h not in q]
+    if not q or stray or (n_model is not None and len(q) != n_model):
+        return None
+    has_p = all(c in seen for c in "xyz")
+    if not has_p and (require_positions or any(c in seen for c in "xyz")):
+        return None
+    rot = [c for c in _ROT if c in seen]
+    if rot and len(rot) != 9:
+        return None
+    want = q + (list("xyz") if has_p else []) + (_ROT if rot else [])
+    return [seen[c] for c in want], len(q), has_p, bool(rot), seen.get("pose")
+
+
+def _arrays(table, cols, n, has_p, has_r, pose_col, src: str, rows_named: bool):
+    from .data import DataError, Measurements
+
+    arr = np.empty((table.num_rows, len(cols)))
+    for j, c in enumerate(cols):
+        arr[:, j] = table.column(c).to_numpy()  # pyarrow → numpy, filled column by column (one copy)
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        if not rows_named:
+            return None
+        i, j = np.argwhere(bad)[0]
+        raise DataError(f"{src}: row {i + 1}, column {cols[j]!r}: not a finite number (NaN/inf or empty); "
+                        "remove the pose or fix the value")
+    R = arr[:, n + (3 if has_p else 0):].reshape(-1, 3, 3) if has_r else None
+    if R is not None:
+        from .data import ORTHO_WARN
+        dev = np.abs(np.einsum("mji,mjk->mik", R, R) - np.eye(3)).max(axis=(1, 2))
+        if dev.max() > ORTHO_WARN:
+            return None  # the careful reader warns or rejects with the row number
+    pose = None
+    if pose_col is not None:
+        pv = table.column(pose_col).to_numpy(zero_copy_only=False)
+        try:
+            pose = np.asarray(pv, dtype=float).astype(int)
+        except (TypeError, ValueError):
+            pose = None
+    q = np.ascontiguousarray(arr[:, :n])
+    p = np.ascontiguousarray(arr[:, n:n + 3]) if has_p else None
+    return Measurements(q, p, None if R is None else R.copy(), pose, src)
+
+
+def read_fast(path: str | os.PathLike, model=None, require_positions: bool = True):
+    """Measurements read by pyarrow, or None if the careful CSV reader must do it.
+
+    Raises DataError for a Parquet file that cannot be read as measurements.
+    """
+    from .data import DataError
+
+    path = Path(path)
+    src = str(path)
+    n_model = model.n_joints if model is not None else None
+    try:
+        import pyarrow  # noqa: F401
+    except ImportError:
+        if is_parquet(path):
+            raise DataError(f"{src}: reading Parquet needs pyarrow (pip install pyarrow)") from None
+        return None
+    if is_parquet(path):
+        import pyarrow.parquet as pq
+        try:
+            names = pq.read_schema(path).names
+        except (OSError, ValueError) as exc:
+            raise DataError(f"{src}: not a readable Parquet file ({exc})") from None
+        sel = _columns(names, n_model, require_positions)
+        if sel is None:
+            raise DataError(f"{src}: the columns {names} are not q1..qn (matching the model's joints), x, y, z "
+                            "[, r11..r33] without duplicates")
+        cols, n, has_p, has_r, pose_col = sel
+        try:
+            table = pq.read_table(path, columns=cols + ([pose_col] if pose_col else []))
+            table = table.cast(pyarrow.schema([(c, pyarrow.float64()) if c in cols else table.schema.field(c)
+                                               for c in table.column_names]))
+        except (OSError, ValueError, pyarrow.ArrowInvalid, pyarrow.ArrowNotImplementedError) as exc:
+            raise DataError(f"{src}: cannot read columns {cols} as numbers ({exc})") from None
+        return _arrays(table, cols, n, has_p, has_r, pose_col, src, rows_named=True)
+    try:
+        if path.stat().st_size < FAST_MIN_BYTES:
+            return None
+        with open(path, newline="", encoding="utf-8") as fh:
+            header = next(csv.reader(fh))
+    except (OSError, StopIteration, UnicodeDecodeError):
+        return None
+    sel = _columns(header, n_model, require_positions)
+    if sel is None or (header and header[0].startswith("\ufeff")):
+        return None
+    cols, n, has_p, has_r, pose_col = sel
+    import pyarrow.csv as pcsv
+    try:
+        table = pcsv.read_csv(path, convert_options=pcsv.ConvertOptions(
+            include_columns=cols + ([pose_col] if pose_col else []),
+            column_types={c: pyarrow.float64() for c in cols + ([pose_col] if pose_col else [])}))
+    except (pyarrow.ArrowInvalid, OSError, ValueError):
+        return None
+    return _arrays(table, cols, n, has_p, has_r, pose_col, src, rows_named=False)

@@ -1,0 +1,137 @@
+"""Large-data paths: pyarrow/Parquet loading, Gram-based uncertainty and conditioning,
+chunked positions, and calibrate's --residuals/--format options."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import casadical as cc
+import casadical.tabular as tab
+from casadical.cli import main
+from casadical.data import DataError, load_measurements, write_measurements
+from casadical.solvers import Options, prepare, solve_prepared
+from casadical.solvers import common
+from casadical.solvers.streaming import gram_at, gram_conditioning
+from casadical.uncertainty import parameter_uncertainty, uncertainty_from_gram
+
+PUMA = cc.problems.problems_dir() / "puma560"
+
+
+@pytest.fixture(scope="module")
+def synth():
+    m = cc.puma560().model
+    rng = np.random.default_rng(3)
+    eta = m.eta_nominal + rng.normal(0, 1, m.n_params) * np.where(np.isin(np.arange(m.n_params), m.rot_index), 0.005, 1.0)
+    data = cc.simulate_measurements(m.with_parameters(eta), 2500, seed=3, noise_mm=0.05, noise="gaussian",
+                                    joint_range_deg=(-150, 150))
+    prep = prepare(m, data, Options())
+    res = solve_prepared(prep, "two-step")
+    assert res.success
+    return m, data, prep, res
+
+
+def test_gram_uncertainty_equals_svd(synth):
+    _, _, prep, res = synth
+    ef = res.eta[prep.free]
+    e, J = prep.jacobian(ef)
+    u1 = parameter_uncertainty(J, e, prep.free_model.names)
+    g = gram_at(prep, ef, workers=1)
+    np.testing.assert_allclose(g["G"], J.T @ J, rtol=1e-9, atol=1e-6)
+    assert abs(g["sse"] / float(e @ e) - 1) < 1e-10
+    u2 = uncertainty_from_gram(g["G"], g["sse"], e.size, prep.free_model.names)
+    np.testing.assert_allclose(u2.std_error, u1.std_error, rtol=1e-8)
+    np.testing.assert_allclose(u2.correlation, u1.correlation, atol=1e-8)
+    assert u2.rank == u1.rank == len(ef)
+
+
+def test_gram_uncertainty_rank_deficient():
+    rng = np.random.default_rng(0)
+    J = rng.normal(size=(300, 4))
+    J[:, 3] = J[:, 0] - 2 * J[:, 1]          # a null direction through parameters 0, 1, 3
+    e = rng.normal(size=300)
+    u = uncertainty_from_gram(J.T @ J, float(e @ e), 300, list("abcd"))
+    assert u.rank == 3 and u.warnings
+    assert np.isinf(u.std_error[[0, 1, 3]]).all() and np.isfinite(u.std_error[2])
+
+
+def test_gram_conditioning_equals_dense(synth):
+    _, _, prep, res = synth
+    ef = res.eta[prep.free]
+    dense = common.conditioning_at(prep, ef)
+    gram = gram_conditioning(prep, ef)
+    assert set(dense) == set(gram)
+    for k in dense:
+        assert abs(gram[k] / dense[k] - 1) < 1e-6, k
+
+
+def test_chunked_positions_equal_map(synth):
+    m, data, prep, _ = synth
+    Q = data.q_internal(m)
+    kin = cc.Kinematics(m)
+    ref = kin.mapped("position", len(Q))(Q.T, m.eta_nominal).full().T
+    np.testing.assert_allclose(kin.positions(m.eta_nominal, Q), ref, rtol=1e-13, atol=1e-9)
+
+
+def test_fast_reader_equals_careful_reader(synth, tmp_path, monkeypatch):
+    m, data, _, _ = synth
+    path = tmp_path / "big.csv"
+    write_measurements(data, path)
+    monkeypatch.setattr(tab, "FAST_MIN_BYTES", 0)
+    fast = tab.read_fast(path, m)
+    assert fast is not None
+    monkeypatch.setattr(tab, "FAST_MIN_BYTES", 1 << 40)
+    slow = load_measurements(path, m)
+    np.testing.assert_array_equal(fast.q, slow.q)
+    np.testing.assert_array_equal(fast.p, slow.p)
+    np.testing.assert_array_equal(fast.pose, slow.pose)
+    # a bad cell: the fast path steps aside and the careful reader names row and column
+    monkeypatch.setattr(tab, "FAST_MIN_BYTES", 0)
+    lines = path.read_text().splitlines()
+    cells = lines[7].split(",")
+    cells[3] = "abc"
+    lines[7] = ",".join(cells)
+    path.write_text("\n".join(lines) + "\n")
+    assert tab.read_fast(path, m) is None
+    with pytest.raises(DataError, match=r"row 8, column 'q3'"):
+        load_measurements(path, m)
+
+
+def test_parquet_input(synth, tmp_path):
+    m, data, _, _ = synth
+    df = pd.DataFrame({"pose": data.pose, **{f"q{j + 1}": data.q[:, j] for j in range(6)},
+                       "x": data.p[:, 0], "y": data.p[:, 1], "z": data.p[:, 2]})
+    df.to_parquet(tmp_path / "d.parquet")
+    got = load_measurements(tmp_path / "d.parquet", m)
+    np.testing.assert_array_equal(got.q, data.q)
+    np.testing.assert_array_equal(got.p, data.p)
+    df.loc[5, "y"] = np.nan
+    df.to_parquet(tmp_path / "bad.parquet")
+    with pytest.raises(DataError, match=r"bad.parquet: row 6, column 'y'"):
+        load_measurements(tmp_path / "bad.parquet", m)
+    df.drop(columns=["q6"]).to_parquet(tmp_path / "short.parquet")
+    with pytest.raises(DataError, match="short.parquet"):
+        load_measurements(tmp_path / "short.parquet", m)
+
+
+@pytest.mark.parametrize("resid,fmt", [("summary", "csv"), ("none", "parquet"), ("all", "parquet")])
+def test_calibrate_residuals_and_format(tmp_path, resid, fmt):
+    out = tmp_path / "o"
+    rc = main(["calibrate", str(PUMA / "model.txt"), str(PUMA / "calibration.csv"), "--validate",
+               str(PUMA / "validation.csv"), "--out", str(out), "--residuals", resid, "--format", fmt])
+    assert rc == 0
+    names = {p.name for p in out.iterdir() if not p.name.startswith(".")}
+    ext = "." + fmt
+    assert {"parameters" + ext, "summary" + ext, "correlations" + ext} <= names
+    read = pd.read_parquet if fmt == "parquet" else pd.read_csv
+    if resid == "summary":
+        s = read(out / ("residuals_summary" + ext))
+        assert list(s["set"]) == ["calibration", "validation"] and list(s["poses"]) == [24, 23]
+        assert "residuals" + ext not in names
+        summ = read(out / ("summary" + ext))
+        assert abs(s["mean_mm"][1] - summ["val_mean_mm"][0]) < 1e-9
+    elif resid == "none":
+        assert not any(n.startswith("residuals") for n in names)
+    else:
+        assert len(read(out / ("residuals" + ext))) == 47
