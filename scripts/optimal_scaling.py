@@ -13,9 +13,10 @@ the condition number of
   optimal D (ratio of geometric means) and the best single L (1-D search);
 * J_p (eq. 4.8) unscaled, column-normalised and optimally scaled, and R_B.
 
-Both conventions are written: σmax/σmin and λmax/λmin (= σ ratio²; the
-thesis's numbers "after the least squares method was applied" are λ ratios
-of the normal matrix). Outputs:
+Both conventions are written: σmax/σmin and λmax/λmin (= σ ratio²). The
+thesis's figures are compared in the σ convention: its PUMA cond(J_p) and
+cond(R_B) match σmax/σmin at the nominal start within 1 % (results/REPORT.md,
+"Condition numbers"). Outputs:
 
 * results/optimal_scaling.csv — one row per (robot, matrix, scaling);
 * results/optimal_scaling_factors.csv — the optimal and column-norm factors
@@ -155,8 +156,9 @@ def write_markdown(df: pd.DataFrame, metas: list[dict], path: Path) -> None:
            "(sec. 6). With a diagonal column scaling D the best achievable condition number of J·diag(D) "
            "is the optimum of a small semidefinite program (minimise s subject to I ⪯ R diag(w) Rᵀ ⪯ s·I, "
            "w = D², R from a QR of J), which we solve with Clarabel through cvxpy. Condition numbers are "
-           "σmax/σmin of the matrix (\"σ\"); the thesis's eq. 3.2 λmax/λmin of the normal matrix is the "
-           "square (\"λ\"). J is evaluated at the two-step solution.", ""]
+           "σmax/σmin of the matrix (\"σ\"); λmax/λmin of the normal matrix is its square (\"λ\"). The "
+           "thesis's figures are σ ratios: its PUMA cond(J_p) and cond(R_B) match σ at the nominal start within "
+           "1 % (`REPORT.md`, *Condition numbers*). J is evaluated at the two-step solution.", ""]
     for meta in metas:
         name = meta["name"]
         d = df[df.robot == name].set_index(["matrix", "scaling"])
@@ -178,8 +180,9 @@ def write_markdown(df: pd.DataFrame, metas: list[dict], path: Path) -> None:
         out.append("")
         th = THESIS_REPORTED.get(name, {})
         if th:
-            out.append("For comparison the thesis prints (its own pose set, λ convention for \"after least "
-                       "squares\"): " + ", ".join(f"{k} {v:g}" for k, v in th.items()) + ".")
+            out.append("For comparison the thesis prints (its own pose set, σ convention; the PUMA's J_p and R_B "
+                       "at the nominal start, not at this solution): "
+                       + ", ".join(f"{k} {v:g}" for k, v in th.items()) + ".")
             out.append("")
         # verdict on the simple rules
         rules = ["thesis_sum_abs_t", "mean_link_length", "rms_tool_distance"]

@@ -102,6 +102,10 @@ def main() -> None:
             print(f"seed {seed} K {K:2d}: val rms designed {last[0]['val_rms_mm']:.4f} mm, "
                   f"random {last[1]['val_rms_mm']:.4f} mm (design {t_design:.1f} s)", flush=True)
     df = pd.DataFrame(rows)
+    # the design time is machine-dependent: a file of its own, so pose_selection.csv regenerates exactly
+    df[["seed", "K_poses", "selection", "design_time_s"]].to_csv(RESULTS / "pose_selection_timings.csv", index=False,
+                                                                 float_format="%.6g")
+    df = df.drop(columns=["design_time_s"])
     df.to_csv(RESULTS / "pose_selection.csv", index=False, float_format="%.6g")
     sub = df[df.K_poses > 0]
     summ = sub.groupby(["K_poses", "selection"]).agg(

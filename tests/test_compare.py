@@ -30,23 +30,35 @@ def tiny_df() -> pd.DataFrame:
 def test_tiny_study_runs_and_writes_documented_columns(tiny_df, tmp_path):
     df = tiny_df
     assert len(df) == 2 * len(METHODS)
-    assert list(df.columns) == list(C.COLUMNS)
-    assert set(df.method) == set(METHODS)
+    assert list(df.columns) == list(C.COLUMNS + C.TIMING_COLUMNS)
+    assert set(df.label) == set(METHODS)
+    assert set(df.method) == {"two-step", "varpro", "scipy-lm"}          # calibrate's names
+    assert set(df.variant) == {"two-step", "varpro:jacobian=kaufman", "scipy-lm"}
+    assert set(df.outcome) <= {"global optimum", "other converged point", "not converged", "error"}
+    assert (df.minimum[df.reached_global] == 0).all() and (df.minimum[df.outcome == "not converged"] == -1).all()
     assert (df.status != "error").all(), df.error.tolist()
     # at 1°/10 mm every method reaches the optimum of this easy problem
     assert df[df.level == 0].reached_global.all()
     files = C.write_outputs(df, tmp_path, tiny_design())
     names = {f.name for f in files}
-    assert {"solver_comparison.csv", "convergence_basin.png", "solver_times.png", "solver_comparison.md"} <= names
+    assert {"solver_comparison.csv", "convergence_basin.png", "solver_times.png", "solver_comparison.md",
+            "solver_comparison_timings.csv", "solver_comparison_timings.md"} <= names
     back = pd.read_csv(tmp_path / "solver_comparison.csv")
     assert list(back.columns) == list(C.COLUMNS)
-    for col in ("time_ms", "cost_mm2", "max_rot_err_deg", "max_trans_err_mm", "init_rot_err_deg",
+    assert "time_ms" not in back.columns                    # timings are machine-dependent: a file of their own
+    assert "time_ms" in pd.read_csv(tmp_path / "solver_comparison_timings.csv").columns
+    for col in ("cost_mm2", "max_rot_err_deg", "max_trans_err_mm", "init_rot_err_deg",
                 "init_trans_err_mm", "noise_mm"):
         assert col in back.columns  # units in the names
     md = (tmp_path / "solver_comparison.md").read_text()
-    assert "Reached the global optimum" in md and "Median solve time" in md
-    for m in METHODS:
-        assert m in md
+    assert "Reached the global optimum" in md and "Distinct minima" in md and " ms" not in md
+    assert "Median solve time" in (tmp_path / "solver_comparison_timings.md").read_text()
+    for v in ("two-step", "varpro:jacobian=kaufman", "scipy-lm"):
+        assert v in md
+    # re-rendering from the files written gives the same report (exact regeneration of the Markdown)
+    back_df = C.load_results(tmp_path)
+    assert C.summary_markdown(back_df, tiny_design()).rstrip("\n") + "\n" == md
+    assert np.isfinite(back_df.time_ms).all()
 
 
 def test_seeds_reproduce_identical_results(tiny_df):
@@ -134,7 +146,7 @@ def test_parallel_matches_sequential():
     assert len(C.build_tasks(design)) == 2
     seq = C.run_study(design, jobs=1, progress=False)
     par = C.run_study(design, jobs=2, progress=False)
-    assert list(par.method) == list(seq.method) and list(par.noise_mm) == list(seq.noise_mm)
+    assert list(par.label) == list(seq.label) and list(par.noise_mm) == list(seq.noise_mm)
     np.testing.assert_array_equal(par.cost_mm2.to_numpy(), seq.cost_mm2.to_numpy())
 
 

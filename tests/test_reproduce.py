@@ -39,7 +39,18 @@ COLUMNS = {
     "precision_study.csv": ["robot", "noise", "unit", "implementation", "precision", "linear_solver", "scaling",
                             "status", "converged", "at_minimum", "iterations", "cost_mm2", "param_err_rot_deg",
                             "param_err_trans_mm", "cond_J_sigma", "cond_Jp_sigma", "cond_RB_sigma"],
+    "claims.csv": ["claim_id", "section", "claim", "thesis", "ours", "verdict", "why"],
+    "parameter_count.csv": ["kind", "robot", "revolute", "prismatic", "formula_N", "structural_rank", "agree"],
+    "multistart_study.csv": ["robot", "init_rot_err_deg", "init_trans_err_mm", "method", "variant",
+                             "reached_global", "success", "outcome", "minimum", "cost_mm2"],
+    "multistart_minima.csv": ["robot", "minimum", "global", "cost_mm2", "runs", "methods"],
+    "pose_count_study.csv": ["robot", "poses", "val_mean_mm", "val_max_mm", "converged"],
+    "pose_count_summary.csv": ["robot", "poses", "val_mean_mm", "val_median_mm"],
+    "tool_orientation_study.csv": ["noise_pos_mm", "noise_rot_deg", "method", "converged", "tool_rot_err_deg"],
 }
+#: the committed output of ``casadical reproduce --quick`` (CSV and Markdown; figures and timings are not compared)
+QUICK_REFERENCE = REPO / "tests" / "data" / "reproduce_quick"
+REFRESH = "python3 -m casadical reproduce --quick --out tests/data/reproduce_quick"
 METHODS = ["standard", "standard-thesis-scaled", "two-step", "varpro-golub-pereyra", "varpro-kaufman", "ipopt",
            "scipy-lm"]
 
@@ -49,7 +60,7 @@ def quick_out(tmp_path_factory) -> Path:
     """Run ``scripts/reproduce_thesis.py --quick`` once into a temporary folder."""
     out = tmp_path_factory.mktemp("reproduce")
     proc = subprocess.run([sys.executable, str(REPO / "scripts" / "reproduce_thesis.py"), "--quick", "--out", str(out)],
-                          cwd=REPO, capture_output=True, text=True, timeout=170)
+                          cwd=REPO, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return out
 
@@ -147,6 +158,76 @@ def test_report_has_figure_and_no_placeholders(quick_out):
                     "## Does the standard method need scaling?", "## The new method in modern terms"):
         assert section in text
     assert text.count("| **agree** |") >= 5 and "**disagree**" in text
+    assert "## Run" not in text and " s, total" not in text      # timings live in reproduce_timings.csv
+    assert (quick_out / "reproduce_timings.csv").is_file()
+
+
+# --- exact regeneration ---------------------------------------------------------
+
+def _reference_files() -> list[str]:
+    return sorted(p.name for p in QUICK_REFERENCE.iterdir() if p.suffix in (".csv", ".md")
+                  and not p.name.endswith("_timings.csv"))
+
+
+def test_quick_reproduction_matches_committed_reference(quick_out):
+    """`reproduce --quick` regenerates the committed reference exactly (CSV at 10 digits, Markdown)."""
+    names = _reference_files()
+    assert "REPORT.md" in names and "claims.csv" in names
+    written = sorted(p.name for p in quick_out.iterdir() if p.suffix in (".csv", ".md")
+                     and not p.name.endswith("_timings.csv"))
+    assert written == names, (f"files differ from tests/data/reproduce_quick; if intended, refresh it with "
+                              f"`{REFRESH}` and commit it")
+    changed = [n for n in names if (quick_out / n).read_bytes() != (QUICK_REFERENCE / n).read_bytes()]
+    detail = ""
+    if changed:
+        import difflib
+        a = (QUICK_REFERENCE / changed[0]).read_text().splitlines()
+        b = (quick_out / changed[0]).read_text().splitlines()
+        detail = "\n".join(list(difflib.unified_diff(a, b, "reference", "now", n=0, lineterm=""))[:12])
+    assert not changed, (f"`casadical reproduce --quick` no longer regenerates {changed} exactly. If your change "
+                         f"is meant to alter the reproduction (solver iterations, stopping tests, ...), refresh the "
+                         f"reference in the same merge with:\n    {REFRESH}\nfirst difference:\n{detail}")
+
+
+def test_claims_are_data(quick_out):
+    from casadical.studies.claims import CLAIM_COLUMNS, VERDICTS
+    from casadical.studies.reproduce import REVISIONS
+
+    cl = pd.read_csv(quick_out / "claims.csv")
+    assert tuple(cl.columns) == CLAIM_COLUMNS
+    assert cl.claim_id.is_unique and set(cl.verdict) <= set(VERDICTS)
+    assert not cl.why.str.contains("\n").any()
+    assert set(REVISIONS) <= set(cl.claim_id)      # every revised verdict is still a claim
+    v = cl.set_index("claim_id").verdict
+    for cid in ("gmf-cond-J", "gmf-cond-J_thesis", "gmf-cond-J_p", "gmf-cond-R_B"):
+        assert v[cid] == "not reproducible: set-up unknown", cid
+    assert v["jp-close-magnitude"] == "disagree" and v["mm-to-inch"] == "not reproduced"
+    assert v["param-count"] == "agree"
+    report = (quick_out / "REPORT.md").read_text()
+    for cid in cl.claim_id:
+        assert f"| {cid} |" in report, cid
+
+
+@pytest.mark.parametrize("script", ["parameter_count.py", "multistart_study.py", "pose_count_study.py",
+                                    "tool_orientation_study.py"])
+def test_study_scripts_write_the_reproduction_tables(quick_out, tmp_path, script):
+    proc = subprocess.run([sys.executable, str(REPO / "scripts" / script), "--quick", "--out", str(tmp_path)],
+                          cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    files = sorted(tmp_path.glob("*.csv"))
+    assert files
+    for f in files:
+        assert f.read_bytes() == (quick_out / f.name).read_bytes(), f.name
+
+
+def test_parameter_count_formula_on_generic_chains():
+    from casadical.identifiability import structural_rank
+    from casadical.studies.param_count import complete_model
+    from casadical.synthetic import random_joint_angles
+
+    m = complete_model("RPR", seed=5)
+    Q = m.joints_to_internal(random_joint_angles(m, 40, np.random.default_rng(0)))
+    assert structural_rank(Kinematics(m), m, Q).rank == 4 * 2 + 2 * 1 + 3 < m.n_params
 
 
 def test_cli_registers_reproduce():
