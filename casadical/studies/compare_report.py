@@ -17,6 +17,7 @@ from typing import Sequence
 import numpy as np
 import pandas as pd
 
+from ..outputs import OutputSet
 from ..progress import format_duration
 from .compare import (ABS_TOL_PER_POSE, COLUMN_DOC, COLUMNS, REFERENCE_METHODS, REL_TOL, ROBOTS, RUN_KEYS,
                       TIMING_COLUMNS, TIMING_DOC, TRUE_PERTURBATION, Design)
@@ -482,33 +483,28 @@ def write_outputs(df: pd.DataFrame, out_dir: str | os.PathLike, design: Design |
     """Write ``solver_comparison.csv`` / ``.md`` (exact), ``solver_comparison_timings.csv`` / ``.md`` / ``.json``
     (machine-dependent) and the plots to ``out_dir``."""
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    written = []
     fresh = not df.attrs.get("replot")
-    if fresh:
-        written.append(write_csv(df[list(COLUMNS)], out / "solver_comparison.csv"))
-        written.append(write_csv(df[list(RUN_KEYS + TIMING_COLUMNS)], out / "solver_comparison_timings.csv"))
-    if plots:
-        labels = design.methods if design else None
-        plot_convergence_basin(df, out / "convergence_basin.png", labels)
-        written.append(out / "convergence_basin.png")
-        if plot_arms(df, out / "convergence_basin_arms.png", labels):
-            written.append(out / "convergence_basin_arms.png")
-        if np.isfinite(df.time_ms.to_numpy(float)).any():
-            plot_solver_times(df, out / "solver_times.png", labels)
-            written.append(out / "solver_times.png")
-    if fresh:  # a fresh run (not a re-plot of an old CSV): record how it was made
-        info = out / "solver_comparison_timings.json"
-        info.write_text(json.dumps({
-            "design": design.describe() if design else None, "runtime_s": df.attrs.get("runtime_s"),
-            "jobs": df.attrs.get("jobs"), "cpu_count": os.cpu_count(), "runs": len(df),
-            "finished": time.strftime("%Y-%m-%d %H:%M:%S"), "python": sys.version.split()[0],
-            "casadi": _casadi_version()}, indent=2) + "\n")
-        written.append(info)
-    written.append(write_text(summary_markdown(df, design), out / "solver_comparison.md"))
-    written.append(write_text(timings_markdown(df, design, df.attrs.get("runtime_s"), df.attrs.get("jobs")),
-                              out / "solver_comparison_timings.md"))
-    return written
+    # a re-plot rewrites only the reports and figures: a command of its own, so it never removes the CSVs
+    with OutputSet(out, command="compare" if fresh else "compare --replot", adopt=True) as o:
+        if fresh:
+            write_csv(df[list(COLUMNS)], o.path("solver_comparison.csv"))
+            write_csv(df[list(RUN_KEYS + TIMING_COLUMNS)], o.path("solver_comparison_timings.csv"))
+            o.write_text("solver_comparison_timings.json", json.dumps({
+                "design": design.describe() if design else None, "runtime_s": df.attrs.get("runtime_s"),
+                "jobs": df.attrs.get("jobs"), "cpu_count": os.cpu_count(), "runs": len(df),
+                "finished": time.strftime("%Y-%m-%d %H:%M:%S"), "python": sys.version.split()[0],
+                "casadi": _casadi_version()}, indent=2) + "\n")
+        if plots:
+            labels = design.methods if design else None
+            plot_convergence_basin(df, o.path("convergence_basin.png"), labels)
+            if df.arm.isin(["rot", "trans"]).any():
+                plot_arms(df, o.path("convergence_basin_arms.png"), labels)
+            if np.isfinite(df.time_ms.to_numpy(float)).any():
+                plot_solver_times(df, o.path("solver_times.png"), labels)
+        write_text(summary_markdown(df, design), o.path("solver_comparison.md"))
+        write_text(timings_markdown(df, design, df.attrs.get("runtime_s"), df.attrs.get("jobs")),
+                   o.path("solver_comparison_timings.md"))
+    return list(o.committed)
 
 
 def _casadi_version() -> str:

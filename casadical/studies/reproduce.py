@@ -38,6 +38,7 @@ from typing import Any, Callable
 
 import pandas as pd
 
+from ..outputs import OutputSet, preflight
 from .claims import Claim, claims_frame
 from .common import CMM_ACCURACY_MM, CMM_REPEATABILITY_MM, METHOD_SPECS, SINGULAR_RTOL, THESIS, MethodSpec
 from .common import is_singular as _singular  # noqa: F401  (old private name)
@@ -54,7 +55,8 @@ from .thesis_precision import (naive_gauss_newton, precision_claims, precision_f
                                render_precision)
 from .thesis_puma import plot_figure2, puma_claims, puma_study, render_puma, stopping_facts
 from .thesis_varpro import render_varpro, varpro_checks
-from .tool_orientation import render_tool_orientation, tool_orientation_claims, tool_orientation_study
+from .tool_orientation import (appendix_c_study, render_tool_orientation, tool_orientation_claims,
+                               tool_orientation_study)
 
 __all__ = [
     "THESIS", "CMM_ACCURACY_MM", "CMM_REPEATABILITY_MM", "SINGULAR_RTOL", "MethodSpec", "METHOD_SPECS",
@@ -121,7 +123,8 @@ STUDIES: dict[str, Callable[[ReproduceConfig, Callable[[str], None]], dict[str, 
     "multistart": lambda cfg, say: {"multistart_study": multistart_study(cfg, say)},
     "pose_count": lambda cfg, say: (lambda df: {"pose_count_study": df, "pose_count_summary":
                                                 pose_count_summary(df)})(pose_count_study(cfg, say)),
-    "tool_orientation": lambda cfg, say: {"tool_orientation_study": tool_orientation_study(say)},
+    "tool_orientation": lambda cfg, say: {"tool_orientation_study": tool_orientation_study(say),
+                                          "tool_orientation_appendix_c": appendix_c_study(say)},
 }
 
 
@@ -211,6 +214,7 @@ _FILES = (
     ("pose_count_study.csv", "one row per calibration: robot, poses, val_mean_mm, …"),
     ("pose_count_summary.csv", "mean / median validation error per robot and pose count"),
     ("tool_orientation_study.csv", "the sec. 4.3 tool-orientation step on synthetic data"),
+    ("tool_orientation_appendix_c.csv", "the same on Lei's appendix C rotations"),
     ("reproduce_timings.csv", "run time of each part (machine-dependent; not part of the regeneration check)"),
 )
 
@@ -242,10 +246,11 @@ def write_report(rep: Reproduction) -> Path:
     return write_text(report_text(rep), rep.out / "REPORT.md")
 
 
-def _write_tables(rep: Reproduction, names) -> None:
-    """Every output table in one place (CSV at the stated precision)."""
+def _write_tables(rep: Reproduction, o, names) -> None:
+    """Every output table in one place (CSV at the stated precision), into the output set ``o``."""
     for name in names:
-        rep.paths[name] = write_csv(rep.tables[name], rep.out / f"{name}.csv")
+        write_csv(rep.tables[name], o.path(f"{name}.csv"))
+        rep.paths[name] = rep.out / f"{name}.csv"
 
 
 def reproduce(out: str | Path = "results", quick: bool = False, progress: Callable[[str], None] | None = print
@@ -272,18 +277,20 @@ def reproduce(out: str | Path = "results", quick: bool = False, progress: Callab
     say = progress or (lambda s: None)
     cfg = ReproduceConfig.quick_mode() if quick else ReproduceConfig.full()
     rep = Reproduction(cfg, Path(out))
-    rep.out.mkdir(parents=True, exist_ok=True)
+    preflight(rep.out)   # refuse an unusable output folder before minutes of computing
     t_all = time.perf_counter()
     parts = _thesis_sections(cfg, rep, say)
     _new_studies(cfg, rep, say)
     _facts_and_claims(rep, parts)
     rep.timings["total"] = time.perf_counter() - t_all
-    _write_tables(rep, list(rep.tables))
-    rep.paths["figure2"] = plot_figure2(pd.read_csv(rep.paths["puma_validation_errors"]),
-                                        rep.out / "figure2_puma_validation.png")
-    rep.paths["report"] = write_report(rep)
-    rep.paths["timings"] = write_csv(pd.DataFrame({"part": list(rep.timings), "time_s": list(rep.timings.values())}),
-                                     rep.out / "reproduce_timings.csv")
+    with OutputSet(rep.out, command="reproduce", adopt=True) as o:   # all files or none
+        _write_tables(rep, o, list(rep.tables))
+        rep.paths["figure2"] = rep.out / "figure2_puma_validation.png"
+        plot_figure2(pd.read_csv(o.path("puma_validation_errors.csv")), o.path("figure2_puma_validation.png"))
+        rep.paths["report"] = o.write_text("REPORT.md", report_text(rep))
+        timings = pd.DataFrame({"part": list(rep.timings), "time_s": list(rep.timings.values())})
+        rep.paths["timings"] = rep.out / "reproduce_timings.csv"
+        write_csv(timings, o.path("reproduce_timings.csv"))
     say(f"wrote {len(rep.paths)} files to {rep.out} in {rep.timings['total']:.1f} s")
     return rep
 
@@ -301,11 +308,12 @@ def run_study(name: str, out: str | Path = "results", quick: bool = False,
     limit_blas_threads(1)
     cfg = ReproduceConfig.quick_mode() if quick else ReproduceConfig.full()
     rep = Reproduction(cfg, Path(out))
-    rep.out.mkdir(parents=True, exist_ok=True)
+    preflight(rep.out)
     _new_studies(cfg, rep, progress or (lambda s: None), (name,))
     if name == "multistart":
         multistart_facts(rep)
-    _write_tables(rep, list(rep.tables))
+    with OutputSet(rep.out, command=f"study {name}", adopt=True) as o:
+        _write_tables(rep, o, list(rep.tables))
     return rep.paths
 
 
