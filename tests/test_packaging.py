@@ -53,7 +53,7 @@ def test_env_override(monkeypatch, tmp_path):
 
 
 def test_builtin_names_resolve():
-    assert set(P.builtin_problems()) == {"puma560", "gmf_sr110", "arm7"}
+    assert set(P.builtin_problems()) == {"puma560", "gmf_sr110", "arm7", "rpprr"}
     assert P.resolve_model("puma560") == P.problems_dir() / "puma560" / "model.txt"
     here = ROOT / "problems" / "arm7" / "model.txt"
     assert P.resolve_model(here) == here
