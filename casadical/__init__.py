@@ -9,6 +9,7 @@ from .codegen import ParameterFileError, export_c, read_parameters_csv
 from .conditioning import (column_norm_scaling, condition_numbers, conditioning_report, optimal_scaling,
                            pseudo_jacobian, thesis_scaling)
 from .data import DataError, Measurements, load_measurements, write_measurements
+from .dh import DHError, export_dh, import_dh
 from .design import DesignResult, design_poses
 from .identifiability import identifiability_report, observability_indices, structural_rank, unidentifiable_directions
 from .kinematics import Kinematics
@@ -24,6 +25,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "CalibrationResult",
+    "DHError",
     "DataError",
     "DesignResult",
     "Element",
@@ -44,11 +46,13 @@ __all__ = [
     "conditioning_report",
     "design_poses",
     "export_c",
+    "export_dh",
     "export_urdf",
     "format_model",
     "get_problem",
     "gmf_theoretical",
     "identifiability_report",
+    "import_dh",
     "import_urdf",
     "load_measurements",
     "load_model",

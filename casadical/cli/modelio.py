@@ -95,6 +95,42 @@ def _cmd_export_urdf(args) -> int:
     return 0
 
 
+def _cmd_import_dh(args) -> int:
+    from ..dh import import_dh
+
+    check_input_file(args.table, "DH table")
+    tool = parse_tool(args.tool) if args.tool else None
+    im = import_dh(args.table, args.convention, tool, args.identify, args.measure, args.frames)
+    atomic_write_text(args.out, im.text, inputs=[args.table] + ([args.frames] if args.frames else []))
+    _print_import(im, args.out)
+    return 0
+
+
+def frames_path(out: str | Path) -> Path:
+    """``TABLE_frames.csv`` beside ``TABLE.csv``."""
+    out = Path(out)
+    return out.with_name(f"{out.stem}_frames{out.suffix or '.csv'}")
+
+
+def _cmd_export_dh(args) -> int:
+    from ..dh import dh_options, export_dh
+    from ..outputs import atomic_write_csv
+
+    model = load_model(args.model)
+    opts = dh_options(Path(args.model).read_text())
+    n_base = int(opts.get("base-block", "0")) if args.base_block is None else args.base_block
+    eta, source = _eta(model, args.params, args.method)
+    table, frames = export_dh(model, eta, args.convention, n_base)
+    inputs = [args.model] + ([args.params] if args.params else [])
+    fpath = frames_path(args.out)
+    atomic_write_csv(args.out, table, inputs=inputs, float_format="%.17g")
+    atomic_write_csv(fpath, frames, inputs=inputs, float_format="%.17g")
+    print(f"wrote {args.out} ({len(table)} joints, {args.convention} DH, from {source}) and {fpath} "
+          f"(base: measurement frame -> DH frame 0; tool in the last DH frame); "
+          f"import them with: casadical import-dh {args.out} --convention {args.convention} --frames {fpath}")
+    return 0
+
+
 def _common_import(p) -> None:
     p.add_argument("--tool", metavar="X,Y,Z", help="tool point in mm in the last frame (identified; default 0,0,0)")
     p.add_argument("--measure", default="position", choices=["position", "pose"],
@@ -137,3 +173,27 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tip", metavar="LINK", help="tip link (default: from the model file's urdf line)")
     p.add_argument("--out", required=True, metavar="CALIBRATED.urdf")
     p.set_defaults(func=_cmd_export_urdf)
+
+    p = sub.add_parser("import-dh", help="a Denavit-Hartenberg table as a model file",
+                       description="Write a DH table (CSV: a_mm, alpha_deg, d_mm, theta_offset_deg, type) as a "
+                                   "model file with a base transform and the tool point identified.")
+    p.add_argument("table", help="DH table CSV, one row per joint from base to tool")
+    p.add_argument("--convention", required=True, choices=["standard", "modified"],
+                   help="standard: Rz(theta) Tz(d) Tx(a) Rx(alpha); modified (Craig): Rx(alpha) Tx(a) Rz(theta) Tz(d)")
+    p.add_argument("--identify", default="dh", choices=["dh", "joint-offsets"],
+                   help="dh: all four per joint plus Hayati's beta for parallel axes (default); "
+                        "joint-offsets: theta (d for prismatic joints) only")
+    p.add_argument("--frames", metavar="FRAMES.csv", help="base and tool start values (TABLE_frames.csv of export-dh)")
+    _common_import(p)
+    p.set_defaults(func=_cmd_import_dh)
+
+    p = sub.add_parser("export-dh", help="a model as a Denavit-Hartenberg table",
+                       description="Write the model's joint axes as a DH table (import-dh's columns) and "
+                                   "TABLE_frames.csv (base transform and tool, which a DH table cannot hold). "
+                                   "A joint whose axis is nearly parallel to the previous one is an error.")
+    _common_export(p)
+    p.add_argument("--convention", required=True, choices=["standard", "modified"])
+    p.add_argument("--base-block", type=int, metavar="N",
+                   help="leading elements forming the base transform (default: from the model file, else 0)")
+    p.add_argument("--out", required=True, metavar="TABLE.csv")
+    p.set_defaults(func=_cmd_export_dh)
