@@ -175,3 +175,21 @@ def test_cli_compare_fails_when_runs_raise(monkeypatch, tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 1 and "runs raised an exception" in err and "model file not found" in err
     assert (tmp_path / "solver_comparison.csv").is_file()   # the rows are kept for inspection
+
+
+def test_method_vocabulary_round_trip():
+    for label in C.METHOD_SPECS:
+        method, variant = C.method_variant(label)
+        assert C.parse_variant(variant)[0] == method
+        assert C.label_of(variant) == label and C.label_of(label) == label
+    assert C.parse_variant("standard:scaling=thesis,precision=float32") == (
+        "standard", {"scaling": "thesis", "precision": "float32"})
+    with pytest.raises(ValueError, match="key=value"):
+        C.parse_variant("standard:scaling")
+    with pytest.raises(ValueError, match="unknown method"):
+        C.label_of("standard:scaling=optimal")
+    from casadical.cli import build_parser
+
+    args = build_parser().parse_args(["compare", "--quick", "--methods", "standard:scaling=thesis", "two-step"])
+    assert args.methods == ["standard-thesis", "two-step"]
+

@@ -13,6 +13,15 @@ from pathlib import Path
 __all__ = ["register", "add_arguments", "run", "main"]
 
 
+def _method_label(text: str) -> str:
+    from ..studies.compare import label_of
+
+    try:
+        return label_of(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The options of the comparison (shared by the subcommand and the script)."""
     from ..studies.compare import DEFAULT_METHODS, ROBOTS
@@ -25,8 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="worker processes (default -1: all cores; 1: run in this process)")
     p.add_argument("--replicates", type=int, default=5, metavar="N",
                    help="replicates per cell of the full design (default 5)")
-    p.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS), choices=list(DEFAULT_METHODS),
-                   metavar="METHOD", help=f"methods to compare (default all: {', '.join(DEFAULT_METHODS)})")
+    p.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS), type=_method_label, metavar="METHOD",
+                   help=f"methods to compare, by label or variant METHOD:key=value (e.g. standard:scaling=thesis); "
+                        f"default all: {', '.join(DEFAULT_METHODS)}")
     p.add_argument("--robots", nargs="+", default=list(ROBOTS), choices=list(ROBOTS), metavar="ROBOT",
                    help=f"robots (default all: {', '.join(ROBOTS)})")
     p.add_argument("--max-iter", type=int, default=100, help="iteration limit of every solver (default 100)")

@@ -94,7 +94,7 @@ __all__ = [
     "full_design", "quick_design", "stable_seed", "true_model", "make_dataset", "start_parameters",
     "reached_global", "reference_optimum", "run_method", "run_dataset", "build_tasks", "run_study",
     "plot_convergence_basin", "plot_arms", "plot_solver_times", "summary_markdown", "timings_markdown",
-    "write_outputs", "load_results", "limit_blas_threads", "method_variant", "TIMING_COLUMNS", "assign_minima",
+    "write_outputs", "load_results", "limit_blas_threads", "method_variant", "parse_variant", "label_of", "TIMING_COLUMNS", "assign_minima",
 ]
 
 #: study label → (solver of :func:`casadical.solvers.calibrate`, its options)
@@ -119,6 +119,39 @@ def method_variant(label: str) -> tuple[str, str]:
     method, opts = METHOD_SPECS[label]
     kv = ",".join(f"{k}={v}" for k, v in opts.items() if k not in _NOT_VARIANT)
     return method, (f"{method}:{kv}" if kv else method)
+
+
+def parse_variant(text: str) -> tuple[str, dict[str, str]]:
+    """``'METHOD:key=value[,key=value]'`` → ``(METHOD, {key: value})`` (the method vocabulary).
+
+    Raises
+    ------
+    ValueError
+        On a malformed option (``key=value`` expected), naming the text.
+    """
+    method, _, rest = str(text).strip().partition(":")
+    opts: dict[str, str] = {}
+    for item in filter(None, (p.strip() for p in rest.split(","))):
+        key, eq, value = item.partition("=")
+        if not eq or not key.strip() or not value.strip():
+            raise ValueError(f"method variant {text!r}: option {item!r} is not key=value "
+                             "(form: METHOD:key=value[,key=value], e.g. standard:scaling=thesis)")
+        opts[key.strip()] = value.strip()
+    if not method:
+        raise ValueError(f"method variant {text!r} has no method name")
+    return method, opts
+
+
+def label_of(name: str) -> str:
+    """The study label for a label or a variant string (``standard:scaling=none`` → ``standard-none``)."""
+    if name in METHOD_SPECS:
+        return name
+    method, opts = parse_variant(name)
+    for label, (m, o) in METHOD_SPECS.items():
+        if m == method and {k: str(v) for k, v in o.items() if k not in _NOT_VARIANT} == opts:
+            return label
+    raise ValueError(f"unknown method {name!r}; choose a label ({', '.join(METHOD_SPECS)}) or its variant "
+                     f"({', '.join(method_variant(k)[1] for k in METHOD_SPECS)})")
 
 #: methods started from the true parameters to find the reference optimum
 REFERENCE_METHODS: tuple[str, ...] = ("varpro-gp", "scipy-lm")

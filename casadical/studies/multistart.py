@@ -128,7 +128,7 @@ def multistart_claims(rep: Reproduction) -> list[Claim]:
     sym = int(glob.runs_params_elsewhere.sum())
     return [Claim(
         "unique-solution", "3.3", "there is one unique solution to a model", "unique",
-        f"distinct converged end points per robot — {per} ({len(conf)} non-global ones reached by ≥ 2 runs{rot}); "
+        f"distinct converged end points per robot — {per} ({len(conf)} non-global point(s) reached by ≥ 2 runs{rot}); "
         f"{sym} of {int(glob.runs.sum())} runs at the global cost end more than 1° from the true rotations "
         f"(equivalent parameter sets); from {top['level']} starts the global optimum is reached by two-step in "
         f"{top['two-step']:.0f} %, the unscaled standard method in {top['standard-none']:.0f} % of runs",
