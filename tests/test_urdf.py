@@ -202,9 +202,10 @@ def _check_diff_only_origins(template: str, out: str) -> None:
                         re.fullmatch(r"\s*(</joint>|<link name=\"\w+\"/>|<parent .*|<child .*)", ln), ln
 
 
-def test_export_changes_only_origins_and_keeps_comments(synth, tmp_path):
+@pytest.mark.parametrize("measure", ["position", "pose"])
+def test_export_changes_only_origins_and_keeps_comments(synth, tmp_path, measure):
     _pin()
-    im = import_urdf(synth, "base", "tip", (0, 0, 50), "full")
+    im = import_urdf(synth, "base", "tip", (0, 0, 50), "full", measure)
     m = im.model
     rng = np.random.default_rng(3)
     eta = m.eta_nominal.copy()

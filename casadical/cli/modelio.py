@@ -51,6 +51,11 @@ def _print_import(im, out: str) -> None:
             print(f"  {d}")
     else:
         print("structural identifiability: every candidate parameter is identifiable")
+    if m.n_params < m.thesis_count:
+        print(f"note: {m.n_params} identified < the thesis count 4R + 2P + {6 if m.has_orientation else 3} = "
+              f"{m.thesis_count}: the check runs at the start values, and these sit at a special point "
+              "(e.g. the tool point on the last joint's axis, which hides that joint's offset from position "
+              "measurements); if the real tool is off that axis, give --tool a start near it")
 
 
 def _cmd_import_urdf(args) -> int:
