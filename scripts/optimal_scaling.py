@@ -180,8 +180,9 @@ def write_markdown(df: pd.DataFrame, metas: list[dict], path: Path) -> None:
         out.append("")
         th = THESIS_REPORTED.get(name, {})
         if th:
-            out.append("For comparison the thesis prints (its own pose set, σ convention; the PUMA's J_p and R_B "
-                       "at the nominal start, not at this solution): "
+            where = ("its own, unknown pose set" if name.startswith("gmf") else
+                     "J_p and R_B at the nominal start, not at this solution")
+            out.append(f"For comparison the thesis prints (σ convention; {where}): "
                        + ", ".join(f"{k} {v:g}" for k, v in th.items()) + ".")
             out.append("")
         # verdict on the simple rules

@@ -95,10 +95,11 @@ def _cond_rows(robot: str, prep: Prepared, eta_free: np.ndarray, where: str, the
         else:
             sig = float(condition_numbers(base)["sigma"])
             ratio = _col_norm_ratio(base)
-        if sing:
+        if sing:   # a computed ratio would be rounding noise (and change with any reordering of the arithmetic)
             s = np.linalg.svd(base * column_norm_scaling(base), compute_uv=False)
             notes.append(f"exactly singular in exact arithmetic ({int(np.sum(s <= 1e-9 * s[0]))} null direction(s)); "
-                         "the finite value is rounding noise")
+                         "its computed σ ratio is rounding noise, so cond is written as infinite")
+            sig = float("inf")
         tv = thesis.get(key, float("nan"))
         best, r_best, r_sig, agree = _agreement(sig, tv, sing)
         rows.append({"robot": robot, "matrix": key, "description": descr, "evaluated_at": where,
@@ -317,8 +318,8 @@ def _cond_text(rep: Reproduction) -> str:
            f"{g(F['puma_J_p'])} and {g(F['puma_R_B'], 3)})"
            + (", so the thesis apparently evaluated them at the start (its first iteration) and took σmax/σmin — "
               "the convention we use for every comparison with a thesis figure" if start_match else "")
-           + f". At that start J is exactly singular (our computed σ ratio {g(pJs.cond_sigma, 2)} is rounding "
-           f"noise), so the thesis's cond(J) = {t(THESIS['puma_cond']['J'])} cannot be reproduced: it is whatever "
+           + ". At that start J is exactly singular (its smallest singular value is at rounding level; we write "
+           f"cond = {g(pJs.cond_sigma)}), so the thesis's cond(J) = {t(THESIS['puma_cond']['J'])} cannot be reproduced: it is whatever "
            f"finite number the 1995 arithmetic produced; at the solution cond(J) is {g(pJ1.cond_sigma)} (σ). "
            f"GMF (at the solution, M = {cfg.gmf_M}, ±{g(F['gmf_range_half'])}°): cond(R_B) {g(F['gmf_R_B'])} < "
            f"cond(J_p) {g(F['gmf_J_p'])} < cond(J) {g(F['gmf_J'])} (σ), the ordering the thesis reports, at "
