@@ -46,6 +46,8 @@ SUMMARY_COLUMNS = ("robot_id", "method", "success", "status", "iterations", "cal
                    "val_max_mm", "warnings", "message", "time_s", "run")
 RECORD = "fleet.json"
 _SAFE_ID = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
+#: calibrate's fit options (``--orientation``, ``--sigma-pos``, ...), accepted for every method
+FIT_OPTIONS = ("orientation", "sigma_pos", "sigma_rot", "loss", "f_scale", "reject_outliers")
 _REQUIRED = ("robot_id", "model", "calibration")
 _OPTIONAL = ("validation", "method", "options")
 
@@ -122,7 +124,7 @@ def _accepted_options(method: str) -> set[str]:
 
     params = inspect.signature(_SOLVE[method]).parameters
     own = {n for n, p in params.items() if p.kind == p.KEYWORD_ONLY or (p.default is not p.empty)}
-    return own | {f.name for f in dataclasses.fields(Options)}
+    return own | {f.name for f in dataclasses.fields(Options)} | set(FIT_OPTIONS)
 
 
 def parse_options(text: str, method: str, where: str = "options") -> dict[str, Any]:
@@ -217,10 +219,11 @@ def calibrate_robot(task: RobotTask) -> RobotOutcome:
     t0 = time.perf_counter()
     fields = {f.name for f in dataclasses.fields(Options)}
     common = {k: v for k, v in task.options.items() if k in fields}
-    specific = {k: v for k, v in task.options.items() if k not in fields}
+    fit = {k: v for k, v in task.options.items() if k in FIT_OPTIONS}
+    specific = {k: v for k, v in task.options.items() if k not in fields and k not in FIT_OPTIONS}
     try:
         results, tables, uncs = calibration_tables(task.model, task.cal, task.val, [task.method],
-                                                   {task.method: specific}, Options(**common))
+                                                   {task.method: specific}, Options(**common), fit=fit)
     except Exception as exc:  # noqa: BLE001 - one robot's failure must not end the batch
         return RobotOutcome(_row(task.robot_id, task.method, message=f"{type(exc).__name__}: {exc}"[:500],
                                  time_s=time.perf_counter() - t0))
@@ -285,6 +288,9 @@ def _jsonable(row: dict[str, Any]) -> dict[str, Any]:
 def _table(rows: dict[str, dict], order: list[str]) -> pd.DataFrame:
     df = pd.DataFrame([rows[r] for r in order if r in rows], columns=list(SUMMARY_COLUMNS))
     df["success"] = df["success"].astype(bool)
+    df["iterations"] = df["iterations"].fillna(0).astype(int)
+    for c in ("cal_rms_mm", "val_mean_mm", "val_max_mm", "time_s"):   # None from a stored record → NaN
+        df[c] = pd.to_numeric(df[c], errors="coerce").astype(float)
     return df
 
 

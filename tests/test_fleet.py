@@ -84,12 +84,14 @@ def test_manifest_options_and_method_per_row(manifest, tmp_path):
     text = manifest.read_text().splitlines()
     rows = [text[0] + ",method,options",
             text[1] + ",varpro,jacobian=kaufman;max-iter=50",
-            text[2] + ",,max_iter=1"]
+            text[2] + ",,max_iter=1",
+            text[3] + ",standard,scaling=thesis;loss=huber;f-scale=0.1"]
     m = manifest.parent / "options.csv"
     m.write_text("\n".join(rows) + "\n")
     df = F.run_fleet(m, tmp_path / "o", jobs=1, progress=False)
-    assert list(df.method) == ["varpro", "two-step"]
+    assert list(df.method) == ["varpro", "two-step", "standard"]
     assert df.success[0] and not df.success[1] and df.iterations[1] <= 1 and df.message[1]
+    assert df.success[2], df.message[2]
 
 
 @pytest.mark.parametrize("body, match", [

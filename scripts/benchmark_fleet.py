@@ -1,0 +1,102 @@
+"""Fleet calibration throughput: robots per second, locally (1 and 2 jobs) and on a 2-worker Dask LocalCluster.
+
+Writes ``results/fleet_benchmark.csv``. The fleet is
+:func:`casadical.fleet.write_synthetic_fleet` (seed 0): PUMA-560-sized robots
+(27 parameters) with 30 calibration and 30 validation poses each, started
+from the nominal model. Every configuration first calibrates a small warm-up
+fleet (kernels built and cached on each worker), then the full fleet into a
+fresh folder with ``calibrate-many``'s code path (:func:`casadical.fleet.run_fleet`),
+outputs written as the command writes them. ``robots_per_s`` is robots / wall time.
+
+The scheduler's overhead per task is measured with tasks that do nothing:
+(wall time of K empty tasks on the executor) / K, for the Dask cluster and,
+for comparison, for joblib/loky with 2 jobs.
+
+Usage: ``python scripts/benchmark_fleet.py [--robots 1000] [--out results]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pandas as pd
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from casadical.executor import run_unordered  # noqa: E402
+from casadical.fleet import run_fleet, write_synthetic_fleet  # noqa: E402
+from casadical.outputs import atomic_write_csv  # noqa: E402
+
+
+def _noop(x):
+    return x
+
+
+def task_overhead_ms(k: int, jobs: int = -1, scheduler=None) -> float:
+    """Wall time per empty task on an executor (ms)."""
+    list(run_unordered(_noop, range(8), jobs=jobs, scheduler=scheduler))  # workers up
+    t = time.perf_counter()
+    n = sum(1 for _ in run_unordered(_noop, range(k), jobs=jobs, scheduler=scheduler))
+    assert n == k
+    return 1e3 * (time.perf_counter() - t) / k
+
+
+def time_fleet(manifest: Path, warm: Path, work: Path, label: str, **where) -> dict:
+    run_fleet(warm, work / f"warm-{label}", progress=False, **where)
+    t = time.perf_counter()
+    df = run_fleet(manifest, work / f"out-{label}", progress=False, **where)
+    wall = time.perf_counter() - t
+    return {"robots": len(df), "ok": int(df.success.sum()), "wall_s": wall, "robots_per_s": len(df) / wall,
+            "median_robot_s": float(df.time_s.median())}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--robots", type=int, default=1000, help="fleet size (default 1000)")
+    ap.add_argument("--noop-tasks", type=int, default=2000, help="empty tasks for the overhead (default 2000)")
+    ap.add_argument("--out", default=str(ROOT / "results"))
+    a = ap.parse_args(argv)
+    from distributed import LocalCluster
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        t = time.perf_counter()
+        manifest = write_synthetic_fleet(work / "fleet", a.robots, n_poses=30, seed=0)
+        warm = write_synthetic_fleet(work / "warm", 8, n_poses=30, seed=100_000)
+        print(f"wrote {a.robots} robots in {time.perf_counter() - t:.1f} s", file=sys.stderr)
+        for jobs in (1, 2):
+            label = f"local-{jobs}"
+            r = time_fleet(manifest, warm, work, label, jobs=jobs)
+            rows.append({"executor": "joblib/loky" if jobs > 1 else "in-process", "workers": jobs, **r})
+            print(rows[-1], file=sys.stderr)
+        rows.append({"executor": "joblib/loky (empty tasks)", "workers": 2,
+                     "task_overhead_ms": task_overhead_ms(a.noop_tasks, jobs=2)})
+        with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                          silence_logs=40) as cluster:
+            addr = cluster.scheduler_address
+            r = time_fleet(manifest, warm, work, "dask", scheduler=addr)
+            rows.append({"executor": "dask LocalCluster", "workers": 2, **r})
+            print(rows[-1], file=sys.stderr)
+            rows.append({"executor": "dask LocalCluster (empty tasks)", "workers": 2,
+                         "task_overhead_ms": task_overhead_ms(a.noop_tasks, scheduler=addr)})
+    df = pd.DataFrame(rows, columns=["executor", "workers", "robots", "ok", "wall_s", "robots_per_s",
+                                     "median_robot_s", "task_overhead_ms"])
+    df["poses_per_robot"] = 30
+    df["cpu_count"] = os.cpu_count()
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_csv(out / "fleet_benchmark.csv", df, index=False, float_format="%.4g")
+    print(df.to_string(index=False))
+    print(f"wrote {out / 'fleet_benchmark.csv'}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
