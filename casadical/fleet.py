@@ -94,15 +94,17 @@ class RobotTask:
     val: Measurements | None
     method: str
     options: dict[str, Any]
+    model_text: str = ""   # the model file, for the calibrated model.txt (comments kept)
 
 
 @dataclass
 class RobotOutcome:
-    """A worker's answer: the summary row, and calibrate's tables when it converged."""
+    """A worker's answer: the summary row, and calibrate's tables and model.txt when it converged."""
 
     row: dict[str, Any]
     tables: dict[str, pd.DataFrame] | None = None
     uncs: dict = field(default_factory=dict)
+    models: dict[str, str] = field(default_factory=dict)
 
 
 # ------------------------------------------------------------------------------------------------ manifest
@@ -233,14 +235,22 @@ def calibrate_robot(task: RobotTask) -> RobotOutcome:
                val_mean_mm=float(s["val_mean_mm"]), val_max_mm=float(s["val_max_mm"]),
                warnings="; ".join(getattr(res, "warnings", []) or []),
                message="" if res.success else str(res.message)[:500], time_s=time.perf_counter() - t0)
-    return RobotOutcome(row, tables if res.success else None, uncs)
+    if not res.success:
+        return RobotOutcome(row)
+    from .modelbuild import calibrated_model_text
+
+    models = {"model.txt": calibrated_model_text(
+        task.model, res.eta, task.model_text,
+        f"calibrated by casadical calibrate-many --method {task.method} (robot {task.robot_id})")}
+    return RobotOutcome(row, tables, uncs, models)
 
 
 def _load(entry: RobotEntry) -> RobotTask:
     model = load_model(entry.model)
     cal = load_measurements(entry.calibration, model)
     val = load_measurements(entry.validation, model) if entry.validation else None
-    return RobotTask(entry.robot_id, model, cal, val, entry.method, entry.options)
+    return RobotTask(entry.robot_id, model, cal, val, entry.method, entry.options,
+                     entry.model.read_text(encoding="utf-8-sig"))
 
 
 # ------------------------------------------------------------------------------------------------ records
@@ -269,7 +279,7 @@ def _write_robot(out: Path, entry: RobotEntry, digest: str, outcome: RobotOutcom
 
     folder = out / entry.robot_id
     if outcome.tables is not None:
-        written = write_outputs(folder, outcome.tables, outcome.uncs, inputs=entry.inputs)
+        written = write_outputs(folder, outcome.tables, outcome.uncs, inputs=entry.inputs, models=outcome.models)
         files = sorted(p.relative_to(folder).as_posix() for p in written)
     else:
         with OutputSet(folder, command="calibrate", inputs=entry.inputs):

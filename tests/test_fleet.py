@@ -4,11 +4,15 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pandas as pd
 import pytest
 
 from casadical import fleet as F
 from casadical.cli import main
+from casadical.cli.basic import fk_table
+from casadical.data import load_measurements
+from casadical.model import load_model
 
 BAD = 7   # the robot with a non-numeric cell in its calibration file
 
@@ -40,11 +44,14 @@ def test_twenty_robots_nineteen_converge_one_says_why(local):
     assert list(on_disk.robot_id) == list(df.robot_id) and on_disk.success.sum() == 19
 
 
-def test_robot_folders_are_laid_out_like_calibrate(local):
+def test_robot_folders_are_laid_out_like_calibrate(local, manifest):
     out, df = local
     good = out / "robot0000"
-    for name in ("parameters.csv", "residuals.csv", "summary.csv", "fleet.json"):
+    for name in ("parameters.csv", "residuals.csv", "summary.csv", "correlations.csv", "model.txt", "fleet.json"):
         assert (good / name).is_file(), name
+    calibrated = load_model(good / "model.txt")   # the calibrated robot: its fk gives the reported rms
+    e = fk_table(calibrated, load_measurements(manifest.parent / "robot0000" / "cal.csv", calibrated))
+    assert np.sqrt(np.mean(e.error_mm ** 2)) == pytest.approx(df.cal_rms_mm[0], rel=1e-6)
     rec = json.loads((good / "fleet.json").read_text())
     assert len(rec["hash"]) == 64 and rec["row"]["success"] is True
     assert sorted(p.name for p in (out / f"robot{BAD:04d}").iterdir() if not p.name.startswith(".")) == ["fleet.json"]
