@@ -412,10 +412,12 @@ def write_synthetic_fleet(folder: str | Path, n_robots: int, base: str = "puma56
     Robots listed in ``bad`` get a calibration file with a non-numeric cell.
     """
     from .problems import builtin_problems
+    from .solvers.common import _kinematics
     from .synthetic import simulate_measurements
 
     folder = Path(folder)
     nominal = load_model(builtin_problems()[base])
+    kin = _kinematics(nominal)   # one set of Functions: the robots differ in identified values only
     folder.mkdir(parents=True, exist_ok=True)
     write_model(nominal, folder / "nominal.txt", title=f"{base} nominal (start model of every robot)")
     lines = ["robot_id,model,calibration,validation"]
@@ -424,13 +426,12 @@ def write_synthetic_fleet(folder: str | Path, n_robots: int, base: str = "puma56
         eta = nominal.eta_nominal.copy()
         eta[nominal.rot_index] += np.radians(0.5) * rng.standard_normal(nominal.n_rot)
         eta[nominal.trans_index] += 2.0 * rng.standard_normal(nominal.n_trans)
-        true = nominal.with_parameters(eta)
         rid = f"robot{k:04d}"
         d = folder / rid
         d.mkdir(exist_ok=True)
-        write_measurements(simulate_measurements(true, n_poses, seed=seed + k, noise_mm=noise_mm), d / "cal.csv")
-        write_measurements(simulate_measurements(true, n_poses, seed=seed + 10_000 + k, noise_mm=noise_mm),
-                           d / "val.csv")
+        for name, s in (("cal.csv", seed + k), ("val.csv", seed + 10_000 + k)):
+            write_measurements(simulate_measurements(nominal, n_poses, seed=s, noise_mm=noise_mm, eta=eta, kin=kin),
+                               d / name)
         if k in bad:
             text = (d / "cal.csv").read_text().splitlines()
             cells = text[3].split(",")
