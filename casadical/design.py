@@ -95,9 +95,10 @@ _SOLVER_OPTS = {"CLARABEL": {"tol_gap_abs": 1e-6, "tol_gap_rel": 1e-6, "tol_feas
 
 
 def pose_jacobians(kin: "Kinematics", eta: np.ndarray, Q: np.ndarray) -> np.ndarray:
-    """Per-pose position Jacobians, shape (n_poses, 3, N)."""
+    """Per-pose Jacobians, shape (n_poses, rows, N): 3 position rows, or 6 with a
+    :class:`~casadical.solvers.rows.StackedKinematics` (weighted position + orientation rows)."""
     _, J = kin.jacobian_batch(np.asarray(eta, float), Q)
-    return J.reshape(-1, 3, J.shape[1])
+    return J.reshape(np.atleast_2d(Q).shape[0], -1, J.shape[1])
 
 
 def design_scaling(Js: np.ndarray, K: int) -> np.ndarray:
@@ -243,9 +244,10 @@ def design_poses(kin: "Kinematics", model: RobotModel, Q: np.ndarray, K: int, et
         raise ValueError(f"K must be a positive number of poses, got {K}")
     if K > n:
         raise ValueError(f"K = {K} poses requested but the candidate set has only {n}")
-    if 3 * K < N:
-        raise ValueError(f"K = {K} poses give {3 * K} position equations for {N} parameters: "
-                         f"choose K ≥ {math.ceil(N / 3)} (3K ≥ N)")
+    rp = int(getattr(kin, "rows_per_pose", 3))
+    if rp * K < N:
+        raise ValueError(f"K = {K} poses give {rp * K} equations for {N} parameters: "
+                         f"choose K ≥ {math.ceil(N / rp)} ({rp}K ≥ N)")
     if at not in ("given", "random"):
         raise ValueError(f"at must be 'given' or 'random', got {at!r}")
     eta = model.eta_nominal if eta is None else np.asarray(eta, float)

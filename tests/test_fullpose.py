@@ -226,3 +226,25 @@ def test_cli_full_pose_outputs(tmp_path, arm, cli_env=None):
         se = [c for c in par if c.startswith("std_error")]
         tool = par[par["name"].isin(model.tool_rotation_names)]
         assert np.isfinite(tool[se].to_numpy()).all() and (tool[se].to_numpy() > 0).all()
+
+
+def test_identifiability_and_design_use_orientation_rows(arm):
+    from casadical.design import design_poses
+    from casadical.identifiability import identifiability_report
+    from casadical.solvers.rows import StackedKinematics
+
+    model, eta = arm
+    data = simulate_measurements(model, 24, seed=31, eta=eta)
+    Q = data.q_internal(model)
+    kin = cc.Kinematics(model)
+    pos = identifiability_report(kin, model, Q, eta)
+    assert pos.structural.rank == model.n_params - 3  # positions cannot see the tool rotations
+    sk = StackedKinematics(kin, 0.02, np.radians(0.005))
+    full = identifiability_report(sk, model, Q, eta)
+    assert full.structural.rank == model.n_params
+    assert np.all(full.sv_J > 0) and np.all(full.sv_Jp > 0)  # finite condition numbers
+    # 6 rows per pose: 5 poses can determine 30 parameters
+    res = design_poses(sk, model, Q, 6)
+    assert len(res.indices) == 6 and np.isfinite(res.logdet)
+    with pytest.raises(ValueError, match="equations"):
+        design_poses(kin, model, Q, 6)

@@ -40,7 +40,7 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
     meas = load_measurements(args.data, model, require_positions=False)
     if model.n_params == 0:
         raise ValueError(f"{model.source}: the model has no identified parameters (no 'i' T matrices)")
-    kin = Kinematics(model)
+    kin = _analysis_kinematics(model, args)
     Q = meas.q_internal(model)
     eta = model.eta_nominal
     if args.at == "random":
@@ -50,9 +50,11 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
     st = rep.structural
     where = "the model's values" if args.at == "nominal" else f"a random point near them (seed {args.seed})"
     print(f"model: {model.source}; data: {meas.source}")
-    print(f"{rep.M} poses, {3 * rep.M} position equations, {model.n_params} parameters; J evaluated at {where}")
-    if 3 * rep.M < model.n_params:
-        print(f"warning: fewer equations ({3 * rep.M}) than parameters ({model.n_params}): "
+    rp = getattr(kin, "rows_per_pose", 3)
+    what = "position + orientation equations (weighted)" if rp == 6 else "position equations"
+    print(f"{rep.M} poses, {rp * rep.M} {what}, {model.n_params} parameters; J evaluated at {where}")
+    if rp * rep.M < model.n_params:
+        print(f"warning: fewer equations ({rp * rep.M}) than parameters ({model.n_params}): "
               "J cannot have full rank; measure more poses")
     print("\nsingular values (largest first)")
     print(f"  {'i':>3}  {'J [mixed]':>12}  {'J col-norm [1]':>14}  {'J_p [mm/rad]':>13}")
@@ -92,7 +94,7 @@ def cmd_design(args: argparse.Namespace) -> int:
     cand = load_measurements(args.candidates, model, require_positions=False)
     if model.n_params == 0:
         raise ValueError(f"{model.source}: the model has no identified parameters (no 'i' T matrices)")
-    kin = Kinematics(model)
+    kin = _analysis_kinematics(model, args)
     at = "given" if args.at == "nominal" else "random"
     res = design_poses(kin, model, cand.q_internal(model), args.k, at=at, polish=args.polish,
                        seed=args.seed, solver=args.solver)
@@ -117,6 +119,38 @@ def cmd_design(args: argparse.Namespace) -> int:
             w.writerows(chosen)
         print(f"wrote {args.out}")
     return 0
+
+
+def _analysis_kinematics(model, args):
+    """Kinematics, or weighted position + orientation rows when orientation is measured.
+
+    Orientation rows are used with ``--orientation joint`` or, by default, when
+    the model's first line marks orientation as measured; σ from
+    ``--sigma-pos``/``--sigma-rot`` combine mm and rad (default 1 mm ≙ 1 mrad).
+    """
+    from ..solvers.rows import DEFAULT_ANALYSIS_SIGMA, StackedKinematics
+
+    kin = Kinematics(model)
+    use = args.orientation == "joint" or (args.orientation is None and model.has_orientation)
+    if not use:
+        if args.sigma_pos is not None or args.sigma_rot is not None:
+            print("note: position rows only: a common σ does not change singular-value ratios or ranks")
+        return kin
+    sp = DEFAULT_ANALYSIS_SIGMA[0] if args.sigma_pos is None else args.sigma_pos
+    sr = DEFAULT_ANALYSIS_SIGMA[1] if args.sigma_rot is None else math.radians(args.sigma_rot)
+    if args.sigma_pos is None or args.sigma_rot is None:
+        print(f"note: orientation rows weighted with σ_pos {sp:g} mm, σ_rot {math.degrees(sr):.4g}° "
+              "(give --sigma-pos MM and --sigma-rot DEG to set them)")
+    return StackedKinematics(kin, sp, sr)
+
+
+def _fit_args(p) -> None:
+    p.add_argument("--orientation", choices=("joint", "none"), default=None,
+                   help="add weighted orientation rows (default: when the model's first line marks orientation "
+                        "as measured)")
+    p.add_argument("--sigma-pos", type=float, default=None, metavar="MM", help="σ of x, y, z (mm)")
+    p.add_argument("--sigma-rot", type=float, default=None, metavar="DEG",
+                   help="σ of each axis of the rotation residual (deg)")
 
 
 def _raw_rows(path: Path) -> list[list[str]]:
@@ -150,6 +184,7 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the random points (default 0)")
     p.add_argument("--rtol", type=float, default=None,
                    help="rank tolerance relative to σmax of the column-normalised J (default 1e-8)")
+    _fit_args(p)
     p.set_defaults(func=cmd_identifiability)
 
     d = sub.add_parser("design", help="choose K poses of a candidate set by D-optimal design",
@@ -166,4 +201,5 @@ def register(sub) -> None:
                         "point near it) or at a random point near them")
     d.add_argument("--seed", type=int, default=0, help="seed of the random point (default 0)")
     d.add_argument("--solver", choices=("CLARABEL", "SCS"), default=None, help="cvxpy solver of the relaxation")
+    _fit_args(d)
     d.set_defaults(func=cmd_design)

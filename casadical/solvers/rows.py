@@ -293,6 +293,20 @@ class StackedKinematics:
         ps = np.concatenate([p.reshape(M, 3) / sp, phi.reshape(M, 3) / sr], axis=1)
         return ps.ravel(), Js.reshape(6 * M, N)
 
+    def rc_batch(self, r, Q) -> tuple[np.ndarray, np.ndarray]:
+        """Weighted R_B, c_B with the orientation rows (zero t-coefficients) below the position rows."""
+        RB, cB = self._kin.rc_batch(r, Q)
+        sp = self.sigma[0]
+        return np.vstack([RB / sp, np.zeros_like(RB)]), np.concatenate([cB / sp, np.zeros_like(cB)])
+
+    def drc_batch(self, r, t, Q) -> np.ndarray:
+        """Weighted ∂(R_B t + c_B)/∂r with the orientation rows' ∂φ/∂r below (order of :meth:`rc_batch`)."""
+        sp, sr = self.sigma
+        D = self._kin.drc_batch(r, t, Q) / sp
+        R = self._kin.fk_batch(self._kin.model.join(r, t), Q)[:, :3, :3]
+        _, Jr = self._kin.rot_log_batch(r, Q, R, wrt="r")
+        return np.vstack([D, -Jr / sr])
+
 
 def conditioning_rows(prep, eta_free: np.ndarray, scaling: np.ndarray | None = None) -> dict[str, float]:
     """Condition numbers (as :func:`~.common.conditioning_at`) of the weighted stacked rows."""
