@@ -51,10 +51,28 @@ def _columns(names: list[str], n_model: int | None, require_positions: bool):
     if rot and len(rot) != 9:
         return None
     want = q + (list("xyz") if has_p else []) + (_ROT if rot else [])
-    return [seen[c] for c in want], len(q), has_p, bool(rot), seen.get("pose")
+    sig = _sigma_columns(seen)
+    if sig is None:
+        return None
+    want += [c for k in ("pos", "rot") for c in sig.get(k, [])]
+    return [seen[c] for c in want], len(q), has_p, bool(rot), seen.get("pose"), list(sig)
 
 
-def _arrays(table, cols, n, has_p, has_r, pose_col, src: str, rows_named: bool):
+def _sigma_columns(seen: dict) -> dict | None:
+    """Per-row σ columns (data._SIGMA_COLS): kind → 3 names (one repeated or per axis); None if malformed."""
+    from .data import _SIGMA_COLS
+
+    out = {}
+    for kind, (one, axes) in _SIGMA_COLS.items():
+        present = [c for c in axes if c in seen]
+        if (one in seen and present) or 0 < len(present) < 3:
+            return None  # the careful reader names the problem
+        if one in seen or present:
+            out[kind] = [one] * 3 if one in seen else list(axes)
+    return out
+
+
+def _arrays(table, cols, n, has_p, has_r, pose_col, src: str, rows_named: bool, sig=()):
     from .data import DataError, Measurements
 
     arr = np.empty((table.num_rows, len(cols)))
@@ -67,7 +85,16 @@ def _arrays(table, cols, n, has_p, has_r, pose_col, src: str, rows_named: bool):
         i, j = np.argwhere(bad)[0]
         raise DataError(f"{src}: row {i + 1}, column {cols[j]!r}: not a finite number (NaN/inf or empty); "
                         "remove the pose or fix the value")
-    R = arr[:, n + (3 if has_p else 0):].reshape(-1, 3, 3) if has_r else None
+    k0 = n + (3 if has_p else 0)
+    R = arr[:, k0:k0 + 9].reshape(-1, 3, 3) if has_r else None
+    sigmas, k = {}, k0 + (9 if has_r else 0)
+    for kind in sig:  # σ columns last, 3 per kind (see _columns)
+        sigmas[kind] = np.ascontiguousarray(arr[:, k:k + 3])
+        k += 3
+        if not (sigmas[kind] > 0).all():
+            if not rows_named:
+                return None
+            raise DataError(f"{src}: a sigma column has a value ≤ 0; standard deviations must be > 0")
     if R is not None:
         from .data import ORTHO_WARN
         dev = np.abs(np.einsum("mji,mjk->mik", R, R) - np.eye(3)).max(axis=(1, 2))
@@ -82,7 +109,7 @@ def _arrays(table, cols, n, has_p, has_r, pose_col, src: str, rows_named: bool):
             pose = None
     q = np.ascontiguousarray(arr[:, :n])
     p = np.ascontiguousarray(arr[:, n:n + 3]) if has_p else None
-    return Measurements(q, p, None if R is None else R.copy(), pose, src)
+    return Measurements(q, p, None if R is None else R.copy(), pose, src, sigmas.get("pos"), sigmas.get("rot"))
 
 
 def read_fast(path: str | os.PathLike, model=None, require_positions: bool = True):
@@ -111,14 +138,14 @@ def read_fast(path: str | os.PathLike, model=None, require_positions: bool = Tru
         if sel is None:
             raise DataError(f"{src}: the columns {names} are not q1..qn (matching the model's joints), x, y, z "
                             "[, r11..r33] without duplicates")
-        cols, n, has_p, has_r, pose_col = sel
+        cols, n, has_p, has_r, pose_col, sig = sel
         try:
-            table = pq.read_table(path, columns=cols + ([pose_col] if pose_col else []))
+            table = pq.read_table(path, columns=list(dict.fromkeys(cols + ([pose_col] if pose_col else []))))
             table = table.cast(pyarrow.schema([(c, pyarrow.float64()) if c in cols else table.schema.field(c)
                                                for c in table.column_names]))
         except (OSError, ValueError, pyarrow.ArrowInvalid, pyarrow.ArrowNotImplementedError) as exc:
             raise DataError(f"{src}: cannot read columns {cols} as numbers ({exc})") from None
-        return _arrays(table, cols, n, has_p, has_r, pose_col, src, rows_named=True)
+        return _arrays(table, cols, n, has_p, has_r, pose_col, src, rows_named=True, sig=sig)
     try:
         if path.stat().st_size < FAST_MIN_BYTES:
             return None
@@ -129,12 +156,12 @@ def read_fast(path: str | os.PathLike, model=None, require_positions: bool = Tru
     sel = _columns(header, n_model, require_positions)
     if sel is None or (header and header[0].startswith("\ufeff")):
         return None
-    cols, n, has_p, has_r, pose_col = sel
+    cols, n, has_p, has_r, pose_col, sig = sel
     import pyarrow.csv as pcsv
     try:
         table = pcsv.read_csv(path, convert_options=pcsv.ConvertOptions(
-            include_columns=cols + ([pose_col] if pose_col else []),
+            include_columns=list(dict.fromkeys(cols + ([pose_col] if pose_col else []))),
             column_types={c: pyarrow.float64() for c in cols + ([pose_col] if pose_col else [])}))
     except (pyarrow.ArrowInvalid, OSError, ValueError):
         return None
-    return _arrays(table, cols, n, has_p, has_r, pose_col, src, rows_named=False)
+    return _arrays(table, cols, n, has_p, has_r, pose_col, src, rows_named=False, sig=sig)

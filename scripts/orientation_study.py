@@ -107,7 +107,7 @@ def puma() -> list[dict]:
     rows = []
     base = None
     for name, kw in VARIANTS.items():
-        if name == "joint-weighted":  # no known σ for the CMM's rotations: use the CMM spec 0.1 mm and the estimate's ratio
+        if name == "joint-weighted":  # no known σ for appendix C's rotations: joint-estimated stands for it
             continue
         res = calibrate(model, cal, "two-step", **kw)
         r = _row(model, kin, res, None, cal, val)

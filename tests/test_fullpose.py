@@ -248,3 +248,25 @@ def test_identifiability_and_design_use_orientation_rows(arm):
     assert len(res.indices) == 6 and np.isfinite(res.logdet)
     with pytest.raises(ValueError, match="equations"):
         design_poses(kin, model, Q, 6)
+
+
+@pytest.mark.parametrize("fmt", ["csv", "parquet"])
+def test_sigma_columns_through_the_fast_reader(tmp_path, arm, fmt):
+    pytest.importorskip("pyarrow")
+    from casadical.tabular import FAST_MIN_BYTES, read_fast
+
+    model, eta = arm
+    M = 6000 if fmt == "csv" else 50  # CSV: above the fast reader's size threshold
+    data = simulate_measurements(model, M, seed=41, eta=eta)
+    df = pd.DataFrame({**{f"q{j + 1}": data.q[:, j] for j in range(model.n_joints)},
+                       "x": data.p[:, 0], "y": data.p[:, 1], "z": data.p[:, 2],
+                       "sigma_pos_mm": np.linspace(0.01, 0.05, M),
+                       "sigma_rx_deg": 0.1, "sigma_ry_deg": 0.2, "sigma_rz_deg": 0.3})
+    path = tmp_path / f"d.{fmt}"
+    df.to_csv(path, index=False) if fmt == "csv" else df.to_parquet(path, index=False)
+    if fmt == "csv":
+        assert path.stat().st_size > FAST_MIN_BYTES
+    m = read_fast(path, model)
+    assert m is not None
+    np.testing.assert_allclose(m.sigma_pos[:, 2], np.linspace(0.01, 0.05, M))
+    np.testing.assert_allclose(m.sigma_rot[0], [0.1, 0.2, 0.3])
