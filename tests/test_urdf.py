@@ -439,3 +439,30 @@ def test_calibrate_writes_model_txt_that_other_commands_accept(tmp_path):
     assert r.returncode == 0, r.stderr
     names = sorted(p.name for p in (tmp_path / "all").glob("model*.txt"))
     assert names == sorted(f"model_{m}.txt" for m in ("two-step", "standard", "varpro", "ipopt", "scipy-lm"))
+
+
+def test_export_urdf_picks_a_method_from_a_multi_method_parameters_csv(synth, tmp_path):
+    from casadical.synthetic import simulate_measurements
+
+    model_txt = tmp_path / "synth.txt"
+    assert _cli("import-urdf", synth, "--base", "world", "--tip", "tip", "--tool", "30,0,40", "--out",
+                model_txt).returncode == 0
+    m = load_model(model_txt)
+    eta = m.eta_nominal.copy()
+    eta[m.trans_index] += np.random.default_rng(7).uniform(-1, 1, m.n_trans)
+    data = tmp_path / "cal.csv"
+    write_measurements(simulate_measurements(m, 40, seed=8, eta=eta), data)
+    r = _cli("calibrate", model_txt, data, "--method", "all", "--out", tmp_path / "cal")
+    assert r.returncode == 0, r.stdout + r.stderr
+    params = tmp_path / "cal" / "parameters.csv"
+    for method in ("varpro", "scipy-lm"):
+        out = tmp_path / f"{method}.urdf"
+        r = _cli("export-urdf", model_txt, "--params", params, "--method", method, "--template", synth, "--out", out)
+        assert r.returncode == 0, r.stderr
+        got = import_urdf(out, "measurement_frame", "calibrated_tool", (0, 0, 0), "joint-offsets").model
+        Q = random_q(m.n_joints, 20, 9)
+        P = Kinematics(got).positions(got.eta_nominal, Q)
+        assert np.abs(P - Kinematics(m).positions(eta, Q)).max() < 1e-5  # parameters.csv holds 10 digits
+    r = _cli("export-urdf", model_txt, "--params", params, "--method", "nope", "--template", synth,
+             "--out", tmp_path / "x.urdf")
+    assert r.returncode != 0 and "nope" in r.stderr and not (tmp_path / "x.urdf").exists()
