@@ -122,7 +122,9 @@ def segments(model: RobotModel, n_base: int = 0) -> tuple[list[Element], list[li
     els = list(model.elements)
     base, rest = els[:n_base], els[n_base:]
     if any(e.is_active for e in base):
-        raise ModelError(f"{model.source}: the base transform (first {n_base} elements) contains a joint")
+        raise ModelError(f"{model.source}: the first {n_base} elements should be the base transform written by "
+                         "import-urdf/import-dh, but a joint is among them; use a model from those commands "
+                         "(or its calibrated DIR/model.txt)")
     segs, cur = [], []
     for e in rest:
         if e.is_active:

@@ -480,18 +480,20 @@ def calibrated_origins(robot: URDFRobot, model: RobotModel, eta: Sequence[float]
         raise URDFError(f"{model.source}: the model has {model.n_joints} joints but the template's chain "
                         f"{base!r} → {tip!r} has {len(moving)} moving joints; use the template the model "
                         "was imported from")
-    values = dict(zip(model.names, np.asarray(eta, float)))
-    base_els, segs, tool_els = segments(model, n_base)
-    B = segment_matrix(base_els, values)
-    A_prev = np.eye(4)
-    origins = {}
-    for (j, fixed), seg, mj in zip(moving, segs, model.joints):
-        k, rots = alignment(j.axis)
+    for (j, _), mj in zip(moving, model.joints):
+        k, _ = alignment(j.axis)
         if mj.kind != _MOVING[j.type] or mj.axis_index != k:
             raise URDFError(f"{model.source}: joint {j.name!r} of the template is {j.type} about axis "
                             f"{j.axis.tolist()} but the model's joint {mj.name} is "
                             f"{'revolute' if mj.kind == 'R' else 'prismatic'} about {mj.axis.lower()}; "
                             "use the template the model was imported from")
+    values = dict(zip(model.names, np.asarray(eta, float)))
+    base_els, segs, tool_els = segments(model, n_base)
+    B = segment_matrix(base_els, values)
+    A_prev = np.eye(4)
+    origins = {}
+    for (j, fixed), seg in zip(moving, segs):
+        _, rots = alignment(j.axis)
         A = _rots_matrix(rots)
         origins[j.name] = inverse(_product(fixed)) @ A_prev @ segment_matrix(seg, values) @ inverse(A)
         A_prev = A
