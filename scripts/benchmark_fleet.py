@@ -78,7 +78,7 @@ def main(argv=None) -> int:
             print(rows[-1], file=sys.stderr)
         rows.append({"executor": "joblib/loky (empty tasks)", "workers": 2,
                      "task_overhead_ms": task_overhead_ms(a.noop_tasks, jobs=2)})
-        with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+        with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
                           silence_logs=40) as cluster:
             addr = cluster.scheduler_address
             r = time_fleet(manifest, warm, work, "dask", scheduler=addr)
