@@ -46,6 +46,9 @@ class PoseMap:
     def __init__(self, f: ca.Function, chunk: int = CHUNK):
         self.chunk = int(chunk)
         self.n = f.size1_in(0)
+        if not all(f.sparsity_out(i).is_dense() for i in range(f.n_out())):  # outputs stored densely per pose
+            ins = f.sx_in() if f.is_a("SXFunction") else f.mx_in()
+            f = ca.Function(f.name() + "_dense", ins, [ca.densify(o) for o in f.call(ins)])
         self.out_sizes = [f.size1_out(i) * f.size2_out(i) for i in range(f.n_out())]
         mapped = f.map(f"{f.name()}_chunk{self.chunk}", "serial", self.chunk, list(range(1, f.n_in())), [])
         g = compiled(mapped)
@@ -80,3 +83,23 @@ def pose_map(f: ca.Function, chunk: int = CHUNK) -> PoseMap:
         pm = PoseMap(f, chunk)
         _MAPS[key] = pm
     return pm
+
+
+def pose_jacobian_chunks(kin, eta: np.ndarray, Q: np.ndarray, chunk: int = CHUNK):
+    """Yield (start, J) with J (C, 3, N): per-pose position Jacobians chunk by chunk (compiled)."""
+    f = pose_map(kin.position_jacobian, chunk)
+    N = kin.model.n_params
+    Q = np.ascontiguousarray(Q, dtype=float)
+    for a in range(0, Q.shape[0], chunk):
+        _, J = f(Q[a:a + chunk], np.asarray(eta, float))
+        yield a, J.reshape(-1, N, 3).transpose(0, 2, 1)  # each pose's 3 × N block is stored column-major
+
+
+def normal_matrix(kin, eta: np.ndarray, Q: np.ndarray, scale: np.ndarray | None = None) -> np.ndarray:
+    """Σ_i (J_i D)ᵀ(J_i D) over all poses (N × N), J_i the position Jacobian; memory independent of M."""
+    N = kin.model.n_params
+    G = np.zeros((N, N))
+    for _, J in pose_jacobian_chunks(kin, eta, Q):
+        A = J.reshape(-1, N) if scale is None else J.reshape(-1, N) * scale
+        G += A.T @ A
+    return G

@@ -252,6 +252,17 @@ def design_poses(kin: "Kinematics", model: RobotModel, Q: np.ndarray, K: int, et
         raise ValueError(f"at must be 'given' or 'random', got {at!r}")
     eta = model.eta_nominal if eta is None else np.asarray(eta, float)
     msgs: list[str] = []
+    from .kinematics import Kinematics
+    if n > max(SHORTLIST_ABOVE, SHORTLIST_MAX) and type(kin) is Kinematics:  # plain position rows; the
+        # shortlist itself is never shortlisted again
+        keep, e_short, note = shortlist(kin, model, Q, K, eta, at, seed)
+        msgs.append(note)
+        res = design_poses(kin, model, Q[keep], K, e_short, "given", polish, seed, solver)
+        res.indices = keep[res.indices]
+        res.weights = _expand(res.weights, keep, n)
+        res.at = "random" if (at == "random" or e_short is not eta) else res.at
+        res.messages = msgs + res.messages
+        return res
     where = at
     e_used = random_near_nominal(model, eta, seed) if at == "random" else eta
     Js = pose_jacobians(kin, e_used, Q)
@@ -282,3 +293,70 @@ def design_poses(kin: "Kinematics", model: RobotModel, Q: np.ndarray, K: int, et
     eff = math.exp((ld - info["logdet"]) / N) if np.isfinite(ld) else 0.0
     return DesignResult(idx, K, ld, ld0, info["logdet"], min(eff, 1.0), lam, e_used, where, swaps,
                         info["solver"], msgs)
+
+
+#: candidate sets larger than this are first shortlisted by :func:`shortlist`
+SHORTLIST_ABOVE = 2000
+#: at most this many candidates go to the relaxation after shortlisting
+SHORTLIST_MAX = 200
+
+
+def _expand(lam: np.ndarray, keep: np.ndarray, n: int) -> np.ndarray:
+    out = np.zeros(n)
+    out[keep] = lam
+    return out
+
+
+def shortlist(kin: "Kinematics", model: RobotModel, Q: np.ndarray, K: int, eta: np.ndarray, at: str,
+              seed: int) -> tuple[np.ndarray, np.ndarray, str]:
+    """The most informative candidates, for the relaxation and exchange: (indices, η used, message).
+
+    Two streaming passes over the candidates (compiled chunks, memory
+    independent of their number): the information matrix of all of them,
+    H = Σ (J_i D)ᵀ(J_i D) (D the column scaling of :func:`design_scaling`),
+    then each candidate's variance function d_i = tr((J_i D) H⁻¹ (J_i D)ᵀ) —
+    its contribution to log det at the uniform design, the quantity
+    Fedorov's exchange algorithm ranks candidates by. The ``max(5 K, 100)``
+    largest are kept (at most :data:`SHORTLIST_MAX`: the cvxpy relaxation
+    takes seconds for 200 candidates, and Clarabel failed on 400 here, SCS
+    then taking minutes).
+    """
+    from .batch import normal_matrix, pose_jacobian_chunks
+    from .identifiability import random_near_nominal
+
+    n, N = Q.shape[0], model.n_params
+    e_used = random_near_nominal(model, eta, seed) if at == "random" else eta
+    G = normal_matrix(kin, e_used, Q)
+    lam = np.linalg.eigvalsh(G / np.outer(np.sqrt(np.diag(G)), np.sqrt(np.diag(G))))
+    if at == "given" and lam[0] < 1e-14 * lam[-1]:  # singular at the given point (as in design_poses)
+        e_used = random_near_nominal(model, eta, seed)
+        G = normal_matrix(kin, e_used, Q)
+    dg = np.diag(G)
+    if np.any(dg <= 0):
+        raise ValueError(f"the {n} candidate poses do not move parameter(s) "
+                         f"{[model.names[i] for i in np.flatnonzero(dg <= 0)]}: the model is structurally "
+                         "unidentifiable from these poses: run 'casadical identifiability' on them")
+    D = 1.0 / np.sqrt(dg)
+    H = (D[:, None] * G * D[None, :])
+    try:
+        L = np.linalg.cholesky(H)
+    except np.linalg.LinAlgError:
+        raise ValueError(f"the {n} candidate poses together do not determine the {N} parameters "
+                         "(singular information matrix); run 'casadical identifiability' on them") from None
+    L_keep = min(max(5 * K, 100), SHORTLIST_MAX, n)
+    best_i = np.zeros(0, int)
+    best_d = np.zeros(0)
+    for a, J in pose_jacobian_chunks(kin, e_used, Q):
+        A = (J * D).reshape(-1, N)                                    # (3C, N)
+        Y = np.linalg.solve(L, A.T)                                   # L⁻¹ A_iᵀ, so d_i = ‖·‖²
+        d = (Y * Y).reshape(N, -1, 3).sum(axis=(0, 2))
+        best_i = np.concatenate([best_i, a + np.arange(d.size)])
+        best_d = np.concatenate([best_d, d])
+        if best_d.size > L_keep:
+            top = np.argpartition(-best_d, L_keep - 1)[:L_keep]
+            best_i, best_d = best_i[top], best_d[top]
+    keep = np.sort(best_i)
+    where = "" if e_used is eta else " (at a random point near the given parameters: singular there)"
+    note = (f"{n} candidates: shortlisted the {keep.size} with the largest information contribution "
+            f"(variance function at the uniform design){where}, then relaxation and exchange on those")
+    return keep, e_used, note

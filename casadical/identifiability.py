@@ -52,6 +52,10 @@ __all__ = ["NULL_RTOL", "observability_indices", "Direction", "unidentifiable_di
 
 #: relative tolerance σ/σmax (column-normalised J) below which a direction is unidentifiable
 NULL_RTOL = 1e-8
+#: above this many poses :func:`identifiability_report` works from JᵀJ (chunked), never from J itself
+GRAM_POSES = 20_000
+#: poses (a fixed random subset) deciding the structural rank above GRAM_POSES
+RANK_SUBSET = 2000
 
 #: index → (formula, reference)
 OBSERVABILITY_INDEX_INFO = {
@@ -399,16 +403,23 @@ def identifiability_report(kin: "Kinematics", model: RobotModel, Q: np.ndarray, 
     eta = model.eta_nominal if eta is None else np.asarray(eta, float)
     Q = np.atleast_2d(np.asarray(Q, float))
     M = Q.shape[0]
-    _, J = kin.jacobian_batch(eta, Q)
-    svJ = np.linalg.svd(J, compute_uv=False)
-    svS = np.linalg.svd(J * column_norm_scaling(J), compute_uv=False)
-    r, t = model.split(eta)
-    if model.n_rot:
-        Jp, _, _ = pseudo_jacobian(kin, r, t, Q)
-        svP = np.linalg.svd(Jp, compute_uv=False)
-    else:
-        svP = np.zeros(0)
     N = model.n_params
+    Qr = Q
+    from .kinematics import Kinematics
+    if M > GRAM_POSES and type(kin) is Kinematics:  # plain position rows (not the stacked orientation rows)
+        svJ, svS, svP = _singular_values_gram(kin, model, eta, Q)
+        # structural rank: generic, so a fixed random subset of the poses decides it
+        Qr = Q[np.sort(np.random.default_rng(seed).choice(M, RANK_SUBSET, replace=False))]
+    else:
+        _, J = kin.jacobian_batch(eta, Q)
+        svJ = np.linalg.svd(J, compute_uv=False)
+        svS = np.linalg.svd(J * column_norm_scaling(J), compute_uv=False)
+        r, t = model.split(eta)
+        if model.n_rot:
+            Jp, _, _ = pseudo_jacobian(kin, r, t, Q)
+            svP = np.linalg.svd(Jp, compute_uv=False)
+        else:
+            svP = np.zeros(0)
 
     def pad(s: np.ndarray, n: int) -> np.ndarray:  # fewer rows than columns → zero singular values
         out = np.zeros(n)
@@ -419,5 +430,32 @@ def identifiability_report(kin: "Kinematics", model: RobotModel, Q: np.ndarray, 
     ind = {"J": observability_indices(svJ, M), "J_scaled": observability_indices(svS, M)}
     if svP.size:
         ind["Jp"] = observability_indices(svP, M)
-    st = structural_rank(kin, model, Q, eta, n_samples=n_samples, seed=seed, rtol=rtol)
+    st = structural_rank(kin, model, Qr, eta, n_samples=n_samples, seed=seed, rtol=rtol)
     return IdentifiabilityReport(M, list(model.names), eta, svJ, svS, svP, ind, st)
+
+
+def _singular_values_gram(kin: "Kinematics", model: RobotModel, eta: np.ndarray, Q: np.ndarray):
+    """Singular values of J, of the column-normalised J and of J_p from G = JᵀJ (chunked, compiled).
+
+    J = [∂p/∂r, ∂p/∂t] = [D, R_B], so J_pᵀJ_p = D P⊥ D is the Schur complement
+    G_rr − G_rt G_tt⁻¹ G_tr. Singular values below about 10⁻⁷ of the largest
+    are not resolved through G (they come out as ~0).
+    """
+    from .batch import normal_matrix
+
+    G = normal_matrix(kin, eta, Q)
+
+    def sv(A):
+        return np.sqrt(np.clip(np.linalg.eigvalsh(0.5 * (A + A.T))[::-1], 0.0, None))
+
+    dg = np.diag(G)
+    d = np.where(dg > 0, 1.0 / np.sqrt(np.where(dg > 0, dg, 1.0)), 1.0)
+    ri, ti = model.rot_index, model.trans_index
+    if model.n_rot and model.n_trans:
+        Grt = G[np.ix_(ri, ti)]
+        svP = sv(G[np.ix_(ri, ri)] - Grt @ np.linalg.lstsq(G[np.ix_(ti, ti)], Grt.T, rcond=None)[0])
+    elif model.n_rot:
+        svP = sv(G)
+    else:
+        svP = np.zeros(0)
+    return sv(G), sv(d[:, None] * G * d[None, :]), svP

@@ -1,8 +1,9 @@
-"""Calibration speed: PUMA (24 poses) in-process, and 10³–10⁶ synthetic poses.
+"""Calibration speed: PUMA (24 poses) in-process, 10³–10⁶ synthetic poses, and the CLI end to end.
 
-Writes ``results/benchmark.csv`` (method, poses, median_s, min_s, peak_mib,
-ratio_vs_ipopt, ratio_vs_scipy_lm, repeats, ...) and
-``results/benchmark_scaling.png``.
+Writes ``benchmark.csv`` (method, poses, median_s, min_s, peak_mib,
+ratio_vs_ipopt, ratio_vs_scipy_lm, repeats, ...), ``benchmark.md`` and
+``benchmark_scaling.png`` into ``results/`` — or, with ``--quick``, into
+``results/quick/`` (git-ignored), never over the committed full results.
 
 * M = 24: Lei's PUMA data, every method timed in this process, interleaved,
   after one warm-up solve (Functions built and compiled); medians of the
@@ -13,15 +14,28 @@ ratio_vs_ipopt, ratio_vs_scipy_lm, repeats, ...) and
   data, warms up on a subset, then times the full solve; ``peak_mib`` is that
   process's peak RSS and ``data_mib`` the size of its input arrays.
   IPOPT and scipy-lm are run while their previous size stayed under a minute.
+* ``cli:calibrate``, ``cli:identifiability``, ``cli:design`` rows (10⁴, 10⁵,
+  10⁶ poses; ``--quick``: 10⁴): each command once in its own subprocess on a
+  CSV of the same synthetic data, with a warm kernel cache (one calibration
+  on 100 poses first). ``median_s`` is the wall time (one run) and
+  ``peak_mib`` the peak RSS over the subprocess tree, as GNU ``time`` ``%M``
+  reports it (the largest ``ru_maxrss`` among the processes, via a fresh
+  wrapper process and ``RUSAGE_CHILDREN``).
+* ``call:buffer`` / ``call:ctypes`` rows: per-call time of the PUMA's fused
+  Gram iteration through ``casadi.Function.buffer()`` (what the solvers use)
+  and through a minimal ctypes caller of the same library (the earlier
+  implementation), interleaved in this process.
 
-Usage: ``python scripts/benchmark.py [--quick] [--out results]``. The last line
-printed is ``puma_two_step_ms=<median> ratio_vs_ipopt=<x> ratio_vs_scipy_lm=<y>``.
+Usage: ``python scripts/benchmark.py [--quick] [--out DIR]``. The last line
+printed is ``puma_two_step_ms=<median> puma_varpro_ms=<median> ratio_vs_ipopt=<x>
+ratio_vs_scipy_lm=<y> cli_calibrate_1e6_s=<wall>`` (key=value).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import subprocess
 import sys
@@ -122,6 +136,120 @@ def child(M: int, method: str, repeats: int, datadir: str) -> None:
                       "max_param_err_vs_truth": float(np.max(np.abs(r.eta - eta_true))), "where": "subprocess"}))
 
 
+def make_csv(M: int, path: Path) -> Path:
+    """The synthetic data of :func:`make_data` as a measurement CSV (deg, mm)."""
+    import pyarrow as pa
+    import pyarrow.csv as pcsv
+
+    Q, P = np.load(path / f"Q_{M}.npy"), np.load(path / f"P_{M}.npy")
+    cols = {"pose": np.arange(1, M + 1)}
+    cols.update({f"q{j + 1}": Q[:, j] for j in range(Q.shape[1])})
+    cols.update({c: P[:, j] for j, c in enumerate("xyz")})
+    f = path / f"cal_{M}.csv"
+    pcsv.write_csv(pa.table(cols), f)
+    return f
+
+
+def measure(cmd: list[str]) -> None:
+    """Wrapper body: run ``cmd``, print wall time and the peak RSS over its process tree (GNU time %M)."""
+    t = time.perf_counter()
+    p = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    wall = time.perf_counter() - t
+    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024  # max over the waited-for tree
+    print(json.dumps({"wall_s": wall, "peak_mib": peak, "rc": p.returncode, "stderr": p.stderr[-1500:]}))
+
+
+def run_cli(args: list[str], timeout: float) -> dict:
+    """One CLI command in a fresh wrapper process (so RUSAGE_CHILDREN sees only this command)."""
+    cmd = [sys.executable, __file__, "--measure", "--", sys.executable, "-m", "casadical", *args]
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def cli_rows(sizes: list[int], tmp: Path, timeout: float) -> list[dict]:
+    """calibrate / identifiability / design end to end, one subprocess each (see the module docstring)."""
+    model = str(ROOT / "problems" / "puma560" / "model.txt")
+    rows = []
+    make_data(100, tmp)
+    run_cli(["calibrate", model, str(make_csv(100, tmp)), "--out", str(tmp / "warm")], timeout)  # warm cache
+    for M in sizes:
+        make_data(M, tmp)
+        f = str(make_csv(M, tmp))
+        data_mib = Path(f).stat().st_size / 2 ** 20
+        cmds = {"cli:calibrate": ["calibrate", model, f, "--out", str(tmp / f"out_{M}")],
+                "cli:identifiability": ["identifiability", model, f],
+                "cli:design": ["design", model, f, "-k", "30", "--out", str(tmp / f"chosen_{M}.csv")]}
+        for label, args in cmds.items():
+            print(f"  {label} M={M} ...", file=sys.stderr, flush=True)
+            try:
+                r = run_cli(args, timeout)
+                ok = r["rc"] == 0
+                if not ok:
+                    print(f"    exit {r['rc']}: {r['stderr'][-300:]}", file=sys.stderr)
+            except subprocess.TimeoutExpired:
+                r, ok = {"wall_s": np.nan, "peak_mib": np.nan}, False
+                print(f"    timed out after {timeout:.0f} s", file=sys.stderr)
+            rows.append({"method": label, "poses": M, "median_s": r["wall_s"], "min_s": r["wall_s"],
+                         "peak_mib": r["peak_mib"], "repeats": 1, "success": ok, "data_mib": data_mib,
+                         "where": "cli subprocess (CSV input, warm kernel cache)"})
+    return rows
+
+
+class _CtypesCall:
+    """The earlier hand-written caller of a compiled CasADi function (for the call:ctypes row)."""
+
+    def __init__(self, so: str, name: str, n_in: int, n_out: int, out_sizes: list[int]):
+        import ctypes
+        self.lib = ctypes.CDLL(so)
+        self.fn = getattr(self.lib, name)
+        sz = [ctypes.c_longlong() for _ in range(4)]
+        getattr(self.lib, name + "_work")(*[ctypes.byref(x) for x in sz])
+        self.iw = np.zeros(max(sz[2].value, 1), dtype=np.int64)
+        self.w = np.zeros(max(sz[3].value, 1))
+        self.arg = (ctypes.c_void_p * max(sz[0].value, 1))()
+        self.res = (ctypes.c_void_p * max(sz[1].value, 1))()
+        self.out = [np.zeros(k) for k in out_sizes]
+        for i, o in enumerate(self.out):
+            self.res[i] = o.ctypes.data
+        self.fn.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int]
+
+    def __call__(self, *inputs):
+        for i, a in enumerate(inputs):
+            self.arg[i] = a.ctypes.data
+        self.fn(self.arg, self.res, self.iw.ctypes.data, self.w.ctypes.data, 0)
+        return [o.copy() for o in self.out]
+
+
+def call_overhead(repeats: int) -> pd.DataFrame:
+    """Per-call time of the fused PUMA kernel: Function.buffer() vs the ctypes caller (interleaved)."""
+    from casadical.solvers.streaming import joint_features, kernels_for
+
+    pu = cc.puma560()
+    prep = prepare(pu.model, pu.data, Options())
+    nf = kernels_for(prep.kin).fused(prep.M)
+    if not hasattr(nf, "buf"):
+        return pd.DataFrame()  # no compiler: nothing to compare
+    f = nf.f
+    r = prep.free_model.split(prep.eta0)[0].copy()
+    X = np.ascontiguousarray(joint_features(None, prep.Q))
+    P, W = np.ascontiguousarray(prep.P), np.ones((1, prep.M))
+    ct = _CtypesCall(f._casadical_so, f.name(), f.n_in(), f.n_out(),
+                     [f.sparsity_out(i).nnz() for i in range(f.n_out())])
+    calls = {"call:buffer": lambda: nf.raw(r, X, P, W), "call:ctypes": lambda: ct(r, X, P, W)}
+    np.testing.assert_allclose(calls["call:buffer"]()[0], calls["call:ctypes"]()[0], rtol=1e-12)
+    times = {k: [] for k in calls}
+    n = 2000
+    for _ in range(repeats):
+        for k, fn in calls.items():
+            t = time.perf_counter()
+            for _ in range(n):
+                fn()
+            times[k].append((time.perf_counter() - t) / n)
+    return pd.DataFrame([{"method": k, "poses": 24, "median_s": float(np.median(v)), "min_s": float(np.min(v)),
+                          "repeats": repeats, "where": "in-process, per call"} for k, v in times.items()])
+
+
 def run_child(M, method, repeats, datadir, timeout=600):
     cmd = [sys.executable, __file__, "--child", str(M), method, str(repeats), datadir]
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
@@ -133,10 +261,17 @@ def run_child(M, method, repeats, datadir, timeout=600):
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="PUMA and 10³ poses (no IPOPT there), < 1 minute")
-    ap.add_argument("--out", default=str(ROOT / "results"))
+    ap.add_argument("--out", default=None, help="output folder (default results/, with --quick results/quick/)")
+    ap.add_argument("--no-cli", action="store_true", help="skip the end-to-end CLI rows")
     ap.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
+    ap.add_argument("--measure", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
     ap.add_argument("--replot", action="store_true", help="only redraw the figure from OUT/benchmark.csv")
     a = ap.parse_args(argv)
+    if a.measure is not None:
+        measure([c for c in a.measure if c != "--"] if a.measure[:1] == ["--"] else a.measure)
+        return
+    if a.out is None:
+        a.out = str(ROOT / "results" / "quick") if a.quick else str(ROOT / "results")
     if a.replot:
         df = pd.read_csv(Path(a.out) / "benchmark.csv")
         plot(df, Path(a.out) / "benchmark_scaling.png")
@@ -150,6 +285,7 @@ def main(argv=None) -> None:
     t_all = time.perf_counter()
     print("PUMA, 24 poses, in-process ...", file=sys.stderr, flush=True)
     df = puma_in_process(repeats=7 if a.quick else 31)
+    df = pd.concat([df, call_overhead(3 if a.quick else 9)], ignore_index=True)
     sizes = [1000] if a.quick else [1000, 10_000, 100_000, 1_000_000]
     rows = []
     slow = set()
@@ -181,8 +317,12 @@ def main(argv=None) -> None:
                 for rec in rows:
                     if rec["poses"] == M and (Path(tmp) / f"eta_{rec['method']}_{M}.npy").exists():
                         rec["max_abs_diff_vs_dense"] = float(np.max(np.abs(np.load(Path(tmp) / f"eta_{rec['method']}_{M}.npy") - ed)))
+        if not a.no_cli:
+            print("CLI end to end ...", file=sys.stderr, flush=True)
+            rows += cli_rows([10_000] if a.quick else [10_000, 100_000, 1_000_000], Path(tmp),
+                             timeout=300 if a.quick else 900)
     df = pd.concat([df, pd.DataFrame(rows)], ignore_index=True)
-    for M, g in df.groupby("poses"):
+    for M, g in df[df["method"].isin(list(METHODS))].groupby("poses"):
         for ref, col in (("ipopt", "ratio_vs_ipopt"), ("scipy-lm", "ratio_vs_scipy_lm")):
             base = g.loc[g["method"] == ref, "median_s"]
             df.loc[g.index, col] = (float(base.iloc[0]) / g["median_s"]) if len(base) else np.nan
@@ -197,9 +337,12 @@ def main(argv=None) -> None:
           file=sys.stderr)
     print(f"total {time.perf_counter() - t_all:.1f} s; wrote {out / 'benchmark.csv'}", file=sys.stderr)
     p = df[(df["poses"] == 24)].set_index("method")
+    c6 = df[(df["method"] == "cli:calibrate") & (df["poses"] == 1_000_000)]["median_s"]
     print(f"puma_two_step_ms={1e3 * p.loc['two-step', 'median_s']:.3f} "
+          f"puma_varpro_ms={1e3 * p.loc['varpro', 'median_s']:.3f} "
           f"ratio_vs_ipopt={p.loc['two-step', 'ratio_vs_ipopt']:.1f} "
-          f"ratio_vs_scipy_lm={p.loc['two-step', 'ratio_vs_scipy_lm']:.1f}")
+          f"ratio_vs_scipy_lm={p.loc['two-step', 'ratio_vs_scipy_lm']:.1f} "
+          f"cli_calibrate_1e6_s={float(c6.iloc[0]) if len(c6) else float('nan'):.2f}")
 
 
 def write_summary(df: pd.DataFrame, path: Path) -> None:
@@ -208,24 +351,44 @@ def write_summary(df: pd.DataFrame, path: Path) -> None:
         r = df[(df["method"] == method) & (df["poses"] == M)]
         return float(r[col].iloc[0]) if len(r) else float("nan")
 
+    def yes(ok):
+        return "yes" if ok else "no"
+
     L = ["# Calibration speed (written by scripts/benchmark.py)", "",
          "Medians over the repeats in `benchmark.csv`; ratios against IPOPT and scipy-lm measured in the same run. "
-         "`two-step`/`varpro` are the Gram-kernel backends (compiled), `*-dense` the QR reference implementations.", "",
+         "`two-step`/`varpro` are the Gram-kernel backends (compiled; the default at every size), `*-dense` the QR "
+         "reference implementations. `cli:*` rows: one run of the command in a subprocess on a CSV, warm kernel "
+         "cache, wall time and peak RSS over the process tree.", "",
          "| target | measured | met |", "|---|---|---|"]
-    t24 = get("two-step", 24, "median_s") * 1e3
-    v24 = get("varpro", 24, "median_s") * 1e3
-    L.append(f"| PUMA (24 poses) two-step ≤ 5 ms | {t24:.2f} ms | {'yes' if t24 <= 5 else 'no'} |")
-    L.append(f"| PUMA (24 poses) varpro ≤ 5 ms | {v24:.2f} ms | {'yes' if v24 <= 5 else 'no'} |")
-    ri = get("two-step", 24, "ratio_vs_ipopt")
-    L.append(f"| ≥ 5× faster than IPOPT (PUMA) | two-step {ri:.1f}×, varpro {get('varpro', 24, 'ratio_vs_ipopt'):.1f}× | "
-             f"{'yes' if ri >= 5 else 'no'} |")
-    L.append(f"| far faster than scipy-lm | PUMA {get('two-step', 24, 'ratio_vs_scipy_lm'):.1f}×, 10³ poses "
-             f"{get('two-step', 1000, 'ratio_vs_scipy_lm'):.1f}×, 10⁵ poses {get('two-step', 100000, 'ratio_vs_scipy_lm'):.1f}× | — |")
-    t6 = get("two-step", 1_000_000, "median_s")
-    m6 = get("two-step", 1_000_000, "peak_mib")
-    L.append(f"| 10⁶ poses ≤ 10 s | {t6:.2f} s | {'yes' if t6 <= 10 else 'no'} |")
-    L.append(f"| 10⁶ poses peak memory ≤ 1 GiB | {m6:.0f} MiB (input arrays {get('two-step', 1_000_000, 'data_mib'):.0f} MiB) | "
-             f"{'yes' if m6 <= 1024 else 'no'} |")
+    t24, v24 = get("two-step", 24, "median_s") * 1e3, get("varpro", 24, "median_s") * 1e3
+    ri, rv = get("two-step", 24, "ratio_vs_ipopt"), get("varpro", 24, "ratio_vs_ipopt")
+    L.append(f"| PUMA (24 poses) two-step ≤ 1 ms | {t24:.3f} ms | {yes(t24 <= 1)} |")
+    L.append(f"| PUMA (24 poses) varpro ≤ 1.5 ms | {v24:.3f} ms | {yes(v24 <= 1.5)} |")
+    L.append(f"| ≥ 30× faster than IPOPT (PUMA, same run) | two-step {ri:.0f}×, varpro {rv:.0f}× | "
+             f"{yes(ri >= 30 and rv >= 30)} |")
+    for M, lim in ((100_000, 2.0), (1_000_000, 10.0)):
+        w, m = get("cli:calibrate", M, "median_s"), get("cli:calibrate", M, "peak_mib")
+        mem = f", {m:.0f} MiB" if np.isfinite(m) else ""
+        ok = w <= lim and (M < 1_000_000 or m <= 1024)
+        L.append(f"| `calibrate` end to end, {M:.0e} poses ≤ {lim:g} s" + (" and ≤ 1 GiB" if M == 1_000_000 else "")
+                 + f" | {w:.2f} s{mem} | {yes(ok)} |")
+    w, m = get("cli:identifiability", 1_000_000, "median_s"), get("cli:identifiability", 1_000_000, "peak_mib")
+    L.append(f"| `identifiability` 10⁶ poses ≤ 10 s, ≤ 1 GiB | {w:.2f} s, {m:.0f} MiB | {yes(w <= 10 and m <= 1024)} |")
+    w, m = get("cli:design", 1_000_000, "median_s"), get("cli:design", 1_000_000, "peak_mib")
+    L.append(f"| `design -k 30` of 10⁶ candidates ≤ 60 s, ≤ 2 GiB | {w:.2f} s, {m:.0f} MiB | "
+             f"{yes(w <= 60 and m <= 2048)} |")
+    v6 = get("varpro", 1_000_000, "median_s")
+    L.append(f"| varpro solve 10⁶ poses ≤ 6 s | {v6:.2f} s | {yes(v6 <= 6)} |")
+    t6, m6 = get("two-step", 1_000_000, "median_s"), get("two-step", 1_000_000, "peak_mib")
+    L.append(f"| two-step solve 10⁶ poses (solve only) | {t6:.2f} s, {m6:.0f} MiB (input arrays "
+             f"{get('two-step', 1_000_000, 'data_mib'):.0f} MiB) | — |")
+    cb, ct = get("call:buffer", 24, "median_s") * 1e6, get("call:ctypes", 24, "median_s") * 1e6
+    L.append(f"| fused PUMA iteration per call: `Function.buffer()` vs ctypes | {cb:.1f} µs vs {ct:.1f} µs | — |")
+    L.append("")
+    L.append("End to end by size (wall s / peak MiB): " + "; ".join(
+        f"{lab} " + ", ".join(f"{int(M)}: {get(lab, M, 'median_s'):.2f}/{get(lab, M, 'peak_mib'):.0f}"
+                              for M in sorted(df.loc[df['method'] == lab, 'poses'].unique()))
+        for lab in ("cli:calibrate", "cli:identifiability", "cli:design") if (df["method"] == lab).any()) + ".")
     L += ["", "Peak memory of the two-step solve by number of poses (whole process, MiB): " +
           ", ".join(f"{int(M)}: {get('two-step', M, 'peak_mib'):.0f}" for M in sorted(df['poses'].unique()) if M > 24) + ".",
           "", "Accuracy of the Gram-matrix solve against the dense QR solve (max |Δη|, rad/mm): " +
@@ -243,7 +406,7 @@ def plot(df: pd.DataFrame, path: Path) -> None:
               "two-step-dense": "two-step (dense QR, reference)", "varpro-dense": "varpro (dense)",
               "standard": "standard (dense QR)", "ipopt": "IPOPT (full problem)", "scipy-lm": "scipy least_squares lm"}
     fig, ax = plt.subplots(figsize=(8, 5))
-    for method, g in df.groupby("method"):
+    for method, g in df[df["method"].isin(list(METHODS))].groupby("method"):
         g = g.sort_values("poses")
         ax.loglog(g["poses"], g["median_s"], "o-", label=labels.get(method, method))
     ax.axhline(10, color="grey", ls=":", lw=1)

@@ -135,3 +135,47 @@ def test_calibrate_residuals_and_format(tmp_path, resid, fmt):
         assert not any(n.startswith("residuals") for n in names)
     else:
         assert len(read(out / ("residuals" + ext))) == 47
+
+
+def test_identifiability_from_gram_equals_svd(synth, monkeypatch):
+    import casadical.identifiability as ident
+
+    m, data, _, _ = synth
+    kin = cc.Kinematics(m)
+    Q = data.q_internal(m)
+    eta = ident.random_near_nominal(m, m.eta_nominal, 0)
+    dense = ident.identifiability_report(kin, m, Q, eta)
+    monkeypatch.setattr(ident, "GRAM_POSES", 1000)
+    monkeypatch.setattr(ident, "RANK_SUBSET", 800)
+    gram = ident.identifiability_report(kin, m, Q, eta)
+    for k in ("sv_J", "sv_J_scaled", "sv_Jp"):
+        np.testing.assert_allclose(getattr(gram, k), getattr(dense, k), rtol=1e-8)
+    assert gram.structural.rank == dense.structural.rank == m.n_params
+
+
+def test_design_shortlist_keeps_the_informative_candidates(synth, monkeypatch, tmp_path):
+    import casadical.design as des
+
+    m, data, _, _ = synth
+    kin = cc.Kinematics(m)
+    Q = data.q_internal(m)[:150]
+    full = des.design_poses(kin, m, Q, 12, polish=True)
+    monkeypatch.setattr(des, "SHORTLIST_ABOVE", 50)
+    monkeypatch.setattr(des, "SHORTLIST_MAX", 60)
+    short = des.design_poses(kin, m, Q, 12, polish=True)
+    assert "shortlisted the 60" in short.messages[0]
+    assert len(set(short.indices)) == 12 and short.weights.shape == (150,)
+    np.testing.assert_array_equal(short.eta, full.eta)
+    # on the full set's scaling, the shortlist's design is nearly as informative (D-efficiency ≥ 0.9)
+    Js = des.pose_jacobians(kin, full.eta, Q)
+    D = des.design_scaling(Js, 12)
+    ld_s, ld_f = des.information_logdet(Js, short.indices, D), des.information_logdet(Js, full.indices, D)
+    assert np.exp((ld_s - ld_f) / m.n_params) > 0.9
+    # the CLI writes the chosen rows, streamed from the candidate file
+    cand = tmp_path / "cand.csv"
+    write_measurements(data.subset(np.arange(150)), cand)
+    out = tmp_path / "chosen.csv"
+    assert main(["design", str(PUMA / "model.txt"), str(cand), "-k", "12", "--out", str(out)]) == 0
+    chosen = pd.read_csv(out)
+    allc = pd.read_csv(cand)
+    assert len(chosen) == 12 and set(chosen["pose"]) <= set(allc["pose"])

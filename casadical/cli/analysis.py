@@ -100,11 +100,9 @@ def cmd_design(args: argparse.Namespace) -> int:
                        seed=args.seed, solver=args.solver)
     for msg in res.messages:
         print(f"note: {msg}")
-    rows = _raw_rows(Path(args.candidates))
-    header, body = rows[0], rows[1:]
-    if len(body) != cand.M:  # pragma: no cover - load_measurements and the reader skip the same blank rows
+    header, chosen, n_body = _chosen_rows(Path(args.candidates), res.indices)
+    if n_body != cand.M:  # pragma: no cover - load_measurements and the reader skip the same blank rows
         raise DataError(f"{args.candidates}: could not match the candidate rows to the loaded poses")
-    chosen = [body[i] for i in res.indices]
     print(f"chose {res.K} of {cand.M} candidate poses (D-optimal relaxation with {res.solver}, "
           f"rounding{', exchange polish: %d swaps' % res.swaps if args.polish else ''})")
     print(f"log det of the column-normalised information matrix: {res.logdet:.6g} "
@@ -153,10 +151,34 @@ def _fit_args(p) -> None:
                    help="σ of each axis of the rotation residual (deg)")
 
 
-def _raw_rows(path: Path) -> list[list[str]]:
-    """Header and non-blank rows of a CSV, cells as written."""
-    rows = [r for r in csv.reader(path.read_text().splitlines()) if any(c.strip() for c in r)]
-    return rows
+def _chosen_rows(path: Path, indices) -> tuple[list[str], list[list[str]], int]:
+    """Header, the chosen non-blank data rows (cells as written, in ``indices`` order) and the row count.
+
+    Streams the file (10⁶ candidate rows are never all held as text); a
+    Parquet file's rows are formatted from its values.
+    """
+    from ..tabular import is_parquet
+
+    want = {int(i): k for k, i in enumerate(indices)}
+    out: list = [None] * len(want)
+    if is_parquet(path):
+        import pandas as pd
+        df = pd.read_parquet(path)
+        for i, k in want.items():
+            out[k] = [repr(v) if isinstance(v, float) else str(v) for v in df.iloc[i].tolist()]
+        return list(df.columns), out, len(df)
+    n = -1
+    header: list[str] = []
+    with open(path, newline="", encoding="utf-8-sig") as fh:
+        for r in csv.reader(fh):
+            if not any(c.strip() for c in r):
+                continue
+            if n < 0:
+                header = r
+            elif n in want:
+                out[want[n]] = r
+            n += 1
+    return header, out, n
 
 
 def _positive_int(text: str) -> int:
