@@ -19,7 +19,7 @@ ratio_vs_ipopt, ratio_vs_scipy_lm, repeats, ...), ``benchmark.md`` and
   CSV of the same synthetic data, with a warm kernel cache (one calibration
   on 100 poses first). ``median_s`` is the wall time (one run) and
   ``peak_mib`` the peak RSS over the subprocess tree, as GNU ``time`` ``%M``
-  reports it (the largest ``ru_maxrss`` among the processes, via a fresh
+  reports it (the largest ``ru_maxrss`` among the processes, via a minimal
   wrapper process and ``RUSAGE_CHILDREN``).
 * ``call:buffer`` / ``call:ctypes`` rows: per-call time of the PUMA's fused
   Gram iteration through ``casadi.Function.buffer()`` (what the solvers use)
@@ -150,20 +150,25 @@ def make_csv(M: int, path: Path) -> Path:
     return f
 
 
-def measure(cmd: list[str]) -> None:
-    """Wrapper body: run ``cmd``, print wall time and the peak RSS over its process tree (GNU time %M)."""
-    t = time.perf_counter()
-    p = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    wall = time.perf_counter() - t
-    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024  # max over the waited-for tree
-    print(json.dumps({"wall_s": wall, "peak_mib": peak, "rc": p.returncode, "stderr": p.stderr[-1500:]}))
+#: the wrapper process of :func:`run_cli`: imports nothing heavy, since a forked child's RSS starts at
+#: its parent's (GNU time is a small C program for the same reason)
+_MEASURE = """
+import json, resource, subprocess, sys, time
+t = time.perf_counter()
+p = subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+wall = time.perf_counter() - t
+peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+print(json.dumps({"wall_s": wall, "peak_mib": peak, "rc": p.returncode, "stderr": p.stderr[-1500:]}))
+"""
 
 
 def run_cli(args: list[str], timeout: float) -> dict:
-    """One CLI command in a fresh wrapper process (so RUSAGE_CHILDREN sees only this command)."""
-    cmd = [sys.executable, __file__, "--measure", "--", sys.executable, "-m", "casadical", *args]
+    """One CLI command: wall time and peak RSS over its process tree (max ru_maxrss, as GNU time %M)."""
+    cmd = [sys.executable, "-c", _MEASURE, sys.executable, "-m", "casadical", *args]
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
+    if p.returncode != 0 or not p.stdout.strip():
+        raise RuntimeError(f"measuring {' '.join(args)} failed: {p.stderr[-1000:]}")
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
@@ -187,9 +192,9 @@ def cli_rows(sizes: list[int], tmp: Path, timeout: float) -> list[dict]:
                 ok = r["rc"] == 0
                 if not ok:
                     print(f"    exit {r['rc']}: {r['stderr'][-300:]}", file=sys.stderr)
-            except subprocess.TimeoutExpired:
+            except (subprocess.TimeoutExpired, RuntimeError) as exc:
                 r, ok = {"wall_s": np.nan, "peak_mib": np.nan}, False
-                print(f"    timed out after {timeout:.0f} s", file=sys.stderr)
+                print(f"    failed or timed out ({timeout:.0f} s): {exc}", file=sys.stderr)
             rows.append({"method": label, "poses": M, "median_s": r["wall_s"], "min_s": r["wall_s"],
                          "peak_mib": r["peak_mib"], "repeats": 1, "success": ok, "data_mib": data_mib,
                          "where": "cli subprocess (CSV input, warm kernel cache)"})
@@ -239,7 +244,7 @@ def call_overhead(repeats: int) -> pd.DataFrame:
     calls = {"call:buffer": lambda: nf.raw(r, X, P, W), "call:ctypes": lambda: ct(r, X, P, W)}
     np.testing.assert_allclose(calls["call:buffer"]()[0], calls["call:ctypes"]()[0], rtol=1e-12)
     times = {k: [] for k in calls}
-    n = 2000
+    n = 300  # short interleaved blocks: a loaded machine's drift hits both callers alike
     for _ in range(repeats):
         for k, fn in calls.items():
             t = time.perf_counter()
@@ -264,12 +269,8 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default=None, help="output folder (default results/, with --quick results/quick/)")
     ap.add_argument("--no-cli", action="store_true", help="skip the end-to-end CLI rows")
     ap.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
-    ap.add_argument("--measure", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
     ap.add_argument("--replot", action="store_true", help="only redraw the figure from OUT/benchmark.csv")
     a = ap.parse_args(argv)
-    if a.measure is not None:
-        measure([c for c in a.measure if c != "--"] if a.measure[:1] == ["--"] else a.measure)
-        return
     if a.out is None:
         a.out = str(ROOT / "results" / "quick") if a.quick else str(ROOT / "results")
     if a.replot:
@@ -285,7 +286,7 @@ def main(argv=None) -> None:
     t_all = time.perf_counter()
     print("PUMA, 24 poses, in-process ...", file=sys.stderr, flush=True)
     df = puma_in_process(repeats=7 if a.quick else 31)
-    df = pd.concat([df, call_overhead(3 if a.quick else 9)], ignore_index=True)
+    df = pd.concat([df, call_overhead(15 if a.quick else 61)], ignore_index=True)
     sizes = [1000] if a.quick else [1000, 10_000, 100_000, 1_000_000]
     rows = []
     slow = set()
@@ -383,7 +384,9 @@ def write_summary(df: pd.DataFrame, path: Path) -> None:
     L.append(f"| two-step solve 10⁶ poses (solve only) | {t6:.2f} s, {m6:.0f} MiB (input arrays "
              f"{get('two-step', 1_000_000, 'data_mib'):.0f} MiB) | — |")
     cb, ct = get("call:buffer", 24, "median_s") * 1e6, get("call:ctypes", 24, "median_s") * 1e6
-    L.append(f"| fused PUMA iteration per call: `Function.buffer()` vs ctypes | {cb:.1f} µs vs {ct:.1f} µs | — |")
+    cbm, ctm = get("call:buffer", 24, "min_s") * 1e6, get("call:ctypes", 24, "min_s") * 1e6
+    L.append(f"| fused PUMA iteration per call: `Function.buffer()` vs ctypes (median; min) | {cb:.1f} vs "
+             f"{ct:.1f} µs; {cbm:.1f} vs {ctm:.1f} µs | — |")
     L.append("")
     L.append("End to end by size (wall s / peak MiB): " + "; ".join(
         f"{lab} " + ", ".join(f"{int(M)}: {get(lab, M, 'median_s'):.2f}/{get(lab, M, 'peak_mib'):.0f}"

@@ -179,3 +179,10 @@ def test_design_shortlist_keeps_the_informative_candidates(synth, monkeypatch, t
     chosen = pd.read_csv(out)
     allc = pd.read_csv(cand)
     assert len(chosen) == 12 and set(chosen["pose"]) <= set(allc["pose"])
+
+
+def test_outlier_threshold_constant():
+    from scipy.stats import chi2
+
+    from casadical.solvers.robust import OUTLIER_THRESHOLD
+    assert OUTLIER_THRESHOLD == pytest.approx(float(np.sqrt(chi2.ppf(0.999, 3))), rel=1e-15)

@@ -26,7 +26,6 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
-from scipy.stats import chi2
 
 from ..result import Status
 from .rows import Rows, mad_sigma, weighted_residual, with_rows
@@ -36,7 +35,8 @@ __all__ = ["LOSSES", "normalize_loss", "loss_rho", "irls", "flag_outliers", "OUT
 
 LOSSES = ("linear", "huber", "soft_l1", "cauchy")
 #: per-pose threshold of ‖e‖/σ̂: √χ²₃(0.999)
-OUTLIER_THRESHOLD = float(np.sqrt(chi2.ppf(0.999, 3)))
+OUTLIER_THRESHOLD = 4.0331422236561565  # √χ²₃(0.999) = sqrt(scipy.stats.chi2.ppf(0.999, 3)); importing
+# scipy.stats costs ~0.6–3 s per CLI start (tests/test_large_data.py checks the value)
 #: floors of the MAD σ̂ for flagging (mm, rad): residuals of exact data are rounding, not outliers
 MAD_FLOOR = (1e-6, 1e-9)
 #: default f_scale in σ units

@@ -383,9 +383,13 @@ def fit_statistics(prep, res) -> dict:
     out.update(chi2=float(e @ e), dof=dof,
                chi2_per_dof=float(e @ e) / dof if (rows.sigma_given and dof > 0) else float("nan"))
     kin = _kinematics(prep.model)
-    T = kin.fk_batch(res.eta, prep.Q)
-    ep = prep.P - T[:, :3, 3]
-    er = so3_log(T[:, :3, :3], rows.Rm) if rows.Rm is not None else None
+    if rows.Rm is not None:
+        T = kin.fk_batch(res.eta, prep.Q)
+        ep = prep.P - T[:, :3, 3]
+        er = so3_log(T[:, :3, :3], rows.Rm)
+    else:  # positions only: compiled chunks for many poses (fk_batch's map(M) takes ~30 s at 10⁶)
+        ep = prep.P - kin.positions(res.eta, prep.Q)
+        er = None
     given = rows.sigma_given or rows.sp is not None
     flags, info = flag_outliers(ep, er, rows.sp if given else None, rows.sr if given else None)
     out.update(outliers=flags, n_outliers=int(flags.sum()), outlier_sigma=info)

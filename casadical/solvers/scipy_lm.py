@@ -6,7 +6,6 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from ..result import Status
 from .common import Options, Prepared, finish
@@ -53,6 +52,8 @@ def solve_scipy_lm(prep: Prepared, opts: Options, x_scale="jac", loss: str = "li
     history = []
     try:
         robust = {} if loss == "linear" else {"loss": loss, "f_scale": float(f_scale)}
+        from scipy.optimize import least_squares  # imported when used: ~0.7 s per CLI start otherwise
+
         sol = least_squares(fun, prep.eta0, jac=jac, method="trf" if robust else "lm", xtol=max(opts.xtol, 1e-15),
                             ftol=max(opts.ftol, 1e-15), gtol=max(opts.gtol, 1e-15),
                             max_nfev=max(opts.max_iter, 1), x_scale=x_scale, **robust)
