@@ -186,3 +186,17 @@ def test_outlier_threshold_constant():
 
     from casadical.solvers.robust import OUTLIER_THRESHOLD
     assert OUTLIER_THRESHOLD == pytest.approx(float(np.sqrt(chi2.ppf(0.999, 3))), rel=1e-15)
+
+
+def test_solver_keeps_normal_matrices_at_its_solution(synth):
+    """The gram solvers' last passes serve the standard errors: same numbers as a fresh gram_at."""
+    _, _, prep, _ = synth
+    prep.extra.pop("gram_at", None)
+    res = solve_prepared(prep, "two-step", workers=1)
+    ef = res.eta[prep.free]
+    key, kept = prep.extra["gram_at"]
+    assert key == ef.tobytes()
+    prep.extra.pop("gram_at")
+    fresh = gram_at(prep, ef, workers=1)
+    for k in ("G", "sse", "JtJp", "RR"):
+        np.testing.assert_allclose(kept[k], fresh[k], rtol=1e-13, atol=0)

@@ -381,6 +381,7 @@ def _setup(prep: Prepared, chunk: int, workers: int | None, golub_pereyra: bool 
         RR, Ry, _ = passes.a(r)
         t, cf = _t_from_a(RR, Ry)
         B = passes.b(r, t)
+        counts["last"] = (np.array(r, float), t, RR, B)  # the normal matrices at (r, t(r)), for gram_at
         JtJ, Jtr, c = _projected_normal(cf, B)
         if golub_pereyra:
             JtJ = JtJ + _gp_extra(cf, B[5])
@@ -456,6 +457,7 @@ def two_step_gram(prep: Prepared, opts: Options, chunk: int = 4096, workers: int
     finally:
         passes.close()
     eta = fm.join(r, t)
+    _keep_last(prep, counts, r, eta)
     ok = np.all(np.isfinite(eta))
     return finish(prep, "two-step", eta, status, message, it, history, time.perf_counter() - t0,
                   nfev=counts["passes"] // 2, njev=counts["passes"] // 2, options={"backend": "gram"}, extra=extra,
@@ -537,6 +539,7 @@ def varpro_gram(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", 
     finally:
         passes.close()
     eta = fm.join(r, t)
+    _keep_last(prep, counts, r, eta)
     ok = np.all(np.isfinite(eta))
     return finish(prep, "varpro", eta, status, message, it, history, time.perf_counter() - t0,
                   nfev=counts["passes"] // 2, njev=counts["passes"] // 2,
@@ -580,6 +583,12 @@ def gram_at(prep: Prepared, eta_free: np.ndarray, chunk: int = 4096, workers: in
             else (DD, RD)
     finally:
         passes.close()
+    return _gram_dict(prep, eta_free, RR, DD, RD, ee, DDr, RDr)
+
+
+def _gram_dict(prep, eta_free, RR, DD, RD, ee, DDr=None, RDr=None) -> dict:
+    fm = prep.free_model
+    DDr, RDr = (DD, RD) if DDr is None else (DDr, RDr)
     ri, ti = fm.rot_index, fm.trans_index
     G = np.empty((fm.n_params, fm.n_params))
     G[np.ix_(ri, ri)] = DD
@@ -588,8 +597,18 @@ def gram_at(prep: Prepared, eta_free: np.ndarray, chunk: int = 4096, workers: in
     G[np.ix_(ti, ti)] = RR
     JtJp = DDr - RDr.T @ np.linalg.solve(RR, RDr)
     out = {"G": G, "sse": float(ee), "JtJp": 0.5 * (JtJp + JtJp.T), "RR": RR}
-    prep.extra["gram_at"] = (eta_free.tobytes(), out)
+    prep.extra["gram_at"] = (np.asarray(eta_free, float).tobytes(), out)
     return out
+
+
+def _keep_last(prep, counts, r, eta_free) -> None:
+    """If the solver's last passes were at its final r, keep their normal matrices: standard errors
+    and conditioning at the solution then need no further pass over the poses."""
+    last = counts.get("last")
+    if last is None or not np.array_equal(last[0], np.asarray(r, float)) or not np.all(np.isfinite(eta_free)):
+        return
+    _, _, RR, B = last
+    _gram_dict(prep, eta_free, RR, B[0], B[1], B[4])
 
 
 def _cond_eig(A: np.ndarray) -> tuple[float, float]:
