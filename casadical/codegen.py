@@ -42,7 +42,8 @@ from .kinematics import Kinematics
 from .model import RobotModel
 
 __all__ = ["CFLAGS", "FUNCTIONS", "ParameterFileError", "sanitize_identifier", "default_prefix",
-           "check_prefix", "estimate_column", "read_parameters_csv", "codegen_functions", "export_c",
+           "check_prefix", "estimate_column", "read_parameters_csv", "parameter_methods", "codegen_functions",
+           "export_c",
            "build_commands", "compile_command", "build_c", "mark_unused_parameters", "c_comment_text"]
 
 #: warning and language flags the generated code is guaranteed to compile with
@@ -123,7 +124,7 @@ def estimate_column(header: Sequence[str], method: str | None, source: str = "<p
     method : str or None
         ``two-step`` selects ``estimate_two-step`` (``estimate_two-step`` and
         ``estimate`` are accepted verbatim too). ``None``: ``estimate`` if
-        present, else ``estimate_two-step``, else the only ``estimate_*`` column.
+        present, else the only ``estimate_*`` column (several: an error listing them).
     source : str
         File name for messages.
 
@@ -152,69 +153,128 @@ def estimate_column(header: Sequence[str], method: str | None, source: str = "<p
                                  f"(looked for 'estimate_{m}'); {avail_txt}{hint}")
     if "estimate" in cols:
         return cols["estimate"]
-    if "estimate_two-step" in cols:
-        return cols["estimate_two-step"]
     if len(available) == 1:
         return available[0]
     if available:
-        raise ParameterFileError(f"{source}: several estimate columns and none is 'estimate' or "
-                                 f"'estimate_two-step'; choose one with --method ({', '.join(methods)}); "
-                                 f"{avail_txt}")
+        raise ParameterFileError(f"{source}: holds several methods ({', '.join(methods)}); choose one with "
+                                 f"--method; {avail_txt}")
     raise ParameterFileError(f"{source}: {avail_txt}; expected 'estimate' or 'estimate_<method>' "
                              "as written by 'casadical calibrate'")
 
 
-def read_parameters_csv(path: str | os.PathLike, model: RobotModel, method: str | None = None) -> np.ndarray:
-    """Read identified parameters from a ``parameters.csv`` written by ``casadical calibrate``.
-
-    Parameters
-    ----------
-    path : path-like
-        The CSV (or a folder holding ``parameters.csv``). Columns ``name, kind,
-        axis, unit, nominal, estimate, change[, std_error]`` with values in file
-        units (deg for rotations, mm for translations); several methods give
-        one ``estimate_<method>`` column each.
-    model : RobotModel
-        Its :attr:`~RobotModel.names` must be exactly the file's names.
-    method : str, optional
-        Which estimate column; see :func:`estimate_column`.
-
-    Returns
-    -------
-    ndarray (N,)
-        eta in internal units (rad, mm), in model order.
-
-    Raises
-    ------
-    ParameterFileError
-        For a missing/empty file, missing columns, duplicate, missing or
-        extra names, units that contradict the model and non-numeric or
-        non-finite values; the message names the file, row and column.
-    """
+def _read_rows(path: str | os.PathLike) -> tuple[str, list[list[str]]]:
+    """(file name, non-blank CSV rows) of a parameters.csv or of the one in a folder."""
     path = Path(path)
     if path.is_dir():
         path = path / "parameters.csv"
     src = str(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8-sig")
     except FileNotFoundError:
         raise ParameterFileError(f"{src}: parameters file not found "
                                  "(write one with 'casadical calibrate' or omit --params)") from None
     rows = [r for r in csv.reader(text.splitlines()) if any(c.strip() for c in r)]
     if not rows:
         raise ParameterFileError(f"{src}: the file is empty; expected a header row "
-                                 "'name,kind,axis,unit,nominal,estimate,change' and one row per parameter")
+                                 "'method,variant,name,kind,axis,unit,status,nominal,estimate,change,std_error' "
+                                 "and one row per method and parameter")
+    return src, rows
+
+
+def _method_labels(rows: list[list[str]], index: dict[str, int]) -> list[str]:
+    """Per data row, ``method`` or ``method:variant`` of a long parameters.csv."""
+    jm, jv = index["method"], index.get("variant")
+    out = []
+    for r in rows[1:]:
+        m = r[jm].strip() if jm < len(r) else ""
+        v = r[jv].strip() if jv is not None and jv < len(r) else ""
+        out.append(f"{m}:{v}" if v else m)
+    return out
+
+
+def parameter_methods(path: str | os.PathLike) -> list[str]:
+    """The methods (``method`` or ``method:variant``) a parameters.csv holds, in file order."""
+    src, rows = _read_rows(path)
+    index = {h.strip().lower(): j for j, h in enumerate(rows[0])}
+    if "method" in index:
+        return list(dict.fromkeys(_method_labels(rows, index)))
+    return [h.strip()[len("estimate_"):] if h.strip().lower().startswith("estimate_") else "estimate"
+            for h in rows[0] if h.strip().lower() == "estimate" or h.strip().lower().startswith("estimate_")]
+
+
+def _select_method(src: str, rows: list[list[str]], index: dict[str, int], method: str | None) -> list[list[str]]:
+    """The header and the rows of one method of a long parameters.csv."""
+    labels = _method_labels(rows, index)
+    avail = list(dict.fromkeys(labels))
+    if method is None:
+        if len(avail) == 1:
+            return [rows[0]] + rows[1:]
+        raise ParameterFileError(f"{src}: holds several methods ({', '.join(avail)}); choose one with "
+                                 f"--method (e.g. --method {avail[0]})")
+    want = method.strip()
+    if want not in avail:
+        same_base = [a for a in avail if a.split(":")[0] == want]
+        if len(same_base) != 1:
+            raise ParameterFileError(f"{src}: no rows for method {method!r}; the file holds "
+                                     f"{', '.join(avail)}; use --method with one of them")
+        want = same_base[0]
+    return [rows[0]] + [r for r, lab in zip(rows[1:], labels) if lab == want]
+
+
+def read_parameters_csv(path: str | os.PathLike, model: RobotModel | None = None,
+                        method: str | None = None) -> np.ndarray | dict[str, float]:
+    """Read identified parameters from a ``parameters.csv`` written by ``casadical calibrate``.
+
+    Parameters
+    ----------
+    path : path-like
+        The CSV (or a folder holding ``parameters.csv``). Long format: columns
+        ``method, variant, name, kind, axis, unit, status, nominal, estimate,
+        change, std_error``, one row per method and parameter, values in file
+        units (deg for rotations, mm for translations). The older wide format
+        (one ``estimate_<method>`` column per method) is read too.
+    model : RobotModel, optional
+        Its :attr:`~RobotModel.names` must be exactly the file's names.
+    method : str, optional
+        ``method`` or ``method:variant`` to read. Not needed when the file
+        holds one method; with several and none given the error lists them.
+
+    Returns
+    -------
+    ndarray (N,) or dict
+        With ``model``: eta in internal units (rad, mm), in model order.
+        Without: parameter name → estimate in file units (deg, mm), file order.
+
+    Raises
+    ------
+    ParameterFileError
+        For a missing/empty file, missing columns, an unknown or ambiguous
+        method, duplicate, missing or extra names, units that contradict the
+        model and non-numeric or non-finite values; the message names the
+        file, row and column.
+    """
+    src, rows = _read_rows(path)
     header = [h.strip() for h in rows[0]]
     index = {h.lower(): j for j, h in enumerate(header)}
     if "name" not in index:
         raise ParameterFileError(f"{src}: row 1: missing column 'name' (header is {header})")
-    col = estimate_column(header, method, src)
+    line = list(range(1, len(rows) + 1))
+    if "method" in index:
+        chosen = _select_method(src, rows, index, method)
+        keep = set(map(id, chosen))
+        line = [1] + [i for i, r in enumerate(rows[1:], start=2) if id(r) in keep]
+        rows = chosen
+        if "estimate" not in index:
+            raise ParameterFileError(f"{src}: row 1: missing column 'estimate' (header is {header})")
+        col = header[index["estimate"]]
+    else:
+        col = estimate_column(header, method, src)
     jv, jn = index[col.strip().lower()], index["name"]
     ju = index.get("unit")
-    expected_unit = {e.name: e.unit for e in model.parameters}
+    expected_unit = {e.name: e.unit for e in model.parameters} if model is not None else {}
     values: dict[str, float] = {}
     first_row: dict[str, int] = {}
-    for i, row in enumerate(rows[1:], start=2):
+    for i, row in zip(line[1:], rows[1:]):
         if len(row) <= max(jv, jn):
             raise ParameterFileError(f"{src}: row {i}: has {len(row)} cells, the header has {len(header)}")
         name = row[jn].strip()
@@ -236,6 +296,8 @@ def read_parameters_csv(path: str | os.PathLike, model: RobotModel, method: str 
         if not math.isfinite(v):
             raise ParameterFileError(f"{src}: row {i}, column {col!r}: {cell!r} is not finite")
         values[name] = v
+    if model is None:
+        return values
     names = model.names
     missing = [n for n in names if n not in values]
     extra = [n for n in values if n not in expected_unit]
@@ -754,7 +816,10 @@ def _header_source(model: RobotModel, prefix: str, doc: str, h_src: str) -> str:
         h_src = h_src.replace(marker, marker + "\n" + sizes, 1)
     else:  # pragma: no cover - CasADi layout changed
         h_src = sizes + h_src
-    return doc + f"#ifndef {guard}\n#define {guard}\n\n" + h_src + f"\n#endif /* {guard} */\n"
+    # strict -std=c99 <math.h> has no M_PI; callers converting degrees need it
+    pi = ("#ifndef M_PI\n#define M_PI 3.14159265358979323846 /* not defined by <math.h> under -std=c99 */\n"
+          "#endif\n\n")
+    return doc + f"#ifndef {guard}\n#define {guard}\n\n" + pi + h_src + f"\n#endif /* {guard} */\n"
 
 
 #: characters user-controlled text may keep inside a generated C comment (no '*', '\\', quotes, newlines)

@@ -118,7 +118,7 @@ class Measurements:
 
 
 def load_measurements(path: str | os.PathLike, model: RobotModel | None = None,
-                      require_positions: bool = True) -> Measurements:
+                      require_positions: bool = True, check_rotations: bool | None = None) -> Measurements:
     """Load and validate a measurement CSV.
 
     Parameters
@@ -128,6 +128,10 @@ def load_measurements(path: str | os.PathLike, model: RobotModel | None = None,
         If given, the joint count must match it.
     require_positions : bool
         If False, ``x, y, z`` may be absent (candidate pose sets).
+    check_rotations : bool, optional
+        Check r11..r33 for orthonormality (warn/reject). Default: without a
+        model, or when the model's first line marks orientation as measured;
+        rotations a fit does not use draw no warning.
 
     Raises
     ------
@@ -212,22 +216,21 @@ def load_measurements(path: str | os.PathLike, model: RobotModel | None = None,
     R = None
     if has_r:
         R = arr[:, n + (3 if has_p else 0):].reshape(-1, 3, 3)
-        dev = np.abs(np.einsum("mji,mjk->mik", R, R) - np.eye(3)).max(axis=(1, 2))
+        # rotations are checked only if the model uses them (its first line); otherwise they are ignored data
+        check = (model is None or model.has_orientation) if check_rotations is None else check_rotations
+        dev = (np.abs(np.einsum("mji,mjk->mik", R, R) - np.eye(3)).max(axis=(1, 2)) if check
+               else np.zeros(len(R)))
         worst = int(np.argmax(dev))
+        where = f"row {line_of[worst + 1]} (pose {_pose_label(body[worst], seen, worst)})"
         if dev[worst] > ORTHO_REJECT:
-            raise DataError(f"{src}: row {line_of[worst + 1]}, columns r11..r33: the rotation is far from orthonormal "
+            raise DataError(f"{src}: {where}, columns r11..r33: the rotation is far from orthonormal "
                             f"(max |RᵀR − I| = {dev[worst]:.3g} > {ORTHO_REJECT}); check the row order of the matrix")
         if dev[worst] > ORTHO_WARN:
             warnings.warn(f"{src}: {int((dev > ORTHO_WARN).sum())} measured rotation(s) slightly non-orthonormal "
-                          f"(worst row {line_of[worst + 1]}: max |RᵀR − I| = {dev[worst]:.2g}); loaded as given",
+                          f"(worst {where}: max |RᵀR − I| = {dev[worst]:.2g}); loaded as given",
                           stacklevel=2)
-    pose = arr_pose = None
-    if "pose" in seen:
-        try:
-            arr_pose = np.array([int(float(r[seen["pose"]])) for r in body])
-        except ValueError:
-            arr_pose = None
-    pose = arr_pose if arr_pose is not None else np.arange(1, len(body) + 1)
+    pose = np.array([_pose_label(r, seen, k) for k, r in enumerate(body)]) if "pose" in seen \
+        else np.arange(1, len(body) + 1)
     sig = {k: _sigma_columns(src, seen, body, line_of, hrow, k) for k in _SIGMA_COLS}
     return Measurements(q, p, R, pose, src, sig["pos"], sig["rot"])
 
@@ -257,6 +260,18 @@ def _sigma_columns(src: str, seen: dict, body: list, line_of: list, hrow: int, k
                                 f"finite and > 0, got {cell!r}")
             out[k, j] = v
     return out
+
+
+def _pose_label(row: list[str], seen: dict[str, int], k: int):
+    """The ``pose`` cell of a data row: an int if it is one, else the text; k + 1 without a pose column."""
+    if "pose" not in seen:
+        return k + 1
+    text = row[seen["pose"]].strip()
+    try:
+        v = float(text)
+        return int(v) if v.is_integer() else text
+    except ValueError:
+        return text or k + 1
 
 
 def write_measurements(meas: Measurements, path: str | os.PathLike) -> None:

@@ -1,6 +1,13 @@
-"""Tables and text reports of calibration results (formatting lives apart from solving)."""
+"""Tables and text reports of calibration results (formatting lives apart from solving).
+
+Sign convention everywhere: residuals are **measured − predicted**
+(``dx_mm = x_measured − x_predicted``); ``change`` is estimate − nominal.
+"""
 
 from __future__ import annotations
+
+import math
+from typing import Sequence
 
 import numpy as np
 import pandas as pd
@@ -10,8 +17,17 @@ from .kinematics import Kinematics
 from .model import RobotModel
 from .result import CalibrationResult
 
-__all__ = ["residual_table", "summary_table", "parameters_table", "format_result", "format_summary",
-           "position_errors"]
+__all__ = ["residual_table", "summary_table", "parameters_table", "correlations_table", "format_result",
+           "format_summary", "position_errors", "fit_statistics", "fit_report", "fit_report_markdown",
+           "json_summary", "parameter_status", "summary_stats", "SIGN_CONVENTION", "PARAMETER_COLUMNS"]
+
+#: the sign convention of residuals, printed wherever residuals appear
+SIGN_CONVENTION = "residuals dx, dy, dz = measured − predicted (mm)"
+#: columns of parameters.csv, in order
+PARAMETER_COLUMNS = ("method", "variant", "name", "kind", "axis", "unit", "status", "nominal", "estimate",
+                     "change", "std_error")
+#: |ρ| above which correlations are listed in the fit report
+CORRELATION_REPORT = 0.9
 
 
 def position_errors(kin: Kinematics, model: RobotModel, eta: np.ndarray, meas: Measurements) -> np.ndarray:
@@ -34,32 +50,36 @@ def _sigma_rows(meas: Measurements, sigma_pos: float | None, sigma_rot: float | 
 
 def residual_table(results: list[CalibrationResult], model: RobotModel, kin: Kinematics,
                    sets: dict[str, Measurements], sigma_pos: float | None = None,
-                   sigma_rot: float | None = None) -> pd.DataFrame:
-    """Per-pose errors: method, set, pose, dx_mm, dy_mm, dz_mm, error_mm, outlier (and rot_error_deg).
+                   sigma_rot: float | None = None, include_start: bool = False) -> pd.DataFrame:
+    """Per-pose errors: method, variant, set, pose, dx_mm, dy_mm, dz_mm, error_mm, outlier (and rot_error_deg).
 
-    ``rot_error_deg`` is the geodesic angle of R_predᵀR_meas (atan2, accurate
-    near zero), present when the set has rotations and they were used (or the
-    model marks them as measured). ``outlier``: ‖e‖/σ̂ > √χ²₃(0.999) per pose
+    dx/dy/dz are measured − predicted. ``rot_error_deg`` is the geodesic angle
+    of R_predᵀR_meas (atan2, accurate near zero), present when the set has
+    rotations and they were used (or the model marks them as measured).
+    ``outlier``: ‖e‖/σ̂ > √χ²₃(0.999) per pose
     (:func:`casadical.solvers.robust.flag_outliers`), σ̂ = σ (flags ``sigma_pos`` mm /
     ``sigma_rot`` deg or the set's sigma columns) else 1.4826·MAD; for the
-    calibration set the flags of the fit itself.
+    calibration set the flags of the fit itself. With ``include_start`` the
+    start (nominal) model's errors come first, with method ``start``.
     """
     from .solvers.robust import flag_outliers
 
     frames = []
-    for res in results:
-        use_rot = res.extra.get("orientation", "none") != "none" or model.has_orientation
+    runs = [("start", "", model.eta_nominal, {}, model.has_orientation)] if include_start else []
+    runs += [(res.method, res.variant, res.eta, res.extra,
+              res.extra.get("orientation", "none") != "none" or model.has_orientation) for res in results]
+    for method, variant, eta, extra, use_rot in runs:
         for name, meas in sets.items():
             if meas is None:
                 continue
-            d = position_errors(kin, model, res.eta, meas)
-            df = pd.DataFrame({"method": res.method, "set": name, "pose": meas.pose,
+            d = position_errors(kin, model, eta, meas)
+            df = pd.DataFrame({"method": method, "variant": variant, "set": name, "pose": meas.pose,
                                "dx_mm": d[:, 0], "dy_mm": d[:, 1], "dz_mm": d[:, 2],
                                "error_mm": np.linalg.norm(d, axis=1)})
-            er = _rot_errors(kin, model, res.eta, meas) if (meas.R is not None and use_rot) else None
+            er = _rot_errors(kin, model, eta, meas) if (meas.R is not None and use_rot) else None
             if er is not None:
                 df["rot_error_deg"] = np.degrees(np.linalg.norm(er, axis=1))  # = geodesic angle (atan2)
-            flags = res.extra.get("outliers") if name == "calibration" else None
+            flags = extra.get("outliers") if name == "calibration" else None
             if flags is None or len(flags) != meas.M:
                 sp, sr = _sigma_rows(meas, sigma_pos, sigma_rot)
                 flags, _ = flag_outliers(d, er, sp, sr if er is not None else None)
@@ -74,11 +94,25 @@ def _stats(e: np.ndarray) -> tuple[float, float, float]:
     return float(e.mean()), float(np.sqrt(np.mean(e ** 2))), float(e.max())
 
 
+def _counts(res: CalibrationResult) -> dict[str, float]:
+    """Poses, rows, free/fixed parameters, dof and relative redundancy of one fit."""
+    n = len(res.names)
+    n_fixed = len(set(res.fixed) & set(res.names))
+    n_free = n - n_fixed
+    rows = res.n_residuals
+    dof = rows - n_free
+    return {"n_poses": res.n_poses, "n_rows": rows, "n_free": n_free, "n_fixed": n_fixed, "dof": dof,
+            "redundancy": dof / rows if rows else float("nan")}
+
+
 def summary_table(results: list[CalibrationResult], residuals: pd.DataFrame) -> pd.DataFrame:
-    """One row per result with the columns of ``summary.csv``."""
+    """One row per result with the columns of ``summary.csv`` (also the ``--json`` method fields)."""
     rows = []
     for res in results:
-        r = residuals[residuals["method"] == res.method] if len(residuals) else residuals
+        r = residuals
+        if len(r):
+            r = r[(r["method"] == res.method) & (r["variant"] == res.variant)] if "variant" in r else \
+                r[r["method"] == res.method]
         cal = r[r["set"] == "calibration"]["error_mm"].to_numpy() if len(r) else np.array([])
         val = r[r["set"] == "validation"]["error_mm"].to_numpy() if len(r) else np.array([])
         cm, cr, cx = _stats(cal)
@@ -90,13 +124,18 @@ def summary_table(results: list[CalibrationResult], residuals: pd.DataFrame) -> 
             rot[f"{key}_rot_mean_deg"], rot[f"{key}_rot_max_deg"] = mean, mx
         n_out = int(r[r["set"] == "calibration"]["outlier"].sum()) if "outlier" in r else 0
         c = res.conditioning
+        k = _counts(res)
         rows.append({
-            "method": res.method, "scaling": res.options.get("scaling", "none"), "success": res.success,
-            "status": res.status, "iterations": res.iterations, "cost_mm2": res.cost,
+            "method": res.method, "variant": res.variant, "scaling": res.options.get("scaling", "none"),
+            "success": res.success, "status": res.status, "iterations": res.iterations, "cost_mm2": res.cost,
             "cal_mean_mm": cm, "cal_rms_mm": cr, "cal_max_mm": cx,
             "val_mean_mm": vm, "val_rms_mm": vr, "val_max_mm": vx, **rot,
             "orientation": res.extra.get("orientation", "none"), "loss": res.options.get("loss", "linear"),
             "chi2_per_dof": res.extra.get("chi2_per_dof", np.nan), "n_outliers": n_out,
+            "n_poses": k["n_poses"], "n_rows": k["n_rows"], "n_free": k["n_free"], "n_fixed": k["n_fixed"],
+            "dof": k["dof"], "redundancy_1": k["redundancy"],
+            "sigma_hat_mm": math.sqrt(2 * res.cost / k["dof"]) if k["dof"] > 0 and np.isfinite(res.cost)
+            else float("nan"),
             "cond_J": c.get("cond_J", np.nan), "cond_J_scaled": c.get("cond_J_scaled", np.nan),
             "cond_Jp": c.get("cond_Jp", np.nan), "cond_RB": c.get("cond_RB", np.nan),
             "cond_J_eig": c.get("cond_J_eig", np.nan), "cond_J_scaled_eig": c.get("cond_J_scaled_eig", np.nan),
@@ -106,36 +145,235 @@ def summary_table(results: list[CalibrationResult], residuals: pd.DataFrame) -> 
     return pd.DataFrame(rows)
 
 
+def parameter_status(res: CalibrationResult) -> list[str]:
+    """Per parameter: ``identified``, ``fixed-user`` or ``fixed-unidentifiable``."""
+    user, fixed = set(res.fixed_user), set(res.fixed)
+    return ["fixed-user" if n in user else "fixed-unidentifiable" if n in fixed else "identified"
+            for n in res.names]
+
+
 def parameters_table(model: RobotModel, results: list[CalibrationResult],
                      std_errors: dict[str, np.ndarray] | None = None) -> pd.DataFrame:
-    """``parameters.csv``: name, kind, axis, unit, nominal, estimate, change[, std_error], in file units.
+    """``parameters.csv``, long (one row per method and parameter), file units (deg, mm).
 
-    With several results the estimate/change/std_error columns get a
-    ``_<method>`` suffix.
+    Columns :data:`PARAMETER_COLUMNS`; ``change`` = estimate − nominal;
+    ``std_error`` NaN for fixed parameters and for fits that did not converge.
+    ``std_errors`` (method label → array in file units) overrides the
+    result's own :attr:`~CalibrationResult.std_errors`.
     """
     params = model.parameters
-    df = pd.DataFrame({
-        "name": [e.name for e in params],
-        "kind": ["rotation" if e.kind == "R" else "translation" for e in params],
-        "axis": [e.axis.lower() for e in params],
-        "unit": [e.unit for e in params],
-        "nominal": [e.value for e in params],
-    })
-    multi = len(results) > 1
+    base = {"name": [e.name for e in params],
+            "kind": ["rotation" if e.kind == "R" else "translation" for e in params],
+            "axis": [e.axis.lower() for e in params],
+            "unit": [e.unit for e in params]}
+    nominal = np.array([e.value for e in params], float)
+    frames = []
     for res in results:
-        sfx = f"_{res.method}" if multi else ""
         est = model.eta_to_file_units(res.eta)
-        df[f"estimate{sfx}"] = est
-        df[f"change{sfx}"] = est - df["nominal"].to_numpy()
-        if std_errors and res.method in std_errors:
-            df[f"std_error{sfx}"] = std_errors[res.method]
-        df[f"status{sfx}"] = ["fixed" if n in res.fixed else "identified" for n in model.names]
-    return df
+        if std_errors and _label(res) in std_errors:
+            se = np.asarray(std_errors[_label(res)], float)
+        elif res.success:
+            se = np.array([res.std_errors[n] for n in model.names])
+        else:
+            se = np.full(len(params), np.nan)
+        df = pd.DataFrame({"method": res.method, "variant": res.variant, **base, "status": parameter_status(res),
+                           "nominal": nominal, "estimate": est, "change": est - nominal, "std_error": se})
+        frames.append(df)
+    if not frames:
+        return pd.DataFrame(columns=list(PARAMETER_COLUMNS))
+    return pd.concat(frames, ignore_index=True)[list(PARAMETER_COLUMNS)]
+
+
+def correlations_table(results: list[CalibrationResult]) -> pd.DataFrame:
+    """``correlations.csv``: every pair of free parameters of every converged method.
+
+    Columns method, variant, name_a, name_b, correlation_1 (dimensionless),
+    abs_gt_threshold (1 if |ρ| > threshold_1); sorted by method, then |ρ| descending.
+    """
+    frames = []
+    for res in results:
+        u = res.uncertainty if res.success else None
+        if u is None:
+            continue
+        idx = np.flatnonzero(u.free)
+        a, b = np.triu_indices(idx.size, 1)
+        rho = u.correlation[idx[a], idx[b]]
+        order = np.argsort(-np.where(np.isfinite(rho), np.abs(rho), -1.0), kind="stable")
+        names = np.asarray(u.names)
+        frames.append(pd.DataFrame({
+            "method": res.method, "variant": res.variant, "name_a": names[idx[a]][order],
+            "name_b": names[idx[b]][order], "correlation_1": rho[order],
+            "abs_gt_threshold": (np.isfinite(rho[order]) & (np.abs(rho[order]) > u.threshold)).astype(int),
+            "threshold_1": u.threshold}))
+    cols = ["method", "variant", "name_a", "name_b", "correlation_1", "abs_gt_threshold", "threshold_1"]
+    return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=cols)
+
+
+# ------------------------------------------------------------------------------------------ fit report
+
+def _g(v: float, fmt: str = ".6g") -> str:
+    return "nan" if v is None or not np.isfinite(v) else format(v, fmt)
+
+
+def fit_statistics(res: CalibrationResult, sigma_mm: float | None = None,
+                   extra: Sequence[tuple[str, str]] = ()) -> list[tuple[str, str]]:
+    """(label, value) rows of the fit statistics block of :func:`fit_report`.
+
+    ``sigma_mm`` is the known measurement σ (mm per coordinate); with it
+    χ²/dof = ‖e‖²/(σ²·dof) is shown. ``extra`` rows (e.g. orientation
+    statistics) are appended.
+    """
+    k = _counts(res)
+    user = len(set(res.fixed_user) & set(res.names))
+    joint = k["n_rows"] == 6 * k["n_poses"]
+    weighted = bool(res.extra.get("weighted_cost"))
+    rows = [("poses", f"{k['n_poses']}"),
+            ("residual rows", f"{k['n_rows']} ({'x, y, z and 3 rotation rows' if joint else 'x, y, z'} per pose)"),
+            ("free parameters", f"{k['n_free']}"),
+            ("fixed parameters", f"{k['n_fixed']} ({user} by the user, {k['n_fixed'] - user} unidentifiable)"),
+            ("degrees of freedom", f"{k['dof']}"),
+            ("redundancy", f"{_g(k['redundancy'], '.3f')} (dof / rows)"),
+            ("cost ½‖e‖²", f"{_g(res.cost)} " + ("(weighted rows, e in σ units)" if weighted else "mm²"))]
+    n_pos = 3 * k["n_poses"]
+    if n_pos and np.isfinite(res.cost) and not weighted:
+        rows.append(("RMS residual", f"{_g(math.sqrt(2 * res.cost / n_pos))} mm (per coordinate)"))
+        if not joint and k["dof"] > 0:
+            rows.append(("σ̂ = √(‖e‖²/dof)", f"{_g(math.sqrt(2 * res.cost / k['dof']))} mm"))
+    chi2 = res.extra.get("chi2_per_dof")
+    if chi2 is not None and np.isfinite(chi2):
+        rows.append(("χ²/dof", f"{_g(chi2, '.4g')} (measurement σ given)"))
+    elif sigma_mm and k["dof"] > 0 and not weighted:
+        rows.append(("χ²/dof", f"{_g(2 * res.cost / (sigma_mm ** 2 * k['dof']), '.4g')} (σ = {sigma_mm:g} mm)"))
+    u = res.uncertainty if res.success else None
+    if u is not None and k["n_free"]:
+        full = "full" if u.rank == k["n_free"] else "RANK-DEFICIENT"
+        rows.append(("rank of J at the solution", f"{u.rank} of {k['n_free']} free ({full})"))
+    ori = res.extra.get("orientation_step")
+    if ori:
+        rows.append(("tool rotation RMS", f"{_g(math.degrees(ori['rot_rms_rad']), '.4g')} deg"))
+    c = res.conditioning
+    if c:
+        rows.append(("cond (σmax/σmin)", ", ".join(f"{lab} {_g(c[key], '.4g')}" for key, lab in
+                                                    (("cond_J", "J"), ("cond_J_scaled", "J scaled"),
+                                                     ("cond_Jp", "J_p"), ("cond_RB", "R_B")) if key in c)))
+    return rows + list(extra)
+
+
+def summary_stats(summary: pd.DataFrame, res: CalibrationResult) -> list[tuple[str, str]]:
+    """Extra fit-statistics rows for ``res`` from its ``summary.csv`` row: errors per set, orientation, outliers."""
+    if not len(summary):
+        return []
+    row = summary[(summary["method"] == res.method) & (summary["variant"] == res.variant)]
+    if not len(row):
+        return []
+    r = row.iloc[0]
+    out = []
+    for key, name in (("cal", "calibration"), ("val", "validation")):
+        if np.isfinite(r.get(f"{key}_mean_mm", np.nan)):
+            out.append((f"{name} position error", f"mean {_g(r[f'{key}_mean_mm'], '.4g')}, "
+                        f"RMS {_g(r[f'{key}_rms_mm'], '.4g')}, max {_g(r[f'{key}_max_mm'], '.4g')} mm"))
+        if np.isfinite(r.get(f"{key}_rot_mean_deg", np.nan)):
+            out.append((f"{name} rotation error", f"mean {_g(r[f'{key}_rot_mean_deg'], '.4g')}, "
+                        f"max {_g(r[f'{key}_rot_max_deg'], '.4g')} deg (geodesic)"))
+    if r.get("orientation", "none") != "none":
+        out.append(("orientation data", f"{r['orientation']}"))
+    if r.get("loss", "linear") != "linear" or r.get("n_outliers", 0):
+        out.append(("robust loss / outliers", f"{r.get('loss', 'linear')}, {int(r.get('n_outliers', 0))} pose(s) "
+                                               "flagged in the calibration set"))
+    return out
+
+
+def _status_line(res: CalibrationResult) -> str:
+    head = "converged" if res.success else "NOT CONVERGED"
+    status = res.status
+    # "converged — converged: cost tolerance" would say it twice
+    if status.startswith(head):
+        status = status[len(head):].lstrip(" :—-")
+    elif not res.success and status.startswith("not converged"):
+        status = status[len("not converged"):].lstrip(" :—-")
+    return head + (f" ({status})" if status else "")
+
+
+def _param_rows(res: CalibrationResult) -> list[tuple[str, str, str, str, str, str]]:
+    se = res.std_errors if res.success else {}
+    p0 = dict(zip(res.names, res.eta0 * res._scale()))
+    rows = []
+    for n, st in zip(res.names, parameter_status(res)):
+        v, s = res.params[n], se.get(n, float("nan"))
+        unit = res.units[res.names.index(n)] if res.units else ""
+        pm = f"± {s:.4g}" if np.isfinite(s) else ("(fixed)" if st != "identified" else "± nan")
+        rel = f"({100 * abs(s / v):.2f}%)" if np.isfinite(s) and v != 0 else ""
+        rows.append((n, f"{v:.6g}", pm, unit, f"{v - p0[n]:+.4g}", st + (f" {rel}" if rel else "")))
+    return rows
+
+
+def _correlations(res: CalibrationResult, threshold: float) -> list[tuple[str, str, float]]:
+    u = res.uncertainty if res.success else None
+    if u is None:
+        return []
+    idx = np.flatnonzero(u.free)
+    out = [(u.names[i], u.names[j], float(u.correlation[i, j])) for a, i in enumerate(idx) for j in idx[a + 1:]
+           if np.isfinite(u.correlation[i, j]) and abs(u.correlation[i, j]) > threshold]
+    return sorted(out, key=lambda t: -abs(t[2]))
+
+
+def fit_report(res: CalibrationResult, sigma_mm: float | None = None, extra_stats: Sequence[tuple[str, str]] = (),
+               threshold: float = CORRELATION_REPORT, skip_notes: Sequence[str] = ()) -> str:
+    """lmfit-style text report: status, fit statistics, parameters ± standard error, correlations, warnings.
+
+    Parameters are in file units (deg, mm); ``change`` = estimate − nominal;
+    only correlations with |ρ| > ``threshold`` are listed. Warnings in
+    ``skip_notes`` (printed once for all methods by the caller) are left out.
+    """
+    lines = [f"[[Fit: {res.label}]] {_status_line(res)}; {res.iterations} iterations, "
+             f"{res.time_s * 1e3:.1f} ms", "[[Fit statistics]]"]
+    stats = fit_statistics(res, sigma_mm, extra_stats)
+    w = max(len(a) for a, _ in stats)
+    lines += [f"    {a:<{w}}  {b}" for a, b in stats]
+    lines.append("[[Parameters]] (file units: deg, mm; change = estimate − nominal)")
+    rows = [("name", "estimate", "± std. error", "unit", "change", "status (|std. error / estimate|)")]
+    rows += _param_rows(res)
+    widths = [max(len(r[i]) for r in rows) for i in range(5)]
+    for r in rows:
+        lines.append("    " + "  ".join(f"{r[i]:<{widths[i]}}" if i in (0, 2, 3) else f"{r[i]:>{widths[i]}}"
+                                        for i in range(5)) + f"  {r[5]}")
+    corr = _correlations(res, threshold)
+    if corr:
+        lines.append(f"[[Correlations]] (|ρ| > {threshold:g})")
+        lines += [f"    C({a}, {b}) = {rho:+.4f}" for a, b, rho in corr]
+    notes = [w for w in res.warnings if w not in set(skip_notes)]
+    notes += [f"message: {res.message}"] if not res.success else []
+    if notes:
+        lines.append("[[Warnings]]")
+        lines += [f"    {n}" for n in notes]
+    lines.append(f"({SIGN_CONVENTION})")
+    return "\n".join(lines)
+
+
+def fit_report_markdown(res: CalibrationResult, sigma_mm: float | None = None, heading: str = "###",
+                        threshold: float = CORRELATION_REPORT, skip_notes: Sequence[str] = (),
+                        extra_stats: Sequence[tuple[str, str]] = ()) -> str:
+    """The fit report as Markdown tables (for notebooks and ``report.md``); see :func:`fit_report`."""
+    out = [f"{heading} {res.label}: {_status_line(res)}", "",
+           f"{res.iterations} iterations, {res.time_s * 1e3:.1f} ms.", "", "| statistic | value |", "|---|---|"]
+    out += [f"| {a} | {b} |" for a, b in fit_statistics(res, sigma_mm, extra_stats)]
+    out += ["", "Parameters in file units (deg, mm); change = estimate − nominal.", "",
+            "| name | estimate | ± std. error | unit | change | status |", "|---|---:|---|---|---:|---|"]
+    out += [f"| {' | '.join(r)} |" for r in _param_rows(res)]
+    corr = _correlations(res, threshold)
+    if corr:
+        out += ["", f"Correlations with |ρ| > {threshold:g}:", ""]
+        out += [f"- C({a}, {b}) = {rho:+.4f}" for a, b, rho in corr]
+    notes = [w for w in res.warnings if w not in set(skip_notes)]
+    if notes:
+        out += ["", "Warnings:", ""] + [f"- {w}" for w in notes]
+    out += ["", f"Sign convention: {SIGN_CONVENTION}."]
+    return "\n".join(out)
 
 
 def format_result(res: CalibrationResult) -> str:
     """A few lines describing one result."""
-    lines = [f"{res.method}: {'converged' if res.success else 'NOT CONVERGED'} — {res.status}",
+    lines = [f"{res.label}: {_status_line(res)}",
              f"  iterations {res.iterations}, cost ½‖e‖² = {res.cost:.6g} mm², time {res.time_s * 1e3:.1f} ms"]
     c = res.conditioning
     if c:
@@ -149,6 +387,37 @@ def format_result(res: CalibrationResult) -> str:
 
 
 def format_summary(summary: pd.DataFrame) -> str:
-    cols = ["method", "success", "iterations", "cost_mm2", "cal_rms_mm", "val_mean_mm", "val_max_mm", "time_s"]
-    cols = [c for c in cols if c in summary]
-    return summary[cols].to_string(index=False, float_format=lambda v: f"{v:.6g}")
+    """The main columns of ``summary.csv`` as a console table."""
+    cols = ["method", "variant", "success", "iterations", "cost_mm2", "cal_rms_mm", "val_mean_mm", "val_max_mm",
+            "time_s"]
+    df = summary.copy()
+    if "variant" in df and not df["variant"].astype(bool).any():
+        cols.remove("variant")
+    cols = [c for c in cols if c in df]
+    return df[cols].to_string(index=False, float_format=lambda v: f"{v:.6g}")
+
+
+def _clean(v):
+    """JSON-safe scalar: numpy → Python, NaN/inf → None."""
+    if isinstance(v, (np.generic,)):
+        v = v.item()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def json_summary(summary: pd.DataFrame, parameters: pd.DataFrame, version: str) -> dict:
+    """The ``--json`` document: ``{"casadical": VERSION, "methods": [summary row + "parameters"]}``.
+
+    Each method object has every ``summary.csv`` column and ``parameters``,
+    a list of ``{"name", "unit", "status", "nominal", "estimate", "std_error"}``
+    in file units. NaN is written as null.
+    """
+    methods = []
+    for row in summary.to_dict("records"):
+        p = parameters[(parameters["method"] == row["method"]) & (parameters["variant"] == row.get("variant", ""))]
+        item = {k: _clean(v) for k, v in row.items()}
+        item["parameters"] = [{k: _clean(r[k]) for k in ("name", "unit", "status", "nominal", "estimate",
+                                                          "std_error")} for r in p.to_dict("records")]
+        methods.append(item)
+    return {"casadical": version, "methods": methods}

@@ -64,6 +64,25 @@ class CalibrationResult:
     warnings : list of str
     options : dict
     extra : dict
+    units : list of str
+        File unit of each parameter (``deg`` or ``mm``), in :attr:`names` order.
+    fixed_user : list of str
+        The part of :attr:`fixed` the caller asked for (the rest: unidentifiable).
+    variant : str
+        Method options as ``key=value,...`` (see :func:`casadical.solvers.parse_method_spec`).
+    n_poses, n_residuals : int
+        Poses and residual rows (3 per position) the fit used.
+    uncertainty : UncertaintyResult or None
+        First-order covariance of the parameters (internal units, all names,
+        NaN for fixed ones); computed on first access, like
+        :attr:`conditioning`. :attr:`std_errors`, :attr:`covariance` and
+        :attr:`correlations` present it in file units.
+
+    Notes
+    -----
+    :attr:`eta` and :meth:`parameter` are in internal units (rad, mm);
+    :attr:`params` and :attr:`std_errors` are in file units (deg, mm) like
+    every file casadical writes.
     """
 
     method: str
@@ -85,8 +104,15 @@ class CalibrationResult:
     warnings: list[str] = field(default_factory=list)
     options: dict[str, Any] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
+    units: list[str] = field(default_factory=list)
+    fixed_user: list[str] = field(default_factory=list)
+    variant: str = ""
+    n_poses: int = 0
+    n_residuals: int = 0
+    uncertainty_fn: Callable[[], Any] | None = field(default=None, repr=False)
 
     _cond: dict | None = field(default=None, repr=False, init=False)
+    _unc: Any = field(default=None, repr=False, init=False)
 
     @property
     def conditioning(self) -> dict[str, float]:
@@ -101,12 +127,85 @@ class CalibrationResult:
         self.conditioning_fn = None
 
     @property
+    def label(self) -> str:
+        """``method`` or ``method:variant``, as in every output."""
+        return f"{self.method}:{self.variant}" if self.variant else self.method
+
+    @property
     def x(self) -> np.ndarray:
         """Alias of :attr:`eta` (scipy convention)."""
         return self.eta
 
     def parameter(self, name: str) -> float:
+        """One parameter's value in internal units: **radians** for rotations, mm for translations.
+
+        Files show degrees; use :attr:`params` for file units.
+        """
         return float(self.eta[self.names.index(name)])
+
+    def _scale(self) -> np.ndarray:
+        """Factor internal → file units per parameter (180/π for rotations, 1 for translations)."""
+        return np.array([180.0 / np.pi if u == "deg" else 1.0 for u in self.units]
+                        if len(self.units) == len(self.names) else np.ones(len(self.names)))
+
+    @property
+    def params(self) -> dict[str, float]:
+        """Parameter name → estimate in file units (deg for rotations, mm for translations)."""
+        return dict(zip(self.names, map(float, self.eta * self._scale())))
+
+    @property
+    def uncertainty(self):
+        """:class:`~casadical.uncertainty.UncertaintyResult` at the solution (None if not computable)."""
+        if self._unc is None and self.uncertainty_fn is not None:
+            self._unc = self.uncertainty_fn()
+            self.uncertainty_fn = None
+        return self._unc
+
+    @uncertainty.setter
+    def uncertainty(self, value) -> None:
+        self._unc = value
+        self.uncertainty_fn = None
+
+    @property
+    def std_errors(self) -> dict[str, float]:
+        """Parameter name → standard error in file units (deg, mm); NaN for fixed parameters."""
+        u = self.uncertainty
+        se = np.full(len(self.names), np.nan) if u is None else np.asarray(u.std_error, float) * self._scale()
+        return dict(zip(self.names, map(float, se)))
+
+    @property
+    def covariance(self):
+        """Covariance of the parameters in file units (deg², deg·mm, mm²) as a DataFrame over :attr:`names`."""
+        import pandas as pd
+
+        u = self.uncertainty
+        d = self._scale()
+        C = np.full((len(d), len(d)), np.nan) if u is None else np.asarray(u.covariance, float) * np.outer(d, d)
+        return pd.DataFrame(C, index=self.names, columns=self.names)
+
+    @property
+    def correlations(self):
+        """Correlation coefficients (dimensionless) as a DataFrame over :attr:`names`; NaN for fixed ones."""
+        import pandas as pd
+
+        u = self.uncertainty
+        n = len(self.names)
+        R = np.full((n, n), np.nan) if u is None else np.asarray(u.correlation, float)
+        return pd.DataFrame(R, index=self.names, columns=self.names)
+
+    def report(self, **kw) -> str:
+        """lmfit-style fit report (text); see :func:`casadical.report.fit_report`."""
+        from .report import fit_report
+
+        return fit_report(self, **kw)
+
+    def __str__(self) -> str:
+        return self.report()
+
+    def _repr_markdown_(self) -> str:
+        from .report import fit_report_markdown
+
+        return fit_report_markdown(self)
 
     def __repr__(self) -> str:
         return (f"CalibrationResult(method={self.method!r}, success={self.success}, status={self.status!r}, "

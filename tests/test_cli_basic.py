@@ -29,7 +29,8 @@ def test_info_thesis_robots(capsys, robot):
     assert f"model: {path}" in out
     assert "identified parameters: 27 (N_R = 12 rotational, N_T = 15 translational)" in out
     assert "joints: 6 (6 revolute, 0 prismatic)" in out
-    assert "= 27: 27 identifiable from this data matches" in out
+    assert "= 27: 27 parameters usable with position measurements, which matches it" in out
+    assert "from this data" not in out  # info has no data
     assert "orientation no" in out
     for name in ("j1.rx", "j4.ty", "tool.tz", "q6"):
         assert re.search(rf"^\s*{re.escape(name)}\s", out, re.M), name
@@ -86,8 +87,8 @@ def test_fk_writes_csv_and_mean_error(tmp_path, capsys, puma_model):
     assert float(m.group(3)) == pytest.approx(df["error_mm"].max(), abs=1e-4)
     assert int(m.group(4)) == int(df["pose"][df["error_mm"].idxmax()])
     assert f"wrote {out_csv}" in cap.out
-    # the slightly non-orthonormal thesis rotations are reported, not fatal
-    assert "slightly non-orthonormal" in cap.err
+    # the model does not use orientation data (first line n,n,n): its rotations draw no warning
+    assert "non-orthonormal" not in cap.err
 
 
 def test_fk_without_positions(tmp_path, capsys):

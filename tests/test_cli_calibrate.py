@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import shutil
 import subprocess
 
@@ -40,12 +41,15 @@ def test_all_methods_agree_on_validation(puma_all):
 
 
 def test_parameters_and_residuals_tables(puma_all):
-    p = pd.read_csv(puma_all / "parameters.csv")
-    assert {"name", "kind", "axis", "unit", "nominal"} <= set(p.columns)
-    for m in cc.METHODS:
-        assert f"estimate_{m}" in p.columns and f"change_{m}" in p.columns
-    assert len(p) == 27
-    np.testing.assert_allclose(p["estimate_two-step"], p["estimate_ipopt"], atol=1e-4)
+    p = pd.read_csv(puma_all / "parameters.csv", keep_default_na=False)
+    assert list(p.columns) == ["method", "variant", "name", "kind", "axis", "unit", "status", "nominal",
+                               "estimate", "change", "std_error"]
+    assert list(dict.fromkeys(p["method"])) == list(cc.METHODS)
+    assert len(p) == 27 * len(cc.METHODS)
+    two, ipopt = (p[p.method == m].reset_index() for m in ("two-step", "ipopt"))
+    np.testing.assert_allclose(two["estimate"], ipopt["estimate"], atol=1e-4)
+    np.testing.assert_allclose(two["change"], two["estimate"] - two["nominal"], atol=1e-6)
+    assert set(p["status"]) == {"identified"}
     r = pd.read_csv(puma_all / "residuals.csv")
     assert {"method", "set", "pose", "dx_mm", "dy_mm", "dz_mm", "error_mm"} <= set(r.columns)
     assert set(r["set"]) == {"calibration", "validation"}
@@ -61,7 +65,7 @@ def test_single_method_has_std_errors(tmp_path, capsys):
     assert np.isfinite(p["std_error"]).all() and (p["std_error"] > 0).all()
     assert (tmp_path / "correlations.csv").exists()
     out = capsys.readouterr().out
-    assert "two-step: converged" in out
+    assert re.search(r"\[\[Fit: two-step\]\] converged \((cost|step|gradient) tolerance\)", out)
 
 
 def test_data_for_another_robot(tmp_path, capsys):
@@ -124,7 +128,7 @@ def test_calibrate_then_export_c_reproduces_predictions(puma_all, tmp_path):
     fk = ca.external("puma_fk", str(so))
     model = cc.load_model(PUMA / "model.txt")
     p = pd.read_csv(puma_all / "parameters.csv")
-    eta = model.eta_from_file_units(p["estimate_two-step"].to_numpy())
+    eta = model.eta_from_file_units(p[p.method == "two-step"]["estimate"].to_numpy())
     kin = cc.Kinematics(model)
     val = cc.load_measurements(PUMA / "validation.csv", model)
     Q = val.q_internal(model)

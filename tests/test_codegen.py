@@ -297,7 +297,9 @@ def test_params_method_column(tmp_path):
     _params_frame(model, {"estimate_two-step": model.eta_to_file_units(e1),
                           "estimate_standard": model.eta_to_file_units(e2)}).to_csv(csv, index=False,
                                                                                     float_format="%.17g")
-    np.testing.assert_allclose(read_parameters_csv(csv, model), e1, rtol=1e-15, atol=1e-15)
+    with pytest.raises(ParameterFileError, match=r"several methods \(two-step, standard\).*--method"):
+        read_parameters_csv(csv, model)  # wide (older) format: several methods need --method
+    np.testing.assert_allclose(read_parameters_csv(csv, model, "two-step"), e1, rtol=1e-15, atol=1e-15)
     np.testing.assert_allclose(read_parameters_csv(csv, model, "standard"), e2, rtol=1e-15, atol=1e-15)
     out = tmp_path / "c"
     assert main(["export-c", str(model_path), "--params", str(csv), "--method", "standard",
@@ -309,7 +311,8 @@ def test_params_method_column(tmp_path):
 
 def test_estimate_column_choice():
     assert estimate_column(["name", "estimate", "estimate_x"], None) == "estimate"
-    assert estimate_column(["name", "estimate_standard", "estimate_two-step"], None) == "estimate_two-step"
+    with pytest.raises(ParameterFileError, match=r"several methods \(standard, two-step\)"):
+        estimate_column(["name", "estimate_standard", "estimate_two-step"], None)
     assert estimate_column(["name", "estimate_vp"], None) == "estimate_vp"
     assert estimate_column(["name", "Estimate_VP"], "vp") == "Estimate_VP"
     assert estimate_column(["name", "estimate_vp"], "estimate_vp") == "estimate_vp"

@@ -63,6 +63,9 @@ def _nominal_errors(model, q_deg: np.ndarray, p: np.ndarray) -> np.ndarray:
 def test_thesis_csvs_load_with_warning(puma_model, name, M):
     path = PUMA / f"{name}.csv"
     with pytest.warns(UserWarning, match=re.escape(str(path)) + r": \d+ measured rotation\(s\) slightly non-orthonormal"):
+        load_measurements(path)  # without a model the rotations are checked
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the PUMA model does not use orientation data (n,n,n): no warning
         meas = load_measurements(path, puma_model)
     assert meas.M == M and meas.n_joints == 6
     assert meas.p.shape == (M, 3) and meas.R.shape == (M, 3, 3) and meas.has_orientation
@@ -231,9 +234,9 @@ BAD_CSVS = [
     ("rotation incomplete", "q1,x,y,z,r11,r12\n1,2,3,4,1,0\n", False, r": row 1: rotation columns incomplete: missing \['r13'"),
     ("rotation far from orthonormal",
      "q1,x,y,z," + ",".join(ROT_COLS) + "\n1,2,3,4," + _rot_row(np.eye(3)) + "\n1,2,3,4," + _rot_row(_BAD_ROTATION) + "\n",
-     False, r": row 3, columns r11\.\.r33: the rotation is far from orthonormal \(max \|RᵀR − I\| = 0\.44"),
+     False, r": row 3 \(pose 2\), columns r11\.\.r33: the rotation is far from orthonormal \(max \|RᵀR − I\| = 0\.44"),
     ("rotation transposed rows", "q1,x,y,z," + ",".join(ROT_COLS) + "\n1,2,3,4," + _rot_row([[0, 1, 0], [0, 1, 0], [0, 0, 1]])
-     + "\n", False, r": row 2, columns r11\.\.r33: the rotation is far from orthonormal"),
+     + "\n", False, r": row 2 \(pose 1\), columns r11\.\.r33: the rotation is far from orthonormal"),
     # rows are counted in the file, blank lines included
     ("row after blank line", "q1,x,y,z\n1,2,3,4\n\n1,2,abc,4\n", False, r": row 4, column 'y': 'abc' is not a number"),
     ("header after blank line", "\nq1,x,y\n1,2,3\n", False, r": row 2: missing column\(s\) \['z'\]"),

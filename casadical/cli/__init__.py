@@ -9,8 +9,11 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
+import json
 import sys
 import warnings
+
+from .options import OUT_HELP, ConfigError, DefaultsFormatter, add_global_flags, apply_config
 
 __all__ = ["main", "build_parser", "install_signal_handlers", "Terminated", "os_error_message"]
 
@@ -28,8 +31,12 @@ COMMAND_MODULES = (
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``casadical`` parser: every command module's subcommand, plus the global flags on each."""
+    from .. import __version__
+
     ap = argparse.ArgumentParser(prog="casadical",
-                                 description="Robot kinematic calibration with CasADi (Ives 1995 and beyond)")
+                                 description="Robot kinematic calibration with CasADi (Ives 1995 and beyond)",
+                                 epilog=f"Output folders: {OUT_HELP}. Global flags work before or after COMMAND.")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
         try:
@@ -39,7 +46,31 @@ def build_parser() -> argparse.ArgumentParser:
                 continue  # optional command module not present
             raise
         mod.register(sub)
+    for p in sub.choices.values():
+        p.formatter_class = DefaultsFormatter  # every default shown in --help
+    add_global_flags(ap, sub, __version__)
+    ap.set_defaults(_subparsers=sub)
     return ap
+
+
+def _run(args: argparse.Namespace) -> int:
+    """Run the command; with --json what it prints goes to stderr and stdout gets only the JSON document."""
+    import os
+
+    from .. import __version__
+
+    if not args.json:
+        if args.quiet and not getattr(args, "handles_quiet", False):
+            with open(os.devnull, "w") as null, contextlib.redirect_stdout(null):
+                return int(args.func(args) or 0)
+        return int(args.func(args) or 0)
+    stdout = sys.stdout
+    with contextlib.redirect_stdout(sys.stderr):
+        rc = int(args.func(args) or 0)
+    doc = getattr(args, "json_doc", None) or {"casadical": __version__, "command": args.command}
+    doc.setdefault("exit_code", rc)
+    print(json.dumps(doc, indent=1, allow_nan=False), file=stdout)
+    return rc
 
 
 class Terminated(BaseException):
@@ -97,11 +128,19 @@ def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit status (0 ok, 1 error, 2 usage, 130 Ctrl-C)."""
     import os
 
+    argv = list(sys.argv[1:] if argv is None else argv)
     ap = build_parser()
     args = ap.parse_args(argv)
     if not getattr(args, "func", None):
         ap.print_help()
         return 2
+    if args.config:
+        try:
+            apply_config(args._subparsers.choices[args.command], args.config)
+        except ConfigError as exc:
+            print(f"casadical {args.command}: error: {exc}", file=sys.stderr)
+            return 2
+        args = ap.parse_args(argv)
     from ..data import DataError
     from ..model import ModelError
     from ..outputs import OutputError
@@ -119,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
         return code
 
     try:
-        return int(args.func(args) or 0)
+        return _run(args)
     except (ModelError, DataError, OutputError, FileNotFoundError, ValueError, TypeError, OverflowError) as exc:
         return fail(str(exc) if not isinstance(exc, OSError) or exc.filename is None else os_error_message(exc))
     except KeyboardInterrupt:

@@ -76,8 +76,11 @@ def _cmd_info(args) -> int:
     N = m.thesis_count
     usable = n_id - (0 if m.has_orientation else len(m.tool_rotation_names))
     verdict = "matches" if usable == N else ("exceeds: the model is redundant" if usable > N else "is below")
+    data = "pose (position and orientation)" if m.has_orientation else "position"
     print(f"thesis count N = 4R + 2P + {kind[0]} = 4·{m.n_revolute} + 2·{m.n_prismatic} + {kind[0]} = {N}: "
-          f"{usable} identifiable from this data {verdict}")
+          f"{usable} parameters usable with {data} measurements, which {verdict} it")
+    print("(a count from the model alone; whether a pose set identifies them: "
+          "casadical identifiability MODEL DATA.csv)")
     if m.tool_rotation_names and not m.has_orientation:
         print(f"note: tool rotations {m.tool_rotation_names} cannot be identified from positions "
               "(sec. 2.3.2); they stay at their nominal values")
@@ -99,7 +102,7 @@ def _cmd_fk(args) -> int:
     if "error_mm" in df:
         e = df["error_mm"].to_numpy()
         print(f"\nposition error over {len(e)} poses: mean {e.mean():.4f} mm, rms {np.sqrt((e ** 2).mean()):.4f} mm, "
-              f"max {e.max():.4f} mm (pose {int(df['pose'].iloc[int(np.argmax(e))])})")
+              f"max {e.max():.4f} mm (pose {df['pose'].iloc[int(np.argmax(e))]}); dx, dy, dz = measured − predicted")
     return 0
 
 
@@ -110,7 +113,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "omitted: versions and the built-in problems")
     p.set_defaults(func=_cmd_info)
     p = sub.add_parser("fk", help="forward solutions for a measurement file and their errors")
-    p.add_argument("model")
+    p.add_argument("model", help="model file (appendix B.1 format)")
     p.add_argument("data", help="measurement CSV (q1..qn in deg, x,y,z in mm)")
     p.add_argument("--out", help="write the table to this CSV")
     p.set_defaults(func=_cmd_fk)

@@ -1,4 +1,9 @@
-"""``casadical calibrate``: calibrate a model on measurements and write CSV results."""
+"""``casadical calibrate``: calibrate a model on measurements, print a fit report, write the output set.
+
+Outputs (in ``--out DIR``, default ``casadical_out/calibrate``): ``parameters.csv``
+(long: one row per method and parameter), ``residuals.csv``, ``summary.csv``,
+``correlations.csv`` and ``report.md`` with its figures in ``figures/``.
+"""
 
 from __future__ import annotations
 
@@ -11,101 +16,111 @@ import numpy as np
 
 from ..data import load_measurements
 from ..model import load_model
-from ..outputs import preflight
-from ..report import format_result, format_summary, parameters_table, residual_table, summary_table
-from ..solvers import METHODS, Options, prepare, refit_without_outliers, solve_prepared
+from ..report import (SIGN_CONVENTION, correlations_table, fit_report, format_summary, json_summary,
+                      parameters_table, residual_table, summary_stats, summary_table)
+from ..solvers import METHODS, Options, parse_method_spec, prepare, refit_without_outliers, solve_prepared
 from ..solvers.common import _kinematics
 from ..threads import single_thread
+from ..solvers.spec import METHOD_OPTIONS, MethodSpec
+from ..outputs import preflight
+from .options import OUT_HELP, default_out
 
-__all__ = ["register", "run_calibration", "calibration_tables", "write_outputs"]
+__all__ = ["register", "run_calibration", "calibration_tables", "write_outputs", "calibrated_models", "method_specs"]
 
-
-def _std_errors(prep, res):
-    """Standard errors (file units) of the identified parameters, NaN where fixed/not computable."""
-    try:
-        from ..uncertainty import parameter_uncertainty
-    except ImportError:  # pragma: no cover - module optional during development
-        return None, None
-    from ..solvers.rows import rows_active, uncertainty_rows
-    from ..uncertainty import DENSE_POSES, uncertainty_at
-    plain = not (rows_active(prep) or res.extra.get("robust", {}).get("weights") is not None
-                 or prep.extra.get("orientation_params"))
-    if plain and prep.M > DENSE_POSES:  # many plain position rows: from the Gram matrix, never a 3M-row J
-        unc, free = uncertainty_at(prep, res.eta[prep.free]), prep.free
-    else:
-        e, J, free, names = uncertainty_rows(prep, res)  # weighted rows: every parameter, tool rotations too
-        unc = parameter_uncertainty(J, e, names)
-    se = np.full(prep.model.n_params, np.nan)
-    se[free] = np.asarray(unc.std_error, float)
-    se[prep.model.rot_index] = np.degrees(se[prep.model.rot_index])
-    return se, unc
+_DEFAULTS = Options()
 
 
-def run_calibration(model_path: str, data_path: str, methods: list[str], validate: str | None = None,
+def method_specs(texts: list[str]) -> list[MethodSpec]:
+    """Parse ``--method`` values; ``all`` expands to every method."""
+    out: list[MethodSpec] = []
+    for t in texts:
+        out += [parse_method_spec(m) for m in METHODS] if t == "all" else [parse_method_spec(t)]
+    labels = [s.label for s in out]
+    dup = sorted({x for x in labels if labels.count(x) > 1})
+    if dup:
+        raise ValueError(f"--method: {', '.join(dup)} given twice")
+    return out
+
+
+def _method_options(spec: MethodSpec, flags: dict) -> dict:
+    """Flag values the method accepts, overridden by the spec's own ``key=value``."""
+    kw = {k: v for k, v in flags.items() if v is not None and k in METHOD_OPTIONS[spec.method]}
+    kw.update(spec.solver_options)
+    return kw
+
+
+def _solve_one(model, cal, prep, spec: MethodSpec, opts: Options, kw: dict, solve_kw: dict, fit: dict,
+               reject: bool, subsets: dict):
+    """One method on the prepared problem (and its refit without outliers if asked)."""
+    o = Options(**{**vars(opts), **spec.common_options}) if spec.common_options else opts
+    res = solve_prepared(prep, spec.method, o, **solve_kw, **kw)
+    if reject:
+        def _prep(meas):
+            key = tuple(meas.pose)
+            if key not in subsets:
+                subsets[key] = prepare(model, meas, o, **fit)
+            return subsets[key]
+        res = refit_without_outliers(model, cal, res, _prep,
+                                     lambda p: solve_prepared(p, spec.method, o, **solve_kw, **kw))
+    res.variant = spec.variant
+    return res
+
+
+def run_calibration(model_path: str, data_path: str, methods: list, validate: str | None = None,
                     method_options: dict | None = None, opts: Options | None = None, progress=None,
-                    fit: dict | None = None):
-    """Calibrate with each method; returns (model, results, tables dict, uncertainties).
+                    fit: dict | None = None, fixed: list[str] | None = None):
+    """Load the files and calibrate with each method; returns (model, results, tables dict, prepared problem).
 
-    ``fit``: ``orientation``, ``sigma_pos`` (mm), ``sigma_rot`` (deg), ``loss``,
-    ``f_scale``, ``reject_outliers`` (see :func:`casadical.solvers.calibrate`).
+    See :func:`calibration_tables` for the arguments.
     """
     model = load_model(model_path)
-    cal = load_measurements(data_path, model)
-    val = None
-    if validate:
-        val = load_measurements(validate, model)
-    if progress:
-        progress(f"loaded {cal.M} poses" + (f" and {val.M} validation poses" if val else ""))
-    results, tables, uncs = calibration_tables(model, cal, val, methods, method_options, opts, progress, fit)
-    return model, results, tables, uncs
+    o = (fit or {}).get("orientation")
+    check = None if o is None else o != "none"  # rotations are checked when the fit uses them
+    cal = load_measurements(data_path, model, check_rotations=check)
+    val = load_measurements(validate, model, check_rotations=check) if validate else None
+    results, tables, prep = calibration_tables(model, cal, val, methods, method_options, opts, progress, fit, fixed)
+    return model, results, tables, prep
 
 
-def calibration_tables(model, cal, val, methods: list[str], method_options: dict | None = None,
-                       opts: Options | None = None, progress=None, fit: dict | None = None):
-    """Calibrate loaded ``model`` on ``cal`` with each method; returns (results, tables dict, uncertainties).
+def calibration_tables(model, cal, val, methods: list, method_options: dict | None = None,
+                       opts: Options | None = None, progress=None, fit: dict | None = None,
+                       fixed: list[str] | None = None):
+    """Calibrate loaded ``model`` on ``cal`` with each method; returns (results, tables dict, prepared problem).
 
-    The computation of ``calibrate`` without file reading (arguments as
-    :func:`run_calibration`), so ``calibrate-many`` can run it on a worker
-    with data sent by value.
+    The computation of ``calibrate`` without file reading (``calibrate-many``
+    runs it on a worker with data sent by value). ``methods`` are names or
+    specs (``standard:scaling=thesis``); ``method_options`` maps a base
+    method name to options applied under the spec's own. ``fit``:
+    ``orientation``, ``sigma_pos`` (mm), ``sigma_rot`` (deg), ``loss``,
+    ``f_scale``, ``reject_outliers`` (see :func:`casadical.solvers.calibrate`).
     """
     fit = dict(fit or {})
     reject = bool(fit.pop("reject_outliers", False))
     solve_kw = {k: fit.pop(k) for k in ("loss", "f_scale") if k in fit}
     opts = opts or Options()
-    prep = prepare(model, cal, opts, **fit)
+    prep = prepare(model, cal, opts, fixed=fixed, **fit)
+    fit["fixed"] = fixed
     kin = _kinematics(model)
-    subsets: dict = {}
-    results, stderr, uncs = [], {}, {}
-    for m in methods:
+    results, subsets = [], {}
+    for spec in map(parse_method_spec, methods):
         if progress:
-            progress(f"calibrating with {m} ...")
-        kw = dict((method_options or {}).get(m, {}))
-        res = solve_prepared(prep, m, opts, **solve_kw, **kw)
-        used = prep
-        if reject:
-            def _prep(meas):
-                key = tuple(meas.pose)
-                if key not in subsets:
-                    subsets[key] = prepare(model, meas, opts, **fit)
-                return subsets[key]
-            res = refit_without_outliers(model, cal, res, _prep, lambda p: solve_prepared(p, m, opts, **solve_kw, **kw))
-            if res.extra.get("rejected_poses"):
-                used = subsets[tuple(cal.pose[~np.asarray(res.extra["outliers"], bool)])]
+            progress(f"calibrating with {spec.label} ...")
+        kw = {**(method_options or {}).get(spec.method, {}), **spec.solver_options}
+        res = _solve_one(model, cal, prep, spec, opts, kw, solve_kw, fit, reject, subsets)
         results.append(res)
-        se, unc = _std_errors(used, res) if res.success else (None, None)
-        if se is not None:
-            stderr[m] = se
-            uncs[m] = unc
         if progress:
-            progress(f"{m}: {res.iterations} iterations, {res.status} ({res.time_s:.2f} s solve)")
-    residuals = residual_table(results, model, kin, {"calibration": cal, "validation": val},
-                               sigma_pos=fit.get("sigma_pos"), sigma_rot=fit.get("sigma_rot"))
+            progress(f"{res.label}: {res.iterations} iterations, {res.status} ({res.time_s:.2f} s solve)")
+    sets = {"calibration": cal, "validation": val}
+    sig = {"sigma_pos": fit.get("sigma_pos"), "sigma_rot": fit.get("sigma_rot")}
+    residuals = residual_table(results, model, kin, sets, **sig)
     tables = {
-        "parameters": parameters_table(model, results, stderr),
+        "parameters": parameters_table(model, results),
         "residuals": residuals,
         "summary": summary_table(results, residuals),
+        "correlations": correlations_table(results),
+        "_start": residual_table([], model, kin, sets, include_start=True, **sig),
     }
-    return results, tables, uncs
+    return results, tables, prep
 
 
 def calibrated_models(model, results, model_path: str, data_path: str) -> dict[str, str]:
@@ -114,8 +129,10 @@ def calibrated_models(model, results, model_path: str, data_path: str) -> dict[s
     B.1 format with the calibrated values as start values (17 significant
     digits), the ``i`` flags and the source file's comments kept, so
     ``fk``, ``identifiability``, ``design``, ``export-c`` and ``export-urdf``
-    take it directly.
+    take it directly. A variant's ``:``, ``=`` and ``,`` become ``_`` in the name.
     """
+    import re
+
     from ..modelbuild import calibrated_model_text
 
     text = Path(model_path).read_text()
@@ -123,9 +140,9 @@ def calibrated_models(model, results, model_path: str, data_path: str) -> dict[s
     for r in results:
         if not r.success:
             continue
-        name = "model.txt" if len(results) == 1 else f"model_{r.method}.txt"
+        name = "model.txt" if len(results) == 1 else f"model_{re.sub(r'[^A-Za-z0-9.-]+', '_', r.label)}.txt"
         out[name] = calibrated_model_text(model, r.eta, text,
-                                          f"calibrated by casadical calibrate --method {r.method} on "
+                                          f"calibrated by casadical calibrate --method {r.label} on "
                                           f"{Path(data_path).name}")
     return out
 
@@ -139,38 +156,42 @@ def residual_summary(residuals):
     import pandas as pd
 
     rows = []
-    for (m, st), g in residuals.groupby(["method", "set"], sort=False, observed=True):
+    for (m, v, st), g in residuals.groupby(["method", "variant", "set"], sort=False, observed=True):
         e = g["error_mm"].to_numpy()
         q = np.percentile(e, [50, 95, 99]) if e.size else [np.nan] * 3
-        rows.append({"method": m, "set": st, "poses": int(e.size), "mean_mm": float(e.mean()),
+        rows.append({"method": m, "variant": v, "set": st, "poses": int(e.size), "mean_mm": float(e.mean()),
                      "rms_mm": float(np.sqrt(np.mean(e ** 2))), "p50_mm": q[0], "p95_mm": q[1], "p99_mm": q[2],
                      "max_mm": float(e.max())})
     return pd.DataFrame(rows)
 
 
-def write_outputs(out: Path, tables: dict, uncs: dict, inputs=(), models: dict | None = None, fmt: str = "csv",
-                  residuals: str = "all") -> list[Path]:
-    """Write the calibration tables (and correlations, calibrated models) into ``out`` as one atomic set.
+def write_outputs(out: Path, tables: dict, uncs=None, inputs=(), models: dict | None = None, fmt: str = "csv",
+                  residuals: str = "all", report=None) -> list[Path]:
+    """Write the calibration tables, calibrated models and report.md with its figures into ``out`` as one set.
 
     ``fmt`` is ``csv`` or ``parquet``; ``residuals`` is ``all`` (every pose),
-    ``summary`` (``residuals_summary``: statistics per method and set) or ``none``.
+    ``summary`` (``residuals_summary``: statistics per method and set) or
+    ``none``. ``uncs`` is unused (correlations come from
+    ``tables['correlations']``; kept for callers of the older signature).
+    ``report(path_of) → (figure names, report.md text)`` draws the figures to
+    ``path_of("figures/NAME")``; None writes no report.
     """
     from ..outputs import OutputSet
-    from ..uncertainty import correlations_table
 
-    tabs = dict(tables)
+    tabs = {k: tables[k] for k in ("parameters", "residuals", "summary", "correlations") if k in tables}
     res = tabs.pop("residuals", None)
     if res is not None and residuals == "all":
         tabs["residuals"] = res
     elif res is not None and residuals == "summary":
         tabs["residuals_summary"] = residual_summary(res)
-    if uncs:
-        tabs["correlations"] = correlations_table(uncs[next(iter(uncs))])
     with OutputSet(out, command="calibrate", inputs=inputs) as o:
         for k, df in tabs.items():
             _write_table(o, k, df, fmt)
         for name, text in (models or {}).items():
             o.write_text(name, text)
+        if report is not None:
+            figs, md = report(lambda name: o.path(f"figures/{name}"))
+            o.write_text("report.md", md)
     return o.committed
 
 
@@ -191,34 +212,67 @@ def _write_table(o, name: str, df, fmt: str) -> None:
         o.write_csv(f"{name}.csv", df, float_format="%.10g")
 
 
+def _print_report(args, model, results, tables, prep) -> None:
+    """Console output by verbosity: -q nothing, default fit reports + summary, -v also iteration history."""
+    if args.quiet:
+        return
+    print(f"model {model.source}: {model.n_params} parameters (N_R = {model.n_rot}, N_T = {model.n_trans}); "
+          f"data {args.data}")
+    if prep.messages:
+        print("notes on the data and model:")
+        for m in prep.messages:
+            print(f"  {m}")
+    for r in results:
+        print()
+        print(fit_report(r, skip_notes=prep.messages, extra_stats=summary_stats(tables["summary"], r)))
+        if args.verbose:
+            for h in r.history:
+                print("    " + ", ".join(f"{k} {v:.6g}" if isinstance(v, float) else f"{k} {v}"
+                                         for k, v in h.items()))
+    print()
+    print(format_summary(tables["summary"]))
+    if len(results) > 1:
+        v = tables["summary"]["val_mean_mm"].to_numpy()
+        if np.all(np.isfinite(v)):
+            print(f"\nvalidation mean error spread across methods: {np.ptp(v):.3g} mm")
+
+
 def _cmd_calibrate(args) -> int:
-    methods = list(METHODS) if args.method == "all" else [args.method]
-    mo = {"standard": {"scaling": args.scaling, "linear_solver": args.linear_solver, "precision": args.precision}}
-    opts = Options(max_iter=args.max_iter)
+    from .. import __version__
+
+    specs = method_specs(args.method)
+    flags = {"scaling": args.scaling, "linear_solver": args.linear_solver, "precision": args.precision,
+             "jacobian": args.jacobian, "hessian": args.hessian, "backend": args.backend}
+    opts = Options(max_iter=args.max_iter, xtol=args.xtol, ftol=args.ftol, gtol=args.gtol)
     inputs = [args.model, args.data] + ([args.validate] if args.validate else [])
     preflight(args.out, inputs)
     t0 = time.perf_counter()
+    progress = None if args.quiet else (lambda s: print(f"{s} [{time.perf_counter() - t0:.1f} s]", file=sys.stderr,
+                                                        flush=True))
     fit = {"orientation": args.orientation, "sigma_pos": args.sigma_pos, "sigma_rot": args.sigma_rot,
            "loss": args.loss, "f_scale": args.f_scale, "reject_outliers": args.reject_outliers}
-    with single_thread():  # BLAS threads cost more than they gain here (casadical.threads)
-        model, results, tables, uncs = run_calibration(
-            args.model, args.data, methods, args.validate, mo, opts,
-            progress=lambda s: print(f"{s} [{time.perf_counter() - t0:.1f} s]", file=sys.stderr, flush=True),
-            fit=fit)
-    print(f"model {model.source}: {model.n_params} parameters (N_R = {model.n_rot}, N_T = {model.n_trans}); "
-          f"data {args.data}")
-    for r in results:
-        print(format_result(r))
-    print()
-    print(format_summary(tables["summary"]))
+    model, results, tables, prep = run_calibration(
+        args.model, args.data, [s.label for s in specs], args.validate,
+        {s.method: _method_options(parse_method_spec(s.method), flags) for s in specs}, opts,
+        progress=progress, fit=fit, fixed=args.fixed)
+    _print_report(args, model, results, tables, prep)
+    args.json_doc = json_summary(tables["summary"], tables["parameters"], __version__)
     failed = [r for r in results if not r.success]
     if failed and not args.allow_failure:
         for r in failed:
-            print(f"casadical calibrate: error: {r.method} did not converge: {r.status}: {r.message}", file=sys.stderr)
+            print(f"casadical calibrate: error: {r.label} did not converge: {r.status}: {r.message}",
+                  file=sys.stderr)
         print(f"casadical calibrate: nothing written to {args.out} (use --allow-failure to write anyway, "
               "or try --method varpro, which is damped, or a better start model)", file=sys.stderr)
         return 3
     out = Path(args.out)
+    from ..report_figures import report_markdown, write_figures
+
+
+    def report(folder):
+        figs = write_figures(folder, results, tables)
+        return figs, report_markdown(model, results, tables, prep, args, figs)
+
     models = calibrated_models(model, results, args.model, args.data)
     resid = args.residuals
     if resid is None:
@@ -227,30 +281,70 @@ def _cmd_calibrate(args) -> int:
         if resid == "summary":
             print(f"casadical calibrate: note: more than {RESIDUALS_ALL_MAX} poses: writing residuals_summary "
                   "instead of every pose's residual (--residuals all writes them)", file=sys.stderr)
-    written = write_outputs(out, tables, uncs, inputs, models, fmt=args.format, residuals=resid)
-    if len(results) > 1:
-        v = tables["summary"]["val_mean_mm"].to_numpy()
-        if np.all(np.isfinite(v)):
-            print(f"\nvalidation mean error spread across methods: {np.ptp(v):.3g} mm")
-    print(f"wrote {out}/" + ", ".join(sorted(Path(p).name for p in written if not Path(p).name.startswith(".")))
+    written = write_outputs(out, tables, None, inputs, models, fmt=args.format, residuals=resid,
+                            report=None if args.no_figures else report)
+    rel = [p.relative_to(out).as_posix() for p in written]
+    print(f"wrote {out}/: {', '.join(sorted(n for n in rel if '/' not in n))}"
+          + (f" and {sum('/' in n for n in rel)} figures in figures/" if not args.no_figures else "")
           + f" ({time.perf_counter() - t0:.2f} s)")
     return 0
 
 
+def _fixed_list(text: str) -> list[str]:
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError("expected NAME[,NAME...] (see 'casadical info MODEL' for the names)")
+    return names
+
+
+def _method_text(text: str) -> str:
+    if text != "all":
+        try:
+            parse_method_spec(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("calibrate", help="identify the model's parameters from measurements",
-                       description="Calibrate MODEL on DATA.csv and write parameters.csv, residuals.csv, summary.csv.")
+    """Add the ``calibrate`` subcommand."""
+    p = sub.add_parser(
+        "calibrate", help="identify the model's parameters from measurements",
+        description="Calibrate MODEL on DATA.csv: print an lmfit-style fit report per method (estimates ± "
+                    "standard errors in deg/mm, fit statistics, strong correlations, warnings) and write "
+                    "parameters.csv, residuals.csv, summary.csv, correlations.csv and report.md (with figures) "
+                    f"to --out. {SIGN_CONVENTION}.",
+        epilog=f"Methods: {', '.join(METHODS)}; a variant is METHOD:key=value[,key=value], e.g. "
+               "standard:scaling=thesis or varpro:jacobian=kaufman (the same names as 'casadical compare'). "
+               f"Output folders: {OUT_HELP}.")
     p.add_argument("model", help="model file (appendix B.1 format); its values are the start")
-    p.add_argument("data", help="calibration measurements CSV (q1..qn deg, x,y,z mm[, r11..r33])")
-    p.add_argument("--method", default="two-step", choices=list(METHODS) + ["all"])
+    p.add_argument("data", help="calibration measurements CSV (pose, q1..qn deg/mm, x,y,z mm[, r11..r33])")
+    p.add_argument("--method", nargs="+", default=["two-step"], type=_method_text, metavar="METHOD",
+                   help=f"one or more of {', '.join(METHODS)}, 'all', or METHOD:key=value[,key=value]")
+    p.add_argument("--validate", metavar="VAL.csv", default=None, help="validation measurements")
+    p.add_argument("--out", default=default_out("calibrate"), metavar="DIR", help="output folder")
+    p.add_argument("--fixed", type=_fixed_list, default=None, metavar="NAME[,NAME...]",
+                   help="parameters held at their model values (names as in 'casadical info MODEL')")
+    p.add_argument("--max-iter", type=int, default=_DEFAULTS.max_iter, help="iteration limit")
+    p.add_argument("--xtol", type=float, default=_DEFAULTS.xtol, help="stop when ‖Δx‖ ≤ xtol·(xtol + ‖x‖)")
+    p.add_argument("--ftol", type=float, default=_DEFAULTS.ftol, help="stop when the relative cost decrease ≤ ftol")
+    p.add_argument("--gtol", type=float, default=_DEFAULTS.gtol, help="stop when ‖Jᵀe‖∞ ≤ gtol (LM-type solvers)")
     p.add_argument("--scaling", default="none", choices=["none", "thesis", "column-norm", "optimal"],
                    help="column scaling of the standard method")
     p.add_argument("--linear-solver", default="qr", choices=["qr", "normal"], help="standard method's linear solve")
-    p.add_argument("--precision", default="float64", choices=["float64", "float32"])
-    p.add_argument("--validate", metavar="VAL.csv", help="validation measurements")
-    p.add_argument("--out", default="casadical_out", metavar="DIR", help="output folder (default: casadical_out)")
-    p.add_argument("--max-iter", type=int, default=100)
+    p.add_argument("--precision", default="float64", choices=["float64", "float32"],
+                   help="floating-point precision of the standard method")
+    p.add_argument("--jacobian", default="golub-pereyra", choices=["golub-pereyra", "kaufman"],
+                   help="varpro's Jacobian of the projected residual")
+    p.add_argument("--hessian", default="exact", choices=["exact", "gauss-newton"], help="ipopt's Hessian")
+    p.add_argument("--backend", default="auto", choices=["auto", "dense", "gram"],
+                   help="two-step/varpro: dense Jacobians or chunked Gram matrices (auto: gram above 20000 poses)")
     p.add_argument("--allow-failure", action="store_true", help="write results even if a method did not converge")
+    p.add_argument("--no-figures", action="store_true", help="do not write report.md and its figures")
+    p.add_argument("--residuals", choices=["all", "summary", "none"], default=None,
+                   help="per-pose residuals: all, a summary per method and set, or none "
+                        f"(default: all up to {RESIDUALS_ALL_MAX} poses, summary above)")
+    p.add_argument("--format", choices=["csv", "parquet"], default="csv", help="format of the output tables")
     add_fit_arguments(p)
     p.add_argument("--loss", default="linear", choices=["linear", "huber", "soft_l1", "soft-l1", "cauchy"],
                    help="robust loss (IRLS in the separable solvers; scipy-lm uses scipy's own)")
@@ -258,11 +352,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="loss scale: σ units when σ is given, mm otherwise (default 2.5 σ̂)")
     p.add_argument("--reject-outliers", action="store_true",
                    help="refit without the poses flagged as outliers (‖e‖/σ̂ > 4.03), same loss")
-    p.add_argument("--residuals", choices=["all", "summary", "none"], default=None,
-                   help="per-pose residuals: all, a summary per method and set, or none "
-                        f"(default: all up to {RESIDUALS_ALL_MAX} poses, summary above)")
-    p.add_argument("--format", choices=["csv", "parquet"], default="csv", help="format of the output tables")
-    p.set_defaults(func=_cmd_calibrate)
+    p.set_defaults(func=_cmd_calibrate, handles_quiet=True)
 
 
 def add_fit_arguments(p: argparse.ArgumentParser) -> None:

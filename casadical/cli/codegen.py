@@ -6,8 +6,9 @@ import argparse
 import shlex
 from pathlib import Path
 
-from ..codegen import build_commands, check_prefix, default_prefix, export_c, read_parameters_csv
+from ..codegen import build_commands, check_prefix, default_prefix, export_c, parameter_methods, read_parameters_csv
 from ..model import load_model
+from .options import OUT_HELP, default_out
 
 __all__ = ["register"]
 
@@ -15,13 +16,13 @@ __all__ = ["register"]
 def _cmd_export_c(args: argparse.Namespace) -> int:
     model = load_model(args.model)
     if args.method and not args.params:
-        raise ValueError("--method selects an estimate column of --params; give --params DIR/parameters.csv too")
+        raise ValueError("--method selects one method's rows of --params; give --params DIR/parameters.csv too")
     prefix = check_prefix(args.prefix) if args.prefix else default_prefix(args.model)
     if args.params:
         eta = read_parameters_csv(args.params, model, args.method)
         p = Path(args.params)
         p = p / "parameters.csv" if p.is_dir() else p
-        source = f"{p} ({'method ' + args.method if args.method else 'default estimate column'})"
+        source = f"{p} (method {args.method or parameter_methods(p)[0]})"
     else:
         eta, source = None, None
     paths = export_c(model, eta, args.out, prefix, params_source=source,
@@ -48,10 +49,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("model", help="model file (appendix B.1 format)")
     p.add_argument("--params", metavar="CSV",
                    help="parameters.csv from 'casadical calibrate' (or its folder); default: nominal values")
-    p.add_argument("--method", metavar="NAME",
-                   help="estimate column to use, e.g. two-step for estimate_two-step "
-                        "(default: estimate, else estimate_two-step, else the only estimate_* column)")
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if needed)")
+    p.add_argument("--method", metavar="METHOD", default=None,
+                   help="which method's rows of --params to use (METHOD or METHOD:variant as in its method/variant "
+                        "columns); not needed when the file holds one method")
+    p.add_argument("--out", default=default_out("export-c"), metavar="DIR",
+                   help=f"output folder (created if needed; {OUT_HELP})")
     p.add_argument("--prefix", metavar="NAME",
                    help="C name prefix and file name (default: the model's folder name, e.g. puma560)")
     p.set_defaults(func=_cmd_export_c)

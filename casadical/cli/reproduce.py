@@ -30,8 +30,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Regenerate the results section of Ives (1995): GMF SR-110 theoretical calibration "
                     "(sec. 5.1), PUMA 560 validation and Figure 2 (sec. 5.2), condition numbers, the "
                     "precision/scaling/unit study and REPORT.md. Deterministic (fixed seeds).")
-    p.add_argument("--out", default="results", metavar="DIR", help="output folder (default: results)")
+    p.add_argument("--out", default="results", metavar="DIR",
+                   help="output folder (reproduce and the studies write to results/, the other commands to "
+                        "casadical_out/<command>)")
     p.add_argument("--quick", action="store_true",
                    help="reduced run (< 2 min): fewer fresh poses, sensitivity and precision-study cells; same files")
-    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
-    p.set_defaults(func=_cmd_reproduce)
+    # -q/--quiet is the global flag (no progress lines on stderr; the paths written are still printed)
+    p.set_defaults(func=_cmd_reproduce, handles_quiet=True)

@@ -27,11 +27,13 @@ from .rows import estimate_joint_sigmas, fit_statistics
 from .ipopt import solve_ipopt
 from .orientation import orientation_step
 from .scipy_lm import solve_scipy_lm
+from .spec import METHOD_OPTIONS, MethodSpec, parse_method_spec
 from .standard import solve_standard
 from .two_step import solve_two_step
 from .varpro import solve_varpro
 
-__all__ = ["calibrate", "METHODS", "Options", "prepare", "Prepared", "solve_prepared", "refit_without_outliers"]
+__all__ = ["calibrate", "METHODS", "Options", "prepare", "Prepared", "solve_prepared", "refit_without_outliers",
+           "MethodSpec", "parse_method_spec", "METHOD_OPTIONS"]
 
 METHODS = ("two-step", "standard", "varpro", "ipopt", "scipy-lm")
 

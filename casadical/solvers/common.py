@@ -18,8 +18,8 @@ from ..model import RobotModel
 from ..result import CalibrationResult, Status
 from .rows import Rows, build_rows, decide_orientation, rows_active, weighted_residual
 
-__all__ = ["Options", "Prepared", "prepare", "min_norm_lstsq", "finish", "is_diverged", "nielsen_update",
-           "RANK_RTOL", "separable_pieces", "project_out"]
+__all__ = ["Options", "Prepared", "prepare", "min_norm_lstsq", "finish", "result_uncertainty", "is_diverged",
+           "nielsen_update", "RANK_RTOL", "separable_pieces", "project_out"]
 
 #: relative singular-value tolerance (of the column-normalised J) for rank decisions
 RANK_RTOL = 1e-9
@@ -164,6 +164,7 @@ def prepare(model: RobotModel, meas: Measurements, opts: Options, use_orientatio
         raise ValueError(f"{meas.source}: calibration data needs measured positions x, y, z")
     msgs: list[str] = []
     fixed = list(fixed or [])
+    fixed_user = list(fixed)
     unknown = set(fixed) - set(model.names)
     if unknown:
         raise ValueError(f"cannot fix {sorted(unknown)}: not parameters of {model.source}")
@@ -202,18 +203,20 @@ def prepare(model: RobotModel, meas: Measurements, opts: Options, use_orientatio
     kin = _kinematics(free_model)
     singular_start = bool(sr.singular_at_eta)
     if singular_start:
-        where = "" if dep else f" ({'; '.join(d.text for d in sr.directions_at_eta)})"
-        msgs.append(f"singular start: J at the start parameters has {sr.rank - sr.rank_at_eta} null direction(s) "
-                    f"more than at random points near them{where}, so the model is identifiable there "
-                    "(e.g. the nominal tool point on the last joint axis); first step is minimum-norm/damped")
+        where = "" if dep else f": {'; '.join(d.text for d in sr.directions_at_eta)}"
+        msgs.append(f"singular start: J is rank-deficient at the start point ({sr.rank - sr.rank_at_eta} null "
+                    f"direction(s){where}) but has full rank at random points near it, so the deficiency is the "
+                    "start's, not the model's (e.g. the nominal tool point on the last joint axis); "
+                    "the first step is minimum-norm/damped")
     Tm = meas.T if use_orientation else None
     rows = build_rows(meas, mode, sigma_pos, sigma_rot)
-    extra = {"orientation_params": orient, "orientation": mode}
+    extra = {"orientation_params": orient, "orientation": mode, "fixed_user": fixed_user}
     if mode == "joint" and orient:  # tool rotations join every solver's parameters (orientation rows see them)
         free = free | np.isin(model.names, orient)
         free_model = model.with_known([n for n, f in zip(model.names, free) if not f])
         kin = _kinematics(free_model)
-        extra = {"orientation_params": [], "joint_orientation_params": orient, "orientation": mode}
+        extra = {"orientation_params": [], "joint_orientation_params": orient, "orientation": mode,
+                 "fixed_user": fixed_user}
     if rows.sigma_note:
         msgs.append(rows.sigma_note)
     return Prepared(model, free_model, kin, Q, meas.p.copy(), meas.p.ravel().copy(), free, fixed, msgs,
@@ -283,17 +286,55 @@ def finish(prep: Prepared, method: str, eta_free: np.ndarray, status: str, messa
     if cost is None:
         cost = prep.cost(eta_free) if np.all(np.isfinite(eta_free)) else float("nan")
     cond_fn = None
-    if conditioning and np.all(np.isfinite(eta_free)):
+    finite = bool(np.all(np.isfinite(eta_free)))
+    if conditioning and finite:
         x = np.array(eta_free, dtype=float)
         cond_fn = lambda: conditioning_at(prep, x, scaling)  # noqa: E731 - computed on first access
     msgs = list(prep.messages)
     full_msg = message if not msgs else message + " | " + " | ".join(msgs)
-    return CalibrationResult(
+    res = CalibrationResult(
         method=method, success=success, status=status, message=full_msg, eta=eta_full,
         eta0=prep.eta0_full.copy(), names=list(prep.model.names), cost=cost, iterations=iterations,
         nfev=nfev, njev=njev, history=history, time_s=t_solve,
         timings={"setup_s": prep.setup_s, "solve_s": t_solve}, conditioning_fn=cond_fn,
-        fixed=list(prep.fixed), warnings=msgs, options=dict(options or {}), extra=dict(extra or {}))
+        fixed=list(prep.fixed), warnings=msgs, options=dict(options or {}), extra=dict(extra or {}),
+        units=[e.unit for e in prep.model.parameters], fixed_user=list(prep.extra.get("fixed_user", [])),
+        n_poses=prep.M, n_residuals=int(prep.y.size) * (2 if _joint_rows(prep) else 1))
+    res.extra.setdefault("weighted_cost", bool(rows_active(prep)))  # cost in σ units, not mm²
+    if finite:  # computed on first access, at the result's final eta (after an orientation step)
+        res.uncertainty_fn = lambda: result_uncertainty(prep, res)
+    return res
+
+
+def _joint_rows(prep: Prepared) -> bool:
+    return prep.rows is not None and prep.rows.mode == "joint" and prep.rows.Rm is not None
+
+
+def result_uncertainty(prep: Prepared, res: CalibrationResult):
+    """First-order parameter uncertainty of ``res`` over all of the model's parameters.
+
+    From the weighted rows the fit used (:func:`casadical.solvers.rows.uncertainty_rows`:
+    robust weights, orientation rows and tool rotations included); many plain
+    position rows from the Gram matrix (:func:`casadical.uncertainty.uncertainty_at`),
+    never a 3M-row J. Fixed parameters get NaN rows/columns; internal units (rad, mm).
+    """
+    from ..uncertainty import DENSE_POSES, UncertaintyResult, parameter_uncertainty, uncertainty_at
+    from .rows import uncertainty_rows
+
+    plain = not (rows_active(prep) or res.extra.get("robust", {}).get("weights") is not None
+                 or prep.extra.get("orientation_params"))
+    if plain and prep.M > DENSE_POSES:
+        u, free = uncertainty_at(prep, res.eta[prep.free]), prep.free
+    else:
+        e, J, free, names = uncertainty_rows(prep, res)
+        u = parameter_uncertainty(J, e, names)
+    N, idx = prep.model.n_params, np.flatnonzero(free)
+    cov, corr, std = np.full((N, N), np.nan), np.full((N, N), np.nan), np.full(N, np.nan)
+    cov[np.ix_(idx, idx)] = u.covariance
+    corr[np.ix_(idx, idx)] = u.correlation
+    std[idx] = u.std_error
+    return UncertaintyResult(list(prep.model.names), np.asarray(free, bool).copy(), u.sigma2, u.dof, cov, std,
+                             corr, u.flagged, u.threshold, u.rank, u.warnings)
 
 
 def conditioning_at(prep: Prepared, eta_free: np.ndarray, scaling: np.ndarray | None = None) -> dict[str, float]:

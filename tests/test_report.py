@@ -1,0 +1,435 @@
+"""What a calibration engineer sees: fit report, result API, output formats, CLI flags, config, global flags."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import casadical as cc
+from casadical.cli import build_parser, main
+from casadical.codegen import ParameterFileError, parameter_methods, read_parameters_csv
+from casadical.solvers import calibrate, parse_method_spec
+
+PUMA = cc.problems.problems_dir() / "puma560"
+GMF = cc.problems.problems_dir() / "gmf_sr110"
+REPO = Path(__file__).resolve().parents[1]
+MODEL, CAL, VAL = str(PUMA / "model.txt"), str(PUMA / "calibration.csv"), str(PUMA / "validation.csv")
+
+
+def _cli(*args: str, cwd=None) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    return subprocess.run([sys.executable, "-m", "casadical", *args], capture_output=True, text=True, env=env,
+                          cwd=cwd, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def two_methods(tmp_path_factory):
+    out = tmp_path_factory.mktemp("two")
+    assert main(["calibrate", MODEL, CAL, "--validate", VAL, "--method", "two-step", "standard:scaling=thesis",
+                 "--out", str(out)]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def puma_result():
+    model = cc.load_model(PUMA / "model.txt")
+    return model, calibrate(model, cc.load_measurements(CAL, model), "two-step")
+
+
+# ---------------------------------------------------------------------------------------------- method vocabulary
+
+def test_method_spec_parsing():
+    s = parse_method_spec("standard:scaling=thesis,precision=float32")
+    assert (s.method, s.variant, s.label) == ("standard", "scaling=thesis,precision=float32",
+                                              "standard:scaling=thesis,precision=float32")
+    assert s.solver_options == {"scaling": "thesis", "precision": "float32"}
+    assert parse_method_spec("varpro:jacobian=kaufman,lam0=1e-2").options == {"jacobian": "kaufman", "lam0": 0.01}
+    assert parse_method_spec("two-step:max-iter=5").common_options == {"max_iter": 5}
+    assert parse_method_spec("ipopt").label == "ipopt"
+    for bad, msg in [("newton", "unknown method 'newton'.*two-step, standard"),
+                     ("standard:scalin=x", "unknown option 'scalin' for standard.*scaling"),
+                     ("standard:scaling=bad", "bad value 'bad' for scaling.*thesis"),
+                     ("varpro:kaufman", "'kaufman' is not key=value")]:
+        with pytest.raises(ValueError, match=msg):
+            parse_method_spec(bad)
+
+
+# ---------------------------------------------------------------------------------------------- result API
+
+def test_params_in_file_units_parameter_in_radians(puma_result):
+    model, res = puma_result
+    assert res.success
+    rx = res.params["j2.rx"]
+    assert rx == pytest.approx(np.degrees(res.parameter("j2.rx")), rel=1e-12)
+    assert res.params["j1.tx"] == res.parameter("j1.tx")  # mm either way
+    np.testing.assert_allclose(list(res.params.values()), model.eta_to_file_units(res.eta), rtol=1e-14)
+    assert "radians" in type(res).parameter.__doc__
+
+
+def test_uncertainty_lazy_and_consistent(puma_result):
+    """std_errors/covariance/correlations agree with parameter_uncertainty on the Jacobian at the solution."""
+    model, res = puma_result
+    fresh = calibrate(model, cc.load_measurements(CAL, model), "two-step")
+    assert fresh.uncertainty_fn is not None and fresh._unc is None  # nothing computed yet
+    se = fresh.std_errors
+    assert fresh.uncertainty_fn is None
+    kin = cc.Kinematics(model)
+    meas = cc.load_measurements(CAL, model)
+    p, J = kin.jacobian_batch(fresh.eta, meas.q_internal(model))
+    u = cc.parameter_uncertainty(J, meas.p.ravel() - p, model.names)
+    np.testing.assert_allclose([se[n] for n in model.names], model.eta_to_file_units(u.std_error), rtol=1e-6)
+    cov = fresh.covariance
+    d = np.array([180 / np.pi if e.kind == "R" else 1.0 for e in model.parameters])
+    np.testing.assert_allclose(cov.to_numpy(), u.covariance * np.outer(d, d), rtol=1e-6)
+    np.testing.assert_allclose(fresh.correlations.to_numpy(), u.correlation, atol=1e-8)
+    np.testing.assert_allclose(np.diag(fresh.correlations), 1.0)
+
+
+def test_std_errors_match_noise_on_synthetic_robot():
+    """Known truth with Gaussian noise σ: σ̂ ≈ σ and the true parameters lie within a few standard errors."""
+    true = cc.load_model(GMF / "nominal.txt")
+    sigma = 0.05
+    data = cc.simulate_measurements(true, 300, seed=11, noise_mm=sigma, noise="gaussian")
+    res = calibrate(true, data, "two-step")
+    u = res.uncertainty
+    assert u.sigma == pytest.approx(sigma, rel=0.1)
+    z = (res.eta - true.eta_nominal)[u.free] / u.std_error[u.free]
+    assert np.all(np.abs(z) < 5) and 0.3 < np.sqrt(np.mean(z ** 2)) < 2.0
+
+
+def test_fit_report_text_and_markdown(puma_result):
+    model, res = puma_result
+    text = res.report()
+    assert str(res) == text
+    assert re.match(r"\[\[Fit: two-step\]\] converged \((cost|step|gradient) tolerance\); \d+ iterations", text)
+    for part in ("[[Fit statistics]]", "poses", "24",
+                 "residual rows", "72", "degrees of freedom", "45", "redundancy", "cost ½‖e‖²", "RMS residual",
+                 "cond (σmax/σmin)", "[[Parameters]]", "± std. error", "[[Correlations]] (|ρ| > 0.9)",
+                 "measured − predicted"):
+        assert part in text, part
+    assert re.search(r"rank of J at the solution +27 of 27 free \(full\)", text)
+    assert "converged — converged" not in text and "converged (converged" not in text
+    line = next(ln for ln in text.splitlines() if ln.strip().startswith("j2.rx"))
+    assert f"{res.params['j2.rx']:.6g}" in line and "deg" in line
+    md = res._repr_markdown_()
+    assert "| name | estimate | ± std. error | unit | change | status |" in md
+    assert "| j1.tx |" in md.replace("|  ", "| ")
+    # known σ gives χ²/dof
+    assert "χ²/dof" in res.report(sigma_mm=0.2) and "χ²/dof" not in text
+    assert "tool rotation RMS" not in text
+    assert re.search(r"\n    extra row +42\n", res.report(extra_stats=[("extra row", "42")]))
+
+
+# ---------------------------------------------------------------------------------------------- output formats
+
+def test_parameters_csv_long_and_reader(two_methods, tmp_path):
+    p = pd.read_csv(two_methods / "parameters.csv", keep_default_na=False)
+    assert list(p.columns) == ["method", "variant", "name", "kind", "axis", "unit", "status", "nominal",
+                               "estimate", "change", "std_error"]
+    assert list(dict.fromkeys(zip(p.method, p.variant))) == [("two-step", ""), ("standard", "scaling=thesis")]
+    assert parameter_methods(two_methods) == ["two-step", "standard:scaling=thesis"]
+    model = cc.load_model(MODEL)
+    with pytest.raises(ParameterFileError, match=r"several methods \(two-step, standard:scaling=thesis\).*--method"):
+        read_parameters_csv(two_methods, model)
+    eta = read_parameters_csv(two_methods, model, "standard:scaling=thesis")
+    assert np.allclose(eta, read_parameters_csv(two_methods, model, "standard"))  # a unique base name suffices
+    values = read_parameters_csv(two_methods / "parameters.csv", method="two-step")
+    assert list(values) == model.names and values["j1.tx"] == pytest.approx(-381.51, abs=0.01)
+    with pytest.raises(ParameterFileError, match="no rows for method 'ipopt'.*two-step, standard:scaling=thesis"):
+        read_parameters_csv(two_methods, model, "ipopt")
+    one = tmp_path / "parameters.csv"
+    p[p.method == "two-step"].to_csv(one, index=False)
+    np.testing.assert_allclose(read_parameters_csv(one, model), read_parameters_csv(two_methods, model, "two-step"))
+
+
+def test_export_c_method_choice(two_methods, tmp_path, capsys):
+    assert main(["export-c", MODEL, "--params", str(two_methods), "--out", str(tmp_path / "a")]) == 1
+    assert "several methods (two-step, standard:scaling=thesis)" in capsys.readouterr().err
+    assert main(["export-c", MODEL, "--params", str(two_methods), "--method", "two-step",
+                 "--out", str(tmp_path / "b")]) == 0
+    assert "method two-step" in (tmp_path / "b" / "puma560.h").read_text()
+
+
+def test_correlations_csv_every_method(two_methods):
+    c = pd.read_csv(two_methods / "correlations.csv", keep_default_na=False)
+    assert list(c.columns) == ["method", "variant", "name_a", "name_b", "correlation_1", "abs_gt_threshold",
+                               "threshold_1"]
+    assert set(zip(c.method, c.variant)) == {("two-step", ""), ("standard", "scaling=thesis")}
+    assert (c.groupby("method").size() == 27 * 26 // 2).all()
+    assert ((c.correlation_1.abs() > 0.9) == (c.abs_gt_threshold == 1)).all()
+
+
+def test_summary_residuals_and_report_md(two_methods):
+    s = pd.read_csv(two_methods / "summary.csv", keep_default_na=False)
+    assert list(s.method) == ["two-step", "standard"] and list(s.variant) == ["", "scaling=thesis"]
+    assert {"n_poses", "n_rows", "n_free", "n_fixed", "dof", "redundancy_1", "sigma_hat_mm"} <= set(s.columns)
+    assert (s.n_poses == 24).all() and (s.dof == 45).all()
+    r = pd.read_csv(two_methods / "residuals.csv")
+    assert list(r[r.set == "calibration"].pose[:24]) == list(range(1, 25))
+    md = (two_methods / "report.md").read_text()
+    figs = re.findall(r"!\[[^\]]*\]\((figures/[^)]+)\)", md)
+    on_disk = sorted(p.relative_to(two_methods).as_posix() for p in (two_methods / "figures").iterdir())
+    assert sorted(figs) == on_disk and len(figs) == 5
+    for f in on_disk:
+        assert (two_methods / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "measured − predicted" in md and "### two-step" in md and "### standard:scaling=thesis" in md
+    assert md.count("singular start") == 1  # the note is printed once, not per method
+
+
+def test_figures_aggregate_above_1e4_poses(tmp_path):
+    """10⁵ poses: per-pose plots become quantile curves, histograms a fixed subsample; drawing stays quick."""
+    from casadical import report_figures as rf
+
+    n = 100_000
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(n, 3))
+
+    def frame(method, scale):
+        return pd.DataFrame({"method": method, "variant": "", "set": "calibration", "pose": np.arange(1, n + 1),
+                             "dx_mm": scale * d[:, 0], "dy_mm": scale * d[:, 1], "dz_mm": scale * d[:, 2],
+                             "error_mm": scale * np.linalg.norm(d, axis=1)})
+
+    tables = {"residuals": frame("two-step", 0.1), "_start": frame("start", 10.0),
+              "parameters": pd.DataFrame(columns=["status"])}
+    import time
+    t0 = time.perf_counter()
+    names = rf.write_figures(tmp_path, [], tables)
+    assert names == ["position_error.png", "residuals_per_axis.png"]
+    assert time.perf_counter() - t0 < 30
+
+
+# ---------------------------------------------------------------------------------------------- CLI flags
+
+def test_fixed_flag(tmp_path, capsys):
+    assert main(["calibrate", MODEL, CAL, "--fixed", "j1.rx,tool.tx", "--out", str(tmp_path)]) == 0
+    p = pd.read_csv(tmp_path / "parameters.csv")
+    fixed = p[p.name.isin(["j1.rx", "tool.tx"])]
+    assert (fixed.status == "fixed-user").all() and (fixed.estimate == fixed.nominal).all()
+    assert fixed.std_error.isna().all()
+    assert (p[~p.name.isin(["j1.rx", "tool.tx"])].status == "identified").all()
+    out = capsys.readouterr().out
+    assert re.search(r"fixed parameters +2 \(2 by the user, 0 unidentifiable\)", out)
+    assert main(["calibrate", MODEL, CAL, "--fixed", "j9.rx", "--out", str(tmp_path / "x")]) == 1
+    assert "j9.rx" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flag, value, key", [("--xtol", "1e-3", "xtol"), ("--ftol", "1e-2", "ftol"),
+                                              ("--gtol", "1e-1", "gtol"), ("--max-iter", "2", "max_iter")])
+def test_tolerance_flags_reach_the_solver(flag, value, key, tmp_path, monkeypatch):
+    """Each stopping flag arrives in Options; loose tolerances stop earlier than the defaults."""
+    import casadical.cli.calibrate as cal
+
+    seen = {}
+    real = cal.solve_prepared
+
+    def spy(prep, method, opts, **kw):
+        seen["opts"] = opts
+        return real(prep, method, opts, **kw)
+
+    monkeypatch.setattr(cal, "solve_prepared", spy)
+    method = "scipy-lm" if key == "gtol" else "varpro" if key == "ftol" else "two-step"
+    rc = main(["calibrate", MODEL, CAL, "--method", method, flag, value, "--allow-failure", "--no-figures",
+               "--out", str(tmp_path)])
+    assert rc == 0
+    assert getattr(seen["opts"], key) == type(getattr(seen["opts"], key))(float(value))
+    it = pd.read_csv(tmp_path / "summary.csv")["iterations"].iloc[0]
+    assert main(["calibrate", MODEL, CAL, "--method", method, "--no-figures", "--out", str(tmp_path / "d")]) == 0
+    assert it < pd.read_csv(tmp_path / "d" / "summary.csv")["iterations"].iloc[0]
+
+
+@pytest.mark.parametrize("args, method, option, value", [
+    (["--jacobian", "kaufman"], "varpro", "jacobian", "kaufman"),
+    (["--hessian", "gauss-newton"], "ipopt", "hessian", "gauss-newton"),
+    (["--backend", "gram"], "two-step", "backend", "gram"),
+    (["--backend", "dense"], "two-step", "backend", "dense"),
+    (["--scaling", "thesis"], "standard", "scaling", "thesis"),
+])
+def test_method_option_flags(args, method, option, value, tmp_path, monkeypatch):
+    import casadical.cli.calibrate as cal
+
+    results = []
+    real = cal.solve_prepared
+    monkeypatch.setattr(cal, "solve_prepared", lambda *a, **kw: results.append(real(*a, **kw)) or results[-1])
+    assert main(["calibrate", MODEL, CAL, "--method", method, *args, "--no-figures", "--out", str(tmp_path)]) == 0
+    assert results[0].options[option] == value and results[0].success
+
+
+def test_variant_overrides_flag(tmp_path, monkeypatch):
+    import casadical.cli.calibrate as cal
+
+    results = []
+    real = cal.solve_prepared
+    monkeypatch.setattr(cal, "solve_prepared", lambda *a, **kw: results.append(real(*a, **kw)) or results[-1])
+    assert main(["calibrate", MODEL, CAL, "--method", "varpro", "varpro:jacobian=kaufman", "--jacobian",
+                 "golub-pereyra", "--no-figures", "--out", str(tmp_path)]) == 0
+    assert [r.options["jacobian"] for r in results] == ["golub-pereyra", "kaufman"]
+    assert [r.label for r in results] == ["varpro", "varpro:jacobian=kaufman"]
+
+
+def test_bad_method_is_a_usage_error(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["calibrate", MODEL, CAL, "--method", "standard:scaling=wrong"])
+    assert e.value.code == 2
+    assert "bad value 'wrong' for scaling" in capsys.readouterr().err
+
+
+def test_out_default_and_quiet(tmp_path):
+    r = _cli("calibrate", MODEL, CAL, "-q", "--no-figures", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "casadical_out" / "calibrate" / "parameters.csv").exists()
+    assert r.stdout.startswith("wrote casadical_out/calibrate/") and "[[Fit" not in r.stdout
+    assert "calibrating with" not in r.stderr
+
+
+def test_verbose_prints_history(tmp_path, capsys):
+    assert main(["-v", "calibrate", MODEL, CAL, "--no-figures", "--out", str(tmp_path)]) == 0
+    assert re.search(r"iteration 1, cost \d", capsys.readouterr().out)
+
+
+def test_json_and_global_flags_after_command(tmp_path):
+    r = _cli("calibrate", MODEL, CAL, "--validate", VAL, "--method", "two-step", "varpro", "--json",
+             "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)  # stdout holds the JSON only
+    assert doc["casadical"] == cc.__version__ and [m["method"] for m in doc["methods"]] == ["two-step", "varpro"]
+    summary = pd.read_csv(tmp_path / "summary.csv")
+    for m in doc["methods"]:
+        assert set(summary.columns) <= set(m)  # the same per-method fields as summary.csv
+        for k in ("success", "status", "iterations", "cost_mm2", "cal_rms_mm", "val_mean_mm"):
+            assert k in m
+        assert len(m["parameters"]) == 27
+        assert set(m["parameters"][0]) >= {"name", "unit", "nominal", "estimate", "std_error"}
+    assert "[[Fit: two-step]]" in r.stderr
+    before = _cli("--json", "info", MODEL)
+    assert before.returncode == 0 and json.loads(before.stdout)["command"] == "info"
+    assert "thesis count" in before.stderr
+
+
+def test_version_before_and_after(capsys):
+    for argv in (["--version"], ["calibrate", "--version"]):
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        assert e.value.code == 0
+        assert capsys.readouterr().out.strip() == f"casadical {cc.__version__}"
+
+
+def test_every_argument_has_help_and_default():
+    ap = build_parser()
+    sub = ap.get_default("_subparsers")
+    for name, p in sub.choices.items():
+        text = p.format_help()
+        for a in p._actions:
+            assert a.help, f"{name} {a.dest} has no help"
+            if a.option_strings and not a.required and a.default is not __import__("argparse").SUPPRESS \
+                    and a.dest not in ("help", "version"):
+                assert "default" in p.formatter_class("x")._get_help_string(a).lower(), (name, a.dest)
+        if name in ("calibrate", "export-c", "reproduce"):
+            assert "casadical_out/<command>" in text and "results/" in text, name
+    assert "casadical_out/<command>" in ap.format_help()
+
+
+# ---------------------------------------------------------------------------------------------- config file
+
+def test_config_file(tmp_path, capsys):
+    cfg = tmp_path / "run.toml"
+    cfg.write_text(f'method = ["varpro"]\njacobian = "kaufman"\nmax_iter = 3\nfixed = ["j1.rx"]\n'
+                   f'validate = "{VAL}"\nallow_failure = true\nno_figures = true\nout = "{tmp_path / "o"}"\n')
+    assert main(["calibrate", MODEL, CAL, "--config", str(cfg)]) == 0
+    s = pd.read_csv(tmp_path / "o" / "summary.csv")
+    assert s.method[0] == "varpro" and s.iterations[0] <= 3 and np.isfinite(s.val_mean_mm[0])
+    p = pd.read_csv(tmp_path / "o" / "parameters.csv")
+    assert p.loc[p.name == "j1.rx", "status"].item() == "fixed-user"
+    # the command line overrides the file
+    assert main(["calibrate", MODEL, CAL, "--config", str(cfg), "--max-iter", "100", "--out", str(tmp_path / "p")]) == 0
+    s2 = pd.read_csv(tmp_path / "p" / "summary.csv")
+    assert s2.success[0] and s2.iterations[0] > 3
+    capsys.readouterr()
+
+
+@pytest.mark.parametrize("text, message", [
+    ("max_itr = 3\n", r"run\.toml: unknown key 'max_itr'.*max_iter"),
+    ("max_iter = 'many'\n", r"run\.toml: key 'max_iter': bad value 'many'"),
+    ("scaling = 'lots'\n", r"run\.toml: key 'scaling': 'lots' is not one of none, thesis"),
+    ("allow_failure = 1\n", r"run\.toml: key 'allow_failure': expected true or false"),
+    ("max_iter = \n", r"run\.toml: not valid TOML"),
+])
+def test_config_errors(tmp_path, capsys, text, message):
+    cfg = tmp_path / "run.toml"
+    cfg.write_text(text)
+    assert main(["calibrate", MODEL, CAL, "--config", str(cfg), "--out", str(tmp_path / "o")]) == 2
+    assert re.search(message, capsys.readouterr().err)
+    assert not (tmp_path / "o").exists()
+
+
+def test_config_works_for_flags_of_other_commands(tmp_path, capsys):
+    """Keys map from the parser generically: identifiability's --seed/--at work without special code."""
+    cfg = tmp_path / "run.toml"
+    cfg.write_text("at = 'random'\nseed = 3\n")
+    assert main(["identifiability", MODEL, CAL, "--config", str(cfg)]) == 0
+    assert "random point near them (seed 3)" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------------------------------------- messages
+
+def test_singular_start_note_once_and_right(tmp_path, capsys):
+    assert main(["calibrate", MODEL, CAL, "--method", "all", "--no-figures", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert out.count("singular start") == 1
+    note = next(ln for ln in out.splitlines() if "singular start" in ln)
+    assert "rank-deficient at the start point" in note and "full rank" in note
+    assert "identifiable there" not in note
+    assert len(re.findall(r"rank of J at the solution +27 of 27 free \(full\)", out)) == 5
+
+
+def test_fk_does_not_warn_about_unused_rotations(capsys):
+    assert not cc.load_model(MODEL).has_orientation
+    assert main(["fk", MODEL, CAL]) == 0
+    cap = capsys.readouterr()
+    assert "non-orthonormal" not in cap.err and "measured − predicted" in cap.out
+
+
+def test_pose_labels_kept(tmp_path, capsys):
+    df = pd.read_csv(CAL)
+    df.insert(0, "pose", [f"P{i:02d}" for i in range(1, len(df) + 1)]) if "pose" not in df else \
+        df.__setitem__("pose", [f"P{i:02d}" for i in range(1, len(df) + 1)])
+    f = tmp_path / "labelled.csv"
+    df.to_csv(f, index=False)
+    meas = cc.load_measurements(f, cc.load_model(MODEL))
+    assert list(meas.pose[:2]) == ["P01", "P02"]
+    assert main(["calibrate", MODEL, str(f), "--no-figures", "--out", str(tmp_path / "o")]) == 0
+    r = pd.read_csv(tmp_path / "o" / "residuals.csv")
+    assert r.pose.iloc[0] == "P01"
+    no_pose = tmp_path / "nopose.csv"
+    df.drop(columns="pose").to_csv(no_pose, index=False)
+    assert list(cc.load_measurements(no_pose).pose[:3]) == [1, 2, 3]
+
+
+@pytest.mark.skipif(shutil.which("gcc") is None, reason="gcc not found")
+def test_readme_c_example_compiles(tmp_path):
+    """The README's C call example (which uses M_PI) compiles with the printed -std=c99 flags and runs."""
+    from casadical.codegen import CFLAGS, export_c
+
+    readme = (REPO / "README.md").read_text()
+    m = re.search(r"```c\n(.*?)```", readme, re.S)
+    assert m, "README has a ```c example"
+    src = m.group(1)
+    assert "M_PI" in src
+    model = cc.load_model(MODEL)
+    export_c(model, None, tmp_path, "puma560")
+    (tmp_path / "main.c").write_text(src)
+    subprocess.run(["gcc", *CFLAGS, "-o", str(tmp_path / "main"), str(tmp_path / "main.c"),
+                    str(tmp_path / "puma560.c"), "-lm"], check=True, capture_output=True, cwd=tmp_path)
+    run = subprocess.run([str(tmp_path / "main")], capture_output=True, text=True, check=True)
+    xyz = np.array(run.stdout.split()[-3:], float)
+    kin = cc.Kinematics(model)
+    q = np.radians([[10, 20, 30, 40, 50, 60]])
+    np.testing.assert_allclose(xyz, kin.positions(model.eta_nominal, q)[0], atol=1e-9)
