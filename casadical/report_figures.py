@@ -177,17 +177,18 @@ _CAPTIONS: dict[str, str] = {
 }
 
 
-def report_markdown(model, results: list[CalibrationResult], tables: dict, prep, args,
+def report_markdown(model, results: list[CalibrationResult], tables: dict, args,
                     figure_names: list[str] = ()) -> str:
     """The text of ``report.md``: inputs, notes, summary, fit report per method, a link to every figure."""
     lines = ["# casadical calibration report", "",
              f"- model: `{model.source}` ({model.n_params} parameters; N_R = {model.n_rot}, N_T = {model.n_trans})",
-             f"- calibration data: `{args.data}` ({prep.M} poses)"]
+             f"- calibration data: `{args.data}` ({results[0].n_poses if results else 0} poses)"]
     if getattr(args, "validate", None):
         lines.append(f"- validation data: `{args.validate}`")
     lines += [f"- methods: {', '.join(r.label for r in results)}", f"- sign convention: {SIGN_CONVENTION}", ""]
-    if prep.messages:
-        lines += ["## Notes on the data and model", ""] + [f"- {m}" for m in prep.messages] + [""]
+    notes = tables.get("_notes", [])
+    if notes:
+        lines += ["## Notes on the data and model", ""] + [f"- {m}" for m in notes] + [""]
     lines += ["## Summary", "", "```", format_summary(tables["summary"]), "```", "",
               "Files: `parameters.csv` (long: one row per method and parameter, file units), `residuals.csv`, "
               "`summary.csv`, `correlations.csv`.", "", "## Figures", ""]
@@ -199,6 +200,6 @@ def report_markdown(model, results: list[CalibrationResult], tables: dict, prep,
         lines += [f"![{cap}](figures/{f})", "", f"*{cap}*", ""]
     lines += ["## Fit reports", ""]
     for r in results:
-        lines += [fit_report_markdown(r, heading="###", skip_notes=prep.messages,
+        lines += [fit_report_markdown(r, heading="###", skip_notes=notes,
                                       extra_stats=summary_stats(tables["summary"], r)), ""]
     return "\n".join(lines)

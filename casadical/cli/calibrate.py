@@ -69,7 +69,7 @@ def _solve_one(model, cal, prep, spec: MethodSpec, opts: Options, kw: dict, solv
 def run_calibration(model_path: str, data_path: str, methods: list, validate: str | None = None,
                     method_options: dict | None = None, opts: Options | None = None, progress=None,
                     fit: dict | None = None, fixed: list[str] | None = None):
-    """Load the files and calibrate with each method; returns (model, results, tables dict, prepared problem).
+    """Load the files and calibrate with each method; returns (model, results, tables dict, uncertainties).
 
     See :func:`calibration_tables` for the arguments.
     """
@@ -78,14 +78,14 @@ def run_calibration(model_path: str, data_path: str, methods: list, validate: st
     check = None if o is None else o != "none"  # rotations are checked when the fit uses them
     cal = load_measurements(data_path, model, check_rotations=check)
     val = load_measurements(validate, model, check_rotations=check) if validate else None
-    results, tables, prep = calibration_tables(model, cal, val, methods, method_options, opts, progress, fit, fixed)
-    return model, results, tables, prep
+    results, tables, uncs = calibration_tables(model, cal, val, methods, method_options, opts, progress, fit, fixed)
+    return model, results, tables, uncs
 
 
 def calibration_tables(model, cal, val, methods: list, method_options: dict | None = None,
                        opts: Options | None = None, progress=None, fit: dict | None = None,
                        fixed: list[str] | None = None):
-    """Calibrate loaded ``model`` on ``cal`` with each method; returns (results, tables dict, prepared problem).
+    """Calibrate loaded ``model`` on ``cal`` with each method; returns (results, tables dict, uncertainties).
 
     The computation of ``calibrate`` without file reading (``calibrate-many``
     runs it on a worker with data sent by value). ``methods`` are names or
@@ -93,6 +93,9 @@ def calibration_tables(model, cal, val, methods: list, method_options: dict | No
     method name to options applied under the spec's own. ``fit``:
     ``orientation``, ``sigma_pos`` (mm), ``sigma_rot`` (deg), ``loss``,
     ``f_scale``, ``reject_outliers`` (see :func:`casadical.solvers.calibrate`).
+    ``tables['_notes']`` holds the notes on the data and model (printed once);
+    the uncertainties map each converged method's label to its
+    :class:`~casadical.uncertainty.UncertaintyResult` (all picklable).
     """
     fit = dict(fit or {})
     reject = bool(fit.pop("reject_outliers", False))
@@ -119,8 +122,10 @@ def calibration_tables(model, cal, val, methods: list, method_options: dict | No
         "summary": summary_table(results, residuals),
         "correlations": correlations_table(results),
         "_start": residual_table([], model, kin, sets, include_start=True, **sig),
+        "_notes": list(prep.messages),
     }
-    return results, tables, prep
+    uncs = {r.label: r.uncertainty for r in results if r.success and r.uncertainty is not None}
+    return results, tables, uncs
 
 
 def calibrated_models(model, results, model_path: str, data_path: str) -> dict[str, str]:
@@ -212,19 +217,20 @@ def _write_table(o, name: str, df, fmt: str) -> None:
         o.write_csv(f"{name}.csv", df, float_format="%.10g")
 
 
-def _print_report(args, model, results, tables, prep) -> None:
+def _print_report(args, model, results, tables) -> None:
     """Console output by verbosity: -q nothing, default fit reports + summary, -v also iteration history."""
     if args.quiet:
         return
     print(f"model {model.source}: {model.n_params} parameters (N_R = {model.n_rot}, N_T = {model.n_trans}); "
           f"data {args.data}")
-    if prep.messages:
+    notes = tables["_notes"]
+    if notes:
         print("notes on the data and model:")
-        for m in prep.messages:
+        for m in notes:
             print(f"  {m}")
     for r in results:
         print()
-        print(fit_report(r, skip_notes=prep.messages, extra_stats=summary_stats(tables["summary"], r)))
+        print(fit_report(r, skip_notes=notes, extra_stats=summary_stats(tables["summary"], r)))
         if args.verbose:
             for h in r.history:
                 print("    " + ", ".join(f"{k} {v:.6g}" if isinstance(v, float) else f"{k} {v}"
@@ -251,11 +257,11 @@ def _cmd_calibrate(args) -> int:
                                                         flush=True))
     fit = {"orientation": args.orientation, "sigma_pos": args.sigma_pos, "sigma_rot": args.sigma_rot,
            "loss": args.loss, "f_scale": args.f_scale, "reject_outliers": args.reject_outliers}
-    model, results, tables, prep = run_calibration(
+    model, results, tables, _ = run_calibration(
         args.model, args.data, [s.label for s in specs], args.validate,
         {s.method: _method_options(parse_method_spec(s.method), flags) for s in specs}, opts,
         progress=progress, fit=fit, fixed=args.fixed)
-    _print_report(args, model, results, tables, prep)
+    _print_report(args, model, results, tables)
     args.json_doc = json_summary(tables["summary"], tables["parameters"], __version__)
     failed = [r for r in results if not r.success]
     if failed and not args.allow_failure:
@@ -271,7 +277,7 @@ def _cmd_calibrate(args) -> int:
 
     def report(folder):
         figs = write_figures(folder, results, tables)
-        return figs, report_markdown(model, results, tables, prep, args, figs)
+        return figs, report_markdown(model, results, tables, args, figs)
 
     models = calibrated_models(model, results, args.model, args.data)
     resid = args.residuals

@@ -38,7 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "[, method, options]; paths relative to the manifest). Writes DIR/fleet_summary.csv and "
                     "DIR/<robot_id>/ as calibrate writes its folder. A robot's failure is a row; a rerun skips "
                     "robots whose inputs, options and casadical version are unchanged.")
-    p.add_argument("manifest", metavar="MANIFEST.csv")
+    p.add_argument("manifest", metavar="MANIFEST.csv", help="CSV listing the robots (see the description)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--method", default="two-step", choices=list(METHODS),
                    help="method of rows that name none (default two-step)")

@@ -176,7 +176,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-base", action="store_true", help="leave out calibrated_base_joint and measurement_frame")
     p.add_argument("--base", metavar="LINK", help="base link (default: from the model file's urdf line)")
     p.add_argument("--tip", metavar="LINK", help="tip link (default: from the model file's urdf line)")
-    p.add_argument("--out", required=True, metavar="CALIBRATED.urdf")
+    p.add_argument("--out", required=True, metavar="CALIBRATED.urdf", help="URDF file to write")
     p.set_defaults(func=_cmd_export_urdf)
 
     p = sub.add_parser("import-dh", help="a Denavit-Hartenberg table as a model file",
