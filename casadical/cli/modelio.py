@@ -197,8 +197,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "TABLE_frames.csv (base transform and tool, which a DH table cannot hold). "
                                    "A joint whose axis is nearly parallel to the previous one is an error.")
     _common_export(p)
-    p.add_argument("--convention", required=True, choices=["standard", "modified"])
+    p.add_argument("--convention", required=True, choices=["standard", "modified"],
+                   help="standard: Rz(theta) Tz(d) Tx(a) Rx(alpha); modified (Craig): Rx(alpha) Tx(a) Rz(theta) Tz(d)")
     p.add_argument("--base-block", type=int, metavar="N",
                    help="leading elements forming the base transform (default: from the model file, else 0)")
-    p.add_argument("--out", required=True, metavar="TABLE.csv")
+    p.add_argument("--out", required=True, metavar="TABLE.csv", help="DH table CSV to write")
     p.set_defaults(func=_cmd_export_dh)
