@@ -33,7 +33,7 @@ def test_tiny_study_runs_and_writes_documented_columns(tiny_df, tmp_path):
     assert list(df.columns) == list(C.COLUMNS + C.TIMING_COLUMNS)
     assert set(df.label) == set(METHODS)
     assert set(df.method) == {"two-step", "varpro", "scipy-lm"}          # calibrate's names
-    assert set(df.variant) == {"two-step", "varpro:jacobian=kaufman", "scipy-lm"}
+    assert set(df.variant.fillna("")) == {"", "jacobian=kaufman"}      # solvers/spec.py canonical text
     assert set(df.outcome) <= {"global optimum", "other converged point", "not converged", "error"}
     assert (df.minimum[df.reached_global] == 0).all() and (df.minimum[df.outcome == "not converged"] == -1).all()
     assert (df.status != "error").all(), df.error.tolist()
@@ -180,8 +180,10 @@ def test_cli_compare_fails_when_runs_raise(monkeypatch, tmp_path, capsys):
 def test_method_vocabulary_round_trip():
     for label in C.METHOD_SPECS:
         method, variant = C.method_variant(label)
-        assert C.parse_variant(variant)[0] == method
-        assert C.label_of(variant) == label and C.label_of(label) == label
+        text = f"{method}:{variant}" if variant else method
+        assert C.parse_variant(text)[0] == method
+        assert C.label_of(text) == label and C.label_of(label) == label
+    assert C.method_variant("standard-none") == ("standard", "scaling=none")
     assert C.parse_variant("standard:scaling=thesis,precision=float32") == (
         "standard", {"scaling": "thesis", "precision": "float32"})
     with pytest.raises(ValueError, match="key=value"):
@@ -192,4 +194,3 @@ def test_method_vocabulary_round_trip():
 
     args = build_parser().parse_args(["compare", "--quick", "--methods", "standard:scaling=thesis", "two-step"])
     assert args.methods == ["standard-thesis", "two-step"]
-

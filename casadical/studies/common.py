@@ -56,9 +56,11 @@ class MethodSpec:
 
     @property
     def variant(self) -> str:
-        """The method vocabulary's ``METHOD:key=value[,key=value]`` form (``METHOD`` without options)."""
+        """Canonical variant text of the method vocabulary (:mod:`casadical.solvers.spec`; '' for defaults)."""
+        from ..solvers.spec import parse_method_spec
+
         opts = ",".join(f"{k}={v}" for k, v in self.options.items())
-        return f"{self.method}:{opts}" if opts else self.method
+        return parse_method_spec(f"{self.method}:{opts}" if opts else self.method).variant
 
 
 #: the methods compared in sec. 5.1 and 5.2

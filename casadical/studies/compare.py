@@ -114,44 +114,52 @@ _NOT_VARIANT = ("print_level",)
 
 
 def method_variant(label: str) -> tuple[str, str]:
-    """(calibrate method, variant ``METHOD:key=value[,key=value]``) of a study label, e.g.
-    ``'standard-none'`` → ``('standard', 'standard:scaling=none')``; a label without options → ``(m, m)``."""
+    """(calibrate method, canonical variant text) of a study label in the method vocabulary of
+    :mod:`casadical.solvers.spec`: ``'standard-none'`` → ``('standard', 'scaling=none')``; ``''`` for defaults."""
+    try:
+        spec = _spec(label)
+    except ValueError:   # an option the vocabulary rejects: the run records the solver's error; keep the text
+        method, opts = METHOD_SPECS[label]
+        return method, ",".join(f"{k}={v}" for k, v in opts.items() if k not in _NOT_VARIANT)
+    return spec.method, spec.variant
+
+
+def _spec(label: str):
+    from ..solvers.spec import parse_method_spec
+
     method, opts = METHOD_SPECS[label]
     kv = ",".join(f"{k}={v}" for k, v in opts.items() if k not in _NOT_VARIANT)
-    return method, (f"{method}:{kv}" if kv else method)
+    return parse_method_spec(f"{method}:{kv}" if kv else method)
 
 
-def parse_variant(text: str) -> tuple[str, dict[str, str]]:
-    """``'METHOD:key=value[,key=value]'`` → ``(METHOD, {key: value})`` (the method vocabulary).
+def parse_variant(text: str) -> tuple[str, dict]:
+    """``'METHOD:key=value[,key=value]'`` → ``(METHOD, options)`` (:func:`casadical.solvers.spec.parse_method_spec`).
 
     Raises
     ------
     ValueError
-        On a malformed option (``key=value`` expected), naming the text.
+        On an unknown method, key or value, naming the text and what is accepted.
     """
-    method, _, rest = str(text).strip().partition(":")
-    opts: dict[str, str] = {}
-    for item in filter(None, (p.strip() for p in rest.split(","))):
-        key, eq, value = item.partition("=")
-        if not eq or not key.strip() or not value.strip():
-            raise ValueError(f"method variant {text!r}: option {item!r} is not key=value "
-                             "(form: METHOD:key=value[,key=value], e.g. standard:scaling=thesis)")
-        opts[key.strip()] = value.strip()
-    if not method:
-        raise ValueError(f"method variant {text!r} has no method name")
-    return method, opts
+    from ..solvers.spec import parse_method_spec
+
+    spec = parse_method_spec(text)
+    return spec.method, dict(spec.options)
 
 
 def label_of(name: str) -> str:
-    """The study label for a label or a variant string (``standard:scaling=none`` → ``standard-none``)."""
+    """The study label for a label or a method text (``standard:scaling=none`` → ``standard-none``)."""
     if name in METHOD_SPECS:
         return name
-    method, opts = parse_variant(name)
-    for label, (m, o) in METHOD_SPECS.items():
-        if m == method and {k: str(v) for k, v in o.items() if k not in _NOT_VARIANT} == opts:
+    from ..solvers.spec import parse_method_spec
+
+    want = parse_method_spec(name)
+    for label in METHOD_SPECS:
+        spec = _spec(label)
+        if spec.method == want.method and spec.options == want.options:
             return label
-    raise ValueError(f"unknown method {name!r}; choose a label ({', '.join(METHOD_SPECS)}) or its variant "
-                     f"({', '.join(method_variant(k)[1] for k in METHOD_SPECS)})")
+    raise ValueError(f"unknown method {name!r} for the comparison; choose a label ({', '.join(METHOD_SPECS)}) or "
+                     f"its method text ({', '.join(_spec(k).label for k in METHOD_SPECS)})")
+
 
 #: methods started from the true parameters to find the reference optimum
 REFERENCE_METHODS: tuple[str, ...] = ("varpro-gp", "scipy-lm")
@@ -185,7 +193,8 @@ COLUMN_DOC: dict[str, str] = {
     "data_seed": "seed of the simulated data set (joint angles, then noise)",
     "label": "study label of the method (the --methods name)",
     "method": "calibrate method (two-step, standard, varpro, ipopt, scipy-lm)",
-    "variant": "method and options in the method vocabulary METHOD:key=value[,key=value]",
+    "variant": "the method's options in the method vocabulary (key=value,...; empty for the defaults); "
+               "method:variant names the method in the reports",
     "outcome": "global optimum | other converged point (success flag, not the global optimum) | not converged | "
                "error",
     "minimum": "distinct converged end point within the data set: 0 = global optimum, 1, 2, ... others by "

@@ -225,8 +225,8 @@ def _methods(df: pd.DataFrame, design: Design | None) -> list[str]:
 
 
 def _variants(df: pd.DataFrame) -> dict[str, str]:
-    """label → variant (the method vocabulary) for table rows."""
-    return dict(zip(df.label, df.variant))
+    """label → ``method[:variant]`` (the method vocabulary) for table rows."""
+    return {lab: f"{m}:{v}" if v else m for lab, m, v in zip(df.label, df.method, df.variant.fillna(""))}
 
 
 def _level_labels(j: pd.DataFrame) -> dict[int, str]:
@@ -250,7 +250,7 @@ def _header(df: pd.DataFrame, design: Design | None, methods: list[str]) -> list
     if design is not None:
         out += [design.describe() + ".", ""]
     out += [f"* {len(df)} runs ({df.groupby(['robot', 'noise_mm', 'n_poses', 'replicate']).ngroups} data sets, "
-            f"{len(methods)} methods; method column = `METHOD:key=value` variant).",
+            f"{len(methods)} methods, named `METHOD[:key=value]` as in `casadical calibrate --method`).",
             "* True robots: " + "; ".join(f"`{r}` — {ROBOTS[r][2]}" for r in pd.unique(df.robot) if r in ROBOTS)
             + f" (perturbation: rotations N(0, {TRUE_PERTURBATION['rot_deg']}°), translations "
               f"N(0, {TRUE_PERTURBATION['trans_mm']} mm), fixed seeds).",
@@ -519,7 +519,7 @@ def load_results(out_dir: str | os.PathLike) -> pd.DataFrame:
     out = Path(out_dir)
     df = pd.read_csv(out / "solver_comparison.csv", keep_default_na=False,
                      na_values=["", "nan", "NaN"], dtype={"error": str, "message": str, "status": str})
-    for c in ("error", "message", "ref_method"):
+    for c in ("error", "message", "ref_method", "variant"):
         df[c] = df[c].fillna("").astype(str)
     tim = out / "solver_comparison_timings.csv"
     if tim.exists():
