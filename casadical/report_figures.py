@@ -51,7 +51,7 @@ def _runs(residuals: pd.DataFrame, start: pd.DataFrame) -> list[tuple[str, pd.Da
 
 def _position_error(path: Path, residuals: pd.DataFrame, start: pd.DataFrame) -> None:
     sets = [s for s in ("calibration", "validation") if len(start) and (start["set"] == s).any()]
-    fig = _figure(11, 3.2 * len(sets))
+    fig = _figure(11, 0.6 + 3.4 * len(sets))
     axes = fig.subplots(len(sets), 1, squeeze=False)[:, 0]
     for ax, s in zip(axes, sets):
         for label, df in _runs(residuals, start):
@@ -67,8 +67,8 @@ def _position_error(path: Path, residuals: pd.DataFrame, start: pd.DataFrame) ->
                 if e.size <= 40:
                     ax.set_xticks(np.arange(e.size), [str(p) for p in d["pose"]], fontsize=7)
         ax.set_yscale("log")
-        ax.set_ylabel("position error ‖measured − predicted‖ (mm)")
-        ax.set_title(f"{s} set")
+        ax.set_ylabel("‖measured − predicted‖ (mm)")
+        ax.set_title(f"position error per pose, {s} set")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.savefig(path, dpi=110)

@@ -433,3 +433,19 @@ def test_readme_c_example_compiles(tmp_path):
     kin = cc.Kinematics(model)
     q = np.radians([[10, 20, 30, 40, 50, 60]])
     np.testing.assert_allclose(xyz, kin.positions(model.eta_nominal, q)[0], atol=1e-9)
+
+
+def test_design_names_poses_by_label(tmp_path, capsys):
+    df = pd.read_csv(VAL)
+    labels = [f"V{i:02d}" for i in range(1, len(df) + 1)]
+    if "pose" in df:
+        df["pose"] = labels
+    else:
+        df.insert(0, "pose", labels)
+    f = tmp_path / "cand.csv"
+    df.to_csv(f, index=False)
+    assert main(["design", MODEL, str(f), "-k", "12", "--out", str(tmp_path / "chosen.csv")]) == 0
+    line = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("chosen poses: "))
+    chosen = line[len("chosen poses: "):].split(", ")
+    assert len(chosen) == 12 and set(chosen) <= set(labels)
+    assert sorted(pd.read_csv(tmp_path / "chosen.csv")["pose"]) == sorted(chosen)

@@ -108,8 +108,8 @@ def cmd_design(args: argparse.Namespace) -> int:
     print(f"log det of the column-normalised information matrix: {res.logdet:.6g} "
           f"(relaxation bound {res.logdet_relaxation:.6g}, after rounding {res.logdet_rounded:.6g}); "
           f"D-efficiency ≥ {res.efficiency:.4f}")
-    print("poses (candidate file rows, 1 = first data row): "
-          + ", ".join(str(int(i) + 1) for i in res.indices))
+    # named by their pose label (1, 2, ... in file order without a pose column), as in every other output
+    print("chosen poses: " + ", ".join(str(cand.pose[int(i)]) for i in res.indices))
     if args.out:
         with atomic_file(args.out, [args.model, args.candidates]) as tmp, open(tmp, "w", newline="") as fh:
             w = csv.writer(fh)
