@@ -46,7 +46,7 @@ from .model import RobotModel
 if TYPE_CHECKING:  # pragma: no cover
     from .kinematics import Kinematics
 
-__all__ = ["NULL_RTOL", "observability_indices", "Direction", "unidentifiable_directions",
+__all__ = ["NULL_RTOL", "numerical_rank", "dependent_parameters", "observability_indices", "Direction", "unidentifiable_directions",
            "StructuralRank", "structural_rank", "random_near_nominal", "IdentifiabilityReport",
            "identifiability_report", "OBSERVABILITY_INDEX_INFO"]
 
@@ -257,12 +257,48 @@ class StructuralRank:
     verdict: str = ""
 
 
-def _rank(J: np.ndarray, rtol: float) -> int:
+def numerical_rank(J: np.ndarray, rtol: float = NULL_RTOL) -> int:
+    """Numerical rank of J: singular values of the column-normalised J above ``rtol``·σmax.
+
+    The one rank definition of casadical: ``casadical identifiability``,
+    the automatic fixing in :func:`casadical.solvers.prepare` and the
+    ``rank`` of every result use it with the same default tolerance.
+    """
+    J = np.asarray(J, float)
+    if J.size == 0:
+        return 0
     A = J * column_norm_scaling(J)
     s = np.linalg.svd(A, compute_uv=False)
-    if s.size == 0 or s[0] == 0:
+    if s.size == 0 or not s[0] > 0:
         return 0
     return int(np.sum(s > rtol * s[0]))
+
+
+_rank = numerical_rank
+
+
+def dependent_parameters(J: np.ndarray, names: Sequence[str], rtol: float = NULL_RTOL) -> list[str]:
+    """Distinct parameters whose fixing removes J's null space: one per null direction.
+
+    The null basis of the column-normalised J is pivoted (QR with column
+    pivoting of its transpose); the pivots are the parameters that carry
+    the largest weights in the null space, each a different one.
+    """
+    import scipy.linalg
+
+    J = np.asarray(J, float)
+    A = J * column_norm_scaling(J)
+    _, s, Vt = np.linalg.svd(A, full_matrices=A.shape[0] < A.shape[1])  # full V only when wide
+    N = J.shape[1]
+    sv = np.zeros(N)
+    sv[:min(s.size, N)] = s[:N]
+    smax = sv[0] if sv.size else 0.0
+    null = [k for k in range(N) if not (smax > 0 and sv[k] > rtol * smax)]
+    if not null:
+        return []
+    V = Vt[null].T
+    _, _, piv = scipy.linalg.qr(V.T, pivoting=True)
+    return [names[int(i)] for i in sorted(piv[:len(null)])]
 
 
 def structural_rank(kin: "Kinematics", model: RobotModel, Q: np.ndarray, eta: np.ndarray | None = None,

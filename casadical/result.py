@@ -21,6 +21,8 @@ class Status:
     DIVERGED = "diverged"
     NONFINITE = "diverged: non-finite values"
     FAILED = "failed"
+    UNDERDETERMINED = "underdetermined"
+    STALLED = "not converged: stalled"
 
 
 @dataclass
@@ -61,6 +63,16 @@ class CalibrationResult:
         first access (it costs more than a small calibration itself).
     fixed : list of str
         Parameters held at nominal (unidentifiable or tool orientation).
+    n_free : int
+        Parameters the solver identified.
+    dof : int
+        Degrees of freedom: position equations (3 per pose) minus ``n_free``.
+    redundancy : float
+        Equations per free parameter (3M / n_free).
+    rank : int
+        Numerical rank of the free parameters' J at the solution, with the
+        definition and tolerance of ``casadical identifiability``
+        (:func:`casadical.identifiability.numerical_rank`); computed on first access.
     warnings : list of str
     options : dict
     extra : dict
@@ -102,6 +114,10 @@ class CalibrationResult:
     conditioning_fn: Callable[[], dict] | None = field(default=None, repr=False)
     fixed: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    n_free: int = 0
+    dof: int = 0
+    redundancy: float = float("nan")
+    rank_fn: Callable[[], int] | None = field(default=None, repr=False)
     options: dict[str, Any] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
     units: list[str] = field(default_factory=list)
@@ -113,6 +129,19 @@ class CalibrationResult:
 
     _cond: dict | None = field(default=None, repr=False, init=False)
     _unc: Any = field(default=None, repr=False, init=False)
+    _rank: int | None = field(default=None, repr=False, init=False)
+
+    @property
+    def rank(self) -> int:
+        if self._rank is None:
+            self._rank = int(self.rank_fn()) if self.rank_fn is not None else 0
+            self.rank_fn = None
+        return self._rank
+
+    @rank.setter
+    def rank(self, value: int) -> None:
+        self._rank = int(value)
+        self.rank_fn = None
 
     @property
     def conditioning(self) -> dict[str, float]:

@@ -21,7 +21,7 @@ from ..data import Measurements
 from ..model import RobotModel
 from ..result import CalibrationResult
 from ..threads import single_thread
-from .common import Options, Prepared, prepare
+from .common import Options, Prepared, prepare, underdetermined_result
 from .robust import irls, normalize_loss
 from .rows import estimate_joint_sigmas, fit_statistics
 from .ipopt import solve_ipopt
@@ -71,6 +71,9 @@ def solve_prepared(prep: Prepared, method: str = "two-step", opts: Options | Non
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     opts = opts or Options()
     loss = normalize_loss(loss)
+    res = underdetermined_result(prep, method)
+    if res is not None:  # the poses cannot determine the parameters: nothing is solved
+        return res
     with single_thread():  # BLAS threads cost more than they gain on these matrices (casadical.threads)
         if prep.rows is not None and prep.rows.needs_estimate:
             estimate_joint_sigmas(prep, lambda p: _solve_one(p, "two-step", opts), robust=loss != "linear")

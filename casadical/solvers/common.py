@@ -12,17 +12,21 @@ import scipy.linalg as sla
 
 from ..conditioning import calibration_matrices, condition_numbers
 from ..data import Measurements
-from ..identifiability import structural_rank
+from ..identifiability import NULL_RTOL, structural_rank
 from ..kinematics import Kinematics
 from ..model import RobotModel
 from ..result import CalibrationResult, Status
 from .rows import Rows, build_rows, decide_orientation, rows_active, weighted_residual
 
-__all__ = ["Options", "Prepared", "prepare", "min_norm_lstsq", "finish", "result_uncertainty", "is_diverged",
-           "nielsen_update", "RANK_RTOL", "separable_pieces", "project_out"]
+__all__ = ["Options", "Prepared", "prepare", "random_configurations", "model_unidentifiable",
+           "length_scale", "rank_at", "underdetermined_result", "check_options", "residual_floor",
+           "step_scales", "optimality", "optimality_gram", "stop_test", "verify_optimality", "min_norm_lstsq", "finish", "result_uncertainty",
+           "is_diverged", "nielsen_update",
+           "RANK_RTOL", "separable_pieces", "project_out"]
 
-#: relative singular-value tolerance (of the column-normalised J) for rank decisions
-RANK_RTOL = 1e-9
+#: relative singular-value tolerance (of the column-normalised J) for rank decisions: the same as
+#: ``casadical identifiability`` (one definition, :func:`casadical.identifiability.numerical_rank`)
+RANK_RTOL = NULL_RTOL
 #: above this many poses, conditioning at the solution comes from the Gram matrices (streaming.gram_conditioning)
 DENSE_POSES = 20_000
 #: at most this many poses (a fixed random subset) are used for rank decisions
@@ -33,29 +37,63 @@ RANK_POSES = 2000
 class Options:
     """Stopping and safety settings common to all solvers.
 
+    Every stopping threshold sits at least 100× above the rounding level of
+    its quantity, and none mixes units, so that a run stops at the same
+    iteration on every machine and a huge start value cannot fake convergence.
+    A run is reported as converged only when first-order optimality holds
+    (``gtol``), or the residual is at rounding level (exact data).
+
     Attributes
     ----------
     max_iter : int
         Iteration limit.
     xtol : float
-        Stop when ‖Δx‖ ≤ xtol·(xtol + ‖x‖).
+        Step test ‖Δx ⊘ s‖ ≤ xtol with s = 1 rad for rotations and the data's
+        length scale L (RMS distance of the measured points from the origin)
+        for translations: unit-consistent and independent of ‖x‖.
     ftol : float
-        Stop when the relative cost decrease is ≤ ftol (and the step was accepted).
+        Relative cost decrease of an accepted step ≤ ftol.
     gtol : float
-        Stop when ‖Jᵀe‖∞ ≤ gtol (LM-type solvers).
+        First-order optimality ‖P_J e‖ / ‖e‖ ≤ gtol stops as converged: the
+        cosine between the residual and the Jacobian's range (independent of
+        any column scaling; the remaining Gauss–Newton step is about
+        gtol·√dof standard errors, and would lower the cost by a fraction gtol²).
+    otol : float
+        A step or cost test counts as convergence only if the optimality is
+        ≤ otol too (or the residual is at rounding level); a tiny step
+        without it is reported as a stall, never as success.
     blowup : float
         Declare divergence when cost > blowup·max(cost₀, 1).
     fix_unidentifiable : bool
-        Fix structurally unidentifiable parameters at nominal (with a warning);
-        if False they stay free and the minimum-norm step is used.
+        Fix parameters unidentifiable for the model itself (rank at random
+        joint configurations) at nominal (with a warning); if False they stay
+        free and the minimum-norm step is used.
     """
 
     max_iter: int = 100
-    xtol: float = 1e-10
-    ftol: float = 1e-14
-    gtol: float = 1e-10
+    xtol: float = 1e-9
+    ftol: float = 1e-12
+    gtol: float = 1e-8
+    otol: float = 1e-4
     blowup: float = 1e8
     fix_unidentifiable: bool = True
+
+    def __post_init__(self) -> None:
+        check_options(self)
+
+
+def check_options(o: "Options") -> None:
+    """Refuse option values that cannot mean anything (NaN, negative, a zero iteration limit...)."""
+    import math
+
+    if isinstance(o.max_iter, bool) or not isinstance(o.max_iter, (int, np.integer)) or o.max_iter < 1:
+        raise ValueError(f"max_iter must be a whole number ≥ 1, got {o.max_iter!r}")
+    for name in ("xtol", "ftol", "gtol", "otol"):
+        v = getattr(o, name)
+        if not isinstance(v, (int, float, np.floating)) or not math.isfinite(v) or not 0 <= v < 1:
+            raise ValueError(f"{name} must be a finite number in [0, 1), got {v!r}")
+    if not isinstance(o.blowup, (int, float, np.floating)) or not o.blowup > 0 or not math.isfinite(o.blowup):
+        raise ValueError(f"blowup must be a finite number > 0, got {o.blowup!r}")
 
 
 @dataclass
@@ -138,6 +176,70 @@ def orientation_only(model: RobotModel) -> list[str]:
             if i > last_t and e.kind == "R" and e.is_identified and not e.is_active]
 
 
+def random_configurations(model: RobotModel, Q: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
+    """``n`` random joint configurations within the joints' ranges (internal units).
+
+    Revolute joints: uniform in their limits when the model has them
+    (``model.joint_limits``, e.g. from a URDF), else in [−π, π]. Prismatic
+    joints: their limits, else the span of the given ``Q`` widened by 100 mm.
+    """
+    rng = np.random.default_rng(seed)
+    limits = getattr(model, "joint_limits", None) or [None] * model.n_joints
+    out = np.empty((n, model.n_joints))
+    for j, e in enumerate(model.joints):
+        lim = limits[j] if j < len(limits) else None
+        if lim is not None and np.all(np.isfinite(lim)) and lim[1] > lim[0]:
+            lo, hi = float(lim[0]), float(lim[1])
+        elif e.kind == "R":
+            lo, hi = -np.pi, np.pi
+        else:
+            lo, hi = (float(Q[:, j].min()) - 100.0, float(Q[:, j].max()) + 100.0) if len(Q) else (-100.0, 100.0)
+        out[:, j] = rng.uniform(lo, hi, n)
+    return out
+
+
+def model_unidentifiable(model: RobotModel, Q: np.ndarray, known: set[str], seed: int = 0) -> list[str]:
+    """Parameters unidentifiable for the *model itself*: rank at random in-range configurations.
+
+    J is evaluated at random joint configurations (at least 2N/3 + 20 of
+    them) and random parameters near the model's values; parameters along
+    its null directions (one distinct parameter per direction, see
+    :func:`casadical.identifiability.dependent_parameters`) are returned.
+    The user's poses play no part: a deficiency of theirs is reported as
+    underdetermined data, never fixed silently.
+    """
+    from ..identifiability import dependent_parameters, random_near_nominal
+
+    out: list[str] = []
+    for _ in range(3):  # fixing can (rarely) expose a further direction
+        known_now = known | set(out)
+        sub = model.with_known([n for n in model.names if n in known_now]) if known_now else model
+        if sub.n_params == 0:
+            break
+        Qr = random_configurations(model, Q, max(2 * sub.n_params // 3 + 20, 30), seed)
+        eta = random_near_nominal(sub, sub.eta_nominal, seed)
+        _, J = _kinematics(sub).jacobian_batch(eta, Qr)
+        dep = dependent_parameters(J, sub.names, RANK_RTOL)
+        if not dep:
+            break
+        out += dep
+    return out
+
+
+def _orientation_split(model: RobotModel, meas: Measurements, fixed: list[str], use_orientation: bool):
+    """Tool rotations: identified from orientation data (``use_orientation``), or fixed (sec. 2.3.2)."""
+    orient = [n for n in orientation_only(model) if n not in fixed]
+    msgs = []
+    if orient and not use_orientation:
+        why = ("the model's first line says no orientation data" if not model.has_orientation
+               else "the data has no r11..r33 columns" if meas.R is None else "orientation data not used")
+        msgs.append(f"tool rotations {orient} cannot be identified from positions ({why}); "
+                    "kept at nominal (sec. 2.3.2)")
+        fixed = fixed + orient
+        orient = []
+    return fixed, orient, use_orientation, msgs
+
+
 def prepare(model: RobotModel, meas: Measurements, opts: Options, use_orientation: bool | None = None,
             fixed: list[str] | None = None, orientation: str | None = None,
             sigma_pos: float | None = None, sigma_rot: float | None = None) -> Prepared:
@@ -148,8 +250,12 @@ def prepare(model: RobotModel, meas: Measurements, opts: Options, use_orientatio
     parameters) are never part of it; with orientation data they are listed
     in ``extra['orientation_params']`` and identified in a separate small
     standard step (sec. 4.3), without it they stay at nominal (sec. 2.3.2).
-    Structurally unidentifiable parameters are fixed at nominal (with a
-    warning) unless ``opts.fix_unidentifiable`` is False.
+    Parameters unidentifiable for the model itself (rank at random in-range
+    joint configurations, :func:`model_unidentifiable`) are fixed at nominal
+    with a warning unless ``opts.fix_unidentifiable`` is False. If the
+    user's poses then leave the free parameters rank-deficient, or give no
+    degrees of freedom, ``extra['underdetermined']`` says so and every
+    solver returns ``success=False`` with status ``underdetermined: …``.
 
     ``orientation`` ('joint' | 'separate' | 'none'; default joint when the
     model's first line marks orientation as measured and the data has
@@ -159,68 +265,111 @@ def prepare(model: RobotModel, meas: Measurements, opts: Options, use_orientatio
     mode the tool rotations are free parameters of every solver.
     """
     t0 = time.perf_counter()
-    meas.check_model(model)
-    if meas.p is None:
-        raise ValueError(f"{meas.source}: calibration data needs measured positions x, y, z")
+    check_measurements(meas, model)
     msgs: list[str] = []
-    fixed = list(fixed or [])
+    fixed = list(dict.fromkeys(fixed or []))
     fixed_user = list(fixed)
     unknown = set(fixed) - set(model.names)
     if unknown:
         raise ValueError(f"cannot fix {sorted(unknown)}: not parameters of {model.source}")
     mode = decide_orientation(model, meas, "none" if use_orientation is False else orientation)
-    use_orientation = mode != "none"
-    orient = [n for n in orientation_only(model) if n not in fixed]
-    if orient and not use_orientation:
-        why = ("the model's first line says no orientation data" if not model.has_orientation
-               else "the data has no r11..r33 columns" if meas.R is None else "orientation data not used")
-        msgs.append(f"tool rotations {orient} cannot be identified from positions ({why}); "
-                    "kept at nominal (sec. 2.3.2)")
-        fixed += orient
-        orient = []
+    fixed, orient, use_orientation, m = _orientation_split(model, meas, fixed, mode != "none")
+    msgs += m
     Q = meas.q_internal(model)
-    eta0 = model.eta_nominal
-    # rank decisions need only a few hundred poses: use a fixed subsample for large M
-    Qr = Q if len(Q) <= RANK_POSES else Q[np.sort(np.random.default_rng(0).choice(len(Q), RANK_POSES, replace=False))]
     not_pos = set(fixed) | set(orient)
-    sub = model.with_known([n for n in model.names if n in not_pos]) if not_pos else model
-    # rank at the start and at random points near it: structural deficiency vs a singular start
-    sr = structural_rank(_kinematics(sub), sub, Qr, rtol=RANK_RTOL)
-    dep = [d.terms[0][0] for d in sr.directions_structural]  # each direction's own leading parameter
+    dep = model_unidentifiable(model, Q, not_pos)
     if dep:
-        descr = "; ".join(d.text for d in sr.directions_structural)
         if opts.fix_unidentifiable:
             fixed += dep
             not_pos |= set(dep)
-            msg = (f"unidentifiable from this data and model: {dep} (null directions: {descr}); "
-                   f"fixed at nominal (rank tolerance {RANK_RTOL:g} of the column-normalised J)")
+            msg = (f"unidentifiable for this model at any poses: {dep}; fixed at nominal "
+                   f"(rank at random joint configurations, tolerance {RANK_RTOL:g} of the column-normalised J)")
             warnings.warn(msg, stacklevel=3)
         else:
-            msg = f"unidentifiable parameters {dep} left free (minimum-norm steps; null directions: {descr})"
+            msg = f"unidentifiable parameters {dep} left free (minimum-norm steps)"
         msgs.append(msg)
     free = np.array([n not in not_pos for n in model.names])
     free_model = model.with_known([n for n in model.names if n in not_pos]) if not_pos else model
     kin = _kinematics(free_model)
-    singular_start = bool(sr.singular_at_eta)
-    if singular_start:
-        where = "" if dep else f": {'; '.join(d.text for d in sr.directions_at_eta)}"
-        msgs.append(f"singular start: J is rank-deficient at the start point ({sr.rank - sr.rank_at_eta} null "
-                    f"direction(s){where}) but has full rank at random points near it, so the deficiency is the "
-                    "start's, not the model's (e.g. the nominal tool point on the last joint axis); "
-                    "the first step is minimum-norm/damped")
+    # rank decisions need only a few hundred poses: use a fixed subsample for large M
+    idx = (np.arange(len(Q)) if len(Q) <= RANK_POSES
+           else np.sort(np.random.default_rng(0).choice(len(Q), RANK_POSES, replace=False)))
+    extra = {"orientation_params": orient, "rank_index": idx, "length_scale": length_scale(meas.p)}
+    singular_start = False
+    if free_model.n_params:
+        sr = structural_rank(kin, free_model, Q[idx], rtol=RANK_RTOL)
+        singular_start = bool(sr.singular_at_eta)
+        under = underdetermined_message(free_model, meas, sr)
+        if under:
+            extra["underdetermined"] = under
+        elif singular_start:
+            msgs.append(f"singular start: J is rank-deficient at the start point ({sr.rank - sr.rank_at_eta} "
+                        f"null direction(s): {'; '.join(d.text for d in sr.directions_at_eta)}) but has full "
+                        "rank at random points near it, so the deficiency is the start's, not the model's (e.g. "
+                        "the nominal tool point on the last joint axis); the first step is minimum-norm/damped")
+    else:
+        extra["underdetermined"] = ("no free parameters", f"{model.source}: no parameter is left to identify "
+                                    f"(fixed: {fixed}); mark parameters 'i' in the model file")
     Tm = meas.T if use_orientation else None
     rows = build_rows(meas, mode, sigma_pos, sigma_rot)
-    extra = {"orientation_params": orient, "orientation": mode, "fixed_user": fixed_user}
+    extra.update({"orientation": mode, "fixed_user": fixed_user})
     if mode == "joint" and orient:  # tool rotations join every solver's parameters (orientation rows see them)
         free = free | np.isin(model.names, orient)
         free_model = model.with_known([n for n, f in zip(model.names, free) if not f])
         kin = _kinematics(free_model)
-        extra = {"orientation_params": [], "joint_orientation_params": orient, "orientation": mode,
-                 "fixed_user": fixed_user}
+        extra.update({"orientation_params": [], "joint_orientation_params": orient})
     if rows.sigma_note:
         msgs.append(rows.sigma_note)
     return Prepared(model, free_model, kin, Q, meas.p.copy(), meas.p.ravel().copy(), free, fixed, msgs,
-                    eta0, Tm, singular_start, time.perf_counter() - t0, extra=extra, rows=rows)
+                    model.eta_nominal, Tm, singular_start, time.perf_counter() - t0, extra=extra, rows=rows)
+
+
+def check_measurements(meas: Measurements, model: RobotModel) -> None:
+    """Calibration data must match the model and hold finite positions."""
+    meas.check_model(model)
+    if meas.p is None:
+        raise ValueError(f"{meas.source}: calibration data needs measured positions x, y, z")
+    if meas.M == 0:
+        raise ValueError(f"{meas.source}: no poses")
+
+
+def length_scale(P: np.ndarray | None) -> float:
+    """Characteristic length (mm) of the data: RMS distance of the measured points from the origin, ≥ 1 mm."""
+    if P is None or len(P) == 0:
+        return 1.0
+    return max(1.0, float(np.sqrt(np.mean(np.sum(np.asarray(P, float) ** 2, axis=1)))))
+
+
+def underdetermined_message(fm: RobotModel, meas: Measurements, sr) -> tuple[str, str] | None:
+    """(status detail, message) when the poses cannot determine the free parameters, else None."""
+    from ..identifiability import dependent_parameters
+
+    n_free, M = fm.n_params, meas.M
+    rows = 3 * M
+    rank = sr.rank  # best rank at the start and random points near it: a property of the poses
+    if rank >= n_free and rows > n_free:
+        return None
+    more_rank = -(-(n_free - rank) // 3) if rank < n_free else 0
+    more_dof = (n_free - rows) // 3 + 1 if rows <= n_free else 0
+    more = max(more_rank, more_dof, 1)
+    if rows <= n_free:
+        detail = f"{M} pose{'' if M == 1 else 's'} give{'s' if M == 1 else ''} {rows} equations for {n_free} free parameters (dof {rows - n_free})"
+    else:
+        detail = f"the {M} poses give rank {rank} for {n_free} free parameters"
+    fix = ""
+    if rank < n_free:
+        dirs = sr.directions_structural or sr.directions_at_eta
+        names = [d.terms[0][0] for d in dirs][: n_free - rank]
+        try:
+            _, J = _kinematics(fm).jacobian_batch(fm.eta_nominal, meas.q_internal(fm)[:RANK_POSES])
+            names = dependent_parameters(J, fm.names, RANK_RTOL) or names
+        except Exception:  # pragma: no cover - the names above are the fallback
+            pass
+        shown = ", ".join(names[:8]) + (f" and {len(names) - 8} more" if len(names) > 8 else "")
+        fix = f", or fix {len(names)} parameter(s) ({shown})"
+    msg = (f"{meas.source}: underdetermined: {detail}. Measure at least {more} more pose(s) at distinct joint "
+           f"configurations spread over the joint ranges{fix}. Nothing was solved.")
+    return detail, msg
 
 
 def min_norm_lstsq(A: np.ndarray, b: np.ndarray, rtol: float = 1e-12) -> tuple[np.ndarray, int]:
@@ -245,6 +394,107 @@ def nielsen_update(lam: float, nu: float, gain: float, accepted: bool) -> tuple[
     if accepted:
         return lam * max(1.0 / 3.0, 1.0 - (2.0 * min(gain, 1.0) - 1.0) ** 3), 2.0
     return lam * nu, 2.0 * nu
+
+
+#: a residual norm below this many ulps of the data's length scale (per √row) is rounding noise
+RESIDUAL_FLOOR_ULPS = 1e4
+
+
+def residual_floor(prep: Prepared, eps: float | None = None, ulps: float = RESIDUAL_FLOOR_ULPS) -> float:
+    """‖e‖ (mm) at which a residual is rounding noise of precision ``eps``: exact data, nothing left to fit."""
+    L = prep.extra.get("length_scale") or length_scale(prep.P)
+    eps = np.finfo(float).eps if eps is None else eps
+    return ulps * eps * L * np.sqrt(max(prep.y.size, 1))
+
+
+def step_scales(model: RobotModel, prep: Prepared, which: str = "all") -> np.ndarray:
+    """Scale of each parameter for the step test: 1 rad for rotations, L mm for translations."""
+    L = prep.extra.get("length_scale") or length_scale(prep.P)
+    if which == "rot":
+        return np.ones(model.n_rot)
+    is_rot = np.zeros(model.n_params, bool)
+    is_rot[model.rot_index] = True
+    return np.where(is_rot, 1.0, L)
+
+
+def optimality(J: np.ndarray, e: np.ndarray, Je_step: np.ndarray | None = None) -> float:
+    """First-order optimality ‖P_J e‖ / ‖e‖ (0 at a least-squares stationary point, ≤ 1).
+
+    ``Je_step`` = J·Δx of a Gauss–Newton step already computed (then
+    ‖J Δx‖ = ‖P_J e‖ and nothing is factorised).
+    """
+    en = float(np.linalg.norm(e))
+    if not en > 0:
+        return 0.0
+    if Je_step is None:
+        x, _ = min_norm_lstsq(J, e)
+        Je_step = J @ x
+    return min(1.0, float(np.linalg.norm(Je_step)) / en)
+
+
+def optimality_gram(JtJ: np.ndarray, Jte: np.ndarray, dx: np.ndarray, ee: float) -> float:
+    """:func:`optimality` from normal equations: ‖P_J e‖² = (Jᵀe)ᵀ Δx for the Gauss–Newton Δx."""
+    if not ee > 0:
+        return 0.0
+    return min(1.0, float(np.sqrt(max(float(Jte @ dx), 0.0) / ee)))
+
+
+def stop_test(prep: Prepared, opts: Options, it: int, step_scaled: float, dc: float, cost: float,
+              opt: float | None, gtol: float | None = None, ftol: float | None = None,
+              xtol: float | None = None, otol: float | None = None,
+              floor: float | None = None, opt_new=None) -> tuple[str, str] | None:
+    """The shared stopping decision after an accepted step; None to go on.
+
+    ``step_scaled`` = ‖Δx ⊘ s‖ (:func:`step_scales`), ``dc`` the cost decrease
+    of the step, ``cost`` the new cost, ``opt`` the first-order optimality
+    measured at the start of the step (:func:`optimality`). Converged: the
+    optimality test holds, or a step/cost test holds with the residual at
+    rounding level. A tiny step without optimality is a stall (not success).
+    ``opt_new``, a callable giving the optimality at the new point, is
+    called only when a step/cost test holds and ``opt`` (which lags one
+    step behind) does not settle it.
+    """
+    gtol = opts.gtol if gtol is None else gtol
+    ftol = opts.ftol if ftol is None else ftol
+    xtol = opts.xtol if xtol is None else xtol
+    otol = max(opts.otol if otol is None else otol, gtol)
+    at_floor = np.sqrt(max(2.0 * cost, 0.0)) <= (residual_floor(prep) if floor is None else floor)
+    small_step = step_scaled <= xtol
+    small_cost = 0 <= dc <= ftol * max(cost, 1e-300)
+    if opt is not None and opt <= gtol:
+        return Status.CONVERGED_GRAD, (f"first-order optimality ‖P_J e‖/‖e‖ = {opt:.2e} ≤ {gtol:g} "
+                                       f"after {it} iterations")
+    if (small_step or small_cost) and not at_floor and opt_new is not None and not (opt is not None and opt <= otol):
+        opt = opt_new()
+    if (small_step or small_cost) and (at_floor or (opt is not None and opt <= otol)):
+        what = Status.CONVERGED_STEP if small_step else Status.CONVERGED_COST
+        why = (f"residual at rounding level ({np.sqrt(2 * cost):.2e} mm)" if at_floor
+               else f"optimality {opt:.2e}")
+        return what, (f"{'scaled step' if small_step else 'relative cost change'} below tolerance, {why}, "
+                      f"after {it} iterations")
+    if small_step:
+        return Status.STALLED, (f"step ‖Δx‖ = {step_scaled:.2e} (scaled) below tolerance after {it} iterations "
+                                f"but first-order optimality {opt if opt is not None else float('nan'):.2e} "
+                                f"> {otol:g}: not a minimum (a better start, --method varpro, or fewer "
+                                "parameters may help)")
+    return None
+
+
+def verify_optimality(prep: Prepared, eta_free: np.ndarray, status: str, message: str,
+                      opts: Options) -> tuple[str, str, float]:
+    """For external solvers (scipy, Ipopt): a claimed convergence must pass the optimality test."""
+    if not status.startswith("converged") or not np.all(np.isfinite(eta_free)):
+        return status, message, float("nan")
+    if rows_active(prep):
+        from .rows import residual_jacobian
+        e, J = residual_jacobian(prep, eta_free)
+    else:
+        e, J = prep.jacobian(eta_free)
+    opt = optimality(J, e)
+    if opt <= max(opts.otol, opts.gtol) or np.linalg.norm(e) <= residual_floor(prep):
+        return status, message, opt
+    return Status.STALLED, (f"{message}; but first-order optimality ‖P_J e‖/‖e‖ = {opt:.2e} > {opts.otol:g}: "
+                            "stopped short of a minimum"), opt
 
 
 def is_diverged(cost: float, cost0: float, x: np.ndarray, opts: Options) -> str | None:
@@ -292,7 +542,14 @@ def finish(prep: Prepared, method: str, eta_free: np.ndarray, status: str, messa
         cond_fn = lambda: conditioning_at(prep, x, scaling)  # noqa: E731 - computed on first access
     msgs = list(prep.messages)
     full_msg = message if not msgs else message + " | " + " | ".join(msgs)
+    n_free = int(prep.free.sum())
+    rows = 3 * prep.M
+    rank_fn = None
+    if n_free and np.all(np.isfinite(eta_free)):
+        x_r = np.array(eta_free, dtype=float)
+        rank_fn = lambda: rank_at(prep, x_r)  # noqa: E731 - computed on first access
     res = CalibrationResult(
+        n_free=n_free, dof=rows - n_free, redundancy=rows / n_free if n_free else float("nan"), rank_fn=rank_fn,
         method=method, success=success, status=status, message=full_msg, eta=eta_full,
         eta0=prep.eta0_full.copy(), names=list(prep.model.names), cost=cost, iterations=iterations,
         nfev=nfev, njev=njev, history=history, time_s=t_solve,
@@ -335,6 +592,26 @@ def result_uncertainty(prep: Prepared, res: CalibrationResult):
     std[idx] = u.std_error
     return UncertaintyResult(list(prep.model.names), np.asarray(free, bool).copy(), u.sigma2, u.dof, cov, std,
                              corr, u.flagged, u.threshold, u.rank, u.warnings)
+
+
+def rank_at(prep: Prepared, eta_free: np.ndarray) -> int:
+    """Numerical rank of the free parameters' J at ``eta_free`` (the definition of ``casadical identifiability``)."""
+    from ..identifiability import numerical_rank
+
+    idx = prep.extra.get("rank_index")
+    Q = prep.Q if idx is None else prep.Q[idx[idx < len(prep.Q)]]
+    _, J = prep.kin.jacobian_batch(eta_free[: prep.free_model.n_params], Q)
+    return numerical_rank(J, RANK_RTOL)
+
+
+def underdetermined_result(prep: Prepared, method: str) -> CalibrationResult | None:
+    """The result every solver returns, unsolved, when the poses cannot determine the parameters."""
+    under = prep.extra.get("underdetermined")
+    if not under:
+        return None
+    detail, msg = under
+    return finish(prep, method, prep.eta0.copy(), f"{Status.UNDERDETERMINED}: {detail}", msg, 0, [], 0.0,
+                  conditioning=False)
 
 
 def conditioning_at(prep: Prepared, eta_free: np.ndarray, scaling: np.ndarray | None = None) -> dict[str, float]:

@@ -13,7 +13,7 @@ import casadi as ca
 import numpy as np
 
 from ..result import Status
-from .common import Options, Prepared, finish
+from .common import Options, Prepared, finish, verify_optimality
 from .rows import rows_active
 
 __all__ = ["solve_ipopt", "build_ipopt"]
@@ -117,6 +117,7 @@ def solve_ipopt(prep: Prepared, opts: Options, hessian: str = "exact", print_lev
         status, message = Status.MAX_ITER, f"Ipopt: {rs}"
     else:
         status, message = Status.FAILED, f"Ipopt: {rs}"
+    status, message, _ = verify_optimality(prep, eta, status, message, opts)
     it = int(stats.get("iter_count", 0))
     hist = []
     it_stats = stats.get("iterations") or {}

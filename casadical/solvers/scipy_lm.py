@@ -8,7 +8,7 @@ import time
 import numpy as np
 
 from ..result import Status
-from .common import Options, Prepared, finish
+from .common import Options, Prepared, finish, verify_optimality
 from .rows import residual_jacobian, rows_active
 
 __all__ = ["solve_scipy_lm"]
@@ -73,7 +73,11 @@ def solve_scipy_lm(prep: Prepared, opts: Options, x_scale="jac", loss: str = "li
         status, message = Status.MAX_ITER, f"scipy-lm: {sol.message}"
     else:
         status, message = Status.FAILED, f"scipy-lm: {sol.message}"
-    history.append({"iteration": int(sol.nfev), "cost": float(sol.cost), "step_norm": float("nan")})
+    opt = float("nan")
+    if loss == "linear":  # a robust loss has its own optimality; the least-squares one applies to linear only
+        status, message, opt = verify_optimality(prep, eta, status, message, opts)
+    history.append({"iteration": int(sol.nfev), "cost": float(sol.cost), "step_norm": float("nan"),
+                    "optimality": opt})
     njev = int(sol.njev) if sol.njev is not None else 0
     return finish(prep, "scipy-lm", eta, status, message, njev, history, dt, nfev=int(sol.nfev), njev=njev,
                   options={"x_scale": x_scale, "loss": loss}, cost=float(sol.cost) if eta is sol.x else None)

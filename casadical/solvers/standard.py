@@ -15,15 +15,18 @@ least-squares sense, optionally with the columns of J scaled:
 ``'normal'`` forms JᵀJ and solves it by Gaussian elimination with partial
 pivoting, as 1995 codes did. ``precision='float32'`` does that linear algebra
 in single precision, to study the thesis's numerics (residuals and Jacobians
-are still evaluated in double precision). Since single precision cannot
-resolve relative steps below ~10⁻⁶, float32 also raises ``xtol`` and
-``ftol`` to at least 10⁻⁶ — so a float32 run stops earlier than a float64
-one by design, not only because of its arithmetic.
+are still evaluated in double precision). To keep every stopping threshold
+100× above single precision's rounding level (~10⁻⁷), float32 raises
+``xtol`` and ``ftol`` to at least 10⁻⁵, ``gtol`` to 10⁻³, ``otol`` to 10⁻² and
+takes the rounding level of the residual from single precision — so a float32
+run stops earlier than a float64 one by design, not only because of its
+arithmetic.
 
 Every iteration checks the rank of the (scaled) J by SVD; a rank-deficient
 J (e.g. the PUMA's singular nominal start) gets the minimum-norm step.
-The step test ‖Δη‖ ≤ xtol·(1 + ‖η‖) mixes radians and lengths, so it
-depends mildly on the length unit.
+Stopping is shared with the other solvers (:func:`.common.stop_test`): the
+step test scales rotations by 1 rad and translations by the data's length
+scale, and convergence needs first-order optimality.
 """
 
 from __future__ import annotations
@@ -37,7 +40,8 @@ import scipy.linalg as sla
 
 from ..conditioning import column_norm_scaling, thesis_scaling
 from ..result import Status
-from .common import RANK_RTOL, Options, Prepared, finish, is_diverged
+from .common import (Options, Prepared, finish, is_diverged, optimality, residual_floor, step_scales,
+                     stop_test)
 from .rows import residual_jacobian, rows_active
 
 __all__ = ["solve_standard", "SCALINGS", "LINEAR_SOLVERS", "PRECISIONS"]
@@ -46,15 +50,18 @@ SCALINGS = ("none", "thesis", "column-norm", "optimal")
 LINEAR_SOLVERS = ("qr", "normal")
 PRECISIONS = ("float64", "float32")
 
+#: cut-off of singular values (relative to σmax of the scaled J) for the minimum-norm step
+STEP_RCOND = 1e-9
+
 
 def _solve_step(A: np.ndarray, b: np.ndarray, linear_solver: str, dtype) -> tuple[np.ndarray, int, str]:
     """Least-squares A z ≈ b; minimum-norm when A is rank-deficient. Returns (z, rank, how)."""
     A = A.astype(dtype, copy=False)
     b = b.astype(dtype, copy=False)
     s = np.linalg.svd(A, compute_uv=False)
-    rank = int(np.sum(s > RANK_RTOL * s[0])) if s.size else 0
+    rank = int(np.sum(s > STEP_RCOND * s[0])) if s.size else 0
     if rank < A.shape[1]:
-        z = np.linalg.lstsq(A, b, rcond=RANK_RTOL)[0]
+        z = np.linalg.lstsq(A, b, rcond=STEP_RCOND)[0]
         return z.astype(float), rank, "min-norm"
     if linear_solver == "normal":
         N = A.T @ A
@@ -65,7 +72,7 @@ def _solve_step(A: np.ndarray, b: np.ndarray, linear_solver: str, dtype) -> tupl
             if caught:  # Gaussian elimination went ahead on an ill-conditioned JᵀJ, as 1995 codes did
                 return z.astype(float), rank, "normal (ill-conditioned)"
         except (np.linalg.LinAlgError, ValueError):
-            z = np.linalg.lstsq(A, b, rcond=RANK_RTOL)[0]
+            z = np.linalg.lstsq(A, b, rcond=STEP_RCOND)[0]
             return z.astype(float), rank, "min-norm (normal equations singular)"
         return z.astype(float), rank, "normal"
     Qf, Rf = np.linalg.qr(A)
@@ -83,9 +90,10 @@ def solve_standard(prep: Prepared, opts: Options, scaling: str = "none", linear_
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     dtype = np.float32 if precision == "float32" else np.float64
-    xtol, ftol = opts.xtol, opts.ftol
-    if dtype is np.float32:  # single precision cannot resolve steps below ~1e-6 relative
-        xtol, ftol = max(xtol, 1e-6), max(ftol, 1e-6)
+    xtol, ftol, gtol, otol, floor = opts.xtol, opts.ftol, opts.gtol, opts.otol, None
+    if dtype is np.float32:  # single precision: thresholds 100× above its rounding level too
+        xtol, ftol, gtol, otol = max(xtol, 1e-5), max(ftol, 1e-5), max(gtol, 1e-3), max(otol, 1e-2)
+        floor = residual_floor(prep, float(np.finfo(np.float32).eps), ulps=1e2)
     p = prep
     pose_rows = rows_active(prep)
     fm, kin, Q = p.free_model, p.kin, p.Q
@@ -106,6 +114,7 @@ def solve_standard(prep: Prepared, opts: Options, scaling: str = "none", linear_
     status, message = Status.MAX_ITER, f"iteration limit {opts.max_iter} reached"
     it = 0
     last_D = np.ones(fm.n_params)
+    s_scale = step_scales(fm, p)
     for it in range(1, opts.max_iter + 1):
         if scaling == "none":
             D = np.ones(fm.n_params)
@@ -124,6 +133,8 @@ def solve_standard(prep: Prepared, opts: Options, scaling: str = "none", linear_
                 D = D_opt
         last_D = D
         z, rank, how = _solve_step(Je * D, -e, linear_solver, dtype)
+        # optimality at eta, before the step (measured in double precision whatever the solve's precision)
+        opt = optimality(Je, e, None if dtype is np.float32 else (Je * D) @ z)
         d_eta = D * z
         eta_new = eta + d_eta
         if not np.all(np.isfinite(eta_new)):
@@ -135,18 +146,18 @@ def solve_standard(prep: Prepared, opts: Options, scaling: str = "none", linear_
         njev += 1
         cost_new = 0.5 * float(e_new @ e_new)
         step = float(np.linalg.norm(d_eta))
-        history.append({"iteration": it, "cost": cost_new, "step_norm": step, "rank": rank, "solve": how})
+        history.append({"iteration": it, "cost": cost_new, "step_norm": step, "rank": rank, "solve": how,
+                        "optimality": opt})
         bad = is_diverged(cost_new, cost0, eta_new, opts)
         if bad:
             status, message = bad, f"diverged at iteration {it} (cost {cost_new:.3g} from {cost0:.3g})"
             break
         dc = cost - cost_new
         eta, e, Je, cost = eta_new, e_new, Je_new, cost_new
-        if step <= xtol * (1.0 + np.linalg.norm(eta)):
-            status, message = Status.CONVERGED_STEP, f"step ‖Δη‖ = {step:.2e} below tolerance after {it} iterations"
-            break
-        if 0 <= dc <= ftol * max(cost, 1e-300):
-            status, message = Status.CONVERGED_COST, f"relative cost change below tolerance after {it} iterations"
+        stop = stop_test(p, opts, it, float(np.linalg.norm(d_eta / s_scale)), dc, cost, opt, gtol, ftol, xtol,
+                         otol, floor, opt_new=lambda: optimality(Je, e))
+        if stop:
+            status, message = stop
             break
     joint = pose_rows and prep.rows.joint
     extra = {"rows": ("weighted position + orientation" if joint else "weighted position") if pose_rows

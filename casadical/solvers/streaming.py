@@ -31,7 +31,7 @@ import numpy as np
 from ..compile import NativeFunction
 from ..result import Status
 from ..kinematics import _walk
-from .common import Options, Prepared, finish, is_diverged, nielsen_update
+from .common import Options, Prepared, finish, is_diverged, nielsen_update, optimality_gram, stop_test
 
 __all__ = ["GramKernels", "two_step_gram", "varpro_gram", "kernels_for"]
 
@@ -432,8 +432,10 @@ def two_step_gram(prep: Prepared, opts: Options, chunk: int = 4096, workers: int
             if dr is None or not np.all(np.isfinite(dr)):  # no fused step, or QR of a singular JᵀJ
                 dr = _damped_solve(JtJ, Jtr, 1e-10)
             step = float(np.linalg.norm(dr))
-            if step <= opts.xtol * (1.0 + np.linalg.norm(r)):
-                status, message = Status.CONVERGED_STEP, f"step ‖Δr‖ = {step:.2e} below tolerance after {it} iterations"
+            # the shared tests before the step (no cost test: dc < 0); optimality from the normal equations
+            stop = stop_test(prep, opts, it, step, -1.0, cost, optimality_gram(JtJ, Jtr, dr, 2.0 * cost))
+            if stop:
+                status, message = stop
                 history.append({"iteration": it, "cost": cost, "step_norm": step, "phase": "full"})
                 break
             r_new = r + dr
@@ -448,9 +450,11 @@ def two_step_gram(prep: Prepared, opts: Options, chunk: int = 4096, workers: int
                 break
             dc = cost - cost_n
             r, JtJ, Jtr, cost, t, dr = r_new, JtJ_n, Jtr_n, cost_n, t_n, dr_n
-            if 0 <= dc <= opts.ftol * max(cost, 1e-300):  # the dense backend's cost test
-                status, message = Status.CONVERGED_COST, (f"relative cost change {dc / max(cost, 1e-300):.2e} "
-                                                          f"below tolerance after {it} iterations")
+            if dr is None or not np.all(np.isfinite(dr)):
+                dr = _damped_solve(JtJ, Jtr, 1e-10)
+            stop = stop_test(prep, opts, it, step, dc, cost, optimality_gram(JtJ, Jtr, dr, 2.0 * cost))
+            if stop:  # the shared tests after the step (as the dense backend)
+                status, message = stop
                 break
     except np.linalg.LinAlgError as exc:
         status, message = Status.FAILED, f"Gram matrix not positive definite: {exc}"
@@ -493,9 +497,10 @@ def varpro_gram(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", 
         history.append({"iteration": 0, "cost": cost, "step_norm": 0.0})
         dscale = np.zeros(fm.n_rot)
         lam, nu = lam0, 2.0
+        opt = optimality_gram(JtJ, Jtr, _damped_solve(JtJ, Jtr, 1e-10), 2.0 * cost)
         for it in range(1, opts.max_iter + 1):
-            if np.max(np.abs(Jtr), initial=0.0) <= opts.gtol:
-                status, message = Status.CONVERGED_GRAD, "gradient below tolerance"
+            if opt <= opts.gtol:
+                status, message = Status.CONVERGED_GRAD, f"first-order optimality {opt:.2e} ≤ {opts.gtol:g}"
                 it -= 1
                 break
             dscale = np.maximum(dscale, np.diag(JtJ))
@@ -519,17 +524,17 @@ def varpro_gram(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", 
                     break
             step = float(np.linalg.norm(dr))
             if not accepted:
-                status, message = Status.CONVERGED_COST, "no decrease possible along the damped step"
+                status, message = stop_test(prep, opts, it, 0.0, 0.0, cost, opt)
+                message = "no decrease possible along the damped step: " + message
                 break
             dc = cost - cost_new
             r = r_new
             JtJ, Jtr, cost, t, _ = new
             history.append({"iteration": it, "cost": cost, "step_norm": step, "lambda": lam})
-            if step <= opts.xtol * (1.0 + np.linalg.norm(r)):
-                status, message = Status.CONVERGED_STEP, f"step below tolerance after {it} iterations"
-                break
-            if 0 <= dc <= opts.ftol * max(cost, 1e-300):
-                status, message = Status.CONVERGED_COST, f"relative cost change below tolerance after {it} iterations"
+            opt = optimality_gram(JtJ, Jtr, _damped_solve(JtJ, Jtr, 1e-10), 2.0 * cost)
+            stop = stop_test(prep, opts, it, step, dc, cost, opt)
+            if stop:
+                status, message = stop
                 break
             if is_diverged(cost, cost0, r, opts):
                 status, message = Status.DIVERGED, f"diverged at iteration {it}"

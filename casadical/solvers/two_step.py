@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from ..result import Status
-from .common import Options, Prepared, finish, is_diverged, min_norm_lstsq, project_out
+from .common import Options, Prepared, finish, is_diverged, min_norm_lstsq, optimality, project_out, stop_test
 from .rows import gram_fallback_note, separable, stacked_drc
 
 __all__ = ["solve_two_step"]
@@ -65,12 +65,13 @@ def solve_two_step(prep: Prepared, opts: Options, backend: str = "auto", chunk: 
         njev += 1
         Jp = project_out(Dm, sp["Q"])
         dr, rank = min_norm_lstsq(Jp, sp["rho"])
+        opt = optimality(Jp, sp["rho"], Jp @ dr)  # at r, before the step
         r_new = r + dr
         sp_new = separable(prep, r_new)
         nfev += 1
         cost_new = 0.5 * float(sp_new["rho"] @ sp_new["rho"])
-        step = float(np.linalg.norm(dr))
-        history.append({"iteration": it, "cost": cost_new, "step_norm": step, "rank_Jp": rank})
+        step = float(np.linalg.norm(dr))  # rotations only: radians, scale 1
+        history.append({"iteration": it, "cost": cost_new, "step_norm": step, "rank_Jp": rank, "optimality": opt})
         bad = is_diverged(cost_new, cost0, r_new, opts)
         if bad:
             status, message = bad, f"diverged at iteration {it} (cost {cost_new:.3g} from {cost0:.3g})"
@@ -78,11 +79,10 @@ def solve_two_step(prep: Prepared, opts: Options, backend: str = "auto", chunk: 
         r, sp = r_new, sp_new
         dc = cost - cost_new
         cost = cost_new
-        if step <= opts.xtol * (1.0 + np.linalg.norm(r)):
-            status, message = Status.CONVERGED_STEP, f"step ‖Δr‖ = {step:.2e} below tolerance after {it} iterations"
-            break
-        if abs(dc) <= opts.ftol * max(cost, 1e-300) and dc >= 0:
-            status, message = Status.CONVERGED_COST, f"relative cost change {abs(dc) / max(cost, 1e-300):.2e} below tolerance after {it} iterations"
+        stop = stop_test(prep, opts, it, step, dc, cost, opt,
+                         opt_new=lambda: optimality(project_out(stacked_drc(prep, r, sp), sp["Q"]), sp["rho"]))
+        if stop:
+            status, message = stop
             break
     eta = fm.join(r, sp["t"])
     res = finish(prep, "two-step", eta, status, message, it, history, time.perf_counter() - t0,

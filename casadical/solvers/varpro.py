@@ -21,7 +21,8 @@ import numpy as np
 import scipy.linalg as sla
 
 from ..result import Status
-from .common import Options, Prepared, finish, is_diverged, nielsen_update, project_out, separable_pieces
+from .common import (Options, Prepared, finish, is_diverged, nielsen_update, optimality, project_out,
+                     separable_pieces, stop_test)
 from .rows import gram_fallback_note, separable, stacked_drc
 
 __all__ = ["solve_varpro", "golub_pereyra_jacobian", "kaufman_jacobian"]
@@ -117,10 +118,10 @@ def solve_varpro(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra",
     nu = 2.0
     status, message = Status.MAX_ITER, f"iteration limit {opts.max_iter} reached"
     it = 0
+    opt = optimality(J, sp["rho"])  # LM steps are damped: the optimality needs its own factorisation
     for it in range(1, opts.max_iter + 1):
-        g = J.T @ sp["rho"]
-        if np.max(np.abs(g), initial=0.0) <= opts.gtol:
-            status, message = Status.CONVERGED_GRAD, f"gradient ‖Jᵀρ‖∞ = {np.max(np.abs(g)):.2e} below tolerance"
+        if opt <= opts.gtol:
+            status, message = Status.CONVERGED_GRAD, f"first-order optimality ‖P_J ρ‖/‖ρ‖ = {opt:.2e} ≤ {opts.gtol:g}"
             it -= 1
             break
         dscale = np.maximum(dscale, np.sum(J * J, axis=0))
@@ -153,9 +154,9 @@ def solve_varpro(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra",
         step = float(np.linalg.norm(dr))
         history.append({"iteration": it, "cost": cost_new if accepted else cost, "step_norm": step,
                         "lambda": float(lam), "accepted": accepted})
-        if not accepted:
-            status, message = Status.CONVERGED_COST if cost <= cost0 else Status.FAILED, \
-                "no decrease possible along the damped step (local minimum to working precision)"
+        if not accepted:  # converged only if nothing is left to fit (rounding level), else a stall
+            status, message = stop_test(prep, opts, it, 0.0, 0.0, cost, opt)
+            message = "no decrease possible along the damped step: " + message
             break
         bad = is_diverged(cost_new, cost0, r_new, opts)
         if bad:
@@ -165,11 +166,10 @@ def solve_varpro(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra",
         r, sp, cost = r_new, sp_new, cost_new
         J, _ = jfun(kin, r, Q, y, sp)
         njev += 1
-        if step <= opts.xtol * (1.0 + np.linalg.norm(r)):
-            status, message = Status.CONVERGED_STEP, f"step ‖Δr‖ = {step:.2e} below tolerance after {it} iterations"
-            break
-        if 0 <= dc <= opts.ftol * max(cost, 1e-300):
-            status, message = Status.CONVERGED_COST, f"relative cost change below tolerance after {it} iterations"
+        opt = optimality(J, sp["rho"])
+        stop = stop_test(prep, opts, it, step, dc, cost, opt)
+        if stop:
+            status, message = stop
             break
     eta = fm.join(r, sp["t"])
     res = finish(prep, "varpro", eta, status, message, it, history, time.perf_counter() - t0,
