@@ -404,7 +404,15 @@ def residual_floor(prep: Prepared, eps: float | None = None, ulps: float = RESID
     """‖e‖ (mm) at which a residual is rounding noise of precision ``eps``: exact data, nothing left to fit."""
     L = prep.extra.get("length_scale") or length_scale(prep.P)
     eps = np.finfo(float).eps if eps is None else eps
-    return ulps * eps * L * np.sqrt(max(prep.y.size, 1))
+    scale, n = L, prep.y.size
+    rows = prep.rows
+    if rows is not None and rows_active(prep):  # weighted rows: residuals in units of σ
+        w = rows.pos_w()
+        scale = L * (float(np.max(w)) if w is not None and w.size else 1.0)
+        if rows.joint and rows.sr is not None:
+            scale = max(scale, float(np.max(rows.rot_w())))
+            n *= 2
+    return ulps * eps * scale * np.sqrt(max(n, 1))
 
 
 def step_scales(model: RobotModel, prep: Prepared, which: str = "all") -> np.ndarray:
