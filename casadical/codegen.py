@@ -26,6 +26,7 @@ is post-processed to mark parameters a function does not use with
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import math
 import os
@@ -39,12 +40,15 @@ import casadi as ca
 import numpy as np
 
 from .kinematics import Kinematics
-from .model import RobotModel
+from .model import RobotModel, read_text_file
 
 __all__ = ["CFLAGS", "FUNCTIONS", "ParameterFileError", "sanitize_identifier", "default_prefix",
            "check_prefix", "estimate_column", "read_parameters_csv", "parameter_methods", "codegen_functions",
            "export_c",
            "build_commands", "compile_command", "build_c", "mark_unused_parameters", "c_comment_text"]
+
+#: longest accepted prefix (C identifiers stay well under compilers' and linkers' limits)
+MAX_PREFIX = 64
 
 #: warning and language flags the generated code is guaranteed to compile with
 CFLAGS: tuple[str, ...] = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2")
@@ -103,9 +107,12 @@ def check_prefix(prefix: str) -> str:
         If it is not a C identifier CasADi accepts (letters, digits and single
         underscores, starting with a letter, not ending with ``_``).
     """
+    if not isinstance(prefix, str) or len(prefix) > MAX_PREFIX:
+        raise ValueError(f"--prefix is too long ({len(str(prefix))} characters; at most {MAX_PREFIX}): "
+                         "use a short C identifier such as 'puma560'")
     if (not re.fullmatch(r"[A-Za-z][A-Za-z0-9_]*", prefix or "") or "__" in prefix or prefix.endswith("_")
             or not ca.Function.check_name(prefix)):
-        raise ValueError(f"--prefix {prefix!r} is not a usable C identifier: use letters, digits and single "
+        raise ValueError(f"--prefix {prefix[:40]!r} is not a usable C identifier: use letters, digits and single "
                          f"underscores, starting with a letter and not ending with '_' "
                          f"(e.g. {sanitize_identifier(prefix or 'robot')!r})")
     return prefix
@@ -168,11 +175,10 @@ def _read_rows(path: str | os.PathLike) -> tuple[str, list[list[str]]]:
     if path.is_dir():
         path = path / "parameters.csv"
     src = str(path)
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
+    if not path.exists():
         raise ParameterFileError(f"{src}: parameters file not found "
-                                 "(write one with 'casadical calibrate' or omit --params)") from None
+                                 "(write one with 'casadical calibrate' or omit --params)")
+    text = read_text_file(path, "parameters file", ParameterFileError)
     rows = [r for r in csv.reader(text.splitlines()) if any(c.strip() for c in r)]
     if not rows:
         raise ParameterFileError(f"{src}: the file is empty; expected a header row "
@@ -273,6 +279,8 @@ def read_parameters_csv(path: str | os.PathLike, model: RobotModel | None = None
     ju = index.get("unit")
     expected_unit = {e.name: e.unit for e in model.parameters} if model is not None else {}
     values: dict[str, float] = {}
+    nominal: dict[str, tuple[int, float]] = {}
+    jnom = index.get("nominal")
     first_row: dict[str, int] = {}
     for i, row in zip(line[1:], rows[1:]):
         if len(row) <= max(jv, jn):
@@ -296,6 +304,9 @@ def read_parameters_csv(path: str | os.PathLike, model: RobotModel | None = None
         if not math.isfinite(v):
             raise ParameterFileError(f"{src}: row {i}, column {col!r}: {cell!r} is not finite")
         values[name] = v
+        if jnom is not None and jnom < len(row):
+            with contextlib.suppress(ValueError):
+                nominal[name] = (i, float(row[jnom]))
     if model is None:
         return values
     names = model.names
@@ -310,7 +321,31 @@ def read_parameters_csv(path: str | os.PathLike, model: RobotModel | None = None
         raise ParameterFileError(f"{src}: does not match the model {model.source}: {'; '.join(parts)}. "
                                  "The names must be exactly the model's identified parameters "
                                  "(see 'casadical info MODEL'); use the parameters.csv calibrated with this model")
+    _check_nominal(src, model, nominal, values)
     return model.eta_from_file_units([values[n] for n in names])
+
+
+def _check_nominal(src: str, model: RobotModel, nominal: dict, values: dict) -> None:
+    """The file's ``nominal`` column must be this model's values (or the model is the calibrated one).
+
+    A parameters.csv calibrated on another robot of the same structure would
+    otherwise bake that robot's geometry into the C code silently.
+    """
+    if not nominal:
+        return
+    file_vals = dict(zip(model.names, model.eta_to_file_units(model.eta_nominal)))
+
+    def close(a: float, b: float) -> bool:
+        return abs(a - b) <= 1e-6 * max(1.0, abs(a), abs(b))
+
+    bad = [(n, row, v, file_vals[n]) for n, (row, v) in nominal.items()
+           if n in file_vals and not close(v, file_vals[n]) and not close(values[n], file_vals[n])]
+    if bad:
+        shown = "; ".join(f"{n} (row {row}): {v:g} in the file, {m:g} in the model" for n, row, v, m in bad[:4])
+        raise ParameterFileError(f"{src}: column 'nominal' does not match the model {model.source} for "
+                                 f"{len(bad)} parameter(s): {shown}{' ...' if len(bad) > 4 else ''}. The file "
+                                 "was calibrated from another model (another robot?); use the parameters.csv "
+                                 "calibrated with this model")
 
 
 # ---------------------------------------------------------------------------

@@ -21,11 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .model import RobotModel
+from .model import RobotModel, echo, read_text_file
 
 __all__ = ["Measurements", "DataError", "load_measurements", "write_measurements",
            "ORTHO_WARN", "ORTHO_REJECT"]
 
+#: largest plausible |value| of a cell (degrees, mm): 1000 km; beyond is a typo or a unit mix-up
+MAX_ABS_VALUE = 1e9
 #: max |RᵀR − I| above which a measured rotation loads with a warning
 ORTHO_WARN = 1e-4
 #: max |RᵀR − I| above which a measured rotation is rejected
@@ -72,9 +74,19 @@ class Measurements:
     sigma_rot: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        self.q = np.atleast_2d(np.asarray(self.q, dtype=float))
+        self.q = _finite_array(self.q, "q", self.source)
+        if self.q.ndim == 1:
+            self.q = self.q[None, :]
+        if self.q.ndim != 2:
+            raise ValueError(f"{self.source}: q must be a (M, n) array of joint values, got shape {self.q.shape}")
         if self.p is not None:
-            self.p = np.asarray(self.p, dtype=float).reshape(-1, 3)
+            p = _finite_array(self.p, "p", self.source)
+            M = self.q.shape[0]
+            if p.shape != (M, 3):
+                hint = " (pass p.T: positions are one row per pose)" if p.shape == (3, M) else ""
+                raise ValueError(f"{self.source}: p must have shape (M, 3) = ({M}, 3) to match q {self.q.shape}, "
+                                 f"got {p.shape}{hint}")
+            self.p = p
         if self.pose is None:
             self.pose = np.arange(1, len(self.q) + 1)
 
@@ -117,6 +129,19 @@ class Measurements:
                             pick(self.sigma_pos), pick(self.sigma_rot))
 
 
+def _finite_array(a, name: str, source: str) -> np.ndarray:
+    """``a`` as a float array; TypeError if it is not numeric, ValueError naming the first NaN/inf."""
+    try:
+        arr = np.asarray(a, dtype=float)
+    except (TypeError, ValueError):
+        raise TypeError(f"{source}: {name} must be a numeric array, got {type(a).__name__}") from None
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        where = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise ValueError(f"{source}: {name}{list(where)} is {arr[where]} (NaN/inf): remove the pose or fix the value")
+    return arr
+
+
 def load_measurements(path: str | os.PathLike, model: RobotModel | None = None,
                       require_positions: bool = True, check_rotations: bool | None = None) -> Measurements:
     """Load and validate a measurement CSV.
@@ -142,20 +167,30 @@ def load_measurements(path: str | os.PathLike, model: RobotModel | None = None,
     """
     path = Path(path)
     src = str(path)
+    from .outputs import check_input_file
     from .tabular import read_fast  # large CSVs and Parquet: pyarrow (None → the careful reader below)
+
+    try:  # a FIFO or device is refused before anything opens it
+        check_input_file(path, "measurement file")
+    except FileNotFoundError:
+        raise DataError(f"{src}: measurement file not found") from None
+    except ValueError as exc:
+        raise DataError(str(exc)) from None
     fast = read_fast(path, model, require_positions)
     if fast is not None:
         return fast
-    try:
-        text = path.read_text(encoding="utf-8-sig")  # tolerate a byte-order mark (spreadsheet exports)
-    except FileNotFoundError:
-        raise DataError(f"{src}: measurement file not found") from None
+    # a regular UTF-8 file; a byte-order mark (spreadsheet exports) is dropped
+    text = read_text_file(path, "measurement file", DataError)
     reader = csv.reader(text.splitlines())
     rows, line_of = [], []  # non-blank rows and their row numbers in the file
-    for r in reader:
-        if any(c.strip() for c in r):
-            rows.append(r)
-            line_of.append(reader.line_num)
+    try:
+        for r in reader:
+            if any(c.strip() for c in r):
+                rows.append(r)
+                line_of.append(reader.line_num)
+    except csv.Error as exc:  # e.g. a cell longer than the csv module's field limit
+        raise DataError(f"{src}: row {max(reader.line_num, 1)}: not a readable CSV row ({exc}); "
+                        "expected comma-separated numbers") from None
     if not rows:
         raise DataError(f"{src}: the file is empty; expected a header row 'q1,...,qn,x,y,z' and one row per pose")
     header = [h.strip().lower() for h in rows[0]]
@@ -163,7 +198,7 @@ def load_measurements(path: str | os.PathLike, model: RobotModel | None = None,
     seen: dict[str, int] = {}
     for j, h in enumerate(header):
         if h in seen:
-            raise DataError(f"{src}: row {hrow}: duplicate column header {h!r} (columns {seen[h] + 1} and {j + 1}); "
+            raise DataError(f"{src}: row {hrow}: duplicate column header {echo(h)} (columns {seen[h] + 1} and {j + 1}); "
                             "rename or remove one")
         seen[h] = j
     qcols = []
@@ -176,7 +211,7 @@ def load_measurements(path: str | os.PathLike, model: RobotModel | None = None,
         raise DataError(f"{src}: row {hrow}: joint columns must be q1..qn without gaps; found {stray} "
                         f"but only {qcols or 'none'} in sequence")
     if not qcols:
-        raise DataError(f"{src}: row {hrow}: missing joint columns q1..qn (header is {rows[0]})")
+        raise DataError(f"{src}: row {hrow}: missing joint columns q1..qn (header is {echo(','.join(rows[0]))})")
     if model is not None and len(qcols) != model.n_joints:
         raise DataError(f"{src}: row {hrow}: the file has {len(qcols)} joint columns (q1..q{len(qcols)}) "
                         f"but the model {model.source} has {model.n_joints} joints; "
@@ -205,10 +240,13 @@ def load_measurements(path: str | os.PathLike, model: RobotModel | None = None,
             try:
                 v = float(cell)
             except ValueError:
-                raise DataError(f"{src}: row {i}, column {col!r}: {cell!r} is not a number") from None
+                raise DataError(f"{src}: row {i}, column {col!r}: {echo(cell)} is not a number") from None
             if not math.isfinite(v):
-                raise DataError(f"{src}: row {i}, column {col!r}: {cell!r} is not finite (NaN/inf); "
+                raise DataError(f"{src}: row {i}, column {col!r}: {echo(cell)} is not finite (NaN/inf); "
                                 "remove the pose or fix the value")
+            if abs(v) > MAX_ABS_VALUE:
+                raise DataError(f"{src}: row {i}, column {col!r}: {echo(cell)} is not a plausible value "
+                                f"(|value| > {MAX_ABS_VALUE:g}); the files hold degrees and millimetres")
             arr[k, j] = v
     n = len(qcols)
     q = arr[:, :n]

@@ -23,12 +23,16 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-__all__ = ["Element", "RobotModel", "ModelError", "parse_model", "load_model", "write_model", "format_model"]
+__all__ = ["Element", "RobotModel", "ModelError", "parse_model", "load_model", "write_model", "format_model",
+           "MAX_ABS_VALUE", "read_text_file", "echo"]
 
 _KINDS = {"R": "rotation", "T": "translation"}
 _MODES = {"C": "constant", "A": "active"}
 _STATUS = {"I": "identify", "K": "known"}
 _AXES = ("X", "Y", "Z")
+#: largest plausible |value| in a model file: 1 km translations, 10⁴ degrees (a value beyond is a typo or a
+#: unit mix-up, and would defeat the solvers' stopping tests)
+MAX_ABS_VALUE = {"T": 1e6, "R": 1e4}
 
 
 class ModelError(ValueError):
@@ -317,6 +321,7 @@ def parse_model(text: str, source: str = "<string>") -> RobotModel:
     ModelError
         With file, line and the fix, for every malformed input.
     """
+    text = text[1:] if text.startswith("\ufeff") else text  # byte-order mark of some editors
     lines = [(i + 1, _strip(raw)) for i, raw in enumerate(text.splitlines())]
     content = [(n, s) for n, s in lines if s]
     if not content:
@@ -326,14 +331,14 @@ def parse_model(text: str, source: str = "<string>") -> RobotModel:
     toks = [t for t in re.split(r"[,\s]+", first.rstrip(".")) if t]
     if len(toks) != 6 or any(t.lower() not in ("a", "n") for t in toks):
         raise ModelError(f"{source}:{n0}: the first line must hold six a/n flags "
-                         f"(orientation x,y,z then translation x,y,z), e.g. 'n,n,n,a,a,a'; got {first!r}")
+                         f"(orientation x,y,z then translation x,y,z), e.g. 'n,n,n,a,a,a'; got {echo(first)}")
     flags = tuple(t.lower() == "a" for t in toks)
     if not all(flags[3:]):
         raise ModelError(f"{source}:{n0}: translation measurements must be available "
-                         f"(the last three flags must be 'a'); got {first!r}")
+                         f"(the last three flags must be 'a'); got {echo(first)}")
     if any(flags[:3]) and not all(flags[:3]):
         raise ModelError(f"{source}:{n0}: orientation flags must be all 'a' or all 'n' "
-                         f"(partial orientation data is not supported); got {first!r}")
+                         f"(partial orientation data is not supported); got {echo(first)}")
 
     body = content[1:]
     elements: list[Element] = []
@@ -343,31 +348,36 @@ def parse_model(text: str, source: str = "<string>") -> RobotModel:
         parts = [p.strip().upper() for p in spec.split(",")]
         if len(parts) != 4:
             raise ModelError(f"{source}:{ln}: expected a T-matrix description 'type,C|A,I|K,axis' "
-                             f"(e.g. 'r,c,i,x'), got {spec!r}")
+                             f"(e.g. 'r,c,i,x'), got {echo(spec)}")
         kind, mode, status, axis = parts
         if kind not in _KINDS:
-            raise ModelError(f"{source}:{ln}: unknown T-matrix type {parts[0]!r}: use R (rotation) or T (translation)")
+            raise ModelError(f"{source}:{ln}: unknown T-matrix type {echo(parts[0])}: use R (rotation) or T (translation)")
         if mode not in _MODES:
-            raise ModelError(f"{source}:{ln}: unknown flag {parts[1]!r} in second field: use C (constant) or A (active joint)")
+            raise ModelError(f"{source}:{ln}: unknown flag {echo(parts[1])} in second field: use C (constant) or A (active joint)")
         if status not in _STATUS:
-            raise ModelError(f"{source}:{ln}: unknown flag {parts[2]!r} in third field: use I (identify) or K (known)")
+            raise ModelError(f"{source}:{ln}: unknown flag {echo(parts[2])} in third field: use I (identify) or K (known)")
         if axis not in _AXES:
-            raise ModelError(f"{source}:{ln}: unknown axis {parts[3]!r}: use X, Y or Z")
+            raise ModelError(f"{source}:{ln}: unknown axis {echo(parts[3])}: use X, Y or Z")
         if mode == "A" and status == "I":
-            raise ModelError(f"{source}:{ln}: an active joint cannot be identified ('{spec}'); "
+            raise ModelError(f"{source}:{ln}: an active joint cannot be identified ({echo(spec)}); "
                              "joint values are measured: write it as K, e.g. 'r,a,k,z'")
         if i + 1 >= len(body):
-            raise ModelError(f"{source}:{ln}: the T matrix '{spec}' has no value line after it; "
+            raise ModelError(f"{source}:{ln}: the T matrix {echo(spec)} has no value line after it; "
                              "add its value (degrees or mm) on the next line")
         vln, vtxt = body[i + 1]
         try:
             value = float(vtxt)
         except ValueError:
             hint = " (a value line seems to be missing before it)" if vtxt.count(",") == 3 else ""
-            raise ModelError(f"{source}:{vln}: expected the numeric value of '{spec}' (line {ln}), "
-                             f"got {vtxt!r}{hint}") from None
+            raise ModelError(f"{source}:{vln}: expected the numeric value of {echo(spec)} (line {ln}), "
+                             f"got {echo(vtxt)}{hint}") from None
         if not math.isfinite(value):
-            raise ModelError(f"{source}:{vln}: value {vtxt!r} is not finite")
+            raise ModelError(f"{source}:{vln}: value {echo(vtxt)} is not finite")
+        limit = MAX_ABS_VALUE[kind]
+        if abs(value) > limit:
+            unit = "degrees" if kind == "R" else "mm"
+            raise ModelError(f"{source}:{vln}: {value:g} {unit} is not a plausible {_KINDS[kind]} "
+                             f"(|value| > {limit:g} {unit}); model files are in degrees and millimetres")
         elements.append(Element(kind, mode, status, axis, value, line=ln))
         i += 2
     if not any(e.is_active for e in elements):
@@ -376,14 +386,39 @@ def parse_model(text: str, source: str = "<string>") -> RobotModel:
     return RobotModel(flags, tuple(elements), source)
 
 
-def load_model(path: str | os.PathLike) -> RobotModel:
-    """Read a model file (appendix B.1 format)."""
-    path = Path(path)
+def read_text_file(path: str | os.PathLike, what: str, error=ValueError) -> str:
+    """The UTF-8 text of a regular file (a byte-order mark is dropped); ``error`` names the file otherwise.
+
+    Directories, FIFOs and devices are refused before opening (a FIFO would
+    block); undecodable bytes are reported with their line.
+    """
+    from .outputs import check_input_file
+
+    p = Path(path)
     try:
-        text = path.read_text()
+        check_input_file(p, what)
     except FileNotFoundError:
-        raise ModelError(f"{path}: model file not found") from None
-    return parse_model(text, str(path))
+        raise error(f"{p}: {what} not found") from None
+    except ValueError as exc:
+        raise error(str(exc)) from None
+    data = p.read_bytes()
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise error(f"{p}:{line}: the {what} is not UTF-8 text (byte 0x{data[exc.start]:02x} at offset "
+                    f"{exc.start}); save it as UTF-8 (plain text)") from None
+
+
+def echo(text: str, limit: int = 80) -> str:
+    """``repr`` of user text for a message, cut to about ``limit`` characters."""
+    t = str(text)
+    return repr(t) if len(t) <= limit else repr(t[:limit]) + f"... ({len(t)} characters)"
+
+
+def load_model(path: str | os.PathLike) -> RobotModel:
+    """Read a model file (appendix B.1 format, UTF-8; a byte-order mark is accepted)."""
+    return parse_model(read_text_file(path, "model file", ModelError), str(path))
 
 
 def format_model(model: RobotModel, title: str | None = None) -> str:

@@ -103,12 +103,17 @@ def _is_within(child: Path, parent: Path) -> bool:
         return False
 
 
+def _real(p) -> Path:
+    """Absolute path with symlinks resolved; never raises (a symlink loop stays as it is)."""
+    return Path(os.path.realpath(os.fspath(p)))
+
+
 def _check_not_input(target: Path, inputs: Iterable, what: str) -> None:
-    t = target.resolve()
+    t = _real(target)
     for inp in inputs or ():
         if inp is None or str(inp) == "":
             continue
-        ip = Path(inp).resolve()
+        ip = _real(inp)
         if ip == t or _is_within(ip, t):
             raise OutputError(f"{what} {target} contains the input {inp}; outputs could overwrite it; "
                               "choose another output location")
@@ -380,9 +385,9 @@ def atomic_file(path: str | os.PathLike, inputs: Iterable = (), what: str = "out
 
 
 def _check_not_input_file(target: Path, inputs: Iterable, what: str) -> None:
-    t = target.resolve()
+    t = _real(target)
     for inp in inputs or ():
-        if inp is not None and str(inp) != "" and Path(inp).resolve() == t:
+        if inp is not None and str(inp) != "" and _real(inp) == t:
             raise OutputError(f"{what} {target} is also an input; choose another file name")
 
 

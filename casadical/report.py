@@ -141,6 +141,9 @@ def summary_table(results: list[CalibrationResult], residuals: pd.DataFrame) -> 
             "cond_J_eig": c.get("cond_J_eig", np.nan), "cond_J_scaled_eig": c.get("cond_J_scaled_eig", np.nan),
             "cond_Jp_eig": c.get("cond_Jp_eig", np.nan), "cond_RB_eig": c.get("cond_RB_eig", np.nan),
             "nfev": res.nfev, "njev": res.njev, "time_s": res.time_s,
+            # identifiability of what was solved (rank as in `casadical identifiability`) and warnings
+            "rank": res.rank, "n_free": res.n_free, "dof": res.dof,
+            "redundancy": res.redundancy, "warnings": " | ".join(res.warnings),
         })
     return pd.DataFrame(rows)
 

@@ -11,11 +11,13 @@ import contextlib
 import importlib
 import json
 import sys
+import threading
 import warnings
 
 from .options import OUT_HELP, ConfigError, DefaultsFormatter, add_global_flags, apply_config
 
-__all__ = ["main", "build_parser", "install_signal_handlers", "Terminated", "os_error_message"]
+__all__ = ["main", "build_parser", "install_signal_handlers", "Terminated", "os_error_message",
+           "positive_int", "jobs_int", "fraction", "positive_float"]
 
 #: modules providing subcommands, in the order shown by ``--help``
 COMMAND_MODULES = (
@@ -85,14 +87,77 @@ def _raise_terminated(signum, frame):  # pragma: no cover - exercised in subproc
     raise Terminated(signum)
 
 
-def install_signal_handlers() -> None:
-    """SIGTERM and SIGHUP unwind like Ctrl-C (outputs roll back) instead of killing the process outright."""
+def install_signal_handlers() -> dict:
+    """SIGTERM and SIGHUP unwind like Ctrl-C (outputs roll back) instead of killing the process outright.
+
+    Returns the previous handlers (for :func:`restore_signal_handlers`).
+    """
     import signal
 
+    old = {}
+    if threading.current_thread() is not threading.main_thread():
+        return old
     for name in ("SIGTERM", "SIGHUP"):
         sig = getattr(signal, name, None)
         if sig is not None:
-            signal.signal(sig, _raise_terminated)
+            old[sig] = signal.signal(sig, _raise_terminated)
+    return old
+
+
+def restore_signal_handlers(old: dict) -> None:
+    """Put back what :func:`install_signal_handlers` replaced (``main`` called in-process, e.g. by tests)."""
+    import signal
+
+    for sig, handler in old.items():
+        signal.signal(sig, handler)
+
+
+def positive_int(text: str) -> int:
+    """argparse type: a whole number ≥ 1."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number ≥ 1, got {text[:40]!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {v}")
+    return v
+
+
+def jobs_int(text: str) -> int:
+    """argparse type: worker count, ≥ 1 or -1 (all cores)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number (≥ 1, or -1 for all cores), got {text[:40]!r}") from None
+    if v == 0 or v < -1:
+        raise argparse.ArgumentTypeError(f"must be ≥ 1, or -1 for all cores; got {v}")
+    return v
+
+
+def fraction(text: str) -> float:
+    """argparse type: a finite number strictly between 0 and 1 (relative tolerances)."""
+    import math
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number between 0 and 1, got {text[:40]!r}") from None
+    if not math.isfinite(v) or not 0 < v < 1:
+        raise argparse.ArgumentTypeError(f"must be a finite number with 0 < value < 1, got {text[:40]!r}")
+    return v
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    import math
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text[:40]!r}") from None
+    if not math.isfinite(v) or v <= 0:
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text[:40]!r}")
+    return v
 
 
 #: longest line of an error message echoed to the terminal (input text is cut earlier, to ~80 characters)
@@ -125,9 +190,12 @@ def os_error_message(exc: OSError) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the command line; returns the exit status (0 ok, 1 error, 2 usage, 130 Ctrl-C)."""
-    import os
+    """Run the command line; returns the exit status.
 
+    0 success; 1 an error (one line on stderr) or, with ``--method all``, a
+    failed method; 2 a usage error; 3 a calibration that did not converge or
+    is underdetermined; 70 an internal error; 130 Ctrl-C; 128+N signal N.
+    """
     argv = list(sys.argv[1:] if argv is None else argv)
     ap = build_parser()
     args = ap.parse_args(argv)
@@ -141,16 +209,26 @@ def main(argv: list[str] | None = None) -> int:
             print(f"casadical {args.command}: error: {exc}", file=sys.stderr)
             return 2
         args = ap.parse_args(argv)
-    from ..data import DataError
-    from ..model import ModelError
-    from ..outputs import OutputError
 
     def _show(msg, category, filename, lineno, file=None, line=None):
         print(f"warning: {_one_line(msg)}", file=sys.stderr)
 
-    warnings.showwarning = _show
-    install_signal_handlers()
-    prog = f"casadical {args.command}"
+    old_show, warnings.showwarning = warnings.showwarning, _show
+    old_handlers = install_signal_handlers()
+    try:
+        return _run(args, prog=f"casadical {args.command}")
+    finally:
+        restore_signal_handlers(old_handlers)
+        warnings.showwarning = old_show
+
+
+def _run(args, prog: str) -> int:
+    """Run the command; every error becomes one line on stderr and an exit status."""
+    import os
+
+    from ..data import DataError
+    from ..model import ModelError
+    from ..outputs import OutputError
 
     def fail(msg: str, code: int = 1) -> int:
         with contextlib.suppress(Exception):

@@ -21,6 +21,7 @@ from pathlib import Path
 from ..data import DataError, load_measurements
 from ..kinematics import Kinematics
 from ..model import load_model
+from . import fraction
 from ..outputs import atomic_file, atomic_write_csv, preflight
 
 __all__ = ["register", "cmd_identifiability", "cmd_design"]
@@ -204,7 +205,7 @@ def register(sub) -> None:
                    help="evaluate J at the model's values (default) or at a random point near them "
                         "(rotations σ 1e-2 rad, translations σ 1 mm)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random points (default 0)")
-    p.add_argument("--rtol", type=float, default=None,
+    p.add_argument("--rtol", type=fraction, default=None,
                    help="rank tolerance relative to σmax of the column-normalised J (default 1e-8)")
     _fit_args(p)
     p.set_defaults(func=cmd_identifiability)

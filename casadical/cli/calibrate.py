@@ -8,6 +8,7 @@ Outputs (in ``--out DIR``, default ``casadical_out/calibrate``): ``parameters.cs
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import time
 from pathlib import Path
@@ -23,6 +24,10 @@ from ..solvers.common import _kinematics
 from ..threads import single_thread
 from ..solvers.spec import METHOD_OPTIONS, MethodSpec
 from ..outputs import preflight
+from ..assess import quality_warnings, unit_hints
+from ..result import Status
+from ..solvers.common import finish
+from . import positive_float, positive_int
 from .options import OUT_HELP, default_out
 
 __all__ = ["register", "run_calibration", "calibration_tables", "write_outputs", "calibrated_models", "method_specs"]
@@ -109,13 +114,20 @@ def calibration_tables(model, cal, val, methods: list, method_options: dict | No
         if progress:
             progress(f"calibrating with {spec.label} ...")
         kw = {**(method_options or {}).get(spec.method, {}), **spec.solver_options}
-        res = _solve_one(model, cal, prep, spec, opts, kw, solve_kw, fit, reject, subsets)
+        try:
+            res = _solve_one(model, cal, prep, spec, opts, kw, solve_kw, fit, reject, subsets)
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError, RuntimeError) as exc:
+            # one method's failure never stops the others (--method all): it is a failed result
+            res = finish(prep, spec.method, prep.eta0.copy(), f"{Status.FAILED}: {type(exc).__name__}",
+                         f"{spec.label} raised {type(exc).__name__}: {exc}", 0, [], 0.0, conditioning=False)
+            res.variant = getattr(spec, "variant", "") or ""
         results.append(res)
         if progress:
             progress(f"{res.label}: {res.iterations} iterations, {res.status} ({res.time_s:.2f} s solve)")
     sets = {"calibration": cal, "validation": val}
     sig = {"sigma_pos": fit.get("sigma_pos"), "sigma_rot": fit.get("sigma_rot")}
     residuals = residual_table(results, model, kin, sets, **sig)
+    _attach_warnings(model, cal, kin, results, residuals)
     tables = {
         "parameters": parameters_table(model, results),
         "residuals": residuals,
@@ -126,6 +138,34 @@ def calibration_tables(model, cal, val, methods: list, method_options: dict | No
     }
     uncs = {r.label: r.uncertainty for r in results if r.success and r.uncertainty is not None}
     return results, tables, uncs
+
+
+def _attach_warnings(model, cal, kin, results, residuals) -> None:
+    """Unit hints on the data and quality warnings on each converged result (casadical.assess)."""
+    hints = unit_hints(model, cal, kin)
+    for res in results:
+        r = residuals[residuals["method"] == res.method]
+        if "variant" in r.columns:
+            r = r[r["variant"] == res.variant]
+        errs = {k: r[r["set"] == k]["error_mm"].to_numpy() for k in ("calibration", "validation")}
+        se = None
+        if res.success:
+            with contextlib.suppress(Exception):  # standard errors in file units, NaN where not identified
+                d = res.std_errors
+                se = np.array([d.get(n, np.nan) for n in model.names], float)
+        new = hints + (quality_warnings(res, model, se, errs["calibration"], errs["validation"])
+                       if res.success else [])
+        res.warnings.extend(w for w in new if w not in res.warnings)
+        res.extra["quality_warnings"] = new
+
+
+def _print_warnings(results) -> None:
+    """Each quality warning once, on a line starting ``warning:``, with the methods it concerns."""
+    qw = [r.extra.get("quality_warnings", []) for r in results]
+    for w in dict.fromkeys(w for ws in qw for w in ws):
+        who = [r.label for r, ws in zip(results, qw) if w in ws]
+        prefix = "" if len(who) == len(results) else ", ".join(who) + ": "
+        print(f"warning: {prefix}{w}", file=sys.stderr)
 
 
 def calibrated_models(model, results, model_path: str, data_path: str) -> dict[str, str]:
@@ -262,15 +302,17 @@ def _cmd_calibrate(args) -> int:
         {s.method: _method_options(parse_method_spec(s.method), flags) for s in specs}, opts,
         progress=progress, fit=fit, fixed=args.fixed)
     _print_report(args, model, results, tables)
+    _print_warnings(results)
     args.json_doc = json_summary(tables["summary"], tables["parameters"], __version__)
     failed = [r for r in results if not r.success]
     if failed and not args.allow_failure:
         for r in failed:
-            print(f"casadical calibrate: error: {r.label} did not converge: {r.status}: {r.message}",
-                  file=sys.stderr)
+            what = (r.message.split(" | ")[0] if r.status.startswith(Status.UNDERDETERMINED)
+                    else f"did not converge: {r.status}: {r.message}")
+            print(f"casadical calibrate: error: {r.label}: {what}", file=sys.stderr)
         print(f"casadical calibrate: nothing written to {args.out} (use --allow-failure to write anyway, "
               "or try --method varpro, which is damped, or a better start model)", file=sys.stderr)
-        return 3
+        return 1 if len(results) > 1 else 3
     out = Path(args.out)
     from ..report_figures import report_markdown, write_figures
 
@@ -331,10 +373,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default=default_out("calibrate"), metavar="DIR", help="output folder")
     p.add_argument("--fixed", type=_fixed_list, default=None, metavar="NAME[,NAME...]",
                    help="parameters held at their model values (names as in 'casadical info MODEL')")
-    p.add_argument("--max-iter", type=int, default=_DEFAULTS.max_iter, help="iteration limit")
-    p.add_argument("--xtol", type=float, default=_DEFAULTS.xtol, help="stop when ‖Δx‖ ≤ xtol·(xtol + ‖x‖)")
-    p.add_argument("--ftol", type=float, default=_DEFAULTS.ftol, help="stop when the relative cost decrease ≤ ftol")
-    p.add_argument("--gtol", type=float, default=_DEFAULTS.gtol, help="stop when ‖Jᵀe‖∞ ≤ gtol (LM-type solvers)")
+    p.add_argument("--max-iter", type=positive_int, default=_DEFAULTS.max_iter, help="iteration limit (≥ 1)")
+    p.add_argument("--xtol", type=float, default=_DEFAULTS.xtol,
+                   help="step test: ‖Δx ⊘ s‖ ≤ xtol, s = 1 rad for rotations, the data's length scale for "
+                        "translations (with optimality within --otol)")
+    p.add_argument("--ftol", type=float, default=_DEFAULTS.ftol, help="relative cost decrease test (with --xtol)")
+    p.add_argument("--gtol", type=float, default=_DEFAULTS.gtol,
+                   help="converged when the first-order optimality ‖P_J e‖/‖e‖ ≤ gtol")
     p.add_argument("--scaling", default="none", choices=["none", "thesis", "column-norm", "optimal"],
                    help="column scaling of the standard method")
     p.add_argument("--linear-solver", default="qr", choices=["qr", "normal"], help="standard method's linear solve")
@@ -354,7 +399,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_fit_arguments(p)
     p.add_argument("--loss", default="linear", choices=["linear", "huber", "soft_l1", "soft-l1", "cauchy"],
                    help="robust loss (IRLS in the separable solvers; scipy-lm uses scipy's own)")
-    p.add_argument("--f-scale", type=float, default=None, metavar="F",
+    p.add_argument("--f-scale", type=positive_float, default=None, metavar="F",
                    help="loss scale: σ units when σ is given, mm otherwise (default 2.5 σ̂)")
     p.add_argument("--reject-outliers", action="store_true",
                    help="refit without the poses flagged as outliers (‖e‖/σ̂ > 4.03), same loss")
@@ -367,7 +412,7 @@ def add_fit_arguments(p: argparse.ArgumentParser) -> None:
                    help="use measured rotations r11..r33 jointly with positions (default when the model's first "
                         "line marks orientation as measured and the data has them), in the separate sec. 4.3 "
                         "step, or not at all (default otherwise)")
-    p.add_argument("--sigma-pos", type=float, default=None, metavar="MM",
+    p.add_argument("--sigma-pos", type=positive_float, default=None, metavar="MM",
                    help="standard deviation of x, y, z (mm); default: column sigma_pos_mm or unit weights")
-    p.add_argument("--sigma-rot", type=float, default=None, metavar="DEG",
+    p.add_argument("--sigma-rot", type=positive_float, default=None, metavar="DEG",
                    help="standard deviation of each axis of the rotation residual log(R_predᵀR_meas) (deg)")

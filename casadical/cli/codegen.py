@@ -17,7 +17,7 @@ def _cmd_export_c(args: argparse.Namespace) -> int:
     model = load_model(args.model)
     if args.method and not args.params:
         raise ValueError("--method selects one method's rows of --params; give --params DIR/parameters.csv too")
-    prefix = check_prefix(args.prefix) if args.prefix else default_prefix(args.model)
+    prefix = check_prefix(args.prefix) if args.prefix is not None else default_prefix(args.model)
     if args.params:
         eta = read_parameters_csv(args.params, model, args.method)
         p = Path(args.params)

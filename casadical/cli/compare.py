@@ -10,6 +10,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from . import jobs_int, positive_int
+
 __all__ = ["register", "add_arguments", "run", "main"]
 
 
@@ -30,16 +32,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="tiny design for CI (2 error levels, 1 condition, 1 replicate; < 60 s on 2 cores); "
                         "writes to results/quick unless --out is given")
     p.add_argument("--out", metavar="DIR", default=None, help="output folder (default: results/)")
-    p.add_argument("--jobs", type=int, default=-1, metavar="N",
+    p.add_argument("--jobs", type=jobs_int, default=-1, metavar="N",
                    help="worker processes (default -1: all cores; 1: run in this process)")
-    p.add_argument("--replicates", type=int, default=5, metavar="N",
+    p.add_argument("--replicates", type=positive_int, default=5, metavar="N",
                    help="replicates per cell of the full design (default 5)")
     p.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS), type=_method_label, metavar="METHOD",
                    help=f"methods to compare, by label or variant METHOD:key=value (e.g. standard:scaling=thesis); "
                         f"default all: {', '.join(DEFAULT_METHODS)}")
     p.add_argument("--robots", nargs="+", default=list(ROBOTS), choices=list(ROBOTS), metavar="ROBOT",
                    help=f"robots (default all: {', '.join(ROBOTS)})")
-    p.add_argument("--max-iter", type=int, default=100, help="iteration limit of every solver (default 100)")
+    p.add_argument("--max-iter", type=positive_int, default=100, help="iteration limit of every solver (default 100)")
     p.add_argument("--only-seed", type=int, default=None, metavar="SEED",
                    help="re-run only the start with this seed (the 'seed' column; same --quick/--replicates) "
                         "and print its rows instead of writing the study files")

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from . import jobs_int
+
 __all__ = ["register"]
 
 
@@ -42,7 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--method", default="two-step", choices=list(METHODS),
                    help="method of rows that name none (default two-step)")
-    p.add_argument("--jobs", type=int, default=-1, metavar="N",
+    p.add_argument("--jobs", type=jobs_int, default=-1, metavar="N",
                    help="local worker processes (default -1: all cores; 1: this process)")
     p.add_argument("--scheduler", metavar="ADDRESS", default=None,
                    help="run on a Dask cluster (tcp://HOST:PORT; needs casadical[distributed])")

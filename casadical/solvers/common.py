@@ -198,11 +198,24 @@ def random_configurations(model: RobotModel, Q: np.ndarray, n: int, seed: int = 
     return out
 
 
-def model_unidentifiable(model: RobotModel, Q: np.ndarray, known: set[str], seed: int = 0) -> list[str]:
+def _plausible(model: RobotModel, eta: np.ndarray, L: float) -> np.ndarray:
+    """``eta`` with rotations wrapped to (−π, π] and translations clipped to ±10 L: a start value of 10¹⁵
+    (a typo, or a unit mix-up) must not make the model look unidentifiable."""
+    out = np.array(eta, float)
+    r, t = model.rot_index, model.trans_index
+    out[r] = np.angle(np.exp(1j * out[r]))
+    out[t] = np.clip(out[t], -10 * L, 10 * L)
+    return out
+
+
+def model_unidentifiable(model: RobotModel, Q: np.ndarray, known: set[str], seed: int = 0,
+                         P: np.ndarray | None = None) -> list[str]:
     """Parameters unidentifiable for the *model itself*: rank at random in-range configurations.
 
     J is evaluated at random joint configurations (at least 2N/3 + 20 of
-    them) and random parameters near the model's values; parameters along
+    them) and random parameters near the model's values (made plausible:
+    angles wrapped, translations within ±10 times the data's length scale
+    ``P``); parameters along
     its null directions (one distinct parameter per direction, see
     :func:`casadical.identifiability.dependent_parameters`) are returned.
     The user's poses play no part: a deficiency of theirs is reported as
@@ -210,6 +223,7 @@ def model_unidentifiable(model: RobotModel, Q: np.ndarray, known: set[str], seed
     """
     from ..identifiability import dependent_parameters, random_near_nominal
 
+    L = length_scale(None if P is None else P)
     out: list[str] = []
     for _ in range(3):  # fixing can (rarely) expose a further direction
         known_now = known | set(out)
@@ -217,7 +231,7 @@ def model_unidentifiable(model: RobotModel, Q: np.ndarray, known: set[str], seed
         if sub.n_params == 0:
             break
         Qr = random_configurations(model, Q, max(2 * sub.n_params // 3 + 20, 30), seed)
-        eta = random_near_nominal(sub, sub.eta_nominal, seed)
+        eta = random_near_nominal(sub, _plausible(sub, sub.eta_nominal, L), seed)
         _, J = _kinematics(sub).jacobian_batch(eta, Qr)
         dep = dependent_parameters(J, sub.names, RANK_RTOL)
         if not dep:
@@ -277,7 +291,7 @@ def prepare(model: RobotModel, meas: Measurements, opts: Options, use_orientatio
     msgs += m
     Q = meas.q_internal(model)
     not_pos = set(fixed) | set(orient)
-    dep = model_unidentifiable(model, Q, not_pos)
+    dep = model_unidentifiable(model, Q, not_pos, P=meas.p)
     if dep:
         if opts.fix_unidentifiable:
             fixed += dep
@@ -297,7 +311,8 @@ def prepare(model: RobotModel, meas: Measurements, opts: Options, use_orientatio
     extra = {"orientation_params": orient, "rank_index": idx, "length_scale": length_scale(meas.p)}
     singular_start = False
     if free_model.n_params:
-        sr = structural_rank(kin, free_model, Q[idx], rtol=RANK_RTOL)
+        eta_r = _plausible(free_model, free_model.eta_nominal, extra["length_scale"])
+        sr = structural_rank(kin, free_model, Q[idx], eta=eta_r, rtol=RANK_RTOL)
         singular_start = bool(sr.singular_at_eta)
         under = underdetermined_message(free_model, meas, sr)
         if under:
@@ -326,9 +341,18 @@ def prepare(model: RobotModel, meas: Measurements, opts: Options, use_orientatio
 
 def check_measurements(meas: Measurements, model: RobotModel) -> None:
     """Calibration data must match the model and hold finite positions."""
+    if not isinstance(model, RobotModel):
+        raise TypeError(f"model must be a RobotModel (casadical.load_model(path)), got {type(model).__name__}")
+    if not isinstance(meas, Measurements):
+        hint = (" (a DataFrame: write it to CSV and use casadical.load_measurements, or build "
+                "Measurements(q_deg, p_mm))") if type(meas).__name__ == "DataFrame" else ""
+        raise TypeError(f"meas must be casadical.Measurements, got {type(meas).__name__}{hint}")
     meas.check_model(model)
     if meas.p is None:
         raise ValueError(f"{meas.source}: calibration data needs measured positions x, y, z")
+    if model.n_params == 0:
+        raise ValueError(f"{model.source}: the model has no identified parameters (no 'i' T matrices); "
+                         "mark the parameters to calibrate with 'i', e.g. 't,c,i,x'")
     if meas.M == 0:
         raise ValueError(f"{meas.source}: no poses")
 
@@ -540,9 +564,17 @@ def finish(prep: Prepared, method: str, eta_free: np.ndarray, status: str, messa
            cost: float | None = None) -> CalibrationResult:
     """Assemble a :class:`CalibrationResult` (with conditioning at the solution)."""
     eta_full = prep.full_eta(eta_free)
-    success = status.startswith("converged")
     if cost is None:
         cost = prep.cost(eta_free) if np.all(np.isfinite(eta_free)) else float("nan")
+    if status.startswith("converged") and not rows_active(prep):
+        # a stationary point whose RMS error exceeds the workspace itself is a false minimum (e.g. from a
+        # 1e15 mm start value): never a success
+        rms, L = np.sqrt(2.0 * cost / max(prep.M, 1)), prep.extra.get("length_scale") or length_scale(prep.P)
+        if not rms <= L:
+            status, message = Status.FAILED, (f"{message}; but the RMS error {rms:.3g} mm exceeds the data's "
+                                              f"length scale {L:.3g} mm: a false minimum far from the data "
+                                              "(check the start values and units)")
+    success = status.startswith("converged")
     cond_fn = None
     finite = bool(np.all(np.isfinite(eta_free)))
     if conditioning and finite:

@@ -1,0 +1,205 @@
+"""A calibration that cannot be trusted is never reported as a success (issue 11, parts A, B, C, G)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import casadical as cc
+from casadical.assess import quality_warnings, unit_hints
+from casadical.cli import main
+from casadical.data import Measurements
+from casadical.identifiability import NULL_RTOL, identifiability_report
+from casadical.model import parse_model
+from casadical.solvers import METHODS, Options, calibrate, prepare
+from casadical.solvers.common import RANK_RTOL, _kinematics
+
+REPO = Path(__file__).resolve().parents[1]
+PUMA = REPO / "problems" / "puma560"
+
+
+@pytest.fixture(scope="module")
+def puma():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        m = cc.load_model(PUMA / "model.txt")
+        return m, cc.load_measurements(PUMA / "calibration.csv", m), cc.load_measurements(PUMA / "validation.csv", m)
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("poses", [[0], list(range(3)), list(range(8)), [0] * 30], ids=["1", "3", "8", "30-identical"])
+def test_underdetermined_never_succeeds(puma, method, poses):
+    model, cal, _ = puma
+    res = calibrate(model, cal.subset(poses), method)
+    assert not res.success
+    assert res.status.startswith("underdetermined:")
+    assert "more pose(s)" in res.message and "or fix" in res.message
+    assert res.iterations == 0 and np.array_equal(res.eta, model.eta_nominal)
+
+
+def test_identical_poses_fix_nothing_and_report_rank(puma):
+    model, cal, _ = puma
+    prep = prepare(model, cal.subset([0] * 30), Options())
+    assert prep.fixed == []  # the model itself is identifiable: nothing is fixed automatically
+    detail, msg = prep.extra["underdetermined"]
+    assert detail == "the 30 poses give rank 3 for 27 free parameters"
+    assert "Measure at least 8 more pose(s)" in msg
+
+
+def test_redundant_model_fixes_one_distinct_parameter_from_the_model_alone(puma):
+    """Structural fixing looks at random in-range configurations, not at the user's poses."""
+    model, cal, _ = puma
+    text = (PUMA / "model.txt").read_text().splitlines()
+    i = next(k for k, ln in enumerate(text) if ln.strip() == "! joint three")
+    red = parse_model("\n".join(text[:i + 1] + ["t,c,i,z", "5.0"] + text[i + 1:]) + "\n", "redundant.txt")
+    for data in (cal, cal.subset([0] * 30)):
+        with pytest.warns(UserWarning, match="unidentifiable for this model"):
+            prep = prepare(red, data, Options())
+        assert len(prep.fixed) == len(set(prep.fixed)) == 1
+    assert "underdetermined" in prep.extra  # identical poses: still underdetermined after the fix
+
+
+def test_rank_columns_and_shared_definition(puma):
+    """rank/n_free/dof/redundancy, with the rank of `casadical identifiability` at the solution."""
+    model, cal, _ = puma
+    res = calibrate(model, cal, "two-step")
+    assert res.success
+    assert (res.n_free, res.dof) == (27, 3 * 24 - 27)
+    assert res.redundancy == pytest.approx(72 / 27)
+    assert RANK_RTOL == NULL_RTOL
+    rep = identifiability_report(_kinematics(model), model, cal.q_internal(model), res.eta)
+    assert res.rank == rep.structural.rank_at_eta == 27
+
+
+def test_quality_warnings_on_the_thesis_puma(puma, tmp_path):
+    """9 of 27 parameters are not significant, e.g. j6.rx (standard error 6.8° for a change of 0.75°)."""
+    model, cal, val = puma
+    out = tmp_path / "o"
+    assert main(["calibrate", str(PUMA / "model.txt"), str(PUMA / "calibration.csv"),
+                 "--validate", str(PUMA / "validation.csv"), "--out", str(out)]) == 0
+    s = pd.read_csv(out / "summary.csv")
+    for col in ("rank", "n_free", "dof", "redundancy", "warnings"):
+        assert col in s.columns
+    w = s.loc[0, "warnings"]
+    assert "9 of 27 parameters not significant" in w and "e.g. j6.rx changed 0.748 deg" in w
+    assert "6.84 deg" in w
+    res = calibrate(model, cal, "two-step")
+    res.redundancy = 1.5
+    ws = quality_warnings(res, model, None, np.array([0.1, 0.1]), np.array([0.5, 0.7]))
+    assert any(x.startswith("redundancy 1.50 < 2") for x in ws)
+    assert any("validation mean 0.6 mm > 3× the calibration RMS 0.1 mm" in x for x in ws)
+
+
+def test_unit_hints(puma):
+    model, cal, _ = puma
+    assert unit_hints(model, cal) == []
+    metres = Measurements(cal.q, cal.p / 1000.0, source="m.csv")
+    assert "look like metres" in unit_hints(model, metres)[0]
+    inches = Measurements(cal.q, cal.p / 25.4, source="in.csv")
+    assert "look like inches" in unit_hints(model, inches)[0]
+    rad = Measurements(np.radians(cal.q), cal.p, source="rad.csv")
+    assert "look like radians" in unit_hints(model, rad)[0]
+
+
+@pytest.mark.parametrize("method", ["two-step", "scipy-lm", "standard"])
+def test_huge_start_never_fakes_convergence(puma, method):
+    """1e15 mm / 1e15° starts (past the parser through the API): success only at a real minimum."""
+    model, cal, _ = puma
+    for kind, value in (("trans", 1e15), ("rot", np.radians(1e15))):
+        eta = model.eta_nominal.copy()
+        idx = model.trans_index[1] if kind == "trans" else model.rot_index[0]
+        eta[idx] = value
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = calibrate(model.with_parameters(eta), cal, method, max_iter=30)
+        if res.success:  # the solver's own cost ½Σ‖e‖²: an RMS far below the start's 1e15
+            assert np.sqrt(2 * res.cost / cal.M) < 1.0, (kind, res.status, res.message)
+
+
+def test_options_validated():
+    for bad in ({"max_iter": 0}, {"max_iter": 2.5}, {"xtol": float("nan")}, {"gtol": -1.0}, {"ftol": 2.0},
+                {"blowup": float("inf")}):
+        with pytest.raises(ValueError):
+            Options(**bad)
+
+
+def test_api_type_errors(puma):
+    model, cal, _ = puma
+    with pytest.raises(TypeError, match="meas must be casadical.Measurements, got DataFrame"):
+        calibrate(model, pd.read_csv(PUMA / "calibration.csv"))
+    with pytest.raises(TypeError, match="model must be a RobotModel"):
+        calibrate(str(PUMA / "model.txt"), cal)
+    with pytest.raises(ValueError, match=r"pass p.T"):
+        Measurements(cal.q, cal.p.T)
+    q = cal.q.copy()
+    q[3, 2] = np.nan
+    with pytest.raises(ValueError, match=r"q\[3, 2\] is nan"):
+        Measurements(q, cal.p)
+    with pytest.raises(TypeError, match="numeric"):
+        Measurements([["a", "b"]], None)
+
+
+def test_method_all_one_failure_never_stops_the_others(tmp_path, monkeypatch):
+    """--method all: a method that raises is a failed row; exit 1 and nothing written without --allow-failure."""
+    from casadical import solvers
+
+    def boom(prep, opts, **kw):
+        raise np.linalg.LinAlgError("simulated breakdown")
+
+    monkeypatch.setitem(solvers._SOLVE, "varpro", boom)
+    args = ["calibrate", str(PUMA / "model.txt"), str(PUMA / "calibration.csv"), "--method", "all"]
+    assert main(args + ["--out", str(tmp_path / "a")]) == 1
+    assert not (tmp_path / "a").exists()
+    assert main(args + ["--out", str(tmp_path / "b"), "--allow-failure"]) == 0
+    s = pd.read_csv(tmp_path / "b" / "summary.csv")
+    assert list(s.method) == list(METHODS)
+    assert s.set_index("method").loc["varpro", "status"].startswith("failed")
+    assert s.drop(index=s.index[s.method == "varpro"]).success.all()
+
+
+def test_model_without_rotational_parameters_all_methods(tmp_path):
+    """varpro (and every method) on a model whose identified parameters are all translations."""
+    text = "n,n,n,a,a,a\nr,a,k,z\n0\nt,c,i,x\n300\nt,c,i,y\n20\nr,a,k,y\n0\nt,c,i,x\n200\nt,c,i,z\n15\n"
+    m = parse_model(text, "tonly.txt")
+    data = cc.synthetic.simulate_measurements(m, 15, seed=2, noise_mm=0.01)
+    for method in METHODS:
+        res = calibrate(m, data, method)
+        assert res.success, (method, res.message)
+
+
+_ITERATIONS = r"""
+import json, warnings
+warnings.simplefilter("ignore")
+import casadical as cc
+from casadical.solvers import METHODS, calibrate
+p = cc.problems.problems_dir()
+m = cc.load_model(p / "puma560" / "model.txt")
+d = cc.load_measurements(p / "puma560" / "calibration.csv", m)
+g = cc.gmf_theoretical(M=40, seed=2, noise_mm=0.2)
+out = {}
+for name, (model, data) in {"puma": (m, d), "gmf": (g.model, g.data)}.items():
+    for meth in METHODS:
+        r = calibrate(model, data, meth)
+        out[f"{name}/{meth}"] = [r.status, r.iterations, r.nfev]
+print(json.dumps(out, sort_keys=True))
+"""
+
+
+def test_same_iterations_with_one_and_two_blas_threads():
+    """Stopping thresholds are far above rounding: 1 or 2 BLAS threads give the same iterations and status."""
+    runs = []
+    for n in ("1", "2"):
+        env = dict(os.environ, PYTHONPATH=str(REPO), OPENBLAS_NUM_THREADS=n, OMP_NUM_THREADS=n, MKL_NUM_THREADS=n)
+        p = subprocess.run([sys.executable, "-c", _ITERATIONS], env=env, capture_output=True, text=True, timeout=600)
+        assert p.returncode == 0, p.stderr[-2000:]
+        runs.append(json.loads(p.stdout.strip().splitlines()[-1]))
+    assert runs[0] == runs[1]
+    assert all(v[0].startswith("converged") for v in runs[0].values()), runs[0]
