@@ -89,6 +89,8 @@ def unit_hints(model: RobotModel, meas: Measurements, kin=None) -> list[str]:
     from .solvers.common import _kinematics
 
     kin = kin or _kinematics(model)
+    if meas.M > 2000:  # a fixed subsample decides as well, at a fraction of the cost for 10⁶ poses
+        meas = meas.subset(np.sort(np.random.default_rng(0).choice(meas.M, 2000, replace=False)))
     eta = model.eta_nominal
     Q = meas.q_internal(model)
     hints: list[str] = []

@@ -480,8 +480,11 @@ def stop_test(prep: Prepared, opts: Options, it: int, step_scaled: float, dc: fl
     ``step_scaled`` = ‖Δx ⊘ s‖ (:func:`step_scales`), ``dc`` the cost decrease
     of the step, ``cost`` the new cost, ``opt`` the first-order optimality
     measured at the start of the step (:func:`optimality`). Converged: the
-    optimality test holds, or a step/cost test holds with the residual at
-    rounding level. A tiny step without optimality is a stall (not success).
+    optimality test (``gtol``) holds; or a step/cost test holds with the
+    residual at rounding level; or neither the step nor the cost move any
+    more while the optimality is within ``otol`` (working precision). A
+    small cost change alone never stops; a tiny step without optimality
+    within ``otol`` is a stall (not success).
     ``opt_new``, a callable giving the optimality at the new point, is
     called only when a step/cost test holds and ``opt`` (which lags one
     step behind) does not settle it.
@@ -492,24 +495,31 @@ def stop_test(prep: Prepared, opts: Options, it: int, step_scaled: float, dc: fl
     otol = max(opts.otol if otol is None else otol, gtol)
     at_floor = np.sqrt(max(2.0 * cost, 0.0)) <= (residual_floor(prep) if floor is None else floor)
     small_step = step_scaled <= xtol
-    small_cost = 0 <= dc <= ftol * max(cost, 1e-300)
+    small_cost = abs(dc) <= ftol * max(cost, 1e-300) if small_step else 0 <= dc <= ftol * max(cost, 1e-300)
     if opt is not None and opt <= gtol:
         return Status.CONVERGED_GRAD, (f"first-order optimality ‖P_J e‖/‖e‖ = {opt:.2e} ≤ {gtol:g} "
                                        f"after {it} iterations")
-    if (small_step or small_cost) and not at_floor and opt_new is not None and not (opt is not None and opt <= otol):
-        opt = opt_new()
-    if (small_step or small_cost) and (at_floor or (opt is not None and opt <= otol)):
+    if (small_step or small_cost) and at_floor:
         what = Status.CONVERGED_STEP if small_step else Status.CONVERGED_COST
-        why = (f"residual at rounding level ({np.sqrt(2 * cost):.2e} mm)" if at_floor
-               else f"optimality {opt:.2e}")
-        return what, (f"{'scaled step' if small_step else 'relative cost change'} below tolerance, {why}, "
-                      f"after {it} iterations")
-    if small_step:
-        return Status.STALLED, (f"step ‖Δx‖ = {step_scaled:.2e} (scaled) below tolerance after {it} iterations "
-                                f"but first-order optimality {opt if opt is not None else float('nan'):.2e} "
-                                f"> {otol:g}: not a minimum (a better start, --method varpro, or fewer "
-                                "parameters may help)")
-    return None
+        return what, (f"{'scaled step' if small_step else 'relative cost change'} below tolerance with the "
+                      f"residual at rounding level ({np.sqrt(2 * cost):.2e}) after {it} iterations")
+    if not small_step:
+        return None  # a small cost change alone never stops: the optimality test decides
+    if opt_new is not None:  # the optimality at the new point (``opt`` lags one step behind)
+        opt = opt_new()
+        if opt <= gtol:
+            return Status.CONVERGED_GRAD, (f"first-order optimality ‖P_J e‖/‖e‖ = {opt:.2e} ≤ {gtol:g} "
+                                           f"after {it} iterations")
+    if opt is not None and opt <= otol:
+        if small_cost:  # neither the parameters nor the cost move any more: working precision reached
+            return Status.CONVERGED_STEP, (f"no further progress (scaled step {step_scaled:.2e}, relative cost "
+                                           f"change {abs(dc) / max(cost, 1e-300):.1e}) at optimality {opt:.2e}, "
+                                           f"after {it} iterations")
+        return None
+    return Status.STALLED, (f"step ‖Δx‖ = {step_scaled:.2e} (scaled) below tolerance after {it} iterations "
+                            f"but first-order optimality {opt if opt is not None else float('nan'):.2e} "
+                            f"> {otol:g}: not a minimum (a better start, --method varpro, or fewer "
+                            "parameters may help)")
 
 
 def verify_optimality(prep: Prepared, eta_free: np.ndarray, status: str, message: str,
