@@ -101,7 +101,25 @@ def run_unordered(fn: Callable[[Any], Any], tasks: Sequence[Any], jobs: int = -1
         from joblib import Parallel, delayed
 
         par = Parallel(n_jobs=jobs, return_as="generator_unordered", batch_size=1, pre_dispatch="all")
-        yield from par(delayed(_call)(fn, i, t) for i, t in enumerate(tasks))
+        finished = False
+        try:
+            yield from par(delayed(_call)(fn, i, t) for i, t in enumerate(tasks))
+            finished = True
+        finally:
+            if not finished:  # Ctrl-C, SIGTERM (raised by the CLI) or an error: workers end with their parent
+                _kill_local_workers()
+
+
+def _kill_local_workers() -> None:
+    """Stop loky's reusable worker processes now (they would otherwise idle on after an interrupted batch)."""
+    try:
+        from joblib.externals.loky import get_reusable_executor
+    except ImportError:  # pragma: no cover - joblib without loky
+        return
+    try:
+        get_reusable_executor().shutdown(wait=False, kill_workers=True)
+    except Exception:  # noqa: BLE001 - best effort during an interrupt
+        pass
 
 
 def _run_dask(fn: Callable, tasks: list, scheduler: Any) -> Iterator[Finished]:

@@ -151,7 +151,7 @@ def read_fast(path: str | os.PathLike, model=None, require_positions: bool = Tru
             return None
         with open(path, newline="", encoding="utf-8") as fh:
             header = next(csv.reader(fh))
-    except (OSError, StopIteration, UnicodeDecodeError):
+    except (OSError, StopIteration, UnicodeDecodeError, csv.Error):  # the careful reader names the problem
         return None
     sel = _columns(header, n_model, require_positions)
     if sel is None or (header and header[0].startswith("\ufeff")):

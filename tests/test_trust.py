@@ -203,3 +203,59 @@ def test_same_iterations_with_one_and_two_blas_threads():
         runs.append(json.loads(p.stdout.strip().splitlines()[-1]))
     assert runs[0] == runs[1]
     assert all(v[0].startswith("converged") for v in runs[0].values()), runs[0]
+
+
+def _children(pid: int) -> set[int]:
+    """Descendant process ids of ``pid`` (from /proc)."""
+    parent_of = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                parent_of[int(d.name)] = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, ValueError, IndexError):
+                pass
+    out, frontier = set(), {pid}
+    while frontier:
+        frontier = {c for c, p in parent_of.items() if p in frontier} - out
+        out |= frontier
+    return out
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
+    except OSError:
+        return ""
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs /proc")
+def test_compare_workers_end_with_their_parent(tmp_path):
+    """SIGTERM during `compare`: exit 143, the worker processes are gone, nothing half-written."""
+    import signal
+    import time
+
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    p = subprocess.Popen([sys.executable, "-m", "casadical", "compare", "--quick", "--jobs", "2", "--no-progress",
+                          "--no-plots", "--out", str(tmp_path / "cmp")], env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    workers: set[int] = set()
+    t0 = time.time()
+    while time.time() - t0 < 120 and p.poll() is None:
+        workers = {c for c in _children(p.pid) if "loky" in _cmdline(c)}
+        if len(workers) >= 2:
+            break
+        time.sleep(0.2)
+    if p.poll() is not None or len(workers) < 2:
+        p.kill()
+        pytest.skip("the comparison finished before its workers could be observed")
+    time.sleep(1.0)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 128 + signal.SIGTERM, err[-2000:]
+    assert "Traceback" not in err
+    deadline = time.time() + 20
+    while time.time() < deadline and any(Path(f"/proc/{w}").exists() for w in workers):
+        time.sleep(0.2)
+    alive = [w for w in workers if _cmdline(w)]  # a reaped or zombie process has no command line
+    assert not alive, alive
+    assert not (tmp_path / "cmp" / "solver_comparison.csv").exists()
