@@ -21,7 +21,7 @@ from pathlib import Path
 from ..data import DataError, load_measurements
 from ..kinematics import Kinematics
 from ..model import load_model
-from . import fraction
+from . import fraction, positive_int
 from ..outputs import atomic_file, atomic_write_csv, preflight
 
 __all__ = ["register", "cmd_identifiability", "cmd_design"]
@@ -182,16 +182,6 @@ def _chosen_rows(path: Path, indices) -> tuple[list[str], list[list[str]], int]:
     return header, out, n
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number of poses, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"the number of poses must be at least 1, got {v}")
-    return v
-
-
 def register(sub) -> None:
     """Add the ``identifiability`` and ``design`` subcommands."""
     p = sub.add_parser("identifiability", help="singular values, observability indices, unidentifiable directions",
@@ -216,7 +206,7 @@ def register(sub) -> None:
                                    "the candidate CSV unchanged.")
     d.add_argument("model", help="model file (appendix B.1 format); its values are where J is evaluated")
     d.add_argument("candidates", help="candidate CSV in the measurement schema (x,y,z may be absent)")
-    d.add_argument("-k", "--k", type=_positive_int, required=True, help="number of poses to choose")
+    d.add_argument("-k", "--k", type=positive_int, required=True, help="number of poses to choose")
     d.add_argument("--out", help="write the chosen rows to this CSV")
     d.add_argument("--polish", action="store_true", help="improve the rounded design by exchanges")
     d.add_argument("--at", choices=("nominal", "random"), default="nominal",

@@ -422,6 +422,9 @@ def nielsen_update(lam: float, nu: float, gain: float, accepted: bool) -> tuple[
 
 #: a residual norm below this many ulps of the data's length scale (per √row) is rounding noise
 RESIDUAL_FLOOR_ULPS = 1e4
+#: ... and so is one below this fraction of it: measurement files carry ~10 significant digits
+#: (casadical writes %.10g), so exact data read back from a file is exact only to ~1e-10 of its scale
+RESIDUAL_FLOOR_REL = 1e-9
 
 
 def residual_floor(prep: Prepared, eps: float | None = None, ulps: float = RESIDUAL_FLOOR_ULPS) -> float:
@@ -436,7 +439,7 @@ def residual_floor(prep: Prepared, eps: float | None = None, ulps: float = RESID
         if rows.joint and rows.sr is not None:
             scale = max(scale, float(np.max(rows.rot_w())))
             n *= 2
-    return ulps * eps * scale * np.sqrt(max(n, 1))
+    return max(ulps * eps, RESIDUAL_FLOOR_REL) * scale * np.sqrt(max(n, 1))
 
 
 def step_scales(model: RobotModel, prep: Prepared, which: str = "all") -> np.ndarray:
