@@ -216,14 +216,14 @@ def main(argv: list[str] | None = None) -> int:
     old_show, warnings.showwarning = warnings.showwarning, _show
     old_handlers = install_signal_handlers()
     try:
-        return _run(args, prog=f"casadical {args.command}")
+        return _run_guarded(args, prog=f"casadical {args.command}")
     finally:
         restore_signal_handlers(old_handlers)
         warnings.showwarning = old_show
 
 
-def _run(args, prog: str) -> int:
-    """Run the command; every error becomes one line on stderr and an exit status."""
+def _run_guarded(args, prog: str) -> int:
+    """Run the command (:func:`_run`); every error becomes one line on stderr and an exit status."""
     import os
 
     from ..data import DataError
