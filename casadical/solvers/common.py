@@ -485,9 +485,10 @@ def stop_test(prep: Prepared, opts: Options, it: int, step_scaled: float, dc: fl
     measured at the start of the step (:func:`optimality`). Converged: the
     optimality test (``gtol``) holds; or a step/cost test holds with the
     residual at rounding level; or neither the step nor the cost move any
-    more while the optimality is within ``otol`` (working precision). A
-    small cost change alone never stops; a tiny step without optimality
-    within ``otol`` is a stall (not success).
+    more while the optimality is within ``otol`` (working precision); or
+    the last relative cost decrease and the predicted remaining one (opt²)
+    are both below ``ftol``. A tiny step without optimality within
+    ``otol`` is a stall (not success).
     ``opt_new``, a callable giving the optimality at the new point, is
     called only when a step/cost test holds and ``opt`` (which lags one
     step behind) does not settle it.
@@ -507,7 +508,13 @@ def stop_test(prep: Prepared, opts: Options, it: int, step_scaled: float, dc: fl
         return what, (f"{'scaled step' if small_step else 'relative cost change'} below tolerance with the "
                       f"residual at rounding level ({np.sqrt(2 * cost):.2e}) after {it} iterations")
     if not small_step:
-        return None  # a small cost change alone never stops: the optimality test decides
+        if small_cost:  # the last decrease and the predicted remaining one (opt²) are both below ftol
+            opt = opt_new() if opt_new is not None else opt
+            if opt is not None and opt * opt <= ftol:
+                return Status.CONVERGED_COST, (f"relative cost change {abs(dc) / max(cost, 1e-300):.1e} and "
+                                               f"predicted further decrease {opt * opt:.1e} below {ftol:g} "
+                                               f"after {it} iterations")
+        return None
     if opt_new is not None:  # the optimality at the new point (``opt`` lags one step behind)
         opt = opt_new()
         if opt <= gtol:
