@@ -194,3 +194,43 @@ def test_method_vocabulary_round_trip():
 
     args = build_parser().parse_args(["compare", "--quick", "--methods", "standard:scaling=thesis", "two-step"])
     assert args.methods == ["standard-thesis", "two-step"]
+
+
+def test_checkpoint_gets_every_finished_run(monkeypatch):
+    """run_study hands the rows finished so far to its checkpoint, ending with all of them."""
+    monkeypatch.setattr(C, "CHECKPOINT_EVERY_S", 0.0)
+    design = dataclasses.replace(tiny_design(("two-step",)), conditions=((0.0, 30), (0.02, 30)))
+    seen: list[int] = []
+    df = C.run_study(design, jobs=1, progress=False, checkpoint=lambda rows: seen.append(len(rows)))
+    assert len(seen) == len(C.build_tasks(design)) == 2
+    assert seen == sorted(seen) and seen[-1] == len(df)
+
+
+def test_interrupted_compare_keeps_the_finished_runs(monkeypatch, tmp_path, capsys):
+    """Ctrl-C after two data sets: exit 130, the finished runs are in the partial table, no full set."""
+    from casadical.cli import main
+    from casadical.cli.compare import PARTIAL
+
+    monkeypatch.setattr(C, "CHECKPOINT_EVERY_S", 0.0)
+    real, calls = C.run_dataset, []
+
+    def interrupted(task):
+        calls.append(task)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(task)
+
+    monkeypatch.setattr(C, "run_dataset", interrupted)
+    rc = main(["compare", "--quick", "--jobs", "1", "--robots", "gmf", "puma", "arm7", "--methods", "two-step",
+               "--no-progress", "--no-plots", "--out", str(tmp_path)])
+    assert rc == 130
+    assert not (tmp_path / "solver_comparison.csv").exists()
+    kept = pd.read_csv(tmp_path / PARTIAL)
+    n_first_two = sum(t.n_runs for t in calls[:2])
+    assert len(kept) == n_first_two > 0 and set(C.COLUMNS) <= set(kept.columns)
+    assert kept.status.notna().all()
+    # a complete rerun writes the full set and removes the partial table
+    monkeypatch.setattr(C, "run_dataset", real)
+    assert main(["compare", "--quick", "--jobs", "1", "--robots", "gmf", "--methods", "two-step",
+                 "--no-progress", "--no-plots", "--out", str(tmp_path)]) == 0
+    assert (tmp_path / "solver_comparison.csv").is_file() and not (tmp_path / PARTIAL).exists()

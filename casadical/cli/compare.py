@@ -54,6 +54,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "instead of local processes")
 
 
+#: table of the runs finished so far, rewritten atomically while a study runs (kept if it is interrupted)
+PARTIAL = "solver_comparison_partial.csv"
+
+
+def _checkpointer(path: Path | None):
+    """A ``run_study`` checkpoint that rewrites ``path`` atomically with the finished runs."""
+    if path is None:
+        return None
+    from ..outputs import atomic_write_csv
+
+    def write(rows) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_csv(path, rows)
+
+    return write
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the comparison described by parsed ``args``."""
     import pandas as pd
@@ -74,8 +91,9 @@ def run(args: argparse.Namespace) -> int:
         print("rewrote " + ", ".join(str(f) for f in files))
         return 0
     print(design.describe(), file=sys.stderr)
+    partial = None if args.only_seed is not None else out / PARTIAL
     df = run_study(design, jobs=args.jobs, progress=not args.no_progress, only_seed=args.only_seed,
-                   scheduler=args.scheduler)
+                   scheduler=args.scheduler, checkpoint=_checkpointer(partial))
     if args.only_seed is not None:
         cols = ["robot", "arm", "init_rot_err_deg", "init_trans_err_mm", "noise_mm", "n_poses", "replicate",
                 "method", "reached_global", "success", "status", "iterations", "cost_mm2", "ref_cost_mm2",
@@ -84,6 +102,8 @@ def run(args: argparse.Namespace) -> int:
             print(df[cols].to_string(index=False))
         return 0
     files = write_outputs(df, out, design, plots=not args.no_plots)
+    if partial is not None:  # the full set is in place: the table of finished runs has served
+        partial.unlink(missing_ok=True)
     n_err = int((df.status == "error").sum())
     print(f"{len(df)} runs in {format_duration(df.attrs['runtime_s'])} ({n_err} raised); wrote "
           + ", ".join(str(f) for f in files))

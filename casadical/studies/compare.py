@@ -75,7 +75,7 @@ import warnings
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 import pandas as pd
@@ -607,8 +607,13 @@ def limit_blas_threads(n: int = 1) -> bool:
     return done
 
 
+#: least time between two checkpoints of a running study (each rewrites the table of finished runs)
+CHECKPOINT_EVERY_S = 2.0
+
+
 def run_study(design: Design, jobs: int = -1, progress: bool = True, only_seed: int | None = None,
-              stream=None, scheduler=None) -> pd.DataFrame:
+              stream=None, scheduler=None,
+              checkpoint: Callable[[pd.DataFrame], None] | None = None) -> pd.DataFrame:
     """Run a design; one row per (data set, start, method).
 
     Parameters
@@ -622,6 +627,9 @@ def run_study(design: Design, jobs: int = -1, progress: bool = True, only_seed: 
         Run only the start(s) with this seed (see the ``seed`` column).
     scheduler : str or distributed.Client, optional
         Run on this Dask cluster instead of local processes (:mod:`casadical.executor`).
+    checkpoint : callable, optional
+        Called with the rows finished so far (a DataFrame in completion order) as data sets finish,
+        at most every :data:`CHECKPOINT_EVERY_S` seconds, so an interrupted study keeps them.
 
     Returns
     -------
@@ -635,6 +643,7 @@ def run_study(design: Design, jobs: int = -1, progress: bool = True, only_seed: 
     total = sum(t.n_runs for t in tasks)
     t0 = time.perf_counter()
     rows: list[dict[str, Any]] = []
+    last_checkpoint = t0
     bar = Progress(total, f"compare ({design.name})", stream=stream, enabled=progress)
     try:
         for done in run_unordered(run_dataset, tasks, jobs=jobs, scheduler=scheduler):
@@ -642,6 +651,9 @@ def run_study(design: Design, jobs: int = -1, progress: bool = True, only_seed: 
                 raise RuntimeError(f"data set {done.index} of the {design.name} design was lost: {done.error}")
             rows.extend(done.value)
             bar.update(len(done.value))
+            if checkpoint is not None and time.perf_counter() - last_checkpoint >= CHECKPOINT_EVERY_S:
+                checkpoint(pd.DataFrame(rows, columns=list(COLUMNS + TIMING_COLUMNS)))
+                last_checkpoint = time.perf_counter()
     finally:
         bar.close()
     df = pd.DataFrame(rows, columns=list(COLUMNS + TIMING_COLUMNS))
