@@ -95,14 +95,14 @@ def _stats(e: np.ndarray) -> tuple[float, float, float]:
 
 
 def _counts(res: CalibrationResult) -> dict[str, float]:
-    """Poses, rows, free/fixed parameters, dof and relative redundancy of one fit."""
+    """Poses, rows, free/fixed parameters, dof and redundancy (rows per free parameter) of one fit."""
     n = len(res.names)
     n_fixed = len(set(res.fixed) & set(res.names))
     n_free = n - n_fixed
     rows = res.n_residuals
     dof = rows - n_free
     return {"n_poses": res.n_poses, "n_rows": rows, "n_free": n_free, "n_fixed": n_fixed, "dof": dof,
-            "redundancy": dof / rows if rows else float("nan")}
+            "redundancy": rows / n_free if n_free else float("nan")}
 
 
 def summary_table(results: list[CalibrationResult], residuals: pd.DataFrame) -> pd.DataFrame:
@@ -133,7 +133,7 @@ def summary_table(results: list[CalibrationResult], residuals: pd.DataFrame) -> 
             "orientation": res.extra.get("orientation", "none"), "loss": res.options.get("loss", "linear"),
             "chi2_per_dof": res.extra.get("chi2_per_dof", np.nan), "n_outliers": n_out,
             "n_poses": k["n_poses"], "n_rows": k["n_rows"], "n_free": k["n_free"], "n_fixed": k["n_fixed"],
-            "dof": k["dof"], "redundancy_1": k["redundancy"],
+            "dof": k["dof"], "redundancy": k["redundancy"],
             "sigma_hat_mm": math.sqrt(2 * res.cost / k["dof"]) if k["dof"] > 0 and np.isfinite(res.cost)
             else float("nan"),
             "cond_J": c.get("cond_J", np.nan), "cond_J_scaled": c.get("cond_J_scaled", np.nan),
@@ -142,8 +142,7 @@ def summary_table(results: list[CalibrationResult], residuals: pd.DataFrame) -> 
             "cond_Jp_eig": c.get("cond_Jp_eig", np.nan), "cond_RB_eig": c.get("cond_RB_eig", np.nan),
             "nfev": res.nfev, "njev": res.njev, "time_s": res.time_s,
             # identifiability of what was solved (rank as in `casadical identifiability`) and warnings
-            "rank": res.rank, "n_free": res.n_free, "dof": res.dof,
-            "redundancy": res.redundancy, "warnings": " | ".join(res.warnings),
+            "rank": res.rank, "warnings": " | ".join(res.warnings),
         })
     return pd.DataFrame(rows)
 
@@ -235,7 +234,7 @@ def fit_statistics(res: CalibrationResult, sigma_mm: float | None = None,
             ("free parameters", f"{k['n_free']}"),
             ("fixed parameters", f"{k['n_fixed']} ({user} by the user, {k['n_fixed'] - user} unidentifiable)"),
             ("degrees of freedom", f"{k['dof']}"),
-            ("redundancy", f"{_g(k['redundancy'], '.3f')} (dof / rows)"),
+            ("redundancy", f"{_g(k['redundancy'], '.3f')} (rows per free parameter)"),
             ("cost ½‖e‖²", f"{_g(res.cost)} " + ("(weighted rows, e in σ units)" if weighted else "mm²"))]
     n_pos = 3 * k["n_poses"]
     if n_pos and np.isfinite(res.cost) and not weighted:

@@ -171,8 +171,9 @@ def test_correlations_csv_every_method(two_methods):
 def test_summary_residuals_and_report_md(two_methods):
     s = pd.read_csv(two_methods / "summary.csv", keep_default_na=False)
     assert list(s.method) == ["two-step", "standard"] and list(s.variant) == ["", "scaling=thesis"]
-    assert {"n_poses", "n_rows", "n_free", "n_fixed", "dof", "redundancy_1", "sigma_hat_mm"} <= set(s.columns)
+    assert {"n_poses", "n_rows", "n_free", "n_fixed", "dof", "redundancy", "sigma_hat_mm"} <= set(s.columns)
     assert (s.n_poses == 24).all() and (s.dof == 45).all()
+    assert np.allclose(s.redundancy, 72 / 27)  # rows per free parameter, as `Result.redundancy`
     r = pd.read_csv(two_methods / "residuals.csv")
     assert list(r[r.set == "calibration"].pose[:24]) == list(range(1, 25))
     md = (two_methods / "report.md").read_text()
