@@ -168,9 +168,12 @@ def _umask():
 
 
 _SLOW_WRITER = textwrap.dedent("""
-    import sys, time
+    import signal, sys, time
     from casadical.cli import Terminated, install_signal_handlers
     from casadical.outputs import OutputSet
+    # a test run started in the background inherits SIGINT ignored, and Python then never raises
+    # KeyboardInterrupt: restore the default so the SIGINT case tests what a user's Ctrl-C does
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     install_signal_handlers()
     try:
         with OutputSet(sys.argv[1], command="calibrate") as o:
