@@ -54,7 +54,10 @@ def solve_scipy_lm(prep: Prepared, opts: Options, x_scale="jac", loss: str = "li
         robust = {} if loss == "linear" else {"loss": loss, "f_scale": float(f_scale)}
         from scipy.optimize import least_squares  # imported when used: ~0.7 s per CLI start otherwise
 
-        sol = least_squares(fun, prep.eta0, jac=jac, method="trf" if robust else "lm", xtol=max(opts.xtol, 1e-15),
+        # trf's step test (‖Δx‖ < xtol·(xtol + ‖x‖)) fires when its trust region collapses under a robust
+        # loss: at xtol 1e-9 it stopped after 4 iterations, 300x off the optimum, so it gets a tenth of xtol
+        xtol = opts.xtol * 0.1 if robust else opts.xtol
+        sol = least_squares(fun, prep.eta0, jac=jac, method="trf" if robust else "lm", xtol=max(xtol, 1e-15),
                             ftol=max(opts.ftol, 1e-15), gtol=max(opts.gtol, 1e-15),
                             max_nfev=max(opts.max_iter, 1), x_scale=x_scale, **robust)
     except (ValueError, np.linalg.LinAlgError) as exc:
