@@ -142,6 +142,14 @@ def _finite_array(a, name: str, source: str) -> np.ndarray:
     return arr
 
 
+def _cell_number(src: str, line: int, col: str, cell: str) -> float:
+    """One CSV cell as a float, or a :class:`DataError` naming file, row and column (echo cut short)."""
+    try:
+        return float(cell)
+    except ValueError:
+        raise DataError(f"{src}: row {line}, column {col!r}: {echo(cell)} is not a number") from None
+
+
 def load_measurements(path: str | os.PathLike, model: RobotModel | None = None,
                       require_positions: bool = True, check_rotations: bool | None = None) -> Measurements:
     """Load and validate a measurement CSV.
@@ -237,10 +245,7 @@ def load_measurements(path: str | os.PathLike, model: RobotModel | None = None,
             raise DataError(f"{src}: row {i}: has {len(row)} cells, the header has {len(header)}")
         for j, col in enumerate(wanted):
             cell = row[seen[col]].strip()
-            try:
-                v = float(cell)
-            except ValueError:
-                raise DataError(f"{src}: row {i}, column {col!r}: {echo(cell)} is not a number") from None
+            v = _cell_number(src, i, col, cell)
             if not math.isfinite(v):
                 raise DataError(f"{src}: row {i}, column {col!r}: {echo(cell)} is not finite (NaN/inf); "
                                 "remove the pose or fix the value")
@@ -289,13 +294,10 @@ def _sigma_columns(src: str, seen: dict, body: list, line_of: list, hrow: int, k
     for k, row in enumerate(body):
         for j, col in enumerate(cols):
             cell = row[seen[col]].strip()
-            try:
-                v = float(cell)
-            except ValueError:
-                raise DataError(f"{src}: row {line_of[k + 1]}, column {col!r}: {cell!r} is not a number") from None
+            v = _cell_number(src, line_of[k + 1], col, cell)
             if not (math.isfinite(v) and v > 0):
                 raise DataError(f"{src}: row {line_of[k + 1]}, column {col!r}: a standard deviation must be "
-                                f"finite and > 0, got {cell!r}")
+                                f"finite and > 0, got {echo(cell)}")
             out[k, j] = v
     return out
 

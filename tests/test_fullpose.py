@@ -132,6 +132,22 @@ def test_weights_are_row_scaling_and_columns_load(tmp_path, arm):
         cc.load_measurements(path, model)
 
 
+def test_bad_sigma_cells_are_named_and_cut_short(arm, tmp_path):
+    """A non-numeric or non-positive σ cell names its row and column; a huge cell is not echoed whole."""
+    model, eta = arm
+    data = simulate_measurements(model, 5, seed=3, eta=eta)
+    df = pd.DataFrame({**{f"q{j + 1}": data.q[:, j] for j in range(model.n_joints)},
+                       "x": data.p[:, 0], "y": data.p[:, 1], "z": data.p[:, 2], "sigma_pos_mm": ["0.02"] * 5})
+    for cell, what in (("x" * 5000, "is not a number"), ("-1", "must be finite and > 0"),
+                       ("9" * 5000, "must be finite and > 0")):
+        df.loc[2, "sigma_pos_mm"] = cell
+        path = tmp_path / "d.csv"
+        df.to_csv(path, index=False)
+        with pytest.raises(cc.DataError, match=what) as err:
+            cc.load_measurements(path, model)
+        assert "column 'sigma_pos_mm'" in str(err.value) and len(str(err.value)) < 400
+
+
 def test_joint_without_sigma_estimates_the_ratio(arm):
     model, eta = arm
     data = simulate_measurements(model, 60, seed=8, eta=eta, noise_mm=0.02, noise_rot_deg=0.005, noise="gaussian")

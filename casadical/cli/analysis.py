@@ -35,13 +35,7 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
     """Run ``casadical identifiability``."""
     from ..identifiability import NULL_RTOL, identifiability_report, random_near_nominal
 
-    if args.out is not None:
-        preflight(args.out, [args.model, args.data], folder=False)
-    model = load_model(args.model)
-    meas = load_measurements(args.data, model, require_positions=False)
-    if model.n_params == 0:
-        raise ValueError(f"{model.source}: the model has no identified parameters (no 'i' T matrices)")
-    kin = _analysis_kinematics(model, args)
+    model, meas, kin = _load_analysis(args, args.data)
     Q = meas.q_internal(model)
     eta = model.eta_nominal
     if args.at == "random":
@@ -89,13 +83,7 @@ def cmd_design(args: argparse.Namespace) -> int:
     """Run ``casadical design``."""
     from ..design import design_poses
 
-    if args.out is not None:
-        preflight(args.out, [args.model, args.candidates], folder=False)
-    model = load_model(args.model)
-    cand = load_measurements(args.candidates, model, require_positions=False)
-    if model.n_params == 0:
-        raise ValueError(f"{model.source}: the model has no identified parameters (no 'i' T matrices)")
-    kin = _analysis_kinematics(model, args)
+    model, cand, kin = _load_analysis(args, args.candidates)
     at = "given" if args.at == "nominal" else "random"
     res = design_poses(kin, model, cand.q_internal(model), args.k, at=at, polish=args.polish,
                        seed=args.seed, solver=args.solver)
@@ -118,6 +106,17 @@ def cmd_design(args: argparse.Namespace) -> int:
             w.writerows(chosen)
         print(f"wrote {args.out}")
     return 0
+
+
+def _load_analysis(args: argparse.Namespace, data_path: str):
+    """Check ``--out``, load the model and the poses (positions optional) and build the analysis kinematics."""
+    if args.out is not None:
+        preflight(args.out, [args.model, data_path], folder=False)
+    model = load_model(args.model)
+    meas = load_measurements(data_path, model, require_positions=False)
+    if model.n_params == 0:
+        raise ValueError(f"{model.source}: the model has no identified parameters (no 'i' T matrices)")
+    return model, meas, _analysis_kinematics(model, args)
 
 
 def _analysis_kinematics(model, args):
