@@ -125,16 +125,22 @@ def summary_table(results: list[CalibrationResult], residuals: pd.DataFrame) -> 
         n_out = int(r[r["set"] == "calibration"]["outlier"].sum()) if "outlier" in r else 0
         c = res.conditioning
         k = _counts(res)
+        # a weighted (σ, robust, orientation) fit's res.cost is in σ units: cost_mm2 stays ½Σ‖e_pos‖² in mm²
+        weighted = bool(res.extra.get("weighted_cost", False))
+        cost_mm2 = 0.5 * float(np.sum(cal ** 2)) if weighted and cal.size else res.cost
+        pos_dof = k["dof"] if not weighted else (3 * cal.size - k["n_free"] if "rot_error_deg" not in r or
+                                                 not r["rot_error_deg"].notna().any() else 0)
         rows.append({
             "method": res.method, "variant": res.variant, "scaling": res.options.get("scaling", "none"),
-            "success": res.success, "status": res.status, "iterations": res.iterations, "cost_mm2": res.cost,
+            "success": res.success, "status": res.status, "iterations": res.iterations, "cost_mm2": cost_mm2,
+            "cost_weighted": res.cost if weighted else float("nan"),
             "cal_mean_mm": cm, "cal_rms_mm": cr, "cal_max_mm": cx,
             "val_mean_mm": vm, "val_rms_mm": vr, "val_max_mm": vx, **rot,
             "orientation": res.extra.get("orientation", "none"), "loss": res.options.get("loss", "linear"),
             "chi2_per_dof": res.extra.get("chi2_per_dof", np.nan), "n_outliers": n_out,
             "n_poses": k["n_poses"], "n_rows": k["n_rows"], "n_free": k["n_free"], "n_fixed": k["n_fixed"],
             "dof": k["dof"], "redundancy": k["redundancy"],
-            "sigma_hat_mm": math.sqrt(2 * res.cost / k["dof"]) if k["dof"] > 0 and np.isfinite(res.cost)
+            "sigma_hat_mm": math.sqrt(2 * cost_mm2 / pos_dof) if pos_dof > 0 and np.isfinite(cost_mm2)
             else float("nan"),
             "cond_J": c.get("cond_J", np.nan), "cond_J_scaled": c.get("cond_J_scaled", np.nan),
             "cond_Jp": c.get("cond_Jp", np.nan), "cond_RB": c.get("cond_RB", np.nan),

@@ -15,6 +15,7 @@ import casadical as cc
 from casadical.rotations import geodesic_angle, so3_log
 from casadical.solvers import METHODS, Options, calibrate, prepare
 from casadical.solvers.robust import OUTLIER_THRESHOLD, flag_outliers, loss_rho
+from casadical.result import Status
 from casadical.synthetic import simulate_measurements
 
 MODEL = cc.problems.problems_dir() / "puma560" / "model_orientation.txt"
@@ -193,6 +194,66 @@ def test_robust_losses_with_five_percent_gross_errors():
     res = _quiet(calibrate, model, bad, "two-step", loss="soft-l1", reject_outliers=True)
     assert res.extra["rejected_poses"] == [int(p) for p in bad.pose[idx]]
     assert val_err(res) < 1.2 * ref
+
+
+def _scipy_robust_case():
+    """robust_study.py seed 6, 5 %: trf's trust region collapsed after 3 iterations, 470× off, 'converged'."""
+    model = cc.load_model(cc.problems.problems_dir() / "puma560" / "model.txt")
+    rng = np.random.default_rng(2006)
+    eta = model.eta_nominal.copy()
+    eta[model.rot_index] += rng.normal(0, np.radians(0.1), model.n_rot)
+    eta[model.trans_index] += rng.normal(0, 0.5, model.n_trans)
+    clean = simulate_measurements(model, 100, seed=6, eta=eta, noise_mm=0.02, noise="gaussian")
+    clean.R = None
+    bad, _ = _gross_study(clean, 0.05, 3006)
+    val = simulate_measurements(model, 200, seed=20_006, eta=eta)
+    return model, bad, val
+
+
+def _gross_study(meas, frac, seed):  # scripts/robust_study.py's injection
+    rng = np.random.default_rng(seed)
+    idx = np.sort(rng.choice(meas.M, int(round(frac * meas.M)), replace=False))
+    d = rng.normal(size=(idx.size, 3))
+    d *= (rng.uniform(5.0, 20.0, idx.size) / np.linalg.norm(d, axis=1))[:, None]
+    bad = cc.Measurements(meas.q, meas.p.copy(), None, None, "gross")
+    bad.p[idx] += d
+    return bad, idx
+
+
+def test_scipy_robust_success_is_a_stationary_point_of_its_cost(monkeypatch):
+    from scipy.optimize import approx_fprime
+
+    from casadical.solvers import scipy_lm
+    from casadical.solvers.rows import residual_jacobian
+
+    model, bad, val = _scipy_robust_case()
+    kin = cc.Kinematics(model)
+
+    def val_err(r):
+        return float(np.mean(np.linalg.norm(val.p - kin.positions(r.eta, val.q_internal(model)), axis=1)))
+    ref = _quiet(calibrate, model, bad, "two-step", loss="huber", sigma_pos=0.02)
+    res = _quiet(calibrate, model, bad, "scipy-lm", loss="huber", sigma_pos=0.02)
+    assert res.success and res.extra["trf_restarts"] >= 1, res.message
+    assert res.history[-1]["optimality"] <= 1e-8
+    assert val_err(res) < 1.5 * val_err(ref), (val_err(res), val_err(ref))  # was 470× before the restarts
+    # the measure is the gradient of scipy's cost: check it against finite differences away from the optimum
+    prep = prepare(model, bad, Options(), sigma_pos=0.02)
+    x = prep.eta0 + 1e-3
+
+    def cost(v):
+        e = residual_jacobian(prep, v)[0]
+        return 0.5 * float(np.sum(loss_rho(e ** 2, "huber")[0]))
+    e, J = residual_jacobian(prep, x)
+    w = np.sqrt(loss_rho(e ** 2, "huber")[1])
+    g = J.T @ (w ** 2 * e)  # J = ∂e/∂η: the cost gradient is Jᵀ(ρ'·e)
+    fd = approx_fprime(x, cost, 1e-7)
+    assert np.allclose(g, fd, rtol=1e-4, atol=1e-6 * np.max(np.abs(g)))
+    assert scipy_lm.robust_optimality(-e, -J, "huber", 1.0) > 1e-3
+    # without restarts the collapsed trust region is caught by the test, never reported as a success
+    monkeypatch.setattr(scipy_lm, "ROBUST_RESTARTS", 0)
+    res = _quiet(calibrate, model, bad, "scipy-lm", loss="huber", sigma_pos=0.02)
+    assert not res.success and res.status == Status.STALLED, res.status
+    assert "first-order optimality of the huber cost" in res.message
 
 
 def test_loss_and_flag_helpers():

@@ -159,6 +159,23 @@ def test_export_c_method_choice(two_methods, tmp_path, capsys):
     assert "method two-step" in (tmp_path / "b" / "puma560.h").read_text()
 
 
+def test_summary_cost_is_mm2_also_for_weighted_fits():
+    from casadical.report import residual_table, summary_table
+    from casadical.solvers.common import _kinematics
+
+    pu = cc.puma560()
+    kin = _kinematics(pu.model)
+    plain = calibrate(pu.model, pu.data, "two-step")
+    weighted = calibrate(pu.model, pu.data, "two-step", sigma_pos=0.1)  # ½‖e/σ‖²: 100× the mm² cost
+    res = [plain, weighted]
+    weighted.variant = "sigma"
+    s = summary_table(res, residual_table(res, pu.model, kin, {"calibration": pu.data}))
+    assert np.isclose(s.cost_mm2[0], plain.cost) and np.isnan(s.cost_weighted[0])
+    assert np.isclose(s.cost_mm2[1], plain.cost, rtol=1e-9)  # the same optimum, in mm²
+    assert np.isclose(s.cost_weighted[1], weighted.cost) and np.isclose(weighted.cost, 100 * plain.cost, rtol=1e-9)
+    assert np.allclose(s.sigma_hat_mm[0], s.sigma_hat_mm[1])
+
+
 def test_correlations_csv_every_method(two_methods):
     c = pd.read_csv(two_methods / "correlations.csv", keep_default_na=False)
     assert list(c.columns) == ["method", "variant", "name_a", "name_b", "correlation_1", "abs_gt_threshold",
@@ -313,6 +330,20 @@ def test_json_and_global_flags_after_command(tmp_path):
     before = _cli("--json", "info", MODEL)
     assert before.returncode == 0 and json.loads(before.stdout)["command"] == "info"
     assert "thesis count" in before.stderr
+
+
+def test_json_on_an_error_is_still_one_document(tmp_path):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("pose,q1,q2\n1,0,0\n")
+    for args, code in ((["calibrate", MODEL, str(tmp_path / "missing.csv")], 1),
+                       (["calibrate", MODEL, str(bad), "--out", str(tmp_path / "o")], 1),
+                       (["calibrate", MODEL, CAL, "--config", str(tmp_path / "missing.toml")], 2)):
+        r = _cli(*args, "--json")
+        assert r.returncode == code, (args, r.stderr)
+        doc = json.loads(r.stdout)  # stdout holds the JSON only, also when the command stopped on an error
+        assert doc["success"] is False and doc["exit_code"] == code and doc["command"] == "calibrate"
+        assert doc["error"] and doc["error"] in r.stderr, (doc, r.stderr)
+    assert not (tmp_path / "o").exists()
 
 
 def test_version_before_and_after(capsys):

@@ -72,7 +72,21 @@ def _run(args: argparse.Namespace) -> int:
     doc = getattr(args, "json_doc", None) or {"casadical": __version__, "command": args.command}
     doc.setdefault("exit_code", rc)
     print(json.dumps(doc, indent=1, allow_nan=False), file=stdout)
+    args._json_done = True
     return rc
+
+
+def _json_error(args, code: int, message: str) -> None:
+    """With --json, a command that stopped on an error still prints one JSON document on stdout."""
+    if not getattr(args, "json", False) or getattr(args, "_json_done", False):
+        return
+    from .. import __version__
+
+    doc = {"casadical": __version__, "command": getattr(args, "command", None), "success": False,
+           "exit_code": code, "error": message}
+    with contextlib.suppress(Exception):
+        print(json.dumps(doc, indent=1), file=sys.stdout, flush=True)
+    args._json_done = True
 
 
 class Terminated(BaseException):
@@ -207,6 +221,7 @@ def main(argv: list[str] | None = None) -> int:
             apply_config(args._subparsers.choices[args.command], args.config)
         except ConfigError as exc:
             print(f"casadical {args.command}: error: {exc}", file=sys.stderr)
+            _json_error(args, 2, str(exc))
             return 2
         args = ap.parse_args(argv)
 
@@ -233,6 +248,7 @@ def _run_guarded(args, prog: str) -> int:
     def fail(msg: str, code: int = 1) -> int:
         with contextlib.suppress(Exception):
             print(f"{prog}: error: {_one_line(msg)}", file=sys.stderr)
+        _json_error(args, code, _one_line(msg))
         return code
 
     try:
@@ -242,11 +258,13 @@ def _run_guarded(args, prog: str) -> int:
     except KeyboardInterrupt:
         with contextlib.suppress(Exception):
             print(f"\n{prog}: interrupted; nothing written by the unfinished step", file=sys.stderr)
+        _json_error(args, 130, "interrupted")
         return 130
     except Terminated as exc:
         with contextlib.suppress(Exception):
             print(f"{prog}: terminated by signal {exc.signum}; nothing written by the unfinished step",
                   file=sys.stderr)
+        _json_error(args, 128 + exc.signum, f"terminated by signal {exc.signum}")
         return 128 + exc.signum
     except BrokenPipeError:
         # the reader of our stdout went away (``| head``): stop quietly

@@ -8,7 +8,8 @@ import time
 import numpy as np
 
 from ..result import Status
-from .common import Options, Prepared, finish, verify_optimality
+from .common import Options, Prepared, finish, optimality, residual_floor, verify_optimality
+from .robust import loss_rho
 from .rows import residual_jacobian, rows_active
 
 __all__ = ["solve_scipy_lm"]
@@ -50,16 +51,27 @@ def solve_scipy_lm(prep: Prepared, opts: Options, x_scale="jac", loss: str = "li
 
     t0 = time.perf_counter()
     history = []
+    robust = {} if loss == "linear" else {"loss": loss, "f_scale": float(f_scale)}
     try:
-        robust = {} if loss == "linear" else {"loss": loss, "f_scale": float(f_scale)}
         from scipy.optimize import least_squares  # imported when used: ~0.7 s per CLI start otherwise
 
         # trf's step test (‖Δx‖ < xtol·(xtol + ‖x‖)) fires when its trust region collapses under a robust
         # loss: at xtol 1e-9 it stopped after 4 iterations, 300x off the optimum, so it gets a tenth of xtol
         xtol = opts.xtol * 0.1 if robust else opts.xtol
-        sol = least_squares(fun, prep.eta0, jac=jac, method="trf" if robust else "lm", xtol=max(xtol, 1e-15),
-                            ftol=max(opts.ftol, 1e-15), gtol=max(opts.gtol, 1e-15),
-                            max_nfev=max(opts.max_iter, 1), x_scale=x_scale, **robust)
+        kw = dict(jac=jac, method="trf" if robust else "lm", xtol=max(xtol, 1e-15), ftol=max(opts.ftol, 1e-15),
+                  gtol=max(opts.gtol, 1e-15), x_scale=x_scale, **robust)
+        budget = max(opts.max_iter, 1)
+        sol = least_squares(fun, prep.eta0, max_nfev=budget, **kw)
+        nfev, njev_tot, restarts = int(sol.nfev), int(sol.njev or 0), 0
+        # a collapsed trust region is not a minimum: restart trf (a fresh radius) from where it stopped while
+        # the robust optimality test fails and the evaluation budget lasts
+        while robust and sol.status > 0 and restarts < ROBUST_RESTARTS and nfev < budget:
+            opt = robust_optimality(sol.fun, jac(sol.x), loss, float(f_scale))
+            if opt <= max(opts.otol, opts.gtol):
+                break
+            restarts += 1
+            sol = least_squares(fun, sol.x, max_nfev=budget - nfev, **kw)
+            nfev, njev_tot = nfev + int(sol.nfev), njev_tot + int(sol.njev or 0)
     except (ValueError, np.linalg.LinAlgError) as exc:
         dt = time.perf_counter() - t0
         return finish(prep, "scipy-lm", prep.eta0.copy(), Status.FAILED, f"scipy least_squares failed: {exc}",
@@ -77,10 +89,37 @@ def solve_scipy_lm(prep: Prepared, opts: Options, x_scale="jac", loss: str = "li
     else:
         status, message = Status.FAILED, f"scipy-lm: {sol.message}"
     opt = float("nan")
-    if loss == "linear":  # a robust loss has its own optimality; the least-squares one applies to linear only
+    if loss == "linear":
         status, message, opt = verify_optimality(prep, eta, status, message, opts)
-    history.append({"iteration": int(sol.nfev), "cost": float(sol.cost), "step_norm": float("nan"),
-                    "optimality": opt})
-    njev = int(sol.njev) if sol.njev is not None else 0
-    return finish(prep, "scipy-lm", eta, status, message, njev, history, dt, nfev=int(sol.nfev), njev=njev,
-                  options={"x_scale": x_scale, "loss": loss}, cost=float(sol.cost) if eta is sol.x else None)
+    elif status.startswith("converged"):  # a robust loss has its own first-order test (scipy's cost)
+        status, message, opt = _verify_robust(prep, sol, jac(sol.x), loss, float(f_scale), status, message, opts)
+    if restarts:
+        message += f" (trf restarted {restarts}× after its trust region collapsed short of a minimum)"
+    history.append({"iteration": nfev, "cost": float(sol.cost), "step_norm": float("nan"), "optimality": opt})
+    return finish(prep, "scipy-lm", eta, status, message, njev_tot, history, dt, nfev=nfev, njev=njev_tot,
+                  options={"x_scale": x_scale, "loss": loss}, cost=float(sol.cost) if eta is sol.x else None,
+                  extra={"trf_restarts": restarts} if robust else None)
+
+
+#: restarts of trf from its stopping point while the robust first-order test fails
+ROBUST_RESTARTS = 20
+
+
+def robust_optimality(f: np.ndarray, J: np.ndarray, loss: str, f_scale: float) -> float:
+    """First-order optimality of scipy's robust cost ½ Σ f_s² ρ((fᵢ/f_s)²), relative like :func:`optimality`.
+
+    Its gradient Jᵀ(ρ'·f) vanishes exactly where the least-squares problem
+    with rows scaled by w = √ρ' is stationary, so the measure is
+    ‖P_{wJ} (w f)‖ / ‖w f‖ (0 at a stationary point, ≤ 1).
+    """
+    _, d = loss_rho((np.asarray(f, float) / f_scale) ** 2, loss)
+    w = np.sqrt(d)
+    return optimality(w[:, None] * J, w * f)
+
+
+def _verify_robust(prep, sol, J, loss, f_scale, status, message, opts):
+    opt = robust_optimality(sol.fun, J, loss, f_scale)
+    if opt <= max(opts.otol, opts.gtol) or np.linalg.norm(sol.fun) <= residual_floor(prep):
+        return status, message, opt
+    return Status.STALLED, (f"{message}; but first-order optimality of the {loss} cost "
+                            f"‖P_wJ w·e‖/‖w·e‖ = {opt:.2e} > {opts.otol:g}: stopped short of a minimum"), opt
