@@ -259,3 +259,19 @@ def test_compare_workers_end_with_their_parent(tmp_path):
     alive = [w for w in workers if _cmdline(w)]  # a reaped or zombie process has no command line
     assert not alive, alive
     assert not (tmp_path / "cmp" / "solver_comparison.csv").exists()
+
+
+def test_ipopt_idling_at_its_iteration_limit_is_judged_by_the_shared_test():
+    """σ = 1e-4 mm makes the weighted cost ~10⁸: Ipopt's tol 1e-12 is below its rounding level."""
+    from casadical.result import Status
+
+    pu = cc.puma560()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ip = calibrate(pu.model, pu.data, "ipopt", sigma_pos=1e-4)
+        ref = calibrate(pu.model, pu.data, "two-step", sigma_pos=1e-4)
+        short = calibrate(pu.model, pu.data, "ipopt", sigma_pos=1e-4, max_iter=5)
+    assert ip.extra["return_status"] == "Maximum_Iterations_Exceeded"
+    assert ip.success and ip.status == Status.CONVERGED_GRAD and "but first-order optimality" in ip.message
+    assert abs(ip.cost / ref.cost - 1) < 1e-10 and np.max(np.abs(ip.eta - ref.eta)) < 1e-4  # the same minimum
+    assert not short.success and short.status == Status.MAX_ITER  # stopped far from the minimum: not upgraded

@@ -117,6 +117,16 @@ def solve_ipopt(prep: Prepared, opts: Options, hessian: str = "exact", print_lev
         status, message = Status.MAX_ITER, f"Ipopt: {rs}"
     else:
         status, message = Status.FAILED, f"Ipopt: {rs}"
+    if status == Status.MAX_ITER:
+        # Ipopt's tol (1e-12 on its scaled dual infeasibility) can lie below the rounding level of a large
+        # weighted cost (IRLS rounds): it then idles at the minimum until max_iter. The shared first-order
+        # test decides, as for every other solver
+        # test decides, as for every other solver (its strict gtol: Ipopt did not claim convergence)
+        st, _, opt = verify_optimality(prep, eta, Status.CONVERGED, message, opts)
+        if st == Status.CONVERGED and opt <= opts.gtol:
+            status, message = Status.CONVERGED_GRAD, (
+                f"{message}, but first-order optimality ‖P_J e‖/‖e‖ = {opt:.2e} ≤ {opts.gtol:g}: a minimum "
+                "(Ipopt's own tol lies below the rounding level here)")
     status, message, _ = verify_optimality(prep, eta, status, message, opts)
     it = int(stats.get("iter_count", 0))
     hist = []
