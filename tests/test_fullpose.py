@@ -111,6 +111,38 @@ def test_noisy_full_pose_all_methods_same_weighted_optimum(arm):
     assert np.abs(sep.eta - eta)[rot].max() == pytest.approx(np.abs(pos.eta - eta)[rot].max(), rel=1e-6)
 
 
+def test_separate_orientation_step_uses_the_rotation_sigmas(arm):
+    model, eta = arm
+    good = simulate_measurements(model, 20, seed=21, eta=eta, noise_mm=0.02, noise_rot_deg=0.002, noise="gaussian")
+    poor = simulate_measurements(model, 20, seed=22, eta=eta, noise_mm=0.02, noise_rot_deg=0.5, noise="gaussian")
+    data = cc.Measurements(np.vstack([good.q, poor.q]), np.vstack([good.p, poor.p]), np.vstack([good.R, poor.R]),
+                           None, "mixed")
+    tool = [model.names.index(n) for n in model.tool_rotation_names]
+    data.sigma_pos = np.full((40, 3), 0.02)
+    data.sigma_rot = np.vstack([np.full((20, 3), 0.002), np.full((20, 3), 0.5)])  # deg, per pose
+    w = _quiet(calibrate, model, data, "two-step", orientation="separate")
+    assert w.success and w.extra["orientation_step"]["weighted"]
+    data.sigma_rot = np.full((40, 3), 0.1)  # the same σ everywhere: the unweighted step's solution
+    flat = _quiet(calibrate, model, data, "two-step", orientation="separate")
+    data.sigma_pos = data.sigma_rot = None
+    plain = _quiet(calibrate, model, data, "two-step", orientation="separate", sigma_pos=0.02)
+    assert np.abs(flat.eta - plain.eta)[tool].max() < 1e-12
+    # the weighted step is stationary for the weighted rotational cost over the tool rotations; the flat one not
+    data.sigma_pos = np.full((40, 3), 0.02)
+    data.sigma_rot = np.vstack([np.full((20, 3), 0.002), np.full((20, 3), 0.5)])
+    prep = _quiet(prepare, model, data, Options(), orientation="separate")
+    wts = 1.0 / np.radians(data.sigma_rot).ravel()
+
+    def grad(res):
+        sub = model.with_parameters(res.eta).with_known([n for n in model.names
+                                                         if n not in model.tool_rotation_names])
+        e, J = cc.Kinematics(sub).pose_errors(sub.eta_nominal, prep.Q, prep.Tm)
+        rows = np.arange(e.size).reshape(-1, 6)[:, 3:].ravel()
+        g = (wts[:, None] * J[rows]).T @ (wts * e[rows])
+        return np.linalg.norm(g) / (np.linalg.norm(wts[:, None] * J[rows]) * np.linalg.norm(wts * e[rows]))
+    assert grad(w) < 1e-9 < 1e-4 < grad(flat), (grad(w), grad(flat))
+
+
 def test_weights_are_row_scaling_and_columns_load(tmp_path, arm):
     model, eta = arm
     data = simulate_measurements(model, 25, seed=6, eta=eta, noise_mm=0.02, noise_rot_deg=0.005, noise="gaussian")

@@ -3,6 +3,8 @@
 The tool's rotational parameters do not affect positions; with orientation
 data they are identified in a separate small standard (Gauss–Newton) step on
 the rotational rows of eq. 2.6, every other parameter held at its solved value.
+The rows are weighted as in the joint fit: 1/σ_rot per pose and axis when σ
+is known (flags or CSV columns), times √w of the robust (IRLS) weights.
 """
 
 from __future__ import annotations
@@ -24,14 +26,16 @@ def orientation_step(prep: Prepared, res: CalibrationResult, opts: Options, max_
     sub = model.with_known([n for n in model.names if n not in names])
     kin = _kinematics(sub)
     x = sub.eta_nominal
+    w = _rot_weights(prep)
     hist = []
     converged = False
     for it in range(1, max_iter + 1):
         e, Je = kin.pose_errors(x, prep.Q, prep.Tm)
         rows = np.arange(e.size).reshape(-1, 6)[:, 3:].ravel()  # rotational rows δφ
-        dx, _ = min_norm_lstsq(Je[rows], -e[rows])
+        er, Jr = (e[rows], Je[rows]) if w is None else (w * e[rows], w[:, None] * Je[rows])
+        dx, _ = min_norm_lstsq(Jr, -er)
         x = x + dx
-        hist.append({"iteration": it, "rot_cost": 0.5 * float(e[rows] @ e[rows]), "step_norm": float(np.linalg.norm(dx))})
+        hist.append({"iteration": it, "rot_cost": 0.5 * float(er @ er), "step_norm": float(np.linalg.norm(dx))})
         if np.linalg.norm(dx) <= 1e-12 * (1 + np.linalg.norm(x)):
             converged = True
             break
@@ -41,12 +45,24 @@ def orientation_step(prep: Prepared, res: CalibrationResult, opts: Options, max_
         eta[prep.model.names.index(n)] = v
     res.eta = eta
     res.extra["orientation_step"] = {"params": list(names), "iterations": len(hist), "converged": converged,
+                                     "weighted": w is not None,
                                      "history": hist,
                                      "rot_rms_rad": float(np.sqrt(np.mean(e.reshape(-1, 6)[:, 3:] ** 2)))}
-    msg = (f"tool rotations {names} identified from orientation data in a separate standard step "
-           f"({len(hist)} iterations{'' if converged else ', not converged'})")
+    msg = (f"tool rotations {names} identified from orientation data in a separate "
+           f"{'weighted ' if w is not None else ''}standard step ({len(hist)} iterations{'' if converged else ', not converged'})")
     res.warnings.append(msg)
     res.message += " | " + msg
     if not converged:
         res.success = False
     return res
+
+
+def _rot_weights(prep: Prepared) -> np.ndarray | None:
+    """Weights (3M,) of the rotational rows: 1/σ_rot (if known) times the robust √w; None for unit weights."""
+    rows = prep.rows
+    if rows is None or (rows.sr is None and rows.robust is None):
+        return None
+    w = np.ones((prep.M, 3)) if rows.sr is None else 1.0 / np.broadcast_to(rows.sr, (prep.M, 3))
+    if rows.robust is not None:
+        w = w * rows.robust[:, None]
+    return np.ascontiguousarray(w).ravel()
