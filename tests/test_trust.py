@@ -272,6 +272,20 @@ def test_ipopt_idling_at_its_iteration_limit_is_judged_by_the_shared_test():
         ref = calibrate(pu.model, pu.data, "two-step", sigma_pos=1e-4)
         short = calibrate(pu.model, pu.data, "ipopt", sigma_pos=1e-4, max_iter=5)
     assert ip.extra["return_status"] == "Maximum_Iterations_Exceeded"
-    assert ip.success and ip.status == Status.CONVERGED_GRAD and "but first-order optimality" in ip.message
+    assert ip.success and ip.status == Status.CONVERGED_GRAD and "and first-order optimality" in ip.message
     assert abs(ip.cost / ref.cost - 1) < 1e-10 and np.max(np.abs(ip.eta - ref.eta)) < 1e-4  # the same minimum
     assert not short.success and short.status == Status.MAX_ITER  # stopped far from the minimum: not upgraded
+
+
+def test_irls_with_ipopt_reuses_one_solver_and_converges():
+    from casadical.solvers import ipopt
+
+    pu = cc.puma560()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref = calibrate(pu.model, pu.data, "two-step", loss="huber", sigma_pos=0.05)
+        ipopt._SOLVERS.clear()
+        res = calibrate(pu.model, pu.data, "ipopt", loss="huber", sigma_pos=0.05)
+    assert res.success, res.message
+    assert len(ipopt._SOLVERS) == 2 and res.extra["robust"]["rounds"] > 2  # linear fit + rounds: weights are p
+    assert abs(res.cost / ref.cost - 1) < 1e-8

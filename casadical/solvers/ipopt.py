@@ -32,7 +32,7 @@ def build_ipopt(prep: Prepared, opts: Options, hessian: str = "exact", print_lev
     if expand is None:
         expand = prep.M <= 5000
     key = (prep.kin, prep.M, hashable(prep.y), hessian, opts.max_iter, opts.xtol, print_level, expand,
-           _rows_key(prep))
+           _rows_key(prep), prep.rows is not None and prep.rows.robust is not None)
     hit = _SOLVERS.get(key)
     if hit is not None:
         return hit
@@ -41,15 +41,18 @@ def build_ipopt(prep: Prepared, opts: Options, hessian: str = "exact", print_lev
     eta = ca.MX.sym("eta", N)
     pos = kin.mapped("position", M)(ca.DM(prep.Q.T), eta)            # 3 × M
     e = ca.reshape(ca.DM(prep.P.T) - pos, 3 * M, 1)
-    e = _weighted_rows(prep, eta, e)
+    e, p = _weighted_rows(prep, eta, e)
     f = 0.5 * ca.sumsqr(e)
-    nlp = {"x": eta, "f": f}
+    nlp = {"x": eta, "f": f, "p": p}
     o = {"print_time": False, "expand": bool(expand), "ipopt": {"print_level": print_level, "max_iter": opts.max_iter,
                                          "tol": 1e-12, "acceptable_tol": 1e-10, "sb": "yes"}}
+    if prep.rows is not None and prep.rows.robust is not None:
+        # an IRLS round starts at the previous round's minimum, where a large weighted cost can put tol below
+        # the rounding level: stop once the cost no longer moves (the shared test judges the point)
+        o["ipopt"].update(acceptable_tol=1e-6, acceptable_iter=3, acceptable_obj_change_tol=1e-14)
     if hessian == "gauss-newton":
         lam_f = ca.MX.sym("lam_f")
         lam_g = ca.MX.sym("lam_g", 0, 1)
-        p = ca.MX.sym("p", 0, 1)
         Je = ca.jacobian(e, eta)
         H = lam_f * ca.mtimes(Je.T, Je)
         o["hess_lag"] = ca.Function("nlp_hess_l", [eta, p, lam_f, lam_g], [ca.triu(H)],
@@ -64,27 +67,43 @@ def build_ipopt(prep: Prepared, opts: Options, hessian: str = "exact", print_lev
 
 
 def _rows_key(prep: Prepared):
+    """What of the rows is built into the solver: their layout and the measured rotations (weights are its p)."""
     if not rows_active(prep):
         return None
     rows = prep.rows
-    return tuple(None if a is None else hashable(a) for a in (rows.pos_w(), rows.rot_w() if rows.joint else None,
-                                                              rows.Rm if rows.joint else None))
+    return ("joint", hashable(rows.Rm)) if rows.joint else ("weighted",)
 
 
 def _weighted_rows(prep: Prepared, eta, e):
-    """The stacked rows of :mod:`.rows` as an MX expression: W_p e_pos, then W_r log(R_predᵀR_m)."""
+    """The stacked rows of :mod:`.rows` as an MX expression, W_p e_pos then W_r log(R_predᵀR_m), and p.
+
+    The weights are the NLP's parameter p (:func:`row_weights`), so the IRLS
+    rounds of a robust fit, which change only weights, reuse one solver.
+    """
     if not rows_active(prep):
-        return e
+        return e, ca.MX.sym("p", 0, 1)
     rows, M = prep.rows, prep.M
+    wp = ca.MX.sym("w_pos", 3 * M)
+    e = wp * e
+    if not rows.joint:
+        return e, wp
+    wr = ca.MX.sym("w_rot", 3 * M)
+    f = prep.kin.rot_log_function("eta", jacobian=False).map(M)
+    Rm_h = np.asarray(rows.Rm, float).transpose(1, 0, 2).reshape(3, 3 * M)
+    phi = ca.reshape(f(ca.DM(prep.Q.T), eta, ca.DM(Rm_h)), 3 * M, 1)
+    return ca.vertcat(e, wr * phi), ca.vertcat(wp, wr)
+
+
+def row_weights(prep: Prepared) -> np.ndarray:
+    """The value of the solver's parameter p: position row weights (ones if none), then rotation ones."""
+    if not rows_active(prep):
+        return np.zeros(0)
+    rows = prep.rows
     w = rows.pos_w()
-    if w is not None:
-        e = ca.DM(w) * e
+    parts = [np.ones(3 * prep.M) if w is None else np.asarray(w, float)]
     if rows.joint:
-        f = prep.kin.rot_log_function("eta", jacobian=False).map(M)
-        Rm_h = np.asarray(rows.Rm, float).transpose(1, 0, 2).reshape(3, 3 * M)
-        phi = ca.reshape(f(ca.DM(prep.Q.T), eta, ca.DM(Rm_h)), 3 * M, 1)
-        e = ca.vertcat(e, ca.DM(rows.rot_w()) * phi)
-    return e
+        parts.append(np.asarray(rows.rot_w(), float))
+    return np.concatenate(parts)
 
 
 def hashable(a: np.ndarray) -> int:
@@ -99,7 +118,7 @@ def solve_ipopt(prep: Prepared, opts: Options, hessian: str = "exact", print_lev
     t_build = time.perf_counter() - t_build
     t0 = time.perf_counter()
     try:
-        sol = solver(x0=prep.eta0)
+        sol = solver(x0=prep.eta0, p=row_weights(prep))
         eta = sol["x"].full().ravel()
     except RuntimeError as exc:  # Ipopt raises on evaluation errors (e.g. NaN)
         eta = prep.eta0.copy()
@@ -117,16 +136,18 @@ def solve_ipopt(prep: Prepared, opts: Options, hessian: str = "exact", print_lev
         status, message = Status.MAX_ITER, f"Ipopt: {rs}"
     else:
         status, message = Status.FAILED, f"Ipopt: {rs}"
-    if status == Status.MAX_ITER:
+    irls = prep.rows is not None and prep.rows.robust is not None
+    if status == Status.MAX_ITER or (irls and rs == "Solved_To_Acceptable_Level"):
         # Ipopt's tol (1e-12 on its scaled dual infeasibility) can lie below the rounding level of a large
-        # weighted cost (IRLS rounds): it then idles at the minimum until max_iter. The shared first-order
-        # test decides, as for every other solver
-        # test decides, as for every other solver (its strict gtol: Ipopt did not claim convergence)
+        # weighted cost (IRLS rounds): it then idles at the minimum until max_iter, or (IRLS) stops at its
+        # acceptable level. The shared first-order test decides, at its strict gtol
         st, _, opt = verify_optimality(prep, eta, Status.CONVERGED, message, opts)
         if st == Status.CONVERGED and opt <= opts.gtol:
             status, message = Status.CONVERGED_GRAD, (
-                f"{message}, but first-order optimality ‖P_J e‖/‖e‖ = {opt:.2e} ≤ {opts.gtol:g}: a minimum "
+                f"{message}, and first-order optimality ‖P_J e‖/‖e‖ = {opt:.2e} ≤ {opts.gtol:g}: a minimum "
                 "(Ipopt's own tol lies below the rounding level here)")
+        elif status != Status.MAX_ITER:
+            status, message = Status.STALLED, f"{message}, but first-order optimality {opt:.2e} > {opts.gtol:g}"
     status, message, _ = verify_optimality(prep, eta, status, message, opts)
     it = int(stats.get("iter_count", 0))
     hist = []
