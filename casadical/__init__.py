@@ -5,21 +5,48 @@ Implements and extends T. W. Ives, *Robot Calibration without Scaling*
 symbolic factorisation ``p = R(r, q)·t + c`` and solvers that exploit it.
 """
 
-from .codegen import ParameterFileError, export_c, read_parameters_csv
-from .conditioning import (column_norm_scaling, condition_numbers, conditioning_report, optimal_scaling,
-                           pseudo_jacobian, thesis_scaling)
-from .data import DataError, Measurements, load_measurements, write_measurements
-from .dh import DHError, export_dh, import_dh
-from .design import DesignResult, design_poses
-from .identifiability import identifiability_report, observability_indices, structural_rank, unidentifiable_directions
-from .kinematics import Kinematics
-from .model import Element, ModelError, RobotModel, format_model, load_model, parse_model, write_model
-from .problems import Problem, get_problem, gmf_theoretical, puma560
-from .result import CalibrationResult, Status
-from .solvers import METHODS, Options, calibrate
-from .synthetic import simulate_measurements
-from .uncertainty import UncertaintyResult, parameter_uncertainty, write_correlations_csv
-from .urdf import URDFError, export_urdf, import_urdf
+from __future__ import annotations
+
+import importlib
+import importlib.util
+
+# Public names are imported on first use (PEP 562): ``import casadical`` stays cheap for the CLI, whose
+# commands need only a few of the modules (dh, urdf, codegen, design, ... cost ~0.25 s at start-up).
+_LAZY = {
+    "codegen": ("ParameterFileError", "export_c", "read_parameters_csv"),
+    "conditioning": ("column_norm_scaling", "condition_numbers", "conditioning_report", "optimal_scaling",
+                     "pseudo_jacobian", "thesis_scaling"),
+    "data": ("DataError", "Measurements", "load_measurements", "write_measurements"),
+    "dh": ("DHError", "export_dh", "import_dh"),
+    "design": ("DesignResult", "design_poses"),
+    "identifiability": ("identifiability_report", "observability_indices", "structural_rank",
+                        "unidentifiable_directions"),
+    "kinematics": ("Kinematics",),
+    "model": ("Element", "ModelError", "RobotModel", "format_model", "load_model", "parse_model", "write_model"),
+    "problems": ("Problem", "get_problem", "gmf_theoretical", "puma560"),
+    "result": ("CalibrationResult", "Status"),
+    "solvers": ("METHODS", "Options", "calibrate"),
+    "synthetic": ("simulate_measurements",),
+    "uncertainty": ("UncertaintyResult", "parameter_uncertainty", "write_correlations_csv"),
+    "urdf": ("URDFError", "export_urdf", "import_urdf"),
+}
+_WHERE = {name: mod for mod, names in _LAZY.items() for name in names}
+
+
+def __getattr__(name: str):
+    mod = _WHERE.get(name)
+    if mod is not None:
+        value = getattr(importlib.import_module(f".{mod}", __name__), name)
+        globals()[name] = value  # later look-ups skip this function
+        return value
+    if not name.startswith("_") and importlib.util.find_spec(f"{__name__}.{name}") is not None:
+        return importlib.import_module(f".{name}", __name__)  # ``casadical.solvers`` as before: a submodule
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
+
 
 __version__ = "0.1.0"
 

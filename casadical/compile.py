@@ -3,9 +3,11 @@
 :func:`compiled` (one Function) and :func:`compiled_library` (several in one
 shared library, one compiler run) generate C with ``casadi.CodeGenerator``,
 build it with the system compiler (``$CC`` or ``gcc``/``cc``/``clang``) and
-load it with ``casadi.external``. Without a compiler, or if compilation
-fails, the original Functions (CasADi's virtual machine) are returned, with
-the reason in :data:`LAST_FALLBACK`.
+load it with ``casadi.external``. :func:`cached_library` finds a library by
+a key of what determines its code instead, so a warm cache never builds the
+symbolic Functions nor generates their C. Without a compiler, or if
+compilation fails, the original Functions (CasADi's virtual machine) are
+returned, with the reason in :data:`LAST_FALLBACK`.
 
 The kernel cache is an attack surface — a library in it is loaded into the
 process — so it is guarded:
@@ -36,8 +38,8 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-__all__ = ["compiled", "compiled_library", "native", "NativeFunction", "compiler", "cache_dir",
-           "LAST_FALLBACK", "CACHE_NOTE"]
+__all__ = ["compiled", "compiled_library", "cached_library", "source_digest", "native", "NativeFunction",
+           "compiler", "cache_dir", "LAST_FALLBACK", "CACHE_NOTE"]
 
 #: reason of the most recent fallback to the virtual machine ('' if none)
 LAST_FALLBACK = ""
@@ -140,6 +142,47 @@ def _build(cc: str, src: str, flags: tuple[str, ...], so: Path) -> None:
         Path(so_tmp).unlink(missing_ok=True)
 
 
+def _generate(functions: list[ca.Function], name: str) -> str:
+    """The C source of ``functions`` in one file (CasADi's code generator)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+        for f in functions:
+            cg.add(f)
+        cg.generate(tmp + os.sep)
+        return Path(tmp, f"{name}.c").read_text()
+
+
+def _ensure_built(so: Path, key: str, cc: str, flags: tuple[str, ...], source) -> None:
+    """Build ``so`` from ``source()`` unless it is ours and matches its digest (at most one rebuild)."""
+    if _verified(so):
+        return
+    if so.exists() and key in _REBUILT:
+        raise RuntimeError(f"{so} does not match its digest even after a rebuild")
+    if so.exists():
+        _REBUILT.add(key)
+    _build(cc, source(), flags, so)
+    if not _verified(so):
+        raise RuntimeError(f"{so} does not match its digest after building it")
+
+
+def _load(so: Path, names) -> dict[str, ca.Function]:
+    lib = {}
+    for n in names:
+        g = ca.external(n, str(so))
+        g._casadical_so = str(so)
+        lib[n] = g
+    return lib
+
+
+def _compiler_or_reason(enable: bool | None) -> tuple[str | None, str]:
+    if enable is None:
+        enable = not os.environ.get("CASADICAL_NO_COMPILE")
+    if not enable:
+        return None, "compilation disabled"
+    cc = compiler()
+    return cc, "" if cc else "no C compiler found"
+
+
 def compiled_library(functions: list[ca.Function], name: str, flags: tuple[str, ...] = ("-O2",),
                      enable: bool | None = None) -> dict[str, ca.Function]:
     """Compile several Functions into one cached shared library.
@@ -163,46 +206,97 @@ def compiled_library(functions: list[ca.Function], name: str, flags: tuple[str, 
     """
     global LAST_FALLBACK
     vm = {f.name(): f for f in functions}
-    if enable is None:
-        enable = not os.environ.get("CASADICAL_NO_COMPILE")
-    if not enable:
-        LAST_FALLBACK = "compilation disabled"
-        return vm
-    cc = compiler()
+    cc, why = _compiler_or_reason(enable)
     if cc is None:
-        LAST_FALLBACK = "no C compiler found"
+        LAST_FALLBACK = why
         return vm
     try:
-        with tempfile.TemporaryDirectory() as tmp:
-            cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-            for f in functions:
-                cg.add(f)
-            cg.generate(tmp + os.sep)
-            src = Path(tmp, f"{name}.c").read_text()
+        src = _generate(functions, name)
         key = hashlib.sha256("\0".join([src, " ".join(flags), cc, ca.__version__]).encode()).hexdigest()[:20]
         hit = _LOADED.get(key)
         if hit is not None:
             return hit
         so = cache_dir() / f"{name}_{key}.so"
-        if not _verified(so):
-            if so.exists() and key in _REBUILT:
-                raise RuntimeError(f"{so} does not match its digest even after a rebuild")
-            if so.exists():
-                _REBUILT.add(key)
-            _build(cc, src, flags, so)
-            if not _verified(so):
-                raise RuntimeError(f"{so} does not match its digest after building it")
-        lib = {}
-        for f in functions:
-            g = ca.external(f.name(), str(so))
-            g._casadical_so = str(so)
-            lib[f.name()] = g
-        _LOADED[key] = lib
+        _ensure_built(so, key, cc, flags, lambda: src)
+        lib = _LOADED[key] = _load(so, vm)
         LAST_FALLBACK = ""
         return lib
     except (OSError, subprocess.SubprocessError, RuntimeError) as exc:
         LAST_FALLBACK = f"compilation failed: {exc}"
         return vm
+
+
+def source_digest(*files: str | os.PathLike) -> str:
+    """SHA-256 of the given files' bytes (the Python sources that generate a kernel), for :func:`cached_library`."""
+    h = hashlib.sha256()
+    for f in files:
+        h.update(Path(f).read_bytes())
+        h.update(b"\0")
+    return h.hexdigest()
+
+
+def cached_library(name: str, key_parts: list[str], names: list[str], build, flags: tuple[str, ...] = ("-O2",),
+                   enable: bool | None = None) -> dict[str, ca.Function]:
+    """Like :func:`compiled_library`, keyed by the inputs that determine the code: a warm cache builds nothing.
+
+    :func:`compiled_library` generates the C source to find the library;
+    for large kernels building the symbolic Functions and generating their
+    code costs more than loading them (0.2 s for the Gram kernels). Here
+    the key is ``key_parts`` (the caller lists everything the generated code
+    depends on: model structure, sizes, and :func:`source_digest` of the
+    modules that write the expressions) plus the flags, the compiler and
+    the CasADi version, and ``build()`` is called only on a miss, or for
+    the virtual-machine fallback. The cache's guards are those of
+    :func:`compiled_library` (0700 directory, digest checked before every
+    load, one rebuild on a mismatch).
+
+    Parameters
+    ----------
+    name : str
+        Prefix of the library's file name.
+    key_parts : list of str
+    names : list of str
+        Names of the Functions in the library (those ``build()`` returns).
+    build : callable
+        ``build() → list of casadi.Function`` named ``names``.
+    flags, enable
+        As for :func:`compiled_library`.
+
+    Returns
+    -------
+    dict
+        Function name → native Function, or ``build()``'s Functions (VM) if
+        compilation is not possible (reason in :data:`LAST_FALLBACK`).
+    """
+    global LAST_FALLBACK
+    cc, why = _compiler_or_reason(enable)
+    built: list = []
+
+    def funcs():
+        if not built:
+            built.extend(build())
+            got = sorted(f.name() for f in built)
+            if got != sorted(names):
+                raise ValueError(f"{name}: build() made {got}, expected {sorted(names)}")
+        return built
+
+    if cc is None:
+        LAST_FALLBACK = why
+        return {f.name(): f for f in funcs()}
+    key = hashlib.sha256("\0".join(["cached", name, *key_parts, " ".join(flags), cc, ca.__version__])
+                         .encode()).hexdigest()[:20]
+    hit = _LOADED.get(key)
+    if hit is not None:
+        return hit
+    try:
+        so = cache_dir() / f"{name}_{key}.so"
+        _ensure_built(so, key, cc, flags, lambda: _generate(funcs(), name))
+        lib = _LOADED[key] = _load(so, names)
+        LAST_FALLBACK = ""
+        return lib
+    except (OSError, subprocess.SubprocessError, RuntimeError) as exc:
+        LAST_FALLBACK = f"compilation failed: {exc}"
+        return {f.name(): f for f in funcs()}
 
 
 def compiled(f: ca.Function, flags: tuple[str, ...] = ("-O2",), enable: bool | None = None) -> ca.Function:

@@ -284,8 +284,6 @@ def dependent_parameters(J: np.ndarray, names: Sequence[str], rtol: float = NULL
     pivoting of its transpose); the pivots are the parameters that carry
     the largest weights in the null space, each a different one.
     """
-    import scipy.linalg
-
     J = np.asarray(J, float)
     A = J * column_norm_scaling(J)
     _, s, Vt = np.linalg.svd(A, full_matrices=A.shape[0] < A.shape[1])  # full V only when wide
@@ -296,6 +294,8 @@ def dependent_parameters(J: np.ndarray, names: Sequence[str], rtol: float = NULL
     null = [k for k in range(N) if not (smax > 0 and sv[k] > rtol * smax)]
     if not null:
         return []
+    import scipy.linalg  # only with a null space: ~0.2 s per CLI start otherwise
+
     V = Vt[null].T
     _, _, piv = scipy.linalg.qr(V.T, pivoting=True)
     return [names[int(i)] for i in sorted(piv[:len(null)])]

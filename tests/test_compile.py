@@ -166,3 +166,57 @@ def test_native_function_buffer_layouts(cache):
     np.testing.assert_allclose(a.ravel(), X @ Y, rtol=1e-14)
     with pytest.raises(ValueError, match="entries"):
         nf(np.zeros(5), Y)
+
+
+def _counting_build(calls: list, k=2.0):
+    def build():
+        calls.append(1)
+        return [_fn("csq", k)]
+    return build
+
+
+@needs_cc
+def test_cached_library_builds_only_on_a_miss(cache):
+    """A warm cache loads the library by its key without building the Functions or generating C."""
+    calls: list = []
+    lib = cmp.cached_library("csq", ["k=2"], ["csq"], _counting_build(calls))
+    assert len(calls) == 1 and cmp.LAST_FALLBACK == ""
+    so = _so(cache, "csq")
+    assert lib["csq"]._casadical_so == str(so) and cmp._verified(so)
+    cmp._LOADED.clear()  # a new process
+    lib = cmp.cached_library("csq", ["k=2"], ["csq"], _counting_build(calls))
+    assert len(calls) == 1, "a warm cache built the Functions"
+    np.testing.assert_allclose(lib["csq"]([1, 2, 3]).full().ravel(), [2, 8, 18])
+    # another key (e.g. another model structure) is another library
+    lib = cmp.cached_library("csq", ["k=5"], ["csq"], _counting_build(calls, 5.0))
+    assert len(calls) == 2 and len(list(cache.glob("csq_*.so"))) == 2
+    np.testing.assert_allclose(lib["csq"]([1, 2, 3]).full().ravel(), [5, 20, 45])
+
+
+@needs_cc
+def test_cached_library_damaged_is_rebuilt_and_vm_fallback(cache, monkeypatch):
+    calls: list = []
+    cmp.cached_library("csq", ["k=2"], ["csq"], _counting_build(calls))
+    so = _so(cache, "csq")
+    tmp = so.with_name("damaged")
+    tmp.write_bytes(so.read_bytes()[:100])
+    os.replace(tmp, so)  # truncated under its name, digest left beside it
+    cmp._LOADED.clear()
+    lib = cmp.cached_library("csq", ["k=2"], ["csq"], _counting_build(calls))
+    assert len(calls) == 2 and cmp._verified(so) and cmp.LAST_FALLBACK == ""
+    np.testing.assert_allclose(lib["csq"]([1, 2, 3]).full().ravel(), [2, 8, 18])
+    # a mismatch that persists after a rebuild: the virtual machine, never the file
+    cmp._LOADED.clear()
+    monkeypatch.setattr(cmp, "_verified", lambda so: False)
+    lib = cmp.cached_library("csq", ["k=2"], ["csq"], _counting_build(calls))
+    assert not hasattr(lib["csq"], "_casadical_so") and "digest" in cmp.LAST_FALLBACK
+
+
+def test_cached_library_without_compiler_and_wrong_names(cache, monkeypatch):
+    calls: list = []
+    monkeypatch.setenv("CASADICAL_NO_COMPILE", "1")
+    lib = cmp.cached_library("csq", ["k=2"], ["csq"], _counting_build(calls))
+    assert len(calls) == 1 and not hasattr(lib["csq"], "_casadical_so")
+    assert cmp.LAST_FALLBACK == "compilation disabled"
+    with pytest.raises(ValueError, match="expected"):
+        cmp.cached_library("csq", ["k=2"], ["other"], _counting_build(calls))

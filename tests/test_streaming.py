@@ -132,3 +132,27 @@ def test_one_library_serves_every_pose_count(synth, method):
         if n_before is None:
             n_before = len(cmp._LOADED)
         assert len(cmp._LOADED) == n_before, f"M={M} built another library"
+
+
+@pytest.mark.skipif(compiler() is None, reason="no C compiler")
+def test_warm_kernel_cache_builds_no_symbolic_functions(synth, monkeypatch):
+    """A second process with the same model loads the Gram kernels without building them (casadical.compile)."""
+    import casadical.compile as cmp
+
+    prep, _ = synth
+    k1 = GramKernels(prep.kin, chunk=64)
+    assert k1.native
+    monkeypatch.setattr(cmp, "_LOADED", {})  # a new process
+    monkeypatch.setattr(GramKernels, "_build", lambda *a: pytest.fail("built the kernels on a warm cache"))
+    k2 = GramKernels(prep.kin, chunk=64)
+    assert k2.native
+    Q = joint_features(prep.free_model, prep.Q[:100])
+    P = np.ascontiguousarray(prep.P[:100])
+    r, t = prep.free_model.split(prep.eta0)
+    for a, b in zip(k1.pass_b(r, t, Q, P), k2.pass_b(r, t, Q, P)):
+        if a is not None:
+            np.testing.assert_allclose(a, b, rtol=0, atol=0)
+    # another known constant is another kernel (compiled in as a constant)
+    m2 = prep.free_model.with_known(prep.free_model.names[-1:])
+    from casadical.solvers.streaming import _kernel_key
+    assert _kernel_key(m2, 64) != _kernel_key(prep.free_model, 64)

@@ -106,7 +106,8 @@ def calibration_tables(model, cal, val, methods: list, method_options: dict | No
     reject = bool(fit.pop("reject_outliers", False))
     solve_kw = {k: fit.pop(k) for k in ("loss", "f_scale") if k in fit}
     opts = opts or Options()
-    prep = prepare(model, cal, opts, fixed=fixed, **fit)
+    with single_thread():  # rank SVDs: 1.4 ms on one BLAS thread, 0.2 s on two under load (casadical.threads)
+        prep = prepare(model, cal, opts, fixed=fixed, **fit)
     fit["fixed"] = fixed
     kin = _kinematics(model)
     results, subsets = [], {}
@@ -219,7 +220,9 @@ def write_outputs(out: Path, tables: dict, uncs=None, inputs=(), models: dict | 
     ``none``. ``uncs`` is unused (correlations come from
     ``tables['correlations']``; kept for callers of the older signature).
     ``report(path_of) → (figure names, report.md text)`` draws the figures to
-    ``path_of("figures/NAME")``; None writes no report.
+    ``path_of("figures/NAME")``, or returns a function giving that pair once
+    they are drawn (called after the tables are written); None writes no
+    report.
     """
     from ..outputs import OutputSet
 
@@ -230,12 +233,14 @@ def write_outputs(out: Path, tables: dict, uncs=None, inputs=(), models: dict | 
     elif res is not None and residuals == "summary":
         tabs["residuals_summary"] = residual_summary(res)
     with OutputSet(out, command="calibrate", inputs=inputs) as o:
+        # the report first: it may draw its figures in the background while the tables are written
+        pending = report(lambda name: o.path(f"figures/{name}")) if report is not None else None
         for k, df in tabs.items():
             _write_table(o, k, df, fmt)
         for name, text in (models or {}).items():
             o.write_text(name, text)
-        if report is not None:
-            figs, md = report(lambda name: o.path(f"figures/{name}"))
+        if pending is not None:
+            figs, md = pending() if callable(pending) else pending
             o.write_text("report.md", md)
     return o.committed
 
@@ -284,14 +289,44 @@ def _print_report(args, model, results, tables) -> None:
 
 
 def _cmd_calibrate(args) -> int:
-    from .. import __version__
+    from ..figure_worker import FigureWorker
 
     specs = method_specs(args.method)
+    preflight(args.out, [args.model, args.data] + ([args.validate] if args.validate else []))
+    # started first: the worker imports matplotlib while this process loads and solves
+    with FigureWorker() if not args.no_figures else contextlib.nullcontext() as worker:
+        return _calibrate(args, specs, worker)
+
+
+def _report(model, results, tables, args, worker):
+    """``report`` of :func:`write_outputs`: the figures go to ``worker`` (drawn in-process if it fails)."""
+    from ..report_figures import draw, figure_jobs, report_markdown
+
+    def report(path_of):
+        jobs = [(path_of(name), kind, data) for name, kind, data in figure_jobs(results, tables)]
+        figs = [Path(p).name for p, _, _ in jobs]
+        md = report_markdown(model, results, tables, args, figs)
+        sent = worker is not None and worker.draw(jobs)
+
+        def finish():
+            if not (sent and worker.wait()):
+                if sent and not args.quiet:
+                    print(f"casadical calibrate: note: drawing the figures in-process ({worker.reason})",
+                          file=sys.stderr)
+                for p, kind, data in jobs:
+                    draw(kind, data, p)
+            return figs, md
+        return finish
+    return report
+
+
+def _calibrate(args, specs: list[MethodSpec], worker) -> int:
+    from .. import __version__
+
     flags = {"scaling": args.scaling, "linear_solver": args.linear_solver, "precision": args.precision,
              "jacobian": args.jacobian, "hessian": args.hessian, "backend": args.backend}
     opts = Options(max_iter=args.max_iter, xtol=args.xtol, ftol=args.ftol, gtol=args.gtol)
     inputs = [args.model, args.data] + ([args.validate] if args.validate else [])
-    preflight(args.out, inputs)
     t0 = time.perf_counter()
     progress = None if args.quiet else (lambda s: print(f"{s} [{time.perf_counter() - t0:.1f} s]", file=sys.stderr,
                                                         flush=True))
@@ -314,13 +349,6 @@ def _cmd_calibrate(args) -> int:
               "or try --method varpro, which is damped, or a better start model)", file=sys.stderr)
         return 1 if len(results) > 1 else 3
     out = Path(args.out)
-    from ..report_figures import report_markdown, write_figures
-
-
-    def report(folder):
-        figs = write_figures(folder, results, tables)
-        return figs, report_markdown(model, results, tables, args, figs)
-
     models = calibrated_models(model, results, args.model, args.data)
     resid = args.residuals
     if resid is None:
@@ -330,7 +358,7 @@ def _cmd_calibrate(args) -> int:
             print(f"casadical calibrate: note: more than {RESIDUALS_ALL_MAX} poses: writing residuals_summary "
                   "instead of every pose's residual (--residuals all writes them)", file=sys.stderr)
     written = write_outputs(out, tables, None, inputs, models, fmt=args.format, residuals=resid,
-                            report=None if args.no_figures else report)
+                            report=None if args.no_figures else _report(model, results, tables, args, worker))
     rel = [p.relative_to(out).as_posix() for p in written]
     print(f"wrote {out}/: {', '.join(sorted(n for n in rel if '/' not in n))}"
           + (f" and {sum('/' in n for n in rel)} figures in figures/" if not args.no_figures else "")

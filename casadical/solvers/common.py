@@ -8,7 +8,6 @@ import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.linalg as sla
 
 from ..conditioning import calibration_matrices, condition_numbers
 from ..data import Measurements
@@ -563,6 +562,7 @@ def separable_pieces(kin: Kinematics, model: RobotModel, r: np.ndarray, Q: np.nd
 
     Returns dict with R_B, c_B, t, rho (= y − R_B t − c_B), QR factors of R_B.
     """
+    import scipy.linalg as sla  # imported when used: ~0.2 s per CLI start otherwise
     RB, cB = kin.rc_batch(r, Q)
     rhs = y - cB
     Qf, Rf = np.linalg.qr(RB)

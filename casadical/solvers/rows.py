@@ -25,7 +25,6 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
-import scipy.linalg as sla
 
 from ..data import Measurements
 from ..model import RobotModel
@@ -165,6 +164,7 @@ def separable(prep, r: np.ndarray) -> dict:
     ``R``, ``wrho_pos`` (W_p ρ_pos, for the Golub–Pereyra term) and, with
     orientation rows, ``D_rot`` (their block of ∂(A t + c)/∂r).
     """
+    import scipy.linalg as sla  # imported when used: ~0.2 s per CLI start otherwise
     from .common import separable_pieces
 
     kin, Q, y = prep.kin, prep.Q, prep.y

@@ -36,7 +36,6 @@ import warnings
 from dataclasses import replace
 
 import numpy as np
-import scipy.linalg as sla
 
 from ..conditioning import column_norm_scaling, thesis_scaling
 from ..result import Status
@@ -56,6 +55,7 @@ STEP_RCOND = 1e-9
 
 def _solve_step(A: np.ndarray, b: np.ndarray, linear_solver: str, dtype) -> tuple[np.ndarray, int, str]:
     """Least-squares A z ≈ b; minimum-norm when A is rank-deficient. Returns (z, rank, how)."""
+    import scipy.linalg as sla  # imported when used: ~0.2 s per CLI start otherwise
     A = A.astype(dtype, copy=False)
     b = b.astype(dtype, copy=False)
     s = np.linalg.svd(A, compute_uv=False)

@@ -61,29 +61,50 @@ class GramKernels:
         self.NR, self.NT, self.n = fm.n_rot, fm.n_trans, fm.n_joints
         self.chunk = int(chunk)
         self.gp = golub_pereyra
-        fA, fB = self._pose_functions(fm, golub_pereyra)
-        self._nB = fB.n_out()
+        self._nB = 6 if golub_pereyra else 5
         sizes = sorted({SMALL, MID, self.chunk}) if self.chunk > MID else sorted({SMALL, self.chunk})
         self.sizes = sizes[::-1]
-        maps = {}
-        for C in sizes:
-            maps[f"A{C}"] = fA.map(f"gram_a_{C}", "serial", C, [0], [0, 1, 2])
-            maps[f"B{C}"] = fB.map(f"{fB.name()}_{C}", "serial", C, [0, 1], list(range(self._nB)))
-        fused = {F: self._fused_function(fA, fB, F) for F in FUSED_CAPACITIES}
-        funcs = list(maps.values()) + list(fused.values())
+        names = self._names(sizes)
+        built: dict = {}
+
+        def build():  # the symbolic Functions: only on a cache miss or for the VM fallback
+            if not built:
+                built.update(self._build(fm, sizes))
+            return built
+
         self._compile = compile
         lib = {}
         if compile:
-            from ..compile import compiled_library
-            lib = compiled_library(funcs, "gram_gp" if golub_pereyra else "gram")
-        self.native = bool(lib) and all(lib[f.name()] is not f for f in funcs)
+            from ..compile import cached_library
+            lib = cached_library("gram_gp" if golub_pereyra else "gram", _kernel_key(fm, self.chunk),
+                                 list(names.values()), lambda: list(build().values()))
+        self.native = bool(lib) and all(hasattr(lib[v], "_casadical_so") for v in names.values())  # not the VM
         if self.native:
-            self._calls = {k: NativeFunction(lib[f.name()]) for k, f in maps.items()}
-            self._fused = {F: NativeFunction(lib[f.name()]) for F, f in fused.items()}
+            calls = {k: NativeFunction(lib[v]) for k, v in names.items()}
         else:
-            self._calls = {k: _VMCall(f) for k, f in maps.items()}
-            self._fused = {F: _VMCall(f) for F, f in fused.items()}
+            calls = {k: _VMCall(f) for k, f in build().items()}
+        self._calls = {k: v for k, v in calls.items() if k[0] != "F"}
+        self._fused = {int(k[1:]): v for k, v in calls.items() if k[0] == "F"}
         self._ones = {C: np.ones((1, C)) for C in sizes}
+
+    def _names(self, sizes) -> dict[str, str]:
+        """Call key → Function name: ``A<C>``/``B<C>`` the pass maps, ``F<F>`` the fused iterations."""
+        b = "gram_bg" if self.gp else "gram_b"
+        out = {}
+        for C in sizes:
+            out[f"A{C}"], out[f"B{C}"] = f"gram_a_{C}", f"{b}_{C}"
+        out.update({f"F{F}": f"gram_fused{'_gp' if self.gp else ''}_{F}" for F in FUSED_CAPACITIES})
+        return out
+
+    def _build(self, fm, sizes) -> dict:
+        """The kernels as CasADi Functions, keyed as :meth:`_names`."""
+        fA, fB = self._pose_functions(fm, self.gp)
+        out = {}
+        for C in sizes:
+            out[f"A{C}"] = fA.map(f"gram_a_{C}", "serial", C, [0], [0, 1, 2])
+            out[f"B{C}"] = fB.map(f"{fB.name()}_{C}", "serial", C, [0, 1], list(range(self._nB)))
+        out.update({f"F{F}": self._fused_function(fA, fB, F) for F in FUSED_CAPACITIES})
+        return out
 
     @staticmethod
     def _pose_functions(fm, golub_pereyra: bool):
@@ -248,6 +269,22 @@ def _cs(r) -> np.ndarray:
 def _sym(U: np.ndarray) -> np.ndarray:
     """Full symmetric matrix from its upper triangle."""
     return U + np.triu(U, 1).T
+
+
+def _kernel_key(fm, chunk: int) -> list[str]:
+    """What the Gram kernels' generated code depends on (the key of :func:`casadical.compile.cached_library`).
+
+    The chain's structure with the values of its known constant elements
+    (compiled in as constants; identified values and joint offsets are
+    inputs or ignored), the chunk size, and the bytes of the modules that
+    write the expressions.
+    """
+    from .. import compile as _compile, kinematics, model, rotations
+
+    chain = ";".join(f"{e.kind}{e.mode}{e.status}{e.axis}"
+                     + ("" if e.is_active or e.is_identified else repr(float(e.value))) for e in fm.elements)
+    return [chain, f"chunk={chunk}", _compile.source_digest(__file__, kinematics.__file__, rotations.__file__,
+                                                            model.__file__, _compile.__file__)]
 
 
 def joint_features(model, Q: np.ndarray) -> np.ndarray:

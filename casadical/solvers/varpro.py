@@ -18,7 +18,6 @@ import time
 
 import casadi as ca
 import numpy as np
-import scipy.linalg as sla
 
 from ..result import Status
 from .common import (Options, Prepared, finish, is_diverged, nielsen_update, optimality, project_out,
@@ -61,6 +60,7 @@ def golub_pereyra_jacobian(kin, r, Q, y, sp=None, prep=None):
     The second term involves only the position rows (the orientation rows have
     no t-coefficients): Σᵢ ∂(R_iᵀ wᵢ)/∂r with wᵢ = W_p ρ_pos,i.
     """
+    import scipy.linalg as sla  # imported when used: ~0.2 s per CLI start otherwise
     JK, sp = kaufman_jacobian(kin, r, Q, y, sp, prep)
     M = Q.shape[0]
     f = _rtw_function(kin)

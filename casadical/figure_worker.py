@@ -1,0 +1,229 @@
+"""Draw the report's figures in a background process while the command computes and writes its tables.
+
+At 10⁵ poses ``casadical calibrate`` spent 1.2 s of its 3.1 s on the
+figures (0.3 s importing matplotlib, 0.9 s drawing). :class:`FigureWorker`
+forks a process at the start of the command, which imports matplotlib
+while the parent loads the data and solves; after the solve the parent
+sends the small figure data of :func:`casadical.report_figures.figure_jobs`
+and writes its tables while the worker draws (into the output set's
+temporary folder, forking once more to use two cores). The parent waits
+for it before committing the output set, so outputs stay atomic.
+
+Failure is never silent and never fatal: if the worker cannot start, dies,
+hangs past :data:`TIMEOUT_S` or reports an error, it is stopped and the
+figures are drawn in the parent process as before (the same error, if it
+is the drawing's, then surfaces there). The worker ignores SIGINT (Ctrl-C
+reaches the whole process group; the parent handles it and stops the
+worker), exits when the parent goes away, and is stopped in
+:meth:`FigureWorker.close` on every path, so no process outlives the command.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import signal
+import sys
+import threading
+import traceback
+
+__all__ = ["FigureWorker", "TIMEOUT_S", "ENV_DISABLE"]
+
+#: seconds the parent waits for the drawings before drawing them itself
+TIMEOUT_S = 120.0
+#: set this environment variable (to anything) to draw in-process
+ENV_DISABLE = "CASADICAL_NO_FIGURE_WORKER"
+
+
+def _draw_all(jobs) -> None:
+    from .report_figures import draw
+
+    for path, kind, data in jobs:
+        draw(kind, data, path)
+
+
+def _split(jobs, parts: int) -> list[list]:
+    """Round-robin in the given order (the figures cost about the same)."""
+    return [jobs[i::parts] for i in range(parts) if jobs[i::parts]]
+
+
+def _die_with_parent() -> None:
+    """Linux: be killed when the parent process ends (prctl PR_SET_PDEATHSIG); elsewhere a no-op."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+
+
+def _draw_parallel(jobs, procs: int) -> None:
+    """Draw ``jobs`` over ``procs`` processes (this one and forked children); raises if any part fails."""
+    parts = _split(jobs, max(1, procs))
+    kids = []
+    for part in parts[1:]:
+        pid = os.fork()
+        if pid == 0:  # the child draws its part and exits, whatever happens
+            code = 1
+            try:
+                _die_with_parent()
+                _draw_all(part)
+                code = 0
+            except BaseException:  # noqa: BLE001 - reported through the exit code; the parent redraws
+                traceback.print_exc()
+            finally:
+                os._exit(code)
+        kids.append(pid)
+    err = None
+    try:
+        _draw_all(parts[0])
+    except Exception as exc:  # noqa: BLE001 - reaped below, then re-raised
+        err = exc
+    for pid in kids:
+        _, status = os.waitpid(pid, 0)
+        if status != 0 and err is None:
+            err = RuntimeError(f"figure drawing process {pid} failed (status {status})")
+    if err is not None:
+        raise err
+
+
+def _serve(conn, parent: int, procs: int) -> None:
+    """The worker: import matplotlib, then draw each job list received until None or the parent is gone."""
+    _die_with_parent()
+    if os.getppid() != parent:  # the parent ended before the line above took effect
+        return
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    for name in ("SIGTERM", "SIGHUP"):  # the CLI's handlers unwind the parent's command; here: just exit
+        if hasattr(signal, name):
+            signal.signal(getattr(signal, name), signal.SIG_DFL)
+    try:
+        import matplotlib.backends.backend_agg  # noqa: F401 - the import is the point (0.3 s)
+        import matplotlib.figure  # noqa: F401
+
+        from . import report_figures  # noqa: F401
+    except Exception:  # noqa: BLE001 - reported on the first job
+        pass
+    while True:
+        while not conn.poll(0.25):
+            if os.getppid() != parent:
+                return
+        try:
+            jobs = conn.recv()
+        except (EOFError, OSError):
+            return
+        if jobs is None:
+            return
+        try:
+            _draw_parallel(jobs, procs)
+            conn.send(("ok", ""))
+        except Exception:  # noqa: BLE001 - the parent falls back to drawing in-process
+            conn.send(("error", traceback.format_exc()))
+
+
+class FigureWorker:
+    """A forked process that draws figures; use as a context manager around the command.
+
+    ``start()`` forks (a no-op where ``fork`` is unavailable, or with
+    ``$CASADICAL_NO_FIGURE_WORKER`` set); :meth:`draw` hands over jobs
+    ``(path, kind, data)``; :meth:`wait` returns True once they are drawn,
+    False if they must be drawn in-process (the worker is then stopped).
+    """
+
+    def __init__(self, procs: int | None = None):
+        self.procs = procs if procs is not None else min(2, os.cpu_count() or 1)
+        self.proc = None
+        self.conn = None
+        self.reason = ""
+        self._sent = False
+        self._sender: threading.Thread | None = None
+        self._send_error: BaseException | None = None
+
+    def __enter__(self) -> "FigureWorker":
+        return self.start()
+
+    def __exit__(self, *exc) -> bool:
+        self.close()
+        return False
+
+    def start(self) -> "FigureWorker":
+        if os.environ.get(ENV_DISABLE) or "fork" not in mp.get_all_start_methods():
+            self.reason = "figure worker disabled" if os.environ.get(ENV_DISABLE) else "no fork on this platform"
+            return self
+        for stream in (sys.stdout, sys.stderr):  # a forked child would print unflushed text again
+            try:
+                stream.flush()
+            except (AttributeError, OSError, ValueError):
+                pass
+        try:
+            ctx = mp.get_context("fork")
+            self.conn, child = ctx.Pipe()
+            self.proc = ctx.Process(target=_serve, args=(child, os.getpid(), self.procs), daemon=True,
+                                    name="casadical-figures")
+            self.proc.start()
+            child.close()
+        except OSError as exc:
+            self.reason = f"could not start the figure worker: {exc}"
+            self.close()
+        return self
+
+    @property
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.is_alive()
+
+    def draw(self, jobs) -> bool:
+        """Send ``[(path, kind, data), ...]``; False if the worker cannot take them (draw in-process).
+
+        The data go through the pipe from a thread: a worker still importing
+        matplotlib reads them only when ready, and the caller goes on meanwhile.
+        """
+        if not self.alive:
+            return False
+        msg = [(str(p), k, d) for p, k, d in jobs]
+
+        def send():
+            try:
+                self.conn.send(msg)
+            except BaseException as exc:  # noqa: BLE001 - reported by wait()
+                self._send_error = exc
+
+        self._sender = threading.Thread(target=send, name="casadical-figure-data", daemon=True)
+        self._sender.start()
+        self._sent = True
+        return True
+
+    def wait(self, timeout: float = TIMEOUT_S) -> bool:
+        """True when the worker has drawn what :meth:`draw` sent; False (worker stopped) otherwise."""
+        if not self._sent or self.proc is None:
+            return False
+        try:
+            self._sender.join(timeout)
+            if self._send_error is not None or self._sender.is_alive():
+                raise OSError(f"could not send the figure data: {self._send_error or 'timed out'}")
+            from multiprocessing.connection import wait
+
+            ready = wait([self.conn, self.proc.sentinel], timeout)  # an answer, or the worker's end
+            if self.conn in ready:
+                status, text = self.conn.recv()
+                if status == "ok":
+                    self._sent = False
+                    return True
+                self.reason = f"figure worker failed:\n{text}"
+            elif ready:
+                self.reason = f"figure worker ended (exit code {self.proc.exitcode})"
+            else:
+                self.reason = f"figure worker did not finish within {timeout:g} s"
+        except (EOFError, OSError) as exc:
+            self.reason = f"figure worker died or is unreachable ({type(exc).__name__}: {exc})"
+        self.close()
+        return False
+
+    def close(self) -> None:
+        """Stop the worker (if running) and reap it (its drawing children die with it, PR_SET_PDEATHSIG)."""
+        proc, conn = self.proc, self.conn
+        self.proc = self.conn = None
+        self._sent = False
+        if proc is not None:
+            proc.kill()  # idle (nothing to lose) or drawing for a run that ends now (error, Ctrl-C)
+            proc.join(5)
+        if conn is not None:
+            conn.close()

@@ -1,0 +1,163 @@
+"""The background figure process of ``casadical calibrate`` (casadical.figure_worker): its failure paths."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+import casadical as cc
+import casadical.figure_worker as fw
+from casadical.cli import main
+
+REPO = Path(__file__).resolve().parents[1]
+PUMA = REPO / "problems" / "puma560"
+MODEL, CAL = str(PUMA / "model.txt"), str(PUMA / "calibration.csv")
+PNG = b"\x89PNG\r\n\x1a\n"
+needs_fork = pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork")
+
+
+def _listing(d: Path) -> dict[str, bytes]:
+    return {p.relative_to(d).as_posix(): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+def _figures_ok(out: Path) -> list[str]:
+    names = sorted(p.name for p in (out / "figures").iterdir())
+    for n in names:
+        assert (out / "figures" / n).read_bytes()[:8] == PNG, n
+    assert f"figures/{names[0]}" in (out / "report.md").read_text()
+    return names
+
+
+def _children(pid: int) -> set[int]:
+    try:
+        return {int(c) for t in Path(f"/proc/{pid}/task").iterdir()
+                for c in (t / "children").read_text().split()}
+    except OSError:
+        return set()
+
+
+@needs_fork
+def test_worker_draws_and_is_reaped(tmp_path):
+    from casadical.report_figures import _correlation_data
+
+    pu = cc.puma560()
+    res = cc.calibrate(pu.model, pu.data, method="two-step")
+    data = _correlation_data(res)
+    with fw.FigureWorker(procs=2) as w:
+        assert w.alive
+        pid = w.proc.pid
+        jobs = [(tmp_path / f"c{i}.png", "correlations", data) for i in range(3)]
+        assert w.draw(jobs) and w.wait()
+        for p, _, _ in jobs:
+            assert p.read_bytes()[:8] == PNG
+    assert w.proc is None and _gone(pid)
+
+
+def _gone(pid: int) -> bool:
+    """No such process (or only its zombie, about to be reaped)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z"
+    except OSError:
+        return True
+
+
+@needs_fork
+@pytest.mark.parametrize("failure", ["dies", "raises"])
+def test_failing_worker_falls_back_to_drawing_in_process(tmp_path, monkeypatch, capsys, failure):
+    """A worker that dies (or reports an error) mid-drawing: the parent draws the figures itself."""
+    def broken(jobs, procs):
+        if failure == "dies":
+            os._exit(9)
+        raise RuntimeError("simulated drawing failure in the worker")
+
+    monkeypatch.setattr(fw, "_draw_parallel", broken)  # the forked worker inherits the patch
+    out = tmp_path / "out"
+    assert main(["calibrate", MODEL, CAL, "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "drawing the figures in-process" in err
+    assert ("simulated drawing failure" in err) == (failure == "raises")
+    assert len(_figures_ok(out)) == 4
+
+
+def test_without_the_worker_the_outputs_are_the_same(tmp_path, monkeypatch):
+    """$CASADICAL_NO_FIGURE_WORKER draws in-process: same files, same tables."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert main(["calibrate", MODEL, CAL, "--out", str(a), "-q"]) == 0
+    monkeypatch.setenv(fw.ENV_DISABLE, "1")
+    assert main(["calibrate", MODEL, CAL, "--out", str(b), "-q"]) == 0
+    la, lb = _listing(a), _listing(b)
+    assert sorted(la) == sorted(lb)
+    for n in ("parameters.csv", "correlations.csv", "residuals.csv", "model.txt"):
+        assert la[n] == lb[n], n
+    sa, sb = (pd.read_csv(d / "summary.csv") for d in (a, b))
+    keep = [c for c in sa.columns if not c.startswith("time")]  # solve times differ run to run
+    pd.testing.assert_frame_equal(sa[keep], sb[keep])
+    assert _figures_ok(b) == _figures_ok(a)
+
+
+def test_drawing_error_fails_cleanly_and_keeps_previous_outputs(tmp_path, monkeypatch, capsys):
+    """An error in the drawing itself (worker and in-process alike): the run fails, the old set stays."""
+    import casadical.report_figures as rf
+
+    out = tmp_path / "out"
+    assert main(["calibrate", MODEL, CAL, "--out", str(out), "-q"]) == 0
+    before = _listing(out)
+
+    def bad(path, data):
+        raise ValueError("simulated bad figure data")
+
+    monkeypatch.setitem(rf._DRAW, "correlations", bad)
+    assert main(["calibrate", MODEL, CAL, "--out", str(out), "-q"]) != 0
+    assert "simulated bad figure data" in capsys.readouterr().err
+    assert _listing(out) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"], "temporary folder and lock removed"
+
+
+@needs_fork
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs /proc")
+def test_ctrl_c_exits_130_keeps_outputs_and_ends_the_worker(tmp_path):
+    """SIGINT while calibrating (the worker running): exit 130, the previous outputs intact, no process left."""
+    pu = cc.puma560()
+    data = cc.simulate_measurements(pu.model.with_parameters(pu.model.eta_nominal + 1e-3), 30_000, seed=1,
+                                    noise_mm=0.05, noise="gaussian")
+    csv = tmp_path / "big.csv"
+    cc.write_measurements(data, csv)
+    out = tmp_path / "out"
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    cmd = [sys.executable, "-c", "import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+           "from casadical.cli import main; sys.exit(main())", "calibrate", MODEL]
+    assert subprocess.run(cmd + [CAL, "--out", str(out), "-q"], env=env, capture_output=True).returncode == 0
+    before = _listing(out)
+    p = subprocess.Popen(cmd + [str(csv), "--out", str(out)], env=env, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    kids: set[int] = set()
+    t0 = time.time()
+    while time.time() - t0 < 60 and p.poll() is None and not kids:
+        kids = _children(p.pid)
+        time.sleep(0.05)
+    if p.poll() is not None or not kids:
+        p.kill()
+        pytest.skip("the run finished before its figure worker could be observed")
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 130, err[-2000:]
+    assert "Traceback" not in err
+    deadline = time.time() + 20
+    while time.time() < deadline and any(not _gone(k) for k in kids):
+        time.sleep(0.1)
+    assert all(_gone(k) for k in kids), "a worker outlived the command"
+    assert _listing(out) == before
+    assert not [q for q in tmp_path.iterdir() if q.name.startswith(".casadical")]
+
+
+def test_split_round_robin():
+    assert fw._split(list(range(5)), 2) == [[0, 2, 4], [1, 3]]
+    assert fw._split([1], 2) == [[1]]
+    assert fw._split([], 2) == []
