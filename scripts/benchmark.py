@@ -28,7 +28,8 @@ ratio_vs_ipopt, ratio_vs_scipy_lm, repeats, ...), ``benchmark.md`` and
 
 Usage: ``python scripts/benchmark.py [--quick] [--out DIR]``. The last line
 printed is ``puma_two_step_ms=<median> puma_varpro_ms=<median> ratio_vs_ipopt=<x>
-ratio_vs_scipy_lm=<y> cli_calibrate_1e6_s=<wall>`` (key=value).
+varpro_ratio_vs_ipopt=<x> ratio_vs_scipy_lm=<y> cli_calibrate_1e6_s=<wall>`` (key=value; the ratios
+are IPOPT's PUMA median over two-step's, resp. varpro's, from the same run).
 """
 
 from __future__ import annotations
@@ -342,6 +343,7 @@ def main(argv=None) -> None:
     print(f"puma_two_step_ms={1e3 * p.loc['two-step', 'median_s']:.3f} "
           f"puma_varpro_ms={1e3 * p.loc['varpro', 'median_s']:.3f} "
           f"ratio_vs_ipopt={p.loc['two-step', 'ratio_vs_ipopt']:.1f} "
+          f"varpro_ratio_vs_ipopt={p.loc['varpro', 'ratio_vs_ipopt']:.1f} "
           f"ratio_vs_scipy_lm={p.loc['two-step', 'ratio_vs_scipy_lm']:.1f} "
           f"cli_calibrate_1e6_s={float(c6.iloc[0]) if len(c6) else float('nan'):.2f}")
 

@@ -3,6 +3,7 @@ divergence tests, conditioning at the solution and result assembly."""
 
 from __future__ import annotations
 
+import math
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -470,7 +471,7 @@ def optimality_gram(JtJ: np.ndarray, Jte: np.ndarray, dx: np.ndarray, ee: float)
     """:func:`optimality` from normal equations: ‖P_J e‖² = (Jᵀe)ᵀ Δx for the Gauss–Newton Δx."""
     if not ee > 0:
         return 0.0
-    return min(1.0, float(np.sqrt(max(float(Jte @ dx), 0.0) / ee)))
+    return min(1.0, math.sqrt(max(float(Jte @ dx), 0.0) / ee))  # floats: small solves call this every iteration
 
 
 def stop_test(prep: Prepared, opts: Options, it: int, step_scaled: float, dc: float, cost: float,
@@ -496,7 +497,7 @@ def stop_test(prep: Prepared, opts: Options, it: int, step_scaled: float, dc: fl
     ftol = opts.ftol if ftol is None else ftol
     xtol = opts.xtol if xtol is None else xtol
     otol = max(opts.otol if otol is None else otol, gtol)
-    at_floor = np.sqrt(max(2.0 * cost, 0.0)) <= (residual_floor(prep) if floor is None else floor)
+    at_floor = math.sqrt(max(2.0 * cost, 0.0)) <= (residual_floor(prep) if floor is None else floor)
     small_step = step_scaled <= xtol
     small_cost = abs(dc) <= ftol * max(cost, 1e-300) if small_step else 0 <= dc <= ftol * max(cost, 1e-300)
     if opt is not None and opt <= gtol:
@@ -550,7 +551,7 @@ def verify_optimality(prep: Prepared, eta_free: np.ndarray, status: str, message
 
 def is_diverged(cost: float, cost0: float, x: np.ndarray, opts: Options) -> str | None:
     """A reason string if the iteration has diverged, else None."""
-    if not np.isfinite(cost) or not np.all(np.isfinite(x)):
+    if not math.isfinite(cost) or not np.isfinite(x).all():  # math/ndarray methods: cheap on small solves
         return Status.NONFINITE
     if cost > opts.blowup * max(cost0, 1.0):
         return Status.DIVERGED
@@ -577,12 +578,36 @@ def project_out(Dm: np.ndarray, Qf: np.ndarray) -> np.ndarray:
     return Dm - Qf @ (Qf.T @ Dm)
 
 
+def layout(prep: Prepared) -> dict:
+    """Per-problem constants of every solve, computed once per ``prep``: the free model's ``rot``
+    and ``trans`` index arrays and ``n_params``, the model's ``names`` and ``units``
+    (the model's properties rebuild their lists on each access, ~5 µs a time)."""
+    hit = prep.extra.get("layout")
+    if hit is not None and hit[0] is prep.free_model and hit[1] is prep.model:
+        return hit[2]
+    fm = prep.free_model
+    lay = {"rot": fm.rot_index, "trans": fm.trans_index, "n_params": fm.n_params,
+           "names": list(prep.model.names), "units": [e.unit for e in prep.model.parameters]}
+    prep.extra["layout"] = (fm, prep.model, lay)
+    return lay
+
+
+def split_join(prep: Prepared, r: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """η of the free model from (r, t): :meth:`RobotModel.join` with the cached :func:`layout`."""
+    lay = layout(prep)
+    eta = np.empty(lay["n_params"])
+    eta[lay["rot"]] = r
+    eta[lay["trans"]] = t
+    return eta
+
+
 def finish(prep: Prepared, method: str, eta_free: np.ndarray, status: str, message: str,
            iterations: int, history: list[dict], t_solve: float, nfev: int = 0, njev: int = 0,
            options: dict | None = None, extra: dict | None = None,
            scaling: np.ndarray | None = None, conditioning: bool = True,
            cost: float | None = None) -> CalibrationResult:
     """Assemble a :class:`CalibrationResult` (with conditioning at the solution)."""
+    lay = layout(prep)
     eta_full = prep.full_eta(eta_free)
     if cost is None:
         cost = prep.cost(eta_free) if np.all(np.isfinite(eta_free)) else float("nan")
@@ -611,11 +636,11 @@ def finish(prep: Prepared, method: str, eta_free: np.ndarray, status: str, messa
     res = CalibrationResult(
         n_free=n_free, dof=rows - n_free, redundancy=rows / n_free if n_free else float("nan"), rank_fn=rank_fn,
         method=method, success=success, status=status, message=full_msg, eta=eta_full,
-        eta0=prep.eta0_full.copy(), names=list(prep.model.names), cost=cost, iterations=iterations,
+        eta0=prep.eta0_full.copy(), names=list(lay["names"]), cost=cost, iterations=iterations,
         nfev=nfev, njev=njev, history=history, time_s=t_solve,
         timings={"setup_s": prep.setup_s, "solve_s": t_solve}, conditioning_fn=cond_fn,
         fixed=list(prep.fixed), warnings=msgs, options=dict(options or {}), extra=dict(extra or {}),
-        units=[e.unit for e in prep.model.parameters], fixed_user=list(prep.extra.get("fixed_user", [])),
+        units=list(lay["units"]), fixed_user=list(prep.extra.get("fixed_user", [])),
         n_poses=prep.M, n_residuals=int(prep.y.size) * (2 if _joint_rows(prep) else 1))
     res.extra.setdefault("weighted_cost", bool(rows_active(prep)))  # cost in σ units, not mm²
     if finite:  # computed on first access, at the result's final eta (after an orientation step)

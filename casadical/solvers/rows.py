@@ -378,22 +378,42 @@ def fit_statistics(prep, res) -> dict:
     out: dict = {"orientation": prep.extra.get("orientation", "none"), "sigma_note": rows.sigma_note}
     if not np.all(np.isfinite(res.eta)):
         return out
-    e = weighted_residual(with_rows(prep, replace(rows, robust=None)), res.eta[prep.free])
-    dof = int(e.size - prep.free.sum())
-    out.update(chi2=float(e @ e), dof=dof,
-               chi2_per_dof=float(e @ e) / dof if (rows.sigma_given and dof > 0) else float("nan"))
-    kin = _kinematics(prep.model)
+    hit = prep.extra.get("kin_full")  # the full model's Kinematics: hashing the model costs ~10 µs a time
+    kin = hit[1] if hit is not None and hit[0] is prep.model else _kinematics(prep.model)
+    prep.extra["kin_full"] = (prep.model, kin)
+    plain = rows.Rm is None and rows.sp is None  # unit-weight position rows: e is ep, one evaluation
     if rows.Rm is not None:
         T = kin.fk_batch(res.eta, prep.Q)
         ep = prep.P - T[:, :3, 3]
         er = so3_log(T[:, :3, :3], rows.Rm)
     else:  # positions only: compiled chunks for many poses (fk_batch's map(M) takes ~30 s at 10⁶)
-        ep = prep.P - kin.positions(res.eta, prep.Q)
+        ep = prep.P - _positions(kin, res.eta, prep.Q)
         er = None
+    e = ep.ravel() if plain else weighted_residual(with_rows(prep, replace(rows, robust=None)), res.eta[prep.free])
+    dof = int(e.size - prep.free.sum())
+    out.update(chi2=float(e @ e), dof=dof,
+               chi2_per_dof=float(e @ e) / dof if (rows.sigma_given and dof > 0) else float("nan"))
     given = rows.sigma_given or rows.sp is not None
     flags, info = flag_outliers(ep, er, rows.sp if given else None, rows.sr if given else None)
     out.update(outliers=flags, n_outliers=int(flags.sum()), outlier_sigma=info)
     return out
+
+
+def _positions(kin, eta: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """Tool positions (M, 3), mm: :meth:`Kinematics.positions`, for a few poses through a
+    ``Function.buffer()`` call (the DM conversions of ``Function.__call__`` cost ~50 µs, most of a
+    small solve's fit statistics)."""
+    M = Q.shape[0]
+    if not 0 < M <= 256 or not Q.flags.c_contiguous:
+        return kin.positions(eta, Q)
+    from ..compile import NativeFunction
+
+    key = ("position_buffer", M)
+    f = kin._maps.get(key)
+    if f is None:  # eta is one input for all poses (not repeated M times)
+        f = NativeFunction(kin.position.map(f"position_b{M}", "serial", M, [1], []))
+        kin._maps[key] = f
+    return f.raw(Q, np.asarray(eta, float))[0].reshape(M, 3).copy()  # a C-ordered (M, n) Q is n × M column-major
 
 
 def uncertainty_rows(prep, res) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:

@@ -21,6 +21,7 @@ large M the chunks are spread over the machine's cores with forked workers.
 from __future__ import annotations
 
 import dataclasses
+import math
 import multiprocessing as mp
 import os
 import time
@@ -31,7 +32,8 @@ import numpy as np
 from ..compile import NativeFunction
 from ..result import Status
 from ..kinematics import _walk
-from .common import Options, Prepared, finish, is_diverged, nielsen_update, optimality_gram, stop_test
+from .common import (Options, Prepared, finish, is_diverged, layout, nielsen_update, optimality_gram,
+                     residual_floor, split_join, stop_test)
 
 __all__ = ["GramKernels", "two_step_gram", "varpro_gram", "kernels_for"]
 
@@ -382,6 +384,36 @@ def _damped_solve(A, b, lam_rel: float = 1e-13):
         return np.linalg.lstsq(A, b, rcond=1e-12)[0]
 
 
+def _solve_or_lstsq(A, b):
+    """A⁻¹b, or the least-squares solution (rcond 10⁻¹²) if A is singular."""
+    try:
+        return np.linalg.solve(A, b)
+    except np.linalg.LinAlgError:
+        return np.linalg.lstsq(A, b, rcond=1e-12)[0]
+
+
+def _gn_step(JtJ, Jtr, dr):
+    """The damped Gauss–Newton step of :func:`_damped_solve` (10⁻¹⁰): the fused kernel's if it gave one."""
+    return dr if dr is not None and np.isfinite(dr).all() else _damped_solve(JtJ, Jtr, 1e-10)
+
+
+def _fused_inputs(prep: Prepared, k: GramKernels):
+    """The fused kernel's per-pose inputs, padded to a multiple of SMALL (zero weight), once per ``prep``."""
+    hit = prep.extra.get("fused_inputs")
+    if hit is not None and hit[0] is prep.Q and hit[1] is prep.P:
+        return hit[2]
+    M = prep.M
+    F = -(-M // SMALL) * SMALL
+    X = np.zeros((F, 3 * k.n))
+    X[:M] = joint_features(prep.free_model, prep.Q)
+    Pp = np.zeros((F, 3))
+    Pp[:M] = prep.P
+    W = np.zeros((1, F))
+    W[0, :M] = 1.0
+    prep.extra["fused_inputs"] = (prep.Q, prep.P, (X, Pp, W))
+    return X, Pp, W
+
+
 def _setup(prep: Prepared, chunk: int, workers: int | None, golub_pereyra: bool = False):
     """Kernels, passes and an evaluator ``r → (JᵀJ, Jᵀρ, cost, t, Δr or None)`` for a prepared problem.
 
@@ -391,18 +423,10 @@ def _setup(prep: Prepared, chunk: int, workers: int | None, golub_pereyra: bool 
     k = kernels_for(prep.kin, chunk, golub_pereyra)
     Q = np.ascontiguousarray(prep.Q, dtype=float)
     P = np.ascontiguousarray(prep.P, dtype=float)
-    if workers is None:
-        workers = os.cpu_count() or 1
     fused = k.fused(prep.M)
     counts = {"passes": 0}
     if fused is not None:
-        F = -(-prep.M // SMALL) * SMALL
-        X = np.zeros((F, 3 * k.n))
-        X[:prep.M] = joint_features(prep.free_model, Q)  # features once; padded poses get zero weight
-        Pp = np.zeros((F, 3))
-        Pp[:prep.M] = P
-        W = np.zeros((1, F))
-        W[0, :prep.M] = 1.0
+        X, Pp, W = _fused_inputs(prep, k)
         NR = k.NR
 
         def evaluate(r):
@@ -411,7 +435,7 @@ def _setup(prep: Prepared, chunk: int, workers: int | None, golub_pereyra: bool 
             return JtJ.reshape(NR, NR).copy(), Jtr.copy(), float(c[0]), t.copy(), dr.copy()
         return _Passes(k, Q, P, 1), evaluate, counts, True
 
-    passes = _Passes(k, Q, P, workers)
+    passes = _Passes(k, Q, P, (os.cpu_count() or 1) if workers is None else workers)
 
     def evaluate(r):
         counts["passes"] += 2
@@ -447,8 +471,7 @@ def two_step_gram(prep: Prepared, opts: Options, chunk: int = 4096, workers: int
         the full-data optimum, reached with fewer full passes.
     """
     t0 = time.perf_counter()
-    fm = prep.free_model
-    r, _ = fm.split(prep.eta0)
+    r = prep.eta0[layout(prep)["rot"]]
     history: list[dict] = []
     extra: dict = {"backend": "gram", "chunk": chunk}
     M = prep.M
@@ -459,24 +482,26 @@ def two_step_gram(prep: Prepared, opts: Options, chunk: int = 4096, workers: int
     extra["fused"] = fused
     status, message = Status.MAX_ITER, f"iteration limit {opts.max_iter} reached"
     it = 0
-    t = np.full(fm.n_trans, np.nan)
+    t = np.full(len(layout(prep)["trans"]), np.nan)
     cost = float("nan")
+    floor = residual_floor(prep)  # per problem, not per iteration
     try:
         JtJ, Jtr, cost, t, dr = evaluate(r)
         cost0 = cost
         history.append({"iteration": 0, "cost": cost, "step_norm": 0.0, "phase": "full"})
         for it in range(1, opts.max_iter + 1):
-            if dr is None or not np.all(np.isfinite(dr)):  # no fused step, or QR of a singular JᵀJ
+            if dr is None or not np.isfinite(dr).all():  # no fused step, or QR of a singular JᵀJ
                 dr = _damped_solve(JtJ, Jtr, 1e-10)
-            step = float(np.linalg.norm(dr))
+            step = math.sqrt(float(dr @ dr))  # = np.linalg.norm, without its per-call overhead
             # the shared tests before the step (no cost test: dc < 0); optimality from the normal equations
-            stop = stop_test(prep, opts, it, step, -1.0, cost, optimality_gram(JtJ, Jtr, dr, 2.0 * cost))
+            stop = stop_test(prep, opts, it, step, -1.0, cost, optimality_gram(JtJ, Jtr, dr, 2.0 * cost),
+                             floor=floor)
             if stop:
                 status, message = stop
                 history.append({"iteration": it, "cost": cost, "step_norm": step, "phase": "full"})
                 break
             r_new = r + dr
-            if not np.all(np.isfinite(r_new)):
+            if not np.isfinite(r_new).all():
                 status, message = Status.NONFINITE, f"non-finite step at iteration {it}"
                 break
             JtJ_n, Jtr_n, cost_n, t_n, dr_n = evaluate(r_new)
@@ -487,9 +512,10 @@ def two_step_gram(prep: Prepared, opts: Options, chunk: int = 4096, workers: int
                 break
             dc = cost - cost_n
             r, JtJ, Jtr, cost, t, dr = r_new, JtJ_n, Jtr_n, cost_n, t_n, dr_n
-            if dr is None or not np.all(np.isfinite(dr)):
+            if dr is None or not np.isfinite(dr).all():
                 dr = _damped_solve(JtJ, Jtr, 1e-10)
-            stop = stop_test(prep, opts, it, step, dc, cost, optimality_gram(JtJ, Jtr, dr, 2.0 * cost))
+            stop = stop_test(prep, opts, it, step, dc, cost, optimality_gram(JtJ, Jtr, dr, 2.0 * cost),
+                             floor=floor)
             if stop:  # the shared tests after the step (as the dense backend)
                 status, message = stop
                 break
@@ -497,7 +523,7 @@ def two_step_gram(prep: Prepared, opts: Options, chunk: int = 4096, workers: int
         status, message = Status.FAILED, f"Gram matrix not positive definite: {exc}"
     finally:
         passes.close()
-    eta = fm.join(r, t)
+    eta = split_join(prep, r, t)
     _keep_last(prep, counts, r, eta)
     ok = np.all(np.isfinite(eta))
     return finish(prep, "two-step", eta, status, message, it, history, time.perf_counter() - t0,
@@ -514,8 +540,7 @@ def varpro_gram(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", 
     ``warm_start`` as in :func:`two_step_gram`.
     """
     t0 = time.perf_counter()
-    fm = prep.free_model
-    r, _ = fm.split(prep.eta0)
+    r = prep.eta0[layout(prep)["rot"]]
     history: list[dict] = []
     extra: dict = {}
     if warm_start and prep.M > 5 * warm_start:
@@ -526,50 +551,54 @@ def varpro_gram(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", 
     extra["fused"] = fused
     status, message = Status.MAX_ITER, f"iteration limit {opts.max_iter} reached"
     it = 0
-    t = np.full(fm.n_trans, np.nan)
+    t = np.full(len(layout(prep)["trans"]), np.nan)
     cost = float("nan")
+    floor = residual_floor(prep)  # per problem, not per iteration
     try:
-        JtJ, Jtr, cost, t, _ = evaluate(r)
+        JtJ, Jtr, cost, t, dr_gn = evaluate(r)
         cost0 = cost
         history.append({"iteration": 0, "cost": cost, "step_norm": 0.0})
-        dscale = np.zeros(fm.n_rot)
+        dscale = np.zeros(r.size)
+        diag = np.diag_indices(r.size)
         lam, nu = lam0, 2.0
-        opt = optimality_gram(JtJ, Jtr, _damped_solve(JtJ, Jtr, 1e-10), 2.0 * cost)
+        opt = optimality_gram(JtJ, Jtr, _gn_step(JtJ, Jtr, dr_gn), 2.0 * cost)
         for it in range(1, opts.max_iter + 1):
             if opt <= opts.gtol:
                 status, message = Status.CONVERGED_GRAD, f"first-order optimality {opt:.2e} ≤ {opts.gtol:g}"
                 it -= 1
                 break
-            dscale = np.maximum(dscale, np.diag(JtJ))
-            Dm = np.diag(np.where(dscale > 0, dscale, 1.0))
+            dscale = np.maximum(dscale, JtJ.diagonal())
+            dvec = np.where(dscale > 0, dscale, 1.0)  # Marquardt's scaling: the running max of diag(JᵀJ)
             accepted = False
             while True:
-                dr = _damped_solve(JtJ + lam * Dm, Jtr, 0.0)
+                A = JtJ.copy()
+                A[diag] += lam * dvec
+                dr = _solve_or_lstsq(A, Jtr)
                 r_new = r + dr
                 new = None
-                if np.all(np.isfinite(r_new)):
+                if np.isfinite(r_new).all():
                     try:
                         new = evaluate(r_new)
                     except np.linalg.LinAlgError:
                         new = None
-                cost_new = new[2] if new is not None and np.isfinite(new[2]) else float("inf")
+                cost_new = new[2] if new is not None and math.isfinite(new[2]) else float("inf")
                 pred = cost - float(dr @ Jtr) + 0.5 * float(dr @ JtJ @ dr)
                 gain = (cost - cost_new) / max(cost - pred, 1e-300)
-                accepted = bool(np.isfinite(cost_new) and gain > 0)
+                accepted = bool(math.isfinite(cost_new) and gain > 0)
                 lam, nu = nielsen_update(lam, nu, gain, accepted)
                 if accepted or lam > 1e16:
                     break
-            step = float(np.linalg.norm(dr))
+            step = math.sqrt(float(dr @ dr))  # = np.linalg.norm, without its per-call overhead
             if not accepted:
-                status, message = stop_test(prep, opts, it, 0.0, 0.0, cost, opt)
+                status, message = stop_test(prep, opts, it, 0.0, 0.0, cost, opt, floor=floor)
                 message = "no decrease possible along the damped step: " + message
                 break
             dc = cost - cost_new
             r = r_new
-            JtJ, Jtr, cost, t, _ = new
+            JtJ, Jtr, cost, t, dr_gn = new
             history.append({"iteration": it, "cost": cost, "step_norm": step, "lambda": lam})
-            opt = optimality_gram(JtJ, Jtr, _damped_solve(JtJ, Jtr, 1e-10), 2.0 * cost)
-            stop = stop_test(prep, opts, it, step, dc, cost, opt)
+            opt = optimality_gram(JtJ, Jtr, _gn_step(JtJ, Jtr, dr_gn), 2.0 * cost)
+            stop = stop_test(prep, opts, it, step, dc, cost, opt, floor=floor)
             if stop:
                 status, message = stop
                 break
@@ -580,7 +609,7 @@ def varpro_gram(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", 
         status, message = Status.FAILED, f"Gram matrix not positive definite: {exc}"
     finally:
         passes.close()
-    eta = fm.join(r, t)
+    eta = split_join(prep, r, t)
     _keep_last(prep, counts, r, eta)
     ok = np.all(np.isfinite(eta))
     return finish(prep, "varpro", eta, status, message, it, history, time.perf_counter() - t0,
