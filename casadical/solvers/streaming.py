@@ -31,7 +31,7 @@ import numpy as np
 
 from ..compile import NativeFunction
 from ..result import Status
-from ..kinematics import _walk
+from ..kinematics import _exact_trig, _walk, rotation_matrix
 from .common import (Options, Prepared, finish, is_diverged, layout, nielsen_update, optimality_gram,
                      residual_floor, split_join, stop_test)
 
@@ -123,22 +123,25 @@ class GramKernels:
         w = ca.SX.sym("w")
         _, R, c = _walk(fm, q, None, (cq, sq, cr, sr))
         y = p - c
+        # the weight enters as √w on the factors (w is 1, or 0 for padding poses: the same numbers
+        # as w·(product), a few dozen multiplications per pose instead of one per output entry)
+        sw = ca.sqrt(w)
+        Rw, yw = sw * R, sw * y
         fA = ca.Function("gram_a", [cs, x, p, w],
-                         [w * ca.triu(ca.mtimes(R.T, R)), w * ca.mtimes(R.T, y), w * ca.dot(y, y)])
+                         [ca.triu(ca.mtimes(Rw.T, Rw)), ca.mtimes(Rw.T, yw), ca.dot(yw, yw)])
         e = y - ca.mtimes(R, t)
-        # ∂/∂r at the given cos/sin: walk the chain at r + δ to first order,
-        # cos(r+δ) ≈ cos r − δ sin r, sin(r+δ) ≈ sin r + δ cos r, and differentiate at δ = 0
-        # (half the work of differentiating by cos r and sin r separately)
-        dl = ca.SX.sym("dl", NR)
-        _, Rd, cd = _walk(fm, q, None, (cq, sq, cr - dl * sr, sr + dl * cr))
-        zero = ca.DM.zeros(NR)
-        D = ca.substitute(ca.jacobian(ca.mtimes(Rd, t) + cd, dl), dl, zero)
-        outs = [w * ca.triu(ca.mtimes(D.T, D)), w * ca.mtimes(R.T, D), w * ca.mtimes(D.T, e),
-                w * ca.mtimes(R.T, e), w * ca.dot(e, e)]
-        if golub_pereyra:
-            ef = ca.SX.sym("ef", 3)
-            G = ca.substitute(ca.jacobian(ca.mtimes(Rd.T, ef), dl), ca.vertcat(dl, ef), ca.vertcat(zero, e))
-            outs.append(w * G)  # Σ (∂R/∂r_j)ᵀ e, e held fixed
+        D, zs, before = _rotation_derivatives(fm, q, (cq, sq, cr, sr), t)
+        Dw, ew = sw * D, sw * e
+        outs = [ca.triu(ca.mtimes(Dw.T, Dw)), ca.mtimes(Rw.T, Dw), ca.mtimes(Dw.T, ew),
+                ca.mtimes(Rw.T, ew), ca.dot(ew, ew)]
+        if golub_pereyra:  # Σ w (∂R/∂r_j)ᵀ e, e held fixed: G[k, j] = z_j · (R[:, k] × e) (see _rotation_derivatives)
+            G = ca.SX.zeros(NT, NR)
+            for k, js in enumerate(before):
+                if js:
+                    u = ca.cross(Rw[:, k], ew)
+                    for j in js:
+                        G[k, j] = ca.dot(zs[j], u)
+            outs.append(G)
         fB = ca.Function("gram_bg" if golub_pereyra else "gram_b", [cs, t, x, p, w], outs)
         return fA, fB
 
@@ -243,6 +246,59 @@ class GramKernels:
                 out[5] += res[5]
         out[0] = _sym(out[0])
         return out
+
+
+def _rotation_derivatives(fm, q, trig, t):
+    """D = ∂(R t + c)/∂r (3 × N_R) at fixed t, by geometry; the rotation axes z_j and, per translation
+    parameter k, the rotation parameters before it (for ∂R[:, k]/∂r_j = z_j × R[:, k]).
+
+    Walks the chain as :func:`casadical.kinematics._walk` does. An identified
+    rotation r_j about axis a turns everything after it about its axis in
+    base coordinates, z_j = Rot[:, a]; so ∂p/∂r_j = z_j × s_j, with s_j the
+    sum of the translation vectors after it, and ∂R[:, k]/∂r_j = z_j × R[:, k]
+    for the translations k after it (zero before). A few hundred operations
+    per pose where differentiating the walk took thousands (the per-pose
+    kernels are the cost of a small solve).
+    """
+    cq, sq, cr, sr = trig
+    Rot = ca.SX.eye(3)
+    steps = []  # in chain order: ("r", z_j) or ("t", column · value, k or None)
+    zs, before = [], []
+    ir = it = iq = 0
+    for el in fm.elements:
+        a = el.axis_index
+        if el.kind == "R":
+            if el.is_active:
+                cs_ = (cq[iq], sq[iq])
+                iq += 1
+            elif el.is_identified:
+                steps.append(("r", Rot[:, a]))
+                zs.append(Rot[:, a])
+                cs_ = (cr[ir], sr[ir])
+                ir += 1
+            else:
+                ex = _exact_trig(el.value)
+                cs_ = ex if ex is not None else (math.cos(el.internal_value), math.sin(el.internal_value))
+            Rot = ca.mtimes(Rot, rotation_matrix(a, *cs_))
+            continue
+        col = Rot[:, a]
+        if el.is_active:
+            steps.append(("t", col * q[iq]))
+            iq += 1
+        elif el.is_identified:
+            steps.append(("t", col * t[it]))
+            before.append(list(range(ir)))
+            it += 1
+        else:
+            steps.append(("t", col * el.value))
+    cols, s_ = [], ca.SX.zeros(3, 1)
+    for st in reversed(steps):
+        if st[0] == "t":
+            s_ = s_ + st[1]
+        else:
+            cols.append(ca.cross(st[1], s_))
+    D = ca.horzcat(*cols[::-1]) if cols else ca.SX.zeros(3, 0)
+    return D, zs, before
 
 
 class _VMCall:
@@ -414,6 +470,56 @@ def _fused_inputs(prep: Prepared, k: GramKernels):
     return X, Pp, W
 
 
+class _FusedCall:
+    """The fused kernel bound to one problem's poses: a ``Function.buffer()`` of its own with the
+    per-pose inputs set once, so an iteration sets only r (:meth:`NativeFunction.raw` checks and
+    sets every input on every call, ~7 µs of a ~35 µs call for the PUMA).
+
+    Returns the output buffers themselves (valid until the next call).
+    """
+
+    def __init__(self, nf: NativeFunction, X: np.ndarray, P: np.ndarray, W: np.ndarray):
+        f = nf.f
+        self.nf = nf
+        self.buf, self._eval = f.buffer()
+        self.r = np.zeros(nf.in_sizes[0][0])
+        # C-ordered (F, k) arrays are the kernel's k × F column-major inputs; the buffer holds pointers only
+        self._keep = [self.r] + [np.ascontiguousarray(a, dtype=float) for a in (X, P, W)]
+        for i, a in enumerate(self._keep):
+            self.buf.set_arg(i, memoryview(a.reshape(-1)))
+        self.out = [np.zeros(max(f.sparsity_out(i).nnz(), 1)) for i in range(f.n_out())]
+        for i, o in enumerate(self.out):
+            self.buf.set_res(i, memoryview(o))
+
+    def __call__(self, r) -> list[np.ndarray]:
+        self.r[:] = r
+        self._eval()
+        if self.buf.ret():
+            raise RuntimeError(f"{self.nf.name}: evaluation failed")
+        return self.out
+
+    def __reduce__(self):  # a C buffer cannot be pickled: a copy of the problem builds its own
+        return (_no_call, ())
+
+
+def _no_call():
+    return None
+
+
+def _fused_call(prep: Prepared, k: GramKernels, fused):
+    """The fused kernel for ``prep`` as a callable ``r → outputs``, built once per problem and kernel."""
+    X, Pp, W = _fused_inputs(prep, k)
+    if not isinstance(fused, NativeFunction):  # the virtual machine (no compiler)
+        return lambda r: fused.raw(r, X, Pp, W)
+    key = "fused_call_gp" if k.gp else "fused_call"
+    hit = prep.extra.get(key)
+    if hit is not None and hit.nf is fused and hit._keep[1] is X:
+        return hit
+    call = _FusedCall(fused, X, Pp, W)
+    prep.extra[key] = call
+    return call
+
+
 def _setup(prep: Prepared, chunk: int, workers: int | None, golub_pereyra: bool = False):
     """Kernels, passes and an evaluator ``r → (JᵀJ, Jᵀρ, cost, t, Δr or None)`` for a prepared problem.
 
@@ -426,12 +532,12 @@ def _setup(prep: Prepared, chunk: int, workers: int | None, golub_pereyra: bool 
     fused = k.fused(prep.M)
     counts = {"passes": 0}
     if fused is not None:
-        X, Pp, W = _fused_inputs(prep, k)
+        call = _fused_call(prep, k, fused)
         NR = k.NR
 
         def evaluate(r):
             counts["passes"] += 2
-            JtJ, Jtr, c, t, dr = fused.raw(r, X, Pp, W)
+            JtJ, Jtr, c, t, dr = call(r)
             return JtJ.reshape(NR, NR).copy(), Jtr.copy(), float(c[0]), t.copy(), dr.copy()
         return _Passes(k, Q, P, 1), evaluate, counts, True
 
