@@ -156,3 +156,31 @@ def test_warm_kernel_cache_builds_no_symbolic_functions(synth, monkeypatch):
     m2 = prep.free_model.with_known(prep.free_model.names[-1:])
     from casadical.solvers.streaming import _kernel_key
     assert _kernel_key(m2, 64) != _kernel_key(prep.free_model, 64)
+
+
+@pytest.mark.parametrize("name", ["puma560", "rpprr", "arm7", "gmf_sr110"])
+def test_geometric_rotation_derivatives_equal_ad(name):
+    """The kernels' ∂(R t + c)/∂r and Golub–Pereyra term Σ(∂R/∂r)ᵀe (from the rotation axes, no AD)
+    equal CasADi AD of the factorisation, at random r, t and joints (prismatic joints in rpprr)."""
+    from casadical.model import load_model
+    from casadical.solvers.varpro import _rtw_function
+
+    model = load_model(cc.problems.problems_dir() / name / "model.txt")
+    kin = cc.Kinematics(model)
+    fm = model
+    rng = np.random.default_rng(3)
+    M = 11
+    Q = rng.uniform(-2.5, 2.5, (M, fm.n_joints))
+    r, t = rng.normal(0, 0.3, fm.n_rot), rng.normal(0, 300, fm.n_trans)
+    P = kin.positions(fm.join(r, t), Q) + rng.normal(0, 1.0, (M, 3))
+    k = GramKernels(kin, chunk=8, compile=False, golub_pereyra=True)
+    DD, RD, De, Re, ee, G = k.pass_b(r, t, joint_features(fm, Q), np.ascontiguousarray(P))
+    RB, cB = kin.rc_batch(r, Q)
+    D = kin.drc_batch(r, t, Q)
+    e = P.ravel() - RB @ t - cB
+    scale = lambda A: 1e-12 * max(1.0, float(np.abs(A).max()))  # noqa: E731
+    for got, want in [(DD, D.T @ D), (RD, RB.T @ D), (De, D.T @ e), (Re, RB.T @ e), (ee, e @ e)]:
+        np.testing.assert_allclose(got, want, rtol=1e-11, atol=scale(want))
+    Gad = _rtw_function(kin).map(M)(r, Q.T, e.reshape(M, 3).T).full()
+    Gad = Gad.reshape(fm.n_trans, M, fm.n_rot).sum(axis=1)
+    np.testing.assert_allclose(G, Gad, rtol=1e-11, atol=scale(Gad))
