@@ -21,10 +21,11 @@ ratio_vs_ipopt, ratio_vs_scipy_lm, repeats, ...), ``benchmark.md`` and
   ``peak_mib`` the peak RSS over the subprocess tree, as GNU ``time`` ``%M``
   reports it (the largest ``ru_maxrss`` among the processes, via a minimal
   wrapper process and ``RUSAGE_CHILDREN``).
-* ``call:buffer`` / ``call:ctypes`` rows: per-call time of the PUMA's fused
-  Gram iteration through ``casadi.Function.buffer()`` (what the solvers use)
-  and through a minimal ctypes caller of the same library (the earlier
-  implementation), interleaved in this process.
+* ``call:buffer`` / ``call:ctypes`` / ``call:bound`` rows: per-call time of the PUMA's fused
+  Gram iteration through ``casadi.Function.buffer()`` (``NativeFunction.raw``: every input
+  checked and set per call), through a minimal ctypes caller of the same library (the earlier
+  implementation), and through the buffer with the per-pose inputs bound once (what the solvers
+  use, ``streaming._FusedCall``), interleaved in this process.
 
 Usage: ``python scripts/benchmark.py [--quick] [--out DIR]``. The last line
 printed is ``puma_two_step_ms=<median> puma_varpro_ms=<median> ratio_vs_ipopt=<x>
@@ -229,7 +230,7 @@ class _CtypesCall:
 
 def call_overhead(repeats: int) -> pd.DataFrame:
     """Per-call time of the fused PUMA kernel: Function.buffer() vs the ctypes caller (interleaved)."""
-    from casadical.solvers.streaming import joint_features, kernels_for
+    from casadical.solvers.streaming import _FusedCall, joint_features, kernels_for
 
     pu = cc.puma560()
     prep = prepare(pu.model, pu.data, Options())
@@ -242,8 +243,11 @@ def call_overhead(repeats: int) -> pd.DataFrame:
     P, W = np.ascontiguousarray(prep.P), np.ones((1, prep.M))
     ct = _CtypesCall(f._casadical_so, f.name(), f.n_in(), f.n_out(),
                      [f.sparsity_out(i).nnz() for i in range(f.n_out())])
-    calls = {"call:buffer": lambda: nf.raw(r, X, P, W), "call:ctypes": lambda: ct(r, X, P, W)}
+    bound = _FusedCall(nf, X, P, W)
+    calls = {"call:buffer": lambda: nf.raw(r, X, P, W), "call:ctypes": lambda: ct(r, X, P, W),
+             "call:bound": lambda: bound(r)}
     np.testing.assert_allclose(calls["call:buffer"]()[0], calls["call:ctypes"]()[0], rtol=1e-12)
+    np.testing.assert_allclose(calls["call:bound"]()[0], calls["call:ctypes"]()[0], rtol=1e-12)
     times = {k: [] for k in calls}
     n = 300  # short interleaved blocks: a loaded machine's drift hits both callers alike
     for _ in range(repeats):
@@ -389,6 +393,8 @@ def write_summary(df: pd.DataFrame, path: Path) -> None:
     cbm, ctm = get("call:buffer", 24, "min_s") * 1e6, get("call:ctypes", 24, "min_s") * 1e6
     L.append(f"| fused PUMA iteration per call: `Function.buffer()` vs ctypes (median; min) | {cb:.1f} vs "
              f"{ct:.1f} µs; {cbm:.1f} vs {ctm:.1f} µs | — |")
+    L.append(f"| fused PUMA iteration per call, inputs bound once (what the solvers use; median, min) | "
+             f"{get('call:bound', 24, 'median_s') * 1e6:.1f} µs, {get('call:bound', 24, 'min_s') * 1e6:.1f} µs | — |")
     L.append("")
     L.append("End to end by size (wall s / peak MiB): " + "; ".join(
         f"{lab} " + ", ".join(f"{int(M)}: {get(lab, M, 'median_s'):.2f}/{get(lab, M, 'peak_mib'):.0f}"
