@@ -129,8 +129,10 @@ class GramKernels:
         Rw, yw = sw * R, sw * y
         fA = ca.Function("gram_a", [cs, x, p, w],
                          [ca.triu(ca.mtimes(Rw.T, Rw)), ca.mtimes(Rw.T, yw), ca.dot(yw, yw)])
-        e = y - ca.mtimes(R, t)
-        D, zs, before = _rotation_derivatives(fm, q, (cq, sq, cr, sr), t)
+        # pass B walks the chain once for R, c (the same operations as _walk) and D
+        R, c, D, zs, before = _rotation_derivatives(fm, q, (cq, sq, cr, sr), t)
+        Rw = sw * R
+        e = p - c - ca.mtimes(R, t)
         Dw, ew = sw * D, sw * e
         outs = [ca.triu(ca.mtimes(Dw.T, Dw)), ca.mtimes(Rw.T, Dw), ca.mtimes(Dw.T, ew),
                 ca.mtimes(Rw.T, ew), ca.dot(ew, ew)]
@@ -249,8 +251,9 @@ class GramKernels:
 
 
 def _rotation_derivatives(fm, q, trig, t):
-    """D = ∂(R t + c)/∂r (3 × N_R) at fixed t, by geometry; the rotation axes z_j and, per translation
-    parameter k, the rotation parameters before it (for ∂R[:, k]/∂r_j = z_j × R[:, k]).
+    """R and c of :func:`casadical.kinematics._walk` (the same operations); D = ∂(R t + c)/∂r
+    (3 × N_R) at fixed t, by geometry; the rotation axes z_j and, per translation parameter k,
+    the rotation parameters before it (for ∂R[:, k]/∂r_j = z_j × R[:, k]).
 
     Walks the chain as :func:`casadical.kinematics._walk` does. An identified
     rotation r_j about axis a turns everything after it about its axis in
@@ -262,8 +265,9 @@ def _rotation_derivatives(fm, q, trig, t):
     """
     cq, sq, cr, sr = trig
     Rot = ca.SX.eye(3)
-    steps = []  # in chain order: ("r", z_j) or ("t", column · value, k or None)
-    zs, before = [], []
+    steps = []  # in chain order: ("r", z_j) or ("t", column · value)
+    zs, before, Rcols = [], [], []
+    c = ca.SX.zeros(3, 1)
     ir = it = iq = 0
     for el in fm.elements:
         a = el.axis_index
@@ -283,14 +287,18 @@ def _rotation_derivatives(fm, q, trig, t):
             continue
         col = Rot[:, a]
         if el.is_active:
-            steps.append(("t", col * q[iq]))
+            v = col * q[iq]
+            c = c + v
             iq += 1
         elif el.is_identified:
-            steps.append(("t", col * t[it]))
+            v = col * t[it]
+            Rcols.append(col)
             before.append(list(range(ir)))
             it += 1
         else:
-            steps.append(("t", col * el.value))
+            v = col * el.value
+            c = c + v
+        steps.append(("t", v))
     cols, s_ = [], ca.SX.zeros(3, 1)
     for st in reversed(steps):
         if st[0] == "t":
@@ -298,7 +306,8 @@ def _rotation_derivatives(fm, q, trig, t):
         else:
             cols.append(ca.cross(st[1], s_))
     D = ca.horzcat(*cols[::-1]) if cols else ca.SX.zeros(3, 0)
-    return D, zs, before
+    R = ca.horzcat(*Rcols) if Rcols else ca.SX.zeros(3, 0)
+    return R, c, D, zs, before
 
 
 class _VMCall:
