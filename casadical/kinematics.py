@@ -44,13 +44,17 @@ def rotation_matrix(axis: int, c, s):
     return ca.vertcat(*[ca.horzcat(*r) for r in rows])
 
 
-def _walk(model: RobotModel, q, r, trig=None):
+def _walk(model: RobotModel, q, r, trig=None, visit=None):
     """Walk the chain. Returns (Rot, Rcols, c): p = Rcols @ t + c.
 
     ``q``, ``r`` are SX vectors. If ``trig = (cq, sq, cr, sr)`` is given, the
     cosines and sines of the joints and rotational parameters are taken from
     it instead of being formed from q and r (kernels that get them
-    precomputed); q is then used only for prismatic joints.
+    precomputed); q is then used only for prismatic joints. ``visit``, if
+    given, is called in chain order with ``("r", j, Rot[:, a])`` before each
+    identified rotation r_j (its axis in base coordinates) and with
+    ``("t", k, Rot[:, a], v)`` for each translation (k its index in t or
+    None; v the vector it adds to c, None for an identified one).
     """
     Rot = ca.SX.eye(3)
     cols = []
@@ -65,6 +69,8 @@ def _walk(model: RobotModel, q, r, trig=None):
                 Rot = ca.mtimes(Rot, rotation_matrix(a, *cs))
             elif e.is_identified:
                 cs = (trig[2][ir], trig[3][ir]) if trig else (ca.cos(r[ir]), ca.sin(r[ir]))
+                if visit:
+                    visit("r", ir, Rot[:, a])
                 ir += 1
                 Rot = ca.mtimes(Rot, rotation_matrix(a, *cs))
             else:
@@ -73,14 +79,19 @@ def _walk(model: RobotModel, q, r, trig=None):
                 Rot = ca.mtimes(Rot, rotation_matrix(a, *cs))
         else:
             col = Rot[:, a]
+            v = None
             if e.is_active:
-                c = c + col * q[iq]
+                v = col * q[iq]
+                c = c + v
                 iq += 1
             elif e.is_identified:
                 cols.append(col)
                 it += 1
             else:
-                c = c + col * e.value
+                v = col * e.value
+                c = c + v
+            if visit:
+                visit("t", it - 1 if v is None else None, col, v)
     Rcols = ca.horzcat(*cols) if cols else ca.SX.zeros(3, 0)
     return Rot, Rcols, c
 

@@ -31,7 +31,7 @@ import numpy as np
 
 from ..compile import NativeFunction
 from ..result import Status
-from ..kinematics import _exact_trig, _walk, rotation_matrix
+from ..kinematics import _walk
 from .common import (Options, Prepared, finish, is_diverged, layout, nielsen_update, optimality_gram,
                      residual_floor, split_join, stop_test)
 
@@ -251,11 +251,11 @@ class GramKernels:
 
 
 def _rotation_derivatives(fm, q, trig, t):
-    """R and c of :func:`casadical.kinematics._walk` (the same operations); D = ∂(R t + c)/∂r
-    (3 × N_R) at fixed t, by geometry; the rotation axes z_j and, per translation parameter k,
-    the rotation parameters before it (for ∂R[:, k]/∂r_j = z_j × R[:, k]).
+    """R and c of :func:`casadical.kinematics._walk`; D = ∂(R t + c)/∂r (3 × N_R) at fixed t, by
+    geometry; the rotation axes z_j and, per translation parameter k, the rotation parameters
+    before it (for ∂R[:, k]/∂r_j = z_j × R[:, k]), collected during the same walk.
 
-    Walks the chain as :func:`casadical.kinematics._walk` does. An identified
+    An identified
     rotation r_j about axis a turns everything after it about its axis in
     base coordinates, z_j = Rot[:, a]; so ∂p/∂r_j = z_j × s_j, with s_j the
     sum of the translation vectors after it, and ∂R[:, k]/∂r_j = z_j × R[:, k]
@@ -263,42 +263,18 @@ def _rotation_derivatives(fm, q, trig, t):
     per pose where differentiating the walk took thousands (the per-pose
     kernels are the cost of a small solve).
     """
-    cq, sq, cr, sr = trig
-    Rot = ca.SX.eye(3)
-    steps = []  # in chain order: ("r", z_j) or ("t", column · value)
-    zs, before, Rcols = [], [], []
-    c = ca.SX.zeros(3, 1)
-    ir = it = iq = 0
-    for el in fm.elements:
-        a = el.axis_index
-        if el.kind == "R":
-            if el.is_active:
-                cs_ = (cq[iq], sq[iq])
-                iq += 1
-            elif el.is_identified:
-                steps.append(("r", Rot[:, a]))
-                zs.append(Rot[:, a])
-                cs_ = (cr[ir], sr[ir])
-                ir += 1
-            else:
-                ex = _exact_trig(el.value)
-                cs_ = ex if ex is not None else (math.cos(el.internal_value), math.sin(el.internal_value))
-            Rot = ca.mtimes(Rot, rotation_matrix(a, *cs_))
-            continue
-        col = Rot[:, a]
-        if el.is_active:
-            v = col * q[iq]
-            c = c + v
-            iq += 1
-        elif el.is_identified:
-            v = col * t[it]
-            Rcols.append(col)
-            before.append(list(range(ir)))
-            it += 1
+    steps, zs, before = [], [], []  # steps in chain order: ("r", z_j) or ("t", the vector it adds)
+
+    def visit(kind, j, axis, v=None):
+        if kind == "r":
+            steps.append(("r", axis))
+            zs.append(axis)
         else:
-            v = col * el.value
-            c = c + v
-        steps.append(("t", v))
+            steps.append(("t", axis * t[j] if v is None else v))
+            if v is None:
+                before.append(list(range(len(zs))))
+
+    _, R, c = _walk(fm, q, None, trig, visit)
     cols, s_ = [], ca.SX.zeros(3, 1)
     for st in reversed(steps):
         if st[0] == "t":
@@ -306,7 +282,6 @@ def _rotation_derivatives(fm, q, trig, t):
         else:
             cols.append(ca.cross(st[1], s_))
     D = ca.horzcat(*cols[::-1]) if cols else ca.SX.zeros(3, 0)
-    R = ca.horzcat(*Rcols) if Rcols else ca.SX.zeros(3, 0)
     return R, c, D, zs, before
 
 
