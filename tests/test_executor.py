@@ -45,4 +45,17 @@ def test_compare_quick_on_a_cluster_matches_local(dask_cluster):
     local = C.run_study(design, jobs=1, progress=False)
     dist = C.run_study(design, progress=False, scheduler=dask_cluster.scheduler_address)
     assert len(local) == 48 and (local.status != "error").all()
-    pd.testing.assert_frame_equal(local.drop(columns=TIMING), dist.drop(columns=TIMING))
+    assert_same_science(local, dist)
+
+
+def assert_same_science(a: pd.DataFrame, b: pd.DataFrame) -> None:
+    """Same rows and outcomes; numbers to 1e-8. Bit-equality is not promised across processes: arrays that
+    arrive by pickle can be aligned differently, and SIMD reductions then round differently, which can move a
+    borderline run from one convergence test to the other (both 'converged') or by one iteration."""
+    exact = [c for c in a.columns if a[c].dtype == bool or c in ("arm", "robot", "level", "n_poses", "seed",
+                                                                  "data_seed", "label", "method", "variant",
+                                                                  "outcome", "minimum", "error")]
+    pd.testing.assert_frame_equal(a[exact], b[exact])
+    assert ((a.iterations - b.iterations).abs() <= 1).all()
+    num = [c for c in a.columns if a[c].dtype == float and c not in TIMING]
+    pd.testing.assert_frame_equal(a[num], b[num], check_exact=False, rtol=1e-8, atol=1e-9)
