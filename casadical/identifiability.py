@@ -149,6 +149,29 @@ def _describe(v_scaled: np.ndarray, d: np.ndarray, names: Sequence[str], max_ter
     return vec, terms, text
 
 
+def _pivot_columns(A: np.ndarray, k: int) -> np.ndarray:
+    """The first ``k`` column pivots of a QR factorisation with column pivoting of A (Businger–Golub).
+
+    Each step takes the column with the largest norm orthogonal to the
+    columns taken so far (the first on ties), as LAPACK's ``geqp3`` behind
+    ``scipy.linalg.qr(A, pivoting=True)`` does. Written out for the small
+    k × N null-space bases here: importing scipy.linalg cost ~0.2 s of every
+    ``casadical calibrate`` start, which needs nothing else from it
+    (tests/test_identifiability.py compares the pivots with scipy's).
+    """
+    R = np.array(A, float, copy=True)
+    piv: list[int] = []
+    for _ in range(min(k, *R.shape)):
+        norms = np.einsum("ij,ij->j", R, R)
+        norms[piv] = -1.0
+        j = int(np.argmax(norms))
+        piv.append(j)
+        q = R[:, j] / np.sqrt(norms[j]) if norms[j] > 0 else np.zeros(R.shape[0])
+        for _ in range(2):  # twice: orthogonal to working precision
+            R -= np.outer(q, q @ R)
+    return np.array(piv, dtype=int)
+
+
 def unidentifiable_directions(J: np.ndarray, names: Sequence[str], rtol: float = NULL_RTOL,
                               max_terms: int = 4, min_weight: float = 0.05) -> list[Direction]:
     """Null-space directions of J, named in parameter terms.
@@ -196,9 +219,7 @@ def unidentifiable_directions(J: np.ndarray, names: Sequence[str], rtol: float =
     if k > 1:
         # a readable basis of the same subspace: each direction has its own
         # leading parameter (coefficient 1) absent from the other directions
-        import scipy.linalg
-
-        _, _, piv = scipy.linalg.qr(V.T, pivoting=True)
+        piv = _pivot_columns(V.T, k)
         B = V @ np.linalg.inv(V[piv[:k], :])
         V = B / np.linalg.norm(B, axis=0)
     out = []
@@ -294,10 +315,8 @@ def dependent_parameters(J: np.ndarray, names: Sequence[str], rtol: float = NULL
     null = [k for k in range(N) if not (smax > 0 and sv[k] > rtol * smax)]
     if not null:
         return []
-    import scipy.linalg  # only with a null space: ~0.2 s per CLI start otherwise
-
     V = Vt[null].T
-    _, _, piv = scipy.linalg.qr(V.T, pivoting=True)
+    piv = _pivot_columns(V.T, len(null))
     return [names[int(i)] for i in sorted(piv[:len(null)])]
 
 

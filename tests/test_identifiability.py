@@ -127,3 +127,20 @@ def test_cli_identifiability_bad_input(tmp_path, problems_path, capsys):
     rc = cli_main(["identifiability", str(problems_path / "puma560" / "model.txt"), str(bad)])
     assert rc == 1
     assert "joint columns" in capsys.readouterr().err
+
+
+def test_pivot_columns_match_scipy_qr():
+    """The hand-written column pivoting (no scipy import at CLI start) picks LAPACK geqp3's pivots."""
+    import scipy.linalg
+
+    from casadical.identifiability import _pivot_columns
+
+    rng = np.random.default_rng(3)
+    for k, N in [(1, 5), (2, 27), (3, 27), (6, 40), (4, 4)]:
+        for _ in range(20):
+            A = rng.normal(size=(k, N)) * rng.uniform(0.01, 10, N)
+            ref = scipy.linalg.qr(A, pivoting=True)[2][:k]
+            np.testing.assert_array_equal(_pivot_columns(A, k), ref)
+    # an orthonormal null basis with a dominant entry per direction, as unidentifiable_directions sees
+    V = np.linalg.qr(rng.normal(size=(27, 2)) + 5 * np.eye(27, 2))[0]
+    np.testing.assert_array_equal(_pivot_columns(V.T, 2), scipy.linalg.qr(V.T, pivoting=True)[2][:2])
