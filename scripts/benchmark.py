@@ -179,7 +179,9 @@ def cli_rows(sizes: list[int], tmp: Path, timeout: float) -> list[dict]:
     model = str(ROOT / "problems" / "puma560" / "model.txt")
     rows = []
     make_data(100, tmp)
-    run_cli(["calibrate", model, str(make_csv(100, tmp)), "--out", str(tmp / "warm")], timeout)  # warm cache
+    warm = str(make_csv(100, tmp))
+    for backend in ("auto", "gram"):  # warm kernel cache: 100 poses take the dense path, 10⁵ the Gram kernels
+        run_cli(["calibrate", model, warm, "--out", str(tmp / "warm"), "--backend", backend], timeout)
     for M in sizes:
         make_data(M, tmp)
         f = str(make_csv(M, tmp))
