@@ -142,6 +142,15 @@ def _finite_array(a, name: str, source: str) -> np.ndarray:
     return arr
 
 
+def rotation_deviation(R: np.ndarray, chunk: int = 65536) -> np.ndarray:
+    """max |RᵀR − I| per rotation of R (M, 3, 3), in chunks (temporaries independent of M)."""
+    out = np.empty(len(R))
+    for a in range(0, len(R), chunk):
+        Rc = R[a:a + chunk]
+        out[a:a + chunk] = np.abs(np.einsum("mji,mjk->mik", Rc, Rc) - np.eye(3)).max(axis=(1, 2))
+    return out
+
+
 def _cell_number(src: str, line: int, col: str, cell: str) -> float:
     """One CSV cell as a float, or a :class:`DataError` naming file, row and column (echo cut short)."""
     try:
@@ -261,8 +270,7 @@ def load_measurements(path: str | os.PathLike, model: RobotModel | None = None,
         R = arr[:, n + (3 if has_p else 0):].reshape(-1, 3, 3)
         # rotations are checked only if the model uses them (its first line); otherwise they are ignored data
         check = (model is None or model.has_orientation) if check_rotations is None else check_rotations
-        dev = (np.abs(np.einsum("mji,mjk->mik", R, R) - np.eye(3)).max(axis=(1, 2)) if check
-               else np.zeros(len(R)))
+        dev = rotation_deviation(R) if check else np.zeros(len(R))
         worst = int(np.argmax(dev))
         where = f"row {line_of[worst + 1]} (pose {_pose_label(body[worst], seen, worst)})"
         if dev[worst] > ORTHO_REJECT:

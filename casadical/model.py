@@ -237,8 +237,9 @@ class RobotModel:
         ``q`` has shape (M, n_joints) or (n_joints,).
         """
         q = np.array(q, dtype=float)
-        rev = np.array([e.kind == "R" for e in self.joints])
-        q[..., rev] = np.radians(q[..., rev])
+        for j, e in enumerate(self.joints):  # in place, column by column: no temporaries of q's size
+            if e.kind == "R":
+                np.radians(q[..., j], out=q[..., j])
         return q
 
     def with_parameters(self, eta: Sequence[float], source: str | None = None) -> "RobotModel":

@@ -28,6 +28,23 @@ FAST_MIN_BYTES = 1 << 20
 _ROT = [f"r{i}{j}" for i in range(1, 4) for j in range(1, 4)]
 
 
+def _pool():
+    """Arrow's jemalloc pool with immediate purging, else the system allocator.
+
+    The table is freed column by column while it is copied into the final
+    arrays; Arrow's default pool (mimalloc) keeps freed pages, so the data
+    would be held twice at the peak (measured: 401 → 307 MiB peak RSS for
+    10⁶ PUMA poses, scripts/benchmark.py memory rows).
+    """
+    import pyarrow
+    try:
+        pool = pyarrow.jemalloc_memory_pool()
+        pyarrow.jemalloc_set_decay_ms(0)
+        return pool
+    except (NotImplementedError, AttributeError):  # a build without jemalloc
+        return pyarrow.system_memory_pool()
+
+
 def is_parquet(path: str | os.PathLike) -> bool:
     return Path(path).suffix.lower() in (".parquet", ".pq")
 
@@ -72,34 +89,25 @@ def _sigma_columns(seen: dict) -> dict | None:
     return out
 
 
-def _arrays(table, cols, n, has_p, has_r, pose_col, src: str, rows_named: bool, sig=()):
-    from .data import DataError, Measurements
+def _arrays(holder: list, cols, n, has_p, has_r, pose_col, src: str, rows_named: bool, sig=()):
+    """Measurements from the table in ``holder`` (taken out of it), filled column by column.
 
-    arr = np.empty((table.num_rows, len(cols)))
-    for j, c in enumerate(cols):
-        arr[:, j] = table.column(c).to_numpy()  # pyarrow → numpy, filled column by column (one copy)
-    bad = ~np.isfinite(arr)
-    if bad.any():
-        if not rows_named:
-            return None
-        i, j = np.argwhere(bad)[0]
-        raise DataError(f"{src}: row {i + 1}, column {cols[j]!r}: not a finite number (NaN/inf or empty); "
-                        "remove the pose or fix the value")
-    k0 = n + (3 if has_p else 0)
-    R = arr[:, k0:k0 + 9].reshape(-1, 3, 3) if has_r else None
-    sigmas, k = {}, k0 + (9 if has_r else 0)
-    for kind in sig:  # σ columns last, 3 per kind (see _columns)
-        sigmas[kind] = np.ascontiguousarray(arr[:, k:k + 3])
-        k += 3
-        if not (sigmas[kind] > 0).all():
-            if not rows_named:
-                return None
-            raise DataError(f"{src}: a sigma column has a value ≤ 0; standard deviations must be > 0")
-    if R is not None:
-        from .data import ORTHO_WARN
-        dev = np.abs(np.einsum("mji,mjk->mik", R, R) - np.eye(3)).max(axis=(1, 2))
-        if dev.max() > ORTHO_WARN:
-            return None  # the careful reader warns or rejects with the row number
+    Each column is copied into its final float64 array (q (M, n), p (M, 3),
+    R (M, 3, 3), σ (M, 3)) and then dropped from the table, so at most the
+    table plus one column is held: the data once, not three times
+    (table → a joint array → the final arrays).
+    """
+    from .data import DataError, Measurements, rotation_deviation
+
+    table = holder.pop()
+    M = table.num_rows
+    q = np.empty((M, n))
+    p = np.empty((M, 3)) if has_p else None
+    R = np.empty((M, 3, 3)) if has_r else None
+    sigmas = {kind: np.empty((M, 3)) for kind in sig}
+    dests = [q[:, j] for j in range(n)] + ([p[:, j] for j in range(3)] if has_p else [])
+    dests += [R.reshape(M, 9)[:, j] for j in range(9)] if has_r else []
+    dests += [sigmas[kind][:, j] for kind in sig for j in range(3)]  # σ columns last, 3 per kind
     pose = None
     if pose_col is not None:
         pv = table.column(pose_col).to_numpy(zero_copy_only=False)
@@ -107,9 +115,34 @@ def _arrays(table, cols, n, has_p, has_r, pose_col, src: str, rows_named: bool, 
             pose = np.asarray(pv, dtype=float).astype(int)
         except (TypeError, ValueError):
             pose = None
-    q = np.ascontiguousarray(arr[:, :n])
-    p = np.ascontiguousarray(arr[:, n:n + 3]) if has_p else None
-    return Measurements(q, p, None if R is None else R.copy(), pose, src, sigmas.get("pos"), sigmas.get("rot"))
+        del pv
+        if pose_col not in cols:
+            table = table.drop_columns([pose_col])
+    for c in dict.fromkeys(cols):  # a σ column given once for all axes fills three destinations
+        targets = [dests[j] for j, cj in enumerate(cols) if cj == c]
+        a = 0
+        for chunk in table.column(c).chunks:
+            v = chunk.to_numpy(zero_copy_only=False)  # float64 without nulls: a view of the Arrow buffer
+            bad = ~np.isfinite(v)
+            if bad.any():
+                if not rows_named:
+                    return None
+                raise DataError(f"{src}: row {a + int(np.argmax(bad)) + 1}, column {c!r}: not a finite number "
+                                "(NaN/inf or empty); remove the pose or fix the value")
+            for t in targets:
+                t[a:a + len(v)] = v
+            a += len(v)
+        table = table.drop_columns([c])  # frees the column's buffers (system allocator: back to the OS)
+    for kind, s in sigmas.items():
+        if not (s > 0).all():
+            if not rows_named:
+                return None
+            raise DataError(f"{src}: a sigma column has a value ≤ 0; standard deviations must be > 0")
+    if R is not None:
+        from .data import ORTHO_WARN
+        if rotation_deviation(R).max() > ORTHO_WARN:
+            return None  # the careful reader warns or rejects with the row number
+    return Measurements(q, p, R, pose, src, sigmas.get("pos"), sigmas.get("rot"))
 
 
 def read_fast(path: str | os.PathLike, model=None, require_positions: bool = True):
@@ -140,12 +173,15 @@ def read_fast(path: str | os.PathLike, model=None, require_positions: bool = Tru
                             "[, r11..r33] without duplicates")
         cols, n, has_p, has_r, pose_col, sig = sel
         try:
-            table = pq.read_table(path, columns=list(dict.fromkeys(cols + ([pose_col] if pose_col else []))))
+            table = pq.read_table(path, columns=list(dict.fromkeys(cols + ([pose_col] if pose_col else []))),
+                                  )
             table = table.cast(pyarrow.schema([(c, pyarrow.float64()) if c in cols else table.schema.field(c)
                                                for c in table.column_names]))
         except (OSError, ValueError, pyarrow.ArrowInvalid, pyarrow.ArrowNotImplementedError) as exc:
             raise DataError(f"{src}: cannot read columns {cols} as numbers ({exc})") from None
-        return _arrays(table, cols, n, has_p, has_r, pose_col, src, rows_named=True, sig=sig)
+        holder = [table]
+        del table  # _arrays drops the table's columns as it copies them: no other reference may keep them
+        return _arrays(holder, cols, n, has_p, has_r, pose_col, src, rows_named=True, sig=sig)
     try:
         if path.stat().st_size < FAST_MIN_BYTES:
             return None
@@ -161,7 +197,10 @@ def read_fast(path: str | os.PathLike, model=None, require_positions: bool = Tru
     try:
         table = pcsv.read_csv(path, convert_options=pcsv.ConvertOptions(
             include_columns=list(dict.fromkeys(cols + ([pose_col] if pose_col else []))),
-            column_types={c: pyarrow.float64() for c in cols + ([pose_col] if pose_col else [])}))
+            column_types={c: pyarrow.float64() for c in cols + ([pose_col] if pose_col else [])}),
+            memory_pool=_pool())  # freed buffers go back to the OS (mimalloc keeps them)
     except (pyarrow.ArrowInvalid, OSError, ValueError):
         return None
-    return _arrays(table, cols, n, has_p, has_r, pose_col, src, rows_named=False, sig=sig)
+    holder = [table]
+    del table
+    return _arrays(holder, cols, n, has_p, has_r, pose_col, src, rows_named=False, sig=sig)

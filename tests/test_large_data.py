@@ -200,3 +200,38 @@ def test_solver_keeps_normal_matrices_at_its_solution(synth):
     fresh = gram_at(prep, ef, workers=1)
     for k in ("G", "sse", "JtJp", "RR"):
         np.testing.assert_allclose(kept[k], fresh[k], rtol=1e-13, atol=0)
+
+
+@pytest.mark.parametrize("sigma", ["one", "axes"])
+def test_fast_reader_rotations_sigmas_many_chunks(tmp_path, monkeypatch, sigma):
+    """Rotations, σ columns (one for all axes or per axis) and a table of several Arrow chunks:
+    the column-by-column fill gives exactly the careful reader's arrays."""
+    m = cc.puma560().model
+    data = cc.simulate_measurements(m, 12000, seed=5, noise_mm=0.05, noise="gaussian")
+    assert data.R is not None
+    rng = np.random.default_rng(5)
+    data.sigma_pos = np.repeat(rng.uniform(0.01, 0.1, (data.M, 1)), 3, axis=1) if sigma == "one" \
+        else rng.uniform(0.01, 0.1, (data.M, 3))
+    data.sigma_rot = rng.uniform(0.01, 0.1, (data.M, 3))
+    path = tmp_path / "rot.csv"
+    write_measurements(data, path)
+    if sigma == "one":  # the single-column form: sigma_pos_mm instead of sigma_x/y/z_mm
+        df = pd.read_csv(path).drop(columns=["sigma_y_mm", "sigma_z_mm"]).rename(columns={"sigma_x_mm": "sigma_pos_mm"})
+        df.to_csv(path, index=False, float_format="%.10g")
+    monkeypatch.setattr(tab, "FAST_MIN_BYTES", 0)
+    import pyarrow.csv as pcsv
+    assert pcsv.read_csv(path).column(0).num_chunks > 1  # the fill crosses chunk boundaries
+    fast = tab.read_fast(path, m)
+    assert fast is not None
+    monkeypatch.setattr(tab, "FAST_MIN_BYTES", 1 << 40)
+    slow = load_measurements(path, m)
+    for name in ("q", "p", "R", "pose", "sigma_pos", "sigma_rot"):
+        np.testing.assert_array_equal(getattr(fast, name), getattr(slow, name), err_msg=name)
+    assert fast.q.flags.c_contiguous and fast.p.flags.c_contiguous and fast.R.shape == (data.M, 3, 3)
+
+
+def test_prepare_holds_the_positions_once(synth):
+    """prepare keeps views of the measured positions (no copies): P and y share meas.p's memory."""
+    m, data, prep, _ = synth
+    assert np.shares_memory(prep.P, data.p) and np.shares_memory(prep.y, data.p)
+    np.testing.assert_array_equal(prep.y, data.p.ravel())

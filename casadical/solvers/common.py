@@ -335,7 +335,9 @@ def prepare(model: RobotModel, meas: Measurements, opts: Options, use_orientatio
         extra.update({"orientation_params": [], "joint_orientation_params": orient})
     if rows.sigma_note:
         msgs.append(rows.sigma_note)
-    return Prepared(model, free_model, kin, Q, meas.p.copy(), meas.p.ravel().copy(), free, fixed, msgs,
+    # P and y are views of the measured positions (one copy of the data; no solver writes to them)
+    P = np.ascontiguousarray(meas.p, dtype=float)
+    return Prepared(model, free_model, kin, Q, P, P.reshape(-1), free, fixed, msgs,
                     model.eta_nominal, Tm, singular_start, time.perf_counter() - t0, extra=extra, rows=rows)
 
 
