@@ -138,3 +138,35 @@ def test_bad_data_gives_exit_code_1(tmp_path, capsys):
 def test_no_command_prints_help(capsys):
     assert main([]) == 2
     assert "info" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("labels", ["int", "text"])
+def test_fk_in_chunks_equals_one_table(tmp_path, capsys, monkeypatch, puma_model, labels):
+    """fk computes, prints and writes in chunks: the same text and CSV as one whole-table pass
+    (pandas to_string / to_csv of fk_table), here with chunks of 97 poses, integer or text pose
+    labels of varying width and columns of both signs."""
+    import casadical.cli.basic as basic
+    from casadical import simulate_measurements
+    from casadical.data import write_measurements
+
+    meas = simulate_measurements(puma_model, 1000, seed=2, noise_mm=0.05, noise="gaussian")
+    if labels == "text":
+        meas.pose = np.array([f"p{i:0{1 + i % 4}d}" for i in range(meas.M)])
+    data = tmp_path / "d.csv"
+    write_measurements(meas, data)
+    out_csv = tmp_path / "fk.csv"
+    monkeypatch.setattr(basic, "FK_CHUNK", 97)
+    assert main(["fk", str(PUMA_MODEL), str(data), "--out", str(out_csv)]) == 0
+    got = capsys.readouterr().out
+    loaded = load_measurements(data, puma_model, require_positions=False)
+    df = fk_table(puma_model, loaded)
+    cols = ["pose"] + [c for c in df.columns if c.endswith("_pred_mm") or c.startswith("d") or c == "error_mm"]
+    table = df[cols].to_string(index=False, float_format=lambda v: f"{v:.4f}")
+    assert table in got
+    assert got.split(table)[0] == f"wrote {out_csv}\n"
+    ref = tmp_path / "ref.csv"
+    df.to_csv(ref, index=False, float_format="%.6f")
+    assert out_csv.read_bytes() == ref.read_bytes()
+    # fk_table itself does not depend on the chunk size
+    monkeypatch.setattr(basic, "FK_CHUNK", 1 << 16)
+    pd.testing.assert_frame_equal(fk_table(puma_model, loaded), df)

@@ -10,9 +10,9 @@ import pandas as pd
 from ..data import load_measurements
 from ..kinematics import Kinematics
 from ..model import load_model
-from ..outputs import atomic_write_csv, preflight
+from ..outputs import preflight
 
-__all__ = ["register", "info_table", "fk_table"]
+__all__ = ["register", "info_table", "fk_table", "fk_arrays"]
 
 
 def info_table(model) -> pd.DataFrame:
@@ -22,22 +22,96 @@ def info_table(model) -> pd.DataFrame:
     return df[["name", "group", "role", "kind", "axis", "unit", "nominal", "line"]]
 
 
+#: poses per chunk of ``fk``: the joint values in internal units and each piece of output text exist
+#: for one chunk at a time
+FK_CHUNK = 65536
+
+
+def fk_arrays(model, meas, eta=None, kin=None, chunk: int | None = None) -> dict:
+    """Predicted positions ``pred`` (M, 3) mm and, with measured positions, ``d`` = measured − predicted
+    (M, 3) mm and ``error`` (M,) mm, computed chunk by chunk (no per-pose intermediate beyond a chunk)."""
+    kin = kin or Kinematics(model)
+    eta = np.asarray(model.eta_nominal if eta is None else eta, float)
+    chunk = chunk or FK_CHUNK
+    meas.check_model(model)
+    M = meas.M
+    if M > 256:  # the compiled fixed-size chunks of Kinematics.positions for every chunk (same arithmetic)
+        from ..batch import pose_map
+        fmap = pose_map(kin.position)
+        positions = lambda Q: fmap(Q, eta)[0]  # noqa: E731
+    else:
+        positions = lambda Q: kin.positions(eta, Q)  # noqa: E731
+    pred = np.empty((M, 3))
+    d = np.empty((M, 3)) if meas.p is not None else None
+    for a in range(0, M, chunk):
+        b = min(a + chunk, M)
+        pred[a:b] = positions(model.joints_to_internal(meas.q[a:b]))
+        if d is not None:
+            np.subtract(meas.p[a:b], pred[a:b], out=d[a:b])
+    out = {"pred": pred}
+    if d is not None:
+        out.update(d=d, error=np.linalg.norm(d, axis=1))
+    return out
+
+
+def _fk_frame(model, meas, fk: dict, a: int = 0, b: int | None = None) -> pd.DataFrame:
+    """Rows a..b of the fk table (columns of :func:`fk_table`)."""
+    b = meas.M if b is None else b
+    df = pd.DataFrame({"pose": meas.pose[a:b]})
+    for j in range(meas.n_joints):
+        df[f"q{j + 1}_deg" if model.joints[j].kind == "R" else f"q{j + 1}_mm"] = meas.q[a:b, j]
+    for j, c in enumerate("xyz"):
+        df[f"{c}_pred_mm"] = fk["pred"][a:b, j]
+    if "d" in fk:
+        for j, c in enumerate("xyz"):
+            df[f"d{c}_mm"] = fk["d"][a:b, j]
+        df["error_mm"] = fk["error"][a:b]
+    return df
+
+
 def fk_table(model, meas, eta=None, kin=None) -> pd.DataFrame:
     """Predicted tool positions (mm) and their errors to the measured ones."""
-    kin = kin or Kinematics(model)
-    eta = model.eta_nominal if eta is None else eta
-    P = kin.positions(eta, meas.q_internal(model))
-    df = pd.DataFrame({"pose": meas.pose})
-    for j in range(meas.n_joints):
-        df[f"q{j + 1}_deg" if model.joints[j].kind == "R" else f"q{j + 1}_mm"] = meas.q[:, j]
-    for j, c in enumerate("xyz"):
-        df[f"{c}_pred_mm"] = P[:, j]
-    if meas.p is not None:
-        d = meas.p - P
-        for j, c in enumerate("xyz"):
-            df[f"d{c}_mm"] = d[:, j]
-        df["error_mm"] = np.linalg.norm(d, axis=1)
-    return df
+    return _fk_frame(model, meas, fk_arrays(model, meas, eta, kin))
+
+
+def _fk_print(model, meas, fk: dict, chunk: int | None = None) -> None:
+    """Print the table as one ``DataFrame.to_string`` would, formatted chunk by chunk.
+
+    The column widths of the whole table are known from each column's extremes
+    (the longest ``%.4f`` text is that of the minimum or the maximum), so
+    every chunk is laid out with them and only the first keeps its header.
+    """
+    fmt = lambda v: f"{v:.4f}"  # noqa: E731
+    chunk = chunk or FK_CHUNK
+    head = _fk_frame(model, meas, fk, 0, 0)
+    cols = ["pose"] + [c for c in head.columns if c.endswith("_pred_mm") or c.startswith("d") or c == "error_mm"]
+    pose = np.asarray(meas.pose)
+    if pose.dtype.kind in "iu" and len(pose):  # the longest integer text is that of the min or the max
+        wp = max(len(str(pose.min())), len(str(pose.max())))
+    else:
+        wp = int(pd.Series(pose).astype(str).str.len().max()) if len(pose) else 0
+    widths = {"pose": max(len("pose"), wp)}
+    arrays = {f"{c}_pred_mm": fk["pred"][:, j] for j, c in enumerate("xyz")}
+    if "d" in fk:
+        arrays.update({f"d{c}_mm": fk["d"][:, j] for j, c in enumerate("xyz")}, error_mm=fk["error"])
+    for c in cols[1:]:
+        x = arrays[c]
+        widths[c] = max(len(c), len(fmt(x.min())), len(fmt(x.max()))) if len(x) else len(c)
+    for a in range(0, max(meas.M, 1), chunk):
+        text = _fk_frame(model, meas, fk, a, min(a + chunk, meas.M))[cols].to_string(
+            index=False, float_format=fmt, col_space=widths)
+        print(text if a == 0 else text.split("\n", 1)[1])
+
+
+def _write_fk(path, model, meas, fk: dict, inputs, chunk: int | None = None) -> None:
+    """The fk table as CSV, written chunk by chunk into one atomically replaced file."""
+    from ..outputs import atomic_file
+
+    chunk = chunk or FK_CHUNK
+    with atomic_file(path, inputs) as tmp, open(tmp, "w", newline="") as fh:
+        for a in range(0, max(meas.M, 1), chunk):
+            _fk_frame(model, meas, fk, a, min(a + chunk, meas.M)).to_csv(
+                fh, index=False, header=(a == 0), float_format="%.6f")
 
 
 def _installation_info() -> int:
@@ -92,17 +166,16 @@ def _cmd_fk(args) -> int:
         preflight(args.out, [args.model, args.data], folder=False)
     m = load_model(args.model)
     meas = load_measurements(args.data, m, require_positions=False)
-    df = fk_table(m, meas)
+    fk = fk_arrays(m, meas)
     if args.out is not None:
-        atomic_write_csv(args.out, df, [args.model, args.data], float_format="%.6f")
+        _write_fk(args.out, m, meas, fk, [args.model, args.data])
         print(f"wrote {args.out}")
     with pd.option_context("display.max_rows", None, "display.width", 160):
-        cols = ["pose"] + [c for c in df.columns if c.endswith("_pred_mm") or c.startswith("d") or c == "error_mm"]
-        print(df[cols].to_string(index=False, float_format=lambda v: f"{v:.4f}"))
-    if "error_mm" in df:
-        e = df["error_mm"].to_numpy()
+        _fk_print(m, meas, fk)
+    if "error" in fk:
+        e = fk["error"]
         print(f"\nposition error over {len(e)} poses: mean {e.mean():.4f} mm, rms {np.sqrt((e ** 2).mean()):.4f} mm, "
-              f"max {e.max():.4f} mm (pose {df['pose'].iloc[int(np.argmax(e))]}); dx, dy, dz = measured − predicted")
+              f"max {e.max():.4f} mm (pose {meas.pose[int(np.argmax(e))]}); dx, dy, dz = measured − predicted")
     return 0
 
 
