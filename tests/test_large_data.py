@@ -235,3 +235,28 @@ def test_prepare_holds_the_positions_once(synth):
     m, data, prep, _ = synth
     assert np.shares_memory(prep.P, data.p) and np.shares_memory(prep.y, data.p)
     np.testing.assert_array_equal(prep.y, data.p.ravel())
+
+
+def test_design_parquet_candidates_streamed(synth, tmp_path, capsys):
+    """design on a Parquet candidate file: the chosen rows, read batch by batch, are the file's rows
+    (integer pose labels stay integers) and the same poses as from the CSV of the same candidates."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    m, data, _, _ = synth
+    sub = data.subset(np.arange(300))
+    df = pd.DataFrame({"pose": sub.pose, **{f"q{j + 1}": sub.q[:, j] for j in range(6)}})
+    pq.write_table(pa.Table.from_pandas(df, preserve_index=False), tmp_path / "c.parquet", row_group_size=64)
+    df.to_csv(tmp_path / "c.csv", index=False, float_format="%.17g")
+    outs = {}
+    for ext in ("parquet", "csv"):
+        out = tmp_path / f"chosen_{ext}.csv"
+        assert main(["design", str(PUMA / "model.txt"), str(tmp_path / f"c.{ext}"), "-k", "12",
+                     "--out", str(out)]) == 0
+        outs[ext] = pd.read_csv(out)
+    capsys.readouterr()
+    got = outs["parquet"]
+    assert got["pose"].dtype.kind == "i" and len(got) == 12
+    pd.testing.assert_frame_equal(got.reset_index(drop=True), outs["csv"].reset_index(drop=True))
+    ref = df.set_index("pose").loc[got["pose"]].reset_index()
+    np.testing.assert_array_equal(got.to_numpy(), ref.to_numpy())

@@ -35,8 +35,7 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
     """Run ``casadical identifiability``."""
     from ..identifiability import NULL_RTOL, identifiability_report, random_near_nominal
 
-    model, meas, kin = _load_analysis(args, args.data)
-    Q = meas.q_internal(model)
+    model, meas, kin, Q = _load_analysis(args, args.data)
     eta = model.eta_nominal
     if args.at == "random":
         eta = random_near_nominal(model, eta, seed=args.seed)
@@ -83,10 +82,10 @@ def cmd_design(args: argparse.Namespace) -> int:
     """Run ``casadical design``."""
     from ..design import design_poses
 
-    model, cand, kin = _load_analysis(args, args.candidates)
+    model, cand, kin, Q = _load_analysis(args, args.candidates)
     at = "given" if args.at == "nominal" else "random"
-    res = design_poses(kin, model, cand.q_internal(model), args.k, at=at, polish=args.polish,
-                       seed=args.seed, solver=args.solver)
+    res = design_poses(kin, model, Q, args.k, at=at, polish=args.polish, seed=args.seed, solver=args.solver)
+    del Q
     for msg in res.messages:
         print(f"note: {msg}")
     header, chosen, n_body = _chosen_rows(Path(args.candidates), res.indices)
@@ -109,14 +108,21 @@ def cmd_design(args: argparse.Namespace) -> int:
 
 
 def _load_analysis(args: argparse.Namespace, data_path: str):
-    """Check ``--out``, load the model and the poses (positions optional) and build the analysis kinematics."""
+    """Check ``--out``, load the model and the poses (positions optional) and build the analysis kinematics.
+
+    Returns (model, poses, kinematics, Q): the analyses need only the joint values in internal
+    units, so ``poses`` keeps just the file's name, the pose labels and their count (the data is
+    held once, not also in file units with the measured positions).
+    """
     if args.out is not None:
         preflight(args.out, [args.model, data_path], folder=False)
     model = load_model(args.model)
     meas = load_measurements(data_path, model, require_positions=False)
     if model.n_params == 0:
         raise ValueError(f"{model.source}: the model has no identified parameters (no 'i' T matrices)")
-    return model, meas, _analysis_kinematics(model, args)
+    Q = meas.q_internal(model)
+    poses = argparse.Namespace(source=meas.source, pose=meas.pose, M=meas.M)
+    return model, poses, _analysis_kinematics(model, args), Q
 
 
 def _analysis_kinematics(model, args):
@@ -161,12 +167,18 @@ def _chosen_rows(path: Path, indices) -> tuple[list[str], list[list[str]], int]:
 
     want = {int(i): k for k, i in enumerate(indices)}
     out: list = [None] * len(want)
-    if is_parquet(path):
-        import pandas as pd
-        df = pd.read_parquet(path)
-        for i, k in want.items():
-            out[k] = [repr(v) if isinstance(v, float) else str(v) for v in df.iloc[i].tolist()]
-        return list(df.columns), out, len(df)
+    if is_parquet(path):  # record batch by batch: only the chosen rows are turned into Python values
+        import pyarrow.parquet as pq
+        pf = pq.ParquetFile(path)
+        a = 0
+        for batch in pf.iter_batches():
+            hit = [i for i in range(a, a + batch.num_rows) if i in want]
+            if hit:
+                rows = batch.take([i - a for i in hit]).to_pylist()
+                for i, row in zip(hit, rows):
+                    out[want[i]] = [repr(v) if isinstance(v, float) else str(v) for v in row.values()]
+            a += batch.num_rows
+        return list(pf.schema_arrow.names), out, a
     n = -1
     header: list[str] = []
     with open(path, newline="", encoding="utf-8-sig") as fh:
