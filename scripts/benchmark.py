@@ -205,6 +205,41 @@ def cli_rows(sizes: list[int], tmp: Path, timeout: float) -> list[dict]:
     return rows
 
 
+def memory_rows(sizes: list[int], tmp: Path, timeout: float) -> list[dict]:
+    """Peak RSS of loading alone (``mem:load``) and of ``fk --out`` (``mem:fk``), one subprocess each.
+
+    ``data_mib`` is the size of the loaded arrays (q, p, pose labels: 80 bytes a PUMA pose), so
+    ``peak_mib`` minus the 10⁴-pose row shows what grows with the number of poses beyond the data.
+    Reuses the CSVs of :func:`cli_rows` (made again if absent).
+    """
+    model = str(ROOT / "problems" / "puma560" / "model.txt")
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    load = ("import sys, casadical as cc; "
+            "cc.load_measurements(sys.argv[2], cc.load_model(sys.argv[1]))")
+    rows = []
+    for M in sizes:
+        f = tmp / f"cal_{M}.csv"
+        if not f.exists():
+            make_data(M, tmp)
+            make_csv(M, tmp)
+        cmds = {"mem:load": [sys.executable, "-c", load, model, str(f)],
+                "mem:fk": [sys.executable, "-m", "casadical", "fk", model, str(f), "--out", str(tmp / f"fk_{M}.csv")]}
+        for label, cmd in cmds.items():
+            print(f"  {label} M={M} ...", file=sys.stderr, flush=True)
+            try:
+                p = subprocess.run([sys.executable, "-c", _MEASURE, *cmd], capture_output=True, text=True,
+                                   timeout=timeout, env=env, cwd=str(tmp))
+                r = json.loads(p.stdout.strip().splitlines()[-1])
+                ok = r["rc"] == 0
+            except (subprocess.TimeoutExpired, ValueError, IndexError) as exc:
+                r, ok = {"wall_s": np.nan, "peak_mib": np.nan}, False
+                print(f"    failed or timed out: {exc}", file=sys.stderr)
+            rows.append({"method": label, "poses": M, "median_s": r["wall_s"], "min_s": r["wall_s"],
+                         "peak_mib": r["peak_mib"], "repeats": 1, "success": ok, "data_mib": 80 * M / 2 ** 20,
+                         "where": "subprocess (CSV input); data_mib = loaded arrays"})
+    return rows
+
+
 class _CtypesCall:
     """The earlier hand-written caller of a compiled CasADi function (for the call:ctypes row)."""
 
@@ -329,6 +364,8 @@ def main(argv=None) -> None:
             print("CLI end to end ...", file=sys.stderr, flush=True)
             rows += cli_rows([10_000] if a.quick else [10_000, 100_000, 1_000_000], Path(tmp),
                              timeout=300 if a.quick else 900)
+            rows += memory_rows([10_000] if a.quick else [10_000, 100_000, 1_000_000], Path(tmp),
+                                timeout=300 if a.quick else 900)
     df = pd.concat([df, pd.DataFrame(rows)], ignore_index=True)
     for M, g in df[df["method"].isin(list(METHODS))].groupby("poses"):
         for ref, col in (("ipopt", "ratio_vs_ipopt"), ("scipy-lm", "ratio_vs_scipy_lm")):

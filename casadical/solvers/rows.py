@@ -102,10 +102,17 @@ def rows_active(prep) -> bool:
 
 
 def gram_fallback_note(prep) -> str | None:
-    """A note if a gram backend was asked for but the rows need the dense path."""
+    """A note if a gram backend was asked for but the rows need the dense path.
+
+    Plain position rows and position rows with one weight per pose (isotropic σ,
+    robust factors: :func:`.streaming_weighted.pose_weights`) run on the gram kernels.
+    """
     if not rows_active(prep):
         return None
-    return ("the gram backend does not take weighted or orientation rows yet; solved with the dense backend")
+    from .streaming_weighted import pose_weights
+    if pose_weights(prep) is not None:
+        return None
+    return ("the gram backend does not take orientation rows or per-axis σ yet; solved with the dense backend")
 
 
 def decide_orientation(model: RobotModel, meas: Measurements, orientation: str | None) -> str:

@@ -518,6 +518,10 @@ def _setup(prep: Prepared, chunk: int, workers: int | None, golub_pereyra: bool 
     Up to 64 poses, one call of the fused kernel per iteration (Δr is the
     damped Gauss–Newton step); above, chunked passes and numpy (Δr None).
     """
+    from .streaming_weighted import weighted_setup
+    weighted = weighted_setup(prep, chunk, workers, golub_pereyra)  # per-pose weights (σ, robust): own passes
+    if weighted is not None:
+        return weighted
     k = kernels_for(prep.kin, chunk, golub_pereyra)
     Q = np.ascontiguousarray(prep.Q, dtype=float)
     P = np.ascontiguousarray(prep.P, dtype=float)
