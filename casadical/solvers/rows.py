@@ -259,7 +259,11 @@ def block_residuals(kin, model: RobotModel, eta: np.ndarray, meas: Measurements,
 def mad_sigma(e: np.ndarray) -> float:
     """Robust σ of residual components: 1.4826 · median |e − median(e)|."""
     e = np.asarray(e, float).ravel()
-    return float(1.4826 * np.median(np.abs(e - np.median(e)))) if e.size else float("nan")
+    if not e.size:
+        return float("nan")
+    d = e - np.median(e)
+    np.abs(d, out=d)  # one temporary of e's size, not three (10⁶ poses: 24 MB each)
+    return float(1.4826 * np.median(d, overwrite_input=True))
 
 
 def with_rows(prep, rows: Rows, eta0_full: np.ndarray | None = None):
