@@ -102,12 +102,18 @@ def calibration_tables(model, cal, val, methods: list, method_options: dict | No
     the uncertainties map each converged method's label to its
     :class:`~casadical.uncertainty.UncertaintyResult` (all picklable).
     """
+    # one BLAS thread for the rank, conditioning and uncertainty decompositions too: 1.4 ms for a 6000 × 27
+    # SVD on one thread, 0.2 s on two when another process holds a core (casadical.threads)
+    with single_thread():
+        return _tables(model, cal, val, methods, method_options, opts, progress, fit, fixed)
+
+
+def _tables(model, cal, val, methods, method_options, opts, progress, fit, fixed):
     fit = dict(fit or {})
     reject = bool(fit.pop("reject_outliers", False))
     solve_kw = {k: fit.pop(k) for k in ("loss", "f_scale") if k in fit}
     opts = opts or Options()
-    with single_thread():  # rank SVDs: 1.4 ms on one BLAS thread, 0.2 s on two under load (casadical.threads)
-        prep = prepare(model, cal, opts, fixed=fixed, **fit)
+    prep = prepare(model, cal, opts, fixed=fixed, **fit)
     fit["fixed"] = fixed
     kin = _kinematics(model)
     results, subsets = [], {}
