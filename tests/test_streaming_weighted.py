@@ -97,3 +97,31 @@ def test_robust_weights_and_dispatch(noisy):
     assert np.max(np.abs(gram.eta - dense.eta)) < 1e-9
     vp = solve_varpro(rob, tight, backend="gram", warm_start=None)
     assert vp.options["backend"] == "gram" and np.max(np.abs(vp.eta - dense.eta)) < 1e-9
+
+
+@pytest.mark.parametrize("robust", [False, True])
+def test_weighted_gram_uncertainty_and_conditioning_equal_dense(noisy, monkeypatch, robust):
+    """Above DENSE_POSES, standard errors, correlations and condition numbers of a pose-weighted fit
+    come from the weighted normal matrices: the same as from the weighted rows (dense SVD)."""
+    import casadical.solvers.common as common
+    import casadical.uncertainty as unc
+    from casadical.solvers.common import conditioning_at, result_uncertainty
+
+    m, meas, _, prep = noisy
+    res = solve_prepared(prep, "two-step", loss="huber" if robust else "linear")
+    assert res.success and (res.extra.get("robust", {}).get("weights") is not None) == robust
+    ef = res.eta[prep.free]
+    u_dense, c_dense = result_uncertainty(prep, res), conditioning_at(prep, ef)
+    monkeypatch.setattr(common, "DENSE_POSES", 100)
+    monkeypatch.setattr(unc, "DENSE_POSES", 100)
+    prep.extra.pop("gram_at_weighted", None)
+    u_gram, c_gram = result_uncertainty(prep, res), conditioning_at(prep, ef)
+    assert "gram_at_weighted" in prep.extra  # the Gram path ran
+    free = prep.free
+    np.testing.assert_allclose(u_gram.std_error[free], u_dense.std_error[free], rtol=1e-8)
+    np.testing.assert_allclose(u_gram.correlation[np.ix_(free, free)], u_dense.correlation[np.ix_(free, free)],
+                               atol=1e-8)
+    assert abs(u_gram.sigma2 / u_dense.sigma2 - 1) < 1e-10 and u_gram.rank == u_dense.rank
+    assert set(c_gram) == set(c_dense)
+    for k in c_dense:
+        assert abs(c_gram[k] / c_dense[k] - 1) < 1e-6, k

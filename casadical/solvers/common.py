@@ -667,9 +667,13 @@ def result_uncertainty(prep: Prepared, res: CalibrationResult):
 
     plain = not (rows_active(prep) or res.extra.get("robust", {}).get("weights") is not None
                  or prep.extra.get("orientation_params"))
+    u = None
     if plain and prep.M > DENSE_POSES:
         u, free = uncertainty_at(prep, res.eta[prep.free]), prep.free
-    else:
+    elif prep.M > DENSE_POSES:  # one weight per pose (σ, robust): from the weighted Gram matrix
+        from .streaming_weighted import weighted_uncertainty
+        u, free = weighted_uncertainty(prep, res), prep.free
+    if u is None:
         e, J, free, names = uncertainty_rows(prep, res)
         u = parameter_uncertainty(J, e, names)
     N, idx = prep.model.n_params, np.flatnonzero(free)

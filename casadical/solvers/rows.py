@@ -324,7 +324,13 @@ def conditioning_rows(prep, eta_free: np.ndarray, scaling: np.ndarray | None = N
     from ..conditioning import column_norm_scaling, condition_numbers, thesis_scaling
     from .common import project_out
 
+    from .common import DENSE_POSES
     fm = prep.free_model
+    if prep.M > DENSE_POSES and fm.n_rot and fm.n_trans:  # one weight per pose: from the Gram kernels
+        from .streaming_weighted import weighted_conditioning
+        out = weighted_conditioning(prep, eta_free, scaling)
+        if out is not None:
+            return out
     _, Je = residual_jacobian(prep, eta_free)
     mats = {"J": Je, "J_thesis": Je * thesis_scaling(fm, eta_free), "J_colnorm": Je * column_norm_scaling(Je)}
     if fm.n_rot and fm.n_trans:

@@ -795,16 +795,18 @@ def _cond_eig(A: np.ndarray) -> tuple[float, float]:
     return float(np.sqrt(e)), e
 
 
-def gram_conditioning(prep: Prepared, eta_free: np.ndarray, scaling: np.ndarray | None = None) -> dict[str, float]:
+def gram_conditioning(prep: Prepared, eta_free: np.ndarray, scaling: np.ndarray | None = None,
+                      g: dict | None = None) -> dict[str, float]:
     """The condition numbers of :func:`casadical.solvers.common.conditioning_at` from normal matrices.
 
     Same keys; for many poses (no 3M × N matrix is formed). The eigenvalues
     of a normal matrix resolve about 10⁻¹⁴ of the largest, so σ ratios
-    above ~10⁷ are approximate.
+    above ~10⁷ are approximate. ``g``: the normal matrices (:func:`gram_at`'s
+    dict) if the caller has them (weighted rows: :mod:`.streaming_weighted`).
     """
     from ..conditioning import thesis_scaling
 
-    g = gram_at(prep, eta_free)
+    g = gram_at(prep, eta_free) if g is None else g
     G = g["G"]
     dg = np.diag(G)
     cn = np.where(dg > 0, 1.0 / np.sqrt(np.where(dg > 0, dg, 1.0)), 1.0)

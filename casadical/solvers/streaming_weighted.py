@@ -11,19 +11,22 @@ the unweighted ones with W = w: memory stays independent of the number of
 poses. Per-axis σ that differ within a pose, and orientation rows (joint
 mode), still need the dense backend (:func:`casadical.solvers.rows.gram_fallback_note`).
 
-Only the solve runs here; standard errors and conditioning of weighted rows
-come from the weighted rows themselves (:mod:`.rows`), as for the dense backend.
+Above :data:`~.common.DENSE_POSES` poses the standard errors and condition
+numbers of such fits come from the weighted normal matrices too
+(:func:`weighted_gram`), never from a 3M-row Jacobian.
 """
 
 from __future__ import annotations
 
 import copy
+import hashlib
 import os
+from dataclasses import replace
 from functools import partial
 
 import numpy as np
 
-__all__ = ["pose_weights", "weighted_setup"]
+__all__ = ["pose_weights", "weighted_setup", "weighted_gram", "weighted_uncertainty", "weighted_conditioning"]
 
 
 def pose_weights(prep) -> np.ndarray | None:
@@ -74,6 +77,15 @@ def _weighted_chunks(k, w: np.ndarray, Q, P, start, stop):
         a = b
 
 
+def _weighted_kernels(prep, chunk: int, golub_pereyra: bool, w: np.ndarray):
+    from .streaming import kernels_for
+
+    k = kernels_for(prep.kin, chunk, golub_pereyra)
+    kw = copy.copy(k)  # the same compiled calls; only the chunk iterator (and so the weights) differs
+    kw._chunks = partial(_weighted_chunks, k, w)
+    return kw
+
+
 def weighted_setup(prep, chunk: int, workers: int | None, golub_pereyra: bool = False):
     """The ``(passes, evaluate, counts, fused)`` of :func:`.streaming._setup` for weighted rows, or None.
 
@@ -84,11 +96,9 @@ def weighted_setup(prep, chunk: int, workers: int | None, golub_pereyra: bool = 
     w = pose_weights(prep)
     if w is None:
         return None
-    from .streaming import _gp_extra, _Passes, _projected_normal, _t_from_a, kernels_for
+    from .streaming import _gp_extra, _Passes, _projected_normal, _t_from_a
 
-    k = kernels_for(prep.kin, chunk, golub_pereyra)
-    kw = copy.copy(k)  # the same compiled calls; only the chunk iterator (and so the weights) differs
-    kw._chunks = partial(_weighted_chunks, k, w)
+    kw = _weighted_kernels(prep, chunk, golub_pereyra, w)
     Q = np.ascontiguousarray(prep.Q, dtype=float)
     P = np.ascontiguousarray(prep.P, dtype=float)
     passes = _Passes(kw, Q, P, (os.cpu_count() or 1) if workers is None else workers)
@@ -104,3 +114,73 @@ def weighted_setup(prep, chunk: int, workers: int | None, golub_pereyra: bool = 
             JtJ = JtJ + _gp_extra(cf, B[5])
         return JtJ, Jtr, c, t, None
     return passes, evaluate, counts, False
+
+
+def weighted_gram(prep, eta_free: np.ndarray, chunk: int = 4096, workers: int | None = None) -> dict | None:
+    """The weighted normal matrices at ``eta_free`` (the keys of :func:`.streaming.gram_at`), or None.
+
+    G = JᵀWJ, ``sse`` = Σwᵢ‖eᵢ‖², ``JtJp`` of the weighted pseudo-Jacobian at
+    the weighted t(r), ``RR`` = R_BᵀWR_B; one pass A and one or two passes B.
+    Kept in ``prep.extra`` under their own key (η and the weights), apart
+    from the unweighted matrices of :func:`.streaming.gram_at`.
+    """
+    from .streaming import _Passes
+
+    w = pose_weights(prep)
+    if w is None:
+        return None
+    fm = prep.free_model
+    eta_free = np.asarray(eta_free, float)
+    key = (eta_free.tobytes(), hashlib.sha256(w.tobytes()).hexdigest())
+    hit = prep.extra.get("gram_at_weighted")
+    if hit is not None and hit[0] == key:  # standard errors and conditioning share it
+        return hit[1]
+    r, t = fm.split(eta_free)
+    Q = np.ascontiguousarray(prep.Q, dtype=float)
+    P = np.ascontiguousarray(prep.P, dtype=float)
+    passes = _Passes(_weighted_kernels(prep, chunk, False, w), Q, P,
+                     (os.cpu_count() or 1) if workers is None else workers)
+    try:
+        RR, Ry, _ = passes.a(r)
+        DD, RD, _, _, ee, _ = passes.b(r, t)
+        t_r = np.linalg.solve(RR, Ry)
+        moved = np.max(np.abs(t_r - t), initial=0.0) > 1e-12 * (1 + np.abs(t).max())
+        DDr, RDr = passes.b(r, t_r)[:2] if moved else (DD, RD)
+    finally:
+        passes.close()
+    ri, ti = fm.rot_index, fm.trans_index
+    G = np.empty((fm.n_params, fm.n_params))
+    G[np.ix_(ri, ri)], G[np.ix_(ti, ri)], G[np.ix_(ri, ti)], G[np.ix_(ti, ti)] = DD, RD, RD.T, RR
+    JtJp = DDr - RDr.T @ np.linalg.solve(RR, RDr)
+    out = {"G": G, "sse": float(ee), "JtJp": 0.5 * (JtJp + JtJp.T), "RR": RR}
+    prep.extra["gram_at_weighted"] = (key, out)
+    return out
+
+
+def weighted_uncertainty(prep, res):
+    """Standard errors of a fit on pose-weighted rows from :func:`weighted_gram` (free parameters), or None.
+
+    The rows :func:`.rows.uncertainty_rows` would stack: the fit's σ and its
+    final robust weights. None (the dense rows then) with orientation
+    parameters of the separate step, or rows not of one weight per pose.
+    """
+    from ..uncertainty import uncertainty_from_gram
+    from .rows import Rows, with_rows
+
+    if prep.extra.get("orientation_params") or not (prep.free_model.n_rot and prep.free_model.n_trans):
+        return None
+    rw = res.extra.get("robust", {}).get("weights")
+    rows = prep.rows if prep.rows is not None else Rows()
+    p = with_rows(prep, replace(rows, robust=None if rw is None else np.sqrt(np.asarray(rw, float))))
+    g = weighted_gram(p, res.eta[prep.free])
+    if g is None:
+        return None
+    return uncertainty_from_gram(g["G"], g["sse"], 3 * prep.M, list(prep.free_model.names))
+
+
+def weighted_conditioning(prep, eta_free: np.ndarray, scaling: np.ndarray | None = None) -> dict | None:
+    """:func:`.rows.conditioning_rows` from the weighted normal matrices, or None (dense rows then)."""
+    from .streaming import gram_conditioning
+
+    g = weighted_gram(prep, eta_free)
+    return None if g is None else gram_conditioning(prep, eta_free, scaling, g=g)
