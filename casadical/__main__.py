@@ -1,7 +1,5 @@
 """``python -m casadical`` — the same as the ``casadical`` command."""
 
-import sys
+from .cli import console_main
 
-from .cli import main
-
-sys.exit(main())
+console_main()

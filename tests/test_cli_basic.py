@@ -170,3 +170,22 @@ def test_fk_in_chunks_equals_one_table(tmp_path, capsys, monkeypatch, puma_model
     # fk_table itself does not depend on the chunk size
     monkeypatch.setattr(basic, "FK_CHUNK", 1 << 16)
     pd.testing.assert_frame_equal(fk_table(puma_model, loaded), df)
+
+
+@pytest.mark.parametrize("args, rc", [(["info", "puma560"], 0), (["info", "no/such/model.txt"], 1)])
+def test_console_main_fast_exit_keeps_output_atexit_and_status(args, rc):
+    """The command's entry point ends with os._exit after main: output flushed, atexit handlers run, same status."""
+    import os
+    import subprocess
+    import sys
+
+    repo = Path(__file__).resolve().parents[1]
+    code = ("import atexit, sys; atexit.register(lambda: print('atexit ran')); "
+            "sys.argv = ['casadical'] + sys.argv[1:]; from casadical.cli import console_main; console_main()")
+    env = dict(os.environ, PYTHONPATH=str(repo))
+    p = subprocess.run([sys.executable, "-c", code, *args], env=env, capture_output=True, text=True, timeout=120)
+    direct = subprocess.run([sys.executable, "-m", "casadical", *args], env=env, capture_output=True, text=True,
+                            timeout=120, cwd=repo)
+    assert p.returncode == direct.returncode == rc, p.stderr
+    assert p.stdout.endswith("atexit ran\n")
+    assert p.stdout[:-len("atexit ran\n")] == direct.stdout and p.stderr == direct.stderr

@@ -16,7 +16,7 @@ import warnings
 
 from .options import OUT_HELP, ConfigError, DefaultsFormatter, add_global_flags, apply_config
 
-__all__ = ["main", "build_parser", "install_signal_handlers", "Terminated", "os_error_message",
+__all__ = ["main", "console_main", "build_parser", "install_signal_handlers", "Terminated", "os_error_message",
            "positive_int", "jobs_int", "fraction", "positive_float"]
 
 #: modules providing subcommands, in the order shown by ``--help``
@@ -284,5 +284,37 @@ def _run_guarded(args, prog: str) -> int:
                     "and please report it)", code=70)
 
 
+def console_main() -> None:
+    """The ``casadical`` command and ``python -m casadical``: :func:`main`, then a fast exit.
+
+    Tearing the interpreter down (clearing ~700 modules: numpy, pandas,
+    casadi, ...) took 0.13–0.3 s of every command on this 2-core machine.
+    After ``main`` returns, the interpreter's own first shutdown steps run
+    (non-daemon threads joined and thread-exit hooks, e.g.
+    concurrent.futures', then the atexit handlers: multiprocessing's,
+    tempfile's, logging's), stdout and stderr are flushed, and the process
+    ends with ``os._exit``, skipping only the module teardown. Without those
+    CPython functions it exits normally. Callers of :func:`main` are unaffected.
+    """
+    import atexit
+    import os
+
+    rc = main()
+    shutdown = getattr(threading, "_shutdown", None)
+    run_exitfuncs = getattr(atexit, "_run_exitfuncs", None)
+    if shutdown is None or run_exitfuncs is None:
+        sys.exit(rc)
+    shutdown()
+    run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except BrokenPipeError:  # the reader went away (``| head``), as in main
+            rc = rc or 141
+        except (AttributeError, OSError, ValueError):
+            pass
+    os._exit(rc)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    console_main()

@@ -1,7 +1,5 @@
 """``python -m casadical`` — the same as the ``casadical`` command."""
 
-import sys
+from . import console_main
 
-from . import main
-
-sys.exit(main())
+console_main()
