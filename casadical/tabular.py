@@ -185,12 +185,13 @@ def read_fast(path: str | os.PathLike, model=None, require_positions: bool = Tru
     try:
         if path.stat().st_size < FAST_MIN_BYTES:
             return None
-        with open(path, newline="", encoding="utf-8") as fh:
+        # a byte-order mark (spreadsheet exports) is dropped here as Arrow's reader drops it
+        with open(path, newline="", encoding="utf-8-sig") as fh:
             header = next(csv.reader(fh))
     except (OSError, StopIteration, UnicodeDecodeError, csv.Error):  # the careful reader names the problem
         return None
     sel = _columns(header, n_model, require_positions)
-    if sel is None or (header and header[0].startswith("\ufeff")):
+    if sel is None:
         return None
     cols, n, has_p, has_r, pose_col, sig = sel
     import pyarrow.csv as pcsv

@@ -260,3 +260,18 @@ def test_design_parquet_candidates_streamed(synth, tmp_path, capsys):
     pd.testing.assert_frame_equal(got.reset_index(drop=True), outs["csv"].reset_index(drop=True))
     ref = df.set_index("pose").loc[got["pose"]].reset_index()
     np.testing.assert_array_equal(got.to_numpy(), ref.to_numpy())
+
+
+def test_fast_reader_takes_a_byte_order_mark(synth, tmp_path, monkeypatch):
+    """A spreadsheet export's UTF-8 byte-order mark does not send a large file to the careful reader."""
+    m, data, _, _ = synth
+    path = tmp_path / "bom.csv"
+    write_measurements(data, path)
+    path.write_bytes(b"\xef\xbb\xbf" + path.read_bytes())
+    monkeypatch.setattr(tab, "FAST_MIN_BYTES", 0)
+    fast = tab.read_fast(path, m)
+    assert fast is not None
+    monkeypatch.setattr(tab, "FAST_MIN_BYTES", 1 << 40)
+    slow = load_measurements(path, m)
+    for name in ("q", "p", "pose"):
+        np.testing.assert_array_equal(getattr(fast, name), getattr(slow, name), err_msg=name)
