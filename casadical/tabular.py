@@ -97,7 +97,7 @@ def _arrays(holder: list, cols, n, has_p, has_r, pose_col, src: str, rows_named:
     table plus one column is held: the data once, not three times
     (table → a joint array → the final arrays).
     """
-    from .data import DataError, Measurements, rotation_deviation
+    from .data import MAX_ABS_VALUE, DataError, Measurements, rotation_deviation
 
     table = holder.pop()
     M = table.num_rows
@@ -124,11 +124,15 @@ def _arrays(holder: list, cols, n, has_p, has_r, pose_col, src: str, rows_named:
         for chunk in table.column(c).chunks:
             v = chunk.to_numpy(zero_copy_only=False)  # float64 without nulls: a view of the Arrow buffer
             bad = ~np.isfinite(v)
-            if bad.any():
+            big = np.abs(v) > MAX_ABS_VALUE  # the careful reader's plausibility test (False for NaN)
+            if bad.any() or big.any():
                 if not rows_named:
                     return None
-                raise DataError(f"{src}: row {a + int(np.argmax(bad)) + 1}, column {c!r}: not a finite number "
-                                "(NaN/inf or empty); remove the pose or fix the value")
+                k = int(np.argmax(bad | big))
+                what = ("not a finite number (NaN/inf or empty); remove the pose or fix the value" if bad[k] else
+                        f"{v[k]:.6g} is not a plausible value (|value| > {MAX_ABS_VALUE:g}); the files hold "
+                        "degrees and millimetres")
+                raise DataError(f"{src}: row {a + k + 1}, column {c!r}: {what}")
             for t in targets:
                 t[a:a + len(v)] = v
             a += len(v)

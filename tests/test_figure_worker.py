@@ -147,6 +147,8 @@ def test_ctrl_c_exits_130_keeps_outputs_and_ends_the_worker(tmp_path):
         pytest.skip("the run finished before its figure worker could be observed")
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=60)
+    if p.returncode == 3 and "interrupted" not in err:  # under load: the 100 iterations ended before the signal
+        pytest.skip("the run finished before the signal arrived")
     assert p.returncode == 130, err[-2000:]
     assert "Traceback" not in err
     deadline = time.time() + 20

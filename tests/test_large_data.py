@@ -115,6 +115,21 @@ def test_parquet_input(synth, tmp_path):
         load_measurements(tmp_path / "short.parquet", m)
 
 
+def test_fast_readers_reject_implausible_values_as_the_careful_one(synth, tmp_path, monkeypatch):
+    m, data, _, _ = synth
+    df = pd.DataFrame({"pose": data.pose, **{f"q{j + 1}": data.q[:, j] for j in range(6)},
+                       "x": data.p[:, 0], "y": data.p[:, 1], "z": data.p[:, 2]})
+    df.loc[9, "z"] = 3e12  # mm: not a measurement (units or a corrupted cell)
+    df.to_parquet(tmp_path / "huge.parquet")
+    with pytest.raises(DataError, match=r"huge.parquet: row 10, column 'z': 3e\+12 is not a plausible value"):
+        load_measurements(tmp_path / "huge.parquet", m)
+    df.to_csv(tmp_path / "huge.csv", index=False)
+    monkeypatch.setattr(tab, "FAST_MIN_BYTES", 0)
+    assert tab.read_fast(tmp_path / "huge.csv", m) is None  # the careful reader names the file line
+    with pytest.raises(DataError, match=r"row 11, column 'z': .* is not a plausible value"):
+        load_measurements(tmp_path / "huge.csv", m)
+
+
 @pytest.mark.parametrize("resid,fmt", [("summary", "csv"), ("none", "parquet"), ("all", "parquet")])
 def test_calibrate_residuals_and_format(tmp_path, resid, fmt):
     out = tmp_path / "o"

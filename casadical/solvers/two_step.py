@@ -44,7 +44,8 @@ def solve_two_step(prep: Prepared, opts: Options, backend: str = "auto", chunk: 
     if backend not in ("auto", "dense", "gram"):
         raise ValueError(f"backend must be 'auto', 'dense' or 'gram', got {backend!r}")
     want_gram = backend in ("gram", "auto")
-    # weighted/orientation rows: dense for now (auto chooses it; an explicit gram request gets a note)
+    # orientation rows and per-axis σ need the dense path (auto chooses it; an explicit gram request gets a note);
+    # one σ per pose and robust weights run on the Gram kernels (streaming_weighted)
     note = gram_fallback_note(prep) if backend == "gram" else None
     if want_gram and gram_fallback_note(prep) is None:
         from .streaming import two_step_gram
