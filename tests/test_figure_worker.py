@@ -135,7 +135,8 @@ def test_ctrl_c_exits_130_keeps_outputs_and_ends_the_worker(tmp_path):
            "from casadical.cli import main; sys.exit(main())", "calibrate", MODEL]
     assert subprocess.run(cmd + [CAL, "--out", str(out), "-q"], env=env, capture_output=True).returncode == 0
     before = _listing(out)
-    p = subprocess.Popen(cmd + [str(csv), "--out", str(out)], env=env, stdout=subprocess.PIPE,
+    # two-step crawls on this data (a nearly unidentifiable direction): 1000 iterations outlast the signal
+    p = subprocess.Popen(cmd + [str(csv), "--out", str(out), "--max-iter", "1000"], env=env, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True)
     kids: set[int] = set()
     t0 = time.time()
@@ -147,7 +148,7 @@ def test_ctrl_c_exits_130_keeps_outputs_and_ends_the_worker(tmp_path):
         pytest.skip("the run finished before its figure worker could be observed")
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=60)
-    if p.returncode == 3 and "interrupted" not in err:  # under load: the 100 iterations ended before the signal
+    if p.returncode == 3 and "interrupted" not in err:  # the iterations ended before the signal arrived
         pytest.skip("the run finished before the signal arrived")
     assert p.returncode == 130, err[-2000:]
     assert "Traceback" not in err
