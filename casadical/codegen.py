@@ -40,7 +40,7 @@ import casadi as ca
 import numpy as np
 
 from .kinematics import Kinematics
-from .model import RobotModel, read_text_file
+from .model import RobotModel, cell_float, read_text_file
 
 __all__ = ["CFLAGS", "FUNCTIONS", "ParameterFileError", "sanitize_identifier", "default_prefix",
            "check_prefix", "estimate_column", "read_parameters_csv", "parameter_methods", "codegen_functions",
@@ -296,14 +296,7 @@ def read_parameters_csv(path: str | os.PathLike, model: RobotModel | None = None
                 raise ParameterFileError(f"{src}: row {i}, column 'unit': {name} is in {row[ju].strip()!r} but "
                                          f"the model expects {expected_unit[name]!r} (deg for rotations, "
                                          "mm for translations); convert the values")
-        cell = row[jv].strip()
-        try:
-            v = float(cell)
-        except ValueError:
-            raise ParameterFileError(f"{src}: row {i}, column {col!r}: {cell!r} is not a number") from None
-        if not math.isfinite(v):
-            raise ParameterFileError(f"{src}: row {i}, column {col!r}: {cell!r} is not finite")
-        values[name] = v
+        values[name] = v = cell_float(row[jv].strip(), f"{src}: row {i}, column {col!r}", ParameterFileError)
         if jnom is not None and jnom < len(row):
             with contextlib.suppress(ValueError):
                 nominal[name] = (i, float(row[jnom]))

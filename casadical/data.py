@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .model import RobotModel, echo, read_text_file
+from .model import RobotModel, cell_float, echo, read_text_file
 
 __all__ = ["Measurements", "DataError", "load_measurements", "write_measurements",
            "ORTHO_WARN", "ORTHO_REJECT"]
@@ -153,10 +153,7 @@ def rotation_deviation(R: np.ndarray, chunk: int = 65536) -> np.ndarray:
 
 def _cell_number(src: str, line: int, col: str, cell: str) -> float:
     """One CSV cell as a float, or a :class:`DataError` naming file, row and column (echo cut short)."""
-    try:
-        return float(cell)
-    except ValueError:
-        raise DataError(f"{src}: row {line}, column {col!r}: {echo(cell)} is not a number") from None
+    return cell_float(cell, f"{src}: row {line}, column {col!r}", DataError, finite=False)
 
 
 def load_measurements(path: str | os.PathLike, model: RobotModel | None = None,

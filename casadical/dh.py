@@ -33,7 +33,7 @@ from typing import Sequence
 import numpy as np
 import pandas as pd
 
-from .model import ModelError, RobotModel
+from .model import ModelError, RobotModel, cell_float
 from .modelbuild import (ChainBuilder, header_options, inverse, matrix_to_rpy, origin_matrix, reduce_identifiable,
                          rot, segment_matrix, segments, trans)
 from .urdf import ImportedModel
@@ -92,13 +92,7 @@ def _cells(path: str | os.PathLike, columns: Sequence[str], what: str) -> tuple[
 
 
 def _num(cell: str, src: str, ln: int, col: str) -> float:
-    try:
-        v = float(cell)
-    except ValueError:
-        raise DHError(f"{src}:{ln}, column {col}: {cell!r} is not a number") from None
-    if not math.isfinite(v):
-        raise DHError(f"{src}:{ln}, column {col}: {cell!r} is not finite")
-    return v
+    return cell_float(cell, f"{src}:{ln}, column {col}", DHError)
 
 
 def read_dh_table(path: str | os.PathLike) -> list[DHRow]:
@@ -140,16 +134,16 @@ def _row_elements(b: ChainBuilder, row: DHRow, i: int, n: int, convention: str, 
     note = f"row {i + 1}"
     theta_id, d_id = (rev, not rev) if identify == "joint-offsets" else (dh, dh)
 
-    def joint():
-        b.joint("R" if rev else "T", 2, f"joint {i + 1} ({row.type})")
-
-    if convention == "standard":
+    def theta_d():  # Rz(theta) Tz(d), the joint variable after its own offset
         b.rotation(2, row.theta, theta_id, f"{note} theta offset", prio, skip_zero=False)
         if rev:
-            joint()
+            b.joint("R", 2, f"joint {i + 1} ({row.type})")
         b.translation(2, row.d, d_id, f"{note} d", prio, skip_zero=False)
         if not rev:
-            joint()
+            b.joint("T", 2, f"joint {i + 1} ({row.type})")
+
+    if convention == "standard":
+        theta_d()
         b.translation(0, row.a, dh, f"{note} a", prio, skip_zero=False)
         b.rotation(0, row.alpha, dh, f"{note} alpha", prio, skip_zero=False)
         if dh and parallel_next:
@@ -159,12 +153,7 @@ def _row_elements(b: ChainBuilder, row: DHRow, i: int, n: int, convention: str, 
         b.translation(0, row.a, dh, f"{note} a", prio, skip_zero=False)
         if dh and parallel_prev:
             b.rotation(1, 0.0, True, f"{note} Hayati beta (axes {i} and {i + 1} parallel)", prio)
-        b.rotation(2, row.theta, theta_id, f"{note} theta offset", prio, skip_zero=False)
-        if rev:
-            joint()
-        b.translation(2, row.d, d_id, f"{note} d", prio, skip_zero=False)
-        if not rev:
-            joint()
+        theta_d()
 
 
 def _is_parallel(alpha: float) -> bool:

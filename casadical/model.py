@@ -24,7 +24,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 __all__ = ["Element", "RobotModel", "ModelError", "parse_model", "load_model", "write_model", "format_model",
-           "MAX_ABS_VALUE", "read_text_file", "echo"]
+           "MAX_ABS_VALUE", "read_text_file", "echo", "cell_float"]
 
 _KINDS = {"R": "rotation", "T": "translation"}
 _MODES = {"C": "constant", "A": "active"}
@@ -415,6 +415,21 @@ def echo(text: str, limit: int = 80) -> str:
     """``repr`` of user text for a message, cut to about ``limit`` characters."""
     t = str(text)
     return repr(t) if len(t) <= limit else repr(t[:limit]) + f"... ({len(t)} characters)"
+
+
+def cell_float(cell: str, where: str, error: type[Exception], finite: bool = True) -> float:
+    """One table cell as a float, or ``error`` naming ``where`` (file, row/line, column) and the cell.
+
+    With ``finite`` NaN and ±inf are refused too. The one cell parser of the
+    measurement, parameters.csv and DH readers.
+    """
+    try:
+        v = float(cell)
+    except ValueError:
+        raise error(f"{where}: {echo(cell)} is not a number") from None
+    if finite and not math.isfinite(v):
+        raise error(f"{where}: {echo(cell)} is not finite")
+    return v
 
 
 def load_model(path: str | os.PathLike) -> RobotModel:

@@ -148,30 +148,27 @@ def jobs_int(text: str) -> int:
     return v
 
 
-def fraction(text: str) -> float:
-    """argparse type: a finite number strictly between 0 and 1 (relative tolerances)."""
+def _finite_float(text: str, ok, expected: str, rule: str) -> float:
+    """argparse type body: a finite float for which ``ok(v)`` holds."""
     import math
 
     try:
         v = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number between 0 and 1, got {text[:40]!r}") from None
-    if not math.isfinite(v) or not 0 < v < 1:
-        raise argparse.ArgumentTypeError(f"must be a finite number with 0 < value < 1, got {text[:40]!r}")
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {text[:40]!r}") from None
+    if not math.isfinite(v) or not ok(v):
+        raise argparse.ArgumentTypeError(f"must be a finite number with {rule}, got {text[:40]!r}")
     return v
+
+
+def fraction(text: str) -> float:
+    """argparse type: a finite number strictly between 0 and 1 (relative tolerances)."""
+    return _finite_float(text, lambda v: 0 < v < 1, "a number between 0 and 1", "0 < value < 1")
 
 
 def positive_float(text: str) -> float:
     """argparse type: a finite number > 0."""
-    import math
-
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text[:40]!r}") from None
-    if not math.isfinite(v) or v <= 0:
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text[:40]!r}")
-    return v
+    return _finite_float(text, lambda v: v > 0, "a positive number", "value > 0")
 
 
 #: longest line of an error message echoed to the terminal (input text is cut earlier, to ~80 characters)
