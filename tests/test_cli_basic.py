@@ -189,3 +189,68 @@ def test_console_main_fast_exit_keeps_output_atexit_and_status(args, rc):
     assert p.returncode == direct.returncode == rc, p.stderr
     assert p.stdout.endswith("atexit ran\n")
     assert p.stdout[:-len("atexit ran\n")] == direct.stdout and p.stderr == direct.stderr
+
+
+def _model_commands():
+    """Every subcommand with a positional MODEL argument."""
+    from casadical.cli import build_parser
+
+    sub = build_parser().get_default("_subparsers")
+    return {name: p for name, p in sub.choices.items()
+            if any(a.dest == "model" and not a.option_strings for a in p._actions)}
+
+
+def test_every_model_argument_takes_a_builtin_name():
+    from casadical.cli import model_argument
+
+    cmds = _model_commands()
+    # the commands of the README that read a model all share the one resolver
+    assert {"info", "fk", "calibrate", "export-c", "identifiability", "design", "export-urdf"} <= set(cmds)
+    for name, p in cmds.items():
+        a = next(a for a in p._actions if a.dest == "model" and not a.option_strings)
+        assert a.type is model_argument, name
+        assert "built-in" in a.help, name
+    assert Path(model_argument("puma560")).samefile(PUMA_MODEL)
+
+
+def test_fk_and_identifiability_take_puma560_by_name(capsys):
+    assert main(["fk", "puma560", str(PUMA_CAL)]) == 0
+    by_name = capsys.readouterr().out
+    assert main(["fk", str(PUMA_MODEL), str(PUMA_CAL)]) == 0
+    by_path = capsys.readouterr().out
+    assert by_name.split("\n", 1)[1] == by_path.split("\n", 1)[1]  # the same table, the first line names the file
+    assert "position error over 24 poses" in by_name
+    assert main(["identifiability", "puma560", str(PUMA_CAL)]) == 0
+    assert "rank of the column-normalised J" in capsys.readouterr().out
+
+
+def test_unknown_model_name_is_a_usage_error_listing_the_builtins(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["fk", "puma56", str(PUMA_CAL)])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "argument model: puma56: no such model file, and not a built-in problem" in err
+    assert "puma560" in err and "gmf_sr110" in err
+
+
+def test_an_existing_file_wins_over_a_builtin_name(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    Path("puma560").write_text((PROBLEMS / "arm7" / "model.txt").read_text())
+    assert main(["info", "puma560"]) == 0
+    assert "joints: 7" in capsys.readouterr().out
+
+
+def test_design_writes_its_default_file_as_the_help_says(tmp_path, monkeypatch, capsys):
+    from casadical.cli import build_parser
+    from casadical.cli.analysis import DESIGN_OUT
+
+    assert DESIGN_OUT == "casadical_out/design/poses.csv"
+    sub = build_parser().get_default("_subparsers")
+    assert DESIGN_OUT in " ".join(sub.choices["design"].format_help().split())
+    top = " ".join(build_parser().format_help().split())
+    assert "design to casadical_out/design/poses.csv" in top
+    monkeypatch.chdir(tmp_path)
+    assert main(["design", "puma560", str(PROBLEMS / "puma560" / "validation.csv"), "-k", "12"]) == 0
+    assert f"wrote {DESIGN_OUT}" in capsys.readouterr().out
+    rows = (tmp_path / DESIGN_OUT).read_text().splitlines()
+    assert len(rows) == 13 and rows[0] == (PROBLEMS / "puma560" / "validation.csv").read_text().splitlines()[0]

@@ -136,3 +136,26 @@ def test_calibrate_then_export_c_reproduces_predictions(puma_all, tmp_path):
     for i in range(len(Q)):
         T = fk(Q[i]).full()
         assert np.abs(T[:3, 3] - pred[i]).max() < 1e-9
+
+
+def test_calibrate_takes_a_builtin_problem_name(tmp_path, capsys):
+    out = tmp_path / "by_name"
+    assert main(["calibrate", "puma560", str(PUMA / "calibration.csv"), "--out", str(out), "--no-figures"]) == 0
+    s = pd.read_csv(out / "summary.csv")
+    assert bool(s["success"].iloc[0]) and s["cal_rms_mm"].iloc[0] < 1.0
+    assert "calibrated by casadical calibrate" in (out / "model.txt").read_text()
+    with pytest.raises(SystemExit) as e:
+        main(["calibrate", "puma56", str(PUMA / "calibration.csv"), "--out", str(tmp_path / "x")])
+    assert e.value.code == 2
+    assert "not a built-in problem (built-in: " in capsys.readouterr().err
+
+
+def test_calibrate_help_names_only_options_that_exist(capsys):
+    from casadical.cli import build_parser
+
+    p = build_parser().get_default("_subparsers").choices["calibrate"]
+    text = p.format_help()
+    known = {s for a in p._actions for s in a.option_strings}
+    named = set(re.findall(r"(?<![\w-])--[a-z][a-z-]+", text))
+    assert named <= known, named - known   # --otol was named and did not exist
+    assert "--otol" not in text and "0.0001 (fixed)" in " ".join(text.split())

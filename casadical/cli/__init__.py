@@ -16,7 +16,7 @@ import warnings
 
 from .options import OUT_HELP, ConfigError, DefaultsFormatter, add_global_flags, apply_config
 
-__all__ = ["main", "console_main", "build_parser", "install_signal_handlers", "Terminated", "os_error_message",
+__all__ = ["main", "console_main", "build_parser", "model_argument", "install_signal_handlers", "Terminated", "os_error_message",
            "positive_int", "jobs_int", "fraction", "positive_float"]
 
 #: modules providing subcommands, in the order shown by ``--help``
@@ -50,9 +50,33 @@ def build_parser() -> argparse.ArgumentParser:
         mod.register(sub)
     for p in sub.choices.values():
         p.formatter_class = DefaultsFormatter  # every default shown in --help
+        _accept_builtin_models(p)
     add_global_flags(ap, sub, __version__)
     ap.set_defaults(_subparsers=sub)
     return ap
+
+
+def model_argument(text: str) -> str:
+    """argparse type of every command's MODEL: a file, or a built-in problem's name (``puma560``).
+
+    One resolver for all commands (:func:`casadical.problems.resolve_model`):
+    an existing path wins; a bare name that is neither is a usage error listing the built-in names.
+    """
+    from ..problems import resolve_model
+
+    try:
+        return str(resolve_model(text))
+    except FileNotFoundError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _accept_builtin_models(p: argparse.ArgumentParser) -> None:
+    """The positional ``model`` of ``p`` (if any) also takes a built-in problem's name."""
+    for a in p._actions:
+        if a.dest == "model" and not a.option_strings:
+            a.type = model_argument
+            if a.help and "built-in" not in a.help:
+                a.help += " or a built-in problem's name (puma560, gmf_sr110, ...; 'casadical info' lists them)"
 
 
 def _run(args: argparse.Namespace) -> int:

@@ -7,7 +7,8 @@ directions; ``--out`` writes them as a long CSV (one row per quantity, with
 its unit).
 
 ``design MODEL CANDIDATES.csv -k K`` chooses K poses of the candidate file
-by D-optimal design and writes those rows (same columns as the input).
+by D-optimal design and writes those rows (same columns as the input) to
+``--out`` (default ``casadical_out/design/poses.csv``).
 """
 
 from __future__ import annotations
@@ -23,8 +24,12 @@ from ..kinematics import Kinematics
 from ..model import load_model
 from . import fraction, positive_int
 from ..outputs import atomic_file, atomic_write_csv, preflight
+from .options import default_out
 
-__all__ = ["register", "cmd_identifiability", "cmd_design"]
+__all__ = ["register", "cmd_identifiability", "cmd_design", "DESIGN_OUT"]
+
+#: where ``design`` writes the chosen rows without ``--out`` (the casadical_out/<command> convention)
+DESIGN_OUT = str(Path(default_out("design")) / "poses.csv")
 
 
 def _fmt(v: float) -> str:
@@ -115,6 +120,8 @@ def _load_analysis(args: argparse.Namespace, data_path: str):
     held once, not also in file units with the measured positions).
     """
     if args.out is not None:
+        if args.out == DESIGN_OUT:
+            Path(DESIGN_OUT).parent.mkdir(parents=True, exist_ok=True)
         preflight(args.out, [args.model, data_path], folder=False)
     model = load_model(args.model)
     meas = load_measurements(data_path, model, require_positions=False)
@@ -218,7 +225,8 @@ def register(sub) -> None:
     d.add_argument("model", help="model file (appendix B.1 format); its values are where J is evaluated")
     d.add_argument("candidates", help="candidate CSV in the measurement schema (x,y,z may be absent)")
     d.add_argument("-k", "--k", type=positive_int, required=True, help="number of poses to choose")
-    d.add_argument("--out", help="write the chosen rows to this CSV")
+    d.add_argument("--out", default=DESIGN_OUT, metavar="POSES.csv",
+                   help=f"CSV the chosen rows are written to (default: {DESIGN_OUT}, its folder created if needed)")
     d.add_argument("--polish", action="store_true", help="improve the rounded design by exchanges")
     d.add_argument("--at", choices=("nominal", "random"), default="nominal",
                    help="evaluate J at the model's values (default; a singular point is replaced by a random "

@@ -78,7 +78,9 @@ def run_calibration(model_path: str, data_path: str, methods: list, validate: st
 
     See :func:`calibration_tables` for the arguments.
     """
-    model = load_model(model_path)
+    from ..problems import resolve_model
+
+    model = load_model(resolve_model(model_path))
     o = (fit or {}).get("orientation")
     check = None if o is None else o != "none"  # rotations are checked when the fit uses them
     cal = load_measurements(data_path, model, check_rotations=check)
@@ -187,7 +189,9 @@ def calibrated_models(model, results, model_path: str, data_path: str) -> dict[s
 
     from ..modelbuild import calibrated_model_text
 
-    text = Path(model_path).read_text()
+    from ..problems import resolve_model
+
+    text = Path(resolve_model(model_path)).read_text()
     out = {}
     for r in results:
         if not r.success:
@@ -410,7 +414,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-iter", type=positive_int, default=_DEFAULTS.max_iter, help="iteration limit (≥ 1)")
     p.add_argument("--xtol", type=float, default=_DEFAULTS.xtol,
                    help="step test: ‖Δx ⊘ s‖ ≤ xtol, s = 1 rad for rotations, the data's length scale for "
-                        "translations (with optimality within --otol)")
+                        "translations; a small step counts as converged only with the first-order optimality "
+                        f"≤ {_DEFAULTS.otol:g} (fixed) or the residual at rounding level, else it is a stall")
     p.add_argument("--ftol", type=float, default=_DEFAULTS.ftol, help="relative cost decrease test (with --xtol)")
     p.add_argument("--gtol", type=float, default=_DEFAULTS.gtol,
                    help="converged when the first-order optimality ‖P_J e‖/‖e‖ ≤ gtol")

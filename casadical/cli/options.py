@@ -17,8 +17,9 @@ from typing import Any
 __all__ = ["add_global_flags", "apply_config", "default_out", "OUT_HELP", "ConfigError", "DefaultsFormatter"]
 
 #: the ``--out`` convention, stated in every command's help
-OUT_HELP = ("reproduce and the studies write to results/; every other command defaults to "
-            "casadical_out/<command>")
+OUT_HELP = ("reproduce, compare and the studies write to results/; calibrate and export-c write to "
+            "casadical_out/<command>/ and design to casadical_out/design/poses.csv unless --out says otherwise; "
+            "fk and identifiability print, and write a CSV only with --out; the other writing commands need --out")
 
 
 class DefaultsFormatter(argparse.HelpFormatter):
