@@ -1,7 +1,9 @@
 """Measurement CSV files.
 
 Schema: a header row; ``q1..qn`` joint values (degrees for revolute joints,
-mm for prismatic ones) in the order of the model's active elements; ``x, y, z``
+mm for prismatic ones) in the order of the model's active elements, or
+columns named by the model's joint names (:func:`joint_names`: the URDF
+names ``import-urdf`` records); ``x, y, z``
 measured tool position in mm; optionally ``r11..r33``, the row-major rotation
 of the measured tool frame; optionally measurement standard deviations per row,
 ``sigma_pos_mm`` (all three axes) or ``sigma_x_mm, sigma_y_mm, sigma_z_mm``, and
@@ -15,6 +17,7 @@ from __future__ import annotations
 import csv
 import math
 import os
+import re
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,8 +26,8 @@ import numpy as np
 
 from .model import RobotModel, cell_float, echo, read_text_file
 
-__all__ = ["Measurements", "DataError", "load_measurements", "write_measurements",
-           "ORTHO_WARN", "ORTHO_REJECT"]
+__all__ = ["Measurements", "DataError", "load_measurements", "write_measurements", "joint_names",
+           "joint_columns", "ORTHO_WARN", "ORTHO_REJECT"]
 
 #: largest plausible |value| of a cell (degrees, mm): 1000 km; beyond is a typo or a unit mix-up
 MAX_ABS_VALUE = 1e9
@@ -34,6 +37,9 @@ ORTHO_WARN = 1e-4
 ORTHO_REJECT = 0.05
 
 _ROT_COLS = [f"r{i}{j}" for i in range(1, 4) for j in range(1, 4)]
+#: columns that are never joint names (a URDF joint called ``x`` cannot be a joint column)
+_RESERVED = {"pose", "x", "y", "z", *_ROT_COLS, "sigma_pos_mm", "sigma_x_mm", "sigma_y_mm", "sigma_z_mm",
+             "sigma_rot_deg", "sigma_rx_deg", "sigma_ry_deg", "sigma_rz_deg"}
 #: per-row standard deviations: (one column for all axes, per-axis columns)
 _SIGMA_COLS = {"pos": ("sigma_pos_mm", ["sigma_x_mm", "sigma_y_mm", "sigma_z_mm"]),
                "rot": ("sigma_rot_deg", ["sigma_rx_deg", "sigma_ry_deg", "sigma_rz_deg"])}
@@ -142,6 +148,62 @@ def _finite_array(a, name: str, source: str) -> np.ndarray:
     return arr
 
 
+_JOINT_COMMENT = re.compile(r"!\s*q(\d+)\s*:\s*([^\s(),]+)")
+
+
+def joint_names(model: RobotModel) -> list[str] | None:
+    """The model's own joint names, in joint order, or None if it has none.
+
+    A model's ``joint_names`` attribute if it carries one; else the names
+    ``import-urdf`` writes on each joint's type line, ``r,a,k,z ! q1:
+    shoulder_pan_joint (revolute)``, read from the model file. None unless
+    every joint is named, once each (case-insensitively).
+    """
+    names = getattr(model, "joint_names", None)
+    if names is None:
+        try:
+            lines = Path(model.source).read_text(encoding="utf-8-sig").splitlines()
+        except (OSError, UnicodeDecodeError, ValueError):
+            return None
+        names = []
+        for k, e in enumerate(model.joints, start=1):
+            m = _JOINT_COMMENT.search(lines[e.line - 1]) if 0 < e.line <= len(lines) else None
+            if m is None or int(m.group(1)) != k:
+                return None
+            names.append(m.group(2))
+    names = [str(n) for n in names]
+    if len(names) != model.n_joints or len({n.lower() for n in names}) != len(names) or \
+            any(n.lower() in _RESERVED for n in names):
+        return None
+    return names
+
+
+def joint_columns(seen, model: RobotModel | None) -> tuple[list[str] | None, str]:
+    """The header's joint columns (lower case): ``q1..qn``, else the model's joint names; and what is wrong.
+
+    ``seen`` holds the lower-case headers. Returns (columns, "") or (None, a
+    sentence naming both accepted forms and what the header lacks).
+    """
+    q = []
+    while f"q{len(q) + 1}" in seen:
+        q.append(f"q{len(q) + 1}")
+    names = joint_names(model) if model is not None else None
+    if q or names is None:
+        if q:
+            return q, ""
+        n = "n" if model is None else str(model.n_joints)
+        return None, (f"missing joint columns q1..q{n}" + ("" if model is None else
+                      " (a model that names its joints, 'r,a,k,z ! q1: NAME' on each joint line as "
+                      "import-urdf writes them, also takes those names)"))
+    low = [n.lower() for n in names]
+    missing = [n for n, lo in zip(names, low) if lo not in seen]
+    if not missing:
+        return low, ""
+    n = model.n_joints
+    return None, (f"missing joint columns: name them q1..q{n} or by the model's joint names "
+                  f"({', '.join(names)}); missing {', '.join(missing)}")
+
+
 def rotation_deviation(R: np.ndarray, chunk: int = 65536) -> np.ndarray:
     """max |RᵀR − I| per rotation of R (M, 3, 3), in chunks (temporaries independent of M)."""
     out = np.empty(len(R))
@@ -215,17 +277,13 @@ def load_measurements(path: str | os.PathLike, model: RobotModel | None = None,
             raise DataError(f"{src}: row {hrow}: duplicate column header {echo(h)} (columns {seen[h] + 1} and {j + 1}); "
                             "rename or remove one")
         seen[h] = j
-    qcols = []
-    k = 1
-    while f"q{k}" in seen:
-        qcols.append(f"q{k}")
-        k += 1
-    stray = sorted(h for h in seen if h.startswith("q") and h[1:].isdigit() and h not in qcols)
-    if stray:
+    qcols, why = joint_columns(seen, model)
+    stray = sorted(h for h in seen if h.startswith("q") and h[1:].isdigit() and h not in (qcols or []))
+    if stray and (not qcols or qcols[0] == "q1"):
         raise DataError(f"{src}: row {hrow}: joint columns must be q1..qn without gaps; found {stray} "
                         f"but only {qcols or 'none'} in sequence")
     if not qcols:
-        raise DataError(f"{src}: row {hrow}: missing joint columns q1..qn (header is {echo(','.join(rows[0]))})")
+        raise DataError(f"{src}: row {hrow}: {why} (header is {echo(','.join(rows[0]))})")
     if model is not None and len(qcols) != model.n_joints:
         raise DataError(f"{src}: row {hrow}: the file has {len(qcols)} joint columns (q1..q{len(qcols)}) "
                         f"but the model {model.source} has {model.n_joints} joints; "

@@ -49,15 +49,16 @@ def is_parquet(path: str | os.PathLike) -> bool:
     return Path(path).suffix.lower() in (".parquet", ".pq")
 
 
-def _columns(names: list[str], n_model: int | None, require_positions: bool):
-    """Raw column names to read (q…, x y z, r…, pose) or None if the header needs the careful reader."""
+def _columns(names: list[str], model, require_positions: bool):
+    """Raw column names to read (q… or joint names, x y z, r…, pose) or None if the careful reader must read it."""
+    from .data import joint_columns
+
+    n_model = model.n_joints if model is not None else None
     low = [h.strip().lower() for h in names]
     if len(set(low)) != len(low):
         return None
     seen = dict(zip(low, names))
-    q = []
-    while f"q{len(q) + 1}" in seen:
-        q.append(f"q{len(q) + 1}")
+    q = joint_columns(seen, model)[0] or []
     stray = [h for h in seen if h.startswith("q") and h[1:].isdigit() and h not in q]
     if not q or stray or (n_model is not None and len(q) != n_model):
         return None
@@ -158,7 +159,6 @@ def read_fast(path: str | os.PathLike, model=None, require_positions: bool = Tru
 
     path = Path(path)
     src = str(path)
-    n_model = model.n_joints if model is not None else None
     try:
         import pyarrow  # noqa: F401
     except ImportError:
@@ -171,9 +171,9 @@ def read_fast(path: str | os.PathLike, model=None, require_positions: bool = Tru
             names = pq.read_schema(path).names
         except (OSError, ValueError) as exc:
             raise DataError(f"{src}: not a readable Parquet file ({exc})") from None
-        sel = _columns(names, n_model, require_positions)
+        sel = _columns(names, model, require_positions)
         if sel is None:
-            raise DataError(f"{src}: the columns {names} are not q1..qn (matching the model's joints), x, y, z "
+            raise DataError(f"{src}: the columns {names} are not q1..qn or the model's joint names, x, y, z "
                             "[, r11..r33] without duplicates")
         cols, n, has_p, has_r, pose_col, sig = sel
         try:
@@ -194,7 +194,7 @@ def read_fast(path: str | os.PathLike, model=None, require_positions: bool = Tru
             header = next(csv.reader(fh))
     except (OSError, StopIteration, UnicodeDecodeError, csv.Error):  # the careful reader names the problem
         return None
-    sel = _columns(header, n_model, require_positions)
+    sel = _columns(header, model, require_positions)
     if sel is None:
         return None
     cols, n, has_p, has_r, pose_col, sig = sel

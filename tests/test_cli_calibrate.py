@@ -159,3 +159,47 @@ def test_calibrate_help_names_only_options_that_exist(capsys):
     named = set(re.findall(r"(?<![\w-])--[a-z][a-z-]+", text))
     assert named <= known, named - known   # --otol was named and did not exist
     assert "--otol" not in text and "0.0001 (fixed)" in " ".join(text.split())
+
+
+def _ur5() -> "Path | None":
+    import sysconfig
+    from pathlib import Path
+
+    for base in {sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]}:
+        p = Path(base) / "cmeel.prefix/share/example-robot-data/robots/ur_description/urdf/ur5_robot.urdf"
+        if p.is_file():
+            return p
+    return None
+
+
+@pytest.mark.skipif(_ur5() is None, reason="example-robot-data (test extra) not installed")
+def test_calibrate_reads_urdf_joint_names_as_columns(tmp_path, capsys):
+    from casadical.data import joint_names, write_measurements
+    from casadical.model import load_model
+    from casadical.synthetic import simulate_measurements
+
+    model = tmp_path / "ur5.txt"
+    assert main(["import-urdf", str(_ur5()), "--base", "base_link", "--tip", "tool0", "--tool", "20,-10,118",
+                 "--out", str(model)]) == 0
+    m = load_model(model)
+    names = joint_names(m)
+    assert names == ["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint",
+                     "wrist_2_joint", "wrist_3_joint"]
+    eta = m.eta_nominal + np.random.default_rng(0).normal(0, 1e-3, m.n_params)
+    meas = simulate_measurements(m, 40, seed=5, noise_mm=0.01, eta=eta)
+    write_measurements(meas, tmp_path / "q.csv")
+    df = pd.read_csv(tmp_path / "q.csv").rename(columns={f"q{k + 1}": n for k, n in enumerate(names)})
+    df.to_csv(tmp_path / "named.csv", index=False)
+    for data, out in (("q.csv", "by_q"), ("named.csv", "by_name")):
+        assert main(["calibrate", str(model), str(tmp_path / data), "--out", str(tmp_path / out),
+                     "--no-figures", "-q"]) == 0
+    a, b = (pd.read_csv(tmp_path / o / "parameters.csv") for o in ("by_q", "by_name"))
+    np.testing.assert_allclose(a["estimate"], b["estimate"], rtol=1e-9, atol=1e-9)
+    assert pd.read_csv(tmp_path / "by_name" / "summary.csv")["cal_rms_mm"].iloc[0] < 0.02
+    # the calibrated model keeps the names: it reads the same file
+    assert joint_names(load_model(tmp_path / "by_name" / "model.txt")) == names
+    df.drop(columns=["elbow_joint"]).to_csv(tmp_path / "short.csv", index=False)
+    assert main(["calibrate", str(model), str(tmp_path / "short.csv"), "--out", str(tmp_path / "x")]) == 1
+    err = capsys.readouterr().err
+    assert "name them q1..q6 or by the model's joint names (shoulder_pan_joint," in err
+    assert "missing elbow_joint" in err

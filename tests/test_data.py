@@ -12,7 +12,7 @@ import pytest
 
 from casadical.data import ORTHO_REJECT, ORTHO_WARN, DataError, Measurements, load_measurements, write_measurements
 from casadical.kinematics import Kinematics
-from casadical.model import parse_model
+from casadical.model import load_model, parse_model
 
 ROOT = Path(__file__).resolve().parents[1]
 PUMA = ROOT / "problems" / "puma560"
@@ -271,3 +271,71 @@ def test_measurements_subset_and_prismatic_units():
     np.testing.assert_allclose(meas.q_internal(m), [[np.pi / 2, 100.0], [np.pi, 5.0]])
     sub = meas.subset([1])
     assert sub.M == 1 and sub.pose.tolist() == [2]
+
+
+# ---------------------------------------------------------------------------
+# 10. joint columns named by the model's joints (the URDF names import-urdf records)
+
+NAMED = Path(__file__).parent / "bad_inputs" / "files" / "model_named_joints.txt"
+
+
+def _named_csv(path, meas, names, upper=False):
+    import pandas as pd
+
+    write_measurements(meas, path)
+    df = pd.read_csv(path)
+    df = df.rename(columns={f"q{k + 1}": n.upper() if upper else n for k, n in enumerate(names)})
+    df.to_csv(path, index=False)
+
+
+def test_joint_names_come_from_the_import_urdf_comments():
+    from casadical.data import joint_names
+
+    m = load_model(NAMED)
+    assert joint_names(m) == ["shoulder", "elbow"]
+
+
+def test_model_without_joint_names_has_none(puma_model, tmp_path):
+    from casadical.data import joint_names
+
+    assert joint_names(puma_model) is None
+    # a joint named like a data column, or two joints with one name, names nothing
+    for a, b in (("x", "elbow"), ("elbow", "Elbow")):
+        f = tmp_path / f"m_{a}_{b}.txt"
+        f.write_text(NAMED.read_text().replace("q1: shoulder", f"q1: {a}").replace("q2: elbow", f"q2: {b}"))
+        assert joint_names(load_model(f)) is None, (a, b)
+
+
+@pytest.mark.parametrize("reader", ["careful", "pyarrow", "parquet"])
+def test_joint_name_columns_load_like_q_columns(tmp_path, monkeypatch, reader):
+    from casadical.synthetic import simulate_measurements
+
+    m = load_model(NAMED)
+    meas = simulate_measurements(m, 30, seed=2, noise_mm=0.01)
+    path = tmp_path / "named.csv"
+    _named_csv(path, meas, ["shoulder", "elbow"], upper=True)   # header case is free, as for q1..qn
+    if reader != "careful":
+        pytest.importorskip("pyarrow")
+        import casadical.tabular as tab
+        monkeypatch.setattr(tab, "FAST_MIN_BYTES", 0)
+    if reader == "parquet":
+        import pandas as pd
+        pd.read_csv(path).to_parquet(tmp_path / "named.parquet")
+        path = tmp_path / "named.parquet"
+    back = load_measurements(path, m)
+    np.testing.assert_allclose(back.q, meas.q, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(back.p, meas.p, rtol=1e-9)
+
+
+def test_missing_joint_columns_name_both_forms(tmp_path, puma_model):
+    m = load_model(NAMED)
+    f = tmp_path / "half.csv"
+    f.write_text("pose,shoulder,x,y,z\n1,0,500,0,0\n")
+    with pytest.raises(DataError, match=r"row 1: missing joint columns: name them q1\.\.q2 or by the model's "
+                                         r"joint names \(shoulder, elbow\); missing elbow"):
+        load_measurements(f, m)
+    g = tmp_path / "named_for_puma.csv"
+    g.write_text("pose,shoulder,elbow,x,y,z\n1,0,0,500,0,0\n")
+    with pytest.raises(DataError, match=r"missing joint columns q1\.\.q6 \(a model that names its joints, "
+                                        r"'r,a,k,z ! q1: NAME'"):
+        load_measurements(g, puma_model)

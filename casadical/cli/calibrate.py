@@ -404,7 +404,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                "standard:scaling=thesis or varpro:jacobian=kaufman (the same names as 'casadical compare'). "
                f"Output folders: {OUT_HELP}.")
     p.add_argument("model", help="model file (appendix B.1 format); its values are the start")
-    p.add_argument("data", help="calibration measurements CSV (pose, q1..qn deg/mm, x,y,z mm[, r11..r33])")
+    p.add_argument("data", help="calibration measurements CSV (pose, q1..qn deg/mm or columns named by the "
+                        "model's joints, x,y,z mm[, r11..r33])")
     p.add_argument("--method", nargs="+", default=["two-step"], type=_method_text, metavar="METHOD",
                    help=f"one or more of {', '.join(METHODS)}, 'all', or METHOD:key=value[,key=value]")
     p.add_argument("--validate", metavar="VAL.csv", default=None, help="validation measurements")
