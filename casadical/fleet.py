@@ -95,16 +95,21 @@ class RobotTask:
     method: str
     options: dict[str, Any]
     model_text: str = ""   # the model file, for the calibrated model.txt (comments kept)
+    figures: bool = True   # draw report.md's figures (on the worker)
 
 
 @dataclass
 class RobotOutcome:
-    """A worker's answer: the summary row, and calibrate's tables and model.txt when it converged."""
+    """A worker's answer: the summary row, and calibrate's tables, model.txt and report when it converged.
+
+    ``report`` is (figure name → PNG bytes, report.md text), drawn on the worker.
+    """
 
     row: dict[str, Any]
     tables: dict[str, pd.DataFrame] | None = None
     uncs: dict = field(default_factory=dict)
     models: dict[str, str] = field(default_factory=dict)
+    report: tuple[dict[str, bytes], str] | None = None
 
 
 # ------------------------------------------------------------------------------------------------ manifest
@@ -230,9 +235,10 @@ def calibrate_robot(task: RobotTask) -> RobotOutcome:
         return RobotOutcome(_row(task.robot_id, task.method, message=f"{type(exc).__name__}: {exc}"[:500],
                                  time_s=time.perf_counter() - t0))
     res, s = results[0], tables["summary"].iloc[0]
+    # errors only of a converged fit: an underdetermined or diverged one's numbers describe no calibration
+    errs = {k: float(s[k]) if res.success else np.nan for k in ("cal_rms_mm", "val_mean_mm", "val_max_mm")}
     row = _row(task.robot_id, task.method, success=bool(res.success), status=str(res.status),
-               iterations=int(res.iterations), cal_rms_mm=float(s["cal_rms_mm"]),
-               val_mean_mm=float(s["val_mean_mm"]), val_max_mm=float(s["val_max_mm"]),
+               iterations=int(res.iterations), **errs,
                warnings="; ".join(getattr(res, "warnings", []) or []),
                message="" if res.success else str(res.message)[:500], time_s=time.perf_counter() - t0)
     if not res.success:
@@ -242,15 +248,54 @@ def calibrate_robot(task: RobotTask) -> RobotOutcome:
     models = {"model.txt": calibrated_model_text(
         task.model, res.eta, task.model_text,
         f"calibrated by casadical calibrate-many --method {task.method} (robot {task.robot_id})")}
-    return RobotOutcome(row, tables, uncs, models)
+    report = _robot_report(task, results, tables, row) if task.figures else None
+    row["time_s"] = time.perf_counter() - t0
+    return RobotOutcome(row, tables, uncs, models, report)
 
 
-def _load(entry: RobotEntry) -> RobotTask:
+def _robot_report(task: RobotTask, results, tables, row) -> tuple[dict[str, bytes], str] | None:
+    """report.md and its figures (PNG bytes) as ``calibrate`` writes them; drawn here, on the worker.
+
+    A figure that cannot be drawn costs the report, not the robot (a warning in its row).
+    """
+    import io
+    import types
+
+    from .report_figures import draw, figure_jobs, report_markdown
+
+    try:
+        figs = {}
+        for name, kind, data in figure_jobs(results, tables):
+            buf = io.BytesIO()
+            draw(kind, data, buf)
+            figs[name] = buf.getvalue()
+        args = types.SimpleNamespace(data=task.cal.source, validate=task.val.source if task.val else None)
+        md = report_markdown(task.model, results, tables, args, list(figs))
+    except Exception as exc:  # noqa: BLE001 - matplotlib missing or failing: the tables still count
+        row["warnings"] = "; ".join(filter(None, [row["warnings"], f"no report.md: {type(exc).__name__}: {exc}"]))
+        return None
+    return figs, md.replace("# casadical calibration report", f"# casadical calibration report: {task.robot_id}", 1)
+
+
+def _load(entry: RobotEntry, figures: bool = True) -> RobotTask:
     model = load_model(entry.model)
     cal = load_measurements(entry.calibration, model)
     val = load_measurements(entry.validation, model) if entry.validation else None
     return RobotTask(entry.robot_id, model, cal, val, entry.method, entry.options,
-                     entry.model.read_text(encoding="utf-8-sig"))
+                     entry.model.read_text(encoding="utf-8-sig"), figures)
+
+
+def _report_writer(report: tuple[dict[str, bytes], str] | None):
+    """``report`` of :func:`casadical.cli.calibrate.write_outputs` for figures drawn on the worker."""
+    if report is None:
+        return None
+    figs, md = report
+
+    def write(path_of):
+        for name, png in figs.items():
+            Path(path_of(name)).write_bytes(png)
+        return list(figs), md
+    return write
 
 
 # ------------------------------------------------------------------------------------------------ records
@@ -279,7 +324,8 @@ def _write_robot(out: Path, entry: RobotEntry, digest: str, outcome: RobotOutcom
 
     folder = out / entry.robot_id
     if outcome.tables is not None:
-        written = write_outputs(folder, outcome.tables, outcome.uncs, inputs=entry.inputs, models=outcome.models)
+        written = write_outputs(folder, outcome.tables, outcome.uncs, inputs=entry.inputs, models=outcome.models,
+                                report=_report_writer(outcome.report))
         files = sorted(p.relative_to(folder).as_posix() for p in written)
     else:
         with OutputSet(folder, command="calibrate", inputs=entry.inputs):
@@ -306,7 +352,8 @@ def _table(rows: dict[str, dict], order: list[str]) -> pd.DataFrame:
 
 # ------------------------------------------------------------------------------------------------- batch
 
-def _prepare_batch(entries: list[RobotEntry], out: Path, force: bool, rows: dict, write) -> list[tuple]:
+def _prepare_batch(entries: list[RobotEntry], out: Path, force: bool, rows: dict, write,
+                   figures: bool = True) -> list[tuple]:
     """Skip up-to-date robots, load the others here (once); returns [(entry, digest, task)] to run."""
     from .data import DataError
     from .model import ModelError
@@ -323,7 +370,7 @@ def _prepare_batch(entries: list[RobotEntry], out: Path, force: bool, rows: dict
             rows[e.robot_id] = {**stored, "run": "resumed"}
             continue
         try:
-            task = _load(e)
+            task = _load(e, figures)
         except (ModelError, DataError, OSError, ValueError) as exc:
             outcome = RobotOutcome(_row(e.robot_id, e.method, message=str(exc)[:500]))
             write(e, digest, outcome)
@@ -334,7 +381,8 @@ def _prepare_batch(entries: list[RobotEntry], out: Path, force: bool, rows: dict
 
 
 def run_fleet(manifest: str | Path, out: str | Path, jobs: int = -1, scheduler: Any = None, force: bool = False,
-              default_method: str = "two-step", progress: bool = True, flush_s: float = 1.0) -> pd.DataFrame:
+              default_method: str = "two-step", progress: bool = True, flush_s: float = 1.0,
+              figures: bool = True) -> pd.DataFrame:
     """Calibrate every robot of ``manifest`` into ``out``; returns the fleet summary table.
 
     Parameters
@@ -353,6 +401,9 @@ def run_fleet(manifest: str | Path, out: str | Path, jobs: int = -1, scheduler: 
         Progress bar on stderr (on a terminal only).
     flush_s : float
         ``fleet_summary.csv`` is rewritten at most this often while robots finish (and at the end).
+    figures : bool
+        Write each converged robot's ``report.md`` and ``figures/`` as ``calibrate`` does (drawn on the
+        workers); False writes the tables only.
 
     Returns
     -------
@@ -380,7 +431,7 @@ def run_fleet(manifest: str | Path, out: str | Path, jobs: int = -1, scheduler: 
             if commit:
                 o.checkpoint()
 
-        todo = _prepare_batch(entries, out, force, rows, lambda e, d, oc: _write_robot(out, e, d, oc))
+        todo = _prepare_batch(entries, out, force, rows, lambda e, d, oc: _write_robot(out, e, d, oc), figures)
         flush()
         last = time.monotonic()
         with Progress(len(todo), "calibrate-many", enabled=progress, unit="robot") as bar:

@@ -54,6 +54,17 @@ def test_robot_folders_are_laid_out_like_calibrate(local, manifest):
     assert np.sqrt(np.mean(e.error_mm ** 2)) == pytest.approx(df.cal_rms_mm[0], rel=1e-6)
     rec = json.loads((good / "fleet.json").read_text())
     assert len(rec["hash"]) == 64 and rec["row"]["success"] is True
+    # report.md and its figures, as calibrate writes them for the same robot (the README says they match)
+    one = out.parent / "calibrate_robot0000"
+    assert main(["calibrate", str(manifest.parent / "nominal.txt"), str(manifest.parent / "robot0000" / "cal.csv"),
+                 "--validate", str(manifest.parent / "robot0000" / "val.csv"), "--out", str(one), "-q"]) == 0
+    figs = sorted(p.name for p in (good / "figures").iterdir())
+    assert figs == sorted(p.name for p in (one / "figures").iterdir()) and len(figs) >= 4
+    assert all((good / "figures" / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for f in figs)
+    md = (good / "report.md").read_text()
+    assert md.startswith("# casadical calibration report: robot0000")
+    assert all(f"(figures/{f})" in md for f in figs) and "## Fit reports" in md
+    assert {"report.md", *(f"figures/{f}" for f in figs)} <= set(rec["files"])
     assert sorted(p.name for p in (out / f"robot{BAD:04d}").iterdir() if not p.name.startswith(".")) == ["fleet.json"]
 
 
@@ -76,9 +87,27 @@ def test_resume_skips_up_to_date_robots_and_redoes_changed_ones(local, manifest,
 
 def test_cli_exit_code_zero_with_a_failed_robot(manifest, tmp_path, capsys):
     assert main(["calibrate-many", str(manifest), "--out", str(tmp_path / "o"), "--jobs", "2",
-                 "--no-progress"]) == 0
+                 "--no-progress", "--no-figures"]) == 0
     cap = capsys.readouterr()
     assert "19 calibrated, 1 failed" in cap.out and "robot0007" in cap.err
+    # --no-figures: the tables only
+    assert (tmp_path / "o" / "robot0000" / "summary.csv").is_file()
+    assert not (tmp_path / "o" / "robot0000" / "report.md").exists()
+    assert not (tmp_path / "o" / "robot0000" / "figures").exists()
+
+
+def test_underdetermined_robot_row_has_empty_errors(manifest, tmp_path):
+    few = tmp_path / "few.csv"   # 6 poses, 18 position equations for 27 parameters
+    few.write_text("\n".join((manifest.parent / "robot0001" / "cal.csv").read_text().splitlines()[:7]) + "\n")
+    m = tmp_path / "m.csv"
+    m.write_text(f"robot_id,model,calibration,validation\nshort,{manifest.parent / 'nominal.txt'},{few},"
+                 f"{manifest.parent / 'robot0001' / 'val.csv'}\n")
+    df = F.run_fleet(m, tmp_path / "o", jobs=1, progress=False)
+    assert not df.success[0] and df.status[0].startswith("underdetermined")
+    assert df[["cal_rms_mm", "val_mean_mm", "val_max_mm"]].isna().all(axis=None)
+    line = (tmp_path / "o" / "fleet_summary.csv").read_text().splitlines()[1].split(",")
+    cols = list(F.SUMMARY_COLUMNS)
+    assert [line[cols.index(c)] for c in ("cal_rms_mm", "val_mean_mm", "val_max_mm")] == ["", "", ""]
 
 
 def test_same_table_on_a_dask_cluster(local, manifest, tmp_path, dask_cluster):

@@ -19,7 +19,8 @@ def _cmd_calibrate_many(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     df = run_fleet(args.manifest, args.out, jobs=args.jobs, scheduler=args.scheduler, force=args.force,
-                   default_method=args.method, progress=enabled() and not args.no_progress)
+                   default_method=args.method, progress=enabled() and not args.no_progress,
+                   figures=not args.no_figures)
     ok = int(df.success.sum())
     resumed = int((df.run == "resumed").sum())
     print(f"{len(df)} robots ({resumed} up to date, skipped) on {describe(args.jobs, args.scheduler)} in "
@@ -50,4 +51,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="run on a Dask cluster (tcp://HOST:PORT; needs casadical[distributed])")
     p.add_argument("--force", action="store_true", help="redo robots whose outputs are up to date")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.add_argument("--no-figures", action="store_true",
+                   help="write no report.md and figures/ in the robot folders (the tables only)")
     p.set_defaults(func=_cmd_calibrate_many)
