@@ -83,7 +83,7 @@ def test_failing_worker_falls_back_to_drawing_in_process(tmp_path, monkeypatch, 
     err = capsys.readouterr().err
     assert "drawing the figures in-process" in err
     assert ("simulated drawing failure" in err) == (failure == "raises")
-    assert len(_figures_ok(out)) == 4
+    assert len(_figures_ok(out)) == 5   # position, residuals per axis and vs joints, changes, correlations
 
 
 def test_without_the_worker_the_outputs_are_the_same(tmp_path, monkeypatch):

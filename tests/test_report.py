@@ -481,3 +481,180 @@ def test_design_names_poses_by_label(tmp_path, capsys):
     chosen = line[len("chosen poses: "):].split(", ")
     assert len(chosen) == 12 and set(chosen) <= set(labels)
     assert sorted(pd.read_csv(tmp_path / "chosen.csv")["pose"]) == sorted(chosen)
+
+
+# ------------------------------------------------------------------------------------------------ figures
+# what an engineer reads off each figure: labels, titles and the number of drawn lines and marks, not pixels
+
+@pytest.fixture(scope="module")
+def puma_runs():
+    """PUMA 560 calibrated by all five methods (results and tables, in-process)."""
+    import warnings
+
+    from casadical.cli.calibrate import calibration_tables
+
+    pu = cc.puma560()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        results, tables, _ = calibration_tables(pu.model, pu.data, pu.validation, list(cc.METHODS))
+    return pu, results, tables
+
+
+def _drawn(monkeypatch, kind, data):
+    """The matplotlib Figure that :func:`report_figures.draw` makes (its saving skipped)."""
+    from casadical import report_figures as rf
+
+    figs = []
+    monkeypatch.setattr(rf, "_save", lambda fig, path: figs.append(fig))
+    rf.draw(kind, data, None)
+    return figs[0]
+
+
+def _jobs(results, tables):
+    from casadical import report_figures as rf
+
+    return {name: (kind, data) for name, kind, data in rf.figure_jobs(results, tables)}
+
+
+def test_pose_axis_keeps_the_labels_above_40_poses(monkeypatch):
+    from casadical import report_figures as rf
+
+    n = 173
+    rng = np.random.default_rng(1)
+    poses = np.arange(1001, 1001 + n)
+
+    def frame(method, scale):
+        d = scale * rng.normal(size=(n, 3))
+        return pd.DataFrame({"method": method, "variant": "", "set": "calibration", "pose": poses,
+                             "dx_mm": d[:, 0], "dy_mm": d[:, 1], "dz_mm": d[:, 2],
+                             "error_mm": np.linalg.norm(d, axis=1)})
+
+    data = rf._position_error_data(frame("two-step", 0.1), frame("start", 10.0))
+    ax = _drawn(monkeypatch, "position_error", data).axes[0]
+    ticks = [t.get_text() for t in ax.get_xticklabels()]
+    assert ticks[0] == "1001" and set(ticks) <= {str(p) for p in poses}   # labels, never a 0-based index
+    assert len(ticks) <= rf.MAX_TICKS and len(ticks) == len(range(0, n, -(-n // rf.MAX_TICKS)))
+    assert ax.get_xlabel() == "pose label (file order)"
+    assert [len(ln.get_xdata()) for ln in ax.get_lines()] == [n, n]
+    small = rf._position_error_data(frame("two-step", 0.1).head(24), frame("start", 10.0).head(24))
+    ax = _drawn(monkeypatch, "position_error", small).axes[0]
+    assert [t.get_text() for t in ax.get_xticklabels()] == [str(p) for p in poses[:24]]   # every pose's label
+
+
+def test_agreeing_methods_are_drawn_once_and_said_to_agree(puma_runs, monkeypatch):
+    from casadical import report_figures as rf
+
+    pu, results, tables = puma_runs
+    groups = rf.agreement_groups(results, tables)
+    assert [[m for m, _ in g] for g in groups] == [list(cc.METHODS)]
+    jobs = _jobs(results, tables)
+    assert [n for n in jobs if n.startswith("correlations_")] == ["correlations_two-step.png"]   # one map, not 5
+    fig = _drawn(monkeypatch, *jobs["position_error.png"])
+    for ax in fig.axes:
+        assert len(ax.get_lines()) == 2   # before, and the five agreeing methods once
+        legend = [t.get_text().replace("\n", " ") for t in ax.get_legend().get_texts()]
+        assert legend == ["before (start model)", "after: two-step = standard = varpro = ipopt = scipy-lm"]
+    assert "all 5 methods agree (per-pose residuals within 0.1 µm" in fig._suptitle.get_text().replace("\n", " ")
+    hist = _drawn(monkeypatch, *jobs["residuals_per_axis.png"])
+    assert all(len(ax.patches) == 1 for ax in hist.axes)   # one step histogram per axis
+    changes = _drawn(monkeypatch, *jobs["parameter_changes.png"])
+    assert [len(ax.containers) for ax in changes.axes] == [1, 1]   # one bar set per panel
+    # a method 1 µm off is a curve of its own
+    moved = dict(tables, residuals=tables["residuals"].copy())
+    r = moved["residuals"]
+    r.loc[r.method == "varpro", "dx_mm"] += 1e-3
+    assert [[m for m, _ in g] for g in rf.agreement_groups(results, moved)] == \
+        [["two-step", "standard", "ipopt", "scipy-lm"], ["varpro"]]
+    fig = _drawn(monkeypatch, *_jobs(results, moved)["position_error.png"])
+    assert len(fig.axes[0].get_lines()) == 3
+    assert "these methods agree: two-step = standard = ipopt = scipy-lm" in fig._suptitle.get_text().replace("\n", " ")
+
+
+def test_report_md_says_the_methods_agree(puma_runs):
+    import argparse
+
+    from casadical import report_figures as rf
+
+    pu, results, tables = puma_runs
+    names = list(_jobs(results, tables))
+    md = rf.report_markdown(pu.model, results, tables, argparse.Namespace(data=CAL, validate=VAL), names)
+    assert "All 5 methods agree (per-pose residuals within 0.1 µm" in md
+    assert "Correlation matrix of the free parameters, two-step = standard = varpro = ipopt = scipy-lm." in md
+
+
+def test_parameter_changes_are_not_squashed_by_the_wrist(puma_runs, monkeypatch):
+    pu, results, tables = puma_runs
+    kind, data = _jobs(results[:1], {**tables, "residuals": tables["residuals"][tables["residuals"].method
+                                                                                  == "two-step"]})["parameter_changes.png"]
+    fig = _drawn(monkeypatch, kind, data)
+    p = tables["parameters"][tables["parameters"].method == "two-step"]
+    for ax, k, unit in zip(fig.axes, ("rotation", "translation"), ("deg", "mm")):
+        d = p[p.kind == k]
+        lim = ax.get_xlim()[1]
+        assert lim >= d.change.abs().max() and lim < (2 * d.std_error).max() / 2   # scaled by the changes
+        assert [t.get_text() for t in ax.get_yticklabels()] == list(d.name)
+        assert len(ax.containers[0].patches) == len(d)
+        clipped = d[(d.change.abs() + 2 * d.std_error) > lim]
+        notes = [t.get_text() for t in ax.texts]
+        assert sorted(notes) == sorted(f"±2σ = {2 * s:.3g} {unit}" for s in clipped.std_error)
+        assert {"j6.ry", "j6.tx"} & set(clipped.name)
+        hollow = [b.get_facecolor()[3] == 0 for b in ax.containers[0].patches]
+        assert hollow == list(d.change.abs() <= 2 * d.std_error)   # hollow: within 2σ of zero
+        assert ax.get_xlabel().startswith(f"{k} change = estimate − nominal ({unit}); whiskers ±2σ")
+
+
+def test_rotation_error_figure_for_pose_fits_only(monkeypatch):
+    import warnings
+
+    from casadical.cli.calibrate import calibration_tables
+    from casadical.data import load_measurements
+    from casadical.model import load_model
+
+    m = load_model(PUMA / "model_orientation.txt")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        cal, val = (load_measurements(PUMA / f, m) for f in ("calibration.csv", "validation.csv"))
+        results, tables, _ = calibration_tables(m, cal, val, ["two-step"], fit={"sigma_pos": 0.1, "sigma_rot": 0.05})
+    jobs = _jobs(results, tables)
+    assert "rotation_error.png" in jobs
+    fig = _drawn(monkeypatch, *jobs["rotation_error.png"])
+    assert [ax.get_title() for ax in fig.axes] == ["rotation error per pose, calibration set",
+                                                   "rotation error per pose, validation set"]
+    for ax, n in zip(fig.axes, (24, 23)):
+        assert ax.get_ylabel() == "angle of R_predᵀR_meas (deg)"
+        assert [len(ln.get_xdata()) for ln in ax.get_lines()] == [n, n]
+        after = ax.get_lines()[1].get_ydata()
+        r = tables["residuals"]
+        np.testing.assert_allclose(after, r[r.set == ("calibration" if n == 24 else "validation")].rot_error_deg)
+    pu = cc.puma560()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res2, tab2, _ = calibration_tables(pu.model, pu.data, None, ["two-step"])
+    assert "rotation_error.png" not in _jobs(res2, tab2)   # a position fit has no rotation errors to show
+
+
+def test_residuals_against_joint_values(puma_runs, monkeypatch):
+    pu, results, tables = puma_runs
+    kind, data = _jobs(results, tables)["residuals_vs_joints.png"]
+    fig = _drawn(monkeypatch, kind, data)
+    axes = [ax for ax in fig.axes if ax.get_visible()]
+    assert [ax.get_xlabel() for ax in axes] == [f"q{k} (deg)" for k in range(1, 7)]
+    r = tables["residuals"]
+    two = r[r.method == "two-step"]
+    for j, ax in enumerate(axes):
+        lines = ax.get_lines()[:6]   # dx, dy, dz of the calibration set, then of the validation set
+        assert [len(ln.get_xdata()) for ln in lines] == [24] * 3 + [23] * 3
+        np.testing.assert_allclose(lines[0].get_xdata(), pu.data.q[:, j])
+        np.testing.assert_allclose(lines[4].get_ydata(), two[two.set == "validation"].dy_mm)
+    assert "a trend or a periodic pattern is an error the geometric model lacks" in \
+        fig._suptitle.get_text().replace("\n", " ")
+    assert [t.get_text() for t in fig.legends[0].get_texts()][:3] == ["dx, calibration", "dy, calibration",
+                                                                     "dz, calibration"]
+
+
+def test_joint_axes_carry_the_urdf_names(tmp_path):
+    from casadical.cli.calibrate import joint_values
+    from casadical.model import load_model
+
+    named = load_model(REPO / "tests" / "bad_inputs" / "files" / "model_named_joints.txt")
+    assert joint_values(named, {})["labels"] == ["q1 shoulder (deg)", "q2 elbow (deg)"]

@@ -144,9 +144,23 @@ def _tables(model, cal, val, methods, method_options, opts, progress, fit, fixed
         "correlations": correlations_table(results),
         "_start": residual_table([], model, kin, sets, include_start=True, **sig),
         "_notes": list(prep.messages),
+        "_joints": joint_values(model, sets),
     }
     uncs = {r.label: r.uncertainty for r in results if r.success and r.uncertainty is not None}
     return results, tables, uncs
+
+
+def joint_values(model, sets: dict) -> dict:
+    """``tables['_joints']``: each set's joint values (file units, the residuals' pose order) and axis labels.
+
+    Labels are ``q1 (deg)``, or with the model's joint names (:func:`casadical.data.joint_names`)
+    ``q1 shoulder_pan_joint (deg)``; for the residual-versus-joint figures.
+    """
+    from ..data import joint_names
+
+    names = joint_names(model) or [""] * model.n_joints
+    labels = [f"q{k} {n} ({e.unit})".replace("  ", " ") for k, (n, e) in enumerate(zip(names, model.joints), 1)]
+    return {"labels": labels, "sets": {k: m.q for k, m in sets.items() if m is not None}}
 
 
 def _attach_warnings(model, cal, kin, results, residuals) -> None:
