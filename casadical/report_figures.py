@@ -304,7 +304,7 @@ def _parameter_changes_data(params: pd.DataFrame, groups=None) -> dict:
         for kind, _ in kinds:
             d = df[df["kind"] == kind].set_index("name").reindex(names[kind])
             err = 2 * d["std_error"].to_numpy(float)
-            bars[kind] = (d["change"].to_numpy(float), np.where(np.isfinite(err), err, 0))
+            bars[kind] = (d["change"].to_numpy(float), err)   # NaN: no standard error (a failed fit)
         out.append({"label": _group_label(g), "bars": bars})
     return {"kinds": kinds, "names": names, "groups": out}
 
@@ -327,14 +327,19 @@ def _draw_change_panel(ax, names: list[str], groups: list[dict], kind: str, unit
     y0 = np.arange(len(names))
     hb = 0.8 / max(len(groups), 1)
     lim = _axis_limit(np.concatenate([g["bars"][kind][0] for g in groups]),
-                      np.concatenate([g["bars"][kind][1] for g in groups]))
+                      np.nan_to_num(np.concatenate([g["bars"][kind][1] for g in groups])))
     for g, grp in enumerate(groups):
-        change, err = (np.nan_to_num(a) for a in grp["bars"][kind])
+        change, err = np.nan_to_num(grp["bars"][kind][0]), np.asarray(grp["bars"][kind][1], float)
+        known = np.isfinite(err)
+        err = np.where(known, err, 0.0)
         y = y0 + (g - (len(groups) - 1) / 2) * hb
         color = f"C{g}"
-        significant = np.abs(change) > err   # the ±2σ interval excludes zero
-        ax.barh(y, change, height=hb, color=[color if s else "none" for s in significant], edgecolor=color,
-                lw=0.8, label=_wrap(grp["label"], 3.0, 7))
+        significant = known & (np.abs(change) > err)   # the ±2σ interval excludes zero
+        bars = ax.barh(y, change, height=hb, color=[color if s else "none" for s in significant], edgecolor=color,
+                       lw=0.8, label=_wrap(grp["label"], 3.0, 7))
+        for b, k in zip(bars, known):
+            if not k:
+                b.set_hatch("////")   # no standard error: significance unknown
         lo, hi = np.maximum(change - err, -lim), np.minimum(change + err, lim)
         ax.hlines(y, lo, hi, color="0.2", lw=0.8)
         for yi, a, b, ci, ei in zip(y, lo, hi, change, err):
@@ -360,15 +365,19 @@ def _draw_parameter_changes(path, data: dict) -> None:
     w, left = 9, 0.25 + 7 * _CHAR_IN * longest
     note = _wrap(data.get("note", ""), w - left - 0.6, 7)
     top = 0.4 + (0.14 * (note.count("\n") + 1) if note else 0)
-    h, bottom = 1.2 + top + 0.22 * sum(len(v) for v in names.values()), 0.55
+    ncol = min(len(groups), 3)
+    bottom = 0.55 + 0.3 + 0.17 * -(-len(groups) // max(ncol, 1))   # the legend goes below the last panel
+    h = 0.65 + top + bottom + 0.22 * sum(len(v) for v in names.values())
     fig = _figure(w, h, left=left, right=0.2, bottom=bottom, top=top)
     _gap(fig, h, top, bottom, len(kinds), 0.6)
     axes = fig.subplots(len(kinds), 1, squeeze=False,
                         gridspec_kw={"height_ratios": [max(len(names[k]), 1) for k, _ in kinds]})[:, 0]
     for ax, (kind, unit) in zip(axes, kinds):
         _draw_change_panel(ax, names[kind], groups, kind, unit)
-    axes[0].legend(fontsize=7, loc="best", title="filled: |change| > 2σ; hollow: within 2σ of zero",
-                   title_fontsize=7)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=max(ncol, 1), fontsize=7, bbox_to_anchor=(0.5, 0.08 / h),
+               title="filled: |change| > 2σ (significant); hollow: within 2σ of zero; hatched: no σ",
+               title_fontsize=7)
     axes[0].set_title("parameter changes from nominal", fontsize=10, pad=6 + (10 * (note.count("\n") + 1)
                                                                              if note else 0))
     if note:

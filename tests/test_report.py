@@ -658,3 +658,16 @@ def test_joint_axes_carry_the_urdf_names(tmp_path):
 
     named = load_model(REPO / "tests" / "bad_inputs" / "files" / "model_named_joints.txt")
     assert joint_values(named, {})["labels"] == ["q1 shoulder (deg)", "q2 elbow (deg)"]
+
+
+def test_changes_without_standard_errors_are_hatched_not_called_significant(monkeypatch):
+    from casadical import report_figures as rf
+
+    p = pd.DataFrame({"method": ["a", "a", "b", "b"], "variant": "", "name": ["j1.rx", "j1.tx"] * 2,
+                      "kind": ["rotation", "translation"] * 2, "status": "identified",
+                      "change": [0.5, 2.0, 0.5, 2.0], "std_error": [0.1, 0.1, np.nan, np.nan]})
+    fig = _drawn(monkeypatch, "parameter_changes", rf._parameter_changes_data(p))
+    for ax in fig.axes:
+        a, b = ax.containers
+        assert [x.get_hatch() for x in a.patches] == [None] and a.patches[0].get_facecolor()[3] > 0
+        assert [x.get_hatch() for x in b.patches] == ["////"] and b.patches[0].get_facecolor()[3] == 0
