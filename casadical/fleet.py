@@ -155,6 +155,16 @@ def _resolve(base: Path, text: str) -> Path:
     return p if p.is_absolute() else base / p
 
 
+def _resolve_model(base: Path, text: str) -> Path:
+    """A model path as :func:`_resolve`, or a built-in problem's name (``puma560``) as every command takes it."""
+    p = _resolve(base, text)
+    if not p.exists() and len(Path(text.strip()).parts) == 1:
+        from .problems import builtin_problems
+
+        return builtin_problems().get(text.strip(), p)
+    return p
+
+
 def read_manifest(path: str | Path, default_method: str = "two-step") -> list[RobotEntry]:
     """Read and check a fleet manifest (see the module docstring).
 
@@ -202,7 +212,7 @@ def read_manifest(path: str | Path, default_method: str = "two-step") -> list[Ro
         if method not in METHODS:
             raise FleetError(f"{where('method')}: unknown method {method!r}; choose one of {', '.join(METHODS)}")
         val = (row.get("validation") or "").strip()
-        entries.append(RobotEntry(rid, _resolve(base, row["model"]), _resolve(base, row["calibration"]),
+        entries.append(RobotEntry(rid, _resolve_model(base, row["model"]), _resolve(base, row["calibration"]),
                                   _resolve(base, val) if val else None, method,
                                   parse_options(row.get("options", ""), method, where("options")), line))
     return entries

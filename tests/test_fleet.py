@@ -150,6 +150,16 @@ def test_bad_manifest_is_refused_with_line_and_column(tmp_path, body, match, cap
     assert "manifest.csv" in capsys.readouterr().err and not (tmp_path / "o").exists()
 
 
+def test_manifest_model_may_be_a_builtin_name(manifest, tmp_path):
+    from casadical.problems import builtin_problems
+
+    e = F.read_manifest(manifest)[0]
+    m = tmp_path / "named.csv"
+    m.write_text(f"robot_id,model,calibration\nr1,puma560,{e.calibration}\nr2,nothere.txt,{e.calibration}\n")
+    a, b = F.read_manifest(m)
+    assert a.model == builtin_problems()["puma560"] and b.model == tmp_path / "nothere.txt"
+
+
 def test_relative_and_absolute_paths(manifest, tmp_path):
     entries = F.read_manifest(manifest)
     assert entries[0].model == manifest.parent / "nominal.txt" and entries[0].validation.name == "val.csv"
