@@ -148,7 +148,8 @@ def _finite_array(a, name: str, source: str) -> np.ndarray:
     return arr
 
 
-_JOINT_COMMENT = re.compile(r"!\s*q(\d+)\s*:\s*([^\s(),]+)")
+#: ``! q1: shoulder_pan_joint (revolute)``: one word, then at most the joint type, then the end of the line
+_JOINT_COMMENT = re.compile(r"!\s*q(\d+)\s*:\s*([^\s(),!]+)\s*(?:\([a-z]+\))?\s*$")
 
 
 def joint_names(model: RobotModel) -> list[str] | None:

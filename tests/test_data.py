@@ -300,7 +300,7 @@ def test_model_without_joint_names_has_none(puma_model, tmp_path):
 
     assert joint_names(puma_model) is None
     # a joint named like a data column, or two joints with one name, names nothing
-    for a, b in (("x", "elbow"), ("elbow", "Elbow")):
+    for a, b in (("x", "elbow"), ("elbow", "Elbow"), ("joint 1", "elbow")):   # "joint 1 (revolute)", import-dh's note, names none
         f = tmp_path / f"m_{a}_{b}.txt"
         f.write_text(NAMED.read_text().replace("q1: shoulder", f"q1: {a}").replace("q2: elbow", f"q2: {b}"))
         assert joint_names(load_model(f)) is None, (a, b)
