@@ -208,10 +208,18 @@ def _pose_ticks(ax, labels: list[str]) -> None:
     n = len(labels)
     step = max(1, -(-n // MAX_TICKS))
     idx = np.arange(0, n, step)
-    rot = 90 if max((len(labels[i]) for i in idx), default=0) > 3 else 0
-    ax.set_xticks(idx, [labels[i] for i in idx], fontsize=7, rotation=rot)
+    shown = [_short(labels[i]) for i in idx]
+    ax.set_xticks(idx, shown, fontsize=7, rotation=90 if max(map(len, shown), default=0) > 3 else 0)
     if step > 1:
         ax.set_xticks(np.arange(n), minor=True)
+
+
+#: longest pose label shown on an axis (longer ones keep their end, where labels of a series differ)
+MAX_LABEL = 16
+
+
+def _short(label: str) -> str:
+    return label if len(label) <= MAX_LABEL else "…" + label[-(MAX_LABEL - 1):]
 
 
 def _draw_position_error(path, data: dict) -> None:
@@ -220,9 +228,12 @@ def _draw_position_error(path, data: dict) -> None:
     note = data.get("note", "")
     longest = max([len(c["label"]) for _, cs in sets for c in cs] + [10])
     legend_w = min(0.75 + 8 * _CHAR_IN * longest, 3.2)  # long labels wrap at the legend's width
-    w, h, top, bottom = 11, 0.6 + 3.4 * len(sets) + (0.25 if note else 0), 0.35 + (0.3 if note else 0), 0.7
+    tick = max([len(_short(p)) for _, cs in sets for c in cs for p in (c.get("poses") or [])] + [0])
+    extra = 7 * _CHAR_IN * tick if tick > 3 else 0.0  # room for vertical pose labels
+    w, top, bottom = 11, 0.35 + (0.3 if note else 0), 0.7 + extra
+    h = 0.6 + 3.4 * len(sets) + (0.25 if note else 0) + extra * len(sets)
     fig = _figure(w, h, left=0.85, right=legend_w, bottom=bottom, top=top)
-    _gap(fig, h, top, bottom, len(sets), 1.1)
+    _gap(fig, h, top, bottom, len(sets), 1.1 + extra)
     axes = fig.subplots(len(sets), 1, squeeze=False)[:, 0]
     for ax, (s, curves) in zip(axes, sets):
         for c in curves:

@@ -539,6 +539,9 @@ def test_pose_axis_keeps_the_labels_above_40_poses(monkeypatch):
     small = rf._position_error_data(frame("two-step", 0.1).head(24), frame("start", 10.0).head(24))
     ax = _drawn(monkeypatch, "position_error", small).axes[0]
     assert [t.get_text() for t in ax.get_xticklabels()] == [str(p) for p in poses[:24]]   # every pose's label
+    named = frame("two-step", 0.1).head(5).assign(pose=[f"cell3-2024-05-{k:03d}" for k in range(5)])
+    ax = _drawn(monkeypatch, "position_error", rf._position_error_data(named, named.assign(method="start"))).axes[0]
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["…" + f"cell3-2024-05-{k:03d}"[-15:] for k in range(5)]
 
 
 def test_agreeing_methods_are_drawn_once_and_said_to_agree(puma_runs, monkeypatch):
