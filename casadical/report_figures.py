@@ -1,10 +1,14 @@
 """``report.md`` of ``casadical calibrate`` and its figures, drawn headless (matplotlib's Agg canvas).
 
 Figures: per-pose position error before/after calibration (calibration and
-validation sets), residuals per axis, parameter changes with ±2σ bars, and
-a correlation heat map per method. Above :data:`MAX_POSES_PLOTTED` poses
-per-pose plots become sorted-error (quantile) curves and histograms use a
-fixed subsample, so drawing stays fast for 10⁶ poses.
+validation sets; the rotation error too for pose fits), residuals per axis,
+residuals against each joint's value, parameter changes with ±2σ bars (one
+panel per kind, scaled by the changes, longer whiskers clipped and labelled),
+and a correlation heat map. Methods that agree within :data:`AGREEMENT` are
+drawn once, labelled together (:func:`agreement_groups`). Per-pose axes carry
+the pose labels. Above :data:`MAX_POSES_PLOTTED` poses per-pose plots become
+sorted-error (quantile) curves and scatter plots and histograms use a fixed
+subsample, so drawing stays fast for 10⁶ poses.
 """
 
 from __future__ import annotations
@@ -17,12 +21,14 @@ import pandas as pd
 from .report import SIGN_CONVENTION, fit_report_markdown, format_summary, summary_stats
 from .result import CalibrationResult
 
-__all__ = ["write_figures", "figure_jobs", "draw", "report_markdown", "MAX_POSES_PLOTTED", "FIGURES"]
+__all__ = ["write_figures", "figure_jobs", "draw", "report_markdown", "agreement_groups", "MAX_POSES_PLOTTED",
+           "FIGURES", "AGREEMENT"]
 
 #: above this many poses per set, per-pose plots aggregate and histograms subsample
 MAX_POSES_PLOTTED = 10_000
 #: figure file names (per-method ones get ``_<method label>``)
-FIGURES = ("position_error.png", "residuals_per_axis.png", "parameter_changes.png", "correlations_<method>.png")
+FIGURES = ("position_error.png", "rotation_error.png", "residuals_per_axis.png", "residuals_vs_joints.png",
+           "parameter_changes.png", "correlations_<method>.png")
 
 
 def _slug(label: str) -> str:
@@ -276,8 +282,8 @@ def _residuals_per_axis_data(residuals: pd.DataFrame, groups=None) -> dict:
         d = _subsample(df[df["set"] == "calibration"])
         hists.append({"label": label.removeprefix("after: "), "bins": min(40, max(5, len(d) // 3)),
                       **{c: d[c].to_numpy() for c in ("dx_mm", "dy_mm", "dz_mm")}})
-    n = len(residuals[residuals["set"] == "calibration"]) // max(len(runs), 1) if groups is None else \
-        len(_rows(residuals, groups[0][0]).query("set == 'calibration'"))
+    first = residuals if groups is None else _rows(residuals, groups[0][0])
+    n = int((first["set"] == "calibration").sum()) // (max(len(runs), 1) if groups is None else 1)
     return {"hists": hists, "n": n}
 
 
