@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import warnings
 from pathlib import Path
@@ -224,13 +225,14 @@ def test_fk_and_identifiability_take_puma560_by_name(capsys):
     assert "rank of the column-normalised J" in capsys.readouterr().out
 
 
-def test_unknown_model_name_is_a_usage_error_listing_the_builtins(capsys):
-    with pytest.raises(SystemExit) as e:
-        main(["fk", "puma56", str(PUMA_CAL)])
-    assert e.value.code == 2
+def test_unknown_model_name_is_an_error_listing_the_builtins(capsys):
+    assert main(["fk", "puma56", str(PUMA_CAL)]) == 1   # as a missing file
     err = capsys.readouterr().err
-    assert "argument model: puma56: no such model file, and not a built-in problem" in err
-    assert "puma560" in err and "gmf_sr110" in err
+    assert err.startswith("casadical fk: error: puma56: no such model file, and not a built-in problem")
+    assert "puma560" in err and "gmf_sr110" in err and len(err.splitlines()) == 1
+    assert main(["--json", "identifiability", "puma56", str(PUMA_CAL)]) == 1
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["exit_code"] == 1 and doc["command"] == "identifiability" and "not a built-in" in doc["error"]
 
 
 def test_an_existing_file_wins_over_a_builtin_name(tmp_path, monkeypatch, capsys):

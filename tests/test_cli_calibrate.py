@@ -144,10 +144,8 @@ def test_calibrate_takes_a_builtin_problem_name(tmp_path, capsys):
     s = pd.read_csv(out / "summary.csv")
     assert bool(s["success"].iloc[0]) and s["cal_rms_mm"].iloc[0] < 1.0
     assert "calibrated by casadical calibrate" in (out / "model.txt").read_text()
-    with pytest.raises(SystemExit) as e:
-        main(["calibrate", "puma56", str(PUMA / "calibration.csv"), "--out", str(tmp_path / "x")])
-    assert e.value.code == 2
-    assert "not a built-in problem (built-in: " in capsys.readouterr().err
+    assert main(["calibrate", "puma56", str(PUMA / "calibration.csv"), "--out", str(tmp_path / "x")]) == 1
+    assert "not a built-in problem (built-in: " in capsys.readouterr().err and not (tmp_path / "x").exists()
 
 
 def test_calibrate_help_names_only_options_that_exist(capsys):

@@ -56,18 +56,36 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+class UnknownModelName(FileNotFoundError):
+    """A bare MODEL name that is neither a file nor a built-in problem (exit status 1, like a missing file)."""
+
+
 def model_argument(text: str) -> str:
     """argparse type of every command's MODEL: a file, or a built-in problem's name (``puma560``).
 
     One resolver for all commands (:func:`casadical.problems.resolve_model`):
-    an existing path wins; a bare name that is neither is a usage error listing the built-in names.
+    an existing path wins; a bare name that is neither raises
+    :class:`UnknownModelName` (listing the built-in names), which :func:`main`
+    reports as the error of a missing file.
     """
     from ..problems import resolve_model
 
     try:
         return str(resolve_model(text))
     except FileNotFoundError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+        raise UnknownModelName(str(exc)) from None
+
+
+def _parse(ap: argparse.ArgumentParser, argv: list[str]):
+    """``ap.parse_args(argv)``, or the exit status 1 after an unknown MODEL name's one-line error."""
+    try:
+        return ap.parse_args(argv)
+    except UnknownModelName as exc:
+        sub = ap.get_default("_subparsers")
+        cmd = next((a for a in argv if a in sub.choices), None)
+        print(f"casadical {cmd}: error: {_one_line(str(exc))}", file=sys.stderr)
+        _json_error(argparse.Namespace(json="--json" in argv, command=cmd), 1, _one_line(str(exc)))
+        return 1
 
 
 def _accept_builtin_models(p: argparse.ArgumentParser) -> None:
@@ -233,7 +251,9 @@ def main(argv: list[str] | None = None) -> int:
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     ap = build_parser()
-    args = ap.parse_args(argv)
+    args = _parse(ap, argv)
+    if isinstance(args, int):
+        return args
     if not getattr(args, "func", None):
         ap.print_help()
         return 2
@@ -244,7 +264,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"casadical {args.command}: error: {exc}", file=sys.stderr)
             _json_error(args, 2, str(exc))
             return 2
-        args = ap.parse_args(argv)
+        args = _parse(ap, argv)
+        if isinstance(args, int):
+            return args
 
     def _show(msg, category, filename, lineno, file=None, line=None):
         print(f"warning: {_one_line(msg)}", file=sys.stderr)
