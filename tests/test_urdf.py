@@ -431,7 +431,8 @@ def test_calibrate_writes_model_txt_that_other_commands_accept(tmp_path):
     vals = [ln for ln in text.splitlines() if re.fullmatch(r"-?\d+\.\d+(e-?\d+)?", ln.strip())]
     assert any(len(re.sub(r"[-.]|e.*", "", v).lstrip("0")) >= 15 for v in vals)
     for args in (("fk", cal, puma / "validation.csv"), ("identifiability", cal, puma / "validation.csv"),
-                 ("design", cal, puma / "validation.csv", "-k", "10"), ("export-c", cal, "--out", tmp_path / "c")):
+                 ("design", cal, puma / "validation.csv", "-k", "10", "--out", tmp_path / "d.csv"),
+                 ("export-c", cal, "--out", tmp_path / "c")):
         r = _cli(*args)
         assert r.returncode == 0, (args, r.stderr)
     # several methods: one file each
