@@ -252,6 +252,8 @@ def test_design_writes_its_default_file_as_the_help_says(tmp_path, monkeypatch, 
     top = " ".join(build_parser().format_help().split())
     assert "design to casadical_out/design/poses.csv" in top
     monkeypatch.chdir(tmp_path)
+    assert main(["design", "puma560", str(PROBLEMS / "puma560" / "validation.csv"), "-k", "99"]) == 1
+    assert not (tmp_path / "casadical_out").exists()   # a failed design leaves no folder behind
     assert main(["design", "puma560", str(PROBLEMS / "puma560" / "validation.csv"), "-k", "12"]) == 0
     assert f"wrote {DESIGN_OUT}" in capsys.readouterr().out
     rows = (tmp_path / DESIGN_OUT).read_text().splitlines()

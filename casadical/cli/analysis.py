@@ -104,6 +104,8 @@ def cmd_design(args: argparse.Namespace) -> int:
     # named by their pose label (1, 2, ... in file order without a pose column), as in every other output
     print("chosen poses: " + ", ".join(str(cand.pose[int(i)]) for i in res.indices))
     if args.out:
+        if args.out == DESIGN_OUT:  # the default's folder, made only once there is something to write
+            Path(DESIGN_OUT).parent.mkdir(parents=True, exist_ok=True)
         with atomic_file(args.out, [args.model, args.candidates]) as tmp, open(tmp, "w", newline="") as fh:
             w = csv.writer(fh)
             w.writerow(header)
@@ -120,8 +122,6 @@ def _load_analysis(args: argparse.Namespace, data_path: str):
     held once, not also in file units with the measured positions).
     """
     if args.out is not None:
-        if args.out == DESIGN_OUT:
-            Path(DESIGN_OUT).parent.mkdir(parents=True, exist_ok=True)
         preflight(args.out, [args.model, data_path], folder=False)
     model = load_model(args.model)
     meas = load_measurements(data_path, model, require_positions=False)
