@@ -17,6 +17,7 @@ import argparse
 import csv
 import fnmatch
 import functools
+import importlib
 import io
 import os
 import re
@@ -227,7 +228,23 @@ def readme_section(title: str) -> str:
     return re.sub(r"^(#+) ", lambda h: "#" + h.group(1) + " ", body.strip(), flags=re.M)
 
 
+def api_reference() -> str:
+    """One mkdocstrings block per public name of ``casadical`` (``__all__``), grouped by the module defining it."""
+    import casadical
+
+    out = []
+    for mod, names in casadical._LAZY.items():
+        public = [n for n in names if n in casadical.__all__]
+        if not public:
+            continue
+        first = (importlib.import_module(f"casadical.{mod}").__doc__ or "").strip().split("\n\n")[0]
+        out += [f"## `casadical.{mod}`", "", _cell(first), ""]
+        out += [f"::: casadical.{mod}.{n}\n    options:\n      heading_level: 3\n" for n in public]
+    return "\n".join(out)
+
+
 GENERATORS = {
+    "api": lambda arg: api_reference(),
     "cli": lambda arg: cli_reference(),
     "outputs": lambda arg: outputs_reference(),
     "claims": lambda arg: claims_table(),
