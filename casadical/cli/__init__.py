@@ -31,16 +31,62 @@ COMMAND_MODULES = (
     "casadical.cli.reproduce",
 )
 
+#: every command: (its module, its one-line help). ``casadical --help`` and ``--version`` read only this table,
+#: and a command imports only its own module, so the shell path stays light (numpy, pandas and casadi load
+#: with the command that needs them). tests/test_cli_basic.py checks it against what the modules register.
+COMMANDS = {
+    "info": ("casadical.cli.basic", "print a model's parameter table and counts (no model: the installation)"),
+    "fk": ("casadical.cli.basic", "forward solutions for a measurement file and their errors"),
+    "calibrate": ("casadical.cli.calibrate", "identify the model's parameters from measurements"),
+    "calibrate-many": ("casadical.cli.fleet", "calibrate every robot of a manifest CSV (fleet batch, resumable)"),
+    "export-c": ("casadical.cli.codegen", "generate self-contained C code (fk, residuals, Jacobians) for a robot"),
+    "import-urdf": ("casadical.cli.modelio", "a URDF's base→tip chain as a model file"),
+    "export-urdf": ("casadical.cli.modelio", "the template URDF with calibrated joint origins"),
+    "import-dh": ("casadical.cli.modelio", "a Denavit-Hartenberg table as a model file"),
+    "export-dh": ("casadical.cli.modelio", "a model as a Denavit-Hartenberg table"),
+    "identifiability": ("casadical.cli.analysis", "singular values, observability indices, unidentifiable directions"),
+    "design": ("casadical.cli.analysis", "choose K poses of a candidate set by D-optimal design"),
+    "compare": ("casadical.cli.compare", "Monte Carlo comparison of the solvers (convergence basin, speed)"),
+    "reproduce": ("casadical.cli.reproduce", "reproduce the thesis's results (sec. 5): CSV tables, Figure 2, REPORT.md"),
+}
 
-def build_parser() -> argparse.ArgumentParser:
-    """The ``casadical`` parser: every command module's subcommand, plus the global flags on each."""
+#: global flags that take a value (to find the command's name in argv without parsing)
+_VALUE_FLAGS = ("--config",)
+
+
+def command_in(argv: list[str]) -> str | None:
+    """The command named in ``argv`` (the first word that is not a global flag or its value), or None."""
+    skip = False
+    for tok in argv:
+        if skip:
+            skip = False
+        elif tok in _VALUE_FLAGS:
+            skip = True
+        elif tok == "--":
+            return None
+        elif not tok.startswith("-"):
+            return tok if tok in COMMANDS else None
+    return None
+
+
+def build_parser(command: str | None = None, full: bool = True) -> argparse.ArgumentParser:
+    """The ``casadical`` parser, with the global flags on every subcommand.
+
+    ``full`` (the default) registers every command module, as tests and the docs need. With
+    ``full=False`` only ``command``'s module is imported; the other commands are listed by name and help
+    (from :data:`COMMANDS`) and cannot run: what :func:`main` uses, so that ``casadical --help``,
+    ``--version`` and each command pay only for the imports they need.
+    """
     from .. import __version__
 
     ap = argparse.ArgumentParser(prog="casadical",
                                  description="Robot kinematic calibration with CasADi (Ives 1995 and beyond)",
                                  epilog=f"Output folders: {OUT_HELP}. Global flags work before or after COMMAND.")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
+    wanted = set(COMMAND_MODULES) if full else ({COMMANDS[command][0]} if command in COMMANDS else set())
     for name in COMMAND_MODULES:
+        if name not in wanted:
+            continue
         try:
             mod = importlib.import_module(name)
         except ModuleNotFoundError as exc:
@@ -48,6 +94,16 @@ def build_parser() -> argparse.ArgumentParser:
                 continue  # optional command module not present
             raise
         mod.register(sub)
+    registered = dict(sub.choices)
+    sub.choices.clear()  # the --help order is the table's, whatever registered first
+    for name, (_module, text) in COMMANDS.items():
+        if name in registered:
+            sub.choices[name] = registered.pop(name)
+        else:  # listed, not loaded: --help shows it; running it needs build_parser(name)
+            sub.add_parser(name, help=text, add_help=False)
+    sub.choices.update(registered)  # a command module's command missing from the table still works
+    order = list(COMMANDS)
+    sub._choices_actions.sort(key=lambda a: order.index(a.dest) if a.dest in order else len(order))
     for p in sub.choices.values():
         p.formatter_class = DefaultsFormatter  # every default shown in --help
     add_global_flags(ap, sub, __version__)
@@ -208,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
     is underdetermined; 70 an internal error; 130 Ctrl-C; 128+N signal N.
     """
     argv = list(sys.argv[1:] if argv is None else argv)
-    ap = build_parser()
+    ap = build_parser(command_in(argv), full=False)
     args = ap.parse_args(argv)
     if not getattr(args, "func", None):
         ap.print_help()
