@@ -387,22 +387,23 @@ def parse_model(text: str, source: str = "<string>") -> RobotModel:
     return RobotModel(flags, tuple(elements), source)
 
 
-def read_text_file(path: str | os.PathLike, what: str, error=ValueError) -> str:
+def read_text_file(path: str | os.PathLike, what: str, error=ValueError, max_bytes: int | None = None) -> str:
     """The UTF-8 text of a regular file (a byte-order mark is dropped); ``error`` names the file otherwise.
 
-    Directories, FIFOs and devices are refused before opening (a FIFO would
-    block); undecodable bytes are reported with their line.
+    Directories, FIFOs, devices and files over ``max_bytes`` (default
+    :data:`casadical.outputs.MAX_DATA_BYTES`) are refused before reading
+    (:func:`casadical.outputs.read_input_bytes`); undecodable bytes are
+    reported with their line.
     """
-    from .outputs import check_input_file
+    from .outputs import MAX_DATA_BYTES, read_input_bytes
 
     p = Path(path)
     try:
-        check_input_file(p, what)
+        data = read_input_bytes(p, what, MAX_DATA_BYTES if max_bytes is None else max_bytes)
     except FileNotFoundError:
         raise error(f"{p}: {what} not found") from None
     except ValueError as exc:
         raise error(str(exc)) from None
-    data = p.read_bytes()
     try:
         return data.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
@@ -434,7 +435,9 @@ def cell_float(cell: str, where: str, error: type[Exception], finite: bool = Tru
 
 def load_model(path: str | os.PathLike) -> RobotModel:
     """Read a model file (appendix B.1 format, UTF-8; a byte-order mark is accepted)."""
-    return parse_model(read_text_file(path, "model file", ModelError), str(path))
+    from .outputs import MAX_TEXT_BYTES
+
+    return parse_model(read_text_file(path, "model file", ModelError, MAX_TEXT_BYTES), str(path))
 
 
 def format_model(model: RobotModel, title: str | None = None) -> str:

@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Iterable, Iterator
 
 __all__ = ["OutputError", "OutputSet", "atomic_file", "atomic_write_text", "atomic_write_csv",
-           "check_input_file", "preflight", "MANIFEST"]
+           "check_input_file", "read_input_bytes", "read_manifest", "preflight", "MANIFEST", "MAX_TEXT_BYTES", "MAX_DATA_BYTES"]
 
 #: name of the manifest inside an output folder (JSON: file name → command that wrote it)
 MANIFEST = ".casadical-outputs"
@@ -47,12 +47,34 @@ class OutputError(Exception):
     """An output target that cannot be written safely (the message says why and what to do)."""
 
 
-def check_input_file(path: str | os.PathLike, what: str = "file") -> Path:
-    """Return ``Path(path)`` if it names an existing regular file (after symlinks), else raise.
+#: largest input read whole into memory: model files, configs, manifests, parameter tables, URDFs
+MAX_TEXT_BYTES = 64 << 20
+#: largest measurement file (the fast reader streams it; the careful CSV reader holds it in memory)
+MAX_DATA_BYTES = 8 << 30
+
+
+def _mib(n: int) -> str:
+    return f"{n / (1 << 20):.0f} MiB" if n < (1 << 30) else f"{n / (1 << 30):.0f} GiB"
+
+
+def _check_stat(p: Path, st: os.stat_result, what: str, max_bytes: int | None) -> None:
+    if stat.S_ISDIR(st.st_mode):
+        raise ValueError(f"{p}: is a directory, expected a {what}")
+    if not stat.S_ISREG(st.st_mode):
+        raise ValueError(f"{p}: is not a regular file (a FIFO, socket or device); give a regular {what}")
+    if max_bytes is not None and st.st_size > max_bytes:
+        raise ValueError(f"{p}: {st.st_size} bytes is too large for a {what} (limit {_mib(max_bytes)}); "
+                         "check that this is the right file")
+
+
+def check_input_file(path: str | os.PathLike, what: str = "file", max_bytes: int | None = MAX_DATA_BYTES) -> Path:
+    """Return ``Path(path)`` if it names an existing regular file (after symlinks) of sane size, else raise.
 
     FIFOs, devices and directories are refused before anything opens them
-    (a FIFO would block forever).  Raises :class:`FileNotFoundError` for a
-    missing file and :class:`OutputError`-free :class:`ValueError` otherwise.
+    (a FIFO would block forever, ``/dev/zero`` never ends), and so is a file
+    larger than ``max_bytes`` (None: no limit).  Raises
+    :class:`FileNotFoundError` for a missing file and :class:`ValueError`
+    otherwise, each naming the file.  :func:`read_input_bytes` reads it.
     """
     p = Path(path)
     if str(path) == "":
@@ -61,13 +83,46 @@ def check_input_file(path: str | os.PathLike, what: str = "file") -> Path:
         st = p.stat()
     except FileNotFoundError:
         raise FileNotFoundError(f"{p}: {what} not found") from None
+    except (OSError, ValueError) as exc:  # ValueError: a NUL byte in the name
+        raise ValueError(f"{p}: cannot read the {what}: {getattr(exc, 'strerror', None) or exc}") from None
+    _check_stat(p, st, what, max_bytes)
+    return p
+
+
+def read_input_bytes(path: str | os.PathLike, what: str = "file", max_bytes: int | None = MAX_DATA_BYTES) -> bytes:
+    """The bytes of the regular input file ``path``, checked as :func:`check_input_file` checks it.
+
+    The file is opened without blocking and checked on the open descriptor
+    (``fstat``), so a FIFO or device swapped in after a check is refused too,
+    never read; at most ``max_bytes`` are read.  Raises as :func:`check_input_file`.
+    """
+    p = check_input_file(path, what, max_bytes)
+    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0)
+    try:
+        fd = os.open(p, flags)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{p}: {what} not found") from None
     except OSError as exc:
         raise ValueError(f"{p}: cannot read the {what}: {exc.strerror or exc}") from None
-    if stat.S_ISDIR(st.st_mode):
-        raise ValueError(f"{p}: is a directory, expected a {what}")
-    if not stat.S_ISREG(st.st_mode):
-        raise ValueError(f"{p}: is not a regular file (a FIFO, socket or device); give a regular {what}")
-    return p
+    try:
+        _check_stat(p, os.fstat(fd), what, max_bytes)
+        if hasattr(os, "set_blocking"):
+            os.set_blocking(fd, True)
+        chunks, left = [], (max_bytes + 1 if max_bytes is not None else -1)
+        while left != 0:
+            b = os.read(fd, 1 << 20 if left < 0 else min(left, 1 << 20))
+            if not b:
+                break
+            chunks.append(b)
+            left = left - len(b) if left > 0 else left
+        data = b"".join(chunks)
+    except OSError as exc:
+        raise ValueError(f"{p}: cannot read the {what}: {exc.strerror or exc}") from None
+    finally:
+        os.close(fd)
+    if max_bytes is not None and len(data) > max_bytes:  # it grew while read
+        raise ValueError(f"{p}: more than {_mib(max_bytes)} is too large for a {what}; check that this is the right file")
+    return data
 
 
 # --------------------------------------------------------------------------------------------- helpers
@@ -84,15 +139,6 @@ def _signals_held() -> Iterator[None]:
         yield
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
-
-
-def _fsync_dir(d: Path) -> None:
-    with contextlib.suppress(OSError):
-        fd = os.open(d, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
 
 
 def _is_within(child: Path, parent: Path) -> bool:
@@ -198,6 +244,63 @@ def preflight(out_dir: str | os.PathLike, inputs: Iterable = (), folder: bool = 
     what = "output folder" if folder else "output file"
     _check_target_kind(Path(out_dir), folder, what)
     (_check_not_input if folder else _check_not_input_file)(Path(out_dir), inputs, what)
+    if folder and Path(out_dir).is_dir():   # an altered manifest, a planted link: refused before the work
+        for name in read_manifest(out_dir):
+            _check_inside(Path(out_dir), name, leaf=False)
+
+
+def read_manifest(out: str | os.PathLike) -> dict[str, str]:
+    """The manifest of the output folder ``out`` (name → writing command), ``{}`` if there is none.
+
+    Raises :class:`OutputError` naming the manifest for one that is not a
+    regular file, cannot be parsed, or has an entry that is not a plain name
+    inside the set (``../x``, ``/abs``, ``a/./b``...): such a manifest was
+    altered, and nothing is ever removed or replaced through it.
+    """
+    out = Path(out)
+    m = out / MANIFEST
+    try:
+        st = os.lstat(m)
+    except FileNotFoundError:
+        return {}
+    except OSError as exc:
+        raise OutputError(f"{m}: cannot read the manifest: {exc.strerror or exc}") from None
+    if not stat.S_ISREG(st.st_mode) or st.st_size > MAX_TEXT_BYTES:
+        raise OutputError(f"{m}: the manifest is not a regular file (a link, folder, FIFO or device) or is too "
+                          "large; remove it (and the files casadical wrote) or choose another output folder")
+    try:
+        data = json.loads(read_input_bytes(m, "manifest", MAX_TEXT_BYTES).decode("utf-8"))
+        files = data.get("files", {})
+        files = {str(k): str(v) for k, v in files.items()} if isinstance(files, dict) else {}
+    except FileNotFoundError:
+        return {}
+    except (ValueError, AttributeError, RecursionError):
+        raise OutputError(f"{m}: unreadable manifest; remove it (and the files casadical wrote) "
+                          "or choose another output folder") from None
+    for name in files:
+        if not _plain_name(name):
+            raise OutputError(f"{m}: entry {_echo(name)} is not a plain file name inside {out} "
+                              "(the manifest was altered); nothing is removed through it: remove the "
+                              "manifest (and the files casadical wrote) or choose another output folder")
+    return files
+
+
+def _check_inside(out: Path, name: str, leaf: bool = True) -> None:
+    """Refuse ``name`` if a folder on its way inside ``out`` is a link or a file, or it is not a regular file."""
+    rel = name.split("/")
+    for k in range(1, len(rel)):   # every component inside the set, not only the last
+        d = out.joinpath(*rel[:k])
+        try:
+            st = os.lstat(d)
+        except FileNotFoundError:
+            break
+        if not stat.S_ISDIR(st.st_mode):
+            kind = "a symbolic link" if stat.S_ISLNK(st.st_mode) else "not a folder"
+            raise OutputError(f"{d} is {kind} inside the output folder; casadical never writes through it: "
+                              "remove it or choose another output folder")
+    dest = out / name
+    if leaf and (dest.is_symlink() or (dest.exists() and not dest.is_file())):
+        raise OutputError(f"{dest} is not a regular file; it is never replaced: remove it")
 
 
 # ---------------------------------------------------------------------------------------------- OutputSet
@@ -245,6 +348,8 @@ class OutputSet:
             raise OutputError(f"cannot create {self.out}: {parent} is not a folder") from None
         self._lock.acquire(str(self.out))
         try:
+            if self.out.is_dir():
+                self._read_manifest()   # an altered manifest is refused before any work is done
             _remove_stale_tmp(parent, self.out.name)
             self.tmp = Path(tempfile.mkdtemp(prefix=f"{_TMP_PREFIX}{self.out.name}-", dir=parent))
         except BaseException:
@@ -304,16 +409,10 @@ class OutputSet:
 
     # -- commit
     def _read_manifest(self) -> dict[str, str]:
-        m = self.out / MANIFEST
-        try:
-            data = json.loads(m.read_text(encoding="utf-8"))
-            files = data.get("files", {})
-            return {str(k): str(v) for k, v in files.items()} if isinstance(files, dict) else {}
-        except FileNotFoundError:
-            return {}
-        except (OSError, ValueError, AttributeError):
-            raise OutputError(f"{m}: unreadable manifest; remove it (and the files casadical wrote) "
-                              "or choose another output folder") from None
+        return read_manifest(self.out)
+
+    def _check_dest(self, n: str) -> None:
+        _check_inside(self.out, n)
 
     def _commit(self, final: bool) -> list[Path]:
         assert self.tmp is not None
@@ -326,10 +425,11 @@ class OutputSet:
             if n not in manifest and not self.adopt and (dest.exists() or dest.is_symlink()):
                 raise OutputError(f"{dest} exists and was not written by casadical (not in {MANIFEST}); "
                                   "move it away or choose another output folder")
-            if dest.is_symlink() or (dest.exists() and not dest.is_file()):
-                raise OutputError(f"{dest} is not a regular file; it is never replaced: remove it")
+            self._check_dest(n)
         stale = [n for n, cmd in manifest.items()
                  if final and cmd == self.command and n not in self._written]
+        for n in stale:
+            self._check_dest(n)
         new_manifest = {n: c for n, c in manifest.items() if n not in stale}
         new_manifest.update({n: self.command for n in names})
         mtmp = self.tmp / (MANIFEST + ".new")
@@ -337,20 +437,66 @@ class OutputSet:
                                    indent=1) + "\n", encoding="utf-8")
         self.out.mkdir(parents=True, exist_ok=True)
         moved = []
-        with _signals_held():
-            for n in names:
-                dest = self.out / n
-                dest.parent.mkdir(parents=True, exist_ok=True)
-                os.replace(self.tmp / n, dest)
-                moved.append(dest)
-            for n in stale:
-                with contextlib.suppress(FileNotFoundError):
-                    (self.out / n).unlink()
-            os.replace(mtmp, self.out / MANIFEST)
-            _fsync_dir(self.out)
+        root = os.open(self.out, _DIR_FLAGS & ~os.O_NOFOLLOW)   # --out itself may be a link the user chose
+        try:
+            with _signals_held():
+                for n in names:   # renames relative to folder descriptors opened without following links
+                    with _subdir(root, n, self.out, create=True) as (fd, leaf):
+                        os.replace(self.tmp / n, leaf, dst_dir_fd=fd)
+                    moved.append(self.out / n)
+                for n in stale:
+                    with contextlib.suppress(FileNotFoundError), _subdir(root, n, self.out, create=False) as (fd, leaf):
+                        os.unlink(leaf, dir_fd=fd)
+                os.replace(mtmp, MANIFEST, dst_dir_fd=root)
+                with contextlib.suppress(OSError):
+                    os.fsync(root)
+        finally:
+            os.close(root)
         self._pending.clear()
         self.committed.extend(moved)
         return moved
+
+
+_DIR_FLAGS = os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0)
+
+
+def _echo(text: str, limit: int = 80) -> str:
+    t = str(text)
+    return repr(t) if len(t) <= limit else repr(t[:limit]) + f"... ({len(t)} characters)"
+
+
+def _plain_name(name: str) -> bool:
+    """A manifest entry casadical could have written: relative, '/'-separated, no '.', '..' or empty parts."""
+    if not name or name.startswith("/") or "\0" in name or "\\" in name or name == MANIFEST:
+        return False
+    if any(ord(c) < 32 or ord(c) == 127 for c in name):
+        return False
+    parts = name.split("/")
+    return all(p not in ("", ".", "..") and not p.startswith((_TMP_PREFIX, _LOCK_PREFIX)) for p in parts)
+
+
+@contextlib.contextmanager
+def _subdir(root: int, name: str, out: Path, create: bool) -> Iterator[tuple[int, str]]:
+    """Descriptor of the folder holding ``name`` below ``root`` (no link followed) and the file's own name."""
+    *dirs, leaf = name.split("/")
+    fd = os.dup(root)
+    try:
+        for k, d in enumerate(dirs):
+            try:
+                nfd = os.open(d, _DIR_FLAGS, dir_fd=fd)
+            except FileNotFoundError:
+                if not create:
+                    raise
+                os.mkdir(d, 0o777, dir_fd=fd)
+                nfd = os.open(d, _DIR_FLAGS, dir_fd=fd)
+            except OSError as exc:   # ELOOP: a symbolic link; ENOTDIR: a file
+                raise OutputError(f"{out.joinpath(*dirs[:k + 1])} is a symbolic link or not a folder inside the "
+                                  "output folder; casadical never writes through it: remove it") from exc
+            os.close(fd)
+            fd = nfd
+        yield fd, leaf
+    finally:
+        os.close(fd)
 
 
 # ------------------------------------------------------------------------------------------ single files

@@ -85,14 +85,14 @@ def _setup(step: str, tmp: Path, out: Path, earlier: Path, monkeypatch, held: li
         lock.acquire(str(out))
         held.append(lock)
     elif kind == "perm":
-        real = Path.read_bytes
+        real = os.open
 
-        def denied(self):
-            if self.name == arg:
-                raise PermissionError(errno.EACCES, "Permission denied", str(self))
-            return real(self)
+        def denied(path, *a, **k):  # inputs are opened by outputs.read_input_bytes
+            if os.path.basename(os.fspath(path)) == arg:
+                raise PermissionError(errno.EACCES, "Permission denied", os.fspath(path))
+            return real(path, *a, **k)
 
-        monkeypatch.setattr(Path, "read_bytes", denied)
+        monkeypatch.setattr(os, "open", denied)
     elif kind == "interrupt":
         def interrupted(*a, **k):
             raise KeyboardInterrupt

@@ -223,3 +223,111 @@ def test_killed_writer_temp_cleaned_by_next_run(tmp_path):
         o.write_text("a", "1")
     assert time.time() - t0 < 10
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+# ---------------------------------------------------------------- issue 23 A.1/A.2: planted manifests and links
+
+def _set_with_figure(out: Path) -> None:
+    with OutputSet(out, command="calibrate") as o:
+        o.write_text("a.txt", "A")
+        o.write_text("figures/f.png", "F")
+
+
+@pytest.mark.parametrize("entry", ["../victim.txt", "/VICTIM", "figures/../../victim.txt", "./a.txt", "a//b",
+                                   "figures/", "", "a\nb", MANIFEST, ".casadical-lock-x", "..", "x\\..\\y"])
+def test_planted_manifest_entry_refused_nothing_removed(tmp_path, entry):
+    out = tmp_path / "out"
+    _set_with_figure(out)
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep me")
+    man = json.loads((out / MANIFEST).read_text())
+    man["files"][entry.replace("/VICTIM", str(victim))] = "calibrate"
+    (out / MANIFEST).write_text(json.dumps(man))
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    from casadical.outputs import preflight
+    with pytest.raises(OutputError, match=r"\.casadical-outputs: entry .* is not a plain file name"):
+        preflight(out)
+    with pytest.raises(OutputError, match=r"\.casadical-outputs: entry .* is not a plain file name"):
+        with OutputSet(out, command="calibrate") as o:   # refused on entry, before any work
+            o.write_text("b.txt", "B")
+    assert victim.read_text() == "keep me"
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+
+
+def test_manifest_not_regular_refused(tmp_path):
+    out = tmp_path / "out"
+    _set_with_figure(out)
+    (out / MANIFEST).unlink()
+    os.mkfifo(out / MANIFEST)   # would block a plain open()
+    with pytest.raises(OutputError, match="not a regular file"):
+        with OutputSet(out, command="calibrate") as o:
+            o.write_text("a.txt", "B")
+
+
+@pytest.mark.parametrize("listed", [True, False])
+def test_symlinked_subfolder_never_written_through(tmp_path, listed):
+    out = tmp_path / "out"
+    if listed:
+        _set_with_figure(out)       # the manifest lists figures/f.png: refused by preflight already
+        (out / "figures" / "f.png").unlink()
+        (out / "figures").rmdir()
+    else:
+        with OutputSet(out, command="calibrate") as o:
+            o.write_text("a.txt", "A")
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (out / "figures").symlink_to(elsewhere)
+    with pytest.raises(OutputError, match=r"figures is a symbolic link inside the output folder"):
+        with OutputSet(out, command="calibrate") as o:
+            o.write_text("a.txt", "new")
+            o.write_text("figures/f.png", "F")
+    assert list(elsewhere.iterdir()) == []
+    assert (out / "a.txt").read_text() == "A", "the earlier set is intact"
+
+
+def test_symlink_swapped_in_after_the_checks_is_not_followed(tmp_path, monkeypatch):
+    """The renames go through folder descriptors opened with O_NOFOLLOW: a link planted after the checks fails."""
+    import casadical.outputs as outputs
+
+    out = tmp_path / "out"
+    _set_with_figure(out)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (out / "figures" / "f.png").unlink()
+    (out / "figures").rmdir()
+    (out / "figures").symlink_to(elsewhere)
+    monkeypatch.setattr(outputs, "_check_inside", lambda *a, **k: None)   # as if planted after the check
+    with pytest.raises(OutputError, match="symbolic link or not a folder"):
+        with OutputSet(out, command="calibrate") as o:
+            o.write_text("figures/f.png", "F")
+    assert list(elsewhere.iterdir()) == []
+
+
+def test_nested_output_names_still_written(tmp_path):
+    out = tmp_path / "out"
+    with OutputSet(out, command="c") as o:
+        o.write_text("figures/deep/x.txt", "X")
+    with OutputSet(out, command="c") as o:
+        o.write_text("figures/y.txt", "Y")   # x.txt is stale: removed through the folder descriptors
+    assert not (out / "figures" / "deep" / "x.txt").exists()
+    assert (out / "figures" / "y.txt").read_text() == "Y"
+    assert json.loads((out / MANIFEST).read_text())["files"] == {"figures/y.txt": "c"}
+
+
+def test_read_input_bytes_refuses_before_reading(tmp_path):
+    from casadical.outputs import read_input_bytes
+
+    f = tmp_path / "f.txt"
+    f.write_bytes(b"12345")
+    assert read_input_bytes(f) == b"12345"
+    with pytest.raises(ValueError, match="too large for a config file"):
+        read_input_bytes(f, "config file", max_bytes=4)
+    os.mkfifo(tmp_path / "fifo")
+    with pytest.raises(ValueError, match="fifo: is not a regular file"):
+        read_input_bytes(tmp_path / "fifo")
+    with pytest.raises(ValueError, match="is not a regular file"):
+        read_input_bytes("/dev/zero")
+    with pytest.raises(ValueError, match="is a directory"):
+        read_input_bytes(tmp_path)
+    with pytest.raises(FileNotFoundError):
+        read_input_bytes(tmp_path / "missing")
