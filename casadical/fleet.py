@@ -38,7 +38,7 @@ import pandas as pd
 from .data import Measurements, load_measurements, write_measurements
 from .model import RobotModel, load_model, write_model
 
-__all__ = ["FleetError", "RobotEntry", "read_manifest", "run_fleet", "calibrate_robot", "parse_options",
+__all__ = ["FleetError", "RobotEntry", "read_manifest", "run_fleet", "calibrate_robot", "parse_options", "redact",
            "SUMMARY_COLUMNS", "write_synthetic_fleet"]
 
 #: columns of fleet_summary.csv
@@ -79,8 +79,13 @@ class RobotEntry:
         h = hashlib.sha256()
         h.update(json.dumps({"casadical": __version__, "robot_id": self.robot_id, "method": self.method,
                              "options": self.options}, sort_keys=True, default=str).encode())
-        for p in (self.model, self.calibration, self.validation):
-            h.update(b"\0" + (hashlib.sha256(p.read_bytes()).digest() if p else b"-"))
+        from .outputs import MAX_TEXT_BYTES, input_sha256
+
+        # each input is checked to be a regular file of sane size before a byte is read (a FIFO, /dev/zero)
+        for p, what, limit in ((self.model, "model file", MAX_TEXT_BYTES), (self.calibration, "calibration file", None),
+                               (self.validation, "validation file", None)):
+            h.update(b"\0" + ((input_sha256(p, what) if limit is None else input_sha256(p, what, limit))
+                              if p else b"-"))
         return h.hexdigest()
 
 
@@ -113,6 +118,8 @@ def _value(text: str) -> Any:
     low = text.strip().lower()
     if low in ("true", "false"):
         return low == "true"
+    if low == "none":
+        return None
     for conv in (int, float):
         try:
             return conv(text)
@@ -142,7 +149,29 @@ def parse_options(text: str, method: str, where: str = "options") -> dict[str, A
             raise FleetError(f"{where}: {key!r} is not an option of method {method} "
                              f"(known: {', '.join(sorted(accepted))})")
         out[key] = _value(val)
+    _check_values(out, method, where)
     return out
+
+
+def _check_values(opts: dict[str, Any], method: str, where: str) -> None:
+    """The values of an options cell, checked as the API checks them (``f_scale=0``, ``chunk=0`` refused)."""
+    from .solvers import Options
+    from .solvers.robust import normalize_loss
+    from .solvers.spec import check_fit_options, check_method_options
+
+    fields = {f.name for f in dataclasses.fields(Options)}
+    try:
+        check_method_options(method, {k: v for k, v in opts.items() if k not in fields and k not in FIT_OPTIONS})
+        check_fit_options(opts.get("loss", "linear"), opts.get("f_scale"), opts.get("sigma_pos"),
+                          opts.get("sigma_rot"))
+        normalize_loss(opts.get("loss", "linear"))
+        Options(**{k: v for k, v in opts.items() if k in fields})
+        if opts.get("orientation", "joint") not in ("joint", "separate", "none"):
+            raise ValueError(f"orientation must be joint, separate or none, got {opts['orientation']!r}")
+        if not isinstance(opts.get("reject_outliers", False), bool):
+            raise ValueError(f"reject_outliers must be true or false, got {opts['reject_outliers']!r}")
+    except (TypeError, ValueError) as exc:
+        raise FleetError(f"{where}: {exc}") from None
 
 
 def _resolve(base: Path, text: str) -> Path:
@@ -161,13 +190,17 @@ def read_manifest(path: str | Path, default_method: str = "two-step") -> list[Ro
     """
     from .solvers import METHODS
 
+    import io
+
+    from .model import read_text_file
+    from .outputs import MAX_TEXT_BYTES
+
     path = Path(path)
+    text = read_text_file(path, "fleet manifest", FleetError, MAX_TEXT_BYTES)   # FIFO, device, huge: refused
     try:
-        df = pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True)
-    except FileNotFoundError:
-        raise FleetError(f"{path}: manifest not found") from None
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
-        raise FleetError(f"{path}: not a readable CSV manifest ({exc})") from None
+        df = pd.read_csv(io.StringIO(text), dtype=str, keep_default_na=False, skipinitialspace=True)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
+        raise FleetError(f"{path}: not a readable CSV manifest ({_one_line(exc)})") from None
     df.columns = [c.strip() for c in df.columns]
     missing = [c for c in _REQUIRED if c not in df.columns]
     if missing:
@@ -201,6 +234,31 @@ def read_manifest(path: str | Path, default_method: str = "two-step") -> list[Ro
                                   _resolve(base, val) if val else None, method,
                                   parse_options(row.get("options", ""), method, where("options")), line))
     return entries
+
+
+_QUOTED = re.compile(r"'(?:[^'\\\n]|\\.)*'" + r'|"(?:[^"\\\n]|\\.)*"')
+_SAFE_EXCERPT = re.compile(r"^[A-Za-z0-9_.,+ -]{0,16}$")
+
+
+def redact(message: str, limit: int = 500) -> str:
+    """A load error for ``fleet_summary.csv``: quoted excerpts of the input withheld unless short and plain.
+
+    Error messages quote what they could not parse (``got 'root:x:0:0:...'``);
+    the summary table outlives the run and is shared, so it never holds more
+    of an input than a short excerpt of letters, digits and ``_.,+ -`` (a
+    column name, a number): anything else is replaced by ``<N characters
+    withheld>``. The message is one line, cut to ``limit`` characters.
+    """
+    def sub(m: re.Match) -> str:
+        inner = m.group(0)[1:-1]
+        return m.group(0) if _SAFE_EXCERPT.match(inner) else f"<{len(inner)} characters withheld>"
+
+    text = " ".join(_QUOTED.sub(sub, str(message)).split())
+    return text if len(text) <= limit else text[:limit] + " [...]"
+
+
+def _one_line(exc) -> str:
+    return redact(str(exc), 200)
 
 
 # -------------------------------------------------------------------------------------------- one robot
@@ -249,21 +307,29 @@ def _load(entry: RobotEntry) -> RobotTask:
     model = load_model(entry.model)
     cal = load_measurements(entry.calibration, model)
     val = load_measurements(entry.validation, model) if entry.validation else None
+    from .model import ModelError, read_text_file
+    from .outputs import MAX_TEXT_BYTES
+
     return RobotTask(entry.robot_id, model, cal, val, entry.method, entry.options,
-                     entry.model.read_text(encoding="utf-8-sig"))
+                     read_text_file(entry.model, "model file", ModelError, MAX_TEXT_BYTES))
 
 
 # ------------------------------------------------------------------------------------------------ records
 
 def _stored_row(folder: Path, digest: str) -> dict[str, Any] | None:
     """The summary row of a complete, up-to-date earlier run of this robot, else None."""
+    from .outputs import MAX_TEXT_BYTES, OutputError, _check_inside, _plain_name, read_input_bytes
+
     try:
-        rec = json.loads((folder / RECORD).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+        _check_inside(folder.parent, f"{folder.name}/{RECORD}")   # a planted link is never read through
+        rec = json.loads(read_input_bytes(folder / RECORD, "fleet record", MAX_TEXT_BYTES).decode("utf-8"))
+    except (OSError, ValueError, RecursionError, OutputError):
         return None
-    if not isinstance(rec, dict) or rec.get("hash") != digest:
+    if not isinstance(rec, dict) or rec.get("hash") != digest or not isinstance(rec.get("row"), dict):
         return None
-    if not all((folder / f).is_file() for f in rec.get("files", [])):
+    files = rec.get("files", [])
+    if not isinstance(files, list) or not all(isinstance(f, str) and _plain_name(f) and (folder / f).is_file()
+                                              for f in files):
         return None
     return rec.get("row")
 
@@ -277,7 +343,10 @@ def _write_robot(out: Path, entry: RobotEntry, digest: str, outcome: RobotOutcom
     from .cli.calibrate import write_outputs
     from .outputs import OutputSet
 
+    from .outputs import _check_inside
+
     folder = out / entry.robot_id
+    _check_inside(out, f"{entry.robot_id}/{RECORD}", leaf=False)   # OUT/<robot_id> → elsewhere is refused
     if outcome.tables is not None:
         written = write_outputs(folder, outcome.tables, outcome.uncs, inputs=entry.inputs, models=outcome.models)
         files = sorted(p.relative_to(folder).as_posix() for p in written)
@@ -315,8 +384,8 @@ def _prepare_batch(entries: list[RobotEntry], out: Path, force: bool, rows: dict
     for e in entries:
         try:
             digest = e.digest()
-        except OSError as exc:   # a missing input: a row, no record (a rerun tries again)
-            rows[e.robot_id] = _row(e.robot_id, e.method, message=f"cannot read an input: {exc}")
+        except (OSError, ValueError) as exc:   # a missing or non-regular input: a row, no record (a rerun retries)
+            rows[e.robot_id] = _row(e.robot_id, e.method, message=f"cannot read an input: {redact(str(exc))}")
             continue
         stored = None if force else _stored_row(out / e.robot_id, digest)
         if stored is not None:
@@ -325,7 +394,7 @@ def _prepare_batch(entries: list[RobotEntry], out: Path, force: bool, rows: dict
         try:
             task = _load(e)
         except (ModelError, DataError, OSError, ValueError) as exc:
-            outcome = RobotOutcome(_row(e.robot_id, e.method, message=str(exc)[:500]))
+            outcome = RobotOutcome(_row(e.robot_id, e.method, message=redact(str(exc))))
             write(e, digest, outcome)
             rows[e.robot_id] = outcome.row
             continue
@@ -372,6 +441,10 @@ def run_fleet(manifest: str | Path, out: str | Path, jobs: int = -1, scheduler: 
     out = Path(out)
     inputs = [Path(manifest)] + [p for e in entries for p in e.inputs]
     preflight(out, inputs)
+    from .outputs import _check_inside
+
+    for e in entries:   # a robot folder planted as a link (OUT/r01 → elsewhere): refused before any work
+        _check_inside(out, f"{e.robot_id}/{RECORD}", leaf=False)
     order = [e.robot_id for e in entries]
     rows: dict[str, dict] = {}
     with OutputSet(out, command="calibrate-many", inputs=inputs) as o:

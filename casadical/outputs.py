@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Iterable, Iterator
 
 __all__ = ["OutputError", "OutputSet", "atomic_file", "atomic_write_text", "atomic_write_csv",
-           "check_input_file", "read_input_bytes", "read_manifest", "preflight", "MANIFEST", "MAX_TEXT_BYTES", "MAX_DATA_BYTES"]
+           "check_input_file", "read_input_bytes", "input_sha256", "read_manifest", "preflight", "MANIFEST", "MAX_TEXT_BYTES", "MAX_DATA_BYTES"]
 
 #: name of the manifest inside an output folder (JSON: file name → command that wrote it)
 MANIFEST = ".casadical-outputs"
@@ -89,13 +89,9 @@ def check_input_file(path: str | os.PathLike, what: str = "file", max_bytes: int
     return p
 
 
-def read_input_bytes(path: str | os.PathLike, what: str = "file", max_bytes: int | None = MAX_DATA_BYTES) -> bytes:
-    """The bytes of the regular input file ``path``, checked as :func:`check_input_file` checks it.
-
-    The file is opened without blocking and checked on the open descriptor
-    (``fstat``), so a FIFO or device swapped in after a check is refused too,
-    never read; at most ``max_bytes`` are read.  Raises as :func:`check_input_file`.
-    """
+@contextlib.contextmanager
+def _open_input(path, what: str, max_bytes: int | None) -> Iterator[tuple[Path, int]]:
+    """A blocking descriptor of the checked regular file ``path`` (opened non-blocking, checked by ``fstat``)."""
     p = check_input_file(path, what, max_bytes)
     flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0)
     try:
@@ -105,24 +101,47 @@ def read_input_bytes(path: str | os.PathLike, what: str = "file", max_bytes: int
     except OSError as exc:
         raise ValueError(f"{p}: cannot read the {what}: {exc.strerror or exc}") from None
     try:
-        _check_stat(p, os.fstat(fd), what, max_bytes)
+        _check_stat(p, os.fstat(fd), what, max_bytes)   # a FIFO or device swapped in after the check
         if hasattr(os, "set_blocking"):
             os.set_blocking(fd, True)
-        chunks, left = [], (max_bytes + 1 if max_bytes is not None else -1)
-        while left != 0:
-            b = os.read(fd, 1 << 20 if left < 0 else min(left, 1 << 20))
-            if not b:
-                break
-            chunks.append(b)
-            left = left - len(b) if left > 0 else left
-        data = b"".join(chunks)
-    except OSError as exc:
-        raise ValueError(f"{p}: cannot read the {what}: {exc.strerror or exc}") from None
+        yield p, fd
     finally:
         os.close(fd)
-    if max_bytes is not None and len(data) > max_bytes:  # it grew while read
-        raise ValueError(f"{p}: more than {_mib(max_bytes)} is too large for a {what}; check that this is the right file")
-    return data
+
+
+def _chunks(p: Path, fd: int, what: str, max_bytes: int | None) -> Iterator[bytes]:
+    total = 0
+    try:
+        while b := os.read(fd, 1 << 20):
+            total += len(b)
+            if max_bytes is not None and total > max_bytes:   # it grew while read
+                raise ValueError(f"{p}: more than {_mib(max_bytes)} is too large for a {what}; "
+                                 "check that this is the right file")
+            yield b
+    except OSError as exc:
+        raise ValueError(f"{p}: cannot read the {what}: {exc.strerror or exc}") from None
+
+
+def read_input_bytes(path: str | os.PathLike, what: str = "file", max_bytes: int | None = MAX_DATA_BYTES) -> bytes:
+    """The bytes of the regular input file ``path``, checked as :func:`check_input_file` checks it.
+
+    The file is opened without blocking and checked on the open descriptor
+    (``fstat``), so a FIFO or device swapped in after a check is refused too,
+    never read; at most ``max_bytes`` are read.  Raises as :func:`check_input_file`.
+    """
+    with _open_input(path, what, max_bytes) as (p, fd):
+        return b"".join(_chunks(p, fd, what, max_bytes))
+
+
+def input_sha256(path: str | os.PathLike, what: str = "file", max_bytes: int | None = MAX_DATA_BYTES) -> bytes:
+    """SHA-256 digest of the regular input file ``path``, read in pieces (checked as :func:`read_input_bytes`)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with _open_input(path, what, max_bytes) as (p, fd):
+        for b in _chunks(p, fd, what, max_bytes):
+            h.update(b)
+    return h.digest()
 
 
 # --------------------------------------------------------------------------------------------- helpers

@@ -27,7 +27,7 @@ from .rows import estimate_joint_sigmas, fit_statistics
 from .ipopt import solve_ipopt
 from .orientation import orientation_step
 from .scipy_lm import solve_scipy_lm
-from .spec import METHOD_OPTIONS, MethodSpec, parse_method_spec
+from .spec import METHOD_OPTIONS, MethodSpec, check_fit_options, check_method_options, parse_method_spec
 from .standard import solve_standard
 from .two_step import solve_two_step
 from .varpro import solve_varpro
@@ -69,7 +69,11 @@ def solve_prepared(prep: Prepared, method: str = "two-step", opts: Options | Non
     """
     if method not in _SOLVE:
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    check_method_options(method, method_options)   # clear errors, not CasADi's, for chunk=0 and the like
+    check_fit_options(loss, f_scale)
     opts = opts or Options()
+    if not isinstance(opts, Options):
+        raise TypeError(f"opts must be casadical.Options, got {type(opts).__name__}")
     loss = normalize_loss(loss)
     res = underdetermined_result(prep, method)
     if res is not None:  # the poses cannot determine the parameters: nothing is solved
@@ -135,6 +139,9 @@ def calibrate(model: RobotModel, meas: Measurements, method: str = "two-step", *
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     common = {k: v for k, v in options.items() if k in _OPTION_FIELDS}
     specific = {k: v for k, v in options.items() if k not in _OPTION_FIELDS}
+    check_method_options(method, specific)   # before the (slow) prepare: a bad option fails at once
+    check_fit_options(loss, f_scale, sigma_pos, sigma_rot)
+    normalize_loss(loss)
     opts = Options(**common)
     pkw = dict(use_orientation=use_orientation, fixed=fixed, orientation=orientation,
                sigma_pos=sigma_pos, sigma_rot=sigma_rot)

@@ -19,7 +19,8 @@ from typing import Any, Callable
 
 from .common import Options
 
-__all__ = ["MethodSpec", "parse_method_spec", "METHOD_NAMES", "METHOD_OPTIONS"]
+__all__ = ["MethodSpec", "parse_method_spec", "METHOD_NAMES", "METHOD_OPTIONS", "check_method_options",
+           "check_fit_options"]
 
 #: calibrate's method names, in the order ``--method all`` runs them
 METHOD_NAMES: tuple[str, ...] = ("two-step", "standard", "varpro", "ipopt", "scipy-lm")
@@ -70,6 +71,78 @@ _COMMON: dict[str, Callable[[str], Any]] = {
     f.name: (_bool if f.type in ("bool", bool) else int if f.type in ("int", int) else float)
     for f in dataclasses.fields(Options)
 }
+
+
+def _whole(v: Any, lo: int, hi: int | None = None, none_ok: bool = False) -> None:
+    if v is None and none_ok:
+        return
+    import numpy as np
+
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo or (hi is not None and v > hi):
+        rng = f"{lo} ≤ value ≤ {hi}" if hi is not None else f"value ≥ {lo}"
+        raise ValueError(f"expected a whole number with {rng}{' (or None)' if none_ok else ''}, got {v!r}")
+
+
+def _positive(v: Any, none_ok: bool = False, words: tuple[str, ...] = ()) -> None:
+    import math
+    import numbers
+
+    if (v is None and none_ok) or (isinstance(v, str) and v in words):
+        return
+    if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(float(v)) or not float(v) > 0:
+        alt = "".join(f" or {w!r}" for w in words) + (" or None" if none_ok else "")
+        raise ValueError(f"expected a finite number > 0{alt}, got {v!r}")
+
+
+#: option → check of its *value* (what the API receives; text is converted first by METHOD_OPTIONS)
+_VALUE_CHECKS: dict[str, Callable[[Any], None]] = {
+    "chunk": lambda v: _whole(v, 1),
+    "workers": lambda v: _whole(v, 1, none_ok=True),
+    "warm_start": lambda v: _whole(v, 0, none_ok=True),
+    "lam0": _positive,
+    "print_level": lambda v: _whole(v, 0, 12),
+    "x_scale": lambda v: _positive(v, words=("jac",)),
+}
+
+
+def check_method_options(method: str, options: dict[str, Any]) -> None:
+    """Refuse an unknown method option or a value it cannot mean (``chunk=0``, ``lam0=-1``, ``x_scale=0``…).
+
+    Raises
+    ------
+    ValueError
+        Naming the method, the option and what it accepts, before any CasADi
+        Function sees the value (which would fail with e.g. "Degenerate map
+        operation").
+    """
+    allowed = METHOD_OPTIONS.get(method)
+    if allowed is None:
+        raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHOD_NAMES)}")
+    for key, value in options.items():
+        if key not in allowed:
+            raise ValueError(f"unknown option {key!r} for method {method}; {method} accepts "
+                             f"{', '.join(allowed) or 'no method options'} (and the Options fields "
+                             f"{', '.join(_COMMON)})")
+        check = _VALUE_CHECKS.get(key)
+        try:
+            if check is not None:
+                check(value)
+            elif isinstance(value, str):
+                allowed[key](value)   # the choices: 'kaufman', 'thesis', ...
+        except ValueError as exc:
+            raise ValueError(f"method {method}: bad value {value!r} for {key}: {exc}") from None
+
+
+def check_fit_options(loss: Any = "linear", f_scale: Any = None, sigma_pos: Any = None,
+                      sigma_rot: Any = None) -> None:
+    """Refuse a robust-loss scale or standard deviation that is not a finite number > 0 (None: not set)."""
+    for name, v in (("f_scale", f_scale), ("sigma_pos", sigma_pos), ("sigma_rot", sigma_rot)):
+        try:
+            _positive(v, none_ok=True)
+        except ValueError as exc:
+            unit = {"f_scale": " (the robust loss's residual scale)", "sigma_pos": " (mm)",
+                    "sigma_rot": " (deg)"}[name]
+            raise ValueError(f"{name}{unit}: {exc}") from None
 
 
 @dataclass(frozen=True)
@@ -148,6 +221,8 @@ def parse_method_spec(text: str) -> MethodSpec:
             raise ValueError(f"method {raw!r}: {what}; {name} accepts {keys}")
         try:
             opts[key] = conv(value)
+            if key in _VALUE_CHECKS:
+                _VALUE_CHECKS[key](opts[key])
         except ValueError as exc:
             raise ValueError(f"method {raw!r}: bad value {value!r} for {key}: {exc}") from None
         parts.append(f"{key}={value}")
