@@ -89,7 +89,7 @@ def _sigma_columns(seen: dict) -> dict | None:
     return out
 
 
-def _arrays(holder: list, cols, n, has_p, has_r, pose_col, src: str, rows_named: bool, sig=()):
+def _arrays(holder: list, cols, n, has_p, has_r, pose_col, src: str, rows_named: bool, sig=(), check_rot=True):
     """Measurements from the table in ``holder`` (taken out of it), filled column by column.
 
     Each column is copied into its final float64 array (q (M, n), p (M, 3),
@@ -142,11 +142,35 @@ def _arrays(holder: list, cols, n, has_p, has_r, pose_col, src: str, rows_named:
             if not rows_named:
                 return None
             raise DataError(f"{src}: a sigma column has a value ≤ 0; standard deviations must be > 0")
-    if R is not None:
-        from .data import ORTHO_WARN
-        if rotation_deviation(R).max() > ORTHO_WARN:
-            return None  # the careful reader warns or rejects with the row number
+    if R is not None and check_rot:
+        from .data import ORTHO_REJECT, ORTHO_WARN
+        dev = rotation_deviation(R)
+        if dev.max() > ORTHO_WARN:
+            if not rows_named:
+                return None  # the careful reader warns or rejects with the row number
+            # Parquet has no careful reader to fall back on (it would read the file as text): say it here
+            k = int(np.argmax(dev))
+            where = f"row {k + 1}" + (f" (pose {pose[k]})" if pose is not None else "")
+            if dev[k] > ORTHO_REJECT:
+                raise DataError(f"{src}: {where}, columns r11..r33: the rotation is far from orthonormal "
+                                f"(max |RᵀR − I| = {dev[k]:.3g} > {ORTHO_REJECT}); check the row order of the matrix")
+            import warnings
+            warnings.warn(f"{src}: {int((dev > ORTHO_WARN).sum())} measured rotation(s) slightly non-orthonormal "
+                          f"(worst {where}: max |RᵀR − I| = {dev[k]:.2g}); loaded as given", stacklevel=3)
     return Measurements(q, p, R, pose, src, sigmas.get("pos"), sigmas.get("rot"))
+
+
+def _check_numeric(schema, cols, src: str) -> None:
+    """Refuse a Parquet column that does not hold numbers (booleans, text, dates): a cast would invent values."""
+    import pyarrow.types as pt
+
+    from .data import DataError
+
+    for c in dict.fromkeys(cols):
+        t = schema.field(c).type
+        if not (pt.is_integer(t) or pt.is_floating(t) or pt.is_decimal(t)):
+            raise DataError(f"{src}: column {c!r} holds {t} values, not numbers; store it as float or integer "
+                            "(degrees, millimetres)")
 
 
 def read_fast(path: str | os.PathLike, model=None, require_positions: bool = True):
@@ -168,14 +192,16 @@ def read_fast(path: str | os.PathLike, model=None, require_positions: bool = Tru
     if is_parquet(path):
         import pyarrow.parquet as pq
         try:
-            names = pq.read_schema(path).names
+            schema = pq.read_schema(path)
         except (OSError, ValueError) as exc:
             raise DataError(f"{src}: not a readable Parquet file ({exc})") from None
+        names = schema.names
         sel = _columns(names, n_model, require_positions)
         if sel is None:
             raise DataError(f"{src}: the columns {names} are not q1..qn (matching the model's joints), x, y, z "
                             "[, r11..r33] without duplicates")
         cols, n, has_p, has_r, pose_col, sig = sel
+        _check_numeric(schema, cols + ([pose_col] if pose_col else []), src)
         try:
             table = pq.read_table(path, columns=list(dict.fromkeys(cols + ([pose_col] if pose_col else []))),
                                   )
@@ -185,7 +211,8 @@ def read_fast(path: str | os.PathLike, model=None, require_positions: bool = Tru
             raise DataError(f"{src}: cannot read columns {cols} as numbers ({exc})") from None
         holder = [table]
         del table  # _arrays drops the table's columns as it copies them: no other reference may keep them
-        return _arrays(holder, cols, n, has_p, has_r, pose_col, src, rows_named=True, sig=sig)
+        return _arrays(holder, cols, n, has_p, has_r, pose_col, src, rows_named=True, sig=sig,
+                       check_rot=model is None or model.has_orientation)
     try:
         if path.stat().st_size < FAST_MIN_BYTES:
             return None

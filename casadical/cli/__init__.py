@@ -216,9 +216,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.config:
         try:
             apply_config(args._subparsers.choices[args.command], args.config)
-        except ConfigError as exc:
-            print(f"casadical {args.command}: error: {exc}", file=sys.stderr)
-            _json_error(args, 2, str(exc))
+        except (ConfigError, OSError, RecursionError, MemoryError) as exc:   # never a traceback from --config
+            msg = (str(exc) if isinstance(exc, ConfigError) else
+                   f"{args.config}: cannot read the config file: "
+                   + (os_error_message(exc) if isinstance(exc, OSError) else type(exc).__name__))
+            print(f"casadical {args.command}: error: {_one_line(msg)}", file=sys.stderr)
+            _json_error(args, 2, _one_line(msg))
             return 2
         args = ap.parse_args(argv)
 

@@ -131,14 +131,22 @@ def apply_config(parser: argparse.ArgumentParser, path: str) -> dict[str, Any]:
         For a file that cannot be read or parsed, an unknown key (naming it
         and the file) or a value the option does not accept.
     """
+    from ..model import read_text_file
+    from ..outputs import MAX_TEXT_BYTES
+
     src = str(path)
+    # a folder, FIFO (would block), device (/dev/zero never ends) or huge file is refused before reading;
+    # bytes that are not UTF-8 are named with their line
+    text = read_text_file(path, "config file", ConfigError, MAX_TEXT_BYTES)
     try:
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh)
-    except FileNotFoundError:
-        raise ConfigError(f"{src}: config file not found") from None
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{src}: not valid TOML: {exc}") from None
+    except RecursionError:   # e.g. a 5000-deep nested array
+        raise ConfigError(f"{src}: nested too deeply to be a config file; keys take plain values or lists") from None
+    except MemoryError:
+        raise ConfigError(f"{src}: out of memory while reading the config file; check that it is the right file") \
+            from None
     options = _long_options(parser)
     skip = {"config", "version", "help"}
     defaults = {}
