@@ -111,8 +111,64 @@ def _atomic_write(path: Path, data: bytes) -> None:
         raise
 
 
+def _elf_complete(so: Path) -> str:
+    """'' if ``so`` is a whole ELF shared object of this machine's word size, else what is wrong.
+
+    A library cut short (its segments or section table reach past the end of
+    the file) would be mapped and then fault with SIGBUS on first use, which
+    no Python code can catch: it is refused before ``dlopen`` instead.
+    """
+    import struct
+    import sys
+
+    try:
+        size = os.path.getsize(so)
+        with open(so, "rb") as fh:
+            head = fh.read(64)
+            if len(head) < 52 or head[:4] != b"\x7fELF":
+                return "not an ELF file"
+            wide = head[4] == 2
+            if wide != (sys.maxsize > 2 ** 32) or head[5] not in (1, 2):
+                return "an ELF file of another word size"
+            e = "<" if head[5] == 1 else ">"
+            if wide:
+                phoff, shoff = struct.unpack_from(e + "QQ", head, 0x20)
+                phentsize, phnum, shentsize, shnum = struct.unpack_from(e + "HHHH", head, 0x36)
+            else:
+                phoff, shoff = struct.unpack_from(e + "II", head, 0x1C)
+                phentsize, phnum, shentsize, shnum = struct.unpack_from(e + "HHHH", head, 0x2A)
+            if struct.unpack_from(e + "H", head, 0x10)[0] != 3:   # ET_DYN
+                return "not a shared object"
+            if phnum == 0 or phoff + phnum * phentsize > size or shoff + shnum * shentsize > size:
+                return f"truncated ({size} bytes; its headers reach past the end)"
+            fh.seek(phoff)
+            table = fh.read(phnum * phentsize)
+        for i in range(phnum):
+            if wide:
+                off, filesz = struct.unpack_from(e + "Q", table, i * phentsize + 8)[0], \
+                    struct.unpack_from(e + "Q", table, i * phentsize + 32)[0]
+            else:
+                off, filesz = struct.unpack_from(e + "I", table, i * phentsize + 4)[0], \
+                    struct.unpack_from(e + "I", table, i * phentsize + 16)[0]
+            if off + filesz > size:
+                return f"truncated ({size} bytes; segment {i} ends at byte {off + filesz})"
+    except (OSError, struct.error) as exc:
+        return f"unreadable ({exc})"
+    return ""
+
+
+def _recorded_digest(dig: Path) -> str:
+    """The hex digest recorded in ``dig`` ('' if it is not one: garbage bytes mean a mismatch, not an error)."""
+    try:
+        with open(dig, "rb") as fh:
+            text = fh.read(200).decode("ascii").strip()
+    except (OSError, UnicodeDecodeError):
+        return ""
+    return text if len(text) == 64 and all(c in "0123456789abcdef" for c in text) else ""
+
+
 def _verified(so: Path) -> bool:
-    """True if ``so`` is ours, not writable by others, and matches its recorded digest."""
+    """True if ``so`` is ours, not writable by others, a whole ELF library, and matches its recorded digest."""
     dig = so.with_name(so.name + ".sha256")
     try:
         st, sd = os.lstat(so), os.lstat(dig)
@@ -120,7 +176,23 @@ def _verified(so: Path) -> bool:
         return False
     if not (stat.S_ISREG(st.st_mode) and stat.S_ISREG(sd.st_mode) and _owned_private(st) and _owned_private(sd)):
         return False
-    return dig.read_text().strip() == _sha256(so)
+    want = _recorded_digest(dig)
+    return bool(want) and not _elf_complete(so) and want == _sha256(so)
+
+
+def _loads_in_child(so: str) -> str:
+    """'' if a fresh process can ``dlopen`` ``so``; else why not (a crash there cannot take this process down)."""
+    import sys
+
+    code = "import ctypes, sys; ctypes.CDLL(sys.argv[1])"
+    try:
+        p = subprocess.run([sys.executable, "-I", "-S", "-c", code, so], capture_output=True, timeout=120)
+    except (OSError, subprocess.SubprocessError) as exc:
+        return f"test load failed: {exc}"
+    if p.returncode != 0:
+        how = f"signal {-p.returncode}" if p.returncode < 0 else f"exit {p.returncode}"
+        return f"test load in a child process failed ({how}): {p.stderr.decode(errors='replace')[-200:].strip()}"
+    return ""
 
 
 def _build(cc: str, src: str, flags: tuple[str, ...], so: Path) -> None:
@@ -134,6 +206,9 @@ def _build(cc: str, src: str, flags: tuple[str, ...], so: Path) -> None:
         subprocess.run([cc, *flags, "-shared", "-fPIC", c_tmp, "-o", so_tmp, "-lm"],
                        check=True, capture_output=True, timeout=600)
         os.chmod(so_tmp, 0o700)
+        bad = _elf_complete(Path(so_tmp)) or _loads_in_child(so_tmp)   # once per build: never a crash here
+        if bad:
+            raise RuntimeError(f"the library built for {so.name} is unusable: {bad}")
         # the digest goes in before the library: a reader never sees a new library without it
         _atomic_write(so.with_name(so.name + ".sha256"), _sha256(Path(so_tmp)).encode())
         os.replace(so_tmp, so)
@@ -221,7 +296,7 @@ def compiled_library(functions: list[ca.Function], name: str, flags: tuple[str, 
         lib = _LOADED[key] = _load(so, vm)
         LAST_FALLBACK = ""
         return lib
-    except (OSError, subprocess.SubprocessError, RuntimeError) as exc:
+    except (OSError, subprocess.SubprocessError, RuntimeError, ValueError) as exc:
         LAST_FALLBACK = f"compilation failed: {exc}"
         return vm
 
@@ -294,7 +369,7 @@ def cached_library(name: str, key_parts: list[str], names: list[str], build, fla
         lib = _LOADED[key] = _load(so, names)
         LAST_FALLBACK = ""
         return lib
-    except (OSError, subprocess.SubprocessError, RuntimeError) as exc:
+    except (OSError, subprocess.SubprocessError, RuntimeError, ValueError) as exc:
         LAST_FALLBACK = f"compilation failed: {exc}"
         return {f.name(): f for f in funcs()}
 

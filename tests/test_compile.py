@@ -220,3 +220,66 @@ def test_cached_library_without_compiler_and_wrong_names(cache, monkeypatch):
     assert cmp.LAST_FALLBACK == "compilation disabled"
     with pytest.raises(ValueError, match="expected"):
         cmp.cached_library("csq", ["k=2"], ["other"], _counting_build(calls))
+
+
+# ------------------------------------------------------------------ issue 23 A.8 and A.10: hostile cache files
+
+@needs_cc
+@pytest.mark.parametrize("cut", [100, 0.5, -1])
+def test_truncated_library_with_matching_digest_is_never_loaded(cache, cut):
+    """A library cut short whose .sha256 was rewritten to match: refused by the ELF check (it would SIGBUS)."""
+    compiled(_fn())
+    so = _so(cache, "sq")
+    data = so.read_bytes()
+    n = cut if isinstance(cut, int) and cut > 0 else len(data) + cut if isinstance(cut, int) else int(len(data) * cut)
+    tmp = so.with_name("damaged")
+    tmp.write_bytes(data[:n])
+    os.chmod(tmp, 0o700)
+    os.replace(tmp, so)
+    (so.parent / (so.name + ".sha256")).write_text(cmp._sha256(so))
+    assert "truncated" in cmp._elf_complete(so) or "not an ELF" in cmp._elf_complete(so)
+    assert not cmp._verified(so)
+    cmp._LOADED.clear()
+    g = compiled(_fn())   # rebuilt (once), not loaded
+    np.testing.assert_allclose(g([1, 2, 3]).full().ravel(), [2, 8, 18])
+    assert cmp._verified(so) and cmp._elf_complete(so) == ""
+
+
+def test_elf_check_refuses_what_is_not_a_library(tmp_path):
+    f = tmp_path / "x.so"
+    f.write_bytes(b"\x7fELF")
+    assert cmp._elf_complete(f)
+    f.write_bytes(b"garbage" * 100)
+    assert cmp._elf_complete(f) == "not an ELF file"
+    assert cmp._elf_complete(Path(sys.executable).resolve()) in ("", "not a shared object")   # whole, but an executable
+
+
+@needs_cc
+@pytest.mark.parametrize("garbage", [b"\xbc\xff\x00 random bytes", b"", b"0" * 64, b"x" * 10_000_000],
+                         ids=["binary", "empty", "zeros", "huge"])
+def test_garbage_digest_means_rebuild_not_a_failed_fit(cache, garbage):
+    """A .sha256 of random bytes raised UnicodeDecodeError inside the solver: the PUMA fit ended 'not converged'."""
+    compiled(_fn())
+    so = _so(cache, "sq")
+    (so.parent / (so.name + ".sha256")).write_bytes(garbage)
+    assert not cmp._verified(so)
+    cmp._LOADED.clear()
+    g = compiled(_fn())
+    assert cmp.LAST_FALLBACK == ""
+    np.testing.assert_allclose(g([1, 2, 3]).full().ravel(), [2, 8, 18])
+
+
+@needs_cc
+def test_build_whose_library_crashes_on_load_falls_back_to_vm(cache, monkeypatch):
+    monkeypatch.setattr(cmp, "_loads_in_child", lambda so: "test load in a child process failed (signal 7)")
+    f = _fn()
+    g = compiled(f)
+    assert g is f and "signal 7" in cmp.LAST_FALLBACK
+    assert not list(cache.glob("sq_*.so")), "an unusable library is never put in the cache"
+
+
+@needs_cc
+def test_child_load_check_sees_a_crash(tmp_path):
+    bad = tmp_path / "bad.so"
+    bad.write_bytes(b"\x7fELF" + b"\0" * 60)
+    assert "failed" in cmp._loads_in_child(str(bad))
