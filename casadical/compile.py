@@ -27,6 +27,7 @@ process — so it is guarded:
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import shutil
@@ -195,6 +196,46 @@ def _loads_in_child(so: str) -> str:
     return ""
 
 
+def _subreaper() -> None:
+    """Linux: orphaned descendants are reparented to this process, not init (so they can be reaped here)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(36, 1, 0, 0, 0)   # PR_SET_CHILD_SUBREAPER
+    except (OSError, AttributeError):
+        pass
+
+
+def _run_group(cmd: list[str], timeout: float) -> None:
+    """Run ``cmd`` in its own process group; on any exit but success the whole group is killed and reaped.
+
+    ``gcc`` runs ``cc1``, ``as`` and ``ld`` as its own children: killing
+    only ``gcc`` (what ``subprocess.run`` does on Ctrl-C or SIGHUP) left
+    ``cc1`` running after casadical had exited (issue 23 A.9).
+    """
+    import signal
+
+    _subreaper()
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        out, err = p.communicate(timeout=timeout)
+    except BaseException:   # Ctrl-C, SIGHUP/SIGTERM (the CLI's Terminated), the timeout
+        from .outputs import _signals_held
+
+        with _signals_held():   # a second signal must not cut the reaping short
+            with contextlib.suppress(OSError):
+                os.killpg(p.pid, signal.SIGKILL)   # the group exists while its leader is unreaped
+            with contextlib.suppress(OSError, ValueError):
+                p.wait()
+            # gcc's own children (cc1, as), orphaned by its death, are ours to reap (we are a subreaper)
+            with contextlib.suppress(ChildProcessError, OSError):
+                while os.waitpid(-p.pid, 0)[0] > 0:
+                    pass
+        raise
+    if p.returncode:
+        raise subprocess.CalledProcessError(p.returncode, cmd, out, err)
+
+
 def _build(cc: str, src: str, flags: tuple[str, ...], so: Path) -> None:
     """Compile ``src`` into ``so``: unique temporary names, digest first, then rename."""
     d = so.parent
@@ -203,8 +244,7 @@ def _build(cc: str, src: str, flags: tuple[str, ...], so: Path) -> None:
     try:
         with os.fdopen(fd, "w") as fh:
             fh.write(src)
-        subprocess.run([cc, *flags, "-shared", "-fPIC", c_tmp, "-o", so_tmp, "-lm"],
-                       check=True, capture_output=True, timeout=600)
+        _run_group([cc, *flags, "-shared", "-fPIC", c_tmp, "-o", so_tmp, "-lm"], timeout=600)
         os.chmod(so_tmp, 0o700)
         bad = _elf_complete(Path(so_tmp)) or _loads_in_child(so_tmp)   # once per build: never a crash here
         if bad:

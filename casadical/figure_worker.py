@@ -31,6 +31,8 @@ __all__ = ["FigureWorker", "TIMEOUT_S", "ENV_DISABLE"]
 
 #: seconds the parent waits for the drawings before drawing them itself
 TIMEOUT_S = 120.0
+#: seconds the worker gets to stop its drawing children after SIGTERM before it is killed
+STOP_S = 2.0
 #: set this environment variable (to anything) to draw in-process
 ENV_DISABLE = "CASADICAL_NO_FIGURE_WORKER"
 
@@ -57,23 +59,58 @@ def _die_with_parent() -> None:
         pass
 
 
-def _draw_parallel(jobs, procs: int) -> None:
-    """Draw ``jobs`` over ``procs`` processes (this one and forked children); raises if any part fails."""
-    parts = _split(jobs, max(1, procs))
-    kids = []
-    for part in parts[1:]:
+_STOP = ("SIGTERM", "SIGHUP")
+_KIDS: list[int] = []   # the worker's drawing children, killed and reaped by _stop before it exits
+
+
+def _stop_signals() -> set:
+    return {getattr(signal, n) for n in _STOP if hasattr(signal, n)}
+
+
+def _stop(signum=None, frame=None) -> None:
+    """The worker's SIGTERM/SIGHUP: kill and reap its drawing children, then exit (no orphan, no zombie)."""
+    for pid in list(_KIDS):
+        try:
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+        except OSError:
+            pass
+    os._exit(0)
+
+
+def _fork_child(part, me: int) -> int:
+    """Fork a child drawing ``part``; the stop signals are held so its pid is recorded before one can act."""
+    sigs = _stop_signals()
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
+    pid = -1
+    try:
         pid = os.fork()
         if pid == 0:  # the child draws its part and exits, whatever happens
             code = 1
             try:
+                for sg in sigs:
+                    signal.signal(sg, signal.SIG_DFL)
+                signal.pthread_sigmask(signal.SIG_SETMASK, old)
                 _die_with_parent()
-                _draw_all(part)
-                code = 0
+                if os.getppid() == me:  # the worker ended before the line above took effect: do nothing
+                    _draw_all(part)
+                    code = 0
             except BaseException:  # noqa: BLE001 - reported through the exit code; the parent redraws
                 traceback.print_exc()
             finally:
                 os._exit(code)
-        kids.append(pid)
+        _KIDS.append(pid)
+        return pid
+    finally:
+        if pid != 0:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def _draw_parallel(jobs, procs: int) -> None:
+    """Draw ``jobs`` over ``procs`` processes (this one and forked children); raises if any part fails."""
+    parts = _split(jobs, max(1, procs))
+    me = os.getpid()
+    kids = [_fork_child(part, me) for part in parts[1:]]
     err = None
     try:
         _draw_all(parts[0])
@@ -81,6 +118,7 @@ def _draw_parallel(jobs, procs: int) -> None:
         err = exc
     for pid in kids:
         _, status = os.waitpid(pid, 0)
+        _KIDS.remove(pid)
         if status != 0 and err is None:
             err = RuntimeError(f"figure drawing process {pid} failed (status {status})")
     if err is not None:
@@ -93,9 +131,10 @@ def _serve(conn, parent: int, procs: int) -> None:
     if os.getppid() != parent:  # the parent ended before the line above took effect
         return
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    for name in ("SIGTERM", "SIGHUP"):  # the CLI's handlers unwind the parent's command; here: just exit
-        if hasattr(signal, name):
-            signal.signal(getattr(signal, name), signal.SIG_DFL)
+    for sg in _stop_signals():  # the CLI's handlers unwind the parent's command; here: stop the children, exit
+        signal.signal(sg, _stop)
+    if hasattr(signal, "pthread_sigmask"):   # forked with them held (FigureWorker.start)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, _stop_signals() | {signal.SIGINT})
     try:
         import matplotlib.backends.backend_agg  # noqa: F401 - the import is the point (0.3 s)
         import matplotlib.figure  # noqa: F401
@@ -159,11 +198,17 @@ class FigureWorker:
             self.conn, child = ctx.Pipe()
             self.proc = ctx.Process(target=_serve, args=(child, os.getpid(), self.procs), daemon=True,
                                     name="casadical-figures")
-            self.proc.start()
+            from .outputs import _signals_held
+
+            with _signals_held():   # a signal inside fork() (its at-fork hooks) was swallowed as "ignored"
+                self.proc.start()
             child.close()
         except OSError as exc:
             self.reason = f"could not start the figure worker: {exc}"
             self.close()
+        except BaseException:   # Ctrl-C or SIGHUP while starting: __exit__ will not run, so stop it here
+            self.close()
+            raise
         return self
 
     @property
@@ -218,12 +263,24 @@ class FigureWorker:
         return False
 
     def close(self) -> None:
-        """Stop the worker (if running) and reap it (its drawing children die with it, PR_SET_PDEATHSIG)."""
-        proc, conn = self.proc, self.conn
-        self.proc = self.conn = None
-        self._sent = False
-        if proc is not None:
-            proc.kill()  # idle (nothing to lose) or drawing for a run that ends now (error, Ctrl-C)
-            proc.join(5)
-        if conn is not None:
-            conn.close()
+        """Stop the worker (if running) and reap it; it kills and reaps its drawing children first.
+
+        Signals are held meanwhile; should the worker not end within
+        :data:`STOP_S` it is killed (its children then die with it, PR_SET_PDEATHSIG).
+        """
+        from .outputs import _signals_held
+
+        with _signals_held():   # a second Ctrl-C or SIGHUP must not cut this short and leave processes behind
+            proc, conn = self.proc, self.conn
+            self.proc = self.conn = None
+            self._sent = False
+            if proc is not None:
+                # idle (nothing to lose) or drawing for a run that ends now (error, Ctrl-C): SIGTERM makes it
+                # kill and reap its drawing children first; SIGKILL if it does not end soon
+                proc.terminate()
+                proc.join(STOP_S)
+                if proc.exitcode is None:
+                    proc.kill()
+                    proc.join(5)
+            if conn is not None:
+                conn.close()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -164,3 +165,70 @@ def test_split_round_robin():
     assert fw._split(list(range(5)), 2) == [[0, 2, 4], [1, 3]]
     assert fw._split([1], 2) == [[1]]
     assert fw._split([], 2) == []
+
+
+def _descendants(pid: int, names: dict) -> set[int]:
+    out, todo = set(), [pid]
+    while todo:
+        for c in _children(todo.pop()):
+            if c not in out:
+                out.add(c)
+                todo.append(c)
+                try:
+                    names.setdefault(c, Path(f"/proc/{c}/cmdline").read_bytes().replace(b"\0", b" ")[:80])
+                except OSError:
+                    pass
+    return out
+
+
+def _exists(pid: int) -> bool:
+    """Alive or a zombie nobody reaped: either way a process the command left behind."""
+    return Path(f"/proc/{pid}").exists()
+
+
+@needs_fork
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs /proc")
+def test_no_process_outlives_calibrate_over_16_signal_runs(tmp_path):
+    """Issue 23 A.9: SIGINT/SIGHUP at 16 moments of a run (compiling the kernels, solving, drawing): after the
+    command exits no process it started exists, not even as a zombie (the compiler's cc1, the figure worker's
+    drawing child), the exit code is 130/129 (or 0 if it finished first) and nothing prints a traceback."""
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    cmd = [sys.executable, "-m", "casadical", "calibrate", MODEL, CAL, "-q"]
+    t0 = time.time()
+    base = subprocess.run(cmd + ["--out", str(tmp_path / "base")], env=dict(env, CASADICAL_CACHE=str(tmp_path / "c")),
+                          capture_output=True, text=True)
+    assert base.returncode == 0, base.stderr[-2000:]
+    span = time.time() - t0
+    left, codes = [], []
+    for i in range(16):
+        cache = tmp_path / (f"cold{i}" if i < 8 else "c")   # the first 8 compile the kernels while signalled
+        sig = signal.SIGINT if i % 2 == 0 else signal.SIGHUP
+        p = subprocess.Popen(cmd + ["--out", str(tmp_path / f"o{i}")], env=dict(env, CASADICAL_CACHE=str(cache)),
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        names: dict = {}
+        seen: set[int] = set()
+        t_start = time.time()
+        while p.poll() is None and not seen and time.time() - t_start < 120:   # main's handlers are installed
+            seen |= _descendants(p.pid, names)
+            time.sleep(0.005)
+        t_sig = time.time() + (i % 8) / 8 * span
+        while p.poll() is None and time.time() < t_sig:
+            seen |= _descendants(p.pid, names)
+            time.sleep(0.005)
+        if p.poll() is None:
+            p.send_signal(sig)
+        while p.poll() is None:
+            seen |= _descendants(p.pid, names)
+            time.sleep(0.005)
+        err = p.stderr.read()
+        assert "Traceback" not in err, err[-3000:]
+        codes.append(p.returncode)
+        time.sleep(1.0)
+        stray = [(k, names.get(k)) for k in seen if _exists(k)]
+        for k, _ in stray:
+            with contextlib.suppress(OSError):
+                os.kill(k, signal.SIGKILL)
+        left += [(i, s) for s in stray]
+    assert not left, f"processes outlived calibrate by 1 s: {left}"
+    assert all(c in (0, 130, 129) for c in codes), codes
+    assert sum(c in (130, 129) for c in codes) >= 8, f"most runs must have been interrupted: {codes}"

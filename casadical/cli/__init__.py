@@ -299,7 +299,12 @@ def console_main() -> None:
     import atexit
     import os
 
+    import signal
+
     rc = main()
+    for name in ("SIGINT", "SIGTERM", "SIGHUP"):   # the work is done: a signal now must not print a traceback
+        with contextlib.suppress(AttributeError, ValueError, OSError):
+            signal.signal(getattr(signal, name), signal.SIG_IGN)
     shutdown = getattr(threading, "_shutdown", None)
     run_exitfuncs = getattr(atexit, "_run_exitfuncs", None)
     if shutdown is None or run_exitfuncs is None:
