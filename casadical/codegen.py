@@ -178,7 +178,9 @@ def _read_rows(path: str | os.PathLike) -> tuple[str, list[list[str]]]:
     if not path.exists():
         raise ParameterFileError(f"{src}: parameters file not found "
                                  "(write one with 'casadical calibrate' or omit --params)")
-    text = read_text_file(path, "parameters file", ParameterFileError)
+    from .outputs import MAX_TEXT_BYTES
+
+    text = read_text_file(path, "parameters file", ParameterFileError, MAX_TEXT_BYTES)
     rows = [r for r in csv.reader(text.splitlines()) if any(c.strip() for c in r)]
     if not rows:
         raise ParameterFileError(f"{src}: the file is empty; expected a header row "
@@ -225,6 +227,34 @@ def _select_method(src: str, rows: list[list[str]], index: dict[str, int], metho
                                      f"{', '.join(avail)}; use --method with one of them")
         want = same_base[0]
     return [rows[0]] + [r for r, lab in zip(rows[1:], labels) if lab == want]
+
+
+def _check_plausible(v: float, kind: str, where: str, error: type[Exception]) -> None:
+    """The model parser's plausibility limit (|value| ≤ 1e6 mm, 1e4 deg) for an identified value in file units."""
+    from .model import MAX_ABS_VALUE
+
+    limit = MAX_ABS_VALUE[kind]
+    if abs(v) > limit:
+        unit = "deg" if kind == "R" else "mm"
+        raise error(f"{where}: {v:g} {unit} is not a plausible estimate (|value| > {limit:g} {unit}, "
+                    "in degrees and millimetres); use the estimates of a converged calibration")
+
+
+def check_eta(model: RobotModel, eta) -> np.ndarray:
+    """``eta`` (internal units) as a float array of the model's length, finite and plausible; else ValueError."""
+    try:
+        a = np.asarray(eta, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"eta must be {model.n_params} numbers (rad, mm), got {type(eta).__name__}") from None
+    if a.ndim != 1 or a.size != model.n_params:
+        raise ValueError(f"eta must have shape ({model.n_params},) for {model.source} "
+                         f"(one value per identified parameter, rad and mm), got shape {a.shape}")
+    bad = np.flatnonzero(~np.isfinite(a))
+    if bad.size:
+        raise ValueError(f"eta[{bad[0]}] ({model.names[bad[0]]}) is not finite: {a[bad[0]]}")
+    for name, e, v in zip(model.names, model.parameters, model.eta_to_file_units(a)):
+        _check_plausible(float(v), e.kind, f"eta ({name})", ValueError)
+    return a
 
 
 def read_parameters_csv(path: str | os.PathLike, model: RobotModel | None = None,
@@ -278,6 +308,7 @@ def read_parameters_csv(path: str | os.PathLike, model: RobotModel | None = None
     jv, jn = index[col.strip().lower()], index["name"]
     ju = index.get("unit")
     expected_unit = {e.name: e.unit for e in model.parameters} if model is not None else {}
+    kind_of = {e.name: e.kind for e in model.parameters} if model is not None else {}
     values: dict[str, float] = {}
     nominal: dict[str, tuple[int, float]] = {}
     jnom = index.get("nominal")
@@ -296,7 +327,10 @@ def read_parameters_csv(path: str | os.PathLike, model: RobotModel | None = None
                 raise ParameterFileError(f"{src}: row {i}, column 'unit': {name} is in {row[ju].strip()!r} but "
                                          f"the model expects {expected_unit[name]!r} (deg for rotations, "
                                          "mm for translations); convert the values")
-        values[name] = v = cell_float(row[jv].strip(), f"{src}: row {i}, column {col!r}", ParameterFileError)
+        where = f"{src}: row {i}, column {col!r}"
+        values[name] = v = cell_float(row[jv].strip(), where, ParameterFileError)
+        if name in kind_of:
+            _check_plausible(v, kind_of[name], where, ParameterFileError)
         if jnom is not None and jnom < len(row):
             with contextlib.suppress(ValueError):
                 nominal[name] = (i, float(row[jnom]))
@@ -811,7 +845,7 @@ def export_c(model: RobotModel, eta: Sequence[float] | None, out_dir: str | os.P
     from .outputs import OutputSet
 
     check_prefix(prefix)
-    eta_num = model.eta_nominal if eta is None else np.asarray(eta, dtype=float).ravel()
+    eta_num = model.eta_nominal if eta is None else check_eta(model, eta)
     funcs = codegen_functions(model, eta_num, prefix, kin)
     cg = ca.CodeGenerator(prefix, {"with_header": True, "casadi_real": "double", "casadi_int": "long long int",
                                    "with_export": True, "verbose": True})
