@@ -28,7 +28,37 @@ CASES = tomllib.loads((HERE / "cases.toml").read_text())["case"]
 
 
 def _snapshot(d: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(d)): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
+    """Every file below ``d`` (links recorded as their target, never followed; FIFOs by kind)."""
+    out = {}
+    for root, dirs, files in os.walk(d, followlinks=False):
+        for n in dirs + files:
+            p = Path(root) / n
+            rel = str(p.relative_to(d))
+            if p.is_symlink():
+                out[rel] = b"-> " + os.fsencode(os.readlink(p))
+            elif p.is_file():
+                out[rel] = p.read_bytes()
+            elif not p.is_dir():
+                out[rel] = b"<special>"
+    return out
+
+
+def _manifest_add(out: Path, entry: str) -> None:
+    import json
+
+    m = out / ".casadical-outputs"
+    data = json.loads(m.read_text())
+    data["files"][entry] = "calibrate"
+    m.write_text(json.dumps(data))
+
+
+def _parquet(src: Path, dest: Path, col: str, kind: str) -> None:
+    import pandas as pd
+
+    df = pd.read_csv(src)
+    df[col] = {"bool": lambda c: c > 0, "str": lambda c: c.astype(str),
+               "date": lambda c: pd.to_datetime(c, unit="s")}[kind](df[col])
+    df.to_parquet(dest, index=False)
 
 
 @pytest.fixture(scope="module")
@@ -115,6 +145,24 @@ def _setup(step: str, tmp: Path, out: Path, earlier: Path, monkeypatch, held: li
             return real_csv(self, name, df, **kw)
 
         monkeypatch.setattr(OutputSet, "write_csv", full)
+    elif kind == "write":   # write:NAME:TEXT (placeholders filled, \n for new lines)
+        name, _, text = arg.partition(":")
+        (tmp / name).write_text(_fill(text, tmp, out))
+    elif kind == "victim":  # a file outside the target that no run may touch
+        (tmp / arg).write_text("the user's file outside the output folder\n")
+    elif kind == "plant":   # an entry planted in the earlier set's manifest
+        _manifest_add(out, _fill(arg, tmp, out))
+    elif kind == "linkdir":  # OUT/SUB (made or) replaced by a link to an empty folder elsewhere
+        if (out / arg).exists():
+            shutil.rmtree(out / arg)
+        (tmp / f"elsewhere_{arg}").mkdir()
+        os.symlink(tmp / f"elsewhere_{arg}", out / arg)
+    elif kind == "fifo_manifest":
+        (out / ".casadical-outputs").unlink()
+        os.mkfifo(out / ".casadical-outputs")
+    elif kind == "parquet":  # parquet:NAME:COLUMN:KIND, the PUMA calibration with one column's type changed
+        name, col, typ = arg.split(":")
+        _parquet(PUMA / "calibration.csv", tmp / name, col, typ)
     elif kind != "fsize":
         raise AssertionError(f"unknown setup {step!r}")
 
@@ -138,10 +186,11 @@ def test_bad_input(case, tmp_path, earlier, monkeypatch, capsys):
         shutil.copytree(earlier, out)
     elif case.get("out") == "file":
         out.write_text("an earlier output\n")
-    before = _snapshot(out) if out.is_dir() else (out.read_bytes() if out.exists() else None)
     held: list = []
     for step in case.get("setup", []):
         _setup(step, tmp, out, earlier, monkeypatch, held)
+    before = _snapshot(out) if out.is_dir() else (out.read_bytes() if out.exists() else None)
+    scratch = _snapshot(tmp)   # inputs, victims, planted link targets: outside every target
     argv = [_fill(a, tmp, out) for a in case["args"]]
     try:
         if "fsize" in case.get("setup", []):
@@ -159,11 +208,19 @@ def test_bad_input(case, tmp_path, earlier, monkeypatch, capsys):
     assert code == case["code"], text[-3000:]
     assert "Traceback" not in text, text[-3000:]
     assert _fill(case["expect"], tmp, out) in text, text[-3000:]
+    want = _fill(case["expect"], tmp, out)
+    assert any(want in ln for ln in text.splitlines()), "the message must be one line"
     if "max_line" in case:
         assert max(len(line) for line in text.splitlines()) <= case["max_line"]
     if case.get("out") and case["code"] != 0:
         after = _snapshot(out) if out.is_dir() else out.read_bytes()
         assert after == before, "earlier outputs changed"
+    if case["code"] != 0 or case.get("out") == "dir":
+        assert _snapshot(tmp) == scratch, "a file outside the output target was written, changed or removed"
+    for item in case.get("lacks", []):   # {file = "...", text = "..."}: a written file must not echo the input
+        f = Path(_fill(item["file"], tmp, out))
+        assert f.is_file(), f
+        assert item["text"] not in f.read_text(errors="replace"), f.read_text()[-2000:]
     leftovers = [p.name for p in tmp_path.rglob(".casadical-*")
                  if not p.name.startswith(".casadical-outputs")]
     assert not leftovers, leftovers
