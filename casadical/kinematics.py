@@ -217,31 +217,42 @@ class Kinematics:
             self._maps[key] = f
         return f
 
-    @staticmethod
-    def _q(Q: np.ndarray) -> np.ndarray:
+    def _q(self, Q: np.ndarray) -> np.ndarray:
+        """Q (M, n) as n × M; a clear error, not CasADi's ("Degenerate map operation"), for a wrong shape."""
         Q = np.atleast_2d(np.asarray(Q, dtype=float))
+        n = self.model.n_joints
+        if Q.ndim != 2 or Q.shape[1] != n or Q.shape[0] == 0:
+            raise ValueError(f"Q must have shape (M, {n}) with M ≥ 1 (joint values of {self.model.source}, "
+                             f"internal units), got shape {Q.shape}")
         return Q.T  # n × M
+
+    def _vec(self, x, size: int, what: str) -> np.ndarray:
+        a = np.asarray(x, dtype=float)
+        if a.size != size or (a.ndim > 1 and max(a.shape) != size):
+            raise ValueError(f"{what} must have {size} values for {self.model.source}, got shape {a.shape}")
+        return a.ravel()
 
     def fk_batch(self, eta, Q) -> np.ndarray:
         """Poses (M, 4, 4) for joint values Q (M, n) in internal units."""
         Qt = self._q(Q)
         M = Qt.shape[1]
-        out = self.mapped("fk", M)(Qt, np.asarray(eta, float)).full()  # 4 × 4M
+        out = self.mapped("fk", M)(Qt, self._vec(eta, self.model.n_params, "eta")).full()  # 4 × 4M
         return out.reshape(4, M, 4).transpose(1, 0, 2)
 
     def positions(self, eta, Q) -> np.ndarray:
         """Tool positions (M, 3) in mm."""
-        Q = np.atleast_2d(np.asarray(Q, dtype=float))
+        Q = self._q(Q).T
+        eta = self._vec(eta, self.model.n_params, "eta")
         if Q.shape[0] > 256:  # compiled fixed-size chunks: linear in M (map(M) is not)
             from .batch import pose_map
-            return pose_map(self.position)(Q, np.asarray(eta, float))[0]
-        return self.mapped("position", Q.shape[0])(Q.T, np.asarray(eta, float)).full().T
+            return pose_map(self.position)(Q, eta)[0]
+        return self.mapped("position", Q.shape[0])(Q.T, eta).full().T
 
     def jacobian_batch(self, eta, Q) -> tuple[np.ndarray, np.ndarray]:
         """Stacked positions (3M,) and position Jacobian J (3M × N), eq. 2.10/2.12."""
         Qt = self._q(Q)
         M = Qt.shape[1]
-        p, J = self.mapped("position_jacobian", M)(Qt, np.asarray(eta, float))
+        p, J = self.mapped("position_jacobian", M)(Qt, self._vec(eta, self.model.n_params, "eta"))
         N = self.model.n_params
         return p.full().T.ravel(), _stack_blocks(J.full(), M, N)
 
@@ -249,14 +260,15 @@ class Kinematics:
         """R_B (3M × N_T) and c_B (3M,) of eq. 4.3 (with known translations in c)."""
         Qt = self._q(Q)
         M = Qt.shape[1]
-        R, c = self.mapped("rc", M)(np.asarray(r, float), Qt)
+        R, c = self.mapped("rc", M)(self._vec(r, self.model.n_rot, "r (the rotation parameters)"), Qt)
         return _stack_blocks(R.full(), M, self.model.n_trans), c.full().T.ravel()
 
     def drc_batch(self, r, t, Q) -> np.ndarray:
         """∂(R_B t + c_B)/∂r (3M × N_R)."""
         Qt = self._q(Q)
         M = Qt.shape[1]
-        D = self.mapped("drc", M)(np.asarray(r, float), np.asarray(t, float), Qt)
+        D = self.mapped("drc", M)(self._vec(r, self.model.n_rot, "r (the rotation parameters)"),
+                                  self._vec(t, self.model.n_trans, "t (the translation parameters)"), Qt)
         return _stack_blocks(D.full(), M, self.model.n_rot)
 
     def pose_errors(self, eta, Q, Tm) -> tuple[np.ndarray, np.ndarray]:
@@ -267,7 +279,7 @@ class Kinematics:
         Qt = self._q(Q)
         M = Qt.shape[1]
         Tm_h = np.asarray(Tm, float).transpose(1, 0, 2).reshape(4, 4 * M)
-        e, J = self.mapped("pose_error_jacobian", M)(Qt, np.asarray(eta, float), Tm_h)
+        e, J = self.mapped("pose_error_jacobian", M)(Qt, self._vec(eta, self.model.n_params, "eta"), Tm_h)
         return e.full().T.ravel(), _stack_blocks(J.full(), M, self.model.n_params)
 
 
