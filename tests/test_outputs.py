@@ -331,3 +331,13 @@ def test_read_input_bytes_refuses_before_reading(tmp_path):
         read_input_bytes(tmp_path)
     with pytest.raises(FileNotFoundError):
         read_input_bytes(tmp_path / "missing")
+
+
+def test_lock_name_planted_as_a_link_creates_nothing_elsewhere(tmp_path):
+    target = tmp_path / "elsewhere" / "created.txt"
+    (tmp_path / "elsewhere").mkdir()
+    (tmp_path / ".casadical-lock-out").symlink_to(target)   # dangling: O_CREAT would create the target
+    with pytest.raises(OutputError, match="is a symbolic link"):
+        with OutputSet(tmp_path / "out", command="c") as o:
+            o.write_text("a.txt", "A")
+    assert not target.exists() and not (tmp_path / "out").exists()
