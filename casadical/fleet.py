@@ -443,8 +443,10 @@ def run_fleet(manifest: str | Path, out: str | Path, jobs: int = -1, scheduler: 
     preflight(out, inputs)
     from .outputs import _check_inside
 
-    for e in entries:   # a robot folder planted as a link (OUT/r01 → elsewhere): refused before any work
+    for e in entries:   # a robot folder planted as a link (OUT/r01 → elsewhere), or links/entries in it: refused
         _check_inside(out, f"{e.robot_id}/{RECORD}", leaf=False)
+        if (out / e.robot_id).is_dir():
+            preflight(out / e.robot_id, e.inputs)
     order = [e.robot_id for e in entries]
     rows: dict[str, dict] = {}
     with OutputSet(out, command="calibrate-many", inputs=inputs) as o:

@@ -152,11 +152,20 @@ def _setup(step: str, tmp: Path, out: Path, earlier: Path, monkeypatch, held: li
         (tmp / arg).write_text("the user's file outside the output folder\n")
     elif kind == "plant":   # an entry planted in the earlier set's manifest
         _manifest_add(out, _fill(arg, tmp, out))
+    elif kind == "plant_in":   # plant_in:SUB:ENTRY, in the manifest of OUT/SUB
+        sub, _, entry = arg.partition(":")
+        _manifest_add(out / sub, _fill(entry, tmp, out))
     elif kind == "linkdir":  # OUT/SUB (made or) replaced by a link to an empty folder elsewhere
         if (out / arg).exists():
             shutil.rmtree(out / arg)
-        (tmp / f"elsewhere_{arg}").mkdir()
-        os.symlink(tmp / f"elsewhere_{arg}", out / arg)
+        (tmp / f"elsewhere_{arg.replace('/', '_')}").mkdir()
+        os.symlink(tmp / f"elsewhere_{arg.replace('/', '_')}", out / arg)
+    elif kind == "sparse":   # sparse:NAME:BYTES, a huge file that takes no disk space
+        name, size = arg.split(":")
+        with open(tmp / name, "wb") as fh:
+            fh.truncate(int(size))
+    elif kind == "fleet_out":   # OUT holds an earlier fleet run of fleet_one.csv
+        assert main(["calibrate-many", str(HERE / "files" / "fleet_one.csv"), "--out", str(out), "-q"]) == 0
     elif kind == "fifo_manifest":
         (out / ".casadical-outputs").unlink()
         os.mkfifo(out / ".casadical-outputs")
