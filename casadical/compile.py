@@ -50,6 +50,7 @@ CACHE_NOTE = ""
 _LOADED: dict[str, dict[str, ca.Function]] = {}   # key → {name: external Function}
 _REBUILT: set[str] = set()                        # keys rebuilt after a digest mismatch
 _PRIVATE: list[Path] = []                         # this process's fallback cache dir
+_NOTED: set[str] = set()                          # fallback reasons already reported
 
 
 def compiler() -> str | None:
@@ -289,6 +290,16 @@ def _load(so: Path, names) -> dict[str, ca.Function]:
     return lib
 
 
+def _note_fallback() -> None:
+    """Say (once per reason) that the kernels run on CasADi's virtual machine: correct, only slower."""
+    import warnings
+
+    if LAST_FALLBACK not in _NOTED:
+        _NOTED.add(LAST_FALLBACK)
+        warnings.warn(f"native kernels unavailable, using CasADi's virtual machine (same results, slower): "
+                      f"{LAST_FALLBACK[:300]}", stacklevel=3)
+
+
 def _compiler_or_reason(enable: bool | None) -> tuple[str | None, str]:
     if enable is None:
         enable = not os.environ.get("CASADICAL_NO_COMPILE")
@@ -338,6 +349,7 @@ def compiled_library(functions: list[ca.Function], name: str, flags: tuple[str, 
         return lib
     except (OSError, subprocess.SubprocessError, RuntimeError, ValueError) as exc:
         LAST_FALLBACK = f"compilation failed: {exc}"
+        _note_fallback()
         return vm
 
 
@@ -411,6 +423,7 @@ def cached_library(name: str, key_parts: list[str], names: list[str], build, fla
         return lib
     except (OSError, subprocess.SubprocessError, RuntimeError, ValueError) as exc:
         LAST_FALLBACK = f"compilation failed: {exc}"
+        _note_fallback()
         return {f.name(): f for f in funcs()}
 
 

@@ -272,8 +272,10 @@ def test_garbage_digest_means_rebuild_not_a_failed_fit(cache, garbage):
 @needs_cc
 def test_build_whose_library_crashes_on_load_falls_back_to_vm(cache, monkeypatch):
     monkeypatch.setattr(cmp, "_loads_in_child", lambda so: "test load in a child process failed (signal 7)")
+    monkeypatch.setattr(cmp, "_NOTED", set())
     f = _fn()
-    g = compiled(f)
+    with pytest.warns(UserWarning, match="using CasADi's virtual machine .*signal 7"):
+        g = compiled(f)
     assert g is f and "signal 7" in cmp.LAST_FALLBACK
     assert not list(cache.glob("sq_*.so")), "an unusable library is never put in the cache"
 
