@@ -9,6 +9,14 @@ manifest ``DIR/.casadical-outputs`` is rewritten.  On an exception, or after
 directory is removed.  Only files listed in the manifest are ever replaced
 or removed; a lock beside the target refuses a concurrent run into it.
 
+Nothing outside the target is ever touched: a manifest entry that is not a
+plain relative name inside the set (``../x``, ``/abs``, ``a/./b``) is
+refused, naming the manifest and the entry (:func:`read_manifest`), and a
+folder inside the set that is a symbolic link or a file is refused, never
+written through (every component is checked, and the renames and removals
+go through folder descriptors opened with ``O_NOFOLLOW``).  Inputs are read
+with :func:`read_input_bytes` (regular files of sane size only).
+
 Typical use::
 
     with OutputSet(out, command="calibrate", inputs=[model_path, data_path]) as o:

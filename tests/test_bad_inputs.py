@@ -160,6 +160,11 @@ def _setup(step: str, tmp: Path, out: Path, earlier: Path, monkeypatch, held: li
             shutil.rmtree(out / arg)
         (tmp / f"elsewhere_{arg.replace('/', '_')}").mkdir()
         os.symlink(tmp / f"elsewhere_{arg.replace('/', '_')}", out / arg)
+    elif kind == "parquet_of":   # parquet_of:NAME:FILE, a corpus CSV as Parquet
+        import pandas as pd
+
+        name, _, src = arg.partition(":")
+        pd.read_csv(HERE / "files" / src).to_parquet(tmp / name, index=False)
     elif kind == "sparse":   # sparse:NAME:BYTES, a huge file that takes no disk space
         name, size = arg.split(":")
         with open(tmp / name, "wb") as fh:
