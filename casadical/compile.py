@@ -27,6 +27,7 @@ process — so it is guarded:
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import shutil
@@ -49,6 +50,7 @@ CACHE_NOTE = ""
 _LOADED: dict[str, dict[str, ca.Function]] = {}   # key → {name: external Function}
 _REBUILT: set[str] = set()                        # keys rebuilt after a digest mismatch
 _PRIVATE: list[Path] = []                         # this process's fallback cache dir
+_NOTED: set[str] = set()                          # fallback reasons already reported
 
 
 def compiler() -> str | None:
@@ -111,8 +113,64 @@ def _atomic_write(path: Path, data: bytes) -> None:
         raise
 
 
+def _elf_complete(so: Path) -> str:
+    """'' if ``so`` is a whole ELF shared object of this machine's word size, else what is wrong.
+
+    A library cut short (its segments or section table reach past the end of
+    the file) would be mapped and then fault with SIGBUS on first use, which
+    no Python code can catch: it is refused before ``dlopen`` instead.
+    """
+    import struct
+    import sys
+
+    try:
+        size = os.path.getsize(so)
+        with open(so, "rb") as fh:
+            head = fh.read(64)
+            if len(head) < 52 or head[:4] != b"\x7fELF":
+                return "not an ELF file"
+            wide = head[4] == 2
+            if wide != (sys.maxsize > 2 ** 32) or head[5] not in (1, 2):
+                return "an ELF file of another word size"
+            e = "<" if head[5] == 1 else ">"
+            if wide:
+                phoff, shoff = struct.unpack_from(e + "QQ", head, 0x20)
+                phentsize, phnum, shentsize, shnum = struct.unpack_from(e + "HHHH", head, 0x36)
+            else:
+                phoff, shoff = struct.unpack_from(e + "II", head, 0x1C)
+                phentsize, phnum, shentsize, shnum = struct.unpack_from(e + "HHHH", head, 0x2A)
+            if struct.unpack_from(e + "H", head, 0x10)[0] != 3:   # ET_DYN
+                return "not a shared object"
+            if phnum == 0 or phoff + phnum * phentsize > size or shoff + shnum * shentsize > size:
+                return f"truncated ({size} bytes; its headers reach past the end)"
+            fh.seek(phoff)
+            table = fh.read(phnum * phentsize)
+        for i in range(phnum):
+            if wide:
+                off, filesz = struct.unpack_from(e + "Q", table, i * phentsize + 8)[0], \
+                    struct.unpack_from(e + "Q", table, i * phentsize + 32)[0]
+            else:
+                off, filesz = struct.unpack_from(e + "I", table, i * phentsize + 4)[0], \
+                    struct.unpack_from(e + "I", table, i * phentsize + 16)[0]
+            if off + filesz > size:
+                return f"truncated ({size} bytes; segment {i} ends at byte {off + filesz})"
+    except (OSError, struct.error) as exc:
+        return f"unreadable ({exc})"
+    return ""
+
+
+def _recorded_digest(dig: Path) -> str:
+    """The hex digest recorded in ``dig`` ('' if it is not one: garbage bytes mean a mismatch, not an error)."""
+    try:
+        with open(dig, "rb") as fh:
+            text = fh.read(200).decode("ascii").strip()
+    except (OSError, UnicodeDecodeError):
+        return ""
+    return text if len(text) == 64 and all(c in "0123456789abcdef" for c in text) else ""
+
+
 def _verified(so: Path) -> bool:
-    """True if ``so`` is ours, not writable by others, and matches its recorded digest."""
+    """True if ``so`` is ours, not writable by others, a whole ELF library, and matches its recorded digest."""
     dig = so.with_name(so.name + ".sha256")
     try:
         st, sd = os.lstat(so), os.lstat(dig)
@@ -120,7 +178,63 @@ def _verified(so: Path) -> bool:
         return False
     if not (stat.S_ISREG(st.st_mode) and stat.S_ISREG(sd.st_mode) and _owned_private(st) and _owned_private(sd)):
         return False
-    return dig.read_text().strip() == _sha256(so)
+    want = _recorded_digest(dig)
+    return bool(want) and not _elf_complete(so) and want == _sha256(so)
+
+
+def _loads_in_child(so: str) -> str:
+    """'' if a fresh process can ``dlopen`` ``so``; else why not (a crash there cannot take this process down)."""
+    import sys
+
+    code = "import ctypes, sys; ctypes.CDLL(sys.argv[1])"
+    try:
+        p = subprocess.run([sys.executable, "-I", "-S", "-c", code, so], capture_output=True, timeout=120)
+    except (OSError, subprocess.SubprocessError) as exc:
+        return f"test load failed: {exc}"
+    if p.returncode != 0:
+        how = f"signal {-p.returncode}" if p.returncode < 0 else f"exit {p.returncode}"
+        return f"test load in a child process failed ({how}): {p.stderr.decode(errors='replace')[-200:].strip()}"
+    return ""
+
+
+def _subreaper() -> None:
+    """Linux: orphaned descendants are reparented to this process, not init (so they can be reaped here)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(36, 1, 0, 0, 0)   # PR_SET_CHILD_SUBREAPER
+    except (OSError, AttributeError):
+        pass
+
+
+def _run_group(cmd: list[str], timeout: float) -> None:
+    """Run ``cmd`` in its own process group; on any exit but success the whole group is killed and reaped.
+
+    ``gcc`` runs ``cc1``, ``as`` and ``ld`` as its own children: killing
+    only ``gcc`` (what ``subprocess.run`` does on Ctrl-C or SIGHUP) left
+    ``cc1`` running after casadical had exited (issue 23 A.9).
+    """
+    import signal
+
+    _subreaper()
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        out, err = p.communicate(timeout=timeout)
+    except BaseException:   # Ctrl-C, SIGHUP/SIGTERM (the CLI's Terminated), the timeout
+        from .outputs import _signals_held
+
+        with _signals_held():   # a second signal must not cut the reaping short
+            with contextlib.suppress(OSError):
+                os.killpg(p.pid, signal.SIGKILL)   # the group exists while its leader is unreaped
+            with contextlib.suppress(OSError, ValueError):
+                p.wait()
+            # gcc's own children (cc1, as), orphaned by its death, are ours to reap (we are a subreaper)
+            with contextlib.suppress(ChildProcessError, OSError):
+                while os.waitpid(-p.pid, 0)[0] > 0:
+                    pass
+        raise
+    if p.returncode:
+        raise subprocess.CalledProcessError(p.returncode, cmd, out, err)
 
 
 def _build(cc: str, src: str, flags: tuple[str, ...], so: Path) -> None:
@@ -131,9 +245,11 @@ def _build(cc: str, src: str, flags: tuple[str, ...], so: Path) -> None:
     try:
         with os.fdopen(fd, "w") as fh:
             fh.write(src)
-        subprocess.run([cc, *flags, "-shared", "-fPIC", c_tmp, "-o", so_tmp, "-lm"],
-                       check=True, capture_output=True, timeout=600)
+        _run_group([cc, *flags, "-shared", "-fPIC", c_tmp, "-o", so_tmp, "-lm"], timeout=600)
         os.chmod(so_tmp, 0o700)
+        bad = _elf_complete(Path(so_tmp)) or _loads_in_child(so_tmp)   # once per build: never a crash here
+        if bad:
+            raise RuntimeError(f"the library built for {so.name} is unusable: {bad}")
         # the digest goes in before the library: a reader never sees a new library without it
         _atomic_write(so.with_name(so.name + ".sha256"), _sha256(Path(so_tmp)).encode())
         os.replace(so_tmp, so)
@@ -172,6 +288,16 @@ def _load(so: Path, names) -> dict[str, ca.Function]:
         g._casadical_so = str(so)
         lib[n] = g
     return lib
+
+
+def _note_fallback() -> None:
+    """Say (once per reason) that the kernels run on CasADi's virtual machine: correct, only slower."""
+    import warnings
+
+    if LAST_FALLBACK not in _NOTED:
+        _NOTED.add(LAST_FALLBACK)
+        warnings.warn(f"native kernels unavailable, using CasADi's virtual machine (same results, slower): "
+                      f"{LAST_FALLBACK[:300]}", stacklevel=3)
 
 
 def _compiler_or_reason(enable: bool | None) -> tuple[str | None, str]:
@@ -221,8 +347,9 @@ def compiled_library(functions: list[ca.Function], name: str, flags: tuple[str, 
         lib = _LOADED[key] = _load(so, vm)
         LAST_FALLBACK = ""
         return lib
-    except (OSError, subprocess.SubprocessError, RuntimeError) as exc:
+    except (OSError, subprocess.SubprocessError, RuntimeError, ValueError) as exc:
         LAST_FALLBACK = f"compilation failed: {exc}"
+        _note_fallback()
         return vm
 
 
@@ -294,8 +421,9 @@ def cached_library(name: str, key_parts: list[str], names: list[str], build, fla
         lib = _LOADED[key] = _load(so, names)
         LAST_FALLBACK = ""
         return lib
-    except (OSError, subprocess.SubprocessError, RuntimeError) as exc:
+    except (OSError, subprocess.SubprocessError, RuntimeError, ValueError) as exc:
         LAST_FALLBACK = f"compilation failed: {exc}"
+        _note_fallback()
         return {f.name(): f for f in funcs()}
 
 

@@ -316,9 +316,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.config:
         try:
             apply_config(args._subparsers.choices[args.command], args.config)
-        except ConfigError as exc:
-            print(f"casadical {args.command}: error: {exc}", file=sys.stderr)
-            _json_error(args, 2, str(exc))
+        except (ConfigError, OSError, RecursionError, MemoryError) as exc:   # never a traceback from --config
+            msg = (str(exc) if isinstance(exc, ConfigError) else
+                   f"{args.config}: cannot read the config file: "
+                   + (os_error_message(exc) if isinstance(exc, OSError) else type(exc).__name__))
+            print(f"casadical {args.command}: error: {_one_line(msg)}", file=sys.stderr)
+            _json_error(args, 2, _one_line(msg))
             return 2
         args = _parse(ap, argv)
         if isinstance(args, int):
@@ -398,7 +401,12 @@ def console_main() -> None:
     import atexit
     import os
 
+    import signal
+
     rc = main()
+    for name in ("SIGINT", "SIGTERM", "SIGHUP"):   # the work is done: a signal now must not print a traceback
+        with contextlib.suppress(AttributeError, ValueError, OSError):
+            signal.signal(getattr(signal, name), signal.SIG_IGN)
     shutdown = getattr(threading, "_shutdown", None)
     run_exitfuncs = getattr(atexit, "_run_exitfuncs", None)
     if shutdown is None or run_exitfuncs is None:
