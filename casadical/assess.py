@@ -56,7 +56,10 @@ def quality_warnings(res, model: RobotModel, std_errors: np.ndarray | None = Non
             out.append(f"{len(bad)} of {int(np.isfinite(se).sum())} parameters not significant "
                        f"(|change| < standard error): {listed}; e.g. {model.names[worst]} changed "
                        f"{abs(change[worst]):.3g} {unit[worst]} with a standard error of {se[worst]:.3g} "
-                       f"{unit[worst]} (consider fixing them, or measure poses that excite them)")
+                       f"{unit[worst]}. This is no reason to fix them: a fixed parameter whose true value "
+                       "differs from nominal biases the others (on the thesis PUMA, fixing the 9 such "
+                       "parameters raises the validation error from 0.67 to 1.32 mm); to determine them, "
+                       "measure poses that excite them (casadical design)")
     if cal_errors is not None and val_errors is not None and len(cal_errors) and len(val_errors):
         rms = float(np.sqrt(np.mean(np.square(cal_errors))))
         vmean = float(np.mean(val_errors))

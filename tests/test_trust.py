@@ -289,3 +289,40 @@ def test_irls_with_ipopt_reuses_one_solver_and_converges():
     assert res.success, res.message
     assert len(ipopt._SOLVERS) == 2 and res.extra["robust"]["rounds"] > 2  # linear fit + rounds: weights are p
     assert abs(res.cost / ref.cost - 1) < 1e-8
+
+
+# ------------------------------------------------------------------ issue 23 B: fits that succeed or fail wrongly
+
+def test_not_significant_advice_never_says_fix(puma):
+    """Fixing the 9 not-significant PUMA parameters makes validation worse (0.670 → 1.321 mm): the warning
+    states the fact and never advises fixing them."""
+    model, cal, val = puma
+    res = calibrate(model, cal, "two-step")
+    se = np.array([res.std_errors[n] for n in model.names])
+    change = model.eta_to_file_units(res.eta) - model.eta_to_file_units(res.eta0)
+    bad = [n for i, n in enumerate(model.names) if abs(change[i]) < se[i]]
+    ws = quality_warnings(res, model, se)
+    text = next(w for w in ws if "not significant" in w)
+    assert "consider fixing" not in text and "no reason to fix" in text
+    kin = _kinematics(model)
+
+    def val_mean(r):
+        return float(np.mean(np.linalg.norm(val.p - kin.positions(r.eta, val.q_internal(model)), axis=1)))
+    fixed = calibrate(model, cal, "two-step", fixed=bad)
+    assert len(bad) == 9 and val_mean(fixed) > 1.5 * val_mean(res)  # the numbers the warning quotes
+    assert val_mean(res) == pytest.approx(0.67, abs=0.01) and val_mean(fixed) == pytest.approx(1.32, abs=0.01)
+
+
+@pytest.mark.parametrize("method", ["two-step", "varpro"])
+def test_robust_loss_report_counts_from_the_user_start(puma, method):
+    """Under IRLS the result's start is the user's model (changes ≠ 0) and iterations count every round."""
+    model, cal, _ = puma
+    res = calibrate(model, cal, method, loss="huber")
+    assert res.success
+    assert np.allclose(res.eta0, model.eta_nominal)
+    assert np.max(np.abs(res.eta - res.eta0)) > 1.0  # mm: the PUMA's calibration moves j1.ty by 3.7 mm
+    lin = calibrate(model, cal, method)
+    assert res.iterations >= lin.iterations and len(res.history) >= res.iterations
+    se = np.array([res.std_errors[n] for n in model.names])
+    ws = quality_warnings(res, model, se)
+    assert not any("27 of 27" in w for w in ws)

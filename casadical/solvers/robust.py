@@ -83,6 +83,9 @@ def irls(prep, solve_one, loss: str, f_scale: float | None, max_outer: int = 100
     """Minimise the robust cost by IRLS around ``solve_one(prep) → CalibrationResult``."""
     base = prep.rows if prep.rows is not None else Rows()
     res = solve_one(prep)
+    first = res
+    totals = {"iterations": res.iterations, "nfev": res.nfev, "njev": res.njev, "time_s": res.time_s}
+    history = [{**h, "round": 0} for h in res.history]
     hist = []
     w = np.ones(prep.M)
     converged = False
@@ -105,11 +108,19 @@ def irls(prep, solve_one, loss: str, f_scale: float | None, max_outer: int = 100
         eta_prev = res.eta.copy()
         pk = with_rows(prep, replace(base, robust=np.sqrt(w)), eta0_full=res.eta)
         res = solve_one(pk)
+        for key in totals:
+            totals[key] += getattr(res, key)
+        history += [{**h, "round": k} for h in res.history]
         if not res.success:
             break
         if k > 1 and np.linalg.norm(res.eta - eta_prev) <= tol * (1 + np.linalg.norm(res.eta)):
             converged = True
             break
+    # the report compares with the user's start and counts every round's work, not the last round's
+    res.eta0 = first.eta0.copy()
+    res.history = history
+    for key, v in totals.items():
+        setattr(res, key, v)
     z, _ = _per_pose_sq(prep, res.eta[prep.free], base)
     rho, w = loss_rho(z / f ** 2, loss)
     res.cost = 0.5 * f ** 2 * float(np.sum(rho))
