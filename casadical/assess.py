@@ -1,8 +1,12 @@
 """Can a calibration be trusted? Warnings about the result and hints about the data's units.
 
-:func:`quality_warnings` looks at a finished calibration: too few equations
-per parameter, parameters whose change is below their standard error, and
-a validation error far above the calibration error. :func:`unit_hints`
+:func:`quality_warnings` looks at a finished calibration: a fit that cannot
+be right (RMS error above 1 % of the workspace scale, or link geometry moved
+by more than 10 % of it), gross errors, χ²/dof > 2 with σ given (all from
+:func:`casadical.solvers.rows.fit_statistics`), too few equations per
+parameter, parameters whose change is below their standard error (with no
+advice to fix them: not significant is not a reason to fix), and a
+validation error far above the calibration error. :func:`unit_hints`
 looks at the data before solving: positions in metres or inches, joint
 angles in radians. Both return plain sentences; the command line prints
 them on lines starting ``warning:`` and keeps them in ``summary.csv``.
@@ -40,7 +44,7 @@ def quality_warnings(res, model: RobotModel, std_errors: np.ndarray | None = Non
         validation sets; "calibration RMS" and "validation mean" are their
         statistics.
     """
-    out: list[str] = []
+    out: list[str] = list(res.extra.get("fit_warnings", [])) if res.success else []
     red = getattr(res, "redundancy", float("nan"))
     if math.isfinite(red) and red < MIN_REDUNDANCY:
         out.append(f"redundancy {red:.2f} < {MIN_REDUNDANCY:g} equations per free parameter: the estimates "

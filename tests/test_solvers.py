@@ -166,7 +166,7 @@ def test_diverging_start_reported(method):
     start = true.with_parameters(eta)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        res = calibrate(start, data, method, max_iter=50)
+        res = calibrate(start, data, method, max_iter=50, **({"fallback": False} if method == "two-step" else {}))
     assert not res.success
     assert res.status.startswith(("diverged", "not converged"))
     assert res.message
@@ -239,3 +239,76 @@ def test_solve_prepared_reuse(gmf_clean):
     a = solve_prepared(prep, "two-step")
     b = solve_prepared(prep, "two-step")
     np.testing.assert_array_equal(a.eta, b.eta)
+
+
+@pytest.mark.parametrize("backend", ["gram", "dense"])
+def test_two_step_with_a_fixed_parameter_converges_like_varpro(backend):
+    """The README's example (PUMA, tool.tz fixed, max_iter 50): the undamped step overshoots at iteration 5
+    (without the fallback: iteration limit, nothing written); the damped Golub–Pereyra continuation converges,
+    to varpro's optimum within 0.05 standard errors."""
+    m = cc.load_model(cc.problems.problems_dir() / "puma560" / "model.txt")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        d = cc.load_measurements(cc.problems.problems_dir() / "puma560" / "calibration.csv", m)
+        plain = calibrate(m, d, "two-step", fixed=["tool.tz"], max_iter=50, backend=backend, fallback=False)
+        res = calibrate(m, d, "two-step", fixed=["tool.tz"], max_iter=50, backend=backend)
+        ref = calibrate(m, d, "varpro", fixed=["tool.tz"], max_iter=200, gtol=1e-10)
+    assert not plain.success and plain.status.startswith("not converged")
+    assert res.success and res.method == "two-step" and res.extra["fallback"]["iteration"] == 5
+    assert "raised the cost" in res.message and res.iterations <= 50
+    assert res.cost == pytest.approx(ref.cost, rel=1e-4)
+    se = np.array([ref.std_errors[n] for n in m.names if n != "tool.tz"])
+    diff = (m.eta_to_file_units(res.eta) - m.eta_to_file_units(ref.eta))[[n != "tool.tz" for n in m.names]]
+    assert np.max(np.abs(diff) / se) < 0.05
+
+
+def test_thesis_runs_never_fall_back():
+    """The fallback changes nothing where the thesis's method works: PUMA and GMF, the same iterations."""
+    m = cc.load_model(cc.problems.problems_dir() / "puma560" / "model.txt")
+    g = cc.gmf_theoretical(M=30, seed=0, noise_mm=0.2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        d = cc.load_measurements(cc.problems.problems_dir() / "puma560" / "calibration.csv", m)
+        for model, data in ((m, d), (g.model, g.data)):
+            a = calibrate(model, data, "two-step")
+            b = calibrate(model, data, "two-step", fallback=False)
+            assert a.success and "fallback" not in a.extra
+            assert a.iterations == b.iterations and a.cost == pytest.approx(b.cost, rel=1e-12)
+
+
+def _icub_problem():
+    """iCub right arm (its URDF rounds π to 3.1416: consecutive axes 7e-6 rad from parallel), full
+    identification, a truth ±1 mm / ±0.2° from nominal, 200 poses, N(0, 0.017 mm) noise."""
+    import sysconfig
+    from pathlib import Path
+
+    from casadical.urdf import import_urdf
+    urdf = None
+    for base in {sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]}:
+        p = Path(base) / "cmeel.prefix/share/example-robot-data/robots/icub_description/robots/icub_reduced.urdf"
+        urdf = p if p.exists() else urdf
+    if urdf is None:
+        pytest.skip("example-robot-data (test extra) not installed")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        m = import_urdf(urdf, "chest", "r_hand", (30.0, 20.0, 10.0), "full", "position").model
+    rng = np.random.default_rng(1)
+    eta = m.eta_nominal.copy()
+    for i, p in enumerate(m.parameters):
+        eta[i] += rng.uniform(-1, 1) if p.unit == "mm" else np.radians(rng.uniform(-0.2, 0.2))
+    return m, simulate_measurements(m, 200, seed=2, noise_mm=0.017, noise="gaussian", eta=eta), eta
+
+
+@pytest.mark.parametrize("method", ["two-step", "varpro"])
+def test_nearly_unidentifiable_icub_converges(method):
+    """Both hit the iteration limit before (two-step crawling at 0.0228 mm RMS); now they converge, to a cost
+    no higher than the truth's (the least-squares optimum is below it) and equal to each other's."""
+    m, data, eta_true = _icub_problem()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = calibrate(m, data, method)
+        prep = prepare(m, data, Options())
+    assert res.success, res.message
+    assert "nearly unidentifiable" in res.message or "fallback" in res.extra
+    assert res.cost <= prep.cost(eta_true[prep.free]) * 1.0001
+    assert np.sqrt(2 * res.cost / (3 * data.M)) < 0.0162  # mm per coordinate: the noise floor (0.017·√(569/600))

@@ -21,6 +21,7 @@ from casadical.identifiability import NULL_RTOL, identifiability_report
 from casadical.model import parse_model
 from casadical.solvers import METHODS, Options, calibrate, prepare
 from casadical.solvers.common import RANK_RTOL, _kinematics
+from casadical.synthetic import simulate_measurements as simulate
 
 REPO = Path(__file__).resolve().parents[1]
 PUMA = REPO / "problems" / "puma560"
@@ -326,3 +327,95 @@ def test_robust_loss_report_counts_from_the_user_start(puma, method):
     se = np.array([res.std_errors[n] for n in model.names])
     ws = quality_warnings(res, model, se)
     assert not any("27 of 27" in w for w in ws)
+
+
+def _bogus_cases(puma):
+    """Data a PUMA calibration cannot be right on (issue 23 A.3)."""
+    model, cal, _ = puma
+    g = cc.gmf_theoretical(M=30, seed=0, noise_mm=0.2)
+    rng = np.random.default_rng(0)
+    z = np.column_stack([cal.p[:, :2], np.full(cal.M, 1e-320)])
+    return {"gmf-data": Measurements(g.data.q, g.data.p),
+            "unrelated-q": Measurements(rng.uniform(-150, 150, cal.q.shape), cal.p),
+            "misaligned": Measurements(cal.q, np.roll(cal.p, 1, axis=0)),
+            "zero-xyz": Measurements(cal.q, np.zeros_like(cal.p)),
+            "z-1e-320": Measurements(cal.q, z)}
+
+
+@pytest.mark.parametrize("method", ["two-step", "varpro", "ipopt", "scipy-lm"])
+@pytest.mark.parametrize("case", ["gmf-data", "unrelated-q", "misaligned", "zero-xyz", "z-1e-320"])
+def test_fit_that_cannot_be_right_warns(puma, method, case):
+    """Converged or not, a fit of another robot's (or broken) data is never a silent success."""
+    model = puma[0]
+    data = _bogus_cases(puma)[case]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = calibrate(model, data, method, use_orientation=False)
+    ws = quality_warnings(res, model)
+    assert not res.success or any("may not belong to this model" in w for w in ws), (res.status, ws)
+    if res.success:
+        assert any("may not belong to this model" in w for w in res.warnings)
+
+
+@pytest.mark.parametrize("method", ["two-step", "varpro", "ipopt", "scipy-lm"])
+def test_legitimate_fits_do_not_warn(puma, method):
+    """Thesis PUMA, GMF (0.2 mm noise) and a noisy synthetic PUMA: no fit-plausibility, gross-error or χ² warning."""
+    model, cal, _ = puma
+    g = cc.gmf_theoretical(M=30, seed=0, noise_mm=0.2)
+    syn = simulate(model, 50, seed=3, noise_mm=0.2, noise="gaussian")
+    for m, d in ((model, cal), (g.model, g.data), (model, syn)):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = calibrate(m, d, method, use_orientation=False)
+        if res.success:
+            assert res.extra["fit_warnings"] == [], res.extra["fit_warnings"]
+
+
+def test_gross_error_names_the_pose_and_the_flag(puma, tmp_path, capsys):
+    """One PUMA pose with q2 = 150°: the linear fit warns, names pose 6 and --loss huber --reject-outliers;
+    the robust refit recovers the clean fit and does not warn."""
+    model, cal, _ = puma
+    df = pd.read_csv(PUMA / "calibration.csv")
+    df.loc[5, "q2"] = 150.0
+    path = tmp_path / "gross.csv"
+    df.to_csv(path, index=False)
+    out = tmp_path / "o"
+    main(["calibrate", str(PUMA / "model.txt"), str(path), "--out", str(out), "--allow-failure"])
+    err = capsys.readouterr().err
+    line = next(x for x in err.splitlines() if x.startswith("warning: pose(s) "))
+    assert "pose(s) 6:" in line and "--loss huber --reject-outliers" in line
+    assert "may not belong" in pd.read_csv(out / "summary.csv").loc[0, "warnings"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        d = cc.load_measurements(path, model)
+        rob = calibrate(model, d, "two-step", loss="huber", reject_outliers=True)
+    assert rob.success and rob.extra["rejected_poses"] == [6]
+    assert np.sqrt(2 * rob.cost / (d.M - 1)) < 0.5 and not any("far beyond the rest" in w for w in rob.warnings)
+
+
+def test_chi2_per_dof_warning_with_sigma_given(puma):
+    """σ given 3× too small: χ²/dof ≈ 9 > 2 warns; the right σ does not."""
+    model, cal, _ = puma
+    syn = simulate(model, 60, seed=5, noise_mm=0.1, noise="gaussian")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        small = calibrate(model, syn, "two-step", sigma_pos=0.033)
+        right = calibrate(model, syn, "two-step", sigma_pos=0.1)
+    assert any(w.startswith("χ²/dof") for w in small.extra["fit_warnings"])
+    assert not any(w.startswith("χ²/dof") for w in right.extra["fit_warnings"])
+
+
+def test_fleet_summary_carries_the_plausibility_warning(puma, tmp_path):
+    """calibrate-many: the robot whose data is another robot's gets the warning in fleet_summary.csv."""
+    from casadical import fleet as F
+    model, cal, _ = puma
+    bad = _bogus_cases(puma)["unrelated-q"]
+    df = pd.DataFrame(bad.q, columns=[f"q{i + 1}" for i in range(6)])
+    df[["x", "y", "z"]] = bad.p
+    df.to_csv(tmp_path / "bad.csv", index=False)
+    (tmp_path / "fleet.csv").write_text(f"robot_id,model,calibration\ngood,{PUMA / 'model.txt'},"
+                                        f"{PUMA / 'calibration.csv'}\nbad,{PUMA / 'model.txt'},{tmp_path / 'bad.csv'}\n")
+    table = F.run_fleet(tmp_path / "fleet.csv", tmp_path / "o", jobs=1, progress=False)
+    rows = pd.read_csv(tmp_path / "o" / "fleet_summary.csv").set_index("robot_id")
+    assert "may not belong" in str(rows.loc["bad", "warnings"])
+    assert "may not belong" not in str(rows.loc["good", "warnings"])

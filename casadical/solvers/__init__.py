@@ -86,6 +86,8 @@ def solve_prepared(prep: Prepared, method: str = "two-step", opts: Options | Non
         else:
             res = irls(prep, lambda p: _solve_one(p, method, opts, **method_options), loss, f_scale)
         res.extra.update(fit_statistics(prep, res))
+        if res.success:  # fits that cannot be right, gross errors, σ too small (rows.fit_statistics)
+            res.warnings.extend(w for w in res.extra.get("fit_warnings", []) if w not in res.warnings)
     return res
 
 

@@ -22,7 +22,8 @@ __all__ = ["Options", "Prepared", "prepare", "random_configurations", "model_uni
            "length_scale", "rank_at", "underdetermined_result", "check_options", "residual_floor",
            "step_scales", "optimality", "optimality_gram", "stop_test", "verify_optimality", "min_norm_lstsq", "finish", "result_uncertainty",
            "is_diverged", "nielsen_update",
-           "RANK_RTOL", "separable_pieces", "project_out"]
+           "RANK_RTOL", "separable_pieces", "project_out", "NEAR_RTOL", "CHI2_TOL", "CHI2_ITERS",
+           "min_relative_sv", "StatisticalStop"]
 
 #: relative singular-value tolerance (of the column-normalised J) for rank decisions: the same as
 #: ``casadical identifiability`` (one definition, :func:`casadical.identifiability.numerical_rank`)
@@ -31,6 +32,54 @@ RANK_RTOL = NULL_RTOL
 DENSE_POSES = 20_000
 #: at most this many poses (a fixed random subset) are used for rank decisions
 RANK_POSES = 2000
+#: a direction is *nearly unidentifiable* where the column-normalised J has a relative singular value below
+#: this (full rank, but σ-amplification > 10⁵): the iCub URDF's π rounded to 3.1416 gives 1e-7, the PUMA 2e-3
+NEAR_RTOL = 1e-5
+#: statistical convergence: accepted steps that lower χ² (cost in units of σ̂²/2, σ̂² = 2·cost/dof) by less
+#: than this, CHI2_ITERS times in a row, no longer change the fit (10³ more iterations to gain one unit)
+CHI2_TOL = 1e-3
+CHI2_ITERS = 3
+#: ... while the decrease the Gauss–Newton model still predicts is below this many χ² units (0.1 standard error)
+CHI2_REMAINING = 1e-2
+
+
+def min_relative_sv(JtJ: np.ndarray) -> float:
+    """Smallest singular value of the column-normalised J relative to its largest, from JᵀJ."""
+    d = np.sqrt(np.maximum(np.diag(JtJ), 1e-300))
+    ev = np.linalg.eigvalsh(JtJ / np.outer(d, d))
+    return float(np.sqrt(max(ev[0], 0.0) / ev[-1])) if ev.size and ev[-1] > 0 else 0.0
+
+
+class StatisticalStop:
+    """Stops an LM iteration that only crawls along nearly unidentifiable directions.
+
+    After each accepted step with cost decrease ``dc``: when χ² fell by less
+    than :data:`CHI2_TOL` for :data:`CHI2_ITERS` steps in a row and the
+    column-normalised J has a relative singular value below
+    :data:`NEAR_RTOL` (or ``always``), and the decrease the Gauss–Newton
+    model still predicts, opt²·dof χ² units (``opt`` the first-order
+    optimality), is below :data:`CHI2_REMAINING`, the fit no longer changes
+    and the remaining motion is along directions the data does not determine.
+    """
+
+    def __init__(self, dof: int, always: bool = False):
+        self.dof, self.always, self.count = max(int(dof), 1), always, 0
+
+    def __call__(self, dc: float, cost: float, JtJ_fn, opt: float) -> tuple[str, str] | None:
+        dchi2 = dc * self.dof / max(cost, 1e-300)
+        self.count = self.count + 1 if 0 <= dchi2 <= CHI2_TOL else 0
+        # and the Gauss–Newton model's remaining decrease (opt²·cost, in χ² units opt²·dof) is insignificant:
+        # never at a point that is not nearly stationary
+        if self.count < CHI2_ITERS or not opt * opt * self.dof <= CHI2_REMAINING:
+            return None
+        rel = min_relative_sv(JtJ_fn())
+        if not (self.always or rel < NEAR_RTOL):
+            return None
+        why = (f"nearly unidentifiable direction(s): relative singular value {rel:.1e} < {NEAR_RTOL:g}"
+               if rel < NEAR_RTOL else "after the damped fallback")
+        return Status.CONVERGED_COST, (f"the fit no longer changes: χ² fell by less than {CHI2_TOL:g} per "
+                                       f"iteration for {CHI2_ITERS} iterations and the predicted further "
+                                       f"decrease is {opt * opt * self.dof:.1e} < {CHI2_REMAINING:g} ({why})")
 
 
 @dataclass
@@ -308,7 +357,8 @@ def prepare(model: RobotModel, meas: Measurements, opts: Options, use_orientatio
     # rank decisions need only a few hundred poses: use a fixed subsample for large M
     idx = (np.arange(len(Q)) if len(Q) <= RANK_POSES
            else np.sort(np.random.default_rng(0).choice(len(Q), RANK_POSES, replace=False)))
-    extra = {"orientation_params": orient, "rank_index": idx, "length_scale": length_scale(meas.p)}
+    extra = {"orientation_params": orient, "rank_index": idx, "length_scale": length_scale(meas.p),
+             "pose_labels": meas.pose}
     singular_start = False
     if free_model.n_params:
         eta_r = _plausible(free_model, free_model.eta_nominal, extra["length_scale"])

@@ -413,6 +413,89 @@ def fit_statistics(prep, res) -> dict:
     given = rows.sigma_given or rows.sp is not None
     flags, info = flag_outliers(ep, er, rows.sp if given else None, rows.sr if given else None)
     out.update(outliers=flags, n_outliers=int(flags.sum()), outlier_sigma=info)
+    out.update(plausibility(prep, res, kin, ep))
+    out["fit_warnings"] = _residual_warnings(prep, res, ep, flags, info, out) + out["fit_warnings"]
+    return out
+
+
+#: a pose whose ‖e‖/σ̂ exceeds this many times the outlier threshold is a gross error (χ²₃ ≈ 65: p ≈ 1e-13)
+GROSS_FACTOR = 2.0
+#: χ²/dof above this with σ given: σ is too small for these residuals
+CHI2_DOF_WARN = 2.0
+
+
+def _residual_warnings(prep, res, ep: np.ndarray, flags: np.ndarray, info: dict, stats: dict) -> list[str]:
+    """Gross errors under the linear loss, and χ²/dof > 2 with σ given."""
+    from .robust import OUTLIER_THRESHOLD
+
+    out = []
+    robust = res.extra.get("robust") or res.options.get("loss", "linear") != "linear"
+    ratio = np.linalg.norm(ep, axis=1) / max(info.get("sigma_pos_mm", np.nan), 1e-300)
+    gross = np.flatnonzero(ratio > GROSS_FACTOR * OUTLIER_THRESHOLD)
+    if gross.size and not robust and gross.size < prep.M / 2:
+        labels = prep.extra.get("pose_labels")
+        names = [str(labels[i]) if labels is not None and len(labels) == prep.M else str(i + 1) for i in gross]
+        shown = ", ".join(names[:10]) + (f" and {len(names) - 10} more" if len(names) > 10 else "")
+        out.append(f"pose(s) {shown}: residual up to {float(ratio[gross].max()):.3g} σ̂ (σ̂ = "
+                   f"{info['sigma_pos_mm']:.3g} mm), far beyond the rest (> {GROSS_FACTOR * OUTLIER_THRESHOLD:.3g} σ̂): "
+                   "a gross error (a wrong joint value, a mis-seated target) pulls the whole least-squares fit; "
+                   "refit with --loss huber --reject-outliers (API: loss='huber', reject_outliers=True)")
+    c = stats.get("chi2_per_dof", float("nan"))
+    if np.isfinite(c) and c > CHI2_DOF_WARN:
+        out.append(f"χ²/dof = {c:.3g} > {CHI2_DOF_WARN:g} with σ given: the residuals are larger than σ says "
+                   "(σ too small, or an effect the model lacks); outlier flags and standard errors that use σ "
+                   "are then too many and too small")
+    return out
+
+
+#: a calibrated robot leaves an RMS position error below this fraction of the workspace scale (0.05 % for
+#: the thesis PUMA, 0.01 % for the GMF): more means the data cannot be this robot's
+FIT_RMS_FRACTION = 0.01
+#: a calibration corrects link geometry by millimetres: a translation (after the first joint) changed by more
+#: than this fraction of the workspace scale is a different robot, not a correction (PUMA: 3.7 mm of 640)
+LINK_CHANGE_FRACTION = 0.1
+
+
+def plausibility(prep, res, kin, ep: np.ndarray) -> dict:
+    """The fit's scale checks: can the data belong to this model?
+
+    The workspace scale S is the larger of the data's RMS distance from the
+    origin and the nominal model's at the same joint values (all-zero or
+    collapsed positions cannot make it small). Returns ``cal_rms_mm``,
+    ``nominal_rms_mm``, ``scale_mm``, ``max_link_change`` (name, mm) and
+    ``fit_warnings`` (sentences) when the calibrated RMS error exceeds
+    :data:`FIT_RMS_FRACTION`·S or a translation after the first joint
+    moved by more than :data:`LINK_CHANGE_FRACTION`·S.
+    """
+    from .common import length_scale
+
+    model = prep.model
+    idx = prep.extra.get("rank_index")
+    idx = np.arange(prep.M) if idx is None else idx[idx < prep.M]
+    with np.errstate(all="ignore"):
+        nom = _positions(kin, prep.eta0_full, np.ascontiguousarray(prep.Q[idx]))
+    P = prep.P[idx]
+    S = max(length_scale(P), length_scale(nom))
+    nominal_rms = float(np.sqrt(np.mean(np.sum((P - nom) ** 2, axis=1))))
+    rms = float(np.sqrt(np.mean(np.sum(ep ** 2, axis=1))))
+    first_joint = next((i for i, e in enumerate(model.elements) if e.is_active), len(model.elements))
+    link = {id(e) for e in model.elements[first_joint + 1:] if e.kind == "T"}
+    change = np.abs(res.eta - res.eta0)
+    cand = [(change[k], e.name) for k, e in enumerate(model.parameters) if id(e) in link]
+    worst = max(cand) if cand else (0.0, "")
+    out = {"cal_rms_mm": rms, "nominal_rms_mm": nominal_rms, "scale_mm": S,
+           "max_link_change": (worst[1], float(worst[0])), "fit_warnings": []}
+    why = ("the data may not belong to this model (another robot's data, joint values that do not match the "
+           "positions, shifted rows, wrong units or a collapsed measurement)")
+    if not rms <= FIT_RMS_FRACTION * S:
+        out["fit_warnings"].append(
+            f"calibration RMS error {rms:.3g} mm is {100 * rms / S:.2g} % of the workspace scale {S:.3g} mm "
+            f"(nominal model: {nominal_rms:.3g} mm); a calibrated robot leaves < {100 * FIT_RMS_FRACTION:g} %: {why}")
+    if worst[0] > LINK_CHANGE_FRACTION * S:
+        out["fit_warnings"].append(
+            f"the fit moved {worst[1]} by {worst[0]:.3g} mm, {100 * worst[0] / S:.2g} % of the workspace scale "
+            f"{S:.3g} mm; a calibration corrects link geometry by far less (< {100 * LINK_CHANGE_FRACTION:g} %): "
+            f"{why}")
     return out
 
 

@@ -55,7 +55,8 @@ _BACKEND = _choice("auto", "dense", "gram")
 
 #: method → option → converter from text (raises ValueError with what it expects)
 METHOD_OPTIONS: dict[str, dict[str, Callable[[str], Any]]] = {
-    "two-step": {"backend": _BACKEND, "chunk": int, "workers": _int_or_none, "warm_start": _int_or_none},
+    "two-step": {"backend": _BACKEND, "chunk": int, "workers": _int_or_none, "warm_start": _int_or_none,
+                 "fallback": _bool},
     "standard": {"scaling": _choice("none", "thesis", "column-norm", "optimal"),
                  "linear_solver": _choice("qr", "normal"), "precision": _choice("float64", "float32"),
                  "use_orientation": _bool},

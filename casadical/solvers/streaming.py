@@ -553,7 +553,7 @@ def _setup(prep: Prepared, chunk: int, workers: int | None, golub_pereyra: bool 
 
 
 def two_step_gram(prep: Prepared, opts: Options, chunk: int = 4096, workers: int | None = None,
-                  warm_start: int | None = 20000):
+                  warm_start: int | None = 20000, fallback: bool = True):
     """The two-step method (sec. 4) from chunked Gram matrices.
 
     Each iteration: t from G_RR t = g_Ry (eq. 4.3), then the Gauss–Newton
@@ -571,7 +571,12 @@ def two_step_gram(prep: Prepared, opts: Options, chunk: int = 4096, workers: int
         If M exceeds 5× this, first iterate on a fixed random subsample of
         this many poses (seed 0), then continue on all poses: the result is
         the full-data optimum, reached with fewer full passes.
+    fallback : bool
+        Hand over to damped Golub–Pereyra steps when a step raises the cost
+        or progress stalls (:mod:`.two_step`).
     """
+    from .two_step import ProgressWatch, continue_with_varpro
+
     t0 = time.perf_counter()
     r = prep.eta0[layout(prep)["rot"]]
     history: list[dict] = []
@@ -579,7 +584,8 @@ def two_step_gram(prep: Prepared, opts: Options, chunk: int = 4096, workers: int
     M = prep.M
     if warm_start and M > 5 * warm_start:
         r = _warm_start(prep, warm_start, lambda sub: two_step_gram(sub, opts, chunk=chunk, workers=1,
-                                                                   warm_start=None), history, extra)
+                                                                   warm_start=None, fallback=fallback),
+                        history, extra)
     passes, evaluate, counts, fused = _setup(prep, chunk, workers)
     extra["fused"] = fused
     status, message = Status.MAX_ITER, f"iteration limit {opts.max_iter} reached"
@@ -587,6 +593,7 @@ def two_step_gram(prep: Prepared, opts: Options, chunk: int = 4096, workers: int
     t = np.full(len(layout(prep)["trans"]), np.nan)
     cost = float("nan")
     floor = residual_floor(prep)  # per problem, not per iteration
+    watch, handover = ProgressWatch(fallback), None
     try:
         JtJ, Jtr, cost, t, dr = evaluate(r)
         cost0 = cost
@@ -607,8 +614,11 @@ def two_step_gram(prep: Prepared, opts: Options, chunk: int = 4096, workers: int
                 status, message = Status.NONFINITE, f"non-finite step at iteration {it}"
                 break
             JtJ_n, Jtr_n, cost_n, t_n, dr_n = evaluate(r_new)
-            history.append({"iteration": it, "cost": cost_n, "step_norm": step, "phase": "full"})
             bad = is_diverged(cost_n, cost0, t_n, opts)
+            handover = watch.rise(cost, cost_n) if not bad else None
+            if handover:  # refuse the step: continue from r
+                break
+            history.append({"iteration": it, "cost": cost_n, "step_norm": step, "phase": "full"})
             if bad:
                 status, message = bad, f"diverged at iteration {it} (cost {cost_n:.3g} from {cost0:.3g})"
                 break
@@ -621,11 +631,19 @@ def two_step_gram(prep: Prepared, opts: Options, chunk: int = 4096, workers: int
             if stop:  # the shared tests after the step (as the dense backend)
                 status, message = stop
                 break
+            handover = watch.stall(dc)
+            if handover:
+                break
     except np.linalg.LinAlgError as exc:
         status, message = Status.FAILED, f"Gram matrix not positive definite: {exc}"
     finally:
         passes.close()
     eta = split_join(prep, r, t)
+    if handover and np.all(np.isfinite(eta)):
+        res = continue_with_varpro(prep, opts, eta, it, history, t0, counts["passes"] // 2, counts["passes"] // 2,
+                                   handover, dense=False)
+        res.extra.update(extra)
+        return res
     _keep_last(prep, counts, r, eta)
     ok = np.all(np.isfinite(eta))
     return finish(prep, "two-step", eta, status, message, it, history, time.perf_counter() - t0,
@@ -634,20 +652,22 @@ def two_step_gram(prep: Prepared, opts: Options, chunk: int = 4096, workers: int
 
 
 def varpro_gram(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", chunk: int = 4096,
-                workers: int | None = None, lam0: float = 1e-3, warm_start: int | None = 20000):
+                workers: int | None = None, lam0: float = 1e-3, warm_start: int | None = 20000,
+                statistical: bool = False):
     """Variable projection with Levenberg–Marquardt damping from chunked Gram matrices.
 
     JᵀJ of the Golub–Pereyra Jacobian is J_pᵀJ_p + Gᵀ G_RR⁻¹ G with
     G = Σ(∂Rᵢ/∂r)ᵀeᵢ (the cross terms vanish since P⊥R_B = 0), and Jᵀρ = −J_pᵀρ.
-    ``warm_start`` as in :func:`two_step_gram`.
+    ``warm_start`` as in :func:`two_step_gram`; ``statistical`` as in :func:`.varpro.solve_varpro`.
     """
+    from .common import StatisticalStop
     t0 = time.perf_counter()
     r = prep.eta0[layout(prep)["rot"]]
     history: list[dict] = []
     extra: dict = {}
     if warm_start and prep.M > 5 * warm_start:
-        r = _warm_start(prep, warm_start, lambda sub: varpro_gram(sub, opts, jacobian, chunk, 1, lam0, None),
-                        history, extra)
+        r = _warm_start(prep, warm_start, lambda sub: varpro_gram(sub, opts, jacobian, chunk, 1, lam0, None,
+                                                                  statistical), history, extra)
         lam0 = 1e-6  # near the optimum: start almost undamped
     passes, evaluate, counts, fused = _setup(prep, chunk, workers, golub_pereyra=(jacobian == "golub-pereyra"))
     extra["fused"] = fused
@@ -663,6 +683,7 @@ def varpro_gram(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", 
         dscale = np.zeros(r.size)
         diag = np.diag_indices(r.size)
         lam, nu = lam0, 2.0
+        stat = StatisticalStop(3 * prep.M - layout(prep)["n_params"], always=statistical)
         opt = optimality_gram(JtJ, Jtr, _gn_step(JtJ, Jtr, dr_gn), 2.0 * cost)
         for it in range(1, opts.max_iter + 1):
             if opt <= opts.gtol:
@@ -700,7 +721,7 @@ def varpro_gram(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", 
             JtJ, Jtr, cost, t, dr_gn = new
             history.append({"iteration": it, "cost": cost, "step_norm": step, "lambda": lam})
             opt = optimality_gram(JtJ, Jtr, _gn_step(JtJ, Jtr, dr_gn), 2.0 * cost)
-            stop = stop_test(prep, opts, it, step, dc, cost, opt, floor=floor)
+            stop = stop_test(prep, opts, it, step, dc, cost, opt, floor=floor) or stat(dc, cost, lambda: JtJ, opt)
             if stop:
                 status, message = stop
                 break

@@ -20,8 +20,8 @@ import casadi as ca
 import numpy as np
 
 from ..result import Status
-from .common import (Options, Prepared, finish, is_diverged, nielsen_update, optimality, project_out,
-                     separable_pieces, stop_test)
+from .common import (Options, Prepared, StatisticalStop, finish, is_diverged, nielsen_update, optimality,
+                     project_out, separable_pieces, stop_test)
 from .rows import gram_fallback_note, separable, stacked_drc
 
 __all__ = ["solve_varpro", "golub_pereyra_jacobian", "kaufman_jacobian"]
@@ -78,7 +78,7 @@ def golub_pereyra_jacobian(kin, r, Q, y, sp=None, prep=None):
 
 def solve_varpro(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", damping: str = "lm",
                  lam0: float = 1e-3, backend: str = "auto", chunk: int = 4096, workers: int | None = None,
-                 warm_start: int | None = 20000):
+                 warm_start: int | None = 20000, statistical: bool = False):
     """Variable projection on a prepared problem.
 
     Parameters
@@ -92,6 +92,10 @@ def solve_varpro(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra",
     backend : {'auto', 'dense', 'gram'}
         ``gram``: chunked Gram matrices in compiled kernels (LM damping only);
         ``auto`` (the default) is ``gram`` with LM damping, ``dense`` without.
+    statistical : bool
+        Stop when χ² no longer changes (:class:`.common.StatisticalStop`)
+        even where no direction is nearly unidentifiable (the two-step
+        fallback); by default only where one is.
     """
     if jacobian not in ("golub-pereyra", "kaufman"):
         raise ValueError(f"jacobian must be 'golub-pereyra' or 'kaufman', got {jacobian!r}")
@@ -104,7 +108,7 @@ def solve_varpro(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra",
     if want_gram and gram_fallback_note(prep) is None:
         from .streaming import varpro_gram
         return varpro_gram(prep, opts, jacobian=jacobian, chunk=chunk, workers=workers, lam0=lam0,
-                           warm_start=warm_start)
+                           warm_start=warm_start, statistical=statistical)
     fm, kin, Q, y = prep.free_model, prep.kin, prep.Q, prep.y
     t0 = time.perf_counter()
     r, _ = fm.split(prep.eta0)
@@ -120,6 +124,7 @@ def solve_varpro(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra",
     status, message = Status.MAX_ITER, f"iteration limit {opts.max_iter} reached"
     it = 0
     opt = optimality(J, sp["rho"])  # LM steps are damped: the optimality needs its own factorisation
+    stat = StatisticalStop(sp["rho"].size - fm.n_params, always=statistical)
     for it in range(1, opts.max_iter + 1):
         if opt <= opts.gtol:
             status, message = Status.CONVERGED_GRAD, f"first-order optimality ‖P_J ρ‖/‖ρ‖ = {opt:.2e} ≤ {opts.gtol:g}"
@@ -168,7 +173,8 @@ def solve_varpro(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra",
         J, _ = jfun(kin, r, Q, y, sp)
         njev += 1
         opt = optimality(J, sp["rho"])
-        stop = stop_test(prep, opts, it, step, dc, cost, opt)
+        stop = stop_test(prep, opts, it, step, dc, cost, opt) or (stat(dc, cost, lambda: J.T @ J, opt)
+                                                                  if damping == "lm" else None)
         if stop:
             status, message = stop
             break
