@@ -48,10 +48,15 @@ if TYPE_CHECKING:  # pragma: no cover
 
 __all__ = ["NULL_RTOL", "numerical_rank", "dependent_parameters", "observability_indices", "Direction", "unidentifiable_directions",
            "StructuralRank", "structural_rank", "random_near_nominal", "IdentifiabilityReport",
-           "identifiability_report", "OBSERVABILITY_INDEX_INFO"]
+           "identifiability_report", "OBSERVABILITY_INDEX_INFO", "NEAR_RTOL", "nearly_unidentifiable",
+           "near_message"]
 
 #: relative tolerance σ/σmax (column-normalised J) below which a direction is unidentifiable
 NULL_RTOL = 1e-8
+#: ... and between NULL_RTOL and this, *nearly* unidentifiable: J has full rank, but measurement noise is
+#: amplified more than 10⁵× along it (the iCub URDF's π rounded to 3.1416 gives 1e-7; the thesis PUMA's
+#: weakest direction is 2e-3, the GMF's 4e-2)
+NEAR_RTOL = 1e-5
 #: above this many poses :func:`identifiability_report` works from JᵀJ (chunked), never from J itself
 GRAM_POSES = 20_000
 #: poses (a fixed random subset) deciding the structural rank above GRAM_POSES
@@ -173,7 +178,7 @@ def _pivot_columns(A: np.ndarray, k: int) -> np.ndarray:
 
 
 def unidentifiable_directions(J: np.ndarray, names: Sequence[str], rtol: float = NULL_RTOL,
-                              max_terms: int = 4, min_weight: float = 0.05) -> list[Direction]:
+                              max_terms: int = 4, min_weight: float = 0.05, above: float = -1.0) -> list[Direction]:
     """Null-space directions of J, named in parameter terms.
 
     Parameters
@@ -189,6 +194,9 @@ def unidentifiable_directions(J: np.ndarray, names: Sequence[str], rtol: float =
     min_weight : float
         Parameters whose scaled component is below this fraction of the
         leading one are not named.
+    above : float
+        Only singular values above ``above``·σmax (for the nearly
+        unidentifiable band, :func:`nearly_unidentifiable`).
 
     Returns
     -------
@@ -210,7 +218,7 @@ def unidentifiable_directions(J: np.ndarray, names: Sequence[str], rtol: float =
     sv = np.zeros(N)
     sv[:s.size] = s[:N]
     smax = sv[0] if sv.size else 0.0
-    null = [k for k in range(N - 1, -1, -1) if (sv[k] / smax if smax > 0 else 0.0) <= rtol]
+    null = [k for k in range(N - 1, -1, -1) if above < (sv[k] / smax if smax > 0 else 0.0) <= rtol]
     if not null:
         return []
     rel = np.array([sv[k] / smax if smax > 0 else 0.0 for k in null])
@@ -227,6 +235,30 @@ def unidentifiable_directions(J: np.ndarray, names: Sequence[str], rtol: float =
         vec, terms, text = _describe(V[:, j], d, names, max_terms, min_weight)
         out.append(Direction(float(rel[j]), vec, V[:, j].copy(), terms, text))
     return out
+
+
+def nearly_unidentifiable(J: np.ndarray, names: Sequence[str], rtol: float = NEAR_RTOL,
+                          null_rtol: float = NULL_RTOL) -> list[Direction]:
+    """Directions whose relative singular value (column-normalised J) lies in (``null_rtol``, ``rtol``].
+
+    J has full rank, so nothing is fixed automatically, but the data hardly
+    determines these combinations: their estimates follow the noise
+    (standard errors ≥ 10⁵ × those of the best determined one) and solvers
+    crawl along them.
+    """
+    return unidentifiable_directions(J, names, rtol=rtol, above=null_rtol)
+
+
+def near_message(dirs: Sequence[Direction], rtol: float = NEAR_RTOL) -> str:
+    """One sentence naming nearly unidentifiable directions, their parameters and the remedy."""
+    shown = "; ".join(f"{d.text} (σ/σmax = {d.sigma_rel:.1e})" for d in dirs[:6])
+    more = f" and {len(dirs) - 6} more" if len(dirs) > 6 else ""
+    leads = ",".join(dict.fromkeys(d.terms[0][0] for d in dirs))
+    return (f"{len(dirs)} nearly unidentifiable direction(s) (relative singular value of the column-normalised J "
+            f"below {rtol:g}: full rank, but the data hardly determines them and their estimates follow the "
+            f"noise): {shown}{more}. Remedy: fix one parameter of each at its nominal value, e.g. --fixed {leads} "
+            "(almost parallel or aligned axes, e.g. a URDF's rounded π, make such pairs; priors on the "
+            "parameters are the other remedy, once available), or measure poses that excite them")
 
 
 def random_near_nominal(model: RobotModel, eta: np.ndarray | None = None, seed: int = 0,
@@ -408,6 +440,7 @@ class IdentifiabilityReport:
     sv_Jp: np.ndarray
     indices: dict[str, dict[str, float]]
     structural: StructuralRank
+    near: list = field(default_factory=list)
 
     def table(self):
         """Long table: one row per singular value and index, with units."""
@@ -437,6 +470,10 @@ class IdentifiabilityReport:
         for k, d in enumerate(st.directions_structural, start=1):
             rows.append({"matrix": "J_scaled", "quantity": f"structural_null_direction_{k}", "value": d.sigma_rel,
                          "unit": "1 (sigma/sigma_max)", "definition": d.text + " (internal units rad, mm)"})
+        for k, d in enumerate(self.near, start=1):
+            rows.append({"matrix": "J_scaled", "quantity": f"near_direction_{k}", "value": d.sigma_rel,
+                         "unit": "1 (sigma/sigma_max)", "definition": f"nearly unidentifiable (sigma/sigma_max in "
+                         f"({NULL_RTOL:g}, {NEAR_RTOL:g}]): {d.text} (internal units rad, mm)"})
         return pd.DataFrame(rows, columns=["matrix", "quantity", "value", "unit", "definition"])
 
 
@@ -486,7 +523,11 @@ def identifiability_report(kin: "Kinematics", model: RobotModel, Q: np.ndarray, 
     if svP.size:
         ind["Jp"] = observability_indices(svP, M)
     st = structural_rank(kin, model, Qr, eta, n_samples=n_samples, seed=seed, rtol=rtol)
-    return IdentifiabilityReport(M, list(model.names), eta, svJ, svS, svP, ind, st)
+    near: list = []
+    if st.rank_at_eta == N and svS.size and svS[-1] <= NEAR_RTOL * svS[0]:
+        _, Jr = kin.jacobian_batch(eta, Qr)  # Qr: all poses, or the fixed subset above GRAM_POSES
+        near = nearly_unidentifiable(Jr, model.names, null_rtol=rtol)
+    return IdentifiabilityReport(M, list(model.names), eta, svJ, svS, svP, ind, st, near)
 
 
 def _singular_values_gram(kin: "Kinematics", model: RobotModel, eta: np.ndarray, Q: np.ndarray):

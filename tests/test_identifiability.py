@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -144,3 +146,84 @@ def test_pivot_columns_match_scipy_qr():
     # an orthonormal null basis with a dominant entry per direction, as unidentifiable_directions sees
     V = np.linalg.qr(rng.normal(size=(27, 2)) + 5 * np.eye(27, 2))[0]
     np.testing.assert_array_equal(_pivot_columns(V.T, 2), scipy.linalg.qr(V.T, pivoting=True)[2][:2])
+
+
+# ------------------------------------------------ nearly unidentifiable directions (issue 23 B, the iCub arm)
+
+def _icub(tmp_path):
+    """The iCub right arm imported from example-robot-data (π rounded to 3.1416 in its URDF), a truth ±1 mm /
+    ±0.2° from nominal, 200 calibration poses with N(0, 0.017 mm) noise and 500 exact validation poses."""
+    import sysconfig
+    import warnings
+    from pathlib import Path
+
+    import casadical as cc
+    from casadical.data import write_measurements
+    from casadical.synthetic import simulate_measurements
+    urdf = None
+    for base in {sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]}:
+        p = Path(base) / "cmeel.prefix/share/example-robot-data/robots/icub_description/robots/icub_reduced.urdf"
+        urdf = p if p.exists() else urdf
+    if urdf is None:
+        pytest.skip("example-robot-data (test extra) not installed")
+    model_path = tmp_path / "icub.txt"
+    assert cli_main(["-q", "import-urdf", str(urdf), "--base", "chest", "--tip", "r_hand", "--identify", "full",
+                     "--tool", "30,20,10", "--out", str(model_path)]) == 0
+    m = cc.load_model(model_path)
+    rng = np.random.default_rng(1)
+    eta = m.eta_nominal.copy()
+    for i, p in enumerate(m.parameters):
+        eta[i] += rng.uniform(-1, 1) if p.unit == "mm" else np.radians(rng.uniform(-0.2, 0.2))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        cal = simulate_measurements(m, 200, seed=2, noise_mm=0.017, noise="gaussian", eta=eta)
+        val = simulate_measurements(m, 500, seed=7, eta=eta)
+    write_measurements(cal, tmp_path / "cal.csv")
+    return m, model_path, cal, val, eta
+
+
+def test_icub_nearly_unidentifiable_named_by_identifiability(tmp_path, capsys):
+    """'full rank 31' is true but misleading: four directions at 1e-7..1e-6 are named, with the remedy."""
+    m, model_path, cal, _, _ = _icub(tmp_path)
+    capsys.readouterr()
+    assert cli_main(["identifiability", str(model_path), str(tmp_path / "cal.csv"),
+                     "--out", str(tmp_path / "id.csv")]) == 0
+    out = capsys.readouterr().out
+    line = next(x for x in out.splitlines() if x.startswith("warning: "))
+    assert "4 nearly unidentifiable direction(s)" in line and "--fixed " in line and "j6.rx" in line
+    table = pd.read_csv(tmp_path / "id.csv")
+    near = table[table["quantity"].str.startswith("near_direction_")]
+    assert len(near) == 4 and (near["value"] < 1e-5).all() and (near["value"] > 1e-8).all()
+    # the thesis PUMA: its weakest direction is 2e-3, no warning
+    capsys.readouterr()
+    puma = Path(__file__).resolve().parents[1] / "problems" / "puma560"
+    assert cli_main(["identifiability", str(puma / "model.txt"), str(puma / "calibration.csv")]) == 0
+    assert "nearly unidentifiable" not in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("method", ["two-step", "varpro"])
+def test_icub_fit_report_names_them_and_the_advice_holds(tmp_path, method):
+    """The fit warns with the parameters and --fixed; following the advice converges in a few iterations,
+    leaves no nearly unidentifiable direction and predicts fresh poses as well (within 2 %)."""
+    import re
+    import warnings
+
+    from casadical.solvers import calibrate
+    from casadical.solvers.common import _kinematics
+    m, _, cal, val, _ = _icub(tmp_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = calibrate(m, cal, method)
+    assert res.success and len(res.extra["near_directions"]) == 4
+    text = next(w for w in res.warnings if "nearly unidentifiable" in w)
+    fixed = re.search(r"--fixed (\S+)", text).group(1).split(",")
+    assert len(fixed) == 4 and set(fixed) <= set(m.names)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res2 = calibrate(m, cal, method, fixed=fixed)
+    assert res2.success and res2.iterations <= 6 and res2.extra["near_directions"] == []
+    kin = _kinematics(m)
+
+    def err(r):
+        return float(np.sqrt(np.mean(np.sum((val.p - kin.positions(r.eta, val.q_internal(m))) ** 2, axis=1))))
+    assert err(res2) < 1.02 * err(res) and err(res) < 0.01  # mm, against the truth

@@ -64,6 +64,9 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
     print(f"\nrank of the column-normalised J (tolerance {rtol:g}·σmax): {st.rank_at_eta} of {st.n_params}; "
           f"at {len(st.ranks_random)} random points near these values: {st.ranks_random}")
     print(st.verdict)
+    if rep.near:
+        from ..identifiability import near_message
+        print(f"warning: {near_message(rep.near)}")
     if st.directions_at_eta:
         print("\nunidentifiable directions at these values (δη in rad and mm leaving every position unchanged):")
         for d in st.directions_at_eta:

@@ -12,7 +12,7 @@ import numpy as np
 
 from ..conditioning import calibration_matrices, condition_numbers
 from ..data import Measurements
-from ..identifiability import NULL_RTOL, structural_rank
+from ..identifiability import NEAR_RTOL, NULL_RTOL, structural_rank
 from ..kinematics import Kinematics
 from ..model import RobotModel
 from ..result import CalibrationResult, Status
@@ -32,9 +32,6 @@ RANK_RTOL = NULL_RTOL
 DENSE_POSES = 20_000
 #: at most this many poses (a fixed random subset) are used for rank decisions
 RANK_POSES = 2000
-#: a direction is *nearly unidentifiable* where the column-normalised J has a relative singular value below
-#: this (full rank, but σ-amplification > 10⁵): the iCub URDF's π rounded to 3.1416 gives 1e-7, the PUMA 2e-3
-NEAR_RTOL = 1e-5
 #: statistical convergence: accepted steps that lower χ² (cost in units of σ̂²/2, σ̂² = 2·cost/dof) by less
 #: than this, CHI2_ITERS times in a row, no longer change the fit (10³ more iterations to gain one unit)
 CHI2_TOL = 1e-3

@@ -414,8 +414,34 @@ def fit_statistics(prep, res) -> dict:
     flags, info = flag_outliers(ep, er, rows.sp if given else None, rows.sr if given else None)
     out.update(outliers=flags, n_outliers=int(flags.sum()), outlier_sigma=info)
     out.update(plausibility(prep, res, kin, ep))
+    near = _near_directions(prep, res)
+    out["near_directions"] = [d.text for d in near]
+    if near:
+        from ..identifiability import near_message
+        out["fit_warnings"].append(near_message(near))
     out["fit_warnings"] = _residual_warnings(prep, res, ep, flags, info, out) + out["fit_warnings"]
     return out
+
+
+def _near_directions(prep, res) -> list:
+    """Nearly unidentifiable directions of the free parameters' position J at the solution (≤ 2000 poses)."""
+    from ..identifiability import NEAR_RTOL, NULL_RTOL, nearly_unidentifiable
+
+    if prep.free_model.n_params < 2:
+        return []
+    idx = prep.extra.get("rank_index")
+    Q = prep.Q if idx is None else prep.Q[idx[idx < prep.M]]
+    try:
+        _, J = prep.kin.jacobian_batch(res.eta[prep.free][: prep.free_model.n_params], Q)
+    except Exception:  # noqa: BLE001 - a diagnosis, never a reason to lose the fit
+        return []
+    d = np.linalg.norm(J, axis=0)
+    if not np.all(d > 0):
+        return []
+    s = np.linalg.svd(J / d, compute_uv=False)
+    if s.size == 0 or s[-1] > NEAR_RTOL * s[0]:  # the common case: one SVD of the small J, no naming
+        return []
+    return nearly_unidentifiable(J, prep.free_model.names, NEAR_RTOL, NULL_RTOL)
 
 
 #: a pose whose ‖e‖/σ̂ exceeds this many times the outlier threshold is a gross error (χ²₃ ≈ 65: p ≈ 1e-13)
