@@ -100,7 +100,8 @@ def test_diverging_start_writes_nothing(tmp_path, capsys):
     eta[true.trans_index] += rng.choice([-1, 1], true.n_trans) * 5000.0
     cc.write_model(true.with_parameters(eta), tmp_path / "start.txt")
     out = tmp_path / "o"
-    rc = main(["calibrate", str(tmp_path / "start.txt"), str(tmp_path / "d.csv"), "--max-iter", "50", "--out", str(out)])
+    rc = main(["calibrate", str(tmp_path / "start.txt"), str(tmp_path / "d.csv"), "--max-iter", "50", "--out", str(out),
+               "--method", "two-step:fallback=false"])
     assert rc == 3
     err = capsys.readouterr().err
     assert "did not converge" in err and "nothing written" in err

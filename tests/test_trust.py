@@ -419,3 +419,71 @@ def test_fleet_summary_carries_the_plausibility_warning(puma, tmp_path):
     rows = pd.read_csv(tmp_path / "o" / "fleet_summary.csv").set_index("robot_id")
     assert "may not belong" in str(rows.loc["bad", "warnings"])
     assert "may not belong" not in str(rows.loc["good", "warnings"])
+
+
+def test_truncated_mean_constant():
+    """The truncated-RMS consistency factor is F_χ²₅(q)/F_χ²₃(q), q = χ²₃(0.999)."""
+    stats = pytest.importorskip("scipy.stats")
+    from casadical.solvers.robust import OUTLIER_THRESHOLD, TRUNCATED_MEAN
+    q = OUTLIER_THRESHOLD ** 2
+    assert TRUNCATED_MEAN == pytest.approx(stats.chi2.cdf(q, 5) / stats.chi2.cdf(q, 3), rel=1e-12)
+
+
+def test_outlier_false_alarms_on_clean_gaussian_data():
+    """Least-squares residuals of clean Gaussian data, e = (I − H)ε with the PUMA's J at 24, 30 and 100 random
+    poses, pooled over 1.2·10⁵ poses: the studentized flags raise 0.1 % false alarms (≤ 0.15 %), σ known or
+    not; the raw 1.4826·MAD of e raised 0.42 % at 24 poses."""
+    from casadical.solvers.robust import OUTLIER_THRESHOLD, flag_outliers, pose_leverage
+    from casadical.solvers.rows import mad_sigma
+    from casadical.synthetic import random_joint_angles
+    model = cc.load_model(PUMA / "model.txt")
+    kin = _kinematics(model)
+    rng = np.random.default_rng(0)
+    n = flagged = known = raw = 0
+    raw24 = n24 = 0
+    for M in (24, 30, 100):
+        _, J = kin.jacobian_batch(model.eta_nominal, np.radians(random_joint_angles(model, M, rng)))
+        U, s, _ = np.linalg.svd(J, full_matrices=False)
+        U = U[:, s > 1e-9 * s[0]]
+        H = pose_leverage(J, M)
+        for _ in range(40_000 // M + 1):
+            eps = rng.standard_normal(3 * M) * 0.05
+            e = (eps - U @ (U.T @ eps)).reshape(M, 3)
+            flagged += int(flag_outliers(e, leverage=H)[0].sum())
+            known += int(flag_outliers(e, sp=np.full((M, 3), 0.05), leverage=H)[0].sum())
+            r = int((np.linalg.norm(e, axis=1) / mad_sigma(e) > OUTLIER_THRESHOLD).sum())
+            raw += r
+            if M == 24:
+                raw24, n24 = raw24 + r, n24 + M
+            n += M
+    assert n >= 100_000
+    assert 0.0005 < flagged / n <= 0.0015 and 0.0005 < known / n <= 0.0015
+    assert raw24 / n24 > 0.003  # the old estimate, for the record
+
+
+def test_outlier_flags_of_real_fits_on_clean_data():
+    """End to end (fit_statistics, leverages of the fitted J): 150 two-step fits of 30 clean Gaussian PUMA poses."""
+    model = cc.load_model(PUMA / "model.txt")
+    n = flagged = 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for seed in range(150):
+            d = simulate(model, 30, seed=100 + seed, noise_mm=0.05, noise="gaussian")
+            res = calibrate(model, d, "two-step")
+            assert res.success
+            n, flagged = n + d.M, flagged + int(res.extra["n_outliers"])
+    assert flagged <= 0.0035 * n  # 8 of 4500 (4.5 expected at 0.1 %); the raw 1.4826·MAD flagged 17
+
+
+def test_wild_start_two_step_never_a_silent_success():
+    """From a start 120°/5 m off, the damped fallback may settle in a false minimum: then it warns."""
+    true = cc.load_model(REPO / "problems" / "gmf_sr110" / "nominal.txt")
+    data = simulate(true, 30, seed=3)
+    rng = np.random.default_rng(3)
+    eta = true.eta_nominal.copy()
+    eta[true.rot_index] += rng.choice([-1, 1], true.n_rot) * np.radians(120)
+    eta[true.trans_index] += rng.choice([-1, 1], true.n_trans) * 5000.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = calibrate(true.with_parameters(eta), data, "two-step", max_iter=50)
+    assert not res.success or res.cost < 1e-10 or any("false minimum" in w for w in res.warnings)

@@ -53,14 +53,15 @@ class StatisticalStop:
     After each accepted step with cost decrease ``dc``: when χ² fell by less
     than :data:`CHI2_TOL` for :data:`CHI2_ITERS` steps in a row and the
     column-normalised J has a relative singular value below
-    :data:`NEAR_RTOL` (or ``always``), and the decrease the Gauss–Newton
-    model still predicts, opt²·dof χ² units (``opt`` the first-order
-    optimality), is below :data:`CHI2_REMAINING`, the fit no longer changes
+    :data:`NEAR_RTOL` (or ``always`` and the first-order optimality ``opt``
+    is within ``otol``, as for the other step and cost tests), and the
+    decrease the Gauss–Newton model still predicts, opt²·dof χ² units, is
+    below :data:`CHI2_REMAINING`, the fit no longer changes
     and the remaining motion is along directions the data does not determine.
     """
 
-    def __init__(self, dof: int, always: bool = False):
-        self.dof, self.always, self.count = max(int(dof), 1), always, 0
+    def __init__(self, dof: int, always: bool = False, otol: float = 1e-4):
+        self.dof, self.always, self.otol, self.count = max(int(dof), 1), always, otol, 0
 
     def __call__(self, dc: float, cost: float, JtJ_fn, opt: float) -> tuple[str, str] | None:
         dchi2 = dc * self.dof / max(cost, 1e-300)
@@ -70,7 +71,8 @@ class StatisticalStop:
         if self.count < CHI2_ITERS or not opt * opt * self.dof <= CHI2_REMAINING:
             return None
         rel = min_relative_sv(JtJ_fn())
-        if not (self.always or rel < NEAR_RTOL):
+        # without a nearly unidentifiable direction the Gauss–Newton prediction is reliable: opt ≤ otol as well
+        if not (rel < NEAR_RTOL or (self.always and opt <= self.otol)):
             return None
         why = (f"nearly unidentifiable direction(s): relative singular value {rel:.1e} < {NEAR_RTOL:g}"
                if rel < NEAR_RTOL else "after the damped fallback")

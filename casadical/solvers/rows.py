@@ -411,8 +411,11 @@ def fit_statistics(prep, res) -> dict:
     out.update(chi2=float(e @ e), dof=dof,
                chi2_per_dof=float(e @ e) / dof if (rows.sigma_given and dof > 0) else float("nan"))
     given = rows.sigma_given or rows.sp is not None
-    flags, info = flag_outliers(ep, er, rows.sp if given else None, rows.sr if given else None)
-    out.update(outliers=flags, n_outliers=int(flags.sum()), outlier_sigma=info)
+    lev, factor = _leverage(prep, res, rows, given, e.size, dof)
+    flags, info = flag_outliers(ep, er, rows.sp if given else None, rows.sr if given else None,
+                                leverage=lev, factor=factor)
+    out.update(outliers=flags, n_outliers=int(flags.sum()), outlier_sigma={k: v for k, v in info.items()
+                                                                          if k != "ratio"})
     out.update(plausibility(prep, res, kin, ep))
     near = _near_directions(prep, res)
     out["near_directions"] = [d.text for d in near]
@@ -421,6 +424,36 @@ def fit_statistics(prep, res) -> dict:
         out["fit_warnings"].append(near_message(near))
     out["fit_warnings"] = _residual_warnings(prep, res, ep, flags, info, out) + out["fit_warnings"]
     return out
+
+
+#: above this many poses the outlier test scales residuals by √(rows/dof) instead of per-pose leverages
+LEVERAGE_POSES = 20_000
+
+
+def _leverage(prep, res, rows: Rows, given: bool, n_rows: int, dof: int):
+    """(H_ii blocks or None, factor) for :func:`.robust.flag_outliers` at the solution.
+
+    The position rows' hat matrix, of the σ- and robust-weighted J the fit
+    used; with orientation rows, or many poses, None and √(rows/dof).
+    """
+    from .robust import pose_leverage
+
+    factor = float(np.sqrt(n_rows / dof)) if dof > 0 else 1.0
+    if rows.Rm is not None or prep.M > LEVERAGE_POSES or prep.free_model.n_params == 0 or dof <= 0:
+        return None, factor
+    try:
+        _, J = prep.kin.jacobian_batch(res.eta[prep.free][: prep.free_model.n_params], prep.Q)
+    except Exception:  # noqa: BLE001 - a diagnosis, never a reason to lose the fit
+        return None, factor
+    J = np.asarray(J, float)
+    if given and rows.sp is not None:
+        J = J / np.broadcast_to(rows.sp, (prep.M, 3)).reshape(-1, 1)
+    w = res.extra.get("robust", {}).get("weights")
+    if w is not None:
+        J = J * np.repeat(np.sqrt(np.asarray(w, float)), 3)[:, None]
+    if not np.all(np.isfinite(J)):
+        return None, factor
+    return pose_leverage(J, prep.M), 1.0
 
 
 def _near_directions(prep, res) -> list:
@@ -456,13 +489,13 @@ def _residual_warnings(prep, res, ep: np.ndarray, flags: np.ndarray, info: dict,
 
     out = []
     robust = res.extra.get("robust") or res.options.get("loss", "linear") != "linear"
-    ratio = np.linalg.norm(ep, axis=1) / max(info.get("sigma_pos_mm", np.nan), 1e-300)
+    ratio = info.get("ratio", np.linalg.norm(ep, axis=1) / max(info.get("sigma_pos_mm", np.nan), 1e-300))
     gross = np.flatnonzero(ratio > GROSS_FACTOR * OUTLIER_THRESHOLD)
     if gross.size and not robust and gross.size < prep.M / 2:
         labels = prep.extra.get("pose_labels")
         names = [str(labels[i]) if labels is not None and len(labels) == prep.M else str(i + 1) for i in gross]
         shown = ", ".join(names[:10]) + (f" and {len(names) - 10} more" if len(names) > 10 else "")
-        out.append(f"pose(s) {shown}: residual up to {float(ratio[gross].max()):.3g} σ̂ (σ̂ = "
+        out.append(f"pose(s) {shown}: studentized residual up to {float(ratio[gross].max()):.3g} σ̂ (σ̂ = "
                    f"{info['sigma_pos_mm']:.3g} mm), far beyond the rest (> {GROSS_FACTOR * OUTLIER_THRESHOLD:.3g} σ̂): "
                    "a gross error (a wrong joint value, a mis-seated target) pulls the whole least-squares fit; "
                    "refit with --loss huber --reject-outliers (API: loss='huber', reject_outliers=True)")
@@ -512,7 +545,8 @@ def plausibility(prep, res, kin, ep: np.ndarray) -> dict:
     out = {"cal_rms_mm": rms, "nominal_rms_mm": nominal_rms, "scale_mm": S,
            "max_link_change": (worst[1], float(worst[0])), "fit_warnings": []}
     why = ("the data may not belong to this model (another robot's data, joint values that do not match the "
-           "positions, shifted rows, wrong units or a collapsed measurement)")
+           "positions, shifted rows, wrong units or a collapsed measurement), or the fit found a false minimum "
+           "from a poor start")
     if not rms <= FIT_RMS_FRACTION * S:
         out["fit_warnings"].append(
             f"calibration RMS error {rms:.3g} mm is {100 * rms / S:.2g} % of the workspace scale {S:.3g} mm "

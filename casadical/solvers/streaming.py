@@ -683,7 +683,7 @@ def varpro_gram(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", 
         dscale = np.zeros(r.size)
         diag = np.diag_indices(r.size)
         lam, nu = lam0, 2.0
-        stat = StatisticalStop(3 * prep.M - layout(prep)["n_params"], always=statistical)
+        stat = StatisticalStop(3 * prep.M - layout(prep)["n_params"], always=statistical, otol=opts.otol)
         opt = optimality_gram(JtJ, Jtr, _gn_step(JtJ, Jtr, dr_gn), 2.0 * cost)
         for it in range(1, opts.max_iter + 1):
             if opt <= opts.gtol:

@@ -124,7 +124,7 @@ def solve_varpro(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra",
     status, message = Status.MAX_ITER, f"iteration limit {opts.max_iter} reached"
     it = 0
     opt = optimality(J, sp["rho"])  # LM steps are damped: the optimality needs its own factorisation
-    stat = StatisticalStop(sp["rho"].size - fm.n_params, always=statistical)
+    stat = StatisticalStop(sp["rho"].size - fm.n_params, always=statistical, otol=opts.otol)
     for it in range(1, opts.max_iter + 1):
         if opt <= opts.gtol:
             status, message = Status.CONVERGED_GRAD, f"first-order optimality ‖P_J ρ‖/‖ρ‖ = {opt:.2e} ≤ {opts.gtol:g}"
