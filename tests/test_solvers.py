@@ -312,3 +312,24 @@ def test_nearly_unidentifiable_icub_converges(method):
     assert "nearly unidentifiable" in res.message or "fallback" in res.extra
     assert res.cost <= prep.cost(eta_true[prep.free]) * 1.0001
     assert np.sqrt(2 * res.cost / (3 * data.M)) < 0.0162  # mm per coordinate: the noise floor (0.017·√(569/600))
+
+
+def test_tool_point_just_off_the_last_axis_two_step_converges():
+    """PUMA truth with the tool point 1e-3 mm off j6's axis (2000 poses, σ 0.05 mm): the thesis's two-step
+    crawls to its iteration limit (30 000 poses: the same); with the fallback it converges to varpro's cost."""
+    m = cc.load_model(cc.problems.problems_dir() / "puma560" / "model.txt")
+    eta = m.eta_nominal.copy()
+    rng = np.random.default_rng(4)
+    for i, p in enumerate(m.parameters):
+        eta[i] += rng.uniform(-0.5, 0.5) if p.unit == "mm" else np.radians(rng.uniform(-0.05, 0.05))
+    eta[m.names.index("tool.tx")], eta[m.names.index("tool.ty")] = 1e-3, 0.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        d = simulate_measurements(m, 2000, seed=5, noise_mm=0.05, noise="gaussian", eta=eta)
+        plain = calibrate(m, d, "two-step", fallback=False)
+        res = calibrate(m, d, "two-step")
+        ref = calibrate(m, d, "varpro")
+    assert not plain.success and plain.iterations == 100
+    assert res.success and ref.success and res.iterations < 40
+    assert res.cost == pytest.approx(ref.cost, rel=1e-7)
+    assert res.extra["near_directions"] and all("j6." in t for t in res.extra["near_directions"])
