@@ -333,3 +333,19 @@ def test_tool_point_just_off_the_last_axis_two_step_converges():
     assert res.success and ref.success and res.iterations < 40
     assert res.cost == pytest.approx(ref.cost, rel=1e-7)
     assert res.extra["near_directions"] and all("j6." in t for t in res.extra["near_directions"])
+
+
+def test_fallback_rescues_two_step_on_small_clean_puma_sets():
+    """30 clean Gaussian PUMA poses (nominal truth, tool on j6's axis), 20 seeds: the thesis's two-step alone
+    hits its iteration limit on some; with the fallback every one converges to varpro's cost."""
+    m = cc.load_model(cc.problems.problems_dir() / "puma560" / "model.txt")
+    plain_fail = 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for seed in range(100, 120):
+            d = simulate_measurements(m, 30, seed=seed, noise_mm=0.05, noise="gaussian")
+            plain_fail += not calibrate(m, d, "two-step", fallback=False).success
+            res, ref = calibrate(m, d, "two-step"), calibrate(m, d, "varpro")
+            assert res.success and ref.success
+            assert res.cost == pytest.approx(ref.cost, rel=1e-6)
+    assert plain_fail >= 2  # seeds 100, 103 (over seeds 100..249: 22 of 150 alone, 1 with the fallback, varpro 2)

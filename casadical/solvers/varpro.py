@@ -76,6 +76,13 @@ def golub_pereyra_jacobian(kin, r, Q, y, sp=None, prep=None):
     return JK - second, sp
 
 
+def _check_choices(jacobian: str, backend: str) -> None:
+    if jacobian not in ("golub-pereyra", "kaufman"):
+        raise ValueError(f"jacobian must be 'golub-pereyra' or 'kaufman', got {jacobian!r}")
+    if backend not in ("auto", "dense", "gram"):
+        raise ValueError(f"backend must be 'auto', 'dense' or 'gram', got {backend!r}")
+
+
 def solve_varpro(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", damping: str = "lm",
                  lam0: float = 1e-3, backend: str = "auto", chunk: int = 4096, workers: int | None = None,
                  warm_start: int | None = 20000, statistical: bool = False):
@@ -93,14 +100,9 @@ def solve_varpro(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra",
         ``gram``: chunked Gram matrices in compiled kernels (LM damping only);
         ``auto`` (the default) is ``gram`` with LM damping, ``dense`` without.
     statistical : bool
-        Stop when χ² no longer changes (:class:`.common.StatisticalStop`)
-        even where no direction is nearly unidentifiable (the two-step
-        fallback); by default only where one is.
+        :class:`.common.StatisticalStop` also without a nearly unidentifiable direction (two-step's fallback).
     """
-    if jacobian not in ("golub-pereyra", "kaufman"):
-        raise ValueError(f"jacobian must be 'golub-pereyra' or 'kaufman', got {jacobian!r}")
-    if backend not in ("auto", "dense", "gram"):
-        raise ValueError(f"backend must be 'auto', 'dense' or 'gram', got {backend!r}")
+    _check_choices(jacobian, backend)
     want_gram = damping == "lm" and backend in ("gram", "auto")
     # orientation rows and per-axis σ need the dense path (auto chooses it; an explicit gram request gets a note);
     # one σ per pose and robust weights run on the Gram kernels (streaming_weighted)
