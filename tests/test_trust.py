@@ -488,3 +488,14 @@ def test_wild_start_two_step_never_a_silent_success():
         warnings.simplefilter("ignore")
         res = calibrate(true.with_parameters(eta), data, "two-step", max_iter=50)
     assert not res.success or res.cost < 1e-10 or any("false minimum" in w for w in res.warnings)
+
+
+def test_ipopt_solver_cache_keys_on_the_joint_values(puma):
+    """Same positions, other joint values: the cached Ipopt solver must not be reused (it was, so a later fit
+    of the real data came out 497 mm off)."""
+    model, cal, _ = puma
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        calibrate(model, _bogus_cases(puma)["unrelated-q"], "ipopt", use_orientation=False)
+        res = calibrate(model, cal, "ipopt", use_orientation=False)
+    assert res.success and np.sqrt(2 * res.cost / cal.M) < 0.32

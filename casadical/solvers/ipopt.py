@@ -31,7 +31,9 @@ def build_ipopt(prep: Prepared, opts: Options, hessian: str = "exact", print_lev
     """
     if expand is None:
         expand = prep.M <= 5000
-    key = (prep.kin, prep.M, hashable(prep.y), hessian, opts.max_iter, opts.xtol, print_level, expand,
+    # the joint values are built into the solver as well as the positions: both in the key (two data sets that
+    # share positions but not joint values must not share a solver)
+    key = (prep.kin, prep.M, hashable(prep.y), hashable(prep.Q), hessian, opts.max_iter, opts.xtol, print_level, expand,
            _rows_key(prep), prep.rows is not None and prep.rows.robust is not None)
     hit = _SOLVERS.get(key)
     if hit is not None:
