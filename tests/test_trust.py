@@ -21,6 +21,7 @@ from casadical.identifiability import NULL_RTOL, identifiability_report
 from casadical.model import parse_model
 from casadical.solvers import METHODS, Options, calibrate, prepare
 from casadical.solvers.common import RANK_RTOL, _kinematics
+from casadical.synthetic import simulate_measurements as simulate
 
 REPO = Path(__file__).resolve().parents[1]
 PUMA = REPO / "problems" / "puma560"
@@ -289,3 +290,212 @@ def test_irls_with_ipopt_reuses_one_solver_and_converges():
     assert res.success, res.message
     assert len(ipopt._SOLVERS) == 2 and res.extra["robust"]["rounds"] > 2  # linear fit + rounds: weights are p
     assert abs(res.cost / ref.cost - 1) < 1e-8
+
+
+# ------------------------------------------------------------------ issue 23 B: fits that succeed or fail wrongly
+
+def test_not_significant_advice_never_says_fix(puma):
+    """Fixing the 9 not-significant PUMA parameters makes validation worse (0.670 → 1.321 mm): the warning
+    states the fact and never advises fixing them."""
+    model, cal, val = puma
+    res = calibrate(model, cal, "two-step")
+    se = np.array([res.std_errors[n] for n in model.names])
+    change = model.eta_to_file_units(res.eta) - model.eta_to_file_units(res.eta0)
+    bad = [n for i, n in enumerate(model.names) if abs(change[i]) < se[i]]
+    ws = quality_warnings(res, model, se)
+    text = next(w for w in ws if "not significant" in w)
+    assert "consider fixing" not in text and "no reason to fix" in text
+    kin = _kinematics(model)
+
+    def val_mean(r):
+        return float(np.mean(np.linalg.norm(val.p - kin.positions(r.eta, val.q_internal(model)), axis=1)))
+    fixed = calibrate(model, cal, "two-step", fixed=bad)
+    assert len(bad) == 9 and val_mean(fixed) > 1.5 * val_mean(res)  # the numbers the warning quotes
+    assert val_mean(res) == pytest.approx(0.67, abs=0.01) and val_mean(fixed) == pytest.approx(1.32, abs=0.01)
+
+
+@pytest.mark.parametrize("method", ["two-step", "varpro"])
+def test_robust_loss_report_counts_from_the_user_start(puma, method):
+    """Under IRLS the result's start is the user's model (changes ≠ 0) and iterations count every round."""
+    model, cal, _ = puma
+    res = calibrate(model, cal, method, loss="huber")
+    assert res.success
+    assert np.allclose(res.eta0, model.eta_nominal)
+    assert np.max(np.abs(res.eta - res.eta0)) > 1.0  # mm: the PUMA's calibration moves j1.ty by 3.7 mm
+    lin = calibrate(model, cal, method)
+    assert res.iterations >= lin.iterations and len(res.history) >= res.iterations
+    se = np.array([res.std_errors[n] for n in model.names])
+    ws = quality_warnings(res, model, se)
+    assert not any("27 of 27" in w for w in ws)
+
+
+def _bogus_cases(puma):
+    """Data a PUMA calibration cannot be right on (issue 23 A.3)."""
+    model, cal, _ = puma
+    g = cc.gmf_theoretical(M=30, seed=0, noise_mm=0.2)
+    rng = np.random.default_rng(0)
+    z = np.column_stack([cal.p[:, :2], np.full(cal.M, 1e-320)])
+    return {"gmf-data": Measurements(g.data.q, g.data.p),
+            "unrelated-q": Measurements(rng.uniform(-150, 150, cal.q.shape), cal.p),
+            "misaligned": Measurements(cal.q, np.roll(cal.p, 1, axis=0)),
+            "zero-xyz": Measurements(cal.q, np.zeros_like(cal.p)),
+            "z-1e-320": Measurements(cal.q, z)}
+
+
+@pytest.mark.parametrize("method", ["two-step", "varpro", "ipopt", "scipy-lm"])
+@pytest.mark.parametrize("case", ["gmf-data", "unrelated-q", "misaligned", "zero-xyz", "z-1e-320"])
+def test_fit_that_cannot_be_right_warns(puma, method, case):
+    """Converged or not, a fit of another robot's (or broken) data is never a silent success."""
+    model = puma[0]
+    data = _bogus_cases(puma)[case]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = calibrate(model, data, method, use_orientation=False)
+    ws = quality_warnings(res, model)
+    assert not res.success or any("may not belong to this model" in w for w in ws), (res.status, ws)
+    if res.success:
+        assert any("may not belong to this model" in w for w in res.warnings)
+
+
+@pytest.mark.parametrize("method", ["two-step", "varpro", "ipopt", "scipy-lm"])
+def test_legitimate_fits_do_not_warn(puma, method):
+    """Thesis PUMA, GMF (0.2 mm noise) and a noisy synthetic PUMA: no fit-plausibility, gross-error or χ² warning."""
+    model, cal, _ = puma
+    g = cc.gmf_theoretical(M=30, seed=0, noise_mm=0.2)
+    syn = simulate(model, 50, seed=3, noise_mm=0.2, noise="gaussian")
+    for m, d in ((model, cal), (g.model, g.data), (model, syn)):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = calibrate(m, d, method, use_orientation=False)
+        if res.success:
+            assert res.extra["fit_warnings"] == [], res.extra["fit_warnings"]
+
+
+def test_gross_error_names_the_pose_and_the_flag(puma, tmp_path, capsys):
+    """One PUMA pose with q2 = 150°: the linear fit warns, names pose 6 and --loss huber --reject-outliers;
+    the robust refit recovers the clean fit and does not warn."""
+    model, cal, _ = puma
+    df = pd.read_csv(PUMA / "calibration.csv")
+    df.loc[5, "q2"] = 150.0
+    path = tmp_path / "gross.csv"
+    df.to_csv(path, index=False)
+    out = tmp_path / "o"
+    main(["calibrate", str(PUMA / "model.txt"), str(path), "--out", str(out), "--allow-failure"])
+    err = capsys.readouterr().err
+    line = next(x for x in err.splitlines() if x.startswith("warning: pose(s) "))
+    assert "pose(s) 6:" in line and "--loss huber --reject-outliers" in line
+    assert "may not belong" in pd.read_csv(out / "summary.csv").loc[0, "warnings"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        d = cc.load_measurements(path, model)
+        rob = calibrate(model, d, "two-step", loss="huber", reject_outliers=True)
+    assert rob.success and rob.extra["rejected_poses"] == [6]
+    assert np.sqrt(2 * rob.cost / (d.M - 1)) < 0.5 and not any("far beyond the rest" in w for w in rob.warnings)
+
+
+def test_chi2_per_dof_warning_with_sigma_given(puma):
+    """σ given 3× too small: χ²/dof ≈ 9 > 2 warns; the right σ does not."""
+    model, cal, _ = puma
+    syn = simulate(model, 60, seed=5, noise_mm=0.1, noise="gaussian")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        small = calibrate(model, syn, "two-step", sigma_pos=0.033)
+        right = calibrate(model, syn, "two-step", sigma_pos=0.1)
+    assert any(w.startswith("χ²/dof") for w in small.extra["fit_warnings"])
+    assert not any(w.startswith("χ²/dof") for w in right.extra["fit_warnings"])
+
+
+def test_fleet_summary_carries_the_plausibility_warning(puma, tmp_path):
+    """calibrate-many: the robot whose data is another robot's gets the warning in fleet_summary.csv."""
+    from casadical import fleet as F
+    model, cal, _ = puma
+    bad = _bogus_cases(puma)["zero-xyz"]
+    df = pd.DataFrame(bad.q, columns=[f"q{i + 1}" for i in range(6)])
+    df[["x", "y", "z"]] = bad.p
+    df.to_csv(tmp_path / "bad.csv", index=False)
+    (tmp_path / "fleet.csv").write_text(f"robot_id,model,calibration\ngood,{PUMA / 'model.txt'},"
+                                        f"{PUMA / 'calibration.csv'}\nbad,{PUMA / 'model.txt'},{tmp_path / 'bad.csv'}\n")
+    table = F.run_fleet(tmp_path / "fleet.csv", tmp_path / "o", jobs=1, progress=False)
+    rows = pd.read_csv(tmp_path / "o" / "fleet_summary.csv").set_index("robot_id")
+    assert bool(rows.loc["bad", "success"]) and "may not belong" in str(rows.loc["bad", "warnings"])
+    assert "may not belong" not in str(rows.loc["good", "warnings"])
+
+
+def test_truncated_mean_constant():
+    """The truncated-RMS consistency factor is F_χ²₅(q)/F_χ²₃(q), q = χ²₃(0.999)."""
+    stats = pytest.importorskip("scipy.stats")
+    from casadical.solvers.robust import OUTLIER_THRESHOLD, TRUNCATED_MEAN
+    q = OUTLIER_THRESHOLD ** 2
+    assert TRUNCATED_MEAN == pytest.approx(stats.chi2.cdf(q, 5) / stats.chi2.cdf(q, 3), rel=1e-12)
+
+
+def test_outlier_false_alarms_on_clean_gaussian_data():
+    """Least-squares residuals of clean Gaussian data, e = (I − H)ε with the PUMA's J at 24, 30 and 100 random
+    poses, pooled over 1.2·10⁵ poses: the studentized flags raise 0.1 % false alarms (≤ 0.15 %), σ known or
+    not; the raw 1.4826·MAD of e raised 0.42 % at 24 poses."""
+    from casadical.solvers.robust import OUTLIER_THRESHOLD, flag_outliers, pose_leverage
+    from casadical.solvers.rows import mad_sigma
+    from casadical.synthetic import random_joint_angles
+    model = cc.load_model(PUMA / "model.txt")
+    kin = _kinematics(model)
+    rng = np.random.default_rng(0)
+    n = flagged = known = raw = 0
+    raw24 = n24 = 0
+    for M in (24, 30, 100):
+        _, J = kin.jacobian_batch(model.eta_nominal, np.radians(random_joint_angles(model, M, rng)))
+        U, s, _ = np.linalg.svd(J, full_matrices=False)
+        U = U[:, s > 1e-9 * s[0]]
+        H = pose_leverage(J, M)
+        for _ in range(40_000 // M + 1):
+            eps = rng.standard_normal(3 * M) * 0.05
+            e = (eps - U @ (U.T @ eps)).reshape(M, 3)
+            flagged += int(flag_outliers(e, leverage=H)[0].sum())
+            known += int(flag_outliers(e, sp=np.full((M, 3), 0.05), leverage=H)[0].sum())
+            r = int((np.linalg.norm(e, axis=1) / mad_sigma(e) > OUTLIER_THRESHOLD).sum())
+            raw += r
+            if M == 24:
+                raw24, n24 = raw24 + r, n24 + M
+            n += M
+    assert n >= 100_000
+    assert 0.0005 < flagged / n <= 0.0015 and 0.0005 < known / n <= 0.0015
+    assert raw24 / n24 > 0.003  # the old estimate, for the record
+
+
+def test_outlier_flags_of_real_fits_on_clean_data():
+    """End to end (fit_statistics, leverages of the fitted J): 150 two-step fits of 30 clean Gaussian PUMA poses."""
+    model = cc.load_model(PUMA / "model.txt")
+    n = flagged = ok = 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for seed in range(150):
+            d = simulate(model, 30, seed=100 + seed, noise_mm=0.05, noise="gaussian")
+            res = calibrate(model, d, "two-step")
+            ok += res.success  # seed 87 hits the iteration limit (varpro too), 0.00002 % above the optimum
+            n, flagged = n + d.M, flagged + int(res.extra["n_outliers"])
+    assert ok >= 148
+    assert flagged <= 0.0035 * n  # 8 of 4500 (4.5 expected at 0.1 %); the raw 1.4826·MAD flagged 17
+
+
+def test_wild_start_two_step_never_a_silent_success():
+    """From a start 120°/5 m off, the damped fallback may settle in a false minimum: then it warns."""
+    true = cc.load_model(REPO / "problems" / "gmf_sr110" / "nominal.txt")
+    data = simulate(true, 30, seed=3)
+    rng = np.random.default_rng(3)
+    eta = true.eta_nominal.copy()
+    eta[true.rot_index] += rng.choice([-1, 1], true.n_rot) * np.radians(120)
+    eta[true.trans_index] += rng.choice([-1, 1], true.n_trans) * 5000.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = calibrate(true.with_parameters(eta), data, "two-step", max_iter=50)
+    assert not res.success or res.cost < 1e-10 or any("false minimum" in w for w in res.warnings)
+
+
+def test_ipopt_solver_cache_keys_on_the_joint_values(puma):
+    """Same positions, other joint values: the cached Ipopt solver must not be reused (it was, so a later fit
+    of the real data came out 497 mm off)."""
+    model, cal, _ = puma
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        calibrate(model, _bogus_cases(puma)["unrelated-q"], "ipopt", use_orientation=False)
+        res = calibrate(model, cal, "ipopt", use_orientation=False)
+    assert res.success and np.sqrt(2 * res.cost / cal.M) < 0.32
