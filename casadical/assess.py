@@ -111,7 +111,7 @@ def unit_hints(model: RobotModel, meas: Measurements, kin=None) -> list[str]:
     if rev:
         qdeg = meas.q[:, rev]
         limits = getattr(model, "joint_limits", None)
-        if limits:
+        if limits is not None:
             span = np.radians(np.ptp(qdeg, axis=0))
             lim_span = np.array([limits[j][1] - limits[j][0] if limits[j] is not None else np.nan for j in rev])
             small = np.isfinite(lim_span) & (span < 0.05 * lim_span) & (np.ptp(qdeg, axis=0) > 0)

@@ -33,7 +33,7 @@ from typing import Sequence
 import numpy as np
 import pandas as pd
 
-from .model import ModelError, RobotModel, cell_float
+from .model import MAX_ABS_VALUE, ModelError, RobotModel, cell_float
 from .modelbuild import (ChainBuilder, header_options, inverse, matrix_to_rpy, origin_matrix, reduce_identifiable,
                          rot, segment_matrix, segments, trans)
 from .urdf import ImportedModel
@@ -55,13 +55,19 @@ class DHError(ModelError):
 
 @dataclass(frozen=True)
 class DHRow:
-    """One joint: a, d in mm; alpha, theta in rad; type 'revolute' or 'prismatic'."""
+    """One joint: a, d in mm; alpha, theta in rad; type 'revolute' or 'prismatic'.
+
+    ``lower``/``upper`` are the joint limits in file units (deg or mm) from the
+    optional columns of the same names (None where absent or empty).
+    """
 
     a: float
     alpha: float
     d: float
     theta: float
     type: str = "revolute"
+    lower: float | None = None
+    upper: float | None = None
 
 
 # ---------------------------------------------------------------------------
@@ -92,7 +98,35 @@ def _cells(path: str | os.PathLike, columns: Sequence[str], what: str) -> tuple[
 
 
 def _num(cell: str, src: str, ln: int, col: str) -> float:
-    return cell_float(cell, f"{src}:{ln}, column {col}", DHError)
+    v = cell_float(cell, f"{src}:{ln}, column {col}", DHError)
+    # the model parser's plausibility limits: a model beyond them is refused by every other command
+    big = MAX_ABS_VALUE["R" if col.endswith("_deg") else "T"]
+    if abs(v) > big:
+        raise DHError(f"{src}:{ln}, column {col}: {v:g} is not plausible (|value| > {big:g} "
+                      f"{'degrees' if col.endswith('_deg') else 'mm'}); the table holds mm and degrees")
+    return v
+
+
+def _limits(c: dict[str, str], t: str, src: str, ln: int) -> tuple[float | None, float | None]:
+    """Optional ``lower``/``upper`` cells (deg for revolute, mm for prismatic joints; empty: none)."""
+    out = []
+    for col in ("lower", "upper"):
+        cell = c.get(col, "").strip()
+        if not cell:
+            out.append(None)
+            continue
+        v = cell_float(cell, f"{src}:{ln}, column {col}", DHError, finite=False)
+        if v != v:
+            raise DHError(f"{src}:{ln}, column {col}: {cell!r} is not a number")
+        big = MAX_ABS_VALUE["R" if t == "revolute" else "T"]
+        if math.isfinite(v) and abs(v) > big:
+            raise DHError(f"{src}:{ln}, column {col}: {v:g} is not a plausible joint limit (|value| > {big:g} "
+                          f"{'degrees' if t == 'revolute' else 'mm'}); leave the cell empty for no limit")
+        out.append(v)
+    lo, hi = out
+    if lo is not None and hi is not None and not lo < hi:
+        raise DHError(f"{src}:{ln}, columns lower/upper: the lower limit {lo:g} must be below the upper {hi:g}")
+    return lo, hi
 
 
 def read_dh_table(path: str | os.PathLike) -> list[DHRow]:
@@ -106,7 +140,8 @@ def read_dh_table(path: str | os.PathLike) -> list[DHRow]:
         if t not in ("revolute", "prismatic"):
             raise DHError(f"{path}:{ln}, column type: {c['type']!r}: use revolute or prismatic")
         v = {k: _num(c[k], str(path), ln, k) for k in COLUMNS[:4]}
-        rows.append(DHRow(v["a_mm"], math.radians(v["alpha_deg"]), v["d_mm"], math.radians(v["theta_offset_deg"]), t))
+        rows.append(DHRow(v["a_mm"], math.radians(v["alpha_deg"]), v["d_mm"], math.radians(v["theta_offset_deg"]), t,
+                          *_limits(c, t, str(path), ln)))
     return rows
 
 
@@ -137,10 +172,10 @@ def _row_elements(b: ChainBuilder, row: DHRow, i: int, n: int, convention: str, 
     def theta_d():  # Rz(theta) Tz(d), the joint variable after its own offset
         b.rotation(2, row.theta, theta_id, f"{note} theta offset", prio, skip_zero=False)
         if rev:
-            b.joint("R", 2, f"joint {i + 1} ({row.type})")
+            b.joint("R", 2, f"joint {i + 1} ({row.type})", row.lower, row.upper)
         b.translation(2, row.d, d_id, f"{note} d", prio, skip_zero=False)
         if not rev:
-            b.joint("T", 2, f"joint {i + 1} ({row.type})")
+            b.joint("T", 2, f"joint {i + 1} ({row.type})", row.lower, row.upper)
 
     if convention == "standard":
         theta_d()
@@ -160,13 +195,17 @@ def _is_parallel(alpha: float) -> bool:
     return abs(math.sin(alpha)) < 1e-12
 
 
-def dh_model(rows: Sequence[DHRow], convention: str = "standard", tool_mm: Sequence[float] = (0, 0, 0),
+def dh_model(rows: Sequence[DHRow], convention: str = "standard", tool_mm: Sequence = (0, 0, 0),
              identify: str = "dh", measure: str = "position", base: tuple | None = None,
              tool_rpy: Sequence[float] = (0, 0, 0), source: str = "<dh>", seed: int = 0) -> ImportedModel:
     """A B.1 model of a DH chain with base transform and tool point (see the module docstring).
 
-    ``base`` is (xyz mm, rpy rad) start values of the base transform (default identity).
+    ``base`` is (xyz mm, rpy rad) start values of the base transform (default identity);
+    ``tool_mm`` one point or a list of them (several: tool blocks ``tool1``, ``tool2``, …).
     """
+    from .urdf import check_tools
+
+    tools = check_tools(tool_mm)
     if convention not in CONVENTIONS:
         raise ValueError(f"--convention {convention!r}: use standard or modified")
     if identify not in ("dh", "joint-offsets"):
@@ -174,32 +213,42 @@ def dh_model(rows: Sequence[DHRow], convention: str = "standard", tool_mm: Seque
     pose = measure == "pose"
     b = ChainBuilder()
     bxyz, brpy = base if base is not None else (np.zeros(3), np.zeros(3))
+    b.group = "base"
     b.xyz(bxyz, True, "base transform (measurement frame -> DH frame 0)", 0.0)
     b.rpy(brpy, True, "base transform (measurement frame -> DH frame 0)", 0.0)
+    b.group = ""
     n = len(rows)
     for i, r in enumerate(rows):
         par_next = i + 1 < n and _is_parallel(r.alpha) if convention == "standard" else False
         par_prev = i > 0 and _is_parallel(r.alpha) if convention == "modified" else False
         _row_elements(b, r, i, n, convention, identify, par_next, par_prev)
-    b.xyz(tool_mm, True, "tool point in the last DH frame", 1.0)
-    if pose:
-        b.rpy(tool_rpy, True, "tool rotation in the last DH frame", 1.0)
+    for t, tool in enumerate(tools, start=1):
+        b.group = f"tool{t}" if len(tools) > 1 else ""
+        label = f" {t}" if len(tools) > 1 else ""
+        b.xyz(tool, True, f"tool point{label} in the last DH frame", 1.0)
+        if pose:
+            b.rpy(tool_rpy, True, f"tool rotation{label} in the last DH frame", 1.0)
+    b.group = ""
     model, notes, prio = b.build((pose,) * 3 + (True,) * 3, source)
     red = reduce_identifiable(model, prio, pose=pose, seed=seed)
     header = [f"dh: convention={convention} base-block=6 identify={identify} measure={measure}",
               f"imported by casadical import-dh from {Path(source).name}; lengths mm, angles deg",
               f"structural identifiability: {red.rank} of {model.n_params} parameters identified"]
-    return ImportedModel(red.model, notes, red, header)
+    return ImportedModel(red.model, notes, red, header, identify)
 
 
-def import_dh(path: str | os.PathLike, convention: str = "standard", tool_mm: Sequence[float] | None = None,
+def import_dh(path: str | os.PathLike, convention: str = "standard", tool_mm: Sequence | None = None,
               identify: str = "dh", measure: str = "position", frames: str | os.PathLike | None = None,
               seed: int = 0) -> ImportedModel:
-    """:func:`dh_model` of a table file; ``frames`` (from :func:`export_dh`) gives base and tool start values."""
+    """:func:`dh_model` of a table file; ``frames`` (from :func:`export_dh`) gives base and tool start values.
+
+    A ``tool_mm`` given with ``frames`` replaces the frames file's tool point (the one tool point, or with
+    a list the tool points; the frames' tool rotation stays the start of an identified tool rotation).
+    """
     rows = read_dh_table(path)
     fr = read_frames(frames) if frames else {}
     tool = fr.get("tool", (np.zeros(3), np.zeros(3)))
-    tool_xyz = tool[0] if tool_mm is None else np.asarray(tool_mm, float)
+    tool_xyz = tool[0] if tool_mm is None else tool_mm
     return dh_model(rows, convention, tool_xyz, identify, measure, fr.get("base"), tool[1], str(path), seed)
 
 
@@ -285,9 +334,10 @@ def _frames_standard(lines, tip: np.ndarray, names: list[str]) -> list[tuple]:
         else:  # parallel: d = 0, x towards the next axis
             xn = _unit(_perp(pj - o, z))
             frames.append((pj + ((o - pj) @ zj) * zj, xn if xn is not None else x, zj))
-    o, x, z = frames[-1]
-    xn = _unit(_perp(tip - o, z))
-    frames.append((tip.copy(), xn if xn is not None else x, z))
+    # frame n is frame n−1 turned by joint n (a = d = alpha = theta = 0 in the last row): the tool point
+    # stays in the frames file, so import-dh --frames --tool replaces it (folding it into the last row
+    # made a re-import's --tool a second tool)
+    frames.append(frames[-1])
     return frames
 
 
@@ -372,6 +422,10 @@ def export_dh(model: RobotModel, eta: Sequence[float] | None = None, convention:
     _check(model, eta, rows, convention, base, tool, check_poses)
     table = pd.DataFrame([{"a_mm": r.a, "alpha_deg": math.degrees(r.alpha), "d_mm": r.d,
                            "theta_offset_deg": math.degrees(r.theta), "type": r.type} for r in rows])
+    lim = model.joint_limits_file_units
+    if lim is not None:  # import-dh's optional columns; a side without a limit is left empty
+        table["lower"] = [None if not np.isfinite(v) else v for v in lim[:, 0]]
+        table["upper"] = [None if not np.isfinite(v) else v for v in lim[:, 1]]
     fr = []
     for name, T in (("base", base), ("tool", tool)):
         rpy = np.degrees(matrix_to_rpy(T))

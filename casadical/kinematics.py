@@ -136,6 +136,7 @@ class Kinematics:
     """
 
     def __init__(self, model: RobotModel):
+        model.require_single_tool("the kinematics and solvers")
         self.model = model
         n, N, NR, NT = model.n_joints, model.n_params, model.n_rot, model.n_trans
         q = ca.SX.sym("q", n)

@@ -9,6 +9,13 @@ followed by two lines per T matrix::
 
 ``!`` starts a comment (whole line or trailing); case and whitespace are free.
 
+Version 2 (first line ``! casadical model 2``) extends this: ``block NAME``
+lines (``base``, ``j1`` .. ``jn``, ``tool`` or ``tool1``, ``tool2`` ..) name
+the blocks of the chain, and a value line may carry annotations after the
+number: ``limits=LO,HI`` on a joint (deg or mm, ``inf`` for no limit) and
+``sigma=S`` (a prior standard deviation, deg or mm) on an identified element.
+The grammar is in the README, section "Model file".
+
 Internally every rotation is in radians and every length in millimetres.
 """
 
@@ -24,7 +31,8 @@ from typing import Iterable, Sequence
 import numpy as np
 
 __all__ = ["Element", "RobotModel", "ModelError", "parse_model", "load_model", "write_model", "format_model",
-           "MAX_ABS_VALUE", "read_text_file", "echo", "cell_float"]
+           "MAX_ABS_VALUE", "read_text_file", "echo", "cell_float", "escape_text", "unescape_text",
+           "VERSION_LINE", "format_v2"]
 
 _KINDS = {"R": "rotation", "T": "translation"}
 _MODES = {"C": "constant", "A": "active"}
@@ -33,6 +41,10 @@ _AXES = ("X", "Y", "Z")
 #: largest plausible |value| in a model file: 1 km translations, 10⁴ degrees (a value beyond is a typo or a
 #: unit mix-up, and would defeat the solvers' stopping tests)
 MAX_ABS_VALUE = {"T": 1e6, "R": 1e4}
+#: first line of a version-2 model file
+VERSION_LINE = "! casadical model 2"
+_VERSION_RE = re.compile(r"^\s*!\s*casadical\s+model\s+(\S+)\s*$", re.IGNORECASE)
+_TOOL_RE = re.compile(r"^tool([1-9][0-9]*)?$")
 
 
 class ModelError(ValueError):
@@ -65,6 +77,11 @@ class Element:
         ``j1`` .. ``jn`` or ``tool``.
     line : int
         Line of the type line in the source file (0 if built in code).
+    lower, upper : float or None
+        Joint limits of an active element in file units (deg / mm; ±inf for a
+        side without a limit); None when the file gives none.
+    prior : float or None
+        Prior standard deviation of an identified element in file units.
     """
 
     kind: str
@@ -75,6 +92,9 @@ class Element:
     name: str = ""
     group: str = ""
     line: int = 0
+    lower: float | None = None
+    upper: float | None = None
+    prior: float | None = None
 
     @property
     def is_active(self) -> bool:
@@ -108,6 +128,25 @@ class Element:
         if self.is_active:
             return "joint"
         return "identified" if self.is_identified else "known"
+
+    @property
+    def has_limits(self) -> bool:
+        return self.lower is not None or self.upper is not None
+
+    def describe(self) -> str:
+        """What the generated name means, e.g. ``2nd known rotation about y before joint 4``."""
+        what = ("rotation about " if self.kind == "R" else "translation along ") + self.axis.lower()
+        if self.is_active:
+            return f"joint {self.name[1:]} ({'revolute' if self.kind == 'R' else 'prismatic'}, {what})"
+        m = re.search(r"_(\d+)$", self.name)
+        k = int(m.group(1)) if m else 1
+        nth = f"{k}{'th' if 10 <= k % 100 <= 20 else {1: 'st', 2: 'nd', 3: 'rd'}.get(k % 10, 'th')} " if k > 1 else ""
+        where = {"base": "in the base block (measurement frame → robot base)",
+                 "tool": "after the last joint (tool)"}.get(self.group)
+        if where is None:
+            where = (f"in tool block {self.group[4:]}" if self.group.startswith("tool")
+                     else f"before joint {self.group[1:]}")
+        return f"{nth}{'identified' if self.is_identified else 'known'} {what} {where}"
 
 
 @dataclass
@@ -199,7 +238,112 @@ class RobotModel:
     @property
     def tool_rotation_names(self) -> list[str]:
         """Identified rotations after the last joint (need orientation data)."""
-        return [e.name for e in self.parameters if e.group == "tool" and e.kind == "R"]
+        return [e.name for e in self.parameters if e.group.startswith("tool") and e.kind == "R"]
+
+    # --- version-2 blocks, limits and priors -----------------------------
+    @property
+    def tool_groups(self) -> list[str]:
+        """Names of the tool blocks in chain order: ``['tool']``, ``['tool1', 'tool2', …]`` or ``[]``."""
+        return list(dict.fromkeys(e.group for e in self.elements if e.group.startswith("tool")))
+
+    @property
+    def base_elements(self) -> list[Element]:
+        """The elements of the ``base`` block (empty for version-1 files)."""
+        return [e for e in self.elements if e.group == "base"]
+
+    @property
+    def joint_limits_file_units(self) -> np.ndarray | None:
+        """(n_joints, 2) lower and upper joint limits in deg / mm (±inf: no limit), or None without limits."""
+        joints = self.joints
+        if not any(e.has_limits for e in joints):
+            return None
+        return np.array([[-math.inf if e.lower is None else e.lower, math.inf if e.upper is None else e.upper]
+                         for e in joints], dtype=float)
+
+    @property
+    def joint_limits(self) -> np.ndarray | None:
+        """:attr:`joint_limits_file_units` in internal units (rad / mm), or None."""
+        lim = self.joint_limits_file_units
+        if lim is None:
+            return None
+        for j, e in enumerate(self.joints):
+            if e.kind == "R":
+                lim[j] = np.radians(lim[j])
+        return lim
+
+    @property
+    def priors(self) -> dict[str, float]:
+        """Prior σ of the identified elements that have one (name → σ in deg / mm)."""
+        return {e.name: float(e.prior) for e in self.parameters if e.prior is not None}
+
+    @property
+    def aliases(self) -> dict[str, str]:
+        """Old (version-1) name → name, for the parameters whose name the v2 blocks changed.
+
+        In a v1 file everything before the first joint is ``j1.*``; a v2 base
+        block names those elements ``base.*`` (and the later ``j1`` elements
+        lose their ``_2`` suffixes). Readers of names accept the old ones.
+        """
+        els = self.elements
+        first = next((i for i, e in enumerate(els) if e.is_active), len(els))
+        old = _v1_names(els, self.source)
+        return {o: e.name for i, (o, e) in enumerate(zip(old, els))
+                if i < first and o != e.name and e.is_identified}
+
+    def canonical_name(self, name: str) -> str:
+        """``name`` if it is a parameter of the model, else the parameter it is the old name of, else ``name``."""
+        if name in self.names:
+            return name
+        return self.aliases.get(name, name)
+
+    def resolve_names(self, names: Sequence[str]) -> list[str]:
+        """Names as the model's parameter names, accepting the old (v1) names of :attr:`aliases`.
+
+        When every name is a parameter name they are kept; when every name is
+        an old name the whole set is read in the old naming (a v1
+        parameters.csv, where ``j1.tx`` meant today's ``base.tx``); a mix is
+        resolved name by name, and a name that means one parameter today and
+        another in the old naming is then an error. Unknown names are kept
+        for the caller to report.
+        """
+        names = [str(n) for n in names]
+        current, alias = set(self.names), self.aliases
+        if all(n in current for n in names) or not alias:
+            return names
+        if all(n in alias for n in names):
+            return [alias[n] for n in names]
+        both = [n for n in names if n in current and n in alias and alias[n] != n]
+        if both:
+            raise ModelError(f"{self.source}: parameter name(s) {both} mean one parameter in this model and "
+                             f"another in the old naming (e.g. {both[0]} was {alias[both[0]]}); give every name "
+                             "in this model's naming (see 'casadical info MODEL')")
+        return [n if n in current else alias.get(n, n) for n in names]
+
+    def limit_violations(self, q_file: np.ndarray) -> list[tuple[int, int]]:
+        """(row, joint) of the joint values (file units, (M, n)) outside the joint limits; [] without limits."""
+        lim = self.joint_limits_file_units
+        if lim is None:
+            return []
+        q = np.asarray(q_file, float).reshape(-1, self.n_joints)
+        bad = (q < lim[:, 0]) | (q > lim[:, 1])
+        return [(int(i), int(j)) for i, j in zip(*np.nonzero(bad))]
+
+    def require_single_tool(self, what: str) -> None:
+        """Refuse a model with several tool blocks where ``what`` uses one tool point so far."""
+        tools = self.tool_groups
+        if len(tools) > 1:
+            raise ModelError(f"{self.source}: the model has {len(tools)} tool blocks ({', '.join(tools)}); "
+                             f"{what} uses one tool point so far: keep one tool block (model file v2, README "
+                             "'Model file'), e.g. one model file per tool point")
+
+    def single_tool(self, group: str) -> tuple["RobotModel", list[int]]:
+        """The chain with tool block ``group`` only, and the positions in this model's eta of its parameters."""
+        keep = [i for i, e in enumerate(self.elements) if not e.group.startswith("tool") or e.group == group]
+        pos = {id(e): k for k, e in enumerate(self.parameters)}
+        els = [self.elements[i] for i in keep]
+        sub = RobotModel(self.flags, tuple(replace(e, group="" if e.group == group else e.group) for e in els),
+                         self.source)
+        return sub, [pos[id(e)] for e in els if e.is_identified and not e.is_active]
 
     # --- values ----------------------------------------------------------
     @property
@@ -277,19 +421,62 @@ class RobotModel:
 # ---------------------------------------------------------------------------
 # naming
 
+def _block_groups(elements: list[Element], source: str) -> list[str]:
+    """The group of each element: ``base`` and ``toolK`` as given (the v2 blocks), the rest from the structure.
+
+    A ``base`` element must precede every joint and every non-base element;
+    ``toolK`` elements follow the last joint, in blocks numbered 1, 2, …;
+    a single numbered tool block is the ``tool`` block.
+    """
+    active = [i for i, e in enumerate(elements) if e.is_active]
+    last = active[-1] if active else len(elements)
+    groups, joint, seen_other = [], 1, False
+    for i, e in enumerate(elements):
+        g = e.group
+        if g == "base":
+            if e.is_active or seen_other:
+                raise ModelError(f"{source}:{e.line}: a base-block element must come before every joint and "
+                                 "every other element (the base block is the start of the chain)")
+        else:
+            seen_other = True
+        if e.is_active:
+            groups.append(f"j{joint}")
+            joint += 1
+        elif g == "base":
+            groups.append("base")
+        elif i > last:
+            groups.append(g if _TOOL_RE.match(g or "") else "tool")
+        else:
+            groups.append(f"j{joint}")
+    tools = [g for g in groups if g.startswith("tool")]
+    numbered = [g for g in dict.fromkeys(tools) if g != "tool"]
+    if numbered:
+        if "tool" in tools:
+            e = elements[groups.index("tool")]
+            raise ModelError(f"{source}:{e.line}: with several tool blocks every element after the last joint "
+                             "belongs to one of them; start it with a line 'block tool1'")
+        want = [f"tool{k}" for k in range(1, len(numbered) + 1)]
+        runs = [g for k, g in enumerate(tools) if k == 0 or tools[k - 1] != g]
+        if runs != want:
+            e = elements[last + 1] if last + 1 < len(elements) else elements[-1]
+            raise ModelError(f"{source}:{e.line}: tool blocks must be tool1, tool2, … in order, each once; "
+                             f"got {runs}")
+        if len(numbered) == 1:
+            groups = ["tool" if g == "tool1" else g for g in groups]
+    return groups
+
+
 def _assign_names(elements: Iterable[Element], source: str) -> list[Element]:
     elements = list(elements)
-    n_active = sum(1 for e in elements if e.is_active)
+    groups = _block_groups(elements, source)
     out: list[Element] = []
-    joint = 1
     used: dict[str, int] = {}
-    for e in elements:
+    joint = 1
+    for e, group in zip(elements, groups):
         if e.is_active:
             name = f"q{joint}"
-            group = f"j{joint}"
             joint += 1
         else:
-            group = f"j{joint}" if joint <= n_active else "tool"
             base = f"{group}.{'r' if e.kind == 'R' else 't'}{e.axis.lower()}"
             if not e.is_identified:
                 base = f"{group}.k{'r' if e.kind == 'R' else 't'}{e.axis.lower()}"
@@ -300,6 +487,49 @@ def _assign_names(elements: Iterable[Element], source: str) -> list[Element]:
     return out
 
 
+def _v1_names(elements: Sequence[Element], source: str) -> list[str]:
+    """The names the elements had in a version-1 file (no base and tool blocks)."""
+    return [e.name for e in _assign_names([replace(e, group="") for e in elements], source)]
+
+
+def escape_text(text: str, spaces: bool = False) -> str:
+    r"""``text`` as one printable line: ``\\``, ``\n``, ``\r``, ``\t``, ``\xNN``/``\uNNNN`` for the rest.
+
+    Any user-supplied name that reaches a model-file comment goes through
+    this, so a name cannot start a new line (and inject elements);
+    :func:`unescape_text` gives it back. With ``spaces`` a space is ``\x20``
+    too (for the whitespace-separated ``key=value`` header lines).
+    """
+    out = []
+    for ch in str(text):
+        if ch == "\\":
+            out.append("\\\\")
+        elif ch in "\n\r\t":
+            out.append({"\n": "\\n", "\r": "\\r", "\t": "\\t"}[ch])
+        elif (spaces and ch == " ") or not ch.isprintable():
+            o = ord(ch)
+            out.append(f"\\x{o:02x}" if o < 0x100 else (f"\\u{o:04x}" if o < 0x10000 else f"\\U{o:08x}"))
+        else:
+            out.append(ch)
+    return "".join(out)
+
+
+_UNESCAPE = re.compile(r"\\(\\|n|r|t|x[0-9a-fA-F]{2}|u[0-9a-fA-F]{4}|U[0-9a-fA-F]{8})")
+
+
+def unescape_text(text: str) -> str:
+    """Inverse of :func:`escape_text` (an unknown backslash sequence is kept as it is)."""
+    def one(m: re.Match) -> str:
+        c = m.group(1)
+        if c in ("\\", "n", "r", "t"):
+            return {"\\": "\\", "n": "\n", "r": "\r", "t": "\t"}[c]
+        try:
+            return chr(int(c[1:], 16))
+        except (ValueError, OverflowError):
+            return m.group(0)
+    return _UNESCAPE.sub(one, text)
+
+
 # ---------------------------------------------------------------------------
 # parsing
 
@@ -307,8 +537,89 @@ def _strip(line: str) -> str:
     return line.split("!", 1)[0].strip()
 
 
+def _file_version(text: str, source: str) -> int:
+    """1, or the version of a first line ``! casadical model N`` (2 is the only other one)."""
+    first = text.split("\n", 1)[0].rstrip("\r")
+    m = _VERSION_RE.match(first)
+    if not m:
+        return 1
+    if m.group(1) != "2":
+        raise ModelError(f"{source}:1: model file version {echo(m.group(1))}: this casadical reads versions 1 "
+                         f"(no version line) and 2 ({VERSION_LINE!r})")
+    return 2
+
+
+def _type_line(spec: str, ln: int, source: str, version: int) -> tuple[str, str, str, str]:
+    parts = [p.strip().upper() for p in spec.split(",")]
+    if len(parts) != 4:
+        hint = (f" ('block' lines need the version line {VERSION_LINE!r} first)"
+                if version == 1 and spec.lower().startswith("block") else "")
+        raise ModelError(f"{source}:{ln}: expected a T-matrix description 'type,C|A,I|K,axis' "
+                         f"(e.g. 'r,c,i,x'), got {echo(spec)}{hint}")
+    kind, mode, status, axis = parts
+    if kind not in _KINDS:
+        raise ModelError(f"{source}:{ln}: unknown T-matrix type {echo(parts[0])}: use R (rotation) or T (translation)")
+    if mode not in _MODES:
+        raise ModelError(f"{source}:{ln}: unknown flag {echo(parts[1])} in second field: use C (constant) or A (active joint)")
+    if status not in _STATUS:
+        raise ModelError(f"{source}:{ln}: unknown flag {echo(parts[2])} in third field: use I (identify) or K (known)")
+    if axis not in _AXES:
+        raise ModelError(f"{source}:{ln}: unknown axis {echo(parts[3])}: use X, Y or Z")
+    if mode == "A" and status == "I":
+        raise ModelError(f"{source}:{ln}: an active joint cannot be identified ({echo(spec)}); "
+                         "joint values are measured: write it as K, e.g. 'r,a,k,z'")
+    return kind, mode, status, axis
+
+
+def _number(txt: str, kind: str, where: str, what: str, allow_inf: bool = False) -> float:
+    try:
+        value = float(txt)
+    except ValueError:
+        raise ModelError(f"{where}: {what} {echo(txt)} is not a number") from None
+    if math.isnan(value) or (math.isinf(value) and not allow_inf):
+        raise ModelError(f"{where}: {what} {echo(txt)} is not finite")
+    limit = MAX_ABS_VALUE[kind]
+    if math.isfinite(value) and abs(value) > limit:
+        unit = "degrees" if kind == "R" else "mm"
+        raise ModelError(f"{where}: {'' if what == 'value' else what + ' '}{value:g} {unit} is not a plausible {_KINDS[kind]} "
+                         f"(|value| > {limit:g} {unit}); model files are in degrees and millimetres")
+    return value
+
+
+def _annotations(tokens: list[str], kind: str, mode: str, status: str, where: str) -> dict:
+    """``limits=LO,HI`` (joints) and ``sigma=S`` (identified elements) of a v2 value line."""
+    out: dict = {}
+    for tok in tokens:
+        key, eq, val = tok.partition("=")
+        key = key.lower()
+        if not eq or key not in ("limits", "sigma"):
+            raise ModelError(f"{where}: unknown annotation {echo(tok)} after the value: use limits=LO,HI on a "
+                             "joint or sigma=S on an identified element (README, 'Model file')")
+        if key in out:
+            raise ModelError(f"{where}: {key}= is given twice")
+        if key == "limits":
+            if mode != "A":
+                raise ModelError(f"{where}: limits= belongs on a joint's value line (an 'a' T matrix)")
+            lo_hi = val.split(",")
+            if len(lo_hi) != 2:
+                raise ModelError(f"{where}: limits={echo(val)}: give LOWER,UPPER (deg or mm; inf for no limit)")
+            lo, hi = (_number(t.strip(), kind, where, "joint limit", allow_inf=True) for t in lo_hi)
+            if not lo < hi:
+                raise ModelError(f"{where}: limits={echo(val)}: the lower limit must be below the upper")
+            out["lower"], out["upper"] = lo, hi
+        else:
+            if status != "I" or mode == "A":
+                raise ModelError(f"{where}: sigma= (a prior) belongs on an identified element's value line "
+                                 "(a 'c,i' T matrix)")
+            sig = _number(val, kind, where, "prior sigma")
+            if not sig > 0:
+                raise ModelError(f"{where}: sigma={echo(val)}: a prior standard deviation must be > 0")
+            out["prior"] = sig
+    return out
+
+
 def parse_model(text: str, source: str = "<string>") -> RobotModel:
-    """Parse a model in the appendix B.1 format.
+    """Parse a model in the appendix B.1 format (version 1), or version 2 (blocks, limits, priors).
 
     Parameters
     ----------
@@ -323,12 +634,21 @@ def parse_model(text: str, source: str = "<string>") -> RobotModel:
         With file, line and the fix, for every malformed input.
     """
     text = text[1:] if text.startswith("\ufeff") else text  # byte-order mark of some editors
+    version = _file_version(text, source)
     lines = [(i + 1, _strip(raw)) for i, raw in enumerate(text.splitlines())]
     content = [(n, s) for n, s in lines if s]
     if not content:
         raise ModelError(f"{source}:{len(lines) or 1}: the file is empty (no flag line and no T matrices). "
                          "Start with a line of six a/n flags such as 'n,n,n,a,a,a'.")
-    n0, first = content[0]
+    flags = _flag_line(*content[0], source)
+    elements, blocks = _body(content[1:], source, version)
+    if not any(e.is_active for e in elements):
+        raise ModelError(f"{source}:{content[-1][0]}: the model has no joints (end of file reached); "
+                         "mark each joint's T matrix as active, e.g. 'r,a,k,z'")
+    return RobotModel(flags, tuple(_apply_blocks(elements, blocks, source)), source)
+
+
+def _flag_line(n0: int, first: str, source: str) -> tuple[bool, ...]:
     toks = [t for t in re.split(r"[,\s]+", first.rstrip(".")) if t]
     if len(toks) != 6 or any(t.lower() not in ("a", "n") for t in toks):
         raise ModelError(f"{source}:{n0}: the first line must hold six a/n flags "
@@ -340,51 +660,78 @@ def parse_model(text: str, source: str = "<string>") -> RobotModel:
     if any(flags[:3]) and not all(flags[:3]):
         raise ModelError(f"{source}:{n0}: orientation flags must be all 'a' or all 'n' "
                          f"(partial orientation data is not supported); got {echo(first)}")
+    return flags
 
-    body = content[1:]
+
+def _body(body: list[tuple[int, str]], source: str, version: int) -> tuple[list[Element], list[tuple]]:
+    """Elements and the v2 ``block`` lines as (element index, name, line)."""
     elements: list[Element] = []
+    blocks: list[tuple[int, str, int]] = []
     i = 0
     while i < len(body):
         ln, spec = body[i]
-        parts = [p.strip().upper() for p in spec.split(",")]
-        if len(parts) != 4:
-            raise ModelError(f"{source}:{ln}: expected a T-matrix description 'type,C|A,I|K,axis' "
-                             f"(e.g. 'r,c,i,x'), got {echo(spec)}")
-        kind, mode, status, axis = parts
-        if kind not in _KINDS:
-            raise ModelError(f"{source}:{ln}: unknown T-matrix type {echo(parts[0])}: use R (rotation) or T (translation)")
-        if mode not in _MODES:
-            raise ModelError(f"{source}:{ln}: unknown flag {echo(parts[1])} in second field: use C (constant) or A (active joint)")
-        if status not in _STATUS:
-            raise ModelError(f"{source}:{ln}: unknown flag {echo(parts[2])} in third field: use I (identify) or K (known)")
-        if axis not in _AXES:
-            raise ModelError(f"{source}:{ln}: unknown axis {echo(parts[3])}: use X, Y or Z")
-        if mode == "A" and status == "I":
-            raise ModelError(f"{source}:{ln}: an active joint cannot be identified ({echo(spec)}); "
-                             "joint values are measured: write it as K, e.g. 'r,a,k,z'")
-        if i + 1 >= len(body):
+        words = spec.split()
+        if version == 2 and words and words[0].lower() == "block":
+            if len(words) != 2:
+                raise ModelError(f"{source}:{ln}: a block line is 'block NAME' (base, j1 .. jn, tool, tool1, "
+                                 f"tool2, …); got {echo(spec)}")
+            blocks.append((len(elements), words[1].lower(), ln))
+            i += 1
+            continue
+        kind, mode, status, axis = _type_line(spec, ln, source, version)
+        if i + 1 >= len(body) or (version == 2 and body[i + 1][1].lower().startswith("block")):
             raise ModelError(f"{source}:{ln}: the T matrix {echo(spec)} has no value line after it; "
                              "add its value (degrees or mm) on the next line")
         vln, vtxt = body[i + 1]
+        tokens = vtxt.split() if version == 2 else [vtxt]
         try:
-            value = float(vtxt)
+            float(tokens[0])
         except ValueError:
             hint = " (a value line seems to be missing before it)" if vtxt.count(",") == 3 else ""
             raise ModelError(f"{source}:{vln}: expected the numeric value of {echo(spec)} (line {ln}), "
                              f"got {echo(vtxt)}{hint}") from None
-        if not math.isfinite(value):
-            raise ModelError(f"{source}:{vln}: value {echo(vtxt)} is not finite")
-        limit = MAX_ABS_VALUE[kind]
-        if abs(value) > limit:
-            unit = "degrees" if kind == "R" else "mm"
-            raise ModelError(f"{source}:{vln}: {value:g} {unit} is not a plausible {_KINDS[kind]} "
-                             f"(|value| > {limit:g} {unit}); model files are in degrees and millimetres")
-        elements.append(Element(kind, mode, status, axis, value, line=ln))
+        value = _number(tokens[0], kind, f"{source}:{vln}", "value")
+        extra = _annotations(tokens[1:], kind, mode, status, f"{source}:{vln}")
+        elements.append(Element(kind, mode, status, axis, value, line=ln, **extra))
         i += 2
-    if not any(e.is_active for e in elements):
-        raise ModelError(f"{source}:{content[-1][0]}: the model has no joints (end of file reached); "
-                         "mark each joint's T matrix as active, e.g. 'r,a,k,z'")
-    return RobotModel(flags, tuple(elements), source)
+    return elements, blocks
+
+
+def _apply_blocks(elements: list[Element], blocks: list[tuple], source: str) -> list[Element]:
+    """Check the ``block`` lines against the chain and mark the base and tool elements."""
+    active = [k for k, e in enumerate(elements) if e.is_active]
+    starts = [k for k, _, _ in blocks] + [len(elements)]
+    out = list(elements)
+    seen: set[str] = set()
+    for b, (k, name, ln) in enumerate(blocks):
+        end = starts[b + 1]
+        if name in seen:
+            raise ModelError(f"{source}:{ln}: block {name} appears twice")
+        seen.add(name)
+        joints_before = sum(1 for a in active if a < k)
+        if name == "base":
+            if k != 0 or b != 0:
+                raise ModelError(f"{source}:{ln}: 'block base' must come before the first T matrix")
+            stop = min([a for a in active] + [end])
+            if stop == 0:
+                raise ModelError(f"{source}:{ln}: the base block is empty (a joint follows it); remove the line "
+                                 "or put the base transform's T matrices after it")
+            for m in range(0, stop):
+                out[m] = replace(out[m], group="base")
+        elif re.fullmatch(r"j[1-9][0-9]*", name):
+            if int(name[1:]) != joints_before + 1 or joints_before >= len(active):
+                raise ModelError(f"{source}:{ln}: 'block {name}' here, but the next joint is "
+                                 + (f"joint {joints_before + 1}" if joints_before < len(active) else "none")
+                                 + f"; joint blocks are j1 .. j{len(active)} in order")
+        elif _TOOL_RE.match(name):
+            if joints_before != len(active):
+                raise ModelError(f"{source}:{ln}: 'block {name}' before the last joint; tool blocks follow it")
+            for m in range(k, end):
+                out[m] = replace(out[m], group=name)
+        else:
+            raise ModelError(f"{source}:{ln}: unknown block {echo(name)}: use base, j1 .. jn, tool or tool1, "
+                             "tool2, …")
+    return out
 
 
 def read_text_file(path: str | os.PathLike, what: str, error=ValueError) -> str:
@@ -437,24 +784,46 @@ def load_model(path: str | os.PathLike) -> RobotModel:
     return parse_model(read_text_file(path, "model file", ModelError), str(path))
 
 
-def format_model(model: RobotModel, title: str | None = None) -> str:
-    """Write a model in the appendix B.1 format (parse → format → parse is exact)."""
-    out = []
-    if title:
-        out.extend(f"! {t}" for t in title.splitlines())
+def _num17(v: float) -> str:
+    v = float(v)
+    return "inf" if v == math.inf else ("-inf" if v == -math.inf else f"{v:.17g}")
+
+
+def format_v2(model: RobotModel, notes: Sequence[str] | None = None, header: Sequence[str] = ()) -> str:
+    """The model as a version-2 file: values with 17 significant digits, blocks, limits and priors.
+
+    ``header`` lines become leading comments and ``notes`` (one per element)
+    trailing comments of the type lines; both are escaped to one printable
+    line each (:func:`escape_text`), so parse → format → parse is exact.
+    """
+    out = [VERSION_LINE]
+    out.extend(f"! {escape_text(h)}" for h in header)
     out.append(",".join("a" if f else "n" for f in model.flags))
     group = None
-    for e in model.elements:
+    for k, e in enumerate(model.elements):
         if e.group != group:
             group = e.group
-            out.append("! tool" if group == "tool" else f"! joint {group[1:]}")
+            out.append(f"block {group}")
+        note = notes[k] if notes is not None and k < len(notes) else ""
         out.append(f"{e.kind.lower()},{e.mode.lower()},{e.status.lower()},{e.axis.lower()}"
-                   f"    ! {e.name}")
-        out.append(repr(float(e.value)) if not float(e.value).is_integer() else f"{e.value:.1f}")
+                   f"    ! {e.name}" + (f": {escape_text(note)}" if note else ""))
+        value = _num17(e.value)
+        if e.is_active and e.has_limits:
+            lo = -math.inf if e.lower is None else e.lower
+            hi = math.inf if e.upper is None else e.upper
+            value += f"    limits={_num17(lo)},{_num17(hi)}"
+        if e.is_identified and not e.is_active and e.prior is not None:
+            value += f"    sigma={_num17(e.prior)}"
+        out.append(value)
     out.append("! the end")
     return "\n".join(out) + "\n"
 
 
+def format_model(model: RobotModel, title: str | None = None) -> str:
+    """The model as a version-2 file (parse → format → parse is exact); ``title`` lines as comments."""
+    return format_v2(model, None, title.splitlines() if title else ())
+
+
 def write_model(model: RobotModel, path: str | os.PathLike, title: str | None = None) -> None:
-    """Write ``model`` to ``path`` in the appendix B.1 format."""
+    """Write ``model`` to ``path`` as a version-2 model file (17 significant digits)."""
     Path(path).write_text(format_model(model, title))

@@ -23,11 +23,11 @@ from typing import Sequence
 
 import numpy as np
 
-from .model import Element, ModelError, RobotModel
+from .model import Element, ModelError, RobotModel, _VERSION_RE, escape_text, format_v2, unescape_text
 
 __all__ = ["ChainBuilder", "Reduction", "reduce_identifiable", "format_annotated", "element_matrix",
            "rot", "trans", "rpy_matrix", "origin_matrix", "matrix_to_rpy", "segments", "segment_matrix",
-           "alignment", "header_options", "inverse", "source_notes",
+           "alignment", "header_options", "header_value", "inverse", "source_notes",
            "calibrated_model_text"]
 
 _AX = "XYZ"
@@ -119,6 +119,7 @@ def segments(model: RobotModel, n_base: int = 0) -> tuple[list[Element], list[li
     constant elements between joint i−1 and joint i (i = 1..n); the tool
     elements follow the last joint.
     """
+    model.require_single_tool("export-urdf and export-dh (a URDF or DH table holds one tool frame)")
     els = list(model.elements)
     base, rest = els[:n_base], els[n_base:]
     if any(e.is_active for e in base):
@@ -156,6 +157,9 @@ class _Term:
     value: float  # file units
     note: str
     priority: float
+    group: str = ""  # 'base' or 'toolK' for a v2 block; '' from the structure
+    lower: float | None = None
+    upper: float | None = None
 
 
 @dataclass
@@ -167,18 +171,23 @@ class ChainBuilder:
     """
 
     terms: list[_Term] = field(default_factory=list)
+    #: block of the terms added next: 'base', 'tool1', … or '' (from the structure)
+    group: str = ""
+
+    def _add(self, *args) -> None:
+        self.terms.append(_Term(*args, group=self.group))
 
     def rotation(self, axis: int, rad: float, identify: bool, note: str, priority: float = 0.0,
                  skip_zero: bool = True) -> None:
         if not identify and skip_zero and rad == 0.0:
             return
-        self.terms.append(_Term("R", "C", "I" if identify else "K", _AX[axis], math.degrees(rad), note, priority))
+        self._add("R", "C", "I" if identify else "K", _AX[axis], math.degrees(rad), note, priority)
 
     def translation(self, axis: int, mm: float, identify: bool, note: str, priority: float = 0.0,
                     skip_zero: bool = True) -> None:
         if not identify and skip_zero and mm == 0.0:
             return
-        self.terms.append(_Term("T", "C", "I" if identify else "K", _AX[axis], float(mm), note, priority))
+        self._add("T", "C", "I" if identify else "K", _AX[axis], float(mm), note, priority)
 
     def xyz(self, v_mm: Sequence[float], identify: bool, note: str, priority: float = 0.0) -> None:
         for k in range(3):
@@ -198,12 +207,15 @@ class ChainBuilder:
         self.xyz(xyz_mm, False, note)
         self.rpy(rpy, False, note)
 
-    def joint(self, kind: str, axis: int, note: str) -> None:
-        self.terms.append(_Term(kind, "A", "K", _AX[axis], 0.0, note, 0.0))
+    def joint(self, kind: str, axis: int, note: str, lower: float | None = None,
+              upper: float | None = None) -> None:
+        """An active element; ``lower``/``upper`` are its limits in file units (deg / mm) if known."""
+        self.terms.append(_Term(kind, "A", "K", _AX[axis], 0.0, note, 0.0, "", lower, upper))
 
     def build(self, flags: Sequence[bool], source: str) -> tuple[RobotModel, list[str], dict[str, float]]:
         """The model, a note per element (chain order) and the priority of each parameter name."""
-        els = tuple(Element(t.kind, t.mode, t.status, t.axis, t.value) for t in self.terms)
+        els = tuple(Element(t.kind, t.mode, t.status, t.axis, t.value, group=t.group, lower=t.lower, upper=t.upper)
+                    for t in self.terms)
         model = RobotModel(tuple(flags), els, source)
         notes = [t.note for t in self.terms]
         prio = {e.name: t.priority for e, t in zip(model.elements, self.terms) if e.is_identified}
@@ -234,6 +246,16 @@ class Reduction:
 
 
 def _candidate_jacobian(model: RobotModel, pose: bool, n_poses: int, seed: int) -> np.ndarray:
+    """Stacked Jacobian at random joint values; with several tool blocks, the rows of every tool point."""
+    if len(model.tool_groups) > 1:
+        blocks = []
+        for g in model.tool_groups:
+            sub, cols = model.single_tool(g)
+            Js = _candidate_jacobian(sub, pose, n_poses, seed)
+            J = np.zeros((Js.shape[0], model.n_params))
+            J[:, cols] = Js
+            blocks.append(J)
+        return np.vstack(blocks)
     from .kinematics import Kinematics
 
     rng = np.random.default_rng(seed)
@@ -309,26 +331,19 @@ def _fmt(v: float) -> str:
 
 
 def format_annotated(model: RobotModel, notes: Sequence[str], header: Sequence[str] = ()) -> str:
-    """The model in the B.1 format with one comment per element (values with 17 significant digits)."""
-    out = [f"! {h}" for h in header]
-    out.append(",".join("a" if f else "n" for f in model.flags))
-    group = None
-    for e, note in zip(model.elements, notes):
-        if e.group != group:
-            group = e.group
-            out.append("! tool" if group == "tool" else f"! joint {group[1:]}")
-        out.append(f"{e.kind.lower()},{e.mode.lower()},{e.status.lower()},{e.axis.lower()}"
-                   f"    ! {e.name}" + (f": {note}" if note else ""))
-        out.append(_fmt(e.value))
-    out.append("! the end")
-    return "\n".join(out) + "\n"
+    """The model as a version-2 file with one comment per element (values with 17 significant digits).
+
+    Notes and header lines are escaped to one printable line each.
+    """
+    return format_v2(model, notes, header)
 
 
 def source_notes(model: RobotModel, text: str) -> tuple[list[str], list[str]]:
-    """(leading comment lines, per-element notes) of the file ``model`` was parsed from.
+    """(leading comment lines, per-element notes) of the file ``model`` was parsed from, unescaped.
 
     A note is the trailing comment of an element's type line without a
-    leading ``name:`` (as written by :func:`format_annotated`).
+    leading ``name:`` (as written by :func:`format_annotated`); the version
+    line is not a header line.
     """
     lines = text.splitlines()
     header = []
@@ -336,14 +351,14 @@ def source_notes(model: RobotModel, text: str) -> tuple[list[str], list[str]]:
         s = ln.strip()
         if s and not s.startswith("!"):
             break
-        if s:
-            header.append(s[1:].strip())
+        if s and not _VERSION_RE.match(s):
+            header.append(unescape_text(s[1:].strip()))
     notes = []
     for e in model.elements:
         raw = lines[e.line - 1] if 0 < e.line <= len(lines) else ""
         c = raw.split("!", 1)[1].strip() if "!" in raw else ""
         c = re.sub(r"^[\w.]+:\s*", "", c) if re.match(r"^[\w.]+:", c) else ("" if re.fullmatch(r"[\w.]+", c) else c)
-        notes.append(c)
+        notes.append(unescape_text(c))
     return header, notes
 
 
@@ -358,6 +373,11 @@ def calibrated_model_text(model: RobotModel, eta: Sequence[float], source_text: 
     return format_annotated(model.with_parameters(eta), notes, header + [title])
 
 
+def header_value(value: str) -> str:
+    """A value for a ``! key: a=1 b=2`` header line: escaped, spaces too, so it reads back identically."""
+    return escape_text(value, spaces=True)
+
+
 def header_options(text: str, key: str) -> dict[str, str]:
     """``key=value`` pairs of the first comment line ``! <key>: a=1 b=2`` of a model file ({} if none)."""
     for line in text.splitlines():
@@ -369,5 +389,5 @@ def header_options(text: str, key: str) -> dict[str, str]:
         body = s[1:].strip()
         if body.startswith(key + ":"):
             pairs = body[len(key) + 1:].split()
-            return dict(p.split("=", 1) for p in pairs if "=" in p)
+            return {k: unescape_text(v) for k, v in (p.split("=", 1) for p in pairs if "=" in p)}
     return {}

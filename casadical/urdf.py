@@ -39,9 +39,10 @@ from typing import Sequence
 
 import numpy as np
 
-from .model import ModelError, RobotModel
-from .modelbuild import (ChainBuilder, Reduction, alignment, format_annotated, inverse, matrix_to_rpy,
-                         origin_matrix, reduce_identifiable, rot, rpy_matrix, segment_matrix, segments, trans)
+from .model import MAX_ABS_VALUE, ModelError, RobotModel
+from .modelbuild import (ChainBuilder, Reduction, alignment, format_annotated, header_value, inverse,
+                         matrix_to_rpy, origin_matrix, reduce_identifiable, rot, rpy_matrix, segment_matrix,
+                         segments, trans)
 
 __all__ = ["URDFError", "URDFRobot", "URDFJoint", "read_urdf", "find_chain", "import_urdf", "export_urdf",
            "ImportedModel", "IDENTIFY_MODES", "MEASURE_MODES", "BASE_LINK", "BASE_JOINT", "TOOL_LINK", "TOOL_JOINT"]
@@ -86,6 +87,9 @@ class URDFJoint:
     mimic: bool
     line: int
     node: _Node = field(repr=False)
+    #: ``<limit lower upper>`` as in the file (rad or m); None where absent
+    lower: float | None = None
+    upper: float | None = None
 
     @property
     def origin_mm(self) -> np.ndarray:
@@ -141,6 +145,29 @@ def _floats(node: _Node | None, attr: str, default: Sequence[float], src: str, w
         v = np.array([])
     if v.size != 3 or not np.all(np.isfinite(v)):
         raise URDFError(f"{src}:{node.line}: {what}: {attr}={txt!r} must be three finite numbers")
+    # the model parser's plausibility limits (1 km, 10⁴ degrees): beyond them every other command refuses
+    # the imported model, so say it here, at the URDF's line
+    if attr == "xyz" and what.endswith("origin") and np.max(np.abs(v)) * 1000.0 > MAX_ABS_VALUE["T"]:
+        raise URDFError(f"{src}:{node.line}: {what}: xyz={txt!r} m is not a plausible origin (a coordinate "
+                        f"beyond {MAX_ABS_VALUE['T'] / 1000:g} m); URDF lengths are in metres")
+    if attr == "rpy" and np.max(np.abs(np.degrees(v))) > MAX_ABS_VALUE["R"]:
+        raise URDFError(f"{src}:{node.line}: {what}: rpy={txt!r} rad is not a plausible rotation (beyond "
+                        f"{math.radians(MAX_ABS_VALUE['R']):.4g} rad); URDF angles are in radians")
+    if attr == "xyz" and what.endswith("axis") and not np.isfinite(np.linalg.norm(v)):
+        raise URDFError(f"{src}:{node.line}: {what}: xyz={txt!r} is not a usable axis direction")
+    return v
+
+
+def _limit(n: _Node, attr: str, src: str, name: str) -> float | None:
+    lim = n.find("limit")
+    if lim is None or attr not in lim.attrib:
+        return None
+    try:
+        v = float(lim.attrib[attr])
+    except ValueError:
+        raise URDFError(f"{src}:{lim.line}: joint {name!r} <limit {attr}={lim.attrib[attr]!r}>: not a number") from None
+    if math.isnan(v):
+        raise URDFError(f"{src}:{lim.line}: joint {name!r} <limit {attr}=\"nan\">: not a number")
     return v
 
 
@@ -157,7 +184,8 @@ def _joint(n: _Node, src: str) -> URDFJoint:
     return URDFJoint(name, jtype, par.attrib["link"], chi.attrib["link"],
                      _floats(org, "xyz", (0, 0, 0), src, f"joint {name!r} origin"),
                      _floats(org, "rpy", (0, 0, 0), src, f"joint {name!r} origin"),
-                     axis, n.find("mimic") is not None, n.line, n)
+                     axis, n.find("mimic") is not None, n.line, n,
+                     _limit(n, "lower", src, name), _limit(n, "upper", src, name))
 
 
 def read_urdf(path: str | os.PathLike) -> URDFRobot:
@@ -293,6 +321,7 @@ class ImportedModel:
     notes: list[str]
     reduction: Reduction
     header: list[str]
+    identify: str = ""
 
     @property
     def text(self) -> str:
@@ -353,11 +382,39 @@ def _dh_perturbation(b: ChainBuilder, G: np.ndarray, k_prev: int, k_cur: int, no
     b.xyz(-foot, False, f"{note} DH frame origin (back)")
 
 
-def _build_chain(chain: Sequence[URDFJoint], tool_mm: Sequence[float], identify: str,
+def joint_limits_file_units(j: URDFJoint) -> tuple[float | None, float | None]:
+    """The URDF ``<limit>`` of a moving joint in deg / mm; (None, None) for none (continuous joints).
+
+    A side beyond the model file's plausibility limit is no limit (±inf);
+    limits with lower ≥ upper (some URDFs write 0, 0 for "none") are dropped.
+    """
+    if j.type == "continuous" or (j.lower is None and j.upper is None):
+        return None, None
+    conv = math.degrees if _MOVING[j.type] == "R" else (lambda v: v * 1000.0)
+    big = MAX_ABS_VALUE[_MOVING[j.type]]
+    lo = -math.inf if j.lower is None or abs(conv(j.lower)) > big else conv(j.lower)
+    hi = math.inf if j.upper is None or abs(conv(j.upper)) > big else conv(j.upper)
+    return (lo, hi) if lo < hi else (None, None)
+
+
+def _tool_block(b: ChainBuilder, prev_rots, pending, tool_mm, pose: bool, group: str, label: str) -> None:
+    b.group = group
+    _undo(b, prev_rots, "undo axis alignment of the last joint")
+    for f in pending:
+        b.origin(f.xyz * 1000.0, f.rpy, f"fixed joint {f.name} origin")
+    b.xyz(tool_mm, True, f"{label} in the tip link's frame", 1.0)
+    if pose:
+        b.rpy((0, 0, 0), True, f"{label.replace('point', 'rotation')} in the tip link's frame", 1.0)
+    b.group = ""
+
+
+def _build_chain(chain: Sequence[URDFJoint], tools_mm: Sequence[Sequence[float]], identify: str,
                  pose: bool) -> ChainBuilder:
     b = ChainBuilder()
+    b.group = "base"
     b.xyz((0, 0, 0), True, "base transform (measurement frame → base link)", 0.0)
     b.rpy((0, 0, 0), True, "base transform (measurement frame → base link)", 0.0)
+    b.group = ""
     prev_rots: list[tuple[int, float]] = []
     prev_k, pending, i = 2, [], 0
     for j in chain:
@@ -387,14 +444,13 @@ def _build_chain(chain: Sequence[URDFJoint], tool_mm: Sequence[float], identify:
         kind = _MOVING[j.type]
         if identify == "joint-offsets":
             (b.rotation if kind == "R" else b.translation)(k, 0.0, True, f"{j.name} zero offset", prio)
-        b.joint(kind, k, f"{j.name} ({j.type})")
+        b.joint(kind, k, f"{j.name} ({j.type})", *joint_limits_file_units(j))
         prev_rots, prev_k, pending, i = rots, k, [], i + 1
-    _undo(b, prev_rots, "undo axis alignment of the last joint")
-    for f in pending:
-        b.origin(f.xyz * 1000.0, f.rpy, f"fixed joint {f.name} origin")
-    b.xyz(tool_mm, True, "tool point in the tip link's frame", 1.0)
-    if pose:
-        b.rpy((0, 0, 0), True, "tool rotation in the tip link's frame", 1.0)
+    if len(tools_mm) == 1:
+        _tool_block(b, prev_rots, pending, tools_mm[0], pose, "", "tool point")
+    else:
+        for t, tool in enumerate(tools_mm, start=1):
+            _tool_block(b, prev_rots, pending, tool, pose, f"tool{t}", f"tool point {t}")
     return b
 
 
@@ -405,7 +461,20 @@ def _rots_matrix(rots: Sequence[tuple[int, float]]) -> np.ndarray:
     return T
 
 
-def import_urdf(path: str | os.PathLike, base: str, tip: str, tool_mm: Sequence[float] = (0.0, 0.0, 0.0),
+def check_tools(tools_mm, what: str = "--tool") -> list[np.ndarray]:
+    """One tool point (3 floats, mm) or a list of them → list of arrays, checked finite and plausible."""
+    arr = np.asarray(tools_mm, float)
+    pts = [arr] if arr.ndim == 1 else list(arr)
+    if not pts:
+        pts = [np.zeros(3)]
+    for p in pts:
+        if p.shape != (3,) or not np.all(np.isfinite(p)) or np.max(np.abs(p)) > MAX_ABS_VALUE["T"]:
+            raise URDFError(f"{what} {p.tolist()}: give three finite numbers in mm, each within "
+                            f"±{MAX_ABS_VALUE['T']:g} mm (model files hold millimetres)")
+    return pts
+
+
+def import_urdf(path: str | os.PathLike, base: str, tip: str, tool_mm: Sequence = (0.0, 0.0, 0.0),
                 identify: str = "full", measure: str = "position", seed: int = 0) -> ImportedModel:
     """The base→tip chain of a URDF as a B.1 model ready for ``calibrate``.
 
@@ -415,8 +484,9 @@ def import_urdf(path: str | os.PathLike, base: str, tip: str, tool_mm: Sequence[
         An expanded URDF (not xacro).
     base, tip : str
         Link names; ``tip`` must be below ``base``.
-    tool_mm : 3 floats
-        Tool point in the tip link's frame (mm), identified (start value).
+    tool_mm : 3 floats, or a list of them
+        Tool point in the tip link's frame (mm), identified (start value);
+        several points give the tool blocks ``tool1``, ``tool2``, … (model file v2).
     identify : {'full', 'joint-offsets', 'dh'}
         What is identified besides the base transform and the tool (see the
         module docstring); then reduced by :func:`~casadical.modelbuild.reduce_identifiable`.
@@ -429,18 +499,20 @@ def import_urdf(path: str | os.PathLike, base: str, tip: str, tool_mm: Sequence[
         raise ValueError(f"--identify {identify!r}: use one of {', '.join(IDENTIFY_MODES)}")
     if measure not in MEASURE_MODES:
         raise ValueError(f"--measure {measure!r}: use one of {', '.join(MEASURE_MODES)}")
+    tools = check_tools(tool_mm)
     robot = read_urdf(path)
     chain = find_chain(robot, base, tip)
     pose = measure == "pose"
-    b = _build_chain(chain, tool_mm, identify, pose)
+    b = _build_chain(chain, tools, identify, pose)
     flags = (pose,) * 3 + (True,) * 3
     model, notes, prio = b.build(flags, str(path))
     red = reduce_identifiable(model, prio, pose=pose, seed=seed)
-    header = [f"urdf: base={base} tip={tip} base-block=6 identify={identify} measure={measure}",
+    header = [f"urdf: base={header_value(base)} tip={header_value(tip)} base-block=6 identify={identify} "
+              f"measure={measure}",
               f"imported by casadical import-urdf from {Path(path).name} ({base} -> {tip}); "
               f"lengths mm, angles deg",
               f"structural identifiability: {red.rank} of {model.n_params} parameters identified"]
-    return ImportedModel(red.model, notes, red, header)
+    return ImportedModel(red.model, notes, red, header, identify)
 
 
 # ---------------------------------------------------------------------------

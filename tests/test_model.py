@@ -234,7 +234,7 @@ def test_model_error_is_value_error():
 def test_round_trip_problem_models(tmp_path, robot):
     m1 = load_model(MODEL_FILES[robot])
     text = format_model(m1, title=f"{robot}\nround trip")
-    assert text.startswith(f"! {robot}\n! round trip\n")
+    assert text.startswith(f"! casadical model 2\n! {robot}\n! round trip\n")
     m2 = parse_model(text, "<formatted>")
     assert _signature(m2) == _signature(m1)
     assert m2.names == m1.names

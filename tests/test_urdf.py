@@ -420,7 +420,8 @@ def test_calibrate_writes_model_txt_that_other_commands_accept(tmp_path):
     assert r.returncode == 0, r.stderr
     cal = tmp_path / "one" / "model.txt"
     text = cal.read_text()
-    assert "Puma Model" in text.splitlines()[0] and "calibrated by casadical calibrate --method two-step" in text
+    assert text.startswith("! casadical model 2\n") and "Puma Model" in text.splitlines()[1]
+    assert "calibrated by casadical calibrate --method two-step" in text
     src, new = load_model(puma / "model.txt"), load_model(cal)
     assert [e.name for e in new.elements] == [e.name for e in src.elements]  # i flags kept
     from casadical.codegen import read_parameters_csv

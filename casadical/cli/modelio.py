@@ -3,18 +3,19 @@
 from __future__ import annotations
 
 import argparse
+import re
 from pathlib import Path
 
 import numpy as np
 
-from ..model import ModelError, load_model
+from ..model import MAX_ABS_VALUE, ModelError, load_model
 from ..outputs import atomic_write_text, check_input_file
 
 __all__ = ["register", "parse_tool"]
 
 
 def parse_tool(text: str | None, what: str = "--tool") -> tuple[float, float, float]:
-    """``X,Y,Z`` (mm) → floats, with an error naming the option."""
+    """``X,Y,Z`` (mm) → floats, with an error naming the option (finite, within the model files' ±1e6 mm)."""
     if text is None:
         return (0.0, 0.0, 0.0)
     parts = [p for p in text.replace(" ", ",").split(",") if p]
@@ -24,7 +25,25 @@ def parse_tool(text: str | None, what: str = "--tool") -> tuple[float, float, fl
         v = ()
     if len(v) != 3 or not all(np.isfinite(v)):
         raise ValueError(f"{what} {text!r}: give three finite numbers in mm, e.g. {what} 0,0,120")
+    if max(abs(x) for x in v) > MAX_ABS_VALUE["T"]:
+        raise ValueError(f"{what} {text!r}: a coordinate beyond {MAX_ABS_VALUE['T']:g} mm is not a plausible "
+                         "tool point; give it in mm")
     return v  # type: ignore[return-value]
+
+
+def parse_tools(texts: list[str] | None) -> list[tuple[float, float, float]] | None:
+    """Every ``--tool`` (given once per tool point) → list of points; None when none was given."""
+    return [parse_tool(t) for t in texts] if texts else None
+
+
+#: ``--tool -30,45,110``: argparse takes an argument starting with '-' for an option unless it looks like a
+#: negative number; with this pattern a '-' followed by a digit or '.' is a value (no option starts so)
+_NEGATIVE_VALUE = re.compile(r"^-\.?\d")
+
+
+def _mkparent(out: str | Path) -> None:
+    """Create the folder of an output file (as ``calibrate --out`` creates its folder)."""
+    Path(out).absolute().parent.mkdir(parents=True, exist_ok=True)
 
 
 def _eta(model, params: str | None, method: str | None):
@@ -51,18 +70,27 @@ def _print_import(im, out: str) -> None:
             print(f"  {d}")
     else:
         print("structural identifiability: every candidate parameter is identifiable")
-    if m.n_params < m.thesis_count:
+    if m.n_params < m.thesis_count and im.identify == "joint-offsets":
+        print(f"note: {m.n_params} identified < the thesis count 4R + 2P + {6 if m.has_orientation else 3} = "
+              f"{m.thesis_count}, as asked: --identify joint-offsets identifies the joint zero offsets, the "
+              "base transform and the tool, not the full geometry (use --identify full or dh for that)")
+    elif m.n_params < m.thesis_count:
         print(f"note: {m.n_params} identified < the thesis count 4R + 2P + {6 if m.has_orientation else 3} = "
               f"{m.thesis_count}: the check runs at the start values, and these sit at a special point "
               "(e.g. the tool point on the last joint's axis, which hides that joint's offset from position "
               "measurements); if the real tool is off that axis, give --tool a start near it")
+    if m.joint_limits is not None:
+        n_lim = sum(1 for e in m.joints if e.has_limits)
+        print(f"joint limits: {n_lim} of {m.n_joints} joints (see casadical info {out})")
 
 
 def _cmd_import_urdf(args) -> int:
     from ..urdf import import_urdf
 
     check_input_file(args.urdf, "URDF file")
-    im = import_urdf(args.urdf, args.base, args.tip, parse_tool(args.tool), args.identify, args.measure)
+    im = import_urdf(args.urdf, args.base, args.tip, parse_tools(args.tool) or [parse_tool(None)], args.identify,
+                     args.measure)
+    _mkparent(args.out)
     atomic_write_text(args.out, im.text, inputs=[args.urdf])
     _print_import(im, args.out)
     return 0
@@ -84,15 +112,22 @@ def _urdf_links(args, text: str) -> tuple[str, str, int]:
     return base, tip, n_base
 
 
+def _n_base(model, n_base: int) -> int:
+    """The v2 base block's size when the model has one (the header's base-block= for v1 files)."""
+    return len(model.base_elements) or n_base
+
+
 def _cmd_export_urdf(args) -> int:
     from ..urdf import export_urdf
 
     check_input_file(args.template, "template URDF")
     model = load_model(args.model)
     base, tip, n_base = _urdf_links(args, Path(args.model).read_text())
+    n_base = _n_base(model, n_base)
     eta, source = _eta(model, args.params, args.method)
     text = export_urdf(args.template, model, eta, base, tip, n_base, include_base=not args.no_base)
     inputs = [args.template, args.model] + ([args.params] if args.params else [])
+    _mkparent(args.out)
     atomic_write_text(args.out, text, inputs=inputs)
     print(f"wrote {args.out}: {args.template} with the calibrated origins of the joints {base} -> {tip} "
           f"from {source}; added calibrated_tool_joint"
@@ -104,8 +139,8 @@ def _cmd_import_dh(args) -> int:
     from ..dh import import_dh
 
     check_input_file(args.table, "DH table")
-    tool = parse_tool(args.tool) if args.tool else None
-    im = import_dh(args.table, args.convention, tool, args.identify, args.measure, args.frames)
+    im = import_dh(args.table, args.convention, parse_tools(args.tool), args.identify, args.measure, args.frames)
+    _mkparent(args.out)
     atomic_write_text(args.out, im.text, inputs=[args.table] + ([args.frames] if args.frames else []))
     _print_import(im, args.out)
     return 0
@@ -124,10 +159,12 @@ def _cmd_export_dh(args) -> int:
     model = load_model(args.model)
     opts = dh_options(Path(args.model).read_text())
     n_base = int(opts.get("base-block", "0")) if args.base_block is None else args.base_block
+    n_base = _n_base(model, n_base) if args.base_block is None else n_base
     eta, source = _eta(model, args.params, args.method)
     table, frames = export_dh(model, eta, args.convention, n_base)
     inputs = [args.model] + ([args.params] if args.params else [])
     fpath = frames_path(args.out)
+    _mkparent(args.out)
     atomic_write_csv(args.out, table, inputs=inputs, float_format="%.17g")
     atomic_write_csv(fpath, frames, inputs=inputs, float_format="%.17g")
     print(f"wrote {args.out} ({len(table)} joints, {args.convention} DH, from {source}) and {fpath} "
@@ -136,8 +173,39 @@ def _cmd_export_dh(args) -> int:
     return 0
 
 
+def _cmd_upgrade_model(args) -> int:
+    from ..modelbuild import source_notes
+    from ..model import format_v2, read_text_file
+
+    from dataclasses import replace
+
+    from ..dh import dh_options
+    from ..model import RobotModel
+
+    model = load_model(args.model)
+    text = read_text_file(args.model, "model file", ModelError)
+    header, notes = source_notes(model, text)
+    n_base = 0 if model.base_elements else int(dh_options(text).get("base-block", "0") or 0)
+    first = next(i for i, e in enumerate(model.elements) if e.is_active)
+    if 0 < n_base <= first:  # an import's base transform (header base-block=N) becomes the v2 base block
+        els = tuple(replace(e, group="base") if i < n_base else e for i, e in enumerate(model.elements))
+        model = RobotModel(model.flags, els, model.source)
+    _mkparent(args.out)
+    atomic_write_text(args.out, format_v2(model, notes, header), inputs=[args.model])
+    print(f"wrote {args.out}: {args.model} as a version-2 model file ({model.n_joints} joints, {model.n_params} "
+          "identified parameters; values and comments kept)")
+    renamed = model.aliases
+    if renamed:
+        print("renamed (the old names are still accepted where a name is read): "
+              + ", ".join(f"{old} -> {new}" for old, new in renamed.items()))
+    return 0
+
+
 def _common_import(p) -> None:
-    p.add_argument("--tool", metavar="X,Y,Z", help="tool point in mm in the last frame (identified; default 0,0,0)")
+    p._negative_number_matcher = _NEGATIVE_VALUE  # --tool -30,45,110 (argparse's private hook; tested)
+    p.add_argument("--tool", metavar="X,Y,Z", action="append",
+                   help="tool point in mm in the last frame (identified; default 0,0,0); once per tool point: "
+                        "several give the tool blocks tool1, tool2, … (model file v2)")
     p.add_argument("--measure", default="position", choices=["position", "pose"],
                    help="measurement line of the model: positions only (default) or full poses")
     p.add_argument("--out", required=True, metavar="MODEL.txt", help="model file to write (appendix B.1 format)")
@@ -203,3 +271,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="leading elements forming the base transform (default: from the model file, else 0)")
     p.add_argument("--out", required=True, metavar="TABLE.csv", help="DH table CSV to write")
     p.set_defaults(func=_cmd_export_dh)
+
+    p = sub.add_parser("upgrade-model", help="rewrite a model file as version 2",
+                       description="Write MODEL as a version-2 model file (README, 'Model file'): the same "
+                                   "elements, names and values (17 significant digits), comments kept, with "
+                                   "block lines. A version-1 file's names do not change.")
+    p.add_argument("model", help="model file (version 1 or 2)")
+    p.add_argument("--out", required=True, metavar="MODEL.txt", help="model file to write")
+    p.set_defaults(func=_cmd_upgrade_model)

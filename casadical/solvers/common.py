@@ -184,7 +184,8 @@ def random_configurations(model: RobotModel, Q: np.ndarray, n: int, seed: int = 
     joints: their limits, else the span of the given ``Q`` widened by 100 mm.
     """
     rng = np.random.default_rng(seed)
-    limits = getattr(model, "joint_limits", None) or [None] * model.n_joints
+    limits = getattr(model, "joint_limits", None)
+    limits = [None] * model.n_joints if limits is None else limits
     out = np.empty((n, model.n_joints))
     for j, e in enumerate(model.joints):
         lim = limits[j] if j < len(limits) else None
