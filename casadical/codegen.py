@@ -302,6 +302,8 @@ def read_parameters_csv(path: str | os.PathLike, model: RobotModel | None = None
                 nominal[name] = (i, float(row[jnom]))
     if model is None:
         return values
+    ren = dict(zip(values, model.resolve_names(list(values))))  # old (v1) names are aliases
+    values, nominal = {ren[k]: v for k, v in values.items()}, {ren[k]: v for k, v in nominal.items()}
     names = model.names
     missing = [n for n in names if n not in values]
     extra = [n for n in values if n not in expected_unit]

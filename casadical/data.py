@@ -192,6 +192,8 @@ def load_measurements(path: str | os.PathLike, model: RobotModel | None = None,
         raise DataError(str(exc)) from None
     fast = read_fast(path, model, require_positions)
     if fast is not None:
+        if model is not None:  # model file v2 joint limits
+            model.warn_outside_limits(fast.q, fast.pose, src)
         return fast
     # a regular UTF-8 file; a byte-order mark (spreadsheet exports) is dropped
     text = read_text_file(path, "measurement file", DataError)
@@ -280,6 +282,8 @@ def load_measurements(path: str | os.PathLike, model: RobotModel | None = None,
     pose = np.array([_pose_label(r, seen, k) for k, r in enumerate(body)]) if "pose" in seen \
         else np.arange(1, len(body) + 1)
     sig = {k: _sigma_columns(src, seen, body, line_of, hrow, k) for k in _SIGMA_COLS}
+    if model is not None:  # model file v2 joint limits
+        model.warn_outside_limits(q, pose, src)
     return Measurements(q, p, R, pose, src, sig["pos"], sig["rot"])
 
 

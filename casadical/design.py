@@ -251,6 +251,20 @@ def design_poses(kin: "Kinematics", model: RobotModel, Q: np.ndarray, K: int, et
     if at not in ("given", "random"):
         raise ValueError(f"at must be 'given' or 'random', got {at!r}")
     eta = model.eta_nominal if eta is None else np.asarray(eta, float)
+    lim = model.joint_limits
+    if lim is not None:  # a pose the robot cannot reach is no candidate (model file v2 limits)
+        inside = np.all((Q >= lim[:, 0]) & (Q <= lim[:, 1]), axis=1)
+        if not inside.all():
+            keep = np.flatnonzero(inside)
+            if keep.size < K:
+                raise ValueError(f"only {keep.size} of the {n} candidate poses are inside the model's joint "
+                                 f"limits, fewer than K = {K}; give candidates inside them (casadical info MODEL)")
+            res = design_poses(kin, model, Q[keep], K, eta, at, polish, seed, solver)
+            res.indices = keep[res.indices]
+            res.weights = _expand(res.weights, keep, n)
+            res.messages = [f"{n - keep.size} of the {n} candidate poses are outside the model's joint limits "
+                            "and were left out"] + res.messages
+            return res
     msgs: list[str] = []
     from .kinematics import Kinematics
     if n > max(SHORTLIST_ABOVE, SHORTLIST_MAX) and type(kin) is Kinematics:  # plain position rows; the

@@ -232,8 +232,9 @@ class RobotModel:
 
     @property
     def thesis_count(self) -> int:
-        """Maximum number of identifiable parameters, eq. 2.2 / 2.11."""
-        return 4 * self.n_revolute + 2 * self.n_prismatic + (6 if self.has_orientation else 3)
+        """Maximum number of identifiable parameters, eq. 2.2 / 2.11 (each further tool block adds 6 or 3)."""
+        per_tool = 6 if self.has_orientation else 3
+        return 4 * self.n_revolute + 2 * self.n_prismatic + per_tool * max(1, len(self.tool_groups))
 
     @property
     def tool_rotation_names(self) -> list[str]:
@@ -328,13 +329,33 @@ class RobotModel:
         bad = (q < lim[:, 0]) | (q > lim[:, 1])
         return [(int(i), int(j)) for i, j in zip(*np.nonzero(bad))]
 
+    def warn_outside_limits(self, q_file: np.ndarray, poses: Sequence, source: str) -> list[int]:
+        """A ``warning:`` naming the poses whose joint values (file units) are outside the joint limits.
+
+        Returns the rows concerned ([] without limits or when all are inside).
+        """
+        bad = self.limit_violations(q_file)
+        if not bad:
+            return []
+        rows = sorted({i for i, _ in bad})
+        joints = sorted({j for _, j in bad})
+        lim = self.joint_limits_file_units
+        shown = ", ".join(str(poses[i]) for i in rows[:10]) + (f" … ({len(rows)} poses)" if len(rows) > 10 else "")
+        ranges = "; ".join(f"q{j + 1} in [{lim[j, 0]:g}, {lim[j, 1]:g}] {self.joints[j].unit}" for j in joints[:6])
+        import warnings
+
+        warnings.warn(f"{source}: joint values outside the joint limits of {self.source} at pose(s) {shown} "
+                      f"({ranges}); check the joint columns (units: deg / mm) or the model's limits",
+                      stacklevel=3)
+        return rows
+
     def require_single_tool(self, what: str) -> None:
         """Refuse a model with several tool blocks where ``what`` uses one tool point so far."""
         tools = self.tool_groups
         if len(tools) > 1:
-            raise ModelError(f"{self.source}: the model has {len(tools)} tool blocks ({', '.join(tools)}); "
-                             f"{what} uses one tool point so far: keep one tool block (model file v2, README "
-                             "'Model file'), e.g. one model file per tool point")
+            raise ModelError(f"{self.source}: the model has {len(tools)} tool blocks ({', '.join(tools)}), but "
+                             f"{what} take one tool point so far: keep one tool block (README, 'Model file'), "
+                             "e.g. one model file per tool point")
 
     def single_tool(self, group: str) -> tuple["RobotModel", list[int]]:
         """The chain with tool block ``group`` only, and the positions in this model's eta of its parameters."""

@@ -54,7 +54,7 @@ def test_info_tool_rotation_note(tmp_path, capsys):
 
 def test_info_table_columns(puma_model):
     df = info_table(puma_model)
-    assert list(df.columns) == ["name", "group", "role", "kind", "axis", "unit", "nominal", "line"]
+    assert list(df.columns) == ["name", "group", "role", "kind", "axis", "unit", "nominal", "line", "meaning"]
     row = df.set_index("name").loc["j5.ty"]
     assert (row["role"], row["unit"], row["nominal"]) == ("identified", "mm", -433.0)
     assert (df["role"] == "identified").sum() == 27

@@ -16,10 +16,28 @@ __all__ = ["register", "info_table", "fk_table", "fk_arrays"]
 
 
 def info_table(model) -> pd.DataFrame:
-    """Parameter table of a model (name, group, role, kind, axis, unit, nominal, line)."""
+    """Parameter table of a model (name, group, role, kind, axis, unit, nominal, line, meaning).
+
+    With joint limits a ``lower``/``upper`` pair of columns (joints, file units)
+    and with priors a ``sigma`` column (identified elements, file units) are
+    added before ``meaning`` (what the generated name stands for).
+    """
     rows = model.parameter_table()
     df = pd.DataFrame(rows).rename(columns={"value": "nominal"})
-    return df[["name", "group", "role", "kind", "axis", "unit", "nominal", "line"]]
+    cols = ["name", "group", "role", "kind", "axis", "unit", "nominal", "line"]
+    els = list(model.elements)
+    if model.joint_limits is not None:
+        df["lower"] = [e.lower if e.is_active and e.has_limits and e.lower is not None else
+                       (-np.inf if e.is_active and e.has_limits else np.nan) for e in els]
+        df["upper"] = [e.upper if e.is_active and e.has_limits and e.upper is not None else
+                       (np.inf if e.is_active and e.has_limits else np.nan) for e in els]
+        cols += ["lower", "upper"]
+    if model.priors:
+        df["sigma"] = [e.prior if (e.prior is not None and e.is_identified and not e.is_active) else np.nan
+                       for e in els]
+        cols += ["sigma"]
+    df["meaning"] = [e.describe() for e in els]
+    return df[cols + ["meaning"]]
 
 
 #: poses per chunk of ``fk``: the joint values in internal units and each piece of output text exist
@@ -139,10 +157,11 @@ def _cmd_info(args) -> int:
 
     m = load_model(resolve_model(args.model))
     df = info_table(m)
-    with pd.option_context("display.max_rows", None, "display.width", 120):
+    with pd.option_context("display.max_rows", None, "display.width", 200, "display.max_colwidth", 80):
         print(f"model: {m.source}")
         print(f"measurements available: orientation {'yes' if m.has_orientation else 'no'}, position yes")
-        print(df.to_string(index=False))
+        print(df.to_string(index=False, na_rep=""))
+    _print_v2(m)
     n_id = m.n_params
     print(f"\njoints: {m.n_joints} ({m.n_revolute} revolute, {m.n_prismatic} prismatic)")
     print(f"identified parameters: {n_id} (N_R = {m.n_rot} rotational, N_T = {m.n_trans} translational)")
@@ -159,6 +178,28 @@ def _cmd_info(args) -> int:
         print(f"note: tool rotations {m.tool_rotation_names} cannot be identified from positions "
               "(sec. 2.3.2); they stay at their nominal values")
     return 0
+
+
+def _print_v2(m) -> None:
+    """The model file v2 facts: base and tool blocks, joint limits, priors, old names."""
+    print("\nnames: jK.* elements before joint K, qK joint K, base.* the base block, tool.* (tool1.*, …) "
+          "after the last joint; r/t = rotation/translation, k = known, x/y/z = axis, _2 = second such")
+    if m.base_elements:
+        print(f"base block: {len(m.base_elements)} elements ({', '.join(e.name for e in m.base_elements)})")
+    tools = m.tool_groups
+    if len(tools) > 1:
+        print(f"tool blocks: {', '.join(tools)} (several tool points: the solvers use one so far; "
+              "calibrate, fk, identifiability, design and the exports refuse this model)")
+    lim = m.joint_limits_file_units
+    if lim is not None:
+        print("joint limits: " + "; ".join(
+            f"{e.name} [{lim[j, 0]:g}, {lim[j, 1]:g}] {e.unit}" if e.has_limits else f"{e.name} none"
+            for j, e in enumerate(m.joints)))
+    if m.priors:
+        print("priors (σ, file units): " + ", ".join(f"{n} {v:g}" for n, v in m.priors.items()))
+    if m.aliases:
+        print("old names still accepted (--fixed, parameters.csv): "
+              + ", ".join(f"{o} = {n}" for o, n in m.aliases.items()))
 
 
 def _cmd_fk(args) -> int:

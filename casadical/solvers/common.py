@@ -282,7 +282,7 @@ def prepare(model: RobotModel, meas: Measurements, opts: Options, use_orientatio
     t0 = time.perf_counter()
     check_measurements(meas, model)
     msgs: list[str] = []
-    fixed = list(dict.fromkeys(fixed or []))
+    fixed = list(dict.fromkeys(model.resolve_names(fixed or [])))  # old (v1) names are aliases
     fixed_user = list(fixed)
     unknown = set(fixed) - set(model.names)
     if unknown:
