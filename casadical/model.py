@@ -519,11 +519,15 @@ def escape_text(text: str, spaces: bool = False) -> str:
     Any user-supplied name that reaches a model-file comment goes through
     this, so a name cannot start a new line (and inject elements);
     :func:`unescape_text` gives it back. With ``spaces`` a space is ``\x20``
-    too (for the whitespace-separated ``key=value`` header lines).
+    too (for the whitespace-separated ``key=value`` header lines); a leading
+    or trailing space always is (comment readers strip them).
     """
     out = []
-    for ch in str(text):
-        if ch == "\\":
+    text = str(text)
+    for k, ch in enumerate(text):
+        if ch == " " and (k == 0 or k == len(text) - 1):  # readers strip a comment's outer spaces
+            out.append("\\x20")
+        elif ch == "\\":
             out.append("\\\\")
         elif ch in "\n\r\t":
             out.append({"\n": "\\n", "\r": "\\r", "\t": "\\t"}[ch])

@@ -461,3 +461,214 @@ def test_gmf_nominal_regenerates_identically(tmp_path, monkeypatch):
     monkeypatch.setenv("CASADICAL_PROBLEMS", str(tmp_path))
     _load_script("make_gmf_nominal").main()
     assert (tmp_path / "gmf_sr110" / "nominal.txt").read_text() == (PROBLEMS / "gmf_sr110" / "nominal.txt").read_text()
+
+
+# ---------------------------------------------------------------------------
+# 6. model file v2 (issue 22): blocks, joint limits, priors, escaped names
+
+from casadical.model import escape_text, format_v2, unescape_text  # noqa: E402
+from casadical.modelbuild import source_notes  # noqa: E402
+
+_finite_lim = st.floats(-1e4, 1e4, allow_nan=False, allow_infinity=False)
+_note = st.text(st.characters(blacklist_categories=("Cs",)), max_size=30)
+
+
+@st.composite
+def _v2_models(draw):
+    """(model, notes): a base block, joints with limits, priors, one to three tool blocks, arbitrary notes."""
+    els = []
+    for _ in range(draw(st.integers(0, 3))):
+        kind, _, status, axis, value = draw(_constant)
+        prior = draw(st.one_of(st.none(), st.floats(1e-6, 1e3))) if status == "I" else None
+        els.append(Element(kind, "C", status, axis, value, group="base", prior=prior))
+    for _ in range(draw(st.integers(1, 4))):
+        for _ in range(draw(st.integers(0, 3))):
+            kind, _, status, axis, value = draw(_constant)
+            prior = draw(st.one_of(st.none(), st.floats(1e-6, 1e3))) if status == "I" else None
+            els.append(Element(kind, "C", status, axis, value, prior=prior))
+        kind = draw(st.sampled_from("RT"))
+        lo, hi = sorted(draw(st.lists(_finite_lim, min_size=2, max_size=2, unique=True)))
+        lo = draw(st.sampled_from([lo, -math.inf]))
+        hi = draw(st.sampled_from([hi, math.inf]))
+        lim = draw(st.sampled_from([(None, None), (lo, hi)]))
+        els.append(Element(kind, "A", "K", draw(st.sampled_from("XYZ")), 0.0, lower=lim[0], upper=lim[1]))
+    n_tools = draw(st.integers(1, 3))
+    for t in range(1, n_tools + 1):
+        for _ in range(draw(st.integers(1, 3))):
+            kind, _, status, axis, value = draw(_constant)
+            prior = draw(st.one_of(st.none(), st.floats(1e-6, 1e3))) if status == "I" else None
+            els.append(Element(kind, "C", status, axis, value, group=f"tool{t}" if n_tools > 1 else "", prior=prior))
+    model = RobotModel(draw(st.sampled_from([(False,) * 3 + (True,) * 3, (True,) * 6])), tuple(els), "<v2>")
+    notes = [draw(_note) for _ in els]
+    return model, notes
+
+
+def _signature_v2(model: RobotModel) -> tuple:
+    return _signature(model) + (tuple((e.lower, e.upper, e.prior) for e in model.elements),)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(_v2_models(), st.lists(_note, max_size=3))
+def test_v2_round_trip_limits_blocks_priors_notes(case, header):
+    model, notes = case
+    text = format_v2(model, notes, header)
+    assert text.startswith("! casadical model 2\n")
+    back = parse_model(text, "<v2>")
+    assert _signature_v2(back) == _signature_v2(model)
+    assert back.tool_groups == model.tool_groups
+    assert back.priors == model.priors
+    lim, lim2 = model.joint_limits_file_units, back.joint_limits_file_units
+    assert (lim is None) == (lim2 is None)
+    if lim is not None:
+        np.testing.assert_array_equal(lim, lim2)
+    # every name and header line comes back identically, and each took one line
+    h2, n2 = source_notes(back, text)
+    assert n2 == notes and h2 == header
+    assert len(text.splitlines()) == 1 + len(header) + 1 + 2 * len(model.elements) + \
+        len({(e.group, k) for k, e in enumerate(model.elements)
+             if k == 0 or model.elements[k - 1].group != e.group}) + 1
+    assert format_v2(back, n2, h2) == text  # a fixed point
+
+
+@given(st.text(st.characters(blacklist_categories=("Cs",))), st.booleans())
+def test_escape_text_one_printable_line(text, spaces):
+    e = escape_text(text, spaces)
+    assert e.isprintable() and len(e.splitlines()) <= 1 and (not spaces or " " not in e)
+    assert unescape_text(e) == text
+
+
+def test_write_model_v2_17_digits(tmp_path):
+    v = 0.1 + 0.2  # 0.30000000000000004: 17 digits are needed
+    m = RobotModel((False,) * 3 + (True,) * 3, (Element("T", "C", "I", "X", v), Element("R", "A", "K", "Z")))
+    write_model(m, tmp_path / "m.txt")
+    text = (tmp_path / "m.txt").read_text()
+    assert text.splitlines()[0] == "! casadical model 2" and "0.30000000000000004" in text
+    assert load_model(tmp_path / "m.txt").elements[0].value == v
+
+
+V2_EXAMPLE = """! casadical model 2
+! an example of each extension
+n,n,n,a,a,a
+block base
+t,c,i,x    ! base.tx
+0    sigma=2
+r,c,i,z    ! base.rz
+0
+block j1
+t,c,i,z    ! j1.tz
+300
+r,a,k,z    ! q1
+0    limits=-170,170
+t,c,i,x    ! j2.tx
+400    sigma=0.5
+t,a,k,z    ! q2
+0    limits=0,inf
+block tool1
+t,c,i,z
+100
+block tool2
+t,c,i,x
+50
+"""
+
+
+def test_v2_example_contract():
+    m = parse_model(V2_EXAMPLE, "<ex>")
+    assert m.names == ["base.tx", "base.rz", "j1.tz", "j2.tx", "tool1.tz", "tool2.tx"]
+    assert [e.group for e in m.parameters] == ["base", "base", "j1", "j2", "tool1", "tool2"]
+    assert m.tool_groups == ["tool1", "tool2"]
+    assert m.priors == {"base.tx": 2.0, "j2.tx": 0.5}
+    np.testing.assert_array_equal(m.joint_limits_file_units, [[-170, 170], [0, np.inf]])
+    np.testing.assert_allclose(m.joint_limits, [[-math.radians(170), math.radians(170)], [0, np.inf]])
+    assert m.joint_limits.shape == (2, 2)
+    # v1 names of the base block are aliases; j1.tz keeps its name
+    assert m.aliases == {"j1.tx": "base.tx", "j1.rz": "base.rz"}
+    assert m.canonical_name("j1.tx") == "base.tx" and m.canonical_name("base.tx") == "base.tx"
+    # several tool blocks: the kinematics refuse with the reason
+    from casadical.kinematics import Kinematics
+    with pytest.raises(ModelError, match="2 tool blocks.*one tool point so far"):
+        Kinematics(m)
+    sub, cols = m.single_tool("tool2")
+    assert sub.names == ["base.tx", "base.rz", "j1.tz", "j2.tx", "tool.tx"] and cols == [0, 1, 2, 3, 5]
+    # no limits, no priors: None and {}
+    puma = load_model(MODEL_FILES["puma560"])
+    assert puma.joint_limits is None and puma.joint_limits_file_units is None and puma.priors == {}
+    assert puma.aliases == {} and puma.tool_groups == ["tool"]
+
+
+def test_resolve_names_v1_v2():
+    text = V2_EXAMPLE.replace("t,c,i,z    ! j1.tz\n300", "t,c,i,x\n300")  # j1.tx after the base: a name of both namings
+    m = parse_model(text, "<ex>")
+    assert m.names[:3] == ["base.tx", "base.rz", "j1.tx"]
+    assert m.aliases == {"j1.tx": "base.tx", "j1.rz": "base.rz", "j1.tx_2": "j1.tx"}
+    assert m.resolve_names(["j1.tx", "j2.tx"]) == ["j1.tx", "j2.tx"]  # all current names: kept
+    assert m.resolve_names(["j1.tx", "j1.rz", "j1.tx_2"]) == ["base.tx", "base.rz", "j1.tx"]  # a v1 set
+    assert m.resolve_names(["j1.rz", "j2.tx"]) == ["base.rz", "j2.tx"]  # mixed, unambiguous
+    with pytest.raises(ModelError, match=r"\['j1.tx'\] mean one parameter in this model and another"):
+        m.resolve_names(["j1.tx", "j1.rz", "j2.tx"])
+    assert m.resolve_names(["nope"]) == ["nope"]
+
+
+V2_BAD = [
+    ("v3", "! casadical model 3\nn,n,n,a,a,a\nr,a,k,z\n0\n", 1, "version '3'"),
+    ("block in v1", "n,n,n,a,a,a\nblock base\nt,c,i,x\n0\nr,a,k,z\n0\n", 2, "need the version line"),
+    ("unknown block", "! casadical model 2\nn,n,n,a,a,a\nblock arm\nr,a,k,z\n0\n", 3, "unknown block 'arm'"),
+    ("base not first", "! casadical model 2\nn,n,n,a,a,a\nt,c,i,x\n0\nblock base\nt,c,i,x\n0\nr,a,k,z\n0\n", 5,
+     "must come before the first T matrix"),
+    ("base empty", "! casadical model 2\nn,n,n,a,a,a\nblock base\nr,a,k,z\n0\n", 3, "base block is empty"),
+    ("wrong joint block", "! casadical model 2\nn,n,n,a,a,a\nblock j2\nr,a,k,z\n0\n", 3, "next joint is joint 1"),
+    ("tool before last joint", "! casadical model 2\nn,n,n,a,a,a\nblock tool1\nt,c,i,x\n0\nr,a,k,z\n0\n", 3,
+     "before the last joint"),
+    ("tool blocks out of order", "! casadical model 2\nn,n,n,a,a,a\nr,a,k,z\n0\nblock tool2\nt,c,i,x\n0\n"
+     "block tool1\nt,c,i,x\n0\n", 6, "tool1, tool2, … in order"),
+    ("element before tool1", "! casadical model 2\nn,n,n,a,a,a\nr,a,k,z\n0\nt,c,i,x\n0\nblock tool1\nt,c,i,x\n0\n"
+     "block tool2\nt,c,i,x\n0\n", 5, "start it with a line 'block tool1'"),
+    ("limits on constant", "! casadical model 2\nn,n,n,a,a,a\nt,c,i,x\n0 limits=-1,1\nr,a,k,z\n0\n", 4,
+     "limits= belongs on a joint"),
+    ("limits reversed", "! casadical model 2\nn,n,n,a,a,a\nr,a,k,z\n0 limits=10,-10\n", 4, "lower limit must be below"),
+    ("limits one value", "! casadical model 2\nn,n,n,a,a,a\nr,a,k,z\n0 limits=10\n", 4, "give LOWER,UPPER"),
+    ("limits nan", "! casadical model 2\nn,n,n,a,a,a\nr,a,k,z\n0 limits=nan,1\n", 4, "joint limit 'nan' is not finite"),
+    ("limits implausible", "! casadical model 2\nn,n,n,a,a,a\nr,a,k,z\n0 limits=-1e9,1\n", 4, "not a plausible"),
+    ("sigma on known", "! casadical model 2\nn,n,n,a,a,a\nt,c,k,x\n0 sigma=1\nr,a,k,z\n0\n", 4,
+     "belongs on an identified element"),
+    ("sigma zero", "! casadical model 2\nn,n,n,a,a,a\nt,c,i,x\n0 sigma=0\nr,a,k,z\n0\n", 4, "must be > 0"),
+    ("unknown annotation", "! casadical model 2\nn,n,n,a,a,a\nt,c,i,x\n0 prior=1\nr,a,k,z\n0\n", 4,
+     "unknown annotation 'prior=1'"),
+    ("annotation in v1", "n,n,n,a,a,a\nt,c,i,x\n0 sigma=1\nr,a,k,z\n0\n", 3, "expected the numeric value"),
+    ("block eats value", "! casadical model 2\nn,n,n,a,a,a\nr,a,k,z\nblock tool\n", 3, "has no value line"),
+]
+
+
+@pytest.mark.parametrize("text,line,pattern", [b[1:] for b in V2_BAD], ids=[b[0] for b in V2_BAD])
+def test_bad_v2_model_file(text, line, pattern):
+    with pytest.raises(ModelError, match=re.escape(f"<v2>:{line}:") + ".*" + re.escape(pattern)):
+        parse_model(text, "<v2>")
+
+
+def test_generated_names_explain_themselves():
+    m = load_model(MODEL_FILES["puma560"])
+    e = {x.name: x for x in m.elements}
+    assert e["j4.kry"].describe() == "known rotation about y before joint 4"
+    assert e["q2"].describe() == "joint 2 (revolute, rotation about z)"
+    m2 = parse_model("n,n,n,a,a,a\nr,c,k,y\n1\nr,c,k,y\n2\nr,a,k,z\n0\n", "<x>")
+    assert m2.elements[1].name == "j1.kry_2"
+    assert m2.elements[1].describe() == "2nd known rotation about y before joint 1"
+
+
+def test_limit_warning_names_the_poses(tmp_path):
+    from casadical.data import load_measurements
+
+    model = tmp_path / "m.txt"
+    model.write_text("! casadical model 2\nn,n,n,a,a,a\nt,c,i,x\n100\nr,a,k,z\n0 limits=-90,90\n"
+                     "t,c,i,x\n50\nt,a,k,z\n0 limits=-inf,10\nt,c,i,x\n0\n")
+    data = tmp_path / "d.csv"
+    data.write_text("pose,q1,q2,x,y,z\n1,0,0,150,0,0\n7,95,0,0,150,0\n9,0,11,150,0,11\n4,-90,10,0,-150,10\n")
+    m = load_model(model)
+    with pytest.warns(UserWarning, match=r"outside the joint limits .* at pose\(s\) 7, 9 \(q1 in \[-90, 90\] deg; "
+                                         r"q2 in \[-inf, 10\] mm\)"):
+        load_measurements(data, m)
+    data.write_text("pose,q1,q2,x,y,z\n1,0,0,150,0,0\n4,-90,10,0,-150,10\n")
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        load_measurements(data, m)
