@@ -20,10 +20,11 @@ import math
 import re
 from dataclasses import dataclass, field
 from typing import Sequence
+from urllib.parse import unquote
 
 import numpy as np
 
-from .model import Element, ModelError, RobotModel, _VERSION_RE, escape_text, format_v2, unescape_text
+from .model import Element, ModelError, RobotModel, _VERSION_RE, format_v2, unescape_text
 
 __all__ = ["ChainBuilder", "Reduction", "reduce_identifiable", "format_annotated", "element_matrix",
            "rot", "trans", "rpy_matrix", "origin_matrix", "matrix_to_rpy", "segments", "segment_matrix",
@@ -374,8 +375,19 @@ def calibrated_model_text(model: RobotModel, eta: Sequence[float], source_text: 
 
 
 def header_value(value: str) -> str:
-    """A value for a ``! key: a=1 b=2`` header line: escaped, spaces too, so it reads back identically."""
-    return escape_text(value, spaces=True)
+    """A value for a ``! key: a=1 b=2`` header line, read back identically by :func:`header_options`.
+
+    ``%``, whitespace, ``\\`` and non-printable characters are percent-encoded
+    (UTF-8), e.g. a link ``robot base`` is ``robot%20base``: the line stays one
+    whitespace-separated line that the comment escaping leaves alone.
+    """
+    out = []
+    for ch in str(value):
+        if ch in "%\\" or ch.isspace() or not ch.isprintable():
+            out.append("".join(f"%{b:02X}" for b in ch.encode("utf-8", "surrogatepass")))
+        else:
+            out.append(ch)
+    return "".join(out)
 
 
 def header_options(text: str, key: str) -> dict[str, str]:
@@ -389,5 +401,5 @@ def header_options(text: str, key: str) -> dict[str, str]:
         body = s[1:].strip()
         if body.startswith(key + ":"):
             pairs = body[len(key) + 1:].split()
-            return {k: unescape_text(v) for k, v in (p.split("=", 1) for p in pairs if "=" in p)}
+            return {k: unquote(v, errors="surrogatepass") for k, v in (p.split("=", 1) for p in pairs if "=" in p)}
     return {}

@@ -469,8 +469,8 @@ def check_tools(tools_mm, what: str = "--tool") -> list[np.ndarray]:
         pts = [np.zeros(3)]
     for p in pts:
         if p.shape != (3,) or not np.all(np.isfinite(p)) or np.max(np.abs(p)) > MAX_ABS_VALUE["T"]:
-            raise URDFError(f"{what} {p.tolist()}: give three finite numbers in mm, each within "
-                            f"±{MAX_ABS_VALUE['T']:g} mm (model files hold millimetres)")
+            raise URDFError(f"{what} {p.tolist()}: not a plausible tool point: give three finite numbers in mm, "
+                            f"each within ±{MAX_ABS_VALUE['T']:g} mm (model files hold millimetres)")
     return pts
 
 

@@ -467,3 +467,112 @@ def test_export_urdf_picks_a_method_from_a_multi_method_parameters_csv(synth, tm
     r = _cli("export-urdf", model_txt, "--params", params, "--method", "nope", "--template", synth,
              "--out", tmp_path / "x.urdf")
     assert r.returncode != 0 and "nope" in r.stderr and not (tmp_path / "x.urdf").exists()
+
+
+# ---------------------------------------------------------------------------
+# model file v2 (issue 22) and hostile names (issue 23 A.4, A.5, A.10)
+
+BAD = REPO / "tests" / "bad_inputs" / "files"
+
+
+@needs_erd
+@pytest.mark.parametrize("robot,tip,n", [("ur5", "tool0", 6), ("panda", "panda_link8", 7)])
+def test_import_writes_limits_and_a_base_block(robot, tip, n, tmp_path):
+    """The URDF's <limit> of every moving joint, in degrees, and the base transform as base.* (Pinocchio's
+    reading of the same URDF is the truth for the limits)."""
+    pin = _pin()
+    urdf = UR5 if robot == "ur5" else PANDA
+    base = "base_link" if robot == "ur5" else "panda_link0"
+    out = tmp_path / "m.txt"
+    r = _cli("import-urdf", urdf, "--base", base, "--tip", tip, "--out", out)
+    assert r.returncode == 0, r.stderr
+    text = out.read_text()
+    assert text.startswith("! casadical model 2\n") and "\nblock base\n" in text
+    m = load_model(out)
+    assert [e.name for e in m.base_elements] == ["base.tx", "base.ty", "base.tz", "base.rz", "base.ry", "base.rx"]
+    assert all(e.group == "base" for e in m.base_elements)
+    assert m.joint_limits is not None and m.joint_limits.shape == (n, 2)
+    pm = pin.buildModelFromUrdf(str(urdf))
+    joints = moving_joints(urdf, base, tip)
+    lo = [pm.lowerPositionLimit[pm.joints[pm.getJointId(j)].idx_q] for j in joints]
+    hi = [pm.upperPositionLimit[pm.joints[pm.getJointId(j)].idx_q] for j in joints]
+    np.testing.assert_allclose(m.joint_limits, np.column_stack([lo, hi]), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(m.joint_limits_file_units, np.degrees(m.joint_limits), rtol=1e-12)
+    r = _cli("info", out)
+    assert r.returncode == 0 and "joint limits: q1 [" in r.stdout and "base block: 6 elements" in r.stdout
+
+
+def test_joint_name_with_newlines_cannot_inject_elements(tmp_path):
+    src = BAD / "urdf_joint_name_injection.urdf"
+    clean = tmp_path / "clean.urdf"
+    clean.write_text(src.read_text().replace("J&#10;0&#10;t,c,k,x&#10;777&#10;r,a,k,z&#10;0", "j1"))
+    a, b = tmp_path / "a.txt", tmp_path / "b.txt"
+    for s, o in ((src, a), (clean, b)):
+        r = _cli("import-urdf", s, "--base", "base", "--tip", "tip", "--out", o)
+        assert r.returncode == 0, r.stderr
+    ma, mb = load_model(a), load_model(b)
+    assert [(e.kind, e.mode, e.status, e.axis, e.value) for e in ma.elements] == \
+        [(e.kind, e.mode, e.status, e.axis, e.value) for e in mb.elements]
+    assert "777" not in "".join(ln for ln in a.read_text().splitlines() if not ln.lstrip().startswith(("!", "t,", "r,")))
+    from casadical.modelbuild import source_notes
+    _, notes = source_notes(ma, a.read_text())
+    name = "J\n0\nt,c,k,x\n777\nr,a,k,z\n0"
+    assert f"{name} (revolute)" in notes and f"{name} origin x" in notes  # read back identically
+    # a plain newline gave a model nothing could load
+    r = _cli("import-urdf", BAD / "urdf_joint_name_newline.urdf", "--base", "base", "--tip", "tip", "--out", a)
+    assert r.returncode == 0 and load_model(a).n_joints == 2
+
+
+def test_link_names_with_spaces_survive_the_urdf_header(tmp_path):
+    urdf = BAD / "urdf_link_names_spaces.urdf"
+    m_txt, out = tmp_path / "m.txt", tmp_path / "out.urdf"
+    r = _cli("import-urdf", urdf, "--base", "robot base", "--tip", "tool flange", "--tool", "5,0,0", "--out", m_txt)
+    assert r.returncode == 0, r.stderr
+    assert "urdf: base=robot%20base tip=tool%20flange" in m_txt.read_text()
+    r = _cli("export-urdf", m_txt, "--template", urdf, "--out", out)
+    assert r.returncode == 0, r.stderr
+    assert '<child link="robot base"/>' in out.read_text() and '<parent link="tool flange"/>' in out.read_text()
+
+
+@pytest.mark.parametrize("case,pattern", [
+    ("urdf_origin_1e6_m.urdf", r":9: joint 'j1' origin: xyz='1e6 0 0' m is not a plausible origin"),
+    ("urdf_origin_1e300_m.urdf", r":9: joint 'j1' origin: xyz='0 1e300 0' m is not a plausible origin"),
+    ("urdf_rpy_1e20.urdf", r":9: joint 'j1' origin: rpy='1e20 0 0' rad is not a plausible rotation"),
+])
+def test_import_applies_the_model_parsers_plausibility_limits(case, pattern):
+    with pytest.raises(URDFError, match=re.escape(pattern)):
+        import_urdf(BAD / case, "base", "tip")
+    with pytest.raises(URDFError, match="not a plausible tool point"):
+        import_urdf(BAD / "urdf_ok.urdf", "base", "tip", (1e300, 0, 0))
+
+
+def test_several_tool_points_load_print_round_trip_and_are_refused_by_the_solvers(tmp_path):
+    m_txt = tmp_path / "m.txt"
+    r = _cli("import-urdf", BAD / "urdf_ok.urdf", "--base", "base", "--tip", "tip", "--tool", "-30,45,110",
+             "--tool", "-5,0,20", "--out", m_txt)
+    assert r.returncode == 0, r.stderr
+    m = load_model(m_txt)
+    assert m.tool_groups == ["tool1", "tool2"]
+    by = {e.name: e.value for e in m.elements}
+    assert (by["tool1.tx"], by["tool1.ty"], by["tool1.tz"]) == (-30.0, 45.0, 110.0)
+    assert (by["tool2.tx"], by["tool2.tz"]) == (-5.0, 20.0)
+    # each tool block is its own chain after the last joint: FK of each equals a one-tool import's
+    one = import_urdf(BAD / "urdf_ok.urdf", "base", "tip", (-5, 0, 20)).model
+    sub, _ = m.single_tool("tool2")
+    Q = random_q(2, 20, 3)
+    np.testing.assert_allclose(Kinematics(sub).positions(sub.eta_nominal, Q),
+                               Kinematics(one).positions(one.eta_nominal, Q), atol=1e-9)
+    r = _cli("info", m_txt)
+    assert r.returncode == 0 and "tool blocks: tool1, tool2" in r.stdout
+    r = _cli("upgrade-model", m_txt, "--out", tmp_path / "again.txt")
+    assert r.returncode == 0 and load_model(tmp_path / "again.txt").names == m.names
+    r = _cli("export-urdf", m_txt, "--template", BAD / "urdf_ok.urdf", "--out", tmp_path / "x.urdf")
+    assert r.returncode == 1 and "2 tool blocks (tool1, tool2), but export-urdf and export-dh" in r.stderr
+
+
+def test_negative_tool_coordinate_and_joint_offsets_note(tmp_path):
+    r = _cli("import-urdf", BAD / "urdf_ok.urdf", "--base", "base", "--tip", "tip", "--tool", "-30,45,110",
+             "--identify", "joint-offsets", "--out", tmp_path / "m.txt")
+    assert r.returncode == 0, r.stderr
+    assert load_model(tmp_path / "m.txt").elements[-1].value == 110.0
+    assert "special point" not in r.stdout and "as asked: --identify joint-offsets" in r.stdout
