@@ -26,7 +26,7 @@ from __future__ import annotations
 import csv
 import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Sequence
 
@@ -222,9 +222,12 @@ def dh_model(rows: Sequence[DHRow], convention: str = "standard", tool_mm: Seque
         par_next = i + 1 < n and _is_parallel(r.alpha) if convention == "standard" else False
         par_prev = i > 0 and _is_parallel(r.alpha) if convention == "modified" else False
         _row_elements(b, r, i, n, convention, identify, par_next, par_prev)
+    last = max(k for k, term in enumerate(b.terms) if term.mode == "A")
+    post, b.terms = b.terms[last + 1:], b.terms[:last + 1]  # the last row after its joint: in each tool block
     for t, tool in enumerate(tools, start=1):
         b.group = f"tool{t}" if len(tools) > 1 else ""
         label = f" {t}" if len(tools) > 1 else ""
+        b.terms.extend(replace(term, group=b.group) for term in post)
         b.xyz(tool, True, f"tool point{label} in the last DH frame", 1.0)
         if pose:
             b.rpy(tool_rpy, True, f"tool rotation{label} in the last DH frame", 1.0)

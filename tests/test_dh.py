@@ -165,3 +165,73 @@ def test_cli_import_calibrate_export_dh(puma_tables, tmp_path):
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "table_frames.csv").exists()
     assert list(pd.read_csv(out).columns) == ["a_mm", "alpha_deg", "d_mm", "theta_offset_deg", "type"]
+
+
+# ---------------------------------------------------------------------------
+# model file v2 (issue 22) and the command-line edges of issue 24
+
+def _cli(*a):
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    return subprocess.run([sys.executable, "-m", "casadical", *map(str, a)], capture_output=True, text=True, env=env)
+
+
+def test_limit_columns_base_block_and_round_trip(tmp_path):
+    t = tmp_path / "t.csv"
+    t.write_text("a_mm,alpha_deg,d_mm,theta_offset_deg,type,lower,upper\n0,90,300,0,revolute,-170,170\n"
+                 "400,0,0,0,revolute,,135\n0,0,50,0,prismatic,0,200\n")
+    m = import_dh(t, "standard", (0, 0, 80)).model
+    assert [e.name for e in m.base_elements] == ["base.tx", "base.ty", "base.tz", "base.rz", "base.ry", "base.rx"]
+    np.testing.assert_array_equal(m.joint_limits_file_units, [[-170, 170], [-np.inf, 135], [0, 200]])
+    np.testing.assert_allclose(m.joint_limits[:, 0], [math.radians(-170), -np.inf, 0])
+    table, _ = export_dh(m, None, "standard", 6)
+    assert table["lower"].tolist()[0] == -170 and np.isnan(table["lower"].tolist()[1])
+    table.to_csv(tmp_path / "back.csv", index=False, float_format="%.17g")
+    np.testing.assert_array_equal(import_dh(tmp_path / "back.csv", "standard").model.joint_limits_file_units,
+                                  m.joint_limits_file_units)
+
+
+@pytest.mark.parametrize("conv", ["standard", "modified"])
+def test_frames_with_tool_replaces_the_tool_and_never_adds_a_second(puma_tables, conv, tmp_path):
+    """Issue 24: import-dh --frames F --tool P gave the frames' tool plus P (100 mm off). Now the tool point
+    P is where the re-imported model's tool is, in the last DH frame, and without --tool the round trip is exact."""
+    src = puma_tables[0] if conv == "standard" else puma_tables[1]
+    m = import_dh(src, conv, (10.0, -5.0, 56.25)).model
+    out = tmp_path / "t.csv"
+    r = _cli("export-dh", _write_model(m, tmp_path), "--convention", conv, "--out", out)
+    assert r.returncode == 0, r.stderr
+    frames = tmp_path / "t_frames.csv"
+    Q = np.random.default_rng(2).uniform(-math.pi, math.pi, (50, 6))
+    same = import_dh(out, conv, None, frames=frames).model
+    np.testing.assert_allclose(Kinematics(same).positions(same.eta_nominal, Q),
+                               Kinematics(m).positions(m.eta_nominal, Q), atol=1e-9)
+    tool = pd.read_csv(frames).set_index("frame").loc["tool", ["x_mm", "y_mm", "z_mm"]].to_numpy(float)
+    moved = import_dh(out, conv, tool + [0, 0, 100], frames=frames).model
+    d = Kinematics(moved).fk_batch(moved.eta_nominal, Q)[:, :3, 3] - Kinematics(m).fk_batch(m.eta_nominal, Q)[:, :3, 3]
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 100.0, atol=1e-9)  # moved by the change, not added
+    assert len(moved.tool_groups) == 1
+    r = _cli("import-dh", out, "--convention", conv, "--frames", frames, "--tool", "-30,45,110", "--tool",
+             "0,0,10", "--out", tmp_path / "two.txt")
+    assert r.returncode == 0, r.stderr
+    two = load_model(tmp_path / "two.txt")
+    assert two.tool_groups == ["tool1", "tool2"] and {"tool1.tx", "tool2.tz"} <= set(two.names)
+    assert {e.name: e.value for e in two.elements}["tool1.tx"] == -30.0
+
+
+def _write_model(m, tmp_path):
+    from casadical.model import write_model
+
+    p = tmp_path / "m.txt"
+    write_model(m, p)
+    return p
+
+
+def test_export_dh_creates_the_output_folder_and_dh_plausibility(tmp_path):
+    out = tmp_path / "new" / "deeper" / "t.csv"
+    r = _cli("export-dh", REPO / "problems" / "puma560" / "model.txt", "--convention", "standard", "--out", out)
+    assert r.returncode == 0, r.stderr
+    assert out.is_file() and (out.parent / "t_frames.csv").is_file()
+    bad = REPO / "tests" / "bad_inputs" / "files"
+    with pytest.raises(DHError, match=r"dh_a_1e300.csv:2, column a_mm: 1e\+300 is not plausible"):
+        read_dh_table(bad / "dh_a_1e300.csv")
+    with pytest.raises(DHError, match=r"dh_alpha_1e6.csv:2, column alpha_deg: 1e\+06 is not plausible"):
+        read_dh_table(bad / "dh_alpha_1e6.csv")
