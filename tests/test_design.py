@@ -83,3 +83,25 @@ def test_cli_design_writes_k_rows(tmp_path, problems_path, capsys):
     assert all(r in src[1:] for r in rows[1:])
     rc = cli_main(["design", str(model), str(path), "-k", "5"])
     assert rc == 1 and "3K" in capsys.readouterr().err
+
+
+def test_design_keeps_candidates_inside_the_joint_limits(gmf_design):
+    """Model file v2 limits: a candidate outside them is never chosen; the note says how many were left out."""
+    from dataclasses import replace
+
+    from casadical.model import RobotModel
+
+    pb, _, Q, _ = gmf_design
+    lim_deg = 45.0
+    els = [replace(e, lower=-lim_deg, upper=lim_deg) if (e.is_active and e.name == "q2") else e
+           for e in pb.model.elements]
+    model = RobotModel(pb.model.flags, tuple(els), "limited")
+    inside = np.abs(np.degrees(Q[:, 1])) <= lim_deg
+    assert 12 <= inside.sum() < len(Q)
+    res = design_poses(Kinematics(model), model, Q, 12, polish=True)
+    assert inside[res.indices].all() and res.indices.size == 12
+    assert any(f"{(~inside).sum()} of the {len(Q)} candidate poses are outside" in m for m in res.messages)
+    assert res.weights[~inside].max() == 0.0
+    few = Q[np.flatnonzero(inside)[:3].tolist() + np.flatnonzero(~inside).tolist()]
+    with pytest.raises(ValueError, match="only 3 of the .* inside the model's joint limits, fewer than K = 12"):
+        design_poses(Kinematics(model), model, few, 12)

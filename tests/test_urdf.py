@@ -576,3 +576,55 @@ def test_negative_tool_coordinate_and_joint_offsets_note(tmp_path):
     assert r.returncode == 0, r.stderr
     assert load_model(tmp_path / "m.txt").elements[-1].value == 110.0
     assert "special point" not in r.stdout and "as asked: --identify joint-offsets" in r.stdout
+
+
+def test_old_names_are_aliases_in_fixed_and_parameters_csv(tmp_path):
+    """An import writes base.* (v2); --fixed and parameters.csv readers take the old j1.* names too."""
+    import pandas as pd
+
+    from casadical.codegen import read_parameters_csv
+
+    m_txt = tmp_path / "m.txt"
+    r = _cli("import-urdf", BAD / "urdf_ok.urdf", "--base", "base", "--tip", "tip", "--tool", "20,0,30",
+             "--out", m_txt)
+    assert r.returncode == 0, r.stderr
+    m = load_model(m_txt)
+    assert m.aliases["j1.rz"] == "base.rz"
+    rng = np.random.default_rng(4)
+    Q = rng.uniform(-1.4, 1.4, (40, 2))
+    truth = m.eta_nominal + rng.normal(0, 1e-3, m.n_params) * np.where(
+        np.isin(np.arange(m.n_params), m.rot_index), 1.0, 1000.0)
+    p = Kinematics(m).positions(truth, Q) + rng.normal(0, 1e-3, (40, 3))
+    data = tmp_path / "d.csv"
+    write_measurements(Measurements(np.degrees(Q), p, None), data)
+    r = _cli("calibrate", m_txt, data, "--fixed", "j1.rz", "--out", tmp_path / "cal")
+    assert r.returncode in (0, 3), r.stdout + r.stderr
+    par = pd.read_csv(tmp_path / "cal" / "parameters.csv")
+    assert par.set_index("name").loc["base.rz", "status"] == "fixed-user"  # --fixed j1.rz is base.rz
+    eta = read_parameters_csv(tmp_path / "cal" / "parameters.csv", m)
+    # the same file in the old naming reads to the same eta
+    old = {v: k for k, v in m.aliases.items()}
+    par["name"] = [old.get(n, n) for n in par.name]
+    par.to_csv(tmp_path / "old.csv", index=False)
+    np.testing.assert_array_equal(read_parameters_csv(tmp_path / "old.csv", m), eta)
+
+
+def test_upgrade_model_turns_an_imports_base_into_the_base_block(tmp_path):
+    """A v1 import (header base-block=6, names j1.*) becomes v2 with base.*; the kinematics are unchanged."""
+    im = import_urdf(BAD / "urdf_ok.urdf", "base", "tip", (20, 0, 30))
+    lines = [f"! {h}" for h in im.header] + ["n,n,n,a,a,a"]  # what import-urdf wrote before version 2
+    for e in im.model.elements:
+        lines += [f"{e.kind},{e.mode},{e.status},{e.axis}", repr(e.value)]
+    v1 = tmp_path / "v1.txt"
+    v1.write_text("\n".join(lines) + "\n")
+    old = load_model(v1)
+    assert old.names[0] == "j1.tx" and not old.base_elements
+    r = _cli("upgrade-model", v1, "--out", tmp_path / "up" / "v2.txt")
+    assert r.returncode == 0, r.stderr
+    assert "renamed (the old names are still accepted" in r.stdout and "j1.tx -> base.tx" in r.stdout
+    new = load_model(tmp_path / "up" / "v2.txt")
+    assert [e.name for e in new.base_elements][:3] == ["base.tx", "base.ty", "base.tz"]
+    Q = random_q(2, 30, 1)
+    np.testing.assert_array_equal(Kinematics(new).positions(new.eta_nominal, Q),
+                                  Kinematics(old).positions(old.eta_nominal, Q))
+    assert new.resolve_names(old.names) == new.names
