@@ -189,3 +189,49 @@ def test_console_main_fast_exit_keeps_output_atexit_and_status(args, rc):
     assert p.returncode == direct.returncode == rc, p.stderr
     assert p.stdout.endswith("atexit ran\n")
     assert p.stdout[:-len("atexit ran\n")] == direct.stdout and p.stderr == direct.stderr
+
+
+V2_EXAMPLE = """! casadical model 2
+! an example of each extension
+n,n,n,a,a,a
+block base
+t,c,i,x    ! base.tx
+0    sigma=2
+r,c,i,z    ! base.rz
+0
+block j1
+t,c,i,z    ! j1.tz
+300
+r,a,k,z    ! q1
+0    limits=-170,170
+t,c,i,x    ! j2.tx
+400    sigma=0.5
+t,a,k,z    ! q2
+0    limits=0,inf
+block tool1
+t,c,i,z
+100
+block tool2
+t,c,i,x
+50
+"""
+
+
+def test_info_shows_the_v2_extensions_and_what_names_mean(tmp_path, capsys):
+    from casadical.model import parse_model
+
+    path = tmp_path / "v2.txt"
+    path.write_text(V2_EXAMPLE)
+    assert main(["info", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "base block: 2 elements (base.tx, base.rz)" in out
+    assert "tool blocks: tool1, tool2 (several tool points: the solvers use one so far" in out
+    assert "joint limits: q1 [-170, 170] deg; q2 [0, inf] mm" in out
+    assert "priors (σ, file units): base.tx 2, j2.tx 0.5" in out
+    assert "old names still accepted (--fixed, parameters.csv): j1.tx = base.tx, j1.rz = base.rz" in out
+    assert "identified translation along x in tool block 2" in out
+    df = info_table(parse_model(V2_EXAMPLE, "<v2>"))
+    assert list(df.columns)[-4:] == ["lower", "upper", "sigma", "meaning"]
+    assert df.set_index("name").loc["q2", "upper"] == np.inf
+    assert main(["info", str(PUMA_MODEL)]) == 0
+    assert "known rotation about y before joint 4" in capsys.readouterr().out  # j4.kry explained
