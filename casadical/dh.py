@@ -231,6 +231,8 @@ def dh_model(rows: Sequence[DHRow], convention: str = "standard", tool_mm: Seque
         b.xyz(tool, True, f"tool point{label} in the last DH frame", 1.0)
         if pose:
             b.rpy(tool_rpy, True, f"tool rotation{label} in the last DH frame", 1.0)
+        else:  # positions cannot identify it, but the last frame keeps its orientation (known; zero: left out)
+            b.rpy(tool_rpy, False, f"tool rotation{label} in the last DH frame (known: position data)", 1.0)
     b.group = ""
     model, notes, prio = b.build((pose,) * 3 + (True,) * 3, source)
     red = reduce_identifiable(model, prio, pose=pose, seed=seed)

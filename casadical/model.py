@@ -442,6 +442,11 @@ class RobotModel:
 # ---------------------------------------------------------------------------
 # naming
 
+def _at(source: str, e: Element) -> str:
+    """``file:line`` of an element, or the source alone for a model built in code."""
+    return f"{source}:{e.line}" if e.line else source
+
+
 def _block_groups(elements: list[Element], source: str) -> list[str]:
     """The group of each element: ``base`` and ``toolK`` as given (the v2 blocks), the rest from the structure.
 
@@ -456,7 +461,7 @@ def _block_groups(elements: list[Element], source: str) -> list[str]:
         g = e.group
         if g == "base":
             if e.is_active or seen_other:
-                raise ModelError(f"{source}:{e.line}: a base-block element must come before every joint and "
+                raise ModelError(f"{_at(source, e)}: a base-block element must come before every joint and "
                                  "every other element (the base block is the start of the chain)")
         else:
             seen_other = True
@@ -474,13 +479,13 @@ def _block_groups(elements: list[Element], source: str) -> list[str]:
     if numbered:
         if "tool" in tools:
             e = elements[groups.index("tool")]
-            raise ModelError(f"{source}:{e.line}: with several tool blocks every element after the last joint "
+            raise ModelError(f"{_at(source, e)}: with several tool blocks every element after the last joint "
                              "belongs to one of them; start it with a line 'block tool1'")
         want = [f"tool{k}" for k in range(1, len(numbered) + 1)]
         runs = [g for k, g in enumerate(tools) if k == 0 or tools[k - 1] != g]
         if runs != want:
             e = elements[last + 1] if last + 1 < len(elements) else elements[-1]
-            raise ModelError(f"{source}:{e.line}: tool blocks must be tool1, tool2, … in order, each once; "
+            raise ModelError(f"{_at(source, e)}: tool blocks must be tool1, tool2, … in order, each once; "
                              f"got {runs}")
         if len(numbered) == 1:
             groups = ["tool" if g == "tool1" else g for g in groups]

@@ -27,7 +27,7 @@ import numpy as np
 from .model import Element, ModelError, RobotModel, _VERSION_RE, format_v2, unescape_text
 
 __all__ = ["ChainBuilder", "Reduction", "reduce_identifiable", "format_annotated", "element_matrix",
-           "rot", "trans", "rpy_matrix", "origin_matrix", "matrix_to_rpy", "segments", "segment_matrix",
+           "rot", "trans", "rpy_matrix", "origin_matrix", "matrix_to_rpy", "rpy_near", "segments", "segment_matrix",
            "alignment", "header_options", "header_value", "inverse", "source_notes",
            "calibrated_model_text"]
 
@@ -83,6 +83,39 @@ def matrix_to_rpy(R: np.ndarray) -> np.ndarray:
     if cp < 1e-12:  # pitch = ±90°: only roll ∓ yaw is defined; put it all in roll
         return np.array([math.atan2(-R[1, 2], R[1, 1]), pitch, 0.0])
     return np.array([math.atan2(R[2, 1], R[2, 2]), pitch, math.atan2(R[1, 0], R[0, 0])])
+
+
+def rpy_near(R: np.ndarray, ref: Sequence[float] | None) -> np.ndarray:
+    """(roll, pitch, yaw) of R nearest ``ref`` among the equivalent triples; :func:`matrix_to_rpy` without ``ref``.
+
+    Besides :func:`matrix_to_rpy`'s triple, (r + π, π − p, y + π) gives the
+    same R, and at gimbal lock any yaw does (with the roll following it: the
+    point of that line nearest ``ref`` is a candidate);
+    each angle may also move by 2π. The triple that reproduces R and is
+    closest to ``ref`` is returned, so a calibrated origin reads like its
+    template's (not ``-2.69 1.5588 -2.69`` for a nominal ``0 1.5708 0``).
+    """
+    a = matrix_to_rpy(R)
+    if ref is None:
+        return a
+    ref = np.asarray(ref, float)
+    r, p, y = a
+    cands = [a, np.array([r + math.pi, math.pi - p, y + math.pi])]
+    # gimbal lock: R depends on r − y (p = +90°) or r + y (p = −90°) only; the point of that line nearest ref
+    t = (ref[0] + ref[2] - (r - y)) / 2.0
+    cands.append(np.array([r - y + t, p, t]))
+    t = (ref[2] - ref[0] + (r + y)) / 2.0
+    cands.append(np.array([r + y - t, p, t]))
+    R3 = np.asarray(R, float)[:3, :3]
+    best, dist = a, math.inf
+    for c in cands:
+        c = ref + (c - ref + math.pi) % (2 * math.pi) - math.pi  # each angle within ±π of the template's
+        if np.max(np.abs(rpy_matrix(c)[:3, :3] - R3)) > 1e-12:
+            continue
+        d = float(np.linalg.norm(c - ref))
+        if d < dist:
+            best, dist = c, d
+    return best
 
 
 def element_matrix(e: Element, value: float | None = None, q: float = 0.0) -> np.ndarray:

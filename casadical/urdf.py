@@ -41,8 +41,8 @@ import numpy as np
 
 from .model import MAX_ABS_VALUE, ModelError, RobotModel
 from .modelbuild import (ChainBuilder, Reduction, alignment, format_annotated, header_value, inverse,
-                         matrix_to_rpy, origin_matrix, reduce_identifiable, rot, rpy_matrix, segment_matrix,
-                         segments, trans)
+                         matrix_to_rpy, origin_matrix, reduce_identifiable, rot, rpy_matrix, rpy_near,
+                         segment_matrix, segments, trans)
 
 __all__ = ["URDFError", "URDFRobot", "URDFJoint", "read_urdf", "find_chain", "import_urdf", "export_urdf",
            "ImportedModel", "IDENTIFY_MODES", "MEASURE_MODES", "BASE_LINK", "BASE_JOINT", "TOOL_LINK", "TOOL_JOINT"]
@@ -581,7 +581,7 @@ def _fmt(v: float) -> str:
 def _origin_attrs(T_mm: np.ndarray, old: URDFJoint | None = None) -> dict[str, str]:
     """xyz (m) and rpy strings of a transform; the old strings are kept where the values did not change."""
     xyz = T_mm[:3, 3] / 1000.0
-    rpy = matrix_to_rpy(T_mm[:3, :3])
+    rpy = rpy_near(T_mm[:3, :3], old.rpy if old is not None else None)  # reads like the template's
     out = {"xyz": " ".join(_fmt(v) for v in xyz), "rpy": " ".join(_fmt(v) for v in rpy)}
     org = old.node.find("origin") if old is not None else None
     if org is not None:

@@ -235,3 +235,21 @@ def test_export_dh_creates_the_output_folder_and_dh_plausibility(tmp_path):
         read_dh_table(bad / "dh_a_1e300.csv")
     with pytest.raises(DHError, match=r"dh_alpha_1e6.csv:2, column alpha_deg: 1e\+06 is not plausible"):
         read_dh_table(bad / "dh_alpha_1e6.csv")
+
+
+@pytest.mark.parametrize("conv", ["standard", "modified"])
+def test_position_only_round_trip_keeps_the_last_frames_orientation(puma_tables, conv, tmp_path):
+    """Issue 23 C: the frames file's tool rotation was dropped by a position-only re-import, so the last
+    frame came back rotated; it is now a known rotation, and the whole 4×4 FK comes back."""
+    src = puma_tables[0] if conv == "standard" else puma_tables[1]
+    m = import_dh(src, conv, (10.0, -5.0, 56.25), "dh", "position").model
+    table, frames = export_dh(m, None, conv, 6)
+    t, f = tmp_path / "t.csv", tmp_path / "t_frames.csv"
+    table.to_csv(t, index=False, float_format="%.17g")
+    frames.to_csv(f, index=False, float_format="%.17g")
+    assert np.abs(frames.loc[1, ["roll_deg", "pitch_deg", "yaw_deg"]].to_numpy(float)).max() > 1.0  # a real test
+    back = import_dh(t, conv, None, "dh", "position", frames=f).model
+    Q = np.random.default_rng(3).uniform(-math.pi, math.pi, (100, 6))
+    np.testing.assert_allclose(Kinematics(back).fk_batch(back.eta_nominal, Q),
+                               Kinematics(m).fk_batch(m.eta_nominal, Q), atol=1e-9)
+    assert back.n_params == m.n_params  # the kept rotation is known, not a parameter

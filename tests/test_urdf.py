@@ -628,3 +628,30 @@ def test_upgrade_model_turns_an_imports_base_into_the_base_block(tmp_path):
     np.testing.assert_array_equal(Kinematics(new).positions(new.eta_nominal, Q),
                                   Kinematics(old).positions(old.eta_nominal, Q))
     assert new.resolve_names(old.names) == new.names
+
+
+def test_rpy_nearest_the_templates():
+    """Issue 23 C: a calibrated origin near gimbal lock was written -2.69 1.5588 -2.69 for a nominal 0 1.5708 0."""
+    from casadical.modelbuild import matrix_to_rpy, rpy_matrix, rpy_near
+
+    R = rpy_matrix((-2.69, 1.5588, -2.69))
+    ref = np.array([0.0, 1.5708, 0.0])
+    out = rpy_near(R, ref)
+    np.testing.assert_allclose(rpy_matrix(out), R, atol=1e-12)
+    assert np.abs(out - ref).max() < 0.5 and np.linalg.norm(out - ref) < np.linalg.norm(matrix_to_rpy(R) - ref)
+    # exact gimbal lock: only roll − yaw is defined; the point of that line nearest the template
+    R = rpy_matrix((0.3, math.pi / 2, 0.0))
+    out = rpy_near(R, (0.5, 1.5, 0.4))
+    np.testing.assert_allclose(rpy_matrix(out), R, atol=1e-12)
+    np.testing.assert_allclose(out, [0.6, math.pi / 2, 0.3], atol=1e-12)
+    out = rpy_near(rpy_matrix((0.3, -math.pi / 2, 0.0)), (0.5, -1.5, 0.4))  # −90°: only roll + yaw is defined
+    np.testing.assert_allclose(out, [0.2, -math.pi / 2, 0.1], atol=1e-12)
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        R = rpy_matrix(rng.uniform(-math.pi, math.pi, 3))
+        ref = rng.uniform(-4, 4, 3)
+        out = rpy_near(R, ref)
+        np.testing.assert_allclose(rpy_matrix(out), R, atol=1e-12)
+        a = matrix_to_rpy(R)
+        a = ref + (a - ref + math.pi) % (2 * math.pi) - math.pi
+        assert np.linalg.norm(out - ref) <= np.linalg.norm(a - ref) + 1e-12
