@@ -313,7 +313,8 @@ def reduce_identifiable(model: RobotModel, priority: dict[str, float] | None = N
     eq. 2.6) at the model's values and ``n_poses`` random configurations is
     column-normalised; parameters are taken in ``priority`` order (ties: chain
     order) and kept when their column is independent of those already kept
-    (Gram–Schmidt residual above ``rtol``).
+    (the smallest singular value of the kept unit columns with it above
+    ``rtol`` times the largest).
 
     Parameters
     ----------
@@ -325,7 +326,7 @@ def reduce_identifiable(model: RobotModel, priority: dict[str, float] | None = N
     n_poses, seed : int
         Random configurations (revolute joints uniform in ±180°, prismatic ±500 mm).
     rtol : float
-        Independence threshold on the unit-norm columns.
+        Independence threshold: relative smallest singular value of the unit-norm columns.
     """
     names = model.names
     if not names:
@@ -333,19 +334,17 @@ def reduce_identifiable(model: RobotModel, priority: dict[str, float] | None = N
     J = _candidate_jacobian(model, pose, n_poses, seed)
     norms = np.linalg.norm(J, axis=0)
     order = sorted(range(len(names)), key=lambda i: ((priority or {}).get(names[i], 0.0), i))
-    basis: list[np.ndarray] = []
+    cols: list[int] = []
     kept, fixed = [], []
     for i in order:
         if norms[i] <= 1e-12 * max(norms.max(), 1.0):
             fixed.append(names[i])
             continue
-        v = J[:, i] / norms[i]
-        for _ in range(2):  # twice is enough (Kahan–Parlett)
-            for b in basis:
-                v = v - (b @ v) * b
-        nv = np.linalg.norm(v)
-        if nv > rtol:
-            basis.append(v / nv)
+        # the smallest singular value of the unit columns kept so far plus this one: Gram–Schmidt residuals
+        # lost orthogonality after near-dependent columns (xArm7's π/2 rounded to 1.5708: it kept 31 of a rank 29)
+        s = np.linalg.svd(J[:, cols + [i]] / norms[cols + [i]], compute_uv=False)
+        if s[-1] > rtol * s[0]:
+            cols.append(i)
             kept.append(names[i])
         else:
             fixed.append(names[i])

@@ -655,3 +655,20 @@ def test_rpy_nearest_the_templates():
         a = matrix_to_rpy(R)
         a = ref + (a - ref + math.pi) % (2 * math.pi) - math.pi
         assert np.linalg.norm(out - ref) <= np.linalg.norm(a - ref) + 1e-12
+
+
+@needs_erd
+def test_xarm7_import_count_is_what_calibrate_can_identify():
+    """Issue 23 C: the import said 33 identified, then calibrate fixed two more as unidentifiable at any
+    poses (π/2 rounded to 1.5708 in the URDF defeated the Gram–Schmidt test). Now the import's count is
+    the rank, and calibrate finds nothing more to fix."""
+    from casadical.modelbuild import _candidate_jacobian
+    from casadical.solvers.common import model_unidentifiable
+
+    im = import_urdf(ROBOTS / "xarm_description/urdf/xarm7.urdf", "link_base", "link7", (0, 0, 100))
+    m = im.model
+    J = _candidate_jacobian(m, False, 80, 7)
+    s = np.linalg.svd(J / np.linalg.norm(J, axis=0), compute_uv=False)
+    assert m.n_params == int((s > 1e-8 * s[0]).sum()) == im.reduction.rank
+    Q = np.random.default_rng(4).uniform(-2, 2, (80, 7))
+    assert model_unidentifiable(m, Q, set()) == []
