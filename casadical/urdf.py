@@ -45,6 +45,7 @@ from .modelbuild import (ChainBuilder, Reduction, alignment, format_annotated, h
                          segment_matrix, segments, trans)
 
 __all__ = ["URDFError", "URDFRobot", "URDFJoint", "read_urdf", "find_chain", "import_urdf", "export_urdf",
+           "base_attachable", "base_placement",
            "ImportedModel", "IDENTIFY_MODES", "MEASURE_MODES", "BASE_LINK", "BASE_JOINT", "TOOL_LINK", "TOOL_JOINT"]
 
 IDENTIFY_MODES = ("full", "joint-offsets", "dh")
@@ -681,7 +682,7 @@ def export_urdf(template: str | os.PathLike, model: RobotModel, eta: Sequence[fl
         if moving:
             raise URDFError(f"{robot.path}: between the root link {root_link!r} and --base {base!r} there are "
                             f"moving joints {moving}; the base transform cannot be attached to the root "
-                            "(use --no-base, or import with the root link as --base)")
+                            "(export without it and keep the placement: see base_placement)")
         T_root = B @ inverse(_product(path))
         added += _joint_xml(BASE_JOINT, BASE_LINK, root_link, BASE_LINK, T_root, ind, step)
     if added:
@@ -695,6 +696,26 @@ def export_urdf(template: str | os.PathLike, model: RobotModel, eta: Sequence[fl
         pos = e
     out += data[pos:]
     return out.decode("utf-8")
+
+
+def base_attachable(template: str | os.PathLike, base: str) -> list[str]:
+    """Moving joints between the template's root link and ``base`` ([]: calibrated_base_joint can be added)."""
+    robot = read_urdf(template)
+    return [j.name for j in _path(robot, robot.root_links[0], base) if j.type != "fixed"]
+
+
+def base_placement(template: str | os.PathLike, model: RobotModel, eta: Sequence[float], base: str, tip: str,
+                   n_base: int = 6) -> np.ndarray:
+    """The calibrated placement of the ``base`` link in the measurement frame (4×4, mm).
+
+    Composed with forward kinematics from ``base`` of the exported URDF it
+    reproduces the calibrated model: only that composition is identified,
+    and the base transform also carries the first joint's origin error
+    (its origin parameters are fixed by the reduction), so dropping it
+    loses what was identified.
+    """
+    _, B, _ = calibrated_origins(read_urdf(template), model, eta, base, tip, n_base)
+    return B
 
 
 def urdf_options(model_text: str) -> dict[str, str]:

@@ -672,3 +672,61 @@ def test_xarm7_import_count_is_what_calibrate_can_identify():
     assert m.n_params == int((s > 1e-8 * s[0]).sum()) == im.reduction.rank
     Q = np.random.default_rng(4).uniform(-2, 2, (80, 7))
     assert model_unidentifiable(m, Q, set()) == []
+
+
+def _export_below_root(tmp_path, urdf: Path, base: str, tip: str, seed: int, extra=()):
+    """Import base→tip, perturb every identified value (a 'calibration'), export; (model, eta, out, stdout)."""
+    from casadical.modelbuild import calibrated_model_text
+
+    m_txt, cal_txt, out = tmp_path / "m.txt", tmp_path / "cal.txt", tmp_path / "out.urdf"
+    r = _cli("import-urdf", urdf, "--base", base, "--tip", tip, "--tool", "10,-20,60", "--out", m_txt)
+    assert r.returncode == 0, r.stderr
+    m = load_model(m_txt)
+    rng = np.random.default_rng(seed)
+    eta = m.eta_nominal + np.where(np.isin(np.arange(m.n_params), m.rot_index), rng.normal(0, 0.01, m.n_params),
+                                   rng.normal(0, 3.0, m.n_params))
+    cal_txt.write_text(calibrated_model_text(m, eta, m_txt.read_text(), "perturbed"))
+    r = _cli("export-urdf", cal_txt, "--template", urdf, "--out", out, *extra)
+    assert r.returncode == 0, r.stderr
+    return load_model(cal_txt), out, r.stdout
+
+
+@pytest.mark.parametrize("extra", [(), ("--no-base",)])
+def test_export_below_the_root_keeps_the_base_placement(tmp_path, extra):
+    """Issue 23 C: with --base not the URDF root the export refused (and --no-base dropped the identified
+    placement, which also carries the first joint's origin error). Now the placement goes to OUT_base.csv, and
+    it composed with Pinocchio's FK from --base of the exported URDF reproduces the calibrated model."""
+    import pandas as pd
+
+    from casadical.modelbuild import rpy_matrix, trans
+
+    _pin()
+    urdf = BAD / "urdf_ok.urdf"  # root 'base', moving joint j1 above 'l1'
+    m, out, stdout = _export_below_root(tmp_path, urdf, "l1", "tip", 1, extra)
+    assert "out_base.csv: the calibrated placement of l1" in stdout
+    fr = pd.read_csv(tmp_path / "out_base.csv").iloc[0]
+    B = trans(fr[["x_mm", "y_mm", "z_mm"]].to_numpy(float)) @ rpy_matrix(np.radians(fr[["roll_deg", "pitch_deg",
+                                                                                          "yaw_deg"]].to_numpy(float)))
+    Q = random_q(1, 50, 2)
+    P = np.einsum("ij,mjk->mik", B, pin_fk(out, ["j2"], Q, "l1", "calibrated_tool"))
+    T = Kinematics(m).fk_batch(m.eta_nominal, Q)
+    assert np.abs(P - T).max() < 1e-6
+
+
+@needs_erd
+def test_export_talos_arm_below_the_root(tmp_path):
+    _pin()
+    urdf = ROBOTS / "talos_data/robots/talos_full_v2.urdf"
+    m, out, stdout = _export_below_root(tmp_path, urdf, "torso_2_link", "arm_left_7_link", 3)
+    assert "below the moving joints" in stdout
+    import pandas as pd
+
+    from casadical.modelbuild import rpy_matrix, trans
+
+    fr = pd.read_csv(tmp_path / "out_base.csv").iloc[0]
+    B = trans(fr[["x_mm", "y_mm", "z_mm"]].to_numpy(float)) @ rpy_matrix(np.radians(fr[["roll_deg", "pitch_deg",
+                                                                                          "yaw_deg"]].to_numpy(float)))
+    joints = moving_joints(urdf, "torso_2_link", "arm_left_7_link")
+    Q = random_q(len(joints), 40, 4)
+    P = np.einsum("ij,mjk->mik", B, pin_fk(out, joints, Q, "torso_2_link", "calibrated_tool"))
+    assert np.abs(P - Kinematics(m).fk_batch(m.eta_nominal, Q)).max() < 1e-6

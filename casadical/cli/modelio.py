@@ -117,21 +117,43 @@ def _n_base(model, n_base: int) -> int:
     return len(model.base_elements) or n_base
 
 
+def _placement_frame(B) -> "pd.DataFrame":
+    """The base placement as a frames table (import-dh's --frames columns)."""
+    import pandas as pd
+
+    from ..dh import FRAME_COLUMNS
+    from ..modelbuild import matrix_to_rpy
+
+    rpy = np.degrees(matrix_to_rpy(B))
+    return pd.DataFrame([{"frame": "base", "x_mm": B[0, 3], "y_mm": B[1, 3], "z_mm": B[2, 3],
+                          "roll_deg": rpy[0], "pitch_deg": rpy[1], "yaw_deg": rpy[2]}], columns=FRAME_COLUMNS)
+
+
 def _cmd_export_urdf(args) -> int:
-    from ..urdf import export_urdf
+    from ..outputs import atomic_write_csv
+    from ..urdf import base_attachable, base_placement, export_urdf
 
     check_input_file(args.template, "template URDF")
     model = load_model(args.model)
     base, tip, n_base = _urdf_links(args, Path(args.model).read_text())
     n_base = _n_base(model, n_base)
     eta, source = _eta(model, args.params, args.method)
-    text = export_urdf(args.template, model, eta, base, tip, n_base, include_base=not args.no_base)
+    moving = base_attachable(args.template, base) if n_base and not args.no_base else []
+    attach = bool(n_base) and not args.no_base and not moving
+    text = export_urdf(args.template, model, eta, base, tip, n_base, include_base=attach)
     inputs = [args.template, args.model] + ([args.params] if args.params else [])
     _mkparent(args.out)
     atomic_write_text(args.out, text, inputs=inputs)
     print(f"wrote {args.out}: {args.template} with the calibrated origins of the joints {base} -> {tip} "
           f"from {source}; added calibrated_tool_joint"
-          + ("" if args.no_base or not n_base else " and calibrated_base_joint (root measurement_frame)"))
+          + (" and calibrated_base_joint (root measurement_frame)" if attach else ""))
+    if n_base and not attach:  # never drop the identified base placement silently
+        ppath = Path(args.out).with_name(f"{Path(args.out).stem}_base.csv")
+        atomic_write_csv(ppath, _placement_frame(base_placement(args.template, model, eta, base, tip, n_base)),
+                         inputs=inputs, float_format="%.17g")
+        why = (f"--base {base} is below the moving joints {moving} of the root" if moving else "--no-base")
+        print(f"wrote {ppath}: the calibrated placement of {base} in the measurement frame ({why}); "
+              f"measurement-frame positions = that placement composed with FK from {base} of {args.out}")
     return 0
 
 
@@ -241,7 +263,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "Nothing else in the file changes.")
     _common_export(p)
     p.add_argument("--template", required=True, metavar="ROBOT.urdf", help="the URDF the model was imported from")
-    p.add_argument("--no-base", action="store_true", help="leave out calibrated_base_joint and measurement_frame")
+    p.add_argument("--no-base", action="store_true",
+                   help="leave out calibrated_base_joint and measurement_frame (the placement goes to OUT_base.csv, "
+                        "as when --base is not the root)")
     p.add_argument("--base", metavar="LINK", help="base link (default: from the model file's urdf line)")
     p.add_argument("--tip", metavar="LINK", help="tip link (default: from the model file's urdf line)")
     p.add_argument("--out", required=True, metavar="CALIBRATED.urdf", help="URDF file to write")
