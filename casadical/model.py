@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 import os
 import re
+import warnings
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -342,8 +343,6 @@ class RobotModel:
         lim = self.joint_limits_file_units
         shown = ", ".join(str(poses[i]) for i in rows[:10]) + (f" … ({len(rows)} poses)" if len(rows) > 10 else "")
         ranges = "; ".join(f"q{j + 1} in [{lim[j, 0]:g}, {lim[j, 1]:g}] {self.joints[j].unit}" for j in joints[:6])
-        import warnings
-
         warnings.warn(f"{source}: joint values outside the joint limits of {self.source} at pose(s) {shown} "
                       f"({ranges}); check the joint columns (units: deg / mm) or the model's limits",
                       stacklevel=3)
