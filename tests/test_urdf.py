@@ -714,19 +714,26 @@ def test_export_below_the_root_keeps_the_base_placement(tmp_path, extra):
 
 
 @needs_erd
-def test_export_talos_arm_below_the_root(tmp_path):
-    _pin()
-    urdf = ROBOTS / "talos_data/robots/talos_full_v2.urdf"
-    m, out, stdout = _export_below_root(tmp_path, urdf, "torso_2_link", "arm_left_7_link", 3)
-    assert "below the moving joints" in stdout
+@pytest.mark.parametrize("urdf,base,tip", [
+    ("talos_data/robots/talos_full_v2.urdf", "torso_2_link", "arm_left_7_link"),
+    ("tiago_pro_description/robots/tiago_pro.urdf", "torso_lift_link", "arm_left_7_link"),
+    ("icub_description/robots/icub_reduced.urdf", "chest", "r_hand"),
+    ("romeo_description/urdf/romeo.urdf", "torso", "l_wrist"),
+    ("centauro_description/urdf/centauro.urdf", "torso_2", "arm1_6"),
+])
+def test_export_humanoid_and_mobile_arms_below_the_root(tmp_path, urdf, base, tip):
     import pandas as pd
 
     from casadical.modelbuild import rpy_matrix, trans
 
+    _pin()
+    urdf = ROBOTS / urdf
+    m, out, stdout = _export_below_root(tmp_path, urdf, base, tip, 3)
+    assert "below the moving joints" in stdout
     fr = pd.read_csv(tmp_path / "out_base.csv").iloc[0]
     B = trans(fr[["x_mm", "y_mm", "z_mm"]].to_numpy(float)) @ rpy_matrix(np.radians(fr[["roll_deg", "pitch_deg",
                                                                                           "yaw_deg"]].to_numpy(float)))
-    joints = moving_joints(urdf, "torso_2_link", "arm_left_7_link")
+    joints = moving_joints(urdf, base, tip)
     Q = random_q(len(joints), 40, 4)
-    P = np.einsum("ij,mjk->mik", B, pin_fk(out, joints, Q, "torso_2_link", "calibrated_tool"))
+    P = np.einsum("ij,mjk->mik", B, pin_fk(out, joints, Q, base, "calibrated_tool"))
     assert np.abs(P - Kinematics(m).fk_batch(m.eta_nominal, Q)).max() < 1e-6
