@@ -20,14 +20,15 @@ import math
 import re
 from dataclasses import dataclass, field
 from typing import Sequence
+from urllib.parse import unquote
 
 import numpy as np
 
-from .model import Element, ModelError, RobotModel
+from .model import Element, ModelError, RobotModel, _VERSION_RE, format_v2, unescape_text
 
 __all__ = ["ChainBuilder", "Reduction", "reduce_identifiable", "format_annotated", "element_matrix",
-           "rot", "trans", "rpy_matrix", "origin_matrix", "matrix_to_rpy", "segments", "segment_matrix",
-           "alignment", "header_options", "inverse", "source_notes",
+           "rot", "trans", "rpy_matrix", "origin_matrix", "matrix_to_rpy", "rpy_near", "segments", "segment_matrix",
+           "alignment", "header_options", "header_value", "inverse", "source_notes",
            "calibrated_model_text"]
 
 _AX = "XYZ"
@@ -84,6 +85,39 @@ def matrix_to_rpy(R: np.ndarray) -> np.ndarray:
     return np.array([math.atan2(R[2, 1], R[2, 2]), pitch, math.atan2(R[1, 0], R[0, 0])])
 
 
+def rpy_near(R: np.ndarray, ref: Sequence[float] | None) -> np.ndarray:
+    """(roll, pitch, yaw) of R nearest ``ref`` among the equivalent triples; :func:`matrix_to_rpy` without ``ref``.
+
+    Besides :func:`matrix_to_rpy`'s triple, (r + π, π − p, y + π) gives the
+    same R, and at gimbal lock any yaw does (with the roll following it: the
+    point of that line nearest ``ref`` is a candidate);
+    each angle may also move by 2π. The triple that reproduces R and is
+    closest to ``ref`` is returned, so a calibrated origin reads like its
+    template's (not ``-2.69 1.5588 -2.69`` for a nominal ``0 1.5708 0``).
+    """
+    a = matrix_to_rpy(R)
+    if ref is None:
+        return a
+    ref = np.asarray(ref, float)
+    r, p, y = a
+    cands = [a, np.array([r + math.pi, math.pi - p, y + math.pi])]
+    # gimbal lock: R depends on r − y (p = +90°) or r + y (p = −90°) only; the point of that line nearest ref
+    t = (ref[0] + ref[2] - (r - y)) / 2.0
+    cands.append(np.array([r - y + t, p, t]))
+    t = (ref[2] - ref[0] + (r + y)) / 2.0
+    cands.append(np.array([r + y - t, p, t]))
+    R3 = np.asarray(R, float)[:3, :3]
+    best, dist = a, math.inf
+    for c in cands:
+        c = ref + (c - ref + math.pi) % (2 * math.pi) - math.pi  # each angle within ±π of the template's
+        if np.max(np.abs(rpy_matrix(c)[:3, :3] - R3)) > 1e-12:
+            continue
+        d = float(np.linalg.norm(c - ref))
+        if d < dist:
+            best, dist = c, d
+    return best
+
+
 def element_matrix(e: Element, value: float | None = None, q: float = 0.0) -> np.ndarray:
     """4×4 transform of one element; ``value`` (internal units) overrides its own; joints use ``q``."""
     v = q if e.is_active else (e.internal_value if value is None else value)
@@ -119,6 +153,7 @@ def segments(model: RobotModel, n_base: int = 0) -> tuple[list[Element], list[li
     constant elements between joint i−1 and joint i (i = 1..n); the tool
     elements follow the last joint.
     """
+    model.require_single_tool("export-urdf and export-dh (a URDF or DH table holds one tool frame)")
     els = list(model.elements)
     base, rest = els[:n_base], els[n_base:]
     if any(e.is_active for e in base):
@@ -156,6 +191,9 @@ class _Term:
     value: float  # file units
     note: str
     priority: float
+    group: str = ""  # 'base' or 'toolK' for a v2 block; '' from the structure
+    lower: float | None = None
+    upper: float | None = None
 
 
 @dataclass
@@ -167,18 +205,23 @@ class ChainBuilder:
     """
 
     terms: list[_Term] = field(default_factory=list)
+    #: block of the terms added next: 'base', 'tool1', … or '' (from the structure)
+    group: str = ""
+
+    def _add(self, *args) -> None:
+        self.terms.append(_Term(*args, group=self.group))
 
     def rotation(self, axis: int, rad: float, identify: bool, note: str, priority: float = 0.0,
                  skip_zero: bool = True) -> None:
         if not identify and skip_zero and rad == 0.0:
             return
-        self.terms.append(_Term("R", "C", "I" if identify else "K", _AX[axis], math.degrees(rad), note, priority))
+        self._add("R", "C", "I" if identify else "K", _AX[axis], math.degrees(rad), note, priority)
 
     def translation(self, axis: int, mm: float, identify: bool, note: str, priority: float = 0.0,
                     skip_zero: bool = True) -> None:
         if not identify and skip_zero and mm == 0.0:
             return
-        self.terms.append(_Term("T", "C", "I" if identify else "K", _AX[axis], float(mm), note, priority))
+        self._add("T", "C", "I" if identify else "K", _AX[axis], float(mm), note, priority)
 
     def xyz(self, v_mm: Sequence[float], identify: bool, note: str, priority: float = 0.0) -> None:
         for k in range(3):
@@ -198,12 +241,15 @@ class ChainBuilder:
         self.xyz(xyz_mm, False, note)
         self.rpy(rpy, False, note)
 
-    def joint(self, kind: str, axis: int, note: str) -> None:
-        self.terms.append(_Term(kind, "A", "K", _AX[axis], 0.0, note, 0.0))
+    def joint(self, kind: str, axis: int, note: str, lower: float | None = None,
+              upper: float | None = None) -> None:
+        """An active element; ``lower``/``upper`` are its limits in file units (deg / mm) if known."""
+        self.terms.append(_Term(kind, "A", "K", _AX[axis], 0.0, note, 0.0, "", lower, upper))
 
     def build(self, flags: Sequence[bool], source: str) -> tuple[RobotModel, list[str], dict[str, float]]:
         """The model, a note per element (chain order) and the priority of each parameter name."""
-        els = tuple(Element(t.kind, t.mode, t.status, t.axis, t.value) for t in self.terms)
+        els = tuple(Element(t.kind, t.mode, t.status, t.axis, t.value, group=t.group, lower=t.lower, upper=t.upper)
+                    for t in self.terms)
         model = RobotModel(tuple(flags), els, source)
         notes = [t.note for t in self.terms]
         prio = {e.name: t.priority for e, t in zip(model.elements, self.terms) if e.is_identified}
@@ -234,6 +280,16 @@ class Reduction:
 
 
 def _candidate_jacobian(model: RobotModel, pose: bool, n_poses: int, seed: int) -> np.ndarray:
+    """Stacked Jacobian at random joint values; with several tool blocks, the rows of every tool point."""
+    if len(model.tool_groups) > 1:
+        blocks = []
+        for g in model.tool_groups:
+            sub, cols = model.single_tool(g)
+            Js = _candidate_jacobian(sub, pose, n_poses, seed)
+            J = np.zeros((Js.shape[0], model.n_params))
+            J[:, cols] = Js
+            blocks.append(J)
+        return np.vstack(blocks)
     from .kinematics import Kinematics
 
     rng = np.random.default_rng(seed)
@@ -257,7 +313,8 @@ def reduce_identifiable(model: RobotModel, priority: dict[str, float] | None = N
     eq. 2.6) at the model's values and ``n_poses`` random configurations is
     column-normalised; parameters are taken in ``priority`` order (ties: chain
     order) and kept when their column is independent of those already kept
-    (Gram–Schmidt residual above ``rtol``).
+    (the smallest singular value of the kept unit columns with it above
+    ``rtol`` times the largest).
 
     Parameters
     ----------
@@ -269,7 +326,7 @@ def reduce_identifiable(model: RobotModel, priority: dict[str, float] | None = N
     n_poses, seed : int
         Random configurations (revolute joints uniform in ±180°, prismatic ±500 mm).
     rtol : float
-        Independence threshold on the unit-norm columns.
+        Independence threshold: relative smallest singular value of the unit-norm columns.
     """
     names = model.names
     if not names:
@@ -277,19 +334,17 @@ def reduce_identifiable(model: RobotModel, priority: dict[str, float] | None = N
     J = _candidate_jacobian(model, pose, n_poses, seed)
     norms = np.linalg.norm(J, axis=0)
     order = sorted(range(len(names)), key=lambda i: ((priority or {}).get(names[i], 0.0), i))
-    basis: list[np.ndarray] = []
+    cols: list[int] = []
     kept, fixed = [], []
     for i in order:
         if norms[i] <= 1e-12 * max(norms.max(), 1.0):
             fixed.append(names[i])
             continue
-        v = J[:, i] / norms[i]
-        for _ in range(2):  # twice is enough (Kahan–Parlett)
-            for b in basis:
-                v = v - (b @ v) * b
-        nv = np.linalg.norm(v)
-        if nv > rtol:
-            basis.append(v / nv)
+        # the smallest singular value of the unit columns kept so far plus this one: Gram–Schmidt residuals
+        # lost orthogonality after near-dependent columns (xArm7's π/2 rounded to 1.5708: it kept 31 of a rank 29)
+        s = np.linalg.svd(J[:, cols + [i]] / norms[cols + [i]], compute_uv=False)
+        if s[-1] > rtol * s[0]:
+            cols.append(i)
             kept.append(names[i])
         else:
             fixed.append(names[i])
@@ -309,26 +364,19 @@ def _fmt(v: float) -> str:
 
 
 def format_annotated(model: RobotModel, notes: Sequence[str], header: Sequence[str] = ()) -> str:
-    """The model in the B.1 format with one comment per element (values with 17 significant digits)."""
-    out = [f"! {h}" for h in header]
-    out.append(",".join("a" if f else "n" for f in model.flags))
-    group = None
-    for e, note in zip(model.elements, notes):
-        if e.group != group:
-            group = e.group
-            out.append("! tool" if group == "tool" else f"! joint {group[1:]}")
-        out.append(f"{e.kind.lower()},{e.mode.lower()},{e.status.lower()},{e.axis.lower()}"
-                   f"    ! {e.name}" + (f": {note}" if note else ""))
-        out.append(_fmt(e.value))
-    out.append("! the end")
-    return "\n".join(out) + "\n"
+    """The model as a version-2 file with one comment per element (values with 17 significant digits).
+
+    Notes and header lines are escaped to one printable line each.
+    """
+    return format_v2(model, notes, header)
 
 
 def source_notes(model: RobotModel, text: str) -> tuple[list[str], list[str]]:
-    """(leading comment lines, per-element notes) of the file ``model`` was parsed from.
+    """(leading comment lines, per-element notes) of the file ``model`` was parsed from, unescaped.
 
     A note is the trailing comment of an element's type line without a
-    leading ``name:`` (as written by :func:`format_annotated`).
+    leading ``name:`` (as written by :func:`format_annotated`); the version
+    line is not a header line.
     """
     lines = text.splitlines()
     header = []
@@ -336,14 +384,14 @@ def source_notes(model: RobotModel, text: str) -> tuple[list[str], list[str]]:
         s = ln.strip()
         if s and not s.startswith("!"):
             break
-        if s:
-            header.append(s[1:].strip())
+        if s and not _VERSION_RE.match(s):
+            header.append(unescape_text(s[1:].strip()))
     notes = []
     for e in model.elements:
         raw = lines[e.line - 1] if 0 < e.line <= len(lines) else ""
         c = raw.split("!", 1)[1].strip() if "!" in raw else ""
         c = re.sub(r"^[\w.]+:\s*", "", c) if re.match(r"^[\w.]+:", c) else ("" if re.fullmatch(r"[\w.]+", c) else c)
-        notes.append(c)
+        notes.append(unescape_text(c))
     return header, notes
 
 
@@ -358,6 +406,22 @@ def calibrated_model_text(model: RobotModel, eta: Sequence[float], source_text: 
     return format_annotated(model.with_parameters(eta), notes, header + [title])
 
 
+def header_value(value: str) -> str:
+    """A value for a ``! key: a=1 b=2`` header line, read back identically by :func:`header_options`.
+
+    ``%``, whitespace, ``\\`` and non-printable characters are percent-encoded
+    (UTF-8), e.g. a link ``robot base`` is ``robot%20base``: the line stays one
+    whitespace-separated line that the comment escaping leaves alone.
+    """
+    out = []
+    for ch in str(value):
+        if ch in "%\\" or ch.isspace() or not ch.isprintable():
+            out.append("".join(f"%{b:02X}" for b in ch.encode("utf-8", "surrogatepass")))
+        else:
+            out.append(ch)
+    return "".join(out)
+
+
 def header_options(text: str, key: str) -> dict[str, str]:
     """``key=value`` pairs of the first comment line ``! <key>: a=1 b=2`` of a model file ({} if none)."""
     for line in text.splitlines():
@@ -369,5 +433,5 @@ def header_options(text: str, key: str) -> dict[str, str]:
         body = s[1:].strip()
         if body.startswith(key + ":"):
             pairs = body[len(key) + 1:].split()
-            return dict(p.split("=", 1) for p in pairs if "=" in p)
+            return {k: unquote(v, errors="surrogatepass") for k, v in (p.split("=", 1) for p in pairs if "=" in p)}
     return {}

@@ -55,7 +55,7 @@ def test_info_tool_rotation_note(tmp_path, capsys):
 
 def test_info_table_columns(puma_model):
     df = info_table(puma_model)
-    assert list(df.columns) == ["name", "group", "role", "kind", "axis", "unit", "nominal", "line"]
+    assert list(df.columns) == ["name", "group", "role", "kind", "axis", "unit", "nominal", "line", "meaning"]
     row = df.set_index("name").loc["j5.ty"]
     assert (row["role"], row["unit"], row["nominal"]) == ("identified", "mm", -433.0)
     assert (df["role"] == "identified").sum() == 27
@@ -258,3 +258,49 @@ def test_design_writes_its_default_file_as_the_help_says(tmp_path, monkeypatch, 
     assert f"wrote {DESIGN_OUT}" in capsys.readouterr().out
     rows = (tmp_path / DESIGN_OUT).read_text().splitlines()
     assert len(rows) == 13 and rows[0] == (PROBLEMS / "puma560" / "validation.csv").read_text().splitlines()[0]
+
+
+V2_EXAMPLE = """! casadical model 2
+! an example of each extension
+n,n,n,a,a,a
+block base
+t,c,i,x    ! base.tx
+0    sigma=2
+r,c,i,z    ! base.rz
+0
+block j1
+t,c,i,z    ! j1.tz
+300
+r,a,k,z    ! q1
+0    limits=-170,170
+t,c,i,x    ! j2.tx
+400    sigma=0.5
+t,a,k,z    ! q2
+0    limits=0,inf
+block tool1
+t,c,i,z
+100
+block tool2
+t,c,i,x
+50
+"""
+
+
+def test_info_shows_the_v2_extensions_and_what_names_mean(tmp_path, capsys):
+    from casadical.model import parse_model
+
+    path = tmp_path / "v2.txt"
+    path.write_text(V2_EXAMPLE)
+    assert main(["info", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "base block: 2 elements (base.tx, base.rz)" in out
+    assert "tool blocks: tool1, tool2 (several tool points: the solvers use one so far" in out
+    assert "joint limits: q1 [-170, 170] deg; q2 [0, inf] mm" in out
+    assert "priors (σ, file units): base.tx 2, j2.tx 0.5" in out
+    assert "old names still accepted (--fixed, parameters.csv): j1.tx = base.tx, j1.rz = base.rz" in out
+    assert "identified translation along x in tool block 2" in out
+    df = info_table(parse_model(V2_EXAMPLE, "<v2>"))
+    assert list(df.columns)[-4:] == ["lower", "upper", "sigma", "meaning"]
+    assert df.set_index("name").loc["q2", "upper"] == np.inf
+    assert main(["info", str(PUMA_MODEL)]) == 0
+    assert "known rotation about y before joint 4" in capsys.readouterr().out  # j4.kry explained

@@ -420,7 +420,8 @@ def test_calibrate_writes_model_txt_that_other_commands_accept(tmp_path):
     assert r.returncode == 0, r.stderr
     cal = tmp_path / "one" / "model.txt"
     text = cal.read_text()
-    assert "Puma Model" in text.splitlines()[0] and "calibrated by casadical calibrate --method two-step" in text
+    assert text.startswith("! casadical model 2\n") and "Puma Model" in text.splitlines()[1]
+    assert "calibrated by casadical calibrate --method two-step" in text
     src, new = load_model(puma / "model.txt"), load_model(cal)
     assert [e.name for e in new.elements] == [e.name for e in src.elements]  # i flags kept
     from casadical.codegen import read_parameters_csv
@@ -467,3 +468,273 @@ def test_export_urdf_picks_a_method_from_a_multi_method_parameters_csv(synth, tm
     r = _cli("export-urdf", model_txt, "--params", params, "--method", "nope", "--template", synth,
              "--out", tmp_path / "x.urdf")
     assert r.returncode != 0 and "nope" in r.stderr and not (tmp_path / "x.urdf").exists()
+
+
+# ---------------------------------------------------------------------------
+# model file v2 (issue 22) and hostile names (issue 23 A.4, A.5, A.10)
+
+BAD = REPO / "tests" / "bad_inputs" / "files"
+
+
+@needs_erd
+@pytest.mark.parametrize("robot,tip,n", [("ur5", "tool0", 6), ("panda", "panda_link8", 7)])
+def test_import_writes_limits_and_a_base_block(robot, tip, n, tmp_path):
+    """The URDF's <limit> of every moving joint, in degrees, and the base transform as base.* (Pinocchio's
+    reading of the same URDF is the truth for the limits)."""
+    pin = _pin()
+    urdf = UR5 if robot == "ur5" else PANDA
+    base = "base_link" if robot == "ur5" else "panda_link0"
+    out = tmp_path / "m.txt"
+    r = _cli("import-urdf", urdf, "--base", base, "--tip", tip, "--out", out)
+    assert r.returncode == 0, r.stderr
+    text = out.read_text()
+    assert text.startswith("! casadical model 2\n") and "\nblock base\n" in text
+    m = load_model(out)
+    assert [e.name for e in m.base_elements] == ["base.tx", "base.ty", "base.tz", "base.rz", "base.ry", "base.rx"]
+    assert all(e.group == "base" for e in m.base_elements)
+    assert m.joint_limits is not None and m.joint_limits.shape == (n, 2)
+    pm = pin.buildModelFromUrdf(str(urdf))
+    joints = moving_joints(urdf, base, tip)
+    lo = [pm.lowerPositionLimit[pm.joints[pm.getJointId(j)].idx_q] for j in joints]
+    hi = [pm.upperPositionLimit[pm.joints[pm.getJointId(j)].idx_q] for j in joints]
+    np.testing.assert_allclose(m.joint_limits, np.column_stack([lo, hi]), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(m.joint_limits_file_units, np.degrees(m.joint_limits), rtol=1e-12)
+    r = _cli("info", out)
+    assert r.returncode == 0 and "joint limits: q1 [" in r.stdout and "base block: 6 elements" in r.stdout
+
+
+def test_joint_name_with_newlines_cannot_inject_elements(tmp_path):
+    src = BAD / "urdf_joint_name_injection.urdf"
+    clean = tmp_path / "clean.urdf"
+    clean.write_text(src.read_text().replace("J&#10;0&#10;t,c,k,x&#10;777&#10;r,a,k,z&#10;0", "j1"))
+    a, b = tmp_path / "a.txt", tmp_path / "b.txt"
+    for s, o in ((src, a), (clean, b)):
+        r = _cli("import-urdf", s, "--base", "base", "--tip", "tip", "--out", o)
+        assert r.returncode == 0, r.stderr
+    ma, mb = load_model(a), load_model(b)
+    assert [(e.kind, e.mode, e.status, e.axis, e.value) for e in ma.elements] == \
+        [(e.kind, e.mode, e.status, e.axis, e.value) for e in mb.elements]
+    assert "777" not in "".join(ln for ln in a.read_text().splitlines() if not ln.lstrip().startswith(("!", "t,", "r,")))
+    from casadical.modelbuild import source_notes
+    _, notes = source_notes(ma, a.read_text())
+    name = "J\n0\nt,c,k,x\n777\nr,a,k,z\n0"
+    assert f"{name} (revolute)" in notes and f"{name} origin x" in notes  # read back identically
+    # a plain newline gave a model nothing could load
+    r = _cli("import-urdf", BAD / "urdf_joint_name_newline.urdf", "--base", "base", "--tip", "tip", "--out", a)
+    assert r.returncode == 0 and load_model(a).n_joints == 2
+
+
+def test_link_names_with_spaces_survive_the_urdf_header(tmp_path):
+    urdf = BAD / "urdf_link_names_spaces.urdf"
+    m_txt, out = tmp_path / "m.txt", tmp_path / "out.urdf"
+    r = _cli("import-urdf", urdf, "--base", "robot base", "--tip", "tool flange", "--tool", "5,0,0", "--out", m_txt)
+    assert r.returncode == 0, r.stderr
+    assert "urdf: base=robot%20base tip=tool%20flange" in m_txt.read_text()
+    r = _cli("export-urdf", m_txt, "--template", urdf, "--out", out)
+    assert r.returncode == 0, r.stderr
+    assert '<child link="robot base"/>' in out.read_text() and '<parent link="tool flange"/>' in out.read_text()
+
+
+@pytest.mark.parametrize("case,pattern", [
+    ("urdf_origin_1e6_m.urdf", r":9: joint 'j1' origin: xyz='1e6 0 0' m is not a plausible origin"),
+    ("urdf_origin_1e300_m.urdf", r":9: joint 'j1' origin: xyz='0 1e300 0' m is not a plausible origin"),
+    ("urdf_rpy_1e20.urdf", r":9: joint 'j1' origin: rpy='1e20 0 0' rad is not a plausible rotation"),
+])
+def test_import_applies_the_model_parsers_plausibility_limits(case, pattern):
+    with pytest.raises(URDFError, match=re.escape(pattern)):
+        import_urdf(BAD / case, "base", "tip")
+    with pytest.raises(URDFError, match="not a plausible tool point"):
+        import_urdf(BAD / "urdf_ok.urdf", "base", "tip", (1e300, 0, 0))
+
+
+def test_several_tool_points_load_print_round_trip_and_are_refused_by_the_solvers(tmp_path):
+    m_txt = tmp_path / "m.txt"
+    r = _cli("import-urdf", BAD / "urdf_ok.urdf", "--base", "base", "--tip", "tip", "--tool", "-30,45,110",
+             "--tool", "-5,0,20", "--out", m_txt)
+    assert r.returncode == 0, r.stderr
+    m = load_model(m_txt)
+    assert m.tool_groups == ["tool1", "tool2"]
+    by = {e.name: e.value for e in m.elements}
+    assert (by["tool1.tx"], by["tool1.ty"], by["tool1.tz"]) == (-30.0, 45.0, 110.0)
+    assert (by["tool2.tx"], by["tool2.tz"]) == (-5.0, 20.0)
+    # each tool block is its own chain after the last joint: FK of each equals a one-tool import's
+    one = import_urdf(BAD / "urdf_ok.urdf", "base", "tip", (-5, 0, 20)).model
+    sub, _ = m.single_tool("tool2")
+    Q = random_q(2, 20, 3)
+    np.testing.assert_allclose(Kinematics(sub).positions(sub.eta_nominal, Q),
+                               Kinematics(one).positions(one.eta_nominal, Q), atol=1e-9)
+    r = _cli("info", m_txt)
+    assert r.returncode == 0 and "tool blocks: tool1, tool2" in r.stdout
+    r = _cli("upgrade-model", m_txt, "--out", tmp_path / "again.txt")
+    assert r.returncode == 0 and load_model(tmp_path / "again.txt").names == m.names
+    r = _cli("export-urdf", m_txt, "--template", BAD / "urdf_ok.urdf", "--out", tmp_path / "x.urdf")
+    assert r.returncode == 1 and "2 tool blocks (tool1, tool2), but export-urdf and export-dh" in r.stderr
+
+
+def test_negative_tool_coordinate_and_joint_offsets_note(tmp_path):
+    r = _cli("import-urdf", BAD / "urdf_ok.urdf", "--base", "base", "--tip", "tip", "--tool", "-30,45,110",
+             "--identify", "joint-offsets", "--out", tmp_path / "m.txt")
+    assert r.returncode == 0, r.stderr
+    assert load_model(tmp_path / "m.txt").elements[-1].value == 110.0
+    assert "special point" not in r.stdout and "as asked: --identify joint-offsets" in r.stdout
+
+
+def test_old_names_are_aliases_in_fixed_and_parameters_csv(tmp_path):
+    """An import writes base.* (v2); --fixed and parameters.csv readers take the old j1.* names too."""
+    import pandas as pd
+
+    from casadical.codegen import read_parameters_csv
+
+    m_txt = tmp_path / "m.txt"
+    r = _cli("import-urdf", BAD / "urdf_ok.urdf", "--base", "base", "--tip", "tip", "--tool", "20,0,30",
+             "--out", m_txt)
+    assert r.returncode == 0, r.stderr
+    m = load_model(m_txt)
+    assert m.aliases["j1.rz"] == "base.rz"
+    rng = np.random.default_rng(4)
+    Q = rng.uniform(-1.4, 1.4, (40, 2))
+    truth = m.eta_nominal + rng.normal(0, 1e-3, m.n_params) * np.where(
+        np.isin(np.arange(m.n_params), m.rot_index), 1.0, 1000.0)
+    p = Kinematics(m).positions(truth, Q) + rng.normal(0, 1e-3, (40, 3))
+    data = tmp_path / "d.csv"
+    write_measurements(Measurements(np.degrees(Q), p, None), data)
+    r = _cli("calibrate", m_txt, data, "--fixed", "j1.rz", "--out", tmp_path / "cal")
+    assert r.returncode in (0, 3), r.stdout + r.stderr
+    par = pd.read_csv(tmp_path / "cal" / "parameters.csv")
+    assert par.set_index("name").loc["base.rz", "status"] == "fixed-user"  # --fixed j1.rz is base.rz
+    eta = read_parameters_csv(tmp_path / "cal" / "parameters.csv", m)
+    # the same file in the old naming reads to the same eta
+    old = {v: k for k, v in m.aliases.items()}
+    par["name"] = [old.get(n, n) for n in par.name]
+    par.to_csv(tmp_path / "old.csv", index=False)
+    np.testing.assert_array_equal(read_parameters_csv(tmp_path / "old.csv", m), eta)
+
+
+def test_upgrade_model_turns_an_imports_base_into_the_base_block(tmp_path):
+    """A v1 import (header base-block=6, names j1.*) becomes v2 with base.*; the kinematics are unchanged."""
+    im = import_urdf(BAD / "urdf_ok.urdf", "base", "tip", (20, 0, 30))
+    lines = [f"! {h}" for h in im.header] + ["n,n,n,a,a,a"]  # what import-urdf wrote before version 2
+    for e in im.model.elements:
+        lines += [f"{e.kind},{e.mode},{e.status},{e.axis}", repr(e.value)]
+    v1 = tmp_path / "v1.txt"
+    v1.write_text("\n".join(lines) + "\n")
+    old = load_model(v1)
+    assert old.names[0] == "j1.tx" and not old.base_elements
+    r = _cli("upgrade-model", v1, "--out", tmp_path / "up" / "v2.txt")
+    assert r.returncode == 0, r.stderr
+    assert "renamed (the old names are still accepted" in r.stdout and "j1.tx -> base.tx" in r.stdout
+    new = load_model(tmp_path / "up" / "v2.txt")
+    assert [e.name for e in new.base_elements][:3] == ["base.tx", "base.ty", "base.tz"]
+    Q = random_q(2, 30, 1)
+    np.testing.assert_array_equal(Kinematics(new).positions(new.eta_nominal, Q),
+                                  Kinematics(old).positions(old.eta_nominal, Q))
+    assert new.resolve_names(old.names) == new.names
+
+
+def test_rpy_nearest_the_templates():
+    """Issue 23 C: a calibrated origin near gimbal lock was written -2.69 1.5588 -2.69 for a nominal 0 1.5708 0."""
+    from casadical.modelbuild import matrix_to_rpy, rpy_matrix, rpy_near
+
+    R = rpy_matrix((-2.69, 1.5588, -2.69))
+    ref = np.array([0.0, 1.5708, 0.0])
+    out = rpy_near(R, ref)
+    np.testing.assert_allclose(rpy_matrix(out), R, atol=1e-12)
+    assert np.abs(out - ref).max() < 0.5 and np.linalg.norm(out - ref) < np.linalg.norm(matrix_to_rpy(R) - ref)
+    # exact gimbal lock: only roll − yaw is defined; the point of that line nearest the template
+    R = rpy_matrix((0.3, math.pi / 2, 0.0))
+    out = rpy_near(R, (0.5, 1.5, 0.4))
+    np.testing.assert_allclose(rpy_matrix(out), R, atol=1e-12)
+    np.testing.assert_allclose(out, [0.6, math.pi / 2, 0.3], atol=1e-12)
+    out = rpy_near(rpy_matrix((0.3, -math.pi / 2, 0.0)), (0.5, -1.5, 0.4))  # −90°: only roll + yaw is defined
+    np.testing.assert_allclose(out, [0.2, -math.pi / 2, 0.1], atol=1e-12)
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        R = rpy_matrix(rng.uniform(-math.pi, math.pi, 3))
+        ref = rng.uniform(-4, 4, 3)
+        out = rpy_near(R, ref)
+        np.testing.assert_allclose(rpy_matrix(out), R, atol=1e-12)
+        a = matrix_to_rpy(R)
+        a = ref + (a - ref + math.pi) % (2 * math.pi) - math.pi
+        assert np.linalg.norm(out - ref) <= np.linalg.norm(a - ref) + 1e-12
+
+
+@needs_erd
+def test_xarm7_import_count_is_what_calibrate_can_identify():
+    """Issue 23 C: the import said 33 identified, then calibrate fixed two more as unidentifiable at any
+    poses (π/2 rounded to 1.5708 in the URDF defeated the Gram–Schmidt test). Now the import's count is
+    the rank, and calibrate finds nothing more to fix."""
+    from casadical.modelbuild import _candidate_jacobian
+    from casadical.solvers.common import model_unidentifiable
+
+    im = import_urdf(ROBOTS / "xarm_description/urdf/xarm7.urdf", "link_base", "link7", (0, 0, 100))
+    m = im.model
+    J = _candidate_jacobian(m, False, 80, 7)
+    s = np.linalg.svd(J / np.linalg.norm(J, axis=0), compute_uv=False)
+    assert m.n_params == int((s > 1e-8 * s[0]).sum()) == im.reduction.rank
+    Q = np.random.default_rng(4).uniform(-2, 2, (80, 7))
+    assert model_unidentifiable(m, Q, set()) == []
+
+
+def _export_below_root(tmp_path, urdf: Path, base: str, tip: str, seed: int, extra=()):
+    """Import base→tip, perturb every identified value (a 'calibration'), export; (model, eta, out, stdout)."""
+    from casadical.modelbuild import calibrated_model_text
+
+    m_txt, cal_txt, out = tmp_path / "m.txt", tmp_path / "cal.txt", tmp_path / "out.urdf"
+    r = _cli("import-urdf", urdf, "--base", base, "--tip", tip, "--tool", "10,-20,60", "--out", m_txt)
+    assert r.returncode == 0, r.stderr
+    m = load_model(m_txt)
+    rng = np.random.default_rng(seed)
+    eta = m.eta_nominal + np.where(np.isin(np.arange(m.n_params), m.rot_index), rng.normal(0, 0.01, m.n_params),
+                                   rng.normal(0, 3.0, m.n_params))
+    cal_txt.write_text(calibrated_model_text(m, eta, m_txt.read_text(), "perturbed"))
+    r = _cli("export-urdf", cal_txt, "--template", urdf, "--out", out, *extra)
+    assert r.returncode == 0, r.stderr
+    return load_model(cal_txt), out, r.stdout
+
+
+@pytest.mark.parametrize("extra", [(), ("--no-base",)])
+def test_export_below_the_root_keeps_the_base_placement(tmp_path, extra):
+    """Issue 23 C: with --base not the URDF root the export refused (and --no-base dropped the identified
+    placement, which also carries the first joint's origin error). Now the placement goes to OUT_base.csv, and
+    it composed with Pinocchio's FK from --base of the exported URDF reproduces the calibrated model."""
+    import pandas as pd
+
+    from casadical.modelbuild import rpy_matrix, trans
+
+    _pin()
+    urdf = BAD / "urdf_ok.urdf"  # root 'base', moving joint j1 above 'l1'
+    m, out, stdout = _export_below_root(tmp_path, urdf, "l1", "tip", 1, extra)
+    assert "out_base.csv: the calibrated placement of l1" in stdout
+    fr = pd.read_csv(tmp_path / "out_base.csv").iloc[0]
+    B = trans(fr[["x_mm", "y_mm", "z_mm"]].to_numpy(float)) @ rpy_matrix(np.radians(fr[["roll_deg", "pitch_deg",
+                                                                                          "yaw_deg"]].to_numpy(float)))
+    Q = random_q(1, 50, 2)
+    P = np.einsum("ij,mjk->mik", B, pin_fk(out, ["j2"], Q, "l1", "calibrated_tool"))
+    T = Kinematics(m).fk_batch(m.eta_nominal, Q)
+    assert np.abs(P - T).max() < 1e-6
+
+
+@needs_erd
+@pytest.mark.parametrize("urdf,base,tip", [
+    ("talos_data/robots/talos_full_v2.urdf", "torso_2_link", "arm_left_7_link"),
+    ("tiago_pro_description/robots/tiago_pro.urdf", "torso_lift_link", "arm_left_7_link"),
+    ("icub_description/robots/icub_reduced.urdf", "chest", "r_hand"),
+    ("romeo_description/urdf/romeo.urdf", "torso", "l_wrist"),
+    ("centauro_description/urdf/centauro.urdf", "torso_2", "arm1_6"),
+])
+def test_export_humanoid_and_mobile_arms_below_the_root(tmp_path, urdf, base, tip):
+    import pandas as pd
+
+    from casadical.modelbuild import rpy_matrix, trans
+
+    _pin()
+    urdf = ROBOTS / urdf
+    m, out, stdout = _export_below_root(tmp_path, urdf, base, tip, 3)
+    assert "below the moving joints" in stdout
+    fr = pd.read_csv(tmp_path / "out_base.csv").iloc[0]
+    B = trans(fr[["x_mm", "y_mm", "z_mm"]].to_numpy(float)) @ rpy_matrix(np.radians(fr[["roll_deg", "pitch_deg",
+                                                                                          "yaw_deg"]].to_numpy(float)))
+    joints = moving_joints(urdf, base, tip)
+    Q = random_q(len(joints), 40, 4)
+    P = np.einsum("ij,mjk->mik", B, pin_fk(out, joints, Q, base, "calibrated_tool"))
+    assert np.abs(P - Kinematics(m).fk_batch(m.eta_nominal, Q)).max() < 1e-6

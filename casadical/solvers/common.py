@@ -232,7 +232,8 @@ def random_configurations(model: RobotModel, Q: np.ndarray, n: int, seed: int = 
     joints: their limits, else the span of the given ``Q`` widened by 100 mm.
     """
     rng = np.random.default_rng(seed)
-    limits = getattr(model, "joint_limits", None) or [None] * model.n_joints
+    limits = getattr(model, "joint_limits", None)
+    limits = [None] * model.n_joints if limits is None else limits
     out = np.empty((n, model.n_joints))
     for j, e in enumerate(model.joints):
         lim = limits[j] if j < len(limits) else None
@@ -329,7 +330,7 @@ def prepare(model: RobotModel, meas: Measurements, opts: Options, use_orientatio
     t0 = time.perf_counter()
     check_measurements(meas, model)
     msgs: list[str] = []
-    fixed = list(dict.fromkeys(fixed or []))
+    fixed = list(dict.fromkeys(model.resolve_names(fixed or [])))  # old (v1) names are aliases
     fixed_user = list(fixed)
     unknown = set(fixed) - set(model.names)
     if unknown:
