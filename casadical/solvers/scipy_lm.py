@@ -8,7 +8,7 @@ import time
 import numpy as np
 
 from ..result import Status
-from .common import Options, Prepared, finish, optimality, residual_floor, verify_optimality
+from .common import Options, Prepared, finish, min_norm_lstsq, optimality, residual_floor, verify_optimality
 from .robust import loss_rho
 from .rows import residual_jacobian, rows_active
 
@@ -72,6 +72,10 @@ def solve_scipy_lm(prep: Prepared, opts: Options, x_scale="jac", loss: str = "li
             restarts += 1
             sol = least_squares(fun, sol.x, max_nfev=budget - nfev, **kw)
             nfev, njev_tot = nfev + int(sol.nfev), njev_tot + int(sol.njev or 0)
+        polished = 0
+        if robust and sol.status > 0 and np.all(np.isfinite(sol.x)):
+            polished, n_eval = _polish(sol, fun, jac, loss, float(f_scale), opts.gtol, max(opts.otol, opts.gtol))
+            nfev, njev_tot = nfev + n_eval, njev_tot + polished
     except (ValueError, np.linalg.LinAlgError) as exc:
         dt = time.perf_counter() - t0
         return finish(prep, "scipy-lm", prep.eta0.copy(), Status.FAILED, f"scipy least_squares failed: {exc}",
@@ -95,10 +99,13 @@ def solve_scipy_lm(prep: Prepared, opts: Options, x_scale="jac", loss: str = "li
         status, message, opt = _verify_robust(prep, sol, jac(sol.x), loss, float(f_scale), status, message, opts)
     if restarts:
         message += f" (trf restarted {restarts}× after its trust region collapsed short of a minimum)"
+    if robust and polished:
+        message += (f" (then {polished} Gauss–Newton step(s) of the √ρ'-weighted problem: trf's own step has a "
+                    "rounding floor near √eps under this loss)")
     history.append({"iteration": nfev, "cost": float(sol.cost), "step_norm": float("nan"), "optimality": opt})
     return finish(prep, "scipy-lm", eta, status, message, njev_tot, history, dt, nfev=nfev, njev=njev_tot,
                   options={"x_scale": x_scale, "loss": loss}, cost=float(sol.cost) if eta is sol.x else None,
-                  extra={"trf_restarts": restarts} if robust else None)
+                  extra={"trf_restarts": restarts, "polish_steps": polished} if robust else None)
 
 
 #: restarts of trf from its stopping point while the robust first-order test fails
@@ -117,9 +124,61 @@ def robust_optimality(f: np.ndarray, J: np.ndarray, loss: str, f_scale: float) -
     return optimality(w[:, None] * J, w * f)
 
 
+#: at most this many Gauss–Newton steps finish a robust trf run whose first-order test still fails
+POLISH_STEPS = 10
+
+
+def _robust_cost(f: np.ndarray, loss: str, f_scale: float) -> float:
+    """scipy's robust cost ½ Σ f_s² ρ((fᵢ/f_s)²)."""
+    return 0.5 * f_scale ** 2 * float(np.sum(loss_rho((f / f_scale) ** 2, loss)[0]))
+
+
+def _polish(sol, fun, jac, loss: str, f_scale: float, gtol: float, otol: float) -> tuple[int, int]:
+    """Gauss–Newton steps of the √ρ'-weighted problem from trf's end point until the first-order test holds.
+
+    Only from a point within ``otol`` (trf near a minimum, at its own floor);
+    a collapsed trust region far from one is left to the restarts and the test.
+
+    Why trf stops short: scipy scales each row for a robust loss by ρ' + 2zρ''
+    (Triggs), which is exactly 0 for Huber (and negative for Cauchy) beyond the
+    kink; scipy clips it to eps, so those rows' residuals enter trf's step
+    multiplied by ρ'/√eps (×1e5 here) and the step carries a rounding error
+    of about eps·‖scaled residual‖ — a floor near √eps·‖outliers‖/‖w·e‖
+    (1e-8…5e-8 on the PUMA with 5 % gross errors), straddling gtol = 1e-8,
+    so *where* trf stops (and whether it passes) depended on the CPU. The
+    weighted step below has the measure's own floor (~1e-12). A step is
+    kept only if it does not raise scipy's cost. ``sol`` is updated in place;
+    returns (steps taken, residual evaluations).
+    """
+    x, f = sol.x, sol.fun
+    cost = _robust_cost(f, loss, f_scale)
+    steps = evals = 0
+    for _ in range(POLISH_STEPS):
+        J = jac(x)
+        opt = robust_optimality(f, J, loss, f_scale)
+        if opt <= gtol or (steps == 0 and opt > otol):
+            break
+        w = np.sqrt(loss_rho((f / f_scale) ** 2, loss)[1])
+        dx, _ = min_norm_lstsq(w[:, None] * J, -w * f)
+        for t in (1.0, 0.5, 0.25, 0.125):  # a short backtrack: the weights change along the step
+            x_new = x + t * dx
+            f_new = fun(x_new)
+            evals += 1
+            c_new = _robust_cost(f_new, loss, f_scale)
+            if np.all(np.isfinite(f_new)) and c_new <= cost * (1 + 8 * np.finfo(float).eps):
+                break
+        else:
+            break  # no step lowers the cost: leave the verdict to the first-order test
+        x, f, cost, steps = x_new, f_new, c_new, steps + 1
+    if steps:
+        sol.x, sol.fun, sol.cost = x, f, cost
+    return steps, evals
+
+
 def _verify_robust(prep, sol, J, loss, f_scale, status, message, opts):
+    """A robust trf run is a success only when the first-order test of its cost passes (``gtol``)."""
     opt = robust_optimality(sol.fun, J, loss, f_scale)
-    if opt <= max(opts.otol, opts.gtol) or np.linalg.norm(sol.fun) <= residual_floor(prep):
+    if opt <= opts.gtol or np.linalg.norm(sol.fun) <= residual_floor(prep):
         return status, message, opt
     return Status.STALLED, (f"{message}; but first-order optimality of the {loss} cost "
-                            f"‖P_wJ w·e‖/‖w·e‖ = {opt:.2e} > {opts.otol:g}: stopped short of a minimum"), opt
+                            f"‖P_wJ w·e‖/‖w·e‖ = {opt:.2e} > {opts.gtol:g}: stopped short of a minimum"), opt
