@@ -22,4 +22,8 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 from casadical.cli.compare import main  # noqa: E402
 
 if __name__ == "__main__":
+    if "--check" in sys.argv[1:]:  # regenerate into a temporary folder and compare with results/ (check.py)
+        from casadical.studies.check import check_script
+
+        sys.exit(check_script(__file__, sys.argv[1:]))
     sys.exit(main())

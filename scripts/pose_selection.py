@@ -55,9 +55,15 @@ N_VAL = 200
 NOISE_MM = 0.05
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
+    import argparse
+
+    global RESULTS
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default=str(RESULTS), help="output folder (default: results/)")
+    RESULTS = Path(ap.parse_args(argv).out)
     t0 = time.perf_counter()
-    RESULTS.mkdir(exist_ok=True)
+    RESULTS.mkdir(parents=True, exist_ok=True)
     pb = gmf_theoretical()
     start, true, eta_true = pb.model, pb.true_model, pb.eta_true
     kin = Kinematics(start)
@@ -124,4 +130,8 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    if "--check" in sys.argv[1:]:  # regenerate into a temporary folder and compare with results/ (check.py)
+        from casadical.studies.check import check_script
+
+        sys.exit(check_script(__file__, sys.argv[1:]))
     main()

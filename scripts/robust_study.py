@@ -114,4 +114,8 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    if "--check" in sys.argv[1:]:  # regenerate into a temporary folder and compare with results/ (check.py)
+        from casadical.studies.check import check_script
+
+        sys.exit(check_script(__file__, sys.argv[1:]))
     raise SystemExit(main())

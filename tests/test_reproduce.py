@@ -162,7 +162,7 @@ def test_report_has_figure_and_no_placeholders(quick_out):
     assert (quick_out / "reproduce_timings.csv").is_file()
 
 
-# --- exact regeneration ---------------------------------------------------------
+# --- regeneration under the reproducibility contract (casadical/studies/check.py) -----------------------------
 
 def _reference_files() -> list[str]:
     return sorted(p.name for p in QUICK_REFERENCE.iterdir() if p.suffix in (".csv", ".md")
@@ -170,23 +170,119 @@ def _reference_files() -> list[str]:
 
 
 def test_quick_reproduction_matches_committed_reference(quick_out):
-    """`reproduce --quick` regenerates the committed reference exactly (CSV at 10 digits, Markdown)."""
+    """`reproduce --quick` regenerates the committed reference within the contract (not byte for byte)."""
+    from casadical.studies.check import compare_dirs, render_result
+
     names = _reference_files()
     assert "REPORT.md" in names and "claims.csv" in names
     written = sorted(p.name for p in quick_out.iterdir() if p.suffix in (".csv", ".md")
                      and not p.name.endswith("_timings.csv"))
     assert written == names, (f"files differ from tests/data/reproduce_quick; if intended, refresh it with "
                               f"`{REFRESH}` and commit it")
-    changed = [n for n in names if (quick_out / n).read_bytes() != (QUICK_REFERENCE / n).read_bytes()]
-    detail = ""
-    if changed:
-        import difflib
-        a = (QUICK_REFERENCE / changed[0]).read_text().splitlines()
-        b = (quick_out / changed[0]).read_text().splitlines()
-        detail = "\n".join(list(difflib.unified_diff(a, b, "reference", "now", n=0, lineterm=""))[:12])
-    assert not changed, (f"`casadical reproduce --quick` no longer regenerates {changed} exactly. If your change "
-                         f"is meant to alter the reproduction (solver iterations, stopping tests, ...), refresh the "
-                         f"reference in the same merge with:\n    {REFRESH}\nfirst difference:\n{detail}")
+    res = compare_dirs(QUICK_REFERENCE, quick_out)
+    assert sorted(res.files) == names
+    assert res.ok, (f"`casadical reproduce --quick` no longer regenerates the reference within the contract. If "
+                    f"your change is meant to alter the reproduction (solver iterations, stopping tests, ...), "
+                    f"refresh it in the same merge with:\n    {REFRESH}\n" + render_result(res)[-6000:])
+
+
+def _write(folder: Path, name: str, text: str) -> None:
+    folder.mkdir(exist_ok=True)
+    (folder / name).write_text(text)
+
+
+def test_checker_tolerances_by_column(tmp_path):
+    from casadical.studies.check import compare_dirs
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    head = "method,iterations,cost_mm2,val_mean_mm,cond_sigma\n"
+    _write(a, "t.csv", head + "x,4,9.5e-25,0.2857213706,12906.08259\n")
+    _write(b, "t.csv", head + "x,4,6.4e-25,0.2857213707,12906.08260\n")   # rounding-level cost, 10th digit
+    assert compare_dirs(a, b).ok
+    _write(b, "t.csv", head + "x,4,2e-18,0.2857213706,12906.08259\n")     # a cost above the rounding level
+    res = compare_dirs(a, b)
+    assert [(d.file, d.row, d.column) for d in res.differences] == [("t.csv", "2", "cost_mm2")]
+    _write(b, "t.csv", head + "x,5,9.5e-25,0.2857213706,12906.08259\n")   # an iteration more: exact
+    assert [d.column for d in compare_dirs(a, b).differences] == ["iterations"]
+    _write(b, "t.csv", head + "x,4,9.5e-25,0.2858,12906.08259\n")         # a fitted value moved
+    assert [d.column for d in compare_dirs(a, b).differences] == ["val_mean_mm"]
+
+
+def test_checker_monte_carlo_rows_and_verdicts(tmp_path):
+    from casadical.studies.check import FLIP_ROWS, compare_dirs
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    head = "robot,init_rot_err_deg,init_trans_err_mm,start,seed,label,reached_global,cost_mm2\n"
+    rows = [f"gmf,45,1000,{k},{k},two-step,True,0.00385\n" for k in range(10)]
+    _write(a, "multistart_study.csv", head + "".join(rows))
+    allowed = int(FLIP_ROWS["multistart_study.csv"][0] * 10)
+    flipped = [r.replace("True,0.00385", "False,552049.3") if k < allowed else r for k, r in enumerate(rows)]
+    _write(b, "multistart_study.csv", head + "".join(flipped))
+    res = compare_dirs(a, b)
+    assert res.ok and res.flips["multistart_study.csv"] == (allowed, allowed, 10)
+    flipped = [r.replace("True,0.00385", "False,552049.3") for r in rows]
+    _write(b, "multistart_study.csv", head + "".join(flipped))
+    assert not compare_dirs(a, b).ok
+    ch = "claim_id,section,claim,thesis,ours,verdict,why\n"
+    _write(a, "claims.csv", ch + "c,1,x,y,\"two-step in 65 % (n = 40, 49–78 %) of runs\",agree,16 of 16 reach it\n")
+    _write(b, "claims.csv", ch + "c,1,x,y,\"two-step in 57 % (n = 40, 42–71 %) of runs\",agree,14 of 16 reach it\n")
+    assert compare_dirs(a, b, ["claims.csv"]).ok         # inside the committed share's Wilson interval
+    _write(b, "claims.csv", ch + "c,1,x,y,\"two-step in 45 % (n = 40, 31–60 %) of runs\",agree,16 of 16 reach it\n")
+    assert [d.column for d in compare_dirs(a, b, ["claims.csv"]).differences] == ["ours"]
+    _write(b, "claims.csv", ch + "c,1,x,y,\"two-step in 65 % (n = 40, 49–78 %) of runs\",partly,16 of 16 reach it\n")
+    assert [d.column for d in compare_dirs(a, b, ["claims.csv"]).differences] == ["verdict"]
+
+
+def test_checker_prose(tmp_path):
+    from casadical.studies.check import compare_prose
+
+    assert compare_prose("cost < 10^-18 mm² after 4 iterations", "cost < 10^-18 mm² after 4 iterations") is None
+    assert compare_prose("cond 1.278·10^4 (σ)", "cond 1.279·10^4 (σ)") is None    # one unit of the last digit
+    assert compare_prose("cond 1.278·10^4 (σ)", "cond 1.281·10^4 (σ)") is not None
+    assert compare_prose("cond 1.278·10^4 (σ)", "cond 1.278·10^4 (sigma)") is not None   # text exact
+    assert compare_prose("9.5·10^-25 mm²", "6.4·10^-25 mm²") is not None   # digits at rounding level: not allowed
+
+
+def test_wilson_interval_matches_the_formula():
+    from casadical.studies.stats import diff_interval, share_text, wilson
+
+    from scipy.stats import binomtest
+
+    for k, n in ((26, 40), (0, 10), (10, 10), (3, 7), (57, 120)):   # against scipy's own Wilson interval
+        ci = binomtest(k, n).proportion_ci(method="wilson")
+        assert np.allclose(wilson(k, n), (ci.low, ci.high), atol=1e-12), (k, n)
+    assert share_text(26, 40) == "65 % (n = 40, 50–78 %)"
+    d = diff_interval(30, 40, 10, 40)   # a clear difference: interval above 0
+    assert d[0] > 0 and d[1] < 1
+    assert diff_interval(20, 40, 19, 40)[0] < 0 < diff_interval(20, 40, 19, 40)[1]
+
+
+def test_regenerate_and_check_fails_on_a_changed_reference(tmp_path, quick_out, capsys):
+    """What `reproduce --check` prints: the contract, then a table naming file, row and column; exit code 1."""
+    import shutil
+
+    from casadical.studies.check import regenerate_and_check
+
+    ref = tmp_path / "ref"
+    shutil.copytree(QUICK_REFERENCE, ref)
+    p = ref / "puma_summary.csv"
+    df = pd.read_csv(p)
+    df.loc[0, "val_mean_mm"] *= 1.01
+    df.to_csv(p, index=False, float_format="%.10g", lineterminator="\n")
+    regen = lambda tmp: shutil.copytree(quick_out, tmp, dirs_exist_ok=True)  # noqa: E731  (the fixture's run)
+    assert regenerate_and_check(regen, ref, refresh="REFRESH-CMD") == 1
+    out = capsys.readouterr().out
+    assert "Reproducibility contract" in out and "rounding-mm2" in out and "FAIL: 1 difference" in out
+    line = next(x for x in out.splitlines() if x.startswith("puma_summary.csv"))
+    assert "val_mean_mm" in line and "double-mm" in line and "REFRESH-CMD" in out
+    assert regenerate_and_check(regen, QUICK_REFERENCE) == 0
+    assert "PASS" in capsys.readouterr().out
+
+
+def test_reproduce_check_cli_refuses_a_missing_reference(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "casadical", "reproduce", "--check", "--quick", "--against",
+                           str(tmp_path / "nowhere")], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "no such folder" in proc.stderr and "Traceback" not in proc.stderr
 
 
 def test_claims_are_data(quick_out):
@@ -214,10 +310,12 @@ def test_study_scripts_write_the_reproduction_tables(quick_out, tmp_path, script
     proc = subprocess.run([sys.executable, str(REPO / "scripts" / script), "--quick", "--out", str(tmp_path)],
                           cwd=REPO, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
+    from casadical.studies.check import compare_dirs, render_result
+
     files = sorted(tmp_path.glob("*.csv"))
     assert files
-    for f in files:
-        assert f.read_bytes() == (quick_out / f.name).read_bytes(), f.name
+    res = compare_dirs(quick_out, tmp_path)   # the same computation in another process: within the contract
+    assert res.ok and sorted(res.files) == [f.name for f in files], render_result(res)
 
 
 def test_parameter_count_formula_on_generic_chains():

@@ -22,6 +22,7 @@ from ..progress import format_duration
 from .compare import (ABS_TOL_PER_POSE, COLUMN_DOC, COLUMNS, REFERENCE_METHODS, REL_TOL, ROBOTS, RUN_KEYS,
                       TIMING_COLUMNS, TIMING_DOC, TRUE_PERTURBATION, Design)
 from .render import write_csv, write_text
+from .stats import diff_interval, share_text, significantly_greater
 
 __all__ = ["plot_convergence_basin", "plot_arms", "plot_solver_times", "summary_markdown", "timings_markdown",
            "write_outputs", "load_results"]
@@ -234,8 +235,18 @@ def _level_labels(j: pd.DataFrame) -> dict[int, str]:
     return {int(r.level): f"{r.init_rot_err_deg:g}°/{r.init_trans_err_mm:g} mm" for r in lv.itertuples()}
 
 
+def _shares(g) -> pd.Series:
+    """A grouped boolean column as share texts "p % (n = N, lo–hi %)" (Wilson 95 %)."""
+    k, n = g.sum(), g.size()
+    return pd.Series([share_text(int(a), int(b)) for a, b in zip(k, n)], index=k.index)
+
+
+def _share(mask: pd.Series) -> str:
+    return share_text(int(mask.sum()), int(len(mask)))
+
+
 def _rate(d: pd.DataFrame, methods: list[str], col: str, var: dict[str, str], rename=None) -> pd.DataFrame:
-    t = d.groupby(["label", col]).reached_global.mean().unstack() * 100
+    t = _shares(d.groupby(["label", col]).reached_global).unstack()
     t = t.reindex(methods)
     if rename is not None:
         t = t.rename(columns=rename)
@@ -264,9 +275,11 @@ def _header(df: pd.DataFrame, design: Design | None, methods: list[str]) -> list
 
 
 def _outcome_section(j: pd.DataFrame, methods: list[str], var: dict[str, str]) -> list[str]:
-    oc = (j.groupby("label").outcome.value_counts(normalize=True).unstack(fill_value=0) * 100).reindex(methods)
-    cols = [c for c in ("global optimum", "other converged point", "not converged", "error") if c in oc.columns]
-    oc = oc[cols].rename(index=var)
+    cnt = j.groupby("label").outcome.value_counts().unstack(fill_value=0).reindex(methods)
+    cols = [c for c in ("global optimum", "other converged point", "not converged", "error") if c in cnt.columns]
+    tot = cnt.sum(axis=1)
+    oc = pd.DataFrame({c: [share_text(int(k), int(n)) for k, n in zip(cnt[c], tot)] for c in cols},
+                      index=cnt.index).rename(index=var)
     keys = ["robot", "noise_mm", "n_poses", "replicate"]
     rows = []
     for rob, d in j.groupby("robot", sort=False):
@@ -279,7 +292,8 @@ def _outcome_section(j: pd.DataFrame, methods: list[str], var: dict[str, str]) -
                      if len(loc) else "–",
                      "max. rot. error there (°)": f"{loc.max_rot_err_deg.max():.0f}" if len(loc) else "–"})
     mins = pd.DataFrame(rows).set_index("robot")
-    return ["## Outcome per method [% of runs] (joint arm, all robots, levels and conditions)", "",
+    return ["## Outcome per method [share of runs: n, Wilson 95 % interval] (joint arm, all robots, levels and "
+            "conditions)", "",
             _md_table(oc, "method"), "",
             "## Distinct minima found (joint arm; converged end points grouped by cost within each data set)", "",
             _md_table(mins, "robot", fmt=lambda v: str(v)), ""]
@@ -287,7 +301,8 @@ def _outcome_section(j: pd.DataFrame, methods: list[str], var: dict[str, str]) -
 
 def _rate_sections(j: pd.DataFrame, methods: list[str], var: dict[str, str], lab: dict[int, str]) -> list[str]:
     n = int(j.groupby(["label", "level"]).size().min())
-    out = ["## Reached the global optimum [% of runs] vs initial error (joint arm, all robots and conditions)", "",
+    out = ["## Reached the global optimum [share of runs: n, Wilson 95 % interval] vs initial error (joint arm, all "
+           "robots and conditions)", "",
            f"{n} runs per cell.", "", _md_table(_rate(j, methods, "level", var, lab), "method \\ initial error"), ""]
     for rob in pd.unique(j.robot):
         jr = j[j.robot == rob]
@@ -324,32 +339,46 @@ def _iteration_section(ok: pd.DataFrame, methods: list[str], var: dict[str, str]
 def _basin_notes(j: pd.DataFrame, methods: list[str], lab: dict[int, str]) -> list[str]:
     tr = j.groupby(["label", "level"]).reached_global.mean().unstack() * 100
     top = max(lab)
-    at_top = (j[j.level == top].groupby("label").reached_global.mean() * 100).reindex(methods)
+    g_top = j[j.level == top].groupby("label").reached_global
+    at_top = (g_top.mean() * 100).reindex(methods)
+    sh_top = _shares(g_top).reindex(methods)
     best = [m for m, v in at_top.items() if v == at_top.max()]
-    rest = ", ".join(f"{m} {v:.0f} %" for m, v in at_top.items() if m not in best)
+    rest = ", ".join(f"{m} {sh_top[m]}" for m, v in at_top.items() if m not in best and isinstance(sh_top[m], str))
     widest = {m: _largest_reliable(tr.loc[m]) for m in methods if m in tr.index}
     wid = ", ".join(f"{m}: {('up to ' + lab[int(w)]) if np.isfinite(w) else 'none'}" for m, w in widest.items())
     upper = sorted(lab)[-2:]
-    hi = j[j.level.isin(upper)].groupby("label").reached_global.mean().reindex(methods) * 100
+    g_hi = j[j.level.isin(upper)].groupby("label").reached_global
+    hi = g_hi.mean().reindex(methods) * 100
+    sh_hi = _shares(g_hi).reindex(methods)
     fam = {"separable (two-step, varpro-*)": ["two-step", "varpro-gp", "varpro-kaufman"],
            "full Gauss–Newton (standard-*)": ["standard-none", "standard-thesis", "standard-colnorm"],
            "full damped / NLP (scipy-lm, ipopt)": ["scipy-lm", "ipopt"]}
-    fam_txt = "; ".join(f"{k}: " + ", ".join(f"{m} {hi[m]:.0f} %" for m in v if m in hi.index and np.isfinite(hi[m]))
+    fam_txt = "; ".join(f"{k}: " + ", ".join(f"{m} {sh_hi[m]}" for m in v if m in hi.index and np.isfinite(hi[m]))
                         for k, v in fam.items() if any(m in hi.index and np.isfinite(hi[m]) for m in v))
     notes = [f"At the largest initial error ({lab[top]}) the global optimum is reached most often by "
-             f"**{', '.join(best)}** ({at_top.max():.0f} % of runs)" + (f"; {rest}" if rest else "") + ".",
+             f"**{', '.join(best)}** ({sh_top[best[0]]} of runs)" + (f"; {rest}" if rest else "") + ".",
              "Largest initial error up to which a method reaches the global optimum in ≥ 90 % of the runs at every "
              f"smaller level (joint arm, pooled over robots): {wid}.",
              f"At the two largest levels ({', '.join(lab[int(u)] for u in upper)}) pooled: {fam_txt}."]
     if {"standard-none", "standard-thesis", "standard-colnorm"} <= set(hi.dropna().index):
         sn, st, sc = hi["standard-none"], hi["standard-thesis"], hi["standard-colnorm"]
-        cells = j[j.label.str.startswith("standard")].groupby(["robot", "level", "label"]).reached_global.mean()
-        c = cells.unstack("label")
-        helps = int(((c["standard-thesis"] > c["standard-none"]) | (c["standard-colnorm"] > c["standard-none"])).sum())
-        notes.append(f"Scaling: {'column scaling does not enlarge' if max(st, sc) <= sn else 'column scaling enlarges'} "
-                     f"the standard method's basin at the two largest levels (none {sn:.0f} %, thesis {st:.0f} %, "
-                     f"column-norm {sc:.0f} %); a scaled variant does better than the unscaled one in {helps} of "
-                     f"{len(c)} robot × level cells.")
+        g = j[j.label.str.startswith("standard")].groupby(["robot", "level", "label"]).reached_global
+        k, n = g.sum().unstack("label"), g.size().unstack("label")
+        # "does better" only where the 95 % interval of the difference of the shares is above 0 (Newcombe):
+        # a cell cannot flip on one run's rounding
+        helps = int(sum(any(significantly_greater(k.loc[c, s], n.loc[c, s], k.loc[c, "standard-none"],
+                                                  n.loc[c, "standard-none"]) for s in ("standard-thesis",
+                                                                                       "standard-colnorm"))
+                        for c in k.index))
+        pooled = lambda m: (int(g_hi.sum()[m]), int(g_hi.size()[m]))  # noqa: E731
+        lo = max(diff_interval(*pooled(s), *pooled("standard-none"))[0] for s in ("standard-thesis",
+                                                                                  "standard-colnorm"))
+        notes.append(f"Scaling: {'column scaling does not enlarge' if lo <= 0 else 'column scaling enlarges'} "
+                     f"the standard method's basin at the two largest levels (none {sh_hi['standard-none']}, thesis "
+                     f"{sh_hi['standard-thesis']}, column-norm {sh_hi['standard-colnorm']}; the larger 95 % interval "
+                     f"of scaled − none starts at {100 * lo:.0f} points); a scaled variant does better than the "
+                     f"unscaled one, with the interval of the difference above 0, in {helps} of {len(k)} robot × "
+                     "level cells.")
     return notes
 
 
@@ -378,16 +407,18 @@ def _arm_notes(df: pd.DataFrame, methods: list[str]) -> list[str]:
     tarm, rarm = df[df.arm == "trans"], df[df.arm == "rot"]
     if len(tarm):
         tt = tarm.groupby("label").reached_global.mean().reindex(methods) * 100
+        st_ = _shares(tarm.groupby("label").reached_global).reindex(methods)
         immune = [m for m, v in tt.items() if v == 100]
         notes.append(f"Translational start error alone (up to {tarm.init_trans_err_mm.max():g} mm): 100 % reached by "
                      f"{', '.join(immune) or 'no method'}"
-                     + ("; " + ", ".join(f"{m} {v:.0f} %" for m, v in tt.items() if m not in immune)
+                     + ("; " + ", ".join(f"{m} {st_[m]}" for m, v in tt.items() if m not in immune
+                                         and isinstance(st_[m], str))
                         if len(immune) < len(tt.dropna()) else "")
                      + " (two-step and varpro never use the start translations: t is solved from r).")
     if len(rarm):
-        rt = rarm[rarm.init_rot_err_deg == rarm.init_rot_err_deg.max()].groupby("label").reached_global.mean()
+        rt = _shares(rarm[rarm.init_rot_err_deg == rarm.init_rot_err_deg.max()].groupby("label").reached_global)
         notes.append(f"Rotational start error alone at {rarm.init_rot_err_deg.max():g}°: "
-                     + ", ".join(f"{m} {v:.0f} %" for m, v in (rt.reindex(methods) * 100).items()) + ".")
+                     + ", ".join(f"{m} {v}" for m, v in rt.reindex(methods).dropna().items()) + ".")
     return notes
 
 
@@ -395,9 +426,9 @@ def _misc_notes(df: pd.DataFrame, j: pd.DataFrame, design: Design | None, method
     ok = df[df.status != "error"]
     notes = []
     if len(j) and j.noise_mm.nunique() > 1:
-        nzr = j.groupby("noise_mm").reached_global.mean() * 100
+        nzr = _shares(j.groupby("noise_mm").reached_global)
         notes.append("Reached global by measurement noise (all methods and levels of the joint arm): "
-                     + ", ".join(f"{k:g} mm {v:.0f} %" for k, v in nzr.items()) + ".")
+                     + ", ".join(f"{k:g} mm {v}" for k, v in nzr.items()) + ".")
     errs = df[df.status == "error"]
     notes.append(f"Runs that raised an exception (recorded, study continued): {len(errs)}"
                  + (f" — first: {errs.error.iloc[0]}" if len(errs) else "") + ".")

@@ -13,7 +13,8 @@ from typing import Any, Callable, Iterable
 import numpy as np
 import pandas as pd
 
-__all__ = ["CSV_FLOAT_FORMAT", "g", "t", "md_table", "render_claims", "write_csv", "write_text"]
+__all__ = ["CSV_FLOAT_FORMAT", "ROUNDING_MM2", "ROUNDING_MM", "g", "below", "t", "md_table", "render_claims",
+           "write_csv", "write_text"]
 
 #: every CSV of results/ holds floats to 10 significant digits (the stated precision of the regeneration check)
 CSV_FLOAT_FORMAT = "%.10g"
@@ -38,6 +39,43 @@ def g(x: Any, n: int = 4) -> str:
     return f"{m}·10^{int(e)}"
 
 
+#: a cost (mm²) below this is rounding noise of an exact fit: printed as "< 10^-18", not as its digits
+ROUNDING_MM2 = 1e-18
+#: a length (mm) or angle (deg) error below this is rounding noise of an exact fit (10⁻⁹ of a metre-size robot)
+ROUNDING_MM = 1e-9
+#: a relative spread below this is rounding noise (the CSVs' 10 digits)
+ROUNDING_REL = 1e-8
+#: a difference between two converged solvers' results (mm, deg) below this is their stopping tests' spread
+STOPPING_MM = 1e-6
+
+
+def below(x: Any, floor: float, n: int = 4, ceiling: float | None = None) -> str:
+    """:func:`g`, except that a value at rounding level (``|x| < floor``) is written "< 10^k", not as digits.
+
+    Its digits differ from one CPU to the next (BLAS kernel, SIMD width); the
+    text says what the value is — rounding noise — and stays the same. A value
+    above ``ceiling`` (a diverged run, a step through a rounding-level pivot)
+    is written "> 10^k" for the same reason.
+    """
+    if x is not None and not isinstance(x, (bool, np.bool_)) and math.isfinite(float(x)):
+        if 0 < abs(float(x)) < floor:
+            return f"< 10^{int(round(math.log10(floor)))}"
+        if ceiling is not None and abs(float(x)) > ceiling:
+            return f"> 10^{int(round(math.log10(ceiling)))}"
+    return g(x, n)
+
+
+def _floor_of(col: str) -> float | None:
+    """The rounding level of a column, by its unit suffix (None: no floor)."""
+    if col.endswith("_mm2") or col.startswith("cost"):
+        return ROUNDING_MM2
+    if "diff" in col or "minus" in col:
+        return STOPPING_MM
+    if col.endswith(("_mm", "_deg")) or "_mm_" in col or "_deg_" in col:
+        return ROUNDING_MM
+    return None
+
+
 def t(x: float) -> str:
     """A figure quoted by the thesis, with the digits the thesis gives."""
     x = float(x)
@@ -49,7 +87,9 @@ def t(x: float) -> str:
     return s
 
 
-def _cell(v: Any) -> str:
+def _cell(v: Any, col: str = "") -> str:
+    if isinstance(v, (float, np.floating)) and _floor_of(col) is not None:
+        return below(v, _floor_of(col))
     if isinstance(v, (bool, np.bool_)):
         return "yes" if v else "no"
     if isinstance(v, (int, np.integer)):
@@ -66,7 +106,7 @@ def md_table(df: pd.DataFrame, cols: list[str], headers: list[str] | None = None
     fmt = fmt or {}
     out = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in cols) + "|"]
     for _, r in df.iterrows():
-        out.append("| " + " | ".join(fmt[c](r[c]) if c in fmt else _cell(r[c]) for c in cols) + " |")
+        out.append("| " + " | ".join(fmt[c](r[c]) if c in fmt else _cell(r[c], c) for c in cols) + " |")
     return "\n".join(out)
 
 

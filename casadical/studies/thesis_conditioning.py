@@ -279,9 +279,10 @@ def _better_claim(rep: Reproduction) -> Claim:
     ms = F.get("multistart_top", {})
     ratios = [F[f"{r}_J_colnorm"] / F[f"{r}_J_p_colnorm"] for r in ("gmf", "puma")] + \
              [F[f"{r}_J_optimal"] / F[f"{r}_J_p_optimal"] for r in ("gmf", "puma")]
-    basin = (f"; from {ms['level']} starts two-step reaches the global optimum in {ms['two-step']:.0f} % of runs, "
-             f"the standard method in {ms['standard-none']:.0f} % (scaled: at most {ms['standard_scaled_max']:.0f} %; "
-             f"scaling enlarges its basin in {ms['scaling_helps_cells']} of {ms['cells']} robot × level cells)"
+    basin = (f"; from {ms['level']} starts two-step reaches the global optimum in {ms['share']['two-step']} of "
+             f"runs, the standard method in {ms['share']['standard-none']} (scaled: at most "
+             f"{ms['standard_scaled_max_share']}; scaling enlarges its basin, with the 95 % interval of the "
+             f"difference above 0, in {ms['scaling_helps_cells']} of {ms['cells']} robot × level cells)"
              if ms else "")
     ok = min(ratios) > 2 and F["puma_Jp_start_regular"]
     return Claim(

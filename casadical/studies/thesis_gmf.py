@@ -14,7 +14,7 @@ from ..synthetic import random_joint_angles
 from .claims import Claim, verdict
 from .common import METHOD_SPECS, THESIS, param_errors, quiet_calibrate, rms
 from .config import ReproduceConfig, Reproduction
-from .render import g, md_table, t
+from .render import ROUNDING_MM, ROUNDING_MM2, below, g, md_table, t
 
 __all__ = ["gmf_study", "gmf_facts", "gmf_claims", "render_gmf"]
 
@@ -112,7 +112,7 @@ def gmf_claims(rep: Reproduction) -> list[Claim]:
         Claim("gmf-standard-unscaled", "5.1.1",
               "the standard method without scaling, translations in mm, does not converge on the GMF",
               "no convergence",
-              f"converges in {int(std.iterations)} iterations to cost {g(std.cost_mm2, 2)} mm²; {ok} of {len(lib)} "
+              f"converges in {int(std.iterations)} iterations to cost {below(std.cost_mm2, ROUNDING_MM2, 2)} mm²; {ok} of {len(lib)} "
               "unscaled mm runs of the precision study reach the minimum",
               verdict(ok == 0, partly=ok < len(lib)),
               f"with an exact Jacobian and a least-squares step cond(J) = {g(cond_J)} (σ, at the start) is harmless "
@@ -122,8 +122,8 @@ def gmf_claims(rep: Reproduction) -> list[Claim]:
               f"{g(two.max_trans_param_err_mm, 2)} mm", verdict(bool(two.converged)),
               "J_p's columns share one unit; nothing to scale"),
         Claim("gmf-models-identical", "5.1.1", "the models from each method are identical", "identical",
-              f"max position difference between converged methods {g(F['gmf_nf_max_between'], 2)} mm; all recover "
-              f"the truth to {g(F['gmf_nf_max_rot_err'], 2)}° / {g(F['gmf_nf_max_tr_err'], 2)} mm",
+              f"max position difference between converged methods {below(F['gmf_nf_max_between'], ROUNDING_MM, 2)} mm; all recover "
+              f"the truth to {below(F['gmf_nf_max_rot_err'], ROUNDING_MM, 2)}° / {below(F['gmf_nf_max_tr_err'], ROUNDING_MM, 2)} mm",
               verdict(F["gmf_nf_max_between"] < 1e-8), "same minimiser (zero residual)"),
         Claim("gmf-noisy-negligible", "5.1.2",
               "with ≈0.2 mm error, the differences between the methods' models are negligible",

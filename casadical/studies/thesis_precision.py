@@ -23,7 +23,10 @@ from ..units import rescale_eta, rescale_lengths, unit_factor
 from .claims import Claim, verdict
 from .common import param_errors, quiet_calibrate, quiet_prepare, rms
 from .config import ReproduceConfig, Reproduction
-from .render import g, md_table
+from .render import ROUNDING_MM, ROUNDING_MM2, ROUNDING_REL, below, g, md_table
+
+#: float32 solves: parameter errors (deg, mm) and costs (mm²) below these are single-precision rounding noise
+F32_FLOOR, F32_COST = 1e-4, 1e-10
 
 __all__ = ["naive_gauss_newton", "precision_study", "unit_invariance", "precision_facts", "precision_claims",
            "render_precision"]
@@ -242,11 +245,16 @@ def _count_facts(F: dict, prec: pd.DataFrame) -> None:
     F["claim_neither_n"], F["claim_cells_n"] = int((~un & ~sc).sum()), int(len(both))
 
 
+def _step_size(x: float) -> str:
+    """A step through a singular system is rounding-determined: said as "< 10^3" (moderate) or "> 10^6"."""
+    return below(x, 1e3, 3, 1e6)
+
+
 def _summary_table(prec: pd.DataFrame) -> pd.DataFrame:
     rows = []
     for (impl, robot, noise), grp in prec.groupby(["implementation", "robot", "noise"], sort=False):
         cells = "; ".join(f"{r.unit}/{r.precision}/{r.linear_solver}/{r.scaling}: {r.status}"
-                          + ("" if r.at_minimum else f" (cost {g(r.cost_mm2, 3)} mm²)")
+                          + ("" if r.at_minimum else f" (cost {below(r.cost_mm2, ROUNDING_MM2, 3, 1e10)} mm²)")
                           for r in grp[~grp.reached].itertuples()) or "—"
         rows.append({"implementation": impl, "robot": robot, "noise": noise, "runs": int(len(grp)),
                      "converged": int(grp.converged.sum()), "at_minimum": int(grp.reached.sum()),
@@ -360,7 +368,10 @@ def _text_arithmetic(rep: Reproduction) -> str:
     e32, e64 = real.loc[("float32", "normal")], real.loc[("float64", "normal")]
     s32n, s32q, s64n = syn.loc[("float32", "normal")], syn.loc[("float32", "qr")], syn.loc[("float64", "normal")]
     ctl = F["float64_relaxed_control"]
-    pe = lambda r: f"{g(r.param_err_rot_deg, 2)}° / {g(r.param_err_trans_mm, 2)} mm"  # noqa: E731
+    # float32 parameter errors are single-precision rounding noise: one digit, "< 10^-4" below the float32 floor
+    pe = lambda r: (f"{below(r.param_err_rot_deg, F32_FLOOR, 1)}° / {below(r.param_err_trans_mm, F32_FLOOR, 1)} mm"  # noqa: E731
+                    if r.name[0] == "float32" else f"{below(r.param_err_rot_deg, ROUNDING_MM, 2)}° / "
+                    f"{below(r.param_err_trans_mm, ROUNDING_MM, 2)} mm")
     return (
         "In double precision the library's unscaled standard method reaches the minimum on both robots, even with "
         f"normal equations: cond(JᵀJ) (λ convention) is at most {g(lam_max)} at the regular points evaluated here, "
@@ -370,8 +381,8 @@ def _text_arithmetic(rep: Reproduction) -> str:
         f"{g(e64.cost_mm2, 7)} in float64), because J and the residual are recomputed in double precision every "
         "iteration: the single-precision solve only perturbs each step (iterative refinement). The arithmetic shows "
         f"in the *parameters* on the zero-residual synthetic PUMA data: float32 normal equations end {pe(s32n)} from "
-        f"the truth, float32 QR {pe(s32q)}, float64 normal equations {pe(s64n)} (at costs of {g(s32n.cost_mm2, 2)}, "
-        f"{g(s32q.cost_mm2, 2)} and {g(s64n.cost_mm2, 2)} mm²) — small residuals, not small errors, sec. 3.2.1.1's "
+        f"the truth, float32 QR {pe(s32q)}, float64 normal equations {pe(s64n)} (at costs of {below(s32n.cost_mm2, F32_COST, 2)}, "
+        f"{below(s32q.cost_mm2, F32_COST, 2)} and {below(s64n.cost_mm2, ROUNDING_MM2, 2)} mm²) — small residuals, not small errors, sec. 3.2.1.1's "
         f"caveat, but harmless here. On the real data the float32 runs stop after {int(e32.iterations)} iterations "
         f"{pe(e32)} from the float64 solution; a float64 run with the same relaxed tolerances stops after "
         f"{ctl['iterations']} iterations {g(ctl['rot_deg'], 2)}° / {g(ctl['trans_mm'], 2)} mm away — the stopping "
@@ -413,14 +424,14 @@ def render_precision(rep: Reproduction) -> list[str]:
         "above.", "",
         _text_units(F), "", _text_arithmetic(rep), "",
         "First step of the naive loop from the PUMA's singular nominal start (real data, mm, float64): "
-        + "; ".join(f"{ls}: max |Δr| {g(v[0], 3)}°, max |Δt| {g(v[1], 3)} mm" for ls, v in fs.items())
+        + "; ".join(f"{ls}: max |Δr| {_step_size(v[0])}°, max |Δt| {_step_size(v[1])} mm" for ls, v in fs.items())
         + ". The triangular solve divides by a rounding-level pivot and throws the parameters out of range; "
         "Gaussian elimination on JᵀJ happens to return a step of moderate size, after which J is regular and "
         "Gauss–Newton converges.", "",
         "**Invariance to the length unit** (library, float64, QR, unscaled, at each unit's solution):", "",
         md_table(inv, ["robot", "noise", "J_by_unit"] + spread,
                  ["robot", "noise", "cond(J) σ by unit", "rel. spread cond(J thesis-scaled)", "rel. spread cond(J_p)",
-                  "rel. spread cond(R_B)"], fmt={c: (lambda v: g(v, 2)) for c in spread}), "",
+                  "rel. spread cond(R_B)"], fmt={c: (lambda v: below(v, ROUNDING_REL, 2)) for c in spread}), "",
         "Why: R_B multiplies the translations to give positions, so its entries are dimensionless — a change of unit "
         "does not touch it. Every column of J_p is ∂p/∂r_j: length per radian, so a change of unit multiplies *all* "
         "columns by the same factor and cond(J_p) is unchanged. The same holds for the thesis-scaled J, whose "
