@@ -288,6 +288,33 @@ def test_scipy_robust_success_is_a_stationary_point_of_its_cost(monkeypatch):
     assert "first-order optimality of the huber cost" in res.message
 
 
+def test_scipy_robust_polish_reaches_the_first_order_test_from_trfs_end_point():
+    """trf under Huber has a rounding floor near √eps (scipy's Triggs scaling clips ρ'+2zρ'' = 0 to eps);
+    the √ρ'-weighted Gauss–Newton steps finish below gtol without raising scipy's cost, on any CPU."""
+    from scipy.optimize import least_squares
+
+    from casadical.solvers import scipy_lm
+    from casadical.solvers.robust import DEFAULT_F_SCALE
+    from casadical.solvers.rows import residual_jacobian
+
+    model, bad, _ = _scipy_robust_case()
+    prep = prepare(model, bad, Options(), sigma_pos=0.02)
+    fun = lambda x: -residual_jacobian(prep, x)[0]  # noqa: E731
+    jac = lambda x: -residual_jacobian(prep, x)[1]  # noqa: E731
+    kw = dict(jac=jac, method="trf", xtol=1e-10, ftol=1e-12, gtol=1e-8, x_scale="jac", loss="huber",
+              f_scale=DEFAULT_F_SCALE)
+    sol = least_squares(fun, prep.eta0, max_nfev=100, **kw)
+    sol = least_squares(fun, sol.x, max_nfev=100, **kw)   # past the collapsed trust region
+    before = scipy_lm.robust_optimality(sol.fun, jac(sol.x), "huber", DEFAULT_F_SCALE)
+    assert before <= 1e-4, before                          # near a minimum: where the polish applies
+    cost0 = scipy_lm._robust_cost(sol.fun, "huber", DEFAULT_F_SCALE)
+    steps, _ = scipy_lm._polish(sol, fun, jac, "huber", DEFAULT_F_SCALE, 1e-8, 1e-4)
+    after = scipy_lm.robust_optimality(sol.fun, jac(sol.x), "huber", DEFAULT_F_SCALE)
+    assert after <= 1e-8 and (steps > 0) == (before > 1e-8), (before, after, steps)
+    assert scipy_lm._robust_cost(sol.fun, "huber", DEFAULT_F_SCALE) <= cost0 * (1 + 1e-13)   # up to rounding
+    assert np.allclose(sol.fun, fun(sol.x))
+
+
 def test_loss_and_flag_helpers():
     z = np.array([0.0, 0.5, 4.0])
     r, d = loss_rho(z, "huber")
