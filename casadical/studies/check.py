@@ -18,7 +18,9 @@ point. What must hold on every machine:
   compared within ``rel`` of the prose class plus one unit of its last
   printed digit. A share written ``65 % (n = 40, 49–78 %)`` (:mod:`.stats`)
   and a count ``k of n`` pass when the new share lies inside the committed
-  one's Wilson 95 % interval. Lines of the Markdown tables rendered from
+  one's Wilson 95 % interval, or when the 95 % interval of the difference
+  of the two (Newcombe) contains 0 (two independent samples of a chaotic
+  statistic). Lines of the Markdown tables rendered from
   Monte Carlo rows follow the row allowance of their section
   (:data:`FLIP_SECTIONS`).
 * A claim's **verdict** must be identical.
@@ -41,7 +43,7 @@ from typing import Callable, Iterable
 import numpy as np
 import pandas as pd
 
-from .stats import wilson
+from .stats import diff_interval, wilson
 
 __all__ = ["Tol", "CLASSES", "RULES", "FLIP_ROWS", "FLIP_SECTIONS", "Difference", "CheckResult", "compare_dirs",
            "compare_files", "compare_prose", "contract_text", "render_result", "regenerate_and_check", "check_script",
@@ -91,12 +93,22 @@ CLASSES: dict[str, Tol] = {c.name: c for c in (
     Tol("prose", 1e-6, 0.0, "numbers in text: rel 1e-6 plus one unit of the last printed digit"),
 )}
 
+def float32_rows(row) -> bool:
+    """Rows of a single-precision solve (precision_study.csv)."""
+    return row.get("precision") == "float32"
+
+
+def sdp_rows(row) -> bool:
+    """Rows of an SDP-optimal scaling (conditioning.csv)."""
+    return "optimal" in str(row.get("matrix", ""))
+
+
 #: (file pattern, column regex, row filter or None, class): the first match decides; unmatched floats are
 #: 'double-mm' for *_mm / *_deg columns, 'rounding-mm2' for *_mm2, else 'double'; ints, bools, text 'exact'
 RULES: list[tuple[str, str, Callable[[pd.Series], bool] | None, str]] = [
-    ("precision_study.csv", r"cost_mm2|rms_residual_mm", lambda r: r.get("precision") == "float32", "float32-cost"),
-    ("precision_study.csv", r"param_err_.*|cond_.*", lambda r: r.get("precision") == "float32", "float32-fit"),
-    ("conditioning.csv", r"cond_.*|.*sigma.*|.*eig.*", lambda r: "optimal" in str(r.get("matrix", "")), "sdp"),
+    ("precision_study.csv", r"cost_mm2|rms_residual_mm", float32_rows, "float32-cost"),
+    ("precision_study.csv", r"param_err_.*|cond_.*", float32_rows, "float32-fit"),
+    ("conditioning.csv", r"cond_.*|.*sigma.*|.*eig.*", sdp_rows, "sdp"),
     ("optimal_scaling*.csv", r".*", None, "sdp"),
     ("*.csv", r"cost_excess_mm2|.*_minus_.*", None, "difference"),
     ("*.csv", r".*_mm2", None, "rounding-mm2"),
@@ -104,9 +116,9 @@ RULES: list[tuple[str, str, Callable[[pd.Series], bool] | None, str]] = [
 
 #: per-run Monte Carlo tables: file → (rows that may differ beyond tolerance, as a fraction of the rows, why)
 FLIP_ROWS: dict[str, tuple[float, str]] = {
-    "multistart_study.csv": (0.75, "starts 15–45°/250–1000 mm off are chaotic for the standard method: between two "
-                             "CPUs 166 of 720 rows differed (38 outcomes); the quick run has only the 45° level "
-                             "(24 of 36)"),
+    "multistart_study.csv": (0.75, "far starts are chaotic for the standard method: between two OpenBLAS kernels "
+                             "173 of 720 rows differed (the quick run: 18 of 72); the outcomes that flip are "
+                             "counted by flips_when_nudged"),
     "multistart_minima.csv": (1.0, "a summary of multistart_study.csv's rows: minima reached by few runs appear or "
                               "vanish with them (its shares are checked in claims.csv and REPORT.md)"),
     "solver_comparison.csv": (0.15, "per-run rows of the convergence-basin Monte Carlo"),
@@ -339,8 +351,10 @@ def compare_prose(old: str, new: str, res: CheckResult | None = None, where: str
             pn, nn = float(b[0]), int(b[1])
             if nn != n:
                 return f"share: n = {n} → {nn} (the number of runs must match)"
-            if not lo - 0.5 <= pn <= hi + 0.5:  # the interval's ends are printed to 1 %
-                return f"share {pn:g} % outside the committed {p:g} % (n = {n}, {lo:g}–{hi:g} %)"
+            # the interval's ends are printed to 1 %
+            if not (lo - 0.5 <= pn <= hi + 0.5 or _same_share(p / 100 * n, n, pn / 100 * nn, nn)):
+                return (f"share {pn:g} % outside the committed {p:g} % (n = {n}, {lo:g}–{hi:g} %) and the "
+                        "difference's interval excludes 0")
             if res is not None:
                 res.note("share (Wilson 95 %)", _ratio_in(pn, lo, hi, p), f"{where}: {p:g} % → {pn:g} %")
         elif kind == "kofn":
@@ -348,9 +362,9 @@ def compare_prose(old: str, new: str, res: CheckResult | None = None, where: str
             lo, hi = wilson(k, n)
             if k == kn and n == nn:
                 continue
-            if not (n and nn and lo - 1e-12 <= kn / nn <= hi + 1e-12):
+            if not (n and nn and (lo - 1e-12 <= kn / nn <= hi + 1e-12 or _same_share(k, n, kn, nn))):
                 return (f"count {kn} of {nn} outside the Wilson 95 % interval of {k} of {n} "
-                        f"({100 * lo:.0f}–{100 * hi:.0f} %)")
+                        f"({100 * lo:.0f}–{100 * hi:.0f} %) and the difference's interval excludes 0")
             if res is not None:
                 res.note("count (Wilson 95 %)", _ratio_in(kn / nn, lo, hi, k / n), f"{where}: {k} of {n} → {kn} of {nn}")
         else:
@@ -361,6 +375,18 @@ def compare_prose(old: str, new: str, res: CheckResult | None = None, where: str
             if res is not None and y != x:
                 res.note("prose", abs(y - x) / lim, f"{where}: {a[0]} → {b[0]}")
     return None
+
+
+def _same_share(k: float, n: int, kn: float, nn: int) -> bool:
+    """Two independent estimates of one share: the 95 % interval of their difference (Newcombe) contains 0.
+
+    Where every run of a statistic is chaotic (e.g. the runs that flip when
+    nudged), the committed and the new value are two independent samples;
+    the new value alone then falls outside the committed interval on ~17 %
+    of machines, while the difference's interval excludes 0 on ~5 %.
+    """
+    lo, hi = diff_interval(kn, nn, k, n)
+    return lo <= 0 <= hi
 
 
 def _ratio_in(v: float, lo: float, hi: float, centre: float) -> float:
@@ -517,19 +543,15 @@ def contract_text() -> str:
     out += ["", "  per table and column (first match; other floats: *_mm/*_deg → double-mm, *_mm2 → rounding-mm2, "
             "else double; text/ints → exact):"]
     for pat, cols, where, cls in RULES:
-        out.append(f"    {pat:<22} {cols:<34} {'(rows: ' + _where_text(where) + ')' if where else '':<28} {cls}")
+        out.append(f"    {pat:<22} {cols:<34} {'(' + where.__name__ + ')' if where else '':<16} {cls}")
     out += ["", "  Monte Carlo per-run rows that may differ beyond tolerance (flip on rounding):"]
     out += [f"    {f:<26} ≤ {frac:.0%} of the rows — {why}" for f, (frac, why) in FLIP_ROWS.items()]
     out += [f"    REPORT.md '{s[3:]}' tables  ≤ {frac:.0%} of their rows" for s, frac in FLIP_SECTIONS.items()]
     out += ["", "  prose (REPORT.md, *.md, claims.csv ours/why): text exact; numbers 'prose'; a share "
-            "'p % (n = N, lo–hi %)' or a count 'k of n' passes inside the committed Wilson 95 % interval;",
+            "'p % (n = N, lo–hi %)' or a count 'k of n' passes inside the committed Wilson 95 % interval",
+            "  (or where the 95 % interval of the difference new − committed, Newcombe, contains 0);",
             "  claims.csv verdict: identical.  Not compared: " + ", ".join(EXEMPT)]
     return "\n".join(out)
-
-
-def _where_text(where) -> str:
-    return {RULES[0][2]: "precision float32", RULES[1][2]: "precision float32",
-            RULES[2][2]: "SDP-optimal matrices"}.get(where, "filtered")
 
 
 def _clip(s: str, n: int) -> str:

@@ -342,7 +342,8 @@ def _text_units(F: dict) -> str:
     if len(fc):
         s += (f"The unit does change *how* some naive runs fail: {len(fc)} run(s) in {'/'.join(sorted(set(fc.unit)))} "
               f"({'/'.join(sorted(set(fc.precision)))}, {'/'.join(sorted(set(fc.linear_solver)))}) stop on the step "
-              f"test at costs of {g(fc.cost_mm2.min(), 3)}–{g(fc.cost_mm2.max(), 3)} mm² instead of diverging — the "
+              # where a naive run from the singular start stops is decided by rounding: no digits
+              "test above the minimum cost instead of diverging — the "
               "relative step test mixes radians and lengths, so it is unit-dependent — but none of them reaches the "
               "minimum (within 10⁻⁶ relative + 10⁻⁹ mm² of the reference cost). ")
     s += (f"The failures come from the exactly singular J at the nominal start ({F['puma_null_k']} null directions, "
