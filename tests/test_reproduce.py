@@ -186,6 +186,17 @@ def test_quick_reproduction_matches_committed_reference(quick_out):
                     f"refresh it in the same merge with:\n    {REFRESH}\n" + render_result(res)[-6000:])
 
 
+def test_environment_is_recorded(quick_out):
+    import json
+    from importlib import metadata
+
+    env = json.loads((quick_out / "environment.json").read_text())
+    for pkg in ("casadi", "numpy", "scipy", "cvxpy", "clarabel", "pandas"):
+        assert env["packages"][pkg] == metadata.version(pkg), pkg
+    assert env["cpu"] and env["blas"] and all(b["architecture"] for b in env["blas"])
+    assert all(b["num_threads"] == 1 for b in env["blas"])   # reproduce forces one BLAS thread
+
+
 def _write(folder: Path, name: str, text: str) -> None:
     folder.mkdir(exist_ok=True)
     (folder / name).write_text(text)

@@ -182,10 +182,6 @@ def tolerance_for(file: str, column: str, row: pd.Series | dict) -> Tol:
     return CLASSES["double"]
 
 
-def _is_float_col(s: pd.Series) -> bool:
-    return pd.api.types.is_float_dtype(s)
-
-
 def _fmt(v) -> str:
     if isinstance(v, float):
         return "NaN" if math.isnan(v) else f"{v:.10g}"
@@ -257,8 +253,9 @@ def compare_csv(file: str, old_path: Path, new_path: Path, res: CheckResult) -> 
     if keys:  # align by key; a missing/extra row counts as a differing row of a Monte Carlo table
         ko = [tuple(_fmt(v) for v in r) for r in old[list(keys)].itertuples(index=False)]
         kn = [tuple(_fmt(v) for v in r) for r in new[list(keys)].itertuples(index=False)]
-        pairs = [(i, kn.index(k) if k in kn else None) for i, k in enumerate(ko)]
-        extra = [j for j, k in enumerate(kn) if k not in ko]
+        at, known = {k: j for j, k in enumerate(kn)}, set(ko)
+        pairs = [(i, at.get(k)) for i, k in enumerate(ko)]
+        extra = [j for j, k in enumerate(kn) if k not in known]
     else:
         if len(old) != len(new) and not frac:
             res.differences.append(Difference(file, "rows", "", str(len(old)), str(len(new)), "exact: row count"))

@@ -54,8 +54,9 @@ def environment() -> dict:
             versions[p] = metadata.version(p)
         except metadata.PackageNotFoundError:
             versions[p] = None
-    blas = [{k: i.get(k) for k in ("internal_api", "prefix", "version", "architecture", "num_threads")}
-            for i in threadpool_info() if i.get("user_api") == "blas"]
+    blas = sorted(({k: i.get(k) for k in ("internal_api", "prefix", "version", "architecture", "num_threads")}
+                   for i in threadpool_info() if i.get("user_api") == "blas"),
+                  key=lambda b: (str(b["prefix"]), str(b["version"])))   # load order varies
     env = {k: os.environ[k] for k in ("OPENBLAS_CORETYPE", "NPY_DISABLE_CPU_FEATURES", "OMP_NUM_THREADS")
            if k in os.environ}
     return {"python": sys.version.split()[0], "platform": platform.platform(), "cpu": cpu_model(),
