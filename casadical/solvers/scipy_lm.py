@@ -126,6 +126,8 @@ def robust_optimality(f: np.ndarray, J: np.ndarray, loss: str, f_scale: float) -
 
 #: at most this many Gauss–Newton steps finish a robust trf run whose first-order test still fails
 POLISH_STEPS = 10
+#: relative rounding of scipy's robust cost (measured ±2e-13 on the PUMA between points a rounding step apart)
+COST_ROUNDING = 1e-12
 
 
 def _robust_cost(f: np.ndarray, loss: str, f_scale: float) -> float:
@@ -147,16 +149,23 @@ def _polish(sol, fun, jac, loss: str, f_scale: float, gtol: float, otol: float) 
     (1e-8…5e-8 on the PUMA with 5 % gross errors), straddling gtol = 1e-8,
     so *where* trf stops (and whether it passes) depended on the CPU. The
     weighted step below has the measure's own floor (~1e-12). A step is
-    kept only if it does not raise scipy's cost. ``sol`` is updated in place;
+    kept only if it lowers the measure and does not raise scipy's cost
+    beyond the cost's rounding (:data:`COST_ROUNDING`). ``sol`` is updated in place;
     returns (steps taken, residual evaluations).
     """
     x, f = sol.x, sol.fun
     cost = _robust_cost(f, loss, f_scale)
+    # near the minimum the decrease a step can bring (≈ opt²·cost: 1e-16 of it at gtol) is below the cost's own
+    # rounding (measured ~2e-13 relative on the PUMA: residuals are differences of ~1 m positions), so a step
+    # is kept when it lowers the first-order measure without raising the cost beyond that rounding
+    slack = max(f.size * np.finfo(float).eps, COST_ROUNDING) * cost
     steps = evals = 0
+    J = jac(x)
+    opt = robust_optimality(f, J, loss, f_scale)
+    if opt > otol:
+        return 0, 0
     for _ in range(POLISH_STEPS):
-        J = jac(x)
-        opt = robust_optimality(f, J, loss, f_scale)
-        if opt <= gtol or (steps == 0 and opt > otol):
+        if opt <= gtol:
             break
         w = np.sqrt(loss_rho((f / f_scale) ** 2, loss)[1])
         dx, _ = min_norm_lstsq(w[:, None] * J, -w * f)
@@ -164,12 +173,15 @@ def _polish(sol, fun, jac, loss: str, f_scale: float, gtol: float, otol: float) 
             x_new = x + t * dx
             f_new = fun(x_new)
             evals += 1
-            c_new = _robust_cost(f_new, loss, f_scale)
-            if np.all(np.isfinite(f_new)) and c_new <= cost * (1 + 8 * np.finfo(float).eps):
+            if not np.all(np.isfinite(f_new)):
+                continue
+            c_new, J_new = _robust_cost(f_new, loss, f_scale), jac(x_new)
+            opt_new = robust_optimality(f_new, J_new, loss, f_scale)
+            if c_new <= cost + slack and opt_new < opt:
                 break
         else:
-            break  # no step lowers the cost: leave the verdict to the first-order test
-        x, f, cost, steps = x_new, f_new, c_new, steps + 1
+            break  # no step helps: leave the verdict to the first-order test
+        x, f, cost, J, opt, steps = x_new, f_new, c_new, J_new, opt_new, steps + 1
     if steps:
         sol.x, sol.fun, sol.cost = x, f, cost
     return steps, evals
