@@ -18,9 +18,9 @@ point. What must hold on every machine:
   compared within ``rel`` of the prose class plus one unit of its last
   printed digit. A share written ``65 % (n = 40, 49–78 %)`` (:mod:`.stats`)
   and a count ``k of n`` pass when the new share lies inside the committed
-  one's Wilson 95 % interval, or when the 95 % interval of the difference
-  of the two (Newcombe) contains 0 (two independent samples of a chaotic
-  statistic). Lines of the Markdown tables rendered from
+  one's Wilson 95 % interval, or when the 99.9 % interval of the
+  difference of the two (Newcombe) contains 0 (two independent samples of
+  a chaotic statistic; 99.9 % since a file holds many shares). Lines of the Markdown tables rendered from
   Monte Carlo rows follow the row allowance of their section
   (:data:`FLIP_SECTIONS`).
 * A claim's **verdict** must be identical.
@@ -89,7 +89,10 @@ CLASSES: dict[str, Tol] = {c.name: c for c in (
     Tol("float32-fit", 0.5, 1e-4, "single-precision solves: parameter errors/costs are float32 rounding noise "
         "(eps32·cond); compared to the order of magnitude"),
     Tol("float32-cost", 1e-4, 1e-10, "single-precision solves: cost and rms residual"),
-    Tol("diverged", None, 0.0, "values of a run that diverged/failed in both versions: not results"),
+    Tol("printed-6", 1e-5, 1e-9, "tables written at 6 significant digits (robust, orientation, pose selection): "
+        "one unit of the 6th digit"),
+    Tol("diverged", None, 0.0, "values of a run that diverged/failed/did not converge in both versions (same "
+        "status): where an iteration limit or a blow-up struck is not a result"),
     Tol("prose", 1e-6, 0.0, "numbers in text: rel 1e-6 plus one unit of the last printed digit"),
 )}
 
@@ -110,6 +113,9 @@ RULES: list[tuple[str, str, Callable[[pd.Series], bool] | None, str]] = [
     ("precision_study.csv", r"param_err_.*|cond_.*", float32_rows, "float32-fit"),
     ("conditioning.csv", r"cond_.*|.*sigma.*|.*eig.*", sdp_rows, "sdp"),
     ("optimal_scaling*.csv", r".*", None, "sdp"),
+    ("robust_study.csv", r".*", None, "printed-6"),
+    ("orientation_study.csv", r".*", None, "printed-6"),
+    ("pose_selection*.csv", r".*", None, "printed-6"),
     ("*.csv", r"cost_excess_mm2|.*_minus_.*", None, "difference"),
     ("*.csv", r".*_mm2", None, "rounding-mm2"),
 ]
@@ -121,12 +127,15 @@ FLIP_ROWS: dict[str, tuple[float, str]] = {
                              "counted by flips_when_nudged"),
     "multistart_minima.csv": (1.0, "a summary of multistart_study.csv's rows: minima reached by few runs appear or "
                               "vanish with them (its shares are checked in claims.csv and REPORT.md)"),
-    "solver_comparison.csv": (0.15, "per-run rows of the convergence-basin Monte Carlo"),
+    "solver_comparison.csv": (0.35, "per-run rows of the convergence-basin Monte Carlo: between two CPUs 965 of "
+                              "3720 rows differed (334 in iterations, 81 outcomes), mostly the standard method "
+                              "from far starts and exact-data stops at rounding level"),
     "precision_study.csv": (0.25, "the naive loop and float32 at the PUMA's singular start stop at chaotic points"),
 }
 #: REPORT.md sections (heading prefix) whose Markdown table rows are rendered from Monte Carlo rows
 FLIP_SECTIONS: dict[str, float] = {"## Unique solution? Multi-start study": 1.0,
-                                   "## Does the standard method need scaling?": 0.5}
+                                   "## Does the standard method need scaling?": 0.5,
+                                   "## Distinct minima found": 1.0}
 #: columns identifying a row (must match exactly even in a Monte Carlo table)
 KEYS: dict[str, tuple[str, ...]] = {
     "multistart_study.csv": ("robot", "init_rot_err_deg", "init_trans_err_mm", "start", "seed", "label"),
@@ -137,6 +146,8 @@ EXEMPT = ("*_timings.*", "benchmark*", "*.png", "environment.json", "codegen_ben
           "solver_comparison_timings.*", "reproduce_timings.csv")
 #: prose cells of claims.csv (compared as text with numbers); 'verdict' is compared exactly
 PROSE_COLUMNS = {"claims.csv": ("ours", "why")}
+#: solver messages: the text around the numbers exactly, the numbers (rounding-level diagnostics) not compared
+MESSAGE_COLUMNS = {"solver_comparison.csv": ("message", "error")}
 _DIVERGED = ("diverged", "failed", "non-finite", "nonfinite")
 
 
@@ -190,7 +201,7 @@ def _fmt(v) -> str:
 
 def _diverged(row: dict) -> bool:
     st = str(row.get("status", row.get("outcome", ""))).lower()
-    return any(st.startswith(d) for d in _DIVERGED)
+    return any(st.startswith(d) for d in _DIVERGED) or str(row.get("success", "")) == "False"
 
 
 def _row_label(df: pd.DataFrame, i: int, keys: tuple[str, ...]) -> str:
@@ -202,7 +213,7 @@ def _row_label(df: pd.DataFrame, i: int, keys: tuple[str, ...]) -> str:
 def _cell_diffs(file: str, old: dict, new: dict, columns, res: CheckResult, where: str) -> list[Difference]:
     """The cells of one row beyond tolerance (and note the largest difference per class)."""
     out = []
-    skip = _diverged(old) and _diverged(new) and old.get("status") == new.get("status")
+    skip = _diverged(old) and _diverged(new) and old.get("status", 0) == new.get("status", 0)
     for c in columns:
         if file == "claims.csv" and c == "verdict":
             continue  # compared by claim id (compare_claims_verdicts)
@@ -223,7 +234,11 @@ def _cell_diffs(file: str, old: dict, new: dict, columns, res: CheckResult, wher
                 else:  # the largest difference within the contract, per class (the flips are counted apart)
                     res.note(tol.name, d / lim if lim > 0 else 0.0, f"{file} {where} {c}: {_fmt(fa)} → {_fmt(fb)}")
                 continue
-        if file in PROSE_COLUMNS and c in PROSE_COLUMNS[file]:
+        if c in MESSAGE_COLUMNS.get(file, ()):
+            if _tokens(str(a))[0] != _tokens(str(b))[0]:
+                out.append(Difference(file, where, c, str(a), str(b), "exact: the message's text (numbers not "
+                                                                      "compared)"))
+        elif file in PROSE_COLUMNS and c in PROSE_COLUMNS[file]:
             why = compare_prose(str(a), str(b), res, f"{file} {where} {c}")
             if why:
                 out.append(Difference(file, where, c, str(a), str(b), why))
@@ -380,10 +395,16 @@ def _same_share(k: float, n: int, kn: float, nn: int) -> bool:
     Where every run of a statistic is chaotic (e.g. the runs that flip when
     nudged), the committed and the new value are two independent samples;
     the new value alone then falls outside the committed interval on ~17 %
-    of machines, while the difference's interval excludes 0 on ~5 %.
+    of machines. The difference's interval is taken at 99.9 % (:data:`Z_MANY`)
+    because a file holds many shares.
     """
-    lo, hi = diff_interval(kn, nn, k, n)
+    lo, hi = diff_interval(kn, nn, k, n, z=Z_MANY)
     return lo <= 0 <= hi
+
+
+#: the difference test is two-sided at 99.9 %: solver_comparison.md alone holds ~150 shares, so at 95 % a few
+#: would fail by chance on every machine (the far-start standard runs are chaotic: 78 % → 60 % of n = 60 seen)
+Z_MANY = 3.2905
 
 
 def _ratio_in(v: float, lo: float, hi: float, centre: float) -> float:
@@ -546,7 +567,8 @@ def contract_text() -> str:
     out += [f"    REPORT.md '{s[3:]}' tables  ≤ {frac:.0%} of their rows" for s, frac in FLIP_SECTIONS.items()]
     out += ["", "  prose (REPORT.md, *.md, claims.csv ours/why): text exact; numbers 'prose'; a share "
             "'p % (n = N, lo–hi %)' or a count 'k of n' passes inside the committed Wilson 95 % interval",
-            "  (or where the 95 % interval of the difference new − committed, Newcombe, contains 0);",
+            "  (or where the 99.9 % interval of the difference new − committed, Newcombe, contains 0: many shares "
+            "per file);",
             "  claims.csv verdict: identical.  Not compared: " + ", ".join(EXEMPT)]
     return "\n".join(out)
 

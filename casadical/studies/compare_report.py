@@ -375,8 +375,9 @@ def _basin_notes(j: pd.DataFrame, methods: list[str], lab: dict[int, str]) -> li
                                                                                   "standard-colnorm"))
         notes.append(f"Scaling: {'column scaling does not enlarge' if lo <= 0 else 'column scaling enlarges'} "
                      f"the standard method's basin at the two largest levels (none {sh_hi['standard-none']}, thesis "
-                     f"{sh_hi['standard-thesis']}, column-norm {sh_hi['standard-colnorm']}; the larger 95 % interval "
-                     f"of scaled − none starts at {100 * lo:.0f} points); a scaled variant does better than the "
+                     f"{sh_hi['standard-thesis']}, column-norm {sh_hi['standard-colnorm']}; "
+                     f"{'no' if lo <= 0 else 'a'} scaled variant's 95 % interval of scaled − none lies above 0); "
+                     "a scaled variant does better than the "
                      f"unscaled one, with the interval of the difference above 0, in {helps} of {len(k)} robot × "
                      "level cells.")
     return notes
@@ -384,18 +385,21 @@ def _basin_notes(j: pd.DataFrame, methods: list[str], lab: dict[int, str]) -> li
 
 def _minimum_notes(j: pd.DataFrame, methods: list[str], lab: dict[int, str]) -> list[str]:
     fc = j[j.outcome == "other converged point"]
-    per = fc.groupby("label").size().reindex(methods).dropna().astype(int)
-    txt = ", ".join(f"{m} {v}" for m, v in per.items() if v > 0) or "none"
+    runs = j.groupby("label").size()
+    per = fc.groupby("label").size().reindex(methods).fillna(0).astype(int)
+    # counts of Monte Carlo runs as "k of n" (checked against their Wilson interval by reproduce --check)
+    # every method listed (also "0 of n"): which methods have such runs is itself a Monte Carlo outcome
+    txt = ", ".join(f"{m} {v} of {runs[m]}" for m, v in per.items() if m in runs.index)
     detail = ""
     if len(fc):
-        detail = (f"; they end at costs {fc.cost_mm2.min():.3g}–{fc.cost_mm2.max():.3g} mm² with the largest "
-                  f"rotational error {fc.max_rot_err_deg.min():.0f}–{fc.max_rot_err_deg.max():.0f}° (robots: "
-                  f"{', '.join(sorted(set(fc.robot)))}; levels: {', '.join(sorted({lab[int(v)] for v in fc.level}))})")
+        # where a chaotic run ends is not a result: its cost only as an order of magnitude
+        detail = (f"; they end at costs above 10^{int(np.floor(np.log10(max(fc.cost_mm2.min(), 1e-300))))} mm² "
+                  f"(robots: {', '.join(sorted(set(fc.robot)))})")
         shared = fc.groupby(["robot", "noise_mm", "n_poses", "replicate", "minimum"]).label.nunique()
-        detail += (f"; {int((shared > 1).sum())} of these {len(shared)} distinct points are reached by more than one "
+        detail += (f"; {int((shared > 1).sum())} of {len(shared)} distinct points are reached by more than one "
                    "method, i.e. genuine local minima")
-    lucky = j[~j.success & j.reached_global].groupby("label").size().reindex(methods).dropna().astype(int)
-    lk = ", ".join(f"{m} {int(v)}" for m, v in lucky.items() if v > 0) or "none"
+    lucky = j[~j.success & j.reached_global].groupby("label").size().reindex(methods).fillna(0).astype(int)
+    lk = ", ".join(f"{m} {int(v)} of {runs[m]}" for m, v in lucky.items() if m in runs.index)
     return [f"Runs whose convergence test was met away from the global optimum (*other converged point*, counted as "
             f"failures here): {txt}{detail}.",
             f"Runs at the global optimum without the solver's success flag (e.g. iteration limit hit after "
@@ -438,13 +442,16 @@ def _misc_notes(df: pd.DataFrame, j: pd.DataFrame, design: Design | None, method
     if design is not None:
         over = ok[ok.iterations > design.max_iter].groupby("label").size()
         if len(over):
+            n_ok = ok.groupby("label").size()
             notes.append(f"Iterations above max_iter = {design.max_iter}: "
-                         + ", ".join(f"{m} {c} runs (max {ok[ok.label == m].iterations.max()})" for m, c in over.items())
+                         + ", ".join(f"{m} {c} of {n_ok[m]} runs" for m, c in over.items())
                          + " — scipy-lm's limit is on evaluations (max_nfev = 100·max_iter), not iterations.")
     mi = ok[ok.status.str.contains("iteration limit", na=False)].groupby("label").size()
     if len(mi):
+        runs = ok.groupby("label").size()
         notes.append("Runs stopped by the iteration limit: "
-                     + ", ".join(f"{m} {int(c)}" for m, c in mi.reindex(methods).dropna().items()) + ".")
+                     + ", ".join(f"{m} {int(c)} of {runs[m]}" for m, c in mi.reindex(methods).fillna(0).items()
+                                 if m in runs.index) + ".")
     re_ = df.drop_duplicates(["robot", "noise_mm", "n_poses", "replicate"]).groupby("noise_mm").agg(
         rot=("ref_max_rot_err_deg", "median"), tr=("ref_max_trans_err_mm", "median"))
     notes.append("Parameter error of the reference optimum itself (median over data sets, vs true): "
