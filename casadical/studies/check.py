@@ -136,6 +136,11 @@ FLIP_ROWS: dict[str, tuple[float, str]] = {
 FLIP_SECTIONS: dict[str, float] = {"## Unique solution? Multi-start study": 1.0,
                                    "## Does the standard method need scaling?": 0.5,
                                    "## Distinct minima found": 1.0}
+#: Markdown files whose table rows are all rendered from few-seed studies: share of table rows that may differ
+FLIP_TABLES: dict[str, tuple[float, str]] = {
+    "robust_study.md": (0.2, "worst ratio over 10 seeds includes fits that do not converge (plain least squares "
+                        "with 15 % gross errors): 192.3 → 195.8 between two CPUs"),
+}
 #: columns identifying a row (must match exactly even in a Monte Carlo table)
 KEYS: dict[str, tuple[str, ...]] = {
     "multistart_study.csv": ("robot", "init_rot_err_deg", "init_trans_err_mm", "start", "seed", "label"),
@@ -434,13 +439,16 @@ def compare_markdown(file: str, old_path: Path, new_path: Path, res: CheckResult
             d = Difference(file, f"line {i + 1 if lo is not None else j + 1}", sec[:40],
                            lo if lo is not None else "(absent)", ln if ln is not None else "(absent)", why)
             mc = next((p for p in FLIP_SECTIONS if sec.startswith(p)), None)
-            if mc and ((lo or "").startswith("|") or (ln or "").startswith("|")):
+            if mc is None and file in FLIP_TABLES:
+                mc = ""
+            if mc is not None and ((lo or "").startswith("|") or (ln or "").startswith("|")):
                 flips.setdefault(mc, []).append(d)
             else:
                 res.differences.append(d)
     for sec, ds in flips.items():
         rows = sum(1 for i, x in enumerate(a) if x.startswith("|") and section_a[i].startswith(sec))
-        _settle_rows(f"{file} [{sec[3:]}]", [[d] for d in ds], FLIP_SECTIONS[sec], rows, res)
+        frac = FLIP_SECTIONS[sec] if sec else FLIP_TABLES[file][0]
+        _settle_rows(f"{file} [{sec[3:] or 'tables'}]", [[d] for d in ds], frac, rows, res)
 
 
 def _sections(lines: list[str]) -> list[str]:
@@ -564,7 +572,8 @@ def contract_text() -> str:
         out.append(f"    {pat:<22} {cols:<34} {'(' + where.__name__ + ')' if where else '':<16} {cls}")
     out += ["", "  Monte Carlo per-run rows that may differ beyond tolerance (flip on rounding):"]
     out += [f"    {f:<26} ≤ {frac:.0%} of the rows — {why}" for f, (frac, why) in FLIP_ROWS.items()]
-    out += [f"    REPORT.md '{s[3:]}' tables  ≤ {frac:.0%} of their rows" for s, frac in FLIP_SECTIONS.items()]
+    out += [f"    *.md section '{s[3:]}' tables  ≤ {frac:.0%} of their rows" for s, frac in FLIP_SECTIONS.items()]
+    out += [f"    {f} tables  ≤ {frac:.0%} of their rows — {why}" for f, (frac, why) in FLIP_TABLES.items()]
     out += ["", "  prose (REPORT.md, *.md, claims.csv ours/why): text exact; numbers 'prose'; a share "
             "'p % (n = N, lo–hi %)' or a count 'k of n' passes inside the committed Wilson 95 % interval",
             "  (or where the 99.9 % interval of the difference new − committed, Newcombe, contains 0: many shares "
