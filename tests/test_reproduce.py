@@ -238,7 +238,10 @@ def test_checker_monte_carlo_rows_and_verdicts(tmp_path):
     _write(a, "claims.csv", ch + "c,1,x,y,\"two-step in 65 % (n = 40, 49–78 %) of runs\",agree,16 of 16 reach it\n")
     _write(b, "claims.csv", ch + "c,1,x,y,\"two-step in 57 % (n = 40, 42–71 %) of runs\",agree,14 of 16 reach it\n")
     assert compare_dirs(a, b, ["claims.csv"]).ok         # inside the committed share's Wilson interval
-    _write(b, "claims.csv", ch + "c,1,x,y,\"two-step in 30 % (n = 40, 18–45 %) of runs\",agree,16 of 16 reach it\n")
+    from casadical.studies.check import compare_prose
+    # outside it, but two independent samples of one chaotic share: the difference's 99.9 % interval holds 0
+    assert compare_prose("in 65 % (n = 40, 50–78 %) of runs", "in 30 % (n = 40, 18–45 %) of runs") is None
+    _write(b, "claims.csv", ch + "c,1,x,y,\"two-step in 10 % (n = 40, 4–23 %) of runs\",agree,16 of 16 reach it\n")
     assert [d.column for d in compare_dirs(a, b, ["claims.csv"]).differences] == ["ours"]
     _write(b, "claims.csv", ch + "c,1,x,y,\"two-step in 65 % (n = 40, 49–78 %) of runs\",partly,16 of 16 reach it\n")
     assert [d.column for d in compare_dirs(a, b, ["claims.csv"]).differences] == ["verdict"]
