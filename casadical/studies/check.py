@@ -82,7 +82,8 @@ CLASSES: dict[str, Tol] = {c.name: c for c in (
     Tol("exact", 0.0, 0.0, "text, flags, labels, integer counts, iterations"),
     Tol("double", 1e-6, 0.0, "float64 dimensionless results (condition numbers at a solver's end point: "
         "observed 1e-7 across BLAS kernels)"),
-    Tol("double-mm", 1e-7, 1e-9, "float64 lengths/angles (mm, deg): below 1e-9 is rounding level of an exact fit"),
+    Tol("double-mm", 1e-6, 1e-9, "float64 lengths/angles (mm, deg) at a solver's stopping point (observed 1.4e-7 "
+        "across kernels); below 1e-9 is the rounding level of an exact fit"),
     Tol("rounding-mm2", 1e-7, 1e-18, "costs (mm²): below 1e-18 mm² a cost is rounding noise of an exact fit"),
     Tol("difference", 1e-7, 1e-9, "a difference of two fitted values (cost excess over the reference, mm²; "
         "method − two-step, mm): rounding of what it subtracts"),
