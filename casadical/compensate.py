@@ -1,0 +1,665 @@
+"""Compensation: joint commands that make the *calibrated* robot reach a target, for a controller that
+only knows the nominal kinematics; and program transfer from one calibrated robot to another.
+
+Frames
+------
+* **measurement (cell) frame**: the frame of the calibration data; the calibrated model's FK lands here.
+* **controller frame**: the nominal model's root frame.
+* **registration** ``T_reg``: the rigid transform with the least Σ‖T·p_nom(qᵢ) − p_cal(qᵢ)‖² over the
+  registration poses (the calibration poses when given, else 1000 seeded configurations within the joint
+  ranges), closed form (Kabsch/Umeyama without scale) on the tool positions. It makes "where the
+  controller's frame sits in the cell" well defined whatever the split between base placement and the
+  first joint's origin (``base.*`` or ``j1.*`` parameters): it depends on the two FKs only.
+
+The defined solution
+--------------------
+For a target pose ``T*`` (or a position when it has no rotation) and a seed ``q₀``::
+
+    q_cmd = argmin ‖q − q₀‖   subject to   FK_cal(q) = T*
+
+(joint units: rad, mm), solved to convergence by Gauss–Newton on the KKT system with the exact CasADi
+Jacobian J of the residual g (position mm; rotation log(R(q)ᵀR*) rad × 1000 mm, for conditioning)::
+
+    d = q − q₀,   Δq = −d + Jᵀ (J Jᵀ)⁻¹ (J d − g)
+
+(the minimum-norm correction: a fixed point satisfies g = 0 and q − q₀ ∈ range(Jᵀ), the KKT conditions).
+Steps are bounded (0.2 rad, 50 mm per joint), so the iterate moves continuously from the seed and stays
+on its elbow / wrist branch; a square problem (as many equations as joints) whose det J changes sign
+between seed and solution crossed a singularity and is reported ``singular``. A solution outside the
+joint limits is reported ``joint-limit`` (no joints are returned for it).
+
+The same iteration, unrolled, is the kernel of the generated C (:func:`export_compensate_c`).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import casadi as ca
+import numpy as np
+
+from .model import Element, ModelError, RobotModel
+
+__all__ = ["compensate", "Compensator", "CompensationResult", "registration", "kabsch", "tcp_model",
+           "covariance_files", "read_covariance_csv", "STATUSES", "ROT_SCALE_MM", "columns"]
+
+STATUSES = ("ok", "unreachable", "singular", "joint-limit")
+#: rotation rows of the residual are rad × this (mm): 1 mrad weighs like 1 mm (conditioning only)
+ROT_SCALE_MM = 1000.0
+#: largest step per joint per iteration: revolute (rad), prismatic (mm)
+STEP_MAX = (0.2, 50.0)
+#: Gauss–Newton steps per kernel call (unrolled), and the iteration limit
+STEPS_PER_CALL = 4
+MAX_ITER = 48
+#: convergence: last step (rad/mm) and residuals
+TOL_STEP = 1e-11
+TOL_POS_MM = 1e-8
+TOL_ROT_RAD = 1e-11
+#: σ_min/σ_max of the residual Jacobian below this: singular
+SINGULAR_RATIO = 1e-7
+
+
+# ---------------------------------------------------------------------------
+# models and frames
+
+def _limits(model: RobotModel) -> np.ndarray:
+    """(n, 2) joint limits in internal units (±inf where open); model file v2's ``joint_limits`` if present."""
+    lim = getattr(model, "joint_limits", None)
+    if lim is None:
+        return np.tile([-np.inf, np.inf], (model.n_joints, 1))
+    lim = np.asarray(lim, float)
+    if lim.shape != (model.n_joints, 2):
+        raise ModelError(f"{model.source}: joint_limits has shape {lim.shape}, expected ({model.n_joints}, 2)")
+    return lim
+
+
+def tcp_model(model: RobotModel, tcp: Sequence[float] | None) -> RobotModel:
+    """``model`` with its tool replaced by a known TCP in the last joint's frame, or ``model`` if None.
+
+    ``tcp`` = (x, y, z) mm or (x, y, z, rx, ry, rz) mm/deg: T_tcp = Trans(x, y, z)·Rx(rx)·Ry(ry)·Rz(rz).
+    The chain up to and including the last joint is kept with its values (and parameter names).
+    """
+    if tcp is None:
+        return model
+    tcp = [float(v) for v in tcp]
+    if len(tcp) not in (3, 6) or not all(math.isfinite(v) for v in tcp):
+        raise ValueError(f"--tcp: expected X,Y,Z[,RX,RY,RZ] (mm, deg), finite; got {tcp}")
+    last = max(i for i, e in enumerate(model.elements) if e.is_active)
+    head = list(model.elements[:last + 1])
+    tail = [Element("T", "C", "K", a, v) for a, v in zip("XYZ", tcp[:3])]
+    tail += [Element("R", "C", "K", a, v) for a, v in zip("XYZ", tcp[3:])]
+    m = RobotModel(model.flags, tuple(head + tail), model.source)
+    if hasattr(model, "joint_limits"):
+        try:
+            m.joint_limits = model.joint_limits
+        except AttributeError:  # a read-only property of model v2: it derives from the elements
+            pass
+    return m
+
+
+def kabsch(P_from: np.ndarray, P_to: np.ndarray) -> np.ndarray:
+    """The rigid T (4×4) minimising Σ‖R·a + t − b‖² for rows a of ``P_from``, b of ``P_to`` (Umeyama, no scale)."""
+    A, B = np.asarray(P_from, float), np.asarray(P_to, float)
+    ca_, cb = A.mean(0), B.mean(0)
+    H = (A - ca_).T @ (B - cb)
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0])
+    R = Vt.T @ D @ U.T
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, cb - R @ ca_
+    return T
+
+
+def registration_poses(model: RobotModel, M: int = 1000, seed: int = 0) -> np.ndarray:
+    """M seeded configurations (internal units) uniform within the joint limits (±180°, ±500 mm where open)."""
+    lim = _limits(model)
+    wide = np.array([[-np.pi, np.pi] if e.kind == "R" else [-500.0, 500.0] for e in model.joints])
+    lo = np.where(np.isfinite(lim[:, 0]), lim[:, 0], wide[:, 0])
+    hi = np.where(np.isfinite(lim[:, 1]), lim[:, 1], wide[:, 1])
+    return np.random.default_rng(seed).uniform(lo, hi, (M, model.n_joints))
+
+
+def registration(cal: RobotModel, nominal: RobotModel, poses: np.ndarray) -> tuple[np.ndarray, float]:
+    """``(T_reg, rms_mm)``: Kabsch of the nominal onto the calibrated tool positions over ``poses``."""
+    from .kinematics import Kinematics
+
+    pc = Kinematics(cal).positions(cal.eta_nominal, poses)
+    pn = Kinematics(nominal).positions(nominal.eta_nominal, poses)
+    T = kabsch(pn, pc)
+    rms = float(np.sqrt(np.mean(np.sum((pn @ T[:3, :3].T + T[:3, 3] - pc) ** 2, axis=1))))
+    return T, rms
+
+
+# ---------------------------------------------------------------------------
+# the kernel: bounded Gauss–Newton steps on the KKT system
+
+def _residual_sx(model: RobotModel, q, eta, pt, Rt, pose: bool):
+    """g(q) (3 or 6) and J = ∂g/∂q, SX: position − target (mm) and −L·log(R(q)ᵀR*) (≈ L·(R(q) − R*))."""
+    key = (_structure_key(model), pose, "g")
+    G = _FN.get(key)
+    if G is None:
+        from .rotations import so3_log_sx
+
+        n, N = model.n_joints, model.n_params
+        qs, es, ps, Rs = ca.SX.sym("q", n), ca.SX.sym("eta", N), ca.SX.sym("p", 3), ca.SX.sym("R", 3, 3)
+        T = _kin(model).fk(qs, es)
+        g = T[:3, 3] - ps
+        if pose:
+            g = ca.vertcat(g, -ROT_SCALE_MM * so3_log_sx(T[:3, :3], Rs))
+        G = _FN[key] = ca.Function("residual", [qs, es, ps, Rs], [g, ca.jacobian(g, qs)])
+    return G(q, eta, pt, Rt)
+
+
+_KIN: dict = {}
+
+
+def _kin(model: RobotModel):
+    from .kinematics import Kinematics
+
+    key = id(model)
+    k = _KIN.get(key)
+    if k is None or k.model is not model:
+        k = _KIN[key] = Kinematics(model)
+    return k
+
+
+def _chol_solve(A, b):
+    """Solve A x = b for a small SPD SX matrix by Cholesky (a fixed expression: the same in C)."""
+    m = A.shape[0]
+    L = [[None] * m for _ in range(m)]
+    for i in range(m):
+        for j in range(i + 1):
+            s = A[i, j] - sum((L[i][k] * L[j][k] for k in range(j)), ca.SX(0))
+            L[i][j] = ca.sqrt(s) if i == j else s / L[j][j]
+    y = [None] * m
+    for i in range(m):
+        y[i] = (b[i] - sum((L[i][k] * y[k] for k in range(i)), ca.SX(0))) / L[i][i]
+    x = [None] * m
+    for i in reversed(range(m)):
+        x[i] = (y[i] - sum((L[k][i] * x[k] for k in range(i + 1, m)), ca.SX(0))) / L[i][i]
+    return ca.vertcat(*x)
+
+
+def _gn_step(model: RobotModel, q, q0, eta, pt, Rt, pose: bool, bound):
+    """One bounded minimum-norm Gauss–Newton step: (q_new, ‖Δq‖∞ before bounding)."""
+    g, J = _residual_sx(model, q, eta, pt, Rt, pose)
+    d = q - q0
+    lam = _chol_solve(ca.mtimes(J, J.T), ca.mtimes(J, d) - g)
+    dq = -d + ca.mtimes(J.T, lam)
+    size = ca.mmax(ca.fabs(dq) / bound)
+    s = ca.fmin(1.0, 1.0 / ca.fmax(size, 1e-300))
+    return q + s * dq, ca.mmax(ca.fabs(dq))
+
+
+def _bounds(model: RobotModel) -> ca.DM:
+    return ca.DM([STEP_MAX[0] if e.kind == "R" else STEP_MAX[1] for e in model.joints])
+
+
+def kernel_function(model: RobotModel, pose: bool, steps: int, name: str = "compensate_steps") -> ca.Function:
+    """``f(x, eta) → (q, count, last_step, pos_res_mm, rot_res_rad)``, ``steps`` unrolled steps.
+
+    ``x = [q (n); q₀ (n); p* (3); R* (9, column-major)]`` in internal units; ``count`` is the number of
+    steps larger than :data:`TOL_STEP`; the residuals are at the returned q.
+    """
+    n, N = model.n_joints, model.n_params
+    x = ca.SX.sym("x", 2 * n + 12)
+    eta = ca.SX.sym("eta", N)
+    q, q0, pt, Rt = x[:n], x[n:2 * n], x[2 * n:2 * n + 3], ca.reshape(x[2 * n + 3:], 3, 3)
+    bound = _bounds(model)
+    count = ca.SX(0)
+    last = ca.SX(0)
+    for _ in range(steps):
+        q, last = _gn_step(model, q, q0, eta, pt, Rt, pose, bound)
+        count = count + ca.if_else(last > TOL_STEP, 1, 0)
+    g, _ = _residual_sx(model, q, eta, pt, Rt, True)
+    return ca.Function(name, [x, eta], [q, count, last, ca.norm_2(g[:3]), ca.norm_2(g[3:]) / ROT_SCALE_MM],
+                       ["x", "eta"], ["q", "count", "last_step", "pos_res", "rot_res"])
+
+
+def jacobian_function(model: RobotModel, pose: bool) -> ca.Function:
+    """``J(x, eta) → ∂g/∂q`` (m × n) at the q of ``x`` (status checks: singularity, branch)."""
+    n, N = model.n_joints, model.n_params
+    x = ca.SX.sym("x", 2 * n + 12)
+    eta = ca.SX.sym("eta", N)
+    _, J = _residual_sx(model, x[:n], eta, x[2 * n:2 * n + 3], ca.reshape(x[2 * n + 3:], 3, 3), pose)
+    return ca.Function("compensate_jacobian", [x, eta], [ca.densify(J)], ["x", "eta"], ["J"])
+
+
+# ---------------------------------------------------------------------------
+# the solver over many targets
+
+@dataclass
+class Solution:
+    """Solves of one model over M targets (internal units)."""
+
+    q: np.ndarray            # (M, n), the final iterate (valid where status is ok)
+    status: np.ndarray       # (M,) str
+    message: np.ndarray      # (M,) str
+    iterations: np.ndarray   # (M,) int
+    pos_res: np.ndarray      # (M,) mm
+    rot_res: np.ndarray      # (M,) rad
+
+
+class _Solver:
+    """The defined solution for one model and one target kind (pose or position), mapped over targets."""
+
+    def __init__(self, model: RobotModel, pose: bool):
+        from .batch import pose_map
+
+        self.model, self.pose = model, pose
+        self.m = 6 if pose else 3
+        if model.n_joints < self.m:
+            raise ValueError(f"{model.source}: {model.n_joints} joints cannot meet a {'pose' if pose else 'position'}"
+                             f" target ({self.m} equations); give position-only targets (no r11..r33)")
+        # keyed by structure only (eta is an input): one compiled kernel per robot structure
+        self.steps = pose_map(_cached_fn(model, pose, "k"))
+        self.jac = pose_map(_cached_fn(model, pose, "j"))
+        self.limits = _limits(model)
+
+    def solve(self, seeds: np.ndarray, targets: np.ndarray, max_iter: int = MAX_ITER) -> Solution:
+        """Solve from ``seeds`` (M, n) to ``targets`` (M, 4, 4)."""
+        M, n = seeds.shape
+        eta = self.model.eta_nominal
+        x = np.empty((M, 2 * n + 12))
+        x[:, :n] = seeds
+        x[:, n:2 * n] = seeds
+        x[:, 2 * n:2 * n + 3] = targets[:, :3, 3]
+        x[:, 2 * n + 3:] = targets[:, :3, :3].transpose(0, 2, 1).reshape(M, 9)  # column-major
+        it = np.zeros(M, int)
+        pos, rot, last = np.full(M, np.inf), np.full(M, np.inf), np.full(M, np.inf)
+        todo = np.arange(M)
+        for _ in range(0, max_iter, STEPS_PER_CALL):
+            qn, cnt, ls, pr, rr = self.steps(x[todo], eta)
+            x[todo, :n] = qn
+            it[todo] += cnt[:, 0].astype(int)
+            last[todo], pos[todo], rot[todo] = ls[:, 0], pr[:, 0], rr[:, 0]
+            done = self._converged(last[todo], pos[todo], rot[todo])
+            todo = todo[~done]
+            if todo.size == 0:
+                break
+        q = x[:, :n].copy()
+        status, message = self._status(x, seeds, last, pos, rot, eta)
+        return Solution(q, status, message, it, pos, rot)
+
+    def _converged(self, last, pos, rot) -> np.ndarray:
+        ok = (last <= TOL_STEP) & (pos <= TOL_POS_MM)
+        return ok & (rot <= TOL_ROT_RAD) if self.pose else ok
+
+    def _status(self, x, seeds, last, pos, rot, eta):
+        M, n = seeds.shape
+        conv = self._converged(last, pos, rot)
+        J = self.jac(x, eta)[0].reshape(M, n, self.m).transpose(0, 2, 1)  # column-major blocks
+        sv = np.linalg.svd(J, compute_uv=False)
+        ratio = np.where(np.isfinite(sv).all(1), sv[:, -1] / np.maximum(sv[:, 0], 1e-300), 0.0)
+        status = np.full(M, "ok", dtype=object)
+        message = np.full(M, "", dtype=object)
+        bad = ~conv
+        sing = bad & (ratio < 1e-4)
+        status[bad] = "unreachable"
+        message[bad] = [f"no solution from the seed: residual {p:.3g} mm / {np.degrees(r):.3g} deg after "
+                        f"{MAX_ITER} bounded steps (target outside the workspace or the seed's branch)"
+                        for p, r in zip(pos[bad], rot[bad] if self.pose else np.zeros(bad.sum()))]
+        status[sing] = "singular"
+        message[sing] = "the solve ended at a singular configuration (σ_min/σ_max of J below 1e-4)"
+        at = conv & (ratio < SINGULAR_RATIO)
+        status[at] = "singular"
+        message[at] = [f"the solution is at a singularity (σ_min/σ_max of J = {v:.2g})" for v in ratio[at]]
+        if self.m == n:  # square: a sign change of det J means another branch than the seed's
+            x0 = x.copy()
+            x0[:, :n] = seeds
+            J0 = self.jac(x0, eta)[0].reshape(M, n, self.m).transpose(0, 2, 1)
+            flip = conv & ~at & (np.sign(np.linalg.det(J0)) != np.sign(np.linalg.det(J)))
+            status[flip] = "singular"
+            message[flip] = "the solve crossed a singularity (det J changed sign): the solution is on " \
+                            "another elbow/wrist branch than the seed"
+        lo, hi = self.limits[:, 0], self.limits[:, 1]
+        q = x[:, :n]
+        out = (status == "ok") & ((q < lo - 1e-12) | (q > hi + 1e-12)).any(1)
+        status[out] = "joint-limit"
+        message[out] = [_limit_message(self.model, qi, lo, hi) for qi in q[out]]
+        return status, message
+
+
+def _limit_message(model: RobotModel, q, lo, hi) -> str:
+    j = int(np.argmax(np.maximum(lo - q, q - hi)))
+    f = (lambda v: f"{math.degrees(v):.4g} deg") if model.joints[j].kind == "R" else (lambda v: f"{v:.4g} mm")
+    return f"the solution needs q{j + 1} = {f(q[j])}, outside its limits [{f(lo[j])}, {f(hi[j])}]"
+
+
+_FN: dict = {}
+
+
+def _structure_key(model: RobotModel) -> tuple:
+    """What the kernel's expression depends on: the element types and the known values."""
+    return tuple((e.kind, e.mode, e.status, e.axis, e.value if not e.is_identified else None)
+                 for e in model.elements)
+
+
+def _cached_fn(model: RobotModel, pose: bool, what: str) -> ca.Function:
+    key = (_structure_key(model), pose, what)
+    f = _FN.get(key)
+    if f is None:
+        f = kernel_function(model, pose, STEPS_PER_CALL) if what == "k" else jacobian_function(model, pose)
+        _FN[key] = f
+    return f
+
+
+# ---------------------------------------------------------------------------
+# the compensation of a batch of targets
+
+@dataclass
+class CompensationResult:
+    """What :func:`compensate` computed. ``values`` holds the columns of ``compensated.csv``.
+
+    Attributes
+    ----------
+    values : pandas.DataFrame
+        One row per target: pose, q1..qn (deg/mm, NaN unless ok), x_ctrl..r33_ctrl, error_before_mm,
+        rot_error_before_deg, error_after_mm, rot_error_after_deg, sigma_pred_mm, status, message,
+        iterations.
+    T_reg : ndarray (4, 4)
+        Controller frame → measurement frame (mm).
+    registration_rms_mm : float
+        RMS position residual of the registration over its poses.
+    q_cmd : ndarray (M, n)
+        Commanded joints, internal units (rad, mm), NaN unless ok.
+    kind : str
+        ``cartesian``, ``joint`` or ``transfer``.
+    pose_targets : bool
+        Whether rotations were matched (else positions only).
+    notes : list of str
+    """
+
+    values: object
+    T_reg: np.ndarray
+    registration_rms_mm: float
+    q_cmd: np.ndarray
+    kind: str
+    pose_targets: bool
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> np.ndarray:
+        return (self.values["status"] == "ok").to_numpy()
+
+
+def columns(n: int) -> list[str]:
+    """The columns of ``compensated.csv`` for an n-joint robot."""
+    rc = [f"r{i}{j}_ctrl" for i in (1, 2, 3) for j in (1, 2, 3)]
+    return (["pose"] + [f"q{j + 1}" for j in range(n)] + ["x_ctrl", "y_ctrl", "z_ctrl"] + rc
+            + ["error_before_mm", "rot_error_before_deg", "error_after_mm", "rot_error_after_deg",
+               "sigma_pred_mm", "status", "message", "iterations"])
+
+
+class Compensator:
+    """Prepared compensation of one calibrated robot against the nominal model its controller runs.
+
+    Parameters
+    ----------
+    cal_model : RobotModel
+        Calibrated model (its values are the calibrated parameters).
+    nominal_model : RobotModel
+        The controller's model: same joints (kinds, order).
+    tcp : sequence of 3 or 6 floats, optional
+        Production tool in the last joint's frame (mm, deg); default: each model's own tool.
+    covariance : (names, ndarray) , optional
+        Covariance of the calibrated parameters (internal units) over ``names``; None: no sigma_pred.
+    poses : ndarray (M, n), optional
+        Registration poses (internal units): the calibration poses; default 1000 seeded configurations.
+    """
+
+    def __init__(self, cal_model: RobotModel, nominal_model: RobotModel, tcp: Sequence[float] | None = None,
+                 covariance: tuple[list[str], np.ndarray] | None = None, poses: np.ndarray | None = None):
+        _check_compatible(cal_model, nominal_model)
+        self.notes: list[str] = []
+        self.cal = tcp_model(cal_model, tcp)
+        self.nom = tcp_model(nominal_model, tcp)
+        self.n = self.cal.n_joints
+        if poses is None:
+            poses = registration_poses(self.cal)
+            self.notes.append("T_reg over 1000 seeded configurations within the joint ranges (no calibration "
+                              "poses given)")
+        self.T_reg, self.registration_rms_mm = registration(self.cal, self.nom, np.asarray(poses, float))
+        self._solvers: dict = {}
+        self.cov = None if covariance is None else _covariance_for(self.cal, *covariance)
+        if tcp is not None and covariance is not None:
+            self.notes.append("sigma_pred_mm: the --tcp is taken as exact (no uncertainty of the tool)")
+
+    def solver(self, which: str, pose: bool) -> _Solver:
+        key = (which, pose)
+        if key not in self._solvers:
+            self._solvers[key] = _Solver(self.cal if which == "cal" else self.nom, pose)
+        return self._solvers[key]
+
+    def fk(self, which: str, Q: np.ndarray) -> np.ndarray:
+        """Poses (M, 4, 4) of the calibrated (``cal``) or nominal (``nom``) model; NaN rows stay NaN."""
+        m = self.cal if which == "cal" else self.nom
+        from .batch import pose_map
+
+        Q = np.asarray(Q, float)
+        good = np.isfinite(Q).all(1)
+        out = np.full((len(Q), 4, 4), np.nan)
+        if good.any():
+            T = pose_map(_kin(m).fk)(Q[good], m.eta_nominal)[0]
+            out[good] = T.reshape(-1, 4, 4).transpose(0, 2, 1)
+        return out
+
+    def center(self) -> np.ndarray:
+        lim = _limits(self.nom)
+        return np.where(np.isfinite(lim).all(1), lim.mean(1), 0.0)
+
+    def sigma_pred(self, Q: np.ndarray) -> np.ndarray:
+        """√trace(J Σ Jᵀ) (mm) at each row of Q, J = ∂p/∂eta of the calibrated model; NaN without Σ."""
+        M = len(Q)
+        if self.cov is None:
+            return np.full(M, np.nan)
+        from .batch import pose_map
+
+        out = np.full(M, np.nan)
+        good = np.isfinite(Q).all(1)
+        if not good.any():
+            return out
+        w, V = np.linalg.eigh(self.cov)
+        S = V * np.sqrt(np.clip(w, 0.0, None))  # Σ = S Sᵀ
+        N = self.cal.n_params
+        _, J = pose_map(_kin(self.cal).position_jacobian)(Q[good], self.cal.eta_nominal)
+        J = J.reshape(-1, N, 3).transpose(0, 2, 1)
+        out[good] = np.sqrt((np.einsum("mij,jk->mik", J, S) ** 2).sum((1, 2)))
+        return out
+
+    def run(self, targets: np.ndarray | None = None, q: np.ndarray | None = None, source: "Compensator | None" = None,
+            pose: bool | None = None, labels: Sequence | None = None, max_iter: int = MAX_ITER
+            ) -> CompensationResult:
+        """Compensate targets; see :func:`compensate` (here ``source`` is a prepared source model)."""
+        notes = list(self.notes)
+        if targets is None:
+            if q is None:
+                raise ValueError("give targets (Cartesian) or q (joint targets)")
+            q = np.asarray(q, float)
+            kind = "transfer" if source is not None else "joint"
+            T = source.fk("cal", q) if source is not None else np.einsum("ij,mjk->mik", self.T_reg, self.fk("nom", q))
+            pose = (self.n >= 6) if pose is None else pose
+            seeds, q_before = q, q
+        else:
+            kind = "cartesian"
+            T, has_rot = _as_poses(targets)
+            pose = has_rot if pose is None else pose
+            T_ctrl = np.einsum("ij,mjk->mik", np.linalg.inv(self.T_reg), T)
+            if q is None:
+                notes.append("no seeds: each target starts from the nominal IK of T_reg⁻¹·target from the "
+                             "centre of the joint ranges")
+                start = np.tile(self.center(), (len(T), 1))
+            else:
+                start = np.asarray(q, float)
+            nom = self.solver("nom", pose).solve(start, T_ctrl, max_iter)
+            q_before = np.where((nom.status == "ok")[:, None], nom.q, np.nan)
+            seeds = np.where(np.isfinite(q_before), q_before, start)
+        sol = self.solver("cal", pose).solve(np.ascontiguousarray(seeds), T, max_iter)
+        ok = sol.status == "ok"
+        q_cmd = np.where(ok[:, None], sol.q, np.nan)
+        values = self._table(T, q_cmd, q_before, sol, pose, labels)
+        return CompensationResult(values, self.T_reg, self.registration_rms_mm, q_cmd, kind, pose, notes)
+
+    def _table(self, T, q_cmd, q_before, sol: Solution, pose: bool, labels):
+        import pandas as pd
+
+        from .rotations import geodesic_angle
+
+        M, n = q_cmd.shape
+        Tb = self.fk("cal", q_before)
+        Tc = self.fk("nom", q_cmd)
+        d = {"pose": list(labels) if labels is not None else list(range(1, M + 1))}
+        qf = q_cmd.copy()
+        for j, e in enumerate(self.cal.joints):
+            d[f"q{j + 1}"] = np.degrees(qf[:, j]) if e.kind == "R" else qf[:, j]
+        for k, c in enumerate("xyz"):
+            d[f"{c}_ctrl"] = Tc[:, k, 3]
+        for i in range(3):
+            for j in range(3):
+                d[f"r{i + 1}{j + 1}_ctrl"] = Tc[:, i, j]
+        d["error_before_mm"] = np.linalg.norm(Tb[:, :3, 3] - T[:, :3, 3], axis=1)
+        rot_b = np.degrees(geodesic_angle(Tb[:, :3, :3], T[:, :3, :3]))
+        ok = sol.status == "ok"
+        d["rot_error_before_deg"] = rot_b if pose else np.nan
+        d["error_after_mm"] = np.where(ok, sol.pos_res, np.nan)
+        d["rot_error_after_deg"] = np.where(ok, np.degrees(sol.rot_res), np.nan) if pose else np.nan
+        d["sigma_pred_mm"] = self.sigma_pred(q_cmd)
+        d["status"] = sol.status
+        d["message"] = sol.message
+        d["iterations"] = sol.iterations
+        return pd.DataFrame(d, columns=columns(n))
+
+
+def _check_compatible(a: RobotModel, b: RobotModel) -> None:
+    ka, kb = [e.kind for e in a.joints], [e.kind for e in b.joints]
+    if ka != kb:
+        raise ModelError(f"{a.source} and {b.source} are not the same robot: joints {''.join(ka)} vs "
+                         f"{''.join(kb)} (R revolute, T prismatic); give the nominal model of this robot")
+
+
+def _as_poses(targets) -> tuple[np.ndarray, bool]:
+    """Targets (M, 3) positions or (M, 4, 4) poses → ((M, 4, 4), has_rotation)."""
+    t = np.asarray(targets, float)
+    if t.ndim == 2 and t.shape[1] == 3:
+        T = np.tile(np.eye(4), (len(t), 1, 1))
+        T[:, :3, 3] = t
+        return T, False
+    if t.ndim == 3 and t.shape[1:] == (4, 4):
+        return t, True
+    raise ValueError(f"targets: expected (M, 3) positions or (M, 4, 4) poses, got shape {t.shape}")
+
+
+def compensate(cal_model: RobotModel, nominal_model: RobotModel, targets=None, q=None, *,
+               source: RobotModel | None = None, tcp: Sequence[float] | None = None,
+               covariance: tuple[list[str], np.ndarray] | None = None, poses: np.ndarray | None = None,
+               pose: bool | None = None, labels: Sequence | None = None) -> CompensationResult:
+    """Joint commands for the calibrated robot, computed for a controller that knows the nominal model.
+
+    Parameters
+    ----------
+    cal_model, nominal_model : RobotModel
+        The calibrated robot and the model its controller believes in.
+    targets : ndarray (M, 3) or (M, 4, 4), optional
+        Cartesian targets in the measurement frame (mm); then ``q`` (M, n), if given, are the seeds.
+    q : ndarray (M, n), optional
+        Without ``targets``: joint targets (internal units), whose intended pose is T_reg·FK_nom(q), or with
+        ``source`` the joints taught on robot A, whose intended pose is FK_A(q).
+    source : RobotModel, optional
+        Calibrated model of robot A (program transfer A → ``cal_model``).
+    tcp : 3 or 6 floats, optional
+        Production tool in the last joint's frame (mm, deg).
+    covariance : (names, ndarray), optional
+        Parameter covariance of ``cal_model`` (internal units), e.g. from :func:`read_covariance_csv`.
+    poses : ndarray (M, n), optional
+        Registration poses (the calibration poses); default 1000 seeded configurations.
+    pose : bool, optional
+        Match rotations too; default: when the targets have rotations (joint targets: n ≥ 6 joints).
+    labels : sequence, optional
+        The ``pose`` column.
+
+    Returns
+    -------
+    CompensationResult
+    """
+    comp = Compensator(cal_model, nominal_model, tcp, covariance, poses)
+    src = None
+    if source is not None:
+        _check_compatible(cal_model, source)
+        src = Compensator(source, nominal_model, tcp, None, poses)
+    return comp.run(targets, q, src, pose, labels)
+
+
+# ---------------------------------------------------------------------------
+# covariance.csv (written by calibrate, read by compensate)
+
+def _covariance_for(model: RobotModel, names: list[str], C: np.ndarray) -> np.ndarray:
+    """Σ over ``model.names`` (internal units): the entries of ``names``; zero for parameters not in it."""
+    idx = {nm: i for i, nm in enumerate(names)}
+    N = model.n_params
+    out = np.zeros((N, N))
+    pos = [(a, idx[nm]) for a, nm in enumerate(model.names) if nm in idx]
+    for a, i in pos:
+        for b, j in pos:
+            out[a, b] = C[i, j]
+    return np.nan_to_num(out)
+
+
+def covariance_table(result, model: RobotModel):
+    """The free parameters' covariance in file units (deg², deg·mm, mm²): name, unit, then one column per name."""
+    import pandas as pd
+
+    C = result.covariance
+    free = [nm for nm in C.index if np.isfinite(C.loc[nm, nm])]
+    unit = {e.name: e.unit for e in model.parameters}
+    df = C.loc[free, free].reset_index(drop=True)
+    df.insert(0, "unit", [unit.get(nm, "") for nm in free])
+    df.insert(0, "name", free)
+    return df
+
+
+def covariance_files(model: RobotModel, results) -> dict[str, str]:
+    """``covariance.csv`` (one method) or ``covariance_<label>.csv`` beside each ``model_<label>.txt``.
+
+    For ``calibrate``: the covariance of the free parameters of every converged result, file units.
+    """
+    import re
+
+    out = {}
+    for r in results:
+        if not r.success or r.uncertainty is None:
+            continue
+        name = "covariance.csv" if len(results) == 1 else \
+            f"covariance_{re.sub(r'[^A-Za-z0-9.-]+', '_', r.label)}.csv"
+        out[name] = covariance_table(r, model).to_csv(index=False, float_format="%.17g")
+    return out
+
+
+def read_covariance_csv(path: str | os.PathLike, model: RobotModel) -> tuple[list[str], np.ndarray]:
+    """``(names, Σ)`` in internal units from a ``covariance.csv``; ValueError naming the file and the fix."""
+    from .model import cell_float, read_text_file
+
+    text = read_text_file(path, "covariance file")
+    rows = [ln.split(",") for ln in text.splitlines() if ln.strip()]
+    if not rows or rows[0][:2] != ["name", "unit"]:
+        raise ValueError(f"{path}:1: not a covariance.csv (its header must start 'name,unit'); "
+                         "use the covariance.csv that 'casadical calibrate' writes")
+    names = rows[0][2:]
+    if len(rows) - 1 != len(names) or [r[0] for r in rows[1:]] != names:
+        raise ValueError(f"{path}: the rows must list the same names as the header columns, in order")
+    known = {e.name: e for e in model.parameters}
+    missing = [nm for nm in names if nm not in known]
+    if missing:
+        raise ValueError(f"{path}: {', '.join(missing[:3])} not parameters of {model.source}; "
+                         "use the covariance.csv written with this model")
+    C = np.empty((len(names), len(names)))
+    for i, r in enumerate(rows[1:]):
+        if len(r) != len(names) + 2:
+            raise ValueError(f"{path}:{i + 2}: expected {len(names) + 2} cells, got {len(r)}")
+        for j, cell in enumerate(r[2:]):
+            C[i, j] = cell_float(cell, f"{path}:{i + 2}, column {names[j]}", ValueError)
+    f = np.array([math.pi / 180.0 if known[nm].kind == "R" else 1.0 for nm in names])
+    return names, C * np.outer(f, f)
