@@ -13,6 +13,7 @@ import importlib.util
 # Public names are imported on first use (PEP 562): ``import casadical`` stays cheap for the CLI, whose
 # commands need only a few of the modules (dh, urdf, codegen, design, ... cost ~0.25 s at start-up).
 _LAZY = {
+    "compensation": ("CompensationResult", "compensate"),
     "codegen": ("ParameterFileError", "export_c", "read_parameters_csv"),
     "conditioning": ("column_norm_scaling", "condition_numbers", "conditioning_report", "optimal_scaling",
                      "pseudo_jacobian", "thesis_scaling"),
@@ -52,6 +53,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "CalibrationResult",
+    "CompensationResult",
     "DHError",
     "DataError",
     "DesignResult",
@@ -69,6 +71,7 @@ __all__ = [
     "UncertaintyResult",
     "calibrate",
     "column_norm_scaling",
+    "compensate",
     "condition_numbers",
     "conditioning_report",
     "design_poses",

@@ -29,6 +29,7 @@ COMMAND_MODULES = (
     "casadical.cli.analysis",
     "casadical.cli.compare",
     "casadical.cli.reproduce",
+    "casadical.cli.compensate",
 )
 
 

@@ -356,6 +356,8 @@ def _calibrate(args, specs: list[MethodSpec], worker) -> int:
         return 1 if len(results) > 1 else 3
     out = Path(args.out)
     models = calibrated_models(model, results, args.model, args.data)
+    from ..compensation import covariance_files  # covariance.csv, read by compensate
+    models.update(covariance_files(model, results))
     resid = args.residuals
     if resid is None:
         n_rows = len(tables["residuals"]) // max(len(results), 1)  # poses (calibration + validation) per method

@@ -482,12 +482,19 @@ class Compensator:
             q = np.asarray(q, float)
             kind = "transfer" if source is not None else "joint"
             T = source.fk("cal", q) if source is not None else np.einsum("ij,mjk->mik", self.T_reg, self.fk("nom", q))
-            pose = (self.n >= 6) if pose is None else pose
+            if pose is None:  # a rotation the calibration did not measure is not worth matching
+                pose = self.n >= 6 and self.cal.has_orientation
+                if self.n >= 6 and not pose:
+                    notes.append("positions only: the calibrated model has no orientation measurements "
+                                 "(its first line), so its tool rotation is not calibrated")
             seeds, q_before = q, q
         else:
             kind = "cartesian"
             T, has_rot = _as_poses(targets)
             pose = has_rot if pose is None else pose
+            if pose and not self.cal.has_orientation:
+                notes.append("rotation targets on a model calibrated without orientation measurements: its "
+                             "tool rotation is nominal, the compensated rotation only as good as that")
             T_ctrl = np.einsum("ij,mjk->mik", np.linalg.inv(self.T_reg), T)
             if q is None:
                 notes.append("no seeds: each target starts from the nominal IK of T_reg⁻¹·target from the "
