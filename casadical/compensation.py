@@ -293,8 +293,11 @@ class _Solver:
         M, n = seeds.shape
         conv = self._converged(last, pos, rot)
         J = self.jac(x, eta)[0].reshape(M, n, self.m).transpose(0, 2, 1)  # column-major blocks
-        sv = np.linalg.svd(J, compute_uv=False)
-        ratio = np.where(np.isfinite(sv).all(1), sv[:, -1] / np.maximum(sv[:, 0], 1e-300), 0.0)
+        fin = np.isfinite(J).all((1, 2))
+        ratio = np.zeros(M)  # a NaN iterate (the Cholesky of J Jᵀ broke down) counts as singular
+        if fin.any():
+            sv = np.linalg.svd(J[fin], compute_uv=False)
+            ratio[fin] = sv[:, -1] / np.maximum(sv[:, 0], 1e-300)
         status = np.full(M, "ok", dtype=object)
         message = np.full(M, "", dtype=object)
         bad = ~conv
@@ -312,7 +315,8 @@ class _Solver:
             x0 = x.copy()
             x0[:, :n] = seeds
             J0 = self.jac(x0, eta)[0].reshape(M, n, self.m).transpose(0, 2, 1)
-            flip = conv & ~at & (np.sign(np.linalg.det(J0)) != np.sign(np.linalg.det(J)))
+            with np.errstate(invalid="ignore"):
+                flip = conv & ~at & (np.sign(np.linalg.det(J0)) != np.sign(np.linalg.det(J)))
             status[flip] = "singular"
             message[flip] = "the solve crossed a singularity (det J changed sign): the solution is on " \
                             "another elbow/wrist branch than the seed"
@@ -367,6 +371,9 @@ class CompensationResult:
         RMS position residual of the registration over its poses.
     q_cmd : ndarray (M, n)
         Commanded joints, internal units (rad, mm), NaN unless ok.
+    q_nominal : ndarray (M, n)
+        What the controller would command uncompensated (its nominal IK of T_reg⁻¹·target; the joint
+        targets themselves for joint and transfer targets), NaN where its IK failed.
     kind : str
         ``cartesian``, ``joint`` or ``transfer``.
     pose_targets : bool
@@ -378,6 +385,7 @@ class CompensationResult:
     T_reg: np.ndarray
     registration_rms_mm: float
     q_cmd: np.ndarray
+    q_nominal: np.ndarray
     kind: str
     pose_targets: bool
     notes: list[str] = field(default_factory=list)
@@ -509,7 +517,7 @@ class Compensator:
         ok = sol.status == "ok"
         q_cmd = np.where(ok[:, None], sol.q, np.nan)
         values = self._table(T, q_cmd, q_before, sol, pose, labels)
-        return CompensationResult(values, self.T_reg, self.registration_rms_mm, q_cmd, kind, pose, notes)
+        return CompensationResult(values, self.T_reg, self.registration_rms_mm, q_cmd, q_before, kind, pose, notes)
 
     def _table(self, T, q_cmd, q_before, sol: Solution, pose: bool, labels):
         import pandas as pd
