@@ -59,8 +59,11 @@ MAX_ITER = 48
 TOL_STEP = 1e-11
 TOL_POS_MM = 1e-8
 TOL_ROT_RAD = 1e-11
-#: σ_min/σ_max of the residual Jacobian below this: singular
-SINGULAR_RATIO = 1e-7
+#: singularity measure: the smallest Cholesky pivot of J Jᵀ over its largest diagonal entry (≈ (σ_min/σ_max)²,
+#: zero exactly when J loses rank); below SINGULAR_PIVOT at a solution, or below UNCONVERGED_PIVOT where the
+#: solve did not converge from a seed, the status is ``singular``
+SINGULAR_PIVOT = 1e-14
+UNCONVERGED_PIVOT = 1e-3
 
 
 # ---------------------------------------------------------------------------
@@ -167,14 +170,21 @@ def _kin(model: RobotModel):
     return k
 
 
-def _chol_solve(A, b):
-    """Solve A x = b for a small SPD SX matrix by Cholesky (a fixed expression: the same in C)."""
+def _chol_factor(A) -> list:
+    """Lower Cholesky factor (list of rows of SX) of a small SPD SX matrix: a fixed expression, the same in C."""
     m = A.shape[0]
     L = [[None] * m for _ in range(m)]
     for i in range(m):
         for j in range(i + 1):
             s = A[i, j] - sum((L[i][k] * L[j][k] for k in range(j)), ca.SX(0))
             L[i][j] = ca.sqrt(s) if i == j else s / L[j][j]
+    return L
+
+
+def _chol_solve(A, b):
+    """Solve A x = b for a small SPD SX matrix by Cholesky."""
+    m = A.shape[0]
+    L = _chol_factor(A)
     y = [None] * m
     for i in range(m):
         y[i] = (b[i] - sum((L[i][k] * y[k] for k in range(i)), ca.SX(0))) / L[i][i]
@@ -182,6 +192,20 @@ def _chol_solve(A, b):
     for i in reversed(range(m)):
         x[i] = (y[i] - sum((L[k][i] * x[k] for k in range(i + 1, m)), ca.SX(0))) / L[i][i]
     return ca.vertcat(*x)
+
+
+def _pivot_ratio(J):
+    """min_i L_ii² / max_i (J Jᵀ)_ii: the singularity measure (see :data:`SINGULAR_PIVOT`), SX."""
+    A = ca.mtimes(J, J.T)
+    m = A.shape[0]
+    # the pivots without square roots (LDLᵀ): d_j = A_jj − Σ_k L_jk² d_k, safe to evaluate at rank loss
+    D, L = [], [[None] * m for _ in range(m)]
+    for j in range(m):
+        dj = A[j, j] - sum((L[j][k] ** 2 * D[k] for k in range(j)), ca.SX(0))
+        D.append(dj)
+        for i in range(j + 1, m):
+            L[i][j] = (A[i, j] - sum((L[i][k] * L[j][k] * D[k] for k in range(j)), ca.SX(0))) / dj
+    return ca.mmin(ca.vertcat(*D)) / ca.fmax(ca.mmax(ca.diag(A)), 1e-300)
 
 
 def _gn_step(model: RobotModel, q, q0, eta, pt, Rt, pose: bool, bound):
@@ -221,12 +245,13 @@ def kernel_function(model: RobotModel, pose: bool, steps: int, name: str = "comp
 
 
 def jacobian_function(model: RobotModel, pose: bool) -> ca.Function:
-    """``J(x, eta) → ∂g/∂q`` (m × n) at the q of ``x`` (status checks: singularity, branch)."""
+    """``J(x, eta) → (∂g/∂q (m × n), pivot ratio)`` at the q of ``x`` (status checks: singularity, branch)."""
     n, N = model.n_joints, model.n_params
     x = ca.SX.sym("x", 2 * n + 12)
     eta = ca.SX.sym("eta", N)
     _, J = _residual_sx(model, x[:n], eta, x[2 * n:2 * n + 3], ca.reshape(x[2 * n + 3:], 3, 3), pose)
-    return ca.Function("compensate_jacobian", [x, eta], [ca.densify(J)], ["x", "eta"], ["J"])
+    return ca.Function("compensate_jacobian", [x, eta], [ca.densify(J), _pivot_ratio(J)], ["x", "eta"],
+                       ["J", "pivot_ratio"])
 
 
 # ---------------------------------------------------------------------------
@@ -292,29 +317,29 @@ class _Solver:
     def _status(self, x, seeds, last, pos, rot, eta):
         M, n = seeds.shape
         conv = self._converged(last, pos, rot)
-        J = self.jac(x, eta)[0].reshape(M, n, self.m).transpose(0, 2, 1)  # column-major blocks
-        fin = np.isfinite(J).all((1, 2))
-        ratio = np.zeros(M)  # a NaN iterate (the Cholesky of J Jᵀ broke down) counts as singular
-        if fin.any():
-            sv = np.linalg.svd(J[fin], compute_uv=False)
-            ratio[fin] = sv[:, -1] / np.maximum(sv[:, 0], 1e-300)
+        Jf, ratio = self.jac(x, eta)
+        J = Jf.reshape(M, n, self.m).transpose(0, 2, 1)  # column-major blocks
+        ratio = np.where(np.isfinite(ratio[:, 0]), ratio[:, 0], 0.0)  # NaN: the factorisation broke down
         status = np.full(M, "ok", dtype=object)
         message = np.full(M, "", dtype=object)
         bad = ~conv
-        sing = bad & (ratio < 1e-4)
+        x0 = x.copy()
+        x0[:, :n] = seeds
+        J0f, ratio0 = self.jac(x0, eta)
+        J0 = J0f.reshape(M, n, self.m).transpose(0, 2, 1)
+        ratio0 = np.where(np.isfinite(ratio0[:, 0]), ratio0[:, 0], 0.0)
+        sing = bad & (ratio0 < UNCONVERGED_PIVOT)  # an out-of-reach target ends stretched out: singular too
         status[bad] = "unreachable"
         message[bad] = [f"no solution from the seed: residual {p:.3g} mm / {np.degrees(r):.3g} deg after "
                         f"{MAX_ITER} bounded steps (target outside the workspace or the seed's branch)"
                         for p, r in zip(pos[bad], rot[bad] if self.pose else np.zeros(bad.sum()))]
         status[sing] = "singular"
-        message[sing] = "the solve ended at a singular configuration (σ_min/σ_max of J below 1e-4)"
-        at = conv & (ratio < SINGULAR_RATIO)
+        message[sing] = [f"no convergence from a seed near a singularity (J Jᵀ pivot ratio {v:.2g}; residual "
+                         f"{p:.3g} mm)" for v, p in zip(ratio0[sing], pos[sing])]
+        at = conv & (ratio < SINGULAR_PIVOT)
         status[at] = "singular"
-        message[at] = [f"the solution is at a singularity (σ_min/σ_max of J = {v:.2g})" for v in ratio[at]]
+        message[at] = [f"the solution is at a singularity (J Jᵀ pivot ratio {v:.2g})" for v in ratio[at]]
         if self.m == n:  # square: a sign change of det J means another branch than the seed's
-            x0 = x.copy()
-            x0[:, :n] = seeds
-            J0 = self.jac(x0, eta)[0].reshape(M, n, self.m).transpose(0, 2, 1)
             with np.errstate(invalid="ignore"):
                 flip = conv & ~at & (np.sign(np.linalg.det(J0)) != np.sign(np.linalg.det(J)))
             status[flip] = "singular"
