@@ -22,7 +22,8 @@ Jacobian J of the residual g (position mm; rotation log(R(q)ᵀR*) rad × 1000 m
 
     d = q − q₀,   Δq = −d + Jᵀ (J Jᵀ)⁻¹ (J d − g)
 
-(the minimum-norm correction: a fixed point satisfies g = 0 and q − q₀ ∈ range(Jᵀ), the KKT conditions).
+(the minimum-norm correction: a fixed point satisfies g = 0 and q − q₀ ∈ range(Jᵀ), the KKT conditions;
+with as many equations as joints it is Newton's Δq = −J⁻¹g, the isolated solution on the seed's branch).
 Steps are bounded (0.2 rad, 50 mm per joint), so the iterate moves continuously from the seed and stays
 on its elbow / wrist branch; a square problem (as many equations as joints) whose det J changes sign
 between seed and solution crossed a singularity and is reported ``singular``. A solution outside the
@@ -52,8 +53,7 @@ STATUSES = ("ok", "unreachable", "singular", "joint-limit")
 ROT_SCALE_MM = 1000.0
 #: largest step per joint per iteration: revolute (rad), prismatic (mm)
 STEP_MAX = (0.2, 50.0)
-#: Gauss–Newton steps per kernel call (unrolled), and the iteration limit
-STEPS_PER_CALL = 4
+#: the iteration limit (Gauss–Newton steps)
 MAX_ITER = 48
 #: convergence: last step (rad/mm) and residuals
 TOL_STEP = 1e-11
@@ -141,19 +141,24 @@ def registration(cal: RobotModel, nominal: RobotModel, poses: np.ndarray) -> tup
 # the kernel: bounded Gauss–Newton steps on the KKT system
 
 def _residual_sx(model: RobotModel, q, eta, pt, Rt, pose: bool):
-    """g(q) (3 or 6) and J = ∂g/∂q, SX: position − target (mm) and −L·log(R(q)ᵀR*) (≈ L·(R(q) − R*))."""
+    """(g, J = ∂g/∂q, θ) in SX: g = position − target (mm) [; L·vee(skew(R*ᵀR(q)))], θ the rotation angle.
+
+    The rotation rows are L·sin θ·axis: zero at the target (and at θ = π, which the convergence test on
+    θ = atan2(‖s‖, c) excludes), with the derivative of the log at the solution, and cheaper than the log.
+    """
     key = (_structure_key(model), pose, "g")
     G = _FN.get(key)
     if G is None:
-        from .rotations import so3_log_sx
-
         n, N = model.n_joints, model.n_params
         qs, es, ps, Rs = ca.SX.sym("q", n), ca.SX.sym("eta", N), ca.SX.sym("p", 3), ca.SX.sym("R", 3, 3)
         T = _kin(model).fk(qs, es)
         g = T[:3, 3] - ps
+        A = ca.mtimes(Rs.T, T[:3, :3])
+        sv = 0.5 * ca.vertcat(A[2, 1] - A[1, 2], A[0, 2] - A[2, 0], A[1, 0] - A[0, 1])
+        theta = ca.atan2(ca.norm_2(sv), 0.5 * (A[0, 0] + A[1, 1] + A[2, 2] - 1.0))
         if pose:
-            g = ca.vertcat(g, -ROT_SCALE_MM * so3_log_sx(T[:3, :3], Rs))
-        G = _FN[key] = ca.Function("residual", [qs, es, ps, Rs], [g, ca.jacobian(g, qs)])
+            g = ca.vertcat(g, ROT_SCALE_MM * sv)
+        G = _FN[key] = ca.Function("residual", [qs, es, ps, Rs], [g, ca.jacobian(g, qs), theta])
     return G(q, eta, pt, Rt)
 
 
@@ -182,7 +187,10 @@ def _chol_factor(A) -> list:
 
 
 def _chol_solve(A, b):
-    """Solve A x = b for a small SPD SX matrix by Cholesky."""
+    """Solve A x = b for a small SPD SX matrix by Cholesky; returns (x, pivot ratio min L_ii² / max A_ii).
+
+    The pivot ratio is the singularity measure (≈ (σ_min/σ_max)² of J for A = J Jᵀ; NaN or 0 at rank loss).
+    """
     m = A.shape[0]
     L = _chol_factor(A)
     y = [None] * m
@@ -191,67 +199,57 @@ def _chol_solve(A, b):
     x = [None] * m
     for i in reversed(range(m)):
         x[i] = (y[i] - sum((L[k][i] * x[k] for k in range(i + 1, m)), ca.SX(0))) / L[i][i]
-    return ca.vertcat(*x)
-
-
-def _pivot_ratio(J):
-    """min_i L_ii² / max_i (J Jᵀ)_ii: the singularity measure (see :data:`SINGULAR_PIVOT`), SX."""
-    A = ca.mtimes(J, J.T)
-    m = A.shape[0]
-    # the pivots without square roots (LDLᵀ): d_j = A_jj − Σ_k L_jk² d_k, safe to evaluate at rank loss
-    D, L = [], [[None] * m for _ in range(m)]
-    for j in range(m):
-        dj = A[j, j] - sum((L[j][k] ** 2 * D[k] for k in range(j)), ca.SX(0))
-        D.append(dj)
-        for i in range(j + 1, m):
-            L[i][j] = (A[i, j] - sum((L[i][k] * L[j][k] * D[k] for k in range(j)), ca.SX(0))) / dj
-    return ca.mmin(ca.vertcat(*D)) / ca.fmax(ca.mmax(ca.diag(A)), 1e-300)
-
-
-def _gn_step(model: RobotModel, q, q0, eta, pt, Rt, pose: bool, bound):
-    """One bounded minimum-norm Gauss–Newton step: (q_new, ‖Δq‖∞ before bounding)."""
-    g, J = _residual_sx(model, q, eta, pt, Rt, pose)
-    d = q - q0
-    lam = _chol_solve(ca.mtimes(J, J.T), ca.mtimes(J, d) - g)
-    dq = -d + ca.mtimes(J.T, lam)
-    size = ca.mmax(ca.fabs(dq) / bound)
-    s = ca.fmin(1.0, 1.0 / ca.fmax(size, 1e-300))
-    return q + s * dq, ca.mmax(ca.fabs(dq))
+    piv = ca.vertcat(*[L[i][i] ** 2 for i in range(m)])
+    return ca.vertcat(*x), ca.mmin(piv) / ca.fmax(ca.mmax(ca.diag(A)), 1e-300)
 
 
 def _bounds(model: RobotModel) -> ca.DM:
     return ca.DM([STEP_MAX[0] if e.kind == "R" else STEP_MAX[1] for e in model.joints])
 
 
-def kernel_function(model: RobotModel, pose: bool, steps: int, name: str = "compensate_steps") -> ca.Function:
-    """``f(x, eta) → (q, count, last_step, pos_res_mm, rot_res_rad)``, ``steps`` unrolled steps.
+def kernel_function(model: RobotModel, pose: bool, name: str = "compensate_step") -> ca.Function:
+    """One bounded minimum-norm Gauss–Newton step, and the tests at its start point.
 
-    ``x = [q (n); q₀ (n); p* (3); R* (9, column-major)]`` in internal units; ``count`` is the number of
-    steps larger than :data:`TOL_STEP`; the residuals are at the returned q.
+    ``f(x, eta) → (q_next, step, pos_res, rot_res, pivot_ratio, J)`` with ``x = [q (n); q₀ (n); p* (3);
+    R* (9, column-major)]`` in internal units: ``step`` = ‖Δq‖∞ (rad/mm) before bounding; the residuals
+    (mm, rad), the singularity measure and J (m × n) are at ``q``. The iterate is converged at q when
+    step ≤ :data:`TOL_STEP` and the residuals are within :data:`TOL_POS_MM`, :data:`TOL_ROT_RAD`.
     """
     n, N = model.n_joints, model.n_params
     x = ca.SX.sym("x", 2 * n + 12)
     eta = ca.SX.sym("eta", N)
     q, q0, pt, Rt = x[:n], x[n:2 * n], x[2 * n:2 * n + 3], ca.reshape(x[2 * n + 3:], 3, 3)
-    bound = _bounds(model)
-    count = ca.SX(0)
-    last = ca.SX(0)
-    for _ in range(steps):
-        q, last = _gn_step(model, q, q0, eta, pt, Rt, pose, bound)
-        count = count + ca.if_else(last > TOL_STEP, 1, 0)
-    g, _ = _residual_sx(model, q, eta, pt, Rt, True)
-    return ca.Function(name, [x, eta], [q, count, last, ca.norm_2(g[:3]), ca.norm_2(g[3:]) / ROT_SCALE_MM],
-                       ["x", "eta"], ["q", "count", "last_step", "pos_res", "rot_res"])
+    g, J, theta = _residual_sx(model, q, eta, pt, Rt, pose)
+    if J.shape[0] == n:  # square: Newton, Δq = −J⁻¹g (the d terms cancel exactly; forming them costs digits)
+        lam, ratio = _chol_solve(ca.mtimes(J, J.T), -g)
+        dq = ca.mtimes(J.T, lam)
+    else:
+        d = q - q0
+        lam, ratio = _chol_solve(ca.mtimes(J, J.T), ca.mtimes(J, d) - g)
+        dq = -d + ca.mtimes(J.T, lam)
+    size = ca.mmax(ca.fabs(dq) / _bounds(model))
+    q_next = q + ca.fmin(1.0, 1.0 / ca.fmax(size, 1e-300)) * dq
+    return ca.Function(name, [x, eta], [q_next, ca.mmax(ca.fabs(dq)), ca.norm_2(g[:3]), theta, ratio,
+                                        ca.densify(J)],
+                       ["x", "eta"], ["q_next", "step", "pos_res", "rot_res", "pivot_ratio", "J"])
 
 
-def jacobian_function(model: RobotModel, pose: bool) -> ca.Function:
-    """``J(x, eta) → (∂g/∂q (m × n), pivot ratio)`` at the q of ``x`` (status checks: singularity, branch)."""
-    n, N = model.n_joints, model.n_params
-    x = ca.SX.sym("x", 2 * n + 12)
-    eta = ca.SX.sym("eta", N)
-    _, J = _residual_sx(model, x[:n], eta, x[2 * n:2 * n + 3], ca.reshape(x[2 * n + 3:], 3, 3), pose)
-    return ca.Function("compensate_jacobian", [x, eta], [ca.densify(J), _pivot_ratio(J)], ["x", "eta"],
-                       ["J", "pivot_ratio"])
+class _Evaluator:
+    """A compiled Function over rows: fixed-size chunks for many rows, the single-row library for few."""
+
+    def __init__(self, f: ca.Function):
+        from .batch import pose_map
+        from .compile import native
+
+        self.many = pose_map(f)
+        self.one = native(f)
+        self.f = f
+
+    def __call__(self, X: np.ndarray, eta: np.ndarray) -> list[np.ndarray]:
+        if len(X) >= 64 or self.one is None:
+            return self.many(X, eta)
+        rows = [[np.ravel(o, order="F") for o in self.one(x, eta)] for x in X]  # column-major, as pose_map
+        return [np.array([r[i] for r in rows]) for i in range(self.f.n_out())]
 
 
 # ---------------------------------------------------------------------------
@@ -273,61 +271,68 @@ class _Solver:
     """The defined solution for one model and one target kind (pose or position), mapped over targets."""
 
     def __init__(self, model: RobotModel, pose: bool):
-        from .batch import pose_map
-
         self.model, self.pose = model, pose
         self.m = 6 if pose else 3
         if model.n_joints < self.m:
             raise ValueError(f"{model.source}: {model.n_joints} joints cannot meet a {'pose' if pose else 'position'}"
                              f" target ({self.m} equations); give position-only targets (no r11..r33)")
         # keyed by structure only (eta is an input): one compiled kernel per robot structure
-        self.steps = pose_map(_cached_fn(model, pose, "k"))
-        self.jac = pose_map(_cached_fn(model, pose, "j"))
+        self.step = _cached_fn(model, pose)
         self.limits = _limits(model)
 
-    def solve(self, seeds: np.ndarray, targets: np.ndarray, max_iter: int = MAX_ITER) -> Solution:
-        """Solve from ``seeds`` (M, n) to ``targets`` (M, 4, 4)."""
+    def pack(self, seeds: np.ndarray, targets: np.ndarray) -> np.ndarray:
+        """Kernel input rows ``[q; q₀; p*; R* column-major]`` for seeds (M, n) and targets (M, 4, 4)."""
         M, n = seeds.shape
-        eta = self.model.eta_nominal
         x = np.empty((M, 2 * n + 12))
         x[:, :n] = seeds
         x[:, n:2 * n] = seeds
         x[:, 2 * n:2 * n + 3] = targets[:, :3, 3]
-        x[:, 2 * n + 3:] = targets[:, :3, :3].transpose(0, 2, 1).reshape(M, 9)  # column-major
-        it = np.zeros(M, int)
-        pos, rot, last = np.full(M, np.inf), np.full(M, np.inf), np.full(M, np.inf)
+        x[:, 2 * n + 3:] = targets[:, :3, :3].transpose(0, 2, 1).reshape(M, 9)
+        return x
+
+    def solve(self, seeds: np.ndarray, targets: np.ndarray, max_iter: int = MAX_ITER) -> Solution:
+        """Solve from ``seeds`` (M, n) to ``targets`` (M, 4, 4): step k is taken from q_k unless q_k is converged."""
+        M, n = seeds.shape
+        eta = self.model.eta_nominal
+        x = self.pack(seeds, targets)
+        it = np.full(M, max_iter)
+        conv = np.zeros(M, bool)
+        pos, rot, ratio, ratio0 = (np.zeros(M) for _ in range(4))
+        sign, sign0 = np.zeros(M), np.zeros(M)
         todo = np.arange(M)
-        for _ in range(0, max_iter, STEPS_PER_CALL):
-            qn, cnt, ls, pr, rr = self.steps(x[todo], eta)
-            x[todo, :n] = qn
-            it[todo] += cnt[:, 0].astype(int)
-            last[todo], pos[todo], rot[todo] = ls[:, 0], pr[:, 0], rr[:, 0]
-            done = self._converged(last[todo], pos[todo], rot[todo])
-            todo = todo[~done]
+        for k in range(max_iter + 1):  # k = max_iter only evaluates the tests at the last iterate
+            qn, st, pr, rr, ra, Jf = self.step(x[todo], eta)
+            ra = np.where(np.isfinite(ra[:, 0]), ra[:, 0], 0.0)  # NaN: the factorisation broke down
+            pos[todo], rot[todo], ratio[todo] = pr[:, 0], rr[:, 0], ra
+            c = self._converged(st[:, 0], pr[:, 0], rr[:, 0])
+            if self.m == n:  # the sign of det J, at the seed and at the end
+                with np.errstate(invalid="ignore"):
+                    sg = np.sign(np.linalg.det(Jf.reshape(-1, n, n).transpose(0, 2, 1)))
+                if k == 0:
+                    sign0[todo] = sg
+                sign[todo] = sg
+            if k == 0:
+                ratio0[:] = ratio
+            conv[todo[c]] = True
+            it[todo[c]] = k
+            stop = c | (k == max_iter)
+            move = ~stop
+            x[todo[move], :n] = qn[move]
+            todo = todo[move]
             if todo.size == 0:
                 break
-        q = x[:, :n].copy()
-        status, message = self._status(x, seeds, last, pos, rot, eta)
-        return Solution(q, status, message, it, pos, rot)
+        status, message = self._status(x[:, :n], conv, pos, rot, ratio, ratio0, sign, sign0)
+        return Solution(x[:, :n].copy(), status, message, it, pos, rot)
 
-    def _converged(self, last, pos, rot) -> np.ndarray:
-        ok = (last <= TOL_STEP) & (pos <= TOL_POS_MM)
+    def _converged(self, step, pos, rot) -> np.ndarray:
+        ok = (step <= TOL_STEP) & (pos <= TOL_POS_MM)
         return ok & (rot <= TOL_ROT_RAD) if self.pose else ok
 
-    def _status(self, x, seeds, last, pos, rot, eta):
-        M, n = seeds.shape
-        conv = self._converged(last, pos, rot)
-        Jf, ratio = self.jac(x, eta)
-        J = Jf.reshape(M, n, self.m).transpose(0, 2, 1)  # column-major blocks
-        ratio = np.where(np.isfinite(ratio[:, 0]), ratio[:, 0], 0.0)  # NaN: the factorisation broke down
+    def _status(self, q, conv, pos, rot, ratio, ratio0, sign, sign0):
+        M, n = q.shape
         status = np.full(M, "ok", dtype=object)
         message = np.full(M, "", dtype=object)
         bad = ~conv
-        x0 = x.copy()
-        x0[:, :n] = seeds
-        J0f, ratio0 = self.jac(x0, eta)
-        J0 = J0f.reshape(M, n, self.m).transpose(0, 2, 1)
-        ratio0 = np.where(np.isfinite(ratio0[:, 0]), ratio0[:, 0], 0.0)
         sing = bad & (ratio0 < UNCONVERGED_PIVOT)  # an out-of-reach target ends stretched out: singular too
         status[bad] = "unreachable"
         message[bad] = [f"no solution from the seed: residual {p:.3g} mm / {np.degrees(r):.3g} deg after "
@@ -340,13 +345,11 @@ class _Solver:
         status[at] = "singular"
         message[at] = [f"the solution is at a singularity (J Jᵀ pivot ratio {v:.2g})" for v in ratio[at]]
         if self.m == n:  # square: a sign change of det J means another branch than the seed's
-            with np.errstate(invalid="ignore"):
-                flip = conv & ~at & (np.sign(np.linalg.det(J0)) != np.sign(np.linalg.det(J)))
+            flip = conv & ~at & (sign != sign0)
             status[flip] = "singular"
             message[flip] = "the solve crossed a singularity (det J changed sign): the solution is on " \
                             "another elbow/wrist branch than the seed"
         lo, hi = self.limits[:, 0], self.limits[:, 1]
-        q = x[:, :n]
         out = (status == "ok") & ((q < lo - 1e-12) | (q > hi + 1e-12)).any(1)
         status[out] = "joint-limit"
         message[out] = [_limit_message(self.model, qi, lo, hi) for qi in q[out]]
@@ -368,12 +371,11 @@ def _structure_key(model: RobotModel) -> tuple:
                  for e in model.elements)
 
 
-def _cached_fn(model: RobotModel, pose: bool, what: str) -> ca.Function:
-    key = (_structure_key(model), pose, what)
+def _cached_fn(model: RobotModel, pose: bool) -> _Evaluator:
+    key = (_structure_key(model), pose, "k")
     f = _FN.get(key)
     if f is None:
-        f = kernel_function(model, pose, STEPS_PER_CALL) if what == "k" else jacobian_function(model, pose)
-        _FN[key] = f
+        f = _FN[key] = _Evaluator(kernel_function(model, pose))
     return f
 
 

@@ -186,7 +186,7 @@ def test_joint_targets_meet_the_kkt_conditions(puma_pair):
     x[:, :6] = r.q_cmd[ok]
     T = np.einsum("ij,mjk->mik", c.T_reg, c.fk("nom", Q[ok]))
     x[:, 12:15] = T[:, :3, 3]
-    J = s.jac(x, c.cal.eta_nominal)[0].reshape(-1, 6, 3).transpose(0, 2, 1)
+    J = s.step(x, c.cal.eta_nominal)[5].reshape(-1, 6, 3).transpose(0, 2, 1)
     d = r.q_cmd[ok] - Q[ok]
     # project d onto the null space of J: zero at the KKT point
     for Ji, di in zip(J, d):
