@@ -136,14 +136,19 @@ def test_sigma_pred_is_honest_over_20_noise_seeds(tmp_path):
 # ---------------------------------------------------------------------------
 # the solver's definition, on the PUMA
 
-@pytest.fixture(scope="module")
-def puma_pair(problems_path):
-    nom = load_model(problems_path / "puma560" / "model_orientation.txt")
+def _perturbed_pair(path):
+    """(a perturbed copy, the model): 1 mm and 0.1° normal errors on every parameter (seeded)."""
+    nom = load_model(path)
     rng = np.random.default_rng(0)
     eta = nom.eta_nominal.copy()
     eta[nom.trans_index] += rng.normal(0, 1.0, nom.n_trans)
     eta[nom.rot_index] += rng.normal(0, math.radians(0.1), nom.n_rot)
     return nom.with_parameters(eta), nom
+
+
+@pytest.fixture(scope="module")
+def puma_pair(problems_path):
+    return _perturbed_pair(problems_path / "puma560" / "model_orientation.txt")
 
 
 def test_kabsch_recovers_a_rigid_transform():
@@ -267,3 +272,53 @@ def test_cli_bad_targets_one_line_error(tmp_path, problems_path, body, needle):
     assert r.returncode != 0 and needle in r.stderr, r.stderr
     assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "o").exists()
+
+
+# ---------------------------------------------------------------------------
+# generated C
+
+def _c_solutions(so, prefix: str, Q: np.ndarray):
+    import ctypes
+
+    f = getattr(ctypes.CDLL(str(so)), f"{prefix}_compensate")
+    P = ctypes.POINTER(ctypes.c_double)
+    f.argtypes = [P, P, ctypes.POINTER(ctypes.c_int)]
+    out = np.zeros_like(Q)
+    st = np.zeros(len(Q), np.int32)
+    for i in range(len(Q)):
+        qi = np.ascontiguousarray(Q[i])
+        f(qi.ctypes.data_as(P), out[i:i + 1].ctypes.data_as(P), st[i:i + 1].ctypes.data_as(ctypes.POINTER(ctypes.c_int)))
+    return out, st
+
+
+@pytest.mark.parametrize("orientation", [True, False])
+def test_generated_c_gives_the_python_solution_on_10000_configurations(tmp_path, puma_pair, problems_path,
+                                                                       orientation):
+    """Built with -std=c99 -Wall -Wextra -Werror -pedantic; the same q to 1e-10 rad and the same statuses."""
+    from casadical.codegen import build_c
+    from casadical.compensation_c import STATUS_CODES
+    from casadical.compile import compiler
+    from casadical.model import write_model
+
+    if compiler() is None:
+        pytest.skip("no C compiler")
+    cal, nom = puma_pair
+    if not orientation:  # position only: 3 equations, 6 joints (the minimum-norm branch of the solver)
+        cal, nom = _perturbed_pair(problems_path / "puma560" / "model.txt")
+    write_model(cal, tmp_path / "cal.txt")
+    write_model(nom, tmp_path / "nom.txt")
+    r = _cli("export-c", tmp_path / "cal.txt", "--compensate", "--nominal", tmp_path / "nom.txt", "--out",
+             tmp_path / "c", "--prefix", "pz")
+    assert r.returncode == 0, r.stderr
+    so = build_c([tmp_path / "c" / "pz_compensate.c"], tmp_path / "c" / "libpz.so", shared=True)
+    Q = np.random.default_rng(5).uniform(-math.pi, math.pi, (10_000, 6))
+    q_c, st = _c_solutions(so, "pz", Q)
+    # the same registration as the export (its default poses), the same kind of target
+    res = Compensator(load_model(tmp_path / "cal.txt"), load_model(tmp_path / "nom.txt")).run(q=Q)
+    assert res.pose_targets == orientation
+    st_py = np.array([STATUS_CODES[s] for s in res.values["status"]])
+    assert (st == st_py).all()
+    ok = st == 0
+    assert ok.mean() > 0.95
+    assert np.abs(q_c[ok] - res.q_cmd[ok]).max() <= 1e-10
+    assert np.abs(q_c[ok] - Q[ok]).max() > 1e-4  # the filter does change the joints

@@ -18,6 +18,9 @@ def _cmd_export_c(args: argparse.Namespace) -> int:
     if args.method and not args.params:
         raise ValueError("--method selects one method's rows of --params; give --params DIR/parameters.csv too")
     prefix = check_prefix(args.prefix) if args.prefix is not None else default_prefix(args.model)
+    if args.compensate:  # the compensation filter (casadical.compensation_c)
+        from .compensate import cmd_export_compensate
+        return cmd_export_compensate(args, prefix)
     if args.params:
         eta = read_parameters_csv(args.params, model, args.method)
         p = Path(args.params)
@@ -56,4 +59,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"output folder (created if needed; {OUT_HELP})")
     p.add_argument("--prefix", metavar="NAME",
                    help="C name prefix and file name (default: the model's folder name, e.g. puma560)")
+    from .compensate import add_export_arguments  # --compensate: the compensation filter
+    add_export_arguments(p)
     p.set_defaults(func=_cmd_export_c)

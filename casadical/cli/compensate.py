@@ -97,7 +97,7 @@ def read_targets(path: str | Path, n: int) -> dict:
     return out
 
 
-def load_calibrated(model_path: str, params: str | None):
+def load_calibrated(model_path: str, params: str | None, method: str | None = None):
     """The calibrated model (``params``: parameters.csv of a calibrate folder applied to the model) and the
     covariance file next to it (or None)."""
     from ..codegen import read_parameters_csv
@@ -105,7 +105,7 @@ def load_calibrated(model_path: str, params: str | None):
 
     model = load_model(model_path)
     if params:
-        model = model.with_parameters(read_parameters_csv(params, model), source=model_path)
+        model = model.with_parameters(read_parameters_csv(params, model, method), source=model_path)
         folder = Path(params) if Path(params).is_dir() else Path(params).parent
         cov = folder / "covariance.csv"
     else:
@@ -267,3 +267,41 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="registration poses (the calibration measurements' q1..qn); default 1000 seeded "
                         "configurations within the joint ranges")
     p.set_defaults(func=_cmd_compensate)
+
+
+# ---------------------------------------------------------------------------
+# export-c --compensate (the flags and the command; cli/codegen.py calls these)
+
+def add_export_arguments(p: argparse.ArgumentParser) -> None:
+    """``--compensate``, ``--nominal``, ``--tcp``, ``--poses`` of ``export-c``."""
+    g = p.add_argument_group("compensation filter (--compensate)")
+    g.add_argument("--compensate", action="store_true",
+                   help="write NAME_compensate.c/.h instead: NAME_compensate(q_in, q_out, status), the joints at "
+                        "which MODEL (calibrated) reaches T_reg·FK_nominal(q_in), for a controller-side program filter")
+    g.add_argument("--nominal", metavar="NOMINAL_MODEL", default=None, help="the controller's model (--compensate)")
+    g.add_argument("--tcp", type=_tcp, default=None, metavar="X,Y,Z[,RX,RY,RZ]",
+                   help="production tool in the last joint's frame (mm, deg), as in 'compensate'")
+    g.add_argument("--poses", metavar="DATA.csv", default=None,
+                   help="registration poses for T_reg (the calibration measurements), as in 'compensate'")
+
+
+def cmd_export_compensate(args: argparse.Namespace, prefix: str) -> int:
+    """``export-c CAL_MODEL --compensate --nominal NOMINAL_MODEL``."""
+    from ..compensation_c import export_compensate_c
+    from ..data import load_measurements
+    from ..model import load_model
+
+    if not args.nominal:
+        raise ValueError("--compensate needs --nominal NOMINAL_MODEL (the model the controller believes in)")
+    cal, _ = load_calibrated(args.model, args.params, args.method)
+    nominal = load_model(args.nominal)
+    poses = None
+    if args.poses:
+        poses = cal.joints_to_internal(load_measurements(args.poses, cal, require_positions=False).q)
+    inputs = [args.model, args.nominal] + [p for p in (args.params, args.poses) if p]
+    r = export_compensate_c(cal, nominal, args.out, prefix, args.tcp, poses, inputs)
+    print(f"wrote {r['c']}\nwrote {r['h']}")
+    print(f"{prefix}_compensate matches the {'pose' if r['pose'] else 'position'} of T_reg·FK_nominal(q_in); "
+          f"T_reg RMS over its poses {r['compensator'].registration_rms_mm:.4g} mm")
+    print(f"\nbuild:\n  cd {args.out}\n  {r['build']}")
+    return 0
