@@ -53,6 +53,8 @@ STATUSES = ("ok", "unreachable", "singular", "joint-limit")
 ROT_SCALE_MM = 1000.0
 #: largest step per joint per iteration: revolute (rad), prismatic (mm)
 STEP_MAX = (0.2, 50.0)
+#: registration RMS (mm) above which the nominal model cannot be this robot's
+REGISTRATION_MAX_MM = 50.0
 #: the iteration limit (Gauss–Newton steps)
 MAX_ITER = 48
 #: convergence: last step (rad/mm) and residuals
@@ -459,6 +461,11 @@ class Compensator:
             self.notes.append("T_reg over 1000 seeded configurations within the joint ranges (no calibration "
                               "poses given)")
         self.T_reg, self.registration_rms_mm = registration(self.cal, self.nom, np.asarray(poses, float))
+        if self.registration_rms_mm > REGISTRATION_MAX_MM:
+            raise ModelError(f"{nominal_model.source} is not the nominal model of {cal_model.source}: after the "
+                             f"best rigid registration their tool positions still differ by "
+                             f"{self.registration_rms_mm:.4g} mm RMS (> {REGISTRATION_MAX_MM:g} mm); give the "
+                             "model this robot's controller runs (and the same --tcp for both)")
         self._solvers: dict = {}
         self.cov = None if covariance is None else _covariance_for(self.cal, *covariance)
         if tcp is not None and covariance is not None:
@@ -526,10 +533,11 @@ class Compensator:
         else:
             kind = "cartesian"
             T, has_rot = _as_poses(targets)
-            pose = has_rot if pose is None else pose
-            if pose and not self.cal.has_orientation:
-                notes.append("rotation targets on a model calibrated without orientation measurements: its "
-                             "tool rotation is nominal, the compensated rotation only as good as that")
+            if pose is None:
+                pose = has_rot and self.cal.has_orientation
+                if has_rot and not pose:
+                    notes.append("r11..r33 of the targets not matched: the calibrated model has no orientation "
+                                 "measurements (its first line), so its tool rotation is not calibrated")
             T_ctrl = np.einsum("ij,mjk->mik", np.linalg.inv(self.T_reg), T)
             if q is None:
                 notes.append("no seeds: each target starts from the nominal IK of T_reg⁻¹·target from the "

@@ -85,12 +85,14 @@ def read_targets(path: str | Path, n: int) -> dict:
         out["p"] = _numbers(path, body, [idx[c] for c in "xyz"], list("xyz"))
     if all(has_r):
         R = _numbers(path, body, [idx[c] for c in _ROT], _ROT).reshape(-1, 3, 3)
-        dev = np.abs(np.einsum("mji,mjk->mik", R, R) - np.eye(3)).max((1, 2))
-        if (dev > 1e-3).any():
+        from ..data import ORTHO_REJECT, rotation_deviation
+
+        dev = rotation_deviation(R)
+        if (dev > ORTHO_REJECT).any():
             i = int(np.argmax(dev))
             raise TargetError(f"{path}: row {i + 2}: r11..r33 is not a rotation (RᵀR − I up to {dev[i]:.2g}); "
                               "give an orthonormal matrix, row by row")
-        U, _, Vt = np.linalg.svd(R)  # the nearest rotation (printed matrices are rounded)
+        U, _, Vt = np.linalg.svd(R)  # the nearest rotation (printed matrices are rounded), as the data reader allows
         out["R"] = U @ Vt
     if all(has_q):
         out["q"] = _numbers(path, body, [idx[c] for c in qn], qn)
