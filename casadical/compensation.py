@@ -210,7 +210,7 @@ def _bounds(model: RobotModel) -> ca.DM:
 
 
 def kernel_function(model: RobotModel, pose: bool, name: str = "compensate_step") -> ca.Function:
-    """One bounded minimum-norm Gauss–Newton step, and the tests at its start point.
+    """One bounded step towards the defined solution (Newton / SQP, see :func:`_sqp_step`) and the tests at its start.
 
     ``f(x, eta) → (q_next, step, pos_res, rot_res, pivot_ratio, J)`` with ``x = [q (n); q₀ (n); p* (3);
     R* (9, column-major)]`` in internal units: ``step`` = ‖Δq‖∞ (rad/mm) before bounding; the residuals
@@ -226,14 +226,43 @@ def kernel_function(model: RobotModel, pose: bool, name: str = "compensate_step"
         lam, ratio = _chol_solve(ca.mtimes(J, J.T), -g)
         dq = ca.mtimes(J.T, lam)
     else:
-        d = q - q0
-        lam, ratio = _chol_solve(ca.mtimes(J, J.T), ca.mtimes(J, d) - g)
-        dq = -d + ca.mtimes(J.T, lam)
+        dq, ratio = _sqp_step(model, q, q0, eta, pt, Rt, pose, g, J)
     size = ca.mmax(ca.fabs(dq) / _bounds(model))
     q_next = q + ca.fmin(1.0, 1.0 / ca.fmax(size, 1e-300)) * dq
     return ca.Function(name, [x, eta], [q_next, ca.mmax(ca.fabs(dq)), ca.norm_2(g[:3]), theta, ratio,
                                         ca.densify(J)],
                        ["x", "eta"], ["q_next", "step", "pos_res", "rot_res", "pivot_ratio", "J"])
+
+
+def _sqp_step(model: RobotModel, q, q0, eta, pt, Rt, pose: bool, g, J):
+    """The KKT Newton (SQP) step of min ½‖q − q₀‖² s.t. g(q) = 0 with the exact Lagrangian Hessian.
+
+    dq = r + t: r = −J⁺g onto the target, t in the null space of J from the reduced system
+    (P H P + I − P) t = −P (d + H r), H = I + Σ λᵢ ∇²gᵢ, λ = −(J Jᵀ)⁻¹ J d, P = I − J⁺J. Where the reduced
+    Hessian is not positive definite (the factorisation fails) the Gauss–Newton step r − P d is taken.
+    """
+    n, m = J.shape[1], J.shape[0]
+    d = q - q0
+    A = ca.mtimes(J, J.T)
+    Jp = ca.horzcat(*[_chol_solve(A, J[:, j])[0] for j in range(n)])  # (J Jᵀ)⁻¹ J
+    lam_g, ratio = _chol_solve(A, g)
+    lam = -ca.mtimes(Jp, d)
+    key = (_structure_key(model), pose, "h")
+    Hf = _FN.get(key)
+    if Hf is None:
+        qs, es = ca.SX.sym("q", n), ca.SX.sym("eta", model.n_params)
+        ps, Rs, ls = ca.SX.sym("p", 3), ca.SX.sym("R", 3, 3), ca.SX.sym("lam", m)
+        gs = _residual_sx(model, qs, es, ps, Rs, pose)[0]
+        Hf = _FN[key] = ca.Function("lagrangian_hessian", [qs, es, ps, Rs, ls],
+                                    [ca.hessian(ca.dot(ls, gs), qs)[0]])
+    H = ca.SX.eye(n) + Hf(q, eta, pt, Rt, lam)
+    P = ca.SX.eye(n) - ca.mtimes(J.T, Jp)
+    r = -ca.mtimes(J.T, lam_g)
+    B = ca.mtimes(ca.mtimes(P, H), P) + ca.mtimes(J.T, Jp)
+    t, _ = _chol_solve(0.5 * (B + B.T), -ca.mtimes(P, d + ca.mtimes(H, r)))
+    gn = r - ca.mtimes(P, d)
+    ok = ca.sum1(ca.fabs(t)) < 1e300  # False for NaN
+    return ca.if_else(ok, r + t, gn), ratio
 
 
 class _Evaluator:
@@ -292,17 +321,28 @@ class _Solver:
         x[:, 2 * n + 3:] = targets[:, :3, :3].transpose(0, 2, 1).reshape(M, 9)
         return x
 
-    def solve(self, seeds: np.ndarray, targets: np.ndarray, max_iter: int = MAX_ITER) -> Solution:
-        """Solve from ``seeds`` (M, n) to ``targets`` (M, 4, 4): step k is taken from q_k unless q_k is converged."""
+    def solve(self, seeds: np.ndarray, targets: np.ndarray, max_iter: int = MAX_ITER,
+              anchored: bool = True) -> Solution:
+        """Solve from ``seeds`` (M, n) to ``targets`` (M, 4, 4); step k is taken from q_k unless q_k is converged.
+
+        Two phases when there are more joints than equations: Newton's minimum-norm steps onto the target
+        first (the anchor q₀ follows the iterate, so d = 0), then, once there, the steps with the anchor at
+        the seed, which only slide along the solution set to the point closest to the seed (a full pull
+        towards a distant seed from off the set can cycle). ``anchored=False`` stops after the first phase
+        (an IK start, not the defined solution).
+        """
         M, n = seeds.shape
         eta = self.model.eta_nominal
         x = self.pack(seeds, targets)
         it = np.full(M, max_iter)
         conv = np.zeros(M, bool)
+        phase = np.full(M, 1 if self.m < n else 2)  # square: the anchor does not enter the step
         pos, rot, ratio, ratio0 = (np.zeros(M) for _ in range(4))
         sign, sign0 = np.zeros(M), np.zeros(M)
         todo = np.arange(M)
         for k in range(max_iter + 1):  # k = max_iter only evaluates the tests at the last iterate
+            free = todo[phase[todo] == 1]
+            x[free, n:2 * n] = x[free, :n]
             qn, st, pr, rr, ra, Jf = self.step(x[todo], eta)
             ra = np.where(np.isfinite(ra[:, 0]), ra[:, 0], 0.0)  # NaN: the factorisation broke down
             pos[todo], rot[todo], ratio[todo] = pr[:, 0], rr[:, 0], ra
@@ -315,12 +355,16 @@ class _Solver:
                 sign[todo] = sg
             if k == 0:
                 ratio0[:] = ratio
+            onto = c & (phase[todo] == 1) & anchored  # on the target: now slide to the seed's nearest point
+            phase[todo[onto]] = 2
+            x[todo[onto], n:2 * n] = seeds[todo[onto]]
+            c &= ~onto
             conv[todo[c]] = True
             it[todo[c]] = k
             stop = c | (k == max_iter)
-            move = ~stop
+            move = ~stop & ~onto
             x[todo[move], :n] = qn[move]
-            todo = todo[move]
+            todo = todo[~stop]
             if todo.size == 0:
                 break
         status, message = self._status(x[:, :n], conv, pos, rot, ratio, ratio0, sign, sign0)
@@ -545,7 +589,7 @@ class Compensator:
                 start = np.tile(self.center(), (len(T), 1))
             else:
                 start = np.asarray(q, float)
-            nom = self.solver("nom", pose).solve(start, T_ctrl, max_iter)
+            nom = self.solver("nom", pose).solve(start, T_ctrl, max_iter, anchored=q is not None)
             q_before = np.where((nom.status == "ok")[:, None], nom.q, np.nan)
             seeds = np.where(np.isfinite(q_before), q_before, start)
         sol = self.solver("cal", pose).solve(np.ascontiguousarray(seeds), T, max_iter)

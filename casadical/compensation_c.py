@@ -91,16 +91,23 @@ int NAME_compensate(const double q_in[NAME_CMP_N], double q_out[NAME_CMP_N], int
   casadi_real w[@SZ_W@];
   double x[NAME_CMP_NX], qn[NAME_CMP_N], J[NAME_CMP_M * NAME_CMP_N];
   double step = 0.0, pos = 0.0, rot = 0.0, ratio = 0.0, ratio0 = 0.0, sign = 0.0, sign0 = 0.0;
-  int k, j, conv = 0;
+  int k, j, conv = 0, phase = NAME_CMP_M < NAME_CMP_N ? 1 : 2;
   arg[0] = q_in; res[0] = x;
   NAME_comp_start(arg, res, iw, w, 0);
   for (k = 0; k <= @MAX_ITER@; ++k) { /* step k from q_k unless q_k is converged; k = MAX only tests */
+    if (phase == 1) for (j = 0; j < NAME_CMP_N; ++j) x[NAME_CMP_N + j] = x[j]; /* onto the target first */
     arg[0] = x; res[0] = qn; res[1] = &step; res[2] = &pos; res[3] = &rot; res[4] = &ratio; res[5] = J;
     NAME_comp_step(arg, res, iw, w, 0);
     if (!isfinite(ratio)) ratio = 0.0;
     if (NAME_CMP_M == NAME_CMP_N) sign = NAME_cmp_det_sign(J);
     if (k == 0) { ratio0 = ratio; sign0 = sign; }
     conv = step <= @TOL_STEP@ && pos <= @TOL_POS@ && (!@POSE@ || rot <= @TOL_ROT@);
+    if (conv && phase == 1) { /* on the target: now slide to the point closest to the seed */
+      phase = 2;
+      conv = 0;
+      for (j = 0; j < NAME_CMP_N; ++j) x[NAME_CMP_N + j] = q_in[j];
+      continue;
+    }
     if (conv || k == @MAX_ITER@) break;
     for (j = 0; j < NAME_CMP_N; ++j) x[j] = qn[j];
   }
