@@ -536,7 +536,8 @@ class Compensator:
 
     def center(self) -> np.ndarray:
         lim = _limits(self.nom)
-        return np.where(np.isfinite(lim).all(1), lim.mean(1), 0.0)
+        fin = np.isfinite(lim).all(1)
+        return np.where(fin, np.where(fin[:, None], lim, 0.0).mean(1), 0.0)
 
     def sigma_pred(self, Q: np.ndarray) -> np.ndarray:
         """√trace(J Σ Jᵀ) (mm) at each row of Q, J = ∂p/∂eta of the calibrated model; NaN without Σ."""
