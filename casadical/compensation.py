@@ -347,12 +347,13 @@ class _Solver:
             ra = np.where(np.isfinite(ra[:, 0]), ra[:, 0], 0.0)  # NaN: the factorisation broke down
             pos[todo], rot[todo], ratio[todo] = pr[:, 0], rr[:, 0], ra
             c = self._converged(st[:, 0], pr[:, 0], rr[:, 0])
-            if self.m == n:  # the sign of det J, at the seed and at the end
+            if self.m == n:  # the sign of det J, at the seed and where the iteration stops
+                at = np.ones(len(todo), bool) if k in (0, max_iter) else c
                 with np.errstate(invalid="ignore"):
-                    sg = np.sign(np.linalg.det(Jf.reshape(-1, n, n).transpose(0, 2, 1)))
+                    sg = np.sign(np.linalg.det(Jf[at].reshape(-1, n, n).transpose(0, 2, 1)))
                 if k == 0:
                     sign0[todo] = sg
-                sign[todo] = sg
+                sign[todo[at]] = sg
             if k == 0:
                 ratio0[:] = ratio
             onto = c & (phase[todo] == 1) & anchored  # on the target: now slide to the seed's nearest point

@@ -322,3 +322,19 @@ def test_generated_c_gives_the_python_solution_on_10000_configurations(tmp_path,
     assert ok.mean() > 0.95
     assert np.abs(q_c[ok] - res.q_cmd[ok]).max() <= 1e-10
     assert np.abs(q_c[ok] - Q[ok]).max() > 1e-4  # the filter does change the joints
+
+
+def test_large_targets_file_fast_reader_agrees_and_bad_cells_are_still_named(tmp_path, monkeypatch):
+    import casadical.cli.compensate as cli
+
+    q = np.random.default_rng(6).uniform(-90, 90, (200, 6))
+    f = tmp_path / "t.csv"
+    f.write_text("pose,q1,q2,q3,q4,q5,q6\n" + "".join(f"p{i}," + ",".join(f"{v:.6f}" for v in r) + "\n"
+                                                    for i, r in enumerate(q)))
+    slow = cli.read_targets(f, 6)
+    monkeypatch.setattr(cli, "FAST_BYTES", 0)
+    fast = cli.read_targets(f, 6)
+    assert fast["labels"] == slow["labels"] and np.array_equal(fast["q"], slow["q"]) and fast["p"] is None
+    f.write_text(f.read_text().replace("p7,", "p7,x", 1))
+    with pytest.raises(cli.TargetError, match="row 9, column 'q1'"):
+        cli.read_targets(f, 6)

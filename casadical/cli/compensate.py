@@ -47,6 +47,9 @@ def read_targets(path: str | Path, n: int) -> dict:
     from ..model import read_text_file
 
     path = Path(path)
+    fast = _read_fast(path, n)
+    if fast is not None:
+        return fast
     text = read_text_file(path, "targets file", TargetError)
     rows = [r for r in csv.reader(text.splitlines()) if any(c.strip() for c in r)]
     if not rows:
@@ -96,6 +99,53 @@ def read_targets(path: str | Path, n: int) -> dict:
         out["R"] = U @ Vt
     if all(has_q):
         out["q"] = _numbers(path, body, [idx[c] for c in qn], qn)
+    return out
+
+
+#: above this size (bytes) a targets CSV is parsed by pandas' C reader first (the careful reader names a bad cell)
+FAST_BYTES = 1 << 20
+
+
+def _read_fast(path: Path, n: int) -> dict | None:
+    """Large well-formed files in one pandas pass; None (→ the careful reader and its messages) otherwise."""
+    import pandas as pd
+
+    from ..outputs import check_input_file
+
+    try:
+        check_input_file(path, "targets file")
+        if path.stat().st_size < FAST_BYTES:
+            return None
+        df = pd.read_csv(path, skipinitialspace=True, dtype={"pose": str}, encoding="utf-8-sig")
+    except Exception:  # any doubt: the careful reader decides and explains
+        return None
+    df.columns = [str(c).strip().lower() for c in df.columns]
+    cols = {"p": list("xyz"), "R": _ROT, "q": [f"q{j + 1}" for j in range(n)]}
+    out = {"labels": df["pose"].tolist() if "pose" in df else [str(i + 1) for i in range(len(df))]}
+    extra = [c for c in df.columns if c.startswith("q") and c[1:].isdigit() and c not in cols["q"]]
+    if extra or len(set(df.columns)) != len(df.columns):
+        return None
+    for key, names in cols.items():
+        have = [c in df.columns for c in names]
+        if any(have) and not all(have):
+            return None
+        if not all(have):
+            out[key] = None
+            continue
+        a = df[names].to_numpy()
+        if a.dtype != np.float64 or not np.isfinite(a).all():
+            return None
+        out[key] = a
+    if out["R"] is not None:
+        from ..data import ORTHO_REJECT, rotation_deviation
+
+        R = out["R"].reshape(-1, 3, 3)
+        if out["p"] is None or (rotation_deviation(R) > ORTHO_REJECT).any():
+            return None
+        U, _, Vt = np.linalg.svd(R)
+        out["R"] = U @ Vt
+    if out["p"] is None and out["q"] is None:
+        return None
     return out
 
 
@@ -162,7 +212,11 @@ def _cmd_compensate(args: argparse.Namespace) -> int:
                      labels=t["labels"])
     notes += res.notes
     with OutputSet(args.out, command="compensate", inputs=inputs) as o:
-        o.write_csv("compensated.csv", res.values, float_format="%.12g")
+        if len(res.values) > 10_000:  # pyarrow's writer, as calibrate's large tables (~10× pandas)
+            from .calibrate import _write_table
+            _write_table(o, "compensated", res.values, "csv")
+        else:
+            o.write_csv("compensated.csv", res.values, float_format="%.12g")
         fig = _figure(res, o.path("figures/compensation.png"))
         o.write_text("report.md", report_markdown(res, args, notes, fig))
     _print_summary(res, notes, args.out)
@@ -189,7 +243,9 @@ def _figure(res, path) -> str:
     import matplotlib.pyplot as plt
 
     v = res.values
-    x = np.arange(len(v))
+    step = max(1, len(v) // 20_000)  # a figure of every target of 10⁶ says no more than of 2·10⁴
+    v = v.iloc[::step]
+    x = np.arange(0, len(res.values), step)
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
     ax[0].semilogy(x, np.maximum(v["error_before_mm"], 1e-16), ".", label="before (nominal IK)")
     ax[0].semilogy(x, np.maximum(v["error_after_mm"], 1e-16), ".", label="after (solve residual)")
