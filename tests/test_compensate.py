@@ -338,3 +338,23 @@ def test_large_targets_file_fast_reader_agrees_and_bad_cells_are_still_named(tmp
     f.write_text(f.read_text().replace("p7,", "p7,x", 1))
     with pytest.raises(cli.TargetError, match="row 9, column 'q1'"):
         cli.read_targets(f, 6)
+
+
+def test_native_compensator_cartesian_targets_agree_with_python(puma_pair):
+    from casadical.compile import compiler
+    from casadical.compensation_c import NativeCompensator
+
+    if compiler() is None:
+        pytest.skip("no C compiler")
+    cal, nom = puma_pair
+    c = Compensator(cal, nom)
+    Q = np.random.default_rng(8).uniform(-1.5, 1.5, (300, 6))
+    T = c.fk("cal", Q + 0.02)  # reachable poses near the seeds
+    r = c.solver("cal", True).solve(Q, T)  # from these seeds (run() would seed with the nominal IK)
+    nc = NativeCompensator(c)
+    got = [nc.solve(qi, Ti) for qi, Ti in zip(Q, T)]
+    assert [g[1] for g in got] == r.status.tolist()
+    ok = r.status == "ok"
+    assert ok.mean() > 0.95
+    assert np.abs(np.array([g[0] for g in got])[ok] - r.q[ok]).max() <= 1e-10
+    assert [g[2] for g in got] == r.iterations.tolist()
