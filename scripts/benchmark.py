@@ -27,7 +27,13 @@ ratio_vs_ipopt, ratio_vs_scipy_lm, repeats, ...), ``benchmark.md`` and
   implementation), and through the buffer with the per-pose inputs bound once (what the solvers
   use, ``streaming._FusedCall``), interleaved in this process.
 
-Usage: ``python scripts/benchmark.py [--quick] [--out DIR]``. The last line
+* ``compensate:*`` / ``cli:compensate`` rows (issue 25): one prepared PUMA pose target in-process
+  (``compensate:one-target``: the generated C through ctypes, ``NativeCompensator``;
+  ``compensate:one-target-python``: the Python solver on one row), the generated ``NAME_compensate``
+  alone in a C timing loop (``compensate:c-one-target``), and ``compensate`` end to end on 10⁵ and 10⁶
+  joint targets (``--quick``: 10⁴). ``--only compensate`` runs just these and replaces them in OUT/benchmark.csv.
+
+Usage: ``python scripts/benchmark.py [--quick] [--out DIR] [--only compensate]``. The last line
 printed is ``puma_two_step_ms=<median> puma_varpro_ms=<median> ratio_vs_ipopt=<x>
 varpro_ratio_vs_ipopt=<x> ratio_vs_scipy_lm=<y> cli_calibrate_1e6_s=<wall>`` (key=value; the ratios
 are IPOPT's PUMA median over two-step's, resp. varpro's, from the same run).
@@ -297,6 +303,105 @@ def call_overhead(repeats: int) -> pd.DataFrame:
                           "repeats": repeats, "where": "in-process, per call"} for k, v in times.items()])
 
 
+def _compensate_models(tmp: Path):
+    """A perturbed PUMA (1 mm, 0.1°, seed 0) as the calibrated robot, the appendix B.3 pose model as nominal."""
+    import math
+
+    nom = cc.load_model(ROOT / "problems" / "puma560" / "model_orientation.txt")
+    rng = np.random.default_rng(0)
+    eta = nom.eta_nominal.copy()
+    eta[nom.trans_index] += rng.normal(0, 1.0, nom.n_trans)
+    eta[nom.rot_index] += rng.normal(0, math.radians(0.1), nom.n_rot)
+    cal = nom.with_parameters(eta)
+    cc.write_model(cal, tmp / "comp_cal.txt")
+    return cal, nom
+
+
+def compensate_rows(tmp: Path, sizes: list[int], timeout: float) -> list[dict]:
+    """Issue 25's rows: one prepared PUMA target in-process (generated C through ctypes, and the Python
+    solver), the generated C alone (a C timing loop), and ``compensate`` end to end on joint targets."""
+    from casadical.codegen import build_c
+    from casadical.compensation import Compensator
+    from casadical.compensation_c import NativeCompensator, export_compensate_c_for
+
+    cal, nom = _compensate_models(tmp)
+    comp = Compensator(cal, nom)
+    Q = np.random.default_rng(1).uniform(-1.5, 1.5, (2000, 6))
+    T = np.einsum("ij,mjk->mik", comp.T_reg, comp.fk("nom", Q))
+    nc = NativeCompensator(comp)
+    solver = comp.solver("cal", True)
+    solver.solve(Q[:1], T[:1])
+    rows = []
+    for label, fn, K, reps in (("compensate:one-target", lambda i: nc.solve(Q[i], T[i]), 2000, 15),
+                               ("compensate:one-target-python", lambda i: solver.solve(Q[i:i + 1], T[i:i + 1]), 200, 5)):
+        per = []
+        for _ in range(reps):
+            t = time.perf_counter()
+            for i in range(K):
+                fn(i)
+            per.append((time.perf_counter() - t) / K)
+        rows.append({"method": label, "poses": 1, "median_s": float(np.median(per)), "min_s": float(np.min(per)),
+                     "repeats": reps, "success": True,
+                     "where": "in-process, PUMA pose target, per target (" +
+                              ("generated C via ctypes" if label.endswith("target") else "Python solver") + ")"})
+    d = tmp / "comp_c"
+    r = export_compensate_c_for(comp, d, "pz")
+    (d / "bench.c").write_text(_C_BENCH)
+    exe = build_c([d / "bench.c", r["c"]], d / "bench", extra=["-D_POSIX_C_SOURCE=199309L"])
+    per = [float(subprocess.run([str(exe)], capture_output=True, text=True, timeout=timeout).stdout.split()[0])
+           for _ in range(7)]
+    rows.append({"method": "compensate:c-one-target", "poses": 1, "median_s": float(np.median(per)) * 1e-6,
+                 "min_s": float(np.min(per)) * 1e-6, "repeats": 7, "success": True,
+                 "where": "generated C (-O2) timing loop over 20000 PUMA joint targets in ±1 rad, per target"})
+    model, nomf = str(tmp / "comp_cal.txt"), str(ROOT / "problems" / "puma560" / "model_orientation.txt")
+    rng = np.random.default_rng(2)
+    warm = tmp / "comp_targets_100.csv"
+    _joint_csv(warm, rng.uniform(-80, 80, (100, 6)))
+    run_cli(["compensate", model, str(warm), "--nominal", nomf, "--out", str(tmp / "comp_warm")], timeout)
+    for M in sizes:
+        f = tmp / f"comp_targets_{M}.csv"
+        _joint_csv(f, rng.uniform(-80, 80, (M, 6)))
+        print(f"  cli:compensate M={M} ...", file=sys.stderr, flush=True)
+        try:
+            res = run_cli(["compensate", model, str(f), "--nominal", nomf, "--out", str(tmp / f"comp_out_{M}")],
+                          timeout)
+            ok = res["rc"] == 0
+        except (subprocess.TimeoutExpired, RuntimeError) as exc:
+            res, ok = {"wall_s": np.nan, "peak_mib": np.nan}, False
+            print(f"    failed or timed out: {exc}", file=sys.stderr)
+        rows.append({"method": "cli:compensate", "poses": M, "median_s": res["wall_s"], "min_s": res["wall_s"],
+                     "peak_mib": res["peak_mib"], "repeats": 1, "success": ok,
+                     "data_mib": f.stat().st_size / 2 ** 20,
+                     "where": "cli subprocess, PUMA joint targets (pose matched), warm kernel cache"})
+    return rows
+
+
+def _joint_csv(path: Path, q_deg: np.ndarray) -> None:
+    with open(path, "w") as fh:
+        fh.write("pose," + ",".join(f"q{j + 1}" for j in range(q_deg.shape[1])) + "\n")
+        np.savetxt(fh, np.column_stack([np.arange(len(q_deg)), q_deg]), fmt=["%d"] + ["%.6f"] * q_deg.shape[1],
+                   delimiter=",")
+
+
+_C_BENCH = r"""#include <stdio.h>
+#include <stdlib.h>
+#include <time.h>
+#include "pz_compensate.h"
+int main(void) {
+  int M = 20000, i, j, st, ok = 0; double q[6], qo[6], acc = 0.0; struct timespec a, b;
+  srand(1);
+  clock_gettime(CLOCK_MONOTONIC, &a);
+  for (i = 0; i < M; ++i) {
+    for (j = 0; j < 6; ++j) q[j] = (rand() / (double)RAND_MAX - 0.5) * 2.0;
+    pz_compensate(q, qo, &st); ok += st == 0; acc += qo[0];
+  }
+  clock_gettime(CLOCK_MONOTONIC, &b);
+  printf("%.4f %d %g\n", ((b.tv_sec - a.tv_sec) * 1e9 + (b.tv_nsec - a.tv_nsec)) / M / 1e3, ok, acc);
+  return 0;
+}
+"""
+
+
 def run_child(M, method, repeats, datadir, timeout=600):
     cmd = [sys.executable, __file__, "--child", str(M), method, str(repeats), datadir]
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
@@ -312,6 +417,8 @@ def main(argv=None) -> None:
     ap.add_argument("--no-cli", action="store_true", help="skip the end-to-end CLI rows")
     ap.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
     ap.add_argument("--replot", action="store_true", help="only redraw the figure from OUT/benchmark.csv")
+    ap.add_argument("--only", choices=["compensate"], default=None,
+                    help="run only these rows and replace them in OUT/benchmark.csv (and benchmark.md)")
     a = ap.parse_args(argv)
     if a.out is None:
         a.out = str(ROOT / "results" / "quick") if a.quick else str(ROOT / "results")
@@ -322,6 +429,9 @@ def main(argv=None) -> None:
         return
     if a.child:
         child(int(a.child[0]), a.child[1], int(a.child[2]), a.child[3])
+        return
+    if a.only == "compensate":
+        _only_compensate(Path(a.out), a.quick)
         return
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -366,6 +476,8 @@ def main(argv=None) -> None:
                              timeout=300 if a.quick else 900)
             rows += memory_rows([10_000] if a.quick else [10_000, 100_000, 1_000_000], Path(tmp),
                                 timeout=300 if a.quick else 900)
+            rows += compensate_rows(Path(tmp), [10_000] if a.quick else [100_000, 1_000_000],
+                                    timeout=300 if a.quick else 900)
     df = pd.concat([df, pd.DataFrame(rows)], ignore_index=True)
     for M, g in df[df["method"].isin(list(METHODS))].groupby("poses"):
         for ref, col in (("ipopt", "ratio_vs_ipopt"), ("scipy-lm", "ratio_vs_scipy_lm")):
@@ -389,6 +501,36 @@ def main(argv=None) -> None:
           f"varpro_ratio_vs_ipopt={p.loc['varpro', 'ratio_vs_ipopt']:.1f} "
           f"ratio_vs_scipy_lm={p.loc['two-step', 'ratio_vs_scipy_lm']:.1f} "
           f"cli_calibrate_1e6_s={float(c6.iloc[0]) if len(c6) else float('nan'):.2f}")
+
+
+def _only_compensate(out: Path, quick: bool) -> None:
+    """``--only compensate``: the compensate rows, replacing earlier ones in OUT/benchmark.csv."""
+    out.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        rows = pd.DataFrame(compensate_rows(Path(tmp), [10_000] if quick else [100_000, 1_000_000],
+                                            timeout=300 if quick else 900))
+    f = out / "benchmark.csv"
+    old = pd.read_csv(f) if f.exists() else pd.DataFrame(columns=rows.columns)
+    keep = ~(old["method"].astype(str).str.startswith("compensate:") | (old["method"] == "cli:compensate"))
+    df = pd.concat([old[keep], rows], ignore_index=True)
+    df.to_csv(f, index=False, float_format="%.6g")
+    write_summary(df, out / "benchmark.md")
+    print(rows[["method", "poses", "median_s", "min_s", "peak_mib"]].to_string(index=False), file=sys.stderr)
+
+
+def _compensate_summary(get, yes) -> list[str]:
+    """The four targets of issue 25 (rows absent: 'nan', not met)."""
+    one, c1 = get("compensate:one-target", 1, "median_s") * 1e6, get("compensate:c-one-target", 1, "median_s") * 1e6
+    py = get("compensate:one-target-python", 1, "median_s") * 1e6
+    L = [f"| compensate: one prepared PUMA target in-process ≤ 30 µs | {one:.1f} µs (generated C via ctypes; the "
+         f"Python solver {py:.0f} µs) | {yes(one <= 30)} |"]
+    for M, lim in ((100_000, 3.0), (1_000_000, 20.0)):
+        w, m = get("cli:compensate", M, "median_s"), get("cli:compensate", M, "peak_mib")
+        ok = w <= lim and (M < 1_000_000 or m <= 1024)
+        L.append(f"| `compensate` end to end, {M:.0e} joint targets ≤ {lim:g} s" +
+                 (" and ≤ 1 GiB" if M == 1_000_000 else "") + f" | {w:.2f} s, {m:.0f} MiB | {yes(ok)} |")
+    L.append(f"| generated C `NAME_compensate`, one target ≤ 5 µs | {c1:.2f} µs | {yes(c1 <= 5)} |")
+    return L
 
 
 def write_summary(df: pd.DataFrame, path: Path) -> None:
@@ -434,6 +576,8 @@ def write_summary(df: pd.DataFrame, path: Path) -> None:
              f"{ct:.1f} µs; {cbm:.1f} vs {ctm:.1f} µs | — |")
     L.append(f"| fused PUMA iteration per call, inputs bound once (what the solvers use; median, min) | "
              f"{get('call:bound', 24, 'median_s') * 1e6:.1f} µs, {get('call:bound', 24, 'min_s') * 1e6:.1f} µs | — |")
+    if (df["method"].astype(str).str.contains("compensate")).any():
+        L += _compensate_summary(get, yes)
     L.append("")
     L.append("End to end by size (wall s / peak MiB): " + "; ".join(
         f"{lab} " + ", ".join(f"{int(M)}: {get(lab, M, 'median_s'):.2f}/{get(lab, M, 'peak_mib'):.0f}"

@@ -212,18 +212,18 @@ def _cmd_compensate(args: argparse.Namespace) -> int:
                      labels=t["labels"])
     notes += res.notes
     with OutputSet(args.out, command="compensate", inputs=inputs) as o:
-        if len(res.values) > 10_000:  # pyarrow's writer, as calibrate's large tables (~10× pandas)
+        if len(res.values) > 1000:  # pyarrow's writer, as calibrate's large tables (~10× pandas)
             from .calibrate import _write_table
             _write_table(o, "compensated", res.values, "csv")
         else:
             o.write_csv("compensated.csv", res.values, float_format="%.12g")
-        fig = _figure(res, o.path("figures/compensation.png"))
+        fig = None if args.no_figures else _figure(res, o.path("figures/compensation.png"))
         o.write_text("report.md", report_markdown(res, args, notes, fig))
-    _print_summary(res, notes, args.out)
+    _print_summary(res, notes, args.out, args.no_figures)
     return 0
 
 
-def _print_summary(res, notes, out) -> None:
+def _print_summary(res, notes, out, no_fig: bool = False) -> None:
     v = res.values
     for n in notes:
         print(f"casadical compensate: note: {n}", file=sys.stderr)
@@ -233,7 +233,7 @@ def _print_summary(res, notes, out) -> None:
     if ok.any():
         print(f"error before: mean {v['error_before_mm'][ok].mean():.4g} mm, max {v['error_before_mm'][ok].max():.4g} mm;"
               f" after: max {v['error_after_mm'][ok].max():.3g} mm")
-    print(f"wrote {out}/: compensated.csv, report.md, figures/compensation.png")
+    print(f"wrote {out}/: compensated.csv, report.md" + ("" if no_fig else ", figures/compensation.png"))
 
 
 def _figure(res, path) -> str:
@@ -256,7 +256,7 @@ def _figure(res, path) -> str:
     ax[1].set_xlabel("target")
     ax[1].set_ylabel("sigma_pred (mm)")
     ax[1].set_title("predicted RMS error of the compensated point")
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.14, top=0.9, wspace=0.3)  # tight_layout: 1 s more
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return "figures/compensation.png"
@@ -292,7 +292,7 @@ def report_markdown(res, args, notes, fig: str) -> str:
               f"| sigma_pred, mm | {_stats(v['sigma_pred_mm'][ok])} |", "",
               "## Status", "", "| status | targets |", "|---|---|"]
     lines += [f"| {k} | {c} |" for k, c in v["status"].value_counts().items()]
-    lines += ["", f"![before/after and sigma_pred]({fig})", ""]
+    lines += ["", f"![before/after and sigma_pred]({fig})" if fig else "(no figure: --no-figures)", ""]
     if notes:
         lines += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]
     return "\n".join(lines)
@@ -324,6 +324,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--poses", metavar="DATA.csv", default=None,
                    help="registration poses (the calibration measurements' q1..qn); default 1000 seeded "
                         "configurations within the joint ranges")
+    p.add_argument("--no-figures", action="store_true", help="do not draw figures/compensation.png")
     p.set_defaults(func=_cmd_compensate)
 
 
