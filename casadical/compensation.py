@@ -55,6 +55,8 @@ ROT_SCALE_MM = 1000.0
 STEP_MAX = (0.2, 50.0)
 #: registration RMS (mm) above which the nominal model cannot be this robot's
 REGISTRATION_MAX_MM = 50.0
+#: targets solved together (memory of the working arrays ∝ BLOCK)
+BLOCK = 65536
 #: the iteration limit (Gauss–Newton steps)
 MAX_ITER = 48
 #: convergence: last step (rad/mm) and residuals
@@ -332,6 +334,11 @@ class _Solver:
         (an IK start, not the defined solution).
         """
         M, n = seeds.shape
+        if M > BLOCK:  # block by block: the working arrays (J, copies of x) stay bounded for 10⁶ targets
+            parts = [self.solve(seeds[a:a + BLOCK], targets[a:a + BLOCK], max_iter, anchored)
+                     for a in range(0, M, BLOCK)]
+            return Solution(*(np.concatenate([getattr(p, f) for p in parts])
+                              for f in ("q", "status", "message", "iterations", "pos_res", "rot_res")))
         eta = self.model.eta_nominal
         x = self.pack(seeds, targets)
         it = np.full(M, max_iter)
