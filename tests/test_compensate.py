@@ -358,3 +358,53 @@ def test_native_compensator_cartesian_targets_agree_with_python(puma_pair):
     assert ok.mean() > 0.95
     assert np.abs(np.array([g[0] for g in got])[ok] - r.q[ok]).max() <= 1e-10
     assert [g[2] for g in got] == r.iterations.tolist()
+
+
+def test_cli_params_folder_source_transfer_and_tcp(tmp_path, problems_path):
+    """--params DIR equals the calibrated model.txt; --source transfers; --tcp moves the matched point."""
+    import pandas as pd
+
+    pz = problems_path / "puma560"
+    r = _cli("calibrate", pz / "model.txt", pz / "calibration.csv", "--out", tmp_path / "cal", "--no-figures")
+    assert r.returncode == 0, r.stderr
+    q = np.random.default_rng(9).uniform(-60, 60, (8, 6))
+    tg = tmp_path / "j.csv"
+    tg.write_text("pose," + ",".join(f"q{j + 1}" for j in range(6)) + "\n"
+                  + "".join(f"{i}," + ",".join(f"{v:.6f}" for v in row) + "\n" for i, row in enumerate(q)))
+    common = ["--nominal", pz / "model.txt", "--poses", pz / "calibration.csv", "--no-figures"]
+    a = _cli("compensate", tmp_path / "cal" / "model.txt", tg, "--out", tmp_path / "a", *common)
+    b = _cli("compensate", pz / "model.txt", tg, "--params", tmp_path / "cal", "--out", tmp_path / "b", *common)
+    assert a.returncode == 0 and b.returncode == 0, a.stderr + b.stderr
+    va, vb = pd.read_csv(tmp_path / "a" / "compensated.csv"), pd.read_csv(tmp_path / "b" / "compensated.csv")
+    qa, qb = va[[f"q{j}" for j in range(1, 7)]].to_numpy(), vb[[f"q{j}" for j in range(1, 7)]].to_numpy()
+    assert np.abs(qa - qb).max() < 1e-6 and vb["sigma_pred_mm"].notna().all()  # 10-digit parameters.csv
+    # transfer from the calibrated robot to itself: the taught joints come back
+    t = _cli("compensate", tmp_path / "cal" / "model.txt", tg, "--source", tmp_path / "cal" / "model.txt",
+             "--out", tmp_path / "t", *common)
+    assert t.returncode == 0, t.stderr
+    vt = pd.read_csv(tmp_path / "t" / "compensated.csv")
+    assert np.abs(vt[[f"q{j}" for j in range(1, 7)]].to_numpy() - np.round(q, 6)).max() < 1e-7
+    assert vt["error_before_mm"].max() < 1e-9
+    # a production tool 100 mm out: other joints than for the calibrated tool point
+    c = _cli("compensate", tmp_path / "cal" / "model.txt", tg, "--tcp", "0,0,100", "--out", tmp_path / "c", *common)
+    assert c.returncode == 0, c.stderr
+    vc = pd.read_csv(tmp_path / "c" / "compensated.csv")
+    assert (vc["status"] == "ok").all()
+    assert np.abs(vc[[f"q{j}" for j in range(1, 7)]].to_numpy() - qa).max() > 1e-3
+
+
+def test_tcp_target_is_met_by_the_tcp_of_the_calibrated_chain(puma_pair):
+    from casadical.compensation import tcp_model
+    from casadical.kinematics import Kinematics
+
+    cal, nom = puma_pair
+    tcp = (10.0, -20.0, 150.0, 5.0, -3.0, 30.0)
+    Q = np.random.default_rng(10).uniform(-1.2, 1.2, (20, 6))
+    r = compensate(cal, nom, q=Q, tcp=tcp)
+    ok = r.ok
+    assert ok.mean() > 0.9
+    ct = tcp_model(cal, tcp)
+    T = Kinematics(ct).fk_batch(ct.eta_nominal, r.q_cmd[ok])
+    nt = tcp_model(nom, tcp)
+    Tn = np.einsum("ij,mjk->mik", r.T_reg, Kinematics(nt).fk_batch(nt.eta_nominal, Q[ok]))
+    assert np.abs(T - Tn).max() < 1e-8  # pose matched (the model has orientation): position and rotation
