@@ -561,9 +561,13 @@ class Compensator:
         w, V = np.linalg.eigh(self.cov)
         S = V * np.sqrt(np.clip(w, 0.0, None))  # Σ = S Sᵀ
         N = self.cal.n_params
-        _, J = pose_map(_kin(self.cal).position_jacobian)(Q[good], self.cal.eta_nominal)
-        J = J.reshape(-1, N, 3).transpose(0, 2, 1)
-        out[good] = np.sqrt((np.einsum("mij,jk->mik", J, S) ** 2).sum((1, 2)))
+        f = pose_map(_kin(self.cal).position_jacobian)
+        idx = np.flatnonzero(good)
+        for a in range(0, idx.size, BLOCK):  # J is 3·N values a target: blocks keep 10⁶ targets in memory
+            rows = idx[a:a + BLOCK]
+            _, J = f(Q[rows], self.cal.eta_nominal)
+            J = J.reshape(-1, N, 3).transpose(0, 2, 1)
+            out[rows] = np.sqrt((np.einsum("mij,jk->mik", J, S) ** 2).sum((1, 2)))
         return out
 
     def run(self, targets: np.ndarray | None = None, q: np.ndarray | None = None, source: "Compensator | None" = None,

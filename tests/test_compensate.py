@@ -151,6 +151,19 @@ def puma_pair(problems_path):
     return _perturbed_pair(problems_path / "puma560" / "model_orientation.txt")
 
 
+def _with_limits(model, lim):
+    """A copy of ``model`` whose ``joint_limits`` (model file v2's attribute) is ``lim``, however v2 defines it."""
+    import copy
+
+    class Limited(type(model)):
+        joint_limits = None  # shadows a read-only property of the base class
+
+    m = copy.copy(model)
+    m.__class__ = Limited
+    m.joint_limits = lim
+    return m
+
+
 def test_kabsch_recovers_a_rigid_transform():
     rng = np.random.default_rng(1)
     T = origin_matrix([10.0, -5.0, 3.0], np.radians([20.0, -10.0, 35.0]))
@@ -217,8 +230,7 @@ def test_statuses_unreachable_singular_and_joint_limit(puma_pair):
     # joint limits through the model v2 attribute
     lim = np.tile([-np.inf, np.inf], (6, 1))
     lim[0] = [-0.1, 0.1]
-    cal_l = cal.with_parameters(cal.eta_nominal)
-    cal_l.joint_limits = lim
+    cal_l = _with_limits(cal, lim)
     r = Compensator(cal_l, nom).run(targets=T[:1], q=q0[:1])
     assert r.values["status"][0] == "joint-limit" and "q1" in r.values["message"][0]
 
