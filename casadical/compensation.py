@@ -536,6 +536,8 @@ class Compensator:
 
         Q = np.asarray(Q, float)
         good = np.isfinite(Q).all(1)
+        if good.all():  # a view of the mapped output (column-major per pose): no copy of M × 16
+            return pose_map(_kin(m).fk)(Q, m.eta_nominal)[0].reshape(-1, 4, 4).transpose(0, 2, 1)
         out = np.full((len(Q), 4, 4), np.nan)
         if good.any():
             T = pose_map(_kin(m).fk)(Q[good], m.eta_nominal)[0]
@@ -618,8 +620,11 @@ class Compensator:
 
         M, n = q_cmd.shape
         Tb = self.fk("cal", q_before)
+        before = np.linalg.norm(Tb[:, :3, 3] - T[:, :3, 3], axis=1)
+        rot_b = np.degrees(geodesic_angle(Tb[:, :3, :3], T[:, :3, :3])) if pose else np.nan
+        del Tb  # 128 MB at 10⁶ targets
         Tc = self.fk("nom", q_cmd)
-        d = {"pose": list(labels) if labels is not None else list(range(1, M + 1))}
+        d = {"pose": labels if labels is not None else np.arange(1, M + 1)}
         qf = q_cmd.copy()
         for j, e in enumerate(self.cal.joints):
             d[f"q{j + 1}"] = np.degrees(qf[:, j]) if e.kind == "R" else qf[:, j]
@@ -628,10 +633,9 @@ class Compensator:
         for i in range(3):
             for j in range(3):
                 d[f"r{i + 1}{j + 1}_ctrl"] = Tc[:, i, j]
-        d["error_before_mm"] = np.linalg.norm(Tb[:, :3, 3] - T[:, :3, 3], axis=1)
-        rot_b = np.degrees(geodesic_angle(Tb[:, :3, :3], T[:, :3, :3]))
+        d["error_before_mm"] = before
         ok = sol.status == "ok"
-        d["rot_error_before_deg"] = rot_b if pose else np.nan
+        d["rot_error_before_deg"] = rot_b
         d["error_after_mm"] = np.where(ok, sol.pos_res, np.nan)
         d["rot_error_after_deg"] = np.where(ok, np.degrees(sol.rot_res), np.nan) if pose else np.nan
         d["sigma_pred_mm"] = self.sigma_pred(q_cmd)

@@ -346,7 +346,7 @@ def test_large_targets_file_fast_reader_agrees_and_bad_cells_are_still_named(tmp
     slow = cli.read_targets(f, 6)
     monkeypatch.setattr(cli, "FAST_BYTES", 0)
     fast = cli.read_targets(f, 6)
-    assert fast["labels"] == slow["labels"] and np.array_equal(fast["q"], slow["q"]) and fast["p"] is None
+    assert list(fast["labels"]) == slow["labels"] and np.array_equal(fast["q"], slow["q"]) and fast["p"] is None
     f.write_text(f.read_text().replace("p7,", "p7,x", 1))
     with pytest.raises(cli.TargetError, match="row 9, column 'q1'"):
         cli.read_targets(f, 6)

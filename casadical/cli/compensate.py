@@ -116,12 +116,12 @@ def _read_fast(path: Path, n: int) -> dict | None:
         check_input_file(path, "targets file")
         if path.stat().st_size < FAST_BYTES:
             return None
-        df = pd.read_csv(path, skipinitialspace=True, dtype={"pose": str}, encoding="utf-8-sig")
+        df = pd.read_csv(path, skipinitialspace=True, encoding="utf-8-sig")  # numeric labels stay numbers
     except Exception:  # any doubt: the careful reader decides and explains
         return None
     df.columns = [str(c).strip().lower() for c in df.columns]
     cols = {"p": list("xyz"), "R": _ROT, "q": [f"q{j + 1}" for j in range(n)]}
-    out = {"labels": df["pose"].tolist() if "pose" in df else [str(i + 1) for i in range(len(df))]}
+    out = {"labels": df["pose"].to_numpy() if "pose" in df else np.arange(1, len(df) + 1)}
     extra = [c for c in df.columns if c.startswith("q") and c[1:].isdigit() and c not in cols["q"]]
     if extra or len(set(df.columns)) != len(df.columns):
         return None
@@ -212,15 +212,30 @@ def _cmd_compensate(args: argparse.Namespace) -> int:
                      labels=t["labels"])
     notes += res.notes
     with OutputSet(args.out, command="compensate", inputs=inputs) as o:
-        if len(res.values) > 1000:  # pyarrow's writer, as calibrate's large tables (~10× pandas)
-            from .calibrate import _write_table
-            _write_table(o, "compensated", res.values, "csv")
-        else:
-            o.write_csv("compensated.csv", res.values, float_format="%.12g")
+        _write_csv(o, res.values)
         fig = None if args.no_figures else _figure(res, o.path("figures/compensation.png"))
         o.write_text("report.md", report_markdown(res, args, notes, fig))
     _print_summary(res, notes, args.out, args.no_figures)
     return 0
+
+
+def _write_csv(o, df, rows: int = 100_000) -> None:
+    """compensated.csv: pandas for small tables, pyarrow's writer slice by slice for large ones (~10× faster
+    than pandas; slices keep the Arrow copy of 10⁶ rows out of memory)."""
+    try:
+        import pyarrow as pa
+        import pyarrow.csv as pcsv
+    except ImportError:
+        pa = None
+    if pa is None or len(df) <= 1000:
+        o.write_csv("compensated.csv", df, float_format="%.12g")
+        return
+    first = pa.Table.from_pandas(df.iloc[:rows], preserve_index=False)
+    with pcsv.CSVWriter(o.path("compensated.csv"), first.schema,
+                        write_options=pcsv.WriteOptions(quoting_style="needed")) as w:
+        w.write_table(first)
+        for a in range(rows, len(df), rows):
+            w.write_table(pa.Table.from_pandas(df.iloc[a:a + rows], schema=first.schema, preserve_index=False))
 
 
 def _print_summary(res, notes, out, no_fig: bool = False) -> None:
