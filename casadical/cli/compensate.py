@@ -230,12 +230,13 @@ def _write_csv(o, df, rows: int = 100_000) -> None:
     if pa is None or len(df) <= 1000:
         o.write_csv("compensated.csv", df, float_format="%.12g")
         return
-    first = pa.Table.from_pandas(df.iloc[:rows], preserve_index=False)
+    first = pa.Table.from_pandas(df.iloc[:rows], preserve_index=False, nthreads=1)
     with pcsv.CSVWriter(o.path("compensated.csv"), first.schema,
                         write_options=pcsv.WriteOptions(quoting_style="needed")) as w:
         w.write_table(first)
         for a in range(rows, len(df), rows):
-            w.write_table(pa.Table.from_pandas(df.iloc[a:a + rows], schema=first.schema, preserve_index=False))
+            w.write_table(pa.Table.from_pandas(df.iloc[a:a + rows], schema=first.schema, preserve_index=False,
+                                               nthreads=1))
 
 
 def _print_summary(res, notes, out, no_fig: bool = False) -> None:
