@@ -17,19 +17,23 @@ For a target pose ``T*`` (or a position when it has no rotation) and a seed ``q�
 
     q_cmd = argmin ‖q − q₀‖   subject to   FK_cal(q) = T*
 
-(joint units: rad, mm), solved to convergence by Gauss–Newton on the KKT system with the exact CasADi
-Jacobian J of the residual g (position mm; rotation log(R(q)ᵀR*) rad × 1000 mm, for conditioning)::
+(joint units: rad, mm), solved to convergence with the exact CasADi Jacobian J of the residual g
+(position mm; rotation L·vee(skew(R*ᵀR(q))), L = 1000 mm, for conditioning):
 
-    d = q − q₀,   Δq = −d + Jᵀ (J Jᵀ)⁻¹ (J d − g)
+* as many equations as joints: Newton, Δq = −J⁻¹g, the isolated solution on the seed's branch;
+* more joints than equations (positions on a 6-joint arm, poses on a 7-joint arm): minimum-norm Newton
+  steps Δq = −J⁺g onto the target first, then SQP steps on the KKT system with the exact Lagrangian
+  Hessian H = I + Σλᵢ∇²gᵢ, which slide along the solution set to the point closest to the seed (the
+  fixed point has g = 0 and q − q₀ ∈ range(Jᵀ): the KKT conditions). See :func:`_sqp_step`.
 
-(the minimum-norm correction: a fixed point satisfies g = 0 and q − q₀ ∈ range(Jᵀ), the KKT conditions;
-with as many equations as joints it is Newton's Δq = −J⁻¹g, the isolated solution on the seed's branch).
 Steps are bounded (0.2 rad, 50 mm per joint), so the iterate moves continuously from the seed and stays
-on its elbow / wrist branch; a square problem (as many equations as joints) whose det J changes sign
-between seed and solution crossed a singularity and is reported ``singular``. A solution outside the
-joint limits is reported ``joint-limit`` (no joints are returned for it).
+on its elbow / wrist branch; a square problem whose det J changes sign between seed and solution crossed
+a singularity and is reported ``singular``, as is one that does not converge from a near-singular seed
+or converges at rank loss (:data:`SINGULAR_PIVOT`). A solution outside the joint limits (model file v2's
+``joint_limits``) is reported ``joint-limit`` (no joints are returned for it; no active set yet).
 
-The same iteration, unrolled, is the kernel of the generated C (:func:`export_compensate_c`).
+The same step Function, one call per iteration, is the kernel of the generated C
+(:mod:`casadical.compensation_c`), so both give the same solution and status.
 """
 
 from __future__ import annotations
