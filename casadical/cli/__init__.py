@@ -29,6 +29,7 @@ COMMAND_MODULES = (
     "casadical.cli.analysis",
     "casadical.cli.compare",
     "casadical.cli.reproduce",
+    "casadical.cli.compensate",
 )
 
 #: every command: (its module, its one-line help). ``casadical --help`` and ``--version`` read only this table,
