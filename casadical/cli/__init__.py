@@ -34,7 +34,7 @@ COMMAND_MODULES = (
 
 #: every command: (its module, its one-line help). ``casadical --help`` and ``--version`` read only this table,
 #: and a command imports only its own module, so the shell path stays light (numpy, pandas and casadi load
-#: with the command that needs them). tests/test_cli_basic.py checks it against what the modules register.
+#: with the command that needs them). tests/test_cli_startup.py checks it against what the modules register.
 COMMANDS = {
     "info": ("casadical.cli.basic", "print a model's parameter table and counts (no model: the installation)"),
     "fk": ("casadical.cli.basic", "forward solutions for a measurement file and their errors"),
@@ -45,10 +45,12 @@ COMMANDS = {
     "export-urdf": ("casadical.cli.modelio", "the template URDF with calibrated joint origins"),
     "import-dh": ("casadical.cli.modelio", "a Denavit-Hartenberg table as a model file"),
     "export-dh": ("casadical.cli.modelio", "a model as a Denavit-Hartenberg table"),
+    "upgrade-model": ("casadical.cli.modelio", "rewrite a model file as version 2"),
     "identifiability": ("casadical.cli.analysis", "singular values, observability indices, unidentifiable directions"),
     "design": ("casadical.cli.analysis", "choose K poses of a candidate set by D-optimal design"),
     "compare": ("casadical.cli.compare", "Monte Carlo comparison of the solvers (convergence basin, speed)"),
     "reproduce": ("casadical.cli.reproduce", "reproduce the thesis's results (sec. 5): CSV tables, Figure 2, REPORT.md"),
+    "compensate": ("casadical.cli.compensate", "joint commands that make the calibrated robot reach its targets"),
 }
 
 #: global flags that take a value (to find the command's name in argv without parsing)
