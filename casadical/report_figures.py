@@ -332,12 +332,14 @@ def _axis_limit(changes: np.ndarray, errs: np.ndarray) -> float:
     A bar reaching further is clipped at the edge and labelled with its value, so one poorly
     determined parameter (the wrist's ±18°) does not squash every other one.
     """
-    c, e = np.abs(np.nan_to_num(changes)), np.nan_to_num(errs)
+    # a fit that went astray can leave inf/NaN or 1e300 errors: they are clipped, never set the panel
+    c = np.abs(np.nan_to_num(changes, nan=0.0, posinf=0.0, neginf=0.0))
+    e = np.abs(np.nan_to_num(errs, nan=0.0, posinf=0.0, neginf=0.0))
     top = c.max(initial=0.0)
     reach = c + e
     inside = reach[reach <= 2 * top] if top > 0 else reach
     lim = max(top, inside.max(initial=0.0))
-    return 1.12 * lim if lim > 0 else 1.0
+    return 1.12 * lim if 0 < lim < 1e300 else 1.0
 
 
 def _draw_change_panel(ax, names: list[str], groups: list[dict], kind: str, unit: str) -> None:

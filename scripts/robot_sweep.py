@@ -230,27 +230,34 @@ def sweep_one(robot: Robot, root: Path, work: Path, rng: np.random.Generator) ->
 
 
 def export_check(robot: Robot, work: Path, joints: list[str], Qf: np.ndarray, Pf: np.ndarray) -> dict:
-    """export-urdf, with the base joint if the URDF allows it, and the exported URDF against the truth."""
-    base_args = ["export-urdf", "model.txt", "--params", "cal/parameters.csv", "--template", "nominal.urdf"]
-    proc = _run([*base_args, "--out", "calibrated.urdf"], work)
-    with_base = proc.returncode == 0
-    if not with_base:
-        refused = _last_line(proc)
-        proc = _run([*base_args, "--no-base", "--out", "calibrated.urdf"], work)
-        if proc.returncode != 0:
-            return {"outcome": f"export-urdf failed: {_last_line(proc)}"}
+    """export-urdf, and the exported URDF against the truth (Pinocchio on the fresh poses).
+
+    With the base joint in the URDF (its root is --base's ancestor through fixed joints only), FK runs from
+    ``measurement_frame``; otherwise the placement export-urdf wrote to ``calibrated_base.csv`` is composed with
+    FK from --base, as a user would place it (a frames file, or the robot's mounting in the cell).
+    """
+    proc = _run(["export-urdf", "model.txt", "--params", "cal/parameters.csv", "--template", "nominal.urdf",
+                 "--out", "calibrated.urdf"], work)
+    if proc.returncode != 0:
+        return {"outcome": f"export-urdf failed: {_last_line(proc)}"}
     fk = PinFK(work / "calibrated.urdf", joints)
-    frame_a = "measurement_frame" if with_base else robot.base
-    P = fk.points(Qf, frame_a, "calibrated_tool", (0.0, 0.0, 0.0))
-    out = {"export": "with base joint" if with_base else "--no-base (base joint refused)",
-           "urdf_registered_mean_mm": float(registered_error(P, Pf).mean())}
+    placement = work / "calibrated_base.csv"
+    with_base = b'name="measurement_frame"' in (work / "calibrated.urdf").read_bytes()
     if with_base:
-        out["urdf_fresh_mean_mm"] = float(np.linalg.norm(P - Pf, axis=1).mean())
-        out["outcome"] = "ok"
+        P = fk.points(Qf, "measurement_frame", "calibrated_tool", (0.0, 0.0, 0.0))
+        export = "base joint in the URDF"
+    elif placement.is_file():
+        f = pd.read_csv(placement).iloc[0]
+        B = origin_matrix([f["x_mm"], f["y_mm"], f["z_mm"]], np.radians([f["roll_deg"], f["pitch_deg"], f["yaw_deg"]]))
+        P = fk.points(Qf, robot.base, "calibrated_tool", (0.0, 0.0, 0.0)) @ B[:3, :3].T + B[:3, 3]
+        export = "placement file (base below moving joints)"
     else:
-        out["urdf_fresh_mean_mm"] = float(np.linalg.norm(P - Pf, axis=1).mean())
-        out["outcome"] = f"base placement lost in the URDF: {refused}"
-    return out
+        P = fk.points(Qf, robot.base, "calibrated_tool", (0.0, 0.0, 0.0))
+        export = "no placement written"
+    err = np.linalg.norm(P - Pf, axis=1).mean()
+    return {"export": export, "urdf_fresh_mean_mm": float(err),
+            "urdf_registered_mean_mm": float(registered_error(P, Pf).mean()),
+            "outcome": "ok" if err < 10 * NOISE_MM else "exported URDF misses the calibrated model"}
 
 
 COLUMNS = ["robot", "joints", "n_identified", "status", "iterations", "cal_rms_mm", "nominal_fresh_mean_mm",
@@ -275,11 +282,13 @@ def render(df: pd.DataFrame) -> str:
         "(what the chain gets wrong before calibration, whatever the placement);",
         "- `model_fresh_mean_mm`: the calibrated `model.txt` on the fresh poses (absolute, in the measurement "
         f"frame). The noise floor of a point is σ√3 ≈ {floor:.3f} mm; an estimate's error is far below it;",
-        "- `urdf_fresh_mean_mm`: the exported URDF evaluated by Pinocchio (absolute; from `measurement_frame` "
-        "when the base joint could be written, else from the base link, i.e. without the placement);",
+        "- `urdf_fresh_mean_mm`: the exported URDF evaluated by Pinocchio, absolute: from `measurement_frame` "
+        "when the base joint is in the URDF, else the placement export-urdf writes to `OUT_base.csv` composed "
+        "with FK from the base link;",
         "- `urdf_registered_mean_mm`: the exported URDF after the best rigid registration onto the truth.",
         "",
-        f"{len(ok)} of {len(df)} robots go through the whole path with the placement in the URDF.",
+        f"{len(ok)} of {len(df)} robots go through the whole path: the exported URDF (with its placement) "
+        f"reproduces the truth within {10 * NOISE_MM:g} mm on fresh poses.",
         "",
         md_table(df, [c for c in COLUMNS if c not in ("urdf", "base", "tip")]),
         "",

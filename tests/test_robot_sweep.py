@@ -40,11 +40,11 @@ def test_calibrated_model_reaches_the_noise_floor_on_fresh_poses(sweep, robot):
 @pytest.mark.parametrize("robot", ["ur5", "talos-left-arm"])
 def test_exported_urdf_keeps_the_calibrated_chain(sweep, robot):
     r = sweep.loc[robot]
-    assert r["urdf_registered_mean_mm"] < 0.01         # Pinocchio on the exported URDF, after placement
-    if r["export"] == "with base joint":
-        assert r["urdf_fresh_mean_mm"] < 0.01          # and with the placement written into the URDF
+    assert r["urdf_registered_mean_mm"] < 0.01         # Pinocchio on the exported URDF, after registration
+    assert r["urdf_fresh_mean_mm"] < 0.01              # and with the placement export-urdf wrote
+    assert r["outcome"] == "ok"
 
 
-def test_ur5_goes_through_the_whole_path(sweep):
-    assert sweep.loc["ur5", "outcome"] == "ok"
-    assert sweep.loc["ur5", "urdf_fresh_mean_mm"] < 0.01
+def test_placement_goes_where_the_urdf_can_hold_it(sweep):
+    assert sweep.loc["ur5", "export"] == "base joint in the URDF"                 # base_link is the root
+    assert sweep.loc["talos-left-arm", "export"].startswith("placement file")   # torso joints above the base
