@@ -50,6 +50,15 @@ nav:
       - From a URDF to a calibrated URDF: tutorials/urdf.md
       - Full pose with σ and a robust loss: tutorials/full-pose.md
       - A fleet on Dask: tutorials/fleet.md
+      - Compensation of an offline program: tutorials/compensation.md
+  - Guides:
+      - "Calibrating: commands, outputs, options": guide/calibrate.md
+      - URDF and DH in and out: guide/urdf-dh.md
+      - Compensation: guide/compensation.md
+      - Orientation data, weights and gross errors: guide/orientation.md
+      - Many robots, and clusters: guide/fleets.md
+      - Python and C: guide/python-and-c.md
+      - Reproducibility: guide/reproducibility.md
   - How-to:
       - My data are in metres: howto/units.md
       - My fit reports underdetermined: howto/underdetermined.md
@@ -63,8 +72,10 @@ nav:
       - Scaling and conditioning: explanation/scaling.md
       - Identifiability: explanation/identifiability.md
       - The thesis's claims, checked: explanation/claims.md
+      - Architecture: explanation/architecture.md
   - Reference:
       - Command line: reference/cli.md
       - Python API: reference/api.md
       - Model file: reference/model-file.md
+      - Input files and units: reference/inputs.md
       - Output files: reference/outputs.md

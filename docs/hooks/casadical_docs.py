@@ -102,6 +102,8 @@ OUTPUT_RUNS = {
     "fk": ["fk", "problems/puma560/model.txt", "problems/puma560/validation.csv", "--out", "{out}/fk.csv"],
     "design": ["design", "problems/puma560/model.txt", "problems/puma560/validation.csv", "-k", "12",
                "--out", "{out}/design.csv"],
+    "compensate": ["compensate", "problems/puma560/model.txt", "problems/puma560/validation.csv", "--nominal",
+                   "problems/puma560/model.txt", "--no-figures", "--out", "{out}"],
     "calibrate-many": ["calibrate-many", "{out}/manifest.csv", "--jobs", "1", "--no-progress",
                        "--out", "{out}/fleet"],
 }
@@ -148,7 +150,7 @@ def output_files() -> dict[str, dict[str, list[str]]]:
         for label, argv in OUTPUT_RUNS.items():
             out = Path(tmp) / re.sub(r"\W+", "_", label)
             args = [a.replace("{out}", str(out)) for a in argv]
-            if argv[0] != "calibrate":
+            if argv[0] not in ("calibrate", "compensate"):
                 out.mkdir(parents=True)
             (out / "manifest.csv").write_text(MANIFEST.format(repo=ROOT)) if argv[0] == "calibrate-many" else None
             proc = subprocess.run([sys.executable, "-m", "casadical", "-q", *args], cwd=ROOT, env=env,
