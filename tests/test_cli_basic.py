@@ -260,30 +260,7 @@ def test_design_writes_its_default_file_as_the_help_says(tmp_path, monkeypatch, 
     assert len(rows) == 13 and rows[0] == (PROBLEMS / "puma560" / "validation.csv").read_text().splitlines()[0]
 
 
-V2_EXAMPLE = """! casadical model 2
-! an example of each extension
-n,n,n,a,a,a
-block base
-t,c,i,x    ! base.tx
-0    sigma=2
-r,c,i,z    ! base.rz
-0
-block j1
-t,c,i,z    ! j1.tz
-300
-r,a,k,z    ! q1
-0    limits=-170,170
-t,c,i,x    ! j2.tx
-400    sigma=0.5
-t,a,k,z    ! q2
-0    limits=0,inf
-block tool1
-t,c,i,z
-100
-block tool2
-t,c,i,x
-50
-"""
+from test_model import V2_EXAMPLE  # noqa: E402  (one example of each v2 extension, shared)
 
 
 def test_info_shows_the_v2_extensions_and_what_names_mean(tmp_path, capsys):
