@@ -31,6 +31,7 @@ from casadical.compensation import compensate
 from casadical.data import Measurements
 from casadical.kinematics import Kinematics
 from casadical.model import load_model
+from casadical.outputs import OutputSet
 from casadical.solvers import calibrate
 
 REPO = Path(__file__).resolve().parents[1]
@@ -196,10 +197,11 @@ def main() -> None:
     frames.append(appendix_c())
     df = pd.concat(frames, ignore_index=True)
     s = summary(df)
-    out = Path(args.out)
-    s.to_csv(out / "compensation_study.csv", index=False, float_format="%.6g")
-    (out / "compensation_study.md").write_text(markdown(s, time.perf_counter() - t0))
-    print(markdown(s, time.perf_counter() - t0))
+    text = markdown(s, time.perf_counter() - t0)
+    with OutputSet(args.out, "compensation_study", adopt=True) as out:   # both files or neither, inside OUT
+        out.write_csv("compensation_study.csv", s, index=False, float_format="%.6g")
+        out.write_text("compensation_study.md", text)
+    print(text)
 
 
 if __name__ == "__main__":
