@@ -55,10 +55,17 @@ def calibrated(truth: Truth, nom, rng, M: int = 80):
     return nom.with_parameters(res.eta), (list(res.names), np.asarray(res.uncertainty.covariance)), Q
 
 
-def reachable(truth: Truth, n: int, M: int, seed: int):
-    """Cartesian targets the truth reaches at random joints, and seeds 0.05 rad away (approximate configs)."""
+def reachable(truth: Truth, n: int, M: int, seed: int, limits=None):
+    """Cartesian targets the truth reaches at random joints, and seeds 0.05 rad away (approximate configs).
+
+    With ``limits`` (the model file's joint limits, rad) the joints stay 0.1 rad inside them, so that the
+    calibrated solution near a target is within the limits too (the Panda's limits come from its URDF).
+    """
     rng = np.random.default_rng(seed)
-    Q = rng.uniform(-2.5, 2.5, (M, n))
+    lo, hi = np.full(n, -2.5), np.full(n, 2.5)
+    if limits is not None:
+        lo, hi = np.maximum(lo, limits[:, 0] + 0.1), np.minimum(hi, limits[:, 1] - 0.1)
+    Q = rng.uniform(lo, hi, (M, n))
     return truth.fk(Q)[:, :3, 3], Q + rng.normal(0.0, 0.05, Q.shape)
 
 
@@ -72,7 +79,7 @@ def test_commanded_joints_reach_cartesian_targets_on_the_truth(robot, tmp_path):
     truth = Truth(robot, tmp_path, seed=11)
     nom = nominal(robot)
     cal, cov, Qcal = calibrated(truth, nom, np.random.default_rng(12))
-    p, seeds = reachable(truth, nom.n_joints, 60, 13)
+    p, seeds = reachable(truth, nom.n_joints, 60, 13, nom.joint_limits)
     res = compensate(cal, nom, targets=p, q=seeds, covariance=cov, poses=Qcal)
     v = res.values
     assert list(v.columns) == columns(nom.n_joints)

@@ -447,12 +447,12 @@ def test_pose_labels_kept(tmp_path, capsys):
 
 @pytest.mark.skipif(shutil.which("gcc") is None, reason="gcc not found")
 def test_readme_c_example_compiles(tmp_path):
-    """The README's C call example (which uses M_PI) compiles with the printed -std=c99 flags and runs."""
+    """The guide's C call example (which uses M_PI) compiles with the printed -std=c99 flags and runs."""
     from casadical.codegen import CFLAGS, export_c
 
-    readme = (REPO / "README.md").read_text()
+    readme = (REPO / "docs" / "guide" / "python-and-c.md").read_text()
     m = re.search(r"```c\n(.*?)```", readme, re.S)
-    assert m, "README has a ```c example"
+    assert m, "docs/guide/python-and-c.md has a ```c example"
     src = m.group(1)
     assert "M_PI" in src
     model = cc.load_model(MODEL)
