@@ -12,6 +12,25 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 PROBLEMS = REPO_ROOT / "problems"
 
 
+def erd_robots() -> Path | None:
+    """example-robot-data's ``robots/`` folder (the test extra installs it as a cmeel package), or None."""
+    import sysconfig
+
+    for base in {sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]}:
+        p = Path(base) / "cmeel.prefix" / "share" / "example-robot-data" / "robots"
+        if p.is_dir():
+            return p
+    return None
+
+
+def erd_urdf(rel: str) -> Path:
+    """A URDF of example-robot-data (``rel`` below ``robots/``); the calling test is skipped without it."""
+    root = erd_robots()
+    if root is None or not (root / rel).is_file():
+        pytest.skip("example-robot-data (test extra) not installed")
+    return root / rel
+
+
 @pytest.fixture(scope="session")
 def repo_root() -> Path:
     """The repository root (the folder holding ``casadical/`` and ``problems/``)."""

@@ -161,14 +161,10 @@ def test_calibrate_help_names_only_options_that_exist(capsys):
 
 
 def _ur5() -> "Path | None":
-    import sysconfig
-    from pathlib import Path
+    from conftest import erd_robots
 
-    for base in {sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]}:
-        p = Path(base) / "cmeel.prefix/share/example-robot-data/robots/ur_description/urdf/ur5_robot.urdf"
-        if p.is_file():
-            return p
-    return None
+    root = erd_robots()
+    return root / "ur_description/urdf/ur5_robot.urdf" if root else None
 
 
 @pytest.mark.skipif(_ur5() is None, reason="example-robot-data (test extra) not installed")

@@ -153,19 +153,14 @@ def test_pivot_columns_match_scipy_qr():
 def _icub(tmp_path):
     """The iCub right arm imported from example-robot-data (π rounded to 3.1416 in its URDF), a truth ±1 mm /
     ±0.2° from nominal, 200 calibration poses with N(0, 0.017 mm) noise and 500 exact validation poses."""
-    import sysconfig
     import warnings
-    from pathlib import Path
+
+    from conftest import erd_urdf
 
     import casadical as cc
     from casadical.data import write_measurements
     from casadical.synthetic import simulate_measurements
-    urdf = None
-    for base in {sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]}:
-        p = Path(base) / "cmeel.prefix/share/example-robot-data/robots/icub_description/robots/icub_reduced.urdf"
-        urdf = p if p.exists() else urdf
-    if urdf is None:
-        pytest.skip("example-robot-data (test extra) not installed")
+    urdf = erd_urdf("icub_description/robots/icub_reduced.urdf")
     model_path = tmp_path / "icub.txt"
     assert cli_main(["-q", "import-urdf", str(urdf), "--base", "chest", "--tip", "r_hand", "--identify", "full",
                      "--tool", "30,20,10", "--out", str(model_path)]) == 0

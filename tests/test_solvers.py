@@ -279,16 +279,10 @@ def test_thesis_runs_never_fall_back():
 def _icub_problem():
     """iCub right arm (its URDF rounds π to 3.1416: consecutive axes 7e-6 rad from parallel), full
     identification, a truth ±1 mm / ±0.2° from nominal, 200 poses, N(0, 0.017 mm) noise."""
-    import sysconfig
-    from pathlib import Path
+    from conftest import erd_urdf
 
     from casadical.urdf import import_urdf
-    urdf = None
-    for base in {sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]}:
-        p = Path(base) / "cmeel.prefix/share/example-robot-data/robots/icub_description/robots/icub_reduced.urdf"
-        urdf = p if p.exists() else urdf
-    if urdf is None:
-        pytest.skip("example-robot-data (test extra) not installed")
+    urdf = erd_urdf("icub_description/robots/icub_reduced.urdf")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         m = import_urdf(urdf, "chest", "r_hand", (30.0, 20.0, 10.0), "full", "position").model

@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import erd_robots
+
 from casadical.data import Measurements, write_measurements
 from casadical.kinematics import Kinematics
 from casadical.model import load_model
@@ -24,17 +26,7 @@ from casadical.urdf import URDFError, export_urdf, find_chain, import_urdf, read
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _erd_robots() -> Path | None:
-    import sysconfig
-
-    for base in {sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]}:
-        p = Path(base) / "cmeel.prefix" / "share" / "example-robot-data" / "robots"
-        if p.is_dir():
-            return p
-    return None
-
-
-ROBOTS = _erd_robots()
+ROBOTS = erd_robots()
 needs_erd = pytest.mark.skipif(ROBOTS is None, reason="example-robot-data (test extra) not installed")
 UR5 = (ROBOTS / "ur_description/urdf/ur5_robot.urdf") if ROBOTS else None
 PANDA = (ROBOTS / "panda_description/urdf/panda.urdf") if ROBOTS else None

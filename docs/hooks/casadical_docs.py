@@ -150,9 +150,10 @@ def output_files() -> dict[str, dict[str, list[str]]]:
         for label, argv in OUTPUT_RUNS.items():
             out = Path(tmp) / re.sub(r"\W+", "_", label)
             args = [a.replace("{out}", str(out)) for a in argv]
-            if argv[0] not in ("calibrate", "compensate"):
+            if argv[0] not in ("calibrate", "compensate"):  # these make their own folder
                 out.mkdir(parents=True)
-            (out / "manifest.csv").write_text(MANIFEST.format(repo=ROOT)) if argv[0] == "calibrate-many" else None
+            if argv[0] == "calibrate-many":
+                (out / "manifest.csv").write_text(MANIFEST.format(repo=ROOT))
             proc = subprocess.run([sys.executable, "-m", "casadical", "-q", *args], cwd=ROOT, env=env,
                                   capture_output=True, text=True, timeout=600)
             if proc.returncode != 0:
