@@ -37,6 +37,7 @@ __all__ = [
     "condition_numbers", "thesis_scaling", "column_norm_scaling",
     "optimal_scaling", "SINGULAR_RTOL", "pseudo_jacobian", "calibration_matrices", "characteristic_length_scaling",
     "characteristic_lengths", "best_characteristic_length", "scaling_summary", "conditioning_report",
+    "conditioning_at",
 ]
 
 #: σmin/σmax of the column-normalised J below which J is treated as singular
@@ -182,9 +183,29 @@ def optimal_scaling(J: np.ndarray, solver: str | None = None, rtol: float = SING
         return d0, info
     info["cond_colnorm"] = float(sv[0] / sv[-1])
 
+    best_D, best_c, errors = _sdp_passes(J, d0, info, _solver_list(solver), refine)
+    if info["solver"] is None:
+        info["message"] = ("SDP failed (" + "; ".join(errors) + "); returned the column-norm scaling")
+        info["status"] = "failed"
+    best_D = best_D / np.exp(np.mean(np.log(best_D)))
+    info["cond_opt"] = float(best_c)
+    info["cond_opt_eig"] = float(best_c) ** 2
+    if not info["message"]:
+        info["message"] = (f"optimal cond {best_c:.6g} (σ ratio) vs {before:.6g} unscaled and "
+                           f"{info['cond_colnorm']:.6g} column-normalised ({info['solver']})")
+    return best_D, info
+
+
+def _sdp_passes(J: np.ndarray, d0: np.ndarray, info: dict[str, Any], solvers: list[str],
+                refine: int) -> tuple[np.ndarray, float, list[str]]:
+    """The SDP of :func:`optimal_scaling`, re-solved with the best D so far as preconditioner.
+
+    Tries ``solvers`` in turn until one succeeds; updates ``info`` (``passes``,
+    ``solver``, ``status``, ``cond_sdp``). Returns (best D, its σ ratio, errors).
+    """
     best_D, best_c = d0.copy(), info["cond_colnorm"]
-    errors = []
-    for name in _solver_list(solver):
+    errors: list[str] = []
+    for name in solvers:
         pre = d0.copy()
         for _ in range(1 + max(0, int(refine))):
             R = np.linalg.qr(J * pre, mode="r")
@@ -210,16 +231,7 @@ def optimal_scaling(J: np.ndarray, solver: str | None = None, rtol: float = SING
             pre = best_D / np.exp(np.mean(np.log(best_D)))
         if info["solver"] is not None:
             break
-    if info["solver"] is None:
-        info["message"] = ("SDP failed (" + "; ".join(errors) + "); returned the column-norm scaling")
-        info["status"] = "failed"
-    best_D = best_D / np.exp(np.mean(np.log(best_D)))
-    info["cond_opt"] = float(best_c)
-    info["cond_opt_eig"] = float(best_c) ** 2
-    if not info["message"]:
-        info["message"] = (f"optimal cond {best_c:.6g} (σ ratio) vs {before:.6g} unscaled and "
-                           f"{info['cond_colnorm']:.6g} column-normalised ({info['solver']})")
-    return best_D, info
+    return best_D, best_c, errors
 
 
 # ---------------------------------------------------------------------------
@@ -380,6 +392,34 @@ def conditioning_report(kin: "Kinematics", model: RobotModel, eta: np.ndarray, Q
         mats["J_optimal"] = J * D
         out["D_optimal"] = D
         out["optimal_info"] = info
+    for k, A in mats.items():
+        c = condition_numbers(A)
+        out[f"cond_{k}"] = c["sigma"]
+        out[f"cond_{k}_eig"] = c["eig"]
+    return out
+
+
+def conditioning_at(prep: Any, eta_free: np.ndarray, scaling: np.ndarray | None = None) -> dict[str, float]:
+    """Condition numbers of J (unscaled, scaled, thesis-scaled, column-norm), J_p and R_B at eta.
+
+    Each as σmax/σmin (``cond_X``) and λmax/λmin of the normal matrix (``cond_X_eig``).
+    ``cond_J_scaled`` uses ``scaling`` if given, else the thesis scaling. Of
+    the weighted stacked rows when the problem has σ, robust weights or
+    orientation rows; from the Gram matrices above ``DENSE_POSES`` poses
+    (no 3M × N matrix).
+    """
+    from .solvers.common import DENSE_POSES  # -> casadical.problem at merge
+    from .solvers.rows import conditioning_rows, rows_active  # -> casadical.problem / observations at merge
+
+    if rows_active(prep):
+        return conditioning_rows(prep, eta_free, scaling)
+    fm = prep.free_model
+    if prep.M > DENSE_POSES and fm.n_rot and fm.n_trans:  # from Gram matrices: no 3M × N matrix
+        from .solvers.streaming import gram_conditioning  # -> casadical.evaluators.gram at merge
+        return gram_conditioning(prep, eta_free, scaling)
+    mats = calibration_matrices(prep.kin, fm, eta_free, prep.Q, prep.y)
+    mats["J_scaled"] = mats["J"] * scaling if scaling is not None else mats["J_thesis"]
+    out = {}
     for k, A in mats.items():
         c = condition_numbers(A)
         out[f"cond_{k}"] = c["sigma"]

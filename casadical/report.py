@@ -1,5 +1,11 @@
 """Tables and text reports of calibration results (formatting lives apart from solving).
 
+Formatting only: what is computed from a fit (residuals, outlier flags, rank,
+uncertainty) comes from :mod:`casadical.analysis` and the result's attached
+analysis; nothing here runs kinematics or solves (:func:`residual_table`
+keeps its old signature as a thin wrapper of :func:`casadical.analysis.residuals`
+and :func:`residual_frame`).
+
 Sign convention everywhere: residuals are **measured − predicted**
 (``dx_mm = x_measured − x_predicted``); ``change`` is estimate − nominal.
 """
@@ -7,17 +13,20 @@ Sign convention everywhere: residuals are **measured − predicted**
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 import pandas as pd
 
-from .data import Measurements
-from .kinematics import Kinematics
-from .model import RobotModel
-from .result import CalibrationResult
+from .analysis import PoseResiduals, position_errors
 
-__all__ = ["residual_table", "summary_table", "parameters_table", "correlations_table", "format_result",
+if TYPE_CHECKING:  # pragma: no cover - annotations only: the result type imports nothing from here
+    from .data import Measurements
+    from .kinematics import Kinematics
+    from .model import RobotModel
+    from .result import CalibrationResult
+
+__all__ = ["residual_table", "residual_frame", "summary_table", "parameters_table", "correlations_table", "format_result",
            "format_summary", "position_errors", "fit_statistics", "fit_report", "fit_report_markdown",
            "json_summary", "parameter_status", "summary_stats", "SIGN_CONVENTION", "PARAMETER_COLUMNS"]
 
@@ -30,62 +39,44 @@ PARAMETER_COLUMNS = ("method", "variant", "name", "kind", "axis", "unit", "statu
 CORRELATION_REPORT = 0.9
 
 
-def position_errors(kin: Kinematics, model: RobotModel, eta: np.ndarray, meas: Measurements) -> np.ndarray:
-    """Measured − predicted positions (M, 3), mm."""
-    return meas.p - kin.positions(eta, meas.q_internal(model))
+def residual_frame(residuals: Sequence[PoseResiduals]) -> pd.DataFrame:
+    """Per-pose errors: method, variant, set, pose, dx_mm, dy_mm, dz_mm, error_mm, outlier (and rot_error_deg).
 
-
-def _rot_errors(kin: Kinematics, model: RobotModel, eta: np.ndarray, meas: Measurements) -> np.ndarray:
-    """Rotation residuals log(R_predᵀR_meas) (M, 3), rad."""
-    from .rotations import so3_log
-    T = kin.fk_batch(eta, meas.q_internal(model))
-    return so3_log(T[:, :3, :3], meas.R)
-
-
-def _sigma_rows(meas: Measurements, sigma_pos: float | None, sigma_rot: float | None):
-    sp = np.full((meas.M, 3), sigma_pos) if sigma_pos is not None else meas.sigma_pos
-    sr = np.full((meas.M, 3), sigma_rot) if sigma_rot is not None else meas.sigma_rot
-    return sp, (None if sr is None else np.radians(sr))
+    Formats what :func:`casadical.analysis.residuals` computed: dx/dy/dz are
+    measured − predicted; ``rot_error_deg`` is the geodesic angle of
+    R_predᵀR_meas (the norm of the rotation vector), present for the sets
+    whose rotations were used; ``outlier`` the flags as given.
+    """
+    frames = []
+    for r in residuals:
+        d = r.position
+        df = pd.DataFrame({"method": r.method, "variant": r.variant, "set": r.set, "pose": r.pose,
+                           "dx_mm": d[:, 0], "dy_mm": d[:, 1], "dz_mm": d[:, 2],
+                           "error_mm": np.linalg.norm(d, axis=1)})
+        if r.rotation is not None:
+            df["rot_error_deg"] = np.degrees(np.linalg.norm(r.rotation, axis=1))  # = geodesic angle (atan2)
+        df["outlier"] = np.asarray(r.outlier, bool)
+        frames.append(df)
+    return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
 
 
 def residual_table(results: list[CalibrationResult], model: RobotModel, kin: Kinematics,
                    sets: dict[str, Measurements], sigma_pos: float | None = None,
                    sigma_rot: float | None = None, include_start: bool = False) -> pd.DataFrame:
-    """Per-pose errors: method, variant, set, pose, dx_mm, dy_mm, dz_mm, error_mm, outlier (and rot_error_deg).
+    """:func:`residual_frame` of :func:`casadical.analysis.residuals` (the old one-call form).
 
     dx/dy/dz are measured − predicted. ``rot_error_deg`` is the geodesic angle
     of R_predᵀR_meas (atan2, accurate near zero), present when the set has
     rotations and they were used (or the model marks them as measured).
     ``outlier``: ‖e‖/σ̂ > √χ²₃(0.999) per pose
-    (:func:`casadical.solvers.robust.flag_outliers`), σ̂ = σ (flags ``sigma_pos`` mm /
+    (:func:`casadical.analysis.flag_outliers`), σ̂ = σ (flags ``sigma_pos`` mm /
     ``sigma_rot`` deg or the set's sigma columns) else 1.4826·MAD; for the
     calibration set the flags of the fit itself. With ``include_start`` the
     start (nominal) model's errors come first, with method ``start``.
     """
-    from .solvers.robust import flag_outliers
+    from .analysis import residuals
 
-    frames = []
-    runs = [("start", "", model.eta_nominal, {}, model.has_orientation)] if include_start else []
-    runs += [(res.method, res.variant, res.eta, res.extra,
-              res.extra.get("orientation", "none") != "none" or model.has_orientation) for res in results]
-    for method, variant, eta, extra, use_rot in runs:
-        for name, meas in sets.items():
-            if meas is None:
-                continue
-            d = position_errors(kin, model, eta, meas)
-            df = pd.DataFrame({"method": method, "variant": variant, "set": name, "pose": meas.pose,
-                               "dx_mm": d[:, 0], "dy_mm": d[:, 1], "dz_mm": d[:, 2],
-                               "error_mm": np.linalg.norm(d, axis=1)})
-            er = _rot_errors(kin, model, eta, meas) if (meas.R is not None and use_rot) else None
-            if er is not None:
-                df["rot_error_deg"] = np.degrees(np.linalg.norm(er, axis=1))  # = geodesic angle (atan2)
-            flags = extra.get("outliers") if name == "calibration" else None
-            if flags is None or len(flags) != meas.M:
-                sp, sr = _sigma_rows(meas, sigma_pos, sigma_rot)
-                flags, _ = flag_outliers(d, er, sp, sr if er is not None else None)
-            df["outlier"] = np.asarray(flags, bool)
-            frames.append(df)
-    return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+    return residual_frame(residuals(results, model, kin, sets, sigma_pos, sigma_rot, include_start))
 
 
 def _stats(e: np.ndarray) -> tuple[float, float, float]:
@@ -253,9 +244,9 @@ def fit_statistics(res: CalibrationResult, sigma_mm: float | None = None,
     elif sigma_mm and k["dof"] > 0 and not weighted:
         rows.append(("χ²/dof", f"{_g(2 * res.cost / (sigma_mm ** 2 * k['dof']), '.4g')} (σ = {sigma_mm:g} mm)"))
     u = res.uncertainty if res.success else None
-    if u is not None and k["n_free"]:
-        full = "full" if u.rank == k["n_free"] else "RANK-DEFICIENT"
-        rows.append(("rank of J at the solution", f"{u.rank} of {k['n_free']} free ({full})"))
+    if u is not None and k["n_free"]:  # the one rank definition (casadical.analysis.fit_rank), as summary.csv
+        full = "full" if res.rank == k["n_free"] else "RANK-DEFICIENT"
+        rows.append(("rank of J at the solution", f"{res.rank} of {k['n_free']} free ({full})"))
     ori = res.extra.get("orientation_step")
     if ori:
         rows.append(("tool rotation RMS", f"{_g(math.degrees(ori['rot_rms_rad']), '.4g')} deg"))

@@ -1,13 +1,22 @@
-"""The result type shared by every solver (like scipy's ``OptimizeResult``)."""
+"""The result type shared by every solver (like scipy's ``OptimizeResult``).
+
+A result holds values. What is computed later from the prepared data (rank,
+condition numbers, standard errors) comes from the :class:`~casadical.analysis.FitAnalysis`
+attached as :attr:`CalibrationResult.analysis`; this module imports nothing
+from casadical at import time (:meth:`CalibrationResult.report` imports the
+formatting module when called).
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 __all__ = ["CalibrationResult", "Status"]
+
+_UNSET: Any = object()  # no value assigned: the analysis computes it
 
 
 class Status:
@@ -60,7 +69,7 @@ class CalibrationResult:
         Condition numbers at the solution, each in both conventions:
         ``cond_J``, ``cond_J_scaled``, ``cond_Jp``, ``cond_RB`` as σmax/σmin
         and ``cond_J_eig`` … as λmax/λmin of the normal matrix. Computed on
-        first access (it costs more than a small calibration itself).
+        first access by :attr:`analysis` (it costs more than a small calibration itself).
     fixed : list of str
         Parameters held at nominal (unidentifiable or tool orientation).
     n_free : int
@@ -70,12 +79,18 @@ class CalibrationResult:
     redundancy : float
         Equations per free parameter (3M / n_free).
     rank : int
-        Numerical rank of the free parameters' J at the solution, with the
+        Numerical rank of the weighted stacked rows the fit used at the
+        solution (orientation rows and the tool rotations included), with the
         definition and tolerance of ``casadical identifiability``
-        (:func:`casadical.identifiability.numerical_rank`); computed on first access.
+        (:func:`casadical.analysis.fit_rank`); computed on first access by :attr:`analysis`.
     warnings : list of str
     options : dict
     extra : dict
+    analysis : FitAnalysis or None
+        Computes :attr:`rank`, :attr:`conditioning` and :attr:`uncertainty` on
+        first access (:class:`casadical.analysis.FitAnalysis`, attached by the
+        solver front end); None: 0, ``{}`` and None. Assigning one of the three
+        attributes overrides the analysis.
     units : list of str
         File unit of each parameter (``deg`` or ``mm``), in :attr:`names` order.
     fixed_user : list of str
@@ -86,7 +101,7 @@ class CalibrationResult:
         Poses and residual rows (3 per position) the fit used.
     uncertainty : UncertaintyResult or None
         First-order covariance of the parameters (internal units, all names,
-        NaN for fixed ones); computed on first access, like
+        NaN for fixed ones); computed on first access by :attr:`analysis`, like
         :attr:`conditioning`. :attr:`std_errors`, :attr:`covariance` and
         :attr:`correlations` present it in file units.
 
@@ -111,13 +126,11 @@ class CalibrationResult:
     history: list[dict] = field(default_factory=list)
     time_s: float = 0.0
     timings: dict[str, float] = field(default_factory=dict)
-    conditioning_fn: Callable[[], dict] | None = field(default=None, repr=False)
     fixed: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     n_free: int = 0
     dof: int = 0
     redundancy: float = float("nan")
-    rank_fn: Callable[[], int] | None = field(default=None, repr=False)
     options: dict[str, Any] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
     units: list[str] = field(default_factory=list)
@@ -125,35 +138,31 @@ class CalibrationResult:
     variant: str = ""
     n_poses: int = 0
     n_residuals: int = 0
-    uncertainty_fn: Callable[[], Any] | None = field(default=None, repr=False)
+    analysis: Any = field(default=None, repr=False, compare=False)
 
     _cond: dict | None = field(default=None, repr=False, init=False)
-    _unc: Any = field(default=None, repr=False, init=False)
+    _unc: Any = field(default=_UNSET, repr=False, init=False)
     _rank: int | None = field(default=None, repr=False, init=False)
 
     @property
     def rank(self) -> int:
         if self._rank is None:
-            self._rank = int(self.rank_fn()) if self.rank_fn is not None else 0
-            self.rank_fn = None
+            return int(self.analysis.rank) if self.analysis is not None else 0
         return self._rank
 
     @rank.setter
     def rank(self, value: int) -> None:
         self._rank = int(value)
-        self.rank_fn = None
 
     @property
     def conditioning(self) -> dict[str, float]:
         if self._cond is None:
-            self._cond = dict(self.conditioning_fn()) if self.conditioning_fn is not None else {}
-            self.conditioning_fn = None
+            return self.analysis.conditioning if self.analysis is not None else {}
         return self._cond
 
     @conditioning.setter
     def conditioning(self, value: dict[str, float]) -> None:
         self._cond = dict(value)
-        self.conditioning_fn = None
 
     @property
     def label(self) -> str:
@@ -185,15 +194,13 @@ class CalibrationResult:
     @property
     def uncertainty(self):
         """:class:`~casadical.uncertainty.UncertaintyResult` at the solution (None if not computable)."""
-        if self._unc is None and self.uncertainty_fn is not None:
-            self._unc = self.uncertainty_fn()
-            self.uncertainty_fn = None
+        if self._unc is _UNSET:
+            return self.analysis.uncertainty if self.analysis is not None else None
         return self._unc
 
     @uncertainty.setter
     def uncertainty(self, value) -> None:
         self._unc = value
-        self.uncertainty_fn = None
 
     @property
     def std_errors(self) -> dict[str, float]:

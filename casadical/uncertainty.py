@@ -27,12 +27,26 @@ from .conditioning import column_norm_scaling
 from .model import RobotModel
 
 __all__ = ["UncertaintyResult", "parameter_uncertainty", "uncertainty_from_gram", "uncertainty_at",
-           "std_error_file_units", "write_correlations_csv", "correlations_table", "CORRELATION_FLAG", "DENSE_POSES"]
+           "result_uncertainty", "std_error_file_units", "write_correlations_csv", "correlations_table",
+           "CORRELATION_FLAG", "DENSE_POSES"]
 
 #: |ρ| above which a pair of parameters is flagged as strongly correlated
 CORRELATION_FLAG = 0.9
-#: above this many poses the uncertainty comes from the Gram matrix, not the SVD of J
-DENSE_POSES = 20_000
+
+
+def _dense_poses() -> int:
+    """Above this many poses the uncertainty comes from the Gram matrix, not the SVD of J (defined once)."""
+    from .solvers.common import DENSE_POSES  # -> casadical.problem at merge
+
+    return DENSE_POSES
+
+
+def __getattr__(name: str):
+    if name == "DENSE_POSES":  # the alias of the one definition, without importing it at start-up
+        from .solvers.common import DENSE_POSES  # -> casadical.problem at merge
+
+        return DENSE_POSES
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 @dataclass
@@ -249,19 +263,50 @@ def uncertainty_from_gram(G: np.ndarray, sse: float, m: int, names: Sequence[str
 def uncertainty_at(prep, eta_free: np.ndarray, threshold: float = CORRELATION_FLAG) -> UncertaintyResult:
     """Uncertainty of the free parameters of a prepared problem at ``eta_free``.
 
-    Up to :data:`DENSE_POSES` poses from the SVD of J (exact); above, from
+    Up to ``DENSE_POSES`` poses from the SVD of J (exact); above, from
     the normal matrix accumulated pose-chunk by pose-chunk in the compiled
-    Gram kernels (:func:`casadical.solvers.streaming.gram_at`), never
-    holding J. Names are the free model's.
+    Gram kernels (``gram_at``), never holding J. Names are the free model's.
     """
     names = prep.free_model.names
-    if prep.M <= DENSE_POSES or not (prep.free_model.n_rot and prep.free_model.n_trans):
+    if prep.M <= _dense_poses() or not (prep.free_model.n_rot and prep.free_model.n_trans):
         e, J = prep.jacobian(eta_free)
         return parameter_uncertainty(J, e, names, threshold=threshold)
-    from .solvers.streaming import gram_at
+    from .solvers.streaming import gram_at  # -> casadical.evaluators.gram at merge
     g = gram_at(prep, eta_free)
     return uncertainty_from_gram(g["G"], g["sse"], 3 * prep.M, names, threshold=threshold)
 
+
+
+def result_uncertainty(prep, res) -> UncertaintyResult:
+    """First-order parameter uncertainty of the fit ``res`` over all of the model's parameters.
+
+    From the weighted rows the fit used (robust weights, orientation rows and
+    tool rotations included); many plain position rows from the Gram matrix
+    (:func:`uncertainty_at`), many pose-weighted rows from the weighted Gram
+    matrix, never a 3M-row J. Fixed parameters get NaN rows/columns;
+    internal units (rad, mm).
+    """
+    from .solvers.rows import rows_active, uncertainty_rows  # -> casadical.problem / observations at merge
+
+    plain = not (rows_active(prep) or res.extra.get("robust", {}).get("weights") is not None
+                 or prep.extra.get("orientation_params"))
+    u = None
+    many = prep.M > _dense_poses()
+    if plain and many:
+        u, free = uncertainty_at(prep, res.eta[prep.free]), prep.free
+    elif many:  # one weight per pose (σ, robust): from the weighted Gram matrix
+        from .solvers.streaming_weighted import weighted_uncertainty  # -> casadical.evaluators.gram at merge
+        u, free = weighted_uncertainty(prep, res), prep.free
+    if u is None:
+        e, J, free, names = uncertainty_rows(prep, res)
+        u = parameter_uncertainty(J, e, names)
+    N, idx = prep.model.n_params, np.flatnonzero(free)
+    cov, corr, std = np.full((N, N), np.nan), np.full((N, N), np.nan), np.full(N, np.nan)
+    cov[np.ix_(idx, idx)] = u.covariance
+    corr[np.ix_(idx, idx)] = u.correlation
+    std[idx] = u.std_error
+    return UncertaintyResult(list(prep.model.names), np.asarray(free, bool).copy(), u.sigma2, u.dof, cov, std,
+                             corr, u.flagged, u.threshold, u.rank, u.warnings)
 
 def std_error_file_units(result: UncertaintyResult, model: RobotModel) -> np.ndarray:
     """Standard errors in file units: degrees for rotations, mm for translations."""

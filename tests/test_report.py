@@ -79,9 +79,11 @@ def test_uncertainty_lazy_and_consistent(puma_result):
     """std_errors/covariance/correlations agree with parameter_uncertainty on the Jacobian at the solution."""
     model, res = puma_result
     fresh = calibrate(model, cc.load_measurements(CAL, model), "two-step")
-    assert fresh.uncertainty_fn is not None and fresh._unc is None  # nothing computed yet
+    from casadical.analysis import FitAnalysis
+
+    assert isinstance(fresh.analysis, FitAnalysis) and not fresh.analysis.computed("uncertainty")  # not yet
     se = fresh.std_errors
-    assert fresh.uncertainty_fn is None
+    assert fresh.analysis.computed("uncertainty") and fresh.uncertainty is fresh.analysis.uncertainty
     kin = cc.Kinematics(model)
     meas = cc.load_measurements(CAL, model)
     p, J = kin.jacobian_batch(fresh.eta, meas.q_internal(model))

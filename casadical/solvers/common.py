@@ -10,12 +10,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..conditioning import calibration_matrices, condition_numbers
+from ..analysis import FitAnalysis
+from ..conditioning import calibration_matrices, condition_numbers, conditioning_at  # noqa: F401 - aliases
 from ..data import Measurements
 from ..identifiability import NEAR_RTOL, NULL_RTOL, structural_rank
 from ..kinematics import Kinematics
 from ..model import RobotModel
 from ..result import CalibrationResult, Status
+from ..uncertainty import result_uncertainty  # noqa: F401 - moved to the analysis layer; alias
 from .rows import Rows, build_rows, decide_orientation, rows_active, weighted_residual
 
 __all__ = ["Options", "Prepared", "prepare", "random_configurations", "model_unidentifiable",
@@ -28,7 +30,8 @@ __all__ = ["Options", "Prepared", "prepare", "random_configurations", "model_uni
 #: relative singular-value tolerance (of the column-normalised J) for rank decisions: the same as
 #: ``casadical identifiability`` (one definition, :func:`casadical.identifiability.numerical_rank`)
 RANK_RTOL = NULL_RTOL
-#: above this many poses, conditioning at the solution comes from the Gram matrices (streaming.gram_conditioning)
+#: above this many poses, conditioning and standard errors at the solution come from the Gram matrices
+#: (``gram_conditioning``, ``uncertainty_at``); imported from here by the analysis layer
 DENSE_POSES = 20_000
 #: at most this many poses (a fixed random subset) are used for rank decisions
 RANK_POSES = 2000
@@ -672,31 +675,23 @@ def finish(prep: Prepared, method: str, eta_free: np.ndarray, status: str, messa
                                               f"length scale {L:.3g} mm: a false minimum far from the data "
                                               "(check the start values and units)")
     success = status.startswith("converged")
-    cond_fn = None
-    finite = bool(np.all(np.isfinite(eta_free)))
-    if conditioning and finite:
-        x = np.array(eta_free, dtype=float)
-        cond_fn = lambda: conditioning_at(prep, x, scaling)  # noqa: E731 - computed on first access
     msgs = list(prep.messages)
     full_msg = message if not msgs else message + " | " + " | ".join(msgs)
     n_free = int(prep.free.sum())
     rows = 3 * prep.M
-    rank_fn = None
-    if n_free and np.all(np.isfinite(eta_free)):
-        x_r = np.array(eta_free, dtype=float)
-        rank_fn = lambda: rank_at(prep, x_r)  # noqa: E731 - computed on first access
     res = CalibrationResult(
-        n_free=n_free, dof=rows - n_free, redundancy=rows / n_free if n_free else float("nan"), rank_fn=rank_fn,
+        n_free=n_free, dof=rows - n_free, redundancy=rows / n_free if n_free else float("nan"),
         method=method, success=success, status=status, message=full_msg, eta=eta_full,
         eta0=prep.eta0_full.copy(), names=list(lay["names"]), cost=cost, iterations=iterations,
         nfev=nfev, njev=njev, history=history, time_s=t_solve,
-        timings={"setup_s": prep.setup_s, "solve_s": t_solve}, conditioning_fn=cond_fn,
+        timings={"setup_s": prep.setup_s, "solve_s": t_solve},
         fixed=list(prep.fixed), warnings=msgs, options=dict(options or {}), extra=dict(extra or {}),
         units=list(lay["units"]), fixed_user=list(prep.extra.get("fixed_user", [])),
         n_poses=prep.M, n_residuals=int(prep.y.size) * (2 if _joint_rows(prep) else 1))
     res.extra.setdefault("weighted_cost", bool(rows_active(prep)))  # cost in σ units, not mm²
-    if finite:  # computed on first access, at the result's final eta (after an orientation step)
-        res.uncertainty_fn = lambda: result_uncertainty(prep, res)
+    # rank, conditioning and uncertainty: computed on first access by the analysis layer (conditioning at
+    # this eta; rank and uncertainty at the result's final eta, after an orientation step)
+    res.analysis = FitAnalysis(prep, res, eta_free, scaling, conditioning)
     return res
 
 
@@ -704,45 +699,16 @@ def _joint_rows(prep: Prepared) -> bool:
     return prep.rows is not None and prep.rows.mode == "joint" and prep.rows.Rm is not None
 
 
-def result_uncertainty(prep: Prepared, res: CalibrationResult):
-    """First-order parameter uncertainty of ``res`` over all of the model's parameters.
-
-    From the weighted rows the fit used (:func:`casadical.solvers.rows.uncertainty_rows`:
-    robust weights, orientation rows and tool rotations included); many plain
-    position rows from the Gram matrix (:func:`casadical.uncertainty.uncertainty_at`),
-    never a 3M-row J. Fixed parameters get NaN rows/columns; internal units (rad, mm).
-    """
-    from ..uncertainty import DENSE_POSES, UncertaintyResult, parameter_uncertainty, uncertainty_at
-    from .rows import uncertainty_rows
-
-    plain = not (rows_active(prep) or res.extra.get("robust", {}).get("weights") is not None
-                 or prep.extra.get("orientation_params"))
-    u = None
-    if plain and prep.M > DENSE_POSES:
-        u, free = uncertainty_at(prep, res.eta[prep.free]), prep.free
-    elif prep.M > DENSE_POSES:  # one weight per pose (σ, robust): from the weighted Gram matrix
-        from .streaming_weighted import weighted_uncertainty
-        u, free = weighted_uncertainty(prep, res), prep.free
-    if u is None:
-        e, J, free, names = uncertainty_rows(prep, res)
-        u = parameter_uncertainty(J, e, names)
-    N, idx = prep.model.n_params, np.flatnonzero(free)
-    cov, corr, std = np.full((N, N), np.nan), np.full((N, N), np.nan), np.full(N, np.nan)
-    cov[np.ix_(idx, idx)] = u.covariance
-    corr[np.ix_(idx, idx)] = u.correlation
-    std[idx] = u.std_error
-    return UncertaintyResult(list(prep.model.names), np.asarray(free, bool).copy(), u.sigma2, u.dof, cov, std,
-                             corr, u.flagged, u.threshold, u.rank, u.warnings)
-
-
 def rank_at(prep: Prepared, eta_free: np.ndarray) -> int:
-    """Numerical rank of the free parameters' J at ``eta_free`` (the definition of ``casadical identifiability``)."""
-    from ..identifiability import numerical_rank
+    """The rank (:func:`casadical.analysis.fit_rank`) of the rows ``prep`` fits, at ``eta_free``.
 
-    idx = prep.extra.get("rank_index")
-    Q = prep.Q if idx is None else prep.Q[idx[idx < len(prep.Q)]]
-    _, J = prep.kin.jacobian_batch(eta_free[: prep.free_model.n_params], Q)
-    return numerical_rank(J, RANK_RTOL)
+    The weighted stacked rows (σ, orientation rows) of the free parameters on
+    the rank subset of poses: the definition of ``casadical identifiability``.
+    """
+    from ..analysis import fit_rank
+    from types import SimpleNamespace
+
+    return fit_rank(prep, SimpleNamespace(eta=prep.full_eta(np.asarray(eta_free, float)), extra={}))
 
 
 def underdetermined_result(prep: Prepared, method: str) -> CalibrationResult | None:
@@ -753,26 +719,3 @@ def underdetermined_result(prep: Prepared, method: str) -> CalibrationResult | N
     detail, msg = under
     return finish(prep, method, prep.eta0.copy(), f"{Status.UNDERDETERMINED}: {detail}", msg, 0, [], 0.0,
                   conditioning=False)
-
-
-def conditioning_at(prep: Prepared, eta_free: np.ndarray, scaling: np.ndarray | None = None) -> dict[str, float]:
-    """Condition numbers of J (unscaled, scaled, thesis-scaled, column-norm), J_p and R_B at eta.
-
-    Each as σmax/σmin (``cond_X``) and λmax/λmin of the normal matrix (``cond_X_eig``).
-    ``cond_J_scaled`` uses ``scaling`` if given, else the thesis scaling.
-    """
-    if rows_active(prep):
-        from .rows import conditioning_rows
-        return conditioning_rows(prep, eta_free, scaling)
-    fm = prep.free_model
-    if prep.M > DENSE_POSES and fm.n_rot and fm.n_trans:  # from Gram matrices: no 3M × N matrix
-        from .streaming import gram_conditioning
-        return gram_conditioning(prep, eta_free, scaling)
-    mats = calibration_matrices(prep.kin, fm, eta_free, prep.Q, prep.y)
-    mats["J_scaled"] = mats["J"] * scaling if scaling is not None else mats["J_thesis"]
-    out = {}
-    for k, A in mats.items():
-        c = condition_numbers(A)
-        out[f"cond_{k}"] = c["sigma"]
-        out[f"cond_{k}_eig"] = c["eig"]
-    return out

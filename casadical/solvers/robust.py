@@ -16,16 +16,8 @@ mis-seated target, a wrong pose) spoils a pose, not a coordinate.
 f = 2.5 σ̂ with σ̂ = σ (given) or 1.4826·MAD of the residual components,
 re-estimated each round.
 
-Outliers: pose i is flagged if its *studentized* residual exceeds
-√χ²₃(0.999) ≈ 4.03: r_i = (I − H_ii)^(−1/2)·e_i/σ̂ with H_ii the pose's 3 × 3
-block of the hat matrix J(JᵀJ)⁻¹Jᵀ (a fitted residual has covariance
-σ²(I − H_ii), smaller than σ², most for poses of high leverage: the raw
-1.4826·MAD of e comes out 3–18 % low, √(dof/rows) on average); σ̂ = σ when
-given, else a robust and efficient scale of the r_i: 1.4826·MAD, then twice
-the RMS of the poses below the threshold, divided by √0.99487 (the mean of
-χ²₃ truncated at its 0.999 quantile, over 3). Without leverages (many
-poses, rotation residuals) e is scaled by √(rows/dof) instead. Clean
-Gaussian data gives the nominal 0.1 % false alarms (tests/test_trust.py).
+Outlier flags (studentized residuals, a robust scale) are analysis, not solving: they live in
+:mod:`casadical.analysis` (:func:`~casadical.analysis.flag_outliers`) and are re-exported here.
 """
 
 from __future__ import annotations
@@ -34,6 +26,8 @@ from dataclasses import replace
 
 import numpy as np
 
+from ..analysis import (MAD_FLOOR, OUTLIER_THRESHOLD, TRUNCATED_MEAN, flag_outliers, pose_leverage,  # noqa: F401
+                        robust_scale, studentize)
 from ..result import Status
 from .rows import Rows, mad_sigma, weighted_residual, with_rows
 
@@ -41,11 +35,6 @@ __all__ = ["LOSSES", "normalize_loss", "loss_rho", "irls", "flag_outliers", "OUT
            "DEFAULT_F_SCALE", "pose_leverage", "studentize", "robust_scale", "TRUNCATED_MEAN"]
 
 LOSSES = ("linear", "huber", "soft_l1", "cauchy")
-#: per-pose threshold of ‖e‖/σ̂: √χ²₃(0.999)
-OUTLIER_THRESHOLD = 4.0331422236561565  # √χ²₃(0.999) = sqrt(scipy.stats.chi2.ppf(0.999, 3)); importing
-# scipy.stats costs ~0.6–3 s per CLI start (tests/test_large_data.py checks the value)
-#: floors of the MAD σ̂ for flagging (mm, rad): residuals of exact data are rounding, not outliers
-MAD_FLOOR = (1e-6, 1e-9)
 #: default f_scale in σ units
 DEFAULT_F_SCALE = 2.5
 
@@ -142,82 +131,3 @@ def irls(prep, solve_one, loss: str, f_scale: float | None, max_outer: int = 100
     res.warnings.append(msg)
     res.message += " | " + msg
     return res
-
-
-#: E[χ²₃ | χ²₃ < q]/3 for q = χ²₃(0.999): the consistency factor of the truncated RMS scale
-#: (= F_χ²₅(q)/F_χ²₃(q); tests/test_trust.py checks it with scipy.stats)
-TRUNCATED_MEAN = 0.9948712017082229
-
-
-def pose_leverage(J: np.ndarray, M: int) -> np.ndarray:
-    """Blocks H_ii (M, 3, 3) of the hat matrix of J (3M × N, rows pose by pose), from an SVD (rank-safe)."""
-    U, s, _ = np.linalg.svd(np.asarray(J, float)[: 3 * M], full_matrices=False)
-    U = U[:, s > 1e-12 * s[0]] if s.size and s[0] > 0 else U[:, :0]
-    Ui = U.reshape(M, 3, -1)
-    return np.einsum("mik,mjk->mij", Ui, Ui)
-
-
-def studentize(e: np.ndarray, H: np.ndarray | None = None, factor: float = 1.0) -> np.ndarray:
-    """r_i = (I − H_ii)^(−1/2)·e_i per pose (or factor·e_i without H); components of a pose with
-    leverage ≈ 1 along a direction (a pose that alone fixes a parameter) are set to 0 there."""
-    e = np.asarray(e, float)
-    if H is None:
-        return e * factor
-    w, V = np.linalg.eigh(np.eye(3)[None] - H)
-    c = np.einsum("mji,mj->mi", V, e)
-    c = np.where(w > 1e-8, c / np.sqrt(np.maximum(w, 1e-8)), 0.0)
-    return np.einsum("mij,mj->mi", V, c)
-
-
-def robust_scale(r: np.ndarray, floor: float) -> float:
-    """σ̂ of studentized residuals (M, 3): 1.4826·MAD, then twice the truncated RMS (module docstring)."""
-    s = max(mad_sigma(r), floor)
-    sq = np.sum(r * r, axis=1)
-    for _ in range(2):
-        keep = sq <= (OUTLIER_THRESHOLD * s) ** 2
-        if not keep.any():
-            break
-        s = max(float(np.sqrt(np.sum(sq[keep]) / (3 * keep.sum() * TRUNCATED_MEAN))), floor)
-    return s
-
-
-def flag_outliers(ep: np.ndarray, er: np.ndarray | None = None, sp: np.ndarray | None = None,
-                  sr: np.ndarray | None = None, leverage: np.ndarray | None = None,
-                  factor: float = 1.0) -> tuple[np.ndarray, dict]:
-    """Outlier flags per pose.
-
-    Parameters
-    ----------
-    ep : (M, 3) position residuals, mm
-    er : (M, 3) rotation residuals, rad, or None
-    sp, sr : (M, 3) σ (mm, rad) or None (then the robust scale of the studentized residuals)
-    leverage : (M, 3, 3), optional
-        Hat-matrix blocks of the position rows (:func:`pose_leverage`, of the
-        σ-weighted J when σ is given); None for data the fit did not use.
-    factor : float
-        Without ``leverage``: e is scaled by this (√(rows/dof) for fitted residuals, 1 for validation).
-
-    Returns
-    -------
-    flags : bool (M,)
-    info : dict with the σ̂ used (``sigma_pos_mm``, ``sigma_rot_deg``), the threshold and ``ratio`` (M,),
-        each pose's studentized ‖r_i‖/σ̂ of the position rows
-    """
-    info = {"threshold": OUTLIER_THRESHOLD}
-    if sp is not None:
-        r = studentize(ep / sp, leverage, factor)
-        s = 1.0
-        info["sigma_pos_mm"] = float(np.mean(sp))
-    else:
-        r = studentize(ep, leverage, factor)
-        s = robust_scale(r, MAD_FLOOR[0])
-        info["sigma_pos_mm"] = float(s)
-    ratio = np.linalg.norm(r, axis=1) / s
-    info["ratio"] = ratio
-    flags = ratio > OUTLIER_THRESHOLD
-    if er is not None:
-        rr = studentize(er / sr if sr is not None else er, None, factor)
-        s = 1.0 if sr is not None else robust_scale(rr, MAD_FLOOR[1])
-        info["sigma_rot_deg"] = float(np.degrees(np.mean(sr))) if sr is not None else float(np.degrees(s))
-        flags |= np.linalg.norm(rr, axis=1) / s > OUTLIER_THRESHOLD
-    return flags, info

@@ -1,0 +1,348 @@
+"""What is computed from a finished fit: rank, conditioning, uncertainty, residuals, outlier flags.
+
+A :class:`~casadical.result.CalibrationResult` holds values. What costs more
+than the fit itself (condition numbers, the covariance of the parameters)
+or needs the prepared data is computed here, on first access, by a
+:class:`FitAnalysis` the solver front end attaches as ``res.analysis``;
+``res.rank``, ``res.conditioning`` and ``res.uncertainty`` delegate to it.
+
+:attr:`FitAnalysis.rank` is casadical's one rank definition of a fit: the
+numerical rank (:func:`casadical.identifiability.numerical_rank`, tolerance
+:data:`~casadical.identifiability.NULL_RTOL` of the column-normalised J) of
+the weighted stacked rows the fit used — σ and robust weights, orientation
+rows and the tool rotations they identify included — the same as
+``casadical identifiability`` on those rows and as the fit report.
+
+Outliers: pose i is flagged if its *studentized* residual exceeds
+√χ²₃(0.999) ≈ 4.03: r_i = (I − H_ii)^(−1/2)·e_i/σ̂ with H_ii the pose's 3 × 3
+block of the hat matrix J(JᵀJ)⁻¹Jᵀ (a fitted residual has covariance
+σ²(I − H_ii), smaller than σ², most for poses of high leverage: the raw
+1.4826·MAD of e comes out 3–18 % low, √(dof/rows) on average); σ̂ = σ when
+given, else a robust and efficient scale of the r_i: 1.4826·MAD, then twice
+the RMS of the poses below the threshold, divided by √0.99487 (the mean of
+χ²₃ truncated at its 0.999 quantile, over 3). Without leverages (many
+poses, rotation residuals) e is scaled by √(rows/dof) instead. Clean
+Gaussian data gives the nominal 0.1 % false alarms (tests/test_trust.py).
+
+This module never imports :mod:`casadical.solvers` at merge: the imports
+marked ``# -> … at merge`` are repointed to :mod:`casadical.problem` and
+:mod:`casadical.evaluators` there.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from types import SimpleNamespace
+from typing import TYPE_CHECKING, Any, Mapping
+
+import numpy as np
+
+from .identifiability import NULL_RTOL, numerical_rank
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .data import Measurements
+    from .kinematics import Kinematics
+    from .model import RobotModel
+    from .result import CalibrationResult
+    from .uncertainty import UncertaintyResult
+
+__all__ = ["FitAnalysis", "fit_rank", "rank_rows", "PoseResiduals", "residuals", "pose_residuals",
+           "position_errors", "rotation_errors", "flag_outliers", "pose_leverage", "studentize",
+           "robust_scale", "mad_sigma", "OUTLIER_THRESHOLD", "TRUNCATED_MEAN", "MAD_FLOOR", "RANK_POSES"]
+
+#: per-pose threshold of ‖e‖/σ̂: √χ²₃(0.999)
+OUTLIER_THRESHOLD = 4.0331422236561565  # √χ²₃(0.999) = sqrt(scipy.stats.chi2.ppf(0.999, 3)); importing
+# scipy.stats costs ~0.6–3 s per CLI start (tests/test_large_data.py checks the value)
+#: floors of the MAD σ̂ for flagging (mm, rad): residuals of exact data are rounding, not outliers
+MAD_FLOOR = (1e-6, 1e-9)
+#: E[χ²₃ | χ²₃ < q]/3 for q = χ²₃(0.999): the consistency factor of the truncated RMS scale
+#: (= F_χ²₅(q)/F_χ²₃(q); tests/test_trust.py checks it with scipy.stats)
+TRUNCATED_MEAN = 0.9948712017082229
+#: at most this many poses (``prep.extra['rank_index']``, a fixed random subset) decide the rank
+RANK_POSES = 2000
+
+
+# ------------------------------------------------------------------------------------------ the fit's analysis
+
+class FitAnalysis:
+    """Rank, conditioning and uncertainty of one fit, each computed on first access and cached.
+
+    Parameters
+    ----------
+    prep : Prepared
+        The prepared problem the fit solved (its rows: σ, robust and orientation rows).
+    result : CalibrationResult
+        The fit; its final ``eta`` (after a separate orientation step) and
+        robust weights (``extra['robust']['weights']``) are read at access.
+    eta_free : ndarray, optional
+        Free parameters for the condition numbers (default ``result.eta[prep.free]``).
+    scaling : ndarray, optional
+        Column scaling of ``cond_J_scaled`` (default the thesis scaling).
+    conditioning : bool
+        False: no condition numbers (an unsolved, underdetermined result).
+    """
+
+    def __init__(self, prep: Any, result: "CalibrationResult", eta_free: np.ndarray | None = None,
+                 scaling: np.ndarray | None = None, conditioning: bool = True):
+        self.prep, self.result = prep, result
+        self._eta = None if eta_free is None else np.array(eta_free, dtype=float)
+        self._scaling = scaling
+        self._want_conditioning = conditioning
+        self._cache: dict[str, Any] = {}
+
+    def computed(self, name: str) -> bool:
+        """True once ``name`` (``rank``, ``conditioning``, ``uncertainty``) has been computed."""
+        return name in self._cache
+
+    def _eta_free(self) -> np.ndarray:
+        return self._eta if self._eta is not None else np.asarray(self.result.eta, float)[self.prep.free]
+
+    def _finite(self) -> bool:
+        return bool(np.all(np.isfinite(self._eta_free())))
+
+    @property
+    def rank(self) -> int:
+        """Numerical rank of the weighted stacked rows the fit used (:func:`fit_rank`)."""
+        if "rank" not in self._cache:
+            ok = self.prep.free.any() and self._finite()
+            self._cache["rank"] = fit_rank(self.prep, self.result) if ok else 0
+        return self._cache["rank"]
+
+    @property
+    def conditioning(self) -> dict[str, float]:
+        """Condition numbers at the solution (:func:`casadical.conditioning.conditioning_at`)."""
+        if "conditioning" not in self._cache:
+            from .conditioning import conditioning_at
+
+            ok = self._want_conditioning and self._finite()
+            self._cache["conditioning"] = (dict(conditioning_at(self.prep, self._eta_free(), self._scaling))
+                                           if ok else {})
+        return self._cache["conditioning"]
+
+    @property
+    def uncertainty(self) -> "UncertaintyResult | None":
+        """First-order covariance of all parameters (:func:`casadical.uncertainty.result_uncertainty`)."""
+        if "uncertainty" not in self._cache:
+            from .uncertainty import result_uncertainty
+
+            self._cache["uncertainty"] = result_uncertainty(self.prep, self.result) if self._finite() else None
+        return self._cache["uncertainty"]
+
+    def __repr__(self) -> str:
+        return f"FitAnalysis({self.result.label!r}, computed={sorted(self._cache)})"
+
+
+def _pose_subset(prep: Any, idx: np.ndarray) -> Any:
+    """A shallow copy of ``prep`` with the poses ``idx`` only (rows' σ, rotations and robust factors too)."""
+    M = prep.M
+
+    def take(a):
+        return a[idx] if a is not None and np.ndim(a) and len(a) == M else a
+
+    rows = prep.rows
+    if rows is not None:
+        rows = replace(rows, sp=take(rows.sp), sr=take(rows.sr), Rm=take(rows.Rm), robust=take(rows.robust))
+    P = np.ascontiguousarray(prep.P[idx])
+    return replace(prep, Q=np.ascontiguousarray(prep.Q[idx]), P=P, y=P.reshape(-1), Tm=take(prep.Tm), rows=rows,
+                   extra=dict(prep.extra))
+
+
+def rank_rows(prep: Any, result: "CalibrationResult") -> tuple[np.ndarray, list[str]]:
+    """The rows that decide the rank of ``result``: (∂e/∂η, names) over at most :data:`RANK_POSES` poses.
+
+    The weighted stacked rows of the fit (σ, the final robust weights,
+    orientation rows; in separate mode the orientation rows and the tool
+    rotations as well), as for the standard errors, on the fixed pose
+    subset ``prep.extra['rank_index']`` for many poses (the rank is generic).
+    """
+    from .solvers.rows import uncertainty_rows  # -> casadical.problem / observations at merge (obs)
+
+    idx = prep.extra.get("rank_index")
+    idx = None if idx is None else np.asarray(idx)[np.asarray(idx) < prep.M]
+    if idx is not None and idx.size < prep.M:
+        w = result.extra.get("robust", {}).get("weights")
+        sub = SimpleNamespace(eta=result.eta, extra={} if w is None else {"robust": {"weights": np.asarray(w)[idx]}})
+        prep, result = _pose_subset(prep, idx), sub
+    _, J, _, names = uncertainty_rows(prep, result)
+    return J, names
+
+
+def fit_rank(prep: Any, result: "CalibrationResult", rtol: float = NULL_RTOL) -> int:
+    """THE rank of a fit: :func:`~casadical.identifiability.numerical_rank` of :func:`rank_rows`.
+
+    Counts every row the fit used (orientation rows included), so a
+    full-pose fit of the tool rotations has full rank, as in ``casadical
+    identifiability`` and the fit report.
+    """
+    J, _ = rank_rows(prep, result)
+    return numerical_rank(J, rtol)
+
+
+# ------------------------------------------------------------------------------------------ residuals
+
+def position_errors(kin: "Kinematics", model: "RobotModel", eta: np.ndarray, meas: "Measurements") -> np.ndarray:
+    """Measured − predicted positions (M, 3), mm."""
+    return meas.p - kin.positions(eta, meas.q_internal(model))
+
+
+def rotation_errors(kin: "Kinematics", model: "RobotModel", eta: np.ndarray, meas: "Measurements") -> np.ndarray:
+    """Rotation residuals log(R_predᵀR_meas) (M, 3), rad."""
+    from .rotations import so3_log
+
+    T = kin.fk_batch(eta, meas.q_internal(model))
+    return so3_log(T[:, :3, :3], meas.R)
+
+
+@dataclass
+class PoseResiduals:
+    """Per-pose residuals of one parameter set on one measurement set (measured − predicted).
+
+    Attributes
+    ----------
+    method, variant, set : str
+    pose : ndarray (M,)
+        The set's pose labels.
+    position : ndarray (M, 3)
+        dx, dy, dz in mm.
+    rotation : ndarray (M, 3) or None
+        Rotation vectors log(R_predᵀR_meas) in rad, when rotations are measured and used.
+    outlier : ndarray of bool (M,)
+    """
+
+    method: str
+    variant: str
+    set: str
+    pose: np.ndarray
+    position: np.ndarray
+    rotation: np.ndarray | None
+    outlier: np.ndarray
+
+
+def _sigma_rows(meas: "Measurements", sigma_pos: float | None, sigma_rot: float | None):
+    sp = np.full((meas.M, 3), sigma_pos) if sigma_pos is not None else meas.sigma_pos
+    sr = np.full((meas.M, 3), sigma_rot) if sigma_rot is not None else meas.sigma_rot
+    return sp, (None if sr is None else np.radians(sr))
+
+
+def pose_residuals(kin: "Kinematics", model: "RobotModel", eta: np.ndarray, meas: "Measurements",
+                   use_rot: bool = False, sigma_pos: float | None = None, sigma_rot: float | None = None,
+                   flags: np.ndarray | None = None, label: tuple[str, str, str] = ("", "", "")) -> PoseResiduals:
+    """Residuals of ``eta`` on ``meas`` and their outlier flags (``flags``, e.g. the fit's own, win
+    when they have one entry per pose; else :func:`flag_outliers` with σ from the flags or the set's
+    sigma columns, or the robust scale)."""
+    d = position_errors(kin, model, eta, meas)
+    er = rotation_errors(kin, model, eta, meas) if (meas.R is not None and use_rot) else None
+    if flags is None or len(flags) != meas.M:
+        sp, sr = _sigma_rows(meas, sigma_pos, sigma_rot)
+        flags, _ = flag_outliers(d, er, sp, sr if er is not None else None)
+    return PoseResiduals(*label, np.asarray(meas.pose), d, er, np.asarray(flags, bool))
+
+
+def residuals(results: list["CalibrationResult"], model: "RobotModel", kin: "Kinematics",
+              sets: Mapping[str, "Measurements | None"], sigma_pos: float | None = None,
+              sigma_rot: float | None = None, include_start: bool = False) -> list[PoseResiduals]:
+    """:func:`pose_residuals` of every result (and the start model first, with ``include_start``) on every set.
+
+    Rotation residuals where a set has rotations and the fit used them (or the
+    model marks them as measured); on the calibration set the fit's own
+    outlier flags (``res.extra['outliers']``). Formatted by
+    :func:`casadical.report.residual_frame`.
+    """
+    runs = [("start", "", model.eta_nominal, {}, model.has_orientation)] if include_start else []
+    runs += [(res.method, res.variant, res.eta, res.extra,
+              res.extra.get("orientation", "none") != "none" or model.has_orientation) for res in results]
+    out = []
+    for method, variant, eta, extra, use_rot in runs:
+        for name, meas in sets.items():
+            if meas is None:
+                continue
+            flags = extra.get("outliers") if name == "calibration" else None
+            out.append(pose_residuals(kin, model, eta, meas, use_rot, sigma_pos, sigma_rot, flags,
+                                      (method, variant, name)))
+    return out
+
+
+# ------------------------------------------------------------------------------------------ outlier flags
+
+def mad_sigma(e: np.ndarray) -> float:
+    """Robust σ of residual components: 1.4826 · median |e − median(e)|."""
+    e = np.asarray(e, float).ravel()
+    if not e.size:
+        return float("nan")
+    d = e - np.median(e)
+    np.abs(d, out=d)  # one temporary of e's size, not three (10⁶ poses: 24 MB each)
+    return float(1.4826 * np.median(d, overwrite_input=True))
+
+
+def pose_leverage(J: np.ndarray, M: int) -> np.ndarray:
+    """Blocks H_ii (M, 3, 3) of the hat matrix of J (3M × N, rows pose by pose), from an SVD (rank-safe)."""
+    U, s, _ = np.linalg.svd(np.asarray(J, float)[: 3 * M], full_matrices=False)
+    U = U[:, s > 1e-12 * s[0]] if s.size and s[0] > 0 else U[:, :0]
+    Ui = U.reshape(M, 3, -1)
+    return np.einsum("mik,mjk->mij", Ui, Ui)
+
+
+def studentize(e: np.ndarray, H: np.ndarray | None = None, factor: float = 1.0) -> np.ndarray:
+    """r_i = (I − H_ii)^(−1/2)·e_i per pose (or factor·e_i without H); components of a pose with
+    leverage ≈ 1 along a direction (a pose that alone fixes a parameter) are set to 0 there."""
+    e = np.asarray(e, float)
+    if H is None:
+        return e * factor
+    w, V = np.linalg.eigh(np.eye(3)[None] - H)
+    c = np.einsum("mji,mj->mi", V, e)
+    c = np.where(w > 1e-8, c / np.sqrt(np.maximum(w, 1e-8)), 0.0)
+    return np.einsum("mij,mj->mi", V, c)
+
+
+def robust_scale(r: np.ndarray, floor: float) -> float:
+    """σ̂ of studentized residuals (M, 3): 1.4826·MAD, then twice the truncated RMS (module docstring)."""
+    s = max(mad_sigma(r), floor)
+    sq = np.sum(r * r, axis=1)
+    for _ in range(2):
+        keep = sq <= (OUTLIER_THRESHOLD * s) ** 2
+        if not keep.any():
+            break
+        s = max(float(np.sqrt(np.sum(sq[keep]) / (3 * keep.sum() * TRUNCATED_MEAN))), floor)
+    return s
+
+
+def flag_outliers(ep: np.ndarray, er: np.ndarray | None = None, sp: np.ndarray | None = None,
+                  sr: np.ndarray | None = None, leverage: np.ndarray | None = None,
+                  factor: float = 1.0) -> tuple[np.ndarray, dict]:
+    """Outlier flags per pose.
+
+    Parameters
+    ----------
+    ep : (M, 3) position residuals, mm
+    er : (M, 3) rotation residuals, rad, or None
+    sp, sr : (M, 3) σ (mm, rad) or None (then the robust scale of the studentized residuals)
+    leverage : (M, 3, 3), optional
+        Hat-matrix blocks of the position rows (:func:`pose_leverage`, of the
+        σ-weighted J when σ is given); None for data the fit did not use.
+    factor : float
+        Without ``leverage``: e is scaled by this (√(rows/dof) for fitted residuals, 1 for validation).
+
+    Returns
+    -------
+    flags : bool (M,)
+    info : dict with the σ̂ used (``sigma_pos_mm``, ``sigma_rot_deg``), the threshold and ``ratio`` (M,),
+        each pose's studentized ‖r_i‖/σ̂ of the position rows
+    """
+    info: dict[str, Any] = {"threshold": OUTLIER_THRESHOLD}
+    if sp is not None:
+        r = studentize(ep / sp, leverage, factor)
+        s = 1.0
+        info["sigma_pos_mm"] = float(np.mean(sp))
+    else:
+        r = studentize(ep, leverage, factor)
+        s = robust_scale(r, MAD_FLOOR[0])
+        info["sigma_pos_mm"] = float(s)
+    ratio = np.linalg.norm(r, axis=1) / s
+    info["ratio"] = ratio
+    flags = ratio > OUTLIER_THRESHOLD
+    if er is not None:
+        rr = studentize(er / sr if sr is not None else er, None, factor)
+        s = 1.0 if sr is not None else robust_scale(rr, MAD_FLOOR[1])
+        info["sigma_rot_deg"] = float(np.degrees(np.mean(sr))) if sr is not None else float(np.degrees(s))
+        flags |= np.linalg.norm(rr, axis=1) / s > OUTLIER_THRESHOLD
+    return flags, info
