@@ -31,9 +31,10 @@ marked ``# -> … at merge`` are repointed to :mod:`casadical.problem` and
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from types import SimpleNamespace
-from typing import TYPE_CHECKING, Any, Mapping
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -46,9 +47,24 @@ if TYPE_CHECKING:  # pragma: no cover
     from .result import CalibrationResult
     from .uncertainty import UncertaintyResult
 
-__all__ = ["FitAnalysis", "fit_rank", "rank_rows", "PoseResiduals", "residuals", "pose_residuals",
-           "position_errors", "rotation_errors", "flag_outliers", "pose_leverage", "studentize",
-           "robust_scale", "mad_sigma", "OUTLIER_THRESHOLD", "TRUNCATED_MEAN", "MAD_FLOOR", "RANK_POSES"]
+__all__ = [
+    "MAD_FLOOR",
+    "OUTLIER_THRESHOLD",
+    "TRUNCATED_MEAN",
+    "FitAnalysis",
+    "PoseResiduals",
+    "fit_rank",
+    "flag_outliers",
+    "mad_sigma",
+    "pose_leverage",
+    "pose_residuals",
+    "position_errors",
+    "rank_rows",
+    "residuals",
+    "robust_scale",
+    "rotation_errors",
+    "studentize",
+]
 
 #: per-pose threshold of ‖e‖/σ̂: √χ²₃(0.999)
 OUTLIER_THRESHOLD = 4.0331422236561565  # √χ²₃(0.999) = sqrt(scipy.stats.chi2.ppf(0.999, 3)); importing
@@ -58,8 +74,6 @@ MAD_FLOOR = (1e-6, 1e-9)
 #: E[χ²₃ | χ²₃ < q]/3 for q = χ²₃(0.999): the consistency factor of the truncated RMS scale
 #: (= F_χ²₅(q)/F_χ²₃(q); tests/test_trust.py checks it with scipy.stats)
 TRUNCATED_MEAN = 0.9948712017082229
-#: at most this many poses (``prep.extra['rank_index']``, a fixed random subset) decide the rank
-RANK_POSES = 2000
 
 
 # ------------------------------------------------------------------------------------------ the fit's analysis
@@ -82,7 +96,7 @@ class FitAnalysis:
         False: no condition numbers (an unsolved, underdetermined result).
     """
 
-    def __init__(self, prep: Any, result: "CalibrationResult", eta_free: np.ndarray | None = None,
+    def __init__(self, prep: Any, result: CalibrationResult, eta_free: np.ndarray | None = None,
                  scaling: np.ndarray | None = None, conditioning: bool = True):
         self.prep, self.result = prep, result
         self._eta = None if eta_free is None else np.array(eta_free, dtype=float)
@@ -120,7 +134,7 @@ class FitAnalysis:
         return self._cache["conditioning"]
 
     @property
-    def uncertainty(self) -> "UncertaintyResult | None":
+    def uncertainty(self) -> UncertaintyResult | None:
         """First-order covariance of all parameters (:func:`casadical.uncertainty.result_uncertainty`)."""
         if "uncertainty" not in self._cache:
             from .uncertainty import result_uncertainty
@@ -147,15 +161,16 @@ def _pose_subset(prep: Any, idx: np.ndarray) -> Any:
                    extra=dict(prep.extra))
 
 
-def rank_rows(prep: Any, result: "CalibrationResult") -> tuple[np.ndarray, list[str]]:
-    """The rows that decide the rank of ``result``: (∂e/∂η, names) over at most :data:`RANK_POSES` poses.
+def rank_rows(prep: Any, result: CalibrationResult) -> tuple[np.ndarray, list[str]]:
+    """The rows that decide the rank of ``result``: (∂e/∂η, names) over at most ``RANK_POSES`` poses.
 
     The weighted stacked rows of the fit (σ, the final robust weights,
     orientation rows; in separate mode the orientation rows and the tool
     rotations as well), as for the standard errors, on the fixed pose
     subset ``prep.extra['rank_index']`` for many poses (the rank is generic).
     """
-    from .solvers.rows import uncertainty_rows  # -> casadical.problem / observations at merge (obs)
+    # -> casadical.problem / observations at merge (obs)
+    from .solvers.rows import uncertainty_rows
 
     idx = prep.extra.get("rank_index")
     idx = None if idx is None else np.asarray(idx)[np.asarray(idx) < prep.M]
@@ -167,7 +182,7 @@ def rank_rows(prep: Any, result: "CalibrationResult") -> tuple[np.ndarray, list[
     return J, names
 
 
-def fit_rank(prep: Any, result: "CalibrationResult", rtol: float = NULL_RTOL) -> int:
+def fit_rank(prep: Any, result: CalibrationResult, rtol: float = NULL_RTOL) -> int:
     """THE rank of a fit: :func:`~casadical.identifiability.numerical_rank` of :func:`rank_rows`.
 
     Counts every row the fit used (orientation rows included), so a
@@ -180,12 +195,12 @@ def fit_rank(prep: Any, result: "CalibrationResult", rtol: float = NULL_RTOL) ->
 
 # ------------------------------------------------------------------------------------------ residuals
 
-def position_errors(kin: "Kinematics", model: "RobotModel", eta: np.ndarray, meas: "Measurements") -> np.ndarray:
+def position_errors(kin: Kinematics, model: RobotModel, eta: np.ndarray, meas: Measurements) -> np.ndarray:
     """Measured − predicted positions (M, 3), mm."""
     return meas.p - kin.positions(eta, meas.q_internal(model))
 
 
-def rotation_errors(kin: "Kinematics", model: "RobotModel", eta: np.ndarray, meas: "Measurements") -> np.ndarray:
+def rotation_errors(kin: Kinematics, model: RobotModel, eta: np.ndarray, meas: Measurements) -> np.ndarray:
     """Rotation residuals log(R_predᵀR_meas) (M, 3), rad."""
     from .rotations import so3_log
 
@@ -218,13 +233,13 @@ class PoseResiduals:
     outlier: np.ndarray
 
 
-def _sigma_rows(meas: "Measurements", sigma_pos: float | None, sigma_rot: float | None):
+def _sigma_rows(meas: Measurements, sigma_pos: float | None, sigma_rot: float | None):
     sp = np.full((meas.M, 3), sigma_pos) if sigma_pos is not None else meas.sigma_pos
     sr = np.full((meas.M, 3), sigma_rot) if sigma_rot is not None else meas.sigma_rot
     return sp, (None if sr is None else np.radians(sr))
 
 
-def pose_residuals(kin: "Kinematics", model: "RobotModel", eta: np.ndarray, meas: "Measurements",
+def pose_residuals(kin: Kinematics, model: RobotModel, eta: np.ndarray, meas: Measurements,
                    use_rot: bool = False, sigma_pos: float | None = None, sigma_rot: float | None = None,
                    flags: np.ndarray | None = None, label: tuple[str, str, str] = ("", "", "")) -> PoseResiduals:
     """Residuals of ``eta`` on ``meas`` and their outlier flags (``flags``, e.g. the fit's own, win
@@ -238,8 +253,8 @@ def pose_residuals(kin: "Kinematics", model: "RobotModel", eta: np.ndarray, meas
     return PoseResiduals(*label, np.asarray(meas.pose), d, er, np.asarray(flags, bool))
 
 
-def residuals(results: list["CalibrationResult"], model: "RobotModel", kin: "Kinematics",
-              sets: Mapping[str, "Measurements | None"], sigma_pos: float | None = None,
+def residuals(results: list[CalibrationResult], model: RobotModel, kin: Kinematics,
+              sets: Mapping[str, Measurements | None], sigma_pos: float | None = None,
               sigma_rot: float | None = None, include_start: bool = False) -> list[PoseResiduals]:
     """:func:`pose_residuals` of every result (and the start model first, with ``include_start``) on every set.
 

@@ -93,7 +93,8 @@ def unit_hints(model: RobotModel, meas: Measurements, kin=None) -> list[str]:
     """
     if meas.p is None or meas.M == 0:
         return []
-    from .solvers.common import _kinematics  # -> casadical.problem at merge
+    # -> casadical.problem at merge
+    from .solvers.common import _kinematics
 
     kin = kin or _kinematics(model)
     if meas.M > 2000:  # a fixed subsample decides as well, at a fraction of the cost for 10⁶ poses

@@ -408,14 +408,18 @@ def conditioning_at(prep: Any, eta_free: np.ndarray, scaling: np.ndarray | None 
     orientation rows; from the Gram matrices above ``DENSE_POSES`` poses
     (no 3M × N matrix).
     """
-    from .solvers.common import DENSE_POSES  # -> casadical.problem at merge
-    from .solvers.rows import conditioning_rows, rows_active  # -> casadical.problem / observations at merge
+    # -> casadical.problem at merge
+    from .solvers.common import DENSE_POSES
+
+    # -> casadical.problem / observations at merge
+    from .solvers.rows import conditioning_rows, rows_active
 
     if rows_active(prep):
         return conditioning_rows(prep, eta_free, scaling)
     fm = prep.free_model
     if prep.M > DENSE_POSES and fm.n_rot and fm.n_trans:  # from Gram matrices: no 3M × N matrix
-        from .solvers.streaming import gram_conditioning  # -> casadical.evaluators.gram at merge
+        # -> casadical.evaluators.gram at merge
+        from .solvers.streaming import gram_conditioning
         return gram_conditioning(prep, eta_free, scaling)
     mats = calibration_matrices(prep.kin, fm, eta_free, prep.Q, prep.y)
     mats["J_scaled"] = mats["J"] * scaling if scaling is not None else mats["J_thesis"]

@@ -28,7 +28,7 @@ from .model import RobotModel
 
 __all__ = ["UncertaintyResult", "parameter_uncertainty", "uncertainty_from_gram", "uncertainty_at",
            "result_uncertainty", "std_error_file_units", "write_correlations_csv", "correlations_table",
-           "CORRELATION_FLAG", "DENSE_POSES"]
+           "CORRELATION_FLAG", "DENSE_POSES"]  # noqa: F822 - DENSE_POSES: module __getattr__
 
 #: |ρ| above which a pair of parameters is flagged as strongly correlated
 CORRELATION_FLAG = 0.9
@@ -36,14 +36,16 @@ CORRELATION_FLAG = 0.9
 
 def _dense_poses() -> int:
     """Above this many poses the uncertainty comes from the Gram matrix, not the SVD of J (defined once)."""
-    from .solvers.common import DENSE_POSES  # -> casadical.problem at merge
+    # -> casadical.problem at merge
+    from .solvers.common import DENSE_POSES
 
     return DENSE_POSES
 
 
 def __getattr__(name: str):
     if name == "DENSE_POSES":  # the alias of the one definition, without importing it at start-up
-        from .solvers.common import DENSE_POSES  # -> casadical.problem at merge
+        # -> casadical.problem at merge
+        from .solvers.common import DENSE_POSES
 
         return DENSE_POSES
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
@@ -271,7 +273,8 @@ def uncertainty_at(prep, eta_free: np.ndarray, threshold: float = CORRELATION_FL
     if prep.M <= _dense_poses() or not (prep.free_model.n_rot and prep.free_model.n_trans):
         e, J = prep.jacobian(eta_free)
         return parameter_uncertainty(J, e, names, threshold=threshold)
-    from .solvers.streaming import gram_at  # -> casadical.evaluators.gram at merge
+    # -> casadical.evaluators.gram at merge
+    from .solvers.streaming import gram_at
     g = gram_at(prep, eta_free)
     return uncertainty_from_gram(g["G"], g["sse"], 3 * prep.M, names, threshold=threshold)
 
@@ -286,7 +289,8 @@ def result_uncertainty(prep, res) -> UncertaintyResult:
     matrix, never a 3M-row J. Fixed parameters get NaN rows/columns;
     internal units (rad, mm).
     """
-    from .solvers.rows import rows_active, uncertainty_rows  # -> casadical.problem / observations at merge
+    # -> casadical.problem / observations at merge
+    from .solvers.rows import rows_active, uncertainty_rows
 
     plain = not (rows_active(prep) or res.extra.get("robust", {}).get("weights") is not None
                  or prep.extra.get("orientation_params"))
@@ -295,7 +299,8 @@ def result_uncertainty(prep, res) -> UncertaintyResult:
     if plain and many:
         u, free = uncertainty_at(prep, res.eta[prep.free]), prep.free
     elif many:  # one weight per pose (σ, robust): from the weighted Gram matrix
-        from .solvers.streaming_weighted import weighted_uncertainty  # -> casadical.evaluators.gram at merge
+        # -> casadical.evaluators.gram at merge
+        from .solvers.streaming_weighted import weighted_uncertainty
         u, free = weighted_uncertainty(prep, res), prep.free
     if u is None:
         e, J, free, names = uncertainty_rows(prep, res)

@@ -73,6 +73,7 @@ def test_position_only_rank_unchanged(full_pose):
 def test_real_arms_full_pose_rank(robot):
     """The issue's cases: summary.csv said 27 of 30 (UR5) and 31 of 34 (Panda) on full-pose data."""
     from conftest import erd_urdf
+
     from casadical.urdf import import_urdf
 
     rel, base, tip = {"ur5": ("ur_description/urdf/ur5_robot.urdf", "base_link", "tool0"),

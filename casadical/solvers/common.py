@@ -705,8 +705,9 @@ def rank_at(prep: Prepared, eta_free: np.ndarray) -> int:
     The weighted stacked rows (σ, orientation rows) of the free parameters on
     the rank subset of poses: the definition of ``casadical identifiability``.
     """
-    from ..analysis import fit_rank
     from types import SimpleNamespace
+
+    from ..analysis import fit_rank
 
     return fit_rank(prep, SimpleNamespace(eta=prep.full_eta(np.asarray(eta_free, float)), extra={}))
 

@@ -26,8 +26,15 @@ from dataclasses import replace
 
 import numpy as np
 
-from ..analysis import (MAD_FLOOR, OUTLIER_THRESHOLD, TRUNCATED_MEAN, flag_outliers, pose_leverage,  # noqa: F401
-                        robust_scale, studentize)
+from ..analysis import (  # noqa: F401
+    MAD_FLOOR,
+    OUTLIER_THRESHOLD,
+    TRUNCATED_MEAN,
+    flag_outliers,
+    pose_leverage,
+    robust_scale,
+    studentize,
+)
 from ..result import Status
 from .rows import Rows, mad_sigma, weighted_residual, with_rows
 
