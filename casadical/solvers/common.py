@@ -1,5 +1,6 @@
 """What every solver shares: the prepared problem, tolerances, rank checks,
-divergence tests, conditioning at the solution and result assembly."""
+divergence tests and result assembly (the analysis of a result — rank,
+conditioning, uncertainty — lives in :mod:`casadical.analysis`; aliases here)."""
 
 from __future__ import annotations
 
@@ -661,7 +662,12 @@ def finish(prep: Prepared, method: str, eta_free: np.ndarray, status: str, messa
            options: dict | None = None, extra: dict | None = None,
            scaling: np.ndarray | None = None, conditioning: bool = True,
            cost: float | None = None) -> CalibrationResult:
-    """Assemble a :class:`CalibrationResult` (with conditioning at the solution)."""
+    """Assemble a :class:`CalibrationResult` and attach its :class:`~casadical.analysis.FitAnalysis`.
+
+    The result holds values; rank, condition numbers (at ``eta_free``, with
+    ``scaling``; none if ``conditioning`` is False) and standard errors are
+    computed by the analysis on first access.
+    """
     lay = layout(prep)
     eta_full = prep.full_eta(eta_free)
     if cost is None:
