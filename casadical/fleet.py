@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import inspect
 import json
 import re
 import time
@@ -36,6 +35,7 @@ import numpy as np
 import pandas as pd
 
 from .data import Measurements, load_measurements, write_measurements
+from .methods import FIT_OPTIONS
 from .model import RobotModel, load_model, write_model
 
 __all__ = ["FleetError", "RobotEntry", "read_manifest", "run_fleet", "calibrate_robot", "parse_options", "redact",
@@ -46,8 +46,6 @@ SUMMARY_COLUMNS = ("robot_id", "method", "success", "status", "iterations", "cal
                    "val_max_mm", "warnings", "message", "time_s", "run")
 RECORD = "fleet.json"
 _SAFE_ID = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
-#: calibrate's fit options (``--orientation``, ``--sigma-pos``, ...), accepted for every method
-FIT_OPTIONS = ("orientation", "sigma_pos", "sigma_rot", "loss", "f_scale", "reject_outliers")
 _REQUIRED = ("robot_id", "model", "calibration")
 _OPTIONAL = ("validation", "method", "options")
 
@@ -72,13 +70,17 @@ class RobotEntry:
     def inputs(self) -> list[Path]:
         return [self.model, self.calibration] + ([self.validation] if self.validation else [])
 
-    def digest(self) -> str:
-        """Hash of the input files' bytes, the method, the options and casadical's version."""
+    def digest(self, figures: bool = False) -> str:
+        """Hash of the input files' bytes, the method, the options, the figures switch and casadical's version.
+
+        ``figures`` is part of it: a robot done without report.md and figures/ is redone when they are asked for.
+        """
         from . import __version__
 
         h = hashlib.sha256()
         h.update(json.dumps({"casadical": __version__, "robot_id": self.robot_id, "method": self.method,
-                             "options": self.options}, sort_keys=True, default=str).encode())
+                             "options": self.options, "figures": bool(figures)}, sort_keys=True,
+                            default=str).encode())
         from .outputs import MAX_TEXT_BYTES, input_sha256
 
         # each input is checked to be a regular file of sane size before a byte is read (a FIFO, /dev/zero)
@@ -100,7 +102,7 @@ class RobotTask:
     method: str
     options: dict[str, Any]
     model_text: str = ""   # the model file, for the calibrated model.txt (comments kept)
-    figures: bool = True   # draw report.md's figures (on the worker)
+    figures: bool = False  # draw report.md's figures (on the worker)
 
 
 @dataclass
@@ -134,11 +136,11 @@ def _value(text: str) -> Any:
 
 
 def _accepted_options(method: str) -> set[str]:
-    from .solvers import _SOLVE, Options
+    """The method's options (the registry, :mod:`casadical.methods`), the Options fields and the fit options."""
+    from .methods import get
+    from .solvers import Options
 
-    params = inspect.signature(_SOLVE[method]).parameters
-    own = {n for n, p in params.items() if p.kind == p.KEYWORD_ONLY or (p.default is not p.empty)}
-    return own | {f.name for f in dataclasses.fields(Options)} | set(FIT_OPTIONS)
+    return set(get(method).options) | {f.name for f in dataclasses.fields(Options)} | set(FIT_OPTIONS)
 
 
 def parse_options(text: str, method: str, where: str = "options") -> dict[str, Any]:
@@ -203,9 +205,9 @@ def read_manifest(path: str | Path, default_method: str = "two-step") -> list[Ro
         A missing column, an unsafe or repeated ``robot_id``, an unknown method
         or option, or an empty required cell; the message gives line and column.
     """
-    from .solvers import METHODS
-
     import io
+
+    from .methods import METHODS
 
     from .model import read_text_file
     from .outputs import MAX_TEXT_BYTES
@@ -288,14 +290,11 @@ def _row(robot_id: str, method: str, **kw) -> dict[str, Any]:
 
 def calibrate_robot(task: RobotTask) -> RobotOutcome:
     """Calibrate one robot (runs on a worker); never raises: a failure is a row saying why."""
-    from .cli.calibrate import calibration_tables
+    from .pipeline import calibration_tables, split_options
     from .solvers import Options
 
     t0 = time.perf_counter()
-    fields = {f.name for f in dataclasses.fields(Options)}
-    common = {k: v for k, v in task.options.items() if k in fields}
-    fit = {k: v for k, v in task.options.items() if k in FIT_OPTIONS}
-    specific = {k: v for k, v in task.options.items() if k not in fields and k not in FIT_OPTIONS}
+    common, fit, specific = split_options(task.options)
     try:
         results, tables, uncs = calibration_tables(task.model, task.cal, task.val, [task.method],
                                                    {task.method: specific}, Options(**common), fit=fit)
@@ -345,7 +344,7 @@ def _robot_report(task: RobotTask, results, tables, row) -> tuple[dict[str, byte
     return figs, md.replace("# casadical calibration report", f"# casadical calibration report: {task.robot_id}", 1)
 
 
-def _load(entry: RobotEntry, figures: bool = True) -> RobotTask:
+def _load(entry: RobotEntry, figures: bool = False) -> RobotTask:
     model = load_model(entry.model)
     cal = load_measurements(entry.calibration, model)
     val = load_measurements(entry.validation, model) if entry.validation else None
@@ -357,7 +356,7 @@ def _load(entry: RobotEntry, figures: bool = True) -> RobotTask:
 
 
 def _report_writer(report: tuple[dict[str, bytes], str] | None):
-    """``report`` of :func:`casadical.cli.calibrate.write_outputs` for figures drawn on the worker."""
+    """``report`` of :func:`casadical.pipeline.write_outputs` for figures drawn on the worker."""
     if report is None:
         return None
     figs, md = report
@@ -395,10 +394,8 @@ def _write_robot(out: Path, entry: RobotEntry, digest: str, outcome: RobotOutcom
     The record goes last, so a robot interrupted in between is redone on resume.
     """
     from . import __version__
-    from .cli.calibrate import write_outputs
-    from .outputs import OutputSet
-
-    from .outputs import _check_inside
+    from .outputs import OutputSet, _check_inside
+    from .pipeline import write_outputs
 
     folder = out / entry.robot_id
     _check_inside(out, f"{entry.robot_id}/{RECORD}", leaf=False)   # OUT/<robot_id> → elsewhere is refused
@@ -432,7 +429,7 @@ def _table(rows: dict[str, dict], order: list[str]) -> pd.DataFrame:
 # ------------------------------------------------------------------------------------------------- batch
 
 def _prepare_batch(entries: list[RobotEntry], out: Path, force: bool, rows: dict, write,
-                   figures: bool = True) -> list[tuple]:
+                   figures: bool = False) -> list[tuple]:
     """Skip up-to-date robots, load the others here (once); returns [(entry, digest, task)] to run."""
     from .data import DataError
     from .model import ModelError
@@ -440,7 +437,7 @@ def _prepare_batch(entries: list[RobotEntry], out: Path, force: bool, rows: dict
     todo = []
     for e in entries:
         try:
-            digest = e.digest()
+            digest = e.digest(figures)
         except (OSError, ValueError) as exc:   # a missing or non-regular input: a row, no record (a rerun retries)
             rows[e.robot_id] = _row(e.robot_id, e.method, message=f"cannot read an input: {redact(str(exc))}")
             continue
@@ -461,7 +458,7 @@ def _prepare_batch(entries: list[RobotEntry], out: Path, force: bool, rows: dict
 
 def run_fleet(manifest: str | Path, out: str | Path, jobs: int = -1, scheduler: Any = None, force: bool = False,
               default_method: str = "two-step", progress: bool = True, flush_s: float = 1.0,
-              figures: bool = True) -> pd.DataFrame:
+              figures: bool = False) -> pd.DataFrame:
     """Calibrate every robot of ``manifest`` into ``out``; returns the fleet summary table.
 
     Parameters
@@ -482,7 +479,9 @@ def run_fleet(manifest: str | Path, out: str | Path, jobs: int = -1, scheduler: 
         ``fleet_summary.csv`` is rewritten at most this often while robots finish (and at the end).
     figures : bool
         Write each converged robot's ``report.md`` and ``figures/`` as ``calibrate`` does (drawn on the
-        workers); False writes the tables only.
+        workers). Off by default, unlike ``calibrate``: for a 30-pose robot the figures cost more than the
+        fit and the tables together, so a fleet draws them only when asked (``--figures``). Part of each
+        robot's ``fleet.json`` hash.
 
     Returns
     -------

@@ -15,8 +15,9 @@ controller costs about 16 µs.
 from __future__ import annotations
 
 import contextlib
+import os
 
-__all__ = ["single_thread"]
+__all__ = ["single_thread", "limit_threads"]
 
 _CONTROLLER: list = []
 
@@ -37,3 +38,24 @@ def single_thread(enable: bool = True):
     if c is None:
         return contextlib.nullcontext()
     return c.limit(limits=1)
+
+
+_LIMITED: list = []
+
+
+def limit_threads(n: int = 1) -> bool:
+    """Limit BLAS/OpenMP thread pools of this process to ``n`` for good (a study's worker); True if applied.
+
+    Also sets ``OPENBLAS_NUM_THREADS``, ``OMP_NUM_THREADS`` and ``MKL_NUM_THREADS`` (unless set) for the
+    processes started later. The many small factorisations of a study run 10–50× slower with oversubscribed
+    BLAS threads when several runs share the cores.
+    """
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, str(n))
+    if _LIMITED and _LIMITED[-1][0] == n:
+        return True
+    c = _controller()
+    if c is None:
+        return False
+    _LIMITED.append((n, c.limit(limits=n)))   # kept: the limit holds until the process ends
+    return True

@@ -25,7 +25,7 @@ def manifest(tmp_path_factory):
 @pytest.fixture(scope="module")
 def local(manifest, tmp_path_factory):
     out = tmp_path_factory.mktemp("local") / "out"
-    return out, F.run_fleet(manifest, out, jobs=1, progress=False)
+    return out, F.run_fleet(manifest, out, jobs=1, progress=False, figures=True)
 
 
 def _stable(df):
@@ -70,27 +70,40 @@ def test_robot_folders_are_laid_out_like_calibrate(local, manifest):
 
 def test_resume_skips_up_to_date_robots_and_redoes_changed_ones(local, manifest, tmp_path):
     out, df = local
-    again = F.run_fleet(manifest, out, jobs=1, progress=False)
+    again = F.run_fleet(manifest, out, jobs=1, progress=False, figures=True)
     assert (again.run == "resumed").all()
     pd.testing.assert_frame_equal(_stable(again), _stable(df), check_dtype=False)
     cal = manifest.parent / "robot0003" / "cal.csv"
     keep = cal.read_text()
     try:
         cal.write_text(keep + "\n")   # same data, other bytes: the hash changes
-        third = F.run_fleet(manifest, out, jobs=1, progress=False)
+        third = F.run_fleet(manifest, out, jobs=1, progress=False, figures=True)
         assert list(third.robot_id[third.run == "new"]) == ["robot0003"]
     finally:
         cal.write_text(keep)
-    forced = F.run_fleet(manifest, out, jobs=1, progress=False, force=True)
+    forced = F.run_fleet(manifest, out, jobs=1, progress=False, force=True, figures=True)
     assert (forced.run == "new").all()
 
 
-def test_cli_exit_code_zero_with_a_failed_robot(manifest, tmp_path, capsys):
+def test_figures_switch_is_part_of_the_hash(manifest, tmp_path):
+    """A fleet done without figures is redone (not resumed) when the figures are asked for, and back."""
+    sub = manifest.parent / "two.csv"
+    sub.write_text("\n".join(manifest.read_text().splitlines()[:3]) + "\n")
+    plain = F.run_fleet(sub, tmp_path / "o", jobs=1, progress=False)   # the fleet default: no figures
+    assert (plain.run == "new").all() and not (tmp_path / "o" / "robot0000" / "report.md").exists()
+    assert (F.run_fleet(sub, tmp_path / "o", jobs=1, progress=False).run == "resumed").all()
+    drawn = F.run_fleet(sub, tmp_path / "o", jobs=1, progress=False, figures=True)
+    assert (drawn.run == "new").all() and (tmp_path / "o" / "robot0000" / "report.md").is_file()
+    assert (F.run_fleet(sub, tmp_path / "o", jobs=1, progress=False).run == "new").all()
+
+
+@pytest.mark.parametrize("flag", [[], ["--no-figures"]])
+def test_cli_exit_code_zero_with_a_failed_robot(manifest, tmp_path, capsys, flag):
     assert main(["calibrate-many", str(manifest), "--out", str(tmp_path / "o"), "--jobs", "2",
-                 "--no-progress", "--no-figures"]) == 0
+                 "--no-progress", *flag]) == 0
     cap = capsys.readouterr()
     assert "19 calibrated, 1 failed" in cap.out and "robot0007" in cap.err
-    # --no-figures: the tables only
+    # --no-figures (calibrate-many's default): the tables only
     assert (tmp_path / "o" / "robot0000" / "summary.csv").is_file()
     assert not (tmp_path / "o" / "robot0000" / "report.md").exists()
     assert not (tmp_path / "o" / "robot0000" / "figures").exists()

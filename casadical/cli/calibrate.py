@@ -15,18 +15,15 @@ from pathlib import Path
 
 import numpy as np
 
-from ..data import load_measurements
-from ..model import load_model
-from ..report import (SIGN_CONVENTION, correlations_table, fit_report, format_summary, json_summary,
-                      parameters_table, residual_table, summary_stats, summary_table)
-from ..solvers import METHODS, Options, parse_method_spec, prepare, refit_without_outliers, solve_prepared
-from ..solvers.common import _kinematics
-from ..threads import single_thread
-from ..solvers.spec import METHOD_OPTIONS, MethodSpec
+from .. import methods as registry
 from ..outputs import preflight
-from ..assess import quality_warnings, unit_hints
+from ..report import SIGN_CONVENTION, fit_report, format_summary, json_summary, summary_stats
 from ..result import Status
-from ..solvers.common import finish
+from ..solvers import Options, parse_method_spec
+from ..solvers.spec import MethodSpec
+# the computation lives in casadical.pipeline (shared with calibrate-many); the old names stay importable here
+from ..pipeline import (RESIDUALS_ALL_MAX, _attach_warnings, _solve_one, calibrated_models,  # noqa: F401
+                        calibration_tables, joint_values, residual_summary, run_calibration, write_outputs)
 from . import positive_float, positive_int
 from .options import OUT_HELP, default_out
 
@@ -39,7 +36,7 @@ def method_specs(texts: list[str]) -> list[MethodSpec]:
     """Parse ``--method`` values; ``all`` expands to every method."""
     out: list[MethodSpec] = []
     for t in texts:
-        out += [parse_method_spec(m) for m in METHODS] if t == "all" else [parse_method_spec(t)]
+        out += [parse_method_spec(m) for m in registry.method_names()] if t == "all" else [parse_method_spec(t)]
     labels = [s.label for s in out]
     dup = sorted({x for x in labels if labels.count(x) > 1})
     if dup:
@@ -49,137 +46,9 @@ def method_specs(texts: list[str]) -> list[MethodSpec]:
 
 def _method_options(spec: MethodSpec, flags: dict) -> dict:
     """Flag values the method accepts, overridden by the spec's own ``key=value``."""
-    kw = {k: v for k, v in flags.items() if v is not None and k in METHOD_OPTIONS[spec.method]}
+    kw = {k: v for k, v in flags.items() if v is not None and k in registry.get(spec.method).options}
     kw.update(spec.solver_options)
     return kw
-
-
-def _solve_one(model, cal, prep, spec: MethodSpec, opts: Options, kw: dict, solve_kw: dict, fit: dict,
-               reject: bool, subsets: dict):
-    """One method on the prepared problem (and its refit without outliers if asked)."""
-    o = Options(**{**vars(opts), **spec.common_options}) if spec.common_options else opts
-    res = solve_prepared(prep, spec.method, o, **solve_kw, **kw)
-    if reject:
-        def _prep(meas):
-            key = tuple(meas.pose)
-            if key not in subsets:
-                subsets[key] = prepare(model, meas, o, **fit)
-            return subsets[key]
-        res = refit_without_outliers(model, cal, res, _prep,
-                                     lambda p: solve_prepared(p, spec.method, o, **solve_kw, **kw))
-    res.variant = spec.variant
-    return res
-
-
-def run_calibration(model_path: str, data_path: str, methods: list, validate: str | None = None,
-                    method_options: dict | None = None, opts: Options | None = None, progress=None,
-                    fit: dict | None = None, fixed: list[str] | None = None):
-    """Load the files and calibrate with each method; returns (model, results, tables dict, uncertainties).
-
-    See :func:`calibration_tables` for the arguments.
-    """
-    from ..problems import resolve_model
-
-    model = load_model(resolve_model(model_path))
-    o = (fit or {}).get("orientation")
-    check = None if o is None else o != "none"  # rotations are checked when the fit uses them
-    cal = load_measurements(data_path, model, check_rotations=check)
-    val = load_measurements(validate, model, check_rotations=check) if validate else None
-    results, tables, uncs = calibration_tables(model, cal, val, methods, method_options, opts, progress, fit, fixed)
-    return model, results, tables, uncs
-
-
-def calibration_tables(model, cal, val, methods: list, method_options: dict | None = None,
-                       opts: Options | None = None, progress=None, fit: dict | None = None,
-                       fixed: list[str] | None = None):
-    """Calibrate loaded ``model`` on ``cal`` with each method; returns (results, tables dict, uncertainties).
-
-    The computation of ``calibrate`` without file reading (``calibrate-many``
-    runs it on a worker with data sent by value). ``methods`` are names or
-    specs (``standard:scaling=thesis``); ``method_options`` maps a base
-    method name to options applied under the spec's own. ``fit``:
-    ``orientation``, ``sigma_pos`` (mm), ``sigma_rot`` (deg), ``loss``,
-    ``f_scale``, ``reject_outliers`` (see :func:`casadical.solvers.calibrate`).
-    ``tables['_notes']`` holds the notes on the data and model (printed once);
-    the uncertainties map each converged method's label to its
-    :class:`~casadical.uncertainty.UncertaintyResult` (all picklable).
-    """
-    # one BLAS thread for the rank, conditioning and uncertainty decompositions too: 1.4 ms for a 6000 × 27
-    # SVD on one thread, 0.2 s on two when another process holds a core (casadical.threads)
-    with single_thread():
-        return _tables(model, cal, val, methods, method_options, opts, progress, fit, fixed)
-
-
-def _tables(model, cal, val, methods, method_options, opts, progress, fit, fixed):
-    fit = dict(fit or {})
-    reject = bool(fit.pop("reject_outliers", False))
-    solve_kw = {k: fit.pop(k) for k in ("loss", "f_scale") if k in fit}
-    opts = opts or Options()
-    prep = prepare(model, cal, opts, fixed=fixed, **fit)
-    fit["fixed"] = fixed
-    kin = _kinematics(model)
-    results, subsets = [], {}
-    for spec in map(parse_method_spec, methods):
-        if progress:
-            progress(f"calibrating with {spec.label} ...")
-        kw = {**(method_options or {}).get(spec.method, {}), **spec.solver_options}
-        try:
-            res = _solve_one(model, cal, prep, spec, opts, kw, solve_kw, fit, reject, subsets)
-        except (ValueError, ArithmeticError, np.linalg.LinAlgError, RuntimeError) as exc:
-            # one method's failure never stops the others (--method all): it is a failed result
-            res = finish(prep, spec.method, prep.eta0.copy(), f"{Status.FAILED}: {type(exc).__name__}",
-                         f"{spec.label} raised {type(exc).__name__}: {exc}", 0, [], 0.0, conditioning=False)
-            res.variant = getattr(spec, "variant", "") or ""
-        results.append(res)
-        if progress:
-            progress(f"{res.label}: {res.iterations} iterations, {res.status} ({res.time_s:.2f} s solve)")
-    sets = {"calibration": cal, "validation": val}
-    sig = {"sigma_pos": fit.get("sigma_pos"), "sigma_rot": fit.get("sigma_rot")}
-    residuals = residual_table(results, model, kin, sets, **sig)
-    _attach_warnings(model, cal, kin, results, residuals)
-    tables = {
-        "parameters": parameters_table(model, results),
-        "residuals": residuals,
-        "summary": summary_table(results, residuals),
-        "correlations": correlations_table(results),
-        "_start": residual_table([], model, kin, sets, include_start=True, **sig),
-        "_notes": list(prep.messages),
-        "_joints": joint_values(model, sets),
-    }
-    uncs = {r.label: r.uncertainty for r in results if r.success and r.uncertainty is not None}
-    return results, tables, uncs
-
-
-def joint_values(model, sets: dict) -> dict:
-    """``tables['_joints']``: each set's joint values (file units, the residuals' pose order) and axis labels.
-
-    Labels are ``q1 (deg)``, or with the model's joint names (:func:`casadical.data.joint_names`)
-    ``q1 shoulder_pan_joint (deg)``; for the residual-versus-joint figures.
-    """
-    from ..data import joint_names
-
-    names = joint_names(model) or [""] * model.n_joints
-    labels = [f"q{k} {n} ({e.unit})".replace("  ", " ") for k, (n, e) in enumerate(zip(names, model.joints), 1)]
-    return {"labels": labels, "sets": {k: m.q for k, m in sets.items() if m is not None}}
-
-
-def _attach_warnings(model, cal, kin, results, residuals) -> None:
-    """Unit hints on the data and quality warnings on each converged result (casadical.assess)."""
-    hints = unit_hints(model, cal, kin)
-    for res in results:
-        r = residuals[residuals["method"] == res.method]
-        if "variant" in r.columns:
-            r = r[r["variant"] == res.variant]
-        errs = {k: r[r["set"] == k]["error_mm"].to_numpy() for k in ("calibration", "validation")}
-        se = None
-        if res.success:
-            with contextlib.suppress(Exception):  # standard errors in file units, NaN where not identified
-                d = res.std_errors
-                se = np.array([d.get(n, np.nan) for n in model.names], float)
-        new = hints + (quality_warnings(res, model, se, errs["calibration"], errs["validation"])
-                       if res.success else [])
-        res.warnings.extend(w for w in new if w not in res.warnings)
-        res.extra["quality_warnings"] = new
 
 
 def _print_warnings(results) -> None:
@@ -189,101 +58,6 @@ def _print_warnings(results) -> None:
         who = [r.label for r, ws in zip(results, qw) if w in ws]
         prefix = "" if len(who) == len(results) else ", ".join(who) + ": "
         print(f"warning: {prefix}{w}", file=sys.stderr)
-
-
-def calibrated_models(model, results, model_path: str, data_path: str) -> dict[str, str]:
-    """``model.txt`` (one method) or ``model_<method>.txt`` (several) for each converged method.
-
-    B.1 format with the calibrated values as start values (17 significant
-    digits), the ``i`` flags and the source file's comments kept, so
-    ``fk``, ``identifiability``, ``design``, ``export-c`` and ``export-urdf``
-    take it directly. A variant's ``:``, ``=`` and ``,`` become ``_`` in the name.
-    """
-    import re
-
-    from ..modelbuild import calibrated_model_text
-
-    from ..problems import resolve_model
-
-    text = Path(resolve_model(model_path)).read_text()
-    out = {}
-    for r in results:
-        if not r.success:
-            continue
-        name = "model.txt" if len(results) == 1 else f"model_{re.sub(r'[^A-Za-z0-9.-]+', '_', r.label)}.txt"
-        out[name] = calibrated_model_text(model, r.eta, text,
-                                          f"calibrated by casadical calibrate --method {r.label} on "
-                                          f"{Path(data_path).name}")
-    return out
-
-
-#: above this many calibration poses ``--residuals`` defaults to ``summary``
-RESIDUALS_ALL_MAX = 100_000
-
-
-def residual_summary(residuals):
-    """Per method and set: poses and error statistics (mm) — ``residuals_summary`` for huge data."""
-    import pandas as pd
-
-    rows = []
-    for (m, v, st), g in residuals.groupby(["method", "variant", "set"], sort=False, observed=True):
-        e = g["error_mm"].to_numpy()
-        q = np.percentile(e, [50, 95, 99]) if e.size else [np.nan] * 3
-        rows.append({"method": m, "variant": v, "set": st, "poses": int(e.size), "mean_mm": float(e.mean()),
-                     "rms_mm": float(np.sqrt(np.mean(e ** 2))), "p50_mm": q[0], "p95_mm": q[1], "p99_mm": q[2],
-                     "max_mm": float(e.max())})
-    return pd.DataFrame(rows)
-
-
-def write_outputs(out: Path, tables: dict, uncs=None, inputs=(), models: dict | None = None, fmt: str = "csv",
-                  residuals: str = "all", report=None) -> list[Path]:
-    """Write the calibration tables, calibrated models and report.md with its figures into ``out`` as one set.
-
-    ``fmt`` is ``csv`` or ``parquet``; ``residuals`` is ``all`` (every pose),
-    ``summary`` (``residuals_summary``: statistics per method and set) or
-    ``none``. ``uncs`` is unused (correlations come from
-    ``tables['correlations']``; kept for callers of the older signature).
-    ``report(path_of) → (figure names, report.md text)`` draws the figures to
-    ``path_of("figures/NAME")``, or returns a function giving that pair once
-    they are drawn (called after the tables are written); None writes no
-    report.
-    """
-    from ..outputs import OutputSet
-
-    tabs = {k: tables[k] for k in ("parameters", "residuals", "summary", "correlations") if k in tables}
-    res = tabs.pop("residuals", None)
-    if res is not None and residuals == "all":
-        tabs["residuals"] = res
-    elif res is not None and residuals == "summary":
-        tabs["residuals_summary"] = residual_summary(res)
-    with OutputSet(out, command="calibrate", inputs=inputs) as o:
-        # the report first: it may draw its figures in the background while the tables are written
-        pending = report(lambda name: o.path(f"figures/{name}")) if report is not None else None
-        for k, df in tabs.items():
-            _write_table(o, k, df, fmt)
-        for name, text in (models or {}).items():
-            o.write_text(name, text)
-        if pending is not None:
-            figs, md = pending() if callable(pending) else pending
-            o.write_text("report.md", md)
-    return o.committed
-
-
-def _write_table(o, name: str, df, fmt: str) -> None:
-    try:
-        import pyarrow as pa
-        import pyarrow.csv as pcsv
-    except ImportError:
-        pa = None
-    if fmt == "parquet":
-        if pa is None:
-            raise ValueError("--format parquet needs pyarrow: pip install 'casadical[large]'")
-        df.to_parquet(o.path(f"{name}.parquet"), index=False)
-    elif len(df) > 10_000 and pa is not None:  # pyarrow's writer: ~10× pandas' (0.09 s vs 0.9 s, 10⁵ rows)
-        pcsv.write_csv(pa.Table.from_pandas(df, preserve_index=False), o.path(f"{name}.csv"),
-                       pcsv.WriteOptions(quoting_style="needed"))
-    else:
-        o.write_csv(f"{name}.csv", df, float_format="%.10g")
 
 
 def _print_report(args, model, results, tables) -> None:
@@ -318,7 +92,7 @@ def _cmd_calibrate(args) -> int:
     specs = method_specs(args.method)
     preflight(args.out, [args.model, args.data] + ([args.validate] if args.validate else []))
     # started first: the worker imports matplotlib while this process loads and solves
-    with FigureWorker() if not args.no_figures else contextlib.nullcontext() as worker:
+    with FigureWorker() if args.figures else contextlib.nullcontext() as worker:
         return _calibrate(args, specs, worker)
 
 
@@ -347,8 +121,7 @@ def _report(model, results, tables, args, worker):
 def _calibrate(args, specs: list[MethodSpec], worker) -> int:
     from .. import __version__
 
-    flags = {"scaling": args.scaling, "linear_solver": args.linear_solver, "precision": args.precision,
-             "jacobian": args.jacobian, "hessian": args.hessian, "backend": args.backend}
+    flags = {k: getattr(args, k) for k in METHOD_FLAGS}
     opts = Options(max_iter=args.max_iter, xtol=args.xtol, ftol=args.ftol, gtol=args.gtol)
     inputs = [args.model, args.data] + ([args.validate] if args.validate else [])
     t0 = time.perf_counter()
@@ -384,10 +157,10 @@ def _calibrate(args, specs: list[MethodSpec], worker) -> int:
             print(f"casadical calibrate: note: more than {RESIDUALS_ALL_MAX} poses: writing residuals_summary "
                   "instead of every pose's residual (--residuals all writes them)", file=sys.stderr)
     written = write_outputs(out, tables, None, inputs, models, fmt=args.format, residuals=resid,
-                            report=None if args.no_figures else _report(model, results, tables, args, worker))
+                            report=None if not args.figures else _report(model, results, tables, args, worker))
     rel = [p.relative_to(out).as_posix() for p in written]
     print(f"wrote {out}/: {', '.join(sorted(n for n in rel if '/' not in n))}"
-          + (f" and {sum('/' in n for n in rel)} figures in figures/" if not args.no_figures else "")
+          + (f" and {sum('/' in n for n in rel)} figures in figures/" if args.figures else "")
           + f" ({time.perf_counter() - t0:.2f} s)")
     return 0
 
@@ -416,14 +189,16 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "standard errors in deg/mm, fit statistics, strong correlations, warnings) and write "
                     "parameters.csv, residuals.csv, summary.csv, correlations.csv and report.md (with figures) "
                     f"to --out. {SIGN_CONVENTION}.",
-        epilog=f"Methods: {', '.join(METHODS)}; a variant is METHOD:key=value[,key=value], e.g. "
+        epilog=f"Methods: {'; '.join(f'{e.name}: {e.summary}' for e in registry.METHODS.values())}. "
+               "A variant is METHOD:key=value[,key=value], e.g. "
                "standard:scaling=thesis or varpro:jacobian=kaufman (the same names as 'casadical compare'). "
                f"Output folders: {OUT_HELP}.")
     p.add_argument("model", help="model file (appendix B.1 format); its values are the start")
     p.add_argument("data", help="calibration measurements CSV (pose, q1..qn deg/mm or columns named by the "
                         "model's joints, x,y,z mm[, r11..r33])")
     p.add_argument("--method", nargs="+", default=["two-step"], type=_method_text, metavar="METHOD",
-                   help=f"one or more of {', '.join(METHODS)}, 'all', or METHOD:key=value[,key=value]")
+                   help=f"one or more of {', '.join(registry.method_names())}, 'all', or "
+                        "METHOD:key=value[,key=value]")
     p.add_argument("--validate", metavar="VAL.csv", default=None, help="validation measurements")
     p.add_argument("--out", default=default_out("calibrate"), metavar="DIR", help="output folder")
     p.add_argument("--fixed", type=_fixed_list, default=None, metavar="NAME[,NAME...]",
@@ -436,18 +211,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ftol", type=float, default=_DEFAULTS.ftol, help="relative cost decrease test (with --xtol)")
     p.add_argument("--gtol", type=float, default=_DEFAULTS.gtol,
                    help="converged when the first-order optimality ‖P_J e‖/‖e‖ ≤ gtol")
-    p.add_argument("--scaling", default="none", choices=["none", "thesis", "column-norm", "optimal"],
-                   help="column scaling of the standard method")
-    p.add_argument("--linear-solver", default="qr", choices=["qr", "normal"], help="standard method's linear solve")
-    p.add_argument("--precision", default="float64", choices=["float64", "float32"],
-                   help="floating-point precision of the standard method")
-    p.add_argument("--jacobian", default="golub-pereyra", choices=["golub-pereyra", "kaufman"],
-                   help="varpro's Jacobian of the projected residual")
-    p.add_argument("--hessian", default="exact", choices=["exact", "gauss-newton"], help="ipopt's Hessian")
-    p.add_argument("--backend", default="auto", choices=["auto", "dense", "gram"],
-                   help="two-step/varpro: dense Jacobians or chunked Gram matrices (auto: gram above 20000 poses)")
+    _method_flags(p)
     p.add_argument("--allow-failure", action="store_true", help="write results even if a method did not converge")
-    p.add_argument("--no-figures", action="store_true", help="do not write report.md and its figures")
+    p.add_argument("--figures", action=argparse.BooleanOptionalAction, default=True,
+                   help="write report.md and its figures (default: on; calibrate-many's default is off)")
     p.add_argument("--residuals", choices=["all", "summary", "none"], default=None,
                    help="per-pose residuals: all, a summary per method and set, or none "
                         f"(default: all up to {RESIDUALS_ALL_MAX} poses, summary above)")
@@ -460,6 +227,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--reject-outliers", action="store_true",
                    help="refit without the poses flagged as outliers (‖e‖/σ̂ > 4.03), same loss")
     p.set_defaults(func=_cmd_calibrate, handles_quiet=True)
+
+
+#: flag → (method, option) of the registry: the flags applied to every method that takes the option
+METHOD_FLAGS = {"scaling": "standard", "linear_solver": "standard", "precision": "standard", "jacobian": "varpro",
+                "hessian": "ipopt", "backend": "two-step"}
+
+
+def _method_flags(p: argparse.ArgumentParser) -> None:
+    """--scaling, --linear-solver, ...: choices, default and help from the method registry."""
+    for key, method in METHOD_FLAGS.items():
+        opt = registry.get(method).options[key]
+        users = [m for m, e in registry.METHODS.items() if key in e.options]
+        # default None: unset, each method keeps its own default (a registered method may not accept 'auto')
+        p.add_argument(f"--{key.replace('_', '-')}", default=None, choices=list(opt.choices or ()) or None,
+                       help=f"{'/'.join(users) + ': ' if len(users) > 1 else ''}{opt.doc} (default: {opt.default})")
 
 
 def add_fit_arguments(p: argparse.ArgumentParser) -> None:

@@ -213,9 +213,9 @@ def _cmd_compensate(args: argparse.Namespace) -> int:
     notes += res.notes
     with OutputSet(args.out, command="compensate", inputs=inputs) as o:
         _write_csv(o, res.values)
-        fig = None if args.no_figures else _figure(res, o.path("figures/compensation.png"))
+        fig = None if not args.figures else _figure(res, o.path("figures/compensation.png"))
         o.write_text("report.md", report_markdown(res, args, notes, fig))
-    _print_summary(res, notes, args.out, args.no_figures)
+    _print_summary(res, notes, args.out, not args.figures)
     return 0
 
 
@@ -340,7 +340,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--poses", metavar="DATA.csv", default=None,
                    help="registration poses (the calibration measurements' q1..qn); default 1000 seeded "
                         "configurations within the joint ranges")
-    p.add_argument("--no-figures", action="store_true", help="do not draw figures/compensation.png")
+    p.add_argument("--figures", action=argparse.BooleanOptionalAction, default=True,
+                   help="draw figures/compensation.png")
     p.set_defaults(func=_cmd_compensate)
 
 

@@ -20,7 +20,7 @@ def _cmd_calibrate_many(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     df = run_fleet(args.manifest, args.out, jobs=args.jobs, scheduler=args.scheduler, force=args.force,
                    default_method=args.method, progress=enabled() and not args.no_progress,
-                   figures=not args.no_figures)
+                   figures=args.figures)
     ok = int(df.success.sum())
     resumed = int((df.run == "resumed").sum())
     print(f"{len(df)} robots ({resumed} up to date, skipped) on {describe(args.jobs, args.scheduler)} in "
@@ -33,7 +33,7 @@ def _cmd_calibrate_many(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``calibrate-many`` subcommand."""
-    from ..solvers import METHODS
+    from ..methods import method_names
 
     p = sub.add_parser(
         "calibrate-many", help="calibrate every robot of a manifest CSV (fleet batch, resumable)",
@@ -43,7 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "robots whose inputs, options and casadical version are unchanged.")
     p.add_argument("manifest", metavar="MANIFEST.csv", help="CSV listing the robots (see the description)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    p.add_argument("--method", default="two-step", choices=list(METHODS),
+    p.add_argument("--method", default="two-step", choices=list(method_names()),
                    help="method of rows that name none (default two-step)")
     p.add_argument("--jobs", type=jobs_int, default=-1, metavar="N",
                    help="local worker processes (default -1: all cores; 1: this process)")
@@ -51,6 +51,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="run on a Dask cluster (tcp://HOST:PORT; needs casadical[distributed])")
     p.add_argument("--force", action="store_true", help="redo robots whose outputs are up to date")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
-    p.add_argument("--no-figures", action="store_true",
-                   help="write no report.md and figures/ in the robot folders (the tables only)")
+    p.add_argument("--figures", action=argparse.BooleanOptionalAction, default=False,
+                   help="write report.md and figures/ in each converged robot's folder, as calibrate does "
+                        "(default: off, the tables only: for a 30-pose robot the figures cost more than the fit "
+                        "and the tables together, most of a fleet's time; the switch is part of each robot's "
+                        "fleet.json hash, so turning it on redoes the robots)")
     p.set_defaults(func=_cmd_calibrate_many)

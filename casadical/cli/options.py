@@ -31,7 +31,7 @@ class DefaultsFormatter(argparse.HelpFormatter):
                 or "default" in text.lower() or isinstance(action, (argparse._HelpAction, argparse._VersionAction))):
             return text
         d = action.default
-        if isinstance(action, argparse._StoreTrueAction):
+        if isinstance(action, (argparse._StoreTrueAction, argparse.BooleanOptionalAction)):
             shown = "on" if d else "off"
         elif isinstance(action, argparse._StoreFalseAction):
             shown = "off" if not d else "on"
@@ -100,6 +100,10 @@ def _convert(action: argparse.Action, key: str, value: Any, src: str) -> Any:
         if not isinstance(value, bool):
             raise ConfigError(f"{where}: expected true or false, got {value!r}")
         return value if isinstance(action, argparse._StoreTrueAction) else not value
+    if isinstance(action, argparse.BooleanOptionalAction):   # figures = false, or no_figures = true
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+        return not value if key.replace("-", "_").startswith("no_") else value
     if isinstance(action, argparse._CountAction):
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"{where}: expected a whole number, got {value!r}")

@@ -1,5 +1,8 @@
 """Calibration solvers behind one entry point, :func:`calibrate`.
 
+The methods are the entries of the registry :mod:`casadical.methods` (name, solve function, options);
+today's:
+
 =============  ===============================================================
 ``two-step``   the thesis's new method (sec. 4), the default
 ``standard``   Gauss–Newton on all parameters (sec. 2.3), with optional scaling
@@ -13,10 +16,13 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import MutableMapping
+from typing import Callable
 
 import numpy as np
 
 
+from .. import methods as _registry
 from ..data import Measurements
 from ..model import RobotModel
 from ..result import CalibrationResult
@@ -24,26 +30,49 @@ from ..threads import single_thread
 from .common import Options, Prepared, prepare, underdetermined_result
 from .robust import irls, normalize_loss
 from .rows import estimate_joint_sigmas, fit_statistics
-from .ipopt import solve_ipopt
+from .ipopt import solve_ipopt  # noqa: F401 - the solve functions stay importable here
 from .orientation import orientation_step
-from .scipy_lm import solve_scipy_lm
+from .scipy_lm import solve_scipy_lm  # noqa: F401
 from .spec import METHOD_OPTIONS, MethodSpec, check_fit_options, check_method_options, parse_method_spec
-from .standard import solve_standard
-from .two_step import solve_two_step
-from .varpro import solve_varpro
+from .standard import solve_standard  # noqa: F401
+from .two_step import solve_two_step  # noqa: F401
+from .varpro import solve_varpro  # noqa: F401
 
 __all__ = ["calibrate", "METHODS", "Options", "prepare", "Prepared", "solve_prepared", "refit_without_outliers",
            "MethodSpec", "parse_method_spec", "METHOD_OPTIONS"]
 
-METHODS = ("two-step", "standard", "varpro", "ipopt", "scipy-lm")
+#: the registered method names (a live view of :data:`casadical.methods.METHODS`)
+METHODS = _registry.NamesView()
 
-_SOLVE = {
-    "two-step": solve_two_step,
-    "standard": solve_standard,
-    "varpro": solve_varpro,
-    "ipopt": solve_ipopt,
-    "scipy-lm": solve_scipy_lm,
-}
+
+class _SolveView(MutableMapping):
+    """method → solve function, read from the registry (imported on first use).
+
+    Items set here (``monkeypatch.setitem(solvers._SOLVE, ...)`` in tests) override the registry's function.
+    """
+
+    def __init__(self) -> None:
+        self._override: dict[str, Callable] = {}
+
+    def __getitem__(self, name: str) -> Callable:
+        if name in self._override:
+            return self._override[name]
+        return _registry.METHODS[name].load()
+
+    def __setitem__(self, name: str, fn: Callable) -> None:
+        self._override[name] = fn
+
+    def __delitem__(self, name: str) -> None:
+        del self._override[name]
+
+    def __iter__(self):
+        return iter(dict.fromkeys([*_registry.METHODS, *self._override]))
+
+    def __len__(self) -> int:
+        return len(set(_registry.METHODS) | set(self._override))
+
+
+_SOLVE = _SolveView()
 
 _OPTION_FIELDS = {f.name for f in dataclasses.fields(Options)}
 

@@ -1,7 +1,7 @@
 """One method vocabulary for every command: ``METHOD[:key=value[,key=value...]]``.
 
-``METHOD`` is one of calibrate's names (``two-step``, ``standard``, ``varpro``,
-``ipopt``, ``scipy-lm``); the optional variant sets method options, e.g.
+``METHOD`` is a name of the method registry (:mod:`casadical.methods`: ``two-step``,
+``standard``, ``varpro``, ``ipopt``, ``scipy-lm`` and any registered later); the optional variant sets method options, e.g.
 ``standard:scaling=thesis``, ``varpro:jacobian=kaufman``,
 ``standard:scaling=column-norm,precision=float32``. Keys may be spelled with
 ``-`` or ``_``; common stopping options (``max_iter``, ``xtol`` …) are
@@ -17,56 +17,19 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
+from .. import methods as _registry
+from ..methods import boolean as _bool, choice as _choice, float_or_jac as _float_or_jac  # noqa: F401 - old names
+from ..methods import int_or_none as _int_or_none, positive as _positive  # noqa: F401
 from .common import Options
 
 __all__ = ["MethodSpec", "parse_method_spec", "METHOD_NAMES", "METHOD_OPTIONS", "check_method_options",
            "check_fit_options"]
 
-#: calibrate's method names, in the order ``--method all`` runs them
-METHOD_NAMES: tuple[str, ...] = ("two-step", "standard", "varpro", "ipopt", "scipy-lm")
+#: calibrate's method names, in the order ``--method all`` runs them (a live view of :mod:`casadical.methods`)
+METHOD_NAMES = _registry.NamesView()
 
-
-def _choice(*values: str) -> Callable[[str], str]:
-    def conv(text: str) -> str:
-        if text not in values:
-            raise ValueError(f"expected one of {', '.join(values)}")
-        return text
-    conv.__doc__ = "|".join(values)
-    return conv
-
-
-def _bool(text: str) -> bool:
-    t = text.strip().lower()
-    if t in ("1", "true", "yes", "on"):
-        return True
-    if t in ("0", "false", "no", "off"):
-        return False
-    raise ValueError("expected true or false")
-
-
-def _int_or_none(text: str) -> int | None:
-    return None if text.strip().lower() in ("none", "") else int(text)
-
-
-def _float_or_jac(text: str) -> str | float:
-    return "jac" if text == "jac" else float(text)
-
-
-_BACKEND = _choice("auto", "dense", "gram")
-
-#: method → option → converter from text (raises ValueError with what it expects)
-METHOD_OPTIONS: dict[str, dict[str, Callable[[str], Any]]] = {
-    "two-step": {"backend": _BACKEND, "chunk": int, "workers": _int_or_none, "warm_start": _int_or_none,
-                 "fallback": _bool},
-    "standard": {"scaling": _choice("none", "thesis", "column-norm", "optimal"),
-                 "linear_solver": _choice("qr", "normal"), "precision": _choice("float64", "float32"),
-                 "use_orientation": _bool},
-    "varpro": {"jacobian": _choice("golub-pereyra", "kaufman"), "damping": _choice("lm", "none"),
-               "lam0": float, "backend": _BACKEND, "chunk": int, "workers": _int_or_none,
-               "warm_start": _int_or_none},
-    "ipopt": {"hessian": _choice("exact", "gauss-newton"), "print_level": int, "expand": _bool},
-    "scipy-lm": {"x_scale": _float_or_jac},
-}
+#: method → option → converter from text (raises ValueError with what it expects); a live view of the registry
+METHOD_OPTIONS = _registry.ConvertersView()
 
 _COMMON: dict[str, Callable[[str], Any]] = {
     f.name: (_bool if f.type in ("bool", bool) else int if f.type in ("int", int) else float)
@@ -74,36 +37,10 @@ _COMMON: dict[str, Callable[[str], Any]] = {
 }
 
 
-def _whole(v: Any, lo: int, hi: int | None = None, none_ok: bool = False) -> None:
-    if v is None and none_ok:
-        return
-    import numpy as np
-
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo or (hi is not None and v > hi):
-        rng = f"{lo} ≤ value ≤ {hi}" if hi is not None else f"value ≥ {lo}"
-        raise ValueError(f"expected a whole number with {rng}{' (or None)' if none_ok else ''}, got {v!r}")
-
-
-def _positive(v: Any, none_ok: bool = False, words: tuple[str, ...] = ()) -> None:
-    import math
-    import numbers
-
-    if (v is None and none_ok) or (isinstance(v, str) and v in words):
-        return
-    if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(float(v)) or not float(v) > 0:
-        alt = "".join(f" or {w!r}" for w in words) + (" or None" if none_ok else "")
-        raise ValueError(f"expected a finite number > 0{alt}, got {v!r}")
-
-
-#: option → check of its *value* (what the API receives; text is converted first by METHOD_OPTIONS)
-_VALUE_CHECKS: dict[str, Callable[[Any], None]] = {
-    "chunk": lambda v: _whole(v, 1),
-    "workers": lambda v: _whole(v, 1, none_ok=True),
-    "warm_start": lambda v: _whole(v, 0, none_ok=True),
-    "lam0": _positive,
-    "print_level": lambda v: _whole(v, 0, 12),
-    "x_scale": lambda v: _positive(v, words=("jac",)),
-}
+def _value_check(method: str, key: str) -> Callable[[Any], None] | None:
+    """The registry's check of a *value* of ``method``'s option ``key`` (None: none, or a common option)."""
+    spec = _registry.METHODS[method].options.get(key)
+    return spec.check if spec is not None else None
 
 
 def check_method_options(method: str, options: dict[str, Any]) -> None:
@@ -116,15 +53,15 @@ def check_method_options(method: str, options: dict[str, Any]) -> None:
         Function sees the value (which would fail with e.g. "Degenerate map
         operation").
     """
-    allowed = METHOD_OPTIONS.get(method)
-    if allowed is None:
+    if method not in _registry.METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHOD_NAMES)}")
+    allowed = METHOD_OPTIONS[method]
     for key, value in options.items():
         if key not in allowed:
             raise ValueError(f"unknown option {key!r} for method {method}; {method} accepts "
                              f"{', '.join(allowed) or 'no method options'} (and the Options fields "
                              f"{', '.join(_COMMON)})")
-        check = _VALUE_CHECKS.get(key)
+        check = _value_check(method, key)
         try:
             if check is not None:
                 check(value)
@@ -205,7 +142,7 @@ def parse_method_spec(text: str) -> MethodSpec:
     raw = str(text).strip()
     name, _, rest = raw.partition(":")
     name = name.strip()
-    if name not in METHOD_OPTIONS:
+    if name not in _registry.METHODS:
         raise ValueError(f"unknown method {name!r} in {raw!r}; choose one of {', '.join(METHOD_NAMES)} "
                          "(a variant is METHOD:key=value[,key=value], e.g. standard:scaling=thesis)")
     allowed = METHOD_OPTIONS[name]
@@ -222,8 +159,9 @@ def parse_method_spec(text: str) -> MethodSpec:
             raise ValueError(f"method {raw!r}: {what}; {name} accepts {keys}")
         try:
             opts[key] = conv(value)
-            if key in _VALUE_CHECKS:
-                _VALUE_CHECKS[key](opts[key])
+            check = _value_check(name, key)
+            if check is not None:
+                check(opts[key])
         except ValueError as exc:
             raise ValueError(f"method {raw!r}: bad value {value!r} for {key}: {exc}") from None
         parts.append(f"{key}={value}")

@@ -37,6 +37,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from ..methods import get as _entry
 from ..conditioning import column_norm_scaling, thesis_scaling
 from ..result import Status
 from .common import (Options, Prepared, finish, is_diverged, optimality, residual_floor, step_scales,
@@ -45,9 +46,9 @@ from .rows import residual_jacobian, rows_active
 
 __all__ = ["solve_standard", "SCALINGS", "LINEAR_SOLVERS", "PRECISIONS"]
 
-SCALINGS = ("none", "thesis", "column-norm", "optimal")
-LINEAR_SOLVERS = ("qr", "normal")
-PRECISIONS = ("float64", "float32")
+# the choices are the method registry's (casadical.methods): one list for the CLI, the spec parser and this check
+SCALINGS, LINEAR_SOLVERS, PRECISIONS = (_entry("standard").options[k].choices
+                                        for k in ("scaling", "linear_solver", "precision"))
 
 #: cut-off of singular values (relative to σmax of the scaled J) for the minimum-norm step
 STEP_RCOND = 1e-9

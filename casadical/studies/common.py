@@ -54,6 +54,14 @@ class MethodSpec:
     options: dict = field(default_factory=dict)
     description: str = ""
 
+    def __post_init__(self) -> None:
+        # the method and its option names come from the registry: a renamed option fails here, not mid-study
+        from ..methods import get
+
+        unknown = set(self.options) - set(get(self.method).options)
+        if unknown:
+            raise ValueError(f"study method {self.label!r}: {self.method} has no option(s) {sorted(unknown)}")
+
     @property
     def variant(self) -> str:
         """Canonical variant text of the method vocabulary (:mod:`casadical.solvers.spec`; '' for defaults)."""
@@ -63,7 +71,7 @@ class MethodSpec:
         return parse_method_spec(f"{self.method}:{opts}" if opts else self.method).variant
 
 
-#: the methods compared in sec. 5.1 and 5.2
+#: the methods compared in sec. 5.1 and 5.2 (study labels of registry methods, :mod:`casadical.methods`)
 METHOD_SPECS: tuple[MethodSpec, ...] = (
     MethodSpec("standard", "standard", {"scaling": "none"}, "standard method (sec. 2.3), unscaled, Gauss–Newton"),
     MethodSpec("standard-thesis-scaled", "standard", {"scaling": "thesis"},

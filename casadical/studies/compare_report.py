@@ -19,8 +19,8 @@ import pandas as pd
 
 from ..outputs import OutputSet
 from ..progress import format_duration
-from .compare import (ABS_TOL_PER_POSE, COLUMN_DOC, COLUMNS, REFERENCE_METHODS, REL_TOL, ROBOTS, RUN_KEYS,
-                      TIMING_COLUMNS, TIMING_DOC, TRUE_PERTURBATION, Design)
+from .compare_design import (ABS_TOL_PER_POSE, COLUMN_DOC, COLUMNS, REFERENCE_METHODS, REL_TOL, ROBOTS,
+                             RUN_KEYS, TIMING_COLUMNS, TIMING_DOC, TRUE_PERTURBATION, Design)
 from .render import write_csv, write_text
 from .stats import diff_interval, share_text, significantly_greater
 

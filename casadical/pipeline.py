@@ -1,0 +1,302 @@
+"""One calibration run, step by step: load → solve → analyse → tables → write.
+
+Used by ``casadical calibrate`` (:mod:`casadical.cli.calibrate`) and
+``calibrate-many`` (:mod:`casadical.fleet`), so a robot of a fleet gets exactly
+the files ``calibrate`` writes. The steps:
+
+* :func:`load_inputs` — model and measurement files → ``(model, cal, val)``;
+* :func:`solve_methods` — every method on one prepared problem → results
+  (a method that raises is a failed result, never the end of the run);
+* :func:`result_tables` — residuals, quality warnings (:mod:`casadical.assess`),
+  ``parameters``/``residuals``/``summary``/``correlations`` tables;
+* :func:`write_outputs` — the tables, calibrated models and ``report.md`` as
+  one output set (:class:`casadical.outputs.OutputSet`).
+
+:func:`calibration_tables` runs solve → tables on loaded data and
+:func:`run_calibration` runs load → tables. Nothing below this module
+(solvers, analysis, report) imports it; the CLI and the fleet do.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from .assess import quality_warnings, unit_hints
+from .data import Measurements, load_measurements
+from .methods import FIT_OPTIONS
+from .model import RobotModel, load_model
+from .report import correlations_table, parameters_table, residual_table, summary_table
+from .result import CalibrationResult, Status
+from .solvers import Options, parse_method_spec, prepare, refit_without_outliers, solve_prepared
+from .solvers.common import _kinematics, finish
+from .solvers.spec import MethodSpec
+from .threads import single_thread
+
+__all__ = ["load_inputs", "run_calibration", "calibration_tables", "solve_methods", "result_tables",
+           "write_outputs", "calibrated_models", "residual_summary", "joint_values", "split_options",
+           "FIT_OPTIONS", "RESIDUALS_ALL_MAX"]
+
+#: above this many calibration poses ``--residuals`` defaults to ``summary``
+RESIDUALS_ALL_MAX = 100_000
+
+
+def split_options(options: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
+    """One flat options dict → (:class:`Options` fields, fit options, method options)."""
+    fields = {f.name for f in dataclasses.fields(Options)}
+    common = {k: v for k, v in options.items() if k in fields}
+    fit = {k: v for k, v in options.items() if k in FIT_OPTIONS}
+    specific = {k: v for k, v in options.items() if k not in fields and k not in FIT_OPTIONS}
+    return common, fit, specific
+
+
+# ------------------------------------------------------------------------------------------------- load
+
+def load_inputs(model_path: str, data_path: str, validate: str | None = None,
+                orientation: str | None = None) -> tuple[RobotModel, Measurements, Measurements | None]:
+    """Read the model (a file or a built-in problem's name) and the calibration and validation data."""
+    from .problems import resolve_model
+
+    model = load_model(resolve_model(model_path))
+    check = None if orientation is None else orientation != "none"  # rotations checked when the fit uses them
+    cal = load_measurements(data_path, model, check_rotations=check)
+    val = load_measurements(validate, model, check_rotations=check) if validate else None
+    return model, cal, val
+
+
+def run_calibration(model_path: str, data_path: str, methods: list, validate: str | None = None,
+                    method_options: dict | None = None, opts: Options | None = None, progress=None,
+                    fit: dict | None = None, fixed: list[str] | None = None):
+    """Load the files and calibrate with each method; returns (model, results, tables dict, uncertainties).
+
+    See :func:`calibration_tables` for the arguments.
+    """
+    model, cal, val = load_inputs(model_path, data_path, validate, (fit or {}).get("orientation"))
+    results, tables, uncs = calibration_tables(model, cal, val, methods, method_options, opts, progress, fit, fixed)
+    return model, results, tables, uncs
+
+
+def calibration_tables(model: RobotModel, cal: Measurements, val: Measurements | None, methods: list,
+                       method_options: dict | None = None, opts: Options | None = None, progress=None,
+                       fit: dict | None = None, fixed: list[str] | None = None):
+    """Calibrate loaded ``model`` on ``cal`` with each method; returns (results, tables dict, uncertainties).
+
+    The computation of ``calibrate`` without file reading (``calibrate-many``
+    runs it on a worker with data sent by value). ``methods`` are names or
+    specs (``standard:scaling=thesis``); ``method_options`` maps a base
+    method name to options applied under the spec's own. ``fit``:
+    ``orientation``, ``sigma_pos`` (mm), ``sigma_rot`` (deg), ``loss``,
+    ``f_scale``, ``reject_outliers`` (see :func:`casadical.solvers.calibrate`).
+    ``tables['_notes']`` holds the notes on the data and model (printed once);
+    the uncertainties map each converged method's label to its
+    :class:`~casadical.uncertainty.UncertaintyResult` (all picklable).
+    """
+    # one BLAS thread for the rank, conditioning and uncertainty decompositions too: 1.4 ms for a 6000 × 27
+    # SVD on one thread, 0.2 s on two when another process holds a core (casadical.threads)
+    with single_thread():
+        fit = dict(fit or {})
+        results, prep = solve_methods(model, cal, methods, method_options, opts, progress, fit, fixed)
+        tables = result_tables(model, cal, val, results, fit)
+        joints = tables.pop("_joints")
+        tables.update(_notes=list(prep.messages), _joints=joints)   # the key order calibrate always had
+        uncs = {r.label: r.uncertainty for r in results if r.success and r.uncertainty is not None}
+        return results, tables, uncs
+
+
+# ------------------------------------------------------------------------------------------------ solve
+
+def solve_methods(model: RobotModel, cal: Measurements, methods: list, method_options: dict | None = None,
+                  opts: Options | None = None, progress: Callable[[str], None] | None = None,
+                  fit: dict | None = None, fixed: list[str] | None = None):
+    """Prepare once and solve with every method; returns (results, prepared problem).
+
+    A method that raises becomes a failed result (``--method all`` goes on with the others).
+    """
+    fit = dict(fit or {})
+    reject = bool(fit.pop("reject_outliers", False))
+    solve_kw = {k: fit.pop(k) for k in ("loss", "f_scale") if k in fit}
+    opts = opts or Options()
+    prep = prepare(model, cal, opts, fixed=fixed, **fit)
+    fit["fixed"] = fixed
+    results, subsets = [], {}
+    for spec in map(parse_method_spec, methods):
+        if progress:
+            progress(f"calibrating with {spec.label} ...")
+        kw = {**(method_options or {}).get(spec.method, {}), **spec.solver_options}
+        try:
+            res = _solve_one(model, cal, prep, spec, opts, kw, solve_kw, fit, reject, subsets)
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError, RuntimeError) as exc:
+            # one method's failure never stops the others (--method all): it is a failed result
+            res = finish(prep, spec.method, prep.eta0.copy(), f"{Status.FAILED}: {type(exc).__name__}",
+                         f"{spec.label} raised {type(exc).__name__}: {exc}", 0, [], 0.0, conditioning=False)
+            res.variant = getattr(spec, "variant", "") or ""
+        results.append(res)
+        if progress:
+            progress(f"{res.label}: {res.iterations} iterations, {res.status} ({res.time_s:.2f} s solve)")
+    return results, prep
+
+
+def _solve_one(model, cal, prep, spec: MethodSpec, opts: Options, kw: dict, solve_kw: dict, fit: dict,
+               reject: bool, subsets: dict) -> CalibrationResult:
+    """One method on the prepared problem (and its refit without outliers if asked)."""
+    o = Options(**{**vars(opts), **spec.common_options}) if spec.common_options else opts
+    res = solve_prepared(prep, spec.method, o, **solve_kw, **kw)
+    if reject:
+        def _prep(meas):
+            key = tuple(meas.pose)
+            if key not in subsets:
+                subsets[key] = prepare(model, meas, o, **fit)
+            return subsets[key]
+        res = refit_without_outliers(model, cal, res, _prep,
+                                     lambda p: solve_prepared(p, spec.method, o, **solve_kw, **kw))
+    res.variant = spec.variant
+    return res
+
+
+# ------------------------------------------------------------------------------------- analyse, tables
+
+def result_tables(model: RobotModel, cal: Measurements, val: Measurements | None, results: list,
+                  fit: dict | None = None) -> dict:
+    """Residuals, quality warnings (attached to the results) and the output tables of ``calibrate``."""
+    fit = fit or {}
+    kin = _kinematics(model)
+    sets = {"calibration": cal, "validation": val}
+    sig = {"sigma_pos": fit.get("sigma_pos"), "sigma_rot": fit.get("sigma_rot")}
+    residuals = residual_table(results, model, kin, sets, **sig)
+    _attach_warnings(model, cal, kin, results, residuals)
+    return {
+        "parameters": parameters_table(model, results),
+        "residuals": residuals,
+        "summary": summary_table(results, residuals),
+        "correlations": correlations_table(results),
+        "_start": residual_table([], model, kin, sets, include_start=True, **sig),
+        "_joints": joint_values(model, sets),
+    }
+
+
+def joint_values(model: RobotModel, sets: dict) -> dict:
+    """``tables['_joints']``: each set's joint values (file units, the residuals' pose order) and axis labels.
+
+    Labels are ``q1 (deg)``, or with the model's joint names (:func:`casadical.data.joint_names`)
+    ``q1 shoulder_pan_joint (deg)``; for the residual-versus-joint figures.
+    """
+    from .data import joint_names
+
+    names = joint_names(model) or [""] * model.n_joints
+    labels = [f"q{k} {n} ({e.unit})".replace("  ", " ") for k, (n, e) in enumerate(zip(names, model.joints), 1)]
+    return {"labels": labels, "sets": {k: m.q for k, m in sets.items() if m is not None}}
+
+
+def _attach_warnings(model, cal, kin, results, residuals) -> None:
+    """Unit hints on the data and quality warnings on each converged result (casadical.assess)."""
+    hints = unit_hints(model, cal, kin)
+    for res in results:
+        r = residuals[residuals["method"] == res.method]
+        if "variant" in r.columns:
+            r = r[r["variant"] == res.variant]
+        errs = {k: r[r["set"] == k]["error_mm"].to_numpy() for k in ("calibration", "validation")}
+        se = None
+        if res.success:
+            with contextlib.suppress(Exception):  # standard errors in file units, NaN where not identified
+                d = res.std_errors
+                se = np.array([d.get(n, np.nan) for n in model.names], float)
+        new = hints + (quality_warnings(res, model, se, errs["calibration"], errs["validation"])
+                       if res.success else [])
+        res.warnings.extend(w for w in new if w not in res.warnings)
+        res.extra["quality_warnings"] = new
+
+
+def calibrated_models(model: RobotModel, results: list, model_path: str, data_path: str) -> dict[str, str]:
+    """``model.txt`` (one method) or ``model_<method>.txt`` (several) for each converged method.
+
+    B.1 format with the calibrated values as start values (17 significant
+    digits), the ``i`` flags and the source file's comments kept, so
+    ``fk``, ``identifiability``, ``design``, ``export-c`` and ``export-urdf``
+    take it directly. A variant's ``:``, ``=`` and ``,`` become ``_`` in the name.
+    """
+    import re
+
+    from .modelbuild import calibrated_model_text
+    from .problems import resolve_model
+
+    text = Path(resolve_model(model_path)).read_text()
+    out = {}
+    for r in results:
+        if not r.success:
+            continue
+        name = "model.txt" if len(results) == 1 else f"model_{re.sub(r'[^A-Za-z0-9.-]+', '_', r.label)}.txt"
+        out[name] = calibrated_model_text(model, r.eta, text,
+                                          f"calibrated by casadical calibrate --method {r.label} on "
+                                          f"{Path(data_path).name}")
+    return out
+
+
+def residual_summary(residuals):
+    """Per method and set: poses and error statistics (mm) — ``residuals_summary`` for huge data."""
+    import pandas as pd
+
+    rows = []
+    for (m, v, st), g in residuals.groupby(["method", "variant", "set"], sort=False, observed=True):
+        e = g["error_mm"].to_numpy()
+        q = np.percentile(e, [50, 95, 99]) if e.size else [np.nan] * 3
+        rows.append({"method": m, "variant": v, "set": st, "poses": int(e.size), "mean_mm": float(e.mean()),
+                     "rms_mm": float(np.sqrt(np.mean(e ** 2))), "p50_mm": q[0], "p95_mm": q[1], "p99_mm": q[2],
+                     "max_mm": float(e.max())})
+    return pd.DataFrame(rows)
+
+
+# ------------------------------------------------------------------------------------------------ write
+
+def write_outputs(out: Path, tables: dict, uncs=None, inputs=(), models: dict | None = None, fmt: str = "csv",
+                  residuals: str = "all", report=None, command: str = "calibrate") -> list[Path]:
+    """Write the calibration tables, calibrated models and report.md with its figures into ``out`` as one set.
+
+    ``fmt`` is ``csv`` or ``parquet``; ``residuals`` is ``all`` (every pose),
+    ``summary`` (``residuals_summary``: statistics per method and set) or
+    ``none``. ``uncs`` is unused (correlations come from
+    ``tables['correlations']``; kept for callers of the older signature).
+    ``report(path_of) → (figure names, report.md text)`` draws the figures to
+    ``path_of("figures/NAME")``, or returns a function giving that pair once
+    they are drawn (called after the tables are written); None writes no
+    report.
+    """
+    from .outputs import OutputSet
+
+    tabs = {k: tables[k] for k in ("parameters", "residuals", "summary", "correlations") if k in tables}
+    res = tabs.pop("residuals", None)
+    if res is not None and residuals == "all":
+        tabs["residuals"] = res
+    elif res is not None and residuals == "summary":
+        tabs["residuals_summary"] = residual_summary(res)
+    with OutputSet(out, command=command, inputs=inputs) as o:
+        # the report first: it may draw its figures in the background while the tables are written
+        pending = report(lambda name: o.path(f"figures/{name}")) if report is not None else None
+        for k, df in tabs.items():
+            _write_table(o, k, df, fmt)
+        for name, text in (models or {}).items():
+            o.write_text(name, text)
+        if pending is not None:
+            figs, md = pending() if callable(pending) else pending
+            o.write_text("report.md", md)
+    return o.committed
+
+
+def _write_table(o, name: str, df, fmt: str) -> None:
+    try:
+        import pyarrow as pa
+        import pyarrow.csv as pcsv
+    except ImportError:
+        pa = None
+    if fmt == "parquet":
+        if pa is None:
+            raise ValueError("--format parquet needs pyarrow: pip install 'casadical[large]'")
+        df.to_parquet(o.path(f"{name}.parquet"), index=False)
+    elif len(df) > 10_000 and pa is not None:  # pyarrow's writer: ~10× pandas' (0.09 s vs 0.9 s, 10⁵ rows)
+        pcsv.write_csv(pa.Table.from_pandas(df, preserve_index=False), o.path(f"{name}.csv"),
+                       pcsv.WriteOptions(quoting_style="needed"))
+    else:
+        o.write_csv(f"{name}.csv", df, float_format="%.10g")
