@@ -126,11 +126,11 @@ def _setup(step: str, tmp: Path, out: Path, earlier: Path, monkeypatch, held: li
     elif kind == "interrupt":
         def interrupted(*a, **k):
             raise KeyboardInterrupt
-        monkeypatch.setattr("casadical.cli.calibrate.calibration_tables", interrupted)
+        monkeypatch.setattr("casadical.pipeline.calibration_tables", interrupted)
     elif kind == "memory":
         def no_memory(*a, **k):
             raise MemoryError
-        monkeypatch.setattr("casadical.cli.calibrate.load_measurements", no_memory)
+        monkeypatch.setattr("casadical.pipeline.load_measurements", no_memory)
     elif kind == "enospc":
         from casadical.outputs import OutputSet
 

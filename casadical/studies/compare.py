@@ -83,8 +83,8 @@ from ..solvers import Options, Prepared, prepare, solve_prepared
 from ..synthetic import simulate_measurements
 from .compare_design import (ABS_TOL_PER_POSE, COLUMN_DOC, COLUMNS, DEFAULT_METHODS, JOINT_LEVELS,  # noqa: F401
                              METHOD_SPECS, REFERENCE_METHODS, REL_TOL, ROBOTS, ROT_ARM, RUN_KEYS, TIMING_COLUMNS,
-                             TIMING_DOC, TRANS_ARM, TRUE_PERTURBATION, _NOT_VARIANT, Design, Level, full_design,
-                             quick_design)
+                             TIMING_DOC, TRANS_ARM, TRUE_PERTURBATION, _NOT_VARIANT, Design, Level, _levels,
+                             full_design, quick_design)
 
 __all__ = [
     "METHOD_SPECS", "DEFAULT_METHODS", "REFERENCE_METHODS", "ROBOTS", "COLUMNS", "COLUMN_DOC",
