@@ -241,6 +241,9 @@ class NamesView(Sequence):
     def __add__(self, other):
         return tuple(self) + tuple(other)
 
+    def __radd__(self, other):
+        return tuple(other) + tuple(self)
+
     def __repr__(self) -> str:
         return repr(tuple(self))
 
