@@ -14,5 +14,6 @@ a row of ``results/claims.csv``) built next to the computation that supports it.
   (sec. 2.3.2, 3.3, 2.2, 4.3);
 - :mod:`~casadical.studies.claims`, :mod:`~casadical.studies.render` — the claim row and the renderers;
 - :mod:`casadical.studies.compare` (compute) and :mod:`casadical.studies.compare_report` (render) —
-  Monte Carlo solver comparison (convergence basins, distinct minima, times).
+  Monte Carlo solver comparison (convergence basins, distinct minima, times); both import the design and
+  table layout from :mod:`casadical.studies.compare_design`, and render never imports compute.
 """
