@@ -22,77 +22,23 @@ Robust (IRLS) weights multiply a pose's rows by √w_i.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 
 from ..data import Measurements
 from ..model import RobotModel
+# the measurement model and its observation objects live in casadical.observations
+from ..observations import ORIENTATION_MODES, Rows, build_rows, decide_orientation  # noqa: F401
+from ..observations import stack as _stack
 
 __all__ = ["ORIENTATION_MODES", "Rows", "decide_orientation", "build_rows", "rows_active", "separable",
            "stacked_drc", "residual_jacobian", "weighted_residual", "block_residuals", "mad_sigma",
            "gram_fallback_note", "StackedKinematics", "DEFAULT_ANALYSIS_SIGMA"]
 
-ORIENTATION_MODES = ("joint", "separate", "none")
 #: σ (mm, rad) used by identifiability/design to combine rows when none is given:
 #: 1 mm ≙ 1 mrad, i.e. a 1 m lever arm
 DEFAULT_ANALYSIS_SIGMA = (1.0, 1e-3)
-
-
-@dataclass
-class Rows:
-    """The measurement model of a prepared problem.
-
-    Attributes
-    ----------
-    mode : {'joint', 'separate', 'none'}
-        How orientation data is used.
-    sp : ndarray (M, 3) or None
-        σ of the position rows, mm (None: unit weights, residuals in mm).
-    sr : ndarray (M, 3) or None
-        σ of the orientation rows, rad (joint/separate with orientation data).
-    Rm : ndarray (M, 3, 3) or None
-        Measured rotations (joint/separate).
-    sigma_given : bool
-        σ came from the user (flags or CSV columns); else estimated or absent.
-    sigma_note : str
-        Where σ came from, for messages.
-    robust : ndarray (M,) or None
-        √ of the IRLS weights per pose.
-    """
-
-    mode: str = "none"
-    sp: np.ndarray | None = None
-    sr: np.ndarray | None = None
-    Rm: np.ndarray | None = None
-    sigma_given: bool = False
-    sigma_note: str = ""
-    robust: np.ndarray | None = None
-
-    @property
-    def joint(self) -> bool:
-        return self.mode == "joint" and self.Rm is not None
-
-    @property
-    def needs_estimate(self) -> bool:
-        """Joint rows without σ: the mm/rad ratio must be estimated before solving."""
-        return self.joint and self.sr is None
-
-    def pos_w(self) -> np.ndarray | None:
-        """Effective position row weights (3M,) or None for unit weights."""
-        if self.sp is None and self.robust is None:
-            return None
-        w = np.ones((self.robust.size, 3)) if self.sp is None else 1.0 / self.sp
-        if self.robust is not None:
-            w = w * self.robust[:, None]
-        return w.ravel()
-
-    def rot_w(self) -> np.ndarray:
-        """Effective orientation row weights (3M,), joint mode."""
-        w = 1.0 / self.sr
-        if self.robust is not None:
-            w = w * self.robust[:, None]
-        return w.ravel()
 
 
 def rows_active(prep) -> bool:
@@ -115,133 +61,39 @@ def gram_fallback_note(prep) -> str | None:
     return ("the gram backend does not take orientation rows or per-axis σ yet; solved with the dense backend")
 
 
-def decide_orientation(model: RobotModel, meas: Measurements, orientation: str | None) -> str:
-    """The orientation mode: ``joint`` by default when the model's measurement line marks
-    orientation as measured and the data has r11..r33, else ``none``."""
-    if orientation is None:
-        return "joint" if (model.has_orientation and meas.R is not None) else "none"
-    o = str(orientation).lower()
-    if o not in ORIENTATION_MODES:
-        raise ValueError(f"orientation must be one of {ORIENTATION_MODES}, got {orientation!r}")
-    if o != "none" and meas.R is None:
-        raise ValueError(f"{meas.source}: --orientation {o} needs measured rotations (columns r11..r33); "
-                         "the file has none: use --orientation none")
-    return o
-
-
-def _sigma(given_flag: float | None, per_row: np.ndarray | None, M: int, to_internal) -> tuple:
-    if given_flag is not None:
-        if not (np.isfinite(given_flag) and given_flag > 0):
-            raise ValueError(f"a standard deviation must be finite and > 0, got {given_flag!r}")
-        return to_internal(np.full((M, 3), float(given_flag))), "flag"
-    if per_row is not None:
-        return to_internal(np.asarray(per_row, float)), "columns"
-    return None, None
-
-
-def build_rows(meas: Measurements, mode: str, sigma_pos_mm: float | None = None,
-               sigma_rot_deg: float | None = None) -> Rows:
-    """Rows for ``meas``: σ from the flags (they win) or the CSV columns, in internal units."""
-    M = meas.M
-    sp, src_p = _sigma(sigma_pos_mm, meas.sigma_pos, M, lambda a: a)
-    sr, src_r = (None, None)
-    Rm = None
-    if mode != "none":
-        sr, src_r = _sigma(sigma_rot_deg, meas.sigma_rot, M, np.radians)
-        Rm = np.asarray(meas.R, float)
-    if mode == "joint" and (sp is None) != (sr is None):
-        raise ValueError("joint position and orientation rows need both σ_pos and σ_rot (or neither, "
-                         "to estimate their ratio from the data): give --sigma-pos MM and --sigma-rot DEG "
-                         "or the columns sigma_pos_mm and sigma_rot_deg")
-    given = sp is not None and (mode == "none" or sr is not None)
-    note = ""
-    if src_p or src_r:
-        note = f"σ from the {src_p or src_r} ({'per row' if (src_p or src_r) == 'columns' else 'all rows'})"
-    return Rows(mode, sp, sr, Rm, given, note)
-
-
 # ---------------------------------------------------------------------------
 # the separable pieces of the weighted stack
 
 def separable(prep, r: np.ndarray) -> dict:
-    """t(r) and the pieces of eq. 4.3–4.9 for the weighted stack (see the module docstring).
+    """t(r) and the pieces of eq. 4.3–4.9 for the weighted stack of ``prep.observations``
+    (:func:`casadical.observations.stack.stacked_separable`: keys ``RB``, ``cB``, ``t``, ``rho``,
+    ``Q``, ``R``, ``wrho_pos`` and, with orientation rows, ``D_rot``)."""
+    if not rows_active(prep):  # plain positions: the thesis's pieces, bit for bit
+        from .common import separable_pieces
 
-    Keys: ``RB``/``cB`` (unweighted), ``t``, ``rho`` (whole stacked residual),
-    ``Q`` (orthonormal factor of W_p R_B padded with zero orientation rows),
-    ``R``, ``wrho_pos`` (W_p ρ_pos, for the Golub–Pereyra term) and, with
-    orientation rows, ``D_rot`` (their block of ∂(A t + c)/∂r).
-    """
-    import scipy.linalg as sla  # imported when used: ~0.2 s per CLI start otherwise
-    from .common import separable_pieces
-
-    kin, Q, y = prep.kin, prep.Q, prep.y
-    if not rows_active(prep):
-        sp = separable_pieces(kin, prep.free_model, r, Q, y)
+        sp = separable_pieces(prep.kin, prep.free_model, r, prep.Q, prep.y)
         sp["wrho_pos"] = sp["rho"]
         return sp
-    rows = prep.rows
-    RB, cB = kin.rc_batch(r, Q)
-    w = rows.pos_w()
-    A = RB if w is None else RB * w[:, None]
-    rhs = (y - cB) if w is None else w * (y - cB)
-    Qf, Rf = np.linalg.qr(A)
-    t = sla.solve_triangular(Rf, Qf.T @ rhs)
-    rho = rhs - A @ t
-    out = {"RB": RB, "cB": cB, "t": t, "rho": rho, "Q": Qf, "R": Rf, "wrho_pos": rho if w is None else w * rho}
-    if rows.joint:
-        phi, Jr = kin.rot_log_batch(r, Q, rows.Rm, wrt="r")
-        wr = rows.rot_w()
-        out["rho"] = np.concatenate([rho, wr * phi])
-        out["Q"] = np.vstack([Qf, np.zeros((phi.size, Qf.shape[1]))])
-        out["D_rot"] = -(wr[:, None] * Jr)
-    return out
+    return _stack.stacked_separable(prep.observations, prep.kin, r, prep.Q)
 
 
 def stacked_drc(prep, r: np.ndarray, sp: dict) -> np.ndarray:
     """∂(A t + c)/∂r of the weighted stack at (r, sp['t']) (position rows then orientation rows)."""
-    D = prep.kin.drc_batch(r, sp["t"], prep.Q)
     if not rows_active(prep):
-        return D
-    w = prep.rows.pos_w()
-    if w is not None:
-        D = D * w[:, None]
-    if "D_rot" in sp:
-        D = np.vstack([D, sp["D_rot"]])
-    return D
+        return prep.kin.drc_batch(r, sp["t"], prep.Q)
+    return _stack.stacked_drc(prep.observations, prep.kin, r, sp, prep.Q)
 
 
 def residual_jacobian(prep, eta_free: np.ndarray, rows: Rows | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Weighted stacked residual e (y − prediction) and ∂e/∂η over the free parameters."""
-    rows = prep.rows if rows is None else rows
-    p, J = prep.kin.jacobian_batch(eta_free, prep.Q)
-    e, Je = prep.y - p, -J
-    if rows is None:
-        return e, Je
-    w = rows.pos_w()
-    if w is not None:
-        e, Je = w * e, Je * w[:, None]
-    if rows.joint:
-        phi, Jphi = prep.kin.rot_log_batch(eta_free, prep.Q, rows.Rm)
-        wr = rows.rot_w()
-        e = np.concatenate([e, wr * phi])
-        Je = np.vstack([Je, wr[:, None] * Jphi])
-    return e, Je
+    """Weighted stacked residual e (measured − prediction) and ∂e/∂η over the free parameters
+    (:meth:`casadical.problem.Prepared.jacobian`; ``rows`` replaces ``prep.rows``)."""
+    obs = prep.observations if rows is None else _stack.observations_for(prep.P, rows)
+    return _stack.stacked_jacobian(obs, prep.kin, eta_free, prep.Q)
 
 
 def weighted_residual(prep, eta_free: np.ndarray) -> np.ndarray:
-    """Weighted stacked residual without the Jacobian."""
-    e = prep.y - prep.kin.positions(eta_free, prep.Q).ravel()
-    rows = getattr(prep, "rows", None)
-    if rows is None:
-        return e
-    w = rows.pos_w()
-    if w is not None:
-        e = w * e
-    if rows.joint:
-        from ..rotations import so3_log
-        R = prep.kin.fk_batch(eta_free, prep.Q)[:, :3, :3]
-        e = np.concatenate([e, rows.rot_w() * so3_log(R, rows.Rm).ravel()])
-    return e
+    """Weighted stacked residual without the Jacobian (:meth:`casadical.problem.Prepared.residual`)."""
+    return _stack.stacked_residual(prep.observations, prep.kin, eta_free, prep.Q)
 
 
 def block_residuals(kin, model: RobotModel, eta: np.ndarray, meas: Measurements,
@@ -324,7 +176,8 @@ def conditioning_rows(prep, eta_free: np.ndarray, scaling: np.ndarray | None = N
     from ..conditioning import column_norm_scaling, condition_numbers, thesis_scaling
     from .common import project_out
 
-    from .common import DENSE_POSES
+    from ..problem import DENSE_POSES
+
     fm = prep.free_model
     if prep.M > DENSE_POSES and fm.n_rot and fm.n_trans:  # one weight per pose: from the Gram kernels
         from .streaming_weighted import weighted_conditioning
@@ -387,7 +240,7 @@ def estimate_joint_sigmas(prep, solve_fn, robust: bool = False, rounds: int = 2)
 
 def fit_statistics(prep, res) -> dict:
     """χ² of the weighted rows at the solution, dof, χ²/dof (σ given) and outlier flags per pose."""
-    from .common import _kinematics
+    from ..problem import _kinematics
     from .robust import flag_outliers
     from ..rotations import so3_log
 
@@ -526,7 +379,7 @@ def plausibility(prep, res, kin, ep: np.ndarray) -> dict:
     :data:`FIT_RMS_FRACTION`·S or a translation after the first joint
     moved by more than :data:`LINK_CHANGE_FRACTION`·S.
     """
-    from .common import length_scale
+    from ..problem import length_scale
 
     model = prep.model
     idx = prep.extra.get("rank_index")
@@ -583,7 +436,7 @@ def uncertainty_rows(prep, res) -> tuple[np.ndarray, np.ndarray, np.ndarray, lis
     rows and the tool rotations (σ as given, else each block's RMS residual),
     so every identified parameter, the tool rotations included, gets one.
     """
-    from .common import _kinematics
+    from ..problem import _kinematics
 
     rows = prep.rows if prep.rows is not None else Rows()
     w = res.extra.get("robust", {}).get("weights")

@@ -85,7 +85,7 @@ def naive_gauss_newton(prep: Prepared, opts: Options, precision: str = "float64"
         except (np.linalg.LinAlgError, ValueError):
             status = Status.FAILED + ": singular linear system"
             break
-        d = D * np.asarray(z, float)
+        d = -D * np.asarray(z, float)  # prep.jacobian gives ∂e/∂η = −∂p/∂η
         eta_new = eta + d
         if not np.all(np.isfinite(eta_new)):
             status = Status.NONFINITE
