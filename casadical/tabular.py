@@ -51,7 +51,7 @@ def is_parquet(path: str | os.PathLike) -> bool:
 
 def _columns(names: list[str], model, require_positions: bool):
     """Raw column names to read (q… or joint names, x y z, r…, pose) or None if the careful reader must read it."""
-    from .data import joint_columns
+    from .measurements import joint_columns
 
     n_model = model.n_joints if model is not None else None
     low = [h.strip().lower() for h in names]
@@ -77,8 +77,8 @@ def _columns(names: list[str], model, require_positions: bool):
 
 
 def _sigma_columns(seen: dict) -> dict | None:
-    """Per-row σ columns (data._SIGMA_COLS): kind → 3 names (one repeated or per axis); None if malformed."""
-    from .data import _SIGMA_COLS
+    """Per-row σ columns (measurements._SIGMA_COLS): kind → 3 names (one repeated or per axis); None if malformed."""
+    from .measurements import _SIGMA_COLS
 
     out = {}
     for kind, (one, axes) in _SIGMA_COLS.items():
@@ -98,7 +98,7 @@ def _arrays(holder: list, cols, n, has_p, has_r, pose_col, src: str, rows_named:
     table plus one column is held: the data once, not three times
     (table → a joint array → the final arrays).
     """
-    from .data import MAX_ABS_VALUE, DataError, Measurements, rotation_deviation
+    from .measurements import MAX_ABS_VALUE, DataError, Measurements, rotation_deviation
 
     table = holder.pop()
     M = table.num_rows
@@ -144,7 +144,7 @@ def _arrays(holder: list, cols, n, has_p, has_r, pose_col, src: str, rows_named:
                 return None
             raise DataError(f"{src}: a sigma column has a value ≤ 0; standard deviations must be > 0")
     if R is not None and check_rot:
-        from .data import ORTHO_REJECT, ORTHO_WARN
+        from .measurements import ORTHO_REJECT, ORTHO_WARN
         dev = rotation_deviation(R)
         if dev.max() > ORTHO_WARN:
             if not rows_named:
@@ -165,7 +165,7 @@ def _check_numeric(schema, cols, src: str) -> None:
     """Refuse a Parquet column that does not hold numbers (booleans, text, dates): a cast would invent values."""
     import pyarrow.types as pt
 
-    from .data import DataError
+    from .measurements import DataError
 
     for c in dict.fromkeys(cols):
         t = schema.field(c).type
@@ -179,7 +179,7 @@ def read_fast(path: str | os.PathLike, model=None, require_positions: bool = Tru
 
     Raises DataError for a Parquet file that cannot be read as measurements.
     """
-    from .data import DataError
+    from .measurements import DataError
 
     path = Path(path)
     src = str(path)

@@ -1,0 +1,211 @@
+"""Measurements and their schema: the pieces the CSV reader (:mod:`casadical.data`) and the fast
+reader (:mod:`casadical.tabular`) share, below both so that neither imports the other.
+
+Schema: a header row; ``q1..qn`` joint values (degrees for revolute joints,
+mm for prismatic ones) in the order of the model's active elements, or
+columns named by the model's joint names (:func:`joint_names`: the URDF
+names ``import-urdf`` records); ``x, y, z``
+measured tool position in mm; optionally ``r11..r33``, the row-major rotation
+of the measured tool frame; optionally measurement standard deviations per row,
+``sigma_pos_mm`` (all three axes) or ``sigma_x_mm, sigma_y_mm, sigma_z_mm``, and
+``sigma_rot_deg`` or ``sigma_rx_deg, sigma_ry_deg, sigma_rz_deg`` (per axis of the
+rotation residual log(R_predᵀR_meas), tool frame). Other columns (e.g. ``pose``)
+are ignored.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .model import RobotModel
+
+__all__ = ["Measurements", "DataError", "joint_names", "joint_columns", "rotation_deviation",
+           "MAX_ABS_VALUE", "ORTHO_WARN", "ORTHO_REJECT"]
+
+#: largest plausible |value| of a cell (degrees, mm): 1000 km; beyond is a typo or a unit mix-up
+MAX_ABS_VALUE = 1e9
+#: max |RᵀR − I| above which a measured rotation loads with a warning
+ORTHO_WARN = 1e-4
+#: max |RᵀR − I| above which a measured rotation is rejected
+ORTHO_REJECT = 0.05
+
+_ROT_COLS = [f"r{i}{j}" for i in range(1, 4) for j in range(1, 4)]
+#: columns that are never joint names (a URDF joint called ``x`` cannot be a joint column)
+_RESERVED = {"pose", "x", "y", "z", *_ROT_COLS, "sigma_pos_mm", "sigma_x_mm", "sigma_y_mm", "sigma_z_mm",
+             "sigma_rot_deg", "sigma_rx_deg", "sigma_ry_deg", "sigma_rz_deg"}
+#: per-row standard deviations: (one column for all axes, per-axis columns)
+_SIGMA_COLS = {"pos": ("sigma_pos_mm", ["sigma_x_mm", "sigma_y_mm", "sigma_z_mm"]),
+               "rot": ("sigma_rot_deg", ["sigma_rx_deg", "sigma_ry_deg", "sigma_rz_deg"])}
+
+
+class DataError(ValueError):
+    """A measurement file is malformed; the message names file, row and column."""
+
+
+@dataclass
+class Measurements:
+    """Joint values and measured tool poses.
+
+    Attributes
+    ----------
+    q : ndarray (M, n)
+        Joint values in file units (deg for revolute, mm for prismatic).
+    p : ndarray (M, 3) or None
+        Measured tool positions in mm (None for a candidate set without them).
+    R : ndarray (M, 3, 3) or None
+        Measured tool rotations, if the file has ``r11..r33``.
+    pose : ndarray (M,)
+        Pose labels (the ``pose`` column, else 1..M).
+    source : str
+    sigma_pos : ndarray (M, 3) or None
+        Standard deviations of x, y, z in mm (columns ``sigma_*_mm``), if given.
+    sigma_rot : ndarray (M, 3) or None
+        Standard deviations of the rotation residual's axes in degrees
+        (columns ``sigma_*_deg``), if given.
+    """
+
+    q: np.ndarray
+    p: np.ndarray | None
+    R: np.ndarray | None = None
+    pose: np.ndarray | None = None
+    source: str = "<data>"
+    sigma_pos: np.ndarray | None = None
+    sigma_rot: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        self.q = _finite_array(self.q, "q", self.source)
+        if self.q.ndim == 1:
+            self.q = self.q[None, :]
+        if self.q.ndim != 2:
+            raise ValueError(f"{self.source}: q must be a (M, n) array of joint values, got shape {self.q.shape}")
+        if self.p is not None:
+            p = _finite_array(self.p, "p", self.source)
+            M = self.q.shape[0]
+            if p.shape != (M, 3):
+                hint = " (pass p.T: positions are one row per pose)" if p.shape == (3, M) else ""
+                raise ValueError(f"{self.source}: p must have shape (M, 3) = ({M}, 3) to match q {self.q.shape}, "
+                                 f"got {p.shape}{hint}")
+            self.p = p
+        if self.pose is None:
+            self.pose = np.arange(1, len(self.q) + 1)
+
+    @property
+    def M(self) -> int:
+        return self.q.shape[0]
+
+    @property
+    def n_joints(self) -> int:
+        return self.q.shape[1]
+
+    @property
+    def has_orientation(self) -> bool:
+        return self.R is not None
+
+    @property
+    def T(self) -> np.ndarray:
+        """Measured poses (M, 4, 4); rotation is identity if absent."""
+        T = np.tile(np.eye(4), (self.M, 1, 1))
+        if self.R is not None:
+            T[:, :3, :3] = self.R
+        T[:, :3, 3] = self.p
+        return T
+
+    def q_internal(self, model: RobotModel) -> np.ndarray:
+        """Joint values in internal units (rad / mm) for ``model``."""
+        self.check_model(model)
+        return model.joints_to_internal(self.q)
+
+    def check_model(self, model: RobotModel) -> None:
+        if self.n_joints != model.n_joints:
+            raise DataError(f"{self.source}: the data has {self.n_joints} joint columns (q1..q{self.n_joints}) "
+                            f"but the model {model.source} has {model.n_joints} joints; "
+                            "use data measured on this robot")
+
+    def subset(self, idx) -> "Measurements":
+        idx = np.asarray(idx)
+        pick = lambda a: None if a is None else a[idx]  # noqa: E731
+        return Measurements(self.q[idx], pick(self.p), pick(self.R), self.pose[idx], self.source,
+                            pick(self.sigma_pos), pick(self.sigma_rot))
+
+
+def _finite_array(a, name: str, source: str) -> np.ndarray:
+    """``a`` as a float array; TypeError if it is not numeric, ValueError naming the first NaN/inf."""
+    try:
+        arr = np.asarray(a, dtype=float)
+    except (TypeError, ValueError):
+        raise TypeError(f"{source}: {name} must be a numeric array, got {type(a).__name__}") from None
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        where = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise ValueError(f"{source}: {name}{list(where)} is {arr[where]} (NaN/inf): remove the pose or fix the value")
+    return arr
+
+
+#: ``! q1: shoulder_pan_joint (revolute)``: one word, then at most the joint type, then the end of the line
+_JOINT_COMMENT = re.compile(r"!\s*q(\d+)\s*:\s*([^\s(),!]+)\s*(?:\([a-z]+\))?\s*$")
+
+
+def joint_names(model: RobotModel) -> list[str] | None:
+    """The model's own joint names, in joint order, or None if it has none.
+
+    A model's ``joint_names`` attribute if it carries one; else the names
+    ``import-urdf`` writes on each joint's type line, ``r,a,k,z ! q1:
+    shoulder_pan_joint (revolute)``, read from the model file. None unless
+    every joint is named, once each (case-insensitively).
+    """
+    names = getattr(model, "joint_names", None)
+    if names is None:
+        try:
+            lines = Path(model.source).read_text(encoding="utf-8-sig").splitlines()
+        except (OSError, UnicodeDecodeError, ValueError):
+            return None
+        names = []
+        for k, e in enumerate(model.joints, start=1):
+            m = _JOINT_COMMENT.search(lines[e.line - 1]) if 0 < e.line <= len(lines) else None
+            if m is None or int(m.group(1)) != k:
+                return None
+            names.append(m.group(2))
+    names = [str(n) for n in names]
+    if len(names) != model.n_joints or len({n.lower() for n in names}) != len(names) or \
+            any(n.lower() in _RESERVED for n in names):
+        return None
+    return names
+
+
+def joint_columns(seen, model: RobotModel | None) -> tuple[list[str] | None, str]:
+    """The header's joint columns (lower case): ``q1..qn``, else the model's joint names; and what is wrong.
+
+    ``seen`` holds the lower-case headers. Returns (columns, "") or (None, a
+    sentence naming both accepted forms and what the header lacks).
+    """
+    q = []
+    while f"q{len(q) + 1}" in seen:
+        q.append(f"q{len(q) + 1}")
+    names = joint_names(model) if model is not None else None
+    if q or names is None:
+        if q:
+            return q, ""
+        n = "n" if model is None else str(model.n_joints)
+        return None, (f"missing joint columns q1..q{n}" + ("" if model is None else
+                      " (a model that names its joints, 'r,a,k,z ! q1: NAME' on each joint line as "
+                      "import-urdf writes them, also takes those names)"))
+    low = [n.lower() for n in names]
+    missing = [n for n, lo in zip(names, low) if lo not in seen]
+    if not missing:
+        return low, ""
+    n = model.n_joints
+    return None, (f"missing joint columns: name them q1..q{n} or by the model's joint names "
+                  f"({', '.join(names)}); missing {', '.join(missing)}")
+
+
+def rotation_deviation(R: np.ndarray, chunk: int = 65536) -> np.ndarray:
+    """max |RᵀR − I| per rotation of R (M, 3, 3), in chunks (temporaries independent of M)."""
+    out = np.empty(len(R))
+    for a in range(0, len(R), chunk):
+        Rc = R[a:a + chunk]
+        out[a:a + chunk] = np.abs(np.einsum("mji,mjk->mik", Rc, Rc) - np.eye(3)).max(axis=(1, 2))
+    return out
