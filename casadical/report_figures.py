@@ -18,8 +18,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from .observations.position import PositionObservation
 from .report import SIGN_CONVENTION, fit_report_markdown, format_summary, summary_stats
 from .result import CalibrationResult
+
+#: the residual table's position columns, one per row label of the position observation (dx_mm, dy_mm, dz_mm)
+_AXES = PositionObservation.row_labels
+_DCOLS = [f"d{a}_mm" for a in _AXES]
 
 __all__ = ["write_figures", "figure_jobs", "draw", "report_markdown", "agreement_groups", "MAX_POSES_PLOTTED",
            "FIGURES", "AGREEMENT"]
@@ -107,7 +112,7 @@ def _agree(a, b, tables: dict, by_label: dict) -> bool:
         return False   # a failed run is always drawn on its own
     res = tables["residuals"]
     da, db = _rows(res, a), _rows(res, b)
-    if len(da) != len(db) or not _close(da[["dx_mm", "dy_mm", "dz_mm"]], db[["dx_mm", "dy_mm", "dz_mm"]], AGREE_MM):
+    if len(da) != len(db) or not _close(da[_DCOLS], db[_DCOLS], AGREE_MM):
         return False
     if "rot_error_deg" in res and not _close(da["rot_error_deg"], db["rot_error_deg"], AGREE_DEG):
         return False
@@ -281,7 +286,7 @@ def _residuals_per_axis_data(residuals: pd.DataFrame, groups=None) -> dict:
     for label, df in runs:
         d = _subsample(df[df["set"] == "calibration"])
         hists.append({"label": label.removeprefix("after: "), "bins": min(40, max(5, len(d) // 3)),
-                      **{c: d[c].to_numpy() for c in ("dx_mm", "dy_mm", "dz_mm")}})
+                      **{c: d[c].to_numpy() for c in _DCOLS}})
     first = residuals if groups is None else _rows(residuals, groups[0][0])
     n = int((first["set"] == "calibration").sum()) // (max(len(runs), 1) if groups is None else 1)
     return {"hists": hists, "n": n}
@@ -290,9 +295,10 @@ def _residuals_per_axis_data(residuals: pd.DataFrame, groups=None) -> dict:
 def _draw_residuals_per_axis(path, data: dict) -> None:
     w, left, right = 10, 0.8, 0.15
     fig = _figure(w, 3.4, left=left, right=right, bottom=0.55, top=0.5)
-    fig.subplots_adjust(wspace=0.35 / ((w - left - right - 0.7) / 3))  # room for the edge tick labels
-    axes = fig.subplots(1, 3, sharey=True)
-    for ax, c in zip(axes, ("dx_mm", "dy_mm", "dz_mm")):
+    k = len(_DCOLS)
+    fig.subplots_adjust(wspace=0.35 / ((w - left - right - 0.7) / k))  # room for the edge tick labels
+    axes = fig.subplots(1, k, sharey=True)
+    for ax, c in zip(axes, _DCOLS):
         for hst in data["hists"]:
             ax.hist(hst[c], bins=hst["bins"], histtype="step", lw=1.2, label=_wrap(hst["label"], 2.6))
         ax.set_xlabel(f"{c[:2]} = measured − predicted (mm)")
@@ -448,7 +454,7 @@ def _joints_data(tables: dict, groups) -> dict | None:
         if len(q) > MAX_POSES_PLOTTED:
             pick = np.sort(np.random.default_rng(0).choice(len(q), MAX_POSES_PLOTTED, replace=False))
         sets.append({"set": s, "n": len(q), "q": np.asarray(q, float)[pick],
-                     "d": rows[["dx_mm", "dy_mm", "dz_mm"]].to_numpy(float)[pick]})
+                     "d": rows[_DCOLS].to_numpy(float)[pick]})
     if not sets:
         return None
     return {"labels": joints["labels"], "sets": sets, "run": _group_label(g)}
@@ -470,10 +476,10 @@ def _draw_residuals_vs_joints(path, data: dict) -> None:
             continue
         for st in sets:
             cal = st["set"] == "calibration"
-            for c in range(3):
+            for c, axis in enumerate(_AXES):
                 ax.plot(st["q"][:, j], st["d"][:, c], ls="none", marker="o" if cal else "^", ms=3,
                         color=f"C{c}", mfc=f"C{c}" if cal else "none", alpha=0.8,
-                        label=f"d{'xyz'[c]}, {st['set']}" + (f" ({len(st['q'])} of {st['n']})"
+                        label=f"d{axis}, {st['set']}" + (f" ({len(st['q'])} of {st['n']})"
                                                               if len(st["q"]) < st["n"] else ""))
         ax.axhline(0, color="0.5", lw=0.6)
         ax.set_xlabel(labels[j], fontsize=8)
@@ -481,7 +487,8 @@ def _draw_residuals_vs_joints(path, data: dict) -> None:
         if j % ncol == 0:
             ax.set_ylabel("measured − predicted (mm)")
     handles, names = axes.flat[0].get_legend_handles_labels()
-    fig.legend(handles, names, loc="upper right", ncol=len(sets) * 3 if len(sets) * 3 <= 6 else 3, fontsize=7,
+    k = len(_AXES)
+    fig.legend(handles, names, loc="upper right", ncol=len(sets) * k if len(sets) * k <= 6 else k, fontsize=7,
                bbox_to_anchor=(1 - 0.2 / w, 1 - 0.42 / h))
     fig.suptitle(_wrap(f"residuals against each joint's value after {data['run']}: a trend or a periodic "
                        "pattern is an error the geometric model lacks (compliance, gear or encoder errors)",

@@ -30,7 +30,9 @@ from ..data import Measurements
 from ..model import RobotModel
 # the measurement model and its observation objects live in casadical.observations
 from ..observations import ORIENTATION_MODES, Rows, build_rows, decide_orientation  # noqa: F401
+from ..observations import PoseObservation, PositionObservation
 from ..observations import stack as _stack
+from ..problem import DENSE_POSES
 
 __all__ = ["ORIENTATION_MODES", "Rows", "decide_orientation", "build_rows", "rows_active", "separable",
            "stacked_drc", "residual_jacobian", "weighted_residual", "block_residuals", "mad_sigma",
@@ -141,7 +143,7 @@ class StackedKinematics:
     def __init__(self, kin, sigma_pos_mm: float, sigma_rot_rad: float):
         self._kin = kin
         self.sigma = (float(sigma_pos_mm), float(sigma_rot_rad))
-        self.rows_per_pose = 6
+        self.rows_per_pose = PoseObservation.rows_per_pose()  # position and orientation rows, interleaved
 
     def __getattr__(self, name):
         return getattr(self._kin, name)
@@ -152,9 +154,9 @@ class StackedKinematics:
         phi, Jr = self._kin.rot_log_batch(eta, Q, R)
         M, N = R.shape[0], J.shape[1]
         sp, sr = self.sigma
-        Js = np.concatenate([J.reshape(M, 3, N) / sp, Jr.reshape(M, 3, N) / sr], axis=1)
-        ps = np.concatenate([p.reshape(M, 3) / sp, phi.reshape(M, 3) / sr], axis=1)
-        return ps.ravel(), Js.reshape(6 * M, N)
+        Js = np.concatenate([J.reshape(M, -1, N) / sp, Jr.reshape(M, -1, N) / sr], axis=1)
+        ps = np.concatenate([p.reshape(M, -1) / sp, phi.reshape(M, -1) / sr], axis=1)
+        return ps.ravel(), Js.reshape(-1, N)
 
     def rc_batch(self, r, Q) -> tuple[np.ndarray, np.ndarray]:
         """Weighted R_B, c_B with the orientation rows (zero t-coefficients) below the position rows."""
@@ -175,8 +177,6 @@ def conditioning_rows(prep, eta_free: np.ndarray, scaling: np.ndarray | None = N
     """Condition numbers (as :func:`~.common.conditioning_at`) of the weighted stacked rows."""
     from ..conditioning import column_norm_scaling, condition_numbers, thesis_scaling
     from .common import project_out
-
-    from ..problem import DENSE_POSES
 
     fm = prep.free_model
     if prep.M > DENSE_POSES and fm.n_rot and fm.n_trans:  # one weight per pose: from the Gram kernels
@@ -228,7 +228,7 @@ def estimate_joint_sigmas(prep, solve_fn, robust: bool = False, rounds: int = 2)
         if robust:
             sp, sr = mad_sigma(ep), mad_sigma(er)
         else:
-            f = max(1.0 - prep.free.sum() / (6.0 * M), 1e-3)
+            f = max(1.0 - prep.free.sum() / float(with_rows(prep, trial).n_rows), 1e-3)
             sp, sr = float(np.sqrt(np.mean(ep ** 2) / f)), float(np.sqrt(np.mean(er ** 2) / f))
         sp, sr = max(sp, _SIGMA_FLOOR[0]), max(sr, _SIGMA_FLOOR[1])
     rows.sp, rows.sr = np.full((M, 3), sp), np.full((M, 3), sr)
@@ -280,7 +280,7 @@ def fit_statistics(prep, res) -> dict:
 
 
 #: above this many poses the outlier test scales residuals by √(rows/dof) instead of per-pose leverages
-LEVERAGE_POSES = 20_000
+LEVERAGE_POSES = DENSE_POSES
 
 
 def _leverage(prep, res, rows: Rows, given: bool, n_rows: int, dof: int):
@@ -299,11 +299,12 @@ def _leverage(prep, res, rows: Rows, given: bool, n_rows: int, dof: int):
     except Exception:  # noqa: BLE001 - a diagnosis, never a reason to lose the fit
         return None, factor
     J = np.asarray(J, float)
+    k = PositionObservation.rows_per_pose()  # the position rows of each pose
     if given and rows.sp is not None:
-        J = J / np.broadcast_to(rows.sp, (prep.M, 3)).reshape(-1, 1)
+        J = J / np.broadcast_to(rows.sp, (prep.M, k)).reshape(-1, 1)
     w = res.extra.get("robust", {}).get("weights")
     if w is not None:
-        J = J * np.repeat(np.sqrt(np.asarray(w, float)), 3)[:, None]
+        J = J * np.repeat(np.sqrt(np.asarray(w, float)), k)[:, None]
     if not np.all(np.isfinite(J)):
         return None, factor
     return pose_leverage(J, prep.M), 1.0
