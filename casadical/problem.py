@@ -238,7 +238,7 @@ class Prepared:
 
     @property
     def extra(self) -> MutableMapping:
-        """Decisions and caches in one mapping (the pre-0.x ``Prepared.extra``; an alias view)."""
+        """Decisions and caches in one mapping (``Prepared.extra`` from before the problem layer; an alias view)."""
         return _ExtraView(self)
 
     @property
@@ -287,8 +287,16 @@ class Prepared:
         """Weight (1/σ · robust factor) of each stacked row, or None when all are 1."""
         return _stack.stacked_weights(self.observations)
 
+    @property
+    def plain(self) -> bool:
+        """Unit-weight position rows only (no σ, robust weights or orientation rows)."""
+        rows = self.rows
+        return rows is None or (rows.sp is None and rows.robust is None and not rows.joint)
+
     def residual(self, eta_free: np.ndarray) -> np.ndarray:
         """Stacked weighted residual e = W (measured − predicted) over all observations (y − p for plain positions, mm)."""
+        if self.plain:  # the common small solve: no observation objects on the way (same numbers)
+            return self.y - self.kin.positions(eta_free, self.Q).ravel()
         return _stack.stacked_residual(self.observations, self.kin, eta_free, self.Q)
 
     def cost(self, eta_free: np.ndarray) -> float:
@@ -299,6 +307,9 @@ class Prepared:
     def jacobian(self, eta_free: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(e, ∂e/∂η) at eta_free: the stacked weighted residual (measured − predicted) and its
         Jacobian over the free parameters (= −∂p/∂η for position rows)."""
+        if self.plain:
+            p, J = self.kin.jacobian_batch(eta_free, self.Q)
+            return self.y - p, -J
         return _stack.stacked_jacobian(self.observations, self.kin, eta_free, self.Q)
 
 
