@@ -89,13 +89,14 @@ def stacked_drc(prep, r: np.ndarray, sp: dict) -> np.ndarray:
 def residual_jacobian(prep, eta_free: np.ndarray, rows: Rows | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Weighted stacked residual e (measured − prediction) and ∂e/∂η over the free parameters
     (:meth:`casadical.problem.Prepared.jacobian`; ``rows`` replaces ``prep.rows``)."""
-    obs = prep.observations if rows is None else _stack.observations_for(prep.P, rows)
-    return _stack.stacked_jacobian(obs, prep.kin, eta_free, prep.Q)
+    if rows is None:
+        return prep.jacobian(eta_free)
+    return _stack.stacked_jacobian(_stack.observations_for(prep.P, rows), prep.kin, eta_free, prep.Q)
 
 
 def weighted_residual(prep, eta_free: np.ndarray) -> np.ndarray:
     """Weighted stacked residual without the Jacobian (:meth:`casadical.problem.Prepared.residual`)."""
-    return _stack.stacked_residual(prep.observations, prep.kin, eta_free, prep.Q)
+    return prep.residual(eta_free)
 
 
 def block_residuals(kin, model: RobotModel, eta: np.ndarray, meas: Measurements,
