@@ -39,6 +39,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from .identifiability import NULL_RTOL, numerical_rank
+from .limits import DENSE_POSES
+from .observations.rows import residual_jacobian
 
 if TYPE_CHECKING:  # pragma: no cover
     from .data import Measurements
@@ -52,6 +54,8 @@ __all__ = [
     "OUTLIER_THRESHOLD",
     "TRUNCATED_MEAN",
     "FitAnalysis",
+    "conditioning_at",
+    "conditioning_rows",
     "PoseResiduals",
     "fit_rank",
     "flag_outliers",
@@ -124,10 +128,8 @@ class FitAnalysis:
 
     @property
     def conditioning(self) -> dict[str, float]:
-        """Condition numbers at the solution (:func:`casadical.conditioning.conditioning_at`)."""
+        """Condition numbers at the solution (:func:`conditioning_at`)."""
         if "conditioning" not in self._cache:
-            from .conditioning import conditioning_at
-
             ok = self._want_conditioning and self._finite()
             self._cache["conditioning"] = (dict(conditioning_at(self.prep, self._eta_free(), self._scaling))
                                            if ok else {})
@@ -169,8 +171,7 @@ def rank_rows(prep: Any, result: CalibrationResult) -> tuple[np.ndarray, list[st
     rotations as well), as for the standard errors, on the fixed pose
     subset ``prep.extra['rank_index']`` for many poses (the rank is generic).
     """
-    # -> casadical.problem / observations at merge (obs)
-    from .solvers.rows import uncertainty_rows
+    from .uncertainty import uncertainty_rows
 
     idx = prep.extra.get("rank_index")
     idx = None if idx is None else np.asarray(idx)[np.asarray(idx) < prep.M]
@@ -361,3 +362,64 @@ def flag_outliers(ep: np.ndarray, er: np.ndarray | None = None, sp: np.ndarray |
         info["sigma_rot_deg"] = float(np.degrees(np.mean(sr))) if sr is not None else float(np.degrees(s))
         flags |= np.linalg.norm(rr, axis=1) / s > OUTLIER_THRESHOLD
     return flags, info
+
+
+# ------------------------------------------------------------------------------------------ conditioning
+
+def conditioning_at(prep: Any, eta_free: np.ndarray, scaling: np.ndarray | None = None) -> dict[str, float]:
+    """Condition numbers of J (unscaled, scaled, thesis-scaled, column-norm), J_p and R_B at eta.
+
+    Each as σmax/σmin (``cond_X``) and λmax/λmin of the normal matrix (``cond_X_eig``).
+    ``cond_J_scaled`` uses ``scaling`` if given, else the thesis scaling. Of
+    the weighted stacked rows when the problem has σ, robust weights or
+    orientation rows; from the Gram matrices above ``DENSE_POSES`` poses
+    (no 3M × N matrix).
+    """
+    from .conditioning import calibration_matrices, condition_numbers
+    from .observations.rows import rows_active
+
+    if rows_active(prep):
+        return conditioning_rows(prep, eta_free, scaling)
+    fm = prep.free_model
+    if prep.M > DENSE_POSES and fm.n_rot and fm.n_trans:  # from Gram matrices: no 3M × N matrix
+        # -> casadical.evaluators.gram at merge
+        from .solvers.streaming import gram_conditioning
+        return gram_conditioning(prep, eta_free, scaling)
+    mats = calibration_matrices(prep.kin, fm, eta_free, prep.Q, prep.y)
+    mats["J_scaled"] = mats["J"] * scaling if scaling is not None else mats["J_thesis"]
+    out = {}
+    for k, A in mats.items():
+        c = condition_numbers(A)
+        out[f"cond_{k}"] = c["sigma"]
+        out[f"cond_{k}_eig"] = c["eig"]
+    return out
+
+
+def conditioning_rows(prep, eta_free: np.ndarray, scaling: np.ndarray | None = None) -> dict[str, float]:
+    """Condition numbers (as :func:`conditioning_at`) of the weighted stacked rows."""
+    from .conditioning import column_norm_scaling, condition_numbers, thesis_scaling
+    # -> evaluators at merge (loops)
+    from .solvers.common import project_out
+    from .solvers.rows import separable, stacked_drc
+
+    fm = prep.free_model
+    if prep.M > DENSE_POSES and fm.n_rot and fm.n_trans:  # one weight per pose: from the Gram kernels
+        from .solvers.streaming_weighted import weighted_conditioning
+        out = weighted_conditioning(prep, eta_free, scaling)
+        if out is not None:
+            return out
+    _, Je = residual_jacobian(prep, eta_free)
+    mats = {"J": Je, "J_thesis": Je * thesis_scaling(fm, eta_free), "J_colnorm": Je * column_norm_scaling(Je)}
+    if fm.n_rot and fm.n_trans:
+        r, _ = fm.split(eta_free)
+        sp = separable(prep, r)
+        mats["Jp"] = project_out(stacked_drc(prep, r, sp), sp["Q"])
+        w = prep.rows.pos_w()
+        mats["RB"] = sp["RB"] if w is None else sp["RB"] * w[:, None]
+    mats["J_scaled"] = Je * scaling if scaling is not None else mats["J_thesis"]
+    out = {}
+    for k, A in mats.items():
+        c = condition_numbers(A)
+        out[f"cond_{k}"] = c["sigma"]
+        out[f"cond_{k}_eig"] = c["eig"]
+    return out

@@ -93,8 +93,7 @@ def unit_hints(model: RobotModel, meas: Measurements, kin=None) -> list[str]:
     """
     if meas.p is None or meas.M == 0:
         return []
-    # -> casadical.problem at merge
-    from .solvers.common import _kinematics
+    from .problem import _kinematics
 
     kin = kin or _kinematics(model)
     if meas.M > 2000:  # a fixed subsample decides as well, at a fraction of the cost for 10⁶ poses

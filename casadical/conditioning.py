@@ -37,7 +37,6 @@ __all__ = [
     "condition_numbers", "thesis_scaling", "column_norm_scaling",
     "optimal_scaling", "SINGULAR_RTOL", "pseudo_jacobian", "calibration_matrices", "characteristic_length_scaling",
     "characteristic_lengths", "best_characteristic_length", "scaling_summary", "conditioning_report",
-    "conditioning_at",
 ]
 
 #: σmin/σmax of the column-normalised J below which J is treated as singular
@@ -399,33 +398,3 @@ def conditioning_report(kin: "Kinematics", model: RobotModel, eta: np.ndarray, Q
     return out
 
 
-def conditioning_at(prep: Any, eta_free: np.ndarray, scaling: np.ndarray | None = None) -> dict[str, float]:
-    """Condition numbers of J (unscaled, scaled, thesis-scaled, column-norm), J_p and R_B at eta.
-
-    Each as σmax/σmin (``cond_X``) and λmax/λmin of the normal matrix (``cond_X_eig``).
-    ``cond_J_scaled`` uses ``scaling`` if given, else the thesis scaling. Of
-    the weighted stacked rows when the problem has σ, robust weights or
-    orientation rows; from the Gram matrices above ``DENSE_POSES`` poses
-    (no 3M × N matrix).
-    """
-    # -> casadical.problem at merge
-    from .solvers.common import DENSE_POSES
-
-    # -> casadical.problem / observations at merge
-    from .solvers.rows import conditioning_rows, rows_active
-
-    if rows_active(prep):
-        return conditioning_rows(prep, eta_free, scaling)
-    fm = prep.free_model
-    if prep.M > DENSE_POSES and fm.n_rot and fm.n_trans:  # from Gram matrices: no 3M × N matrix
-        # -> casadical.evaluators.gram at merge
-        from .solvers.streaming import gram_conditioning
-        return gram_conditioning(prep, eta_free, scaling)
-    mats = calibration_matrices(prep.kin, fm, eta_free, prep.Q, prep.y)
-    mats["J_scaled"] = mats["J"] * scaling if scaling is not None else mats["J_thesis"]
-    out = {}
-    for k, A in mats.items():
-        c = condition_numbers(A)
-        out[f"cond_{k}"] = c["sigma"]
-        out[f"cond_{k}_eig"] = c["eig"]
-    return out

@@ -41,6 +41,7 @@ from typing import TYPE_CHECKING, Sequence
 import numpy as np
 
 from .conditioning import column_norm_scaling, pseudo_jacobian
+from .limits import DENSE_POSES, RANK_POSES
 from .model import RobotModel
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -58,7 +59,9 @@ NULL_RTOL = 1e-8
 #: weakest direction is 2e-3, the GMF's 4e-2)
 NEAR_RTOL = 1e-5
 #: poses (a fixed random subset) deciding the structural rank above ``GRAM_POSES``
-RANK_SUBSET = 2000
+RANK_SUBSET = RANK_POSES
+#: above this many poses :func:`identifiability_report` works from JᵀJ (chunked), never from J itself
+GRAM_POSES = DENSE_POSES
 
 #: index → (formula, reference)
 OBSERVABILITY_INDEX_INFO = {
@@ -68,21 +71,6 @@ OBSERVABILITY_INDEX_INFO = {
     "O4": ("sigma_min^2/sigma_max (noise amplification index)", "Nahvi & Hollerbach 1996"),
     "O5": ("1/sum(1/sigma_i)", "Sun & Hollerbach 2008"),
 }
-
-
-def _gram_poses() -> int:
-    """Above this many poses :func:`identifiability_report` works from JᵀJ (chunked), never from J itself:
-    the one pose threshold ``DENSE_POSES`` (alias ``GRAM_POSES`` here)."""
-    # -> casadical.problem at merge
-    from .solvers.common import DENSE_POSES
-
-    return DENSE_POSES
-
-
-def __getattr__(name: str):
-    if name == "GRAM_POSES":  # the alias of the one definition, without importing it at start-up
-        return _gram_poses()
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def observability_indices(singular_values: Sequence[float], m: int) -> dict[str, float]:
@@ -511,7 +499,7 @@ def identifiability_report(kin: "Kinematics", model: RobotModel, Q: np.ndarray, 
     N = model.n_params
     Qr = Q
     from .kinematics import Kinematics
-    if M > _gram_poses() and type(kin) is Kinematics:  # plain position rows (not the stacked orientation rows)
+    if M > GRAM_POSES and type(kin) is Kinematics:  # plain position rows (not the stacked orientation rows)
         svJ, svS, svP = _singular_values_gram(kin, model, eta, Q)
         # structural rank: generic, so a fixed random subset of the poses decides it
         Qr = Q[np.sort(np.random.default_rng(seed).choice(M, RANK_SUBSET, replace=False))]

@@ -29,6 +29,7 @@ from .model import RobotModel
 from .observations import Observation, Rows, build_rows, decide_orientation, observations_for
 from .observations import stack as _stack
 from .observations.position import PositionObservation
+from .limits import DENSE_POSES, RANK_POSES
 from .result import Status
 
 __all__ = ["Options", "Prepared", "prepare", "check_options", "check_measurements", "length_scale",
@@ -39,10 +40,6 @@ __all__ = ["Options", "Prepared", "prepare", "check_options", "check_measurement
 #: relative singular-value tolerance (of the column-normalised J) for rank decisions: the same as
 #: ``casadical identifiability`` (one definition, :func:`casadical.identifiability.numerical_rank`)
 RANK_RTOL = NULL_RTOL
-#: above this many poses, conditioning at the solution comes from the Gram matrices (streaming.gram_conditioning)
-DENSE_POSES = 20_000
-#: at most this many poses (a fixed random subset) are used for rank decisions
-RANK_POSES = 2000
 #: statistical convergence: accepted steps that lower χ² (cost in units of σ̂²/2, σ̂² = 2·cost/dof) by less
 #: than this, CHI2_ITERS times in a row, no longer change the fit (10³ more iterations to gain one unit)
 CHI2_TOL = 1e-3

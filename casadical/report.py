@@ -169,8 +169,8 @@ def parameters_table(model: RobotModel, results: list[CalibrationResult],
     frames = []
     for res in results:
         est = model.eta_to_file_units(res.eta)
-        if std_errors and _label(res) in std_errors:
-            se = np.asarray(std_errors[_label(res)], float)
+        if std_errors and res.label in std_errors:
+            se = np.asarray(std_errors[res.label], float)
         elif res.success:
             se = np.array([res.std_errors[n] for n in model.names])
         else:

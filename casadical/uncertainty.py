@@ -18,37 +18,21 @@ the mixed units (mm/rad and mm/mm) do not cost accuracy.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, replace, field
 from typing import Sequence
 
 import numpy as np
 
 from .conditioning import column_norm_scaling
+from .limits import DENSE_POSES
 from .model import RobotModel
 
 __all__ = ["UncertaintyResult", "parameter_uncertainty", "uncertainty_from_gram", "uncertainty_at",
            "result_uncertainty", "std_error_file_units", "write_correlations_csv", "correlations_table",
-           "CORRELATION_FLAG", "DENSE_POSES"]  # noqa: F822 - DENSE_POSES: module __getattr__
+           "CORRELATION_FLAG", "DENSE_POSES"]
 
 #: |ρ| above which a pair of parameters is flagged as strongly correlated
 CORRELATION_FLAG = 0.9
-
-
-def _dense_poses() -> int:
-    """Above this many poses the uncertainty comes from the Gram matrix, not the SVD of J (defined once)."""
-    # -> casadical.problem at merge
-    from .solvers.common import DENSE_POSES
-
-    return DENSE_POSES
-
-
-def __getattr__(name: str):
-    if name == "DENSE_POSES":  # the alias of the one definition, without importing it at start-up
-        # -> casadical.problem at merge
-        from .solvers.common import DENSE_POSES
-
-        return DENSE_POSES
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 @dataclass
@@ -270,7 +254,7 @@ def uncertainty_at(prep, eta_free: np.ndarray, threshold: float = CORRELATION_FL
     Gram kernels (``gram_at``), never holding J. Names are the free model's.
     """
     names = prep.free_model.names
-    if prep.M <= _dense_poses() or not (prep.free_model.n_rot and prep.free_model.n_trans):
+    if prep.M <= DENSE_POSES or not (prep.free_model.n_rot and prep.free_model.n_trans):
         e, J = prep.jacobian(eta_free)
         return parameter_uncertainty(J, e, names, threshold=threshold)
     # -> casadical.evaluators.gram at merge
@@ -289,13 +273,12 @@ def result_uncertainty(prep, res) -> UncertaintyResult:
     matrix, never a 3M-row J. Fixed parameters get NaN rows/columns;
     internal units (rad, mm).
     """
-    # -> casadical.problem / observations at merge
-    from .solvers.rows import rows_active, uncertainty_rows
+    from .observations.rows import rows_active
 
     plain = not (rows_active(prep) or res.extra.get("robust", {}).get("weights") is not None
                  or prep.extra.get("orientation_params"))
     u = None
-    many = prep.M > _dense_poses()
+    many = prep.M > DENSE_POSES
     if plain and many:
         u, free = uncertainty_at(prep, res.eta[prep.free]), prep.free
     elif many:  # one weight per pose (σ, robust): from the weighted Gram matrix
@@ -345,3 +328,37 @@ def correlations_table(result: UncertaintyResult):
 def write_correlations_csv(result: UncertaintyResult, path: str | os.PathLike) -> None:
     """Write :func:`correlations_table` as CSV (``nan`` where undefined)."""
     correlations_table(result).to_csv(path, index=False, na_rep="nan")
+
+
+def uncertainty_rows(prep, res) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
+    """Weighted rows (e, ∂e/∂η), free mask over the model and free names at ``res``, for standard errors.
+
+    Uses the final robust weights, and in separate mode adds the orientation
+    rows and the tool rotations (σ as given, else each block's RMS residual),
+    so every identified parameter, the tool rotations included, gets one.
+    """
+    from .observations import Rows
+    from .observations.rows import SIGMA_FLOOR, residual_jacobian, with_rows
+    from .problem import _kinematics
+
+    rows = prep.rows if prep.rows is not None else Rows()
+    w = res.extra.get("robust", {}).get("weights")
+    rows_u = replace(rows, robust=None if w is None else np.sqrt(w))
+    orient = prep.extra.get("orientation_params", [])
+    p = with_rows(prep, rows_u)
+    if orient and rows.Rm is not None:
+        model = prep.model
+        free = prep.free | np.isin(model.names, orient)
+        fm = model.with_known([n for n, f in zip(model.names, free) if not f])
+        kin = _kinematics(fm)
+        sp, sr = rows.sp, rows.sr
+        if sp is None or sr is None:
+            T = kin.fk_batch(res.eta[free], prep.Q)
+            from .rotations import so3_log
+            ep = prep.P - T[:, :3, 3]
+            er = so3_log(T[:, :3, :3], rows.Rm)
+            sp = np.full((prep.M, 3), max(float(np.sqrt(np.mean(ep ** 2))), SIGMA_FLOOR[0])) if sp is None else sp
+            sr = np.full((prep.M, 3), max(float(np.sqrt(np.mean(er ** 2))), SIGMA_FLOOR[1])) if sr is None else sr
+        p = replace(prep, free=free, free_model=fm, kin=kin, rows=replace(rows_u, mode="joint", sp=sp, sr=sr))
+    e, J = residual_jacobian(p, res.eta[p.free])
+    return e, J, p.free, list(p.free_model.names)

@@ -93,7 +93,7 @@ def test_analysis_is_lazy_and_overridable(puma_model):
     assert isinstance(a, FitAnalysis) and a.result is res
     assert not any(a.computed(k) for k in ("rank", "conditioning", "uncertainty"))
     assert res.rank == 27 and a.computed("rank") and not a.computed("uncertainty")
-    from casadical.conditioning import conditioning_at
+    from casadical.analysis import conditioning_at
 
     c = conditioning_at(a.prep, res.eta[a.prep.free])
     assert res.conditioning == pytest.approx(c, rel=1e-12)

@@ -4,9 +4,13 @@ from __future__ import annotations
 
 import argparse
 import re
+from typing import TYPE_CHECKING
 from pathlib import Path
 
 import numpy as np
+
+if TYPE_CHECKING:  # pragma: no cover
+    import pandas as pd
 
 from ..model import MAX_ABS_VALUE, ModelError, load_model
 from ..outputs import atomic_write_text, check_input_file
@@ -117,7 +121,7 @@ def _n_base(model, n_base: int) -> int:
     return len(model.base_elements) or n_base
 
 
-def _placement_frame(B) -> "pd.DataFrame":
+def _placement_frame(B) -> pd.DataFrame:
     """The base placement as a frames table (import-dh's --frames columns)."""
     import pandas as pd
 

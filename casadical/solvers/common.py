@@ -9,7 +9,8 @@ import math
 import numpy as np
 
 from ..analysis import FitAnalysis
-from ..conditioning import calibration_matrices, condition_numbers, conditioning_at  # noqa: F401 - aliases
+from ..analysis import conditioning_at  # noqa: F401 - alias
+from ..conditioning import calibration_matrices, condition_numbers  # noqa: F401 - aliases
 from ..kinematics import Kinematics
 from ..model import RobotModel
 # the problem layer moved to casadical.problem: these names stay importable from here

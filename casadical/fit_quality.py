@@ -1,0 +1,212 @@
+"""Can the fit be trusted? χ² and dof, outlier flags, nearly unidentifiable directions and the scale checks.
+
+:func:`fit_statistics` runs after every solve (``solvers.solve_prepared``): the χ² of the weighted rows at
+the solution, the outlier flags of :func:`casadical.analysis.flag_outliers` (with per-pose leverages), the
+fit-quality warnings (gross errors, χ²/dof too large with σ given) and the plausibility checks of
+:func:`plausibility` (can the data belong to this model?). A converged fit that fails them is not a success
+the user should trust; the warnings say why and what to do.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from .analysis import OUTLIER_THRESHOLD, flag_outliers, pose_leverage
+from .limits import DENSE_POSES
+from .observations import PositionObservation, Rows
+from .observations.rows import weighted_residual, with_rows
+
+__all__ = ["fit_statistics", "plausibility", "LEVERAGE_POSES", "GROSS_FACTOR", "CHI2_DOF_WARN",
+           "FIT_RMS_FRACTION", "LINK_CHANGE_FRACTION"]
+
+def fit_statistics(prep, res) -> dict:
+    """χ² of the weighted rows at the solution, dof, χ²/dof (σ given) and outlier flags per pose."""
+    from .problem import _kinematics
+    from .rotations import so3_log
+
+    rows = prep.rows if prep.rows is not None else Rows()
+    out: dict = {"orientation": prep.extra.get("orientation", "none"), "sigma_note": rows.sigma_note}
+    if not np.all(np.isfinite(res.eta)):
+        return out
+    hit = prep.extra.get("kin_full")  # the full model's Kinematics: hashing the model costs ~10 µs a time
+    kin = hit[1] if hit is not None and hit[0] is prep.model else _kinematics(prep.model)
+    prep.extra["kin_full"] = (prep.model, kin)
+    plain = rows.Rm is None and rows.sp is None  # unit-weight position rows: e is ep, one evaluation
+    if rows.Rm is not None:
+        T = kin.fk_batch(res.eta, prep.Q)
+        ep = prep.P - T[:, :3, 3]
+        er = so3_log(T[:, :3, :3], rows.Rm)
+    else:  # positions only: compiled chunks for many poses (fk_batch's map(M) takes ~30 s at 10⁶)
+        ep = prep.P - _positions(kin, res.eta, prep.Q)
+        er = None
+    e = ep.ravel() if plain else weighted_residual(with_rows(prep, replace(rows, robust=None)), res.eta[prep.free])
+    dof = int(e.size - prep.free.sum())
+    out.update(chi2=float(e @ e), dof=dof,
+               chi2_per_dof=float(e @ e) / dof if (rows.sigma_given and dof > 0) else float("nan"))
+    given = rows.sigma_given or rows.sp is not None
+    lev, factor = _leverage(prep, res, rows, given, e.size, dof)
+    flags, info = flag_outliers(ep, er, rows.sp if given else None, rows.sr if given else None,
+                                leverage=lev, factor=factor)
+    out.update(outliers=flags, n_outliers=int(flags.sum()), outlier_sigma={k: v for k, v in info.items()
+                                                                          if k != "ratio"})
+    out.update(plausibility(prep, res, kin, ep))
+    near = _near_directions(prep, res)
+    out["near_directions"] = [d.text for d in near]
+    if near:
+        from .identifiability import near_message
+        out["fit_warnings"].append(near_message(near))
+    out["fit_warnings"] = _residual_warnings(prep, res, ep, flags, info, out) + out["fit_warnings"]
+    return out
+
+
+#: above this many poses the outlier test scales residuals by √(rows/dof) instead of per-pose leverages
+LEVERAGE_POSES = DENSE_POSES
+
+
+def _leverage(prep, res, rows: Rows, given: bool, n_rows: int, dof: int):
+    """(H_ii blocks or None, factor) for :func:`.robust.flag_outliers` at the solution.
+
+    The position rows' hat matrix, of the σ- and robust-weighted J the fit
+    used; with orientation rows, or many poses, None and √(rows/dof).
+    """
+    factor = float(np.sqrt(n_rows / dof)) if dof > 0 else 1.0
+    if rows.Rm is not None or prep.M > LEVERAGE_POSES or prep.free_model.n_params == 0 or dof <= 0:
+        return None, factor
+    try:
+        _, J = prep.kin.jacobian_batch(res.eta[prep.free][: prep.free_model.n_params], prep.Q)
+    except Exception:  # noqa: BLE001 - a diagnosis, never a reason to lose the fit
+        return None, factor
+    J = np.asarray(J, float)
+    k = PositionObservation.rows_per_pose()  # the position rows of each pose
+    if given and rows.sp is not None:
+        J = J / np.broadcast_to(rows.sp, (prep.M, k)).reshape(-1, 1)
+    w = res.extra.get("robust", {}).get("weights")
+    if w is not None:
+        J = J * np.repeat(np.sqrt(np.asarray(w, float)), k)[:, None]
+    if not np.all(np.isfinite(J)):
+        return None, factor
+    return pose_leverage(J, prep.M), 1.0
+
+
+def _near_directions(prep, res) -> list:
+    """Nearly unidentifiable directions of the free parameters' position J at the solution (≤ 2000 poses)."""
+    from .identifiability import NEAR_RTOL, NULL_RTOL, nearly_unidentifiable
+
+    if prep.free_model.n_params < 2:
+        return []
+    idx = prep.extra.get("rank_index")
+    Q = prep.Q if idx is None else prep.Q[idx[idx < prep.M]]
+    try:
+        _, J = prep.kin.jacobian_batch(res.eta[prep.free][: prep.free_model.n_params], Q)
+    except Exception:  # noqa: BLE001 - a diagnosis, never a reason to lose the fit
+        return []
+    d = np.linalg.norm(J, axis=0)
+    if not np.all(d > 0):
+        return []
+    s = np.linalg.svd(J / d, compute_uv=False)
+    if s.size == 0 or s[-1] > NEAR_RTOL * s[0]:  # the common case: one SVD of the small J, no naming
+        return []
+    return nearly_unidentifiable(J, prep.free_model.names, NEAR_RTOL, NULL_RTOL)
+
+
+#: a pose whose ‖e‖/σ̂ exceeds this many times the outlier threshold is a gross error (χ²₃ ≈ 65: p ≈ 1e-13)
+GROSS_FACTOR = 2.0
+
+
+#: χ²/dof above this with σ given: σ is too small for these residuals
+CHI2_DOF_WARN = 2.0
+
+
+def _residual_warnings(prep, res, ep: np.ndarray, flags: np.ndarray, info: dict, stats: dict) -> list[str]:
+    """Gross errors under the linear loss, and χ²/dof > 2 with σ given."""
+    out = []
+    robust = res.extra.get("robust") or res.options.get("loss", "linear") != "linear"
+    ratio = info.get("ratio", np.linalg.norm(ep, axis=1) / max(info.get("sigma_pos_mm", np.nan), 1e-300))
+    gross = np.flatnonzero(ratio > GROSS_FACTOR * OUTLIER_THRESHOLD)
+    if gross.size and not robust and gross.size < prep.M / 2:
+        labels = prep.extra.get("pose_labels")
+        names = [str(labels[i]) if labels is not None and len(labels) == prep.M else str(i + 1) for i in gross]
+        shown = ", ".join(names[:10]) + (f" and {len(names) - 10} more" if len(names) > 10 else "")
+        out.append(f"pose(s) {shown}: studentized residual up to {float(ratio[gross].max()):.3g} σ̂ (σ̂ = "
+                   f"{info['sigma_pos_mm']:.3g} mm), far beyond the rest (> {GROSS_FACTOR * OUTLIER_THRESHOLD:.3g} σ̂): "
+                   "a gross error (a wrong joint value, a mis-seated target) pulls the whole least-squares fit; "
+                   "refit with --loss huber --reject-outliers (API: loss='huber', reject_outliers=True)")
+    c = stats.get("chi2_per_dof", float("nan"))
+    if np.isfinite(c) and c > CHI2_DOF_WARN:
+        out.append(f"χ²/dof = {c:.3g} > {CHI2_DOF_WARN:g} with σ given: the residuals are larger than σ says "
+                   "(σ too small, or an effect the model lacks); outlier flags and standard errors that use σ "
+                   "are then too many and too small")
+    return out
+
+
+#: a calibrated robot leaves an RMS position error below this fraction of the workspace scale (0.05 % for
+#: the thesis PUMA, 0.01 % for the GMF): more means the data cannot be this robot's
+FIT_RMS_FRACTION = 0.01
+
+
+#: a calibration corrects link geometry by millimetres: a translation (after the first joint) changed by more
+#: than this fraction of the workspace scale is a different robot, not a correction (PUMA: 3.7 mm of 640)
+LINK_CHANGE_FRACTION = 0.1
+
+
+def plausibility(prep, res, kin, ep: np.ndarray) -> dict:
+    """The fit's scale checks: can the data belong to this model?
+
+    The workspace scale S is the larger of the data's RMS distance from the
+    origin and the nominal model's at the same joint values (all-zero or
+    collapsed positions cannot make it small). Returns ``cal_rms_mm``,
+    ``nominal_rms_mm``, ``scale_mm``, ``max_link_change`` (name, mm) and
+    ``fit_warnings`` (sentences) when the calibrated RMS error exceeds
+    :data:`FIT_RMS_FRACTION`·S or a translation after the first joint
+    moved by more than :data:`LINK_CHANGE_FRACTION`·S.
+    """
+    from .problem import length_scale
+
+    model = prep.model
+    idx = prep.extra.get("rank_index")
+    idx = np.arange(prep.M) if idx is None else idx[idx < prep.M]
+    with np.errstate(all="ignore"):
+        nom = _positions(kin, prep.eta0_full, np.ascontiguousarray(prep.Q[idx]))
+    P = prep.P[idx]
+    S = max(length_scale(P), length_scale(nom))
+    nominal_rms = float(np.sqrt(np.mean(np.sum((P - nom) ** 2, axis=1))))
+    rms = float(np.sqrt(np.mean(np.sum(ep ** 2, axis=1))))
+    first_joint = next((i for i, e in enumerate(model.elements) if e.is_active), len(model.elements))
+    link = {id(e) for e in model.elements[first_joint + 1:] if e.kind == "T"}
+    change = np.abs(res.eta - res.eta0)
+    cand = [(change[k], e.name) for k, e in enumerate(model.parameters) if id(e) in link]
+    worst = max(cand) if cand else (0.0, "")
+    out = {"cal_rms_mm": rms, "nominal_rms_mm": nominal_rms, "scale_mm": S,
+           "max_link_change": (worst[1], float(worst[0])), "fit_warnings": []}
+    why = ("the data may not belong to this model (another robot's data, joint values that do not match the "
+           "positions, shifted rows, wrong units or a collapsed measurement), or the fit found a false minimum "
+           "from a poor start")
+    if not rms <= FIT_RMS_FRACTION * S:
+        out["fit_warnings"].append(
+            f"calibration RMS error {rms:.3g} mm is {100 * rms / S:.2g} % of the workspace scale {S:.3g} mm "
+            f"(nominal model: {nominal_rms:.3g} mm); a calibrated robot leaves < {100 * FIT_RMS_FRACTION:g} %: {why}")
+    if worst[0] > LINK_CHANGE_FRACTION * S:
+        out["fit_warnings"].append(
+            f"the fit moved {worst[1]} by {worst[0]:.3g} mm, {100 * worst[0] / S:.2g} % of the workspace scale "
+            f"{S:.3g} mm; a calibration corrects link geometry by far less (< {100 * LINK_CHANGE_FRACTION:g} %): "
+            f"{why}")
+    return out
+
+
+def _positions(kin, eta: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """Tool positions (M, 3), mm: :meth:`Kinematics.positions`, for a few poses through a
+    ``Function.buffer()`` call (the DM conversions of ``Function.__call__`` cost ~50 µs, most of a
+    small solve's fit statistics)."""
+    M = Q.shape[0]
+    if not 0 < M <= 256 or not Q.flags.c_contiguous:
+        return kin.positions(eta, Q)
+    from .compile import NativeFunction
+
+    key = ("position_buffer", M)
+    f = kin._maps.get(key)
+    if f is None:  # eta is one input for all poses (not repeated M times)
+        f = NativeFunction(kin.position.map(f"position_b{M}", "serial", M, [1], []))
+        kin._maps[key] = f
+    return f.raw(Q, np.asarray(eta, float))[0].reshape(M, 3).copy()  # a C-ordered (M, n) Q is n × M column-major
