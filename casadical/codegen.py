@@ -529,8 +529,11 @@ def compile_command(sources: Sequence[str | os.PathLike], output: str | os.PathL
 
 
 def build_c(sources: Sequence[str | os.PathLike], output: str | os.PathLike, shared: bool = False,
-            extra: Sequence[str] = (), cc: str = "gcc", cwd: str | os.PathLike | None = None) -> Path:
+            extra: Sequence[str] = (), cc: str | None = None, cwd: str | os.PathLike | None = None) -> Path:
     """Run :func:`compile_command`; return the output path.
+
+    ``cc`` defaults to the compiler the kernels use (:func:`casadical.compile.compiler`:
+    ``$CC``, else ``gcc``, ``cc`` or ``clang``).
 
     Raises
     ------
@@ -539,6 +542,10 @@ def build_c(sources: Sequence[str | os.PathLike], output: str | os.PathLike, sha
     FileNotFoundError
         If the compiler is not installed.
     """
+    if cc is None:
+        from .compile import compiler
+
+        cc = compiler() or "gcc"   # none found: gcc's FileNotFoundError names what is missing
     cmd = compile_command(sources, output, shared, extra, cc)
     res = subprocess.run(cmd, capture_output=True, text=True, cwd=cwd)
     if res.returncode != 0:

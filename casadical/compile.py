@@ -28,19 +28,25 @@ process — so it is guarded:
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import os
 import shutil
 import stat
 import subprocess
+import sys
 import tempfile
+import threading
+import time
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
 __all__ = ["compiled", "compiled_library", "cached_library", "source_digest", "native", "NativeFunction",
-           "compiler", "cache_dir", "LAST_FALLBACK", "CACHE_NOTE"]
+           "compiler", "cache_dir", "LAST_FALLBACK", "CACHE_NOTE", "KernelGroup", "KernelCalls", "kernel_calls",
+           "join_background", "compile_seconds", "compile_timer", "CompileTimer"]
 
 #: reason of the most recent fallback to the virtual machine ('' if none)
 LAST_FALLBACK = ""
@@ -51,6 +57,7 @@ _LOADED: dict[str, dict[str, ca.Function]] = {}   # key → {name: external Func
 _REBUILT: set[str] = set()                        # keys rebuilt after a digest mismatch
 _PRIVATE: list[Path] = []                         # this process's fallback cache dir
 _NOTED: set[str] = set()                          # fallback reasons already reported
+_CHILDREN: set = set()                            # running compiler processes (each leads its own group)
 
 
 def compiler() -> str | None:
@@ -102,15 +109,13 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+def _write_digest(path: Path, digest: str) -> None:
+    """Write ``digest`` to ``path`` atomically (:func:`casadical.outputs.atomic_file`), mode 0600."""
+    from .outputs import atomic_file
+
+    with atomic_file(path, what="kernel digest") as tmp:
+        tmp.write_bytes(digest.encode())
+        os.chmod(tmp, 0o600)   # atomic_file gives outputs the umask's mode; the cache's files stay private
 
 
 def _elf_complete(so: Path) -> str:
@@ -218,6 +223,7 @@ def _run_group(cmd: list[str], timeout: float) -> None:
 
     _subreaper()
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    _CHILDREN.add(p)   # a background build's compiler is killed if the join at exit is interrupted
     try:
         out, err = p.communicate(timeout=timeout)
     except BaseException:   # Ctrl-C, SIGHUP/SIGTERM (the CLI's Terminated), the timeout
@@ -233,6 +239,8 @@ def _run_group(cmd: list[str], timeout: float) -> None:
                 while os.waitpid(-p.pid, 0)[0] > 0:
                     pass
         raise
+    finally:
+        _CHILDREN.discard(p)
     if p.returncode:
         raise subprocess.CalledProcessError(p.returncode, cmd, out, err)
 
@@ -240,6 +248,7 @@ def _run_group(cmd: list[str], timeout: float) -> None:
 def _build(cc: str, src: str, flags: tuple[str, ...], so: Path) -> None:
     """Compile ``src`` into ``so``: unique temporary names, digest first, then rename."""
     d = so.parent
+    _notice(len(src), flags)
     fd, c_tmp = tempfile.mkstemp(prefix=f".{so.stem}.", suffix=".c", dir=d)
     so_tmp = c_tmp[:-2] + ".so"
     try:
@@ -251,7 +260,7 @@ def _build(cc: str, src: str, flags: tuple[str, ...], so: Path) -> None:
         if bad:
             raise RuntimeError(f"the library built for {so.name} is unusable: {bad}")
         # the digest goes in before the library: a reader never sees a new library without it
-        _atomic_write(so.with_name(so.name + ".sha256"), _sha256(Path(so_tmp)).encode())
+        _write_digest(so.with_name(so.name + ".sha256"), _sha256(Path(so_tmp)))
         os.replace(so_tmp, so)
     finally:
         Path(c_tmp).unlink(missing_ok=True)
@@ -268,10 +277,13 @@ def _generate(functions: list[ca.Function], name: str) -> str:
         return Path(tmp, f"{name}.c").read_text()
 
 
-def _ensure_built(so: Path, key: str, cc: str, flags: tuple[str, ...], source) -> None:
-    """Build ``so`` from ``source()`` unless it is ours and matches its digest (at most one rebuild)."""
+def _ensure_built(so: Path, key: str, cc: str, flags: tuple[str, ...], source) -> bool:
+    """Build ``so`` from ``source()`` unless it is ours and matches its digest (at most one rebuild).
+
+    True if it built (generated and compiled), False if the cached library was used.
+    """
     if _verified(so):
-        return
+        return False
     if so.exists() and key in _REBUILT:
         raise RuntimeError(f"{so} does not match its digest even after a rebuild")
     if so.exists():
@@ -279,6 +291,7 @@ def _ensure_built(so: Path, key: str, cc: str, flags: tuple[str, ...], source) -
     _build(cc, source(), flags, so)
     if not _verified(so):
         raise RuntimeError(f"{so} does not match its digest after building it")
+    return True
 
 
 def _load(so: Path, names) -> dict[str, ca.Function]:
@@ -343,7 +356,7 @@ def compiled_library(functions: list[ca.Function], name: str, flags: tuple[str, 
         if hit is not None:
             return hit
         so = cache_dir() / f"{name}_{key}.so"
-        _ensure_built(so, key, cc, flags, lambda: src)
+        _timed(_ensure_built, so, key, cc, flags, lambda: src)
         lib = _LOADED[key] = _load(so, vm)
         LAST_FALLBACK = ""
         return lib
@@ -417,7 +430,7 @@ def cached_library(name: str, key_parts: list[str], names: list[str], build, fla
         return hit
     try:
         so = cache_dir() / f"{name}_{key}.so"
-        _ensure_built(so, key, cc, flags, lambda: _generate(funcs(), name))
+        _timed(_ensure_built, so, key, cc, flags, lambda: _generate(funcs(), name))
         lib = _LOADED[key] = _load(so, names)
         LAST_FALLBACK = ""
         return lib
@@ -425,6 +438,332 @@ def cached_library(name: str, key_parts: list[str], names: list[str], build, fla
         LAST_FALLBACK = f"compilation failed: {exc}"
         _note_fallback()
         return {f.name(): f for f in funcs()}
+
+
+# --- compile time: a process-wide clock, timers for blocks, the terminal notice ------------------
+
+#: compiler seconds per KiB of generated C by optimisation flag, for the notice's estimate (gcc 12 on
+#: the 2-core benchmark machine: the PUMA's 105 KiB fused kernel takes 1.2 s at -O2, 0.85 s at -O1)
+_RATE = {"-O0": 0.003, "-O1": 0.008, "-O2": 0.011, "-O3": 0.012, "-Os": 0.010}
+_LOCK = threading.RLock()
+_CLOCK = {"seconds": 0.0, "waited": 0.0, "builds": 0}
+_TIMERS: list = []                                # open compile_timer() blocks
+_NOTICE: list = []                                # [True] once the notice was shown
+_PENDING: dict = {}                               # library key → _Background build (running or finished)
+_ATEXIT: list = []                                # join_background registered with atexit
+
+
+@dataclasses.dataclass
+class CompileTimer:
+    """Kernel compilation attributed to a block of code (see :func:`compile_timer`).
+
+    Attributes
+    ----------
+    seconds : float
+        Generation, compiler and checks of the builds started in the block;
+        a background build counts once it has finished (call
+        :func:`join_background` first to be sure it has).
+    waited : float
+        The part the block itself was blocked on (synchronous builds): what
+        to subtract from a timer around the block to get its solve time.
+    builds : int
+        Libraries built.
+    """
+
+    seconds: float = 0.0
+    waited: float = 0.0
+    builds: int = 0
+
+
+@contextlib.contextmanager
+def compile_timer():
+    """Context: a :class:`CompileTimer` collecting the kernel compilation started inside it.
+
+    Examples
+    --------
+    >>> with compile_timer() as ct:     # doctest: +SKIP
+    ...     res = solve(...)
+    >>> join_background(); res.time_s - ct.waited, ct.seconds   # doctest: +SKIP
+    """
+    t = CompileTimer()
+    with _LOCK:
+        _TIMERS.append(t)
+    try:
+        yield t
+    finally:
+        with _LOCK:
+            _TIMERS.remove(t)
+
+
+def compile_seconds(waited: bool = False) -> float:
+    """Seconds of kernel generation and compilation in this process so far.
+
+    Parameters
+    ----------
+    waited : bool
+        Only what callers were blocked on (synchronous builds and
+        :func:`join_background`), not the background builds themselves.
+    """
+    with _LOCK:
+        return _CLOCK["waited" if waited else "seconds"]
+
+
+def _account(seconds: float, timers: list, waited: bool, count: int = 1) -> None:
+    """Add ``seconds`` of compilation (``count`` libraries) to the clock and ``timers``; ``waited``: blocking."""
+    with _LOCK:
+        for t in timers:
+            t.seconds += seconds
+            t.builds += count
+            if waited:
+                t.waited += seconds
+        _CLOCK["seconds"] += seconds
+        _CLOCK["builds"] += count
+        if waited:
+            _CLOCK["waited"] += seconds
+
+
+def _timed(ensure, *args) -> None:
+    """``ensure(*args)`` (:func:`_ensure_built`), its time on the clock if it built (the caller waited)."""
+    with _LOCK:
+        timers = list(_TIMERS)
+    t0 = time.perf_counter()
+    if ensure(*args):
+        _account(time.perf_counter() - t0, timers, waited=True)
+
+
+def _notice(src_bytes: int, flags: tuple[str, ...]) -> None:
+    """Once per process, on a terminal only: say that a compile is coming and about how long it takes."""
+    if _NOTICE or os.environ.get("PYTEST_CURRENT_TEST") or os.environ.get("CASADICAL_QUIET_COMPILE"):
+        return
+    try:
+        if not sys.stderr.isatty():
+            return
+    except (AttributeError, ValueError):   # replaced or closed stderr
+        return
+    _NOTICE.append(True)
+    rate = next((_RATE[f] for f in reversed(flags) if f in _RATE), _RATE["-O2"])
+    est = max(0.1, rate * src_bytes / 1024)
+    print(f"compiling kernels for this robot, once: ~{est:.1f} s", file=sys.stderr, flush=True)
+
+
+# --- kernels loaded group by group on first use; a cold group compiled in the background ---------
+
+class _Background:
+    """One library built in a thread (the compiler itself is a child process in its own group)."""
+
+    def __init__(self, so: Path, key: str, cc: str, flags: tuple[str, ...], src: str):
+        with _LOCK:
+            self.timers = list(_TIMERS)
+        self.so, self.error = so, None
+        self.thread = threading.Thread(target=self._run, args=(key, cc, flags, src), daemon=True,
+                                       name=f"casadical-compile-{so.stem}")
+        if not _ATEXIT:
+            import atexit
+
+            _ATEXIT.append(atexit.register(join_background))   # daemon thread: joined here, no compiler outlives us
+        self.thread.start()
+
+    def _run(self, key, cc, flags, src) -> None:
+        t0 = time.perf_counter()
+        try:
+            _ensure_built(self.so, key, cc, flags, lambda: src)
+        except (OSError, subprocess.SubprocessError, RuntimeError, ValueError) as exc:
+            self.error = exc
+        finally:
+            _account(time.perf_counter() - t0, self.timers, waited=False, count=0)
+
+    def done(self) -> bool:
+        return not self.thread.is_alive()
+
+
+def join_background(timeout: float | None = None) -> float:
+    """Wait for this process's background kernel builds; the seconds waited.
+
+    Runs at interpreter exit too (``atexit``): no compiler process outlives
+    the command, and the next run finds the library in the cache. If the
+    wait is interrupted (Ctrl-C), the compilers are killed and reaped.
+    """
+    t0 = time.perf_counter()
+    with _LOCK:
+        timers = list(_TIMERS)
+    try:
+        for b in list(_PENDING.values()):
+            b.thread.join(timeout)
+    except BaseException:
+        from .outputs import _signals_held
+
+        with _signals_held():
+            for p in list(_CHILDREN):
+                with contextlib.suppress(OSError):
+                    os.killpg(p.pid, 9)
+            for b in list(_PENDING.values()):
+                b.thread.join(5.0)   # the thread reaps its compiler and removes its temporary files
+        raise
+    waited = time.perf_counter() - t0
+    with _LOCK:   # blocking, but not more compilation (the builds count their own time)
+        _CLOCK["waited"] += waited
+        for t in timers:
+            t.waited += waited
+    return waited
+
+
+@dataclasses.dataclass(frozen=True)
+class KernelGroup:
+    """Call keys compiled into one library, and how.
+
+    Attributes
+    ----------
+    keys : tuple of str
+        Call keys (see :class:`KernelCalls`) in the library.
+    flags : tuple of str
+        Compiler flags.
+    background : bool
+        On a cold cache, serve the calls from CasADi's virtual machine at
+        once and compile in a background thread; the calls switch to the
+        library when asked for again after it is ready (and the next
+        process loads it). For kernels a solve calls a few times (the fused
+        iteration of a small fit); bulk kernels are compiled before use.
+    """
+
+    keys: tuple
+    flags: tuple = ("-O2",)
+    background: bool = False
+
+
+class KernelCalls(Mapping):
+    """Call key → :class:`NativeFunction`, each group's library loaded or built on first use.
+
+    A warm group is loaded from the cache (no symbolic Function is built);
+    a cold one is compiled now, or in the background
+    (:attr:`KernelGroup.background`) while its calls run on CasADi's
+    virtual machine (the same operations: results agree to rounding). The
+    library key is that of :func:`cached_library` plus the group's name.
+    Look a call up again (``calls[key]``) to get the native one once ready.
+
+    Parameters
+    ----------
+    name : str
+        Prefix of the libraries' file names.
+    key_parts : list of str
+        What the generated code depends on (as for :func:`cached_library`).
+    names : dict
+        Call key → name of the CasADi Function.
+    groups : dict
+        Group name → :class:`KernelGroup`; every key in exactly one group.
+    build : callable
+        ``build(keys) → {key: casadi.Function}`` for some keys (the symbolic
+        Functions; called only on a cache miss or for the VM).
+    enable : bool, optional
+        As for :func:`compiled_library`.
+    """
+
+    def __init__(self, name: str, key_parts: list[str], names: dict[str, str], groups: dict[str, KernelGroup],
+                 build: Callable[[list[str]], dict], enable: bool | None = None):
+        self.name, self._names, self._groups, self._make = name, dict(names), dict(groups), build
+        self._group_of = {k: g for g, grp in self._groups.items() for k in grp.keys}
+        missing = set(self._names) ^ set(self._group_of)
+        if missing:
+            raise ValueError(f"{name}: keys not in exactly one group: {sorted(missing)}")
+        self.cc, self.reason = _compiler_or_reason(enable)
+        self._key_parts = list(key_parts)
+        self._ready: dict = {}    # key → its final call (native, or the VM for good)
+        self._vm: dict = {}       # key → VM call (while a background build runs)
+        self._funcs: dict = {}    # key → symbolic Function
+
+    @property
+    def native(self) -> bool:
+        """True if the calls are to be compiled (a compiler is present and enabled)."""
+        return self.cc is not None
+
+    def __iter__(self):
+        return iter(self._names)
+
+    def __len__(self) -> int:
+        return len(self._names)
+
+    def __getitem__(self, key: str) -> NativeFunction:
+        try:
+            return self._ready[key]
+        except KeyError:
+            return self._resolve(key)
+
+    def is_native(self, key: str) -> bool:
+        """True if ``self[key]`` is (now) a compiled library's Function, not the virtual machine."""
+        return hasattr(self[key].f, "_casadical_so")
+
+    def _functions(self, keys) -> list:
+        todo = [k for k in keys if k not in self._funcs]
+        if todo:
+            made = self._make(todo)
+            for k in todo:
+                f = made[k]
+                if f.name() != self._names[k]:
+                    raise ValueError(f"{self.name}: build() made {f.name()} for {k}, expected {self._names[k]}")
+                self._funcs[k] = f
+        return [self._funcs[k] for k in keys]
+
+    def _vm_call(self, key: str, final: bool) -> NativeFunction:
+        call = self._vm.get(key)
+        if call is None:
+            call = self._vm[key] = NativeFunction(self._functions([key])[0])
+        if final:
+            self._ready[key] = call
+        return call
+
+    def _lib_key(self, g: str) -> str:
+        parts = ["kernels", self.name, g, *self._key_parts, " ".join(self._groups[g].flags), self.cc, ca.__version__]
+        return hashlib.sha256("\0".join(parts).encode()).hexdigest()[:20]
+
+    def _fallback(self, key: str, exc: BaseException) -> NativeFunction:
+        global LAST_FALLBACK
+        LAST_FALLBACK = f"compilation failed: {exc}"
+        _note_fallback()
+        for k in self._groups[self._group_of[key]].keys:
+            self._vm_call(k, True)
+        return self._ready[key]
+
+    def _resolve(self, key: str) -> NativeFunction:
+        global LAST_FALLBACK
+        g = self._group_of[key]   # KeyError for an unknown key, as a dict
+        grp = self._groups[g]
+        if self.cc is None:
+            LAST_FALLBACK = self.reason
+            return self._vm_call(key, True)
+        lk = self._lib_key(g)
+        fnames = [self._names[k] for k in grp.keys]
+        try:
+            lib = _LOADED.get(lk)
+            if lib is None:
+                so = cache_dir() / f"{self.name}_{g.lower()}_{lk}.so"
+                pending = _PENDING.get(lk)
+                if pending is not None and not pending.done():
+                    return self._vm_call(key, False)
+                if pending is not None:
+                    del _PENDING[lk]
+                    if pending.error is not None:
+                        raise pending.error
+                elif grp.background and not _verified(so):
+                    t0 = time.perf_counter()   # the symbolic Functions (the VM needs them too) and their C
+                    src = _generate(self._functions(grp.keys), f"{self.name}_{g.lower()}")
+                    with _LOCK:
+                        timers = list(_TIMERS)
+                    _account(time.perf_counter() - t0, timers, waited=True)
+                    _PENDING[lk] = _Background(so, lk, self.cc, grp.flags, src)
+                    return self._vm_call(key, False)
+                else:
+                    _timed(_ensure_built, so, lk, self.cc, grp.flags,
+                           lambda: _generate(self._functions(grp.keys), f"{self.name}_{g.lower()}"))
+                lib = _LOADED[lk] = _load(so, fnames)
+            self._ready.update({k: NativeFunction(lib[self._names[k]]) for k in grp.keys})
+            return self._ready[key]
+        except (OSError, subprocess.SubprocessError, RuntimeError, ValueError) as exc:
+            return self._fallback(key, exc)
+
+
+def kernel_calls(name: str, key_parts: list[str], names: dict[str, str], groups: dict[str, KernelGroup],
+                 build: Callable[[list[str]], dict], enable: bool | None = None) -> KernelCalls:
+    """The :class:`KernelCalls` of a set of kernels (see there for the parameters)."""
+    return KernelCalls(name, key_parts, names, groups, build, enable)
 
 
 def compiled(f: ca.Function, flags: tuple[str, ...] = ("-O2",), enable: bool | None = None) -> ca.Function:

@@ -396,3 +396,21 @@ def test_model_without_rotational_parameters(tmp_path):
     if shutil.which("gcc") is not None:
         so = build_c([paths["c"]], tmp_path / "libtonly.so", shared=True)
         _check_all(model, model.eta_nominal, "tonly", so, n_samples=2)
+
+
+def test_build_c_honours_cc(tmp_path, monkeypatch):
+    """build_c compiles with the compiler the kernels use: $CC when set (issue 28)."""
+    import stat
+
+    real = shutil.which("gcc") or shutil.which("cc")
+    if real is None:
+        pytest.skip("no C compiler")
+    log = tmp_path / "cc.log"
+    wrapper = tmp_path / "mycc"
+    wrapper.write_text(f'#!/bin/sh\necho "$@" >> {log}\nexec {real} "$@"\n')
+    wrapper.chmod(wrapper.stat().st_mode | stat.S_IXUSR)
+    src = tmp_path / "one.c"
+    src.write_text("int one(void) { return 1; }\n")
+    monkeypatch.setenv("CC", str(wrapper))
+    so = build_c([src], tmp_path / "libone.so", shared=True)
+    assert so.exists() and "libone.so" in log.read_text()

@@ -285,3 +285,131 @@ def test_child_load_check_sees_a_crash(tmp_path):
     bad = tmp_path / "bad.so"
     bad.write_bytes(b"\x7fELF" + b"\0" * 60)
     assert "failed" in cmp._loads_in_child(str(bad))
+
+
+# --- kernels compiled group by group; cold groups in the background (issue 28) ---------------------
+
+def _kernel_set(calls: list, k=2.0):
+    """Two groups: 'bulk' (compiled before use) and 'small' (compiled in the background when cold)."""
+    x = ca.SX.sym("x", 3)
+    fs = {"bulk": ca.Function("kbulk", [x], [k * ca.sin(x) * x]),
+          "small": ca.Function("ksmall", [x], [ca.cos(x) + k * x])}
+
+    def build(keys):
+        calls.append(tuple(keys))
+        return {key: fs[key] for key in keys}
+    groups = {"bulk": cmp.KernelGroup(("bulk",)), "small": cmp.KernelGroup(("small",), background=True)}
+    return cmp.kernel_calls("kset", [f"k={k}"], {key: f.name() for key, f in fs.items()}, groups, build), fs
+
+
+@needs_cc
+def test_background_group_serves_the_vm_then_the_library(cache):
+    calls: list = []
+    kc, fs = _kernel_set(calls)
+    x = np.array([0.1, -0.7, 2.0])
+    with cmp.compile_timer() as ct:
+        first = kc["small"]
+        assert not kc.is_native("small")          # the VM now; the compiler runs in a thread
+        vm = first(x)[0].copy()
+        cmp.join_background()
+    assert kc.is_native("small") and kc["small"] is not first
+    np.testing.assert_allclose(kc["small"](x)[0], vm, rtol=1e-12, atol=1e-12)   # VM and native agree
+    np.testing.assert_allclose(vm.ravel(), fs["small"](x).full().ravel(), rtol=0, atol=0)
+    assert ct.builds == 1 and ct.seconds > 0 and ct.waited >= 0
+    assert len(list(cache.glob("kset_small_*.so"))) == 1 and calls == [("small",)]
+    cmp._LOADED.clear()   # a new process: loads the library, builds nothing
+    kc2, _ = _kernel_set(calls)
+    assert kc2.is_native("small") and calls == [("small",)]
+
+
+@needs_cc
+def test_bulk_group_is_built_before_use_and_timed(cache):
+    calls: list = []
+    kc, fs = _kernel_set(calls)
+    w0 = cmp.compile_seconds(waited=True)
+    with cmp.compile_timer() as ct:
+        assert kc.is_native("bulk")               # compiled synchronously: native at once
+    assert ct.builds == 1 and ct.waited > 0 and cmp.compile_seconds(waited=True) - w0 >= ct.waited - 1e-9
+    x = np.array([0.3, 0.2, -1.0])
+    np.testing.assert_allclose(kc["bulk"](x)[0].ravel(), fs["bulk"](x).full().ravel(), rtol=1e-12, atol=1e-12)
+    assert calls == [("bulk",)] and not list(cache.glob("kset_small_*.so"))   # the other group: untouched
+    with pytest.raises(KeyError):
+        kc["nope"]
+
+
+def test_kernel_calls_without_compiler(cache, monkeypatch):
+    monkeypatch.setenv("CASADICAL_NO_COMPILE", "1")
+    calls: list = []
+    kc, _ = _kernel_set(calls)
+    assert not kc.native and not kc.is_native("small") and not kc.is_native("bulk")
+    assert cmp.LAST_FALLBACK == "compilation disabled" and not cmp._PENDING
+    with pytest.raises(ValueError, match="exactly one group"):
+        cmp.kernel_calls("bad", [], {"a": "fa"}, {}, lambda keys: {})
+
+
+_COLD = """
+import sys, casadi as ca, numpy as np, casadical.compile as c
+x = ca.SX.sym("x", 3)
+f = ca.Function("kproc", [x], [ca.exp(x) * x])
+kc = c.kernel_calls("kproc", ["v1"], {"f": "kproc"}, {"f": c.KernelGroup(("f",), background=True)},
+                    lambda keys: (print("built", file=sys.stderr), {"f": f})[1])
+print("native" if kc.is_native("f") else "vm", float(kc["f"]([1.0, 2.0, 3.0])[0].sum()))
+"""
+
+
+@needs_cc
+def test_background_compile_is_joined_at_exit_and_used_next_run(cache):
+    env = {k: v for k, v in os.environ.items() if k != "PYTEST_CURRENT_TEST"}
+    env.update(CASADICAL_CACHE=str(cache), PYTHONPATH=str(REPO))
+    run = [sys.executable, "-c", _COLD]
+    p1 = subprocess.run(run, capture_output=True, text=True, env=env, timeout=300)
+    assert p1.returncode == 0, p1.stderr
+    assert p1.stdout.split()[0] == "vm" and "built" in p1.stderr
+    assert "compiling kernels" not in p1.stderr            # stderr is not a terminal
+    assert len(list(cache.glob("kproc_f_*.so"))) == 1      # the exit waited for the compiler
+    p2 = subprocess.run(run, capture_output=True, text=True, env=env, timeout=300)
+    assert p2.returncode == 0 and p2.stdout.split()[0] == "native" and "built" not in p2.stderr
+    assert p2.stdout.split()[1] == p1.stdout.split()[1]   # same numbers from the VM and the library
+
+
+@needs_cc
+def test_compile_notice_on_a_terminal_only(cache):
+    import pty
+
+    env = {k: v for k, v in os.environ.items() if k != "PYTEST_CURRENT_TEST"}
+    env.update(CASADICAL_CACHE=str(cache), PYTHONPATH=str(REPO))
+    master, slave = pty.openpty()
+    try:
+        p = subprocess.run([sys.executable, "-c", _COLD], stdout=subprocess.PIPE, stderr=slave, env=env, timeout=300)
+        os.close(slave)
+        out = b""
+        with pytest.raises(OSError):   # EIO once the child's end is closed and drained
+            while chunk := os.read(master, 4096):
+                out += chunk
+    finally:
+        os.close(master)
+    assert p.returncode == 0
+    assert out.decode().count("compiling kernels for this robot, once: ~") == 1
+
+
+@needs_cc
+@pytest.mark.parametrize("method", ["two-step", "varpro"])
+def test_puma_cold_fit_on_the_vm_equals_the_native_fit(cache, method):
+    """The first small fit of a model runs on the VM while its fused kernel compiles; the next one is native."""
+    import casadical as cc
+    from casadical.solvers import Options, prepare, solve_prepared
+    from casadical.solvers.streaming import kernels_for
+
+    pu = cc.puma560()
+    prep = prepare(pu.model, pu.data, Options())
+    cold = solve_prepared(prep, method, backend="gram")
+    assert any(b.so.parent == cache for b in cmp._PENDING.values())   # it ran on the VM, compiling meanwhile
+    k = kernels_for(prep.kin, 4096, method == "varpro")
+    F = f"F{-(-prep.M // 8) * 8}"
+    cmp.join_background()
+    assert k._calls.is_native(F)
+    warm = solve_prepared(prepare(pu.model, pu.data, Options()), method, backend="gram")
+    assert cold.success and warm.success and cold.extra["fused"] and warm.extra["fused"]
+    assert cold.iterations == warm.iterations
+    np.testing.assert_allclose(warm.eta, cold.eta, rtol=1e-12, atol=1e-12)
+    assert abs(warm.cost / cold.cost - 1) < 1e-12

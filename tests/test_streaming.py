@@ -115,23 +115,27 @@ def test_compile_disabled_falls_back(monkeypatch):
 
 
 @pytest.mark.parametrize("method", ["two-step", "varpro"])
-def test_one_library_serves_every_pose_count(synth, method):
-    """Fused (≤ 64 poses), small-chunk and padded passes agree with dense QR, and no pose count compiles anew."""
+def test_one_library_serves_every_pose_count(synth, method, monkeypatch):
+    """Fused (≤ 64 poses), small-chunk and padded passes agree with dense QR; other pose counts of the
+    same fused capacity or past it build nothing (one library per capacity and one for the passes)."""
     import casadical.compile as cmp
 
     prep, _ = synth
-    n_before = None
+
+    def sub(M):
+        return prep.__class__(**{**prep.__dict__, "Q": prep.Q[:M], "P": prep.P[:M], "y": prep.P[:M].ravel()})
+
     for M in (13, 24, 64, 65, 300, 1031):
-        sub = prep.__class__(**{**prep.__dict__, "Q": prep.Q[:M], "P": prep.P[:M], "y": prep.P[:M].ravel()})
-        gram = solve_prepared(sub, method, backend="gram", workers=1)
-        dense = solve_prepared(sub, method, backend="dense")
+        gram = solve_prepared(sub(M), method, backend="gram", workers=1)
+        dense = solve_prepared(sub(M), method, backend="dense")
         assert gram.success and dense.success, (M, gram.message)
         assert gram.extra["fused"] == (M <= 64)
         assert abs(gram.cost / dense.cost - 1) < 1e-9, M
         np.testing.assert_allclose(gram.eta, dense.eta, atol=1e-6)
-        if n_before is None:
-            n_before = len(cmp._LOADED)
-        assert len(cmp._LOADED) == n_before, f"M={M} built another library"
+    cmp.join_background()  # cold fused capacities were compiled in the background
+    monkeypatch.setattr(GramKernels, "_build", lambda *a: pytest.fail("built the kernels again"))
+    for M in (14, 23, 63, 66, 301, 1030):
+        assert solve_prepared(sub(M), method, backend="gram", workers=1).success
 
 
 @pytest.mark.skipif(compiler() is None, reason="no C compiler")
@@ -140,16 +144,18 @@ def test_warm_kernel_cache_builds_no_symbolic_functions(synth, monkeypatch):
     import casadical.compile as cmp
 
     prep, _ = synth
+    Q = joint_features(prep.free_model, prep.Q[:100])
+    P = np.ascontiguousarray(prep.P[:100])
+    r, t = prep.free_model.split(prep.eta0)
     k1 = GramKernels(prep.kin, chunk=64)
     assert k1.native
+    b1 = k1.pass_b(r, t, Q, P)  # the pass kernels are built on first use
+    assert k1._calls.is_native("B64")
     monkeypatch.setattr(cmp, "_LOADED", {})  # a new process
     monkeypatch.setattr(GramKernels, "_build", lambda *a: pytest.fail("built the kernels on a warm cache"))
     k2 = GramKernels(prep.kin, chunk=64)
     assert k2.native
-    Q = joint_features(prep.free_model, prep.Q[:100])
-    P = np.ascontiguousarray(prep.P[:100])
-    r, t = prep.free_model.split(prep.eta0)
-    for a, b in zip(k1.pass_b(r, t, Q, P), k2.pass_b(r, t, Q, P)):
+    for a, b in zip(b1, k2.pass_b(r, t, Q, P)):
         if a is not None:
             np.testing.assert_allclose(a, b, rtol=0, atol=0)
     # another known constant is another kernel (compiled in as a constant)
