@@ -31,6 +31,7 @@ import contextlib
 import dataclasses
 import hashlib
 import os
+import re
 import shutil
 import stat
 import subprocess
@@ -213,7 +214,13 @@ def _subreaper() -> None:
 
 
 def _run_group(cmd: list[str], timeout: float) -> None:
-    """Run ``cmd`` in its own process group; on any exit but success the whole group is killed and reaped.
+    """Run ``cmd`` in its own process group (see :func:`_run_groups`)."""
+    _run_groups([cmd], timeout)
+
+
+def _run_groups(cmds: list[list[str]], timeout: float) -> None:
+    """Run ``cmds`` at once, each in its own process group; on any exit but success every group is killed
+    and reaped.
 
     ``gcc`` runs ``cc1``, ``as`` and ``ld`` as its own children: killing
     only ``gcc`` (what ``subprocess.run`` does on Ctrl-C or SIGHUP) left
@@ -222,39 +229,94 @@ def _run_group(cmd: list[str], timeout: float) -> None:
     import signal
 
     _subreaper()
-    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
-    _CHILDREN.add(p)   # a background build's compiler is killed if the join at exit is interrupted
+    procs: list = []
+    t_end = time.monotonic() + timeout
     try:
-        out, err = p.communicate(timeout=timeout)
+        for cmd in cmds:
+            procs.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True))
+            _CHILDREN.add(procs[-1])   # a background build's compiler is killed if the join at exit is interrupted
+        outs = [p.communicate(timeout=max(0.0, t_end - time.monotonic())) for p in procs]
     except BaseException:   # Ctrl-C, SIGHUP/SIGTERM (the CLI's Terminated), the timeout
         from .outputs import _signals_held
 
         with _signals_held():   # a second signal must not cut the reaping short
-            with contextlib.suppress(OSError):
-                os.killpg(p.pid, signal.SIGKILL)   # the group exists while its leader is unreaped
-            with contextlib.suppress(OSError, ValueError):
-                p.wait()
-            # gcc's own children (cc1, as), orphaned by its death, are ours to reap (we are a subreaper)
-            with contextlib.suppress(ChildProcessError, OSError):
-                while os.waitpid(-p.pid, 0)[0] > 0:
-                    pass
+            for p in procs:
+                with contextlib.suppress(OSError):
+                    os.killpg(p.pid, signal.SIGKILL)   # the group exists while its leader is unreaped
+            for p in procs:
+                with contextlib.suppress(OSError, ValueError):
+                    p.wait()
+                # gcc's own children (cc1, as), orphaned by its death, are ours to reap (we are a subreaper)
+                with contextlib.suppress(ChildProcessError, OSError):
+                    while os.waitpid(-p.pid, 0)[0] > 0:
+                        pass
         raise
     finally:
-        _CHILDREN.discard(p)
-    if p.returncode:
-        raise subprocess.CalledProcessError(p.returncode, cmd, out, err)
+        for p in procs:
+            _CHILDREN.discard(p)
+    for p, cmd, (out, err) in zip(procs, cmds, outs):
+        if p.returncode:
+            raise subprocess.CalledProcessError(p.returncode, cmd, out, err)
+
+
+_FUNCTION = re.compile(r"^static int (casadi_f\d+)\((const casadi_real\*\* arg, casadi_real\*\* res, "
+                       r"casadi_int\* iw, casadi_real\* w, int mem)\) \{\n", re.M)
+
+
+def _split(src: str) -> list[str]:
+    """CasADi's C of one library as translation units to compile at once: ``[src]``, or, on a machine with
+    two cores or more, the file with its largest function moved to a second unit.
+
+    The generated per-pose kernels are single functions of thousands of
+    lines, and gcc's time is about linear in them: the PUMA's fused kernel
+    (pass A 1170 lines, pass B 2350) compiles in ~0.75 s as two units where
+    one took 1.2 s. The second unit is the file's preamble (helpers and
+    constants, renamed by CasADi's ``CODEGEN_PREFIX``; its exported
+    configuration functions made static) and the function, hidden
+    visibility; in the first its body becomes a call of that one.
+    """
+    if (os.cpu_count() or 1) < 2:
+        return [src]
+    defs = list(_FUNCTION.finditer(src))
+    spans = [(m, src.find("\n}\n", m.end())) for m in defs]
+    if not spans or any(e < 0 for _, e in spans):
+        return [src]
+    m, end = max(spans, key=lambda me: me[1] - me[0].start())
+    end += 3
+    if end - m.start() < max(20_000, len(src) // 4):   # small: one unit is as fast
+        return [src]
+    name, params = m.group(1), m.group(2)
+    ext = f"casadical_part_{name[len('casadi_'):]}"
+    hidden = '__attribute__((visibility("hidden")))'
+    unit = (f"#define CASADI_CODEGEN_PREFIX\n#define CODEGEN_PREFIX casadical_part_\n"
+            f"#define CASADI_SYMBOL_EXPORT static __attribute__((unused))\n{src[:defs[0].start()]}"
+            f"{hidden} int {name}({params}) {{\n{src[m.end():end]}")
+    stub = f"{hidden} int {ext}({params});\nstatic int {name}({params}) {{ return {ext}(arg, res, iw, w, mem); }}\n"
+    return [src[:m.start()] + stub + src[end:], unit]
 
 
 def _build(cc: str, src: str, flags: tuple[str, ...], so: Path) -> None:
-    """Compile ``src`` into ``so``: unique temporary names, digest first, then rename."""
+    """Compile ``src`` into ``so``: unique temporary names, digest first, then rename.
+
+    A large file is compiled as two units at once (:func:`_split`) and linked.
+    """
     d = so.parent
     _notice(len(src), flags)
+    units = _split(src)
     fd, c_tmp = tempfile.mkstemp(prefix=f".{so.stem}.", suffix=".c", dir=d)
     so_tmp = c_tmp[:-2] + ".so"
+    files = [c_tmp] + [f"{c_tmp[:-2]}.{i}.c" for i in range(1, len(units))]
+    objs = [f[:-2] + ".o" for f in files]
     try:
         with os.fdopen(fd, "w") as fh:
-            fh.write(src)
-        _run_group([cc, *flags, "-shared", "-fPIC", c_tmp, "-o", so_tmp, "-lm"], timeout=600)
+            fh.write(units[0])
+        for f, text in zip(files[1:], units[1:]):
+            Path(f).write_text(text)
+        if len(units) == 1:
+            _run_group([cc, *flags, "-shared", "-fPIC", c_tmp, "-o", so_tmp, "-lm"], timeout=600)
+        else:
+            _run_groups([[cc, *flags, "-fPIC", "-c", f, "-o", o] for f, o in zip(files, objs)], timeout=600)
+            _run_group([cc, *flags, "-shared", "-fPIC", *objs, "-o", so_tmp, "-lm"], timeout=600)
         os.chmod(so_tmp, 0o700)
         bad = _elf_complete(Path(so_tmp)) or _loads_in_child(so_tmp)   # once per build: never a crash here
         if bad:
@@ -263,8 +325,8 @@ def _build(cc: str, src: str, flags: tuple[str, ...], so: Path) -> None:
         _write_digest(so.with_name(so.name + ".sha256"), _sha256(Path(so_tmp)))
         os.replace(so_tmp, so)
     finally:
-        Path(c_tmp).unlink(missing_ok=True)
-        Path(so_tmp).unlink(missing_ok=True)
+        for f in [*files, *objs, so_tmp]:
+            Path(f).unlink(missing_ok=True)
 
 
 def _generate(functions: list[ca.Function], name: str) -> str:

@@ -33,7 +33,14 @@ ratio_vs_ipopt, ratio_vs_scipy_lm, repeats, ...), ``benchmark.md`` and
   alone in a C timing loop (``compensate:c-one-target``), and ``compensate`` end to end on 10⁵ and 10⁶
   joint targets (``--quick``: 10⁴). ``--only compensate`` runs just these and replaces them in OUT/benchmark.csv.
 
-Usage: ``python scripts/benchmark.py [--quick] [--out DIR] [--only compensate]``. The last line
+* ``shell:*`` / ``fleet:calibrate-many`` rows (issue 28): PUMA ``calibrate`` (24 poses, with validation) in a
+  subprocess: ``shell:calibrate-cold`` in a fresh ``CASADICAL_CACHE`` per run (the first run on a new robot;
+  median of 3), ``shell:calibrate`` (report.md and figures) and ``shell:calibrate-no-figures`` warm, and
+  ``shell:version`` / ``shell:help``, medians of 5 runs; ``calibrate-many``'s code path on 1000 PUMA-size robots
+  with 2 jobs and outputs (``scripts/benchmark_fleet.py``'s ``time_fleet``). ``load_1min`` is the machine's
+  1-minute load average when the runs started. ``--only shell`` runs just these rows.
+
+Usage: ``python scripts/benchmark.py [--quick] [--out DIR] [--only compensate|shell]``. The last line
 printed is ``puma_two_step_ms=<median> puma_varpro_ms=<median> ratio_vs_ipopt=<x>
 varpro_ratio_vs_ipopt=<x> ratio_vs_scipy_lm=<y> cli_calibrate_1e6_s=<wall>`` (key=value; the ratios
 are IPOPT's PUMA median over two-step's, resp. varpro's, from the same run).
@@ -170,10 +177,10 @@ print(json.dumps({"wall_s": wall, "peak_mib": peak, "rc": p.returncode, "stderr"
 """
 
 
-def run_cli(args: list[str], timeout: float) -> dict:
+def run_cli(args: list[str], timeout: float, env_extra: dict | None = None) -> dict:
     """One CLI command: wall time and peak RSS over its process tree (max ru_maxrss, as GNU time %M)."""
     cmd = [sys.executable, "-c", _MEASURE, sys.executable, "-m", "casadical", *args]
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""), **(env_extra or {}))
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
     if p.returncode != 0 or not p.stdout.strip():
         raise RuntimeError(f"measuring {' '.join(args)} failed: {p.stderr[-1000:]}")
@@ -209,6 +216,65 @@ def cli_rows(sizes: list[int], tmp: Path, timeout: float) -> list[dict]:
                          "peak_mib": r["peak_mib"], "repeats": 1, "success": ok, "data_mib": data_mib,
                          "where": "cli subprocess (CSV input, warm kernel cache)"})
     return rows
+
+
+def _shell_row(label: str, args: list[str], repeats: int, tmp: Path, fresh_cache: bool = False) -> dict:
+    """``repeats`` subprocesses of one command: median and min wall, median peak RSS, median 1-min load."""
+    walls, peaks, loads = [], [], []
+    for i in range(repeats):
+        env = {"CASADICAL_CACHE": str(tmp / f"cold-cache-{label}-{i}")} if fresh_cache else None
+        loads.append(os.getloadavg()[0])   # the load the run meets (before it adds its own)
+        r = run_cli(args, 120, env)
+        if r["rc"] != 0:
+            raise RuntimeError(f"{label}: exit {r['rc']}: {r['stderr'][-300:]}")
+        walls.append(r["wall_s"])
+        peaks.append(r["peak_mib"])
+    return {"method": label, "poses": 24, "median_s": float(np.median(walls)), "min_s": float(np.min(walls)),
+            "peak_mib": float(np.median(peaks)), "repeats": repeats, "success": True,
+            "load_1min": float(np.median(loads)),
+            "where": "cli subprocess, " + ("fresh CASADICAL_CACHE per run (cold)" if fresh_cache else "warm cache")}
+
+
+def shell_rows(tmp: Path, repeats: int = 5, cold_repeats: int = 3) -> list[dict]:
+    """What a user runs from the shell on the PUMA (24 poses), one subprocess per run (issue 28).
+
+    ``shell:calibrate-cold``: the first run on a robot not seen before (an empty kernel cache per run);
+    ``shell:calibrate`` with report.md and figures, ``shell:calibrate-no-figures``, ``shell:version`` and
+    ``shell:help``: warm kernel cache, medians of ``repeats`` runs.
+    """
+    pu = ROOT / "problems" / "puma560"
+    cal = ["calibrate", str(pu / "model.txt"), str(pu / "calibration.csv"), "--validate", str(pu / "validation.csv")]
+    rows = [_shell_row("shell:calibrate-cold", cal + ["--out", str(tmp / "shell-cold")], cold_repeats, tmp, True)]
+    run_cli(cal + ["--out", str(tmp / "shell-warm")], 120)   # warm the kernel cache (and the OS's file cache)
+    for label, extra in (("shell:calibrate", []), ("shell:calibrate-no-figures", ["--no-figures"])):
+        rows.append(_shell_row(label, cal + ["--out", str(tmp / "shell-warm")] + extra, repeats, tmp))
+    rows.append(_shell_row("shell:version", ["--version"], repeats, tmp))
+    rows.append(_shell_row("shell:help", ["--help"], repeats, tmp))
+    for r in rows[-2:]:
+        r["poses"] = 0
+    return rows
+
+
+def fleet_row(tmp: Path, robots: int, jobs: int = 2, figures: bool = False) -> dict:
+    """``calibrate-many``'s code path on ``robots`` PUMA-size robots, ``jobs`` workers, outputs written
+    (:func:`benchmark_fleet.time_fleet`: a warm-up fleet first); ``median_s`` is the wall time.
+
+    Without figures by default: the issue's fleet line counts the output tables (figures cost seconds
+    per robot on a loaded machine and would measure matplotlib, not the fleet path)."""
+    sys.path.insert(0, str(ROOT / "scripts"))
+    from benchmark_fleet import time_fleet
+
+    from casadical.fleet import write_synthetic_fleet
+
+    manifest = write_synthetic_fleet(tmp / "fleet", robots, n_poses=30, seed=0)
+    warm = write_synthetic_fleet(tmp / "fleet-warm", 8, n_poses=30, seed=100_000)
+    load = os.getloadavg()[0]
+    r = time_fleet(manifest, warm, tmp, f"bench-{jobs}", jobs=jobs, figures=figures)
+    return {"method": "fleet:calibrate-many", "poses": 30, "median_s": r["wall_s"], "min_s": r["wall_s"],
+            "repeats": 1, "success": r["ok"] == r["robots"], "robots": r["robots"],
+            "robots_per_s": r["robots_per_s"], "load_1min": load,
+            "where": f"in-process run_fleet, {jobs} jobs, {robots} robots of 30 poses, outputs written"
+                     + ("" if figures else " (no figures)")}
 
 
 def memory_rows(sizes: list[int], tmp: Path, timeout: float) -> list[dict]:
@@ -417,7 +483,7 @@ def main(argv=None) -> None:
     ap.add_argument("--no-cli", action="store_true", help="skip the end-to-end CLI rows")
     ap.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
     ap.add_argument("--replot", action="store_true", help="only redraw the figure from OUT/benchmark.csv")
-    ap.add_argument("--only", choices=["compensate"], default=None,
+    ap.add_argument("--only", choices=["compensate", "shell"], default=None,
                     help="run only these rows and replace them in OUT/benchmark.csv (and benchmark.md)")
     a = ap.parse_args(argv)
     if a.out is None:
@@ -432,6 +498,9 @@ def main(argv=None) -> None:
         return
     if a.only == "compensate":
         _only_compensate(Path(a.out), a.quick)
+        return
+    if a.only == "shell":
+        _only_shell(Path(a.out), a.quick)
         return
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -478,6 +547,9 @@ def main(argv=None) -> None:
                                 timeout=300 if a.quick else 900)
             rows += compensate_rows(Path(tmp), [10_000] if a.quick else [100_000, 1_000_000],
                                     timeout=300 if a.quick else 900)
+            print("shell runs and the fleet ...", file=sys.stderr, flush=True)
+            rows += shell_rows(Path(tmp), repeats=3 if a.quick else 5, cold_repeats=1 if a.quick else 3)
+            rows.append(fleet_row(Path(tmp), 100 if a.quick else 1000))
     df = pd.concat([df, pd.DataFrame(rows)], ignore_index=True)
     for M, g in df[df["method"].isin(list(METHODS))].groupby("poses"):
         for ref, col in (("ipopt", "ratio_vs_ipopt"), ("scipy-lm", "ratio_vs_scipy_lm")):
@@ -485,7 +557,7 @@ def main(argv=None) -> None:
             df.loc[g.index, col] = (float(base.iloc[0]) / g["median_s"]) if len(base) else np.nan
     cols = ["method", "poses", "median_s", "min_s", "peak_mib", "ratio_vs_ipopt", "ratio_vs_scipy_lm", "repeats",
             "iterations", "success", "cost_mm2", "data_mib", "max_abs_diff_vs_dense", "rel_cost_diff_vs_dense",
-            "max_param_err_vs_truth", "where"]
+            "max_param_err_vs_truth", "load_1min", "robots", "robots_per_s", "where"]
     df = df.reindex(columns=cols)
     df.to_csv(out / "benchmark.csv", index=False, float_format="%.6g")
     plot(df, out / "benchmark_scaling.png")
@@ -516,6 +588,39 @@ def _only_compensate(out: Path, quick: bool) -> None:
     df.to_csv(f, index=False, float_format="%.6g")
     write_summary(df, out / "benchmark.md")
     print(rows[["method", "poses", "median_s", "min_s", "peak_mib"]].to_string(index=False), file=sys.stderr)
+
+
+def _only_shell(out: Path, quick: bool) -> None:
+    """``--only shell``: the shell and fleet rows, replacing earlier ones in OUT/benchmark.csv."""
+    out.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        rows = shell_rows(Path(tmp), repeats=3 if quick else 5, cold_repeats=1 if quick else 3)
+        rows.append(fleet_row(Path(tmp), 100 if quick else 1000))
+    rows = pd.DataFrame(rows)
+    f = out / "benchmark.csv"
+    old = pd.read_csv(f) if f.exists() else pd.DataFrame(columns=rows.columns)
+    keep = ~old["method"].astype(str).str.startswith(("shell:", "fleet:"))
+    df = pd.concat([old[keep], rows], ignore_index=True)
+    df.to_csv(f, index=False, float_format="%.6g")
+    write_summary(df, out / "benchmark.md")
+    print(rows[["method", "poses", "median_s", "min_s", "peak_mib", "load_1min", "robots_per_s"]].to_string(index=False),
+          file=sys.stderr)
+
+
+def _shell_summary(get, yes) -> list[str]:
+    """The shell and fleet lines of issue 28's table (rows absent: 'nan', not met)."""
+    L = []
+    for label, what, lim in (("shell:calibrate-cold", "first `calibrate` of a new robot (empty kernel cache), PUMA",
+                              2.0), ("shell:calibrate", "warm `calibrate` PUMA with report.md and figures", 0.8),
+                             ("shell:calibrate-no-figures", "warm `calibrate --no-figures` PUMA", 0.35)):
+        w, ld = get(label, 24, "median_s"), get(label, 24, "load_1min")
+        L.append(f"| {what} ≤ {lim:g} s | {w:.2f} s (load {ld:.1f}) | {yes(w <= lim)} |")
+    v, h = get("shell:version", 0, "median_s"), get("shell:help", 0, "median_s")
+    L.append(f"| `casadical --version`, `--help` ≤ 0.15 s | {v:.2f} s, {h:.2f} s | {yes(max(v, h) <= 0.15)} |")
+    rps = get("fleet:calibrate-many", 30, "robots_per_s")
+    L.append(f"| `calibrate-many`, PUMA-size robots, 2 jobs, with outputs ≥ 150 robots/s | {rps:.1f} robots/s "
+             f"({get('fleet:calibrate-many', 30, 'robots'):.0f} robots) | {yes(rps >= 150)} |")
+    return L
 
 
 def _compensate_summary(get, yes) -> list[str]:
@@ -578,13 +683,16 @@ def write_summary(df: pd.DataFrame, path: Path) -> None:
              f"{get('call:bound', 24, 'median_s') * 1e6:.1f} µs, {get('call:bound', 24, 'min_s') * 1e6:.1f} µs | — |")
     if (df["method"].astype(str).str.contains("compensate")).any():
         L += _compensate_summary(get, yes)
+    if (df["method"].astype(str).str.startswith(("shell:", "fleet:"))).any():
+        L += _shell_summary(get, yes)
     L.append("")
     L.append("End to end by size (wall s / peak MiB): " + "; ".join(
         f"{lab} " + ", ".join(f"{int(M)}: {get(lab, M, 'median_s'):.2f}/{get(lab, M, 'peak_mib'):.0f}"
                               for M in sorted(df.loc[df['method'] == lab, 'poses'].unique()))
         for lab in ("cli:calibrate", "cli:identifiability", "cli:design") if (df["method"] == lab).any()) + ".")
     L += ["", "Peak memory of the two-step solve by number of poses (whole process, MiB): " +
-          ", ".join(f"{int(M)}: {get('two-step', M, 'peak_mib'):.0f}" for M in sorted(df['poses'].unique()) if M > 24) + ".",
+          ", ".join(f"{int(M)}: {get('two-step', M, 'peak_mib'):.0f}"
+                    for M in sorted(df.loc[df['method'] == 'two-step', 'poses'].unique()) if M > 24) + ".",
           "", "Accuracy of the Gram-matrix solve against the dense QR solve (max |Δη|, rad/mm): " +
           ", ".join(f"{int(M)} poses {get('two-step', M, 'max_abs_diff_vs_dense'):.1e}"
                     for M in sorted(df['poses'].unique()) if np.isfinite(get('two-step', M, 'max_abs_diff_vs_dense'))) + ".", ""]

@@ -48,7 +48,11 @@ def task_overhead_ms(k: int, jobs: int = -1, scheduler=None) -> float:
 
 
 def time_fleet(manifest: Path, warm: Path, work: Path, label: str, **where) -> dict:
-    run_fleet(warm, work / f"warm-{label}", progress=False, **where)
+    from casadical.compile import join_background
+
+    run_fleet(warm, work / f"warm-{label}", progress=False, jobs=1, figures=where.get("figures", True))
+    join_background()   # (this process first) a cold fused kernel compiles in the background; workers load it
+    run_fleet(warm, work / f"warm-{label}-w", progress=False, **where)
     t = time.perf_counter()
     df = run_fleet(manifest, work / f"out-{label}", progress=False, **where)
     wall = time.perf_counter() - t

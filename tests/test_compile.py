@@ -342,7 +342,8 @@ def test_kernel_calls_without_compiler(cache, monkeypatch):
     calls: list = []
     kc, _ = _kernel_set(calls)
     assert not kc.native and not kc.is_native("small") and not kc.is_native("bulk")
-    assert cmp.LAST_FALLBACK == "compilation disabled" and not cmp._PENDING
+    assert cmp.LAST_FALLBACK == "compilation disabled"
+    assert not any(b.so.name.startswith("kset") for b in cmp._PENDING.values())
     with pytest.raises(ValueError, match="exactly one group"):
         cmp.kernel_calls("bad", [], {"a": "fa"}, {}, lambda keys: {})
 
@@ -413,3 +414,23 @@ def test_puma_cold_fit_on_the_vm_equals_the_native_fit(cache, method):
     assert cold.iterations == warm.iterations
     np.testing.assert_allclose(warm.eta, cold.eta, rtol=1e-12, atol=1e-12)
     assert abs(warm.cost / cold.cost - 1) < 1e-12
+
+
+@needs_cc
+def test_large_function_compiled_as_two_units(cache, monkeypatch):
+    """A generated file whose largest function is most of it compiles as two units at once, same numbers."""
+    x = ca.SX.sym("x", 6)
+    e = x
+    for i in range(250):
+        e = ca.sin(e) * 0.5 + ca.cos(x * (i % 7)) * e[::-1]
+    f = ca.Function("big", [x], [e, ca.dot(e, x)])
+    src = cmp._generate([f], "big")
+    assert len(cmp._split(src)) == 2
+    with monkeypatch.context() as m:
+        m.setattr(os, "cpu_count", lambda: 1)
+        assert cmp._split(src) == [src]
+    g = compiled(f)
+    assert hasattr(g, "_casadical_so")
+    v = np.linspace(-1, 1, 6)
+    for a, b in zip(g(v), f(v)):
+        np.testing.assert_allclose(a.full(), b.full(), rtol=1e-12, atol=1e-12)
