@@ -66,6 +66,7 @@ sys.path.insert(0, str(ROOT))
 
 import casadical as cc  # noqa: E402
 from casadical.solvers import Options, prepare, solve_prepared  # noqa: E402
+from casadical.compile import join_background  # noqa: E402
 
 #: method label → (solver, options)
 METHODS = {
@@ -87,6 +88,9 @@ def puma_in_process(repeats: int) -> pd.DataFrame:
     res = {}
     for k, (m, o) in METHODS.items():  # warm-up: build/compile everything
         res[k] = solve_prepared(prep, m, **o)
+    if join_background() > 0.01:   # a cold fused kernel compiled in the background: warm up on it again
+        for k, (m, o) in METHODS.items():
+            res[k] = solve_prepared(prep, m, **o)
     for _ in range(repeats):
         for k, (m, o) in METHODS.items():
             t = time.perf_counter()
@@ -136,6 +140,7 @@ def child(M: int, method: str, repeats: int, datadir: str) -> None:
     prep = prepare(pu.model, meas, Options())
     warm = meas.subset(np.arange(min(M, 5000)))
     solve_prepared(prepare(pu.model, warm, Options()), m, **o)  # build + compile outside the timing
+    join_background()
     times, r = [], None
     for _ in range(repeats):
         t = time.perf_counter()
@@ -343,9 +348,11 @@ def call_overhead(repeats: int) -> pd.DataFrame:
 
     pu = cc.puma560()
     prep = prepare(pu.model, pu.data, Options())
+    kernels_for(prep.kin).fused(prep.M)
+    join_background()
     nf = kernels_for(prep.kin).fused(prep.M)
-    if not hasattr(nf, "buf"):
-        return pd.DataFrame()  # no compiler: nothing to compare
+    if not hasattr(nf.f, "_casadical_so"):
+        return pd.DataFrame()  # no compiler (the VM): nothing to compare
     f = nf.f
     r = prep.free_model.split(prep.eta0)[0].copy()
     X = np.ascontiguousarray(joint_features(None, prep.Q))
