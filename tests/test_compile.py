@@ -395,11 +395,14 @@ def test_compile_notice_on_a_terminal_only(cache):
 
 @needs_cc
 @pytest.mark.parametrize("method", ["two-step", "varpro"])
-def test_puma_cold_fit_on_the_vm_equals_the_native_fit(cache, method):
+def test_puma_cold_fit_on_the_vm_equals_the_native_fit(cache, method, monkeypatch):
     """The first small fit of a model runs on the VM while its fused kernel compiles; the next one is native."""
     import casadical as cc
     from casadical.solvers import Options, prepare, solve_prepared
+    from casadical.solvers import streaming
     from casadical.solvers.streaming import kernels_for
+
+    monkeypatch.setattr(streaming, "_KERNELS", {})   # a new process: no kernels loaded yet
 
     pu = cc.puma560()
     prep = prepare(pu.model, pu.data, Options())
