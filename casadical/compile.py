@@ -513,6 +513,7 @@ _TIMERS: list = []                                # open compile_timer() blocks
 _NOTICE: list = []                                # [True] once the notice was shown
 _PENDING: dict = {}                               # library key → _Background build (running or finished)
 _ATEXIT: list = []                                # join_background registered with atexit
+_FAILED: dict = {}                                # library key → why its build failed (VM for it from then on)
 
 
 @dataclasses.dataclass
@@ -794,6 +795,8 @@ class KernelCalls(Mapping):
         lk = self._lib_key(g)
         fnames = [self._names[k] for k in grp.keys]
         try:
+            if lk in _FAILED:   # another instance's build of this library failed: not again in this process
+                raise _FAILED[lk]
             lib = _LOADED.get(lk)
             if lib is None:
                 so = cache_dir() / f"{self.name}_{g.lower()}_{lk}.so"
@@ -819,6 +822,7 @@ class KernelCalls(Mapping):
             self._ready.update({k: NativeFunction(lib[self._names[k]]) for k in grp.keys})
             return self._ready[key]
         except (OSError, subprocess.SubprocessError, RuntimeError, ValueError) as exc:
+            _FAILED[lk] = exc
             return self._fallback(key, exc)
 
 

@@ -30,6 +30,7 @@ def cache(tmp_path, monkeypatch):
     monkeypatch.setenv("CASADICAL_CACHE", str(d))
     monkeypatch.setattr(cmp, "_LOADED", {})
     monkeypatch.setattr(cmp, "_REBUILT", set())
+    monkeypatch.setattr(cmp, "_FAILED", {})
     return d
 
 
@@ -437,3 +438,21 @@ def test_large_function_compiled_as_two_units(cache, monkeypatch):
     v = np.linspace(-1, 1, 6)
     for a, b in zip(g(v), f(v)):
         np.testing.assert_allclose(a.full(), b.full(), rtol=1e-12, atol=1e-12)
+
+
+@needs_cc
+def test_failed_background_build_falls_back_once_per_process(cache, monkeypatch):
+    """A compiler that fails: the calls stay on the VM (warned once) and no later instance compiles again."""
+    monkeypatch.setattr(cmp, "_NOTED", set())
+    monkeypatch.setattr(cmp, "compiler", lambda: "/bin/false")
+    calls: list = []
+    kc, fs = _kernel_set(calls, k=7.0)
+    kc["small"]
+    cmp.join_background()
+    with pytest.warns(UserWarning, match="virtual machine"):
+        assert not kc.is_native("small")
+    x = np.array([1.0, 2.0, 3.0])
+    np.testing.assert_allclose(kc["small"](x)[0].ravel(), fs["small"](x).full().ravel(), rtol=0, atol=0)
+    n = len(cmp._PENDING)
+    kc2, _ = _kernel_set(calls, k=7.0)
+    assert not kc2.is_native("small") and len(cmp._PENDING) == n and "compilation failed" in cmp.LAST_FALLBACK
