@@ -301,8 +301,8 @@ def _build(cc: str, src: str, flags: tuple[str, ...], so: Path) -> None:
     A large file is compiled as two units at once (:func:`_split`) and linked.
     """
     d = so.parent
-    _notice(len(src), flags)
     units = _split(src)
+    _notice(max(len(u) for u in units), flags)   # the units compile at once: the largest sets the time
     fd, c_tmp = tempfile.mkstemp(prefix=f".{so.stem}.", suffix=".c", dir=d)
     so_tmp = c_tmp[:-2] + ".so"
     files = [c_tmp] + [f"{c_tmp[:-2]}.{i}.c" for i in range(1, len(units))]
