@@ -47,7 +47,7 @@ import numpy as np
 
 __all__ = ["compiled", "compiled_library", "cached_library", "source_digest", "native", "NativeFunction",
            "compiler", "cache_dir", "LAST_FALLBACK", "CACHE_NOTE", "KernelGroup", "KernelCalls", "kernel_calls",
-           "join_background", "compile_seconds", "compile_timer", "CompileTimer"]
+           "join_background", "compile_seconds", "compile_timer", "CompileTimer", "VMFunction"]
 
 #: reason of the most recent fallback to the virtual machine ('' if none)
 LAST_FALLBACK = ""
@@ -694,7 +694,7 @@ class KernelGroup:
 
 
 class KernelCalls(Mapping):
-    """Call key → :class:`NativeFunction`, each group's library loaded or built on first use.
+    """Call key → :class:`NativeFunction` (or :class:`VMFunction`), each group's library loaded or built on first use.
 
     A warm group is loaded from the cache (no symbolic Function is built);
     a cold one is compiled now, or in the background
@@ -744,7 +744,7 @@ class KernelCalls(Mapping):
     def __len__(self) -> int:
         return len(self._names)
 
-    def __getitem__(self, key: str) -> NativeFunction:
+    def __getitem__(self, key: str) -> NativeFunction | VMFunction:
         try:
             return self._ready[key]
         except KeyError:
@@ -765,10 +765,10 @@ class KernelCalls(Mapping):
                 self._funcs[k] = f
         return [self._funcs[k] for k in keys]
 
-    def _vm_call(self, key: str, final: bool) -> NativeFunction:
+    def _vm_call(self, key: str, final: bool) -> VMFunction:
         call = self._vm.get(key)
         if call is None:
-            call = self._vm[key] = NativeFunction(self._functions([key])[0])
+            call = self._vm[key] = VMFunction(self._functions([key])[0])
         if final:
             self._ready[key] = call
         return call
@@ -777,7 +777,7 @@ class KernelCalls(Mapping):
         parts = ["kernels", self.name, g, *self._key_parts, " ".join(self._groups[g].flags), self.cc, ca.__version__]
         return hashlib.sha256("\0".join(parts).encode()).hexdigest()[:20]
 
-    def _fallback(self, key: str, exc: BaseException) -> NativeFunction:
+    def _fallback(self, key: str, exc: BaseException) -> VMFunction:
         global LAST_FALLBACK
         LAST_FALLBACK = f"compilation failed: {exc}"
         _note_fallback()
@@ -785,7 +785,7 @@ class KernelCalls(Mapping):
             self._vm_call(k, True)
         return self._ready[key]
 
-    def _resolve(self, key: str) -> NativeFunction:
+    def _resolve(self, key: str) -> NativeFunction | VMFunction:
         global LAST_FALLBACK
         g = self._group_of[key]   # KeyError for an unknown key, as a dict
         grp = self._groups[g]
@@ -903,6 +903,31 @@ class NativeFunction:
                 d[rows, cols] = buf[:nnz]
                 outs.append(d)
         return outs
+
+
+class VMFunction:
+    """The interface of :class:`NativeFunction` on CasADi's virtual machine (through ``Function.__call__``).
+
+    Outputs have their true sizes, also empty ones (a model without
+    rotation parameters), where a buffer needs at least one element.
+    """
+
+    def __init__(self, f: ca.Function):
+        self.f = f
+        self.name = f.name()
+        self.in_sizes = [(f.size1_in(i), f.size2_in(i)) for i in range(f.n_in())]
+
+    def __call__(self, *inputs) -> list[np.ndarray]:
+        """Evaluate; dense output arrays of the Function's output shapes."""
+        args = []
+        for x, shp in zip(inputs, self.in_sizes):
+            a = np.asarray(x, float)
+            args.append(a if a.shape == shp else a.ravel().reshape(shp, order="F"))
+        return [np.asarray(v.full()) for v in self.f.call(args)]
+
+    def raw(self, *inputs) -> list[np.ndarray]:
+        """Evaluate; the outputs' entries in column-major order."""
+        return [v.ravel(order="F") for v in self(*inputs)]
 
 
 def native(f: ca.Function, flags: tuple[str, ...] = ("-O2",)) -> NativeFunction | None:
