@@ -100,6 +100,7 @@ def calibration_tables(model: RobotModel, cal: Measurements, val: Measurements |
     with single_thread():
         fit = dict(fit or {})
         results, prep = solve_methods(model, cal, methods, method_options, opts, progress, fit, fixed)
+        compile_times(results)
         tables = result_tables(model, cal, val, results, fit)
         joints = tables.pop("_joints")
         tables.update(_notes=list(prep.messages), _joints=joints)   # the key order calibrate always had
@@ -108,6 +109,23 @@ def calibration_tables(model: RobotModel, cal: Measurements, val: Measurements |
 
 
 # ------------------------------------------------------------------------------------------------ solve
+
+def compile_times(results: list) -> None:
+    """Wait for background kernel builds, then put each result's compile seconds in ``timings['compile_s']``.
+
+    A new robot's fused kernel compiles in the background while its first solve runs on CasADi's VM
+    (:mod:`casadical.compile`); the command would wait for it at exit anyway, and summary.csv reports it.
+    """
+    from .compile import join_background
+
+    if any(getattr(r, "compile_timer", None) is not None for r in results):
+        join_background()
+    for r in results:
+        ct = getattr(r, "compile_timer", None)
+        if ct is not None:
+            r.timings["compile_s"] = ct.seconds
+            r.compile_timer = None  # values only from here on (results are pickled by fleets)
+
 
 def solve_methods(model: RobotModel, cal: Measurements, methods: list, method_options: dict | None = None,
                   opts: Options | None = None, progress: Callable[[str], None] | None = None,
@@ -136,7 +154,9 @@ def solve_methods(model: RobotModel, cal: Measurements, methods: list, method_op
             res.variant = getattr(spec, "variant", "") or ""
         results.append(res)
         if progress:
-            progress(f"{res.label}: {res.iterations} iterations, {res.status} ({res.time_s:.2f} s solve)")
+            c = res.timings.get("compile_s", 0.0)
+            note = f", {c:.1f} s compiling kernels for this robot, once" if c > 0.05 else ""
+            progress(f"{res.label}: {res.iterations} iterations, {res.status} ({res.time_s:.2f} s solve{note})")
     return results, prep
 
 

@@ -137,7 +137,7 @@ def summary_table(results: list[CalibrationResult], residuals: pd.DataFrame) -> 
             "cond_Jp": c.get("cond_Jp", np.nan), "cond_RB": c.get("cond_RB", np.nan),
             "cond_J_eig": c.get("cond_J_eig", np.nan), "cond_J_scaled_eig": c.get("cond_J_scaled_eig", np.nan),
             "cond_Jp_eig": c.get("cond_Jp_eig", np.nan), "cond_RB_eig": c.get("cond_RB_eig", np.nan),
-            "nfev": res.nfev, "njev": res.njev, "time_s": res.time_s,
+            "nfev": res.nfev, "njev": res.njev, "time_s": res.time_s, "compile_s": res.timings.get("compile_s", 0.0),
             # identifiability of what was solved (rank as in `casadical identifiability`) and warnings
             "rank": res.rank, "warnings": " | ".join(res.warnings),
         })
@@ -388,11 +388,11 @@ def format_result(res: CalibrationResult) -> str:
 def format_summary(summary: pd.DataFrame) -> str:
     """The main columns of ``summary.csv`` as a console table."""
     cols = ["method", "variant", "success", "iterations", "cost_mm2", "cal_rms_mm", "val_mean_mm", "val_max_mm",
-            "time_s"]
+            "time_s", "compile_s"]
     df = summary.copy()
     if "variant" in df and not df["variant"].astype(bool).any():
         cols.remove("variant")
-    cols = [c for c in cols if c in df]
+    cols = [c for c in cols if c in df and (c != "compile_s" or (df[c] > 0).any())]
     return df[cols].to_string(index=False, float_format=lambda v: f"{v:.6g}")
 
 

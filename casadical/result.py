@@ -64,7 +64,8 @@ class CalibrationResult:
     time_s : float
         Wall time of the solve (Functions already built).
     timings : dict
-        Further timings (e.g. ``setup_s``).
+        Further timings: ``setup_s``, ``solve_s``, ``compile_s`` (kernel builds during the fit, not in
+        ``time_s``).
     conditioning : dict
         Condition numbers at the solution, each in both conventions:
         ``cond_J``, ``cond_J_scaled``, ``cond_Jp``, ``cond_RB`` as σmax/σmin
@@ -126,6 +127,8 @@ class CalibrationResult:
     history: list[dict] = field(default_factory=list)
     time_s: float = 0.0
     timings: dict[str, float] = field(default_factory=dict)
+    #: the fit's kernel compilation (casadical.compile.CompileTimer) until the pipeline reads it; then None
+    compile_timer: Any = field(default=None, repr=False, compare=False)
     fixed: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     n_free: int = 0

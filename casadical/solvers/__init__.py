@@ -25,6 +25,7 @@ import numpy as np
 from .. import methods as _registry
 from ..data import Measurements
 from ..model import RobotModel
+from ..compile import compile_timer
 from ..result import CalibrationResult
 from ..threads import single_thread
 from .common import Options, Prepared, prepare, underdetermined_result
@@ -107,7 +108,8 @@ def solve_prepared(prep: Prepared, method: str = "two-step", opts: Options | Non
     res = underdetermined_result(prep, method)
     if res is not None:  # the poses cannot determine the parameters: nothing is solved
         return res
-    with single_thread():  # BLAS threads cost more than they gain on these matrices (casadical.threads)
+    # kernel builds (a new robot's first run) are compile time, not solve time: timed apart (casadical.compile)
+    with single_thread(), compile_timer() as ct:  # BLAS threads cost more than they gain here (casadical.threads)
         if prep.rows is not None and prep.rows.needs_estimate:
             estimate_joint_sigmas(prep, lambda p: _solve_one(p, "two-step", opts), robust=loss != "linear")
         if loss == "linear":
@@ -121,6 +123,9 @@ def solve_prepared(prep: Prepared, method: str = "two-step", opts: Options | Non
         res.extra.update(fit_statistics(prep, res))
         if res.success:  # fits that cannot be right, gross errors, σ too small (rows.fit_statistics)
             res.warnings.extend(w for w in res.extra.get("fit_warnings", []) if w not in res.warnings)
+    res.time_s = max(0.0, res.time_s - ct.waited)
+    res.timings.update(solve_s=res.time_s, compile_s=ct.seconds)  # a background build: complete after joining
+    res.compile_timer = ct
     return res
 
 
