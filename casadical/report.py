@@ -45,19 +45,45 @@ def residual_frame(residuals: Sequence[PoseResiduals]) -> pd.DataFrame:
     Formats what :func:`casadical.analysis.residuals` computed: dx/dy/dz are
     measured − predicted; ``rot_error_deg`` is the geodesic angle of
     R_predᵀR_meas (the norm of the rotation vector), present for the sets
-    whose rotations were used; ``outlier`` the flags as given.
+    whose rotations were used (NaN for the others); ``outlier`` the flags as given.
+    ``method``, ``variant`` and ``set`` are categorical (10⁶ poses: 1 byte a row,
+    not a string each), the columns are filled in place, not concatenated.
     """
-    frames = []
-    for r in residuals:
-        d = r.position
-        df = pd.DataFrame({"method": r.method, "variant": r.variant, "set": r.set, "pose": r.pose,
-                           "dx_mm": d[:, 0], "dy_mm": d[:, 1], "dz_mm": d[:, 2],
-                           "error_mm": np.linalg.norm(d, axis=1)})
-        if r.rotation is not None:
-            df["rot_error_deg"] = np.degrees(np.linalg.norm(r.rotation, axis=1))  # = geodesic angle (atan2)
-        df["outlier"] = np.asarray(r.outlier, bool)
-        frames.append(df)
-    return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+    if not residuals:
+        return pd.DataFrame()
+    n = sum(len(r.pose) for r in residuals)
+    stops = np.cumsum([0] + [len(r.pose) for r in residuals])
+    cols: dict = {}
+    for key in ("method", "variant", "set"):
+        cats = list(dict.fromkeys(getattr(r, key) for r in residuals))
+        codes = np.empty(n, np.int16)
+        for k, r in enumerate(residuals):
+            codes[stops[k]:stops[k + 1]] = cats.index(getattr(r, key))
+        cols[key] = pd.Categorical.from_codes(codes, categories=cats)
+    cols["pose"] = _pose_column([np.asarray(r.pose) for r in residuals])
+    d = np.concatenate([np.asarray(r.position, float).reshape(-1, 3) for r in residuals])
+    cols.update(dx_mm=d[:, 0], dy_mm=d[:, 1], dz_mm=d[:, 2], error_mm=np.linalg.norm(d, axis=1))
+    rot = None
+    if any(r.rotation is not None for r in residuals):
+        rot = np.full(n, np.nan)
+        for k, r in enumerate(residuals):
+            if r.rotation is not None:  # = geodesic angle (atan2)
+                rot[stops[k]:stops[k + 1]] = np.degrees(np.linalg.norm(r.rotation, axis=1))
+    outlier = np.concatenate([np.asarray(r.outlier, bool).reshape(-1) for r in residuals])
+    if rot is not None and residuals[0].rotation is not None:
+        cols["rot_error_deg"] = rot
+    cols["outlier"] = outlier
+    if rot is not None and "rot_error_deg" not in cols:  # where pd.concat of the sets put it
+        cols["rot_error_deg"] = rot
+    return pd.DataFrame(cols, copy=False)
+
+
+def _pose_column(poses: list[np.ndarray]) -> np.ndarray:
+    """The sets' pose labels as one column: int32 when they are integers that fit (4 bytes a row), else as given."""
+    p = np.concatenate(poses) if poses else np.empty(0, np.int64)
+    if p.dtype.kind in "iu" and p.size and -2 ** 31 <= p.min() and p.max() < 2 ** 31:
+        return p.astype(np.int32)
+    return p
 
 
 def residual_table(results: list[CalibrationResult], model: RobotModel, kin: Kinematics,
