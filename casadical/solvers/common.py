@@ -11,6 +11,7 @@ import numpy as np
 from ..analysis import FitAnalysis
 from ..analysis import conditioning_at  # noqa: F401 - alias
 from ..conditioning import calibration_matrices, condition_numbers  # noqa: F401 - aliases
+from ..evaluators.linalg import min_norm_lstsq, optimality, optimality_gram, project_out  # noqa: F401 (moved)
 from ..kinematics import Kinematics
 from ..model import RobotModel
 # the problem layer moved to casadical.problem: these names stay importable from here
@@ -28,19 +29,6 @@ __all__ = ["Options", "Prepared", "prepare", "random_configurations", "model_uni
            "is_diverged", "nielsen_update",
            "RANK_RTOL", "separable_pieces", "project_out", "NEAR_RTOL", "CHI2_TOL", "CHI2_ITERS",
            "min_relative_sv", "StatisticalStop"]
-
-
-def min_norm_lstsq(A: np.ndarray, b: np.ndarray, rtol: float = 1e-12) -> tuple[np.ndarray, int]:
-    """Minimum-norm least-squares solution by SVD, singular values below rtol·σmax cut.
-
-    Returns (x, rank).
-    """
-    U, s, Vt = np.linalg.svd(A, full_matrices=False)
-    if s.size == 0:
-        return np.zeros(A.shape[1]), 0
-    keep = s > rtol * s[0]
-    x = Vt[keep].T @ ((U[:, keep].T @ b) / s[keep])
-    return x, int(keep.sum())
 
 
 def nielsen_update(lam: float, nu: float, gain: float, accepted: bool) -> tuple[float, float]:
@@ -84,28 +72,6 @@ def step_scales(model: RobotModel, prep: Prepared, which: str = "all") -> np.nda
     is_rot = np.zeros(model.n_params, bool)
     is_rot[model.rot_index] = True
     return np.where(is_rot, 1.0, L)
-
-
-def optimality(J: np.ndarray, e: np.ndarray, Je_step: np.ndarray | None = None) -> float:
-    """First-order optimality ‖P_J e‖ / ‖e‖ (0 at a least-squares stationary point, ≤ 1).
-
-    ``Je_step`` = J·Δx of a Gauss–Newton step already computed (then
-    ‖J Δx‖ = ‖P_J e‖ and nothing is factorised).
-    """
-    en = float(np.linalg.norm(e))
-    if not en > 0:
-        return 0.0
-    if Je_step is None:
-        x, _ = min_norm_lstsq(J, e)
-        Je_step = J @ x
-    return min(1.0, float(np.linalg.norm(Je_step)) / en)
-
-
-def optimality_gram(JtJ: np.ndarray, Jte: np.ndarray, dx: np.ndarray, ee: float) -> float:
-    """:func:`optimality` from normal equations: ‖P_J e‖² = (Jᵀe)ᵀ Δx for the Gauss–Newton Δx."""
-    if not ee > 0:
-        return 0.0
-    return min(1.0, math.sqrt(max(float(Jte @ dx), 0.0) / ee))  # floats: small solves call this every iteration
 
 
 def stop_test(prep: Prepared, opts: Options, it: int, step_scaled: float, dc: float, cost: float,
@@ -204,12 +170,6 @@ def separable_pieces(kin: Kinematics, model: RobotModel, r: np.ndarray, Q: np.nd
     t = sla.solve_triangular(Rf, Qf.T @ rhs)
     rho = rhs - RB @ t
     return {"RB": RB, "cB": cB, "t": t, "rho": rho, "Q": Qf, "R": Rf}
-
-
-def project_out(Dm: np.ndarray, Qf: np.ndarray) -> np.ndarray:
-    """J_p = (I − R_B R_B⁺) D (eq. 4.8 with ∂t/∂r from eq. 4.9), given D = ∂(R_B t + c_B)/∂r
-    and the orthonormal factor Qf of R_B's QR (reused from the solve for t)."""
-    return Dm - Qf @ (Qf.T @ Dm)
 
 
 def layout(prep: Prepared) -> dict:

@@ -27,19 +27,26 @@ the remaining iterations; the result is still ``two-step``, its message and
 the decrease shrinks by a factor ≈ 0.08 or faster per iteration and the
 cost never rises, so they never switch. ``fallback=False`` is the thesis's
 method alone.
+
+One loop (:func:`two_step_loop`) runs on either evaluator (:mod:`casadical.evaluators`):
+the dense one (the stacked R_B and J_p, QR and SVD) or the Gram one (chunked
+Gram matrices in compiled kernels, memory independent of M).
 """
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
 
+from ..evaluators import Evaluator
 from ..result import Status
-from .common import Options, Prepared, finish, is_diverged, min_norm_lstsq, optimality, project_out, stop_test
-from .rows import gram_fallback_note, separable, stacked_drc
+from .common import Options, Prepared, finish, is_diverged, layout, residual_floor, split_join, stop_test
+from .rows import gram_fallback_note
 
-__all__ = ["solve_two_step", "ProgressWatch", "continue_with_varpro", "RISE_TOL", "STALL_RATE", "STALL_ITERS"]
+__all__ = ["solve_two_step", "two_step_loop", "ProgressWatch", "continue_with_varpro", "RISE_TOL", "STALL_RATE",
+           "STALL_ITERS"]
 
 #: a step that raises the cost by more than this fraction is refused (rounding moves it by ~1e-15)
 RISE_TOL = 1e-6
@@ -111,73 +118,116 @@ def solve_two_step(prep: Prepared, opts: Options, backend: str = "auto", chunk: 
         ``dense`` stacks R_B (3M × N_T) and uses QR; ``gram`` accumulates the
         small Gram matrices pose-chunk by pose-chunk in compiled kernels
         (memory independent of M; one compiled library per model serves
-        every pose count; see :mod:`.streaming`); ``auto`` (the default)
-        is ``gram``.
-    chunk, workers, warm_start
-        Options of the gram backend (:func:`.streaming.two_step_gram`).
+        every pose count; see :mod:`casadical.evaluators.gram`); ``auto`` (the
+        default) is ``gram``. Orientation rows and per-axis σ need the dense
+        path (``auto`` chooses it; an explicit ``gram`` request gets a note);
+        one σ per pose and robust weights run on the Gram kernels.
+    chunk, workers
+        Poses per kernel call; processes for large M (default: all cores).
+    warm_start : int or None
+        Gram backend: if M exceeds 5× this, first iterate on a fixed random
+        subsample of this many poses (seed 0), then continue on all poses: the
+        result is the full-data optimum, reached with fewer full passes.
     fallback : bool
         Hand over to damped Golub–Pereyra steps when a step raises the cost
         or progress stalls (module docstring); False: the thesis's method alone.
     """
     if backend not in ("auto", "dense", "gram"):
         raise ValueError(f"backend must be 'auto', 'dense' or 'gram', got {backend!r}")
-    want_gram = backend in ("gram", "auto")
-    # orientation rows and per-axis σ need the dense path (auto chooses it; an explicit gram request gets a note);
-    # one σ per pose and robust weights run on the Gram kernels (streaming_weighted)
     note = gram_fallback_note(prep) if backend == "gram" else None
-    if want_gram and gram_fallback_note(prep) is None:
-        from .streaming import two_step_gram
-        return two_step_gram(prep, opts, chunk=chunk, workers=workers, warm_start=warm_start, fallback=fallback)
-    fm, kin, Q, y = prep.free_model, prep.kin, prep.Q, prep.y
+    gram = backend in ("gram", "auto") and gram_fallback_note(prep) is None
+    return _two_step(prep, opts, gram, chunk, workers, warm_start, fallback, note)
+
+
+def _two_step(prep: Prepared, opts: Options, gram: bool, chunk: int, workers: int | None,
+              warm_start: int | None, fallback: bool, note: str | None = None):
+    from .varpro import evaluator, warm_start_r
+
     t0 = time.perf_counter()
-    r, t = fm.split(prep.eta0)
-    history = []
-    status, message = Status.MAX_ITER, f"iteration limit {opts.max_iter} reached"
-    sp = separable(prep, r)
-    cost = 0.5 * float(sp["rho"] @ sp["rho"])
-    cost0 = cost
-    history.append({"iteration": 0, "cost": cost, "step_norm": 0.0})
-    nfev = njev = 1
-    it = 0
-    watch, handover = ProgressWatch(fallback), None
-    for it in range(1, opts.max_iter + 1):
-        Dm = stacked_drc(prep, r, sp)
-        njev += 1
-        Jp = project_out(Dm, sp["Q"])
-        dr, rank = min_norm_lstsq(Jp, sp["rho"])
-        opt = optimality(Jp, sp["rho"], Jp @ dr)  # at r, before the step
-        r_new = r + dr
-        sp_new = separable(prep, r_new)
-        nfev += 1
-        cost_new = 0.5 * float(sp_new["rho"] @ sp_new["rho"])
-        step = float(np.linalg.norm(dr))  # rotations only: radians, scale 1
-        history.append({"iteration": it, "cost": cost_new, "step_norm": step, "rank_Jp": rank, "optimality": opt})
-        bad = is_diverged(cost_new, cost0, r_new, opts)
-        handover = watch.rise(cost, cost_new) if not bad else None
-        if handover:  # refuse the step: continue from r
-            history.pop()
-            break
-        if bad:
-            status, message = bad, f"diverged at iteration {it} (cost {cost_new:.3g} from {cost0:.3g})"
-            break
-        r, sp = r_new, sp_new
-        dc = cost - cost_new
-        cost = cost_new
-        stop = stop_test(prep, opts, it, step, dc, cost, opt,
-                         opt_new=lambda: optimality(project_out(stacked_drc(prep, r, sp), sp["Q"]), sp["rho"]))
-        if stop:
-            status, message = stop
-            break
-        handover = watch.stall(dc)
-        if handover:
-            break
-    eta = fm.join(r, sp["t"])
-    if handover:
-        return continue_with_varpro(prep, opts, eta, it, history, t0, nfev, njev, handover, dense=True)
+    r = prep.eta0[layout(prep)["rot"]]
+    history: list[dict] = []
+    extra: dict = {"backend": "gram", "chunk": chunk} if gram else {}
+    if gram and warm_start and prep.M > 5 * warm_start:
+        r = warm_start_r(prep, warm_start, lambda sub: _two_step(sub, opts, True, chunk, 1, None, fallback),
+                         history, extra)
+    ev = evaluator(prep, gram, chunk, workers)
+    if gram:
+        extra["fused"] = ev.fused
+    p, it, status, message, handover = two_step_loop(prep, opts, ev, r, history, ProgressWatch(fallback))
+    r, t = (p.r, p.t) if p is not None else (r, np.full(len(layout(prep)["trans"]), np.nan))
+    eta = split_join(prep, r, t)
+    if handover and np.all(np.isfinite(eta)):
+        res = continue_with_varpro(prep, opts, eta, it, history, t0, ev.nfev, ev.njev, handover, dense=not gram)
+        res.extra.update(extra)
+        return res
+    ev.finish(r, eta)
+    ok = np.all(np.isfinite(eta)) and p is not None and np.isfinite(p.cost)
     res = finish(prep, "two-step", eta, status, message, it, history, time.perf_counter() - t0,
-                 nfev=nfev, njev=njev, options={"backend": "dense"},
-                 cost=0.5 * float(sp["rho"] @ sp["rho"]))  # ρ is the residual at (r, t(r))
+                 nfev=ev.nfev, njev=ev.njev, options={"backend": ev.kind}, extra=extra,
+                 conditioning=True, cost=p.cost if ok else None)  # ρ is the residual at (r, t(r))
     if note:
         res.warnings.append(note)
         res.message += " | " + note
     return res
+
+
+def two_step_loop(prep: Prepared, opts: Options, ev: Evaluator, r: np.ndarray, history: list[dict],
+                  watch: ProgressWatch):
+    """The two-step iteration from r on an evaluator.
+
+    Each iteration: t(r) (eq. 4.3), then the Gauss–Newton step J_p Δr = ρ
+    (eq. 4.5; the evaluator solves it: SVD of J_p, or the normal equations with
+    a tiny Levenberg damping, 10⁻¹⁰ of the largest diagonal entry, for the
+    PUMA's singular nominal start). With the Gram evaluator, whose points
+    bring their step and optimality, the stopping tests run before each step
+    too. Appends to ``history``; closes the evaluator.
+
+    Returns
+    -------
+    (last accepted point or None, iterations, status, message, handover reason or None)
+    """
+    status, message = Status.MAX_ITER, f"iteration limit {opts.max_iter} reached"
+    floor = residual_floor(prep)  # per problem, not per iteration
+    it, p, handover, tag, eager = 0, None, None, ev.row_tag, ev.normal_step
+    try:
+        p = ev.start(r)
+        cost0 = p.cost
+        history.append({"iteration": 0, "cost": p.cost, "step_norm": 0.0, **tag})
+        for it in range(1, opts.max_iter + 1):
+            dr, opt, info = p.gauss_newton()
+            step = math.sqrt(float(dr @ dr))  # rotations only: radians, scale 1
+            if eager:  # the shared tests before the step (no cost test: dc < 0)
+                stop = stop_test(prep, opts, it, step, -1.0, p.cost, opt, floor=floor)
+                if stop:
+                    status, message = stop
+                    history.append({"iteration": it, "cost": p.cost, "step_norm": step, **tag})
+                    break
+            q = ev.point(p.r + dr)
+            if q is None:
+                status, message = Status.NONFINITE, f"non-finite step at iteration {it}"
+                break
+            bad = is_diverged(q.cost, cost0, q.t, opts)
+            handover = watch.rise(p.cost, q.cost) if not bad else None
+            if handover:  # refuse the step: continue from r
+                break
+            history.append({"iteration": it, "cost": q.cost, "step_norm": step, **info, **tag})
+            if bad:
+                status, message = bad, f"diverged at iteration {it} (cost {q.cost:.3g} from {cost0:.3g})"
+                break
+            dc, p = p.cost - q.cost, q
+            if eager:  # the optimality at the new point comes with it
+                stop = stop_test(prep, opts, it, step, dc, p.cost, p.gauss_newton()[1], floor=floor)
+            else:  # the optimality at r (one step behind); at the new point only if a test needs it
+                stop = stop_test(prep, opts, it, step, dc, p.cost, opt, floor=floor,
+                                 opt_new=lambda: p.gauss_newton(count=False)[1])
+            if stop:
+                status, message = stop
+                break
+            handover = watch.stall(dc)
+            if handover:
+                break
+    except ev.errors as exc:
+        status, message = Status.FAILED, f"Gram matrix not positive definite: {exc}"
+    finally:
+        ev.close()
+    return p, it, status, message, handover

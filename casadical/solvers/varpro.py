@@ -10,21 +10,28 @@ and Kaufman's approximation drops the second term: −P⊥ D = −J_p, the
 thesis's pseudo-Jacobian. Steps are Levenberg–Marquardt with Marquardt's
 diagonal scaling (running max of diag(JᵀJ)) and Nielsen's damping update,
 so the method converges from far worse starts than plain Gauss–Newton.
+
+One loop (:func:`lm_loop`) runs on either evaluator (:mod:`casadical.evaluators`):
+the dense one solves each damped step from the stacked Jacobian by least
+squares, the Gram one from the normal equations (memory independent of M).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import time
 
 import casadi as ca
 import numpy as np
 
+from ..evaluators import Evaluator, make_evaluator
 from ..result import Status
-from .common import (Options, Prepared, StatisticalStop, finish, is_diverged, nielsen_update, optimality,
-                     project_out, separable_pieces, stop_test)
+from .common import (Options, Prepared, StatisticalStop, finish, is_diverged, layout, nielsen_update, project_out,
+                     residual_floor, separable_pieces, split_join, stop_test)
 from .rows import gram_fallback_note, separable, stacked_drc
 
-__all__ = ["solve_varpro", "golub_pereyra_jacobian", "kaufman_jacobian"]
+__all__ = ["solve_varpro", "golub_pereyra_jacobian", "kaufman_jacobian", "evaluator", "lm_loop", "warm_start_r"]
 
 _GP_CACHE: dict = {}  # Kinematics → rtw Function (keyed by the object: ids of freed objects are reused)
 
@@ -83,6 +90,34 @@ def _check_choices(jacobian: str, backend: str) -> None:
         raise ValueError(f"backend must be 'auto', 'dense' or 'gram', got {backend!r}")
 
 
+def evaluator(prep: Prepared, gram: bool, chunk: int = 4096, workers: int | None = None,
+              golub_pereyra: bool = False) -> Evaluator:
+    """The evaluator of a two-step or variable-projection solve: the Gram kernels (the problem's pose
+    weights as their argument), or the dense stacked rows of :mod:`.rows` with the Kaufman or
+    Golub–Pereyra Jacobian."""
+    if gram:
+        return make_evaluator(prep, "gram", chunk, workers, golub_pereyra)
+    jf = golub_pereyra_jacobian if golub_pereyra else kaufman_jacobian
+    kin, Q, y = prep.kin, prep.Q, prep.y
+    return make_evaluator(prep, "dense", pieces=lambda r: separable(prep, r),
+                          jacobian=lambda r, sp: jf(kin, r, Q, y, sp, prep)[0])
+
+
+def warm_start_r(prep: Prepared, n: int, solve_sub, history: list, extra: dict) -> np.ndarray:
+    """Solve on a fixed random subsample of ``n`` poses (seed 0); the r to continue from.
+
+    For huge M (more than 5× ``n``): the result is still the full-data optimum, reached with fewer
+    full passes. The subsample's rows iterate unweighted (only its end point is used).
+    """
+    idx = np.sort(np.random.default_rng(0).choice(prep.M, n, replace=False))
+    P = prep.P[idx]
+    res_sub = solve_sub(dataclasses.replace(prep, Q=prep.Q[idx], P=P, y=P.ravel()))
+    extra["warm_start"] = {"poses": n, "iterations": res_sub.iterations, "status": res_sub.status}
+    history.extend({**h, "phase": "subsample"} for h in res_sub.history)
+    r, _ = prep.free_model.split(res_sub.eta[prep.free])
+    return r
+
+
 def solve_varpro(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", damping: str = "lm",
                  lam0: float = 1e-3, backend: str = "auto", chunk: int = 4096, workers: int | None = None,
                  warm_start: int | None = 20000, statistical: bool = False):
@@ -99,92 +134,117 @@ def solve_varpro(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra",
     backend : {'auto', 'dense', 'gram'}
         ``gram``: chunked Gram matrices in compiled kernels (LM damping only);
         ``auto`` (the default) is ``gram`` with LM damping, ``dense`` without.
+        Orientation rows and per-axis σ need the dense path (``auto`` chooses
+        it; an explicit ``gram`` request gets a note); one σ per pose and
+        robust weights run on the Gram kernels.
+    chunk, workers
+        Poses per kernel call and worker processes (Gram backend).
+    warm_start : int or None
+        Gram backend: if M exceeds 5× this, first iterate on a fixed random
+        subsample of this many poses (:func:`warm_start_r`).
     statistical : bool
         :class:`.common.StatisticalStop` also without a nearly unidentifiable direction (two-step's fallback).
     """
     _check_choices(jacobian, backend)
-    want_gram = damping == "lm" and backend in ("gram", "auto")
-    # orientation rows and per-axis σ need the dense path (auto chooses it; an explicit gram request gets a note);
-    # one σ per pose and robust weights run on the Gram kernels (streaming_weighted)
     note = gram_fallback_note(prep) if backend == "gram" else None
-    if want_gram and gram_fallback_note(prep) is None:
-        from .streaming import varpro_gram
-        return varpro_gram(prep, opts, jacobian=jacobian, chunk=chunk, workers=workers, lam0=lam0,
-                           warm_start=warm_start, statistical=statistical)
-    fm, kin, Q, y = prep.free_model, prep.kin, prep.Q, prep.y
+    gram = damping == "lm" and backend in ("gram", "auto") and gram_fallback_note(prep) is None
+    return _varpro(prep, opts, jacobian, damping, lam0, gram, chunk, workers, warm_start, statistical, note)
+
+
+def _varpro(prep: Prepared, opts: Options, jacobian: str, damping: str, lam0: float, gram: bool, chunk: int,
+            workers: int | None, warm_start: int | None, statistical: bool, note: str | None = None):
     t0 = time.perf_counter()
-    r, _ = fm.split(prep.eta0)
-    jf = golub_pereyra_jacobian if jacobian == "golub-pereyra" else kaufman_jacobian
-    jfun = lambda kin, r, Q, y, sp=None: jf(kin, r, Q, y, sp, prep)  # noqa: E731 - the prepared rows
-    J, sp = jfun(kin, r, Q, y)
-    cost = cost0 = 0.5 * float(sp["rho"] @ sp["rho"])
-    history = [{"iteration": 0, "cost": cost, "step_norm": 0.0, "lambda": 0.0}]
-    nfev, njev = 1, 1
-    dscale = np.zeros(fm.n_rot)
-    lam = None
-    nu = 2.0
-    status, message = Status.MAX_ITER, f"iteration limit {opts.max_iter} reached"
-    it = 0
-    opt = optimality(J, sp["rho"])  # LM steps are damped: the optimality needs its own factorisation
-    stat = StatisticalStop(sp["rho"].size - fm.n_params, always=statistical, otol=opts.otol)
-    for it in range(1, opts.max_iter + 1):
-        if opt <= opts.gtol:
-            status, message = Status.CONVERGED_GRAD, f"first-order optimality ‖P_J ρ‖/‖ρ‖ = {opt:.2e} ≤ {opts.gtol:g}"
-            it -= 1
-            break
-        dscale = np.maximum(dscale, np.sum(J * J, axis=0))
-        dsq = np.sqrt(np.where(dscale > 0, dscale, 1.0))
-        if lam is None:
-            lam = lam0 if damping == "lm" else 0.0
-        accepted = False
-        while True:
-            if damping == "lm":
-                A = np.vstack([J, np.sqrt(lam) * np.diag(dsq)])
-                b = np.concatenate([-sp["rho"], np.zeros(fm.n_rot)])
-                dr = np.linalg.lstsq(A, b, rcond=None)[0]
-            else:
-                dr = np.linalg.lstsq(J, -sp["rho"], rcond=1e-12)[0]
-            r_new = r + dr
-            sp_new = separable(prep, r_new) if np.all(np.isfinite(r_new)) else None
-            nfev += 1
-            cost_new = 0.5 * float(sp_new["rho"] @ sp_new["rho"]) if sp_new is not None else float("nan")
-            bad = is_diverged(cost_new, cost0, r_new, opts)
-            pred = 0.5 * float(np.sum((J @ dr + sp["rho"]) ** 2))
-            rho_gain = (cost - cost_new) / max(cost - pred, 1e-300) if np.isfinite(cost_new) else -1.0
-            if damping != "lm" or (not bad and rho_gain > 0):
-                accepted = True
-                if damping == "lm":
-                    lam, nu = nielsen_update(lam, nu, rho_gain, True)
-                break
-            lam, nu = nielsen_update(lam, nu, rho_gain, False)
-            if lam > 1e16:
-                break
-        step = float(np.linalg.norm(dr))
-        history.append({"iteration": it, "cost": cost_new if accepted else cost, "step_norm": step,
-                        "lambda": float(lam), "accepted": accepted})
-        if not accepted:  # converged only if nothing is left to fit (rounding level), else a stall
-            status, message = stop_test(prep, opts, it, 0.0, 0.0, cost, opt)
-            message = "no decrease possible along the damped step: " + message
-            break
-        bad = is_diverged(cost_new, cost0, r_new, opts)
-        if bad:
-            status, message = bad, f"diverged at iteration {it} (cost {cost_new:.3g} from {cost0:.3g})"
-            break
-        dc = cost - cost_new
-        r, sp, cost = r_new, sp_new, cost_new
-        J, _ = jfun(kin, r, Q, y, sp)
-        njev += 1
-        opt = optimality(J, sp["rho"])
-        stop = stop_test(prep, opts, it, step, dc, cost, opt) or (stat(dc, cost, lambda: J.T @ J, opt)
-                                                                  if damping == "lm" else None)
-        if stop:
-            status, message = stop
-            break
-    eta = fm.join(r, sp["t"])
-    res = finish(prep, "varpro", eta, status, message, it, history, time.perf_counter() - t0,
-                 nfev=nfev, njev=njev, options={"jacobian": jacobian, "damping": damping},
-                 cost=0.5 * float(sp["rho"] @ sp["rho"]))
+    r = prep.eta0[layout(prep)["rot"]]
+    history: list[dict] = []
+    extra: dict = {}
+    if gram and warm_start and prep.M > 5 * warm_start:
+        r = warm_start_r(prep, warm_start, lambda sub: _varpro(sub, opts, jacobian, damping, lam0, True, chunk, 1,
+                                                               None, statistical), history, extra)
+        lam0 = 1e-6  # near the optimum: start almost undamped
+    ev = evaluator(prep, gram, chunk, workers, golub_pereyra=(jacobian == "golub-pereyra"))
+    if gram:
+        extra["fused"] = ev.fused
+    p, it, status, message = lm_loop(prep, opts, ev, r, history, lam0, damping == "lm", statistical)
+    r, t = (p.r, p.t) if p is not None else (r, np.full(len(layout(prep)["trans"]), np.nan))
+    eta = split_join(prep, r, t)
+    ev.finish(r, eta)
+    ok = np.all(np.isfinite(eta)) and p is not None and np.isfinite(p.cost)
+    options = {"backend": "gram", "jacobian": jacobian} if gram else {"jacobian": jacobian, "damping": damping}
+    res = finish(prep, "varpro", eta, status, message, it, history, time.perf_counter() - t0, nfev=ev.nfev,
+                 njev=ev.njev, options=options, extra=extra, conditioning=True, cost=p.cost if ok else None)
     if note:
         res.warnings.append(note)
         res.message += " | " + note
     return res
+
+
+def lm_loop(prep: Prepared, opts: Options, ev: Evaluator, r: np.ndarray, history: list[dict], lam0: float,
+            lm: bool = True, statistical: bool = False):
+    """The variable-projection iteration from r on an evaluator: (last point or None, iterations, status, message).
+
+    Levenberg–Marquardt steps with Marquardt's scaling (the running max of
+    diag(JᵀJ)) and Nielsen's damping update (``lm``), or undamped
+    Gauss–Newton steps; the shared stopping tests and the statistical stop.
+    Appends to ``history``; closes the evaluator.
+    """
+    status, message = Status.MAX_ITER, f"iteration limit {opts.max_iter} reached"
+    floor = residual_floor(prep)  # per problem, not per iteration
+    rows_all = not ev.normal_step  # the dense backend records rejected steps and λ at iteration 0 too
+    it, p = 0, None
+    try:
+        p = ev.start(r, jacobian=True)
+        cost0 = p.cost
+        history.append({"iteration": 0, "cost": p.cost, "step_norm": 0.0, **({"lambda": 0.0} if rows_all else {})})
+        dscale = np.zeros(r.size)
+        lam, nu = (lam0 if lm else 0.0), 2.0
+        stat = StatisticalStop(ev.n_rows - layout(prep)["n_params"], always=statistical, otol=opts.otol)
+        opt = p.optimality()
+        for it in range(1, opts.max_iter + 1):
+            if opt <= opts.gtol:
+                status, message = Status.CONVERGED_GRAD, f"first-order optimality {ev.opt_label}{opt:.2e} ≤ {opts.gtol:g}"
+                it -= 1
+                break
+            dscale = np.maximum(dscale, p.col_sq())
+            dvec = np.where(dscale > 0, dscale, 1.0)  # Marquardt's scaling: the running max of diag(JᵀJ)
+            while True:
+                dr = p.damped(lam if lm else None, dvec)
+                r_new = p.r + dr
+                try:
+                    q = ev.point(r_new)
+                except ev.errors:  # G_RR not positive definite at the trial point: a rejected step
+                    q = None
+                cost_new = q.cost if q is not None else float("nan")
+                gain = ((p.cost - cost_new) / max(p.cost - p.predicted(dr), 1e-300) if math.isfinite(cost_new)
+                        else -1.0)
+                accepted = not lm or gain > 0
+                if not lm:
+                    break
+                lam, nu = nielsen_update(lam, nu, gain, accepted)
+                if accepted or lam > 1e16:
+                    break
+            step = math.sqrt(float(dr @ dr))  # = np.linalg.norm, without its per-call overhead
+            if rows_all:
+                history.append({"iteration": it, "cost": cost_new if accepted else p.cost, "step_norm": step,
+                                "lambda": float(lam), "accepted": accepted})
+            if not accepted:  # converged only if nothing is left to fit (rounding level), else a stall
+                status, message = stop_test(prep, opts, it, 0.0, 0.0, p.cost, opt, floor=floor)
+                message = "no decrease possible along the damped step: " + message
+                break
+            bad = is_diverged(cost_new, cost0, r_new, opts)
+            if bad:
+                status, message = bad, f"diverged at iteration {it} (cost {cost_new:.3g} from {cost0:.3g})"
+                break
+            dc, p = p.cost - q.cost, q
+            if not rows_all:
+                history.append({"iteration": it, "cost": p.cost, "step_norm": step, "lambda": lam})
+            opt = p.optimality()
+            stop = stop_test(prep, opts, it, step, dc, p.cost, opt, floor=floor) or (
+                stat(dc, p.cost, p.normal, opt) if lm else None)
+            if stop:
+                status, message = stop
+                break
+    except ev.errors as exc:
+        status, message = Status.FAILED, f"Gram matrix not positive definite: {exc}"
+    finally:
+        ev.close()
+    return p, it, status, message
