@@ -19,14 +19,15 @@ stacked rows as two callables).
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, Callable, Protocol
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, Protocol
 
 if TYPE_CHECKING:
     import numpy as np
 
     from ..solvers.common import Prepared
 
-__all__ = ["Evaluator", "Point", "make_evaluator", "gram_supported"]
+__all__ = ["Evaluator", "Point", "gram_supported", "make_evaluator"]
 
 
 class Point(Protocol):

@@ -9,7 +9,8 @@ from the Jacobian itself (SVD, least squares), never from normal equations.
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -21,7 +22,7 @@ __all__ = ["DenseEvaluator", "DensePoint"]
 class DensePoint:
     """ρ(r), t(r) and, computed on first use, J = ∂ρ/∂r (see :class:`casadical.evaluators.Point`)."""
 
-    __slots__ = ("r", "sp", "rho", "cost", "t", "_ev", "_J", "_counted", "_gn")
+    __slots__ = ("_J", "_counted", "_ev", "_gn", "cost", "r", "rho", "sp", "t")
 
     def __init__(self, ev: DenseEvaluator, r: np.ndarray, sp: dict):
         self.r, self.sp, self._ev = r, sp, ev
@@ -86,7 +87,7 @@ class DenseEvaluator:
     kind = "dense"
     normal_step = False
     errors: tuple = ()
-    row_tag: dict = {}
+    row_tag: ClassVar[dict] = {}
     opt_label = "‖P_J ρ‖/‖ρ‖ = "
     fused = False
 

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, ClassVar
 
 import casadi as ca
 import numpy as np
@@ -38,8 +38,15 @@ from .linalg import optimality_gram
 if TYPE_CHECKING:  # duck-typed: the evaluators sit below the solvers
     from ..solvers.common import Prepared
 
-__all__ = ["GramKernels", "GramEvaluator", "GramPoint", "kernels_for", "joint_features", "gram_at",
-           "gram_conditioning"]
+__all__ = [
+    "GramEvaluator",
+    "GramKernels",
+    "GramPoint",
+    "gram_at",
+    "gram_conditioning",
+    "joint_features",
+    "kernels_for",
+]
 
 _KERNELS: dict = {}
 _WORK: dict = {}  # data shared with forked workers
@@ -327,7 +334,8 @@ def _kernel_key(fm, chunk: int) -> list[str]:
     inputs or ignored), the chunk size, and the bytes of the modules that
     write the expressions.
     """
-    from .. import compile as _compile, kinematics, model, rotations
+    from .. import compile as _compile
+    from .. import kinematics, model, rotations
 
     chain = ";".join(f"{e.kind}{e.mode}{e.status}{e.axis}"
                      + ("" if e.is_active or e.is_identified else repr(float(e.value))) for e in fm.elements)
@@ -617,7 +625,7 @@ class GramPoint:
     (J_pᵀJ_p and J_pᵀρ for two-step), ``cost`` = ½‖ρ‖², ``t`` = t(r).
     """
 
-    __slots__ = ("r", "JtJ", "Jtr", "cost", "t", "_dr", "_gn")
+    __slots__ = ("JtJ", "Jtr", "_dr", "_gn", "cost", "r", "t")
 
     def __init__(self, r, JtJ, Jtr, cost, t, dr):
         self.r, self.JtJ, self.Jtr, self.cost, self.t, self._dr = r, JtJ, Jtr, cost, t, dr
@@ -674,7 +682,7 @@ class GramEvaluator:
     #: a pass whose G_RR is not positive definite ends the solve (status failed)
     errors: tuple = (np.linalg.LinAlgError,)
     #: history fields of every two-step row
-    row_tag = {"phase": "full"}
+    row_tag: ClassVar[dict] = {"phase": "full"}
     opt_label = ""
 
     def __init__(self, prep: Prepared, chunk: int = 4096, workers: int | None = None,

@@ -28,7 +28,7 @@ from .gram import gram_conditioning, normal_matrices
 if TYPE_CHECKING:  # duck-typed: the evaluators sit below the solvers
     from ..solvers.common import Prepared
 
-__all__ = ["pose_weights", "weighted_gram", "weighted_conditioning"]
+__all__ = ["pose_weights", "weighted_conditioning", "weighted_gram"]
 
 
 def pose_weights(prep: Prepared) -> np.ndarray | None:

@@ -13,7 +13,7 @@ import numpy as np
 
 from ..evaluators.weighted import pose_weights, weighted_conditioning, weighted_gram
 
-__all__ = ["pose_weights", "weighted_setup", "weighted_gram", "weighted_uncertainty", "weighted_conditioning"]
+__all__ = ["pose_weights", "weighted_conditioning", "weighted_gram", "weighted_setup", "weighted_uncertainty"]
 
 
 def weighted_setup(prep, chunk: int, workers: int | None, golub_pereyra: bool = False):

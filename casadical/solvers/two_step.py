@@ -42,11 +42,27 @@ import numpy as np
 
 from ..evaluators import Evaluator
 from ..result import Status
-from .common import Options, Prepared, finish, is_diverged, layout, residual_floor, split_join, stop_test
+from .common import (
+    Options,
+    Prepared,
+    finish,
+    is_diverged,
+    layout,
+    residual_floor,
+    split_join,
+    stop_test,
+)
 from .rows import gram_fallback_note
 
-__all__ = ["solve_two_step", "two_step_loop", "ProgressWatch", "continue_with_varpro", "RISE_TOL", "STALL_RATE",
-           "STALL_ITERS"]
+__all__ = [
+    "RISE_TOL",
+    "STALL_ITERS",
+    "STALL_RATE",
+    "ProgressWatch",
+    "continue_with_varpro",
+    "solve_two_step",
+    "two_step_loop",
+]
 
 #: a step that raises the cost by more than this fraction is refused (rounding moves it by ~1e-15)
 RISE_TOL = 1e-6
@@ -219,7 +235,7 @@ def two_step_loop(prep: Prepared, opts: Options, ev: Evaluator, r: np.ndarray, h
                 stop = stop_test(prep, opts, it, step, dc, p.cost, p.gauss_newton()[1], floor=floor)
             else:  # the optimality at r (one step behind); at the new point only if a test needs it
                 stop = stop_test(prep, opts, it, step, dc, p.cost, opt, floor=floor,
-                                 opt_new=lambda: p.gauss_newton(count=False)[1])
+                                 opt_new=lambda p=p: p.gauss_newton(count=False)[1])
             if stop:
                 status, message = stop
                 break

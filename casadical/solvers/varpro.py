@@ -27,11 +27,23 @@ import numpy as np
 
 from ..evaluators import Evaluator, make_evaluator
 from ..result import Status
-from .common import (Options, Prepared, StatisticalStop, finish, is_diverged, layout, nielsen_update, project_out,
-                     residual_floor, separable_pieces, split_join, stop_test)
+from .common import (
+    Options,
+    Prepared,
+    StatisticalStop,
+    finish,
+    is_diverged,
+    layout,
+    nielsen_update,
+    project_out,
+    residual_floor,
+    separable_pieces,
+    split_join,
+    stop_test,
+)
 from .rows import gram_fallback_note, separable, stacked_drc
 
-__all__ = ["solve_varpro", "golub_pereyra_jacobian", "kaufman_jacobian", "evaluator", "lm_loop", "warm_start_r"]
+__all__ = ["evaluator", "golub_pereyra_jacobian", "kaufman_jacobian", "lm_loop", "solve_varpro", "warm_start_r"]
 
 _GP_CACHE: dict = {}  # Kinematics → rtw Function (keyed by the object: ids of freed objects are reused)
 

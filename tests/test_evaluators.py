@@ -1,0 +1,125 @@
+"""The evaluators (casadical/evaluators): one interface, dense and Gram implementations that agree,
+pose weights as an argument of the Gram kernels, and no import of casadical.solvers."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import casadical as cc
+from casadical.evaluators import gram_supported, make_evaluator
+from casadical.evaluators.gram import GramEvaluator, kernels_for
+from casadical.evaluators.weighted import pose_weights
+from casadical.solvers import Options, prepare
+from casadical.solvers.varpro import evaluator
+
+PKG = Path(cc.__file__).parent / "evaluators"
+
+
+def _runtime_imports(tree: ast.AST):
+    """Absolute module names a file imports outside ``if TYPE_CHECKING:`` blocks (level-2 imports resolved)."""
+    skip = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.If) and getattr(node.test, "id", "") == "TYPE_CHECKING":
+            skip.update(id(n) for n in ast.walk(node))
+    for node in ast.walk(tree):
+        if id(node) in skip:
+            continue
+        if isinstance(node, ast.Import):
+            yield from (a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = {0: "", 1: "casadical.evaluators", 2: "casadical"}[node.level]
+            yield ".".join(p for p in (base, node.module or "") if p)
+
+
+@pytest.mark.parametrize("path", sorted(PKG.glob("*.py")), ids=lambda p: p.name)
+def test_evaluators_never_import_solvers(path):
+    mods = list(_runtime_imports(ast.parse(path.read_text())))
+    assert not [m for m in mods if m.startswith("casadical.solvers")], mods
+
+
+@pytest.fixture(scope="module")
+def puma():
+    pu = cc.puma560()
+    prep = prepare(pu.model, pu.data, Options())
+    return prep, prep.eta0[prep.free_model.rot_index] + 1e-3
+
+
+@pytest.mark.parametrize("gp", [False, True])
+def test_dense_and_gram_evaluate_the_same_normal_equations(puma, gp):
+    prep, r = puma
+    dense, gram = evaluator(prep, False, golub_pereyra=gp), evaluator(prep, True, golub_pereyra=gp)
+    assert (dense.kind, gram.kind) == ("dense", "gram") and gram.fused  # 24 poses: one fused call
+    (A1, b1, c1, t1, d1), (A2, b2, c2, t2, d2) = dense.evaluate(r), gram.evaluate(r)
+    assert d1 is None and d2 is not None
+    np.testing.assert_allclose(A2, A1, rtol=1e-7, atol=1e-9 * np.abs(A1).max())
+    np.testing.assert_allclose(b2, b1, rtol=1e-7, atol=1e-9 * np.abs(b1).max())
+    np.testing.assert_allclose([c2], [c1], rtol=1e-9)
+    np.testing.assert_allclose(t2, t1, rtol=1e-9, atol=1e-9)
+    # the points' steps: each backend solves its own way (SVD / damped normal equations) to a Gauss–Newton
+    # step of the same model decrease (near the PUMA's singular nominal start the steps differ in a flat direction)
+    p1, p2 = dense.start(r), gram.start(r)
+    g1, g2 = p1.gauss_newton()[0], p2.gauss_newton()[0]
+    np.testing.assert_allclose(p1.predicted(g2), p1.predicted(g1), rtol=1e-6)
+    assert p1.predicted(g1) < 0.5 * p1.cost
+    lam, dvec = 1e-3, p1.col_sq()
+    np.testing.assert_allclose(p2.damped(lam, dvec), p1.damped(lam, dvec), rtol=1e-6, atol=1e-10)
+    np.testing.assert_allclose(p2.predicted(p1.damped(lam, dvec)), p1.predicted(p1.damped(lam, dvec)), rtol=1e-8)
+    dense.close()
+    gram.close()
+
+
+def test_pose_weights_are_an_argument_of_the_shared_kernels(puma):
+    """Weighted evaluation = unweighted with the rows scaled by √w; the same (cached) kernel object serves both."""
+    prep, r = puma
+    w = np.random.default_rng(0).uniform(0.5, 2.0, prep.M)
+    k = kernels_for(prep.kin)
+    Q, P = np.ascontiguousarray(prep.Q), np.ascontiguousarray(prep.P)
+    RR1 = k.pass_a(r, Q, P, w=np.ones(prep.M))[0]
+    RR0, _, yy0 = k.pass_a(r, Q, P)
+    np.testing.assert_array_equal(RR1, RR0)
+    RR2, _, yy2 = k.pass_a(r, Q, P, w=2.0 * np.ones(prep.M))
+    np.testing.assert_allclose(RR2, 2 * RR0, rtol=1e-14, atol=1e-14 * np.abs(RR0).max())  # √2 on the factors
+    np.testing.assert_allclose(yy2, 2 * yy0, rtol=1e-14)
+    ev = GramEvaluator(prep, weights=w)
+    assert ev.k is k and not ev.fused  # the weighted passes reuse the compiled kernels
+    # against the dense evaluator on the same weights given as one σ per pose
+    sig = 1.0 / np.sqrt(w)
+    data = cc.puma560().data
+    data.sigma_pos = np.repeat(sig[:, None], 3, axis=1)
+    pw = prepare(prep.model, data, Options())
+    np.testing.assert_allclose(pose_weights(pw), w, rtol=1e-14)
+    assert gram_supported(pw)
+    A1, b1, c1, t1, _ = evaluator(pw, False).evaluate(r)
+    A2, b2, c2, t2, _ = ev.evaluate(r)
+    np.testing.assert_allclose(b2, b1, rtol=1e-7, atol=1e-9 * np.abs(b1).max())
+    np.testing.assert_allclose(A2, A1, rtol=1e-7, atol=1e-9 * np.abs(A1).max())
+    np.testing.assert_allclose([c2], [c1], rtol=1e-9)
+    np.testing.assert_allclose(t2, t1, rtol=1e-9, atol=1e-9)
+    ev.close()
+
+
+def test_make_evaluator_choices(puma):
+    prep, _ = puma
+    assert make_evaluator(prep).kind == "gram"
+    with pytest.raises(ValueError, match="backend"):
+        make_evaluator(prep, "sparse")
+    with pytest.raises(ValueError, match="stacked rows"):
+        make_evaluator(prep, "dense")
+
+
+def test_old_import_paths_are_aliases():
+    import casadical.evaluators.gram as g
+    import casadical.evaluators.weighted as wt
+    from casadical.solvers import common, streaming, streaming_weighted
+
+    assert streaming.gram_at is g.gram_at and streaming.GramKernels is g.GramKernels
+    assert streaming.kernels_for is g.kernels_for and streaming.joint_features is g.joint_features
+    assert streaming_weighted.pose_weights is wt.pose_weights
+    assert streaming_weighted.weighted_gram is wt.weighted_gram
+    from casadical.evaluators import linalg
+
+    assert common.min_norm_lstsq is linalg.min_norm_lstsq and common.project_out is linalg.project_out
