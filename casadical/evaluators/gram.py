@@ -456,11 +456,6 @@ def _solve_or_lstsq(A, b):
     return np.linalg.lstsq(A, b, rcond=1e-12)[0]
 
 
-def _gn_step(JtJ, Jtr, dr):
-    """The damped Gauss–Newton step of :func:`_damped_solve` (10⁻¹⁰): the fused kernel's if it gave one."""
-    return dr if dr is not None and np.isfinite(dr).all() else _damped_solve(JtJ, Jtr, 1e-10)
-
-
 def _fused_inputs(prep: Prepared, k: GramKernels):
     """The fused kernel's per-pose inputs, padded to a multiple of SMALL (zero weight), once per ``prep``."""
     hit = prep.extra.get("fused_inputs")

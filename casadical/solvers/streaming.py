@@ -9,36 +9,19 @@ evaluator forced.
 
 from __future__ import annotations
 
-from ..evaluators.gram import (  # noqa: F401
+from ..evaluators.gram import (  # noqa: F401 (the old names: tests, scripts/benchmark.py)
     FUSED_CAPACITIES,
     MID,
     SMALL,
-    GramEvaluator,
     GramKernels,
-    GramPoint,
-    _cs,
-    _damped_solve,
-    _fused_call,
-    _fused_inputs,
     _FusedCall,
-    _gn_step,
-    _gp_extra,
     _kernel_key,
-    _Passes,
-    _projected_normal,
-    _rotation_derivatives,
-    _solve_or_lstsq,
-    _sym,
-    _t_from_a,
-    _VMCall,
     gram_at,
     gram_conditioning,
     joint_features,
     kernels_for,
-    normal_matrices,
 )
 from .common import Options, Prepared
-from .varpro import warm_start_r as _warm_start  # noqa: F401
 
 __all__ = ["GramKernels", "gram_at", "gram_conditioning", "kernels_for", "two_step_gram", "varpro_gram"]
 
