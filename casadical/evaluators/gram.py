@@ -641,7 +641,7 @@ class GramPoint:
     def damped(self, lam: float | None, dvec: np.ndarray) -> np.ndarray:
         """The Levenberg–Marquardt step (JᵀJ + λ diag(dvec)) Δr = −Jᵀρ."""
         A = self.JtJ.copy()
-        A[np.diag_indices(A.shape[0])] += lam * dvec
+        A.flat[::A.shape[0] + 1] += lam * dvec  # the diagonal, without index arrays
         return _solve_or_lstsq(A, self.Jtr)
 
     def predicted(self, dr: np.ndarray) -> float:
