@@ -78,26 +78,17 @@ class GramKernels:
         sizes = sorted({SMALL, MID, self.chunk}) if self.chunk > MID else sorted({SMALL, self.chunk})
         self.sizes = sizes[::-1]
         names = self._names(sizes)
-        built: dict = {}
-
-        def build():  # the symbolic Functions: only on a cache miss or for the VM fallback
-            if not built:
-                built.update(self._build(fm, sizes))
-            return built
-
+        from ..compile import KernelGroup, kernel_calls
+        # one library for the chunked passes (compiled before use), one per fused capacity (a cold one is
+        # compiled in the background while the first small solve runs on CasADi's virtual machine)
+        groups = {"maps": KernelGroup(tuple(k for k in names if k[0] != "F")),
+                  **{k: KernelGroup((k,), background=True) for k in names if k[0] == "F"}}
         self._compile = compile
-        lib = {}
-        if compile:
-            from ..compile import cached_library
-            lib = cached_library("gram_gp" if golub_pereyra else "gram", _kernel_key(fm, self.chunk),
-                                 list(names.values()), lambda: list(build().values()))
-        self.native = bool(lib) and all(hasattr(lib[v], "_casadical_so") for v in names.values())  # not the VM
-        if self.native:
-            calls = {k: NativeFunction(lib[v]) for k, v in names.items()}
-        else:
-            calls = {k: _VMCall(f) for k, f in build().items()}
-        self._calls = {k: v for k, v in calls.items() if k[0] != "F"}
-        self._fused = {int(k[1:]): v for k, v in calls.items() if k[0] == "F"}
+        calls = kernel_calls("gram_gp" if golub_pereyra else "gram", _kernel_key(fm, self.chunk), names, groups,
+                             lambda keys: self._build(fm, sizes, keys), enable=compile)
+        self.native = calls.native  # compiled (now or, for a cold fused capacity, in the background)
+        self._calls = calls
+        self._fused = {F: f"F{F}" for F in FUSED_CAPACITIES}  # fused(M) looks its call up in self._calls
         self._ones = {C: np.ones((1, C)) for C in sizes}
 
     def _names(self, sizes) -> dict[str, str]:
@@ -109,15 +100,16 @@ class GramKernels:
         out.update({f"F{F}": f"gram_fused{'_gp' if self.gp else ''}_{F}" for F in FUSED_CAPACITIES})
         return out
 
-    def _build(self, fm, sizes) -> dict:
-        """The kernels as CasADi Functions, keyed as :meth:`_names`."""
+    def _build(self, fm, sizes, keys=None) -> dict:
+        """The kernels as CasADi Functions, keyed as :meth:`_names` (only ``keys`` if given)."""
         fA, fB = self._pose_functions(fm, self.gp)
         out = {}
-        for C in sizes:
+        for C in sizes if keys is None or any(k[0] != "F" for k in keys) else ():  # a 4096-map: 0.17 s
             out[f"A{C}"] = fA.map(f"gram_a_{C}", "serial", C, [0], [0, 1, 2])
             out[f"B{C}"] = fB.map(f"{fB.name()}_{C}", "serial", C, [0, 1], list(range(self._nB)))
-        out.update({f"F{F}": self._fused_function(fA, fB, F) for F in FUSED_CAPACITIES})
-        return out
+        out.update({f"F{F}": self._fused_function(fA, fB, F) for F in FUSED_CAPACITIES
+                    if keys is None or f"F{F}" in keys})
+        return out if keys is None else {k: out[k] for k in keys}
 
     @staticmethod
     def _pose_functions(fm, golub_pereyra: bool):
@@ -196,7 +188,7 @@ class GramKernels:
     def fused(self, M: int):
         """The fused iteration for M poses (padded to a multiple of SMALL), or None if M > 64."""
         F = -(-M // SMALL) * SMALL
-        return self._fused.get(F)
+        return self._calls[self._fused[F]] if F in self._fused else None
 
     def _chunks(self, Q, P, start, stop, w=None):
         """(key, x, p, w) per kernel call over poses start..stop, ``w`` the pose weights (None: ones).
