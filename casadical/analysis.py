@@ -24,9 +24,9 @@ the RMS of the poses below the threshold, divided by √0.99487 (the mean of
 poses, rotation residuals) e is scaled by √(rows/dof) instead. Clean
 Gaussian data gives the nominal 0.1 % false alarms (tests/test_trust.py).
 
-This module never imports :mod:`casadical.solvers` at merge: the imports
-marked ``# -> … at merge`` are repointed to :mod:`casadical.problem` and
-:mod:`casadical.evaluators` there.
+This module never imports :mod:`casadical.solvers` (the import-linter layers contract): it reads the
+prepared problem (:mod:`casadical.problem`), its rows (:mod:`casadical.observations`) and the Gram
+evaluators (:mod:`casadical.evaluators`).
 """
 
 from __future__ import annotations
@@ -382,8 +382,7 @@ def conditioning_at(prep: Any, eta_free: np.ndarray, scaling: np.ndarray | None 
         return conditioning_rows(prep, eta_free, scaling)
     fm = prep.free_model
     if prep.M > DENSE_POSES and fm.n_rot and fm.n_trans:  # from Gram matrices: no 3M × N matrix
-        # -> casadical.evaluators.gram at merge
-        from .solvers.streaming import gram_conditioning
+        from .evaluators.gram import gram_conditioning
         return gram_conditioning(prep, eta_free, scaling)
     mats = calibration_matrices(prep.kin, fm, eta_free, prep.Q, prep.y)
     mats["J_scaled"] = mats["J"] * scaling if scaling is not None else mats["J_thesis"]
@@ -398,13 +397,12 @@ def conditioning_at(prep: Any, eta_free: np.ndarray, scaling: np.ndarray | None 
 def conditioning_rows(prep, eta_free: np.ndarray, scaling: np.ndarray | None = None) -> dict[str, float]:
     """Condition numbers (as :func:`conditioning_at`) of the weighted stacked rows."""
     from .conditioning import column_norm_scaling, condition_numbers, thesis_scaling
-    # -> evaluators at merge (loops)
-    from .solvers.common import project_out
-    from .solvers.rows import separable, stacked_drc
+    from .evaluators.linalg import project_out
+    from .observations.rows import separable, stacked_drc
 
     fm = prep.free_model
     if prep.M > DENSE_POSES and fm.n_rot and fm.n_trans:  # one weight per pose: from the Gram kernels
-        from .solvers.streaming_weighted import weighted_conditioning
+        from .evaluators.weighted import weighted_conditioning
         out = weighted_conditioning(prep, eta_free, scaling)
         if out is not None:
             return out

@@ -257,8 +257,7 @@ def uncertainty_at(prep, eta_free: np.ndarray, threshold: float = CORRELATION_FL
     if prep.M <= DENSE_POSES or not (prep.free_model.n_rot and prep.free_model.n_trans):
         e, J = prep.jacobian(eta_free)
         return parameter_uncertainty(J, e, names, threshold=threshold)
-    # -> casadical.evaluators.gram at merge
-    from .solvers.streaming import gram_at
+    from .evaluators.gram import gram_at
     g = gram_at(prep, eta_free)
     return uncertainty_from_gram(g["G"], g["sse"], 3 * prep.M, names, threshold=threshold)
 
@@ -282,8 +281,6 @@ def result_uncertainty(prep, res) -> UncertaintyResult:
     if plain and many:
         u, free = uncertainty_at(prep, res.eta[prep.free]), prep.free
     elif many:  # one weight per pose (σ, robust): from the weighted Gram matrix
-        # -> casadical.evaluators.gram at merge
-        from .solvers.streaming_weighted import weighted_uncertainty
         u, free = weighted_uncertainty(prep, res), prep.free
     if u is None:
         e, J, free, names = uncertainty_rows(prep, res)
@@ -362,3 +359,25 @@ def uncertainty_rows(prep, res) -> tuple[np.ndarray, np.ndarray, np.ndarray, lis
         p = replace(prep, free=free, free_model=fm, kin=kin, rows=replace(rows_u, mode="joint", sp=sp, sr=sr))
     e, J = residual_jacobian(p, res.eta[p.free])
     return e, J, p.free, list(p.free_model.names)
+
+
+def weighted_uncertainty(prep, res):
+    """Standard errors of a fit on pose-weighted rows from :func:`weighted_gram` (free parameters), or None.
+
+    The rows :func:`uncertainty_rows` would stack: the fit's σ and its
+    final robust weights. None (the dense rows then) with orientation
+    parameters of the separate step, or rows not of one weight per pose.
+    """
+    from .evaluators.weighted import weighted_gram
+    from .observations import Rows
+    from .observations.rows import with_rows
+
+    if prep.extra.get("orientation_params") or not (prep.free_model.n_rot and prep.free_model.n_trans):
+        return None
+    rw = res.extra.get("robust", {}).get("weights")
+    rows = prep.rows if prep.rows is not None else Rows()
+    p = with_rows(prep, replace(rows, robust=None if rw is None else np.sqrt(np.asarray(rw, float))))
+    g = weighted_gram(p, res.eta[prep.free])
+    if g is None:
+        return None
+    return uncertainty_from_gram(g["G"], g["sse"], prep.n_rows, list(prep.free_model.names))

@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 if TYPE_CHECKING:
     import numpy as np
 
-    from ..solvers.common import Prepared
+    from ..problem import Prepared
 
 __all__ = ["Evaluator", "Point", "gram_supported", "make_evaluator"]
 

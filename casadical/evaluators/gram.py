@@ -36,7 +36,7 @@ from ..kinematics import _walk
 from .linalg import optimality_gram
 
 if TYPE_CHECKING:  # duck-typed: the evaluators sit below the solvers
-    from ..solvers.common import Prepared
+    from ..problem import Prepared
 
 __all__ = [
     "GramEvaluator",

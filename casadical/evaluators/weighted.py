@@ -26,7 +26,7 @@ import numpy as np
 from .gram import gram_conditioning, normal_matrices
 
 if TYPE_CHECKING:  # duck-typed: the evaluators sit below the solvers
-    from ..solvers.common import Prepared
+    from ..problem import Prepared
 
 __all__ = ["pose_weights", "weighted_conditioning", "weighted_gram"]
 

@@ -20,10 +20,11 @@ from .stack import Rows
 
 if TYPE_CHECKING:  # pragma: no cover
     from ..data import Measurements
+    from ..kinematics import Kinematics
     from ..model import RobotModel
 
 __all__ = ["DEFAULT_ANALYSIS_SIGMA", "SIGMA_FLOOR", "rows_active", "residual_jacobian", "weighted_residual",
-           "block_residuals", "with_rows", "StackedKinematics"]
+           "block_residuals", "with_rows", "StackedKinematics", "separable_pieces", "separable", "stacked_drc"]
 
 #: σ (mm, rad) used by identifiability/design to combine rows when none is given:
 #: 1 mm ≙ 1 mrad, i.e. a 1 m lever arm
@@ -116,3 +117,38 @@ _SIGMA_FLOOR = (1e-9, 1e-12)
 
 
 SIGMA_FLOOR = _SIGMA_FLOOR
+
+
+# ---------------------------------------------------------------------------
+# the separable pieces of the weighted stack
+
+def separable_pieces(kin: Kinematics, model: RobotModel, r: np.ndarray, Q: np.ndarray, y: np.ndarray):
+    """t(r) by least squares and the pieces of eq. 4.3–4.9.
+
+    Returns dict with R_B, c_B, t, rho (= y − R_B t − c_B), QR factors of R_B.
+    """
+    import scipy.linalg as sla  # imported when used: ~0.2 s per CLI start otherwise
+    RB, cB = kin.rc_batch(r, Q)
+    rhs = y - cB
+    Qf, Rf = np.linalg.qr(RB)
+    t = sla.solve_triangular(Rf, Qf.T @ rhs)
+    rho = rhs - RB @ t
+    return {"RB": RB, "cB": cB, "t": t, "rho": rho, "Q": Qf, "R": Rf}
+
+
+def separable(prep, r: np.ndarray) -> dict:
+    """t(r) and the pieces of eq. 4.3–4.9 for the weighted stack of ``prep.observations``
+    (:func:`casadical.observations.stack.stacked_separable`: keys ``RB``, ``cB``, ``t``, ``rho``,
+    ``Q``, ``R``, ``wrho_pos`` and, with orientation rows, ``D_rot``)."""
+    if not rows_active(prep):  # plain positions: the thesis's pieces, bit for bit
+        sp = separable_pieces(prep.kin, prep.free_model, r, prep.Q, prep.y)
+        sp["wrho_pos"] = sp["rho"]
+        return sp
+    return _stack.stacked_separable(prep.observations, prep.kin, r, prep.Q)
+
+
+def stacked_drc(prep, r: np.ndarray, sp: dict) -> np.ndarray:
+    """∂(A t + c)/∂r of the weighted stack at (r, sp['t']) (position rows then orientation rows)."""
+    if not rows_active(prep):
+        return prep.kin.drc_batch(r, sp["t"], prep.Q)
+    return _stack.stacked_drc(prep.observations, prep.kin, r, sp, prep.Q)

@@ -19,6 +19,7 @@ from ..problem import (CHI2_ITERS, CHI2_REMAINING, CHI2_TOL, DENSE_POSES, NEAR_R
                        RANK_RTOL, Options, Prepared, StatisticalStop, _kinematics, _orientation_split, _plausible,
                        check_measurements, check_options, length_scale, min_relative_sv, model_unidentifiable,
                        orientation_only, prepare, random_configurations, underdetermined_message)
+from ..observations.rows import separable_pieces  # noqa: F401 - alias
 from ..result import CalibrationResult, Status
 from ..uncertainty import result_uncertainty  # noqa: F401 - moved to the analysis layer; alias
 from .rows import rows_active
@@ -156,20 +157,6 @@ def is_diverged(cost: float, cost0: float, x: np.ndarray, opts: Options) -> str 
     if cost > opts.blowup * max(cost0, 1.0):
         return Status.DIVERGED
     return None
-
-
-def separable_pieces(kin: Kinematics, model: RobotModel, r: np.ndarray, Q: np.ndarray, y: np.ndarray):
-    """t(r) by least squares and the pieces of eq. 4.3–4.9.
-
-    Returns dict with R_B, c_B, t, rho (= y − R_B t − c_B), QR factors of R_B.
-    """
-    import scipy.linalg as sla  # imported when used: ~0.2 s per CLI start otherwise
-    RB, cB = kin.rc_batch(r, Q)
-    rhs = y - cB
-    Qf, Rf = np.linalg.qr(RB)
-    t = sla.solve_triangular(Rf, Qf.T @ rhs)
-    rho = rhs - RB @ t
-    return {"RB": RB, "cB": cB, "t": t, "rho": rho, "Q": Qf, "R": Rf}
 
 
 def layout(prep: Prepared) -> dict:

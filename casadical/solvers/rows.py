@@ -33,7 +33,8 @@ from ..fit_quality import (CHI2_DOF_WARN, FIT_RMS_FRACTION, GROSS_FACTOR, LEVERA
 from ..observations import ORIENTATION_MODES, Rows, build_rows, decide_orientation  # noqa: F401
 from ..observations import stack as _stack
 from ..observations.rows import (DEFAULT_ANALYSIS_SIGMA, SIGMA_FLOOR, StackedKinematics,  # noqa: F401 - aliases
-                                 block_residuals, residual_jacobian, rows_active, weighted_residual, with_rows)
+                                 block_residuals, residual_jacobian, rows_active, separable, stacked_drc,
+                                 weighted_residual, with_rows)
 from ..uncertainty import uncertainty_rows  # noqa: F401 - alias
 from ..analysis import conditioning_rows  # noqa: F401 - alias
 
@@ -61,26 +62,6 @@ def gram_fallback_note(prep) -> str | None:
 
 # ---------------------------------------------------------------------------
 # the separable pieces of the weighted stack
-
-def separable(prep, r: np.ndarray) -> dict:
-    """t(r) and the pieces of eq. 4.3–4.9 for the weighted stack of ``prep.observations``
-    (:func:`casadical.observations.stack.stacked_separable`: keys ``RB``, ``cB``, ``t``, ``rho``,
-    ``Q``, ``R``, ``wrho_pos`` and, with orientation rows, ``D_rot``)."""
-    if not rows_active(prep):  # plain positions: the thesis's pieces, bit for bit
-        from .common import separable_pieces
-
-        sp = separable_pieces(prep.kin, prep.free_model, r, prep.Q, prep.y)
-        sp["wrho_pos"] = sp["rho"]
-        return sp
-    return _stack.stacked_separable(prep.observations, prep.kin, r, prep.Q)
-
-
-def stacked_drc(prep, r: np.ndarray, sp: dict) -> np.ndarray:
-    """∂(A t + c)/∂r of the weighted stack at (r, sp['t']) (position rows then orientation rows)."""
-    if not rows_active(prep):
-        return prep.kin.drc_batch(r, sp["t"], prep.Q)
-    return _stack.stacked_drc(prep.observations, prep.kin, r, sp, prep.Q)
-
 
 # ---------------------------------------------------------------------------
 # σ estimation and fit statistics

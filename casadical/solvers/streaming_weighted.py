@@ -1,5 +1,5 @@
-"""Pose-weighted rows on the Gram kernels: aliases of :mod:`casadical.evaluators.weighted`, and the
-standard errors of such fits (which need the fit's rows, :mod:`.rows`).
+"""Pose-weighted rows on the Gram kernels: aliases of :mod:`casadical.evaluators.weighted` (and of
+:func:`casadical.uncertainty.weighted_uncertainty`, the standard errors of such fits).
 
 The weights are an argument of the kernels' passes
 (``GramEvaluator(prep, weights=pose_weights(prep))``): no copy of the kernels.
@@ -7,11 +7,8 @@ The weights are an argument of the kernels' passes
 
 from __future__ import annotations
 
-from dataclasses import replace
-
-import numpy as np
-
 from ..evaluators.weighted import pose_weights, weighted_conditioning, weighted_gram
+from ..uncertainty import weighted_uncertainty  # noqa: F401 - alias
 
 __all__ = ["pose_weights", "weighted_conditioning", "weighted_gram", "weighted_setup", "weighted_uncertainty"]
 
@@ -30,22 +27,3 @@ def weighted_setup(prep, chunk: int, workers: int | None, golub_pereyra: bool = 
     return ev, ev.evaluate, {"weighted": True}, False
 
 
-def weighted_uncertainty(prep, res):
-    """Standard errors of a fit on pose-weighted rows from :func:`weighted_gram` (free parameters), or None.
-
-    The rows :func:`.rows.uncertainty_rows` would stack: the fit's σ and its
-    final robust weights. None (the dense rows then) with orientation
-    parameters of the separate step, or rows not of one weight per pose.
-    """
-    from ..uncertainty import uncertainty_from_gram
-    from .rows import Rows, with_rows
-
-    if prep.extra.get("orientation_params") or not (prep.free_model.n_rot and prep.free_model.n_trans):
-        return None
-    rw = res.extra.get("robust", {}).get("weights")
-    rows = prep.rows if prep.rows is not None else Rows()
-    p = with_rows(prep, replace(rows, robust=None if rw is None else np.sqrt(np.asarray(rw, float))))
-    g = weighted_gram(p, res.eta[prep.free])
-    if g is None:
-        return None
-    return uncertainty_from_gram(g["G"], g["sse"], 3 * prep.M, list(prep.free_model.names))
