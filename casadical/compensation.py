@@ -40,9 +40,8 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Sequence
 
 import casadi as ca
 import numpy as np
@@ -576,7 +575,7 @@ class Compensator:
             out[rows] = np.sqrt((np.einsum("mij,jk->mik", J, S) ** 2).sum((1, 2)))
         return out
 
-    def run(self, targets: np.ndarray | None = None, q: np.ndarray | None = None, source: "Compensator | None" = None,
+    def run(self, targets: np.ndarray | None = None, q: np.ndarray | None = None, source: Compensator | None = None,
             pose: bool | None = None, labels: Sequence | None = None, max_iter: int = MAX_ITER
             ) -> CompensationResult:
         """Compensate targets; see :func:`compensate` (here ``source`` is a prepared source model)."""
@@ -725,7 +724,6 @@ def _covariance_for(model: RobotModel, names: list[str], C: np.ndarray) -> np.nd
 
 def covariance_table(result, model: RobotModel):
     """The free parameters' covariance in file units (deg², deg·mm, mm²): name, unit, then one column per name."""
-    import pandas as pd
 
     C = result.covariance
     free = [nm for nm in C.index if np.isfinite(C.loc[nm, nm])]

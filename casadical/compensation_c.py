@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import casadi as ca
 import numpy as np
@@ -30,7 +30,7 @@ __all__ = ["compensate_c_functions", "export_compensate_c", "export_compensate_c
 STATUS_CODES = {"ok": 0, "unreachable": 1, "singular": 2, "joint-limit": 3}
 
 
-def compensate_c_functions(comp: "cp.Compensator", prefix: str, pose: bool) -> dict[str, ca.Function]:
+def compensate_c_functions(comp: cp.Compensator, prefix: str, pose: bool) -> dict[str, ca.Function]:
     """``start(q_in) → x`` (the intended pose T_reg·FK_nom(q_in), seed q_in) and the solver's ``step(x)``."""
     cal, nom = comp.cal, comp.nom
     n = cal.n_joints
@@ -201,7 +201,7 @@ def export_compensate_c(cal_model: RobotModel, nominal_model: RobotModel, out_di
     return _export(cp.Compensator(cal_model, nominal_model, tcp, None, poses), out_dir, prefix, inputs)
 
 
-def _export(comp: "cp.Compensator", out_dir, prefix: str, inputs: Sequence) -> dict:
+def _export(comp: cp.Compensator, out_dir, prefix: str, inputs: Sequence) -> dict:
     from .outputs import OutputSet
 
     cal_model = comp.cal
@@ -241,7 +241,7 @@ class NativeCompensator:
     :class:`~casadical.compensation.Compensator` (a few seconds, once) and calls it through ctypes.
     """
 
-    def __init__(self, comp: "cp.Compensator", prefix: str = "casadical"):
+    def __init__(self, comp: cp.Compensator, prefix: str = "casadical"):
         import ctypes
         import tempfile
 
@@ -279,6 +279,6 @@ class NativeCompensator:
 _STATUS_NAMES = {v: k for k, v in STATUS_CODES.items()}
 
 
-def export_compensate_c_for(comp: "cp.Compensator", out_dir, prefix: str, inputs: Sequence = ()) -> dict:
+def export_compensate_c_for(comp: cp.Compensator, out_dir, prefix: str, inputs: Sequence = ()) -> dict:
     """:func:`export_compensate_c` for an already prepared Compensator (its models, TCP and T_reg)."""
     return _export(comp, out_dir, prefix, inputs)

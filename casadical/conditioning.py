@@ -243,7 +243,7 @@ def _project_out(D: np.ndarray, R_B: np.ndarray) -> np.ndarray:
     return D - R_B @ np.linalg.lstsq(R_B, D, rcond=None)[0]
 
 
-def pseudo_jacobian(kin: "Kinematics", r: np.ndarray, t: np.ndarray, Q: np.ndarray
+def pseudo_jacobian(kin: Kinematics, r: np.ndarray, t: np.ndarray, Q: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Two-step pseudo-Jacobian J_p (eq. 4.8) and R_B, c_B (eq. 4.3).
 
@@ -269,7 +269,7 @@ def pseudo_jacobian(kin: "Kinematics", r: np.ndarray, t: np.ndarray, Q: np.ndarr
     return _project_out(kin.drc_batch(r, t, Q), R_B), R_B, c_B
 
 
-def calibration_matrices(kin: "Kinematics", model: RobotModel, eta: np.ndarray, Q: np.ndarray,
+def calibration_matrices(kin: Kinematics, model: RobotModel, eta: np.ndarray, Q: np.ndarray,
                          y: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """The matrices whose conditioning the thesis discusses, at ``eta``.
 
@@ -369,7 +369,7 @@ def scaling_summary(D: np.ndarray, model: RobotModel) -> dict[str, float]:
     return {"geomean_rot": g_r, "geomean_trans": g_t, "L_equivalent_mm": g_t / g_r}
 
 
-def conditioning_report(kin: "Kinematics", model: RobotModel, eta: np.ndarray, Q: np.ndarray,
+def conditioning_report(kin: Kinematics, model: RobotModel, eta: np.ndarray, Q: np.ndarray,
                         solver: str | None = None, optimal: bool = True) -> dict[str, Any]:
     """Condition numbers of J and of the two-step matrices at ``eta``.
 

@@ -22,9 +22,20 @@ from pathlib import Path
 
 import numpy as np
 
-from .measurements import (_RESERVED, _ROT_COLS, _SIGMA_COLS, MAX_ABS_VALUE, ORTHO_REJECT,  # noqa: F401
-                           ORTHO_WARN, DataError, Measurements, _finite_array, joint_columns, joint_names,
-                           rotation_deviation)
+from .measurements import (  # noqa: F401
+    _RESERVED,
+    _ROT_COLS,
+    _SIGMA_COLS,
+    MAX_ABS_VALUE,
+    ORTHO_REJECT,
+    ORTHO_WARN,
+    DataError,
+    Measurements,
+    _finite_array,
+    joint_columns,
+    joint_names,
+    rotation_deviation,
+)
 from .model import RobotModel, cell_float, echo, read_text_file
 from .tabular import read_fast  # large CSVs and Parquet: pyarrow (None → the careful reader)
 

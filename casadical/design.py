@@ -94,7 +94,7 @@ _SOLVER_OPTS = {"CLARABEL": {"tol_gap_abs": 1e-6, "tol_gap_rel": 1e-6, "tol_feas
                 "SCS": {"eps": 1e-5}}
 
 
-def pose_jacobians(kin: "Kinematics", eta: np.ndarray, Q: np.ndarray) -> np.ndarray:
+def pose_jacobians(kin: Kinematics, eta: np.ndarray, Q: np.ndarray) -> np.ndarray:
     """Per-pose Jacobians, shape (n_poses, rows, N): 3 position rows, or 6 with a
     :class:`~casadical.solvers.rows.StackedKinematics` (weighted position + orientation rows)."""
     _, J = kin.jacobian_batch(np.asarray(eta, float), Q)
@@ -207,7 +207,7 @@ def exchange_polish(As: np.ndarray, idx: np.ndarray, max_swaps: int = 500, tol: 
     return np.sort(np.array(chosen, int)), swaps
 
 
-def design_poses(kin: "Kinematics", model: RobotModel, Q: np.ndarray, K: int, eta: np.ndarray | None = None,
+def design_poses(kin: Kinematics, model: RobotModel, Q: np.ndarray, K: int, eta: np.ndarray | None = None,
                  at: str = "given", polish: bool = True, seed: int = 0, solver: str | None = None
                  ) -> DesignResult:
     """Choose K of the candidate poses Q by D-optimal design.
@@ -321,7 +321,7 @@ def _expand(lam: np.ndarray, keep: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
-def shortlist(kin: "Kinematics", model: RobotModel, Q: np.ndarray, K: int, eta: np.ndarray, at: str,
+def shortlist(kin: Kinematics, model: RobotModel, Q: np.ndarray, K: int, eta: np.ndarray, at: str,
               seed: int) -> tuple[np.ndarray, np.ndarray, str]:
     """The most informative candidates, for the relaxation and exchange: (indices, η used, message).
 

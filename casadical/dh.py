@@ -26,16 +26,25 @@ from __future__ import annotations
 import csv
 import math
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import pandas as pd
 
 from .model import MAX_ABS_VALUE, ModelError, RobotModel, cell_float
-from .modelbuild import (ChainBuilder, header_options, inverse, matrix_to_rpy, origin_matrix, reduce_identifiable,
-                         rot, segment_matrix, segments, trans)
+from .modelbuild import (
+    ChainBuilder,
+    header_options,
+    inverse,
+    matrix_to_rpy,
+    reduce_identifiable,
+    rot,
+    segment_matrix,
+    segments,
+    trans,
+)
 from .urdf import ImportedModel
 
 __all__ = ["DHError", "DHRow", "CONVENTIONS", "COLUMNS", "FRAME_COLUMNS", "read_dh_table", "dh_model", "import_dh",

@@ -21,8 +21,9 @@ Kinematics cache keyed on model structure, and the on-disk compile cache of
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any
 
 __all__ = ["Finished", "run_unordered", "describe", "connect"]
 

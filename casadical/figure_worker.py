@@ -177,14 +177,14 @@ class FigureWorker:
         self._sender: threading.Thread | None = None
         self._send_error: BaseException | None = None
 
-    def __enter__(self) -> "FigureWorker":
+    def __enter__(self) -> FigureWorker:
         return self.start()
 
     def __exit__(self, *exc) -> bool:
         self.close()
         return False
 
-    def start(self) -> "FigureWorker":
+    def start(self) -> FigureWorker:
         if os.environ.get(ENV_DISABLE) or "fork" not in mp.get_all_start_methods():
             self.reason = "figure worker disabled" if os.environ.get(ENV_DISABLE) else "no fork on this platform"
             return self

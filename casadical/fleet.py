@@ -208,7 +208,6 @@ def read_manifest(path: str | Path, default_method: str = "two-step") -> list[Ro
     import io
 
     from .methods import METHODS
-
     from .model import read_text_file
     from .outputs import MAX_TEXT_BYTES
 

@@ -35,8 +35,9 @@ changes in internal units (rad, mm).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -353,7 +354,7 @@ def dependent_parameters(J: np.ndarray, names: Sequence[str], rtol: float = NULL
     return [names[int(i)] for i in sorted(piv[:len(null)])]
 
 
-def structural_rank(kin: "Kinematics", model: RobotModel, Q: np.ndarray, eta: np.ndarray | None = None,
+def structural_rank(kin: Kinematics, model: RobotModel, Q: np.ndarray, eta: np.ndarray | None = None,
                     n_samples: int = 3, rot_sigma_rad: float = 1e-2, trans_sigma_mm: float = 1.0,
                     seed: int = 0, rtol: float = NULL_RTOL) -> StructuralRank:
     """Tell a singular start from a structurally unidentifiable model.
@@ -478,7 +479,7 @@ class IdentifiabilityReport:
         return pd.DataFrame(rows, columns=["matrix", "quantity", "value", "unit", "definition"])
 
 
-def identifiability_report(kin: "Kinematics", model: RobotModel, Q: np.ndarray, eta: np.ndarray | None = None,
+def identifiability_report(kin: Kinematics, model: RobotModel, Q: np.ndarray, eta: np.ndarray | None = None,
                            rtol: float = NULL_RTOL, n_samples: int = 3, seed: int = 0) -> IdentifiabilityReport:
     """Singular values, observability indices and null directions at ``eta``.
 
@@ -531,7 +532,7 @@ def identifiability_report(kin: "Kinematics", model: RobotModel, Q: np.ndarray, 
     return IdentifiabilityReport(M, list(model.names), eta, svJ, svS, svP, ind, st, near)
 
 
-def _singular_values_gram(kin: "Kinematics", model: RobotModel, eta: np.ndarray, Q: np.ndarray):
+def _singular_values_gram(kin: Kinematics, model: RobotModel, eta: np.ndarray, Q: np.ndarray):
     """Singular values of J, of the column-normalised J and of J_p from G = JᵀJ (chunked, compiled).
 
     J = [∂p/∂r, ∂p/∂t] = [D, R_B], so J_pᵀJ_p = D P⊥ D is the Schur complement

@@ -125,7 +125,7 @@ class Measurements:
                             f"but the model {model.source} has {model.n_joints} joints; "
                             "use data measured on this robot")
 
-    def subset(self, idx) -> "Measurements":
+    def subset(self, idx) -> Measurements:
         idx = np.asarray(idx)
         pick = lambda a: None if a is None else a[idx]  # noqa: E731
         return Measurements(self.q[idx], pick(self.p), pick(self.R), self.pose[idx], self.source,

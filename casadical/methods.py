@@ -21,9 +21,9 @@ first use, so this module imports neither numpy nor CasADi and
 from __future__ import annotations
 
 import importlib
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 __all__ = ["OptionSpec", "MethodEntry", "METHODS", "method_names", "get", "register", "unregister",
            "choice", "boolean", "int_or_none", "float_or_jac", "positive", "NamesView", "ConvertersView",

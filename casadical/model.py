@@ -25,9 +25,9 @@ import math
 import os
 import re
 import warnings
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Iterable, Sequence
 
 import numpy as np
 
@@ -356,7 +356,7 @@ class RobotModel:
                              f"{what} take one tool point so far: keep one tool block (README, 'Model file'), "
                              "e.g. one model file per tool point")
 
-    def single_tool(self, group: str) -> tuple["RobotModel", list[int]]:
+    def single_tool(self, group: str) -> tuple[RobotModel, list[int]]:
         """The chain with tool block ``group`` only, and the positions in this model's eta of its parameters."""
         keep = [i for i, e in enumerate(self.elements) if not e.group.startswith("tool") or e.group == group]
         pos = {id(e): k for k, e in enumerate(self.parameters)}
@@ -406,7 +406,7 @@ class RobotModel:
                 np.radians(q[..., j], out=q[..., j])
         return q
 
-    def with_parameters(self, eta: Sequence[float], source: str | None = None) -> "RobotModel":
+    def with_parameters(self, eta: Sequence[float], source: str | None = None) -> RobotModel:
         """A copy of the model with identified values replaced by ``eta`` (internal units)."""
         eta = np.asarray(eta, dtype=float).ravel()
         if eta.size != self.n_params:
@@ -416,7 +416,7 @@ class RobotModel:
                for e in self.elements]
         return RobotModel(self.flags, tuple(new), source or self.source)
 
-    def with_known(self, names: Iterable[str]) -> "RobotModel":
+    def with_known(self, names: Iterable[str]) -> RobotModel:
         """A copy where the named identified parameters become known (fixed)."""
         names = set(names)
         unknown = names - set(self.names)

@@ -18,13 +18,13 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 from urllib.parse import unquote
 
 import numpy as np
 
-from .model import Element, ModelError, RobotModel, _VERSION_RE, format_v2, unescape_text
+from .model import _VERSION_RE, Element, ModelError, RobotModel, format_v2, unescape_text
 
 __all__ = ["ChainBuilder", "Reduction", "reduce_identifiable", "format_annotated", "element_matrix",
            "rot", "trans", "rpy_matrix", "origin_matrix", "matrix_to_rpy", "rpy_near", "segments", "segment_matrix",

@@ -39,8 +39,8 @@ import signal
 import stat
 import tempfile
 import threading
+from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import Iterable, Iterator
 
 __all__ = ["OutputError", "OutputSet", "atomic_file", "atomic_write_text", "atomic_write_csv",
            "check_input_file", "read_input_bytes", "input_sha256", "read_manifest", "preflight", "MANIFEST", "MAX_TEXT_BYTES", "MAX_DATA_BYTES"]
@@ -370,7 +370,7 @@ class OutputSet:
         self.committed: list[Path] = []
 
     # -- context protocol
-    def __enter__(self) -> "OutputSet":
+    def __enter__(self) -> OutputSet:
         what = "output folder"
         _check_target_kind(self.out, True, what)
         _check_not_input(self.out, self.inputs, what)

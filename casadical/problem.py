@@ -16,20 +16,20 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from collections.abc import MutableMapping
+from collections.abc import Iterator, MutableMapping
 from dataclasses import dataclass, field
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 
 from .data import Measurements
 from .identifiability import NEAR_RTOL, NULL_RTOL, structural_rank
 from .kinematics import Kinematics
+from .limits import DENSE_POSES, RANK_POSES
 from .model import RobotModel
 from .observations import Observation, Rows, build_rows, decide_orientation, observations_for
 from .observations import stack as _stack
 from .observations.position import PositionObservation
-from .limits import DENSE_POSES, RANK_POSES
 from .result import Status
 
 __all__ = ["Options", "Prepared", "prepare", "check_options", "check_measurements", "length_scale",
@@ -138,7 +138,7 @@ class Options:
         check_options(self)
 
 
-def check_options(o: "Options") -> None:
+def check_options(o: Options) -> None:
     """Refuse option values that cannot mean anything (NaN, negative, a zero iteration limit...)."""
     if isinstance(o.max_iter, bool) or not isinstance(o.max_iter, (int, np.integer)) or o.max_iter < 1:
         raise ValueError(f"max_iter must be a whole number ≥ 1, got {o.max_iter!r}")
@@ -159,7 +159,7 @@ class _ExtraView(MutableMapping):
     """``Prepared.extra`` as it was: one dict of decisions and caches. Decision keys read and write the
     fields of :class:`Prepared` (None = absent), every other key is ``Prepared.caches``."""
 
-    def __init__(self, prep: "Prepared") -> None:
+    def __init__(self, prep: Prepared) -> None:
         self._prep = prep
 
     def __getitem__(self, key: str) -> Any:
@@ -215,7 +215,7 @@ class Prepared:
     Tm: np.ndarray | None = None  # (M, 4, 4) measured poses if orientation data is used
     singular_start: bool = False
     setup_s: float = 0.0
-    rows: "Rows | None" = None  # weights and orientation rows (observations.Rows); None = plain positions
+    rows: Rows | None = None  # weights and orientation rows (observations.Rows); None = plain positions
     #: 'joint' | 'separate' | 'none': how orientation data is used
     orientation: str = "none"
     #: tool rotations identified in a separate orientation step (separate mode)

@@ -13,7 +13,8 @@ Sign convention everywhere: residuals are **measured − predicted**
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Sequence
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
+
 import numpy as np
 import pandas as pd
 

@@ -18,8 +18,8 @@ the mixed units (mm/rad and mm/mm) do not cost accuracy.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, replace, field
-from typing import Sequence
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 

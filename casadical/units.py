@@ -16,8 +16,8 @@ Rotations (degrees in files, radians inside) are never touched.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import replace
-from typing import Sequence
 
 import numpy as np
 

@@ -33,16 +33,29 @@ import math
 import os
 import re
 import xml.parsers.expat
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
 from .model import MAX_ABS_VALUE, ModelError, RobotModel
-from .modelbuild import (ChainBuilder, Reduction, alignment, format_annotated, header_value, inverse,
-                         matrix_to_rpy, origin_matrix, reduce_identifiable, rot, rpy_matrix, rpy_near,
-                         segment_matrix, segments, trans)
+from .modelbuild import (
+    ChainBuilder,
+    Reduction,
+    alignment,
+    format_annotated,
+    header_value,
+    inverse,
+    matrix_to_rpy,
+    origin_matrix,
+    reduce_identifiable,
+    rot,
+    rpy_matrix,
+    rpy_near,
+    segment_matrix,
+    segments,
+)
 
 __all__ = ["URDFError", "URDFRobot", "URDFJoint", "read_urdf", "find_chain", "import_urdf", "export_urdf",
            "base_attachable", "base_placement",
@@ -70,7 +83,7 @@ class _Node:
     start: int  # byte offset of '<'
     children: list = field(default_factory=list)
 
-    def find(self, tag: str) -> "_Node | None":
+    def find(self, tag: str) -> _Node | None:
         return next((c for c in self.children if c.tag == tag), None)
 
 
@@ -431,7 +444,7 @@ def _build_chain(chain: Sequence[URDFJoint], tools_mm: Sequence[Sequence[float]]
                 G = G @ f.origin_mm
             G = G @ j.origin_mm @ _rots_matrix(rots)
             _dh_perturbation(b, G, prev_k, k, j.name, prio)
-        _undo(b, prev_rots, f"undo axis alignment of the previous joint")
+        _undo(b, prev_rots, "undo axis alignment of the previous joint")
         for f in pending:
             b.origin(f.xyz * 1000.0, f.rpy, f"fixed joint {f.name} origin")
         if identify == "full":

@@ -65,8 +65,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import casadical as cc  # noqa: E402
-from casadical.solvers import Options, prepare, solve_prepared  # noqa: E402
 from casadical.compile import join_background  # noqa: E402
+from casadical.solvers import Options, prepare, solve_prepared  # noqa: E402
 
 #: method label → (solver, options)
 METHODS = {

@@ -85,8 +85,9 @@ def ur5_pinocchio(seeds, tmp: Path):
 
     sys.path.insert(0, str(REPO / "scripts"))
     import urdf_example as ue
-    from casadical.urdf import find_chain, import_urdf, read_urdf
+
     from casadical.modelbuild import origin_matrix
+    from casadical.urdf import find_chain, import_urdf, read_urdf
 
     src = ue.ur5_urdf()
     true_urdf = tmp / "ur5_true.urdf"
@@ -120,7 +121,6 @@ def ur5_pinocchio(seeds, tmp: Path):
 
 def appendix_c():
     """The thesis data: calibrate on calibration.csv, compensate the validation poses (predicted only)."""
-    from casadical.data import load_measurements
     from casadical.problems import get_problem
 
     pr = get_problem("puma560")

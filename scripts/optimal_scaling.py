@@ -42,8 +42,16 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from casadical.conditioning import (  # noqa: E402
-    best_characteristic_length, characteristic_length_scaling, characteristic_lengths, column_norm_scaling,
-    condition_numbers, optimal_scaling, pseudo_jacobian, scaling_summary, thesis_scaling)
+    best_characteristic_length,
+    characteristic_length_scaling,
+    characteristic_lengths,
+    column_norm_scaling,
+    condition_numbers,
+    optimal_scaling,
+    pseudo_jacobian,
+    scaling_summary,
+    thesis_scaling,
+)
 from casadical.kinematics import Kinematics  # noqa: E402
 from casadical.problems import gmf_theoretical, puma560  # noqa: E402
 from casadical.solvers import calibrate  # noqa: E402

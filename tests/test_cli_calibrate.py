@@ -5,6 +5,7 @@ from __future__ import annotations
 import re
 import shutil
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -160,7 +161,7 @@ def test_calibrate_help_names_only_options_that_exist(capsys):
     assert "--otol" not in text and "0.0001 (fixed)" in " ".join(text.split())
 
 
-def _ur5() -> "Path | None":
+def _ur5() -> Path | None:
     from conftest import erd_robots
 
     root = erd_robots()

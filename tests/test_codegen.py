@@ -13,9 +13,20 @@ import pandas as pd
 import pytest
 
 from casadical.cli import main
-from casadical.codegen import (CFLAGS, FUNCTIONS, ParameterFileError, build_c, check_prefix, codegen_functions,
-                               default_prefix, estimate_column, export_c, mark_unused_parameters,
-                               read_parameters_csv, sanitize_identifier)
+from casadical.codegen import (
+    CFLAGS,
+    FUNCTIONS,
+    ParameterFileError,
+    build_c,
+    check_prefix,
+    codegen_functions,
+    default_prefix,
+    estimate_column,
+    export_c,
+    mark_unused_parameters,
+    read_parameters_csv,
+    sanitize_identifier,
+)
 from casadical.kinematics import Kinematics
 from casadical.model import RobotModel, load_model, parse_model
 

@@ -8,9 +8,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from casadical.studies import compare as C
 from casadical.model import load_model
 from casadical.problems import problems_dir
+from casadical.studies import compare as C
 
 METHODS = ("two-step", "varpro-kaufman", "scipy-lm")
 

@@ -10,15 +10,14 @@ import sys
 
 import numpy as np
 import pytest
+from test_urdf import PANDA, UR5, _perturbed_urdf, _pin, moving_joints, needs_erd, pin_fk
 
-from casadical.compensation import Compensator, compensate, kabsch, read_covariance_csv, columns
+from casadical.compensation import Compensator, columns, compensate, kabsch, read_covariance_csv
 from casadical.data import Measurements
 from casadical.model import load_model
 from casadical.modelbuild import origin_matrix
 from casadical.solvers import calibrate
 from casadical.urdf import import_urdf
-
-from test_urdf import PANDA, UR5, _perturbed_urdf, _pin, moving_joints, needs_erd, pin_fk
 
 NOISE = 0.01  # mm
 TOOL = {"ur5": (20.0, -10.0, 120.0), "panda": (0.0, 0.0, 50.0)}
@@ -360,8 +359,8 @@ def test_large_targets_file_fast_reader_agrees_and_bad_cells_are_still_named(tmp
 
 
 def test_native_compensator_cartesian_targets_agree_with_python(puma_pair):
-    from casadical.compile import compiler
     from casadical.compensation_c import NativeCompensator
+    from casadical.compile import compiler
 
     if compiler() is None:
         pytest.skip("no C compiler")

@@ -399,8 +399,8 @@ def test_compile_notice_on_a_terminal_only(cache):
 def test_puma_cold_fit_on_the_vm_equals_the_native_fit(cache, method, monkeypatch):
     """The first small fit of a model runs on the VM while its fused kernel compiles; the next one is native."""
     import casadical as cc
-    from casadical.solvers import Options, prepare, solve_prepared
     from casadical.evaluators import gram as streaming  # the kernels moved from solvers/streaming.py
+    from casadical.solvers import Options, prepare, solve_prepared
     from casadical.solvers.streaming import kernels_for
 
     monkeypatch.setattr(streaming, "_KERNELS", {})   # a new process: no kernels loaded yet

@@ -7,8 +7,17 @@ import pytest
 from scipy.optimize import least_squares, minimize
 
 from casadical.conditioning import (
-    best_characteristic_length, characteristic_length_scaling, characteristic_lengths, column_norm_scaling,
-    condition_numbers, conditioning_report, optimal_scaling, pseudo_jacobian, scaling_summary, thesis_scaling)
+    best_characteristic_length,
+    characteristic_length_scaling,
+    characteristic_lengths,
+    column_norm_scaling,
+    condition_numbers,
+    conditioning_report,
+    optimal_scaling,
+    pseudo_jacobian,
+    scaling_summary,
+    thesis_scaling,
+)
 from casadical.kinematics import Kinematics
 from casadical.problems import gmf_theoretical, puma560
 

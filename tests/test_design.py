@@ -10,7 +10,13 @@ import pytest
 from casadical.cli import main as cli_main
 from casadical.data import write_measurements
 from casadical.design import (
-    design_poses, design_scaling, exchange_polish, information_logdet, pose_jacobians, round_design)
+    design_poses,
+    design_scaling,
+    exchange_polish,
+    information_logdet,
+    pose_jacobians,
+    round_design,
+)
 from casadical.kinematics import Kinematics
 from casadical.problems import gmf_theoretical, puma560
 from casadical.synthetic import simulate_measurements

@@ -78,7 +78,7 @@ def test_every_public_name_has_a_reference_entry(site):
     import casadical
 
     page = (site / "reference" / "api" / "index.html").read_text(encoding="utf-8")
-    missing = [n for n in casadical.__all__ if f'id="casadical.' not in page or not re.search(
+    missing = [n for n in casadical.__all__ if 'id="casadical.' not in page or not re.search(
         rf'id="casadical\.\w+\.{re.escape(n)}"', page)]
     assert not missing, f"public names without an API reference entry: {missing}"
 

@@ -12,10 +12,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import casadical as cc
+from casadical.result import Status
 from casadical.rotations import geodesic_angle, so3_log
 from casadical.solvers import METHODS, Options, calibrate, prepare
 from casadical.solvers.robust import OUTLIER_THRESHOLD, flag_outliers, loss_rho
-from casadical.result import Status
 from casadical.synthetic import simulate_measurements
 
 MODEL = cc.problems.problems_dir() / "puma560" / "model_orientation.txt"

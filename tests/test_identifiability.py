@@ -10,7 +10,11 @@ import pytest
 
 from casadical.cli import main as cli_main
 from casadical.identifiability import (
-    identifiability_report, observability_indices, structural_rank, unidentifiable_directions)
+    identifiability_report,
+    observability_indices,
+    structural_rank,
+    unidentifiable_directions,
+)
 from casadical.kinematics import Kinematics
 from casadical.model import parse_model
 from casadical.problems import gmf_theoretical, puma560

@@ -11,8 +11,7 @@ import casadical as cc
 import casadical.tabular as tab
 from casadical.cli import main
 from casadical.data import DataError, load_measurements, write_measurements
-from casadical.solvers import Options, prepare, solve_prepared
-from casadical.solvers import common
+from casadical.solvers import Options, common, prepare, solve_prepared
 from casadical.solvers.streaming import gram_at, gram_conditioning
 from casadical.uncertainty import parameter_uncertainty, uncertainty_from_gram
 

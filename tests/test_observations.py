@@ -8,8 +8,14 @@ import numpy as np
 import pytest
 
 import casadical as cc
-from casadical.observations import (OBSERVATIONS, Observation, PoseObservation, PositionObservation,
-                                    stacked_drc, stacked_separable)
+from casadical.observations import (
+    OBSERVATIONS,
+    Observation,
+    PoseObservation,
+    PositionObservation,
+    stacked_drc,
+    stacked_separable,
+)
 from casadical.problem import DENSE_POSES, Options, Prepared, prepare
 from casadical.solvers import common, rows
 from casadical.synthetic import simulate_measurements

@@ -246,7 +246,7 @@ def test_fixed_flag(tmp_path, capsys):
                                               ("--gtol", "1e-1", "gtol"), ("--max-iter", "2", "max_iter")])
 def test_tolerance_flags_reach_the_solver(flag, value, key, tmp_path, monkeypatch):
     """Each stopping flag arrives in Options; loose tolerances stop earlier than the defaults."""
-    import casadical.pipeline as cal   # where calibrate solves (casadical.pipeline)
+    import casadical.pipeline as cal  # where calibrate solves (casadical.pipeline)
 
     seen = {}
     real = cal.solve_prepared
@@ -274,7 +274,7 @@ def test_tolerance_flags_reach_the_solver(flag, value, key, tmp_path, monkeypatc
     (["--scaling", "thesis"], "standard", "scaling", "thesis"),
 ])
 def test_method_option_flags(args, method, option, value, tmp_path, monkeypatch):
-    import casadical.pipeline as cal   # where calibrate solves (casadical.pipeline)
+    import casadical.pipeline as cal  # where calibrate solves (casadical.pipeline)
 
     results = []
     real = cal.solve_prepared
@@ -284,7 +284,7 @@ def test_method_option_flags(args, method, option, value, tmp_path, monkeypatch)
 
 
 def test_variant_overrides_flag(tmp_path, monkeypatch):
-    import casadical.pipeline as cal   # where calibrate solves (casadical.pipeline)
+    import casadical.pipeline as cal  # where calibrate solves (casadical.pipeline)
 
     results = []
     real = cal.solve_prepared

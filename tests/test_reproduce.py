@@ -258,9 +258,9 @@ def test_checker_prose(tmp_path):
 
 
 def test_wilson_interval_matches_the_formula():
-    from casadical.studies.stats import diff_interval, share_text, wilson
-
     from scipy.stats import binomtest
+
+    from casadical.studies.stats import diff_interval, share_text, wilson
 
     for k, n in ((26, 40), (0, 10), (10, 10), (3, 7), (57, 120)):   # against scipy's own Wilson interval
         ci = binomtest(k, n).proportion_ci(method="wilson")

@@ -415,7 +415,7 @@ def test_fleet_summary_carries_the_plausibility_warning(puma, tmp_path):
     df.to_csv(tmp_path / "bad.csv", index=False)
     (tmp_path / "fleet.csv").write_text(f"robot_id,model,calibration\ngood,{PUMA / 'model.txt'},"
                                         f"{PUMA / 'calibration.csv'}\nbad,{PUMA / 'model.txt'},{tmp_path / 'bad.csv'}\n")
-    table = F.run_fleet(tmp_path / "fleet.csv", tmp_path / "o", jobs=1, progress=False)
+    F.run_fleet(tmp_path / "fleet.csv", tmp_path / "o", jobs=1, progress=False)
     rows = pd.read_csv(tmp_path / "o" / "fleet_summary.csv").set_index("robot_id")
     assert bool(rows.loc["bad", "success"]) and "may not belong" in str(rows.loc["bad", "warnings"])
     assert "may not belong" not in str(rows.loc["good", "warnings"])

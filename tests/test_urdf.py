@@ -15,7 +15,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from conftest import erd_robots
 
 from casadical.data import Measurements, write_measurements

@@ -403,7 +403,6 @@ def console_main() -> None:
     """
     import atexit
     import os
-
     import signal
 
     rc = main()

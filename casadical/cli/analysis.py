@@ -18,12 +18,11 @@ import csv
 import math
 from pathlib import Path
 
-
 from ..data import DataError, load_measurements
 from ..kinematics import Kinematics
 from ..model import load_model
-from . import fraction, positive_int
 from ..outputs import atomic_file, atomic_write_csv, preflight
+from . import fraction, positive_int
 from .options import default_out
 
 __all__ = ["register", "cmd_identifiability", "cmd_design", "DESIGN_OUT"]

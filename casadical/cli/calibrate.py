@@ -17,13 +17,23 @@ import numpy as np
 
 from .. import methods as registry
 from ..outputs import preflight
+
+# the computation lives in casadical.pipeline (shared with calibrate-many); the old names stay importable here
+from ..pipeline import (  # noqa: F401
+    RESIDUALS_ALL_MAX,
+    _attach_warnings,
+    _solve_one,
+    calibrated_models,
+    calibration_tables,
+    joint_values,
+    residual_summary,
+    run_calibration,
+    write_outputs,
+)
 from ..report import SIGN_CONVENTION, fit_report, format_summary, json_summary, summary_stats
 from ..result import Status
 from ..solvers import Options, parse_method_spec
 from ..solvers.spec import MethodSpec
-# the computation lives in casadical.pipeline (shared with calibrate-many); the old names stay importable here
-from ..pipeline import (RESIDUALS_ALL_MAX, _attach_warnings, _solve_one, calibrated_models,  # noqa: F401
-                        calibration_tables, joint_values, residual_summary, run_calibration, write_outputs)
 from . import positive_float, positive_int
 from .options import OUT_HELP, default_out
 

@@ -75,8 +75,8 @@ def run(args: argparse.Namespace) -> int:
     """Run the comparison described by parsed ``args``."""
     import pandas as pd
 
-    from ..studies.compare import full_design, load_results, quick_design, run_study, write_outputs
     from ..progress import format_duration
+    from ..studies.compare import full_design, load_results, quick_design, run_study, write_outputs
 
     if args.quick:
         design = quick_design(args.methods, args.robots, args.max_iter)

@@ -11,11 +11,11 @@ __all__ = ["register"]
 
 
 def _cmd_calibrate_many(args: argparse.Namespace) -> int:
+    import time
+
     from ..executor import describe
     from ..fleet import run_fleet
     from ..progress import enabled, format_duration
-
-    import time
 
     t0 = time.perf_counter()
     df = run_fleet(args.manifest, args.out, jobs=args.jobs, scheduler=args.scheduler, force=args.force,

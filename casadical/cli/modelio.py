@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 import re
-from typing import TYPE_CHECKING
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -200,13 +200,11 @@ def _cmd_export_dh(args) -> int:
 
 
 def _cmd_upgrade_model(args) -> int:
-    from ..modelbuild import source_notes
-    from ..model import format_v2, read_text_file
-
     from dataclasses import replace
 
     from ..dh import dh_options
-    from ..model import RobotModel
+    from ..model import RobotModel, format_v2, read_text_file
+    from ..modelbuild import source_notes
 
     model = load_model(args.model)
     text = read_text_file(args.model, "model file", ModelError)

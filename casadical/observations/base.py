@@ -79,7 +79,7 @@ class Observation:
         """Row weights 1/σ (times √ of the robust weights), or None for unit weights."""
         return None if self.robust is None else np.repeat(self.robust, self.rows_per_pose())
 
-    def parts(self) -> list["Observation"]:
+    def parts(self) -> list[Observation]:
         """The simple observations this one consists of (itself; a full pose: position and orientation)."""
         return [self]
 

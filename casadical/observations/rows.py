@@ -9,10 +9,9 @@ look-alike that returns stacked position and orientation rows.
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import TYPE_CHECKING
 
 import numpy as np
-
-from typing import TYPE_CHECKING
 
 from . import stack as _stack
 from .pose import PoseObservation

@@ -16,23 +16,21 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import MutableMapping
-from typing import Callable
+from collections.abc import Callable, MutableMapping
 
 import numpy as np
 
-
 from .. import methods as _registry
+from ..compile import compile_timer
 from ..data import Measurements
 from ..model import RobotModel
-from ..compile import compile_timer
 from ..result import CalibrationResult
 from ..threads import single_thread
 from .common import Options, Prepared, prepare, underdetermined_result
-from .robust import irls, normalize_loss
-from .rows import estimate_joint_sigmas, fit_statistics
 from .ipopt import solve_ipopt  # noqa: F401 - the solve functions stay importable here
 from .orientation import orientation_step
+from .robust import irls, normalize_loss
+from .rows import estimate_joint_sigmas, fit_statistics
 from .scipy_lm import solve_scipy_lm  # noqa: F401
 from .spec import METHOD_OPTIONS, MethodSpec, check_fit_options, check_method_options, parse_method_spec
 from .standard import solve_standard  # noqa: F401

@@ -8,18 +8,40 @@ import math
 
 import numpy as np
 
-from ..analysis import FitAnalysis
-from ..analysis import conditioning_at  # noqa: F401 - alias
+from ..analysis import (
+    FitAnalysis,
+    conditioning_at,  # noqa: F401 - alias
+)
 from ..conditioning import calibration_matrices, condition_numbers  # noqa: F401 - aliases
 from ..evaluators.linalg import min_norm_lstsq, optimality, optimality_gram, project_out  # noqa: F401 (moved)
-from ..kinematics import Kinematics
 from ..model import RobotModel
-# the problem layer moved to casadical.problem: these names stay importable from here
-from ..problem import (CHI2_ITERS, CHI2_REMAINING, CHI2_TOL, DENSE_POSES, NEAR_RTOL, RANK_POSES,  # noqa: F401
-                       RANK_RTOL, Options, Prepared, StatisticalStop, _kinematics, _orientation_split, _plausible,
-                       check_measurements, check_options, length_scale, min_relative_sv, model_unidentifiable,
-                       orientation_only, prepare, random_configurations, underdetermined_message)
 from ..observations.rows import separable_pieces  # noqa: F401 - alias
+
+# the problem layer moved to casadical.problem: these names stay importable from here
+from ..problem import (  # noqa: F401
+    CHI2_ITERS,
+    CHI2_REMAINING,
+    CHI2_TOL,
+    DENSE_POSES,
+    NEAR_RTOL,
+    RANK_POSES,
+    RANK_RTOL,
+    Options,
+    Prepared,
+    StatisticalStop,
+    _kinematics,
+    _orientation_split,
+    _plausible,
+    check_measurements,
+    check_options,
+    length_scale,
+    min_relative_sv,
+    model_unidentifiable,
+    orientation_only,
+    prepare,
+    random_configurations,
+    underdetermined_message,
+)
 from ..result import CalibrationResult, Status
 from ..uncertainty import result_uncertainty  # noqa: F401 - moved to the analysis layer; alias
 from .rows import rows_active

@@ -26,17 +26,35 @@ from dataclasses import replace
 
 import numpy as np
 
-from ..analysis import mad_sigma  # noqa: F401 - alias
-from ..fit_quality import (CHI2_DOF_WARN, FIT_RMS_FRACTION, GROSS_FACTOR, LEVERAGE_POSES,  # noqa: F401 - aliases
-                           LINK_CHANGE_FRACTION, fit_statistics, plausibility)
+from ..analysis import (
+    conditioning_rows,  # noqa: F401 - alias
+    mad_sigma,  # noqa: F401 - alias
+)
+from ..fit_quality import (  # noqa: F401 - aliases
+    CHI2_DOF_WARN,
+    FIT_RMS_FRACTION,
+    GROSS_FACTOR,
+    LEVERAGE_POSES,
+    LINK_CHANGE_FRACTION,
+    fit_statistics,
+    plausibility,
+)
+
 # the measurement model, its observation objects and the stacked rows live in casadical.observations
 from ..observations import ORIENTATION_MODES, Rows, build_rows, decide_orientation  # noqa: F401
-from ..observations import stack as _stack
-from ..observations.rows import (DEFAULT_ANALYSIS_SIGMA, SIGMA_FLOOR, StackedKinematics,  # noqa: F401 - aliases
-                                 block_residuals, residual_jacobian, rows_active, separable, stacked_drc,
-                                 weighted_residual, with_rows)
+from ..observations.rows import (  # noqa: F401 - aliases
+    DEFAULT_ANALYSIS_SIGMA,
+    SIGMA_FLOOR,
+    StackedKinematics,
+    block_residuals,
+    residual_jacobian,
+    rows_active,
+    separable,
+    stacked_drc,
+    weighted_residual,
+    with_rows,
+)
 from ..uncertainty import uncertainty_rows  # noqa: F401 - alias
-from ..analysis import conditioning_rows  # noqa: F401 - alias
 
 _SIGMA_FLOOR = SIGMA_FLOOR
 

@@ -14,12 +14,14 @@ joins them again.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 from .. import methods as _registry
-from ..methods import boolean as _bool, choice as _choice, float_or_jac as _float_or_jac  # noqa: F401 - old names
-from ..methods import int_or_none as _int_or_none, positive as _positive  # noqa: F401
+from ..methods import boolean as _bool  # noqa: F401 - old names
+from ..methods import int_or_none as _int_or_none  # noqa: F401
+from ..methods import positive as _positive
 from .common import Options
 
 __all__ = ["MethodSpec", "parse_method_spec", "METHOD_NAMES", "METHOD_OPTIONS", "check_method_options",

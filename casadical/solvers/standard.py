@@ -33,15 +33,13 @@ from __future__ import annotations
 
 import time
 import warnings
-from dataclasses import replace
 
 import numpy as np
 
-from ..methods import get as _entry
 from ..conditioning import column_norm_scaling, thesis_scaling
+from ..methods import get as _entry
 from ..result import Status
-from .common import (Options, Prepared, finish, is_diverged, optimality, residual_floor, step_scales,
-                     stop_test)
+from .common import Options, Prepared, finish, is_diverged, optimality, residual_floor, step_scales, stop_test
 from .rows import residual_jacobian, rows_active
 
 __all__ = ["solve_standard", "SCALINGS", "LINEAR_SOLVERS", "PRECISIONS"]

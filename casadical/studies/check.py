@@ -36,11 +36,10 @@ import difflib
 import fnmatch
 import math
 import re
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable
 
-import numpy as np
 import pandas as pd
 
 from .stats import diff_interval, wilson

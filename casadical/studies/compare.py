@@ -67,24 +67,44 @@ import hashlib
 import math
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
-from functools import lru_cache
-from typing import Any, Callable
+from functools import cache
+from typing import Any
 
 import numpy as np
 import pandas as pd
 
 from ..data import Measurements
+from ..executor import run_unordered
 from ..model import RobotModel, load_model
 from ..problems import problems_dir
-from ..executor import run_unordered
 from ..progress import Progress
 from ..solvers import Options, Prepared, prepare, solve_prepared
 from ..synthetic import simulate_measurements
-from .compare_design import (ABS_TOL_PER_POSE, COLUMN_DOC, COLUMNS, DEFAULT_METHODS, JOINT_LEVELS,  # noqa: F401
-                             METHOD_SPECS, REFERENCE_METHODS, REL_TOL, ROBOTS, ROT_ARM, RUN_KEYS, TIMING_COLUMNS,
-                             TIMING_DOC, TRANS_ARM, TRUE_PERTURBATION, _NOT_VARIANT, Design, Level, _levels,
-                             full_design, quick_design)
+from .compare_design import (  # noqa: F401
+    _NOT_VARIANT,
+    ABS_TOL_PER_POSE,
+    COLUMN_DOC,
+    COLUMNS,
+    DEFAULT_METHODS,
+    JOINT_LEVELS,
+    METHOD_SPECS,
+    REFERENCE_METHODS,
+    REL_TOL,
+    ROBOTS,
+    ROT_ARM,
+    RUN_KEYS,
+    TIMING_COLUMNS,
+    TIMING_DOC,
+    TRANS_ARM,
+    TRUE_PERTURBATION,
+    Design,
+    Level,
+    _levels,
+    full_design,
+    quick_design,
+)
 
 __all__ = [
     "METHOD_SPECS", "DEFAULT_METHODS", "REFERENCE_METHODS", "ROBOTS", "COLUMNS", "COLUMN_DOC",
@@ -204,7 +224,7 @@ def build_tasks(design: Design, only_seed: int | None = None) -> list[DatasetTas
 # ---------------------------------------------------------------------------
 # robots, data, starts
 
-@lru_cache(maxsize=None)
+@cache
 def true_model(robot: str) -> RobotModel:
     """The true ("actual") robot of the study (see :data:`ROBOTS`)."""
     if robot not in ROBOTS:
@@ -477,5 +497,12 @@ def assign_minima(df: pd.DataFrame) -> pd.DataFrame:
 
 
 # render (plots, Markdown) and output files live in compare_report; re-exported here for the old import paths
-from .compare_report import (load_results, plot_arms, plot_convergence_basin, plot_solver_times,  # noqa: E402
-                             summary_markdown, timings_markdown, write_outputs)
+from .compare_report import (  # noqa: E402
+    load_results,
+    plot_arms,
+    plot_convergence_basin,
+    plot_solver_times,
+    summary_markdown,
+    timings_markdown,
+    write_outputs,
+)

@@ -8,10 +8,12 @@ for what the design means.
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Any, Iterable, Sequence
+from typing import Any
 
-from ..methods import METHODS as _REGISTRY, method_names
+from ..methods import METHODS as _REGISTRY
+from ..methods import method_names
 
 __all__ = ["METHOD_SPECS", "DEFAULT_METHODS", "REFERENCE_METHODS", "REL_TOL", "ABS_TOL_PER_POSE", "ROBOTS",
            "TRUE_PERTURBATION", "COLUMN_DOC", "COLUMNS", "TIMING_DOC", "TIMING_COLUMNS", "RUN_KEYS", "Level",

@@ -11,16 +11,27 @@ import json
 import os
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import pandas as pd
 
 from ..outputs import OutputSet
 from ..progress import format_duration
-from .compare_design import (ABS_TOL_PER_POSE, COLUMN_DOC, COLUMNS, REFERENCE_METHODS, REL_TOL, ROBOTS,
-                             RUN_KEYS, TIMING_COLUMNS, TIMING_DOC, TRUE_PERTURBATION, Design)
+from .compare_design import (
+    ABS_TOL_PER_POSE,
+    COLUMN_DOC,
+    COLUMNS,
+    REFERENCE_METHODS,
+    REL_TOL,
+    ROBOTS,
+    RUN_KEYS,
+    TIMING_COLUMNS,
+    TIMING_DOC,
+    TRUE_PERTURBATION,
+    Design,
+)
 from .render import write_csv, write_text
 from .stats import diff_interval, share_text, significantly_greater
 
@@ -361,7 +372,6 @@ def _basin_notes(j: pd.DataFrame, methods: list[str], lab: dict[int, str]) -> li
              f"smaller level (joint arm, pooled over robots): {wid}.",
              f"At the two largest levels ({', '.join(lab[int(u)] for u in upper)}) pooled: {fam_txt}."]
     if {"standard-none", "standard-thesis", "standard-colnorm"} <= set(hi.dropna().index):
-        sn, st, sc = hi["standard-none"], hi["standard-thesis"], hi["standard-colnorm"]
         g = j[j.label.str.startswith("standard")].groupby(["robot", "level", "label"]).reached_global
         k, n = g.sum().unstack("label"), g.size().unstack("label")
         # "does better" only where the 95 % interval of the difference of the shares is above 0 (Newcombe):

@@ -69,12 +69,12 @@ class ReproduceConfig:
     pose_subsets: int = 20
 
     @classmethod
-    def full(cls) -> "ReproduceConfig":
+    def full(cls) -> ReproduceConfig:
         """The configuration of the committed ``results/``."""
         return cls()
 
     @classmethod
-    def quick_mode(cls) -> "ReproduceConfig":
+    def quick_mode(cls) -> ReproduceConfig:
         """A reduced configuration that runs end to end in well under two minutes."""
         return cls(quick=True, fresh_poses=50, units=("mm", "inch"), sens_M=(15, 30), sens_range_deg=(45.0, 90.0),
                    sens_seeds=(0,), stopping_iters=8, multistart_levels=((30.0, 300.0),), multistart_starts=6,

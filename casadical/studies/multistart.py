@@ -12,15 +12,24 @@ a start-error level on every parameter (random signs, many starts). A run
 from __future__ import annotations
 
 import warnings
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import pandas as pd
 
 from ..solvers import Options, prepare
 from .claims import Claim, verdict
-from .compare import (_with_start, limit_blas_threads, make_dataset, method_variant, reference_optimum, run_method,
-                      stable_seed, start_parameters, true_model)
+from .compare import (
+    _with_start,
+    limit_blas_threads,
+    make_dataset,
+    method_variant,
+    reference_optimum,
+    run_method,
+    stable_seed,
+    start_parameters,
+    true_model,
+)
 from .config import ReproduceConfig, Reproduction
 from .render import md_table
 from .stats import share_text, significantly_greater

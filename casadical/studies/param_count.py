@@ -13,7 +13,7 @@ of the column-normalised J at random parameters near nominal, random poses):
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import pandas as pd

@@ -7,8 +7,9 @@ them into text lives here or in the studies' small ``render_*`` functions.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any
 
 import numpy as np
 import pandas as pd

@@ -35,13 +35,14 @@ Entry points: ``casadical reproduce [--out DIR] [--quick] [--only STUDY]`` and
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import pandas as pd
 
 from ..outputs import OutputSet, preflight
-from .claims import Claim, claims_frame
+from .claims import claims_frame
 from .common import CMM_ACCURACY_MM, CMM_REPEATABILITY_MM, METHOD_SPECS, SINGULAR_RTOL, THESIS, MethodSpec
 from .common import is_singular as _singular  # noqa: F401  (old private name)
 from .common import param_errors as _param_errors  # noqa: F401
@@ -51,15 +52,18 @@ from .multistart import multistart_claims, multistart_facts, multistart_study, r
 from .param_count import parameter_count_claims, parameter_count_study, render_parameter_count
 from .pose_count import pose_count_claims, pose_count_study, pose_count_summary, render_pose_count
 from .render import ROUNDING_MM, below, g, render_claims, t, write_csv, write_text
-from .thesis_conditioning import (conditioning_claims, conditioning_facts, conditioning_study, render_conditioning,
-                                  sensitivity_study)
+from .thesis_conditioning import (
+    conditioning_claims,
+    conditioning_facts,
+    conditioning_study,
+    render_conditioning,
+    sensitivity_study,
+)
 from .thesis_gmf import gmf_claims, gmf_facts, gmf_study, render_gmf
-from .thesis_precision import (naive_gauss_newton, precision_claims, precision_facts, precision_study,
-                               render_precision)
+from .thesis_precision import naive_gauss_newton, precision_claims, precision_facts, precision_study, render_precision
 from .thesis_puma import plot_figure2, puma_claims, puma_study, render_puma, stopping_facts
 from .thesis_varpro import render_varpro, varpro_checks
-from .tool_orientation import (appendix_c_study, render_tool_orientation, tool_orientation_claims,
-                               tool_orientation_study)
+from .tool_orientation import appendix_c_study, render_tool_orientation, tool_orientation_claims, tool_orientation_study
 
 __all__ = [
     "THESIS", "CMM_ACCURACY_MM", "CMM_REPEATABILITY_MM", "SINGULAR_RTOL", "MethodSpec", "METHOD_SPECS",
@@ -147,7 +151,7 @@ def _facts_and_claims(rep: Reproduction, parts: dict[str, Any]) -> None:
 
 
 def _headline(rep: Reproduction) -> list[str]:
-    F, cfg = rep.facts, rep.config
+    F = rep.facts
     s = rep.tables["puma_summary"].set_index("method")
     nf = rep.tables["gmf_noise_free"].set_index("method")
     methods = [m.label for m in METHOD_SPECS]

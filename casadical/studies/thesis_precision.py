@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import itertools
 import warnings
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -20,7 +21,7 @@ from ..solvers import Options, solve_prepared
 from ..solvers.common import Prepared, conditioning_at, is_diverged
 from ..synthetic import simulate_measurements
 from ..units import rescale_eta, rescale_lengths, unit_factor
-from .claims import Claim, verdict
+from .claims import Claim
 from .common import param_errors, quiet_calibrate, quiet_prepare, rms
 from .config import ReproduceConfig, Reproduction
 from .render import ROUNDING_MM, ROUNDING_MM2, ROUNDING_REL, below, g, md_table

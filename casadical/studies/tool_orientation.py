@@ -16,7 +16,7 @@ rows at once) is the comparison.
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import pandas as pd
@@ -26,7 +26,7 @@ from ..data import Measurements
 from ..model import RobotModel, parse_model
 from ..problems import problems_dir
 from ..synthetic import simulate_measurements
-from .claims import Claim, verdict
+from .claims import Claim
 from .common import quiet_calibrate
 from .config import Reproduction
 from .render import g, md_table
