@@ -16,11 +16,18 @@ import sys
 
 #: OpenBLAS kernel (as threadpoolctl names it) → the kernel one step below on x86-64
 LOWER = {
-    "sapphirerapids": "Haswell", "cooperlake": "Haswell", "skylakex": "Haswell", "zen": "Haswell",
+    "sapphirerapids": "Haswell",
+    "cooperlake": "Haswell",
+    "skylakex": "Haswell",
+    "zen": "Haswell",
     "haswell": "Sandybridge",
-    "sandybridge": "Nehalem", "excavator": "Nehalem", "steamroller": "Nehalem", "piledriver": "Nehalem",
+    "sandybridge": "Nehalem",
+    "excavator": "Nehalem",
+    "steamroller": "Nehalem",
+    "piledriver": "Nehalem",
     "bulldozer": "Nehalem",
-    "nehalem": "Core2", "barcelona": "Core2",
+    "nehalem": "Core2",
+    "barcelona": "Core2",
 }
 
 
@@ -29,8 +36,11 @@ def _blas():
     import scipy.linalg  # noqa: F401
     from threadpoolctl import threadpool_info
 
-    return [(i.get("prefix"), i.get("version"), i.get("architecture")) for i in threadpool_info()
-            if i.get("user_api") == "blas"]
+    return [
+        (i.get("prefix"), i.get("version"), i.get("architecture"))
+        for i in threadpool_info()
+        if i.get("user_api") == "blas"
+    ]
 
 
 def _simd():
@@ -44,8 +54,11 @@ def choose() -> int:
     arch = next((a for _, _, a in blas if a), None)
     out = []
     if os.environ.get("OPENBLAS_CORETYPE"):
-        print(f"# OPENBLAS_CORETYPE={os.environ['OPENBLAS_CORETYPE']} is already set by the environment (this CPU "
-              "needs it): kept; the second run differs by its SIMD level only", file=sys.stderr)
+        print(
+            f"# OPENBLAS_CORETYPE={os.environ['OPENBLAS_CORETYPE']} is already set by the environment (this CPU "
+            "needs it): kept; the second run differs by its SIMD level only",
+            file=sys.stderr,
+        )
     elif arch and arch.lower() in LOWER:
         out.append(f"export OPENBLAS_CORETYPE={LOWER[arch.lower()]}")
         print(f"# detected OpenBLAS kernel {arch}; second run: {LOWER[arch.lower()]}", file=sys.stderr)
@@ -64,8 +77,11 @@ def confirm() -> int:
     base, enabled = _simd()
     want = os.environ.get("OPENBLAS_CORETYPE")
     off = [f for f in os.environ.get("NPY_DISABLE_CPU_FEATURES", "").split(",") if f]
-    print("second CPU variant: OpenBLAS " + "; ".join(f"{p} {v}: kernel {a}" for p, v, a in blas)
-          + f" | numpy SIMD baseline {' '.join(base)}, dispatch enabled: {' '.join(enabled) or 'none'}")
+    print(
+        "second CPU variant: OpenBLAS "
+        + "; ".join(f"{p} {v}: kernel {a}" for p, v, a in blas)
+        + f" | numpy SIMD baseline {' '.join(base)}, dispatch enabled: {' '.join(enabled) or 'none'}"
+    )
     bad = [a for _, _, a in blas if want and (a or "").lower() != want.lower()]
     bad += [f for f in off if f in enabled]
     if bad:

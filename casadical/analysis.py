@@ -82,6 +82,7 @@ TRUNCATED_MEAN = 0.9948712017082229
 
 # ------------------------------------------------------------------------------------------ the fit's analysis
 
+
 class FitAnalysis:
     """Rank, conditioning and uncertainty of one fit, each computed on first access and cached.
 
@@ -100,8 +101,14 @@ class FitAnalysis:
         False: no condition numbers (an unsolved, underdetermined result).
     """
 
-    def __init__(self, prep: Any, result: CalibrationResult, eta_free: np.ndarray | None = None,
-                 scaling: np.ndarray | None = None, conditioning: bool = True):
+    def __init__(
+        self,
+        prep: Any,
+        result: CalibrationResult,
+        eta_free: np.ndarray | None = None,
+        scaling: np.ndarray | None = None,
+        conditioning: bool = True,
+    ):
         self.prep, self.result = prep, result
         self._eta = None if eta_free is None else np.array(eta_free, dtype=float)
         self._scaling = scaling
@@ -131,8 +138,9 @@ class FitAnalysis:
         """Condition numbers at the solution (:func:`conditioning_at`)."""
         if "conditioning" not in self._cache:
             ok = self._want_conditioning and self._finite()
-            self._cache["conditioning"] = (dict(conditioning_at(self.prep, self._eta_free(), self._scaling))
-                                           if ok else {})
+            self._cache["conditioning"] = (
+                dict(conditioning_at(self.prep, self._eta_free(), self._scaling)) if ok else {}
+            )
         return self._cache["conditioning"]
 
     @property
@@ -159,8 +167,15 @@ def _pose_subset(prep: Any, idx: np.ndarray) -> Any:
     if rows is not None:
         rows = replace(rows, sp=take(rows.sp), sr=take(rows.sr), Rm=take(rows.Rm), robust=take(rows.robust))
     P = np.ascontiguousarray(prep.P[idx])
-    return replace(prep, Q=np.ascontiguousarray(prep.Q[idx]), P=P, y=P.reshape(-1), Tm=take(prep.Tm), rows=rows,
-                   extra=dict(prep.extra))
+    return replace(
+        prep,
+        Q=np.ascontiguousarray(prep.Q[idx]),
+        P=P,
+        y=P.reshape(-1),
+        Tm=take(prep.Tm),
+        rows=rows,
+        extra=dict(prep.extra),
+    )
 
 
 def rank_rows(prep: Any, result: CalibrationResult) -> tuple[np.ndarray, list[str]]:
@@ -195,6 +210,7 @@ def fit_rank(prep: Any, result: CalibrationResult, rtol: float = NULL_RTOL) -> i
 
 
 # ------------------------------------------------------------------------------------------ residuals
+
 
 def position_errors(kin: Kinematics, model: RobotModel, eta: np.ndarray, meas: Measurements) -> np.ndarray:
     """Measured − predicted positions (M, 3), mm."""
@@ -240,9 +256,17 @@ def _sigma_rows(meas: Measurements, sigma_pos: float | None, sigma_rot: float | 
     return sp, (None if sr is None else np.radians(sr))
 
 
-def pose_residuals(kin: Kinematics, model: RobotModel, eta: np.ndarray, meas: Measurements,
-                   use_rot: bool = False, sigma_pos: float | None = None, sigma_rot: float | None = None,
-                   flags: np.ndarray | None = None, label: tuple[str, str, str] = ("", "", "")) -> PoseResiduals:
+def pose_residuals(
+    kin: Kinematics,
+    model: RobotModel,
+    eta: np.ndarray,
+    meas: Measurements,
+    use_rot: bool = False,
+    sigma_pos: float | None = None,
+    sigma_rot: float | None = None,
+    flags: np.ndarray | None = None,
+    label: tuple[str, str, str] = ("", "", ""),
+) -> PoseResiduals:
     """Residuals of ``eta`` on ``meas`` and their outlier flags (``flags``, e.g. the fit's own, win
     when they have one entry per pose; else :func:`flag_outliers` with σ from the flags or the set's
     sigma columns, or the robust scale)."""
@@ -254,9 +278,15 @@ def pose_residuals(kin: Kinematics, model: RobotModel, eta: np.ndarray, meas: Me
     return PoseResiduals(*label, np.asarray(meas.pose), d, er, np.asarray(flags, bool))
 
 
-def residuals(results: list[CalibrationResult], model: RobotModel, kin: Kinematics,
-              sets: Mapping[str, Measurements | None], sigma_pos: float | None = None,
-              sigma_rot: float | None = None, include_start: bool = False) -> list[PoseResiduals]:
+def residuals(
+    results: list[CalibrationResult],
+    model: RobotModel,
+    kin: Kinematics,
+    sets: Mapping[str, Measurements | None],
+    sigma_pos: float | None = None,
+    sigma_rot: float | None = None,
+    include_start: bool = False,
+) -> list[PoseResiduals]:
     """:func:`pose_residuals` of every result (and the start model first, with ``include_start``) on every set.
 
     Rotation residuals where a set has rotations and the fit used them (or the
@@ -265,20 +295,30 @@ def residuals(results: list[CalibrationResult], model: RobotModel, kin: Kinemati
     :func:`casadical.report.residual_frame`.
     """
     runs = [("start", "", model.eta_nominal, {}, model.has_orientation)] if include_start else []
-    runs += [(res.method, res.variant, res.eta, res.extra,
-              res.extra.get("orientation", "none") != "none" or model.has_orientation) for res in results]
+    runs += [
+        (
+            res.method,
+            res.variant,
+            res.eta,
+            res.extra,
+            res.extra.get("orientation", "none") != "none" or model.has_orientation,
+        )
+        for res in results
+    ]
     out = []
     for method, variant, eta, extra, use_rot in runs:
         for name, meas in sets.items():
             if meas is None:
                 continue
             flags = extra.get("outliers") if name == "calibration" else None
-            out.append(pose_residuals(kin, model, eta, meas, use_rot, sigma_pos, sigma_rot, flags,
-                                      (method, variant, name)))
+            out.append(
+                pose_residuals(kin, model, eta, meas, use_rot, sigma_pos, sigma_rot, flags, (method, variant, name))
+            )
     return out
 
 
 # ------------------------------------------------------------------------------------------ outlier flags
+
 
 def mad_sigma(e: np.ndarray) -> float:
     """Robust σ of residual components: 1.4826 · median |e − median(e)|."""
@@ -322,9 +362,14 @@ def robust_scale(r: np.ndarray, floor: float) -> float:
     return s
 
 
-def flag_outliers(ep: np.ndarray, er: np.ndarray | None = None, sp: np.ndarray | None = None,
-                  sr: np.ndarray | None = None, leverage: np.ndarray | None = None,
-                  factor: float = 1.0) -> tuple[np.ndarray, dict]:
+def flag_outliers(
+    ep: np.ndarray,
+    er: np.ndarray | None = None,
+    sp: np.ndarray | None = None,
+    sr: np.ndarray | None = None,
+    leverage: np.ndarray | None = None,
+    factor: float = 1.0,
+) -> tuple[np.ndarray, dict]:
     """Outlier flags per pose.
 
     Parameters
@@ -366,6 +411,7 @@ def flag_outliers(ep: np.ndarray, er: np.ndarray | None = None, sp: np.ndarray |
 
 # ------------------------------------------------------------------------------------------ conditioning
 
+
 def conditioning_at(prep: Any, eta_free: np.ndarray, scaling: np.ndarray | None = None) -> dict[str, float]:
     """Condition numbers of J (unscaled, scaled, thesis-scaled, column-norm), J_p and R_B at eta.
 
@@ -383,6 +429,7 @@ def conditioning_at(prep: Any, eta_free: np.ndarray, scaling: np.ndarray | None 
     fm = prep.free_model
     if prep.M > DENSE_POSES and fm.n_rot and fm.n_trans:  # from Gram matrices: no 3M × N matrix
         from .evaluators.gram import gram_conditioning
+
         return gram_conditioning(prep, eta_free, scaling)
     mats = calibration_matrices(prep.kin, fm, eta_free, prep.Q, prep.y)
     mats["J_scaled"] = mats["J"] * scaling if scaling is not None else mats["J_thesis"]
@@ -403,6 +450,7 @@ def conditioning_rows(prep, eta_free: np.ndarray, scaling: np.ndarray | None = N
     fm = prep.free_model
     if prep.M > DENSE_POSES and fm.n_rot and fm.n_trans:  # one weight per pose: from the Gram kernels
         from .evaluators.weighted import weighted_conditioning
+
         out = weighted_conditioning(prep, eta_free, scaling)
         if out is not None:
             return out

@@ -29,8 +29,13 @@ MIN_REDUNDANCY = 2.0
 VALIDATION_RATIO = 3.0
 
 
-def quality_warnings(res, model: RobotModel, std_errors: np.ndarray | None = None,
-                     cal_errors: np.ndarray | None = None, val_errors: np.ndarray | None = None) -> list[str]:
+def quality_warnings(
+    res,
+    model: RobotModel,
+    std_errors: np.ndarray | None = None,
+    cal_errors: np.ndarray | None = None,
+    val_errors: np.ndarray | None = None,
+) -> list[str]:
     """Warnings about a converged calibration (empty if nothing is suspicious).
 
     Parameters
@@ -47,8 +52,10 @@ def quality_warnings(res, model: RobotModel, std_errors: np.ndarray | None = Non
     out: list[str] = list(res.extra.get("fit_warnings", [])) if res.success else []
     red = getattr(res, "redundancy", float("nan"))
     if math.isfinite(red) and red < MIN_REDUNDANCY:
-        out.append(f"redundancy {red:.2f} < {MIN_REDUNDANCY:g} equations per free parameter: the estimates "
-                   "follow the noise; measure more poses (at least twice as many equations as parameters)")
+        out.append(
+            f"redundancy {red:.2f} < {MIN_REDUNDANCY:g} equations per free parameter: the estimates "
+            "follow the noise; measure more poses (at least twice as many equations as parameters)"
+        )
     if std_errors is not None and res.success:
         se = np.asarray(std_errors, float)
         change = model.eta_to_file_units(res.eta) - model.eta_to_file_units(res.eta0)
@@ -57,20 +64,24 @@ def quality_warnings(res, model: RobotModel, std_errors: np.ndarray | None = Non
             unit = {i: model.parameters[i].unit for i in bad}
             worst = max(bad, key=lambda i: se[i] / max(abs(change[i]), 1e-300))
             listed = ", ".join(model.names[i] for i in bad)
-            out.append(f"{len(bad)} of {int(np.isfinite(se).sum())} parameters not significant "
-                       f"(|change| < standard error): {listed}; e.g. {model.names[worst]} changed "
-                       f"{abs(change[worst]):.3g} {unit[worst]} with a standard error of {se[worst]:.3g} "
-                       f"{unit[worst]}. This is no reason to fix them: a fixed parameter whose true value "
-                       "differs from nominal biases the others (on the thesis PUMA, fixing the 9 such "
-                       "parameters raises the validation error from 0.67 to 1.32 mm); to determine them, "
-                       "measure poses that excite them (casadical design)")
+            out.append(
+                f"{len(bad)} of {int(np.isfinite(se).sum())} parameters not significant "
+                f"(|change| < standard error): {listed}; e.g. {model.names[worst]} changed "
+                f"{abs(change[worst]):.3g} {unit[worst]} with a standard error of {se[worst]:.3g} "
+                f"{unit[worst]}. This is no reason to fix them: a fixed parameter whose true value "
+                "differs from nominal biases the others (on the thesis PUMA, fixing the 9 such "
+                "parameters raises the validation error from 0.67 to 1.32 mm); to determine them, "
+                "measure poses that excite them (casadical design)"
+            )
     if cal_errors is not None and val_errors is not None and len(cal_errors) and len(val_errors):
         rms = float(np.sqrt(np.mean(np.square(cal_errors))))
         vmean = float(np.mean(val_errors))
         if vmean > VALIDATION_RATIO * rms:
-            out.append(f"validation mean {vmean:.3g} mm > {VALIDATION_RATIO:g}× the calibration RMS {rms:.3g} mm: "
-                       "the calibration does not carry over to new poses (too few or too similar calibration "
-                       "poses, or the validation data is from another set-up)")
+            out.append(
+                f"validation mean {vmean:.3g} mm > {VALIDATION_RATIO:g}× the calibration RMS {rms:.3g} mm: "
+                "the calibration does not carry over to new poses (too few or too similar calibration "
+                "poses, or the validation data is from another set-up)"
+            )
     return out
 
 
@@ -103,16 +114,18 @@ def unit_hints(model: RobotModel, meas: Measurements, kin=None) -> list[str]:
     hints: list[str] = []
     with np.errstate(all="ignore"):
         pred = kin.positions(eta, Q)
-    reach = float(np.sqrt(np.mean(np.sum(pred ** 2, axis=1))))
-    extent = float(np.sqrt(np.mean(np.sum(meas.p ** 2, axis=1))))
+    reach = float(np.sqrt(np.mean(np.sum(pred**2, axis=1))))
+    extent = float(np.sqrt(np.mean(np.sum(meas.p**2, axis=1))))
     base = _fit_rms(kin, eta, Q, meas.p)
     if reach > 0 and extent > 0:
         ratio = reach / extent
         for factor, unit in ((1000.0, "metres"), (25.4, "inches"), (10.0, "centimetres")):
             if 0.5 * factor < ratio < 2.0 * factor and _fit_rms(kin, eta, Q, meas.p * factor) < 0.5 * base:
-                hints.append(f"{meas.source}: the measured positions span {extent:.3g} but the nominal model "
-                             f"reaches {reach:.3g} mm at these joint values ({ratio:.0f}× more): x, y, z look "
-                             f"like {unit}; the files are in millimetres: multiply them by {factor:g}")
+                hints.append(
+                    f"{meas.source}: the measured positions span {extent:.3g} but the nominal model "
+                    f"reaches {reach:.3g} mm at these joint values ({ratio:.0f}× more): x, y, z look "
+                    f"like {unit}; the files are in millimetres: multiply them by {factor:g}"
+                )
                 break
     rev = [j for j, e in enumerate(model.joints) if e.kind == "R"]
     if rev:
@@ -129,7 +142,9 @@ def unit_hints(model: RobotModel, meas: Measurements, kin=None) -> list[str]:
             Qr = Q.copy()
             Qr[:, rev] = qdeg  # the file's numbers read as radians
             if _fit_rms(kin, eta, Qr, meas.p) < 0.5 * base:
-                hints.append(f"{meas.source}: every revolute joint value is within ±2π and the nominal model fits "
-                             "far better reading them as radians: q1..qn look like radians; the files are in "
-                             "degrees: multiply them by 180/π (57.2958)")
+                hints.append(
+                    f"{meas.source}: every revolute joint value is within ±2π and the nominal model fits "
+                    "far better reading them as radians: q1..qn look like radians; the files are in "
+                    "degrees: multiply them by 180/π (57.2958)"
+                )
     return hints

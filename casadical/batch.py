@@ -67,11 +67,11 @@ class PoseMap:
             Qc = Q[a:b]
             if b - a < C:
                 pad = np.zeros((C, self.n)) if pad is None else pad
-                pad[:b - a] = Qc
+                pad[: b - a] = Qc
                 Qc = pad
             args = (Qc.T, *common) if not self.native else (Qc, *common)
             for o, v in zip(outs, self.call.raw(*args)):
-                o[a:b] = v.reshape(C, -1)[:b - a]
+                o[a:b] = v.reshape(C, -1)[: b - a]
         return outs
 
 
@@ -91,7 +91,7 @@ def pose_jacobian_chunks(kin, eta: np.ndarray, Q: np.ndarray, chunk: int = CHUNK
     N = kin.model.n_params
     Q = np.ascontiguousarray(Q, dtype=float)
     for a in range(0, Q.shape[0], chunk):
-        _, J = f(Q[a:a + chunk], np.asarray(eta, float))
+        _, J = f(Q[a : a + chunk], np.asarray(eta, float))
         yield a, J.reshape(-1, N, 3).transpose(0, 2, 1)  # each pose's 3 × N block is stored column-major
 
 

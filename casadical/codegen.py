@@ -42,10 +42,24 @@ import numpy as np
 from .kinematics import Kinematics
 from .model import RobotModel, cell_float, read_text_file
 
-__all__ = ["CFLAGS", "FUNCTIONS", "ParameterFileError", "sanitize_identifier", "default_prefix",
-           "check_prefix", "estimate_column", "read_parameters_csv", "parameter_methods", "codegen_functions",
-           "export_c",
-           "build_commands", "compile_command", "build_c", "mark_unused_parameters", "c_comment_text"]
+__all__ = [
+    "CFLAGS",
+    "FUNCTIONS",
+    "ParameterFileError",
+    "sanitize_identifier",
+    "default_prefix",
+    "check_prefix",
+    "estimate_column",
+    "read_parameters_csv",
+    "parameter_methods",
+    "codegen_functions",
+    "export_c",
+    "build_commands",
+    "compile_command",
+    "build_c",
+    "mark_unused_parameters",
+    "c_comment_text",
+]
 
 #: longest accepted prefix (C identifiers stay well under compilers' and linkers' limits)
 MAX_PREFIX = 64
@@ -56,9 +70,11 @@ CFLAGS: tuple[str, ...] = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic
 #: suffixes of the exported functions, in the order they appear in the files
 FUNCTIONS: tuple[str, ...] = ("fk", "fk_eta", "position_residual", "jacobian", "rc", "drc")
 
-_C_KEYWORDS = frozenset("""auto break case char const continue default do double else enum extern float for goto
+_C_KEYWORDS = frozenset(
+    """auto break case char const continue default do double else enum extern float for goto
 if inline int long register restrict return short signed sizeof static struct switch typedef union unsigned
-void volatile while _Bool _Complex _Imaginary""".split())
+void volatile while _Bool _Complex _Imaginary""".split()
+)
 
 
 class ParameterFileError(ValueError):
@@ -67,6 +83,7 @@ class ParameterFileError(ValueError):
 
 # ---------------------------------------------------------------------------
 # names
+
 
 def sanitize_identifier(text: str) -> str:
     """Turn ``text`` into a C identifier CasADi accepts as a function-name prefix.
@@ -108,18 +125,27 @@ def check_prefix(prefix: str) -> str:
         underscores, starting with a letter, not ending with ``_``).
     """
     if not isinstance(prefix, str) or len(prefix) > MAX_PREFIX:
-        raise ValueError(f"--prefix is too long ({len(str(prefix))} characters; at most {MAX_PREFIX}): "
-                         "use a short C identifier such as 'puma560'")
-    if (not re.fullmatch(r"[A-Za-z][A-Za-z0-9_]*", prefix or "") or "__" in prefix or prefix.endswith("_")
-            or not ca.Function.check_name(prefix)):
-        raise ValueError(f"--prefix {prefix[:40]!r} is not a usable C identifier: use letters, digits and single "
-                         f"underscores, starting with a letter and not ending with '_' "
-                         f"(e.g. {sanitize_identifier(prefix or 'robot')!r})")
+        raise ValueError(
+            f"--prefix is too long ({len(str(prefix))} characters; at most {MAX_PREFIX}): "
+            "use a short C identifier such as 'puma560'"
+        )
+    if (
+        not re.fullmatch(r"[A-Za-z][A-Za-z0-9_]*", prefix or "")
+        or "__" in prefix
+        or prefix.endswith("_")
+        or not ca.Function.check_name(prefix)
+    ):
+        raise ValueError(
+            f"--prefix {prefix[:40]!r} is not a usable C identifier: use letters, digits and single "
+            f"underscores, starting with a letter and not ending with '_' "
+            f"(e.g. {sanitize_identifier(prefix or 'robot')!r})"
+        )
     return prefix
 
 
 # ---------------------------------------------------------------------------
 # parameters.csv
+
 
 def estimate_column(header: Sequence[str], method: str | None, source: str = "<parameters>") -> str:
     """Pick the estimate column of a parameters.csv header.
@@ -147,26 +173,32 @@ def estimate_column(header: Sequence[str], method: str | None, source: str = "<p
     """
     cols = {h.strip().lower(): h for h in header}
     available = [h for k, h in cols.items() if k == "estimate" or k.startswith("estimate_")]
-    methods = [h.strip()[len("estimate_"):] for h in available if h.strip().lower().startswith("estimate_")]
-    avail_txt = (f"available estimate columns: {', '.join(available)}" if available
-                 else f"it has no estimate column (columns: {', '.join(h.strip() for h in header)})")
+    methods = [h.strip()[len("estimate_") :] for h in available if h.strip().lower().startswith("estimate_")]
+    avail_txt = (
+        f"available estimate columns: {', '.join(available)}"
+        if available
+        else f"it has no estimate column (columns: {', '.join(h.strip() for h in header)})"
+    )
     if method is not None:
         m = method.strip().lower()
         for key in (m, f"estimate_{m}"):
             if key in cols and (key == "estimate" or key.startswith("estimate_")):
                 return cols[key]
         hint = f"; use --method {' or --method '.join(methods)}" if methods else ""
-        raise ParameterFileError(f"{source}: no estimate column for method {method!r} "
-                                 f"(looked for 'estimate_{m}'); {avail_txt}{hint}")
+        raise ParameterFileError(
+            f"{source}: no estimate column for method {method!r} (looked for 'estimate_{m}'); {avail_txt}{hint}"
+        )
     if "estimate" in cols:
         return cols["estimate"]
     if len(available) == 1:
         return available[0]
     if available:
-        raise ParameterFileError(f"{source}: holds several methods ({', '.join(methods)}); choose one with "
-                                 f"--method; {avail_txt}")
-    raise ParameterFileError(f"{source}: {avail_txt}; expected 'estimate' or 'estimate_<method>' "
-                             "as written by 'casadical calibrate'")
+        raise ParameterFileError(
+            f"{source}: holds several methods ({', '.join(methods)}); choose one with --method; {avail_txt}"
+        )
+    raise ParameterFileError(
+        f"{source}: {avail_txt}; expected 'estimate' or 'estimate_<method>' as written by 'casadical calibrate'"
+    )
 
 
 def _read_rows(path: str | os.PathLike) -> tuple[str, list[list[str]]]:
@@ -176,16 +208,19 @@ def _read_rows(path: str | os.PathLike) -> tuple[str, list[list[str]]]:
         path = path / "parameters.csv"
     src = str(path)
     if not path.exists():
-        raise ParameterFileError(f"{src}: parameters file not found "
-                                 "(write one with 'casadical calibrate' or omit --params)")
+        raise ParameterFileError(
+            f"{src}: parameters file not found (write one with 'casadical calibrate' or omit --params)"
+        )
     from .outputs import MAX_TEXT_BYTES
 
     text = read_text_file(path, "parameters file", ParameterFileError, MAX_TEXT_BYTES)
     rows = [r for r in csv.reader(text.splitlines()) if any(c.strip() for c in r)]
     if not rows:
-        raise ParameterFileError(f"{src}: the file is empty; expected a header row "
-                                 "'method,variant,name,kind,axis,unit,status,nominal,estimate,change,std_error' "
-                                 "and one row per method and parameter")
+        raise ParameterFileError(
+            f"{src}: the file is empty; expected a header row "
+            "'method,variant,name,kind,axis,unit,status,nominal,estimate,change,std_error' "
+            "and one row per method and parameter"
+        )
     return src, rows
 
 
@@ -206,8 +241,11 @@ def parameter_methods(path: str | os.PathLike) -> list[str]:
     index = {h.strip().lower(): j for j, h in enumerate(rows[0])}
     if "method" in index:
         return list(dict.fromkeys(_method_labels(rows, index)))
-    return [h.strip()[len("estimate_"):] if h.strip().lower().startswith("estimate_") else "estimate"
-            for h in rows[0] if h.strip().lower() == "estimate" or h.strip().lower().startswith("estimate_")]
+    return [
+        h.strip()[len("estimate_") :] if h.strip().lower().startswith("estimate_") else "estimate"
+        for h in rows[0]
+        if h.strip().lower() == "estimate" or h.strip().lower().startswith("estimate_")
+    ]
 
 
 def _select_method(src: str, rows: list[list[str]], index: dict[str, int], method: str | None) -> list[list[str]]:
@@ -217,14 +255,17 @@ def _select_method(src: str, rows: list[list[str]], index: dict[str, int], metho
     if method is None:
         if len(avail) == 1:
             return [rows[0]] + rows[1:]
-        raise ParameterFileError(f"{src}: holds several methods ({', '.join(avail)}); choose one with "
-                                 f"--method (e.g. --method {avail[0]})")
+        raise ParameterFileError(
+            f"{src}: holds several methods ({', '.join(avail)}); choose one with --method (e.g. --method {avail[0]})"
+        )
     want = method.strip()
     if want not in avail:
         same_base = [a for a in avail if a.split(":")[0] == want]
         if len(same_base) != 1:
-            raise ParameterFileError(f"{src}: no rows for method {method!r}; the file holds "
-                                     f"{', '.join(avail)}; use --method with one of them")
+            raise ParameterFileError(
+                f"{src}: no rows for method {method!r}; the file holds "
+                f"{', '.join(avail)}; use --method with one of them"
+            )
         want = same_base[0]
     return [rows[0]] + [r for r, lab in zip(rows[1:], labels) if lab == want]
 
@@ -236,8 +277,10 @@ def _check_plausible(v: float, kind: str, where: str, error: type[Exception]) ->
     limit = MAX_ABS_VALUE[kind]
     if abs(v) > limit:
         unit = "deg" if kind == "R" else "mm"
-        raise error(f"{where}: {v:g} {unit} is not a plausible estimate (|value| > {limit:g} {unit}, "
-                    "in degrees and millimetres); use the estimates of a converged calibration")
+        raise error(
+            f"{where}: {v:g} {unit} is not a plausible estimate (|value| > {limit:g} {unit}, "
+            "in degrees and millimetres); use the estimates of a converged calibration"
+        )
 
 
 def check_eta(model: RobotModel, eta) -> np.ndarray:
@@ -247,8 +290,10 @@ def check_eta(model: RobotModel, eta) -> np.ndarray:
     except (TypeError, ValueError):
         raise ValueError(f"eta must be {model.n_params} numbers (rad, mm), got {type(eta).__name__}") from None
     if a.ndim != 1 or a.size != model.n_params:
-        raise ValueError(f"eta must have shape ({model.n_params},) for {model.source} "
-                         f"(one value per identified parameter, rad and mm), got shape {a.shape}")
+        raise ValueError(
+            f"eta must have shape ({model.n_params},) for {model.source} "
+            f"(one value per identified parameter, rad and mm), got shape {a.shape}"
+        )
     bad = np.flatnonzero(~np.isfinite(a))
     if bad.size:
         raise ValueError(f"eta[{bad[0]}] ({model.names[bad[0]]}) is not finite: {a[bad[0]]}")
@@ -257,8 +302,9 @@ def check_eta(model: RobotModel, eta) -> np.ndarray:
     return a
 
 
-def read_parameters_csv(path: str | os.PathLike, model: RobotModel | None = None,
-                        method: str | None = None) -> np.ndarray | dict[str, float]:
+def read_parameters_csv(
+    path: str | os.PathLike, model: RobotModel | None = None, method: str | None = None
+) -> np.ndarray | dict[str, float]:
     """Read identified parameters from a ``parameters.csv`` written by ``casadical calibrate``.
 
     Parameters
@@ -318,15 +364,18 @@ def read_parameters_csv(path: str | os.PathLike, model: RobotModel | None = None
             raise ParameterFileError(f"{src}: row {i}: has {len(row)} cells, the header has {len(header)}")
         name = row[jn].strip()
         if name in first_row:
-            raise ParameterFileError(f"{src}: row {i}: parameter {name!r} appears twice "
-                                     f"(rows {first_row[name]} and {i}); keep one")
+            raise ParameterFileError(
+                f"{src}: row {i}: parameter {name!r} appears twice (rows {first_row[name]} and {i}); keep one"
+            )
         first_row[name] = i
         if ju is not None and ju < len(row) and name in expected_unit:
             unit = row[ju].strip().lower()
             if unit and unit != expected_unit[name]:
-                raise ParameterFileError(f"{src}: row {i}, column 'unit': {name} is in {row[ju].strip()!r} but "
-                                         f"the model expects {expected_unit[name]!r} (deg for rotations, "
-                                         "mm for translations); convert the values")
+                raise ParameterFileError(
+                    f"{src}: row {i}, column 'unit': {name} is in {row[ju].strip()!r} but "
+                    f"the model expects {expected_unit[name]!r} (deg for rotations, "
+                    "mm for translations); convert the values"
+                )
         where = f"{src}: row {i}, column {col!r}"
         values[name] = v = cell_float(row[jv].strip(), where, ParameterFileError)
         if name in kind_of:
@@ -347,9 +396,11 @@ def read_parameters_csv(path: str | os.PathLike, model: RobotModel | None = None
             parts.append(f"missing parameter(s) {missing}")
         if extra:
             parts.append(f"name(s) not identified parameters of the model {extra}")
-        raise ParameterFileError(f"{src}: does not match the model {model.source}: {'; '.join(parts)}. "
-                                 "The names must be exactly the model's identified parameters "
-                                 "(see 'casadical info MODEL'); use the parameters.csv calibrated with this model")
+        raise ParameterFileError(
+            f"{src}: does not match the model {model.source}: {'; '.join(parts)}. "
+            "The names must be exactly the model's identified parameters "
+            "(see 'casadical info MODEL'); use the parameters.csv calibrated with this model"
+        )
     _check_nominal(src, model, nominal, values)
     return model.eta_from_file_units([values[n] for n in names])
 
@@ -367,21 +418,28 @@ def _check_nominal(src: str, model: RobotModel, nominal: dict, values: dict) -> 
     def close(a: float, b: float) -> bool:
         return abs(a - b) <= 1e-6 * max(1.0, abs(a), abs(b))
 
-    bad = [(n, row, v, file_vals[n]) for n, (row, v) in nominal.items()
-           if n in file_vals and not close(v, file_vals[n]) and not close(values[n], file_vals[n])]
+    bad = [
+        (n, row, v, file_vals[n])
+        for n, (row, v) in nominal.items()
+        if n in file_vals and not close(v, file_vals[n]) and not close(values[n], file_vals[n])
+    ]
     if bad:
         shown = "; ".join(f"{n} (row {row}): {v:g} in the file, {m:g} in the model" for n, row, v, m in bad[:4])
-        raise ParameterFileError(f"{src}: column 'nominal' does not match the model {model.source} for "
-                                 f"{len(bad)} parameter(s): {shown}{' ...' if len(bad) > 4 else ''}. The file "
-                                 "was calibrated from another model (another robot?); use the parameters.csv "
-                                 "calibrated with this model")
+        raise ParameterFileError(
+            f"{src}: column 'nominal' does not match the model {model.source} for "
+            f"{len(bad)} parameter(s): {shown}{' ...' if len(bad) > 4 else ''}. The file "
+            "was calibrated from another model (another robot?); use the parameters.csv "
+            "calibrated with this model"
+        )
 
 
 # ---------------------------------------------------------------------------
 # CasADi Functions
 
-def codegen_functions(model: RobotModel, eta: Sequence[float] | None, prefix: str,
-                      kin: Kinematics | None = None) -> dict[str, ca.Function]:
+
+def codegen_functions(
+    model: RobotModel, eta: Sequence[float] | None, prefix: str, kin: Kinematics | None = None
+) -> dict[str, ca.Function]:
     """The Functions :func:`export_c` generates, named ``<prefix>_<suffix>``.
 
     Parameters
@@ -479,7 +537,7 @@ def mark_unused_parameters(src: str) -> str:
             continue
         brace = m.end() - 1
         end = _skip_to_matching_brace(src, brace)
-        body = src[brace + 1:end - 1]
+        body = src[brace + 1 : end - 1]
         params = []
         for p in m.group(2).split(","):
             p = p.strip()
@@ -488,7 +546,7 @@ def mark_unused_parameters(src: str) -> str:
             name = re.findall(r"[A-Za-z_]\w*", p)[-1]
             params.append(name)
         unused = [p for p in params if not re.search(rf"\b{re.escape(p)}\b", body)]
-        out.append(src[pos:brace + 1])
+        out.append(src[pos : brace + 1])
         if unused:
             sep = " " if "\n" not in body else "\n  "
             out.append(sep + " ".join(f"(void){p};" for p in unused))
@@ -501,8 +559,14 @@ def mark_unused_parameters(src: str) -> str:
 # ---------------------------------------------------------------------------
 # compile helpers
 
-def compile_command(sources: Sequence[str | os.PathLike], output: str | os.PathLike, shared: bool = False,
-                    extra: Sequence[str] = (), cc: str = "gcc") -> list[str]:
+
+def compile_command(
+    sources: Sequence[str | os.PathLike],
+    output: str | os.PathLike,
+    shared: bool = False,
+    extra: Sequence[str] = (),
+    cc: str = "gcc",
+) -> list[str]:
     """The gcc command line used for generated code (:data:`CFLAGS`, ``-lm`` last).
 
     Parameters
@@ -528,8 +592,14 @@ def compile_command(sources: Sequence[str | os.PathLike], output: str | os.PathL
     return cmd
 
 
-def build_c(sources: Sequence[str | os.PathLike], output: str | os.PathLike, shared: bool = False,
-            extra: Sequence[str] = (), cc: str | None = None, cwd: str | os.PathLike | None = None) -> Path:
+def build_c(
+    sources: Sequence[str | os.PathLike],
+    output: str | os.PathLike,
+    shared: bool = False,
+    extra: Sequence[str] = (),
+    cc: str | None = None,
+    cwd: str | os.PathLike | None = None,
+) -> Path:
     """Run :func:`compile_command`; return the output path.
 
     ``cc`` defaults to the compiler the kernels use (:func:`casadical.compile.compiler`:
@@ -545,7 +615,7 @@ def build_c(sources: Sequence[str | os.PathLike], output: str | os.PathLike, sha
     if cc is None:
         from .compile import compiler
 
-        cc = compiler() or "gcc"   # none found: gcc's FileNotFoundError names what is missing
+        cc = compiler() or "gcc"  # none found: gcc's FileNotFoundError names what is missing
     cmd = compile_command(sources, output, shared, extra, cc)
     res = subprocess.run(cmd, capture_output=True, text=True, cwd=cwd)
     if res.returncode != 0:
@@ -556,6 +626,7 @@ def build_c(sources: Sequence[str | os.PathLike], output: str | os.PathLike, sha
 
 # ---------------------------------------------------------------------------
 # export
+
 
 def build_commands(prefix: str) -> dict[str, str]:
     """Shell commands that build the exported files, to run in the output folder.
@@ -576,11 +647,18 @@ def _fmt(v: float) -> str:
     return repr(float(v))
 
 
-def _header_comment(model: RobotModel, eta: np.ndarray, prefix: str, params_source: str,
-                    commands: dict[str, str], model_source: str | None = None) -> str:
+def _header_comment(
+    model: RobotModel,
+    eta: np.ndarray,
+    prefix: str,
+    params_source: str,
+    commands: dict[str, str],
+    model_source: str | None = None,
+) -> str:
     n, N, NR, NT = model.n_joints, model.n_params, model.n_rot, model.n_trans
-    joints = ", ".join(f"q{j + 1} ({'revolute, rad' if e.kind == 'R' else 'prismatic, mm'})"
-                       for j, e in enumerate(model.joints))
+    joints = ", ".join(
+        f"q{j + 1} ({'revolute, rad' if e.kind == 'R' else 'prismatic, mm'})" for j, e in enumerate(model.joints)
+    )
     P = prefix
     lines = [
         f"{P}.h: calibrated kinematics of {model_source or c_comment_text(model.source)}",
@@ -610,8 +688,10 @@ def _header_comment(model: RobotModel, eta: np.ndarray, prefix: str, params_sour
         slot = f"r[{r_slot[i]}]" if e.kind == "R" else f"t[{t_slot[i]}]"
         unit = "rad" if e.kind == "R" else "mm"
         file_v = math.degrees(eta[i]) if e.kind == "R" else eta[i]
-        lines.append(f"  {i:3d}  {c_comment_text(e.name, 40):<12}  {'rot' if e.kind == 'R' else 'tr':<4}  {slot:<5}  "
-                     f"{_fmt(eta[i]):>24} {unit:<3}   ({file_v:.9g} {e.unit})")
+        lines.append(
+            f"  {i:3d}  {c_comment_text(e.name, 40):<12}  {'rot' if e.kind == 'R' else 'tr':<4}  {slot:<5}  "
+            f"{_fmt(eta[i]):>24} {unit:<3}   ({file_v:.9g} {e.unit})"
+        )
     lines += [
         "",
         "Functions (CasADi calling convention, return 0 on success):",
@@ -819,15 +899,27 @@ def _example_source(model: RobotModel, prefix: str, build: str) -> str:
     joints = ", ".join(f"q{j + 1} {'deg' if e.kind == 'R' else 'mm'}" for j, e in enumerate(model.joints))
     rev = ", ".join("1" if e.kind == "R" else "0" for e in model.joints)
     src = _EXAMPLE_C
-    for key, val in (("@P@", prefix), ("@SOURCE@", c_comment_text(model.source)), ("@BUILD@", build),
-                     ("@N@", str(model.n_joints)), ("@JOINTS@", joints), ("@REVOLUTE@", rev)):
+    for key, val in (
+        ("@P@", prefix),
+        ("@SOURCE@", c_comment_text(model.source)),
+        ("@BUILD@", build),
+        ("@N@", str(model.n_joints)),
+        ("@JOINTS@", joints),
+        ("@REVOLUTE@", rev),
+    ):
         src = src.replace(key, val)
     return src
 
 
-def export_c(model: RobotModel, eta: Sequence[float] | None, out_dir: str | os.PathLike, prefix: str,
-             params_source: str | None = None, kin: Kinematics | None = None,
-             inputs: Sequence[str | os.PathLike] = ()) -> dict[str, Path]:
+def export_c(
+    model: RobotModel,
+    eta: Sequence[float] | None,
+    out_dir: str | os.PathLike,
+    prefix: str,
+    params_source: str | None = None,
+    kin: Kinematics | None = None,
+    inputs: Sequence[str | os.PathLike] = (),
+) -> dict[str, Path]:
     """Generate ``NAME.c``, ``NAME.h`` and ``NAME_example.c`` in ``out_dir``.
 
     Parameters
@@ -856,8 +948,16 @@ def export_c(model: RobotModel, eta: Sequence[float] | None, out_dir: str | os.P
     check_prefix(prefix)
     eta_num = model.eta_nominal if eta is None else check_eta(model, eta)
     funcs = codegen_functions(model, eta_num, prefix, kin)
-    cg = ca.CodeGenerator(prefix, {"with_header": True, "casadi_real": "double", "casadi_int": "long long int",
-                                   "with_export": True, "verbose": True})
+    cg = ca.CodeGenerator(
+        prefix,
+        {
+            "with_header": True,
+            "casadi_real": "double",
+            "casadi_int": "long long int",
+            "with_export": True,
+            "verbose": True,
+        },
+    )
     for k in FUNCTIONS:
         cg.add(funcs[k])
     commands = build_commands(prefix)
@@ -870,8 +970,10 @@ def export_c(model: RobotModel, eta: Sequence[float] | None, out_dir: str | os.P
         c_path, h_path, ex_path = (o.path(names[k]) for k in ("c", "h", "example"))
         cg.generate(str(o.tmp) + os.sep)
         c_src = mark_unused_parameters(c_path.read_text())
-        c_path.write_text(f"/* {prefix}.c: generated by casadical export-c for {model_src};\n"
-                          f" * see {prefix}.h for the functions, units and build commands. */\n" + c_src)
+        c_path.write_text(
+            f"/* {prefix}.c: generated by casadical export-c for {model_src};\n"
+            f" * see {prefix}.h for the functions, units and build commands. */\n" + c_src
+        )
         h_path.write_text(_header_source(model, prefix, doc, h_path.read_text()))
         ex_path.write_text(_example_source(model, prefix, commands["example"]))
     out = Path(out_dir)
@@ -880,16 +982,17 @@ def export_c(model: RobotModel, eta: Sequence[float] | None, out_dir: str | os.P
 
 def _header_source(model: RobotModel, prefix: str, doc: str, h_src: str) -> str:
     guard = f"{prefix.upper()}_H_INCLUDED"
-    sizes = (f"/* sizes */\n#define {prefix}_N_JOINTS {model.n_joints}\n#define {prefix}_N_ETA {model.n_params}\n"
-             f"#define {prefix}_N_R {model.n_rot}\n#define {prefix}_N_T {model.n_trans}\n\n")
+    sizes = (
+        f"/* sizes */\n#define {prefix}_N_JOINTS {model.n_joints}\n#define {prefix}_N_ETA {model.n_params}\n"
+        f"#define {prefix}_N_R {model.n_rot}\n#define {prefix}_N_T {model.n_trans}\n\n"
+    )
     marker = '#ifdef __cplusplus\nextern "C" {\n#endif\n'
     if marker in h_src:
         h_src = h_src.replace(marker, marker + "\n" + sizes, 1)
     else:  # pragma: no cover - CasADi layout changed
         h_src = sizes + h_src
     # strict -std=c99 <math.h> has no M_PI; callers converting degrees need it
-    pi = ("#ifndef M_PI\n#define M_PI 3.14159265358979323846 /* not defined by <math.h> under -std=c99 */\n"
-          "#endif\n\n")
+    pi = "#ifndef M_PI\n#define M_PI 3.14159265358979323846 /* not defined by <math.h> under -std=c99 */\n#endif\n\n"
     return doc + f"#ifndef {guard}\n#define {guard}\n\n" + pi + h_src + f"\n#endif /* {guard} */\n"
 
 

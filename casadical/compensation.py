@@ -48,8 +48,19 @@ import numpy as np
 
 from .model import Element, ModelError, RobotModel
 
-__all__ = ["compensate", "Compensator", "CompensationResult", "registration", "kabsch", "tcp_model",
-           "covariance_files", "read_covariance_csv", "STATUSES", "ROT_SCALE_MM", "columns"]
+__all__ = [
+    "compensate",
+    "Compensator",
+    "CompensationResult",
+    "registration",
+    "kabsch",
+    "tcp_model",
+    "covariance_files",
+    "read_covariance_csv",
+    "STATUSES",
+    "ROT_SCALE_MM",
+    "columns",
+]
 
 STATUSES = ("ok", "unreachable", "singular", "joint-limit")
 #: rotation rows of the residual are rad × this (mm): 1 mrad weighs like 1 mm (conditioning only)
@@ -76,6 +87,7 @@ UNCONVERGED_PIVOT = 1e-3
 # ---------------------------------------------------------------------------
 # models and frames
 
+
 def _limits(model: RobotModel) -> np.ndarray:
     """(n, 2) joint limits in internal units (±inf where open); model file v2's ``joint_limits`` if present."""
     lim = getattr(model, "joint_limits", None)
@@ -99,7 +111,7 @@ def tcp_model(model: RobotModel, tcp: Sequence[float] | None) -> RobotModel:
     if len(tcp) not in (3, 6) or not all(math.isfinite(v) for v in tcp):
         raise ValueError(f"--tcp: expected X,Y,Z[,RX,RY,RZ] (mm, deg), finite; got {tcp}")
     last = max(i for i, e in enumerate(model.elements) if e.is_active)
-    head = list(model.elements[:last + 1])
+    head = list(model.elements[: last + 1])
     tail = [Element("T", "C", "K", a, v) for a, v in zip("XYZ", tcp[:3])]
     tail += [Element("R", "C", "K", a, v) for a, v in zip("XYZ", tcp[3:])]
     m = RobotModel(model.flags, tuple(head + tail), model.source)
@@ -146,6 +158,7 @@ def registration(cal: RobotModel, nominal: RobotModel, poses: np.ndarray) -> tup
 
 # ---------------------------------------------------------------------------
 # the kernel: bounded Gauss–Newton steps on the KKT system
+
 
 def _residual_sx(model: RobotModel, q, eta, pt, Rt, pose: bool):
     """(g, J = ∂g/∂q, θ) in SX: g = position − target (mm) [; L·vee(skew(R*ᵀR(q)))], θ the rotation angle.
@@ -225,7 +238,7 @@ def kernel_function(model: RobotModel, pose: bool, name: str = "compensate_step"
     n, N = model.n_joints, model.n_params
     x = ca.SX.sym("x", 2 * n + 12)
     eta = ca.SX.sym("eta", N)
-    q, q0, pt, Rt = x[:n], x[n:2 * n], x[2 * n:2 * n + 3], ca.reshape(x[2 * n + 3:], 3, 3)
+    q, q0, pt, Rt = x[:n], x[n : 2 * n], x[2 * n : 2 * n + 3], ca.reshape(x[2 * n + 3 :], 3, 3)
     g, J, theta = _residual_sx(model, q, eta, pt, Rt, pose)
     if J.shape[0] == n:  # square: Newton, Δq = −J⁻¹g (the d terms cancel exactly; forming them costs digits)
         lam, ratio = _chol_solve(ca.mtimes(J, J.T), -g)
@@ -234,9 +247,13 @@ def kernel_function(model: RobotModel, pose: bool, name: str = "compensate_step"
         dq, ratio = _sqp_step(model, q, q0, eta, pt, Rt, pose, g, J)
     size = ca.mmax(ca.fabs(dq) / _bounds(model))
     q_next = q + ca.fmin(1.0, 1.0 / ca.fmax(size, 1e-300)) * dq
-    return ca.Function(name, [x, eta], [q_next, ca.mmax(ca.fabs(dq)), ca.norm_2(g[:3]), theta, ratio,
-                                        ca.densify(J)],
-                       ["x", "eta"], ["q_next", "step", "pos_res", "rot_res", "pivot_ratio", "J"])
+    return ca.Function(
+        name,
+        [x, eta],
+        [q_next, ca.mmax(ca.fabs(dq)), ca.norm_2(g[:3]), theta, ratio, ca.densify(J)],
+        ["x", "eta"],
+        ["q_next", "step", "pos_res", "rot_res", "pivot_ratio", "J"],
+    )
 
 
 def _sqp_step(model: RobotModel, q, q0, eta, pt, Rt, pose: bool, g, J):
@@ -258,8 +275,7 @@ def _sqp_step(model: RobotModel, q, q0, eta, pt, Rt, pose: bool, g, J):
         qs, es = ca.SX.sym("q", n), ca.SX.sym("eta", model.n_params)
         ps, Rs, ls = ca.SX.sym("p", 3), ca.SX.sym("R", 3, 3), ca.SX.sym("lam", m)
         gs = _residual_sx(model, qs, es, ps, Rs, pose)[0]
-        Hf = _FN[key] = ca.Function("lagrangian_hessian", [qs, es, ps, Rs, ls],
-                                    [ca.hessian(ca.dot(ls, gs), qs)[0]])
+        Hf = _FN[key] = ca.Function("lagrangian_hessian", [qs, es, ps, Rs, ls], [ca.hessian(ca.dot(ls, gs), qs)[0]])
     H = ca.SX.eye(n) + Hf(q, eta, pt, Rt, lam)
     P = ca.SX.eye(n) - ca.mtimes(J.T, Jp)
     r = -ca.mtimes(J.T, lam_g)
@@ -291,16 +307,17 @@ class _Evaluator:
 # ---------------------------------------------------------------------------
 # the solver over many targets
 
+
 @dataclass
 class Solution:
     """Solves of one model over M targets (internal units)."""
 
-    q: np.ndarray            # (M, n), the final iterate (valid where status is ok)
-    status: np.ndarray       # (M,) str
-    message: np.ndarray      # (M,) str
-    iterations: np.ndarray   # (M,) int
-    pos_res: np.ndarray      # (M,) mm
-    rot_res: np.ndarray      # (M,) rad
+    q: np.ndarray  # (M, n), the final iterate (valid where status is ok)
+    status: np.ndarray  # (M,) str
+    message: np.ndarray  # (M,) str
+    iterations: np.ndarray  # (M,) int
+    pos_res: np.ndarray  # (M,) mm
+    rot_res: np.ndarray  # (M,) rad
 
 
 class _Solver:
@@ -310,8 +327,10 @@ class _Solver:
         self.model, self.pose = model, pose
         self.m = 6 if pose else 3
         if model.n_joints < self.m:
-            raise ValueError(f"{model.source}: {model.n_joints} joints cannot meet a {'pose' if pose else 'position'}"
-                             f" target ({self.m} equations); give position-only targets (no r11..r33)")
+            raise ValueError(
+                f"{model.source}: {model.n_joints} joints cannot meet a {'pose' if pose else 'position'}"
+                f" target ({self.m} equations); give position-only targets (no r11..r33)"
+            )
         # keyed by structure only (eta is an input): one compiled kernel per robot structure
         self.step = _cached_fn(model, pose)
         self.limits = _limits(model)
@@ -321,13 +340,14 @@ class _Solver:
         M, n = seeds.shape
         x = np.empty((M, 2 * n + 12))
         x[:, :n] = seeds
-        x[:, n:2 * n] = seeds
-        x[:, 2 * n:2 * n + 3] = targets[:, :3, 3]
-        x[:, 2 * n + 3:] = targets[:, :3, :3].transpose(0, 2, 1).reshape(M, 9)
+        x[:, n : 2 * n] = seeds
+        x[:, 2 * n : 2 * n + 3] = targets[:, :3, 3]
+        x[:, 2 * n + 3 :] = targets[:, :3, :3].transpose(0, 2, 1).reshape(M, 9)
         return x
 
-    def solve(self, seeds: np.ndarray, targets: np.ndarray, max_iter: int = MAX_ITER,
-              anchored: bool = True) -> Solution:
+    def solve(
+        self, seeds: np.ndarray, targets: np.ndarray, max_iter: int = MAX_ITER, anchored: bool = True
+    ) -> Solution:
         """Solve from ``seeds`` (M, n) to ``targets`` (M, 4, 4); step k is taken from q_k unless q_k is converged.
 
         Two phases when there are more joints than equations: Newton's minimum-norm steps onto the target
@@ -338,10 +358,15 @@ class _Solver:
         """
         M, n = seeds.shape
         if M > BLOCK:  # block by block: the working arrays (J, copies of x) stay bounded for 10⁶ targets
-            parts = [self.solve(seeds[a:a + BLOCK], targets[a:a + BLOCK], max_iter, anchored)
-                     for a in range(0, M, BLOCK)]
-            return Solution(*(np.concatenate([getattr(p, f) for p in parts])
-                              for f in ("q", "status", "message", "iterations", "pos_res", "rot_res")))
+            parts = [
+                self.solve(seeds[a : a + BLOCK], targets[a : a + BLOCK], max_iter, anchored) for a in range(0, M, BLOCK)
+            ]
+            return Solution(
+                *(
+                    np.concatenate([getattr(p, f) for p in parts])
+                    for f in ("q", "status", "message", "iterations", "pos_res", "rot_res")
+                )
+            )
         eta = self.model.eta_nominal
         x = self.pack(seeds, targets)
         it = np.full(M, max_iter)
@@ -352,7 +377,7 @@ class _Solver:
         todo = np.arange(M)
         for k in range(max_iter + 1):  # k = max_iter only evaluates the tests at the last iterate
             free = todo[phase[todo] == 1]
-            x[free, n:2 * n] = x[free, :n]
+            x[free, n : 2 * n] = x[free, :n]
             qn, st, pr, rr, ra, Jf = self.step(x[todo], eta)
             ra = np.where(np.isfinite(ra[:, 0]), ra[:, 0], 0.0)  # NaN: the factorisation broke down
             pos[todo], rot[todo], ratio[todo] = pr[:, 0], rr[:, 0], ra
@@ -368,7 +393,7 @@ class _Solver:
                 ratio0[:] = ratio
             onto = c & (phase[todo] == 1) & anchored  # on the target: now slide to the seed's nearest point
             phase[todo[onto]] = 2
-            x[todo[onto], n:2 * n] = seeds[todo[onto]]
+            x[todo[onto], n : 2 * n] = seeds[todo[onto]]
             c &= ~onto
             conv[todo[c]] = True
             it[todo[c]] = k
@@ -392,20 +417,26 @@ class _Solver:
         bad = ~conv
         sing = bad & (ratio0 < UNCONVERGED_PIVOT)  # an out-of-reach target ends stretched out: singular too
         status[bad] = "unreachable"
-        message[bad] = [f"no solution from the seed: residual {p:.3g} mm / {np.degrees(r):.3g} deg after "
-                        f"{MAX_ITER} bounded steps (target outside the workspace or the seed's branch)"
-                        for p, r in zip(pos[bad], rot[bad] if self.pose else np.zeros(bad.sum()))]
+        message[bad] = [
+            f"no solution from the seed: residual {p:.3g} mm / {np.degrees(r):.3g} deg after "
+            f"{MAX_ITER} bounded steps (target outside the workspace or the seed's branch)"
+            for p, r in zip(pos[bad], rot[bad] if self.pose else np.zeros(bad.sum()))
+        ]
         status[sing] = "singular"
-        message[sing] = [f"no convergence from a seed near a singularity (J Jᵀ pivot ratio {v:.2g}; residual "
-                         f"{p:.3g} mm)" for v, p in zip(ratio0[sing], pos[sing])]
+        message[sing] = [
+            f"no convergence from a seed near a singularity (J Jᵀ pivot ratio {v:.2g}; residual {p:.3g} mm)"
+            for v, p in zip(ratio0[sing], pos[sing])
+        ]
         at = conv & (ratio < SINGULAR_PIVOT)
         status[at] = "singular"
         message[at] = [f"the solution is at a singularity (J Jᵀ pivot ratio {v:.2g})" for v in ratio[at]]
         if self.m == n:  # square: a sign change of det J means another branch than the seed's
             flip = conv & ~at & (sign != sign0)
             status[flip] = "singular"
-            message[flip] = "the solve crossed a singularity (det J changed sign): the solution is on " \
-                            "another elbow/wrist branch than the seed"
+            message[flip] = (
+                "the solve crossed a singularity (det J changed sign): the solution is on "
+                "another elbow/wrist branch than the seed"
+            )
         lo, hi = self.limits[:, 0], self.limits[:, 1]
         out = (status == "ok") & ((q < lo - 1e-12) | (q > hi + 1e-12)).any(1)
         status[out] = "joint-limit"
@@ -424,8 +455,7 @@ _FN: dict = {}
 
 def _structure_key(model: RobotModel) -> tuple:
     """What the kernel's expression depends on: the element types and the known values."""
-    return tuple((e.kind, e.mode, e.status, e.axis, e.value if not e.is_identified else None)
-                 for e in model.elements)
+    return tuple((e.kind, e.mode, e.status, e.axis, e.value if not e.is_identified else None) for e in model.elements)
 
 
 def _cached_fn(model: RobotModel, pose: bool) -> _Evaluator:
@@ -438,6 +468,7 @@ def _cached_fn(model: RobotModel, pose: bool) -> _Evaluator:
 
 # ---------------------------------------------------------------------------
 # the compensation of a batch of targets
+
 
 @dataclass
 class CompensationResult:
@@ -482,9 +513,22 @@ class CompensationResult:
 def columns(n: int) -> list[str]:
     """The columns of ``compensated.csv`` for an n-joint robot."""
     rc = [f"r{i}{j}_ctrl" for i in (1, 2, 3) for j in (1, 2, 3)]
-    return (["pose"] + [f"q{j + 1}" for j in range(n)] + ["x_ctrl", "y_ctrl", "z_ctrl"] + rc
-            + ["error_before_mm", "rot_error_before_deg", "error_after_mm", "rot_error_after_deg",
-               "sigma_pred_mm", "status", "message", "iterations"])
+    return (
+        ["pose"]
+        + [f"q{j + 1}" for j in range(n)]
+        + ["x_ctrl", "y_ctrl", "z_ctrl"]
+        + rc
+        + [
+            "error_before_mm",
+            "rot_error_before_deg",
+            "error_after_mm",
+            "rot_error_after_deg",
+            "sigma_pred_mm",
+            "status",
+            "message",
+            "iterations",
+        ]
+    )
 
 
 class Compensator:
@@ -504,8 +548,14 @@ class Compensator:
         Registration poses (internal units): the calibration poses; default 1000 seeded configurations.
     """
 
-    def __init__(self, cal_model: RobotModel, nominal_model: RobotModel, tcp: Sequence[float] | None = None,
-                 covariance: tuple[list[str], np.ndarray] | None = None, poses: np.ndarray | None = None):
+    def __init__(
+        self,
+        cal_model: RobotModel,
+        nominal_model: RobotModel,
+        tcp: Sequence[float] | None = None,
+        covariance: tuple[list[str], np.ndarray] | None = None,
+        poses: np.ndarray | None = None,
+    ):
         _check_compatible(cal_model, nominal_model)
         self.notes: list[str] = []
         self.cal = tcp_model(cal_model, tcp)
@@ -513,14 +563,17 @@ class Compensator:
         self.n = self.cal.n_joints
         if poses is None:
             poses = registration_poses(self.cal)
-            self.notes.append("T_reg over 1000 seeded configurations within the joint ranges (no calibration "
-                              "poses given)")
+            self.notes.append(
+                "T_reg over 1000 seeded configurations within the joint ranges (no calibration poses given)"
+            )
         self.T_reg, self.registration_rms_mm = registration(self.cal, self.nom, np.asarray(poses, float))
         if self.registration_rms_mm > REGISTRATION_MAX_MM:
-            raise ModelError(f"{nominal_model.source} is not the nominal model of {cal_model.source}: after the "
-                             f"best rigid registration their tool positions still differ by "
-                             f"{self.registration_rms_mm:.4g} mm RMS (> {REGISTRATION_MAX_MM:g} mm); give the "
-                             "model this robot's controller runs (and the same --tcp for both)")
+            raise ModelError(
+                f"{nominal_model.source} is not the nominal model of {cal_model.source}: after the "
+                f"best rigid registration their tool positions still differ by "
+                f"{self.registration_rms_mm:.4g} mm RMS (> {REGISTRATION_MAX_MM:g} mm); give the "
+                "model this robot's controller runs (and the same --tcp for both)"
+            )
         self._solvers: dict = {}
         self.cov = None if covariance is None else _covariance_for(self.cal, *covariance)
         if tcp is not None and covariance is not None:
@@ -569,15 +622,21 @@ class Compensator:
         f = pose_map(_kin(self.cal).position_jacobian)
         idx = np.flatnonzero(good)
         for a in range(0, idx.size, BLOCK):  # J is 3·N values a target: blocks keep 10⁶ targets in memory
-            rows = idx[a:a + BLOCK]
+            rows = idx[a : a + BLOCK]
             _, J = f(Q[rows], self.cal.eta_nominal)
             J = J.reshape(-1, N, 3).transpose(0, 2, 1)
             out[rows] = np.sqrt((np.einsum("mij,jk->mik", J, S) ** 2).sum((1, 2)))
         return out
 
-    def run(self, targets: np.ndarray | None = None, q: np.ndarray | None = None, source: Compensator | None = None,
-            pose: bool | None = None, labels: Sequence | None = None, max_iter: int = MAX_ITER
-            ) -> CompensationResult:
+    def run(
+        self,
+        targets: np.ndarray | None = None,
+        q: np.ndarray | None = None,
+        source: Compensator | None = None,
+        pose: bool | None = None,
+        labels: Sequence | None = None,
+        max_iter: int = MAX_ITER,
+    ) -> CompensationResult:
         """Compensate targets; see :func:`compensate` (here ``source`` is a prepared source model)."""
         notes = list(self.notes)
         if targets is None:
@@ -589,8 +648,10 @@ class Compensator:
             if pose is None:  # a rotation the calibration did not measure is not worth matching
                 pose = self.n >= 6 and self.cal.has_orientation
                 if self.n >= 6 and not pose:
-                    notes.append("positions only: the calibrated model has no orientation measurements "
-                                 "(its first line), so its tool rotation is not calibrated")
+                    notes.append(
+                        "positions only: the calibrated model has no orientation measurements "
+                        "(its first line), so its tool rotation is not calibrated"
+                    )
             seeds, q_before = q, q
         else:
             kind = "cartesian"
@@ -598,12 +659,16 @@ class Compensator:
             if pose is None:
                 pose = has_rot and self.cal.has_orientation
                 if has_rot and not pose:
-                    notes.append("r11..r33 of the targets not matched: the calibrated model has no orientation "
-                                 "measurements (its first line), so its tool rotation is not calibrated")
+                    notes.append(
+                        "r11..r33 of the targets not matched: the calibrated model has no orientation "
+                        "measurements (its first line), so its tool rotation is not calibrated"
+                    )
             T_ctrl = np.einsum("ij,mjk->mik", np.linalg.inv(self.T_reg), T)
             if q is None:
-                notes.append("no seeds: each target starts from the nominal IK of T_reg⁻¹·target from the "
-                             "centre of the joint ranges")
+                notes.append(
+                    "no seeds: each target starts from the nominal IK of T_reg⁻¹·target from the "
+                    "centre of the joint ranges"
+                )
                 start = np.tile(self.center(), (len(T), 1))
             else:
                 start = np.asarray(q, float)
@@ -651,8 +716,10 @@ class Compensator:
 def _check_compatible(a: RobotModel, b: RobotModel) -> None:
     ka, kb = [e.kind for e in a.joints], [e.kind for e in b.joints]
     if ka != kb:
-        raise ModelError(f"{a.source} and {b.source} are not the same robot: joints {''.join(ka)} vs "
-                         f"{''.join(kb)} (R revolute, T prismatic); give the nominal model of this robot")
+        raise ModelError(
+            f"{a.source} and {b.source} are not the same robot: joints {''.join(ka)} vs "
+            f"{''.join(kb)} (R revolute, T prismatic); give the nominal model of this robot"
+        )
 
 
 def _as_poses(targets) -> tuple[np.ndarray, bool]:
@@ -667,10 +734,19 @@ def _as_poses(targets) -> tuple[np.ndarray, bool]:
     raise ValueError(f"targets: expected (M, 3) positions or (M, 4, 4) poses, got shape {t.shape}")
 
 
-def compensate(cal_model: RobotModel, nominal_model: RobotModel, targets=None, q=None, *,
-               source: RobotModel | None = None, tcp: Sequence[float] | None = None,
-               covariance: tuple[list[str], np.ndarray] | None = None, poses: np.ndarray | None = None,
-               pose: bool | None = None, labels: Sequence | None = None) -> CompensationResult:
+def compensate(
+    cal_model: RobotModel,
+    nominal_model: RobotModel,
+    targets=None,
+    q=None,
+    *,
+    source: RobotModel | None = None,
+    tcp: Sequence[float] | None = None,
+    covariance: tuple[list[str], np.ndarray] | None = None,
+    poses: np.ndarray | None = None,
+    pose: bool | None = None,
+    labels: Sequence | None = None,
+) -> CompensationResult:
     """Joint commands for the calibrated robot, computed for a controller that knows the nominal model.
 
     Parameters
@@ -710,6 +786,7 @@ def compensate(cal_model: RobotModel, nominal_model: RobotModel, targets=None, q
 # ---------------------------------------------------------------------------
 # covariance.csv (written by calibrate, read by compensate)
 
+
 def _covariance_for(model: RobotModel, names: list[str], C: np.ndarray) -> np.ndarray:
     """Σ over ``model.names`` (internal units): the entries of ``names``; zero for parameters not in it."""
     idx = {nm: i for i, nm in enumerate(names)}
@@ -745,8 +822,7 @@ def covariance_files(model: RobotModel, results) -> dict[str, str]:
     for r in results:
         if not r.success or r.uncertainty is None:
             continue
-        name = "covariance.csv" if len(results) == 1 else \
-            f"covariance_{re.sub(r'[^A-Za-z0-9.-]+', '_', r.label)}.csv"
+        name = "covariance.csv" if len(results) == 1 else f"covariance_{re.sub(r'[^A-Za-z0-9.-]+', '_', r.label)}.csv"
         out[name] = covariance_table(r, model).to_csv(index=False, float_format="%.17g")
     return out
 
@@ -758,16 +834,20 @@ def read_covariance_csv(path: str | os.PathLike, model: RobotModel) -> tuple[lis
     text = read_text_file(path, "covariance file")
     rows = [ln.split(",") for ln in text.splitlines() if ln.strip()]
     if not rows or rows[0][:2] != ["name", "unit"]:
-        raise ValueError(f"{path}:1: not a covariance.csv (its header must start 'name,unit'); "
-                         "use the covariance.csv that 'casadical calibrate' writes")
+        raise ValueError(
+            f"{path}:1: not a covariance.csv (its header must start 'name,unit'); "
+            "use the covariance.csv that 'casadical calibrate' writes"
+        )
     names = rows[0][2:]
     if len(rows) - 1 != len(names) or [r[0] for r in rows[1:]] != names:
         raise ValueError(f"{path}: the rows must list the same names as the header columns, in order")
     known = {e.name: e for e in model.parameters}
     missing = [nm for nm in names if nm not in known]
     if missing:
-        raise ValueError(f"{path}: {', '.join(missing[:3])} not parameters of {model.source}; "
-                         "use the covariance.csv written with this model")
+        raise ValueError(
+            f"{path}: {', '.join(missing[:3])} not parameters of {model.source}; "
+            "use the covariance.csv written with this model"
+        )
     C = np.empty((len(names), len(names)))
     for i, r in enumerate(rows[1:]):
         if len(r) != len(names) + 2:

@@ -45,20 +45,37 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-__all__ = ["compiled", "compiled_library", "cached_library", "source_digest", "native", "NativeFunction",
-           "compiler", "cache_dir", "LAST_FALLBACK", "CACHE_NOTE", "KernelGroup", "KernelCalls", "kernel_calls",
-           "join_background", "compile_seconds", "compile_timer", "CompileTimer", "VMFunction"]
+__all__ = [
+    "compiled",
+    "compiled_library",
+    "cached_library",
+    "source_digest",
+    "native",
+    "NativeFunction",
+    "compiler",
+    "cache_dir",
+    "LAST_FALLBACK",
+    "CACHE_NOTE",
+    "KernelGroup",
+    "KernelCalls",
+    "kernel_calls",
+    "join_background",
+    "compile_seconds",
+    "compile_timer",
+    "CompileTimer",
+    "VMFunction",
+]
 
 #: reason of the most recent fallback to the virtual machine ('' if none)
 LAST_FALLBACK = ""
 #: why the configured cache directory was not used ('' if it was)
 CACHE_NOTE = ""
 
-_LOADED: dict[str, dict[str, ca.Function]] = {}   # key → {name: external Function}
-_REBUILT: set[str] = set()                        # keys rebuilt after a digest mismatch
-_PRIVATE: list[Path] = []                         # this process's fallback cache dir
-_NOTED: set[str] = set()                          # fallback reasons already reported
-_CHILDREN: set = set()                            # running compiler processes (each leads its own group)
+_LOADED: dict[str, dict[str, ca.Function]] = {}  # key → {name: external Function}
+_REBUILT: set[str] = set()  # keys rebuilt after a digest mismatch
+_PRIVATE: list[Path] = []  # this process's fallback cache dir
+_NOTED: set[str] = set()  # fallback reasons already reported
+_CHILDREN: set = set()  # running compiler processes (each leads its own group)
 
 
 def compiler() -> str | None:
@@ -116,7 +133,7 @@ def _write_digest(path: Path, digest: str) -> None:
 
     with atomic_file(path, what="kernel digest") as tmp:
         tmp.write_bytes(digest.encode())
-        os.chmod(tmp, 0o600)   # atomic_file gives outputs the umask's mode; the cache's files stay private
+        os.chmod(tmp, 0o600)  # atomic_file gives outputs the umask's mode; the cache's files stay private
 
 
 def _elf_complete(so: Path) -> str:
@@ -136,7 +153,7 @@ def _elf_complete(so: Path) -> str:
             if len(head) < 52 or head[:4] != b"\x7fELF":
                 return "not an ELF file"
             wide = head[4] == 2
-            if wide != (sys.maxsize > 2 ** 32) or head[5] not in (1, 2):
+            if wide != (sys.maxsize > 2**32) or head[5] not in (1, 2):
                 return "an ELF file of another word size"
             e = "<" if head[5] == 1 else ">"
             if wide:
@@ -145,7 +162,7 @@ def _elf_complete(so: Path) -> str:
             else:
                 phoff, shoff = struct.unpack_from(e + "II", head, 0x1C)
                 phentsize, phnum, shentsize, shnum = struct.unpack_from(e + "HHHH", head, 0x2A)
-            if struct.unpack_from(e + "H", head, 0x10)[0] != 3:   # ET_DYN
+            if struct.unpack_from(e + "H", head, 0x10)[0] != 3:  # ET_DYN
                 return "not a shared object"
             if phnum == 0 or phoff + phnum * phentsize > size or shoff + shnum * shentsize > size:
                 return f"truncated ({size} bytes; its headers reach past the end)"
@@ -153,11 +170,15 @@ def _elf_complete(so: Path) -> str:
             table = fh.read(phnum * phentsize)
         for i in range(phnum):
             if wide:
-                off, filesz = struct.unpack_from(e + "Q", table, i * phentsize + 8)[0], \
-                    struct.unpack_from(e + "Q", table, i * phentsize + 32)[0]
+                off, filesz = (
+                    struct.unpack_from(e + "Q", table, i * phentsize + 8)[0],
+                    struct.unpack_from(e + "Q", table, i * phentsize + 32)[0],
+                )
             else:
-                off, filesz = struct.unpack_from(e + "I", table, i * phentsize + 4)[0], \
-                    struct.unpack_from(e + "I", table, i * phentsize + 16)[0]
+                off, filesz = (
+                    struct.unpack_from(e + "I", table, i * phentsize + 4)[0],
+                    struct.unpack_from(e + "I", table, i * phentsize + 16)[0],
+                )
             if off + filesz > size:
                 return f"truncated ({size} bytes; segment {i} ends at byte {off + filesz})"
     except (OSError, struct.error) as exc:
@@ -208,7 +229,7 @@ def _subreaper() -> None:
     try:
         import ctypes
 
-        ctypes.CDLL(None, use_errno=True).prctl(36, 1, 0, 0, 0)   # PR_SET_CHILD_SUBREAPER
+        ctypes.CDLL(None, use_errno=True).prctl(36, 1, 0, 0, 0)  # PR_SET_CHILD_SUBREAPER
     except (OSError, AttributeError):
         pass
 
@@ -234,15 +255,15 @@ def _run_groups(cmds: list[list[str]], timeout: float) -> None:
     try:
         for cmd in cmds:
             procs.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True))
-            _CHILDREN.add(procs[-1])   # a background build's compiler is killed if the join at exit is interrupted
+            _CHILDREN.add(procs[-1])  # a background build's compiler is killed if the join at exit is interrupted
         outs = [p.communicate(timeout=max(0.0, t_end - time.monotonic())) for p in procs]
-    except BaseException:   # Ctrl-C, SIGHUP/SIGTERM (the CLI's Terminated), the timeout
+    except BaseException:  # Ctrl-C, SIGHUP/SIGTERM (the CLI's Terminated), the timeout
         from .outputs import _signals_held
 
-        with _signals_held():   # a second signal must not cut the reaping short
+        with _signals_held():  # a second signal must not cut the reaping short
             for p in procs:
                 with contextlib.suppress(OSError):
-                    os.killpg(p.pid, signal.SIGKILL)   # the group exists while its leader is unreaped
+                    os.killpg(p.pid, signal.SIGKILL)  # the group exists while its leader is unreaped
             for p in procs:
                 with contextlib.suppress(OSError, ValueError):
                     p.wait()
@@ -259,8 +280,11 @@ def _run_groups(cmds: list[list[str]], timeout: float) -> None:
             raise subprocess.CalledProcessError(p.returncode, cmd, out, err)
 
 
-_FUNCTION = re.compile(r"^static int (casadi_f\d+)\((const casadi_real\*\* arg, casadi_real\*\* res, "
-                       r"casadi_int\* iw, casadi_real\* w, int mem)\) \{\n", re.M)
+_FUNCTION = re.compile(
+    r"^static int (casadi_f\d+)\((const casadi_real\*\* arg, casadi_real\*\* res, "
+    r"casadi_int\* iw, casadi_real\* w, int mem)\) \{\n",
+    re.M,
+)
 
 
 def _split(src: str) -> list[str]:
@@ -283,16 +307,18 @@ def _split(src: str) -> list[str]:
         return [src]
     m, end = max(spans, key=lambda me: me[1] - me[0].start())
     end += 3
-    if end - m.start() < max(20_000, len(src) // 4):   # small: one unit is as fast
+    if end - m.start() < max(20_000, len(src) // 4):  # small: one unit is as fast
         return [src]
     name, params = m.group(1), m.group(2)
-    ext = f"casadical_part_{name[len('casadi_'):]}"
+    ext = f"casadical_part_{name[len('casadi_') :]}"
     hidden = '__attribute__((visibility("hidden")))'
-    unit = (f"#define CASADI_CODEGEN_PREFIX\n#define CODEGEN_PREFIX casadical_part_\n"
-            f"#define CASADI_SYMBOL_EXPORT static __attribute__((unused))\n{src[:defs[0].start()]}"
-            f"{hidden} int {name}({params}) {{\n{src[m.end():end]}")
+    unit = (
+        f"#define CASADI_CODEGEN_PREFIX\n#define CODEGEN_PREFIX casadical_part_\n"
+        f"#define CASADI_SYMBOL_EXPORT static __attribute__((unused))\n{src[: defs[0].start()]}"
+        f"{hidden} int {name}({params}) {{\n{src[m.end() : end]}"
+    )
     stub = f"{hidden} int {ext}({params});\nstatic int {name}({params}) {{ return {ext}(arg, res, iw, w, mem); }}\n"
-    return [src[:m.start()] + stub + src[end:], unit]
+    return [src[: m.start()] + stub + src[end:], unit]
 
 
 def _build(cc: str, src: str, flags: tuple[str, ...], so: Path) -> None:
@@ -302,7 +328,7 @@ def _build(cc: str, src: str, flags: tuple[str, ...], so: Path) -> None:
     """
     d = so.parent
     units = _split(src)
-    _notice(max(len(u) for u in units), flags)   # the units compile at once: the largest sets the time
+    _notice(max(len(u) for u in units), flags)  # the units compile at once: the largest sets the time
     fd, c_tmp = tempfile.mkstemp(prefix=f".{so.stem}.", suffix=".c", dir=d)
     so_tmp = c_tmp[:-2] + ".so"
     files = [c_tmp] + [f"{c_tmp[:-2]}.{i}.c" for i in range(1, len(units))]
@@ -318,7 +344,7 @@ def _build(cc: str, src: str, flags: tuple[str, ...], so: Path) -> None:
             _run_groups([[cc, *flags, "-fPIC", "-c", f, "-o", o] for f, o in zip(files, objs)], timeout=600)
             _run_group([cc, *flags, "-shared", "-fPIC", *objs, "-o", so_tmp, "-lm"], timeout=600)
         os.chmod(so_tmp, 0o700)
-        bad = _elf_complete(Path(so_tmp)) or _loads_in_child(so_tmp)   # once per build: never a crash here
+        bad = _elf_complete(Path(so_tmp)) or _loads_in_child(so_tmp)  # once per build: never a crash here
         if bad:
             raise RuntimeError(f"the library built for {so.name} is unusable: {bad}")
         # the digest goes in before the library: a reader never sees a new library without it
@@ -371,8 +397,10 @@ def _note_fallback() -> None:
 
     if LAST_FALLBACK not in _NOTED:
         _NOTED.add(LAST_FALLBACK)
-        warnings.warn(f"native kernels unavailable, using CasADi's virtual machine (same results, slower): "
-                      f"{LAST_FALLBACK[:300]}", stacklevel=3)
+        warnings.warn(
+            f"native kernels unavailable, using CasADi's virtual machine (same results, slower): {LAST_FALLBACK[:300]}",
+            stacklevel=3,
+        )
 
 
 def _compiler_or_reason(enable: bool | None) -> tuple[str | None, str]:
@@ -384,8 +412,9 @@ def _compiler_or_reason(enable: bool | None) -> tuple[str | None, str]:
     return cc, "" if cc else "no C compiler found"
 
 
-def compiled_library(functions: list[ca.Function], name: str, flags: tuple[str, ...] = ("-O2",),
-                     enable: bool | None = None) -> dict[str, ca.Function]:
+def compiled_library(
+    functions: list[ca.Function], name: str, flags: tuple[str, ...] = ("-O2",), enable: bool | None = None
+) -> dict[str, ca.Function]:
     """Compile several Functions into one cached shared library.
 
     Parameters
@@ -437,8 +466,14 @@ def source_digest(*files: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
-def cached_library(name: str, key_parts: list[str], names: list[str], build, flags: tuple[str, ...] = ("-O2",),
-                   enable: bool | None = None) -> dict[str, ca.Function]:
+def cached_library(
+    name: str,
+    key_parts: list[str],
+    names: list[str],
+    build,
+    flags: tuple[str, ...] = ("-O2",),
+    enable: bool | None = None,
+) -> dict[str, ca.Function]:
     """Like :func:`compiled_library`, keyed by the inputs that determine the code: a warm cache builds nothing.
 
     :func:`compiled_library` generates the C source to find the library;
@@ -485,8 +520,9 @@ def cached_library(name: str, key_parts: list[str], names: list[str], build, fla
     if cc is None:
         LAST_FALLBACK = why
         return {f.name(): f for f in funcs()}
-    key = hashlib.sha256("\0".join(["cached", name, *key_parts, " ".join(flags), cc, ca.__version__])
-                         .encode()).hexdigest()[:20]
+    key = hashlib.sha256(
+        "\0".join(["cached", name, *key_parts, " ".join(flags), cc, ca.__version__]).encode()
+    ).hexdigest()[:20]
     hit = _LOADED.get(key)
     if hit is not None:
         return hit
@@ -509,11 +545,11 @@ def cached_library(name: str, key_parts: list[str], names: list[str], build, fla
 _RATE = {"-O0": 0.003, "-O1": 0.008, "-O2": 0.011, "-O3": 0.012, "-Os": 0.010}
 _LOCK = threading.RLock()
 _CLOCK = {"seconds": 0.0, "waited": 0.0, "builds": 0}
-_TIMERS: list = []                                # open compile_timer() blocks
-_NOTICE: list = []                                # [True] once the notice was shown
-_PENDING: dict = {}                               # library key → _Background build (running or finished)
-_ATEXIT: list = []                                # join_background registered with atexit
-_FAILED: dict = {}                                # library key → why its build failed (VM for it from then on)
+_TIMERS: list = []  # open compile_timer() blocks
+_NOTICE: list = []  # [True] once the notice was shown
+_PENDING: dict = {}  # library key → _Background build (running or finished)
+_ATEXIT: list = []  # join_background registered with atexit
+_FAILED: dict = {}  # library key → why its build failed (VM for it from then on)
 
 
 @dataclasses.dataclass
@@ -601,7 +637,7 @@ def _notice(src_bytes: int, flags: tuple[str, ...]) -> None:
     try:
         if not sys.stderr.isatty():
             return
-    except (AttributeError, ValueError):   # replaced or closed stderr
+    except (AttributeError, ValueError):  # replaced or closed stderr
         return
     _NOTICE.append(True)
     rate = next((_RATE[f] for f in reversed(flags) if f in _RATE), _RATE["-O2"])
@@ -611,6 +647,7 @@ def _notice(src_bytes: int, flags: tuple[str, ...]) -> None:
 
 # --- kernels loaded group by group on first use; a cold group compiled in the background ---------
 
+
 class _Background:
     """One library built in a thread (the compiler itself is a child process in its own group)."""
 
@@ -618,12 +655,13 @@ class _Background:
         with _LOCK:
             self.timers = list(_TIMERS)
         self.so, self.error = so, None
-        self.thread = threading.Thread(target=self._run, args=(key, cc, flags, src), daemon=True,
-                                       name=f"casadical-compile-{so.stem}")
+        self.thread = threading.Thread(
+            target=self._run, args=(key, cc, flags, src), daemon=True, name=f"casadical-compile-{so.stem}"
+        )
         if not _ATEXIT:
             import atexit
 
-            _ATEXIT.append(atexit.register(join_background))   # daemon thread: joined here, no compiler outlives us
+            _ATEXIT.append(atexit.register(join_background))  # daemon thread: joined here, no compiler outlives us
         self.thread.start()
 
     def _run(self, key, cc, flags, src) -> None:
@@ -660,10 +698,10 @@ def join_background(timeout: float | None = None) -> float:
                 with contextlib.suppress(OSError):
                     os.killpg(p.pid, 9)
             for b in list(_PENDING.values()):
-                b.thread.join(5.0)   # the thread reaps its compiler and removes its temporary files
+                b.thread.join(5.0)  # the thread reaps its compiler and removes its temporary files
         raise
     waited = time.perf_counter() - t0
-    with _LOCK:   # blocking, but not more compilation (the builds count their own time)
+    with _LOCK:  # blocking, but not more compilation (the builds count their own time)
         _CLOCK["waited"] += waited
         for t in timers:
             t.waited += waited
@@ -720,8 +758,15 @@ class KernelCalls(Mapping):
         As for :func:`compiled_library`.
     """
 
-    def __init__(self, name: str, key_parts: list[str], names: dict[str, str], groups: dict[str, KernelGroup],
-                 build: Callable[[list[str]], dict], enable: bool | None = None):
+    def __init__(
+        self,
+        name: str,
+        key_parts: list[str],
+        names: dict[str, str],
+        groups: dict[str, KernelGroup],
+        build: Callable[[list[str]], dict],
+        enable: bool | None = None,
+    ):
         self.name, self._names, self._groups, self._make = name, dict(names), dict(groups), build
         self._group_of = {k: g for g, grp in self._groups.items() for k in grp.keys}
         missing = set(self._names) ^ set(self._group_of)
@@ -729,9 +774,9 @@ class KernelCalls(Mapping):
             raise ValueError(f"{name}: keys not in exactly one group: {sorted(missing)}")
         self.cc, self.reason = _compiler_or_reason(enable)
         self._key_parts = list(key_parts)
-        self._ready: dict = {}    # key → its final call (native, or the VM for good)
-        self._vm: dict = {}       # key → VM call (while a background build runs)
-        self._funcs: dict = {}    # key → symbolic Function
+        self._ready: dict = {}  # key → its final call (native, or the VM for good)
+        self._vm: dict = {}  # key → VM call (while a background build runs)
+        self._funcs: dict = {}  # key → symbolic Function
 
     @property
     def native(self) -> bool:
@@ -787,7 +832,7 @@ class KernelCalls(Mapping):
 
     def _resolve(self, key: str) -> NativeFunction | VMFunction:
         global LAST_FALLBACK
-        g = self._group_of[key]   # KeyError for an unknown key, as a dict
+        g = self._group_of[key]  # KeyError for an unknown key, as a dict
         grp = self._groups[g]
         if self.cc is None:
             LAST_FALLBACK = self.reason
@@ -795,7 +840,7 @@ class KernelCalls(Mapping):
         lk = self._lib_key(g)
         fnames = [self._names[k] for k in grp.keys]
         try:
-            if lk in _FAILED:   # another instance's build of this library failed: not again in this process
+            if lk in _FAILED:  # another instance's build of this library failed: not again in this process
                 raise _FAILED[lk]
             lib = _LOADED.get(lk)
             if lib is None:
@@ -808,7 +853,7 @@ class KernelCalls(Mapping):
                     if pending.error is not None:
                         raise pending.error
                 elif grp.background and not _verified(so):
-                    t0 = time.perf_counter()   # the symbolic Functions (the VM needs them too) and their C
+                    t0 = time.perf_counter()  # the symbolic Functions (the VM needs them too) and their C
                     src = _generate(self._functions(grp.keys), f"{self.name}_{g.lower()}")
                     with _LOCK:
                         timers = list(_TIMERS)
@@ -816,8 +861,14 @@ class KernelCalls(Mapping):
                     _PENDING[lk] = _Background(so, lk, self.cc, grp.flags, src)
                     return self._vm_call(key, False)
                 else:
-                    _timed(_ensure_built, so, lk, self.cc, grp.flags,
-                           lambda: _generate(self._functions(grp.keys), f"{self.name}_{g.lower()}"))
+                    _timed(
+                        _ensure_built,
+                        so,
+                        lk,
+                        self.cc,
+                        grp.flags,
+                        lambda: _generate(self._functions(grp.keys), f"{self.name}_{g.lower()}"),
+                    )
                 lib = _LOADED[lk] = _load(so, fnames)
             self._ready.update({k: NativeFunction(lib[self._names[k]]) for k in grp.keys})
             return self._ready[key]
@@ -826,8 +877,14 @@ class KernelCalls(Mapping):
             return self._fallback(key, exc)
 
 
-def kernel_calls(name: str, key_parts: list[str], names: dict[str, str], groups: dict[str, KernelGroup],
-                 build: Callable[[list[str]], dict], enable: bool | None = None) -> KernelCalls:
+def kernel_calls(
+    name: str,
+    key_parts: list[str],
+    names: dict[str, str],
+    groups: dict[str, KernelGroup],
+    build: Callable[[list[str]], dict],
+    enable: bool | None = None,
+) -> KernelCalls:
     """The :class:`KernelCalls` of a set of kernels (see there for the parameters)."""
     return KernelCalls(name, key_parts, names, groups, build, enable)
 

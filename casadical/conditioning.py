@@ -34,9 +34,18 @@ if TYPE_CHECKING:  # pragma: no cover
     from .kinematics import Kinematics
 
 __all__ = [
-    "condition_numbers", "thesis_scaling", "column_norm_scaling",
-    "optimal_scaling", "SINGULAR_RTOL", "pseudo_jacobian", "calibration_matrices", "characteristic_length_scaling",
-    "characteristic_lengths", "best_characteristic_length", "scaling_summary", "conditioning_report",
+    "condition_numbers",
+    "thesis_scaling",
+    "column_norm_scaling",
+    "optimal_scaling",
+    "SINGULAR_RTOL",
+    "pseudo_jacobian",
+    "calibration_matrices",
+    "characteristic_length_scaling",
+    "characteristic_lengths",
+    "best_characteristic_length",
+    "scaling_summary",
+    "conditioning_report",
 ]
 
 #: σmin/σmax of the column-normalised J below which J is treated as singular
@@ -56,7 +65,7 @@ def condition_numbers(A: np.ndarray) -> dict[str, float]:
     s = np.linalg.svd(A, compute_uv=False)
     smin = s[-1] if A.shape[0] >= A.shape[1] else 0.0
     sig = float(s[0] / smin) if smin > 0 else float("inf")
-    return {"sigma": sig, "eig": sig ** 2}
+    return {"sigma": sig, "eig": sig**2}
 
 
 def thesis_scaling(model: RobotModel, eta: np.ndarray) -> np.ndarray:
@@ -81,6 +90,7 @@ def column_norm_scaling(J: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------------------
 # optimal scaling by semidefinite programming
+
 
 def _sdp_weights(R: np.ndarray, solver: str) -> tuple[np.ndarray | None, float, str]:
     """min s s.t. I ⪯ R diag(w) Rᵀ ⪯ s I; returns (w, s, status)."""
@@ -116,8 +126,9 @@ def _solver_list(solver: str | None) -> list[str]:
     return [s for s in ("CLARABEL", "SCS") if s in installed]
 
 
-def optimal_scaling(J: np.ndarray, solver: str | None = None, rtol: float = SINGULAR_RTOL,
-                    refine: int = 2) -> tuple[np.ndarray, dict]:
+def optimal_scaling(
+    J: np.ndarray, solver: str | None = None, rtol: float = SINGULAR_RTOL, refine: int = 2
+) -> tuple[np.ndarray, dict]:
     """Column scaling D minimising cond(J·diag(D)) (2-norm), by an SDP.
 
     Method: precondition J by unit-norm columns (A = J·diag(d0)); take the
@@ -166,37 +177,56 @@ def optimal_scaling(J: np.ndarray, solver: str | None = None, rtol: float = SING
     d0 = column_norm_scaling(J)
     A = J * d0
     before = condition_numbers(J)["sigma"] if m >= n else float("inf")
-    info: dict[str, Any] = {"cond_before": before, "cond_colnorm": float("inf"), "cond_opt": float("inf"),
-                            "cond_opt_eig": float("inf"), "cond_sdp": float("inf"), "solver": None,
-                            "status": "not solved", "singular": False, "message": "", "passes": 0}
+    info: dict[str, Any] = {
+        "cond_before": before,
+        "cond_colnorm": float("inf"),
+        "cond_opt": float("inf"),
+        "cond_opt_eig": float("inf"),
+        "cond_sdp": float("inf"),
+        "solver": None,
+        "status": "not solved",
+        "singular": False,
+        "message": "",
+        "passes": 0,
+    }
     sv = np.linalg.svd(A, compute_uv=False) if m >= n else np.zeros(n)
     zero_cols = np.linalg.norm(J, axis=0) == 0
     if m < n or zero_cols.any() or sv[-1] <= rtol * sv[0]:
-        why = (f"J has fewer rows ({m}) than columns ({n})" if m < n else
-               f"J has zero column(s) {np.flatnonzero(zero_cols).tolist()}" if zero_cols.any() else
-               f"σmin/σmax of the column-normalised J is {sv[-1] / sv[0]:.3g} ≤ {rtol:g}")
-        info.update(singular=True, status="singular",
-                    message=f"J is (numerically) singular ({why}): no scaling makes it regular; "
-                            "returned the column-norm scaling. Check identifiability "
-                            "(casadical identifiability) or evaluate J at non-degenerate parameters.")
+        why = (
+            f"J has fewer rows ({m}) than columns ({n})"
+            if m < n
+            else f"J has zero column(s) {np.flatnonzero(zero_cols).tolist()}"
+            if zero_cols.any()
+            else f"σmin/σmax of the column-normalised J is {sv[-1] / sv[0]:.3g} ≤ {rtol:g}"
+        )
+        info.update(
+            singular=True,
+            status="singular",
+            message=f"J is (numerically) singular ({why}): no scaling makes it regular; "
+            "returned the column-norm scaling. Check identifiability "
+            "(casadical identifiability) or evaluate J at non-degenerate parameters.",
+        )
         return d0, info
     info["cond_colnorm"] = float(sv[0] / sv[-1])
 
     best_D, best_c, errors = _sdp_passes(J, d0, info, _solver_list(solver), refine)
     if info["solver"] is None:
-        info["message"] = ("SDP failed (" + "; ".join(errors) + "); returned the column-norm scaling")
+        info["message"] = "SDP failed (" + "; ".join(errors) + "); returned the column-norm scaling"
         info["status"] = "failed"
     best_D = best_D / np.exp(np.mean(np.log(best_D)))
     info["cond_opt"] = float(best_c)
     info["cond_opt_eig"] = float(best_c) ** 2
     if not info["message"]:
-        info["message"] = (f"optimal cond {best_c:.6g} (σ ratio) vs {before:.6g} unscaled and "
-                           f"{info['cond_colnorm']:.6g} column-normalised ({info['solver']})")
+        info["message"] = (
+            f"optimal cond {best_c:.6g} (σ ratio) vs {before:.6g} unscaled and "
+            f"{info['cond_colnorm']:.6g} column-normalised ({info['solver']})"
+        )
     return best_D, info
 
 
-def _sdp_passes(J: np.ndarray, d0: np.ndarray, info: dict[str, Any], solvers: list[str],
-                refine: int) -> tuple[np.ndarray, float, list[str]]:
+def _sdp_passes(
+    J: np.ndarray, d0: np.ndarray, info: dict[str, Any], solvers: list[str], refine: int
+) -> tuple[np.ndarray, float, list[str]]:
     """The SDP of :func:`optimal_scaling`, re-solved with the best D so far as preconditioner.
 
     Tries ``solvers`` in turn until one succeeds; updates ``info`` (``passes``,
@@ -236,6 +266,7 @@ def _sdp_passes(J: np.ndarray, d0: np.ndarray, info: dict[str, Any], solvers: li
 # ---------------------------------------------------------------------------
 # two-step matrices
 
+
 def _project_out(D: np.ndarray, R_B: np.ndarray) -> np.ndarray:
     """(I − R_B R_B⁺)·D: D with its component in the range of R_B removed."""
     if R_B.shape[1] == 0:
@@ -243,8 +274,9 @@ def _project_out(D: np.ndarray, R_B: np.ndarray) -> np.ndarray:
     return D - R_B @ np.linalg.lstsq(R_B, D, rcond=None)[0]
 
 
-def pseudo_jacobian(kin: Kinematics, r: np.ndarray, t: np.ndarray, Q: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def pseudo_jacobian(
+    kin: Kinematics, r: np.ndarray, t: np.ndarray, Q: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Two-step pseudo-Jacobian J_p (eq. 4.8) and R_B, c_B (eq. 4.3).
 
     J_p = D + R_B·∂t/∂r with R_B·∂t/∂r = −D (eq. 4.9 solved by least
@@ -269,8 +301,9 @@ def pseudo_jacobian(kin: Kinematics, r: np.ndarray, t: np.ndarray, Q: np.ndarray
     return _project_out(kin.drc_batch(r, t, Q), R_B), R_B, c_B
 
 
-def calibration_matrices(kin: Kinematics, model: RobotModel, eta: np.ndarray, Q: np.ndarray,
-                         y: np.ndarray | None = None) -> dict[str, np.ndarray]:
+def calibration_matrices(
+    kin: Kinematics, model: RobotModel, eta: np.ndarray, Q: np.ndarray, y: np.ndarray | None = None
+) -> dict[str, np.ndarray]:
     """The matrices whose conditioning the thesis discusses, at ``eta``.
 
     Returns ``J`` (∂p/∂eta, 3M × N), ``J_thesis`` and ``J_colnorm`` (J with
@@ -295,6 +328,7 @@ def calibration_matrices(kin: Kinematics, model: RobotModel, eta: np.ndarray, Q:
 # ---------------------------------------------------------------------------
 # simple rules: one characteristic length for all translations
 
+
 def characteristic_length_scaling(model: RobotModel, L: float) -> np.ndarray:
     """Rotational columns × 1, translational columns × L (translations in units of L mm)."""
     D = np.ones(model.n_params)
@@ -302,8 +336,7 @@ def characteristic_length_scaling(model: RobotModel, L: float) -> np.ndarray:
     return D
 
 
-def characteristic_lengths(model: RobotModel, eta: np.ndarray, positions: np.ndarray | None = None
-                           ) -> dict[str, float]:
+def characteristic_lengths(model: RobotModel, eta: np.ndarray, positions: np.ndarray | None = None) -> dict[str, float]:
     """Candidate characteristic lengths L (mm) of simple scaling rules.
 
     Returns
@@ -330,12 +363,13 @@ def characteristic_lengths(model: RobotModel, eta: np.ndarray, positions: np.nda
     out["mean_link_length"] = float(np.mean(lengths)) if lengths else float("nan")
     if positions is not None:
         P = np.asarray(positions, float).reshape(-1, 3)
-        out["rms_tool_distance"] = float(np.sqrt(np.mean(np.sum(P ** 2, axis=1))))
+        out["rms_tool_distance"] = float(np.sqrt(np.mean(np.sum(P**2, axis=1))))
     return out
 
 
-def best_characteristic_length(J: np.ndarray, model: RobotModel, bounds_mm: tuple[float, float] = (1e-2, 1e6)
-                               ) -> tuple[float, float]:
+def best_characteristic_length(
+    J: np.ndarray, model: RobotModel, bounds_mm: tuple[float, float] = (1e-2, 1e6)
+) -> tuple[float, float]:
     """The single L minimising cond(J·diag(1 | L)) (1-D search in log L).
 
     Returns
@@ -369,8 +403,9 @@ def scaling_summary(D: np.ndarray, model: RobotModel) -> dict[str, float]:
     return {"geomean_rot": g_r, "geomean_trans": g_t, "L_equivalent_mm": g_t / g_r}
 
 
-def conditioning_report(kin: Kinematics, model: RobotModel, eta: np.ndarray, Q: np.ndarray,
-                        solver: str | None = None, optimal: bool = True) -> dict[str, Any]:
+def conditioning_report(
+    kin: Kinematics, model: RobotModel, eta: np.ndarray, Q: np.ndarray, solver: str | None = None, optimal: bool = True
+) -> dict[str, Any]:
     """Condition numbers of J and of the two-step matrices at ``eta``.
 
     Returns
@@ -396,5 +431,3 @@ def conditioning_report(kin: Kinematics, model: RobotModel, eta: np.ndarray, Q: 
         out[f"cond_{k}"] = c["sigma"]
         out[f"cond_{k}_eig"] = c["eig"]
     return out
-
-

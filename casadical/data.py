@@ -39,8 +39,16 @@ from .measurements import (  # noqa: F401
 from .model import RobotModel, cell_float, echo, read_text_file
 from .tabular import read_fast  # large CSVs and Parquet: pyarrow (None → the careful reader)
 
-__all__ = ["Measurements", "DataError", "load_measurements", "write_measurements", "joint_names",
-           "joint_columns", "ORTHO_WARN", "ORTHO_REJECT"]
+__all__ = [
+    "Measurements",
+    "DataError",
+    "load_measurements",
+    "write_measurements",
+    "joint_names",
+    "joint_columns",
+    "ORTHO_WARN",
+    "ORTHO_REJECT",
+]
 
 
 def _cell_number(src: str, line: int, col: str, cell: str) -> float:
@@ -48,8 +56,12 @@ def _cell_number(src: str, line: int, col: str, cell: str) -> float:
     return cell_float(cell, f"{src}: row {line}, column {col!r}", DataError, finite=False)
 
 
-def load_measurements(path: str | os.PathLike, model: RobotModel | None = None,
-                      require_positions: bool = True, check_rotations: bool | None = None) -> Measurements:
+def load_measurements(
+    path: str | os.PathLike,
+    model: RobotModel | None = None,
+    require_positions: bool = True,
+    check_rotations: bool | None = None,
+) -> Measurements:
     """Load and validate a measurement CSV.
 
     Parameters
@@ -95,16 +107,19 @@ def load_measurements(path: str | os.PathLike, model: RobotModel | None = None,
     arr = _numbers(src, body, line_of[1:], seen, wanted, len(rows[0]))
     n = len(qcols)
     q = arr[:, :n]
-    p = arr[:, n:n + 3] if has_p else None
+    p = arr[:, n : n + 3] if has_p else None
     R = None
     if has_r:
-        R = arr[:, n + (3 if has_p else 0):].reshape(-1, 3, 3)
+        R = arr[:, n + (3 if has_p else 0) :].reshape(-1, 3, 3)
         # rotations are checked only if the model uses them (its first line); otherwise they are ignored data
         check = (model is None or model.has_orientation) if check_rotations is None else check_rotations
         if check:
             _check_rotations(src, R, body, line_of, seen)
-    pose = np.array([_pose_label(r, seen, k) for k, r in enumerate(body)]) if "pose" in seen \
+    pose = (
+        np.array([_pose_label(r, seen, k) for k, r in enumerate(body)])
+        if "pose" in seen
         else np.arange(1, len(body) + 1)
+    )
     sig = {k: _sigma_columns(src, seen, body, line_of, line_of[0], k) for k in _SIGMA_COLS}
     if model is not None:  # model file v2 joint limits
         model.warn_outside_limits(q, pose, src)
@@ -123,46 +138,57 @@ def _csv_rows(path: Path, src: str) -> tuple[list[list[str]], list[int]]:
                 rows.append(r)
                 line_of.append(reader.line_num)
     except csv.Error as exc:  # e.g. a cell longer than the csv module's field limit
-        raise DataError(f"{src}: row {max(reader.line_num, 1)}: not a readable CSV row ({exc}); "
-                        "expected comma-separated numbers") from None
+        raise DataError(
+            f"{src}: row {max(reader.line_num, 1)}: not a readable CSV row ({exc}); expected comma-separated numbers"
+        ) from None
     if not rows:
         raise DataError(f"{src}: the file is empty; expected a header row 'q1,...,qn,x,y,z' and one row per pose")
     return rows, line_of
 
 
-def _header(src: str, raw: list[str], hrow: int, model: RobotModel | None,
-            require_positions: bool) -> tuple[dict[str, int], list[str], bool, bool]:
+def _header(
+    src: str, raw: list[str], hrow: int, model: RobotModel | None, require_positions: bool
+) -> tuple[dict[str, int], list[str], bool, bool]:
     """The header's column positions (lower case), joint columns, and whether positions and rotations are present."""
     header = [h.strip().lower() for h in raw]
     seen: dict[str, int] = {}
     for j, h in enumerate(header):
         if h in seen:
-            raise DataError(f"{src}: row {hrow}: duplicate column header {echo(h)} (columns {seen[h] + 1} and {j + 1}); "
-                            "rename or remove one")
+            raise DataError(
+                f"{src}: row {hrow}: duplicate column header {echo(h)} (columns {seen[h] + 1} and {j + 1}); "
+                "rename or remove one"
+            )
         seen[h] = j
     qcols, why = joint_columns(seen, model)
     stray = sorted(h for h in seen if h.startswith("q") and h[1:].isdigit() and h not in (qcols or []))
     if stray and (not qcols or qcols[0] == "q1"):
-        raise DataError(f"{src}: row {hrow}: joint columns must be q1..qn without gaps; found {stray} "
-                        f"but only {qcols or 'none'} in sequence")
+        raise DataError(
+            f"{src}: row {hrow}: joint columns must be q1..qn without gaps; found {stray} "
+            f"but only {qcols or 'none'} in sequence"
+        )
     if not qcols:
         raise DataError(f"{src}: row {hrow}: {why} (header is {echo(','.join(raw))})")
     if model is not None and len(qcols) != model.n_joints:
-        raise DataError(f"{src}: row {hrow}: the file has {len(qcols)} joint columns (q1..q{len(qcols)}) "
-                        f"but the model {model.source} has {model.n_joints} joints; "
-                        "use data measured on this robot or the matching model")
+        raise DataError(
+            f"{src}: row {hrow}: the file has {len(qcols)} joint columns (q1..q{len(qcols)}) "
+            f"but the model {model.source} has {model.n_joints} joints; "
+            "use data measured on this robot or the matching model"
+        )
     missing = [c for c in ("x", "y", "z") if c not in seen]
     if missing and (require_positions or len(missing) < 3):
         raise DataError(f"{src}: row {hrow}: missing column(s) {missing}; positions x,y,z in mm are required")
     rot_present = [c for c in _ROT_COLS if c in seen]
     if rot_present and len(rot_present) != 9:
-        raise DataError(f"{src}: row {hrow}: rotation columns incomplete: missing "
-                        f"{[c for c in _ROT_COLS if c not in seen]} (give all of r11..r33 or none)")
+        raise DataError(
+            f"{src}: row {hrow}: rotation columns incomplete: missing "
+            f"{[c for c in _ROT_COLS if c not in seen]} (give all of r11..r33 or none)"
+        )
     return seen, qcols, not missing, len(rot_present) == 9
 
 
-def _numbers(src: str, body: list[list[str]], lines: list[int], seen: dict[str, int], wanted: list[str],
-             n_header: int) -> np.ndarray:
+def _numbers(
+    src: str, body: list[list[str]], lines: list[int], seen: dict[str, int], wanted: list[str], n_header: int
+) -> np.ndarray:
     """The ``wanted`` columns of the data rows as floats, each cell checked (finite, plausible)."""
     arr = np.empty((len(body), len(wanted)))
     for k, row in enumerate(body):
@@ -173,28 +199,35 @@ def _numbers(src: str, body: list[list[str]], lines: list[int], seen: dict[str, 
             cell = row[seen[col]].strip()
             v = _cell_number(src, i, col, cell)
             if not math.isfinite(v):
-                raise DataError(f"{src}: row {i}, column {col!r}: {echo(cell)} is not finite (NaN/inf); "
-                                "remove the pose or fix the value")
+                raise DataError(
+                    f"{src}: row {i}, column {col!r}: {echo(cell)} is not finite (NaN/inf); "
+                    "remove the pose or fix the value"
+                )
             if abs(v) > MAX_ABS_VALUE:
-                raise DataError(f"{src}: row {i}, column {col!r}: {echo(cell)} is not a plausible value "
-                                f"(|value| > {MAX_ABS_VALUE:g}); the files hold degrees and millimetres")
+                raise DataError(
+                    f"{src}: row {i}, column {col!r}: {echo(cell)} is not a plausible value "
+                    f"(|value| > {MAX_ABS_VALUE:g}); the files hold degrees and millimetres"
+                )
             arr[k, j] = v
     return arr
 
 
-def _check_rotations(src: str, R: np.ndarray, body: list[list[str]], line_of: list[int],
-                     seen: dict[str, int]) -> None:
+def _check_rotations(src: str, R: np.ndarray, body: list[list[str]], line_of: list[int], seen: dict[str, int]) -> None:
     """Reject rotations far from orthonormal, warn about slightly non-orthonormal ones."""
     dev = rotation_deviation(R)
     worst = int(np.argmax(dev))
     where = f"row {line_of[worst + 1]} (pose {_pose_label(body[worst], seen, worst)})"
     if dev[worst] > ORTHO_REJECT:
-        raise DataError(f"{src}: {where}, columns r11..r33: the rotation is far from orthonormal "
-                        f"(max |RᵀR − I| = {dev[worst]:.3g} > {ORTHO_REJECT}); check the row order of the matrix")
+        raise DataError(
+            f"{src}: {where}, columns r11..r33: the rotation is far from orthonormal "
+            f"(max |RᵀR − I| = {dev[worst]:.3g} > {ORTHO_REJECT}); check the row order of the matrix"
+        )
     if dev[worst] > ORTHO_WARN:
-        warnings.warn(f"{src}: {int((dev > ORTHO_WARN).sum())} measured rotation(s) slightly non-orthonormal "
-                      f"(worst {where}: max |RᵀR − I| = {dev[worst]:.2g}); loaded as given",
-                      stacklevel=3)
+        warnings.warn(
+            f"{src}: {int((dev > ORTHO_WARN).sum())} measured rotation(s) slightly non-orthonormal "
+            f"(worst {where}: max |RᵀR − I| = {dev[worst]:.2g}); loaded as given",
+            stacklevel=3,
+        )
 
 
 def _sigma_columns(src: str, seen: dict, body: list, line_of: list, hrow: int, kind: str) -> np.ndarray | None:
@@ -204,8 +237,10 @@ def _sigma_columns(src: str, seen: dict, body: list, line_of: list, hrow: int, k
     if one in seen and present:
         raise DataError(f"{src}: row {hrow}: give either {one!r} or the per-axis columns {axes}, not both")
     if present and len(present) != 3:
-        raise DataError(f"{src}: row {hrow}: per-axis columns incomplete: missing "
-                        f"{[c for c in axes if c not in seen]} (give all three or use {one!r})")
+        raise DataError(
+            f"{src}: row {hrow}: per-axis columns incomplete: missing "
+            f"{[c for c in axes if c not in seen]} (give all three or use {one!r})"
+        )
     cols = [one] * 3 if one in seen else (axes if present else None)
     if cols is None:
         return None
@@ -215,8 +250,10 @@ def _sigma_columns(src: str, seen: dict, body: list, line_of: list, hrow: int, k
             cell = row[seen[col]].strip()
             v = _cell_number(src, line_of[k + 1], col, cell)
             if not (math.isfinite(v) and v > 0):
-                raise DataError(f"{src}: row {line_of[k + 1]}, column {col!r}: a standard deviation must be "
-                                f"finite and > 0, got {echo(cell)}")
+                raise DataError(
+                    f"{src}: row {line_of[k + 1]}, column {col!r}: a standard deviation must be "
+                    f"finite and > 0, got {echo(cell)}"
+                )
             out[k, j] = v
     return out
 

@@ -42,8 +42,16 @@ from .model import RobotModel
 if TYPE_CHECKING:  # pragma: no cover
     from .kinematics import Kinematics
 
-__all__ = ["DesignResult", "pose_jacobians", "design_scaling", "information_logdet", "d_optimal_relaxation",
-           "round_design", "exchange_polish", "design_poses"]
+__all__ = [
+    "DesignResult",
+    "pose_jacobians",
+    "design_scaling",
+    "information_logdet",
+    "d_optimal_relaxation",
+    "round_design",
+    "exchange_polish",
+    "design_poses",
+]
 
 
 @dataclass
@@ -90,8 +98,7 @@ class DesignResult:
 
 
 #: solver tolerances of the relaxation (its λ only seed the rounding and the exchange)
-_SOLVER_OPTS = {"CLARABEL": {"tol_gap_abs": 1e-6, "tol_gap_rel": 1e-6, "tol_feas": 1e-7},
-                "SCS": {"eps": 1e-5}}
+_SOLVER_OPTS = {"CLARABEL": {"tol_gap_abs": 1e-6, "tol_gap_rel": 1e-6, "tol_feas": 1e-7}, "SCS": {"eps": 1e-5}}
 
 
 def pose_jacobians(kin: Kinematics, eta: np.ndarray, Q: np.ndarray) -> np.ndarray:
@@ -144,8 +151,7 @@ def d_optimal_relaxation(As: np.ndarray, K: int, solver: str | None = None) -> t
     X = cp.Variable((N, N), symmetric=True)
     iu = np.triu_indices(N)
     Fu = G[:, iu[0], iu[1]]
-    prob = cp.Problem(cp.Maximize(cp.log_det(X)),
-                      [X[iu] == Fu.T @ lam, cp.sum(lam) == K, lam >= 0, lam <= 1])
+    prob = cp.Problem(cp.Maximize(cp.log_det(X)), [X[iu] == Fu.T @ lam, cp.sum(lam) == K, lam >= 0, lam <= 1])
     errors = []
     for s in order:
         try:
@@ -168,8 +174,9 @@ def round_design(lam: np.ndarray, K: int) -> np.ndarray:
     return np.sort(order[:K])
 
 
-def exchange_polish(As: np.ndarray, idx: np.ndarray, max_swaps: int = 500, tol: float = 1e-10
-                    ) -> tuple[np.ndarray, int]:
+def exchange_polish(
+    As: np.ndarray, idx: np.ndarray, max_swaps: int = 500, tol: float = 1e-10
+) -> tuple[np.ndarray, int]:
     """Fedorov-style exchange: best improving swap (chosen ↔ unchosen) until none improves log det.
 
     Returns
@@ -207,9 +214,17 @@ def exchange_polish(As: np.ndarray, idx: np.ndarray, max_swaps: int = 500, tol: 
     return np.sort(np.array(chosen, int)), swaps
 
 
-def design_poses(kin: Kinematics, model: RobotModel, Q: np.ndarray, K: int, eta: np.ndarray | None = None,
-                 at: str = "given", polish: bool = True, seed: int = 0, solver: str | None = None
-                 ) -> DesignResult:
+def design_poses(
+    kin: Kinematics,
+    model: RobotModel,
+    Q: np.ndarray,
+    K: int,
+    eta: np.ndarray | None = None,
+    at: str = "given",
+    polish: bool = True,
+    seed: int = 0,
+    solver: str | None = None,
+) -> DesignResult:
     """Choose K of the candidate poses Q by D-optimal design.
 
     Parameters
@@ -246,8 +261,9 @@ def design_poses(kin: Kinematics, model: RobotModel, Q: np.ndarray, K: int, eta:
         raise ValueError(f"K = {K} poses requested but the candidate set has only {n}")
     rp = int(getattr(kin, "rows_per_pose", 3))
     if rp * K < N:
-        raise ValueError(f"K = {K} poses give {rp * K} equations for {N} parameters: "
-                         f"choose K ≥ {math.ceil(N / rp)} ({rp}K ≥ N)")
+        raise ValueError(
+            f"K = {K} poses give {rp * K} equations for {N} parameters: choose K ≥ {math.ceil(N / rp)} ({rp}K ≥ N)"
+        )
     if at not in ("given", "random"):
         raise ValueError(f"at must be 'given' or 'random', got {at!r}")
     eta = model.eta_nominal if eta is None else np.asarray(eta, float)
@@ -257,16 +273,20 @@ def design_poses(kin: Kinematics, model: RobotModel, Q: np.ndarray, K: int, eta:
         if not inside.all():
             keep = np.flatnonzero(inside)
             if keep.size < K:
-                raise ValueError(f"only {keep.size} of the {n} candidate poses are inside the model's joint "
-                                 f"limits, fewer than K = {K}; give candidates inside them (casadical info MODEL)")
+                raise ValueError(
+                    f"only {keep.size} of the {n} candidate poses are inside the model's joint "
+                    f"limits, fewer than K = {K}; give candidates inside them (casadical info MODEL)"
+                )
             res = design_poses(kin, model, Q[keep], K, eta, at, polish, seed, solver)
             res.indices = keep[res.indices]
             res.weights = _expand(res.weights, keep, n)
-            res.messages = [f"{n - keep.size} of the {n} candidate poses are outside the model's joint limits "
-                            "and were left out"] + res.messages
+            res.messages = [
+                f"{n - keep.size} of the {n} candidate poses are outside the model's joint limits and were left out"
+            ] + res.messages
             return res
     msgs: list[str] = []
     from .kinematics import Kinematics
+
     if n > max(SHORTLIST_ABOVE, SHORTLIST_MAX) and type(kin) is Kinematics:  # plain position rows; the
         # shortlist itself is never shortlisted again
         keep, e_short, note = shortlist(kin, model, Q, K, eta, at, seed)
@@ -289,24 +309,27 @@ def design_poses(kin: Kinematics, model: RobotModel, Q: np.ndarray, K: int, eta:
         Js = pose_jacobians(kin, e_used, Q)
         D = design_scaling(Js, K)
         where = "random"
-        msgs.append("the Jacobians are singular at the given parameters (every pose set is rank deficient "
-                    "there); evaluated them at a random point near them instead (rotations σ 1e-2 rad, "
-                    f"translations σ 1 mm, seed {seed})")
+        msgs.append(
+            "the Jacobians are singular at the given parameters (every pose set is rank deficient "
+            "there); evaluated them at a random point near them instead (rotations σ 1e-2 rad, "
+            f"translations σ 1 mm, seed {seed})"
+        )
         s = np.linalg.svd((Js * D).reshape(-1, N), compute_uv=False)
     if s[-1] < 1e-8 * s[0]:
-        raise ValueError(f"the {n} candidate poses together do not determine the {N} parameters "
-                         f"(σmin/σmax of the stacked column-normalised J = {s[-1] / s[0]:.2g}); "
-                         "the model is structurally unidentifiable from these poses: "
-                         "run 'casadical identifiability' on them")
+        raise ValueError(
+            f"the {n} candidate poses together do not determine the {N} parameters "
+            f"(σmin/σmax of the stacked column-normalised J = {s[-1] / s[0]:.2g}); "
+            "the model is structurally unidentifiable from these poses: "
+            "run 'casadical identifiability' on them"
+        )
     As = Js * D
     lam, info = d_optimal_relaxation(As, K, solver)
     idx0 = round_design(lam, K)
     ld0 = information_logdet(As, idx0)
-    idx, swaps = (exchange_polish(As, idx0) if polish else (idx0, 0))
+    idx, swaps = exchange_polish(As, idx0) if polish else (idx0, 0)
     ld = information_logdet(As, idx)
     eff = math.exp((ld - info["logdet"]) / N) if np.isfinite(ld) else 0.0
-    return DesignResult(idx, K, ld, ld0, info["logdet"], min(eff, 1.0), lam, e_used, where, swaps,
-                        info["solver"], msgs)
+    return DesignResult(idx, K, ld, ld0, info["logdet"], min(eff, 1.0), lam, e_used, where, swaps, info["solver"], msgs)
 
 
 #: candidate sets larger than this are first shortlisted by :func:`shortlist`
@@ -321,8 +344,9 @@ def _expand(lam: np.ndarray, keep: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
-def shortlist(kin: Kinematics, model: RobotModel, Q: np.ndarray, K: int, eta: np.ndarray, at: str,
-              seed: int) -> tuple[np.ndarray, np.ndarray, str]:
+def shortlist(
+    kin: Kinematics, model: RobotModel, Q: np.ndarray, K: int, eta: np.ndarray, at: str, seed: int
+) -> tuple[np.ndarray, np.ndarray, str]:
     """The most informative candidates, for the relaxation and exchange: (indices, η used, message).
 
     Two streaming passes over the candidates (compiled chunks, memory
@@ -347,22 +371,26 @@ def shortlist(kin: Kinematics, model: RobotModel, Q: np.ndarray, K: int, eta: np
         G = normal_matrix(kin, e_used, Q)
     dg = np.diag(G)
     if np.any(dg <= 0):
-        raise ValueError(f"the {n} candidate poses do not move parameter(s) "
-                         f"{[model.names[i] for i in np.flatnonzero(dg <= 0)]}: the model is structurally "
-                         "unidentifiable from these poses: run 'casadical identifiability' on them")
+        raise ValueError(
+            f"the {n} candidate poses do not move parameter(s) "
+            f"{[model.names[i] for i in np.flatnonzero(dg <= 0)]}: the model is structurally "
+            "unidentifiable from these poses: run 'casadical identifiability' on them"
+        )
     D = 1.0 / np.sqrt(dg)
-    H = (D[:, None] * G * D[None, :])
+    H = D[:, None] * G * D[None, :]
     try:
         L = np.linalg.cholesky(H)
     except np.linalg.LinAlgError:
-        raise ValueError(f"the {n} candidate poses together do not determine the {N} parameters "
-                         "(singular information matrix); run 'casadical identifiability' on them") from None
+        raise ValueError(
+            f"the {n} candidate poses together do not determine the {N} parameters "
+            "(singular information matrix); run 'casadical identifiability' on them"
+        ) from None
     L_keep = min(max(5 * K, 100), SHORTLIST_MAX, n)
     best_i = np.zeros(0, int)
     best_d = np.zeros(0)
     for a, J in pose_jacobian_chunks(kin, e_used, Q):
-        A = (J * D).reshape(-1, N)                                    # (3C, N)
-        Y = np.linalg.solve(L, A.T)                                   # L⁻¹ A_iᵀ, so d_i = ‖·‖²
+        A = (J * D).reshape(-1, N)  # (3C, N)
+        Y = np.linalg.solve(L, A.T)  # L⁻¹ A_iᵀ, so d_i = ‖·‖²
         d = (Y * Y).reshape(N, -1, 3).sum(axis=(0, 2))
         best_i = np.concatenate([best_i, a + np.arange(d.size)])
         best_d = np.concatenate([best_d, d])
@@ -371,6 +399,8 @@ def shortlist(kin: Kinematics, model: RobotModel, Q: np.ndarray, K: int, eta: np
             best_i, best_d = best_i[top], best_d[top]
     keep = np.sort(best_i)
     where = "" if e_used is eta else " (at a random point near the given parameters: singular there)"
-    note = (f"{n} candidates: shortlisted the {keep.size} with the largest information contribution "
-            f"(variance function at the uniform design){where}, then relaxation and exchange on those")
+    note = (
+        f"{n} candidates: shortlisted the {keep.size} with the largest information contribution "
+        f"(variance function at the uniform design){where}, then relaxation and exchange on those"
+    )
     return keep, e_used, note

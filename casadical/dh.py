@@ -47,8 +47,20 @@ from .modelbuild import (
 )
 from .urdf import ImportedModel
 
-__all__ = ["DHError", "DHRow", "CONVENTIONS", "COLUMNS", "FRAME_COLUMNS", "read_dh_table", "dh_model", "import_dh",
-           "export_dh", "dh_fk", "read_frames", "MAX_OFFSET_MM"]
+__all__ = [
+    "DHError",
+    "DHRow",
+    "CONVENTIONS",
+    "COLUMNS",
+    "FRAME_COLUMNS",
+    "read_dh_table",
+    "dh_model",
+    "import_dh",
+    "export_dh",
+    "dh_fk",
+    "read_frames",
+    "MAX_OFFSET_MM",
+]
 
 CONVENTIONS = ("standard", "modified")
 COLUMNS = ["a_mm", "alpha_deg", "d_mm", "theta_offset_deg", "type"]
@@ -82,6 +94,7 @@ class DHRow:
 # ---------------------------------------------------------------------------
 # reading
 
+
 def _cells(path: str | os.PathLike, columns: Sequence[str], what: str) -> tuple[list[dict[str, str]], list[int]]:
     src = str(path)
     try:
@@ -96,8 +109,10 @@ def _cells(path: str | os.PathLike, columns: Sequence[str], what: str) -> tuple[
     header = [h.strip().lower() for h in rows[0]]
     missing = [c for c in columns if c not in header]
     if missing:
-        raise DHError(f"{src}:{lines[0]}: missing column(s) {missing}; the header must hold {','.join(columns)} "
-                      "(lengths in mm, angles in degrees)")
+        raise DHError(
+            f"{src}:{lines[0]}: missing column(s) {missing}; the header must hold {','.join(columns)} "
+            "(lengths in mm, angles in degrees)"
+        )
     out = []
     for r, ln in zip(rows[1:], lines[1:]):
         if len(r) < len(header):
@@ -111,8 +126,10 @@ def _num(cell: str, src: str, ln: int, col: str) -> float:
     # the model parser's plausibility limits: a model beyond them is refused by every other command
     big = MAX_ABS_VALUE["R" if col.endswith("_deg") else "T"]
     if abs(v) > big:
-        raise DHError(f"{src}:{ln}, column {col}: {v:g} is not plausible (|value| > {big:g} "
-                      f"{'degrees' if col.endswith('_deg') else 'mm'}); the table holds mm and degrees")
+        raise DHError(
+            f"{src}:{ln}, column {col}: {v:g} is not plausible (|value| > {big:g} "
+            f"{'degrees' if col.endswith('_deg') else 'mm'}); the table holds mm and degrees"
+        )
     return v
 
 
@@ -129,8 +146,10 @@ def _limits(c: dict[str, str], t: str, src: str, ln: int) -> tuple[float | None,
             raise DHError(f"{src}:{ln}, column {col}: {cell!r} is not a number")
         big = MAX_ABS_VALUE["R" if t == "revolute" else "T"]
         if math.isfinite(v) and abs(v) > big:
-            raise DHError(f"{src}:{ln}, column {col}: {v:g} is not a plausible joint limit (|value| > {big:g} "
-                          f"{'degrees' if t == 'revolute' else 'mm'}); leave the cell empty for no limit")
+            raise DHError(
+                f"{src}:{ln}, column {col}: {v:g} is not a plausible joint limit (|value| > {big:g} "
+                f"{'degrees' if t == 'revolute' else 'mm'}); leave the cell empty for no limit"
+            )
         out.append(v)
     lo, hi = out
     if lo is not None and hi is not None and not lo < hi:
@@ -149,8 +168,16 @@ def read_dh_table(path: str | os.PathLike) -> list[DHRow]:
         if t not in ("revolute", "prismatic"):
             raise DHError(f"{path}:{ln}, column type: {c['type']!r}: use revolute or prismatic")
         v = {k: _num(c[k], str(path), ln, k) for k in COLUMNS[:4]}
-        rows.append(DHRow(v["a_mm"], math.radians(v["alpha_deg"]), v["d_mm"], math.radians(v["theta_offset_deg"]), t,
-                          *_limits(c, t, str(path), ln)))
+        rows.append(
+            DHRow(
+                v["a_mm"],
+                math.radians(v["alpha_deg"]),
+                v["d_mm"],
+                math.radians(v["theta_offset_deg"]),
+                t,
+                *_limits(c, t, str(path), ln),
+            )
+        )
     return rows
 
 
@@ -170,8 +197,17 @@ def read_frames(path: str | os.PathLike) -> dict[str, tuple[np.ndarray, np.ndarr
 # ---------------------------------------------------------------------------
 # import
 
-def _row_elements(b: ChainBuilder, row: DHRow, i: int, n: int, convention: str, identify: str,
-                  parallel_next: bool, parallel_prev: bool) -> None:
+
+def _row_elements(
+    b: ChainBuilder,
+    row: DHRow,
+    i: int,
+    n: int,
+    convention: str,
+    identify: str,
+    parallel_next: bool,
+    parallel_prev: bool,
+) -> None:
     dh = identify == "dh"
     prio = 2.0 + i
     rev = row.type == "revolute"
@@ -204,9 +240,17 @@ def _is_parallel(alpha: float) -> bool:
     return abs(math.sin(alpha)) < 1e-12
 
 
-def dh_model(rows: Sequence[DHRow], convention: str = "standard", tool_mm: Sequence = (0, 0, 0),
-             identify: str = "dh", measure: str = "position", base: tuple | None = None,
-             tool_rpy: Sequence[float] = (0, 0, 0), source: str = "<dh>", seed: int = 0) -> ImportedModel:
+def dh_model(
+    rows: Sequence[DHRow],
+    convention: str = "standard",
+    tool_mm: Sequence = (0, 0, 0),
+    identify: str = "dh",
+    measure: str = "position",
+    base: tuple | None = None,
+    tool_rpy: Sequence[float] = (0, 0, 0),
+    source: str = "<dh>",
+    seed: int = 0,
+) -> ImportedModel:
     """A B.1 model of a DH chain with base transform and tool point (see the module docstring).
 
     ``base`` is (xyz mm, rpy rad) start values of the base transform (default identity);
@@ -232,7 +276,7 @@ def dh_model(rows: Sequence[DHRow], convention: str = "standard", tool_mm: Seque
         par_prev = i > 0 and _is_parallel(r.alpha) if convention == "modified" else False
         _row_elements(b, r, i, n, convention, identify, par_next, par_prev)
     last = max(k for k, term in enumerate(b.terms) if term.mode == "A")
-    post, b.terms = b.terms[last + 1:], b.terms[:last + 1]  # the last row after its joint: in each tool block
+    post, b.terms = b.terms[last + 1 :], b.terms[: last + 1]  # the last row after its joint: in each tool block
     for t, tool in enumerate(tools, start=1):
         b.group = f"tool{t}" if len(tools) > 1 else ""
         label = f" {t}" if len(tools) > 1 else ""
@@ -245,15 +289,23 @@ def dh_model(rows: Sequence[DHRow], convention: str = "standard", tool_mm: Seque
     b.group = ""
     model, notes, prio = b.build((pose,) * 3 + (True,) * 3, source)
     red = reduce_identifiable(model, prio, pose=pose, seed=seed)
-    header = [f"dh: convention={convention} base-block=6 identify={identify} measure={measure}",
-              f"imported by casadical import-dh from {Path(source).name}; lengths mm, angles deg",
-              f"structural identifiability: {red.rank} of {model.n_params} parameters identified"]
+    header = [
+        f"dh: convention={convention} base-block=6 identify={identify} measure={measure}",
+        f"imported by casadical import-dh from {Path(source).name}; lengths mm, angles deg",
+        f"structural identifiability: {red.rank} of {model.n_params} parameters identified",
+    ]
     return ImportedModel(red.model, notes, red, header, identify)
 
 
-def import_dh(path: str | os.PathLike, convention: str = "standard", tool_mm: Sequence | None = None,
-              identify: str = "dh", measure: str = "position", frames: str | os.PathLike | None = None,
-              seed: int = 0) -> ImportedModel:
+def import_dh(
+    path: str | os.PathLike,
+    convention: str = "standard",
+    tool_mm: Sequence | None = None,
+    identify: str = "dh",
+    measure: str = "position",
+    frames: str | os.PathLike | None = None,
+    seed: int = 0,
+) -> ImportedModel:
     """:func:`dh_model` of a table file; ``frames`` (from :func:`export_dh`) gives base and tool start values.
 
     A ``tool_mm`` given with ``frames`` replaces the frames file's tool point (the one tool point, or with
@@ -268,6 +320,7 @@ def import_dh(path: str | os.PathLike, convention: str = "standard", tool_mm: Se
 
 # ---------------------------------------------------------------------------
 # forward kinematics of a table (numpy; used to check export_dh)
+
 
 def dh_fk(rows: Sequence[DHRow], q: Sequence[float], convention: str = "standard") -> np.ndarray:
     """4×4 (mm) of the last DH frame for joint values ``q`` (rad / mm)."""
@@ -284,6 +337,7 @@ def dh_fk(rows: Sequence[DHRow], q: Sequence[float], convention: str = "standard
 
 # ---------------------------------------------------------------------------
 # export
+
 
 def _axes(model: RobotModel, eta: Sequence[float], n_base: int):
     """Base transform, per joint (point, direction) at q = 0 after the base, and the tool end frame."""
@@ -316,10 +370,12 @@ def _normal(o1, z1, o2, z2, joint: str, prev: str):
     f1, f2 = o1 + s * z1, o2 + t * z2
     if max(abs(s), abs(t)) > MAX_OFFSET_MM:
         ang = math.degrees(math.asin(min(1.0, float(np.linalg.norm(c)))))
-        raise DHError(f"joint {joint} cannot be written as DH: its axis is {ang:.3g}° from parallel to the axis "
-                      f"of joint {prev}, so their common normal is {max(abs(s), abs(t)):.3g} mm away (more than "
-                      f"{MAX_OFFSET_MM:g} mm); DH cannot hold nearly parallel axes (Hayati's β can): keep the "
-                      "B.1 model file or use export-urdf")
+        raise DHError(
+            f"joint {joint} cannot be written as DH: its axis is {ang:.3g}° from parallel to the axis "
+            f"of joint {prev}, so their common normal is {max(abs(s), abs(t)):.3g} mm away (more than "
+            f"{MAX_OFFSET_MM:g} mm); DH cannot hold nearly parallel axes (Hayati's β can): keep the "
+            "B.1 model file or use export-urdf"
+        )
     return f1, f2, c / np.linalg.norm(c)
 
 
@@ -379,8 +435,10 @@ def _frames_modified(lines, tip: np.ndarray, names: list[str]) -> list[tuple]:
         if x is None:
             x = _unit(_perp(np.array([0, 1.0, 0]), zj))
         if np.linalg.norm(o - hit) > MAX_OFFSET_MM:
-            raise DHError(f"joint {names[j]} cannot be written as DH: its frame is {np.linalg.norm(o - hit):.3g} mm "
-                          "along its axis from the previous common normal (nearly parallel axes)")
+            raise DHError(
+                f"joint {names[j]} cannot be written as DH: its frame is {np.linalg.norm(o - hit):.3g} mm "
+                "along its axis from the previous common normal (nearly parallel axes)"
+            )
         frames.append((o, x, zj))
         hit = nxt
     return frames
@@ -391,19 +449,28 @@ def _rows(frames, kinds: list[str], convention: str) -> list[DHRow]:
     if convention == "standard":
         for j in range(1, len(frames)):
             (o0, x0, z0), (o1, x1, z1) = frames[j - 1], frames[j]
-            rows.append(DHRow(float((o1 - o0) @ x1), _angle(z0, z1, x1), float((o1 - o0) @ z0), _angle(x0, x1, z0),
-                              kinds[j - 1]))
+            rows.append(
+                DHRow(
+                    float((o1 - o0) @ x1), _angle(z0, z1, x1), float((o1 - o0) @ z0), _angle(x0, x1, z0), kinds[j - 1]
+                )
+            )
     else:
         rows.append(DHRow(0.0, 0.0, 0.0, 0.0, kinds[0]))
         for j in range(1, len(frames)):
             (o0, x0, z0), (o1, x1, z1) = frames[j - 1], frames[j]
-            rows.append(DHRow(float((o1 - o0) @ x0), _angle(z0, z1, x0), float((o1 - o0) @ z1), _angle(x0, x1, z1),
-                              kinds[j]))
+            rows.append(
+                DHRow(float((o1 - o0) @ x0), _angle(z0, z1, x0), float((o1 - o0) @ z1), _angle(x0, x1, z1), kinds[j])
+            )
     return rows
 
 
-def export_dh(model: RobotModel, eta: Sequence[float] | None = None, convention: str = "standard",
-              n_base: int = 0, check_poses: int = 50) -> tuple[pd.DataFrame, pd.DataFrame]:
+def export_dh(
+    model: RobotModel,
+    eta: Sequence[float] | None = None,
+    convention: str = "standard",
+    n_base: int = 0,
+    check_poses: int = 50,
+) -> tuple[pd.DataFrame, pd.DataFrame]:
     """A DH table (columns :data:`COLUMNS`) and the base/tool frames (:data:`FRAME_COLUMNS`) of a model.
 
     Parameters
@@ -434,8 +501,18 @@ def export_dh(model: RobotModel, eta: Sequence[float] | None = None, convention:
     base = B @ F0
     tool = inverse(_frame(*frames[-1])) @ end
     _check(model, eta, rows, convention, base, tool, check_poses)
-    table = pd.DataFrame([{"a_mm": r.a, "alpha_deg": math.degrees(r.alpha), "d_mm": r.d,
-                           "theta_offset_deg": math.degrees(r.theta), "type": r.type} for r in rows])
+    table = pd.DataFrame(
+        [
+            {
+                "a_mm": r.a,
+                "alpha_deg": math.degrees(r.alpha),
+                "d_mm": r.d,
+                "theta_offset_deg": math.degrees(r.theta),
+                "type": r.type,
+            }
+            for r in rows
+        ]
+    )
     lim = model.joint_limits_file_units
     if lim is not None:  # import-dh's optional columns; a side without a limit is left empty
         table["lower"] = [None if not np.isfinite(v) else v for v in lim[:, 0]]
@@ -443,8 +520,17 @@ def export_dh(model: RobotModel, eta: Sequence[float] | None = None, convention:
     fr = []
     for name, T in (("base", base), ("tool", tool)):
         rpy = np.degrees(matrix_to_rpy(T))
-        fr.append({"frame": name, "x_mm": T[0, 3], "y_mm": T[1, 3], "z_mm": T[2, 3],
-                   "roll_deg": rpy[0], "pitch_deg": rpy[1], "yaw_deg": rpy[2]})
+        fr.append(
+            {
+                "frame": name,
+                "x_mm": T[0, 3],
+                "y_mm": T[1, 3],
+                "z_mm": T[2, 3],
+                "roll_deg": rpy[0],
+                "pitch_deg": rpy[1],
+                "yaw_deg": rpy[2],
+            }
+        )
     return table, pd.DataFrame(fr, columns=FRAME_COLUMNS)
 
 
@@ -452,8 +538,9 @@ def _check(model, eta, rows, convention, base, tool, M: int) -> None:
     from .kinematics import Kinematics
 
     rng = np.random.default_rng(0)
-    Q = np.column_stack([rng.uniform(-math.pi, math.pi, M) if e.kind == "R" else rng.uniform(-300, 300, M)
-                         for e in model.joints])
+    Q = np.column_stack(
+        [rng.uniform(-math.pi, math.pi, M) if e.kind == "R" else rng.uniform(-300, 300, M) for e in model.joints]
+    )
     T = Kinematics(model).fk_batch(eta, Q)
     err = max(float(np.abs(base @ dh_fk(rows, q, convention) @ tool - T[m]).max()) for m, q in enumerate(Q))
     if err > 1e-6:  # pragma: no cover - a construction error, not a user error

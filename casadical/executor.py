@@ -72,8 +72,9 @@ def _call(fn: Callable, i: int, task: Any) -> Finished:
         return Finished(i, None, f"{type(exc).__name__}: {exc}"[:300])
 
 
-def run_unordered(fn: Callable[[Any], Any], tasks: Sequence[Any], jobs: int = -1,
-                  scheduler: Any = None) -> Iterator[Finished]:
+def run_unordered(
+    fn: Callable[[Any], Any], tasks: Sequence[Any], jobs: int = -1, scheduler: Any = None
+) -> Iterator[Finished]:
     """Run ``fn(task)`` for every task; yield :class:`Finished` in order of completion.
 
     Parameters

@@ -60,7 +60,7 @@ def _die_with_parent() -> None:
 
 
 _STOP = ("SIGTERM", "SIGHUP")
-_KIDS: list[int] = []   # the worker's drawing children, killed and reaped by _stop before it exits
+_KIDS: list[int] = []  # the worker's drawing children, killed and reaped by _stop before it exits
 
 
 def _stop_signals() -> set:
@@ -133,7 +133,7 @@ def _serve(conn, parent: int, procs: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     for sg in _stop_signals():  # the CLI's handlers unwind the parent's command; here: stop the children, exit
         signal.signal(sg, _stop)
-    if hasattr(signal, "pthread_sigmask"):   # forked with them held (FigureWorker.start)
+    if hasattr(signal, "pthread_sigmask"):  # forked with them held (FigureWorker.start)
         signal.pthread_sigmask(signal.SIG_UNBLOCK, _stop_signals() | {signal.SIGINT})
     try:
         import matplotlib.backends.backend_agg  # noqa: F401 - the import is the point (0.3 s)
@@ -196,17 +196,18 @@ class FigureWorker:
         try:
             ctx = mp.get_context("fork")
             self.conn, child = ctx.Pipe()
-            self.proc = ctx.Process(target=_serve, args=(child, os.getpid(), self.procs), daemon=True,
-                                    name="casadical-figures")
+            self.proc = ctx.Process(
+                target=_serve, args=(child, os.getpid(), self.procs), daemon=True, name="casadical-figures"
+            )
             from .outputs import _signals_held
 
-            with _signals_held():   # a signal inside fork() (its at-fork hooks) was swallowed as "ignored"
+            with _signals_held():  # a signal inside fork() (its at-fork hooks) was swallowed as "ignored"
                 self.proc.start()
             child.close()
         except OSError as exc:
             self.reason = f"could not start the figure worker: {exc}"
             self.close()
-        except BaseException:   # Ctrl-C or SIGHUP while starting: __exit__ will not run, so stop it here
+        except BaseException:  # Ctrl-C or SIGHUP while starting: __exit__ will not run, so stop it here
             self.close()
             raise
         return self
@@ -270,7 +271,7 @@ class FigureWorker:
         """
         from .outputs import _signals_held
 
-        with _signals_held():   # a second Ctrl-C or SIGHUP must not cut this short and leave processes behind
+        with _signals_held():  # a second Ctrl-C or SIGHUP must not cut this short and leave processes behind
             proc, conn = self.proc, self.conn
             self.proc = self.conn = None
             self._sent = False

@@ -18,8 +18,16 @@ from .limits import DENSE_POSES
 from .observations import PositionObservation, Rows
 from .observations.rows import weighted_residual, with_rows
 
-__all__ = ["fit_statistics", "plausibility", "LEVERAGE_POSES", "GROSS_FACTOR", "CHI2_DOF_WARN",
-           "FIT_RMS_FRACTION", "LINK_CHANGE_FRACTION"]
+__all__ = [
+    "fit_statistics",
+    "plausibility",
+    "LEVERAGE_POSES",
+    "GROSS_FACTOR",
+    "CHI2_DOF_WARN",
+    "FIT_RMS_FRACTION",
+    "LINK_CHANGE_FRACTION",
+]
+
 
 def fit_statistics(prep, res) -> dict:
     """χ² of the weighted rows at the solution, dof, χ²/dof (σ given) and outlier flags per pose."""
@@ -43,19 +51,23 @@ def fit_statistics(prep, res) -> dict:
         er = None
     e = ep.ravel() if plain else weighted_residual(with_rows(prep, replace(rows, robust=None)), res.eta[prep.free])
     dof = int(e.size - prep.free.sum())
-    out.update(chi2=float(e @ e), dof=dof,
-               chi2_per_dof=float(e @ e) / dof if (rows.sigma_given and dof > 0) else float("nan"))
+    out.update(
+        chi2=float(e @ e), dof=dof, chi2_per_dof=float(e @ e) / dof if (rows.sigma_given and dof > 0) else float("nan")
+    )
     given = rows.sigma_given or rows.sp is not None
     lev, factor = _leverage(prep, res, rows, given, e.size, dof)
-    flags, info = flag_outliers(ep, er, rows.sp if given else None, rows.sr if given else None,
-                                leverage=lev, factor=factor)
-    out.update(outliers=flags, n_outliers=int(flags.sum()), outlier_sigma={k: v for k, v in info.items()
-                                                                          if k != "ratio"})
+    flags, info = flag_outliers(
+        ep, er, rows.sp if given else None, rows.sr if given else None, leverage=lev, factor=factor
+    )
+    out.update(
+        outliers=flags, n_outliers=int(flags.sum()), outlier_sigma={k: v for k, v in info.items() if k != "ratio"}
+    )
     out.update(plausibility(prep, res, kin, ep))
     near = _near_directions(prep, res)
     out["near_directions"] = [d.text for d in near]
     if near:
         from .identifiability import near_message
+
         out["fit_warnings"].append(near_message(near))
     out["fit_warnings"] = _residual_warnings(prep, res, ep, flags, info, out) + out["fit_warnings"]
     return out
@@ -129,15 +141,19 @@ def _residual_warnings(prep, res, ep: np.ndarray, flags: np.ndarray, info: dict,
         labels = prep.extra.get("pose_labels")
         names = [str(labels[i]) if labels is not None and len(labels) == prep.M else str(i + 1) for i in gross]
         shown = ", ".join(names[:10]) + (f" and {len(names) - 10} more" if len(names) > 10 else "")
-        out.append(f"pose(s) {shown}: studentized residual up to {float(ratio[gross].max()):.3g} σ̂ (σ̂ = "
-                   f"{info['sigma_pos_mm']:.3g} mm), far beyond the rest (> {GROSS_FACTOR * OUTLIER_THRESHOLD:.3g} σ̂): "
-                   "a gross error (a wrong joint value, a mis-seated target) pulls the whole least-squares fit; "
-                   "refit with --loss huber --reject-outliers (API: loss='huber', reject_outliers=True)")
+        out.append(
+            f"pose(s) {shown}: studentized residual up to {float(ratio[gross].max()):.3g} σ̂ (σ̂ = "
+            f"{info['sigma_pos_mm']:.3g} mm), far beyond the rest (> {GROSS_FACTOR * OUTLIER_THRESHOLD:.3g} σ̂): "
+            "a gross error (a wrong joint value, a mis-seated target) pulls the whole least-squares fit; "
+            "refit with --loss huber --reject-outliers (API: loss='huber', reject_outliers=True)"
+        )
     c = stats.get("chi2_per_dof", float("nan"))
     if np.isfinite(c) and c > CHI2_DOF_WARN:
-        out.append(f"χ²/dof = {c:.3g} > {CHI2_DOF_WARN:g} with σ given: the residuals are larger than σ says "
-                   "(σ too small, or an effect the model lacks); outlier flags and standard errors that use σ "
-                   "are then too many and too small")
+        out.append(
+            f"χ²/dof = {c:.3g} > {CHI2_DOF_WARN:g} with σ given: the residuals are larger than σ says "
+            "(σ too small, or an effect the model lacks); outlier flags and standard errors that use σ "
+            "are then too many and too small"
+        )
     return out
 
 
@@ -172,26 +188,35 @@ def plausibility(prep, res, kin, ep: np.ndarray) -> dict:
     P = prep.P[idx]
     S = max(length_scale(P), length_scale(nom))
     nominal_rms = float(np.sqrt(np.mean(np.sum((P - nom) ** 2, axis=1))))
-    rms = float(np.sqrt(np.mean(np.sum(ep ** 2, axis=1))))
+    rms = float(np.sqrt(np.mean(np.sum(ep**2, axis=1))))
     first_joint = next((i for i, e in enumerate(model.elements) if e.is_active), len(model.elements))
-    link = {id(e) for e in model.elements[first_joint + 1:] if e.kind == "T"}
+    link = {id(e) for e in model.elements[first_joint + 1 :] if e.kind == "T"}
     change = np.abs(res.eta - res.eta0)
     cand = [(change[k], e.name) for k, e in enumerate(model.parameters) if id(e) in link]
     worst = max(cand) if cand else (0.0, "")
-    out = {"cal_rms_mm": rms, "nominal_rms_mm": nominal_rms, "scale_mm": S,
-           "max_link_change": (worst[1], float(worst[0])), "fit_warnings": []}
-    why = ("the data may not belong to this model (another robot's data, joint values that do not match the "
-           "positions, shifted rows, wrong units or a collapsed measurement), or the fit found a false minimum "
-           "from a poor start")
+    out = {
+        "cal_rms_mm": rms,
+        "nominal_rms_mm": nominal_rms,
+        "scale_mm": S,
+        "max_link_change": (worst[1], float(worst[0])),
+        "fit_warnings": [],
+    }
+    why = (
+        "the data may not belong to this model (another robot's data, joint values that do not match the "
+        "positions, shifted rows, wrong units or a collapsed measurement), or the fit found a false minimum "
+        "from a poor start"
+    )
     if not rms <= FIT_RMS_FRACTION * S:
         out["fit_warnings"].append(
             f"calibration RMS error {rms:.3g} mm is {100 * rms / S:.2g} % of the workspace scale {S:.3g} mm "
-            f"(nominal model: {nominal_rms:.3g} mm); a calibrated robot leaves < {100 * FIT_RMS_FRACTION:g} %: {why}")
+            f"(nominal model: {nominal_rms:.3g} mm); a calibrated robot leaves < {100 * FIT_RMS_FRACTION:g} %: {why}"
+        )
     if worst[0] > LINK_CHANGE_FRACTION * S:
         out["fit_warnings"].append(
             f"the fit moved {worst[1]} by {worst[0]:.3g} mm, {100 * worst[0] / S:.2g} % of the workspace scale "
             f"{S:.3g} mm; a calibration corrects link geometry by far less (< {100 * LINK_CHANGE_FRACTION:g} %): "
-            f"{why}")
+            f"{why}"
+        )
     return out
 
 

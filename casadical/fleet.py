@@ -38,12 +38,33 @@ from .data import Measurements, load_measurements, write_measurements
 from .methods import FIT_OPTIONS
 from .model import RobotModel, load_model, write_model
 
-__all__ = ["FleetError", "RobotEntry", "read_manifest", "run_fleet", "calibrate_robot", "parse_options", "redact",
-           "SUMMARY_COLUMNS", "write_synthetic_fleet"]
+__all__ = [
+    "FleetError",
+    "RobotEntry",
+    "read_manifest",
+    "run_fleet",
+    "calibrate_robot",
+    "parse_options",
+    "redact",
+    "SUMMARY_COLUMNS",
+    "write_synthetic_fleet",
+]
 
 #: columns of fleet_summary.csv
-SUMMARY_COLUMNS = ("robot_id", "method", "success", "status", "iterations", "cal_rms_mm", "val_mean_mm",
-                   "val_max_mm", "warnings", "message", "time_s", "run")
+SUMMARY_COLUMNS = (
+    "robot_id",
+    "method",
+    "success",
+    "status",
+    "iterations",
+    "cal_rms_mm",
+    "val_mean_mm",
+    "val_max_mm",
+    "warnings",
+    "message",
+    "time_s",
+    "run",
+)
 RECORD = "fleet.json"
 _SAFE_ID = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
 _REQUIRED = ("robot_id", "model", "calibration")
@@ -78,16 +99,30 @@ class RobotEntry:
         from . import __version__
 
         h = hashlib.sha256()
-        h.update(json.dumps({"casadical": __version__, "robot_id": self.robot_id, "method": self.method,
-                             "options": self.options, "figures": bool(figures)}, sort_keys=True,
-                            default=str).encode())
+        h.update(
+            json.dumps(
+                {
+                    "casadical": __version__,
+                    "robot_id": self.robot_id,
+                    "method": self.method,
+                    "options": self.options,
+                    "figures": bool(figures),
+                },
+                sort_keys=True,
+                default=str,
+            ).encode()
+        )
         from .outputs import MAX_TEXT_BYTES, input_sha256
 
         # each input is checked to be a regular file of sane size before a byte is read (a FIFO, /dev/zero)
-        for p, what, limit in ((self.model, "model file", MAX_TEXT_BYTES), (self.calibration, "calibration file", None),
-                               (self.validation, "validation file", None)):
-            h.update(b"\0" + ((input_sha256(p, what) if limit is None else input_sha256(p, what, limit))
-                              if p else b"-"))
+        for p, what, limit in (
+            (self.model, "model file", MAX_TEXT_BYTES),
+            (self.calibration, "calibration file", None),
+            (self.validation, "validation file", None),
+        ):
+            h.update(
+                b"\0" + ((input_sha256(p, what) if limit is None else input_sha256(p, what, limit)) if p else b"-")
+            )
         return h.hexdigest()
 
 
@@ -101,7 +136,7 @@ class RobotTask:
     val: Measurements | None
     method: str
     options: dict[str, Any]
-    model_text: str = ""   # the model file, for the calibrated model.txt (comments kept)
+    model_text: str = ""  # the model file, for the calibrated model.txt (comments kept)
     figures: bool = False  # draw report.md's figures (on the worker)
 
 
@@ -120,6 +155,7 @@ class RobotOutcome:
 
 
 # ------------------------------------------------------------------------------------------------ manifest
+
 
 def _value(text: str) -> Any:
     low = text.strip().lower()
@@ -153,8 +189,9 @@ def parse_options(text: str, method: str, where: str = "options") -> dict[str, A
         if not eq or not key:
             raise FleetError(f"{where}: {part!r} is not key=value (separate options with ';')")
         if key not in accepted:
-            raise FleetError(f"{where}: {key!r} is not an option of method {method} "
-                             f"(known: {', '.join(sorted(accepted))})")
+            raise FleetError(
+                f"{where}: {key!r} is not an option of method {method} (known: {', '.join(sorted(accepted))})"
+            )
         out[key] = _value(val)
     _check_values(out, method, where)
     return out
@@ -169,8 +206,7 @@ def _check_values(opts: dict[str, Any], method: str, where: str) -> None:
     fields = {f.name for f in dataclasses.fields(Options)}
     try:
         check_method_options(method, {k: v for k, v in opts.items() if k not in fields and k not in FIT_OPTIONS})
-        check_fit_options(opts.get("loss", "linear"), opts.get("f_scale"), opts.get("sigma_pos"),
-                          opts.get("sigma_rot"))
+        check_fit_options(opts.get("loss", "linear"), opts.get("f_scale"), opts.get("sigma_pos"), opts.get("sigma_rot"))
         normalize_loss(opts.get("loss", "linear"))
         Options(**{k: v for k, v in opts.items() if k in fields})
         if opts.get("orientation", "joint") not in ("joint", "separate", "none"):
@@ -212,7 +248,7 @@ def read_manifest(path: str | Path, default_method: str = "two-step") -> list[Ro
     from .outputs import MAX_TEXT_BYTES
 
     path = Path(path)
-    text = read_text_file(path, "fleet manifest", FleetError, MAX_TEXT_BYTES)   # FIFO, device, huge: refused
+    text = read_text_file(path, "fleet manifest", FleetError, MAX_TEXT_BYTES)  # FIFO, device, huge: refused
     try:
         df = pd.read_csv(io.StringIO(text), dtype=str, keep_default_na=False, skipinitialspace=True)
     except (pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
@@ -220,12 +256,13 @@ def read_manifest(path: str | Path, default_method: str = "two-step") -> list[Ro
     df.columns = [c.strip() for c in df.columns]
     missing = [c for c in _REQUIRED if c not in df.columns]
     if missing:
-        raise FleetError(f"{path}: missing column(s) {', '.join(missing)}; a manifest has the header "
-                         "robot_id,model,calibration,validation[,method,options]")
+        raise FleetError(
+            f"{path}: missing column(s) {', '.join(missing)}; a manifest has the header "
+            "robot_id,model,calibration,validation[,method,options]"
+        )
     unknown = [c for c in df.columns if c not in _REQUIRED + _OPTIONAL]
     if unknown:
-        raise FleetError(f"{path}: unknown column(s) {', '.join(unknown)} "
-                         f"(known: {', '.join(_REQUIRED + _OPTIONAL)})")
+        raise FleetError(f"{path}: unknown column(s) {', '.join(unknown)} (known: {', '.join(_REQUIRED + _OPTIONAL)})")
     if df.empty:
         raise FleetError(f"{path}: the manifest lists no robot")
     base, seen, entries = path.parent, {}, []
@@ -234,8 +271,10 @@ def read_manifest(path: str | Path, default_method: str = "two-step") -> list[Ro
         where = lambda col: f"{path}, line {line}, column {col}"  # noqa: E731
         rid = row["robot_id"].strip()
         if not _SAFE_ID.match(rid) or rid in (".", ".."):
-            raise FleetError(f"{where('robot_id')}: {rid!r} is not a safe folder name "
-                             "(letters, digits, '_', '.', '-'; no '/', not '..')")
+            raise FleetError(
+                f"{where('robot_id')}: {rid!r} is not a safe folder name "
+                "(letters, digits, '_', '.', '-'; no '/', not '..')"
+            )
         if rid in seen:
             raise FleetError(f"{where('robot_id')}: {rid!r} repeats line {seen[rid]}")
         seen[rid] = line
@@ -246,9 +285,17 @@ def read_manifest(path: str | Path, default_method: str = "two-step") -> list[Ro
         if method not in METHODS:
             raise FleetError(f"{where('method')}: unknown method {method!r}; choose one of {', '.join(METHODS)}")
         val = (row.get("validation") or "").strip()
-        entries.append(RobotEntry(rid, _resolve_model(base, row["model"]), _resolve(base, row["calibration"]),
-                                  _resolve(base, val) if val else None, method,
-                                  parse_options(row.get("options", ""), method, where("options")), line))
+        entries.append(
+            RobotEntry(
+                rid,
+                _resolve_model(base, row["model"]),
+                _resolve(base, row["calibration"]),
+                _resolve(base, val) if val else None,
+                method,
+                parse_options(row.get("options", ""), method, where("options")),
+                line,
+            )
+        )
     return entries
 
 
@@ -265,6 +312,7 @@ def redact(message: str, limit: int = 500) -> str:
     column name, a number): anything else is replaced by ``<N characters
     withheld>``. The message is one line, cut to ``limit`` characters.
     """
+
     def sub(m: re.Match) -> str:
         inner = m.group(0)[1:-1]
         return m.group(0) if _SAFE_EXCERPT.match(inner) else f"<{len(inner)} characters withheld>"
@@ -279,10 +327,19 @@ def _one_line(exc) -> str:
 
 # -------------------------------------------------------------------------------------------- one robot
 
+
 def _row(robot_id: str, method: str, **kw) -> dict[str, Any]:
     row = dict.fromkeys(SUMMARY_COLUMNS, np.nan)
-    row.update(robot_id=robot_id, method=method, success=False, status="error", iterations=0, warnings="",
-               message="", run="new")
+    row.update(
+        robot_id=robot_id,
+        method=method,
+        success=False,
+        status="error",
+        iterations=0,
+        warnings="",
+        message="",
+        run="new",
+    )
     row.update(kw)
     return row
 
@@ -295,25 +352,44 @@ def calibrate_robot(task: RobotTask) -> RobotOutcome:
     t0 = time.perf_counter()
     common, fit, specific = split_options(task.options)
     try:
-        results, tables, uncs = calibration_tables(task.model, task.cal, task.val, [task.method],
-                                                   {task.method: specific}, Options(**common), fit=fit)
+        results, tables, uncs = calibration_tables(
+            task.model, task.cal, task.val, [task.method], {task.method: specific}, Options(**common), fit=fit
+        )
     except Exception as exc:  # noqa: BLE001 - one robot's failure must not end the batch
-        return RobotOutcome(_row(task.robot_id, task.method, message=f"{type(exc).__name__}: {exc}"[:500],
-                                 time_s=time.perf_counter() - t0))
+        return RobotOutcome(
+            _row(
+                task.robot_id,
+                task.method,
+                message=f"{type(exc).__name__}: {exc}"[:500],
+                time_s=time.perf_counter() - t0,
+            )
+        )
     res, s = results[0], tables["summary"].iloc[0]
     # errors only of a converged fit: an underdetermined or diverged one's numbers describe no calibration
     errs = {k: float(s[k]) if res.success else np.nan for k in ("cal_rms_mm", "val_mean_mm", "val_max_mm")}
-    row = _row(task.robot_id, task.method, success=bool(res.success), status=str(res.status),
-               iterations=int(res.iterations), **errs,
-               warnings="; ".join(getattr(res, "warnings", []) or []),
-               message="" if res.success else str(res.message)[:500], time_s=time.perf_counter() - t0)
+    row = _row(
+        task.robot_id,
+        task.method,
+        success=bool(res.success),
+        status=str(res.status),
+        iterations=int(res.iterations),
+        **errs,
+        warnings="; ".join(getattr(res, "warnings", []) or []),
+        message="" if res.success else str(res.message)[:500],
+        time_s=time.perf_counter() - t0,
+    )
     if not res.success:
         return RobotOutcome(row)
     from .modelbuild import calibrated_model_text
 
-    models = {"model.txt": calibrated_model_text(
-        task.model, res.eta, task.model_text,
-        f"calibrated by casadical calibrate-many --method {task.method} (robot {task.robot_id})")}
+    models = {
+        "model.txt": calibrated_model_text(
+            task.model,
+            res.eta,
+            task.model_text,
+            f"calibrated by casadical calibrate-many --method {task.method} (robot {task.robot_id})",
+        )
+    }
     report = _robot_report(task, results, tables, row) if task.figures else None
     row["time_s"] = time.perf_counter() - t0
     return RobotOutcome(row, tables, uncs, models, report)
@@ -350,8 +426,16 @@ def _load(entry: RobotEntry, figures: bool = False) -> RobotTask:
     from .model import ModelError, read_text_file
     from .outputs import MAX_TEXT_BYTES
 
-    return RobotTask(entry.robot_id, model, cal, val, entry.method, entry.options,
-                     read_text_file(entry.model, "model file", ModelError, MAX_TEXT_BYTES), figures)
+    return RobotTask(
+        entry.robot_id,
+        model,
+        cal,
+        val,
+        entry.method,
+        entry.options,
+        read_text_file(entry.model, "model file", ModelError, MAX_TEXT_BYTES),
+        figures,
+    )
 
 
 def _report_writer(report: tuple[dict[str, bytes], str] | None):
@@ -364,25 +448,28 @@ def _report_writer(report: tuple[dict[str, bytes], str] | None):
         for name, png in figs.items():
             Path(path_of(name)).write_bytes(png)
         return list(figs), md
+
     return write
 
 
 # ------------------------------------------------------------------------------------------------ records
+
 
 def _stored_row(folder: Path, digest: str) -> dict[str, Any] | None:
     """The summary row of a complete, up-to-date earlier run of this robot, else None."""
     from .outputs import MAX_TEXT_BYTES, OutputError, _check_inside, _plain_name, read_input_bytes
 
     try:
-        _check_inside(folder.parent, f"{folder.name}/{RECORD}")   # a planted link is never read through
+        _check_inside(folder.parent, f"{folder.name}/{RECORD}")  # a planted link is never read through
         rec = json.loads(read_input_bytes(folder / RECORD, "fleet record", MAX_TEXT_BYTES).decode("utf-8"))
     except (OSError, ValueError, RecursionError, OutputError):
         return None
     if not isinstance(rec, dict) or rec.get("hash") != digest or not isinstance(rec.get("row"), dict):
         return None
     files = rec.get("files", [])
-    if not isinstance(files, list) or not all(isinstance(f, str) and _plain_name(f) and (folder / f).is_file()
-                                              for f in files):
+    if not isinstance(files, list) or not all(
+        isinstance(f, str) and _plain_name(f) and (folder / f).is_file() for f in files
+    ):
         return None
     return rec.get("row")
 
@@ -397,38 +484,54 @@ def _write_robot(out: Path, entry: RobotEntry, digest: str, outcome: RobotOutcom
     from .pipeline import write_outputs
 
     folder = out / entry.robot_id
-    _check_inside(out, f"{entry.robot_id}/{RECORD}", leaf=False)   # OUT/<robot_id> → elsewhere is refused
+    _check_inside(out, f"{entry.robot_id}/{RECORD}", leaf=False)  # OUT/<robot_id> → elsewhere is refused
     if outcome.tables is not None:
-        written = write_outputs(folder, outcome.tables, outcome.uncs, inputs=entry.inputs, models=outcome.models,
-                                report=_report_writer(outcome.report))
+        written = write_outputs(
+            folder,
+            outcome.tables,
+            outcome.uncs,
+            inputs=entry.inputs,
+            models=outcome.models,
+            report=_report_writer(outcome.report),
+        )
         files = sorted(p.relative_to(folder).as_posix() for p in written)
     else:
         with OutputSet(folder, command="calibrate", inputs=entry.inputs):
-            files = []   # like calibrate, a failed robot gets no tables (and loses older ones)
-    rec = {"format": "casadical-fleet 1", "hash": digest, "casadical": __version__,
-           "inputs": [str(p) for p in entry.inputs], "files": files, "row": _jsonable(outcome.row)}
+            files = []  # like calibrate, a failed robot gets no tables (and loses older ones)
+    rec = {
+        "format": "casadical-fleet 1",
+        "hash": digest,
+        "casadical": __version__,
+        "inputs": [str(p) for p in entry.inputs],
+        "files": files,
+        "row": _jsonable(outcome.row),
+    }
     with OutputSet(folder, command="calibrate-many", inputs=entry.inputs) as o:
         o.write_text(RECORD, json.dumps(rec, indent=1) + "\n")
 
 
 def _jsonable(row: dict[str, Any]) -> dict[str, Any]:
-    return {k: (None if isinstance(v, float) and not np.isfinite(v) else
-                v.item() if isinstance(v, np.generic) else v) for k, v in row.items()}
+    return {
+        k: (None if isinstance(v, float) and not np.isfinite(v) else v.item() if isinstance(v, np.generic) else v)
+        for k, v in row.items()
+    }
 
 
 def _table(rows: dict[str, dict], order: list[str]) -> pd.DataFrame:
     df = pd.DataFrame([rows[r] for r in order if r in rows], columns=list(SUMMARY_COLUMNS))
     df["success"] = df["success"].astype(bool)
     df["iterations"] = df["iterations"].fillna(0).astype(int)
-    for c in ("cal_rms_mm", "val_mean_mm", "val_max_mm", "time_s"):   # None from a stored record → NaN
+    for c in ("cal_rms_mm", "val_mean_mm", "val_max_mm", "time_s"):  # None from a stored record → NaN
         df[c] = pd.to_numeric(df[c], errors="coerce").astype(float)
     return df
 
 
 # ------------------------------------------------------------------------------------------------- batch
 
-def _prepare_batch(entries: list[RobotEntry], out: Path, force: bool, rows: dict, write,
-                   figures: bool = False) -> list[tuple]:
+
+def _prepare_batch(
+    entries: list[RobotEntry], out: Path, force: bool, rows: dict, write, figures: bool = False
+) -> list[tuple]:
     """Skip up-to-date robots, load the others here (once); returns [(entry, digest, task)] to run."""
     from .data import DataError
     from .model import ModelError
@@ -437,7 +540,7 @@ def _prepare_batch(entries: list[RobotEntry], out: Path, force: bool, rows: dict
     for e in entries:
         try:
             digest = e.digest(figures)
-        except (OSError, ValueError) as exc:   # a missing or non-regular input: a row, no record (a rerun retries)
+        except (OSError, ValueError) as exc:  # a missing or non-regular input: a row, no record (a rerun retries)
             rows[e.robot_id] = _row(e.robot_id, e.method, message=f"cannot read an input: {redact(str(exc))}")
             continue
         stored = None if force else _stored_row(out / e.robot_id, digest)
@@ -455,9 +558,17 @@ def _prepare_batch(entries: list[RobotEntry], out: Path, force: bool, rows: dict
     return todo
 
 
-def run_fleet(manifest: str | Path, out: str | Path, jobs: int = -1, scheduler: Any = None, force: bool = False,
-              default_method: str = "two-step", progress: bool = True, flush_s: float = 1.0,
-              figures: bool = False) -> pd.DataFrame:
+def run_fleet(
+    manifest: str | Path,
+    out: str | Path,
+    jobs: int = -1,
+    scheduler: Any = None,
+    force: bool = False,
+    default_method: str = "two-step",
+    progress: bool = True,
+    flush_s: float = 1.0,
+    figures: bool = False,
+) -> pd.DataFrame:
     """Calibrate every robot of ``manifest`` into ``out``; returns the fleet summary table.
 
     Parameters
@@ -502,13 +613,14 @@ def run_fleet(manifest: str | Path, out: str | Path, jobs: int = -1, scheduler: 
     preflight(out, inputs)
     from .outputs import _check_inside
 
-    for e in entries:   # a robot folder planted as a link (OUT/r01 → elsewhere), or links/entries in it: refused
+    for e in entries:  # a robot folder planted as a link (OUT/r01 → elsewhere), or links/entries in it: refused
         _check_inside(out, f"{e.robot_id}/{RECORD}", leaf=False)
         if (out / e.robot_id).is_dir():
             preflight(out / e.robot_id, e.inputs)
     order = [e.robot_id for e in entries]
     rows: dict[str, dict] = {}
     with OutputSet(out, command="calibrate-many", inputs=inputs) as o:
+
         def flush(commit: bool = True) -> None:
             o.write_csv("fleet_summary.csv", _table(rows, order), float_format="%.6g")
             if commit:
@@ -529,14 +641,22 @@ def run_fleet(manifest: str | Path, out: str | Path, jobs: int = -1, scheduler: 
                 if time.monotonic() - last >= flush_s:
                     flush()
                     last = time.monotonic()
-        flush(commit=False)   # the set's normal exit commits it
+        flush(commit=False)  # the set's normal exit commits it
     return _table(rows, order)
 
 
 # --------------------------------------------------------------------------------------- synthetic fleet
 
-def write_synthetic_fleet(folder: str | Path, n_robots: int, base: str = "puma560", n_poses: int = 30,
-                          noise_mm: float = 0.02, seed: int = 0, bad: tuple[int, ...] = ()) -> Path:
+
+def write_synthetic_fleet(
+    folder: str | Path,
+    n_robots: int,
+    base: str = "puma560",
+    n_poses: int = 30,
+    noise_mm: float = 0.02,
+    seed: int = 0,
+    bad: tuple[int, ...] = (),
+) -> Path:
     """Write ``n_robots`` simulated robots and their manifest into ``folder``; returns the manifest path.
 
     Robot ``k`` is the built-in ``base`` model with its parameters perturbed
@@ -551,7 +671,7 @@ def write_synthetic_fleet(folder: str | Path, n_robots: int, base: str = "puma56
 
     folder = Path(folder)
     nominal = load_model(builtin_problems()[base])
-    kin = _kinematics(nominal)   # one set of Functions: the robots differ in identified values only
+    kin = _kinematics(nominal)  # one set of Functions: the robots differ in identified values only
     folder.mkdir(parents=True, exist_ok=True)
     write_model(nominal, folder / "nominal.txt", title=f"{base} nominal (start model of every robot)")
     lines = ["robot_id,model,calibration,validation"]
@@ -564,8 +684,9 @@ def write_synthetic_fleet(folder: str | Path, n_robots: int, base: str = "puma56
         d = folder / rid
         d.mkdir(exist_ok=True)
         for name, s in (("cal.csv", seed + k), ("val.csv", seed + 10_000 + k)):
-            write_measurements(simulate_measurements(nominal, n_poses, seed=s, noise_mm=noise_mm, eta=eta, kin=kin),
-                               d / name)
+            write_measurements(
+                simulate_measurements(nominal, n_poses, seed=s, noise_mm=noise_mm, eta=eta, kin=kin), d / name
+            )
         if k in bad:
             text = (d / "cal.csv").read_text().splitlines()
             cells = text[3].split(",")

@@ -48,10 +48,23 @@ from .model import RobotModel
 if TYPE_CHECKING:  # pragma: no cover
     from .kinematics import Kinematics
 
-__all__ = ["NULL_RTOL", "numerical_rank", "dependent_parameters", "observability_indices", "Direction", "unidentifiable_directions",
-           "StructuralRank", "structural_rank", "random_near_nominal", "IdentifiabilityReport",
-           "identifiability_report", "OBSERVABILITY_INDEX_INFO", "NEAR_RTOL", "nearly_unidentifiable",
-           "near_message"]
+__all__ = [
+    "NULL_RTOL",
+    "numerical_rank",
+    "dependent_parameters",
+    "observability_indices",
+    "Direction",
+    "unidentifiable_directions",
+    "StructuralRank",
+    "structural_rank",
+    "random_near_nominal",
+    "IdentifiabilityReport",
+    "identifiability_report",
+    "OBSERVABILITY_INDEX_INFO",
+    "NEAR_RTOL",
+    "nearly_unidentifiable",
+    "near_message",
+]
 
 #: relative tolerance σ/σmax (column-normalised J) below which a direction is unidentifiable
 NULL_RTOL = 1e-8
@@ -103,7 +116,7 @@ def observability_indices(singular_values: Sequence[float], m: int) -> dict[str,
         "O1": float(np.exp(np.mean(np.log(s)))) / float(np.sqrt(m)),
         "O2": smin / smax,
         "O3": smin,
-        "O4": smin ** 2 / smax,
+        "O4": smin**2 / smax,
         "O5": float(1.0 / np.sum(1.0 / s)),
     }
 
@@ -137,8 +150,9 @@ class Direction:
     text: str = ""
 
 
-def _describe(v_scaled: np.ndarray, d: np.ndarray, names: Sequence[str], max_terms: int,
-              min_weight: float) -> tuple[np.ndarray, list[tuple[str, float]], str]:
+def _describe(
+    v_scaled: np.ndarray, d: np.ndarray, names: Sequence[str], max_terms: int, min_weight: float
+) -> tuple[np.ndarray, list[tuple[str, float]], str]:
     order = np.argsort(-np.abs(v_scaled))
     lead = int(order[0])
     vec = d * v_scaled
@@ -179,8 +193,14 @@ def _pivot_columns(A: np.ndarray, k: int) -> np.ndarray:
     return np.array(piv, dtype=int)
 
 
-def unidentifiable_directions(J: np.ndarray, names: Sequence[str], rtol: float = NULL_RTOL,
-                              max_terms: int = 4, min_weight: float = 0.05, above: float = -1.0) -> list[Direction]:
+def unidentifiable_directions(
+    J: np.ndarray,
+    names: Sequence[str],
+    rtol: float = NULL_RTOL,
+    max_terms: int = 4,
+    min_weight: float = 0.05,
+    above: float = -1.0,
+) -> list[Direction]:
     """Null-space directions of J, named in parameter terms.
 
     Parameters
@@ -218,7 +238,7 @@ def unidentifiable_directions(J: np.ndarray, names: Sequence[str], rtol: float =
     _, s, Vt = np.linalg.svd(A, full_matrices=A.shape[0] < A.shape[1])
     N = J.shape[1]
     sv = np.zeros(N)
-    sv[:s.size] = s[:N]
+    sv[: s.size] = s[:N]
     smax = sv[0] if sv.size else 0.0
     null = [k for k in range(N - 1, -1, -1) if above < (sv[k] / smax if smax > 0 else 0.0) <= rtol]
     if not null:
@@ -239,8 +259,9 @@ def unidentifiable_directions(J: np.ndarray, names: Sequence[str], rtol: float =
     return out
 
 
-def nearly_unidentifiable(J: np.ndarray, names: Sequence[str], rtol: float = NEAR_RTOL,
-                          null_rtol: float = NULL_RTOL) -> list[Direction]:
+def nearly_unidentifiable(
+    J: np.ndarray, names: Sequence[str], rtol: float = NEAR_RTOL, null_rtol: float = NULL_RTOL
+) -> list[Direction]:
     """Directions whose relative singular value (column-normalised J) lies in (``null_rtol``, ``rtol``].
 
     J has full rank, so nothing is fixed automatically, but the data hardly
@@ -256,15 +277,22 @@ def near_message(dirs: Sequence[Direction], rtol: float = NEAR_RTOL) -> str:
     shown = "; ".join(f"{d.text} (σ/σmax = {d.sigma_rel:.1e})" for d in dirs[:6])
     more = f" and {len(dirs) - 6} more" if len(dirs) > 6 else ""
     leads = ",".join(dict.fromkeys(d.terms[0][0] for d in dirs))
-    return (f"{len(dirs)} nearly unidentifiable direction(s) (relative singular value of the column-normalised J "
-            f"below {rtol:g}: full rank, but the data hardly determines them and their estimates follow the "
-            f"noise): {shown}{more}. Remedy: fix one parameter of each at its nominal value, e.g. --fixed {leads} "
-            "(almost parallel or aligned axes, e.g. a URDF's rounded π, make such pairs; priors on the "
-            "parameters are the other remedy, once available), or measure poses that excite them")
+    return (
+        f"{len(dirs)} nearly unidentifiable direction(s) (relative singular value of the column-normalised J "
+        f"below {rtol:g}: full rank, but the data hardly determines them and their estimates follow the "
+        f"noise): {shown}{more}. Remedy: fix one parameter of each at its nominal value, e.g. --fixed {leads} "
+        "(almost parallel or aligned axes, e.g. a URDF's rounded π, make such pairs; priors on the "
+        "parameters are the other remedy, once available), or measure poses that excite them"
+    )
 
 
-def random_near_nominal(model: RobotModel, eta: np.ndarray | None = None, seed: int = 0,
-                        rot_sigma_rad: float = 1e-2, trans_sigma_mm: float = 1.0) -> np.ndarray:
+def random_near_nominal(
+    model: RobotModel,
+    eta: np.ndarray | None = None,
+    seed: int = 0,
+    rot_sigma_rad: float = 1e-2,
+    trans_sigma_mm: float = 1.0,
+) -> np.ndarray:
     """eta + gaussian perturbation: σ = ``rot_sigma_rad`` on rotations, ``trans_sigma_mm`` on translations."""
     rng = np.random.default_rng(seed)
     eta = model.eta_nominal if eta is None else np.asarray(eta, float)
@@ -344,19 +372,27 @@ def dependent_parameters(J: np.ndarray, names: Sequence[str], rtol: float = NULL
     _, s, Vt = np.linalg.svd(A, full_matrices=A.shape[0] < A.shape[1])  # full V only when wide
     N = J.shape[1]
     sv = np.zeros(N)
-    sv[:min(s.size, N)] = s[:N]
+    sv[: min(s.size, N)] = s[:N]
     smax = sv[0] if sv.size else 0.0
     null = [k for k in range(N) if not (smax > 0 and sv[k] > rtol * smax)]
     if not null:
         return []
     V = Vt[null].T
     piv = _pivot_columns(V.T, len(null))
-    return [names[int(i)] for i in sorted(piv[:len(null)])]
+    return [names[int(i)] for i in sorted(piv[: len(null)])]
 
 
-def structural_rank(kin: Kinematics, model: RobotModel, Q: np.ndarray, eta: np.ndarray | None = None,
-                    n_samples: int = 3, rot_sigma_rad: float = 1e-2, trans_sigma_mm: float = 1.0,
-                    seed: int = 0, rtol: float = NULL_RTOL) -> StructuralRank:
+def structural_rank(
+    kin: Kinematics,
+    model: RobotModel,
+    Q: np.ndarray,
+    eta: np.ndarray | None = None,
+    n_samples: int = 3,
+    rot_sigma_rad: float = 1e-2,
+    trans_sigma_mm: float = 1.0,
+    seed: int = 0,
+    rtol: float = NULL_RTOL,
+) -> StructuralRank:
     """Tell a singular start from a structurally unidentifiable model.
 
     The rank of J is evaluated at ``eta`` (default: the model's values) and
@@ -401,13 +437,17 @@ def structural_rank(kin: Kinematics, model: RobotModel, Q: np.ndarray, eta: np.n
     if structural and not singular:
         verdict = f"identifiable: J has full rank {N} at the given parameters and at random points near them"
     elif structural:
-        verdict = (f"singular start: J has rank {r0} < {N} at the given parameters but full rank {N} at random "
-                   f"points near them; the model is structurally identifiable and the deficiency "
-                   f"is a property of these parameter values (evaluate J elsewhere, e.g. at the solution)")
+        verdict = (
+            f"singular start: J has rank {r0} < {N} at the given parameters but full rank {N} at random "
+            f"points near them; the model is structurally identifiable and the deficiency "
+            f"is a property of these parameter values (evaluate J elsewhere, e.g. at the solution)"
+        )
     else:
-        verdict = (f"structurally unidentifiable: J has rank {rank} < {N} even at random parameters near "
-                   f"the given ones ({N - rank} redundant direction(s)); fix or remove parameters along "
-                   f"the directions listed")
+        verdict = (
+            f"structurally unidentifiable: J has rank {rank} < {N} even at random parameters near "
+            f"the given ones ({N - rank} redundant direction(s)); fix or remove parameters along "
+            f"the directions listed"
+        )
     return StructuralRank(N, r0, ranks, rank, structural, singular, dirs0, dirs_s, rtol, verdict)
 
 
@@ -452,35 +492,92 @@ class IdentifiabilityReport:
         rows = []
         for mat, sv in (("J", self.sv_J), ("J_scaled", self.sv_J_scaled), ("Jp", self.sv_Jp)):
             for i, v in enumerate(sv, start=1):
-                rows.append({"matrix": mat, "quantity": f"sigma_{i}", "value": float(v), "unit": units[mat],
-                             "definition": f"singular value {i} of {mat} ({self.M} poses)"})
+                rows.append(
+                    {
+                        "matrix": mat,
+                        "quantity": f"sigma_{i}",
+                        "value": float(v),
+                        "unit": units[mat],
+                        "definition": f"singular value {i} of {mat} ({self.M} poses)",
+                    }
+                )
             for k, v in self.indices.get(mat, {}).items():
                 unit = "1" if k == "O2" else units[mat]
                 f, ref = OBSERVABILITY_INDEX_INFO[k]
-                rows.append({"matrix": mat, "quantity": k, "value": float(v), "unit": unit,
-                             "definition": f"{f}; {ref}"})
+                rows.append(
+                    {"matrix": mat, "quantity": k, "value": float(v), "unit": unit, "definition": f"{f}; {ref}"}
+                )
         st = self.structural
-        rows.append({"matrix": "J_scaled", "quantity": "rank_at_eta", "value": st.rank_at_eta, "unit": "count",
-                     "definition": f"numerical rank, rtol {st.rtol:g} of sigma_max"})
-        rows.append({"matrix": "J_scaled", "quantity": "structural_rank", "value": st.rank, "unit": "count",
-                     "definition": f"max rank at given and {len(st.ranks_random)} random near-nominal points"})
-        rows.append({"matrix": "J_scaled", "quantity": "n_params", "value": st.n_params, "unit": "count",
-                     "definition": "number of identified parameters"})
+        rows.append(
+            {
+                "matrix": "J_scaled",
+                "quantity": "rank_at_eta",
+                "value": st.rank_at_eta,
+                "unit": "count",
+                "definition": f"numerical rank, rtol {st.rtol:g} of sigma_max",
+            }
+        )
+        rows.append(
+            {
+                "matrix": "J_scaled",
+                "quantity": "structural_rank",
+                "value": st.rank,
+                "unit": "count",
+                "definition": f"max rank at given and {len(st.ranks_random)} random near-nominal points",
+            }
+        )
+        rows.append(
+            {
+                "matrix": "J_scaled",
+                "quantity": "n_params",
+                "value": st.n_params,
+                "unit": "count",
+                "definition": "number of identified parameters",
+            }
+        )
         for k, d in enumerate(st.directions_at_eta, start=1):
-            rows.append({"matrix": "J_scaled", "quantity": f"null_direction_{k}", "value": d.sigma_rel,
-                         "unit": "1 (sigma/sigma_max)", "definition": d.text + " (internal units rad, mm)"})
+            rows.append(
+                {
+                    "matrix": "J_scaled",
+                    "quantity": f"null_direction_{k}",
+                    "value": d.sigma_rel,
+                    "unit": "1 (sigma/sigma_max)",
+                    "definition": d.text + " (internal units rad, mm)",
+                }
+            )
         for k, d in enumerate(st.directions_structural, start=1):
-            rows.append({"matrix": "J_scaled", "quantity": f"structural_null_direction_{k}", "value": d.sigma_rel,
-                         "unit": "1 (sigma/sigma_max)", "definition": d.text + " (internal units rad, mm)"})
+            rows.append(
+                {
+                    "matrix": "J_scaled",
+                    "quantity": f"structural_null_direction_{k}",
+                    "value": d.sigma_rel,
+                    "unit": "1 (sigma/sigma_max)",
+                    "definition": d.text + " (internal units rad, mm)",
+                }
+            )
         for k, d in enumerate(self.near, start=1):
-            rows.append({"matrix": "J_scaled", "quantity": f"near_direction_{k}", "value": d.sigma_rel,
-                         "unit": "1 (sigma/sigma_max)", "definition": f"nearly unidentifiable (sigma/sigma_max in "
-                         f"({NULL_RTOL:g}, {NEAR_RTOL:g}]): {d.text} (internal units rad, mm)"})
+            rows.append(
+                {
+                    "matrix": "J_scaled",
+                    "quantity": f"near_direction_{k}",
+                    "value": d.sigma_rel,
+                    "unit": "1 (sigma/sigma_max)",
+                    "definition": f"nearly unidentifiable (sigma/sigma_max in "
+                    f"({NULL_RTOL:g}, {NEAR_RTOL:g}]): {d.text} (internal units rad, mm)",
+                }
+            )
         return pd.DataFrame(rows, columns=["matrix", "quantity", "value", "unit", "definition"])
 
 
-def identifiability_report(kin: Kinematics, model: RobotModel, Q: np.ndarray, eta: np.ndarray | None = None,
-                           rtol: float = NULL_RTOL, n_samples: int = 3, seed: int = 0) -> IdentifiabilityReport:
+def identifiability_report(
+    kin: Kinematics,
+    model: RobotModel,
+    Q: np.ndarray,
+    eta: np.ndarray | None = None,
+    rtol: float = NULL_RTOL,
+    n_samples: int = 3,
+    seed: int = 0,
+) -> IdentifiabilityReport:
     """Singular values, observability indices and null directions at ``eta``.
 
     Parameters
@@ -500,6 +597,7 @@ def identifiability_report(kin: Kinematics, model: RobotModel, Q: np.ndarray, et
     N = model.n_params
     Qr = Q
     from .kinematics import Kinematics
+
     if M > GRAM_POSES and type(kin) is Kinematics:  # plain position rows (not the stacked orientation rows)
         svJ, svS, svP = _singular_values_gram(kin, model, eta, Q)
         # structural rank: generic, so a fixed random subset of the poses decides it
@@ -517,7 +615,7 @@ def identifiability_report(kin: Kinematics, model: RobotModel, Q: np.ndarray, et
 
     def pad(s: np.ndarray, n: int) -> np.ndarray:  # fewer rows than columns → zero singular values
         out = np.zeros(n)
-        out[:min(n, s.size)] = s[:n]
+        out[: min(n, s.size)] = s[:n]
         return out
 
     svJ, svS, svP = pad(svJ, N), pad(svS, N), pad(svP, model.n_rot)

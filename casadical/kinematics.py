@@ -160,12 +160,14 @@ class Kinematics:
         T = ca.vertcat(ca.horzcat(Rot, p), ca.horzcat(ca.SX.zeros(1, 3), ca.SX.ones(1, 1)))
         self.fk = ca.Function("fk", [q, eta], [T], ["q", "eta"], ["T"])
         self.position = ca.Function("position", [q, eta], [p], ["q", "eta"], ["p"])
-        self.position_jacobian = ca.Function("position_jacobian", [q, eta], [p, ca.jacobian(p, eta)],
-                                             ["q", "eta"], ["p", "J"])
+        self.position_jacobian = ca.Function(
+            "position_jacobian", [q, eta], [p, ca.jacobian(p, eta)], ["q", "eta"], ["p", "J"]
+        )
         e6 = pose_error_vector(T, Tm)
         self.pose_error = ca.Function("pose_error", [q, eta, Tm], [e6], ["q", "eta", "Tm"], ["e"])
-        self.pose_error_jacobian = ca.Function("pose_error_jacobian", [q, eta, Tm],
-                                               [e6, ca.jacobian(e6, eta)], ["q", "eta", "Tm"], ["e", "J"])
+        self.pose_error_jacobian = ca.Function(
+            "pose_error_jacobian", [q, eta, Tm], [e6, ca.jacobian(e6, eta)], ["q", "eta", "Tm"], ["e", "J"]
+        )
         self._maps: dict[tuple[str, int], ca.Function] = {}
         self._rot_sym = (q, eta, r, Rot, Rot_r)  # for the rotation-log Functions, built on first use
         self._rot_fns: dict[str, ca.Function] = {}
@@ -223,8 +225,10 @@ class Kinematics:
         Q = np.atleast_2d(np.asarray(Q, dtype=float))
         n = self.model.n_joints
         if Q.ndim != 2 or Q.shape[1] != n or Q.shape[0] == 0:
-            raise ValueError(f"Q must have shape (M, {n}) with M ≥ 1 (joint values of {self.model.source}, "
-                             f"internal units), got shape {Q.shape}")
+            raise ValueError(
+                f"Q must have shape (M, {n}) with M ≥ 1 (joint values of {self.model.source}, "
+                f"internal units), got shape {Q.shape}"
+            )
         return Q.T  # n × M
 
     def _vec(self, x, size: int, what: str) -> np.ndarray:
@@ -246,6 +250,7 @@ class Kinematics:
         eta = self._vec(eta, self.model.n_params, "eta")
         if Q.shape[0] > 256:  # compiled fixed-size chunks: linear in M (map(M) is not)
             from .batch import pose_map
+
             return pose_map(self.position)(Q, eta)[0]
         return self.mapped("position", Q.shape[0])(Q.T, eta).full().T
 
@@ -268,8 +273,11 @@ class Kinematics:
         """∂(R_B t + c_B)/∂r (3M × N_R)."""
         Qt = self._q(Q)
         M = Qt.shape[1]
-        D = self.mapped("drc", M)(self._vec(r, self.model.n_rot, "r (the rotation parameters)"),
-                                  self._vec(t, self.model.n_trans, "t (the translation parameters)"), Qt)
+        D = self.mapped("drc", M)(
+            self._vec(r, self.model.n_rot, "r (the rotation parameters)"),
+            self._vec(t, self.model.n_trans, "t (the translation parameters)"),
+            Qt,
+        )
         return _stack_blocks(D.full(), M, self.model.n_rot)
 
     def pose_errors(self, eta, Q, Tm) -> tuple[np.ndarray, np.ndarray]:

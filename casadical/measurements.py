@@ -23,8 +23,16 @@ import numpy as np
 
 from .model import RobotModel
 
-__all__ = ["Measurements", "DataError", "joint_names", "joint_columns", "rotation_deviation",
-           "MAX_ABS_VALUE", "ORTHO_WARN", "ORTHO_REJECT"]
+__all__ = [
+    "Measurements",
+    "DataError",
+    "joint_names",
+    "joint_columns",
+    "rotation_deviation",
+    "MAX_ABS_VALUE",
+    "ORTHO_WARN",
+    "ORTHO_REJECT",
+]
 
 #: largest plausible |value| of a cell (degrees, mm): 1000 km; beyond is a typo or a unit mix-up
 MAX_ABS_VALUE = 1e9
@@ -35,11 +43,26 @@ ORTHO_REJECT = 0.05
 
 _ROT_COLS = [f"r{i}{j}" for i in range(1, 4) for j in range(1, 4)]
 #: columns that are never joint names (a URDF joint called ``x`` cannot be a joint column)
-_RESERVED = {"pose", "x", "y", "z", *_ROT_COLS, "sigma_pos_mm", "sigma_x_mm", "sigma_y_mm", "sigma_z_mm",
-             "sigma_rot_deg", "sigma_rx_deg", "sigma_ry_deg", "sigma_rz_deg"}
+_RESERVED = {
+    "pose",
+    "x",
+    "y",
+    "z",
+    *_ROT_COLS,
+    "sigma_pos_mm",
+    "sigma_x_mm",
+    "sigma_y_mm",
+    "sigma_z_mm",
+    "sigma_rot_deg",
+    "sigma_rx_deg",
+    "sigma_ry_deg",
+    "sigma_rz_deg",
+}
 #: per-row standard deviations: (one column for all axes, per-axis columns)
-_SIGMA_COLS = {"pos": ("sigma_pos_mm", ["sigma_x_mm", "sigma_y_mm", "sigma_z_mm"]),
-               "rot": ("sigma_rot_deg", ["sigma_rx_deg", "sigma_ry_deg", "sigma_rz_deg"])}
+_SIGMA_COLS = {
+    "pos": ("sigma_pos_mm", ["sigma_x_mm", "sigma_y_mm", "sigma_z_mm"]),
+    "rot": ("sigma_rot_deg", ["sigma_rx_deg", "sigma_ry_deg", "sigma_rz_deg"]),
+}
 
 
 class DataError(ValueError):
@@ -87,8 +110,9 @@ class Measurements:
             M = self.q.shape[0]
             if p.shape != (M, 3):
                 hint = " (pass p.T: positions are one row per pose)" if p.shape == (3, M) else ""
-                raise ValueError(f"{self.source}: p must have shape (M, 3) = ({M}, 3) to match q {self.q.shape}, "
-                                 f"got {p.shape}{hint}")
+                raise ValueError(
+                    f"{self.source}: p must have shape (M, 3) = ({M}, 3) to match q {self.q.shape}, got {p.shape}{hint}"
+                )
             self.p = p
         if self.pose is None:
             self.pose = np.arange(1, len(self.q) + 1)
@@ -121,15 +145,24 @@ class Measurements:
 
     def check_model(self, model: RobotModel) -> None:
         if self.n_joints != model.n_joints:
-            raise DataError(f"{self.source}: the data has {self.n_joints} joint columns (q1..q{self.n_joints}) "
-                            f"but the model {model.source} has {model.n_joints} joints; "
-                            "use data measured on this robot")
+            raise DataError(
+                f"{self.source}: the data has {self.n_joints} joint columns (q1..q{self.n_joints}) "
+                f"but the model {model.source} has {model.n_joints} joints; "
+                "use data measured on this robot"
+            )
 
     def subset(self, idx) -> Measurements:
         idx = np.asarray(idx)
         pick = lambda a: None if a is None else a[idx]  # noqa: E731
-        return Measurements(self.q[idx], pick(self.p), pick(self.R), self.pose[idx], self.source,
-                            pick(self.sigma_pos), pick(self.sigma_rot))
+        return Measurements(
+            self.q[idx],
+            pick(self.p),
+            pick(self.R),
+            self.pose[idx],
+            self.source,
+            pick(self.sigma_pos),
+            pick(self.sigma_rot),
+        )
 
 
 def _finite_array(a, name: str, source: str) -> np.ndarray:
@@ -170,8 +203,11 @@ def joint_names(model: RobotModel) -> list[str] | None:
                 return None
             names.append(m.group(2))
     names = [str(n) for n in names]
-    if len(names) != model.n_joints or len({n.lower() for n in names}) != len(names) or \
-            any(n.lower() in _RESERVED for n in names):
+    if (
+        len(names) != model.n_joints
+        or len({n.lower() for n in names}) != len(names)
+        or any(n.lower() in _RESERVED for n in names)
+    ):
         return None
     return names
 
@@ -190,22 +226,30 @@ def joint_columns(seen, model: RobotModel | None) -> tuple[list[str] | None, str
         if q:
             return q, ""
         n = "n" if model is None else str(model.n_joints)
-        return None, (f"missing joint columns q1..q{n}" + ("" if model is None else
-                      " (a model that names its joints, 'r,a,k,z ! q1: NAME' on each joint line as "
-                      "import-urdf writes them, also takes those names)"))
+        return None, (
+            f"missing joint columns q1..q{n}"
+            + (
+                ""
+                if model is None
+                else " (a model that names its joints, 'r,a,k,z ! q1: NAME' on each joint line as "
+                "import-urdf writes them, also takes those names)"
+            )
+        )
     low = [n.lower() for n in names]
     missing = [n for n, lo in zip(names, low) if lo not in seen]
     if not missing:
         return low, ""
     n = model.n_joints
-    return None, (f"missing joint columns: name them q1..q{n} or by the model's joint names "
-                  f"({', '.join(names)}); missing {', '.join(missing)}")
+    return None, (
+        f"missing joint columns: name them q1..q{n} or by the model's joint names "
+        f"({', '.join(names)}); missing {', '.join(missing)}"
+    )
 
 
 def rotation_deviation(R: np.ndarray, chunk: int = 65536) -> np.ndarray:
     """max |RᵀR − I| per rotation of R (M, 3, 3), in chunks (temporaries independent of M)."""
     out = np.empty(len(R))
     for a in range(0, len(R), chunk):
-        Rc = R[a:a + chunk]
-        out[a:a + chunk] = np.abs(np.einsum("mji,mjk->mik", Rc, Rc) - np.eye(3)).max(axis=(1, 2))
+        Rc = R[a : a + chunk]
+        out[a : a + chunk] = np.abs(np.einsum("mji,mjk->mik", Rc, Rc) - np.eye(3)).max(axis=(1, 2))
     return out

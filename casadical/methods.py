@@ -25,19 +25,36 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["OptionSpec", "MethodEntry", "METHODS", "method_names", "get", "register", "unregister",
-           "choice", "boolean", "int_or_none", "float_or_jac", "positive", "NamesView", "ConvertersView",
-           "FIT_OPTIONS"]
+__all__ = [
+    "OptionSpec",
+    "MethodEntry",
+    "METHODS",
+    "method_names",
+    "get",
+    "register",
+    "unregister",
+    "choice",
+    "boolean",
+    "int_or_none",
+    "float_or_jac",
+    "positive",
+    "NamesView",
+    "ConvertersView",
+    "FIT_OPTIONS",
+]
 
 
 # ------------------------------------------------------------------------------------------- converters
 
+
 def choice(*values: str) -> Callable[[str], str]:
     """Converter accepting exactly ``values`` (its ``choices`` attribute lists them, for argparse)."""
+
     def conv(text: str) -> str:
         if text not in values:
             raise ValueError(f"expected one of {', '.join(values)}")
         return text
+
     conv.__doc__ = "|".join(values)
     conv.choices = values  # type: ignore[attr-defined]
     return conv
@@ -86,6 +103,7 @@ def positive(v: Any, none_ok: bool = False, words: tuple[str, ...] = ()) -> None
 
 
 # ---------------------------------------------------------------------------------------------- entries
+
 
 @dataclass(frozen=True)
 class OptionSpec:
@@ -144,43 +162,84 @@ _BACKEND = choice("auto", "dense", "gram")
 _GRAM = {
     "backend": OptionSpec(_BACKEND, "auto", "dense Jacobians or chunked Gram matrices (auto: gram above 20000 poses)"),
     "chunk": OptionSpec(int, 4096, "poses per Gram chunk", lambda v: _whole(v, 1)),
-    "workers": OptionSpec(int_or_none, None, "processes of the Gram passes (None: automatic)",
-                          lambda v: _whole(v, 1, none_ok=True)),
-    "warm_start": OptionSpec(int_or_none, 20000, "poses of the dense warm start before the Gram passes",
-                             lambda v: _whole(v, 0, none_ok=True)),
+    "workers": OptionSpec(
+        int_or_none, None, "processes of the Gram passes (None: automatic)", lambda v: _whole(v, 1, none_ok=True)
+    ),
+    "warm_start": OptionSpec(
+        int_or_none, 20000, "poses of the dense warm start before the Gram passes", lambda v: _whole(v, 0, none_ok=True)
+    ),
 }
 
 #: method name → entry, in the order ``--method all`` runs them
-METHODS: dict[str, MethodEntry] = {e.name: e for e in (
-    MethodEntry("two-step", "casadical.solvers.two_step:solve_two_step", {
-        **_GRAM,
-        "fallback": OptionSpec(boolean, True, "hand over to damped Golub–Pereyra steps when progress stalls"),
-    }, "the thesis's new method: t in closed form, r by Gauss–Newton with J_p (the default)"),
-    MethodEntry("standard", "casadical.solvers.standard:solve_standard", {
-        "scaling": OptionSpec(choice("none", "thesis", "column-norm", "optimal"), "none",
-                              "column scaling of the standard method"),
-        "linear_solver": OptionSpec(choice("qr", "normal"), "qr", "standard method's linear solve"),
-        "precision": OptionSpec(choice("float64", "float32"), "float64",
-                                "floating-point precision of the standard method"),
-    }, "Gauss–Newton on all parameters (sec. 2.3), with optional column scaling"),
-    MethodEntry("varpro", "casadical.solvers.varpro:solve_varpro", {
-        "jacobian": OptionSpec(choice("golub-pereyra", "kaufman"), "golub-pereyra",
-                               "varpro's Jacobian of the projected residual"),
-        "damping": OptionSpec(choice("lm", "none"), "lm", "Levenberg–Marquardt damping or none (Gauss–Newton)"),
-        "lam0": OptionSpec(float, 1e-3, "initial damping relative to max(diag(JᵀJ))", positive),
-        **{k: _GRAM[k] for k in ("backend", "chunk", "workers", "warm_start")},
-        "statistical": OptionSpec(boolean, False, "statistical stop also without a nearly unidentifiable direction"),
-    }, "variable projection, Golub–Pereyra or Kaufman Jacobian, Levenberg–Marquardt steps"),
-    MethodEntry("ipopt", "casadical.solvers.ipopt:solve_ipopt", {
-        "hessian": OptionSpec(choice("exact", "gauss-newton"), "exact", "ipopt's Hessian"),
-        "print_level": OptionSpec(int, 0, "IPOPT's print level (0-12)", lambda v: _whole(v, 0, 12), variant=False),
-        "expand": OptionSpec(boolean, None, "expand the CasADi graph to SX (None: automatic)"),
-    }, "CasADi nlpsol('ipopt') on the full problem"),
-    MethodEntry("scipy-lm", "casadical.solvers.scipy_lm:solve_scipy_lm", {
-        "x_scale": OptionSpec(float_or_jac, "jac", "least_squares' x_scale ('jac': Moré's scaling)",
-                              lambda v: positive(v, words=("jac",))),
-    }, "scipy.optimize.least_squares(method='lm') on the full problem"),
-)}
+METHODS: dict[str, MethodEntry] = {
+    e.name: e
+    for e in (
+        MethodEntry(
+            "two-step",
+            "casadical.solvers.two_step:solve_two_step",
+            {
+                **_GRAM,
+                "fallback": OptionSpec(boolean, True, "hand over to damped Golub–Pereyra steps when progress stalls"),
+            },
+            "the thesis's new method: t in closed form, r by Gauss–Newton with J_p (the default)",
+        ),
+        MethodEntry(
+            "standard",
+            "casadical.solvers.standard:solve_standard",
+            {
+                "scaling": OptionSpec(
+                    choice("none", "thesis", "column-norm", "optimal"), "none", "column scaling of the standard method"
+                ),
+                "linear_solver": OptionSpec(choice("qr", "normal"), "qr", "standard method's linear solve"),
+                "precision": OptionSpec(
+                    choice("float64", "float32"), "float64", "floating-point precision of the standard method"
+                ),
+            },
+            "Gauss–Newton on all parameters (sec. 2.3), with optional column scaling",
+        ),
+        MethodEntry(
+            "varpro",
+            "casadical.solvers.varpro:solve_varpro",
+            {
+                "jacobian": OptionSpec(
+                    choice("golub-pereyra", "kaufman"), "golub-pereyra", "varpro's Jacobian of the projected residual"
+                ),
+                "damping": OptionSpec(choice("lm", "none"), "lm", "Levenberg–Marquardt damping or none (Gauss–Newton)"),
+                "lam0": OptionSpec(float, 1e-3, "initial damping relative to max(diag(JᵀJ))", positive),
+                **{k: _GRAM[k] for k in ("backend", "chunk", "workers", "warm_start")},
+                "statistical": OptionSpec(
+                    boolean, False, "statistical stop also without a nearly unidentifiable direction"
+                ),
+            },
+            "variable projection, Golub–Pereyra or Kaufman Jacobian, Levenberg–Marquardt steps",
+        ),
+        MethodEntry(
+            "ipopt",
+            "casadical.solvers.ipopt:solve_ipopt",
+            {
+                "hessian": OptionSpec(choice("exact", "gauss-newton"), "exact", "ipopt's Hessian"),
+                "print_level": OptionSpec(
+                    int, 0, "IPOPT's print level (0-12)", lambda v: _whole(v, 0, 12), variant=False
+                ),
+                "expand": OptionSpec(boolean, None, "expand the CasADi graph to SX (None: automatic)"),
+            },
+            "CasADi nlpsol('ipopt') on the full problem",
+        ),
+        MethodEntry(
+            "scipy-lm",
+            "casadical.solvers.scipy_lm:solve_scipy_lm",
+            {
+                "x_scale": OptionSpec(
+                    float_or_jac,
+                    "jac",
+                    "least_squares' x_scale ('jac': Moré's scaling)",
+                    lambda v: positive(v, words=("jac",)),
+                )
+            },
+            "scipy.optimize.least_squares(method='lm') on the full problem",
+        ),
+    )
+}
 
 
 #: calibrate's fit options (``--orientation``, ``--sigma-pos``, ...), accepted with every method

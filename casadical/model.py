@@ -31,9 +31,23 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Element", "RobotModel", "ModelError", "parse_model", "load_model", "write_model", "format_model",
-           "MAX_ABS_VALUE", "read_text_file", "echo", "cell_float", "escape_text", "unescape_text",
-           "VERSION_LINE", "format_v2"]
+__all__ = [
+    "Element",
+    "RobotModel",
+    "ModelError",
+    "parse_model",
+    "load_model",
+    "write_model",
+    "format_model",
+    "MAX_ABS_VALUE",
+    "read_text_file",
+    "echo",
+    "cell_float",
+    "escape_text",
+    "unescape_text",
+    "VERSION_LINE",
+    "format_v2",
+]
 
 _KINDS = {"R": "rotation", "T": "translation"}
 _MODES = {"C": "constant", "A": "active"}
@@ -142,11 +156,14 @@ class Element:
         m = re.search(r"_(\d+)$", self.name)
         k = int(m.group(1)) if m else 1
         nth = f"{k}{'th' if 10 <= k % 100 <= 20 else {1: 'st', 2: 'nd', 3: 'rd'}.get(k % 10, 'th')} " if k > 1 else ""
-        where = {"base": "in the base block (measurement frame → robot base)",
-                 "tool": "after the last joint (tool)"}.get(self.group)
+        where = {
+            "base": "in the base block (measurement frame → robot base)",
+            "tool": "after the last joint (tool)",
+        }.get(self.group)
         if where is None:
-            where = (f"in tool block {self.group[4:]}" if self.group.startswith("tool")
-                     else f"before joint {self.group[1:]}")
+            where = (
+                f"in tool block {self.group[4:]}" if self.group.startswith("tool") else f"before joint {self.group[1:]}"
+            )
         return f"{nth}{'identified' if self.is_identified else 'known'} {what} {where}"
 
 
@@ -259,8 +276,10 @@ class RobotModel:
         joints = self.joints
         if not any(e.has_limits for e in joints):
             return None
-        return np.array([[-math.inf if e.lower is None else e.lower, math.inf if e.upper is None else e.upper]
-                         for e in joints], dtype=float)
+        return np.array(
+            [[-math.inf if e.lower is None else e.lower, math.inf if e.upper is None else e.upper] for e in joints],
+            dtype=float,
+        )
 
     @property
     def joint_limits(self) -> np.ndarray | None:
@@ -289,8 +308,7 @@ class RobotModel:
         els = self.elements
         first = next((i for i, e in enumerate(els) if e.is_active), len(els))
         old = _v1_names(els, self.source)
-        return {o: e.name for i, (o, e) in enumerate(zip(old, els))
-                if i < first and o != e.name and e.is_identified}
+        return {o: e.name for i, (o, e) in enumerate(zip(old, els)) if i < first and o != e.name and e.is_identified}
 
     def canonical_name(self, name: str) -> str:
         """``name`` if it is a parameter of the model, else the parameter it is the old name of, else ``name``."""
@@ -316,9 +334,11 @@ class RobotModel:
             return [alias[n] for n in names]
         both = [n for n in names if n in current and n in alias and alias[n] != n]
         if both:
-            raise ModelError(f"{self.source}: parameter name(s) {both} mean one parameter in this model and "
-                             f"another in the old naming (e.g. {both[0]} was {alias[both[0]]}); give every name "
-                             "in this model's naming (see 'casadical info MODEL')")
+            raise ModelError(
+                f"{self.source}: parameter name(s) {both} mean one parameter in this model and "
+                f"another in the old naming (e.g. {both[0]} was {alias[both[0]]}); give every name "
+                "in this model's naming (see 'casadical info MODEL')"
+            )
         return [n if n in current else alias.get(n, n) for n in names]
 
     def limit_violations(self, q_file: np.ndarray) -> list[tuple[int, int]]:
@@ -343,26 +363,31 @@ class RobotModel:
         lim = self.joint_limits_file_units
         shown = ", ".join(str(poses[i]) for i in rows[:10]) + (f" … ({len(rows)} poses)" if len(rows) > 10 else "")
         ranges = "; ".join(f"q{j + 1} in [{lim[j, 0]:g}, {lim[j, 1]:g}] {self.joints[j].unit}" for j in joints[:6])
-        warnings.warn(f"{source}: joint values outside the joint limits of {self.source} at pose(s) {shown} "
-                      f"({ranges}); check the joint columns (units: deg / mm) or the model's limits",
-                      stacklevel=3)
+        warnings.warn(
+            f"{source}: joint values outside the joint limits of {self.source} at pose(s) {shown} "
+            f"({ranges}); check the joint columns (units: deg / mm) or the model's limits",
+            stacklevel=3,
+        )
         return rows
 
     def require_single_tool(self, what: str) -> None:
         """Refuse a model with several tool blocks where ``what`` uses one tool point so far."""
         tools = self.tool_groups
         if len(tools) > 1:
-            raise ModelError(f"{self.source}: the model has {len(tools)} tool blocks ({', '.join(tools)}), but "
-                             f"{what} take one tool point so far: keep one tool block (README, 'Model file'), "
-                             "e.g. one model file per tool point")
+            raise ModelError(
+                f"{self.source}: the model has {len(tools)} tool blocks ({', '.join(tools)}), but "
+                f"{what} take one tool point so far: keep one tool block (README, 'Model file'), "
+                "e.g. one model file per tool point"
+            )
 
     def single_tool(self, group: str) -> tuple[RobotModel, list[int]]:
         """The chain with tool block ``group`` only, and the positions in this model's eta of its parameters."""
         keep = [i for i, e in enumerate(self.elements) if not e.group.startswith("tool") or e.group == group]
         pos = {id(e): k for k, e in enumerate(self.parameters)}
         els = [self.elements[i] for i in keep]
-        sub = RobotModel(self.flags, tuple(replace(e, group="" if e.group == group else e.group) for e in els),
-                         self.source)
+        sub = RobotModel(
+            self.flags, tuple(replace(e, group="" if e.group == group else e.group) for e in els), self.source
+        )
         return sub, [pos[id(e)] for e in els if e.is_identified and not e.is_active]
 
     # --- values ----------------------------------------------------------
@@ -412,8 +437,9 @@ class RobotModel:
         if eta.size != self.n_params:
             raise ValueError(f"eta has {eta.size} entries, model has {self.n_params} parameters")
         vals = iter(self.eta_to_file_units(eta))
-        new = [replace(e, value=float(next(vals))) if (e.is_identified and not e.is_active) else e
-               for e in self.elements]
+        new = [
+            replace(e, value=float(next(vals))) if (e.is_identified and not e.is_active) else e for e in self.elements
+        ]
         return RobotModel(self.flags, tuple(new), source or self.source)
 
     def with_known(self, names: Iterable[str]) -> RobotModel:
@@ -429,17 +455,24 @@ class RobotModel:
         """Rows describing every constant element (identified and known) and joint."""
         rows = []
         for e in self.elements:
-            rows.append({
-                "name": e.name, "group": e.group, "role": e.role,
-                "kind": "rotation" if e.kind == "R" else "translation",
-                "axis": e.axis.lower(), "unit": e.unit if not e.is_active else ("deg" if e.kind == "R" else "mm"),
-                "value": e.value, "line": e.line,
-            })
+            rows.append(
+                {
+                    "name": e.name,
+                    "group": e.group,
+                    "role": e.role,
+                    "kind": "rotation" if e.kind == "R" else "translation",
+                    "axis": e.axis.lower(),
+                    "unit": e.unit if not e.is_active else ("deg" if e.kind == "R" else "mm"),
+                    "value": e.value,
+                    "line": e.line,
+                }
+            )
         return rows
 
 
 # ---------------------------------------------------------------------------
 # naming
+
 
 def _at(source: str, e: Element) -> str:
     """``file:line`` of an element, or the source alone for a model built in code."""
@@ -460,8 +493,10 @@ def _block_groups(elements: list[Element], source: str) -> list[str]:
         g = e.group
         if g == "base":
             if e.is_active or seen_other:
-                raise ModelError(f"{_at(source, e)}: a base-block element must come before every joint and "
-                                 "every other element (the base block is the start of the chain)")
+                raise ModelError(
+                    f"{_at(source, e)}: a base-block element must come before every joint and "
+                    "every other element (the base block is the start of the chain)"
+                )
         else:
             seen_other = True
         if e.is_active:
@@ -478,14 +513,15 @@ def _block_groups(elements: list[Element], source: str) -> list[str]:
     if numbered:
         if "tool" in tools:
             e = elements[groups.index("tool")]
-            raise ModelError(f"{_at(source, e)}: with several tool blocks every element after the last joint "
-                             "belongs to one of them; start it with a line 'block tool1'")
+            raise ModelError(
+                f"{_at(source, e)}: with several tool blocks every element after the last joint "
+                "belongs to one of them; start it with a line 'block tool1'"
+            )
         want = [f"tool{k}" for k in range(1, len(numbered) + 1)]
         runs = [g for k, g in enumerate(tools) if k == 0 or tools[k - 1] != g]
         if runs != want:
             e = elements[last + 1] if last + 1 < len(elements) else elements[-1]
-            raise ModelError(f"{_at(source, e)}: tool blocks must be tool1, tool2, … in order, each once; "
-                             f"got {runs}")
+            raise ModelError(f"{_at(source, e)}: tool blocks must be tool1, tool2, … in order, each once; got {runs}")
         if len(numbered) == 1:
             groups = ["tool" if g == "tool1" else g for g in groups]
     return groups
@@ -548,6 +584,7 @@ _UNESCAPE = re.compile(r"\\(\\|n|r|t|x[0-9a-fA-F]{2}|u[0-9a-fA-F]{4}|U[0-9a-fA-F
 
 def unescape_text(text: str) -> str:
     """Inverse of :func:`escape_text` (an unknown backslash sequence is kept as it is)."""
+
     def one(m: re.Match) -> str:
         c = m.group(1)
         if c in ("\\", "n", "r", "t"):
@@ -556,11 +593,13 @@ def unescape_text(text: str) -> str:
             return chr(int(c[1:], 16))
         except (ValueError, OverflowError):
             return m.group(0)
+
     return _UNESCAPE.sub(one, text)
 
 
 # ---------------------------------------------------------------------------
 # parsing
+
 
 def _strip(line: str) -> str:
     return line.split("!", 1)[0].strip()
@@ -573,30 +612,41 @@ def _file_version(text: str, source: str) -> int:
     if not m:
         return 1
     if m.group(1) != "2":
-        raise ModelError(f"{source}:1: model file version {echo(m.group(1))}: this casadical reads versions 1 "
-                         f"(no version line) and 2 ({VERSION_LINE!r})")
+        raise ModelError(
+            f"{source}:1: model file version {echo(m.group(1))}: this casadical reads versions 1 "
+            f"(no version line) and 2 ({VERSION_LINE!r})"
+        )
     return 2
 
 
 def _type_line(spec: str, ln: int, source: str, version: int) -> tuple[str, str, str, str]:
     parts = [p.strip().upper() for p in spec.split(",")]
     if len(parts) != 4:
-        hint = (f" ('block' lines need the version line {VERSION_LINE!r} first)"
-                if version == 1 and spec.lower().startswith("block") else "")
-        raise ModelError(f"{source}:{ln}: expected a T-matrix description 'type,C|A,I|K,axis' "
-                         f"(e.g. 'r,c,i,x'), got {echo(spec)}{hint}")
+        hint = (
+            f" ('block' lines need the version line {VERSION_LINE!r} first)"
+            if version == 1 and spec.lower().startswith("block")
+            else ""
+        )
+        raise ModelError(
+            f"{source}:{ln}: expected a T-matrix description 'type,C|A,I|K,axis' "
+            f"(e.g. 'r,c,i,x'), got {echo(spec)}{hint}"
+        )
     kind, mode, status, axis = parts
     if kind not in _KINDS:
         raise ModelError(f"{source}:{ln}: unknown T-matrix type {echo(parts[0])}: use R (rotation) or T (translation)")
     if mode not in _MODES:
-        raise ModelError(f"{source}:{ln}: unknown flag {echo(parts[1])} in second field: use C (constant) or A (active joint)")
+        raise ModelError(
+            f"{source}:{ln}: unknown flag {echo(parts[1])} in second field: use C (constant) or A (active joint)"
+        )
     if status not in _STATUS:
         raise ModelError(f"{source}:{ln}: unknown flag {echo(parts[2])} in third field: use I (identify) or K (known)")
     if axis not in _AXES:
         raise ModelError(f"{source}:{ln}: unknown axis {echo(parts[3])}: use X, Y or Z")
     if mode == "A" and status == "I":
-        raise ModelError(f"{source}:{ln}: an active joint cannot be identified ({echo(spec)}); "
-                         "joint values are measured: write it as K, e.g. 'r,a,k,z'")
+        raise ModelError(
+            f"{source}:{ln}: an active joint cannot be identified ({echo(spec)}); "
+            "joint values are measured: write it as K, e.g. 'r,a,k,z'"
+        )
     return kind, mode, status, axis
 
 
@@ -610,8 +660,10 @@ def _number(txt: str, kind: str, where: str, what: str, allow_inf: bool = False)
     limit = MAX_ABS_VALUE[kind]
     if math.isfinite(value) and abs(value) > limit:
         unit = "degrees" if kind == "R" else "mm"
-        raise ModelError(f"{where}: {'' if what == 'value' else what + ' '}{value:g} {unit} is not a plausible {_KINDS[kind]} "
-                         f"(|value| > {limit:g} {unit}); model files are in degrees and millimetres")
+        raise ModelError(
+            f"{where}: {'' if what == 'value' else what + ' '}{value:g} {unit} is not a plausible {_KINDS[kind]} "
+            f"(|value| > {limit:g} {unit}); model files are in degrees and millimetres"
+        )
     return value
 
 
@@ -622,8 +674,10 @@ def _annotations(tokens: list[str], kind: str, mode: str, status: str, where: st
         key, eq, val = tok.partition("=")
         key = key.lower()
         if not eq or key not in ("limits", "sigma"):
-            raise ModelError(f"{where}: unknown annotation {echo(tok)} after the value: use limits=LO,HI on a "
-                             "joint or sigma=S on an identified element (README, 'Model file')")
+            raise ModelError(
+                f"{where}: unknown annotation {echo(tok)} after the value: use limits=LO,HI on a "
+                "joint or sigma=S on an identified element (README, 'Model file')"
+            )
         if key in out:
             raise ModelError(f"{where}: {key}= is given twice")
         if key == "limits":
@@ -638,8 +692,9 @@ def _annotations(tokens: list[str], kind: str, mode: str, status: str, where: st
             out["lower"], out["upper"] = lo, hi
         else:
             if status != "I" or mode == "A":
-                raise ModelError(f"{where}: sigma= (a prior) belongs on an identified element's value line "
-                                 "(a 'c,i' T matrix)")
+                raise ModelError(
+                    f"{where}: sigma= (a prior) belongs on an identified element's value line (a 'c,i' T matrix)"
+                )
             sig = _number(val, kind, where, "prior sigma")
             if not sig > 0:
                 raise ModelError(f"{where}: sigma={echo(val)}: a prior standard deviation must be > 0")
@@ -667,28 +722,38 @@ def parse_model(text: str, source: str = "<string>") -> RobotModel:
     lines = [(i + 1, _strip(raw)) for i, raw in enumerate(text.splitlines())]
     content = [(n, s) for n, s in lines if s]
     if not content:
-        raise ModelError(f"{source}:{len(lines) or 1}: the file is empty (no flag line and no T matrices). "
-                         "Start with a line of six a/n flags such as 'n,n,n,a,a,a'.")
+        raise ModelError(
+            f"{source}:{len(lines) or 1}: the file is empty (no flag line and no T matrices). "
+            "Start with a line of six a/n flags such as 'n,n,n,a,a,a'."
+        )
     flags = _flag_line(*content[0], source)
     elements, blocks = _body(content[1:], source, version)
     if not any(e.is_active for e in elements):
-        raise ModelError(f"{source}:{content[-1][0]}: the model has no joints (end of file reached); "
-                         "mark each joint's T matrix as active, e.g. 'r,a,k,z'")
+        raise ModelError(
+            f"{source}:{content[-1][0]}: the model has no joints (end of file reached); "
+            "mark each joint's T matrix as active, e.g. 'r,a,k,z'"
+        )
     return RobotModel(flags, tuple(_apply_blocks(elements, blocks, source)), source)
 
 
 def _flag_line(n0: int, first: str, source: str) -> tuple[bool, ...]:
     toks = [t for t in re.split(r"[,\s]+", first.rstrip(".")) if t]
     if len(toks) != 6 or any(t.lower() not in ("a", "n") for t in toks):
-        raise ModelError(f"{source}:{n0}: the first line must hold six a/n flags "
-                         f"(orientation x,y,z then translation x,y,z), e.g. 'n,n,n,a,a,a'; got {echo(first)}")
+        raise ModelError(
+            f"{source}:{n0}: the first line must hold six a/n flags "
+            f"(orientation x,y,z then translation x,y,z), e.g. 'n,n,n,a,a,a'; got {echo(first)}"
+        )
     flags = tuple(t.lower() == "a" for t in toks)
     if not all(flags[3:]):
-        raise ModelError(f"{source}:{n0}: translation measurements must be available "
-                         f"(the last three flags must be 'a'); got {echo(first)}")
+        raise ModelError(
+            f"{source}:{n0}: translation measurements must be available "
+            f"(the last three flags must be 'a'); got {echo(first)}"
+        )
     if any(flags[:3]) and not all(flags[:3]):
-        raise ModelError(f"{source}:{n0}: orientation flags must be all 'a' or all 'n' "
-                         f"(partial orientation data is not supported); got {echo(first)}")
+        raise ModelError(
+            f"{source}:{n0}: orientation flags must be all 'a' or all 'n' "
+            f"(partial orientation data is not supported); got {echo(first)}"
+        )
     return flags
 
 
@@ -702,23 +767,28 @@ def _body(body: list[tuple[int, str]], source: str, version: int) -> tuple[list[
         words = spec.split()
         if version == 2 and words and words[0].lower() == "block":
             if len(words) != 2:
-                raise ModelError(f"{source}:{ln}: a block line is 'block NAME' (base, j1 .. jn, tool, tool1, "
-                                 f"tool2, …); got {echo(spec)}")
+                raise ModelError(
+                    f"{source}:{ln}: a block line is 'block NAME' (base, j1 .. jn, tool, tool1, "
+                    f"tool2, …); got {echo(spec)}"
+                )
             blocks.append((len(elements), words[1].lower(), ln))
             i += 1
             continue
         kind, mode, status, axis = _type_line(spec, ln, source, version)
         if i + 1 >= len(body) or (version == 2 and body[i + 1][1].lower().startswith("block")):
-            raise ModelError(f"{source}:{ln}: the T matrix {echo(spec)} has no value line after it; "
-                             "add its value (degrees or mm) on the next line")
+            raise ModelError(
+                f"{source}:{ln}: the T matrix {echo(spec)} has no value line after it; "
+                "add its value (degrees or mm) on the next line"
+            )
         vln, vtxt = body[i + 1]
         tokens = vtxt.split() if version == 2 else [vtxt]
         try:
             float(tokens[0])
         except ValueError:
             hint = " (a value line seems to be missing before it)" if vtxt.count(",") == 3 else ""
-            raise ModelError(f"{source}:{vln}: expected the numeric value of {echo(spec)} (line {ln}), "
-                             f"got {echo(vtxt)}{hint}") from None
+            raise ModelError(
+                f"{source}:{vln}: expected the numeric value of {echo(spec)} (line {ln}), got {echo(vtxt)}{hint}"
+            ) from None
         value = _number(tokens[0], kind, f"{source}:{vln}", "value")
         extra = _annotations(tokens[1:], kind, mode, status, f"{source}:{vln}")
         elements.append(Element(kind, mode, status, axis, value, line=ln, **extra))
@@ -743,23 +813,26 @@ def _apply_blocks(elements: list[Element], blocks: list[tuple], source: str) -> 
                 raise ModelError(f"{source}:{ln}: 'block base' must come before the first T matrix")
             stop = min([a for a in active] + [end])
             if stop == 0:
-                raise ModelError(f"{source}:{ln}: the base block is empty (a joint follows it); remove the line "
-                                 "or put the base transform's T matrices after it")
+                raise ModelError(
+                    f"{source}:{ln}: the base block is empty (a joint follows it); remove the line "
+                    "or put the base transform's T matrices after it"
+                )
             for m in range(0, stop):
                 out[m] = replace(out[m], group="base")
         elif re.fullmatch(r"j[1-9][0-9]*", name):
             if int(name[1:]) != joints_before + 1 or joints_before >= len(active):
-                raise ModelError(f"{source}:{ln}: 'block {name}' here, but the next joint is "
-                                 + (f"joint {joints_before + 1}" if joints_before < len(active) else "none")
-                                 + f"; joint blocks are j1 .. j{len(active)} in order")
+                raise ModelError(
+                    f"{source}:{ln}: 'block {name}' here, but the next joint is "
+                    + (f"joint {joints_before + 1}" if joints_before < len(active) else "none")
+                    + f"; joint blocks are j1 .. j{len(active)} in order"
+                )
         elif _TOOL_RE.match(name):
             if joints_before != len(active):
                 raise ModelError(f"{source}:{ln}: 'block {name}' before the last joint; tool blocks follow it")
             for m in range(k, end):
                 out[m] = replace(out[m], group=name)
         else:
-            raise ModelError(f"{source}:{ln}: unknown block {echo(name)}: use base, j1 .. jn, tool or tool1, "
-                             "tool2, …")
+            raise ModelError(f"{source}:{ln}: unknown block {echo(name)}: use base, j1 .. jn, tool or tool1, tool2, …")
     return out
 
 
@@ -784,8 +857,10 @@ def read_text_file(path: str | os.PathLike, what: str, error=ValueError, max_byt
         return data.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         line = data.count(b"\n", 0, exc.start) + 1
-        raise error(f"{p}:{line}: the {what} is not UTF-8 text (byte 0x{data[exc.start]:02x} at offset "
-                    f"{exc.start}); save it as UTF-8 (plain text)") from None
+        raise error(
+            f"{p}:{line}: the {what} is not UTF-8 text (byte 0x{data[exc.start]:02x} at offset "
+            f"{exc.start}); save it as UTF-8 (plain text)"
+        ) from None
 
 
 def echo(text: str, limit: int = 80) -> str:
@@ -837,8 +912,10 @@ def format_v2(model: RobotModel, notes: Sequence[str] | None = None, header: Seq
             group = e.group
             out.append(f"block {group}")
         note = notes[k] if notes is not None and k < len(notes) else ""
-        out.append(f"{e.kind.lower()},{e.mode.lower()},{e.status.lower()},{e.axis.lower()}"
-                   f"    ! {e.name}" + (f": {escape_text(note)}" if note else ""))
+        out.append(
+            f"{e.kind.lower()},{e.mode.lower()},{e.status.lower()},{e.axis.lower()}"
+            f"    ! {e.name}" + (f": {escape_text(note)}" if note else "")
+        )
         value = _num17(e.value)
         if e.is_active and e.has_limits:
             lo = -math.inf if e.lower is None else e.lower

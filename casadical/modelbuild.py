@@ -26,16 +26,34 @@ import numpy as np
 
 from .model import _VERSION_RE, Element, ModelError, RobotModel, format_v2, unescape_text
 
-__all__ = ["ChainBuilder", "Reduction", "reduce_identifiable", "format_annotated", "element_matrix",
-           "rot", "trans", "rpy_matrix", "origin_matrix", "matrix_to_rpy", "rpy_near", "segments", "segment_matrix",
-           "alignment", "header_options", "header_value", "inverse", "source_notes",
-           "calibrated_model_text"]
+__all__ = [
+    "ChainBuilder",
+    "Reduction",
+    "reduce_identifiable",
+    "format_annotated",
+    "element_matrix",
+    "rot",
+    "trans",
+    "rpy_matrix",
+    "origin_matrix",
+    "matrix_to_rpy",
+    "rpy_near",
+    "segments",
+    "segment_matrix",
+    "alignment",
+    "header_options",
+    "header_value",
+    "inverse",
+    "source_notes",
+    "calibrated_model_text",
+]
 
 _AX = "XYZ"
 
 
 # ---------------------------------------------------------------------------
 # numeric transforms (internal units: rad, mm)
+
 
 def rot(axis: int, angle: float) -> np.ndarray:
     """4×4 elementary rotation about x, y or z (0, 1, 2) by ``angle`` rad."""
@@ -157,9 +175,11 @@ def segments(model: RobotModel, n_base: int = 0) -> tuple[list[Element], list[li
     els = list(model.elements)
     base, rest = els[:n_base], els[n_base:]
     if any(e.is_active for e in base):
-        raise ModelError(f"{model.source}: the first {n_base} elements should be the base transform written by "
-                         "import-urdf/import-dh, but a joint is among them; use a model from those commands "
-                         "(or its calibrated DIR/model.txt)")
+        raise ModelError(
+            f"{model.source}: the first {n_base} elements should be the base transform written by "
+            "import-urdf/import-dh, but a joint is among them; use a model from those commands "
+            "(or its calibrated DIR/model.txt)"
+        )
     segs, cur = [], []
     for e in rest:
         if e.is_active:
@@ -181,6 +201,7 @@ def segment_matrix(elements: Sequence[Element], values: dict[str, float] | None 
 
 # ---------------------------------------------------------------------------
 # building
+
 
 @dataclass
 class _Term:
@@ -211,14 +232,16 @@ class ChainBuilder:
     def _add(self, *args) -> None:
         self.terms.append(_Term(*args, group=self.group))
 
-    def rotation(self, axis: int, rad: float, identify: bool, note: str, priority: float = 0.0,
-                 skip_zero: bool = True) -> None:
+    def rotation(
+        self, axis: int, rad: float, identify: bool, note: str, priority: float = 0.0, skip_zero: bool = True
+    ) -> None:
         if not identify and skip_zero and rad == 0.0:
             return
         self._add("R", "C", "I" if identify else "K", _AX[axis], math.degrees(rad), note, priority)
 
-    def translation(self, axis: int, mm: float, identify: bool, note: str, priority: float = 0.0,
-                    skip_zero: bool = True) -> None:
+    def translation(
+        self, axis: int, mm: float, identify: bool, note: str, priority: float = 0.0, skip_zero: bool = True
+    ) -> None:
         if not identify and skip_zero and mm == 0.0:
             return
         self._add("T", "C", "I" if identify else "K", _AX[axis], float(mm), note, priority)
@@ -241,15 +264,16 @@ class ChainBuilder:
         self.xyz(xyz_mm, False, note)
         self.rpy(rpy, False, note)
 
-    def joint(self, kind: str, axis: int, note: str, lower: float | None = None,
-              upper: float | None = None) -> None:
+    def joint(self, kind: str, axis: int, note: str, lower: float | None = None, upper: float | None = None) -> None:
         """An active element; ``lower``/``upper`` are its limits in file units (deg / mm) if known."""
         self.terms.append(_Term(kind, "A", "K", _AX[axis], 0.0, note, 0.0, "", lower, upper))
 
     def build(self, flags: Sequence[bool], source: str) -> tuple[RobotModel, list[str], dict[str, float]]:
         """The model, a note per element (chain order) and the priority of each parameter name."""
-        els = tuple(Element(t.kind, t.mode, t.status, t.axis, t.value, group=t.group, lower=t.lower, upper=t.upper)
-                    for t in self.terms)
+        els = tuple(
+            Element(t.kind, t.mode, t.status, t.axis, t.value, group=t.group, lower=t.lower, upper=t.upper)
+            for t in self.terms
+        )
         model = RobotModel(tuple(flags), els, source)
         notes = [t.note for t in self.terms]
         prio = {e.name: t.priority for e, t in zip(model.elements, self.terms) if e.is_identified}
@@ -258,6 +282,7 @@ class ChainBuilder:
 
 # ---------------------------------------------------------------------------
 # identifiability reduction
+
 
 @dataclass
 class Reduction:
@@ -293,8 +318,12 @@ def _candidate_jacobian(model: RobotModel, pose: bool, n_poses: int, seed: int) 
     from .kinematics import Kinematics
 
     rng = np.random.default_rng(seed)
-    Q = np.column_stack([rng.uniform(-math.pi, math.pi, n_poses) if e.kind == "R"
-                         else rng.uniform(-500.0, 500.0, n_poses) for e in model.joints])
+    Q = np.column_stack(
+        [
+            rng.uniform(-math.pi, math.pi, n_poses) if e.kind == "R" else rng.uniform(-500.0, 500.0, n_poses)
+            for e in model.joints
+        ]
+    )
     kin = Kinematics(model)
     eta = model.eta_nominal
     if pose:
@@ -305,8 +334,14 @@ def _candidate_jacobian(model: RobotModel, pose: bool, n_poses: int, seed: int) 
     return J
 
 
-def reduce_identifiable(model: RobotModel, priority: dict[str, float] | None = None, pose: bool = False,
-                        n_poses: int = 60, seed: int = 0, rtol: float = 1e-7) -> Reduction:
+def reduce_identifiable(
+    model: RobotModel,
+    priority: dict[str, float] | None = None,
+    pose: bool = False,
+    n_poses: int = 60,
+    seed: int = 0,
+    rtol: float = 1e-7,
+) -> Reduction:
     """Keep a maximal identifiable subset of the parameters; fix the rest at their values.
 
     The Jacobian of the tool position (with ``pose``, of the six pose errors of
@@ -352,12 +387,14 @@ def reduce_identifiable(model: RobotModel, priority: dict[str, float] | None = N
     reduced = model.with_known(fixed_set) if fixed else model
     # names change when a parameter becomes known (j1.tx → j1.ktx): report the reduced model's names
     new = {old.name: e.name for old, e in zip(model.elements, reduced.elements)}
-    return Reduction(reduced, [new[n] for n in names if n not in fixed_set],
-                     [new[n] for n in names if n in fixed_set], len(kept))
+    return Reduction(
+        reduced, [new[n] for n in names if n not in fixed_set], [new[n] for n in names if n in fixed_set], len(kept)
+    )
 
 
 # ---------------------------------------------------------------------------
 # writing
+
 
 def _fmt(v: float) -> str:
     return f"{float(v):.17g}"
@@ -432,6 +469,6 @@ def header_options(text: str, key: str) -> dict[str, str]:
             continue
         body = s[1:].strip()
         if body.startswith(key + ":"):
-            pairs = body[len(key) + 1:].split()
+            pairs = body[len(key) + 1 :].split()
             return {k: unquote(v, errors="surrogatepass") for k, v in (p.split("=", 1) for p in pairs if "=" in p)}
     return {}

@@ -42,8 +42,21 @@ import threading
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
-__all__ = ["OutputError", "OutputSet", "atomic_file", "atomic_write_text", "atomic_write_csv",
-           "check_input_file", "read_input_bytes", "input_sha256", "read_manifest", "preflight", "MANIFEST", "MAX_TEXT_BYTES", "MAX_DATA_BYTES"]
+__all__ = [
+    "OutputError",
+    "OutputSet",
+    "atomic_file",
+    "atomic_write_text",
+    "atomic_write_csv",
+    "check_input_file",
+    "read_input_bytes",
+    "input_sha256",
+    "read_manifest",
+    "preflight",
+    "MANIFEST",
+    "MAX_TEXT_BYTES",
+    "MAX_DATA_BYTES",
+]
 
 #: name of the manifest inside an output folder (JSON: file name → command that wrote it)
 MANIFEST = ".casadical-outputs"
@@ -71,8 +84,10 @@ def _check_stat(p: Path, st: os.stat_result, what: str, max_bytes: int | None) -
     if not stat.S_ISREG(st.st_mode):
         raise ValueError(f"{p}: is not a regular file (a FIFO, socket or device); give a regular {what}")
     if max_bytes is not None and st.st_size > max_bytes:
-        raise ValueError(f"{p}: {st.st_size} bytes is too large for a {what} (limit {_mib(max_bytes)}); "
-                         "check that this is the right file")
+        raise ValueError(
+            f"{p}: {st.st_size} bytes is too large for a {what} (limit {_mib(max_bytes)}); "
+            "check that this is the right file"
+        )
 
 
 def check_input_file(path: str | os.PathLike, what: str = "file", max_bytes: int | None = MAX_DATA_BYTES) -> Path:
@@ -109,7 +124,7 @@ def _open_input(path, what: str, max_bytes: int | None) -> Iterator[tuple[Path, 
     except OSError as exc:
         raise ValueError(f"{p}: cannot read the {what}: {exc.strerror or exc}") from None
     try:
-        _check_stat(p, os.fstat(fd), what, max_bytes)   # a FIFO or device swapped in after the check
+        _check_stat(p, os.fstat(fd), what, max_bytes)  # a FIFO or device swapped in after the check
         if hasattr(os, "set_blocking"):
             os.set_blocking(fd, True)
         yield p, fd
@@ -122,9 +137,10 @@ def _chunks(p: Path, fd: int, what: str, max_bytes: int | None) -> Iterator[byte
     try:
         while b := os.read(fd, 1 << 20):
             total += len(b)
-            if max_bytes is not None and total > max_bytes:   # it grew while read
-                raise ValueError(f"{p}: more than {_mib(max_bytes)} is too large for a {what}; "
-                                 "check that this is the right file")
+            if max_bytes is not None and total > max_bytes:  # it grew while read
+                raise ValueError(
+                    f"{p}: more than {_mib(max_bytes)} is too large for a {what}; check that this is the right file"
+                )
             yield b
     except OSError as exc:
         raise ValueError(f"{p}: cannot read the {what}: {exc.strerror or exc}") from None
@@ -153,6 +169,7 @@ def input_sha256(path: str | os.PathLike, what: str = "file", max_bytes: int | N
 
 
 # --------------------------------------------------------------------------------------------- helpers
+
 
 @contextlib.contextmanager
 def _signals_held() -> Iterator[None]:
@@ -188,8 +205,9 @@ def _check_not_input(target: Path, inputs: Iterable, what: str) -> None:
             continue
         ip = _real(inp)
         if ip == t or _is_within(ip, t):
-            raise OutputError(f"{what} {target} contains the input {inp}; outputs could overwrite it; "
-                              "choose another output location")
+            raise OutputError(
+                f"{what} {target} contains the input {inp}; outputs could overwrite it; choose another output location"
+            )
 
 
 def _check_target_kind(target: Path, want_dir: bool, what: str) -> None:
@@ -206,8 +224,9 @@ def _check_target_kind(target: Path, want_dir: bool, what: str) -> None:
         raise OutputError(f"{what} {target} exists and is {kind}, not a folder; choose a folder")
     if not want_dir and not stat.S_ISREG(st.st_mode):
         kind = "a folder" if stat.S_ISDIR(st.st_mode) else "a FIFO, socket or device"
-        raise OutputError(f"{what} {target} exists and is {kind}, not a regular file; "
-                          "it is never replaced: choose a file name")
+        raise OutputError(
+            f"{what} {target} exists and is {kind}, not a regular file; it is never replaced: choose a file name"
+        )
 
 
 class _Lock:
@@ -221,20 +240,23 @@ class _Lock:
         import fcntl
 
         while True:
-            try:   # O_NOFOLLOW: a link planted at the lock's name must not create or open a file elsewhere
+            try:  # O_NOFOLLOW: a link planted at the lock's name must not create or open a file elsewhere
                 fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0), 0o600)
             except OSError as exc:
                 if exc.errno != errno.ELOOP:
                     raise
-                raise OutputError(f"{self.path} is a symbolic link; casadical's lock is never opened through a "
-                                  f"link: remove it") from None
+                raise OutputError(
+                    f"{self.path} is a symbolic link; casadical's lock is never opened through a link: remove it"
+                ) from None
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError as exc:
                 os.close(fd)
                 if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
-                    raise OutputError(f"another casadical run is writing {what} (lock {self.path}); "
-                                      "wait for it to finish or choose another output") from None
+                    raise OutputError(
+                        f"another casadical run is writing {what} (lock {self.path}); "
+                        "wait for it to finish or choose another output"
+                    ) from None
                 raise
             # the holder before us may have unlinked the file after we opened it: retry on a fresh inode
             try:
@@ -277,7 +299,7 @@ def preflight(out_dir: str | os.PathLike, inputs: Iterable = (), folder: bool = 
     what = "output folder" if folder else "output file"
     _check_target_kind(Path(out_dir), folder, what)
     (_check_not_input if folder else _check_not_input_file)(Path(out_dir), inputs, what)
-    if folder and Path(out_dir).is_dir():   # an altered manifest, a planted link: refused before the work
+    if folder and Path(out_dir).is_dir():  # an altered manifest, a planted link: refused before the work
         for name in read_manifest(out_dir):
             _check_inside(Path(out_dir), name, leaf=False)
 
@@ -299,8 +321,10 @@ def read_manifest(out: str | os.PathLike) -> dict[str, str]:
     except OSError as exc:
         raise OutputError(f"{m}: cannot read the manifest: {exc.strerror or exc}") from None
     if not stat.S_ISREG(st.st_mode) or st.st_size > MAX_TEXT_BYTES:
-        raise OutputError(f"{m}: the manifest is not a regular file (a link, folder, FIFO or device) or is too "
-                          "large; remove it (and the files casadical wrote) or choose another output folder")
+        raise OutputError(
+            f"{m}: the manifest is not a regular file (a link, folder, FIFO or device) or is too "
+            "large; remove it (and the files casadical wrote) or choose another output folder"
+        )
     try:
         data = json.loads(read_input_bytes(m, "manifest", MAX_TEXT_BYTES).decode("utf-8"))
         files = data.get("files", {})
@@ -308,20 +332,23 @@ def read_manifest(out: str | os.PathLike) -> dict[str, str]:
     except FileNotFoundError:
         return {}
     except (ValueError, AttributeError, RecursionError):
-        raise OutputError(f"{m}: unreadable manifest; remove it (and the files casadical wrote) "
-                          "or choose another output folder") from None
+        raise OutputError(
+            f"{m}: unreadable manifest; remove it (and the files casadical wrote) or choose another output folder"
+        ) from None
     for name in files:
         if not _plain_name(name):
-            raise OutputError(f"{m}: entry {_echo(name)} is not a plain file name inside {out} "
-                              "(the manifest was altered); nothing is removed through it: remove the "
-                              "manifest (and the files casadical wrote) or choose another output folder")
+            raise OutputError(
+                f"{m}: entry {_echo(name)} is not a plain file name inside {out} "
+                "(the manifest was altered); nothing is removed through it: remove the "
+                "manifest (and the files casadical wrote) or choose another output folder"
+            )
     return files
 
 
 def _check_inside(out: Path, name: str, leaf: bool = True) -> None:
     """Refuse ``name`` if a folder on its way inside ``out`` is a link or a file, or it is not a regular file."""
     rel = name.split("/")
-    for k in range(1, len(rel)):   # every component inside the set, not only the last
+    for k in range(1, len(rel)):  # every component inside the set, not only the last
         d = out.joinpath(*rel[:k])
         try:
             st = os.lstat(d)
@@ -329,14 +356,17 @@ def _check_inside(out: Path, name: str, leaf: bool = True) -> None:
             break
         if not stat.S_ISDIR(st.st_mode):
             kind = "a symbolic link" if stat.S_ISLNK(st.st_mode) else "not a folder"
-            raise OutputError(f"{d} is {kind} inside the output folder; casadical never writes through it: "
-                              "remove it or choose another output folder")
+            raise OutputError(
+                f"{d} is {kind} inside the output folder; casadical never writes through it: "
+                "remove it or choose another output folder"
+            )
     dest = out / name
     if leaf and (dest.is_symlink() or (dest.exists() and not dest.is_file())):
         raise OutputError(f"{dest} is not a regular file; it is never replaced: remove it")
 
 
 # ---------------------------------------------------------------------------------------------- OutputSet
+
 
 class OutputSet:
     """Write a command's output files into ``out_dir`` as one atomic set.
@@ -364,8 +394,8 @@ class OutputSet:
         self.adopt = adopt
         self.tmp: Path | None = None
         self._lock = _Lock(self.out.absolute())
-        self._written: set[str] = set()     # every name written in this session (including checkpoints)
-        self._pending: set[str] = set()     # names in tmp not yet moved in
+        self._written: set[str] = set()  # every name written in this session (including checkpoints)
+        self._pending: set[str] = set()  # names in tmp not yet moved in
         self._discarded = False
         self.committed: list[Path] = []
 
@@ -382,7 +412,7 @@ class OutputSet:
         self._lock.acquire(str(self.out))
         try:
             if self.out.is_dir():
-                self._read_manifest()   # an altered manifest is refused before any work is done
+                self._read_manifest()  # an altered manifest is refused before any work is done
             _remove_stale_tmp(parent, self.out.name)
             self.tmp = Path(tempfile.mkdtemp(prefix=f"{_TMP_PREFIX}{self.out.name}-", dir=parent))
         except BaseException:
@@ -456,24 +486,27 @@ class OutputSet:
                 raise OutputError(f"output {n} was announced but not written")
             dest = self.out / n
             if n not in manifest and not self.adopt and (dest.exists() or dest.is_symlink()):
-                raise OutputError(f"{dest} exists and was not written by casadical (not in {MANIFEST}); "
-                                  "move it away or choose another output folder")
+                raise OutputError(
+                    f"{dest} exists and was not written by casadical (not in {MANIFEST}); "
+                    "move it away or choose another output folder"
+                )
             self._check_dest(n)
-        stale = [n for n, cmd in manifest.items()
-                 if final and cmd == self.command and n not in self._written]
+        stale = [n for n, cmd in manifest.items() if final and cmd == self.command and n not in self._written]
         for n in stale:
             self._check_dest(n)
         new_manifest = {n: c for n, c in manifest.items() if n not in stale}
         new_manifest.update({n: self.command for n in names})
         mtmp = self.tmp / (MANIFEST + ".new")
-        mtmp.write_text(json.dumps({"format": "casadical-outputs 1", "files": dict(sorted(new_manifest.items()))},
-                                   indent=1) + "\n", encoding="utf-8")
+        mtmp.write_text(
+            json.dumps({"format": "casadical-outputs 1", "files": dict(sorted(new_manifest.items()))}, indent=1) + "\n",
+            encoding="utf-8",
+        )
         self.out.mkdir(parents=True, exist_ok=True)
         moved = []
-        root = os.open(self.out, _DIR_FLAGS & ~os.O_NOFOLLOW)   # --out itself may be a link the user chose
+        root = os.open(self.out, _DIR_FLAGS & ~os.O_NOFOLLOW)  # --out itself may be a link the user chose
         try:
             with _signals_held():
-                for n in names:   # renames relative to folder descriptors opened without following links
+                for n in names:  # renames relative to folder descriptors opened without following links
                     with _subdir(root, n, self.out, create=True) as (fd, leaf):
                         os.replace(self.tmp / n, leaf, dst_dir_fd=fd)
                     moved.append(self.out / n)
@@ -522,9 +555,11 @@ def _subdir(root: int, name: str, out: Path, create: bool) -> Iterator[tuple[int
                     raise
                 os.mkdir(d, 0o777, dir_fd=fd)
                 nfd = os.open(d, _DIR_FLAGS, dir_fd=fd)
-            except OSError as exc:   # ELOOP: a symbolic link; ENOTDIR: a file
-                raise OutputError(f"{out.joinpath(*dirs[:k + 1])} is a symbolic link or not a folder inside the "
-                                  "output folder; casadical never writes through it: remove it") from exc
+            except OSError as exc:  # ELOOP: a symbolic link; ENOTDIR: a file
+                raise OutputError(
+                    f"{out.joinpath(*dirs[: k + 1])} is a symbolic link or not a folder inside the "
+                    "output folder; casadical never writes through it: remove it"
+                ) from exc
             os.close(fd)
             fd = nfd
         yield fd, leaf
@@ -533,6 +568,7 @@ def _subdir(root: int, name: str, out: Path, create: bool) -> Iterator[tuple[int
 
 
 # ------------------------------------------------------------------------------------------ single files
+
 
 @contextlib.contextmanager
 def atomic_file(path: str | os.PathLike, inputs: Iterable = (), what: str = "output file") -> Iterator[Path]:

@@ -38,9 +38,20 @@ from .solvers.common import _kinematics, finish
 from .solvers.spec import MethodSpec
 from .threads import single_thread
 
-__all__ = ["load_inputs", "run_calibration", "calibration_tables", "solve_methods", "result_tables",
-           "write_outputs", "calibrated_models", "residual_summary", "joint_values", "split_options",
-           "FIT_OPTIONS", "RESIDUALS_ALL_MAX"]
+__all__ = [
+    "load_inputs",
+    "run_calibration",
+    "calibration_tables",
+    "solve_methods",
+    "result_tables",
+    "write_outputs",
+    "calibrated_models",
+    "residual_summary",
+    "joint_values",
+    "split_options",
+    "FIT_OPTIONS",
+    "RESIDUALS_ALL_MAX",
+]
 
 #: above this many calibration poses ``--residuals`` defaults to ``summary``
 RESIDUALS_ALL_MAX = 100_000
@@ -57,8 +68,10 @@ def split_options(options: dict[str, Any]) -> tuple[dict[str, Any], dict[str, An
 
 # ------------------------------------------------------------------------------------------------- load
 
-def load_inputs(model_path: str, data_path: str, validate: str | None = None,
-                orientation: str | None = None) -> tuple[RobotModel, Measurements, Measurements | None]:
+
+def load_inputs(
+    model_path: str, data_path: str, validate: str | None = None, orientation: str | None = None
+) -> tuple[RobotModel, Measurements, Measurements | None]:
     """Read the model (a file or a built-in problem's name) and the calibration and validation data."""
     from .problems import resolve_model
 
@@ -69,9 +82,17 @@ def load_inputs(model_path: str, data_path: str, validate: str | None = None,
     return model, cal, val
 
 
-def run_calibration(model_path: str, data_path: str, methods: list, validate: str | None = None,
-                    method_options: dict | None = None, opts: Options | None = None, progress=None,
-                    fit: dict | None = None, fixed: list[str] | None = None):
+def run_calibration(
+    model_path: str,
+    data_path: str,
+    methods: list,
+    validate: str | None = None,
+    method_options: dict | None = None,
+    opts: Options | None = None,
+    progress=None,
+    fit: dict | None = None,
+    fixed: list[str] | None = None,
+):
     """Load the files and calibrate with each method; returns (model, results, tables dict, uncertainties).
 
     See :func:`calibration_tables` for the arguments.
@@ -81,9 +102,17 @@ def run_calibration(model_path: str, data_path: str, methods: list, validate: st
     return model, results, tables, uncs
 
 
-def calibration_tables(model: RobotModel, cal: Measurements, val: Measurements | None, methods: list,
-                       method_options: dict | None = None, opts: Options | None = None, progress=None,
-                       fit: dict | None = None, fixed: list[str] | None = None):
+def calibration_tables(
+    model: RobotModel,
+    cal: Measurements,
+    val: Measurements | None,
+    methods: list,
+    method_options: dict | None = None,
+    opts: Options | None = None,
+    progress=None,
+    fit: dict | None = None,
+    fixed: list[str] | None = None,
+):
     """Calibrate loaded ``model`` on ``cal`` with each method; returns (results, tables dict, uncertainties).
 
     The computation of ``calibrate`` without file reading (``calibrate-many``
@@ -104,12 +133,13 @@ def calibration_tables(model: RobotModel, cal: Measurements, val: Measurements |
         compile_times(results)
         tables = result_tables(model, cal, val, results, fit)
         joints = tables.pop("_joints")
-        tables.update(_notes=list(prep.messages), _joints=joints)   # the key order calibrate always had
+        tables.update(_notes=list(prep.messages), _joints=joints)  # the key order calibrate always had
         uncs = {r.label: r.uncertainty for r in results if r.success and r.uncertainty is not None}
         return results, tables, uncs
 
 
 # ------------------------------------------------------------------------------------------------ solve
+
 
 def compile_times(results: list) -> None:
     """Wait for background kernel builds, then put each result's compile seconds in ``timings['compile_s']``.
@@ -128,9 +158,16 @@ def compile_times(results: list) -> None:
             r.compile_timer = None  # values only from here on (results are pickled by fleets)
 
 
-def solve_methods(model: RobotModel, cal: Measurements, methods: list, method_options: dict | None = None,
-                  opts: Options | None = None, progress: Callable[[str], None] | None = None,
-                  fit: dict | None = None, fixed: list[str] | None = None):
+def solve_methods(
+    model: RobotModel,
+    cal: Measurements,
+    methods: list,
+    method_options: dict | None = None,
+    opts: Options | None = None,
+    progress: Callable[[str], None] | None = None,
+    fit: dict | None = None,
+    fixed: list[str] | None = None,
+):
     """Prepare once and solve with every method; returns (results, prepared problem).
 
     A method that raises becomes a failed result (``--method all`` goes on with the others).
@@ -150,8 +187,17 @@ def solve_methods(model: RobotModel, cal: Measurements, methods: list, method_op
             res = _solve_one(model, cal, prep, spec, opts, kw, solve_kw, fit, reject, subsets)
         except (ValueError, ArithmeticError, np.linalg.LinAlgError, RuntimeError) as exc:
             # one method's failure never stops the others (--method all): it is a failed result
-            res = finish(prep, spec.method, prep.eta0.copy(), f"{Status.FAILED}: {type(exc).__name__}",
-                         f"{spec.label} raised {type(exc).__name__}: {exc}", 0, [], 0.0, conditioning=False)
+            res = finish(
+                prep,
+                spec.method,
+                prep.eta0.copy(),
+                f"{Status.FAILED}: {type(exc).__name__}",
+                f"{spec.label} raised {type(exc).__name__}: {exc}",
+                0,
+                [],
+                0.0,
+                conditioning=False,
+            )
             res.variant = getattr(spec, "variant", "") or ""
         results.append(res)
         if progress:
@@ -161,27 +207,33 @@ def solve_methods(model: RobotModel, cal: Measurements, methods: list, method_op
     return results, prep
 
 
-def _solve_one(model, cal, prep, spec: MethodSpec, opts: Options, kw: dict, solve_kw: dict, fit: dict,
-               reject: bool, subsets: dict) -> CalibrationResult:
+def _solve_one(
+    model, cal, prep, spec: MethodSpec, opts: Options, kw: dict, solve_kw: dict, fit: dict, reject: bool, subsets: dict
+) -> CalibrationResult:
     """One method on the prepared problem (and its refit without outliers if asked)."""
     o = Options(**{**vars(opts), **spec.common_options}) if spec.common_options else opts
     res = solve_prepared(prep, spec.method, o, **solve_kw, **kw)
     if reject:
+
         def _prep(meas):
             key = tuple(meas.pose)
             if key not in subsets:
                 subsets[key] = prepare(model, meas, o, **fit)
             return subsets[key]
-        res = refit_without_outliers(model, cal, res, _prep,
-                                     lambda p: solve_prepared(p, spec.method, o, **solve_kw, **kw))
+
+        res = refit_without_outliers(
+            model, cal, res, _prep, lambda p: solve_prepared(p, spec.method, o, **solve_kw, **kw)
+        )
     res.variant = spec.variant
     return res
 
 
 # ------------------------------------------------------------------------------------- analyse, tables
 
-def result_tables(model: RobotModel, cal: Measurements, val: Measurements | None, results: list,
-                  fit: dict | None = None) -> dict:
+
+def result_tables(
+    model: RobotModel, cal: Measurements, val: Measurements | None, results: list, fit: dict | None = None
+) -> dict:
     """Residuals, quality warnings (attached to the results) and the output tables of ``calibrate``."""
     fit = fit or {}
     kin = _kinematics(model)
@@ -225,8 +277,7 @@ def _attach_warnings(model, cal, kin, results, residuals) -> None:
             with contextlib.suppress(Exception):  # standard errors in file units, NaN where not identified
                 d = res.std_errors
                 se = np.array([d.get(n, np.nan) for n in model.names], float)
-        new = hints + (quality_warnings(res, model, se, errs["calibration"], errs["validation"])
-                       if res.success else [])
+        new = hints + (quality_warnings(res, model, se, errs["calibration"], errs["validation"]) if res.success else [])
         res.warnings.extend(w for w in new if w not in res.warnings)
         res.extra["quality_warnings"] = new
 
@@ -250,9 +301,9 @@ def calibrated_models(model: RobotModel, results: list, model_path: str, data_pa
         if not r.success:
             continue
         name = "model.txt" if len(results) == 1 else f"model_{re.sub(r'[^A-Za-z0-9.-]+', '_', r.label)}.txt"
-        out[name] = calibrated_model_text(model, r.eta, text,
-                                          f"calibrated by casadical calibrate --method {r.label} on "
-                                          f"{Path(data_path).name}")
+        out[name] = calibrated_model_text(
+            model, r.eta, text, f"calibrated by casadical calibrate --method {r.label} on {Path(data_path).name}"
+        )
     return out
 
 
@@ -264,16 +315,37 @@ def residual_summary(residuals):
     for (m, v, st), g in residuals.groupby(["method", "variant", "set"], sort=False, observed=True):
         e = g["error_mm"].to_numpy()
         q = np.percentile(e, [50, 95, 99]) if e.size else [np.nan] * 3
-        rows.append({"method": m, "variant": v, "set": st, "poses": int(e.size), "mean_mm": float(e.mean()),
-                     "rms_mm": float(np.sqrt(np.mean(e ** 2))), "p50_mm": q[0], "p95_mm": q[1], "p99_mm": q[2],
-                     "max_mm": float(e.max())})
+        rows.append(
+            {
+                "method": m,
+                "variant": v,
+                "set": st,
+                "poses": int(e.size),
+                "mean_mm": float(e.mean()),
+                "rms_mm": float(np.sqrt(np.mean(e**2))),
+                "p50_mm": q[0],
+                "p95_mm": q[1],
+                "p99_mm": q[2],
+                "max_mm": float(e.max()),
+            }
+        )
     return pd.DataFrame(rows)
 
 
 # ------------------------------------------------------------------------------------------------ write
 
-def write_outputs(out: Path, tables: dict, uncs=None, inputs=(), models: dict | None = None, fmt: str = "csv",
-                  residuals: str = "all", report=None, command: str = "calibrate") -> list[Path]:
+
+def write_outputs(
+    out: Path,
+    tables: dict,
+    uncs=None,
+    inputs=(),
+    models: dict | None = None,
+    fmt: str = "csv",
+    residuals: str = "all",
+    report=None,
+    command: str = "calibrate",
+) -> list[Path]:
     """Write the calibration tables, calibrated models and report.md with its figures into ``out`` as one set.
 
     ``fmt`` is ``csv`` or ``parquet``; ``residuals`` is ``all`` (every pose),
@@ -317,7 +389,10 @@ def _write_table(o, name: str, df, fmt: str) -> None:
             raise ValueError("--format parquet needs pyarrow: pip install 'casadical[large]'")
         df.to_parquet(o.path(f"{name}.parquet"), index=False)
     elif len(df) > 10_000 and pa is not None:  # pyarrow's writer: ~10× pandas' (0.09 s vs 0.9 s, 10⁵ rows)
-        pcsv.write_csv(pa.Table.from_pandas(df, preserve_index=False), o.path(f"{name}.csv"),
-                       pcsv.WriteOptions(quoting_style="needed"))
+        pcsv.write_csv(
+            pa.Table.from_pandas(df, preserve_index=False),
+            o.path(f"{name}.csv"),
+            pcsv.WriteOptions(quoting_style="needed"),
+        )
     else:
         o.write_csv(f"{name}.csv", df, float_format="%.10g")

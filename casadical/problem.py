@@ -32,10 +32,27 @@ from .observations import stack as _stack
 from .observations.position import PositionObservation
 from .result import Status
 
-__all__ = ["Options", "Prepared", "prepare", "check_options", "check_measurements", "length_scale",
-           "model_unidentifiable", "random_configurations", "orientation_only", "underdetermined_message",
-           "StatisticalStop", "min_relative_sv", "DENSE_POSES", "RANK_POSES", "RANK_RTOL",
-           "CHI2_TOL", "CHI2_ITERS", "CHI2_REMAINING", "NEAR_RTOL"]
+__all__ = [
+    "Options",
+    "Prepared",
+    "prepare",
+    "check_options",
+    "check_measurements",
+    "length_scale",
+    "model_unidentifiable",
+    "random_configurations",
+    "orientation_only",
+    "underdetermined_message",
+    "StatisticalStop",
+    "min_relative_sv",
+    "DENSE_POSES",
+    "RANK_POSES",
+    "RANK_RTOL",
+    "CHI2_TOL",
+    "CHI2_ITERS",
+    "CHI2_REMAINING",
+    "NEAR_RTOL",
+]
 
 #: relative singular-value tolerance (of the column-normalised J) for rank decisions: the same as
 #: ``casadical identifiability`` (one definition, :func:`casadical.identifiability.numerical_rank`)
@@ -82,11 +99,16 @@ class StatisticalStop:
         # without a nearly unidentifiable direction the Gauss–Newton prediction is reliable: opt ≤ otol as well
         if not (rel < NEAR_RTOL or (self.always and opt <= self.otol)):
             return None
-        why = (f"nearly unidentifiable direction(s): relative singular value {rel:.1e} < {NEAR_RTOL:g}"
-               if rel < NEAR_RTOL else "after the damped fallback")
-        return Status.CONVERGED_COST, (f"the fit no longer changes: χ² fell by less than {CHI2_TOL:g} per "
-                                       f"iteration for {CHI2_ITERS} iterations and the predicted further "
-                                       f"decrease is {opt * opt * self.dof:.1e} < {CHI2_REMAINING:g} ({why})")
+        why = (
+            f"nearly unidentifiable direction(s): relative singular value {rel:.1e} < {NEAR_RTOL:g}"
+            if rel < NEAR_RTOL
+            else "after the damped fallback"
+        )
+        return Status.CONVERGED_COST, (
+            f"the fit no longer changes: χ² fell by less than {CHI2_TOL:g} per "
+            f"iteration for {CHI2_ITERS} iterations and the predicted further "
+            f"decrease is {opt * opt * self.dof:.1e} < {CHI2_REMAINING:g} ({why})"
+        )
 
 
 @dataclass
@@ -151,8 +173,16 @@ def check_options(o: Options) -> None:
 
 
 #: decisions of :func:`prepare` that live in ``Prepared`` fields (``prep.extra[key]`` is an alias of them)
-_DECISIONS = ("orientation", "orientation_params", "joint_orientation_params", "rank_index", "length_scale",
-              "pose_labels", "fixed_user", "underdetermined")
+_DECISIONS = (
+    "orientation",
+    "orientation_params",
+    "joint_orientation_params",
+    "rank_index",
+    "length_scale",
+    "pose_labels",
+    "fixed_user",
+    "underdetermined",
+)
 
 
 class _ExtraView(MutableMapping):
@@ -205,10 +235,10 @@ class Prepared:
     model: RobotModel
     free_model: RobotModel
     kin: Kinematics
-    Q: np.ndarray           # (M, n) internal units
-    P: np.ndarray           # (M, 3) mm
-    y: np.ndarray           # stacked measured positions, a view of P
-    free: np.ndarray        # bool mask over the model's parameters
+    Q: np.ndarray  # (M, n) internal units
+    P: np.ndarray  # (M, 3) mm
+    y: np.ndarray  # stacked measured positions, a view of P
+    free: np.ndarray  # bool mask over the model's parameters
     fixed: list[str]
     messages: list[str]
     eta0_full: np.ndarray
@@ -319,8 +349,12 @@ def _kinematics(model: RobotModel) -> Kinematics:
     Identified values are inputs of the Functions, so models that differ only
     in them (different start guesses) share one Kinematics.
     """
-    key = hash((model.flags, tuple((e.kind, e.mode, e.status, e.axis, 0.0 if e.is_identified else e.value)
-                                   for e in model.elements)))
+    key = hash(
+        (
+            model.flags,
+            tuple((e.kind, e.mode, e.status, e.axis, 0.0 if e.is_identified else e.value) for e in model.elements),
+        )
+    )
     hit = _KIN_CACHE.get(key)
     if hit is None:
         if len(_KIN_CACHE) > 64:
@@ -334,8 +368,11 @@ def orientation_only(model: RobotModel) -> list[str]:
     """Identified rotations after the chain's last translation: positions do not
     depend on them, only orientation data can identify them (sec. 2.3.2, 4.3)."""
     last_t = max((i for i, e in enumerate(model.elements) if e.kind == "T"), default=-1)
-    return [e.name for i, e in enumerate(model.elements)
-            if i > last_t and e.kind == "R" and e.is_identified and not e.is_active]
+    return [
+        e.name
+        for i, e in enumerate(model.elements)
+        if i > last_t and e.kind == "R" and e.is_identified and not e.is_active
+    ]
 
 
 def random_configurations(model: RobotModel, Q: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
@@ -371,8 +408,9 @@ def _plausible(model: RobotModel, eta: np.ndarray, L: float) -> np.ndarray:
     return out
 
 
-def model_unidentifiable(model: RobotModel, Q: np.ndarray, known: set[str], seed: int = 0,
-                         P: np.ndarray | None = None) -> list[str]:
+def model_unidentifiable(
+    model: RobotModel, Q: np.ndarray, known: set[str], seed: int = 0, P: np.ndarray | None = None
+) -> list[str]:
     """Parameters unidentifiable for the *model itself*: rank at random in-range configurations.
 
     J is evaluated at random joint configurations (at least 2N/3 + 20 of
@@ -410,18 +448,31 @@ def _orientation_split(model: RobotModel, meas: Measurements, fixed: list[str], 
     orient = [n for n in orientation_only(model) if n not in fixed]
     msgs = []
     if orient and not use_orientation:
-        why = ("the model's first line says no orientation data" if not model.has_orientation
-               else "the data has no r11..r33 columns" if meas.R is None else "orientation data not used")
-        msgs.append(f"tool rotations {orient} cannot be identified from positions ({why}); "
-                    "kept at nominal (sec. 2.3.2)")
+        why = (
+            "the model's first line says no orientation data"
+            if not model.has_orientation
+            else "the data has no r11..r33 columns"
+            if meas.R is None
+            else "orientation data not used"
+        )
+        msgs.append(
+            f"tool rotations {orient} cannot be identified from positions ({why}); kept at nominal (sec. 2.3.2)"
+        )
         fixed = fixed + orient
         orient = []
     return fixed, orient, use_orientation, msgs
 
 
-def prepare(model: RobotModel, meas: Measurements, opts: Options, use_orientation: bool | None = None,
-            fixed: list[str] | None = None, orientation: str | None = None,
-            sigma_pos: float | None = None, sigma_rot: float | None = None) -> Prepared:
+def prepare(
+    model: RobotModel,
+    meas: Measurements,
+    opts: Options,
+    use_orientation: bool | None = None,
+    fixed: list[str] | None = None,
+    orientation: str | None = None,
+    sigma_pos: float | None = None,
+    sigma_rot: float | None = None,
+) -> Prepared:
     """Check data against the model, decide which parameters are free, build the Functions.
 
     The position solvers see ``free_model``: every parameter not free for the
@@ -461,8 +512,10 @@ def prepare(model: RobotModel, meas: Measurements, opts: Options, use_orientatio
         if opts.fix_unidentifiable:
             fixed += dep
             not_pos |= set(dep)
-            msg = (f"unidentifiable for this model at any poses: {dep}; fixed at nominal "
-                   f"(rank at random joint configurations, tolerance {RANK_RTOL:g} of the column-normalised J)")
+            msg = (
+                f"unidentifiable for this model at any poses: {dep}; fixed at nominal "
+                f"(rank at random joint configurations, tolerance {RANK_RTOL:g} of the column-normalised J)"
+            )
             warnings.warn(msg, stacklevel=3)
         else:
             msg = f"unidentifiable parameters {dep} left free (minimum-norm steps)"
@@ -471,10 +524,17 @@ def prepare(model: RobotModel, meas: Measurements, opts: Options, use_orientatio
     free_model = model.with_known([n for n in model.names if n in not_pos]) if not_pos else model
     kin = _kinematics(free_model)
     # rank decisions need only a few hundred poses: use a fixed subsample for large M
-    idx = (np.arange(len(Q)) if len(Q) <= RANK_POSES
-           else np.sort(np.random.default_rng(0).choice(len(Q), RANK_POSES, replace=False)))
-    decided: dict[str, Any] = {"orientation_params": orient, "rank_index": idx,
-                               "length_scale": length_scale(meas.p), "pose_labels": meas.pose}
+    idx = (
+        np.arange(len(Q))
+        if len(Q) <= RANK_POSES
+        else np.sort(np.random.default_rng(0).choice(len(Q), RANK_POSES, replace=False))
+    )
+    decided: dict[str, Any] = {
+        "orientation_params": orient,
+        "rank_index": idx,
+        "length_scale": length_scale(meas.p),
+        "pose_labels": meas.pose,
+    }
     singular_start = False
     if free_model.n_params:
         eta_r = _plausible(free_model, free_model.eta_nominal, decided["length_scale"])
@@ -484,13 +544,17 @@ def prepare(model: RobotModel, meas: Measurements, opts: Options, use_orientatio
         if under:
             decided["underdetermined"] = under
         elif singular_start:
-            msgs.append(f"singular start: J is rank-deficient at the start point ({sr.rank - sr.rank_at_eta} "
-                        f"null direction(s): {'; '.join(d.text for d in sr.directions_at_eta)}) but has full "
-                        "rank at random points near it, so the deficiency is the start's, not the model's (e.g. "
-                        "the nominal tool point on the last joint axis); the first step is minimum-norm/damped")
+            msgs.append(
+                f"singular start: J is rank-deficient at the start point ({sr.rank - sr.rank_at_eta} "
+                f"null direction(s): {'; '.join(d.text for d in sr.directions_at_eta)}) but has full "
+                "rank at random points near it, so the deficiency is the start's, not the model's (e.g. "
+                "the nominal tool point on the last joint axis); the first step is minimum-norm/damped"
+            )
     else:
-        decided["underdetermined"] = ("no free parameters", f"{model.source}: no parameter is left to identify "
-                                    f"(fixed: {fixed}); mark parameters 'i' in the model file")
+        decided["underdetermined"] = (
+            "no free parameters",
+            f"{model.source}: no parameter is left to identify (fixed: {fixed}); mark parameters 'i' in the model file",
+        )
     Tm = meas.T if use_orientation else None
     rows = build_rows(meas, mode, sigma_pos, sigma_rot)
     decided.update({"orientation": mode, "fixed_user": fixed_user})
@@ -503,8 +567,23 @@ def prepare(model: RobotModel, meas: Measurements, opts: Options, use_orientatio
         msgs.append(rows.sigma_note)
     # P and y are views of the measured positions (one copy of the data; no solver writes to them)
     P = np.ascontiguousarray(meas.p, dtype=float)
-    return Prepared(model, free_model, kin, Q, P, P.reshape(-1), free, fixed, msgs,
-                    model.eta_nominal, Tm, singular_start, time.perf_counter() - t0, rows=rows, **decided)
+    return Prepared(
+        model,
+        free_model,
+        kin,
+        Q,
+        P,
+        P.reshape(-1),
+        free,
+        fixed,
+        msgs,
+        model.eta_nominal,
+        Tm,
+        singular_start,
+        time.perf_counter() - t0,
+        rows=rows,
+        **decided,
+    )
 
 
 def check_measurements(meas: Measurements, model: RobotModel) -> None:
@@ -512,15 +591,20 @@ def check_measurements(meas: Measurements, model: RobotModel) -> None:
     if not isinstance(model, RobotModel):
         raise TypeError(f"model must be a RobotModel (casadical.load_model(path)), got {type(model).__name__}")
     if not isinstance(meas, Measurements):
-        hint = (" (a DataFrame: write it to CSV and use casadical.load_measurements, or build "
-                "Measurements(q_deg, p_mm))") if type(meas).__name__ == "DataFrame" else ""
+        hint = (
+            (" (a DataFrame: write it to CSV and use casadical.load_measurements, or build Measurements(q_deg, p_mm))")
+            if type(meas).__name__ == "DataFrame"
+            else ""
+        )
         raise TypeError(f"meas must be casadical.Measurements, got {type(meas).__name__}{hint}")
     meas.check_model(model)
     if meas.p is None:
         raise ValueError(f"{meas.source}: calibration data needs measured positions x, y, z")
     if model.n_params == 0:
-        raise ValueError(f"{model.source}: the model has no identified parameters (no 'i' T matrices); "
-                         "mark the parameters to calibrate with 'i', e.g. 't,c,i,x'")
+        raise ValueError(
+            f"{model.source}: the model has no identified parameters (no 'i' T matrices); "
+            "mark the parameters to calibrate with 'i', e.g. 't,c,i,x'"
+        )
     if meas.M == 0:
         raise ValueError(f"{meas.source}: no poses")
 
@@ -532,8 +616,9 @@ def length_scale(P: np.ndarray | None) -> float:
     return max(1.0, float(np.sqrt(np.mean(np.sum(np.asarray(P, float) ** 2, axis=1)))))
 
 
-def underdetermined_message(fm: RobotModel, meas: Measurements, sr,
-                            rows_per_pose: int | None = None) -> tuple[str, str] | None:
+def underdetermined_message(
+    fm: RobotModel, meas: Measurements, sr, rows_per_pose: int | None = None
+) -> tuple[str, str] | None:
     """(status detail, message) when the poses cannot determine the free parameters, else None.
 
     ``sr`` is the structural rank of the rows of ``rows_per_pose`` rows per
@@ -565,7 +650,8 @@ def underdetermined_message(fm: RobotModel, meas: Measurements, sr,
             pass
         shown = ", ".join(names[:8]) + (f" and {len(names) - 8} more" if len(names) > 8 else "")
         fix = f", or fix {len(names)} parameter(s) ({shown})"
-    msg = (f"{meas.source}: underdetermined: {detail}. Measure at least {more} more pose(s) at distinct joint "
-           f"configurations spread over the joint ranges{fix}. Nothing was solved.")
+    msg = (
+        f"{meas.source}: underdetermined: {detail}. Measure at least {more} more pose(s) at distinct joint "
+        f"configurations spread over the joint ranges{fix}. Nothing was solved."
+    )
     return detail, msg
-

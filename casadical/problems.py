@@ -22,8 +22,17 @@ from .data import Measurements, load_measurements
 from .model import RobotModel, load_model
 from .synthetic import simulate_measurements
 
-__all__ = ["Problem", "problems_dir", "builtin_problems", "resolve_model", "puma560", "gmf_theoretical", "gmf_nominal_rule", "PROBLEM_NAMES",
-           "get_problem"]
+__all__ = [
+    "Problem",
+    "problems_dir",
+    "builtin_problems",
+    "resolve_model",
+    "puma560",
+    "gmf_theoretical",
+    "gmf_nominal_rule",
+    "PROBLEM_NAMES",
+    "get_problem",
+]
 
 
 def problems_dir() -> Path:
@@ -49,7 +58,8 @@ def problems_dir() -> Path:
         raise FileNotFoundError(
             f"casadical's built-in problems are missing ({root}): reinstall casadical from a wheel or "
             "source tree that includes casadical/problem_data, or set CASADICAL_PROBLEMS to a copy of "
-            "the repository's problems/ folder")
+            "the repository's problems/ folder"
+        )
     return root
 
 
@@ -76,8 +86,9 @@ def resolve_model(name_or_path: str | os.PathLike) -> Path:
     if str(name_or_path) in known:
         return known[str(name_or_path)]
     if len(p.parts) == 1 and not p.suffix:
-        raise FileNotFoundError(f"{name_or_path}: no such model file, and not a built-in problem "
-                                f"(built-in: {', '.join(known)})")
+        raise FileNotFoundError(
+            f"{name_or_path}: no such model file, and not a built-in problem (built-in: {', '.join(known)})"
+        )
     return p
 
 
@@ -111,6 +122,7 @@ def puma560() -> Problem:
     d = problems_dir() / "puma560"
     m = load_model(d / "model.txt")
     import warnings
+
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the thesis rotations are slightly non-orthonormal
         cal = load_measurements(d / "calibration.csv", m)
@@ -129,15 +141,19 @@ def gmf_nominal_rule(value: float, kind: str) -> float:
     return 10.0 * round(value / 10.0)
 
 
-def gmf_theoretical(M: int = 30, seed: int = 0, noise_mm: float = 0.0, noise: str = "uniform",
-                    joint_range_deg: tuple[float, float] = (-90.0, 90.0)) -> Problem:
+def gmf_theoretical(
+    M: int = 30,
+    seed: int = 0,
+    noise_mm: float = 0.0,
+    noise: str = "uniform",
+    joint_range_deg: tuple[float, float] = (-90.0, 90.0),
+) -> Problem:
     """Sec. 5.1: theoretical GMF SR-110 data from the nominal ("actual") model,
     starting from the perturbed appendix B.2 model."""
     d = problems_dir() / "gmf_sr110"
     start = load_model(d / "model.txt")
     true = load_model(d / "nominal.txt")
-    data = simulate_measurements(true, M, seed=seed, noise_mm=noise_mm, noise=noise,
-                                 joint_range_deg=joint_range_deg)
+    data = simulate_measurements(true, M, seed=seed, noise_mm=noise_mm, noise=noise, joint_range_deg=joint_range_deg)
     val = simulate_measurements(true, M, seed=seed + 10_000, joint_range_deg=joint_range_deg)
     return Problem(f"gmf_sr110(M={M},seed={seed},noise={noise_mm})", start, data, val, true.eta_nominal, true)
 

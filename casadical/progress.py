@@ -63,11 +63,16 @@ class Progress(tqdm):
     ...         bar.update()
     """
 
-    def __init__(self, total: int, desc: str = "", stream: TextIO | None = None, enabled: bool = True,
-                 unit: str = "run", **kw) -> None:
+    def __init__(
+        self, total: int, desc: str = "", stream: TextIO | None = None, enabled: bool = True, unit: str = "run", **kw
+    ) -> None:
         kw.setdefault("dynamic_ncols", True)
         kw.setdefault("mininterval", 0.2)
-        super().__init__(total=max(int(total), 0), desc=desc or None, unit=unit,
-                         file=stream if stream is not None else sys.stderr,
-                         disable=None if (enabled and _ENABLED) else True,  # None: shown only on a TTY
-                         **kw)
+        super().__init__(
+            total=max(int(total), 0),
+            desc=desc or None,
+            unit=unit,
+            file=stream if stream is not None else sys.stderr,
+            disable=None if (enabled and _ENABLED) else True,  # None: shown only on a TTY
+            **kw,
+        )

@@ -27,15 +27,41 @@ if TYPE_CHECKING:  # pragma: no cover - annotations only: the result type import
     from .model import RobotModel
     from .result import CalibrationResult
 
-__all__ = ["residual_table", "residual_frame", "summary_table", "parameters_table", "correlations_table", "format_result",
-           "format_summary", "position_errors", "fit_statistics", "fit_report", "fit_report_markdown",
-           "json_summary", "parameter_status", "summary_stats", "SIGN_CONVENTION", "PARAMETER_COLUMNS"]
+__all__ = [
+    "residual_table",
+    "residual_frame",
+    "summary_table",
+    "parameters_table",
+    "correlations_table",
+    "format_result",
+    "format_summary",
+    "position_errors",
+    "fit_statistics",
+    "fit_report",
+    "fit_report_markdown",
+    "json_summary",
+    "parameter_status",
+    "summary_stats",
+    "SIGN_CONVENTION",
+    "PARAMETER_COLUMNS",
+]
 
 #: the sign convention of residuals, printed wherever residuals appear
 SIGN_CONVENTION = "residuals dx, dy, dz = measured − predicted (mm)"
 #: columns of parameters.csv, in order
-PARAMETER_COLUMNS = ("method", "variant", "name", "kind", "axis", "unit", "status", "nominal", "estimate",
-                     "change", "std_error")
+PARAMETER_COLUMNS = (
+    "method",
+    "variant",
+    "name",
+    "kind",
+    "axis",
+    "unit",
+    "status",
+    "nominal",
+    "estimate",
+    "change",
+    "std_error",
+)
 #: |ρ| above which correlations are listed in the fit report
 CORRELATION_REPORT = 0.9
 
@@ -59,7 +85,7 @@ def residual_frame(residuals: Sequence[PoseResiduals]) -> pd.DataFrame:
         cats = list(dict.fromkeys(getattr(r, key) for r in residuals))
         codes = np.empty(n, np.int16)
         for k, r in enumerate(residuals):
-            codes[stops[k]:stops[k + 1]] = cats.index(getattr(r, key))
+            codes[stops[k] : stops[k + 1]] = cats.index(getattr(r, key))
         cols[key] = pd.Categorical.from_codes(codes, categories=cats)
     cols["pose"] = _pose_column([np.asarray(r.pose) for r in residuals])
     d = np.concatenate([np.asarray(r.position, float).reshape(-1, 3) for r in residuals])
@@ -69,7 +95,7 @@ def residual_frame(residuals: Sequence[PoseResiduals]) -> pd.DataFrame:
         rot = np.full(n, np.nan)
         for k, r in enumerate(residuals):
             if r.rotation is not None:  # = geodesic angle (atan2)
-                rot[stops[k]:stops[k + 1]] = np.degrees(np.linalg.norm(r.rotation, axis=1))
+                rot[stops[k] : stops[k + 1]] = np.degrees(np.linalg.norm(r.rotation, axis=1))
     outlier = np.concatenate([np.asarray(r.outlier, bool).reshape(-1) for r in residuals])
     if rot is not None and residuals[0].rotation is not None:
         cols["rot_error_deg"] = rot
@@ -82,14 +108,20 @@ def residual_frame(residuals: Sequence[PoseResiduals]) -> pd.DataFrame:
 def _pose_column(poses: list[np.ndarray]) -> np.ndarray:
     """The sets' pose labels as one column: int32 when they are integers that fit (4 bytes a row), else as given."""
     p = np.concatenate(poses) if poses else np.empty(0, np.int64)
-    if p.dtype.kind in "iu" and p.size and -2 ** 31 <= p.min() and p.max() < 2 ** 31:
+    if p.dtype.kind in "iu" and p.size and -(2**31) <= p.min() and p.max() < 2**31:
         return p.astype(np.int32)
     return p
 
 
-def residual_table(results: list[CalibrationResult], model: RobotModel, kin: Kinematics,
-                   sets: dict[str, Measurements], sigma_pos: float | None = None,
-                   sigma_rot: float | None = None, include_start: bool = False) -> pd.DataFrame:
+def residual_table(
+    results: list[CalibrationResult],
+    model: RobotModel,
+    kin: Kinematics,
+    sets: dict[str, Measurements],
+    sigma_pos: float | None = None,
+    sigma_rot: float | None = None,
+    include_start: bool = False,
+) -> pd.DataFrame:
     """:func:`residual_frame` of :func:`casadical.analysis.residuals` (the old one-call form).
 
     dx/dy/dz are measured − predicted. ``rot_error_deg`` is the geodesic angle
@@ -109,7 +141,7 @@ def residual_table(results: list[CalibrationResult], model: RobotModel, kin: Kin
 def _stats(e: np.ndarray) -> tuple[float, float, float]:
     if e.size == 0:
         return (float("nan"),) * 3
-    return float(e.mean()), float(np.sqrt(np.mean(e ** 2))), float(e.max())
+    return float(e.mean()), float(np.sqrt(np.mean(e**2))), float(e.max())
 
 
 def _counts(res: CalibrationResult) -> dict[str, float]:
@@ -119,8 +151,14 @@ def _counts(res: CalibrationResult) -> dict[str, float]:
     n_free = n - n_fixed
     rows = res.n_residuals
     dof = rows - n_free
-    return {"n_poses": res.n_poses, "n_rows": rows, "n_free": n_free, "n_fixed": n_fixed, "dof": dof,
-            "redundancy": rows / n_free if n_free else float("nan")}
+    return {
+        "n_poses": res.n_poses,
+        "n_rows": rows,
+        "n_free": n_free,
+        "n_fixed": n_fixed,
+        "dof": dof,
+        "redundancy": rows / n_free if n_free else float("nan"),
+    }
 
 
 def summary_table(results: list[CalibrationResult], residuals: pd.DataFrame) -> pd.DataFrame:
@@ -129,8 +167,11 @@ def summary_table(results: list[CalibrationResult], residuals: pd.DataFrame) -> 
     for res in results:
         r = residuals
         if len(r):
-            r = r[(r["method"] == res.method) & (r["variant"] == res.variant)] if "variant" in r else \
-                r[r["method"] == res.method]
+            r = (
+                r[(r["method"] == res.method) & (r["variant"] == res.variant)]
+                if "variant" in r
+                else r[r["method"] == res.method]
+            )
         cal = r[r["set"] == "calibration"]["error_mm"].to_numpy() if len(r) else np.array([])
         val = r[r["set"] == "validation"]["error_mm"].to_numpy() if len(r) else np.array([])
         cm, cr, cx = _stats(cal)
@@ -145,41 +186,71 @@ def summary_table(results: list[CalibrationResult], residuals: pd.DataFrame) -> 
         k = _counts(res)
         # a weighted (σ, robust, orientation) fit's res.cost is in σ units: cost_mm2 stays ½Σ‖e_pos‖² in mm²
         weighted = bool(res.extra.get("weighted_cost", False))
-        cost_mm2 = 0.5 * float(np.sum(cal ** 2)) if weighted and cal.size else res.cost
-        pos_dof = k["dof"] if not weighted else (3 * cal.size - k["n_free"] if "rot_error_deg" not in r or
-                                                 not r["rot_error_deg"].notna().any() else 0)
-        rows.append({
-            "method": res.method, "variant": res.variant, "scaling": res.options.get("scaling", "none"),
-            "success": res.success, "status": res.status, "iterations": res.iterations, "cost_mm2": cost_mm2,
-            "cost_weighted": res.cost if weighted else float("nan"),
-            "cal_mean_mm": cm, "cal_rms_mm": cr, "cal_max_mm": cx,
-            "val_mean_mm": vm, "val_rms_mm": vr, "val_max_mm": vx, **rot,
-            "orientation": res.extra.get("orientation", "none"), "loss": res.options.get("loss", "linear"),
-            "chi2_per_dof": res.extra.get("chi2_per_dof", np.nan), "n_outliers": n_out,
-            "n_poses": k["n_poses"], "n_rows": k["n_rows"], "n_free": k["n_free"], "n_fixed": k["n_fixed"],
-            "dof": k["dof"], "redundancy": k["redundancy"],
-            "sigma_hat_mm": math.sqrt(2 * cost_mm2 / pos_dof) if pos_dof > 0 and np.isfinite(cost_mm2)
-            else float("nan"),
-            "cond_J": c.get("cond_J", np.nan), "cond_J_scaled": c.get("cond_J_scaled", np.nan),
-            "cond_Jp": c.get("cond_Jp", np.nan), "cond_RB": c.get("cond_RB", np.nan),
-            "cond_J_eig": c.get("cond_J_eig", np.nan), "cond_J_scaled_eig": c.get("cond_J_scaled_eig", np.nan),
-            "cond_Jp_eig": c.get("cond_Jp_eig", np.nan), "cond_RB_eig": c.get("cond_RB_eig", np.nan),
-            "nfev": res.nfev, "njev": res.njev, "time_s": res.time_s, "compile_s": res.timings.get("compile_s", 0.0),
-            # identifiability of what was solved (rank as in `casadical identifiability`) and warnings
-            "rank": res.rank, "warnings": " | ".join(res.warnings),
-        })
+        cost_mm2 = 0.5 * float(np.sum(cal**2)) if weighted and cal.size else res.cost
+        pos_dof = (
+            k["dof"]
+            if not weighted
+            else (3 * cal.size - k["n_free"] if "rot_error_deg" not in r or not r["rot_error_deg"].notna().any() else 0)
+        )
+        rows.append(
+            {
+                "method": res.method,
+                "variant": res.variant,
+                "scaling": res.options.get("scaling", "none"),
+                "success": res.success,
+                "status": res.status,
+                "iterations": res.iterations,
+                "cost_mm2": cost_mm2,
+                "cost_weighted": res.cost if weighted else float("nan"),
+                "cal_mean_mm": cm,
+                "cal_rms_mm": cr,
+                "cal_max_mm": cx,
+                "val_mean_mm": vm,
+                "val_rms_mm": vr,
+                "val_max_mm": vx,
+                **rot,
+                "orientation": res.extra.get("orientation", "none"),
+                "loss": res.options.get("loss", "linear"),
+                "chi2_per_dof": res.extra.get("chi2_per_dof", np.nan),
+                "n_outliers": n_out,
+                "n_poses": k["n_poses"],
+                "n_rows": k["n_rows"],
+                "n_free": k["n_free"],
+                "n_fixed": k["n_fixed"],
+                "dof": k["dof"],
+                "redundancy": k["redundancy"],
+                "sigma_hat_mm": math.sqrt(2 * cost_mm2 / pos_dof)
+                if pos_dof > 0 and np.isfinite(cost_mm2)
+                else float("nan"),
+                "cond_J": c.get("cond_J", np.nan),
+                "cond_J_scaled": c.get("cond_J_scaled", np.nan),
+                "cond_Jp": c.get("cond_Jp", np.nan),
+                "cond_RB": c.get("cond_RB", np.nan),
+                "cond_J_eig": c.get("cond_J_eig", np.nan),
+                "cond_J_scaled_eig": c.get("cond_J_scaled_eig", np.nan),
+                "cond_Jp_eig": c.get("cond_Jp_eig", np.nan),
+                "cond_RB_eig": c.get("cond_RB_eig", np.nan),
+                "nfev": res.nfev,
+                "njev": res.njev,
+                "time_s": res.time_s,
+                "compile_s": res.timings.get("compile_s", 0.0),
+                # identifiability of what was solved (rank as in `casadical identifiability`) and warnings
+                "rank": res.rank,
+                "warnings": " | ".join(res.warnings),
+            }
+        )
     return pd.DataFrame(rows)
 
 
 def parameter_status(res: CalibrationResult) -> list[str]:
     """Per parameter: ``identified``, ``fixed-user`` or ``fixed-unidentifiable``."""
     user, fixed = set(res.fixed_user), set(res.fixed)
-    return ["fixed-user" if n in user else "fixed-unidentifiable" if n in fixed else "identified"
-            for n in res.names]
+    return ["fixed-user" if n in user else "fixed-unidentifiable" if n in fixed else "identified" for n in res.names]
 
 
-def parameters_table(model: RobotModel, results: list[CalibrationResult],
-                     std_errors: dict[str, np.ndarray] | None = None) -> pd.DataFrame:
+def parameters_table(
+    model: RobotModel, results: list[CalibrationResult], std_errors: dict[str, np.ndarray] | None = None
+) -> pd.DataFrame:
     """``parameters.csv``, long (one row per method and parameter), file units (deg, mm).
 
     Columns :data:`PARAMETER_COLUMNS`; ``change`` = estimate − nominal;
@@ -188,10 +259,12 @@ def parameters_table(model: RobotModel, results: list[CalibrationResult],
     result's own :attr:`~CalibrationResult.std_errors`.
     """
     params = model.parameters
-    base = {"name": [e.name for e in params],
-            "kind": ["rotation" if e.kind == "R" else "translation" for e in params],
-            "axis": [e.axis.lower() for e in params],
-            "unit": [e.unit for e in params]}
+    base = {
+        "name": [e.name for e in params],
+        "kind": ["rotation" if e.kind == "R" else "translation" for e in params],
+        "axis": [e.axis.lower() for e in params],
+        "unit": [e.unit for e in params],
+    }
     nominal = np.array([e.value for e in params], float)
     frames = []
     for res in results:
@@ -202,8 +275,18 @@ def parameters_table(model: RobotModel, results: list[CalibrationResult],
             se = np.array([res.std_errors[n] for n in model.names])
         else:
             se = np.full(len(params), np.nan)
-        df = pd.DataFrame({"method": res.method, "variant": res.variant, **base, "status": parameter_status(res),
-                           "nominal": nominal, "estimate": est, "change": est - nominal, "std_error": se})
+        df = pd.DataFrame(
+            {
+                "method": res.method,
+                "variant": res.variant,
+                **base,
+                "status": parameter_status(res),
+                "nominal": nominal,
+                "estimate": est,
+                "change": est - nominal,
+                "std_error": se,
+            }
+        )
         frames.append(df)
     if not frames:
         return pd.DataFrame(columns=list(PARAMETER_COLUMNS))
@@ -226,23 +309,33 @@ def correlations_table(results: list[CalibrationResult]) -> pd.DataFrame:
         rho = u.correlation[idx[a], idx[b]]
         order = np.argsort(-np.where(np.isfinite(rho), np.abs(rho), -1.0), kind="stable")
         names = np.asarray(u.names)
-        frames.append(pd.DataFrame({
-            "method": res.method, "variant": res.variant, "name_a": names[idx[a]][order],
-            "name_b": names[idx[b]][order], "correlation_1": rho[order],
-            "abs_gt_threshold": (np.isfinite(rho[order]) & (np.abs(rho[order]) > u.threshold)).astype(int),
-            "threshold_1": u.threshold}))
+        frames.append(
+            pd.DataFrame(
+                {
+                    "method": res.method,
+                    "variant": res.variant,
+                    "name_a": names[idx[a]][order],
+                    "name_b": names[idx[b]][order],
+                    "correlation_1": rho[order],
+                    "abs_gt_threshold": (np.isfinite(rho[order]) & (np.abs(rho[order]) > u.threshold)).astype(int),
+                    "threshold_1": u.threshold,
+                }
+            )
+        )
     cols = ["method", "variant", "name_a", "name_b", "correlation_1", "abs_gt_threshold", "threshold_1"]
     return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=cols)
 
 
 # ------------------------------------------------------------------------------------------ fit report
 
+
 def _g(v: float, fmt: str = ".6g") -> str:
     return "nan" if v is None or not np.isfinite(v) else format(v, fmt)
 
 
-def fit_statistics(res: CalibrationResult, sigma_mm: float | None = None,
-                   extra: Sequence[tuple[str, str]] = ()) -> list[tuple[str, str]]:
+def fit_statistics(
+    res: CalibrationResult, sigma_mm: float | None = None, extra: Sequence[tuple[str, str]] = ()
+) -> list[tuple[str, str]]:
     """(label, value) rows of the fit statistics block of :func:`fit_report`.
 
     ``sigma_mm`` is the known measurement σ (mm per coordinate); with it
@@ -253,13 +346,15 @@ def fit_statistics(res: CalibrationResult, sigma_mm: float | None = None,
     user = len(set(res.fixed_user) & set(res.names))
     joint = k["n_rows"] == 6 * k["n_poses"]
     weighted = bool(res.extra.get("weighted_cost"))
-    rows = [("poses", f"{k['n_poses']}"),
-            ("residual rows", f"{k['n_rows']} ({'x, y, z and 3 rotation rows' if joint else 'x, y, z'} per pose)"),
-            ("free parameters", f"{k['n_free']}"),
-            ("fixed parameters", f"{k['n_fixed']} ({user} by the user, {k['n_fixed'] - user} unidentifiable)"),
-            ("degrees of freedom", f"{k['dof']}"),
-            ("redundancy", f"{_g(k['redundancy'], '.3f')} (rows per free parameter)"),
-            ("cost ½‖e‖²", f"{_g(res.cost)} " + ("(weighted rows, e in σ units)" if weighted else "mm²"))]
+    rows = [
+        ("poses", f"{k['n_poses']}"),
+        ("residual rows", f"{k['n_rows']} ({'x, y, z and 3 rotation rows' if joint else 'x, y, z'} per pose)"),
+        ("free parameters", f"{k['n_free']}"),
+        ("fixed parameters", f"{k['n_fixed']} ({user} by the user, {k['n_fixed'] - user} unidentifiable)"),
+        ("degrees of freedom", f"{k['dof']}"),
+        ("redundancy", f"{_g(k['redundancy'], '.3f')} (rows per free parameter)"),
+        ("cost ½‖e‖²", f"{_g(res.cost)} " + ("(weighted rows, e in σ units)" if weighted else "mm²")),
+    ]
     n_pos = 3 * k["n_poses"]
     if n_pos and np.isfinite(res.cost) and not weighted:
         rows.append(("RMS residual", f"{_g(math.sqrt(2 * res.cost / n_pos))} mm (per coordinate)"))
@@ -269,7 +364,7 @@ def fit_statistics(res: CalibrationResult, sigma_mm: float | None = None,
     if chi2 is not None and np.isfinite(chi2):
         rows.append(("χ²/dof", f"{_g(chi2, '.4g')} (measurement σ given)"))
     elif sigma_mm and k["dof"] > 0 and not weighted:
-        rows.append(("χ²/dof", f"{_g(2 * res.cost / (sigma_mm ** 2 * k['dof']), '.4g')} (σ = {sigma_mm:g} mm)"))
+        rows.append(("χ²/dof", f"{_g(2 * res.cost / (sigma_mm**2 * k['dof']), '.4g')} (σ = {sigma_mm:g} mm)"))
     u = res.uncertainty if res.success else None
     if u is not None and k["n_free"]:  # the one rank definition (casadical.analysis.fit_rank), as summary.csv
         full = "full" if res.rank == k["n_free"] else "RANK-DEFICIENT"
@@ -279,9 +374,21 @@ def fit_statistics(res: CalibrationResult, sigma_mm: float | None = None,
         rows.append(("tool rotation RMS", f"{_g(math.degrees(ori['rot_rms_rad']), '.4g')} deg"))
     c = res.conditioning
     if c:
-        rows.append(("cond (σmax/σmin)", ", ".join(f"{lab} {_g(c[key], '.4g')}" for key, lab in
-                                                    (("cond_J", "J"), ("cond_J_scaled", "J scaled"),
-                                                     ("cond_Jp", "J_p"), ("cond_RB", "R_B")) if key in c)))
+        rows.append(
+            (
+                "cond (σmax/σmin)",
+                ", ".join(
+                    f"{lab} {_g(c[key], '.4g')}"
+                    for key, lab in (
+                        ("cond_J", "J"),
+                        ("cond_J_scaled", "J scaled"),
+                        ("cond_Jp", "J_p"),
+                        ("cond_RB", "R_B"),
+                    )
+                    if key in c
+                ),
+            )
+        )
     return rows + list(extra)
 
 
@@ -296,16 +403,30 @@ def summary_stats(summary: pd.DataFrame, res: CalibrationResult) -> list[tuple[s
     out = []
     for key, name in (("cal", "calibration"), ("val", "validation")):
         if np.isfinite(r.get(f"{key}_mean_mm", np.nan)):
-            out.append((f"{name} position error", f"mean {_g(r[f'{key}_mean_mm'], '.4g')}, "
-                        f"RMS {_g(r[f'{key}_rms_mm'], '.4g')}, max {_g(r[f'{key}_max_mm'], '.4g')} mm"))
+            out.append(
+                (
+                    f"{name} position error",
+                    f"mean {_g(r[f'{key}_mean_mm'], '.4g')}, "
+                    f"RMS {_g(r[f'{key}_rms_mm'], '.4g')}, max {_g(r[f'{key}_max_mm'], '.4g')} mm",
+                )
+            )
         if np.isfinite(r.get(f"{key}_rot_mean_deg", np.nan)):
-            out.append((f"{name} rotation error", f"mean {_g(r[f'{key}_rot_mean_deg'], '.4g')}, "
-                        f"max {_g(r[f'{key}_rot_max_deg'], '.4g')} deg (geodesic)"))
+            out.append(
+                (
+                    f"{name} rotation error",
+                    f"mean {_g(r[f'{key}_rot_mean_deg'], '.4g')}, "
+                    f"max {_g(r[f'{key}_rot_max_deg'], '.4g')} deg (geodesic)",
+                )
+            )
     if r.get("orientation", "none") != "none":
         out.append(("orientation data", f"{r['orientation']}"))
     if r.get("loss", "linear") != "linear" or r.get("n_outliers", 0):
-        out.append(("robust loss / outliers", f"{r.get('loss', 'linear')}, {int(r.get('n_outliers', 0))} pose(s) "
-                                               "flagged in the calibration set"))
+        out.append(
+            (
+                "robust loss / outliers",
+                f"{r.get('loss', 'linear')}, {int(r.get('n_outliers', 0))} pose(s) flagged in the calibration set",
+            )
+        )
     return out
 
 
@@ -314,9 +435,9 @@ def _status_line(res: CalibrationResult) -> str:
     status = res.status
     # "converged — converged: cost tolerance" would say it twice
     if status.startswith(head):
-        status = status[len(head):].lstrip(" :—-")
+        status = status[len(head) :].lstrip(" :—-")
     elif not res.success and status.startswith("not converged"):
-        status = status[len("not converged"):].lstrip(" :—-")
+        status = status[len("not converged") :].lstrip(" :—-")
     return head + (f" ({status})" if status else "")
 
 
@@ -338,21 +459,32 @@ def _correlations(res: CalibrationResult, threshold: float) -> list[tuple[str, s
     if u is None:
         return []
     idx = np.flatnonzero(u.free)
-    out = [(u.names[i], u.names[j], float(u.correlation[i, j])) for a, i in enumerate(idx) for j in idx[a + 1:]
-           if np.isfinite(u.correlation[i, j]) and abs(u.correlation[i, j]) > threshold]
+    out = [
+        (u.names[i], u.names[j], float(u.correlation[i, j]))
+        for a, i in enumerate(idx)
+        for j in idx[a + 1 :]
+        if np.isfinite(u.correlation[i, j]) and abs(u.correlation[i, j]) > threshold
+    ]
     return sorted(out, key=lambda t: -abs(t[2]))
 
 
-def fit_report(res: CalibrationResult, sigma_mm: float | None = None, extra_stats: Sequence[tuple[str, str]] = (),
-               threshold: float = CORRELATION_REPORT, skip_notes: Sequence[str] = ()) -> str:
+def fit_report(
+    res: CalibrationResult,
+    sigma_mm: float | None = None,
+    extra_stats: Sequence[tuple[str, str]] = (),
+    threshold: float = CORRELATION_REPORT,
+    skip_notes: Sequence[str] = (),
+) -> str:
     """lmfit-style text report: status, fit statistics, parameters ± standard error, correlations, warnings.
 
     Parameters are in file units (deg, mm); ``change`` = estimate − nominal;
     only correlations with |ρ| > ``threshold`` are listed. Warnings in
     ``skip_notes`` (printed once for all methods by the caller) are left out.
     """
-    lines = [f"[[Fit: {res.label}]] {_status_line(res)}; {res.iterations} iterations, "
-             f"{res.time_s * 1e3:.1f} ms", "[[Fit statistics]]"]
+    lines = [
+        f"[[Fit: {res.label}]] {_status_line(res)}; {res.iterations} iterations, {res.time_s * 1e3:.1f} ms",
+        "[[Fit statistics]]",
+    ]
     stats = fit_statistics(res, sigma_mm, extra_stats)
     w = max(len(a) for a, _ in stats)
     lines += [f"    {a:<{w}}  {b}" for a, b in stats]
@@ -361,8 +493,11 @@ def fit_report(res: CalibrationResult, sigma_mm: float | None = None, extra_stat
     rows += _param_rows(res)
     widths = [max(len(r[i]) for r in rows) for i in range(5)]
     for r in rows:
-        lines.append("    " + "  ".join(f"{r[i]:<{widths[i]}}" if i in (0, 2, 3) else f"{r[i]:>{widths[i]}}"
-                                        for i in range(5)) + f"  {r[5]}")
+        lines.append(
+            "    "
+            + "  ".join(f"{r[i]:<{widths[i]}}" if i in (0, 2, 3) else f"{r[i]:>{widths[i]}}" for i in range(5))
+            + f"  {r[5]}"
+        )
     corr = _correlations(res, threshold)
     if corr:
         lines.append(f"[[Correlations]] (|ρ| > {threshold:g})")
@@ -376,15 +511,31 @@ def fit_report(res: CalibrationResult, sigma_mm: float | None = None, extra_stat
     return "\n".join(lines)
 
 
-def fit_report_markdown(res: CalibrationResult, sigma_mm: float | None = None, heading: str = "###",
-                        threshold: float = CORRELATION_REPORT, skip_notes: Sequence[str] = (),
-                        extra_stats: Sequence[tuple[str, str]] = ()) -> str:
+def fit_report_markdown(
+    res: CalibrationResult,
+    sigma_mm: float | None = None,
+    heading: str = "###",
+    threshold: float = CORRELATION_REPORT,
+    skip_notes: Sequence[str] = (),
+    extra_stats: Sequence[tuple[str, str]] = (),
+) -> str:
     """The fit report as Markdown tables (for notebooks and ``report.md``); see :func:`fit_report`."""
-    out = [f"{heading} {res.label}: {_status_line(res)}", "",
-           f"{res.iterations} iterations, {res.time_s * 1e3:.1f} ms.", "", "| statistic | value |", "|---|---|"]
+    out = [
+        f"{heading} {res.label}: {_status_line(res)}",
+        "",
+        f"{res.iterations} iterations, {res.time_s * 1e3:.1f} ms.",
+        "",
+        "| statistic | value |",
+        "|---|---|",
+    ]
     out += [f"| {a} | {b} |" for a, b in fit_statistics(res, sigma_mm, extra_stats)]
-    out += ["", "Parameters in file units (deg, mm); change = estimate − nominal.", "",
-            "| name | estimate | ± std. error | unit | change | status |", "|---|---:|---|---|---:|---|"]
+    out += [
+        "",
+        "Parameters in file units (deg, mm); change = estimate − nominal.",
+        "",
+        "| name | estimate | ± std. error | unit | change | status |",
+        "|---|---:|---|---|---:|---|",
+    ]
     out += [f"| {' | '.join(r)} |" for r in _param_rows(res)]
     corr = _correlations(res, threshold)
     if corr:
@@ -399,12 +550,20 @@ def fit_report_markdown(res: CalibrationResult, sigma_mm: float | None = None, h
 
 def format_result(res: CalibrationResult) -> str:
     """A few lines describing one result."""
-    lines = [f"{res.label}: {_status_line(res)}",
-             f"  iterations {res.iterations}, cost ½‖e‖² = {res.cost:.6g} mm², time {res.time_s * 1e3:.1f} ms"]
+    lines = [
+        f"{res.label}: {_status_line(res)}",
+        f"  iterations {res.iterations}, cost ½‖e‖² = {res.cost:.6g} mm², time {res.time_s * 1e3:.1f} ms",
+    ]
     c = res.conditioning
     if c:
-        lines.append("  cond (σmax/σmin): J {:.4g}, J scaled {:.4g}, J_p {:.4g}, R_B {:.4g}".format(
-            c.get("cond_J", np.nan), c.get("cond_J_scaled", np.nan), c.get("cond_Jp", np.nan), c.get("cond_RB", np.nan)))
+        lines.append(
+            "  cond (σmax/σmin): J {:.4g}, J scaled {:.4g}, J_p {:.4g}, R_B {:.4g}".format(
+                c.get("cond_J", np.nan),
+                c.get("cond_J_scaled", np.nan),
+                c.get("cond_Jp", np.nan),
+                c.get("cond_RB", np.nan),
+            )
+        )
     for w in res.warnings:
         lines.append(f"  note: {w}")
     if not res.success:
@@ -414,8 +573,18 @@ def format_result(res: CalibrationResult) -> str:
 
 def format_summary(summary: pd.DataFrame) -> str:
     """The main columns of ``summary.csv`` as a console table."""
-    cols = ["method", "variant", "success", "iterations", "cost_mm2", "cal_rms_mm", "val_mean_mm", "val_max_mm",
-            "time_s", "compile_s"]
+    cols = [
+        "method",
+        "variant",
+        "success",
+        "iterations",
+        "cost_mm2",
+        "cal_rms_mm",
+        "val_mean_mm",
+        "val_max_mm",
+        "time_s",
+        "compile_s",
+    ]
     df = summary.copy()
     if "variant" in df and not df["variant"].astype(bool).any():
         cols.remove("variant")
@@ -443,7 +612,9 @@ def json_summary(summary: pd.DataFrame, parameters: pd.DataFrame, version: str) 
     for row in summary.to_dict("records"):
         p = parameters[(parameters["method"] == row["method"]) & (parameters["variant"] == row.get("variant", ""))]
         item = {k: _clean(v) for k, v in row.items()}
-        item["parameters"] = [{k: _clean(r[k]) for k in ("name", "unit", "status", "nominal", "estimate",
-                                                          "std_error")} for r in p.to_dict("records")]
+        item["parameters"] = [
+            {k: _clean(r[k]) for k in ("name", "unit", "status", "nominal", "estimate", "std_error")}
+            for r in p.to_dict("records")
+        ]
         methods.append(item)
     return {"casadical": version, "methods": methods}

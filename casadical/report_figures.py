@@ -27,14 +27,28 @@ from .result import CalibrationResult
 _AXES = PositionObservation.row_labels
 _DCOLS = [f"d{a}_mm" for a in _AXES]
 
-__all__ = ["write_figures", "figure_jobs", "draw", "report_markdown", "agreement_groups", "MAX_POSES_PLOTTED",
-           "FIGURES", "AGREEMENT"]
+__all__ = [
+    "write_figures",
+    "figure_jobs",
+    "draw",
+    "report_markdown",
+    "agreement_groups",
+    "MAX_POSES_PLOTTED",
+    "FIGURES",
+    "AGREEMENT",
+]
 
 #: above this many poses per set, per-pose plots aggregate and histograms subsample
 MAX_POSES_PLOTTED = 10_000
 #: figure file names (per-method ones get ``_<method label>``)
-FIGURES = ("position_error.png", "rotation_error.png", "residuals_per_axis.png", "residuals_vs_joints.png",
-           "parameter_changes.png", "correlations_<method>.png")
+FIGURES = (
+    "position_error.png",
+    "rotation_error.png",
+    "residuals_per_axis.png",
+    "residuals_vs_joints.png",
+    "parameter_changes.png",
+    "correlations_<method>.png",
+)
 
 
 def _slug(label: str) -> str:
@@ -70,12 +84,14 @@ def _save(fig, path) -> None:
 # ------------------------------------------------------------------------------- agreement of methods
 
 #: methods whose results agree within these tolerances are drawn once (one curve, one bar, one map)
-AGREE_MM = 1e-4        # every per-pose residual component (mm): 0.1 µm, below any CMM or tracker
-AGREE_DEG = 1e-5       # every per-pose rotation error (deg)
-AGREE_SIGMA = 0.01     # every estimate, in standard errors of the first method; standard errors within 1 %
-AGREE_RHO = 0.01       # every correlation
-AGREEMENT = ("per-pose residuals within 0.1 µm and rotation errors within 1e-5°, estimates within 0.01 σ, "
-             "standard errors within 1 %, correlations within 0.01")
+AGREE_MM = 1e-4  # every per-pose residual component (mm): 0.1 µm, below any CMM or tracker
+AGREE_DEG = 1e-5  # every per-pose rotation error (deg)
+AGREE_SIGMA = 0.01  # every estimate, in standard errors of the first method; standard errors within 1 %
+AGREE_RHO = 0.01  # every correlation
+AGREEMENT = (
+    "per-pose residuals within 0.1 µm and rotation errors within 1e-5°, estimates within 0.01 σ, "
+    "standard errors within 1 %, correlations within 0.01"
+)
 
 
 def _key_label(key: tuple[str, str]) -> str:
@@ -85,8 +101,11 @@ def _key_label(key: tuple[str, str]) -> str:
 def _rows(df: pd.DataFrame, key: tuple[str, str]) -> pd.DataFrame:
     if not len(df):
         return df
-    return df[(df["method"] == key[0]) & (df["variant"].fillna("") == key[1])] if "variant" in df else \
-        df[df["method"] == key[0]]
+    return (
+        df[(df["method"] == key[0]) & (df["variant"].fillna("") == key[1])]
+        if "variant" in df
+        else df[df["method"] == key[0]]
+    )
 
 
 def _close(a, b, atol) -> bool:
@@ -110,7 +129,7 @@ def _agree(a, b, tables: dict, by_label: dict) -> bool:
     """Whether runs ``a`` and ``b`` ((method, variant)) agree within the AGREE_* tolerances."""
     ra, rb = (by_label.get(_key_label(k)) for k in (a, b))
     if (ra is not None and not ra.success) or (rb is not None and not rb.success):
-        return False   # a failed run is always drawn on its own
+        return False  # a failed run is always drawn on its own
     res = tables["residuals"]
     da, db = _rows(res, a), _rows(res, b)
     if len(da) != len(db) or not _close(da[_DCOLS], db[_DCOLS], AGREE_MM):
@@ -120,8 +139,10 @@ def _agree(a, b, tables: dict, by_label: dict) -> bool:
     par = tables.get("parameters", pd.DataFrame())
     if "estimate" in par and not _params_agree(_rows(par, a), _rows(par, b)):
         return False
-    ca, cb = (_correlation_data(r)["C"] if r is not None and r.uncertainty is not None and r.uncertainty.free.any()
-              else None for r in (ra, rb))
+    ca, cb = (
+        _correlation_data(r)["C"] if r is not None and r.uncertainty is not None and r.uncertainty.free.any() else None
+        for r in (ra, rb)
+    )
     return (ca is None) == (cb is None) and (ca is None or _close(ca, cb, AGREE_RHO))
 
 
@@ -132,8 +153,11 @@ def agreement_groups(results: list[CalibrationResult], tables: dict) -> list[lis
     :data:`AGREEMENT`; a failed run is a group of its own.
     """
     res = tables.get("residuals", pd.DataFrame())
-    keys = list(dict.fromkeys(res[["method", "variant"]].fillna("").itertuples(index=False, name=None))) \
-        if len(res) else []
+    keys = (
+        list(dict.fromkeys(res[["method", "variant"]].fillna("").itertuples(index=False, name=None)))
+        if len(res)
+        else []
+    )
     by_label = {r.label: r for r in results}
     groups: list[_Group] = []
     for k in keys:
@@ -165,8 +189,11 @@ def _agreement_note(groups) -> str:
         return ""
     who = "; ".join(_group_label(g) for g in many)
     n = sum(len(g) for g in many)
-    what = (("both methods agree" if n == 2 else f"all {n} methods agree") if len(many) == 1 and len(groups) == 1
-            else f"these methods agree: {who}")
+    what = (
+        ("both methods agree" if n == 2 else f"all {n} methods agree")
+        if len(many) == 1 and len(groups) == 1
+        else f"these methods agree: {who}"
+    )
     return f"{what} ({AGREEMENT}): the figures draw them once, labelled together"
 
 
@@ -181,18 +208,24 @@ def _runs(residuals: pd.DataFrame, start: pd.DataFrame, groups=None) -> list[tup
     out = [("before (start model)", start)] if len(start) else []
     if len(residuals):
         if groups is None:
-            groups = [[k] for k in dict.fromkeys(
-                residuals[["method", "variant"]].fillna("").itertuples(index=False, name=None))]
+            groups = [
+                [k]
+                for k in dict.fromkeys(residuals[["method", "variant"]].fillna("").itertuples(index=False, name=None))
+            ]
         for g in groups:
             out.append((f"after: {_group_label(g)}", _rows(residuals, g[0])))
     return out
 
 
-def _position_error_data(residuals: pd.DataFrame, start: pd.DataFrame, groups=None, col: str = "error_mm",
-                         note: str = "") -> dict:
+def _position_error_data(
+    residuals: pd.DataFrame, start: pd.DataFrame, groups=None, col: str = "error_mm", note: str = ""
+) -> dict:
     """Per set, per run: ``col`` per pose with the pose labels, or above MAX_POSES_PLOTTED its 1001 quantiles."""
-    sets = [s for s in ("calibration", "validation") if (residuals["set"] == s).any()
-            or (len(start) and (start["set"] == s).any())]
+    sets = [
+        s
+        for s in ("calibration", "validation")
+        if (residuals["set"] == s).any() or (len(start) and (start["set"] == s).any())
+    ]
     out = []
     for s in sets:
         curves = []
@@ -211,8 +244,10 @@ def _position_error_data(residuals: pd.DataFrame, start: pd.DataFrame, groups=No
     return {"sets": out, "col": col, "note": note}
 
 
-_PER_POSE = {"error_mm": ("position error per pose", "‖measured − predicted‖ (mm)"),
-             "rot_error_deg": ("rotation error per pose", "angle of R_predᵀR_meas (deg)")}
+_PER_POSE = {
+    "error_mm": ("position error per pose", "‖measured − predicted‖ (mm)"),
+    "rot_error_deg": ("rotation error per pose", "angle of R_predᵀR_meas (deg)"),
+}
 
 
 def _pose_ticks(ax, labels: list[str]) -> None:
@@ -231,7 +266,7 @@ MAX_LABEL = 16
 
 
 def _short(label: str) -> str:
-    return label if len(label) <= MAX_LABEL else "…" + label[-(MAX_LABEL - 1):]
+    return label if len(label) <= MAX_LABEL else "…" + label[-(MAX_LABEL - 1) :]
 
 
 def _draw_position_error(path, data: dict) -> None:
@@ -254,8 +289,14 @@ def _draw_position_error(path, data: dict) -> None:
                 ax.set_xlabel(f"pose percentile (%) of {c['n']} poses, sorted by error")
             else:
                 small = c["n"] > 100
-                ax.plot(np.arange(c["n"]), c["y"], marker="o", ms=2 if small else 3, lw=0.6 if small else 0.8,
-                        label=_wrap(c["label"], legend_w))
+                ax.plot(
+                    np.arange(c["n"]),
+                    c["y"],
+                    marker="o",
+                    ms=2 if small else 3,
+                    lw=0.6 if small else 0.8,
+                    label=_wrap(c["label"], legend_w),
+                )
                 ax.set_xlabel("pose label (file order)")
                 _pose_ticks(ax, c["poses"])
         ax.set_yscale("log")
@@ -286,8 +327,13 @@ def _residuals_per_axis_data(residuals: pd.DataFrame, groups=None) -> dict:
     hists = []
     for label, df in runs:
         d = _subsample(df[df["set"] == "calibration"])
-        hists.append({"label": label.removeprefix("after: "), "bins": min(40, max(5, len(d) // 3)),
-                      **{c: d[c].to_numpy() for c in _DCOLS}})
+        hists.append(
+            {
+                "label": label.removeprefix("after: "),
+                "bins": min(40, max(5, len(d) // 3)),
+                **{c: d[c].to_numpy() for c in _DCOLS},
+            }
+        )
     first = residuals if groups is None else _rows(residuals, groups[0][0])
     n = int((first["set"] == "calibration").sum()) // (max(len(runs), 1) if groups is None else 1)
     return {"hists": hists, "n": n}
@@ -307,8 +353,11 @@ def _draw_residuals_per_axis(path, data: dict) -> None:
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("poses (calibration set)")
     n = data["n"]
-    axes[0].legend(fontsize=7, title="method" + (f" ({MAX_POSES_PLOTTED} of {n} poses)"
-                                                   if n > MAX_POSES_PLOTTED else ""), title_fontsize=8)
+    axes[0].legend(
+        fontsize=7,
+        title="method" + (f" ({MAX_POSES_PLOTTED} of {n} poses)" if n > MAX_POSES_PLOTTED else ""),
+        title_fontsize=8,
+    )
     fig.suptitle("calibration residuals per axis")
     _save(fig, path)
 
@@ -317,8 +366,9 @@ def _parameter_changes_data(params: pd.DataFrame, groups=None) -> dict:
     kinds = [(k, u) for k, u in (("rotation", "deg"), ("translation", "mm")) if (params["kind"] == k).any()]
     names = {k: params[params["kind"] == k]["name"].drop_duplicates().tolist() for k, _ in kinds}
     if groups is None:
-        groups = [[k] for k in dict.fromkeys(params[["method", "variant"]].fillna("").itertuples(index=False,
-                                                                                                 name=None))]
+        groups = [
+            [k] for k in dict.fromkeys(params[["method", "variant"]].fillna("").itertuples(index=False, name=None))
+        ]
     out = []
     for g in groups:
         df = _rows(params, g[0])
@@ -328,7 +378,7 @@ def _parameter_changes_data(params: pd.DataFrame, groups=None) -> dict:
         for kind, _ in kinds:
             d = df[df["kind"] == kind].set_index("name").reindex(names[kind])
             err = 2 * d["std_error"].to_numpy(float)
-            bars[kind] = (d["change"].to_numpy(float), err)   # NaN: no standard error (a failed fit)
+            bars[kind] = (d["change"].to_numpy(float), err)  # NaN: no standard error (a failed fit)
         out.append({"label": _group_label(g), "bars": bars})
     return {"kinds": kinds, "names": names, "groups": out}
 
@@ -352,20 +402,29 @@ def _axis_limit(changes: np.ndarray, errs: np.ndarray) -> float:
 def _draw_change_panel(ax, names: list[str], groups: list[dict], kind: str, unit: str) -> None:
     y0 = np.arange(len(names))
     hb = 0.8 / max(len(groups), 1)
-    lim = _axis_limit(np.concatenate([g["bars"][kind][0] for g in groups]),
-                      np.nan_to_num(np.concatenate([g["bars"][kind][1] for g in groups])))
+    lim = _axis_limit(
+        np.concatenate([g["bars"][kind][0] for g in groups]),
+        np.nan_to_num(np.concatenate([g["bars"][kind][1] for g in groups])),
+    )
     for g, grp in enumerate(groups):
         change, err = np.nan_to_num(grp["bars"][kind][0]), np.asarray(grp["bars"][kind][1], float)
         known = np.isfinite(err)
         err = np.where(known, err, 0.0)
         y = y0 + (g - (len(groups) - 1) / 2) * hb
         color = f"C{g}"
-        significant = known & (np.abs(change) > err)   # the ±2σ interval excludes zero
-        bars = ax.barh(y, change, height=hb, color=[color if s else "none" for s in significant], edgecolor=color,
-                       lw=0.8, label=_wrap(grp["label"], 3.0, 7))
+        significant = known & (np.abs(change) > err)  # the ±2σ interval excludes zero
+        bars = ax.barh(
+            y,
+            change,
+            height=hb,
+            color=[color if s else "none" for s in significant],
+            edgecolor=color,
+            lw=0.8,
+            label=_wrap(grp["label"], 3.0, 7),
+        )
         for b, k in zip(bars, known):
             if not k:
-                b.set_hatch("////")   # no standard error: significance unknown
+                b.set_hatch("////")  # no standard error: significance unknown
         lo, hi = np.maximum(change - err, -lim), np.minimum(change + err, lim)
         ax.hlines(y, lo, hi, color="0.2", lw=0.8)
         for yi, a, b, ci, ei in zip(y, lo, hi, change, err):
@@ -374,9 +433,17 @@ def _draw_change_panel(ax, names: list[str], groups: list[dict], kind: str, unit
                     ax.plot([x], [yi], marker=">" if side > 0 else "<", ms=6, color="0.2", clip_on=False)
                 elif ei > 0:
                     ax.plot([x], [yi], marker="|", ms=4, color="0.2")
-            if ci + ei > lim or ci - ei < -lim:   # the value of a clipped bar, once, inside the right edge
-                ax.annotate(f"±2σ = {ei:.3g} {unit}", (lim, yi), xytext=(-6, 1.5), textcoords="offset points",
-                            ha="right", va="bottom", fontsize=6.5, color="0.2")
+            if ci + ei > lim or ci - ei < -lim:  # the value of a clipped bar, once, inside the right edge
+                ax.annotate(
+                    f"±2σ = {ei:.3g} {unit}",
+                    (lim, yi),
+                    xytext=(-6, 1.5),
+                    textcoords="offset points",
+                    ha="right",
+                    va="bottom",
+                    fontsize=6.5,
+                    color="0.2",
+                )
     ax.set_xlim(-lim, lim)
     ax.set_yticks(y0, names, fontsize=7)
     ax.set_ylim(len(names) - 0.5, -0.5)
@@ -392,31 +459,51 @@ def _draw_parameter_changes(path, data: dict) -> None:
     note = _wrap(data.get("note", ""), w - left - 0.6, 7)
     top = 0.4 + (0.14 * (note.count("\n") + 1) if note else 0)
     ncol = min(len(groups), 3)
-    bottom = 0.55 + 0.3 + 0.17 * -(-len(groups) // max(ncol, 1))   # the legend goes below the last panel
+    bottom = 0.55 + 0.3 + 0.17 * -(-len(groups) // max(ncol, 1))  # the legend goes below the last panel
     h = 0.65 + top + bottom + 0.22 * sum(len(v) for v in names.values())
     fig = _figure(w, h, left=left, right=0.2, bottom=bottom, top=top)
     _gap(fig, h, top, bottom, len(kinds), 0.6)
-    axes = fig.subplots(len(kinds), 1, squeeze=False,
-                        gridspec_kw={"height_ratios": [max(len(names[k]), 1) for k, _ in kinds]})[:, 0]
+    axes = fig.subplots(
+        len(kinds), 1, squeeze=False, gridspec_kw={"height_ratios": [max(len(names[k]), 1) for k, _ in kinds]}
+    )[:, 0]
     for ax, (kind, unit) in zip(axes, kinds):
         _draw_change_panel(ax, names[kind], groups, kind, unit)
     handles, labels = axes[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=max(ncol, 1), fontsize=7, bbox_to_anchor=(0.5, 0.08 / h),
-               title="filled: |change| > 2σ (significant); hollow: within 2σ of zero; hatched: no σ",
-               title_fontsize=7)
-    axes[0].set_title("parameter changes from nominal", fontsize=10, pad=6 + (10 * (note.count("\n") + 1)
-                                                                             if note else 0))
+    fig.legend(
+        handles,
+        labels,
+        loc="lower center",
+        ncol=max(ncol, 1),
+        fontsize=7,
+        bbox_to_anchor=(0.5, 0.08 / h),
+        title="filled: |change| > 2σ (significant); hollow: within 2σ of zero; hatched: no σ",
+        title_fontsize=7,
+    )
+    axes[0].set_title(
+        "parameter changes from nominal", fontsize=10, pad=6 + (10 * (note.count("\n") + 1) if note else 0)
+    )
     if note:
-        axes[0].annotate(note, (0.5, 1.0), xycoords="axes fraction", xytext=(0, 4), textcoords="offset points",
-                         ha="center", va="bottom", fontsize=7)
+        axes[0].annotate(
+            note,
+            (0.5, 1.0),
+            xycoords="axes fraction",
+            xytext=(0, 4),
+            textcoords="offset points",
+            ha="center",
+            va="bottom",
+            fontsize=7,
+        )
     _save(fig, path)
 
 
 def _correlation_data(res: CalibrationResult, title: str | None = None) -> dict:
     u = res.uncertainty
     idx = np.flatnonzero(u.free)
-    return {"C": np.asarray(u.correlation)[np.ix_(idx, idx)], "labels": [u.names[i] for i in idx],
-            "title": title or f"parameter correlations, {res.label}"}
+    return {
+        "C": np.asarray(u.correlation)[np.ix_(idx, idx)],
+        "labels": [u.names[i] for i in idx],
+        "title": title or f"parameter correlations, {res.label}",
+    }
 
 
 def _draw_correlation_map(path, data: dict) -> None:
@@ -454,8 +541,7 @@ def _joints_data(tables: dict, groups) -> dict | None:
         pick = np.arange(len(q))
         if len(q) > MAX_POSES_PLOTTED:
             pick = np.sort(np.random.default_rng(0).choice(len(q), MAX_POSES_PLOTTED, replace=False))
-        sets.append({"set": s, "n": len(q), "q": np.asarray(q, float)[pick],
-                     "d": rows[_DCOLS].to_numpy(float)[pick]})
+        sets.append({"set": s, "n": len(q), "q": np.asarray(q, float)[pick], "d": rows[_DCOLS].to_numpy(float)[pick]})
     if not sets:
         return None
     return {"labels": joints["labels"], "sets": sets, "run": _group_label(g)}
@@ -478,10 +564,18 @@ def _draw_residuals_vs_joints(path, data: dict) -> None:
         for st in sets:
             cal = st["set"] == "calibration"
             for c, axis in enumerate(_AXES):
-                ax.plot(st["q"][:, j], st["d"][:, c], ls="none", marker="o" if cal else "^", ms=3,
-                        color=f"C{c}", mfc=f"C{c}" if cal else "none", alpha=0.8,
-                        label=f"d{axis}, {st['set']}" + (f" ({len(st['q'])} of {st['n']})"
-                                                              if len(st["q"]) < st["n"] else ""))
+                ax.plot(
+                    st["q"][:, j],
+                    st["d"][:, c],
+                    ls="none",
+                    marker="o" if cal else "^",
+                    ms=3,
+                    color=f"C{c}",
+                    mfc=f"C{c}" if cal else "none",
+                    alpha=0.8,
+                    label=f"d{axis}, {st['set']}"
+                    + (f" ({len(st['q'])} of {st['n']})" if len(st["q"]) < st["n"] else ""),
+                )
         ax.axhline(0, color="0.5", lw=0.6)
         ax.set_xlabel(labels[j], fontsize=8)
         ax.grid(alpha=0.3)
@@ -489,17 +583,37 @@ def _draw_residuals_vs_joints(path, data: dict) -> None:
             ax.set_ylabel("measured − predicted (mm)")
     handles, names = axes.flat[0].get_legend_handles_labels()
     k = len(_AXES)
-    fig.legend(handles, names, loc="upper right", ncol=len(sets) * k if len(sets) * k <= 6 else k, fontsize=7,
-               bbox_to_anchor=(1 - 0.2 / w, 1 - 0.42 / h))
-    fig.suptitle(_wrap(f"residuals against each joint's value after {data['run']}: a trend or a periodic "
-                       "pattern is an error the geometric model lacks (compliance, gear or encoder errors)",
-                       w - 1.0, 9), fontsize=9, x=0.8 / w, ha="left", y=1 - 0.06 / h, va="top")
+    fig.legend(
+        handles,
+        names,
+        loc="upper right",
+        ncol=len(sets) * k if len(sets) * k <= 6 else k,
+        fontsize=7,
+        bbox_to_anchor=(1 - 0.2 / w, 1 - 0.42 / h),
+    )
+    fig.suptitle(
+        _wrap(
+            f"residuals against each joint's value after {data['run']}: a trend or a periodic "
+            "pattern is an error the geometric model lacks (compliance, gear or encoder errors)",
+            w - 1.0,
+            9,
+        ),
+        fontsize=9,
+        x=0.8 / w,
+        ha="left",
+        y=1 - 0.06 / h,
+        va="top",
+    )
     _save(fig, path)
 
 
-_DRAW = {"position_error": _draw_position_error, "residuals_per_axis": _draw_residuals_per_axis,
-         "parameter_changes": _draw_parameter_changes, "correlations": _draw_correlation_map,
-         "residuals_vs_joints": _draw_residuals_vs_joints}
+_DRAW = {
+    "position_error": _draw_position_error,
+    "residuals_per_axis": _draw_residuals_per_axis,
+    "parameter_changes": _draw_parameter_changes,
+    "correlations": _draw_correlation_map,
+    "residuals_vs_joints": _draw_residuals_vs_joints,
+}
 
 
 def figure_jobs(results: list[CalibrationResult], tables: dict) -> list[tuple[str, str, dict]]:
@@ -517,8 +631,9 @@ def figure_jobs(results: list[CalibrationResult], tables: dict) -> list[tuple[st
     if len(start):
         jobs.append(("position_error.png", "position_error", _position_error_data(res, start, groups, note=note)))
     if len(res) and "rot_error_deg" in res and np.isfinite(res["rot_error_deg"].to_numpy(float)).any():
-        jobs.append(("rotation_error.png", "position_error",
-                     _position_error_data(res, start, groups, "rot_error_deg", note)))
+        jobs.append(
+            ("rotation_error.png", "position_error", _position_error_data(res, start, groups, "rot_error_deg", note))
+        )
     if len(res):
         jobs.append(("residuals_per_axis.png", "residuals_per_axis", _residuals_per_axis_data(res, groups)))
         vj = _joints_data(tables, [g for g in groups if _converged(g, results)] or groups)
@@ -526,8 +641,13 @@ def figure_jobs(results: list[CalibrationResult], tables: dict) -> list[tuple[st
             jobs.append(("residuals_vs_joints.png", "residuals_vs_joints", vj))
     ok = tables["parameters"][tables["parameters"]["status"] == "identified"]
     if len(ok):
-        jobs.append(("parameter_changes.png", "parameter_changes", {**_parameter_changes_data(ok, groups or None),
-                                                                    "note": note}))
+        jobs.append(
+            (
+                "parameter_changes.png",
+                "parameter_changes",
+                {**_parameter_changes_data(ok, groups or None), "note": note},
+            )
+        )
     by_label = {r.label: r for r in results}
     for g in groups or [[(r.method, r.variant)] for r in results]:
         r = by_label.get(_key_label(g[0]))
@@ -563,44 +683,59 @@ def write_figures(folder, results: list[CalibrationResult], tables: dict) -> lis
 
 _CAPTIONS: dict[str, str] = {
     "position_error.png": "Per-pose position error ‖measured − predicted‖ before (start model) and after "
-                          "calibration, calibration and validation sets.",
+    "calibration, calibration and validation sets.",
     "rotation_error.png": "Per-pose rotation error (angle of R_predᵀR_meas) before and after calibration.",
     "residuals_per_axis.png": "Calibration residuals per axis (measured − predicted).",
     "residuals_vs_joints.png": "Residuals against each joint's value: a trend or periodic pattern is an error "
-                               "the geometric model lacks (compliance, gear or encoder errors).",
+    "the geometric model lacks (compliance, gear or encoder errors).",
     "parameter_changes.png": "Change of each identified parameter from nominal with ±2σ bars "
-                             "(first-order standard errors); hollow bars are within 2σ of zero, bars "
-                             "reaching beyond the panel are clipped and labelled.",
+    "(first-order standard errors); hollow bars are within 2σ of zero, bars "
+    "reaching beyond the panel are clipped and labelled.",
 }
 
 
-def report_markdown(model, results: list[CalibrationResult], tables: dict, args,
-                    figure_names: list[str] = ()) -> str:
+def report_markdown(model, results: list[CalibrationResult], tables: dict, args, figure_names: list[str] = ()) -> str:
     """The text of ``report.md``: inputs, notes, summary, fit report per method, a link to every figure."""
-    lines = ["# casadical calibration report", "",
-             f"- model: `{model.source}` ({model.n_params} parameters; N_R = {model.n_rot}, N_T = {model.n_trans})",
-             f"- calibration data: `{args.data}` ({results[0].n_poses if results else 0} poses)"]
+    lines = [
+        "# casadical calibration report",
+        "",
+        f"- model: `{model.source}` ({model.n_params} parameters; N_R = {model.n_rot}, N_T = {model.n_trans})",
+        f"- calibration data: `{args.data}` ({results[0].n_poses if results else 0} poses)",
+    ]
     if getattr(args, "validate", None):
         lines.append(f"- validation data: `{args.validate}`")
     lines += [f"- methods: {', '.join(r.label for r in results)}", f"- sign convention: {SIGN_CONVENTION}", ""]
     notes = tables.get("_notes", [])
     if notes:
         lines += ["## Notes on the data and model", ""] + [f"- {m}" for m in notes] + [""]
-    lines += ["## Summary", "", "```", format_summary(tables["summary"]), "```", "",
-              "Files: `parameters.csv` (long: one row per method and parameter, file units), `residuals.csv`, "
-              "`summary.csv`, `correlations.csv`.", "", "## Figures", ""]
+    lines += [
+        "## Summary",
+        "",
+        "```",
+        format_summary(tables["summary"]),
+        "```",
+        "",
+        "Files: `parameters.csv` (long: one row per method and parameter, file units), `residuals.csv`, "
+        "`summary.csv`, `correlations.csv`.",
+        "",
+        "## Figures",
+        "",
+    ]
     note = _agreement_note(agreement_groups(results, tables)) if len(results) > 1 else ""
     if note:
         lines += [f"{note[0].upper() + note[1:]}.", ""]
     caps = dict(_CAPTIONS)
     for g in agreement_groups(results, tables) or [[(r.method, r.variant)] for r in results]:
-        caps[f"correlations_{_slug(_key_label(g[0]))}.png"] = \
+        caps[f"correlations_{_slug(_key_label(g[0]))}.png"] = (
             f"Correlation matrix of the free parameters, {_group_label(g)}."
+        )
     figs = [(f, caps.get(f, f)) for f in figure_names]
     for f, cap in figs:
         lines += [f"![{cap}](figures/{f})", "", f"*{cap}*", ""]
     lines += ["## Fit reports", ""]
     for r in results:
-        lines += [fit_report_markdown(r, heading="###", skip_notes=notes,
-                                      extra_stats=summary_stats(tables["summary"], r)), ""]
+        lines += [
+            fit_report_markdown(r, heading="###", skip_notes=notes, extra_stats=summary_stats(tables["summary"], r)),
+            "",
+        ]
     return "\n".join(lines)

@@ -186,8 +186,11 @@ class CalibrationResult:
 
     def _scale(self) -> np.ndarray:
         """Factor internal → file units per parameter (180/π for rotations, 1 for translations)."""
-        return np.array([180.0 / np.pi if u == "deg" else 1.0 for u in self.units]
-                        if len(self.units) == len(self.names) else np.ones(len(self.names)))
+        return np.array(
+            [180.0 / np.pi if u == "deg" else 1.0 for u in self.units]
+            if len(self.units) == len(self.names)
+            else np.ones(len(self.names))
+        )
 
     @property
     def params(self) -> dict[str, float]:
@@ -247,5 +250,7 @@ class CalibrationResult:
         return fit_report_markdown(self)
 
     def __repr__(self) -> str:
-        return (f"CalibrationResult(method={self.method!r}, success={self.success}, status={self.status!r}, "
-                f"iterations={self.iterations}, cost={self.cost:.6g}, time_s={self.time_s:.3g})")
+        return (
+            f"CalibrationResult(method={self.method!r}, success={self.success}, status={self.status!r}, "
+            f"iterations={self.iterations}, cost={self.cost:.6g}, time_s={self.time_s:.3g})"
+        )

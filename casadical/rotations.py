@@ -45,8 +45,9 @@ def so3_log(R_pred: np.ndarray, R_meas: np.ndarray) -> np.ndarray:
     n2 = np.sum(s * s, axis=-1)
     n = np.sqrt(n2)
     with np.errstate(invalid="ignore", divide="ignore"):
-        k = np.where((n2 < _SERIES_N2) & (c > 0), 1.0 + n2 / 6.0 + 0.075 * n2 * n2,
-                     np.arctan2(n, c) / np.where(n > 0, n, 1.0))
+        k = np.where(
+            (n2 < _SERIES_N2) & (c > 0), 1.0 + n2 / 6.0 + 0.075 * n2 * n2, np.arctan2(n, c) / np.where(n > 0, n, 1.0)
+        )
     return k[..., None] * s
 
 

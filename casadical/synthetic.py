@@ -14,9 +14,13 @@ __all__ = ["simulate_measurements", "random_joint_angles", "DEFAULT_JOINT_RANGE_
 DEFAULT_JOINT_RANGE_DEG = (-90.0, 90.0)
 
 
-def random_joint_angles(model: RobotModel, M: int, rng: np.random.Generator,
-                        joint_range_deg: tuple[float, float] = DEFAULT_JOINT_RANGE_DEG,
-                        prismatic_range_mm: tuple[float, float] = (0.0, 300.0)) -> np.ndarray:
+def random_joint_angles(
+    model: RobotModel,
+    M: int,
+    rng: np.random.Generator,
+    joint_range_deg: tuple[float, float] = DEFAULT_JOINT_RANGE_DEG,
+    prismatic_range_mm: tuple[float, float] = (0.0, 300.0),
+) -> np.ndarray:
     """Uniform random joint values in file units (deg / mm), shape (M, n)."""
     cols = []
     for e in model.joints:
@@ -25,10 +29,18 @@ def random_joint_angles(model: RobotModel, M: int, rng: np.random.Generator,
     return np.column_stack(cols)
 
 
-def simulate_measurements(model: RobotModel, M: int, seed: int = 0, noise_mm: float = 0.0,
-                          noise: str = "uniform", eta=None, q_deg: np.ndarray | None = None,
-                          joint_range_deg: tuple[float, float] = DEFAULT_JOINT_RANGE_DEG,
-                          kin: Kinematics | None = None, noise_rot_deg: float = 0.0) -> Measurements:
+def simulate_measurements(
+    model: RobotModel,
+    M: int,
+    seed: int = 0,
+    noise_mm: float = 0.0,
+    noise: str = "uniform",
+    eta=None,
+    q_deg: np.ndarray | None = None,
+    joint_range_deg: tuple[float, float] = DEFAULT_JOINT_RANGE_DEG,
+    kin: Kinematics | None = None,
+    noise_rot_deg: float = 0.0,
+) -> Measurements:
     """Theoretical measurements: forward solutions of ``model`` at random joints.
 
     Parameters

@@ -37,6 +37,7 @@ def _pool():
     10⁶ PUMA poses, scripts/benchmark.py memory rows).
     """
     import pyarrow
+
     try:
         pool = pyarrow.jemalloc_memory_pool()
         pyarrow.jemalloc_set_decay_ms(0)
@@ -130,12 +131,15 @@ def _arrays(holder: list, cols, n, has_p, has_r, pose_col, src: str, rows_named:
                 if not rows_named:
                     return None
                 k = int(np.argmax(bad | big))
-                what = ("not a finite number (NaN/inf or empty); remove the pose or fix the value" if bad[k] else
-                        f"{v[k]:.6g} is not a plausible value (|value| > {MAX_ABS_VALUE:g}); the files hold "
-                        "degrees and millimetres")
+                what = (
+                    "not a finite number (NaN/inf or empty); remove the pose or fix the value"
+                    if bad[k]
+                    else f"{v[k]:.6g} is not a plausible value (|value| > {MAX_ABS_VALUE:g}); the files hold "
+                    "degrees and millimetres"
+                )
                 raise DataError(f"{src}: row {a + k + 1}, column {c!r}: {what}")
             for t in targets:
-                t[a:a + len(v)] = v
+                t[a : a + len(v)] = v
             a += len(v)
         table = table.drop_columns([c])  # frees the column's buffers (system allocator: back to the OS)
     for kind, s in sigmas.items():
@@ -145,6 +149,7 @@ def _arrays(holder: list, cols, n, has_p, has_r, pose_col, src: str, rows_named:
             raise DataError(f"{src}: a sigma column has a value ≤ 0; standard deviations must be > 0")
     if R is not None and check_rot:
         from .measurements import ORTHO_REJECT, ORTHO_WARN
+
         dev = rotation_deviation(R)
         if dev.max() > ORTHO_WARN:
             if not rows_named:
@@ -153,11 +158,17 @@ def _arrays(holder: list, cols, n, has_p, has_r, pose_col, src: str, rows_named:
             k = int(np.argmax(dev))
             where = f"row {k + 1}" + (f" (pose {pose[k]})" if pose is not None else "")
             if dev[k] > ORTHO_REJECT:
-                raise DataError(f"{src}: {where}, columns r11..r33: the rotation is far from orthonormal "
-                                f"(max |RᵀR − I| = {dev[k]:.3g} > {ORTHO_REJECT}); check the row order of the matrix")
+                raise DataError(
+                    f"{src}: {where}, columns r11..r33: the rotation is far from orthonormal "
+                    f"(max |RᵀR − I| = {dev[k]:.3g} > {ORTHO_REJECT}); check the row order of the matrix"
+                )
             import warnings
-            warnings.warn(f"{src}: {int((dev > ORTHO_WARN).sum())} measured rotation(s) slightly non-orthonormal "
-                          f"(worst {where}: max |RᵀR − I| = {dev[k]:.2g}); loaded as given", stacklevel=3)
+
+            warnings.warn(
+                f"{src}: {int((dev > ORTHO_WARN).sum())} measured rotation(s) slightly non-orthonormal "
+                f"(worst {where}: max |RᵀR − I| = {dev[k]:.2g}); loaded as given",
+                stacklevel=3,
+            )
     return Measurements(q, p, R, pose, src, sigmas.get("pos"), sigmas.get("rot"))
 
 
@@ -170,8 +181,10 @@ def _check_numeric(schema, cols, src: str) -> None:
     for c in dict.fromkeys(cols):
         t = schema.field(c).type
         if not (pt.is_integer(t) or pt.is_floating(t) or pt.is_decimal(t)):
-            raise DataError(f"{src}: column {c!r} holds {t} values, not numbers; store it as float or integer "
-                            "(degrees, millimetres)")
+            raise DataError(
+                f"{src}: column {c!r} holds {t} values, not numbers; store it as float or integer "
+                "(degrees, millimetres)"
+            )
 
 
 def read_fast(path: str | os.PathLike, model=None, require_positions: bool = True):
@@ -191,6 +204,7 @@ def read_fast(path: str | os.PathLike, model=None, require_positions: bool = Tru
         return None
     if is_parquet(path):
         import pyarrow.parquet as pq
+
         try:
             schema = pq.read_schema(path)
         except (OSError, ValueError) as exc:
@@ -198,21 +212,35 @@ def read_fast(path: str | os.PathLike, model=None, require_positions: bool = Tru
         names = schema.names
         sel = _columns(names, model, require_positions)
         if sel is None:
-            raise DataError(f"{src}: the columns {names} are not q1..qn or the model's joint names, x, y, z "
-                            "[, r11..r33] without duplicates")
+            raise DataError(
+                f"{src}: the columns {names} are not q1..qn or the model's joint names, x, y, z "
+                "[, r11..r33] without duplicates"
+            )
         cols, n, has_p, has_r, pose_col, sig = sel
         _check_numeric(schema, cols + ([pose_col] if pose_col else []), src)
         try:
-            table = pq.read_table(path, columns=list(dict.fromkeys(cols + ([pose_col] if pose_col else []))),
-                                  )
-            table = table.cast(pyarrow.schema([(c, pyarrow.float64()) if c in cols else table.schema.field(c)
-                                               for c in table.column_names]))
+            table = pq.read_table(path, columns=list(dict.fromkeys(cols + ([pose_col] if pose_col else []))))
+            table = table.cast(
+                pyarrow.schema(
+                    [(c, pyarrow.float64()) if c in cols else table.schema.field(c) for c in table.column_names]
+                )
+            )
         except (OSError, ValueError, pyarrow.ArrowInvalid, pyarrow.ArrowNotImplementedError) as exc:
             raise DataError(f"{src}: cannot read columns {cols} as numbers ({exc})") from None
         holder = [table]
         del table  # _arrays drops the table's columns as it copies them: no other reference may keep them
-        return _arrays(holder, cols, n, has_p, has_r, pose_col, src, rows_named=True, sig=sig,
-                       check_rot=model is None or model.has_orientation)
+        return _arrays(
+            holder,
+            cols,
+            n,
+            has_p,
+            has_r,
+            pose_col,
+            src,
+            rows_named=True,
+            sig=sig,
+            check_rot=model is None or model.has_orientation,
+        )
     try:
         if path.stat().st_size < FAST_MIN_BYTES:
             return None
@@ -226,11 +254,16 @@ def read_fast(path: str | os.PathLike, model=None, require_positions: bool = Tru
         return None
     cols, n, has_p, has_r, pose_col, sig = sel
     import pyarrow.csv as pcsv
+
     try:
-        table = pcsv.read_csv(path, convert_options=pcsv.ConvertOptions(
-            include_columns=list(dict.fromkeys(cols + ([pose_col] if pose_col else []))),
-            column_types={c: pyarrow.float64() for c in cols + ([pose_col] if pose_col else [])}),
-            memory_pool=_pool())  # freed buffers go back to the OS (mimalloc keeps them)
+        table = pcsv.read_csv(
+            path,
+            convert_options=pcsv.ConvertOptions(
+                include_columns=list(dict.fromkeys(cols + ([pose_col] if pose_col else []))),
+                column_types={c: pyarrow.float64() for c in cols + ([pose_col] if pose_col else [])},
+            ),
+            memory_pool=_pool(),
+        )  # freed buffers go back to the OS (mimalloc keeps them)
     except (pyarrow.ArrowInvalid, OSError, ValueError):
         return None
     holder = [table]

@@ -26,6 +26,7 @@ def _controller():
     if not _CONTROLLER:
         try:
             from threadpoolctl import ThreadpoolController
+
             _CONTROLLER.append(ThreadpoolController())
         except Exception:  # noqa: BLE001 - threadpoolctl missing or unable to inspect: no limiting
             _CONTROLLER.append(None)
@@ -57,5 +58,5 @@ def limit_threads(n: int = 1) -> bool:
     c = _controller()
     if c is None:
         return False
-    _LIMITED.append((n, c.limit(limits=n)))   # kept: the limit holds until the process ends
+    _LIMITED.append((n, c.limit(limits=n)))  # kept: the limit holds until the process ends
     return True

@@ -27,9 +27,18 @@ from .conditioning import column_norm_scaling
 from .limits import DENSE_POSES
 from .model import RobotModel
 
-__all__ = ["UncertaintyResult", "parameter_uncertainty", "uncertainty_from_gram", "uncertainty_at",
-           "result_uncertainty", "std_error_file_units", "write_correlations_csv", "correlations_table",
-           "CORRELATION_FLAG", "DENSE_POSES"]
+__all__ = [
+    "UncertaintyResult",
+    "parameter_uncertainty",
+    "uncertainty_from_gram",
+    "uncertainty_at",
+    "result_uncertainty",
+    "std_error_file_units",
+    "write_correlations_csv",
+    "correlations_table",
+    "CORRELATION_FLAG",
+    "DENSE_POSES",
+]
 
 #: |ρ| above which a pair of parameters is flagged as strongly correlated
 CORRELATION_FLAG = 0.9
@@ -96,9 +105,14 @@ class UncertaintyResult:
         return df
 
 
-def parameter_uncertainty(J: np.ndarray, residuals: np.ndarray, names: Sequence[str],
-                          free: Sequence[bool] | Sequence[str] | None = None,
-                          threshold: float = CORRELATION_FLAG, rcond: float = 1e-12) -> UncertaintyResult:
+def parameter_uncertainty(
+    J: np.ndarray,
+    residuals: np.ndarray,
+    names: Sequence[str],
+    free: Sequence[bool] | Sequence[str] | None = None,
+    threshold: float = CORRELATION_FLAG,
+    rcond: float = 1e-12,
+) -> UncertaintyResult:
     """Covariance, standard errors and correlations of the parameters.
 
     Parameters
@@ -179,9 +193,11 @@ def _covariance(cov, idx, d, s, Vt, sigma2, rcond, names, msgs):
         for j in np.flatnonzero(bad):
             C[j, :] = np.where(np.arange(nf) == j, np.inf, np.nan)
             C[:, j] = np.where(np.arange(nf) == j, np.inf, np.nan)
-        msgs.append(f"J of the free parameters is rank deficient ({rank} < {nf}); "
-                    f"parameters {[names[idx[j]] for j in np.flatnonzero(bad)]} are not determined "
-                    "(infinite standard error)")
+        msgs.append(
+            f"J of the free parameters is rank deficient ({rank} < {nf}); "
+            f"parameters {[names[idx[j]] for j in np.flatnonzero(bad)]} are not determined "
+            "(infinite standard error)"
+        )
     cov[np.ix_(idx, idx)] = C
     return cov, rank
 
@@ -207,8 +223,9 @@ def _assemble(names, mask, idx, sigma2, dof, cov, threshold, rank, msgs) -> Unce
     return UncertaintyResult(names, mask, sigma2, dof, cov, std, corr, flagged, threshold, rank, msgs)
 
 
-def uncertainty_from_gram(G: np.ndarray, sse: float, m: int, names: Sequence[str],
-                          threshold: float = CORRELATION_FLAG, rcond: float = 1e-7) -> UncertaintyResult:
+def uncertainty_from_gram(
+    G: np.ndarray, sse: float, m: int, names: Sequence[str], threshold: float = CORRELATION_FLAG, rcond: float = 1e-7
+) -> UncertaintyResult:
     """Covariance, standard errors and correlations from the normal matrix G = JᵀJ (N × N).
 
     The same quantities as :func:`parameter_uncertainty`, with memory and time
@@ -258,9 +275,9 @@ def uncertainty_at(prep, eta_free: np.ndarray, threshold: float = CORRELATION_FL
         e, J = prep.jacobian(eta_free)
         return parameter_uncertainty(J, e, names, threshold=threshold)
     from .evaluators.gram import gram_at
+
     g = gram_at(prep, eta_free)
     return uncertainty_from_gram(g["G"], g["sse"], 3 * prep.M, names, threshold=threshold)
-
 
 
 def result_uncertainty(prep, res) -> UncertaintyResult:
@@ -274,8 +291,11 @@ def result_uncertainty(prep, res) -> UncertaintyResult:
     """
     from .observations.rows import rows_active
 
-    plain = not (rows_active(prep) or res.extra.get("robust", {}).get("weights") is not None
-                 or prep.extra.get("orientation_params"))
+    plain = not (
+        rows_active(prep)
+        or res.extra.get("robust", {}).get("weights") is not None
+        or prep.extra.get("orientation_params")
+    )
     u = None
     many = prep.M > DENSE_POSES
     if plain and many:
@@ -290,8 +310,20 @@ def result_uncertainty(prep, res) -> UncertaintyResult:
     cov[np.ix_(idx, idx)] = u.covariance
     corr[np.ix_(idx, idx)] = u.correlation
     std[idx] = u.std_error
-    return UncertaintyResult(list(prep.model.names), np.asarray(free, bool).copy(), u.sigma2, u.dof, cov, std,
-                             corr, u.flagged, u.threshold, u.rank, u.warnings)
+    return UncertaintyResult(
+        list(prep.model.names),
+        np.asarray(free, bool).copy(),
+        u.sigma2,
+        u.dof,
+        cov,
+        std,
+        corr,
+        u.flagged,
+        u.threshold,
+        u.rank,
+        u.warnings,
+    )
+
 
 def std_error_file_units(result: UncertaintyResult, model: RobotModel) -> np.ndarray:
     """Standard errors in file units: degrees for rotations, mm for translations."""
@@ -315,11 +347,15 @@ def correlations_table(result: UncertaintyResult):
             i, j = idx[a], idx[b]
             rows.append((result.names[i], result.names[j], float(result.correlation[i, j])))
     rows.sort(key=lambda r: -(abs(r[2]) if np.isfinite(r[2]) else -1.0))
-    return pd.DataFrame({
-        "name_a": [r[0] for r in rows], "name_b": [r[1] for r in rows],
-        "correlation_1": [round(r[2], 6) if np.isfinite(r[2]) else np.nan for r in rows],
-        "abs_gt_threshold": [int(np.isfinite(r[2]) and abs(r[2]) > result.threshold) for r in rows],
-        "threshold_1": result.threshold})
+    return pd.DataFrame(
+        {
+            "name_a": [r[0] for r in rows],
+            "name_b": [r[1] for r in rows],
+            "correlation_1": [round(r[2], 6) if np.isfinite(r[2]) else np.nan for r in rows],
+            "abs_gt_threshold": [int(np.isfinite(r[2]) and abs(r[2]) > result.threshold) for r in rows],
+            "threshold_1": result.threshold,
+        }
+    )
 
 
 def write_correlations_csv(result: UncertaintyResult, path: str | os.PathLike) -> None:
@@ -352,10 +388,11 @@ def uncertainty_rows(prep, res) -> tuple[np.ndarray, np.ndarray, np.ndarray, lis
         if sp is None or sr is None:
             T = kin.fk_batch(res.eta[free], prep.Q)
             from .rotations import so3_log
+
             ep = prep.P - T[:, :3, 3]
             er = so3_log(T[:, :3, :3], rows.Rm)
-            sp = np.full((prep.M, 3), max(float(np.sqrt(np.mean(ep ** 2))), SIGMA_FLOOR[0])) if sp is None else sp
-            sr = np.full((prep.M, 3), max(float(np.sqrt(np.mean(er ** 2))), SIGMA_FLOOR[1])) if sr is None else sr
+            sp = np.full((prep.M, 3), max(float(np.sqrt(np.mean(ep**2))), SIGMA_FLOOR[0])) if sp is None else sp
+            sr = np.full((prep.M, 3), max(float(np.sqrt(np.mean(er**2))), SIGMA_FLOOR[1])) if sr is None else sr
         p = replace(prep, free=free, free_model=fm, kin=kin, rows=replace(rows_u, mode="joint", sp=sp, sr=sr))
     e, J = residual_jacobian(p, res.eta[p.free])
     return e, J, p.free, list(p.free_model.names)

@@ -24,8 +24,7 @@ import numpy as np
 from .data import Measurements
 from .model import RobotModel
 
-__all__ = ["UNIT_FACTORS", "unit_factor", "rescale_lengths", "rescale_model", "rescale_measurements",
-           "rescale_eta"]
+__all__ = ["UNIT_FACTORS", "unit_factor", "rescale_lengths", "rescale_model", "rescale_measurements", "rescale_eta"]
 
 #: multiply a length in mm by this factor to express it in the named unit
 UNIT_FACTORS: dict[str, float] = {"mm": 1.0, "m": 1e-3, "inch": 1.0 / 25.4}
@@ -69,8 +68,9 @@ def rescale_model(model: RobotModel, factor: float) -> RobotModel:
     column names); after rescaling those labels mean "the new unit".
     """
     factor = _check_factor(factor)
-    new = [replace(e, value=float(e.value) * factor) if (e.kind == "T" and not e.is_active) else e
-           for e in model.elements]
+    new = [
+        replace(e, value=float(e.value) * factor) if (e.kind == "T" and not e.is_active) else e for e in model.elements
+    ]
     return RobotModel(model.flags, tuple(new), f"{model.source} (lengths ×{factor:.6g})")
 
 
@@ -101,8 +101,9 @@ def rescale_measurements(meas: Measurements, model: RobotModel, factor: float) -
     return Measurements(q, p, R, pose, f"{meas.source} (lengths ×{factor:.6g})")
 
 
-def rescale_lengths(model: RobotModel, meas: Measurements | None, factor: float
-                    ) -> tuple[RobotModel, Measurements | None]:
+def rescale_lengths(
+    model: RobotModel, meas: Measurements | None, factor: float
+) -> tuple[RobotModel, Measurements | None]:
     """Express a model and its measurements in another length unit.
 
     Parameters

@@ -57,9 +57,24 @@ from .modelbuild import (
     segments,
 )
 
-__all__ = ["URDFError", "URDFRobot", "URDFJoint", "read_urdf", "find_chain", "import_urdf", "export_urdf",
-           "base_attachable", "base_placement",
-           "ImportedModel", "IDENTIFY_MODES", "MEASURE_MODES", "BASE_LINK", "BASE_JOINT", "TOOL_LINK", "TOOL_JOINT"]
+__all__ = [
+    "URDFError",
+    "URDFRobot",
+    "URDFJoint",
+    "read_urdf",
+    "find_chain",
+    "import_urdf",
+    "export_urdf",
+    "base_attachable",
+    "base_placement",
+    "ImportedModel",
+    "IDENTIFY_MODES",
+    "MEASURE_MODES",
+    "BASE_LINK",
+    "BASE_JOINT",
+    "TOOL_LINK",
+    "TOOL_JOINT",
+]
 
 IDENTIFY_MODES = ("full", "joint-offsets", "dh")
 MEASURE_MODES = ("position", "pose")
@@ -74,6 +89,7 @@ class URDFError(ModelError):
 
 # ---------------------------------------------------------------------------
 # reading
+
 
 @dataclass
 class _Node:
@@ -142,8 +158,10 @@ def _parse_tree(data: bytes, src: str) -> _Node:
     try:
         p.Parse(data, True)
     except xml.parsers.expat.ExpatError as exc:
-        raise URDFError(f"{src}:{exc.lineno}: not well-formed XML ({xml.parsers.expat.errors.messages[exc.code]}, "
-                        f"column {exc.offset + 1}); is it an unexpanded xacro file? run 'xacro' first") from None
+        raise URDFError(
+            f"{src}:{exc.lineno}: not well-formed XML ({xml.parsers.expat.errors.messages[exc.code]}, "
+            f"column {exc.offset + 1}); is it an unexpanded xacro file? run 'xacro' first"
+        ) from None
     if not top or top[0].tag != "robot":
         raise URDFError(f"{src}: the root element is <{top[0].tag if top else '?'}>, not <robot>; give a URDF file")
     return top[0]
@@ -162,11 +180,15 @@ def _floats(node: _Node | None, attr: str, default: Sequence[float], src: str, w
     # the model parser's plausibility limits (1 km, 10⁴ degrees): beyond them every other command refuses
     # the imported model, so say it here, at the URDF's line
     if attr == "xyz" and what.endswith("origin") and np.max(np.abs(v)) * 1000.0 > MAX_ABS_VALUE["T"]:
-        raise URDFError(f"{src}:{node.line}: {what}: xyz={txt!r} m is not a plausible origin (a coordinate "
-                        f"beyond {MAX_ABS_VALUE['T'] / 1000:g} m); URDF lengths are in metres")
+        raise URDFError(
+            f"{src}:{node.line}: {what}: xyz={txt!r} m is not a plausible origin (a coordinate "
+            f"beyond {MAX_ABS_VALUE['T'] / 1000:g} m); URDF lengths are in metres"
+        )
     if attr == "rpy" and np.max(np.abs(np.degrees(v))) > MAX_ABS_VALUE["R"]:
-        raise URDFError(f"{src}:{node.line}: {what}: rpy={txt!r} rad is not a plausible rotation (beyond "
-                        f"{math.radians(MAX_ABS_VALUE['R']):.4g} rad); URDF angles are in radians")
+        raise URDFError(
+            f"{src}:{node.line}: {what}: rpy={txt!r} rad is not a plausible rotation (beyond "
+            f"{math.radians(MAX_ABS_VALUE['R']):.4g} rad); URDF angles are in radians"
+        )
     if attr == "xyz" and what.endswith("axis") and not np.isfinite(np.linalg.norm(v)):
         raise URDFError(f"{src}:{node.line}: {what}: xyz={txt!r} is not a usable axis direction")
     return v
@@ -181,7 +203,7 @@ def _limit(n: _Node, attr: str, src: str, name: str) -> float | None:
     except ValueError:
         raise URDFError(f"{src}:{lim.line}: joint {name!r} <limit {attr}={lim.attrib[attr]!r}>: not a number") from None
     if math.isnan(v):
-        raise URDFError(f"{src}:{lim.line}: joint {name!r} <limit {attr}=\"nan\">: not a number")
+        raise URDFError(f'{src}:{lim.line}: joint {name!r} <limit {attr}="nan">: not a number')
     return v
 
 
@@ -195,11 +217,20 @@ def _joint(n: _Node, src: str) -> URDFJoint:
         raise URDFError(f"{src}:{n.line}: joint {name!r} needs <parent link=.../> and <child link=.../>")
     org = n.find("origin")
     axis = _floats(n.find("axis"), "xyz", (1.0, 0.0, 0.0), src, f"joint {name!r} axis")
-    return URDFJoint(name, jtype, par.attrib["link"], chi.attrib["link"],
-                     _floats(org, "xyz", (0, 0, 0), src, f"joint {name!r} origin"),
-                     _floats(org, "rpy", (0, 0, 0), src, f"joint {name!r} origin"),
-                     axis, n.find("mimic") is not None, n.line, n,
-                     _limit(n, "lower", src, name), _limit(n, "upper", src, name))
+    return URDFJoint(
+        name,
+        jtype,
+        par.attrib["link"],
+        chi.attrib["link"],
+        _floats(org, "xyz", (0, 0, 0), src, f"joint {name!r} origin"),
+        _floats(org, "rpy", (0, 0, 0), src, f"joint {name!r} origin"),
+        axis,
+        n.find("mimic") is not None,
+        n.line,
+        n,
+        _limit(n, "lower", src, name),
+        _limit(n, "upper", src, name),
+    )
 
 
 def read_urdf(path: str | os.PathLike) -> URDFRobot:
@@ -227,11 +258,15 @@ def read_urdf(path: str | os.PathLike) -> URDFRobot:
             raise URDFError(f"{src}:{j.line}: joint {j.name!r} is defined twice (also line {joints[j.name].line})")
         for role, link in (("parent", j.parent), ("child", j.child)):
             if link not in links:
-                raise URDFError(f"{src}:{j.line}: joint {j.name!r}: {role} link {link!r} is not a <link> of "
-                                f"the file{_close(link, links)}")
+                raise URDFError(
+                    f"{src}:{j.line}: joint {j.name!r}: {role} link {link!r} is not a <link> of "
+                    f"the file{_close(link, links)}"
+                )
         if j.child in parent_joint:
-            raise URDFError(f"{src}:{j.line}: link {j.child!r} has two parent joints, {parent_joint[j.child].name!r} "
-                            f"(line {parent_joint[j.child].line}) and {j.name!r}; a URDF must be a tree")
+            raise URDFError(
+                f"{src}:{j.line}: link {j.child!r} has two parent joints, {parent_joint[j.child].name!r} "
+                f"(line {parent_joint[j.child].line}) and {j.name!r}; a URDF must be a tree"
+            )
         joints[j.name] = j
         parent_joint[j.child] = j
     robot = URDFRobot(src, data, root, links, joints, parent_joint)
@@ -251,10 +286,12 @@ def _check_cycles(robot: URDFRobot) -> None:
         cur = link
         while cur in robot.parent_joint and cur not in done:
             if cur in seen:
-                loop = seen[seen.index(cur):]
+                loop = seen[seen.index(cur) :]
                 names = [robot.parent_joint[x].name for x in loop]
-                raise URDFError(f"{robot.path}:{robot.parent_joint[cur].line}: the joints {names} form a cycle "
-                                f"(links {loop}); a URDF must be a tree")
+                raise URDFError(
+                    f"{robot.path}:{robot.parent_joint[cur].line}: the joints {names} form a cycle "
+                    f"(links {loop}); a URDF must be a tree"
+                )
             seen.append(cur)
             cur = robot.parent_joint[cur].parent
         done.update(seen)
@@ -271,9 +308,11 @@ def _path(robot: URDFRobot, base: str, tip: str) -> list[URDFJoint]:
         j = robot.parent_joint.get(cur)
         if j is None:
             path = [x.name for x in reversed(chain)]
-            raise URDFError(f"{robot.path}: tip {tip!r} is not below base {base!r}: going up from {tip!r} "
-                            f"(joints {path}) reaches the root link {cur!r}; choose a base among "
-                            f"{_ancestors(robot, tip)}")
+            raise URDFError(
+                f"{robot.path}: tip {tip!r} is not below base {base!r}: going up from {tip!r} "
+                f"(joints {path}) reaches the root link {cur!r}; choose a base among "
+                f"{_ancestors(robot, tip)}"
+            )
         chain.append(j)
         cur = j.parent
     chain.reverse()
@@ -291,12 +330,16 @@ def find_chain(robot: URDFRobot, base: str, tip: str) -> list[URDFJoint]:
     chain = _path(robot, base, tip)
     for j in chain:
         if j.mimic:
-            raise URDFError(f"{robot.path}:{j.line}: joint {j.name!r} is a mimic joint; mimic joints are not "
-                            "supported in a calibration chain (choose a tip above it)")
+            raise URDFError(
+                f"{robot.path}:{j.line}: joint {j.name!r} is a mimic joint; mimic joints are not "
+                "supported in a calibration chain (choose a tip above it)"
+            )
         if j.type not in _MOVING and j.type != "fixed":
-            raise URDFError(f"{robot.path}:{j.line}: joint {j.name!r} has type {j.type!r}; only revolute, "
-                            "continuous, prismatic and fixed joints can be in the chain (floating and planar "
-                            "joints are not measured joint values)")
+            raise URDFError(
+                f"{robot.path}:{j.line}: joint {j.name!r} has type {j.type!r}; only revolute, "
+                "continuous, prismatic and fixed joints can be in the chain (floating and planar "
+                "joints are not measured joint values)"
+            )
         if j.type in _MOVING and np.linalg.norm(j.axis) < 1e-12:
             raise URDFError(f"{robot.path}:{j.line}: joint {j.name!r} has a zero axis")
     if not any(j.type in _MOVING for j in chain):
@@ -314,6 +357,7 @@ def _ancestors(robot: URDFRobot, link: str) -> list[str]:
 
 # ---------------------------------------------------------------------------
 # import
+
 
 @dataclass
 class ImportedModel:
@@ -422,8 +466,9 @@ def _tool_block(b: ChainBuilder, prev_rots, pending, tool_mm, pose: bool, group:
     b.group = ""
 
 
-def _build_chain(chain: Sequence[URDFJoint], tools_mm: Sequence[Sequence[float]], identify: str,
-                 pose: bool) -> ChainBuilder:
+def _build_chain(
+    chain: Sequence[URDFJoint], tools_mm: Sequence[Sequence[float]], identify: str, pose: bool
+) -> ChainBuilder:
     b = ChainBuilder()
     b.group = "base"
     b.xyz((0, 0, 0), True, "base transform (measurement frame → base link)", 0.0)
@@ -483,13 +528,22 @@ def check_tools(tools_mm, what: str = "--tool") -> list[np.ndarray]:
         pts = [np.zeros(3)]
     for p in pts:
         if p.shape != (3,) or not np.all(np.isfinite(p)) or np.max(np.abs(p)) > MAX_ABS_VALUE["T"]:
-            raise URDFError(f"{what} {p.tolist()}: not a plausible tool point: give three finite numbers in mm, "
-                            f"each within ±{MAX_ABS_VALUE['T']:g} mm (model files hold millimetres)")
+            raise URDFError(
+                f"{what} {p.tolist()}: not a plausible tool point: give three finite numbers in mm, "
+                f"each within ±{MAX_ABS_VALUE['T']:g} mm (model files hold millimetres)"
+            )
     return pts
 
 
-def import_urdf(path: str | os.PathLike, base: str, tip: str, tool_mm: Sequence = (0.0, 0.0, 0.0),
-                identify: str = "full", measure: str = "position", seed: int = 0) -> ImportedModel:
+def import_urdf(
+    path: str | os.PathLike,
+    base: str,
+    tip: str,
+    tool_mm: Sequence = (0.0, 0.0, 0.0),
+    identify: str = "full",
+    measure: str = "position",
+    seed: int = 0,
+) -> ImportedModel:
     """The base→tip chain of a URDF as a B.1 model ready for ``calibrate``.
 
     Parameters
@@ -521,16 +575,17 @@ def import_urdf(path: str | os.PathLike, base: str, tip: str, tool_mm: Sequence 
     flags = (pose,) * 3 + (True,) * 3
     model, notes, prio = b.build(flags, str(path))
     red = reduce_identifiable(model, prio, pose=pose, seed=seed)
-    header = [f"urdf: base={header_value(base)} tip={header_value(tip)} base-block=6 identify={identify} "
-              f"measure={measure}",
-              f"imported by casadical import-urdf from {Path(path).name} ({base} -> {tip}); "
-              f"lengths mm, angles deg",
-              f"structural identifiability: {red.rank} of {model.n_params} parameters identified"]
+    header = [
+        f"urdf: base={header_value(base)} tip={header_value(tip)} base-block=6 identify={identify} measure={measure}",
+        f"imported by casadical import-urdf from {Path(path).name} ({base} -> {tip}); lengths mm, angles deg",
+        f"structural identifiability: {red.rank} of {model.n_params} parameters identified",
+    ]
     return ImportedModel(red.model, notes, red, header, identify)
 
 
 # ---------------------------------------------------------------------------
 # export
+
 
 def _chain_links(chain: Sequence[URDFJoint]):
     """Per moving joint: (joint, fixed joints before it); and the fixed joints after the last."""
@@ -551,8 +606,9 @@ def _product(js: Sequence[URDFJoint]) -> np.ndarray:
     return T
 
 
-def calibrated_origins(robot: URDFRobot, model: RobotModel, eta: Sequence[float], base: str, tip: str,
-                       n_base: int = 6) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+def calibrated_origins(
+    robot: URDFRobot, model: RobotModel, eta: Sequence[float], base: str, tip: str, n_base: int = 6
+) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
     """New origins (4×4, mm) of the chain's moving joints, the base transform and the tool transform.
 
     Joint i's origin becomes ``T_fixed⁻¹ · A_{i−1} · C_i · A_iᵀ``: C_i is the
@@ -563,16 +619,20 @@ def calibrated_origins(robot: URDFRobot, model: RobotModel, eta: Sequence[float]
     chain = find_chain(robot, base, tip)
     moving, tail = _chain_links(chain)
     if len(moving) != model.n_joints:
-        raise URDFError(f"{model.source}: the model has {model.n_joints} joints but the template's chain "
-                        f"{base!r} → {tip!r} has {len(moving)} moving joints; use the template the model "
-                        "was imported from")
+        raise URDFError(
+            f"{model.source}: the model has {model.n_joints} joints but the template's chain "
+            f"{base!r} → {tip!r} has {len(moving)} moving joints; use the template the model "
+            "was imported from"
+        )
     for (j, _), mj in zip(moving, model.joints):
         k, _ = alignment(j.axis)
         if mj.kind != _MOVING[j.type] or mj.axis_index != k:
-            raise URDFError(f"{model.source}: joint {j.name!r} of the template is {j.type} about axis "
-                            f"{j.axis.tolist()} but the model's joint {mj.name} is "
-                            f"{'revolute' if mj.kind == 'R' else 'prismatic'} about {mj.axis.lower()}; "
-                            "use the template the model was imported from")
+            raise URDFError(
+                f"{model.source}: joint {j.name!r} of the template is {j.type} about axis "
+                f"{j.axis.tolist()} but the model's joint {mj.name} is "
+                f"{'revolute' if mj.kind == 'R' else 'prismatic'} about {mj.axis.lower()}; "
+                "use the template the model was imported from"
+            )
     values = dict(zip(model.names, np.asarray(eta, float)))
     base_els, segs, tool_els = segments(model, n_base)
     B = segment_matrix(base_els, values)
@@ -610,7 +670,7 @@ def _tag_end(data: bytes, start: int) -> int:
     """Offset of the '>' closing the start tag at ``start`` (quotes respected)."""
     q = None
     for i in range(start, len(data)):
-        ch = data[i:i + 1]
+        ch = data[i : i + 1]
         if q:
             if ch == q:
                 q = None
@@ -637,17 +697,29 @@ def _indent_of(data: bytes, offset: int) -> bytes:
     return re.match(rb"[ \t]*", data[line_start:offset]).group(0)
 
 
-def _joint_xml(name: str, parent: str, child: str, new_link: str, T_mm: np.ndarray, ind: bytes,
-               step: bytes) -> bytes:
+def _joint_xml(name: str, parent: str, child: str, new_link: str, T_mm: np.ndarray, ind: bytes, step: bytes) -> bytes:
     a = _origin_attrs(T_mm)
-    lines = [f'<link name="{new_link}"/>', f'<joint name="{name}" type="fixed">',
-             f'{step.decode()}<parent link="{parent}"/>', f'{step.decode()}<child link="{child}"/>',
-             f'{step.decode()}<origin xyz="{a["xyz"]}" rpy="{a["rpy"]}"/>', "</joint>"]
+    lines = [
+        f'<link name="{new_link}"/>',
+        f'<joint name="{name}" type="fixed">',
+        f'{step.decode()}<parent link="{parent}"/>',
+        f'{step.decode()}<child link="{child}"/>',
+        f'{step.decode()}<origin xyz="{a["xyz"]}" rpy="{a["rpy"]}"/>',
+        "</joint>",
+    ]
     return b"".join(ind + ln.encode() + b"\n" for ln in lines)
 
 
-def export_urdf(template: str | os.PathLike, model: RobotModel, eta: Sequence[float], base: str, tip: str,
-                n_base: int = 6, include_base: bool = True, include_tool: bool = True) -> str:
+def export_urdf(
+    template: str | os.PathLike,
+    model: RobotModel,
+    eta: Sequence[float],
+    base: str,
+    tip: str,
+    n_base: int = 6,
+    include_base: bool = True,
+    include_tool: bool = True,
+) -> str:
     """The template URDF with calibrated joint origins, tool and base joints.
 
     Only the ``xyz``/``rpy`` attributes of the chain's moving joints'
@@ -664,8 +736,10 @@ def export_urdf(template: str | os.PathLike, model: RobotModel, eta: Sequence[fl
     origins, B, tool = calibrated_origins(robot, model, eta, base, tip, n_base)
     for link in (BASE_LINK, TOOL_LINK):
         if link in robot.links:
-            raise URDFError(f"{robot.path}:{robot.links[link]}: the template already has a link {link!r} "
-                            "(an exported URDF?); export from the original template")
+            raise URDFError(
+                f"{robot.path}:{robot.links[link]}: the template already has a link {link!r} "
+                "(an exported URDF?); export from the original template"
+            )
     data = robot.data
     patches: list[tuple[int, int, bytes]] = []
     for name, T in origins.items():
@@ -674,7 +748,7 @@ def export_urdf(template: str | os.PathLike, model: RobotModel, eta: Sequence[fl
         attrs = _origin_attrs(T, j)
         if org is not None:
             end = _tag_end(data, org.start) + 1
-            patches.append((org.start, end, _patched_tag(data[org.start:end], attrs)))
+            patches.append((org.start, end, _patched_tag(data[org.start : end], attrs)))
         else:
             end = _tag_end(data, j.node.start) + 1
             ind = _indent_of(data, j.node.start)
@@ -693,9 +767,11 @@ def export_urdf(template: str | os.PathLike, model: RobotModel, eta: Sequence[fl
         path = _path(robot, root_link, base)
         moving = [j.name for j in path if j.type != "fixed"]
         if moving:
-            raise URDFError(f"{robot.path}: between the root link {root_link!r} and --base {base!r} there are "
-                            f"moving joints {moving}; the base transform cannot be attached to the root "
-                            "(export without it and keep the placement: see base_placement)")
+            raise URDFError(
+                f"{robot.path}: between the root link {root_link!r} and --base {base!r} there are "
+                f"moving joints {moving}; the base transform cannot be attached to the root "
+                "(export without it and keep the placement: see base_placement)"
+            )
         T_root = B @ inverse(_product(path))
         added += _joint_xml(BASE_JOINT, BASE_LINK, root_link, BASE_LINK, T_root, ind, step)
     if added:
@@ -717,8 +793,9 @@ def base_attachable(template: str | os.PathLike, base: str) -> list[str]:
     return [j.name for j in _path(robot, robot.root_links[0], base) if j.type != "fixed"]
 
 
-def base_placement(template: str | os.PathLike, model: RobotModel, eta: Sequence[float], base: str, tip: str,
-                   n_base: int = 6) -> np.ndarray:
+def base_placement(
+    template: str | os.PathLike, model: RobotModel, eta: Sequence[float], base: str, tip: str, n_base: int = 6
+) -> np.ndarray:
     """The calibrated placement of the ``base`` link in the measurement frame (4×4, mm).
 
     Composed with forward kinematics from ``base`` of the exported URDF it

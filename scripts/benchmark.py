@@ -88,7 +88,7 @@ def puma_in_process(repeats: int) -> pd.DataFrame:
     res = {}
     for k, (m, o) in METHODS.items():  # warm-up: build/compile everything
         res[k] = solve_prepared(prep, m, **o)
-    if join_background() > 0.01:   # a cold fused kernel compiled in the background: warm up on it again
+    if join_background() > 0.01:  # a cold fused kernel compiled in the background: warm up on it again
         for k, (m, o) in METHODS.items():
             res[k] = solve_prepared(prep, m, **o)
     for _ in range(repeats):
@@ -100,12 +100,23 @@ def puma_in_process(repeats: int) -> pd.DataFrame:
     rows = []
     for k in METHODS:
         r = res[k]
-        rows.append({"method": k, "poses": 24, "median_s": float(np.median(times[k])),
-                     "min_s": float(np.min(times[k])), "peak_mib": np.nan, "repeats": repeats,
-                     "iterations": r.iterations, "success": r.success, "cost_mm2": r.cost,
-                     "max_abs_diff_vs_dense": float(np.max(np.abs(r.eta - ref.eta))),
-                     "rel_cost_diff_vs_dense": float(r.cost / ref.cost - 1), "data_mib": np.nan,
-                     "where": "in-process"})
+        rows.append(
+            {
+                "method": k,
+                "poses": 24,
+                "median_s": float(np.median(times[k])),
+                "min_s": float(np.min(times[k])),
+                "peak_mib": np.nan,
+                "repeats": repeats,
+                "iterations": r.iterations,
+                "success": r.success,
+                "cost_mm2": r.cost,
+                "max_abs_diff_vs_dense": float(np.max(np.abs(r.eta - ref.eta))),
+                "rel_cost_diff_vs_dense": float(r.cost / ref.cost - 1),
+                "data_mib": np.nan,
+                "where": "in-process",
+            }
+        )
     return pd.DataFrame(rows)
 
 
@@ -114,7 +125,9 @@ def make_data(M: int, path: Path) -> None:
     pu = cc.puma560()
     m = pu.model
     rng = np.random.default_rng(1)
-    eta = m.eta_nominal + rng.normal(0, 1, m.n_params) * np.where(np.isin(np.arange(m.n_params), m.rot_index), 0.005, 1.0)
+    eta = m.eta_nominal + rng.normal(0, 1, m.n_params) * np.where(
+        np.isin(np.arange(m.n_params), m.rot_index), 0.005, 1.0
+    )
     kin = cc.Kinematics(m)
     rng_q = np.random.default_rng(0)
     Q = np.empty((M, m.n_joints))
@@ -135,7 +148,7 @@ def child(M: int, method: str, repeats: int, datadir: str) -> None:
     Q = np.load(Path(datadir) / f"Q_{M}.npy", mmap_mode="r")
     P = np.load(Path(datadir) / f"P_{M}.npy", mmap_mode="r")
     meas = cc.Measurements(np.asarray(Q), np.asarray(P), None, None, f"synthetic M={M}")
-    data_mib = (meas.q.nbytes + meas.p.nbytes) / 2 ** 20
+    data_mib = (meas.q.nbytes + meas.p.nbytes) / 2**20
     m, o = METHODS[method]
     prep = prepare(pu.model, meas, Options())
     warm = meas.subset(np.arange(min(M, 5000)))
@@ -150,10 +163,24 @@ def child(M: int, method: str, repeats: int, datadir: str) -> None:
     kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     eta_true = np.load(Path(datadir) / "eta_true.npy")
     np.save(Path(datadir) / f"eta_{method}_{M}.npy", r.eta)
-    print(json.dumps({"method": method, "poses": M, "median_s": float(np.median(times)), "min_s": float(np.min(times)),
-                      "peak_mib": float(max(peak, kids)), "repeats": repeats, "iterations": r.iterations,
-                      "success": bool(r.success), "cost_mm2": float(r.cost), "data_mib": data_mib,
-                      "max_param_err_vs_truth": float(np.max(np.abs(r.eta - eta_true))), "where": "subprocess"}))
+    print(
+        json.dumps(
+            {
+                "method": method,
+                "poses": M,
+                "median_s": float(np.median(times)),
+                "min_s": float(np.min(times)),
+                "peak_mib": float(max(peak, kids)),
+                "repeats": repeats,
+                "iterations": r.iterations,
+                "success": bool(r.success),
+                "cost_mm2": float(r.cost),
+                "data_mib": data_mib,
+                "max_param_err_vs_truth": float(np.max(np.abs(r.eta - eta_true))),
+                "where": "subprocess",
+            }
+        )
+    )
 
 
 def make_csv(M: int, path: Path) -> Path:
@@ -203,10 +230,12 @@ def cli_rows(sizes: list[int], tmp: Path, timeout: float) -> list[dict]:
     for M in sizes:
         make_data(M, tmp)
         f = str(make_csv(M, tmp))
-        data_mib = Path(f).stat().st_size / 2 ** 20
-        cmds = {"cli:calibrate": ["calibrate", model, f, "--out", str(tmp / f"out_{M}")],
-                "cli:identifiability": ["identifiability", model, f],
-                "cli:design": ["design", model, f, "-k", "30", "--out", str(tmp / f"chosen_{M}.csv")]}
+        data_mib = Path(f).stat().st_size / 2**20
+        cmds = {
+            "cli:calibrate": ["calibrate", model, f, "--out", str(tmp / f"out_{M}")],
+            "cli:identifiability": ["identifiability", model, f],
+            "cli:design": ["design", model, f, "-k", "30", "--out", str(tmp / f"chosen_{M}.csv")],
+        }
         for label, args in cmds.items():
             print(f"  {label} M={M} ...", file=sys.stderr, flush=True)
             try:
@@ -217,9 +246,19 @@ def cli_rows(sizes: list[int], tmp: Path, timeout: float) -> list[dict]:
             except (subprocess.TimeoutExpired, RuntimeError) as exc:
                 r, ok = {"wall_s": np.nan, "peak_mib": np.nan}, False
                 print(f"    failed or timed out ({timeout:.0f} s): {exc}", file=sys.stderr)
-            rows.append({"method": label, "poses": M, "median_s": r["wall_s"], "min_s": r["wall_s"],
-                         "peak_mib": r["peak_mib"], "repeats": 1, "success": ok, "data_mib": data_mib,
-                         "where": "cli subprocess (CSV input, warm kernel cache)"})
+            rows.append(
+                {
+                    "method": label,
+                    "poses": M,
+                    "median_s": r["wall_s"],
+                    "min_s": r["wall_s"],
+                    "peak_mib": r["peak_mib"],
+                    "repeats": 1,
+                    "success": ok,
+                    "data_mib": data_mib,
+                    "where": "cli subprocess (CSV input, warm kernel cache)",
+                }
+            )
     return rows
 
 
@@ -228,16 +267,23 @@ def _shell_row(label: str, args: list[str], repeats: int, tmp: Path, fresh_cache
     walls, peaks, loads = [], [], []
     for i in range(repeats):
         env = {"CASADICAL_CACHE": str(tmp / f"cold-cache-{label}-{i}")} if fresh_cache else None
-        loads.append(os.getloadavg()[0])   # the load the run meets (before it adds its own)
+        loads.append(os.getloadavg()[0])  # the load the run meets (before it adds its own)
         r = run_cli(args, 120, env)
         if r["rc"] != 0:
             raise RuntimeError(f"{label}: exit {r['rc']}: {r['stderr'][-300:]}")
         walls.append(r["wall_s"])
         peaks.append(r["peak_mib"])
-    return {"method": label, "poses": 24, "median_s": float(np.median(walls)), "min_s": float(np.min(walls)),
-            "peak_mib": float(np.median(peaks)), "repeats": repeats, "success": True,
-            "load_1min": float(np.median(loads)),
-            "where": "cli subprocess, " + ("fresh CASADICAL_CACHE per run (cold)" if fresh_cache else "warm cache")}
+    return {
+        "method": label,
+        "poses": 24,
+        "median_s": float(np.median(walls)),
+        "min_s": float(np.min(walls)),
+        "peak_mib": float(np.median(peaks)),
+        "repeats": repeats,
+        "success": True,
+        "load_1min": float(np.median(loads)),
+        "where": "cli subprocess, " + ("fresh CASADICAL_CACHE per run (cold)" if fresh_cache else "warm cache"),
+    }
 
 
 def shell_rows(tmp: Path, repeats: int = 5, cold_repeats: int = 3) -> list[dict]:
@@ -250,7 +296,7 @@ def shell_rows(tmp: Path, repeats: int = 5, cold_repeats: int = 3) -> list[dict]
     pu = ROOT / "problems" / "puma560"
     cal = ["calibrate", str(pu / "model.txt"), str(pu / "calibration.csv"), "--validate", str(pu / "validation.csv")]
     rows = [_shell_row("shell:calibrate-cold", cal + ["--out", str(tmp / "shell-cold")], cold_repeats, tmp, True)]
-    run_cli(cal + ["--out", str(tmp / "shell-warm")], 120)   # warm the kernel cache (and the OS's file cache)
+    run_cli(cal + ["--out", str(tmp / "shell-warm")], 120)  # warm the kernel cache (and the OS's file cache)
     for label, extra in (("shell:calibrate", []), ("shell:calibrate-no-figures", ["--no-figures"])):
         rows.append(_shell_row(label, cal + ["--out", str(tmp / "shell-warm")] + extra, repeats, tmp))
     rows.append(_shell_row("shell:version", ["--version"], repeats, tmp))
@@ -275,11 +321,19 @@ def fleet_row(tmp: Path, robots: int, jobs: int = 2, figures: bool = False) -> d
     warm = write_synthetic_fleet(tmp / "fleet-warm", 8, n_poses=30, seed=100_000)
     load = os.getloadavg()[0]
     r = time_fleet(manifest, warm, tmp, f"bench-{jobs}", jobs=jobs, figures=figures)
-    return {"method": "fleet:calibrate-many", "poses": 30, "median_s": r["wall_s"], "min_s": r["wall_s"],
-            "repeats": 1, "success": r["ok"] == r["robots"], "robots": r["robots"],
-            "robots_per_s": r["robots_per_s"], "load_1min": load,
-            "where": f"in-process run_fleet, {jobs} jobs, {robots} robots of 30 poses, outputs written"
-                     + ("" if figures else " (no figures)")}
+    return {
+        "method": "fleet:calibrate-many",
+        "poses": 30,
+        "median_s": r["wall_s"],
+        "min_s": r["wall_s"],
+        "repeats": 1,
+        "success": r["ok"] == r["robots"],
+        "robots": r["robots"],
+        "robots_per_s": r["robots_per_s"],
+        "load_1min": load,
+        "where": f"in-process run_fleet, {jobs} jobs, {robots} robots of 30 poses, outputs written"
+        + ("" if figures else " (no figures)"),
+    }
 
 
 def memory_rows(sizes: list[int], tmp: Path, timeout: float) -> list[dict]:
@@ -291,29 +345,46 @@ def memory_rows(sizes: list[int], tmp: Path, timeout: float) -> list[dict]:
     """
     model = str(ROOT / "problems" / "puma560" / "model.txt")
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    load = ("import sys, casadical as cc; "
-            "cc.load_measurements(sys.argv[2], cc.load_model(sys.argv[1]))")
+    load = "import sys, casadical as cc; cc.load_measurements(sys.argv[2], cc.load_model(sys.argv[1]))"
     rows = []
     for M in sizes:
         f = tmp / f"cal_{M}.csv"
         if not f.exists():
             make_data(M, tmp)
             make_csv(M, tmp)
-        cmds = {"mem:load": [sys.executable, "-c", load, model, str(f)],
-                "mem:fk": [sys.executable, "-m", "casadical", "fk", model, str(f), "--out", str(tmp / f"fk_{M}.csv")]}
+        cmds = {
+            "mem:load": [sys.executable, "-c", load, model, str(f)],
+            "mem:fk": [sys.executable, "-m", "casadical", "fk", model, str(f), "--out", str(tmp / f"fk_{M}.csv")],
+        }
         for label, cmd in cmds.items():
             print(f"  {label} M={M} ...", file=sys.stderr, flush=True)
             try:
-                p = subprocess.run([sys.executable, "-c", _MEASURE, *cmd], capture_output=True, text=True,
-                                   timeout=timeout, env=env, cwd=str(tmp))
+                p = subprocess.run(
+                    [sys.executable, "-c", _MEASURE, *cmd],
+                    capture_output=True,
+                    text=True,
+                    timeout=timeout,
+                    env=env,
+                    cwd=str(tmp),
+                )
                 r = json.loads(p.stdout.strip().splitlines()[-1])
                 ok = r["rc"] == 0
             except (subprocess.TimeoutExpired, ValueError, IndexError) as exc:
                 r, ok = {"wall_s": np.nan, "peak_mib": np.nan}, False
                 print(f"    failed or timed out: {exc}", file=sys.stderr)
-            rows.append({"method": label, "poses": M, "median_s": r["wall_s"], "min_s": r["wall_s"],
-                         "peak_mib": r["peak_mib"], "repeats": 1, "success": ok, "data_mib": 80 * M / 2 ** 20,
-                         "where": "subprocess (CSV input); data_mib = loaded arrays"})
+            rows.append(
+                {
+                    "method": label,
+                    "poses": M,
+                    "median_s": r["wall_s"],
+                    "min_s": r["wall_s"],
+                    "peak_mib": r["peak_mib"],
+                    "repeats": 1,
+                    "success": ok,
+                    "data_mib": 80 * M / 2**20,
+                    "where": "subprocess (CSV input); data_mib = loaded arrays",
+                }
+            )
     return rows
 
 
@@ -322,6 +393,7 @@ class _CtypesCall:
 
     def __init__(self, so: str, name: str, n_in: int, n_out: int, out_sizes: list[int]):
         import ctypes
+
         self.lib = ctypes.CDLL(so)
         self.fn = getattr(self.lib, name)
         sz = [ctypes.c_longlong() for _ in range(4)]
@@ -357,11 +429,15 @@ def call_overhead(repeats: int) -> pd.DataFrame:
     r = prep.free_model.split(prep.eta0)[0].copy()
     X = np.ascontiguousarray(joint_features(None, prep.Q))
     P, W = np.ascontiguousarray(prep.P), np.ones((1, prep.M))
-    ct = _CtypesCall(f._casadical_so, f.name(), f.n_in(), f.n_out(),
-                     [f.sparsity_out(i).nnz() for i in range(f.n_out())])
+    ct = _CtypesCall(
+        f._casadical_so, f.name(), f.n_in(), f.n_out(), [f.sparsity_out(i).nnz() for i in range(f.n_out())]
+    )
     bound = _FusedCall(nf, X, P, W)
-    calls = {"call:buffer": lambda: nf.raw(r, X, P, W), "call:ctypes": lambda: ct(r, X, P, W),
-             "call:bound": lambda: bound(r)}
+    calls = {
+        "call:buffer": lambda: nf.raw(r, X, P, W),
+        "call:ctypes": lambda: ct(r, X, P, W),
+        "call:bound": lambda: bound(r),
+    }
     np.testing.assert_allclose(calls["call:buffer"]()[0], calls["call:ctypes"]()[0], rtol=1e-12)
     np.testing.assert_allclose(calls["call:bound"]()[0], calls["call:ctypes"]()[0], rtol=1e-12)
     times = {k: [] for k in calls}
@@ -372,8 +448,19 @@ def call_overhead(repeats: int) -> pd.DataFrame:
             for _ in range(n):
                 fn()
             times[k].append((time.perf_counter() - t) / n)
-    return pd.DataFrame([{"method": k, "poses": 24, "median_s": float(np.median(v)), "min_s": float(np.min(v)),
-                          "repeats": repeats, "where": "in-process, per call"} for k, v in times.items()])
+    return pd.DataFrame(
+        [
+            {
+                "method": k,
+                "poses": 24,
+                "median_s": float(np.median(v)),
+                "min_s": float(np.min(v)),
+                "repeats": repeats,
+                "where": "in-process, per call",
+            }
+            for k, v in times.items()
+        ]
+    )
 
 
 def _compensate_models(tmp: Path):
@@ -405,27 +492,48 @@ def compensate_rows(tmp: Path, sizes: list[int], timeout: float) -> list[dict]:
     solver = comp.solver("cal", True)
     solver.solve(Q[:1], T[:1])
     rows = []
-    for label, fn, K, reps in (("compensate:one-target", lambda i: nc.solve(Q[i], T[i]), 2000, 15),
-                               ("compensate:one-target-python", lambda i: solver.solve(Q[i:i + 1], T[i:i + 1]), 200, 5)):
+    for label, fn, K, reps in (
+        ("compensate:one-target", lambda i: nc.solve(Q[i], T[i]), 2000, 15),
+        ("compensate:one-target-python", lambda i: solver.solve(Q[i : i + 1], T[i : i + 1]), 200, 5),
+    ):
         per = []
         for _ in range(reps):
             t = time.perf_counter()
             for i in range(K):
                 fn(i)
             per.append((time.perf_counter() - t) / K)
-        rows.append({"method": label, "poses": 1, "median_s": float(np.median(per)), "min_s": float(np.min(per)),
-                     "repeats": reps, "success": True,
-                     "where": "in-process, PUMA pose target, per target (" +
-                              ("generated C via ctypes" if label.endswith("target") else "Python solver") + ")"})
+        rows.append(
+            {
+                "method": label,
+                "poses": 1,
+                "median_s": float(np.median(per)),
+                "min_s": float(np.min(per)),
+                "repeats": reps,
+                "success": True,
+                "where": "in-process, PUMA pose target, per target ("
+                + ("generated C via ctypes" if label.endswith("target") else "Python solver")
+                + ")",
+            }
+        )
     d = tmp / "comp_c"
     r = export_compensate_c_for(comp, d, "pz")
     (d / "bench.c").write_text(_C_BENCH)
     exe = build_c([d / "bench.c", r["c"]], d / "bench", extra=["-D_POSIX_C_SOURCE=199309L"])
-    per = [float(subprocess.run([str(exe)], capture_output=True, text=True, timeout=timeout).stdout.split()[0])
-           for _ in range(7)]
-    rows.append({"method": "compensate:c-one-target", "poses": 1, "median_s": float(np.median(per)) * 1e-6,
-                 "min_s": float(np.min(per)) * 1e-6, "repeats": 7, "success": True,
-                 "where": "generated C (-O2) timing loop over 20000 PUMA joint targets in ±1 rad, per target"})
+    per = [
+        float(subprocess.run([str(exe)], capture_output=True, text=True, timeout=timeout).stdout.split()[0])
+        for _ in range(7)
+    ]
+    rows.append(
+        {
+            "method": "compensate:c-one-target",
+            "poses": 1,
+            "median_s": float(np.median(per)) * 1e-6,
+            "min_s": float(np.min(per)) * 1e-6,
+            "repeats": 7,
+            "success": True,
+            "where": "generated C (-O2) timing loop over 20000 PUMA joint targets in ±1 rad, per target",
+        }
+    )
     model, nomf = str(tmp / "comp_cal.txt"), str(ROOT / "problems" / "puma560" / "model_orientation.txt")
     rng = np.random.default_rng(2)
     warm = tmp / "comp_targets_100.csv"
@@ -436,24 +544,35 @@ def compensate_rows(tmp: Path, sizes: list[int], timeout: float) -> list[dict]:
         _joint_csv(f, rng.uniform(-80, 80, (M, 6)))
         print(f"  cli:compensate M={M} ...", file=sys.stderr, flush=True)
         try:
-            res = run_cli(["compensate", model, str(f), "--nominal", nomf, "--out", str(tmp / f"comp_out_{M}")],
-                          timeout)
+            res = run_cli(
+                ["compensate", model, str(f), "--nominal", nomf, "--out", str(tmp / f"comp_out_{M}")], timeout
+            )
             ok = res["rc"] == 0
         except (subprocess.TimeoutExpired, RuntimeError) as exc:
             res, ok = {"wall_s": np.nan, "peak_mib": np.nan}, False
             print(f"    failed or timed out: {exc}", file=sys.stderr)
-        rows.append({"method": "cli:compensate", "poses": M, "median_s": res["wall_s"], "min_s": res["wall_s"],
-                     "peak_mib": res["peak_mib"], "repeats": 1, "success": ok,
-                     "data_mib": f.stat().st_size / 2 ** 20,
-                     "where": "cli subprocess, PUMA joint targets (pose matched), warm kernel cache"})
+        rows.append(
+            {
+                "method": "cli:compensate",
+                "poses": M,
+                "median_s": res["wall_s"],
+                "min_s": res["wall_s"],
+                "peak_mib": res["peak_mib"],
+                "repeats": 1,
+                "success": ok,
+                "data_mib": f.stat().st_size / 2**20,
+                "where": "cli subprocess, PUMA joint targets (pose matched), warm kernel cache",
+            }
+        )
     return rows
 
 
 def _joint_csv(path: Path, q_deg: np.ndarray) -> None:
     with open(path, "w") as fh:
         fh.write("pose," + ",".join(f"q{j + 1}" for j in range(q_deg.shape[1])) + "\n")
-        np.savetxt(fh, np.column_stack([np.arange(len(q_deg)), q_deg]), fmt=["%d"] + ["%.6f"] * q_deg.shape[1],
-                   delimiter=",")
+        np.savetxt(
+            fh, np.column_stack([np.arange(len(q_deg)), q_deg]), fmt=["%d"] + ["%.6f"] * q_deg.shape[1], delimiter=","
+        )
 
 
 _C_BENCH = r"""#include <stdio.h>
@@ -490,8 +609,12 @@ def main(argv=None) -> None:
     ap.add_argument("--no-cli", action="store_true", help="skip the end-to-end CLI rows")
     ap.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
     ap.add_argument("--replot", action="store_true", help="only redraw the figure from OUT/benchmark.csv")
-    ap.add_argument("--only", choices=["compensate", "shell"], default=None,
-                    help="run only these rows and replace them in OUT/benchmark.csv (and benchmark.md)")
+    ap.add_argument(
+        "--only",
+        choices=["compensate", "shell"],
+        default=None,
+        help="run only these rows and replace them in OUT/benchmark.csv (and benchmark.md)",
+    )
     a = ap.parse_args(argv)
     if a.out is None:
         a.out = str(ROOT / "results" / "quick") if a.quick else str(ROOT / "results")
@@ -545,15 +668,20 @@ def main(argv=None) -> None:
                 ed = np.load(dense)
                 for rec in rows:
                     if rec["poses"] == M and (Path(tmp) / f"eta_{rec['method']}_{M}.npy").exists():
-                        rec["max_abs_diff_vs_dense"] = float(np.max(np.abs(np.load(Path(tmp) / f"eta_{rec['method']}_{M}.npy") - ed)))
+                        rec["max_abs_diff_vs_dense"] = float(
+                            np.max(np.abs(np.load(Path(tmp) / f"eta_{rec['method']}_{M}.npy") - ed))
+                        )
         if not a.no_cli:
             print("CLI end to end ...", file=sys.stderr, flush=True)
-            rows += cli_rows([10_000] if a.quick else [10_000, 100_000, 1_000_000], Path(tmp),
-                             timeout=300 if a.quick else 900)
-            rows += memory_rows([10_000] if a.quick else [10_000, 100_000, 1_000_000], Path(tmp),
-                                timeout=300 if a.quick else 900)
-            rows += compensate_rows(Path(tmp), [10_000] if a.quick else [100_000, 1_000_000],
-                                    timeout=300 if a.quick else 900)
+            rows += cli_rows(
+                [10_000] if a.quick else [10_000, 100_000, 1_000_000], Path(tmp), timeout=300 if a.quick else 900
+            )
+            rows += memory_rows(
+                [10_000] if a.quick else [10_000, 100_000, 1_000_000], Path(tmp), timeout=300 if a.quick else 900
+            )
+            rows += compensate_rows(
+                Path(tmp), [10_000] if a.quick else [100_000, 1_000_000], timeout=300 if a.quick else 900
+            )
             print("shell runs and the fleet ...", file=sys.stderr, flush=True)
             rows += shell_rows(Path(tmp), repeats=3 if a.quick else 5, cold_repeats=1 if a.quick else 3)
             rows.append(fleet_row(Path(tmp), 100 if a.quick else 1000))
@@ -562,32 +690,55 @@ def main(argv=None) -> None:
         for ref, col in (("ipopt", "ratio_vs_ipopt"), ("scipy-lm", "ratio_vs_scipy_lm")):
             base = g.loc[g["method"] == ref, "median_s"]
             df.loc[g.index, col] = (float(base.iloc[0]) / g["median_s"]) if len(base) else np.nan
-    cols = ["method", "poses", "median_s", "min_s", "peak_mib", "ratio_vs_ipopt", "ratio_vs_scipy_lm", "repeats",
-            "iterations", "success", "cost_mm2", "data_mib", "max_abs_diff_vs_dense", "rel_cost_diff_vs_dense",
-            "max_param_err_vs_truth", "load_1min", "robots", "robots_per_s", "where"]
+    cols = [
+        "method",
+        "poses",
+        "median_s",
+        "min_s",
+        "peak_mib",
+        "ratio_vs_ipopt",
+        "ratio_vs_scipy_lm",
+        "repeats",
+        "iterations",
+        "success",
+        "cost_mm2",
+        "data_mib",
+        "max_abs_diff_vs_dense",
+        "rel_cost_diff_vs_dense",
+        "max_param_err_vs_truth",
+        "load_1min",
+        "robots",
+        "robots_per_s",
+        "where",
+    ]
     df = df.reindex(columns=cols)
     df.to_csv(out / "benchmark.csv", index=False, float_format="%.6g")
     plot(df, out / "benchmark_scaling.png")
     write_summary(df, out / "benchmark.md")
-    print(df[["method", "poses", "median_s", "peak_mib", "ratio_vs_ipopt", "ratio_vs_scipy_lm"]].to_string(index=False),
-          file=sys.stderr)
+    print(
+        df[["method", "poses", "median_s", "peak_mib", "ratio_vs_ipopt", "ratio_vs_scipy_lm"]].to_string(index=False),
+        file=sys.stderr,
+    )
     print(f"total {time.perf_counter() - t_all:.1f} s; wrote {out / 'benchmark.csv'}", file=sys.stderr)
     p = df[(df["poses"] == 24)].set_index("method")
     c6 = df[(df["method"] == "cli:calibrate") & (df["poses"] == 1_000_000)]["median_s"]
-    print(f"puma_two_step_ms={1e3 * p.loc['two-step', 'median_s']:.3f} "
-          f"puma_varpro_ms={1e3 * p.loc['varpro', 'median_s']:.3f} "
-          f"ratio_vs_ipopt={p.loc['two-step', 'ratio_vs_ipopt']:.1f} "
-          f"varpro_ratio_vs_ipopt={p.loc['varpro', 'ratio_vs_ipopt']:.1f} "
-          f"ratio_vs_scipy_lm={p.loc['two-step', 'ratio_vs_scipy_lm']:.1f} "
-          f"cli_calibrate_1e6_s={float(c6.iloc[0]) if len(c6) else float('nan'):.2f}")
+    print(
+        f"puma_two_step_ms={1e3 * p.loc['two-step', 'median_s']:.3f} "
+        f"puma_varpro_ms={1e3 * p.loc['varpro', 'median_s']:.3f} "
+        f"ratio_vs_ipopt={p.loc['two-step', 'ratio_vs_ipopt']:.1f} "
+        f"varpro_ratio_vs_ipopt={p.loc['varpro', 'ratio_vs_ipopt']:.1f} "
+        f"ratio_vs_scipy_lm={p.loc['two-step', 'ratio_vs_scipy_lm']:.1f} "
+        f"cli_calibrate_1e6_s={float(c6.iloc[0]) if len(c6) else float('nan'):.2f}"
+    )
 
 
 def _only_compensate(out: Path, quick: bool) -> None:
     """``--only compensate``: the compensate rows, replacing earlier ones in OUT/benchmark.csv."""
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
-        rows = pd.DataFrame(compensate_rows(Path(tmp), [10_000] if quick else [100_000, 1_000_000],
-                                            timeout=300 if quick else 900))
+        rows = pd.DataFrame(
+            compensate_rows(Path(tmp), [10_000] if quick else [100_000, 1_000_000], timeout=300 if quick else 900)
+        )
     f = out / "benchmark.csv"
     old = pd.read_csv(f) if f.exists() else pd.DataFrame(columns=rows.columns)
     keep = ~(old["method"].astype(str).str.startswith("compensate:") | (old["method"] == "cli:compensate"))
@@ -610,23 +761,29 @@ def _only_shell(out: Path, quick: bool) -> None:
     df = pd.concat([old[keep], rows], ignore_index=True)
     df.to_csv(f, index=False, float_format="%.6g")
     write_summary(df, out / "benchmark.md")
-    print(rows[["method", "poses", "median_s", "min_s", "peak_mib", "load_1min", "robots_per_s"]].to_string(index=False),
-          file=sys.stderr)
+    print(
+        rows[["method", "poses", "median_s", "min_s", "peak_mib", "load_1min", "robots_per_s"]].to_string(index=False),
+        file=sys.stderr,
+    )
 
 
 def _shell_summary(get, yes) -> list[str]:
     """The shell and fleet lines of issue 28's table (rows absent: 'nan', not met)."""
     L = []
-    for label, what, lim in (("shell:calibrate-cold", "first `calibrate` of a new robot (empty kernel cache), PUMA",
-                              2.0), ("shell:calibrate", "warm `calibrate` PUMA with report.md and figures", 0.8),
-                             ("shell:calibrate-no-figures", "warm `calibrate --no-figures` PUMA", 0.35)):
+    for label, what, lim in (
+        ("shell:calibrate-cold", "first `calibrate` of a new robot (empty kernel cache), PUMA", 2.0),
+        ("shell:calibrate", "warm `calibrate` PUMA with report.md and figures", 0.8),
+        ("shell:calibrate-no-figures", "warm `calibrate --no-figures` PUMA", 0.35),
+    ):
         w, ld = get(label, 24, "median_s"), get(label, 24, "load_1min")
         L.append(f"| {what} ≤ {lim:g} s | {w:.2f} s (load {ld:.1f}) | {yes(w <= lim)} |")
     v, h = get("shell:version", 0, "median_s"), get("shell:help", 0, "median_s")
     L.append(f"| `casadical --version`, `--help` ≤ 0.15 s | {v:.2f} s, {h:.2f} s | {yes(max(v, h) <= 0.15)} |")
     rps = get("fleet:calibrate-many", 30, "robots_per_s")
-    L.append(f"| `calibrate-many`, PUMA-size robots, 2 jobs, with outputs ≥ 150 robots/s | {rps:.1f} robots/s "
-             f"({get('fleet:calibrate-many', 30, 'robots'):.0f} robots) | {yes(rps >= 150)} |")
+    L.append(
+        f"| `calibrate-many`, PUMA-size robots, 2 jobs, with outputs ≥ 150 robots/s | {rps:.1f} robots/s "
+        f"({get('fleet:calibrate-many', 30, 'robots'):.0f} robots) | {yes(rps >= 150)} |"
+    )
     return L
 
 
@@ -634,19 +791,25 @@ def _compensate_summary(get, yes) -> list[str]:
     """The four targets of issue 25 (rows absent: 'nan', not met)."""
     one, c1 = get("compensate:one-target", 1, "median_s") * 1e6, get("compensate:c-one-target", 1, "median_s") * 1e6
     py = get("compensate:one-target-python", 1, "median_s") * 1e6
-    L = [f"| compensate: one prepared PUMA target in-process ≤ 30 µs | {one:.1f} µs (generated C via ctypes; the "
-         f"Python solver {py:.0f} µs) | {yes(one <= 30)} |"]
+    L = [
+        f"| compensate: one prepared PUMA target in-process ≤ 30 µs | {one:.1f} µs (generated C via ctypes; the "
+        f"Python solver {py:.0f} µs) | {yes(one <= 30)} |"
+    ]
     for M, lim in ((100_000, 3.0), (1_000_000, 20.0)):
         w, m = get("cli:compensate", M, "median_s"), get("cli:compensate", M, "peak_mib")
         ok = w <= lim and (M < 1_000_000 or m <= 1024)
-        L.append(f"| `compensate` end to end, {M:.0e} joint targets ≤ {lim:g} s" +
-                 (" and ≤ 1 GiB" if M == 1_000_000 else "") + f" | {w:.2f} s, {m:.0f} MiB | {yes(ok)} |")
+        L.append(
+            f"| `compensate` end to end, {M:.0e} joint targets ≤ {lim:g} s"
+            + (" and ≤ 1 GiB" if M == 1_000_000 else "")
+            + f" | {w:.2f} s, {m:.0f} MiB | {yes(ok)} |"
+        )
     L.append(f"| generated C `NAME_compensate`, one target ≤ 5 µs | {c1:.2f} µs | {yes(c1 <= 5)} |")
     return L
 
 
 def write_summary(df: pd.DataFrame, path: Path) -> None:
     """A short markdown summary, every number taken from ``df``."""
+
     def get(method, M, col):
         r = df[(df["method"] == method) & (df["poses"] == M)]
         return float(r[col].iloc[0]) if len(r) else float("nan")
@@ -654,66 +817,112 @@ def write_summary(df: pd.DataFrame, path: Path) -> None:
     def yes(ok):
         return "yes" if ok else "no"
 
-    L = ["# Calibration speed (written by scripts/benchmark.py)", "",
-         "Medians over the repeats in `benchmark.csv`; ratios against IPOPT and scipy-lm measured in the same run. "
-         "`two-step`/`varpro` are the Gram-kernel backends (compiled; the default at every size), `*-dense` the QR "
-         "reference implementations. `cli:*` rows: one run of the command in a subprocess on a CSV, warm kernel "
-         "cache, wall time and peak RSS over the process tree.", "",
-         "| target | measured | met |", "|---|---|---|"]
+    L = [
+        "# Calibration speed (written by scripts/benchmark.py)",
+        "",
+        "Medians over the repeats in `benchmark.csv`; ratios against IPOPT and scipy-lm measured in the same run. "
+        "`two-step`/`varpro` are the Gram-kernel backends (compiled; the default at every size), `*-dense` the QR "
+        "reference implementations. `cli:*` rows: one run of the command in a subprocess on a CSV, warm kernel "
+        "cache, wall time and peak RSS over the process tree.",
+        "",
+        "| target | measured | met |",
+        "|---|---|---|",
+    ]
     t24, v24 = get("two-step", 24, "median_s") * 1e3, get("varpro", 24, "median_s") * 1e3
     ri, rv = get("two-step", 24, "ratio_vs_ipopt"), get("varpro", 24, "ratio_vs_ipopt")
     L.append(f"| PUMA (24 poses) two-step ≤ 1 ms | {t24:.3f} ms | {yes(t24 <= 1)} |")
     L.append(f"| PUMA (24 poses) varpro ≤ 1.5 ms | {v24:.3f} ms | {yes(v24 <= 1.5)} |")
-    L.append(f"| ≥ 30× faster than IPOPT (PUMA, same run) | two-step {ri:.0f}×, varpro {rv:.0f}× | "
-             f"{yes(ri >= 30 and rv >= 30)} |")
+    L.append(
+        f"| ≥ 30× faster than IPOPT (PUMA, same run) | two-step {ri:.0f}×, varpro {rv:.0f}× | "
+        f"{yes(ri >= 30 and rv >= 30)} |"
+    )
     for M, lim in ((100_000, 2.0), (1_000_000, 10.0)):
         w, m = get("cli:calibrate", M, "median_s"), get("cli:calibrate", M, "peak_mib")
         mem = f", {m:.0f} MiB" if np.isfinite(m) else ""
         ok = w <= lim and (M < 1_000_000 or m <= 1024)
-        L.append(f"| `calibrate` end to end, {M:.0e} poses ≤ {lim:g} s" + (" and ≤ 1 GiB" if M == 1_000_000 else "")
-                 + f" | {w:.2f} s{mem} | {yes(ok)} |")
+        L.append(
+            f"| `calibrate` end to end, {M:.0e} poses ≤ {lim:g} s"
+            + (" and ≤ 1 GiB" if M == 1_000_000 else "")
+            + f" | {w:.2f} s{mem} | {yes(ok)} |"
+        )
     w, m = get("cli:identifiability", 1_000_000, "median_s"), get("cli:identifiability", 1_000_000, "peak_mib")
     L.append(f"| `identifiability` 10⁶ poses ≤ 10 s, ≤ 1 GiB | {w:.2f} s, {m:.0f} MiB | {yes(w <= 10 and m <= 1024)} |")
     w, m = get("cli:design", 1_000_000, "median_s"), get("cli:design", 1_000_000, "peak_mib")
-    L.append(f"| `design -k 30` of 10⁶ candidates ≤ 60 s, ≤ 2 GiB | {w:.2f} s, {m:.0f} MiB | "
-             f"{yes(w <= 60 and m <= 2048)} |")
+    L.append(
+        f"| `design -k 30` of 10⁶ candidates ≤ 60 s, ≤ 2 GiB | {w:.2f} s, {m:.0f} MiB | {yes(w <= 60 and m <= 2048)} |"
+    )
     v6 = get("varpro", 1_000_000, "median_s")
     L.append(f"| varpro solve 10⁶ poses ≤ 6 s | {v6:.2f} s | {yes(v6 <= 6)} |")
     t6, m6 = get("two-step", 1_000_000, "median_s"), get("two-step", 1_000_000, "peak_mib")
-    L.append(f"| two-step solve 10⁶ poses (solve only) | {t6:.2f} s, {m6:.0f} MiB (input arrays "
-             f"{get('two-step', 1_000_000, 'data_mib'):.0f} MiB) | — |")
+    L.append(
+        f"| two-step solve 10⁶ poses (solve only) | {t6:.2f} s, {m6:.0f} MiB (input arrays "
+        f"{get('two-step', 1_000_000, 'data_mib'):.0f} MiB) | — |"
+    )
     cb, ct = get("call:buffer", 24, "median_s") * 1e6, get("call:ctypes", 24, "median_s") * 1e6
     cbm, ctm = get("call:buffer", 24, "min_s") * 1e6, get("call:ctypes", 24, "min_s") * 1e6
-    L.append(f"| fused PUMA iteration per call: `Function.buffer()` vs ctypes (median; min) | {cb:.1f} vs "
-             f"{ct:.1f} µs; {cbm:.1f} vs {ctm:.1f} µs | — |")
-    L.append(f"| fused PUMA iteration per call, inputs bound once (what the solvers use; median, min) | "
-             f"{get('call:bound', 24, 'median_s') * 1e6:.1f} µs, {get('call:bound', 24, 'min_s') * 1e6:.1f} µs | — |")
+    L.append(
+        f"| fused PUMA iteration per call: `Function.buffer()` vs ctypes (median; min) | {cb:.1f} vs "
+        f"{ct:.1f} µs; {cbm:.1f} vs {ctm:.1f} µs | — |"
+    )
+    L.append(
+        f"| fused PUMA iteration per call, inputs bound once (what the solvers use; median, min) | "
+        f"{get('call:bound', 24, 'median_s') * 1e6:.1f} µs, {get('call:bound', 24, 'min_s') * 1e6:.1f} µs | — |"
+    )
     if (df["method"].astype(str).str.contains("compensate")).any():
         L += _compensate_summary(get, yes)
     if (df["method"].astype(str).str.startswith(("shell:", "fleet:"))).any():
         L += _shell_summary(get, yes)
     L.append("")
-    L.append("End to end by size (wall s / peak MiB): " + "; ".join(
-        f"{lab} " + ", ".join(f"{int(M)}: {get(lab, M, 'median_s'):.2f}/{get(lab, M, 'peak_mib'):.0f}"
-                              for M in sorted(df.loc[df['method'] == lab, 'poses'].unique()))
-        for lab in ("cli:calibrate", "cli:identifiability", "cli:design") if (df["method"] == lab).any()) + ".")
-    L += ["", "Peak memory of the two-step solve by number of poses (whole process, MiB): " +
-          ", ".join(f"{int(M)}: {get('two-step', M, 'peak_mib'):.0f}"
-                    for M in sorted(df.loc[df['method'] == 'two-step', 'poses'].unique()) if M > 24) + ".",
-          "", "Accuracy of the Gram-matrix solve against the dense QR solve (max |Δη|, rad/mm): " +
-          ", ".join(f"{int(M)} poses {get('two-step', M, 'max_abs_diff_vs_dense'):.1e}"
-                    for M in sorted(df['poses'].unique()) if np.isfinite(get('two-step', M, 'max_abs_diff_vs_dense'))) + ".", ""]
+    L.append(
+        "End to end by size (wall s / peak MiB): "
+        + "; ".join(
+            f"{lab} "
+            + ", ".join(
+                f"{int(M)}: {get(lab, M, 'median_s'):.2f}/{get(lab, M, 'peak_mib'):.0f}"
+                for M in sorted(df.loc[df["method"] == lab, "poses"].unique())
+            )
+            for lab in ("cli:calibrate", "cli:identifiability", "cli:design")
+            if (df["method"] == lab).any()
+        )
+        + "."
+    )
+    L += [
+        "",
+        "Peak memory of the two-step solve by number of poses (whole process, MiB): "
+        + ", ".join(
+            f"{int(M)}: {get('two-step', M, 'peak_mib'):.0f}"
+            for M in sorted(df.loc[df["method"] == "two-step", "poses"].unique())
+            if M > 24
+        )
+        + ".",
+        "",
+        "Accuracy of the Gram-matrix solve against the dense QR solve (max |Δη|, rad/mm): "
+        + ", ".join(
+            f"{int(M)} poses {get('two-step', M, 'max_abs_diff_vs_dense'):.1e}"
+            for M in sorted(df["poses"].unique())
+            if np.isfinite(get("two-step", M, "max_abs_diff_vs_dense"))
+        )
+        + ".",
+        "",
+    ]
     path.write_text("\n".join(L))
 
 
 def plot(df: pd.DataFrame, path: Path) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    labels = {"two-step": "two-step (Gram kernels, compiled)", "varpro": "varpro GP + LM (Gram kernels, compiled)",
-              "two-step-dense": "two-step (dense QR, reference)", "varpro-dense": "varpro (dense)",
-              "standard": "standard (dense QR)", "ipopt": "IPOPT (full problem)", "scipy-lm": "scipy least_squares lm"}
+    labels = {
+        "two-step": "two-step (Gram kernels, compiled)",
+        "varpro": "varpro GP + LM (Gram kernels, compiled)",
+        "two-step-dense": "two-step (dense QR, reference)",
+        "varpro-dense": "varpro (dense)",
+        "standard": "standard (dense QR)",
+        "ipopt": "IPOPT (full problem)",
+        "scipy-lm": "scipy least_squares lm",
+    }
     fig, ax = plt.subplots(figsize=(8, 5))
     for method, g in df[df["method"].isin(list(METHODS))].groupby("method"):
         g = g.sort_values("poses")
@@ -724,7 +933,9 @@ def plot(df: pd.DataFrame, path: Path) -> None:
     ax.text(30, 5.5e-3, "5 ms target (PUMA, 24 poses)", color="grey", fontsize=8)
     ax.set_xlabel("number of poses M")
     ax.set_ylabel("median wall time per calibration [s]")
-    ax.set_title("Calibration time vs number of poses\n(PUMA-geometry robot, 27 parameters; medians, same machine)", fontsize=10)
+    ax.set_title(
+        "Calibration time vs number of poses\n(PUMA-geometry robot, 27 parameters; medians, same machine)", fontsize=10
+    )
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()

@@ -42,11 +42,19 @@ def _env(tree: Path) -> dict:
 
 def puma_process(tree: Path, repeats: int) -> pd.DataFrame:
     """One fresh process of ``tree``: every method's PUMA median (benchmark.puma_in_process)."""
-    code = ("import sys; sys.path.insert(0, sys.argv[1]); import benchmark; "
-            "d = benchmark.puma_in_process(int(sys.argv[2])); "
-            "print(d[['method', 'median_s', 'iterations', 'success']].to_csv(index=False))")
-    p = subprocess.run([sys.executable, "-c", code, str(HERE), str(repeats)], capture_output=True, text=True,
-                       env=_env(tree), cwd=str(tree), timeout=900)
+    code = (
+        "import sys; sys.path.insert(0, sys.argv[1]); import benchmark; "
+        "d = benchmark.puma_in_process(int(sys.argv[2])); "
+        "print(d[['method', 'median_s', 'iterations', 'success']].to_csv(index=False))"
+    )
+    p = subprocess.run(
+        [sys.executable, "-c", code, str(HERE), str(repeats)],
+        capture_output=True,
+        text=True,
+        env=_env(tree),
+        cwd=str(tree),
+        timeout=900,
+    )
     if p.returncode:
         raise RuntimeError(f"PUMA run in {tree} failed:\n{p.stderr[-2000:]}")
     return pd.read_csv(io.StringIO(p.stdout))
@@ -57,8 +65,19 @@ def large_process(tree: Path, model: Path, csv: Path, out: Path) -> dict:
     sys.path.insert(0, str(HERE))
     import benchmark
 
-    cmd = [sys.executable, "-c", benchmark._MEASURE, sys.executable, "-m", "casadical", "calibrate", str(model),
-           str(csv), "--out", str(out)]
+    cmd = [
+        sys.executable,
+        "-c",
+        benchmark._MEASURE,
+        sys.executable,
+        "-m",
+        "casadical",
+        "calibrate",
+        str(model),
+        str(csv),
+        "--out",
+        str(out),
+    ]
     p = subprocess.run(cmd, capture_output=True, text=True, env=_env(tree), cwd=str(tree), timeout=900)
     r = json.loads(p.stdout.strip().splitlines()[-1])
     if r["rc"]:
@@ -85,7 +104,7 @@ def run_large(trees: dict[str, Path], pairs: int, tmp: Path) -> pd.DataFrame:
     sys.path.insert(0, str(HERE))
     import benchmark
 
-    M = 10 ** 6
+    M = 10**6
     benchmark.make_data(M, tmp)
     csv = benchmark.make_csv(M, tmp)
     model = HERE.parent / "problems" / "puma560" / "model.txt"
@@ -95,8 +114,16 @@ def run_large(trees: dict[str, Path], pairs: int, tmp: Path) -> pd.DataFrame:
     for k in range(pairs):
         for which in _order(k):
             r = large_process(trees[which], model, csv, tmp / f"out_{which}_{k}")
-            rows.append({"method": "cli:calibrate 10^6", "tree": which, "pair": k, "median_s": r["wall_s"],
-                         "peak_mib": r["peak_mib"], "success": True})
+            rows.append(
+                {
+                    "method": "cli:calibrate 10^6",
+                    "tree": which,
+                    "pair": k,
+                    "median_s": r["wall_s"],
+                    "peak_mib": r["peak_mib"],
+                    "success": True,
+                }
+            )
         print(f"10^6 pair {k + 1}/{pairs} done", file=sys.stderr, flush=True)
     return pd.DataFrame(rows)
 
@@ -107,9 +134,15 @@ def summary(df: pd.DataFrame) -> pd.DataFrame:
     for method, g in df.groupby("method", sort=False):
         w = g.pivot_table(index="pair", columns="tree", values="median_s")
         ratio = (w["after"] / w["before"]).to_numpy()
-        row = {"method": method, "pairs": len(w), "before_ms": 1e3 * float(np.median(w["before"])),
-               "after_ms": 1e3 * float(np.median(w["after"])), "ratio_after_before": float(np.median(ratio)),
-               "ratio_min": float(ratio.min()), "ratio_max": float(ratio.max())}
+        row = {
+            "method": method,
+            "pairs": len(w),
+            "before_ms": 1e3 * float(np.median(w["before"])),
+            "after_ms": 1e3 * float(np.median(w["after"])),
+            "ratio_after_before": float(np.median(ratio)),
+            "ratio_min": float(ratio.min()),
+            "ratio_max": float(ratio.max()),
+        }
         if "peak_mib" in g and g["peak_mib"].notna().any():
             m = g.pivot_table(index="pair", columns="tree", values="peak_mib")
             row["before_mib"], row["after_mib"] = float(np.median(m["before"])), float(np.median(m["after"]))
@@ -140,14 +173,17 @@ def main(argv=None) -> int:
     a.out.mkdir(parents=True, exist_ok=True)
     df.to_csv(a.out / "benchmark_before_after.csv", index=False)
     load1 = os.getloadavg()
-    text = ["# Before/after speed, interleaved fresh processes",
-            "",
-            f"Written by `scripts/benchmark_before_after.py` (before: `{trees['before']}`, after: "
-            f"`{trees['after']}`; {a.pairs} PUMA pairs of {a.repeats} repeats, ABBA order). Machine load "
-            f"(1-min average) {load0[0]:.2f} at the start, {load1[0]:.2f} at the end. Times are medians over "
-            "processes; the ratio is the median over pairs of after/before (< 1: faster).",
-            "",
-            md_table(s, list(s.columns)), ""]
+    text = [
+        "# Before/after speed, interleaved fresh processes",
+        "",
+        f"Written by `scripts/benchmark_before_after.py` (before: `{trees['before']}`, after: "
+        f"`{trees['after']}`; {a.pairs} PUMA pairs of {a.repeats} repeats, ABBA order). Machine load "
+        f"(1-min average) {load0[0]:.2f} at the start, {load1[0]:.2f} at the end. Times are medians over "
+        "processes; the ratio is the median over pairs of after/before (< 1: faster).",
+        "",
+        md_table(s, list(s.columns)),
+        "",
+    ]
     (a.out / "benchmark_before_after.md").write_text("\n".join(text))
     print("\n".join(text))
     return 0

@@ -47,7 +47,7 @@ from casadical.model import RobotModel, load_model
 ROOT = Path(__file__).resolve().parents[1]
 ROBOTS = ("puma560", "arm7")
 SEED = 20240601
-N_BATCH = 1000        # poses per batched call (map, numpy vectorised)
+N_BATCH = 1000  # poses per batched call (map, numpy vectorised)
 REPEATS = 7
 
 _HARNESS = r"""/* timing harness: NAME_fk called in a loop, timed with clock_gettime */
@@ -112,6 +112,7 @@ int main(int argc, char **argv) {
 
 # ---------------------------------------------------------------------------
 # a plain numpy implementation of the chain
+
 
 def _elementary(kind: str, axis: int, v: np.ndarray) -> np.ndarray:
     """Elementary 4×4 transforms for values ``v`` (shape (M,)) → (M, 4, 4)."""
@@ -184,6 +185,7 @@ class NumpyChain:
 # ---------------------------------------------------------------------------
 # timing
 
+
 def _time_per_eval(fn: Callable[[], object], evals_per_call: int, calls: int, repeats: int) -> list[float]:
     """ns per evaluation for each repeat of ``calls`` calls of ``fn``."""
     for _ in range(max(1, calls // 10)):
@@ -208,9 +210,11 @@ def bench_robot(name: str, work: Path, repeats: int, n_batch: int) -> list[dict]
     model = load_model(ROOT / "problems" / name / "model.txt")
     kin = Kinematics(model)
     rng = np.random.default_rng(SEED)
-    eta = model.eta_nominal + np.where([e.kind == "R" for e in model.parameters],
-                                       rng.normal(0, math.radians(0.5), model.n_params),
-                                       rng.normal(0, 0.5, model.n_params))
+    eta = model.eta_nominal + np.where(
+        [e.kind == "R" for e in model.parameters],
+        rng.normal(0, math.radians(0.5), model.n_params),
+        rng.normal(0, 0.5, model.n_params),
+    )
     Q = rng.uniform(-math.pi, math.pi, (n_batch, model.n_joints))
 
     # generated C: library, external and the timing harness
@@ -240,7 +244,7 @@ def bench_robot(name: str, work: Path, repeats: int, n_batch: int) -> list[dict]
     qs = [Q[i].copy() for i in range(64)]
     qs_dm = [ca.DM(v) for v in qs]
     eta_dm = ca.DM(eta)
-    it = iter(range(10 ** 12))
+    it = iter(range(10**12))
 
     def pick() -> np.ndarray:
         return qs[next(it) % 64]
@@ -273,10 +277,20 @@ def bench_robot(name: str, work: Path, repeats: int, n_batch: int) -> list[dict]
     out = []
     for impl, per_call, calls, ts in rows:
         med = float(np.median(ts))
-        out.append({"robot": name, "n_joints": model.n_joints, "n_params": model.n_params,
-                    "implementation": impl, "poses_per_call": per_call, "evals_per_repeat": calls * per_call,
-                    "repeats": len(ts), "ns_per_eval": round(med, 2), "ns_per_eval_min": round(min(ts), 2),
-                    "ratio_vs_c": round(med / c_med, 2)})
+        out.append(
+            {
+                "robot": name,
+                "n_joints": model.n_joints,
+                "n_params": model.n_params,
+                "implementation": impl,
+                "poses_per_call": per_call,
+                "evals_per_repeat": calls * per_call,
+                "repeats": len(ts),
+                "ns_per_eval": round(med, 2),
+                "ns_per_eval_min": round(min(ts), 2),
+                "ratio_vs_c": round(med / c_med, 2),
+            }
+        )
     return out
 
 
@@ -298,8 +312,10 @@ def main(argv: list[str] | None = None) -> int:
     df.to_csv(out, index=False)
     with pd.option_context("display.width", 160):
         print(df.to_string(index=False))
-    print(f"\ncasadi {ca.__version__}, numpy {np.__version__}, {_gcc_version()}, python {platform.python_version()}, "
-          f"{platform.machine()}; {time.perf_counter() - t0:.1f} s")
+    print(
+        f"\ncasadi {ca.__version__}, numpy {np.__version__}, {_gcc_version()}, python {platform.python_version()}, "
+        f"{platform.machine()}; {time.perf_counter() - t0:.1f} s"
+    )
     print(f"wrote {out}")
     return 0
 

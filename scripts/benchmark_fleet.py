@@ -51,13 +51,18 @@ def time_fleet(manifest: Path, warm: Path, work: Path, label: str, **where) -> d
     from casadical.compile import join_background
 
     run_fleet(warm, work / f"warm-{label}", progress=False, jobs=1, figures=where.get("figures", True))
-    join_background()   # (this process first) a cold fused kernel compiles in the background; workers load it
+    join_background()  # (this process first) a cold fused kernel compiles in the background; workers load it
     run_fleet(warm, work / f"warm-{label}-w", progress=False, **where)
     t = time.perf_counter()
     df = run_fleet(manifest, work / f"out-{label}", progress=False, **where)
     wall = time.perf_counter() - t
-    return {"robots": len(df), "ok": int(df.success.sum()), "wall_s": wall, "robots_per_s": len(df) / wall,
-            "median_robot_s": float(df.time_s.median())}
+    return {
+        "robots": len(df),
+        "ok": int(df.success.sum()),
+        "wall_s": wall,
+        "robots_per_s": len(df) / wall,
+        "median_robot_s": float(df.time_s.median()),
+    }
 
 
 def main(argv=None) -> int:
@@ -80,18 +85,31 @@ def main(argv=None) -> int:
             r = time_fleet(manifest, warm, work, label, jobs=jobs)
             rows.append({"executor": "joblib/loky" if jobs > 1 else "in-process", "workers": jobs, **r})
             print(rows[-1], file=sys.stderr)
-        rows.append({"executor": "joblib/loky (empty tasks)", "workers": 2,
-                     "task_overhead_ms": task_overhead_ms(a.noop_tasks, jobs=2)})
-        with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
-                          silence_logs=40) as cluster:
+        rows.append(
+            {
+                "executor": "joblib/loky (empty tasks)",
+                "workers": 2,
+                "task_overhead_ms": task_overhead_ms(a.noop_tasks, jobs=2),
+            }
+        )
+        with LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0", silence_logs=40
+        ) as cluster:
             addr = cluster.scheduler_address
             r = time_fleet(manifest, warm, work, "dask", scheduler=addr)
             rows.append({"executor": "dask LocalCluster", "workers": 2, **r})
             print(rows[-1], file=sys.stderr)
-            rows.append({"executor": "dask LocalCluster (empty tasks)", "workers": 2,
-                         "task_overhead_ms": task_overhead_ms(a.noop_tasks, scheduler=addr)})
-    df = pd.DataFrame(rows, columns=["executor", "workers", "robots", "ok", "wall_s", "robots_per_s",
-                                     "median_robot_s", "task_overhead_ms"])
+            rows.append(
+                {
+                    "executor": "dask LocalCluster (empty tasks)",
+                    "workers": 2,
+                    "task_overhead_ms": task_overhead_ms(a.noop_tasks, scheduler=addr),
+                }
+            )
+    df = pd.DataFrame(
+        rows,
+        columns=["executor", "workers", "robots", "ok", "wall_s", "robots_per_s", "median_robot_s", "task_overhead_ms"],
+    )
     df["poses_per_robot"] = 30
     df["cpu_count"] = os.cpu_count()
     out = Path(a.out)

@@ -49,31 +49,45 @@ def main(argv=None) -> int:
         return 0
     parts = []
     for k in range(a.processes):
-        p = subprocess.run([sys.executable, __file__, "--child", "--repeats", str(a.repeats)],
-                           capture_output=True, text=True, timeout=900, check=True)
+        p = subprocess.run(
+            [sys.executable, __file__, "--child", "--repeats", str(a.repeats)],
+            capture_output=True,
+            text=True,
+            timeout=900,
+            check=True,
+        )
         d = pd.read_csv(io.StringIO(p.stdout))
         d["process"] = k
         d["ratio_vs_ipopt"] = float(d.loc[d.method == "ipopt", "median_s"].iloc[0]) / d["median_s"]
         parts.append(d)
-        print(f"process {k}: " + ", ".join(f"{m} {v * 1e3:.3f} ms" for m, v in zip(d.method, d.median_s)),
-              file=sys.stderr, flush=True)
+        print(
+            f"process {k}: " + ", ".join(f"{m} {v * 1e3:.3f} ms" for m, v in zip(d.method, d.median_s)),
+            file=sys.stderr,
+            flush=True,
+        )
     df = pd.concat(parts, ignore_index=True)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     df.to_csv(out / "benchmark_puma_processes.csv", index=False, float_format="%.6g")
     g = df.groupby("method", sort=False)
-    lines = ["# PUMA solve times across processes (written by scripts/benchmark_puma_processes.py)", "",
-             f"{a.processes} fresh processes, one after the other; in each, every method timed {a.repeats} times "
-             "interleaved after a warm-up (`benchmark.puma_in_process`). Per method: the median over the "
-             "processes of each process's median, the range of those medians, and the ratio to IPOPT taken "
-             "inside each process (median, range).", "",
-             "| method | median of medians (ms) | range (ms) | × faster than IPOPT (median, range) |",
-             "|---|---|---|---|"]
+    lines = [
+        "# PUMA solve times across processes (written by scripts/benchmark_puma_processes.py)",
+        "",
+        f"{a.processes} fresh processes, one after the other; in each, every method timed {a.repeats} times "
+        "interleaved after a warm-up (`benchmark.puma_in_process`). Per method: the median over the "
+        "processes of each process's median, the range of those medians, and the ratio to IPOPT taken "
+        "inside each process (median, range).",
+        "",
+        "| method | median of medians (ms) | range (ms) | × faster than IPOPT (median, range) |",
+        "|---|---|---|---|",
+    ]
     for m, d in g:
         ms = d["median_s"] * 1e3
         rt = d["ratio_vs_ipopt"]
-        lines.append(f"| {m} | {ms.median():.3f} | {ms.min():.3f}–{ms.max():.3f} | "
-                     f"{rt.median():.1f} ({rt.min():.1f}–{rt.max():.1f}) |")
+        lines.append(
+            f"| {m} | {ms.median():.3f} | {ms.min():.3f}–{ms.max():.3f} | "
+            f"{rt.median():.1f} ({rt.min():.1f}–{rt.max():.1f}) |"
+        )
     lines.append("")
     (out / "benchmark_puma_processes.md").write_text("\n".join(lines))
     print("\n".join(lines))

@@ -63,10 +63,20 @@ def truth_case(name, nom, truth_fk, M, seeds, n_targets=50):
         fin = np.isfinite(res.q_nominal).all(1)
         before = np.full(n_targets, np.nan)
         before[fin] = np.linalg.norm(truth_fk(res.q_nominal[fin]) - targets[fin], axis=1)
-        rows.append(pd.DataFrame({"case": name, "seed": s, "target": np.arange(n_targets), "status": res.values["status"],
-                                  "truth_before_mm": before, "truth_after_mm": after,
-                                  "sigma_pred_mm": res.values["sigma_pred_mm"].to_numpy(),
-                                  "solve_residual_mm": res.values["error_after_mm"].to_numpy()}))
+        rows.append(
+            pd.DataFrame(
+                {
+                    "case": name,
+                    "seed": s,
+                    "target": np.arange(n_targets),
+                    "status": res.values["status"],
+                    "truth_before_mm": before,
+                    "truth_after_mm": after,
+                    "sigma_pred_mm": res.values["sigma_pred_mm"].to_numpy(),
+                    "solve_residual_mm": res.values["error_after_mm"].to_numpy(),
+                }
+            )
+        )
     return pd.concat(rows, ignore_index=True)
 
 
@@ -129,13 +139,28 @@ def appendix_c():
     cal = nom.with_parameters(res.eta)
     val = pr.validation
     cov = (list(res.names), np.asarray(res.uncertainty.covariance))
-    out = compensate(cal, nom, targets=val.p, q=nom.joints_to_internal(val.q), covariance=cov,
-                     poses=nom.joints_to_internal(pr.data.q))
+    out = compensate(
+        cal,
+        nom,
+        targets=val.p,
+        q=nom.joints_to_internal(val.q),
+        covariance=cov,
+        poses=nom.joints_to_internal(pr.data.q),
+    )
     v = out.values
-    return pd.DataFrame({"case": "puma-appendix-c", "seed": 0, "target": np.arange(len(v)), "status": v["status"],
-                         "truth_before_mm": np.nan, "truth_after_mm": np.nan,
-                         "sigma_pred_mm": v["sigma_pred_mm"], "solve_residual_mm": v["error_after_mm"],
-                         "model_before_mm": v["error_before_mm"]})
+    return pd.DataFrame(
+        {
+            "case": "puma-appendix-c",
+            "seed": 0,
+            "target": np.arange(len(v)),
+            "status": v["status"],
+            "truth_before_mm": np.nan,
+            "truth_after_mm": np.nan,
+            "sigma_pred_mm": v["sigma_pred_mm"],
+            "solve_residual_mm": v["error_after_mm"],
+            "model_before_mm": v["error_before_mm"],
+        }
+    )
 
 
 def summary(df: pd.DataFrame) -> pd.DataFrame:
@@ -143,39 +168,55 @@ def summary(df: pd.DataFrame) -> pd.DataFrame:
     for case, g in df.groupby("case", sort=False):
         ok = g["status"] == "ok"
         per_t = g[ok].groupby("target")
-        rms = per_t["truth_after_mm"].apply(lambda e: float(np.sqrt(np.mean(e ** 2))))
+        rms = per_t["truth_after_mm"].apply(lambda e: float(np.sqrt(np.mean(e**2))))
         sig = per_t["sigma_pred_mm"].mean()
         ratio = float(np.median(rms / sig)) if g["truth_after_mm"].notna().any() else np.nan
-        rows.append({"case": case, "seeds": g["seed"].nunique(), "targets": g["target"].nunique(),
-                     "ok_fraction": float(ok.mean()),
-                     "truth_before_mean_mm": g["truth_before_mm"].mean(), "truth_before_max_mm": g["truth_before_mm"].max(),
-                     "truth_after_mean_mm": g.loc[ok, "truth_after_mm"].mean(),
-                     "truth_after_max_mm": g.loc[ok, "truth_after_mm"].max(),
-                     "model_before_mean_mm": g["model_before_mm"].mean() if "model_before_mm" in g else np.nan,
-                     "sigma_pred_median_mm": g.loc[ok, "sigma_pred_mm"].median(),
-                     "sigma_pred_max_mm": g.loc[ok, "sigma_pred_mm"].max(),
-                     "ratio_rms_truth_over_sigma_pred": ratio,
-                     "solve_residual_max_mm": g.loc[ok, "solve_residual_mm"].max()})
+        rows.append(
+            {
+                "case": case,
+                "seeds": g["seed"].nunique(),
+                "targets": g["target"].nunique(),
+                "ok_fraction": float(ok.mean()),
+                "truth_before_mean_mm": g["truth_before_mm"].mean(),
+                "truth_before_max_mm": g["truth_before_mm"].max(),
+                "truth_after_mean_mm": g.loc[ok, "truth_after_mm"].mean(),
+                "truth_after_max_mm": g.loc[ok, "truth_after_mm"].max(),
+                "model_before_mean_mm": g["model_before_mm"].mean() if "model_before_mm" in g else np.nan,
+                "sigma_pred_median_mm": g.loc[ok, "sigma_pred_mm"].median(),
+                "sigma_pred_max_mm": g.loc[ok, "sigma_pred_mm"].max(),
+                "ratio_rms_truth_over_sigma_pred": ratio,
+                "solve_residual_max_mm": g.loc[ok, "solve_residual_mm"].max(),
+            }
+        )
     return pd.DataFrame(rows)
 
 
 def markdown(s: pd.DataFrame, seconds: float) -> str:
-    lines = ["# Compensation study (scripts/compensation_study.py)", "",
-             "Truth robot driven to the compensated joints; errors are ‖p_truth(q) − target‖ in mm. `before`: the "
-             "controller's nominal IK of T_reg⁻¹·target; `after`: the compensated joints. The σ ratio is the "
-             "median over targets of RMS-over-seeds(truth error after) / sigma_pred_mm (honest: in [1/1.3, 1.3]). "
-             "Appendix C has no truth: only the predicted errors, and the calibrated model's own before error.", "",
-             "| case | seeds | targets | ok | truth before mean / max (mm) | truth after mean / max (mm) | "
-             "sigma_pred median / max (mm) | σ ratio | solve residual max (mm) |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    f = (lambda v: "–" if not np.isfinite(v) else f"{v:.4g}")
+    lines = [
+        "# Compensation study (scripts/compensation_study.py)",
+        "",
+        "Truth robot driven to the compensated joints; errors are ‖p_truth(q) − target‖ in mm. `before`: the "
+        "controller's nominal IK of T_reg⁻¹·target; `after`: the compensated joints. The σ ratio is the "
+        "median over targets of RMS-over-seeds(truth error after) / sigma_pred_mm (honest: in [1/1.3, 1.3]). "
+        "Appendix C has no truth: only the predicted errors, and the calibrated model's own before error.",
+        "",
+        "| case | seeds | targets | ok | truth before mean / max (mm) | truth after mean / max (mm) | "
+        "sigma_pred median / max (mm) | σ ratio | solve residual max (mm) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    f = lambda v: "–" if not np.isfinite(v) else f"{v:.4g}"
     for _, r in s.iterrows():
-        before = (f"{f(r.truth_before_mean_mm)} / {f(r.truth_before_max_mm)}" if np.isfinite(r.truth_before_mean_mm)
-                  else f"(model: {f(r.model_before_mean_mm)} mean)")
-        lines.append(f"| {r.case} | {r.seeds} | {r.targets} | {r.ok_fraction:.3f} | {before} | "
-                     f"{f(r.truth_after_mean_mm)} / {f(r.truth_after_max_mm)} | {f(r.sigma_pred_median_mm)} / "
-                     f"{f(r.sigma_pred_max_mm)} | {f(r.ratio_rms_truth_over_sigma_pred)} | "
-                     f"{f(r.solve_residual_max_mm)} |")
+        before = (
+            f"{f(r.truth_before_mean_mm)} / {f(r.truth_before_max_mm)}"
+            if np.isfinite(r.truth_before_mean_mm)
+            else f"(model: {f(r.model_before_mean_mm)} mean)"
+        )
+        lines.append(
+            f"| {r.case} | {r.seeds} | {r.targets} | {r.ok_fraction:.3f} | {before} | "
+            f"{f(r.truth_after_mean_mm)} / {f(r.truth_after_max_mm)} | {f(r.sigma_pred_median_mm)} / "
+            f"{f(r.sigma_pred_max_mm)} | {f(r.ratio_rms_truth_over_sigma_pred)} | "
+            f"{f(r.solve_residual_max_mm)} |"
+        )
     lines += ["", f"Run time {seconds:.0f} s."]
     return "\n".join(lines) + "\n"
 
@@ -198,7 +239,7 @@ def main() -> None:
     df = pd.concat(frames, ignore_index=True)
     s = summary(df)
     text = markdown(s, time.perf_counter() - t0)
-    with OutputSet(args.out, "compensation_study", adopt=True) as out:   # both files or neither, inside OUT
+    with OutputSet(args.out, "compensation_study", adopt=True) as out:  # both files or neither, inside OUT
         out.write_csv("compensation_study.csv", s, index=False, float_format="%.6g")
         out.write_text("compensation_study.md", text)
     print(text)

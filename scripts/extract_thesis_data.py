@@ -58,10 +58,10 @@ def parse_appendix_c(text: str) -> dict[str, pd.DataFrame]:
             raise ValueError(f"{name}: pose rows not a multiple of 4")
         poses = []
         for b in range(0, len(rows), 4):
-            block = rows[b:b + 4]
+            block = rows[b : b + 4]
             for half in (0, 1):  # left = pose 2k-1, right = pose 2k
                 if all(len(r) >= 4 * (half + 1) for r in block):
-                    poses.append([r[4 * half:4 * half + 4] for r in block])
+                    poses.append([r[4 * half : 4 * half + 4] for r in block])
         if len(poses) != len(q):
             raise ValueError(f"{name}: {len(q)} joint rows but {len(poses)} poses")
         recs = []

@@ -6,6 +6,7 @@ nominal values are not printed, so we remove the perturbations by the rule of
 :func:`casadical.problems.gmf_nominal_rule`: rotations → 0°, translations
 within ±5 mm → 0, larger translations → nearest multiple of 10 mm.
 """
+
 from dataclasses import replace
 
 from casadical.model import RobotModel, load_model, write_model
@@ -15,12 +16,17 @@ from casadical.problems import gmf_nominal_rule, problems_dir
 def main() -> None:
     d = problems_dir() / "gmf_sr110"
     m = load_model(d / "model.txt")
-    els = [replace(e, value=gmf_nominal_rule(e.value, e.kind)) if (e.is_identified and not e.is_active) else e
-           for e in m.elements]
+    els = [
+        replace(e, value=gmf_nominal_rule(e.value, e.kind)) if (e.is_identified and not e.is_active) else e
+        for e in m.elements
+    ]
     nom = RobotModel(m.flags, tuple(els), str(d / "nominal.txt"))
-    write_model(nom, d / "nominal.txt",
-                title="GMF SR-110 nominal model (treated as the actual robot in sec. 5.1)\n"
-                      "written by scripts/make_gmf_nominal.py from model.txt (appendix B.2)")
+    write_model(
+        nom,
+        d / "nominal.txt",
+        title="GMF SR-110 nominal model (treated as the actual robot in sec. 5.1)\n"
+        "written by scripts/make_gmf_nominal.py from model.txt (appendix B.2)",
+    )
     print(d / "nominal.txt")
 
 

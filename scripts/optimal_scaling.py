@@ -100,11 +100,20 @@ def analyse(name: str, model, meas) -> tuple[list[dict], list[dict], dict]:
 
     def add(matrix: str, scaling: str, A: np.ndarray, L: float = float("nan"), ref: float | None = None) -> None:
         c = condition_numbers(A)
-        rows.append({"robot": name, "matrix": matrix, "scaling": scaling, "L_mm": L,
-                     "cond_sigma_1": c["sigma"], "cond_eig_1": c["eig"],
-                     "ratio_to_optimal_sigma_1": c["sigma"] / ref if ref else float("nan"),
-                     "thesis_reported_cond_1": THESIS_REPORTED.get(name, {}).get(
-                         {"none": matrix, "thesis_sum_abs_t": f"{matrix}_thesis"}.get(scaling, "-"), float("nan"))})
+        rows.append(
+            {
+                "robot": name,
+                "matrix": matrix,
+                "scaling": scaling,
+                "L_mm": L,
+                "cond_sigma_1": c["sigma"],
+                "cond_eig_1": c["eig"],
+                "ratio_to_optimal_sigma_1": c["sigma"] / ref if ref else float("nan"),
+                "thesis_reported_cond_1": THESIS_REPORTED.get(name, {}).get(
+                    {"none": matrix, "thesis_sum_abs_t": f"{matrix}_thesis"}.get(scaling, "-"), float("nan")
+                ),
+            }
+        )
 
     c_opt = condition_numbers(J * D_opt)["sigma"]
     add("J", "none", J, ref=c_opt)
@@ -126,29 +135,62 @@ def analyse(name: str, model, meas) -> tuple[list[dict], list[dict], dict]:
     g_cn = np.exp(np.mean(np.log(d_cn[model.rot_index])))
     facs = []
     for i, e in enumerate(model.parameters):
-        facs.append({"robot": name, "parameter": e.name, "kind": "rotation" if e.kind == "R" else "translation",
-                     "unit": "1" if e.kind == "R" else "mm",
-                     "optimal_factor": D_opt[i] / g_r, "column_norm_factor": d_cn[i] / g_cn})
+        facs.append(
+            {
+                "robot": name,
+                "parameter": e.name,
+                "kind": "rotation" if e.kind == "R" else "translation",
+                "unit": "1" if e.kind == "R" else "mm",
+                "optimal_factor": D_opt[i] / g_r,
+                "column_norm_factor": d_cn[i] / g_cn,
+            }
+        )
     Dt = D_opt[model.trans_index] / g_r
     Dr = D_opt[model.rot_index] / g_r
-    for label, val, unit in (("geomean_rot", 1.0, "1"), ("geomean_trans", summ["L_equivalent_mm"], "mm"),
-                             ("min_trans", float(Dt.min()), "mm"), ("max_trans", float(Dt.max()), "mm"),
-                             ("min_rot", float(Dr.min()), "1"), ("max_rot", float(Dr.max()), "1")):
-        cn_vals = {"geomean_rot": 1.0,
-                   "geomean_trans": float(np.exp(np.mean(np.log(d_cn[model.trans_index] / g_cn)))),
-                   "min_trans": float((d_cn[model.trans_index] / g_cn).min()),
-                   "max_trans": float((d_cn[model.trans_index] / g_cn).max()),
-                   "min_rot": float((d_cn[model.rot_index] / g_cn).min()),
-                   "max_rot": float((d_cn[model.rot_index] / g_cn).max())}
-        facs.append({"robot": name, "parameter": f"summary:{label}", "kind": "summary", "unit": unit,
-                     "optimal_factor": val, "column_norm_factor": cn_vals[label]})
+    for label, val, unit in (
+        ("geomean_rot", 1.0, "1"),
+        ("geomean_trans", summ["L_equivalent_mm"], "mm"),
+        ("min_trans", float(Dt.min()), "mm"),
+        ("max_trans", float(Dt.max()), "mm"),
+        ("min_rot", float(Dr.min()), "1"),
+        ("max_rot", float(Dr.max()), "1"),
+    ):
+        cn_vals = {
+            "geomean_rot": 1.0,
+            "geomean_trans": float(np.exp(np.mean(np.log(d_cn[model.trans_index] / g_cn)))),
+            "min_trans": float((d_cn[model.trans_index] / g_cn).min()),
+            "max_trans": float((d_cn[model.trans_index] / g_cn).max()),
+            "min_rot": float((d_cn[model.rot_index] / g_cn).min()),
+            "max_rot": float((d_cn[model.rot_index] / g_cn).max()),
+        }
+        facs.append(
+            {
+                "robot": name,
+                "parameter": f"summary:{label}",
+                "kind": "summary",
+                "unit": unit,
+                "optimal_factor": val,
+                "column_norm_factor": cn_vals[label],
+            }
+        )
     tn = np.linalg.norm(J[:, model.trans_index], axis=0)
     rn = np.linalg.norm(J[:, model.rot_index], axis=0) / np.sqrt(meas.M)
-    meta = {"trans_norms_equal": bool(np.allclose(tn, np.sqrt(meas.M), rtol=1e-9)),
-            "lever_range": (float(rn.min()), float(rn.max())),
-            "name": name, "M": meas.M, "N": model.n_params, "n_rot": model.n_rot, "n_trans": model.n_trans,
-            "iterations": res.iterations, "info": info, "info_p": info_p, "Ls": Ls, "summ": summ,
-            "Dt_range": (float(Dt.min()), float(Dt.max())), "Dr_range": (float(Dr.min()), float(Dr.max()))}
+    meta = {
+        "trans_norms_equal": bool(np.allclose(tn, np.sqrt(meas.M), rtol=1e-9)),
+        "lever_range": (float(rn.min()), float(rn.max())),
+        "name": name,
+        "M": meas.M,
+        "N": model.n_params,
+        "n_rot": model.n_rot,
+        "n_trans": model.n_trans,
+        "iterations": res.iterations,
+        "info": info,
+        "info_p": info_p,
+        "Ls": Ls,
+        "summ": summ,
+        "Dt_range": (float(Dt.min()), float(Dt.max())),
+        "Dr_range": (float(Dr.min()), float(Dr.max())),
+    }
     return rows, facs, meta
 
 
@@ -158,15 +200,20 @@ def _g(v: float, digits: int = 4) -> str:
 
 def write_markdown(df: pd.DataFrame, metas: list[dict], path: Path) -> None:
     """Report-ready prose from the computed numbers."""
-    out = ["# Optimal scaling of the calibration Jacobian", "",
-           "Written by `scripts/optimal_scaling.py`; every number below is computed by that script.", "",
-           "The thesis leaves \"a general relation for the optimal scale factor\" as further research "
-           "(sec. 6). With a diagonal column scaling D the best achievable condition number of J·diag(D) "
-           "is the optimum of a small semidefinite program (minimise s subject to I ⪯ R diag(w) Rᵀ ⪯ s·I, "
-           "w = D², R from a QR of J), which we solve with Clarabel through cvxpy. Condition numbers are "
-           "σmax/σmin of the matrix (\"σ\"); λmax/λmin of the normal matrix is its square (\"λ\"). The "
-           "thesis's figures are σ ratios: its PUMA cond(J_p) and cond(R_B) match σ at the nominal start within "
-           "1 % (`REPORT.md`, *Condition numbers*). J is evaluated at the two-step solution.", ""]
+    out = [
+        "# Optimal scaling of the calibration Jacobian",
+        "",
+        "Written by `scripts/optimal_scaling.py`; every number below is computed by that script.",
+        "",
+        'The thesis leaves "a general relation for the optimal scale factor" as further research '
+        "(sec. 6). With a diagonal column scaling D the best achievable condition number of J·diag(D) "
+        "is the optimum of a small semidefinite program (minimise s subject to I ⪯ R diag(w) Rᵀ ⪯ s·I, "
+        "w = D², R from a QR of J), which we solve with Clarabel through cvxpy. Condition numbers are "
+        'σmax/σmin of the matrix ("σ"); λmax/λmin of the normal matrix is its square ("λ"). The '
+        "thesis's figures are σ ratios: its PUMA cond(J_p) and cond(R_B) match σ at the nominal start within "
+        "1 % (`REPORT.md`, *Condition numbers*). J is evaluated at the two-step solution.",
+        "",
+    ]
     for meta in metas:
         name = meta["name"]
         d = df[df.robot == name].set_index(["matrix", "scaling"])
@@ -174,13 +221,20 @@ def write_markdown(df: pd.DataFrame, metas: list[dict], path: Path) -> None:
         ce = lambda m, s: float(d.loc[(m, s), "cond_eig_1"])  # noqa: E731
         Ls = meta["Ls"]
         copt = c("J", "optimal_sdp")
-        title = "GMF SR-110 (theoretical data, sec. 5.1)" if name.startswith("gmf") else \
-            "PUMA 560 (Lei's CMM data, calibration half)"
-        out += [f"## {title}", "",
-                f"{meta['M']} poses, {meta['N']} parameters ({meta['n_rot']} rotational, {meta['n_trans']} "
-                f"translational); two-step solution in {meta['iterations']} iterations.", "",
-                "| matrix | scaling | L (mm) | cond σ | cond λ | σ / optimal |",
-                "|---|---|---|---|---|---|"]
+        title = (
+            "GMF SR-110 (theoretical data, sec. 5.1)"
+            if name.startswith("gmf")
+            else "PUMA 560 (Lei's CMM data, calibration half)"
+        )
+        out += [
+            f"## {title}",
+            "",
+            f"{meta['M']} poses, {meta['N']} parameters ({meta['n_rot']} rotational, {meta['n_trans']} "
+            f"translational); two-step solution in {meta['iterations']} iterations.",
+            "",
+            "| matrix | scaling | L (mm) | cond σ | cond λ | σ / optimal |",
+            "|---|---|---|---|---|---|",
+        ]
         for (m, s), row in d.iterrows():
             L = "" if not np.isfinite(row.L_mm) else _g(row.L_mm)
             rat = "" if not np.isfinite(row.ratio_to_optimal_sigma_1) else f"{row.ratio_to_optimal_sigma_1:.3g}"
@@ -188,52 +242,73 @@ def write_markdown(df: pd.DataFrame, metas: list[dict], path: Path) -> None:
         out.append("")
         th = THESIS_REPORTED.get(name, {})
         if th:
-            where = ("its own, unknown pose set" if name.startswith("gmf") else
-                     "J_p and R_B at the nominal start, not at this solution")
-            out.append(f"For comparison the thesis prints (σ convention; {where}): "
-                       + ", ".join(f"{k} {v:g}" for k, v in th.items()) + ".")
+            where = (
+                "its own, unknown pose set"
+                if name.startswith("gmf")
+                else "J_p and R_B at the nominal start, not at this solution"
+            )
+            out.append(
+                f"For comparison the thesis prints (σ convention; {where}): "
+                + ", ".join(f"{k} {v:g}" for k, v in th.items())
+                + "."
+            )
             out.append("")
         # verdict on the simple rules
         rules = ["thesis_sum_abs_t", "mean_link_length", "rms_tool_distance"]
         close = [k for k in rules if c("J", k) <= CLOSE_FACTOR * copt]
         best_rule = min(rules, key=lambda k: c("J", k))
-        sent = [f"Optimal scaling brings cond(J) from {_g(c('J', 'none'))} to {_g(copt)} (σ; λ: "
-                f"{_g(ce('J', 'none'))} → {_g(ce('J', 'optimal_sdp'))}). Column normalisation alone gives "
-                f"{_g(c('J', 'column_norm'))}, {c('J', 'column_norm') / copt:.3g}× the optimum (van der Sluis "
-                f"bounds this factor by √N = {np.sqrt(meta['N']):.3g})."]
+        sent = [
+            f"Optimal scaling brings cond(J) from {_g(c('J', 'none'))} to {_g(copt)} (σ; λ: "
+            f"{_g(ce('J', 'none'))} → {_g(ce('J', 'optimal_sdp'))}). Column normalisation alone gives "
+            f"{_g(c('J', 'column_norm'))}, {c('J', 'column_norm') / copt:.3g}× the optimum (van der Sluis "
+            f"bounds this factor by √N = {np.sqrt(meta['N']):.3g})."
+        ]
         s = meta["summ"]
-        sent.append(f"The optimal factors, normalised to a geometric mean of 1 over the rotational columns, "
-                    f"have a geometric mean of {_g(s['L_equivalent_mm'])} mm over the translational columns: "
-                    f"that ratio is the characteristic length of the optimum. Individually the translational "
-                    f"factors range over {_g(meta['Dt_range'][0])}–{_g(meta['Dt_range'][1])} mm and the "
-                    f"rotational ones over {_g(meta['Dr_range'][0])}–{_g(meta['Dr_range'][1])}.")
-        sent.append(f"One characteristic length for all translations (rotational columns × 1, translational × L) "
-                    f"reaches at best cond {_g(c('J', 'best_single_L'))} (L = {_g(Ls['best_single_L'])} mm), "
-                    f"{c('J', 'best_single_L') / copt:.3g}× the optimum; using the L equivalent to the optimal "
-                    f"factors gives {_g(c('J', 'optimal_equivalent'))}.")
-        rule_txt = "; ".join(f"{RULE_TEXT[k]}, L = {_g(Ls[k])} mm: {_g(c('J', k))} "
-                             f"({c('J', k) / copt:.3g}× optimal)" for k in rules)
+        sent.append(
+            f"The optimal factors, normalised to a geometric mean of 1 over the rotational columns, "
+            f"have a geometric mean of {_g(s['L_equivalent_mm'])} mm over the translational columns: "
+            f"that ratio is the characteristic length of the optimum. Individually the translational "
+            f"factors range over {_g(meta['Dt_range'][0])}–{_g(meta['Dt_range'][1])} mm and the "
+            f"rotational ones over {_g(meta['Dr_range'][0])}–{_g(meta['Dr_range'][1])}."
+        )
+        sent.append(
+            f"One characteristic length for all translations (rotational columns × 1, translational × L) "
+            f"reaches at best cond {_g(c('J', 'best_single_L'))} (L = {_g(Ls['best_single_L'])} mm), "
+            f"{c('J', 'best_single_L') / copt:.3g}× the optimum; using the L equivalent to the optimal "
+            f"factors gives {_g(c('J', 'optimal_equivalent'))}."
+        )
+        rule_txt = "; ".join(
+            f"{RULE_TEXT[k]}, L = {_g(Ls[k])} mm: {_g(c('J', k))} ({c('J', k) / copt:.3g}× optimal)" for k in rules
+        )
         sent.append(f"The simple rules give: {rule_txt}.")
         if close:
-            sent.append(f"So {', '.join(RULE_TEXT[k] for k in close)} come{'s' if len(close) == 1 else ''} "
-                        f"within a factor {CLOSE_FACTOR:g} of the optimum.")
+            sent.append(
+                f"So {', '.join(RULE_TEXT[k] for k in close)} come{'s' if len(close) == 1 else ''} "
+                f"within a factor {CLOSE_FACTOR:g} of the optimum."
+            )
         else:
-            sent.append(f"None of these rules comes within a factor {CLOSE_FACTOR:g} of the optimum; the best of "
-                        f"them is {RULE_TEXT[best_rule]} ({c('J', best_rule) / copt:.3g}× optimal), while "
-                        f"per-column normalisation ({c('J', 'column_norm') / copt:.3g}×) does far better than any "
-                        f"single L.")
+            sent.append(
+                f"None of these rules comes within a factor {CLOSE_FACTOR:g} of the optimum; the best of "
+                f"them is {RULE_TEXT[best_rule]} ({c('J', best_rule) / copt:.3g}× optimal), while "
+                f"per-column normalisation ({c('J', 'column_norm') / copt:.3g}×) does far better than any "
+                f"single L."
+            )
         if meta["trans_norms_equal"]:
             lo, hi = meta["lever_range"]
-            sent.append(f"Every translational column of J has norm √M = {np.sqrt(meta['M']):.4g} (at each pose "
-                        f"it is a column of a rotation matrix), so column normalisation scales all translations "
-                        f"alike and each rotational column by its own RMS lever arm (column norm / √M, here "
-                        f"{_g(lo)}–{_g(hi)} mm). Its advantage over any single L therefore comes from treating "
-                        f"the rotations individually: a rotation near the tool moves the tool point much less "
-                        f"than one near the base.")
-        sent.append(f"The two-step matrices need no scaling to be far better conditioned than unscaled J: "
-                    f"cond(J_p) = {_g(c('Jp', 'none'))} and cond(R_B) = {_g(c('RB', 'none'))} (σ); J_p's columns "
-                    f"share one unit (mm/rad), yet normalising them still lowers its cond to "
-                    f"{_g(c('Jp', 'column_norm'))} (optimum {_g(c('Jp', 'optimal_sdp'))}).")
+            sent.append(
+                f"Every translational column of J has norm √M = {np.sqrt(meta['M']):.4g} (at each pose "
+                f"it is a column of a rotation matrix), so column normalisation scales all translations "
+                f"alike and each rotational column by its own RMS lever arm (column norm / √M, here "
+                f"{_g(lo)}–{_g(hi)} mm). Its advantage over any single L therefore comes from treating "
+                f"the rotations individually: a rotation near the tool moves the tool point much less "
+                f"than one near the base."
+            )
+        sent.append(
+            f"The two-step matrices need no scaling to be far better conditioned than unscaled J: "
+            f"cond(J_p) = {_g(c('Jp', 'none'))} and cond(R_B) = {_g(c('RB', 'none'))} (σ); J_p's columns "
+            f"share one unit (mm/rad), yet normalising them still lowers its cond to "
+            f"{_g(c('Jp', 'column_norm'))} (optimum {_g(c('Jp', 'optimal_sdp'))})."
+        )
         out += [" ".join(sent), ""]
     path.write_text("\n".join(out) + "\n")
 
@@ -261,8 +336,10 @@ def main(argv: list[str] | None = None) -> None:
     write_markdown(df, metas, RESULTS / "optimal_scaling.md")
     with pd.option_context("display.width", 200, "display.max_columns", 20):
         print(df.to_string(index=False, float_format=lambda v: f"{v:.5g}"))
-    print(f"wrote {RESULTS / 'optimal_scaling.csv'}, optimal_scaling_factors.csv, optimal_scaling.md "
-          f"({time.perf_counter() - t0:.1f} s)")
+    print(
+        f"wrote {RESULTS / 'optimal_scaling.csv'}, optimal_scaling_factors.csv, optimal_scaling.md "
+        f"({time.perf_counter() - t0:.1f} s)"
+    )
 
 
 if __name__ == "__main__":

@@ -67,15 +67,24 @@ def _row(model, kin, res, truth, cal, val):
     rot[model.rot_index] = True
     vp, vr = _errors(model, kin, res.eta, val)
     cp, cr = _errors(model, kin, res.eta, cal)
-    row = {"success": res.success, "iterations": res.iterations,
-           "cal_mean_mm": cp.mean(), "cal_rot_mean_deg": cr.mean(),
-           "val_mean_mm": vp.mean(), "val_max_mm": vp.max(), "val_rot_mean_deg": vr.mean(),
-           "val_rot_max_deg": vr.max(), "chi2_per_dof": res.extra.get("chi2_per_dof", np.nan)}
+    row = {
+        "success": res.success,
+        "iterations": res.iterations,
+        "cal_mean_mm": cp.mean(),
+        "cal_rot_mean_deg": cr.mean(),
+        "val_mean_mm": vp.mean(),
+        "val_max_mm": vp.max(),
+        "val_rot_mean_deg": vr.mean(),
+        "val_rot_max_deg": vr.max(),
+        "chi2_per_dof": res.extra.get("chi2_per_dof", np.nan),
+    }
     if truth is not None:
         d = np.abs(res.eta - truth)
-        row.update(max_err_joint_rot_deg=np.degrees(d[rot & ~tool].max()),
-                   max_err_tool_rot_deg=np.degrees(d[tool].max()),
-                   max_err_trans_mm=d[~rot].max())
+        row.update(
+            max_err_joint_rot_deg=np.degrees(d[rot & ~tool].max()),
+            max_err_tool_rot_deg=np.degrees(d[tool].max()),
+            max_err_trans_mm=d[~rot].max(),
+        )
     return row
 
 
@@ -88,13 +97,20 @@ def synthetic(seeds: int) -> list[dict]:
         truth = model.eta_nominal.copy()
         truth[model.rot_index] += rng.normal(0, math.radians(0.1), model.n_rot)
         truth[model.trans_index] += rng.normal(0, 0.5, model.n_trans)
-        cal = simulate_measurements(model, 40, seed=s, eta=truth, noise_mm=SIGMA_MM, noise_rot_deg=SIGMA_DEG,
-                                    noise="gaussian")
+        cal = simulate_measurements(
+            model, 40, seed=s, eta=truth, noise_mm=SIGMA_MM, noise_rot_deg=SIGMA_DEG, noise="gaussian"
+        )
         val = simulate_measurements(model, 200, seed=10_000 + s, eta=truth)
         for name, kw in VARIANTS.items():
             res = calibrate(model, cal, "two-step", **kw)
-            rows.append({"robot": "synthetic 6-joint (PUMA structure)", "seed": s, "variant": name,
-                         **_row(model, kin, res, truth, cal, val)})
+            rows.append(
+                {
+                    "robot": "synthetic 6-joint (PUMA structure)",
+                    "seed": s,
+                    "variant": name,
+                    **_row(model, kin, res, truth, cal, val),
+                }
+            )
     return rows
 
 
@@ -128,46 +144,66 @@ def markdown(df: pd.DataFrame) -> str:
     cols = ["max_err_joint_rot_deg", "max_err_tool_rot_deg", "max_err_trans_mm", "val_mean_mm", "val_rot_mean_deg"]
     med = syn.groupby("variant", sort=False)[cols].median()
     n = syn["seed"].nunique()
-    lines = ["# Orientation data in the identification (written by scripts/orientation_study.py)", "",
-             f"## Synthetic 6-joint arm, {n} seeds, σ = {SIGMA_MM} mm and {SIGMA_DEG}° per axis, M = 40",
-             "", "Medians over the seeds of the largest parameter error against the truth and of the "
-             "validation errors (200 noise-free poses):", "",
-             "| variant | joint rotations (°) | tool rotations (°) | translations (mm) | val mean (mm) | val rot mean (°) |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        "# Orientation data in the identification (written by scripts/orientation_study.py)",
+        "",
+        f"## Synthetic 6-joint arm, {n} seeds, σ = {SIGMA_MM} mm and {SIGMA_DEG}° per axis, M = 40",
+        "",
+        "Medians over the seeds of the largest parameter error against the truth and of the "
+        "validation errors (200 noise-free poses):",
+        "",
+        "| variant | joint rotations (°) | tool rotations (°) | translations (mm) | val mean (mm) | val rot mean (°) |",
+        "|---|---|---|---|---|---|",
+    ]
     for v, r in med.iterrows():
-        lines.append(f"| {v} | {r.iloc[0]:.4g} | {r.iloc[1]:.4g} | {r.iloc[2]:.4g} | {r.iloc[3]:.4g} | {r.iloc[4]:.4g} |")
+        lines.append(
+            f"| {v} | {r.iloc[0]:.4g} | {r.iloc[1]:.4g} | {r.iloc[2]:.4g} | {r.iloc[3]:.4g} | {r.iloc[4]:.4g} |"
+        )
     piv = syn.pivot(index="seed", columns="variant", values="max_err_trans_mm")
     wins = float((piv["joint-weighted"] < piv["position-only"]).mean())
     ratio_rot = med.loc["position-only", cols[0]] / med.loc["joint-weighted", cols[0]]
     ratio_t = med.loc["position-only", cols[2]] / med.loc["joint-weighted", cols[2]]
     ratio_u = med.loc["joint-unit", cols[0]] / med.loc["joint-weighted", cols[0]]
     ratio_e = med.loc["joint-estimated", cols[0]] / med.loc["joint-weighted", cols[0]]
-    lines += ["", f"- Joint weighted vs position only: median joint-rotation error {ratio_rot:.3g}× and "
-              f"translation error {ratio_t:.3g}× smaller; translation error smaller in {100 * wins:.0f} % of "
-              "the seeds. Position-only parameter errors are dominated by directions the positions barely "
-              "see (the PUMA structure's wrist), which cost little validation position error "
-              f"({med.loc['position-only', cols[3]]:.4g} vs {med.loc['joint-weighted', cols[3]]:.4g} mm).",
-              "- The separate sec. 4.3 step leaves the joint parameters where position only puts them "
-              "(identical columns) and fits the tool rotations to compensate their errors.",
-              f"- Unit weights (1 rad ≙ 1 mm): joint-rotation error {ratio_u:.3g}× that of the properly "
-              f"weighted fit; estimated σ ratio: {ratio_e:.3g}×.", ""]
+    lines += [
+        "",
+        f"- Joint weighted vs position only: median joint-rotation error {ratio_rot:.3g}× and "
+        f"translation error {ratio_t:.3g}× smaller; translation error smaller in {100 * wins:.0f} % of "
+        "the seeds. Position-only parameter errors are dominated by directions the positions barely "
+        "see (the PUMA structure's wrist), which cost little validation position error "
+        f"({med.loc['position-only', cols[3]]:.4g} vs {med.loc['joint-weighted', cols[3]]:.4g} mm).",
+        "- The separate sec. 4.3 step leaves the joint parameters where position only puts them "
+        "(identical columns) and fits the tool rotations to compensate their errors.",
+        f"- Unit weights (1 rad ≙ 1 mm): joint-rotation error {ratio_u:.3g}× that of the properly "
+        f"weighted fit; estimated σ ratio: {ratio_e:.3g}×.",
+        "",
+    ]
     pu = df[df["seed"] < 0].set_index("variant")
     if len(pu):
-        lines += ["## PUMA 560, appendix C data (24 calibration, 23 validation poses)", "",
-                  "| variant | cal mean (mm) | val mean (mm) | val max (mm) | cal rot mean (°) | val rot mean (°) | val rot max (°) |",
-                  "|---|---|---|---|---|---|---|"]
+        lines += [
+            "## PUMA 560, appendix C data (24 calibration, 23 validation poses)",
+            "",
+            "| variant | cal mean (mm) | val mean (mm) | val max (mm) | cal rot mean (°) | val rot mean (°) | val rot max (°) |",
+            "|---|---|---|---|---|---|---|",
+        ]
         for v, r in pu.iterrows():
-            lines.append(f"| {v} | {r['cal_mean_mm']:.4g} | {r['val_mean_mm']:.4g} | {r['val_max_mm']:.4g} | "
-                         f"{r['cal_rot_mean_deg']:.4g} | {r['val_rot_mean_deg']:.4g} | {r['val_rot_max_deg']:.4g} |")
+            lines.append(
+                f"| {v} | {r['cal_mean_mm']:.4g} | {r['val_mean_mm']:.4g} | {r['val_max_mm']:.4g} | "
+                f"{r['cal_rot_mean_deg']:.4g} | {r['val_rot_mean_deg']:.4g} | {r['val_rot_max_deg']:.4g} |"
+            )
         est = pu.loc["joint-estimated", "note"] if "joint-estimated" in pu.index else ""
         po, je = pu.loc["position-only"], pu.loc["joint-estimated"]
-        lines += ["", f"- Position only (tool-frame offset of model_orientation.txt held constant) predicts the "
-                  f"validation rotations {po['val_rot_mean_deg']:.3g}° off on average; the joint fit "
-                  f"{je['val_rot_mean_deg']:.3g}°, with validation position error {po['val_mean_mm']:.4g} → "
-                  f"{je['val_mean_mm']:.4g} mm (mean) and {po['val_max_mm']:.4g} → {je['val_max_mm']:.4g} mm (max).",
-                  f"- The joint fit moves the joint parameters by up to {je['max_change_vs_position_only_rot_deg']:.3g}° "
-                  f"and {je['max_change_vs_position_only_trans_mm']:.3g} mm from the position-only solution.",
-                  f"- {est}", ""]
+        lines += [
+            "",
+            f"- Position only (tool-frame offset of model_orientation.txt held constant) predicts the "
+            f"validation rotations {po['val_rot_mean_deg']:.3g}° off on average; the joint fit "
+            f"{je['val_rot_mean_deg']:.3g}°, with validation position error {po['val_mean_mm']:.4g} → "
+            f"{je['val_mean_mm']:.4g} mm (mean) and {po['val_max_mm']:.4g} → {je['val_max_mm']:.4g} mm (max).",
+            f"- The joint fit moves the joint parameters by up to {je['max_change_vs_position_only_rot_deg']:.3g}° "
+            f"and {je['max_change_vs_position_only_trans_mm']:.3g} mm from the position-only solution.",
+            f"- {est}",
+            "",
+        ]
     return "\n".join(lines)
 
 

@@ -75,12 +75,23 @@ def main(argv: list[str] | None = None) -> None:
         Qv = val.q_internal(start)
         Js_true = pose_jacobians(kin, eta_true, Qc)
         e0 = np.linalg.norm(kin.positions(start.eta_nominal, Qv) - val.p, axis=1)
-        rows.append({"seed": seed, "K_poses": 0, "selection": "start_model", "success": True, "iterations": 0,
-                     "val_rms_mm": float(np.sqrt(np.mean(e0 ** 2))), "val_max_mm": float(e0.max()),
-                     "param_err_rot_max_deg": float(np.degrees(np.abs(start.eta_nominal - eta_true)[start.rot_index]).max()),
-                     "param_err_trans_max_mm": float(np.abs(start.eta_nominal - eta_true)[start.trans_index].max()),
-                     "logdet_true_1": np.nan, "cond_J_colnorm_1": np.nan, "d_efficiency_1": np.nan,
-                     "design_time_s": 0.0})
+        rows.append(
+            {
+                "seed": seed,
+                "K_poses": 0,
+                "selection": "start_model",
+                "success": True,
+                "iterations": 0,
+                "val_rms_mm": float(np.sqrt(np.mean(e0**2))),
+                "val_max_mm": float(e0.max()),
+                "param_err_rot_max_deg": float(np.degrees(np.abs(start.eta_nominal - eta_true)[start.rot_index]).max()),
+                "param_err_trans_max_mm": float(np.abs(start.eta_nominal - eta_true)[start.trans_index].max()),
+                "logdet_true_1": np.nan,
+                "cond_J_colnorm_1": np.nan,
+                "d_efficiency_1": np.nan,
+                "design_time_s": 0.0,
+            }
+        )
         for K in KS:
             td = time.perf_counter()
             des = design_poses(kin, start, Qc, K, polish=True, seed=seed)
@@ -93,31 +104,49 @@ def main(argv: list[str] | None = None) -> None:
                 err = np.linalg.norm(kin.positions(res.eta, Qv) - val.p, axis=1)
                 d_eta = np.abs(res.eta - eta_true)
                 Jsel = Js_true[idx].reshape(-1, start.n_params)
-                rows.append({
-                    "seed": seed, "K_poses": K, "selection": sel, "success": bool(res.success),
-                    "iterations": res.iterations,
-                    "val_rms_mm": float(np.sqrt(np.mean(err ** 2))), "val_max_mm": float(err.max()),
-                    "param_err_rot_max_deg": float(np.degrees(d_eta[start.rot_index]).max()),
-                    "param_err_trans_max_mm": float(d_eta[start.trans_index].max()),
-                    "logdet_true_1": information_logdet(Js_true, idx, D),
-                    "cond_J_colnorm_1": condition_numbers(Jsel * column_norm_scaling(Jsel))["sigma"],
-                    "d_efficiency_1": des.efficiency if sel == "designed" else np.nan,
-                    "design_time_s": t_design if sel == "designed" else 0.0,
-                })
+                rows.append(
+                    {
+                        "seed": seed,
+                        "K_poses": K,
+                        "selection": sel,
+                        "success": bool(res.success),
+                        "iterations": res.iterations,
+                        "val_rms_mm": float(np.sqrt(np.mean(err**2))),
+                        "val_max_mm": float(err.max()),
+                        "param_err_rot_max_deg": float(np.degrees(d_eta[start.rot_index]).max()),
+                        "param_err_trans_max_mm": float(d_eta[start.trans_index].max()),
+                        "logdet_true_1": information_logdet(Js_true, idx, D),
+                        "cond_J_colnorm_1": condition_numbers(Jsel * column_norm_scaling(Jsel))["sigma"],
+                        "d_efficiency_1": des.efficiency if sel == "designed" else np.nan,
+                        "design_time_s": t_design if sel == "designed" else 0.0,
+                    }
+                )
             last = rows[-2:]
-            print(f"seed {seed} K {K:2d}: val rms designed {last[0]['val_rms_mm']:.4f} mm, "
-                  f"random {last[1]['val_rms_mm']:.4f} mm (design {t_design:.1f} s)", flush=True)
+            print(
+                f"seed {seed} K {K:2d}: val rms designed {last[0]['val_rms_mm']:.4f} mm, "
+                f"random {last[1]['val_rms_mm']:.4f} mm (design {t_design:.1f} s)",
+                flush=True,
+            )
     df = pd.DataFrame(rows)
     # the design time is machine-dependent: a file of its own, so pose_selection.csv regenerates exactly
-    df[["seed", "K_poses", "selection", "design_time_s"]].to_csv(RESULTS / "pose_selection_timings.csv", index=False,
-                                                                 float_format="%.6g")
+    df[["seed", "K_poses", "selection", "design_time_s"]].to_csv(
+        RESULTS / "pose_selection_timings.csv", index=False, float_format="%.6g"
+    )
     df = df.drop(columns=["design_time_s"])
     df.to_csv(RESULTS / "pose_selection.csv", index=False, float_format="%.6g")
     sub = df[df.K_poses > 0]
-    summ = sub.groupby(["K_poses", "selection"]).agg(
-        val_rms_mm_median=("val_rms_mm", "median"), val_rms_mm_max=("val_rms_mm", "max"),
-        val_max_mm_median=("val_max_mm", "median"), cond_J_colnorm_1_median=("cond_J_colnorm_1", "median"),
-        logdet_true_1_median=("logdet_true_1", "median"), success_fraction_1=("success", "mean")).reset_index()
+    summ = (
+        sub.groupby(["K_poses", "selection"])
+        .agg(
+            val_rms_mm_median=("val_rms_mm", "median"),
+            val_rms_mm_max=("val_rms_mm", "max"),
+            val_max_mm_median=("val_max_mm", "median"),
+            cond_J_colnorm_1_median=("cond_J_colnorm_1", "median"),
+            logdet_true_1_median=("logdet_true_1", "median"),
+            success_fraction_1=("success", "mean"),
+        )
+        .reset_index()
+    )
     wide = sub.pivot_table(index=["K_poses", "seed"], columns="selection", values="val_rms_mm")
     gain = (wide["random"] / wide["designed"]).groupby("K_poses").median()
     summ["median_rms_ratio_random_over_designed_1"] = summ["K_poses"].map(gain)
@@ -125,8 +154,7 @@ def main(argv: list[str] | None = None) -> None:
     with pd.option_context("display.width", 200, "display.max_columns", 20):
         print(summ.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
     print(f"start model: median validation rms {df[df.K_poses == 0].val_rms_mm.median():.4g} mm")
-    print(f"wrote {RESULTS / 'pose_selection.csv'} and pose_selection_summary.csv "
-          f"({time.perf_counter() - t0:.0f} s)")
+    print(f"wrote {RESULTS / 'pose_selection.csv'} and pose_selection_summary.csv ({time.perf_counter() - t0:.0f} s)")
 
 
 if __name__ == "__main__":

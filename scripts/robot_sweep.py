@@ -62,16 +62,14 @@ ROBOTS = (
     Robot("ur10", "ur_description/urdf/ur10_robot.urdf", "base_link", "tool0"),
     Robot("panda", "panda_description/urdf/panda.urdf", "panda_link0", "panda_link8"),
     Robot("xarm7", "xarm_description/urdf/xarm7.urdf", "link_base", "link_eef"),
-    Robot("kinova-gen2", "kinova_description/robots/kinova.urdf", "j2s6s200_link_base",
-          "j2s6s200_end_effector"),
+    Robot("kinova-gen2", "kinova_description/robots/kinova.urdf", "j2s6s200_link_base", "j2s6s200_end_effector"),
     Robot("z1", "z1_description/urdf/z1.urdf", "link00", "link06"),
     Robot("so100", "so_arm_description/urdf/so100.urdf", "base", "gripper"),
     Robot("baxter-left-arm", "baxter_description/urdf/baxter.urdf", "left_arm_mount", "left_hand_link"),
     Robot("pr2-right-arm", "pr2_description/urdf/pr2.urdf", "torso_lift_link", "r_gripper_palm_link"),
     Robot("icub-right-arm", "icub_description/robots/icub_reduced.urdf", "chest", "r_hand"),
     Robot("talos-left-arm", "talos_data/robots/talos_reduced.urdf", "torso_2_link", "arm_left_7_link"),
-    Robot("tiago-pro-left-arm", "tiago_pro_description/robots/tiago_pro.urdf", "torso_lift_link",
-          "arm_left_tool_link"),
+    Robot("tiago-pro-left-arm", "tiago_pro_description/robots/tiago_pro.urdf", "torso_lift_link", "arm_left_tool_link"),
     Robot("romeo-left-arm", "romeo_description/urdf/romeo.urdf", "torso", "l_wrist"),
     Robot("centauro-arm1", "centauro_description/urdf/centauro.urdf", "torso_2", "arm1_6"),
     Robot("ur5-joint-limited", "ur_description/urdf/ur5_joint_limited_robot.urdf", "base_link", "tool0"),
@@ -94,7 +92,9 @@ def perturb(src: Path, dst: Path, robot: Robot, rng: np.random.Generator) -> Non
     for j in find_chain(urdf, robot.base, robot.tip):
         if j.type == "fixed":
             continue
-        T = origin_matrix(j.xyz * 1000 + rng.uniform(-2, 2, 3), j.rpy) @ rpy_matrix(np.radians(rng.uniform(-0.3, 0.3, 3)))
+        T = origin_matrix(j.xyz * 1000 + rng.uniform(-2, 2, 3), j.rpy) @ rpy_matrix(
+            np.radians(rng.uniform(-0.3, 0.3, 3))
+        )
         xyz = " ".join(repr(float(v)) for v in T[:3, 3] / 1000)
         rpy = " ".join(repr(float(v)) for v in matrix_to_rpy(T))
         org = j.node.find("origin")
@@ -172,8 +172,9 @@ def _csv(path: Path, Q_internal: np.ndarray, kinds: list[bool], P: np.ndarray | 
 
 def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
     env = dict(os.environ, MPLBACKEND="Agg")
-    return subprocess.run([sys.executable, "-m", "casadical", *args], cwd=cwd, env=env, capture_output=True,
-                          text=True, timeout=900)
+    return subprocess.run(
+        [sys.executable, "-m", "casadical", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=900
+    )
 
 
 def _last_line(proc: subprocess.CompletedProcess) -> str:
@@ -203,10 +204,24 @@ def sweep_one(robot: Robot, root: Path, work: Path, rng: np.random.Generator) ->
     _csv(work / "fresh.csv", Qf, kinds, Pf)
     row = dict(robot=robot.name, urdf=robot.urdf, base=robot.base, tip=robot.tip, joints=len(joints))
     tool = ",".join(repr(v) for v in robot.tool)
-    steps = [("import", ["import-urdf", "nominal.urdf", "--base", robot.base, "--tip", robot.tip, f"--tool={tool}",
-                         "--out", "model.txt"]),
-             ("calibrate", ["calibrate", "model.txt", "calibration.csv", "--no-figures", "--out", "cal"]),
-             ("fk", ["fk", "cal/model.txt", "fresh.csv", "--out", "fresh_fk.csv"])]
+    steps = [
+        (
+            "import",
+            [
+                "import-urdf",
+                "nominal.urdf",
+                "--base",
+                robot.base,
+                "--tip",
+                robot.tip,
+                f"--tool={tool}",
+                "--out",
+                "model.txt",
+            ],
+        ),
+        ("calibrate", ["calibrate", "model.txt", "calibration.csv", "--no-figures", "--out", "cal"]),
+        ("fk", ["fk", "cal/model.txt", "fresh.csv", "--out", "fresh_fk.csv"]),
+    ]
     outcome = "ok"
     for what, args in steps:
         proc = _run(args, work)
@@ -220,8 +235,12 @@ def sweep_one(robot: Robot, root: Path, work: Path, rng: np.random.Generator) ->
     row["nominal_fresh_mean_mm"] = float(registered_error(nominal, Pf).mean())
     if (work / "cal" / "summary.csv").is_file():
         summary = pd.read_csv(work / "cal" / "summary.csv").iloc[0]
-        row.update(n_identified=int(summary["n_free"]), status=summary["status"],
-                   iterations=int(summary["iterations"]), cal_rms_mm=float(summary["cal_rms_mm"]))
+        row.update(
+            n_identified=int(summary["n_free"]),
+            status=summary["status"],
+            iterations=int(summary["iterations"]),
+            cal_rms_mm=float(summary["cal_rms_mm"]),
+        )
     if outcome != "ok":
         return {**row, "outcome": outcome}
     fk = pd.read_csv(work / "fresh_fk.csv")
@@ -236,8 +255,19 @@ def export_check(robot: Robot, work: Path, joints: list[str], Qf: np.ndarray, Pf
     ``measurement_frame``; otherwise the placement export-urdf wrote to ``calibrated_base.csv`` is composed with
     FK from --base, as a user would place it (a frames file, or the robot's mounting in the cell).
     """
-    proc = _run(["export-urdf", "model.txt", "--params", "cal/parameters.csv", "--template", "nominal.urdf",
-                 "--out", "calibrated.urdf"], work)
+    proc = _run(
+        [
+            "export-urdf",
+            "model.txt",
+            "--params",
+            "cal/parameters.csv",
+            "--template",
+            "nominal.urdf",
+            "--out",
+            "calibrated.urdf",
+        ],
+        work,
+    )
     if proc.returncode != 0:
         return {"outcome": f"export-urdf failed: {_last_line(proc)}"}
     fk = PinFK(work / "calibrated.urdf", joints)
@@ -255,14 +285,32 @@ def export_check(robot: Robot, work: Path, joints: list[str], Qf: np.ndarray, Pf
         P = fk.points(Qf, robot.base, "calibrated_tool", (0.0, 0.0, 0.0))
         export = "no placement written"
     err = np.linalg.norm(P - Pf, axis=1).mean()
-    return {"export": export, "urdf_fresh_mean_mm": float(err),
-            "urdf_registered_mean_mm": float(registered_error(P, Pf).mean()),
-            "outcome": "ok" if err < 10 * NOISE_MM else "exported URDF misses the calibrated model"}
+    return {
+        "export": export,
+        "urdf_fresh_mean_mm": float(err),
+        "urdf_registered_mean_mm": float(registered_error(P, Pf).mean()),
+        "outcome": "ok" if err < 10 * NOISE_MM else "exported URDF misses the calibrated model",
+    }
 
 
-COLUMNS = ["robot", "joints", "n_identified", "status", "iterations", "cal_rms_mm", "nominal_fresh_mean_mm",
-           "model_fresh_mean_mm", "model_fresh_max_mm", "export", "urdf_fresh_mean_mm", "urdf_registered_mean_mm",
-           "outcome", "urdf", "base", "tip"]
+COLUMNS = [
+    "robot",
+    "joints",
+    "n_identified",
+    "status",
+    "iterations",
+    "cal_rms_mm",
+    "nominal_fresh_mean_mm",
+    "model_fresh_mean_mm",
+    "model_fresh_max_mm",
+    "export",
+    "urdf_fresh_mean_mm",
+    "urdf_registered_mean_mm",
+    "outcome",
+    "urdf",
+    "base",
+    "tip",
+]
 
 
 def render(df: pd.DataFrame) -> str:
@@ -313,8 +361,11 @@ def main() -> int:
             work = Path(tmp) / robot.name
             work.mkdir()
             row = sweep_one(robot, root, work, rng)
-            print(f"{robot.name}: {row.get('outcome')}; calibrated model {row.get('model_fresh_mean_mm', float('nan')):.4f} mm, "
-                  f"URDF {row.get('urdf_fresh_mean_mm', float('nan')):.4f} mm", file=sys.stderr)
+            print(
+                f"{robot.name}: {row.get('outcome')}; calibrated model {row.get('model_fresh_mean_mm', float('nan')):.4f} mm, "
+                f"URDF {row.get('urdf_fresh_mean_mm', float('nan')):.4f} mm",
+                file=sys.stderr,
+            )
             rows.append(row)
     df = pd.DataFrame(rows).reindex(columns=COLUMNS)
     with OutputSet(args.out, "robot_sweep", adopt=True) as out:

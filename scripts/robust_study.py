@@ -33,9 +33,16 @@ from casadical.solvers import calibrate  # noqa: E402
 from casadical.synthetic import simulate_measurements  # noqa: E402
 
 SIGMA = 0.02
-VARIANTS = [("two-step", "linear", False), ("two-step", "huber", False), ("two-step", "soft_l1", False),
-            ("two-step", "cauchy", False), ("two-step", "huber", True), ("two-step", "cauchy", True),
-            ("scipy-lm", "huber", False), ("scipy-lm", "cauchy", False)]
+VARIANTS = [
+    ("two-step", "linear", False),
+    ("two-step", "huber", False),
+    ("two-step", "soft_l1", False),
+    ("two-step", "cauchy", False),
+    ("two-step", "huber", True),
+    ("two-step", "cauchy", True),
+    ("scipy-lm", "huber", False),
+    ("scipy-lm", "cauchy", False),
+]
 
 
 def inject(meas, frac: float, seed: int):
@@ -71,28 +78,46 @@ def run(seeds: int) -> list[dict]:
                 res = calibrate(model, bad, method, sigma_pos=SIGMA, loss=loss, reject_outliers=reject)
                 flagged = np.flatnonzero(res.extra.get("outliers", np.zeros(bad.M, bool)))
                 tp = np.intersect1d(flagged, idx).size
-                rows.append({"seed": s, "fraction": frac, "method": method, "loss": loss,
-                             "variant": f"{method}:{loss}" + ("+reject" if reject else ""),
-                             "success": res.success, "clean_val_mean_mm": ref, "val_mean_mm": val_err(res),
-                             "ratio_to_clean": val_err(res) / ref, "n_injected": idx.size,
-                             "n_flagged": flagged.size, "true_pos": tp, "false_pos": flagged.size - tp,
-                             "false_neg": idx.size - tp})
+                rows.append(
+                    {
+                        "seed": s,
+                        "fraction": frac,
+                        "method": method,
+                        "loss": loss,
+                        "variant": f"{method}:{loss}" + ("+reject" if reject else ""),
+                        "success": res.success,
+                        "clean_val_mean_mm": ref,
+                        "val_mean_mm": val_err(res),
+                        "ratio_to_clean": val_err(res) / ref,
+                        "n_injected": idx.size,
+                        "n_flagged": flagged.size,
+                        "true_pos": tp,
+                        "false_pos": flagged.size - tp,
+                        "false_neg": idx.size - tp,
+                    }
+                )
     return rows
 
 
 def markdown(df: pd.DataFrame) -> str:
     n = df["seed"].nunique()
-    lines = ["# Robust losses against gross errors (written by scripts/robust_study.py)", "",
-             f"{n} seeds, M = 100 poses, σ = {SIGMA} mm, gross errors of 5–20 mm in 5 % / 15 % of the poses. "
-             "Median ratio of the validation mean error to the clean fit's, worst ratio over the seeds, "
-             "and the flagged poses summed over the seeds:", "",
-             "| fraction | variant | converged | median ratio | worst ratio | flagged injected | missed | false flags |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "# Robust losses against gross errors (written by scripts/robust_study.py)",
+        "",
+        f"{n} seeds, M = 100 poses, σ = {SIGMA} mm, gross errors of 5–20 mm in 5 % / 15 % of the poses. "
+        "Median ratio of the validation mean error to the clean fit's, worst ratio over the seeds, "
+        "and the flagged poses summed over the seeds:",
+        "",
+        "| fraction | variant | converged | median ratio | worst ratio | flagged injected | missed | false flags |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     g = df.groupby(["fraction", "variant"], sort=False)
     for (frac, var), d in g:
-        lines.append(f"| {frac:.0%} | {var} | {int(d['success'].sum())} of {len(d)} | {d['ratio_to_clean'].median():.4g} | {d['ratio_to_clean'].max():.4g} | "
-                     f"{int(d['true_pos'].sum())} of {int(d['n_injected'].sum())} | {int(d['false_neg'].sum())} | "
-                     f"{int(d['false_pos'].sum())} |")
+        lines.append(
+            f"| {frac:.0%} | {var} | {int(d['success'].sum())} of {len(d)} | {d['ratio_to_clean'].median():.4g} | {d['ratio_to_clean'].max():.4g} | "
+            f"{int(d['true_pos'].sum())} of {int(d['n_injected'].sum())} | {int(d['false_neg'].sum())} | "
+            f"{int(d['false_pos'].sum())} |"
+        )
     lines.append("")
     return "\n".join(lines)
 

@@ -50,7 +50,9 @@ def perturb(src: Path, dst: Path, rng: np.random.Generator) -> None:
     for j in find_chain(robot, "base_link", "tool0"):
         if j.type == "fixed":
             continue
-        T = origin_matrix(j.xyz * 1000 + rng.uniform(-2, 2, 3), j.rpy) @ rpy_matrix(np.radians(rng.uniform(-0.3, 0.3, 3)))
+        T = origin_matrix(j.xyz * 1000 + rng.uniform(-2, 2, 3), j.rpy) @ rpy_matrix(
+            np.radians(rng.uniform(-0.3, 0.3, 3))
+        )
         org = j.node.find("origin")
         end = data.index(b">", org.start) + 1
         xyz = " ".join(repr(float(v)) for v in T[:3, 3] / 1000)
@@ -104,8 +106,10 @@ def main() -> None:
         q = rng.uniform(-180.0, 180.0, (M, 6))
         p = kin.positions(eta, np.radians(q)) + rng.normal(0.0, args.noise, (M, 3))
         write_measurements(Measurements(q, p, None), out / f"{name}.csv")
-    print(f"wrote {out}/ur5_robot.urdf (nominal), ur5_true.urdf (perturbed), calibration.csv (60 poses), "
-          f"validation.csv (30 poses); noise σ = {args.noise} mm")
+    print(
+        f"wrote {out}/ur5_robot.urdf (nominal), ur5_true.urdf (perturbed), calibration.csv (60 poses), "
+        f"validation.csv (30 poses); noise σ = {args.noise} mm"
+    )
 
 
 if __name__ == "__main__":

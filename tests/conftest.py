@@ -65,8 +65,9 @@ def arm7_model():
 def dask_cluster():
     """A Dask ``LocalCluster`` with 2 worker processes (1 thread each), shared by the tests that need one."""
     distributed = pytest.importorskip("distributed")
-    cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                       dashboard_address=":0", silence_logs=40)
+    cluster = distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0", silence_logs=40
+    )
     try:
         yield cluster
     finally:

@@ -76,8 +76,10 @@ def test_real_arms_full_pose_rank(robot):
 
     from casadical.urdf import import_urdf
 
-    rel, base, tip = {"ur5": ("ur_description/urdf/ur5_robot.urdf", "base_link", "tool0"),
-                      "panda": ("panda_description/urdf/panda.urdf", "panda_link0", "panda_link8")}[robot]
+    rel, base, tip = {
+        "ur5": ("ur_description/urdf/ur5_robot.urdf", "base_link", "tool0"),
+        "panda": ("panda_description/urdf/panda.urdf", "panda_link0", "panda_link8"),
+    }[robot]
     m = import_urdf(erd_urdf(rel), base, tip, tool_mm=(20, -10, 118), measure="pose").model
     eta = m.eta_nominal + np.random.default_rng(0).normal(0, 1e-3, m.n_params)
     meas = simulate_measurements(m, 60, seed=5, noise_mm=0.01, eta=eta, noise_rot_deg=0.005, noise="gaussian")
@@ -114,8 +116,9 @@ def test_residual_table_is_residual_frame_of_the_analysis(puma_model):
     new = residual_frame(computed)
     assert old.equals(new)
     # the frame formats what it is given, flags included: no kinematics, no outlier test
-    fake = PoseResiduals("m", "", "calibration", np.arange(2), np.array([[3.0, 4.0, 0.0], [0, 0, 0]]),
-                         None, np.array([True, False]))
+    fake = PoseResiduals(
+        "m", "", "calibration", np.arange(2), np.array([[3.0, 4.0, 0.0], [0, 0, 0]]), None, np.array([True, False])
+    )
     df = residual_frame([fake])
     assert list(df["error_mm"]) == [5.0, 0.0] and list(df["outlier"]) == [True, False]
     assert "rot_error_deg" not in df
@@ -123,9 +126,11 @@ def test_residual_table_is_residual_frame_of_the_analysis(puma_model):
 
 def test_analysis_layer_imports_no_solver():
     """Importing the analysis layer and the result type loads no solver module (and result.py nothing else)."""
-    code = ("import sys, casadical.result, casadical.analysis, casadical.conditioning, casadical.identifiability,"
-            " casadical.uncertainty, casadical.design, casadical.assess, casadical.report\n"
-            "print(sorted(m for m in sys.modules if m.startswith('casadical.solvers')))")
+    code = (
+        "import sys, casadical.result, casadical.analysis, casadical.conditioning, casadical.identifiability,"
+        " casadical.uncertainty, casadical.design, casadical.assess, casadical.report\n"
+        "print(sorted(m for m in sys.modules if m.startswith('casadical.solvers')))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
     code = "import sys, casadical.result\nprint(sorted(m for m in sys.modules if m.startswith('casadical')))"

@@ -56,8 +56,9 @@ def _parquet(src: Path, dest: Path, col: str, kind: str) -> None:
     import pandas as pd
 
     df = pd.read_csv(src)
-    df[col] = {"bool": lambda c: c > 0, "str": lambda c: c.astype(str),
-               "date": lambda c: pd.to_datetime(c, unit="s")}[kind](df[col])
+    df[col] = {"bool": lambda c: c > 0, "str": lambda c: c.astype(str), "date": lambda c: pd.to_datetime(c, unit="s")}[
+        kind
+    ](df[col])
     df.to_parquet(dest, index=False)
 
 
@@ -70,9 +71,14 @@ def earlier(tmp_path_factory) -> Path:
 
 
 def _fill(text: str, tmp: Path, out: Path) -> str:
-    return (text.replace("{PUMA}", str(PUMA)).replace("{GMF}", str(REPO / "problems" / "gmf_sr110"))
-            .replace("{F}", str(HERE / "files")).replace("{OUT}", str(out)).replace("{TMP}", str(tmp))
-            .replace("{LONG}", "a" * 5000))
+    return (
+        text.replace("{PUMA}", str(PUMA))
+        .replace("{GMF}", str(REPO / "problems" / "gmf_sr110"))
+        .replace("{F}", str(HERE / "files"))
+        .replace("{OUT}", str(out))
+        .replace("{TMP}", str(tmp))
+        .replace("{LONG}", "a" * 5000)
+    )
 
 
 def _setup(step: str, tmp: Path, out: Path, earlier: Path, monkeypatch, held: list) -> None:
@@ -124,12 +130,16 @@ def _setup(step: str, tmp: Path, out: Path, earlier: Path, monkeypatch, held: li
 
         monkeypatch.setattr(os, "open", denied)
     elif kind == "interrupt":
+
         def interrupted(*a, **k):
             raise KeyboardInterrupt
+
         monkeypatch.setattr("casadical.pipeline.calibration_tables", interrupted)
     elif kind == "memory":
+
         def no_memory(*a, **k):
             raise MemoryError
+
         monkeypatch.setattr("casadical.pipeline.load_measurements", no_memory)
     elif kind == "enospc":
         from casadical.outputs import OutputSet
@@ -145,14 +155,14 @@ def _setup(step: str, tmp: Path, out: Path, earlier: Path, monkeypatch, held: li
             return real_csv(self, name, df, **kw)
 
         monkeypatch.setattr(OutputSet, "write_csv", full)
-    elif kind == "write":   # write:NAME:TEXT (placeholders filled, \n for new lines)
+    elif kind == "write":  # write:NAME:TEXT (placeholders filled, \n for new lines)
         name, _, text = arg.partition(":")
         (tmp / name).write_text(_fill(text, tmp, out))
     elif kind == "victim":  # a file outside the target that no run may touch
         (tmp / arg).write_text("the user's file outside the output folder\n")
-    elif kind == "plant":   # an entry planted in the earlier set's manifest
+    elif kind == "plant":  # an entry planted in the earlier set's manifest
         _manifest_add(out, _fill(arg, tmp, out))
-    elif kind == "plant_in":   # plant_in:SUB:ENTRY, in the manifest of OUT/SUB
+    elif kind == "plant_in":  # plant_in:SUB:ENTRY, in the manifest of OUT/SUB
         sub, _, entry = arg.partition(":")
         _manifest_add(out / sub, _fill(entry, tmp, out))
     elif kind == "linkdir":  # OUT/SUB (made or) replaced by a link to an empty folder elsewhere
@@ -160,16 +170,16 @@ def _setup(step: str, tmp: Path, out: Path, earlier: Path, monkeypatch, held: li
             shutil.rmtree(out / arg)
         (tmp / f"elsewhere_{arg.replace('/', '_')}").mkdir()
         os.symlink(tmp / f"elsewhere_{arg.replace('/', '_')}", out / arg)
-    elif kind == "parquet_of":   # parquet_of:NAME:FILE, a corpus CSV as Parquet
+    elif kind == "parquet_of":  # parquet_of:NAME:FILE, a corpus CSV as Parquet
         import pandas as pd
 
         name, _, src = arg.partition(":")
         pd.read_csv(HERE / "files" / src).to_parquet(tmp / name, index=False)
-    elif kind == "sparse":   # sparse:NAME:BYTES, a huge file that takes no disk space
+    elif kind == "sparse":  # sparse:NAME:BYTES, a huge file that takes no disk space
         name, size = arg.split(":")
         with open(tmp / name, "wb") as fh:
             fh.truncate(int(size))
-    elif kind == "fleet_out":   # OUT holds an earlier fleet run of fleet_one.csv
+    elif kind == "fleet_out":  # OUT holds an earlier fleet run of fleet_one.csv
         assert main(["calibrate-many", str(HERE / "files" / "fleet_one.csv"), "--out", str(out), "-q"]) == 0
     elif kind == "fifo_manifest":
         (out / ".casadical-outputs").unlink()
@@ -183,11 +193,19 @@ def _setup(step: str, tmp: Path, out: Path, earlier: Path, monkeypatch, held: li
 
 def _run_fsize(argv: list[str]) -> tuple[int, str]:
     """Run the CLI in a subprocess whose file size limit is 2 KiB (writes past it fail with EFBIG)."""
+
     def limit():
         resource.setrlimit(resource.RLIMIT_FSIZE, (2048, 2048))
+
     env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONDONTWRITEBYTECODE="1")
-    p = subprocess.run([sys.executable, "-m", "casadical", *argv], capture_output=True, text=True, env=env,
-                       preexec_fn=limit, timeout=120)
+    p = subprocess.run(
+        [sys.executable, "-m", "casadical", *argv],
+        capture_output=True,
+        text=True,
+        env=env,
+        preexec_fn=limit,
+        timeout=120,
+    )
     return p.returncode, p.stdout + p.stderr
 
 
@@ -204,7 +222,7 @@ def test_bad_input(case, tmp_path, earlier, monkeypatch, capsys):
     for step in case.get("setup", []):
         _setup(step, tmp, out, earlier, monkeypatch, held)
     before = _snapshot(out) if out.is_dir() else (out.read_bytes() if out.exists() else None)
-    scratch = _snapshot(tmp)   # inputs, victims, planted link targets: outside every target
+    scratch = _snapshot(tmp)  # inputs, victims, planted link targets: outside every target
     argv = [_fill(a, tmp, out) for a in case["args"]]
     try:
         if "fsize" in case.get("setup", []):
@@ -231,12 +249,11 @@ def test_bad_input(case, tmp_path, earlier, monkeypatch, capsys):
         assert after == before, "earlier outputs changed"
     if case["code"] != 0 or case.get("out") == "dir":
         assert _snapshot(tmp) == scratch, "a file outside the output target was written, changed or removed"
-    for item in case.get("lacks", []):   # {file = "...", text = "..."}: a written file must not echo the input
+    for item in case.get("lacks", []):  # {file = "...", text = "..."}: a written file must not echo the input
         f = Path(_fill(item["file"], tmp, out))
         assert f.is_file(), f
         assert item["text"] not in f.read_text(errors="replace"), f.read_text()[-2000:]
-    leftovers = [p.name for p in tmp_path.rglob(".casadical-*")
-                 if not p.name.startswith(".casadical-outputs")]
+    leftovers = [p.name for p in tmp_path.rglob(".casadical-*") if not p.name.startswith(".casadical-outputs")]
     assert not leftovers, leftovers
 
 

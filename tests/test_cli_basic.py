@@ -67,8 +67,18 @@ def test_fk_writes_csv_and_mean_error(tmp_path, capsys, puma_model):
     assert main(["fk", str(PUMA_MODEL), str(PUMA_CAL), "--out", str(out_csv)]) == 0
     cap = capsys.readouterr()
     df = pd.read_csv(out_csv)
-    for col in ("pose", "q1_deg", "q6_deg", "x_pred_mm", "y_pred_mm", "z_pred_mm", "dx_mm", "dy_mm", "dz_mm",
-                "error_mm"):
+    for col in (
+        "pose",
+        "q1_deg",
+        "q6_deg",
+        "x_pred_mm",
+        "y_pred_mm",
+        "z_pred_mm",
+        "dx_mm",
+        "dy_mm",
+        "dz_mm",
+        "error_mm",
+    ):
         assert col in df.columns, col
     assert len(df) == 24
     assert df["pose"].tolist() == list(range(1, 25))
@@ -81,8 +91,9 @@ def test_fk_writes_csv_and_mean_error(tmp_path, capsys, puma_model):
     np.testing.assert_allclose(df["error_mm"].to_numpy(), np.linalg.norm(meas.p - P, axis=1), atol=1e-5)
     assert df["error_mm"].between(10, 40).all()
     # the mean error is printed
-    m = re.search(r"position error over 24 poses: mean ([0-9.]+) mm, rms ([0-9.]+) mm, max ([0-9.]+) mm \(pose (\d+)\)",
-                  cap.out)
+    m = re.search(
+        r"position error over 24 poses: mean ([0-9.]+) mm, rms ([0-9.]+) mm, max ([0-9.]+) mm \(pose (\d+)\)", cap.out
+    )
     assert m, cap.out[-400:]
     assert float(m.group(1)) == pytest.approx(df["error_mm"].mean(), abs=1e-4)
     assert float(m.group(3)) == pytest.approx(df["error_mm"].max(), abs=1e-4)
@@ -181,15 +192,18 @@ def test_console_main_fast_exit_keeps_output_atexit_and_status(args, rc):
     import sys
 
     repo = Path(__file__).resolve().parents[1]
-    code = ("import atexit, sys; atexit.register(lambda: print('atexit ran')); "
-            "sys.argv = ['casadical'] + sys.argv[1:]; from casadical.cli import console_main; console_main()")
+    code = (
+        "import atexit, sys; atexit.register(lambda: print('atexit ran')); "
+        "sys.argv = ['casadical'] + sys.argv[1:]; from casadical.cli import console_main; console_main()"
+    )
     env = dict(os.environ, PYTHONPATH=str(repo))
     p = subprocess.run([sys.executable, "-c", code, *args], env=env, capture_output=True, text=True, timeout=120)
-    direct = subprocess.run([sys.executable, "-m", "casadical", *args], env=env, capture_output=True, text=True,
-                            timeout=120, cwd=repo)
+    direct = subprocess.run(
+        [sys.executable, "-m", "casadical", *args], env=env, capture_output=True, text=True, timeout=120, cwd=repo
+    )
     assert p.returncode == direct.returncode == rc, p.stderr
     assert p.stdout.endswith("atexit ran\n")
-    assert p.stdout[:-len("atexit ran\n")] == direct.stdout and p.stderr == direct.stderr
+    assert p.stdout[: -len("atexit ran\n")] == direct.stdout and p.stderr == direct.stderr
 
 
 def _model_commands():
@@ -197,8 +211,11 @@ def _model_commands():
     from casadical.cli import build_parser
 
     sub = build_parser().get_default("_subparsers")
-    return {name: p for name, p in sub.choices.items()
-            if any(a.dest == "model" and not a.option_strings for a in p._actions)}
+    return {
+        name: p
+        for name, p in sub.choices.items()
+        if any(a.dest == "model" and not a.option_strings for a in p._actions)
+    }
 
 
 def test_every_model_argument_takes_a_builtin_name():
@@ -226,7 +243,7 @@ def test_fk_and_identifiability_take_puma560_by_name(capsys):
 
 
 def test_unknown_model_name_is_an_error_listing_the_builtins(capsys):
-    assert main(["fk", "puma56", str(PUMA_CAL)]) == 1   # as a missing file
+    assert main(["fk", "puma56", str(PUMA_CAL)]) == 1  # as a missing file
     err = capsys.readouterr().err
     assert err.startswith("casadical fk: error: puma56: no such model file, and not a built-in problem")
     assert "puma560" in err and "gmf_sr110" in err and len(err.splitlines()) == 1
@@ -253,7 +270,7 @@ def test_design_writes_its_default_file_as_the_help_says(tmp_path, monkeypatch, 
     assert "design to casadical_out/design/poses.csv" in top
     monkeypatch.chdir(tmp_path)
     assert main(["design", "puma560", str(PROBLEMS / "puma560" / "validation.csv"), "-k", "99"]) == 1
-    assert not (tmp_path / "casadical_out").exists()   # a failed design leaves no folder behind
+    assert not (tmp_path / "casadical_out").exists()  # a failed design leaves no folder behind
     assert main(["design", "puma560", str(PROBLEMS / "puma560" / "validation.csv"), "-k", "12"]) == 0
     assert f"wrote {DESIGN_OUT}" in capsys.readouterr().out
     rows = (tmp_path / DESIGN_OUT).read_text().splitlines()

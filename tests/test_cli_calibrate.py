@@ -21,8 +21,19 @@ GMF = cc.problems.problems_dir() / "gmf_sr110"
 @pytest.fixture(scope="module")
 def puma_all(tmp_path_factory):
     out = tmp_path_factory.mktemp("puma_all")
-    rc = main(["calibrate", str(PUMA / "model.txt"), str(PUMA / "calibration.csv"),
-               "--validate", str(PUMA / "validation.csv"), "--method", "all", "--out", str(out)])
+    rc = main(
+        [
+            "calibrate",
+            str(PUMA / "model.txt"),
+            str(PUMA / "calibration.csv"),
+            "--validate",
+            str(PUMA / "validation.csv"),
+            "--method",
+            "all",
+            "--out",
+            str(out),
+        ]
+    )
     assert rc == 0
     return out
 
@@ -35,16 +46,43 @@ def test_all_methods_agree_on_validation(puma_all):
         assert np.ptp(s[col]) < 1e-4, col
     # calibration improves the nominal model (13-35 mm) to below a millimetre on average
     assert (s["val_mean_mm"] < 1.0).all()
-    for col in ("method", "scaling", "success", "status", "iterations", "cost_mm2", "cal_mean_mm", "cal_rms_mm",
-                "cal_max_mm", "val_mean_mm", "val_rms_mm", "val_max_mm", "cond_J", "cond_J_scaled", "cond_Jp",
-                "cond_RB", "time_s"):
+    for col in (
+        "method",
+        "scaling",
+        "success",
+        "status",
+        "iterations",
+        "cost_mm2",
+        "cal_mean_mm",
+        "cal_rms_mm",
+        "cal_max_mm",
+        "val_mean_mm",
+        "val_rms_mm",
+        "val_max_mm",
+        "cond_J",
+        "cond_J_scaled",
+        "cond_Jp",
+        "cond_RB",
+        "time_s",
+    ):
         assert col in s.columns, col
 
 
 def test_parameters_and_residuals_tables(puma_all):
     p = pd.read_csv(puma_all / "parameters.csv", keep_default_na=False)
-    assert list(p.columns) == ["method", "variant", "name", "kind", "axis", "unit", "status", "nominal",
-                               "estimate", "change", "std_error"]
+    assert list(p.columns) == [
+        "method",
+        "variant",
+        "name",
+        "kind",
+        "axis",
+        "unit",
+        "status",
+        "nominal",
+        "estimate",
+        "change",
+        "std_error",
+    ]
     assert list(dict.fromkeys(p["method"])) == list(cc.METHODS)
     assert len(p) == 27 * len(cc.METHODS)
     two, ipopt = (p[p.method == m].reset_index() for m in ("two-step", "ipopt"))
@@ -70,8 +108,15 @@ def test_single_method_has_std_errors(tmp_path, capsys):
 
 
 def test_data_for_another_robot(tmp_path, capsys):
-    rc = main(["calibrate", str(cc.problems.problems_dir() / "arm7" / "model.txt"), str(PUMA / "calibration.csv"),
-               "--out", str(tmp_path / "o")])
+    rc = main(
+        [
+            "calibrate",
+            str(cc.problems.problems_dir() / "arm7" / "model.txt"),
+            str(PUMA / "calibration.csv"),
+            "--out",
+            str(tmp_path / "o"),
+        ]
+    )
     assert rc == 1
     err = capsys.readouterr().err
     assert "6 joint columns" in err and "7 joints" in err
@@ -83,8 +128,17 @@ def test_validation_with_other_joint_count(tmp_path, capsys):
     df = pd.read_csv(PUMA / "validation.csv")
     df.insert(7, "q7", 0.0)
     df.to_csv(bad, index=False)
-    rc = main(["calibrate", str(PUMA / "model.txt"), str(PUMA / "calibration.csv"), "--validate", str(bad),
-               "--out", str(tmp_path / "o")])
+    rc = main(
+        [
+            "calibrate",
+            str(PUMA / "model.txt"),
+            str(PUMA / "calibration.csv"),
+            "--validate",
+            str(bad),
+            "--out",
+            str(tmp_path / "o"),
+        ]
+    )
     assert rc == 1
     assert "val7.csv" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
@@ -101,8 +155,19 @@ def test_diverging_start_writes_nothing(tmp_path, capsys):
     eta[true.trans_index] += rng.choice([-1, 1], true.n_trans) * 5000.0
     cc.write_model(true.with_parameters(eta), tmp_path / "start.txt")
     out = tmp_path / "o"
-    rc = main(["calibrate", str(tmp_path / "start.txt"), str(tmp_path / "d.csv"), "--max-iter", "50", "--out", str(out),
-               "--method", "two-step:fallback=false"])
+    rc = main(
+        [
+            "calibrate",
+            str(tmp_path / "start.txt"),
+            str(tmp_path / "d.csv"),
+            "--max-iter",
+            "50",
+            "--out",
+            str(out),
+            "--method",
+            "two-step:fallback=false",
+        ]
+    )
     assert rc == 3
     err = capsys.readouterr().err
     assert "did not converge" in err and "nothing written" in err
@@ -122,11 +187,43 @@ def test_calibrate_then_export_c_reproduces_predictions(puma_all, tmp_path):
     import casadi as ca
 
     out = tmp_path / "c"
-    assert main(["export-c", str(PUMA / "model.txt"), "--params", str(puma_all / "parameters.csv"),
-                 "--method", "two-step", "--out", str(out), "--prefix", "puma"]) == 0
+    assert (
+        main(
+            [
+                "export-c",
+                str(PUMA / "model.txt"),
+                "--params",
+                str(puma_all / "parameters.csv"),
+                "--method",
+                "two-step",
+                "--out",
+                str(out),
+                "--prefix",
+                "puma",
+            ]
+        )
+        == 0
+    )
     so = out / "libpuma.so"
-    subprocess.run(["gcc", "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2", "-fPIC", "-shared",
-                    "-o", str(so), str(out / "puma.c"), "-lm"], check=True, capture_output=True)
+    subprocess.run(
+        [
+            "gcc",
+            "-std=c99",
+            "-Wall",
+            "-Wextra",
+            "-Werror",
+            "-pedantic",
+            "-O2",
+            "-fPIC",
+            "-shared",
+            "-o",
+            str(so),
+            str(out / "puma.c"),
+            "-lm",
+        ],
+        check=True,
+        capture_output=True,
+    )
     fk = ca.external("puma_fk", str(so))
     model = cc.load_model(PUMA / "model.txt")
     p = pd.read_csv(puma_all / "parameters.csv")
@@ -157,7 +254,7 @@ def test_calibrate_help_names_only_options_that_exist(capsys):
     text = p.format_help()
     known = {s for a in p._actions for s in a.option_strings}
     named = set(re.findall(r"(?<![\w-])--[a-z][a-z-]+", text))
-    assert named <= known, named - known   # --otol was named and did not exist
+    assert named <= known, named - known  # --otol was named and did not exist
     assert "--otol" not in text and "0.0001 (fixed)" in " ".join(text.split())
 
 
@@ -175,20 +272,43 @@ def test_calibrate_reads_urdf_joint_names_as_columns(tmp_path, capsys):
     from casadical.synthetic import simulate_measurements
 
     model = tmp_path / "ur5.txt"
-    assert main(["import-urdf", str(_ur5()), "--base", "base_link", "--tip", "tool0", "--tool", "20,-10,118",
-                 "--out", str(model)]) == 0
+    assert (
+        main(
+            [
+                "import-urdf",
+                str(_ur5()),
+                "--base",
+                "base_link",
+                "--tip",
+                "tool0",
+                "--tool",
+                "20,-10,118",
+                "--out",
+                str(model),
+            ]
+        )
+        == 0
+    )
     m = load_model(model)
     names = joint_names(m)
-    assert names == ["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint",
-                     "wrist_2_joint", "wrist_3_joint"]
+    assert names == [
+        "shoulder_pan_joint",
+        "shoulder_lift_joint",
+        "elbow_joint",
+        "wrist_1_joint",
+        "wrist_2_joint",
+        "wrist_3_joint",
+    ]
     eta = m.eta_nominal + np.random.default_rng(0).normal(0, 1e-3, m.n_params)
     meas = simulate_measurements(m, 40, seed=5, noise_mm=0.01, eta=eta)
     write_measurements(meas, tmp_path / "q.csv")
     df = pd.read_csv(tmp_path / "q.csv").rename(columns={f"q{k + 1}": n for k, n in enumerate(names)})
     df.to_csv(tmp_path / "named.csv", index=False)
     for data, out in (("q.csv", "by_q"), ("named.csv", "by_name")):
-        assert main(["calibrate", str(model), str(tmp_path / data), "--out", str(tmp_path / out),
-                     "--no-figures", "-q"]) == 0
+        assert (
+            main(["calibrate", str(model), str(tmp_path / data), "--out", str(tmp_path / out), "--no-figures", "-q"])
+            == 0
+        )
     a, b = (pd.read_csv(tmp_path / o / "parameters.csv") for o in ("by_q", "by_name"))
     np.testing.assert_allclose(a["estimate"], b["estimate"], rtol=1e-9, atol=1e-9)
     assert pd.read_csv(tmp_path / "by_name" / "summary.csv")["cal_rms_mm"].iloc[0] < 0.02

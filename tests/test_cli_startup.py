@@ -15,11 +15,13 @@ HEAVY = ("numpy", "pandas", "casadi", "scipy", "matplotlib", "pyarrow", "cvxpy")
 
 
 def _imported_after(argv: list[str]) -> set[str]:
-    code = ("import sys, contextlib, io\n"
-            "from casadical.cli import main\n"
-            "with contextlib.redirect_stdout(io.StringIO()):\n"
-            f"    try:\n        main({argv!r})\n    except SystemExit:\n        pass\n"
-            "print(' '.join(sorted(m.split('.')[0] for m in sys.modules)))\n")
+    code = (
+        "import sys, contextlib, io\n"
+        "from casadical.cli import main\n"
+        "with contextlib.redirect_stdout(io.StringIO()):\n"
+        f"    try:\n        main({argv!r})\n    except SystemExit:\n        pass\n"
+        "print(' '.join(sorted(m.split('.')[0] for m in sys.modules)))\n"
+    )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     return set(proc.stdout.split())
@@ -48,18 +50,21 @@ def test_light_parser_lists_every_command_and_runs_only_the_named_one():
     sub = ap._defaults["_subparsers"]
     assert list(sub.choices) == list(COMMANDS)
     assert sub.choices["fk"].get_default("func") is not None
-    assert sub.choices["calibrate"].get_default("func") is None   # listed only
+    assert sub.choices["calibrate"].get_default("func") is None  # listed only
     assert "calibrate" in ap.format_help()
 
 
-@pytest.mark.parametrize("argv,command", [
-    (["calibrate", "m.txt", "d.csv"], "calibrate"),
-    (["-q", "--config", "info", "fk", "m"], "fk"),      # --config's value is not the command
-    (["--json", "info"], "info"),
-    (["--version"], None),
-    (["nosuch"], None),
-    (["--", "info"], None),
-])
+@pytest.mark.parametrize(
+    "argv,command",
+    [
+        (["calibrate", "m.txt", "d.csv"], "calibrate"),
+        (["-q", "--config", "info", "fk", "m"], "fk"),  # --config's value is not the command
+        (["--json", "info"], "info"),
+        (["--version"], None),
+        (["nosuch"], None),
+        (["--", "info"], None),
+    ],
+)
 def test_command_in_argv(argv, command):
     assert command_in(argv) == command
 

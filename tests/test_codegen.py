@@ -35,8 +35,9 @@ PROBLEMS = ROOT / "problems"
 ROBOTS = ("puma560", "gmf_sr110", "arm7")
 TOL = 1e-12
 
-needs_gcc = pytest.mark.skipif(shutil.which("gcc") is None,
-                               reason="gcc not found on PATH: cannot compile the generated C code")
+needs_gcc = pytest.mark.skipif(
+    shutil.which("gcc") is None, reason="gcc not found on PATH: cannot compile the generated C code"
+)
 
 PRISMATIC_MODEL = """! a 4-joint robot with a prismatic third joint (SCARA-like)
 n,n,n,a,a,a
@@ -84,15 +85,18 @@ def _rng(seed: int = 0) -> np.random.Generator:
 
 
 def _random_q(model: RobotModel, rng: np.random.Generator) -> np.ndarray:
-    return np.array([rng.uniform(-math.pi, math.pi) if e.kind == "R" else rng.uniform(-200.0, 200.0)
-                     for e in model.joints])
+    return np.array(
+        [rng.uniform(-math.pi, math.pi) if e.kind == "R" else rng.uniform(-200.0, 200.0) for e in model.joints]
+    )
 
 
 def _perturbed_eta(model: RobotModel, rng: np.random.Generator) -> np.ndarray:
     """Nominal eta plus ~1° / ~1 mm noise, so baked-in values differ from the model file."""
-    noise = np.where([e.kind == "R" for e in model.parameters],
-                     rng.normal(0.0, math.radians(1.0), model.n_params),
-                     rng.normal(0.0, 1.0, model.n_params))
+    noise = np.where(
+        [e.kind == "R" for e in model.parameters],
+        rng.normal(0.0, math.radians(1.0), model.n_params),
+        rng.normal(0.0, 1.0, model.n_params),
+    )
     return model.eta_nominal + noise
 
 
@@ -119,13 +123,24 @@ def _check_all(model: RobotModel, eta: np.ndarray, prefix: str, so: Path, n_samp
         e = _perturbed_eta(model, rng)
         r, t = model.split(e)
         pm = rng.normal(0.0, 500.0, 3)
-        inputs = {"fk": [q], "fk_eta": [q, e], "position_residual": [e, q, pm], "jacobian": [e, q],
-                  "rc": [r, q], "drc": [r, t, q]}
+        inputs = {
+            "fk": [q],
+            "fk_eta": [q, e],
+            "position_residual": [e, q, pm],
+            "jacobian": [e, q],
+            "rc": [r, q],
+            "drc": [r, t, q],
+        }
         _, J = kin.position_jacobian(q, e)
         R, c = kin.rc(r, q)
-        reference = {"fk": [kin.fk(q, eta)], "fk_eta": [kin.fk(q, e)],
-                     "position_residual": [pm - kin.position(q, e).full().ravel()],
-                     "jacobian": [J], "rc": [R, c], "drc": [kin.drc(r, t, q)]}
+        reference = {
+            "fk": [kin.fk(q, eta)],
+            "fk_eta": [kin.fk(q, e)],
+            "position_residual": [pm - kin.position(q, e).full().ravel()],
+            "jacobian": [J],
+            "rc": [R, c],
+            "drc": [kin.drc(r, t, q)],
+        }
         for k in FUNCTIONS:
             assert ext[k].n_in() == len(inputs[k]) and ext[k].n_out() == len(reference[k]), k
             got = ext[k].call(inputs[k])
@@ -138,6 +153,7 @@ def _check_all(model: RobotModel, eta: np.ndarray, prefix: str, so: Path, n_samp
 
 # ---------------------------------------------------------------------------
 # compile + compare for the thesis robots and the 7-joint arm
+
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
@@ -187,6 +203,7 @@ def test_cflags_are_strict():
 # ---------------------------------------------------------------------------
 # example program vs `casadical fk`
 
+
 @needs_gcc
 def test_example_program_matches_cli_fk(tmp_path):
     model_path = PROBLEMS / "puma560" / "model.txt"
@@ -232,6 +249,7 @@ def test_example_program_errors(tmp_path):
 # ---------------------------------------------------------------------------
 # prismatic joint
 
+
 @needs_gcc
 def test_prismatic_joint_model(tmp_path):
     d = tmp_path / "scara"
@@ -248,8 +266,9 @@ def test_prismatic_joint_model(tmp_path):
     exe = build_c([paths["example"], paths["c"]], out / "scara_example")
     csv = tmp_path / "q.csv"
     Qf = np.array([[10.0, -20.0, 55.5, 30.0], [-100.0, 45.0, -12.25, 170.0]])
-    pd.DataFrame({"label": ["a", "b"], "Q1": Qf[:, 0], "q2": Qf[:, 1], "q3": Qf[:, 2], "q4": Qf[:, 3]}) \
-        .to_csv(csv, index=False)
+    pd.DataFrame({"label": ["a", "b"], "Q1": Qf[:, 0], "q2": Qf[:, 1], "q3": Qf[:, 2], "q4": Qf[:, 3]}).to_csv(
+        csv, index=False
+    )
     run = subprocess.run([str(exe), str(csv)], capture_output=True, text=True, check=True)
     (tmp_path / "o.csv").write_text(run.stdout)
     got = pd.read_csv(tmp_path / "o.csv")
@@ -261,14 +280,17 @@ def test_prismatic_joint_model(tmp_path):
 # ---------------------------------------------------------------------------
 # parameters.csv
 
+
 def _params_frame(model: RobotModel, values_file_units: dict[str, np.ndarray]) -> pd.DataFrame:
-    df = pd.DataFrame({
-        "name": model.names,
-        "kind": ["rotation" if e.kind == "R" else "translation" for e in model.parameters],
-        "axis": [e.axis.lower() for e in model.parameters],
-        "unit": [e.unit for e in model.parameters],
-        "nominal": [e.value for e in model.parameters],
-    })
+    df = pd.DataFrame(
+        {
+            "name": model.names,
+            "kind": ["rotation" if e.kind == "R" else "translation" for e in model.parameters],
+            "axis": [e.axis.lower() for e in model.parameters],
+            "unit": [e.unit for e in model.parameters],
+            "nominal": [e.value for e in model.parameters],
+        }
+    )
     for col, v in values_file_units.items():
         df[col] = v
     df["change"] = df[next(iter(values_file_units))] - df["nominal"]
@@ -283,8 +305,7 @@ def test_params_are_baked_in(tmp_path):
     file_vals = model.eta_to_file_units(eta)
     csv = tmp_path / "calib" / "parameters.csv"
     csv.parent.mkdir()
-    _params_frame(model, {"estimate": file_vals}).assign(std_error=0.01).to_csv(csv, index=False,
-                                                                                  float_format="%.17g")
+    _params_frame(model, {"estimate": file_vals}).assign(std_error=0.01).to_csv(csv, index=False, float_format="%.17g")
     out = tmp_path / "c"
     assert main(["export-c", str(model_path), "--params", str(csv), "--out", str(out), "--prefix", "cal"]) == 0
     np.testing.assert_allclose(read_parameters_csv(csv, model), eta, rtol=1e-15, atol=1e-15)
@@ -305,16 +326,15 @@ def test_params_method_column(tmp_path):
     model = load_model(model_path)
     e1, e2 = _perturbed_eta(model, _rng(7)), _perturbed_eta(model, _rng(8))
     csv = tmp_path / "parameters.csv"
-    _params_frame(model, {"estimate_two-step": model.eta_to_file_units(e1),
-                          "estimate_standard": model.eta_to_file_units(e2)}).to_csv(csv, index=False,
-                                                                                    float_format="%.17g")
+    _params_frame(
+        model, {"estimate_two-step": model.eta_to_file_units(e1), "estimate_standard": model.eta_to_file_units(e2)}
+    ).to_csv(csv, index=False, float_format="%.17g")
     with pytest.raises(ParameterFileError, match=r"several methods \(two-step, standard\).*--method"):
         read_parameters_csv(csv, model)  # wide (older) format: several methods need --method
     np.testing.assert_allclose(read_parameters_csv(csv, model, "two-step"), e1, rtol=1e-15, atol=1e-15)
     np.testing.assert_allclose(read_parameters_csv(csv, model, "standard"), e2, rtol=1e-15, atol=1e-15)
     out = tmp_path / "c"
-    assert main(["export-c", str(model_path), "--params", str(csv), "--method", "standard",
-                 "--out", str(out)]) == 0
+    assert main(["export-c", str(model_path), "--params", str(csv), "--method", "standard", "--out", str(out)]) == 0
     so = build_c([out / "gmf_sr110.c"], out / "libg.so", shared=True)
     q = _random_q(model, _rng(9))
     _close(ca.external("gmf_sr110_fk", str(so))(q), Kinematics(model).fk(q, e2))
@@ -335,21 +355,27 @@ def test_estimate_column_choice():
         estimate_column(["name", "nominal"], None, "f.csv")
 
 
-@pytest.mark.parametrize("edit, message", [
-    (lambda df: df.drop(index=3), r"missing parameter\(s\) \['j1.ty'\]"),
-    (lambda df: pd.concat([df, df.iloc[[0]].assign(name="j9.rx")]), r"not identified parameters.*'j9.rx'"),
-    (lambda df: pd.concat([df, df.iloc[[2]]]), r"'j1.tx' appears twice \(rows 4 and 29\)"),
-    (lambda df: df.assign(estimate=df["estimate"].astype(object).where(df.index != 5, "abc")),
-     r"row 7, column 'estimate': 'abc' is not a number"),
-    (lambda df: df.assign(estimate=df["estimate"].where(df.index != 1, np.nan)), r"row 3.*not (a number|finite)"),
-    (lambda df: df.assign(unit=df["unit"].where(df.index != 0, "rad")), r"row 2, column 'unit': j1.rx is in 'rad'"),
-    (lambda df: df.rename(columns={"estimate": "value"}), r"no estimate column"),
-    (lambda df: df.drop(columns="name"), r"missing column 'name'"),
-])
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda df: df.drop(index=3), r"missing parameter\(s\) \['j1.ty'\]"),
+        (lambda df: pd.concat([df, df.iloc[[0]].assign(name="j9.rx")]), r"not identified parameters.*'j9.rx'"),
+        (lambda df: pd.concat([df, df.iloc[[2]]]), r"'j1.tx' appears twice \(rows 4 and 29\)"),
+        (
+            lambda df: df.assign(estimate=df["estimate"].astype(object).where(df.index != 5, "abc")),
+            r"row 7, column 'estimate': 'abc' is not a number",
+        ),
+        (lambda df: df.assign(estimate=df["estimate"].where(df.index != 1, np.nan)), r"row 3.*not (a number|finite)"),
+        (lambda df: df.assign(unit=df["unit"].where(df.index != 0, "rad")), r"row 2, column 'unit': j1.rx is in 'rad'"),
+        (lambda df: df.rename(columns={"estimate": "value"}), r"no estimate column"),
+        (lambda df: df.drop(columns="name"), r"missing column 'name'"),
+    ],
+)
 def test_bad_parameters_csv(tmp_path, puma_model, edit, message):
     csv = tmp_path / "parameters.csv"
-    edit(_params_frame(puma_model, {"estimate": puma_model.eta_to_file_units(puma_model.eta_nominal)})) \
-        .to_csv(csv, index=False)
+    edit(_params_frame(puma_model, {"estimate": puma_model.eta_to_file_units(puma_model.eta_nominal)})).to_csv(
+        csv, index=False
+    )
     with pytest.raises(ParameterFileError, match=message) as info:
         read_parameters_csv(csv, puma_model)
     assert str(csv) in str(info.value)
@@ -372,6 +398,7 @@ def test_bad_parameters_cli(tmp_path, capsys):
 # ---------------------------------------------------------------------------
 # small pieces
 
+
 def test_prefix_names():
     assert default_prefix(PROBLEMS / "puma560" / "model.txt") == "puma560"
     assert default_prefix(PROBLEMS / "gmf_sr110" / "model.txt") == "gmf_sr110"
@@ -387,9 +414,11 @@ def test_prefix_names():
 
 
 def test_mark_unused_parameters():
-    src = ("static int f(const double** arg, double* w, int mem) {\n  return arg[0][0] > 0;\n}\n\n"
-           "void g_release(int mem) {\n}\n\nint h(void) { return 1; }\n"
-           "int k(int i) { switch (i) { case 0: return 1; default: return 0; } }\n")
+    src = (
+        "static int f(const double** arg, double* w, int mem) {\n  return arg[0][0] > 0;\n}\n\n"
+        "void g_release(int mem) {\n}\n\nint h(void) { return 1; }\n"
+        "int k(int i) { switch (i) { case 0: return 1; default: return 0; } }\n"
+    )
     out = mark_unused_parameters(src)
     assert "{\n  (void)w; (void)mem;\n  return arg[0][0] > 0;\n}" in out
     assert "void g_release(int mem) {\n  (void)mem;\n}" in out

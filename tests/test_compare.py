@@ -17,9 +17,16 @@ METHODS = ("two-step", "varpro-kaufman", "scipy-lm")
 
 def tiny_design(methods=METHODS, robot="gmf") -> C.Design:
     """1 robot, 2 error levels, 1 condition, 1 replicate."""
-    return C.Design("tiny", (robot,), C._levels("joint", ((1.0, 10.0), (15.0, 100.0))),
-                    conditions=((0.02, 30),), centre=(0.02, 30), replicates=1, methods=tuple(methods),
-                    max_iter=100)
+    return C.Design(
+        "tiny",
+        (robot,),
+        C._levels("joint", ((1.0, 10.0), (15.0, 100.0))),
+        conditions=((0.02, 30),),
+        centre=(0.02, 30),
+        replicates=1,
+        methods=tuple(methods),
+        max_iter=100,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -32,8 +39,8 @@ def test_tiny_study_runs_and_writes_documented_columns(tiny_df, tmp_path):
     assert len(df) == 2 * len(METHODS)
     assert list(df.columns) == list(C.COLUMNS + C.TIMING_COLUMNS)
     assert set(df.label) == set(METHODS)
-    assert set(df.method) == {"two-step", "varpro", "scipy-lm"}          # calibrate's names
-    assert set(df.variant.fillna("")) == {"", "jacobian=kaufman"}      # solvers/spec.py canonical text
+    assert set(df.method) == {"two-step", "varpro", "scipy-lm"}  # calibrate's names
+    assert set(df.variant.fillna("")) == {"", "jacobian=kaufman"}  # solvers/spec.py canonical text
     assert set(df.outcome) <= {"global optimum", "other converged point", "not converged", "error"}
     assert (df.minimum[df.reached_global] == 0).all() and (df.minimum[df.outcome == "not converged"] == -1).all()
     assert (df.status != "error").all(), df.error.tolist()
@@ -41,14 +48,19 @@ def test_tiny_study_runs_and_writes_documented_columns(tiny_df, tmp_path):
     assert df[df.level == 0].reached_global.all()
     files = C.write_outputs(df, tmp_path, tiny_design())
     names = {f.name for f in files}
-    assert {"solver_comparison.csv", "convergence_basin.png", "solver_times.png", "solver_comparison.md",
-            "solver_comparison_timings.csv", "solver_comparison_timings.md"} <= names
+    assert {
+        "solver_comparison.csv",
+        "convergence_basin.png",
+        "solver_times.png",
+        "solver_comparison.md",
+        "solver_comparison_timings.csv",
+        "solver_comparison_timings.md",
+    } <= names
     back = pd.read_csv(tmp_path / "solver_comparison.csv")
     assert list(back.columns) == list(C.COLUMNS)
-    assert "time_ms" not in back.columns                    # timings are machine-dependent: a file of their own
+    assert "time_ms" not in back.columns  # timings are machine-dependent: a file of their own
     assert "time_ms" in pd.read_csv(tmp_path / "solver_comparison_timings.csv").columns
-    for col in ("cost_mm2", "max_rot_err_deg", "max_trans_err_mm", "init_rot_err_deg",
-                "init_trans_err_mm", "noise_mm"):
+    for col in ("cost_mm2", "max_rot_err_deg", "max_trans_err_mm", "init_rot_err_deg", "init_trans_err_mm", "noise_mm"):
         assert col in back.columns  # units in the names
     md = (tmp_path / "solver_comparison.md").read_text()
     assert "Reached the global optimum" in md and "Distinct minima" in md and " ms" not in md
@@ -79,11 +91,13 @@ def test_seeds_reproduce_identical_results(tiny_df):
 def test_seed_depends_on_every_factor():
     base = C.stable_seed("start", "gmf", "joint", 1.0, 10.0, 0.02, 30, 0)
     assert base == C.stable_seed("start", "gmf", "joint", 1.0, 10.0, 0.02, 30, 0)
-    others = {C.stable_seed("start", "puma", "joint", 1.0, 10.0, 0.02, 30, 0),
-              C.stable_seed("start", "gmf", "joint", 5.0, 10.0, 0.02, 30, 0),
-              C.stable_seed("start", "gmf", "joint", 1.0, 10.0, 0.2, 30, 0),
-              C.stable_seed("start", "gmf", "joint", 1.0, 10.0, 0.02, 100, 0),
-              C.stable_seed("start", "gmf", "joint", 1.0, 10.0, 0.02, 30, 1)}
+    others = {
+        C.stable_seed("start", "puma", "joint", 1.0, 10.0, 0.02, 30, 0),
+        C.stable_seed("start", "gmf", "joint", 5.0, 10.0, 0.02, 30, 0),
+        C.stable_seed("start", "gmf", "joint", 1.0, 10.0, 0.2, 30, 0),
+        C.stable_seed("start", "gmf", "joint", 1.0, 10.0, 0.02, 100, 0),
+        C.stable_seed("start", "gmf", "joint", 1.0, 10.0, 0.02, 30, 1),
+    }
     assert base not in others and len(others) == 5
 
 
@@ -156,8 +170,21 @@ def test_cli_compare_only_seed(capsys, tiny_df):
     args = build_parser().parse_args(["compare", "--quick", "--jobs", "1"])
     assert args.quick and args.jobs == 1 and args.func is not None
     seed = int(C.build_tasks(C.quick_design(("two-step",), ("gmf",)))[0].starts[0][1])
-    rc = main(["compare", "--quick", "--jobs", "1", "--robots", "gmf", "--methods", "two-step",
-               "--only-seed", str(seed), "--no-progress"])
+    rc = main(
+        [
+            "compare",
+            "--quick",
+            "--jobs",
+            "1",
+            "--robots",
+            "gmf",
+            "--methods",
+            "two-step",
+            "--only-seed",
+            str(seed),
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     out = capsys.readouterr().out
     assert "two-step" in out and "gmf" in out
@@ -170,11 +197,25 @@ def test_cli_compare_fails_when_runs_raise(monkeypatch, tmp_path, capsys):
         raise RuntimeError("model file not found")
 
     monkeypatch.setattr(C, "_solve", broken)
-    rc = main(["compare", "--quick", "--jobs", "1", "--robots", "gmf", "--methods", "two-step",
-               "--no-progress", "--no-plots", "--out", str(tmp_path)])
+    rc = main(
+        [
+            "compare",
+            "--quick",
+            "--jobs",
+            "1",
+            "--robots",
+            "gmf",
+            "--methods",
+            "two-step",
+            "--no-progress",
+            "--no-plots",
+            "--out",
+            str(tmp_path),
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 1 and "runs raised an exception" in err and "model file not found" in err
-    assert (tmp_path / "solver_comparison.csv").is_file()   # the rows are kept for inspection
+    assert (tmp_path / "solver_comparison.csv").is_file()  # the rows are kept for inspection
 
 
 def test_method_vocabulary_round_trip():
@@ -185,7 +226,9 @@ def test_method_vocabulary_round_trip():
         assert C.label_of(text) == label and C.label_of(label) == label
     assert C.method_variant("standard-none") == ("standard", "scaling=none")
     assert C.parse_variant("standard:scaling=thesis,precision=float32") == (
-        "standard", {"scaling": "thesis", "precision": "float32"})
+        "standard",
+        {"scaling": "thesis", "precision": "float32"},
+    )
     with pytest.raises(ValueError, match="key=value"):
         C.parse_variant("standard:scaling")
     with pytest.raises(ValueError, match="unknown method"):
@@ -221,8 +264,24 @@ def test_interrupted_compare_keeps_the_finished_runs(monkeypatch, tmp_path, caps
         return real(task)
 
     monkeypatch.setattr(C, "run_dataset", interrupted)
-    rc = main(["compare", "--quick", "--jobs", "1", "--robots", "gmf", "puma", "arm7", "--methods", "two-step",
-               "--no-progress", "--no-plots", "--out", str(tmp_path)])
+    rc = main(
+        [
+            "compare",
+            "--quick",
+            "--jobs",
+            "1",
+            "--robots",
+            "gmf",
+            "puma",
+            "arm7",
+            "--methods",
+            "two-step",
+            "--no-progress",
+            "--no-plots",
+            "--out",
+            str(tmp_path),
+        ]
+    )
     assert rc == 130
     assert not (tmp_path / "solver_comparison.csv").exists()
     kept = pd.read_csv(tmp_path / PARTIAL)
@@ -231,6 +290,23 @@ def test_interrupted_compare_keeps_the_finished_runs(monkeypatch, tmp_path, caps
     assert kept.status.notna().all()
     # a complete rerun writes the full set and removes the partial table
     monkeypatch.setattr(C, "run_dataset", real)
-    assert main(["compare", "--quick", "--jobs", "1", "--robots", "gmf", "--methods", "two-step",
-                 "--no-progress", "--no-plots", "--out", str(tmp_path)]) == 0
+    assert (
+        main(
+            [
+                "compare",
+                "--quick",
+                "--jobs",
+                "1",
+                "--robots",
+                "gmf",
+                "--methods",
+                "two-step",
+                "--no-progress",
+                "--no-plots",
+                "--out",
+                str(tmp_path),
+            ]
+        )
+        == 0
+    )
     assert (tmp_path / "solver_comparison.csv").is_file() and not (tmp_path / PARTIAL).exists()

@@ -71,6 +71,7 @@ def reachable(truth: Truth, n: int, M: int, seed: int, limits=None):
 # ---------------------------------------------------------------------------
 # against Pinocchio
 
+
 @needs_erd
 @pytest.mark.parametrize("robot", ["ur5", "panda"])
 def test_commanded_joints_reach_cartesian_targets_on_the_truth(robot, tmp_path):
@@ -87,9 +88,11 @@ def test_commanded_joints_reach_cartesian_targets_on_the_truth(robot, tmp_path):
     after = np.linalg.norm(truth.fk(res.q_cmd[ok])[:, :3, 3] - p[ok], axis=1)
     before_ok = np.isfinite(res.q_nominal).all(1)
     before = np.linalg.norm(truth.fk(res.q_nominal[before_ok])[:, :3, 3] - p[before_ok], axis=1)
-    print(f"{robot}: truth error of Cartesian targets uncompensated {before.mean():.3f} mm mean "
-          f"({before.max():.3f} max), compensated {after.mean():.4f} mm mean ({after.max():.4f} max); "
-          f"sigma_pred median {np.nanmedian(v['sigma_pred_mm']):.4f} mm")
+    print(
+        f"{robot}: truth error of Cartesian targets uncompensated {before.mean():.3f} mm mean "
+        f"({before.max():.3f} max), compensated {after.mean():.4f} mm mean ({after.max():.4f} max); "
+        f"sigma_pred median {np.nanmedian(v['sigma_pred_mm']):.4f} mm"
+    )
     assert after.mean() <= 0.03
     assert before.mean() > 1.0  # several mm uncompensated: the test can fail
     assert v["error_after_mm"][ok].max() <= 1e-6
@@ -112,8 +115,10 @@ def test_program_transfer_between_two_perturbed_ur5(tmp_path):
     spot = A.fk(q_taught)[:, :3, 3]  # where the taught point is, in A's cell
     after = np.linalg.norm(B.fk(res.q_cmd[ok])[:, :3, 3] - spot[ok], axis=1)
     replay = np.linalg.norm(B.fk(q_taught)[:, :3, 3] - spot, axis=1)
-    print(f"transfer A → B: replaying the taught joints misses by {replay.mean():.3f} mm mean, transferred "
-          f"{after.mean():.4f} mm mean ({after.max():.4f} max)")
+    print(
+        f"transfer A → B: replaying the taught joints misses by {replay.mean():.3f} mm mean, transferred "
+        f"{after.mean():.4f} mm mean ({after.max():.4f} max)"
+    )
     assert after.mean() <= 0.03 and replay.mean() > 1.0
 
 
@@ -131,7 +136,7 @@ def test_sigma_pred_is_honest_over_20_noise_seeds(tmp_path):
         e = np.full(len(p), np.nan)
         ok = res.ok
         e[ok] = np.linalg.norm(truth.fk(res.q_cmd[ok])[:, :3, 3] - p[ok], axis=1)
-        err2.append(e ** 2)
+        err2.append(e**2)
         sig.append(res.values["sigma_pred_mm"].to_numpy())
     rms = np.sqrt(np.nanmean(err2, axis=0))
     ratio = np.nanmedian(rms / np.nanmean(sig, axis=0))
@@ -141,6 +146,7 @@ def test_sigma_pred_is_honest_over_20_noise_seeds(tmp_path):
 
 # ---------------------------------------------------------------------------
 # the solver's definition, on the PUMA
+
 
 def _perturbed_pair(path):
     """(a perturbed copy, the model): 1 mm and 0.1° normal errors on every parameter (seeded)."""
@@ -244,9 +250,9 @@ def test_statuses_unreachable_singular_and_joint_limit(puma_pair):
 # ---------------------------------------------------------------------------
 # CLI
 
+
 def _cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "casadical", *map(str, args)], capture_output=True, text=True,
-                          cwd=cwd)
+    return subprocess.run([sys.executable, "-m", "casadical", *map(str, args)], capture_output=True, text=True, cwd=cwd)
 
 
 def test_cli_joint_targets_output_set_and_covariance(tmp_path, problems_path):
@@ -259,11 +265,24 @@ def test_cli_joint_targets_output_set_and_covariance(tmp_path, problems_path):
     assert len(names) == model.n_params and np.allclose(C, C.T) and (np.diag(C) > 0).all()
     q = np.random.default_rng(4).uniform(-80, 80, (12, 6))
     tg = tmp_path / "joints.csv"
-    tg.write_text("pose," + ",".join(f"q{j + 1}" for j in range(6)) + "\n"
-                  + "".join(f"t{i}," + ",".join(f"{v:.6f}" for v in row) + "\n" for i, row in enumerate(q)))
+    tg.write_text(
+        "pose,"
+        + ",".join(f"q{j + 1}" for j in range(6))
+        + "\n"
+        + "".join(f"t{i}," + ",".join(f"{v:.6f}" for v in row) + "\n" for i, row in enumerate(q))
+    )
     out = tmp_path / "comp"
-    r = _cli("compensate", tmp_path / "cal" / "model.txt", tg, "--nominal", pz / "model.txt", "--out", out,
-             "--poses", pz / "calibration.csv")
+    r = _cli(
+        "compensate",
+        tmp_path / "cal" / "model.txt",
+        tg,
+        "--nominal",
+        pz / "model.txt",
+        "--out",
+        out,
+        "--poses",
+        pz / "calibration.csv",
+    )
     assert r.returncode == 0, r.stderr
     import pandas as pd
 
@@ -275,13 +294,16 @@ def test_cli_joint_targets_output_set_and_covariance(tmp_path, problems_path):
     assert "T_reg" in md and (out / "figures" / "compensation.png").stat().st_size > 1000
 
 
-@pytest.mark.parametrize("body,needle", [
-    ("pose,x,y\n1,1,2\n", "x, y, z"),
-    ("pose,x,y,z\n1,1,2,abc\n", "row 2, column 'z'"),
-    ("pose,q1,q2\n1,0,0\n", "q1..q6"),
-    ("pose,x,y,z,r11\n1,1,2,3,1\n", "r11..r33"),
-    ("", "empty"),
-])
+@pytest.mark.parametrize(
+    "body,needle",
+    [
+        ("pose,x,y\n1,1,2\n", "x, y, z"),
+        ("pose,x,y,z\n1,1,2,abc\n", "row 2, column 'z'"),
+        ("pose,q1,q2\n1,0,0\n", "q1..q6"),
+        ("pose,x,y,z,r11\n1,1,2,3,1\n", "r11..r33"),
+        ("", "empty"),
+    ],
+)
 def test_cli_bad_targets_one_line_error(tmp_path, problems_path, body, needle):
     tg = tmp_path / "t.csv"
     tg.write_text(body)
@@ -295,6 +317,7 @@ def test_cli_bad_targets_one_line_error(tmp_path, problems_path, body, needle):
 # ---------------------------------------------------------------------------
 # generated C
 
+
 def _c_solutions(so, prefix: str, Q: np.ndarray):
     import ctypes
 
@@ -305,13 +328,16 @@ def _c_solutions(so, prefix: str, Q: np.ndarray):
     st = np.zeros(len(Q), np.int32)
     for i in range(len(Q)):
         qi = np.ascontiguousarray(Q[i])
-        f(qi.ctypes.data_as(P), out[i:i + 1].ctypes.data_as(P), st[i:i + 1].ctypes.data_as(ctypes.POINTER(ctypes.c_int)))
+        f(
+            qi.ctypes.data_as(P),
+            out[i : i + 1].ctypes.data_as(P),
+            st[i : i + 1].ctypes.data_as(ctypes.POINTER(ctypes.c_int)),
+        )
     return out, st
 
 
 @pytest.mark.parametrize("orientation", [True, False])
-def test_generated_c_gives_the_python_solution_on_10000_configurations(tmp_path, puma_pair, problems_path,
-                                                                       orientation):
+def test_generated_c_gives_the_python_solution_on_10000_configurations(tmp_path, puma_pair, problems_path, orientation):
     """Built with -std=c99 -Wall -Wextra -Werror -pedantic; the same q to 1e-10 rad and the same statuses."""
     from casadical.codegen import build_c
     from casadical.compensation_c import STATUS_CODES
@@ -325,8 +351,17 @@ def test_generated_c_gives_the_python_solution_on_10000_configurations(tmp_path,
         cal, nom = _perturbed_pair(problems_path / "puma560" / "model.txt")
     write_model(cal, tmp_path / "cal.txt")
     write_model(nom, tmp_path / "nom.txt")
-    r = _cli("export-c", tmp_path / "cal.txt", "--compensate", "--nominal", tmp_path / "nom.txt", "--out",
-             tmp_path / "c", "--prefix", "pz")
+    r = _cli(
+        "export-c",
+        tmp_path / "cal.txt",
+        "--compensate",
+        "--nominal",
+        tmp_path / "nom.txt",
+        "--out",
+        tmp_path / "c",
+        "--prefix",
+        "pz",
+    )
     assert r.returncode == 0, r.stderr
     so = build_c([tmp_path / "c" / "pz_compensate.c"], tmp_path / "c" / "libpz.so", shared=True)
     Q = np.random.default_rng(5).uniform(-math.pi, math.pi, (10_000, 6))
@@ -347,8 +382,9 @@ def test_large_targets_file_fast_reader_agrees_and_bad_cells_are_still_named(tmp
 
     q = np.random.default_rng(6).uniform(-90, 90, (200, 6))
     f = tmp_path / "t.csv"
-    f.write_text("pose,q1,q2,q3,q4,q5,q6\n" + "".join(f"p{i}," + ",".join(f"{v:.6f}" for v in r) + "\n"
-                                                    for i, r in enumerate(q)))
+    f.write_text(
+        "pose,q1,q2,q3,q4,q5,q6\n" + "".join(f"p{i}," + ",".join(f"{v:.6f}" for v in r) + "\n" for i, r in enumerate(q))
+    )
     slow = cli.read_targets(f, 6)
     monkeypatch.setattr(cli, "FAST_BYTES", 0)
     fast = cli.read_targets(f, 6)
@@ -387,8 +423,12 @@ def test_cli_params_folder_source_transfer_and_tcp(tmp_path, problems_path):
     assert r.returncode == 0, r.stderr
     q = np.random.default_rng(9).uniform(-60, 60, (8, 6))
     tg = tmp_path / "j.csv"
-    tg.write_text("pose," + ",".join(f"q{j + 1}" for j in range(6)) + "\n"
-                  + "".join(f"{i}," + ",".join(f"{v:.6f}" for v in row) + "\n" for i, row in enumerate(q)))
+    tg.write_text(
+        "pose,"
+        + ",".join(f"q{j + 1}" for j in range(6))
+        + "\n"
+        + "".join(f"{i}," + ",".join(f"{v:.6f}" for v in row) + "\n" for i, row in enumerate(q))
+    )
     common = ["--nominal", pz / "model.txt", "--poses", pz / "calibration.csv", "--no-figures"]
     a = _cli("compensate", tmp_path / "cal" / "model.txt", tg, "--out", tmp_path / "a", *common)
     b = _cli("compensate", pz / "model.txt", tg, "--params", tmp_path / "cal", "--out", tmp_path / "b", *common)
@@ -397,8 +437,16 @@ def test_cli_params_folder_source_transfer_and_tcp(tmp_path, problems_path):
     qa, qb = va[[f"q{j}" for j in range(1, 7)]].to_numpy(), vb[[f"q{j}" for j in range(1, 7)]].to_numpy()
     assert np.abs(qa - qb).max() < 1e-6 and vb["sigma_pred_mm"].notna().all()  # 10-digit parameters.csv
     # transfer from the calibrated robot to itself: the taught joints come back
-    t = _cli("compensate", tmp_path / "cal" / "model.txt", tg, "--source", tmp_path / "cal" / "model.txt",
-             "--out", tmp_path / "t", *common)
+    t = _cli(
+        "compensate",
+        tmp_path / "cal" / "model.txt",
+        tg,
+        "--source",
+        tmp_path / "cal" / "model.txt",
+        "--out",
+        tmp_path / "t",
+        *common,
+    )
     assert t.returncode == 0, t.stderr
     vt = pd.read_csv(tmp_path / "t" / "compensated.csv")
     assert np.abs(vt[[f"q{j}" for j in range(1, 7)]].to_numpy() - np.round(q, 6)).max() < 1e-7

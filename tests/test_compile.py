@@ -118,14 +118,20 @@ def test_persistent_mismatch_falls_back_to_vm(cache, monkeypatch):
 @needs_cc
 def test_concurrent_first_runs(cache):
     """Several processes building the same new kernel at once all get a valid library."""
-    code = ("import casadi as ca, numpy as np; from casadical.compile import compiled, LAST_FALLBACK; "
-            "import casadical.compile as c; x = ca.SX.sym('x', 3); "
-            "g = compiled(ca.Function('race', [x], [ca.sin(x) * 7])); "
-            "assert c.LAST_FALLBACK == '', c.LAST_FALLBACK; "
-            "print(float(g([1, 2, 3]).full()[1, 0]))")
+    code = (
+        "import casadi as ca, numpy as np; from casadical.compile import compiled, LAST_FALLBACK; "
+        "import casadical.compile as c; x = ca.SX.sym('x', 3); "
+        "g = compiled(ca.Function('race', [x], [ca.sin(x) * 7])); "
+        "assert c.LAST_FALLBACK == '', c.LAST_FALLBACK; "
+        "print(float(g([1, 2, 3]).full()[1, 0]))"
+    )
     env = dict(os.environ, PYTHONPATH=str(REPO), CASADICAL_CACHE=str(cache))
-    procs = [subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                              text=True) for _ in range(3)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+        for _ in range(3)
+    ]
     outs = [p.communicate(timeout=300) for p in procs]
     for p, (o, e) in zip(procs, outs):
         assert p.returncode == 0, e
@@ -138,8 +144,7 @@ def test_unprivileged_user_does_not_use_a_foreign_cache(cache):
     if os.getuid() != 0:
         pytest.skip("needs root to drop privileges")
     cache.mkdir()
-    code = ("import casadical.compile as c; d = c.cache_dir(); "
-            "assert str(d) != %r, d; print(c.CACHE_NOTE)" % str(cache))
+    code = "import casadical.compile as c; d = c.cache_dir(); assert str(d) != %r, d; print(c.CACHE_NOTE)" % str(cache)
     env = dict(os.environ, PYTHONPATH=str(REPO), CASADICAL_CACHE=str(cache), HOME="/tmp")
     try:
         subprocess.run([sys.executable, "-c", "pass"], user=65534, check=True, capture_output=True, timeout=60)
@@ -173,6 +178,7 @@ def _counting_build(calls: list, k=2.0):
     def build():
         calls.append(1)
         return [_fn("csq", k)]
+
     return build
 
 
@@ -225,6 +231,7 @@ def test_cached_library_without_compiler_and_wrong_names(cache, monkeypatch):
 
 # ------------------------------------------------------------------ issue 23 A.8 and A.10: hostile cache files
 
+
 @needs_cc
 @pytest.mark.parametrize("cut", [100, 0.5, -1])
 def test_truncated_library_with_matching_digest_is_never_loaded(cache, cut):
@@ -241,7 +248,7 @@ def test_truncated_library_with_matching_digest_is_never_loaded(cache, cut):
     assert "truncated" in cmp._elf_complete(so) or "not an ELF" in cmp._elf_complete(so)
     assert not cmp._verified(so)
     cmp._LOADED.clear()
-    g = compiled(_fn())   # rebuilt (once), not loaded
+    g = compiled(_fn())  # rebuilt (once), not loaded
     np.testing.assert_allclose(g([1, 2, 3]).full().ravel(), [2, 8, 18])
     assert cmp._verified(so) and cmp._elf_complete(so) == ""
 
@@ -252,12 +259,15 @@ def test_elf_check_refuses_what_is_not_a_library(tmp_path):
     assert cmp._elf_complete(f)
     f.write_bytes(b"garbage" * 100)
     assert cmp._elf_complete(f) == "not an ELF file"
-    assert cmp._elf_complete(Path(sys.executable).resolve()) in ("", "not a shared object")   # whole, but an executable
+    assert cmp._elf_complete(Path(sys.executable).resolve()) in ("", "not a shared object")  # whole, but an executable
 
 
 @needs_cc
-@pytest.mark.parametrize("garbage", [b"\xbc\xff\x00 random bytes", b"", b"0" * 64, b"x" * 10_000_000],
-                         ids=["binary", "empty", "zeros", "huge"])
+@pytest.mark.parametrize(
+    "garbage",
+    [b"\xbc\xff\x00 random bytes", b"", b"0" * 64, b"x" * 10_000_000],
+    ids=["binary", "empty", "zeros", "huge"],
+)
 def test_garbage_digest_means_rebuild_not_a_failed_fit(cache, garbage):
     """A .sha256 of random bytes raised UnicodeDecodeError inside the solver: the PUMA fit ended 'not converged'."""
     compiled(_fn())
@@ -290,15 +300,19 @@ def test_child_load_check_sees_a_crash(tmp_path):
 
 # --- kernels compiled group by group; cold groups in the background (issue 28) ---------------------
 
+
 def _kernel_set(calls: list, k=2.0):
     """Two groups: 'bulk' (compiled before use) and 'small' (compiled in the background when cold)."""
     x = ca.SX.sym("x", 3)
-    fs = {"bulk": ca.Function("kbulk", [x], [k * ca.sin(x) * x]),
-          "small": ca.Function("ksmall", [x], [ca.cos(x) + k * x])}
+    fs = {
+        "bulk": ca.Function("kbulk", [x], [k * ca.sin(x) * x]),
+        "small": ca.Function("ksmall", [x], [ca.cos(x) + k * x]),
+    }
 
     def build(keys):
         calls.append(tuple(keys))
         return {key: fs[key] for key in keys}
+
     groups = {"bulk": cmp.KernelGroup(("bulk",)), "small": cmp.KernelGroup(("small",), background=True)}
     return cmp.kernel_calls("kset", [f"k={k}"], {key: f.name() for key, f in fs.items()}, groups, build), fs
 
@@ -310,15 +324,15 @@ def test_background_group_serves_the_vm_then_the_library(cache):
     x = np.array([0.1, -0.7, 2.0])
     with cmp.compile_timer() as ct:
         first = kc["small"]
-        assert not kc.is_native("small")          # the VM now; the compiler runs in a thread
+        assert not kc.is_native("small")  # the VM now; the compiler runs in a thread
         vm = first(x)[0].copy()
         cmp.join_background()
     assert kc.is_native("small") and kc["small"] is not first
-    np.testing.assert_allclose(kc["small"](x)[0], vm, rtol=1e-12, atol=1e-12)   # VM and native agree
+    np.testing.assert_allclose(kc["small"](x)[0], vm, rtol=1e-12, atol=1e-12)  # VM and native agree
     np.testing.assert_allclose(vm.ravel(), fs["small"](x).full().ravel(), rtol=0, atol=0)
     assert ct.builds == 1 and ct.seconds > 0 and ct.waited >= 0
     assert len(list(cache.glob("kset_small_*.so"))) == 1 and calls == [("small",)]
-    cmp._LOADED.clear()   # a new process: loads the library, builds nothing
+    cmp._LOADED.clear()  # a new process: loads the library, builds nothing
     kc2, _ = _kernel_set(calls)
     assert kc2.is_native("small") and calls == [("small",)]
 
@@ -329,11 +343,11 @@ def test_bulk_group_is_built_before_use_and_timed(cache):
     kc, fs = _kernel_set(calls)
     w0 = cmp.compile_seconds(waited=True)
     with cmp.compile_timer() as ct:
-        assert kc.is_native("bulk")               # compiled synchronously: native at once
+        assert kc.is_native("bulk")  # compiled synchronously: native at once
     assert ct.builds == 1 and ct.waited > 0 and cmp.compile_seconds(waited=True) - w0 >= ct.waited - 1e-9
     x = np.array([0.3, 0.2, -1.0])
     np.testing.assert_allclose(kc["bulk"](x)[0].ravel(), fs["bulk"](x).full().ravel(), rtol=1e-12, atol=1e-12)
-    assert calls == [("bulk",)] and not list(cache.glob("kset_small_*.so"))   # the other group: untouched
+    assert calls == [("bulk",)] and not list(cache.glob("kset_small_*.so"))  # the other group: untouched
     with pytest.raises(KeyError):
         kc["nope"]
 
@@ -367,11 +381,11 @@ def test_background_compile_is_joined_at_exit_and_used_next_run(cache):
     p1 = subprocess.run(run, capture_output=True, text=True, env=env, timeout=300)
     assert p1.returncode == 0, p1.stderr
     assert p1.stdout.split()[0] == "vm" and "built" in p1.stderr
-    assert "compiling kernels" not in p1.stderr            # stderr is not a terminal
-    assert len(list(cache.glob("kproc_f_*.so"))) == 1      # the exit waited for the compiler
+    assert "compiling kernels" not in p1.stderr  # stderr is not a terminal
+    assert len(list(cache.glob("kproc_f_*.so"))) == 1  # the exit waited for the compiler
     p2 = subprocess.run(run, capture_output=True, text=True, env=env, timeout=300)
     assert p2.returncode == 0 and p2.stdout.split()[0] == "native" and "built" not in p2.stderr
-    assert p2.stdout.split()[1] == p1.stdout.split()[1]   # same numbers from the VM and the library
+    assert p2.stdout.split()[1] == p1.stdout.split()[1]  # same numbers from the VM and the library
 
 
 @needs_cc
@@ -385,7 +399,7 @@ def test_compile_notice_on_a_terminal_only(cache):
         p = subprocess.run([sys.executable, "-c", _COLD], stdout=subprocess.PIPE, stderr=slave, env=env, timeout=300)
         os.close(slave)
         out = b""
-        with pytest.raises(OSError):   # EIO once the child's end is closed and drained
+        with pytest.raises(OSError):  # EIO once the child's end is closed and drained
             while chunk := os.read(master, 4096):
                 out += chunk
     finally:
@@ -403,12 +417,12 @@ def test_puma_cold_fit_on_the_vm_equals_the_native_fit(cache, method, monkeypatc
     from casadical.solvers import Options, prepare, solve_prepared
     from casadical.solvers.streaming import kernels_for
 
-    monkeypatch.setattr(streaming, "_KERNELS", {})   # a new process: no kernels loaded yet
+    monkeypatch.setattr(streaming, "_KERNELS", {})  # a new process: no kernels loaded yet
 
     pu = cc.puma560()
     prep = prepare(pu.model, pu.data, Options())
     cold = solve_prepared(prep, method, backend="gram")
-    assert any(b.so.parent == cache for b in cmp._PENDING.values())   # it ran on the VM, compiling meanwhile
+    assert any(b.so.parent == cache for b in cmp._PENDING.values())  # it ran on the VM, compiling meanwhile
     k = kernels_for(prep.kin, 4096, method == "varpro")
     F = f"F{-(-prep.M // 8) * 8}"
     cmp.join_background()

@@ -27,9 +27,16 @@ def _solve(model, meas):
     kin = Kinematics(model)
     Q = meas.q_internal(model)
     pm = meas.p.ravel()
-    res = least_squares(lambda e: kin.jacobian_batch(e, Q)[0] - pm, model.eta_nominal,
-                        jac=lambda e: kin.jacobian_batch(e, Q)[1], x_scale="jac", method="lm",
-                        xtol=1e-14, ftol=1e-14, gtol=1e-14)
+    res = least_squares(
+        lambda e: kin.jacobian_batch(e, Q)[0] - pm,
+        model.eta_nominal,
+        jac=lambda e: kin.jacobian_batch(e, Q)[1],
+        x_scale="jac",
+        method="lm",
+        xtol=1e-14,
+        ftol=1e-14,
+        gtol=1e-14,
+    )
     return kin, Q, res.x
 
 

@@ -21,8 +21,9 @@ ROT_COLS = [f"r{i}{j}" for i in range(1, 4) for j in range(1, 4)]
 
 def _extract_script():
     """``scripts/extract_thesis_data.py`` as a module."""
-    spec = importlib.util.spec_from_file_location("_casadical_extract_thesis_data",
-                                                  ROOT / "scripts" / "extract_thesis_data.py")
+    spec = importlib.util.spec_from_file_location(
+        "_casadical_extract_thesis_data", ROOT / "scripts" / "extract_thesis_data.py"
+    )
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -59,10 +60,13 @@ def _nominal_errors(model, q_deg: np.ndarray, p: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------------------
 # 9. the thesis CSVs
 
+
 @pytest.mark.parametrize("name,M", [("calibration", 24), ("validation", 23)])
 def test_thesis_csvs_load_with_warning(puma_model, name, M):
     path = PUMA / f"{name}.csv"
-    with pytest.warns(UserWarning, match=re.escape(str(path)) + r": \d+ measured rotation\(s\) slightly non-orthonormal"):
+    with pytest.warns(
+        UserWarning, match=re.escape(str(path)) + r": \d+ measured rotation\(s\) slightly non-orthonormal"
+    ):
         load_measurements(path)  # without a model the rotations are checked
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the PUMA model does not use orientation data (n,n,n): no warning
@@ -102,6 +106,7 @@ def test_csvs_match_thesis_text(puma_model, name):
 # ---------------------------------------------------------------------------
 # 10. appendix C ordering: the nominal PUMA misses by 10–40 mm, other orderings by hundreds
 
+
 @pytest.mark.parametrize("name", ["calibration", "validation"])
 def test_nominal_puma_errors_between_10_and_40_mm(puma_model, name):
     meas = _load_quiet(PUMA / f"{name}.csv", puma_model)
@@ -128,9 +133,7 @@ def test_other_pairings_of_appendix_c_miss_by_hundreds_of_mm(puma_model):
 # ---------------------------------------------------------------------------
 # 9. good files
 
-GOOD = ("pose,q1,q2,comment,x,y,z\n"
-        "7,10,-20,first,1,2,3\n"
-        "8, 30 ,40.5,,4e2,-5,6\n")
+GOOD = "pose,q1,q2,comment,x,y,z\n7,10,-20,first,1,2,3\n8, 30 ,40.5,,4e2,-5,6\n"
 
 
 def test_good_file_without_rotations_extra_columns_ignored(tmp_path):
@@ -205,6 +208,7 @@ def test_write_then_load_round_trip(tmp_path, puma_model):
 # ---------------------------------------------------------------------------
 # 9. malformed files: the message names file, row and column
 
+
 def _rot_row(R) -> str:
     return ",".join(repr(float(v)) for v in np.ravel(R))
 
@@ -214,11 +218,24 @@ BAD_CSVS = [
     # (id, text, use the PUMA model?, message regex after the file name)
     ("missing z", "q1,x,y\n1,2,3\n", False, r": row 1: missing column\(s\) \['z'\]"),
     ("missing joints", "pose,x,y,z\n1,2,3,4\n", False, r": row 1: missing joint columns q1\.\.qn"),
-    ("joint gap", "q1,q3,x,y,z\n1,2,3,4,5\n", False, r": row 1: joint columns must be q1\.\.qn without gaps; found \['q3'\]"),
-    ("joint count vs model", "q1,q2,q3,q4,q5,x,y,z\n1,2,3,4,5,6,7,8\n", True,
-     r": row 1: the file has 5 joint columns \(q1\.\.q5\) but the model .*model\.txt has 6 joints"),
-    ("too many joints vs model", ",".join(f"q{k}" for k in range(1, 8)) + ",x,y,z\n" + ",".join(["0"] * 10) + "\n", True,
-     r": row 1: the file has 7 joint columns"),
+    (
+        "joint gap",
+        "q1,q3,x,y,z\n1,2,3,4,5\n",
+        False,
+        r": row 1: joint columns must be q1\.\.qn without gaps; found \['q3'\]",
+    ),
+    (
+        "joint count vs model",
+        "q1,q2,q3,q4,q5,x,y,z\n1,2,3,4,5,6,7,8\n",
+        True,
+        r": row 1: the file has 5 joint columns \(q1\.\.q5\) but the model .*model\.txt has 6 joints",
+    ),
+    (
+        "too many joints vs model",
+        ",".join(f"q{k}" for k in range(1, 8)) + ",x,y,z\n" + ",".join(["0"] * 10) + "\n",
+        True,
+        r": row 1: the file has 7 joint columns",
+    ),
     ("non-numeric", "q1,x,y,z\n1,2,3,4\n1,2,abc,4\n", False, r": row 3, column 'y': 'abc' is not a number"),
     ("empty cell", "q1,x,y,z\n1,2,3,4\n1,,3,4\n", False, r": row 3, column 'x': '' is not a number"),
     ("nan", "q1,x,y,z\nnan,2,3,4\n", False, r": row 2, column 'q1': 'nan' is not finite \(NaN/inf\)"),
@@ -226,17 +243,40 @@ BAD_CSVS = [
     ("inf", "q1,x,y,z\n1,2,3,4\n1,inf,3,4\n", False, r": row 3, column 'x': 'inf' is not finite"),
     ("-inf", "q1,x,y,z\n1,2,-inf,4\n", False, r": row 2, column 'y': '-inf' is not finite"),
     ("duplicate header", "q1,x,y,z,x\n1,2,3,4,5\n", False, r": row 1: duplicate column header 'x' \(columns 2 and 5\)"),
-    ("duplicate header case", "Q1,q1,x,y,z\n1,2,3,4,5\n", False, r": row 1: duplicate column header 'q1' \(columns 1 and 2\)"),
+    (
+        "duplicate header case",
+        "Q1,q1,x,y,z\n1,2,3,4,5\n",
+        False,
+        r": row 1: duplicate column header 'q1' \(columns 1 and 2\)",
+    ),
     ("empty file", "", False, r": the file is empty"),
     ("blank lines only", "\n  \n,,\n", False, r": the file is empty"),
     ("header only", "q1,x,y,z\n", False, r": the file has a header but no data rows"),
     ("short row", "q1,x,y,z\n1,2,3\n", False, r": row 2: has 3 cells, the header has 4"),
-    ("rotation incomplete", "q1,x,y,z,r11,r12\n1,2,3,4,1,0\n", False, r": row 1: rotation columns incomplete: missing \['r13'"),
-    ("rotation far from orthonormal",
-     "q1,x,y,z," + ",".join(ROT_COLS) + "\n1,2,3,4," + _rot_row(np.eye(3)) + "\n1,2,3,4," + _rot_row(_BAD_ROTATION) + "\n",
-     False, r": row 3 \(pose 2\), columns r11\.\.r33: the rotation is far from orthonormal \(max \|RᵀR − I\| = 0\.44"),
-    ("rotation transposed rows", "q1,x,y,z," + ",".join(ROT_COLS) + "\n1,2,3,4," + _rot_row([[0, 1, 0], [0, 1, 0], [0, 0, 1]])
-     + "\n", False, r": row 2 \(pose 1\), columns r11\.\.r33: the rotation is far from orthonormal"),
+    (
+        "rotation incomplete",
+        "q1,x,y,z,r11,r12\n1,2,3,4,1,0\n",
+        False,
+        r": row 1: rotation columns incomplete: missing \['r13'",
+    ),
+    (
+        "rotation far from orthonormal",
+        "q1,x,y,z,"
+        + ",".join(ROT_COLS)
+        + "\n1,2,3,4,"
+        + _rot_row(np.eye(3))
+        + "\n1,2,3,4,"
+        + _rot_row(_BAD_ROTATION)
+        + "\n",
+        False,
+        r": row 3 \(pose 2\), columns r11\.\.r33: the rotation is far from orthonormal \(max \|RᵀR − I\| = 0\.44",
+    ),
+    (
+        "rotation transposed rows",
+        "q1,x,y,z," + ",".join(ROT_COLS) + "\n1,2,3,4," + _rot_row([[0, 1, 0], [0, 1, 0], [0, 0, 1]]) + "\n",
+        False,
+        r": row 2 \(pose 1\), columns r11\.\.r33: the rotation is far from orthonormal",
+    ),
     # rows are counted in the file, blank lines included
     ("row after blank line", "q1,x,y,z\n1,2,3,4\n\n1,2,abc,4\n", False, r": row 4, column 'y': 'abc' is not a number"),
     ("header after blank line", "\nq1,x,y\n1,2,3\n", False, r": row 2: missing column\(s\) \['z'\]"),
@@ -300,7 +340,11 @@ def test_model_without_joint_names_has_none(puma_model, tmp_path):
 
     assert joint_names(puma_model) is None
     # a joint named like a data column, or two joints with one name, names nothing
-    for a, b in (("x", "elbow"), ("elbow", "Elbow"), ("joint 1", "elbow")):   # "joint 1 (revolute)", import-dh's note, names none
+    for a, b in (
+        ("x", "elbow"),
+        ("elbow", "Elbow"),
+        ("joint 1", "elbow"),
+    ):  # "joint 1 (revolute)", import-dh's note, names none
         f = tmp_path / f"m_{a}_{b}.txt"
         f.write_text(NAMED.read_text().replace("q1: shoulder", f"q1: {a}").replace("q2: elbow", f"q2: {b}"))
         assert joint_names(load_model(f)) is None, (a, b)
@@ -313,13 +357,15 @@ def test_joint_name_columns_load_like_q_columns(tmp_path, monkeypatch, reader):
     m = load_model(NAMED)
     meas = simulate_measurements(m, 30, seed=2, noise_mm=0.01)
     path = tmp_path / "named.csv"
-    _named_csv(path, meas, ["shoulder", "elbow"], upper=True)   # header case is free, as for q1..qn
+    _named_csv(path, meas, ["shoulder", "elbow"], upper=True)  # header case is free, as for q1..qn
     if reader != "careful":
         pytest.importorskip("pyarrow")
         import casadical.tabular as tab
+
         monkeypatch.setattr(tab, "FAST_MIN_BYTES", 0)
     if reader == "parquet":
         import pandas as pd
+
         pd.read_csv(path).to_parquet(tmp_path / "named.parquet")
         path = tmp_path / "named.parquet"
     back = load_measurements(path, m)
@@ -331,11 +377,17 @@ def test_missing_joint_columns_name_both_forms(tmp_path, puma_model):
     m = load_model(NAMED)
     f = tmp_path / "half.csv"
     f.write_text("pose,shoulder,x,y,z\n1,0,500,0,0\n")
-    with pytest.raises(DataError, match=r"row 1: missing joint columns: name them q1\.\.q2 or by the model's "
-                                         r"joint names \(shoulder, elbow\); missing elbow"):
+    with pytest.raises(
+        DataError,
+        match=r"row 1: missing joint columns: name them q1\.\.q2 or by the model's "
+        r"joint names \(shoulder, elbow\); missing elbow",
+    ):
         load_measurements(f, m)
     g = tmp_path / "named_for_puma.csv"
     g.write_text("pose,shoulder,elbow,x,y,z\n1,0,0,500,0,0\n")
-    with pytest.raises(DataError, match=r"missing joint columns q1\.\.q6 \(a model that names its joints, "
-                                        r"'r,a,k,z ! q1: NAME'"):
+    with pytest.raises(
+        DataError,
+        match=r"missing joint columns q1\.\.q6 \(a model that names its joints, "
+        r"'r,a,k,z ! q1: NAME'",
+    ):
         load_measurements(g, puma_model)

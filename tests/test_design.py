@@ -99,8 +99,9 @@ def test_design_keeps_candidates_inside_the_joint_limits(gmf_design):
 
     pb, _, Q, _ = gmf_design
     lim_deg = 45.0
-    els = [replace(e, lower=-lim_deg, upper=lim_deg) if (e.is_active and e.name == "q2") else e
-           for e in pb.model.elements]
+    els = [
+        replace(e, lower=-lim_deg, upper=lim_deg) if (e.is_active and e.name == "q2") else e for e in pb.model.elements
+    ]
     model = RobotModel(pb.model.flags, tuple(els), "limited")
     inside = np.abs(np.degrees(Q[:, 1])) <= lim_deg
     assert 12 <= inside.sum() < len(Q)

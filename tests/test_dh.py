@@ -45,8 +45,9 @@ def ref_standard(table: np.ndarray, q: np.ndarray) -> np.ndarray:
     for (a, alpha, d, th0), qi in zip(table, q):
         th, al = th0 + qi, alpha
         ct, st, ca, sa = math.cos(th), math.sin(th), math.cos(al), math.sin(al)
-        T = T @ np.array([[ct, -st * ca, st * sa, a * ct], [st, ct * ca, -ct * sa, a * st], [0, sa, ca, d],
-                          [0, 0, 0, 1.0]])
+        T = T @ np.array(
+            [[ct, -st * ca, st * sa, a * ct], [st, ct * ca, -ct * sa, a * st], [0, sa, ca, d], [0, 0, 0, 1.0]]
+        )
     return T
 
 
@@ -56,8 +57,9 @@ def ref_modified(table: np.ndarray, q: np.ndarray) -> np.ndarray:
     for (a, alpha, d, th0), qi in zip(table, q):
         th = th0 + qi
         ct, st, ca, sa = math.cos(th), math.sin(th), math.cos(alpha), math.sin(alpha)
-        T = T @ np.array([[ct, -st, 0, a], [st * ca, ct * ca, -sa, -sa * d], [st * sa, ct * sa, ca, ca * d],
-                          [0, 0, 0, 1.0]])
+        T = T @ np.array(
+            [[ct, -st, 0, a], [st * ca, ct * ca, -sa, -sa * d], [st * sa, ct * sa, ca, ca * d], [0, 0, 0, 1.0]]
+        )
     return T
 
 
@@ -130,8 +132,11 @@ def test_nearly_parallel_axes_are_an_error_naming_the_joint(puma_tables):
     beta = [i for i, e in enumerate(m.parameters) if e.axis == "Y" and e.kind == "R" and e.group == "j3"]
     assert beta, m.names
     eta[beta[0]] = math.radians(0.01)  # calibrated tilt between the parallel axes 2 and 3
-    with pytest.raises(DHError, match=r"joint 3 \(q3\) cannot be written as DH: its axis is 0.01° from parallel "
-                                      r"to the axis of joint 2"):
+    with pytest.raises(
+        DHError,
+        match=r"joint 3 \(q3\) cannot be written as DH: its axis is 0.01° from parallel "
+        r"to the axis of joint 2",
+    ):
         export_dh(m, eta, "standard", 6)
 
 
@@ -152,12 +157,23 @@ def test_cli_import_calibrate_export_dh(puma_tables, tmp_path):
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
 
     def cli(*a):
-        return subprocess.run([sys.executable, "-m", "casadical", *map(str, a)], capture_output=True, text=True,
-                              env=env)
+        return subprocess.run(
+            [sys.executable, "-m", "casadical", *map(str, a)], capture_output=True, text=True, env=env
+        )
 
     model_txt = tmp_path / "puma_dh.txt"
-    r = cli("import-dh", puma_tables[0], "--convention", "standard", "--tool", "0,0,56.25", "--identify",
-            "joint-offsets", "--out", model_txt)
+    r = cli(
+        "import-dh",
+        puma_tables[0],
+        "--convention",
+        "standard",
+        "--tool",
+        "0,0,56.25",
+        "--identify",
+        "joint-offsets",
+        "--out",
+        model_txt,
+    )
     assert r.returncode == 0, r.stderr
     assert "fixed at their values" in r.stdout
     out = tmp_path / "table.csv"
@@ -170,6 +186,7 @@ def test_cli_import_calibrate_export_dh(puma_tables, tmp_path):
 # ---------------------------------------------------------------------------
 # model file v2 (issue 22) and the command-line edges of issue 24
 
+
 def _cli(*a):
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     return subprocess.run([sys.executable, "-m", "casadical", *map(str, a)], capture_output=True, text=True, env=env)
@@ -177,8 +194,10 @@ def _cli(*a):
 
 def test_limit_columns_base_block_and_round_trip(tmp_path):
     t = tmp_path / "t.csv"
-    t.write_text("a_mm,alpha_deg,d_mm,theta_offset_deg,type,lower,upper\n0,90,300,0,revolute,-170,170\n"
-                 "400,0,0,0,revolute,,135\n0,0,50,0,prismatic,0,200\n")
+    t.write_text(
+        "a_mm,alpha_deg,d_mm,theta_offset_deg,type,lower,upper\n0,90,300,0,revolute,-170,170\n"
+        "400,0,0,0,revolute,,135\n0,0,50,0,prismatic,0,200\n"
+    )
     m = import_dh(t, "standard", (0, 0, 80)).model
     assert [e.name for e in m.base_elements] == ["base.tx", "base.ty", "base.tz", "base.rz", "base.ry", "base.rx"]
     np.testing.assert_array_equal(m.joint_limits_file_units, [[-170, 170], [-np.inf, 135], [0, 200]])
@@ -186,8 +205,9 @@ def test_limit_columns_base_block_and_round_trip(tmp_path):
     table, _ = export_dh(m, None, "standard", 6)
     assert table["lower"].tolist()[0] == -170 and np.isnan(table["lower"].tolist()[1])
     table.to_csv(tmp_path / "back.csv", index=False, float_format="%.17g")
-    np.testing.assert_array_equal(import_dh(tmp_path / "back.csv", "standard").model.joint_limits_file_units,
-                                  m.joint_limits_file_units)
+    np.testing.assert_array_equal(
+        import_dh(tmp_path / "back.csv", "standard").model.joint_limits_file_units, m.joint_limits_file_units
+    )
 
 
 @pytest.mark.parametrize("conv", ["standard", "modified"])
@@ -202,15 +222,28 @@ def test_frames_with_tool_replaces_the_tool_and_never_adds_a_second(puma_tables,
     frames = tmp_path / "t_frames.csv"
     Q = np.random.default_rng(2).uniform(-math.pi, math.pi, (50, 6))
     same = import_dh(out, conv, None, frames=frames).model
-    np.testing.assert_allclose(Kinematics(same).positions(same.eta_nominal, Q),
-                               Kinematics(m).positions(m.eta_nominal, Q), atol=1e-9)
+    np.testing.assert_allclose(
+        Kinematics(same).positions(same.eta_nominal, Q), Kinematics(m).positions(m.eta_nominal, Q), atol=1e-9
+    )
     tool = pd.read_csv(frames).set_index("frame").loc["tool", ["x_mm", "y_mm", "z_mm"]].to_numpy(float)
     moved = import_dh(out, conv, tool + [0, 0, 100], frames=frames).model
     d = Kinematics(moved).fk_batch(moved.eta_nominal, Q)[:, :3, 3] - Kinematics(m).fk_batch(m.eta_nominal, Q)[:, :3, 3]
     np.testing.assert_allclose(np.linalg.norm(d, axis=1), 100.0, atol=1e-9)  # moved by the change, not added
     assert len(moved.tool_groups) == 1
-    r = _cli("import-dh", out, "--convention", conv, "--frames", frames, "--tool", "-30,45,110", "--tool",
-             "0,0,10", "--out", tmp_path / "two.txt")
+    r = _cli(
+        "import-dh",
+        out,
+        "--convention",
+        conv,
+        "--frames",
+        frames,
+        "--tool",
+        "-30,45,110",
+        "--tool",
+        "0,0,10",
+        "--out",
+        tmp_path / "two.txt",
+    )
     assert r.returncode == 0, r.stderr
     two = load_model(tmp_path / "two.txt")
     assert two.tool_groups == ["tool1", "tool2"] and {"tool1.tx", "tool2.tz"} <= set(two.names)
@@ -250,6 +283,7 @@ def test_position_only_round_trip_keeps_the_last_frames_orientation(puma_tables,
     assert np.abs(frames.loc[1, ["roll_deg", "pitch_deg", "yaw_deg"]].to_numpy(float)).max() > 1.0  # a real test
     back = import_dh(t, conv, None, "dh", "position", frames=f).model
     Q = np.random.default_rng(3).uniform(-math.pi, math.pi, (100, 6))
-    np.testing.assert_allclose(Kinematics(back).fk_batch(back.eta_nominal, Q),
-                               Kinematics(m).fk_batch(m.eta_nominal, Q), atol=1e-9)
+    np.testing.assert_allclose(
+        Kinematics(back).fk_batch(back.eta_nominal, Q), Kinematics(m).fk_batch(m.eta_nominal, Q), atol=1e-9
+    )
     assert back.n_params == m.n_params  # the kept rotation is known, not a parameter

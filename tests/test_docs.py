@@ -42,9 +42,14 @@ def _mkdocs() -> list[str]:
 def site(tmp_path_factory) -> Path:
     """``mkdocs build --strict`` into a scratch folder (broken links and docstring warnings fail it)."""
     out = tmp_path_factory.mktemp("site")
-    proc = subprocess.run([*_mkdocs(), "build", "--strict", "--site-dir", str(out)], cwd=REPO,
-                          capture_output=True, text=True, timeout=900,
-                          env=dict(os.environ, PYTHONPATH=str(REPO), MPLBACKEND="Agg"))
+    proc = subprocess.run(
+        [*_mkdocs(), "build", "--strict", "--site-dir", str(out)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=900,
+        env=dict(os.environ, PYTHONPATH=str(REPO), MPLBACKEND="Agg"),
+    )
     assert proc.returncode == 0, proc.stderr[-4000:]
     return out
 
@@ -78,8 +83,11 @@ def test_every_public_name_has_a_reference_entry(site):
     import casadical
 
     page = (site / "reference" / "api" / "index.html").read_text(encoding="utf-8")
-    missing = [n for n in casadical.__all__ if 'id="casadical.' not in page or not re.search(
-        rf'id="casadical\.\w+\.{re.escape(n)}"', page)]
+    missing = [
+        n
+        for n in casadical.__all__
+        if 'id="casadical.' not in page or not re.search(rf'id="casadical\.\w+\.{re.escape(n)}"', page)
+    ]
     assert not missing, f"public names without an API reference entry: {missing}"
 
 
@@ -123,8 +131,14 @@ def test_tutorial_runs(page, tmp_path, monkeypatch):
     for i, (lang, code) in enumerate(_blocks(page), 1):
         where = f"{page.name}, block {i} ({lang})"
         if lang == "bash":
-            proc = subprocess.run(["bash", "-euo", "pipefail", "-c", code], cwd=tmp_path, env=env,
-                                  capture_output=True, text=True, timeout=600)
+            proc = subprocess.run(
+                ["bash", "-euo", "pipefail", "-c", code],
+                cwd=tmp_path,
+                env=env,
+                capture_output=True,
+                text=True,
+                timeout=600,
+            )
             assert proc.returncode == 0, f"{where} failed:\n{code}\n{proc.stdout[-2000:]}\n{proc.stderr[-3000:]}"
         else:
             os.chdir(tmp_path)

@@ -52,9 +52,26 @@ def assert_same_science(a: pd.DataFrame, b: pd.DataFrame) -> None:
     """Same rows and outcomes; numbers to 1e-8. Bit-equality is not promised across processes: arrays that
     arrive by pickle can be aligned differently, and SIMD reductions then round differently, which can move a
     borderline run from one convergence test to the other (both 'converged') or by one iteration."""
-    exact = [c for c in a.columns if a[c].dtype == bool or c in ("arm", "robot", "level", "n_poses", "seed",
-                                                                  "data_seed", "label", "method", "variant",
-                                                                  "outcome", "minimum", "error")]
+    exact = [
+        c
+        for c in a.columns
+        if a[c].dtype == bool
+        or c
+        in (
+            "arm",
+            "robot",
+            "level",
+            "n_poses",
+            "seed",
+            "data_seed",
+            "label",
+            "method",
+            "variant",
+            "outcome",
+            "minimum",
+            "error",
+        )
+    ]
     pd.testing.assert_frame_equal(a[exact], b[exact])
     assert ((a.iterations - b.iterations).abs() <= 1).all()
     num = [c for c in a.columns if a[c].dtype == float and c not in TIMING]

@@ -38,8 +38,7 @@ def _figures_ok(out: Path) -> list[str]:
 
 def _children(pid: int) -> set[int]:
     try:
-        return {int(c) for t in Path(f"/proc/{pid}/task").iterdir()
-                for c in (t / "children").read_text().split()}
+        return {int(c) for t in Path(f"/proc/{pid}/task").iterdir() for c in (t / "children").read_text().split()}
     except OSError:
         return set()
 
@@ -73,6 +72,7 @@ def _gone(pid: int) -> bool:
 @pytest.mark.parametrize("failure", ["dies", "raises"])
 def test_failing_worker_falls_back_to_drawing_in_process(tmp_path, monkeypatch, capsys, failure):
     """A worker that dies (or reports an error) mid-drawing: the parent draws the figures itself."""
+
     def broken(jobs, procs):
         if failure == "dies":
             os._exit(9)
@@ -84,7 +84,7 @@ def test_failing_worker_falls_back_to_drawing_in_process(tmp_path, monkeypatch, 
     err = capsys.readouterr().err
     assert "drawing the figures in-process" in err
     assert ("simulated drawing failure" in err) == (failure == "raises")
-    assert len(_figures_ok(out)) == 5   # position, residuals per axis and vs joints, changes, correlations
+    assert len(_figures_ok(out)) == 5  # position, residuals per axis and vs joints, changes, correlations
 
 
 def test_without_the_worker_the_outputs_are_the_same(tmp_path, monkeypatch):
@@ -126,19 +126,31 @@ def test_drawing_error_fails_cleanly_and_keeps_previous_outputs(tmp_path, monkey
 def test_ctrl_c_exits_130_keeps_outputs_and_ends_the_worker(tmp_path):
     """SIGINT while calibrating (the worker running): exit 130, the previous outputs intact, no process left."""
     pu = cc.puma560()
-    data = cc.simulate_measurements(pu.model.with_parameters(pu.model.eta_nominal + 1e-3), 30_000, seed=1,
-                                    noise_mm=0.05, noise="gaussian")
+    data = cc.simulate_measurements(
+        pu.model.with_parameters(pu.model.eta_nominal + 1e-3), 30_000, seed=1, noise_mm=0.05, noise="gaussian"
+    )
     csv = tmp_path / "big.csv"
     cc.write_measurements(data, csv)
     out = tmp_path / "out"
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    cmd = [sys.executable, "-c", "import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
-           "from casadical.cli import main; sys.exit(main())", "calibrate", MODEL]
+    cmd = [
+        sys.executable,
+        "-c",
+        "import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+        "from casadical.cli import main; sys.exit(main())",
+        "calibrate",
+        MODEL,
+    ]
     assert subprocess.run(cmd + [CAL, "--out", str(out), "-q"], env=env, capture_output=True).returncode == 0
     before = _listing(out)
     # two-step crawls on this data (a nearly unidentifiable direction): 1000 iterations outlast the signal
-    p = subprocess.Popen(cmd + [str(csv), "--out", str(out), "--max-iter", "1000"], env=env, stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        cmd + [str(csv), "--out", str(out), "--max-iter", "1000"],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     kids: set[int] = set()
     t0 = time.time()
     while time.time() - t0 < 60 and p.poll() is None and not kids:
@@ -195,20 +207,29 @@ def test_no_process_outlives_calibrate_over_16_signal_runs(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(REPO))
     cmd = [sys.executable, "-m", "casadical", "calibrate", MODEL, CAL, "-q"]
     t0 = time.time()
-    base = subprocess.run(cmd + ["--out", str(tmp_path / "base")], env=dict(env, CASADICAL_CACHE=str(tmp_path / "c")),
-                          capture_output=True, text=True)
+    base = subprocess.run(
+        cmd + ["--out", str(tmp_path / "base")],
+        env=dict(env, CASADICAL_CACHE=str(tmp_path / "c")),
+        capture_output=True,
+        text=True,
+    )
     assert base.returncode == 0, base.stderr[-2000:]
     span = time.time() - t0
     left, codes = [], []
     for i in range(16):
-        cache = tmp_path / (f"cold{i}" if i < 8 else "c")   # the first 8 compile the kernels while signalled
+        cache = tmp_path / (f"cold{i}" if i < 8 else "c")  # the first 8 compile the kernels while signalled
         sig = signal.SIGINT if i % 2 == 0 else signal.SIGHUP
-        p = subprocess.Popen(cmd + ["--out", str(tmp_path / f"o{i}")], env=dict(env, CASADICAL_CACHE=str(cache)),
-                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        p = subprocess.Popen(
+            cmd + ["--out", str(tmp_path / f"o{i}")],
+            env=dict(env, CASADICAL_CACHE=str(cache)),
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         names: dict = {}
         seen: set[int] = set()
         t_start = time.time()
-        while p.poll() is None and not seen and time.time() - t_start < 120:   # main's handlers are installed
+        while p.poll() is None and not seen and time.time() - t_start < 120:  # main's handlers are installed
             seen |= _descendants(p.pid, names)
             time.sleep(0.005)
         t_sig = time.time() + (i % 8) / 8 * span

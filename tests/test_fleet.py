@@ -14,7 +14,7 @@ from casadical.cli.basic import fk_table
 from casadical.data import load_measurements
 from casadical.model import load_model
 
-BAD = 7   # the robot with a non-numeric cell in its calibration file
+BAD = 7  # the robot with a non-numeric cell in its calibration file
 
 
 @pytest.fixture(scope="module")
@@ -49,15 +49,28 @@ def test_robot_folders_are_laid_out_like_calibrate(local, manifest):
     good = out / "robot0000"
     for name in ("parameters.csv", "residuals.csv", "summary.csv", "correlations.csv", "model.txt", "fleet.json"):
         assert (good / name).is_file(), name
-    calibrated = load_model(good / "model.txt")   # the calibrated robot: its fk gives the reported rms
+    calibrated = load_model(good / "model.txt")  # the calibrated robot: its fk gives the reported rms
     e = fk_table(calibrated, load_measurements(manifest.parent / "robot0000" / "cal.csv", calibrated))
-    assert np.sqrt(np.mean(e.error_mm ** 2)) == pytest.approx(df.cal_rms_mm[0], rel=1e-6)
+    assert np.sqrt(np.mean(e.error_mm**2)) == pytest.approx(df.cal_rms_mm[0], rel=1e-6)
     rec = json.loads((good / "fleet.json").read_text())
     assert len(rec["hash"]) == 64 and rec["row"]["success"] is True
     # report.md and its figures, as calibrate writes them for the same robot (the README says they match)
     one = out.parent / "calibrate_robot0000"
-    assert main(["calibrate", str(manifest.parent / "nominal.txt"), str(manifest.parent / "robot0000" / "cal.csv"),
-                 "--validate", str(manifest.parent / "robot0000" / "val.csv"), "--out", str(one), "-q"]) == 0
+    assert (
+        main(
+            [
+                "calibrate",
+                str(manifest.parent / "nominal.txt"),
+                str(manifest.parent / "robot0000" / "cal.csv"),
+                "--validate",
+                str(manifest.parent / "robot0000" / "val.csv"),
+                "--out",
+                str(one),
+                "-q",
+            ]
+        )
+        == 0
+    )
     figs = sorted(p.name for p in (good / "figures").iterdir())
     assert figs == sorted(p.name for p in (one / "figures").iterdir()) and len(figs) >= 4
     assert all((good / "figures" / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for f in figs)
@@ -76,7 +89,7 @@ def test_resume_skips_up_to_date_robots_and_redoes_changed_ones(local, manifest,
     cal = manifest.parent / "robot0003" / "cal.csv"
     keep = cal.read_text()
     try:
-        cal.write_text(keep + "\n")   # same data, other bytes: the hash changes
+        cal.write_text(keep + "\n")  # same data, other bytes: the hash changes
         third = F.run_fleet(manifest, out, jobs=1, progress=False, figures=True)
         assert list(third.robot_id[third.run == "new"]) == ["robot0003"]
     finally:
@@ -89,7 +102,7 @@ def test_figures_switch_is_part_of_the_hash(manifest, tmp_path):
     """A fleet done without figures is redone (not resumed) when the figures are asked for, and back."""
     sub = manifest.parent / "two.csv"
     sub.write_text("\n".join(manifest.read_text().splitlines()[:3]) + "\n")
-    plain = F.run_fleet(sub, tmp_path / "o", jobs=1, progress=False)   # the fleet default: no figures
+    plain = F.run_fleet(sub, tmp_path / "o", jobs=1, progress=False)  # the fleet default: no figures
     assert (plain.run == "new").all() and not (tmp_path / "o" / "robot0000" / "report.md").exists()
     assert (F.run_fleet(sub, tmp_path / "o", jobs=1, progress=False).run == "resumed").all()
     drawn = F.run_fleet(sub, tmp_path / "o", jobs=1, progress=False, figures=True)
@@ -99,8 +112,10 @@ def test_figures_switch_is_part_of_the_hash(manifest, tmp_path):
 
 @pytest.mark.parametrize("flag", [[], ["--no-figures"]])
 def test_cli_exit_code_zero_with_a_failed_robot(manifest, tmp_path, capsys, flag):
-    assert main(["calibrate-many", str(manifest), "--out", str(tmp_path / "o"), "--jobs", "2",
-                 "--no-progress", *flag]) == 0
+    assert (
+        main(["calibrate-many", str(manifest), "--out", str(tmp_path / "o"), "--jobs", "2", "--no-progress", *flag])
+        == 0
+    )
     cap = capsys.readouterr()
     assert "19 calibrated, 1 failed" in cap.out and "robot0007" in cap.err
     # --no-figures (calibrate-many's default): the tables only
@@ -110,11 +125,13 @@ def test_cli_exit_code_zero_with_a_failed_robot(manifest, tmp_path, capsys, flag
 
 
 def test_underdetermined_robot_row_has_empty_errors(manifest, tmp_path):
-    few = tmp_path / "few.csv"   # 6 poses, 18 position equations for 27 parameters
+    few = tmp_path / "few.csv"  # 6 poses, 18 position equations for 27 parameters
     few.write_text("\n".join((manifest.parent / "robot0001" / "cal.csv").read_text().splitlines()[:7]) + "\n")
     m = tmp_path / "m.csv"
-    m.write_text(f"robot_id,model,calibration,validation\nshort,{manifest.parent / 'nominal.txt'},{few},"
-                 f"{manifest.parent / 'robot0001' / 'val.csv'}\n")
+    m.write_text(
+        f"robot_id,model,calibration,validation\nshort,{manifest.parent / 'nominal.txt'},{few},"
+        f"{manifest.parent / 'robot0001' / 'val.csv'}\n"
+    )
     df = F.run_fleet(m, tmp_path / "o", jobs=1, progress=False)
     assert not df.success[0] and df.status[0].startswith("underdetermined")
     assert df[["cal_rms_mm", "val_mean_mm", "val_max_mm"]].isna().all(axis=None)
@@ -131,10 +148,12 @@ def test_same_table_on_a_dask_cluster(local, manifest, tmp_path, dask_cluster):
 
 def test_manifest_options_and_method_per_row(manifest, tmp_path):
     text = manifest.read_text().splitlines()
-    rows = [text[0] + ",method,options",
-            text[1] + ",varpro,jacobian=kaufman;max-iter=50",
-            text[2] + ",,max_iter=1",
-            text[3] + ",standard,scaling=thesis;loss=huber;f-scale=0.1"]
+    rows = [
+        text[0] + ",method,options",
+        text[1] + ",varpro,jacobian=kaufman;max-iter=50",
+        text[2] + ",,max_iter=1",
+        text[3] + ",standard,scaling=thesis;loss=huber;f-scale=0.1",
+    ]
     m = manifest.parent / "options.csv"
     m.write_text("\n".join(rows) + "\n")
     df = F.run_fleet(m, tmp_path / "o", jobs=1, progress=False)
@@ -143,17 +162,20 @@ def test_manifest_options_and_method_per_row(manifest, tmp_path):
     assert df.success[2], df.message[2]
 
 
-@pytest.mark.parametrize("body, match", [
-    ("robot_id,model,calibration\n../x,m.txt,c.csv\n", r"line 2, column robot_id: '\.\./x' is not a safe"),
-    ("robot_id,model,calibration\na/b,m.txt,c.csv\n", r"line 2, column robot_id"),
-    ("robot_id,model,calibration\nr1,m.txt,c.csv\nr1,m.txt,c.csv\n", r"line 3.*'r1' repeats line 2"),
-    ("robot_id,model\nr1,m.txt\n", r"missing column\(s\) calibration"),
-    ("robot_id,model,calibration,method\nr1,m.txt,c.csv,newton\n", r"line 2, column method: unknown method"),
-    ("robot_id,model,calibration,options\nr1,m.txt,c.csv,max_iter\n", r"column options: 'max_iter' is not key"),
-    ("robot_id,model,calibration,options\nr1,m.txt,c.csv,tolerance=3\n", r"'tolerance' is not an option"),
-    ("robot_id,model,calibration,colour\nr1,m.txt,c.csv,red\n", r"unknown column\(s\) colour"),
-    ("robot_id,model,calibration\nr1,,c.csv\n", r"line 2, column model: empty"),
-])
+@pytest.mark.parametrize(
+    "body, match",
+    [
+        ("robot_id,model,calibration\n../x,m.txt,c.csv\n", r"line 2, column robot_id: '\.\./x' is not a safe"),
+        ("robot_id,model,calibration\na/b,m.txt,c.csv\n", r"line 2, column robot_id"),
+        ("robot_id,model,calibration\nr1,m.txt,c.csv\nr1,m.txt,c.csv\n", r"line 3.*'r1' repeats line 2"),
+        ("robot_id,model\nr1,m.txt\n", r"missing column\(s\) calibration"),
+        ("robot_id,model,calibration,method\nr1,m.txt,c.csv,newton\n", r"line 2, column method: unknown method"),
+        ("robot_id,model,calibration,options\nr1,m.txt,c.csv,max_iter\n", r"column options: 'max_iter' is not key"),
+        ("robot_id,model,calibration,options\nr1,m.txt,c.csv,tolerance=3\n", r"'tolerance' is not an option"),
+        ("robot_id,model,calibration,colour\nr1,m.txt,c.csv,red\n", r"unknown column\(s\) colour"),
+        ("robot_id,model,calibration\nr1,,c.csv\n", r"line 2, column model: empty"),
+    ],
+)
 def test_bad_manifest_is_refused_with_line_and_column(tmp_path, body, match, capsys):
     m = tmp_path / "manifest.csv"
     m.write_text(body)

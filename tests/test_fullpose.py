@@ -67,8 +67,12 @@ def test_rotation_log_jacobian_matches_finite_differences(arm):
     phi, J = kin.rot_log_batch(x, Q, Rm)
     np.testing.assert_allclose(phi, so3_log(kin.fk_batch(x, Q)[:, :3, :3], Rm).ravel(), atol=1e-14)
     h = 1e-6
-    fd = np.column_stack([(kin.rot_log_batch(x + h * e, Q, Rm)[0] - kin.rot_log_batch(x - h * e, Q, Rm)[0]) / (2 * h)
-                          for e in np.eye(x.size)])
+    fd = np.column_stack(
+        [
+            (kin.rot_log_batch(x + h * e, Q, Rm)[0] - kin.rot_log_batch(x - h * e, Q, Rm)[0]) / (2 * h)
+            for e in np.eye(x.size)
+        ]
+    )
     assert np.abs(fd - J).max() < 1e-8
     assert np.any(np.abs(J[:, model.rot_index]) > 1e-3)
     # at R_m = R_pred (θ = 0) values and derivatives stay finite
@@ -94,6 +98,7 @@ def test_noisy_full_pose_all_methods_same_weighted_optimum(arm):
     data = simulate_measurements(model, 60, seed=4, eta=eta, noise_mm=0.02, noise_rot_deg=0.005, noise="gaussian")
     prep = _quiet(prepare, model, data, Options(), sigma_pos=0.02, sigma_rot=0.005)
     from casadical.solvers import solve_prepared
+
     res = {m: _quiet(solve_prepared, prep, m) for m in METHODS}
     ref = res["varpro"]
     for m, r in res.items():
@@ -115,8 +120,9 @@ def test_separate_orientation_step_uses_the_rotation_sigmas(arm):
     model, eta = arm
     good = simulate_measurements(model, 20, seed=21, eta=eta, noise_mm=0.02, noise_rot_deg=0.002, noise="gaussian")
     poor = simulate_measurements(model, 20, seed=22, eta=eta, noise_mm=0.02, noise_rot_deg=0.5, noise="gaussian")
-    data = cc.Measurements(np.vstack([good.q, poor.q]), np.vstack([good.p, poor.p]), np.vstack([good.R, poor.R]),
-                           None, "mixed")
+    data = cc.Measurements(
+        np.vstack([good.q, poor.q]), np.vstack([good.p, poor.p]), np.vstack([good.R, poor.R]), None, "mixed"
+    )
     tool = [model.names.index(n) for n in model.tool_rotation_names]
     data.sigma_pos = np.full((40, 3), 0.02)
     data.sigma_rot = np.vstack([np.full((20, 3), 0.002), np.full((20, 3), 0.5)])  # deg, per pose
@@ -134,12 +140,12 @@ def test_separate_orientation_step_uses_the_rotation_sigmas(arm):
     wts = 1.0 / np.radians(data.sigma_rot).ravel()
 
     def grad(res):
-        sub = model.with_parameters(res.eta).with_known([n for n in model.names
-                                                         if n not in model.tool_rotation_names])
+        sub = model.with_parameters(res.eta).with_known([n for n in model.names if n not in model.tool_rotation_names])
         e, J = cc.Kinematics(sub).pose_errors(sub.eta_nominal, prep.Q, prep.Tm)
         rows = np.arange(e.size).reshape(-1, 6)[:, 3:].ravel()
         g = (wts[:, None] * J[rows]).T @ (wts * e[rows])
         return np.linalg.norm(g) / (np.linalg.norm(wts[:, None] * J[rows]) * np.linalg.norm(wts * e[rows]))
+
     assert grad(w) < 1e-9 < 1e-4 < grad(flat), (grad(w), grad(flat))
 
 
@@ -169,10 +175,20 @@ def test_bad_sigma_cells_are_named_and_cut_short(arm, tmp_path):
     """A non-numeric or non-positive σ cell names its row and column; a huge cell is not echoed whole."""
     model, eta = arm
     data = simulate_measurements(model, 5, seed=3, eta=eta)
-    df = pd.DataFrame({**{f"q{j + 1}": data.q[:, j] for j in range(model.n_joints)},
-                       "x": data.p[:, 0], "y": data.p[:, 1], "z": data.p[:, 2], "sigma_pos_mm": ["0.02"] * 5})
-    for cell, what in (("x" * 5000, "is not a number"), ("-1", "must be finite and > 0"),
-                       ("9" * 5000, "must be finite and > 0")):
+    df = pd.DataFrame(
+        {
+            **{f"q{j + 1}": data.q[:, j] for j in range(model.n_joints)},
+            "x": data.p[:, 0],
+            "y": data.p[:, 1],
+            "z": data.p[:, 2],
+            "sigma_pos_mm": ["0.02"] * 5,
+        }
+    )
+    for cell, what in (
+        ("x" * 5000, "is not a number"),
+        ("-1", "must be finite and > 0"),
+        ("9" * 5000, "must be finite and > 0"),
+    ):
         df.loc[2, "sigma_pos_mm"] = cell
         path = tmp_path / "d.csv"
         df.to_csv(path, index=False)
@@ -263,6 +279,7 @@ def test_scipy_robust_success_is_a_stationary_point_of_its_cost(monkeypatch):
 
     def val_err(r):
         return float(np.mean(np.linalg.norm(val.p - kin.positions(r.eta, val.q_internal(model)), axis=1)))
+
     ref = _quiet(calibrate, model, bad, "two-step", loss="huber", sigma_pos=0.02)
     res = _quiet(calibrate, model, bad, "scipy-lm", loss="huber", sigma_pos=0.02)
     assert res.success and res.extra["trf_restarts"] >= 1, res.message
@@ -274,10 +291,11 @@ def test_scipy_robust_success_is_a_stationary_point_of_its_cost(monkeypatch):
 
     def cost(v):
         e = residual_jacobian(prep, v)[0]
-        return 0.5 * float(np.sum(loss_rho(e ** 2, "huber")[0]))
+        return 0.5 * float(np.sum(loss_rho(e**2, "huber")[0]))
+
     e, J = residual_jacobian(prep, x)
-    w = np.sqrt(loss_rho(e ** 2, "huber")[1])
-    g = J.T @ (w ** 2 * e)  # J = ∂e/∂η: the cost gradient is Jᵀ(ρ'·e)
+    w = np.sqrt(loss_rho(e**2, "huber")[1])
+    g = J.T @ (w**2 * e)  # J = ∂e/∂η: the cost gradient is Jᵀ(ρ'·e)
     fd = approx_fprime(x, cost, 1e-7)
     assert np.allclose(g, fd, rtol=1e-4, atol=1e-6 * np.max(np.abs(g)))
     assert scipy_lm.robust_optimality(-e, -J, "huber", 1.0) > 1e-3
@@ -301,17 +319,18 @@ def test_scipy_robust_polish_reaches_the_first_order_test_from_trfs_end_point():
     prep = prepare(model, bad, Options(), sigma_pos=0.02)
     fun = lambda x: -residual_jacobian(prep, x)[0]  # noqa: E731
     jac = lambda x: -residual_jacobian(prep, x)[1]  # noqa: E731
-    kw = dict(jac=jac, method="trf", xtol=1e-10, ftol=1e-12, gtol=1e-8, x_scale="jac", loss="huber",
-              f_scale=DEFAULT_F_SCALE)
+    kw = dict(
+        jac=jac, method="trf", xtol=1e-10, ftol=1e-12, gtol=1e-8, x_scale="jac", loss="huber", f_scale=DEFAULT_F_SCALE
+    )
     sol = least_squares(fun, prep.eta0, max_nfev=100, **kw)
-    sol = least_squares(fun, sol.x, max_nfev=100, **kw)   # past the collapsed trust region
+    sol = least_squares(fun, sol.x, max_nfev=100, **kw)  # past the collapsed trust region
     before = scipy_lm.robust_optimality(sol.fun, jac(sol.x), "huber", DEFAULT_F_SCALE)
-    assert before <= 1e-4, before                          # near a minimum: where the polish applies
+    assert before <= 1e-4, before  # near a minimum: where the polish applies
     cost0 = scipy_lm._robust_cost(sol.fun, "huber", DEFAULT_F_SCALE)
     steps, _ = scipy_lm._polish(sol, fun, jac, "huber", DEFAULT_F_SCALE, 1e-8, 1e-4)
     after = scipy_lm.robust_optimality(sol.fun, jac(sol.x), "huber", DEFAULT_F_SCALE)
     assert after <= 1e-8 and (steps > 0) == (before > 1e-8), (before, after, steps)
-    assert scipy_lm._robust_cost(sol.fun, "huber", DEFAULT_F_SCALE) <= cost0 * (1 + 1e-13)   # up to rounding
+    assert scipy_lm._robust_cost(sol.fun, "huber", DEFAULT_F_SCALE) <= cost0 * (1 + 1e-13)  # up to rounding
     assert np.allclose(sol.fun, fun(sol.x))
 
 
@@ -343,17 +362,45 @@ def test_cli_full_pose_outputs(tmp_path, arm, cli_env=None):
     cc.write_measurements(cal, tmp_path / "cal.csv")
     cc.write_measurements(val, tmp_path / "val.csv")
     import os
+
     env = dict(os.environ, PYTHONPATH=str(cc.problems.problems_dir().parent))
     for orient in ("joint", "separate"):
         out = tmp_path / orient
-        p = subprocess.run([sys.executable, "-m", "casadical", "calibrate", str(MODEL), str(tmp_path / "cal.csv"),
-                            "--validate", str(tmp_path / "val.csv"), "--method", "all", "--orientation", orient,
-                            "--sigma-pos", "0.02", "--sigma-rot", "0.005", "--out", str(out)],
-                           capture_output=True, text=True, env=env)
+        p = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "casadical",
+                "calibrate",
+                str(MODEL),
+                str(tmp_path / "cal.csv"),
+                "--validate",
+                str(tmp_path / "val.csv"),
+                "--method",
+                "all",
+                "--orientation",
+                orient,
+                "--sigma-pos",
+                "0.02",
+                "--sigma-rot",
+                "0.005",
+                "--out",
+                str(out),
+            ],
+            capture_output=True,
+            text=True,
+            env=env,
+        )
         assert p.returncode == 0, p.stderr
         s = pd.read_csv(out / "summary.csv")
-        for c in ("cal_rot_mean_deg", "cal_rot_max_deg", "val_rot_mean_deg", "val_rot_max_deg",
-                  "chi2_per_dof", "n_outliers"):
+        for c in (
+            "cal_rot_mean_deg",
+            "cal_rot_max_deg",
+            "val_rot_mean_deg",
+            "val_rot_max_deg",
+            "chi2_per_dof",
+            "n_outliers",
+        ):
             assert c in s and s[c].notna().all(), c
         assert np.isfinite(s["cond_J"]).all()
         r = pd.read_csv(out / "residuals.csv")
@@ -394,10 +441,18 @@ def test_sigma_columns_through_the_fast_reader(tmp_path, arm, fmt):
     model, eta = arm
     M = 6000 if fmt == "csv" else 50  # CSV: above the fast reader's size threshold
     data = simulate_measurements(model, M, seed=41, eta=eta)
-    df = pd.DataFrame({**{f"q{j + 1}": data.q[:, j] for j in range(model.n_joints)},
-                       "x": data.p[:, 0], "y": data.p[:, 1], "z": data.p[:, 2],
-                       "sigma_pos_mm": np.linspace(0.01, 0.05, M),
-                       "sigma_rx_deg": 0.1, "sigma_ry_deg": 0.2, "sigma_rz_deg": 0.3})
+    df = pd.DataFrame(
+        {
+            **{f"q{j + 1}": data.q[:, j] for j in range(model.n_joints)},
+            "x": data.p[:, 0],
+            "y": data.p[:, 1],
+            "z": data.p[:, 2],
+            "sigma_pos_mm": np.linspace(0.01, 0.05, M),
+            "sigma_rx_deg": 0.1,
+            "sigma_ry_deg": 0.2,
+            "sigma_rz_deg": 0.3,
+        }
+    )
     path = tmp_path / f"d.{fmt}"
     df.to_csv(path, index=False) if fmt == "csv" else df.to_parquet(path, index=False)
     if fmt == "csv":

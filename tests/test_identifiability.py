@@ -114,15 +114,29 @@ def test_identifiable_model_and_report_table():
 
 def test_cli_identifiability(tmp_path, problems_path, capsys):
     out = tmp_path / "ident.csv"
-    rc = cli_main(["identifiability", str(problems_path / "puma560" / "model.txt"),
-                   str(problems_path / "puma560" / "calibration.csv"), "--out", str(out)])
+    rc = cli_main(
+        [
+            "identifiability",
+            str(problems_path / "puma560" / "model.txt"),
+            str(problems_path / "puma560" / "calibration.csv"),
+            "--out",
+            str(out),
+        ]
+    )
     assert rc == 0
     text = capsys.readouterr().out
     assert "singular start" in text and "j6." in text and "O5" in text
     df = pd.read_csv(out)
     assert (df.quantity == "null_direction_2").any()
-    rc = cli_main(["identifiability", str(problems_path / "puma560" / "model.txt"),
-                   str(problems_path / "puma560" / "calibration.csv"), "--at", "random"])
+    rc = cli_main(
+        [
+            "identifiability",
+            str(problems_path / "puma560" / "model.txt"),
+            str(problems_path / "puma560" / "calibration.csv"),
+            "--at",
+            "random",
+        ]
+    )
     assert rc == 0
     assert "identifiable: J has full rank" in capsys.readouterr().out
 
@@ -154,6 +168,7 @@ def test_pivot_columns_match_scipy_qr():
 
 # ------------------------------------------------ nearly unidentifiable directions (issue 23 B, the iCub arm)
 
+
 def _icub(tmp_path):
     """The iCub right arm imported from example-robot-data (π rounded to 3.1416 in its URDF), a truth ±1 mm /
     ±0.2° from nominal, 200 calibration poses with N(0, 0.017 mm) noise and 500 exact validation poses."""
@@ -164,10 +179,29 @@ def _icub(tmp_path):
     import casadical as cc
     from casadical.data import write_measurements
     from casadical.synthetic import simulate_measurements
+
     urdf = erd_urdf("icub_description/robots/icub_reduced.urdf")
     model_path = tmp_path / "icub.txt"
-    assert cli_main(["-q", "import-urdf", str(urdf), "--base", "chest", "--tip", "r_hand", "--identify", "full",
-                     "--tool", "30,20,10", "--out", str(model_path)]) == 0
+    assert (
+        cli_main(
+            [
+                "-q",
+                "import-urdf",
+                str(urdf),
+                "--base",
+                "chest",
+                "--tip",
+                "r_hand",
+                "--identify",
+                "full",
+                "--tool",
+                "30,20,10",
+                "--out",
+                str(model_path),
+            ]
+        )
+        == 0
+    )
     m = cc.load_model(model_path)
     rng = np.random.default_rng(1)
     eta = m.eta_nominal.copy()
@@ -185,8 +219,10 @@ def test_icub_nearly_unidentifiable_named_by_identifiability(tmp_path, capsys):
     """'full rank 31' is true but misleading: four directions at 1e-7..1e-6 are named, with the remedy."""
     m, model_path, cal, _, _ = _icub(tmp_path)
     capsys.readouterr()
-    assert cli_main(["identifiability", str(model_path), str(tmp_path / "cal.csv"),
-                     "--out", str(tmp_path / "id.csv")]) == 0
+    assert (
+        cli_main(["identifiability", str(model_path), str(tmp_path / "cal.csv"), "--out", str(tmp_path / "id.csv")])
+        == 0
+    )
     out = capsys.readouterr().out
     line = next(x for x in out.splitlines() if x.startswith("warning: "))
     assert "4 nearly unidentifiable direction(s)" in line and "--fixed " in line and "j6.rx" in line
@@ -209,6 +245,7 @@ def test_icub_fit_report_names_them_and_the_advice_holds(tmp_path, method):
 
     from casadical.solvers import calibrate
     from casadical.solvers.common import _kinematics
+
     m, _, cal, val, _ = _icub(tmp_path)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -225,4 +262,5 @@ def test_icub_fit_report_names_them_and_the_advice_holds(tmp_path, method):
 
     def err(r):
         return float(np.sqrt(np.mean(np.sum((val.p - kin.positions(r.eta, val.q_internal(m))) ** 2, axis=1))))
+
     assert err(res2) < 1.02 * err(res) and err(res) < 0.01  # mm, against the truth

@@ -15,8 +15,10 @@ from casadical.codegen import build_c, c_comment_text, export_c
 from casadical.model import load_model
 
 REPO = Path(__file__).resolve().parents[1]
-PAYLOAD = ('*/ __attribute__((constructor)) static void pwn(void) { puts("PWNED"); } /*'
-           '\n#include "/etc/passwd"\n\\ ??/ "quote" \u00e9')
+PAYLOAD = (
+    '*/ __attribute__((constructor)) static void pwn(void) { puts("PWNED"); } /*'
+    '\n#include "/etc/passwd"\n\\ ??/ "quote" \u00e9'
+)
 
 needs_gcc = pytest.mark.skipif(shutil.which("gcc") is None, reason="gcc not available")
 
@@ -27,7 +29,7 @@ def _code_outside_comments(text: str) -> str:
 
 def test_comment_text_is_inert():
     t = c_comment_text(PAYLOAD)
-    assert not set(t) & set('*\n\r\\"\'') and t.isascii()
+    assert not set(t) & set("*\n\r\\\"'") and t.isascii()
     assert len(c_comment_text("a" * 10_000)) <= 160
 
 
@@ -48,8 +50,9 @@ def test_hostile_model_path_and_params_source(tmp_path):
     r = subprocess.run([str(exe), os.devnull], capture_output=True, text=True, timeout=60)
     assert "PWNED" not in r.stdout + r.stderr
     so = build_c([paths["c"]], out / "libevil.so", shared=True)
-    r = subprocess.run([sys.executable, "-c", f"import ctypes; ctypes.CDLL({str(so)!r})"],
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-c", f"import ctypes; ctypes.CDLL({str(so)!r})"], capture_output=True, text=True, timeout=60
+    )
     assert r.returncode == 0 and "PWNED" not in r.stdout + r.stderr
 
 
@@ -64,8 +67,21 @@ def test_cli_export_c_hostile_params_path(tmp_path):
     d.mkdir(parents=True)
     shutil.copy(cal / "parameters.csv", d / "parameters.csv")
     out = tmp_path / "out"
-    assert main(["export-c", str(puma / "model.txt"), "--params", str(d / "parameters.csv"),
-                 "--out", str(out), "--prefix", "p"]) == 0
+    assert (
+        main(
+            [
+                "export-c",
+                str(puma / "model.txt"),
+                "--params",
+                str(d / "parameters.csv"),
+                "--out",
+                str(out),
+                "--prefix",
+                "p",
+            ]
+        )
+        == 0
+    )
     files = list(out.glob("p*"))
     assert len(files) == 3
     for f in files:

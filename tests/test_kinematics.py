@@ -19,6 +19,7 @@ PROBLEMS = ROOT / "problems"
 # ---------------------------------------------------------------------------
 # helpers
 
+
 def random_chain(rng: np.random.Generator, n_joints: int = 7) -> RobotModel:
     """A random serial chain with ``n_joints`` joints (one of them prismatic).
 
@@ -41,12 +42,18 @@ def random_chain(rng: np.random.Generator, n_joints: int = 7) -> RobotModel:
     prismatic = int(rng.integers(1, n_joints))  # never the first joint
     els: list[Element] = []
     for j in range(n_joints):
-        group = [Element("R", "C", "K", axes[rng.integers(3)], float(90 * rng.integers(-2, 3)))
-                 for _ in range(rng.integers(0, 3))]
-        group += [Element("R", "C", "I", a, float(rng.uniform(-5, 5)))
-                  for a in map(str, rng.choice(list(axes), size=rng.integers(1, 3), replace=False))]
-        group += [Element("T", "C", "I", a, float(rng.uniform(-500, 500)))
-                  for a in map(str, rng.choice(list(axes), size=rng.integers(1, 3), replace=False))]
+        group = [
+            Element("R", "C", "K", axes[rng.integers(3)], float(90 * rng.integers(-2, 3)))
+            for _ in range(rng.integers(0, 3))
+        ]
+        group += [
+            Element("R", "C", "I", a, float(rng.uniform(-5, 5)))
+            for a in map(str, rng.choice(list(axes), size=rng.integers(1, 3), replace=False))
+        ]
+        group += [
+            Element("T", "C", "I", a, float(rng.uniform(-500, 500)))
+            for a in map(str, rng.choice(list(axes), size=rng.integers(1, 3), replace=False))
+        ]
         group.append(Element("T", "C", "K", axes[rng.integers(3)], float(rng.uniform(-200, 200))))
         if rng.random() < 0.5:
             group.append(Element("R", "C", "K", axes[rng.integers(3)], float(rng.uniform(-30, 30))))
@@ -111,8 +118,9 @@ def random_point(model: RobotModel, rng: np.random.Generator, spread: str = "wid
     if spread == "wide":
         eta = np.where(is_rot, rng.uniform(-math.pi, math.pi, model.n_params), rng.uniform(-1000, 1000, model.n_params))
     else:
-        eta = model.eta_nominal + np.where(is_rot, rng.uniform(-0.03, 0.03, model.n_params),
-                                           rng.uniform(-3, 3, model.n_params))
+        eta = model.eta_nominal + np.where(
+            is_rot, rng.uniform(-0.03, 0.03, model.n_params), rng.uniform(-3, 3, model.n_params)
+        )
     return q, eta
 
 
@@ -138,6 +146,7 @@ def test_random_chain_shape():
 
 # ---------------------------------------------------------------------------
 # forward solution against an independent product of T matrices
+
 
 def test_fk_equals_product_of_t_matrices(robot):
     model, kin = robot
@@ -165,6 +174,7 @@ def test_puma_home_pose(puma_model):
 # ---------------------------------------------------------------------------
 # 5. the factorisation p = R(r, q) t + c(r, q)
 
+
 def test_factorisation_equals_fk(robot):
     model, kin = robot
     rng = np.random.default_rng(2)
@@ -190,6 +200,7 @@ def test_factorisation_equals_fk(robot):
 
 # ---------------------------------------------------------------------------
 # 6. R does not depend on t
+
 
 def test_rc_has_no_t_input(robot):
     _, kin = robot
@@ -241,6 +252,7 @@ def test_position_linear_in_translational_eta(robot):
 
 # ---------------------------------------------------------------------------
 # 7. AD derivatives against central finite differences
+
 
 def _central_differences(f, x: np.ndarray, h: np.ndarray) -> np.ndarray:
     """Central differences of a vector function f at x with steps h (one column per entry of x)."""
@@ -313,6 +325,7 @@ def test_pose_error_jacobian_vs_finite_differences(robot):
 # ---------------------------------------------------------------------------
 # pose error of eq. 2.6
 
+
 def _skew_exp(phi: np.ndarray) -> np.ndarray:
     """Rotation matrix exp([phi]×) (Rodrigues)."""
     th = np.linalg.norm(phi)
@@ -340,6 +353,7 @@ def test_pose_error_recovers_small_tool_frame_motion(robot):
 
 # ---------------------------------------------------------------------------
 # 8. batched helpers against per-pose evaluation
+
 
 @pytest.mark.parametrize("M", [1, 5])
 def test_batched_helpers_equal_per_pose(robot, M):
@@ -374,8 +388,8 @@ def test_batched_helpers_equal_per_pose(robot, M):
         np.testing.assert_allclose(cB[rows], c1.full().ravel(), rtol=0, atol=1e-9)
         np.testing.assert_allclose(DB[rows], kin.drc(r, t, Q[k]).full(), rtol=0, atol=1e-9)
         e1, Je1 = kin.pose_error_jacobian(Q[k], eta, Tm[k])
-        np.testing.assert_allclose(e_st[6 * k:6 * k + 6], e1.full().ravel(), rtol=0, atol=1e-9)
-        np.testing.assert_allclose(Je_st[6 * k:6 * k + 6], Je1.full(), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(e_st[6 * k : 6 * k + 6], e1.full().ravel(), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(Je_st[6 * k : 6 * k + 6], Je1.full(), rtol=0, atol=1e-9)
 
     # eq. 4.3: R_B t + c_B are the predicted positions
     np.testing.assert_allclose(RB @ t + cB, P.ravel(), rtol=0, atol=1e-9)

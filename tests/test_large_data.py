@@ -22,9 +22,12 @@ PUMA = cc.problems.problems_dir() / "puma560"
 def synth():
     m = cc.puma560().model
     rng = np.random.default_rng(3)
-    eta = m.eta_nominal + rng.normal(0, 1, m.n_params) * np.where(np.isin(np.arange(m.n_params), m.rot_index), 0.005, 1.0)
-    data = cc.simulate_measurements(m.with_parameters(eta), 2500, seed=3, noise_mm=0.05, noise="gaussian",
-                                    joint_range_deg=(-150, 150))
+    eta = m.eta_nominal + rng.normal(0, 1, m.n_params) * np.where(
+        np.isin(np.arange(m.n_params), m.rot_index), 0.005, 1.0
+    )
+    data = cc.simulate_measurements(
+        m.with_parameters(eta), 2500, seed=3, noise_mm=0.05, noise="gaussian", joint_range_deg=(-150, 150)
+    )
     prep = prepare(m, data, Options())
     res = solve_prepared(prep, "two-step")
     assert res.success
@@ -48,7 +51,7 @@ def test_gram_uncertainty_equals_svd(synth):
 def test_gram_uncertainty_rank_deficient():
     rng = np.random.default_rng(0)
     J = rng.normal(size=(300, 4))
-    J[:, 3] = J[:, 0] - 2 * J[:, 1]          # a null direction through parameters 0, 1, 3
+    J[:, 3] = J[:, 0] - 2 * J[:, 1]  # a null direction through parameters 0, 1, 3
     e = rng.normal(size=300)
     u = uncertainty_from_gram(J.T @ J, float(e @ e), 300, list("abcd"))
     assert u.rank == 3 and u.warnings
@@ -99,8 +102,15 @@ def test_fast_reader_equals_careful_reader(synth, tmp_path, monkeypatch):
 
 def test_parquet_input(synth, tmp_path):
     m, data, _, _ = synth
-    df = pd.DataFrame({"pose": data.pose, **{f"q{j + 1}": data.q[:, j] for j in range(6)},
-                       "x": data.p[:, 0], "y": data.p[:, 1], "z": data.p[:, 2]})
+    df = pd.DataFrame(
+        {
+            "pose": data.pose,
+            **{f"q{j + 1}": data.q[:, j] for j in range(6)},
+            "x": data.p[:, 0],
+            "y": data.p[:, 1],
+            "z": data.p[:, 2],
+        }
+    )
     df.to_parquet(tmp_path / "d.parquet")
     got = load_measurements(tmp_path / "d.parquet", m)
     np.testing.assert_array_equal(got.q, data.q)
@@ -116,8 +126,15 @@ def test_parquet_input(synth, tmp_path):
 
 def test_fast_readers_reject_implausible_values_as_the_careful_one(synth, tmp_path, monkeypatch):
     m, data, _, _ = synth
-    df = pd.DataFrame({"pose": data.pose, **{f"q{j + 1}": data.q[:, j] for j in range(6)},
-                       "x": data.p[:, 0], "y": data.p[:, 1], "z": data.p[:, 2]})
+    df = pd.DataFrame(
+        {
+            "pose": data.pose,
+            **{f"q{j + 1}": data.q[:, j] for j in range(6)},
+            "x": data.p[:, 0],
+            "y": data.p[:, 1],
+            "z": data.p[:, 2],
+        }
+    )
     df.loc[9, "z"] = 3e12  # mm: not a measurement (units or a corrupted cell)
     df.to_parquet(tmp_path / "huge.parquet")
     with pytest.raises(DataError, match=r"huge.parquet: row 10, column 'z': 3e\+12 is not a plausible value"):
@@ -132,8 +149,21 @@ def test_fast_readers_reject_implausible_values_as_the_careful_one(synth, tmp_pa
 @pytest.mark.parametrize("resid,fmt", [("summary", "csv"), ("none", "parquet"), ("all", "parquet")])
 def test_calibrate_residuals_and_format(tmp_path, resid, fmt):
     out = tmp_path / "o"
-    rc = main(["calibrate", str(PUMA / "model.txt"), str(PUMA / "calibration.csv"), "--validate",
-               str(PUMA / "validation.csv"), "--out", str(out), "--residuals", resid, "--format", fmt])
+    rc = main(
+        [
+            "calibrate",
+            str(PUMA / "model.txt"),
+            str(PUMA / "calibration.csv"),
+            "--validate",
+            str(PUMA / "validation.csv"),
+            "--out",
+            str(out),
+            "--residuals",
+            resid,
+            "--format",
+            fmt,
+        ]
+    )
     assert rc == 0
     names = {p.name for p in out.iterdir() if not p.name.startswith(".")}
     ext = "." + fmt
@@ -199,6 +229,7 @@ def test_outlier_threshold_constant():
     from scipy.stats import chi2
 
     from casadical.solvers.robust import OUTLIER_THRESHOLD
+
     assert OUTLIER_THRESHOLD == pytest.approx(float(np.sqrt(chi2.ppf(0.999, 3))), rel=1e-15)
 
 
@@ -224,8 +255,11 @@ def test_fast_reader_rotations_sigmas_many_chunks(tmp_path, monkeypatch, sigma):
     data = cc.simulate_measurements(m, 12000, seed=5, noise_mm=0.05, noise="gaussian")
     assert data.R is not None
     rng = np.random.default_rng(5)
-    data.sigma_pos = np.repeat(rng.uniform(0.01, 0.1, (data.M, 1)), 3, axis=1) if sigma == "one" \
+    data.sigma_pos = (
+        np.repeat(rng.uniform(0.01, 0.1, (data.M, 1)), 3, axis=1)
+        if sigma == "one"
         else rng.uniform(0.01, 0.1, (data.M, 3))
+    )
     data.sigma_rot = rng.uniform(0.01, 0.1, (data.M, 3))
     path = tmp_path / "rot.csv"
     write_measurements(data, path)
@@ -234,6 +268,7 @@ def test_fast_reader_rotations_sigmas_many_chunks(tmp_path, monkeypatch, sigma):
         df.to_csv(path, index=False, float_format="%.10g")
     monkeypatch.setattr(tab, "FAST_MIN_BYTES", 0)
     import pyarrow.csv as pcsv
+
     assert pcsv.read_csv(path).column(0).num_chunks > 1  # the fill crosses chunk boundaries
     fast = tab.read_fast(path, m)
     assert fast is not None
@@ -265,8 +300,7 @@ def test_design_parquet_candidates_streamed(synth, tmp_path, capsys):
     outs = {}
     for ext in ("parquet", "csv"):
         out = tmp_path / f"chosen_{ext}.csv"
-        assert main(["design", str(PUMA / "model.txt"), str(tmp_path / f"c.{ext}"), "-k", "12",
-                     "--out", str(out)]) == 0
+        assert main(["design", str(PUMA / "model.txt"), str(tmp_path / f"c.{ext}"), "-k", "12", "--out", str(out)]) == 0
         outs[ext] = pd.read_csv(out)
     capsys.readouterr()
     got = outs["parquet"]

@@ -25,10 +25,15 @@ def solve_toy(prep, opts, gain: float = 1.0, backend: str = "dense"):
     return res
 
 
-TOY = MethodEntry("toy", f"{__name__}:solve_toy",
-                  {"gain": OptionSpec(float, 1.0, "a number the toy records", methods.positive),
-                   "backend": OptionSpec(methods.choice("dense", "gram"), "dense", "two-step's backend")},
-                  "two-step under another name (test_methods)")
+TOY = MethodEntry(
+    "toy",
+    f"{__name__}:solve_toy",
+    {
+        "gain": OptionSpec(float, 1.0, "a number the toy records", methods.positive),
+        "backend": OptionSpec(methods.choice("dense", "gram"), "dense", "two-step's backend"),
+    },
+    "two-step under another name (test_methods)",
+)
 
 
 @pytest.fixture
@@ -80,7 +85,7 @@ def test_a_registered_method_is_seen_everywhere_and_gone_after(toy):
             parse_method_spec("toy")
         assert "toy" not in _choices(build_parser(), "calibrate-many", "method").choices
     finally:
-        methods.register(TOY)   # the fixture removes it again
+        methods.register(TOY)  # the fixture removes it again
 
 
 def fleet_methods():
@@ -99,8 +104,23 @@ def test_a_registered_method_calibrates_from_the_api_and_the_shell(toy, puma_mod
     res = calibrate(model, cal, "toy", gain=2.0)
     ref = calibrate(model, cal, "two-step", backend="dense")
     assert res.success and res.extra["toy_gain"] == 2.0 and res.cost == pytest.approx(ref.cost, rel=1e-9)
-    assert main(["calibrate", "puma560", str(pu / "calibration.csv"), "--method", "toy:gain=2", "two-step",
-                 "--no-figures", "-q", "--out", str(tmp_path)]) == 0
+    assert (
+        main(
+            [
+                "calibrate",
+                "puma560",
+                str(pu / "calibration.csv"),
+                "--method",
+                "toy:gain=2",
+                "two-step",
+                "--no-figures",
+                "-q",
+                "--out",
+                str(tmp_path),
+            ]
+        )
+        == 0
+    )
     summary = pd.read_csv(tmp_path / "summary.csv", keep_default_na=False)
     assert list(summary["method"]) == ["toy", "two-step"] and list(summary["variant"]) == ["gain=2", ""]
 
@@ -128,8 +148,10 @@ def test_register_refuses_bad_names_and_duplicates():
 
 
 def test_the_registry_imports_no_numerical_library():
-    code = ("import sys, casadical.methods as m; m.get('varpro').options['jacobian'].convert('kaufman'); "
-            "print(' '.join(k for k in ('numpy', 'casadi', 'pandas', 'scipy') if k in sys.modules))")
+    code = (
+        "import sys, casadical.methods as m; m.get('varpro').options['jacobian'].convert('kaufman'); "
+        "print(' '.join(k for k in ('numpy', 'casadi', 'pandas', 'scipy') if k in sys.modules))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     assert out.stdout.strip() == ""
 

@@ -37,8 +37,7 @@ def _signature(model: RobotModel) -> tuple:
     tuple
         Flags and, per element, kind, mode, status, axis, value, name and group.
     """
-    return model.flags, tuple((e.kind, e.mode, e.status, e.axis, e.value, e.name, e.group)
-                              for e in model.elements)
+    return model.flags, tuple((e.kind, e.mode, e.status, e.axis, e.value, e.name, e.group) for e in model.elements)
 
 
 def _load_script(name: str):
@@ -55,6 +54,7 @@ def _by_name(model: RobotModel) -> dict[str, Element]:
 
 # ---------------------------------------------------------------------------
 # 1. the two thesis models
+
 
 @pytest.mark.parametrize("robot", ["puma560", "gmf_sr110"])
 def test_thesis_model_structure(robot):
@@ -147,7 +147,7 @@ def _appendix_columns(text: str, heading: str, figure: str) -> list[str]:
     lines = text.splitlines()
     i = next(k for k, line in enumerate(lines) if line.strip() == heading)
     j = next(k for k, line in enumerate(lines) if k > i and line.strip().startswith(figure))
-    rows = [line.split("\t") for line in lines[i + 1:j] if line.strip()]
+    rows = [line.split("\t") for line in lines[i + 1 : j] if line.strip()]
     ncol = max(len(r) for r in rows)
     return [r[c].strip() for c in range(ncol) for r in rows if c < len(r) and r[c].strip()]
 
@@ -179,12 +179,31 @@ GOOD_TAIL = "r,c,i,x\n0\nr,a,k,z\n0\n"
 BAD_FILES = [
     # (id, text, line of the error, message regex)
     ("unknown type", "n,n,n,a,a,a\nq,c,i,x\n0\nr,a,k,z\n0\n", 2, r"unknown T-matrix type 'Q'.*R \(rotation\) or T"),
-    ("unknown C/A", "n,n,n,a,a,a\nr,x,i,x\n0\nr,a,k,z\n0\n", 2, r"unknown flag 'X' in second field.*C \(constant\) or A"),
-    ("unknown I/K", "n,n,n,a,a,a\nr,c,q,x\n0\nr,a,k,z\n0\n", 2, r"unknown flag 'Q' in third field.*I \(identify\) or K"),
+    (
+        "unknown C/A",
+        "n,n,n,a,a,a\nr,x,i,x\n0\nr,a,k,z\n0\n",
+        2,
+        r"unknown flag 'X' in second field.*C \(constant\) or A",
+    ),
+    (
+        "unknown I/K",
+        "n,n,n,a,a,a\nr,c,q,x\n0\nr,a,k,z\n0\n",
+        2,
+        r"unknown flag 'Q' in third field.*I \(identify\) or K",
+    ),
     ("unknown axis", "n,n,n,a,a,a\nr,c,i,w\n0\nr,a,k,z\n0\n", 2, r"unknown axis 'W'.*X, Y or Z"),
-    ("value not a number", "n,n,n,a,a,a\nr,c,i,x\nzero\nr,a,k,z\n0\n", 3,
-     r"expected the numeric value of 'r,c,i,x' \(line 2\), got 'zero'"),
-    ("value line missing", "n,n,n,a,a,a\nr,c,i,x\nr,a,k,z\n0\n", 3, r"got 'r,a,k,z' \(a value line seems to be missing"),
+    (
+        "value not a number",
+        "n,n,n,a,a,a\nr,c,i,x\nzero\nr,a,k,z\n0\n",
+        3,
+        r"expected the numeric value of 'r,c,i,x' \(line 2\), got 'zero'",
+    ),
+    (
+        "value line missing",
+        "n,n,n,a,a,a\nr,c,i,x\nr,a,k,z\n0\n",
+        3,
+        r"got 'r,a,k,z' \(a value line seems to be missing",
+    ),
     ("value not finite", "n,n,n,a,a,a\nr,c,i,x\nnan\nr,a,k,z\n0\n", 3, r"value 'nan' is not finite"),
     ("missing value at end", "n,n,n,a,a,a\nr,c,i,x\n0\nr,a,k,z\n", 4, r"T matrix 'r,a,k,z' has no value line"),
     ("active joint identified", "n,n,n,a,a,a\nr,c,i,x\n0\nr,a,i,z\n0\n", 4, r"active joint cannot be identified"),
@@ -195,13 +214,22 @@ BAD_FILES = [
     ("bad flag letter", "n,n,n,a,a,x\n" + GOOD_TAIL, 1, r"first line must hold six a/n flags"),
     ("no translation data", "n,n,n,a,a,n\n" + GOOD_TAIL, 1, r"translation measurements must be available"),
     ("partial orientation", "a,n,n,a,a,a\n" + GOOD_TAIL, 1, r"orientation flags must be all 'a' or all 'n'"),
-    ("not 4 fields", "n,n,n,a,a,a\nr,c,i\n0\nr,a,k,z\n0\n", 2, r"expected a T-matrix description 'type,C\|A,I\|K,axis'"),
+    (
+        "not 4 fields",
+        "n,n,n,a,a,a\nr,c,i\n0\nr,a,k,z\n0\n",
+        2,
+        r"expected a T-matrix description 'type,C\|A,I\|K,axis'",
+    ),
     ("empty file", "", 1, r"the file is empty"),
     ("blank file", "\n   \n", 2, r"the file is empty"),
     ("comments only", "! a title\n! nothing else\n", 2, r"the file is empty"),
     # line numbers count comments and blank lines
-    ("error after comments", "! title\n\nn,n,n,a,a,a   ! flags\n! joint one\n\nr,c,i,x\n0\nR,C,I,V\n0\nr,a,k,z\n0\n", 8,
-     r"unknown axis 'V'"),
+    (
+        "error after comments",
+        "! title\n\nn,n,n,a,a,a   ! flags\n! joint one\n\nr,c,i,x\n0\nR,C,I,V\n0\nr,a,k,z\n0\n",
+        8,
+        r"unknown axis 'V'",
+    ),
     ("flags after comments", "! title\n\n a,a,a \n" + GOOD_TAIL, 3, r"first line must hold six a/n flags"),
 ]
 
@@ -230,6 +258,7 @@ def test_model_error_is_value_error():
 # ---------------------------------------------------------------------------
 # 3. round trip, free format
 
+
 @pytest.mark.parametrize("robot", sorted(MODEL_FILES))
 def test_round_trip_problem_models(tmp_path, robot):
     m1 = load_model(MODEL_FILES[robot])
@@ -252,7 +281,8 @@ def test_round_trip_problem_models(tmp_path, robot):
 def test_round_trip_changed_values(puma_model):
     rng = np.random.default_rng(3)
     eta = puma_model.eta_nominal + rng.normal(0, 1e-3, puma_model.n_params) * np.where(
-        np.isin(np.arange(27), puma_model.rot_index), 1.0, 1000.0)
+        np.isin(np.arange(27), puma_model.rot_index), 1.0, 1000.0
+    )
     m = puma_model.with_parameters(eta)
     m2 = parse_model(format_model(m))
     # file units are degrees: exact in the file, radians within rounding of the conversion
@@ -310,8 +340,9 @@ def test_free_format_comments_case_whitespace():
     assert b.elements[3].line == 11  # line of the type line in the messy file
 
 
-@pytest.mark.parametrize("flags", ["n,n,n,a,a,a.", "n n n a a a", "n\tn\tn\ta\ta\ta", "N,n,n,A,a,a",
-                                   "  n ,\tn , n , a , a , a  "])
+@pytest.mark.parametrize(
+    "flags", ["n,n,n,a,a,a.", "n n n a a a", "n\tn\tn\ta\ta\ta", "N,n,n,A,a,a", "  n ,\tn , n , a , a , a  "]
+)
 def test_flag_line_separators(flags):
     m = parse_model(flags + "\n" + GOOD_TAIL)
     assert m.flags == (False, False, False, True, True, True)
@@ -327,17 +358,38 @@ def test_orientation_flags():
 # ---------------------------------------------------------------------------
 # names and eta helpers
 
+
 def test_names_and_groups():
-    text = ("n,n,n,a,a,a\n"
-            "t,c,i,x\n1\nt,c,i,x\n2\nr,c,k,x\n90\nr,a,k,z\n0\n"   # joint 1 group: repeated tx gets a suffix
-            "r,c,i,y\n0.5\nt,a,k,z\n0\n"                          # prismatic joint 2
-            "t,c,i,x\n3\nr,c,i,z\n1\nt,c,k,y\n4\n")               # tool
+    text = (
+        "n,n,n,a,a,a\n"
+        "t,c,i,x\n1\nt,c,i,x\n2\nr,c,k,x\n90\nr,a,k,z\n0\n"  # joint 1 group: repeated tx gets a suffix
+        "r,c,i,y\n0.5\nt,a,k,z\n0\n"  # prismatic joint 2
+        "t,c,i,x\n3\nr,c,i,z\n1\nt,c,k,y\n4\n"
+    )  # tool
     m = parse_model(text)
-    assert [e.name for e in m.elements] == ["j1.tx", "j1.tx_2", "j1.krx", "q1", "j2.ry", "q2",
-                                            "tool.tx", "tool.rz", "tool.kty"]
+    assert [e.name for e in m.elements] == [
+        "j1.tx",
+        "j1.tx_2",
+        "j1.krx",
+        "q1",
+        "j2.ry",
+        "q2",
+        "tool.tx",
+        "tool.rz",
+        "tool.kty",
+    ]
     assert [e.group for e in m.elements] == ["j1"] * 4 + ["j2"] * 2 + ["tool"] * 3
-    assert [e.role for e in m.elements] == ["identified", "identified", "known", "joint", "identified", "joint",
-                                            "identified", "identified", "known"]
+    assert [e.role for e in m.elements] == [
+        "identified",
+        "identified",
+        "known",
+        "joint",
+        "identified",
+        "joint",
+        "identified",
+        "identified",
+        "known",
+    ]
     assert m.names == ["j1.tx", "j1.tx_2", "j2.ry", "tool.tx", "tool.rz"]
     assert m.rot_index.tolist() == [2, 4] and m.trans_index.tolist() == [0, 1, 3]
     assert m.thesis_count == 4 * 1 + 2 * 1 + 3
@@ -380,8 +432,9 @@ _values = st.one_of(
     st.floats(-1e-3, 1e-3, allow_nan=False, allow_infinity=False),
 )
 _constant = st.tuples(st.sampled_from("RT"), st.just("C"), st.sampled_from("IK"), st.sampled_from("XYZ"), _values)
-_joint = st.tuples(st.sampled_from("RRT"), st.just("A"), st.just("K"), st.sampled_from("XYZ"),
-                   st.sampled_from([0.0, 0.0, 10.0, -2.5]))
+_joint = st.tuples(
+    st.sampled_from("RRT"), st.just("A"), st.just("K"), st.sampled_from("XYZ"), st.sampled_from([0.0, 0.0, 10.0, -2.5])
+)
 
 
 @st.composite
@@ -430,6 +483,7 @@ def test_random_chains_parse_write_parse(case):
 # ---------------------------------------------------------------------------
 # 12. the GMF nominal model
 
+
 def test_gmf_nominal_follows_rule(gmf_model):
     nominal = load_model(PROBLEMS / "gmf_sr110" / "nominal.txt")
     assert len(nominal.elements) == len(gmf_model.elements)
@@ -441,7 +495,13 @@ def test_gmf_nominal_follows_rule(gmf_model):
             assert n.value == e.value, e.name
     v = {e.name: e.value for e in nominal.parameters}
     assert {k: x for k, x in v.items() if x != 0} == {
-        "j3.ty": 750.0, "j4.tx": 900.0, "j5.ty": -110.0, "j6.ty": -130.0, "tool.ty": -210.0, "tool.tz": -210.0}
+        "j3.ty": 750.0,
+        "j4.tx": 900.0,
+        "j5.ty": -110.0,
+        "j6.ty": -130.0,
+        "tool.ty": -210.0,
+        "tool.tz": -210.0,
+    }
 
 
 def test_gmf_nominal_rule_values():
@@ -524,9 +584,15 @@ def test_v2_round_trip_limits_blocks_priors_notes(case, header):
     # every name and header line comes back identically, and each took one line
     h2, n2 = source_notes(back, text)
     assert n2 == notes and h2 == header
-    assert len(text.splitlines()) == 1 + len(header) + 1 + 2 * len(model.elements) + \
-        len({(e.group, k) for k, e in enumerate(model.elements)
-             if k == 0 or model.elements[k - 1].group != e.group}) + 1
+    assert (
+        len(text.splitlines())
+        == 1
+        + len(header)
+        + 1
+        + 2 * len(model.elements)
+        + len({(e.group, k) for k, e in enumerate(model.elements) if k == 0 or model.elements[k - 1].group != e.group})
+        + 1
+    )
     assert format_v2(back, n2, h2) == text  # a fixed point
 
 
@@ -586,6 +652,7 @@ def test_v2_example_contract():
     assert m.canonical_name("j1.tx") == "base.tx" and m.canonical_name("base.tx") == "base.tx"
     # several tool blocks: the kinematics refuse with the reason
     from casadical.kinematics import Kinematics
+
     with pytest.raises(ModelError, match="2 tool blocks.*one tool point so far"):
         Kinematics(m)
     sub, cols = m.single_tool("tool2")
@@ -613,27 +680,55 @@ V2_BAD = [
     ("v3", "! casadical model 3\nn,n,n,a,a,a\nr,a,k,z\n0\n", 1, "version '3'"),
     ("block in v1", "n,n,n,a,a,a\nblock base\nt,c,i,x\n0\nr,a,k,z\n0\n", 2, "need the version line"),
     ("unknown block", "! casadical model 2\nn,n,n,a,a,a\nblock arm\nr,a,k,z\n0\n", 3, "unknown block 'arm'"),
-    ("base not first", "! casadical model 2\nn,n,n,a,a,a\nt,c,i,x\n0\nblock base\nt,c,i,x\n0\nr,a,k,z\n0\n", 5,
-     "must come before the first T matrix"),
+    (
+        "base not first",
+        "! casadical model 2\nn,n,n,a,a,a\nt,c,i,x\n0\nblock base\nt,c,i,x\n0\nr,a,k,z\n0\n",
+        5,
+        "must come before the first T matrix",
+    ),
     ("base empty", "! casadical model 2\nn,n,n,a,a,a\nblock base\nr,a,k,z\n0\n", 3, "base block is empty"),
     ("wrong joint block", "! casadical model 2\nn,n,n,a,a,a\nblock j2\nr,a,k,z\n0\n", 3, "next joint is joint 1"),
-    ("tool before last joint", "! casadical model 2\nn,n,n,a,a,a\nblock tool1\nt,c,i,x\n0\nr,a,k,z\n0\n", 3,
-     "before the last joint"),
-    ("tool blocks out of order", "! casadical model 2\nn,n,n,a,a,a\nr,a,k,z\n0\nblock tool2\nt,c,i,x\n0\n"
-     "block tool1\nt,c,i,x\n0\n", 6, "tool1, tool2, … in order"),
-    ("element before tool1", "! casadical model 2\nn,n,n,a,a,a\nr,a,k,z\n0\nt,c,i,x\n0\nblock tool1\nt,c,i,x\n0\n"
-     "block tool2\nt,c,i,x\n0\n", 5, "start it with a line 'block tool1'"),
-    ("limits on constant", "! casadical model 2\nn,n,n,a,a,a\nt,c,i,x\n0 limits=-1,1\nr,a,k,z\n0\n", 4,
-     "limits= belongs on a joint"),
+    (
+        "tool before last joint",
+        "! casadical model 2\nn,n,n,a,a,a\nblock tool1\nt,c,i,x\n0\nr,a,k,z\n0\n",
+        3,
+        "before the last joint",
+    ),
+    (
+        "tool blocks out of order",
+        "! casadical model 2\nn,n,n,a,a,a\nr,a,k,z\n0\nblock tool2\nt,c,i,x\n0\nblock tool1\nt,c,i,x\n0\n",
+        6,
+        "tool1, tool2, … in order",
+    ),
+    (
+        "element before tool1",
+        "! casadical model 2\nn,n,n,a,a,a\nr,a,k,z\n0\nt,c,i,x\n0\nblock tool1\nt,c,i,x\n0\nblock tool2\nt,c,i,x\n0\n",
+        5,
+        "start it with a line 'block tool1'",
+    ),
+    (
+        "limits on constant",
+        "! casadical model 2\nn,n,n,a,a,a\nt,c,i,x\n0 limits=-1,1\nr,a,k,z\n0\n",
+        4,
+        "limits= belongs on a joint",
+    ),
     ("limits reversed", "! casadical model 2\nn,n,n,a,a,a\nr,a,k,z\n0 limits=10,-10\n", 4, "lower limit must be below"),
     ("limits one value", "! casadical model 2\nn,n,n,a,a,a\nr,a,k,z\n0 limits=10\n", 4, "give LOWER,UPPER"),
     ("limits nan", "! casadical model 2\nn,n,n,a,a,a\nr,a,k,z\n0 limits=nan,1\n", 4, "joint limit 'nan' is not finite"),
     ("limits implausible", "! casadical model 2\nn,n,n,a,a,a\nr,a,k,z\n0 limits=-1e9,1\n", 4, "not a plausible"),
-    ("sigma on known", "! casadical model 2\nn,n,n,a,a,a\nt,c,k,x\n0 sigma=1\nr,a,k,z\n0\n", 4,
-     "belongs on an identified element"),
+    (
+        "sigma on known",
+        "! casadical model 2\nn,n,n,a,a,a\nt,c,k,x\n0 sigma=1\nr,a,k,z\n0\n",
+        4,
+        "belongs on an identified element",
+    ),
     ("sigma zero", "! casadical model 2\nn,n,n,a,a,a\nt,c,i,x\n0 sigma=0\nr,a,k,z\n0\n", 4, "must be > 0"),
-    ("unknown annotation", "! casadical model 2\nn,n,n,a,a,a\nt,c,i,x\n0 prior=1\nr,a,k,z\n0\n", 4,
-     "unknown annotation 'prior=1'"),
+    (
+        "unknown annotation",
+        "! casadical model 2\nn,n,n,a,a,a\nt,c,i,x\n0 prior=1\nr,a,k,z\n0\n",
+        4,
+        "unknown annotation 'prior=1'",
+    ),
     ("annotation in v1", "n,n,n,a,a,a\nt,c,i,x\n0 sigma=1\nr,a,k,z\n0\n", 3, "expected the numeric value"),
     ("block eats value", "! casadical model 2\nn,n,n,a,a,a\nr,a,k,z\nblock tool\n", 3, "has no value line"),
 ]
@@ -659,16 +754,22 @@ def test_limit_warning_names_the_poses(tmp_path):
     from casadical.data import load_measurements
 
     model = tmp_path / "m.txt"
-    model.write_text("! casadical model 2\nn,n,n,a,a,a\nt,c,i,x\n100\nr,a,k,z\n0 limits=-90,90\n"
-                     "t,c,i,x\n50\nt,a,k,z\n0 limits=-inf,10\nt,c,i,x\n0\n")
+    model.write_text(
+        "! casadical model 2\nn,n,n,a,a,a\nt,c,i,x\n100\nr,a,k,z\n0 limits=-90,90\n"
+        "t,c,i,x\n50\nt,a,k,z\n0 limits=-inf,10\nt,c,i,x\n0\n"
+    )
     data = tmp_path / "d.csv"
     data.write_text("pose,q1,q2,x,y,z\n1,0,0,150,0,0\n7,95,0,0,150,0\n9,0,11,150,0,11\n4,-90,10,0,-150,10\n")
     m = load_model(model)
-    with pytest.warns(UserWarning, match=r"outside the joint limits .* at pose\(s\) 7, 9 \(q1 in \[-90, 90\] deg; "
-                                         r"q2 in \[-inf, 10\] mm\)"):
+    with pytest.warns(
+        UserWarning,
+        match=r"outside the joint limits .* at pose\(s\) 7, 9 \(q1 in \[-90, 90\] deg; "
+        r"q2 in \[-inf, 10\] mm\)",
+    ):
         load_measurements(data, m)
     data.write_text("pose,q1,q2,x,y,z\n1,0,0,150,0,0\n4,-90,10,0,-150,10\n")
     import warnings
+
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         load_measurements(data, m)

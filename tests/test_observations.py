@@ -48,6 +48,7 @@ def test_registry_and_old_names():
     # the problem layer moved out of solvers/common: the old names are the same objects
     assert common.Prepared is Prepared and common.prepare is prepare and common.DENSE_POSES == DENSE_POSES
     from casadical import uncertainty
+
     assert uncertainty.DENSE_POSES == DENSE_POSES
 
 
@@ -76,7 +77,7 @@ def test_joint_rows_stack_position_then_orientation(problems):
     (obs,) = joint.observations
     M = joint.M
     assert obs.kind == "pose" and joint.n_rows == 6 * M
-    assert list(joint.row_labels[3 * M:3 * M + 3]) == ["rx", "ry", "rz"]
+    assert list(joint.row_labels[3 * M : 3 * M + 3]) == ["rx", "ry", "rz"]
     np.testing.assert_array_equal(joint.row_pose, np.tile(np.repeat(np.arange(M), 3), 2))
     np.testing.assert_allclose(joint.row_weights, np.r_[np.full(3 * M, 1 / 0.05), np.full(3 * M, 1 / np.radians(0.01))])
     eta = joint.eta0 + 1e-3

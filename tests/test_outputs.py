@@ -197,8 +197,13 @@ def test_interrupted_write_keeps_old_set(tmp_path, sig):
             o.write_text(f"f{i}.csv", "old")
     before = _listing(out)
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    proc = subprocess.Popen([sys.executable, "-c", _SLOW_WRITER, str(out)], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _SLOW_WRITER, str(out)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     assert proc.stdout.readline().strip() == "writing"
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=30)
@@ -211,8 +216,13 @@ def test_killed_writer_temp_cleaned_by_next_run(tmp_path):
     """SIGKILL cannot be caught: the next run into the same folder removes the orphaned temp folder."""
     out = tmp_path / "out"
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    proc = subprocess.Popen([sys.executable, "-c", _SLOW_WRITER, str(out)], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _SLOW_WRITER, str(out)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     assert proc.stdout.readline().strip() == "writing"
     proc.kill()
     proc.wait(timeout=30)
@@ -227,14 +237,30 @@ def test_killed_writer_temp_cleaned_by_next_run(tmp_path):
 
 # ---------------------------------------------------------------- issue 23 A.1/A.2: planted manifests and links
 
+
 def _set_with_figure(out: Path) -> None:
     with OutputSet(out, command="calibrate") as o:
         o.write_text("a.txt", "A")
         o.write_text("figures/f.png", "F")
 
 
-@pytest.mark.parametrize("entry", ["../victim.txt", "/VICTIM", "figures/../../victim.txt", "./a.txt", "a//b",
-                                   "figures/", "", "a\nb", MANIFEST, ".casadical-lock-x", "..", "x\\..\\y"])
+@pytest.mark.parametrize(
+    "entry",
+    [
+        "../victim.txt",
+        "/VICTIM",
+        "figures/../../victim.txt",
+        "./a.txt",
+        "a//b",
+        "figures/",
+        "",
+        "a\nb",
+        MANIFEST,
+        ".casadical-lock-x",
+        "..",
+        "x\\..\\y",
+    ],
+)
 def test_planted_manifest_entry_refused_nothing_removed(tmp_path, entry):
     out = tmp_path / "out"
     _set_with_figure(out)
@@ -245,10 +271,11 @@ def test_planted_manifest_entry_refused_nothing_removed(tmp_path, entry):
     (out / MANIFEST).write_text(json.dumps(man))
     before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
     from casadical.outputs import preflight
+
     with pytest.raises(OutputError, match=r"\.casadical-outputs: entry .* is not a plain file name"):
         preflight(out)
     with pytest.raises(OutputError, match=r"\.casadical-outputs: entry .* is not a plain file name"):
-        with OutputSet(out, command="calibrate") as o:   # refused on entry, before any work
+        with OutputSet(out, command="calibrate") as o:  # refused on entry, before any work
             o.write_text("b.txt", "B")
     assert victim.read_text() == "keep me"
     assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
@@ -258,7 +285,7 @@ def test_manifest_not_regular_refused(tmp_path):
     out = tmp_path / "out"
     _set_with_figure(out)
     (out / MANIFEST).unlink()
-    os.mkfifo(out / MANIFEST)   # would block a plain open()
+    os.mkfifo(out / MANIFEST)  # would block a plain open()
     with pytest.raises(OutputError, match="not a regular file"):
         with OutputSet(out, command="calibrate") as o:
             o.write_text("a.txt", "B")
@@ -268,7 +295,7 @@ def test_manifest_not_regular_refused(tmp_path):
 def test_symlinked_subfolder_never_written_through(tmp_path, listed):
     out = tmp_path / "out"
     if listed:
-        _set_with_figure(out)       # the manifest lists figures/f.png: refused by preflight already
+        _set_with_figure(out)  # the manifest lists figures/f.png: refused by preflight already
         (out / "figures" / "f.png").unlink()
         (out / "figures").rmdir()
     else:
@@ -296,7 +323,7 @@ def test_symlink_swapped_in_after_the_checks_is_not_followed(tmp_path, monkeypat
     (out / "figures" / "f.png").unlink()
     (out / "figures").rmdir()
     (out / "figures").symlink_to(elsewhere)
-    monkeypatch.setattr(outputs, "_check_inside", lambda *a, **k: None)   # as if planted after the check
+    monkeypatch.setattr(outputs, "_check_inside", lambda *a, **k: None)  # as if planted after the check
     with pytest.raises(OutputError, match="symbolic link or not a folder"):
         with OutputSet(out, command="calibrate") as o:
             o.write_text("figures/f.png", "F")
@@ -308,7 +335,7 @@ def test_nested_output_names_still_written(tmp_path):
     with OutputSet(out, command="c") as o:
         o.write_text("figures/deep/x.txt", "X")
     with OutputSet(out, command="c") as o:
-        o.write_text("figures/y.txt", "Y")   # x.txt is stale: removed through the folder descriptors
+        o.write_text("figures/y.txt", "Y")  # x.txt is stale: removed through the folder descriptors
     assert not (out / "figures" / "deep" / "x.txt").exists()
     assert (out / "figures" / "y.txt").read_text() == "Y"
     assert json.loads((out / MANIFEST).read_text())["files"] == {"figures/y.txt": "c"}
@@ -336,7 +363,7 @@ def test_read_input_bytes_refuses_before_reading(tmp_path):
 def test_lock_name_planted_as_a_link_creates_nothing_elsewhere(tmp_path):
     target = tmp_path / "elsewhere" / "created.txt"
     (tmp_path / "elsewhere").mkdir()
-    (tmp_path / ".casadical-lock-out").symlink_to(target)   # dangling: O_CREAT would create the target
+    (tmp_path / ".casadical-lock-out").symlink_to(target)  # dangling: O_CREAT would create the target
     with pytest.raises(OutputError, match="is a symbolic link"):
         with OutputSet(tmp_path / "out", command="c") as o:
             o.write_text("a.txt", "A")

@@ -27,15 +27,31 @@ MODEL, CAL, VAL = str(PUMA / "model.txt"), str(PUMA / "calibration.csv"), str(PU
 
 def _cli(*args: str, cwd=None) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    return subprocess.run([sys.executable, "-m", "casadical", *args], capture_output=True, text=True, env=env,
-                          cwd=cwd, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "casadical", *args], capture_output=True, text=True, env=env, cwd=cwd, timeout=300
+    )
 
 
 @pytest.fixture(scope="module")
 def two_methods(tmp_path_factory):
     out = tmp_path_factory.mktemp("two")
-    assert main(["calibrate", MODEL, CAL, "--validate", VAL, "--method", "two-step", "standard:scaling=thesis",
-                 "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "calibrate",
+                MODEL,
+                CAL,
+                "--validate",
+                VAL,
+                "--method",
+                "two-step",
+                "standard:scaling=thesis",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     return out
 
 
@@ -47,23 +63,30 @@ def puma_result():
 
 # ---------------------------------------------------------------------------------------------- method vocabulary
 
+
 def test_method_spec_parsing():
     s = parse_method_spec("standard:scaling=thesis,precision=float32")
-    assert (s.method, s.variant, s.label) == ("standard", "scaling=thesis,precision=float32",
-                                              "standard:scaling=thesis,precision=float32")
+    assert (s.method, s.variant, s.label) == (
+        "standard",
+        "scaling=thesis,precision=float32",
+        "standard:scaling=thesis,precision=float32",
+    )
     assert s.solver_options == {"scaling": "thesis", "precision": "float32"}
     assert parse_method_spec("varpro:jacobian=kaufman,lam0=1e-2").options == {"jacobian": "kaufman", "lam0": 0.01}
     assert parse_method_spec("two-step:max-iter=5").common_options == {"max_iter": 5}
     assert parse_method_spec("ipopt").label == "ipopt"
-    for bad, msg in [("newton", "unknown method 'newton'.*two-step, standard"),
-                     ("standard:scalin=x", "unknown option 'scalin' for standard.*scaling"),
-                     ("standard:scaling=bad", "bad value 'bad' for scaling.*thesis"),
-                     ("varpro:kaufman", "'kaufman' is not key=value")]:
+    for bad, msg in [
+        ("newton", "unknown method 'newton'.*two-step, standard"),
+        ("standard:scalin=x", "unknown option 'scalin' for standard.*scaling"),
+        ("standard:scaling=bad", "bad value 'bad' for scaling.*thesis"),
+        ("varpro:kaufman", "'kaufman' is not key=value"),
+    ]:
         with pytest.raises(ValueError, match=msg):
             parse_method_spec(bad)
 
 
 # ---------------------------------------------------------------------------------------------- result API
+
 
 def test_params_in_file_units_parameter_in_radians(puma_result):
     model, res = puma_result
@@ -105,7 +128,7 @@ def test_std_errors_match_noise_on_synthetic_robot():
     u = res.uncertainty
     assert u.sigma == pytest.approx(sigma, rel=0.1)
     z = (res.eta - true.eta_nominal)[u.free] / u.std_error[u.free]
-    assert np.all(np.abs(z) < 5) and 0.3 < np.sqrt(np.mean(z ** 2)) < 2.0
+    assert np.all(np.abs(z) < 5) and 0.3 < np.sqrt(np.mean(z**2)) < 2.0
 
 
 def test_fit_report_text_and_markdown(puma_result):
@@ -113,10 +136,23 @@ def test_fit_report_text_and_markdown(puma_result):
     text = res.report()
     assert str(res) == text
     assert re.match(r"\[\[Fit: two-step\]\] converged \((cost|step|gradient) tolerance\); \d+ iterations", text)
-    for part in ("[[Fit statistics]]", "poses", "24",
-                 "residual rows", "72", "degrees of freedom", "45", "redundancy", "cost ½‖e‖²", "RMS residual",
-                 "cond (σmax/σmin)", "[[Parameters]]", "± std. error", "[[Correlations]] (|ρ| > 0.9)",
-                 "measured − predicted"):
+    for part in (
+        "[[Fit statistics]]",
+        "poses",
+        "24",
+        "residual rows",
+        "72",
+        "degrees of freedom",
+        "45",
+        "redundancy",
+        "cost ½‖e‖²",
+        "RMS residual",
+        "cond (σmax/σmin)",
+        "[[Parameters]]",
+        "± std. error",
+        "[[Correlations]] (|ρ| > 0.9)",
+        "measured − predicted",
+    ):
         assert part in text, part
     assert re.search(r"rank of J at the solution +27 of 27 free \(full\)", text)
     assert "converged — converged" not in text and "converged (converged" not in text
@@ -133,10 +169,22 @@ def test_fit_report_text_and_markdown(puma_result):
 
 # ---------------------------------------------------------------------------------------------- output formats
 
+
 def test_parameters_csv_long_and_reader(two_methods, tmp_path):
     p = pd.read_csv(two_methods / "parameters.csv", keep_default_na=False)
-    assert list(p.columns) == ["method", "variant", "name", "kind", "axis", "unit", "status", "nominal",
-                               "estimate", "change", "std_error"]
+    assert list(p.columns) == [
+        "method",
+        "variant",
+        "name",
+        "kind",
+        "axis",
+        "unit",
+        "status",
+        "nominal",
+        "estimate",
+        "change",
+        "std_error",
+    ]
     assert list(dict.fromkeys(zip(p.method, p.variant))) == [("two-step", ""), ("standard", "scaling=thesis")]
     assert parameter_methods(two_methods) == ["two-step", "standard:scaling=thesis"]
     model = cc.load_model(MODEL)
@@ -156,8 +204,10 @@ def test_parameters_csv_long_and_reader(two_methods, tmp_path):
 def test_export_c_method_choice(two_methods, tmp_path, capsys):
     assert main(["export-c", MODEL, "--params", str(two_methods), "--out", str(tmp_path / "a")]) == 1
     assert "several methods (two-step, standard:scaling=thesis)" in capsys.readouterr().err
-    assert main(["export-c", MODEL, "--params", str(two_methods), "--method", "two-step",
-                 "--out", str(tmp_path / "b")]) == 0
+    assert (
+        main(["export-c", MODEL, "--params", str(two_methods), "--method", "two-step", "--out", str(tmp_path / "b")])
+        == 0
+    )
     assert "method two-step" in (tmp_path / "b" / "puma560.h").read_text()
 
 
@@ -180,8 +230,15 @@ def test_summary_cost_is_mm2_also_for_weighted_fits():
 
 def test_correlations_csv_every_method(two_methods):
     c = pd.read_csv(two_methods / "correlations.csv", keep_default_na=False)
-    assert list(c.columns) == ["method", "variant", "name_a", "name_b", "correlation_1", "abs_gt_threshold",
-                               "threshold_1"]
+    assert list(c.columns) == [
+        "method",
+        "variant",
+        "name_a",
+        "name_b",
+        "correlation_1",
+        "abs_gt_threshold",
+        "threshold_1",
+    ]
     assert set(zip(c.method, c.variant)) == {("two-step", ""), ("standard", "scaling=thesis")}
     assert (c.groupby("method").size() == 27 * 26 // 2).all()
     assert ((c.correlation_1.abs() > 0.9) == (c.abs_gt_threshold == 1)).all()
@@ -214,13 +271,26 @@ def test_figures_aggregate_above_1e4_poses(tmp_path):
     d = rng.normal(size=(n, 3))
 
     def frame(method, scale):
-        return pd.DataFrame({"method": method, "variant": "", "set": "calibration", "pose": np.arange(1, n + 1),
-                             "dx_mm": scale * d[:, 0], "dy_mm": scale * d[:, 1], "dz_mm": scale * d[:, 2],
-                             "error_mm": scale * np.linalg.norm(d, axis=1)})
+        return pd.DataFrame(
+            {
+                "method": method,
+                "variant": "",
+                "set": "calibration",
+                "pose": np.arange(1, n + 1),
+                "dx_mm": scale * d[:, 0],
+                "dy_mm": scale * d[:, 1],
+                "dz_mm": scale * d[:, 2],
+                "error_mm": scale * np.linalg.norm(d, axis=1),
+            }
+        )
 
-    tables = {"residuals": frame("two-step", 0.1), "_start": frame("start", 10.0),
-              "parameters": pd.DataFrame(columns=["status"])}
+    tables = {
+        "residuals": frame("two-step", 0.1),
+        "_start": frame("start", 10.0),
+        "parameters": pd.DataFrame(columns=["status"]),
+    }
     import time
+
     t0 = time.perf_counter()
     names = rf.write_figures(tmp_path, [], tables)
     assert names == ["position_error.png", "residuals_per_axis.png"]
@@ -228,6 +298,7 @@ def test_figures_aggregate_above_1e4_poses(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------- CLI flags
+
 
 def test_fixed_flag(tmp_path, capsys):
     assert main(["calibrate", MODEL, CAL, "--fixed", "j1.rx,tool.tx", "--out", str(tmp_path)]) == 0
@@ -242,8 +313,15 @@ def test_fixed_flag(tmp_path, capsys):
     assert "j9.rx" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("flag, value, key", [("--xtol", "1e-3", "xtol"), ("--ftol", "1e-2", "ftol"),
-                                              ("--gtol", "1e-1", "gtol"), ("--max-iter", "2", "max_iter")])
+@pytest.mark.parametrize(
+    "flag, value, key",
+    [
+        ("--xtol", "1e-3", "xtol"),
+        ("--ftol", "1e-2", "ftol"),
+        ("--gtol", "1e-1", "gtol"),
+        ("--max-iter", "2", "max_iter"),
+    ],
+)
 def test_tolerance_flags_reach_the_solver(flag, value, key, tmp_path, monkeypatch):
     """Each stopping flag arrives in Options; loose tolerances stop earlier than the defaults."""
     import casadical.pipeline as cal  # where calibrate solves (casadical.pipeline)
@@ -257,8 +335,21 @@ def test_tolerance_flags_reach_the_solver(flag, value, key, tmp_path, monkeypatc
 
     monkeypatch.setattr(cal, "solve_prepared", spy)
     method = "scipy-lm" if key == "gtol" else "varpro" if key == "ftol" else "two-step"
-    rc = main(["calibrate", MODEL, CAL, "--method", method, flag, value, "--allow-failure", "--no-figures",
-               "--out", str(tmp_path)])
+    rc = main(
+        [
+            "calibrate",
+            MODEL,
+            CAL,
+            "--method",
+            method,
+            flag,
+            value,
+            "--allow-failure",
+            "--no-figures",
+            "--out",
+            str(tmp_path),
+        ]
+    )
     assert rc == 0
     assert getattr(seen["opts"], key) == type(getattr(seen["opts"], key))(float(value))
     it = pd.read_csv(tmp_path / "summary.csv")["iterations"].iloc[0]
@@ -266,13 +357,16 @@ def test_tolerance_flags_reach_the_solver(flag, value, key, tmp_path, monkeypatc
     assert it < pd.read_csv(tmp_path / "d" / "summary.csv")["iterations"].iloc[0]
 
 
-@pytest.mark.parametrize("args, method, option, value", [
-    (["--jacobian", "kaufman"], "varpro", "jacobian", "kaufman"),
-    (["--hessian", "gauss-newton"], "ipopt", "hessian", "gauss-newton"),
-    (["--backend", "gram"], "two-step", "backend", "gram"),
-    (["--backend", "dense"], "two-step", "backend", "dense"),
-    (["--scaling", "thesis"], "standard", "scaling", "thesis"),
-])
+@pytest.mark.parametrize(
+    "args, method, option, value",
+    [
+        (["--jacobian", "kaufman"], "varpro", "jacobian", "kaufman"),
+        (["--hessian", "gauss-newton"], "ipopt", "hessian", "gauss-newton"),
+        (["--backend", "gram"], "two-step", "backend", "gram"),
+        (["--backend", "dense"], "two-step", "backend", "dense"),
+        (["--scaling", "thesis"], "standard", "scaling", "thesis"),
+    ],
+)
 def test_method_option_flags(args, method, option, value, tmp_path, monkeypatch):
     import casadical.pipeline as cal  # where calibrate solves (casadical.pipeline)
 
@@ -289,8 +383,24 @@ def test_variant_overrides_flag(tmp_path, monkeypatch):
     results = []
     real = cal.solve_prepared
     monkeypatch.setattr(cal, "solve_prepared", lambda *a, **kw: results.append(real(*a, **kw)) or results[-1])
-    assert main(["calibrate", MODEL, CAL, "--method", "varpro", "varpro:jacobian=kaufman", "--jacobian",
-                 "golub-pereyra", "--no-figures", "--out", str(tmp_path)]) == 0
+    assert (
+        main(
+            [
+                "calibrate",
+                MODEL,
+                CAL,
+                "--method",
+                "varpro",
+                "varpro:jacobian=kaufman",
+                "--jacobian",
+                "golub-pereyra",
+                "--no-figures",
+                "--out",
+                str(tmp_path),
+            ]
+        )
+        == 0
+    )
     assert [r.options["jacobian"] for r in results] == ["golub-pereyra", "kaufman"]
     assert [r.label for r in results] == ["varpro", "varpro:jacobian=kaufman"]
 
@@ -316,8 +426,9 @@ def test_verbose_prints_history(tmp_path, capsys):
 
 
 def test_json_and_global_flags_after_command(tmp_path):
-    r = _cli("calibrate", MODEL, CAL, "--validate", VAL, "--method", "two-step", "varpro", "--json",
-             "--out", str(tmp_path))
+    r = _cli(
+        "calibrate", MODEL, CAL, "--validate", VAL, "--method", "two-step", "varpro", "--json", "--out", str(tmp_path)
+    )
     assert r.returncode == 0, r.stderr
     doc = json.loads(r.stdout)  # stdout holds the JSON only
     assert doc["casadical"] == cc.__version__ and [m["method"] for m in doc["methods"]] == ["two-step", "varpro"]
@@ -337,9 +448,11 @@ def test_json_and_global_flags_after_command(tmp_path):
 def test_json_on_an_error_is_still_one_document(tmp_path):
     bad = tmp_path / "bad.csv"
     bad.write_text("pose,q1,q2\n1,0,0\n")
-    for args, code in ((["calibrate", MODEL, str(tmp_path / "missing.csv")], 1),
-                       (["calibrate", MODEL, str(bad), "--out", str(tmp_path / "o")], 1),
-                       (["calibrate", MODEL, CAL, "--config", str(tmp_path / "missing.toml")], 2)):
+    for args, code in (
+        (["calibrate", MODEL, str(tmp_path / "missing.csv")], 1),
+        (["calibrate", MODEL, str(bad), "--out", str(tmp_path / "o")], 1),
+        (["calibrate", MODEL, CAL, "--config", str(tmp_path / "missing.toml")], 2),
+    ):
         r = _cli(*args, "--json")
         assert r.returncode == code, (args, r.stderr)
         doc = json.loads(r.stdout)  # stdout holds the JSON only, also when the command stopped on an error
@@ -363,8 +476,12 @@ def test_every_argument_has_help_and_default():
         text = p.format_help()
         for a in p._actions:
             assert a.help, f"{name} {a.dest} has no help"
-            if a.option_strings and not a.required and a.default is not __import__("argparse").SUPPRESS \
-                    and a.dest not in ("help", "version"):
+            if (
+                a.option_strings
+                and not a.required
+                and a.default is not __import__("argparse").SUPPRESS
+                and a.dest not in ("help", "version")
+            ):
                 assert "default" in p.formatter_class("x")._get_help_string(a).lower(), (name, a.dest)
         if name in ("calibrate", "export-c", "reproduce"):
             assert "casadical_out/<command>" in text and "results/" in text, name
@@ -373,10 +490,13 @@ def test_every_argument_has_help_and_default():
 
 # ---------------------------------------------------------------------------------------------- config file
 
+
 def test_config_file(tmp_path, capsys):
     cfg = tmp_path / "run.toml"
-    cfg.write_text(f'method = ["varpro"]\njacobian = "kaufman"\nmax_iter = 3\nfixed = ["j1.rx"]\n'
-                   f'validate = "{VAL}"\nallow_failure = true\nno_figures = true\nout = "{tmp_path / "o"}"\n')
+    cfg.write_text(
+        f'method = ["varpro"]\njacobian = "kaufman"\nmax_iter = 3\nfixed = ["j1.rx"]\n'
+        f'validate = "{VAL}"\nallow_failure = true\nno_figures = true\nout = "{tmp_path / "o"}"\n'
+    )
     assert main(["calibrate", MODEL, CAL, "--config", str(cfg)]) == 0
     s = pd.read_csv(tmp_path / "o" / "summary.csv")
     assert s.method[0] == "varpro" and s.iterations[0] <= 3 and np.isfinite(s.val_mean_mm[0])
@@ -389,13 +509,16 @@ def test_config_file(tmp_path, capsys):
     capsys.readouterr()
 
 
-@pytest.mark.parametrize("text, message", [
-    ("max_itr = 3\n", r"run\.toml: unknown key 'max_itr'.*max_iter"),
-    ("max_iter = 'many'\n", r"run\.toml: key 'max_iter': bad value 'many'"),
-    ("scaling = 'lots'\n", r"run\.toml: key 'scaling': 'lots' is not one of none, thesis"),
-    ("allow_failure = 1\n", r"run\.toml: key 'allow_failure': expected true or false"),
-    ("max_iter = \n", r"run\.toml: not valid TOML"),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("max_itr = 3\n", r"run\.toml: unknown key 'max_itr'.*max_iter"),
+        ("max_iter = 'many'\n", r"run\.toml: key 'max_iter': bad value 'many'"),
+        ("scaling = 'lots'\n", r"run\.toml: key 'scaling': 'lots' is not one of none, thesis"),
+        ("allow_failure = 1\n", r"run\.toml: key 'allow_failure': expected true or false"),
+        ("max_iter = \n", r"run\.toml: not valid TOML"),
+    ],
+)
 def test_config_errors(tmp_path, capsys, text, message):
     cfg = tmp_path / "run.toml"
     cfg.write_text(text)
@@ -413,6 +536,7 @@ def test_config_works_for_flags_of_other_commands(tmp_path, capsys):
 
 
 # ---------------------------------------------------------------------------------------------- messages
+
 
 def test_singular_start_note_once_and_right(tmp_path, capsys):
     assert main(["calibrate", MODEL, CAL, "--method", "all", "--no-figures", "--out", str(tmp_path)]) == 0
@@ -433,8 +557,9 @@ def test_fk_does_not_warn_about_unused_rotations(capsys):
 
 def test_pose_labels_kept(tmp_path, capsys):
     df = pd.read_csv(CAL)
-    df.insert(0, "pose", [f"P{i:02d}" for i in range(1, len(df) + 1)]) if "pose" not in df else \
-        df.__setitem__("pose", [f"P{i:02d}" for i in range(1, len(df) + 1)])
+    df.insert(0, "pose", [f"P{i:02d}" for i in range(1, len(df) + 1)]) if "pose" not in df else df.__setitem__(
+        "pose", [f"P{i:02d}" for i in range(1, len(df) + 1)]
+    )
     f = tmp_path / "labelled.csv"
     df.to_csv(f, index=False)
     meas = cc.load_measurements(f, cc.load_model(MODEL))
@@ -460,8 +585,12 @@ def test_readme_c_example_compiles(tmp_path):
     model = cc.load_model(MODEL)
     export_c(model, None, tmp_path, "puma560")
     (tmp_path / "main.c").write_text(src)
-    subprocess.run(["gcc", *CFLAGS, "-o", str(tmp_path / "main"), str(tmp_path / "main.c"),
-                    str(tmp_path / "puma560.c"), "-lm"], check=True, capture_output=True, cwd=tmp_path)
+    subprocess.run(
+        ["gcc", *CFLAGS, "-o", str(tmp_path / "main"), str(tmp_path / "main.c"), str(tmp_path / "puma560.c"), "-lm"],
+        check=True,
+        capture_output=True,
+        cwd=tmp_path,
+    )
     run = subprocess.run([str(tmp_path / "main")], capture_output=True, text=True, check=True)
     xyz = np.array(run.stdout.split()[-3:], float)
     kin = cc.Kinematics(model)
@@ -480,13 +609,14 @@ def test_design_names_poses_by_label(tmp_path, capsys):
     df.to_csv(f, index=False)
     assert main(["design", MODEL, str(f), "-k", "12", "--out", str(tmp_path / "chosen.csv")]) == 0
     line = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("chosen poses: "))
-    chosen = line[len("chosen poses: "):].split(", ")
+    chosen = line[len("chosen poses: ") :].split(", ")
     assert len(chosen) == 12 and set(chosen) <= set(labels)
     assert sorted(pd.read_csv(tmp_path / "chosen.csv")["pose"]) == sorted(chosen)
 
 
 # ------------------------------------------------------------------------------------------------ figures
 # what an engineer reads off each figure: labels, titles and the number of drawn lines and marks, not pixels
+
 
 @pytest.fixture(scope="module")
 def puma_runs():
@@ -527,20 +657,29 @@ def test_pose_axis_keeps_the_labels_above_40_poses(monkeypatch):
 
     def frame(method, scale):
         d = scale * rng.normal(size=(n, 3))
-        return pd.DataFrame({"method": method, "variant": "", "set": "calibration", "pose": poses,
-                             "dx_mm": d[:, 0], "dy_mm": d[:, 1], "dz_mm": d[:, 2],
-                             "error_mm": np.linalg.norm(d, axis=1)})
+        return pd.DataFrame(
+            {
+                "method": method,
+                "variant": "",
+                "set": "calibration",
+                "pose": poses,
+                "dx_mm": d[:, 0],
+                "dy_mm": d[:, 1],
+                "dz_mm": d[:, 2],
+                "error_mm": np.linalg.norm(d, axis=1),
+            }
+        )
 
     data = rf._position_error_data(frame("two-step", 0.1), frame("start", 10.0))
     ax = _drawn(monkeypatch, "position_error", data).axes[0]
     ticks = [t.get_text() for t in ax.get_xticklabels()]
-    assert ticks[0] == "1001" and set(ticks) <= {str(p) for p in poses}   # labels, never a 0-based index
+    assert ticks[0] == "1001" and set(ticks) <= {str(p) for p in poses}  # labels, never a 0-based index
     assert len(ticks) <= rf.MAX_TICKS and len(ticks) == len(range(0, n, -(-n // rf.MAX_TICKS)))
     assert ax.get_xlabel() == "pose label (file order)"
     assert [len(ln.get_xdata()) for ln in ax.get_lines()] == [n, n]
     small = rf._position_error_data(frame("two-step", 0.1).head(24), frame("start", 10.0).head(24))
     ax = _drawn(monkeypatch, "position_error", small).axes[0]
-    assert [t.get_text() for t in ax.get_xticklabels()] == [str(p) for p in poses[:24]]   # every pose's label
+    assert [t.get_text() for t in ax.get_xticklabels()] == [str(p) for p in poses[:24]]  # every pose's label
     named = frame("two-step", 0.1).head(5).assign(pose=[f"cell3-2024-05-{k:03d}" for k in range(5)])
     ax = _drawn(monkeypatch, "position_error", rf._position_error_data(named, named.assign(method="start"))).axes[0]
     assert [t.get_text() for t in ax.get_xticklabels()] == ["…" + f"cell3-2024-05-{k:03d}"[-15:] for k in range(5)]
@@ -553,23 +692,25 @@ def test_agreeing_methods_are_drawn_once_and_said_to_agree(puma_runs, monkeypatc
     groups = rf.agreement_groups(results, tables)
     assert [[m for m, _ in g] for g in groups] == [list(cc.METHODS)]
     jobs = _jobs(results, tables)
-    assert [n for n in jobs if n.startswith("correlations_")] == ["correlations_two-step.png"]   # one map, not 5
+    assert [n for n in jobs if n.startswith("correlations_")] == ["correlations_two-step.png"]  # one map, not 5
     fig = _drawn(monkeypatch, *jobs["position_error.png"])
     for ax in fig.axes:
-        assert len(ax.get_lines()) == 2   # before, and the five agreeing methods once
+        assert len(ax.get_lines()) == 2  # before, and the five agreeing methods once
         legend = [t.get_text().replace("\n", " ") for t in ax.get_legend().get_texts()]
         assert legend == ["before (start model)", "after: two-step = standard = varpro = ipopt = scipy-lm"]
     assert "all 5 methods agree (per-pose residuals within 0.1 µm" in fig._suptitle.get_text().replace("\n", " ")
     hist = _drawn(monkeypatch, *jobs["residuals_per_axis.png"])
-    assert all(len(ax.patches) == 1 for ax in hist.axes)   # one step histogram per axis
+    assert all(len(ax.patches) == 1 for ax in hist.axes)  # one step histogram per axis
     changes = _drawn(monkeypatch, *jobs["parameter_changes.png"])
-    assert [len(ax.containers) for ax in changes.axes] == [1, 1]   # one bar set per panel
+    assert [len(ax.containers) for ax in changes.axes] == [1, 1]  # one bar set per panel
     # a method 1 µm off is a curve of its own
     moved = dict(tables, residuals=tables["residuals"].copy())
     r = moved["residuals"]
     r.loc[r.method == "varpro", "dx_mm"] += 1e-3
-    assert [[m for m, _ in g] for g in rf.agreement_groups(results, moved)] == \
-        [["two-step", "standard", "ipopt", "scipy-lm"], ["varpro"]]
+    assert [[m for m, _ in g] for g in rf.agreement_groups(results, moved)] == [
+        ["two-step", "standard", "ipopt", "scipy-lm"],
+        ["varpro"],
+    ]
     fig = _drawn(monkeypatch, *_jobs(results, moved)["position_error.png"])
     assert len(fig.axes[0].get_lines()) == 3
     assert "these methods agree: two-step = standard = ipopt = scipy-lm" in fig._suptitle.get_text().replace("\n", " ")
@@ -589,14 +730,15 @@ def test_report_md_says_the_methods_agree(puma_runs):
 
 def test_parameter_changes_are_not_squashed_by_the_wrist(puma_runs, monkeypatch):
     pu, results, tables = puma_runs
-    kind, data = _jobs(results[:1], {**tables, "residuals": tables["residuals"][tables["residuals"].method
-                                                                                  == "two-step"]})["parameter_changes.png"]
+    kind, data = _jobs(
+        results[:1], {**tables, "residuals": tables["residuals"][tables["residuals"].method == "two-step"]}
+    )["parameter_changes.png"]
     fig = _drawn(monkeypatch, kind, data)
     p = tables["parameters"][tables["parameters"].method == "two-step"]
     for ax, k, unit in zip(fig.axes, ("rotation", "translation"), ("deg", "mm")):
         d = p[p.kind == k]
         lim = ax.get_xlim()[1]
-        assert lim >= d.change.abs().max() and lim < (2 * d.std_error).max() / 2   # scaled by the changes
+        assert lim >= d.change.abs().max() and lim < (2 * d.std_error).max() / 2  # scaled by the changes
         assert [t.get_text() for t in ax.get_yticklabels()] == list(d.name)
         assert len(ax.containers[0].patches) == len(d)
         clipped = d[(d.change.abs() + 2 * d.std_error) > lim]
@@ -604,7 +746,7 @@ def test_parameter_changes_are_not_squashed_by_the_wrist(puma_runs, monkeypatch)
         assert sorted(notes) == sorted(f"±2σ = {2 * s:.3g} {unit}" for s in clipped.std_error)
         assert {"j6.ry", "j6.tx"} & set(clipped.name)
         hollow = [b.get_facecolor()[3] == 0 for b in ax.containers[0].patches]
-        assert hollow == list(d.change.abs() <= 2 * d.std_error)   # hollow: within 2σ of zero
+        assert hollow == list(d.change.abs() <= 2 * d.std_error)  # hollow: within 2σ of zero
         assert ax.get_xlabel().startswith(f"{k} change = estimate − nominal ({unit}); whiskers ±2σ")
 
 
@@ -623,8 +765,10 @@ def test_rotation_error_figure_for_pose_fits_only(monkeypatch):
     jobs = _jobs(results, tables)
     assert "rotation_error.png" in jobs
     fig = _drawn(monkeypatch, *jobs["rotation_error.png"])
-    assert [ax.get_title() for ax in fig.axes] == ["rotation error per pose, calibration set",
-                                                   "rotation error per pose, validation set"]
+    assert [ax.get_title() for ax in fig.axes] == [
+        "rotation error per pose, calibration set",
+        "rotation error per pose, validation set",
+    ]
     for ax, n in zip(fig.axes, (24, 23)):
         assert ax.get_ylabel() == "angle of R_predᵀR_meas (deg)"
         assert [len(ln.get_xdata()) for ln in ax.get_lines()] == [n, n]
@@ -635,7 +779,7 @@ def test_rotation_error_figure_for_pose_fits_only(monkeypatch):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         res2, tab2, _ = calibration_tables(pu.model, pu.data, None, ["two-step"])
-    assert "rotation_error.png" not in _jobs(res2, tab2)   # a position fit has no rotation errors to show
+    assert "rotation_error.png" not in _jobs(res2, tab2)  # a position fit has no rotation errors to show
 
 
 def test_residuals_against_joint_values(puma_runs, monkeypatch):
@@ -647,14 +791,18 @@ def test_residuals_against_joint_values(puma_runs, monkeypatch):
     r = tables["residuals"]
     two = r[r.method == "two-step"]
     for j, ax in enumerate(axes):
-        lines = ax.get_lines()[:6]   # dx, dy, dz of the calibration set, then of the validation set
+        lines = ax.get_lines()[:6]  # dx, dy, dz of the calibration set, then of the validation set
         assert [len(ln.get_xdata()) for ln in lines] == [24] * 3 + [23] * 3
         np.testing.assert_allclose(lines[0].get_xdata(), pu.data.q[:, j])
         np.testing.assert_allclose(lines[4].get_ydata(), two[two.set == "validation"].dy_mm)
-    assert "a trend or a periodic pattern is an error the geometric model lacks" in \
-        fig._suptitle.get_text().replace("\n", " ")
-    assert [t.get_text() for t in fig.legends[0].get_texts()][:3] == ["dx, calibration", "dy, calibration",
-                                                                     "dz, calibration"]
+    assert "a trend or a periodic pattern is an error the geometric model lacks" in fig._suptitle.get_text().replace(
+        "\n", " "
+    )
+    assert [t.get_text() for t in fig.legends[0].get_texts()][:3] == [
+        "dx, calibration",
+        "dy, calibration",
+        "dz, calibration",
+    ]
 
 
 def test_joint_axes_carry_the_urdf_names(tmp_path):
@@ -668,9 +816,17 @@ def test_joint_axes_carry_the_urdf_names(tmp_path):
 def test_changes_without_standard_errors_are_hatched_not_called_significant(monkeypatch):
     from casadical import report_figures as rf
 
-    p = pd.DataFrame({"method": ["a", "a", "b", "b"], "variant": "", "name": ["j1.rx", "j1.tx"] * 2,
-                      "kind": ["rotation", "translation"] * 2, "status": "identified",
-                      "change": [0.5, 2.0, 0.5, 2.0], "std_error": [0.1, 0.1, np.nan, np.nan]})
+    p = pd.DataFrame(
+        {
+            "method": ["a", "a", "b", "b"],
+            "variant": "",
+            "name": ["j1.rx", "j1.tx"] * 2,
+            "kind": ["rotation", "translation"] * 2,
+            "status": "identified",
+            "change": [0.5, 2.0, 0.5, 2.0],
+            "std_error": [0.1, 0.1, np.nan, np.nan],
+        }
+    )
     fig = _drawn(monkeypatch, "parameter_changes", rf._parameter_changes_data(p))
     for ax in fig.axes:
         a, b = ax.containers

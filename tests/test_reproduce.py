@@ -24,25 +24,90 @@ REPO = Path(__file__).resolve().parents[1]
 
 #: documented columns of every table written by ``casadical reproduce``
 COLUMNS = {
-    "gmf_noise_free.csv": ["method", "solver", "converged", "status", "iterations", "cost_mm2", "rms_residual_mm",
-                           "max_rot_param_err_deg", "max_trans_param_err_mm", "max_pos_diff_exact_mm",
-                           "mean_pos_diff_exact_mm", "max_pos_diff_two_step_mm"],
-    "gmf_noisy.csv": ["method", "converged", "iterations", "cost_mm2", "max_pos_diff_exact_mm",
-                      "mean_pos_diff_exact_mm", "max_pos_diff_two_step_mm"],
+    "gmf_noise_free.csv": [
+        "method",
+        "solver",
+        "converged",
+        "status",
+        "iterations",
+        "cost_mm2",
+        "rms_residual_mm",
+        "max_rot_param_err_deg",
+        "max_trans_param_err_mm",
+        "max_pos_diff_exact_mm",
+        "mean_pos_diff_exact_mm",
+        "max_pos_diff_two_step_mm",
+    ],
+    "gmf_noisy.csv": [
+        "method",
+        "converged",
+        "iterations",
+        "cost_mm2",
+        "max_pos_diff_exact_mm",
+        "mean_pos_diff_exact_mm",
+        "max_pos_diff_two_step_mm",
+    ],
     "puma_validation_errors.csv": ["pose", "method", "dx_mm", "dy_mm", "dz_mm", "error_mm"],
     "puma_summary.csv": ["method", "converged", "iterations", "cost_mm2", "val_mean_mm", "val_max_mm"],
     "puma_stopping.csv": ["method", "iterations", "cost_mm2", "val_mean_mm", "val_max_mm"],
-    "conditioning.csv": ["robot", "matrix", "evaluated_at", "thesis_value", "cond_sigma", "cond_eig",
-                         "best_convention", "ours_over_thesis", "numerically_singular", "note"],
-    "conditioning_sensitivity.csv": ["M_poses", "joint_range_deg", "seed", "evaluated_at", "J_sigma", "J_eig",
-                                     "J_thesis_sigma", "J_p_sigma", "J_p_eig", "R_B_sigma", "R_B_eig"],
-    "precision_study.csv": ["robot", "noise", "unit", "implementation", "precision", "linear_solver", "scaling",
-                            "status", "converged", "at_minimum", "iterations", "cost_mm2", "param_err_rot_deg",
-                            "param_err_trans_mm", "cond_J_sigma", "cond_Jp_sigma", "cond_RB_sigma"],
+    "conditioning.csv": [
+        "robot",
+        "matrix",
+        "evaluated_at",
+        "thesis_value",
+        "cond_sigma",
+        "cond_eig",
+        "best_convention",
+        "ours_over_thesis",
+        "numerically_singular",
+        "note",
+    ],
+    "conditioning_sensitivity.csv": [
+        "M_poses",
+        "joint_range_deg",
+        "seed",
+        "evaluated_at",
+        "J_sigma",
+        "J_eig",
+        "J_thesis_sigma",
+        "J_p_sigma",
+        "J_p_eig",
+        "R_B_sigma",
+        "R_B_eig",
+    ],
+    "precision_study.csv": [
+        "robot",
+        "noise",
+        "unit",
+        "implementation",
+        "precision",
+        "linear_solver",
+        "scaling",
+        "status",
+        "converged",
+        "at_minimum",
+        "iterations",
+        "cost_mm2",
+        "param_err_rot_deg",
+        "param_err_trans_mm",
+        "cond_J_sigma",
+        "cond_Jp_sigma",
+        "cond_RB_sigma",
+    ],
     "claims.csv": ["claim_id", "section", "claim", "thesis", "ours", "verdict", "why"],
     "parameter_count.csv": ["kind", "robot", "revolute", "prismatic", "formula_N", "structural_rank", "agree"],
-    "multistart_study.csv": ["robot", "init_rot_err_deg", "init_trans_err_mm", "method", "variant",
-                             "reached_global", "success", "outcome", "minimum", "cost_mm2"],
+    "multistart_study.csv": [
+        "robot",
+        "init_rot_err_deg",
+        "init_trans_err_mm",
+        "method",
+        "variant",
+        "reached_global",
+        "success",
+        "outcome",
+        "minimum",
+        "cost_mm2",
+    ],
     "multistart_minima.csv": ["robot", "minimum", "global", "cost_mm2", "runs", "methods"],
     "pose_count_study.csv": ["robot", "poses", "val_mean_mm", "val_max_mm", "converged"],
     "pose_count_summary.csv": ["robot", "poses", "val_mean_mm", "val_median_mm"],
@@ -51,16 +116,28 @@ COLUMNS = {
 #: the committed output of ``casadical reproduce --quick`` (CSV and Markdown; figures and timings are not compared)
 QUICK_REFERENCE = REPO / "tests" / "data" / "reproduce_quick"
 REFRESH = "python3 -m casadical reproduce --quick --out tests/data/reproduce_quick"
-METHODS = ["standard", "standard-thesis-scaled", "two-step", "varpro-golub-pereyra", "varpro-kaufman", "ipopt",
-           "scipy-lm"]
+METHODS = [
+    "standard",
+    "standard-thesis-scaled",
+    "two-step",
+    "varpro-golub-pereyra",
+    "varpro-kaufman",
+    "ipopt",
+    "scipy-lm",
+]
 
 
 @pytest.fixture(scope="module")
 def quick_out(tmp_path_factory) -> Path:
     """Run ``scripts/reproduce_thesis.py --quick`` once into a temporary folder."""
     out = tmp_path_factory.mktemp("reproduce")
-    proc = subprocess.run([sys.executable, str(REPO / "scripts" / "reproduce_thesis.py"), "--quick", "--out", str(out)],
-                          cwd=REPO, capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "scripts" / "reproduce_thesis.py"), "--quick", "--out", str(out)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     return out
 
@@ -70,6 +147,7 @@ def _csv(out: Path, name: str) -> pd.DataFrame:
 
 
 # --- end to end --------------------------------------------------------------
+
 
 def test_quick_run_writes_every_file(quick_out):
     for name in list(COLUMNS) + ["REPORT.md", "figure2_puma_validation.png"]:
@@ -94,7 +172,7 @@ def test_condition_number_ordering_on_both_robots(quick_out):
             c = g.set_index("matrix")["cond_sigma"]
             assert c["R_B"] < c["J_p"] < c["J"], (robot, where, c.to_dict())
             e = g.set_index("matrix")["cond_eig"]
-            np.testing.assert_allclose(e, c ** 2, rtol=1e-8)  # CSVs hold 10 digits
+            np.testing.assert_allclose(e, c**2, rtol=1e-8)  # CSVs hold 10 digits
 
 
 def test_puma_start_is_singular_and_matches_thesis_jp(quick_out):
@@ -110,8 +188,8 @@ def test_puma_methods_agree_on_validation(quick_out):
     means = val.groupby("method")["error_mm"].mean()
     cal = means[METHODS]
     assert cal.max() - cal.min() < 0.02
-    assert 0.5 < cal.mean() < 1.0                      # the lead's 0.670 mm
-    assert means["nominal"] > 10                       # ~28 mm uncalibrated
+    assert 0.5 < cal.mean() < 1.0  # the lead's 0.670 mm
+    assert means["nominal"] > 10  # ~28 mm uncalibrated
     assert val.groupby("method").size().nunique() == 1  # every method on every pose
     e = np.hypot(np.hypot(val.dx_mm, val.dy_mm), val.dz_mm)
     np.testing.assert_allclose(val.error_mm, e, rtol=1e-9)
@@ -122,7 +200,7 @@ def test_puma_methods_agree_on_validation(quick_out):
 def test_gmf_noise_free_recovers_truth(quick_out):
     nf = _csv(quick_out, "gmf_noise_free.csv")
     conv = nf[nf.converged]
-    assert set(METHODS) <= set(conv.method)           # every method converges here
+    assert set(METHODS) <= set(conv.method)  # every method converges here
     assert (conv.max_rot_param_err_deg < 1e-8).all()
     assert (conv.max_trans_param_err_mm < 1e-8).all()
     assert (conv.max_pos_diff_exact_mm < 1e-8).all()
@@ -132,7 +210,7 @@ def test_gmf_noisy_methods_agree(quick_out):
     ny = _csv(quick_out, "gmf_noisy.csv")
     assert ny.converged.all()
     assert (ny.max_pos_diff_two_step_mm < 1e-6).all()
-    assert (ny.max_pos_diff_exact_mm > 1e-3).all()     # the noise does move the model
+    assert (ny.max_pos_diff_exact_mm > 1e-3).all()  # the noise does move the model
 
 
 def test_precision_study_cells(quick_out):
@@ -140,7 +218,7 @@ def test_precision_study_cells(quick_out):
     lib = ps[ps.implementation == "casadical"]
     assert (lib.converged & lib.at_minimum).all()
     naive_puma_qr = ps[(ps.implementation == "naive") & (ps.robot == "puma560") & (ps.linear_solver == "qr")]
-    assert not naive_puma_qr.converged.any()           # the singular start breaks an unguarded QR solve
+    assert not naive_puma_qr.converged.any()  # the singular start breaks an unguarded QR solve
     assert {"mm", "inch"} <= set(ps.unit)
     # costs are reported in mm² whatever the unit: the same minimum in every unit
     ok = ps[ps.converged & ps.at_minimum & (ps.precision == "float64")]
@@ -154,19 +232,27 @@ def test_report_has_figure_and_no_placeholders(quick_out):
     assert not re.search(r"\{[^}]*\}", text), "unformatted placeholder"
     for bad in ("nan", "None", "NaN", "inf "):
         assert not re.search(rf"\b{re.escape(bad.strip())}\b", text), bad
-    for section in ("## The thesis's claims", "## 5.1", "## 5.2", "## Condition numbers",
-                    "## Does the standard method need scaling?", "## The new method in modern terms"):
+    for section in (
+        "## The thesis's claims",
+        "## 5.1",
+        "## 5.2",
+        "## Condition numbers",
+        "## Does the standard method need scaling?",
+        "## The new method in modern terms",
+    ):
         assert section in text
     assert text.count("| **agree** |") >= 5 and "**disagree**" in text
-    assert "## Run" not in text and " s, total" not in text      # timings live in reproduce_timings.csv
+    assert "## Run" not in text and " s, total" not in text  # timings live in reproduce_timings.csv
     assert (quick_out / "reproduce_timings.csv").is_file()
 
 
 # --- regeneration under the reproducibility contract (casadical/studies/check.py) -----------------------------
 
+
 def _reference_files() -> list[str]:
-    return sorted(p.name for p in QUICK_REFERENCE.iterdir() if p.suffix in (".csv", ".md")
-                  and not p.name.endswith("_timings.csv"))
+    return sorted(
+        p.name for p in QUICK_REFERENCE.iterdir() if p.suffix in (".csv", ".md") and not p.name.endswith("_timings.csv")
+    )
 
 
 def test_quick_reproduction_matches_committed_reference(quick_out):
@@ -175,15 +261,19 @@ def test_quick_reproduction_matches_committed_reference(quick_out):
 
     names = _reference_files()
     assert "REPORT.md" in names and "claims.csv" in names
-    written = sorted(p.name for p in quick_out.iterdir() if p.suffix in (".csv", ".md")
-                     and not p.name.endswith("_timings.csv"))
-    assert written == names, (f"files differ from tests/data/reproduce_quick; if intended, refresh it with "
-                              f"`{REFRESH}` and commit it")
+    written = sorted(
+        p.name for p in quick_out.iterdir() if p.suffix in (".csv", ".md") and not p.name.endswith("_timings.csv")
+    )
+    assert written == names, (
+        f"files differ from tests/data/reproduce_quick; if intended, refresh it with `{REFRESH}` and commit it"
+    )
     res = compare_dirs(QUICK_REFERENCE, quick_out)
     assert sorted(res.files) == names
-    assert res.ok, (f"`casadical reproduce --quick` no longer regenerates the reference within the contract. If "
-                    f"your change is meant to alter the reproduction (solver iterations, stopping tests, ...), "
-                    f"refresh it in the same merge with:\n    {REFRESH}\n" + render_result(res)[-6000:])
+    assert res.ok, (
+        f"`casadical reproduce --quick` no longer regenerates the reference within the contract. If "
+        f"your change is meant to alter the reproduction (solver iterations, stopping tests, ...), "
+        f"refresh it in the same merge with:\n    {REFRESH}\n" + render_result(res)[-6000:]
+    )
 
 
 def test_environment_is_recorded(quick_out):
@@ -194,7 +284,7 @@ def test_environment_is_recorded(quick_out):
     for pkg in ("casadi", "numpy", "scipy", "cvxpy", "clarabel", "pandas"):
         assert env["packages"][pkg] == metadata.version(pkg), pkg
     assert env["cpu"] and env["blas"] and all(b["architecture"] for b in env["blas"])
-    assert all(b["num_threads"] == 1 for b in env["blas"])   # reproduce forces one BLAS thread
+    assert all(b["num_threads"] == 1 for b in env["blas"])  # reproduce forces one BLAS thread
 
 
 def _write(folder: Path, name: str, text: str) -> None:
@@ -208,14 +298,14 @@ def test_checker_tolerances_by_column(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     head = "method,iterations,cost_mm2,val_mean_mm,cond_sigma\n"
     _write(a, "t.csv", head + "x,4,9.5e-25,0.2857213706,12906.08259\n")
-    _write(b, "t.csv", head + "x,4,6.4e-25,0.2857213707,12906.08260\n")   # rounding-level cost, 10th digit
+    _write(b, "t.csv", head + "x,4,6.4e-25,0.2857213707,12906.08260\n")  # rounding-level cost, 10th digit
     assert compare_dirs(a, b).ok
-    _write(b, "t.csv", head + "x,4,2e-18,0.2857213706,12906.08259\n")     # a cost above the rounding level
+    _write(b, "t.csv", head + "x,4,2e-18,0.2857213706,12906.08259\n")  # a cost above the rounding level
     res = compare_dirs(a, b)
     assert [(d.file, d.row, d.column) for d in res.differences] == [("t.csv", "2", "cost_mm2")]
-    _write(b, "t.csv", head + "x,5,9.5e-25,0.2857213706,12906.08259\n")   # an iteration more: exact
+    _write(b, "t.csv", head + "x,5,9.5e-25,0.2857213706,12906.08259\n")  # an iteration more: exact
     assert [d.column for d in compare_dirs(a, b).differences] == ["iterations"]
-    _write(b, "t.csv", head + "x,4,9.5e-25,0.2858,12906.08259\n")         # a fitted value moved
+    _write(b, "t.csv", head + "x,4,9.5e-25,0.2858,12906.08259\n")  # a fitted value moved
     assert [d.column for d in compare_dirs(a, b).differences] == ["val_mean_mm"]
 
 
@@ -235,15 +325,16 @@ def test_checker_monte_carlo_rows_and_verdicts(tmp_path):
     _write(b, "multistart_study.csv", head + "".join(flipped))
     assert not compare_dirs(a, b).ok
     ch = "claim_id,section,claim,thesis,ours,verdict,why\n"
-    _write(a, "claims.csv", ch + "c,1,x,y,\"two-step in 65 % (n = 40, 49–78 %) of runs\",agree,16 of 16 reach it\n")
-    _write(b, "claims.csv", ch + "c,1,x,y,\"two-step in 57 % (n = 40, 42–71 %) of runs\",agree,14 of 16 reach it\n")
-    assert compare_dirs(a, b, ["claims.csv"]).ok         # inside the committed share's Wilson interval
+    _write(a, "claims.csv", ch + 'c,1,x,y,"two-step in 65 % (n = 40, 49–78 %) of runs",agree,16 of 16 reach it\n')
+    _write(b, "claims.csv", ch + 'c,1,x,y,"two-step in 57 % (n = 40, 42–71 %) of runs",agree,14 of 16 reach it\n')
+    assert compare_dirs(a, b, ["claims.csv"]).ok  # inside the committed share's Wilson interval
     from casadical.studies.check import compare_prose
+
     # outside it, but two independent samples of one chaotic share: the difference's 99.9 % interval holds 0
     assert compare_prose("in 65 % (n = 40, 50–78 %) of runs", "in 30 % (n = 40, 18–45 %) of runs") is None
-    _write(b, "claims.csv", ch + "c,1,x,y,\"two-step in 10 % (n = 40, 4–23 %) of runs\",agree,16 of 16 reach it\n")
+    _write(b, "claims.csv", ch + 'c,1,x,y,"two-step in 10 % (n = 40, 4–23 %) of runs",agree,16 of 16 reach it\n')
     assert [d.column for d in compare_dirs(a, b, ["claims.csv"]).differences] == ["ours"]
-    _write(b, "claims.csv", ch + "c,1,x,y,\"two-step in 65 % (n = 40, 49–78 %) of runs\",partly,16 of 16 reach it\n")
+    _write(b, "claims.csv", ch + 'c,1,x,y,"two-step in 65 % (n = 40, 49–78 %) of runs",partly,16 of 16 reach it\n')
     assert [d.column for d in compare_dirs(a, b, ["claims.csv"]).differences] == ["verdict"]
 
 
@@ -251,10 +342,10 @@ def test_checker_prose(tmp_path):
     from casadical.studies.check import compare_prose
 
     assert compare_prose("cost < 10^-18 mm² after 4 iterations", "cost < 10^-18 mm² after 4 iterations") is None
-    assert compare_prose("cond 1.278·10^4 (σ)", "cond 1.279·10^4 (σ)") is None    # one unit of the last digit
+    assert compare_prose("cond 1.278·10^4 (σ)", "cond 1.279·10^4 (σ)") is None  # one unit of the last digit
     assert compare_prose("cond 1.278·10^4 (σ)", "cond 1.281·10^4 (σ)") is not None
-    assert compare_prose("cond 1.278·10^4 (σ)", "cond 1.278·10^4 (sigma)") is not None   # text exact
-    assert compare_prose("9.5·10^-25 mm²", "6.4·10^-25 mm²") is not None   # digits at rounding level: not allowed
+    assert compare_prose("cond 1.278·10^4 (σ)", "cond 1.278·10^4 (sigma)") is not None  # text exact
+    assert compare_prose("9.5·10^-25 mm²", "6.4·10^-25 mm²") is not None  # digits at rounding level: not allowed
 
 
 def test_wilson_interval_matches_the_formula():
@@ -262,11 +353,11 @@ def test_wilson_interval_matches_the_formula():
 
     from casadical.studies.stats import diff_interval, share_text, wilson
 
-    for k, n in ((26, 40), (0, 10), (10, 10), (3, 7), (57, 120)):   # against scipy's own Wilson interval
+    for k, n in ((26, 40), (0, 10), (10, 10), (3, 7), (57, 120)):  # against scipy's own Wilson interval
         ci = binomtest(k, n).proportion_ci(method="wilson")
         assert np.allclose(wilson(k, n), (ci.low, ci.high), atol=1e-12), (k, n)
     assert share_text(26, 40) == "65 % (n = 40, 50–78 %)"
-    d = diff_interval(30, 40, 10, 40)   # a clear difference: interval above 0
+    d = diff_interval(30, 40, 10, 40)  # a clear difference: interval above 0
     assert d[0] > 0 and d[1] < 1
     assert diff_interval(20, 40, 19, 40)[0] < 0 < diff_interval(20, 40, 19, 40)[1]
 
@@ -294,8 +385,13 @@ def test_regenerate_and_check_fails_on_a_changed_reference(tmp_path, quick_out, 
 
 
 def test_reproduce_check_cli_refuses_a_missing_reference(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "casadical", "reproduce", "--check", "--quick", "--against",
-                           str(tmp_path / "nowhere")], cwd=REPO, capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "casadical", "reproduce", "--check", "--quick", "--against", str(tmp_path / "nowhere")],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2 and "no such folder" in proc.stderr and "Traceback" not in proc.stderr
 
 
@@ -307,7 +403,7 @@ def test_claims_are_data(quick_out):
     assert tuple(cl.columns) == CLAIM_COLUMNS
     assert cl.claim_id.is_unique and set(cl.verdict) <= set(VERDICTS)
     assert not cl.why.str.contains("\n").any()
-    assert set(REVISIONS) <= set(cl.claim_id)      # every revised verdict is still a claim
+    assert set(REVISIONS) <= set(cl.claim_id)  # every revised verdict is still a claim
     v = cl.set_index("claim_id").verdict
     for cid in ("gmf-cond-J", "gmf-cond-J_thesis", "gmf-cond-J_p", "gmf-cond-R_B"):
         assert v[cid] == "not reproducible: set-up unknown", cid
@@ -318,17 +414,23 @@ def test_claims_are_data(quick_out):
         assert f"| {cid} |" in report, cid
 
 
-@pytest.mark.parametrize("script", ["parameter_count.py", "multistart_study.py", "pose_count_study.py",
-                                    "tool_orientation_study.py"])
+@pytest.mark.parametrize(
+    "script", ["parameter_count.py", "multistart_study.py", "pose_count_study.py", "tool_orientation_study.py"]
+)
 def test_study_scripts_write_the_reproduction_tables(quick_out, tmp_path, script):
-    proc = subprocess.run([sys.executable, str(REPO / "scripts" / script), "--quick", "--out", str(tmp_path)],
-                          cwd=REPO, capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "scripts" / script), "--quick", "--out", str(tmp_path)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     from casadical.studies.check import compare_dirs, render_result
 
     files = sorted(tmp_path.glob("*.csv"))
     assert files
-    res = compare_dirs(quick_out, tmp_path)   # the same computation in another process: within the contract
+    res = compare_dirs(quick_out, tmp_path)  # the same computation in another process: within the contract
     assert res.ok and sorted(res.files) == [f.name for f in files], render_result(res)
 
 
@@ -351,6 +453,7 @@ def test_cli_registers_reproduce():
 
 # --- units ---------------------------------------------------------------------
 
+
 def test_unit_factors():
     assert unit_factor("mm") == 1.0
     assert unit_factor("inch") == pytest.approx(1 / 25.4)
@@ -372,10 +475,10 @@ def test_rescale_round_trip_is_exact():
     T_back = kin.fk_batch(m_back.eta_nominal, Q)
     scale = np.abs(T0[:, :3, 3]).max()
     assert np.abs(T_back - T0).max() <= 1e-12 * scale
-    np.testing.assert_allclose(T_in[:, :3, :3], T0[:, :3, :3], rtol=0, atol=1e-15)   # rotations untouched
+    np.testing.assert_allclose(T_in[:, :3, :3], T0[:, :3, :3], rtol=0, atol=1e-15)  # rotations untouched
     assert np.abs(T_in[:, :3, 3] - f * T0[:, :3, 3]).max() <= 1e-12 * scale * f
     assert np.abs(d_back.p - p.data.p).max() <= 1e-12 * np.abs(p.data.p).max()
-    np.testing.assert_array_equal(d_in.q, p.data.q)                                  # revolute joints untouched
+    np.testing.assert_array_equal(d_in.q, p.data.q)  # revolute joints untouched
     np.testing.assert_array_equal(d_in.R, p.data.R)
     # inputs not modified
     assert p.model.eta_nominal[p.model.trans_index].max() > 100
@@ -432,5 +535,5 @@ def test_rescaled_calibration_same_solution():
     m_m, d_m = rescale_lengths(p.model, p.data, f)
     r_mm = calibrate(p.model, p.data, "two-step")
     r_m = calibrate(m_m, d_m, "two-step")
-    assert r_m.cost / f ** 2 == pytest.approx(r_mm.cost, rel=1e-8)
+    assert r_m.cost / f**2 == pytest.approx(r_mm.cost, rel=1e-8)
     np.testing.assert_allclose(rescale_eta(p.model, r_m.eta, 1 / f), r_mm.eta, rtol=0, atol=1e-7)

@@ -48,8 +48,10 @@ def puma():
 @pytest.fixture(scope="module")
 def references(gmf_noisy, puma):
     """Reference optima by the damped varpro solver with tight tolerances."""
-    return {"gmf": calibrate(gmf_noisy.model, gmf_noisy.data, "varpro"),
-            "puma": calibrate(puma.model, puma.data, "varpro")}
+    return {
+        "gmf": calibrate(gmf_noisy.model, gmf_noisy.data, "varpro"),
+        "puma": calibrate(puma.model, puma.data, "varpro"),
+    }
 
 
 @pytest.mark.parametrize("method,opts", CONFIGS, ids=IDS)
@@ -101,9 +103,9 @@ def test_two_step_pseudo_jacobian_is_kaufman(gmf_noisy):
     r, _ = m.split(m.eta_nominal)
     sp = separable_pieces(kin, m, r, Q, y)
     RB, t = sp["RB"], sp["t"]
-    Dm = kin.drc_batch(r, t, Q)          # ∂R_B/∂r t + ∂c_B/∂r
+    Dm = kin.drc_batch(r, t, Q)  # ∂R_B/∂r t + ∂c_B/∂r
     dt_dr = np.linalg.lstsq(RB, -Dm, rcond=None)[0]  # eq. 4.9
-    Jp_literal = Dm + RB @ dt_dr          # eq. 4.8
+    Jp_literal = Dm + RB @ dt_dr  # eq. 4.8
     JK, _ = kaufman_jacobian(kin, r, Q, y)
     np.testing.assert_allclose(Jp_literal, -JK, rtol=1e-9, atol=1e-9 * np.abs(JK).max())
     np.testing.assert_allclose(project_out(Dm, sp["Q"]), Jp_literal, atol=1e-9 * np.abs(JK).max())
@@ -121,7 +123,9 @@ def test_golub_pereyra_matches_finite_differences(gmf_noisy):
     for j in range(len(r)):
         e = np.zeros_like(r)
         e[j] = h
-        fd[:, j] = (separable_pieces(kin, m, r + e, Q, y)["rho"] - separable_pieces(kin, m, r - e, Q, y)["rho"]) / (2 * h)
+        fd[:, j] = (separable_pieces(kin, m, r + e, Q, y)["rho"] - separable_pieces(kin, m, r - e, Q, y)["rho"]) / (
+            2 * h
+        )
     np.testing.assert_allclose(J, fd, atol=1e-6 * np.abs(fd).max())
     JK, _ = kaufman_jacobian(kin, r, Q, y)
     assert np.abs(J - JK).max() > 1e-6 * np.abs(J).max()  # the extra GP term is not negligible here
@@ -131,7 +135,7 @@ def _redundant_puma_text() -> str:
     """PUMA model with an extra identified translation along joint 3's axis (redundant)."""
     text = (cc.problems.problems_dir() / "puma560" / "model.txt").read_text().splitlines()
     i = next(k for k, l in enumerate(text) if l.strip() == "! joint three")
-    return "\n".join(text[:i + 1] + ["t,c,i,z", "5.0"] + text[i + 1:]) + "\n"
+    return "\n".join(text[: i + 1] + ["t,c,i,z", "5.0"] + text[i + 1 :]) + "\n"
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -192,7 +196,7 @@ def test_tool_orientation_identified_with_orientation_data():
     # tool rotations after the tool translations (eq. 2.3): positions do not depend on them
     text = text.replace("! the end", "r,c,i,x\n0\nr,c,i,y\n0\nr,c,i,z\n0\n! the end")
     true = parse_model(text, "gmf_orient.txt")
-    assert true.tool_rotation_names[-3:] == ['tool.rx', 'tool.ry', 'tool.rz']
+    assert true.tool_rotation_names[-3:] == ["tool.rx", "tool.ry", "tool.rz"]
     names = true.tool_rotation_names[-3:]
     eta = true.eta_nominal.copy()
     for n, v in zip(names, (0.01, -0.02, 0.015)):
@@ -282,6 +286,7 @@ def _icub_problem():
     from conftest import erd_urdf
 
     from casadical.urdf import import_urdf
+
     urdf = erd_urdf("icub_description/robots/icub_reduced.urdf")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -15,7 +15,9 @@ def _synthetic(M: int, seed: int = 0):
     pu = cc.puma560()
     m = pu.model
     rng = np.random.default_rng(seed)
-    eta = m.eta_nominal + rng.normal(0, 1, m.n_params) * np.where(np.isin(np.arange(m.n_params), m.rot_index), 0.005, 1.0)
+    eta = m.eta_nominal + rng.normal(0, 1, m.n_params) * np.where(
+        np.isin(np.arange(m.n_params), m.rot_index), 0.005, 1.0
+    )
     true = m.with_parameters(eta)
     data = cc.simulate_measurements(true, M, seed=seed, noise_mm=0.05, noise="gaussian", joint_range_deg=(-150, 150))
     return m, data, eta
@@ -107,6 +109,7 @@ def test_native_function_matches_casadi():
 
 def test_compile_disabled_falls_back(monkeypatch):
     import casadical.compile as cmp
+
     monkeypatch.setenv("CASADICAL_NO_COMPILE", "1")
     kin = cc.Kinematics(cc.puma560().model)
     assert compiled(kin.fk) is kin.fk
@@ -161,6 +164,7 @@ def test_warm_kernel_cache_builds_no_symbolic_functions(synth, monkeypatch):
     # another known constant is another kernel (compiled in as a constant)
     m2 = prep.free_model.with_known(prep.free_model.names[-1:])
     from casadical.solvers.streaming import _kernel_key
+
     assert _kernel_key(m2, 64) != _kernel_key(prep.free_model, 64)
 
 

@@ -53,8 +53,11 @@ def test_weighted_gram_equals_dense(noisy, method):
     m, meas, eta_true, prep = noisy
     tight = Options(gtol=1e-12)  # both run to the floor: differences are rounding, not stopping
     dense = solve_prepared(prep, method, tight, backend="dense")
-    gram = (two_step_gram(prep, tight, warm_start=None) if method == "two-step"
-            else varpro_gram(prep, tight, warm_start=None))
+    gram = (
+        two_step_gram(prep, tight, warm_start=None)
+        if method == "two-step"
+        else varpro_gram(prep, tight, warm_start=None)
+    )
     assert dense.success and gram.success, (dense.message, gram.message)
     assert gram.options["backend"] == "gram"
     L = prep.extra["length_scale"]
@@ -89,7 +92,7 @@ def test_robust_weights_and_dispatch(noisy):
     m, meas, _, prep = noisy
     rng = np.random.default_rng(1)
     rob = dataclasses.replace(prep, rows=dataclasses.replace(prep.rows, robust=rng.uniform(0.3, 1.0, prep.M)))
-    np.testing.assert_allclose(pose_weights(rob), rob.rows.robust ** 2 / meas.sigma_pos[:, 0] ** 2, rtol=1e-15)
+    np.testing.assert_allclose(pose_weights(rob), rob.rows.robust**2 / meas.sigma_pos[:, 0] ** 2, rtol=1e-15)
     tight = Options(gtol=1e-12)
     dense = solve_two_step(rob, tight, backend="dense")
     gram = solve_two_step(rob, tight, backend="gram", warm_start=None)
@@ -119,8 +122,9 @@ def test_weighted_gram_uncertainty_and_conditioning_equal_dense(noisy, monkeypat
     assert "gram_at_weighted" in prep.extra  # the Gram path ran
     free = prep.free
     np.testing.assert_allclose(u_gram.std_error[free], u_dense.std_error[free], rtol=1e-8)
-    np.testing.assert_allclose(u_gram.correlation[np.ix_(free, free)], u_dense.correlation[np.ix_(free, free)],
-                               atol=1e-8)
+    np.testing.assert_allclose(
+        u_gram.correlation[np.ix_(free, free)], u_dense.correlation[np.ix_(free, free)], atol=1e-8
+    )
     assert abs(u_gram.sigma2 / u_dense.sigma2 - 1) < 1e-10 and u_gram.rank == u_dense.rank
     assert set(c_gram) == set(c_dense)
     for k in c_dense:

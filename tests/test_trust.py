@@ -60,7 +60,7 @@ def test_redundant_model_fixes_one_distinct_parameter_from_the_model_alone(puma)
     model, cal, _ = puma
     text = (PUMA / "model.txt").read_text().splitlines()
     i = next(k for k, ln in enumerate(text) if ln.strip() == "! joint three")
-    red = parse_model("\n".join(text[:i + 1] + ["t,c,i,z", "5.0"] + text[i + 1:]) + "\n", "redundant.txt")
+    red = parse_model("\n".join(text[: i + 1] + ["t,c,i,z", "5.0"] + text[i + 1 :]) + "\n", "redundant.txt")
     for data in (cal, cal.subset([0] * 30)):
         with pytest.warns(UserWarning, match="unidentifiable for this model"):
             prep = prepare(red, data, Options())
@@ -84,8 +84,20 @@ def test_quality_warnings_on_the_thesis_puma(puma, tmp_path):
     """9 of 27 parameters are not significant, e.g. j6.rx (standard error 6.8° for a change of 0.75°)."""
     model, cal, val = puma
     out = tmp_path / "o"
-    assert main(["calibrate", str(PUMA / "model.txt"), str(PUMA / "calibration.csv"),
-                 "--validate", str(PUMA / "validation.csv"), "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "calibrate",
+                str(PUMA / "model.txt"),
+                str(PUMA / "calibration.csv"),
+                "--validate",
+                str(PUMA / "validation.csv"),
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     s = pd.read_csv(out / "summary.csv")
     for col in ("rank", "n_free", "dof", "redundancy", "warnings"):
         assert col in s.columns
@@ -126,8 +138,14 @@ def test_huge_start_never_fakes_convergence(puma, method):
 
 
 def test_options_validated():
-    for bad in ({"max_iter": 0}, {"max_iter": 2.5}, {"xtol": float("nan")}, {"gtol": -1.0}, {"ftol": 2.0},
-                {"blowup": float("inf")}):
+    for bad in (
+        {"max_iter": 0},
+        {"max_iter": 2.5},
+        {"xtol": float("nan")},
+        {"gtol": -1.0},
+        {"ftol": 2.0},
+        {"blowup": float("inf")},
+    ):
         with pytest.raises(ValueError):
             Options(**bad)
 
@@ -236,9 +254,25 @@ def test_compare_workers_end_with_their_parent(tmp_path):
     import time
 
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    p = subprocess.Popen([sys.executable, "-m", "casadical", "compare", "--quick", "--jobs", "2", "--no-progress",
-                          "--no-plots", "--out", str(tmp_path / "cmp")], env=env,
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "casadical",
+            "compare",
+            "--quick",
+            "--jobs",
+            "2",
+            "--no-progress",
+            "--no-plots",
+            "--out",
+            str(tmp_path / "cmp"),
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     workers: set[int] = set()
     t0 = time.time()
     while time.time() - t0 < 120 and p.poll() is None:
@@ -294,6 +328,7 @@ def test_irls_with_ipopt_reuses_one_solver_and_converges():
 
 # ------------------------------------------------------------------ issue 23 B: fits that succeed or fail wrongly
 
+
 def test_not_significant_advice_never_says_fix(puma):
     """Fixing the 9 not-significant PUMA parameters makes validation worse (0.670 → 1.321 mm): the warning
     states the fact and never advises fixing them."""
@@ -309,6 +344,7 @@ def test_not_significant_advice_never_says_fix(puma):
 
     def val_mean(r):
         return float(np.mean(np.linalg.norm(val.p - kin.positions(r.eta, val.q_internal(model)), axis=1)))
+
     fixed = calibrate(model, cal, "two-step", fixed=bad)
     assert len(bad) == 9 and val_mean(fixed) > 1.5 * val_mean(res)  # the numbers the warning quotes
     assert val_mean(res) == pytest.approx(0.67, abs=0.01) and val_mean(fixed) == pytest.approx(1.32, abs=0.01)
@@ -335,11 +371,13 @@ def _bogus_cases(puma):
     g = cc.gmf_theoretical(M=30, seed=0, noise_mm=0.2)
     rng = np.random.default_rng(0)
     z = np.column_stack([cal.p[:, :2], np.full(cal.M, 1e-320)])
-    return {"gmf-data": Measurements(g.data.q, g.data.p),
-            "unrelated-q": Measurements(rng.uniform(-150, 150, cal.q.shape), cal.p),
-            "misaligned": Measurements(cal.q, np.roll(cal.p, 1, axis=0)),
-            "zero-xyz": Measurements(cal.q, np.zeros_like(cal.p)),
-            "z-1e-320": Measurements(cal.q, z)}
+    return {
+        "gmf-data": Measurements(g.data.q, g.data.p),
+        "unrelated-q": Measurements(rng.uniform(-150, 150, cal.q.shape), cal.p),
+        "misaligned": Measurements(cal.q, np.roll(cal.p, 1, axis=0)),
+        "zero-xyz": Measurements(cal.q, np.zeros_like(cal.p)),
+        "z-1e-320": Measurements(cal.q, z),
+    }
 
 
 @pytest.mark.parametrize("method", ["two-step", "varpro", "ipopt", "scipy-lm"])
@@ -408,13 +446,16 @@ def test_chi2_per_dof_warning_with_sigma_given(puma):
 def test_fleet_summary_carries_the_plausibility_warning(puma, tmp_path):
     """calibrate-many: the robot whose data is another robot's gets the warning in fleet_summary.csv."""
     from casadical import fleet as F
+
     model, cal, _ = puma
     bad = _bogus_cases(puma)["zero-xyz"]
     df = pd.DataFrame(bad.q, columns=[f"q{i + 1}" for i in range(6)])
     df[["x", "y", "z"]] = bad.p
     df.to_csv(tmp_path / "bad.csv", index=False)
-    (tmp_path / "fleet.csv").write_text(f"robot_id,model,calibration\ngood,{PUMA / 'model.txt'},"
-                                        f"{PUMA / 'calibration.csv'}\nbad,{PUMA / 'model.txt'},{tmp_path / 'bad.csv'}\n")
+    (tmp_path / "fleet.csv").write_text(
+        f"robot_id,model,calibration\ngood,{PUMA / 'model.txt'},"
+        f"{PUMA / 'calibration.csv'}\nbad,{PUMA / 'model.txt'},{tmp_path / 'bad.csv'}\n"
+    )
     F.run_fleet(tmp_path / "fleet.csv", tmp_path / "o", jobs=1, progress=False)
     rows = pd.read_csv(tmp_path / "o" / "fleet_summary.csv").set_index("robot_id")
     assert bool(rows.loc["bad", "success"]) and "may not belong" in str(rows.loc["bad", "warnings"])
@@ -425,7 +466,8 @@ def test_truncated_mean_constant():
     """The truncated-RMS consistency factor is F_χ²₅(q)/F_χ²₃(q), q = χ²₃(0.999)."""
     stats = pytest.importorskip("scipy.stats")
     from casadical.solvers.robust import OUTLIER_THRESHOLD, TRUNCATED_MEAN
-    q = OUTLIER_THRESHOLD ** 2
+
+    q = OUTLIER_THRESHOLD**2
     assert TRUNCATED_MEAN == pytest.approx(stats.chi2.cdf(q, 5) / stats.chi2.cdf(q, 3), rel=1e-12)
 
 
@@ -436,6 +478,7 @@ def test_outlier_false_alarms_on_clean_gaussian_data():
     from casadical.solvers.robust import OUTLIER_THRESHOLD, flag_outliers, pose_leverage
     from casadical.solvers.rows import mad_sigma
     from casadical.synthetic import random_joint_angles
+
     model = cc.load_model(PUMA / "model.txt")
     kin = _kinematics(model)
     rng = np.random.default_rng(0)

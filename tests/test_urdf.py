@@ -35,8 +35,9 @@ def _pin():
     return pytest.importorskip("pinocchio", reason="pin (Pinocchio, test extra) not installed")
 
 
-def pin_fk(urdf: Path, joints: list[str], Q: np.ndarray, frame_from: str, frame_to: str,
-           tool_mm=(0.0, 0.0, 0.0)) -> np.ndarray:
+def pin_fk(
+    urdf: Path, joints: list[str], Q: np.ndarray, frame_from: str, frame_to: str, tool_mm=(0.0, 0.0, 0.0)
+) -> np.ndarray:
     """Poses (M, 4, 4), mm, of ``frame_to`` (with the tool point) in ``frame_from`` by Pinocchio.
 
     ``Q`` in internal units (rad, mm); Pinocchio takes metres for prismatic joints.
@@ -71,8 +72,9 @@ def random_q(n: int, M: int, seed: int) -> np.ndarray:
     return np.random.default_rng(seed).uniform(-math.pi, math.pi, (M, n))
 
 
-def fk_mismatch(urdf: Path, base: str, tip: str, tool, identify: str, measure: str = "position",
-                M: int = 1000) -> float:
+def fk_mismatch(
+    urdf: Path, base: str, tip: str, tool, identify: str, measure: str = "position", M: int = 1000
+) -> float:
     """max |p_casadical − p_pinocchio| (mm) and rotation entries ×1000 mm, on M random configurations."""
     im = import_urdf(urdf, base, tip, tool, identify, measure)
     m = im.model
@@ -85,11 +87,12 @@ def fk_mismatch(urdf: Path, base: str, tip: str, tool, identify: str, measure: s
 # ---------------------------------------------------------------------------
 # FK agreement
 
+
 @needs_erd
-@pytest.mark.parametrize("robot,base,tip,tool", [
-    ("ur5", "base_link", "tool0", (10.0, 20.0, 30.0)),
-    ("panda", "panda_link0", "panda_hand_tcp", (0.0, 0.0, 0.0)),
-])
+@pytest.mark.parametrize(
+    "robot,base,tip,tool",
+    [("ur5", "base_link", "tool0", (10.0, 20.0, 30.0)), ("panda", "panda_link0", "panda_hand_tcp", (0.0, 0.0, 0.0))],
+)
 def test_fk_agrees_with_pinocchio_1000_configurations(robot, base, tip, tool):
     urdf = UR5 if robot == "ur5" else PANDA
     err = fk_mismatch(urdf, base, tip, tool, "full", "pose", M=1000)
@@ -189,8 +192,12 @@ def _check_diff_only_origins(template: str, out: str) -> None:
                 assert "<origin" in ln, f"template line changed: {ln!r}"
             if tag == "replace":
                 for ln in b[j1:j2]:
-                    assert "<origin" in ln or "calibrated_" in ln or "measurement_frame" in ln or \
-                        re.fullmatch(r"\s*(</joint>|<link name=\"\w+\"/>|<parent .*|<child .*)", ln), ln
+                    assert (
+                        "<origin" in ln
+                        or "calibrated_" in ln
+                        or "measurement_frame" in ln
+                        or re.fullmatch(r"\s*(</joint>|<link name=\"\w+\"/>|<parent .*|<child .*)", ln)
+                    ), ln
 
 
 @pytest.mark.parametrize("measure", ["position", "pose"])
@@ -206,8 +213,14 @@ def test_export_changes_only_origins_and_keeps_comments(synth, tmp_path, measure
     out = tmp_path / "out.urdf"
     out.write_text(text)
     _check_diff_only_origins(SYNTH, text)
-    for keep in ("<!-- a comment before the root element -->", "<!-- a comment after it -->", "<!-- links -->",
-                 'package://x/l2.stl', 'ixx="1"', '<limit lower="0" upper="0.3"'):
+    for keep in (
+        "<!-- a comment before the root element -->",
+        "<!-- a comment after it -->",
+        "<!-- links -->",
+        "package://x/l2.stl",
+        'ixx="1"',
+        '<limit lower="0" upper="0.3"',
+    ):
         assert keep in text
     # FK of the exported URDF from its new root equals the calibrated model's
     Q = random_q(m.n_joints, 50, 4)
@@ -223,10 +236,12 @@ def test_export_changes_only_origins_and_keeps_comments(synth, tmp_path, measure
 # ---------------------------------------------------------------------------
 # round trip and end to end through the command line
 
+
 def _cli(*args, cwd=None):
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    r = subprocess.run([sys.executable, "-m", "casadical", *map(str, args)], capture_output=True, text=True,
-                       env=env, cwd=cwd)
+    r = subprocess.run(
+        [sys.executable, "-m", "casadical", *map(str, args)], capture_output=True, text=True, env=env, cwd=cwd
+    )
     return r
 
 
@@ -261,8 +276,10 @@ def _perturbed_urdf(src: Path, dst: Path, joints: list[str], seed: int) -> None:
         T = T @ rpy_matrix(np.radians(rng.uniform(-0.3, 0.3, 3)))
         org = j.node.find("origin")
         end = text.index(b">", org.start) + 1
-        new = (f'<origin xyz="{" ".join(repr(float(v)) for v in T[:3, 3] / 1000)}" '
-               f'rpy="{" ".join(repr(float(v)) for v in matrix_to_rpy(T))}"/>').encode()
+        new = (
+            f'<origin xyz="{" ".join(repr(float(v)) for v in T[:3, 3] / 1000)}" '
+            f'rpy="{" ".join(repr(float(v)) for v in matrix_to_rpy(T))}"/>'
+        ).encode()
         patches.append((org.start, end, new))
     out = bytearray()
     pos = 0
@@ -299,16 +316,14 @@ def test_end_to_end_perturbed_ur5_calibrated_urdf_matches_to_noise(tmp_path):
     write_measurements(Measurements(np.degrees(Q), p, None), data)
 
     model_txt = tmp_path / "ur5.txt"
-    r = _cli("import-urdf", UR5, "--base", "base_link", "--tip", "tool0", "--tool", "20,-10,118",
-             "--out", model_txt)
+    r = _cli("import-urdf", UR5, "--base", "base_link", "--tip", "tool0", "--tool", "20,-10,118", "--out", model_txt)
     assert r.returncode == 0, r.stderr
     r = _cli("calibrate", model_txt, data, "--out", tmp_path / "cal")
     assert r.returncode == 0, r.stdout + r.stderr
     cal_model = tmp_path / "cal" / "model.txt"
     assert cal_model.exists()
     out = tmp_path / "ur5_cal.urdf"
-    r = _cli("export-urdf", model_txt, "--params", tmp_path / "cal" / "parameters.csv", "--template", UR5,
-             "--out", out)
+    r = _cli("export-urdf", model_txt, "--params", tmp_path / "cal" / "parameters.csv", "--template", UR5, "--out", out)
     assert r.returncode == 0, r.stderr
     # DIR/model.txt (17 digits) exports the same robot as parameters.csv (10 digits) up to that rounding
     out2 = tmp_path / "ur5_cal2.urdf"
@@ -322,8 +337,10 @@ def test_end_to_end_perturbed_ur5_calibrated_urdf_matches_to_noise(tmp_path):
     nominal = pin_fk(UR5, joints, Qf, "base_link", "tool0", tool)[:, :3, 3]
     err = np.linalg.norm(got - truth, axis=1)
     err0 = np.linalg.norm(nominal - truth, axis=1)
-    print(f"end to end: fresh-pose error nominal {err0.mean():.3f} mm mean, calibrated URDF "
-          f"{err.mean():.4f} mm mean / {err.max():.4f} mm max (noise σ = {noise} mm per coordinate)")
+    print(
+        f"end to end: fresh-pose error nominal {err0.mean():.3f} mm mean, calibrated URDF "
+        f"{err.mean():.4f} mm mean / {err.max():.4f} mm max (noise σ = {noise} mm per coordinate)"
+    )
     assert err0.mean() > 1.0
     # at the noise level: the estimate's own error, ~σ·sqrt(N/M) per coordinate, well below 3σ·√3
     assert err.mean() < 3 * noise and err.max() < 10 * noise
@@ -331,6 +348,7 @@ def test_end_to_end_perturbed_ur5_calibrated_urdf_matches_to_noise(tmp_path):
 
 # ---------------------------------------------------------------------------
 # bad input
+
 
 def _write(tmp_path, body: str) -> Path:
     p = tmp_path / "bad.urdf"
@@ -355,8 +373,12 @@ def test_joint_to_missing_link(tmp_path):
 
 
 def test_cycle_is_named(tmp_path):
-    body = ('<link name="a"/><link name="b"/>\n' + J.format(n="ab", t="revolute", p="a", c="b", x="") + "\n"
-            + J.format(n="ba", t="revolute", p="b", c="a", x=""))
+    body = (
+        '<link name="a"/><link name="b"/>\n'
+        + J.format(n="ab", t="revolute", p="a", c="b", x="")
+        + "\n"
+        + J.format(n="ba", t="revolute", p="b", c="a", x="")
+    )
     with pytest.raises(URDFError, match=r"form a cycle"):
         read_urdf(_write(tmp_path, body))
 
@@ -396,14 +418,16 @@ def test_cli_errors_are_one_line(synth, tmp_path):
 
 def test_export_with_another_template_is_refused(synth, tmp_path):
     im = import_urdf(synth, "base", "tip")
-    other = _write(tmp_path, '<link name="base"/><link name="tip"/>\n'
-                   + J.format(n="only", t="revolute", p="base", c="tip", x=""))
+    other = _write(
+        tmp_path, '<link name="base"/><link name="tip"/>\n' + J.format(n="only", t="revolute", p="base", c="tip", x="")
+    )
     with pytest.raises(URDFError, match=r"the model has 4 joints but the template's chain"):
         export_urdf(other, im.model, im.model.eta_nominal, "base", "tip")
 
 
 # ---------------------------------------------------------------------------
 # calibrate writes the calibrated model, which the other commands take
+
 
 def test_calibrate_writes_model_txt_that_other_commands_accept(tmp_path):
     puma = REPO / "problems" / "puma560"
@@ -422,9 +446,12 @@ def test_calibrate_writes_model_txt_that_other_commands_accept(tmp_path):
     # 17 significant digits: the values are the solver's to the last bit
     vals = [ln for ln in text.splitlines() if re.fullmatch(r"-?\d+\.\d+(e-?\d+)?", ln.strip())]
     assert any(len(re.sub(r"[-.]|e.*", "", v).lstrip("0")) >= 15 for v in vals)
-    for args in (("fk", cal, puma / "validation.csv"), ("identifiability", cal, puma / "validation.csv"),
-                 ("design", cal, puma / "validation.csv", "-k", "10", "--out", tmp_path / "d.csv"),
-                 ("export-c", cal, "--out", tmp_path / "c")):
+    for args in (
+        ("fk", cal, puma / "validation.csv"),
+        ("identifiability", cal, puma / "validation.csv"),
+        ("design", cal, puma / "validation.csv", "-k", "10", "--out", tmp_path / "d.csv"),
+        ("export-c", cal, "--out", tmp_path / "c"),
+    ):
         r = _cli(*args)
         assert r.returncode == 0, (args, r.stderr)
     # several methods: one file each
@@ -438,8 +465,12 @@ def test_export_urdf_picks_a_method_from_a_multi_method_parameters_csv(synth, tm
     from casadical.synthetic import simulate_measurements
 
     model_txt = tmp_path / "synth.txt"
-    assert _cli("import-urdf", synth, "--base", "world", "--tip", "tip", "--tool", "30,0,40", "--out",
-                model_txt).returncode == 0
+    assert (
+        _cli(
+            "import-urdf", synth, "--base", "world", "--tip", "tip", "--tool", "30,0,40", "--out", model_txt
+        ).returncode
+        == 0
+    )
     m = load_model(model_txt)
     eta = m.eta_nominal.copy()
     eta[m.trans_index] += np.random.default_rng(7).uniform(-1, 1, m.n_trans)
@@ -456,8 +487,18 @@ def test_export_urdf_picks_a_method_from_a_multi_method_parameters_csv(synth, tm
         Q = random_q(m.n_joints, 20, 9)
         P = Kinematics(got).positions(got.eta_nominal, Q)
         assert np.abs(P - Kinematics(m).positions(eta, Q)).max() < 1e-5  # parameters.csv holds 10 digits
-    r = _cli("export-urdf", model_txt, "--params", params, "--method", "nope", "--template", synth,
-             "--out", tmp_path / "x.urdf")
+    r = _cli(
+        "export-urdf",
+        model_txt,
+        "--params",
+        params,
+        "--method",
+        "nope",
+        "--template",
+        synth,
+        "--out",
+        tmp_path / "x.urdf",
+    )
     assert r.returncode != 0 and "nope" in r.stderr and not (tmp_path / "x.urdf").exists()
 
 
@@ -503,10 +544,14 @@ def test_joint_name_with_newlines_cannot_inject_elements(tmp_path):
         r = _cli("import-urdf", s, "--base", "base", "--tip", "tip", "--out", o)
         assert r.returncode == 0, r.stderr
     ma, mb = load_model(a), load_model(b)
-    assert [(e.kind, e.mode, e.status, e.axis, e.value) for e in ma.elements] == \
-        [(e.kind, e.mode, e.status, e.axis, e.value) for e in mb.elements]
-    assert "777" not in "".join(ln for ln in a.read_text().splitlines() if not ln.lstrip().startswith(("!", "t,", "r,")))
+    assert [(e.kind, e.mode, e.status, e.axis, e.value) for e in ma.elements] == [
+        (e.kind, e.mode, e.status, e.axis, e.value) for e in mb.elements
+    ]
+    assert "777" not in "".join(
+        ln for ln in a.read_text().splitlines() if not ln.lstrip().startswith(("!", "t,", "r,"))
+    )
     from casadical.modelbuild import source_notes
+
     _, notes = source_notes(ma, a.read_text())
     name = "J\n0\nt,c,k,x\n777\nr,a,k,z\n0"
     assert f"{name} (revolute)" in notes and f"{name} origin x" in notes  # read back identically
@@ -526,11 +571,14 @@ def test_link_names_with_spaces_survive_the_urdf_header(tmp_path):
     assert '<child link="robot base"/>' in out.read_text() and '<parent link="tool flange"/>' in out.read_text()
 
 
-@pytest.mark.parametrize("case,pattern", [
-    ("urdf_origin_1e6_m.urdf", r":9: joint 'j1' origin: xyz='1e6 0 0' m is not a plausible origin"),
-    ("urdf_origin_1e300_m.urdf", r":9: joint 'j1' origin: xyz='0 1e300 0' m is not a plausible origin"),
-    ("urdf_rpy_1e20.urdf", r":9: joint 'j1' origin: rpy='1e20 0 0' rad is not a plausible rotation"),
-])
+@pytest.mark.parametrize(
+    "case,pattern",
+    [
+        ("urdf_origin_1e6_m.urdf", r":9: joint 'j1' origin: xyz='1e6 0 0' m is not a plausible origin"),
+        ("urdf_origin_1e300_m.urdf", r":9: joint 'j1' origin: xyz='0 1e300 0' m is not a plausible origin"),
+        ("urdf_rpy_1e20.urdf", r":9: joint 'j1' origin: rpy='1e20 0 0' rad is not a plausible rotation"),
+    ],
+)
 def test_import_applies_the_model_parsers_plausibility_limits(case, pattern):
     with pytest.raises(URDFError, match=re.escape(pattern)):
         import_urdf(BAD / case, "base", "tip")
@@ -540,8 +588,20 @@ def test_import_applies_the_model_parsers_plausibility_limits(case, pattern):
 
 def test_several_tool_points_load_print_round_trip_and_are_refused_by_the_solvers(tmp_path):
     m_txt = tmp_path / "m.txt"
-    r = _cli("import-urdf", BAD / "urdf_ok.urdf", "--base", "base", "--tip", "tip", "--tool", "-30,45,110",
-             "--tool", "-5,0,20", "--out", m_txt)
+    r = _cli(
+        "import-urdf",
+        BAD / "urdf_ok.urdf",
+        "--base",
+        "base",
+        "--tip",
+        "tip",
+        "--tool",
+        "-30,45,110",
+        "--tool",
+        "-5,0,20",
+        "--out",
+        m_txt,
+    )
     assert r.returncode == 0, r.stderr
     m = load_model(m_txt)
     assert m.tool_groups == ["tool1", "tool2"]
@@ -552,8 +612,9 @@ def test_several_tool_points_load_print_round_trip_and_are_refused_by_the_solver
     one = import_urdf(BAD / "urdf_ok.urdf", "base", "tip", (-5, 0, 20)).model
     sub, _ = m.single_tool("tool2")
     Q = random_q(2, 20, 3)
-    np.testing.assert_allclose(Kinematics(sub).positions(sub.eta_nominal, Q),
-                               Kinematics(one).positions(one.eta_nominal, Q), atol=1e-9)
+    np.testing.assert_allclose(
+        Kinematics(sub).positions(sub.eta_nominal, Q), Kinematics(one).positions(one.eta_nominal, Q), atol=1e-9
+    )
     r = _cli("info", m_txt)
     assert r.returncode == 0 and "tool blocks: tool1, tool2" in r.stdout
     r = _cli("upgrade-model", m_txt, "--out", tmp_path / "again.txt")
@@ -563,8 +624,20 @@ def test_several_tool_points_load_print_round_trip_and_are_refused_by_the_solver
 
 
 def test_negative_tool_coordinate_and_joint_offsets_note(tmp_path):
-    r = _cli("import-urdf", BAD / "urdf_ok.urdf", "--base", "base", "--tip", "tip", "--tool", "-30,45,110",
-             "--identify", "joint-offsets", "--out", tmp_path / "m.txt")
+    r = _cli(
+        "import-urdf",
+        BAD / "urdf_ok.urdf",
+        "--base",
+        "base",
+        "--tip",
+        "tip",
+        "--tool",
+        "-30,45,110",
+        "--identify",
+        "joint-offsets",
+        "--out",
+        tmp_path / "m.txt",
+    )
     assert r.returncode == 0, r.stderr
     assert load_model(tmp_path / "m.txt").elements[-1].value == 110.0
     assert "special point" not in r.stdout and "as asked: --identify joint-offsets" in r.stdout
@@ -577,15 +650,15 @@ def test_old_names_are_aliases_in_fixed_and_parameters_csv(tmp_path):
     from casadical.codegen import read_parameters_csv
 
     m_txt = tmp_path / "m.txt"
-    r = _cli("import-urdf", BAD / "urdf_ok.urdf", "--base", "base", "--tip", "tip", "--tool", "20,0,30",
-             "--out", m_txt)
+    r = _cli("import-urdf", BAD / "urdf_ok.urdf", "--base", "base", "--tip", "tip", "--tool", "20,0,30", "--out", m_txt)
     assert r.returncode == 0, r.stderr
     m = load_model(m_txt)
     assert m.aliases["j1.rz"] == "base.rz"
     rng = np.random.default_rng(4)
     Q = rng.uniform(-1.4, 1.4, (40, 2))
     truth = m.eta_nominal + rng.normal(0, 1e-3, m.n_params) * np.where(
-        np.isin(np.arange(m.n_params), m.rot_index), 1.0, 1000.0)
+        np.isin(np.arange(m.n_params), m.rot_index), 1.0, 1000.0
+    )
     p = Kinematics(m).positions(truth, Q) + rng.normal(0, 1e-3, (40, 3))
     data = tmp_path / "d.csv"
     write_measurements(Measurements(np.degrees(Q), p, None), data)
@@ -617,8 +690,9 @@ def test_upgrade_model_turns_an_imports_base_into_the_base_block(tmp_path):
     new = load_model(tmp_path / "up" / "v2.txt")
     assert [e.name for e in new.base_elements][:3] == ["base.tx", "base.ty", "base.tz"]
     Q = random_q(2, 30, 1)
-    np.testing.assert_array_equal(Kinematics(new).positions(new.eta_nominal, Q),
-                                  Kinematics(old).positions(old.eta_nominal, Q))
+    np.testing.assert_array_equal(
+        Kinematics(new).positions(new.eta_nominal, Q), Kinematics(old).positions(old.eta_nominal, Q)
+    )
     assert new.resolve_names(old.names) == new.names
 
 
@@ -675,8 +749,9 @@ def _export_below_root(tmp_path, urdf: Path, base: str, tip: str, seed: int, ext
     assert r.returncode == 0, r.stderr
     m = load_model(m_txt)
     rng = np.random.default_rng(seed)
-    eta = m.eta_nominal + np.where(np.isin(np.arange(m.n_params), m.rot_index), rng.normal(0, 0.01, m.n_params),
-                                   rng.normal(0, 3.0, m.n_params))
+    eta = m.eta_nominal + np.where(
+        np.isin(np.arange(m.n_params), m.rot_index), rng.normal(0, 0.01, m.n_params), rng.normal(0, 3.0, m.n_params)
+    )
     cal_txt.write_text(calibrated_model_text(m, eta, m_txt.read_text(), "perturbed"))
     r = _cli("export-urdf", cal_txt, "--template", urdf, "--out", out, *extra)
     assert r.returncode == 0, r.stderr
@@ -697,8 +772,9 @@ def test_export_below_the_root_keeps_the_base_placement(tmp_path, extra):
     m, out, stdout = _export_below_root(tmp_path, urdf, "l1", "tip", 1, extra)
     assert "out_base.csv: the calibrated placement of l1" in stdout
     fr = pd.read_csv(tmp_path / "out_base.csv").iloc[0]
-    B = trans(fr[["x_mm", "y_mm", "z_mm"]].to_numpy(float)) @ rpy_matrix(np.radians(fr[["roll_deg", "pitch_deg",
-                                                                                          "yaw_deg"]].to_numpy(float)))
+    B = trans(fr[["x_mm", "y_mm", "z_mm"]].to_numpy(float)) @ rpy_matrix(
+        np.radians(fr[["roll_deg", "pitch_deg", "yaw_deg"]].to_numpy(float))
+    )
     Q = random_q(1, 50, 2)
     P = np.einsum("ij,mjk->mik", B, pin_fk(out, ["j2"], Q, "l1", "calibrated_tool"))
     T = Kinematics(m).fk_batch(m.eta_nominal, Q)
@@ -706,13 +782,16 @@ def test_export_below_the_root_keeps_the_base_placement(tmp_path, extra):
 
 
 @needs_erd
-@pytest.mark.parametrize("urdf,base,tip", [
-    ("talos_data/robots/talos_full_v2.urdf", "torso_2_link", "arm_left_7_link"),
-    ("tiago_pro_description/robots/tiago_pro.urdf", "torso_lift_link", "arm_left_7_link"),
-    ("icub_description/robots/icub_reduced.urdf", "chest", "r_hand"),
-    ("romeo_description/urdf/romeo.urdf", "torso", "l_wrist"),
-    ("centauro_description/urdf/centauro.urdf", "torso_2", "arm1_6"),
-])
+@pytest.mark.parametrize(
+    "urdf,base,tip",
+    [
+        ("talos_data/robots/talos_full_v2.urdf", "torso_2_link", "arm_left_7_link"),
+        ("tiago_pro_description/robots/tiago_pro.urdf", "torso_lift_link", "arm_left_7_link"),
+        ("icub_description/robots/icub_reduced.urdf", "chest", "r_hand"),
+        ("romeo_description/urdf/romeo.urdf", "torso", "l_wrist"),
+        ("centauro_description/urdf/centauro.urdf", "torso_2", "arm1_6"),
+    ],
+)
 def test_export_humanoid_and_mobile_arms_below_the_root(tmp_path, urdf, base, tip):
     import pandas as pd
 
@@ -723,8 +802,9 @@ def test_export_humanoid_and_mobile_arms_below_the_root(tmp_path, urdf, base, ti
     m, out, stdout = _export_below_root(tmp_path, urdf, base, tip, 3)
     assert "below the moving joints" in stdout
     fr = pd.read_csv(tmp_path / "out_base.csv").iloc[0]
-    B = trans(fr[["x_mm", "y_mm", "z_mm"]].to_numpy(float)) @ rpy_matrix(np.radians(fr[["roll_deg", "pitch_deg",
-                                                                                          "yaw_deg"]].to_numpy(float)))
+    B = trans(fr[["x_mm", "y_mm", "z_mm"]].to_numpy(float)) @ rpy_matrix(
+        np.radians(fr[["roll_deg", "pitch_deg", "yaw_deg"]].to_numpy(float))
+    )
     joints = moving_joints(urdf, base, tip)
     Q = random_q(len(joints), 40, 4)
     P = np.einsum("ij,mjk->mik", B, pin_fk(out, joints, Q, base, "calibrated_tool"))

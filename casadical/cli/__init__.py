@@ -16,8 +16,19 @@ import warnings
 
 from .options import OUT_HELP, ConfigError, DefaultsFormatter, add_global_flags, apply_config
 
-__all__ = ["main", "console_main", "build_parser", "model_argument", "install_signal_handlers", "Terminated", "os_error_message",
-           "positive_int", "jobs_int", "fraction", "positive_float"]
+__all__ = [
+    "main",
+    "console_main",
+    "build_parser",
+    "model_argument",
+    "install_signal_handlers",
+    "Terminated",
+    "os_error_message",
+    "positive_int",
+    "jobs_int",
+    "fraction",
+    "positive_float",
+]
 
 #: modules providing subcommands, in the order shown by ``--help``
 COMMAND_MODULES = (
@@ -49,7 +60,10 @@ COMMANDS = {
     "identifiability": ("casadical.cli.analysis", "singular values, observability indices, unidentifiable directions"),
     "design": ("casadical.cli.analysis", "choose K poses of a candidate set by D-optimal design"),
     "compare": ("casadical.cli.compare", "Monte Carlo comparison of the solvers (convergence basin, speed)"),
-    "reproduce": ("casadical.cli.reproduce", "reproduce the thesis's results (sec. 5): CSV tables, Figure 2, REPORT.md"),
+    "reproduce": (
+        "casadical.cli.reproduce",
+        "reproduce the thesis's results (sec. 5): CSV tables, Figure 2, REPORT.md",
+    ),
     "compensate": ("casadical.cli.compensate", "joint commands that make the calibrated robot reach its targets"),
 }
 
@@ -82,9 +96,11 @@ def build_parser(command: str | None = None, full: bool = True) -> argparse.Argu
     """
     from .. import __version__
 
-    ap = argparse.ArgumentParser(prog="casadical",
-                                 description="Robot kinematic calibration with CasADi (Ives 1995 and beyond)",
-                                 epilog=f"Output folders: {OUT_HELP}. Global flags work before or after COMMAND.")
+    ap = argparse.ArgumentParser(
+        prog="casadical",
+        description="Robot kinematic calibration with CasADi (Ives 1995 and beyond)",
+        epilog=f"Output folders: {OUT_HELP}. Global flags work before or after COMMAND.",
+    )
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
     wanted = set(COMMAND_MODULES) if full else ({COMMANDS[command][0]} if command in COMMANDS else set())
     for name in COMMAND_MODULES:
@@ -183,8 +199,13 @@ def _json_error(args, code: int, message: str) -> None:
         return
     from .. import __version__
 
-    doc = {"casadical": __version__, "command": getattr(args, "command", None), "success": False,
-           "exit_code": code, "error": message}
+    doc = {
+        "casadical": __version__,
+        "command": getattr(args, "command", None),
+        "success": False,
+        "exit_code": code,
+        "error": message,
+    }
     with contextlib.suppress(Exception):
         print(json.dumps(doc, indent=1), file=sys.stdout, flush=True)
     args._json_done = True
@@ -243,7 +264,9 @@ def jobs_int(text: str) -> int:
     try:
         v = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number (≥ 1, or -1 for all cores), got {text[:40]!r}") from None
+        raise argparse.ArgumentTypeError(
+            f"expected a whole number (≥ 1, or -1 for all cores), got {text[:40]!r}"
+        ) from None
     if v == 0 or v < -1:
         raise argparse.ArgumentTypeError(f"must be ≥ 1, or -1 for all cores; got {v}")
     return v
@@ -319,10 +342,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.config:
         try:
             apply_config(args._subparsers.choices[args.command], args.config)
-        except (ConfigError, OSError, RecursionError, MemoryError) as exc:   # never a traceback from --config
-            msg = (str(exc) if isinstance(exc, ConfigError) else
-                   f"{args.config}: cannot read the config file: "
-                   + (os_error_message(exc) if isinstance(exc, OSError) else type(exc).__name__))
+        except (ConfigError, OSError, RecursionError, MemoryError) as exc:  # never a traceback from --config
+            msg = (
+                str(exc)
+                if isinstance(exc, ConfigError)
+                else f"{args.config}: cannot read the config file: "
+                + (os_error_message(exc) if isinstance(exc, OSError) else type(exc).__name__)
+            )
             print(f"casadical {args.command}: error: {_one_line(msg)}", file=sys.stderr)
             _json_error(args, 2, _one_line(msg))
             return 2
@@ -367,8 +393,7 @@ def _run_guarded(args, prog: str) -> int:
         return 130
     except Terminated as exc:
         with contextlib.suppress(Exception):
-            print(f"{prog}: terminated by signal {exc.signum}; nothing written by the unfinished step",
-                  file=sys.stderr)
+            print(f"{prog}: terminated by signal {exc.signum}; nothing written by the unfinished step", file=sys.stderr)
         _json_error(args, 128 + exc.signum, f"terminated by signal {exc.signum}")
         return 128 + exc.signum
     except BrokenPipeError:
@@ -385,8 +410,11 @@ def _run_guarded(args, prog: str) -> int:
     except Exception as exc:  # never a traceback: one line, and how to get the details
         if os.environ.get("CASADICAL_DEBUG"):
             raise
-        return fail(f"internal error {type(exc).__name__}: {exc} (set CASADICAL_DEBUG=1 for the traceback "
-                    "and please report it)", code=70)
+        return fail(
+            f"internal error {type(exc).__name__}: {exc} (set CASADICAL_DEBUG=1 for the traceback "
+            "and please report it)",
+            code=70,
+        )
 
 
 def console_main() -> None:
@@ -406,7 +434,7 @@ def console_main() -> None:
     import signal
 
     rc = main()
-    for name in ("SIGINT", "SIGTERM", "SIGHUP"):   # the work is done: a signal now must not print a traceback
+    for name in ("SIGINT", "SIGTERM", "SIGHUP"):  # the work is done: a signal now must not print a traceback
         with contextlib.suppress(AttributeError, ValueError, OSError):
             signal.signal(getattr(signal, name), signal.SIG_IGN)
     shutdown = getattr(threading, "_shutdown", None)

@@ -52,24 +52,28 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
     what = "position + orientation equations (weighted)" if rp == 6 else "position equations"
     print(f"{rep.M} poses, {rp * rep.M} {what}, {model.n_params} parameters; J evaluated at {where}")
     if rp * rep.M < model.n_params:
-        print(f"warning: fewer equations ({rp * rep.M}) than parameters ({model.n_params}): "
-              "J cannot have full rank; measure more poses")
+        print(
+            f"warning: fewer equations ({rp * rep.M}) than parameters ({model.n_params}): "
+            "J cannot have full rank; measure more poses"
+        )
     print("\nsingular values (largest first)")
     print(f"  {'i':>3}  {'J [mixed]':>12}  {'J col-norm [1]':>14}  {'J_p [mm/rad]':>13}")
     for i in range(model.n_params):
         p = rep.sv_Jp[i] if i < rep.sv_Jp.size else float("nan")
-        print(f"  {i + 1:>3}  {rep.sv_J[i]:12.5g}  {rep.sv_J_scaled[i]:14.5g}  "
-              f"{'' if math.isnan(p) else f'{p:13.5g}'}")
+        print(f"  {i + 1:>3}  {rep.sv_J[i]:12.5g}  {rep.sv_J_scaled[i]:14.5g}  {'' if math.isnan(p) else f'{p:13.5g}'}")
     print("\nobservability indices (m = number of poses = %d)" % rep.M)
     mats = [k for k in ("J", "J_scaled", "Jp") if k in rep.indices]
     print("  " + f"{'index':<6}" + "".join(f"{k:>14}" for k in mats))
     for idx in ("O1", "O2", "O3", "O4", "O5"):
         print("  " + f"{idx:<6}" + "".join(f"{rep.indices[k][idx]:14.5g}" for k in mats))
-    print(f"\nrank of the column-normalised J (tolerance {rtol:g}·σmax): {st.rank_at_eta} of {st.n_params}; "
-          f"at {len(st.ranks_random)} random points near these values: {st.ranks_random}")
+    print(
+        f"\nrank of the column-normalised J (tolerance {rtol:g}·σmax): {st.rank_at_eta} of {st.n_params}; "
+        f"at {len(st.ranks_random)} random points near these values: {st.ranks_random}"
+    )
     print(st.verdict)
     if rep.near:
         from ..identifiability import near_message
+
         print(f"warning: {near_message(rep.near)}")
     if st.directions_at_eta:
         print("\nunidentifiable directions at these values (δη in rad and mm leaving every position unchanged):")
@@ -98,11 +102,15 @@ def cmd_design(args: argparse.Namespace) -> int:
     header, chosen, n_body = _chosen_rows(Path(args.candidates), res.indices)
     if n_body != cand.M:  # pragma: no cover - load_measurements and the reader skip the same blank rows
         raise DataError(f"{args.candidates}: could not match the candidate rows to the loaded poses")
-    print(f"chose {res.K} of {cand.M} candidate poses (D-optimal relaxation with {res.solver}, "
-          f"rounding{', exchange polish: %d swaps' % res.swaps if args.polish else ''})")
-    print(f"log det of the column-normalised information matrix: {res.logdet:.6g} "
-          f"(relaxation bound {res.logdet_relaxation:.6g}, after rounding {res.logdet_rounded:.6g}); "
-          f"D-efficiency ≥ {res.efficiency:.4f}")
+    print(
+        f"chose {res.K} of {cand.M} candidate poses (D-optimal relaxation with {res.solver}, "
+        f"rounding{', exchange polish: %d swaps' % res.swaps if args.polish else ''})"
+    )
+    print(
+        f"log det of the column-normalised information matrix: {res.logdet:.6g} "
+        f"(relaxation bound {res.logdet_relaxation:.6g}, after rounding {res.logdet_rounded:.6g}); "
+        f"D-efficiency ≥ {res.efficiency:.4f}"
+    )
     # named by their pose label (1, 2, ... in file order without a pose column), as in every other output
     print("chosen poses: " + ", ".join(str(cand.pose[int(i)]) for i in res.indices))
     if args.out:
@@ -152,18 +160,24 @@ def _analysis_kinematics(model, args):
     sp = DEFAULT_ANALYSIS_SIGMA[0] if args.sigma_pos is None else args.sigma_pos
     sr = DEFAULT_ANALYSIS_SIGMA[1] if args.sigma_rot is None else math.radians(args.sigma_rot)
     if args.sigma_pos is None or args.sigma_rot is None:
-        print(f"note: orientation rows weighted with σ_pos {sp:g} mm, σ_rot {math.degrees(sr):.4g}° "
-              "(give --sigma-pos MM and --sigma-rot DEG to set them)")
+        print(
+            f"note: orientation rows weighted with σ_pos {sp:g} mm, σ_rot {math.degrees(sr):.4g}° "
+            "(give --sigma-pos MM and --sigma-rot DEG to set them)"
+        )
     return StackedKinematics(kin, sp, sr)
 
 
 def _fit_args(p) -> None:
-    p.add_argument("--orientation", choices=("joint", "none"), default=None,
-                   help="add weighted orientation rows (default: when the model's first line marks orientation "
-                        "as measured)")
+    p.add_argument(
+        "--orientation",
+        choices=("joint", "none"),
+        default=None,
+        help="add weighted orientation rows (default: when the model's first line marks orientation as measured)",
+    )
     p.add_argument("--sigma-pos", type=float, default=None, metavar="MM", help="σ of x, y, z (mm)")
-    p.add_argument("--sigma-rot", type=float, default=None, metavar="DEG",
-                   help="σ of each axis of the rotation residual (deg)")
+    p.add_argument(
+        "--sigma-rot", type=float, default=None, metavar="DEG", help="σ of each axis of the rotation residual (deg)"
+    )
 
 
 def _chosen_rows(path: Path, indices) -> tuple[list[str], list[list[str]], int]:
@@ -178,6 +192,7 @@ def _chosen_rows(path: Path, indices) -> tuple[list[str], list[list[str]], int]:
     out: list = [None] * len(want)
     if is_parquet(path):  # record batch by batch: only the chosen rows are turned into Python values
         import pyarrow.parquet as pq
+
         pf = pq.ParquetFile(path)
         a = 0
         for batch in pf.iter_batches():
@@ -204,35 +219,57 @@ def _chosen_rows(path: Path, indices) -> tuple[list[str], list[list[str]], int]:
 
 def register(sub) -> None:
     """Add the ``identifiability`` and ``design`` subcommands."""
-    p = sub.add_parser("identifiability", help="singular values, observability indices, unidentifiable directions",
-                       description="Identifiability of the model's parameters from a pose set: singular values "
-                                   "of J, of the column-normalised J and of J_p, observability indices O1-O5 "
-                                   "(m = number of poses), numerical and structural rank, null directions.")
+    p = sub.add_parser(
+        "identifiability",
+        help="singular values, observability indices, unidentifiable directions",
+        description="Identifiability of the model's parameters from a pose set: singular values "
+        "of J, of the column-normalised J and of J_p, observability indices O1-O5 "
+        "(m = number of poses), numerical and structural rank, null directions.",
+    )
     p.add_argument("model", help="model file (appendix B.1 format)")
     p.add_argument("data", help="measurement or candidate CSV (q1..qn; x,y,z optional)")
     p.add_argument("--out", help="write the table (one row per singular value / index, with units) to this CSV")
-    p.add_argument("--at", choices=("nominal", "random"), default="nominal",
-                   help="evaluate J at the model's values (default) or at a random point near them "
-                        "(rotations σ 1e-2 rad, translations σ 1 mm)")
+    p.add_argument(
+        "--at",
+        choices=("nominal", "random"),
+        default="nominal",
+        help="evaluate J at the model's values (default) or at a random point near them "
+        "(rotations σ 1e-2 rad, translations σ 1 mm)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the random points (default 0)")
-    p.add_argument("--rtol", type=fraction, default=None,
-                   help="rank tolerance relative to σmax of the column-normalised J (default 1e-8)")
+    p.add_argument(
+        "--rtol",
+        type=fraction,
+        default=None,
+        help="rank tolerance relative to σmax of the column-normalised J (default 1e-8)",
+    )
     _fit_args(p)
     p.set_defaults(func=cmd_identifiability)
 
-    d = sub.add_parser("design", help="choose K poses of a candidate set by D-optimal design",
-                       description="D-optimal pose selection: convex relaxation (cvxpy), rounding to the K "
-                                   "largest weights and optional exchange polish. Writes the chosen rows of "
-                                   "the candidate CSV unchanged.")
+    d = sub.add_parser(
+        "design",
+        help="choose K poses of a candidate set by D-optimal design",
+        description="D-optimal pose selection: convex relaxation (cvxpy), rounding to the K "
+        "largest weights and optional exchange polish. Writes the chosen rows of "
+        "the candidate CSV unchanged.",
+    )
     d.add_argument("model", help="model file (appendix B.1 format); its values are where J is evaluated")
     d.add_argument("candidates", help="candidate CSV in the measurement schema (x,y,z may be absent)")
     d.add_argument("-k", "--k", type=positive_int, required=True, help="number of poses to choose")
-    d.add_argument("--out", default=DESIGN_OUT, metavar="POSES.csv",
-                   help=f"CSV the chosen rows are written to (default: {DESIGN_OUT}, its folder created if needed)")
+    d.add_argument(
+        "--out",
+        default=DESIGN_OUT,
+        metavar="POSES.csv",
+        help=f"CSV the chosen rows are written to (default: {DESIGN_OUT}, its folder created if needed)",
+    )
     d.add_argument("--polish", action="store_true", help="improve the rounded design by exchanges")
-    d.add_argument("--at", choices=("nominal", "random"), default="nominal",
-                   help="evaluate J at the model's values (default; a singular point is replaced by a random "
-                        "point near it) or at a random point near them")
+    d.add_argument(
+        "--at",
+        choices=("nominal", "random"),
+        default="nominal",
+        help="evaluate J at the model's values (default; a singular point is replaced by a random "
+        "point near it) or at a random point near them",
+    )
     d.add_argument("--seed", type=int, default=0, help="seed of the random point (default 0)")
     d.add_argument("--solver", choices=("CLARABEL", "SCS"), default=None, help="cvxpy solver of the relaxation")
     _fit_args(d)

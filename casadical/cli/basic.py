@@ -27,14 +27,23 @@ def info_table(model) -> pd.DataFrame:
     cols = ["name", "group", "role", "kind", "axis", "unit", "nominal", "line"]
     els = list(model.elements)
     if model.joint_limits is not None:
-        df["lower"] = [e.lower if e.is_active and e.has_limits and e.lower is not None else
-                       (-np.inf if e.is_active and e.has_limits else np.nan) for e in els]
-        df["upper"] = [e.upper if e.is_active and e.has_limits and e.upper is not None else
-                       (np.inf if e.is_active and e.has_limits else np.nan) for e in els]
+        df["lower"] = [
+            e.lower
+            if e.is_active and e.has_limits and e.lower is not None
+            else (-np.inf if e.is_active and e.has_limits else np.nan)
+            for e in els
+        ]
+        df["upper"] = [
+            e.upper
+            if e.is_active and e.has_limits and e.upper is not None
+            else (np.inf if e.is_active and e.has_limits else np.nan)
+            for e in els
+        ]
         cols += ["lower", "upper"]
     if model.priors:
-        df["sigma"] = [e.prior if (e.prior is not None and e.is_identified and not e.is_active) else np.nan
-                       for e in els]
+        df["sigma"] = [
+            e.prior if (e.prior is not None and e.is_identified and not e.is_active) else np.nan for e in els
+        ]
         cols += ["sigma"]
     df["meaning"] = [e.describe() for e in els]
     return df[cols + ["meaning"]]
@@ -55,6 +64,7 @@ def fk_arrays(model, meas, eta=None, kin=None, chunk: int | None = None) -> dict
     M = meas.M
     if M > 256:  # the compiled fixed-size chunks of Kinematics.positions for every chunk (same arithmetic)
         from ..batch import pose_map
+
         fmap = pose_map(kin.position)
         positions = lambda Q: fmap(Q, eta)[0]  # noqa: E731
     else:
@@ -117,7 +127,8 @@ def _fk_print(model, meas, fk: dict, chunk: int | None = None) -> None:
         widths[c] = max(len(c), len(fmt(x.min())), len(fmt(x.max()))) if len(x) else len(c)
     for a in range(0, max(meas.M, 1), chunk):
         text = _fk_frame(model, meas, fk, a, min(a + chunk, meas.M))[cols].to_string(
-            index=False, float_format=fmt, col_space=widths)
+            index=False, float_format=fmt, col_space=widths
+        )
         print(text if a == 0 else text.split("\n", 1)[1])
 
 
@@ -129,7 +140,8 @@ def _write_fk(path, model, meas, fk: dict, inputs, chunk: int | None = None) -> 
     with atomic_file(path, inputs) as tmp, open(tmp, "w", newline="") as fh:
         for a in range(0, max(meas.M, 1), chunk):
             _fk_frame(model, meas, fk, a, min(a + chunk, meas.M)).to_csv(
-                fh, index=False, header=(a == 0), float_format="%.6f")
+                fh, index=False, header=(a == 0), float_format="%.6f"
+            )
 
 
 def _installation_info() -> int:
@@ -141,8 +153,10 @@ def _installation_info() -> int:
     from .. import __version__
     from ..problems import builtin_problems, problems_dir
 
-    print(f"casadical {__version__} (python {platform.python_version()}, casadi {casadi.__version__}, "
-          f"numpy {np.__version__})")
+    print(
+        f"casadical {__version__} (python {platform.python_version()}, casadi {casadi.__version__}, "
+        f"numpy {np.__version__})"
+    )
     print(f"built-in problems: {problems_dir()}")
     for name, path in builtin_problems().items():
         print(f"  {name:<10} {path}")
@@ -170,36 +184,51 @@ def _cmd_info(args) -> int:
     usable = n_id - (0 if m.has_orientation else len(m.tool_rotation_names))
     verdict = "matches" if usable == N else ("exceeds: the model is redundant" if usable > N else "is below")
     data = "pose (position and orientation)" if m.has_orientation else "position"
-    print(f"thesis count N = 4R + 2P + {kind[0]} = 4·{m.n_revolute} + 2·{m.n_prismatic} + {kind[0]} = {N}: "
-          f"{usable} parameters usable with {data} measurements, which {verdict} it")
-    print("(a count from the model alone; whether a pose set identifies them: "
-          "casadical identifiability MODEL DATA.csv)")
+    print(
+        f"thesis count N = 4R + 2P + {kind[0]} = 4·{m.n_revolute} + 2·{m.n_prismatic} + {kind[0]} = {N}: "
+        f"{usable} parameters usable with {data} measurements, which {verdict} it"
+    )
+    print(
+        "(a count from the model alone; whether a pose set identifies them: casadical identifiability MODEL DATA.csv)"
+    )
     if m.tool_rotation_names and not m.has_orientation:
-        print(f"note: tool rotations {m.tool_rotation_names} cannot be identified from positions "
-              "(sec. 2.3.2); they stay at their nominal values")
+        print(
+            f"note: tool rotations {m.tool_rotation_names} cannot be identified from positions "
+            "(sec. 2.3.2); they stay at their nominal values"
+        )
     return 0
 
 
 def _print_v2(m) -> None:
     """The model file v2 facts: base and tool blocks, joint limits, priors, old names."""
-    print("\nnames: jK.* elements before joint K, qK joint K, base.* the base block, tool.* (tool1.*, …) "
-          "after the last joint; r/t = rotation/translation, k = known, x/y/z = axis, _2 = second such")
+    print(
+        "\nnames: jK.* elements before joint K, qK joint K, base.* the base block, tool.* (tool1.*, …) "
+        "after the last joint; r/t = rotation/translation, k = known, x/y/z = axis, _2 = second such"
+    )
     if m.base_elements:
         print(f"base block: {len(m.base_elements)} elements ({', '.join(e.name for e in m.base_elements)})")
     tools = m.tool_groups
     if len(tools) > 1:
-        print(f"tool blocks: {', '.join(tools)} (several tool points: the solvers use one so far; "
-              "calibrate, fk, identifiability, design and the exports refuse this model)")
+        print(
+            f"tool blocks: {', '.join(tools)} (several tool points: the solvers use one so far; "
+            "calibrate, fk, identifiability, design and the exports refuse this model)"
+        )
     lim = m.joint_limits_file_units
     if lim is not None:
-        print("joint limits: " + "; ".join(
-            f"{e.name} [{lim[j, 0]:g}, {lim[j, 1]:g}] {e.unit}" if e.has_limits else f"{e.name} none"
-            for j, e in enumerate(m.joints)))
+        print(
+            "joint limits: "
+            + "; ".join(
+                f"{e.name} [{lim[j, 0]:g}, {lim[j, 1]:g}] {e.unit}" if e.has_limits else f"{e.name} none"
+                for j, e in enumerate(m.joints)
+            )
+        )
     if m.priors:
         print("priors (σ, file units): " + ", ".join(f"{n} {v:g}" for n, v in m.priors.items()))
     if m.aliases:
-        print("old names still accepted (--fixed, parameters.csv): "
-              + ", ".join(f"{o} = {n}" for o, n in m.aliases.items()))
+        print(
+            "old names still accepted (--fixed, parameters.csv): "
+            + ", ".join(f"{o} = {n}" for o, n in m.aliases.items())
+        )
 
 
 def _cmd_fk(args) -> int:
@@ -215,16 +244,22 @@ def _cmd_fk(args) -> int:
         _fk_print(m, meas, fk)
     if "error" in fk:
         e = fk["error"]
-        print(f"\nposition error over {len(e)} poses: mean {e.mean():.4f} mm, rms {np.sqrt((e ** 2).mean()):.4f} mm, "
-              f"max {e.max():.4f} mm (pose {meas.pose[int(np.argmax(e))]}); dx, dy, dz = measured − predicted")
+        print(
+            f"\nposition error over {len(e)} poses: mean {e.mean():.4f} mm, rms {np.sqrt((e**2).mean()):.4f} mm, "
+            f"max {e.max():.4f} mm (pose {meas.pose[int(np.argmax(e))]}); dx, dy, dz = measured − predicted"
+        )
     return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("info", help="print a model's parameter table and counts (no model: the installation)")
-    p.add_argument("model", nargs="?", default=None,
-                   help="model file (appendix B.1 format) or a built-in problem's name (e.g. puma560); "
-                        "omitted: versions and the built-in problems")
+    p.add_argument(
+        "model",
+        nargs="?",
+        default=None,
+        help="model file (appendix B.1 format) or a built-in problem's name (e.g. puma560); "
+        "omitted: versions and the built-in problems",
+    )
     p.set_defaults(func=_cmd_info)
     p = sub.add_parser("fk", help="forward solutions for a measurement file and their errors")
     p.add_argument("model", help="model file (appendix B.1 format)")

@@ -74,8 +74,10 @@ def _print_report(args, model, results, tables) -> None:
     """Console output by verbosity: -q nothing, default fit reports + summary, -v also iteration history."""
     if args.quiet:
         return
-    print(f"model {model.source}: {model.n_params} parameters (N_R = {model.n_rot}, N_T = {model.n_trans}); "
-          f"data {args.data}")
+    print(
+        f"model {model.source}: {model.n_params} parameters (N_R = {model.n_rot}, N_T = {model.n_trans}); "
+        f"data {args.data}"
+    )
     notes = tables["_notes"]
     if notes:
         print("notes on the data and model:")
@@ -86,8 +88,7 @@ def _print_report(args, model, results, tables) -> None:
         print(fit_report(r, skip_notes=notes, extra_stats=summary_stats(tables["summary"], r)))
         if args.verbose:
             for h in r.history:
-                print("    " + ", ".join(f"{k} {v:.6g}" if isinstance(v, float) else f"{k} {v}"
-                                         for k, v in h.items()))
+                print("    " + ", ".join(f"{k} {v:.6g}" if isinstance(v, float) else f"{k} {v}" for k, v in h.items()))
     print()
     print(format_summary(tables["summary"]))
     if len(results) > 1:
@@ -119,12 +120,15 @@ def _report(model, results, tables, args, worker):
         def finish():
             if not (sent and worker.wait()):
                 if sent and not args.quiet:
-                    print(f"casadical calibrate: note: drawing the figures in-process ({worker.reason})",
-                          file=sys.stderr)
+                    print(
+                        f"casadical calibrate: note: drawing the figures in-process ({worker.reason})", file=sys.stderr
+                    )
                 for p, kind, data in jobs:
                     draw(kind, data, p)
             return figs, md
+
         return finish
+
     return report
 
 
@@ -135,43 +139,79 @@ def _calibrate(args, specs: list[MethodSpec], worker) -> int:
     opts = Options(max_iter=args.max_iter, xtol=args.xtol, ftol=args.ftol, gtol=args.gtol)
     inputs = [args.model, args.data] + ([args.validate] if args.validate else [])
     t0 = time.perf_counter()
-    progress = None if args.quiet else (lambda s: print(f"{s} [{time.perf_counter() - t0:.1f} s]", file=sys.stderr,
-                                                        flush=True))
-    fit = {"orientation": args.orientation, "sigma_pos": args.sigma_pos, "sigma_rot": args.sigma_rot,
-           "loss": args.loss, "f_scale": args.f_scale, "reject_outliers": args.reject_outliers}
+    progress = (
+        None
+        if args.quiet
+        else (lambda s: print(f"{s} [{time.perf_counter() - t0:.1f} s]", file=sys.stderr, flush=True))
+    )
+    fit = {
+        "orientation": args.orientation,
+        "sigma_pos": args.sigma_pos,
+        "sigma_rot": args.sigma_rot,
+        "loss": args.loss,
+        "f_scale": args.f_scale,
+        "reject_outliers": args.reject_outliers,
+    }
     model, results, tables, _ = run_calibration(
-        args.model, args.data, [s.label for s in specs], args.validate,
-        {s.method: _method_options(parse_method_spec(s.method), flags) for s in specs}, opts,
-        progress=progress, fit=fit, fixed=args.fixed)
+        args.model,
+        args.data,
+        [s.label for s in specs],
+        args.validate,
+        {s.method: _method_options(parse_method_spec(s.method), flags) for s in specs},
+        opts,
+        progress=progress,
+        fit=fit,
+        fixed=args.fixed,
+    )
     _print_report(args, model, results, tables)
     _print_warnings(results)
     args.json_doc = json_summary(tables["summary"], tables["parameters"], __version__)
     failed = [r for r in results if not r.success]
     if failed and not args.allow_failure:
         for r in failed:
-            what = (r.message.split(" | ")[0] if r.status.startswith(Status.UNDERDETERMINED)
-                    else f"did not converge: {r.status}: {r.message}")
+            what = (
+                r.message.split(" | ")[0]
+                if r.status.startswith(Status.UNDERDETERMINED)
+                else f"did not converge: {r.status}: {r.message}"
+            )
             print(f"casadical calibrate: error: {r.label}: {what}", file=sys.stderr)
-        print(f"casadical calibrate: nothing written to {args.out} (use --allow-failure to write anyway, "
-              "or try --method varpro, which is damped, or a better start model)", file=sys.stderr)
+        print(
+            f"casadical calibrate: nothing written to {args.out} (use --allow-failure to write anyway, "
+            "or try --method varpro, which is damped, or a better start model)",
+            file=sys.stderr,
+        )
         return 1 if len(results) > 1 else 3
     out = Path(args.out)
     models = calibrated_models(model, results, args.model, args.data)
     from ..compensation import covariance_files  # covariance.csv, read by compensate
+
     models.update(covariance_files(model, results))
     resid = args.residuals
     if resid is None:
         n_rows = len(tables["residuals"]) // max(len(results), 1)  # poses (calibration + validation) per method
         resid = "all" if n_rows <= RESIDUALS_ALL_MAX else "summary"
         if resid == "summary":
-            print(f"casadical calibrate: note: more than {RESIDUALS_ALL_MAX} poses: writing residuals_summary "
-                  "instead of every pose's residual (--residuals all writes them)", file=sys.stderr)
-    written = write_outputs(out, tables, None, inputs, models, fmt=args.format, residuals=resid,
-                            report=None if not args.figures else _report(model, results, tables, args, worker))
+            print(
+                f"casadical calibrate: note: more than {RESIDUALS_ALL_MAX} poses: writing residuals_summary "
+                "instead of every pose's residual (--residuals all writes them)",
+                file=sys.stderr,
+            )
+    written = write_outputs(
+        out,
+        tables,
+        None,
+        inputs,
+        models,
+        fmt=args.format,
+        residuals=resid,
+        report=None if not args.figures else _report(model, results, tables, args, worker),
+    )
     rel = [p.relative_to(out).as_posix() for p in written]
-    print(f"wrote {out}/: {', '.join(sorted(n for n in rel if '/' not in n))}"
-          + (f" and {sum('/' in n for n in rel)} figures in figures/" if args.figures else "")
-          + f" ({time.perf_counter() - t0:.2f} s)")
+    print(
+        f"wrote {out}/: {', '.join(sorted(n for n in rel if '/' not in n))}"
+        + (f" and {sum('/' in n for n in rel)} figures in figures/" if args.figures else "")
+        + f" ({time.perf_counter() - t0:.2f} s)"
+    )
     return 0
 
 
@@ -194,54 +234,103 @@ def _method_text(text: str) -> str:
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``calibrate`` subcommand."""
     p = sub.add_parser(
-        "calibrate", help="identify the model's parameters from measurements",
+        "calibrate",
+        help="identify the model's parameters from measurements",
         description="Calibrate MODEL on DATA.csv: print an lmfit-style fit report per method (estimates ± "
-                    "standard errors in deg/mm, fit statistics, strong correlations, warnings) and write "
-                    "parameters.csv, residuals.csv, summary.csv, correlations.csv and report.md (with figures) "
-                    f"to --out. {SIGN_CONVENTION}.",
+        "standard errors in deg/mm, fit statistics, strong correlations, warnings) and write "
+        "parameters.csv, residuals.csv, summary.csv, correlations.csv and report.md (with figures) "
+        f"to --out. {SIGN_CONVENTION}.",
         epilog=f"Methods: {'; '.join(f'{e.name}: {e.summary}' for e in registry.METHODS.values())}. "
-               "A variant is METHOD:key=value[,key=value], e.g. "
-               "standard:scaling=thesis or varpro:jacobian=kaufman (the same names as 'casadical compare'). "
-               f"Output folders: {OUT_HELP}.")
+        "A variant is METHOD:key=value[,key=value], e.g. "
+        "standard:scaling=thesis or varpro:jacobian=kaufman (the same names as 'casadical compare'). "
+        f"Output folders: {OUT_HELP}.",
+    )
     p.add_argument("model", help="model file (appendix B.1 format); its values are the start")
-    p.add_argument("data", help="calibration measurements CSV (pose, q1..qn deg/mm or columns named by the "
-                        "model's joints, x,y,z mm[, r11..r33])")
-    p.add_argument("--method", nargs="+", default=["two-step"], type=_method_text, metavar="METHOD",
-                   help=f"one or more of {', '.join(registry.method_names())}, 'all', or "
-                        "METHOD:key=value[,key=value]")
+    p.add_argument(
+        "data",
+        help="calibration measurements CSV (pose, q1..qn deg/mm or columns named by the "
+        "model's joints, x,y,z mm[, r11..r33])",
+    )
+    p.add_argument(
+        "--method",
+        nargs="+",
+        default=["two-step"],
+        type=_method_text,
+        metavar="METHOD",
+        help=f"one or more of {', '.join(registry.method_names())}, 'all', or METHOD:key=value[,key=value]",
+    )
     p.add_argument("--validate", metavar="VAL.csv", default=None, help="validation measurements")
     p.add_argument("--out", default=default_out("calibrate"), metavar="DIR", help="output folder")
-    p.add_argument("--fixed", type=_fixed_list, default=None, metavar="NAME[,NAME...]",
-                   help="parameters held at their model values (names as in 'casadical info MODEL')")
+    p.add_argument(
+        "--fixed",
+        type=_fixed_list,
+        default=None,
+        metavar="NAME[,NAME...]",
+        help="parameters held at their model values (names as in 'casadical info MODEL')",
+    )
     p.add_argument("--max-iter", type=positive_int, default=_DEFAULTS.max_iter, help="iteration limit (≥ 1)")
-    p.add_argument("--xtol", type=float, default=_DEFAULTS.xtol,
-                   help="step test: ‖Δx ⊘ s‖ ≤ xtol, s = 1 rad for rotations, the data's length scale for "
-                        "translations; a small step counts as converged only with the first-order optimality "
-                        f"≤ {_DEFAULTS.otol:g} (fixed) or the residual at rounding level, else it is a stall")
+    p.add_argument(
+        "--xtol",
+        type=float,
+        default=_DEFAULTS.xtol,
+        help="step test: ‖Δx ⊘ s‖ ≤ xtol, s = 1 rad for rotations, the data's length scale for "
+        "translations; a small step counts as converged only with the first-order optimality "
+        f"≤ {_DEFAULTS.otol:g} (fixed) or the residual at rounding level, else it is a stall",
+    )
     p.add_argument("--ftol", type=float, default=_DEFAULTS.ftol, help="relative cost decrease test (with --xtol)")
-    p.add_argument("--gtol", type=float, default=_DEFAULTS.gtol,
-                   help="converged when the first-order optimality ‖P_J e‖/‖e‖ ≤ gtol")
+    p.add_argument(
+        "--gtol",
+        type=float,
+        default=_DEFAULTS.gtol,
+        help="converged when the first-order optimality ‖P_J e‖/‖e‖ ≤ gtol",
+    )
     _method_flags(p)
     p.add_argument("--allow-failure", action="store_true", help="write results even if a method did not converge")
-    p.add_argument("--figures", action=argparse.BooleanOptionalAction, default=True,
-                   help="write report.md and its figures (default: on; calibrate-many's default is off)")
-    p.add_argument("--residuals", choices=["all", "summary", "none"], default=None,
-                   help="per-pose residuals: all, a summary per method and set, or none "
-                        f"(default: all up to {RESIDUALS_ALL_MAX} poses, summary above)")
+    p.add_argument(
+        "--figures",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="write report.md and its figures (default: on; calibrate-many's default is off)",
+    )
+    p.add_argument(
+        "--residuals",
+        choices=["all", "summary", "none"],
+        default=None,
+        help="per-pose residuals: all, a summary per method and set, or none "
+        f"(default: all up to {RESIDUALS_ALL_MAX} poses, summary above)",
+    )
     p.add_argument("--format", choices=["csv", "parquet"], default="csv", help="format of the output tables")
     add_fit_arguments(p)
-    p.add_argument("--loss", default="linear", choices=["linear", "huber", "soft_l1", "soft-l1", "cauchy"],
-                   help="robust loss (IRLS in the separable solvers; scipy-lm uses scipy's own)")
-    p.add_argument("--f-scale", type=positive_float, default=None, metavar="F",
-                   help="loss scale: σ units when σ is given, mm otherwise (default 2.5 σ̂)")
-    p.add_argument("--reject-outliers", action="store_true",
-                   help="refit without the poses flagged as outliers (‖e‖/σ̂ > 4.03), same loss")
+    p.add_argument(
+        "--loss",
+        default="linear",
+        choices=["linear", "huber", "soft_l1", "soft-l1", "cauchy"],
+        help="robust loss (IRLS in the separable solvers; scipy-lm uses scipy's own)",
+    )
+    p.add_argument(
+        "--f-scale",
+        type=positive_float,
+        default=None,
+        metavar="F",
+        help="loss scale: σ units when σ is given, mm otherwise (default 2.5 σ̂)",
+    )
+    p.add_argument(
+        "--reject-outliers",
+        action="store_true",
+        help="refit without the poses flagged as outliers (‖e‖/σ̂ > 4.03), same loss",
+    )
     p.set_defaults(func=_cmd_calibrate, handles_quiet=True)
 
 
 #: flag → (method, option) of the registry: the flags applied to every method that takes the option
-METHOD_FLAGS = {"scaling": "standard", "linear_solver": "standard", "precision": "standard", "jacobian": "varpro",
-                "hessian": "ipopt", "backend": "two-step"}
+METHOD_FLAGS = {
+    "scaling": "standard",
+    "linear_solver": "standard",
+    "precision": "standard",
+    "jacobian": "varpro",
+    "hessian": "ipopt",
+    "backend": "two-step",
+}
 
 
 def _method_flags(p: argparse.ArgumentParser) -> None:
@@ -250,17 +339,35 @@ def _method_flags(p: argparse.ArgumentParser) -> None:
         opt = registry.get(method).options[key]
         users = [m for m, e in registry.METHODS.items() if key in e.options]
         # default None: unset, each method keeps its own default (a registered method may not accept 'auto')
-        p.add_argument(f"--{key.replace('_', '-')}", default=None, choices=list(opt.choices or ()) or None,
-                       help=f"{'/'.join(users) + ': ' if len(users) > 1 else ''}{opt.doc} (default: {opt.default})")
+        p.add_argument(
+            f"--{key.replace('_', '-')}",
+            default=None,
+            choices=list(opt.choices or ()) or None,
+            help=f"{'/'.join(users) + ': ' if len(users) > 1 else ''}{opt.doc} (default: {opt.default})",
+        )
 
 
 def add_fit_arguments(p: argparse.ArgumentParser) -> None:
     """--orientation, --sigma-pos, --sigma-rot (calibrate, identifiability, design)."""
-    p.add_argument("--orientation", default=None, choices=["joint", "separate", "none"],
-                   help="use measured rotations r11..r33 jointly with positions (default when the model's first "
-                        "line marks orientation as measured and the data has them), in the separate sec. 4.3 "
-                        "step, or not at all (default otherwise)")
-    p.add_argument("--sigma-pos", type=positive_float, default=None, metavar="MM",
-                   help="standard deviation of x, y, z (mm); default: column sigma_pos_mm or unit weights")
-    p.add_argument("--sigma-rot", type=positive_float, default=None, metavar="DEG",
-                   help="standard deviation of each axis of the rotation residual log(R_predᵀR_meas) (deg)")
+    p.add_argument(
+        "--orientation",
+        default=None,
+        choices=["joint", "separate", "none"],
+        help="use measured rotations r11..r33 jointly with positions (default when the model's first "
+        "line marks orientation as measured and the data has them), in the separate sec. 4.3 "
+        "step, or not at all (default otherwise)",
+    )
+    p.add_argument(
+        "--sigma-pos",
+        type=positive_float,
+        default=None,
+        metavar="MM",
+        help="standard deviation of x, y, z (mm); default: column sigma_pos_mm or unit weights",
+    )
+    p.add_argument(
+        "--sigma-rot",
+        type=positive_float,
+        default=None,
+        metavar="DEG",
+        help="standard deviation of each axis of the rotation residual log(R_predᵀR_meas) (deg)",
+    )

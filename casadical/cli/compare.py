@@ -28,30 +28,66 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     """The options of the comparison (shared by the subcommand and the script)."""
     from ..studies.compare import DEFAULT_METHODS, ROBOTS
 
-    p.add_argument("--quick", action="store_true",
-                   help="tiny design for CI (2 error levels, 1 condition, 1 replicate; < 60 s on 2 cores); "
-                        "writes to results/quick unless --out is given")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="tiny design for CI (2 error levels, 1 condition, 1 replicate; < 60 s on 2 cores); "
+        "writes to results/quick unless --out is given",
+    )
     p.add_argument("--out", metavar="DIR", default=None, help="output folder (default: results/)")
-    p.add_argument("--jobs", type=jobs_int, default=-1, metavar="N",
-                   help="worker processes (default -1: all cores; 1: run in this process)")
-    p.add_argument("--replicates", type=positive_int, default=5, metavar="N",
-                   help="replicates per cell of the full design (default 5)")
-    p.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS), type=_method_label, metavar="METHOD",
-                   help=f"methods to compare, by label or variant METHOD:key=value (e.g. standard:scaling=thesis); "
-                        f"default all: {', '.join(DEFAULT_METHODS)}")
-    p.add_argument("--robots", nargs="+", default=list(ROBOTS), choices=list(ROBOTS), metavar="ROBOT",
-                   help=f"robots (default all: {', '.join(ROBOTS)})")
+    p.add_argument(
+        "--jobs",
+        type=jobs_int,
+        default=-1,
+        metavar="N",
+        help="worker processes (default -1: all cores; 1: run in this process)",
+    )
+    p.add_argument(
+        "--replicates",
+        type=positive_int,
+        default=5,
+        metavar="N",
+        help="replicates per cell of the full design (default 5)",
+    )
+    p.add_argument(
+        "--methods",
+        nargs="+",
+        default=list(DEFAULT_METHODS),
+        type=_method_label,
+        metavar="METHOD",
+        help=f"methods to compare, by label or variant METHOD:key=value (e.g. standard:scaling=thesis); "
+        f"default all: {', '.join(DEFAULT_METHODS)}",
+    )
+    p.add_argument(
+        "--robots",
+        nargs="+",
+        default=list(ROBOTS),
+        choices=list(ROBOTS),
+        metavar="ROBOT",
+        help=f"robots (default all: {', '.join(ROBOTS)})",
+    )
     p.add_argument("--max-iter", type=positive_int, default=100, help="iteration limit of every solver (default 100)")
-    p.add_argument("--only-seed", type=int, default=None, metavar="SEED",
-                   help="re-run only the start with this seed (the 'seed' column; same --quick/--replicates) "
-                        "and print its rows instead of writing the study files")
+    p.add_argument(
+        "--only-seed",
+        type=int,
+        default=None,
+        metavar="SEED",
+        help="re-run only the start with this seed (the 'seed' column; same --quick/--replicates) "
+        "and print its rows instead of writing the study files",
+    )
     p.add_argument("--no-plots", action="store_true", help="write the CSV and report only")
-    p.add_argument("--replot", action="store_true",
-                   help="do not run: redo the plots and solver_comparison.md from the CSV in --out")
+    p.add_argument(
+        "--replot",
+        action="store_true",
+        help="do not run: redo the plots and solver_comparison.md from the CSV in --out",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
-    p.add_argument("--scheduler", metavar="ADDRESS", default=None,
-                   help="run on a Dask cluster (tcp://HOST:PORT; needs casadical[distributed]) "
-                        "instead of local processes")
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        default=None,
+        help="run on a Dask cluster (tcp://HOST:PORT; needs casadical[distributed]) instead of local processes",
+    )
 
 
 #: table of the runs finished so far, rewritten atomically while a study runs (kept if it is interrupted)
@@ -92,12 +128,35 @@ def run(args: argparse.Namespace) -> int:
         return 0
     print(design.describe(), file=sys.stderr)
     partial = None if args.only_seed is not None else out / PARTIAL
-    df = run_study(design, jobs=args.jobs, progress=not args.no_progress, only_seed=args.only_seed,
-                   scheduler=args.scheduler, checkpoint=_checkpointer(partial))
+    df = run_study(
+        design,
+        jobs=args.jobs,
+        progress=not args.no_progress,
+        only_seed=args.only_seed,
+        scheduler=args.scheduler,
+        checkpoint=_checkpointer(partial),
+    )
     if args.only_seed is not None:
-        cols = ["robot", "arm", "init_rot_err_deg", "init_trans_err_mm", "noise_mm", "n_poses", "replicate",
-                "method", "reached_global", "success", "status", "iterations", "cost_mm2", "ref_cost_mm2",
-                "max_rot_err_deg", "max_trans_err_mm", "time_ms", "error"]
+        cols = [
+            "robot",
+            "arm",
+            "init_rot_err_deg",
+            "init_trans_err_mm",
+            "noise_mm",
+            "n_poses",
+            "replicate",
+            "method",
+            "reached_global",
+            "success",
+            "status",
+            "iterations",
+            "cost_mm2",
+            "ref_cost_mm2",
+            "max_rot_err_deg",
+            "max_trans_err_mm",
+            "time_ms",
+            "error",
+        ]
         with pd.option_context("display.width", 250, "display.max_columns", 30, "display.max_colwidth", 60):
             print(df[cols].to_string(index=False))
         return 0
@@ -105,22 +164,30 @@ def run(args: argparse.Namespace) -> int:
     if partial is not None:  # the full set is in place: the table of finished runs has served
         partial.unlink(missing_ok=True)
     n_err = int((df.status == "error").sum())
-    print(f"{len(df)} runs in {format_duration(df.attrs['runtime_s'])} ({n_err} raised); wrote "
-          + ", ".join(str(f) for f in files))
+    print(
+        f"{len(df)} runs in {format_duration(df.attrs['runtime_s'])} ({n_err} raised); wrote "
+        + ", ".join(str(f) for f in files)
+    )
     if n_err:  # a run that raised is a defect (a failing solver returns a result), not a study outcome
         first = df.loc[df.status == "error", "error"].iloc[0]
-        print(f"compare: error: {n_err} of {len(df)} runs raised an exception (first: {first}); "
-              "see the 'error' column of the CSV", file=sys.stderr)
+        print(
+            f"compare: error: {n_err} of {len(df)} runs raised an exception (first: {first}); "
+            "see the 'error' column of the CSV",
+            file=sys.stderr,
+        )
         return 1
     return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``compare`` subcommand."""
-    p = sub.add_parser("compare", help="Monte Carlo comparison of the solvers (convergence basin, speed)",
-                       description="Run every solver from perturbed starts on simulated data of the GMF, "
-                                   "PUMA and 7-joint robots; write solver_comparison.csv, "
-                                   "convergence_basin.png, solver_times.png and solver_comparison.md.")
+    p = sub.add_parser(
+        "compare",
+        help="Monte Carlo comparison of the solvers (convergence basin, speed)",
+        description="Run every solver from perturbed starts on simulated data of the GMF, "
+        "PUMA and 7-joint robots; write solver_comparison.csv, "
+        "convergence_basin.png, solver_times.png and solver_comparison.md.",
+    )
     add_arguments(p)
     p.set_defaults(func=run)
 

@@ -53,8 +53,10 @@ def read_targets(path: str | Path, n: int) -> dict:
     text = read_text_file(path, "targets file", TargetError)
     rows = [r for r in csv.reader(text.splitlines()) if any(c.strip() for c in r)]
     if not rows:
-        raise TargetError(f"{path}: the file is empty; expected a header 'pose,x,y,z[,r11..r33][,q1..qn]' "
-                          "or 'pose,q1..qn' and one row per target")
+        raise TargetError(
+            f"{path}: the file is empty; expected a header 'pose,x,y,z[,r11..r33][,q1..qn]' "
+            "or 'pose,q1..qn' and one row per target"
+        )
     head = [h.strip().lower() for h in rows[0]]
     idx = {h: j for j, h in enumerate(head)}
     if len(idx) != len(head):
@@ -67,22 +69,28 @@ def read_targets(path: str | Path, n: int) -> dict:
     has_q = [c in idx for c in qn]
     extra_q = [h for h in head if h.startswith("q") and h[1:].isdigit() and h not in qn]
     if extra_q or (any(has_q) and not all(has_q)):
-        raise TargetError(f"{path}: row 1: the robot has {n} joints: give all of q1..q{n} or none "
-                          f"(found {[c for c in head if c.startswith('q') and c[1:].isdigit()]})")
+        raise TargetError(
+            f"{path}: row 1: the robot has {n} joints: give all of q1..q{n} or none "
+            f"(found {[c for c in head if c.startswith('q') and c[1:].isdigit()]})"
+        )
     has_p = [c in idx for c in "xyz"]
     if any(has_p) and not all(has_p):
         raise TargetError(f"{path}: row 1: give all of x, y, z (mm) or none")
     has_r = [c in idx for c in _ROT]
     if any(has_r) and not all(has_r):
-        raise TargetError(f"{path}: row 1: give all of r11..r33 or none (missing "
-                          f"{[c for c, h in zip(_ROT, has_r) if not h]})")
+        raise TargetError(
+            f"{path}: row 1: give all of r11..r33 or none (missing {[c for c, h in zip(_ROT, has_r) if not h]})"
+        )
     if all(has_r) and not all(has_p):
         raise TargetError(f"{path}: row 1: rotations r11..r33 need the position columns x, y, z too")
     if not all(has_p) and not all(has_q):
-        raise TargetError(f"{path}: row 1: no targets: give Cartesian columns x, y, z (mm) or joint columns "
-                          f"q1..q{n} (deg/mm); header is {','.join(rows[0])[:80]!r}")
-    labels = [r[idx["pose"]].strip() if "pose" in idx and len(r) > idx["pose"] else str(i + 1)
-              for i, r in enumerate(body)]
+        raise TargetError(
+            f"{path}: row 1: no targets: give Cartesian columns x, y, z (mm) or joint columns "
+            f"q1..q{n} (deg/mm); header is {','.join(rows[0])[:80]!r}"
+        )
+    labels = [
+        r[idx["pose"]].strip() if "pose" in idx and len(r) > idx["pose"] else str(i + 1) for i, r in enumerate(body)
+    ]
     out = {"labels": labels, "p": None, "R": None, "q": None}
     if all(has_p):
         out["p"] = _numbers(path, body, [idx[c] for c in "xyz"], list("xyz"))
@@ -93,8 +101,10 @@ def read_targets(path: str | Path, n: int) -> dict:
         dev = rotation_deviation(R)
         if (dev > ORTHO_REJECT).any():
             i = int(np.argmax(dev))
-            raise TargetError(f"{path}: row {i + 2}: r11..r33 is not a rotation (RᵀR − I up to {dev[i]:.2g}); "
-                              "give an orthonormal matrix, row by row")
+            raise TargetError(
+                f"{path}: row {i + 2}: r11..r33 is not a rotation (RᵀR − I up to {dev[i]:.2g}); "
+                "give an orthonormal matrix, row by row"
+            )
         U, _, Vt = np.linalg.svd(R)  # the nearest rotation (printed matrices are rounded), as the data reader allows
         out["R"] = U @ Vt
     if all(has_q):
@@ -162,7 +172,7 @@ def load_calibrated(model_path: str, params: str | None, method: str | None = No
         cov = folder / "covariance.csv"
     else:
         stem = Path(model_path).stem
-        label = stem[len("model_"):] if stem.startswith("model_") else None
+        label = stem[len("model_") :] if stem.startswith("model_") else None
         cov = Path(model_path).parent / (f"covariance_{label}.csv" if label else "covariance.csv")
     return model, (cov if cov.is_file() else None)
 
@@ -199,8 +209,10 @@ def _cmd_compensate(args: argparse.Namespace) -> int:
     q = cal.joints_to_internal(t["q"]) if t["q"] is not None else None
     if t["p"] is not None:
         if source is not None:
-            raise TargetError(f"{args.targets}: --source transfers joint targets (q1..qn only); this file has "
-                              "Cartesian columns x, y, z")
+            raise TargetError(
+                f"{args.targets}: --source transfers joint targets (q1..qn only); this file has "
+                "Cartesian columns x, y, z"
+            )
         T = np.tile(np.eye(4), (len(t["p"]), 1, 1))
         T[:, :3, 3] = t["p"]
         if t["R"] is not None:
@@ -208,8 +220,9 @@ def _cmd_compensate(args: argparse.Namespace) -> int:
         targets = T if t["R"] is not None else t["p"]
     else:
         targets = None
-    res = compensate(cal, nominal, targets, q, source=source, tcp=args.tcp, covariance=cov, poses=poses,
-                     labels=t["labels"])
+    res = compensate(
+        cal, nominal, targets, q, source=source, tcp=args.tcp, covariance=cov, poses=poses, labels=t["labels"]
+    )
     notes += res.notes
     with OutputSet(args.out, command="compensate", inputs=inputs) as o:
         _write_csv(o, res.values)
@@ -231,12 +244,14 @@ def _write_csv(o, df, rows: int = 100_000) -> None:
         o.write_csv("compensated.csv", df, float_format="%.12g")
         return
     first = pa.Table.from_pandas(df.iloc[:rows], preserve_index=False, nthreads=1)
-    with pcsv.CSVWriter(o.path("compensated.csv"), first.schema,
-                        write_options=pcsv.WriteOptions(quoting_style="needed")) as w:
+    with pcsv.CSVWriter(
+        o.path("compensated.csv"), first.schema, write_options=pcsv.WriteOptions(quoting_style="needed")
+    ) as w:
         w.write_table(first)
         for a in range(rows, len(df), rows):
-            w.write_table(pa.Table.from_pandas(df.iloc[a:a + rows], schema=first.schema, preserve_index=False,
-                                               nthreads=1))
+            w.write_table(
+                pa.Table.from_pandas(df.iloc[a : a + rows], schema=first.schema, preserve_index=False, nthreads=1)
+            )
 
 
 def _print_summary(res, notes, out, no_fig: bool = False) -> None:
@@ -247,8 +262,10 @@ def _print_summary(res, notes, out, no_fig: bool = False) -> None:
     ok = v["status"] == "ok"
     print(f"{len(v)} {res.kind} targets: " + ", ".join(f"{k} {counts[k]}" for k in counts))
     if ok.any():
-        print(f"error before: mean {v['error_before_mm'][ok].mean():.4g} mm, max {v['error_before_mm'][ok].max():.4g} mm;"
-              f" after: max {v['error_after_mm'][ok].max():.3g} mm")
+        print(
+            f"error before: mean {v['error_before_mm'][ok].mean():.4g} mm, max {v['error_before_mm'][ok].max():.4g} mm;"
+            f" after: max {v['error_after_mm'][ok].max():.3g} mm"
+        )
     print(f"wrote {out}/: compensated.csv, report.md" + ("" if no_fig else ", figures/compensation.png"))
 
 
@@ -289,24 +306,44 @@ def report_markdown(res, args, notes, fig: str) -> str:
     v = res.values
     ok = v["status"] == "ok"
     T = res.T_reg
-    lines = [f"# casadical compensate: {len(v)} {res.kind} targets", "",
-             f"- calibrated model: `{args.cal_model}`" + (f" with `{args.params}`" if args.params else ""),
-             f"- nominal (controller) model: `{args.nominal}`", f"- targets: `{args.targets}`"]
+    lines = [
+        f"# casadical compensate: {len(v)} {res.kind} targets",
+        "",
+        f"- calibrated model: `{args.cal_model}`" + (f" with `{args.params}`" if args.params else ""),
+        f"- nominal (controller) model: `{args.nominal}`",
+        f"- targets: `{args.targets}`",
+    ]
     if args.source:
         lines.append(f"- source robot (program transfer): `{args.source}`")
-    lines += [f"- matched: {'pose (position and rotation)' if res.pose_targets else 'position only'}"
-              + (f"; TCP {args.tcp}" if args.tcp else ""), "",
-              "## Registration T_reg (controller frame → measurement frame, mm)", "", "```"]
+    lines += [
+        f"- matched: {'pose (position and rotation)' if res.pose_targets else 'position only'}"
+        + (f"; TCP {args.tcp}" if args.tcp else ""),
+        "",
+        "## Registration T_reg (controller frame → measurement frame, mm)",
+        "",
+        "```",
+    ]
     lines += ["  ".join(f"{T[i, j]: .9f}" for j in range(4)) for i in range(4)]
-    lines += ["```", "", f"RMS residual of the registration: {res.registration_rms_mm:.4g} mm", "",
-              "## Errors (mean / p95 / max over ok targets)", "",
-              "| quantity | value |", "|---|---|",
-              f"| error before, mm | {_stats(v['error_before_mm'][ok])} |",
-              f"| rotation error before, deg | {_stats(v['rot_error_before_deg'][ok])} |",
-              f"| error after (solve residual), mm | {_stats(v['error_after_mm'][ok])} |",
-              f"| rotation error after, deg | {_stats(v['rot_error_after_deg'][ok])} |",
-              f"| sigma_pred, mm | {_stats(v['sigma_pred_mm'][ok])} |", "",
-              "## Status", "", "| status | targets |", "|---|---|"]
+    lines += [
+        "```",
+        "",
+        f"RMS residual of the registration: {res.registration_rms_mm:.4g} mm",
+        "",
+        "## Errors (mean / p95 / max over ok targets)",
+        "",
+        "| quantity | value |",
+        "|---|---|",
+        f"| error before, mm | {_stats(v['error_before_mm'][ok])} |",
+        f"| rotation error before, deg | {_stats(v['rot_error_before_deg'][ok])} |",
+        f"| error after (solve residual), mm | {_stats(v['error_after_mm'][ok])} |",
+        f"| rotation error after, deg | {_stats(v['rot_error_after_deg'][ok])} |",
+        f"| sigma_pred, mm | {_stats(v['sigma_pred_mm'][ok])} |",
+        "",
+        "## Status",
+        "",
+        "| status | targets |",
+        "|---|---|",
+    ]
     lines += [f"| {k} | {c} |" for k, c in v["status"].value_counts().items()]
     lines += ["", f"![before/after and sigma_pred]({fig})" if fig else "(no figure: --no-figures)", ""]
     if notes:
@@ -316,49 +353,89 @@ def report_markdown(res, args, notes, fig: str) -> str:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``compensate`` subcommand."""
-    p = sub.add_parser("compensate", help="joint commands that make the calibrated robot reach its targets",
-                       description="For each target of TARGETS.csv (Cartesian x,y,z[,r11..r33] mm in the "
-                                   "measurement frame with optional seed q1..qn; or joint targets q1..qn deg/mm; "
-                                   "or, with --source, joints taught on robot A), the joints closest to the seed "
-                                   "at which the calibrated robot reaches the target, and the controller-frame "
-                                   "pose FK_nom of them. Writes compensated.csv, report.md and a figure.",
-                       epilog="Taught points already reach their spot on their own robot: do not compensate "
-                              f"them (use --source to move them to another robot). Output folders: {OUT_HELP}.")
-    p.add_argument("cal_model", metavar="CAL_MODEL", help="calibrated model.txt from 'casadical calibrate' "
-                   "(or a nominal model with --params)")
+    p = sub.add_parser(
+        "compensate",
+        help="joint commands that make the calibrated robot reach its targets",
+        description="For each target of TARGETS.csv (Cartesian x,y,z[,r11..r33] mm in the "
+        "measurement frame with optional seed q1..qn; or joint targets q1..qn deg/mm; "
+        "or, with --source, joints taught on robot A), the joints closest to the seed "
+        "at which the calibrated robot reaches the target, and the controller-frame "
+        "pose FK_nom of them. Writes compensated.csv, report.md and a figure.",
+        epilog="Taught points already reach their spot on their own robot: do not compensate "
+        f"them (use --source to move them to another robot). Output folders: {OUT_HELP}.",
+    )
+    p.add_argument(
+        "cal_model",
+        metavar="CAL_MODEL",
+        help="calibrated model.txt from 'casadical calibrate' (or a nominal model with --params)",
+    )
     p.add_argument("targets", metavar="TARGETS.csv", help="targets, one per row, with a pose label")
-    p.add_argument("--nominal", required=True, metavar="NOMINAL_MODEL",
-                   help="the model the controller believes in (its root frame is the controller frame)")
+    p.add_argument(
+        "--nominal",
+        required=True,
+        metavar="NOMINAL_MODEL",
+        help="the model the controller believes in (its root frame is the controller frame)",
+    )
     p.add_argument("--out", default=default_out("compensate"), metavar="DIR", help="output folder")
-    p.add_argument("--tcp", type=_tcp, default=None, metavar="X,Y,Z[,RX,RY,RZ]",
-                   help="production tool in the last joint's frame (mm, deg; Trans·Rx·Ry·Rz); default: the "
-                        "calibrated tool point")
-    p.add_argument("--source", metavar="CAL_MODEL_A", default=None,
-                   help="program transfer: the calibrated model of the robot the joint targets were taught on")
-    p.add_argument("--params", metavar="DIR", default=None,
-                   help="a calibrate output folder: its parameters.csv and covariance.csv apply to CAL_MODEL")
-    p.add_argument("--poses", metavar="DATA.csv", default=None,
-                   help="registration poses (the calibration measurements' q1..qn); default 1000 seeded "
-                        "configurations within the joint ranges")
-    p.add_argument("--figures", action=argparse.BooleanOptionalAction, default=True,
-                   help="draw figures/compensation.png")
+    p.add_argument(
+        "--tcp",
+        type=_tcp,
+        default=None,
+        metavar="X,Y,Z[,RX,RY,RZ]",
+        help="production tool in the last joint's frame (mm, deg; Trans·Rx·Ry·Rz); default: the calibrated tool point",
+    )
+    p.add_argument(
+        "--source",
+        metavar="CAL_MODEL_A",
+        default=None,
+        help="program transfer: the calibrated model of the robot the joint targets were taught on",
+    )
+    p.add_argument(
+        "--params",
+        metavar="DIR",
+        default=None,
+        help="a calibrate output folder: its parameters.csv and covariance.csv apply to CAL_MODEL",
+    )
+    p.add_argument(
+        "--poses",
+        metavar="DATA.csv",
+        default=None,
+        help="registration poses (the calibration measurements' q1..qn); default 1000 seeded "
+        "configurations within the joint ranges",
+    )
+    p.add_argument(
+        "--figures", action=argparse.BooleanOptionalAction, default=True, help="draw figures/compensation.png"
+    )
     p.set_defaults(func=_cmd_compensate)
 
 
 # ---------------------------------------------------------------------------
 # export-c --compensate (the flags and the command; cli/codegen.py calls these)
 
+
 def add_export_arguments(p: argparse.ArgumentParser) -> None:
     """``--compensate``, ``--nominal``, ``--tcp``, ``--poses`` of ``export-c``."""
     g = p.add_argument_group("compensation filter (--compensate)")
-    g.add_argument("--compensate", action="store_true",
-                   help="write NAME_compensate.c/.h instead: NAME_compensate(q_in, q_out, status), the joints at "
-                        "which MODEL (calibrated) reaches T_reg·FK_nominal(q_in), for a controller-side program filter")
+    g.add_argument(
+        "--compensate",
+        action="store_true",
+        help="write NAME_compensate.c/.h instead: NAME_compensate(q_in, q_out, status), the joints at "
+        "which MODEL (calibrated) reaches T_reg·FK_nominal(q_in), for a controller-side program filter",
+    )
     g.add_argument("--nominal", metavar="NOMINAL_MODEL", default=None, help="the controller's model (--compensate)")
-    g.add_argument("--tcp", type=_tcp, default=None, metavar="X,Y,Z[,RX,RY,RZ]",
-                   help="production tool in the last joint's frame (mm, deg), as in 'compensate'")
-    g.add_argument("--poses", metavar="DATA.csv", default=None,
-                   help="registration poses for T_reg (the calibration measurements), as in 'compensate'")
+    g.add_argument(
+        "--tcp",
+        type=_tcp,
+        default=None,
+        metavar="X,Y,Z[,RX,RY,RZ]",
+        help="production tool in the last joint's frame (mm, deg), as in 'compensate'",
+    )
+    g.add_argument(
+        "--poses",
+        metavar="DATA.csv",
+        default=None,
+        help="registration poses for T_reg (the calibration measurements), as in 'compensate'",
+    )
 
 
 def cmd_export_compensate(args: argparse.Namespace, prefix: str) -> int:
@@ -377,7 +454,9 @@ def cmd_export_compensate(args: argparse.Namespace, prefix: str) -> int:
     inputs = [args.model, args.nominal] + [p for p in (args.params, args.poses) if p]
     r = export_compensate_c(cal, nominal, args.out, prefix, args.tcp, poses, inputs)
     print(f"wrote {r['c']}\nwrote {r['h']}")
-    print(f"{prefix}_compensate matches the {'pose' if r['pose'] else 'position'} of T_reg·FK_nominal(q_in); "
-          f"T_reg RMS over its poses {r['compensator'].registration_rms_mm:.4g} mm")
+    print(
+        f"{prefix}_compensate matches the {'pose' if r['pose'] else 'position'} of T_reg·FK_nominal(q_in); "
+        f"T_reg RMS over its poses {r['compensator'].registration_rms_mm:.4g} mm"
+    )
     print(f"\nbuild:\n  cd {args.out}\n  {r['build']}")
     return 0

@@ -17,9 +17,11 @@ from typing import Any
 __all__ = ["add_global_flags", "apply_config", "default_out", "OUT_HELP", "ConfigError", "DefaultsFormatter"]
 
 #: the ``--out`` convention, stated in every command's help
-OUT_HELP = ("reproduce, compare and the studies write to results/; calibrate and export-c write to "
-            "casadical_out/<command>/ and design to casadical_out/design/poses.csv unless --out says otherwise; "
-            "fk and identifiability print, and write a CSV only with --out; the other writing commands need --out")
+OUT_HELP = (
+    "reproduce, compare and the studies write to results/; calibrate and export-c write to "
+    "casadical_out/<command>/ and design to casadical_out/design/poses.csv unless --out says otherwise; "
+    "fk and identifiability print, and write a CSV only with --out; the other writing commands need --out"
+)
 
 
 class DefaultsFormatter(argparse.HelpFormatter):
@@ -27,8 +29,13 @@ class DefaultsFormatter(argparse.HelpFormatter):
 
     def _get_help_string(self, action: argparse.Action) -> str:
         text = action.help or ""
-        if (not action.option_strings or action.required or action.default is argparse.SUPPRESS
-                or "default" in text.lower() or isinstance(action, (argparse._HelpAction, argparse._VersionAction))):
+        if (
+            not action.option_strings
+            or action.required
+            or action.default is argparse.SUPPRESS
+            or "default" in text.lower()
+            or isinstance(action, (argparse._HelpAction, argparse._VersionAction))
+        ):
             return text
         d = action.default
         if isinstance(action, (argparse._StoreTrueAction, argparse.BooleanOptionalAction)):
@@ -58,28 +65,41 @@ def _global_args(p: argparse.ArgumentParser, version: str, top: bool) -> None:
     d = (lambda v: v) if top else (lambda v: argparse.SUPPRESS)
     have = set(p._option_string_actions)
     if "--version" not in have:
-        p.add_argument("--version", action="version", version=f"casadical {version}",
-                       help="print the version and exit")
+        p.add_argument("--version", action="version", version=f"casadical {version}", help="print the version and exit")
     if "--quiet" not in have:
-        p.add_argument("-q", "--quiet", action="store_true", default=d(False),
-                       help="print only errors and the files written (default: off)")
+        p.add_argument(
+            "-q",
+            "--quiet",
+            action="store_true",
+            default=d(False),
+            help="print only errors and the files written (default: off)",
+        )
     if "--verbose" not in have:
-        p.add_argument("-v", "--verbose", action="count", default=d(0),
-                       help="print more (repeat for even more; default: off)")
+        p.add_argument(
+            "-v", "--verbose", action="count", default=d(0), help="print more (repeat for even more; default: off)"
+        )
     if "--json" not in have:
-        p.add_argument("--json", action="store_true", default=d(False),
-                       help="print only a machine-readable JSON summary on stdout; the report and warnings "
-                            "go to stderr (default: off)")
+        p.add_argument(
+            "--json",
+            action="store_true",
+            default=d(False),
+            help="print only a machine-readable JSON summary on stdout; the report and warnings "
+            "go to stderr (default: off)",
+        )
     if "--config" not in have:
-        p.add_argument("--config", metavar="RUN.toml", default=d(None),
-                       help="read options from a TOML file: keys are the long option names with '_' "
-                            "(e.g. max_iter = 50); options on the command line override it (default: none)")
+        p.add_argument(
+            "--config",
+            metavar="RUN.toml",
+            default=d(None),
+            help="read options from a TOML file: keys are the long option names with '_' "
+            "(e.g. max_iter = 50); options on the command line override it (default: none)",
+        )
 
 
 def add_global_flags(ap: argparse.ArgumentParser, sub: argparse._SubParsersAction | None, version: str) -> None:
     """Add the global flags to the main parser and every subcommand parser of ``sub``."""
     _global_args(ap, version, top=True)
-    for p in (sub.choices.values() if sub is not None else ()):
+    for p in sub.choices.values() if sub is not None else ():
         _global_args(p, version, top=False)
 
 
@@ -100,7 +120,7 @@ def _convert(action: argparse.Action, key: str, value: Any, src: str) -> Any:
         if not isinstance(value, bool):
             raise ConfigError(f"{where}: expected true or false, got {value!r}")
         return value if isinstance(action, argparse._StoreTrueAction) else not value
-    if isinstance(action, argparse.BooleanOptionalAction):   # figures = false, or no_figures = true
+    if isinstance(action, argparse.BooleanOptionalAction):  # figures = false, or no_figures = true
         if not isinstance(value, bool):
             raise ConfigError(f"{where}: expected true or false, got {value!r}")
         return not value if key.replace("-", "_").startswith("no_") else value
@@ -147,11 +167,12 @@ def apply_config(parser: argparse.ArgumentParser, path: str) -> dict[str, Any]:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{src}: not valid TOML: {exc}") from None
-    except RecursionError:   # e.g. a 5000-deep nested array
+    except RecursionError:  # e.g. a 5000-deep nested array
         raise ConfigError(f"{src}: nested too deeply to be a config file; keys take plain values or lists") from None
     except MemoryError:
-        raise ConfigError(f"{src}: out of memory while reading the config file; check that it is the right file") \
-            from None
+        raise ConfigError(
+            f"{src}: out of memory while reading the config file; check that it is the right file"
+        ) from None
     options = _long_options(parser)
     skip = {"config", "version", "help"}
     defaults = {}
@@ -159,8 +180,10 @@ def apply_config(parser: argparse.ArgumentParser, path: str) -> dict[str, Any]:
         k = key.replace("-", "_")
         if k in skip or k not in options:
             known = ", ".join(sorted(set(options) - skip))
-            raise ConfigError(f"{src}: unknown key {key!r} for 'casadical {parser.prog.split()[-1]}' "
-                              f"(keys are the long option names with '_': {known})")
+            raise ConfigError(
+                f"{src}: unknown key {key!r} for 'casadical {parser.prog.split()[-1]}' "
+                f"(keys are the long option names with '_': {known})"
+            )
         act = options[k]
         defaults[act.dest] = _convert(act, key, value, src)
     parser.set_defaults(**defaults)

@@ -59,13 +59,13 @@ class Point(Protocol):
 class Evaluator(Protocol):
     """What the solver loops need from a backend."""
 
-    kind: str                    # "dense" or "gram" (recorded in the results' options)
-    normal_step: bool            # the step and optimality come with every point (the Gram normal equations)
-    errors: tuple                # exceptions that end a solve as failed (a G_RR not positive definite)
-    row_tag: dict                # fields added to every two-step history row
-    opt_label: str               # how the optimality test's message names the measure
-    n_rows: int                  # residual rows (degrees of freedom + parameters)
-    fused: bool                  # one compiled call per evaluation (the Gram backend up to 64 poses)
+    kind: str  # "dense" or "gram" (recorded in the results' options)
+    normal_step: bool  # the step and optimality come with every point (the Gram normal equations)
+    errors: tuple  # exceptions that end a solve as failed (a G_RR not positive definite)
+    row_tag: dict  # fields added to every two-step history row
+    opt_label: str  # how the optimality test's message names the measure
+    n_rows: int  # residual rows (degrees of freedom + parameters)
+    fused: bool  # one compiled call per evaluation (the Gram backend up to 64 poses)
     nfev: int
     njev: int
 
@@ -95,9 +95,15 @@ def gram_supported(prep: Prepared) -> bool:
     return pose_weights(prep) is not None
 
 
-def make_evaluator(prep: Prepared, backend: str = "auto", chunk: int = 4096, workers: int | None = None,
-                   golub_pereyra: bool = False, pieces: Callable[[Any], dict] | None = None,
-                   jacobian: Callable[[Any, dict], Any] | None = None) -> Evaluator:
+def make_evaluator(
+    prep: Prepared,
+    backend: str = "auto",
+    chunk: int = 4096,
+    workers: int | None = None,
+    golub_pereyra: bool = False,
+    pieces: Callable[[Any], dict] | None = None,
+    jacobian: Callable[[Any, dict], Any] | None = None,
+) -> Evaluator:
     """The evaluator of a prepared problem.
 
     Parameters

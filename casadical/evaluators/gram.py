@@ -38,15 +38,7 @@ from .linalg import optimality_gram
 if TYPE_CHECKING:  # duck-typed: the evaluators sit below the solvers
     from ..problem import Prepared
 
-__all__ = [
-    "GramEvaluator",
-    "GramKernels",
-    "GramPoint",
-    "gram_at",
-    "gram_conditioning",
-    "joint_features",
-    "kernels_for",
-]
+__all__ = ["GramEvaluator", "GramKernels", "GramPoint", "gram_at", "gram_conditioning", "joint_features", "kernels_for"]
 
 _KERNELS: dict = {}
 _WORK: dict = {}  # data shared with forked workers
@@ -79,13 +71,22 @@ class GramKernels:
         self.sizes = sizes[::-1]
         names = self._names(sizes)
         from ..compile import KernelGroup, kernel_calls
+
         # one library for the chunked passes (compiled before use), one per fused capacity (a cold one is
         # compiled in the background while the first small solve runs on CasADi's virtual machine)
-        groups = {"maps": KernelGroup(tuple(k for k in names if k[0] != "F")),
-                  **{k: KernelGroup((k,), background=True) for k in names if k[0] == "F"}}
+        groups = {
+            "maps": KernelGroup(tuple(k for k in names if k[0] != "F")),
+            **{k: KernelGroup((k,), background=True) for k in names if k[0] == "F"},
+        }
         self._compile = compile
-        calls = kernel_calls("gram_gp" if golub_pereyra else "gram", _kernel_key(fm, self.chunk), names, groups,
-                             lambda keys: self._build(fm, sizes, keys), enable=compile)
+        calls = kernel_calls(
+            "gram_gp" if golub_pereyra else "gram",
+            _kernel_key(fm, self.chunk),
+            names,
+            groups,
+            lambda keys: self._build(fm, sizes, keys),
+            enable=compile,
+        )
         self.native = calls.native  # compiled (now or, for a cold fused capacity, in the background)
         self._calls = calls
         self._fused = {F: f"F{F}" for F in FUSED_CAPACITIES}  # fused(M) looks its call up in self._calls
@@ -107,8 +108,9 @@ class GramKernels:
         for C in sizes if keys is None or any(k[0] != "F" for k in keys) else ():  # a 4096-map: 0.17 s
             out[f"A{C}"] = fA.map(f"gram_a_{C}", "serial", C, [0], [0, 1, 2])
             out[f"B{C}"] = fB.map(f"{fB.name()}_{C}", "serial", C, [0, 1], list(range(self._nB)))
-        out.update({f"F{F}": self._fused_function(fA, fB, F) for F in FUSED_CAPACITIES
-                    if keys is None or f"F{F}" in keys})
+        out.update(
+            {f"F{F}": self._fused_function(fA, fB, F) for F in FUSED_CAPACITIES if keys is None or f"F{F}" in keys}
+        )
         return out if keys is None else {k: out[k] for k in keys}
 
     @staticmethod
@@ -121,7 +123,7 @@ class GramKernels:
         cr, sr = cs[:NR], cs[NR:]
         t = ca.SX.sym("t", NT)
         x = ca.SX.sym("x", 3 * n)
-        cq, sq, q = x[:n], x[n:2 * n], x[2 * n:]
+        cq, sq, q = x[:n], x[n : 2 * n], x[2 * n :]
         p = ca.SX.sym("p", 3)
         w = ca.SX.sym("w")
         _, R, c = _walk(fm, q, None, (cq, sq, cr, sr))
@@ -130,15 +132,19 @@ class GramKernels:
         # as w·(product), a few dozen multiplications per pose instead of one per output entry)
         sw = ca.sqrt(w)
         Rw, yw = sw * R, sw * y
-        fA = ca.Function("gram_a", [cs, x, p, w],
-                         [ca.triu(ca.mtimes(Rw.T, Rw)), ca.mtimes(Rw.T, yw), ca.dot(yw, yw)])
+        fA = ca.Function("gram_a", [cs, x, p, w], [ca.triu(ca.mtimes(Rw.T, Rw)), ca.mtimes(Rw.T, yw), ca.dot(yw, yw)])
         # pass B walks the chain once for R, c (the same operations as _walk) and D
         R, c, D, zs, before = _rotation_derivatives(fm, q, (cq, sq, cr, sr), t)
         Rw = sw * R
         e = p - c - ca.mtimes(R, t)
         Dw, ew = sw * D, sw * e
-        outs = [ca.triu(ca.mtimes(Dw.T, Dw)), ca.mtimes(Rw.T, Dw), ca.mtimes(Dw.T, ew),
-                ca.mtimes(Rw.T, ew), ca.dot(ew, ew)]
+        outs = [
+            ca.triu(ca.mtimes(Dw.T, Dw)),
+            ca.mtimes(Rw.T, Dw),
+            ca.mtimes(Dw.T, ew),
+            ca.mtimes(Rw.T, ew),
+            ca.dot(ew, ew),
+        ]
         if golub_pereyra:  # Σ w (∂R/∂r_j)ᵀ e, e held fixed: G[k, j] = z_j · (R[:, k] × e) (see _rotation_derivatives)
             G = ca.SX.zeros(NT, NR)
             for k, js in enumerate(before):
@@ -182,8 +188,7 @@ class GramKernels:
             JtJ = JtJ + ca.mtimes(G.T, ca.solve(RR, G, "qr"))
         lam = 1e-10 * ca.mmax(ca.diag(JtJ))
         dr = ca.solve(JtJ + lam * ca.MX.eye(NR), Jtr, "qr")
-        return ca.Function(f"gram_fused{'_gp' if self.gp else ''}_{F}", [r, X, P, W],
-                           [JtJ, Jtr, 0.5 * ee, t, dr])
+        return ca.Function(f"gram_fused{'_gp' if self.gp else ''}_{F}", [r, X, P, W], [JtJ, Jtr, 0.5 * ee, t, dr])
 
     def fused(self, M: int):
         """The fused iteration for M poses (padded to a multiple of SMALL), or None if M > 64."""
@@ -213,9 +218,9 @@ class GramKernels:
                 Qc = np.zeros((S, 3 * self.n))
                 Pc = np.zeros((S, 3))
                 W = np.zeros((1, S))
-                Qc[:b - a] = Qa
-                Pc[:b - a] = P[a:b]
-                W[0, :b - a] = 1.0 if w is None else w[a:b]
+                Qc[: b - a] = Qa
+                Pc[: b - a] = P[a:b]
+                W[0, : b - a] = 1.0 if w is None else w[a:b]
                 yield S, Qc, Pc, W
             a = b
 
@@ -329,10 +334,15 @@ def _kernel_key(fm, chunk: int) -> list[str]:
     from .. import compile as _compile
     from .. import kinematics, model, rotations
 
-    chain = ";".join(f"{e.kind}{e.mode}{e.status}{e.axis}"
-                     + ("" if e.is_active or e.is_identified else repr(float(e.value))) for e in fm.elements)
-    return [chain, f"chunk={chunk}", _compile.source_digest(__file__, kinematics.__file__, rotations.__file__,
-                                                            model.__file__, _compile.__file__)]
+    chain = ";".join(
+        f"{e.kind}{e.mode}{e.status}{e.axis}" + ("" if e.is_active or e.is_identified else repr(float(e.value)))
+        for e in fm.elements
+    )
+    return [
+        chain,
+        f"chunk={chunk}",
+        _compile.source_digest(__file__, kinematics.__file__, rotations.__file__, model.__file__, _compile.__file__),
+    ]
 
 
 def joint_features(model, Q: np.ndarray) -> np.ndarray:
@@ -352,6 +362,7 @@ def kernels_for(kin, chunk: int = 4096, golub_pereyra: bool = False) -> GramKern
 
 
 # --- parallel passes over forked workers -------------------------------------------
+
 
 def _worker(args):
     which, r, t, a, b = args
@@ -410,9 +421,9 @@ def _t_from_a(RR, Ry):
 def _projected_normal(cf, B):
     DD, RD, De, Re, ee, G = B
     X = np.linalg.solve(cf, np.column_stack([RD, Re]))
-    X, XRe = X[:, :-1], X[:, -1]                 # G_RR⁻¹ ΣRᵀD
-    JtJ = DD - RD.T @ X                       # J_pᵀJ_p
-    Jtr = De - RD.T @ XRe                     # J_pᵀρ
+    X, XRe = X[:, :-1], X[:, -1]  # G_RR⁻¹ ΣRᵀD
+    JtJ = DD - RD.T @ X  # J_pᵀJ_p
+    Jtr = De - RD.T @ XRe  # J_pᵀρ
     return JtJ, Jtr, 0.5 * ee
 
 
@@ -531,8 +542,13 @@ def gram_at(prep: Prepared, eta_free: np.ndarray, chunk: int = 4096, workers: in
     return out
 
 
-def normal_matrices(prep: Prepared, eta_free: np.ndarray, chunk: int = 4096, workers: int | None = None,
-                    weights: np.ndarray | None = None) -> dict:
+def normal_matrices(
+    prep: Prepared,
+    eta_free: np.ndarray,
+    chunk: int = 4096,
+    workers: int | None = None,
+    weights: np.ndarray | None = None,
+) -> dict:
     """The dict of :func:`gram_at` for pose weights ``weights`` (None: unweighted), not cached.
 
     One pass A, one pass B at ``eta_free``'s t and, if t(r) differs from
@@ -541,8 +557,9 @@ def normal_matrices(prep: Prepared, eta_free: np.ndarray, chunk: int = 4096, wor
     r, t = prep.free_model.split(np.asarray(eta_free, float))
     Q = np.ascontiguousarray(prep.Q, dtype=float)
     P = np.ascontiguousarray(prep.P, dtype=float)
-    passes = _Passes(kernels_for(prep.kin, chunk, False), Q, P,
-                     (os.cpu_count() or 1) if workers is None else workers, weights)
+    passes = _Passes(
+        kernels_for(prep.kin, chunk, False), Q, P, (os.cpu_count() or 1) if workers is None else workers, weights
+    )
     try:
         RR, Ry, _ = passes.a(r)
         DD, RD, _, _, ee, _ = passes.b(r, t)
@@ -578,8 +595,9 @@ def _cond_eig(A: np.ndarray) -> tuple[float, float]:
     return float(np.sqrt(e)), e
 
 
-def gram_conditioning(prep: Prepared, eta_free: np.ndarray, scaling: np.ndarray | None = None,
-                      g: dict | None = None) -> dict[str, float]:
+def gram_conditioning(
+    prep: Prepared, eta_free: np.ndarray, scaling: np.ndarray | None = None, g: dict | None = None
+) -> dict[str, float]:
     """The condition numbers of :func:`casadical.solvers.common.conditioning_at` from normal matrices.
 
     Same keys; for many poses (no 3M × N matrix is formed). The eigenvalues
@@ -595,8 +613,14 @@ def gram_conditioning(prep: Prepared, eta_free: np.ndarray, scaling: np.ndarray 
     cn = np.where(dg > 0, 1.0 / np.sqrt(np.where(dg > 0, dg, 1.0)), 1.0)
     th = thesis_scaling(prep.free_model, eta_free)
     sc = scaling if scaling is not None else th
-    mats = {"J": G, "J_thesis": th[:, None] * G * th[None, :], "J_colnorm": cn[:, None] * G * cn[None, :],
-            "Jp": g["JtJp"], "RB": g["RR"], "J_scaled": sc[:, None] * G * sc[None, :]}
+    mats = {
+        "J": G,
+        "J_thesis": th[:, None] * G * th[None, :],
+        "J_colnorm": cn[:, None] * G * cn[None, :],
+        "Jp": g["JtJp"],
+        "RB": g["RR"],
+        "J_scaled": sc[:, None] * G * sc[None, :],
+    }
     out = {}
     for k, A in mats.items():
         out[f"cond_{k}"], out[f"cond_{k}_eig"] = _cond_eig(A)
@@ -604,6 +628,7 @@ def gram_conditioning(prep: Prepared, eta_free: np.ndarray, scaling: np.ndarray 
 
 
 # --- the evaluator ------------------------------------------------------------------
+
 
 class GramPoint:
     """The normal equations of the projected problem at one r (see :class:`.Point`).
@@ -633,7 +658,7 @@ class GramPoint:
     def damped(self, lam: float | None, dvec: np.ndarray) -> np.ndarray:
         """The Levenberg–Marquardt step (JᵀJ + λ diag(dvec)) Δr = −Jᵀρ."""
         A = self.JtJ.copy()
-        A.flat[::A.shape[0] + 1] += lam * dvec  # the diagonal, without index arrays
+        A.flat[:: A.shape[0] + 1] += lam * dvec  # the diagonal, without index arrays
         return _solve_or_lstsq(A, self.Jtr)
 
     def predicted(self, dr: np.ndarray) -> float:
@@ -672,8 +697,14 @@ class GramEvaluator:
     row_tag: ClassVar[dict] = {"phase": "full"}
     opt_label = ""
 
-    def __init__(self, prep: Prepared, chunk: int = 4096, workers: int | None = None,
-                 golub_pereyra: bool = False, weights: np.ndarray | None = None):
+    def __init__(
+        self,
+        prep: Prepared,
+        chunk: int = 4096,
+        workers: int | None = None,
+        golub_pereyra: bool = False,
+        weights: np.ndarray | None = None,
+    ):
         k = kernels_for(prep.kin, chunk, golub_pereyra)
         self.k, self.gp, self.prep = k, golub_pereyra, prep
         self.n_rows = 3 * prep.M
@@ -732,8 +763,10 @@ class GramEvaluator:
         if last is None or not np.array_equal(last[0], np.asarray(r, float)) or not np.all(np.isfinite(eta_free)):
             return
         _, _, RR, B = last
-        self.prep.extra["gram_at"] = (np.asarray(eta_free, float).tobytes(),
-                                      _gram_dict(self.prep, RR, B[0], B[1], B[4]))
+        self.prep.extra["gram_at"] = (
+            np.asarray(eta_free, float).tobytes(),
+            _gram_dict(self.prep, RR, B[0], B[1], B[4]),
+        )
 
     def close(self) -> None:
         self.passes.close()

@@ -54,12 +54,11 @@ def pose_weights(prep: Prepared) -> np.ndarray | None:
         rb = np.asarray(rows.robust, float)
         if rb.shape != (M,):
             return None
-        w = w * rb ** 2  # robust holds √ω
+        w = w * rb**2  # robust holds √ω
     return w
 
 
-def weighted_gram(prep: Prepared, eta_free: np.ndarray, chunk: int = 4096,
-                  workers: int | None = None) -> dict | None:
+def weighted_gram(prep: Prepared, eta_free: np.ndarray, chunk: int = 4096, workers: int | None = None) -> dict | None:
     """The weighted normal matrices at ``eta_free`` (the keys of :func:`.gram.gram_at`), or None.
 
     G = JᵀWJ, ``sse`` = Σwᵢ‖eᵢ‖², ``JtJp`` of the weighted pseudo-Jacobian at
@@ -80,8 +79,7 @@ def weighted_gram(prep: Prepared, eta_free: np.ndarray, chunk: int = 4096,
     return out
 
 
-def weighted_conditioning(prep: Prepared, eta_free: np.ndarray,
-                          scaling: np.ndarray | None = None) -> dict | None:
+def weighted_conditioning(prep: Prepared, eta_free: np.ndarray, scaling: np.ndarray | None = None) -> dict | None:
     """Condition numbers (``conditioning_rows``' keys) from the weighted normal matrices, or None."""
     g = weighted_gram(prep, eta_free)
     return None if g is None else gram_conditioning(prep, eta_free, scaling, g=g)

@@ -11,24 +11,39 @@ from .base import Observation
 from .pose import OrientationObservation, PoseObservation
 from .position import PositionObservation
 from .stack import (
-                    ORIENTATION_MODES,
-                    Rows,
-                    build_rows,
-                    decide_orientation,
-                    observations_for,
-                    stacked_drc,
-                    stacked_jacobian,
-                    stacked_labels,
-                    stacked_pose,
-                    stacked_residual,
-                    stacked_separable,
-                    stacked_weights,
+    ORIENTATION_MODES,
+    Rows,
+    build_rows,
+    decide_orientation,
+    observations_for,
+    stacked_drc,
+    stacked_jacobian,
+    stacked_labels,
+    stacked_pose,
+    stacked_residual,
+    stacked_separable,
+    stacked_weights,
 )
 
-__all__ = ["Observation", "PositionObservation", "PoseObservation", "OrientationObservation", "OBSERVATIONS",
-           "Rows", "ORIENTATION_MODES", "build_rows", "decide_orientation", "observations_for",
-           "stacked_residual", "stacked_jacobian", "stacked_separable", "stacked_drc", "stacked_labels",
-           "stacked_pose", "stacked_weights"]
+__all__ = [
+    "Observation",
+    "PositionObservation",
+    "PoseObservation",
+    "OrientationObservation",
+    "OBSERVATIONS",
+    "Rows",
+    "ORIENTATION_MODES",
+    "build_rows",
+    "decide_orientation",
+    "observations_for",
+    "stacked_residual",
+    "stacked_jacobian",
+    "stacked_separable",
+    "stacked_drc",
+    "stacked_labels",
+    "stacked_pose",
+    "stacked_weights",
+]
 
 #: kind → observation class
 OBSERVATIONS: dict[str, type[Observation]] = {

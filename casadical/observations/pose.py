@@ -57,8 +57,14 @@ class PoseObservation(Observation):
     kind = "pose"
     row_labels = PositionObservation.row_labels + OrientationObservation.row_labels
 
-    def __init__(self, P: np.ndarray, Rm: np.ndarray, sigma_pos: np.ndarray | None, sigma_rot: np.ndarray,
-                 robust: np.ndarray | None = None) -> None:
+    def __init__(
+        self,
+        P: np.ndarray,
+        Rm: np.ndarray,
+        sigma_pos: np.ndarray | None,
+        sigma_rot: np.ndarray,
+        robust: np.ndarray | None = None,
+    ) -> None:
         super().__init__(len(P), robust)
         self.position = PositionObservation(P, sigma_pos, robust)
         self.orientation = OrientationObservation(Rm, sigma_rot, robust)

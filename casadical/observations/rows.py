@@ -22,8 +22,19 @@ if TYPE_CHECKING:  # pragma: no cover
     from ..kinematics import Kinematics
     from ..model import RobotModel
 
-__all__ = ["DEFAULT_ANALYSIS_SIGMA", "SIGMA_FLOOR", "rows_active", "residual_jacobian", "weighted_residual",
-           "block_residuals", "with_rows", "StackedKinematics", "separable_pieces", "separable", "stacked_drc"]
+__all__ = [
+    "DEFAULT_ANALYSIS_SIGMA",
+    "SIGMA_FLOOR",
+    "rows_active",
+    "residual_jacobian",
+    "weighted_residual",
+    "block_residuals",
+    "with_rows",
+    "StackedKinematics",
+    "separable_pieces",
+    "separable",
+    "stacked_drc",
+]
 
 #: σ (mm, rad) used by identifiability/design to combine rows when none is given:
 #: 1 mm ≙ 1 mrad, i.e. a 1 m lever arm
@@ -49,8 +60,9 @@ def weighted_residual(prep, eta_free: np.ndarray) -> np.ndarray:
     return prep.residual(eta_free)
 
 
-def block_residuals(kin, model: RobotModel, eta: np.ndarray, meas: Measurements,
-                    with_rot: bool) -> tuple[np.ndarray, np.ndarray | None]:
+def block_residuals(
+    kin, model: RobotModel, eta: np.ndarray, meas: Measurements, with_rot: bool
+) -> tuple[np.ndarray, np.ndarray | None]:
     """Unweighted per-pose residuals: positions (M, 3) mm and rotation vectors (M, 3) rad."""
     from ..rotations import so3_log
 
@@ -121,12 +133,14 @@ SIGMA_FLOOR = _SIGMA_FLOOR
 # ---------------------------------------------------------------------------
 # the separable pieces of the weighted stack
 
+
 def separable_pieces(kin: Kinematics, model: RobotModel, r: np.ndarray, Q: np.ndarray, y: np.ndarray):
     """t(r) by least squares and the pieces of eq. 4.3–4.9.
 
     Returns dict with R_B, c_B, t, rho (= y − R_B t − c_B), QR factors of R_B.
     """
     import scipy.linalg as sla  # imported when used: ~0.2 s per CLI start otherwise
+
     RB, cB = kin.rc_batch(r, Q)
     rhs = y - cB
     Qf, Rf = np.linalg.qr(RB)

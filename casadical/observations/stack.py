@@ -22,9 +22,21 @@ from .base import Observation
 from .pose import PoseObservation
 from .position import PositionObservation, axis_weights
 
-__all__ = ["ORIENTATION_MODES", "Rows", "decide_orientation", "build_rows", "observations_for",
-           "flat", "stacked_residual", "stacked_jacobian", "stacked_separable", "stacked_drc",
-           "stacked_labels", "stacked_pose", "stacked_weights"]
+__all__ = [
+    "ORIENTATION_MODES",
+    "Rows",
+    "decide_orientation",
+    "build_rows",
+    "observations_for",
+    "flat",
+    "stacked_residual",
+    "stacked_jacobian",
+    "stacked_separable",
+    "stacked_drc",
+    "stacked_labels",
+    "stacked_pose",
+    "stacked_weights",
+]
 
 ORIENTATION_MODES = ("joint", "separate", "none")
 
@@ -86,8 +98,10 @@ def decide_orientation(model, meas, orientation: str | None) -> str:
     if o not in ORIENTATION_MODES:
         raise ValueError(f"orientation must be one of {ORIENTATION_MODES}, got {orientation!r}")
     if o != "none" and meas.R is None:
-        raise ValueError(f"{meas.source}: --orientation {o} needs measured rotations (columns r11..r33); "
-                         "the file has none: use --orientation none")
+        raise ValueError(
+            f"{meas.source}: --orientation {o} needs measured rotations (columns r11..r33); "
+            "the file has none: use --orientation none"
+        )
     return o
 
 
@@ -111,9 +125,11 @@ def build_rows(meas, mode: str, sigma_pos_mm: float | None = None, sigma_rot_deg
         sr, src_r = _sigma(sigma_rot_deg, meas.sigma_rot, M, np.radians)
         Rm = np.asarray(meas.R, float)
     if mode == "joint" and (sp is None) != (sr is None):
-        raise ValueError("joint position and orientation rows need both σ_pos and σ_rot (or neither, "
-                         "to estimate their ratio from the data): give --sigma-pos MM and --sigma-rot DEG "
-                         "or the columns sigma_pos_mm and sigma_rot_deg")
+        raise ValueError(
+            "joint position and orientation rows need both σ_pos and σ_rot (or neither, "
+            "to estimate their ratio from the data): give --sigma-pos MM and --sigma-rot DEG "
+            "or the columns sigma_pos_mm and sigma_rot_deg"
+        )
     given = sp is not None and (mode == "none" or sr is not None)
     note = ""
     if src_p or src_r:
@@ -144,8 +160,9 @@ def stacked_residual(observations: list[Observation], kin, eta: np.ndarray, Q: n
     return _cat([o.residual(kin, eta, Q) for o in flat(observations)])
 
 
-def stacked_jacobian(observations: list[Observation], kin, eta: np.ndarray,
-                     Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def stacked_jacobian(
+    observations: list[Observation], kin, eta: np.ndarray, Q: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """(e, ∂e/∂η) of all rows."""
     eJ = [o.jacobian(kin, eta, Q) for o in flat(observations)]
     if len(eJ) == 1:
@@ -172,10 +189,16 @@ def stacked_separable(observations: list[Observation], kin, r: np.ndarray, Q: np
         RB, cB, y, w = lin[0]["R"], lin[0]["c"], lin[0]["y"], ws[0]
     else:
         n = [p["y"].size for p in lin]
-        RB, cB, y = (np.vstack([p["R"] for p in lin]), np.concatenate([p["c"] for p in lin]),
-                     np.concatenate([p["y"] for p in lin]))
-        w = None if all(x is None for x in ws) else np.concatenate(
-            [np.ones(k) if x is None else x for k, x in zip(n, ws)])
+        RB, cB, y = (
+            np.vstack([p["R"] for p in lin]),
+            np.concatenate([p["c"] for p in lin]),
+            np.concatenate([p["y"] for p in lin]),
+        )
+        w = (
+            None
+            if all(x is None for x in ws)
+            else np.concatenate([np.ones(k) if x is None else x for k, x in zip(n, ws)])
+        )
     A = RB if w is None else RB * w[:, None]
     rhs = (y - cB) if w is None else w * (y - cB)
     Qf, Rf = np.linalg.qr(A)

@@ -37,8 +37,18 @@ from .standard import solve_standard  # noqa: F401
 from .two_step import solve_two_step  # noqa: F401
 from .varpro import solve_varpro  # noqa: F401
 
-__all__ = ["calibrate", "METHODS", "Options", "prepare", "Prepared", "solve_prepared", "refit_without_outliers",
-           "MethodSpec", "parse_method_spec", "METHOD_OPTIONS"]
+__all__ = [
+    "calibrate",
+    "METHODS",
+    "Options",
+    "prepare",
+    "Prepared",
+    "solve_prepared",
+    "refit_without_outliers",
+    "MethodSpec",
+    "parse_method_spec",
+    "METHOD_OPTIONS",
+]
 
 #: the registered method names (a live view of :data:`casadical.methods.METHODS`)
 METHODS = _registry.NamesView()
@@ -86,8 +96,14 @@ def _solve_one(prep: Prepared, method: str, opts: Options, **method_options) -> 
     return res
 
 
-def solve_prepared(prep: Prepared, method: str = "two-step", opts: Options | None = None,
-                   loss: str = "linear", f_scale: float | None = None, **method_options) -> CalibrationResult:
+def solve_prepared(
+    prep: Prepared,
+    method: str = "two-step",
+    opts: Options | None = None,
+    loss: str = "linear",
+    f_scale: float | None = None,
+    **method_options,
+) -> CalibrationResult:
     """Solve an already prepared problem (reuse ``prep`` to time solves alone).
 
     ``loss`` (linear | huber | soft_l1 | cauchy) and ``f_scale`` select a
@@ -97,7 +113,7 @@ def solve_prepared(prep: Prepared, method: str = "two-step", opts: Options | Non
     """
     if method not in _SOLVE:
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
-    check_method_options(method, method_options)   # clear errors, not CasADi's, for chunk=0 and the like
+    check_method_options(method, method_options)  # clear errors, not CasADi's, for chunk=0 and the like
     check_fit_options(loss, f_scale)
     opts = opts or Options()
     if not isinstance(opts, Options):
@@ -114,8 +130,10 @@ def solve_prepared(prep: Prepared, method: str = "two-step", opts: Options | Non
             res = _solve_one(prep, method, opts, **method_options)
         elif method == "scipy-lm":
             from .robust import DEFAULT_F_SCALE
-            res = _solve_one(prep, method, opts, loss=loss,
-                             f_scale=DEFAULT_F_SCALE if f_scale is None else f_scale, **method_options)
+
+            res = _solve_one(
+                prep, method, opts, loss=loss, f_scale=DEFAULT_F_SCALE if f_scale is None else f_scale, **method_options
+            )
         else:
             res = irls(prep, lambda p: _solve_one(p, method, opts, **method_options), loss, f_scale)
         res.extra.update(fit_statistics(prep, res))
@@ -127,11 +145,21 @@ def solve_prepared(prep: Prepared, method: str = "two-step", opts: Options | Non
     return res
 
 
-def calibrate(model: RobotModel, meas: Measurements, method: str = "two-step", *,
-              fixed: list[str] | None = None, use_orientation: bool | None = None,
-              orientation: str | None = None, sigma_pos: float | None = None, sigma_rot: float | None = None,
-              loss: str = "linear", f_scale: float | None = None, reject_outliers: bool = False,
-              **options) -> CalibrationResult:
+def calibrate(
+    model: RobotModel,
+    meas: Measurements,
+    method: str = "two-step",
+    *,
+    fixed: list[str] | None = None,
+    use_orientation: bool | None = None,
+    orientation: str | None = None,
+    sigma_pos: float | None = None,
+    sigma_rot: float | None = None,
+    loss: str = "linear",
+    f_scale: float | None = None,
+    reject_outliers: bool = False,
+    **options,
+) -> CalibrationResult:
     """Calibrate ``model`` (its values are the start) on measurements ``meas``.
 
     Parameters
@@ -173,19 +201,24 @@ def calibrate(model: RobotModel, meas: Measurements, method: str = "two-step", *
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     common = {k: v for k, v in options.items() if k in _OPTION_FIELDS}
     specific = {k: v for k, v in options.items() if k not in _OPTION_FIELDS}
-    check_method_options(method, specific)   # before the (slow) prepare: a bad option fails at once
+    check_method_options(method, specific)  # before the (slow) prepare: a bad option fails at once
     check_fit_options(loss, f_scale, sigma_pos, sigma_rot)
     normalize_loss(loss)
     opts = Options(**common)
-    pkw = dict(use_orientation=use_orientation, fixed=fixed, orientation=orientation,
-               sigma_pos=sigma_pos, sigma_rot=sigma_rot)
+    pkw = dict(
+        use_orientation=use_orientation, fixed=fixed, orientation=orientation, sigma_pos=sigma_pos, sigma_rot=sigma_rot
+    )
     with single_thread():
         prep = prepare(model, meas, opts, **pkw)
         res = solve_prepared(prep, method, opts, loss=loss, f_scale=f_scale, **specific)
         if reject_outliers:
-            res = refit_without_outliers(model, meas, res, lambda m: prepare(model, m, opts, **pkw),
-                                         lambda p: solve_prepared(p, method, opts, loss=loss, f_scale=f_scale,
-                                                                  **specific))
+            res = refit_without_outliers(
+                model,
+                meas,
+                res,
+                lambda m: prepare(model, m, opts, **pkw),
+                lambda p: solve_prepared(p, method, opts, loss=loss, f_scale=f_scale, **specific),
+            )
     return res
 
 

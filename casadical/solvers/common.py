@@ -46,12 +46,36 @@ from ..result import CalibrationResult, Status
 from ..uncertainty import result_uncertainty  # noqa: F401 - moved to the analysis layer; alias
 from .rows import rows_active
 
-__all__ = ["Options", "Prepared", "prepare", "random_configurations", "model_unidentifiable",
-           "length_scale", "rank_at", "underdetermined_result", "check_options", "residual_floor",
-           "step_scales", "optimality", "optimality_gram", "stop_test", "verify_optimality", "min_norm_lstsq", "finish", "result_uncertainty",
-           "is_diverged", "nielsen_update",
-           "RANK_RTOL", "separable_pieces", "project_out", "NEAR_RTOL", "CHI2_TOL", "CHI2_ITERS",
-           "min_relative_sv", "StatisticalStop"]
+__all__ = [
+    "Options",
+    "Prepared",
+    "prepare",
+    "random_configurations",
+    "model_unidentifiable",
+    "length_scale",
+    "rank_at",
+    "underdetermined_result",
+    "check_options",
+    "residual_floor",
+    "step_scales",
+    "optimality",
+    "optimality_gram",
+    "stop_test",
+    "verify_optimality",
+    "min_norm_lstsq",
+    "finish",
+    "result_uncertainty",
+    "is_diverged",
+    "nielsen_update",
+    "RANK_RTOL",
+    "separable_pieces",
+    "project_out",
+    "NEAR_RTOL",
+    "CHI2_TOL",
+    "CHI2_ITERS",
+    "min_relative_sv",
+    "StatisticalStop",
+]
 
 
 def nielsen_update(lam: float, nu: float, gain: float, accepted: bool) -> tuple[float, float]:
@@ -97,10 +121,21 @@ def step_scales(model: RobotModel, prep: Prepared, which: str = "all") -> np.nda
     return np.where(is_rot, 1.0, L)
 
 
-def stop_test(prep: Prepared, opts: Options, it: int, step_scaled: float, dc: float, cost: float,
-              opt: float | None, gtol: float | None = None, ftol: float | None = None,
-              xtol: float | None = None, otol: float | None = None,
-              floor: float | None = None, opt_new=None) -> tuple[str, str] | None:
+def stop_test(
+    prep: Prepared,
+    opts: Options,
+    it: int,
+    step_scaled: float,
+    dc: float,
+    cost: float,
+    opt: float | None,
+    gtol: float | None = None,
+    ftol: float | None = None,
+    xtol: float | None = None,
+    otol: float | None = None,
+    floor: float | None = None,
+    opt_new=None,
+) -> tuple[str, str] | None:
     """The shared stopping decision after an accepted step; None to go on.
 
     ``step_scaled`` = ‖Δx ⊘ s‖ (:func:`step_scales`), ``dc`` the cost decrease
@@ -124,52 +159,67 @@ def stop_test(prep: Prepared, opts: Options, it: int, step_scaled: float, dc: fl
     small_step = step_scaled <= xtol
     small_cost = abs(dc) <= ftol * max(cost, 1e-300) if small_step else 0 <= dc <= ftol * max(cost, 1e-300)
     if opt is not None and opt <= gtol:
-        return Status.CONVERGED_GRAD, (f"first-order optimality ‖P_J e‖/‖e‖ = {opt:.2e} ≤ {gtol:g} "
-                                       f"after {it} iterations")
+        return Status.CONVERGED_GRAD, (
+            f"first-order optimality ‖P_J e‖/‖e‖ = {opt:.2e} ≤ {gtol:g} after {it} iterations"
+        )
     if (small_step or small_cost) and at_floor:
         what = Status.CONVERGED_STEP if small_step else Status.CONVERGED_COST
-        return what, (f"{'scaled step' if small_step else 'relative cost change'} below tolerance with the "
-                      f"residual at rounding level ({np.sqrt(2 * cost):.2e}) after {it} iterations")
+        return what, (
+            f"{'scaled step' if small_step else 'relative cost change'} below tolerance with the "
+            f"residual at rounding level ({np.sqrt(2 * cost):.2e}) after {it} iterations"
+        )
     if not small_step:
         if small_cost:  # the last decrease and the predicted remaining one (opt²) are both below ftol
             opt = opt_new() if opt_new is not None else opt
             if opt is not None and opt * opt <= ftol:
-                return Status.CONVERGED_COST, (f"relative cost change {abs(dc) / max(cost, 1e-300):.1e} and "
-                                               f"predicted further decrease {opt * opt:.1e} below {ftol:g} "
-                                               f"after {it} iterations")
+                return Status.CONVERGED_COST, (
+                    f"relative cost change {abs(dc) / max(cost, 1e-300):.1e} and "
+                    f"predicted further decrease {opt * opt:.1e} below {ftol:g} "
+                    f"after {it} iterations"
+                )
         return None
     if opt_new is not None:  # the optimality at the new point (``opt`` lags one step behind)
         opt = opt_new()
         if opt <= gtol:
-            return Status.CONVERGED_GRAD, (f"first-order optimality ‖P_J e‖/‖e‖ = {opt:.2e} ≤ {gtol:g} "
-                                           f"after {it} iterations")
+            return Status.CONVERGED_GRAD, (
+                f"first-order optimality ‖P_J e‖/‖e‖ = {opt:.2e} ≤ {gtol:g} after {it} iterations"
+            )
     if opt is not None and opt <= otol:
         if small_cost:  # neither the parameters nor the cost move any more: working precision reached
-            return Status.CONVERGED_STEP, (f"no further progress (scaled step {step_scaled:.2e}, relative cost "
-                                           f"change {abs(dc) / max(cost, 1e-300):.1e}) at optimality {opt:.2e}, "
-                                           f"after {it} iterations")
+            return Status.CONVERGED_STEP, (
+                f"no further progress (scaled step {step_scaled:.2e}, relative cost "
+                f"change {abs(dc) / max(cost, 1e-300):.1e}) at optimality {opt:.2e}, "
+                f"after {it} iterations"
+            )
         return None
-    return Status.STALLED, (f"step ‖Δx‖ = {step_scaled:.2e} (scaled) below tolerance after {it} iterations "
-                            f"but first-order optimality {opt if opt is not None else float('nan'):.2e} "
-                            f"> {otol:g}: not a minimum (a better start, --method varpro, or fewer "
-                            "parameters may help)")
+    return Status.STALLED, (
+        f"step ‖Δx‖ = {step_scaled:.2e} (scaled) below tolerance after {it} iterations "
+        f"but first-order optimality {opt if opt is not None else float('nan'):.2e} "
+        f"> {otol:g}: not a minimum (a better start, --method varpro, or fewer "
+        "parameters may help)"
+    )
 
 
-def verify_optimality(prep: Prepared, eta_free: np.ndarray, status: str, message: str,
-                      opts: Options) -> tuple[str, str, float]:
+def verify_optimality(
+    prep: Prepared, eta_free: np.ndarray, status: str, message: str, opts: Options
+) -> tuple[str, str, float]:
     """For external solvers (scipy, Ipopt): a claimed convergence must pass the optimality test."""
     if not status.startswith("converged") or not np.all(np.isfinite(eta_free)):
         return status, message, float("nan")
     if rows_active(prep):
         from .rows import residual_jacobian
+
         e, J = residual_jacobian(prep, eta_free)
     else:
         e, J = prep.jacobian(eta_free)
     opt = optimality(J, e)
     if opt <= max(opts.otol, opts.gtol) or np.linalg.norm(e) <= residual_floor(prep):
         return status, message, opt
-    return Status.STALLED, (f"{message}; but first-order optimality ‖P_J e‖/‖e‖ = {opt:.2e} > {opts.otol:g}: "
-                            "stopped short of a minimum"), opt
+    return (
+        Status.STALLED,
+        (f"{message}; but first-order optimality ‖P_J e‖/‖e‖ = {opt:.2e} > {opts.otol:g}: stopped short of a minimum"),
+        opt,
+    )
 
 
 def is_diverged(cost: float, cost0: float, x: np.ndarray, opts: Options) -> str | None:
@@ -189,8 +239,13 @@ def layout(prep: Prepared) -> dict:
     if hit is not None and hit[0] is prep.free_model and hit[1] is prep.model:
         return hit[2]
     fm = prep.free_model
-    lay = {"rot": fm.rot_index, "trans": fm.trans_index, "n_params": fm.n_params,
-           "names": list(prep.model.names), "units": [e.unit for e in prep.model.parameters]}
+    lay = {
+        "rot": fm.rot_index,
+        "trans": fm.trans_index,
+        "n_params": fm.n_params,
+        "names": list(prep.model.names),
+        "units": [e.unit for e in prep.model.parameters],
+    }
     prep.extra["layout"] = (fm, prep.model, lay)
     return lay
 
@@ -204,11 +259,23 @@ def split_join(prep: Prepared, r: np.ndarray, t: np.ndarray) -> np.ndarray:
     return eta
 
 
-def finish(prep: Prepared, method: str, eta_free: np.ndarray, status: str, message: str,
-           iterations: int, history: list[dict], t_solve: float, nfev: int = 0, njev: int = 0,
-           options: dict | None = None, extra: dict | None = None,
-           scaling: np.ndarray | None = None, conditioning: bool = True,
-           cost: float | None = None) -> CalibrationResult:
+def finish(
+    prep: Prepared,
+    method: str,
+    eta_free: np.ndarray,
+    status: str,
+    message: str,
+    iterations: int,
+    history: list[dict],
+    t_solve: float,
+    nfev: int = 0,
+    njev: int = 0,
+    options: dict | None = None,
+    extra: dict | None = None,
+    scaling: np.ndarray | None = None,
+    conditioning: bool = True,
+    cost: float | None = None,
+) -> CalibrationResult:
     """Assemble a :class:`CalibrationResult` and attach its :class:`~casadical.analysis.FitAnalysis`.
 
     The result holds values; rank, condition numbers (at ``eta_free``, with
@@ -224,23 +291,46 @@ def finish(prep: Prepared, method: str, eta_free: np.ndarray, status: str, messa
         # 1e15 mm start value): never a success
         rms, L = np.sqrt(2.0 * cost / max(prep.M, 1)), prep.extra.get("length_scale") or length_scale(prep.P)
         if not rms <= L:
-            status, message = Status.FAILED, (f"{message}; but the RMS error {rms:.3g} mm exceeds the data's "
-                                              f"length scale {L:.3g} mm: a false minimum far from the data "
-                                              "(check the start values and units)")
+            status, message = (
+                Status.FAILED,
+                (
+                    f"{message}; but the RMS error {rms:.3g} mm exceeds the data's "
+                    f"length scale {L:.3g} mm: a false minimum far from the data "
+                    "(check the start values and units)"
+                ),
+            )
     success = status.startswith("converged")
     msgs = list(prep.messages)
     full_msg = message if not msgs else message + " | " + " | ".join(msgs)
     n_free = int(prep.free.sum())
     rows = 3 * prep.M
     res = CalibrationResult(
-        n_free=n_free, dof=rows - n_free, redundancy=rows / n_free if n_free else float("nan"),
-        method=method, success=success, status=status, message=full_msg, eta=eta_full,
-        eta0=prep.eta0_full.copy(), names=list(lay["names"]), cost=cost, iterations=iterations,
-        nfev=nfev, njev=njev, history=history, time_s=t_solve,
+        n_free=n_free,
+        dof=rows - n_free,
+        redundancy=rows / n_free if n_free else float("nan"),
+        method=method,
+        success=success,
+        status=status,
+        message=full_msg,
+        eta=eta_full,
+        eta0=prep.eta0_full.copy(),
+        names=list(lay["names"]),
+        cost=cost,
+        iterations=iterations,
+        nfev=nfev,
+        njev=njev,
+        history=history,
+        time_s=t_solve,
         timings={"setup_s": prep.setup_s, "solve_s": t_solve},
-        fixed=list(prep.fixed), warnings=msgs, options=dict(options or {}), extra=dict(extra or {}),
-        units=list(lay["units"]), fixed_user=list(prep.extra.get("fixed_user", [])),
-        n_poses=prep.M, n_residuals=int(prep.y.size) * (2 if _joint_rows(prep) else 1))
+        fixed=list(prep.fixed),
+        warnings=msgs,
+        options=dict(options or {}),
+        extra=dict(extra or {}),
+        units=list(lay["units"]),
+        fixed_user=list(prep.extra.get("fixed_user", [])),
+        n_poses=prep.M,
+        n_residuals=int(prep.y.size) * (2 if _joint_rows(prep) else 1),
+    )
     res.extra.setdefault("weighted_cost", bool(rows_active(prep)))  # cost in σ units, not mm²
     # rank, conditioning and uncertainty: computed on first access by the analysis layer (conditioning at
     # this eta; rank and uncertainty at the result's final eta, after an orientation step)
@@ -271,5 +361,6 @@ def underdetermined_result(prep: Prepared, method: str) -> CalibrationResult | N
     if not under:
         return None
     detail, msg = under
-    return finish(prep, method, prep.eta0.copy(), f"{Status.UNDERDETERMINED}: {detail}", msg, 0, [], 0.0,
-                  conditioning=False)
+    return finish(
+        prep, method, prep.eta0.copy(), f"{Status.UNDERDETERMINED}: {detail}", msg, 0, [], 0.0, conditioning=False
+    )

@@ -21,8 +21,9 @@ __all__ = ["solve_ipopt", "build_ipopt"]
 _SOLVERS: dict = {}
 
 
-def build_ipopt(prep: Prepared, opts: Options, hessian: str = "exact", print_level: int = 0,
-                expand: bool | None = None):
+def build_ipopt(
+    prep: Prepared, opts: Options, hessian: str = "exact", print_level: int = 0, expand: bool | None = None
+):
     """Build (and cache) the IPOPT solver for a prepared problem.
 
     ``expand`` (default: True up to 5000 poses) expands the MX graph to SX,
@@ -33,21 +34,41 @@ def build_ipopt(prep: Prepared, opts: Options, hessian: str = "exact", print_lev
         expand = prep.M <= 5000
     # the joint values are built into the solver as well as the positions: both in the key (two data sets that
     # share positions but not joint values must not share a solver)
-    key = (prep.kin, prep.M, hashable(prep.y), hashable(prep.Q), hessian, opts.max_iter, opts.xtol, print_level, expand,
-           _rows_key(prep), prep.rows is not None and prep.rows.robust is not None)
+    key = (
+        prep.kin,
+        prep.M,
+        hashable(prep.y),
+        hashable(prep.Q),
+        hessian,
+        opts.max_iter,
+        opts.xtol,
+        print_level,
+        expand,
+        _rows_key(prep),
+        prep.rows is not None and prep.rows.robust is not None,
+    )
     hit = _SOLVERS.get(key)
     if hit is not None:
         return hit
     fm, kin = prep.free_model, prep.kin
     N, M = fm.n_params, prep.M
     eta = ca.MX.sym("eta", N)
-    pos = kin.mapped("position", M)(ca.DM(prep.Q.T), eta)            # 3 × M
+    pos = kin.mapped("position", M)(ca.DM(prep.Q.T), eta)  # 3 × M
     e = ca.reshape(ca.DM(prep.P.T) - pos, 3 * M, 1)
     e, p = _weighted_rows(prep, eta, e)
     f = 0.5 * ca.sumsqr(e)
     nlp = {"x": eta, "f": f, "p": p}
-    o = {"print_time": False, "expand": bool(expand), "ipopt": {"print_level": print_level, "max_iter": opts.max_iter,
-                                         "tol": 1e-12, "acceptable_tol": 1e-10, "sb": "yes"}}
+    o = {
+        "print_time": False,
+        "expand": bool(expand),
+        "ipopt": {
+            "print_level": print_level,
+            "max_iter": opts.max_iter,
+            "tol": 1e-12,
+            "acceptable_tol": 1e-10,
+            "sb": "yes",
+        },
+    }
     if prep.rows is not None and prep.rows.robust is not None:
         # an IRLS round starts at the previous round's minimum, where a large weighted cost can put tol below
         # the rounding level: stop once the cost no longer moves (the shared test judges the point)
@@ -57,8 +78,9 @@ def build_ipopt(prep: Prepared, opts: Options, hessian: str = "exact", print_lev
         lam_g = ca.MX.sym("lam_g", 0, 1)
         Je = ca.jacobian(e, eta)
         H = lam_f * ca.mtimes(Je.T, Je)
-        o["hess_lag"] = ca.Function("nlp_hess_l", [eta, p, lam_f, lam_g], [ca.triu(H)],
-                                    ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
+        o["hess_lag"] = ca.Function(
+            "nlp_hess_l", [eta, p, lam_f, lam_g], [ca.triu(H)], ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"]
+        )
     elif hessian != "exact":
         raise ValueError(f"hessian must be 'exact' or 'gauss-newton', got {hessian!r}")
     solver = ca.nlpsol("calib_ipopt", "ipopt", nlp, o)
@@ -112,8 +134,9 @@ def hashable(a: np.ndarray) -> int:
     return hash(np.ascontiguousarray(a).tobytes())
 
 
-def solve_ipopt(prep: Prepared, opts: Options, hessian: str = "exact", print_level: int = 0,
-                expand: bool | None = None):
+def solve_ipopt(
+    prep: Prepared, opts: Options, hessian: str = "exact", print_level: int = 0, expand: bool | None = None
+):
     """Run IPOPT on a prepared problem (see :func:`build_ipopt` for ``expand``)."""
     t_build = time.perf_counter()
     solver = build_ipopt(prep, opts, hessian, print_level, expand)
@@ -145,9 +168,13 @@ def solve_ipopt(prep: Prepared, opts: Options, hessian: str = "exact", print_lev
         # acceptable level. The shared first-order test decides, at its strict gtol
         st, _, opt = verify_optimality(prep, eta, Status.CONVERGED, message, opts)
         if st == Status.CONVERGED and opt <= opts.gtol:
-            status, message = Status.CONVERGED_GRAD, (
-                f"{message}, and first-order optimality ‖P_J e‖/‖e‖ = {opt:.2e} ≤ {opts.gtol:g}: a minimum "
-                "(Ipopt's own tol lies below the rounding level here)")
+            status, message = (
+                Status.CONVERGED_GRAD,
+                (
+                    f"{message}, and first-order optimality ‖P_J e‖/‖e‖ = {opt:.2e} ≤ {opts.gtol:g}: a minimum "
+                    "(Ipopt's own tol lies below the rounding level here)"
+                ),
+            )
         elif status != Status.MAX_ITER:
             status, message = Status.STALLED, f"{message}, but first-order optimality {opt:.2e} > {opts.gtol:g}"
     status, message, _ = verify_optimality(prep, eta, status, message, opts)
@@ -158,8 +185,19 @@ def solve_ipopt(prep: Prepared, opts: Options, hessian: str = "exact", print_lev
         hist.append({"iteration": k, "cost": float(obj), "step_norm": float("nan"), "inf_du": float(du)})
     nfev = int(stats.get("n_call_nlp_f", 0))
     njev = int(stats.get("n_call_nlp_grad_f", 0))
-    res = finish(prep, "ipopt", eta, status, message, it, hist, dt, nfev=nfev, njev=njev,
-                 options={"hessian": hessian, "expand": expand if expand is not None else prep.M <= 5000},
-                 extra={"return_status": rs})
+    res = finish(
+        prep,
+        "ipopt",
+        eta,
+        status,
+        message,
+        it,
+        hist,
+        dt,
+        nfev=nfev,
+        njev=njev,
+        options={"hessian": hessian, "expand": expand if expand is not None else prep.M <= 5000},
+        extra={"return_status": rs},
+    )
     res.timings["build_s"] = t_build
     return res

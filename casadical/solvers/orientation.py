@@ -44,12 +44,18 @@ def orientation_step(prep: Prepared, res: CalibrationResult, opts: Options, max_
     for n, v in zip(sub.names, x):
         eta[prep.model.names.index(n)] = v
     res.eta = eta
-    res.extra["orientation_step"] = {"params": list(names), "iterations": len(hist), "converged": converged,
-                                     "weighted": w is not None,
-                                     "history": hist,
-                                     "rot_rms_rad": float(np.sqrt(np.mean(e.reshape(-1, 6)[:, 3:] ** 2)))}
-    msg = (f"tool rotations {names} identified from orientation data in a separate "
-           f"{'weighted ' if w is not None else ''}standard step ({len(hist)} iterations{'' if converged else ', not converged'})")
+    res.extra["orientation_step"] = {
+        "params": list(names),
+        "iterations": len(hist),
+        "converged": converged,
+        "weighted": w is not None,
+        "history": hist,
+        "rot_rms_rad": float(np.sqrt(np.mean(e.reshape(-1, 6)[:, 3:] ** 2))),
+    }
+    msg = (
+        f"tool rotations {names} identified from orientation data in a separate "
+        f"{'weighted ' if w is not None else ''}standard step ({len(hist)} iterations{'' if converged else ', not converged'})"
+    )
     res.warnings.append(msg)
     res.message += " | " + msg
     if not converged:

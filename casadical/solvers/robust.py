@@ -38,8 +38,19 @@ from ..analysis import (  # noqa: F401
 from ..result import Status
 from .rows import Rows, mad_sigma, weighted_residual, with_rows
 
-__all__ = ["LOSSES", "normalize_loss", "loss_rho", "irls", "flag_outliers", "OUTLIER_THRESHOLD",
-           "DEFAULT_F_SCALE", "pose_leverage", "studentize", "robust_scale", "TRUNCATED_MEAN"]
+__all__ = [
+    "LOSSES",
+    "normalize_loss",
+    "loss_rho",
+    "irls",
+    "flag_outliers",
+    "OUTLIER_THRESHOLD",
+    "DEFAULT_F_SCALE",
+    "pose_leverage",
+    "studentize",
+    "robust_scale",
+    "TRUNCATED_MEAN",
+]
 
 LOSSES = ("linear", "huber", "soft_l1", "cauchy")
 #: default f_scale in σ units
@@ -76,10 +87,10 @@ def _per_pose_sq(prep, eta_free: np.ndarray, base: Rows) -> tuple[np.ndarray, np
     p0 = with_rows(prep, replace(base, robust=None))
     e = weighted_residual(p0, eta_free)
     M = prep.M
-    z = np.sum(e[:3 * M].reshape(M, 3) ** 2, axis=1)
+    z = np.sum(e[: 3 * M].reshape(M, 3) ** 2, axis=1)
     if e.size > 3 * M:
-        z = z + np.sum(e[3 * M:].reshape(M, 3) ** 2, axis=1)
-    return z, e[:3 * M]
+        z = z + np.sum(e[3 * M :].reshape(M, 3) ** 2, axis=1)
+    return z, e[: 3 * M]
 
 
 def irls(prep, solve_one, loss: str, f_scale: float | None, max_outer: int = 100, tol: float = 1e-10):
@@ -98,10 +109,14 @@ def irls(prep, solve_one, loss: str, f_scale: float | None, max_outer: int = 100
         z, ep = _per_pose_sq(prep, eta, base)
         if f_scale is not None:
             # σ units when σ is known; mm otherwise (weighted rows are in σ̂ units if σ was estimated)
-            f = float(f_scale) if (base.sigma_given or base.sp is None) else float(f_scale) * float(np.mean(1 / base.sp))
+            f = (
+                float(f_scale)
+                if (base.sigma_given or base.sp is None)
+                else float(f_scale) * float(np.mean(1 / base.sp))
+            )
         else:
             f = DEFAULT_F_SCALE * (1.0 if base.sigma_given or base.sp is not None else max(mad_sigma(ep), 1e-300))
-        _, w_new = loss_rho(z / f ** 2, loss)
+        _, w_new = loss_rho(z / f**2, loss)
         dw = float(np.max(np.abs(w_new - w)))
         w = w_new
         hist.append({"round": k, "max_weight_change": dw, "n_downweighted": int(np.sum(w < 0.5))})
@@ -125,10 +140,16 @@ def irls(prep, solve_one, loss: str, f_scale: float | None, max_outer: int = 100
     for key, v in totals.items():
         setattr(res, key, v)
     z, _ = _per_pose_sq(prep, res.eta[prep.free], base)
-    rho, w = loss_rho(z / f ** 2, loss)
-    res.cost = 0.5 * f ** 2 * float(np.sum(rho))
-    res.extra["robust"] = {"loss": loss, "f_scale": f, "rounds": len(hist), "converged": converged,
-                           "weights": w, "history": hist}
+    rho, w = loss_rho(z / f**2, loss)
+    res.cost = 0.5 * f**2 * float(np.sum(rho))
+    res.extra["robust"] = {
+        "loss": loss,
+        "f_scale": f,
+        "rounds": len(hist),
+        "converged": converged,
+        "weights": w,
+        "history": hist,
+    }
     res.options["loss"] = loss
     msg = f"{loss} loss by IRLS: {len(hist)} rounds, f_scale {f:.4g}, {int(np.sum(w < 0.5))} poses down-weighted below 0.5"
     if not converged and res.success:

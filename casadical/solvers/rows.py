@@ -58,10 +58,26 @@ from ..uncertainty import uncertainty_rows  # noqa: F401 - alias
 
 _SIGMA_FLOOR = SIGMA_FLOOR
 
-__all__ = ["ORIENTATION_MODES", "Rows", "decide_orientation", "build_rows", "rows_active", "separable",
-           "stacked_drc", "residual_jacobian", "weighted_residual", "block_residuals", "mad_sigma",
-           "gram_fallback_note", "StackedKinematics", "DEFAULT_ANALYSIS_SIGMA", "estimate_joint_sigmas",
-           "fit_statistics", "uncertainty_rows", "conditioning_rows"]
+__all__ = [
+    "ORIENTATION_MODES",
+    "Rows",
+    "decide_orientation",
+    "build_rows",
+    "rows_active",
+    "separable",
+    "stacked_drc",
+    "residual_jacobian",
+    "weighted_residual",
+    "block_residuals",
+    "mad_sigma",
+    "gram_fallback_note",
+    "StackedKinematics",
+    "DEFAULT_ANALYSIS_SIGMA",
+    "estimate_joint_sigmas",
+    "fit_statistics",
+    "uncertainty_rows",
+    "conditioning_rows",
+]
 
 
 def gram_fallback_note(prep) -> str | None:
@@ -73,9 +89,10 @@ def gram_fallback_note(prep) -> str | None:
     if not rows_active(prep):
         return None
     from .streaming_weighted import pose_weights
+
     if pose_weights(prep) is not None:
         return None
-    return ("the gram backend does not take orientation rows or per-axis σ yet; solved with the dense backend")
+    return "the gram backend does not take orientation rows or per-axis σ yet; solved with the dense backend"
 
 
 # ---------------------------------------------------------------------------
@@ -83,6 +100,7 @@ def gram_fallback_note(prep) -> str | None:
 
 # ---------------------------------------------------------------------------
 # σ estimation and fit statistics
+
 
 def estimate_joint_sigmas(prep, solve_fn, robust: bool = False, rounds: int = 2) -> None:
     """Joint rows without σ: estimate σ_pos and σ_rot from the residuals of joint fits.
@@ -100,17 +118,18 @@ def estimate_joint_sigmas(prep, solve_fn, robust: bool = False, rounds: int = 2)
         eta = res.eta[prep.free]
         ep = prep.y - prep.kin.positions(eta, prep.Q).ravel()
         from ..rotations import so3_log
+
         er = so3_log(prep.kin.fk_batch(eta, prep.Q)[:, :3, :3], rows.Rm).ravel()
         if robust:
             sp, sr = mad_sigma(ep), mad_sigma(er)
         else:
             f = max(1.0 - prep.free.sum() / float(with_rows(prep, trial).n_rows), 1e-3)
-            sp, sr = float(np.sqrt(np.mean(ep ** 2) / f)), float(np.sqrt(np.mean(er ** 2) / f))
+            sp, sr = float(np.sqrt(np.mean(ep**2) / f)), float(np.sqrt(np.mean(er**2) / f))
         sp, sr = max(sp, _SIGMA_FLOOR[0]), max(sr, _SIGMA_FLOOR[1])
     rows.sp, rows.sr = np.full((M, 3), sp), np.full((M, 3), sr)
-    rows.sigma_note = (f"σ not given: estimated from the residuals of the joint fit, σ_pos {sp:.3g} mm, "
-                       f"σ_rot {np.degrees(sr):.3g}° ({'1.4826·MAD' if robust else 'variance components'}); "
-                       "give --sigma-pos/--sigma-rot to fix them")
+    rows.sigma_note = (
+        f"σ not given: estimated from the residuals of the joint fit, σ_pos {sp:.3g} mm, "
+        f"σ_rot {np.degrees(sr):.3g}° ({'1.4826·MAD' if robust else 'variance components'}); "
+        "give --sigma-pos/--sigma-rot to fix them"
+    )
     prep.messages.append(rows.sigma_note)
-
-

@@ -58,8 +58,15 @@ def solve_scipy_lm(prep: Prepared, opts: Options, x_scale="jac", loss: str = "li
         # trf's step test (‖Δx‖ < xtol·(xtol + ‖x‖)) fires when its trust region collapses under a robust
         # loss: at xtol 1e-9 it stopped after 4 iterations, 300x off the optimum, so it gets a tenth of xtol
         xtol = opts.xtol * 0.1 if robust else opts.xtol
-        kw = dict(jac=jac, method="trf" if robust else "lm", xtol=max(xtol, 1e-15), ftol=max(opts.ftol, 1e-15),
-                  gtol=max(opts.gtol, 1e-15), x_scale=x_scale, **robust)
+        kw = dict(
+            jac=jac,
+            method="trf" if robust else "lm",
+            xtol=max(xtol, 1e-15),
+            ftol=max(opts.ftol, 1e-15),
+            gtol=max(opts.gtol, 1e-15),
+            x_scale=x_scale,
+            **robust,
+        )
         budget = max(opts.max_iter, 1)
         sol = least_squares(fun, prep.eta0, max_nfev=budget, **kw)
         nfev, njev_tot, restarts = int(sol.nfev), int(sol.njev or 0), 0
@@ -78,15 +85,20 @@ def solve_scipy_lm(prep: Prepared, opts: Options, x_scale="jac", loss: str = "li
             nfev, njev_tot = nfev + n_eval, njev_tot + polished
     except (ValueError, np.linalg.LinAlgError) as exc:
         dt = time.perf_counter() - t0
-        return finish(prep, "scipy-lm", prep.eta0.copy(), Status.FAILED, f"scipy least_squares failed: {exc}",
-                      0, history, dt)
+        return finish(
+            prep, "scipy-lm", prep.eta0.copy(), Status.FAILED, f"scipy least_squares failed: {exc}", 0, history, dt
+        )
     dt = time.perf_counter() - t0
     eta = sol.x
     if not np.all(np.isfinite(eta)):
         status, message, eta = Status.NONFINITE, "non-finite result", prep.eta0.copy()
     elif sol.status > 0:
-        status = {1: Status.CONVERGED_GRAD, 2: Status.CONVERGED_COST, 3: Status.CONVERGED_STEP,
-                  4: Status.CONVERGED}.get(sol.status, Status.CONVERGED)
+        status = {
+            1: Status.CONVERGED_GRAD,
+            2: Status.CONVERGED_COST,
+            3: Status.CONVERGED_STEP,
+            4: Status.CONVERGED,
+        }.get(sol.status, Status.CONVERGED)
         message = f"scipy-lm: {sol.message}"
     elif sol.status == 0:
         status, message = Status.MAX_ITER, f"scipy-lm: {sol.message}"
@@ -100,12 +112,26 @@ def solve_scipy_lm(prep: Prepared, opts: Options, x_scale="jac", loss: str = "li
     if restarts:
         message += f" (trf restarted {restarts}× after its trust region collapsed short of a minimum)"
     if robust and polished:
-        message += (f" (then {polished} Gauss–Newton step(s) of the √ρ'-weighted problem: trf's own step has a "
-                    "rounding floor near √eps under this loss)")
+        message += (
+            f" (then {polished} Gauss–Newton step(s) of the √ρ'-weighted problem: trf's own step has a "
+            "rounding floor near √eps under this loss)"
+        )
     history.append({"iteration": nfev, "cost": float(sol.cost), "step_norm": float("nan"), "optimality": opt})
-    return finish(prep, "scipy-lm", eta, status, message, njev_tot, history, dt, nfev=nfev, njev=njev_tot,
-                  options={"x_scale": x_scale, "loss": loss}, cost=float(sol.cost) if eta is sol.x else None,
-                  extra={"trf_restarts": restarts, "polish_steps": polished} if robust else None)
+    return finish(
+        prep,
+        "scipy-lm",
+        eta,
+        status,
+        message,
+        njev_tot,
+        history,
+        dt,
+        nfev=nfev,
+        njev=njev_tot,
+        options={"x_scale": x_scale, "loss": loss},
+        cost=float(sol.cost) if eta is sol.x else None,
+        extra={"trf_restarts": restarts, "polish_steps": polished} if robust else None,
+    )
 
 
 #: restarts of trf from its stopping point while the robust first-order test fails
@@ -132,7 +158,7 @@ COST_ROUNDING = 1e-12
 
 def _robust_cost(f: np.ndarray, loss: str, f_scale: float) -> float:
     """scipy's robust cost ½ Σ f_s² ρ((fᵢ/f_s)²)."""
-    return 0.5 * f_scale ** 2 * float(np.sum(loss_rho((f / f_scale) ** 2, loss)[0]))
+    return 0.5 * f_scale**2 * float(np.sum(loss_rho((f / f_scale) ** 2, loss)[0]))
 
 
 def _polish(sol, fun, jac, loss: str, f_scale: float, gtol: float, otol: float) -> tuple[int, int]:
@@ -192,5 +218,11 @@ def _verify_robust(prep, sol, J, loss, f_scale, status, message, opts):
     opt = robust_optimality(sol.fun, J, loss, f_scale)
     if opt <= opts.gtol or np.linalg.norm(sol.fun) <= residual_floor(prep):
         return status, message, opt
-    return Status.STALLED, (f"{message}; but first-order optimality of the {loss} cost "
-                            f"‖P_wJ w·e‖/‖w·e‖ = {opt:.2e} > {opts.gtol:g}: stopped short of a minimum"), opt
+    return (
+        Status.STALLED,
+        (
+            f"{message}; but first-order optimality of the {loss} cost "
+            f"‖P_wJ w·e‖/‖w·e‖ = {opt:.2e} > {opts.gtol:g}: stopped short of a minimum"
+        ),
+        opt,
+    )

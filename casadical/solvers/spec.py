@@ -24,8 +24,14 @@ from ..methods import int_or_none as _int_or_none  # noqa: F401
 from ..methods import positive as _positive
 from .common import Options
 
-__all__ = ["MethodSpec", "parse_method_spec", "METHOD_NAMES", "METHOD_OPTIONS", "check_method_options",
-           "check_fit_options"]
+__all__ = [
+    "MethodSpec",
+    "parse_method_spec",
+    "METHOD_NAMES",
+    "METHOD_OPTIONS",
+    "check_method_options",
+    "check_fit_options",
+]
 
 #: calibrate's method names, in the order ``--method all`` runs them (a live view of :mod:`casadical.methods`)
 METHOD_NAMES = _registry.NamesView()
@@ -60,28 +66,28 @@ def check_method_options(method: str, options: dict[str, Any]) -> None:
     allowed = METHOD_OPTIONS[method]
     for key, value in options.items():
         if key not in allowed:
-            raise ValueError(f"unknown option {key!r} for method {method}; {method} accepts "
-                             f"{', '.join(allowed) or 'no method options'} (and the Options fields "
-                             f"{', '.join(_COMMON)})")
+            raise ValueError(
+                f"unknown option {key!r} for method {method}; {method} accepts "
+                f"{', '.join(allowed) or 'no method options'} (and the Options fields "
+                f"{', '.join(_COMMON)})"
+            )
         check = _value_check(method, key)
         try:
             if check is not None:
                 check(value)
             elif isinstance(value, str):
-                allowed[key](value)   # the choices: 'kaufman', 'thesis', ...
+                allowed[key](value)  # the choices: 'kaufman', 'thesis', ...
         except ValueError as exc:
             raise ValueError(f"method {method}: bad value {value!r} for {key}: {exc}") from None
 
 
-def check_fit_options(loss: Any = "linear", f_scale: Any = None, sigma_pos: Any = None,
-                      sigma_rot: Any = None) -> None:
+def check_fit_options(loss: Any = "linear", f_scale: Any = None, sigma_pos: Any = None, sigma_rot: Any = None) -> None:
     """Refuse a robust-loss scale or standard deviation that is not a finite number > 0 (None: not set)."""
     for name, v in (("f_scale", f_scale), ("sigma_pos", sigma_pos), ("sigma_rot", sigma_rot)):
         try:
             _positive(v, none_ok=True)
         except ValueError as exc:
-            unit = {"f_scale": " (the robust loss's residual scale)", "sigma_pos": " (mm)",
-                    "sigma_rot": " (deg)"}[name]
+            unit = {"f_scale": " (the robust loss's residual scale)", "sigma_pos": " (mm)", "sigma_rot": " (deg)"}[name]
             raise ValueError(f"{name}{unit}: {exc}") from None
 
 
@@ -145,8 +151,10 @@ def parse_method_spec(text: str) -> MethodSpec:
     name, _, rest = raw.partition(":")
     name = name.strip()
     if name not in _registry.METHODS:
-        raise ValueError(f"unknown method {name!r} in {raw!r}; choose one of {', '.join(METHOD_NAMES)} "
-                         "(a variant is METHOD:key=value[,key=value], e.g. standard:scaling=thesis)")
+        raise ValueError(
+            f"unknown method {name!r} in {raw!r}; choose one of {', '.join(METHOD_NAMES)} "
+            "(a variant is METHOD:key=value[,key=value], e.g. standard:scaling=thesis)"
+        )
     allowed = METHOD_OPTIONS[name]
     opts: dict[str, Any] = {}
     parts: list[str] = []

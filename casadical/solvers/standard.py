@@ -45,8 +45,9 @@ from .rows import residual_jacobian, rows_active
 __all__ = ["solve_standard", "SCALINGS", "LINEAR_SOLVERS", "PRECISIONS"]
 
 # the choices are the method registry's (casadical.methods): one list for the CLI, the spec parser and this check
-SCALINGS, LINEAR_SOLVERS, PRECISIONS = (_entry("standard").options[k].choices
-                                        for k in ("scaling", "linear_solver", "precision"))
+SCALINGS, LINEAR_SOLVERS, PRECISIONS = (
+    _entry("standard").options[k].choices for k in ("scaling", "linear_solver", "precision")
+)
 
 #: cut-off of singular values (relative to σmax of the scaled J) for the minimum-norm step
 STEP_RCOND = 1e-9
@@ -55,6 +56,7 @@ STEP_RCOND = 1e-9
 def _solve_step(A: np.ndarray, b: np.ndarray, linear_solver: str, dtype) -> tuple[np.ndarray, int, str]:
     """Least-squares A z ≈ b; minimum-norm when A is rank-deficient. Returns (z, rank, how)."""
     import scipy.linalg as sla  # imported when used: ~0.2 s per CLI start otherwise
+
     A = A.astype(dtype, copy=False)
     b = b.astype(dtype, copy=False)
     s = np.linalg.svd(A, compute_uv=False)
@@ -79,8 +81,9 @@ def _solve_step(A: np.ndarray, b: np.ndarray, linear_solver: str, dtype) -> tupl
     return z.astype(float), rank, "qr"
 
 
-def solve_standard(prep: Prepared, opts: Options, scaling: str = "none", linear_solver: str = "qr",
-                   precision: str = "float64"):
+def solve_standard(
+    prep: Prepared, opts: Options, scaling: str = "none", linear_solver: str = "qr", precision: str = "float64"
+):
     """Run the standard method on a prepared problem (rows as in ``prep.rows``)."""
     if scaling not in SCALINGS:
         raise ValueError(f"scaling must be one of {SCALINGS}, got {scaling!r}")
@@ -124,6 +127,7 @@ def solve_standard(prep: Prepared, opts: Options, scaling: str = "none", linear_
         else:
             if D_opt is None:
                 from ..conditioning import optimal_scaling
+
                 D_try, info = optimal_scaling(Je)
                 if not info.get("singular", False):
                     D_opt = D_try
@@ -145,24 +149,53 @@ def solve_standard(prep: Prepared, opts: Options, scaling: str = "none", linear_
         njev += 1
         cost_new = 0.5 * float(e_new @ e_new)
         step = float(np.linalg.norm(d_eta))
-        history.append({"iteration": it, "cost": cost_new, "step_norm": step, "rank": rank, "solve": how,
-                        "optimality": opt})
+        history.append(
+            {"iteration": it, "cost": cost_new, "step_norm": step, "rank": rank, "solve": how, "optimality": opt}
+        )
         bad = is_diverged(cost_new, cost0, eta_new, opts)
         if bad:
             status, message = bad, f"diverged at iteration {it} (cost {cost_new:.3g} from {cost0:.3g})"
             break
         dc = cost - cost_new
         eta, e, Je, cost = eta_new, e_new, Je_new, cost_new
-        stop = stop_test(p, opts, it, float(np.linalg.norm(d_eta / s_scale)), dc, cost, opt, gtol, ftol, xtol,
-                         otol, floor, opt_new=lambda: optimality(Je, e))
+        stop = stop_test(
+            p,
+            opts,
+            it,
+            float(np.linalg.norm(d_eta / s_scale)),
+            dc,
+            cost,
+            opt,
+            gtol,
+            ftol,
+            xtol,
+            otol,
+            floor,
+            opt_new=lambda: optimality(Je, e),
+        )
         if stop:
             status, message = stop
             break
     joint = pose_rows and prep.rows.joint
-    extra = {"rows": ("weighted position + orientation" if joint else "weighted position") if pose_rows
-             else "position (eq. 2.12)"}
-    res = finish(p, "standard", eta, status, message, it, history, time.perf_counter() - t0, nfev=nfev,
-                 njev=njev, options={"scaling": scaling, "linear_solver": linear_solver, "precision": precision},
-                 extra=extra, scaling=None if scaling == "none" else last_D,
-                 cost=cost)  # ½eᵀe of the rows solved, at eta
+    extra = {
+        "rows": ("weighted position + orientation" if joint else "weighted position")
+        if pose_rows
+        else "position (eq. 2.12)"
+    }
+    res = finish(
+        p,
+        "standard",
+        eta,
+        status,
+        message,
+        it,
+        history,
+        time.perf_counter() - t0,
+        nfev=nfev,
+        njev=njev,
+        options={"scaling": scaling, "linear_solver": linear_solver, "precision": precision},
+        extra=extra,
+        scaling=None if scaling == "none" else last_D,
+        cost=cost,
+    )  # ½eᵀe of the rows solved, at eta
     return res

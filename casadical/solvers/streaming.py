@@ -26,8 +26,14 @@ from .common import Options, Prepared
 __all__ = ["GramKernels", "gram_at", "gram_conditioning", "kernels_for", "two_step_gram", "varpro_gram"]
 
 
-def two_step_gram(prep: Prepared, opts: Options, chunk: int = 4096, workers: int | None = None,
-                  warm_start: int | None = 20000, fallback: bool = True):
+def two_step_gram(
+    prep: Prepared,
+    opts: Options,
+    chunk: int = 4096,
+    workers: int | None = None,
+    warm_start: int | None = 20000,
+    fallback: bool = True,
+):
     """The two-step method on the Gram evaluator (:func:`.two_step.solve_two_step` with ``backend='gram'``,
     without the check for rows that need the dense backend)."""
     from .two_step import _two_step
@@ -35,9 +41,16 @@ def two_step_gram(prep: Prepared, opts: Options, chunk: int = 4096, workers: int
     return _two_step(prep, opts, True, chunk, workers, warm_start, fallback)
 
 
-def varpro_gram(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", chunk: int = 4096,
-                workers: int | None = None, lam0: float = 1e-3, warm_start: int | None = 20000,
-                statistical: bool = False):
+def varpro_gram(
+    prep: Prepared,
+    opts: Options,
+    jacobian: str = "golub-pereyra",
+    chunk: int = 4096,
+    workers: int | None = None,
+    lam0: float = 1e-3,
+    warm_start: int | None = 20000,
+    statistical: bool = False,
+):
     """Variable projection with Levenberg–Marquardt damping on the Gram evaluator (:func:`.varpro.solve_varpro`
     with ``backend='gram'``, without the check for rows that need the dense backend)."""
     from .varpro import _varpro

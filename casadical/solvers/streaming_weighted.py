@@ -25,5 +25,3 @@ def weighted_setup(prep, chunk: int, workers: int | None, golub_pereyra: bool = 
         return None
     ev = GramEvaluator(prep, chunk, workers, golub_pereyra, weights=w)
     return ev, ev.evaluate, {"weighted": True}, False
-
-

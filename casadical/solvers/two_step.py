@@ -42,16 +42,7 @@ import numpy as np
 
 from ..evaluators import Evaluator
 from ..result import Status
-from .common import (
-    Options,
-    Prepared,
-    finish,
-    is_diverged,
-    layout,
-    residual_floor,
-    split_join,
-    stop_test,
-)
+from .common import Options, Prepared, finish, is_diverged, layout, residual_floor, split_join, stop_test
 from .rows import gram_fallback_note
 
 __all__ = [
@@ -92,13 +83,25 @@ class ProgressWatch:
         self.slow = self.slow + 1 if slow else 0
         self.prev_dc = dc
         if self.enabled and self.slow >= STALL_ITERS:
-            return (f"the cost decrease shrank by less than {STALL_RATE:g}× per iteration for {STALL_ITERS} "
-                    "iterations (a flat direction: Kaufman's J_p lacks the curvature term)")
+            return (
+                f"the cost decrease shrank by less than {STALL_RATE:g}× per iteration for {STALL_ITERS} "
+                "iterations (a flat direction: Kaufman's J_p lacks the curvature term)"
+            )
         return None
 
 
-def continue_with_varpro(prep: Prepared, opts: Options, eta_free: np.ndarray, it: int, history: list[dict],
-                         t0: float, nfev: int, njev: int, why: str, dense: bool):
+def continue_with_varpro(
+    prep: Prepared,
+    opts: Options,
+    eta_free: np.ndarray,
+    it: int,
+    history: list[dict],
+    t0: float,
+    nfev: int,
+    njev: int,
+    why: str,
+    dense: bool,
+):
     """Finish a two-step solve from ``eta_free`` (after ``it`` iterations) with damped Golub–Pereyra steps."""
     import dataclasses
 
@@ -106,12 +109,12 @@ def continue_with_varpro(prep: Prepared, opts: Options, eta_free: np.ndarray, it
 
     sub = dataclasses.replace(prep, eta0_full=prep.full_eta(eta_free))
     o = dataclasses.replace(opts, max_iter=max(opts.max_iter - it, 1))
-    res = solve_varpro(sub, o, jacobian="golub-pereyra", backend="dense" if dense else "auto", warm_start=None,
-                       statistical=True)
+    res = solve_varpro(
+        sub, o, jacobian="golub-pereyra", backend="dense" if dense else "auto", warm_start=None, statistical=True
+    )
     res.method = "two-step"
     res.eta0 = prep.eta0_full.copy()
-    res.history = history + [{**h, "iteration": h["iteration"] + it, "phase": "golub-pereyra"}
-                             for h in res.history[1:]]
+    res.history = history + [{**h, "iteration": h["iteration"] + it, "phase": "golub-pereyra"} for h in res.history[1:]]
     res.iterations += it
     res.nfev += nfev
     res.njev += njev
@@ -119,13 +122,21 @@ def continue_with_varpro(prep: Prepared, opts: Options, eta_free: np.ndarray, it
     res.timings["solve_s"] = res.time_s
     res.options = {"backend": "dense" if dense else "gram", "fallback": True}
     res.extra["fallback"] = {"iteration": it, "reason": why}
-    res.message = (f"{why} at iteration {it}: continued with Golub–Pereyra steps and Levenberg–Marquardt "
-                   f"damping; " + res.message)
+    res.message = (
+        f"{why} at iteration {it}: continued with Golub–Pereyra steps and Levenberg–Marquardt damping; " + res.message
+    )
     return res
 
 
-def solve_two_step(prep: Prepared, opts: Options, backend: str = "auto", chunk: int = 4096,
-                   workers: int | None = None, warm_start: int | None = 20000, fallback: bool = True):
+def solve_two_step(
+    prep: Prepared,
+    opts: Options,
+    backend: str = "auto",
+    chunk: int = 4096,
+    workers: int | None = None,
+    warm_start: int | None = 20000,
+    fallback: bool = True,
+):
     """Run the two-step method on a prepared problem.
 
     Parameters
@@ -155,8 +166,16 @@ def solve_two_step(prep: Prepared, opts: Options, backend: str = "auto", chunk: 
     return _two_step(prep, opts, gram, chunk, workers, warm_start, fallback, note)
 
 
-def _two_step(prep: Prepared, opts: Options, gram: bool, chunk: int, workers: int | None,
-              warm_start: int | None, fallback: bool, note: str | None = None):
+def _two_step(
+    prep: Prepared,
+    opts: Options,
+    gram: bool,
+    chunk: int,
+    workers: int | None,
+    warm_start: int | None,
+    fallback: bool,
+    note: str | None = None,
+):
     from .varpro import evaluator, warm_start_r
 
     t0 = time.perf_counter()
@@ -164,8 +183,9 @@ def _two_step(prep: Prepared, opts: Options, gram: bool, chunk: int, workers: in
     history: list[dict] = []
     extra: dict = {"backend": "gram", "chunk": chunk} if gram else {}
     if gram and warm_start and prep.M > 5 * warm_start:
-        r = warm_start_r(prep, warm_start, lambda sub: _two_step(sub, opts, True, chunk, 1, None, fallback),
-                         history, extra)
+        r = warm_start_r(
+            prep, warm_start, lambda sub: _two_step(sub, opts, True, chunk, 1, None, fallback), history, extra
+        )
     ev = evaluator(prep, gram, chunk, workers)
     if gram:
         extra["fused"] = ev.fused
@@ -178,17 +198,31 @@ def _two_step(prep: Prepared, opts: Options, gram: bool, chunk: int, workers: in
         return res
     ev.finish(r, eta)
     ok = np.all(np.isfinite(eta)) and p is not None and np.isfinite(p.cost)
-    res = finish(prep, "two-step", eta, status, message, it, history, time.perf_counter() - t0,
-                 nfev=ev.nfev, njev=ev.njev, options={"backend": ev.kind}, extra=extra,
-                 conditioning=True, cost=p.cost if ok else None)  # ρ is the residual at (r, t(r))
+    res = finish(
+        prep,
+        "two-step",
+        eta,
+        status,
+        message,
+        it,
+        history,
+        time.perf_counter() - t0,
+        nfev=ev.nfev,
+        njev=ev.njev,
+        options={"backend": ev.kind},
+        extra=extra,
+        conditioning=True,
+        cost=p.cost if ok else None,
+    )  # ρ is the residual at (r, t(r))
     if note:
         res.warnings.append(note)
         res.message += " | " + note
     return res
 
 
-def two_step_loop(prep: Prepared, opts: Options, ev: Evaluator, r: np.ndarray, history: list[dict],
-                  watch: ProgressWatch):
+def two_step_loop(
+    prep: Prepared, opts: Options, ev: Evaluator, r: np.ndarray, history: list[dict], watch: ProgressWatch
+):
     """The two-step iteration from r on an evaluator.
 
     Each iteration: t(r) (eq. 4.3), then the Gauss–Newton step J_p Δr = ρ
@@ -234,8 +268,17 @@ def two_step_loop(prep: Prepared, opts: Options, ev: Evaluator, r: np.ndarray, h
             if eager:  # the optimality at the new point comes with it
                 stop = stop_test(prep, opts, it, step, dc, p.cost, p.gauss_newton()[1], floor=floor)
             else:  # the optimality at r (one step behind); at the new point only if a test needs it
-                stop = stop_test(prep, opts, it, step, dc, p.cost, opt, floor=floor,
-                                 opt_new=lambda p=p: p.gauss_newton(count=False)[1])
+                stop = stop_test(
+                    prep,
+                    opts,
+                    it,
+                    step,
+                    dc,
+                    p.cost,
+                    opt,
+                    floor=floor,
+                    opt_new=lambda p=p: p.gauss_newton(count=False)[1],
+                )
             if stop:
                 status, message = stop
                 break

@@ -80,6 +80,7 @@ def golub_pereyra_jacobian(kin, r, Q, y, sp=None, prep=None):
     no t-coefficients): Σᵢ ∂(R_iᵀ wᵢ)/∂r with wᵢ = W_p ρ_pos,i.
     """
     import scipy.linalg as sla  # imported when used: ~0.2 s per CLI start otherwise
+
     JK, sp = kaufman_jacobian(kin, r, Q, y, sp, prep)
     M = Q.shape[0]
     f = _rtw_function(kin)
@@ -88,9 +89,9 @@ def golub_pereyra_jacobian(kin, r, Q, y, sp=None, prep=None):
     if fmap is None:
         fmap = f.map(M)
         kin._maps[key] = fmap
-    G = fmap(np.asarray(r, float), Q.T, sp.get("wrho_pos", sp["rho"])[:3 * M].reshape(M, 3).T).full()  # N_T × (N_R·M)
+    G = fmap(np.asarray(r, float), Q.T, sp.get("wrho_pos", sp["rho"])[: 3 * M].reshape(M, 3).T).full()  # N_T × (N_R·M)
     NT, NR = kin.model.n_trans, kin.model.n_rot
-    G = G.reshape(NT, M, NR).sum(axis=1)                     # Σ_i (∂R_iᵀ/∂r) ρ_i
+    G = G.reshape(NT, M, NR).sum(axis=1)  # Σ_i (∂R_iᵀ/∂r) ρ_i
     second = sp["Q"] @ sla.solve_triangular(sp["R"], G, trans="T")  # (R_B⁺)ᵀ G
     return JK - second, sp
 
@@ -102,8 +103,9 @@ def _check_choices(jacobian: str, backend: str) -> None:
         raise ValueError(f"backend must be 'auto', 'dense' or 'gram', got {backend!r}")
 
 
-def evaluator(prep: Prepared, gram: bool, chunk: int = 4096, workers: int | None = None,
-              golub_pereyra: bool = False) -> Evaluator:
+def evaluator(
+    prep: Prepared, gram: bool, chunk: int = 4096, workers: int | None = None, golub_pereyra: bool = False
+) -> Evaluator:
     """The evaluator of a two-step or variable-projection solve: the Gram kernels (the problem's pose
     weights as their argument), or the dense stacked rows of :mod:`.rows` with the Kaufman or
     Golub–Pereyra Jacobian."""
@@ -111,8 +113,9 @@ def evaluator(prep: Prepared, gram: bool, chunk: int = 4096, workers: int | None
         return make_evaluator(prep, "gram", chunk, workers, golub_pereyra)
     jf = golub_pereyra_jacobian if golub_pereyra else kaufman_jacobian
     kin, Q, y = prep.kin, prep.Q, prep.y
-    return make_evaluator(prep, "dense", pieces=lambda r: separable(prep, r),
-                          jacobian=lambda r, sp: jf(kin, r, Q, y, sp, prep)[0])
+    return make_evaluator(
+        prep, "dense", pieces=lambda r: separable(prep, r), jacobian=lambda r, sp: jf(kin, r, Q, y, sp, prep)[0]
+    )
 
 
 def warm_start_r(prep: Prepared, n: int, solve_sub, history: list, extra: dict) -> np.ndarray:
@@ -130,9 +133,18 @@ def warm_start_r(prep: Prepared, n: int, solve_sub, history: list, extra: dict) 
     return r
 
 
-def solve_varpro(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra", damping: str = "lm",
-                 lam0: float = 1e-3, backend: str = "auto", chunk: int = 4096, workers: int | None = None,
-                 warm_start: int | None = 20000, statistical: bool = False):
+def solve_varpro(
+    prep: Prepared,
+    opts: Options,
+    jacobian: str = "golub-pereyra",
+    damping: str = "lm",
+    lam0: float = 1e-3,
+    backend: str = "auto",
+    chunk: int = 4096,
+    workers: int | None = None,
+    warm_start: int | None = 20000,
+    statistical: bool = False,
+):
     """Variable projection on a prepared problem.
 
     Parameters
@@ -163,15 +175,31 @@ def solve_varpro(prep: Prepared, opts: Options, jacobian: str = "golub-pereyra",
     return _varpro(prep, opts, jacobian, damping, lam0, gram, chunk, workers, warm_start, statistical, note)
 
 
-def _varpro(prep: Prepared, opts: Options, jacobian: str, damping: str, lam0: float, gram: bool, chunk: int,
-            workers: int | None, warm_start: int | None, statistical: bool, note: str | None = None):
+def _varpro(
+    prep: Prepared,
+    opts: Options,
+    jacobian: str,
+    damping: str,
+    lam0: float,
+    gram: bool,
+    chunk: int,
+    workers: int | None,
+    warm_start: int | None,
+    statistical: bool,
+    note: str | None = None,
+):
     t0 = time.perf_counter()
     r = prep.eta0[layout(prep)["rot"]]
     history: list[dict] = []
     extra: dict = {}
     if gram and warm_start and prep.M > 5 * warm_start:
-        r = warm_start_r(prep, warm_start, lambda sub: _varpro(sub, opts, jacobian, damping, lam0, True, chunk, 1,
-                                                               None, statistical), history, extra)
+        r = warm_start_r(
+            prep,
+            warm_start,
+            lambda sub: _varpro(sub, opts, jacobian, damping, lam0, True, chunk, 1, None, statistical),
+            history,
+            extra,
+        )
         lam0 = 1e-6  # near the optimum: start almost undamped
     ev = evaluator(prep, gram, chunk, workers, golub_pereyra=(jacobian == "golub-pereyra"))
     if gram:
@@ -182,16 +210,38 @@ def _varpro(prep: Prepared, opts: Options, jacobian: str, damping: str, lam0: fl
     ev.finish(r, eta)
     ok = np.all(np.isfinite(eta)) and p is not None and np.isfinite(p.cost)
     options = {"backend": "gram", "jacobian": jacobian} if gram else {"jacobian": jacobian, "damping": damping}
-    res = finish(prep, "varpro", eta, status, message, it, history, time.perf_counter() - t0, nfev=ev.nfev,
-                 njev=ev.njev, options=options, extra=extra, conditioning=True, cost=p.cost if ok else None)
+    res = finish(
+        prep,
+        "varpro",
+        eta,
+        status,
+        message,
+        it,
+        history,
+        time.perf_counter() - t0,
+        nfev=ev.nfev,
+        njev=ev.njev,
+        options=options,
+        extra=extra,
+        conditioning=True,
+        cost=p.cost if ok else None,
+    )
     if note:
         res.warnings.append(note)
         res.message += " | " + note
     return res
 
 
-def lm_loop(prep: Prepared, opts: Options, ev: Evaluator, r: np.ndarray, history: list[dict], lam0: float,
-            lm: bool = True, statistical: bool = False):
+def lm_loop(
+    prep: Prepared,
+    opts: Options,
+    ev: Evaluator,
+    r: np.ndarray,
+    history: list[dict],
+    lam0: float,
+    lm: bool = True,
+    statistical: bool = False,
+):
     """The variable-projection iteration from r on an evaluator: (last point or None, iterations, status, message).
 
     Levenberg–Marquardt steps with Marquardt's scaling (the running max of
@@ -213,7 +263,10 @@ def lm_loop(prep: Prepared, opts: Options, ev: Evaluator, r: np.ndarray, history
         opt = p.optimality()
         for it in range(1, opts.max_iter + 1):
             if opt <= opts.gtol:
-                status, message = Status.CONVERGED_GRAD, f"first-order optimality {ev.opt_label}{opt:.2e} ≤ {opts.gtol:g}"
+                status, message = (
+                    Status.CONVERGED_GRAD,
+                    f"first-order optimality {ev.opt_label}{opt:.2e} ≤ {opts.gtol:g}",
+                )
                 it -= 1
                 break
             dscale = np.maximum(dscale, p.col_sq())
@@ -226,8 +279,7 @@ def lm_loop(prep: Prepared, opts: Options, ev: Evaluator, r: np.ndarray, history
                 except ev.errors:  # G_RR not positive definite at the trial point: a rejected step
                     q = None
                 cost_new = q.cost if q is not None else float("nan")
-                gain = ((p.cost - cost_new) / max(p.cost - p.predicted(dr), 1e-300) if math.isfinite(cost_new)
-                        else -1.0)
+                gain = (p.cost - cost_new) / max(p.cost - p.predicted(dr), 1e-300) if math.isfinite(cost_new) else -1.0
                 accepted = not lm or gain > 0
                 if not lm:
                     break
@@ -236,8 +288,15 @@ def lm_loop(prep: Prepared, opts: Options, ev: Evaluator, r: np.ndarray, history
                     break
             step = math.sqrt(float(dr @ dr))  # = np.linalg.norm, without its per-call overhead
             if rows_all:
-                history.append({"iteration": it, "cost": cost_new if accepted else p.cost, "step_norm": step,
-                                "lambda": float(lam), "accepted": accepted})
+                history.append(
+                    {
+                        "iteration": it,
+                        "cost": cost_new if accepted else p.cost,
+                        "step_norm": step,
+                        "lambda": float(lam),
+                        "accepted": accepted,
+                    }
+                )
             if not accepted:  # converged only if nothing is left to fit (rounding level), else a stall
                 status, message = stop_test(prep, opts, it, 0.0, 0.0, p.cost, opt, floor=floor)
                 message = "no decrease possible along the damped step: " + message
@@ -251,7 +310,8 @@ def lm_loop(prep: Prepared, opts: Options, ev: Evaluator, r: np.ndarray, history
                 history.append({"iteration": it, "cost": p.cost, "step_norm": step, "lambda": lam})
             opt = p.optimality()
             stop = stop_test(prep, opts, it, step, dc, p.cost, opt, floor=floor) or (
-                stat(dc, p.cost, p.normal, opt) if lm else None)
+                stat(dc, p.cost, p.normal, opt) if lm else None
+            )
             if stop:
                 status, message = stop
                 break

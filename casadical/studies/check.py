@@ -44,9 +44,23 @@ import pandas as pd
 
 from .stats import diff_interval, wilson
 
-__all__ = ["Tol", "CLASSES", "RULES", "FLIP_ROWS", "FLIP_SECTIONS", "Difference", "CheckResult", "compare_dirs",
-           "compare_files", "compare_prose", "contract_text", "render_result", "regenerate_and_check", "check_script",
-           "EXEMPT"]
+__all__ = [
+    "Tol",
+    "CLASSES",
+    "RULES",
+    "FLIP_ROWS",
+    "FLIP_SECTIONS",
+    "Difference",
+    "CheckResult",
+    "compare_dirs",
+    "compare_files",
+    "compare_prose",
+    "contract_text",
+    "render_result",
+    "regenerate_and_check",
+    "check_script",
+    "EXEMPT",
+]
 
 
 @dataclass(frozen=True)
@@ -77,25 +91,58 @@ class Tol:
 
 
 #: the tolerance classes (abs in the column's unit: mm, deg, mm²; dimensionless for condition numbers)
-CLASSES: dict[str, Tol] = {c.name: c for c in (
-    Tol("exact", 0.0, 0.0, "text, flags, labels, integer counts, iterations"),
-    Tol("double", 1e-6, 0.0, "float64 dimensionless results (condition numbers at a solver's end point: "
-        "observed 1e-7 across BLAS kernels)"),
-    Tol("double-mm", 1e-6, 1e-9, "float64 lengths/angles (mm, deg) at a solver's stopping point (observed 1.4e-7 "
-        "across kernels); below 1e-9 is the rounding level of an exact fit"),
-    Tol("rounding-mm2", 1e-7, 1e-18, "costs (mm²): below 1e-18 mm² a cost is rounding noise of an exact fit"),
-    Tol("difference", 1e-7, 1e-9, "a difference of two fitted values (cost excess over the reference, mm²; "
-        "method − two-step, mm): rounding of what it subtracts"),
-    Tol("sdp", 1e-6, 0.0, "SDP-optimal scalings and their condition numbers (Clarabel's own tolerance)"),
-    Tol("float32-fit", 0.5, 1e-4, "single-precision solves: parameter errors/costs are float32 rounding noise "
-        "(eps32·cond); compared to the order of magnitude"),
-    Tol("float32-cost", 1e-4, 1e-10, "single-precision solves: cost and rms residual"),
-    Tol("printed-6", 1e-5, 1e-9, "tables written at 6 significant digits (robust, orientation, pose selection): "
-        "one unit of the 6th digit"),
-    Tol("diverged", None, 0.0, "values of a run that diverged/failed/did not converge in both versions (same "
-        "status): where an iteration limit or a blow-up struck is not a result"),
-    Tol("prose", 1e-6, 0.0, "numbers in text: rel 1e-6 plus one unit of the last printed digit"),
-)}
+CLASSES: dict[str, Tol] = {
+    c.name: c
+    for c in (
+        Tol("exact", 0.0, 0.0, "text, flags, labels, integer counts, iterations"),
+        Tol(
+            "double",
+            1e-6,
+            0.0,
+            "float64 dimensionless results (condition numbers at a solver's end point: "
+            "observed 1e-7 across BLAS kernels)",
+        ),
+        Tol(
+            "double-mm",
+            1e-6,
+            1e-9,
+            "float64 lengths/angles (mm, deg) at a solver's stopping point (observed 1.4e-7 "
+            "across kernels); below 1e-9 is the rounding level of an exact fit",
+        ),
+        Tol("rounding-mm2", 1e-7, 1e-18, "costs (mm²): below 1e-18 mm² a cost is rounding noise of an exact fit"),
+        Tol(
+            "difference",
+            1e-7,
+            1e-9,
+            "a difference of two fitted values (cost excess over the reference, mm²; "
+            "method − two-step, mm): rounding of what it subtracts",
+        ),
+        Tol("sdp", 1e-6, 0.0, "SDP-optimal scalings and their condition numbers (Clarabel's own tolerance)"),
+        Tol(
+            "float32-fit",
+            0.5,
+            1e-4,
+            "single-precision solves: parameter errors/costs are float32 rounding noise "
+            "(eps32·cond); compared to the order of magnitude",
+        ),
+        Tol("float32-cost", 1e-4, 1e-10, "single-precision solves: cost and rms residual"),
+        Tol(
+            "printed-6",
+            1e-5,
+            1e-9,
+            "tables written at 6 significant digits (robust, orientation, pose selection): one unit of the 6th digit",
+        ),
+        Tol(
+            "diverged",
+            None,
+            0.0,
+            "values of a run that diverged/failed/did not converge in both versions (same "
+            "status): where an iteration limit or a blow-up struck is not a result",
+        ),
+        Tol("prose", 1e-6, 0.0, "numbers in text: rel 1e-6 plus one unit of the last printed digit"),
+    )
+}
+
 
 def float32_rows(row) -> bool:
     """Rows of a single-precision solve (precision_study.csv)."""
@@ -123,24 +170,38 @@ RULES: list[tuple[str, str, Callable[[pd.Series], bool] | None, str]] = [
 
 #: per-run Monte Carlo tables: file → (rows that may differ beyond tolerance, as a fraction of the rows, why)
 FLIP_ROWS: dict[str, tuple[float, str]] = {
-    "multistart_study.csv": (0.75, "far starts are chaotic for the standard method: between two OpenBLAS kernels "
-                             "173 of 720 rows differed (the quick run: 18 of 72); the outcomes that flip are "
-                             "counted by flips_when_nudged"),
-    "multistart_minima.csv": (1.0, "a summary of multistart_study.csv's rows: minima reached by few runs appear or "
-                              "vanish with them (its shares are checked in claims.csv and REPORT.md)"),
-    "solver_comparison.csv": (0.35, "per-run rows of the convergence-basin Monte Carlo: between two CPUs 965 of "
-                              "3720 rows differed (334 in iterations, 81 outcomes), mostly the standard method "
-                              "from far starts and exact-data stops at rounding level"),
+    "multistart_study.csv": (
+        0.75,
+        "far starts are chaotic for the standard method: between two OpenBLAS kernels "
+        "173 of 720 rows differed (the quick run: 18 of 72); the outcomes that flip are "
+        "counted by flips_when_nudged",
+    ),
+    "multistart_minima.csv": (
+        1.0,
+        "a summary of multistart_study.csv's rows: minima reached by few runs appear or "
+        "vanish with them (its shares are checked in claims.csv and REPORT.md)",
+    ),
+    "solver_comparison.csv": (
+        0.35,
+        "per-run rows of the convergence-basin Monte Carlo: between two CPUs 965 of "
+        "3720 rows differed (334 in iterations, 81 outcomes), mostly the standard method "
+        "from far starts and exact-data stops at rounding level",
+    ),
     "precision_study.csv": (0.25, "the naive loop and float32 at the PUMA's singular start stop at chaotic points"),
 }
 #: REPORT.md sections (heading prefix) whose Markdown table rows are rendered from Monte Carlo rows
-FLIP_SECTIONS: dict[str, float] = {"## Unique solution? Multi-start study": 1.0,
-                                   "## Does the standard method need scaling?": 0.5,
-                                   "## Distinct minima found": 1.0}
+FLIP_SECTIONS: dict[str, float] = {
+    "## Unique solution? Multi-start study": 1.0,
+    "## Does the standard method need scaling?": 0.5,
+    "## Distinct minima found": 1.0,
+}
 #: Markdown files whose table rows are all rendered from few-seed studies: share of table rows that may differ
 FLIP_TABLES: dict[str, tuple[float, str]] = {
-    "robust_study.md": (0.2, "worst ratio over 10 seeds includes fits that do not converge (plain least squares "
-                        "with 15 % gross errors): 192.3 → 195.8 between two CPUs"),
+    "robust_study.md": (
+        0.2,
+        "worst ratio over 10 seeds includes fits that do not converge (plain least squares "
+        "with 15 % gross errors): 192.3 → 195.8 between two CPUs",
+    )
 }
 #: columns identifying a row (must match exactly even in a Monte Carlo table)
 KEYS: dict[str, tuple[str, ...]] = {
@@ -148,8 +209,16 @@ KEYS: dict[str, tuple[str, ...]] = {
     "multistart_minima.csv": ("robot", "minimum"),
 }
 #: not part of the contract (machine-dependent or binary)
-EXEMPT = ("*_timings.*", "benchmark*", "*.png", "environment.json", "codegen_benchmark.csv", "fleet_benchmark.csv",
-          "solver_comparison_timings.*", "reproduce_timings.csv")
+EXEMPT = (
+    "*_timings.*",
+    "benchmark*",
+    "*.png",
+    "environment.json",
+    "codegen_benchmark.csv",
+    "fleet_benchmark.csv",
+    "solver_comparison_timings.*",
+    "reproduce_timings.csv",
+)
 #: prose cells of claims.csv (compared as text with numbers); 'verdict' is compared exactly
 PROSE_COLUMNS = {"claims.csv": ("ours", "why")}
 #: solver messages: the text around the numbers exactly, the numbers (rounding-level diagnostics) not compared
@@ -242,8 +311,9 @@ def _cell_diffs(file: str, old: dict, new: dict, columns, res: CheckResult, wher
                 continue
         if c in MESSAGE_COLUMNS.get(file, ()):
             if _tokens(str(a))[0] != _tokens(str(b))[0]:
-                out.append(Difference(file, where, c, str(a), str(b), "exact: the message's text (numbers not "
-                                                                      "compared)"))
+                out.append(
+                    Difference(file, where, c, str(a), str(b), "exact: the message's text (numbers not compared)")
+                )
         elif file in PROSE_COLUMNS and c in PROSE_COLUMNS[file]:
             why = compare_prose(str(a), str(b), res, f"{file} {where} {c}")
             if why:
@@ -266,8 +336,9 @@ def compare_csv(file: str, old_path: Path, new_path: Path, res: CheckResult) -> 
     """Compare one table under the contract, appending to ``res``."""
     old, new = _read(old_path), _read(new_path)
     if list(old.columns) != list(new.columns):
-        res.differences.append(Difference(file, "header", "", ",".join(old.columns), ",".join(new.columns),
-                                          "exact: the same columns"))
+        res.differences.append(
+            Difference(file, "header", "", ",".join(old.columns), ",".join(new.columns), "exact: the same columns")
+        )
         return
     keys = KEYS.get(file, ())
     frac = FLIP_ROWS.get(file, (0.0, ""))[0]
@@ -292,8 +363,9 @@ def compare_csv(file: str, old_path: Path, new_path: Path, res: CheckResult) -> 
         d = _cell_diffs(file, old.iloc[i].to_dict(), new.iloc[j].to_dict(), old.columns, res, where)
         if d:
             bad_rows.append(d)
-    bad_rows += [[Difference(file, _row_label(new, j, keys), "(row)", "absent", "new", "Monte Carlo row")]
-                 for j in extra]
+    bad_rows += [
+        [Difference(file, _row_label(new, j, keys), "(row)", "absent", "new", "Monte Carlo row")] for j in extra
+    ]
     _settle_rows(file, bad_rows, frac, max(len(old), 1), res)
 
 
@@ -304,8 +376,16 @@ def _settle_rows(file: str, bad_rows: list[list[Difference]], frac: float, n: in
         res.flips[file] = (len(bad_rows), allowed, n)
         if len(bad_rows) <= allowed:
             return
-        res.differences.append(Difference(file, f"{len(bad_rows)} rows", "(any)", f"≤ {allowed} may differ",
-                                          f"{len(bad_rows)} differ", f"Monte Carlo rows: {frac:.0%} of {n}"))
+        res.differences.append(
+            Difference(
+                file,
+                f"{len(bad_rows)} rows",
+                "(any)",
+                f"≤ {allowed} may differ",
+                f"{len(bad_rows)} differ",
+                f"Monte Carlo rows: {frac:.0%} of {n}",
+            )
+        )
     for d in bad_rows:
         res.differences.extend(d)
 
@@ -325,7 +405,7 @@ def _tokens(s: str) -> tuple[str, list[tuple[str, tuple]]]:
     out = []
     pos = 0
     for m in _ANY.finditer(s):
-        out.append(s[pos:m.start()])
+        out.append(s[pos : m.start()])
         kind = next(k for k in ("share", "kofn", "num") if m.group(k) is not None)
         sm = {"share": _SHARE, "kofn": _KOFN, "num": _NUMBER}[kind].fullmatch(m.group(0))
         vals.append((kind, sm.groups() if kind != "num" else (m.group(0),)))
@@ -371,8 +451,10 @@ def compare_prose(old: str, new: str, res: CheckResult | None = None, where: str
                 return f"share: n = {n} → {nn} (the number of runs must match)"
             # the interval's ends are printed to 1 %
             if not (lo - 0.5 <= pn <= hi + 0.5 or _same_share(p / 100 * n, n, pn / 100 * nn, nn)):
-                return (f"share {pn:g} % outside the committed {p:g} % (n = {n}, {lo:g}–{hi:g} %) and the "
-                        "difference's interval excludes 0")
+                return (
+                    f"share {pn:g} % outside the committed {p:g} % (n = {n}, {lo:g}–{hi:g} %) and the "
+                    "difference's interval excludes 0"
+                )
             if res is not None:
                 res.note("share (Wilson 95 %)", _ratio_in(pn, lo, hi, p), f"{where}: {p:g} % → {pn:g} %")
         elif kind == "kofn":
@@ -381,10 +463,14 @@ def compare_prose(old: str, new: str, res: CheckResult | None = None, where: str
             if k == kn and n == nn:
                 continue
             if not (n and nn and (lo - 1e-12 <= kn / nn <= hi + 1e-12 or _same_share(k, n, kn, nn))):
-                return (f"count {kn} of {nn} outside the Wilson 95 % interval of {k} of {n} "
-                        f"({100 * lo:.0f}–{100 * hi:.0f} %) and the difference's interval excludes 0")
+                return (
+                    f"count {kn} of {nn} outside the Wilson 95 % interval of {k} of {n} "
+                    f"({100 * lo:.0f}–{100 * hi:.0f} %) and the difference's interval excludes 0"
+                )
             if res is not None:
-                res.note("count (Wilson 95 %)", _ratio_in(kn / nn, lo, hi, k / n), f"{where}: {k} of {n} → {kn} of {nn}")
+                res.note(
+                    "count (Wilson 95 %)", _ratio_in(kn / nn, lo, hi, k / n), f"{where}: {k} of {n} → {kn} of {nn}"
+                )
         else:
             x, y = _num(a[0]), _num(b[0])
             lim = prose.rel * abs(x) + max(_unit_last_digit(a[0]), _unit_last_digit(b[0])) * (1 + 1e-9)
@@ -437,8 +523,14 @@ def compare_markdown(file: str, old_path: Path, new_path: Path, res: CheckResult
             if why is None:
                 continue
             sec = section_a[min(i, len(a) - 1)] if a else ""
-            d = Difference(file, f"line {i + 1 if lo is not None else j + 1}", sec[:40],
-                           lo if lo is not None else "(absent)", ln if ln is not None else "(absent)", why)
+            d = Difference(
+                file,
+                f"line {i + 1 if lo is not None else j + 1}",
+                sec[:40],
+                lo if lo is not None else "(absent)",
+                ln if ln is not None else "(absent)",
+                why,
+            )
             mc = next((p for p in FLIP_SECTIONS if sec.startswith(p)), None)
             if mc is None and file in FLIP_TABLES:
                 mc = ""
@@ -467,8 +559,16 @@ def compare_claims_verdicts(old_path: Path, new_path: Path, res: CheckResult) ->
     vo, vn = dict(zip(old.claim_id, old.verdict)), dict(zip(new.claim_id, new.verdict))
     for cid in sorted(set(vo) | set(vn)):
         if vo.get(cid) != vn.get(cid):
-            res.differences.append(Difference("claims.csv", cid, "verdict", str(vo.get(cid, "(absent)")),
-                                              str(vn.get(cid, "(absent)")), "exact: a verdict must not change"))
+            res.differences.append(
+                Difference(
+                    "claims.csv",
+                    cid,
+                    "verdict",
+                    str(vo.get(cid, "(absent)")),
+                    str(vn.get(cid, "(absent)")),
+                    "exact: a verdict must not change",
+                )
+            )
 
 
 def _exempt(name: str) -> bool:
@@ -482,8 +582,16 @@ def compare_files(committed: Path, new: Path, names: Iterable[str], res: CheckRe
         o, n = Path(committed) / name, Path(new) / name
         res.files.append(name)
         if not o.exists() or not n.exists():
-            res.differences.append(Difference(name, "(file)", "", "present" if o.exists() else "absent",
-                                              "present" if n.exists() else "absent", "exact: the same files"))
+            res.differences.append(
+                Difference(
+                    name,
+                    "(file)",
+                    "",
+                    "present" if o.exists() else "absent",
+                    "present" if n.exists() else "absent",
+                    "exact: the same files",
+                )
+            )
             continue
         if name.endswith(".csv"):
             if name == "claims.csv":
@@ -509,9 +617,13 @@ def compare_dirs(committed: str | Path, new: str | Path, only: Iterable[str] | N
     return compare_files(committed, new, names)
 
 
-def regenerate_and_check(generate: Callable[[Path], object], committed: str | Path,
-                         only: Iterable[str] | None = None, out: Callable[[str], None] = print,
-                         refresh: str = "") -> int:
+def regenerate_and_check(
+    generate: Callable[[Path], object],
+    committed: str | Path,
+    only: Iterable[str] | None = None,
+    out: Callable[[str], None] = print,
+    refresh: str = "",
+) -> int:
     """Run ``generate(tmp)`` into a temporary folder, compare with ``committed``, print the report; 0 if it passes.
 
     ``only`` restricts the comparison to these file names (a study script
@@ -522,8 +634,10 @@ def regenerate_and_check(generate: Callable[[Path], object], committed: str | Pa
 
     committed = Path(committed)
     if not committed.is_dir():
-        raise FileNotFoundError(f"{committed}: no committed results to check against (run from a checkout of the "
-                                "repository, or pass the folder)")
+        raise FileNotFoundError(
+            f"{committed}: no committed results to check against (run from a checkout of the "
+            "repository, or pass the folder)"
+        )
     with tempfile.TemporaryDirectory(prefix="casadical-check-") as tmp:
         generate(Path(tmp))
         res = compare_dirs(committed, tmp, only)
@@ -556,36 +670,46 @@ def check_script(script: str | Path, argv: list[str], committed: str | Path | No
         proc = subprocess.run([sys.executable, str(script), *args, "--out", str(tmp)], env=env)
         if proc.returncode:
             raise SystemExit(f"{script.name} failed (exit {proc.returncode}); nothing to check")
+
     return regenerate_and_check(run, committed, refresh=f"python3 scripts/{script.name} {' '.join(args)}".strip())
 
 
 def contract_text() -> str:
     """The contract as printed by the checker: tolerance classes, rules, Monte Carlo allowances."""
-    out = ["Reproducibility contract (casadical/studies/check.py): a float passes when |new − committed| ≤ "
-           "abs + rel·|committed|", ""]
+    out = [
+        "Reproducibility contract (casadical/studies/check.py): a float passes when |new − committed| ≤ "
+        "abs + rel·|committed|",
+        "",
+    ]
     w = max(len(c.name) for c in CLASSES.values())
     for c in CLASSES.values():
         lim = "not compared" if c.rel is None else f"rel {c.rel:<6g} abs {c.abs:<6g}"
         out.append(f"  {c.name:<{w}}  {lim:<24} {c.why}")
-    out += ["", "  per table and column (first match; other floats: *_mm/*_deg → double-mm, *_mm2 → rounding-mm2, "
-            "else double; text/ints → exact):"]
+    out += [
+        "",
+        "  per table and column (first match; other floats: *_mm/*_deg → double-mm, *_mm2 → rounding-mm2, "
+        "else double; text/ints → exact):",
+    ]
     for pat, cols, where, cls in RULES:
         out.append(f"    {pat:<22} {cols:<34} {'(' + where.__name__ + ')' if where else '':<16} {cls}")
     out += ["", "  Monte Carlo per-run rows that may differ beyond tolerance (flip on rounding):"]
     out += [f"    {f:<26} ≤ {frac:.0%} of the rows — {why}" for f, (frac, why) in FLIP_ROWS.items()]
     out += [f"    *.md section '{s[3:]}' tables  ≤ {frac:.0%} of their rows" for s, frac in FLIP_SECTIONS.items()]
     out += [f"    {f} tables  ≤ {frac:.0%} of their rows — {why}" for f, (frac, why) in FLIP_TABLES.items()]
-    out += ["", "  prose (REPORT.md, *.md, claims.csv ours/why): text exact; numbers 'prose'; a share "
-            "'p % (n = N, lo–hi %)' or a count 'k of n' passes inside the committed Wilson 95 % interval",
-            "  (or where the 99.9 % interval of the difference new − committed, Newcombe, contains 0: many shares "
-            "per file);",
-            "  claims.csv verdict: identical.  Not compared: " + ", ".join(EXEMPT)]
+    out += [
+        "",
+        "  prose (REPORT.md, *.md, claims.csv ours/why): text exact; numbers 'prose'; a share "
+        "'p % (n = N, lo–hi %)' or a count 'k of n' passes inside the committed Wilson 95 % interval",
+        "  (or where the 99.9 % interval of the difference new − committed, Newcombe, contains 0: many shares "
+        "per file);",
+        "  claims.csv verdict: identical.  Not compared: " + ", ".join(EXEMPT),
+    ]
     return "\n".join(out)
 
 
 def _clip(s: str, n: int) -> str:
     s = str(s)
-    return s if len(s) <= n else s[:n - 1] + "…"
+    return s if len(s) <= n else s[: n - 1] + "…"
 
 
 def render_result(res: CheckResult, committed: str = "", new: str = "", width: int = 60) -> str:
@@ -595,16 +719,18 @@ def render_result(res: CheckResult, committed: str = "", new: str = "", width: i
         out.append("Monte Carlo rows differing beyond tolerance (allowed by the contract):")
         out += [f"  {f}: {k} of {n} rows (≤ {a} allowed)" for f, (k, a, n) in sorted(res.flips.items())]
     if res.largest:
-        out.append("largest difference within the contract per class, as a fraction of its tolerance "
-                   "(1 = at the limit):")
+        out.append(
+            "largest difference within the contract per class, as a fraction of its tolerance (1 = at the limit):"
+        )
         out += [f"  {c:<22} {r:8.3g}  at {_clip(w, 90)}" for c, (r, w) in sorted(res.largest.items())]
     if res.ok:
         out.append("PASS: every difference is within the reproducibility contract")
         return "\n".join(out)
     out.append(f"FAIL: {len(res.differences)} difference(s) beyond the contract:")
     hdr = ("file", "row", "column", "committed", "new", "tolerance")
-    rows = [(d.file, d.row, d.column, _clip(d.committed, width), _clip(d.new, width), d.tolerance)
-            for d in res.differences]
+    rows = [
+        (d.file, d.row, d.column, _clip(d.committed, width), _clip(d.new, width), d.tolerance) for d in res.differences
+    ]
     ws = [min(max(len(str(r[k])) for r in rows + [hdr]), 60 if k < 3 else width) for k in range(6)]
     out.append("  ".join(h.ljust(w) for h, w in zip(hdr, ws)))
     out += ["  ".join(_clip(c, w).ljust(w) for c, w in zip(r, ws)) for r in rows]

@@ -16,16 +16,28 @@ from ..result import CalibrationResult
 from ..solvers import Options, calibrate, prepare
 from ..solvers.common import Prepared
 
-__all__ = ["THESIS", "CMM_ACCURACY_MM", "CMM_REPEATABILITY_MM", "SINGULAR_RTOL", "MethodSpec", "METHOD_SPECS",
-           "quiet_calibrate", "quiet_prepare", "param_errors", "rms", "optimal_scaling_fn", "is_singular"]
+__all__ = [
+    "THESIS",
+    "CMM_ACCURACY_MM",
+    "CMM_REPEATABILITY_MM",
+    "SINGULAR_RTOL",
+    "MethodSpec",
+    "METHOD_SPECS",
+    "quiet_calibrate",
+    "quiet_prepare",
+    "param_errors",
+    "rms",
+    "optimal_scaling_fn",
+    "is_singular",
+]
 
 #: condition numbers and other figures quoted in Ives (1995), sec. 5 (the only numeric constants of the report)
 THESIS: dict[str, Any] = {
     "gmf_cond": {"J": 64869.6, "J_thesis": 235.09, "J_p": 55.12, "R_B": 14.69},
     "puma_cond": {"J": 2.788e9, "J_p": 1606.0, "R_B": 8.0},
-    "gmf_method_diff": 1e-9,          # sec. 5.1.2 "1E-9 or less"
-    "puma_std_better_mm": 0.02,       # sec. 5.2 "less than 0.02 mm better"
-    "noise_mm": 0.2,                  # sec. 5.1.2 "2 tenths of a millimeter or less"
+    "gmf_method_diff": 1e-9,  # sec. 5.1.2 "1E-9 or less"
+    "puma_std_better_mm": 0.02,  # sec. 5.2 "less than 0.02 mm better"
+    "noise_mm": 0.2,  # sec. 5.1.2 "2 tenths of a millimeter or less"
 }
 #: CMM accuracy and repeatability claimed for Lei's Mitutoya CX-D2 (sec. 5.2), mm
 CMM_ACCURACY_MM = 0.1
@@ -74,13 +86,25 @@ class MethodSpec:
 #: the methods compared in sec. 5.1 and 5.2 (study labels of registry methods, :mod:`casadical.methods`)
 METHOD_SPECS: tuple[MethodSpec, ...] = (
     MethodSpec("standard", "standard", {"scaling": "none"}, "standard method (sec. 2.3), unscaled, Gauss–Newton"),
-    MethodSpec("standard-thesis-scaled", "standard", {"scaling": "thesis"},
-               "standard method, translational columns × Σ|t| (sec. 3.2.1.2)"),
+    MethodSpec(
+        "standard-thesis-scaled",
+        "standard",
+        {"scaling": "thesis"},
+        "standard method, translational columns × Σ|t| (sec. 3.2.1.2)",
+    ),
     MethodSpec("two-step", "two-step", {}, "the thesis's new method (sec. 4)"),
-    MethodSpec("varpro-golub-pereyra", "varpro", {"jacobian": "golub-pereyra"},
-               "variable projection, exact Golub–Pereyra Jacobian, Levenberg–Marquardt"),
-    MethodSpec("varpro-kaufman", "varpro", {"jacobian": "kaufman"},
-               "variable projection, Kaufman Jacobian (= J_p), Levenberg–Marquardt"),
+    MethodSpec(
+        "varpro-golub-pereyra",
+        "varpro",
+        {"jacobian": "golub-pereyra"},
+        "variable projection, exact Golub–Pereyra Jacobian, Levenberg–Marquardt",
+    ),
+    MethodSpec(
+        "varpro-kaufman",
+        "varpro",
+        {"jacobian": "kaufman"},
+        "variable projection, Kaufman Jacobian (= J_p), Levenberg–Marquardt",
+    ),
     MethodSpec("ipopt", "ipopt", {}, "IPOPT (CasADi nlpsol), full problem, exact Hessian"),
     MethodSpec("scipy-lm", "scipy-lm", {}, "scipy least_squares(method='lm'), full problem"),
 )

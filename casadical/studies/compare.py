@@ -107,20 +107,51 @@ from .compare_design import (  # noqa: F401
 )
 
 __all__ = [
-    "METHOD_SPECS", "DEFAULT_METHODS", "REFERENCE_METHODS", "ROBOTS", "COLUMNS", "COLUMN_DOC",
-    "REL_TOL", "ABS_TOL_PER_POSE", "Level", "Design", "DatasetTask",
-    "full_design", "quick_design", "stable_seed", "true_model", "make_dataset", "start_parameters",
-    "reached_global", "reference_optimum", "run_method", "run_dataset", "build_tasks", "run_study",
-    "plot_convergence_basin", "plot_arms", "plot_solver_times", "summary_markdown", "timings_markdown",
-    "write_outputs", "load_results", "limit_blas_threads", "method_variant", "parse_variant", "label_of", "TIMING_COLUMNS", "assign_minima",
+    "METHOD_SPECS",
+    "DEFAULT_METHODS",
+    "REFERENCE_METHODS",
+    "ROBOTS",
+    "COLUMNS",
+    "COLUMN_DOC",
+    "REL_TOL",
+    "ABS_TOL_PER_POSE",
+    "Level",
+    "Design",
+    "DatasetTask",
+    "full_design",
+    "quick_design",
+    "stable_seed",
+    "true_model",
+    "make_dataset",
+    "start_parameters",
+    "reached_global",
+    "reference_optimum",
+    "run_method",
+    "run_dataset",
+    "build_tasks",
+    "run_study",
+    "plot_convergence_basin",
+    "plot_arms",
+    "plot_solver_times",
+    "summary_markdown",
+    "timings_markdown",
+    "write_outputs",
+    "load_results",
+    "limit_blas_threads",
+    "method_variant",
+    "parse_variant",
+    "label_of",
+    "TIMING_COLUMNS",
+    "assign_minima",
 ]
+
 
 def method_variant(label: str) -> tuple[str, str]:
     """(calibrate method, canonical variant text) of a study label in the method vocabulary of
     :mod:`casadical.solvers.spec`: ``'standard-none'`` → ``('standard', 'scaling=none')``; ``''`` for defaults."""
     try:
         spec = _spec(label)
-    except ValueError:   # an option the vocabulary rejects: the run records the solver's error; keep the text
+    except ValueError:  # an option the vocabulary rejects: the run records the solver's error; keep the text
         method, opts = METHOD_SPECS[label]
         return method, ",".join(f"{k}={v}" for k, v in opts.items() if k not in _NOT_VARIANT)
     return spec.method, spec.variant
@@ -159,8 +190,10 @@ def label_of(name: str) -> str:
         spec = _spec(label)
         if spec.method == want.method and spec.options == want.options:
             return label
-    raise ValueError(f"unknown method {name!r} for the comparison; choose a label ({', '.join(METHOD_SPECS)}) or "
-                     f"its method text ({', '.join(_spec(k).label for k in METHOD_SPECS)})")
+    raise ValueError(
+        f"unknown method {name!r} for the comparison; choose a label ({', '.join(METHOD_SPECS)}) or "
+        f"its method text ({', '.join(_spec(k).label for k in METHOD_SPECS)})"
+    )
 
 
 def stable_seed(*parts: Any) -> int:
@@ -207,15 +240,27 @@ def build_tasks(design: Design, only_seed: int | None = None) -> list[DatasetTas
                 levels = list(design.levels)
                 if (noise, M) == tuple(design.centre):
                     levels += list(design.arm_levels)
-                starts = [(lv, stable_seed("start", robot, lv.arm, lv.rot_deg, lv.trans_mm, float(noise), M, rep))
-                          for lv in levels]
+                starts = [
+                    (lv, stable_seed("start", robot, lv.arm, lv.rot_deg, lv.trans_mm, float(noise), M, rep))
+                    for lv in levels
+                ]
                 if only_seed is not None:
                     starts = [s for s in starts if s[1] == only_seed]
                 if not starts:
                     continue
-                tasks.append(DatasetTask(robot, float(noise), int(M), rep,
-                                         stable_seed("data", robot, float(noise), M, rep), starts,
-                                         tuple(design.methods), design.max_iter, design.noise_kind))
+                tasks.append(
+                    DatasetTask(
+                        robot,
+                        float(noise),
+                        int(M),
+                        rep,
+                        stable_seed("data", robot, float(noise), M, rep),
+                        starts,
+                        tuple(design.methods),
+                        design.max_iter,
+                        design.noise_kind,
+                    )
+                )
     weight = {"gmf": 1.0, "puma": 1.0, "arm7": 1.3}
     tasks.sort(key=lambda t: -(t.n_poses * len(t.starts) * weight.get(t.robot, 1.0)))
     return tasks
@@ -223,6 +268,7 @@ def build_tasks(design: Design, only_seed: int | None = None) -> list[DatasetTas
 
 # ---------------------------------------------------------------------------
 # robots, data, starts
+
 
 @cache
 def true_model(robot: str) -> RobotModel:
@@ -240,14 +286,14 @@ def true_model(robot: str) -> RobotModel:
     return model.with_parameters(eta, source=f"{model.source} (true: nominal + perturbation, seed {seed})")
 
 
-def make_dataset(robot: str, n_poses: int, noise_mm: float, data_seed: int,
-                 noise_kind: str = "uniform") -> Measurements:
+def make_dataset(
+    robot: str, n_poses: int, noise_mm: float, data_seed: int, noise_kind: str = "uniform"
+) -> Measurements:
     """Simulated measurements of the true robot (joints uniform in ±90°)."""
     return simulate_measurements(true_model(robot), n_poses, seed=data_seed, noise_mm=noise_mm, noise=noise_kind)
 
 
-def start_parameters(model: RobotModel, eta_true: np.ndarray, rot_deg: float, trans_mm: float,
-                     seed: int) -> np.ndarray:
+def start_parameters(model: RobotModel, eta_true: np.ndarray, rot_deg: float, trans_mm: float, seed: int) -> np.ndarray:
     """eta_true with every rotational parameter ± rot_deg and every translational ± trans_mm.
 
     Signs are independent and uniformly random from ``seed``; internal units (rad, mm).
@@ -314,8 +360,12 @@ def reference_optimum(prep: Prepared, eta_true: np.ndarray, max_iter: int = 200)
         if np.isfinite(res.cost):
             cands[label] = (float(res.cost), np.asarray(res.eta, float))
     best = min(cands, key=lambda k: cands[k][0])
-    return {"cost": float(cands[best][0]), "eta": cands[best][1], "method": best,
-            "costs": {k: float(v[0]) for k, v in cands.items()}}
+    return {
+        "cost": float(cands[best][0]),
+        "eta": cands[best][1],
+        "method": best,
+        "costs": {k: float(v[0]) for k, v in cands.items()},
+    }
 
 
 def run_method(prep: Prepared, label: str, eta_true: np.ndarray, ref: dict[str, Any], opts: Options) -> dict[str, Any]:
@@ -331,22 +381,46 @@ def run_method(prep: Prepared, label: str, eta_true: np.ndarray, ref: dict[str, 
         wall = time.perf_counter() - t0
         cost = float(res.cost)
         rot, tr = _param_errors(model, res.eta, eta_true)
-        out = {"reached_global": reached_global(cost, ref["cost"], M), "success": bool(res.success),
-               "status": str(res.status), "error": "", "iterations": int(res.iterations),
-               "nfev": int(res.nfev), "njev": int(res.njev), "time_ms": 1e3 * float(res.time_s),
-               "wall_ms": 1e3 * wall, "cost_mm2": cost,
-               "max_rot_err_deg": rot, "max_trans_err_mm": tr, "message": str(res.message)[:200]}
+        out = {
+            "reached_global": reached_global(cost, ref["cost"], M),
+            "success": bool(res.success),
+            "status": str(res.status),
+            "error": "",
+            "iterations": int(res.iterations),
+            "nfev": int(res.nfev),
+            "njev": int(res.njev),
+            "time_ms": 1e3 * float(res.time_s),
+            "wall_ms": 1e3 * wall,
+            "cost_mm2": cost,
+            "max_rot_err_deg": rot,
+            "max_trans_err_mm": tr,
+            "message": str(res.message)[:200],
+        }
     except Exception as exc:  # noqa: BLE001 - a crashing run must not stop the study
         wall = time.perf_counter() - t0
-        out = {"reached_global": False, "success": False, "status": "error",
-               "error": f"{type(exc).__name__}: {exc}"[:300], "iterations": 0, "nfev": 0, "njev": 0,
-               "time_ms": 1e3 * wall, "wall_ms": 1e3 * wall, "cost_mm2": float("nan"),
-               "max_rot_err_deg": float("nan"), "max_trans_err_mm": float("nan"), "message": ""}
+        out = {
+            "reached_global": False,
+            "success": False,
+            "status": "error",
+            "error": f"{type(exc).__name__}: {exc}"[:300],
+            "iterations": 0,
+            "nfev": 0,
+            "njev": 0,
+            "time_ms": 1e3 * wall,
+            "wall_ms": 1e3 * wall,
+            "cost_mm2": float("nan"),
+            "max_rot_err_deg": float("nan"),
+            "max_trans_err_mm": float("nan"),
+            "message": "",
+        }
     out["ref_cost_mm2"] = ref["cost"]
     out["ref_method"] = ref["method"]
     out["cost_excess_mm2"] = out["cost_mm2"] - ref["cost"]
-    out["rms_mm"] = math.sqrt(2.0 * out["cost_mm2"] / (3 * M)) if np.isfinite(out["cost_mm2"]) and out["cost_mm2"] >= 0 \
+    out["rms_mm"] = (
+        math.sqrt(2.0 * out["cost_mm2"] / (3 * M))
+        if np.isfinite(out["cost_mm2"]) and out["cost_mm2"] >= 0
         else float("nan")
+    )
     out["ref_max_rot_err_deg"], out["ref_max_trans_err_mm"] = ref["max_rot_err_deg"], ref["max_trans_err_mm"]
     return out
 
@@ -358,8 +432,13 @@ def run_dataset(task: DatasetTask) -> list[dict[str, Any]]:
     """
     limit_blas_threads(1)
     rows = []
-    base = {"robot": task.robot, "noise_mm": task.noise_mm, "n_poses": task.n_poses,
-            "replicate": task.replicate, "data_seed": task.data_seed}
+    base = {
+        "robot": task.robot,
+        "noise_mm": task.noise_mm,
+        "n_poses": task.n_poses,
+        "replicate": task.replicate,
+        "data_seed": task.data_seed,
+    }
     try:
         true = true_model(task.robot)
         eta_true = true.eta_nominal
@@ -376,11 +455,26 @@ def run_dataset(task: DatasetTask) -> list[dict[str, Any]]:
             for label in task.methods:
                 row = dict.fromkeys(COLUMNS + TIMING_COLUMNS, float("nan"))
                 method, variant = method_variant(label) if label in METHOD_SPECS else (label, label)
-                row.update(base, arm=lv.arm, level=lv.index, init_rot_err_deg=lv.rot_deg,
-                           init_trans_err_mm=lv.trans_mm, seed=seed, label=label, method=method, variant=variant,
-                           reached_global=False,
-                           success=False, status="error", error=err, ref_method="", message="",
-                           iterations=0, nfev=0, njev=0)
+                row.update(
+                    base,
+                    arm=lv.arm,
+                    level=lv.index,
+                    init_rot_err_deg=lv.rot_deg,
+                    init_trans_err_mm=lv.trans_mm,
+                    seed=seed,
+                    label=label,
+                    method=method,
+                    variant=variant,
+                    reached_global=False,
+                    success=False,
+                    status="error",
+                    error=err,
+                    ref_method="",
+                    message="",
+                    iterations=0,
+                    nfev=0,
+                    njev=0,
+                )
                 rows.append(row)
         return rows
     for lv, seed in task.starts:
@@ -388,8 +482,17 @@ def run_dataset(task: DatasetTask) -> list[dict[str, Any]]:
         p = _with_start(prep, eta0, eta_true)
         for label in task.methods:
             method, variant = method_variant(label)
-            row = dict(base, arm=lv.arm, level=lv.index, init_rot_err_deg=lv.rot_deg,
-                       init_trans_err_mm=lv.trans_mm, seed=seed, label=label, method=method, variant=variant)
+            row = dict(
+                base,
+                arm=lv.arm,
+                level=lv.index,
+                init_rot_err_deg=lv.rot_deg,
+                init_trans_err_mm=lv.trans_mm,
+                seed=seed,
+                label=label,
+                method=method,
+                variant=variant,
+            )
             row.update(run_method(p, label, eta_true, ref, opts))
             rows.append({k: row.get(k) for k in COLUMNS + TIMING_COLUMNS})
     return rows
@@ -397,6 +500,7 @@ def run_dataset(task: DatasetTask) -> list[dict[str, Any]]:
 
 # ---------------------------------------------------------------------------
 # running
+
 
 def limit_blas_threads(n: int = 1) -> bool:
     """Limit OpenBLAS/OpenMP threads of this process to ``n`` (:func:`casadical.threads.limit_threads`).
@@ -414,9 +518,15 @@ def limit_blas_threads(n: int = 1) -> bool:
 CHECKPOINT_EVERY_S = 2.0
 
 
-def run_study(design: Design, jobs: int = -1, progress: bool = True, only_seed: int | None = None,
-              stream=None, scheduler=None,
-              checkpoint: Callable[[pd.DataFrame], None] | None = None) -> pd.DataFrame:
+def run_study(
+    design: Design,
+    jobs: int = -1,
+    progress: bool = True,
+    only_seed: int | None = None,
+    stream=None,
+    scheduler=None,
+    checkpoint: Callable[[pd.DataFrame], None] | None = None,
+) -> pd.DataFrame:
     """Run a design; one row per (data set, start, method).
 
     Parameters
@@ -441,8 +551,10 @@ def run_study(design: Design, jobs: int = -1, progress: bool = True, only_seed: 
     """
     tasks = build_tasks(design, only_seed)
     if only_seed is not None and not tasks:
-        raise ValueError(f"seed {only_seed} is not a run of the {design.name} design "
-                         "(take it from the 'seed' column of the CSV, and use the same --quick/--replicates)")
+        raise ValueError(
+            f"seed {only_seed} is not a run of the {design.name} design "
+            "(take it from the 'seed' column of the CSV, and use the same --quick/--replicates)"
+        )
     total = sum(t.n_runs for t in tasks)
     t0 = time.perf_counter()
     rows: list[dict[str, Any]] = []
@@ -477,8 +589,11 @@ def run_study(design: Design, jobs: int = -1, progress: bool = True, only_seed: 
 def assign_minima(df: pd.DataFrame) -> pd.DataFrame:
     """Add ``outcome`` and ``minimum`` (distinct converged end points per data set, 0 = global; see module doc)."""
     df = df.copy()
-    df["outcome"] = np.where(df.status == "error", "error", np.where(
-        df.reached_global, "global optimum", np.where(df.success, "other converged point", "not converged")))
+    df["outcome"] = np.where(
+        df.status == "error",
+        "error",
+        np.where(df.reached_global, "global optimum", np.where(df.success, "other converged point", "not converged")),
+    )
     minimum = np.full(len(df), -1, dtype=int)
     keys = ["robot", "noise_mm", "n_poses", "replicate"]
     for _, grp in df.groupby(keys, sort=False):

@@ -15,9 +15,27 @@ from typing import Any
 from ..methods import METHODS as _REGISTRY
 from ..methods import method_names
 
-__all__ = ["METHOD_SPECS", "DEFAULT_METHODS", "REFERENCE_METHODS", "REL_TOL", "ABS_TOL_PER_POSE", "ROBOTS",
-           "TRUE_PERTURBATION", "COLUMN_DOC", "COLUMNS", "TIMING_DOC", "TIMING_COLUMNS", "RUN_KEYS", "Level",
-           "Design", "JOINT_LEVELS", "ROT_ARM", "TRANS_ARM", "full_design", "quick_design"]
+__all__ = [
+    "METHOD_SPECS",
+    "DEFAULT_METHODS",
+    "REFERENCE_METHODS",
+    "REL_TOL",
+    "ABS_TOL_PER_POSE",
+    "ROBOTS",
+    "TRUE_PERTURBATION",
+    "COLUMN_DOC",
+    "COLUMNS",
+    "TIMING_DOC",
+    "TIMING_COLUMNS",
+    "RUN_KEYS",
+    "Level",
+    "Design",
+    "JOINT_LEVELS",
+    "ROT_ARM",
+    "TRANS_ARM",
+    "full_design",
+    "quick_design",
+]
 
 #: study label → (solver of :func:`casadical.solvers.calibrate`, its options)
 METHOD_SPECS: dict[str, tuple[str, dict[str, Any]]] = {
@@ -31,7 +49,7 @@ METHOD_SPECS: dict[str, tuple[str, dict[str, Any]]] = {
     "scipy-lm": ("scipy-lm", {}),
 }
 DEFAULT_METHODS: tuple[str, ...] = tuple(METHOD_SPECS)
-for _label, (_method, _opts) in METHOD_SPECS.items():   # a study label names a registered method and its options
+for _label, (_method, _opts) in METHOD_SPECS.items():  # a study label names a registered method and its options
     if _method not in _REGISTRY or not set(_opts) <= set(_REGISTRY[_method].options):
         raise ImportError(f"compare label {_label!r}: {_method} {sorted(_opts)} is not in casadical.methods")
 #: options that do not change the method (left out of the variant string): the registry's ``variant=False``
@@ -58,7 +76,7 @@ TRUE_PERTURBATION = {"rot_deg": 0.5, "trans_mm": 2.0}
 #: the CSV's columns and what they hold (units in the names)
 COLUMN_DOC: dict[str, str] = {
     "arm": "design arm: 'joint' (rotational and translational start errors grow together), "
-           "'rot' (rotational error varies, translational 1 mm), 'trans' (translational varies, rotational 0.1°)",
+    "'rot' (rotational error varies, translational 1 mm), 'trans' (translational varies, rotational 0.1°)",
     "robot": "gmf | puma | arm7",
     "level": "index of the initial error level along the arm (0 = smallest)",
     "init_rot_err_deg": "start error of every rotational parameter, degrees (± with random sign)",
@@ -71,11 +89,10 @@ COLUMN_DOC: dict[str, str] = {
     "label": "study label of the method (the --methods name)",
     "method": f"calibrate method ({', '.join(method_names())})",
     "variant": "the method's options in the method vocabulary (key=value,...; empty for the defaults); "
-               "method:variant names the method in the reports",
-    "outcome": "global optimum | other converged point (success flag, not the global optimum) | not converged | "
-               "error",
+    "method:variant names the method in the reports",
+    "outcome": "global optimum | other converged point (success flag, not the global optimum) | not converged | error",
     "minimum": "distinct converged end point within the data set: 0 = global optimum, 1, 2, ... others by "
-               "increasing cost, -1 = not converged",
+    "increasing cost, -1 = not converged",
     "reached_global": "cost within the global-optimum rule of the reference (see report)",
     "success": "the solver's own success flag (a convergence test was met)",
     "status": "the solver's status string ('error' if the run raised)",
@@ -98,8 +115,7 @@ COLUMNS: tuple[str, ...] = tuple(COLUMN_DOC)
 #: the machine-dependent columns, written to solver_comparison_timings.csv with the run keys
 TIMING_DOC: dict[str, str] = {
     "time_ms": "solve wall time measured by the solver (CasADi Functions already built), ms",
-    "wall_ms": "wall time around the solve call (includes building the IPOPT solver on its first "
-               "use per data set), ms",
+    "wall_ms": "wall time around the solve call (includes building the IPOPT solver on its first use per data set), ms",
 }
 TIMING_COLUMNS: tuple[str, ...] = tuple(TIMING_DOC)
 #: columns that identify a run (joined with the timings)
@@ -108,6 +124,7 @@ RUN_KEYS: tuple[str, ...] = ("robot", "arm", "level", "noise_mm", "n_poses", "re
 
 # ---------------------------------------------------------------------------
 # design
+
 
 @dataclass(frozen=True)
 class Level:
@@ -162,10 +179,12 @@ class Design:
         lv = ", ".join(l.label for l in self.levels)
         arms = ", ".join(f"{l.arm}:{l.label}" for l in self.arm_levels) or "none"
         cond = ", ".join(f"{n:g} mm/{m} poses" for n, m in self.conditions)
-        return (f"design '{self.name}': robots {', '.join(self.robots)}; joint-arm levels {lv}; "
-                f"single-factor arms (at {self.centre[0]:g} mm/{self.centre[1]} poses) {arms}; "
-                f"conditions (noise, poses) {cond}; {self.replicates} replicate(s); "
-                f"methods {', '.join(self.methods)}; max_iter {self.max_iter}; {self.noise_kind} noise")
+        return (
+            f"design '{self.name}': robots {', '.join(self.robots)}; joint-arm levels {lv}; "
+            f"single-factor arms (at {self.centre[0]:g} mm/{self.centre[1]} poses) {arms}; "
+            f"conditions (noise, poses) {cond}; {self.replicates} replicate(s); "
+            f"methods {', '.join(self.methods)}; max_iter {self.max_iter}; {self.noise_kind} noise"
+        )
 
 
 def _levels(arm: str, pairs: Iterable[tuple[float, float]]) -> tuple[Level, ...]:
@@ -178,20 +197,37 @@ ROT_ARM = ((0.1, 1.0), (1.0, 1.0), (5.0, 1.0), (15.0, 1.0), (45.0, 1.0))
 TRANS_ARM = ((0.1, 1.0), (0.1, 10.0), (0.1, 100.0), (0.1, 1000.0))
 
 
-def full_design(replicates: int = 5, methods: Sequence[str] = DEFAULT_METHODS,
-                robots: Sequence[str] = tuple(ROBOTS), max_iter: int = 100) -> Design:
+def full_design(
+    replicates: int = 5,
+    methods: Sequence[str] = DEFAULT_METHODS,
+    robots: Sequence[str] = tuple(ROBOTS),
+    max_iter: int = 100,
+) -> Design:
     """The full study: 3 robots × 6 joint levels × 4 conditions (+ 8 single-factor starts at the centre)."""
-    return Design("full", tuple(robots), _levels("joint", JOINT_LEVELS),
-                  _levels("rot", ROT_ARM[1:]) + _levels("trans", TRANS_ARM[1:]),
-                  conditions=((0.0, 30), (0.02, 30), (0.2, 30), (0.02, 100)), centre=(0.02, 30),
-                  replicates=replicates, methods=tuple(methods), max_iter=max_iter)
+    return Design(
+        "full",
+        tuple(robots),
+        _levels("joint", JOINT_LEVELS),
+        _levels("rot", ROT_ARM[1:]) + _levels("trans", TRANS_ARM[1:]),
+        conditions=((0.0, 30), (0.02, 30), (0.2, 30), (0.02, 100)),
+        centre=(0.02, 30),
+        replicates=replicates,
+        methods=tuple(methods),
+        max_iter=max_iter,
+    )
 
 
-def quick_design(methods: Sequence[str] = DEFAULT_METHODS, robots: Sequence[str] = tuple(ROBOTS),
-                 max_iter: int = 100) -> Design:
+def quick_design(
+    methods: Sequence[str] = DEFAULT_METHODS, robots: Sequence[str] = tuple(ROBOTS), max_iter: int = 100
+) -> Design:
     """A tiny design for CI: 2 joint levels, one condition, one replicate."""
-    return Design("quick", tuple(robots), _levels("joint", ((1.0, 10.0), (15.0, 100.0))),
-                  conditions=((0.02, 30),), centre=(0.02, 30), replicates=1, methods=tuple(methods),
-                  max_iter=max_iter)
-
-
+    return Design(
+        "quick",
+        tuple(robots),
+        _levels("joint", ((1.0, 10.0), (15.0, 100.0))),
+        conditions=((0.02, 30),),
+        centre=(0.02, 30),
+        replicates=1,
+        methods=tuple(methods),
+        max_iter=max_iter,
+    )

@@ -76,9 +76,20 @@ class ReproduceConfig:
     @classmethod
     def quick_mode(cls) -> ReproduceConfig:
         """A reduced configuration that runs end to end in well under two minutes."""
-        return cls(quick=True, fresh_poses=50, units=("mm", "inch"), sens_M=(15, 30), sens_range_deg=(45.0, 90.0),
-                   sens_seeds=(0,), stopping_iters=8, multistart_levels=((30.0, 300.0),), multistart_starts=6,
-                   pose_counts_puma=(12, 24), pose_counts_synthetic=(15, 60), pose_subsets=3)
+        return cls(
+            quick=True,
+            fresh_poses=50,
+            units=("mm", "inch"),
+            sens_M=(15, 30),
+            sens_range_deg=(45.0, 90.0),
+            sens_seeds=(0,),
+            stopping_iters=8,
+            multistart_levels=((30.0, 300.0),),
+            multistart_starts=6,
+            pose_counts_puma=(12, 24),
+            pose_counts_synthetic=(15, 60),
+            pose_subsets=3,
+        )
 
 
 @dataclass

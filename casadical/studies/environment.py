@@ -38,8 +38,10 @@ def _numpy_simd() -> dict:
         from numpy._core._multiarray_umath import __cpu_baseline__, __cpu_dispatch__, __cpu_features__
     except ImportError:  # numpy < 2
         return {}
-    return {"baseline": list(__cpu_baseline__),
-            "dispatch_enabled": [d for d in __cpu_dispatch__ if __cpu_features__.get(d)]}
+    return {
+        "baseline": list(__cpu_baseline__),
+        "dispatch_enabled": [d for d in __cpu_dispatch__ if __cpu_features__.get(d)],
+    }
 
 
 def environment() -> dict:
@@ -54,14 +56,29 @@ def environment() -> dict:
             versions[p] = metadata.version(p)
         except metadata.PackageNotFoundError:
             versions[p] = None
-    blas = sorted(({k: i.get(k) for k in ("internal_api", "prefix", "version", "architecture", "num_threads")}
-                   for i in threadpool_info() if i.get("user_api") == "blas"),
-                  key=lambda b: (str(b["prefix"]), str(b["version"])))   # load order varies
-    env = {k: os.environ[k] for k in ("OPENBLAS_CORETYPE", "NPY_DISABLE_CPU_FEATURES", "OMP_NUM_THREADS")
-           if k in os.environ}
-    return {"python": sys.version.split()[0], "platform": platform.platform(), "cpu": cpu_model(),
-            "cpu_count": os.cpu_count(), "packages": versions, "blas": blas, "numpy_simd": _numpy_simd(),
-            "environment_variables": env}
+    blas = sorted(
+        (
+            {k: i.get(k) for k in ("internal_api", "prefix", "version", "architecture", "num_threads")}
+            for i in threadpool_info()
+            if i.get("user_api") == "blas"
+        ),
+        key=lambda b: (str(b["prefix"]), str(b["version"])),
+    )  # load order varies
+    env = {
+        k: os.environ[k]
+        for k in ("OPENBLAS_CORETYPE", "NPY_DISABLE_CPU_FEATURES", "OMP_NUM_THREADS")
+        if k in os.environ
+    }
+    return {
+        "python": sys.version.split()[0],
+        "platform": platform.platform(),
+        "cpu": cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "packages": versions,
+        "blas": blas,
+        "numpy_simd": _numpy_simd(),
+        "environment_variables": env,
+    }
 
 
 def environment_json() -> str:

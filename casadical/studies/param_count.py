@@ -27,8 +27,14 @@ from .claims import Claim, verdict
 from .config import Reproduction
 from .render import md_table
 
-__all__ = ["PROBLEM_FILES", "CHAINS", "complete_model", "parameter_count_study", "parameter_count_claims",
-           "render_parameter_count"]
+__all__ = [
+    "PROBLEM_FILES",
+    "CHAINS",
+    "complete_model",
+    "parameter_count_study",
+    "parameter_count_claims",
+    "render_parameter_count",
+]
 
 #: model files checked (under problems/)
 PROBLEM_FILES = ("puma560/model.txt", "gmf_sr110/model.txt", "arm7/model.txt", "rpprr/model.txt")
@@ -49,6 +55,7 @@ def complete_model(types: str, seed: int = SEED) -> RobotModel:
 
     def el(spec: str, v: float) -> None:
         lines.extend([spec, f"{v:.6f}"])
+
     six = [f"r,c,i,{a}" for a in "xyz"] + [f"t,c,i,{a}" for a in "xyz"]
     for s in six:
         el(s, 0.0)
@@ -70,10 +77,18 @@ def complete_model(types: str, seed: int = SEED) -> RobotModel:
 def _row(kind: str, name: str, model: RobotModel) -> dict:
     Q = model.joints_to_internal(random_joint_angles(model, POSES, np.random.default_rng(SEED + 1)))
     sr = structural_rank(Kinematics(model), model, Q)
-    return {"kind": kind, "robot": name, "joints": "".join("R" if e.kind == "R" else "P" for e in model.joints),
-            "revolute": model.n_revolute, "prismatic": model.n_prismatic, "identified_params": model.n_params,
-            "formula_N": 4 * model.n_revolute + 2 * model.n_prismatic + 3, "structural_rank": int(sr.rank),
-            "rank_at_nominal": int(sr.rank_at_eta), "poses": POSES}
+    return {
+        "kind": kind,
+        "robot": name,
+        "joints": "".join("R" if e.kind == "R" else "P" for e in model.joints),
+        "revolute": model.n_revolute,
+        "prismatic": model.n_prismatic,
+        "identified_params": model.n_params,
+        "formula_N": 4 * model.n_revolute + 2 * model.n_prismatic + 3,
+        "structural_rank": int(sr.rank),
+        "rank_at_nominal": int(sr.rank_at_eta),
+        "poses": POSES,
+    }
 
 
 def parameter_count_study(progress: Callable[[str], None] = print) -> pd.DataFrame:
@@ -90,8 +105,9 @@ def parameter_count_study(progress: Callable[[str], None] = print) -> pd.DataFra
         progress(f"  parameter count: complete {types}")
         rows.append(_row("complete parameterisation", f"generic {types}", complete_model(types)))
     df = pd.DataFrame(rows)
-    df["agree"] = (df.structural_rank == df.formula_N) & ((df.kind != "problem file")
-                                                          | (df.identified_params == df.formula_N))
+    df["agree"] = (df.structural_rank == df.formula_N) & (
+        (df.kind != "problem file") | (df.identified_params == df.formula_N)
+    )
     return df
 
 
@@ -100,25 +116,39 @@ def parameter_count_claims(rep: Reproduction) -> list[Claim]:
     df = rep.tables["parameter_count"]
     files, chains = df[df.kind == "problem file"], df[df.kind != "problem file"]
     pris = df[df.prismatic > 0]
-    return [Claim(
-        "param-count", "2.3.2", "without orientation data the number of identifiable parameters is "
-        "N = 4R + 2P + 3 (eq. 2.11)", "N = 4R + 2P + 3",
-        f"structural rank = formula on {int(files.agree.sum())} of {len(files)} problem files "
-        f"({', '.join(f'{r.robot} {r.structural_rank}' for r in files.itertuples())}) and on "
-        f"{int(chains.agree.sum())} of {len(chains)} complete generic chains ({len(pris)} with prismatic joints)",
-        verdict(bool(df.agree.all()), partly=bool(df.agree.any())),
-        "a revolute joint adds 4 independent parameters, a prismatic one 2 (its axis direction), the tool point 3")]
+    return [
+        Claim(
+            "param-count",
+            "2.3.2",
+            "without orientation data the number of identifiable parameters is N = 4R + 2P + 3 (eq. 2.11)",
+            "N = 4R + 2P + 3",
+            f"structural rank = formula on {int(files.agree.sum())} of {len(files)} problem files "
+            f"({', '.join(f'{r.robot} {r.structural_rank}' for r in files.itertuples())}) and on "
+            f"{int(chains.agree.sum())} of {len(chains)} complete generic chains ({len(pris)} with prismatic joints)",
+            verdict(bool(df.agree.all()), partly=bool(df.agree.any())),
+            "a revolute joint adds 4 independent parameters, a prismatic one 2 (its axis direction), the tool point 3",
+        )
+    ]
 
 
 def render_parameter_count(rep: Reproduction) -> list[str]:
     """The parameter-count section of REPORT.md (lines)."""
     df = rep.tables["parameter_count"]
-    return ["## Number of identifiable parameters, sec. 2.3.2 (`parameter_count.csv`)", "",
-            f"Structural rank of the position Jacobian (column-normalised, {POSES} random poses, random parameters "
-            "near nominal) for every model in `problems/` — including `rpprr`, a synthetic robot with two "
-            "prismatic joints — and for complete parameterisations (6 parameters per frame) of random generic "
-            "chains:", "",
-            md_table(df, ["kind", "robot", "joints", "identified_params", "formula_N", "structural_rank", "agree"],
-                     ["kind", "robot", "joints", "identified parameters", "4R + 2P + 3", "structural rank", "agree"]),
-            "", "At the nominal parameters the rank can be lower (`rank_at_nominal`: the PUMA's nominal tool point "
-            "on the joint-6 axis is a singular point of an identifiable model).", ""]
+    return [
+        "## Number of identifiable parameters, sec. 2.3.2 (`parameter_count.csv`)",
+        "",
+        f"Structural rank of the position Jacobian (column-normalised, {POSES} random poses, random parameters "
+        "near nominal) for every model in `problems/` — including `rpprr`, a synthetic robot with two "
+        "prismatic joints — and for complete parameterisations (6 parameters per frame) of random generic "
+        "chains:",
+        "",
+        md_table(
+            df,
+            ["kind", "robot", "joints", "identified_params", "formula_N", "structural_rank", "agree"],
+            ["kind", "robot", "joints", "identified parameters", "4R + 2P + 3", "structural rank", "agree"],
+        ),
+        "",
+        "At the nominal parameters the rank can be lower (`rank_at_nominal`: the PUMA's nominal tool point "
+        "on the joint-6 axis is a singular point of an identifiable model).",
+        "",
+    ]

@@ -42,10 +42,19 @@ def _puma_rows(cfg: ReproduceConfig, progress: Callable[[str], None]) -> list[di
             idx = np.sort(np.random.default_rng(1000 * n + k).choice(pu.data.M, n, replace=False))
             res = quiet_calibrate(pu.model, pu.data.subset(idx), "two-step")
             e = np.linalg.norm(pu.validation.p - kin.positions(res.eta, Qv), axis=1)
-            rows.append({"robot": "puma560", "poses": int(n), "replicate": k, "converged": bool(res.success),
-                         "iterations": int(res.iterations), "val_mean_mm": float(e.mean()),
-                         "val_max_mm": float(e.max()), "validation": "23 measured validation poses",
-                         "subset": " ".join(str(int(p)) for p in pu.data.pose[idx])})
+            rows.append(
+                {
+                    "robot": "puma560",
+                    "poses": int(n),
+                    "replicate": k,
+                    "converged": bool(res.success),
+                    "iterations": int(res.iterations),
+                    "val_mean_mm": float(e.mean()),
+                    "val_max_mm": float(e.max()),
+                    "validation": "23 measured validation poses",
+                    "subset": " ".join(str(int(p)) for p in pu.data.pose[idx]),
+                }
+            )
     return rows
 
 
@@ -59,10 +68,19 @@ def _synthetic_rows(cfg: ReproduceConfig, progress: Callable[[str], None]) -> li
             Q = p.model.joints_to_internal(random_joint_angles(p.true_model, SYN_FRESH, np.random.default_rng(k)))
             res = quiet_calibrate(p.model, p.data, "two-step")
             e = np.linalg.norm(kin.positions(res.eta, Q) - kin.positions(p.eta_true, Q), axis=1)
-            rows.append({"robot": "gmf_sr110 (synthetic)", "poses": int(n), "replicate": k,
-                         "converged": bool(res.success), "iterations": int(res.iterations),
-                         "val_mean_mm": float(e.mean()), "val_max_mm": float(e.max()),
-                         "validation": f"exact model, {SYN_FRESH} fresh poses", "subset": ""})
+            rows.append(
+                {
+                    "robot": "gmf_sr110 (synthetic)",
+                    "poses": int(n),
+                    "replicate": k,
+                    "converged": bool(res.success),
+                    "iterations": int(res.iterations),
+                    "val_mean_mm": float(e.mean()),
+                    "val_max_mm": float(e.max()),
+                    "validation": f"exact model, {SYN_FRESH} fresh poses",
+                    "subset": "",
+                }
+            )
     return rows
 
 
@@ -73,9 +91,17 @@ def pose_count_study(cfg: ReproduceConfig, progress: Callable[[str], None] = pri
 
 def pose_count_summary(df: pd.DataFrame) -> pd.DataFrame:
     """Mean and median of the validation error per robot and pose count (``pose_count_summary.csv``)."""
-    s = df.groupby(["robot", "poses"], sort=False).agg(
-        calibrations=("val_mean_mm", "size"), converged=("converged", "sum"), val_mean_mm=("val_mean_mm", "mean"),
-        val_median_mm=("val_mean_mm", "median"), val_max_mm=("val_max_mm", "mean")).reset_index()
+    s = (
+        df.groupby(["robot", "poses"], sort=False)
+        .agg(
+            calibrations=("val_mean_mm", "size"),
+            converged=("converged", "sum"),
+            val_mean_mm=("val_mean_mm", "mean"),
+            val_median_mm=("val_mean_mm", "median"),
+            val_max_mm=("val_max_mm", "mean"),
+        )
+        .reset_index()
+    )
     return s
 
 
@@ -92,27 +118,45 @@ def pose_count_claims(rep: Reproduction) -> list[Claim]:
         grp = grp.sort_values("poses")
         v = grp.val_mean_mm.to_numpy()
         falls.append(bool(v[-1] <= v.min() and _slope(grp) < 0))
-        parts.append(f"{robot}: {g(v[0], 3)} mm at {int(grp.poses.iloc[0])} poses → {g(v[-1], 3)} mm at "
-                     f"{int(grp.poses.iloc[-1])} (log-log slope {g(_slope(grp), 2)})")
-    return [Claim("more-poses", "2.2", "measuring more poses than parameters averages out measurement error",
-                  "more poses, less error", "; ".join(parts), verdict(all(falls), partly=any(falls)),
-                  "the mean validation error falls with the pose count on both robots (on the PUMA it levels off "
-                  "where the errors the model cannot represent dominate)" if all(falls) else
-                  "the validation error does not fall with the pose count on every robot")]
+        parts.append(
+            f"{robot}: {g(v[0], 3)} mm at {int(grp.poses.iloc[0])} poses → {g(v[-1], 3)} mm at "
+            f"{int(grp.poses.iloc[-1])} (log-log slope {g(_slope(grp), 2)})"
+        )
+    return [
+        Claim(
+            "more-poses",
+            "2.2",
+            "measuring more poses than parameters averages out measurement error",
+            "more poses, less error",
+            "; ".join(parts),
+            verdict(all(falls), partly=any(falls)),
+            "the mean validation error falls with the pose count on both robots (on the PUMA it levels off "
+            "where the errors the model cannot represent dominate)"
+            if all(falls)
+            else "the validation error does not fall with the pose count on every robot",
+        )
+    ]
 
 
 def render_pose_count(rep: Reproduction) -> list[str]:
     """The pose-count section of REPORT.md (lines)."""
     s = rep.tables["pose_count_summary"]
     syn = s[s.robot != "puma560"]
-    return ["## More poses average out error, sec. 2.2 (`pose_count_study.csv`, `pose_count_summary.csv`)", "",
-            "Two-step calibrations on random subsets of the PUMA's 24 calibration poses (validated on its 23 "
-            f"measured validation poses) and on synthetic GMF data with uniform ±{SYN_NOISE_MM:g} mm noise (validated "
-            f"against the exact model on {SYN_FRESH} fresh poses). The minimum is 9 poses for 27 parameters.", "",
-            md_table(s, ["robot", "poses", "calibrations", "converged", "val_mean_mm", "val_median_mm",
-                         "val_max_mm"],
-                     ["robot", "poses", "calibrations", "converged", "mean val. error (mm)", "median (mm)",
-                      "mean of max. (mm)"]), "",
-            "On the PUMA the error levels off near the part the geometric model cannot represent; on the synthetic "
-            "robot, whose model is exact, it keeps falling — from 30 poses on with a log-log slope of "
-            f"{g(_slope(syn[syn.poses >= 30]), 2)}, near the −0.5 of averaging (1/√M).", ""]
+    return [
+        "## More poses average out error, sec. 2.2 (`pose_count_study.csv`, `pose_count_summary.csv`)",
+        "",
+        "Two-step calibrations on random subsets of the PUMA's 24 calibration poses (validated on its 23 "
+        f"measured validation poses) and on synthetic GMF data with uniform ±{SYN_NOISE_MM:g} mm noise (validated "
+        f"against the exact model on {SYN_FRESH} fresh poses). The minimum is 9 poses for 27 parameters.",
+        "",
+        md_table(
+            s,
+            ["robot", "poses", "calibrations", "converged", "val_mean_mm", "val_median_mm", "val_max_mm"],
+            ["robot", "poses", "calibrations", "converged", "mean val. error (mm)", "median (mm)", "mean of max. (mm)"],
+        ),
+        "",
+        "On the PUMA the error levels off near the part the geometric model cannot represent; on the synthetic "
+        "robot, whose model is exact, it keeps falling — from 30 poses on with a log-log slope of "
+        f"{g(_slope(syn[syn.poses >= 30]), 2)}, near the −0.5 of averaging (1/√M).",
+        "",
+    ]

@@ -14,8 +14,18 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-__all__ = ["CSV_FLOAT_FORMAT", "ROUNDING_MM2", "ROUNDING_MM", "g", "below", "t", "md_table", "render_claims",
-           "write_csv", "write_text"]
+__all__ = [
+    "CSV_FLOAT_FORMAT",
+    "ROUNDING_MM2",
+    "ROUNDING_MM",
+    "g",
+    "below",
+    "t",
+    "md_table",
+    "render_claims",
+    "write_csv",
+    "write_text",
+]
 
 #: every CSV of results/ holds floats to 10 significant digits (the stated precision of the regeneration check)
 CSV_FLOAT_FORMAT = "%.10g"
@@ -34,8 +44,8 @@ def g(x: Any, n: int = 4) -> str:
         return "∞"
     if x == 0:
         return "0"
-    if 1e-3 <= abs(x) < max(1e4, 10.0 ** n):
-        return f"{x:.{n}g}" if abs(x) < 10.0 ** n else f"{x:.0f}"
+    if 1e-3 <= abs(x) < max(1e4, 10.0**n):
+        return f"{x:.{n}g}" if abs(x) < 10.0**n else f"{x:.0f}"
     m, e = f"{x:.{max(n - 1, 0)}e}".split("e")
     return f"{m}·10^{int(e)}"
 
@@ -100,8 +110,12 @@ def _cell(v: Any, col: str = "") -> str:
     return str(v)
 
 
-def md_table(df: pd.DataFrame, cols: list[str], headers: list[str] | None = None,
-             fmt: dict[str, Callable[[Any], str]] | None = None) -> str:
+def md_table(
+    df: pd.DataFrame,
+    cols: list[str],
+    headers: list[str] | None = None,
+    fmt: dict[str, Callable[[Any], str]] | None = None,
+) -> str:
     """A Markdown table of ``df[cols]`` (headers default to the column names; ``fmt`` per column)."""
     headers = headers or cols
     fmt = fmt or {}
@@ -113,10 +127,12 @@ def md_table(df: pd.DataFrame, cols: list[str], headers: list[str] | None = None
 
 def render_claims(claims: pd.DataFrame) -> str:
     """The claims table (rows of ``claims.csv``) as Markdown: one row per claim, verdict in bold."""
-    df = claims.assign(verdict=claims.verdict.map(lambda v: f"**{v}**"),
-                       claim=claims.section + ": " + claims.claim)
-    return md_table(df, ["claim_id", "claim", "thesis", "ours", "verdict", "why"],
-                    ["id", "Thesis (section): claim", "Thesis's figure", "Ours", "Verdict", "Why"])
+    df = claims.assign(verdict=claims.verdict.map(lambda v: f"**{v}**"), claim=claims.section + ": " + claims.claim)
+    return md_table(
+        df,
+        ["claim_id", "claim", "thesis", "ours", "verdict", "why"],
+        ["id", "Thesis (section): claim", "Thesis's figure", "Ours", "Verdict", "Why"],
+    )
 
 
 def write_csv(df: pd.DataFrame, path: str | Path) -> Path:

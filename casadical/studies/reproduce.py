@@ -66,28 +66,61 @@ from .thesis_varpro import render_varpro, varpro_checks
 from .tool_orientation import appendix_c_study, render_tool_orientation, tool_orientation_claims, tool_orientation_study
 
 __all__ = [
-    "THESIS", "CMM_ACCURACY_MM", "CMM_REPEATABILITY_MM", "SINGULAR_RTOL", "MethodSpec", "METHOD_SPECS",
-    "ReproduceConfig", "Reproduction", "reproduce", "gmf_study", "puma_study", "conditioning_study",
-    "sensitivity_study", "precision_study", "naive_gauss_newton", "plot_figure2", "write_report", "report_text",
-    "REVISIONS", "STUDIES", "run_study", "main",
+    "THESIS",
+    "CMM_ACCURACY_MM",
+    "CMM_REPEATABILITY_MM",
+    "SINGULAR_RTOL",
+    "MethodSpec",
+    "METHOD_SPECS",
+    "ReproduceConfig",
+    "Reproduction",
+    "reproduce",
+    "gmf_study",
+    "puma_study",
+    "conditioning_study",
+    "sensitivity_study",
+    "precision_study",
+    "naive_gauss_newton",
+    "plot_figure2",
+    "write_report",
+    "report_text",
+    "REVISIONS",
+    "STUDIES",
+    "run_study",
+    "main",
 ]
 
 #: verdicts changed after the review of issue 16: claim id → (previous verdict, one line why)
 REVISIONS: dict[str, tuple[str, str]] = {
-    "gmf-cond-J": ("consistent (set-up dependent)", "switching conventions per figure and a grid spanning >100× "
-                   "could hardly fail; in σ ours is 0.2–0.43× the thesis's and its set-up is unknown"),
+    "gmf-cond-J": (
+        "consistent (set-up dependent)",
+        "switching conventions per figure and a grid spanning >100× "
+        "could hardly fail; in σ ours is 0.2–0.43× the thesis's and its set-up is unknown",
+    ),
     "gmf-cond-J_thesis": ("consistent (set-up dependent)", "as gmf-cond-J"),
     "gmf-cond-J_p": ("consistent (set-up dependent)", "as gmf-cond-J"),
-    "gmf-cond-R_B": ("consistent (set-up dependent)", "it matched only by switching to λ; σ, the convention the "
-                     "PUMA supports, gives 0.31×"),
-    "jp-close-magnitude": ("agree (only unit invariance was tested)", "J_p's column norms span more than J's; "
-                           "column normalisation lowers its cond by two orders of magnitude"),
-    "new-better-conditioned": ("partly", "the old test compared a scaled J with an unscaled J_p; like for like, and "
-                               "with the basin and the singular start, the evidence favours the thesis"),
-    "puma-standard-better": ("partly (blamed early stopping)", "early stopping favours the new method, so it does "
-                             "not explain the thesis's sign"),
-    "mm-to-inch": ("disagree", "the claim is not contradicted but not reproduced: the naive loop fails in every "
-                   "unit, a rank-checked QR step converges in mm"),
+    "gmf-cond-R_B": (
+        "consistent (set-up dependent)",
+        "it matched only by switching to λ; σ, the convention the PUMA supports, gives 0.31×",
+    ),
+    "jp-close-magnitude": (
+        "agree (only unit invariance was tested)",
+        "J_p's column norms span more than J's; column normalisation lowers its cond by two orders of magnitude",
+    ),
+    "new-better-conditioned": (
+        "partly",
+        "the old test compared a scaled J with an unscaled J_p; like for like, and "
+        "with the basin and the singular start, the evidence favours the thesis",
+    ),
+    "puma-standard-better": (
+        "partly (blamed early stopping)",
+        "early stopping favours the new method, so it does not explain the thesis's sign",
+    ),
+    "mm-to-inch": (
+        "disagree",
+        "the claim is not contradicted but not reproduced: the naive loop fails in every "
+        "unit, a rank-checked QR step converges in mm",
+    ),
 }
 
 
@@ -101,8 +134,11 @@ def _thesis_sections(cfg: ReproduceConfig, rep: Reproduction, say: Callable[[str
     tm["GMF study"], t0 = time.perf_counter() - t0, time.perf_counter()
     say("sec. 5.2: PUMA 560")
     puma = puma_study(cfg, say)
-    T["puma_validation_errors"], T["puma_summary"], T["puma_stopping"] = (puma["validation"], puma["summary"],
-                                                                          puma["stopping"])
+    T["puma_validation_errors"], T["puma_summary"], T["puma_stopping"] = (
+        puma["validation"],
+        puma["summary"],
+        puma["stopping"],
+    )
     tm["PUMA study"], t0 = time.perf_counter() - t0, time.perf_counter()
     say("condition numbers")
     T["conditioning"] = conditioning_study(gmf, puma)
@@ -114,8 +150,9 @@ def _thesis_sections(cfg: ReproduceConfig, rep: Reproduction, say: Callable[[str
     return {"gmf": gmf, "puma": puma}
 
 
-def _new_studies(cfg: ReproduceConfig, rep: Reproduction, say: Callable[[str], None],
-                 only: tuple[str, ...] | None = None) -> None:
+def _new_studies(
+    cfg: ReproduceConfig, rep: Reproduction, say: Callable[[str], None], only: tuple[str, ...] | None = None
+) -> None:
     """The claims added by issue 16 (parameter count, multi-start, pose count, tool orientation)."""
     for name in only or tuple(STUDIES):
         t0 = time.perf_counter()
@@ -128,10 +165,13 @@ def _new_studies(cfg: ReproduceConfig, rep: Reproduction, say: Callable[[str], N
 STUDIES: dict[str, Callable[[ReproduceConfig, Callable[[str], None]], dict[str, pd.DataFrame]]] = {
     "parameter_count": lambda cfg, say: {"parameter_count": parameter_count_study(say)},
     "multistart": lambda cfg, say: {"multistart_study": multistart_study(cfg, say)},
-    "pose_count": lambda cfg, say: (lambda df: {"pose_count_study": df, "pose_count_summary":
-                                                pose_count_summary(df)})(pose_count_study(cfg, say)),
-    "tool_orientation": lambda cfg, say: {"tool_orientation_study": tool_orientation_study(say),
-                                          "tool_orientation_appendix_c": appendix_c_study(say)},
+    "pose_count": lambda cfg, say: (lambda df: {"pose_count_study": df, "pose_count_summary": pose_count_summary(df)})(
+        pose_count_study(cfg, say)
+    ),
+    "tool_orientation": lambda cfg, say: {
+        "tool_orientation_study": tool_orientation_study(say),
+        "tool_orientation_appendix_c": appendix_c_study(say),
+    },
 }
 
 
@@ -142,10 +182,30 @@ def _facts_and_claims(rep: Reproduction, parts: dict[str, Any]) -> None:
     conditioning_facts(rep, parts["gmf"])
     multistart_facts(rep)
     rep.facts["varpro"] = varpro_checks(parts["puma"])
-    rep.claims = (parameter_count_claims(rep) + multistart_claims(rep) + gmf_claims(rep) + conditioning_claims(rep)
-                  + puma_claims(rep) + precision_claims(rep) + tool_orientation_claims(rep) + pose_count_claims(rep))
-    order = ["2.2", "2.3.2", "3.2.1.1", "3.3", "4.2", "4.2 / 6", "4.3", "5.1.1", "5.1.2", "5.2",
-             "5.2 (literal reading)", "6"]
+    rep.claims = (
+        parameter_count_claims(rep)
+        + multistart_claims(rep)
+        + gmf_claims(rep)
+        + conditioning_claims(rep)
+        + puma_claims(rep)
+        + precision_claims(rep)
+        + tool_orientation_claims(rep)
+        + pose_count_claims(rep)
+    )
+    order = [
+        "2.2",
+        "2.3.2",
+        "3.2.1.1",
+        "3.3",
+        "4.2",
+        "4.2 / 6",
+        "4.3",
+        "5.1.1",
+        "5.1.2",
+        "5.2",
+        "5.2 (literal reading)",
+        "6",
+    ]
     rep.claims.sort(key=lambda c: order.index(c.section) if c.section in order else len(order))
     rep.tables["claims"] = claims_frame(rep.claims)
 
@@ -162,16 +222,20 @@ def _headline(rep: Reproduction) -> list[str]:
     lib_ok = F["prec_lib_unscaled_reached"] == F["prec_lib_unscaled_cells"]
     std_ok = bool(nf.loc["standard", "converged"])
     cond = rep.tables["conditioning"]
-    ratios = cond[(cond.robot == "gmf_sr110") & cond.evaluated_at.str.startswith("solution, noise-free")
-                  ].sigma_over_thesis.dropna().to_numpy()
+    ratios = (
+        cond[(cond.robot == "gmf_sr110") & cond.evaluated_at.str.startswith("solution, noise-free")]
+        .sigma_over_thesis.dropna()
+        .to_numpy()
+    )
     return [
-        "## Headline", "",
+        "## Headline",
+        "",
         f"* **PUMA 560, real CMM data (sec. 5.2)**: calibrated on the 24 calibration poses and validated on the 23 "
         f"validation poses, {'every method converges and gives' if bool(v.converged.all()) else 'the methods give'} "
         f"a validation error of **{g(v.val_mean_mm.mean())} mm mean, {g(v.val_max_mm.mean())} mm max** (spread of "
         f"the means over the {len(methods)} methods: {g(spread, 2)} mm). The nominal model's error is "
         f"{g(s.loc['nominal', 'val_mean_mm'])} mm mean.",
-        f"* The thesis's \"standard method is less than {t(THESIS['puma_std_better_mm'])} mm better\": iterated to "
+        f'* The thesis\'s "standard method is less than {t(THESIS["puma_std_better_mm"])} mm better": iterated to '
         f"convergence both methods reach the same minimiser (difference {g(d, 2)} mm). Stopped early they differ by "
         f"the thesis's order — after {F['stop_k_near']} iterations by {g(F['stop_diff_near'], 2)} mm — but in favour "
         f"of **{F['stop_favours']}**, so early stopping does not explain the thesis's sign.",
@@ -186,24 +250,40 @@ def _headline(rep: Reproduction) -> list[str]:
         f"PUMA's singular nominal start; from {ms['level']} starts two-step reaches the global optimum in "
         f"{ms['share']['two-step']} of runs against {ms['share']['standard-none']} for the standard method, whose "
         "basin "
-        + ("no column scaling enlarges" if ms["scaling_helps_cells"] == 0 else
-           f"column scaling enlarges (95 % interval of the difference above 0) in only {ms['scaling_helps_cells']} of "
-           f"{ms['cells']} robot × level cells")
+        + (
+            "no column scaling enlarges"
+            if ms["scaling_helps_cells"] == 0
+            else f"column scaling enlarges (95 % interval of the difference above 0) in only {ms['scaling_helps_cells']} of "
+            f"{ms['cells']} robot × level cells"
+        )
         + f". But J_p's elements are *not* close in magnitude (column norms spanning "
         f"{g(F['puma_J_p_colratio'], 3)}× on the PUMA).",
         f"* **{'Scaling is not needed' if lib_ok else 'Scaling is sometimes needed'}** by the library's standard "
         f"method: {F['prec_lib_unscaled_reached']} of {F['prec_lib_unscaled_cells']} unscaled runs of the precision "
         f"study reach the least-squares minimum. What breaks a 1995-style Gauss–Newton loop is the PUMA's *singular "
         f"start* without a rank safeguard ({F['prec_naive_fail_puma']} of {F['prec_naive_cells_puma']} naive PUMA "
-        f"runs fail — {F['naive_fail_pattern']}); the mm → inch cure is not reproduced.", ""]
+        f"runs fail — {F['naive_fail_pattern']}); the mm → inch cure is not reproduced.",
+        "",
+    ]
 
 
 def _revisions(rep: Reproduction) -> list[str]:
     cl = rep.tables["claims"].set_index("claim_id")
-    rows = [f"| {cid} | {old} | {cl.loc[cid, 'verdict']} | {why} |" for cid, (old, why) in REVISIONS.items()
-            if cid in cl.index]
-    return ["### Verdicts revised after review (issue 16)", "",
-            "| id | previous verdict | verdict | why |", "|---|---|---|---|"] + rows + [""]
+    rows = [
+        f"| {cid} | {old} | {cl.loc[cid, 'verdict']} | {why} |"
+        for cid, (old, why) in REVISIONS.items()
+        if cid in cl.index
+    ]
+    return (
+        [
+            "### Verdicts revised after review (issue 16)",
+            "",
+            "| id | previous verdict | verdict | why |",
+            "|---|---|---|---|",
+        ]
+        + rows
+        + [""]
+    )
 
 
 _FILES = (
@@ -232,22 +312,39 @@ _FILES = (
 def report_text(rep: Reproduction) -> str:
     """REPORT.md: headline, the claims table (rendered from ``claims.csv``), then one section per study."""
     cfg = rep.config
-    lines = ["# Reproduction of Ives (1995), *Robot Calibration without Scaling*", "",
-             f"Generated by `casadical reproduce{' --quick' if cfg.quick else ''}` ({'quick' if cfg.quick else 'full'} "
-             "mode) — every number below is formatted from a value computed by `casadical/studies/`; the only "
-             "constants are the thesis's own figures. Re-running the command regenerates this file and the CSV tables "
-             "within the reproducibility contract on any CPU (fixed seeds; CSVs at 10 significant digits; check with "
-             f"`casadical reproduce --check{' --quick' if cfg.quick else ''}`).", ""]
+    lines = [
+        "# Reproduction of Ives (1995), *Robot Calibration without Scaling*",
+        "",
+        f"Generated by `casadical reproduce{' --quick' if cfg.quick else ''}` ({'quick' if cfg.quick else 'full'} "
+        "mode) — every number below is formatted from a value computed by `casadical/studies/`; the only "
+        "constants are the thesis's own figures. Re-running the command regenerates this file and the CSV tables "
+        "within the reproducibility contract on any CPU (fixed seeds; CSVs at 10 significant digits; check with "
+        f"`casadical reproduce --check{' --quick' if cfg.quick else ''}`).",
+        "",
+    ]
     lines += _headline(rep)
     lines += ["## The thesis's claims, one by one (`claims.csv`)", "", render_claims(rep.tables["claims"]), ""]
     lines += _revisions(rep)
-    for render in (render_parameter_count, render_multistart, render_tool_orientation, render_gmf, render_puma,
-                   render_conditioning, render_precision, render_pose_count, render_varpro):
+    for render in (
+        render_parameter_count,
+        render_multistart,
+        render_tool_orientation,
+        render_gmf,
+        render_puma,
+        render_conditioning,
+        render_precision,
+        render_pose_count,
+        render_varpro,
+    ):
         lines += render(rep)
-    lines += ["## Files and columns", "",
-              "Condition numbers are dimensionless: `*_sigma` / `cond_sigma` = σmax/σmin of the matrix, `*_eig` / "
-              "`cond_eig` = λmax/λmin of AᵀA. Other columns carry their unit as a suffix (`_mm`, `_mm2`, `_deg`); "
-              "`iterations`, `M_poses`, `poses`, `seed`, `pose` are counts/labels.", ""]
+    lines += [
+        "## Files and columns",
+        "",
+        "Condition numbers are dimensionless: `*_sigma` / `cond_sigma` = σmax/σmin of the matrix, `*_eig` / "
+        "`cond_eig` = λmax/λmin of AᵀA. Other columns carry their unit as a suffix (`_mm`, `_mm2`, `_deg`); "
+        "`iterations`, `M_poses`, `poses`, `seed`, `pose` are counts/labels.",
+        "",
+    ]
     lines += [f"* `{n}` — {d}" for n, d in _FILES]
     return "\n".join(lines) + "\n"
 
@@ -264,8 +361,9 @@ def _write_tables(rep: Reproduction, o, names) -> None:
         rep.paths[name] = rep.out / f"{name}.csv"
 
 
-def reproduce(out: str | Path = "results", quick: bool = False, progress: Callable[[str], None] | None = print
-              ) -> Reproduction:
+def reproduce(
+    out: str | Path = "results", quick: bool = False, progress: Callable[[str], None] | None = print
+) -> Reproduction:
     """Regenerate every table, Figure 2, ``claims.csv`` and ``REPORT.md`` into ``out``.
 
     Parameters
@@ -284,17 +382,17 @@ def reproduce(out: str | Path = "results", quick: bool = False, progress: Callab
     """
     from .compare import limit_blas_threads
 
-    limit_blas_threads(1)   # one BLAS thread: the same floating-point results on every run
+    limit_blas_threads(1)  # one BLAS thread: the same floating-point results on every run
     say = progress or (lambda s: None)
     cfg = ReproduceConfig.quick_mode() if quick else ReproduceConfig.full()
     rep = Reproduction(cfg, Path(out))
-    preflight(rep.out)   # refuse an unusable output folder before minutes of computing
+    preflight(rep.out)  # refuse an unusable output folder before minutes of computing
     t_all = time.perf_counter()
     parts = _thesis_sections(cfg, rep, say)
     _new_studies(cfg, rep, say)
     _facts_and_claims(rep, parts)
     rep.timings["total"] = time.perf_counter() - t_all
-    with OutputSet(rep.out, command="reproduce", adopt=True) as o:   # all files or none
+    with OutputSet(rep.out, command="reproduce", adopt=True) as o:  # all files or none
         _write_tables(rep, o, list(rep.tables))
         rep.paths["figure2"] = rep.out / "figure2_puma_validation.png"
         plot_figure2(pd.read_csv(o.path("puma_validation_errors.csv")), o.path("figure2_puma_validation.png"))
@@ -307,8 +405,9 @@ def reproduce(out: str | Path = "results", quick: bool = False, progress: Callab
     return rep
 
 
-def run_study(name: str, out: str | Path = "results", quick: bool = False,
-              progress: Callable[[str], None] | None = print) -> dict[str, Path]:
+def run_study(
+    name: str, out: str | Path = "results", quick: bool = False, progress: Callable[[str], None] | None = print
+) -> dict[str, Path]:
     """Run one added study alone (as ``casadical reproduce`` does) and write its CSV tables into ``out``.
 
     The tables are identical to those :func:`reproduce` writes (same configuration).
@@ -334,8 +433,11 @@ def main(argv: list[str] | None = None, study: str | None = None) -> int:
     import argparse
     import sys
 
-    ap = argparse.ArgumentParser(description="Reproduce the results section (sec. 5) of Ives (1995)"
-                                 if study is None else f"Run the {study} study of the thesis reproduction")
+    ap = argparse.ArgumentParser(
+        description="Reproduce the results section (sec. 5) of Ives (1995)"
+        if study is None
+        else f"Run the {study} study of the thesis reproduction"
+    )
     ap.add_argument("--out", default="results", help="output folder (default: results)")
     ap.add_argument("--quick", action="store_true", help="reduced run, same files")
     a = ap.parse_args(argv)

@@ -26,8 +26,15 @@ from .common import THESIS, is_singular, optimal_scaling_fn, quiet_prepare
 from .config import ReproduceConfig, Reproduction
 from .render import g, md_table, t
 
-__all__ = ["MATRICES", "conditioning_study", "sensitivity_study", "cond_lookup", "conditioning_facts",
-           "conditioning_claims", "render_conditioning"]
+__all__ = [
+    "MATRICES",
+    "conditioning_study",
+    "sensitivity_study",
+    "cond_lookup",
+    "conditioning_facts",
+    "conditioning_claims",
+    "render_conditioning",
+]
 
 #: matrix key → description; ``*_optimal`` are SDP-optimal diagonal column scalings
 MATRICES = (
@@ -73,16 +80,26 @@ def _agreement(sig: float, tv: float, singular: bool) -> tuple[str, float, float
         return "", float("nan"), float("nan"), ""
     if singular:
         return "n/a", float("nan"), float("nan"), "n/a: singular here"
-    rs, re_ = sig / tv, sig ** 2 / tv
+    rs, re_ = sig / tv, sig**2 / tv
     best, ratio = ("sigma", rs) if abs(math.log(rs)) <= abs(math.log(re_)) else ("eig", re_)
     f = max(ratio, 1 / ratio)
-    agree = ("within 1 %" if f <= 1.01 else "within 10 %" if f <= 1.1 else "within 2x" if f <= 2
-             else "same order (within 10x)" if f <= 10 else "no")
+    agree = (
+        "within 1 %"
+        if f <= 1.01
+        else "within 10 %"
+        if f <= 1.1
+        else "within 2x"
+        if f <= 2
+        else "same order (within 10x)"
+        if f <= 10
+        else "no"
+    )
     return best, ratio, rs, agree
 
 
-def _cond_rows(robot: str, prep: Prepared, eta_free: np.ndarray, where: str, thesis: dict[str, float],
-               note: str = "") -> list[dict]:
+def _cond_rows(
+    robot: str, prep: Prepared, eta_free: np.ndarray, where: str, thesis: dict[str, float], note: str = ""
+) -> list[dict]:
     mats = _matrices_at(prep, eta_free)
     rows = []
     for key, descr in MATRICES:
@@ -96,18 +113,33 @@ def _cond_rows(robot: str, prep: Prepared, eta_free: np.ndarray, where: str, the
         else:
             sig = float(condition_numbers(base)["sigma"])
             ratio = _col_norm_ratio(base)
-        if sing:   # a computed ratio would be rounding noise (and change with any reordering of the arithmetic)
+        if sing:  # a computed ratio would be rounding noise (and change with any reordering of the arithmetic)
             s = np.linalg.svd(base * column_norm_scaling(base), compute_uv=False)
-            notes.append(f"exactly singular in exact arithmetic ({int(np.sum(s <= 1e-9 * s[0]))} null direction(s)); "
-                         "its computed σ ratio is rounding noise, so cond is written as infinite")
+            notes.append(
+                f"exactly singular in exact arithmetic ({int(np.sum(s <= 1e-9 * s[0]))} null direction(s)); "
+                "its computed σ ratio is rounding noise, so cond is written as infinite"
+            )
             sig = float("inf")
         tv = thesis.get(key, float("nan"))
         best, r_best, r_sig, agree = _agreement(sig, tv, sing)
-        rows.append({"robot": robot, "matrix": key, "description": descr, "evaluated_at": where,
-                     "thesis_value": tv, "cond_sigma": sig, "cond_eig": sig ** 2 if np.isfinite(sig) else sig,
-                     "sigma_over_thesis": r_sig, "best_convention": best, "ours_over_thesis": r_best,
-                     "agreement": agree, "col_norm_ratio": ratio, "numerically_singular": sing,
-                     "note": "; ".join(notes)})
+        rows.append(
+            {
+                "robot": robot,
+                "matrix": key,
+                "description": descr,
+                "evaluated_at": where,
+                "thesis_value": tv,
+                "cond_sigma": sig,
+                "cond_eig": sig**2 if np.isfinite(sig) else sig,
+                "sigma_over_thesis": r_sig,
+                "best_convention": best,
+                "ours_over_thesis": r_best,
+                "agreement": agree,
+                "col_norm_ratio": ratio,
+                "numerically_singular": sing,
+                "note": "; ".join(notes),
+            }
+        )
     return rows
 
 
@@ -130,14 +162,24 @@ def conditioning_study(gmf: dict[str, Any], puma: dict[str, Any]) -> pd.DataFram
     pu = puma["problem"]
     prep_p = quiet_prepare(pu.model, pu.data)
     th_g, th_p = THESIS["gmf_cond"], THESIS["puma_cond"]
-    rows = (_cond_rows("gmf_sr110", prep, prep.eta0, "start: perturbed B.2 model", th_g, setup)
-            + _cond_rows("gmf_sr110", prep, gmf["results_clean"]["two-step"].eta[prep.free],
-                         "solution, noise-free data", th_g, setup)
-            + _cond_rows("gmf_sr110", prep_n, gmf["results_noisy"]["two-step"].eta[prep_n.free],
-                         f"solution, data with ±{gmf['noise_mm']:g} mm error", th_g, setup)
-            + _cond_rows("puma560", prep_p, prep_p.eta0, "start: nominal B.3 model", th_p, "24 calibration poses")
-            + _cond_rows("puma560", prep_p, puma["results"]["two-step"].eta[prep_p.free], "solution", th_p,
-                         "24 calibration poses"))
+    rows = (
+        _cond_rows("gmf_sr110", prep, prep.eta0, "start: perturbed B.2 model", th_g, setup)
+        + _cond_rows(
+            "gmf_sr110", prep, gmf["results_clean"]["two-step"].eta[prep.free], "solution, noise-free data", th_g, setup
+        )
+        + _cond_rows(
+            "gmf_sr110",
+            prep_n,
+            gmf["results_noisy"]["two-step"].eta[prep_n.free],
+            f"solution, data with ±{gmf['noise_mm']:g} mm error",
+            th_g,
+            setup,
+        )
+        + _cond_rows("puma560", prep_p, prep_p.eta0, "start: nominal B.3 model", th_p, "24 calibration poses")
+        + _cond_rows(
+            "puma560", prep_p, puma["results"]["two-step"].eta[prep_p.free], "solution", th_p, "24 calibration poses"
+        )
+    )
     return pd.DataFrame(rows)
 
 
@@ -180,7 +222,7 @@ def _sensitivity_facts(rep: Reproduction, n_par: int) -> None:
     ss = st.groupby(["M_poses", "joint_range_deg"], sort=True)[cols].median().reset_index()
     th = THESIS["gmf_cond"]
     mk = ("J", "J_thesis", "J_p", "R_B")
-    score = sum(np.log(ss[f"{k}_sigma"] / th[k]) ** 2 for k in mk)   # closest cell: exploration only
+    score = sum(np.log(ss[f"{k}_sigma"] / th[k]) ** 2 for k in mk)  # closest cell: exploration only
     F["sens_summary"] = ss
     F["sens_best"] = ss.iloc[int(np.argmin(score.to_numpy()))]
     F["sens_rng_sig"] = {k: (float(sens[f"{k}_sigma"].min()), float(sens[f"{k}_sigma"].max())) for k in mk}
@@ -216,18 +258,28 @@ def _gmf_cond_claims(rep: Reproduction) -> list[Claim]:
     F, cfg, cond = rep.facts, rep.config, rep.tables["conditioning"]
     lo, hi = F["sens_rng_sig"]["J"]
     out = []
-    for key, name in (("J", "J (\"modified Jacobian\")"), ("J_thesis", "J after scaling (sec. 3.2.1)"),
-                      ("J_p", "J_p"), ("R_B", "R_B")):
+    for key, name in (
+        ("J", 'J ("modified Jacobian")'),
+        ("J_thesis", "J after scaling (sec. 3.2.1)"),
+        ("J_p", "J_p"),
+        ("R_B", "R_B"),
+    ):
         r = cond_lookup(cond, "gmf_sr110", key, "solution, noise-free")
         ok = abs(math.log(r.sigma_over_thesis)) <= math.log(1.1)
-        out.append(Claim(
-            f"gmf-cond-{key}", "5.1.1", f"GMF cond of {name}", t(THESIS["gmf_cond"][key]),
-            f"σ {g(r.cond_sigma)} (λ {g(r.cond_eig)}) at the solution, M = {cfg.gmf_M}, ±{g(F['gmf_range_half'])}°; "
-            f"σ/thesis = {g(r.sigma_over_thesis, 2)}",
-            "agree" if ok else "not reproducible: set-up unknown",
-            f"the thesis gives neither M nor the joint ranges; in the σ convention (which the PUMA match supports) ours "
-            f"is {g(r.sigma_over_thesis, 2)}× the thesis's, and our M × range grid spans {g(hi / lo, 3)}× for J, so "
-            "it is context, not a test"))
+        out.append(
+            Claim(
+                f"gmf-cond-{key}",
+                "5.1.1",
+                f"GMF cond of {name}",
+                t(THESIS["gmf_cond"][key]),
+                f"σ {g(r.cond_sigma)} (λ {g(r.cond_eig)}) at the solution, M = {cfg.gmf_M}, ±{g(F['gmf_range_half'])}°; "
+                f"σ/thesis = {g(r.sigma_over_thesis, 2)}",
+                "agree" if ok else "not reproducible: set-up unknown",
+                f"the thesis gives neither M nor the joint ranges; in the σ convention (which the PUMA match supports) ours "
+                f"is {g(r.sigma_over_thesis, 2)}× the thesis's, and our M × range grid spans {g(hi / lo, 3)}× for J, so "
+                "it is context, not a test",
+            )
+        )
     return out
 
 
@@ -237,17 +289,31 @@ def _puma_cond_claims(rep: Reproduction) -> list[Claim]:
     for key in ("J", "J_p", "R_B"):
         r0, r1 = cond_lookup(cond, "puma560", key, "start"), cond_lookup(cond, "puma560", key, "solution")
         if key == "J":
-            out.append(Claim("puma-cond-J", "5.2", "PUMA cond(J)", t(THESIS["puma_cond"][key]),
-                             f"singular at the nominal start; at the solution σ {g(r1.cond_sigma)}, λ {g(r1.cond_eig)}",
-                             "disagree",
-                             f"J is exactly singular at the nominal start ({F['puma_null']}), so any finite value "
-                             "is rounding; at the solution neither convention matches"))
+            out.append(
+                Claim(
+                    "puma-cond-J",
+                    "5.2",
+                    "PUMA cond(J)",
+                    t(THESIS["puma_cond"][key]),
+                    f"singular at the nominal start; at the solution σ {g(r1.cond_sigma)}, λ {g(r1.cond_eig)}",
+                    "disagree",
+                    f"J is exactly singular at the nominal start ({F['puma_null']}), so any finite value "
+                    "is rounding; at the solution neither convention matches",
+                )
+            )
             continue
         ok = r0.agreement in ("within 1 %", "within 10 %")
-        out.append(Claim(f"puma-cond-{key}", "5.2", f"PUMA cond({key})", t(THESIS["puma_cond"][key]),
-                         f"start σ {g(r0.cond_sigma, 5)}, solution σ {g(r1.cond_sigma, 4)} (λ {g(r1.cond_eig)})",
-                         verdict(ok, partly=r1.agreement in ("within 1 %", "within 10 %", "within 2x")),
-                         f"matches the σ convention evaluated at the nominal start ({r0.agreement})"))
+        out.append(
+            Claim(
+                f"puma-cond-{key}",
+                "5.2",
+                f"PUMA cond({key})",
+                t(THESIS["puma_cond"][key]),
+                f"start σ {g(r0.cond_sigma, 5)}, solution σ {g(r1.cond_sigma, 4)} (λ {g(r1.cond_eig)})",
+                verdict(ok, partly=r1.agreement in ("within 1 %", "within 10 %", "within 2x")),
+                f"matches the σ convention evaluated at the nominal start ({r0.agreement})",
+            )
+        )
     return out
 
 
@@ -258,37 +324,52 @@ def _jp_claims(rep: Reproduction) -> list[Claim]:
     sp_jp, sp_rb = float(inv.cond_Jp_sigma_rel_spread.max()), float(inv.cond_RB_sigma_rel_spread.max())
     mag_false = F["puma_J_p_colratio"] >= F["puma_J_colratio"] or F["puma_J_p"] / F["puma_J_p_colnorm"] > 10
     return [
-        Claim("jp-one-unit", "4.2 / 6", "J_p's elements all have the same dimensional ratio (hence no scaling)",
-              "one unit in J_p",
-              f"cond(J_p) relative spread over length units {g(sp_jp, 2)}, cond(R_B) {g(sp_rb, 2)}; cond(J) varies "
-              f"{g(min(cJs))}–{g(max(cJs))}", verdict(sp_jp < 1e-6 and sp_rb < 1e-6),
-              "every column of J_p is a length per radian; R_B is dimensionless"),
-        Claim("jp-close-magnitude", "4.2", "J_p will have elements that are close in magnitude",
-              "close in magnitude",
-              f"column norms of J_p span {g(F['puma_J_p_colratio'], 3)}× on the PUMA (J: "
-              f"{g(F['puma_J_colratio'], 3)}×), {g(F['gmf_J_p_colratio'], 3)}× on the GMF (J: "
-              f"{g(F['gmf_J_colratio'], 3)}×); unit-norm columns take cond(J_p) {g(F['puma_J_p'])} → "
-              f"{g(F['puma_J_p_colnorm'], 3)} (GMF {g(F['gmf_J_p'], 3)} → {g(F['gmf_J_p_colnorm'], 3)})",
-              verdict(not mag_false),
-              "one unit is not one magnitude: a rotation near the tool moves the tool point far less than one near "
-              "the base, so J_p still needs (and profits from) column scaling"),
+        Claim(
+            "jp-one-unit",
+            "4.2 / 6",
+            "J_p's elements all have the same dimensional ratio (hence no scaling)",
+            "one unit in J_p",
+            f"cond(J_p) relative spread over length units {g(sp_jp, 2)}, cond(R_B) {g(sp_rb, 2)}; cond(J) varies "
+            f"{g(min(cJs))}–{g(max(cJs))}",
+            verdict(sp_jp < 1e-6 and sp_rb < 1e-6),
+            "every column of J_p is a length per radian; R_B is dimensionless",
+        ),
+        Claim(
+            "jp-close-magnitude",
+            "4.2",
+            "J_p will have elements that are close in magnitude",
+            "close in magnitude",
+            f"column norms of J_p span {g(F['puma_J_p_colratio'], 3)}× on the PUMA (J: "
+            f"{g(F['puma_J_colratio'], 3)}×), {g(F['gmf_J_p_colratio'], 3)}× on the GMF (J: "
+            f"{g(F['gmf_J_colratio'], 3)}×); unit-norm columns take cond(J_p) {g(F['puma_J_p'])} → "
+            f"{g(F['puma_J_p_colnorm'], 3)} (GMF {g(F['gmf_J_p'], 3)} → {g(F['gmf_J_p_colnorm'], 3)})",
+            verdict(not mag_false),
+            "one unit is not one magnitude: a rotation near the tool moves the tool point far less than one near "
+            "the base, so J_p still needs (and profits from) column scaling",
+        ),
     ]
 
 
 def _better_claim(rep: Reproduction) -> Claim:
     F = rep.facts
     ms = F.get("multistart_top", {})
-    ratios = [F[f"{r}_J_colnorm"] / F[f"{r}_J_p_colnorm"] for r in ("gmf", "puma")] + \
-             [F[f"{r}_J_optimal"] / F[f"{r}_J_p_optimal"] for r in ("gmf", "puma")]
-    basin = (f"; from {ms['level']} starts two-step reaches the global optimum in {ms['share']['two-step']} of "
-             f"runs, the standard method in {ms['share']['standard-none']} (scaled: at most "
-             f"{ms['standard_scaled_max_share']}; scaling enlarges its basin, with the 95 % interval of the "
-             f"difference above 0, in {ms['scaling_helps_cells']} of {ms['cells']} robot × level cells)"
-             if ms else "")
+    ratios = [F[f"{r}_J_colnorm"] / F[f"{r}_J_p_colnorm"] for r in ("gmf", "puma")] + [
+        F[f"{r}_J_optimal"] / F[f"{r}_J_p_optimal"] for r in ("gmf", "puma")
+    ]
+    basin = (
+        f"; from {ms['level']} starts two-step reaches the global optimum in {ms['share']['two-step']} of "
+        f"runs, the standard method in {ms['share']['standard-none']} (scaled: at most "
+        f"{ms['standard_scaled_max_share']}; scaling enlarges its basin, with the 95 % interval of the "
+        f"difference above 0, in {ms['scaling_helps_cells']} of {ms['cells']} robot × level cells)"
+        if ms
+        else ""
+    )
     ok = min(ratios) > 2 and F["puma_Jp_start_regular"]
     return Claim(
-        "new-better-conditioned", "6", "the new method's matrices are much better conditioned than the standard "
-        "method's", "much better",
+        "new-better-conditioned",
+        "6",
+        "the new method's matrices are much better conditioned than the standard method's",
+        "much better",
         f"unscaled cond(J)/cond(J_p) = {g(F['gmf_J'] / F['gmf_J_p'], 3)} (GMF), {g(F['puma_J'] / F['puma_J_p'], 3)} "
         f"(PUMA); like for like, unit-norm columns: J_p {g(F['puma_J_p_colnorm'], 3)} vs J "
         f"{g(F['puma_J_colnorm'])} (PUMA), {g(F['gmf_J_p_colnorm'], 3)} vs {g(F['gmf_J_colnorm'], 3)} (GMF); "
@@ -297,16 +378,23 @@ def _better_claim(rep: Reproduction) -> Claim:
         f"regular (σ {g(F['puma_Jp_start_sigma'])}){basin}",
         verdict(ok, partly=min(ratios) > 1),
         f"like for like J_p is {g(min(ratios), 2)}–{g(max(ratios), 3)}× better conditioned and regular where J is "
-        "singular; the unscaled ratio overstates the gain on the GMF")
+        "singular; the unscaled ratio overstates the gain on the GMF",
+    )
 
 
 def conditioning_claims(rep: Reproduction) -> list[Claim]:
     """Claims about condition numbers (sec. 4.2, 5.1, 5.2, 6)."""
     rel = rep.facts["gmf_cond_noise_rel_change"]
-    noise = Claim("gmf-cond-noise", "5.1.2", "the condition numbers are the same as without error", "same",
-                  f"largest relative change at the solution {g(rel, 2)}", verdict(rel < 0.01, partly=rel < 0.1),
-                  "the matrices depend on the parameters, which move by the noise-induced error only")
-    return (_gmf_cond_claims(rep) + [noise] + _puma_cond_claims(rep) + _jp_claims(rep) + [_better_claim(rep)])
+    noise = Claim(
+        "gmf-cond-noise",
+        "5.1.2",
+        "the condition numbers are the same as without error",
+        "same",
+        f"largest relative change at the solution {g(rel, 2)}",
+        verdict(rel < 0.01, partly=rel < 0.1),
+        "the matrices depend on the parameters, which move by the noise-induced error only",
+    )
+    return _gmf_cond_claims(rep) + [noise] + _puma_cond_claims(rep) + _jp_claims(rep) + [_better_claim(rep)]
 
 
 def _cond_text(rep: Reproduction) -> str:
@@ -314,32 +402,42 @@ def _cond_text(rep: Reproduction) -> str:
     L = lambda m, w, r="puma560": cond_lookup(cond, r, m, w)  # noqa: E731
     pJs, pJp0, pRB0, pJ1 = L("J", "start"), L("J_p", "start"), L("R_B", "start"), L("J", "solution")
     start_match = all(L(k, "start").agreement == "within 1 %" for k in ("J_p", "R_B"))
-    txt = (f"PUMA: the thesis's cond(J_p) = {t(THESIS['puma_cond']['J_p'])} and cond(R_B) = "
-           f"{t(THESIS['puma_cond']['R_B'])} {'are' if start_match else 'compare with'} our σ-convention values "
-           f"**at the nominal start** ({g(pJp0.cond_sigma, 6)} and {g(pRB0.cond_sigma, 3)}; at the solution "
-           f"{g(F['puma_J_p'])} and {g(F['puma_R_B'], 3)})"
-           + (", so the thesis apparently evaluated them at the start (its first iteration) and took σmax/σmin — "
-              "the convention we use for every comparison with a thesis figure" if start_match else "")
-           + ". At that start J is exactly singular (its smallest singular value is at rounding level; we write "
-           f"cond = {g(pJs.cond_sigma)}), so the thesis's cond(J) = {t(THESIS['puma_cond']['J'])} cannot be reproduced: it is whatever "
-           f"finite number the 1995 arithmetic produced; at the solution cond(J) is {g(pJ1.cond_sigma)} (σ). "
-           f"GMF (at the solution, M = {cfg.gmf_M}, ±{g(F['gmf_range_half'])}°): cond(R_B) {g(F['gmf_R_B'])} < "
-           f"cond(J_p) {g(F['gmf_J_p'])} < cond(J) {g(F['gmf_J'])} (σ), the ordering the thesis reports, at "
-           f"{g(F['gmf_J'] / THESIS['gmf_cond']['J'], 2)}–{g(F['gmf_J_p'] / THESIS['gmf_cond']['J_p'], 2)}× its "
-           "values (next section).")
-    txt += (f" Like for like: with unit-norm columns cond(J) is {g(F['gmf_J_colnorm'])} (GMF) and "
-            f"{g(F['puma_J_colnorm'])} (PUMA) against cond(J_p) {g(F['gmf_J_p_colnorm'])} and "
-            f"{g(F['puma_J_p_colnorm'])}; with the SDP-optimal diagonal scaling {g(F['gmf_J_optimal'])} and "
-            f"{g(F['puma_J_optimal'])} against {g(F['gmf_J_p_optimal'])} and {g(F['puma_J_p_optimal'])}. J_p's "
-            f"column norms span {g(F['puma_J_p_colratio'], 3)}× on the PUMA (J's {g(F['puma_J_colratio'], 3)}×): "
-            "its elements share a unit, not a magnitude.")
+    txt = (
+        f"PUMA: the thesis's cond(J_p) = {t(THESIS['puma_cond']['J_p'])} and cond(R_B) = "
+        f"{t(THESIS['puma_cond']['R_B'])} {'are' if start_match else 'compare with'} our σ-convention values "
+        f"**at the nominal start** ({g(pJp0.cond_sigma, 6)} and {g(pRB0.cond_sigma, 3)}; at the solution "
+        f"{g(F['puma_J_p'])} and {g(F['puma_R_B'], 3)})"
+        + (
+            ", so the thesis apparently evaluated them at the start (its first iteration) and took σmax/σmin — "
+            "the convention we use for every comparison with a thesis figure"
+            if start_match
+            else ""
+        )
+        + ". At that start J is exactly singular (its smallest singular value is at rounding level; we write "
+        f"cond = {g(pJs.cond_sigma)}), so the thesis's cond(J) = {t(THESIS['puma_cond']['J'])} cannot be reproduced: it is whatever "
+        f"finite number the 1995 arithmetic produced; at the solution cond(J) is {g(pJ1.cond_sigma)} (σ). "
+        f"GMF (at the solution, M = {cfg.gmf_M}, ±{g(F['gmf_range_half'])}°): cond(R_B) {g(F['gmf_R_B'])} < "
+        f"cond(J_p) {g(F['gmf_J_p'])} < cond(J) {g(F['gmf_J'])} (σ), the ordering the thesis reports, at "
+        f"{g(F['gmf_J'] / THESIS['gmf_cond']['J'], 2)}–{g(F['gmf_J_p'] / THESIS['gmf_cond']['J_p'], 2)}× its "
+        "values (next section)."
+    )
+    txt += (
+        f" Like for like: with unit-norm columns cond(J) is {g(F['gmf_J_colnorm'])} (GMF) and "
+        f"{g(F['puma_J_colnorm'])} (PUMA) against cond(J_p) {g(F['gmf_J_p_colnorm'])} and "
+        f"{g(F['puma_J_p_colnorm'])}; with the SDP-optimal diagonal scaling {g(F['gmf_J_optimal'])} and "
+        f"{g(F['puma_J_optimal'])} against {g(F['gmf_J_p_optimal'])} and {g(F['puma_J_p_optimal'])}. J_p's "
+        f"column norms span {g(F['puma_J_p_colratio'], 3)}× on the PUMA (J's {g(F['puma_J_colratio'], 3)}×): "
+        "its elements share a unit, not a magnitude."
+    )
     gJo = L("J_optimal", "solution, noise-free", "gmf_sr110")
     r_opt = float(gJo.cond_eig) / THESIS["gmf_cond"]["J_thesis"]
     if abs(r_opt - 1) < 0.01:
-        txt += (f" Curiously, the λ ratio of the optimally scaled GMF J, {g(gJo.cond_eig, 5)}, equals the thesis's "
-                f"scaled-J figure {t(THESIS['gmf_cond']['J_thesis'])} to {g(abs(r_opt - 1) * 100, 2)} %; since the "
-                "thesis's other figures are σ ratios, its pose set is unknown and its scaling is the Σ|t| rule, we "
-                "take this for a coincidence.")
+        txt += (
+            f" Curiously, the λ ratio of the optimally scaled GMF J, {g(gJo.cond_eig, 5)}, equals the thesis's "
+            f"scaled-J figure {t(THESIS['gmf_cond']['J_thesis'])} to {g(abs(r_opt - 1) * 100, 2)} %; since the "
+            "thesis's other figures are σ ratios, its pose set is unknown and its scaling is the Σ|t| rule, we "
+            "take this for a coincidence."
+        )
     return txt
 
 
@@ -358,7 +456,8 @@ def _sens_text(rep: Reproduction) -> str:
         f"{g(best.J_sigma)}, J scaled {g(best.J_thesis_sigma)}, J_p {g(best.J_p_sigma)}, R_B {g(best.R_B_sigma)}. "
         f"The values fall with M (the minimum is M = {F['sens_n_min']} for {F['sens_n_par']} parameters and 3 "
         "equations per pose) and with wider joint ranges. Without the thesis's joint angles its GMF figures cannot "
-        "be reproduced: verdict *not reproducible: set-up unknown*.")
+        "be reproduced: verdict *not reproducible: set-up unknown*."
+    )
 
 
 def render_conditioning(rep: Reproduction) -> list[str]:
@@ -367,26 +466,61 @@ def render_conditioning(rep: Reproduction) -> list[str]:
     shown = cond[np.isfinite(cond.thesis_value.to_numpy(float)) | cond.matrix.str.contains("colnorm|optimal")]
     dash = lambda v: v or "—"  # noqa: E731
     return [
-        "## Condition numbers (`conditioning.csv`, `conditioning_sensitivity.csv`)", "",
-        "Eq. 3.2 defines cond = λmax/λmin of \"the eigenvalues of the matrix\"; for a rectangular matrix that is "
+        "## Condition numbers (`conditioning.csv`, `conditioning_sensitivity.csv`)",
+        "",
+        'Eq. 3.2 defines cond = λmax/λmin of "the eigenvalues of the matrix"; for a rectangular matrix that is '
         "σ = σmax/σmin of the matrix or λ = λmax/λmin of AᵀA = σ². The thesis's PUMA figures for J_p and R_B match σ "
         "(below), so **every comparison with a thesis figure uses σ**; λ is given for reference. *σ/thesis* is our "
-        "σ value over the thesis's; *col. norm span* is the largest over the smallest column norm.", "",
-        md_table(shown, ["robot", "matrix", "evaluated_at", "thesis_value", "cond_sigma", "cond_eig",
-                         "sigma_over_thesis", "agreement", "col_norm_ratio"],
-                 ["robot", "matrix", "evaluated at", "thesis", "ours σ", "ours λ", "σ/thesis", "agreement",
-                  "col. norm span"],
-                 fmt={"thesis_value": lambda v: t(v) if np.isfinite(v) else "—",
-                      "sigma_over_thesis": lambda v: g(v, 3) if np.isfinite(v) else "—", "agreement": dash}), "",
-        _cond_text(rep), "",
-        "### Sensitivity of the GMF numbers to M and the joint range", "",
+        "σ value over the thesis's; *col. norm span* is the largest over the smallest column norm.",
+        "",
+        md_table(
+            shown,
+            [
+                "robot",
+                "matrix",
+                "evaluated_at",
+                "thesis_value",
+                "cond_sigma",
+                "cond_eig",
+                "sigma_over_thesis",
+                "agreement",
+                "col_norm_ratio",
+            ],
+            [
+                "robot",
+                "matrix",
+                "evaluated at",
+                "thesis",
+                "ours σ",
+                "ours λ",
+                "σ/thesis",
+                "agreement",
+                "col. norm span",
+            ],
+            fmt={
+                "thesis_value": lambda v: t(v) if np.isfinite(v) else "—",
+                "sigma_over_thesis": lambda v: g(v, 3) if np.isfinite(v) else "—",
+                "agreement": dash,
+            },
+        ),
+        "",
+        _cond_text(rep),
+        "",
+        "### Sensitivity of the GMF numbers to M and the joint range",
+        "",
         f"Median over seeds {', '.join(str(s) for s in cfg.sens_seeds)} of σ-convention condition numbers at the "
         "*start* (perturbed B.2 model); the thesis's figures are "
-        + ", ".join(f"{k} {t(v)}" for k, v in THESIS["gmf_cond"].items()) + ". "
-        "This grid is exploration, not tuning: the main GMF case above keeps the library default.", "",
-        md_table(rep.facts["sens_summary"], ["M_poses", "joint_range_deg", "J_sigma", "J_thesis_sigma", "J_p_sigma",
-                                             "R_B_sigma", "J_eig"],
-                 ["M", "range ± (°)", "J σ", "J thesis-scaled σ", "J_p σ", "R_B σ", "J λ"],
-                 fmt={"M_poses": lambda v: str(int(v)), "joint_range_deg": lambda v: g(v)}), "",
-        _sens_text(rep), "",
+        + ", ".join(f"{k} {t(v)}" for k, v in THESIS["gmf_cond"].items())
+        + ". "
+        "This grid is exploration, not tuning: the main GMF case above keeps the library default.",
+        "",
+        md_table(
+            rep.facts["sens_summary"],
+            ["M_poses", "joint_range_deg", "J_sigma", "J_thesis_sigma", "J_p_sigma", "R_B_sigma", "J_eig"],
+            ["M", "range ± (°)", "J σ", "J thesis-scaled σ", "J_p σ", "R_B σ", "J λ"],
+            fmt={"M_poses": lambda v: str(int(v)), "joint_range_deg": lambda v: g(v)},
+        ),
+        "",
+        _sens_text(rep),
+        "",
     ]

@@ -20,8 +20,9 @@ from .render import g, md_table, t
 __all__ = ["puma_study", "plot_figure2", "stopping_facts", "puma_claims", "render_puma"]
 
 
-def _summary_rows(pu, kin: Kinematics, results: dict[str, CalibrationResult], val: pd.DataFrame,
-                  preds: dict[str, np.ndarray]) -> pd.DataFrame:
+def _summary_rows(
+    pu, kin: Kinematics, results: dict[str, CalibrationResult], val: pd.DataFrame, preds: dict[str, np.ndarray]
+) -> pd.DataFrame:
     Qc = pu.data.q_internal(pu.model)
     e_ref = val[val.method == "two-step"]["error_mm"].to_numpy()
     variants = {s.label: s.variant for s in METHOD_SPECS}
@@ -30,16 +31,26 @@ def _summary_rows(pu, kin: Kinematics, results: dict[str, CalibrationResult], va
         e = val[val.method == label]["error_mm"].to_numpy()
         res = results.get(label)
         cal = np.linalg.norm(pu.data.p - kin.positions(res.eta if res else pu.model.eta_nominal, Qc), axis=1)
-        rows.append({
-            "method": label, "variant": variants.get(label, "-"), "solver": res.method if res else "-",
-            "converged": bool(res.success) if res else False, "status": res.status if res else "uncalibrated",
-            "iterations": int(res.iterations) if res else 0,
-            "cost_mm2": float(res.cost) if res else 0.5 * float(np.sum(cal ** 2)),
-            "cal_mean_mm": float(cal.mean()), "cal_max_mm": float(cal.max()),
-            "val_mean_mm": float(e.mean()), "val_rms_mm": float(np.sqrt(np.mean(e ** 2))), "val_max_mm": float(e.max()),
-            "val_mean_minus_two_step_mm": float(e.mean() - e_ref.mean()),
-            "max_pose_pred_diff_two_step_mm": float(np.max(np.linalg.norm(preds[label] - preds["two-step"], axis=1))),
-        })
+        rows.append(
+            {
+                "method": label,
+                "variant": variants.get(label, "-"),
+                "solver": res.method if res else "-",
+                "converged": bool(res.success) if res else False,
+                "status": res.status if res else "uncalibrated",
+                "iterations": int(res.iterations) if res else 0,
+                "cost_mm2": float(res.cost) if res else 0.5 * float(np.sum(cal**2)),
+                "cal_mean_mm": float(cal.mean()),
+                "cal_max_mm": float(cal.max()),
+                "val_mean_mm": float(e.mean()),
+                "val_rms_mm": float(np.sqrt(np.mean(e**2))),
+                "val_max_mm": float(e.max()),
+                "val_mean_minus_two_step_mm": float(e.mean() - e_ref.mean()),
+                "max_pose_pred_diff_two_step_mm": float(
+                    np.max(np.linalg.norm(preds[label] - preds["two-step"], axis=1))
+                ),
+            }
+        )
     return pd.DataFrame(rows)
 
 
@@ -71,8 +82,16 @@ def puma_study(cfg: ReproduceConfig, progress: Callable[[str], None] = print) ->
         d, e = val_err(eta)
         preds[label] = pu.validation.p - d
         for k in range(pu.validation.M):
-            rows.append({"pose": int(pu.validation.pose[k]), "method": label, "dx_mm": d[k, 0], "dy_mm": d[k, 1],
-                         "dz_mm": d[k, 2], "error_mm": e[k]})
+            rows.append(
+                {
+                    "pose": int(pu.validation.pose[k]),
+                    "method": label,
+                    "dx_mm": d[k, 0],
+                    "dy_mm": d[k, 1],
+                    "dz_mm": d[k, 2],
+                    "error_mm": e[k],
+                }
+            )
     val = pd.DataFrame(rows)
     summary = _summary_rows(pu, kin, results, val, preds)
     stop = []
@@ -81,10 +100,16 @@ def puma_study(cfg: ReproduceConfig, progress: Callable[[str], None] = print) ->
             spec = next(s for s in METHOD_SPECS if s.label == label)
             r = quiet_calibrate(pu.model, pu.data, spec.method, max_iter=k, **spec.options)
             _, e = val_err(r.eta)
-            stop.append({"method": label, "iterations": k, "cost_mm2": float(r.cost),
-                         "val_mean_mm": float(e.mean()), "val_max_mm": float(e.max())})
-    return {"validation": val, "summary": summary, "stopping": pd.DataFrame(stop), "results": results,
-            "problem": pu}
+            stop.append(
+                {
+                    "method": label,
+                    "iterations": k,
+                    "cost_mm2": float(r.cost),
+                    "val_mean_mm": float(e.mean()),
+                    "val_max_mm": float(e.max()),
+                }
+            )
+    return {"validation": val, "summary": summary, "stopping": pd.DataFrame(stop), "results": results, "problem": pu}
 
 
 def plot_figure2(validation: pd.DataFrame, path: str | Path) -> Path:
@@ -107,6 +132,7 @@ def plot_figure2(validation: pd.DataFrame, path: str | Path) -> Path:
     Path
     """
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -132,12 +158,16 @@ def plot_figure2(validation: pd.DataFrame, path: str | Path) -> Path:
     ax.set_xlabel("validation pose (appendix C, second half of the data)")
     ax.set_ylabel("position error |p_measured − p_predicted| (mm)")
     diff = float(np.max(np.abs(e_s - e_n)))
-    ax.set_title("Figure 2 (reconstructed): PUMA 560 validation errors, standard vs new method\n"
-                 "calibrated on the first half of the data (24 poses); "
-                 f"largest per-pose difference between the methods {diff:.1e} mm", fontsize=11)
+    ax.set_title(
+        "Figure 2 (reconstructed): PUMA 560 validation errors, standard vs new method\n"
+        "calibrated on the first half of the data (24 poses); "
+        f"largest per-pose difference between the methods {diff:.1e} mm",
+        fontsize=11,
+    )
     h, lab = ax.get_legend_handles_labels()
-    order = [lab.index(x) for x in lab if not x.startswith(("mean", "CMM"))] + \
-        [lab.index(x) for x in lab if x.startswith(("mean", "CMM"))]
+    order = [lab.index(x) for x in lab if not x.startswith(("mean", "CMM"))] + [
+        lab.index(x) for x in lab if x.startswith(("mean", "CMM"))
+    ]
     ax.legend([h[i] for i in order], [lab[i] for i in order], loc="upper left", fontsize=9, frameon=True)
     ax.grid(axis="y", color="0.9", lw=0.8)
     ax.set_axisbelow(True)
@@ -154,7 +184,6 @@ def plot_figure2(validation: pd.DataFrame, path: str | Path) -> Path:
     fig.savefig(path, metadata={"Software": None})
     plt.close(fig)
     return path
-
 
 
 def stopping_facts(rep: Reproduction) -> None:
@@ -190,29 +219,47 @@ def puma_claims(rep: Reproduction) -> list[Claim]:
     ms = [float(summ.loc[m, "val_mean_mm"]) for m in methods]
     favour = F["stop_favours"]
     return [
-        Claim("puma-standard-better", "5.2",
-              "the standard method's average validation error is less than 0.02 mm better than the new method's",
-              f"< {t(THESIS['puma_std_better_mm'])} mm better",
-              f"standard − two-step = {g(d, 2)} mm at convergence; stopped after {F['stop_k_near']} iterations "
-              f"{g(F['stop_diff_near'], 2)} mm (positive: standard worse); over all pairs of stopping points ≥ 2 "
-              f"the standard method is better by at most {g(F['stop_std_better_max'], 2)} mm, the new one by up to "
-              f"{g(F['stop_new_better_max'], 2)} mm",
-              "partly",
-              f"the size (< 0.02 mm) holds, the sign does not: equal at convergence, and early stopping favours "
-              f"{favour}"),
-        Claim("puma-per-pose-diff", "5.2", "per-pose differences between the methods are well below the CMM accuracy",
-              f"< {t(CMM_ACCURACY_MM)} mm", f"max per-pose prediction difference {g(mx, 2)} mm",
-              verdict(mx < CMM_ACCURACY_MM), "same minimiser"),
-        Claim("puma-below-cmm", "5.2 (literal reading)",
-              "\"the difference between each calculated and measured pose was well below the CMM accuracy\"",
-              f"< {t(CMM_ACCURACY_MM)} mm",
-              f"validation error {g(vm)} mm mean, {g(vx)} mm max (calibration mean "
-              f"{g(summ.loc['two-step', 'cal_mean_mm'])} mm)", verdict(vx < CMM_ACCURACY_MM),
-              "even the calibration poses keep more than the CMM accuracy: non-geometric errors remain (Figure 2, "
-              "which would show the intended reading, is lost)"),
-        Claim("no-accuracy-difference", "6", "no significant difference in accuracy between the methods",
-              "none significant", f"validation means {g(min(ms))}–{g(max(ms))} mm over {len(methods)} methods",
-              verdict(max(ms) - min(ms) < 1e-3), "same minimiser"),
+        Claim(
+            "puma-standard-better",
+            "5.2",
+            "the standard method's average validation error is less than 0.02 mm better than the new method's",
+            f"< {t(THESIS['puma_std_better_mm'])} mm better",
+            f"standard − two-step = {g(d, 2)} mm at convergence; stopped after {F['stop_k_near']} iterations "
+            f"{g(F['stop_diff_near'], 2)} mm (positive: standard worse); over all pairs of stopping points ≥ 2 "
+            f"the standard method is better by at most {g(F['stop_std_better_max'], 2)} mm, the new one by up to "
+            f"{g(F['stop_new_better_max'], 2)} mm",
+            "partly",
+            f"the size (< 0.02 mm) holds, the sign does not: equal at convergence, and early stopping favours {favour}",
+        ),
+        Claim(
+            "puma-per-pose-diff",
+            "5.2",
+            "per-pose differences between the methods are well below the CMM accuracy",
+            f"< {t(CMM_ACCURACY_MM)} mm",
+            f"max per-pose prediction difference {g(mx, 2)} mm",
+            verdict(mx < CMM_ACCURACY_MM),
+            "same minimiser",
+        ),
+        Claim(
+            "puma-below-cmm",
+            "5.2 (literal reading)",
+            '"the difference between each calculated and measured pose was well below the CMM accuracy"',
+            f"< {t(CMM_ACCURACY_MM)} mm",
+            f"validation error {g(vm)} mm mean, {g(vx)} mm max (calibration mean "
+            f"{g(summ.loc['two-step', 'cal_mean_mm'])} mm)",
+            verdict(vx < CMM_ACCURACY_MM),
+            "even the calibration poses keep more than the CMM accuracy: non-geometric errors remain (Figure 2, "
+            "which would show the intended reading, is lost)",
+        ),
+        Claim(
+            "no-accuracy-difference",
+            "6",
+            "no significant difference in accuracy between the methods",
+            "none significant",
+            f"validation means {g(min(ms))}–{g(max(ms))} mm over {len(methods)} methods",
+            verdict(max(ms) - min(ms) < 1e-3),
+            "same minimiser",
+        ),
     ]
 
 
@@ -221,9 +268,19 @@ def _stopping_table(stop: pd.DataFrame) -> str:
     piv["difference_mm"] = piv["standard"] - piv["two-step"]
     cpiv = stop.pivot(index="iterations", columns="method", values="cost_mm2").reset_index()
     piv["cost_standard"], piv["cost_two_step"] = cpiv["standard"], cpiv["two-step"]
-    return md_table(piv, ["iterations", "cost_standard", "standard", "cost_two_step", "two-step", "difference_mm"],
-                    ["k", "standard: cost (mm²)", "standard: val. mean (mm)", "two-step: cost (mm²)",
-                     "two-step: val. mean (mm)", "standard − two-step (mm)"], fmt={"iterations": lambda v: str(int(v))})
+    return md_table(
+        piv,
+        ["iterations", "cost_standard", "standard", "cost_two_step", "two-step", "difference_mm"],
+        [
+            "k",
+            "standard: cost (mm²)",
+            "standard: val. mean (mm)",
+            "two-step: cost (mm²)",
+            "two-step: val. mean (mm)",
+            "standard − two-step (mm)",
+        ],
+        fmt={"iterations": lambda v: str(int(v))},
+    )
 
 
 def render_puma(rep: Reproduction) -> list[str]:
@@ -232,24 +289,52 @@ def render_puma(rep: Reproduction) -> list[str]:
     summ = rep.tables["puma_summary"]
     s_idx = summ.set_index("method")
     return [
-        "## 5.2 PUMA 560 with real measurements (`puma_validation_errors.csv`, `puma_summary.csv`)", "",
+        "## 5.2 PUMA 560 with real measurements (`puma_validation_errors.csv`, `puma_summary.csv`)",
+        "",
         "Calibrated on `problems/puma560/calibration.csv` (24 poses, appendix C, first half) from the nominal B.3 "
         "model, validated on `validation.csv` (23 poses, second half); error = length of the translation part of "
-        "eq. 2.6 (measured − predicted position).", "",
-        md_table(summ, ["method", "converged", "iterations", "cost_mm2", "cal_mean_mm", "val_mean_mm", "val_max_mm",
-                        "val_mean_minus_two_step_mm", "max_pose_pred_diff_two_step_mm"],
-                 ["method", "converged", "iterations", "cost (mm²)", "calibration mean (mm)", "validation mean (mm)",
-                  "validation max (mm)", "mean − two-step mean (mm)", "max per-pose prediction diff. to two-step (mm)"]),
+        "eq. 2.6 (measured − predicted position).",
+        "",
+        md_table(
+            summ,
+            [
+                "method",
+                "converged",
+                "iterations",
+                "cost_mm2",
+                "cal_mean_mm",
+                "val_mean_mm",
+                "val_max_mm",
+                "val_mean_minus_two_step_mm",
+                "max_pose_pred_diff_two_step_mm",
+            ],
+            [
+                "method",
+                "converged",
+                "iterations",
+                "cost (mm²)",
+                "calibration mean (mm)",
+                "validation mean (mm)",
+                "validation max (mm)",
+                "mean − two-step mean (mm)",
+                "max per-pose prediction diff. to two-step (mm)",
+            ],
+        ),
         "",
         "![Figure 2 (reconstructed): PUMA 560 validation error per pose, standard vs new method]"
-        "(figure2_puma_validation.png)", "",
+        "(figure2_puma_validation.png)",
+        "",
         "*Figure 2 (reconstructed; the original is lost from the text).* Bars: per-pose validation error of the "
         f"standard and the new (two-step) method; dashed lines: their means ({g(s_idx.loc['standard', 'val_mean_mm'])} "
         f"and {g(s_idx.loc['two-step', 'val_mean_mm'])} mm — they coincide); dotted line: the CMM's claimed accuracy "
-        f"{t(CMM_ACCURACY_MM)} mm; inset: the nominal model ({g(s_idx.loc['nominal', 'val_mean_mm'])} mm mean).", "",
-        "### Stopping points (`puma_stopping.csv`)", "",
+        f"{t(CMM_ACCURACY_MM)} mm; inset: the nominal model ({g(s_idx.loc['nominal', 'val_mean_mm'])} mm mean).",
+        "",
+        "### Stopping points (`puma_stopping.csv`)",
+        "",
         "Mean validation error after k iterations (each run restarted from the nominal model with `max_iter = k`):",
-        "", _stopping_table(rep.tables["puma_stopping"]), "",
+        "",
+        _stopping_table(rep.tables["puma_stopping"]),
+        "",
         f"Differences of the thesis's size ({t(THESIS['puma_std_better_mm'])} mm) appear only when the methods are "
         f"stopped early: after {F['stop_k_near']} iterations standard − two-step is {g(F['stop_diff_near'], 2)} mm "
         f"(after {F['stop_k_at_max']}: {g(F['stop_diff_at_max'], 2)} mm); from k = {F['stop_k_below_001']} on it "
@@ -259,6 +344,7 @@ def render_puma(rep: Reproduction) -> list[str]:
         f"thesis's order, but in favour of {F['stop_favours']}: it does **not** explain the thesis's sign (its "
         "stopping rule, Jacobian and arithmetic are not given). The two-step method's cost falls faster in the first "
         "iterations (each step re-solves all translations exactly). Once both converge, measurement error affects "
-        "them identically — the thesis's explanation (\"driven by different mechanisms\") concerns the path, not "
-        "the minimiser, which is a property of the cost function.", "",
+        'them identically — the thesis\'s explanation ("driven by different mechanisms") concerns the path, not '
+        "the minimiser, which is a property of the cost function.",
+        "",
     ]

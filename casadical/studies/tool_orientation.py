@@ -31,14 +31,22 @@ from .common import quiet_calibrate
 from .config import Reproduction
 from .render import g, md_table
 
-__all__ = ["tool_model", "tool_orientation_study", "appendix_c_study", "tool_orientation_claims", "render_tool_orientation"]
+__all__ = [
+    "tool_model",
+    "tool_orientation_study",
+    "appendix_c_study",
+    "tool_orientation_claims",
+    "render_tool_orientation",
+]
 
 #: (position noise half-width mm, orientation noise deg) cases
 CASES = ((0.0, 0.0), (0.02, 0.01), (0.2, 0.1))
 POSES, SEED = 30, 43
 #: (method, calibrate options, description)
-METHODS = (("two-step", {"orientation": "separate"}, "two-step + orientation step (sec. 4.3)"),
-           ("standard", {"orientation": "joint"}, "standard, full pose"))
+METHODS = (
+    ("two-step", {"orientation": "separate"}, "two-step + orientation step (sec. 4.3)"),
+    ("standard", {"orientation": "joint"}, "standard, full pose"),
+)
 
 
 def tool_model() -> RobotModel:
@@ -84,16 +92,22 @@ def tool_orientation_study(progress: Callable[[str], None] = print) -> pd.DataFr
             step = res.extra.get("orientation_step", {})
             d = res.eta - true.eta_nominal
             rot = np.degrees(np.abs(d[np.intersect1d(rest, model.rot_index)]))
-            rows.append({
-                "data": "synthetic", "noise_pos_mm": nmm, "noise_rot_deg": ndeg, "method": method,
-                "procedure": descr,
-                "converged": bool(res.success), "iterations": int(res.iterations),
-                "orientation_step_iterations": int(step.get("iterations", 0)),
-                "tool_rot_err_deg": float(np.degrees(np.max(np.abs(d[ti])))),
-                "other_rot_err_deg": float(rot.max()),
-                "trans_err_mm": float(np.max(np.abs(d[model.trans_index]))),
-                "tool_rot_true_deg": " ".join(f"{np.degrees(v):.4f}" for v in true.eta_nominal[ti]),
-            })
+            rows.append(
+                {
+                    "data": "synthetic",
+                    "noise_pos_mm": nmm,
+                    "noise_rot_deg": ndeg,
+                    "method": method,
+                    "procedure": descr,
+                    "converged": bool(res.success),
+                    "iterations": int(res.iterations),
+                    "orientation_step_iterations": int(step.get("iterations", 0)),
+                    "tool_rot_err_deg": float(np.degrees(np.max(np.abs(d[ti])))),
+                    "other_rot_err_deg": float(rot.max()),
+                    "trans_err_mm": float(np.max(np.abs(d[model.trans_index]))),
+                    "tool_rot_true_deg": " ".join(f"{np.degrees(v):.4f}" for v in true.eta_nominal[ti]),
+                }
+            )
     return pd.DataFrame(rows)
 
 
@@ -113,8 +127,9 @@ def appendix_c_study(progress: Callable[[str], None] = print) -> pd.DataFrame:
     d = problems_dir() / "puma560"
     model = load_model(d / "model_orientation.txt")
     import warnings
+
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")   # the printed rotations are slightly non-orthonormal
+        warnings.simplefilter("ignore")  # the printed rotations are slightly non-orthonormal
         cal, val = load_measurements(d / "calibration.csv", model), load_measurements(d / "validation.csv", model)
     kin = Kinematics(model)
     rows = []
@@ -122,16 +137,28 @@ def appendix_c_study(progress: Callable[[str], None] = print) -> pd.DataFrame:
         progress(f"  tool orientation: appendix C, {method}")
         res = quiet_calibrate(model, cal, method, **kw)
         step = res.extra.get("orientation_step", {})
-        row = {"data": "appendix C", "method": method, "procedure": descr, "converged": bool(res.success),
-               "iterations": int(res.iterations), "orientation_step_iterations": int(step.get("iterations", 0)),
-               "tool_rot_deg": " ".join(f"{np.degrees(res.eta[model.names.index(n)]):.4f}"
-                                        for n in model.tool_rotation_names)}
+        row = {
+            "data": "appendix C",
+            "method": method,
+            "procedure": descr,
+            "converged": bool(res.success),
+            "iterations": int(res.iterations),
+            "orientation_step_iterations": int(step.get("iterations", 0)),
+            "tool_rot_deg": " ".join(
+                f"{np.degrees(res.eta[model.names.index(n)]):.4f}" for n in model.tool_rotation_names
+            ),
+        }
         for name, m in (("cal", cal), ("val", val)):
             T = kin.fk_batch(res.eta, m.q_internal(model))
             ang = np.degrees(geodesic_angle(T[:, :3, :3], m.R))
             pos = np.linalg.norm(m.p - T[:, :3, 3], axis=1)
-            row.update({f"{name}_rot_mean_deg": float(ang.mean()), f"{name}_rot_max_deg": float(ang.max()),
-                        f"{name}_pos_mean_mm": float(pos.mean())})
+            row.update(
+                {
+                    f"{name}_rot_mean_deg": float(ang.mean()),
+                    f"{name}_rot_max_deg": float(ang.max()),
+                    f"{name}_pos_mean_mm": float(pos.mean()),
+                }
+            )
         rows.append(row)
     return pd.DataFrame(rows)
 
@@ -148,46 +175,106 @@ def tool_orientation_claims(rep: Reproduction) -> list[Claim]:
     appc = ""
     if ac is not None and len(ac):
         a = ac.set_index("method")
-        appc = (f"; on Lei's appendix C rotations the separate step gives a validation rotation error of "
-                f"{g(a.loc['two-step', 'val_rot_mean_deg'], 3)}° mean (full pose "
-                f"{g(a.loc['standard', 'val_rot_mean_deg'], 3)}°) with the position validation error unchanged "
-                f"({g(a.loc['two-step', 'val_pos_mean_mm'], 4)} mm)")
+        appc = (
+            f"; on Lei's appendix C rotations the separate step gives a validation rotation error of "
+            f"{g(a.loc['two-step', 'val_rot_mean_deg'], 3)}° mean (full pose "
+            f"{g(a.loc['standard', 'val_rot_mean_deg'], 3)}°) with the position validation error unchanged "
+            f"({g(a.loc['two-step', 'val_pos_mean_mm'], 4)} mm)"
+        )
     worse = [float(r.tool_rot_err_deg / full.loc[i].tool_rot_err_deg) for i, r in noisy.iterrows()]
     close = ok and max(worse, default=1.0) <= 2.0
-    return [Claim(
-        "tool-orientation-step", "4.3", "the tool's three rotations can be identified separately by the standard "
-        "method from orientation data, with few measurements and without the problems of sec. 3", "feasible",
-        f"synthetic PUMA geometry, {POSES} poses: noise-free tool-rotation error {g(clean.tool_rot_err_deg, 2)}° in "
-        f"{int(clean.orientation_step_iterations)} iterations of the separate step; with noise "
-        + ", ".join(f"{g(i)}°: {g(r.tool_rot_err_deg, 2)}° (full-pose standard "
-                    f"{g(full.loc[i].tool_rot_err_deg, 2)}°)" for i, r in noisy.iterrows())
-        + appc,
-        "agree" if close else "partly",
-        "the separate step converges in a few iterations and is exact on exact data"
-        + ("" if close else f", but with noise it is {g(min(worse), 2)}–{g(max(worse), 2)}× less accurate than "
-           "the full-pose solve: the other rotations stay at their position-only values"))]
+    return [
+        Claim(
+            "tool-orientation-step",
+            "4.3",
+            "the tool's three rotations can be identified separately by the standard "
+            "method from orientation data, with few measurements and without the problems of sec. 3",
+            "feasible",
+            f"synthetic PUMA geometry, {POSES} poses: noise-free tool-rotation error {g(clean.tool_rot_err_deg, 2)}° in "
+            f"{int(clean.orientation_step_iterations)} iterations of the separate step; with noise "
+            + ", ".join(
+                f"{g(i)}°: {g(r.tool_rot_err_deg, 2)}° (full-pose standard {g(full.loc[i].tool_rot_err_deg, 2)}°)"
+                for i, r in noisy.iterrows()
+            )
+            + appc,
+            "agree" if close else "partly",
+            "the separate step converges in a few iterations and is exact on exact data"
+            + (
+                ""
+                if close
+                else f", but with noise it is {g(min(worse), 2)}–{g(max(worse), 2)}× less accurate than "
+                "the full-pose solve: the other rotations stay at their position-only values"
+            ),
+        )
+    ]
 
 
 def render_tool_orientation(rep: Reproduction) -> list[str]:
     """The tool-orientation section of REPORT.md (lines)."""
     df = rep.tables["tool_orientation_study"]
-    return ["## Tool orientation after the new method, sec. 4.3 (`tool_orientation_study.csv`)", "",
-            f"Synthetic data ({POSES} poses) of a PUMA-560 geometry with the three tool rotations identified "
-            "(true robot: nominal B.3 model perturbed, tool rotations N(0, 3°)). *two-step* solves the positions "
-            "(24 position parameters) and then the tool rotations in a separate Gauss–Newton step on the "
-            "orientation rows (sec. 4.3); *standard, full pose* solves all 30 parameters on position and "
-            "orientation rows at once.", "",
-            md_table(df, ["noise_pos_mm", "noise_rot_deg", "procedure", "converged", "iterations",
-                          "orientation_step_iterations", "tool_rot_err_deg", "other_rot_err_deg", "trans_err_mm"],
-                     ["position noise ± (mm)", "orientation noise (°)", "procedure", "converged", "iterations",
-                      "separate-step iterations", "max. tool-rotation error (°)", "max. other rotation error (°)",
-                      "max. translation error (mm)"]), "",
-            "On Lei's appendix C data (`tool_orientation_appendix_c.csv`; model "
-            "`problems/puma560/model_orientation.txt`, whose identified tool rotations absorb the ≈100° offset of the "
-            "CMM's tool frame; calibrated on the 24 calibration poses, errors on both halves):", "",
-            md_table(rep.tables["tool_orientation_appendix_c"],
-                     ["procedure", "converged", "iterations", "orientation_step_iterations", "tool_rot_deg",
-                      "cal_rot_mean_deg", "val_rot_mean_deg", "val_rot_max_deg", "val_pos_mean_mm"],
-                     ["procedure", "converged", "iterations", "separate-step iterations", "tool rx ry rz (°)",
-                      "cal. rotation error mean (°)", "val. rotation error mean (°)", "val. max (°)",
-                      "val. position error mean (mm)"]), ""]
+    return [
+        "## Tool orientation after the new method, sec. 4.3 (`tool_orientation_study.csv`)",
+        "",
+        f"Synthetic data ({POSES} poses) of a PUMA-560 geometry with the three tool rotations identified "
+        "(true robot: nominal B.3 model perturbed, tool rotations N(0, 3°)). *two-step* solves the positions "
+        "(24 position parameters) and then the tool rotations in a separate Gauss–Newton step on the "
+        "orientation rows (sec. 4.3); *standard, full pose* solves all 30 parameters on position and "
+        "orientation rows at once.",
+        "",
+        md_table(
+            df,
+            [
+                "noise_pos_mm",
+                "noise_rot_deg",
+                "procedure",
+                "converged",
+                "iterations",
+                "orientation_step_iterations",
+                "tool_rot_err_deg",
+                "other_rot_err_deg",
+                "trans_err_mm",
+            ],
+            [
+                "position noise ± (mm)",
+                "orientation noise (°)",
+                "procedure",
+                "converged",
+                "iterations",
+                "separate-step iterations",
+                "max. tool-rotation error (°)",
+                "max. other rotation error (°)",
+                "max. translation error (mm)",
+            ],
+        ),
+        "",
+        "On Lei's appendix C data (`tool_orientation_appendix_c.csv`; model "
+        "`problems/puma560/model_orientation.txt`, whose identified tool rotations absorb the ≈100° offset of the "
+        "CMM's tool frame; calibrated on the 24 calibration poses, errors on both halves):",
+        "",
+        md_table(
+            rep.tables["tool_orientation_appendix_c"],
+            [
+                "procedure",
+                "converged",
+                "iterations",
+                "orientation_step_iterations",
+                "tool_rot_deg",
+                "cal_rot_mean_deg",
+                "val_rot_mean_deg",
+                "val_rot_max_deg",
+                "val_pos_mean_mm",
+            ],
+            [
+                "procedure",
+                "converged",
+                "iterations",
+                "separate-step iterations",
+                "tool rx ry rz (°)",
+                "cal. rotation error mean (°)",
+                "val. rotation error mean (°)",
+                "val. max (°)",
+                "val. position error mean (mm)",
+            ],
+        ),
+        "",
+    ]

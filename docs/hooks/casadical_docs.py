@@ -31,8 +31,16 @@ ROOT = Path(__file__).resolve().parents[2]
 MARKER = re.compile(r"^<!-- casadical:(\w[\w-]*)(?: (.*?))? -->$", re.M)
 
 #: unit of a column from its name's suffix (the project's convention: every column says its unit)
-SUFFIX_UNITS = (("_mm2", "mm²"), ("_mm", "mm"), ("_deg", "deg"), ("_rad", "rad"), ("_s", "s"), ("_1", "1"),
-                ("_bytes", "bytes"), ("_mib", "MiB"))
+SUFFIX_UNITS = (
+    ("_mm2", "mm²"),
+    ("_mm", "mm"),
+    ("_deg", "deg"),
+    ("_rad", "rad"),
+    ("_s", "s"),
+    ("_1", "1"),
+    ("_bytes", "bytes"),
+    ("_mib", "MiB"),
+)
 
 
 def _cell(text: str) -> str:
@@ -80,8 +88,20 @@ def cli_reference() -> str:
     ap = build_parser()
     sub = ap._defaults["_subparsers"]
     helps = {a.dest: a.help for a in sub._choices_actions}
-    out = ["## `casadical`", "", _cell(ap.description), "", "```text", ap.format_usage().strip(), "```", "",
-           "The global flags below work before or after every command.", "", *_option_rows(ap), ""]
+    out = [
+        "## `casadical`",
+        "",
+        _cell(ap.description),
+        "",
+        "```text",
+        ap.format_usage().strip(),
+        "```",
+        "",
+        "The global flags below work before or after every command.",
+        "",
+        *_option_rows(ap),
+        "",
+    ]
     for name, p in sub.choices.items():
         out += [f"## `casadical {name}`", "", f"*{_cell(helps.get(name, ''))}*", ""]
         if p.description:
@@ -94,23 +114,56 @@ def cli_reference() -> str:
 
 #: the commands whose files the reference lists, run on the built-in PUMA data (args relative to the repo)
 OUTPUT_RUNS = {
-    "calibrate": ["calibrate", "problems/puma560/model.txt", "problems/puma560/calibration.csv",
-                  "--validate", "problems/puma560/validation.csv", "--no-figures", "--out", "{out}"],
-    "calibrate (pose data, σ given)": ["calibrate", "problems/puma560/model_orientation.txt",
-                                       "problems/puma560/calibration.csv", "--sigma-pos", "0.1", "--sigma-rot",
-                                       "0.1", "--no-figures", "--out", "{out}"],
+    "calibrate": [
+        "calibrate",
+        "problems/puma560/model.txt",
+        "problems/puma560/calibration.csv",
+        "--validate",
+        "problems/puma560/validation.csv",
+        "--no-figures",
+        "--out",
+        "{out}",
+    ],
+    "calibrate (pose data, σ given)": [
+        "calibrate",
+        "problems/puma560/model_orientation.txt",
+        "problems/puma560/calibration.csv",
+        "--sigma-pos",
+        "0.1",
+        "--sigma-rot",
+        "0.1",
+        "--no-figures",
+        "--out",
+        "{out}",
+    ],
     "fk": ["fk", "problems/puma560/model.txt", "problems/puma560/validation.csv", "--out", "{out}/fk.csv"],
-    "design": ["design", "problems/puma560/model.txt", "problems/puma560/validation.csv", "-k", "12",
-               "--out", "{out}/design.csv"],
-    "compensate": ["compensate", "problems/puma560/model.txt", "problems/puma560/validation.csv", "--nominal",
-                   "problems/puma560/model.txt", "--no-figures", "--out", "{out}"],
-    "calibrate-many": ["calibrate-many", "{out}/manifest.csv", "--jobs", "1", "--no-progress",
-                       "--out", "{out}/fleet"],
+    "design": [
+        "design",
+        "problems/puma560/model.txt",
+        "problems/puma560/validation.csv",
+        "-k",
+        "12",
+        "--out",
+        "{out}/design.csv",
+    ],
+    "compensate": [
+        "compensate",
+        "problems/puma560/model.txt",
+        "problems/puma560/validation.csv",
+        "--nominal",
+        "problems/puma560/model.txt",
+        "--no-figures",
+        "--out",
+        "{out}",
+    ],
+    "calibrate-many": ["calibrate-many", "{out}/manifest.csv", "--jobs", "1", "--no-progress", "--out", "{out}/fleet"],
 }
 #: the fleet manifest of the calibrate-many run (paths relative to the manifest, which sits in the run's folder)
-MANIFEST = ("robot_id,model,calibration,validation,method,options\n"
-            "r01,{repo}/problems/puma560/model.txt,{repo}/problems/puma560/calibration.csv,"
-            "{repo}/problems/puma560/validation.csv,,\n")
+MANIFEST = (
+    "robot_id,model,calibration,validation,method,options\n"
+    "r01,{repo}/problems/puma560/model.txt,{repo}/problems/puma560/calibration.csv,"
+    "{repo}/problems/puma560/validation.csv,,\n"
+)
 
 
 def lookup(docs: dict, file: str, column: str) -> dict | None:
@@ -154,8 +207,14 @@ def output_files() -> dict[str, dict[str, list[str]]]:
                 out.mkdir(parents=True)
             if argv[0] == "calibrate-many":
                 (out / "manifest.csv").write_text(MANIFEST.format(repo=ROOT))
-            proc = subprocess.run([sys.executable, "-m", "casadical", "-q", *args], cwd=ROOT, env=env,
-                                  capture_output=True, text=True, timeout=600)
+            proc = subprocess.run(
+                [sys.executable, "-m", "casadical", "-q", *args],
+                cwd=ROOT,
+                env=env,
+                capture_output=True,
+                text=True,
+                timeout=600,
+            )
             if proc.returncode != 0:
                 raise RuntimeError(f"docs: `casadical {' '.join(args)}` failed:\n{proc.stderr[-2000:]}")
             files = {}
@@ -186,8 +245,14 @@ def outputs_reference() -> str:
         labels = [lb for lb in output_files() if lb.split(" (")[0] == command]
         out += [f"## `casadical {command}`", ""]
         for name, columns in files.items():
-            out += [f"### `{name}`", "", _cell(docs.get(name, {}).get("_file", {}).get("meaning", "")), "",
-                    "| column | unit | meaning |", "|---|---|---|"]
+            out += [
+                f"### `{name}`",
+                "",
+                _cell(docs.get(name, {}).get("_file", {}).get("meaning", "")),
+                "",
+                "| column | unit | meaning |",
+                "|---|---|---|",
+            ]
             for c, seen in columns.items():
                 m = lookup(docs, name, c) or {}
                 only = f" *(only in {', '.join(seen)})*" if len(seen) < len(labels) else ""
@@ -200,8 +265,15 @@ def outputs_reference() -> str:
 def undocumented_columns() -> list[str]:
     """``file:column`` for every written column without a meaning in columns.toml (the coverage test)."""
     docs = column_docs()
-    return sorted({f"{name}:{c}" for files in output_files().values() for name, cols in files.items()
-                   for c in cols if lookup(docs, name, c) is None})
+    return sorted(
+        {
+            f"{name}:{c}"
+            for files in output_files().values()
+            for name, cols in files.items()
+            for c in cols
+            if lookup(docs, name, c) is None
+        }
+    )
 
 
 # --- claims and README sections -----------------------------------------------------------------------
@@ -225,7 +297,7 @@ def readme_section(title: str) -> str:
     if not m:
         raise RuntimeError(f"docs: README.md has no section '{title}'")
     level = len(m.group(1))
-    rest = text[m.end():]
+    rest = text[m.end() :]
     end = re.search(rf"^#{{1,{level}}} ", rest, re.M)
     body = rest[: end.start()] if end else rest
     return re.sub(r"^(#+) ", lambda h: "#" + h.group(1) + " ", body.strip(), flags=re.M)
@@ -257,6 +329,7 @@ GENERATORS = {
 
 def expand(markdown: str) -> str:
     """Replace every marker line of ``markdown`` with its generated block."""
+
     def one(m: re.Match) -> str:
         kind, arg = m.group(1), m.group(2)
         if kind not in GENERATORS:
