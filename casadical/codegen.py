@@ -387,9 +387,16 @@ def read_parameters_csv(
         return values
     ren = dict(zip(values, model.resolve_names(list(values))))  # old (v1) names are aliases
     values, nominal = {ren[k]: v for k, v in values.items()}, {ren[k]: v for k, v in nominal.items()}
-    names = model.names
-    missing = [n for n in names if n not in values]
-    extra = [n for n in values if n not in expected_unit]
+    _check_names(src, model, values)
+    _check_nominal(src, model, nominal, values)
+    return model.eta_from_file_units([values[n] for n in model.names])
+
+
+def _check_names(src: str, model: RobotModel, values: dict[str, float]) -> None:
+    """The file's names must be exactly the model's identified parameters."""
+    known = set(model.names)
+    missing = [n for n in model.names if n not in values]
+    extra = [n for n in values if n not in known]
     if missing or extra:
         parts = []
         if missing:
@@ -401,8 +408,6 @@ def read_parameters_csv(
             "The names must be exactly the model's identified parameters "
             "(see 'casadical info MODEL'); use the parameters.csv calibrated with this model"
         )
-    _check_nominal(src, model, nominal, values)
-    return model.eta_from_file_units([values[n] for n in names])
 
 
 def _check_nominal(src: str, model: RobotModel, nominal: dict, values: dict) -> None:

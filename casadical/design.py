@@ -214,6 +214,38 @@ def exchange_polish(
     return np.sort(np.array(chosen, int)), swaps
 
 
+def _inside_limits(model, Q: np.ndarray, K: int) -> np.ndarray | None:
+    """Indices of the candidates inside the model's joint limits, or None when all are (or no limits)."""
+    lim = model.joint_limits
+    if lim is None:
+        return None
+    inside = np.all((Q >= lim[:, 0]) & (Q <= lim[:, 1]), axis=1)
+    if inside.all():
+        return None
+    keep = np.flatnonzero(inside)
+    if keep.size < K:
+        raise ValueError(
+            f"only {keep.size} of the {len(Q)} candidate poses are inside the model's joint "
+            f"limits, fewer than K = {K}; give candidates inside them (casadical info MODEL)"
+        )
+    return keep
+
+
+def _check_design(kin, K: int, n: int, N: int, at: str) -> None:
+    """Clear errors for a pose count the candidates or the parameters cannot take."""
+    if K < 1:
+        raise ValueError(f"K must be a positive number of poses, got {K}")
+    if K > n:
+        raise ValueError(f"K = {K} poses requested but the candidate set has only {n}")
+    rp = int(getattr(kin, "rows_per_pose", 3))
+    if rp * K < N:
+        raise ValueError(
+            f"K = {K} poses give {rp * K} equations for {N} parameters: choose K ≥ {math.ceil(N / rp)} ({rp}K ≥ N)"
+        )
+    if at not in ("given", "random"):
+        raise ValueError(f"at must be 'given' or 'random', got {at!r}")
+
+
 def design_poses(
     kin: Kinematics,
     model: RobotModel,
@@ -255,35 +287,17 @@ def design_poses(
     n = Q.shape[0]
     N = model.n_params
     K = int(K)
-    if K < 1:
-        raise ValueError(f"K must be a positive number of poses, got {K}")
-    if K > n:
-        raise ValueError(f"K = {K} poses requested but the candidate set has only {n}")
-    rp = int(getattr(kin, "rows_per_pose", 3))
-    if rp * K < N:
-        raise ValueError(
-            f"K = {K} poses give {rp * K} equations for {N} parameters: choose K ≥ {math.ceil(N / rp)} ({rp}K ≥ N)"
-        )
-    if at not in ("given", "random"):
-        raise ValueError(f"at must be 'given' or 'random', got {at!r}")
+    _check_design(kin, K, n, N, at)
     eta = model.eta_nominal if eta is None else np.asarray(eta, float)
-    lim = model.joint_limits
-    if lim is not None:  # a pose the robot cannot reach is no candidate (model file v2 limits)
-        inside = np.all((Q >= lim[:, 0]) & (Q <= lim[:, 1]), axis=1)
-        if not inside.all():
-            keep = np.flatnonzero(inside)
-            if keep.size < K:
-                raise ValueError(
-                    f"only {keep.size} of the {n} candidate poses are inside the model's joint "
-                    f"limits, fewer than K = {K}; give candidates inside them (casadical info MODEL)"
-                )
-            res = design_poses(kin, model, Q[keep], K, eta, at, polish, seed, solver)
-            res.indices = keep[res.indices]
-            res.weights = _expand(res.weights, keep, n)
-            res.messages = [
-                f"{n - keep.size} of the {n} candidate poses are outside the model's joint limits and were left out"
-            ] + res.messages
-            return res
+    keep = _inside_limits(model, Q, K)
+    if keep is not None:  # a pose the robot cannot reach is no candidate (model file v2 limits)
+        res = design_poses(kin, model, Q[keep], K, eta, at, polish, seed, solver)
+        res.indices = keep[res.indices]
+        res.weights = _expand(res.weights, keep, n)
+        res.messages = [
+            f"{n - keep.size} of the {n} candidate poses are outside the model's joint limits and were left out"
+        ] + res.messages
+        return res
     msgs: list[str] = []
     from .kinematics import Kinematics
 

@@ -463,6 +463,50 @@ def _orientation_split(model: RobotModel, meas: Measurements, fixed: list[str], 
     return fixed, orient, use_orientation, msgs
 
 
+def _fixed_names(model: RobotModel, fixed: list[str] | None) -> list[str]:
+    """The parameters to fix, old (v1) names resolved; a clear error for a name the model does not have."""
+    fixed = list(dict.fromkeys(model.resolve_names(fixed or [])))
+    unknown = set(fixed) - set(model.names)
+    if unknown:
+        raise ValueError(f"cannot fix {sorted(unknown)}: not parameters of {model.source}")
+    return fixed
+
+
+def _rank_decisions(
+    model: RobotModel,
+    free_model: RobotModel,
+    kin: Kinematics,
+    meas: Measurements,
+    Q: np.ndarray,
+    fixed: list[str],
+    decided: dict[str, Any],
+    msgs: list[str],
+) -> bool:
+    """The start's rank: ``decided['underdetermined']`` when the poses cannot determine the free
+    parameters, a note in ``msgs`` for a singular start; returns whether the start is singular."""
+    if not free_model.n_params:
+        decided["underdetermined"] = (
+            "no free parameters",
+            f"{model.source}: no parameter is left to identify (fixed: {fixed}); mark parameters 'i' in the model file",
+        )
+        return False
+    idx = decided["rank_index"]
+    eta_r = _plausible(free_model, free_model.eta_nominal, decided["length_scale"])
+    sr = structural_rank(kin, free_model, Q[idx], eta=eta_r, rtol=RANK_RTOL)
+    singular_start = bool(sr.singular_at_eta)
+    under = underdetermined_message(free_model, meas, sr)
+    if under:
+        decided["underdetermined"] = under
+    elif singular_start:
+        msgs.append(
+            f"singular start: J is rank-deficient at the start point ({sr.rank - sr.rank_at_eta} "
+            f"null direction(s): {'; '.join(d.text for d in sr.directions_at_eta)}) but has full "
+            "rank at random points near it, so the deficiency is the start's, not the model's (e.g. "
+            "the nominal tool point on the last joint axis); the first step is minimum-norm/damped"
+        )
+    return singular_start
+
+
 def prepare(
     model: RobotModel,
     meas: Measurements,
@@ -497,11 +541,8 @@ def prepare(
     t0 = time.perf_counter()
     check_measurements(meas, model)
     msgs: list[str] = []
-    fixed = list(dict.fromkeys(model.resolve_names(fixed or [])))  # old (v1) names are aliases
+    fixed = _fixed_names(model, fixed)
     fixed_user = list(fixed)
-    unknown = set(fixed) - set(model.names)
-    if unknown:
-        raise ValueError(f"cannot fix {sorted(unknown)}: not parameters of {model.source}")
     mode = decide_orientation(model, meas, "none" if use_orientation is False else orientation)
     fixed, orient, use_orientation, m = _orientation_split(model, meas, fixed, mode != "none")
     msgs += m
@@ -535,26 +576,7 @@ def prepare(
         "length_scale": length_scale(meas.p),
         "pose_labels": meas.pose,
     }
-    singular_start = False
-    if free_model.n_params:
-        eta_r = _plausible(free_model, free_model.eta_nominal, decided["length_scale"])
-        sr = structural_rank(kin, free_model, Q[idx], eta=eta_r, rtol=RANK_RTOL)
-        singular_start = bool(sr.singular_at_eta)
-        under = underdetermined_message(free_model, meas, sr)
-        if under:
-            decided["underdetermined"] = under
-        elif singular_start:
-            msgs.append(
-                f"singular start: J is rank-deficient at the start point ({sr.rank - sr.rank_at_eta} "
-                f"null direction(s): {'; '.join(d.text for d in sr.directions_at_eta)}) but has full "
-                "rank at random points near it, so the deficiency is the start's, not the model's (e.g. "
-                "the nominal tool point on the last joint axis); the first step is minimum-norm/damped"
-            )
-    else:
-        decided["underdetermined"] = (
-            "no free parameters",
-            f"{model.source}: no parameter is left to identify (fixed: {fixed}); mark parameters 'i' in the model file",
-        )
+    singular_start = _rank_decisions(model, free_model, kin, meas, Q, fixed, decided, msgs)
     Tm = meas.T if use_orientation else None
     rows = build_rows(meas, mode, sigma_pos, sigma_rot)
     decided.update({"orientation": mode, "fixed_user": fixed_user})

@@ -296,6 +296,14 @@ def _common_export(p) -> None:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``import-urdf``, ``export-urdf``, ``import-dh`` and ``export-dh``."""
+    _register_import_urdf(sub)
+    _register_export_urdf(sub)
+    _register_import_dh(sub)
+    _register_export_dh(sub)
+    _register_upgrade_model(sub)
+
+
+def _register_import_urdf(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "import-urdf",
         help="a URDF's base→tip chain as a model file",
@@ -317,6 +325,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     _common_import(p)
     p.set_defaults(func=_cmd_import_urdf)
 
+
+def _register_export_urdf(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "export-urdf",
         help="the template URDF with calibrated joint origins",
@@ -338,6 +348,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, metavar="CALIBRATED.urdf", help="URDF file to write")
     p.set_defaults(func=_cmd_export_urdf)
 
+
+def _register_import_dh(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "import-dh",
         help="a Denavit-Hartenberg table as a model file",
@@ -362,6 +374,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     _common_import(p)
     p.set_defaults(func=_cmd_import_dh)
 
+
+def _register_export_dh(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "export-dh",
         help="a model as a Denavit-Hartenberg table",
@@ -385,6 +399,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, metavar="TABLE.csv", help="DH table CSV to write")
     p.set_defaults(func=_cmd_export_dh)
 
+
+def _register_upgrade_model(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "upgrade-model",
         help="rewrite a model file as version 2",

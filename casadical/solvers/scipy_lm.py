@@ -15,6 +15,39 @@ from .rows import residual_jacobian, rows_active
 __all__ = ["solve_scipy_lm"]
 
 
+def _fun_jac(prep: Prepared):
+    """scipy's residual ``f = predicted − measured`` and its Jacobian (shared by one evaluation)."""
+    kin, Q, y = prep.kin, prep.Q, prep.y
+    cache: dict = {}
+    weighted = rows_active(prep)
+
+    def fun(x):
+        if weighted:
+            e, Je = residual_jacobian(prep, x)
+            cache["x"], cache["J"] = x.copy(), -Je
+            return -e
+        p, J = kin.jacobian_batch(x, Q)
+        cache["x"], cache["J"] = x.copy(), J
+        return p - y
+
+    def jac(x):
+        if "x" in cache and np.array_equal(cache["x"], x):
+            return cache["J"]
+        return -residual_jacobian(prep, x)[1] if weighted else kin.jacobian_batch(x, Q)[1]
+
+    return fun, jac
+
+
+def _status(sol) -> tuple[str, str]:
+    """casadical's status and message for ``least_squares``'s ``status``."""
+    if sol.status > 0:
+        codes = {1: Status.CONVERGED_GRAD, 2: Status.CONVERGED_COST, 3: Status.CONVERGED_STEP, 4: Status.CONVERGED}
+        return codes.get(sol.status, Status.CONVERGED), f"scipy-lm: {sol.message}"
+    if sol.status == 0:
+        return Status.MAX_ITER, f"scipy-lm: {sol.message}"
+    return Status.FAILED, f"scipy-lm: {sol.message}"
+
+
 def solve_scipy_lm(prep: Prepared, opts: Options, x_scale="jac", loss: str = "linear", f_scale: float = 1.0):
     """Run MINPACK's Levenberg–Marquardt (via scipy) on a prepared problem.
 
@@ -31,23 +64,7 @@ def solve_scipy_lm(prep: Prepared, opts: Options, x_scale="jac", loss: str = "li
     ``opts.max_iter`` bounds the residual evaluations (``max_nfev``), so
     scipy-lm never takes more iterations than the other solvers.
     """
-    kin, Q, y = prep.kin, prep.Q, prep.y
-    cache = {}
-    weighted = rows_active(prep)
-
-    def fun(x):
-        if weighted:
-            e, Je = residual_jacobian(prep, x)
-            cache["x"], cache["J"] = x.copy(), -Je
-            return -e
-        p, J = kin.jacobian_batch(x, Q)
-        cache["x"], cache["J"] = x.copy(), J
-        return p - y
-
-    def jac(x):
-        if "x" in cache and np.array_equal(cache["x"], x):
-            return cache["J"]
-        return -residual_jacobian(prep, x)[1] if weighted else kin.jacobian_batch(x, Q)[1]
+    fun, jac = _fun_jac(prep)
 
     t0 = time.perf_counter()
     history = []
@@ -90,20 +107,9 @@ def solve_scipy_lm(prep: Prepared, opts: Options, x_scale="jac", loss: str = "li
         )
     dt = time.perf_counter() - t0
     eta = sol.x
+    status, message = _status(sol)
     if not np.all(np.isfinite(eta)):
         status, message, eta = Status.NONFINITE, "non-finite result", prep.eta0.copy()
-    elif sol.status > 0:
-        status = {
-            1: Status.CONVERGED_GRAD,
-            2: Status.CONVERGED_COST,
-            3: Status.CONVERGED_STEP,
-            4: Status.CONVERGED,
-        }.get(sol.status, Status.CONVERGED)
-        message = f"scipy-lm: {sol.message}"
-    elif sol.status == 0:
-        status, message = Status.MAX_ITER, f"scipy-lm: {sol.message}"
-    else:
-        status, message = Status.FAILED, f"scipy-lm: {sol.message}"
     opt = float("nan")
     if loss == "linear":
         status, message, opt = verify_optimality(prep, eta, status, message, opts)

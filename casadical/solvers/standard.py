@@ -81,21 +81,54 @@ def _solve_step(A: np.ndarray, b: np.ndarray, linear_solver: str, dtype) -> tupl
     return z.astype(float), rank, "qr"
 
 
-def solve_standard(
-    prep: Prepared, opts: Options, scaling: str = "none", linear_solver: str = "qr", precision: str = "float64"
-):
-    """Run the standard method on a prepared problem (rows as in ``prep.rows``)."""
+def _check_choices(scaling: str, linear_solver: str, precision: str) -> None:
     if scaling not in SCALINGS:
         raise ValueError(f"scaling must be one of {SCALINGS}, got {scaling!r}")
     if linear_solver not in LINEAR_SOLVERS:
         raise ValueError(f"linear_solver must be one of {LINEAR_SOLVERS}, got {linear_solver!r}")
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
-    dtype = np.float32 if precision == "float32" else np.float64
+
+
+def _tolerances(prep: Prepared, opts: Options, dtype) -> tuple:
+    """(xtol, ftol, gtol, otol, residual floor) for the precision of the solve."""
     xtol, ftol, gtol, otol, floor = opts.xtol, opts.ftol, opts.gtol, opts.otol, None
     if dtype is np.float32:  # single precision: thresholds 100× above its rounding level too
         xtol, ftol, gtol, otol = max(xtol, 1e-5), max(ftol, 1e-5), max(gtol, 1e-3), max(otol, 1e-2)
         floor = residual_floor(prep, float(np.finfo(np.float32).eps), ulps=1e2)
+    return xtol, ftol, gtol, otol, floor
+
+
+class _Scaler:
+    """The column scaling D of each iteration; the SDP-optimal one is computed once (at the start)."""
+
+    def __init__(self, scaling: str, fm) -> None:
+        self.scaling, self.fm, self.D_opt = scaling, fm, None
+
+    def __call__(self, eta: np.ndarray, Je: np.ndarray) -> np.ndarray:
+        if self.scaling == "none":
+            return np.ones(self.fm.n_params)
+        if self.scaling == "thesis":
+            return thesis_scaling(self.fm, eta)
+        if self.scaling == "column-norm":
+            return column_norm_scaling(Je)
+        if self.D_opt is not None:
+            return self.D_opt
+        from ..conditioning import optimal_scaling
+
+        D_try, info = optimal_scaling(Je)
+        if not info.get("singular", False):
+            self.D_opt = D_try
+        return D_try
+
+
+def solve_standard(
+    prep: Prepared, opts: Options, scaling: str = "none", linear_solver: str = "qr", precision: str = "float64"
+):
+    """Run the standard method on a prepared problem (rows as in ``prep.rows``)."""
+    _check_choices(scaling, linear_solver, precision)
+    dtype = np.float32 if precision == "float32" else np.float64
+    xtol, ftol, gtol, otol, floor = _tolerances(prep, opts, dtype)
     p = prep
     pose_rows = rows_active(prep)
     fm, kin, Q = p.free_model, p.kin, p.Q
@@ -112,29 +145,13 @@ def solve_standard(
     cost = cost0 = 0.5 * float(e @ e)
     history = [{"iteration": 0, "cost": cost, "step_norm": 0.0}]
     nfev = njev = 1
-    D_opt = None
     status, message = Status.MAX_ITER, f"iteration limit {opts.max_iter} reached"
     it = 0
     last_D = np.ones(fm.n_params)
     s_scale = step_scales(fm, p)
+    scale = _Scaler(scaling, fm)
     for it in range(1, opts.max_iter + 1):
-        if scaling == "none":
-            D = np.ones(fm.n_params)
-        elif scaling == "thesis":
-            D = thesis_scaling(fm, eta)
-        elif scaling == "column-norm":
-            D = column_norm_scaling(Je)
-        else:
-            if D_opt is None:
-                from ..conditioning import optimal_scaling
-
-                D_try, info = optimal_scaling(Je)
-                if not info.get("singular", False):
-                    D_opt = D_try
-                D = D_try
-            else:
-                D = D_opt
-        last_D = D
+        D = last_D = scale(eta, Je)
         z, rank, how = _solve_step(Je * D, -e, linear_solver, dtype)
         # optimality at eta, before the step (measured in double precision whatever the solve's precision)
         opt = optimality(Je, e, None if dtype is np.float32 else (Je * D) @ z)
