@@ -148,9 +148,13 @@ def compile_times(results: list) -> None:
     (:mod:`casadical.compile`); the command would wait for it at exit anyway, and summary.csv reports it.
     """
     from .compile import join_background
+    from .outputs import _signals_held
 
     if any(getattr(r, "compile_timer", None) is not None for r in results):
-        join_background()
+        # a signal now waits for the build (a second or two) instead of cutting it: the compiler is reaped
+        # and the library cached, as at exit (casadical.compile); then the signal ends the command
+        with _signals_held():
+            join_background()
     for r in results:
         ct = getattr(r, "compile_timer", None)
         if ct is not None:
