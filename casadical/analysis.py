@@ -34,7 +34,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from types import SimpleNamespace
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -193,7 +193,8 @@ def rank_rows(prep: Any, result: CalibrationResult) -> tuple[np.ndarray, list[st
     if idx is not None and idx.size < prep.M:
         w = result.extra.get("robust", {}).get("weights")
         sub = SimpleNamespace(eta=result.eta, extra={} if w is None else {"robust": {"weights": np.asarray(w)[idx]}})
-        prep, result = _pose_subset(prep, idx), sub
+        # uncertainty_rows reads eta and extra only: the namespace stands in for the result
+        prep, result = _pose_subset(prep, idx), cast("CalibrationResult", sub)
     _, J, _, names = uncertainty_rows(prep, result)
     return J, names
 
@@ -221,6 +222,8 @@ def rotation_errors(kin: Kinematics, model: RobotModel, eta: np.ndarray, meas: M
     """Rotation residuals log(R_predᵀR_meas) (M, 3), rad."""
     from .rotations import so3_log
 
+    if meas.R is None:
+        raise ValueError(f"{meas.source}: no measured rotations")
     T = kin.fk_batch(eta, meas.q_internal(model))
     return so3_log(T[:, :3, :3], meas.R)
 
@@ -294,7 +297,9 @@ def residuals(
     outlier flags (``res.extra['outliers']``). Formatted by
     :func:`casadical.report.residual_frame`.
     """
-    runs = [("start", "", model.eta_nominal, {}, model.has_orientation)] if include_start else []
+    runs: list[tuple[str, str, np.ndarray, dict, bool]] = (
+        [("start", "", model.eta_nominal, {}, model.has_orientation)] if include_start else []
+    )
     runs += [
         (
             res.method,

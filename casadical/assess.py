@@ -111,16 +111,18 @@ def unit_hints(model: RobotModel, meas: Measurements, kin=None) -> list[str]:
         meas = meas.subset(np.sort(np.random.default_rng(0).choice(meas.M, 2000, replace=False)))
     eta = model.eta_nominal
     Q = meas.q_internal(model)
+    P = meas.p
+    assert P is not None  # checked above; subset keeps it
     hints: list[str] = []
     with np.errstate(all="ignore"):
         pred = kin.positions(eta, Q)
     reach = float(np.sqrt(np.mean(np.sum(pred**2, axis=1))))
-    extent = float(np.sqrt(np.mean(np.sum(meas.p**2, axis=1))))
-    base = _fit_rms(kin, eta, Q, meas.p)
+    extent = float(np.sqrt(np.mean(np.sum(P**2, axis=1))))
+    base = _fit_rms(kin, eta, Q, P)
     if reach > 0 and extent > 0:
         ratio = reach / extent
         for factor, unit in ((1000.0, "metres"), (25.4, "inches"), (10.0, "centimetres")):
-            if 0.5 * factor < ratio < 2.0 * factor and _fit_rms(kin, eta, Q, meas.p * factor) < 0.5 * base:
+            if 0.5 * factor < ratio < 2.0 * factor and _fit_rms(kin, eta, Q, P * factor) < 0.5 * base:
                 hints.append(
                     f"{meas.source}: the measured positions span {extent:.3g} but the nominal model "
                     f"reaches {reach:.3g} mm at these joint values ({ratio:.0f}× more): x, y, z look "
@@ -141,7 +143,7 @@ def unit_hints(model: RobotModel, meas: Measurements, kin=None) -> list[str]:
         if suspicious:
             Qr = Q.copy()
             Qr[:, rev] = qdeg  # the file's numbers read as radians
-            if _fit_rms(kin, eta, Qr, meas.p) < 0.5 * base:
+            if _fit_rms(kin, eta, Qr, P) < 0.5 * base:
                 hints.append(
                     f"{meas.source}: every revolute joint value is within ±2π and the nominal model fits "
                     "far better reading them as radians: q1..qn look like radians; the files are in "

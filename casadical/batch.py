@@ -10,6 +10,8 @@ output independent of it.
 
 from __future__ import annotations
 
+from typing import Any
+
 import casadi as ca
 import numpy as np
 
@@ -47,7 +49,7 @@ class PoseMap:
         self.chunk = int(chunk)
         self.n = f.size1_in(0)
         if not all(f.sparsity_out(i).is_dense() for i in range(f.n_out())):  # outputs stored densely per pose
-            ins = f.sx_in() if f.is_a("SXFunction") else f.mx_in()
+            ins: Any = f.sx_in() if f.is_a("SXFunction") else f.mx_in()  # casadi's stubs: SX and MX lists apart
             f = ca.Function(f.name() + "_dense", ins, [ca.densify(o) for o in f.call(ins)])
         self.out_sizes = [f.size1_out(i) * f.size2_out(i) for i in range(f.n_out())]
         mapped = f.map(f"{f.name()}_chunk{self.chunk}", "serial", self.chunk, list(range(1, f.n_in())), [])
@@ -60,7 +62,7 @@ class PoseMap:
         Q = np.ascontiguousarray(Q, dtype=float)
         M, C = Q.shape[0], self.chunk
         outs = [np.empty((M, k)) for k in self.out_sizes]
-        common = [np.asarray(c, float) for c in common]
+        shared = [np.asarray(c, float) for c in common]
         pad = None
         for a in range(0, M, C):
             b = min(a + C, M)
@@ -69,7 +71,7 @@ class PoseMap:
                 pad = np.zeros((C, self.n)) if pad is None else pad
                 pad[: b - a] = Qc
                 Qc = pad
-            args = (Qc.T, *common) if not self.native else (Qc, *common)
+            args = (Qc.T, *shared) if not self.native else (Qc, *shared)
             for o, v in zip(outs, self.call.raw(*args)):
                 o[a:b] = v.reshape(C, -1)[: b - a]
         return outs

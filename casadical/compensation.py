@@ -42,11 +42,15 @@ import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import casadi as ca
 import numpy as np
 
 from .model import Element, ModelError, RobotModel
+
+if TYPE_CHECKING:  # pragma: no cover
+    import pandas as pd
 
 __all__ = [
     "compensate",
@@ -114,13 +118,8 @@ def tcp_model(model: RobotModel, tcp: Sequence[float] | None) -> RobotModel:
     head = list(model.elements[: last + 1])
     tail = [Element("T", "C", "K", a, v) for a, v in zip("XYZ", tcp[:3])]
     tail += [Element("R", "C", "K", a, v) for a, v in zip("XYZ", tcp[3:])]
-    m = RobotModel(model.flags, tuple(head + tail), model.source)
-    if hasattr(model, "joint_limits"):
-        try:
-            m.joint_limits = model.joint_limits
-        except AttributeError:  # a read-only property of model v2: it derives from the elements
-            pass
-    return m
+    # the joint limits come along: a read-only property of model v2, derived from the (kept) joint elements
+    return RobotModel(model.flags, tuple(head + tail), model.source)
 
 
 def kabsch(P_from: np.ndarray, P_to: np.ndarray) -> np.ndarray:
@@ -198,7 +197,7 @@ def _kin(model: RobotModel):
 def _chol_factor(A) -> list:
     """Lower Cholesky factor (list of rows of SX) of a small SPD SX matrix: a fixed expression, the same in C."""
     m = A.shape[0]
-    L = [[None] * m for _ in range(m)]
+    L: list[list[Any]] = [[None] * m for _ in range(m)]
     for i in range(m):
         for j in range(i + 1):
             s = A[i, j] - sum((L[i][k] * L[j][k] for k in range(j)), ca.SX(0))
@@ -496,7 +495,7 @@ class CompensationResult:
     notes : list of str
     """
 
-    values: object
+    values: pd.DataFrame
     T_reg: np.ndarray
     registration_rms_mm: float
     q_cmd: np.ndarray

@@ -386,7 +386,7 @@ def _load(so: Path, names) -> dict[str, ca.Function]:
     lib = {}
     for n in names:
         g = ca.external(n, str(so))
-        g._casadical_so = str(so)
+        g._casadical_so = str(so)  # type: ignore[attr-defined]  # a tag on the casadi object: its library
         lib[n] = g
     return lib
 
@@ -442,7 +442,7 @@ def compiled_library(
         return vm
     try:
         src = _generate(functions, name)
-        key = hashlib.sha256("\0".join([src, " ".join(flags), cc, ca.__version__]).encode()).hexdigest()[:20]
+        key = hashlib.sha256("\0".join([src, " ".join(flags), cc, ca.__version__]).encode()).hexdigest()[:20]  # type: ignore[attr-defined]  # casadi's stubs omit __version__
         hit = _LOADED.get(key)
         if hit is not None:
             return hit
@@ -521,7 +521,7 @@ def cached_library(
         LAST_FALLBACK = why
         return {f.name(): f for f in funcs()}
     key = hashlib.sha256(
-        "\0".join(["cached", name, *key_parts, " ".join(flags), cc, ca.__version__]).encode()
+        "\0".join(["cached", name, *key_parts, " ".join(flags), cc, ca.__version__]).encode()  # type: ignore[attr-defined]  # casadi's stubs omit __version__
     ).hexdigest()[:20]
     hit = _LOADED.get(key)
     if hit is not None:
@@ -654,7 +654,8 @@ class _Background:
     def __init__(self, so: Path, key: str, cc: str, flags: tuple[str, ...], src: str):
         with _LOCK:
             self.timers = list(_TIMERS)
-        self.so, self.error = so, None
+        self.so = so
+        self.error: Exception | None = None
         self.thread = threading.Thread(
             target=self._run, args=(key, cc, flags, src), daemon=True, name=f"casadical-compile-{so.stem}"
         )
@@ -819,7 +820,7 @@ class KernelCalls(Mapping):
         return call
 
     def _lib_key(self, g: str) -> str:
-        parts = ["kernels", self.name, g, *self._key_parts, " ".join(self._groups[g].flags), self.cc, ca.__version__]
+        parts = ["kernels", self.name, g, *self._key_parts, " ".join(self._groups[g].flags), self.cc, ca.__version__]  # type: ignore[attr-defined]  # casadi's stubs omit __version__
         return hashlib.sha256("\0".join(parts).encode()).hexdigest()[:20]
 
     def _fallback(self, key: str, exc: BaseException) -> VMFunction:
@@ -925,7 +926,7 @@ class NativeFunction:
         for i in range(f.n_out()):
             sp = f.sparsity_out(i)
             buf = np.zeros(max(sp.nnz(), 1))
-            self.buf.set_res(i, memoryview(buf))
+            self.buf.set_res(i, memoryview(buf))  # type: ignore[call-arg, arg-type]  # casadi's stub: size is optional; numpy's declares __buffer__ for 3.12+ only
             rows = np.asarray(sp.row(), dtype=int)
             cols = np.repeat(np.arange(sp.size2()), np.diff(np.asarray(sp.colind(), dtype=int)))
             self.out.append((buf, sp.is_dense(), (sp.size1(), sp.size2()), rows, cols, sp.nnz()))
@@ -942,7 +943,7 @@ class NativeFunction:
             elif not a.flags.c_contiguous:
                 a = np.ascontiguousarray(a)
             self._keep[i] = a  # the buffer holds only a pointer
-            self.buf.set_arg(i, memoryview(a))
+            self.buf.set_arg(i, memoryview(a))  # type: ignore[call-arg, arg-type]  # casadi's stub: size is optional; numpy's declares __buffer__ for 3.12+ only
         self._eval()
         if self.buf.ret():
             raise RuntimeError(f"{self.name}: evaluation failed")

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -237,7 +237,7 @@ def _sdp_passes(
     for name in solvers:
         pre = d0.copy()
         for _ in range(1 + max(0, int(refine))):
-            R = np.linalg.qr(J * pre, mode="r")
+            R = cast(np.ndarray, np.linalg.qr(J * pre, mode="r"))  # numpy's stubs: a QRResult for every mode
             try:
                 w, s, status = _sdp_weights(R, name)
             except Exception as exc:  # solver crash: try the next one

@@ -135,7 +135,7 @@ def _num(cell: str, src: str, ln: int, col: str) -> float:
 
 def _limits(c: dict[str, str], t: str, src: str, ln: int) -> tuple[float | None, float | None]:
     """Optional ``lower``/``upper`` cells (deg for revolute, mm for prismatic joints; empty: none)."""
-    out = []
+    out: list[float | None] = []
     for col in ("lower", "upper"):
         cell = c.get(col, "").strip()
         if not cell:
@@ -243,11 +243,11 @@ def _is_parallel(alpha: float) -> bool:
 def dh_model(
     rows: Sequence[DHRow],
     convention: str = "standard",
-    tool_mm: Sequence = (0, 0, 0),
+    tool_mm: Sequence | np.ndarray = (0, 0, 0),
     identify: str = "dh",
     measure: str = "position",
     base: tuple | None = None,
-    tool_rpy: Sequence[float] = (0, 0, 0),
+    tool_rpy: Sequence[float] | np.ndarray = (0, 0, 0),
     source: str = "<dh>",
     seed: int = 0,
 ) -> ImportedModel:
@@ -322,7 +322,7 @@ def import_dh(
 # forward kinematics of a table (numpy; used to check export_dh)
 
 
-def dh_fk(rows: Sequence[DHRow], q: Sequence[float], convention: str = "standard") -> np.ndarray:
+def dh_fk(rows: Sequence[DHRow], q: Sequence[float] | np.ndarray, convention: str = "standard") -> np.ndarray:
     """4×4 (mm) of the last DH frame for joint values ``q`` (rad / mm)."""
     T = np.eye(4)
     for r, qi in zip(rows, q):
@@ -339,7 +339,7 @@ def dh_fk(rows: Sequence[DHRow], q: Sequence[float], convention: str = "standard
 # export
 
 
-def _axes(model: RobotModel, eta: Sequence[float], n_base: int):
+def _axes(model: RobotModel, eta: Sequence[float] | np.ndarray, n_base: int):
     """Base transform, per joint (point, direction) at q = 0 after the base, and the tool end frame."""
     values = dict(zip(model.names, np.asarray(eta, float)))
     base_els, segs, tool_els = segments(model, n_base)
@@ -415,7 +415,7 @@ def _frames_modified(lines, tip: np.ndarray, names: list[str]) -> list[tuple]:
     """Craig frames 1..n: frame j has z along axis j, x along the normal to axis j+1 (to the tool for j = n)."""
     p0, z0 = lines[0]
     hit = p0 + ((-p0) @ z0) * z0  # where the previous normal meets axis j
-    frames = []
+    frames: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     for j, (pj, zj) in enumerate(lines):
         if j + 1 < len(lines):
             pn, zn = lines[j + 1]
@@ -466,7 +466,7 @@ def _rows(frames, kinds: list[str], convention: str) -> list[DHRow]:
 
 def export_dh(
     model: RobotModel,
-    eta: Sequence[float] | None = None,
+    eta: Sequence[float] | np.ndarray | None = None,
     convention: str = "standard",
     n_base: int = 0,
     check_poses: int = 50,

@@ -26,6 +26,9 @@ import signal
 import sys
 import threading
 import traceback
+from multiprocessing.connection import Connection
+from multiprocessing.process import BaseProcess
+from typing import Literal
 
 __all__ = ["FigureWorker", "TIMEOUT_S", "ENV_DISABLE"]
 
@@ -170,8 +173,8 @@ class FigureWorker:
 
     def __init__(self, procs: int | None = None):
         self.procs = procs if procs is not None else min(2, os.cpu_count() or 1)
-        self.proc = None
-        self.conn = None
+        self.proc: BaseProcess | None = None
+        self.conn: Connection | None = None
         self.reason = ""
         self._sent = False
         self._sender: threading.Thread | None = None
@@ -180,7 +183,7 @@ class FigureWorker:
     def __enter__(self) -> FigureWorker:
         return self.start()
 
-    def __exit__(self, *exc) -> bool:
+    def __exit__(self, *exc) -> Literal[False]:
         self.close()
         return False
 
@@ -241,6 +244,7 @@ class FigureWorker:
         """True when the worker has drawn what :meth:`draw` sent; False (worker stopped) otherwise."""
         if not self._sent or self.proc is None:
             return False
+        assert self._sender is not None and self.conn is not None  # set by draw() and start() with _sent and proc
         try:
             self._sender.join(timeout)
             if self._send_error is not None or self._sender.is_alive():

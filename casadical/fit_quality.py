@@ -10,6 +10,7 @@ the user should trust; the warnings say why and what to do.
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 
@@ -194,7 +195,7 @@ def plausibility(prep, res, kin, ep: np.ndarray) -> dict:
     change = np.abs(res.eta - res.eta0)
     cand = [(change[k], e.name) for k, e in enumerate(model.parameters) if id(e) in link]
     worst = max(cand) if cand else (0.0, "")
-    out = {
+    out: dict[str, Any] = {
         "cal_rms_mm": rms,
         "nominal_rms_mm": nominal_rms,
         "scale_mm": S,

@@ -265,7 +265,8 @@ def read_manifest(path: str | Path, default_method: str = "two-step") -> list[Ro
         raise FleetError(f"{path}: unknown column(s) {', '.join(unknown)} (known: {', '.join(_REQUIRED + _OPTIONAL)})")
     if df.empty:
         raise FleetError(f"{path}: the manifest lists no robot")
-    base, seen, entries = path.parent, {}, []
+    base, entries = path.parent, []
+    seen: dict[str, int] = {}
     for i, row in enumerate(df.to_dict("records")):
         line = i + 2
         where = lambda col: f"{path}, line {line}, column {col}"  # noqa: E731
@@ -329,7 +330,7 @@ def _one_line(exc) -> str:
 
 
 def _row(robot_id: str, method: str, **kw) -> dict[str, Any]:
-    row = dict.fromkeys(SUMMARY_COLUMNS, np.nan)
+    row: dict[str, Any] = dict.fromkeys(SUMMARY_COLUMNS, np.nan)
     row.update(
         robot_id=robot_id,
         method=method,

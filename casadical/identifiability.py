@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
+import numpy.typing as npt
 
 from .conditioning import column_norm_scaling, pseudo_jacobian
 from .limits import DENSE_POSES, RANK_POSES
@@ -87,7 +88,7 @@ OBSERVABILITY_INDEX_INFO = {
 }
 
 
-def observability_indices(singular_values: Sequence[float], m: int) -> dict[str, float]:
+def observability_indices(singular_values: npt.ArrayLike, m: int) -> dict[str, float]:
     """Observability indices O1–O5 from the singular values of a Jacobian.
 
     Parameters

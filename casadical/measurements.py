@@ -153,7 +153,11 @@ class Measurements:
 
     def subset(self, idx) -> Measurements:
         idx = np.asarray(idx)
-        pick = lambda a: None if a is None else a[idx]  # noqa: E731
+        assert self.pose is not None  # filled by __post_init__
+
+        def pick(a: np.ndarray | None) -> np.ndarray | None:
+            return None if a is None else a[idx]
+
         return Measurements(
             self.q[idx],
             pick(self.p),
@@ -218,7 +222,7 @@ def joint_columns(seen, model: RobotModel | None) -> tuple[list[str] | None, str
     ``seen`` holds the lower-case headers. Returns (columns, "") or (None, a
     sentence naming both accepted forms and what the header lacks).
     """
-    q = []
+    q: list[str] = []
     while f"q{len(q) + 1}" in seen:
         q.append(f"q{len(q) + 1}")
     names = joint_names(model) if model is not None else None
@@ -239,9 +243,9 @@ def joint_columns(seen, model: RobotModel | None) -> tuple[list[str] | None, str
     missing = [n for n, lo in zip(names, low) if lo not in seen]
     if not missing:
         return low, ""
-    n = model.n_joints
+    assert model is not None  # names come from the model
     return None, (
-        f"missing joint columns: name them q1..q{n} or by the model's joint names "
+        f"missing joint columns: name them q1..q{model.n_joints} or by the model's joint names "
         f"({', '.join(names)}); missing {', '.join(missing)}"
     )
 

@@ -85,7 +85,7 @@ def _whole(v: Any, lo: int, hi: int | None = None, none_ok: bool = False) -> Non
 
     if v is None and none_ok:
         return
-    if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < lo or (hi is not None and v > hi):
+    if isinstance(v, bool) or not isinstance(v, numbers.Integral) or int(v) < lo or (hi is not None and int(v) > hi):
         rng = f"{lo} ≤ value ≤ {hi}" if hi is not None else f"value ≥ {lo}"
         raise ValueError(f"expected a whole number with {rng}{' (or None)' if none_ok else ''}, got {v!r}")
 
@@ -279,7 +279,7 @@ def unregister(name: str) -> MethodEntry:
 class NamesView(Sequence):
     """A live tuple-like view of the registered names (``solvers.METHODS``, ``spec.METHOD_NAMES``)."""
 
-    def __getitem__(self, i):  # type: ignore[override]
+    def __getitem__(self, i):
         return method_names()[i]
 
     def __len__(self) -> int:

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+import numpy.typing as npt
 
 __all__ = [
     "Element",
@@ -350,7 +351,7 @@ class RobotModel:
         bad = (q < lim[:, 0]) | (q > lim[:, 1])
         return [(int(i), int(j)) for i, j in zip(*np.nonzero(bad))]
 
-    def warn_outside_limits(self, q_file: np.ndarray, poses: Sequence, source: str) -> list[int]:
+    def warn_outside_limits(self, q_file: np.ndarray, poses: Sequence | np.ndarray, source: str) -> list[int]:
         """A ``warning:`` naming the poses whose joint values (file units) are outside the joint limits.
 
         Returns the rows concerned ([] without limits or when all are inside).
@@ -361,6 +362,7 @@ class RobotModel:
         rows = sorted({i for i, _ in bad})
         joints = sorted({j for _, j in bad})
         lim = self.joint_limits_file_units
+        assert lim is not None  # violations imply limits
         shown = ", ".join(str(poses[i]) for i in rows[:10]) + (f" … ({len(rows)} poses)" if len(rows) > 10 else "")
         ranges = "; ".join(f"q{j + 1} in [{lim[j, 0]:g}, {lim[j, 1]:g}] {self.joints[j].unit}" for j in joints[:6])
         warnings.warn(
@@ -396,25 +398,25 @@ class RobotModel:
         """eta in internal units (rad, mm) as written in the model."""
         return np.array([e.internal_value for e in self.parameters], dtype=float)
 
-    def split(self, eta: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    def split(self, eta: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         """Split eta into (r, t)."""
-        eta = np.asarray(eta, dtype=float).ravel()
-        return eta[self.rot_index], eta[self.trans_index]
+        v = np.asarray(eta, dtype=float).ravel()
+        return v[self.rot_index], v[self.trans_index]
 
-    def join(self, r: Sequence[float], t: Sequence[float]) -> np.ndarray:
+    def join(self, r: npt.ArrayLike, t: npt.ArrayLike) -> np.ndarray:
         """Assemble eta from (r, t)."""
         eta = np.empty(self.n_params)
         eta[self.rot_index] = np.asarray(r, dtype=float).ravel()
         eta[self.trans_index] = np.asarray(t, dtype=float).ravel()
         return eta
 
-    def eta_to_file_units(self, eta: Sequence[float]) -> np.ndarray:
+    def eta_to_file_units(self, eta: npt.ArrayLike) -> np.ndarray:
         """rad → deg for the rotational entries of eta."""
         out = np.array(eta, dtype=float).ravel().copy()
         out[self.rot_index] = np.degrees(out[self.rot_index])
         return out
 
-    def eta_from_file_units(self, values: Sequence[float]) -> np.ndarray:
+    def eta_from_file_units(self, values: npt.ArrayLike) -> np.ndarray:
         """deg → rad for the rotational entries."""
         out = np.array(values, dtype=float).ravel().copy()
         out[self.rot_index] = np.radians(out[self.rot_index])
@@ -431,12 +433,12 @@ class RobotModel:
                 np.radians(q[..., j], out=q[..., j])
         return q
 
-    def with_parameters(self, eta: Sequence[float], source: str | None = None) -> RobotModel:
+    def with_parameters(self, eta: npt.ArrayLike, source: str | None = None) -> RobotModel:
         """A copy of the model with identified values replaced by ``eta`` (internal units)."""
-        eta = np.asarray(eta, dtype=float).ravel()
-        if eta.size != self.n_params:
-            raise ValueError(f"eta has {eta.size} entries, model has {self.n_params} parameters")
-        vals = iter(self.eta_to_file_units(eta))
+        v = np.asarray(eta, dtype=float).ravel()
+        if v.size != self.n_params:
+            raise ValueError(f"eta has {v.size} entries, model has {self.n_params} parameters")
+        vals = iter(self.eta_to_file_units(v))
         new = [
             replace(e, value=float(next(vals))) if (e.is_identified and not e.is_active) else e for e in self.elements
         ]

@@ -67,20 +67,20 @@ def rot(axis: int, angle: float) -> np.ndarray:
     return T
 
 
-def trans(v: Sequence[float]) -> np.ndarray:
+def trans(v: Sequence[float] | np.ndarray) -> np.ndarray:
     """4×4 translation by ``v`` (mm)."""
     T = np.eye(4)
     T[:3, 3] = np.asarray(v, float)
     return T
 
 
-def rpy_matrix(rpy: Sequence[float]) -> np.ndarray:
+def rpy_matrix(rpy: Sequence[float] | np.ndarray) -> np.ndarray:
     """URDF fixed-axis roll-pitch-yaw: Rz(yaw)·Ry(pitch)·Rx(roll) (4×4)."""
     r, p, y = (float(a) for a in rpy)
     return rot(2, y) @ rot(1, p) @ rot(0, r)
 
 
-def origin_matrix(xyz_mm: Sequence[float], rpy: Sequence[float]) -> np.ndarray:
+def origin_matrix(xyz_mm: Sequence[float] | np.ndarray, rpy: Sequence[float] | np.ndarray) -> np.ndarray:
     """A URDF ``<origin>``: translation, then rpy rotation."""
     return trans(xyz_mm) @ rpy_matrix(rpy)
 
@@ -103,7 +103,7 @@ def matrix_to_rpy(R: np.ndarray) -> np.ndarray:
     return np.array([math.atan2(R[2, 1], R[2, 2]), pitch, math.atan2(R[1, 0], R[0, 0])])
 
 
-def rpy_near(R: np.ndarray, ref: Sequence[float] | None) -> np.ndarray:
+def rpy_near(R: np.ndarray, ref: Sequence[float] | np.ndarray | None) -> np.ndarray:
     """(roll, pitch, yaw) of R nearest ``ref`` among the equivalent triples; :func:`matrix_to_rpy` without ``ref``.
 
     Besides :func:`matrix_to_rpy`'s triple, (r + π, π − p, y + π) gives the
@@ -146,7 +146,7 @@ def element_matrix(e: Element, value: float | None = None, q: float = 0.0) -> np
     return trans(t)
 
 
-def alignment(axis: Sequence[float]) -> tuple[int, list[tuple[int, float]]]:
+def alignment(axis: Sequence[float] | np.ndarray) -> tuple[int, list[tuple[int, float]]]:
     """Joint axis index and alignment rotations A (list of (axis, rad)) with A·e_k = ``axis``.
 
     An axis along ±x, ±y or ±z keeps that axis (a 180° turn flips a negative
@@ -180,7 +180,8 @@ def segments(model: RobotModel, n_base: int = 0) -> tuple[list[Element], list[li
             "import-urdf/import-dh, but a joint is among them; use a model from those commands "
             "(or its calibrated DIR/model.txt)"
         )
-    segs, cur = [], []
+    segs: list[list[Element]] = []
+    cur: list[Element] = []
     for e in rest:
         if e.is_active:
             segs.append(cur)
@@ -230,7 +231,7 @@ class ChainBuilder:
     group: str = ""
 
     def _add(self, *args) -> None:
-        self.terms.append(_Term(*args, group=self.group))
+        self.terms.append(_Term(*args, group=self.group))  # type: ignore[misc]  # args: the fields before group
 
     def rotation(
         self, axis: int, rad: float, identify: bool, note: str, priority: float = 0.0, skip_zero: bool = True
@@ -246,11 +247,11 @@ class ChainBuilder:
             return
         self._add("T", "C", "I" if identify else "K", _AX[axis], float(mm), note, priority)
 
-    def xyz(self, v_mm: Sequence[float], identify: bool, note: str, priority: float = 0.0) -> None:
+    def xyz(self, v_mm: Sequence[float] | np.ndarray, identify: bool, note: str, priority: float = 0.0) -> None:
         for k in range(3):
             self.translation(k, float(v_mm[k]), identify, f"{note} {'xyz'[k]}", priority)
 
-    def rpy(self, rpy: Sequence[float], identify: bool, note: str, priority: float = 0.0) -> None:
+    def rpy(self, rpy: Sequence[float] | np.ndarray, identify: bool, note: str, priority: float = 0.0) -> None:
         """Rz(yaw)·Ry(pitch)·Rx(roll) as three elements."""
         for k, name in ((2, "yaw"), (1, "pitch"), (0, "roll")):
             self.rotation(k, float(rpy[k]), identify, f"{note} {name}", priority)
@@ -432,7 +433,7 @@ def source_notes(model: RobotModel, text: str) -> tuple[list[str], list[str]]:
     return header, notes
 
 
-def calibrated_model_text(model: RobotModel, eta: Sequence[float], source_text: str, title: str) -> str:
+def calibrated_model_text(model: RobotModel, eta: Sequence[float] | np.ndarray, source_text: str, title: str) -> str:
     """The model file with the calibrated values as start values (17 significant digits).
 
     ``i`` flags, the header comment lines of the source (e.g. the ``urdf:``

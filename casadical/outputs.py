@@ -41,6 +41,7 @@ import tempfile
 import threading
 from collections.abc import Iterable, Iterator
 from pathlib import Path
+from typing import Literal
 
 __all__ = [
     "OutputError",
@@ -420,7 +421,7 @@ class OutputSet:
             raise
         return self
 
-    def __exit__(self, exc_type, exc, tb) -> bool:
+    def __exit__(self, exc_type, exc, tb) -> Literal[False]:
         try:
             if exc_type is None and not self._discarded:
                 self._commit(final=True)

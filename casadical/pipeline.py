@@ -23,7 +23,7 @@ import contextlib
 import dataclasses
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -37,6 +37,9 @@ from .solvers import Options, parse_method_spec, prepare, refit_without_outliers
 from .solvers.common import _kinematics, finish
 from .solvers.spec import MethodSpec
 from .threads import single_thread
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .problem import Prepared
 
 __all__ = [
     "load_inputs",
@@ -178,7 +181,8 @@ def solve_methods(
     opts = opts or Options()
     prep = prepare(model, cal, opts, fixed=fixed, **fit)
     fit["fixed"] = fixed
-    results, subsets = [], {}
+    results: list[CalibrationResult] = []
+    subsets: dict[tuple, Prepared] = {}
     for spec in map(parse_method_spec, methods):
         if progress:
             progress(f"calibrating with {spec.label} ...")
@@ -238,7 +242,7 @@ def result_tables(
     fit = fit or {}
     kin = _kinematics(model)
     sets = {"calibration": cal, "validation": val}
-    sig = {"sigma_pos": fit.get("sigma_pos"), "sigma_rot": fit.get("sigma_rot")}
+    sig: dict[str, Any] = {"sigma_pos": fit.get("sigma_pos"), "sigma_rot": fit.get("sigma_rot")}
     residuals = residual_table(results, model, kin, sets, **sig)
     _attach_warnings(model, cal, kin, results, residuals)
     return {

@@ -13,7 +13,7 @@ Sign convention everywhere: residuals are **measured − predicted**
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -117,7 +117,7 @@ def residual_table(
     results: list[CalibrationResult],
     model: RobotModel,
     kin: Kinematics,
-    sets: dict[str, Measurements],
+    sets: Mapping[str, Measurements | None],
     sigma_pos: float | None = None,
     sigma_rot: float | None = None,
     include_start: bool = False,

@@ -14,6 +14,7 @@ subsample, so drawing stays fast for 10⁶ poses.
 from __future__ import annotations
 
 import re
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -146,7 +147,7 @@ def _agree(a, b, tables: dict, by_label: dict) -> bool:
     return (ca is None) == (cb is None) and (ca is None or _close(ca, cb, AGREE_RHO))
 
 
-def agreement_groups(results: list[CalibrationResult], tables: dict) -> list[list[tuple[str, str]]]:
+def agreement_groups(results: list[CalibrationResult], tables: dict) -> Sequence[list[tuple[str, str]]]:
     """The runs ((method, variant), in order) grouped by agreement: each group is drawn once.
 
     A run joins the first group whose first run it agrees with within
@@ -172,7 +173,7 @@ def agreement_groups(results: list[CalibrationResult], tables: dict) -> list[lis
     return groups
 
 
-class _Group(list):
+class _Group(list[tuple[str, str]]):
     """Runs ((method, variant)) that agree; ``failed`` marks a run that did not converge (drawn alone)."""
 
     failed = False
@@ -694,7 +695,9 @@ _CAPTIONS: dict[str, str] = {
 }
 
 
-def report_markdown(model, results: list[CalibrationResult], tables: dict, args, figure_names: list[str] = ()) -> str:
+def report_markdown(
+    model, results: list[CalibrationResult], tables: dict, args, figure_names: Sequence[str] = ()
+) -> str:
     """The text of ``report.md``: inputs, notes, summary, fit report per method, a link to every figure."""
     lines = [
         "# casadical calibration report",

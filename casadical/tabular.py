@@ -107,8 +107,8 @@ def _arrays(holder: list, cols, n, has_p, has_r, pose_col, src: str, rows_named:
     p = np.empty((M, 3)) if has_p else None
     R = np.empty((M, 3, 3)) if has_r else None
     sigmas = {kind: np.empty((M, 3)) for kind in sig}
-    dests = [q[:, j] for j in range(n)] + ([p[:, j] for j in range(3)] if has_p else [])
-    dests += [R.reshape(M, 9)[:, j] for j in range(9)] if has_r else []
+    dests = [q[:, j] for j in range(n)] + ([p[:, j] for j in range(3)] if p is not None else [])
+    dests += [R.reshape(M, 9)[:, j] for j in range(9)] if R is not None else []
     dests += [sigmas[kind][:, j] for kind in sig for j in range(3)]  # σ columns last, 3 per kind
     pose = None
     if pose_col is not None:

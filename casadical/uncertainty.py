@@ -20,6 +20,7 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -148,14 +149,14 @@ def parameter_uncertainty(
     if free is None:
         mask = np.ones(N, bool)
     else:
-        free = list(free)
-        if free and isinstance(free[0], str):
-            unknown = set(free) - set(names)
+        chosen: list[Any] = list(free)
+        if chosen and isinstance(chosen[0], str):
+            unknown = set(chosen) - set(names)
             if unknown:
                 raise KeyError(f"free names not among the parameters: {sorted(unknown)}")
-            mask = np.array([n in set(free) for n in names])
+            mask = np.array([n in set(chosen) for n in names])
         else:
-            mask = np.asarray(free, bool)
+            mask = np.asarray(chosen, bool)
             if mask.size != N:
                 raise ValueError(f"free mask has {mask.size} entries, expected {N}")
     idx = np.flatnonzero(mask)

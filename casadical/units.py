@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import replace
+from typing import overload
 
 import numpy as np
 
@@ -101,6 +102,10 @@ def rescale_measurements(meas: Measurements, model: RobotModel, factor: float) -
     return Measurements(q, p, R, pose, f"{meas.source} (lengths ×{factor:.6g})")
 
 
+@overload
+def rescale_lengths(model: RobotModel, meas: Measurements, factor: float) -> tuple[RobotModel, Measurements]: ...
+@overload
+def rescale_lengths(model: RobotModel, meas: None, factor: float) -> tuple[RobotModel, None]: ...
 def rescale_lengths(
     model: RobotModel, meas: Measurements | None, factor: float
 ) -> tuple[RobotModel, Measurements | None]:

@@ -167,7 +167,7 @@ def _parse_tree(data: bytes, src: str) -> _Node:
     return top[0]
 
 
-def _floats(node: _Node | None, attr: str, default: Sequence[float], src: str, what: str) -> np.ndarray:
+def _floats(node: _Node | None, attr: str, default: Sequence[float] | np.ndarray, src: str, what: str) -> np.ndarray:
     if node is None or attr not in node.attrib:
         return np.array(default, float)
     txt = node.attrib[attr]
@@ -467,7 +467,7 @@ def _tool_block(b: ChainBuilder, prev_rots, pending, tool_mm, pose: bool, group:
 
 
 def _build_chain(
-    chain: Sequence[URDFJoint], tools_mm: Sequence[Sequence[float]], identify: str, pose: bool
+    chain: Sequence[URDFJoint], tools_mm: Sequence[Sequence[float] | np.ndarray], identify: str, pose: bool
 ) -> ChainBuilder:
     b = ChainBuilder()
     b.group = "base"
@@ -607,7 +607,7 @@ def _product(js: Sequence[URDFJoint]) -> np.ndarray:
 
 
 def calibrated_origins(
-    robot: URDFRobot, model: RobotModel, eta: Sequence[float], base: str, tip: str, n_base: int = 6
+    robot: URDFRobot, model: RobotModel, eta: Sequence[float] | np.ndarray, base: str, tip: str, n_base: int = 6
 ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
     """New origins (4×4, mm) of the chain's moving joints, the base transform and the tool transform.
 
@@ -659,6 +659,7 @@ def _origin_attrs(T_mm: np.ndarray, old: URDFJoint | None = None) -> dict[str, s
     out = {"xyz": " ".join(_fmt(v) for v in xyz), "rpy": " ".join(_fmt(v) for v in rpy)}
     org = old.node.find("origin") if old is not None else None
     if org is not None:
+        assert old is not None  # org comes from old
         if "xyz" in org.attrib and np.max(np.abs(old.xyz - xyz)) < 1e-15:
             out["xyz"] = org.attrib["xyz"]
         if "rpy" in org.attrib and np.max(np.abs(rpy_matrix(old.rpy)[:3, :3] - T_mm[:3, :3])) < 1e-15:
@@ -694,7 +695,9 @@ def _patched_tag(tag: bytes, attrs: dict[str, str]) -> bytes:
 
 def _indent_of(data: bytes, offset: int) -> bytes:
     line_start = data.rfind(b"\n", 0, offset) + 1
-    return re.match(rb"[ \t]*", data[line_start:offset]).group(0)
+    m = re.match(rb"[ \t]*", data[line_start:offset])
+    assert m is not None  # matches the empty string at least
+    return m.group(0)
 
 
 def _joint_xml(name: str, parent: str, child: str, new_link: str, T_mm: np.ndarray, ind: bytes, step: bytes) -> bytes:
@@ -713,7 +716,7 @@ def _joint_xml(name: str, parent: str, child: str, new_link: str, T_mm: np.ndarr
 def export_urdf(
     template: str | os.PathLike,
     model: RobotModel,
-    eta: Sequence[float],
+    eta: Sequence[float] | np.ndarray,
     base: str,
     tip: str,
     n_base: int = 6,
@@ -794,7 +797,12 @@ def base_attachable(template: str | os.PathLike, base: str) -> list[str]:
 
 
 def base_placement(
-    template: str | os.PathLike, model: RobotModel, eta: Sequence[float], base: str, tip: str, n_base: int = 6
+    template: str | os.PathLike,
+    model: RobotModel,
+    eta: Sequence[float] | np.ndarray,
+    base: str,
+    tip: str,
+    n_base: int = 6,
 ) -> np.ndarray:
     """The calibrated placement of the ``base`` link in the measurement frame (4×4, mm).
 

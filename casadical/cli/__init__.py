@@ -13,6 +13,7 @@ import json
 import sys
 import threading
 import warnings
+from typing import Any
 
 from .options import OUT_HELP, ConfigError, DefaultsFormatter, add_global_flags, apply_config
 
@@ -230,7 +231,7 @@ def install_signal_handlers() -> dict:
     """
     import signal
 
-    old = {}
+    old: dict[int, Any] = {}
     if threading.current_thread() is not threading.main_thread():
         return old
     for name in ("SIGTERM", "SIGHUP"):
@@ -320,7 +321,7 @@ def os_error_message(exc: OSError) -> str:
         errno.ENOTDIR: "a part of the path is not a folder",
         errno.EROFS: "the file system is read-only; write elsewhere",
     }
-    hint = hints.get(exc.errno)
+    hint = hints.get(exc.errno) if exc.errno is not None else None
     return f"{what}{': ' if what else ''}{reason}" + (f" ({hint})" if hint else "")
 
 

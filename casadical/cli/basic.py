@@ -154,7 +154,7 @@ def _installation_info() -> int:
     from ..problems import builtin_problems, problems_dir
 
     print(
-        f"casadical {__version__} (python {platform.python_version()}, casadi {casadi.__version__}, "
+        f"casadical {__version__} (python {platform.python_version()}, casadi {casadi.__version__}, "  # type: ignore[attr-defined]  # casadi's stubs omit __version__
         f"numpy {np.__version__})"
     )
     print(f"built-in problems: {problems_dir()}")
@@ -244,6 +244,7 @@ def _cmd_fk(args) -> int:
         _fk_print(m, meas, fk)
     if "error" in fk:
         e = fk["error"]
+        assert meas.pose is not None  # filled by Measurements
         print(
             f"\nposition error over {len(e)} poses: mean {e.mean():.4f} mm, rms {np.sqrt((e**2).mean()):.4f} mm, "
             f"max {e.max():.4f} mm (pose {meas.pose[int(np.argmax(e))]}); dx, dy, dz = measured − predicted"

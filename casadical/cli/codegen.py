@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import shlex
+from collections.abc import Sequence
 from pathlib import Path
+from typing import cast
 
 from ..codegen import build_commands, check_prefix, default_prefix, export_c, parameter_methods, read_parameters_csv
 from ..model import load_model
@@ -29,8 +31,14 @@ def _cmd_export_c(args: argparse.Namespace) -> int:
         source = f"{p} (method {args.method or parameter_methods(p)[0]})"
     else:
         eta, source = None, None
+    # with a model read_parameters_csv gives an eta array, which export_c takes (check_eta) despite its annotation
     paths = export_c(
-        model, eta, args.out, prefix, params_source=source, inputs=[args.model] + ([args.params] if args.params else [])
+        model,
+        cast("Sequence[float] | None", eta),
+        args.out,
+        prefix,
+        params_source=source,
+        inputs=[args.model] + ([args.params] if args.params else []),
     )
     for key in ("c", "h", "example"):
         print(f"wrote {paths[key]}")

@@ -11,6 +11,7 @@ import csv
 import math
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -91,7 +92,7 @@ def read_targets(path: str | Path, n: int) -> dict:
     labels = [
         r[idx["pose"]].strip() if "pose" in idx and len(r) > idx["pose"] else str(i + 1) for i, r in enumerate(body)
     ]
-    out = {"labels": labels, "p": None, "R": None, "q": None}
+    out: dict[str, Any] = {"labels": labels, "p": None, "R": None, "q": None}
     if all(has_p):
         out["p"] = _numbers(path, body, [idx[c] for c in "xyz"], list("xyz"))
     if all(has_r):
@@ -167,7 +168,9 @@ def load_calibrated(model_path: str, params: str | None, method: str | None = No
 
     model = load_model(model_path)
     if params:
-        model = model.with_parameters(read_parameters_csv(params, model, method), source=model_path)
+        eta = read_parameters_csv(params, model, method)
+        assert isinstance(eta, np.ndarray)  # with a model: eta in model order
+        model = model.with_parameters(eta, source=model_path)
         folder = Path(params) if Path(params).is_dir() else Path(params).parent
         cov = folder / "covariance.csv"
     else:
@@ -301,7 +304,7 @@ def _stats(x) -> str:
     return "–" if not x.size else f"{x.mean():.4g} / {np.percentile(x, 95):.4g} / {x.max():.4g}"
 
 
-def report_markdown(res, args, notes, fig: str) -> str:
+def report_markdown(res, args, notes, fig: str | None) -> str:
     """The compensation report: inputs, T_reg, error statistics before/after, sigma_pred, statuses."""
     v = res.values
     ok = v["status"] == "ok"

@@ -34,7 +34,7 @@ def parse_tool(text: str | None, what: str = "--tool") -> tuple[float, float, fl
             f"{what} {text!r}: a coordinate beyond {MAX_ABS_VALUE['T']:g} mm is not a plausible "
             "tool point; give it in mm"
         )
-    return v  # type: ignore[return-value]
+    return v
 
 
 def parse_tools(texts: list[str] | None) -> list[tuple[float, float, float]] | None:

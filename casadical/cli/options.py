@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import argparse
 import tomllib
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 __all__ = ["add_global_flags", "apply_config", "default_out", "OUT_HELP", "ConfigError", "DefaultsFormatter"]
 
@@ -138,7 +139,7 @@ def _convert(action: argparse.Action, key: str, value: Any, src: str) -> Any:
             raise ConfigError(f"{where}: expected a value, got {v!r}")
         text = str(v).lower() if isinstance(v, bool) else str(v)
         try:
-            conv = action.type(text) if action.type else text
+            conv = cast("Callable[[str], Any]", action.type)(text) if action.type else text  # our options: callables
         except (ValueError, TypeError, argparse.ArgumentTypeError) as exc:
             raise ConfigError(f"{where}: bad value {v!r}: {exc}") from None
         if action.choices is not None and conv not in action.choices:

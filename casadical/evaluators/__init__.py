@@ -59,15 +59,25 @@ class Point(Protocol):
 class Evaluator(Protocol):
     """What the solver loops need from a backend."""
 
-    kind: str  # "dense" or "gram" (recorded in the results' options)
-    normal_step: bool  # the step and optimality come with every point (the Gram normal equations)
-    errors: tuple  # exceptions that end a solve as failed (a G_RR not positive definite)
-    row_tag: dict  # fields added to every two-step history row
-    opt_label: str  # how the optimality test's message names the measure
-    n_rows: int  # residual rows (degrees of freedom + parameters)
-    fused: bool  # one compiled call per evaluation (the Gram backend up to 64 poses)
-    nfev: int
-    njev: int
+    # read-only members (properties): the backends set them as class or instance attributes, or compute them
+    @property
+    def kind(self) -> str: ...  # "dense" or "gram" (recorded in the results' options)
+    @property
+    def normal_step(self) -> bool: ...  # the step and optimality come with every point (the Gram normal equations)
+    @property
+    def errors(self) -> tuple: ...  # exceptions that end a solve as failed (a G_RR not positive definite)
+    @property
+    def row_tag(self) -> dict: ...  # fields added to every two-step history row
+    @property
+    def opt_label(self) -> str: ...  # how the optimality test's message names the measure
+    @property
+    def n_rows(self) -> int: ...  # residual rows (degrees of freedom + parameters)
+    @property
+    def fused(self) -> bool: ...  # one compiled call per evaluation (the Gram backend up to 64 poses)
+    @property
+    def nfev(self) -> int: ...
+    @property
+    def njev(self) -> int: ...
 
     def evaluate(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, np.ndarray, np.ndarray | None]:
         """r → (JᵀJ, −Jᵀρ, ½‖ρ‖², t(r), Δr or None)."""

@@ -28,7 +28,9 @@ class DensePoint:
         self.r, self.sp, self._ev = r, sp, ev
         self.rho, self.t = sp["rho"], sp["t"]
         self.cost = 0.5 * float(self.rho @ self.rho)
-        self._J, self._counted, self._gn = None, False, None
+        self._J: np.ndarray | None = None
+        self._counted = False
+        self._gn: tuple[np.ndarray, float, dict] | None = None
 
     def jac(self, count: bool = True) -> np.ndarray:
         """J at r; ``count``: a Jacobian evaluation of the solve (not a look at the optimality)."""

@@ -382,9 +382,9 @@ class _Passes:
         if workers > 1 and M >= 4 * k.chunk and "fork" in mp.get_all_start_methods():
             _WORK.update(k=k, Q=Q, P=P, w=w)
             self.pool = mp.get_context("fork").Pool(workers)
-            edges = np.linspace(0, M, workers + 1).astype(int)
+            cuts = np.linspace(0, M, workers + 1).astype(int)
             # chunk-aligned ranges so padding happens once per worker at most
-            edges = [int(round(e / k.chunk)) * k.chunk for e in edges[:-1]] + [M]
+            edges = [int(round(e / k.chunk)) * k.chunk for e in cuts[:-1]] + [M]
             self.ranges = [(edges[i], edges[i + 1]) for i in range(workers) if edges[i + 1] > edges[i]]
 
     def _run(self, which, r, t):
@@ -492,10 +492,10 @@ class _FusedCall:
         # C-ordered (F, k) arrays are the kernel's k × F column-major inputs; the buffer holds pointers only
         self._keep = [self.r] + [np.ascontiguousarray(a, dtype=float) for a in (X, P, W)]
         for i, a in enumerate(self._keep):
-            self.buf.set_arg(i, memoryview(a.reshape(-1)))
+            self.buf.set_arg(i, memoryview(a.reshape(-1)))  # type: ignore[call-arg]  # casadi's stub: size is optional
         self.out = [np.zeros(max(f.sparsity_out(i).nnz(), 1)) for i in range(f.n_out())]
         for i, o in enumerate(self.out):
-            self.buf.set_res(i, memoryview(o))
+            self.buf.set_res(i, memoryview(o))  # type: ignore[call-arg, arg-type]  # casadi's stub: size is optional; numpy's declares __buffer__ for 3.12+ only
 
     def __call__(self, r) -> list[np.ndarray]:
         self.r[:] = r

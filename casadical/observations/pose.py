@@ -32,7 +32,9 @@ class OrientationObservation(Observation):
 
     @property
     def weights(self) -> np.ndarray:
-        return axis_weights(self.sigma, self.robust)
+        w = axis_weights(self.sigma, self.robust)
+        assert w is not None  # sigma is given: never None
+        return w
 
     def residual(self, kin, eta: np.ndarray, Q: np.ndarray) -> np.ndarray:
         from ..rotations import so3_log

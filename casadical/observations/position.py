@@ -15,7 +15,11 @@ def axis_weights(sigma: np.ndarray | None, robust: np.ndarray | None) -> np.ndar
     """Row weights 1/σ per axis (M, k) times the robust factors (M,), stacked pose-major; None: all 1."""
     if sigma is None and robust is None:
         return None
-    w = np.ones((robust.size, 3)) if sigma is None else 1.0 / sigma
+    if sigma is None:
+        assert robust is not None  # one of the two is given (checked above)
+        w = np.ones((robust.size, 3))
+    else:
+        w = 1.0 / sigma
     if robust is not None:
         w = w * robust[:, None]
     return w.ravel()

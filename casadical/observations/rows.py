@@ -9,7 +9,7 @@ look-alike that returns stacked position and orientation rows.
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -75,7 +75,7 @@ def block_residuals(
 
 def with_rows(prep, rows: Rows, eta0_full: np.ndarray | None = None):
     """A shallow copy of ``prep`` with other rows (and optionally another start)."""
-    kw = {"rows": rows}
+    kw: dict[str, Any] = {"rows": rows}
     if eta0_full is not None:
         kw["eta0_full"] = np.asarray(eta0_full, float).copy()
     return replace(prep, **kw)

@@ -84,7 +84,7 @@ class Rows:
         """Effective position row weights or None for unit weights."""
         return axis_weights(self.sp, self.robust)
 
-    def rot_w(self) -> np.ndarray:
+    def rot_w(self) -> np.ndarray | None:
         """Effective orientation row weights, joint mode."""
         return axis_weights(self.sr, self.robust)
 
@@ -142,6 +142,7 @@ def observations_for(P: np.ndarray, rows: Rows | None) -> list[Observation]:
     if rows is None:
         return [PositionObservation(P)]
     if rows.joint and rows.sr is not None:
+        assert rows.Rm is not None  # rows.joint implies Rm
         return [PoseObservation(P, rows.Rm, rows.sp, rows.sr, rows.robust)]
     return [PositionObservation(P, rows.sp, rows.robust)]
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable, MutableMapping
+from typing import Any
 
 import numpy as np
 
@@ -205,7 +206,7 @@ def calibrate(
     check_fit_options(loss, f_scale, sigma_pos, sigma_rot)
     normalize_loss(loss)
     opts = Options(**common)
-    pkw = dict(
+    pkw: dict[str, Any] = dict(
         use_orientation=use_orientation, fixed=fixed, orientation=orientation, sigma_pos=sigma_pos, sigma_rot=sigma_rot
     )
     with single_thread():
@@ -229,7 +230,9 @@ def refit_without_outliers(model: RobotModel, meas: Measurements, res: Calibrati
         res.extra["rejected_poses"] = []
         return res
     new = solve_fn(prepare_fn(meas.subset(np.flatnonzero(~flags))))
-    new.extra["rejected_poses"] = [int(p) for p in meas.pose[flags]]
+    pose = meas.pose
+    assert pose is not None  # Measurements fills pose labels
+    new.extra["rejected_poses"] = [int(p) for p in pose[flags]]
     new.extra["outliers"] = flags  # flags over the full calibration set, from the first fit
     msg = f"refitted without {int(flags.sum())} outlier pose(s) {new.extra['rejected_poses']}"
     new.warnings.append(msg)

@@ -106,7 +106,9 @@ def residual_floor(prep: Prepared, eps: float | None = None, ulps: float = RESID
         w = rows.pos_w()
         scale = L * (float(np.max(w)) if w is not None and w.size else 1.0)
         if rows.joint and rows.sr is not None:
-            scale = max(scale, float(np.max(rows.rot_w())))
+            wr = rows.rot_w()
+            assert wr is not None  # rows.sr is set
+            scale = max(scale, float(np.max(wr)))
             n *= 2
     return max(ulps * eps, RESIDUAL_FLOOR_REL) * scale * np.sqrt(max(n, 1))
 
@@ -349,10 +351,13 @@ def rank_at(prep: Prepared, eta_free: np.ndarray) -> int:
     the rank subset of poses: the definition of ``casadical identifiability``.
     """
     from types import SimpleNamespace
+    from typing import cast
 
     from ..analysis import fit_rank
 
-    return fit_rank(prep, SimpleNamespace(eta=prep.full_eta(np.asarray(eta_free, float)), extra={}))
+    # fit_rank reads eta and extra only: the namespace stands in for a result
+    stand_in = SimpleNamespace(eta=prep.full_eta(np.asarray(eta_free, float)), extra={})
+    return fit_rank(prep, cast(CalibrationResult, stand_in))
 
 
 def underdetermined_result(prep: Prepared, method: str) -> CalibrationResult | None:

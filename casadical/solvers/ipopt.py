@@ -8,6 +8,7 @@ supplies JᵀJ through Ipopt's ``hess_lag`` option.
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -58,7 +59,7 @@ def build_ipopt(
     e, p = _weighted_rows(prep, eta, e)
     f = 0.5 * ca.sumsqr(e)
     nlp = {"x": eta, "f": f, "p": p}
-    o = {
+    o: dict[str, Any] = {
         "print_time": False,
         "expand": bool(expand),
         "ipopt": {
@@ -95,7 +96,11 @@ def _rows_key(prep: Prepared):
     if not rows_active(prep):
         return None
     rows = prep.rows
-    return ("joint", hashable(rows.Rm)) if rows.joint else ("weighted",)
+    assert rows is not None  # rows_active
+    if rows.joint:
+        assert rows.Rm is not None  # joint rows carry the measured rotations
+        return ("joint", hashable(rows.Rm))
+    return ("weighted",)
 
 
 def _weighted_rows(prep: Prepared, eta, e):
@@ -107,6 +112,7 @@ def _weighted_rows(prep: Prepared, eta, e):
     if not rows_active(prep):
         return e, ca.MX.sym("p", 0, 1)
     rows, M = prep.rows, prep.M
+    assert rows is not None  # rows_active
     wp = ca.MX.sym("w_pos", 3 * M)
     e = wp * e
     if not rows.joint:
@@ -123,6 +129,7 @@ def row_weights(prep: Prepared) -> np.ndarray:
     if not rows_active(prep):
         return np.zeros(0)
     rows = prep.rows
+    assert rows is not None  # rows_active
     w = rows.pos_w()
     parts = [np.ones(3 * prep.M) if w is None else np.asarray(w, float)]
     if rows.joint:
@@ -147,7 +154,7 @@ def solve_ipopt(
         eta = sol["x"].full().ravel()
     except RuntimeError as exc:  # Ipopt raises on evaluation errors (e.g. NaN)
         eta = prep.eta0.copy()
-        stats = {"return_status": f"error: {exc}", "iter_count": 0, "success": False}
+        stats: dict[str, Any] = {"return_status": f"error: {exc}", "iter_count": 0, "success": False}
     else:
         stats = solver.stats()
     dt = time.perf_counter() - t0

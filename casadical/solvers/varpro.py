@@ -298,13 +298,16 @@ def lm_loop(
                     }
                 )
             if not accepted:  # converged only if nothing is left to fit (rounding level), else a stall
-                status, message = stop_test(prep, opts, it, 0.0, 0.0, p.cost, opt, floor=floor)
+                stopped = stop_test(prep, opts, it, 0.0, 0.0, p.cost, opt, floor=floor)
+                assert stopped is not None  # a zero step with no decrease always stops (converged or stalled)
+                status, message = stopped
                 message = "no decrease possible along the damped step: " + message
                 break
             bad = is_diverged(cost_new, cost0, r_new, opts)
             if bad:
                 status, message = bad, f"diverged at iteration {it} (cost {cost_new:.3g} from {cost0:.3g})"
                 break
+            assert q is not None  # a failed trial point has a NaN cost: is_diverged stopped above
             dc, p = p.cost - q.cost, q
             if not rows_all:
                 history.append({"iteration": it, "cost": p.cost, "step_norm": step, "lambda": lam})

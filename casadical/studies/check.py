@@ -294,11 +294,13 @@ def _cell_diffs(file: str, old: dict, new: dict, columns, res: CheckResult, wher
             continue  # compared by claim id (compare_claims_verdicts)
         a, b = old[c], new[c]
         if isinstance(a, float) or isinstance(b, float):
+            fa: float | None
+            fb: float | None
             try:
                 fa, fb = float(a), float(b)
             except (TypeError, ValueError):
                 fa = fb = None
-            if fa is not None:
+            if fa is not None and fb is not None:  # both or neither
                 tol = CLASSES["diverged"] if skip else tolerance_for(file, c, old)
                 if tol.rel is None:
                     continue
@@ -408,6 +410,7 @@ def _tokens(s: str) -> tuple[str, list[tuple[str, tuple]]]:
         out.append(s[pos : m.start()])
         kind = next(k for k in ("share", "kofn", "num") if m.group(k) is not None)
         sm = {"share": _SHARE, "kofn": _KOFN, "num": _NUMBER}[kind].fullmatch(m.group(0))
+        assert sm is not None  # _ANY is the union of the three patterns
         vals.append((kind, sm.groups() if kind != "num" else (m.group(0),)))
         out.append("\x00" + kind + "\x00")
         pos = m.end()
@@ -443,6 +446,7 @@ def compare_prose(old: str, new: str, res: CheckResult | None = None, where: str
     if so != sn or [k for k, _ in vo] != [k for k, _ in vn]:
         return "exact: the text around the numbers"
     prose = CLASSES["prose"]
+    assert prose.rel is not None  # the prose class compares numbers
     for (kind, a), (_, b) in zip(vo, vn):
         if kind == "share":
             p, n, lo, hi = float(a[0]), int(a[1]), float(a[2]), float(a[3])

@@ -381,7 +381,7 @@ def run_method(prep: Prepared, label: str, eta_true: np.ndarray, ref: dict[str, 
         wall = time.perf_counter() - t0
         cost = float(res.cost)
         rot, tr = _param_errors(model, res.eta, eta_true)
-        out = {
+        out: dict[str, Any] = {
             "reached_global": reached_global(cost, ref["cost"], M),
             "success": bool(res.success),
             "status": str(res.status),
@@ -431,8 +431,8 @@ def run_dataset(task: DatasetTask) -> list[dict[str, Any]]:
     Never raises: a failure to build the data set or the reference is recorded in every row.
     """
     limit_blas_threads(1)
-    rows = []
-    base = {
+    rows: list[dict[str, Any]] = []
+    base: dict[str, Any] = {
         "robot": task.robot,
         "noise_mm": task.noise_mm,
         "n_poses": task.n_poses,
@@ -453,7 +453,7 @@ def run_dataset(task: DatasetTask) -> list[dict[str, Any]]:
         err = f"data set failed: {type(exc).__name__}: {exc}"[:300]
         for lv, seed in task.starts:
             for label in task.methods:
-                row = dict.fromkeys(COLUMNS + TIMING_COLUMNS, float("nan"))
+                row: dict[str, Any] = dict.fromkeys(COLUMNS + TIMING_COLUMNS, float("nan"))
                 method, variant = method_variant(label) if label in METHOD_SPECS else (label, label)
                 row.update(
                     base,

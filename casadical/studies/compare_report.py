@@ -731,7 +731,7 @@ def write_outputs(
 def _casadi_version() -> str:
     import casadi
 
-    return str(casadi.__version__)
+    return str(casadi.__version__)  # type: ignore[attr-defined]  # casadi's stubs omit __version__
 
 
 def load_results(out_dir: str | os.PathLike) -> pd.DataFrame:

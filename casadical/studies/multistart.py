@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -238,7 +239,7 @@ def render_multistart(rep: Reproduction) -> list[str]:
     shares = pd.Series([share_text(int(a), int(b)) for a, b in zip(grp.sum(), grp.size())], index=grp.sum().index)
     tab = shares.unstack("label")[list(MULTISTART_METHODS)].reset_index()
     tab["level"] = [f"{r:g}°/{t:g} mm" for r, t in zip(tab.init_rot_err_deg, tab.init_trans_err_mm)]
-    pct = {m: str for m in MULTISTART_METHODS}
+    pct: dict[str, Callable[[Any], str]] = {m: str for m in MULTISTART_METHODS}
     return [
         "## Unique solution? Multi-start study, sec. 3.3 (`multistart_study.csv`, `multistart_minima.csv`)",
         "",

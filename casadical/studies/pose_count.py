@@ -33,7 +33,9 @@ SYN_NOISE_MM, SYN_FRESH = 0.2, 1000
 def _puma_rows(cfg: ReproduceConfig, progress: Callable[[str], None]) -> list[dict]:
     pu = puma560()
     kin = Kinematics(pu.model)
-    Qv = pu.validation.q_internal(pu.model)
+    val = pu.validation
+    assert val is not None and val.p is not None and pu.data.pose is not None  # the PUMA problem's measured sets
+    Qv = val.q_internal(pu.model)
     rows = []
     for n in cfg.pose_counts_puma:
         reps = 1 if n >= pu.data.M else cfg.pose_subsets
@@ -41,7 +43,7 @@ def _puma_rows(cfg: ReproduceConfig, progress: Callable[[str], None]) -> list[di
         for k in range(reps):
             idx = np.sort(np.random.default_rng(1000 * n + k).choice(pu.data.M, n, replace=False))
             res = quiet_calibrate(pu.model, pu.data.subset(idx), "two-step")
-            e = np.linalg.norm(pu.validation.p - kin.positions(res.eta, Qv), axis=1)
+            e = np.linalg.norm(val.p - kin.positions(res.eta, Qv), axis=1)
             rows.append(
                 {
                     "robot": "puma560",
@@ -65,6 +67,7 @@ def _synthetic_rows(cfg: ReproduceConfig, progress: Callable[[str], None]) -> li
         for k in range(cfg.pose_subsets):
             p = gmf_theoretical(n, seed=5000 + 100 * k + n, noise_mm=SYN_NOISE_MM)
             kin = Kinematics(p.model)
+            assert p.true_model is not None and p.eta_true is not None  # a simulated problem: the truth is known
             Q = p.model.joints_to_internal(random_joint_angles(p.true_model, SYN_FRESH, np.random.default_rng(k)))
             res = quiet_calibrate(p.model, p.data, "two-step")
             e = np.linalg.norm(kin.positions(res.eta, Q) - kin.positions(p.eta_true, Q), axis=1)

@@ -99,8 +99,9 @@ def t(x: float) -> str:
 
 
 def _cell(v: Any, col: str = "") -> str:
-    if isinstance(v, (float, np.floating)) and _floor_of(col) is not None:
-        return below(v, _floor_of(col))
+    floor = _floor_of(col)
+    if isinstance(v, (float, np.floating)) and floor is not None:
+        return below(v, floor)
     if isinstance(v, (bool, np.bool_)):
         return "yes" if v else "no"
     if isinstance(v, (int, np.integer)):

@@ -199,6 +199,7 @@ def sensitivity_study(cfg: ReproduceConfig, progress: Callable[[str], None] = pr
         progress(f"  sensitivity M={M} ±{half:g}° seed={seed}")
         p = gmf_theoretical(M, seed, 0.0, joint_range_deg=(-half, half))
         prep = quiet_prepare(p.model, p.data)
+        assert p.eta_true is not None  # a simulated problem: the truth is known
         for where, eta in (("start", prep.eta0), ("solution", p.eta_true[prep.free])):
             mats = _matrices_at(prep, eta)
             row: dict[str, Any] = {"M_poses": M, "joint_range_deg": half, "seed": seed, "evaluated_at": where}

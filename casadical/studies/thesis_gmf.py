@@ -78,15 +78,18 @@ def gmf_study(cfg: ReproduceConfig, progress: Callable[[str], None] = print) -> 
         ``results_noisy`` (label → CalibrationResult), ``clean`` and
         ``noisy_problem`` (Problems), ``fresh_q_deg``.
     """
-    rng_deg = tuple(cfg.gmf_joint_range_deg)
+    lo, hi = cfg.gmf_joint_range_deg
+    rng_deg = (lo, hi)
     clean = gmf_theoretical(cfg.gmf_M, cfg.gmf_seed, 0.0, joint_range_deg=rng_deg)
     noisy = gmf_theoretical(cfg.gmf_M, cfg.gmf_seed, cfg.noise_mm, noise="uniform", joint_range_deg=rng_deg)
     kin = Kinematics(clean.model)
+    assert clean.true_model is not None  # a simulated problem: the truth is known
     q_fresh = random_joint_angles(clean.true_model, cfg.fresh_poses, np.random.default_rng(cfg.fresh_seed), rng_deg)
     Q_fresh = clean.model.joints_to_internal(q_fresh)
     p_exact = kin.positions(clean.eta_true, Q_fresh)
     nf, res_clean = _gmf_rows(clean, METHOD_SPECS, kin, Q_fresh, p_exact, progress)
     ny, res_noisy = _gmf_rows(noisy, METHOD_SPECS, kin, Q_fresh, p_exact, progress)
+    assert noisy.data.p is not None and clean.data.p is not None  # simulated positions
     noise_real = noisy.data.p - clean.data.p
     half = float(max(abs(rng_deg[0]), abs(rng_deg[1])))
     return {

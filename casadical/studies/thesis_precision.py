@@ -166,7 +166,8 @@ def _conds(prep: Prepared, eta_free: np.ndarray) -> tuple[float, float, float, f
             c = conditioning_at(prep, eta_free)
     except (np.linalg.LinAlgError, ValueError):
         return nan, nan, nan, nan
-    return tuple(float(c.get(k, nan)) for k in ("cond_J", "cond_J_thesis", "cond_Jp", "cond_RB"))
+    v = [float(c.get(k, nan)) for k in ("cond_J", "cond_J_thesis", "cond_Jp", "cond_RB")]
+    return v[0], v[1], v[2], v[3]
 
 
 def precision_study(

@@ -67,24 +67,27 @@ def puma_study(cfg: ReproduceConfig, progress: Callable[[str], None] = print) ->
     """
     pu = puma560()
     kin = Kinematics(pu.model)
-    Qv = pu.validation.q_internal(pu.model)
+    val = pu.validation
+    assert val is not None and val.p is not None and val.pose is not None  # the PUMA problem's measured set
+    Pv, pose_v = val.p, val.pose
+    Qv = val.q_internal(pu.model)
     results: dict[str, CalibrationResult] = {}
     for spec in METHOD_SPECS:
         progress(f"  PUMA: {spec.label}")
         results[spec.label] = quiet_calibrate(pu.model, pu.data, spec.method, **spec.options)
 
     def val_err(eta):
-        d = pu.validation.p - kin.positions(eta, Qv)
+        d = Pv - kin.positions(eta, Qv)
         return d, np.linalg.norm(d, axis=1)
 
     rows, preds = [], {}
     for label, eta in [("nominal", pu.model.eta_nominal)] + [(s.label, results[s.label].eta) for s in METHOD_SPECS]:
         d, e = val_err(eta)
-        preds[label] = pu.validation.p - d
-        for k in range(pu.validation.M):
+        preds[label] = Pv - d
+        for k in range(val.M):
             rows.append(
                 {
-                    "pose": int(pu.validation.pose[k]),
+                    "pose": int(pose_v[k]),
                     "method": label,
                     "dx_mm": d[k, 0],
                     "dy_mm": d[k, 1],
@@ -171,7 +174,7 @@ def plot_figure2(validation: pd.DataFrame, path: str | Path) -> Path:
     ax.legend([h[i] for i in order], [lab[i] for i in order], loc="upper left", fontsize=9, frameon=True)
     ax.grid(axis="y", color="0.9", lw=0.8)
     ax.set_axisbelow(True)
-    ins = ax.inset_axes([0.60, 0.60, 0.385, 0.34])
+    ins = ax.inset_axes((0.60, 0.60, 0.385, 0.34))
     e_nom = nom["error_mm"].to_numpy()
     ins.bar(x, e_nom, 0.7, color="0.6")
     ins.axhline(e_nom.mean(), color="0.2", ls="--", lw=1.0)

@@ -72,6 +72,7 @@ def _data(true: RobotModel, noise_mm: float, noise_deg: float, seed: int) -> Mea
     if noise_deg > 0:
         rng = np.random.default_rng(seed + 1)
         dR = Rotation.from_rotvec(np.radians(noise_deg) * rng.standard_normal((POSES, 3))).as_matrix()
+        assert meas.R is not None  # simulated data has rotations
         meas.R = np.einsum("mij,mjk->mik", meas.R, dR)
     return meas
 
@@ -150,6 +151,7 @@ def appendix_c_study(progress: Callable[[str], None] = print) -> pd.DataFrame:
         }
         for name, m in (("cal", cal), ("val", val)):
             T = kin.fk_batch(res.eta, m.q_internal(model))
+            assert m.R is not None  # simulated data has rotations
             ang = np.degrees(geodesic_angle(T[:, :3, :3], m.R))
             pos = np.linalg.norm(m.p - T[:, :3, 3], axis=1)
             row.update(
