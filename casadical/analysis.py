@@ -174,7 +174,9 @@ def _pose_subset(prep: Any, idx: np.ndarray) -> Any:
         y=P.reshape(-1),
         Tm=take(prep.Tm),
         rows=rows,
-        extra=dict(prep.extra),
+        rank_index=None,  # the subset is the rank's poses
+        pose_labels=take(prep.pose_labels),
+        caches={},  # caches hold per-pose data of the full set
     )
 
 

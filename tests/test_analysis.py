@@ -143,3 +143,22 @@ def test_one_pose_threshold():
     from casadical.solvers import common
 
     assert unc.DENSE_POSES == common.DENSE_POSES == 20_000
+
+
+@pytest.mark.parametrize("orientation", ["joint", "none"])
+def test_rank_on_a_pose_subset_above_rank_poses(full_pose, orientation):
+    """More poses than RANK_POSES: the rank is decided on the fixed pose subset (analysis._pose_subset builds a
+    smaller prepared problem); it must come out full, as on all poses (a TypeError from Prepared once)."""
+    from casadical.limits import RANK_POSES
+
+    model, _ = full_pose
+    rng = np.random.default_rng(3)
+    eta = model.eta_nominal.copy()
+    eta[model.rot_index] += rng.normal(0, np.radians(0.1), model.n_rot)
+    meas = simulate_measurements(
+        model, RANK_POSES + 300, seed=4, noise_mm=0.05, noise="gaussian", eta=eta, noise_rot_deg=0.01
+    )
+    res = _quiet(calibrate, model, meas, "two-step", orientation=orientation, sigma_pos=0.05, sigma_rot=0.01)
+    assert res.success, res.message
+    assert res.analysis.prep.extra.get("rank_index") is not None  # the subset path was taken
+    assert res.rank == res.n_free + (len(res.analysis.prep.orientation_params) if orientation != "none" else 0)
