@@ -1,15 +1,8 @@
-"""Measurement CSV files.
+"""Measurement CSV files: reading them, with errors that name the file, row and column.
 
-Schema: a header row; ``q1..qn`` joint values (degrees for revolute joints,
-mm for prismatic ones) in the order of the model's active elements, or
-columns named by the model's joint names (:func:`joint_names`: the URDF
-names ``import-urdf`` records); ``x, y, z``
-measured tool position in mm; optionally ``r11..r33``, the row-major rotation
-of the measured tool frame; optionally measurement standard deviations per row,
-``sigma_pos_mm`` (all three axes) or ``sigma_x_mm, sigma_y_mm, sigma_z_mm``, and
-``sigma_rot_deg`` or ``sigma_rx_deg, sigma_ry_deg, sigma_rz_deg`` (per axis of the
-rotation residual log(R_predᵀR_meas), tool frame). Other columns (e.g. ``pose``)
-are ignored.
+The schema (joint columns ``q1..qn`` or the model's joint names, ``x, y, z`` in mm, optional
+``r11..r33`` and sigma columns) and the :class:`~casadical.measurements.Measurements` type are
+described in :mod:`casadical.measurements`, which this module and :mod:`casadical.tabular` share.
 """
 
 from __future__ import annotations

@@ -536,26 +536,20 @@ class IdentifiabilityReport:
                 "definition": "number of identified parameters",
             }
         )
-        for k, d in enumerate(st.directions_at_eta, start=1):
-            rows.append(
-                {
-                    "matrix": "J_scaled",
-                    "quantity": f"null_direction_{k}",
-                    "value": d.sigma_rel,
-                    "unit": "1 (sigma/sigma_max)",
-                    "definition": d.text + " (internal units rad, mm)",
-                }
-            )
-        for k, d in enumerate(st.directions_structural, start=1):
-            rows.append(
-                {
-                    "matrix": "J_scaled",
-                    "quantity": f"structural_null_direction_{k}",
-                    "value": d.sigma_rel,
-                    "unit": "1 (sigma/sigma_max)",
-                    "definition": d.text + " (internal units rad, mm)",
-                }
-            )
+        for prefix, dirs in (
+            ("null_direction", st.directions_at_eta),
+            ("structural_null_direction", st.directions_structural),
+        ):
+            for k, d in enumerate(dirs, start=1):
+                rows.append(
+                    {
+                        "matrix": "J_scaled",
+                        "quantity": f"{prefix}_{k}",
+                        "value": d.sigma_rel,
+                        "unit": "1 (sigma/sigma_max)",
+                        "definition": d.text + " (internal units rad, mm)",
+                    }
+                )
         for k, d in enumerate(self.near, start=1):
             rows.append(
                 {
