@@ -19,10 +19,10 @@ import math
 import casadi as ca
 import numpy as np
 
-from .model import RobotModel
+from .model import SETUP_GROUP, RobotModel
 from .rotations import so3_log_sx
 
-__all__ = ["Kinematics", "rotation_matrix", "pose_error_vector"]
+__all__ = ["Kinematics", "rotation_matrix", "pose_error_vector", "SETUP_GROUP", "off_chain"]
 
 
 def _exact_trig(deg: float) -> tuple[float, float] | None:
@@ -44,8 +44,17 @@ def rotation_matrix(axis: int, c, s):
     return ca.vertcat(*[ca.horzcat(*r) for r in rows])
 
 
-def _walk(model: RobotModel, q, r, trig=None, visit=None):
+def off_chain(e, skip: frozenset[str] = frozenset()) -> bool:
+    """True for an element the chain walk passes over: a setup parameter or one of the groups ``skip``."""
+    return e.group.startswith(SETUP_GROUP) or e.group in skip
+
+
+def _walk(model: RobotModel, q, r, trig=None, visit=None, skip: frozenset[str] = frozenset()):
     """Walk the chain. Returns (Rot, Rcols, c): p = Rcols @ t + c.
+
+    Elements off the chain (:func:`off_chain`: setup parameters, groups ``setup.*``, and the
+    groups in ``skip``, e.g. the other tool blocks of a model with several targets) keep their
+    place in r and t but act on nothing: zero columns of R and of ∂/∂r.
 
     ``q``, ``r`` are SX vectors. If ``trig = (cq, sq, cr, sr)`` is given, the
     cosines and sines of the joints and rotational parameters are taken from
@@ -62,6 +71,14 @@ def _walk(model: RobotModel, q, r, trig=None, visit=None):
     ir = it = iq = 0
     for e in model.elements:
         a = e.axis_index
+        if off_chain(e, skip):
+            if e.is_identified and not e.is_active:
+                if e.kind == "R":
+                    ir += 1
+                else:
+                    cols.append(ca.SX.zeros(3, 1))
+                    it += 1
+            continue
         if e.kind == "R":
             if e.is_active:
                 cs = (trig[0][iq], trig[1][iq]) if trig else (ca.cos(q[iq]), ca.sin(q[iq]))
@@ -135,8 +152,11 @@ class Kinematics:
         ``pose_error_jacobian(q, eta, Tm) → (e, ∂e/∂eta)``.
     """
 
-    def __init__(self, model: RobotModel):
-        model.require_single_tool("the kinematics and solvers")
+    def __init__(self, model: RobotModel, skip: tuple[str, ...] | frozenset[str] = ()):
+        self.skip = frozenset(skip)
+        tools = [g for g in model.tool_groups if g not in self.skip]
+        if len(tools) > 1:
+            model.require_single_tool("the kinematics and solvers (Kinematics(model, skip=other tool blocks))")
         self.model = model
         n, N, NR, NT = model.n_joints, model.n_params, model.n_rot, model.n_trans
         q = ca.SX.sym("q", n)
@@ -146,7 +166,7 @@ class Kinematics:
         Tm = ca.SX.sym("Tm", 4, 4)
 
         # factorised form in (r, t)
-        Rot_r, R, c = _walk(model, q, r)
+        Rot_r, R, c = _walk(model, q, r, skip=self.skip)
         p_rt = ca.mtimes(R, t) + c
         self.rc = ca.Function("rc", [r, q], [R, c], ["r", "q"], ["R", "c"])
         self.drc = ca.Function("drc", [r, t, q], [ca.jacobian(p_rt, r)], ["r", "t", "q"], ["dp_dr"])
@@ -155,7 +175,7 @@ class Kinematics:
         # the same expressions in eta (eta = [r; t] scattered in chain order)
         r_of_eta = eta[list(model.rot_index)] if NR else ca.SX.zeros(0, 1)
         t_of_eta = eta[list(model.trans_index)] if NT else ca.SX.zeros(0, 1)
-        Rot, Re, ce = _walk(model, q, r_of_eta)
+        Rot, Re, ce = _walk(model, q, r_of_eta, skip=self.skip)
         p = ca.mtimes(Re, t_of_eta) + ce
         T = ca.vertcat(ca.horzcat(Rot, p), ca.horzcat(ca.SX.zeros(1, 3), ca.SX.ones(1, 1)))
         self.fk = ca.Function("fk", [q, eta], [T], ["q", "eta"], ["T"])

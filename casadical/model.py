@@ -48,6 +48,7 @@ __all__ = [
     "unescape_text",
     "VERSION_LINE",
     "format_v2",
+    "SETUP_GROUP",
 ]
 
 _KINDS = {"R": "rotation", "T": "translation"}
@@ -57,6 +58,8 @@ _AXES = ("X", "Y", "Z")
 #: largest plausible |value| in a model file: 1 km translations, 10⁴ degrees (a value beyond is a typo or a
 #: unit mix-up, and would defeat the solvers' stopping tests)
 MAX_ABS_VALUE = {"T": 1e6, "R": 1e4}
+#: group prefix of the parameters a measurement setup brings (casadical.kinematics.SETUP_GROUP)
+SETUP_GROUP = "setup."
 #: first line of a version-2 model file
 VERSION_LINE = "! casadical model 2"
 _VERSION_RE = re.compile(r"^\s*!\s*casadical\s+model\s+(\S+)\s*$", re.IGNORECASE)
@@ -372,6 +375,27 @@ class RobotModel:
         )
         return rows
 
+    # --- setup parameters (off the chain: sockets, planes, distances) -------------------
+    @property
+    def setup_elements(self) -> list[Element]:
+        """Elements a measurement setup added (groups ``setup.*``): in η, not in the kinematic chain."""
+        return [e for e in self.elements if e.group.startswith(SETUP_GROUP)]
+
+    def with_setup(self, elements: Sequence[Element]) -> RobotModel:
+        """A copy with a setup's parameters appended (each element's ``group`` must start with ``setup.``)."""
+        bad = [e.group for e in elements if not e.group.startswith(SETUP_GROUP)]
+        if bad:
+            raise ValueError(f"setup elements need a group 'setup.…', got {bad}")
+        return RobotModel(self.flags, tuple(self.elements) + tuple(elements), self.source)
+
+    def chain_only(self) -> RobotModel:
+        """The robot without the setup's parameters (what model files, URDF and DH exports hold)."""
+        if not self.setup_elements:
+            return self
+        return RobotModel(
+            self.flags, tuple(e for e in self.elements if not e.group.startswith(SETUP_GROUP)), self.source
+        )
+
     def require_single_tool(self, what: str) -> None:
         """Refuse a model with several tool blocks where ``what`` uses one tool point so far."""
         tools = self.tool_groups
@@ -506,6 +530,8 @@ def _block_groups(elements: list[Element], source: str) -> list[str]:
             joint += 1
         elif g == "base":
             groups.append("base")
+        elif g.startswith(SETUP_GROUP):  # a setup's own parameters (sockets, planes): off the chain
+            groups.append(g)
         elif i > last:
             groups.append(g if _TOOL_RE.match(g or "") else "tool")
         else:

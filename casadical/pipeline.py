@@ -134,7 +134,8 @@ def calibration_tables(
         fit = dict(fit or {})
         results, prep = solve_methods(model, cal, methods, method_options, opts, progress, fit, fixed)
         compile_times(results)
-        tables = result_tables(model, cal, val, results, fit)
+        # with setups the results' η holds the setup's parameters too (prep.model: off the chain)
+        tables = result_tables(prep.model, cal, val, results, fit)
         joints = tables.pop("_joints")
         tables.update(_notes=list(prep.messages), _joints=joints)  # the key order calibrate always had
         uncs = {r.label: r.uncertainty for r in results if r.success and r.uncertainty is not None}
@@ -304,13 +305,17 @@ def calibrated_models(model: RobotModel, results: list, model_path: str, data_pa
     from .problems import resolve_model
 
     text = Path(resolve_model(model_path)).read_text()
+    robot = model.chain_only()  # a setup's parameters (sockets, planes) are not the robot's: last in η
     out = {}
     for r in results:
         if not r.success:
             continue
         name = "model.txt" if len(results) == 1 else f"model_{re.sub(r'[^A-Za-z0-9.-]+', '_', r.label)}.txt"
         out[name] = calibrated_model_text(
-            model, r.eta, text, f"calibrated by casadical calibrate --method {r.label} on {Path(data_path).name}"
+            robot,
+            np.asarray(r.eta)[: robot.n_params],
+            text,
+            f"calibrated by casadical calibrate --method {r.label} on {Path(data_path).name}",
         )
     return out
 

@@ -16,26 +16,28 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from collections.abc import Iterator, MutableMapping
+from collections.abc import Iterator, MutableMapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from .data import Measurements
-from .identifiability import NEAR_RTOL, NULL_RTOL, structural_rank
+from .identifiability import NEAR_RTOL, NULL_RTOL, random_near_nominal, structural_rank
 from .kinematics import Kinematics
 from .limits import DENSE_POSES, RANK_POSES
 from .model import RobotModel
 from .observations import Observation, Rows, build_rows, decide_orientation, observations_for
 from .observations import stack as _stack
 from .observations.position import PositionObservation
+from .observations.setup import Setup
 from .result import Status
 
 __all__ = [
     "Options",
     "Prepared",
     "prepare",
+    "prepare_setups",
     "check_options",
     "check_measurements",
     "length_scale",
@@ -261,6 +263,9 @@ class Prepared:
     fixed_user: list[str] = field(default_factory=list)
     #: (status detail, message) when the poses cannot determine the free parameters, else None
     underdetermined: tuple[str, str] | None = None
+    #: measurement setups beyond the main positions/poses (observations.setup.Setup: targets, sockets,
+    #: planes, priors); their rows follow the main observation's
+    setups: list = field(default_factory=list)
     caches: dict = field(default_factory=dict)
 
     @property
@@ -286,13 +291,20 @@ class Prepared:
     def observations(self) -> list[Observation]:
         """The observation objects the fit uses (from :attr:`rows`: positions, or full poses in joint mode)."""
         rows = self.rows
-        key = (rows, self.P) + ((rows.sp, rows.sr, rows.Rm, rows.robust) if rows is not None else ())
+        key: tuple[Any, ...] = (rows, self.P) + ((rows.sp, rows.sr, rows.Rm, rows.robust) if rows is not None else ())
+        key = key + (self.free_model,)
         hit = self.caches.get("observations")
         if hit is not None and len(hit[0]) == len(key) and all(a is b for a, b in zip(hit[0], key)):
             return hit[1]
-        obs = observations_for(self.P, rows)
+        obs = observations_for(self.P, rows) if self.M else []
+        for s in self.setups:
+            obs += s.observations(self.free_model, self.kinematics)
         self.caches["observations"] = (key, obs)
         return obs
+
+    def kinematics(self, skip: frozenset[str] = frozenset()) -> Kinematics:
+        """The (cached) Kinematics of the free model with the element groups ``skip`` off the chain."""
+        return _kinematics(self.free_model, frozenset(skip))
 
     @property
     def n_rows(self) -> int:
@@ -318,6 +330,8 @@ class Prepared:
     def plain(self) -> bool:
         """Unit-weight position rows only (no σ, robust weights or orientation rows)."""
         rows = self.rows
+        if self.setups:
+            return False
         return rows is None or (rows.sp is None and rows.robust is None and not rows.joint)
 
     def residual(self, eta_free: np.ndarray) -> np.ndarray:
@@ -343,23 +357,27 @@ class Prepared:
 _KIN_CACHE: dict[int, tuple[RobotModel, Kinematics]] = {}
 
 
-def _kinematics(model: RobotModel) -> Kinematics:
-    """Kinematics for a model, cached by its structure and known values.
+def _kinematics(model: RobotModel, skip: frozenset[str] = frozenset()) -> Kinematics:
+    """Kinematics for a model (the element groups ``skip`` off the chain), cached by its structure and
+    known values.
 
     Identified values are inputs of the Functions, so models that differ only
     in them (different start guesses) share one Kinematics.
     """
+    groups = tuple(e.group for e in model.elements) if (skip or model.setup_elements) else ()
     key = hash(
         (
             model.flags,
             tuple((e.kind, e.mode, e.status, e.axis, 0.0 if e.is_identified else e.value) for e in model.elements),
+            groups,
+            tuple(sorted(skip)),
         )
     )
     hit = _KIN_CACHE.get(key)
     if hit is None:
         if len(_KIN_CACHE) > 64:
             _KIN_CACHE.clear()
-        hit = (model, Kinematics(model))
+        hit = (model, Kinematics(model, skip))
         _KIN_CACHE[key] = hit
     return hit[1]
 
@@ -516,6 +534,7 @@ def prepare(
     orientation: str | None = None,
     sigma_pos: float | None = None,
     sigma_rot: float | None = None,
+    setups: Sequence[Setup] = (),
 ) -> Prepared:
     """Check data against the model, decide which parameters are free, build the Functions.
 
@@ -536,8 +555,15 @@ def prepare(
     r11..r33, else none; ``use_orientation=False`` means none) and the
     standard deviations ``sigma_pos`` (mm) / ``sigma_rot`` (deg) — or the
     data's sigma columns — define ``prep.rows`` (:mod:`.rows`). In joint
-    mode the tool rotations are free parameters of every solver.
+    mode the tool rotations are free parameters of every solver. ``setups``: :func:`prepare_setups`.
     """
+    if setups:  # several targets, sockets, planes, priors
+        return prepare_setups(model, meas, opts, setups, fixed, orientation, sigma_pos, sigma_rot)
+    return _prepare(model, meas, opts, use_orientation, fixed, orientation, sigma_pos, sigma_rot)
+
+
+def _prepare(model, meas, opts, use_orientation, fixed, orientation, sigma_pos, sigma_rot) -> Prepared:
+    """:func:`prepare` without setups."""
     t0 = time.perf_counter()
     check_measurements(meas, model)
     msgs: list[str] = []
@@ -606,6 +632,108 @@ def prepare(
         rows=rows,
         **decided,
     )
+
+
+def _setup_length_scale(prep: Prepared) -> float:
+    """The data's length scale without measured points: RMS of the nominal tool points at the setup's poses."""
+    obs = [o for o in prep.observations if o.Q is not None]
+    if prep.M:
+        return length_scale(prep.P)
+    if not obs:
+        return 1.0
+    Q = np.vstack([o.Q for o in obs if o.Q is not None])[:RANK_POSES]
+    return length_scale(
+        prep.kinematics(frozenset(prep.model.tool_groups[1:])).positions(prep.free_model.eta_nominal, Q)
+    )
+
+
+def _setup_rank(prep: Prepared, seed: int = 0) -> tuple[list[str], int]:
+    """(parameters along null directions of the stacked rows, rank) at a random point near the start."""
+    from .identifiability import dependent_parameters, numerical_rank
+
+    fm = prep.free_model
+    eta = random_near_nominal(fm, _plausible(fm, fm.eta_nominal, prep.length_scale or 1.0), seed)
+    _, J = prep.jacobian(eta)
+    return dependent_parameters(J, fm.names, RANK_RTOL), numerical_rank(J, RANK_RTOL)
+
+
+def prepare_setups(
+    model: RobotModel,
+    meas: Measurements,
+    opts: Options,
+    setups: Sequence[Setup],
+    fixed: list[str] | None = None,
+    orientation: str | None = None,
+    sigma_pos: float | None = None,
+    sigma_rot: float | None = None,
+) -> Prepared:
+    """:func:`prepare` with measurement setups (several targets, sockets, planes, priors).
+
+    The setups' own parameters join the model (groups ``setup.*``); ``meas``
+    may have no measured points (``p`` None: e.g. sockets only). Which
+    parameters are free is decided on the stacked rows of every observation
+    at a random point near the start, at the data's configurations: the
+    parameters along their null directions (e.g. the base transform and the
+    scale with sockets and no distance) are fixed at nominal with a message
+    naming them (or, with ``opts.fix_unidentifiable`` False, left free).
+    Orientation rows: ``joint`` or ``none`` (no separate step).
+    """
+    t0 = time.perf_counter()
+    els = [e for s in setups for e in s.elements(model)]
+    model = model.with_setup(els) if els else model
+    has_main = meas.p is not None and meas.M > 0
+    if has_main:
+        check_measurements(meas, model)
+    else:
+        meas.check_model(model)
+    fixed = _fixed_names(model, fixed)
+    fixed_user = list(fixed)
+    mode = decide_orientation(model, meas, orientation) if has_main else "none"
+    if mode == "separate":
+        raise ValueError("--orientation separate is not available with measurement setups: use joint or none")
+    Q = meas.q_internal(model) if has_main else np.zeros((0, model.n_joints))
+    P = np.ascontiguousarray(meas.p, dtype=float) if has_main else np.zeros((0, 3))
+    rows = build_rows(meas, mode, sigma_pos, sigma_rot) if has_main else None
+
+    def build(fixed_now: list[str]) -> Prepared:
+        free = np.array([n not in fixed_now for n in model.names])
+        fm = model.with_known(fixed_now) if fixed_now else model
+        prep = Prepared(
+            model, fm, _kinematics(fm, frozenset(model.tool_groups[1:])), Q, P, P.reshape(-1), free,
+            list(fixed_now), [], model.eta_nominal, meas.T if mode == "joint" else None, rows=rows,
+            orientation=mode, fixed_user=fixed_user, pose_labels=meas.pose, rank_index=np.arange(len(Q)),
+            setups=list(setups),
+        )  # fmt: skip
+        prep.length_scale = _setup_length_scale(prep)
+        return prep
+
+    prep, msgs = build(fixed), []
+    for _ in range(3):  # fixing can (rarely) expose a further direction
+        if not prep.free_model.n_params:
+            break
+        dep, _ = _setup_rank(prep)
+        if not dep or not opts.fix_unidentifiable:
+            if dep:
+                msgs.append(f"parameters {dep} are not determined by these rows; left free (minimum-norm steps)")
+            break
+        msgs.append(
+            f"not determined by these measurements ({'; '.join(s.describe() for s in setups)}): {dep}; "
+            f"fixed at nominal (rank of the stacked rows near the start, tolerance {RANK_RTOL:g})"
+        )
+        warnings.warn(msgs[-1], stacklevel=3)
+        prep = build(prep.fixed + dep)
+    prep.messages = msgs + ([rows.sigma_note] if rows is not None and rows.sigma_note else [])
+    n_free, n_rows = prep.free_model.n_params, prep.n_rows
+    if n_free == 0:
+        prep.underdetermined = ("no free parameters", f"{model.source}: no parameter is left to identify")
+    elif n_rows <= n_free:
+        prep.underdetermined = (
+            f"{n_rows} rows for {n_free} free parameters (dof {n_rows - n_free})",
+            f"{meas.source}: underdetermined: {n_rows} rows for {n_free} free parameters. Measure more poses. "
+            "Nothing was solved.",
+        )
+    prep.setup_s = time.perf_counter() - t0
+    return prep
 
 
 def check_measurements(meas: Measurements, model: RobotModel) -> None:

@@ -99,6 +99,8 @@ def gram_supported(prep: Prepared) -> bool:
     """True if the Gram kernels can evaluate the problem's rows (position rows, one weight per pose)."""
     from .weighted import pose_weights
 
+    if getattr(prep, "setups", None):  # the kernels know the tool point's rows only
+        return False
     rows = getattr(prep, "rows", None)
     if rows is None or not (rows.sp is not None or rows.robust is not None or rows.joint):
         return True

@@ -48,6 +48,9 @@ class Observation:
     uses_translations: ClassVar[bool] = False
     n_linear: int = 0
     n_nonlinear: int = 0
+    #: a setup's observation holds its own joint values (M, n) internal units and ignores the ``Q`` the
+    #: stack passes (the main data's); None: the main data's rows
+    Q: np.ndarray | None = None
 
     def __init__(self, M: int, robust: np.ndarray | None = None) -> None:
         self.M = int(M)

@@ -43,6 +43,8 @@ DEFAULT_ANALYSIS_SIGMA = (1.0, 1e-3)
 
 def rows_active(prep) -> bool:
     """True if the problem has weights, robust weights or orientation rows."""
+    if getattr(prep, "setups", None):
+        return True
     rows = getattr(prep, "rows", None)
     return rows is not None and (rows.sp is not None or rows.robust is not None or rows.joint)
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable, MutableMapping
+from collections.abc import Callable, MutableMapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -25,6 +25,7 @@ from .. import methods as _registry
 from ..compile import compile_timer
 from ..data import Measurements
 from ..model import RobotModel
+from ..observations.setup import Setup
 from ..result import CalibrationResult
 from ..threads import single_thread
 from .common import Options, Prepared, prepare, underdetermined_result
@@ -159,6 +160,7 @@ def calibrate(
     loss: str = "linear",
     f_scale: float | None = None,
     reject_outliers: bool = False,
+    setups: Sequence[Setup] = (),
     **options,
 ) -> CalibrationResult:
     """Calibrate ``model`` (its values are the start) on measurements ``meas``.
@@ -183,6 +185,9 @@ def calibrate(
         Robust loss (:mod:`.robust`).
     reject_outliers : bool
         Refit once without the poses flagged as outliers, with the same loss.
+    setups : sequence of casadical.observations.setup.Setup
+        Measurement setups beyond the main positions/poses (several targets,
+        sockets, planes, priors): :func:`casadical.problem.prepare_setups`.
     **options
         :class:`Options` fields (``max_iter``, ``xtol``, ``ftol``, ``gtol``,
         ``blowup``, ``fix_unidentifiable``) and method options:
@@ -209,6 +214,8 @@ def calibrate(
     pkw: dict[str, Any] = dict(
         use_orientation=use_orientation, fixed=fixed, orientation=orientation, sigma_pos=sigma_pos, sigma_rot=sigma_rot
     )
+    if setups:
+        pkw["setups"] = list(setups)
     with single_thread():
         prep = prepare(model, meas, opts, **pkw)
         res = solve_prepared(prep, method, opts, loss=loss, f_scale=f_scale, **specific)
