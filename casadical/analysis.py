@@ -315,7 +315,7 @@ def residuals(
     out = []
     for method, variant, eta, extra, use_rot in runs:
         for name, meas in sets.items():
-            if meas is None:
+            if meas is None or meas.M == 0:  # e.g. sockets/planes only: no measured point
                 continue
             flags = extra.get("outliers") if name == "calibration" else None
             out.append(
@@ -467,8 +467,9 @@ def conditioning_rows(prep, eta_free: np.ndarray, scaling: np.ndarray | None = N
         r, _ = fm.split(eta_free)
         sp = separable(prep, r)
         mats["Jp"] = project_out(stacked_drc(prep, r, sp), sp["Q"])
-        w = prep.rows.pos_w()
-        mats["RB"] = sp["RB"] if w is None else sp["RB"] * w[:, None]
+        w = prep.rows.pos_w() if prep.rows is not None and not prep.setups else None
+        # with setups the stacked rows' weighted R_B is the QR's product (their weights are the rows')
+        mats["RB"] = sp["Q"] @ sp["R"] if prep.setups else (sp["RB"] if w is None else sp["RB"] * w[:, None])
     mats["J_scaled"] = Je * scaling if scaling is not None else mats["J_thesis"]
     out = {}
     for k, A in mats.items():

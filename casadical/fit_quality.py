@@ -39,6 +39,11 @@ def fit_statistics(prep, res) -> dict:
     out: dict = {"orientation": prep.extra.get("orientation", "none"), "sigma_note": rows.sigma_note}
     if not np.all(np.isfinite(res.eta)):
         return out
+    if prep.M == 0:  # setup rows only (sockets, planes): χ² of the stacked rows, no per-pose position checks
+        e = prep.residual(res.eta[prep.free])
+        dof = int(e.size - prep.free.sum())
+        chi = {"chi2": float(e @ e), "dof": dof, "chi2_per_dof": float(e @ e) / dof if dof > 0 else float("nan")}
+        return {**out, **chi, "outliers": np.zeros(0, bool), "n_outliers": 0, "fit_warnings": [], "near_directions": []}
     hit = prep.extra.get("kin_full")  # the full model's Kinematics: hashing the model costs ~10 µs a time
     kin = hit[1] if hit is not None and hit[0] is prep.model else _kinematics(prep.model)
     prep.extra["kin_full"] = (prep.model, kin)

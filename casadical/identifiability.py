@@ -65,6 +65,8 @@ __all__ = [
     "NEAR_RTOL",
     "nearly_unidentifiable",
     "near_message",
+    "GAUGES",
+    "setup_gauge",
 ]
 
 #: relative tolerance σ/σmax (column-normalised J) below which a direction is unidentifiable
@@ -650,3 +652,93 @@ def _singular_values_gram(kin: Kinematics, model: RobotModel, eta: np.ndarray, Q
     else:
         svP = np.zeros(0)
     return sv(G), sv(d[:, None] * G * d[None, :]), svP
+
+
+# -- setups without a measuring instrument: the similarity gauge (fixed points, planes) ----------------------
+
+#: the transformations of all tool points a setup's rows may not see: a rigid motion of the base and a scale
+GAUGES = ("translation", "rotation", "scale")
+
+
+def _gauge_fields(P: np.ndarray, gauges: Sequence[str]) -> np.ndarray:
+    """Columns (3M × k): the change of the points P (M, 3) under each generator of ``gauges``."""
+    M, cols = len(P), []
+    if "translation" in gauges:
+        cols += [np.tile(np.eye(3)[a], M) for a in range(3)]
+    if "rotation" in gauges:
+        cols += [np.cross(np.eye(3)[a], P).ravel() for a in range(3)]
+    if "scale" in gauges:
+        cols.append(P.ravel())
+    return np.column_stack(cols) if cols else np.zeros((3 * M, 0))
+
+
+def setup_gauge(
+    model: RobotModel, setups: Sequence, has_main: bool, fixed: Sequence[str] = (), seed: int = 0
+) -> tuple[list[str], str] | None:
+    """Robot parameters to fix because no row sees a rigid motion (and the scale) of all tool points.
+
+    Each setup declares the transformations of the tool points its rows are invariant to
+    (``invariant_under``, a subset of :data:`GAUGES`; e.g. sockets without a known distance: all three,
+    as their unknown locations follow the points); measured points (``has_main``) see all of them. For the
+    transformations every row is blind to, the directions of the robot's parameters whose effect on the
+    tool points is such a transformation cannot be determined by any data of these setups: they are not
+    null directions of the Jacobian at a point that does not fit the data (there the residual itself moves
+    with them), so :func:`casadical.problem.prepare_setups` fixes them up front. Returns (names to fix,
+    a message saying what cannot be determined and what was fixed for it), or None.
+    """
+    gauges = set(GAUGES)
+    for s in setups:
+        gauges &= set(getattr(s, "invariant_under", ()))
+    if has_main or not setups or not gauges:
+        return None
+    from .kinematics import Kinematics
+
+    robot = model.chain_only()
+    known = [n for n in fixed if n in robot.names]
+    robot = robot.with_known(known) if known else robot
+    if robot.n_params == 0:
+        return None
+    lim = robot.joint_limits
+    rng = np.random.default_rng(seed)
+    lo = np.array([-np.pi if e.kind == "R" else -100.0 for e in robot.joints]) if lim is None else lim[:, 0]
+    hi = -lo if lim is None else lim[:, 1]
+    lo, hi = np.where(np.isfinite(lo), lo, -np.pi), np.where(np.isfinite(hi), hi, np.pi)
+    Q = rng.uniform(lo, hi, (max(60, 2 * robot.n_params), robot.n_joints))
+    kin = Kinematics(robot, frozenset(robot.tool_groups[1:]))
+    p, J = kin.jacobian_batch(robot.eta_nominal, Q)
+    order = [g for g in GAUGES if g in gauges]
+    S = _gauge_fields(p.reshape(-1, 3), order)
+    U = np.linalg.qr(S)[0]
+    D = column_norm_scaling(J)
+    A = (J - U @ (U.T @ J)) * D  # what of each parameter's effect is not a rigid motion/scale of the points
+    _, sv, Vt = np.linalg.svd(A, full_matrices=True)
+    sv = np.concatenate([sv, np.zeros(A.shape[1] - sv.size)])
+    _, sj, Vj = np.linalg.svd(J * D, full_matrices=True)
+    tol = NULL_RTOL * max(float(sj[0]) if sj.size else 0.0, 1e-300)
+    null = Vt[sv <= tol]
+    own = Vj[np.concatenate([sj, np.zeros(J.shape[1] - sj.size)]) <= tol]  # the chain's own null directions
+    if own.size:  # the gauge's directions only: null(A) without null(J) (fixed by the rank check anyway)
+        null = null - (null @ own.T) @ own
+        u, s2, vt = np.linalg.svd(null, full_matrices=False)
+        null = vt[s2 > 1e-6]
+    k = len(null)
+    piv = _pivot_columns(null, k) if k else np.zeros(0, int)
+    names = [robot.names[int(i)] for i in sorted(piv[:k])]
+    if not names:
+        return None
+    what = {"translation": "translation", "rotation": "rotation", "scale": "scale"}
+    lost = ", ".join(what[g] for g in order)
+    base = "the base transform" if {"translation", "rotation"} & gauges else ""
+    scale = "the scale" if "scale" in gauges else ""
+    msg = (
+        f"{' and '.join(x for x in (base, scale) if x)} cannot be determined by these rows "
+        f"({'; '.join(s.describe() for s in setups)}: no measured point, so no row sees a {lost} of all tool "
+        f"points): fixed at nominal {names}"
+        + (
+            "; every calibrated length is relative to the fixed one(s): give a known distance (--distance) "
+            "to determine the scale"
+            if "scale" in gauges
+            else "; the calibrated chain is right up to the base transform"
+        )
+    )
+    return names, msg

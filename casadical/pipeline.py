@@ -27,11 +27,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .analysis import residuals as residuals_of
 from .assess import quality_warnings, unit_hints
+from .contact_data import load_calibration_data, setup_residuals
 from .data import Measurements, load_measurements
 from .methods import FIT_OPTIONS
 from .model import RobotModel, load_model
-from .report import correlations_table, parameters_table, residual_table, summary_table
+from .report import correlations_table, parameters_table, residual_frame, summary_table
 from .result import CalibrationResult, Status
 from .solvers import Options, parse_method_spec, prepare, refit_without_outliers, solve_prepared
 from .solvers.common import _kinematics, finish
@@ -80,7 +82,7 @@ def load_inputs(
 
     model = load_model(resolve_model(model_path))
     check = None if orientation is None else orientation != "none"  # rotations checked when the fit uses them
-    cal = load_measurements(data_path, model, check_rotations=check)
+    cal = load_calibration_data(data_path, model, check)  # point/plane columns: sockets, planes
     val = load_measurements(validate, model, check_rotations=check) if validate else None
     return model, cal, val
 
@@ -101,6 +103,8 @@ def run_calibration(
     See :func:`calibration_tables` for the arguments.
     """
     model, cal, val = load_inputs(model_path, data_path, validate, (fit or {}).get("orientation"))
+    if callable((fit or {}).get("setups")):  # setups built from the loaded model and data (the CLI's flags)
+        fit = {**(fit or {}), "setups": fit["setups"](model, cal)}  # type: ignore[index]
     results, tables, uncs = calibration_tables(model, cal, val, methods, method_options, opts, progress, fit, fixed)
     return model, results, tables, uncs
 
@@ -248,14 +252,17 @@ def result_tables(
     kin = _kinematics(model)
     sets = {"calibration": cal, "validation": val}
     sig: dict[str, Any] = {"sigma_pos": fit.get("sigma_pos"), "sigma_rot": fit.get("sigma_rot")}
-    residuals = residual_table(results, model, kin, sets, **sig)
+    setups = fit.get("setups") or []
+    residuals = residual_frame(residuals_of(results, model, kin, sets, **sig) + setup_residuals(results, model, setups))
     _attach_warnings(model, cal, kin, results, residuals)
     return {
         "parameters": parameters_table(model, results),
         "residuals": residuals,
         "summary": summary_table(results, residuals),
         "correlations": correlations_table(results),
-        "_start": residual_table([], model, kin, sets, include_start=True, **sig),
+        "_start": residual_frame(
+            residuals_of([], model, kin, sets, include_start=True, **sig) + setup_residuals([], model, setups, True)
+        ),
         "_joints": joint_values(model, sets),
     }
 

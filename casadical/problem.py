@@ -688,6 +688,10 @@ def prepare_setups(
         meas.check_model(model)
     fixed = _fixed_names(model, fixed)
     fixed_user = list(fixed)
+    from .identifiability import setup_gauge  # no measured point: the base transform (and scale) are not seen
+
+    gauge = setup_gauge(model, setups, has_main, fixed)
+    fixed = fixed + (gauge[0] if gauge else [])
     mode = decide_orientation(model, meas, orientation) if has_main else "none"
     if mode == "separate":
         raise ValueError("--orientation separate is not available with measurement setups: use joint or none")
@@ -707,7 +711,7 @@ def prepare_setups(
         prep.length_scale = _setup_length_scale(prep)
         return prep
 
-    prep, msgs = build(fixed), []
+    prep, msgs = build(fixed), ([gauge[1]] if gauge else [])
     for _ in range(3):  # fixing can (rarely) expose a further direction
         if not prep.free_model.n_params:
             break

@@ -36,6 +36,7 @@ from ..solvers import Options, parse_method_spec
 from ..solvers.spec import MethodSpec
 from . import positive_float, positive_int
 from .options import OUT_HELP, default_out
+from .setup_flags_contacts import _add_contacts_flags, setup_builder
 
 __all__ = ["register", "run_calibration", "calibration_tables", "write_outputs", "calibrated_models", "method_specs"]
 
@@ -151,6 +152,7 @@ def _calibrate(args, specs: list[MethodSpec], worker) -> int:
         "loss": args.loss,
         "f_scale": args.f_scale,
         "reject_outliers": args.reject_outliers,
+        "setups": setup_builder(args),  # sockets, planes (the data's point/plane columns), --distance
     }
     model, results, tables, _ = run_calibration(
         args.model,
@@ -301,6 +303,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--format", choices=["csv", "parquet"], default="csv", help="format of the output tables")
     add_fit_arguments(p)
+    _add_contacts_flags(p)
     p.add_argument(
         "--loss",
         default="linear",

@@ -330,8 +330,9 @@ def finish(
         extra=dict(extra or {}),
         units=list(lay["units"]),
         fixed_user=list(prep.extra.get("fixed_user", [])),
-        n_poses=prep.M,
-        n_residuals=int(prep.y.size) * (2 if _joint_rows(prep) else 1),
+        # with setups: their own poses (sockets, planes) and rows count too
+        n_poses=prep.M + (sum(o.M for o in prep.observations if o.Q is not None) if prep.setups else 0),
+        n_residuals=int(prep.n_rows) if prep.setups else int(prep.y.size) * (2 if _joint_rows(prep) else 1),
     )
     res.extra.setdefault("weighted_cost", bool(rows_active(prep)))  # cost in σ units, not mm²
     # rank, conditioning and uncertainty: computed on first access by the analysis layer (conditioning at

@@ -193,7 +193,7 @@ def solve_standard(
         if stop:
             status, message = stop
             break
-    joint = pose_rows and prep.rows.joint
+    joint = pose_rows and prep.rows is not None and prep.rows.joint
     extra = {
         "rows": ("weighted position + orientation" if joint else "weighted position")
         if pose_rows

@@ -83,6 +83,8 @@ def golub_pereyra_jacobian(kin, r, Q, y, sp=None, prep=None):
 
     JK, sp = kaufman_jacobian(kin, r, Q, y, sp, prep)
     M = Q.shape[0]
+    if M == 0:  # setup rows only (sockets, planes): the second term is the main position rows' (Kaufman's here)
+        return JK, sp
     f = _rtw_function(kin)
     key = ("rtw_map", M)
     fmap = kin._maps.get(key)

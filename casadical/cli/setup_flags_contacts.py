@@ -1,0 +1,69 @@
+"""``calibrate`` with sockets and planes: the ``--distance`` flag and the setups of a file's contact rows.
+
+The data file's ``point`` / ``plane`` columns (:mod:`casadical.contact_data`) make the rows socket or
+plane contacts; ``--distance A,B,MM[,SIGMA_MM]`` (repeatable) adds a known distance between the
+locations of sockets A and B (docs/setups/contacts.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+from ..observations.contacts import Distance, FixedPointSetup, PlaneSetup
+from ..observations.setup import Setup
+
+__all__ = ["_add_contacts_flags", "_contacts_setups", "parse_distance"]
+
+
+def parse_distance(text: str) -> Distance:
+    """``A,B,MM[,SIGMA_MM]`` → :class:`~casadical.observations.contacts.Distance`."""
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) not in (3, 4) or not parts[0] or not parts[1]:
+        raise argparse.ArgumentTypeError(f"expected A,B,MM[,SIGMA_MM] (two socket labels and mm), got {text!r}")
+    try:
+        vals = [float(v) for v in parts[2:]]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected A,B,MM[,SIGMA_MM] with numbers in mm, got {text!r}") from None
+    if not all(math.isfinite(v) and v > 0 for v in vals):
+        raise argparse.ArgumentTypeError(f"the distance and its σ must be finite and > 0 mm, got {text!r}")
+    return Distance(parts[0], parts[1], vals[0], vals[1] if len(vals) == 2 else None)
+
+
+def _add_contacts_flags(parser: argparse.ArgumentParser) -> None:
+    """``--distance`` (repeatable)."""
+    parser.add_argument(
+        "--distance",
+        action="append",
+        type=parse_distance,
+        default=None,
+        metavar="A,B,MM[,SIGMA_MM]",
+        help="a known distance between the sockets of point labels A and B (mm; exact, or ± SIGMA_MM): "
+        "fixes the scale, which sockets alone cannot determine (repeatable; docs/setups/contacts.md)",
+    )
+
+
+def _contacts_setups(args, model, meas) -> list[Setup]:
+    """The socket and plane setups of the data's contact rows (``meas.contacts``), with ``args.distance``."""
+    contacts = getattr(meas, "contacts", None)
+    distances = list(getattr(args, "distance", None) or [])
+    if contacts is None or not (contacts.points or contacts.planes):
+        if distances:
+            raise ValueError(f"{meas.source}: --distance needs socket rows (a 'point' column with labels)")
+        return []
+    out: list[Setup] = []
+    if contacts.points:
+        try:
+            out.append(FixedPointSetup(contacts.points, distances))
+        except ValueError as exc:
+            raise ValueError(f"{meas.source}: {exc}") from None
+    elif distances:
+        raise ValueError(f"{meas.source}: --distance needs socket rows (a 'point' column with labels)")
+    if contacts.planes:
+        out.append(PlaneSetup(contacts.planes))
+    return out
+
+
+def setup_builder(args):
+    """``fit['setups']`` for :func:`casadical.pipeline.run_calibration`: built once the files are loaded."""
+    return lambda model, meas: _contacts_setups(args, model, meas)
