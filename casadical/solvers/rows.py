@@ -88,6 +88,8 @@ def gram_fallback_note(prep) -> str | None:
     """
     if not rows_active(prep):
         return None
+    if getattr(prep, "setups", None):  # sockets, planes, targets: the kernels know the tool point's rows only
+        return "the gram backend does not take measurement setups; solved with the dense backend"
     from .streaming_weighted import pose_weights
 
     if pose_weights(prep) is not None:
