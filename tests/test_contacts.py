@@ -103,7 +103,11 @@ def ur5(tmp_path_factory):
     sB = sA + DISTANCE_MM * np.array([0.6, 0.8, 0.0])
 
     def socket(s):
-        return lambda: lambda p, tip=s + t.rng.normal(0, NOISE_MM, 3): p - tip
+        def residual():
+            tip = s + t.rng.normal(0, NOISE_MM, 3)  # a fresh offset of the tip in the socket per configuration
+            return lambda p: p - tip
+
+        return residual
 
     # independent realisations (configurations and noise): the accuracy is a mean over them, each within its
     # Cramér–Rao bound (one realisation's scale error is ±σ_D/D: up to 0.06 mm over 600 mm at 2σ)
@@ -371,7 +375,7 @@ Q6 = "1,2,3,4,5,6"
     [
         (f"1,{Q6},1,2,3,A,,0.01\n", r"row 2, column 'x': a point row has no measured value"),
         (f"1,{Q6},,,,A,T,0.01\n", r"row 2, columns 'point' and 'plane'"),
-        (f"1,1,2,x3,4,5,6,,,,A,,0.01\n", r"row 2, column 'q3'"),
+        ("1,1,2,x3,4,5,6,,,,A,,0.01\n", r"row 2, column 'q3'"),
         (f"1,{Q6},,,,A,,0.01\n2,{Q6},,,,A,,-1\n", r"row 3, column 'sigma_pos_mm'.*> 0"),
         (f"1,{Q6},,,,A,,0.01\n2,{Q6},,,,,,0.01\n", r"row 3, column 'x'"),
     ],

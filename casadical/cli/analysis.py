@@ -83,6 +83,9 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
         print("\nstructurally unidentifiable directions (at a random point near these values):")
         for d in st.directions_structural:
             print(f"  {d.text}    (σ/σmax = {d.sigma_rel:.2g})")
+    from .setup_flags_contacts import contact_notes  # sockets/planes: what no instrument-free row can see
+
+    print("".join(f"\n{n}" for n in contact_notes(args, model)))
     if args.out:
         atomic_write_csv(args.out, rep.table(), [args.model, args.data], float_format="%.10g")
         print(f"\nwrote {args.out}")
@@ -244,6 +247,9 @@ def register(sub) -> None:
         help="rank tolerance relative to σmax of the column-normalised J (default 1e-8)",
     )
     _fit_args(p)
+    from .setup_flags_contacts import _add_contacts_flags
+
+    _add_contacts_flags(p)
     p.set_defaults(func=cmd_identifiability)
 
     d = sub.add_parser(

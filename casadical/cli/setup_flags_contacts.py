@@ -13,7 +13,7 @@ import math
 from ..observations.contacts import Distance, FixedPointSetup, PlaneSetup
 from ..observations.setup import Setup
 
-__all__ = ["_add_contacts_flags", "_contacts_setups", "parse_distance"]
+__all__ = ["_add_contacts_flags", "_contacts_setups", "parse_distance", "setup_builder", "contact_notes"]
 
 
 def parse_distance(text: str) -> Distance:
@@ -67,3 +67,36 @@ def _contacts_setups(args, model, meas) -> list[Setup]:
 def setup_builder(args):
     """``fit['setups']`` for :func:`casadical.pipeline.run_calibration`: built once the files are loaded."""
     return lambda model, meas: _contacts_setups(args, model, meas)
+
+
+def contact_notes(args, model) -> list[str]:
+    """For ``identifiability``: with socket/plane rows in ``args.data``, what their stacked rows determine.
+
+    The analysis above it is of the tool positions at the file's configurations (as if measured); these
+    lines say what the sockets and planes cannot determine (the base transform; the scale without a
+    known distance), which parameters are fixed for it, and the rank of the setups' own rows.
+    """
+    import warnings
+
+    from ..contact_data import has_contact_columns, load_contacts
+    from ..identifiability import numerical_rank
+    from ..problem import Options, prepare
+
+    if not has_contact_columns(args.data):
+        return []
+    meas = load_contacts(args.data, model)
+    setups = _contacts_setups(args, model, meas)
+    if not setups:
+        return []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the same text is in prep.messages
+        prep = prepare(model, meas, Options(), setups=setups)
+    _, J = prep.jacobian(prep.eta0)
+    n = prep.free_model.n_params
+    lines = [f"with the instrument-free rows ({'; '.join(s.describe() for s in setups)}):"]
+    lines += [f"  {m}" for m in prep.messages]
+    lines.append(
+        f"  rank of their stacked rows at the start: {numerical_rank(J)} of {n} free parameters "
+        f"({prep.n_rows} rows; the setups' own parameters included)"
+    )
+    return lines

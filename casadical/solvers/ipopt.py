@@ -145,6 +145,10 @@ def solve_ipopt(
     prep: Prepared, opts: Options, hessian: str = "exact", print_level: int = 0, expand: bool | None = None
 ):
     """Run IPOPT on a prepared problem (see :func:`build_ipopt` for ``expand``)."""
+    if prep.setups:  # its symbolic problem is built from the measured points only: setup rows would be ignored
+        raise ValueError(
+            "ipopt does not take measurement setups (sockets, planes, ...) yet: use two-step, varpro, standard or scipy-lm"
+        )
     t_build = time.perf_counter()
     solver = build_ipopt(prep, opts, hessian, print_level, expand)
     t_build = time.perf_counter() - t_build
