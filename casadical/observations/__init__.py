@@ -8,8 +8,10 @@ docs/explanation/architecture.md, "Adding an observation type").
 from __future__ import annotations
 
 from .base import Observation
+from .contacts import DistancePriorObservation, FixedPointObservation, FixedPointSetup, PlaneObservation, PlaneSetup
 from .pose import OrientationObservation, PoseObservation
 from .position import PositionObservation
+from .setup import Setup
 from .stack import (
     ORIENTATION_MODES,
     Rows,
@@ -31,6 +33,7 @@ __all__ = [
     "PoseObservation",
     "OrientationObservation",
     "OBSERVATIONS",
+    "SETUPS",
     "Rows",
     "ORIENTATION_MODES",
     "build_rows",
@@ -50,4 +53,10 @@ OBSERVATIONS: dict[str, type[Observation]] = {
     PositionObservation.kind: PositionObservation,
     PoseObservation.kind: PoseObservation,
     OrientationObservation.kind: OrientationObservation,
+    FixedPointObservation.kind: FixedPointObservation,
+    DistancePriorObservation.kind: DistancePriorObservation,
+    PlaneObservation.kind: PlaneObservation,
 }
+
+#: kind → measurement setup class (casadical.observations.setup.Setup)
+SETUPS: dict[str, type[Setup]] = {FixedPointSetup.kind: FixedPointSetup, PlaneSetup.kind: PlaneSetup}

@@ -95,6 +95,10 @@ def _per_pose_sq(prep, eta_free: np.ndarray, base: Rows) -> tuple[np.ndarray, np
 
 def irls(prep, solve_one, loss: str, f_scale: float | None, max_outer: int = 100, tol: float = 1e-10):
     """Minimise the robust cost by IRLS around ``solve_one(prep) → CalibrationResult``."""
+    if getattr(prep, "setups", None):  # the weights are per measured pose: a setup's rows have none yet
+        raise ValueError(
+            "a robust --loss does not take measurement setups (sockets, planes, ...) yet: use --loss linear"
+        )
     base = prep.rows if prep.rows is not None else Rows()
     res = solve_one(prep)
     first = res
