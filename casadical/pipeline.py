@@ -29,7 +29,7 @@ import numpy as np
 
 from .analysis import residuals as residuals_of
 from .assess import quality_warnings, unit_hints
-from .contact_data import load_calibration_data, setup_residuals
+from .contact_data import has_contact_columns, load_contacts, setup_residuals
 from .data import Measurements, load_measurements
 from .methods import FIT_OPTIONS
 from .model import RobotModel, load_model
@@ -82,7 +82,10 @@ def load_inputs(
 
     model = load_model(resolve_model(model_path))
     check = None if orientation is None else orientation != "none"  # rotations checked when the fit uses them
-    cal = load_calibration_data(data_path, model, check)  # point/plane columns: sockets, planes
+    if has_contact_columns(data_path):  # point/plane columns: socket and plane rows (casadical.contact_data)
+        cal = load_contacts(data_path, model, check)
+    else:
+        cal = load_measurements(data_path, model, check_rotations=check)
     val = load_measurements(validate, model, check_rotations=check) if validate else None
     return model, cal, val
 
