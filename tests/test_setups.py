@@ -92,3 +92,13 @@ def test_unobservable_setup_parameter_is_fixed(puma):
     with pytest.warns(UserWarning, match="not determined"):
         prep = prepare(m, meas.subset(np.arange(12)), Options(), setups=[Idle(meas.q_internal(m)[12:], meas.p[12:])])
     assert "setup.idle.A.tx" in prep.fixed
+
+
+def test_ipopt_refuses_setups_clearly(puma):
+    m, meas = puma.model, puma.data
+    res = None
+    with pytest.raises(ValueError, match="ipopt takes tool positions and poses only"):
+        res = calibrate(
+            m, meas.subset(np.arange(12)), "ipopt", setups=[_MorePoses(meas.q_internal(m)[12:], meas.p[12:])]
+        )
+    assert res is None

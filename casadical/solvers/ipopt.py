@@ -145,6 +145,11 @@ def solve_ipopt(
     prep: Prepared, opts: Options, hessian: str = "exact", print_level: int = 0, expand: bool | None = None
 ):
     """Run IPOPT on a prepared problem (see :func:`build_ipopt` for ``expand``)."""
+    if prep.setups:  # build_ipopt writes the tool point's rows symbolically from prep.P and prep.Tm
+        raise ValueError(
+            "ipopt takes tool positions and poses only, not measurement setups "
+            f"({'; '.join(s.describe() for s in prep.setups)}): use two-step, varpro, standard or scipy-lm"
+        )
     t_build = time.perf_counter()
     solver = build_ipopt(prep, opts, hessian, print_level, expand)
     t_build = time.perf_counter() - t_build
