@@ -337,9 +337,12 @@ def mad_sigma(e: np.ndarray) -> float:
     return float(1.4826 * np.median(d, overwrite_input=True))
 
 
-def pose_leverage(J: np.ndarray, M: int) -> np.ndarray:
-    """Blocks H_ii (M, 3, 3) of the hat matrix of J (3M × N, rows pose by pose), from an SVD (rank-safe)."""
-    U, s, _ = np.linalg.svd(np.asarray(J, float)[: 3 * M], full_matrices=False)
+def pose_leverage(J: np.ndarray, M: int, svd: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Blocks H_ii (M, 3, 3) of the hat matrix of J (3M × N, rows pose by pose), from an SVD (rank-safe).
+
+    ``svd``: (U, s) of J or of J with its columns scaled (the same hat matrix), if already computed.
+    """
+    U, s = svd if svd is not None else np.linalg.svd(np.asarray(J, float)[: 3 * M], full_matrices=False)[:2]
     U = U[:, s > 1e-12 * s[0]] if s.size and s[0] > 0 else U[:, :0]
     Ui = U.reshape(M, 3, -1)
     return np.einsum("mik,mjk->mij", Ui, Ui)

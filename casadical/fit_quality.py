@@ -56,7 +56,8 @@ def fit_statistics(prep, res) -> dict:
         chi2=float(e @ e), dof=dof, chi2_per_dof=float(e @ e) / dof if (rows.sigma_given and dof > 0) else float("nan")
     )
     given = rows.sigma_given or rows.sp is not None
-    lev, factor = _leverage(prep, res, rows, given, e.size, dof)
+    jac = _FreeJacobian(prep, res)  # one evaluation for the leverages and the near directions
+    lev, factor = _leverage(prep, res, rows, given, e.size, dof, jac)
     flags, info = flag_outliers(
         ep, er, rows.sp if given else None, rows.sr if given else None, leverage=lev, factor=factor
     )
@@ -64,7 +65,7 @@ def fit_statistics(prep, res) -> dict:
         outliers=flags, n_outliers=int(flags.sum()), outlier_sigma={k: v for k, v in info.items() if k != "ratio"}
     )
     out.update(plausibility(prep, res, kin, ep))
-    near = _near_directions(prep, res)
+    near = _near_directions(prep, res, jac)
     out["near_directions"] = [d.text for d in near]
     if near:
         from .identifiability import near_message
@@ -78,7 +79,40 @@ def fit_statistics(prep, res) -> dict:
 LEVERAGE_POSES = DENSE_POSES
 
 
-def _leverage(prep, res, rows: Rows, given: bool, n_rows: int, dof: int):
+class _FreeJacobian:
+    """The free parameters' position J at the solution for a subset of poses, evaluated once per subset."""
+
+    def __init__(self, prep, res) -> None:
+        self.prep, self.eta = prep, res.eta[prep.free][: prep.free_model.n_params]
+        self.hit: tuple[np.ndarray | None, np.ndarray] | None = None
+        self.svd: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def __call__(self, idx: np.ndarray | None) -> np.ndarray:
+        """J (3·len(idx) × n_free) of the poses ``idx`` (None: all)."""
+        M = self.prep.M
+        if idx is not None and len(idx) == M and (M == 0 or (idx[0] == 0 and idx[-1] == M - 1)):
+            idx = None  # a sorted subset of all M poses is all of them
+        if self.hit is not None and (
+            self.hit[0] is idx or (idx is not None and self.hit[0] is not None and np.array_equal(self.hit[0], idx))
+        ):
+            return self.hit[1]
+        Q = self.prep.Q if idx is None else self.prep.Q[idx]
+        J = self.prep.kin.jacobian_batch(self.eta, Q)[1]
+        self.hit = (idx, J)
+        self.svd = None
+        return J
+
+    def scaled_svd(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(column norms d, U, s) of the last J with its columns normalised, computed once."""
+        if self.svd is None:
+            J = self.hit[1] if self.hit is not None else self(None)
+            d = np.linalg.norm(J, axis=0)
+            U, sv, _ = np.linalg.svd(J / np.where(d > 0, d, 1.0), full_matrices=False)
+            self.svd = (d, U, sv)
+        return self.svd
+
+
+def _leverage(prep, res, rows: Rows, given: bool, n_rows: int, dof: int, jac: _FreeJacobian | None = None):
     """(H_ii blocks or None, factor) for :func:`.robust.flag_outliers` at the solution.
 
     The position rows' hat matrix, of the σ- and robust-weighted J the fit
@@ -88,37 +122,43 @@ def _leverage(prep, res, rows: Rows, given: bool, n_rows: int, dof: int):
     if rows.Rm is not None or prep.M > LEVERAGE_POSES or prep.free_model.n_params == 0 or dof <= 0:
         return None, factor
     try:
-        _, J = prep.kin.jacobian_batch(res.eta[prep.free][: prep.free_model.n_params], prep.Q)
+        J = np.asarray((jac or _FreeJacobian(prep, res))(None), float)
     except Exception:  # noqa: BLE001 - a diagnosis, never a reason to lose the fit
         return None, factor
-    J = np.asarray(J, float)
     k = PositionObservation.rows_per_pose()  # the position rows of each pose
-    if given and rows.sp is not None:
-        J = J / np.broadcast_to(rows.sp, (prep.M, k)).reshape(-1, 1)
     w = res.extra.get("robust", {}).get("weights")
-    if w is not None:
-        J = J * np.repeat(np.sqrt(np.asarray(w, float)), k)[:, None]
     if not np.all(np.isfinite(J)):
         return None, factor
+    if jac is not None and not (given and rows.sp is not None) and w is None:
+        # unweighted rows: the hat matrix is that of the column-normalised J (invariant to column scaling),
+        # whose SVD the near-direction test needs too
+        _, U, sv = jac.scaled_svd()
+        return pose_leverage(J, prep.M, (U, sv)), 1.0
+    if given and rows.sp is not None:
+        J = J / np.broadcast_to(rows.sp, (prep.M, k)).reshape(-1, 1)
+    if w is not None:
+        J = J * np.repeat(np.sqrt(np.asarray(w, float)), k)[:, None]
     return pose_leverage(J, prep.M), 1.0
 
 
-def _near_directions(prep, res) -> list:
+def _near_directions(prep, res, jac: _FreeJacobian | None = None) -> list:
     """Nearly unidentifiable directions of the free parameters' position J at the solution (≤ 2000 poses)."""
     from .identifiability import NEAR_RTOL, NULL_RTOL, nearly_unidentifiable
 
     if prep.free_model.n_params < 2:
         return []
     idx = prep.extra.get("rank_index")
-    Q = prep.Q if idx is None else prep.Q[idx[idx < prep.M]]
     try:
-        _, J = prep.kin.jacobian_batch(res.eta[prep.free][: prep.free_model.n_params], Q)
+        J = (jac or _FreeJacobian(prep, res))(None if idx is None else idx[idx < prep.M])
     except Exception:  # noqa: BLE001 - a diagnosis, never a reason to lose the fit
         return []
-    d = np.linalg.norm(J, axis=0)
+    if jac is not None and jac.hit is not None and jac.hit[1] is J:
+        d, _, s = jac.scaled_svd()
+    else:
+        d = np.linalg.norm(J, axis=0)
+        s = np.linalg.svd(J / np.where(d > 0, d, 1.0), compute_uv=False)
     if not np.all(d > 0):
         return []
-    s = np.linalg.svd(J / d, compute_uv=False)
     if s.size == 0 or s[-1] > NEAR_RTOL * s[0]:  # the common case: one SVD of the small J, no naming
         return []
     return nearly_unidentifiable(J, prep.free_model.names, NEAR_RTOL, NULL_RTOL)
@@ -179,21 +219,11 @@ def plausibility(prep, res, kin, ep: np.ndarray) -> dict:
     :data:`FIT_RMS_FRACTION`·S or a translation after the first joint
     moved by more than :data:`LINK_CHANGE_FRACTION`·S.
     """
-    from .problem import length_scale
 
-    model = prep.model
-    idx = prep.extra.get("rank_index")
-    idx = np.arange(prep.M) if idx is None else idx[idx < prep.M]
-    with np.errstate(all="ignore"):
-        nom = _positions(kin, prep.eta0_full, np.ascontiguousarray(prep.Q[idx]))
-    P = prep.P[idx]
-    S = max(length_scale(P), length_scale(nom))
-    nominal_rms = float(np.sqrt(np.mean(np.sum((P - nom) ** 2, axis=1))))
+    S, nominal_rms, link, names = _plausibility_constants(prep, kin)
     rms = float(np.sqrt(np.mean(np.sum(ep**2, axis=1))))
-    first_joint = next((i for i, e in enumerate(model.elements) if e.is_active), len(model.elements))
-    link = {id(e) for e in model.elements[first_joint + 1 :] if e.kind == "T"}
     change = np.abs(res.eta - res.eta0)
-    cand = [(change[k], e.name) for k, e in enumerate(model.parameters) if id(e) in link]
+    cand = [(change[k], names[k]) for k in link]
     worst = max(cand) if cand else (0.0, "")
     out: dict[str, Any] = {
         "cal_rms_mm": rms,
@@ -218,6 +248,29 @@ def plausibility(prep, res, kin, ep: np.ndarray) -> dict:
             f"{S:.3g} mm; a calibration corrects link geometry by far less (< {100 * LINK_CHANGE_FRACTION:g} %): "
             f"{why}"
         )
+    return out
+
+
+def _plausibility_constants(prep, kin) -> tuple[float, float, list[int], list[str]]:
+    """(workspace scale S, nominal RMS error, η positions of the link translations, names): once per problem."""
+    from .problem import length_scale
+
+    hit = prep.caches.get("plausibility")
+    if hit is not None and hit[0] is prep.model and hit[1] is prep.P:
+        return hit[2]
+    model = prep.model
+    idx = prep.extra.get("rank_index")
+    idx = np.arange(prep.M) if idx is None else idx[idx < prep.M]
+    with np.errstate(all="ignore"):
+        nom = _positions(kin, prep.eta0_full, np.ascontiguousarray(prep.Q[idx]))
+    P = prep.P[idx]
+    S = max(length_scale(P), length_scale(nom))
+    nominal_rms = float(np.sqrt(np.mean(np.sum((P - nom) ** 2, axis=1))))
+    first_joint = next((i for i, e in enumerate(model.elements) if e.is_active), len(model.elements))
+    link_ids = {id(e) for e in model.elements[first_joint + 1 :] if e.kind == "T"}
+    params = model.parameters
+    out = (S, nominal_rms, [k for k, e in enumerate(params) if id(e) in link_ids], [e.name for e in params])
+    prep.caches["plausibility"] = (prep.model, prep.P, out)
     return out
 
 
