@@ -468,7 +468,10 @@ def conditioning_rows(prep, eta_free: np.ndarray, scaling: np.ndarray | None = N
         sp = separable(prep, r)
         mats["Jp"] = project_out(stacked_drc(prep, r, sp), sp["Q"])
         w = prep.rows.pos_w()
-        mats["RB"] = sp["RB"] if w is None else sp["RB"] * w[:, None]
+        if getattr(prep, "setups", None):  # the setups' rows with t too: the triangular factor of the weighted stack
+            mats["RB"] = sp["R"]
+        else:
+            mats["RB"] = sp["RB"] if w is None else sp["RB"] * w[:, None]
     mats["J_scaled"] = Je * scaling if scaling is not None else mats["J_thesis"]
     out = {}
     for k, A in mats.items():

@@ -101,6 +101,9 @@ def run_calibration(
     See :func:`calibration_tables` for the arguments.
     """
     model, cal, val = load_inputs(model_path, data_path, validate, (fit or {}).get("orientation"))
+    fit = dict(fit or {})
+    if callable(fit.get("setups")):  # a CLI's setups are built from the model and data just read
+        fit["setups"] = fit["setups"](model, cal)
     results, tables, uncs = calibration_tables(model, cal, val, methods, method_options, opts, progress, fit, fixed)
     return model, results, tables, uncs
 

@@ -36,6 +36,7 @@ from ..solvers import Options, parse_method_spec
 from ..solvers.spec import MethodSpec
 from . import positive_float, positive_int
 from .options import OUT_HELP, default_out
+from .setup_flags_priors import _add_priors_flags, _priors_setups
 
 __all__ = ["register", "run_calibration", "calibration_tables", "write_outputs", "calibrated_models", "method_specs"]
 
@@ -152,6 +153,7 @@ def _calibrate(args, specs: list[MethodSpec], worker) -> int:
         "f_scale": args.f_scale,
         "reject_outliers": args.reject_outliers,
     }
+    fit["setups"] = lambda model, meas: _priors_setups(args, model, meas)  # built once model and data are read
     model, results, tables, _ = run_calibration(
         args.model,
         args.data,
@@ -301,6 +303,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--format", choices=["csv", "parquet"], default="csv", help="format of the output tables")
     add_fit_arguments(p)
+    _add_priors_flags(p)
     p.add_argument(
         "--loss",
         default="linear",

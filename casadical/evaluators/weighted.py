@@ -39,6 +39,8 @@ def pose_weights(prep: Prepared) -> np.ndarray | None:
     row arrays not of the problem's length (a warm-start subsample, which then
     iterates unweighted: only its start point is used).
     """
+    if getattr(prep, "setups", None):  # a setup's rows (targets, sockets, priors) are not of that form
+        return None
     rows = getattr(prep, "rows", None)
     # not rows.joint and (σ or robust weights given): solvers.rows.rows_active, duck-typed
     if rows is None or rows.joint or (rows.sp is None and rows.robust is None):

@@ -10,6 +10,8 @@ from __future__ import annotations
 from .base import Observation
 from .pose import OrientationObservation, PoseObservation
 from .position import PositionObservation
+from .priors import PriorSetup
+from .setup import Setup
 from .stack import (
     ORIENTATION_MODES,
     Rows,
@@ -31,6 +33,7 @@ __all__ = [
     "PoseObservation",
     "OrientationObservation",
     "OBSERVATIONS",
+    "SETUPS",
     "Rows",
     "ORIENTATION_MODES",
     "build_rows",
@@ -51,3 +54,6 @@ OBSERVATIONS: dict[str, type[Observation]] = {
     PoseObservation.kind: PoseObservation,
     OrientationObservation.kind: OrientationObservation,
 }
+
+#: kind → measurement setup class (casadical.observations.setup)
+SETUPS: dict[str, type[Setup]] = {PriorSetup.kind: PriorSetup}

@@ -25,6 +25,7 @@ from .. import methods as _registry
 from ..compile import compile_timer
 from ..data import Measurements
 from ..model import RobotModel
+from ..observations.priors import prior_extras
 from ..observations.setup import Setup
 from ..result import CalibrationResult
 from ..threads import single_thread
@@ -139,6 +140,7 @@ def solve_prepared(
         else:
             res = irls(prep, lambda p: _solve_one(p, method, opts, **method_options), loss, f_scale)
         res.extra.update(fit_statistics(prep, res))
+        res.extra.update(prior_extras(prep))  # the priors' σ, for the report's prior-dominated marks
         if res.success:  # fits that cannot be right, gross errors, σ too small (rows.fit_statistics)
             res.warnings.extend(w for w in res.extra.get("fit_warnings", []) if w not in res.warnings)
     res.time_s = max(0.0, res.time_s - ct.waited)
