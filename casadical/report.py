@@ -44,6 +44,8 @@ __all__ = [
     "summary_stats",
     "SIGN_CONVENTION",
     "PARAMETER_COLUMNS",
+    "PRIOR_COLUMNS",
+    "prior_marks",
 ]
 
 #: the sign convention of residuals, printed wherever residuals appear
@@ -62,6 +64,8 @@ PARAMETER_COLUMNS = (
     "change",
     "std_error",
 )
+#: columns parameters.csv gets when a fit has priors: the prior σ (in the row's `unit`) and the mark
+PRIOR_COLUMNS = ("prior_sigma", "prior_dominated")
 #: |ρ| above which correlations are listed in the fit report
 CORRELATION_REPORT = 0.9
 
@@ -237,15 +241,39 @@ def summary_table(results: list[CalibrationResult], residuals: pd.DataFrame) -> 
                 # identifiability of what was solved (rank as in `casadical identifiability`) and warnings
                 "rank": res.rank,
                 "warnings": " | ".join(res.warnings),
+                **_prior_summary(res),
             }
         )
     return pd.DataFrame(rows)
+
+
+def _prior_summary(res: CalibrationResult) -> dict[str, float]:
+    """summary.csv's prior columns of a fit with priors ({} without: the file is unchanged)."""
+    priors, dom = prior_marks(res)
+    if not priors:
+        return {}
+    return {"n_priors": len(priors), "n_prior_dominated": len(dom)}
 
 
 def parameter_status(res: CalibrationResult) -> list[str]:
     """Per parameter: ``identified``, ``fixed-user`` or ``fixed-unidentifiable``."""
     user, fixed = set(res.fixed_user), set(res.fixed)
     return ["fixed-user" if n in user else "fixed-unidentifiable" if n in fixed else "identified" for n in res.names]
+
+
+def prior_marks(res: CalibrationResult) -> tuple[dict[str, float], set[str]]:
+    """(prior σ per parameter in file units, the prior-dominated ones) of a fit with priors; ({}, set()) without.
+
+    A parameter is prior-dominated when its posterior σ (the standard error,
+    which includes the prior rows) exceeds the prior σ / √2: the data add less
+    information about it than the prior (:mod:`casadical.observations.priors`).
+    """
+    from .observations.priors import prior_dominated
+
+    priors = dict(res.extra.get("priors") or {})
+    if not priors or not res.success:
+        return priors, set()
+    return priors, set(prior_dominated(priors, res.std_errors))
 
 
 def parameters_table(
@@ -287,10 +315,15 @@ def parameters_table(
                 "std_error": se,
             }
         )
+        priors, dom = prior_marks(res)
+        df["prior_sigma"] = [priors.get(n, np.nan) for n in model.names]
+        df["prior_dominated"] = [int(n in dom) for n in model.names]
         frames.append(df)
     if not frames:
         return pd.DataFrame(columns=list(PARAMETER_COLUMNS))
-    return pd.concat(frames, ignore_index=True)[list(PARAMETER_COLUMNS)]
+    # the prior columns only when a fit has priors (parameters.csv of a fit without them is unchanged)
+    cols = list(PARAMETER_COLUMNS) + (list(PRIOR_COLUMNS) if any(r.extra.get("priors") for r in results) else [])
+    return pd.concat(frames, ignore_index=True)[cols]
 
 
 def correlations_table(results: list[CalibrationResult]) -> pd.DataFrame:
@@ -369,6 +402,16 @@ def fit_statistics(
     if u is not None and k["n_free"]:  # the one rank definition (casadical.analysis.fit_rank), as summary.csv
         full = "full" if res.rank == k["n_free"] else "RANK-DEFICIENT"
         rows.append(("rank of J at the solution", f"{res.rank} of {k['n_free']} free ({full})"))
+    priors, dom = prior_marks(res)
+    if priors:
+        shown = ", ".join(sorted(dom)[:8]) + (" …" if len(dom) > 8 else "")
+        rows.append(
+            (
+                "priors (MAP)",
+                f"{len(priors)} parameters pulled toward nominal ({len(priors)} of the residual rows); "
+                f"{len(dom)} prior-dominated (posterior σ > prior σ/√2)" + (f": {shown}" if dom else ""),
+            )
+        )
     ori = res.extra.get("orientation_step")
     if ori:
         rows.append(("tool rotation RMS", f"{_g(math.degrees(ori['rot_rms_rad']), '.4g')} deg"))
@@ -444,13 +487,17 @@ def _status_line(res: CalibrationResult) -> str:
 def _param_rows(res: CalibrationResult) -> list[tuple[str, str, str, str, str, str]]:
     se = res.std_errors if res.success else {}
     p0 = dict(zip(res.names, res.eta0 * res._scale()))
+    priors, dom = prior_marks(res)
     rows = []
     for n, st in zip(res.names, parameter_status(res)):
         v, s = res.params[n], se.get(n, float("nan"))
         unit = res.units[res.names.index(n)] if res.units else ""
         pm = f"± {s:.4g}" if np.isfinite(s) else ("(fixed)" if st != "identified" else "± nan")
         rel = f"({100 * abs(s / v):.2f}%)" if np.isfinite(s) and v != 0 else ""
-        rows.append((n, f"{v:.6g}", pm, unit, f"{v - p0[n]:+.4g}", st + (f" {rel}" if rel else "")))
+        mark = ""
+        if n in priors:
+            mark = f", prior σ {priors[n]:.4g}" + (" PRIOR-DOMINATED" if n in dom else "")
+        rows.append((n, f"{v:.6g}", pm, unit, f"{v - p0[n]:+.4g}", st + (f" {rel}" if rel else "") + mark))
     return rows
 
 

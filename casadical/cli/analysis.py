@@ -24,6 +24,7 @@ from ..model import load_model
 from ..outputs import atomic_file, atomic_write_csv, preflight
 from . import fraction, positive_int
 from .options import default_out
+from .setup_flags_priors import _add_priors_flags
 
 __all__ = ["register", "cmd_identifiability", "cmd_design", "DESIGN_OUT"]
 
@@ -44,6 +45,7 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
     if args.at == "random":
         eta = random_near_nominal(model, eta, seed=args.seed)
     rtol = NULL_RTOL if args.rtol is None else args.rtol
+    prior_lines = _prior_lines(args, kin, model, Q, eta, rtol)  # before the report: a missing σ is an error
     rep = identifiability_report(kin, model, Q, eta, rtol=rtol, seed=args.seed)
     st = rep.structural
     where = "the model's values" if args.at == "nominal" else f"a random point near them (seed {args.seed})"
@@ -83,10 +85,23 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
         print("\nstructurally unidentifiable directions (at a random point near these values):")
         for d in st.directions_structural:
             print(f"  {d.text}    (σ/σmax = {d.sigma_rel:.2g})")
+    if prior_lines:
+        print("\n".join(prior_lines))
     if args.out:
         atomic_write_csv(args.out, rep.table(), [args.model, args.data], float_format="%.10g")
         print(f"\nwrote {args.out}")
     return 0
+
+
+def _prior_lines(args, kin, model, Q, eta, rtol) -> list[str]:
+    """The posterior rank and condition with the prior flags / the model file's priors ([] without)."""
+    from ..observations.priors import posterior_identifiability, posterior_report
+    from .setup_flags_priors import prior_setup_from_args
+
+    setup = prior_setup_from_args(args, model)
+    if setup is None:
+        return []
+    return posterior_report(posterior_identifiability(kin, model, Q, eta, setup, args.sigma_pos, rtol), setup)
 
 
 def cmd_design(args: argparse.Namespace) -> int:
@@ -244,6 +259,7 @@ def register(sub) -> None:
         help="rank tolerance relative to σmax of the column-normalised J (default 1e-8)",
     )
     _fit_args(p)
+    _add_priors_flags(p)
     p.set_defaults(func=cmd_identifiability)
 
     d = sub.add_parser(

@@ -307,3 +307,67 @@ def prior_dominated(priors: Mapping[str, float], std_errors: Mapping[str, float]
         if se is not None and np.isfinite(se) and se > s * DOMINATED_RATIO:
             out.append(n)
     return out
+
+
+# ---------------------------------------------------------------------------------------- identifiability
+
+
+def posterior_identifiability(
+    kin, model: RobotModel, Q: np.ndarray, eta: np.ndarray, setup: PriorSetup, sigma_pos_mm: float | None, rtol: float
+) -> dict[str, Any]:
+    """Rank and condition of the data rows (in σ units) stacked with the prior rows, at ``eta``.
+
+    ``kin`` gives the data rows: plain positions in mm (divided here by
+    ``sigma_pos_mm``) or weighted rows (a ``StackedKinematics``, already in σ
+    units). Returns ``rank``, ``n``, ``cond`` (σmax/σmin of the stacked J),
+    ``cond_scaled`` (column-normalised), ``posterior`` (name → posterior σ in
+    file units, (JᵀJ)⁻¹ with σ known) and ``dominated`` (posterior σ > prior σ/√2).
+    """
+    from ..conditioning import column_norm_scaling
+    from ..identifiability import numerical_rank
+
+    stacked = getattr(kin, "rows_per_pose", 3) != 3
+    if not stacked and sigma_pos_mm is None:
+        raise ValueError(
+            "identifiability with priors needs the measurement σ, since a prior σ is weighed against it: "
+            "give --sigma-pos MM"
+        )
+    _, J = kin.jacobian_batch(eta, Q)
+    J = np.asarray(J, float) / (1.0 if stacked else float(sigma_pos_mm))
+    obs = setup.observations(model, lambda skip: kin)
+    Jp = [o.jacobian(kin, eta, Q)[1] for o in obs]
+    Js = np.vstack([J, *Jp]) if Jp else J
+    s = np.linalg.svd(Js, compute_uv=False)
+    d = column_norm_scaling(Js)
+    ss = np.linalg.svd(Js * d, compute_uv=False)
+    cov = np.linalg.pinv(Js.T @ Js)
+    post = model.eta_to_file_units(np.sqrt(np.clip(np.diag(cov), 0.0, None)))
+    posterior = dict(zip(model.names, post.tolist()))
+    return {
+        "rank": numerical_rank(Js, rtol),
+        "n": model.n_params,
+        "rows": int(Js.shape[0]),
+        "n_priors": int(sum(o.n_rows for o in obs)),
+        "cond": float(s[0] / s[-1]) if s[-1] > 0 else float("inf"),
+        "cond_scaled": float(ss[0] / ss[-1]) if ss[-1] > 0 else float("inf"),
+        "posterior": posterior,
+        "dominated": prior_dominated(setup.sigmas, posterior),
+    }
+
+
+def posterior_report(info: Mapping[str, Any], setup: PriorSetup) -> list[str]:
+    """The lines ``casadical identifiability`` prints for :func:`posterior_identifiability`."""
+    full = "full" if info["rank"] == info["n"] else "RANK-DEFICIENT"
+    dom = info["dominated"]
+    out = [
+        "",
+        f"with priors ({info['n_priors']} prior rows; data rows in σ units): posterior rank {info['rank']} of "
+        f"{info['n']} ({full}); cond (σmax/σmin) {info['cond']:.4g}, column-normalised {info['cond_scaled']:.4g}",
+        f"prior-dominated (posterior σ > prior σ/√2): {len(dom)} of {info['n_priors']}"
+        + (
+            ": " + ", ".join(f"{n} ({info['posterior'][n]:.3g} vs prior {setup.sigmas[n]:g})" for n in dom[:10])
+            if dom
+            else ""
+        ),
+    ]
+    return out
