@@ -161,11 +161,6 @@ class PriorSetup(Setup):
     def observations(self, free_model: RobotModel, kinematics: KinematicsFor) -> list[Observation]:
         names = free_model.names
         pos = {n: i for i, n in enumerate(names)}
-        unknown = sorted(set(self.sigmas) - set(pos) - {e.name for e in free_model.elements})
-        if unknown:
-            raise ValueError(
-                f"--prior: {unknown} are not parameters of {free_model.source} (see 'casadical info MODEL')"
-            )
         free = [n for n in self.sigmas if n in pos]  # a fixed parameter is known: it needs no prior
         self.used = free
         params = free_model.parameters
