@@ -328,7 +328,8 @@ def posterior_identifiability(
             "give --sigma-pos MM"
         )
     _, J = kin.jacobian_batch(eta, Q)
-    J = np.asarray(J, float) / (1.0 if stacked else float(sigma_pos_mm))
+    scale = 1.0 if stacked or sigma_pos_mm is None else float(sigma_pos_mm)
+    J = np.asarray(J, float) / scale
     obs = setup.observations(model, lambda skip: kin)
     Jp = [o.jacobian(kin, eta, Q)[1] for o in obs]
     Js = np.vstack([J, *Jp]) if Jp else J
