@@ -240,6 +240,7 @@ def icub(tmp_path_factory):
         "meas": load_measurements(work / "cal.csv", full),
         "Qf": Qf,
         "Pf": measured(Qf),
+        "cal": work / "cal.csv",
     }
 
 
@@ -271,3 +272,36 @@ def test_icub_with_priors_reaches_the_noise_floor(icub, method):
     assert res.n_free == m.n_params  # the priors make the stacked rows full rank: nothing fixed
     assert _fresh_mm(m, res.eta, icub) < 0.01  # 0.01 mm noise per axis: the noise floor (≈ 0.006 mm)
     assert 0.5 < res.extra["chi2_per_dof"] < 1.5
+
+
+def test_icub_through_the_cli_with_model_file_priors(icub, tmp_path):
+    """The full chain as a model file whose identified elements carry sigma= (0.5 deg, 2 mm; none on the base
+    block), calibrated by the command a user runs: the same MAP fit, at the noise floor on fresh poses."""
+    from dataclasses import replace
+
+    from casadical.model import RobotModel, format_v2, load_model
+
+    m = icub["full"]
+    base = set(base_names(m))
+    els = tuple(
+        replace(e, prior=(0.5 if e.kind == "R" else 2.0))
+        if (e.is_identified and not e.is_active and e.name not in base)
+        else e
+        for e in m.elements
+    )
+    (tmp_path / "full.txt").write_text(format_v2(RobotModel(m.flags, els, m.source)))
+    assert len(load_model(tmp_path / "full.txt").priors) == m.n_params - 6
+    out = tmp_path / "cal"
+    p = _cli("calibrate", str(tmp_path / "full.txt"), str(icub["cal"]), "--sigma-pos", "0.01", "--no-figures",
+             "--out", str(out))  # fmt: skip
+    assert p.returncode == 0, p.stderr[-2000:]
+    cal = load_model(out / "model.txt")
+    assert cal.n_params == m.n_params
+    assert _fresh_mm(cal, cal.eta_nominal, icub) < 0.01
+    s = pd.read_csv(out / "summary.csv").iloc[0]
+    assert s["n_priors"] == m.n_params - 6 and s["n_rows"] == 240 + m.n_params - 6
+
+
+def test_ipopt_refuses_priors_clearly(puma):
+    with pytest.raises(ValueError, match="ipopt does not take measurement setups"):
+        calibrate(puma.model, puma.data, "ipopt", sigma_pos=SIGMA, setups=[PriorSetup({"j2.rx": 0.1})])
