@@ -48,13 +48,13 @@ def _map_by_scipy(model, meas, sig):
     def f(eta):
         return np.concatenate([(meas.p.ravel() - kin.positions(eta, Q).ravel()) / SIGMA, (mu - eta[idx]) / s])
 
-    return least_squares(f, model.eta_nominal, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15).x
+    return least_squares(f, model.eta_nominal, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
 
 
 @pytest.fixture(scope="module")
 def puma_map(puma):
     sig = prior_sigmas(puma.model, rot_deg=0.05, trans_mm=0.2)
-    return sig, _map_by_scipy(puma.model, puma.data, sig)
+    return sig, _map_by_scipy(puma.model, puma.data, sig).x
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -65,6 +65,19 @@ def test_every_solver_finds_the_map_estimate(puma, puma_map, method):
     np.testing.assert_allclose(res.eta, ref, atol=2e-5)  # rad and mm: solver tolerance, far below the std. errors
     assert res.n_residuals == 3 * puma.data.M + len(sig) and res.dof == res.n_residuals - res.n_free
     assert res.extra["priors"] == sig
+
+
+def test_standard_errors_include_the_prior_rows(puma):
+    """σ̂²(JᵀJ)⁻¹ of the stacked system scipy solved (its own Jacobian, data and prior rows): dof counts the priors."""
+    sig = prior_sigmas(puma.model, {"j6.rx": 0.01}, rot_deg=0.05, trans_mm=0.2)
+    ls = _map_by_scipy(puma.model, puma.data, sig)
+    m, n = ls.fun.size, puma.model.n_params
+    cov = (ls.fun @ ls.fun / (m - n)) * np.linalg.inv(ls.jac.T @ ls.jac)
+    ref = puma.model.eta_to_file_units(np.sqrt(np.diag(cov)))
+    res = calibrate(puma.model, puma.data, "varpro", sigma_pos=SIGMA, setups=[PriorSetup(sig)])
+    se = np.array([res.std_errors[k] for k in puma.model.names])
+    np.testing.assert_allclose(se, ref, rtol=1e-4)
+    assert res.uncertainty.dof == m - n == 3 * puma.data.M + len(sig) - n
 
 
 def test_prior_rows_are_in_the_separable_system(puma):
