@@ -264,16 +264,20 @@ def parameter_status(res: CalibrationResult) -> list[str]:
 def prior_marks(res: CalibrationResult) -> tuple[dict[str, float], set[str]]:
     """(prior σ per parameter in file units, the prior-dominated ones) of a fit with priors; ({}, set()) without.
 
-    A parameter is prior-dominated when its posterior σ (the standard error,
-    which includes the prior rows) exceeds the prior σ / √2: the data add less
-    information about it than the prior (:mod:`casadical.observations.priors`).
+    A parameter is prior-dominated when its posterior σ exceeds the prior σ / √2: the data add less
+    information about it than the prior (:mod:`casadical.observations.priors`). The posterior σ is the
+    one of the measurement σ as given, (JᵀJ)⁻¹ of the stacked rows with the prior rows: the standard
+    error divided by σ̂ (the standard errors are scaled by σ̂² = χ²/dof; the mark is not).
     """
     from .observations.priors import prior_dominated
 
     priors = dict(res.extra.get("priors") or {})
     if not priors or not res.success:
         return priors, set()
-    return priors, set(prior_dominated(priors, res.std_errors))
+    u = res.uncertainty
+    s2 = u.sigma2 if u is not None else float("nan")
+    scale = math.sqrt(s2) if np.isfinite(s2) and s2 > 0 else 1.0
+    return priors, set(prior_dominated(priors, {n: v / scale for n, v in res.std_errors.items()}))
 
 
 def parameters_table(

@@ -111,7 +111,8 @@ def test_prior_dominated_marks_the_weak_direction(puma):
     res = calibrate(puma.model, puma.data, "two-step", sigma_pos=SIGMA, setups=[PriorSetup(sig)])
     dom = prior_dominated(sig, res.std_errors)
     assert dom == ["j6.rx"]
-    assert res.std_errors["j6.rx"] <= 0.01 * 1.0001 * np.sqrt(res.extra["chi2_per_dof"])  # posterior ≤ prior (σ̂-scaled)
+    post = res.std_errors["j6.rx"] / np.sqrt(res.uncertainty.sigma2)  # the posterior σ with σ as given
+    assert 0.01 / np.sqrt(2) < post <= 0.01  # never above the prior's
     txt = fit_report(res)
     assert "prior σ 0.01 PRIOR-DOMINATED" in txt and "priors (MAP)" in txt
     df = parameters_table(puma.model, [res]).set_index("name")
