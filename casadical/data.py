@@ -3,6 +3,8 @@
 The schema (joint columns ``q1..qn`` or the model's joint names, ``x, y, z`` in mm, optional
 ``r11..r33`` and sigma columns) and the :class:`~casadical.measurements.Measurements` type are
 described in :mod:`casadical.measurements`, which this module and :mod:`casadical.tabular` share.
+Several targets per pose (wide ``x1,y1,z1,x2,…`` columns or long ``pose, target, x, y, z`` rows) are
+read here only: the fast reader takes the one-point files.
 """
 
 from __future__ import annotations
@@ -28,9 +30,10 @@ from .measurements import (  # noqa: F401
     joint_columns,
     joint_names,
     rotation_deviation,
+    target_columns,
 )
 from .model import RobotModel, cell_float, echo, read_text_file
-from .tabular import read_fast  # large CSVs and Parquet: pyarrow (None → the careful reader)
+from .tabular import is_parquet, read_fast  # large CSVs and Parquet: pyarrow (None → the careful reader)
 
 __all__ = [
     "Measurements",
@@ -86,7 +89,7 @@ def load_measurements(
         raise DataError(f"{src}: measurement file not found") from None
     except ValueError as exc:
         raise DataError(str(exc)) from None
-    fast = read_fast(path, model, require_positions)
+    fast = None if _several_targets(path) else read_fast(path, model, require_positions)
     if fast is not None:
         if model is not None:  # model file v2 joint limits
             model.warn_outside_limits(fast.q, fast.pose, src)
@@ -96,6 +99,8 @@ def load_measurements(
     body = rows[1:]
     if not body:
         raise DataError(f"{src}: the file has a header but no data rows")
+    if "target" in seen or target_columns(seen, src, line_of[0]):
+        return _load_targets(src, rows, line_of, seen, qcols, has_r, model)
     wanted = qcols + (["x", "y", "z"] if has_p else []) + (_ROT_COLS if has_r else [])
     arr = _numbers(src, body, line_of[1:], seen, wanted, len(rows[0]))
     n = len(qcols)
@@ -168,6 +173,8 @@ def _header(
             "use data measured on this robot or the matching model"
         )
     missing = [c for c in ("x", "y", "z") if c not in seen]
+    if target_columns(seen, src, hrow):  # the wide form: x1,y1,z1,x2,...
+        missing = []
     if missing and (require_positions or len(missing) < 3):
         raise DataError(f"{src}: row {hrow}: missing column(s) {missing}; positions x,y,z in mm are required")
     rot_present = [c for c in _ROT_COLS if c in seen]
@@ -189,20 +196,151 @@ def _numbers(
         if len(row) < n_header:
             raise DataError(f"{src}: row {i}: has {len(row)} cells, the header has {n_header}")
         for j, col in enumerate(wanted):
-            cell = row[seen[col]].strip()
-            v = _cell_number(src, i, col, cell)
-            if not math.isfinite(v):
-                raise DataError(
-                    f"{src}: row {i}, column {col!r}: {echo(cell)} is not finite (NaN/inf); "
-                    "remove the pose or fix the value"
-                )
-            if abs(v) > MAX_ABS_VALUE:
-                raise DataError(
-                    f"{src}: row {i}, column {col!r}: {echo(cell)} is not a plausible value "
-                    f"(|value| > {MAX_ABS_VALUE:g}); the files hold degrees and millimetres"
-                )
-            arr[k, j] = v
+            arr[k, j] = _checked(src, i, col, row[seen[col]].strip())
     return arr
+
+
+def _checked(src: str, i: int, col: str, cell: str) -> float:
+    """A cell as a finite, plausible float, or a DataError naming file, row and column."""
+    v = _cell_number(src, i, col, cell)
+    if not math.isfinite(v):
+        raise DataError(
+            f"{src}: row {i}, column {col!r}: {echo(cell)} is not finite (NaN/inf); remove the pose or fix the value"
+        )
+    if abs(v) > MAX_ABS_VALUE:
+        raise DataError(
+            f"{src}: row {i}, column {col!r}: {echo(cell)} is not a plausible value "
+            f"(|value| > {MAX_ABS_VALUE:g}); the files hold degrees and millimetres"
+        )
+    return v
+
+
+# ------------------------------------------------------------------------------ several targets per pose
+
+
+def _several_targets(path: Path) -> bool:
+    """The CSV's header names several targets (x2…, x1…, or a ``target`` column): the careful reader's."""
+    if is_parquet(path):
+        return False
+    try:
+        with open(path, encoding="utf-8-sig", errors="replace") as fh:
+            head = next(csv.reader([fh.readline()]), [])
+    except (OSError, csv.Error):
+        return False
+    low = {h.strip().lower() for h in head}
+    return "target" in low or any(len(h) > 1 and h[0] in "xyz" and h[1:].isdigit() for h in low)
+
+
+def _load_targets(src, rows, line_of, seen, qcols, has_r, model) -> Measurements:
+    """Measurements with several targets from the wide (x1,y1,z1,…) or long (pose, target, x, y, z) form."""
+    if has_r:
+        raise DataError(
+            f"{src}: row {line_of[0]}: rotations r11..r33 with several targets are not supported: "
+            "several targets are positions only (drop the r columns)"
+        )
+    one, axes = _SIGMA_COLS["rot"]
+    if one in seen or any(c in seen for c in axes):
+        raise DataError(f"{src}: row {line_of[0]}: rotation sigmas with several targets: they are positions only")
+    body, lines = rows[1:], line_of[1:]
+    if "target" in seen:
+        q, pts, pose, labels, first = _long_targets(src, body, lines, seen, qcols, len(rows[0]))
+    else:
+        triples = target_columns(seen, src, line_of[0])
+        q = _numbers(src, body, lines, seen, qcols, len(rows[0]))
+        pts = _wide_targets(src, body, lines, seen, triples)
+        pose = (
+            np.array([_pose_label(r, seen, k) for k, r in enumerate(body)])
+            if "pose" in seen
+            else np.arange(1, len(body) + 1)
+        )
+        labels, first = list(range(1, len(triples) + 1)), list(range(len(body)))
+    sub = [body[k] for k in first]
+    sig = _sigma_columns(src, seen, sub, [line_of[0]] + [lines[k] for k in first], line_of[0], "pos")
+    if model is not None:
+        model.warn_outside_limits(q, pose, src)
+    try:
+        return Measurements(q, None, None, pose, src, sig, None, pts, labels)
+    except ValueError as exc:
+        raise DataError(str(exc)) from None
+
+
+def _wide_targets(src, body, lines, seen, triples) -> np.ndarray:
+    """(M, K, 3) points of the wide columns; three empty cells are a missing target (NaN)."""
+    out = np.full((len(body), len(triples), 3), np.nan)
+    for k, row in enumerate(body):
+        for t, cols in enumerate(triples):
+            cells = [row[seen[c]].strip() for c in cols]
+            if not any(cells):
+                continue
+            for j, (c, cell) in enumerate(zip(cols, cells)):
+                if not cell:
+                    raise DataError(
+                        f"{src}: row {lines[k]}, column {c!r}: empty cell, but target {t + 1} has other "
+                        "coordinates in this row; give all of x, y, z of a target or leave all three empty"
+                    )
+                out[k, t, j] = _checked(src, lines[k], c, cell)
+        if np.isnan(out[k]).all():
+            raise DataError(f"{src}: row {lines[k]}: no target measured in this pose; remove the row")
+    return out
+
+
+def _long_targets(src, body, lines, seen, qcols, n_header):
+    """The long form: rows ``pose, target, q…, x, y, z``, one per target of a pose → (q, points, pose,
+    target labels, the first row of each pose)."""
+    if "pose" not in seen:
+        raise DataError(
+            f"{src}: row {lines[0] - 1}: a 'target' column needs a 'pose' column (the rows of a pose share it)"
+        )
+    arr = _numbers(src, body, lines, seen, qcols + ["x", "y", "z"], n_header)
+    n = len(qcols)
+    poses = [row[seen["pose"]].strip() for row in body]
+    tags = [row[seen["target"]].strip() for row in body]
+    for k, t in enumerate(tags):
+        if not t or not poses[k]:
+            col = "target" if not t else "pose"
+            raise DataError(f"{src}: row {lines[k]}, column {col!r}: empty cell; every row names its pose and target")
+    labels = _target_order(tags)
+    first: dict[str, int] = {}
+    where: dict[tuple[str, str], int] = {}
+    for k, (p, t) in enumerate(zip(poses, tags)):
+        if (p, t) in where:
+            raise DataError(
+                f"{src}: row {lines[k]}, column 'target': target {t} of pose {p} is given twice "
+                f"(also row {lines[where[p, t]]}); keep one"
+            )
+        where[p, t] = k
+        j = first.setdefault(p, k)
+        bad = np.flatnonzero(arr[k, :n] != arr[j, :n])
+        if bad.size:
+            raise DataError(
+                f"{src}: row {lines[k]}, column {qcols[bad[0]]!r}: pose {p} has other joint values than in row "
+                f"{lines[j]}; the rows of a pose share its joint values (or give the pose another label)"
+            )
+    order = list(first.values())
+    pts = np.full((len(order), len(labels), 3), np.nan)
+    slot = {p: m for m, p in enumerate(first)}
+    col = {t: c for c, t in enumerate(labels)}
+    for k, (p, t) in enumerate(zip(poses, tags)):
+        pts[slot[p], col[t]] = arr[k, n:]
+    pose = np.array([_pose_label(body[k], seen, k) for k in order])
+    return arr[order, :n], pts, pose, [_int_or_text(t) for t in labels], order
+
+
+def _int_or_text(t: str):
+    try:
+        v = float(t)
+        return int(v) if v.is_integer() else t
+    except ValueError:
+        return t
+
+
+def _target_order(tags: list[str]) -> list[str]:
+    """Target labels in order: numerically when they are all numbers (1, 2, 10), else as first seen."""
+    uniq = list(dict.fromkeys(tags))
+    try:
+        return sorted(uniq, key=float)
+    except ValueError:
+        return uniq
 
 
 def _check_rotations(src: str, R: np.ndarray, body: list[list[str]], line_of: list[int], seen: dict[str, int]) -> None:
@@ -273,6 +411,10 @@ def write_measurements(meas: Measurements, path: str | os.PathLike) -> None:
     if meas.p is not None:
         for j, c in enumerate("xyz"):
             cols[c] = meas.p[:, j]
+    if meas.targets is not None:  # the wide form; a missing target: empty cells
+        for k in range(meas.n_targets):
+            for j, c in enumerate("xyz"):
+                cols[f"{c}{k + 1}"] = meas.targets[:, k, j]
     if meas.R is not None:
         for k, c in enumerate(_ROT_COLS):
             cols[c] = meas.R[:, k // 3, k % 3]

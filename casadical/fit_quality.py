@@ -42,7 +42,8 @@ def fit_statistics(prep, res) -> dict:
     hit = prep.extra.get("kin_full")  # the full model's Kinematics: hashing the model costs ~10 µs a time
     kin = hit[1] if hit is not None and hit[0] is prep.model else _kinematics(prep.model)
     prep.extra["kin_full"] = (prep.model, kin)
-    plain = rows.Rm is None and rows.sp is None  # unit-weight position rows: e is ep, one evaluation
+    # unit-weight position rows: e is ep, one evaluation (setups bring rows of their own: the stacked e)
+    plain = rows.Rm is None and rows.sp is None and not prep.setups
     if rows.Rm is not None:
         T = kin.fk_batch(res.eta, prep.Q)
         ep = prep.P - T[:, :3, 3]
@@ -85,7 +86,7 @@ def _leverage(prep, res, rows: Rows, given: bool, n_rows: int, dof: int):
     used; with orientation rows, or many poses, None and √(rows/dof).
     """
     factor = float(np.sqrt(n_rows / dof)) if dof > 0 else 1.0
-    if rows.Rm is not None or prep.M > LEVERAGE_POSES or prep.free_model.n_params == 0 or dof <= 0:
+    if rows.Rm is not None or prep.M > LEVERAGE_POSES or prep.free_model.n_params == 0 or dof <= 0 or prep.setups:
         return None, factor
     try:
         _, J = prep.kin.jacobian_batch(res.eta[prep.free][: prep.free_model.n_params], prep.Q)

@@ -11,6 +11,12 @@ of the measured tool frame; optionally measurement standard deviations per row,
 ``sigma_rot_deg`` or ``sigma_rx_deg, sigma_ry_deg, sigma_rz_deg`` (per axis of the
 rotation residual log(R_predᵀR_meas), tool frame). Other columns (e.g. ``pose``)
 are ignored.
+
+Several targets per pose (several SMRs, a marker cluster; docs/setups/targets.md): wide columns
+``x1,y1,z1,x2,y2,z2,…`` (``x,y,z`` is target 1; a target missing in a pose is three empty cells),
+or long rows ``pose, target, x, y, z`` with the joint values on every row of a pose.
+:attr:`Measurements.targets` holds them as an (M, K, 3) array, NaN where a target is missing;
+target k is measured by the model's k-th tool block (``tool1``, ``tool2``, …).
 """
 
 from __future__ import annotations
@@ -32,6 +38,7 @@ __all__ = [
     "MAX_ABS_VALUE",
     "ORTHO_WARN",
     "ORTHO_REJECT",
+    "target_columns",
 ]
 
 #: largest plausible |value| of a cell (degrees, mm): 1000 km; beyond is a typo or a unit mix-up
@@ -45,6 +52,7 @@ _ROT_COLS = [f"r{i}{j}" for i in range(1, 4) for j in range(1, 4)]
 #: columns that are never joint names (a URDF joint called ``x`` cannot be a joint column)
 _RESERVED = {
     "pose",
+    "target",
     "x",
     "y",
     "z",
@@ -89,6 +97,11 @@ class Measurements:
     sigma_rot : ndarray (M, 3) or None
         Standard deviations of the rotation residual's axes in degrees
         (columns ``sigma_*_deg``), if given.
+    targets : ndarray (M, K, 3) or None
+        Several targets per pose (K ≥ 2), mm, NaN where a target was not measured in a pose;
+        then ``p`` is None (each target is its own point: :meth:`target`). None: one target, ``p``.
+    target_labels : list or None
+        The targets' labels (``1, 2, …`` of the wide columns, the ``target`` cells of the long form).
     """
 
     q: np.ndarray
@@ -98,6 +111,8 @@ class Measurements:
     source: str = "<data>"
     sigma_pos: np.ndarray | None = None
     sigma_rot: np.ndarray | None = None
+    targets: np.ndarray | None = None
+    target_labels: list | None = None
 
     def __post_init__(self) -> None:
         self.q = _finite_array(self.q, "q", self.source)
@@ -116,6 +131,53 @@ class Measurements:
             self.p = p
         if self.pose is None:
             self.pose = np.arange(1, len(self.q) + 1)
+        if self.targets is not None:
+            self._check_targets()
+
+    def _check_targets(self) -> None:
+        """``targets`` (M, K, 3) with NaN only for whole missing targets; one target becomes ``p``."""
+        t = np.asarray(self.targets, dtype=float)
+        if t.ndim != 3 or t.shape[0] != self.M or t.shape[2] != 3:
+            raise ValueError(f"{self.source}: targets must have shape (M, K, 3) with M = {self.M}, got {t.shape}")
+        if np.isinf(t).any():
+            raise ValueError(f"{self.source}: targets hold inf: remove the pose or fix the value")
+        miss = np.isnan(t)
+        if (miss.any(axis=2) != miss.all(axis=2)).any():
+            raise ValueError(f"{self.source}: a target has some coordinates NaN: give all of x, y, z or none")
+        if miss.all(axis=(1, 2)).any():
+            m = int(np.argmax(miss.all(axis=(1, 2))))
+            raise ValueError(f"{self.source}: pose {self.pose[m]} has no measured target: remove it")
+        labels = list(self.target_labels) if self.target_labels is not None else list(range(1, t.shape[1] + 1))
+        if len(labels) != t.shape[1]:
+            raise ValueError(f"{self.source}: {len(labels)} target labels for {t.shape[1]} targets")
+        if t.shape[1] == 1 and not miss.any():  # one target: the one-point path
+            self.p, self.targets, self.target_labels = t[:, 0].copy(), None, None
+            return
+        if self.p is not None:
+            raise ValueError(f"{self.source}: give either p (one target) or targets (several), not both")
+        self.targets, self.target_labels = t, labels
+
+    @property
+    def n_targets(self) -> int:
+        """Targets per pose (1 without :attr:`targets`)."""
+        return 1 if self.targets is None else self.targets.shape[1]
+
+    def target(self, k: int) -> Measurements:
+        """The poses where target ``k`` (0-based) was measured, with its points as ``p`` (one target)."""
+        if self.targets is None:
+            if k != 0:
+                raise IndexError(f"{self.source}: one target per pose, no target {k + 1}")
+            return self
+        idx = np.flatnonzero(np.isfinite(self.targets[:, k, 0]))
+        assert self.pose is not None  # filled by __post_init__
+        return Measurements(
+            self.q[idx],
+            self.targets[idx, k],
+            None,
+            self.pose[idx],
+            f"{self.source} (target {self.target_labels[k] if self.target_labels else k + 1})",
+            None if self.sigma_pos is None else self.sigma_pos[idx],
+        )
 
     @property
     def M(self) -> int:
@@ -166,6 +228,8 @@ class Measurements:
             self.source,
             pick(self.sigma_pos),
             pick(self.sigma_rot),
+            pick(self.targets),
+            self.target_labels,
         )
 
 
@@ -256,4 +320,31 @@ def rotation_deviation(R: np.ndarray, chunk: int = 65536) -> np.ndarray:
     for a in range(0, len(R), chunk):
         Rc = R[a : a + chunk]
         out[a : a + chunk] = np.abs(np.einsum("mji,mjk->mik", Rc, Rc) - np.eye(3)).max(axis=(1, 2))
+    return out
+
+
+def target_columns(seen, src: str = "<data>", hrow: int = 1) -> list[tuple[str, str, str]]:
+    """The wide form's target columns ``(xk, yk, zk)`` in target order; ``[]`` for the one-point ``x, y, z``.
+
+    ``x, y, z`` stands for target 1 (``x1, y1, z1``); targets are numbered
+    without gaps. Raises :class:`DataError` naming the header row for an
+    incomplete triple, both ``x`` and ``x1``, or a gap.
+    """
+    if not any(re.fullmatch(r"[xyz][0-9]+", h) for h in seen):
+        return []
+    if any(c in seen for c in "xyz") and any(f"{c}1" in seen for c in "xyz"):
+        raise DataError(f"{src}: row {hrow}: both x,y,z and x1,y1,z1 columns: x,y,z means target 1, keep one")
+    numbers = sorted({int(h[1:]) for h in seen if re.fullmatch(r"[xyz][0-9]+", h)})
+    first = "" if "x" in seen or "y" in seen or "z" in seen else "1"
+    out = []
+    for k in range(1, max(numbers) + 1):
+        tag = first if k == 1 else str(k)
+        cols = (f"x{tag}", f"y{tag}", f"z{tag}")
+        missing = [c for c in cols if c not in seen]
+        if missing:
+            raise DataError(
+                f"{src}: row {hrow}: target {k}: missing column(s) {missing}; the wide form is "
+                "x1,y1,z1,x2,y2,z2,... (x,y,z is target 1) without gaps"
+            )
+        out.append(cols)
     return out

@@ -132,12 +132,21 @@ def calibration_tables(
     # SVD on one thread, 0.2 s on two when another process holds a core (casadical.threads)
     with single_thread():
         fit = dict(fit or {})
-        results, prep = solve_methods(model, cal, methods, method_options, opts, progress, fit, fixed)
+        fit_cal = cal
+        if cal.n_targets > 1 or len(model.tool_groups) > 1:  # several targets: target 1 + a Targets setup
+            from .observations.targets import split_targets
+
+            fit_cal, more = split_targets(model, cal, fit.get("sigma_pos"))
+            fit["setups"] = [*fit.get("setups", []), *more]
+            if val is not None:  # the validation data must have the same targets
+                split_targets(model, val)
+        results, prep = solve_methods(model, fit_cal, methods, method_options, opts, progress, fit, fixed)
         compile_times(results)
         # with setups the results' η holds the setup's parameters too (prep.model: off the chain)
         tables = result_tables(prep.model, cal, val, results, fit)
         joints = tables.pop("_joints")
-        tables.update(_notes=list(prep.messages), _joints=joints)  # the key order calibrate always had
+        notes = list(prep.messages) + _target_notes(model, tables["residuals"])
+        tables.update(_notes=notes, _joints=joints)  # the key order calibrate always had
         uncs = {r.label: r.uncertainty for r in results if r.success and r.uncertainty is not None}
         return results, tables, uncs
 
@@ -245,19 +254,56 @@ def result_tables(
 ) -> dict:
     """Residuals, quality warnings (attached to the results) and the output tables of ``calibrate``."""
     fit = fit or {}
-    kin = _kinematics(model)
     sets = {"calibration": cal, "validation": val}
     sig: dict[str, Any] = {"sigma_pos": fit.get("sigma_pos"), "sigma_rot": fit.get("sigma_rot")}
-    residuals = residual_table(results, model, kin, sets, **sig)
+    if len(model.tool_groups) > 1:  # several targets: residuals per target (column 'target')
+        residuals, start, kin = _target_residuals(model, sets, results, sig)
+        cal = cal.target(0)
+    else:
+        kin = _kinematics(model)
+        residuals = residual_table(results, model, kin, sets, **sig)
+        start = residual_table([], model, kin, sets, include_start=True, **sig)
     _attach_warnings(model, cal, kin, results, residuals)
     return {
         "parameters": parameters_table(model, results),
         "residuals": residuals,
         "summary": summary_table(results, residuals),
         "correlations": correlations_table(results),
-        "_start": residual_table([], model, kin, sets, include_start=True, **sig),
+        "_start": start,
         "_joints": joint_values(model, sets),
     }
+
+
+def _target_notes(model: RobotModel, residuals) -> list[str]:
+    """One note on the targets with each method's calibration (and validation) error per target."""
+    if "target" not in getattr(residuals, "columns", ()):
+        return []
+    labels = list(dict.fromkeys(residuals["target"]))
+    parts = []
+    for (m, v, st), g in residuals.groupby(["method", "variant", "set"], sort=False, observed=True):
+        e = g.groupby("target", sort=False)["error_mm"].agg(["mean", "max"])
+        per = ", ".join(f"{t}: {e.loc[t, 'mean']:.4g}/{e.loc[t, 'max']:.4g}" for t in labels if t in e.index)
+        parts.append(f"{m}{':' + v if v else ''} {st} {per}")
+    tools = ", ".join(f"{t} by {g}" for t, g in zip(labels, model.tool_groups))
+    return [f"{len(labels)} targets per pose ({tools}); position error mean/max mm per target: " + "; ".join(parts)]
+
+
+def _target_residuals(model: RobotModel, sets: dict, results: list, sig: dict):
+    """(residuals, start residuals, target 1's kinematics) of each target by its own tool block."""
+    import pandas as pd
+
+    tools = model.tool_groups
+    done, start, kin0 = [], [], None
+    for k, g in enumerate(tools):
+        kin = _kinematics(model, frozenset(t for t in tools if t != g))
+        kin0 = kin0 or kin
+        sub = {n: (m.target(k) if m is not None else None) for n, m in sets.items()}
+        labels = next((m.target_labels for m in sets.values() if m is not None and m.target_labels), None)
+        for out, kw in ((done, {}), (start, {"include_start": True})):
+            df = residual_table([] if kw else results, model, kin, sub, **sig, **kw)
+            df.insert(3, "target", (labels or range(1, len(tools) + 1))[k])
+            out.append(df)
+    return pd.concat(done, ignore_index=True), pd.concat(start, ignore_index=True), kin0
 
 
 def joint_values(model: RobotModel, sets: dict) -> dict:

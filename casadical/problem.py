@@ -362,8 +362,11 @@ def _kinematics(model: RobotModel, skip: frozenset[str] = frozenset()) -> Kinema
     known values.
 
     Identified values are inputs of the Functions, so models that differ only
-    in them (different start guesses) share one Kinematics.
+    in them (different start guesses) share one Kinematics. A model with several tool blocks and no
+    ``skip`` gives the chain to the first tool block: the fit's main data is target 1.
     """
+    if not skip and len(model.tool_groups) > 1:
+        skip = frozenset(model.tool_groups[1:])
     groups = tuple(e.group for e in model.elements) if (skip or model.setup_elements) else ()
     key = hash(
         (

@@ -331,7 +331,7 @@ def finish(
         units=list(lay["units"]),
         fixed_user=list(prep.extra.get("fixed_user", [])),
         n_poses=prep.M,
-        n_residuals=int(prep.y.size) * (2 if _joint_rows(prep) else 1),
+        n_residuals=prep.n_rows if prep.setups else int(prep.y.size) * (2 if _joint_rows(prep) else 1),
     )
     res.extra.setdefault("weighted_cost", bool(rows_active(prep)))  # cost in σ units, not mm²
     # rank, conditioning and uncertainty: computed on first access by the analysis layer (conditioning at
