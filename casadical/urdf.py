@@ -67,6 +67,7 @@ __all__ = [
     "export_urdf",
     "base_attachable",
     "base_placement",
+    "tool_frames",
     "ImportedModel",
     "IDENTIFY_MODES",
     "MEASURE_MODES",
@@ -730,14 +731,16 @@ def export_urdf(
     none); joint axes stay as they are (the model's alignment rotations keep
     them fixed in the child frame, so the calibrated rotation is all in the
     origin). ``calibrated_tool_joint``/``calibrated_tool`` (the tool point,
-    and with pose data its rotation, in the tip link) and, unless
+    and with pose data its rotation, in the tip link; with several tool blocks, one per target,
+    ``calibrated_tool_k_joint``/``calibrated_tool_k`` for each, k = 1, 2, …) and, unless
     ``include_base`` is False, ``calibrated_base_joint`` from a new root
     ``measurement_frame`` to the template's root link are inserted before
     ``</robot>``.
     """
     robot = read_urdf(template)
-    origins, B, tool = calibrated_origins(robot, model, eta, base, tip, n_base)
-    for link in (BASE_LINK, TOOL_LINK):
+    frames = tool_frames(robot, model, eta, base, tip, n_base)
+    (_, origins, B, tool) = frames[0]
+    for link in (BASE_LINK, TOOL_LINK, *(f[0] for f in frames)):
         if link in robot.links:
             raise URDFError(
                 f"{robot.path}:{robot.links[link]}: the template already has a link {link!r} "
@@ -762,8 +765,9 @@ def export_urdf(
     ind = _indent_of(data, first.start) if first is not None else b"  "
     step = ind if ind else b"  "
     added = b""
-    if include_tool:
-        added += _joint_xml(TOOL_JOINT, tip, TOOL_LINK, TOOL_LINK, tool, ind, step)
+    if include_tool:  # one calibrated_tool frame, or calibrated_tool_k per tool block (target)
+        for link, _, _, T in frames:
+            added += _joint_xml(f"{link}_joint", tip, link, link, T, ind, step)
     if include_base and n_base:
         roots = robot.root_links
         root_link = roots[0]
@@ -790,6 +794,25 @@ def export_urdf(
     return out.decode("utf-8")
 
 
+def tool_frames(
+    robot: URDFRobot, model: RobotModel, eta: Sequence[float] | np.ndarray, base: str, tip: str, n_base: int = 6
+) -> list[tuple[str, dict[str, np.ndarray], np.ndarray, np.ndarray]]:
+    """Per tool block: (its link name, the joint origins, base and tool transforms of :func:`calibrated_origins`).
+
+    One tool block: ``calibrated_tool``; several (one per target): ``calibrated_tool_1``, ``calibrated_tool_2``,
+    … with the chain of each (the same: the tool blocks share every other element).
+    """
+    tools = model.tool_groups
+    if len(tools) <= 1:
+        return [(TOOL_LINK, *calibrated_origins(robot, model, eta, base, tip, n_base))]
+    eta = np.asarray(eta, float)
+    out = []
+    for k, g in enumerate(tools, start=1):
+        sub, idx = model.single_tool(g)
+        out.append((f"{TOOL_LINK}_{k}", *calibrated_origins(robot, sub, eta[idx], base, tip, n_base)))
+    return out
+
+
 def base_attachable(template: str | os.PathLike, base: str) -> list[str]:
     """Moving joints between the template's root link and ``base`` ([]: calibrated_base_joint can be added)."""
     robot = read_urdf(template)
@@ -812,8 +835,7 @@ def base_placement(
     (its origin parameters are fixed by the reduction), so dropping it
     loses what was identified.
     """
-    _, B, _ = calibrated_origins(read_urdf(template), model, eta, base, tip, n_base)
-    return B
+    return tool_frames(read_urdf(template), model, eta, base, tip, n_base)[0][2]
 
 
 def urdf_options(model_text: str) -> dict[str, str]:

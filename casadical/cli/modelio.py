@@ -177,7 +177,12 @@ def _cmd_export_urdf(args) -> int:
     atomic_write_text(args.out, text, inputs=inputs)
     print(
         f"wrote {args.out}: {args.template} with the calibrated origins of the joints {base} -> {tip} "
-        f"from {source}; added calibrated_tool_joint"
+        f"from {source}; added "
+        + (
+            ", ".join(f"calibrated_tool_{k}_joint" for k in range(1, len(model.tool_groups) + 1))
+            if len(model.tool_groups) > 1
+            else "calibrated_tool_joint"
+        )
         + (" and calibrated_base_joint (root measurement_frame)" if attach else "")
     )
     if n_base and not attach:  # never drop the identified base placement silently
@@ -273,7 +278,8 @@ def _common_import(p) -> None:
         metavar="X,Y,Z",
         action="append",
         help="tool point in mm in the last frame (identified; default 0,0,0); once per tool point: "
-        "several give the tool blocks tool1, tool2, … (model file v2)",
+        "several give the tool blocks tool1, tool2, … (model file v2), measured as targets 1, 2, … "
+        "(data columns x1,y1,z1,x2,…; docs/setups/targets.md); a negative first coordinate works: --tool -10,0,5",
     )
     p.add_argument(
         "--measure",

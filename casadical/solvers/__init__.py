@@ -214,6 +214,11 @@ def calibrate(
     pkw: dict[str, Any] = dict(
         use_orientation=use_orientation, fixed=fixed, orientation=orientation, sigma_pos=sigma_pos, sigma_rot=sigma_rot
     )
+    if getattr(meas, "n_targets", 1) > 1 or len(getattr(model, "tool_groups", ())) > 1:  # target 1 + Targets setup
+        from ..observations.targets import split_targets
+
+        meas, more = split_targets(model, meas, sigma_pos)
+        setups = [*setups, *more]
     if setups:
         pkw["setups"] = list(setups)
     with single_thread():
