@@ -619,8 +619,10 @@ def test_several_tool_points_load_print_round_trip_and_are_refused_by_the_solver
     assert r.returncode == 0 and "tool blocks: tool1, tool2" in r.stdout
     r = _cli("upgrade-model", m_txt, "--out", tmp_path / "again.txt")
     assert r.returncode == 0 and load_model(tmp_path / "again.txt").names == m.names
+    # several targets (issue 27): export-urdf writes one calibrated_tool_k frame per tool block
     r = _cli("export-urdf", m_txt, "--template", BAD / "urdf_ok.urdf", "--out", tmp_path / "x.urdf")
-    assert r.returncode == 1 and "2 tool blocks (tool1, tool2), but export-urdf and export-dh" in r.stderr
+    assert r.returncode == 0 and "calibrated_tool_1_joint, calibrated_tool_2_joint" in r.stdout, r.stderr
+    assert 'link name="calibrated_tool_2"' in (tmp_path / "x.urdf").read_text()
 
 
 def test_negative_tool_coordinate_and_joint_offsets_note(tmp_path):
