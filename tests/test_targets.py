@@ -94,7 +94,9 @@ def test_three_smrs_recover_the_tool_orientation(panda, method):
     P = _predicted(model, res.eta, Qf)
     err = np.linalg.norm(P - Pf, axis=2)
     ang = _triad_angle_deg(P, Pf)
-    print(f"{method}: fresh error mean {err.mean():.4f} mm, max {err.max():.4f}; orientation mean {ang.mean():.5f}°, max {ang.max():.5f}°")
+    print(
+        f"{method}: fresh error mean {err.mean():.4f} mm, max {err.max():.4f}; orientation mean {ang.mean():.5f}°, max {ang.max():.5f}°"
+    )
     assert err.mean() <= 0.02
     assert ang.max() <= 0.005
     nominal = _predicted(model, model.eta_nominal, Qf)
@@ -219,7 +221,11 @@ def test_long_form_with_named_targets_keeps_their_order(tmp_path):
     [
         ("partial.csv", "q1,x1,y1,z1,x2,y2,z2\n0,1,2,3,4,,6\n", r"partial.csv: row 2, column 'y2': empty cell"),
         ("gap.csv", "q1,x1,y1,z1,x3,y3,z3\n0,1,2,3,4,5,6\n", r"gap.csv: row 1: target 2: missing column"),
-        ("triple.csv", "q1,x1,y1,z1,x2,y2\n0,1,2,3,4,5\n", r"triple.csv: row 1: target 2: missing column\(s\) \['z2'\]"),
+        (
+            "triple.csv",
+            "q1,x1,y1,z1,x2,y2\n0,1,2,3,4,5\n",
+            r"triple.csv: row 1: target 2: missing column\(s\) \['z2'\]",
+        ),
         ("both.csv", "q1,x,y,z,x1,y1,z1\n0,1,2,3,4,5,6\n", r"both.csv: row 1: both x,y,z and x1,y1,z1"),
         ("none.csv", "q1,x1,y1,z1,x2,y2,z2\n0,1,2,3,4,5,6\n1,,,,,,\n", r"none.csv: row 3: no target measured"),
         ("text.csv", "q1,x1,y1,z1,x2,y2,z2\n0,1,2,3,4,abc,6\n", r"text.csv: row 2, column 'y2': 'abc' is not a number"),
@@ -279,3 +285,35 @@ def test_example_file_calibrates_end_to_end(tmp_path):
     params = pd.read_csv(out / "parameters.csv")
     assert {"tool1.tx", "tool3.tz"} <= set(params["name"])
     assert "block tool3" in (out / "model_two-step.txt").read_text()
+
+
+@pytest.fixture(scope="module")
+def example():
+    from casadical import load_model
+
+    data = REPO / "tests" / "data" / "setups"
+    model = load_model(data / "targets_model.txt")
+    return model, load_measurements(data / "targets_wide.csv", model)
+
+
+@pytest.mark.parametrize("method", ["two-step", "varpro", "standard", "scipy-lm"])
+def test_sigma_weights_every_target(example, method):
+    """One σ for all rows: the same estimate, the cost in σ units over every target's rows (dense rows,
+    never the Gram kernels, which know the main rows only)."""
+    from casadical.solvers import calibrate
+
+    model, meas = example
+    a, b = calibrate(model, meas, method), calibrate(model, meas, method, sigma_pos=0.01)
+    assert a.success and b.success
+    np.testing.assert_allclose(b.eta, a.eta, atol=1e-6)
+    assert b.cost == pytest.approx(a.cost / 0.01**2, rel=1e-6)
+
+
+def test_ipopt_and_robust_losses_refuse_targets_clearly(example):
+    from casadical.solvers import calibrate
+
+    model, meas = example
+    with pytest.raises(ValueError, match="ipopt does not take measurement setups"):
+        calibrate(model, meas, "ipopt")
+    with pytest.raises(ValueError, match=r"robust losses \(--loss\) are not available with measurement setups"):
+        calibrate(model, meas, "two-step", loss="huber")

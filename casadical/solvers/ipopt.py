@@ -145,6 +145,11 @@ def solve_ipopt(
     prep: Prepared, opts: Options, hessian: str = "exact", print_level: int = 0, expand: bool | None = None
 ):
     """Run IPOPT on a prepared problem (see :func:`build_ipopt` for ``expand``)."""
+    if getattr(prep, "setups", None):  # its NLP is built from the main rows (prep.P) only
+        raise ValueError(
+            "ipopt does not take measurement setups (several targets, sockets, planes, priors) yet: "
+            "use two-step, varpro, standard or scipy-lm"
+        )
     t_build = time.perf_counter()
     solver = build_ipopt(prep, opts, hessian, print_level, expand)
     t_build = time.perf_counter() - t_build

@@ -95,6 +95,11 @@ def _per_pose_sq(prep, eta_free: np.ndarray, base: Rows) -> tuple[np.ndarray, np
 
 def irls(prep, solve_one, loss: str, f_scale: float | None, max_outer: int = 100, tol: float = 1e-10):
     """Minimise the robust cost by IRLS around ``solve_one(prep) → CalibrationResult``."""
+    if getattr(prep, "setups", None):  # the IRLS weights are per main pose
+        raise ValueError(
+            "robust losses (--loss) are not available with measurement setups (several targets, sockets, "
+            "planes, priors) yet: use --loss linear, or --reject-outliers"
+        )
     base = prep.rows if prep.rows is not None else Rows()
     res = solve_one(prep)
     first = res

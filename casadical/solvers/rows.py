@@ -88,6 +88,8 @@ def gram_fallback_note(prep) -> str | None:
     """
     if not rows_active(prep):
         return None
+    if getattr(prep, "setups", None):  # the kernels know the main rows only (gram_supported)
+        return "the gram backend does not take measurement setups yet; solved with the dense backend"
     from .streaming_weighted import pose_weights
 
     if pose_weights(prep) is not None:
