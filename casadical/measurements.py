@@ -146,6 +146,7 @@ class Measurements:
             raise ValueError(f"{self.source}: a target has some coordinates NaN: give all of x, y, z or none")
         if miss.all(axis=(1, 2)).any():
             m = int(np.argmax(miss.all(axis=(1, 2))))
+            assert self.pose is not None  # filled before
             raise ValueError(f"{self.source}: pose {self.pose[m]} has no measured target: remove it")
         labels = list(self.target_labels) if self.target_labels is not None else list(range(1, t.shape[1] + 1))
         if len(labels) != t.shape[1]:

@@ -293,7 +293,9 @@ def _target_residuals(model: RobotModel, sets: dict, results: list, sig: dict):
     import pandas as pd
 
     tools = model.tool_groups
-    done, start, kin0 = [], [], None
+    done: list = []
+    start: list = []
+    kin0 = None
     for k, g in enumerate(tools):
         kin = _kinematics(model, frozenset(t for t in tools if t != g))
         kin0 = kin0 or kin

@@ -317,3 +317,11 @@ def test_ipopt_and_robust_losses_refuse_targets_clearly(example):
         calibrate(model, meas, "ipopt")
     with pytest.raises(ValueError, match=r"robust losses \(--loss\) are not available with measurement setups"):
         calibrate(model, meas, "two-step", loss="huber")
+
+
+def test_only_one_point_files_take_the_fast_reader(tmp_path):
+    from casadical.data import _several_targets
+
+    assert not _several_targets(_write(tmp_path, "plain.csv", "pose,q1,x,y,z\n1,0,1,2,3\n"))
+    assert _several_targets(_write(tmp_path, "wide.csv", "pose,q1,x,y,z,x2,y2,z2\n1,0,1,2,3,4,5,6\n"))
+    assert _several_targets(_write(tmp_path, "long.csv", "pose,target,q1,x,y,z\n1,1,0,1,2,3\n"))

@@ -36,18 +36,19 @@ class TargetPositions(PositionObservation):
     def __init__(self, P: np.ndarray, Q: np.ndarray, kin, label: Any, sigma: np.ndarray | None = None) -> None:
         super().__init__(np.ascontiguousarray(P, dtype=float), sigma)
         self.Q, self.kin, self.target = Q, kin, label
+        self._Q = Q  # the same array, typed: Observation.Q may be None for the main rows
 
     def residual(self, kin, eta: np.ndarray, Q: np.ndarray) -> np.ndarray:
-        return super().residual(self.kin, eta, self.Q)
+        return super().residual(self.kin, eta, self._Q)
 
     def jacobian(self, kin, eta: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return super().jacobian(self.kin, eta, self.Q)
+        return super().jacobian(self.kin, eta, self._Q)
 
     def separable(self, kin, r: np.ndarray, Q: np.ndarray) -> dict[str, Any]:
-        return super().separable(self.kin, r, self.Q)
+        return super().separable(self.kin, r, self._Q)
 
     def drc(self, kin, r: np.ndarray, t: np.ndarray, Q: np.ndarray) -> np.ndarray:
-        return super().drc(self.kin, r, t, self.Q)
+        return super().drc(self.kin, r, t, self._Q)
 
 
 def _sigma(meas: Measurements, sigma_pos: float | None) -> np.ndarray | None:
@@ -77,9 +78,10 @@ class Targets(Setup):
     def __init__(self, meas: Measurements, model, first: int = 1, sigma_pos: float | None = None) -> None:
         self.labels = list(meas.target_labels or range(1, meas.n_targets + 1))
         self.first = int(first)
-        self.parts = []
+        self.parts: list[tuple[int, np.ndarray, np.ndarray, np.ndarray | None]] = []
         for k in range(self.first, meas.n_targets):
             mk = meas.target(k)
+            assert mk.p is not None  # one target's points
             self.parts.append((k, mk.p, mk.q_internal(model), _sigma(mk, sigma_pos)))
         self.source = meas.source
 
