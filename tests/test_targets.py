@@ -325,3 +325,30 @@ def test_only_one_point_files_take_the_fast_reader(tmp_path):
     assert not _several_targets(_write(tmp_path, "plain.csv", "pose,q1,x,y,z\n1,0,1,2,3\n"))
     assert _several_targets(_write(tmp_path, "wide.csv", "pose,q1,x,y,z,x2,y2,z2\n1,0,1,2,3,4,5,6\n"))
     assert _several_targets(_write(tmp_path, "long.csv", "pose,target,q1,x,y,z\n1,1,0,1,2,3\n"))
+
+
+def test_fk_gives_each_targets_table(example, tmp_path):
+    import pandas as pd
+
+    from casadical.cli import main
+
+    data = REPO / "tests" / "data" / "setups"
+    out = tmp_path / "cal"
+    assert (
+        main(
+            [
+                "calibrate",
+                str(data / "targets_model.txt"),
+                str(data / "targets_wide.csv"),
+                "--out",
+                str(out),
+                "-q",
+                "--no-figures",
+            ]
+        )
+        == 0
+    )
+    assert main(["fk", str(out / "model.txt"), str(data / "targets_long.csv"), "--out", str(tmp_path / "fk.csv")]) == 0
+    fk = pd.read_csv(tmp_path / "fk.csv")
+    assert list(fk["target"].unique()) == [1, 2, 3] and len(fk) == 36
+    assert fk["error_mm"].mean() < 0.05  # validation poses: noise 0.01 mm per axis

@@ -236,6 +236,8 @@ def _cmd_fk(args) -> int:
         preflight(args.out, [args.model, args.data], folder=False)
     m = load_model(args.model)
     meas = load_measurements(args.data, m, require_positions=False)
+    if len(m.tool_groups) > 1 or meas.n_targets > 1:
+        return _fk_targets(args, m, meas)
     fk = fk_arrays(m, meas)
     if args.out is not None:
         _write_fk(args.out, m, meas, fk, [args.model, args.data])
@@ -248,6 +250,37 @@ def _cmd_fk(args) -> int:
         print(
             f"\nposition error over {len(e)} poses: mean {e.mean():.4f} mm, rms {np.sqrt((e**2).mean()):.4f} mm, "
             f"max {e.max():.4f} mm (pose {meas.pose[int(np.argmax(e))]}); dx, dy, dz = measured − predicted"
+        )
+    return 0
+
+
+def _fk_targets(args, m, meas) -> int:
+    """``fk`` of a model with one tool block per target: the table per target (column ``target``)."""
+    from ..observations.targets import split_targets
+
+    if meas.p is not None or meas.targets is not None:
+        split_targets(m, meas)  # the target count must be the tool block count (the error names the fix)
+    frames = []
+    for k, g in enumerate(m.tool_groups):
+        sub, _ = m.single_tool(g)
+        mk = meas.target(k) if meas.targets is not None else meas  # no positions: every pose
+        df = _fk_frame(sub, mk, fk_arrays(sub, mk))
+        df.insert(1, "target", (meas.target_labels or range(1, len(m.tool_groups) + 1))[k])
+        frames.append(df)
+    df = pd.concat(frames, ignore_index=True)
+    if args.out is not None:
+        from ..outputs import atomic_write_csv
+
+        atomic_write_csv(args.out, df, inputs=[args.model, args.data], float_format="%.6f")
+        print(f"wrote {args.out}")
+    with pd.option_context("display.max_rows", None, "display.width", 160):
+        print(df.drop(columns=[c for c in df.columns if c.startswith("q")]).to_string(index=False))
+    if "error_mm" in df:
+        per = df.groupby("target", sort=False)["error_mm"].agg(["mean", "max"])
+        print(
+            "\nposition error per target (mm, mean/max): "
+            + ", ".join(f"{t}: {r['mean']:.4f}/{r['max']:.4f}" for t, r in per.iterrows())
+            + "; dx, dy, dz = measured − predicted"
         )
     return 0
 
