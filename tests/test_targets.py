@@ -352,3 +352,15 @@ def test_fk_gives_each_targets_table(example, tmp_path):
     fk = pd.read_csv(tmp_path / "fk.csv")
     assert list(fk["target"].unique()) == [1, 2, 3] and len(fk) == 36
     assert fk["error_mm"].mean() < 0.05  # validation poses: noise 0.01 mm per axis
+
+
+def test_identifiability_and_design_see_every_target(tmp_path, capsys):
+    from casadical.cli import main
+
+    data = REPO / "tests" / "data" / "setups"
+    model, wide = str(data / "targets_model.txt"), str(data / "targets_wide.csv")
+    assert main(["identifiability", model, wide]) == 0
+    out = capsys.readouterr().out
+    assert "30 poses, 270 position equations, 37 parameters" in out and "37 of 37" in out
+    assert main(["design", model, wide, "-k", "12", "--out", str(tmp_path / "d.csv")]) == 0
+    assert "chose 12 of 30 candidate poses" in capsys.readouterr().out

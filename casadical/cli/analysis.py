@@ -151,6 +151,10 @@ def _analysis_kinematics(model, args):
     """
     from ..solvers.rows import DEFAULT_ANALYSIS_SIGMA, StackedKinematics
 
+    if len(model.tool_groups) > 1:  # one tool block per target: every target's position rows
+        from ..observations.targets import TargetsKinematics
+
+        return TargetsKinematics(model)
     kin = Kinematics(model)
     use = args.orientation == "joint" or (args.orientation is None and model.has_orientation)
     if not use:

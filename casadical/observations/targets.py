@@ -22,7 +22,7 @@ from ..measurements import DataError, Measurements
 from .position import PositionObservation
 from .setup import Setup
 
-__all__ = ["Targets", "TargetPositions", "split_targets", "target_tool_groups"]
+__all__ = ["Targets", "TargetPositions", "TargetsKinematics", "split_targets", "target_tool_groups"]
 
 
 class TargetPositions(PositionObservation):
@@ -131,3 +131,40 @@ def split_targets(
         )
     main = meas.target(0)
     return main, [Targets(meas, model, 1, sigma_pos)]
+
+
+class TargetsKinematics:
+    """A :class:`~casadical.kinematics.Kinematics` look-alike with the position rows of every tool block:
+    3 rows per target, the targets of a pose together (``rows_per_pose`` = 3K).
+
+    For ``identifiability`` and ``design`` of a model with one tool block per target: every target at
+    every pose (a candidate set). Everything else is delegated to target 1's Kinematics.
+    """
+
+    def __init__(self, model) -> None:
+        from ..kinematics import Kinematics
+
+        tools = model.tool_groups
+        self._kins = [Kinematics(model, frozenset(t for t in tools if t != g)) for g in tools]
+        self.rows_per_pose = 3 * len(tools)
+
+    def __getattr__(self, name):
+        return getattr(self._kins[0], name)
+
+    def _stack(self, blocks: list[np.ndarray], M: int) -> np.ndarray:
+        """Per-target row blocks (3M, …) → the rows of each pose's targets together (3KM, …)."""
+        tail = blocks[0].shape[1:]
+        return np.concatenate([b.reshape(M, 3, *tail) for b in blocks], axis=1).reshape(-1, *tail)
+
+    def jacobian_batch(self, eta, Q) -> tuple[np.ndarray, np.ndarray]:
+        parts = [k.jacobian_batch(eta, Q) for k in self._kins]
+        M = np.atleast_2d(Q).shape[0]
+        return self._stack([np.ravel(p) for p, _ in parts], M), self._stack([J for _, J in parts], M)
+
+    def rc_batch(self, r, Q) -> tuple[np.ndarray, np.ndarray]:
+        parts = [k.rc_batch(r, Q) for k in self._kins]
+        M = np.atleast_2d(Q).shape[0]
+        return self._stack([R for R, _ in parts], M), self._stack([np.ravel(c) for _, c in parts], M)
+
+    def drc_batch(self, r, t, Q) -> np.ndarray:
+        return self._stack([k.drc_batch(r, t, Q) for k in self._kins], np.atleast_2d(Q).shape[0])
