@@ -364,3 +364,15 @@ def test_identifiability_and_design_see_every_target(tmp_path, capsys):
     assert "30 poses, 270 position equations, 37 parameters" in out and "37 of 37" in out
     assert main(["design", model, wide, "-k", "12", "--out", str(tmp_path / "d.csv")]) == 0
     assert "chose 12 of 30 candidate poses" in capsys.readouterr().out
+
+
+def test_write_measurements_round_trips_the_wide_form(example, tmp_path):
+    from casadical.data import write_measurements
+
+    _, meas = example
+    write_measurements(meas, tmp_path / "again.csv")
+    again = load_measurements(tmp_path / "again.csv")
+    np.testing.assert_allclose(again.targets, meas.targets, equal_nan=True)
+    np.testing.assert_array_equal(again.pose, meas.pose)
+    sub = meas.subset(np.arange(5))
+    assert sub.targets.shape == (5, 3, 3) and sub.target_labels == [1, 2, 3]
