@@ -150,7 +150,10 @@ def _near_directions(prep, res, jac: _FreeJacobian | None = None) -> list:
         return []
     idx = prep.extra.get("rank_index")
     try:
-        J = (jac or _FreeJacobian(prep, res))(None if idx is None else idx[idx < prep.M])
+        if prep.setups:  # the stacked rows: a setup's rows see parameters the main rows do not (other tools)
+            J = np.asarray(prep.jacobian(res.eta[prep.free][: prep.free_model.n_params])[1], float)
+        else:
+            J = (jac or _FreeJacobian(prep, res))(None if idx is None else idx[idx < prep.M])
     except Exception:  # noqa: BLE001 - a diagnosis, never a reason to lose the fit
         return []
     if jac is not None and jac.hit is not None and jac.hit[1] is J:

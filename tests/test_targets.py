@@ -313,7 +313,7 @@ def test_ipopt_and_robust_losses_refuse_targets_clearly(example):
     from casadical.solvers import calibrate
 
     model, meas = example
-    with pytest.raises(ValueError, match="ipopt does not take measurement setups"):
+    with pytest.raises(ValueError, match="ipopt takes tool positions and poses only, not measurement setups"):
         calibrate(model, meas, "ipopt")
     with pytest.raises(ValueError, match=r"robust losses \(--loss\) are not available with measurement setups"):
         calibrate(model, meas, "two-step", loss="huber")
