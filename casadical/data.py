@@ -231,7 +231,15 @@ def _several_targets(path: Path) -> bool:
     return "target" in low or any(len(h) > 1 and h[0] in "xyz" and h[1:].isdigit() for h in low)
 
 
-def _load_targets(src, rows, line_of, seen, qcols, has_r, model) -> Measurements:
+def _load_targets(
+    src: str,
+    rows: list[list[str]],
+    line_of: list[int],
+    seen: dict[str, int],
+    qcols: list[str],
+    has_r: bool,
+    model: RobotModel | None,
+) -> Measurements:
     """Measurements with several targets from the wide (x1,y1,z1,…) or long (pose, target, x, y, z) form."""
     if has_r:
         raise DataError(
@@ -264,7 +272,9 @@ def _load_targets(src, rows, line_of, seen, qcols, has_r, model) -> Measurements
         raise DataError(str(exc)) from None
 
 
-def _wide_targets(src, body, lines, seen, triples) -> np.ndarray:
+def _wide_targets(
+    src: str, body: list[list[str]], lines: list[int], seen: dict[str, int], triples: list[tuple[str, str, str]]
+) -> np.ndarray:
     """(M, K, 3) points of the wide columns; three empty cells are a missing target (NaN)."""
     out = np.full((len(body), len(triples), 3), np.nan)
     for k, row in enumerate(body):
@@ -284,7 +294,9 @@ def _wide_targets(src, body, lines, seen, triples) -> np.ndarray:
     return out
 
 
-def _long_targets(src, body, lines, seen, qcols, n_header):
+def _long_targets(
+    src: str, body: list[list[str]], lines: list[int], seen: dict[str, int], qcols: list[str], n_header: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list, list[int]]:
     """The long form: rows ``pose, target, q…, x, y, z``, one per target of a pose → (q, points, pose,
     target labels, the first row of each pose)."""
     if "pose" not in seen:
@@ -319,9 +331,9 @@ def _long_targets(src, body, lines, seen, qcols, n_header):
     order = list(first.values())
     pts = np.full((len(order), len(labels), 3), np.nan)
     slot = {p: m for m, p in enumerate(first)}
-    col = {t: c for c, t in enumerate(labels)}
+    which = {t: c for c, t in enumerate(labels)}
     for k, (p, t) in enumerate(zip(poses, tags)):
-        pts[slot[p], col[t]] = arr[k, n:]
+        pts[slot[p], which[t]] = arr[k, n:]
     pose = np.array([_pose_label(body[k], seen, k) for k in order])
     return arr[order, :n], pts, pose, [_int_or_text(t) for t in labels], order
 
