@@ -317,5 +317,5 @@ def test_icub_through_the_cli_with_model_file_priors(icub, tmp_path):
 
 
 def test_ipopt_refuses_priors_clearly(puma):
-    with pytest.raises(ValueError, match="ipopt does not take measurement setups"):
+    with pytest.raises(ValueError, match="ipopt takes tool positions and poses only, not measurement setups"):
         calibrate(puma.model, puma.data, "ipopt", sigma_pos=SIGMA, setups=[PriorSetup({"j2.rx": 0.1})])
