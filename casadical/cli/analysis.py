@@ -24,6 +24,7 @@ from ..model import load_model
 from ..outputs import atomic_file, atomic_write_csv, preflight
 from . import fraction, positive_int
 from .options import default_out
+from .setup_flags_priors import _add_priors_flags
 
 __all__ = ["register", "cmd_identifiability", "cmd_design", "DESIGN_OUT"]
 
@@ -44,6 +45,7 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
     if args.at == "random":
         eta = random_near_nominal(model, eta, seed=args.seed)
     rtol = NULL_RTOL if args.rtol is None else args.rtol
+    prior_lines = _prior_lines(args, kin, model, Q, eta, rtol)  # before the report: a missing σ is an error
     rep = identifiability_report(kin, model, Q, eta, rtol=rtol, seed=args.seed)
     st = rep.structural
     where = "the model's values" if args.at == "nominal" else f"a random point near them (seed {args.seed})"
@@ -83,6 +85,8 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
         print("\nstructurally unidentifiable directions (at a random point near these values):")
         for d in st.directions_structural:
             print(f"  {d.text}    (σ/σmax = {d.sigma_rel:.2g})")
+    if prior_lines:
+        print("\n".join(prior_lines))
     from .setup_flags_contacts import contact_notes  # sockets/planes: what no instrument-free row can see
 
     print("".join(f"\n{n}" for n in contact_notes(args, model)))
@@ -90,6 +94,17 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
         atomic_write_csv(args.out, rep.table(), [args.model, args.data], float_format="%.10g")
         print(f"\nwrote {args.out}")
     return 0
+
+
+def _prior_lines(args, kin, model, Q, eta, rtol) -> list[str]:
+    """The posterior rank and condition with the prior flags / the model file's priors ([] without)."""
+    from ..observations.priors import posterior_identifiability, posterior_report
+    from .setup_flags_priors import prior_setup_from_args
+
+    setup = prior_setup_from_args(args, model)
+    if setup is None:
+        return []
+    return posterior_report(posterior_identifiability(kin, model, Q, eta, setup, args.sigma_pos, rtol), setup)
 
 
 def cmd_design(args: argparse.Namespace) -> int:
@@ -154,6 +169,10 @@ def _analysis_kinematics(model, args):
     """
     from ..solvers.rows import DEFAULT_ANALYSIS_SIGMA, StackedKinematics
 
+    if len(model.tool_groups) > 1:  # one tool block per target: every target's position rows
+        from ..observations.targets import TargetsKinematics
+
+        return TargetsKinematics(model)
     kin = Kinematics(model)
     use = args.orientation == "joint" or (args.orientation is None and model.has_orientation)
     if not use:
@@ -247,6 +266,7 @@ def register(sub) -> None:
         help="rank tolerance relative to σmax of the column-normalised J (default 1e-8)",
     )
     _fit_args(p)
+    _add_priors_flags(p)
     from .setup_flags_contacts import _add_contacts_flags
 
     _add_contacts_flags(p)

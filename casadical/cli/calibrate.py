@@ -36,7 +36,8 @@ from ..solvers import Options, parse_method_spec
 from ..solvers.spec import MethodSpec
 from . import positive_float, positive_int
 from .options import OUT_HELP, default_out
-from .setup_flags_contacts import _add_contacts_flags, setup_builder
+from .setup_flags_contacts import _add_contacts_flags, _contacts_setups
+from .setup_flags_priors import _add_priors_flags, _priors_setups
 
 __all__ = ["register", "run_calibration", "calibration_tables", "write_outputs", "calibrated_models", "method_specs"]
 
@@ -152,8 +153,9 @@ def _calibrate(args, specs: list[MethodSpec], worker) -> int:
         "loss": args.loss,
         "f_scale": args.f_scale,
         "reject_outliers": args.reject_outliers,
-        "setups": setup_builder(args),  # sockets, planes (the data's point/plane columns), --distance
     }
+    # built once model and data are read: priors; sockets, planes (the data's point/plane columns), --distance
+    fit["setups"] = lambda model, meas: _priors_setups(args, model, meas) + _contacts_setups(args, model, meas)
     model, results, tables, _ = run_calibration(
         args.model,
         args.data,
@@ -303,6 +305,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--format", choices=["csv", "parquet"], default="csv", help="format of the output tables")
     add_fit_arguments(p)
+    _add_priors_flags(p)
     _add_contacts_flags(p)
     p.add_argument(
         "--loss",

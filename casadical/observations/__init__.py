@@ -11,6 +11,7 @@ from .base import Observation
 from .contacts import DistancePriorObservation, FixedPointObservation, FixedPointSetup, PlaneObservation, PlaneSetup
 from .pose import OrientationObservation, PoseObservation
 from .position import PositionObservation
+from .priors import PriorSetup
 from .setup import Setup
 from .stack import (
     ORIENTATION_MODES,
@@ -59,4 +60,8 @@ OBSERVATIONS: dict[str, type[Observation]] = {
 }
 
 #: kind → measurement setup class (casadical.observations.setup.Setup)
-SETUPS: dict[str, type[Setup]] = {FixedPointSetup.kind: FixedPointSetup, PlaneSetup.kind: PlaneSetup}
+SETUPS: dict[str, type[Setup]] = {
+    PriorSetup.kind: PriorSetup,
+    FixedPointSetup.kind: FixedPointSetup,
+    PlaneSetup.kind: PlaneSetup,
+}

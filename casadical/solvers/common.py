@@ -305,7 +305,7 @@ def finish(
     msgs = list(prep.messages)
     full_msg = message if not msgs else message + " | " + " | ".join(msgs)
     n_free = int(prep.free.sum())
-    rows = 3 * prep.M
+    rows = prep.n_rows if prep.setups else 3 * prep.M  # a setup's rows (priors, sockets) count too
     res = CalibrationResult(
         n_free=n_free,
         dof=rows - n_free,
