@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from scipy.spatial.transform import Rotation
 
 from casadical.contact_data import has_contact_columns, load_contacts
 from casadical.data import DataError
@@ -202,7 +203,7 @@ def test_every_solver_loop_fits_sockets(ur5, method):
     err_ref, _, _ = _pair_errors(ur5, ref)
     assert np.abs(err - err_ref).max() < 1e-4  # the same calibrated chain as two-step's (its test: accuracy)
     names = res.analysis.prep.model.names
-    assert "setup.point.A.tx" in names and "setup.distance.A-B.rz" in names
+    assert "setup.point.A.tx" in names and sum(n.startswith("setup.distance.A-B.r") for n in names) == 2
 
 
 def test_without_a_distance_scale_and_base_are_named(ur5):
@@ -259,7 +260,13 @@ def test_plane_contact_recovered_within_its_identifiable_subspace(ur5):
     assert len(unseen) >= 7
     # the identifiable quantity: the distance from the plane of fresh touching poses
     model = prep.model
-    th, ph, d = (res.eta[model.names.index(f"setup.plane.table.{a}")] for a in ("rz", "ry", "tx"))
+    th, ph, d = (res.eta[k] for k, n in enumerate(model.names) if n.startswith("setup.plane.table."))
+    # the names say the parametrisation: n = R_y(ry)·R_x(rx)·ẑ (the normal's nearest axis z is not named)
+    assert [n for n in model.names if n.startswith("setup.plane.")] == [
+        f"setup.plane.table.{a}" for a in ("ry", "rx", "tx")
+    ]
+    Ry, Rx = (Rotation.from_euler(a, v).as_matrix() for a, v in (("y", th), ("x", ph)))
+    np.testing.assert_allclose(setup.normal("table", th, ph), Ry @ Rx @ [0.0, 0.0, 1.0], atol=1e-12)
     n = setup.normal("table", th, ph)
     robot = model.chain_only()
     P = Kinematics(robot).positions(np.asarray(res.eta)[: robot.n_params], Qfresh)
@@ -321,7 +328,7 @@ def test_cli_sockets_with_a_distance_writes_the_setup(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     params = pd.read_csv(out / "parameters.csv").set_index("name")
     assert params.loc["setup.point.A.tx", "unit"] == "mm"
-    assert params.loc["setup.distance.A-B.rz", "unit"] == "deg"
+    assert params.loc["setup.distance.A-B.ry", "unit"] == "deg"  # u = R_y(ry)·R_x(rx)·ẑ: B − A is near +z
     truth = pd.read_csv(DATA / "truth.csv").set_index("name")["value"]
     A = params.loc[["setup.point.A.tx", "setup.point.A.ty", "setup.point.A.tz"], "estimate"].to_numpy(float)
     assert np.all(np.isfinite(A))
@@ -356,7 +363,7 @@ def test_plane_file_reads_and_fits(tmp_path):
     proc = _cli("calibrate", "puma560", DATA / "plane.csv", "--out", out, "--no-figures")
     assert proc.returncode == 0, proc.stderr[-2000:]
     params = pd.read_csv(out / "parameters.csv").set_index("name")
-    assert {"setup.plane.table.rz", "setup.plane.table.ry", "setup.plane.table.tx"} <= set(params.index)
+    assert {"setup.plane.table.ry", "setup.plane.table.rx", "setup.plane.table.tx"} <= set(params.index)
     assert "the base transform and the scale cannot be determined" in proc.stdout
 
 

@@ -8,19 +8,17 @@ pose: e = W (s − p(η, q)) (3 rows; "measured" 0, prediction p − s), so the
 locations are linear parameters: two-step and varpro project them out with the
 robot's translations (the prediction's R has −I on the label's columns).
 
-**Known distance** ``A,B,MM[,SIGMA]``: s_B = s_A + D·u(θ, φ), with
-u(θ, φ) = R₀ (cos φ cos θ, cos φ sin θ, sin φ) and R₀ the frame of the start
-direction (the nominal B − A): θ (``setup.distance.A-B.rz``) and φ
-(``…ry``) are the direction's tilts from the start direction (nonlinear,
-start 0); s_A stays linear. Without SIGMA, D = MM exactly (in c); with
-SIGMA, D is a linear setup translation ``…tx`` (start MM) with the prior row
-(MM − D)/σ (pose −1).
+**Known distance** ``A,B,MM[,SIGMA]``: s_B = s_A + D·u, with the unit direction u from two angles
+(group ``setup.distance.A-B``, nonlinear); s_A stays linear. Without SIGMA, D = MM exactly (in c); with
+SIGMA, D is a linear setup translation ``…tx`` (start MM) with the prior row (MM − D)/σ (pose −1).
 
-**Plane contact** (:class:`PlaneSetup`, kind ``plane``): the tip lies on an
-unknown plane per label, residual e = −W (n·p − d) (one row per pose), with
-n = u(θ, φ) (``setup.plane.<label>.rz``, ``.ry``: tilts from the start
-normal, the normal of the best plane through the nominal tool points) and d
-(``.tx``, mm) a linear setup translation.
+**Plane contact** (:class:`PlaneSetup`, kind ``plane``): the tip lies on an unknown plane per label,
+residual e = −W (n·p − d) (one row per pose), with the unit normal n from two angles (group
+``setup.plane.<label>``, nonlinear) and d (``.tx``, mm) a linear setup translation.
+
+The two angles of a direction are named by the axes they turn about (:func:`direction_frame`):
+u = R_a(θ_a)·R_b(θ_b)·ê, a and b the axes of the first and second angle, ê the coordinate axis nearest
+the start direction (the one not named), e.g. a table's normal n = R_y(ry)·R_x(rx)·ẑ.
 """
 
 from __future__ import annotations
@@ -86,21 +84,42 @@ class Distance:
         return f"setup.distance.{self.a}-{self.b}"
 
 
-def direction_frame(u0: np.ndarray) -> np.ndarray:
-    """R₀: an orthonormal frame whose first column is the unit vector ``u0``."""
+_AXES = "XYZ"
+
+
+def direction_frame(u0: np.ndarray) -> tuple[np.ndarray, str, str, float, float]:
+    """The angles of a unit vector near ``u0``: (R₀, axis of θ, axis of φ, θ₀, φ₀ in rad).
+
+    The reference axis e_k is the coordinate axis nearest ``u0`` (largest |component|); R₀ = [e_k, e_k+1,
+    e_k+2] (cyclic, right-handed) and u(θ, φ) = R_{e_k+2}(θ)·R_{e_k+1}(φ)·e_k: a rotation about the
+    second-named axis by φ, then about the first-named by θ, of the one axis not named. |sin φ| ≤ 1/√2
+    near ``u0``: far from the parametrisation's singularity (u along ±e_k+2).
+    """
     u0 = np.asarray(u0, float) / np.linalg.norm(u0)
-    helper = np.eye(3)[int(np.argmin(np.abs(u0)))]
-    v = np.cross(u0, helper)
-    v /= np.linalg.norm(v)
-    return np.column_stack([u0, v, np.cross(u0, v)])
+    k = int(np.argmax(np.abs(u0)))
+    idx = [k, (k + 1) % 3, (k + 2) % 3]
+    R0 = np.eye(3)[:, idx]
+    v = R0.T @ u0
+    theta, phi = float(np.arctan2(v[1], v[0])), float(-np.arcsin(np.clip(v[2], -1.0, 1.0)))
+    return R0, _AXES[idx[2]], _AXES[idx[1]], theta, phi
 
 
 def unit_direction(R0: np.ndarray, theta: float, phi: float) -> tuple[np.ndarray, np.ndarray]:
-    """u = R₀ (cos φ cos θ, cos φ sin θ, sin φ) and ∂u/∂(θ, φ) (3 × 2)."""
+    """u = R₀ (cos φ cos θ, cos φ sin θ, −sin φ) and ∂u/∂(θ, φ) (3 × 2)."""
     ct, st, cp, sp = np.cos(theta), np.sin(theta), np.cos(phi), np.sin(phi)
-    u = R0 @ np.array([cp * ct, cp * st, sp])
-    du = R0 @ np.array([[-cp * st, -sp * ct], [cp * ct, -sp * st], [0.0, cp]])
+    u = R0 @ np.array([cp * ct, cp * st, -sp])
+    du = R0 @ np.array([[-cp * st, -sp * ct], [cp * ct, -sp * st], [0.0, -cp]])
     return u, du
+
+
+def _angle_elements(u0: np.ndarray, group: str) -> tuple[np.ndarray, list[Element]]:
+    """R₀ and the two angle elements (start values from ``u0``, deg) of a direction near ``u0``."""
+    R0, a_theta, a_phi, theta, phi = direction_frame(u0)
+    els = [
+        Element("R", "C", "I", a_theta, float(np.degrees(theta)), group=group),
+        Element("R", "C", "I", a_phi, float(np.degrees(phi)), group=group),
+    ]
+    return R0, els
 
 
 def _slots(fm: RobotModel, group: str) -> list[tuple[int, int, float]]:
@@ -408,8 +427,9 @@ class FixedPointSetup(Setup):
                 els += [Element("T", "C", "I", a, float(v), group=grp) for a, v in zip("XYZ", centre[g.label])]
         for d in self.distances:
             u0 = centre[d.b] - centre[d.a]
-            self._R0[d.group] = direction_frame(u0 if np.linalg.norm(u0) > 1e-9 else np.array([1.0, 0.0, 0.0]))
-            els += [Element("R", "C", "I", "Z", 0.0, group=d.group), Element("R", "C", "I", "Y", 0.0, group=d.group)]
+            R0, angles = _angle_elements(u0 if np.linalg.norm(u0) > 1e-9 else np.array([1.0, 0.0, 0.0]), d.group)
+            self._R0[d.group] = R0
+            els += angles
             if d.sigma is not None:
                 els.append(Element("T", "C", "I", "X", float(d.mm), group=d.group))
         return els
@@ -463,13 +483,10 @@ class PlaneSetup(Setup):
             P = _nominal_points(model, g.q)
             c = P.mean(0)
             n0 = np.linalg.svd(P - c)[2][-1] if len(P) >= 3 else np.array([0.0, 0.0, 1.0])
-            self._R0[g.label] = direction_frame(n0)
+            n0 = n0 * np.sign(n0[int(np.argmax(np.abs(n0)))])  # the normal points along + its nearest axis
             grp = f"setup.plane.{g.label}"
-            els += [
-                Element("R", "C", "I", "Z", 0.0, group=grp),
-                Element("R", "C", "I", "Y", 0.0, group=grp),
-                Element("T", "C", "I", "X", float(n0 @ c), group=grp),
-            ]
+            self._R0[g.label], angles = _angle_elements(n0, grp)
+            els += [*angles, Element("T", "C", "I", "X", float(n0 @ c), group=grp)]
         return els
 
     def observations(self, free_model: RobotModel, kinematics: KinematicsFor) -> list[Observation]:
