@@ -376,3 +376,28 @@ def test_write_measurements_round_trips_the_wide_form(example, tmp_path):
     np.testing.assert_array_equal(again.pose, meas.pose)
     sub = meas.subset(np.arange(5))
     assert sub.targets.shape == (5, 3, 3) and sub.target_labels == [1, 2, 3]
+
+
+def test_compensate_takes_one_tool_block(tmp_path, capsys):
+    """compensate of a model with one tool block per target: --tool-block K chooses the tool point."""
+    import pandas as pd
+
+    from casadical.cli import main
+
+    data = REPO / "tests" / "data" / "setups"
+    model = str(data / "targets_model.txt")
+    cal = tmp_path / "cal"
+    assert main(["calibrate", model, str(data / "targets_wide.csv"), "--out", str(cal), "-q", "--no-figures"]) == 0
+    assert main(["fk", str(cal / "model.txt"), str(data / "targets_long.csv"), "--out", str(tmp_path / "fk.csv")]) == 0
+    fk = pd.read_csv(tmp_path / "fk.csv")
+    fk = fk[fk["target"] == 2]
+    pd.DataFrame({"pose": fk["pose"], "x": fk["x_pred_mm"], "y": fk["y_pred_mm"], "z": fk["z_pred_mm"]}).to_csv(
+        tmp_path / "targets.csv", index=False
+    )
+    args = ["compensate", str(cal / "model.txt"), str(tmp_path / "targets.csv"), "--nominal", model, "--no-figures"]
+    assert main([*args, "--out", str(tmp_path / "c0")]) == 1
+    assert "choose the tool point of the targets with --tool-block K (1..3)" in capsys.readouterr().err
+    assert main([*args, "--tool-block", "2", "--out", str(tmp_path / "c2")]) == 0
+    out = pd.read_csv(tmp_path / "c2" / "compensated.csv")
+    assert (out["status"] == "ok").all() and out["error_after_mm"].max() < 1e-6
+    assert out["sigma_pred_mm"].notna().all()  # the covariance of tool 2's chain

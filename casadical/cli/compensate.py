@@ -204,6 +204,7 @@ def _cmd_compensate(args: argparse.Namespace) -> int:
     t = read_targets(args.targets, cal.n_joints)
     notes = []
     cov = read_covariance_csv(cov_path, cal) if cov_path else None
+    cal, nominal, cov = _tool_block(args, cal, nominal, cov)
     if cov is None:
         notes.append(f"no covariance.csv beside {args.cal_model} (or in --params): sigma_pred_mm is empty")
     poses = None
@@ -233,6 +234,31 @@ def _cmd_compensate(args: argparse.Namespace) -> int:
         o.write_text("report.md", report_markdown(res, args, notes, fig))
     _print_summary(res, notes, args.out, not args.figures)
     return 0
+
+
+def _tool_block(args, cal, nominal, cov):
+    """A calibrated model with one tool block per target: the chain of ``--tool-block K`` only (its
+    covariance the marginal of that chain's parameters; the nominal model's K-th block if it has as many)."""
+    tools = cal.tool_groups
+    k = getattr(args, "tool_block", None)
+    if len(tools) <= 1:
+        if k not in (None, 1):
+            raise ValueError(f"--tool-block {k}: {args.cal_model} has one tool block")
+        return cal, nominal, cov
+    if k is None or not 1 <= k <= len(tools):
+        raise ValueError(
+            f"{args.cal_model}: the model has {len(tools)} tool blocks ({', '.join(tools)}), one per target: "
+            f"choose the tool point of the targets with --tool-block K (1..{len(tools)})"
+        )
+    sub, idx = cal.single_tool(tools[k - 1])
+    if cov is not None:
+        rename = {cal.names[i]: n for i, n in zip(idx, sub.names)}
+        names, C = cov
+        keep = [j for j, n in enumerate(names) if n in rename]
+        cov = ([rename[names[j]] for j in keep], C[np.ix_(keep, keep)])
+    if len(nominal.tool_groups) == len(tools):
+        nominal = nominal.single_tool(nominal.tool_groups[k - 1])[0]
+    return sub, nominal, cov
 
 
 def _write_csv(o, df, rows: int = 100_000) -> None:
@@ -405,6 +431,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="registration poses (the calibration measurements' q1..qn); default 1000 seeded "
         "configurations within the joint ranges",
+    )
+    p.add_argument(
+        "--tool-block",
+        type=int,
+        default=None,
+        metavar="K",
+        help="with one tool block per target (tool1, tool2, …): the tool point the targets are for",
     )
     p.add_argument(
         "--figures", action=argparse.BooleanOptionalAction, default=True, help="draw figures/compensation.png"
