@@ -144,6 +144,9 @@ def calibration_tables(
             if val is not None:  # the validation data must have the same targets
                 split_targets(model, val)
         results, prep = solve_methods(model, fit_cal, methods, method_options, opts, progress, fit, fixed)
+        if fit_cal is not cal:  # several targets: every pose counts, also one without target 1
+            for r in results:
+                r.n_poses = cal.M
         compile_times(results)
         # with setups the results' η holds the setup's parameters too (prep.model: off the chain)
         tables = result_tables(prep.model, cal, val, results, fit)

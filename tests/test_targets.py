@@ -282,6 +282,8 @@ def test_example_file_calibrates_end_to_end(tmp_path):
     assert set(r["target"]) == {1, 2, 3} and set(r["set"]) == {"calibration", "validation"}
     assert r["error_mm"].mean() < 0.05
     assert "targets per pose" in (out / "report.md").read_text()
+    summary = pd.read_csv(out / "summary.csv")
+    assert (summary["n_poses"] == 30).all() and (summary["n_rows"] == 3 * (30 + 24 + 30)).all()
     params = pd.read_csv(out / "parameters.csv")
     assert {"tool1.tx", "tool3.tz"} <= set(params["name"])
     assert "block tool3" in (out / "model_two-step.txt").read_text()
