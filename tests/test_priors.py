@@ -154,6 +154,7 @@ def test_model_file_priors_and_flags_win(tmp_path):
     assert prior_sigmas(m) == {tx: 3.0, ry: 0.2}
     assert prior_sigmas(m, {tx: 1.0}, trans_mm=2.0) == {tx: 1.0, ry: 0.2, "tool.tx": 2.0, "tool.tz": 2.0}
     assert prior_sigmas(m, use_file=False) == {}
+    assert prior_sigmas(m, {"j1.tx": 1.0}, use_file=False) == {"base.tx": 1.0}  # the old (v1) name of base.tx
 
 
 def _cli(*args, cwd=ROOT):
