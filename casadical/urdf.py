@@ -34,7 +34,7 @@ import os
 import re
 import xml.parsers.expat
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -544,6 +544,7 @@ def import_urdf(
     identify: str = "full",
     measure: str = "position",
     seed: int = 0,
+    keep_redundant: bool = False,
 ) -> ImportedModel:
     """The base→tip chain of a URDF as a B.1 model ready for ``calibrate``.
 
@@ -563,6 +564,12 @@ def import_urdf(
         The model's measurement line.
     seed : int
         Random configurations of the identifiability check.
+    keep_redundant : bool
+        Keep every candidate parameter identified (the check still runs and is reported): the check runs
+        at the URDF's values, and a URDF that rounds its angles (π as 3.1416) makes exactly redundant
+        parameters look independent there and independent ones redundant. ``calibrate`` then fixes the
+        redundant ones by its own rank test near the start, or priors (``--prior-rot/--prior-trans``)
+        keep them all.
     """
     if identify not in IDENTIFY_MODES:
         raise ValueError(f"--identify {identify!r}: use one of {', '.join(IDENTIFY_MODES)}")
@@ -576,10 +583,14 @@ def import_urdf(
     flags = (pose,) * 3 + (True,) * 3
     model, notes, prio = b.build(flags, str(path))
     red = reduce_identifiable(model, prio, pose=pose, seed=seed)
+    kept = f"{red.rank} of {model.n_params} parameters identified"
+    if keep_redundant:
+        kept = f"rank {red.rank} of {model.n_params}; all {model.n_params} kept identified (--keep-redundant)"
+        red = replace(red, model=model, kept=list(model.names), fixed=[])
     header = [
         f"urdf: base={header_value(base)} tip={header_value(tip)} base-block=6 identify={identify} measure={measure}",
         f"imported by casadical import-urdf from {Path(path).name} ({base} -> {tip}); lengths mm, angles deg",
-        f"structural identifiability: {red.rank} of {model.n_params} parameters identified",
+        f"structural identifiability: {kept}",
     ]
     return ImportedModel(red.model, notes, red, header, identify)
 

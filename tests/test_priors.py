@@ -320,3 +320,25 @@ def test_icub_through_the_cli_with_model_file_priors(icub, tmp_path):
 def test_ipopt_refuses_priors_clearly(puma):
     with pytest.raises(ValueError, match="ipopt takes tool positions and poses only, not measurement setups"):
         calibrate(puma.model, puma.data, "ipopt", sigma_pos=SIGMA, setups=[PriorSetup({"j2.rx": 0.1})])
+
+
+def test_icub_from_the_command_line_with_keep_redundant(icub, tmp_path):
+    """The whole iCub path as a user runs it: import-urdf --keep-redundant keeps the full chain, and
+    calibrate --prior-rot 0.5 --prior-trans 2 reaches the noise floor on fresh poses."""
+    from casadical.model import load_model
+
+    rs = _sweep_module()
+    robot = next(r for r in rs.ROBOTS if r.name == "icub-right-arm")
+    src = rs.robots_dir() / robot.urdf
+    tool = ",".join(repr(v) for v in robot.tool)
+    p = _cli("import-urdf", str(src), "--base", robot.base, "--tip", robot.tip, f"--tool={tool}",
+             "--keep-redundant", "--out", str(tmp_path / "model.txt"))  # fmt: skip
+    assert p.returncode == 0, p.stderr[-2000:]
+    m = load_model(tmp_path / "model.txt")
+    assert m.names == icub["full"].names  # nothing reduced
+    assert "--keep-redundant" in (tmp_path / "model.txt").read_text()
+    p = _cli("calibrate", str(tmp_path / "model.txt"), str(icub["cal"]), "--sigma-pos", "0.01", "--prior-rot", "0.5",
+             "--prior-trans", "2", "--method", "varpro", "--no-figures", "--out", str(tmp_path / "cal"))  # fmt: skip
+    assert p.returncode == 0, p.stderr[-2000:]
+    cal = load_model(tmp_path / "cal" / "model.txt")
+    assert _fresh_mm(cal, cal.eta_nominal, icub) < 0.01

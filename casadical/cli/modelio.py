@@ -103,7 +103,13 @@ def _cmd_import_urdf(args) -> int:
 
     check_input_file(args.urdf, "URDF file")
     im = import_urdf(
-        args.urdf, args.base, args.tip, parse_tools(args.tool) or [parse_tool(None)], args.identify, args.measure
+        args.urdf,
+        args.base,
+        args.tip,
+        parse_tools(args.tool) or [parse_tool(None)],
+        args.identify,
+        args.measure,
+        keep_redundant=args.keep_redundant,
     )
     _mkparent(args.out)
     atomic_write_text(args.out, im.text, inputs=[args.urdf])
@@ -327,6 +333,13 @@ def _register_import_urdf(sub: argparse._SubParsersAction) -> None:
         choices=["full", "joint-offsets", "dh"],
         help="full: all origins (6 per joint); joint-offsets: joint zero offsets; dh: 4 DH-like "
         "parameters per joint, Hayati's beta for parallel axes (default: full)",
+    )
+    p.add_argument(
+        "--keep-redundant",
+        action="store_true",
+        help="keep every candidate parameter identified instead of reducing to an identifiable set at the "
+        "URDF's values (a URDF that rounds π to 3.1416 misleads that check); calibrate then fixes the "
+        "redundant ones near the start, or use --prior-rot/--prior-trans (docs/setups/priors.md)",
     )
     _common_import(p)
     p.set_defaults(func=_cmd_import_urdf)
