@@ -13,7 +13,7 @@ import math
 from ..observations.contacts import Distance, FixedPointSetup, PlaneSetup
 from ..observations.setup import Setup
 
-__all__ = ["_add_contacts_flags", "_contacts_setups", "parse_distance", "setup_builder", "contact_notes"]
+__all__ = ["_add_contacts_flags", "_contacts_setups", "parse_distance", "contact_notes"]
 
 
 def parse_distance(text: str) -> Distance:
@@ -62,11 +62,6 @@ def _contacts_setups(args, model, meas) -> list[Setup]:
     if contacts.planes:
         out.append(PlaneSetup(contacts.planes))
     return out
-
-
-def setup_builder(args):
-    """``fit['setups']`` for :func:`casadical.pipeline.run_calibration`: built once the files are loaded."""
-    return lambda model, meas: _contacts_setups(args, model, meas)
 
 
 def contact_notes(args, model) -> list[str]:
