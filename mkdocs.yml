@@ -51,11 +51,15 @@ nav:
       - Full pose with σ and a robust loss: tutorials/full-pose.md
       - A fleet on Dask: tutorials/fleet.md
       - Compensation of an offline program: tutorials/compensation.md
+      - "Measurement setups: targets, sockets, planes, priors": tutorials/setups.md
   - Guides:
       - "Calibrating: commands, outputs, options": guide/calibrate.md
       - URDF and DH in and out: guide/urdf-dh.md
       - Compensation: guide/compensation.md
       - Orientation data, weights and gross errors: guide/orientation.md
+      - Several targets per pose: setups/targets.md
+      - "Without an instrument: sockets, distances, planes": setups/contacts.md
+      - Priors toward nominal: setups/priors.md
       - Many robots, and clusters: guide/fleets.md
       - Python and C: guide/python-and-c.md
       - Reproducibility: guide/reproducibility.md

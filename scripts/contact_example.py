@@ -4,7 +4,7 @@ A "true" PUMA (the built-in model with every parameter moved by up to Â±1 mm / Â
 tip into two sockets 50 mm apart, 30 configurations each (by a Newton solve on the true robot from random
 starts), with the tip 0.01 mm off the socket's centre per axis (the socket's play); on a plane, 40
 configurations with a 0.01 mm offset along the normal; and 20 poses measured by a tracker (0.01 mm per axis).
-Writes, in tests/data/setups/ (or --out):
+Writes, in problems/setups/ (or --out):
 
 - ``sockets.csv``: ``pose, q1..q6, point, sigma_pos_mm``;
 - ``plane.csv``: ``pose, q1..q6, plane, sigma_pos_mm``;
@@ -110,5 +110,5 @@ def make(out: Path) -> None:
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "tests/data/setups"))
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "problems/setups"))
     make(Path(ap.parse_args().out))

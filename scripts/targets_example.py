@@ -1,7 +1,7 @@
 """The example data of docs/setups/targets.md: three SMRs on a Panda's flange, measured by Pinocchio.
 
 A perturbed example-robot-data Panda (scripts/robot_sweep.py's perturbation and measurement frame), three
-SMRs about 100 mm apart on ``panda_link8``, N(0, 0.01 mm) noise per axis. Writes to tests/data/setups/:
+SMRs about 100 mm apart on ``panda_link8``, N(0, 0.01 mm) noise per axis. Writes to problems/setups/:
 
 * ``targets_model.txt``: ``import-urdf`` of the nominal Panda with ``--tool`` once per SMR (tool1..tool3);
 * ``targets_wide.csv``: 30 calibration poses in the wide form ``x1,y1,z1,x2,y2,z2,x3,y3,z3``, with the
@@ -28,7 +28,7 @@ sys.path.insert(0, str(REPO / "scripts"))
 import robot_sweep as rs  # noqa: E402  (the perturbation, Pinocchio FK and measurement frame)
 
 SMRS = ((60.0, 0.0, 80.0), (-30.0, 52.0, 80.0), (-30.0, -52.0, 80.0))
-OUT = REPO / "tests" / "data" / "setups"
+OUT = REPO / "problems" / "setups"
 
 
 def main() -> None:

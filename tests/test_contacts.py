@@ -30,7 +30,7 @@ from casadical.problem import Options, prepare
 from casadical.solvers import calibrate
 
 REPO = Path(__file__).resolve().parents[1]
-DATA = REPO / "tests" / "data" / "setups"
+DATA = REPO / "problems" / "setups"
 NOISE_MM, M_SOCKET, DISTANCE_MM, REALISATIONS = 0.01, 40, 50.0, 4
 TOOL_MM = np.array([20.0, -10.0, 120.0])
 

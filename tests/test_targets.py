@@ -255,12 +255,12 @@ def test_bad_target_files_name_file_row_and_column(tmp_path, name, text, match):
 
 
 def test_example_file_calibrates_end_to_end(tmp_path):
-    """docs/setups/targets.md's example: the CLI on tests/data/setups/ (outputs per target)."""
+    """docs/setups/targets.md's example: the CLI on problems/setups/ (outputs per target)."""
     import pandas as pd
 
     from casadical.cli import main
 
-    data = REPO / "tests" / "data" / "setups"
+    data = REPO / "problems" / "setups"
     out = tmp_path / "out"
     rc = main(
         [
@@ -293,7 +293,7 @@ def test_example_file_calibrates_end_to_end(tmp_path):
 def example():
     from casadical import load_model
 
-    data = REPO / "tests" / "data" / "setups"
+    data = REPO / "problems" / "setups"
     model = load_model(data / "targets_model.txt")
     return model, load_measurements(data / "targets_wide.csv", model)
 
@@ -334,7 +334,7 @@ def test_fk_gives_each_targets_table(example, tmp_path):
 
     from casadical.cli import main
 
-    data = REPO / "tests" / "data" / "setups"
+    data = REPO / "problems" / "setups"
     out = tmp_path / "cal"
     assert (
         main(
@@ -359,7 +359,7 @@ def test_fk_gives_each_targets_table(example, tmp_path):
 def test_identifiability_and_design_see_every_target(tmp_path, capsys):
     from casadical.cli import main
 
-    data = REPO / "tests" / "data" / "setups"
+    data = REPO / "problems" / "setups"
     model, wide = str(data / "targets_model.txt"), str(data / "targets_wide.csv")
     assert main(["identifiability", model, wide]) == 0
     out = capsys.readouterr().out
@@ -386,7 +386,7 @@ def test_compensate_takes_one_tool_block(tmp_path, capsys):
 
     from casadical.cli import main
 
-    data = REPO / "tests" / "data" / "setups"
+    data = REPO / "problems" / "setups"
     model = str(data / "targets_model.txt")
     cal = tmp_path / "cal"
     assert main(["calibrate", model, str(data / "targets_wide.csv"), "--out", str(cal), "-q", "--no-figures"]) == 0
