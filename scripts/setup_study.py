@@ -27,6 +27,7 @@ Writes ``results/setup_study.csv`` and ``results/setup_study.md`` (OUT with ``--
 
     python3 scripts/setup_study.py
     python3 scripts/setup_study.py --quick --out /tmp/study
+    python3 scripts/setup_study.py --check      # rerun and compare with results/ (the reproducibility contract)
 """
 
 from __future__ import annotations
@@ -120,7 +121,7 @@ class Truth:
     def configurations(self, n: int, f) -> np.ndarray:
         """``n`` in-range configurations with f(q) = 0 from random starts."""
         out: list[np.ndarray] = []
-        for _ in range(50 * n):
+        for _ in range(200 * n):
             q = self.solve(self.random_q(1)[0], f)
             if q is not None:
                 out.append(q)
@@ -129,6 +130,18 @@ class Truth:
         if len(out) < n:
             raise RuntimeError(f"inverse kinematics found {len(out)} of {n} configurations")
         return np.array(out)
+
+
+def similarity_error(P: np.ndarray, P_true: np.ndarray) -> tuple[np.ndarray, float]:
+    """Per-point error after the best similarity transform (rotation, translation and scale; Umeyama) of P
+    onto P_true, and the scale: what the chain got right up to its overall size."""
+    cp, ct = P.mean(0), P_true.mean(0)
+    A, B = P - cp, P_true - ct
+    U, S, Vt = np.linalg.svd(A.T @ B)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    c = float(np.sum(S * np.diag(D)) / np.sum(A * A))
+    return np.linalg.norm(c * A @ R.T + ct - P_true, axis=1), c
 
 
 def _q_columns(Q: np.ndarray, kinds: list[bool]) -> pd.DataFrame:
@@ -160,9 +173,13 @@ def measurements(setup: Setup, truth: Truth, n: int, kinds: list[bool]) -> tuple
         s_a = truth.points(truth.random_q(1))[0]
         sockets = {"A": s_a}
         flags = ["--sigma-pos", str(NOISE_MM)]
-        if setup.kind == "sockets":
-            u = rng.normal(size=3)
-            sockets["B"] = s_a + SOCKET_DISTANCE_MM * u / np.linalg.norm(u)
+        if setup.kind == "sockets":  # B 50 mm from A in a direction the robot reaches
+            for _ in range(20):
+                u = rng.normal(size=3)
+                s_b = s_a + SOCKET_DISTANCE_MM * u / np.linalg.norm(u)
+                if truth.solve(truth.random_q(1)[0], lambda Qx, t=s_b: truth.points(Qx) - t) is not None:
+                    break
+            sockets["B"] = s_b
             flags += ["--distance", f"A,B,{SOCKET_DISTANCE_MM:g}"]
         frames = []
         for label, s in sockets.items():
@@ -233,11 +250,14 @@ def study_one(robot, root: Path, work: Path, rng: np.random.Generator, poses, pr
             row["rows"] = len(df)
             if proc.returncode != 0:
                 lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
-                rows.append({**row, "outcome": f"calibrate failed: {lines[-1][:200] if lines else proc.returncode}"})
+                why = next((ln for ln in lines if ": error: " in ln), lines[-1] if lines else str(proc.returncode))
+                rows.append({**row, "outcome": f"calibrate failed: {why.split(': error: ', 1)[-1][:200]}"})
                 progress(f"{robot.name} {setup.name} {n}: {rows[-1]['outcome']}")
                 continue
             P = predicted(out / "model.txt", Qf)
             row["registered_mean_mm"] = float(registered_error(P, Pf).mean())
+            sim, scale = similarity_error(P, Pf)
+            row.update(similar_mean_mm=float(sim.mean()), scale_error=scale - 1.0)
             if setup.kind in ("points", "pose"):
                 row["absolute_mean_mm"] = float(np.linalg.norm(P - Pf, axis=1).mean())
             summary = pd.read_csv(out / "summary.csv").iloc[0]
@@ -256,6 +276,8 @@ COLUMNS = [
     "cal_rms_mm",
     "absolute_mean_mm",
     "registered_mean_mm",
+    "similar_mean_mm",
+    "scale_error",
     "outcome",
 ]
 
@@ -265,6 +287,9 @@ def render(df: pd.DataFrame) -> str:
     wide = ok.pivot_table(index=["robot", "setup"], columns="poses", values="registered_mean_mm", sort=False)
     wide.columns = [f"{c} poses (mm)" for c in wide.columns]
     wide = wide.reset_index()
+    sim = ok.pivot_table(index=["robot", "setup"], columns="poses", values="similar_mean_mm", sort=False)
+    sim.columns = [f"{c} poses (mm)" for c in sim.columns]
+    sim = sim.reset_index()
     lines = [
         "# Setup study: fresh-pose accuracy per measurement setup",
         "",
@@ -277,6 +302,14 @@ def render(df: pd.DataFrame) -> str:
         "truth: the instrument-free setups cannot place the robot), by poses (configurations per socket):",
         "",
         md_table(wide, list(wide.columns)),
+        "",
+        "`n/a`: no fit (the run's `outcome` below: a plane touched in 20 poses gives 20 rows for 20 free "
+        "parameters, underdetermined). A single socket or a plane cannot determine the scale: one length is "
+        "fixed at its nominal value, and the registered error is mostly that scale error "
+        "(`scale_error`: the best similarity transform's scale − 1). After the best similarity transform "
+        "(rotation, translation and scale), what the chain got right up to its size:",
+        "",
+        md_table(sim, list(sim.columns)),
         "",
         "All runs:",
         "",
@@ -307,6 +340,7 @@ def main() -> int:
             rng = np.random.default_rng([SEED, k])
             rows += study_one(robot, root, work, rng, poses, lambda s: print(s, file=sys.stderr), chosen_setups)
     df = pd.DataFrame(rows).reindex(columns=COLUMNS)
+    df.to_csv(Path(tempfile.gettempdir()) / "setup_study_rows.csv", index=False)  # a copy before rendering
     with OutputSet(args.out, "setup_study", adopt=True) as out:
         out.write_csv("setup_study.csv", df, index=False, float_format="%.6g")
         out.write_text("setup_study.md", render(df))
@@ -315,4 +349,8 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    if "--check" in sys.argv[1:]:  # regenerate into a temporary folder and compare with results/ (check.py)
+        from casadical.studies.check import check_script
+
+        sys.exit(check_script(__file__, sys.argv[1:]))
     sys.exit(main())

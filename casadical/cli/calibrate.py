@@ -179,9 +179,17 @@ def _calibrate(args, specs: list[MethodSpec], worker) -> int:
                 else f"did not converge: {r.status}: {r.message}"
             )
             print(f"casadical calibrate: error: {r.label}: {what}", file=sys.stderr)
+        under = all(r.status.startswith(Status.UNDERDETERMINED) for r in failed)
+        damped = all(r.method == "varpro" for r in failed)
+        hint = (
+            "more poses or fixed parameters, as said above"
+            if under
+            else "or a better start model"
+            if damped
+            else "or try --method varpro, which is damped, or a better start model"
+        )
         print(
-            f"casadical calibrate: nothing written to {args.out} (use --allow-failure to write anyway, "
-            "or try --method varpro, which is damped, or a better start model)",
+            f"casadical calibrate: nothing written to {args.out} (use --allow-failure to write anyway; {hint})",
             file=sys.stderr,
         )
         return 1 if len(results) > 1 else 3
