@@ -45,6 +45,13 @@ __all__ = [
 ]
 
 
+def _weighted(w: np.ndarray | None, e: np.ndarray, J: np.ndarray | None = None):
+    """W e (and W J) for row weights ``w`` (None: unit weights)."""
+    if w is None:
+        return e if J is None else (e, J)
+    return w * e if J is None else (w * e, J * w[:, None])
+
+
 @dataclass
 class ContactGroup:
     """The poses of one socket or plane label.
@@ -237,20 +244,14 @@ class FixedPointObservation(_OwnRows):
         super().__init__(Q, kin, sigma)
         self.location = location
 
-    def _w(self, e, J=None):
-        w = self.weights
-        if w is None:
-            return e if J is None else (e, J)
-        return w * e if J is None else (w * e, J * w[:, None])
-
     def residual(self, kin, eta, Q):
         s, _ = self.location.at_eta(eta)
-        return self._w((s[None, :] - self.kin.positions(eta, self.Q)).ravel())
+        return _weighted(self.weights, (s[None, :] - self.kin.positions(eta, self.Q)).ravel())
 
     def jacobian(self, kin, eta, Q):
         p, Jp = self.kin.jacobian_batch(eta, self.Q)
         s, Js = self.location.at_eta(eta)
-        return self._w(np.tile(s, self.M) - p, np.tile(Js, (self.M, 1)) - Jp)
+        return _weighted(self.weights, np.tile(s, self.M) - p, np.tile(Js, (self.M, 1)) - Jp)
 
     def separable(self, kin, r, Q) -> dict[str, Any]:
         RB, cB = self.kin.rc_batch(r, self.Q)
@@ -318,15 +319,9 @@ class PlaneObservation(_OwnRows):
         self.theta, self.phi, self.d = (_Value(s) for s in sl)
         self.R0, self.n, self.nt, self.nr = R0, fm.n_params, fm.n_trans, fm.n_rot
 
-    def _scale(self, e, J=None):
-        w = self.weights
-        if w is None:
-            return e if J is None else (e, J)
-        return w * e if J is None else (w * e, J * w[:, None])
-
     def residual(self, kin, eta, Q):
         n, _ = unit_direction(self.R0, self.theta.at_eta(eta), self.phi.at_eta(eta))
-        return self._scale(self.d.at_eta(eta) - self.kin.positions(eta, self.Q) @ n)
+        return _weighted(self.weights, self.d.at_eta(eta) - self.kin.positions(eta, self.Q) @ n)
 
     def jacobian(self, kin, eta, Q):
         n, dn = unit_direction(self.R0, self.theta.at_eta(eta), self.phi.at_eta(eta))
@@ -338,7 +333,7 @@ class PlaneObservation(_OwnRows):
                 J[:, v.k] -= P @ dn[:, c]
         if self.d.free:
             J[:, self.d.k] += 1.0
-        return self._scale(self.d.at_eta(eta) - P @ n, J)
+        return _weighted(self.weights, self.d.at_eta(eta) - P @ n, J)
 
     def separable(self, kin, r, Q) -> dict[str, Any]:
         n, _ = unit_direction(self.R0, self.theta.at(r), self.phi.at(r))
