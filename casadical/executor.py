@@ -12,8 +12,12 @@ count them and the output table can grow while the batch runs.
   distributed, ``Client.map`` + ``as_completed`` (needs ``casadical[distributed]``).
   The nanny of a Dask worker starts it with one BLAS thread.
 
-Each task carries its data by value (a robot's model and measurements, or the
-seeds of a simulated data set), so a worker never re-reads shared paths; the
+Each task carries its data by value (a robot's measurements, or the seeds of a
+simulated data set), so a worker never re-reads shared paths. What every task
+shares (the robots' models) goes once as ``shared``: scattered to every Dask
+worker (``Client.scatter(broadcast=True)``, the graph holds its key, not its
+bytes; the tasks are scattered too), or pickled with each task for loky (give
+few, large tasks: :mod:`casadical.fleet` sends batches of robots). The
 CasADi Functions a task needs are built once per worker process (the
 Kinematics cache keyed on model structure, and the on-disk compile cache of
 :mod:`casadical.compile`), not once per task.
@@ -65,17 +69,21 @@ def connect(scheduler: Any):
     return Client(scheduler)
 
 
-def _call(fn: Callable, i: int, task: Any) -> Finished:
+_NO_SHARED = object()
+
+
+def _call(fn: Callable, i: int, task: Any, *shared: Any) -> Finished:
     try:
-        return Finished(i, fn(task))
+        return Finished(i, fn(task, *shared))
     except Exception as exc:  # noqa: BLE001 - one task's bug is that task's row, not the end of the batch
         return Finished(i, None, f"{type(exc).__name__}: {exc}"[:300])
 
 
 def run_unordered(
-    fn: Callable[[Any], Any], tasks: Sequence[Any], jobs: int = -1, scheduler: Any = None
+    fn: Callable[..., Any], tasks: Sequence[Any], jobs: int = -1, scheduler: Any = None, shared: Any = _NO_SHARED
 ) -> Iterator[Finished]:
-    """Run ``fn(task)`` for every task; yield :class:`Finished` in order of completion.
+    """Run ``fn(task)`` (``fn(task, shared)`` when ``shared`` is given) for every task; yield :class:`Finished`
+    in order of completion.
 
     Parameters
     ----------
@@ -88,24 +96,27 @@ def run_unordered(
         Local worker processes (``-1``: all cores, ``1``: this process). Ignored with a scheduler.
     scheduler : str, distributed.Client or cluster, optional
         A Dask scheduler address (``tcp://HOST:PORT``), or an object with one.
+    shared : optional
+        Data every task needs (picklable): sent once to each Dask worker, with each task to loky.
 
     Yields
     ------
     Finished
     """
     tasks = list(tasks)
+    extra = () if shared is _NO_SHARED else (shared,)
     if scheduler is not None:
-        yield from _run_dask(fn, tasks, scheduler)
+        yield from _run_dask(fn, tasks, scheduler, extra)
     elif jobs == 1 or len(tasks) <= 1:
         for i, t in enumerate(tasks):
-            yield _call(fn, i, t)
+            yield _call(fn, i, t, *extra)
     else:
         from joblib import Parallel, delayed
 
         par = Parallel(n_jobs=jobs, return_as="generator_unordered", batch_size=1, pre_dispatch="all")
         finished = False
         try:
-            yield from par(delayed(_call)(fn, i, t) for i, t in enumerate(tasks))
+            yield from par(delayed(_call)(fn, i, t, *extra) for i, t in enumerate(tasks))
             finished = True
         finally:
             if not finished:  # Ctrl-C, SIGTERM (raised by the CLI) or an error: workers end with their parent
@@ -124,13 +135,18 @@ def _kill_local_workers() -> None:
         pass
 
 
-def _run_dask(fn: Callable, tasks: list, scheduler: Any) -> Iterator[Finished]:
+def _run_dask(fn: Callable, tasks: list, scheduler: Any, extra: tuple = ()) -> Iterator[Finished]:
     own = not _is_client(scheduler)
     client = connect(getattr(scheduler, "scheduler_address", scheduler))
     from distributed import as_completed
 
     try:
-        futures = client.map(_call, [fn] * len(tasks), range(len(tasks)), tasks, pure=False)
+        # the data go to the workers directly, once; the graph holds keys (a large graph by value is slow)
+        shared = [client.scatter([x], broadcast=True, hash=False)[0] for x in extra]  # [x]: a dict is one object
+        data = client.scatter(tasks, hash=False) if tasks else []
+        futures = client.map(
+            _call, [fn] * len(tasks), range(len(tasks)), data, *[[s] * len(tasks) for s in shared], pure=False
+        )
         where = {f.key: i for i, f in enumerate(futures)}
         try:
             for fut in as_completed(futures):

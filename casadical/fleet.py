@@ -16,8 +16,14 @@ version, with its summary row. A rerun skips every robot whose ``fleet.json``
 matches (``force=True`` redoes them), so an interrupted batch resumes.
 
 One robot's failure (bad data, no convergence, a crash) is a row saying why;
-the batch goes on. The files are read here, once, and the loaded model and
-measurements travel to the workers by value (:mod:`casadical.executor`).
+the batch goes on. The files are read here, once (a model file many robots
+share is parsed once); the measurements travel to the workers by value, in
+batches of robots, and the models once per batch (once per worker on Dask:
+:mod:`casadical.executor`). A worker returns each robot's files as bytes; the
+whole fleet is one atomic output set (``DIR/.casadical-outputs`` lists every
+robot's files), committed about once a second while robots finish: an
+interrupted batch keeps the robots committed, and a robot's files and its
+``fleet.json`` always land in the same commit.
 """
 
 from __future__ import annotations
@@ -44,6 +50,7 @@ __all__ = [
     "read_manifest",
     "run_fleet",
     "calibrate_robot",
+    "calibrate_batch",
     "parse_options",
     "redact",
     "SUMMARY_COLUMNS",
@@ -138,13 +145,15 @@ class RobotTask:
     options: dict[str, Any]
     model_text: str = ""  # the model file, for the calibrated model.txt (comments kept)
     figures: bool = False  # draw report.md's figures (on the worker)
+    model_key: str = ""  # in a batch: model and model_text travel once, in the shared models (see _batches)
 
 
 @dataclass
 class RobotOutcome:
     """A worker's answer: the summary row, and calibrate's tables, model.txt and report when it converged.
 
-    ``report`` is (figure name → PNG bytes, report.md text), drawn on the worker.
+    ``report`` is (figure name → PNG bytes, report.md text), drawn on the worker. ``files`` is the robot's
+    folder as bytes (name → content, rendered on the worker by :func:`_render`); the rest is then dropped.
     """
 
     row: dict[str, Any]
@@ -152,6 +161,7 @@ class RobotOutcome:
     uncs: dict = field(default_factory=dict)
     models: dict[str, str] = field(default_factory=dict)
     report: tuple[dict[str, bytes], str] | None = None
+    files: dict[str, bytes] | None = None
 
 
 # ------------------------------------------------------------------------------------------------ manifest
@@ -420,37 +430,112 @@ def _robot_report(task: RobotTask, results, tables, row) -> tuple[dict[str, byte
     return figs, md.replace("# casadical calibration report", f"# casadical calibration report: {task.robot_id}", 1)
 
 
-def _load(entry: RobotEntry, figures: bool = False) -> RobotTask:
-    model = load_model(entry.model)
-    cal = load_measurements(entry.calibration, model)
-    val = load_measurements(entry.validation, model) if entry.validation else None
+def _load(entry: RobotEntry, figures: bool = False, models: dict | None = None) -> RobotTask:
+    """The robot's task; ``models`` ((path, text) → model) parses a model file many robots share once."""
     from .model import ModelError, read_text_file
     from .outputs import MAX_TEXT_BYTES
 
-    return RobotTask(
-        entry.robot_id,
-        model,
-        cal,
-        val,
-        entry.method,
-        entry.options,
-        read_text_file(entry.model, "model file", ModelError, MAX_TEXT_BYTES),
-        figures,
-    )
+    text = read_text_file(entry.model, "model file", ModelError, MAX_TEXT_BYTES)
+    key = (str(entry.model), text)
+    model = models.get(key) if models is not None else None
+    if model is None:
+        model = load_model(entry.model)
+        if models is not None:
+            models[key] = model
+    cal = load_measurements(entry.calibration, model)
+    val = load_measurements(entry.validation, model) if entry.validation else None
+    return RobotTask(entry.robot_id, model, cal, val, entry.method, entry.options, text, figures)
 
 
-def _report_writer(report: tuple[dict[str, bytes], str] | None):
-    """``report`` of :func:`casadical.pipeline.write_outputs` for figures drawn on the worker."""
-    if report is None:
-        return None
-    figs, md = report
+class _MemoryFiles:
+    """The part of :class:`casadical.outputs.OutputSet` that :func:`casadical.pipeline._write_table` uses,
+    into memory: a worker renders a robot's files as bytes, the driver only writes them."""
 
-    def write(path_of):
-        for name, png in figs.items():
-            Path(path_of(name)).write_bytes(png)
-        return list(figs), md
+    def __init__(self) -> None:
+        self.files: dict[str, bytes] = {}
+        self._tmp: Any = None
 
-    return write
+    def write_csv(self, name: str, df: pd.DataFrame, **kw) -> None:
+        kw.setdefault("index", False)
+        self.files[name] = df.to_csv(**kw).encode("utf-8")
+
+    def path(self, name: str) -> Path:  # pyarrow's writer (> 10⁴ rows) wants a file: read back in close()
+        import tempfile
+
+        if self._tmp is None:
+            self._tmp = tempfile.TemporaryDirectory(prefix="casadical-fleet-")
+        self.files[name] = b""
+        return Path(self._tmp.name) / name
+
+    def close(self) -> dict[str, bytes]:
+        if self._tmp is not None:
+            for name, data in self.files.items():
+                if not data:
+                    self.files[name] = (Path(self._tmp.name) / name).read_bytes()
+            self._tmp.cleanup()
+        return self.files
+
+
+def _render(outcome: RobotOutcome) -> RobotOutcome:
+    """The robot's folder as bytes (the files and formats of :func:`casadical.pipeline.write_outputs`)."""
+    if outcome.tables is None:
+        return RobotOutcome(outcome.row, files={})  # like calibrate, a failed robot gets no tables
+    from .pipeline import _write_table
+
+    mem = _MemoryFiles()
+    for k in ("parameters", "residuals", "summary", "correlations"):
+        if k in outcome.tables:
+            _write_table(mem, k, outcome.tables[k], "csv")
+    files = mem.close()
+    files.update({name: text.encode("utf-8") for name, text in outcome.models.items()})
+    if outcome.report is not None:
+        figs, md = outcome.report
+        files.update({f"figures/{name}": png for name, png in figs.items()})
+        files["report.md"] = md.encode("utf-8")
+    return RobotOutcome(outcome.row, files=files)
+
+
+def calibrate_batch(batch: list[RobotTask], models: dict[str, tuple[RobotModel, str]]) -> list[RobotOutcome]:
+    """Calibrate a batch of robots on a worker; each outcome carries its folder as bytes (``files``).
+
+    ``models`` (key → (model, model file text)) holds the models of the tasks that name a ``model_key``:
+    they travel once per batch (once per worker on Dask), not once per robot. Never raises.
+    """
+    out = []
+    for task in batch:
+        if task.model_key:
+            model, text = models[task.model_key]
+            task = dataclasses.replace(task, model=model, model_text=text, model_key="")
+        outcome = calibrate_robot(task)
+        try:
+            outcome = _render(outcome)
+        except Exception as exc:  # noqa: BLE001 - one robot's failure must not end the batch
+            row = {**outcome.row, "success": False, "status": "error"}
+            row["message"] = f"cannot write its files: {type(exc).__name__}: {exc}"[:500]
+            outcome = RobotOutcome(row, files={})
+        out.append(outcome)
+    return out
+
+
+def _batches(todo: list[tuple], jobs: int, scheduler: Any) -> tuple[list[list[RobotTask]], dict]:
+    """Tasks in batches (a few per worker, at most 16 robots), each model once in the shared ``models``.
+
+    Few, larger tasks: a loky task costs ~0.5 ms and a Dask task ~4 ms to schedule, more than a fit's
+    share of it; a batch pickles a model its robots share once.
+    """
+    import os
+    from typing import cast
+
+    workers = 4 if scheduler is not None else 1 if jobs == 1 else (os.cpu_count() or 1) if jobs < 1 else jobs
+    size = 1 if workers == 1 and scheduler is None else max(1, min(16, len(todo) // (8 * workers)))
+    keys: dict[int, str] = {}
+    models: dict[str, tuple[RobotModel, str]] = {}
+    tasks = []
+    for _, _, t in todo:
+        key = keys.setdefault(id(t.model), f"m{len(keys)}")
+        models.setdefault(key, (t.model, t.model_text))
+        tasks.append(dataclasses.replace(t, model=cast(RobotModel, None), model_text="", model_key=key))
+    return [tasks[i : i + size] for i in range(0, len(tasks), size)], models
 
 
 # ------------------------------------------------------------------------------------------------ records
@@ -475,40 +560,66 @@ def _stored_row(folder: Path, digest: str) -> dict[str, Any] | None:
     return rec.get("row")
 
 
-def _write_robot(out: Path, entry: RobotEntry, digest: str, outcome: RobotOutcome) -> None:
-    """Write a finished robot's folder: calibrate's files (if it converged), then ``fleet.json``.
+def _fleet_set(out: Path, inputs: list[Path], legacy: dict[str, str]):
+    """The fleet's one output set (see :class:`_FleetSet`)."""
+    from .outputs import OutputSet
 
-    The record goes last, so a robot interrupted in between is redone on resume.
+    class _FleetSet(OutputSet):
+        """The fleet's one atomic set: ``fleet_summary.csv`` and ``<robot_id>/<file>`` for every robot.
+
+        ``legacy`` ('robot/file' → command) lists the files of robot folders written by an older
+        casadical (one set per robot, each with its own manifest): they are this command's too. The
+        final commit removes the stale files of the robots rewritten now only (a robot that failed
+        loses its older tables, as with calibrate); a resumed robot, or one of another manifest, is
+        left as it is.
+        """
+
+        def __init__(self) -> None:
+            super().__init__(out, command="calibrate-many", inputs=inputs)
+            self.rewritten: set[str] = set()
+            self._known: dict[str, str] | None = None  # the manifest as committed (we hold the lock)
+
+        def _read_manifest(self) -> dict[str, str]:
+            # read (and checked) once: re-reading thousands of entries at every checkpoint is quadratic
+            if self._known is None:
+                self._known = {**legacy, **super()._read_manifest()}
+            return dict(self._known)
+
+        def _commit(self, final: bool) -> list[Path]:
+            if final and self.out.is_dir():
+                kept = [n for n in self._read_manifest() if "/" in n and n.split("/", 1)[0] not in self.rewritten]
+                self._written.update(kept)
+            names = set(self._pending)
+            moved = super()._commit(final)
+            if self._known is not None:
+                self._known.update(dict.fromkeys(names, self.command))
+            return moved
+
+    return _FleetSet()
+
+
+def _write_robot(o, entry: RobotEntry, digest: str, outcome: RobotOutcome) -> None:
+    """Write a finished robot's files into the fleet's set ``o``: calibrate's (if it converged) and ``fleet.json``.
+
+    Both land in the same commit; a record lists its files, so one found without them is redone.
     """
     from . import __version__
-    from .outputs import OutputSet, _check_inside
-    from .pipeline import write_outputs
 
-    folder = out / entry.robot_id
-    _check_inside(out, f"{entry.robot_id}/{RECORD}", leaf=False)  # OUT/<robot_id> → elsewhere is refused
-    if outcome.tables is not None:
-        written = write_outputs(
-            folder,
-            outcome.tables,
-            outcome.uncs,
-            inputs=entry.inputs,
-            models=outcome.models,
-            report=_report_writer(outcome.report),
-        )
-        files = sorted(p.relative_to(folder).as_posix() for p in written)
-    else:
-        with OutputSet(folder, command="calibrate", inputs=entry.inputs):
-            files = []  # like calibrate, a failed robot gets no tables (and loses older ones)
+    files = outcome.files if outcome.files is not None else _render(outcome).files
+    assert files is not None
+    rid = entry.robot_id
+    for name, data in files.items():
+        o.write_bytes(f"{rid}/{name}", data)
     rec = {
         "format": "casadical-fleet 1",
         "hash": digest,
         "casadical": __version__,
         "inputs": [str(p) for p in entry.inputs],
-        "files": files,
+        "files": sorted(files),
         "row": _jsonable(outcome.row),
     }
-    with OutputSet(folder, command="calibrate-many", inputs=entry.inputs) as o:
-        o.write_text(RECORD, json.dumps(rec, indent=1) + "\n")
+    o.write_text(f"{rid}/{RECORD}", json.dumps(rec, indent=1) + "\n")
+    o.rewritten.add(rid)
 
 
 def _jsonable(row: dict[str, Any]) -> dict[str, Any]:
@@ -538,6 +649,7 @@ def _prepare_batch(
     from .model import ModelError
 
     todo = []
+    models: dict = {}
     for e in entries:
         try:
             digest = e.digest(figures)
@@ -549,7 +661,7 @@ def _prepare_batch(
             rows[e.robot_id] = {**stored, "run": "resumed"}
             continue
         try:
-            task = _load(e, figures)
+            task = _load(e, figures, models)
         except (ModelError, DataError, OSError, ValueError) as exc:
             outcome = RobotOutcome(_row(e.robot_id, e.method, message=redact(str(exc))))
             write(e, digest, outcome)
@@ -557,6 +669,20 @@ def _prepare_batch(
             continue
         todo.append((e, digest, task))
     return todo
+
+
+def _check_robot_folders(out: Path, entries: list[RobotEntry]) -> dict[str, str]:
+    """Refuse planted links and altered manifests in the robot folders; returns their older manifests' files."""
+    from .outputs import _check_inside, preflight
+    from .outputs import read_manifest as read_outputs
+
+    legacy: dict[str, str] = {}
+    for e in entries:  # a robot folder planted as a link (OUT/r01 → elsewhere), or links/entries in it: refused
+        _check_inside(out, f"{e.robot_id}/{RECORD}", leaf=False)
+        if (out / e.robot_id).is_dir():
+            preflight(out / e.robot_id, e.inputs)
+            legacy.update({f"{e.robot_id}/{n}": "calibrate-many" for n in read_outputs(out / e.robot_id)})
+    return legacy
 
 
 def run_fleet(
@@ -587,7 +713,8 @@ def run_fleet(
     progress : bool
         Progress bar on stderr (on a terminal only).
     flush_s : float
-        ``fleet_summary.csv`` is rewritten at most this often while robots finish (and at the end).
+        The finished robots and ``fleet_summary.csv`` are committed at most this often while robots finish
+        (and at the end).
     figures : bool
         Write each converged robot's ``report.md`` and ``figures/`` as ``calibrate`` does (drawn on the
         workers). Off by default, unlike ``calibrate``: for a 30-pose robot the figures cost more than the
@@ -605,40 +732,40 @@ def run_fleet(
         If the manifest cannot be run (nothing is written then).
     """
     from .executor import run_unordered
-    from .outputs import OutputSet, preflight
+    from .outputs import preflight
     from .progress import Progress
 
     entries = read_manifest(manifest, default_method)
     out = Path(out)
     inputs = [Path(manifest)] + [p for e in entries for p in e.inputs]
     preflight(out, inputs)
-    from .outputs import _check_inside
-
-    for e in entries:  # a robot folder planted as a link (OUT/r01 → elsewhere), or links/entries in it: refused
-        _check_inside(out, f"{e.robot_id}/{RECORD}", leaf=False)
-        if (out / e.robot_id).is_dir():
-            preflight(out / e.robot_id, e.inputs)
+    legacy = _check_robot_folders(out, entries)
     order = [e.robot_id for e in entries]
     rows: dict[str, dict] = {}
-    with OutputSet(out, command="calibrate-many", inputs=inputs) as o:
+    with _fleet_set(out, inputs, legacy) as o:
 
         def flush(commit: bool = True) -> None:
             o.write_csv("fleet_summary.csv", _table(rows, order), float_format="%.6g")
             if commit:
                 o.checkpoint()
 
-        todo = _prepare_batch(entries, out, force, rows, lambda e, d, oc: _write_robot(out, e, d, oc), figures)
+        todo = _prepare_batch(entries, out, force, rows, lambda e, d, oc: _write_robot(o, e, d, oc), figures)
         flush()
         last = time.monotonic()
+        batches, models = _batches(todo, jobs, scheduler)
+        where, i = [], 0  # batch → its [(entry, digest, task)]
+        for b in batches:
+            where.append(todo[i : i + len(b)])
+            i += len(b)
         with Progress(len(todo), "calibrate-many", enabled=progress, unit="robot") as bar:
-            for done in run_unordered(calibrate_robot, [t for _, _, t in todo], jobs=jobs, scheduler=scheduler):
-                e, digest, _ = todo[done.index]
-                if done.error:  # lost by the executor: a row, no record, so a rerun retries it
-                    rows[e.robot_id] = _row(e.robot_id, e.method, message=f"run lost: {done.error}")
-                else:
-                    _write_robot(out, e, digest, done.value)
-                    rows[e.robot_id] = done.value.row
-                bar.update()
+            for done in run_unordered(calibrate_batch, batches, jobs=jobs, scheduler=scheduler, shared=models):
+                for k, (e, digest, _) in enumerate(where[done.index]):
+                    if done.error:  # lost by the executor: a row, no record, so a rerun retries it
+                        rows[e.robot_id] = _row(e.robot_id, e.method, message=f"run lost: {done.error}")
+                    else:
+                        _write_robot(o, e, digest, done.value[k])
+                        rows[e.robot_id] = done.value[k].row
+                bar.update(len(where[done.index]))
                 if time.monotonic() - last >= flush_s:
                     flush()
                     last = time.monotonic()

@@ -47,7 +47,8 @@ def _manifest_add(out: Path, entry: str) -> None:
     import json
 
     m = out / ".casadical-outputs"
-    data = json.loads(m.read_text())
+    # a robot folder of calibrate-many has none since one set holds the fleet; an older casadical's has one
+    data = json.loads(m.read_text()) if m.exists() else {"format": "casadical-outputs 1", "files": {}}
     data["files"][entry] = "calibrate"
     m.write_text(json.dumps(data))
 

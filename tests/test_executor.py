@@ -76,3 +76,21 @@ def assert_same_science(a: pd.DataFrame, b: pd.DataFrame) -> None:
     assert ((a.iterations - b.iterations).abs() <= 1).all()
     num = [c for c in a.columns if a[c].dtype == float and c not in TIMING]
     pd.testing.assert_frame_equal(a[num], b[num], check_exact=False, rtol=1e-8, atol=1e-9)
+
+
+def _add(x, shared):
+    return x + shared["k"]
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_shared_data_reach_every_task(jobs):
+    got = {d.index: d.value for d in executor.run_unordered(_add, range(4), jobs=jobs, shared={"k": 10})}
+    assert got == {0: 10, 1: 11, 2: 12, 3: 13}
+
+
+def test_shared_data_are_scattered_once_on_dask(dask_cluster):
+    got = {
+        d.index: d.value
+        for d in executor.run_unordered(_add, range(5), scheduler=dask_cluster.scheduler_address, shared={"k": 1})
+    }
+    assert got == {i: i + 1 for i in range(5)}

@@ -202,3 +202,66 @@ def test_relative_and_absolute_paths(manifest, tmp_path):
     m.write_text(f"robot_id,model,calibration,validation\nr1,{entries[0].model},{entries[0].calibration},\n")
     (e,) = F.read_manifest(m)
     assert e.model == entries[0].model and e.validation is None
+
+
+def test_one_output_set_for_the_fleet(local, manifest, tmp_path):
+    """The fleet's files are one set: OUT's manifest lists every robot's files, no robot folder has its own;
+    a rerun of part of the fleet leaves the other robots' files alone, and a robot that now fails loses
+    its older tables."""
+    import shutil
+
+    out, _ = local
+    files = json.loads((out / ".casadical-outputs").read_text())["files"]
+    assert "fleet_summary.csv" in files and "robot0000/parameters.csv" in files and "robot0000/fleet.json" in files
+    assert not (out / "robot0000" / ".casadical-outputs").exists()
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    sub = manifest.parent / "first_two.csv"
+    lines = manifest.read_text().splitlines()
+    sub.write_text("\n".join(lines[:3]) + "\n")
+    F.run_fleet(sub, copy, jobs=1, progress=False, force=True)  # without figures: robot0000's figures go
+    assert (copy / "robot0005" / "figures").is_dir() and (copy / "robot0005" / "parameters.csv").is_file()
+    assert not list((copy / "robot0000").glob("figures/*.png")) and (copy / "robot0000" / "parameters.csv").is_file()
+    bad = manifest.parent / "bad_first.csv"
+    bad.write_text(f"{lines[0]}\nrobot0001,nominal.txt,robot{BAD:04d}/cal.csv,robot0001/val.csv\n")
+    df = F.run_fleet(bad, copy, jobs=1, progress=False)
+    assert not df.success[0] and not (copy / "robot0001" / "parameters.csv").exists()
+    assert (copy / "robot0002" / "parameters.csv").is_file()
+
+
+def test_older_layout_with_a_manifest_per_robot_is_adopted(manifest, tmp_path):
+    """A fleet folder of an older casadical (one set per robot, each with its own manifest) is rerun in
+    place: the robot's files are casadical's, replaced and, when stale, removed."""
+    sub = manifest.parent / "one.csv"
+    sub.write_text("\n".join(manifest.read_text().splitlines()[:2]) + "\n")
+    out = tmp_path / "o"
+    F.run_fleet(sub, out, jobs=1, progress=False)
+    robot = out / "robot0000"
+    names = sorted(p.name for p in robot.iterdir())
+    (robot / ".casadical-outputs").write_text(
+        json.dumps({"format": "casadical-outputs 1", "files": {n: "calibrate" for n in names + ["old.csv"]}})
+    )
+    (robot / "old.csv").write_text("a table an older casadical wrote\n")
+    man = json.loads((out / ".casadical-outputs").read_text())
+    man["files"] = {k: v for k, v in man["files"].items() if "/" not in k}
+    (out / ".casadical-outputs").write_text(json.dumps(man))
+    df = F.run_fleet(sub, out, jobs=1, progress=False, force=True)
+    assert df.success.all() and (robot / "parameters.csv").is_file() and not (robot / "old.csv").exists()
+
+
+def test_batches_share_the_model_and_render_the_files(manifest):
+    entries = F.read_manifest(manifest)[:3]
+    models: dict = {}
+    todo = [(e, "", F._load(e, False, models)) for e in entries]
+    assert len(models) == 1 and todo[0][2].model is todo[2][2].model  # nominal.txt parsed once
+    batches, shared = F._batches(todo, jobs=2, scheduler="tcp://x")
+    assert [len(b) for b in batches] == [1, 1, 1] and list(shared) == ["m0"]
+    assert all(t.model is None and t.model_key == "m0" for b in batches for t in b)
+    (outcome,) = F.calibrate_batch(batches[0], shared)
+    assert outcome.tables is None and outcome.row["success"]
+    assert sorted(outcome.files) == ["correlations.csv", "model.txt", "parameters.csv", "residuals.csv", "summary.csv"]
+    direct = F.calibrate_robot(todo[0][2])
+    assert (
+        outcome.files["parameters.csv"]
+        == direct.tables["parameters"].to_csv(index=False, float_format="%.10g").encode()
+    )
