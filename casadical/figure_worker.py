@@ -48,8 +48,31 @@ def _draw_all(jobs) -> None:
 
 
 def _split(jobs, parts: int) -> list[list]:
-    """Round-robin in the given order (the figures cost about the same)."""
-    return [jobs[i::parts] for i in range(parts) if jobs[i::parts]]
+    """``jobs`` shared out over ``parts`` processes by cost (kinds weighed by
+    :data:`casadical.report_figures.COST`, unknown kinds 1): round-robin left one process with 1.06 s and
+    the other with 0.57 s of the PUMA's figures. Two parts of a report's few figures: the most even split
+    (every subset tried); else the costliest first to the least loaded. Each part keeps the given order."""
+    from itertools import combinations
+
+    from .report_figures import COST
+
+    weight = [COST.get(j[1], 1.0) if isinstance(j, tuple) and len(j) == 3 else 1.0 for j in jobs]
+    parts = max(1, min(parts, len(jobs)))
+    if parts == 2 and len(jobs) <= 12:
+        n, total = len(jobs), sum(weight)
+        # the first even-most subset of the smallest size holding job 0: equal weights give round-robin sizes
+        best = min(
+            (c for k in range(1, n) for c in combinations(range(n), k) if 0 in c),
+            key=lambda c: (abs(total - 2 * sum(weight[i] for i in c)), abs(n - 2 * len(c))),
+        )
+        groups = [sorted(best), [i for i in range(n) if i not in best]]
+    else:
+        load, groups = [0.0] * parts, [[] for _ in range(parts)]
+        for i in sorted(range(len(jobs)), key=lambda i: -weight[i]):  # stable: equal weights in order
+            k = load.index(min(load))
+            groups[k].append(i)
+            load[k] += weight[i]
+    return [[jobs[i] for i in sorted(g)] for g in groups if g]
 
 
 def _die_with_parent() -> None:

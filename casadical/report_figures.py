@@ -37,6 +37,7 @@ __all__ = [
     "MAX_POSES_PLOTTED",
     "FIGURES",
     "AGREEMENT",
+    "COST",
 ]
 
 #: above this many poses per set, per-pose plots aggregate and histograms subsample
@@ -61,7 +62,11 @@ _CHAR_IN = 0.6 / 72
 
 
 def _figure(w: float, h: float, left: float, right: float, bottom: float, top: float):
-    """A headless figure with fixed margins in inches (matplotlib's constrained layout cost ~0.35 s per report)."""
+    """A headless figure with fixed margins in inches (matplotlib's constrained layout cost ~0.35 s per report).
+
+    Titles are set with ``y=1.0``: without it matplotlib measures every tick label of the axes (a
+    third of the position-error figure's drawing) to find room above them, where these axes have none.
+    """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -69,6 +74,24 @@ def _figure(w: float, h: float, left: float, right: float, bottom: float, top: f
     FigureCanvasAgg(fig)
     fig.subplots_adjust(left=left / w, right=1 - right / w, bottom=bottom / h, top=1 - top / h)
     return fig
+
+
+def _log_y(ax) -> None:
+    """A log y axis with minor ticks at 2 and 5 of each decade (the default's 8 cost a tick object each)."""
+    from matplotlib.ticker import LogLocator
+
+    ax.set_yscale("log")
+    ax.yaxis.set_minor_locator(LogLocator(subs=(2.0, 5.0)))
+
+
+#: relative drawing cost of each figure kind (CPU time on the PUMA, 24 + 23 poses), to share them out
+COST = {
+    "position_error": 1.0,
+    "residuals_vs_joints": 1.1,
+    "parameter_changes": 0.9,
+    "correlations": 0.85,
+    "residuals_per_axis": 0.65,
+}
 
 
 def _gap(fig, h: float, top: float, bottom: float, n: int, gap: float) -> None:
@@ -300,9 +323,9 @@ def _draw_position_error(path, data: dict) -> None:
                 )
                 ax.set_xlabel("pose label (file order)")
                 _pose_ticks(ax, c["poses"])
-        ax.set_yscale("log")
+        _log_y(ax)
         ax.set_ylabel(ylabel)
-        ax.set_title(f"{title}, {s} set")
+        ax.set_title(f"{title}, {s} set", y=1.0)  # y given: no search for room above the axes (see _figure)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     if note:
@@ -428,12 +451,18 @@ def _draw_change_panel(ax, names: list[str], groups: list[dict], kind: str, unit
                 b.set_hatch("////")  # no standard error: significance unknown
         lo, hi = np.maximum(change - err, -lim), np.minimum(change + err, lim)
         ax.hlines(y, lo, hi, color="0.2", lw=0.8)
+        # the whiskers' ends: one line of markers per kind of end, not one per end (a Line2D each costs)
+        ends: dict[str, tuple[list, list]] = {"<": ([], []), ">": ([], []), "|": ([], [])}
         for yi, a, b, ci, ei in zip(y, lo, hi, change, err):
             for x, clipped, side in ((a, ci - ei < -lim, -1), (b, ci + ei > lim, 1)):
-                if clipped:
-                    ax.plot([x], [yi], marker=">" if side > 0 else "<", ms=6, color="0.2", clip_on=False)
-                elif ei > 0:
-                    ax.plot([x], [yi], marker="|", ms=4, color="0.2")
+                m = (">" if side > 0 else "<") if clipped else "|" if ei > 0 else ""
+                if m:
+                    ends[m][0].append(x)
+                    ends[m][1].append(yi)
+        for m, (xs, ys) in ends.items():
+            if xs:
+                ax.plot(xs, ys, ls="none", marker=m, ms=4 if m == "|" else 6, color="0.2", clip_on=m == "|")
+        for yi, ci, ei in zip(y, change, err):
             if ci + ei > lim or ci - ei < -lim:  # the value of a clipped bar, once, inside the right edge
                 ax.annotate(
                     f"±2σ = {ei:.3g} {unit}",
@@ -481,7 +510,7 @@ def _draw_parameter_changes(path, data: dict) -> None:
         title_fontsize=7,
     )
     axes[0].set_title(
-        "parameter changes from nominal", fontsize=10, pad=6 + (10 * (note.count("\n") + 1) if note else 0)
+        "parameter changes from nominal", fontsize=10, pad=6 + (10 * (note.count("\n") + 1) if note else 0), y=1.0
     )
     if note:
         axes[0].annotate(
@@ -521,7 +550,7 @@ def _draw_correlation_map(path, data: dict) -> None:
     ax.set_xticks(range(n), labels, rotation=90, fontsize=6)
     ax.set_yticks(range(n), labels, fontsize=6)
     fig.colorbar(im, ax=ax, label="correlation ρ (dimensionless)", shrink=0.8)
-    ax.set_title(title, fontsize=9)
+    ax.set_title(title, fontsize=9, y=1.0)
     _save(fig, path)
 
 

@@ -173,10 +173,21 @@ def test_ctrl_c_exits_130_keeps_outputs_and_ends_the_worker(tmp_path):
     assert not [q for q in tmp_path.iterdir() if q.name.startswith(".casadical")]
 
 
-def test_split_round_robin():
-    assert fw._split(list(range(5)), 2) == [[0, 2, 4], [1, 3]]
+def test_split_balances_the_drawing_cost():
+    assert sorted(sorted(p) for p in fw._split(list(range(5)), 2)) in ([[0, 1], [2, 3, 4]], [[0, 1, 2], [3, 4]])
+    assert fw._split(list(range(5)), 3) == [[0, 3], [1, 4], [2]]  # equal weights, three parts: round-robin
     assert fw._split([1], 2) == [[1]]
     assert fw._split([], 2) == []
+    kinds = ["position_error", "residuals_per_axis", "residuals_vs_joints", "parameter_changes", "correlations"]
+    parts = fw._split([(f"{k}.png", k, {}) for k in kinds], 2)
+    cost = [sum(fw_cost(j) for j in p) for p in parts]
+    assert sorted(len(p) for p in parts) == [2, 3] and max(cost) - min(cost) <= 0.7  # round-robin: 1.65 - 2.95
+
+
+def fw_cost(job) -> float:
+    from casadical.report_figures import COST
+
+    return COST[job[1]]
 
 
 def _descendants(pid: int, names: dict) -> set[int]:
