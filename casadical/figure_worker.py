@@ -20,15 +20,16 @@ worker), exits when the parent goes away, and is stopped in
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
 import signal
 import sys
 import threading
 import traceback
-from multiprocessing.connection import Connection
-from multiprocessing.process import BaseProcess
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
+
+if TYPE_CHECKING:  # multiprocessing is imported when a worker starts (calibrate --no-figures imports this module)
+    from multiprocessing.connection import Connection
+    from multiprocessing.process import BaseProcess
 
 __all__ = ["FigureWorker", "TIMEOUT_S", "ENV_DISABLE"]
 
@@ -165,7 +166,9 @@ def _serve(conn, parent: int, procs: int) -> None:
         import matplotlib.backends.backend_agg  # noqa: F401 - the import is the point (0.3 s)
         import matplotlib.figure  # noqa: F401
 
-        from . import report_figures  # noqa: F401
+        from . import report_figures
+
+        report_figures.warm_up()  # font, mathtext, PNG encoder: ~0.1 s off the first figure (and the forked ones)
     except Exception:  # noqa: BLE001 - reported on the first job
         pass
     while True:
@@ -211,6 +214,8 @@ class FigureWorker:
         return False
 
     def start(self) -> FigureWorker:
+        import multiprocessing as mp
+
         if os.environ.get(ENV_DISABLE) or "fork" not in mp.get_all_start_methods():
             self.reason = "figure worker disabled" if os.environ.get(ENV_DISABLE) else "no fork on this platform"
             return self
