@@ -332,7 +332,13 @@ def fleet_row(tmp: Path, robots: int, jobs: int = 2, figures: bool = False) -> d
         "robots_per_s": r["robots_per_s"],
         "load_1min": load,
         "where": f"in-process run_fleet, {jobs} jobs, {robots} robots of 30 poses, outputs written"
-        + ("" if figures else " (no figures)"),
+        + ("" if figures else " (no figures)")
+        + (
+            f"; CPU a robot: driver {r['driver_cpu_ms']:.1f} ms, workers {r['workers_cpu_ms']:.1f} ms "
+            f"({jobs} cores / their sum: {jobs * 1e3 / (r['driver_cpu_ms'] + r['workers_cpu_ms']):.0f} robots/s)"
+            if np.isfinite(r.get("workers_cpu_ms", np.nan))
+            else ""
+        ),
     }
 
 

@@ -6,7 +6,9 @@ Writes ``results/fleet_benchmark.csv``. The fleet is
 from the nominal model. Every configuration first calibrates a small warm-up
 fleet (kernels built and cached on each worker), then the full fleet into a
 fresh folder with ``calibrate-many``'s code path (:func:`casadical.fleet.run_fleet`),
-outputs written as the command writes them. ``robots_per_s`` is robots / wall time.
+outputs written as the command writes them. ``robots_per_s`` is robots / wall time;
+``driver_cpu_ms`` and ``workers_cpu_ms`` are the CPU time per robot of this process and of the local
+workers (their sum over the cores bounds robots/s whatever else loads the machine).
 
 The scheduler's overhead per task is measured with tasks that do nothing:
 (wall time of K empty tasks on the executor) / K, for the Dask cluster and,
@@ -47,21 +49,42 @@ def task_overhead_ms(k: int, jobs: int = -1, scheduler=None) -> float:
     return 1e3 * (time.perf_counter() - t) / k
 
 
+def _workers_cpu_s() -> float | None:
+    """CPU time so far of joblib/loky's live worker processes (psutil), None if it cannot be read."""
+    try:
+        import psutil
+
+        kids = [p for p in psutil.Process().children() if "loky" in " ".join(p.cmdline())]
+        return sum(sum(p.cpu_times()[:2]) for p in kids) if kids else None
+    except Exception:  # noqa: BLE001 - psutil missing, a worker gone: no CPU column
+        return None
+
+
 def time_fleet(manifest: Path, warm: Path, work: Path, label: str, **where) -> dict:
+    """One timed fleet after a warm-up; with local workers also the CPU time per robot of the driver and of
+    the workers (psutil): cores / their sum bounds robots/s on the machine, whatever else loads it."""
     from casadical.compile import join_background
 
     run_fleet(warm, work / f"warm-{label}", progress=False, jobs=1, figures=where.get("figures", True))
     join_background()  # (this process first) a cold fused kernel compiles in the background; workers load it
     run_fleet(warm, work / f"warm-{label}-w", progress=False, **where)
+    local = where.get("scheduler") is None and where.get("jobs", -1) != 1
+    k0 = _workers_cpu_s() if local else None
+    c0 = time.process_time()
     t = time.perf_counter()
     df = run_fleet(manifest, work / f"out-{label}", progress=False, **where)
     wall = time.perf_counter() - t
+    driver = time.process_time() - c0
+    k1 = _workers_cpu_s() if k0 is not None else None
+    n = len(df)
     return {
-        "robots": len(df),
+        "robots": n,
         "ok": int(df.success.sum()),
         "wall_s": wall,
-        "robots_per_s": len(df) / wall,
+        "robots_per_s": n / wall,
         "median_robot_s": float(df.time_s.median()),
+        "driver_cpu_ms": 1e3 * driver / n,
+        "workers_cpu_ms": 1e3 * (k1 - k0) / n if k0 is not None and k1 is not None else float("nan"),
     }
 
 
@@ -108,7 +131,18 @@ def main(argv=None) -> int:
             )
     df = pd.DataFrame(
         rows,
-        columns=["executor", "workers", "robots", "ok", "wall_s", "robots_per_s", "median_robot_s", "task_overhead_ms"],
+        columns=[
+            "executor",
+            "workers",
+            "robots",
+            "ok",
+            "wall_s",
+            "robots_per_s",
+            "median_robot_s",
+            "driver_cpu_ms",
+            "workers_cpu_ms",
+            "task_overhead_ms",
+        ],
     )
     df["poses_per_robot"] = 30
     df["cpu_count"] = os.cpu_count()
