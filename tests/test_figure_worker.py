@@ -264,3 +264,18 @@ def test_no_process_outlives_calibrate_over_16_signal_runs(tmp_path):
     assert not left, f"processes outlived calibrate by 1 s: {left}"
     assert all(c in (0, 130, 129) for c in codes), codes
     assert sum(c in (130, 129) for c in codes) >= 8, f"most runs must have been interrupted: {codes}"
+
+
+def test_importing_the_module_is_light():
+    """calibrate --no-figures imports the module: multiprocessing and matplotlib wait for a worker."""
+    code = "import sys, casadical.figure_worker; print(sorted({'multiprocessing', 'matplotlib'} & set(sys.modules)))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+
+
+def test_warm_up_draws_in_memory(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    from casadical.report_figures import warm_up
+
+    warm_up()
+    assert list(tmp_path.iterdir()) == []
