@@ -714,7 +714,7 @@ def run_fleet(
         Progress bar on stderr (on a terminal only).
     flush_s : float
         The finished robots and ``fleet_summary.csv`` are committed at most this often while robots finish
-        (and at the end).
+        (and at the end); less often when a commit takes over a tenth of it.
     figures : bool
         Write each converged robot's ``report.md`` and ``figures/`` as ``calibrate`` does (drawn on the
         workers). Off by default, unlike ``calibrate``: for a 30-pose robot the figures cost more than the
@@ -751,7 +751,7 @@ def run_fleet(
 
         todo = _prepare_batch(entries, out, force, rows, lambda e, d, oc: _write_robot(o, e, d, oc), figures)
         flush()
-        last = time.monotonic()
+        last, wait = time.monotonic(), flush_s
         batches, models = _batches(todo, jobs, scheduler)
         where, i = [], 0  # batch → its [(entry, digest, task)]
         for b in batches:
@@ -766,9 +766,13 @@ def run_fleet(
                         _write_robot(o, e, digest, done.value[k])
                         rows[e.robot_id] = done.value[k].row
                 bar.update(len(where[done.index]))
-                if time.monotonic() - last >= flush_s:
+                if time.monotonic() - last >= wait:
+                    t = time.monotonic()
                     flush()
                     last = time.monotonic()
+                    # a commit rewrites the summary and the manifest (every robot's files): at most a tenth
+                    # of the driver's time, however large the fleet
+                    wait = max(flush_s, 10 * (last - t))
         flush(commit=False)  # the set's normal exit commits it
     return _table(rows, order)
 
