@@ -166,9 +166,9 @@ def _serve(conn, parent: int, procs: int) -> None:
         import matplotlib.backends.backend_agg  # noqa: F401 - the import is the point (0.3 s)
         import matplotlib.figure  # noqa: F401
 
-        from . import report_figures
-
-        report_figures.warm_up()  # font, mathtext, PNG encoder: ~0.1 s off the first figure (and the forked ones)
+        from . import report_figures  # noqa: F401 - no warm-up figure: measured, the jobs arrive before
+        # the imports end (fork at 0.5 s, matplotlib ready at 0.97 s, the jobs sent at 0.68 s), so one would
+        # delay the drawing by its 0.11 s to save 0.1 s of the first figure
     except Exception:  # noqa: BLE001 - reported on the first job
         pass
     while True:

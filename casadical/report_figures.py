@@ -692,22 +692,6 @@ def _converged(group, results) -> bool:
     return r is None or bool(r.success)
 
 
-def warm_up() -> None:
-    """Draw a tiny figure (log axis, markers, title, legend) into memory: the first figure of a process
-    pays for loading the font, the mathtext parser of the log labels and PIL's PNG encoder. The figure
-    worker calls this while the command solves, so the report's figures do not."""
-    import io
-
-    fig = _figure(2.0, 1.5, 0.4, 0.1, 0.3, 0.3)
-    ax = fig.subplots()
-    ax.plot([1, 2, 3], [0.1, 1.0, 10.0], marker="o", label="x")
-    _log_y(ax)
-    ax.set_title("x", y=1.0)
-    ax.set_xticks([1, 2, 3], ["1", "2", "3"], fontsize=7)
-    ax.legend(fontsize=7)
-    fig.savefig(io.BytesIO(), format="png", dpi=30, pil_kwargs={"compress_level": 1})
-
-
 def draw(kind: str, data: dict, path) -> None:
     """Draw one figure of :func:`figure_jobs` to ``path`` (PNG)."""
     _DRAW[kind](path, data)

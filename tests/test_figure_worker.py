@@ -271,11 +271,3 @@ def test_importing_the_module_is_light():
     code = "import sys, casadical.figure_worker; print(sorted({'multiprocessing', 'matplotlib'} & set(sys.modules)))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
-
-
-def test_warm_up_draws_in_memory(tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)
-    from casadical.report_figures import warm_up
-
-    warm_up()
-    assert list(tmp_path.iterdir()) == []
