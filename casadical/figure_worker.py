@@ -20,15 +20,16 @@ worker), exits when the parent goes away, and is stopped in
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
 import signal
 import sys
 import threading
 import traceback
-from multiprocessing.connection import Connection
-from multiprocessing.process import BaseProcess
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
+
+if TYPE_CHECKING:  # multiprocessing is imported when a worker starts (calibrate --no-figures imports this module)
+    from multiprocessing.connection import Connection
+    from multiprocessing.process import BaseProcess
 
 __all__ = ["FigureWorker", "TIMEOUT_S", "ENV_DISABLE"]
 
@@ -48,8 +49,31 @@ def _draw_all(jobs) -> None:
 
 
 def _split(jobs, parts: int) -> list[list]:
-    """Round-robin in the given order (the figures cost about the same)."""
-    return [jobs[i::parts] for i in range(parts) if jobs[i::parts]]
+    """``jobs`` shared out over ``parts`` processes by cost (kinds weighed by
+    :data:`casadical.report_figures.COST`, unknown kinds 1): round-robin left one process with 1.06 s and
+    the other with 0.57 s of the PUMA's figures. Two parts of a report's few figures: the most even split
+    (every subset tried); else the costliest first to the least loaded. Each part keeps the given order."""
+    from itertools import combinations
+
+    from .report_figures import COST
+
+    weight = [COST.get(j[1], 1.0) if isinstance(j, tuple) and len(j) == 3 else 1.0 for j in jobs]
+    parts = max(1, min(parts, len(jobs)))
+    if parts == 2 and len(jobs) <= 12:
+        n, total = len(jobs), sum(weight)
+        # the first even-most subset of the smallest size holding job 0: equal weights give round-robin sizes
+        best = min(
+            (c for k in range(1, n) for c in combinations(range(n), k) if 0 in c),
+            key=lambda c: (abs(total - 2 * sum(weight[i] for i in c)), abs(n - 2 * len(c))),
+        )
+        groups = [sorted(best), [i for i in range(n) if i not in best]]
+    else:
+        load, groups = [0.0] * parts, [[] for _ in range(parts)]
+        for i in sorted(range(len(jobs)), key=lambda i: -weight[i]):  # stable: equal weights in order
+            k = load.index(min(load))
+            groups[k].append(i)
+            load[k] += weight[i]
+    return [[jobs[i] for i in sorted(g)] for g in groups if g]
 
 
 def _die_with_parent() -> None:
@@ -142,7 +166,9 @@ def _serve(conn, parent: int, procs: int) -> None:
         import matplotlib.backends.backend_agg  # noqa: F401 - the import is the point (0.3 s)
         import matplotlib.figure  # noqa: F401
 
-        from . import report_figures  # noqa: F401
+        from . import report_figures  # noqa: F401 - no warm-up figure: measured, the jobs arrive before
+        # the imports end (fork at 0.5 s, matplotlib ready at 0.97 s, the jobs sent at 0.68 s), so one would
+        # delay the drawing by its 0.11 s to save 0.1 s of the first figure
     except Exception:  # noqa: BLE001 - reported on the first job
         pass
     while True:
@@ -188,6 +214,8 @@ class FigureWorker:
         return False
 
     def start(self) -> FigureWorker:
+        import multiprocessing as mp
+
         if os.environ.get(ENV_DISABLE) or "fork" not in mp.get_all_start_methods():
             self.reason = "figure worker disabled" if os.environ.get(ENV_DISABLE) else "no fork on this platform"
             return self

@@ -173,10 +173,21 @@ def test_ctrl_c_exits_130_keeps_outputs_and_ends_the_worker(tmp_path):
     assert not [q for q in tmp_path.iterdir() if q.name.startswith(".casadical")]
 
 
-def test_split_round_robin():
-    assert fw._split(list(range(5)), 2) == [[0, 2, 4], [1, 3]]
+def test_split_balances_the_drawing_cost():
+    assert sorted(sorted(p) for p in fw._split(list(range(5)), 2)) in ([[0, 1], [2, 3, 4]], [[0, 1, 2], [3, 4]])
+    assert fw._split(list(range(5)), 3) == [[0, 3], [1, 4], [2]]  # equal weights, three parts: round-robin
     assert fw._split([1], 2) == [[1]]
     assert fw._split([], 2) == []
+    kinds = ["position_error", "residuals_per_axis", "residuals_vs_joints", "parameter_changes", "correlations"]
+    parts = fw._split([(f"{k}.png", k, {}) for k in kinds], 2)
+    cost = [sum(fw_cost(j) for j in p) for p in parts]
+    assert sorted(len(p) for p in parts) == [2, 3] and max(cost) - min(cost) <= 0.7  # round-robin: 1.65 - 2.95
+
+
+def fw_cost(job) -> float:
+    from casadical.report_figures import COST
+
+    return COST[job[1]]
 
 
 def _descendants(pid: int, names: dict) -> set[int]:
@@ -253,3 +264,10 @@ def test_no_process_outlives_calibrate_over_16_signal_runs(tmp_path):
     assert not left, f"processes outlived calibrate by 1 s: {left}"
     assert all(c in (0, 130, 129) for c in codes), codes
     assert sum(c in (130, 129) for c in codes) >= 8, f"most runs must have been interrupted: {codes}"
+
+
+def test_importing_the_module_is_light():
+    """calibrate --no-figures imports the module: multiprocessing and matplotlib wait for a worker."""
+    code = "import sys, casadical.figure_worker; print(sorted({'multiprocessing', 'matplotlib'} & set(sys.modules)))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
