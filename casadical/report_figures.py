@@ -281,7 +281,7 @@ def _pose_ticks(ax, labels: list[str]) -> None:
     idx = np.arange(0, n, step)
     shown = [_short(labels[i]) for i in idx]
     ax.set_xticks(idx, shown, fontsize=7, rotation=90 if max(map(len, shown), default=0) > 3 else 0)
-    if step > 1:
+    if 1 < step and n <= 10 * MAX_TICKS:  # a minor tick per pose while they stay apart (10⁴ ticks took 13 s)
         ax.set_xticks(np.arange(n), minor=True)
 
 
