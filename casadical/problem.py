@@ -650,14 +650,14 @@ def _setup_length_scale(prep: Prepared) -> float:
     )
 
 
-def _setup_rank(prep: Prepared, seed: int = 0) -> tuple[list[str], int]:
-    """(parameters along null directions of the stacked rows, rank) at a random point near the start."""
-    from .identifiability import dependent_parameters, numerical_rank
+def _setup_dependent(prep: Prepared, seed: int = 0) -> list[str]:
+    """Parameters along null directions of the stacked rows at a random point near the start."""
+    from .identifiability import dependent_parameters
 
     fm = prep.free_model
     eta = random_near_nominal(fm, _plausible(fm, fm.eta_nominal, prep.length_scale or 1.0), seed)
     _, J = prep.jacobian(eta)
-    return dependent_parameters(J, fm.names, RANK_RTOL), numerical_rank(J, RANK_RTOL)
+    return dependent_parameters(J, fm.names, RANK_RTOL)
 
 
 def prepare_setups(
@@ -718,7 +718,7 @@ def prepare_setups(
     for _ in range(3):  # fixing can (rarely) expose a further direction
         if not prep.free_model.n_params:
             break
-        dep, _ = _setup_rank(prep)
+        dep = _setup_dependent(prep)
         if not dep or not opts.fix_unidentifiable:
             if dep:
                 msgs.append(f"parameters {dep} are not determined by these rows; left free (minimum-norm steps)")

@@ -337,6 +337,7 @@ def test_icub_from_the_command_line_with_keep_redundant(icub, tmp_path):
     m = load_model(tmp_path / "model.txt")
     assert m.names == icub["full"].names  # nothing reduced
     assert "--keep-redundant" in (tmp_path / "model.txt").read_text()
+    assert "all kept (--keep-redundant)" in p.stdout  # the rank is reported, not "every parameter identifiable"
     p = _cli("calibrate", str(tmp_path / "model.txt"), str(icub["cal"]), "--sigma-pos", "0.01", "--prior-rot", "0.5",
              "--prior-trans", "2", "--method", "varpro", "--no-figures", "--out", str(tmp_path / "cal"))  # fmt: skip
     assert p.returncode == 0, p.stderr[-2000:]

@@ -78,6 +78,11 @@ def _print_import(im, out: str) -> None:
         )
         for d in im.describe_fixed():
             print(f"  {d}")
+    elif red.rank < m.n_params:  # --keep-redundant: the check ran, nothing was fixed
+        print(
+            f"structural identifiability: rank {red.rank} of {m.n_params} at the URDF's values; all kept "
+            "(--keep-redundant): calibrate fixes the redundant ones near the start, or give priors"
+        )
     else:
         print("structural identifiability: every candidate parameter is identifiable")
     if m.n_params < m.thesis_count and im.identify == "joint-offsets":
