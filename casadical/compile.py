@@ -258,9 +258,9 @@ def _run_groups(cmds: list[list[str]], timeout: float) -> None:
             _CHILDREN.add(procs[-1])  # a background build's compiler is killed if the join at exit is interrupted
         outs = [p.communicate(timeout=max(0.0, t_end - time.monotonic())) for p in procs]
     except BaseException:  # Ctrl-C, SIGHUP/SIGTERM (the CLI's Terminated), the timeout
-        from .outputs import _signals_held
+        from .signals import held
 
-        with _signals_held():  # a second signal must not cut the reaping short
+        with held():  # a second signal must not cut the reaping short
             for p in procs:
                 with contextlib.suppress(OSError):
                     os.killpg(p.pid, signal.SIGKILL)  # the group exists while its leader is unreaped
@@ -692,9 +692,9 @@ def join_background(timeout: float | None = None) -> float:
         for b in list(_PENDING.values()):
             b.thread.join(timeout)
     except BaseException:
-        from .outputs import _signals_held
+        from .signals import held
 
-        with _signals_held():
+        with held():
             for p in list(_CHILDREN):
                 with contextlib.suppress(OSError):
                     os.killpg(p.pid, 9)

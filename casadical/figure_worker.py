@@ -230,9 +230,9 @@ class FigureWorker:
             self.proc = ctx.Process(
                 target=_serve, args=(child, os.getpid(), self.procs), daemon=True, name="casadical-figures"
             )
-            from .outputs import _signals_held
+            from .signals import held
 
-            with _signals_held():  # a signal inside fork() (its at-fork hooks) was swallowed as "ignored"
+            with held():  # a signal inside fork() (its at-fork hooks) was swallowed as "ignored"
                 self.proc.start()
             child.close()
         except OSError as exc:
@@ -301,9 +301,9 @@ class FigureWorker:
         Signals are held meanwhile; should the worker not end within
         :data:`STOP_S` it is killed (its children then die with it, PR_SET_PDEATHSIG).
         """
-        from .outputs import _signals_held
+        from .signals import held
 
-        with _signals_held():  # a second Ctrl-C or SIGHUP must not cut this short and leave processes behind
+        with held():  # a second Ctrl-C or SIGHUP must not cut this short and leave processes behind
             proc, conn = self.proc, self.conn
             self.proc = self.conn = None
             self._sent = False

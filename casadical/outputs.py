@@ -35,13 +35,13 @@ import errno
 import json
 import os
 import shutil
-import signal
 import stat
 import tempfile
-import threading
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Literal
+
+from .signals import checkpoint, held
 
 __all__ = [
     "OutputError",
@@ -170,20 +170,6 @@ def input_sha256(path: str | os.PathLike, what: str = "file", max_bytes: int | N
 
 
 # --------------------------------------------------------------------------------------------- helpers
-
-
-@contextlib.contextmanager
-def _signals_held() -> Iterator[None]:
-    """Hold back SIGINT/SIGTERM/SIGHUP while a short critical section (the renames) runs."""
-    sigs = {signal.SIGINT, signal.SIGTERM, signal.SIGHUP}
-    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
-        yield
-        return
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def _is_within(child: Path, parent: Path) -> bool:
@@ -506,7 +492,8 @@ class OutputSet:
         moved = []
         root = os.open(self.out, _DIR_FLAGS & ~os.O_NOFOLLOW)  # --out itself may be a link the user chose
         try:
-            with _signals_held():
+            with held():
+                checkpoint()  # a Ctrl-C swallowed on the way (casadical.signals) must not let outputs land
                 for n in names:  # renames relative to folder descriptors opened without following links
                     with _subdir(root, n, self.out, create=True) as (fd, leaf):
                         os.replace(self.tmp / n, leaf, dst_dir_fd=fd)
@@ -593,7 +580,8 @@ def atomic_file(path: str | os.PathLike, inputs: Iterable = (), what: str = "out
     os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp makes 0600; outputs get the usual mode
     try:
         yield tmp_path
-        with _signals_held():
+        with held():
+            checkpoint()
             os.replace(tmp_path, target)
     finally:
         with contextlib.suppress(FileNotFoundError):

@@ -35,6 +35,7 @@ from .methods import FIT_OPTIONS
 from .model import RobotModel, load_model
 from .report import correlations_table, parameters_table, residual_frame, residual_table, summary_table
 from .result import CalibrationResult, Status
+from .signals import checkpoint, held
 from .solvers import Options, parse_method_spec, prepare, refit_without_outliers, solve_prepared
 from .solvers.common import _kinematics, finish
 from .solvers.spec import MethodSpec
@@ -172,12 +173,11 @@ def compile_times(results: list) -> None:
     (:mod:`casadical.compile`); the command would wait for it at exit anyway, and summary.csv reports it.
     """
     from .compile import join_background
-    from .outputs import _signals_held
 
     if any(getattr(r, "compile_timer", None) is not None for r in results):
         # a signal now waits for the build (a second or two) instead of cutting it: the compiler is reaped
         # and the library cached, as at exit (casadical.compile); then the signal ends the command
-        with _signals_held():
+        with held():
             join_background()
     for r in results:
         ct = getattr(r, "compile_timer", None)
@@ -205,6 +205,7 @@ def solve_methods(
     solve_kw = {k: fit.pop(k) for k in ("loss", "f_scale") if k in fit}
     opts = opts or Options()
     prep = prepare(model, cal, opts, fixed=fixed, **fit)
+    checkpoint()  # a Ctrl-C that CasADi's wrappers swallowed while building the problem (casadical.signals)
     fit["fixed"] = fixed
     results: list[CalibrationResult] = []
     subsets: dict[tuple, Prepared] = {}
@@ -228,6 +229,7 @@ def solve_methods(
                 conditioning=False,
             )
             res.variant = getattr(spec, "variant", "") or ""
+        checkpoint()
         results.append(res)
         if progress:
             c = res.timings.get("compile_s", 0.0)

@@ -143,7 +143,7 @@ def test_ctrl_c_exits_130_keeps_outputs_and_ends_the_worker(tmp_path):
     ]
     assert subprocess.run(cmd + [CAL, "--out", str(out), "-q"], env=env, capture_output=True).returncode == 0
     before = _listing(out)
-    # two-step crawls on this data (a nearly unidentifiable direction): 1000 iterations outlast the signal
+    # 30 000 poses: loading and solving (about 1.3 s) outlast the moment the figure worker appears
     p = subprocess.Popen(
         cmd + [str(csv), "--out", str(out), "--max-iter", "1000"],
         env=env,

@@ -13,8 +13,8 @@ import json
 import sys
 import threading
 import warnings
-from typing import Any
 
+from ..signals import Terminated
 from .options import OUT_HELP, ConfigError, DefaultsFormatter, add_global_flags, apply_config
 
 __all__ = [
@@ -212,41 +212,18 @@ def _json_error(args, code: int, message: str) -> None:
     args._json_done = True
 
 
-class Terminated(BaseException):
-    """Raised in the main thread by SIGTERM/SIGHUP so that ``finally`` blocks (temporary outputs) run."""
-
-    def __init__(self, signum: int):
-        super().__init__(signum)
-        self.signum = signum
-
-
-def _raise_terminated(signum, frame):  # pragma: no cover - exercised in subprocess tests
-    raise Terminated(signum)
-
-
 def install_signal_handlers() -> dict:
-    """SIGTERM and SIGHUP unwind like Ctrl-C (outputs roll back) instead of killing the process outright.
+    """SIGINT, SIGTERM and SIGHUP unwind the command (outputs roll back): :func:`casadical.signals.install`."""
+    from ..signals import install
 
-    Returns the previous handlers (for :func:`restore_signal_handlers`).
-    """
-    import signal
-
-    old: dict[int, Any] = {}
-    if threading.current_thread() is not threading.main_thread():
-        return old
-    for name in ("SIGTERM", "SIGHUP"):
-        sig = getattr(signal, name, None)
-        if sig is not None:
-            old[sig] = signal.signal(sig, _raise_terminated)
-    return old
+    return install()
 
 
 def restore_signal_handlers(old: dict) -> None:
     """Put back what :func:`install_signal_handlers` replaced (``main`` called in-process, e.g. by tests)."""
-    import signal
+    from ..signals import restore
 
-    for sig, handler in old.items():
-        signal.signal(sig, handler)
+    restore(old)
 
 
 def positive_int(text: str) -> int:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..result import CalibrationResult
+from ..signals import checkpoint
 from .common import Options, Prepared, _kinematics, min_norm_lstsq
 
 __all__ = ["orientation_step"]
@@ -30,6 +31,7 @@ def orientation_step(prep: Prepared, res: CalibrationResult, opts: Options, max_
     hist = []
     converged = False
     for it in range(1, max_iter + 1):
+        checkpoint()  # a Ctrl-C swallowed inside a CasADi call (casadical.signals)
         e, Je = kin.pose_errors(x, prep.Q, prep.Tm)
         rows = np.arange(e.size).reshape(-1, 6)[:, 3:].ravel()  # rotational rows δφ
         er, Jr = (e[rows], Je[rows]) if w is None else (w * e[rows], w[:, None] * Je[rows])

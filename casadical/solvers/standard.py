@@ -39,6 +39,7 @@ import numpy as np
 from ..conditioning import column_norm_scaling, thesis_scaling
 from ..methods import get as _entry
 from ..result import Status
+from ..signals import checkpoint
 from .common import Options, Prepared, finish, is_diverged, optimality, residual_floor, step_scales, stop_test
 from .rows import residual_jacobian, rows_active
 
@@ -151,6 +152,7 @@ def solve_standard(
     s_scale = step_scales(fm, p)
     scale = _Scaler(scaling, fm)
     for it in range(1, opts.max_iter + 1):
+        checkpoint()  # a Ctrl-C swallowed inside a CasADi call (casadical.signals)
         D = last_D = scale(eta, Je)
         z, rank, how = _solve_step(Je * D, -e, linear_solver, dtype)
         # optimality at eta, before the step (measured in double precision whatever the solve's precision)

@@ -42,6 +42,7 @@ import numpy as np
 
 from ..evaluators import Evaluator
 from ..result import Status
+from ..signals import checkpoint
 from .common import Options, Prepared, finish, is_diverged, layout, residual_floor, split_join, stop_test
 from .rows import gram_fallback_note
 
@@ -244,6 +245,7 @@ def two_step_loop(
         cost0 = p.cost
         history.append({"iteration": 0, "cost": p.cost, "step_norm": 0.0, **tag})
         for it in range(1, opts.max_iter + 1):
+            checkpoint()  # a Ctrl-C swallowed inside a CasADi call (casadical.signals)
             dr, opt, info = p.gauss_newton()
             step = math.sqrt(float(dr @ dr))  # rotations only: radians, scale 1
             if eager:  # the shared tests before the step (no cost test: dc < 0)

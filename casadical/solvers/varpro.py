@@ -27,6 +27,7 @@ import numpy as np
 
 from ..evaluators import Evaluator, make_evaluator
 from ..result import Status
+from ..signals import checkpoint
 from .common import (
     Options,
     Prepared,
@@ -264,6 +265,7 @@ def lm_loop(
         stat = StatisticalStop(ev.n_rows - layout(prep)["n_params"], always=statistical, otol=opts.otol)
         opt = p.optimality()
         for it in range(1, opts.max_iter + 1):
+            checkpoint()  # a Ctrl-C swallowed inside a CasADi call (casadical.signals)
             if opt <= opts.gtol:
                 status, message = (
                     Status.CONVERGED_GRAD,
