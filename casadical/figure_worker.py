@@ -2,8 +2,10 @@
 
 At 10⁵ poses ``casadical calibrate`` spent 1.2 s of its 3.1 s on the
 figures (0.3 s importing matplotlib, 0.9 s drawing). :class:`FigureWorker`
-forks a process at the start of the command, which imports matplotlib
-while the parent loads the data and solves; after the solve the parent
+forks a process at the start of the command, before pandas and the
+pipeline are imported, which imports matplotlib and the drawing module
+:mod:`casadical.figure_draw` (numpy and matplotlib only) while the parent
+imports, loads the data and solves; after the solve the parent
 sends the small figure data of :func:`casadical.report_figures.figure_jobs`
 and writes its tables while the worker draws (into the output set's
 temporary folder, forking once more to use two cores). The parent waits
@@ -42,7 +44,7 @@ ENV_DISABLE = "CASADICAL_NO_FIGURE_WORKER"
 
 
 def _draw_all(jobs) -> None:
-    from .report_figures import draw
+    from .figure_draw import draw
 
     for path, kind, data in jobs:
         draw(kind, data, path)
@@ -55,7 +57,7 @@ def _split(jobs, parts: int) -> list[list]:
     (every subset tried); else the costliest first to the least loaded. Each part keeps the given order."""
     from itertools import combinations
 
-    from .report_figures import COST
+    from .figure_draw import COST
 
     weight = [COST.get(j[1], 1.0) if isinstance(j, tuple) and len(j) == 3 else 1.0 for j in jobs]
     parts = max(1, min(parts, len(jobs)))
@@ -166,9 +168,8 @@ def _serve(conn, parent: int, procs: int) -> None:
         import matplotlib.backends.backend_agg  # noqa: F401 - the import is the point (0.3 s)
         import matplotlib.figure  # noqa: F401
 
-        from . import report_figures  # noqa: F401 - no warm-up figure: measured, the jobs arrive before
-        # the imports end (fork at 0.5 s, matplotlib ready at 0.97 s, the jobs sent at 0.68 s), so one would
-        # delay the drawing by its 0.11 s to save 0.1 s of the first figure
+        from . import figure_draw  # noqa: F401 - numpy and matplotlib only: forked before pandas is imported
+        # no warm-up figure: measured on the PUMA, one drawn while waiting for the jobs saved 7 ms of 0.63 s
     except Exception:  # noqa: BLE001 - reported on the first job
         pass
     while True:

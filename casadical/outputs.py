@@ -43,6 +43,9 @@ from typing import Literal
 
 from .signals import checkpoint, held
 
+#: above this many calibration poses ``--residuals`` defaults to ``summary`` (residuals_summary.csv)
+RESIDUALS_ALL_MAX = 100_000
+
 __all__ = [
     "OutputError",
     "OutputSet",

@@ -33,6 +33,7 @@ from .contact_data import has_contact_columns, load_contacts, setup_residuals
 from .data import Measurements, load_measurements
 from .methods import FIT_OPTIONS
 from .model import RobotModel, load_model
+from .outputs import RESIDUALS_ALL_MAX
 from .report import correlations_table, parameters_table, residual_frame, residual_table, summary_table
 from .result import CalibrationResult, Status
 from .signals import checkpoint, held
@@ -58,9 +59,6 @@ __all__ = [
     "FIT_OPTIONS",
     "RESIDUALS_ALL_MAX",
 ]
-
-#: above this many calibration poses ``--residuals`` defaults to ``summary``
-RESIDUALS_ALL_MAX = 100_000
 
 
 def split_options(options: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:

@@ -20,6 +20,7 @@ import numpy as np
 import pandas as pd
 
 from .analysis import PoseResiduals, position_errors
+from .result import SIGN_CONVENTION
 
 if TYPE_CHECKING:  # pragma: no cover - annotations only: the result type imports nothing from here
     from .data import Measurements
@@ -48,8 +49,6 @@ __all__ = [
     "prior_marks",
 ]
 
-#: the sign convention of residuals, printed wherever residuals appear
-SIGN_CONVENTION = "residuals dx, dy, dz = measured − predicted (mm)"
 #: columns of parameters.csv, in order
 PARAMETER_COLUMNS = (
     "method",

@@ -14,7 +14,10 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["CalibrationResult", "Status"]
+__all__ = ["CalibrationResult", "Status", "SIGN_CONVENTION"]
+
+#: how residuals are signed, for every table and figure caption that shows them
+SIGN_CONVENTION = "residuals dx, dy, dz = measured − predicted (mm)"
 
 _UNSET: Any = object()  # no value assigned: the analysis computes it
 

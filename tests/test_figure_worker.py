@@ -271,3 +271,26 @@ def test_importing_the_module_is_light():
     code = "import sys, casadical.figure_worker; print(sorted({'multiprocessing', 'matplotlib'} & set(sys.modules)))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_the_drawing_module_and_the_calibrate_parser_import_no_pandas(tmp_path):
+    """The worker is forked before pandas is imported and draws with figure_draw alone (0.14 s off its path)."""
+    from casadical.report_figures import _correlation_data
+
+    pu = cc.puma560()
+    data = _correlation_data(cc.calibrate(pu.model, pu.data, method="two-step"))
+    pkl = tmp_path / "job.pkl"
+    pkl.write_bytes(__import__("pickle").dumps(data))
+    code = (
+        "import pickle, sys\n"
+        "import casadical.cli.calibrate\n"
+        "assert 'pandas' not in sys.modules, 'the calibrate command module imports pandas'\n"
+        "from casadical.figure_draw import draw\n"
+        f"draw('correlations', pickle.loads(open({str(pkl)!r}, 'rb').read()), {str(tmp_path / 'c.png')!r})\n"
+        "heavy = sorted(m for m in ('pandas', 'casadical.pipeline', 'casadical.report') if m in sys.modules)\n"
+        "assert not heavy, heavy\n"
+    )
+    env = dict(os.environ, PYTHONPATH=str(REPO), MPLBACKEND="Agg")
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (tmp_path / "c.png").read_bytes()[:8] == PNG

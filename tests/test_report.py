@@ -633,12 +633,12 @@ def puma_runs():
 
 
 def _drawn(monkeypatch, kind, data):
-    """The matplotlib Figure that :func:`report_figures.draw` makes (its saving skipped)."""
-    from casadical import report_figures as rf
+    """The matplotlib Figure that :func:`figure_draw.draw` makes (its saving skipped)."""
+    from casadical import figure_draw as fd
 
     figs = []
-    monkeypatch.setattr(rf, "_save", lambda fig, path: figs.append(fig))
-    rf.draw(kind, data, None)
+    monkeypatch.setattr(fd, "_save", lambda fig, path: figs.append(fig))
+    fd.draw(kind, data, None)
     return figs[0]
 
 

@@ -16,22 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from .. import methods as registry
-from ..outputs import preflight
-
-# the computation lives in casadical.pipeline (shared with calibrate-many); the old names stay importable here
-from ..pipeline import (  # noqa: F401
-    RESIDUALS_ALL_MAX,
-    _attach_warnings,
-    _solve_one,
-    calibrated_models,
-    calibration_tables,
-    joint_values,
-    residual_summary,
-    run_calibration,
-    write_outputs,
-)
-from ..report import SIGN_CONVENTION, fit_report, format_summary, json_summary, summary_stats
-from ..result import Status
+from ..outputs import RESIDUALS_ALL_MAX, preflight
+from ..result import SIGN_CONVENTION, Status
 from ..solvers import Options, parse_method_spec
 from ..solvers.spec import MethodSpec
 from . import positive_float, positive_int
@@ -39,7 +25,29 @@ from .options import OUT_HELP, default_out
 from .setup_flags_contacts import _add_contacts_flags, _contacts_setups
 from .setup_flags_priors import _add_priors_flags, _priors_setups
 
-__all__ = ["register", "run_calibration", "calibration_tables", "write_outputs", "calibrated_models", "method_specs"]
+__all__ = ["register", "method_specs"]  # and, from casadical.pipeline, the names of _PIPELINE
+
+#: casadical.pipeline's names that stay importable from here; imported on first use, not with this module,
+#: so that the figure process is forked before pandas and the pipeline are imported (_cmd_calibrate)
+_PIPELINE = {
+    "_attach_warnings",
+    "_solve_one",
+    "calibrated_models",
+    "calibration_tables",
+    "joint_values",
+    "residual_summary",
+    "run_calibration",
+    "write_outputs",
+}
+
+
+def __getattr__(name: str):
+    if name in _PIPELINE:
+        from .. import pipeline
+
+        return getattr(pipeline, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 _DEFAULTS = Options()
 
@@ -74,6 +82,8 @@ def _print_warnings(results) -> None:
 
 def _print_report(args, model, results, tables) -> None:
     """Console output by verbosity: -q nothing, default fit reports + summary, -v also iteration history."""
+    from ..report import fit_report, format_summary, summary_stats
+
     if args.quiet:
         return
     print(
@@ -104,7 +114,8 @@ def _cmd_calibrate(args) -> int:
 
     specs = method_specs(args.method)
     preflight(args.out, [args.model, args.data] + ([args.validate] if args.validate else []))
-    # started first: the worker imports matplotlib while this process loads and solves
+    # started first, before pandas and the pipeline are imported: the worker imports matplotlib (and warms
+    # up) while this process imports, loads and solves
     with FigureWorker() if args.figures else contextlib.nullcontext() as worker:
         return _calibrate(args, specs, worker)
 
@@ -136,6 +147,8 @@ def _report(model, results, tables, args, worker):
 
 def _calibrate(args, specs: list[MethodSpec], worker) -> int:
     from .. import __version__
+    from ..pipeline import calibrated_models, run_calibration, write_outputs
+    from ..report import json_summary
 
     flags = {k: getattr(args, k) for k in METHOD_FLAGS}
     opts = Options(max_iter=args.max_iter, xtol=args.xtol, ftol=args.ftol, gtol=args.gtol)
