@@ -209,6 +209,16 @@ print(json.dumps({"wall_s": wall, "peak_mib": peak, "rc": p.returncode, "stderr"
 """
 
 
+def byte_compile() -> None:
+    """Write casadical's .pyc files, as installing the wheel does, before any command is timed.
+
+    An editable checkout under ``PYTHONDONTWRITEBYTECODE=1`` (set on the machines this ran on) has none,
+    and every command then compiled casadical's ~110 modules from source: 0.07 s of the warm PUMA
+    ``calibrate --no-figures`` (0.40 against 0.33 s).
+    """
+    subprocess.run([sys.executable, "-m", "compileall", "-q", str(ROOT / "casadical")], check=True)
+
+
 def run_cli(args: list[str], timeout: float, env_extra: dict | None = None) -> dict:
     """One CLI command: wall time and peak RSS over its process tree (max ru_maxrss, as GNU time %M)."""
     cmd = [sys.executable, "-c", _MEASURE, sys.executable, "-m", "casadical", *args]
@@ -282,7 +292,8 @@ def _shell_row(label: str, args: list[str], repeats: int, tmp: Path, fresh_cache
         "repeats": repeats,
         "success": True,
         "load_1min": float(np.median(loads)),
-        "where": "cli subprocess, " + ("fresh CASADICAL_CACHE per run (cold)" if fresh_cache else "warm cache"),
+        "where": "cli subprocess, .pyc written, "
+        + ("fresh CASADICAL_CACHE per run (cold)" if fresh_cache else "warm cache"),
     }
 
 
@@ -641,6 +652,7 @@ def main(argv=None) -> None:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     t_all = time.perf_counter()
+    byte_compile()
     print("PUMA, 24 poses, in-process ...", file=sys.stderr, flush=True)
     df = puma_in_process(repeats=7 if a.quick else 31)
     df = pd.concat([df, call_overhead(15 if a.quick else 61)], ignore_index=True)
@@ -757,6 +769,7 @@ def _only_compensate(out: Path, quick: bool) -> None:
 def _only_shell(out: Path, quick: bool) -> None:
     """``--only shell``: the shell and fleet rows, replacing earlier ones in OUT/benchmark.csv."""
     out.mkdir(parents=True, exist_ok=True)
+    byte_compile()
     with tempfile.TemporaryDirectory() as tmp:
         rows = shell_rows(Path(tmp), repeats=3 if quick else 5, cold_repeats=1 if quick else 3)
         rows.append(fleet_row(Path(tmp), 100 if quick else 1000))
@@ -836,19 +849,19 @@ def write_summary(df: pd.DataFrame, path: Path) -> None:
     ]
     t24, v24 = get("two-step", 24, "median_s") * 1e3, get("varpro", 24, "median_s") * 1e3
     ri, rv = get("two-step", 24, "ratio_vs_ipopt"), get("varpro", 24, "ratio_vs_ipopt")
-    L.append(f"| PUMA (24 poses) two-step ≤ 1 ms | {t24:.3f} ms | {yes(t24 <= 1)} |")
-    L.append(f"| PUMA (24 poses) varpro ≤ 1.5 ms | {v24:.3f} ms | {yes(v24 <= 1.5)} |")
+    L.append(f"| PUMA (24 poses) two-step ≤ 0.5 ms | {t24:.3f} ms | {yes(t24 <= 0.5)} |")
+    L.append(f"| PUMA (24 poses) varpro ≤ 0.7 ms | {v24:.3f} ms | {yes(v24 <= 0.7)} |")
     L.append(
         f"| ≥ 30× faster than IPOPT (PUMA, same run) | two-step {ri:.0f}×, varpro {rv:.0f}× | "
         f"{yes(ri >= 30 and rv >= 30)} |"
     )
-    for M, lim in ((100_000, 2.0), (1_000_000, 10.0)):
+    for M, lim in ((100_000, 2.0), (1_000_000, 4.0)):
         w, m = get("cli:calibrate", M, "median_s"), get("cli:calibrate", M, "peak_mib")
         mem = f", {m:.0f} MiB" if np.isfinite(m) else ""
-        ok = w <= lim and (M < 1_000_000 or m <= 1024)
+        ok = w <= lim and (M < 1_000_000 or m <= 512)
         L.append(
             f"| `calibrate` end to end, {M:.0e} poses ≤ {lim:g} s"
-            + (" and ≤ 1 GiB" if M == 1_000_000 else "")
+            + (" and ≤ 512 MiB" if M == 1_000_000 else "")
             + f" | {w:.2f} s{mem} | {yes(ok)} |"
         )
     w, m = get("cli:identifiability", 1_000_000, "median_s"), get("cli:identifiability", 1_000_000, "peak_mib")
@@ -933,10 +946,10 @@ def plot(df: pd.DataFrame, path: Path) -> None:
     for method, g in df[df["method"].isin(list(METHODS))].groupby("method"):
         g = g.sort_values("poses")
         ax.loglog(g["poses"], g["median_s"], "o-", label=labels.get(method, method))
-    ax.axhline(10, color="grey", ls=":", lw=1)
-    ax.text(30, 11, "10 s target (10⁶ poses)", color="grey", fontsize=8)
-    ax.axhline(5e-3, color="grey", ls="--", lw=1)
-    ax.text(30, 5.5e-3, "5 ms target (PUMA, 24 poses)", color="grey", fontsize=8)
+    ax.axhline(4, color="grey", ls=":", lw=1)
+    ax.text(30, 4.4, "4 s: the whole `calibrate` command on 10⁶ poses (target)", color="grey", fontsize=8)
+    ax.axhline(5e-4, color="grey", ls="--", lw=1)
+    ax.text(30, 5.5e-4, "0.5 ms: two-step on the PUMA, 24 poses (target)", color="grey", fontsize=8)
     ax.set_xlabel("number of poses M")
     ax.set_ylabel("median wall time per calibration [s]")
     ax.set_title(
