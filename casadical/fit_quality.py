@@ -89,7 +89,7 @@ class _FreeJacobian:
     """The free parameters' position J at the solution for a subset of poses, evaluated once per subset."""
 
     def __init__(self, prep, res) -> None:
-        self.prep, self.eta = prep, res.eta[prep.free][: prep.free_model.n_params]
+        self.prep, self.eta = prep, res.eta[prep.free][: _n_params(prep)]
         self.hit: tuple[np.ndarray | None, np.ndarray] | None = None
         self.svd: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
@@ -103,19 +103,80 @@ class _FreeJacobian:
         ):
             return self.hit[1]
         Q = self.prep.Q if idx is None else self.prep.Q[idx]
-        J = self.prep.kin.jacobian_batch(self.eta, Q)[1]
+        J = _position_jacobian(self.prep.kin, self.eta, Q)
         self.hit = (idx, J)
         self.svd = None
         return J
 
     def scaled_svd(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(column norms d, U, s) of the last J with its columns normalised, computed once."""
+        """(column norms d, U, s) of the last J with its columns normalised, computed once.
+
+        U is an orthonormal basis of J's range (the hat matrix is U Uᵀ) and s its singular values,
+        descending. A well-conditioned J (relative σ above :data:`GRAM_RTOL`, where the Gram matrix
+        resolves them) gets them from the eigenvalues of its Gram matrix and U from its QR (a third
+        of the SVD's time on a small J); else from the SVD.
+        """
         if self.svd is None:
             J = self.hit[1] if self.hit is not None else self(None)
             d = np.linalg.norm(J, axis=0)
-            U, sv, _ = np.linalg.svd(J / np.where(d > 0, d, 1.0), full_matrices=False)
-            self.svd = (d, U, sv)
+            A = J / np.where(d > 0, d, 1.0)
+            self.svd = (d, *_range_basis(A))
         return self.svd
+
+
+#: relative singular value of the column-normalised J above which its Gram matrix's eigenvalues give the
+#: singular values (their error ~eps/σ² relative, 1e-8 here: 10³× below the near-direction test's NEAR_RTOL)
+GRAM_RTOL = 1e-4
+
+
+def _range_basis(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(U, s): an orthonormal basis of A's range and A's singular values, descending (A tall, full rank or not)."""
+    m, n = A.shape
+    if 0 < n <= m:
+        from scipy.linalg import lapack
+
+        ev = lapack.dsyevd(A.T @ A, compute_v=0)[0]  # ascending
+        if ev[-1] > 0 and ev[0] > (GRAM_RTOL**2) * ev[-1]:
+            qr, tau, _, info = lapack.dgeqrf(A)
+            if info == 0:
+                U, _, info = lapack.dorgqr(qr, tau)
+                if info == 0:  # full rank: Q spans the range, the hat matrix Q Qᵀ = U Uᵀ of the SVD
+                    return U, np.sqrt(ev[::-1])
+    U, sv, _ = np.linalg.svd(A, full_matrices=False)
+    return U, sv
+
+
+def _n_params(prep) -> int:
+    """The free model's parameter count, once per problem (the model's property rebuilds a list)."""
+    hit = prep.extra.get("n_free_params")
+    if hit is not None and hit[0] is prep.free_model:
+        return hit[1]
+    n = prep.free_model.n_params
+    prep.extra["n_free_params"] = (prep.free_model, n)
+    return n
+
+
+def _position_jacobian(kin, eta: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """J (3M × N) of :meth:`Kinematics.jacobian_batch`; for a few poses through a ``Function.buffer()`` call
+    of the densified map (``Function.__call__``'s DM conversions: 138 µs of 182 for the PUMA's 24 poses)."""
+    M = Q.shape[0]
+    if not 0 < M <= 256:
+        return kin.jacobian_batch(eta, Q)[1]
+    import casadi as ca
+
+    from .compile import NativeFunction
+
+    f = kin.position_jacobian
+    N = f.size2_out(1)
+    key = ("position_jacobian_buffer", M)
+    nf = kin._maps.get(key)
+    if nf is None:  # eta is one input for all poses; the sparse J densified (a buffer needs dense outputs)
+        q, e = ca.SX.sym("q", f.size1_in(0)), ca.SX.sym("eta", N)
+        dense = ca.Function("position_jacobian_dense", [q, e], [ca.densify(f(q, e)[1])])
+        nf = NativeFunction(dense.map(f"position_jacobian_b{M}", "serial", M, [1], []))
+        kin._maps[key] = nf
+    out = nf.raw(np.ascontiguousarray(Q, dtype=float), np.asarray(eta, float))[0]  # 3 × N·M, column-major
+    return out.reshape(M, N, 3).transpose(0, 2, 1).reshape(3 * M, N)
 
 
 def _leverage(prep, res, rows: Rows, given: bool, n_rows: int, dof: int, jac: _FreeJacobian | None = None):
@@ -125,7 +186,7 @@ def _leverage(prep, res, rows: Rows, given: bool, n_rows: int, dof: int, jac: _F
     used; with orientation rows, or many poses, None and √(rows/dof).
     """
     factor = float(np.sqrt(n_rows / dof)) if dof > 0 else 1.0
-    if rows.Rm is not None or prep.M > LEVERAGE_POSES or prep.free_model.n_params == 0 or dof <= 0 or prep.setups:
+    if rows.Rm is not None or prep.M > LEVERAGE_POSES or _n_params(prep) == 0 or dof <= 0 or prep.setups:
         return None, factor
     try:
         J = np.asarray((jac or _FreeJacobian(prep, res))(None), float)
@@ -151,7 +212,7 @@ def _near_directions(prep, res, jac: _FreeJacobian | None = None) -> list:
     """Nearly unidentifiable directions of the free parameters' position J at the solution (≤ 2000 poses)."""
     from .identifiability import NEAR_RTOL, NULL_RTOL, nearly_unidentifiable
 
-    if prep.free_model.n_params < 2:
+    if _n_params(prep) < 2:
         return []
     idx = prep.extra.get("rank_index")
     try:

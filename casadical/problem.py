@@ -69,8 +69,13 @@ CHI2_REMAINING = 1e-2
 
 def min_relative_sv(JtJ: np.ndarray) -> float:
     """Smallest singular value of the column-normalised J relative to its largest, from JᵀJ."""
-    d = np.sqrt(np.maximum(np.diag(JtJ), 1e-300))
-    ev = np.linalg.eigvalsh(JtJ / np.outer(d, d))
+    from scipy.linalg import lapack  # LAPACK's dsyevd directly: eigvalsh's wrapper is most of a 12 × 12 call
+
+    d = np.sqrt(np.maximum(JtJ.diagonal(), 1e-300))
+    A = JtJ / np.outer(d, d)
+    ev, _, info = lapack.dsyevd(A, compute_v=0) if A.size else (np.zeros(0), None, 0)
+    if info != 0:
+        ev = np.linalg.eigvalsh(A)  # raises LinAlgError as before
     return float(np.sqrt(max(ev[0], 0.0) / ev[-1])) if ev.size and ev[-1] > 0 else 0.0
 
 

@@ -493,9 +493,18 @@ class _FusedCall:
         self._keep = [self.r] + [np.ascontiguousarray(a, dtype=float) for a in (X, P, W)]
         for i, a in enumerate(self._keep):
             self.buf.set_arg(i, memoryview(a.reshape(-1)))  # type: ignore[call-arg]  # casadi's stub: size is optional
-        self.out = [np.zeros(max(f.sparsity_out(i).nnz(), 1)) for i in range(f.n_out())]
+        # the outputs are consecutive slices of one array: an evaluation's results are copied out at once
+        sizes = [max(f.sparsity_out(i).nnz(), 1) for i in range(f.n_out())]
+        self.cuts = np.cumsum([0, *sizes])
+        self.flat = np.zeros(int(self.cuts[-1]))
+        self.out = self.slices(self.flat)
         for i, o in enumerate(self.out):
             self.buf.set_res(i, memoryview(o))  # type: ignore[call-arg, arg-type]  # casadi's stub: size is optional; numpy's declares __buffer__ for 3.12+ only
+
+    def slices(self, flat: np.ndarray) -> list[np.ndarray]:
+        """The outputs as views of ``flat`` (the output buffer or a copy of it)."""
+        c = self.cuts
+        return [flat[c[i] : c[i + 1]] for i in range(len(c) - 1)]
 
     def __call__(self, r) -> list[np.ndarray]:
         self.r[:] = r
@@ -730,9 +739,15 @@ class GramEvaluator:
 
     def _evaluate_fused(self, r):
         self.evaluations += 1
-        JtJ, Jtr, c, t, dr = self._call(r)
+        call = self._call
+        out = call(r)
+        if isinstance(call, _FusedCall):  # one copy of the output buffer, viewed per output
+            out = call.slices(call.flat.copy())
+        else:
+            out = [o.copy() for o in out]
+        JtJ, Jtr, c, t, dr = out
         NR = self.k.NR
-        return JtJ.reshape(NR, NR).copy(), Jtr.copy(), float(c[0]), t.copy(), dr.copy()
+        return JtJ.reshape(NR, NR), Jtr, float(c[0]), t, dr
 
     def evaluate(self, r):
         """r → (JᵀJ, −Jᵀρ, ½‖ρ‖², t(r), Δr or None): one pass A, one pass B (or one fused call)."""
