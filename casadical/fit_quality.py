@@ -49,12 +49,14 @@ def fit_statistics(prep, res) -> dict:
     prep.extra["kin_full"] = (prep.model, kin)
     # unit-weight position rows: e is ep, one evaluation (setups bring rows of their own: the stacked e)
     plain = rows.Rm is None and rows.sp is None and not prep.setups
+    jac = _FreeJacobian(prep, res)  # one evaluation for the leverages and the near directions
     if rows.Rm is not None:
         T = kin.fk_batch(res.eta, prep.Q)
         ep = prep.P - T[:, :3, 3]
         er = so3_log(T[:, :3, :3], rows.Rm)
     else:  # positions only: compiled chunks for many poses (fk_batch's map(M) takes ~30 s at 10⁶)
-        ep = prep.P - _positions(kin, res.eta, prep.Q)
+        pos = jac.positions() if not prep.setups else None  # few poses: with J, in one compiled call
+        ep = prep.P - (pos if pos is not None else _positions(kin, res.eta, prep.Q))
         er = None
     e = ep.ravel() if plain else weighted_residual(with_rows(prep, replace(rows, robust=None)), res.eta[prep.free])
     dof = int(e.size - prep.free.sum())
@@ -62,7 +64,6 @@ def fit_statistics(prep, res) -> dict:
         chi2=float(e @ e), dof=dof, chi2_per_dof=float(e @ e) / dof if (rows.sigma_given and dof > 0) else float("nan")
     )
     given = rows.sigma_given or rows.sp is not None
-    jac = _FreeJacobian(prep, res)  # one evaluation for the leverages and the near directions
     lev, factor = _leverage(prep, res, rows, given, e.size, dof, jac)
     flags, info = flag_outliers(
         ep, er, rows.sp if given else None, rows.sr if given else None, leverage=lev, factor=factor
@@ -107,6 +108,19 @@ class _FreeJacobian:
         self.hit = (idx, J)
         self.svd = None
         return J
+
+    def positions(self) -> np.ndarray | None:
+        """Tool positions (M, 3) at the solution with J of all poses in one compiled call (≤ 64 poses and
+        the Gram kernels built: :func:`casadical.evaluators.gram.positions_jacobian`), else None."""
+        from .evaluators.gram import FUSED_CAPACITIES, positions_jacobian
+
+        if self.prep.M > FUSED_CAPACITIES[-1]:
+            return None
+        got = positions_jacobian(self.prep, self.eta)
+        if got is None:
+            return None
+        self.hit, self.svd = (None, got[1]), None
+        return got[0]
 
     def scaled_svd(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(column norms d, U, s) of the last J with its columns normalised, computed once.

@@ -67,6 +67,25 @@ CHI2_ITERS = 3
 CHI2_REMAINING = 1e-2
 
 
+def _relative_sv_below(JtJ: np.ndarray, rtol: float) -> float:
+    """:func:`min_relative_sv` if it may be below ``rtol``; else 1 (clearly above: no eigenvalues computed).
+
+    With the column-normalised JᵀJ = A (unit diagonal, so λmax ≤ n), a Cholesky factorisation of
+    A − n·rtol²·I proves λmin > n·rtol²·I ≥ rtol²·λmax (its rounding, ~n·ε, is far below n·rtol²); it is
+    that of JᵀJ − n·rtol²·diag(JᵀJ), the same matrix scaled by D^½ on both sides (no division).
+    """
+    from scipy.linalg import lapack
+
+    n = JtJ.shape[0]
+    d = JtJ.diagonal()
+    if n and rtol * rtol > 1e3 * np.finfo(float).eps and bool(np.all(d > 0)):
+        B = JtJ.copy()
+        B.flat[:: n + 1] -= (n * rtol * rtol) * d
+        if lapack.dpotrf(B, lower=1, clean=0, overwrite_a=1)[1] == 0:
+            return 1.0
+    return min_relative_sv(JtJ)
+
+
 def min_relative_sv(JtJ: np.ndarray) -> float:
     """Smallest singular value of the column-normalised J relative to its largest, from JᵀJ."""
     from scipy.linalg import lapack  # LAPACK's dsyevd directly: eigvalsh's wrapper is most of a 12 × 12 call
@@ -102,7 +121,7 @@ class StatisticalStop:
         # never at a point that is not nearly stationary
         if self.count < CHI2_ITERS or not opt * opt * self.dof <= CHI2_REMAINING:
             return None
-        rel = min_relative_sv(JtJ_fn())
+        rel = _relative_sv_below(JtJ_fn(), NEAR_RTOL)
         # without a nearly unidentifiable direction the Gauss–Newton prediction is reliable: opt ≤ otol as well
         if not (rel < NEAR_RTOL or (self.always and opt <= self.otol)):
             return None

@@ -33,12 +33,21 @@ import numpy as np
 
 from ..compile import NativeFunction
 from ..kinematics import _walk
-from .linalg import optimality_gram
+from .linalg import all_finite, optimality_gram
 
 if TYPE_CHECKING:  # duck-typed: the evaluators sit below the solvers
     from ..problem import Prepared
 
-__all__ = ["GramEvaluator", "GramKernels", "GramPoint", "gram_at", "gram_conditioning", "joint_features", "kernels_for"]
+__all__ = [
+    "GramEvaluator",
+    "GramKernels",
+    "GramPoint",
+    "gram_at",
+    "gram_conditioning",
+    "joint_features",
+    "kernels_for",
+    "positions_jacobian",
+]
 
 _KERNELS: dict = {}
 _WORK: dict = {}  # data shared with forked workers
@@ -74,10 +83,13 @@ class GramKernels:
 
         # one library for the chunked passes (compiled before use), one per fused capacity (a cold one is
         # compiled in the background while the first small solve runs on CasADi's virtual machine)
+        # (the position Jacobian for the fit statistics at a small fit's solution shares its fused library;
+        # -O3: the Golub–Pereyra fused call 34 -> 32 µs for the PUMA, the same numbers: no fast-math)
         groups = {
-            "maps": KernelGroup(tuple(k for k in names if k[0] != "F")),
-            **{k: KernelGroup((k,), background=True) for k in names if k[0] == "F"},
+            "maps": KernelGroup(tuple(k for k in names if k[0] not in "FJ")),
+            **{f"F{F}": KernelGroup((f"F{F}", f"J{F}"), flags=("-O3",), background=True) for F in FUSED_CAPACITIES},
         }
+        self._kin = kin
         self._compile = compile
         calls = kernel_calls(
             "gram_gp" if golub_pereyra else "gram",
@@ -99,19 +111,35 @@ class GramKernels:
         for C in sizes:
             out[f"A{C}"], out[f"B{C}"] = f"gram_a_{C}", f"{b}_{C}"
         out.update({f"F{F}": f"gram_fused{'_gp' if self.gp else ''}_{F}" for F in FUSED_CAPACITIES})
+        out.update({f"J{F}": f"position_jacobian_{F}" for F in FUSED_CAPACITIES})
         return out
 
     def _build(self, fm, sizes, keys=None) -> dict:
         """The kernels as CasADi Functions, keyed as :meth:`_names` (only ``keys`` if given)."""
         fA, fB = self._pose_functions(fm, self.gp)
         out = {}
-        for C in sizes if keys is None or any(k[0] != "F" for k in keys) else ():  # a 4096-map: 0.17 s
+        for C in sizes if keys is None or any(k[0] not in "FJ" for k in keys) else ():  # a 4096-map: 0.17 s
             out[f"A{C}"] = fA.map(f"gram_a_{C}", "serial", C, [0], [0, 1, 2])
             out[f"B{C}"] = fB.map(f"{fB.name()}_{C}", "serial", C, [0, 1], list(range(self._nB)))
         out.update(
             {f"F{F}": self._fused_function(fA, fB, F) for F in FUSED_CAPACITIES if keys is None or f"F{F}" in keys}
         )
+        out.update({f"J{F}": self._jacobian_function(F) for F in FUSED_CAPACITIES if keys is None or f"J{F}" in keys})
         return out if keys is None else {k: out[k] for k in keys}
+
+    def _jacobian_function(self, F: int) -> ca.Function:
+        """Positions and position Jacobian of F poses (:attr:`Kinematics.position_jacobian`, densified, mapped
+        with η one input for all poses): (Q n × F, η) → (p 3 × F, J 3 × N·F)."""
+        pj = self._kin.position_jacobian
+        q, e = ca.SX.sym("q", pj.size1_in(0)), ca.SX.sym("eta", pj.size1_in(1))
+        p, J = pj(q, e)
+        f = ca.Function("position_jacobian_dense", [q, e], [p, ca.densify(J)])
+        return f.map(f"position_jacobian_{F}", "serial", F, [1], [])
+
+    def position_jacobian(self, M: int):
+        """The call of :meth:`_jacobian_function` for M poses (padded to a multiple of SMALL), or None if M > 64."""
+        F = -(-M // SMALL) * SMALL
+        return self._calls[f"J{F}"] if F in self._fused else None
 
     @staticmethod
     def _pose_functions(fm, golub_pereyra: bool):
@@ -495,16 +523,16 @@ class _FusedCall:
             self.buf.set_arg(i, memoryview(a.reshape(-1)))  # type: ignore[call-arg]  # casadi's stub: size is optional
         # the outputs are consecutive slices of one array: an evaluation's results are copied out at once
         sizes = [max(f.sparsity_out(i).nnz(), 1) for i in range(f.n_out())]
-        self.cuts = np.cumsum([0, *sizes])
-        self.flat = np.zeros(int(self.cuts[-1]))
+        cuts = np.cumsum([0, *sizes]).tolist()
+        self._slices = [slice(a, b) for a, b in zip(cuts[:-1], cuts[1:])]  # Python ints: numpy's index slowly
+        self.flat = np.zeros(cuts[-1])
         self.out = self.slices(self.flat)
         for i, o in enumerate(self.out):
             self.buf.set_res(i, memoryview(o))  # type: ignore[call-arg, arg-type]  # casadi's stub: size is optional; numpy's declares __buffer__ for 3.12+ only
 
     def slices(self, flat: np.ndarray) -> list[np.ndarray]:
         """The outputs as views of ``flat`` (the output buffer or a copy of it)."""
-        c = self.cuts
-        return [flat[c[i] : c[i + 1]] for i in range(len(c) - 1)]
+        return [flat[s] for s in self._slices]
 
     def __call__(self, r) -> list[np.ndarray]:
         self.r[:] = r
@@ -533,6 +561,38 @@ def _fused_call(prep: Prepared, k: GramKernels, fused):
     call = _FusedCall(fused, X, Pp, W)
     prep.extra[key] = call
     return call
+
+
+def positions_jacobian(prep: Prepared, eta_free: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Tool positions (M, 3) and position Jacobian (3M × N) at ``eta_free`` (free-model order) for up to 64
+    poses, from the compiled kernel beside the fused iteration's (:meth:`GramKernels.position_jacobian`);
+    None for more poses or where the Gram kernels are not built for ``prep.kin``.
+
+    One buffer call for the PUMA's 24 poses (~10 µs with the reshaping, against ~65 µs for the two through
+    buffers on CasADi's virtual machine); the same expressions (:attr:`Kinematics.position_jacobian`): the
+    same numbers (bit for bit on this machine).
+    """
+    M = prep.M
+    k = _KERNELS.get((prep.kin, 4096, False)) or _KERNELS.get((prep.kin, 4096, True))
+    # (no rotation parameters: the fused kernel in the same library does not compile, CasADi 3.8's code for
+    # its empty inputs; the kernels' own solvers do not ask for it then)
+    if k is None or M <= 0 or k.NR == 0:
+        return None
+    call = k.position_jacobian(M)
+    if call is None:
+        return None
+    hit = prep.extra.get("padded_q")
+    if hit is None or hit[0] is not prep.Q:
+        F = -(-M // SMALL) * SMALL
+        Qp = np.zeros((F, k.n))
+        Qp[:M] = prep.Q
+        hit = (prep.Q, Qp)
+        prep.extra["padded_q"] = hit
+    Qp = hit[1]
+    p, J = call.raw(Qp, np.asarray(eta_free, float))  # column-major: p 3 × F, J 3 × N·F
+    F, N = Qp.shape[0], J.size // (3 * Qp.shape[0])
+    pos = p.reshape(F, 3)[:M].copy()
+    return pos, J.reshape(F, N, 3)[:M].transpose(0, 2, 1).reshape(3 * M, N)
 
 
 def gram_at(prep: Prepared, eta_free: np.ndarray, chunk: int = 4096, workers: int | None = None) -> dict:
@@ -656,7 +716,7 @@ class GramPoint:
         """(Δr, optimality at r, history fields): the fused kernel's step, or :func:`_damped_solve` (10⁻¹⁰)."""
         if self._gn is None:
             dr = self._dr
-            if dr is None or not np.isfinite(dr).all():  # no fused step, or QR of a singular JᵀJ
+            if dr is None or not all_finite(dr):  # no fused step, or QR of a singular JᵀJ
                 dr = _damped_solve(self.JtJ, self.Jtr, 1e-10)
             self._gn = (dr, optimality_gram(self.JtJ, self.Jtr, dr, 2.0 * self.cost), {})
         return self._gn
@@ -767,7 +827,7 @@ class GramEvaluator:
 
     def point(self, r) -> GramPoint | None:
         """The point r + Δr of a trial step; None if r is not finite."""
-        if not np.isfinite(r).all():
+        if not all_finite(r):
             return None
         return GramPoint(r, *self.evaluate(r))
 

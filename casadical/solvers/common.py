@@ -13,7 +13,7 @@ from ..analysis import (
     conditioning_at,  # noqa: F401 - alias
 )
 from ..conditioning import calibration_matrices, condition_numbers  # noqa: F401 - aliases
-from ..evaluators.linalg import min_norm_lstsq, optimality, optimality_gram, project_out  # noqa: F401 (moved)
+from ..evaluators.linalg import all_finite, min_norm_lstsq, optimality, optimality_gram, project_out  # noqa: F401
 from ..model import RobotModel
 from ..observations.rows import separable_pieces  # noqa: F401 - alias
 
@@ -226,7 +226,7 @@ def verify_optimality(
 
 def is_diverged(cost: float, cost0: float, x: np.ndarray, opts: Options) -> str | None:
     """A reason string if the iteration has diverged, else None."""
-    if not math.isfinite(cost) or not np.isfinite(x).all():  # math/ndarray methods: cheap on small solves
+    if not math.isfinite(cost) or not all_finite(x):  # math and a sum of a list: cheap on small solves
         return Status.NONFINITE
     if cost > opts.blowup * max(cost0, 1.0):
         return Status.DIVERGED

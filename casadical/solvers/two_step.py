@@ -248,7 +248,9 @@ def two_step_loop(
             checkpoint()  # a Ctrl-C swallowed inside a CasADi call (casadical.signals)
             dr, opt, info = p.gauss_newton()
             step = math.sqrt(float(dr @ dr))  # rotations only: radians, scale 1
-            if eager:  # the shared tests before the step (no cost test: dc < 0)
+            # the shared tests before the step (no cost test: dc < 0); they can stop only at optimality
+            # ≤ gtol or a step ≤ xtol (stop_test's branches), so the call is skipped otherwise
+            if eager and (step <= opts.xtol or opt <= opts.gtol):
                 stop = stop_test(prep, opts, it, step, -1.0, p.cost, opt, floor=floor)
                 if stop:
                     status, message = stop
