@@ -92,7 +92,7 @@ class _FreeJacobian:
     def __init__(self, prep, res) -> None:
         self.prep, self.eta = prep, res.eta[prep.free][: _n_params(prep)]
         self.hit: tuple[np.ndarray | None, np.ndarray] | None = None
-        self.svd: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.svd: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None
 
     def __call__(self, idx: np.ndarray | None) -> np.ndarray:
         """J (3·len(idx) × n_free) of the poses ``idx`` (None: all)."""
@@ -122,13 +122,12 @@ class _FreeJacobian:
         self.hit, self.svd = (None, got[1]), None
         return got[0]
 
-    def scaled_svd(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def scaled_svd(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """(column norms d, U, s) of the last J with its columns normalised, computed once.
 
         U is an orthonormal basis of J's range (the hat matrix is U Uᵀ) and s its singular values,
-        descending. A well-conditioned J (relative σ above :data:`GRAM_RTOL`, where the Gram matrix
-        resolves them) gets them from the eigenvalues of its Gram matrix and U from its QR (a third
-        of the SVD's time on a small J); else from the SVD.
+        descending, or None for a J proved well conditioned (:func:`_range_basis`: every relative σ
+        above :data:`GRAM_RTOL`, so of full rank and without a nearly unidentifiable direction).
         """
         if self.svd is None:
             J = self.hit[1] if self.hit is not None else self(None)
@@ -138,24 +137,31 @@ class _FreeJacobian:
         return self.svd
 
 
-#: relative singular value of the column-normalised J above which its Gram matrix's eigenvalues give the
-#: singular values (their error ~eps/σ² relative, 1e-8 here: 10³× below the near-direction test's NEAR_RTOL)
+#: relative singular value of the column-normalised J above which it counts as well conditioned (proved by a
+#: shifted Cholesky factorisation, :func:`_range_basis`): 10× the near-direction test's NEAR_RTOL
 GRAM_RTOL = 1e-4
 
 
-def _range_basis(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(U, s): an orthonormal basis of A's range and A's singular values, descending (A tall, full rank or not)."""
+def _range_basis(A: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """(U, s): an orthonormal basis of A's range and A's singular values, descending (A tall, full rank or not);
+    s None where A is proved well conditioned: every σ/σmax above :data:`GRAM_RTOL`.
+
+    The proof: a Cholesky factorisation of AᵀA − GRAM_RTOL²·trace(AᵀA)·I (so λmin > GRAM_RTOL²·λmax; its
+    rounding, ~n·ε·λmax, is far below the shift); then U is Q of A's QR (the hat matrix Q Qᵀ = U Uᵀ of the
+    SVD), a fifth of the SVD's time for the PUMA's 72 × 27 J. Else the SVD.
+    """
     m, n = A.shape
     if 0 < n <= m:
         from scipy.linalg import lapack
 
-        ev = lapack.dsyevd(A.T @ A, compute_v=0)[0]  # ascending
-        if ev[-1] > 0 and ev[0] > (GRAM_RTOL**2) * ev[-1]:
+        G = A.T @ A
+        G.flat[:: n + 1] -= GRAM_RTOL**2 * float(np.trace(G))
+        if lapack.dpotrf(G, lower=1, clean=0, overwrite_a=1)[1] == 0:
             qr, tau, _, info = lapack.dgeqrf(A)
             if info == 0:
                 U, _, info = lapack.dorgqr(qr, tau)
-                if info == 0:  # full rank: Q spans the range, the hat matrix Q Qᵀ = U Uᵀ of the SVD
-                    return U, np.sqrt(ev[::-1])
+                if info == 0:
+                    return U, None
     U, sv, _ = np.linalg.svd(A, full_matrices=False)
     return U, sv
 
@@ -214,7 +220,7 @@ def _leverage(prep, res, rows: Rows, given: bool, n_rows: int, dof: int, jac: _F
         # unweighted rows: the hat matrix is that of the column-normalised J (invariant to column scaling),
         # whose SVD the near-direction test needs too
         _, U, sv = jac.scaled_svd()
-        return pose_leverage(J, prep.M, (U, sv)), 1.0
+        return pose_leverage(J, prep.M, (U, np.ones(U.shape[1]) if sv is None else sv)), 1.0
     if given and rows.sp is not None:
         J = J / np.broadcast_to(rows.sp, (prep.M, k)).reshape(-1, 1)
     if w is not None:
@@ -243,7 +249,8 @@ def _near_directions(prep, res, jac: _FreeJacobian | None = None) -> list:
         s = np.linalg.svd(J / np.where(d > 0, d, 1.0), compute_uv=False)
     if not np.all(d > 0):
         return []
-    if s.size == 0 or s[-1] > NEAR_RTOL * s[0]:  # the common case: one SVD of the small J, no naming
+    # the common case: no naming (s None: proved above GRAM_RTOL > NEAR_RTOL; else one SVD of the small J)
+    if s is None or s.size == 0 or s[-1] > NEAR_RTOL * s[0]:
         return []
     return nearly_unidentifiable(J, prep.free_model.names, NEAR_RTOL, NULL_RTOL)
 

@@ -11,6 +11,7 @@ from casadical.compile import join_background
 from casadical.evaluators.gram import positions_jacobian
 from casadical.evaluators.linalg import all_finite
 from casadical.fit_quality import GRAM_RTOL, _position_jacobian, _positions, _range_basis
+from casadical.identifiability import NEAR_RTOL
 from casadical.problem import _relative_sv_below, min_relative_sv
 from casadical.solvers import Options, prepare, solve_prepared
 
@@ -42,13 +43,15 @@ def test_range_basis_matches_the_svd():
     A = rng.normal(size=(72, 27))
     U, s = _range_basis(A)
     U0, s0, _ = np.linalg.svd(A, full_matrices=False)
-    np.testing.assert_allclose(s, s0, rtol=1e-10)
+    assert s is None and s0[-1] > GRAM_RTOL * s0[0]  # proved well conditioned
     np.testing.assert_allclose(U @ U.T, U0 @ U0.T, atol=1e-13)  # the same hat matrix
+    assert GRAM_RTOL > NEAR_RTOL  # so no nearly unidentifiable direction either
     # rank-deficient or nearly so (relative σ below GRAM_RTOL): the SVD itself
     B = A.copy()
     B[:, -1] = B[:, 0] + 0.1 * GRAM_RTOL * B[:, 1]
     U, s = _range_basis(B)
     U0, s0, _ = np.linalg.svd(B, full_matrices=False)
+    assert s is not None
     np.testing.assert_array_equal(s, s0)
     np.testing.assert_array_equal(U, U0)
 

@@ -61,6 +61,7 @@ __all__ = [
     "optimality",
     "optimality_gram",
     "stop_test",
+    "may_stop",
     "verify_optimality",
     "min_norm_lstsq",
     "finish",
@@ -121,6 +122,15 @@ def step_scales(model: RobotModel, prep: Prepared, which: str = "all") -> np.nda
     is_rot = np.zeros(model.n_params, bool)
     is_rot[model.rot_index] = True
     return np.where(is_rot, 1.0, L)
+
+
+def may_stop(opts: Options, step_scaled: float, dc: float, cost: float, opt: float | None) -> bool:
+    """False where :func:`stop_test` (with ``opts``' tolerances) returns None for certain: the optimality above
+    ``gtol``, the step above ``xtol`` and no small cost decrease — most iterations, decided in a few float
+    comparisons (the loops skip the call then)."""
+    return (
+        (opt is not None and opt <= opts.gtol) or step_scaled <= opts.xtol or 0 <= dc <= opts.ftol * max(cost, 1e-300)
+    )
 
 
 def stop_test(

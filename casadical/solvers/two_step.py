@@ -43,7 +43,7 @@ import numpy as np
 from ..evaluators import Evaluator
 from ..result import Status
 from ..signals import checkpoint
-from .common import Options, Prepared, finish, is_diverged, layout, residual_floor, split_join, stop_test
+from .common import Options, Prepared, finish, is_diverged, layout, may_stop, residual_floor, split_join, stop_test
 from .rows import gram_fallback_note
 
 __all__ = [
@@ -270,7 +270,12 @@ def two_step_loop(
                 break
             dc, p = p.cost - q.cost, q
             if eager:  # the optimality at the new point comes with it
-                stop = stop_test(prep, opts, it, step, dc, p.cost, p.gauss_newton()[1], floor=floor)
+                opt_q = p.gauss_newton()[1]
+                stop = (
+                    stop_test(prep, opts, it, step, dc, p.cost, opt_q, floor=floor)
+                    if may_stop(opts, step, dc, p.cost, opt_q)
+                    else None
+                )
             else:  # the optimality at r (one step behind); at the new point only if a test needs it
                 stop = stop_test(
                     prep,

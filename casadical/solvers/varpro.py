@@ -35,6 +35,7 @@ from .common import (
     finish,
     is_diverged,
     layout,
+    may_stop,
     nielsen_update,
     project_out,
     residual_floor,
@@ -261,6 +262,7 @@ def lm_loop(
         cost0 = p.cost
         history.append({"iteration": 0, "cost": p.cost, "step_norm": 0.0, **({"lambda": 0.0} if rows_all else {})})
         dscale = np.zeros(r.size)
+        positive = False
         lam, nu = (lam0 if lm else 0.0), 2.0
         stat = StatisticalStop(ev.n_rows - layout(prep)["n_params"], always=statistical, otol=opts.otol)
         opt = p.optimality()
@@ -274,7 +276,9 @@ def lm_loop(
                 it -= 1
                 break
             dscale = np.maximum(dscale, p.col_sq())
-            dvec = np.where(dscale > 0, dscale, 1.0)  # Marquardt's scaling: the running max of diag(JᵀJ)
+            # Marquardt's scaling: the running max of diag(JᵀJ) (1 where still 0; once all are positive, they stay)
+            positive = positive or bool(dscale.min(initial=1.0) > 0)
+            dvec = dscale if positive else np.where(dscale > 0, dscale, 1.0)
             while True:
                 dr = p.damped(lam if lm else None, dvec)
                 r_new = p.r + dr
@@ -316,9 +320,11 @@ def lm_loop(
             if not rows_all:
                 history.append({"iteration": it, "cost": p.cost, "step_norm": step, "lambda": lam})
             opt = p.optimality()
-            stop = stop_test(prep, opts, it, step, dc, p.cost, opt, floor=floor) or (
-                stat(dc, p.cost, p.normal, opt) if lm else None
-            )
+            stop = (
+                stop_test(prep, opts, it, step, dc, p.cost, opt, floor=floor)
+                if may_stop(opts, step, dc, p.cost, opt)
+                else None
+            ) or (stat(dc, p.cost, p.normal, opt) if lm else None)
             if stop:
                 status, message = stop
                 break
