@@ -78,7 +78,7 @@ def _relative_sv_below(JtJ: np.ndarray, rtol: float) -> float:
 
     n = JtJ.shape[0]
     d = JtJ.diagonal()
-    if n and rtol * rtol > 1e3 * np.finfo(float).eps and bool(np.all(d > 0)):
+    if n and rtol * rtol > 1e3 * np.finfo(float).eps and min(d.tolist()) > 0:  # (a list: numpy's all() is slow)
         B = JtJ.copy()
         B.flat[:: n + 1] -= (n * rtol * rtol) * d
         if lapack.dpotrf(B, lower=1, clean=0, overwrite_a=1)[1] == 0:

@@ -83,11 +83,10 @@ class GramKernels:
 
         # one library for the chunked passes (compiled before use), one per fused capacity (a cold one is
         # compiled in the background while the first small solve runs on CasADi's virtual machine)
-        # (the position Jacobian for the fit statistics at a small fit's solution shares its fused library;
-        # -O3: the Golub–Pereyra fused call 34 -> 32 µs for the PUMA, the same numbers: no fast-math)
+        # (the position Jacobian for the fit statistics at a small fit's solution shares its fused library)
         groups = {
             "maps": KernelGroup(tuple(k for k in names if k[0] not in "FJ")),
-            **{f"F{F}": KernelGroup((f"F{F}", f"J{F}"), flags=("-O3",), background=True) for F in FUSED_CAPACITIES},
+            **{f"F{F}": KernelGroup((f"F{F}", f"J{F}"), background=True) for F in FUSED_CAPACITIES},
         }
         self._kin = kin
         self._compile = compile
