@@ -148,20 +148,19 @@ def _range_basis(A: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
 
     The proof: a Cholesky factorisation of AᵀA − GRAM_RTOL²·trace(AᵀA)·I (so λmin > GRAM_RTOL²·λmax; its
     rounding, ~n·ε·λmax, is far below the shift); then U is Q of A's QR (the hat matrix Q Qᵀ = U Uᵀ of the
-    SVD), a fifth of the SVD's time for the PUMA's 72 × 27 J. Else the SVD.
+    SVD), 30 against 65 µs for the PUMA's 72 × 27 J. Else the SVD. (numpy's LAPACK: a two-step solve does
+    not import scipy, 0.3 s of a process's first solve.)
     """
     m, n = A.shape
     if 0 < n <= m:
-        from scipy.linalg import lapack
-
         G = A.T @ A
         G.flat[:: n + 1] -= GRAM_RTOL**2 * float(np.trace(G))
-        if lapack.dpotrf(G, lower=1, clean=0, overwrite_a=1)[1] == 0:
-            qr, tau, _, info = lapack.dgeqrf(A)
-            if info == 0:
-                U, _, info = lapack.dorgqr(qr, tau)
-                if info == 0:
-                    return U, None
+        try:
+            proved = bool(np.isfinite(np.trace(np.linalg.cholesky(G))))  # (a NaN need not raise)
+        except np.linalg.LinAlgError:
+            proved = False
+        if proved:
+            return np.linalg.qr(A)[0], None
     U, sv, _ = np.linalg.svd(A, full_matrices=False)
     return U, sv
 

@@ -74,27 +74,23 @@ def _relative_sv_below(JtJ: np.ndarray, rtol: float) -> float:
     A − n·rtol²·I proves λmin > n·rtol²·I ≥ rtol²·λmax (its rounding, ~n·ε, is far below n·rtol²); it is
     that of JᵀJ − n·rtol²·diag(JᵀJ), the same matrix scaled by D^½ on both sides (no division).
     """
-    from scipy.linalg import lapack
-
     n = JtJ.shape[0]
     d = JtJ.diagonal()
     if n and rtol * rtol > 1e3 * np.finfo(float).eps and min(d.tolist()) > 0:  # (a list: numpy's all() is slow)
         B = JtJ.copy()
         B.flat[:: n + 1] -= (n * rtol * rtol) * d
-        if lapack.dpotrf(B, lower=1, clean=0, overwrite_a=1)[1] == 0:
-            return 1.0
+        try:
+            if np.isfinite(np.trace(np.linalg.cholesky(B))):  # (a NaN need not raise)
+                return 1.0
+        except np.linalg.LinAlgError:
+            pass
     return min_relative_sv(JtJ)
 
 
 def min_relative_sv(JtJ: np.ndarray) -> float:
     """Smallest singular value of the column-normalised J relative to its largest, from JᵀJ."""
-    from scipy.linalg import lapack  # LAPACK's dsyevd directly: eigvalsh's wrapper is most of a 12 × 12 call
-
-    d = np.sqrt(np.maximum(JtJ.diagonal(), 1e-300))
-    A = JtJ / np.outer(d, d)
-    ev, _, info = lapack.dsyevd(A, compute_v=0) if A.size else (np.zeros(0), None, 0)
-    if info != 0:
-        ev = np.linalg.eigvalsh(A)  # raises LinAlgError as before
+    d = np.sqrt(np.maximum(np.diag(JtJ), 1e-300))
+    ev = np.linalg.eigvalsh(JtJ / np.outer(d, d))
     return float(np.sqrt(max(ev[0], 0.0) / ev[-1])) if ev.size and ev[-1] > 0 else 0.0
 
 

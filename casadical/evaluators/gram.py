@@ -135,10 +135,15 @@ class GramKernels:
         f = ca.Function("position_jacobian_dense", [q, e], [p, ca.densify(J)])
         return f.map(f"position_jacobian_{F}", "serial", F, [1], [])
 
-    def position_jacobian(self, M: int):
-        """The call of :meth:`_jacobian_function` for M poses (padded to a multiple of SMALL), or None if M > 64."""
+    def position_jacobian(self, M: int) -> NativeFunction | None:
+        """The compiled call of :meth:`_jacobian_function` for M poses (padded to a multiple of SMALL); None if
+        M > 64 or it is not compiled (yet): on CasADi's virtual machine a buffer of the densified map is faster
+        (:func:`casadical.fit_quality._position_jacobian`)."""
         F = -(-M // SMALL) * SMALL
-        return self._calls[f"J{F}"] if F in self._fused else None
+        if F not in self._fused:
+            return None
+        call = self._calls[f"J{F}"]
+        return call if isinstance(call, NativeFunction) else None
 
     @staticmethod
     def _pose_functions(fm, golub_pereyra: bool):
