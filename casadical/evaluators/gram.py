@@ -83,10 +83,12 @@ class GramKernels:
 
         # one library for the chunked passes (compiled before use), one per fused capacity (a cold one is
         # compiled in the background while the first small solve runs on CasADi's virtual machine)
-        # (the position Jacobian for the fit statistics at a small fit's solution shares its fused library)
+        # (the position Jacobian for the fit statistics at a small fit's solution shares its fused library;
+        # -O3, no fast-math, so the same numbers: PUMA varpro 0.93 -> 0.89 ms, two-step 0.68 -> 0.67 ms,
+        # scripts/bench_small_solve.py, 3 runs each)
         groups = {
             "maps": KernelGroup(tuple(k for k in names if k[0] not in "FJ")),
-            **{f"F{F}": KernelGroup((f"F{F}", f"J{F}"), background=True) for F in FUSED_CAPACITIES},
+            **{f"F{F}": KernelGroup((f"F{F}", f"J{F}"), flags=("-O3",), background=True) for F in FUSED_CAPACITIES},
         }
         self._kin = kin
         self._compile = compile
