@@ -12,9 +12,10 @@ Times ``solve_prepared(prep, 'two-step' | 'varpro', backend='gram')`` (the ``pum
 The parts are timed by wrapping ``_solve_one`` and ``fit_statistics`` with ``perf_counter`` inside the
 timed solves (the wrapping costs ~0.3 µs each). Seeded (the data is fixed; nothing random is drawn).
 
-Usage: ``PYTHONPATH=. python3 scripts/bench_small_solve.py [--repeats N]``. The last line is
-``two_step_ms=<median> varpro_ms=<median>``. Run it from two checkouts alternately to compare (timings
-on a shared machine are noisy: compare medians of several runs).
+Usage: ``python3 scripts/bench_small_solve.py [--repeats N] [--root CHECKOUT]``: ``--root`` times another
+checkout's casadical (default: this script's), e.g. a worktree of main, so one script measures both; run
+them alternately (timings on a shared machine are noisy: compare medians of several runs), each with its
+own ``CASADICAL_CACHE``. The last line is ``two_step_ms=<median> varpro_ms=<median>``.
 """
 
 from __future__ import annotations
@@ -27,13 +28,6 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-import casadical as cc  # noqa: E402
-import casadical.solvers as solvers  # noqa: E402
-from casadical.compile import join_background  # noqa: E402
-from casadical.evaluators.gram import GramEvaluator  # noqa: E402
-from casadical.solvers import Options, prepare, solve_prepared  # noqa: E402
 
 METHODS = ("two-step", "varpro")
 
@@ -51,6 +45,8 @@ def _timed(acc: dict, name: str, f):
 
 def kernel_call_us(prep, golub_pereyra: bool, n: int = 2000) -> float:
     """Median µs of one fused kernel call with the inputs bound once (what the solvers call)."""
+    from casadical.evaluators.gram import GramEvaluator
+
     ev = GramEvaluator(prep, golub_pereyra=golub_pereyra)
     r = prep.eta0[prep.free_model.rot_index]
     ts = []
@@ -65,7 +61,15 @@ def kernel_call_us(prep, golub_pereyra: bool, n: int = 2000) -> float:
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=1000)
+    ap.add_argument("--root", type=Path, default=ROOT, help="the checkout whose casadical is timed")
     args = ap.parse_args(argv)
+    sys.path.insert(0, str(args.root.resolve()))
+    import casadical as cc
+    import casadical.solvers as solvers
+    from casadical.compile import join_background
+    from casadical.solvers import Options, prepare, solve_prepared
+
+    print(f"casadical from {Path(cc.__file__).parent}")
     np.random.seed(0)
     pu = cc.puma560()
     prep = prepare(pu.model, pu.data, Options())
