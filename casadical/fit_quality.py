@@ -49,12 +49,14 @@ def fit_statistics(prep, res) -> dict:
     prep.extra["kin_full"] = (prep.model, kin)
     # unit-weight position rows: e is ep, one evaluation (setups bring rows of their own: the stacked e)
     plain = rows.Rm is None and rows.sp is None and not prep.setups
+    jac = _FreeJacobian(prep, res)  # one evaluation for the leverages and the near directions
     if rows.Rm is not None:
         T = kin.fk_batch(res.eta, prep.Q)
         ep = prep.P - T[:, :3, 3]
         er = so3_log(T[:, :3, :3], rows.Rm)
     else:  # positions only: compiled chunks for many poses (fk_batch's map(M) takes ~30 s at 10⁶)
-        ep = prep.P - _positions(kin, res.eta, prep.Q)
+        pos = jac.positions() if not prep.setups else None  # few poses: with J, in one compiled call
+        ep = prep.P - (pos if pos is not None else _positions(kin, res.eta, prep.Q))
         er = None
     e = ep.ravel() if plain else weighted_residual(with_rows(prep, replace(rows, robust=None)), res.eta[prep.free])
     dof = int(e.size - prep.free.sum())
@@ -62,7 +64,6 @@ def fit_statistics(prep, res) -> dict:
         chi2=float(e @ e), dof=dof, chi2_per_dof=float(e @ e) / dof if (rows.sigma_given and dof > 0) else float("nan")
     )
     given = rows.sigma_given or rows.sp is not None
-    jac = _FreeJacobian(prep, res)  # one evaluation for the leverages and the near directions
     lev, factor = _leverage(prep, res, rows, given, e.size, dof, jac)
     flags, info = flag_outliers(
         ep, er, rows.sp if given else None, rows.sr if given else None, leverage=lev, factor=factor
@@ -89,9 +90,9 @@ class _FreeJacobian:
     """The free parameters' position J at the solution for a subset of poses, evaluated once per subset."""
 
     def __init__(self, prep, res) -> None:
-        self.prep, self.eta = prep, res.eta[prep.free][: prep.free_model.n_params]
+        self.prep, self.eta = prep, res.eta[prep.free][: _n_params(prep)]
         self.hit: tuple[np.ndarray | None, np.ndarray] | None = None
-        self.svd: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.svd: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None
 
     def __call__(self, idx: np.ndarray | None) -> np.ndarray:
         """J (3·len(idx) × n_free) of the poses ``idx`` (None: all)."""
@@ -103,19 +104,98 @@ class _FreeJacobian:
         ):
             return self.hit[1]
         Q = self.prep.Q if idx is None else self.prep.Q[idx]
-        J = self.prep.kin.jacobian_batch(self.eta, Q)[1]
+        J = _position_jacobian(self.prep.kin, self.eta, Q)
         self.hit = (idx, J)
         self.svd = None
         return J
 
-    def scaled_svd(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(column norms d, U, s) of the last J with its columns normalised, computed once."""
+    def positions(self) -> np.ndarray | None:
+        """Tool positions (M, 3) at the solution with J of all poses in one compiled call (≤ 64 poses and
+        the Gram kernels built: :func:`casadical.evaluators.gram.positions_jacobian`), else None."""
+        from .evaluators.gram import FUSED_CAPACITIES, positions_jacobian
+
+        if self.prep.M > FUSED_CAPACITIES[-1]:
+            return None
+        got = positions_jacobian(self.prep, self.eta)
+        if got is None:
+            return None
+        self.hit, self.svd = (None, got[1]), None
+        return got[0]
+
+    def scaled_svd(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """(column norms d, U, s) of the last J with its columns normalised, computed once.
+
+        U is an orthonormal basis of J's range (the hat matrix is U Uᵀ) and s its singular values,
+        descending, or None for a J proved well conditioned (:func:`_range_basis`: every relative σ
+        above :data:`GRAM_RTOL`, so of full rank and without a nearly unidentifiable direction).
+        """
         if self.svd is None:
             J = self.hit[1] if self.hit is not None else self(None)
             d = np.linalg.norm(J, axis=0)
-            U, sv, _ = np.linalg.svd(J / np.where(d > 0, d, 1.0), full_matrices=False)
-            self.svd = (d, U, sv)
+            A = J / np.where(d > 0, d, 1.0)
+            self.svd = (d, *_range_basis(A))
         return self.svd
+
+
+#: relative singular value of the column-normalised J above which it counts as well conditioned (proved by a
+#: shifted Cholesky factorisation, :func:`_range_basis`): 10× the near-direction test's NEAR_RTOL
+GRAM_RTOL = 1e-4
+
+
+def _range_basis(A: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """(U, s): an orthonormal basis of A's range and A's singular values, descending (A tall, full rank or not);
+    s None where A is proved well conditioned: every σ/σmax above :data:`GRAM_RTOL`.
+
+    The proof: a Cholesky factorisation of AᵀA − GRAM_RTOL²·trace(AᵀA)·I (so λmin > GRAM_RTOL²·λmax; its
+    rounding, ~n·ε·λmax, is far below the shift); then U is Q of A's QR (the hat matrix Q Qᵀ = U Uᵀ of the
+    SVD), 30 against 65 µs for the PUMA's 72 × 27 J. Else the SVD. (numpy's LAPACK: a two-step solve does
+    not import scipy, 0.3 s of a process's first solve.)
+    """
+    m, n = A.shape
+    if 0 < n <= m:
+        G = A.T @ A
+        G.flat[:: n + 1] -= GRAM_RTOL**2 * float(np.trace(G))
+        try:
+            proved = bool(np.isfinite(np.trace(np.linalg.cholesky(G))))  # (a NaN need not raise)
+        except np.linalg.LinAlgError:
+            proved = False
+        if proved:
+            return np.linalg.qr(A)[0], None
+    U, sv, _ = np.linalg.svd(A, full_matrices=False)
+    return U, sv
+
+
+def _n_params(prep) -> int:
+    """The free model's parameter count, once per problem (the model's property rebuilds a list)."""
+    hit = prep.extra.get("n_free_params")
+    if hit is not None and hit[0] is prep.free_model:
+        return hit[1]
+    n = prep.free_model.n_params
+    prep.extra["n_free_params"] = (prep.free_model, n)
+    return n
+
+
+def _position_jacobian(kin, eta: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """J (3M × N) of :meth:`Kinematics.jacobian_batch`; for a few poses through a ``Function.buffer()`` call
+    of the densified map (``Function.__call__``'s DM conversions: 138 µs of 182 for the PUMA's 24 poses)."""
+    M = Q.shape[0]
+    if not 0 < M <= 256:
+        return kin.jacobian_batch(eta, Q)[1]
+    import casadi as ca
+
+    from .compile import NativeFunction
+
+    f = kin.position_jacobian
+    N = f.size2_out(1)
+    key = ("position_jacobian_buffer", M)
+    nf = kin._maps.get(key)
+    if nf is None:  # eta is one input for all poses; the sparse J densified (a buffer needs dense outputs)
+        q, e = ca.SX.sym("q", f.size1_in(0)), ca.SX.sym("eta", N)
+        dense = ca.Function("position_jacobian_dense", [q, e], [ca.densify(f(q, e)[1])])
+        nf = NativeFunction(dense.map(f"position_jacobian_b{M}", "serial", M, [1], []))
+        kin._maps[key] = nf
+    out = nf.raw(np.ascontiguousarray(Q, dtype=float), np.asarray(eta, float))[0]  # 3 × N·M, column-major
+    return out.reshape(M, N, 3).transpose(0, 2, 1).reshape(3 * M, N)
 
 
 def _leverage(prep, res, rows: Rows, given: bool, n_rows: int, dof: int, jac: _FreeJacobian | None = None):
@@ -125,7 +205,7 @@ def _leverage(prep, res, rows: Rows, given: bool, n_rows: int, dof: int, jac: _F
     used; with orientation rows, or many poses, None and √(rows/dof).
     """
     factor = float(np.sqrt(n_rows / dof)) if dof > 0 else 1.0
-    if rows.Rm is not None or prep.M > LEVERAGE_POSES or prep.free_model.n_params == 0 or dof <= 0 or prep.setups:
+    if rows.Rm is not None or prep.M > LEVERAGE_POSES or _n_params(prep) == 0 or dof <= 0 or prep.setups:
         return None, factor
     try:
         J = np.asarray((jac or _FreeJacobian(prep, res))(None), float)
@@ -139,7 +219,7 @@ def _leverage(prep, res, rows: Rows, given: bool, n_rows: int, dof: int, jac: _F
         # unweighted rows: the hat matrix is that of the column-normalised J (invariant to column scaling),
         # whose SVD the near-direction test needs too
         _, U, sv = jac.scaled_svd()
-        return pose_leverage(J, prep.M, (U, sv)), 1.0
+        return pose_leverage(J, prep.M, (U, np.ones(U.shape[1]) if sv is None else sv)), 1.0
     if given and rows.sp is not None:
         J = J / np.broadcast_to(rows.sp, (prep.M, k)).reshape(-1, 1)
     if w is not None:
@@ -151,7 +231,7 @@ def _near_directions(prep, res, jac: _FreeJacobian | None = None) -> list:
     """Nearly unidentifiable directions of the free parameters' position J at the solution (≤ 2000 poses)."""
     from .identifiability import NEAR_RTOL, NULL_RTOL, nearly_unidentifiable
 
-    if prep.free_model.n_params < 2:
+    if _n_params(prep) < 2:
         return []
     idx = prep.extra.get("rank_index")
     try:
@@ -168,7 +248,8 @@ def _near_directions(prep, res, jac: _FreeJacobian | None = None) -> list:
         s = np.linalg.svd(J / np.where(d > 0, d, 1.0), compute_uv=False)
     if not np.all(d > 0):
         return []
-    if s.size == 0 or s[-1] > NEAR_RTOL * s[0]:  # the common case: one SVD of the small J, no naming
+    # the common case: no naming (s None: proved above GRAM_RTOL > NEAR_RTOL; else one SVD of the small J)
+    if s is None or s.size == 0 or s[-1] > NEAR_RTOL * s[0]:
         return []
     return nearly_unidentifiable(J, prep.free_model.names, NEAR_RTOL, NULL_RTOL)
 

@@ -67,6 +67,28 @@ CHI2_ITERS = 3
 CHI2_REMAINING = 1e-2
 
 
+def _relative_sv_below(JtJ: np.ndarray, rtol: float) -> float:
+    """:func:`min_relative_sv` if it may be below ``rtol``; else 1 (clearly above: no eigenvalues computed).
+
+    With the column-normalised JᵀJ = A (unit diagonal, so λmax ≤ n), a Cholesky factorisation of
+    A − n·rtol²·I proves λmin > n·rtol²·I ≥ rtol²·λmax (its rounding, ~n·ε, is far below n·rtol²); it is
+    that of JᵀJ − n·rtol²·diag(JᵀJ), the same matrix scaled by D^½ on both sides (no division).
+    """
+    # LAPACK's dpotrf directly (1 against ~5 µs through numpy for 12 × 12); scipy is imported by then: every
+    # variable-projection solve, the only user, imports it (the LM steps' solves, evaluators.gram)
+    from scipy.linalg import lapack
+
+    n = JtJ.shape[0]
+    d = JtJ.diagonal()
+    if n and rtol * rtol > 1e3 * np.finfo(float).eps and min(d.tolist()) > 0:  # (a list: numpy's all() is slow)
+        B = JtJ.copy()
+        B.flat[:: n + 1] -= (n * rtol * rtol) * d
+        c, info = lapack.dpotrf(B, lower=1, clean=0, overwrite_a=1)
+        if info == 0 and np.isfinite(np.trace(c)):  # (a NaN need not fail the factorisation)
+            return 1.0
+    return min_relative_sv(JtJ)
+
+
 def min_relative_sv(JtJ: np.ndarray) -> float:
     """Smallest singular value of the column-normalised J relative to its largest, from JᵀJ."""
     d = np.sqrt(np.maximum(np.diag(JtJ), 1e-300))
@@ -97,7 +119,7 @@ class StatisticalStop:
         # never at a point that is not nearly stationary
         if self.count < CHI2_ITERS or not opt * opt * self.dof <= CHI2_REMAINING:
             return None
-        rel = min_relative_sv(JtJ_fn())
+        rel = _relative_sv_below(JtJ_fn(), NEAR_RTOL)
         # without a nearly unidentifiable direction the Gauss–Newton prediction is reliable: opt ≤ otol as well
         if not (rel < NEAR_RTOL or (self.always and opt <= self.otol)):
             return None

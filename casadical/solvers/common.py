@@ -13,7 +13,7 @@ from ..analysis import (
     conditioning_at,  # noqa: F401 - alias
 )
 from ..conditioning import calibration_matrices, condition_numbers  # noqa: F401 - aliases
-from ..evaluators.linalg import min_norm_lstsq, optimality, optimality_gram, project_out  # noqa: F401 (moved)
+from ..evaluators.linalg import all_finite, min_norm_lstsq, optimality, optimality_gram, project_out  # noqa: F401
 from ..model import RobotModel
 from ..observations.rows import separable_pieces  # noqa: F401 - alias
 
@@ -61,6 +61,7 @@ __all__ = [
     "optimality",
     "optimality_gram",
     "stop_test",
+    "may_stop",
     "verify_optimality",
     "min_norm_lstsq",
     "finish",
@@ -121,6 +122,15 @@ def step_scales(model: RobotModel, prep: Prepared, which: str = "all") -> np.nda
     is_rot = np.zeros(model.n_params, bool)
     is_rot[model.rot_index] = True
     return np.where(is_rot, 1.0, L)
+
+
+def may_stop(opts: Options, step_scaled: float, dc: float, cost: float, opt: float | None) -> bool:
+    """False where :func:`stop_test` (with ``opts``' tolerances) returns None for certain: the optimality above
+    ``gtol``, the step above ``xtol`` and no small cost decrease — most iterations, decided in a few float
+    comparisons (the loops skip the call then)."""
+    return (
+        (opt is not None and opt <= opts.gtol) or step_scaled <= opts.xtol or 0 <= dc <= opts.ftol * max(cost, 1e-300)
+    )
 
 
 def stop_test(
@@ -226,7 +236,7 @@ def verify_optimality(
 
 def is_diverged(cost: float, cost0: float, x: np.ndarray, opts: Options) -> str | None:
     """A reason string if the iteration has diverged, else None."""
-    if not math.isfinite(cost) or not np.isfinite(x).all():  # math/ndarray methods: cheap on small solves
+    if not math.isfinite(cost) or not all_finite(x):  # math and a sum of a list: cheap on small solves
         return Status.NONFINITE
     if cost > opts.blowup * max(cost0, 1.0):
         return Status.DIVERGED
