@@ -234,12 +234,12 @@ def _subreaper() -> None:
         pass
 
 
-def _run_group(cmd: list[str], timeout: float) -> None:
+def _run_group(cmd: list[str], timeout: float, cwd: str | None = None) -> None:
     """Run ``cmd`` in its own process group (see :func:`_run_groups`)."""
-    _run_groups([cmd], timeout)
+    _run_groups([cmd], timeout, cwd)
 
 
-def _run_groups(cmds: list[list[str]], timeout: float) -> None:
+def _run_groups(cmds: list[list[str]], timeout: float, cwd: str | None = None) -> None:
     """Run ``cmds`` at once, each in its own process group; on any exit but success every group is killed
     and reaped.
 
@@ -254,7 +254,9 @@ def _run_groups(cmds: list[list[str]], timeout: float) -> None:
     t_end = time.monotonic() + timeout
     try:
         for cmd in cmds:
-            procs.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True))
+            procs.append(
+                subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True, cwd=cwd)
+            )
             _CHILDREN.add(procs[-1])  # a background build's compiler is killed if the join at exit is interrupted
         outs = [p.communicate(timeout=max(0.0, t_end - time.monotonic())) for p in procs]
     except BaseException:  # Ctrl-C, SIGHUP/SIGTERM (the CLI's Terminated), the timeout
@@ -322,37 +324,39 @@ def _split(src: str) -> list[str]:
 
 
 def _build(cc: str, src: str, flags: tuple[str, ...], so: Path) -> None:
-    """Compile ``src`` into ``so``: unique temporary names, digest first, then rename.
+    """Compile ``src`` into ``so``: in a private temporary folder, digest first, then rename.
 
     A large file is compiled as two units at once (:func:`_split`) and linked.
+    The sources keep fixed names, given relative to that folder: gcc writes
+    the source's name into the library, so builds of one source are byte
+    for byte the same whichever process made them. With unique names they
+    differed, and a process that raced another to build the same kernel
+    could find the other's digest beside its own library ("does not match
+    its digest after building it", 2 in 8 runs of test_concurrent_first_runs).
     """
-    d = so.parent
     units = _split(src)
     _notice(max(len(u) for u in units), flags)  # the units compile at once: the largest sets the time
-    fd, c_tmp = tempfile.mkstemp(prefix=f".{so.stem}.", suffix=".c", dir=d)
-    so_tmp = c_tmp[:-2] + ".so"
-    files = [c_tmp] + [f"{c_tmp[:-2]}.{i}.c" for i in range(1, len(units))]
+    tmp = tempfile.mkdtemp(prefix=f".{so.stem}.", dir=so.parent)
+    files = [f"{so.stem}.c"] + [f"{so.stem}.{i}.c" for i in range(1, len(units))]
     objs = [f[:-2] + ".o" for f in files]
+    so_tmp = Path(tmp, so.name)
     try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(units[0])
-        for f, text in zip(files[1:], units[1:]):
-            Path(f).write_text(text)
+        for f, text in zip(files, units):
+            Path(tmp, f).write_text(text)
         if len(units) == 1:
-            _run_group([cc, *flags, "-shared", "-fPIC", c_tmp, "-o", so_tmp, "-lm"], timeout=600)
+            _run_group([cc, *flags, "-shared", "-fPIC", files[0], "-o", so.name, "-lm"], timeout=600, cwd=tmp)
         else:
-            _run_groups([[cc, *flags, "-fPIC", "-c", f, "-o", o] for f, o in zip(files, objs)], timeout=600)
-            _run_group([cc, *flags, "-shared", "-fPIC", *objs, "-o", so_tmp, "-lm"], timeout=600)
+            _run_groups([[cc, *flags, "-fPIC", "-c", f, "-o", o] for f, o in zip(files, objs)], timeout=600, cwd=tmp)
+            _run_group([cc, *flags, "-shared", "-fPIC", *objs, "-o", so.name, "-lm"], timeout=600, cwd=tmp)
         os.chmod(so_tmp, 0o700)
-        bad = _elf_complete(Path(so_tmp)) or _loads_in_child(so_tmp)  # once per build: never a crash here
+        bad = _elf_complete(so_tmp) or _loads_in_child(str(so_tmp))  # once per build: never a crash here
         if bad:
             raise RuntimeError(f"the library built for {so.name} is unusable: {bad}")
         # the digest goes in before the library: a reader never sees a new library without it
-        _write_digest(so.with_name(so.name + ".sha256"), _sha256(Path(so_tmp)))
+        _write_digest(so.with_name(so.name + ".sha256"), _sha256(so_tmp))
         os.replace(so_tmp, so)
     finally:
-        for f in [*files, *objs, so_tmp]:
-            Path(f).unlink(missing_ok=True)
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _generate(functions: list[ca.Function], name: str) -> str:

@@ -139,6 +139,20 @@ def test_concurrent_first_runs(cache):
     assert cmp._verified(_so(cache, "race"))
 
 
+@needs_cc
+def test_builds_of_one_source_are_byte_identical(tmp_path):
+    """What makes concurrent first runs safe: whoever built it, a library matches the digest beside it."""
+    src = cmp._generate([ca.Function("same", [ca.SX.sym("x", 2)], [ca.SX.sym("x", 2) * 0 + 3])], "same")
+    libs = []
+    for d in ("a", "b"):
+        (tmp_path / d).mkdir(mode=0o700)
+        so = tmp_path / d / "same_0.so"
+        cmp._build(str(compiler()), src, ("-O1",), so)
+        libs.append(so.read_bytes())
+        assert sorted(p.name for p in (tmp_path / d).iterdir()) == ["same_0.so", "same_0.so.sha256"]
+    assert libs[0] == libs[1]
+
+
 def test_unprivileged_user_does_not_use_a_foreign_cache(cache):
     """As another user (privileges dropped), a cache owned by root is never used."""
     if os.getuid() != 0:
