@@ -103,3 +103,20 @@ def test_calibrate_exits_130_when_the_ctrl_c_was_swallowed_while_preparing(tmp_p
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
     monkeypatch.setattr(pipeline, "prepare", real)
     assert main([*argv, "--no-figures"]) == 0  # nothing left recorded from the interrupted run
+
+
+def test_an_error_after_a_swallowed_ctrl_c_exits_as_interrupted(tmp_path, monkeypatch, sigint_default, capsys):
+    """Seen once: the swallowed interrupt made a CasADi call return None, and the command then failed with
+    an AttributeError ('internal error', exit 70). The signal caused it: exit 130."""
+
+    def prepare(*a, **kw):
+        _swallowed_ctrl_c()
+        return None.shape  # what the conversion's failure led to
+
+    monkeypatch.setattr(pipeline, "prepare", prepare)
+    out = tmp_path / "out"
+    argv = ["calibrate", str(PUMA / "model.txt"), str(PUMA / "calibration.csv"), "--out", str(out), "--no-figures"]
+    assert main(argv) == 130
+    err = capsys.readouterr().err
+    assert "interrupted" in err and "internal error" not in err
+    assert not out.exists()

@@ -14,7 +14,7 @@ import sys
 import threading
 import warnings
 
-from ..signals import Terminated
+from ..signals import Terminated, checkpoint
 from .options import OUT_HELP, ConfigError, DefaultsFormatter, add_global_flags, apply_config
 
 __all__ = [
@@ -361,7 +361,13 @@ def _run_guarded(args, prog: str) -> int:
         return code
 
     try:
-        return _run(args)
+        try:
+            return _run(args)
+        except Exception:
+            # an error that follows a signal CasADi's wrappers swallowed (seen: a conversion that then
+            # returned None) is that signal's: exit as interrupted, not as an internal error
+            checkpoint()
+            raise
     except (ModelError, DataError, OutputError, FileNotFoundError, ValueError, TypeError, OverflowError) as exc:
         return fail(str(exc) if not isinstance(exc, OSError) or exc.filename is None else os_error_message(exc))
     except KeyboardInterrupt:
