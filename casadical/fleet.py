@@ -364,7 +364,14 @@ def calibrate_robot(task: RobotTask) -> RobotOutcome:
     common, fit, specific = split_options(task.options)
     try:
         results, tables, uncs = calibration_tables(
-            task.model, task.cal, task.val, [task.method], {task.method: specific}, Options(**common), fit=fit
+            task.model,
+            task.cal,
+            task.val,
+            [task.method],
+            {task.method: specific},
+            Options(**common),
+            fit=fit,
+            start_residuals=task.figures,  # the start model's residuals are drawn, never written
         )
     except Exception as exc:  # noqa: BLE001 - one robot's failure must not end the batch
         return RobotOutcome(
@@ -458,6 +465,9 @@ class _MemoryFiles:
     def write_csv(self, name: str, df: pd.DataFrame, **kw) -> None:
         kw.setdefault("index", False)
         self.files[name] = df.to_csv(**kw).encode("utf-8")
+
+    def write_text(self, name: str, text: str) -> None:
+        self.files[name] = text.encode("utf-8")
 
     def path(self, name: str) -> Path:  # pyarrow's writer (> 10⁴ rows) wants a file: read back in close()
         import tempfile

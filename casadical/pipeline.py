@@ -33,12 +33,13 @@ from .contact_data import has_contact_columns, load_contacts, setup_residuals
 from .data import Measurements, load_measurements
 from .methods import FIT_OPTIONS
 from .model import RobotModel, load_model
-from .report import correlations_table, parameters_table, residual_frame, residual_table, summary_table
+from .report import ResidualColumns, correlations_table, parameters_table, residual_frame, residual_table, summary_table
 from .result import CalibrationResult, Status
 from .signals import checkpoint, held
 from .solvers import Options, parse_method_spec, prepare, refit_without_outliers, solve_prepared
 from .solvers.common import _kinematics, finish
 from .solvers.spec import MethodSpec
+from .tabular import frame_csv
 from .threads import single_thread
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -124,6 +125,7 @@ def calibration_tables(
     progress=None,
     fit: dict | None = None,
     fixed: list[str] | None = None,
+    start_residuals: bool = True,
 ):
     """Calibrate loaded ``model`` on ``cal`` with each method; returns (results, tables dict, uncertainties).
 
@@ -135,7 +137,8 @@ def calibration_tables(
     ``f_scale``, ``reject_outliers`` (see :func:`casadical.solvers.calibrate`).
     ``tables['_notes']`` holds the notes on the data and model (printed once);
     the uncertainties map each converged method's label to its
-    :class:`~casadical.uncertainty.UncertaintyResult` (all picklable).
+    :class:`~casadical.uncertainty.UncertaintyResult` (all picklable). Without ``start_residuals``
+    ``tables['_start']`` (the start model's residuals, for the figures only) is not computed.
     """
     # one BLAS thread for the rank, conditioning and uncertainty decompositions too: 1.4 ms for a 6000 × 27
     # SVD on one thread, 0.2 s on two when another process holds a core (casadical.threads)
@@ -155,7 +158,7 @@ def calibration_tables(
                 r.n_poses = cal.M
         compile_times(results)
         # with setups the results' η holds the setup's parameters too (prep.model: off the chain)
-        tables = result_tables(prep.model, cal, val, results, fit)
+        tables = result_tables(prep.model, cal, val, results, fit, start_residuals)
         joints = tables.pop("_joints")
         notes = list(prep.messages) + _target_notes(model, tables["residuals"])
         tables.update(_notes=notes, _joints=joints)  # the key order calibrate always had
@@ -263,14 +266,25 @@ def _solve_one(
 
 
 def result_tables(
-    model: RobotModel, cal: Measurements, val: Measurements | None, results: list, fit: dict | None = None
+    model: RobotModel,
+    cal: Measurements,
+    val: Measurements | None,
+    results: list,
+    fit: dict | None = None,
+    start_residuals: bool = True,
 ) -> dict:
-    """Residuals, quality warnings (attached to the results) and the output tables of ``calibrate``."""
+    """Residuals, quality warnings (attached to the results) and the output tables of ``calibrate``.
+
+    ``tables['_start']``, the start model's residuals, is drawn in the figures only: without
+    ``start_residuals`` it is an empty table (a fleet without figures saves its kinematics and table).
+    """
+    import pandas as pd
+
     fit = fit or {}
     sets = {"calibration": cal, "validation": val}
     sig: dict[str, Any] = {"sigma_pos": fit.get("sigma_pos"), "sigma_rot": fit.get("sigma_rot")}
     if len(model.tool_groups) > 1:  # several targets: residuals per target (column 'target')
-        residuals, start, kin = _target_residuals(model, sets, results, sig)
+        residuals, start, kin = _target_residuals(model, sets, results, sig, start_residuals)
         cal = cal.target(0)
     else:
         kin = _kinematics(model)
@@ -278,8 +292,12 @@ def result_tables(
         residuals = residual_frame(
             residuals_of(results, model, kin, sets, **sig) + setup_residuals(results, model, setups)
         )
-        start = residual_frame(
-            residuals_of([], model, kin, sets, include_start=True, **sig) + setup_residuals([], model, setups, True)
+        start = (
+            residual_frame(
+                residuals_of([], model, kin, sets, include_start=True, **sig) + setup_residuals([], model, setups, True)
+            )
+            if start_residuals
+            else pd.DataFrame()
         )
     _attach_warnings(model, cal, kin, results, residuals)
     return {
@@ -306,7 +324,7 @@ def _target_notes(model: RobotModel, residuals) -> list[str]:
     return [f"{len(labels)} targets per pose ({tools}); position error mean/max mm per target: " + "; ".join(parts)]
 
 
-def _target_residuals(model: RobotModel, sets: dict, results: list, sig: dict):
+def _target_residuals(model: RobotModel, sets: dict, results: list, sig: dict, with_start: bool = True):
     """(residuals, start residuals, target 1's kinematics) of each target by its own tool block."""
     import pandas as pd
 
@@ -319,11 +337,11 @@ def _target_residuals(model: RobotModel, sets: dict, results: list, sig: dict):
         kin0 = kin0 or kin
         sub = {n: (m.target(k) if m is not None else None) for n, m in sets.items()}
         labels = next((m.target_labels for m in sets.values() if m is not None and m.target_labels), None)
-        for out, kw in ((done, {}), (start, {"include_start": True})):
+        for out, kw in ((done, {}), (start, {"include_start": True}))[: 2 if with_start else 1]:
             df = residual_table([] if kw else results, model, kin, sub, **sig, **kw)
             df.insert(3, "target", (labels or range(1, len(tools) + 1))[k])
             out.append(df)
-    return pd.concat(done, ignore_index=True), pd.concat(start, ignore_index=True), kin0
+    return pd.concat(done, ignore_index=True), pd.concat(start, ignore_index=True) if start else pd.DataFrame(), kin0
 
 
 def joint_values(model: RobotModel, sets: dict) -> dict:
@@ -342,11 +360,10 @@ def joint_values(model: RobotModel, sets: dict) -> dict:
 def _attach_warnings(model, cal, kin, results, residuals) -> None:
     """Unit hints on the data and quality warnings on each converged result (casadical.assess)."""
     hints = unit_hints(model, cal, kin)
+    cols = ResidualColumns(residuals)
     for res in results:
-        r = residuals[residuals["method"] == res.method]
-        if "variant" in r.columns:
-            r = r[r["variant"] == res.variant]
-        errs = {k: r[r["set"] == k]["error_mm"].to_numpy() for k in ("calibration", "validation")}
+        mine = cols.of(res)
+        errs = {k: cols.values("error_mm", mine & cols.in_set(k)) for k in ("calibration", "validation")}
         se = None
         if res.success:
             with contextlib.suppress(Exception):  # standard errors in file units, NaN where not identified
@@ -473,5 +490,5 @@ def _write_table(o, name: str, df, fmt: str) -> None:
             o.path(f"{name}.csv"),
             pcsv.WriteOptions(quoting_style="needed"),
         )
-    else:
-        o.write_csv(f"{name}.csv", df, float_format="%.10g")
+    else:  # byte for byte df.to_csv(index=False, float_format="%.10g"), faster (casadical.tabular.frame_csv)
+        o.write_text(f"{name}.csv", frame_csv(df, "%.10g"))

@@ -28,6 +28,7 @@ if TYPE_CHECKING:  # pragma: no cover - annotations only: the result type import
     from .result import CalibrationResult
 
 __all__ = [
+    "ResidualColumns",
     "residual_table",
     "residual_frame",
     "summary_table",
@@ -165,37 +166,70 @@ def _counts(res: CalibrationResult) -> dict[str, float]:
     }
 
 
+class ResidualColumns:
+    """The residual table's columns as arrays, and each result's rows as masks (no DataFrame per selection).
+
+    ``summary.csv`` and the quality warnings select every result's calibration and validation rows;
+    boolean indexing of the DataFrame cost ~1 ms a selection for a 30-pose fit, and for 10⁶ poses it
+    copies every column. A categorical column is compared by its codes.
+    """
+
+    def __init__(self, residuals: pd.DataFrame) -> None:
+        self.df = residuals
+        self.n = len(residuals)
+        self.columns = set(residuals.columns)
+        self._sets: dict[str, np.ndarray] = {}
+
+    def eq(self, col: str, value) -> np.ndarray:
+        """Mask of the rows whose ``col`` is ``value`` (all False for a missing column)."""
+        if col not in self.columns:
+            return np.zeros(self.n, bool)
+        s = self.df[col]
+        if isinstance(s.dtype, pd.CategoricalDtype):
+            cats = s.cat.categories
+            return s.cat.codes.to_numpy() == cats.get_loc(value) if value in cats else np.zeros(self.n, bool)
+        return np.asarray(s.to_numpy() == value, bool)
+
+    def of(self, res: CalibrationResult) -> np.ndarray:
+        """Mask of ``res``'s rows: its method, and its variant where the table has variants."""
+        m = self.eq("method", res.method)
+        return m & self.eq("variant", res.variant) if "variant" in self.columns else m
+
+    def in_set(self, name: str) -> np.ndarray:
+        if name not in self._sets:
+            self._sets[name] = self.eq("set", name)
+        return self._sets[name]
+
+    def values(self, col: str, mask: np.ndarray) -> np.ndarray:
+        """``col`` at the rows of ``mask`` (empty for a missing column)."""
+        return self.df[col].to_numpy()[mask] if col in self.columns else np.array([])
+
+
 def summary_table(results: list[CalibrationResult], residuals: pd.DataFrame) -> pd.DataFrame:
     """One row per result with the columns of ``summary.csv`` (also the ``--json`` method fields)."""
     rows = []
+    cols = ResidualColumns(residuals)
+    cal_rows, val_rows = cols.in_set("calibration"), cols.in_set("validation")
+    has_rot = "rot_error_deg" in cols.columns
     for res in results:
-        r = residuals
-        if len(r):
-            r = (
-                r[(r["method"] == res.method) & (r["variant"] == res.variant)]
-                if "variant" in r
-                else r[r["method"] == res.method]
-            )
-        cal = r[r["set"] == "calibration"]["error_mm"].to_numpy() if len(r) else np.array([])
-        val = r[r["set"] == "validation"]["error_mm"].to_numpy() if len(r) else np.array([])
+        mine = cols.of(res) if cols.n else np.ones(0, bool)
+        cal = cols.values("error_mm", mine & cal_rows)
+        val = cols.values("error_mm", mine & val_rows)
         cm, cr, cx = _stats(cal)
         vm, vr, vx = _stats(val)
         rot = {}
-        for sname, key in (("calibration", "cal"), ("validation", "val")):
-            col = r[r["set"] == sname]["rot_error_deg"].dropna().to_numpy() if "rot_error_deg" in r else np.array([])
-            mean, _, mx = _stats(col)
+        for rows_of, key in ((cal_rows, "cal"), (val_rows, "val")):
+            col = cols.values("rot_error_deg", mine & rows_of) if has_rot else np.array([])
+            mean, _, mx = _stats(col[~np.isnan(col)])
             rot[f"{key}_rot_mean_deg"], rot[f"{key}_rot_max_deg"] = mean, mx
-        n_out = int(r[r["set"] == "calibration"]["outlier"].sum()) if "outlier" in r else 0
+        n_out = int(cols.values("outlier", mine & cal_rows).sum()) if "outlier" in cols.columns else 0
+        rot_used = has_rot and bool((~np.isnan(cols.values("rot_error_deg", mine))).any())
         c = res.conditioning
         k = _counts(res)
         # a weighted (σ, robust, orientation) fit's res.cost is in σ units: cost_mm2 stays ½Σ‖e_pos‖² in mm²
         weighted = bool(res.extra.get("weighted_cost", False))
         cost_mm2 = 0.5 * float(np.sum(cal**2)) if weighted and cal.size else res.cost
-        pos_dof = (
-            k["dof"]
-            if not weighted
-            else (3 * cal.size - k["n_free"] if "rot_error_deg" not in r or not r["rot_error_deg"].notna().any() else 0)
-        )
+        pos_dof = k["dof"] if not weighted else (3 * cal.size - k["n_free"] if not rot_used else 0)
         rows.append(
             {
                 "method": res.method,
@@ -291,43 +325,43 @@ def parameters_table(
     result's own :attr:`~CalibrationResult.std_errors`.
     """
     params = model.parameters
-    base = {
-        "name": [e.name for e in params],
-        "kind": ["rotation" if e.kind == "R" else "translation" for e in params],
-        "axis": [e.axis.lower() for e in params],
-        "unit": [e.unit for e in params],
-    }
-    nominal = np.array([e.value for e in params], float)
-    frames = []
-    for res in results:
-        est = model.eta_to_file_units(res.eta)
-        if std_errors and res.label in std_errors:
-            se = np.asarray(std_errors[res.label], float)
-        elif res.success:
-            se = np.array([res.std_errors[n] for n in model.names])
-        else:
-            se = np.full(len(params), np.nan)
-        df = pd.DataFrame(
-            {
-                "method": res.method,
-                "variant": res.variant,
-                **base,
-                "status": parameter_status(res),
-                "nominal": nominal,
-                "estimate": est,
-                "change": est - nominal,
-                "std_error": se,
-            }
-        )
-        priors, dom = prior_marks(res)
-        df["prior_sigma"] = [priors.get(n, np.nan) for n in model.names]
-        df["prior_dominated"] = [int(n in dom) for n in model.names]
-        frames.append(df)
-    if not frames:
+    names = [e.name for e in params]
+    n, k = len(params), len(results)
+    if not results:
         return pd.DataFrame(columns=list(PARAMETER_COLUMNS))
+    nominal = np.array([e.value for e in params], float)
+    est, se, prior_sigma, prior_dom, status = np.empty((k, n)), np.empty((k, n)), np.empty((k, n)), [], []
+    for i, res in enumerate(results):
+        est[i] = model.eta_to_file_units(res.eta)
+        if std_errors and res.label in std_errors:
+            se[i] = np.asarray(std_errors[res.label], float)
+        elif res.success:
+            d = res.std_errors  # a property: computed once, not once per parameter
+            se[i] = [d[m] for m in names]
+        else:
+            se[i] = np.nan
+        priors, dom = prior_marks(res)
+        prior_sigma[i] = [priors.get(m, np.nan) for m in names]
+        prior_dom += [int(m in dom) for m in names]
+        status += parameter_status(res)
+    # one constructor for every method's rows (a frame per method and a concat cost more than the fit)
+    cols = {
+        "method": [r.method for r in results for _ in range(n)],
+        "variant": [r.variant for r in results for _ in range(n)],
+        "name": names * k,
+        "kind": ["rotation" if e.kind == "R" else "translation" for e in params] * k,
+        "axis": [e.axis.lower() for e in params] * k,
+        "unit": [e.unit for e in params] * k,
+        "status": status,
+        "nominal": np.tile(nominal, k),
+        "estimate": est.ravel(),
+        "change": (est - nominal).ravel(),
+        "std_error": se.ravel(),
+    }
     # the prior columns only when a fit has priors (parameters.csv of a fit without them is unchanged)
-    cols = list(PARAMETER_COLUMNS) + (list(PRIOR_COLUMNS) if any(r.extra.get("priors") for r in results) else [])
-    return pd.concat(frames, ignore_index=True)[cols]
+    if any(r.extra.get("priors") for r in results):
+        cols.update(prior_sigma=prior_sigma.ravel(), prior_dominated=np.array(prior_dom, np.int64))
+    return pd.DataFrame(cols)
 
 
 def correlations_table(results: list[CalibrationResult]) -> pd.DataFrame:

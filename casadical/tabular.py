@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["read_fast", "is_parquet", "FAST_MIN_BYTES"]
+__all__ = ["read_fast", "is_parquet", "FAST_MIN_BYTES", "frame_csv"]
 
 #: CSV files smaller than this are parsed by the careful reader only
 FAST_MIN_BYTES = 1 << 20
@@ -269,3 +269,63 @@ def read_fast(path: str | os.PathLike, model=None, require_positions: bool = Tru
     holder = [table]
     del table
     return _arrays(holder, cols, n, has_p, has_r, pose_col, src, rows_named=False, sig=sig)
+
+
+# --------------------------------------------------------------------------------------- small CSV tables
+
+
+def _csv_cells(col, float_format: str) -> list[str] | None:
+    """One column's cells as ``DataFrame.to_csv`` writes them (NaN/None → empty), or None for a dtype it
+    formats in a way not reproduced here."""
+    import pandas as pd
+
+    dt = col.dtype
+    if isinstance(dt, pd.CategoricalDtype):
+        cats = _csv_cells(pd.Series(dt.categories), float_format)
+        if cats is None or dt.categories.dtype.kind == "f":
+            return None
+        codes = col.cat.codes.to_numpy()
+        return [cats[c] if c >= 0 else "" for c in codes.tolist()]
+    if isinstance(dt, np.dtype) and dt == np.float64:
+        v = col.to_numpy()
+        fin = np.isfinite(v)
+        if fin.all():
+            return [float_format % x for x in v.tolist()]
+        return ["" if x != x else float_format % x for x in v.tolist()]
+    if isinstance(dt, np.dtype) and dt.kind in "iub":  # numpy integers and booleans (not nullable ones)
+        return [str(x) for x in col.to_numpy().tolist()]
+    if isinstance(dt, pd.StringDtype) or (isinstance(dt, np.dtype) and dt.kind == "O"):
+        out = []
+        for x in col.tolist():
+            if isinstance(x, str):
+                out.append(x)
+            elif x is None or (isinstance(x, float) and x != x) or x is pd.NA:
+                out.append("")
+            else:
+                return None  # a mixed object column: pandas' own formatting
+        return out
+    return None
+
+
+def frame_csv(df, float_format: str = "%.10g") -> str:
+    """``df.to_csv(index=False, float_format=float_format)`` for a small table, byte for byte, about 5× faster.
+
+    Each column is formatted at once (float columns by ``float_format``, NaN empty; integers, booleans,
+    strings and categoricals of strings as pandas writes them) and the rows go through the ``csv`` module
+    with pandas' dialect (minimal quoting, ``\\n``). A column of another kind, or a table with a
+    non-string or repeated column name, is left to pandas. A fleet renders four such tables per robot:
+    pandas' writer cost ~1 ms each (tests/test_outputs.py compares the two).
+    """
+    import io
+
+    names = list(df.columns)
+    cols = None
+    if all(isinstance(n, str) for n in names) and len(set(names)) == len(names) and len(names) > 1:
+        cols = [_csv_cells(df[n], float_format) for n in names]
+    if cols is None or any(c is None for c in cols):
+        return df.to_csv(index=False, float_format=float_format)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(names)
+    w.writerows(zip(*cols))
+    return buf.getvalue()
