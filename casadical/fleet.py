@@ -463,11 +463,13 @@ class _MemoryFiles:
         self._tmp: Any = None
 
     def write_csv(self, name: str, df: pd.DataFrame, **kw) -> None:
-        kw.setdefault("index", False)
-        self.files[name] = df.to_csv(**kw).encode("utf-8")
+        from .tabular import frame_csv
 
-    def write_text(self, name: str, text: str) -> None:
-        self.files[name] = text.encode("utf-8")
+        kw.setdefault("index", False)
+        if kw.keys() == {"index", "float_format"} and kw["index"] is False and isinstance(kw["float_format"], str):
+            self.files[name] = frame_csv(df, kw["float_format"]).encode("utf-8")  # to_csv's bytes, ~3× faster
+        else:
+            self.files[name] = df.to_csv(**kw).encode("utf-8")
 
     def path(self, name: str) -> Path:  # pyarrow's writer (> 10⁴ rows) wants a file: read back in close()
         import tempfile

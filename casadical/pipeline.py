@@ -39,7 +39,6 @@ from .signals import checkpoint, held
 from .solvers import Options, parse_method_spec, prepare, refit_without_outliers, solve_prepared
 from .solvers.common import _kinematics, finish
 from .solvers.spec import MethodSpec
-from .tabular import frame_csv
 from .threads import single_thread
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -490,5 +489,5 @@ def _write_table(o, name: str, df, fmt: str) -> None:
             o.path(f"{name}.csv"),
             pcsv.WriteOptions(quoting_style="needed"),
         )
-    else:  # byte for byte df.to_csv(index=False, float_format="%.10g"), faster (casadical.tabular.frame_csv)
-        o.write_text(f"{name}.csv", frame_csv(df, "%.10g"))
+    else:
+        o.write_csv(f"{name}.csv", df, float_format="%.10g")

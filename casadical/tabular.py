@@ -274,37 +274,42 @@ def read_fast(path: str | os.PathLike, model=None, require_positions: bool = Tru
 # --------------------------------------------------------------------------------------- small CSV tables
 
 
-def _csv_cells(col, float_format: str) -> list[str] | None:
-    """One column's cells as ``DataFrame.to_csv`` writes them (NaN/None → empty), or None for a dtype it
-    formats in a way not reproduced here."""
+def _csv_cells(values, float_format: str) -> list[str] | None:
+    """One column's cells as ``DataFrame.to_csv`` writes them (NaN/None → empty), or None for a kind
+    formatted in a way not reproduced here. ``values``: the column's numpy or extension array."""
     import pandas as pd
 
-    dt = col.dtype
+    dt = values.dtype
     if isinstance(dt, pd.CategoricalDtype):
-        cats = _csv_cells(pd.Series(dt.categories), float_format)
-        if cats is None or dt.categories.dtype.kind == "f":
+        cats = list(dt.categories)
+        if not all(isinstance(c, str) for c in cats):
             return None
-        codes = col.cat.codes.to_numpy()
-        return [cats[c] if c >= 0 else "" for c in codes.tolist()]
+        cats.append("")  # code -1 (a missing value) is the last item
+        return [cats[c] for c in values.codes.tolist()]
     if isinstance(dt, np.dtype) and dt == np.float64:
-        v = col.to_numpy()
-        fin = np.isfinite(v)
-        if fin.all():
-            return [float_format % x for x in v.tolist()]
-        return ["" if x != x else float_format % x for x in v.tolist()]
+        if np.isfinite(values).all():
+            return [float_format % x for x in values.tolist()]
+        return ["" if x != x else float_format % x for x in values.tolist()]
     if isinstance(dt, np.dtype) and dt.kind in "iub":  # numpy integers and booleans (not nullable ones)
-        return [str(x) for x in col.to_numpy().tolist()]
+        return [str(x) for x in values.tolist()]
     if isinstance(dt, pd.StringDtype) or (isinstance(dt, np.dtype) and dt.kind == "O"):
-        out = []
-        for x in col.tolist():
-            if isinstance(x, str):
-                out.append(x)
-            elif x is None or (isinstance(x, float) and x != x) or x is pd.NA:
-                out.append("")
-            else:
-                return None  # a mixed object column: pandas' own formatting
+        out = values.tolist()
+        for i, x in enumerate(out):
+            if not isinstance(x, str):
+                if x is None or x is pd.NA or (isinstance(x, float) and x != x):
+                    out[i] = ""
+                else:
+                    return None  # a mixed object column: pandas' own formatting
         return out
     return None
+
+
+def _column_values(df, i: int):
+    """Column ``i``'s array without building a Series (10 µs each: a 43-column summary row paid 0.3 ms)."""
+    try:
+        return df._mgr.iget_values(i)
+    except AttributeError:  # pragma: no cover - another pandas' internals
+        return df.iloc[:, i].array
 
 
 def frame_csv(df, float_format: str = "%.10g") -> str:
@@ -314,14 +319,14 @@ def frame_csv(df, float_format: str = "%.10g") -> str:
     strings and categoricals of strings as pandas writes them) and the rows go through the ``csv`` module
     with pandas' dialect (minimal quoting, ``\\n``). A column of another kind, or a table with a
     non-string or repeated column name, is left to pandas. A fleet renders four such tables per robot:
-    pandas' writer cost ~1 ms each (tests/test_outputs.py compares the two).
+    pandas' writer cost ~0.5 ms each (tests/test_fleet.py compares the two).
     """
     import io
 
     names = list(df.columns)
     cols = None
     if all(isinstance(n, str) for n in names) and len(set(names)) == len(names) and len(names) > 1:
-        cols = [_csv_cells(df[n], float_format) for n in names]
+        cols = [_csv_cells(_column_values(df, i), float_format) for i in range(len(names))]
     if cols is None or any(c is None for c in cols):
         return df.to_csv(index=False, float_format=float_format)
     buf = io.StringIO()

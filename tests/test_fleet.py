@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import io
 import json
 
 import numpy as np
@@ -261,7 +263,45 @@ def test_batches_share_the_model_and_render_the_files(manifest):
     assert outcome.tables is None and outcome.row["success"]
     assert sorted(outcome.files) == ["correlations.csv", "model.txt", "parameters.csv", "residuals.csv", "summary.csv"]
     direct = F.calibrate_robot(todo[0][2])
-    assert (
-        outcome.files["parameters.csv"]
-        == direct.tables["parameters"].to_csv(index=False, float_format="%.10g").encode()
+    for name in ("parameters", "residuals", "summary", "correlations"):  # tabular.frame_csv: pandas' bytes
+        ref = direct.tables[name].to_csv(index=False, float_format="%.10g").encode()
+        if name == "summary":  # its time_s and compile_s are of another run
+            ref, got = (
+                pd.read_csv(io.BytesIO(b)).drop(columns=["time_s"]) for b in (ref, outcome.files["summary.csv"])
+            )
+            pd.testing.assert_frame_equal(got, ref)
+        else:
+            assert outcome.files[f"{name}.csv"] == ref, name
+    # the start model's residuals are drawn only: a robot without figures does not compute them
+    assert direct.tables["_start"].empty and not direct.tables["residuals"].empty
+    drawn = F.calibrate_robot(dataclasses.replace(todo[0][2], figures=True))
+    assert set(drawn.tables["_start"]["method"]) == {"start"}
+
+
+def test_frame_csv_writes_the_bytes_of_to_csv():
+    from casadical.tabular import frame_csv
+
+    df = pd.DataFrame(
+        {
+            "a": [1.5, np.nan, -0.0, np.inf, 1e-300, 123456789012.0],
+            "b": ["x", "y,z", 'q"t', "", None, "l\nm"],
+            "c": pd.Categorical(["u", "v", None, "u", "v", "u"]),
+            "d": np.arange(6),
+            "e": [True, False] * 3,
+            "f": np.arange(6, dtype=np.int32),
+            "g": [" s", "s ", "a;b", "é", "x\ry", "—"],
+            "h": pd.Series([None, "a", np.nan, "b", "c", "d"], dtype=object),
+        }
     )
+    frames = [
+        df,
+        df.iloc[:0],
+        pd.DataFrame(columns=["a", "b"]),
+        pd.DataFrame({"a": [1, 2], "b": [object(), 2]}),  # a mixed object column: pandas writes it
+        pd.DataFrame({"x": [1.0]}),
+        pd.DataFrame({"a": [1.0], "b": pd.array([1, None], "Int64")[:1]}),
+        pd.DataFrame({"a": [1.0], "b": pd.Categorical([1.5])}),
+    ]
+    for f in frames:
+        for fmt in ("%.10g", "%.6g"):
+            assert frame_csv(f, fmt) == f.to_csv(index=False, float_format=fmt)
