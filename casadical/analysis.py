@@ -215,9 +215,25 @@ def fit_rank(prep: Any, result: CalibrationResult, rtol: float = NULL_RTOL) -> i
 # ------------------------------------------------------------------------------------------ residuals
 
 
+#: poses per chunk of :func:`position_errors` (a multiple of the compiled batch, casadical.batch.CHUNK)
+ERROR_CHUNK = 1 << 16
+
+
 def position_errors(kin: Kinematics, model: RobotModel, eta: np.ndarray, meas: Measurements) -> np.ndarray:
-    """Measured − predicted positions (M, 3), mm."""
-    return meas.p - kin.positions(eta, meas.q_internal(model))
+    """Measured − predicted positions (M, 3), mm.
+
+    Chunk by chunk: the joint values are converted to internal units and the positions predicted 65536
+    poses at a time, so only the result is of the set's size (10⁶ poses: 24 MB, not a 48 MB converted
+    copy of q, its contiguous copy and the 24 MB predicted positions besides).
+    """
+    meas.check_model(model)
+    if meas.M <= ERROR_CHUNK:
+        return meas.p - kin.positions(eta, model.joints_to_internal(meas.q))
+    d = np.empty((meas.M, 3))
+    for a in range(0, meas.M, ERROR_CHUNK):
+        b = min(a + ERROR_CHUNK, meas.M)
+        np.subtract(meas.p[a:b], kin.positions(eta, model.joints_to_internal(meas.q[a:b])), out=d[a:b])
+    return d
 
 
 def rotation_errors(kin: Kinematics, model: RobotModel, eta: np.ndarray, meas: Measurements) -> np.ndarray:

@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .analysis import PoseResiduals, position_errors, rotation_errors
 from .analysis import residuals as residuals_of
 from .assess import quality_warnings, unit_hints
 from .contact_data import has_contact_columns, load_contacts, setup_residuals
@@ -291,13 +292,7 @@ def result_tables(
         residuals = residual_frame(
             residuals_of(results, model, kin, sets, **sig) + setup_residuals(results, model, setups)
         )
-        start = (
-            residual_frame(
-                residuals_of([], model, kin, sets, include_start=True, **sig) + setup_residuals([], model, setups, True)
-            )
-            if start_residuals
-            else pd.DataFrame()
-        )
+        start = _start_frame(model, kin, sets, setups) if start_residuals else pd.DataFrame()
     _attach_warnings(model, cal, kin, results, residuals)
     return {
         "parameters": parameters_table(model, results),
@@ -307,6 +302,24 @@ def result_tables(
         "_start": start,
         "_joints": joint_values(model, sets),
     }
+
+
+def _start_frame(model: RobotModel, kin, sets: dict, setups: list):
+    """``tables['_start']``: the start model's error per pose, for the figures (method ``start``).
+
+    Columns method, variant, set, pose, error_mm (and rot_error_deg where the set has rotations and the
+    model marks them measured): the figures draw only these, so no dx/dy/dz and no outlier flags (whose
+    robust scale took 0.14 s for 10⁶ poses); 13 bytes a pose instead of 40.
+    """
+    eta = model.eta_nominal
+    runs = []
+    for name, meas in sets.items():
+        if meas is None or meas.M == 0:  # e.g. sockets/planes only: no measured point
+            continue
+        er = rotation_errors(kin, model, eta, meas) if meas.R is not None and model.has_orientation else None
+        d = position_errors(kin, model, eta, meas)
+        runs.append(PoseResiduals("start", "", name, np.asarray(meas.pose), d, er, np.zeros(meas.M, bool)))
+    return residual_frame(runs + setup_residuals([], model, setups, True), errors_only=True)
 
 
 def _target_notes(model: RobotModel, residuals) -> list[str]:
@@ -338,6 +351,8 @@ def _target_residuals(model: RobotModel, sets: dict, results: list, sig: dict, w
         labels = next((m.target_labels for m in sets.values() if m is not None and m.target_labels), None)
         for out, kw in ((done, {}), (start, {"include_start": True}))[: 2 if with_start else 1]:
             df = residual_table([] if kw else results, model, kin, sub, **sig, **kw)
+            if kw:  # the start's errors only, as _start_frame
+                df = df[[c for c in ("method", "variant", "set", "pose", "error_mm", "rot_error_deg") if c in df]]
             df.insert(3, "target", (labels or range(1, len(tools) + 1))[k])
             out.append(df)
     return pd.concat(done, ignore_index=True), pd.concat(start, ignore_index=True) if start else pd.DataFrame(), kin0

@@ -71,7 +71,7 @@ PRIOR_COLUMNS = ("prior_sigma", "prior_dominated")
 CORRELATION_REPORT = 0.9
 
 
-def residual_frame(residuals: Sequence[PoseResiduals]) -> pd.DataFrame:
+def residual_frame(residuals: Sequence[PoseResiduals], errors_only: bool = False) -> pd.DataFrame:
     """Per-pose errors: method, variant, set, pose, dx_mm, dy_mm, dz_mm, error_mm, outlier (and rot_error_deg).
 
     Formats what :func:`casadical.analysis.residuals` computed: dx/dy/dz are
@@ -79,35 +79,43 @@ def residual_frame(residuals: Sequence[PoseResiduals]) -> pd.DataFrame:
     R_predᵀR_meas (the norm of the rotation vector), present for the sets
     whose rotations were used (NaN for the others); ``outlier`` the flags as given.
     ``method``, ``variant`` and ``set`` are categorical (10⁶ poses: 1 byte a row,
-    not a string each), the columns are filled in place, not concatenated.
+    not a string each), the columns are filled in place, not concatenated. With ``errors_only`` the
+    frame has method, variant, set, pose, error_mm (and rot_error_deg) only: no components, no flags.
     """
     if not residuals:
         return pd.DataFrame()
     n = sum(len(r.pose) for r in residuals)
     stops = np.cumsum([0] + [len(r.pose) for r in residuals])
-    cols: dict = {}
-    for key in ("method", "variant", "set"):
+    # dx, dy, dz, error_mm filled set by set into one (4, n) block that becomes the frame's float block
+    # as it is (10⁶ poses: no concatenated copy of the errors, no copy when the frame is built)
+    block = np.empty((1 if errors_only else 4, n))
+    for k, r in enumerate(residuals):
+        d = np.asarray(r.position, float).reshape(-1, 3)
+        if not errors_only:
+            block[:3, stops[k] : stops[k + 1]] = d.T
+        block[-1, stops[k] : stops[k + 1]] = np.linalg.norm(d, axis=1)
+    names = ["error_mm"] if errors_only else ["dx_mm", "dy_mm", "dz_mm", "error_mm"]
+    df = pd.DataFrame(block.T, columns=names, copy=False)
+    for i, key in enumerate(("method", "variant", "set")):
         cats = list(dict.fromkeys(getattr(r, key) for r in residuals))
         codes = np.empty(n, np.int16)
         for k, r in enumerate(residuals):
             codes[stops[k] : stops[k + 1]] = cats.index(getattr(r, key))
-        cols[key] = pd.Categorical.from_codes(codes, categories=cats)
-    cols["pose"] = _pose_column([np.asarray(r.pose) for r in residuals])
-    d = np.concatenate([np.asarray(r.position, float).reshape(-1, 3) for r in residuals])
-    cols.update(dx_mm=d[:, 0], dy_mm=d[:, 1], dz_mm=d[:, 2], error_mm=np.linalg.norm(d, axis=1))
+        df.insert(i, key, pd.Categorical.from_codes(codes, categories=cats))
+    df.insert(3, "pose", _pose_column([np.asarray(r.pose) for r in residuals]))
     rot = None
     if any(r.rotation is not None for r in residuals):
         rot = np.full(n, np.nan)
         for k, r in enumerate(residuals):
             if r.rotation is not None:  # = geodesic angle (atan2)
                 rot[stops[k] : stops[k + 1]] = np.degrees(np.linalg.norm(r.rotation, axis=1))
-    outlier = np.concatenate([np.asarray(r.outlier, bool).reshape(-1) for r in residuals])
     if rot is not None and residuals[0].rotation is not None:
-        cols["rot_error_deg"] = rot
-    cols["outlier"] = outlier
-    if rot is not None and "rot_error_deg" not in cols:  # where pd.concat of the sets put it
-        cols["rot_error_deg"] = rot
-    return pd.DataFrame(cols, copy=False)
+        df["rot_error_deg"] = rot
+    if not errors_only:
+        df["outlier"] = np.concatenate([np.asarray(r.outlier, bool).reshape(-1) for r in residuals])
+    if rot is not None and "rot_error_deg" not in df:  # where pd.concat of the sets put it
+        df["rot_error_deg"] = rot
+    return df
 
 
 def _pose_column(poses: list[np.ndarray]) -> np.ndarray:

@@ -268,7 +268,14 @@ def read_fast(path: str | os.PathLike, model=None, require_positions: bool = Tru
         return None
     holder = [table]
     del table
-    return _arrays(holder, cols, n, has_p, has_r, pose_col, src, rows_named=False, sig=sig)
+    try:
+        return _arrays(holder, cols, n, has_p, has_r, pose_col, src, rows_named=False, sig=sig)
+    finally:
+        # jemalloc keeps freed pages (per-thread caches, ~50 MB after 10⁶ poses) despite decay 0: give them
+        # back now, before the fit and the tables grow the heap (measured: 304 → 252 MiB RSS after loading)
+        release = getattr(_pool(), "release_unused", None)
+        if release is not None:
+            release()
 
 
 # --------------------------------------------------------------------------------------- small CSV tables
@@ -313,7 +320,7 @@ def _column_values(df, i: int):
 
 
 def frame_csv(df, float_format: str = "%.10g") -> str:
-    """``df.to_csv(index=False, float_format=float_format)`` for a small table, byte for byte, about 5× faster.
+    """``df.to_csv(index=False, float_format=float_format)`` for a small table, byte for byte, 2–4× faster.
 
     Each column is formatted at once (float columns by ``float_format``, NaN empty; integers, booleans,
     strings and categoricals of strings as pandas writes them) and the rows go through the ``csv`` module
