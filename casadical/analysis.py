@@ -227,12 +227,15 @@ def position_errors(kin: Kinematics, model: RobotModel, eta: np.ndarray, meas: M
     copy of q, its contiguous copy and the 24 MB predicted positions besides).
     """
     meas.check_model(model)
+    p = meas.p
+    if p is None:
+        raise ValueError(f"{meas.source}: no measured positions")
     if meas.M <= ERROR_CHUNK:
-        return meas.p - kin.positions(eta, model.joints_to_internal(meas.q))
+        return p - kin.positions(eta, model.joints_to_internal(meas.q))
     d = np.empty((meas.M, 3))
     for a in range(0, meas.M, ERROR_CHUNK):
         b = min(a + ERROR_CHUNK, meas.M)
-        np.subtract(meas.p[a:b], kin.positions(eta, model.joints_to_internal(meas.q[a:b])), out=d[a:b])
+        np.subtract(p[a:b], kin.positions(eta, model.joints_to_internal(meas.q[a:b])), out=d[a:b])
     return d
 
 

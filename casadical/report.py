@@ -71,6 +71,10 @@ PRIOR_COLUMNS = ("prior_sigma", "prior_dominated")
 CORRELATION_REPORT = 0.9
 
 
+#: above this many rows :func:`residual_frame` builds the frame around its float block (no copy)
+_BLOCK_ROWS = 10_000
+
+
 def residual_frame(residuals: Sequence[PoseResiduals], errors_only: bool = False) -> pd.DataFrame:
     """Per-pose errors: method, variant, set, pose, dx_mm, dy_mm, dz_mm, error_mm, outlier (and rot_error_deg).
 
@@ -95,26 +99,33 @@ def residual_frame(residuals: Sequence[PoseResiduals], errors_only: bool = False
             block[:3, stops[k] : stops[k + 1]] = d.T
         block[-1, stops[k] : stops[k + 1]] = np.linalg.norm(d, axis=1)
     names = ["error_mm"] if errors_only else ["dx_mm", "dy_mm", "dz_mm", "error_mm"]
-    df = pd.DataFrame(block.T, columns=names, copy=False)
-    for i, key in enumerate(("method", "variant", "set")):
+    cols: dict = {}
+    for key in ("method", "variant", "set"):
         cats = list(dict.fromkeys(getattr(r, key) for r in residuals))
         codes = np.empty(n, np.int16)
         for k, r in enumerate(residuals):
             codes[stops[k] : stops[k + 1]] = cats.index(getattr(r, key))
-        df.insert(i, key, pd.Categorical.from_codes(codes, categories=cats))
-    df.insert(3, "pose", _pose_column([np.asarray(r.pose) for r in residuals]))
-    rot = None
+        cols[key] = pd.Categorical.from_codes(codes, categories=cats)
+    cols["pose"] = _pose_column([np.asarray(r.pose) for r in residuals])
+    tail: dict = {}
     if any(r.rotation is not None for r in residuals):
         rot = np.full(n, np.nan)
         for k, r in enumerate(residuals):
             if r.rotation is not None:  # = geodesic angle (atan2)
                 rot[stops[k] : stops[k + 1]] = np.degrees(np.linalg.norm(r.rotation, axis=1))
-    if rot is not None and residuals[0].rotation is not None:
-        df["rot_error_deg"] = rot
+        if residuals[0].rotation is not None:
+            tail["rot_error_deg"] = rot
     if not errors_only:
-        df["outlier"] = np.concatenate([np.asarray(r.outlier, bool).reshape(-1) for r in residuals])
-    if rot is not None and "rot_error_deg" not in df:  # where pd.concat of the sets put it
-        df["rot_error_deg"] = rot
+        tail["outlier"] = np.concatenate([np.asarray(r.outlier, bool).reshape(-1) for r in residuals])
+    if "rot_error_deg" not in tail and any(r.rotation is not None for r in residuals):
+        tail["rot_error_deg"] = rot  # where pd.concat of the sets put it
+    if n <= _BLOCK_ROWS:  # one constructor (inserting columns costs more than copying a small block)
+        return pd.DataFrame({**cols, **dict(zip(names, block)), **tail})
+    df = pd.DataFrame(block.T, columns=names, copy=False)
+    for i, (key, v) in enumerate(cols.items()):
+        df.insert(i, key, v)
+    for key, v in tail.items():
+        df[key] = v
     return df
 
 

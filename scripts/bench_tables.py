@@ -57,7 +57,7 @@ def _cli(tree: str, poses: int, tmp: Path, cache: str) -> dict:
     for f in (100, poses):
         args = ["calibrate", model, str(tmp / f"cal_{f}.csv"), "--out", str(tmp / f"out_{Path(tree).name}_{f}")]
         cmd = [sys.executable, "-c", code, sys.executable, "-m", "casadical", *args]
-        p = subprocess.run(cmd, capture_output=True, text=True, env=env)
+        p = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=tree)  # cwd: `-m` imports from it
         r = json.loads(p.stdout.strip().splitlines()[-1])
         if r["rc"]:
             raise RuntimeError(r["stderr"])

@@ -832,3 +832,61 @@ def test_changes_without_standard_errors_are_hatched_not_called_significant(monk
         a, b = ax.containers
         assert [x.get_hatch() for x in a.patches] == [None] and a.patches[0].get_facecolor()[3] > 0
         assert [x.get_hatch() for x in b.patches] == ["////"] and b.patches[0].get_facecolor()[3] == 0
+
+
+def _frame_by_concatenation(residuals):
+    """residual_frame as it was written before it filled one block (the reference of the test below)."""
+    d = np.concatenate([r.position for r in residuals])
+    df = pd.DataFrame(
+        {
+            "method": pd.Categorical(np.concatenate([[r.method] * len(r.pose) for r in residuals])),
+            "variant": pd.Categorical(np.concatenate([[r.variant] * len(r.pose) for r in residuals])),
+            "set": pd.Categorical(np.concatenate([[r.set] * len(r.pose) for r in residuals])),
+            "pose": np.concatenate([r.pose for r in residuals]).astype(np.int32),
+            "dx_mm": d[:, 0],
+            "dy_mm": d[:, 1],
+            "dz_mm": d[:, 2],
+            "error_mm": np.linalg.norm(d, axis=1),
+        }
+    )
+    rot = np.concatenate(
+        [
+            np.degrees(np.linalg.norm(r.rotation, axis=1)) if r.rotation is not None else np.full(len(r.pose), np.nan)
+            for r in residuals
+        ]
+    )
+    has_rot = any(r.rotation is not None for r in residuals)
+    if has_rot and residuals[0].rotation is not None:
+        df["rot_error_deg"] = rot
+    df["outlier"] = np.concatenate([r.outlier for r in residuals])
+    if has_rot and "rot_error_deg" not in df:
+        df["rot_error_deg"] = rot
+    return df
+
+
+@pytest.mark.parametrize("n", [30, 12_000])  # the one-constructor path and the block path (> 10⁴ rows)
+@pytest.mark.parametrize("rot", ["none", "first", "second"])
+def test_residual_frame_matches_the_concatenated_frame(n, rot):
+    from casadical.analysis import PoseResiduals
+    from casadical.report import residual_frame
+
+    rng = np.random.default_rng(n)
+    runs = [
+        PoseResiduals(
+            m,
+            v,
+            s,
+            np.arange(1, n + 1),
+            rng.normal(size=(n, 3)),
+            rng.normal(size=(n, 3)) * 1e-3 if rot == ("first" if s == "calibration" else "second") else None,
+            rng.random(n) > 0.9,
+        )
+        for m, v in (("start", ""), ("levmar", "x"))
+        for s in ("calibration", "validation")
+    ]
+    got, ref = residual_frame(runs), _frame_by_concatenation(runs)
+    pd.testing.assert_frame_equal(got, ref, check_categorical=False, check_exact=True)
+    assert got.to_csv(index=False, float_format="%.10g") == ref.to_csv(index=False, float_format="%.10g")
+    slim = residual_frame(runs, errors_only=True)  # tables['_start']: no components, no flags
+    want = [c for c in ref.columns if c not in ("dx_mm", "dy_mm", "dz_mm", "outlier")]
+    pd.testing.assert_frame_equal(slim, ref[want], check_categorical=False, check_exact=True)
