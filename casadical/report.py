@@ -102,7 +102,7 @@ def residual_frame(residuals: Sequence[PoseResiduals], errors_only: bool = False
     cols: dict = {}
     for key in ("method", "variant", "set"):
         cats = list(dict.fromkeys(getattr(r, key) for r in residuals))
-        codes = np.empty(n, np.int16)
+        codes = np.empty(n, np.int8 if len(cats) < 128 else np.int16)  # pandas' own code type: no recast
         for k, r in enumerate(residuals):
             codes[stops[k] : stops[k + 1]] = cats.index(getattr(r, key))
         cols[key] = pd.Categorical.from_codes(codes, categories=cats)
@@ -131,9 +131,10 @@ def residual_frame(residuals: Sequence[PoseResiduals], errors_only: bool = False
 
 def _pose_column(poses: list[np.ndarray]) -> np.ndarray:
     """The sets' pose labels as one column: int32 when they are integers that fit (4 bytes a row), else as given."""
+    if poses and all(p.dtype.kind in "iu" and (not p.size or (-(2**31) <= p.min() and p.max() < 2**31)) for p in poses):
+        if sum(p.size for p in poses):  # filled set by set: no int64 copy of them all first (10⁶ poses: 8 MB)
+            return np.concatenate(poses, dtype=np.int32, casting="unsafe")  # values checked to fit
     p = np.concatenate(poses) if poses else np.empty(0, np.int64)
-    if p.dtype.kind in "iu" and p.size and -(2**31) <= p.min() and p.max() < 2**31:
-        return p.astype(np.int32)
     return p
 
 

@@ -99,6 +99,8 @@ def _arrays(holder: list, cols, n, has_p, has_r, pose_col, src: str, rows_named:
     table plus one column is held: the data once, not three times
     (table → a joint array → the final arrays).
     """
+    import pyarrow
+
     from .measurements import MAX_ABS_VALUE, DataError, Measurements, rotation_deviation
 
     table = holder.pop()
@@ -112,12 +114,22 @@ def _arrays(holder: list, cols, n, has_p, has_r, pose_col, src: str, rows_named:
     dests += [sigmas[kind][:, j] for kind in sig for j in range(3)]  # σ columns last, 3 per kind
     pose = None
     if pose_col is not None:
-        pv = table.column(pose_col).to_numpy(zero_copy_only=False)
-        try:
-            pose = np.asarray(pv, dtype=float).astype(int)
-        except (TypeError, ValueError):
-            pose = None
-        del pv
+        col = table.column(pose_col)
+        if col.type == pyarrow.float64():  # chunk by chunk into the labels: no concatenated float copy
+            pose = np.empty(M, int)
+            a = 0
+            for chunk in col.chunks:
+                v = chunk.to_numpy(zero_copy_only=False)
+                pose[a : a + len(v)] = v  # truncated as astype(int) truncates
+                a += len(v)
+        else:
+            pv = col.to_numpy(zero_copy_only=False)
+            try:
+                pose = np.asarray(pv, dtype=float).astype(int)
+            except (TypeError, ValueError):
+                pose = None
+            del pv
+        del col
         if pose_col not in cols:
             table = table.drop_columns([pose_col])
     for c in dict.fromkeys(cols):  # a σ column given once for all axes fills three destinations
