@@ -97,7 +97,9 @@ def residual_frame(residuals: Sequence[PoseResiduals], errors_only: bool = False
         d = np.asarray(r.position, float).reshape(-1, 3)
         if not errors_only:
             block[:3, stops[k] : stops[k + 1]] = d.T
-        block[-1, stops[k] : stops[k + 1]] = np.linalg.norm(d, axis=1)
+        err = block[-1, stops[k] : stops[k + 1]]
+        for a in range(0, len(d), _BLOCK_ROWS):  # in chunks: no (M, 3) temporary of the squares
+            err[a : a + _BLOCK_ROWS] = np.linalg.norm(d[a : a + _BLOCK_ROWS], axis=1)
     names = ["error_mm"] if errors_only else ["dx_mm", "dy_mm", "dz_mm", "error_mm"]
     cols: dict = {}
     for key in ("method", "variant", "set"):
@@ -221,8 +223,15 @@ class ResidualColumns:
         return self._sets[name]
 
     def values(self, col: str, mask: np.ndarray) -> np.ndarray:
-        """``col`` at the rows of ``mask`` (empty for a missing column)."""
-        return self.df[col].to_numpy()[mask] if col in self.columns else np.array([])
+        """``col`` at the rows of ``mask`` (empty for a missing column); every row: a read-only view, no copy."""
+        if col not in self.columns:
+            return np.array([])
+        v = self.df[col].to_numpy()
+        if mask.all():  # one method on one set (10⁶ poses: an 8 MB copy saved per selection)
+            v = v.view()
+            v.flags.writeable = False
+            return v
+        return v[mask]
 
 
 def summary_table(results: list[CalibrationResult], residuals: pd.DataFrame) -> pd.DataFrame:

@@ -51,7 +51,11 @@ def _cli(tree: str, poses: int, tmp: Path, cache: str) -> dict:
         b.make_csv(poses, tmp)
         b.make_csv(100, tmp)
     model = str(Path(tree) / "problems" / "puma560" / "model.txt")
-    code = b._MEASURE
+    # benchmark.run_cli's wrapper, with the CPU seconds of the command's process tree (less load-bound than wall)
+    code = b._MEASURE.replace(
+        '"rc": p.returncode',
+        '"cpu_s": (lambda u: u.ru_utime + u.ru_stime)(resource.getrusage(resource.RUSAGE_CHILDREN)), "rc": p.returncode',
+    )
     env = dict(os.environ, PYTHONPATH=tree, CASADICAL_CACHE=cache)
     env.pop("PYTHONDONTWRITEBYTECODE", None)
     for f in (100, poses):
@@ -82,7 +86,12 @@ def main(argv=None) -> int:
             print(t, json.dumps(r), flush=True)
     key = "robots_per_s" if a.what == "fleet" else "wall_s"
     for t, rs in out.items():
-        extra = "" if a.what == "fleet" else f", peak {statistics.median(r['peak_mib'] for r in rs):.0f} MiB"
+        extra = (
+            ""
+            if a.what == "fleet"
+            else f", peak {statistics.median(r['peak_mib'] for r in rs):.0f} MiB, "
+            f"CPU {statistics.median(r['cpu_s'] for r in rs):.2f} s"
+        )
         print(f"{t}: median {key} {statistics.median(r[key] for r in rs):.3f}{extra}")
     return 0
 
