@@ -364,7 +364,14 @@ def calibrate_robot(task: RobotTask) -> RobotOutcome:
     common, fit, specific = split_options(task.options)
     try:
         results, tables, uncs = calibration_tables(
-            task.model, task.cal, task.val, [task.method], {task.method: specific}, Options(**common), fit=fit
+            task.model,
+            task.cal,
+            task.val,
+            [task.method],
+            {task.method: specific},
+            Options(**common),
+            fit=fit,
+            start_residuals=task.figures,  # the start model's residuals are drawn, never written
         )
     except Exception as exc:  # noqa: BLE001 - one robot's failure must not end the batch
         return RobotOutcome(
@@ -456,8 +463,13 @@ class _MemoryFiles:
         self._tmp: Any = None
 
     def write_csv(self, name: str, df: pd.DataFrame, **kw) -> None:
+        from .tabular import frame_csv
+
         kw.setdefault("index", False)
-        self.files[name] = df.to_csv(**kw).encode("utf-8")
+        if kw.keys() == {"index", "float_format"} and kw["index"] is False and isinstance(kw["float_format"], str):
+            self.files[name] = frame_csv(df, kw["float_format"]).encode("utf-8")  # to_csv's bytes, ~3× faster
+        else:
+            self.files[name] = df.to_csv(**kw).encode("utf-8")
 
     def path(self, name: str) -> Path:  # pyarrow's writer (> 10⁴ rows) wants a file: read back in close()
         import tempfile

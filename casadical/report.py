@@ -29,6 +29,7 @@ if TYPE_CHECKING:  # pragma: no cover - annotations only: the result type import
     from .result import CalibrationResult
 
 __all__ = [
+    "ResidualColumns",
     "residual_table",
     "residual_frame",
     "summary_table",
@@ -69,7 +70,11 @@ PRIOR_COLUMNS = ("prior_sigma", "prior_dominated")
 CORRELATION_REPORT = 0.9
 
 
-def residual_frame(residuals: Sequence[PoseResiduals]) -> pd.DataFrame:
+#: above this many rows :func:`residual_frame` builds the frame around its float block (no copy)
+_BLOCK_ROWS = 10_000
+
+
+def residual_frame(residuals: Sequence[PoseResiduals], errors_only: bool = False) -> pd.DataFrame:
     """Per-pose errors: method, variant, set, pose, dx_mm, dy_mm, dz_mm, error_mm, outlier (and rot_error_deg).
 
     Formats what :func:`casadical.analysis.residuals` computed: dx/dy/dz are
@@ -77,42 +82,60 @@ def residual_frame(residuals: Sequence[PoseResiduals]) -> pd.DataFrame:
     R_predᵀR_meas (the norm of the rotation vector), present for the sets
     whose rotations were used (NaN for the others); ``outlier`` the flags as given.
     ``method``, ``variant`` and ``set`` are categorical (10⁶ poses: 1 byte a row,
-    not a string each), the columns are filled in place, not concatenated.
+    not a string each), the columns are filled in place, not concatenated. With ``errors_only`` the
+    frame has method, variant, set, pose, error_mm (and rot_error_deg) only: no components, no flags.
     """
     if not residuals:
         return pd.DataFrame()
     n = sum(len(r.pose) for r in residuals)
     stops = np.cumsum([0] + [len(r.pose) for r in residuals])
+    # dx, dy, dz, error_mm filled set by set into one (4, n) block that becomes the frame's float block
+    # as it is (10⁶ poses: no concatenated copy of the errors, no copy when the frame is built)
+    block = np.empty((1 if errors_only else 4, n))
+    for k, r in enumerate(residuals):
+        d = np.asarray(r.position, float).reshape(-1, 3)
+        if not errors_only:
+            block[:3, stops[k] : stops[k + 1]] = d.T
+        err = block[-1, stops[k] : stops[k + 1]]
+        for a in range(0, len(d), _BLOCK_ROWS):  # in chunks: no (M, 3) temporary of the squares
+            err[a : a + _BLOCK_ROWS] = np.linalg.norm(d[a : a + _BLOCK_ROWS], axis=1)
+    names = ["error_mm"] if errors_only else ["dx_mm", "dy_mm", "dz_mm", "error_mm"]
     cols: dict = {}
     for key in ("method", "variant", "set"):
         cats = list(dict.fromkeys(getattr(r, key) for r in residuals))
-        codes = np.empty(n, np.int16)
+        codes = np.empty(n, np.int8 if len(cats) < 128 else np.int16)  # pandas' own code type: no recast
         for k, r in enumerate(residuals):
             codes[stops[k] : stops[k + 1]] = cats.index(getattr(r, key))
         cols[key] = pd.Categorical.from_codes(codes, categories=cats)
     cols["pose"] = _pose_column([np.asarray(r.pose) for r in residuals])
-    d = np.concatenate([np.asarray(r.position, float).reshape(-1, 3) for r in residuals])
-    cols.update(dx_mm=d[:, 0], dy_mm=d[:, 1], dz_mm=d[:, 2], error_mm=np.linalg.norm(d, axis=1))
-    rot = None
+    tail: dict = {}
     if any(r.rotation is not None for r in residuals):
         rot = np.full(n, np.nan)
         for k, r in enumerate(residuals):
             if r.rotation is not None:  # = geodesic angle (atan2)
                 rot[stops[k] : stops[k + 1]] = np.degrees(np.linalg.norm(r.rotation, axis=1))
-    outlier = np.concatenate([np.asarray(r.outlier, bool).reshape(-1) for r in residuals])
-    if rot is not None and residuals[0].rotation is not None:
-        cols["rot_error_deg"] = rot
-    cols["outlier"] = outlier
-    if rot is not None and "rot_error_deg" not in cols:  # where pd.concat of the sets put it
-        cols["rot_error_deg"] = rot
-    return pd.DataFrame(cols, copy=False)
+        if residuals[0].rotation is not None:
+            tail["rot_error_deg"] = rot
+    if not errors_only:
+        tail["outlier"] = np.concatenate([np.asarray(r.outlier, bool).reshape(-1) for r in residuals])
+    if "rot_error_deg" not in tail and any(r.rotation is not None for r in residuals):
+        tail["rot_error_deg"] = rot  # where pd.concat of the sets put it
+    if n <= _BLOCK_ROWS:  # one constructor (inserting columns costs more than copying a small block)
+        return pd.DataFrame({**cols, **dict(zip(names, block)), **tail})
+    df = pd.DataFrame(block.T, columns=names, copy=False)
+    for i, (key, v) in enumerate(cols.items()):
+        df.insert(i, key, v)
+    for key, v in tail.items():
+        df[key] = v
+    return df
 
 
 def _pose_column(poses: list[np.ndarray]) -> np.ndarray:
     """The sets' pose labels as one column: int32 when they are integers that fit (4 bytes a row), else as given."""
+    if poses and all(p.dtype.kind in "iu" and (not p.size or (-(2**31) <= p.min() and p.max() < 2**31)) for p in poses):
+        if sum(p.size for p in poses):  # filled set by set: no int64 copy of them all first (10⁶ poses: 8 MB)
+            return np.concatenate(poses, dtype=np.int32, casting="unsafe")  # values checked to fit
     p = np.concatenate(poses) if poses else np.empty(0, np.int64)
-    if p.dtype.kind in "iu" and p.size and -(2**31) <= p.min() and p.max() < 2**31:
-        return p.astype(np.int32)
     return p
 
 
@@ -164,37 +187,77 @@ def _counts(res: CalibrationResult) -> dict[str, float]:
     }
 
 
+class ResidualColumns:
+    """The residual table's columns as arrays, and each result's rows as masks (no DataFrame per selection).
+
+    ``summary.csv`` and the quality warnings select every result's calibration and validation rows;
+    boolean indexing of the DataFrame cost ~1 ms a selection for a 30-pose fit, and for 10⁶ poses it
+    copies every column. A categorical column is compared by its codes.
+    """
+
+    def __init__(self, residuals: pd.DataFrame) -> None:
+        self.df = residuals
+        self.n = len(residuals)
+        self.columns = set(residuals.columns)
+        self._sets: dict[str, np.ndarray] = {}
+
+    def eq(self, col: str, value) -> np.ndarray:
+        """Mask of the rows whose ``col`` is ``value`` (all False for a missing column)."""
+        if col not in self.columns:
+            return np.zeros(self.n, bool)
+        s = self.df[col]
+        if isinstance(s.dtype, pd.CategoricalDtype):
+            cats = s.cat.categories
+            return s.cat.codes.to_numpy() == cats.get_loc(value) if value in cats else np.zeros(self.n, bool)
+        return np.asarray(s.to_numpy() == value, bool)
+
+    def of(self, res: CalibrationResult) -> np.ndarray:
+        """Mask of ``res``'s rows: its method, and its variant where the table has variants."""
+        m = self.eq("method", res.method)
+        return m & self.eq("variant", res.variant) if "variant" in self.columns else m
+
+    def in_set(self, name: str) -> np.ndarray:
+        if name not in self._sets:
+            self._sets[name] = self.eq("set", name)
+        return self._sets[name]
+
+    def values(self, col: str, mask: np.ndarray) -> np.ndarray:
+        """``col`` at the rows of ``mask`` (empty for a missing column); every row: a read-only view, no copy."""
+        if col not in self.columns:
+            return np.array([])
+        v = self.df[col].to_numpy()
+        if mask.all():  # one method on one set (10⁶ poses: an 8 MB copy saved per selection)
+            v = v.view()
+            v.flags.writeable = False
+            return v
+        return v[mask]
+
+
 def summary_table(results: list[CalibrationResult], residuals: pd.DataFrame) -> pd.DataFrame:
     """One row per result with the columns of ``summary.csv`` (also the ``--json`` method fields)."""
     rows = []
+    cols = ResidualColumns(residuals)
+    cal_rows, val_rows = cols.in_set("calibration"), cols.in_set("validation")
+    has_rot = "rot_error_deg" in cols.columns
     for res in results:
-        r = residuals
-        if len(r):
-            r = (
-                r[(r["method"] == res.method) & (r["variant"] == res.variant)]
-                if "variant" in r
-                else r[r["method"] == res.method]
-            )
-        cal = r[r["set"] == "calibration"]["error_mm"].to_numpy() if len(r) else np.array([])
-        val = r[r["set"] == "validation"]["error_mm"].to_numpy() if len(r) else np.array([])
+        mine = cols.of(res) if cols.n else np.ones(0, bool)
+        cal = cols.values("error_mm", mine & cal_rows)
+        val = cols.values("error_mm", mine & val_rows)
         cm, cr, cx = _stats(cal)
         vm, vr, vx = _stats(val)
         rot = {}
-        for sname, key in (("calibration", "cal"), ("validation", "val")):
-            col = r[r["set"] == sname]["rot_error_deg"].dropna().to_numpy() if "rot_error_deg" in r else np.array([])
-            mean, _, mx = _stats(col)
+        for rows_of, key in ((cal_rows, "cal"), (val_rows, "val")):
+            col = cols.values("rot_error_deg", mine & rows_of) if has_rot else np.array([])
+            mean, _, mx = _stats(col[~np.isnan(col)])
             rot[f"{key}_rot_mean_deg"], rot[f"{key}_rot_max_deg"] = mean, mx
-        n_out = int(r[r["set"] == "calibration"]["outlier"].sum()) if "outlier" in r else 0
+        n_out = int(cols.values("outlier", mine & cal_rows).sum()) if "outlier" in cols.columns else 0
+        rot_used = has_rot and bool((~np.isnan(cols.values("rot_error_deg", mine))).any())
         c = res.conditioning
         k = _counts(res)
         # a weighted (σ, robust, orientation) fit's res.cost is in σ units: cost_mm2 stays ½Σ‖e_pos‖² in mm²
         weighted = bool(res.extra.get("weighted_cost", False))
         cost_mm2 = 0.5 * float(np.sum(cal**2)) if weighted and cal.size else res.cost
-        pos_dof = (
-            k["dof"]
-            if not weighted
-            else (3 * cal.size - k["n_free"] if "rot_error_deg" not in r or not r["rot_error_deg"].notna().any() else 0)
-        )
+        pos_dof = k["dof"] if not weighted else (3 * cal.size - k["n_free"] if not rot_used else 0)
         rows.append(
             {
                 "method": res.method,
@@ -290,43 +353,43 @@ def parameters_table(
     result's own :attr:`~CalibrationResult.std_errors`.
     """
     params = model.parameters
-    base = {
-        "name": [e.name for e in params],
-        "kind": ["rotation" if e.kind == "R" else "translation" for e in params],
-        "axis": [e.axis.lower() for e in params],
-        "unit": [e.unit for e in params],
-    }
-    nominal = np.array([e.value for e in params], float)
-    frames = []
-    for res in results:
-        est = model.eta_to_file_units(res.eta)
-        if std_errors and res.label in std_errors:
-            se = np.asarray(std_errors[res.label], float)
-        elif res.success:
-            se = np.array([res.std_errors[n] for n in model.names])
-        else:
-            se = np.full(len(params), np.nan)
-        df = pd.DataFrame(
-            {
-                "method": res.method,
-                "variant": res.variant,
-                **base,
-                "status": parameter_status(res),
-                "nominal": nominal,
-                "estimate": est,
-                "change": est - nominal,
-                "std_error": se,
-            }
-        )
-        priors, dom = prior_marks(res)
-        df["prior_sigma"] = [priors.get(n, np.nan) for n in model.names]
-        df["prior_dominated"] = [int(n in dom) for n in model.names]
-        frames.append(df)
-    if not frames:
+    names = [e.name for e in params]
+    n, k = len(params), len(results)
+    if not results:
         return pd.DataFrame(columns=list(PARAMETER_COLUMNS))
+    nominal = np.array([e.value for e in params], float)
+    est, se, prior_sigma, prior_dom, status = np.empty((k, n)), np.empty((k, n)), np.empty((k, n)), [], []
+    for i, res in enumerate(results):
+        est[i] = model.eta_to_file_units(res.eta)
+        if std_errors and res.label in std_errors:
+            se[i] = np.asarray(std_errors[res.label], float)
+        elif res.success:
+            d = res.std_errors  # a property: computed once, not once per parameter
+            se[i] = [d[m] for m in names]
+        else:
+            se[i] = np.nan
+        priors, dom = prior_marks(res)
+        prior_sigma[i] = [priors.get(m, np.nan) for m in names]
+        prior_dom += [int(m in dom) for m in names]
+        status += parameter_status(res)
+    # one constructor for every method's rows (a frame per method and a concat cost more than the fit)
+    cols = {
+        "method": [r.method for r in results for _ in range(n)],
+        "variant": [r.variant for r in results for _ in range(n)],
+        "name": names * k,
+        "kind": ["rotation" if e.kind == "R" else "translation" for e in params] * k,
+        "axis": [e.axis.lower() for e in params] * k,
+        "unit": [e.unit for e in params] * k,
+        "status": status,
+        "nominal": np.tile(nominal, k),
+        "estimate": est.ravel(),
+        "change": (est - nominal).ravel(),
+        "std_error": se.ravel(),
+    }
     # the prior columns only when a fit has priors (parameters.csv of a fit without them is unchanged)
-    cols = list(PARAMETER_COLUMNS) + (list(PRIOR_COLUMNS) if any(r.extra.get("priors") for r in results) else [])
-    return pd.concat(frames, ignore_index=True)[cols]
+    if any(r.extra.get("priors") for r in results):
+        cols.update(prior_sigma=prior_sigma.ravel(), prior_dominated=np.array(prior_dom, np.int64))
+    return pd.DataFrame(cols)
 
 
 def correlations_table(results: list[CalibrationResult]) -> pd.DataFrame:

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["read_fast", "is_parquet", "FAST_MIN_BYTES"]
+__all__ = ["read_fast", "is_parquet", "FAST_MIN_BYTES", "frame_csv"]
 
 #: CSV files smaller than this are parsed by the careful reader only
 FAST_MIN_BYTES = 1 << 20
@@ -99,6 +99,8 @@ def _arrays(holder: list, cols, n, has_p, has_r, pose_col, src: str, rows_named:
     table plus one column is held: the data once, not three times
     (table → a joint array → the final arrays).
     """
+    import pyarrow
+
     from .measurements import MAX_ABS_VALUE, DataError, Measurements, rotation_deviation
 
     table = holder.pop()
@@ -112,12 +114,22 @@ def _arrays(holder: list, cols, n, has_p, has_r, pose_col, src: str, rows_named:
     dests += [sigmas[kind][:, j] for kind in sig for j in range(3)]  # σ columns last, 3 per kind
     pose = None
     if pose_col is not None:
-        pv = table.column(pose_col).to_numpy(zero_copy_only=False)
-        try:
-            pose = np.asarray(pv, dtype=float).astype(int)
-        except (TypeError, ValueError):
-            pose = None
-        del pv
+        col = table.column(pose_col)
+        if col.type == pyarrow.float64():  # chunk by chunk into the labels: no concatenated float copy
+            pose = np.empty(M, int)
+            a = 0
+            for chunk in col.chunks:
+                v = chunk.to_numpy(zero_copy_only=False)
+                pose[a : a + len(v)] = v  # truncated as astype(int) truncates
+                a += len(v)
+        else:
+            pv = col.to_numpy(zero_copy_only=False)
+            try:
+                pose = np.asarray(pv, dtype=float).astype(int)
+            except (TypeError, ValueError):
+                pose = None
+            del pv
+        del col
         if pose_col not in cols:
             table = table.drop_columns([pose_col])
     for c in dict.fromkeys(cols):  # a σ column given once for all axes fills three destinations
@@ -268,4 +280,76 @@ def read_fast(path: str | os.PathLike, model=None, require_positions: bool = Tru
         return None
     holder = [table]
     del table
-    return _arrays(holder, cols, n, has_p, has_r, pose_col, src, rows_named=False, sig=sig)
+    try:
+        return _arrays(holder, cols, n, has_p, has_r, pose_col, src, rows_named=False, sig=sig)
+    finally:
+        # jemalloc keeps freed pages (per-thread caches, ~50 MB after 10⁶ poses) despite decay 0: give them
+        # back now, before the fit and the tables grow the heap (measured: 304 → 252 MiB RSS after loading)
+        release = getattr(_pool(), "release_unused", None)
+        if release is not None:
+            release()
+
+
+# --------------------------------------------------------------------------------------- small CSV tables
+
+
+def _csv_cells(values, float_format: str) -> list[str] | None:
+    """One column's cells as ``DataFrame.to_csv`` writes them (NaN/None → empty), or None for a kind
+    formatted in a way not reproduced here. ``values``: the column's numpy or extension array."""
+    import pandas as pd
+
+    dt = values.dtype
+    if isinstance(dt, pd.CategoricalDtype):
+        cats = list(dt.categories)
+        if not all(isinstance(c, str) for c in cats):
+            return None
+        cats.append("")  # code -1 (a missing value) is the last item
+        return [cats[c] for c in values.codes.tolist()]
+    if isinstance(dt, np.dtype) and dt == np.float64:
+        if np.isfinite(values).all():
+            return [float_format % x for x in values.tolist()]
+        return ["" if x != x else float_format % x for x in values.tolist()]
+    if isinstance(dt, np.dtype) and dt.kind in "iub":  # numpy integers and booleans (not nullable ones)
+        return [str(x) for x in values.tolist()]
+    if isinstance(dt, pd.StringDtype) or (isinstance(dt, np.dtype) and dt.kind == "O"):
+        out = values.tolist()
+        for i, x in enumerate(out):
+            if not isinstance(x, str):
+                if x is None or x is pd.NA or (isinstance(x, float) and x != x):
+                    out[i] = ""
+                else:
+                    return None  # a mixed object column: pandas' own formatting
+        return out
+    return None
+
+
+def _column_values(df, i: int):
+    """Column ``i``'s array without building a Series (10 µs each: a 43-column summary row paid 0.3 ms)."""
+    try:
+        return df._mgr.iget_values(i)
+    except AttributeError:  # pragma: no cover - another pandas' internals
+        return df.iloc[:, i].array
+
+
+def frame_csv(df, float_format: str = "%.10g") -> str:
+    """``df.to_csv(index=False, float_format=float_format)`` for a small table, byte for byte, 2–4× faster.
+
+    Each column is formatted at once (float columns by ``float_format``, NaN empty; integers, booleans,
+    strings and categoricals of strings as pandas writes them) and the rows go through the ``csv`` module
+    with pandas' dialect (minimal quoting, ``\\n``). A column of another kind, or a table with a
+    non-string or repeated column name, is left to pandas. A fleet renders four such tables per robot:
+    pandas' writer cost ~0.5 ms each (tests/test_fleet.py compares the two).
+    """
+    import io
+
+    names = list(df.columns)
+    cols = None
+    if all(isinstance(n, str) for n in names) and len(set(names)) == len(names) and len(names) > 1:
+        cols = [_csv_cells(_column_values(df, i), float_format) for i in range(len(names))]
+    if cols is None or any(c is None for c in cols):
+        return df.to_csv(index=False, float_format=float_format)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(names)
+    w.writerows(zip(*cols))
+    return buf.getvalue()
