@@ -121,6 +121,13 @@ def _agree(a, b, tables: dict, by_label: dict) -> bool:
     return (ca is None) == (cb is None) and (ca is None or _close(ca, cb, AGREE_RHO))
 
 
+def _run_keys(df: pd.DataFrame) -> list[tuple[str, str]]:
+    """Each (method, variant) of ``df`` in order of appearance (by drop_duplicates: walking 10⁶ rows in
+    Python took 56 ms a call)."""
+    keys = df[["method", "variant"]].drop_duplicates().astype(object).fillna("")
+    return list(keys.itertuples(index=False, name=None))
+
+
 def agreement_groups(results: list[CalibrationResult], tables: dict) -> Sequence[list[tuple[str, str]]]:
     """The runs ((method, variant), in order) grouped by agreement: each group is drawn once.
 
@@ -128,11 +135,7 @@ def agreement_groups(results: list[CalibrationResult], tables: dict) -> Sequence
     :data:`AGREEMENT`; a failed run is a group of its own.
     """
     res = tables.get("residuals", pd.DataFrame())
-    keys = (
-        list(dict.fromkeys(res[["method", "variant"]].fillna("").itertuples(index=False, name=None)))
-        if len(res)
-        else []
-    )
+    keys = _run_keys(res) if len(res) else []
     by_label = {r.label: r for r in results}
     groups: list[_Group] = []
     for k in keys:
@@ -180,10 +183,7 @@ def _runs(residuals: pd.DataFrame, start: pd.DataFrame, groups=None) -> list[tup
     out = [("before (start model)", start)] if len(start) else []
     if len(residuals):
         if groups is None:
-            groups = [
-                [k]
-                for k in dict.fromkeys(residuals[["method", "variant"]].fillna("").itertuples(index=False, name=None))
-            ]
+            groups = [[k] for k in _run_keys(residuals)]
         for g in groups:
             out.append((f"after: {_group_label(g)}", _rows(residuals, g[0])))
     return out
@@ -243,9 +243,7 @@ def _parameter_changes_data(params: pd.DataFrame, groups=None) -> dict:
     kinds = [(k, u) for k, u in (("rotation", "deg"), ("translation", "mm")) if (params["kind"] == k).any()]
     names = {k: params[params["kind"] == k]["name"].drop_duplicates().tolist() for k, _ in kinds}
     if groups is None:
-        groups = [
-            [k] for k in dict.fromkeys(params[["method", "variant"]].fillna("").itertuples(index=False, name=None))
-        ]
+        groups = [[k] for k in _run_keys(params)]
     out = []
     for g in groups:
         df = _rows(params, g[0])
