@@ -31,6 +31,7 @@ evaluators (:mod:`casadical.evaluators`).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from types import SimpleNamespace
@@ -327,14 +328,34 @@ def residuals(
 # ------------------------------------------------------------------------------------------ outlier flags
 
 
+def _median(x: np.ndarray, overwrite: bool = False) -> float:
+    """``np.median`` of a non-empty 1-d float array, bit for bit: its partition (the middle one or two
+    and the largest, where a NaN sorts) and the mean of the middle (a/1, or (a + b)/2); NaN if any is NaN.
+
+    ~1.5 against ~7 µs for a small array (the dispatch, axis handling and ``np.mean`` of ``np.median``).
+    """
+    n = x.size
+    h = n // 2
+    kth = [h - 1, h, n - 1] if n % 2 == 0 else [h, n - 1]
+    if overwrite:
+        x.partition(kth)
+        part = x
+    else:
+        part = np.partition(x, kth)
+    last = float(part[n - 1])
+    if last != last:  # NaN
+        return last
+    return float(part[h]) if n % 2 else (float(part[h - 1]) + float(part[h])) / 2
+
+
 def mad_sigma(e: np.ndarray) -> float:
     """Robust σ of residual components: 1.4826 · median |e − median(e)|."""
     e = np.asarray(e, float).ravel()
     if not e.size:
         return float("nan")
-    d = e - np.median(e)
+    d = e - _median(e)
     np.abs(d, out=d)  # one temporary of e's size, not three (10⁶ poses: 24 MB each)
-    return float(1.4826 * np.median(d, overwrite_input=True))
+    return float(1.4826 * _median(d, overwrite=True))
 
 
 def pose_leverage(J: np.ndarray, M: int, svd: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
@@ -363,12 +384,13 @@ def studentize(e: np.ndarray, H: np.ndarray | None = None, factor: float = 1.0) 
 def robust_scale(r: np.ndarray, floor: float) -> float:
     """σ̂ of studentized residuals (M, 3): 1.4826·MAD, then twice the truncated RMS (module docstring)."""
     s = max(mad_sigma(r), floor)
-    sq = np.sum(r * r, axis=1)
+    sq = (r * r).sum(axis=1)  # (array methods and math.sqrt: the same numbers, without numpy's wrappers)
     for _ in range(2):
         keep = sq <= (OUTLIER_THRESHOLD * s) ** 2
-        if not keep.any():
+        n = int(np.count_nonzero(keep))
+        if not n:
             break
-        s = max(float(np.sqrt(np.sum(sq[keep]) / (3 * keep.sum() * TRUNCATED_MEAN))), floor)
+        s = max(math.sqrt(float(sq[keep].sum()) / (3 * n * TRUNCATED_MEAN)), floor)
     return s
 
 
@@ -379,6 +401,7 @@ def flag_outliers(
     sr: np.ndarray | None = None,
     leverage: np.ndarray | None = None,
     factor: float = 1.0,
+    studentized: np.ndarray | None = None,
 ) -> tuple[np.ndarray, dict]:
     """Outlier flags per pose.
 
@@ -392,6 +415,11 @@ def flag_outliers(
         σ-weighted J when σ is given); None for data the fit did not use.
     factor : float
         Without ``leverage``: e is scaled by this (√(rows/dof) for fitted residuals, 1 for validation).
+    studentized : (M, 3), optional
+        The position rows' studentized residuals if already computed (what :func:`studentize` of
+        ``ep / sp`` or ``ep`` with ``leverage`` and ``factor`` gives; the fit statistics' compiled kernel,
+        :func:`casadical.evaluators.gram.studentized_residuals`); ``leverage`` and ``factor`` are then unused
+        for them.
 
     Returns
     -------
@@ -401,14 +429,14 @@ def flag_outliers(
     """
     info: dict[str, Any] = {"threshold": OUTLIER_THRESHOLD}
     if sp is not None:
-        r = studentize(ep / sp, leverage, factor)
+        r = studentize(ep / sp, leverage, factor) if studentized is None else studentized
         s = 1.0
         info["sigma_pos_mm"] = float(np.mean(sp))
     else:
-        r = studentize(ep, leverage, factor)
+        r = studentize(ep, leverage, factor) if studentized is None else studentized
         s = robust_scale(r, MAD_FLOOR[0])
         info["sigma_pos_mm"] = float(s)
-    ratio = np.linalg.norm(r, axis=1) / s
+    ratio = np.sqrt((r * r).sum(axis=1)) / s  # np.linalg.norm(r, axis=1), without its wrapper
     info["ratio"] = ratio
     flags = ratio > OUTLIER_THRESHOLD
     if er is not None:

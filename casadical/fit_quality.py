@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from .analysis import OUTLIER_THRESHOLD, flag_outliers, pose_leverage
+from .evaluators.linalg import all_finite
 from .limits import DENSE_POSES
 from .observations import PositionObservation, Rows
 from .observations.rows import weighted_residual, with_rows
@@ -36,17 +37,19 @@ def fit_statistics(prep, res) -> dict:
     from .rotations import so3_log
 
     rows = prep.rows if prep.rows is not None else Rows()
-    out: dict = {"orientation": prep.extra.get("orientation", "none"), "sigma_note": rows.sigma_note}
-    if not np.all(np.isfinite(res.eta)):
+    orientation = prep.orientation if prep.orientation is not None else "none"
+    out: dict = {"orientation": orientation, "sigma_note": rows.sigma_note}
+    if not all_finite(res.eta):
         return out
     if prep.M == 0:  # setup rows only (sockets, planes): χ² of the stacked rows, no per-pose position checks
         e = prep.residual(res.eta[prep.free])
         dof = int(e.size - prep.free.sum())
         chi = {"chi2": float(e @ e), "dof": dof, "chi2_per_dof": float(e @ e) / dof if dof > 0 else float("nan")}
         return {**out, **chi, "outliers": np.zeros(0, bool), "n_outliers": 0, "fit_warnings": [], "near_directions": []}
-    hit = prep.extra.get("kin_full")  # the full model's Kinematics: hashing the model costs ~10 µs a time
+    # (prep.caches, not the prep.extra view: each of its look-ups builds the view, ~1 µs)
+    hit = prep.caches.get("kin_full")  # the full model's Kinematics: hashing the model costs ~10 µs a time
     kin = hit[1] if hit is not None and hit[0] is prep.model else _kinematics(prep.model)
-    prep.extra["kin_full"] = (prep.model, kin)
+    prep.caches["kin_full"] = (prep.model, kin)
     # unit-weight position rows: e is ep, one evaluation (setups bring rows of their own: the stacked e)
     plain = rows.Rm is None and rows.sp is None and not prep.setups
     jac = _FreeJacobian(prep, res)  # one evaluation for the leverages and the near directions
@@ -59,14 +62,13 @@ def fit_statistics(prep, res) -> dict:
         ep = prep.P - (pos if pos is not None else _positions(kin, res.eta, prep.Q))
         er = None
     e = ep.ravel() if plain else weighted_residual(with_rows(prep, replace(rows, robust=None)), res.eta[prep.free])
-    dof = int(e.size - prep.free.sum())
-    out.update(
-        chi2=float(e @ e), dof=dof, chi2_per_dof=float(e @ e) / dof if (rows.sigma_given and dof > 0) else float("nan")
-    )
+    dof = int(e.size - _n_free(prep))
+    chi2 = float(e @ e)
+    out.update(chi2=chi2, dof=dof, chi2_per_dof=chi2 / dof if (rows.sigma_given and dof > 0) else float("nan"))
     given = rows.sigma_given or rows.sp is not None
-    lev, factor = _leverage(prep, res, rows, given, e.size, dof, jac)
+    lev, factor, r = _leverage(prep, res, rows, given, e.size, dof, jac, ep)
     flags, info = flag_outliers(
-        ep, er, rows.sp if given else None, rows.sr if given else None, leverage=lev, factor=factor
+        ep, er, rows.sp if given else None, rows.sr if given else None, leverage=lev, factor=factor, studentized=r
     )
     out.update(
         outliers=flags, n_outliers=int(flags.sum()), outlier_sigma={k: v for k, v in info.items() if k != "ratio"}
@@ -165,13 +167,23 @@ def _range_basis(A: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
     return U, sv
 
 
+def _n_free(prep) -> int:
+    """The number of free entries of η (``prep.free.sum()``), once per problem."""
+    hit = prep.caches.get("n_free")
+    if hit is not None and hit[0] is prep.free:
+        return hit[1]
+    n = int(prep.free.sum())
+    prep.caches["n_free"] = (prep.free, n)
+    return n
+
+
 def _n_params(prep) -> int:
     """The free model's parameter count, once per problem (the model's property rebuilds a list)."""
-    hit = prep.extra.get("n_free_params")
+    hit = prep.caches.get("n_free_params")
     if hit is not None and hit[0] is prep.free_model:
         return hit[1]
     n = prep.free_model.n_params
-    prep.extra["n_free_params"] = (prep.free_model, n)
+    prep.caches["n_free_params"] = (prep.free_model, n)
     return n
 
 
@@ -198,33 +210,53 @@ def _position_jacobian(kin, eta: np.ndarray, Q: np.ndarray) -> np.ndarray:
     return out.reshape(M, N, 3).transpose(0, 2, 1).reshape(3 * M, N)
 
 
-def _leverage(prep, res, rows: Rows, given: bool, n_rows: int, dof: int, jac: _FreeJacobian | None = None):
-    """(H_ii blocks or None, factor) for :func:`.robust.flag_outliers` at the solution.
+def _leverage(
+    prep,
+    res,
+    rows: Rows,
+    given: bool,
+    n_rows: int,
+    dof: int,
+    jac: _FreeJacobian | None = None,
+    ep: np.ndarray | None = None,
+):
+    """(H_ii blocks or None, factor, studentized position residuals or None) for
+    :func:`.analysis.flag_outliers` at the solution.
 
     The position rows' hat matrix, of the σ- and robust-weighted J the fit
-    used; with orientation rows, or many poses, None and √(rows/dof).
+    used; with orientation rows, or many poses, None and √(rows/dof). For
+    unweighted rows of a J proved well conditioned, with ``ep`` given and
+    the kernel compiled, the studentized residuals themselves in one
+    compiled call (:func:`.evaluators.gram.studentized_residuals`) and no
+    H_ii blocks.
     """
     factor = float(np.sqrt(n_rows / dof)) if dof > 0 else 1.0
     if rows.Rm is not None or prep.M > LEVERAGE_POSES or _n_params(prep) == 0 or dof <= 0 or prep.setups:
-        return None, factor
+        return None, factor, None
     try:
         J = np.asarray((jac or _FreeJacobian(prep, res))(None), float)
     except Exception:  # noqa: BLE001 - a diagnosis, never a reason to lose the fit
-        return None, factor
+        return None, factor, None
     k = PositionObservation.rows_per_pose()  # the position rows of each pose
     w = res.extra.get("robust", {}).get("weights")
     if not np.all(np.isfinite(J)):
-        return None, factor
+        return None, factor, None
     if jac is not None and not (given and rows.sp is not None) and w is None:
         # unweighted rows: the hat matrix is that of the column-normalised J (invariant to column scaling),
         # whose SVD the near-direction test needs too
         _, U, sv = jac.scaled_svd()
-        return pose_leverage(J, prep.M, (U, np.ones(U.shape[1]) if sv is None else sv)), 1.0
+        if sv is None and ep is not None:  # full rank: r in one compiled call, if built
+            from .evaluators.gram import studentized_residuals
+
+            r = studentized_residuals(prep, U, ep)
+            if r is not None:
+                return None, 1.0, r
+        return pose_leverage(J, prep.M, (U, np.ones(U.shape[1]) if sv is None else sv)), 1.0, None
     if given and rows.sp is not None:
         J = J / np.broadcast_to(rows.sp, (prep.M, k)).reshape(-1, 1)
     if w is not None:
         J = J * np.repeat(np.sqrt(np.asarray(w, float)), k)[:, None]
-    return pose_leverage(J, prep.M), 1.0
+    return pose_leverage(J, prep.M), 1.0, None
 
 
 def _near_directions(prep, res, jac: _FreeJacobian | None = None) -> list:
@@ -233,7 +265,7 @@ def _near_directions(prep, res, jac: _FreeJacobian | None = None) -> list:
 
     if _n_params(prep) < 2:
         return []
-    idx = prep.extra.get("rank_index")
+    idx = prep.rank_index
     try:
         if prep.setups:  # the stacked rows: a setup's rows see parameters the main rows do not (other tools)
             J = np.asarray(prep.jacobian(res.eta[prep.free][: prep.free_model.n_params])[1], float)
@@ -266,10 +298,12 @@ def _residual_warnings(prep, res, ep: np.ndarray, flags: np.ndarray, info: dict,
     """Gross errors under the linear loss, and χ²/dof > 2 with σ given."""
     out = []
     robust = res.extra.get("robust") or res.options.get("loss", "linear") != "linear"
-    ratio = info.get("ratio", np.linalg.norm(ep, axis=1) / max(info.get("sigma_pos_mm", np.nan), 1e-300))
+    ratio = info.get("ratio")
+    if ratio is None:
+        ratio = np.linalg.norm(ep, axis=1) / max(info.get("sigma_pos_mm", np.nan), 1e-300)
     gross = np.flatnonzero(ratio > GROSS_FACTOR * OUTLIER_THRESHOLD)
     if gross.size and not robust and gross.size < prep.M / 2:
-        labels = prep.extra.get("pose_labels")
+        labels = prep.pose_labels
         names = [str(labels[i]) if labels is not None and len(labels) == prep.M else str(i + 1) for i in gross]
         shown = ", ".join(names[:10]) + (f" and {len(names) - 10} more" if len(names) > 10 else "")
         out.append(
@@ -349,7 +383,7 @@ def _plausibility_constants(prep, kin) -> tuple[float, float, list[int], list[st
     if hit is not None and hit[0] is prep.model and hit[1] is prep.P:
         return hit[2]
     model = prep.model
-    idx = prep.extra.get("rank_index")
+    idx = prep.rank_index
     idx = np.arange(prep.M) if idx is None else idx[idx < prep.M]
     with np.errstate(all="ignore"):
         nom = _positions(kin, prep.eta0_full, np.ascontiguousarray(prep.Q[idx]))

@@ -79,3 +79,124 @@ def test_relative_sv_below_decides_as_min_relative_sv():
         a, b = _relative_sv_below(A, 1e-5), min_relative_sv(A)
         assert (a < 1e-5) == (b < 1e-5)
         assert a == 1.0 or a == b
+
+
+def _old_robust_scale(r, floor):
+    """robust_scale as it was (np.median, np.sum, np.sqrt): the fast one must give the same bits."""
+    from casadical.analysis import OUTLIER_THRESHOLD, TRUNCATED_MEAN
+
+    def mad(e):
+        e = np.asarray(e, float).ravel()
+        return float(1.4826 * np.median(np.abs(e - np.median(e))))
+
+    s = max(mad(r), floor)
+    sq = np.sum(r * r, axis=1)
+    for _ in range(2):
+        keep = sq <= (OUTLIER_THRESHOLD * s) ** 2
+        if not keep.any():
+            break
+        s = max(float(np.sqrt(np.sum(sq[keep]) / (3 * keep.sum() * TRUNCATED_MEAN))), floor)
+    return s
+
+
+def test_median_and_mad_sigma_are_numpys_bit_for_bit():
+    from casadical.analysis import _median, mad_sigma, robust_scale
+
+    rng = np.random.default_rng(2)
+    with np.errstate(invalid="ignore"):  # inf − inf
+        _check_medians(rng, _median, mad_sigma)
+    for k in range(200):
+        r = rng.normal(size=(24, 3)) * rng.uniform(0.01, 10)
+        r[rng.integers(24, size=k % 4)] *= 30  # outliers
+        assert robust_scale(r, 1e-6) == _old_robust_scale(r, 1e-6)
+
+
+def _check_medians(rng, _median, mad_sigma):
+    for n in [*range(1, 30), 72, 73, 1000]:
+        for k in range(20):
+            x = rng.normal(size=n) * 10 ** rng.uniform(-6, 6)
+            if k % 5 == 0:
+                x = np.round(x)  # ties
+            if k % 7 == 0:
+                x[rng.integers(n)] = np.nan
+            if k % 11 == 0:
+                x[rng.integers(n)] = np.inf
+            for got in (_median(x.copy()), _median(x.copy(), overwrite=True)):
+                ref = float(np.median(x))
+                assert (np.isnan(ref) and np.isnan(got)) or got == ref
+            ref = float(1.4826 * np.median(np.abs(x - np.median(x))))
+            got = mad_sigma(x)
+            assert (np.isnan(ref) and np.isnan(got)) or got == ref
+
+
+def _hard_bases(rng, M: int, N: int) -> np.ndarray:
+    """A 3M × N U whose pose blocks H_ii = U_iU_iᵀ have random, nearly repeated, equal, ≈ 1 and = 1 eigenvalues."""
+    blocks = []
+    for k in range(M):
+        P = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        lam = rng.uniform(0, 1, 3)
+        if k % 4 == 0:
+            lam[1] = lam[0] + 10 ** rng.uniform(-15, -6)
+        if k % 4 == 1:
+            lam[2] = 1 - 10 ** rng.uniform(-12, -6)
+        if k % 4 == 2:
+            lam[:] = lam[0]
+        if k % 8 == 3:
+            lam[0] = 1.0
+        W = np.linalg.qr(rng.normal(size=(N, 3)))[0]
+        blocks.append((W @ np.diag(np.sqrt(np.clip(lam, 0, 1))) @ P.T).T)
+    return np.vstack(blocks)
+
+
+def test_studentize_kernel_matches_eigh():
+    """The generated Jacobi studentization (on CasADi's virtual machine here) against pose_leverage + studentize."""
+    from casadical.analysis import pose_leverage, studentize
+    from casadical.evaluators.hat import studentize_function
+
+    rng = np.random.default_rng(3)
+    M, N = 48, 27
+    f = studentize_function(N, M)
+    for U in (np.linalg.qr(rng.normal(size=(3 * M, N)))[0], _hard_bases(rng, M, N)):
+        e = rng.normal(size=(M, 3))
+        r0 = studentize(e, pose_leverage(U, M, (U, np.ones(N))))
+        r = np.array(f(U.T, e.T)).T
+        # r_i's conditioning is that of (I - H_ii)^(-1/2): 1/√λ for the smallest eigenvalue λ of I - H_ii
+        lam = np.linalg.eigvalsh(np.eye(3)[None] - np.einsum("mik,mjk->mij", *(2 * [U.reshape(M, 3, N)])))
+        cond = 1 / np.maximum(lam[:, 0], 1e-8)
+        err = np.abs(r - r0).max(axis=1) / np.maximum(np.abs(r0).max(axis=1), 1.0)
+        assert np.all(err <= 1e-13 * np.maximum(cond, 1.0)), err.max()
+
+
+def test_compiled_studentized_residuals_in_fit_statistics(puma):
+    """The compiled call the PUMA's fit statistics use: the r of pose_leverage + studentize, the same flags."""
+    from casadical.analysis import flag_outliers, pose_leverage, studentize
+    from casadical.evaluators.gram import studentized_residuals
+    from casadical.fit_quality import _FreeJacobian
+
+    prep, res = puma
+    jac = _FreeJacobian(prep, res)
+    pos = jac.positions()
+    assert pos is not None
+    ep = prep.P - pos
+    _, U, s = jac.scaled_svd()
+    assert s is None  # proved well conditioned: the fast path
+    r = studentized_residuals(prep, U, ep)
+    assert r is not None  # compiled beside the fused iteration
+    H = pose_leverage(jac(None), prep.M, (U, np.ones(U.shape[1])))
+    r0 = studentize(ep, H)
+    np.testing.assert_allclose(r, r0, rtol=0, atol=1e-13 * np.abs(r0).max())
+    for scale in (1.0, 5.0, 40.0):  # a gross error in one pose
+        e = ep.copy()
+        e[3] *= scale
+        f0, i0 = flag_outliers(e, leverage=H)
+        f1, i1 = flag_outliers(e, studentized=studentized_residuals(prep, U, e))
+        assert np.array_equal(f0, f1)
+        np.testing.assert_allclose(i1["ratio"], i0["ratio"], rtol=1e-12)
+    # padding: a pose count that is not a multiple of the kernel's unit
+    sub = 20
+    Us = np.linalg.qr(jac(None)[: 3 * sub])[0]
+    prep_sub = type("P", (), {"M": sub, "kin": prep.kin})()
+    rs = studentized_residuals(prep_sub, Us, ep[:sub])
+    assert rs is not None
+    r0 = studentize(ep[:sub], pose_leverage(Us, sub, (Us, np.ones(Us.shape[1]))))
+    np.testing.assert_allclose(rs, r0, rtol=0, atol=1e-13 * np.abs(r0).max())

@@ -33,6 +33,7 @@ import numpy as np
 
 from ..compile import NativeFunction
 from ..kinematics import _walk
+from .hat import studentize_function
 from .linalg import all_finite, optimality_gram
 
 if TYPE_CHECKING:  # duck-typed: the evaluators sit below the solvers
@@ -47,6 +48,7 @@ __all__ = [
     "joint_features",
     "kernels_for",
     "positions_jacobian",
+    "studentized_residuals",
 ]
 
 _KERNELS: dict = {}
@@ -78,6 +80,7 @@ class GramKernels:
         self._nB = 6 if golub_pereyra else 5
         sizes = sorted({SMALL, MID, self.chunk}) if self.chunk > MID else sorted({SMALL, self.chunk})
         self.sizes = sizes[::-1]
+        self._kin = kin
         names = self._names(sizes)
         from ..compile import KernelGroup, kernel_calls
 
@@ -87,10 +90,12 @@ class GramKernels:
         # -O3, no fast-math, so the same numbers: PUMA varpro 0.93 -> 0.89 ms, two-step 0.68 -> 0.67 ms,
         # scripts/bench_small_solve.py, 3 runs each)
         groups = {
-            "maps": KernelGroup(tuple(k for k in names if k[0] not in "FJ")),
-            **{f"F{F}": KernelGroup((f"F{F}", f"J{F}"), flags=("-O3",), background=True) for F in FUSED_CAPACITIES},
+            "maps": KernelGroup(tuple(k for k in names if k[0] not in "FJS")),
+            **{
+                f"F{F}": KernelGroup((f"F{F}", f"J{F}", f"S{F}"), flags=("-O3",), background=True)
+                for F in FUSED_CAPACITIES
+            },
         }
-        self._kin = kin
         self._compile = compile
         calls = kernel_calls(
             "gram_gp" if golub_pereyra else "gram",
@@ -113,19 +118,23 @@ class GramKernels:
             out[f"A{C}"], out[f"B{C}"] = f"gram_a_{C}", f"{b}_{C}"
         out.update({f"F{F}": f"gram_fused{'_gp' if self.gp else ''}_{F}" for F in FUSED_CAPACITIES})
         out.update({f"J{F}": f"position_jacobian_{F}" for F in FUSED_CAPACITIES})
+        N = self._kin.position_jacobian.size1_in(1)
+        out.update({f"S{F}": f"studentize_{N}_{F}" for F in FUSED_CAPACITIES})
         return out
 
     def _build(self, fm, sizes, keys=None) -> dict:
         """The kernels as CasADi Functions, keyed as :meth:`_names` (only ``keys`` if given)."""
         fA, fB = self._pose_functions(fm, self.gp)
         out = {}
-        for C in sizes if keys is None or any(k[0] not in "FJ" for k in keys) else ():  # a 4096-map: 0.17 s
+        for C in sizes if keys is None or any(k[0] not in "FJS" for k in keys) else ():  # a 4096-map: 0.17 s
             out[f"A{C}"] = fA.map(f"gram_a_{C}", "serial", C, [0], [0, 1, 2])
             out[f"B{C}"] = fB.map(f"{fB.name()}_{C}", "serial", C, [0, 1], list(range(self._nB)))
         out.update(
             {f"F{F}": self._fused_function(fA, fB, F) for F in FUSED_CAPACITIES if keys is None or f"F{F}" in keys}
         )
         out.update({f"J{F}": self._jacobian_function(F) for F in FUSED_CAPACITIES if keys is None or f"J{F}" in keys})
+        N = self._kin.position_jacobian.size1_in(1)
+        out.update({f"S{F}": studentize_function(N, F) for F in FUSED_CAPACITIES if keys is None or f"S{F}" in keys})
         return out if keys is None else {k: out[k] for k in keys}
 
     def _jacobian_function(self, F: int) -> ca.Function:
@@ -145,6 +154,15 @@ class GramKernels:
         if F not in self._fused:
             return None
         call = self._calls[f"J{F}"]
+        return call if isinstance(call, NativeFunction) else None
+
+    def studentize(self, M: int) -> NativeFunction | None:
+        """The compiled :func:`.hat.studentize_function` for M poses (padded as :meth:`position_jacobian`); None
+        if M > 64 or it is not compiled (yet)."""
+        F = -(-M // SMALL) * SMALL
+        if F not in self._fused:
+            return None
+        call = self._calls[f"S{F}"]
         return call if isinstance(call, NativeFunction) else None
 
     @staticmethod
@@ -367,6 +385,7 @@ def _kernel_key(fm, chunk: int) -> list[str]:
     """
     from .. import compile as _compile
     from .. import kinematics, model, rotations
+    from . import hat
 
     chain = ";".join(
         f"{e.kind}{e.mode}{e.status}{e.axis}" + ("" if e.is_active or e.is_identified else repr(float(e.value)))
@@ -375,7 +394,9 @@ def _kernel_key(fm, chunk: int) -> list[str]:
     return [
         chain,
         f"chunk={chunk}",
-        _compile.source_digest(__file__, kinematics.__file__, rotations.__file__, model.__file__, _compile.__file__),
+        _compile.source_digest(
+            __file__, hat.__file__, kinematics.__file__, rotations.__file__, model.__file__, _compile.__file__
+        ),
     ]
 
 
@@ -587,18 +608,42 @@ def positions_jacobian(prep: Prepared, eta_free: np.ndarray) -> tuple[np.ndarray
     call = k.position_jacobian(M)
     if call is None:
         return None
-    hit = prep.extra.get("padded_q")
+    hit = prep.caches.get("padded_q")
     if hit is None or hit[0] is not prep.Q:
         F = -(-M // SMALL) * SMALL
         Qp = np.zeros((F, k.n))
         Qp[:M] = prep.Q
         hit = (prep.Q, Qp)
-        prep.extra["padded_q"] = hit
+        prep.caches["padded_q"] = hit
     Qp = hit[1]
     p, J = call.raw(Qp, np.asarray(eta_free, float))  # column-major: p 3 × F, J 3 × N·F
     F, N = Qp.shape[0], J.size // (3 * Qp.shape[0])
     pos = p.reshape(F, 3)[:M].copy()
     return pos, J.reshape(F, N, 3)[:M].transpose(0, 2, 1).reshape(3 * M, N)
+
+
+def studentized_residuals(prep: Prepared, U: np.ndarray, ep: np.ndarray) -> np.ndarray | None:
+    """Each pose's studentized position residual (M, 3), r_i = (I − H_ii)^(−1/2)·e_i with H = U Uᵀ, in one
+    compiled call (:func:`.hat.studentize_function`, beside :func:`positions_jacobian`'s kernel); None where
+    that kernel is not compiled, for more than 64 poses, or for a U of fewer columns than the free parameters
+    (a rank-deficient J: :func:`casadical.analysis.studentize` then).
+
+    ``U``: an orthonormal basis of the position J's range (3M × N, rows pose by pose); ``ep``: (M, 3).
+    """
+    M = prep.M
+    k = _KERNELS.get((prep.kin, 4096, False)) or _KERNELS.get((prep.kin, 4096, True))
+    if k is None or M <= 0 or k.NR == 0 or U.shape != (3 * M, prep.kin.position_jacobian.size1_in(1)):
+        return None
+    call = k.studentize(M)
+    if call is None:
+        return None
+    F = -(-M // SMALL) * SMALL
+    if F == M:
+        Up, Ep = np.ascontiguousarray(U, dtype=float), np.ascontiguousarray(ep, dtype=float)
+    else:  # padding poses: U_i = 0, e_i = 0 give r_i = 0, dropped
+        Up, Ep = np.zeros((3 * F, U.shape[1])), np.zeros((F, 3))
+        Up[: 3 * M], Ep[:M] = U, ep
+    return call.raw(Up, Ep)[0].reshape(F, 3)[:M].copy()
 
 
 def gram_at(prep: Prepared, eta_free: np.ndarray, chunk: int = 4096, workers: int | None = None) -> dict:
