@@ -9,16 +9,21 @@ the user should trust; the warnings say why and what to do.
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from typing import Any
 
 import numpy as np
 
 from .analysis import OUTLIER_THRESHOLD, flag_outliers, pose_leverage
+from .evaluators.gram import FUSED_CAPACITIES, positions_jacobian, studentized_residuals
 from .evaluators.linalg import all_finite
+from .identifiability import NEAR_RTOL, NULL_RTOL, near_message, nearly_unidentifiable
 from .limits import DENSE_POSES
 from .observations import PositionObservation, Rows
 from .observations.rows import weighted_residual, with_rows
+from .problem import _kinematics, length_scale
+from .rotations import so3_log
 
 __all__ = [
     "fit_statistics",
@@ -33,8 +38,6 @@ __all__ = [
 
 def fit_statistics(prep, res) -> dict:
     """χ² of the weighted rows at the solution, dof, χ²/dof (σ given) and outlier flags per pose."""
-    from .problem import _kinematics
-    from .rotations import so3_log
 
     rows = prep.rows if prep.rows is not None else Rows()
     orientation = prep.orientation if prep.orientation is not None else "none"
@@ -77,8 +80,6 @@ def fit_statistics(prep, res) -> dict:
     near = _near_directions(prep, res, jac)
     out["near_directions"] = [d.text for d in near]
     if near:
-        from .identifiability import near_message
-
         out["fit_warnings"].append(near_message(near))
     out["fit_warnings"] = _residual_warnings(prep, res, ep, flags, info, out) + out["fit_warnings"]
     return out
@@ -114,8 +115,6 @@ class _FreeJacobian:
     def positions(self) -> np.ndarray | None:
         """Tool positions (M, 3) at the solution with J of all poses in one compiled call (≤ 64 poses and
         the Gram kernels built: :func:`casadical.evaluators.gram.positions_jacobian`), else None."""
-        from .evaluators.gram import FUSED_CAPACITIES, positions_jacobian
-
         if self.prep.M > FUSED_CAPACITIES[-1]:
             return None
         got = positions_jacobian(self.prep, self.eta)
@@ -133,7 +132,7 @@ class _FreeJacobian:
         """
         if self.svd is None:
             J = self.hit[1] if self.hit is not None else self(None)
-            d = np.linalg.norm(J, axis=0)
+            d = np.sqrt((J * J).sum(axis=0))  # np.linalg.norm(J, axis=0), without its wrapper
             A = J / np.where(d > 0, d, 1.0)
             self.svd = (d, *_range_basis(A))
         return self.svd
@@ -156,15 +155,38 @@ def _range_basis(A: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
     m, n = A.shape
     if 0 < n <= m:
         G = A.T @ A
-        G.flat[:: n + 1] -= GRAM_RTOL**2 * float(np.trace(G))
-        try:
-            proved = bool(np.isfinite(np.trace(np.linalg.cholesky(G))))  # (a NaN need not raise)
-        except np.linalg.LinAlgError:
-            proved = False
-        if proved:
-            return np.linalg.qr(A)[0], None
+        G.flat[:: n + 1] -= GRAM_RTOL**2 * float(G.trace())
+        if _LAPACK is not None:  # numpy's own gufuncs: the same LAPACK calls, without their wrappers
+            chol, qr_raw, qr_q = _LAPACK
+            with np.errstate(all="ignore"):  # a failed factorisation is NaN (numpy's wrappers raise on the flag)
+                proved = math.isfinite(float(chol(G, signature="d->d").trace()))
+                if proved:
+                    a = np.array(A, dtype=float)  # factorised in place
+                    return qr_q(a, qr_raw(a, signature="d->d"), signature="dd->d"), None
+        else:
+            try:
+                proved = bool(np.isfinite(np.trace(np.linalg.cholesky(G))))  # (a NaN need not raise)
+            except np.linalg.LinAlgError:
+                proved = False
+            if proved:
+                return np.linalg.qr(A)[0], None
     U, sv, _ = np.linalg.svd(A, full_matrices=False)
     return U, sv
+
+
+def _numpy_lapack():
+    """(Cholesky, Householder QR, its Q) as numpy's private gufuncs, which ``np.linalg.cholesky`` and
+    ``np.linalg.qr`` call inside ~10 µs of argument checks, copies, ``errstate`` and ``triu`` (the PUMA's
+    72 × 27 QR: 16 against 23 µs; the same bits, tests/test_fit_quality_fast.py); None where numpy lacks them."""
+    try:
+        from numpy.linalg import _umath_linalg as ul
+
+        return ul.cholesky_lo, ul.qr_r_raw, ul.qr_reduced
+    except (ImportError, AttributeError):
+        return None
+
+
+_LAPACK = _numpy_lapack()
 
 
 def _n_free(prep) -> int:
@@ -246,8 +268,6 @@ def _leverage(
         # whose SVD the near-direction test needs too
         _, U, sv = jac.scaled_svd()
         if sv is None and ep is not None:  # full rank: r in one compiled call, if built
-            from .evaluators.gram import studentized_residuals
-
             r = studentized_residuals(prep, U, ep)
             if r is not None:
                 return None, 1.0, r
@@ -261,8 +281,6 @@ def _leverage(
 
 def _near_directions(prep, res, jac: _FreeJacobian | None = None) -> list:
     """Nearly unidentifiable directions of the free parameters' position J at the solution (≤ 2000 poses)."""
-    from .identifiability import NEAR_RTOL, NULL_RTOL, nearly_unidentifiable
-
     if _n_params(prep) < 2:
         return []
     idx = prep.rank_index
@@ -345,7 +363,7 @@ def plausibility(prep, res, kin, ep: np.ndarray) -> dict:
     """
 
     S, nominal_rms, link, names = _plausibility_constants(prep, kin)
-    rms = float(np.sqrt(np.mean(np.sum(ep**2, axis=1))))
+    rms = math.sqrt(float((ep * ep).sum(axis=1).sum()) / ep.shape[0])  # np.mean(np.sum(ep**2, axis=1)): same bits
     change = np.abs(res.eta - res.eta0)
     cand = [(change[k], names[k]) for k in link]
     worst = max(cand) if cand else (0.0, "")
@@ -377,8 +395,6 @@ def plausibility(prep, res, kin, ep: np.ndarray) -> dict:
 
 def _plausibility_constants(prep, kin) -> tuple[float, float, list[int], list[str]]:
     """(workspace scale S, nominal RMS error, η positions of the link translations, names): once per problem."""
-    from .problem import length_scale
-
     hit = prep.caches.get("plausibility")
     if hit is not None and hit[0] is prep.model and hit[1] is prep.P:
         return hit[2]

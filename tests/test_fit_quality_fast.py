@@ -200,3 +200,29 @@ def test_compiled_studentized_residuals_in_fit_statistics(puma):
     assert rs is not None
     r0 = studentize(ep[:sub], pose_leverage(Us, sub, (Us, np.ones(Us.shape[1]))))
     np.testing.assert_allclose(rs, r0, rtol=0, atol=1e-13 * np.abs(r0).max())
+
+
+def test_range_basis_gufuncs_are_numpys_qr_and_cholesky():
+    """numpy's private gufuncs (when present) give np.linalg.qr's Q and decide as np.linalg.cholesky."""
+    from casadical import fit_quality
+
+    if fit_quality._LAPACK is None:
+        pytest.skip("numpy without its private linalg gufuncs")
+    rng = np.random.default_rng(4)
+    for k in range(20):
+        A = rng.normal(size=(72, 27)) * rng.uniform(1e-3, 1e3, 27)
+        A /= np.linalg.norm(A, axis=0)
+        if k % 4 == 0:  # nearly dependent columns: not proved, the SVD
+            A[:, -1] = A[:, 0] + 10 ** rng.uniform(-8, -3) * A[:, 1]
+        U, s = _range_basis(A)
+        G = A.T @ A
+        G.flat[::28] -= GRAM_RTOL**2 * np.trace(G)
+        try:
+            proved = bool(np.isfinite(np.trace(np.linalg.cholesky(G))))
+        except np.linalg.LinAlgError:
+            proved = False
+        assert (s is None) == proved
+        if proved:
+            np.testing.assert_array_equal(U, np.linalg.qr(A)[0])
+    J = rng.normal(size=(72, 27))
+    assert np.array_equal(np.sqrt((J * J).sum(axis=0)), np.linalg.norm(J, axis=0))
