@@ -4,8 +4,8 @@
 block of the hat matrix (U an orthonormal basis of J's range, U_i its three rows), the symmetric inverse
 square root through a cyclic Jacobi eigendecomposition of the 3 × 3 matrix I − H_ii. It is what
 :func:`casadical.analysis.pose_leverage` then :func:`casadical.analysis.studentize` compute (a batched LAPACK
-``eigh`` and three ``einsum`` calls, ~45 µs of the PUMA's fit statistics against ~2 µs compiled beside the
-fused iteration, :mod:`.gram`): the same r to rounding (Jacobi's eigenvalues are at least as accurate as
+``eigh`` and three ``einsum`` calls, ~46 µs of the PUMA's fit statistics against ~18 µs for one call compiled
+beside the fused iteration, :mod:`.gram`, medians of 5000 calls): the same r to rounding (Jacobi's eigenvalues are at least as accurate as
 LAPACK's; r is a function of I − H_ii, independent of the eigenvectors chosen for a repeated eigenvalue), and
 the same rule for a direction of leverage ≈ 1 (eigenvalue of I − H_ii at most 1e-8: that component 0).
 """
