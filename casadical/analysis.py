@@ -291,16 +291,32 @@ def pose_residuals(
     sigma_rot: float | None = None,
     flags: np.ndarray | None = None,
     label: tuple[str, str, str] = ("", "", ""),
+    known: np.ndarray | None = None,
 ) -> PoseResiduals:
     """Residuals of ``eta`` on ``meas`` and their outlier flags (``flags``, e.g. the fit's own, win
     when they have one entry per pose; else :func:`flag_outliers` with σ from the flags or the set's
-    sigma columns, or the robust scale)."""
-    d = position_errors(kin, model, eta, meas)
+    sigma columns, or the robust scale). ``known``: position residuals already computed (the fit
+    statistics'), used if they are those of ``meas`` (:func:`_same_errors`)."""
+    d = (
+        known
+        if known is not None and _same_errors(known, kin, model, eta, meas)
+        else position_errors(kin, model, eta, meas)
+    )
     er = rotation_errors(kin, model, eta, meas) if (meas.R is not None and use_rot) else None
     if flags is None or len(flags) != meas.M:
         sp, sr = _sigma_rows(meas, sigma_pos, sigma_rot)
         flags, _ = flag_outliers(d, er, sp, sr if er is not None else None)
     return PoseResiduals(*label, np.asarray(meas.pose), d, er, np.asarray(flags, bool))
+
+
+def _same_errors(known: np.ndarray, kin: Kinematics, model: RobotModel, eta: np.ndarray, meas: Measurements) -> bool:
+    """Whether ``known`` are ``meas``'s position residuals at ``eta``: the shape, and 64 poses spread over the
+    set recomputed bit for bit (the fit may have seen another set, e.g. without its outliers)."""
+    if meas.p is None or known.shape != (meas.M, 3):
+        return False
+    idx = np.unique(np.linspace(0, meas.M - 1, 64).astype(int))
+    sub = meas.p[idx] - kin.positions(eta, model.joints_to_internal(meas.q[idx]))
+    return bool(np.array_equal(sub, known[idx]))
 
 
 def residuals(
@@ -338,8 +354,11 @@ def residuals(
             if meas is None or meas.M == 0:  # e.g. sockets/planes only: no measured point
                 continue
             flags = extra.get("outliers") if name == "calibration" else None
+            known = extra.pop("_position_errors", None) if name == "calibration" else None  # once: 24 MB at 10⁶
             out.append(
-                pose_residuals(kin, model, eta, meas, use_rot, sigma_pos, sigma_rot, flags, (method, variant, name))
+                pose_residuals(
+                    kin, model, eta, meas, use_rot, sigma_pos, sigma_rot, flags, (method, variant, name), known
+                )
             )
     return out
 

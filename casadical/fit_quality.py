@@ -63,6 +63,8 @@ def fit_statistics(prep, res) -> dict:
     else:  # positions only: compiled chunks for many poses (fk_batch's map(M) takes ~30 s at 10⁶)
         pos = jac.positions() if not prep.setups else None  # few poses: with J, in one compiled call
         ep = prep.P - (pos if pos is not None else _positions(kin, res.eta, prep.Q))
+        if prep.M >= REUSE_POSES and not prep.setups:  # the residual table's, unless it is not the same set
+            out["_position_errors"] = ep
         er = None
     e = ep.ravel() if plain else weighted_residual(with_rows(prep, replace(rows, robust=None)), res.eta[prep.free])
     dof = int(e.size - _n_free(prep))
@@ -84,6 +86,10 @@ def fit_statistics(prep, res) -> dict:
     out["fit_warnings"] = _residual_warnings(prep, res, ep, flags, info, out) + out["fit_warnings"]
     return out
 
+
+#: from this many poses on, the calibration set's position residuals (measured − predicted, mm) go to the
+#: result as ``extra['_position_errors']`` for :func:`casadical.analysis.residuals` (10⁶ poses: 0.2 s)
+REUSE_POSES = 10_000
 
 #: above this many poses the outlier test scales residuals by √(rows/dof) instead of per-pose leverages
 LEVERAGE_POSES = DENSE_POSES

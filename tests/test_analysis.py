@@ -162,3 +162,46 @@ def test_rank_on_a_pose_subset_above_rank_poses(full_pose, orientation):
     assert res.success, res.message
     assert res.analysis.prep.extra.get("rank_index") is not None  # the subset path was taken
     assert res.rank == res.n_free + (len(res.analysis.prep.orientation_params) if orientation != "none" else 0)
+
+
+def test_fit_statistics_residuals_reused_only_for_their_own_set(monkeypatch):
+    """From REUSE_POSES poses on the residual table takes the fit statistics' position residuals: the same
+    bits as computing them again, and never those of another set of the same size."""
+    import casadical.fit_quality as fq
+    from casadical.pipeline import calibration_tables
+
+    pu = cc.puma560()
+    truth = pu.model.with_parameters(pu.model.eta_nominal + 1e-3)
+    cal = simulate_measurements(truth, 12_000, seed=3, noise_mm=0.01, noise="gaussian")
+    other = simulate_measurements(truth, 12_000, seed=4, noise_mm=0.01, noise="gaussian")
+
+    import casadical.analysis as an
+
+    calls = []
+    real = an.position_errors
+    monkeypatch.setattr(
+        an, "position_errors", lambda kin, model, eta, meas: calls.append(meas) or real(kin, model, eta, meas)
+    )
+
+    def frame(reuse: bool):
+        monkeypatch.setattr(fq, "REUSE_POSES", 10_000 if reuse else 10**9)
+        calls.clear()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            results, tables, _ = calibration_tables(pu.model, cal, None, ["two-step"])
+        assert "_position_errors" not in results[0].extra  # taken (and dropped) by the residual table
+        assert sum(m is cal for m in calls) == (0 if reuse else 1)
+        return results[0], tables["residuals"]
+
+    res, reused = frame(True)
+    _, computed = frame(False)
+    cols = ["dx_mm", "dy_mm", "dz_mm", "error_mm"]
+    assert np.array_equal(reused[cols].to_numpy(), computed[cols].to_numpy())
+    # residuals of another set of the same size at the same η: recomputed, not taken
+    kin = cc.Kinematics(pu.model)
+    wrong = res.extra.setdefault(
+        "_position_errors", other.p - kin.positions(res.eta, pu.model.joints_to_internal(other.q))
+    )
+    (mine,) = residuals([res], pu.model, kin, {"calibration": cal})
+    assert not np.array_equal(mine.position, wrong)
+    assert np.array_equal(mine.position, computed[cols[:3]].to_numpy())
