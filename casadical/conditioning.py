@@ -46,10 +46,41 @@ __all__ = [
     "best_characteristic_length",
     "scaling_summary",
     "conditioning_report",
+    "positive_definite",
 ]
 
 #: σmin/σmax of the column-normalised J below which J is treated as singular
 SINGULAR_RTOL = 1e-10
+
+
+def _numpy_cholesky():
+    """numpy's private Cholesky gufunc, which ``np.linalg.cholesky`` calls inside ~5 µs of argument checks
+    and ``errstate`` (a 12 × 12 or 27 × 27 Gram matrix of a small fit); None where numpy lacks it."""
+    try:
+        from numpy.linalg import _umath_linalg
+
+        return _umath_linalg.cholesky_lo
+    except (ImportError, AttributeError):
+        return None
+
+
+_CHOLESKY = _numpy_cholesky()
+
+
+def positive_definite(B: np.ndarray) -> bool:
+    """Whether the symmetric ``B`` has a Cholesky factorisation (LAPACK's dpotrf; ``B`` is not changed).
+
+    The proofs of good conditioning use it on a shifted Gram matrix: a factorisation of AᵀA − δ·I shows
+    λmin(AᵀA) > δ without computing eigenvalues (:func:`casadical.problem.StatisticalStop`'s test, the
+    fit statistics' range basis). A NaN factor counts as a failure (it need not raise).
+    """
+    if _CHOLESKY is not None:
+        with np.errstate(all="ignore"):  # a failed factorisation is NaN (numpy's wrapper raises on the flag)
+            return math.isfinite(float(_CHOLESKY(B, signature="d->d").trace()))
+    try:
+        return bool(np.isfinite(np.trace(np.linalg.cholesky(B))))
+    except np.linalg.LinAlgError:
+        return False
 
 
 def condition_numbers(A: np.ndarray) -> dict[str, float]:

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from .analysis import OUTLIER_THRESHOLD, flag_outliers, pose_leverage
+from .conditioning import positive_definite
 from .evaluators.gram import FUSED_CAPACITIES, positions_jacobian, studentized_residuals
 from .evaluators.linalg import all_finite
 from .identifiability import NEAR_RTOL, NULL_RTOL, near_message, nearly_unidentifiable
@@ -162,37 +163,29 @@ def _range_basis(A: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
     if 0 < n <= m:
         G = A.T @ A
         G.flat[:: n + 1] -= GRAM_RTOL**2 * float(G.trace())
-        if _LAPACK is not None:  # numpy's own gufuncs: the same LAPACK calls, without their wrappers
-            chol, qr_raw, qr_q = _LAPACK
-            with np.errstate(all="ignore"):  # a failed factorisation is NaN (numpy's wrappers raise on the flag)
-                proved = math.isfinite(float(chol(G, signature="d->d").trace()))
-                if proved:
-                    a = np.array(A, dtype=float)  # factorised in place
-                    return qr_q(a, qr_raw(a, signature="d->d"), signature="dd->d"), None
-        else:
-            try:
-                proved = bool(np.isfinite(np.trace(np.linalg.cholesky(G))))  # (a NaN need not raise)
-            except np.linalg.LinAlgError:
-                proved = False
-            if proved:
-                return np.linalg.qr(A)[0], None
+        if positive_definite(G):
+            if _QR is not None:  # numpy's own gufuncs: the same LAPACK calls, without their wrappers
+                qr_raw, qr_q = _QR
+                a = np.array(A, dtype=float)  # factorised in place
+                return qr_q(a, qr_raw(a, signature="d->d"), signature="dd->d"), None
+            return np.linalg.qr(A)[0], None
     U, sv, _ = np.linalg.svd(A, full_matrices=False)
     return U, sv
 
 
-def _numpy_lapack():
-    """(Cholesky, Householder QR, its Q) as numpy's private gufuncs, which ``np.linalg.cholesky`` and
-    ``np.linalg.qr`` call inside ~10 µs of argument checks, copies, ``errstate`` and ``triu`` (the PUMA's
-    72 × 27 QR: 16 against 23 µs; the same bits, tests/test_fit_quality_fast.py); None where numpy lacks them."""
+def _numpy_qr():
+    """(Householder QR, its Q) as numpy's private gufuncs, which ``np.linalg.qr`` calls inside ~7 µs of
+    argument checks, copies and ``triu`` (the PUMA's 72 × 27 QR: 16 against 23 µs; the same bits,
+    tests/test_fit_quality_fast.py); None where numpy lacks them."""
     try:
         from numpy.linalg import _umath_linalg as ul
 
-        return ul.cholesky_lo, ul.qr_r_raw, ul.qr_reduced
+        return ul.qr_r_raw, ul.qr_reduced
     except (ImportError, AttributeError):
         return None
 
 
-_LAPACK = _numpy_lapack()
+_QR = _numpy_qr()
 
 
 def _n_free(prep) -> int:
@@ -221,20 +214,15 @@ def _position_jacobian(kin, eta: np.ndarray, Q: np.ndarray) -> np.ndarray:
     M = Q.shape[0]
     if not 0 < M <= 256:
         return kin.jacobian_batch(eta, Q)[1]
-    import casadi as ca
-
     from .compile import NativeFunction
 
-    f = kin.position_jacobian
-    N = f.size2_out(1)
+    N = kin.position_jacobian.size1_in(1)
     key = ("position_jacobian_buffer", M)
     nf = kin._maps.get(key)
-    if nf is None:  # eta is one input for all poses; the sparse J densified (a buffer needs dense outputs)
-        q, e = ca.SX.sym("q", f.size1_in(0)), ca.SX.sym("eta", N)
-        dense = ca.Function("position_jacobian_dense", [q, e], [ca.densify(f(q, e)[1])])
-        nf = NativeFunction(dense.map(f"position_jacobian_b{M}", "serial", M, [1], []))
+    if nf is None:  # eta is one input for all poses
+        nf = NativeFunction(kin.position_jacobian_dense().map(f"position_jacobian_b{M}", "serial", M, [1], []))
         kin._maps[key] = nf
-    out = nf.raw(np.ascontiguousarray(Q, dtype=float), np.asarray(eta, float))[0]  # 3 × N·M, column-major
+    out = nf.raw(np.ascontiguousarray(Q, dtype=float), np.asarray(eta, float))[1]  # 3 × N·M, column-major
     return out.reshape(M, N, 3).transpose(0, 2, 1).reshape(3 * M, N)
 
 

@@ -240,6 +240,19 @@ class Kinematics:
             self._maps[key] = f
         return f
 
+    def position_jacobian_dense(self) -> ca.Function:
+        """:attr:`position_jacobian` with J densified, (q, η) → (p 3, J 3 × N), cached: a ``Function.buffer()``
+        call, or a map with η one input for all poses, needs dense outputs (the fit statistics' J)."""
+        key = ("position_jacobian_dense", 1)
+        f = self._maps.get(key)
+        if f is None:
+            pj = self.position_jacobian
+            q, e = ca.SX.sym("q", pj.size1_in(0)), ca.SX.sym("eta", pj.size1_in(1))
+            p, J = pj(q, e)
+            f = ca.Function("position_jacobian_dense", [q, e], [p, ca.densify(J)])
+            self._maps[key] = f
+        return f
+
     def _q(self, Q: np.ndarray) -> np.ndarray:
         """Q (M, n) as n × M; a clear error, not CasADi's ("Degenerate map operation"), for a wrong shape."""
         Q = np.atleast_2d(np.asarray(Q, dtype=float))

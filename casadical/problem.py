@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from .conditioning import positive_definite
 from .data import Measurements
 from .identifiability import NEAR_RTOL, NULL_RTOL, random_near_nominal, structural_rank
 from .kinematics import Kinematics
@@ -74,17 +75,12 @@ def _relative_sv_below(JtJ: np.ndarray, rtol: float) -> float:
     A − n·rtol²·I proves λmin > n·rtol²·I ≥ rtol²·λmax (its rounding, ~n·ε, is far below n·rtol²); it is
     that of JᵀJ − n·rtol²·diag(JᵀJ), the same matrix scaled by D^½ on both sides (no division).
     """
-    # LAPACK's dpotrf directly (1 against ~5 µs through numpy for 12 × 12); scipy is imported by then: every
-    # variable-projection solve, the only user, imports it (the LM steps' solves, evaluators.gram)
-    from scipy.linalg import lapack
-
     n = JtJ.shape[0]
     d = JtJ.diagonal()
     if n and rtol * rtol > 1e3 * np.finfo(float).eps and min(d.tolist()) > 0:  # (a list: numpy's all() is slow)
         B = JtJ.copy()
         B.flat[:: n + 1] -= (n * rtol * rtol) * d
-        c, info = lapack.dpotrf(B, lower=1, clean=0, overwrite_a=1)
-        if info == 0 and np.isfinite(np.trace(c)):  # (a NaN need not fail the factorisation)
+        if positive_definite(B):
             return 1.0
     return min_relative_sv(JtJ)
 

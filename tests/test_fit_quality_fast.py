@@ -206,7 +206,7 @@ def test_range_basis_gufuncs_are_numpys_qr_and_cholesky():
     """numpy's private gufuncs (when present) give np.linalg.qr's Q and decide as np.linalg.cholesky."""
     from casadical import fit_quality
 
-    if fit_quality._LAPACK is None:
+    if fit_quality._QR is None:
         pytest.skip("numpy without its private linalg gufuncs")
     rng = np.random.default_rng(4)
     for k in range(20):

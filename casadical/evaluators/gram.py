@@ -81,6 +81,7 @@ class GramKernels:
         sizes = sorted({SMALL, MID, self.chunk}) if self.chunk > MID else sorted({SMALL, self.chunk})
         self.sizes = sizes[::-1]
         self._kin = kin
+        self.N = kin.position_jacobian.size1_in(1)  # the full model's parameters (the fit statistics' J)
         names = self._names(sizes)
         from ..compile import KernelGroup, kernel_calls
 
@@ -118,8 +119,7 @@ class GramKernels:
             out[f"A{C}"], out[f"B{C}"] = f"gram_a_{C}", f"{b}_{C}"
         out.update({f"F{F}": f"gram_fused{'_gp' if self.gp else ''}_{F}" for F in FUSED_CAPACITIES})
         out.update({f"J{F}": f"position_jacobian_{F}" for F in FUSED_CAPACITIES})
-        N = self._kin.position_jacobian.size1_in(1)
-        out.update({f"S{F}": f"studentize_{N}_{F}" for F in FUSED_CAPACITIES})
+        out.update({f"S{F}": f"studentize_{self.N}_{F}" for F in FUSED_CAPACITIES})
         return out
 
     def _build(self, fm, sizes, keys=None) -> dict:
@@ -133,36 +133,25 @@ class GramKernels:
             {f"F{F}": self._fused_function(fA, fB, F) for F in FUSED_CAPACITIES if keys is None or f"F{F}" in keys}
         )
         out.update({f"J{F}": self._jacobian_function(F) for F in FUSED_CAPACITIES if keys is None or f"J{F}" in keys})
-        N = self._kin.position_jacobian.size1_in(1)
-        out.update({f"S{F}": studentize_function(N, F) for F in FUSED_CAPACITIES if keys is None or f"S{F}" in keys})
+        out.update(
+            {f"S{F}": studentize_function(self.N, F) for F in FUSED_CAPACITIES if keys is None or f"S{F}" in keys}
+        )
         return out if keys is None else {k: out[k] for k in keys}
 
     def _jacobian_function(self, F: int) -> ca.Function:
         """Positions and position Jacobian of F poses (:attr:`Kinematics.position_jacobian`, densified, mapped
         with η one input for all poses): (Q n × F, η) → (p 3 × F, J 3 × N·F)."""
-        pj = self._kin.position_jacobian
-        q, e = ca.SX.sym("q", pj.size1_in(0)), ca.SX.sym("eta", pj.size1_in(1))
-        p, J = pj(q, e)
-        f = ca.Function("position_jacobian_dense", [q, e], [p, ca.densify(J)])
-        return f.map(f"position_jacobian_{F}", "serial", F, [1], [])
+        return self._kin.position_jacobian_dense().map(f"position_jacobian_{F}", "serial", F, [1], [])
 
-    def position_jacobian(self, M: int) -> NativeFunction | None:
-        """The compiled call of :meth:`_jacobian_function` for M poses (padded to a multiple of SMALL); None if
-        M > 64 or it is not compiled (yet): on CasADi's virtual machine a buffer of the densified map is faster
-        (:func:`casadical.fit_quality._position_jacobian`)."""
+    def small_call(self, kind: str, M: int) -> NativeFunction | None:
+        """The compiled kernel of the fit statistics beside the fused iteration for M poses (padded to a
+        multiple of SMALL): ``kind`` "J" (:meth:`_jacobian_function`) or "S" (:func:`.hat.studentize_function`).
+        None if M > 64 or it is not compiled (yet): on CasADi's virtual machine a buffer of the densified map
+        is faster (:func:`casadical.fit_quality._position_jacobian`), and numpy than the VM."""
         F = -(-M // SMALL) * SMALL
         if F not in self._fused:
             return None
-        call = self._calls[f"J{F}"]
-        return call if isinstance(call, NativeFunction) else None
-
-    def studentize(self, M: int) -> NativeFunction | None:
-        """The compiled :func:`.hat.studentize_function` for M poses (padded as :meth:`position_jacobian`); None
-        if M > 64 or it is not compiled (yet)."""
-        F = -(-M // SMALL) * SMALL
-        if F not in self._fused:
-            return None
-        call = self._calls[f"S{F}"]
+        call = self._calls[f"{kind}{F}"]
         return call if isinstance(call, NativeFunction) else None
 
     @staticmethod
@@ -590,6 +579,14 @@ def _fused_call(prep: Prepared, k: GramKernels, fused):
     return call
 
 
+def _small_kernels(prep: Prepared) -> GramKernels | None:
+    """The Gram kernels built for ``prep.kin`` (either pass B) if the fit statistics' small calls can be in
+    their library: poses and rotation parameters (without any, the fused kernel in that library does not
+    compile, CasADi 3.8's code for its empty inputs; the kernels' own solvers do not ask for it then)."""
+    k = _KERNELS.get((prep.kin, 4096, False)) or _KERNELS.get((prep.kin, 4096, True))
+    return k if k is not None and prep.M > 0 and k.NR > 0 else None
+
+
 def positions_jacobian(prep: Prepared, eta_free: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     """Tool positions (M, 3) and position Jacobian (3M × N) at ``eta_free`` (free-model order) for up to 64
     poses, from the compiled kernel beside the fused iteration's (:meth:`GramKernels.position_jacobian`);
@@ -600,13 +597,9 @@ def positions_jacobian(prep: Prepared, eta_free: np.ndarray) -> tuple[np.ndarray
     same numbers (bit for bit on this machine).
     """
     M = prep.M
-    k = _KERNELS.get((prep.kin, 4096, False)) or _KERNELS.get((prep.kin, 4096, True))
-    # (no rotation parameters: the fused kernel in the same library does not compile, CasADi 3.8's code for
-    # its empty inputs; the kernels' own solvers do not ask for it then)
-    if k is None or M <= 0 or k.NR == 0:
-        return None
-    call = k.position_jacobian(M)
-    if call is None:
+    k = _small_kernels(prep)
+    call = k.small_call("J", M) if k is not None else None
+    if k is None or call is None:
         return None
     hit = prep.caches.get("padded_q")
     if hit is None or hit[0] is not prep.Q:
@@ -631,10 +624,8 @@ def studentized_residuals(prep: Prepared, U: np.ndarray, ep: np.ndarray) -> np.n
     ``U``: an orthonormal basis of the position J's range (3M × N, rows pose by pose); ``ep``: (M, 3).
     """
     M = prep.M
-    k = _KERNELS.get((prep.kin, 4096, False)) or _KERNELS.get((prep.kin, 4096, True))
-    if k is None or M <= 0 or k.NR == 0 or U.shape != (3 * M, prep.kin.position_jacobian.size1_in(1)):
-        return None
-    call = k.studentize(M)
+    k = _small_kernels(prep)
+    call = k.small_call("S", M) if k is not None and U.shape == (3 * M, k.N) else None
     if call is None:
         return None
     F = -(-M // SMALL) * SMALL
