@@ -64,6 +64,7 @@ __all__ = [
     "compile_timer",
     "CompileTimer",
     "VMFunction",
+    "register_c_body",
 ]
 
 #: reason of the most recent fallback to the virtual machine ('' if none)
@@ -359,14 +360,47 @@ def _build(cc: str, src: str, flags: tuple[str, ...], so: Path) -> None:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+#: Function name → hand-written C body put in place of CasADi's in generated code (:func:`register_c_body`)
+_C_BODIES: dict[str, str] = {}
+
+
+def register_c_body(name: str, body: str) -> None:
+    """Have :func:`_generate` compile ``body`` for the Function called ``name`` wherever CasADi writes one.
+
+    ``body`` is the inside of a function in CasADi's calling convention (``arg``, ``res``, ``iw``, ``w``,
+    ``mem``; return 0 on success) and must compute what the Function computes; the Function itself is
+    what CasADi's virtual machine evaluates. The name must determine the body (a second registration of
+    a name with another body is an error): libraries are cached by their generated source.
+    """
+    old = _C_BODIES.setdefault(name, body)
+    if old != body:
+        raise ValueError(f"register_c_body: {name} is registered with another body")
+
+
+def _substitute_bodies(src: str) -> tuple[str, int]:
+    """``src`` with the bodies of the registered Functions replaced (:func:`register_c_body`), and their count."""
+    count = 0
+    for name, body in _C_BODIES.items():
+        at = src.find(f"/* {name}:(")
+        if at < 0:
+            continue
+        m = _FUNCTION.search(src, at)
+        end = src.find("\n}\n", m.end()) if m is not None else -1
+        if m is None or end < 0 or src.find("*/\n", at) + 3 != m.start():
+            raise RuntimeError(f"the generated code of {name} is not where it was expected")
+        src = src[: m.end()] + body + src[end + 1 :]
+        count += 1
+    return src, count
+
+
 def _generate(functions: list[ca.Function], name: str) -> str:
-    """The C source of ``functions`` in one file (CasADi's code generator)."""
+    """The C source of ``functions`` in one file (CasADi's code generator), with the registered C bodies."""
     with tempfile.TemporaryDirectory() as tmp:
         cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
         for f in functions:
             cg.add(f)
         cg.generate(tmp + os.sep)
-        return Path(tmp, f"{name}.c").read_text()
+        return _substitute_bodies(Path(tmp, f"{name}.c").read_text())[0]
 
 
 def _ensure_built(so: Path, key: str, cc: str, flags: tuple[str, ...], source) -> bool:

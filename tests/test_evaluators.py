@@ -11,7 +11,7 @@ import pytest
 
 import casadical as cc
 from casadical.evaluators import gram_supported, make_evaluator
-from casadical.evaluators.gram import GramEvaluator, kernels_for
+from casadical.evaluators.gram import GramEvaluator, _fused_inputs, kernels_for
 from casadical.evaluators.weighted import pose_weights
 from casadical.solvers import Options, prepare
 from casadical.solvers.varpro import evaluator
@@ -123,3 +123,43 @@ def test_old_import_paths_are_aliases():
     from casadical.evaluators import linalg
 
     assert common.min_norm_lstsq is linalg.min_norm_lstsq and common.project_out is linalg.project_out
+
+
+def test_gram_blocks_hand_written_c_matches_numpy_and_the_vm(tmp_path, monkeypatch):
+    """The C loop compiled in place of CasADi's body (generated C against Python): every block of S Sᵀ,
+    symmetric and not, equals numpy's and the virtual machine's to rounding; the body is the one compiled."""
+    from casadical import compile as cmp
+    from casadical.evaluators.gram_blocks import gram_blocks
+
+    monkeypatch.setenv("CASADICAL_CACHE", str(tmp_path))
+    n, F = 9, 5
+    blocks = ((0, 4, 0, 4), (4, 9, 0, 4), (2, 7, 5, 9))
+    f = gram_blocks(n, F, blocks)
+    src = cmp._generate([f], "probe")
+    assert src.count("ga[b] += (s0*x0[") == len(blocks) and "casadi_mtimes(" not in src
+    g = cmp.compiled_library([f], "gram_blocks_probe", flags=("-O3",))[f.name()]
+    assert hasattr(g, "_casadical_so")
+    S = np.random.default_rng(3).normal(size=(n, 3 * F))
+    for (a0, a1, b0, b1), v, c in zip(blocks, f(S), g(S)):
+        ref = S[b0:b1] @ S[a0:a1].T
+        np.testing.assert_allclose(np.array(v), ref, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(np.array(c), ref, rtol=1e-13, atol=1e-13)
+    with pytest.raises(ValueError, match="another body"):
+        cmp.register_c_body(f.name(), "  return 1;\n")
+    with pytest.raises(ValueError, match="outside"):
+        gram_blocks(n, F, ((0, 10, 0, 4),))
+
+
+@pytest.mark.parametrize("gp", [False, True])
+def test_fused_kernel_native_and_vm_agree(puma, gp):
+    """The fused iteration's library (C Gram loops, Cholesky solves) against the same Function on CasADi's
+    virtual machine: the same normal equations, t and step to rounding."""
+    prep, r = puma
+    k = kernels_for(prep.kin, 4096, gp)
+    nat = k.fused(prep.M)
+    assert k._calls.is_native("F24")
+    vm = k._calls._functions(["F24"])[0]
+    X, P, W = (a.T for a in _fused_inputs(prep, k))  # (F, k) C-ordered: the kernel's k × F inputs
+    for a, b in zip(nat(r, X, P, W), vm(r, X, P, W)):
+        b = np.array(b)
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * max(np.abs(b).max(), 1.0))

@@ -33,6 +33,7 @@ import numpy as np
 
 from ..compile import NativeFunction
 from ..kinematics import _walk
+from .gram_blocks import gram_blocks
 from .hat import studentize_function
 from .linalg import all_finite, optimality_gram
 
@@ -124,14 +125,13 @@ class GramKernels:
 
     def _build(self, fm, sizes, keys=None) -> dict:
         """The kernels as CasADi Functions, keyed as :meth:`_names` (only ``keys`` if given)."""
-        fA, fB = self._pose_functions(fm, self.gp)
         out = {}
-        for C in sizes if keys is None or any(k[0] not in "FJS" for k in keys) else ():  # a 4096-map: 0.17 s
-            out[f"A{C}"] = fA.map(f"gram_a_{C}", "serial", C, [0], [0, 1, 2])
-            out[f"B{C}"] = fB.map(f"{fB.name()}_{C}", "serial", C, [0, 1], list(range(self._nB)))
-        out.update(
-            {f"F{F}": self._fused_function(fA, fB, F) for F in FUSED_CAPACITIES if keys is None or f"F{F}" in keys}
-        )
+        if keys is None or any(k[0] not in "FJS" for k in keys):  # a 4096-map: 0.17 s
+            fA, fB = self._pose_functions(fm, self.gp)
+            for C in sizes:
+                out[f"A{C}"] = fA.map(f"gram_a_{C}", "serial", C, [0], [0, 1, 2])
+                out[f"B{C}"] = fB.map(f"{fB.name()}_{C}", "serial", C, [0, 1], list(range(self._nB)))
+        out.update({f"F{F}": self._fused_function(F) for F in FUSED_CAPACITIES if keys is None or f"F{F}" in keys})
         out.update({f"J{F}": self._jacobian_function(F) for F in FUSED_CAPACITIES if keys is None or f"J{F}" in keys})
         out.update(
             {f"S{F}": studentize_function(self.N, F) for F in FUSED_CAPACITIES if keys is None or f"S{F}" in keys}
@@ -197,7 +197,35 @@ class GramKernels:
         fB = ca.Function("gram_bg" if golub_pereyra else "gram_b", [cs, t, x, p, w], outs)
         return fA, fB
 
-    def _fused_function(self, fA, fB, F: int) -> ca.Function:
+    @staticmethod
+    def _stacked_pose_functions(fm, golub_pereyra: bool):
+        """Per-pose factors of the fused iteration, one column per coordinate (x, y, z), for
+        :func:`.gram_blocks.gram_blocks`: pass A (cs, x, p, w) → [R | y]ᵀ, (N_T+1) × 3; pass B
+        (cs, t, x, p, w) → [D | e | R (| W)]ᵀ with W_j = e × z_j (Σ RᵀW masked by the rotations before each
+        translation is the Golub–Pereyra Σ (∂R/∂r)ᵀe), all weighted by √w; and the mask."""
+        NR, NT, n = fm.n_rot, fm.n_trans, fm.n_joints
+        cs = ca.SX.sym("cs", 2 * NR)
+        cr, sr = cs[:NR], cs[NR:]
+        t = ca.SX.sym("t", NT)
+        x = ca.SX.sym("x", 3 * n)
+        cq, sq, q = x[:n], x[n : 2 * n], x[2 * n :]
+        p = ca.SX.sym("p", 3)
+        w = ca.SX.sym("w")
+        sw = ca.sqrt(w)
+        _, R, c = _walk(fm, q, None, (cq, sq, cr, sr))
+        sA = ca.Function("stack_a", [cs, x, p, w], [ca.horzcat(sw * R, sw * (p - c)).T])
+        R, c, D, zs, before = _rotation_derivatives(fm, q, (cq, sq, cr, sr), t)
+        ew = sw * (p - c - ca.mtimes(R, t))
+        cols = [sw * D, ew, sw * R]
+        if golub_pereyra:
+            cols.append(ca.horzcat(*[ca.cross(ew, z) for z in zs]) if zs else ca.SX.zeros(3, 0))
+        sB = ca.Function("stack_bg" if golub_pereyra else "stack_b", [cs, t, x, p, w], [ca.horzcat(*cols).T])
+        mask = np.zeros((NT, NR))
+        for k, js in enumerate(before):
+            mask[k, js] = 1.0
+        return sA, sB, mask
+
+    def _fused_function(self, F: int) -> ca.Function:
         """One call per iteration for up to F poses: r → (JᵀJ, Jᵀρ, ½Σeᵀe, t, Δr).
 
         Pass A, the solve for t (QR), pass B, the projection onto the normal
@@ -205,28 +233,31 @@ class GramKernels:
         it) and the Gauss–Newton step with the damping of
         :func:`_damped_solve` (10⁻¹⁰ of the largest diagonal entry), all in
         generated code: the per-call overhead of small numpy linear algebra
-        is most of a small solve's time otherwise.
+        is most of a small solve's time otherwise. The per-pose factors are
+        stacked and their sums over poses formed by the C loop of
+        :mod:`.gram_blocks` (not by the chunked passes' per-pose sums of
+        :meth:`_pose_functions`: their scalar code was ~70 % of the kernel's
+        time).
         """
-        NR = self.NR
-        A = fA.map(f"gram_a_f{F}", "serial", F, [0], [0, 1, 2])
-        B = fB.map(f"{fB.name()}_f{F}", "serial", F, [0, 1], list(range(fB.n_out())))
+        NR, NT = self.NR, self.NT
+        sA, sB, mask = self._stacked_pose_functions(self._kin.model, self.gp)
+        A = sA.map(f"stack_a_f{F}", "serial", F, [0], [])
+        B = sB.map(f"{sB.name()}_f{F}", "serial", F, [0, 1], [])
+        nA, nB = NT + 1, sB.size1_out(0)
+        gA = gram_blocks(nA, F, ((0, nA, 0, nA),))
+        De, Rs = (0, NR + 1), (NR + 1, NR + 1 + NT)  # the D and e rows of pass B's stack, then R's
+        gB = gram_blocks(nB, F, ((*De, *De), (*Rs, *De)) + (((*Rs, nB - NR, nB),) if self.gp else ()))
         r = ca.MX.sym("r", NR)
         X = ca.MX.sym("X", 3 * self.n, F)
         P = ca.MX.sym("P", 3, F)
         W = ca.MX.sym("W", 1, F)
         cs = ca.vertcat(ca.cos(r), ca.sin(r))
-        RRu, Ry, _ = A(cs, X, P, W)
-        RR = RRu + ca.triu(RRu, False).T
-        t = ca.solve(RR, Ry, "qr")
-        outs = B(cs, t, X, P, W)
-        DDu, RD, De, Re, ee = outs[:5]
-        DD = DDu + ca.triu(DDu, False).T
-        Xs = ca.solve(RR, ca.horzcat(RD, Re), "qr")
-        JtJ = DD - ca.mtimes(RD.T, Xs[:, :NR])
-        Jtr = De - ca.mtimes(RD.T, Xs[:, NR])
-        if self.gp:
-            G = outs[5]
-            JtJ = JtJ + ca.mtimes(G.T, ca.solve(RR, G, "qr"))
+        GA = gA(A(cs, X, P, W))
+        U = _cholesky(NT)(GA[:NT, :NT])  # G_RR = UᵀU, factorised once for its three solves
+        t = _chol_solve(NT, 1)(U, GA[:NT, NT])
+        outs = gB(B(cs, t, X, P, W))
+        JtJ, Jtr = _projection(NT, NR, mask if self.gp else None)(U, *outs)
+        ee = outs[0][NR, NR]
         lam = 1e-10 * ca.mmax(ca.diag(JtJ))
         dr = ca.solve(JtJ + lam * ca.MX.eye(NR), Jtr, "qr")
         return ca.Function(f"gram_fused{'_gp' if self.gp else ''}_{F}", [r, X, P, W], [JtJ, Jtr, 0.5 * ee, t, dr])
@@ -299,6 +330,66 @@ class GramKernels:
                 out[5] += res[5]
         out[0] = _sym(out[0])
         return out
+
+
+def _cholesky(n: int) -> ca.Function:
+    """G (n × n, symmetric positive definite) → U, upper triangular, UᵀU = G: scalar code, so the same
+    operations compiled and on CasADi's virtual machine (CasADi's QR of an MX matrix factorises anew for
+    every solve: twice per fused iteration, ~8 of its 17 µs for the PUMA). A G that is not positive
+    definite gives NaNs, and the point is not finite (as QR's infinities did)."""
+    G = ca.SX.sym("G", n, n)
+    return ca.Function(f"chol_{n}", [G], [ca.chol(G)])
+
+
+def _forward(U: ca.SX, B: ca.SX) -> list:
+    """The rows of U⁻ᵀB (U upper triangular): forward substitution."""
+    y: list = []
+    for i in range(U.size1()):  # Uᵀ y = B
+        acc = B[i, :]
+        for j in range(i):
+            acc = acc - U[j, i] * y[j]
+        y.append(acc / U[i, i])
+    return y
+
+
+def _chol_solve(n: int, k: int) -> ca.Function:
+    """(U, B) → G⁻¹B for G = UᵀU (:func:`_cholesky`), B n × k: two triangular substitutions."""
+    U = ca.SX.sym("U", n, n)
+    B = ca.SX.sym("B", n, k)
+    y = _forward(U, B)
+    x: list = [None] * n
+    for i in reversed(range(n)):  # U x = y
+        acc = y[i]
+        for j in range(i + 1, n):
+            acc = acc - U[i, j] * x[j]
+        x[i] = acc / U[i, i]
+    return ca.Function(f"chol_solve_{n}_{k}", [U, B], [ca.vertcat(*x) if n else ca.SX.zeros(0, k)])
+
+
+def _projection(NT: int, NR: int, mask: np.ndarray | None) -> ca.Function:
+    """Pass B's blocks → the projected normal equations, with G_RR = UᵀU (:func:`_cholesky`):
+    (U, K1 = [D e]ᵀ[D e], K2 = [D e]ᵀR(, K3 = WᵀR)) → (JᵀJ, −Jᵀρ).
+
+    JᵀJ = ΣDᵀD − ZᵀZ and −Jᵀρ = ΣDᵀe − Zᵀz with Z = U⁻ᵀ ΣRᵀD, z = U⁻ᵀ ΣRᵀe (so JᵀJ is symmetric by
+    construction); Golub–Pereyra adds GᵀG_RR⁻¹G = (U⁻ᵀG)ᵀ(U⁻ᵀG), G = ΣRᵀW on the pairs of ``mask``
+    (translation k, rotation j before it). Scalar code: CasADi's MX products of small dense matrices
+    run sparse index loops.
+    """
+    U = ca.SX.sym("U", NT, NT)
+    K1 = ca.SX.sym("K1", NR + 1, NR + 1)
+    K2 = ca.SX.sym("K2", NR + 1, NT)
+    ins = [U, K1, K2]
+    Zz = ca.vertcat(*_forward(U, K2.T)) if NT else ca.SX.zeros(0, NR + 1)  # [Z z]
+    Z, z = Zz[:, :NR], Zz[:, NR]
+    JtJ = K1[:NR, :NR] - ca.mtimes(Z.T, Z)
+    Jtr = K1[:NR, NR] - ca.mtimes(Z.T, z)
+    if mask is not None:
+        K3 = ca.SX.sym("K3", NR, NT)
+        ins.append(K3)
+        G = K3.T * ca.DM(mask)
+        Y = ca.vertcat(*_forward(U, G)) if NT else ca.SX.zeros(0, NR)
+        JtJ = JtJ + ca.mtimes(Y.T, Y)
+    return ca.Function(f"projection_{NT}_{NR}{'_gp' if mask is not None else ''}", ins, [JtJ, Jtr])
 
 
 def _rotation_derivatives(fm, q, trig, t):
@@ -374,7 +465,7 @@ def _kernel_key(fm, chunk: int) -> list[str]:
     """
     from .. import compile as _compile
     from .. import kinematics, model, rotations
-    from . import hat
+    from . import gram_blocks, hat
 
     chain = ";".join(
         f"{e.kind}{e.mode}{e.status}{e.axis}" + ("" if e.is_active or e.is_identified else repr(float(e.value)))
@@ -384,7 +475,13 @@ def _kernel_key(fm, chunk: int) -> list[str]:
         chain,
         f"chunk={chunk}",
         _compile.source_digest(
-            __file__, hat.__file__, kinematics.__file__, rotations.__file__, model.__file__, _compile.__file__
+            __file__,
+            gram_blocks.__file__,
+            hat.__file__,
+            kinematics.__file__,
+            rotations.__file__,
+            model.__file__,
+            _compile.__file__,
         ),
     ]
 
