@@ -108,14 +108,16 @@ class StatisticalStop:
     def __init__(self, dof: int, always: bool = False, otol: float = 1e-4):
         self.dof, self.always, self.otol, self.count = max(int(dof), 1), always, otol, 0
 
-    def __call__(self, dc: float, cost: float, JtJ_fn, opt: float) -> tuple[str, str] | None:
+    def __call__(self, dc: float, cost: float, JtJ_fn, opt: float, proven=None) -> tuple[str, str] | None:
+        """After an accepted step: the stop, or None. ``proven``, if given, is a callable that may prove
+        cheaply that no relative singular value is below :data:`NEAR_RTOL` (the fused kernel's proof)."""
         dchi2 = dc * self.dof / max(cost, 1e-300)
         self.count = self.count + 1 if 0 <= dchi2 <= CHI2_TOL else 0
         # and the Gauss–Newton model's remaining decrease (opt²·cost, in χ² units opt²·dof) is insignificant:
         # never at a point that is not nearly stationary
         if self.count < CHI2_ITERS or not opt * opt * self.dof <= CHI2_REMAINING:
             return None
-        rel = _relative_sv_below(JtJ_fn(), NEAR_RTOL)
+        rel = 1.0 if proven is not None and proven() else _relative_sv_below(JtJ_fn(), NEAR_RTOL)
         # without a nearly unidentifiable direction the Gauss–Newton prediction is reliable: opt ≤ otol as well
         if not (rel < NEAR_RTOL or (self.always and opt <= self.otol)):
             return None

@@ -163,3 +163,31 @@ def test_fused_kernel_native_and_vm_agree(puma, gp):
     for a, b in zip(nat(r, X, P, W), vm(r, X, P, W)):
         b = np.array(b)
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * max(np.abs(b).max(), 1.0))
+
+
+@pytest.mark.parametrize("gp", [False, True])
+def test_fused_scalars_agree_with_numpy(puma, gp):
+    """The fused kernel's scalars (evaluators.gram._aux): the optimality from (−Jᵀρ)ᵀΔr as numpy's, and
+    the Cholesky proof of the relative singular values as LAPACK's (problem._relative_sv_below) — also on
+    a point whose JᵀJ is nearly singular (the PUMA's nominal start: not proved there)."""
+    from casadical.conditioning import positive_definite
+    from casadical.evaluators.linalg import optimality_gram
+    from casadical.identifiability import NEAR_RTOL
+
+    import dataclasses
+
+    prep, r = puma
+    few = dataclasses.replace(prep, Q=prep.Q[:3].copy(), P=prep.P[:3].copy(), caches={})  # 9 rows, 12 rotations
+    proofs = []
+    for pr in (prep, few):
+        ev = GramEvaluator(pr, golub_pereyra=gp)
+        assert ev.fused
+        p = ev.point(r)
+        dr, opt, _ = p.gauss_newton()
+        assert opt == pytest.approx(optimality_gram(p.JtJ, p.Jtr, dr, 2 * p.cost), rel=1e-9, abs=1e-12)
+        n, d = p.JtJ.shape[0], p.JtJ.diagonal()
+        lapack = positive_definite(p.JtJ - n * NEAR_RTOL**2 * np.diag(d))
+        assert p.proven_near() == lapack
+        proofs.append(lapack)
+        ev.close()
+    assert proofs == [True, False]

@@ -24,6 +24,7 @@ argument of the passes, so weighted and unweighted fits share the kernels.
 
 from __future__ import annotations
 
+import math
 import multiprocessing as mp
 import os
 from typing import TYPE_CHECKING, ClassVar
@@ -32,6 +33,7 @@ import casadi as ca
 import numpy as np
 
 from ..compile import NativeFunction
+from ..identifiability import NEAR_RTOL
 from ..kinematics import _walk
 from .gram_blocks import gram_blocks
 from .hat import studentize_function
@@ -246,7 +248,8 @@ class GramKernels:
         nA, nB = NT + 1, sB.size1_out(0)
         gA = gram_blocks(nA, F, ((0, nA, 0, nA),))
         De, Rs = (0, NR + 1), (NR + 1, NR + 1 + NT)  # the D and e rows of pass B's stack, then R's
-        gB = gram_blocks(nB, F, ((*De, *De), (*Rs, *De)) + (((*Rs, nB - NR, nB),) if self.gp else ()))
+        gp = self.gp and NR > 0  # (no rotation parameters: no Golub–Pereyra term)
+        gB = gram_blocks(nB, F, ((*De, *De), (*Rs, *De)) + (((*Rs, nB - NR, nB),) if gp else ()))
         r = ca.MX.sym("r", NR)
         X = ca.MX.sym("X", 3 * self.n, F)
         P = ca.MX.sym("P", 3, F)
@@ -256,11 +259,13 @@ class GramKernels:
         U = _cholesky(NT)(GA[:NT, :NT])  # G_RR = UᵀU, factorised once for its three solves
         t = _chol_solve(NT, 1)(U, GA[:NT, NT])
         outs = gB(B(cs, t, X, P, W))
-        JtJ, Jtr = _projection(NT, NR, mask if self.gp else None)(U, *outs)
+        JtJ, Jtr = _projection(NT, NR, mask if gp else None)(U, *outs)
         ee = outs[0][NR, NR]
         lam = 1e-10 * ca.mmax(ca.diag(JtJ))
         dr = ca.solve(JtJ + lam * ca.MX.eye(NR), Jtr, "qr")
-        return ca.Function(f"gram_fused{'_gp' if self.gp else ''}_{F}", [r, X, P, W], [JtJ, Jtr, 0.5 * ee, t, dr])
+        return ca.Function(
+            f"gram_fused{'_gp' if self.gp else ''}_{F}", [r, X, P, W], [JtJ, Jtr, 0.5 * ee, t, dr, _aux(JtJ, Jtr, dr)]
+        )
 
     def fused(self, M: int):
         """The fused iteration for M poses (padded to a multiple of SMALL), or None if M > 64."""
@@ -330,6 +335,19 @@ class GramKernels:
                 out[5] += res[5]
         out[0] = _sym(out[0])
         return out
+
+
+def _aux(JtJ: ca.MX, Jtr: ca.MX, dr: ca.MX) -> ca.MX:
+    """The fused iteration's scalars for :class:`GramPoint`: [(−Jᵀρ)ᵀΔr, ΔrᵀΔr, Σ diag U, min diag U,
+    min diag JᵀJ] with UᵀU = JᵀJ − n·NEAR_RTOL²·diag(JᵀJ) (:func:`_cholesky`): the optimality's ‖P_J e‖²,
+    the step's finiteness, and the proof of :func:`casadical.problem._relative_sv_below` (finite, positive
+    pivots and diagonal: the relative singular values exceed NEAR_RTOL), in generated code."""
+    n = JtJ.size1()
+    if n == 0:
+        return ca.MX.zeros(5, 1)
+    d = ca.diag(JtJ)
+    U = _cholesky(n)(JtJ - (n * NEAR_RTOL * NEAR_RTOL) * ca.diag(d))
+    return ca.vertcat(ca.dot(Jtr, dr), ca.dot(dr, dr), ca.sum1(ca.diag(U)), ca.mmin(ca.diag(U)), ca.mmin(d))
 
 
 def _cholesky(n: int) -> ca.Function:
@@ -474,6 +492,7 @@ def _kernel_key(fm, chunk: int) -> list[str]:
     return [
         chain,
         f"chunk={chunk}",
+        f"near_rtol={NEAR_RTOL!r}",
         _compile.source_digest(
             __file__,
             gram_blocks.__file__,
@@ -584,15 +603,25 @@ def _damped_solve(A, b, lam_rel: float = 1e-13):
         return np.linalg.lstsq(A, b, rcond=1e-12)[0]
 
 
+def _dgesv():
+    global _DGESV
+    if _DGESV is None:  # imported on first use: scipy.linalg is not needed to import casadical
+        from scipy.linalg import lapack
+
+        _DGESV = lapack.dgesv
+    return _DGESV
+
+
+_DGESV = None
+
+
 def _solve_or_lstsq(A, b):
     """A⁻¹b, or the least-squares solution (rcond 10⁻¹²) if A is singular.
 
     LAPACK's dgesv directly (what ``np.linalg.solve`` calls): 1.6 µs against
     4.8 µs for a 12 × 12 system, where every LM trial step solves one.
     """
-    from scipy.linalg import lapack
-
-    _, _, x, info = lapack.dgesv(A, b)
+    _, _, x, info = _dgesv()(A, b)
     if info == 0:
         return x
     if info < 0:  # an illegal argument: let numpy say what
@@ -635,9 +664,9 @@ class _FusedCall:
         for i, a in enumerate(self._keep):
             self.buf.set_arg(i, memoryview(a.reshape(-1)))  # type: ignore[call-arg]  # casadi's stub: size is optional
         # the outputs are consecutive slices of one array: an evaluation's results are copied out at once
-        sizes = [max(f.sparsity_out(i).nnz(), 1) for i in range(f.n_out())]
-        cuts = np.cumsum([0, *sizes]).tolist()
-        self._slices = [slice(a, b) for a, b in zip(cuts[:-1], cuts[1:])]  # Python ints: numpy's index slowly
+        nnz = [f.sparsity_out(i).nnz() for i in range(f.n_out())]
+        cuts = np.cumsum([0, *(max(k, 1) for k in nnz)]).tolist()  # an empty output still gets a buffer entry
+        self._slices = [slice(a, a + k) for a, k in zip(cuts[:-1], nnz)]  # Python ints: numpy's index slowly
         self.flat = np.zeros(cuts[-1])
         self.out = self.slices(self.flat)
         for i, o in enumerate(self.out):
@@ -845,20 +874,31 @@ class GramPoint:
     (J_pᵀJ_p and J_pᵀρ for two-step), ``cost`` = ½‖ρ‖², ``t`` = t(r).
     """
 
-    __slots__ = ("JtJ", "Jtr", "_dr", "_gn", "cost", "r", "t")
+    __slots__ = ("JtJ", "Jtr", "_aux", "_dr", "_gn", "cost", "r", "t")
 
-    def __init__(self, r, JtJ, Jtr, cost, t, dr):
+    def __init__(self, r, JtJ, Jtr, cost, t, dr, aux=None):
         self.r, self.JtJ, self.Jtr, self.cost, self.t, self._dr = r, JtJ, Jtr, cost, t, dr
+        self._aux = aux  # the fused kernel's scalars (:func:`_aux`), or None
         self._gn = None
 
     def gauss_newton(self, count: bool = True) -> tuple[np.ndarray, float, dict]:
         """(Δr, optimality at r, history fields): the fused kernel's step, or :func:`_damped_solve` (10⁻¹⁰)."""
         if self._gn is None:
-            dr = self._dr
+            dr, aux = self._dr, self._aux
+            if aux is not None and dr is not None and math.isfinite(aux[1]):  # ΔrᵀΔr finite: so is every entry
+                ee = 2.0 * self.cost
+                self._gn = (dr, min(1.0, math.sqrt(max(aux[0], 0.0) / ee)) if ee > 0 else 0.0, {})
+                return self._gn
             if dr is None or not all_finite(dr):  # no fused step, or QR of a singular JᵀJ
                 dr = _damped_solve(self.JtJ, self.Jtr, 1e-10)
             self._gn = (dr, optimality_gram(self.JtJ, self.Jtr, dr, 2.0 * self.cost), {})
         return self._gn
+
+    def proven_near(self) -> bool:
+        """True if the fused kernel proved every relative singular value of J above NEAR_RTOL (False: not
+        proved here; :func:`casadical.problem._relative_sv_below` decides)."""
+        a = self._aux
+        return a is not None and a[4] > 0 and a[3] > 0 and math.isfinite(a[2])
 
     def optimality(self) -> float:
         return self.gauss_newton()[1]
@@ -919,6 +959,7 @@ class GramEvaluator:
         self.evaluations = 0
         self.last = None  # (r, t, G_RR, pass B) of the last chunked evaluation, for gram_at at the solution
         self.weighted = weights is not None
+        self._aux: list | None = None  # the last fused evaluation's scalars (None: chunked passes)
         fused = None if self.weighted else k.fused(prep.M)
         self.fused = fused is not None
         Q = np.ascontiguousarray(prep.Q, dtype=float)
@@ -941,11 +982,13 @@ class GramEvaluator:
         call = self._call
         out = call(r)
         if isinstance(call, _FusedCall):  # one copy of the output buffer, viewed per output
-            out = call.slices(call.flat.copy())
+            flat = call.flat.copy()
+            out = [flat[s] for s in call._slices]
         else:
             out = [o.copy() for o in out]
-        JtJ, Jtr, c, t, dr = out
+        JtJ, Jtr, c, t, dr, aux = out
         NR = self.k.NR
+        self._aux = aux.tolist()  # for the point made of this evaluation (start, point)
         return JtJ.reshape(NR, NR), Jtr, float(c[0]), t, dr
 
     def evaluate(self, r):
@@ -962,13 +1005,13 @@ class GramEvaluator:
         return JtJ, Jtr, c, t, None
 
     def start(self, r, jacobian: bool = False) -> GramPoint:
-        return GramPoint(r, *self.evaluate(r))
+        return GramPoint(r, *self.evaluate(r), self._aux)
 
     def point(self, r) -> GramPoint | None:
         """The point r + Δr of a trial step; None if r is not finite."""
         if not all_finite(r):
             return None
-        return GramPoint(r, *self.evaluate(r))
+        return GramPoint(r, *self.evaluate(r), self._aux)
 
     def finish(self, r, eta_free) -> None:
         """If the last passes were at the final r, keep their normal matrices (:func:`gram_at`'s cache):

@@ -36,7 +36,7 @@ def gram_blocks(n: int, F: int, blocks: tuple[Block, ...]) -> ca.Function:
     equal ranges is symmetric (both triangles are written).
     """
     for a0, a1, b0, b1 in blocks:
-        if not (0 <= a0 < a1 <= n and 0 <= b0 < b1 <= n):
+        if not (0 <= a0 <= a1 <= n and 0 <= b0 <= b1 <= n):  # (an empty range: an empty block)
             raise ValueError(f"gram_blocks: block {(a0, a1, b0, b1)} outside 0..{n}")
     name = _name(n, F, blocks)
     S = ca.MX.sym("S", n, 3 * F)

@@ -99,6 +99,16 @@ RESIDUAL_FLOOR_REL = 1e-9
 
 def residual_floor(prep: Prepared, eps: float | None = None, ulps: float = RESIDUAL_FLOOR_ULPS) -> float:
     """‖e‖ (mm) at which a residual is rounding noise of precision ``eps``: exact data, nothing left to fit."""
+    hit = prep.caches.get("residual_floor")  # once per problem: ~6 µs of a 0.4 ms small solve otherwise
+    key = (eps, ulps, prep.length_scale)  # (copies made by dataclasses.replace share the caches)
+    if hit is not None and hit[0] is prep.P and hit[1] is prep.rows and hit[2] == key:
+        return hit[3]
+    value = _residual_floor(prep, eps, ulps)
+    prep.caches["residual_floor"] = (prep.P, prep.rows, key, value)
+    return value
+
+
+def _residual_floor(prep: Prepared, eps: float | None, ulps: float) -> float:
     L = prep.extra.get("length_scale") or length_scale(prep.P)
     eps = np.finfo(float).eps if eps is None else eps
     scale, n = L, prep.y.size

@@ -324,7 +324,7 @@ def lm_loop(
                 stop_test(prep, opts, it, step, dc, p.cost, opt, floor=floor)
                 if may_stop(opts, step, dc, p.cost, opt)
                 else None
-            ) or (stat(dc, p.cost, p.normal, opt) if lm else None)
+            ) or (stat(dc, p.cost, p.normal, opt, getattr(p, "proven_near", None)) if lm else None)
             if stop:
                 status, message = stop
                 break
