@@ -168,13 +168,13 @@ def test_fused_kernel_native_and_vm_agree(puma, gp):
 @pytest.mark.parametrize("gp", [False, True])
 def test_fused_scalars_agree_with_numpy(puma, gp):
     """The fused kernel's scalars (evaluators.gram._aux): the optimality from (−Jᵀρ)ᵀΔr as numpy's, and
-    the Cholesky proof of the relative singular values as LAPACK's (problem._relative_sv_below) — also on
-    a point whose JᵀJ is nearly singular (the PUMA's nominal start: not proved there)."""
+    the Cholesky proof of the relative singular values as LAPACK's (problem._relative_sv_below) — also for
+    a JᵀJ that is singular (three poses, 9 rows for 12 rotations: not proved there)."""
+    import dataclasses
+
     from casadical.conditioning import positive_definite
     from casadical.evaluators.linalg import optimality_gram
     from casadical.identifiability import NEAR_RTOL
-
-    import dataclasses
 
     prep, r = puma
     few = dataclasses.replace(prep, Q=prep.Q[:3].copy(), P=prep.P[:3].copy(), caches={})  # 9 rows, 12 rotations
