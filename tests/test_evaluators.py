@@ -140,10 +140,13 @@ def test_gram_blocks_hand_written_c_matches_numpy_and_the_vm(tmp_path, monkeypat
     g = cmp.compiled_library([f], "gram_blocks_probe", flags=("-O3",))[f.name()]
     assert hasattr(g, "_casadical_so")
     S = np.random.default_rng(3).normal(size=(n, 3 * F))
+    S[2, 3] = -0.0  # the first pose's products are assigned, not added to 0 (a −0 stays −0)
+    S[2, 0] = S[2, 1] = S[2, 2] = 0.0
     for (a0, a1, b0, b1), v, c in zip(blocks, f(S), g(S)):
         ref = S[b0:b1] @ S[a0:a1].T
-        np.testing.assert_allclose(np.array(v), ref, rtol=1e-13, atol=1e-13)
         np.testing.assert_allclose(np.array(c), ref, rtol=1e-13, atol=1e-13)
+        # the same operations as the SX Function the VM evaluates: bit for bit
+        assert np.array(c).tobytes() == np.array(v).tobytes()
     with pytest.raises(ValueError, match="another body"):
         cmp.register_c_body(f.name(), "  return 1;\n")
     with pytest.raises(ValueError, match="outside"):
@@ -153,16 +156,20 @@ def test_gram_blocks_hand_written_c_matches_numpy_and_the_vm(tmp_path, monkeypat
 @pytest.mark.parametrize("gp", [False, True])
 def test_fused_kernel_native_and_vm_agree(puma, gp):
     """The fused iteration's library (C Gram loops, Cholesky solves) against the same Function on CasADi's
-    virtual machine: the same normal equations, t and step to rounding."""
+    virtual machine, which serves a cold cache while the library compiles: the same bits (else a result
+    would depend on the state of the kernel cache)."""
     prep, r = puma
+    from casadical.compile import join_background
+
     k = kernels_for(prep.kin, 4096, gp)
+    k.fused(prep.M)
+    join_background()  # a cold cache compiles in the background
     nat = k.fused(prep.M)
     assert k._calls.is_native("F24")
     vm = k._calls._functions(["F24"])[0]
     X, P, W = (a.T for a in _fused_inputs(prep, k))  # (F, k) C-ordered: the kernel's k × F inputs
     for a, b in zip(nat(r, X, P, W), vm(r, X, P, W)):
-        b = np.array(b)
-        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * max(np.abs(b).max(), 1.0))
+        assert a.tobytes() == np.array(b).tobytes()
 
 
 @pytest.mark.parametrize("gp", [False, True])

@@ -1005,13 +1005,15 @@ class GramEvaluator:
         return JtJ, Jtr, c, t, None
 
     def start(self, r, jacobian: bool = False) -> GramPoint:
-        return GramPoint(r, *self.evaluate(r), self._aux)
+        JtJ, Jtr, c, t, dr = self.evaluate(r)
+        return GramPoint(r, JtJ, Jtr, c, t, dr, self._aux)
 
     def point(self, r) -> GramPoint | None:
         """The point r + Δr of a trial step; None if r is not finite."""
         if not all_finite(r):
             return None
-        return GramPoint(r, *self.evaluate(r), self._aux)
+        JtJ, Jtr, c, t, dr = self.evaluate(r)
+        return GramPoint(r, JtJ, Jtr, c, t, dr, self._aux)
 
     def finish(self, r, eta_free) -> None:
         """If the last passes were at the final r, keep their normal matrices (:func:`gram_at`'s cache):

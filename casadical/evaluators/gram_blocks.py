@@ -8,10 +8,12 @@ dense MX is slower still (sparse index loops). The loop of :func:`c_body` runs o
 each pose's three rows at once, ``g[b] += (s0·x0[b] + s1·x1[b]) + s2·x2[b]``, contiguous in b, which
 gcc vectorises with SSE2: part of every x86-64 CPU, and without FMA, so the same bits on every one.
 
-:func:`gram_blocks` returns the MX Function (what CasADi's virtual machine evaluates before a library
-is compiled) and registers :func:`c_body` under its name with :func:`casadical.compile.register_c_body`,
-so the generated library runs the C loop in its place. The two sum in different orders: they agree to
-rounding.
+:func:`gram_blocks` returns a scalar (SX) Function of the same operations in the same order (per pose
+the 3-term products, added to the running sum pose after pose): what CasADi's virtual machine evaluates
+while the library compiles, bit for bit what the library computes, so a result does not depend on
+whether the kernel cache was warm. Its name is registered with :func:`casadical.compile.register_c_body`,
+so the generated library runs the C loop in place of CasADi's scalar code for it (~0.1 s to generate on
+a cold cache; its compiled form would be a megabyte of source).
 """
 
 from __future__ import annotations
@@ -39,10 +41,17 @@ def gram_blocks(n: int, F: int, blocks: tuple[Block, ...]) -> ca.Function:
         if not (0 <= a0 <= a1 <= n and 0 <= b0 <= b1 <= n):  # (an empty range: an empty block)
             raise ValueError(f"gram_blocks: block {(a0, a1, b0, b1)} outside 0..{n}")
     name = _name(n, F, blocks)
-    S = ca.MX.sym("S", n, 3 * F)
-    f = ca.Function(name, [S], [ca.mtimes(S[b0:b1, :], S[a0:a1, :].T) for a0, a1, b0, b1 in blocks])
+    S = ca.SX.sym("S", n, 3 * F)
+    outs = []
+    for a0, a1, b0, b1 in blocks:
+        acc = None
+        for i in range(F):  # (x_b0·x_a0 + x_b1·x_a1) + x_b2·x_a2 per pose (SX's mtimes order), summed in pose order
+            Xi = S[:, 3 * i : 3 * i + 3]
+            term = ca.mtimes(Xi[b0:b1, :], Xi[a0:a1, :].T)
+            acc = term if acc is None else acc + term
+        outs.append(acc)
     register_c_body(name, c_body(n, F, blocks))
-    return f
+    return ca.Function(name, [S], outs)
 
 
 def c_body(n: int, F: int, blocks: tuple[Block, ...]) -> str:
@@ -53,20 +62,28 @@ def c_body(n: int, F: int, blocks: tuple[Block, ...]) -> str:
         "  casadi_real *g, *ga, s0, s1, s2;",
         "  casadi_int i, a, b;",
     ]
+    # the first pose's products are assigned, the others added: the operations of gram_blocks' SX
+    # (0 + x would turn a −0 into +0)
     for k, (a0, a1, b0, b1) in enumerate(blocks):
         na, nb = a1 - a0, b1 - b0
         sym = (a0, a1) == (b0, b1)
         lines += [
             f"  /* block {k}: S[{b0}:{b1}] S[{a0}:{a1}]^T{' (symmetric: upper half, then mirrored)' if sym else ''} */",
             f"  g = res[{k}];",
-            "  if (g) {",
+            "  if (g && !S) {",
             f"    for (a = 0; a < {na * nb}; ++a) g[a] = 0;",
-            f"    if (S) for (i = 0; i < {F}; ++i) {{",
+            "  } else if (g) {",
+            f"    for (i = 0; i < {F}; ++i) {{",
             f"      x0 = S + {3 * n}*i; x1 = x0 + {n}; x2 = x1 + {n};",
             f"      for (a = 0; a < {na}; ++a) {{",
             f"        s0 = x0[{a0}+a]; s1 = x1[{a0}+a]; s2 = x2[{a0}+a]; ga = g + {nb}*a;",
-            f"        for (b = {'a' if sym else '0'}; b < {nb}; ++b) "
+            "        if (i == 0) {",
+            f"          for (b = {'a' if sym else '0'}; b < {nb}; ++b) "
+            f"ga[b] = (s0*x0[{b0}+b] + s1*x1[{b0}+b]) + s2*x2[{b0}+b];",
+            "        } else {",
+            f"          for (b = {'a' if sym else '0'}; b < {nb}; ++b) "
             f"ga[b] += (s0*x0[{b0}+b] + s1*x1[{b0}+b]) + s2*x2[{b0}+b];",
+            "        }",
             "      }",
             "    }",
         ]
