@@ -42,13 +42,13 @@ def gram_blocks(n: int, F: int, blocks: tuple[Block, ...]) -> ca.Function:
             raise ValueError(f"gram_blocks: block {(a0, a1, b0, b1)} outside 0..{n}")
     name = _name(n, F, blocks)
     S = ca.SX.sym("S", n, 3 * F)
-    outs = []
+    outs: list[ca.SX] = []
     for a0, a1, b0, b1 in blocks:
-        acc = None
-        for i in range(F):  # (x_b0·x_a0 + x_b1·x_a1) + x_b2·x_a2 per pose (SX's mtimes order), summed in pose order
+        # (x_b0·x_a0 + x_b1·x_a1) + x_b2·x_a2 per pose (SX's mtimes order), summed in pose order
+        acc = ca.mtimes(S[b0:b1, 0:3], S[a0:a1, 0:3].T)
+        for i in range(1, F):
             Xi = S[:, 3 * i : 3 * i + 3]
-            term = ca.mtimes(Xi[b0:b1, :], Xi[a0:a1, :].T)
-            acc = term if acc is None else acc + term
+            acc = acc + ca.mtimes(Xi[b0:b1, :], Xi[a0:a1, :].T)
         outs.append(acc)
     register_c_body(name, c_body(n, F, blocks))
     return ca.Function(name, [S], outs)
