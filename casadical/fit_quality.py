@@ -17,6 +17,7 @@ import numpy as np
 
 from .analysis import OUTLIER_THRESHOLD, flag_outliers, pose_leverage
 from .conditioning import positive_definite
+from .evaluators import hat as _hat
 from .evaluators.gram import FUSED_CAPACITIES, positions_jacobian, studentized_residuals
 from .evaluators.linalg import all_finite
 from .identifiability import NEAR_RTOL, NULL_RTOL, near_message, nearly_unidentifiable
@@ -102,7 +103,12 @@ class _FreeJacobian:
     def __init__(self, prep, res) -> None:
         self.prep, self.eta = prep, res.eta[prep.free][: _n_params(prep)]
         self.hit: tuple[np.ndarray | None, np.ndarray] | None = None
+        self._reset()
+
+    def _reset(self) -> None:  # a new J: nothing derived from the last one holds
         self.svd: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None
+        self.sc: tuple[np.ndarray, np.ndarray] | None = None
+        self.proved = False  # well conditioned, proved by the compiled studentization (:meth:`studentized`)
 
     def __call__(self, idx: np.ndarray | None) -> np.ndarray:
         """J (3·len(idx) × n_free) of the poses ``idx`` (None: all)."""
@@ -116,7 +122,7 @@ class _FreeJacobian:
         Q = self.prep.Q if idx is None else self.prep.Q[idx]
         J = _position_jacobian(self.prep.kin, self.eta, Q)
         self.hit = (idx, J)
-        self.svd = None
+        self._reset()
         return J
 
     def positions(self) -> np.ndarray | None:
@@ -127,7 +133,8 @@ class _FreeJacobian:
         got = positions_jacobian(self.prep, self.eta)
         if got is None:
             return None
-        self.hit, self.svd = (None, got[1]), None
+        self.hit = (None, got[1])
+        self._reset()
         return got[0]
 
     def scaled_svd(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -138,16 +145,39 @@ class _FreeJacobian:
         above :data:`GRAM_RTOL`, so of full rank and without a nearly unidentifiable direction).
         """
         if self.svd is None:
-            J = self.hit[1] if self.hit is not None else self(None)
-            d = np.sqrt((J * J).sum(axis=0))  # np.linalg.norm(J, axis=0), without its wrapper
-            A = J / np.where(d > 0, d, 1.0)
+            d, A = self.scaled()
             self.svd = (d, *_range_basis(A))
         return self.svd
 
+    def scaled(self) -> tuple[np.ndarray, np.ndarray]:
+        """(column norms d, J with its columns normalised) of the last J, computed once."""
+        if self.sc is None:
+            J = self.hit[1] if self.hit is not None else self(None)
+            d = np.sqrt((J * J).sum(axis=0))  # np.linalg.norm(J, axis=0), without its wrapper
+            self.sc = (d, J / np.where(d > 0, d, 1.0))
+        return self.sc
+
+    def singular_values(self) -> tuple[np.ndarray, np.ndarray | None]:
+        """(d, s) of :meth:`scaled_svd` without U where :meth:`studentized` proved J well conditioned (s None)."""
+        if self.proved:
+            return self.scaled()[0], None
+        d, _, s = self.scaled_svd()
+        return d, s
+
+    def studentized(self, ep: np.ndarray) -> np.ndarray | None:
+        """The studentized residuals of all poses and the proof of good conditioning in one compiled call
+        (:func:`casadical.evaluators.gram.studentized_residuals`: no QR in numpy), or None."""
+        if self.hit is None or self.hit[0] is not None:
+            self(None)
+        r = studentized_residuals(self.prep, self.scaled()[1], ep)
+        self.proved = r is not None
+        return r
+
 
 #: relative singular value of the column-normalised J above which it counts as well conditioned (proved by a
-#: shifted Cholesky factorisation, :func:`_range_basis`): 10× the near-direction test's NEAR_RTOL
-GRAM_RTOL = 1e-4
+#: shifted Cholesky factorisation, :func:`_range_basis` or the compiled studentization): 10× the near-direction
+#: test's NEAR_RTOL (one definition, in the kernel that proves it too)
+GRAM_RTOL = _hat.GRAM_RTOL
 
 
 def _range_basis(A: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
@@ -260,11 +290,11 @@ def _leverage(
     if jac is not None and not (given and rows.sp is not None) and w is None:
         # unweighted rows: the hat matrix is that of the column-normalised J (invariant to column scaling),
         # whose SVD the near-direction test needs too
-        _, U, sv = jac.scaled_svd()
-        if sv is None and ep is not None:  # full rank: r in one compiled call, if built
-            r = studentized_residuals(prep, U, ep)
+        if ep is not None:  # proved well conditioned and r in one compiled call, if built
+            r = jac.studentized(ep)
             if r is not None:
                 return None, 1.0, r
+        _, U, sv = jac.scaled_svd()
         return pose_leverage(J, prep.M, (U, np.ones(U.shape[1]) if sv is None else sv)), 1.0, None
     if given and rows.sp is not None:
         J = J / np.broadcast_to(rows.sp, (prep.M, k)).reshape(-1, 1)
@@ -286,7 +316,7 @@ def _near_directions(prep, res, jac: _FreeJacobian | None = None) -> list:
     except Exception:  # noqa: BLE001 - a diagnosis, never a reason to lose the fit
         return []
     if jac is not None and jac.hit is not None and jac.hit[1] is J:
-        d, _, s = jac.scaled_svd()
+        d, s = jac.singular_values()
     else:
         d = np.linalg.norm(J, axis=0)
         s = np.linalg.svd(J / np.where(d > 0, d, 1.0), compute_uv=False)

@@ -17,7 +17,7 @@ from __future__ import annotations
 import contextlib
 import os
 
-__all__ = ["single_thread", "limit_threads"]
+__all__ = ["single_thread", "limit_threads", "blas_small", "BLAS_SINGLE_WORK"]
 
 _CONTROLLER: list = []
 
@@ -31,6 +31,17 @@ def _controller():
         except Exception:  # noqa: BLE001 - threadpoolctl missing or unable to inspect: no limiting
             _CONTROLLER.append(None)
     return _CONTROLLER[0]
+
+
+#: OpenBLAS runs a GEMM of m·n·k below 65536 × GEMM_MULTITHREAD_THRESHOLD (4) on the calling thread: a
+#: problem whose rows × parameters² is below it calls no threaded BLAS, and limiting (~14 µs to enter and
+#: leave) is a twentieth of its solve (:func:`blas_small`)
+BLAS_SINGLE_WORK = 65536 * 4
+
+
+def blas_small(rows: int, params: int) -> bool:
+    """True if a problem of ``rows`` × ``params`` is too small for OpenBLAS to use threads on."""
+    return rows * params * params < BLAS_SINGLE_WORK
 
 
 def single_thread(enable: bool = True):

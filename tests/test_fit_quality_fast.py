@@ -149,14 +149,22 @@ def _hard_bases(rng, M: int, N: int) -> np.ndarray:
 
 
 def test_studentize_kernel_matches_eigh():
-    """The generated Jacobi studentization (on CasADi's virtual machine here) against pose_leverage + studentize."""
+    """The generated Jacobi studentization (on CasADi's virtual machine here) against pose_leverage + studentize:
+    per pose with the identity factor (H_ii = U_iU_iᵀ, also for the hard blocks, which are no orthonormal
+    basis together), and the whole kernel (its own G = UᵀU and proof) on an orthonormal U."""
     from casadical.analysis import pose_leverage, studentize
-    from casadical.evaluators.hat import studentize_function
+    from casadical.evaluators.hat import pose_function, studentize_function
 
     rng = np.random.default_rng(3)
     M, N = 48, 27
-    f = studentize_function(N, M)
-    for U in (np.linalg.qr(rng.normal(size=(3 * M, N)))[0], _hard_bases(rng, M, N)):
+    whole = studentize_function(N, M)
+    per_pose = pose_function(N).map("studentize_probe", "serial", M, [0], [])
+    Uo = np.linalg.qr(rng.normal(size=(3 * M, N)))[0]
+    r_whole, proof = (np.array(v) for v in whole(Uo.T, np.zeros((3, M))))
+    assert np.isfinite(proof[0, 0]) and proof[1, 0] > 0 and not r_whole.any()  # G = I: proved; e = 0: r = 0
+    for U, f in ((Uo, lambda U, e: whole(U, e)[0]), (Uo, lambda U, e: per_pose(np.eye(N), U, e))) + (
+        (_hard_bases(rng, M, N), lambda U, e: per_pose(np.eye(N), U, e)),
+    ):
         e = rng.normal(size=(M, 3))
         r0 = studentize(e, pose_leverage(U, M, (U, np.ones(N))))
         r = np.array(f(U.T, e.T)).T
@@ -185,6 +193,14 @@ def test_compiled_studentized_residuals_in_fit_statistics(puma):
     H = pose_leverage(jac(None), prep.M, (U, np.ones(U.shape[1])))
     r0 = studentize(ep, H)
     np.testing.assert_allclose(r, r0, rtol=0, atol=1e-13 * np.abs(r0).max())
+    # what the fit statistics pass: the column-normalised J itself (its G factorised in the kernel, cond(A)² ε)
+    ra = jac.studentized(ep)
+    assert ra is not None and jac.proved
+    np.testing.assert_allclose(ra, r0, rtol=0, atol=1e-10 * np.abs(r0).max())
+    assert jac.singular_values()[1] is None
+    B = jac.scaled()[1].copy()  # a relative singular value below GRAM_RTOL: not proved, no r (numpy's SVD then)
+    B[:, -1] = B[:, 0] + 0.1 * GRAM_RTOL * B[:, 1]
+    assert studentized_residuals(prep, B, ep) is None
     for scale in (1.0, 5.0, 40.0):  # a gross error in one pose
         e = ep.copy()
         e[3] *= scale

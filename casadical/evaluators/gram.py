@@ -38,6 +38,7 @@ from ..kinematics import _walk
 from .gram_blocks import gram_blocks
 from .hat import studentize_function
 from .linalg import all_finite, optimality_gram
+from .sx_linalg import chol_solve, cholesky, forward
 
 if TYPE_CHECKING:  # duck-typed: the evaluators sit below the solvers
     from ..problem import Prepared
@@ -256,13 +257,13 @@ class GramKernels:
         W = ca.MX.sym("W", 1, F)
         cs = ca.vertcat(ca.cos(r), ca.sin(r))
         GA = gA(A(cs, X, P, W))
-        U = _cholesky(NT)(GA[:NT, :NT])  # G_RR = UᵀU, factorised once for its three solves
-        t = _chol_solve(NT, 1)(U, GA[:NT, NT])
+        U = cholesky(NT)(GA[:NT, :NT])  # G_RR = UᵀU, factorised once for its three solves
+        t = chol_solve(NT, 1)(U, GA[:NT, NT])
         outs = gB(B(cs, t, X, P, W))
         JtJ, Jtr = _projection(NT, NR, mask if gp else None)(U, *outs)
         ee = outs[0][NR, NR]
-        lam = 1e-10 * ca.mmax(ca.diag(JtJ))
-        dr = ca.solve(JtJ + lam * ca.MX.eye(NR), Jtr, "qr")
+        lam = 1e-10 * ca.mmax(ca.diag(JtJ))  # (not positive definite even so: NaNs, and GramPoint's numpy solve)
+        dr = chol_solve(NR, 1)(cholesky(NR)(JtJ + lam * ca.MX.eye(NR)), Jtr)
         return ca.Function(
             f"gram_fused{'_gp' if self.gp else ''}_{F}", [r, X, P, W], [JtJ, Jtr, 0.5 * ee, t, dr, _aux(JtJ, Jtr, dr)]
         )
@@ -339,53 +340,19 @@ class GramKernels:
 
 def _aux(JtJ: ca.MX, Jtr: ca.MX, dr: ca.MX) -> ca.MX:
     """The fused iteration's scalars for :class:`GramPoint`: [(−Jᵀρ)ᵀΔr, ΔrᵀΔr, Σ diag U, min diag U,
-    min diag JᵀJ] with UᵀU = JᵀJ − n·NEAR_RTOL²·diag(JᵀJ) (:func:`_cholesky`): the optimality's ‖P_J e‖²,
+    min diag JᵀJ] with UᵀU = JᵀJ − n·NEAR_RTOL²·diag(JᵀJ) (:func:`.sx_linalg.cholesky`): the optimality's ‖P_J e‖²,
     the step's finiteness, and the proof of :func:`casadical.problem._relative_sv_below` (finite, positive
     pivots and diagonal: the relative singular values exceed NEAR_RTOL), in generated code."""
     n = JtJ.size1()
     if n == 0:
         return ca.MX.zeros(5, 1)
     d = ca.diag(JtJ)
-    U = _cholesky(n)(JtJ - (n * NEAR_RTOL * NEAR_RTOL) * ca.diag(d))
+    U = cholesky(n)(JtJ - (n * NEAR_RTOL * NEAR_RTOL) * ca.diag(d))
     return ca.vertcat(ca.dot(Jtr, dr), ca.dot(dr, dr), ca.sum1(ca.diag(U)), ca.mmin(ca.diag(U)), ca.mmin(d))
 
 
-def _cholesky(n: int) -> ca.Function:
-    """G (n × n, symmetric positive definite) → U, upper triangular, UᵀU = G: scalar code, so the same
-    operations compiled and on CasADi's virtual machine (CasADi's QR of an MX matrix factorises anew for
-    every solve: twice per fused iteration, ~8 of its 17 µs for the PUMA). A G that is not positive
-    definite gives NaNs, and the point is not finite (as QR's infinities did)."""
-    G = ca.SX.sym("G", n, n)
-    return ca.Function(f"chol_{n}", [G], [ca.chol(G)])
-
-
-def _forward(U: ca.SX, B: ca.SX) -> list:
-    """The rows of U⁻ᵀB (U upper triangular): forward substitution."""
-    y: list = []
-    for i in range(U.size1()):  # Uᵀ y = B
-        acc = B[i, :]
-        for j in range(i):
-            acc = acc - U[j, i] * y[j]
-        y.append(acc / U[i, i])
-    return y
-
-
-def _chol_solve(n: int, k: int) -> ca.Function:
-    """(U, B) → G⁻¹B for G = UᵀU (:func:`_cholesky`), B n × k: two triangular substitutions."""
-    U = ca.SX.sym("U", n, n)
-    B = ca.SX.sym("B", n, k)
-    y = _forward(U, B)
-    x: list = [None] * n
-    for i in reversed(range(n)):  # U x = y
-        acc = y[i]
-        for j in range(i + 1, n):
-            acc = acc - U[i, j] * x[j]
-        x[i] = acc / U[i, i]
-    return ca.Function(f"chol_solve_{n}_{k}", [U, B], [ca.vertcat(*x) if n else ca.SX.zeros(0, k)])
-
-
 def _projection(NT: int, NR: int, mask: np.ndarray | None) -> ca.Function:
-    """Pass B's blocks → the projected normal equations, with G_RR = UᵀU (:func:`_cholesky`):
+    """Pass B's blocks → the projected normal equations, with G_RR = UᵀU (:func:`.sx_linalg.cholesky`):
     (U, K1 = [D e]ᵀ[D e], K2 = [D e]ᵀR(, K3 = WᵀR)) → (JᵀJ, −Jᵀρ).
 
     JᵀJ = ΣDᵀD − ZᵀZ and −Jᵀρ = ΣDᵀe − Zᵀz with Z = U⁻ᵀ ΣRᵀD, z = U⁻ᵀ ΣRᵀe (so JᵀJ is symmetric by
@@ -397,7 +364,7 @@ def _projection(NT: int, NR: int, mask: np.ndarray | None) -> ca.Function:
     K1 = ca.SX.sym("K1", NR + 1, NR + 1)
     K2 = ca.SX.sym("K2", NR + 1, NT)
     ins = [U, K1, K2]
-    Zz = ca.vertcat(*_forward(U, K2.T)) if NT else ca.SX.zeros(0, NR + 1)  # [Z z]
+    Zz = ca.vertcat(*forward(U, K2.T)) if NT else ca.SX.zeros(0, NR + 1)  # [Z z]
     Z, z = Zz[:, :NR], Zz[:, NR]
     JtJ = K1[:NR, :NR] - ca.mtimes(Z.T, Z)
     Jtr = K1[:NR, NR] - ca.mtimes(Z.T, z)
@@ -405,7 +372,7 @@ def _projection(NT: int, NR: int, mask: np.ndarray | None) -> ca.Function:
         K3 = ca.SX.sym("K3", NR, NT)
         ins.append(K3)
         G = K3.T * ca.DM(mask)
-        Y = ca.vertcat(*_forward(U, G)) if NT else ca.SX.zeros(0, NR)
+        Y = ca.vertcat(*forward(U, G)) if NT else ca.SX.zeros(0, NR)
         JtJ = JtJ + ca.mtimes(Y.T, Y)
     return ca.Function(f"projection_{NT}_{NR}{'_gp' if mask is not None else ''}", ins, [JtJ, Jtr])
 
@@ -483,7 +450,7 @@ def _kernel_key(fm, chunk: int) -> list[str]:
     """
     from .. import compile as _compile
     from .. import kinematics, model, rotations
-    from . import gram_blocks, hat
+    from . import gram_blocks, hat, sx_linalg
 
     chain = ";".join(
         f"{e.kind}{e.mode}{e.status}{e.axis}" + ("" if e.is_active or e.is_identified else repr(float(e.value)))
@@ -497,6 +464,7 @@ def _kernel_key(fm, chunk: int) -> list[str]:
             __file__,
             gram_blocks.__file__,
             hat.__file__,
+            sx_linalg.__file__,
             kinematics.__file__,
             rotations.__file__,
             model.__file__,
@@ -741,26 +709,31 @@ def positions_jacobian(prep: Prepared, eta_free: np.ndarray) -> tuple[np.ndarray
     return pos, J.reshape(F, N, 3)[:M].transpose(0, 2, 1).reshape(3 * M, N)
 
 
-def studentized_residuals(prep: Prepared, U: np.ndarray, ep: np.ndarray) -> np.ndarray | None:
-    """Each pose's studentized position residual (M, 3), r_i = (I − H_ii)^(−1/2)·e_i with H = U Uᵀ, in one
-    compiled call (:func:`.hat.studentize_function`, beside :func:`positions_jacobian`'s kernel); None where
-    that kernel is not compiled, for more than 64 poses, or for a U of fewer columns than the free parameters
-    (a rank-deficient J: :func:`casadical.analysis.studentize` then).
+def studentized_residuals(prep: Prepared, A: np.ndarray, ep: np.ndarray) -> np.ndarray | None:
+    """Each pose's studentized position residual (M, 3), r_i = (I − H_ii)^(−1/2)·e_i with H the hat matrix
+    of A, in one compiled call that also proves A well conditioned (:func:`.hat.studentize_function`, beside
+    :func:`positions_jacobian`'s kernel); None where that kernel is not compiled, for more than 64 poses, for
+    an A of other than the free parameters' columns, or where the proof fails (a nearly rank-deficient J:
+    numpy's SVD then, :func:`casadical.fit_quality._range_basis`).
 
-    ``U``: an orthonormal basis of the position J's range (3M × N, rows pose by pose); ``ep``: (M, 3).
+    ``A``: a basis of the position J's range (3M × N, rows pose by pose): the column-normalised J, or an
+    orthonormal basis; ``ep``: (M, 3).
     """
     M = prep.M
     k = _small_kernels(prep)
-    call = k.small_call("S", M) if k is not None and U.shape == (3 * M, k.N) else None
+    call = k.small_call("S", M) if k is not None and A.shape == (3 * M, k.N) else None
     if call is None:
         return None
     F = -(-M // SMALL) * SMALL
     if F == M:
-        Up, Ep = np.ascontiguousarray(U, dtype=float), np.ascontiguousarray(ep, dtype=float)
-    else:  # padding poses: U_i = 0, e_i = 0 give r_i = 0, dropped
-        Up, Ep = np.zeros((3 * F, U.shape[1])), np.zeros((F, 3))
-        Up[: 3 * M], Ep[:M] = U, ep
-    return call.raw(Up, Ep)[0].reshape(F, 3)[:M].copy()
+        Ap, Ep = np.ascontiguousarray(A, dtype=float), np.ascontiguousarray(ep, dtype=float)
+    else:  # padding poses: A_i = 0, e_i = 0 give r_i = 0, dropped
+        Ap, Ep = np.zeros((3 * F, A.shape[1])), np.zeros((F, 3))
+        Ap[: 3 * M], Ep[:M] = A, ep
+    r, proof = call.raw(Ap, Ep)
+    if not (math.isfinite(proof[0]) and proof[1] > 0):
+        return None
+    return r.reshape(F, 3)[:M].copy()
 
 
 def gram_at(prep: Prepared, eta_free: np.ndarray, chunk: int = 4096, workers: int | None = None) -> dict:

@@ -1,20 +1,32 @@
 """Studentized position residuals of a small fit in generated code (the fit statistics' outlier test).
 
-:func:`studentize_function` writes, per pose, r_i = (I − H_ii)^(−1/2)·e_i with H_ii = U_i U_iᵀ the pose's
-block of the hat matrix (U an orthonormal basis of J's range, U_i its three rows), the symmetric inverse
-square root through a cyclic Jacobi eigendecomposition of the 3 × 3 matrix I − H_ii. It is what
-:func:`casadical.analysis.pose_leverage` then :func:`casadical.analysis.studentize` compute (a batched LAPACK
-``eigh`` and three ``einsum`` calls, ~46 µs of the PUMA's fit statistics against ~18 µs for one call compiled
-beside the fused iteration, :mod:`.gram`, medians of 5000 calls): the same r to rounding (Jacobi's eigenvalues are at least as accurate as
-LAPACK's; r is a function of I − H_ii, independent of the eigenvectors chosen for a repeated eigenvalue), and
-the same rule for a direction of leverage ≈ 1 (eigenvalue of I − H_ii at most 1e-8: that component 0).
+:func:`studentize_function` writes, per pose, r_i = (I − H_ii)^(−1/2)·e_i with H_ii = A_i G⁻¹ A_iᵀ the pose's
+block of the hat matrix of A (the column-normalised J; G = AᵀA = UᵀU by Cholesky, so H_ii = w_iᵀw_i with
+w_i = U⁻ᵀA_iᵀ), the symmetric inverse square root through a cyclic Jacobi eigendecomposition of the 3 × 3
+matrix I − H_ii; and the proof that A is well conditioned (a Cholesky factorisation of G −
+GRAM_RTOL²·trace(G)·I: every relative singular value above :data:`GRAM_RTOL`, so the factor of G is
+accurate and no direction is nearly unidentifiable). It is what :func:`casadical.analysis.pose_leverage`
+then :func:`casadical.analysis.studentize` compute from an orthonormal basis of A's range (numpy's QR or
+SVD, a batched LAPACK ``eigh`` and three ``einsum`` calls): the same r to rounding (Jacobi's eigenvalues
+are at least as accurate as LAPACK's; r is a function of I − H_ii, independent of the eigenvectors chosen
+for a repeated eigenvalue; H_ii from G's factor is accurate to cond(A)²·ε, ~1e-11 where the proof
+holds), and the same rule for a direction of leverage ≈ 1 (eigenvalue of I − H_ii at most 1e-8: that
+component 0). One call beside the fused iteration (:mod:`.gram`) replaces the QR, the proof and the
+studentization in numpy.
 """
 
 from __future__ import annotations
 
 import casadi as ca
 
-__all__ = ["JACOBI_SWEEPS", "studentize_function"]
+from .gram_blocks import gram_blocks
+from .sx_linalg import cholesky, forward
+
+__all__ = ["GRAM_RTOL", "JACOBI_SWEEPS", "pose_function", "studentize_function"]
+
+#: relative singular value of the column-normalised J above which it counts as well conditioned (proved by a
+#: shifted Cholesky factorisation): 10× the near-direction test's NEAR_RTOL
+GRAM_RTOL = 1e-4
 
 #: cyclic Jacobi sweeps over the three pairs of a 3 × 3 symmetric matrix. It converges quadratically: on the
 #: PUMA-sized random cases of tests/test_fit_quality_fast.py r is off LAPACK's by 5e-11 after three sweeps and
@@ -44,23 +56,39 @@ def _rotate(B: list[list], V: list[list], p: int, q: int) -> None:
 
 
 def studentize_function(N: int, F: int, floor: float = 1e-8) -> ca.Function:
-    """(Ut N × 3F, e 3 × F) → r 3 × F: each pose's studentized residual (module docstring).
+    """(A N × 3F, e 3 × F) → (r 3 × F, proof 2 × 1): each pose's studentized residual and the proof
+    (module docstring): A is well conditioned where proof[0] is finite and proof[1] > 0.
 
-    ``Ut``'s columns 3i..3i+2 are U_iᵀ (so a C-ordered U of 3F × N rows, pose by pose, is the input as it is);
-    ``floor``: eigenvalues of I − H_ii at most this give 0 (:func:`casadical.analysis.studentize`'s 1e-8).
+    ``A``'s columns 3i..3i+2 are A_iᵀ (so a C-ordered J of 3F × N rows, pose by pose, is the input as it
+    is); any basis of the range serves (an orthonormal one too: G = I). Padding poses (A_i = 0, e_i = 0)
+    give r_i = 0. ``floor``: eigenvalues of I − H_ii at most this give 0
+    (:func:`casadical.analysis.studentize`'s 1e-8).
     """
-    u = ca.SX.sym("u", N, 3)
+    pose = pose_function(N, floor)
+    A = ca.MX.sym("A", N, 3 * F)
+    E = ca.MX.sym("e", 3, F)
+    G = gram_blocks(N, F, ((0, N, 0, N),))(A)
+    Us = cholesky(N)(G - (GRAM_RTOL**2 * ca.trace(G)) * ca.MX.eye(N))
+    proof = ca.vertcat(ca.sum1(ca.diag(Us)), ca.mmin(ca.diag(Us)))
+    r = pose.map(f"studentize_pose_{N}_{F}", "serial", F, [0], [])(cholesky(N)(G), A, E)
+    return ca.Function(f"studentize_{N}_{F}", [A, E], [r, proof])
+
+
+def pose_function(N: int, floor: float = 1e-8) -> ca.Function:
+    """(U N × N upper triangular, a = A_iᵀ N × 3, e 3) → r: one pose's studentized residual with G = UᵀU
+    (U = I: H_ii = aᵀa, a the pose's rows of an orthonormal basis)."""
+    U = ca.SX.sym("U", N, N)
+    a = ca.SX.sym("a", N, 3)
     e = ca.SX.sym("e", 3)
-    H = ca.mtimes(u.T, u)
+    w = ca.vertcat(*forward(U, a)) if N else ca.SX.zeros(0, 3)  # U⁻ᵀ A_iᵀ: H_ii = wᵀw
+    H = ca.mtimes(w.T, w)
     B = [[(1 if i == j else 0) - H[i, j] for j in range(3)] for i in range(3)]
     V = [[ca.SX(1.0 if i == j else 0.0) for j in range(3)] for i in range(3)]
     for _ in range(JACOBI_SWEEPS):
         for p, q in ((0, 1), (0, 2), (1, 2)):
             _rotate(B, V, p, q)
     Vm = ca.vertcat(*[ca.horzcat(*row) for row in V])
-    w = ca.vertcat(B[0][0], B[1][1], B[2][2])
+    lam = ca.vertcat(B[0][0], B[1][1], B[2][2])
     c = ca.mtimes(Vm.T, e)
-    g = ca.if_else(w > floor, 1 / ca.sqrt(ca.fmax(w, floor)), 0)
-    r = ca.mtimes(Vm, g * c)
-    f = ca.Function("studentize_pose", [u, e], [r])
-    return f.map(f"studentize_{N}_{F}", "serial", F, [], [])
+    g = ca.if_else(lam > floor, 1 / ca.sqrt(ca.fmax(lam, floor)), 0)
+    return ca.Function("studentize_pose", [U, a, e], [ca.mtimes(Vm, g * c)])

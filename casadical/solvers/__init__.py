@@ -28,7 +28,7 @@ from ..model import RobotModel
 from ..observations.priors import prior_extras
 from ..observations.setup import Setup
 from ..result import CalibrationResult
-from ..threads import single_thread
+from ..threads import blas_small, single_thread
 from .common import Options, Prepared, prepare, underdetermined_result
 from .ipopt import solve_ipopt  # noqa: F401 - the solve functions stay importable here
 from .orientation import orientation_step
@@ -76,6 +76,9 @@ class _SolveView(MutableMapping):
 
     def __delitem__(self, name: str) -> None:
         del self._override[name]
+
+    def __contains__(self, name: object) -> bool:  # without loading the method's module
+        return name in self._override or name in _registry.METHODS
 
     def __iter__(self):
         return iter(dict.fromkeys([*_registry.METHODS, *self._override]))
@@ -126,7 +129,9 @@ def solve_prepared(
     if res is not None:  # the poses cannot determine the parameters: nothing is solved
         return res
     # kernel builds (a new robot's first run) are compile time, not solve time: timed apart (casadical.compile)
-    with single_thread(), compile_timer() as ct:  # BLAS threads cost more than they gain here (casadical.threads)
+    # BLAS threads cost more than they gain here (casadical.threads); a small problem calls no threaded BLAS
+    small = blas_small(6 * prep.M + prep.y.size, int(prep.free.sum()))
+    with single_thread(not small), compile_timer() as ct:
         if prep.rows is not None and prep.rows.needs_estimate:
             estimate_joint_sigmas(prep, lambda p: _solve_one(p, "two-step", opts), robust=loss != "linear")
         if loss == "linear":
