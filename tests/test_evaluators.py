@@ -198,3 +198,49 @@ def test_fused_scalars_agree_with_numpy(puma, gp):
         proofs.append(lapack)
         ev.close()
     assert proofs == [True, False]
+
+
+def test_small_linear_algebra_c_loops_are_their_scalar_functions(tmp_path, monkeypatch):
+    """evaluators/sx_linalg: each C loop compiled in place of CasADi's code gives the bits of the SX Function
+    the VM evaluates, and the numbers of numpy/LAPACK to rounding (Cholesky, U⁻ᵀB, G⁻¹B, the projection)."""
+    import casadi as ca
+
+    from casadical import compile as cmp
+    from casadical.evaluators import sx_linalg as sl
+
+    monkeypatch.setenv("CASADICAL_CACHE", str(tmp_path))
+    rng = np.random.default_rng(5)
+    NT, NR = 6, 4
+    A = rng.normal(size=(30, NT))
+    G = A.T @ A
+    U = np.linalg.cholesky(G).T
+    B = rng.normal(size=(NT, 3))
+    K = rng.normal(size=(40, NR + 1 + NT))
+    K1, K2 = K[:, : NR + 1].T @ K[:, : NR + 1], K[:, : NR + 1].T @ K[:, NR + 1 :]
+    K3, mask = rng.normal(size=(NR, NT)), (rng.random((NT, NR)) > 0.4).astype(float)
+    Z = np.linalg.solve(U.T, K2.T)
+    Y = np.linalg.solve(U.T, K3.T * mask)
+    cases = [
+        (sl.cholesky(NT), (G,), [U]),
+        (sl.forward_function(NT, 3), (U, B), [np.linalg.solve(U.T, B)]),
+        (sl.chol_solve(NT, 3), (U, B), [np.linalg.solve(G, B)]),
+        (
+            sl.projection(NT, NR, False),
+            (U, K1, K2),
+            [K1[:NR, :NR] - Z[:, :NR].T @ Z[:, :NR], K1[:NR, NR] - Z[:, :NR].T @ Z[:, NR]],
+        ),
+        (
+            sl.projection(NT, NR, True),
+            (U, K1, K2, K3, mask),
+            [K1[:NR, :NR] - Z[:, :NR].T @ Z[:, :NR] + Y.T @ Y, K1[:NR, NR] - Z[:, :NR].T @ Z[:, NR]],
+        ),
+    ]
+    funcs = [f for f, _, _ in cases]
+    src = cmp._generate(funcs, "probe")
+    assert all(f"/* {f.name()}:(" in src for f in funcs) and src.count("acc = acc - ") >= len(funcs)
+    lib = cmp.compiled_library(funcs, "sx_linalg_probe", flags=("-O3",))
+    for f, args, refs in cases:
+        nat, vm = lib[f.name()].call([ca.DM(a) for a in args]), f.call([ca.DM(a) for a in args])
+        for a, b, ref in zip(nat, vm, refs):
+            assert np.array(a).tobytes() == np.array(b).tobytes(), f.name()
+            np.testing.assert_allclose(np.array(a).reshape(np.shape(ref)), ref, rtol=1e-10, atol=1e-10)

@@ -150,7 +150,7 @@ def _hard_bases(rng, M: int, N: int) -> np.ndarray:
 
 def test_studentize_kernel_matches_eigh():
     """The generated Jacobi studentization (on CasADi's virtual machine here) against pose_leverage + studentize:
-    per pose with the identity factor (H_ii = U_iU_iᵀ, also for the hard blocks, which are no orthonormal
+    per pose with w = U_iᵀ (H_ii = U_iU_iᵀ, also for the hard blocks, which are no orthonormal
     basis together), and the whole kernel (its own G = UᵀU and proof) on an orthonormal U."""
     from casadical.analysis import pose_leverage, studentize
     from casadical.evaluators.hat import pose_function, studentize_function
@@ -158,12 +158,12 @@ def test_studentize_kernel_matches_eigh():
     rng = np.random.default_rng(3)
     M, N = 48, 27
     whole = studentize_function(N, M)
-    per_pose = pose_function(N).map("studentize_probe", "serial", M, [0], [])
+    per_pose = pose_function(N).map("studentize_probe", "serial", M, [], [])
     Uo = np.linalg.qr(rng.normal(size=(3 * M, N)))[0]
     r_whole, proof = (np.array(v) for v in whole(Uo.T, np.zeros((3, M))))
     assert np.isfinite(proof[0, 0]) and proof[1, 0] > 0 and not r_whole.any()  # G = I: proved; e = 0: r = 0
-    for U, f in ((Uo, lambda U, e: whole(U, e)[0]), (Uo, lambda U, e: per_pose(np.eye(N), U, e))) + (
-        (_hard_bases(rng, M, N), lambda U, e: per_pose(np.eye(N), U, e)),
+    for U, f in ((Uo, lambda U, e: whole(U, e)[0]), (Uo, lambda U, e: per_pose(U, e))) + (
+        (_hard_bases(rng, M, N), lambda U, e: per_pose(U, e)),
     ):
         e = rng.normal(size=(M, 3))
         r0 = studentize(e, pose_leverage(U, M, (U, np.ones(N))))

@@ -38,7 +38,7 @@ from ..kinematics import _walk
 from .gram_blocks import gram_blocks
 from .hat import studentize_function
 from .linalg import all_finite, optimality_gram
-from .sx_linalg import chol_solve, cholesky, forward
+from .sx_linalg import chol_solve, cholesky, projection
 
 if TYPE_CHECKING:  # duck-typed: the evaluators sit below the solvers
     from ..problem import Prepared
@@ -260,7 +260,7 @@ class GramKernels:
         U = cholesky(NT)(GA[:NT, :NT])  # G_RR = UᵀU, factorised once for its three solves
         t = chol_solve(NT, 1)(U, GA[:NT, NT])
         outs = gB(B(cs, t, X, P, W))
-        JtJ, Jtr = _projection(NT, NR, mask if gp else None)(U, *outs)
+        JtJ, Jtr = projection(NT, NR, gp)(U, *outs, *([ca.DM(mask)] if gp else []))
         ee = outs[0][NR, NR]
         lam = 1e-10 * ca.mmax(ca.diag(JtJ))  # (not positive definite even so: NaNs, and GramPoint's numpy solve)
         dr = chol_solve(NR, 1)(cholesky(NR)(JtJ + lam * ca.MX.eye(NR)), Jtr)
@@ -349,32 +349,6 @@ def _aux(JtJ: ca.MX, Jtr: ca.MX, dr: ca.MX) -> ca.MX:
     d = ca.diag(JtJ)
     U = cholesky(n)(JtJ - (n * NEAR_RTOL * NEAR_RTOL) * ca.diag(d))
     return ca.vertcat(ca.dot(Jtr, dr), ca.dot(dr, dr), ca.sum1(ca.diag(U)), ca.mmin(ca.diag(U)), ca.mmin(d))
-
-
-def _projection(NT: int, NR: int, mask: np.ndarray | None) -> ca.Function:
-    """Pass B's blocks → the projected normal equations, with G_RR = UᵀU (:func:`.sx_linalg.cholesky`):
-    (U, K1 = [D e]ᵀ[D e], K2 = [D e]ᵀR(, K3 = WᵀR)) → (JᵀJ, −Jᵀρ).
-
-    JᵀJ = ΣDᵀD − ZᵀZ and −Jᵀρ = ΣDᵀe − Zᵀz with Z = U⁻ᵀ ΣRᵀD, z = U⁻ᵀ ΣRᵀe (so JᵀJ is symmetric by
-    construction); Golub–Pereyra adds GᵀG_RR⁻¹G = (U⁻ᵀG)ᵀ(U⁻ᵀG), G = ΣRᵀW on the pairs of ``mask``
-    (translation k, rotation j before it). Scalar code: CasADi's MX products of small dense matrices
-    run sparse index loops.
-    """
-    U = ca.SX.sym("U", NT, NT)
-    K1 = ca.SX.sym("K1", NR + 1, NR + 1)
-    K2 = ca.SX.sym("K2", NR + 1, NT)
-    ins = [U, K1, K2]
-    Zz = ca.vertcat(*forward(U, K2.T)) if NT else ca.SX.zeros(0, NR + 1)  # [Z z]
-    Z, z = Zz[:, :NR], Zz[:, NR]
-    JtJ = K1[:NR, :NR] - ca.mtimes(Z.T, Z)
-    Jtr = K1[:NR, NR] - ca.mtimes(Z.T, z)
-    if mask is not None:
-        K3 = ca.SX.sym("K3", NR, NT)
-        ins.append(K3)
-        G = K3.T * ca.DM(mask)
-        Y = ca.vertcat(*forward(U, G)) if NT else ca.SX.zeros(0, NR)
-        JtJ = JtJ + ca.mtimes(Y.T, Y)
-    return ca.Function(f"projection_{NT}_{NR}{'_gp' if mask is not None else ''}", ins, [JtJ, Jtr])
 
 
 def _rotation_derivatives(fm, q, trig, t):

@@ -20,7 +20,7 @@ from __future__ import annotations
 import casadi as ca
 
 from .gram_blocks import gram_blocks
-from .sx_linalg import cholesky, forward
+from .sx_linalg import cholesky, forward_function
 
 __all__ = ["GRAM_RTOL", "JACOBI_SWEEPS", "pose_function", "studentize_function"]
 
@@ -70,17 +70,16 @@ def studentize_function(N: int, F: int, floor: float = 1e-8) -> ca.Function:
     G = gram_blocks(N, F, ((0, N, 0, N),))(A)
     Us = cholesky(N)(G - (GRAM_RTOL**2 * ca.trace(G)) * ca.MX.eye(N))
     proof = ca.vertcat(ca.sum1(ca.diag(Us)), ca.mmin(ca.diag(Us)))
-    r = pose.map(f"studentize_pose_{N}_{F}", "serial", F, [0], [])(cholesky(N)(G), A, E)
+    Wt = forward_function(N, 3 * F)(cholesky(N)(G), A)  # w_i = U⁻ᵀA_iᵀ of every pose: H_ii = w_iᵀw_i
+    r = pose.map(f"studentize_pose_{N}_{F}", "serial", F, [], [])(Wt, E)
     return ca.Function(f"studentize_{N}_{F}", [A, E], [r, proof])
 
 
 def pose_function(N: int, floor: float = 1e-8) -> ca.Function:
-    """(U N × N upper triangular, a = A_iᵀ N × 3, e 3) → r: one pose's studentized residual with G = UᵀU
-    (U = I: H_ii = aᵀa, a the pose's rows of an orthonormal basis)."""
-    U = ca.SX.sym("U", N, N)
-    a = ca.SX.sym("a", N, 3)
+    """(w N × 3, e 3) → r: one pose's studentized residual with H_ii = wᵀw (w = U⁻ᵀA_iᵀ; or the pose's rows
+    of an orthonormal basis, transposed)."""
+    w = ca.SX.sym("w", N, 3)
     e = ca.SX.sym("e", 3)
-    w = ca.vertcat(*forward(U, a)) if N else ca.SX.zeros(0, 3)  # U⁻ᵀ A_iᵀ: H_ii = wᵀw
     H = ca.mtimes(w.T, w)
     B = [[(1 if i == j else 0) - H[i, j] for j in range(3)] for i in range(3)]
     V = [[ca.SX(1.0 if i == j else 0.0) for j in range(3)] for i in range(3)]
@@ -91,4 +90,4 @@ def pose_function(N: int, floor: float = 1e-8) -> ca.Function:
     lam = ca.vertcat(B[0][0], B[1][1], B[2][2])
     c = ca.mtimes(Vm.T, e)
     g = ca.if_else(lam > floor, 1 / ca.sqrt(ca.fmax(lam, floor)), 0)
-    return ca.Function("studentize_pose", [U, a, e], [ca.mtimes(Vm, g * c)])
+    return ca.Function("studentize_pose", [w, e], [ca.mtimes(Vm, g * c)])

@@ -1,47 +1,238 @@
-"""Small dense linear algebra as CasADi scalar (SX) Functions: Cholesky factors and triangular solves.
+"""Small dense linear algebra of the compiled small-fit kernels: Cholesky factors, triangular solves and
+the variable-projection normal equations, each as a scalar (SX) Function with a C loop for its body.
 
-Scalar code computes the same operations compiled and on CasADi's virtual machine (which serves a cold
-kernel cache while a library compiles), and costs no per-operation dispatch: CasADi's QR of an MX
-matrix factorises anew for every solve, and its MX products of small dense matrices run sparse index
-loops. Used by the fused small-solve kernel (:mod:`.gram`) and the studentization (:mod:`.hat`).
+Each Function is built by Python loops in the order of its C loop, operation for operation (``acc = acc −
+a·b`` in the same order of k, the same divisions and square roots), so CasADi's virtual machine, which
+serves a cold kernel cache while a library compiles, computes the library's bits. The generated library
+runs the loop (:func:`casadical.compile.register_c_body`) instead of CasADi's unrolled scalar code: a
+few hundred bytes of machine code where the unrolled code of the PUMA's projection was 83 KB and of a
+27 × 27 Cholesky factor 113 KB, which a small fit's first iteration after other work read from memory
+(CasADi's QR of an MX matrix, the alternative, factorises anew for every solve). No operation's inputs
+are constants (a mask is an input): CasADi simplifies x·1, 0 − x and the like in scalar code, C does not.
 """
 
 from __future__ import annotations
 
+from functools import cache
+
 import casadi as ca
 
-__all__ = ["cholesky", "chol_solve", "forward"]
+from ..compile import register_c_body
+
+__all__ = ["cholesky", "chol_solve", "forward_function", "projection"]
 
 
+def _sym_entries(name: str, n: int, m: int) -> tuple[ca.SX, list[list]]:
+    X = ca.SX.sym(name, n, m)
+    return X, [[X[i, j] for j in range(m)] for i in range(n)]
+
+
+def _matrix(rows: list[list], n: int, m: int) -> ca.SX:
+    """A dense n × m SX from nested lists (entries None are 0), written whole (no structural zeros)."""
+    out = ca.SX.zeros(n, m)
+    for i in range(n):
+        for j in range(m):
+            if rows[i][j] is not None:
+                out[i, j] = rows[i][j]
+    return ca.densify(out)
+
+
+def _chol(G: list[list], n: int) -> list[list]:
+    """U (upper; UᵀU = G from G's upper triangle), column by column, the order of :func:`_chol_c`."""
+    U: list[list] = [[None] * n for _ in range(n)]
+    for j in range(n):
+        acc = G[j][j]
+        for k in range(j):
+            acc = acc - U[k][j] * U[k][j]
+        d = ca.sqrt(acc)
+        U[j][j] = d
+        for i in range(j + 1, n):
+            acc = G[j][i]
+            for k in range(j):
+                acc = acc - U[k][j] * U[k][i]
+            U[j][i] = acc / d
+    return U
+
+
+def _chol_c(n: int, G: str, U: str) -> list[str]:
+    """C of :func:`_chol`: ``G`` and ``U`` column-major n × n (entry (r, c) at r + n·c)."""
+    return [
+        f"  for (j = 0; j < {n * n}; ++j) {U}[j] = 0;",
+        f"  for (j = 0; j < {n}; ++j) {{",
+        f"    acc = {G}[j + {n}*j];",
+        f"    for (k = 0; k < j; ++k) acc = acc - {U}[k + {n}*j]*{U}[k + {n}*j];",
+        f"    d = sqrt(acc); {U}[j + {n}*j] = d;",
+        f"    for (i = j + 1; i < {n}; ++i) {{",
+        f"      acc = {G}[j + {n}*i];",
+        f"      for (k = 0; k < j; ++k) acc = acc - {U}[k + {n}*j]*{U}[k + {n}*i];",
+        f"      {U}[j + {n}*i] = acc / d;",
+        "    }",
+        "  }",
+    ]
+
+
+def _forward(U: list[list], B: list[list], n: int, k: int) -> list[list]:
+    """Y = U⁻ᵀB (U upper triangular), column by column: the order of :func:`_forward_c`."""
+    Y: list[list] = [[None] * k for _ in range(n)]
+    for c in range(k):
+        for i in range(n):
+            acc = B[i][c]
+            for j in range(i):
+                acc = acc - U[j][i] * Y[j][c]
+            Y[i][c] = acc / U[i][i]
+    return Y
+
+
+def _forward_c(n: int, k: int, U: str, B: str, Y: str, ldb: int | None = None, tb: bool = False) -> list[str]:
+    """C of :func:`_forward`; B (n × k) at ``B[i + n·c]``, or ``B[c + ldb·i]`` if ``tb`` (B's transpose stored)."""
+    b = f"{B}[c + {ldb}*i]" if tb else f"{B}[i + {n}*c]"
+    return [
+        f"  for (c = 0; c < {k}; ++c) for (i = 0; i < {n}; ++i) {{",
+        f"    acc = {b};",
+        f"    for (j = 0; j < i; ++j) acc = acc - {U}[j + {n}*i]*{Y}[j + {n}*c];",
+        f"    {Y}[i + {n}*c] = acc / {U}[i + {n}*i];",
+        "  }",
+    ]
+
+
+_DECL = "  casadi_int i, j, k, c, a, b;\n  casadi_real acc, d;\n  (void)i; (void)j; (void)k; (void)c; (void)a; (void)b; (void)d;\n"
+
+
+def _body(lines: list[str], sizes: list[int], scratch: int = 0) -> str:
+    """A C body: the declarations, ``scratch`` doubles on the stack (``casadi_real w_[…]``), and a refusal
+    of a null input of nonzero size (CasADi's "all zeros", which these kernels' callers never pass)."""
+    guard = " || ".join(f"!arg[{i}]" for i, n in enumerate(sizes) if n > 0) or "0"
+    decl = _DECL + (f"  casadi_real w_[{scratch}];\n" if scratch else "")
+    return decl + f"  if ({guard}) return 1;\n" + "\n".join(lines) + "\n  return 0;\n"
+
+
+@cache  # one Function per size: CasADi's code generator writes each Function object once
 def cholesky(n: int) -> ca.Function:
-    """G (n × n, symmetric positive definite) → U, upper triangular, UᵀU = G (CasADi's ``chol``; G's upper
-    triangle is read). A G that is not positive definite gives NaNs (the square root of a negative pivot):
-    the callers test for them (the fused iteration's point is then not finite, as QR's infinities made it,
-    and a proof of conditioning fails)."""
-    G = ca.SX.sym("G", n, n)
-    return ca.Function(f"chol_{n}", [G], [ca.chol(G)])
+    """G (n × n, symmetric positive definite) → U, upper triangular, UᵀU = G (G's upper triangle is read).
+    A G that is not positive definite gives NaNs (the square root of a negative pivot): the callers test
+    for them (the fused iteration's point is then not finite, and a proof of conditioning fails)."""
+    G, g = _sym_entries("G", n, n)
+    name = f"casadical_chol_{n}"
+    register_c_body(name, _body(["  if (!res[0]) return 0;", *_chol_c(n, "arg[0]", "res[0]")], [n * n]))
+    return ca.Function(name, [G], [_matrix(_chol(g, n), n, n)])
 
 
-def forward(U: ca.SX, B: ca.SX) -> list:
-    """The rows of U⁻ᵀB (U upper triangular): forward substitution."""
-    y: list = []
-    for i in range(U.size1()):  # Uᵀ y = B
-        acc = B[i, :]
-        for j in range(i):
-            acc = acc - U[j, i] * y[j]
-        y.append(acc / U[i, i])
-    return y
+@cache
+def forward_function(n: int, k: int) -> ca.Function:
+    """(U, B) → U⁻ᵀB, U n × n upper triangular, B n × k (the studentization's w_i = U⁻ᵀA_iᵀ of every pose)."""
+    U, u = _sym_entries("U", n, n)
+    B, bb = _sym_entries("B", n, k)
+    name = f"casadical_forward_{n}_{k}"
+    register_c_body(
+        name, _body(["  if (!res[0]) return 0;", *_forward_c(n, k, "arg[0]", "arg[1]", "res[0]")], [n * n, n * k])
+    )
+    return ca.Function(name, [U, B], [_matrix(_forward(u, bb, n, k), n, k)])
 
 
+@cache
 def chol_solve(n: int, k: int) -> ca.Function:
-    """(U, B) → G⁻¹B for G = UᵀU (:func:`cholesky`), B n × k: two triangular substitutions."""
-    U = ca.SX.sym("U", n, n)
-    B = ca.SX.sym("B", n, k)
-    y = forward(U, B)
-    x: list = [None] * n
-    for i in reversed(range(n)):  # U x = y
-        acc = y[i]
-        for j in range(i + 1, n):
-            acc = acc - U[i, j] * x[j]
-        x[i] = acc / U[i, i]
-    return ca.Function(f"chol_solve_{n}_{k}", [U, B], [ca.vertcat(*x) if n else ca.SX.zeros(0, k)])
+    """(U, B) → G⁻¹B for G = UᵀU (:func:`cholesky`), B n × k: U⁻ᵀ then U⁻¹, back substitution from the
+    last row (j ascending in each sum)."""
+    U, u = _sym_entries("U", n, n)
+    B, bb = _sym_entries("B", n, k)
+    Y = _forward(u, bb, n, k)
+    X: list[list] = [[None] * k for _ in range(n)]
+    for c in range(k):
+        for i in reversed(range(n)):
+            acc = Y[i][c]
+            for j in range(i + 1, n):
+                acc = acc - u[i][j] * X[j][c]
+            X[i][c] = acc / u[i][i]
+    name = f"casadical_chol_solve_{n}_{k}"
+    lines = [
+        "  casadi_real *X = res[0], *Y = w_;",
+        "  if (!X) return 0;",
+        *_forward_c(n, k, "arg[0]", "arg[1]", "Y"),
+        f"  for (c = 0; c < {k}; ++c) for (i = {n - 1}; i >= 0; --i) {{",
+        f"    acc = Y[i + {n}*c];",
+        f"    for (j = i + 1; j < {n}; ++j) acc = acc - arg[0][i + {n}*j]*X[j + {n}*c];",
+        f"    X[i + {n}*c] = acc / arg[0][i + {n}*i];",
+        "  }",
+    ]
+    register_c_body(name, _body(lines, [n * n, n * k], max(n * k, 1)))
+    return ca.Function(name, [U, B], [_matrix(X, n, k)])
+
+
+@cache
+def projection(NT: int, NR: int, gp: bool) -> ca.Function:
+    """Pass B's blocks → the projected normal equations, with G_RR = UᵀU (:func:`cholesky`):
+    (U, K1 = [D e]ᵀ[D e], K2 = [D e]ᵀR(, K3 = WᵀR, mask)) → (JᵀJ, −Jᵀρ).
+
+    JᵀJ = ΣDᵀD − ZᵀZ and −Jᵀρ = ΣDᵀe − Zᵀz with [Z z] = U⁻ᵀ(ΣRᵀ[D e]) (so JᵀJ is symmetric by
+    construction); Golub–Pereyra adds YᵀY, Y = U⁻ᵀG, G = ΣRᵀW times the 0/1 ``mask`` of the pairs
+    (translation k, rotation j before it) (an input: a constant would be simplified in scalar code).
+    """
+    n1 = NR + 1
+    U, u = _sym_entries("U", NT, NT)
+    K1, k1 = _sym_entries("K1", n1, n1)
+    K2, k2 = _sym_entries("K2", n1, NT)
+    ins = [U, K1, K2]
+    Zz = _forward(u, [[k2[c][i] for c in range(n1)] for i in range(NT)], NT, n1)  # U⁻ᵀ K2ᵀ
+    J = [[_minus_dot(k1[a][b], Zz, a, b, NT) for b in range(NR)] for a in range(NR)]
+    r = [[_minus_dot(k1[a][NR], Zz, a, NR, NT)] for a in range(NR)]
+    lines = [
+        "  casadi_real *JtJ = res[0], *Jtr = res[1], *Z = w_, *Y = w_ + " + str(NT * n1) + ", s;",
+        "  const casadi_real *U = arg[0], *K1 = arg[1], *K2 = arg[2];",
+        "  if (!JtJ || !Jtr) return 1;",
+        *_forward_c(NT, n1, "U", "K2", "Z", ldb=n1, tb=True),
+        *_minus_dot_c(NT, NR, n1, "JtJ", "K1", "Z", "Z", NR),
+        *_minus_dot_c(NT, NR, n1, "Jtr", "K1", "Z", "Z", 1, col=NR),
+    ]
+    work = NT * n1
+    if gp:
+        K3, k3 = _sym_entries("K3", NR, NT)
+        Mk, mk = _sym_entries("mask", NT, NR)
+        ins += [K3, Mk]
+        Y = _forward(u, [[k3[j][i] * mk[i][j] for j in range(NR)] for i in range(NT)], NT, NR)
+        for a in range(NR):
+            for b in range(NR):
+                if NT:
+                    t = Y[0][a] * Y[0][b]
+                    for kk in range(1, NT):
+                        t = t + Y[kk][a] * Y[kk][b]
+                    J[a][b] = J[a][b] + t
+        lines += [
+            "  {",
+            "    const casadi_real *K3 = arg[3], *Mk = arg[4];",
+            "    casadi_real *G = Y + " + str(NT * NR) + ";",
+            f"    for (j = 0; j < {NR}; ++j) for (i = 0; i < {NT}; ++i) G[i + {NT}*j] = K3[j + {NR}*i]*Mk[i + {NT}*j];",
+            *["  " + x for x in _forward_c(NT, NR, "U", "G", "Y")],
+            f"    for (b = 0; b < {NR}; ++b) for (a = 0; a < {NR}; ++a) if ({NT} > 0) {{",
+            f"      s = Y[{NT}*a]*Y[{NT}*b];",
+            f"      for (k = 1; k < {NT}; ++k) s = s + Y[k + {NT}*a]*Y[k + {NT}*b];",
+            f"      JtJ[a + {NR}*b] = JtJ[a + {NR}*b] + s;",
+            "    }",
+            "  }",
+        ]
+        work += 2 * NT * NR
+    name = f"casadical_projection_{NT}_{NR}{'_gp' if gp else ''}"
+    register_c_body(name, _body(lines, [x.numel() for x in ins], max(work, 1)))
+    return ca.Function(name, ins, [_matrix(J, NR, NR), _matrix(r, NR, 1)])
+
+
+def _minus_dot(k, Zz: list[list], a: int, b: int, NT: int):
+    """k − Σ_k Zz[k][a]·Zz[k][b] (the first product assigned, then added in k's order)."""
+    if NT == 0:
+        return k
+    s = Zz[0][a] * Zz[0][b]
+    for kk in range(1, NT):
+        s = s + Zz[kk][a] * Zz[kk][b]
+    return k - s
+
+
+def _minus_dot_c(NT: int, NR: int, n1: int, out: str, K: str, Za: str, Zb: str, ncols: int, col=None) -> list[str]:
+    """C of :func:`_minus_dot` for the NR × ``ncols`` block of ``out`` (columns b, or the one column ``col``)."""
+    bcol = f"{col}" if col is not None else "b"
+    return [
+        f"  for (b = 0; b < {ncols}; ++b) for (a = 0; a < {NR}; ++a) {{",
+        f"    if ({NT} == 0) {{ {out}[a + {NR}*b] = {K}[a + {n1}*{bcol}]; continue; }}",
+        f"    s = {Za}[{NT}*a]*{Zb}[{NT}*{bcol}];",
+        f"    for (k = 1; k < {NT}; ++k) s = s + {Za}[k + {NT}*a]*{Zb}[k + {NT}*{bcol}];",
+        f"    {out}[a + {NR}*b] = {K}[a + {n1}*{bcol}] - s;",
+        "  }",
+    ]
