@@ -361,36 +361,53 @@ def _build(cc: str, src: str, flags: tuple[str, ...], so: Path) -> None:
 
 
 #: Function name → hand-written C body put in place of CasADi's in generated code (:func:`register_c_body`)
-_C_BODIES: dict[str, str] = {}
+_C_BODIES: dict[str, tuple[str, tuple[str, ...]]] = {}
 
 
-def register_c_body(name: str, body: str) -> None:
+def register_c_body(name: str, body: str, unused: tuple[str, ...] = ()) -> None:
     """Have :func:`_generate` compile ``body`` for the Function called ``name`` wherever CasADi writes one.
 
     ``body`` is the inside of a function in CasADi's calling convention (``arg``, ``res``, ``iw``, ``w``,
     ``mem``; return 0 on success) and must compute what the Function computes; the Function itself is
     what CasADi's virtual machine evaluates. The name must determine the body (a second registration of
-    a name with another body is an error): libraries are cached by their generated source.
+    a name with another body is an error): libraries are cached by their generated source. ``unused``:
+    Functions that CasADi's body called and ``body`` does not; their code is dropped where nothing else
+    calls it (the scalar code of a Gram map's per-pose products was 8000 lines of the PUMA's library).
     """
-    old = _C_BODIES.setdefault(name, body)
-    if old != body:
+    old = _C_BODIES.setdefault(name, (body, tuple(unused)))
+    if old != (body, tuple(unused)):
         raise ValueError(f"register_c_body: {name} is registered with another body")
 
 
 def _substitute_bodies(src: str) -> tuple[str, int]:
     """``src`` with the bodies of the registered Functions replaced (:func:`register_c_body`), and their count."""
     count = 0
-    for name, body in _C_BODIES.items():
-        at = src.find(f"/* {name}:(")
-        if at < 0:
+    for name, (body, unused) in _C_BODIES.items():
+        got = _function_span(src, name)
+        if got is None:
             continue
-        m = _FUNCTION.search(src, at)
-        end = src.find("\n}\n", m.end()) if m is not None else -1
-        if m is None or end < 0 or src.find("*/\n", at) + 3 != m.start():
-            raise RuntimeError(f"the generated code of {name} is not where it was expected")
-        src = src[: m.end()] + body + src[end + 1 :]
+        _, start, end = got
+        src = src[:start] + body + src[end:]
         count += 1
+        for dead in unused:
+            got = _function_span(src, dead)
+            if got is not None and src.count(f"{got[0]}(") == 1:  # its definition only: nothing calls it
+                at = src.find(f"/* {dead}:(")
+                src = src[:at] + src[got[2] + 2 :]
     return src, count
+
+
+def _function_span(src: str, name: str) -> tuple[str, int, int] | None:
+    """(C name, start, end) of the body of the generated Function ``name`` (after its opening brace, at its
+    closing brace), or None if ``src`` has none."""
+    at = src.find(f"/* {name}:(")
+    if at < 0:
+        return None
+    m = _FUNCTION.search(src, at)
+    end = src.find("\n}\n", m.end()) if m is not None else -1
+    if m is None or end < 0 or src.find("*/\n", at) + 3 != m.start():
+        raise RuntimeError(f"the generated code of {name} is not where it was expected")
+    return m.group(1), m.end(), end + 1
 
 
 def _generate(functions: list[ca.Function], name: str) -> str:

@@ -137,6 +137,7 @@ def test_gram_blocks_hand_written_c_matches_numpy_and_the_vm(tmp_path, monkeypat
     f = gram_blocks(n, F, blocks)
     src = cmp._generate([f], "probe")
     assert src.count("ga[b] += (s0*x0[") == len(blocks) and "casadi_mtimes(" not in src
+    assert f"{f.name()}_pose:(" not in src  # the per-pose scalar code the loop replaces is not compiled
     g = cmp.compiled_library([f], "gram_blocks_probe", flags=("-O3",))[f.name()]
     assert hasattr(g, "_casadical_so")
     S = np.random.default_rng(3).normal(size=(n, 3 * F))

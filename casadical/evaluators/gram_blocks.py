@@ -8,12 +8,12 @@ dense MX is slower still (sparse index loops). The loop of :func:`c_body` runs o
 each pose's three rows at once, ``g[b] += (s0·x0[b] + s1·x1[b]) + s2·x2[b]``, contiguous in b, which
 gcc vectorises with SSE2: part of every x86-64 CPU, and without FMA, so the same bits on every one.
 
-:func:`gram_blocks` returns a scalar (SX) Function of the same operations in the same order (per pose
-the 3-term products, added to the running sum pose after pose): what CasADi's virtual machine evaluates
-while the library compiles, bit for bit what the library computes, so a result does not depend on
-whether the kernel cache was warm. Its name is registered with :func:`casadical.compile.register_c_body`,
-so the generated library runs the C loop in place of CasADi's scalar code for it (~0.1 s to generate on
-a cold cache; its compiled form would be a megabyte of source).
+:func:`gram_blocks` returns CasADi's serial map of the per-pose products with its outputs summed
+(cleared, then each pose's 3-term products added in pose order): what CasADi's virtual machine
+evaluates while the library compiles, and the same operations in the same order as the C loop, so
+the VM computes the library's bits and a result does not depend on whether the kernel cache was warm.
+Its name is registered with :func:`casadical.compile.register_c_body`: the generated library runs the
+C loop in place of the map's body.
 """
 
 from __future__ import annotations
@@ -41,17 +41,12 @@ def gram_blocks(n: int, F: int, blocks: tuple[Block, ...]) -> ca.Function:
         if not (0 <= a0 <= a1 <= n and 0 <= b0 <= b1 <= n):  # (an empty range: an empty block)
             raise ValueError(f"gram_blocks: block {(a0, a1, b0, b1)} outside 0..{n}")
     name = _name(n, F, blocks)
-    S = ca.SX.sym("S", n, 3 * F)
-    outs: list[ca.SX] = []
-    for a0, a1, b0, b1 in blocks:
-        # (x_b0·x_a0 + x_b1·x_a1) + x_b2·x_a2 per pose (SX's mtimes order), summed in pose order
-        acc = ca.mtimes(S[b0:b1, 0:3], S[a0:a1, 0:3].T)
-        for i in range(1, F):
-            Xi = S[:, 3 * i : 3 * i + 3]
-            acc = acc + ca.mtimes(Xi[b0:b1, :], Xi[a0:a1, :].T)
-        outs.append(acc)
-    register_c_body(name, c_body(n, F, blocks))
-    return ca.Function(name, [S], outs)
+    X = ca.SX.sym("x", n, 3)  # one pose: (x_b0·x_a0 + x_b1·x_a1) + x_b2·x_a2 (SX's mtimes order)
+    pose = ca.Function(f"{name}_pose", [X], [ca.mtimes(X[b0:b1, :], X[a0:a1, :].T) for a0, a1, b0, b1 in blocks])
+    # CasADi writes the summing map as a plain map (map<F>_<pose>) and a sum: both unused by the C loop
+    register_c_body(name, c_body(n, F, blocks), unused=(f"map{F}_{name}_pose", f"{name}_pose"))
+    # the map's sum: cleared, then each pose's products added in pose order (CasADi's Map with reduce_out)
+    return pose.map(name, "serial", F, [], list(range(len(blocks))))
 
 
 def c_body(n: int, F: int, blocks: tuple[Block, ...]) -> str:
@@ -62,28 +57,21 @@ def c_body(n: int, F: int, blocks: tuple[Block, ...]) -> str:
         "  casadi_real *g, *ga, s0, s1, s2;",
         "  casadi_int i, a, b;",
     ]
-    # the first pose's products are assigned, the others added: the operations of gram_blocks' SX
-    # (0 + x would turn a −0 into +0)
+    # cleared, then every pose's products added: the operations of gram_blocks' map
     for k, (a0, a1, b0, b1) in enumerate(blocks):
         na, nb = a1 - a0, b1 - b0
         sym = (a0, a1) == (b0, b1)
         lines += [
             f"  /* block {k}: S[{b0}:{b1}] S[{a0}:{a1}]^T{' (symmetric: upper half, then mirrored)' if sym else ''} */",
             f"  g = res[{k}];",
-            "  if (g && !S) {",
+            "  if (g) {",
             f"    for (a = 0; a < {na * nb}; ++a) g[a] = 0;",
-            "  } else if (g) {",
-            f"    for (i = 0; i < {F}; ++i) {{",
+            f"    if (S) for (i = 0; i < {F}; ++i) {{",
             f"      x0 = S + {3 * n}*i; x1 = x0 + {n}; x2 = x1 + {n};",
             f"      for (a = 0; a < {na}; ++a) {{",
             f"        s0 = x0[{a0}+a]; s1 = x1[{a0}+a]; s2 = x2[{a0}+a]; ga = g + {nb}*a;",
-            "        if (i == 0) {",
-            f"          for (b = {'a' if sym else '0'}; b < {nb}; ++b) "
-            f"ga[b] = (s0*x0[{b0}+b] + s1*x1[{b0}+b]) + s2*x2[{b0}+b];",
-            "        } else {",
-            f"          for (b = {'a' if sym else '0'}; b < {nb}; ++b) "
+            f"        for (b = {'a' if sym else '0'}; b < {nb}; ++b) "
             f"ga[b] += (s0*x0[{b0}+b] + s1*x1[{b0}+b]) + s2*x2[{b0}+b];",
-            "        }",
             "      }",
             "    }",
         ]

@@ -22,36 +22,20 @@ from ..compile import register_c_body
 __all__ = ["cholesky", "chol_solve", "forward_function", "projection"]
 
 
-def _sym_entries(name: str, n: int, m: int) -> tuple[ca.SX, list[list]]:
-    X = ca.SX.sym(name, n, m)
-    return X, [[X[i, j] for j in range(m)] for i in range(n)]
-
-
-def _matrix(rows: list[list], n: int, m: int) -> ca.SX:
-    """A dense n × m SX from nested lists (entries None are 0), written whole (no structural zeros)."""
-    out = ca.SX.zeros(n, m)
-    for i in range(n):
-        for j in range(m):
-            if rows[i][j] is not None:
-                out[i, j] = rows[i][j]
-    return ca.densify(out)
-
-
-def _chol(G: list[list], n: int) -> list[list]:
-    """U (upper; UᵀU = G from G's upper triangle), column by column, the order of :func:`_chol_c`."""
-    U: list[list] = [[None] * n for _ in range(n)]
+def _chol(G: ca.SX, n: int) -> ca.SX:
+    """U (upper; UᵀU = G from G's upper triangle), row by row of U, each entry's operations in the order
+    of :func:`_chol_c` (a row operation is the same operation on each of its entries)."""
+    rows: list[ca.SX] = []
     for j in range(n):
-        acc = G[j][j]
+        acc = G[j, j]
         for k in range(j):
-            acc = acc - U[k][j] * U[k][j]
+            acc = acc - rows[k][0, j] * rows[k][0, j]
         d = ca.sqrt(acc)
-        U[j][j] = d
-        for i in range(j + 1, n):
-            acc = G[j][i]
-            for k in range(j):
-                acc = acc - U[k][j] * U[k][i]
-            U[j][i] = acc / d
-    return U
+        tail = G[j, j + 1 :]
+        for k in range(j):
+            tail = tail - rows[k][0, j] * rows[k][0, j + 1 :]
+        rows.append(ca.horzcat(ca.SX.zeros(1, j), d, tail / d))
+    return ca.densify(ca.vertcat(*rows)) if n else ca.SX.zeros(0, 0)
 
 
 def _chol_c(n: int, G: str, U: str) -> list[str]:
@@ -71,16 +55,16 @@ def _chol_c(n: int, G: str, U: str) -> list[str]:
     ]
 
 
-def _forward(U: list[list], B: list[list], n: int, k: int) -> list[list]:
-    """Y = U⁻ᵀB (U upper triangular), column by column: the order of :func:`_forward_c`."""
-    Y: list[list] = [[None] * k for _ in range(n)]
-    for c in range(k):
-        for i in range(n):
-            acc = B[i][c]
-            for j in range(i):
-                acc = acc - U[j][i] * Y[j][c]
-            Y[i][c] = acc / U[i][i]
-    return Y
+def _forward(U: ca.SX, B: ca.SX) -> ca.SX:
+    """Y = U⁻ᵀB (U upper triangular, B n × k) by rows: the operations of :func:`_forward_c` per entry."""
+    n, k = B.shape
+    Y: list[ca.SX] = []
+    for i in range(n):
+        acc = B[i, :]
+        for j in range(i):
+            acc = acc - U[j, i] * Y[j]
+        Y.append(acc / U[i, i])
+    return ca.vertcat(*Y) if n else ca.SX.zeros(0, k)
 
 
 def _forward_c(n: int, k: int, U: str, B: str, Y: str, ldb: int | None = None, tb: bool = False) -> list[str]:
@@ -111,38 +95,35 @@ def cholesky(n: int) -> ca.Function:
     """G (n × n, symmetric positive definite) → U, upper triangular, UᵀU = G (G's upper triangle is read).
     A G that is not positive definite gives NaNs (the square root of a negative pivot): the callers test
     for them (the fused iteration's point is then not finite, and a proof of conditioning fails)."""
-    G, g = _sym_entries("G", n, n)
+    G = ca.SX.sym("G", n, n)
     name = f"casadical_chol_{n}"
     register_c_body(name, _body(["  if (!res[0]) return 0;", *_chol_c(n, "arg[0]", "res[0]")], [n * n]))
-    return ca.Function(name, [G], [_matrix(_chol(g, n), n, n)])
+    return ca.Function(name, [G], [_chol(G, n)])
 
 
 @cache
 def forward_function(n: int, k: int) -> ca.Function:
     """(U, B) → U⁻ᵀB, U n × n upper triangular, B n × k (the studentization's w_i = U⁻ᵀA_iᵀ of every pose)."""
-    U, u = _sym_entries("U", n, n)
-    B, bb = _sym_entries("B", n, k)
+    U, B = ca.SX.sym("U", n, n), ca.SX.sym("B", n, k)
     name = f"casadical_forward_{n}_{k}"
     register_c_body(
         name, _body(["  if (!res[0]) return 0;", *_forward_c(n, k, "arg[0]", "arg[1]", "res[0]")], [n * n, n * k])
     )
-    return ca.Function(name, [U, B], [_matrix(_forward(u, bb, n, k), n, k)])
+    return ca.Function(name, [U, B], [_forward(U, B)])
 
 
 @cache
 def chol_solve(n: int, k: int) -> ca.Function:
     """(U, B) → G⁻¹B for G = UᵀU (:func:`cholesky`), B n × k: U⁻ᵀ then U⁻¹, back substitution from the
     last row (j ascending in each sum)."""
-    U, u = _sym_entries("U", n, n)
-    B, bb = _sym_entries("B", n, k)
-    Y = _forward(u, bb, n, k)
-    X: list[list] = [[None] * k for _ in range(n)]
-    for c in range(k):
-        for i in reversed(range(n)):
-            acc = Y[i][c]
-            for j in range(i + 1, n):
-                acc = acc - u[i][j] * X[j][c]
-            X[i][c] = acc / u[i][i]
+    U, B = ca.SX.sym("U", n, n), ca.SX.sym("B", n, k)
+    Y = _forward(U, B)
+    X: list = [None] * n
+    for i in reversed(range(n)):
+        acc = Y[i, :]
+        for j in range(i + 1, n):
+            acc = acc - U[i, j] * X[j]
+        X[i] = acc / U[i, i]
     name = f"casadical_chol_solve_{n}_{k}"
     lines = [
         "  casadi_real *X = res[0], *Y = w_;",
@@ -155,7 +136,7 @@ def chol_solve(n: int, k: int) -> ca.Function:
         "  }",
     ]
     register_c_body(name, _body(lines, [n * n, n * k], max(n * k, 1)))
-    return ca.Function(name, [U, B], [_matrix(X, n, k)])
+    return ca.Function(name, [U, B], [ca.vertcat(*X) if n else ca.SX.zeros(0, k)])
 
 
 @cache
@@ -168,13 +149,10 @@ def projection(NT: int, NR: int, gp: bool) -> ca.Function:
     (translation k, rotation j before it) (an input: a constant would be simplified in scalar code).
     """
     n1 = NR + 1
-    U, u = _sym_entries("U", NT, NT)
-    K1, k1 = _sym_entries("K1", n1, n1)
-    K2, k2 = _sym_entries("K2", n1, NT)
+    U, K1, K2 = ca.SX.sym("U", NT, NT), ca.SX.sym("K1", n1, n1), ca.SX.sym("K2", n1, NT)
     ins = [U, K1, K2]
-    Zz = _forward(u, [[k2[c][i] for c in range(n1)] for i in range(NT)], NT, n1)  # U⁻ᵀ K2ᵀ
-    J = [[_minus_dot(k1[a][b], Zz, a, b, NT) for b in range(NR)] for a in range(NR)]
-    r = [[_minus_dot(k1[a][NR], Zz, a, NR, NT)] for a in range(NR)]
+    rows = _minus_gram(K1, _forward(U, K2.T), NR, -1)  # [JᵀJ | −Jᵀρ] = K1[:NR] − ZzᵀZz (Zz = U⁻ᵀK2ᵀ)
+    JtJ, Jtr = rows[:, :NR], rows[:, NR]
     lines = [
         "  casadi_real *JtJ = res[0], *Jtr = res[1], *Z = w_, *Y = w_ + " + str(NT * n1) + ", s;",
         "  const casadi_real *U = arg[0], *K1 = arg[1], *K2 = arg[2];",
@@ -185,17 +163,9 @@ def projection(NT: int, NR: int, gp: bool) -> ca.Function:
     ]
     work = NT * n1
     if gp:
-        K3, k3 = _sym_entries("K3", NR, NT)
-        Mk, mk = _sym_entries("mask", NT, NR)
+        K3, Mk = ca.SX.sym("K3", NR, NT), ca.SX.sym("mask", NT, NR)
         ins += [K3, Mk]
-        Y = _forward(u, [[k3[j][i] * mk[i][j] for j in range(NR)] for i in range(NT)], NT, NR)
-        for a in range(NR):
-            for b in range(NR):
-                if NT:
-                    t = Y[0][a] * Y[0][b]
-                    for kk in range(1, NT):
-                        t = t + Y[kk][a] * Y[kk][b]
-                    J[a][b] = J[a][b] + t
+        JtJ = _minus_gram(JtJ, _forward(U, K3.T * Mk), NR, 1)  # + YᵀY, Y = U⁻ᵀ(K3ᵀ ∘ mask)
         lines += [
             "  {",
             "    const casadi_real *K3 = arg[3], *Mk = arg[4];",
@@ -212,17 +182,22 @@ def projection(NT: int, NR: int, gp: bool) -> ca.Function:
         work += 2 * NT * NR
     name = f"casadical_projection_{NT}_{NR}{'_gp' if gp else ''}"
     register_c_body(name, _body(lines, [x.numel() for x in ins], max(work, 1)))
-    return ca.Function(name, ins, [_matrix(J, NR, NR), _matrix(r, NR, 1)])
+    return ca.Function(name, ins, [JtJ, Jtr])
 
 
-def _minus_dot(k, Zz: list[list], a: int, b: int, NT: int):
-    """k − Σ_k Zz[k][a]·Zz[k][b] (the first product assigned, then added in k's order)."""
-    if NT == 0:
-        return k
-    s = Zz[0][a] * Zz[0][b]
-    for kk in range(1, NT):
-        s = s + Zz[kk][a] * Zz[kk][b]
-    return k - s
+def _minus_gram(K: ca.SX, Z: ca.SX, NR: int, sign: int) -> ca.SX:
+    """Rows a < NR of K ∓ ZᵀZ (``sign`` −1 or +1): s = Z[0,a]·Z[0,:], then + Z[k,a]·Z[k,:] in k's order
+    (the operations of :func:`_minus_dot_c` per entry); K as it is where Z has no rows."""
+    out = []
+    for a in range(NR):
+        if Z.size1() == 0:
+            out.append(K[a, :])
+            continue
+        s = Z[0, a] * Z[0, :]
+        for k in range(1, Z.size1()):
+            s = s + Z[k, a] * Z[k, :]
+        out.append(K[a, :] - s if sign < 0 else K[a, :] + s)
+    return ca.vertcat(*out) if out else ca.SX.zeros(0, K.size2())
 
 
 def _minus_dot_c(NT: int, NR: int, n1: int, out: str, K: str, Za: str, Zb: str, ncols: int, col=None) -> list[str]:
