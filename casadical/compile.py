@@ -290,17 +290,23 @@ _FUNCTION = re.compile(
 )
 
 
+_CALL = re.compile(r"\bcasadi_f\d+\(")
+
+
 def _split(src: str) -> list[str]:
     """CasADi's C of one library as translation units to compile at once: ``[src]``, or, on a machine with
-    two cores or more, the file with its largest function moved to a second unit.
+    two cores or more, the file with its largest leaf functions (calling no other generated function)
+    moved to a second unit, up to half of the file.
 
     The generated per-pose kernels are single functions of thousands of
     lines, and gcc's time is about linear in them: the PUMA's fused kernel
-    (pass A 1170 lines, pass B 2350) compiles in ~0.75 s as two units where
-    one took 1.2 s. The second unit is the file's preamble (helpers and
-    constants, renamed by CasADi's ``CODEGEN_PREFIX``; its exported
-    configuration functions made static) and the function, hidden
-    visibility; in the first its body becomes a call of that one.
+    (pass A 1170 lines, pass B 2350) compiled in ~0.75 s as two units where
+    one took 1.2 s; its library now has several functions of 5–25 KB
+    (per-pose passes, the position Jacobian, the studentization). The
+    second unit is the file's preamble (helpers and constants, renamed by
+    CasADi's ``CODEGEN_PREFIX``; its exported configuration functions made
+    static) and the functions, hidden visibility; in the first each body
+    becomes a call of its moved copy.
     """
     if (os.cpu_count() or 1) < 2:
         return [src]
@@ -308,20 +314,29 @@ def _split(src: str) -> list[str]:
     spans = [(m, src.find("\n}\n", m.end())) for m in defs]
     if not spans or any(e < 0 for _, e in spans):
         return [src]
-    m, end = max(spans, key=lambda me: me[1] - me[0].start())
-    end += 3
-    if end - m.start() < max(20_000, len(src) // 4):  # small: one unit is as fast
+    leaves = sorted(
+        ((m, e + 3) for m, e in spans if not _CALL.search(src, m.end(), e)), key=lambda me: me[0].start() - me[1]
+    )
+    moved, size = [], 0
+    for m, end in leaves:  # largest first, while the second unit stays at most half of the file
+        if size + end - m.start() <= len(src) // 2:
+            moved.append((m, end))
+            size += end - m.start()
+    if size < max(20_000, len(src) // 4):  # small: one unit is as fast
         return [src]
-    name, params = m.group(1), m.group(2)
-    ext = f"casadical_part_{name[len('casadi_') :]}"
     hidden = '__attribute__((visibility("hidden")))'
     unit = (
         f"#define CASADI_CODEGEN_PREFIX\n#define CODEGEN_PREFIX casadical_part_\n"
         f"#define CASADI_SYMBOL_EXPORT static __attribute__((unused))\n{src[: defs[0].start()]}"
-        f"{hidden} int {name}({params}) {{\n{src[m.end() : end]}"
     )
-    stub = f"{hidden} int {ext}({params});\nstatic int {name}({params}) {{ return {ext}(arg, res, iw, w, mem); }}\n"
-    return [src[: m.start()] + stub + src[end:], unit]
+    first = src
+    for m, end in sorted(moved, key=lambda me: -me[0].start()):  # from the end: earlier offsets stay valid
+        name, params = m.group(1), m.group(2)
+        ext = f"casadical_part_{name[len('casadi_') :]}"
+        unit += f"{hidden} int {name}({params}) {{\n{src[m.end() : end]}"
+        stub = f"{hidden} int {ext}({params});\nstatic int {name}({params}) {{ return {ext}(arg, res, iw, w, mem); }}\n"
+        first = first[: m.start()] + stub + first[end:]
+    return [first, unit]
 
 
 def _build(cc: str, src: str, flags: tuple[str, ...], so: Path) -> None:
