@@ -318,8 +318,8 @@ def _split(src: str) -> list[str]:
         ((m, e + 3) for m, e in spans if not _CALL.search(src, m.end(), e)), key=lambda me: me[0].start() - me[1]
     )
     moved, size = [], 0
-    for m, end in leaves:  # largest first, while the second unit stays at most half of the file
-        if size + end - m.start() <= len(src) // 2:
+    for m, end in leaves:  # the largest, then the next largest while the second unit stays at most half the file
+        if not moved or size + end - m.start() <= len(src) // 2:
             moved.append((m, end))
             size += end - m.start()
     if size < max(20_000, len(src) // 4):  # small: one unit is as fast
