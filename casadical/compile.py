@@ -317,7 +317,8 @@ def _split(src: str) -> list[str]:
     leaves = sorted(
         ((m, e + 3) for m, e in spans if not _CALL.search(src, m.end(), e)), key=lambda me: me[0].start() - me[1]
     )
-    moved, size = [], 0
+    moved: list[tuple[re.Match, int]] = []
+    size = 0
     for m, end in leaves:  # the largest, then the next largest while the second unit stays at most half the file
         if not moved or size + end - m.start() <= len(src) // 2:
             moved.append((m, end))
