@@ -621,12 +621,15 @@ class _FusedCall:
     def __call__(self, r) -> list[np.ndarray]:
         self.r[:] = r
         self._eval()
-        if self.buf.ret():
+        if _BUFFER_RET(self.buf):  # FunctionBuffer.ret without its Python wrapper (~0.3 µs a call)
             raise RuntimeError(f"{self.nf.name}: evaluation failed")
         return self.out
 
     def __reduce__(self):  # a C buffer cannot be pickled: a copy of the problem builds its own
         return (_no_call, ())
+
+
+_BUFFER_RET = getattr(getattr(ca, "_casadi", None), "FunctionBuffer_ret", None) or (lambda buf: buf.ret())
 
 
 def _no_call():
@@ -928,14 +931,14 @@ class GramEvaluator:
         self.evaluations += 1
         call = self._call
         out = call(r)
+        NR = self.k.NR
         if isinstance(call, _FusedCall):  # one copy of the output buffer, viewed per output
             flat = call.flat.copy()
-            out = [flat[s] for s in call._slices]
-        else:
-            out = [o.copy() for o in out]
-        JtJ, Jtr, c, t, dr, aux = out
-        NR = self.k.NR
-        self._aux = aux.tolist()  # for the point made of this evaluation (start, point)
+            sJ, sr, sc, st, sd, sa = call._slices
+            self._aux = flat[sa].tolist()  # for the point made of this evaluation (start, point)
+            return flat[sJ].reshape(NR, NR), flat[sr], float(flat[sc.start]), flat[st], flat[sd]
+        JtJ, Jtr, c, t, dr, aux = (o.copy() for o in out)
+        self._aux = aux.tolist()
         return JtJ.reshape(NR, NR), Jtr, float(c[0]), t, dr
 
     def evaluate(self, r):
