@@ -160,17 +160,9 @@ class GramKernels:
     @staticmethod
     def _pose_functions(fm, golub_pereyra: bool):
         """Per-pose pass-A and pass-B sums as SX Functions of (cos/sin r, [t], features, p, w)."""
-        NR, NT, n = fm.n_rot, fm.n_trans, fm.n_joints
-        # parameters: cos/sin of r; per pose: cos/sin of the joints and q (for prismatic
-        # joints), precomputed once per solve — trig is most of a pose's cost otherwise
-        cs = ca.SX.sym("cs", 2 * NR)
-        cr, sr = cs[:NR], cs[NR:]
-        t = ca.SX.sym("t", NT)
-        x = ca.SX.sym("x", 3 * n)
-        cq, sq, q = x[:n], x[n : 2 * n], x[2 * n :]
-        p = ca.SX.sym("p", 3)
-        w = ca.SX.sym("w")
-        _, R, c = _walk(fm, q, None, (cq, sq, cr, sr))
+        NR, NT = fm.n_rot, fm.n_trans
+        cs, t, x, p, w, q, trig = _pose_symbols(fm)
+        _, R, c = _walk(fm, q, None, trig)
         y = p - c
         # the weight enters as √w on the factors (w is 1, or 0 for padding poses: the same numbers
         # as w·(product), a few dozen multiplications per pose instead of one per output entry)
@@ -178,7 +170,7 @@ class GramKernels:
         Rw, yw = sw * R, sw * y
         fA = ca.Function("gram_a", [cs, x, p, w], [ca.triu(ca.mtimes(Rw.T, Rw)), ca.mtimes(Rw.T, yw), ca.dot(yw, yw)])
         # pass B walks the chain once for R, c (the same operations as _walk) and D
-        R, c, D, zs, before = _rotation_derivatives(fm, q, (cq, sq, cr, sr), t)
+        R, c, D, zs, before = _rotation_derivatives(fm, q, trig, t)
         Rw = sw * R
         e = p - c - ca.mtimes(R, t)
         Dw, ew = sw * D, sw * e
@@ -206,18 +198,12 @@ class GramKernels:
         :func:`.gram_blocks.gram_blocks`: pass A (cs, x, p, w) → [R | y]ᵀ, (N_T+1) × 3; pass B
         (cs, t, x, p, w) → [D | e | R (| W)]ᵀ with W_j = e × z_j (Σ RᵀW masked by the rotations before each
         translation is the Golub–Pereyra Σ (∂R/∂r)ᵀe), all weighted by √w; and the mask."""
-        NR, NT, n = fm.n_rot, fm.n_trans, fm.n_joints
-        cs = ca.SX.sym("cs", 2 * NR)
-        cr, sr = cs[:NR], cs[NR:]
-        t = ca.SX.sym("t", NT)
-        x = ca.SX.sym("x", 3 * n)
-        cq, sq, q = x[:n], x[n : 2 * n], x[2 * n :]
-        p = ca.SX.sym("p", 3)
-        w = ca.SX.sym("w")
+        NR, NT = fm.n_rot, fm.n_trans
+        cs, t, x, p, w, q, trig = _pose_symbols(fm)
         sw = ca.sqrt(w)
-        _, R, c = _walk(fm, q, None, (cq, sq, cr, sr))
+        _, R, c = _walk(fm, q, None, trig)
         sA = ca.Function("stack_a", [cs, x, p, w], [ca.horzcat(sw * R, sw * (p - c)).T])
-        R, c, D, zs, before = _rotation_derivatives(fm, q, (cq, sq, cr, sr), t)
+        R, c, D, zs, before = _rotation_derivatives(fm, q, trig, t)
         ew = sw * (p - c - ca.mtimes(R, t))
         cols = [sw * D, ew, sw * R]
         if golub_pereyra:
@@ -229,12 +215,13 @@ class GramKernels:
         return sA, sB, mask
 
     def _fused_function(self, F: int) -> ca.Function:
-        """One call per iteration for up to F poses: r → (JᵀJ, Jᵀρ, ½Σeᵀe, t, Δr).
+        """One call per iteration for up to F poses: r → (JᵀJ, Jᵀρ, ½Σeᵀe, t, Δr, the scalars of :func:`_aux`).
 
-        Pass A, the solve for t (QR), pass B, the projection onto the normal
+        Pass A, the solve for t (Cholesky of G_RR), pass B, the projection onto the normal
         equations of J_p (plus the Golub–Pereyra term if the kernels have
         it) and the Gauss–Newton step with the damping of
-        :func:`_damped_solve` (10⁻¹⁰ of the largest diagonal entry), all in
+        :func:`_damped_solve` (10⁻¹⁰ of the largest diagonal entry; by Cholesky,
+        NaN where even the damped JᵀJ is not positive definite: numpy's solve then), all in
         generated code: the per-call overhead of small numpy linear algebra
         is most of a small solve's time otherwise. The per-pose factors are
         stacked and their sums over poses formed by the C loop of
@@ -336,6 +323,19 @@ class GramKernels:
                 out[5] += res[5]
         out[0] = _sym(out[0])
         return out
+
+
+def _pose_symbols(fm):
+    """The per-pose kernels' symbols: cos/sin of r (the parameters), t, the pose's features x = [cos q, sin q,
+    q] (cos/sin of the joints and q for prismatic ones, precomputed once per solve: trig is most of a pose's
+    cost otherwise), the measured point p and the weight w; and q and the trig tuple of :func:`_walk`."""
+    NR, NT, n = fm.n_rot, fm.n_trans, fm.n_joints
+    cs = ca.SX.sym("cs", 2 * NR)
+    t = ca.SX.sym("t", NT)
+    x = ca.SX.sym("x", 3 * n)
+    p = ca.SX.sym("p", 3)
+    w = ca.SX.sym("w")
+    return cs, t, x, p, w, x[2 * n :], (x[:n], x[n : 2 * n], cs[:NR], cs[NR:])
 
 
 def _aux(JtJ: ca.MX, Jtr: ca.MX, dr: ca.MX) -> ca.MX:
