@@ -681,35 +681,37 @@ class Compensator:
         return CompensationResult(values, self.T_reg, self.registration_rms_mm, q_cmd, q_before, kind, pose, notes)
 
     def _table(self, T, q_cmd, q_before, sol: Solution, pose: bool, labels):
+        """``compensated.csv``'s table: its float columns one Fortran-ordered block that pandas takes without
+        a copy, the poses' forward kinematics block by block (at 10⁶ targets a dict of columns cost a
+        200 MB consolidating copy, and each (M, 4, 4) pose array 128 MB)."""
         import pandas as pd
 
         from .rotations import geodesic_angle
 
         M, n = q_cmd.shape
-        Tb = self.fk("cal", q_before)
-        before = np.linalg.norm(Tb[:, :3, 3] - T[:, :3, 3], axis=1)
-        rot_b = np.degrees(geodesic_angle(Tb[:, :3, :3], T[:, :3, :3])) if pose else np.nan
-        del Tb  # 128 MB at 10⁶ targets
-        Tc = self.fk("nom", q_cmd)
-        d = {"pose": labels if labels is not None else np.arange(1, M + 1)}
-        qf = q_cmd.copy()
+        cols = columns(n)
+        floats = cols[1 : n + 18]  # q…, x/y/z_ctrl, r11…r33_ctrl, the errors and sigma_pred_mm
+        F = np.empty((M, len(floats)), order="F")
         for j, e in enumerate(self.cal.joints):
-            d[f"q{j + 1}"] = np.degrees(qf[:, j]) if e.kind == "R" else qf[:, j]
-        for k, c in enumerate("xyz"):
-            d[f"{c}_ctrl"] = Tc[:, k, 3]
-        for i in range(3):
-            for j in range(3):
-                d[f"r{i + 1}{j + 1}_ctrl"] = Tc[:, i, j]
-        d["error_before_mm"] = before
+            F[:, j] = np.degrees(q_cmd[:, j]) if e.kind == "R" else q_cmd[:, j]
+        for a in range(0, M, BLOCK):
+            b = min(a + BLOCK, M)
+            Tb = self.fk("cal", q_before[a:b])
+            F[a:b, n + 12] = np.linalg.norm(Tb[:, :3, 3] - T[a:b, :3, 3], axis=1)
+            F[a:b, n + 13] = np.degrees(geodesic_angle(Tb[:, :3, :3], T[a:b, :3, :3])) if pose else np.nan
+            Tc = self.fk("nom", q_cmd[a:b])
+            F[a:b, n : n + 3] = Tc[:, :3, 3]
+            F[a:b, n + 3 : n + 12] = Tc[:, :3, :3].reshape(b - a, 9)  # r11, r12, …, r33
         ok = sol.status == "ok"
-        d["rot_error_before_deg"] = rot_b
-        d["error_after_mm"] = np.where(ok, sol.pos_res, np.nan)
-        d["rot_error_after_deg"] = np.where(ok, np.degrees(sol.rot_res), np.nan) if pose else np.nan
-        d["sigma_pred_mm"] = self.sigma_pred(q_cmd)
-        d["status"] = sol.status
-        d["message"] = sol.message
-        d["iterations"] = sol.iterations
-        return pd.DataFrame(d, columns=columns(n))
+        F[:, n + 14] = np.where(ok, sol.pos_res, np.nan)
+        F[:, n + 15] = np.where(ok, np.degrees(sol.rot_res), np.nan) if pose else np.nan
+        F[:, n + 16] = self.sigma_pred(q_cmd)
+        df = pd.DataFrame(F, columns=floats, copy=False)
+        df.insert(0, "pose", labels if labels is not None else np.arange(1, M + 1))
+        df["status"] = sol.status
+        df["message"] = sol.message
+        df["iterations"] = sol.iterations
+        return df
 
 
 def _check_compatible(a: RobotModel, b: RobotModel) -> None:
