@@ -239,21 +239,8 @@ def _n_params(prep) -> int:
 
 
 def _position_jacobian(kin, eta: np.ndarray, Q: np.ndarray) -> np.ndarray:
-    """J (3M × N) of :meth:`Kinematics.jacobian_batch`; for a few poses through a ``Function.buffer()`` call
-    of the densified map (``Function.__call__``'s DM conversions: 138 µs of 182 for the PUMA's 24 poses)."""
-    M = Q.shape[0]
-    if not 0 < M <= 256:
-        return kin.jacobian_batch(eta, Q)[1]
-    from .compile import NativeFunction
-
-    N = kin.position_jacobian.size1_in(1)
-    key = ("position_jacobian_buffer", M)
-    nf = kin._maps.get(key)
-    if nf is None:  # eta is one input for all poses
-        nf = NativeFunction(kin.position_jacobian_dense().map(f"position_jacobian_b{M}", "serial", M, [1], []))
-        kin._maps[key] = nf
-    out = nf.raw(np.ascontiguousarray(Q, dtype=float), np.asarray(eta, float))[1]  # 3 × N·M, column-major
-    return out.reshape(M, N, 3).transpose(0, 2, 1).reshape(3 * M, N)
+    """J (3M × N) of :meth:`Kinematics.jacobian_batch` (a buffer call for a few poses)."""
+    return kin.jacobian_batch(eta, Q)[1]
 
 
 def _leverage(

@@ -15,6 +15,7 @@ lengths.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -189,6 +190,7 @@ class Kinematics:
             "pose_error_jacobian", [q, eta, Tm], [e6, ca.jacobian(e6, eta)], ["q", "eta", "Tm"], ["e", "J"]
         )
         self._maps: dict[tuple[str, int], ca.Function] = {}
+        self._buffers: dict[int, Any] = {}  # pose count → NativeFunction of the densified Jacobian map
         self._rot_sym = (q, eta, r, Rot, Rot_r)  # for the rotation-log Functions, built on first use
         self._rot_fns: dict[str, ca.Function] = {}
 
@@ -288,7 +290,29 @@ class Kinematics:
         return self.mapped("position", Q.shape[0])(Q.T, eta).full().T
 
     def jacobian_batch(self, eta, Q) -> tuple[np.ndarray, np.ndarray]:
-        """Stacked positions (3M,) and position Jacobian J (3M × N), eq. 2.10/2.12."""
+        """Stacked positions (3M,) and position Jacobian J (3M × N), eq. 2.10/2.12.
+
+        Up to 256 poses through a ``Function.buffer()`` call of the densified map, η one input for all
+        poses (``Function.__call__``'s DM conversions were 138 µs of 182 for the PUMA's 24 poses; a fleet
+        robot's rank decisions make eight such calls): the same expressions, the same numbers
+        (:meth:`jacobian_call`, tests/test_fit_quality_fast.py).
+        """
+        Qt = self._q(Q)
+        M = Qt.shape[1]
+        if not 0 < M <= 256:
+            return self.jacobian_call(eta, Q)
+        N = self.model.n_params
+        nf = self._buffers.get(M)
+        if nf is None:
+            from .compile import NativeFunction
+
+            f = self.position_jacobian_dense().map(f"position_jacobian_b{M}", "serial", M, [1], [])
+            nf = self._buffers[M] = NativeFunction(f)
+        p, J = nf.raw(np.ascontiguousarray(Qt.T), self._vec(eta, N, "eta"))  # (column-major: 3 × M, 3 × N·M)
+        return p.copy(), J.reshape(M, N, 3).transpose(0, 2, 1).reshape(3 * M, N)
+
+    def jacobian_call(self, eta, Q) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`jacobian_batch` through ``Function.__call__`` of ``position_jacobian.map(M)``."""
         Qt = self._q(Q)
         M = Qt.shape[1]
         p, J = self.mapped("position_jacobian", M)(Qt, self._vec(eta, self.model.n_params, "eta"))

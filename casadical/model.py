@@ -198,54 +198,68 @@ class RobotModel:
         self.elements = tuple(_assign_names(self.elements, self.source))
 
     # --- structure -------------------------------------------------------
+    def _layout(self) -> tuple:
+        """(elements, parameters, joints, rot_index, trans_index), computed once per elements tuple (the
+        tuple is never changed in place, only replaced): the properties below are read ~80 times per
+        fleet robot, 1 ms of its ~10 ms when each rebuilt its list."""
+        els = self.elements
+        hit = self.__dict__.get("_layout_cache")
+        if hit is None or hit[0] is not els:
+            params = tuple(e for e in els if e.is_identified and not e.is_active)
+            rot = np.array([i for i, e in enumerate(params) if e.kind == "R"], dtype=int)
+            trans = np.array([i for i, e in enumerate(params) if e.kind == "T"], dtype=int)
+            hit = (els, params, tuple(e for e in els if e.is_active), rot, trans)
+            self.__dict__["_layout_cache"] = hit
+        return hit
+
     @property
     def joints(self) -> list[Element]:
         """Active elements (joints) in chain order."""
-        return [e for e in self.elements if e.is_active]
+        return list(self._layout()[2])
 
     @property
     def n_joints(self) -> int:
-        return len(self.joints)
+        return len(self._layout()[2])
 
     @property
     def n_revolute(self) -> int:
-        return sum(1 for e in self.joints if e.kind == "R")
+        return sum(1 for e in self._layout()[2] if e.kind == "R")
 
     @property
     def n_prismatic(self) -> int:
-        return sum(1 for e in self.joints if e.kind == "T")
+        return sum(1 for e in self._layout()[2] if e.kind == "T")
 
     @property
     def parameters(self) -> list[Element]:
         """Identified constant elements (the parameters eta) in chain order."""
-        return [e for e in self.elements if e.is_identified and not e.is_active]
+        return list(self._layout()[1])
 
     @property
     def names(self) -> list[str]:
         """Names of eta in chain order (the order of every eta vector)."""
-        return [e.name for e in self.parameters]
+        return [e.name for e in self._layout()[1]]
 
     @property
     def n_params(self) -> int:
-        return len(self.parameters)
+        return len(self._layout()[1])
 
     @property
     def rot_index(self) -> np.ndarray:
         """Positions in eta of the rotational parameters r."""
-        return np.array([i for i, e in enumerate(self.parameters) if e.kind == "R"], dtype=int)
+        return self._layout()[3].copy()
 
     @property
     def trans_index(self) -> np.ndarray:
         """Positions in eta of the translational parameters t."""
-        return np.array([i for i, e in enumerate(self.parameters) if e.kind == "T"], dtype=int)
+        return self._layout()[4].copy()
 
     @property
     def n_rot(self) -> int:
-        return len(self.rot_index)
+        return len(self._layout()[3])
 
     @property
     def n_trans(self) -> int:
-        return len(self.trans_index)
+        return len(self._layout()[4])
 
     @property
     def has_orientation(self) -> bool:

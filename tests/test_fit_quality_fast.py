@@ -28,7 +28,10 @@ def puma():
 def test_position_jacobian_buffer_and_kernel_match_jacobian_batch(puma):
     prep, res = puma
     eta = res.eta[prep.free]
-    J0 = prep.kin.jacobian_batch(eta, prep.Q)[1]
+    p0, J0 = prep.kin.jacobian_call(eta, prep.Q)  # Function.__call__ of the sparse map: the reference
+    pb, Jb = prep.kin.jacobian_batch(eta, prep.Q)  # the buffer call of the densified one
+    np.testing.assert_array_equal(Jb, J0)
+    np.testing.assert_array_equal(pb, p0)
     np.testing.assert_array_equal(_position_jacobian(prep.kin, eta, prep.Q), J0)
     got = positions_jacobian(prep, eta)  # the compiled kernel beside the fused iteration's
     assert got is not None
