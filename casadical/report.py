@@ -445,9 +445,17 @@ def fit_statistics(
     user = len(set(res.fixed_user) & set(res.names))
     joint = k["n_rows"] == 6 * k["n_poses"]
     weighted = bool(res.extra.get("weighted_cost"))
+    by_kind = res.extra.get("rows_by_kind")  # setups: rows of several kinds (targets, contacts, priors)
+    what = (
+        "; ".join(
+            f"{kind}: {n // max(per, 1)} × {per} row{'s' if per > 1 else ''}" for kind, (n, per) in by_kind.items()
+        )
+        if by_kind
+        else f"{'x, y, z and 3 rotation rows' if joint else 'x, y, z'} per pose"
+    )
     rows = [
         ("poses", f"{k['n_poses']}"),
-        ("residual rows", f"{k['n_rows']} ({'x, y, z and 3 rotation rows' if joint else 'x, y, z'} per pose)"),
+        ("residual rows", f"{k['n_rows']} ({what})"),
         ("free parameters", f"{k['n_free']}"),
         ("fixed parameters", f"{k['n_fixed']} ({user} by the user, {k['n_fixed'] - user} unidentifiable)"),
         ("degrees of freedom", f"{k['dof']}"),

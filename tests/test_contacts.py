@@ -11,6 +11,7 @@ Cramér–Rao standard deviation. A plane-contact set is recovered within its id
 from __future__ import annotations
 
 import importlib.util
+import re
 import subprocess
 import sys
 import warnings
@@ -365,6 +366,9 @@ def test_plane_file_reads_and_fits(tmp_path):
     params = pd.read_csv(out / "parameters.csv").set_index("name")
     assert {"setup.plane.table.ry", "setup.plane.table.rx", "setup.plane.table.tx"} <= set(params.index)
     assert "the base transform and the scale cannot be determined" in proc.stdout
+    # the report says what the rows are: one per touch of the plane (not "x, y, z per pose")
+    n = len(pd.read_csv(DATA / "plane.csv"))
+    assert re.search(rf"residual rows +{n} \(plane: {n} × 1 row\)", proc.stdout)
 
 
 def _write(tmp_path, text: str) -> Path:

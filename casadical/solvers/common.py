@@ -355,6 +355,12 @@ def finish(
         n_residuals=int(prep.n_rows) if prep.setups else int(prep.y.size) * (2 if _joint_rows(prep) else 1),
     )
     res.extra.setdefault("weighted_cost", bool(rows_active(prep)))  # cost in σ units, not mm²
+    if prep.setups:  # what the rows are (the report's "residual rows"): kind → (rows, rows per sighting)
+        kinds: dict[str, list[int]] = {}
+        for o in prep.observations:
+            k = kinds.setdefault(o.kind, [0, len(o.row_labels)])
+            k[0] += int(o.n_rows)
+        res.extra["rows_by_kind"] = {k: tuple(v) for k, v in kinds.items()}
     # rank, conditioning and uncertainty: computed on first access by the analysis layer (conditioning at
     # this eta; rank and uncertainty at the result's final eta, after an orientation step)
     res.analysis = FitAnalysis(prep, res, eta_free, scaling, conditioning)
