@@ -154,20 +154,28 @@ def test_gram_blocks_hand_written_c_matches_numpy_and_the_vm(tmp_path, monkeypat
         gram_blocks(n, F, ((0, 10, 0, 4),))
 
 
+def _gmf_prep():
+    g = cc.gmf_theoretical(M=21, seed=2, noise_mm=0.2)  # prismatic joints; 21 poses: padded to 24
+    prep = prepare(g.model, g.data, Options())
+    return prep, prep.eta0[prep.free_model.rot_index] + 1e-3
+
+
+@pytest.mark.parametrize("robot", ["puma", "gmf"])
 @pytest.mark.parametrize("gp", [False, True])
-def test_fused_kernel_native_and_vm_agree(puma, gp):
+def test_fused_kernel_native_and_vm_agree(puma, gp, robot):
     """The fused iteration's library (C Gram loops, Cholesky solves) against the same Function on CasADi's
     virtual machine, which serves a cold cache while the library compiles: the same bits (else a result
-    would depend on the state of the kernel cache)."""
-    prep, r = puma
+    would depend on the state of the kernel cache). Also for the GMF's prismatic joints and padding poses."""
+    prep, r = puma if robot == "puma" else _gmf_prep()
     from casadical.compile import join_background
 
     k = kernels_for(prep.kin, 4096, gp)
     k.fused(prep.M)
     join_background()  # a cold cache compiles in the background
     nat = k.fused(prep.M)
-    assert k._calls.is_native("F24")
-    vm = k._calls._functions(["F24"])[0]
+    key = f"F{-(-prep.M // 8) * 8}"
+    assert k._calls.is_native(key)
+    vm = k._calls._functions([key])[0]
     X, P, W = (a.T for a in _fused_inputs(prep, k))  # (F, k) C-ordered: the kernel's k × F inputs
     for a, b in zip(nat(r, X, P, W), vm(r, X, P, W)):
         assert a.tobytes() == np.array(b).tobytes()
