@@ -93,11 +93,13 @@ class GramKernels:
         # compiled in the background while the first small solve runs on CasADi's virtual machine)
         # (the position Jacobian for the fit statistics at a small fit's solution shares its fused library;
         # -O3, no fast-math, so the same numbers: PUMA varpro 0.93 -> 0.89 ms, two-step 0.68 -> 0.67 ms,
-        # scripts/bench_small_solve.py, 3 runs each)
+        # scripts/bench_small_solve.py, 3 runs each; the C loops vectorised at -O3 only: 11.8 against 14.0 µs
+        # a call at -O2; no contraction into FMA, which gcc does by default where the CPU has it (not
+        # x86-64's baseline): the library computes the bits of the VM that serves a cold cache)
         groups = {
             "maps": KernelGroup(tuple(k for k in names if k[0] not in "FJS")),
             **{
-                f"F{F}": KernelGroup((f"F{F}", f"J{F}", f"S{F}"), flags=("-O3",), background=True)
+                f"F{F}": KernelGroup((f"F{F}", f"J{F}", f"S{F}"), flags=("-O3", "-ffp-contract=off"), background=True)
                 for F in FUSED_CAPACITIES
             },
         }
