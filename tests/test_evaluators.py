@@ -246,7 +246,7 @@ def test_small_linear_algebra_c_loops_are_their_scalar_functions(tmp_path, monke
     ]
     funcs = [f for f, _, _ in cases]
     src = cmp._generate(funcs, "probe")
-    assert all(f"/* {f.name()}:(" in src for f in funcs) and src.count("acc = acc - ") >= len(funcs)
+    assert all(f"/* {f.name()}:(" in src for f in funcs) and src.count("casadi_int i, j, k, c, a, b;") == len(funcs)
     lib = cmp.compiled_library(funcs, "sx_linalg_probe", flags=("-O3",))
     for f, args, refs in cases:
         nat, vm = lib[f.name()].call([ca.DM(a) for a in args]), f.call([ca.DM(a) for a in args])

@@ -68,13 +68,37 @@ def _forward(U: ca.SX, B: ca.SX) -> ca.SX:
 
 
 def _forward_c(n: int, k: int, U: str, B: str, Y: str, ldb: int | None = None, tb: bool = False) -> list[str]:
-    """C of :func:`_forward`; B (n × k) at ``B[i + n·c]``, or ``B[c + ldb·i]`` if ``tb`` (B's transpose stored)."""
+    """C of :func:`_forward`; B (n × k) at ``B[i + n·c]``, or ``B[c + ldb·i]`` if ``tb`` (B's transpose stored).
+
+    Row by row of Y with the k columns innermost, in a row-major copy: each entry's operations in their
+    order (B, then − U[j,i]·Y[j,c] for j ascending, then / U[i,i]), k independent sums at once, which gcc
+    vectorises (one entry at a time, each subtraction waited on the last: the studentization's U⁻ᵀA of
+    72 columns took 13.6 µs)."""
     b = f"{B}[c + {ldb}*i]" if tb else f"{B}[i + {n}*c]"
+    return _rows_c(
+        n,
+        k,
+        f"      for (c = 0; c < {k}; ++c) yi[c] = {b};",
+        "j = 0; j < i; ++j",
+        f"{U}[j + {n}*i]",
+        f"{U}[i + {n}*i]",
+        f"for (i = 0; i < {n}; ++i)",
+        Y,
+    )
+
+
+def _rows_c(n: int, k: int, init: str, js: str, uji: str, uii: str, rows: str, Y: str) -> list[str]:
+    """A triangular substitution row by row (``rows``: the order of i), the k columns of a row innermost."""
     return [
-        f"  for (c = 0; c < {k}; ++c) for (i = 0; i < {n}; ++i) {{",
-        f"    acc = {b};",
-        f"    for (j = 0; j < i; ++j) acc = acc - {U}[j + {n}*i]*{Y}[j + {n}*c];",
-        f"    {Y}[i + {n}*c] = acc / {U}[i + {n}*i];",
+        "  {",
+        f"    casadi_real yr_[{max(n * k, 1)}], *yi;",
+        f"    {rows} {{",
+        f"      yi = yr_ + {k}*i;",
+        init,
+        f"      for ({js}) {{ d = {uji}; for (c = 0; c < {k}; ++c) yi[c] = yi[c] - d*yr_[c + {k}*j]; }}",
+        f"      d = {uii}; for (c = 0; c < {k}; ++c) yi[c] = yi[c] / d;",
+        "    }",
+        f"    for (c = 0; c < {k}; ++c) for (i = 0; i < {n}; ++i) {Y}[i + {n}*c] = yr_[c + {k}*i];",
         "  }",
     ]
 
@@ -129,11 +153,16 @@ def chol_solve(n: int, k: int) -> ca.Function:
         "  casadi_real *X = res[0], *Y = w_;",
         "  if (!X) return 0;",
         *_forward_c(n, k, "arg[0]", "arg[1]", "Y"),
-        f"  for (c = 0; c < {k}; ++c) for (i = {n - 1}; i >= 0; --i) {{",
-        f"    acc = Y[i + {n}*c];",
-        f"    for (j = i + 1; j < {n}; ++j) acc = acc - arg[0][i + {n}*j]*X[j + {n}*c];",
-        f"    X[i + {n}*c] = acc / arg[0][i + {n}*i];",
-        "  }",
+        *_rows_c(
+            n,
+            k,
+            f"      for (c = 0; c < {k}; ++c) yi[c] = Y[i + {n}*c];",
+            f"j = i + 1; j < {n}; ++j",
+            f"arg[0][i + {n}*j]",
+            f"arg[0][i + {n}*i]",
+            f"for (i = {n - 1}; i >= 0; --i)",
+            "X",
+        ),
     ]
     register_c_body(name, _body(lines, [n * n, n * k], max(n * k, 1)))
     return ca.Function(name, [U, B], [ca.vertcat(*X) if n else ca.SX.zeros(0, k)])
