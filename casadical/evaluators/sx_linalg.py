@@ -67,7 +67,9 @@ def _forward(U: ca.SX, B: ca.SX) -> ca.SX:
     return ca.vertcat(*Y) if n else ca.SX.zeros(0, k)
 
 
-def _forward_c(n: int, k: int, U: str, B: str, Y: str, ldb: int | None = None, tb: bool = False) -> list[str]:
+def _forward_c(
+    n: int, k: int, U: str, B: str, Y: str, ldb: int | None = None, tb: bool = False, row_major: bool = False
+) -> list[str]:
     """C of :func:`_forward`; B (n × k) at ``B[i + n·c]``, or ``B[c + ldb·i]`` if ``tb`` (B's transpose stored).
 
     Row by row of Y with the k columns innermost, in a row-major copy: each entry's operations in their
@@ -84,23 +86,27 @@ def _forward_c(n: int, k: int, U: str, B: str, Y: str, ldb: int | None = None, t
         f"{U}[i + {n}*i]",
         f"for (i = 0; i < {n}; ++i)",
         Y,
+        row_major,
     )
 
 
-def _rows_c(n: int, k: int, init: str, js: str, uji: str, uii: str, rows: str, Y: str) -> list[str]:
-    """A triangular substitution row by row (``rows``: the order of i), the k columns of a row innermost."""
-    return [
+def _rows_c(n: int, k: int, init: str, js: str, uji: str, uii: str, rows: str, Y: str, row_major=False) -> list[str]:
+    """A triangular substitution row by row (``rows``: the order of i), the k columns of a row innermost;
+    the result column-major in ``Y`` (from a row-major copy), or ``row_major`` in ``Y`` itself."""
+    yr = Y if row_major else "yr_"
+    out = [
         "  {",
-        f"    casadi_real yr_[{max(n * k, 1)}], *yi;",
+        f"    casadi_real {'' if row_major else f'yr_[{max(n * k, 1)}], '}*yi;",
         f"    {rows} {{",
-        f"      yi = yr_ + {k}*i;",
+        f"      yi = {yr} + {k}*i;",
         init,
-        f"      for ({js}) {{ d = {uji}; for (c = 0; c < {k}; ++c) yi[c] = yi[c] - d*yr_[c + {k}*j]; }}",
+        f"      for ({js}) {{ d = {uji}; for (c = 0; c < {k}; ++c) yi[c] = yi[c] - d*{yr}[c + {k}*j]; }}",
         f"      d = {uii}; for (c = 0; c < {k}; ++c) yi[c] = yi[c] / d;",
         "    }",
-        f"    for (c = 0; c < {k}; ++c) for (i = 0; i < {n}; ++i) {Y}[i + {n}*c] = yr_[c + {k}*i];",
-        "  }",
     ]
+    if not row_major:
+        out.append(f"    for (c = 0; c < {k}; ++c) for (i = 0; i < {n}; ++i) {Y}[i + {n}*c] = yr_[c + {k}*i];")
+    return out + ["  }"]
 
 
 _DECL = "  casadi_int i, j, k, c, a, b;\n  casadi_real acc, d;\n  (void)i; (void)j; (void)k; (void)c; (void)a; (void)b; (void)d;\n"
@@ -186,9 +192,8 @@ def projection(NT: int, NR: int, gp: bool) -> ca.Function:
         "  casadi_real *JtJ = res[0], *Jtr = res[1], *Z = w_, *Y = w_ + " + str(NT * n1) + ", s;",
         "  const casadi_real *U = arg[0], *K1 = arg[1], *K2 = arg[2];",
         "  if (!JtJ || !Jtr) return 1;",
-        *_forward_c(NT, n1, "U", "K2", "Z", ldb=n1, tb=True),
-        *_minus_dot_c(NT, NR, n1, "JtJ", "K1", "Z", "Z", NR),
-        *_minus_dot_c(NT, NR, n1, "Jtr", "K1", "Z", "Z", 1, col=NR),
+        *_forward_c(NT, n1, "U", "K2", "Z", ldb=n1, tb=True, row_major=True),
+        *_gram_rows_c(NT, NR, n1, "Z", "JtJ", "Jtr", "K1", "-"),
     ]
     work = NT * n1
     if gp:
@@ -200,12 +205,8 @@ def projection(NT: int, NR: int, gp: bool) -> ca.Function:
             "    const casadi_real *K3 = arg[3], *Mk = arg[4];",
             "    casadi_real *G = Y + " + str(NT * NR) + ";",
             f"    for (j = 0; j < {NR}; ++j) for (i = 0; i < {NT}; ++i) G[i + {NT}*j] = K3[j + {NR}*i]*Mk[i + {NT}*j];",
-            *["  " + x for x in _forward_c(NT, NR, "U", "G", "Y")],
-            f"    for (b = 0; b < {NR}; ++b) for (a = 0; a < {NR}; ++a) if ({NT} > 0) {{",
-            f"      s = Y[{NT}*a]*Y[{NT}*b];",
-            f"      for (k = 1; k < {NT}; ++k) s = s + Y[k + {NT}*a]*Y[k + {NT}*b];",
-            f"      JtJ[a + {NR}*b] = JtJ[a + {NR}*b] + s;",
-            "    }",
+            *["  " + x for x in _forward_c(NT, NR, "U", "G", "Y", row_major=True)],
+            *["  " + x for x in _gram_rows_c(NT, NR, NR, "Y", "JtJ", None, "JtJ", "+")],
             "  }",
         ]
         work += 2 * NT * NR
@@ -229,14 +230,20 @@ def _minus_gram(K: ca.SX, Z: ca.SX, NR: int, sign: int) -> ca.SX:
     return ca.vertcat(*out) if out else ca.SX.zeros(0, K.size2())
 
 
-def _minus_dot_c(NT: int, NR: int, n1: int, out: str, K: str, Za: str, Zb: str, ncols: int, col=None) -> list[str]:
-    """C of :func:`_minus_dot` for the NR × ``ncols`` block of ``out`` (columns b, or the one column ``col``)."""
-    bcol = f"{col}" if col is not None else "b"
-    return [
-        f"  for (b = 0; b < {ncols}; ++b) for (a = 0; a < {NR}; ++a) {{",
-        f"    if ({NT} == 0) {{ {out}[a + {NR}*b] = {K}[a + {n1}*{bcol}]; continue; }}",
-        f"    s = {Za}[{NT}*a]*{Zb}[{NT}*{bcol}];",
-        f"    for (k = 1; k < {NT}; ++k) s = s + {Za}[k + {NT}*a]*{Zb}[k + {NT}*{bcol}];",
-        f"    {out}[a + {NR}*b] = {K}[a + {n1}*{bcol}] - s;",
-        "  }",
-    ]
+def _gram_rows_c(NT: int, NR: int, m: int, Z: str, out: str, last: str | None, K: str, op: str) -> list[str]:
+    """C of :func:`_minus_gram`: rows a < NR of K op ZᵀZ for a row-major Z (NT × m, ``Z[b + m·k]``), the b of a
+    row innermost (independent sums, vectorised); columns b < NR to ``out`` (NR × NR), b = NR to ``last``.
+    ``K`` is m wide (K1) for "-", ``out`` itself for "+"."""
+    ldk = m if op == "-" else NR
+    lines = ["  {", f"    casadi_real s_[{max(m, 1)}];", f"    for (a = 0; a < {NR}; ++a) {{"]
+    if NT:
+        lines += [
+            f"      d = {Z}[a]; for (b = 0; b < {m}; ++b) s_[b] = d*{Z}[b];",
+            f"      for (k = 1; k < {NT}; ++k) {{ d = {Z}[a + {m}*k]; for (b = 0; b < {m}; ++b) s_[b] = s_[b] + d*{Z}[b + {m}*k]; }}",
+            f"      for (b = 0; b < {NR}; ++b) {out}[a + {NR}*b] = {K}[a + {ldk}*b] {op} s_[b];",
+        ]
+    else:  # no translations: K as it is
+        lines.append(f"      for (b = 0; b < {NR}; ++b) {out}[a + {NR}*b] = {K}[a + {ldk}*b];")
+    if last is not None:
+        lines.append(f"      {last}[a] = {K}[a + {ldk}*{NR}]" + (f" {op} s_[{NR}];" if NT else ";"))
+    return lines + ["    }", "  }"]
