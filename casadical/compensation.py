@@ -690,7 +690,7 @@ class Compensator:
 
         M, n = q_cmd.shape
         cols = columns(n)
-        floats = cols[1 : n + 18]  # q…, x/y/z_ctrl, r11…r33_ctrl, the errors and sigma_pred_mm
+        floats = cols[1 : cols.index("status")]  # q…, x/y/z_ctrl, r11…r33_ctrl, the errors and sigma_pred_mm
         F = np.empty((M, len(floats)), order="F")
         for j, e in enumerate(self.cal.joints):
             F[:, j] = np.degrees(q_cmd[:, j]) if e.kind == "R" else q_cmd[:, j]

@@ -120,7 +120,7 @@ class _FreeJacobian:
         ):
             return self.hit[1]
         Q = self.prep.Q if idx is None else self.prep.Q[idx]
-        J = _position_jacobian(self.prep.kin, self.eta, Q)
+        J = self.prep.kin.jacobian_batch(self.eta, Q)[1]  # (a buffer call for a few poses)
         self.hit = (idx, J)
         self._reset()
         return J
@@ -236,11 +236,6 @@ def _n_params(prep) -> int:
     n = prep.free_model.n_params
     prep.caches["n_free_params"] = (prep.free_model, n)
     return n
-
-
-def _position_jacobian(kin, eta: np.ndarray, Q: np.ndarray) -> np.ndarray:
-    """J (3M × N) of :meth:`Kinematics.jacobian_batch` (a buffer call for a few poses)."""
-    return kin.jacobian_batch(eta, Q)[1]
 
 
 def _leverage(

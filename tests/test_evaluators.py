@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import casadical as cc
+from casadical.compile import compiler
 from casadical.evaluators import gram_supported, make_evaluator
 from casadical.evaluators.gram import GramEvaluator, _fused_inputs, kernels_for
 from casadical.evaluators.weighted import pose_weights
@@ -17,6 +18,8 @@ from casadical.solvers import Options, prepare
 from casadical.solvers.varpro import evaluator
 
 PKG = Path(cc.__file__).parent / "evaluators"
+#: the compiled-library tests (a fresh machine has gcc; CasADi's VM alone has no library to compare)
+needs_cc = pytest.mark.skipif(compiler() is None, reason="no C compiler")
 
 
 def _runtime_imports(tree: ast.AST):
@@ -125,6 +128,7 @@ def test_old_import_paths_are_aliases():
     assert common.min_norm_lstsq is linalg.min_norm_lstsq and common.project_out is linalg.project_out
 
 
+@needs_cc
 def test_gram_blocks_hand_written_c_matches_numpy_and_the_vm(tmp_path, monkeypatch):
     """The C loop compiled in place of CasADi's body (generated C against Python): every block of S Sᵀ,
     symmetric and not, equals numpy's and the virtual machine's to rounding; the body is the one compiled."""
@@ -160,6 +164,7 @@ def _gmf_prep():
     return prep, prep.eta0[prep.free_model.rot_index] + 1e-3
 
 
+@needs_cc
 @pytest.mark.parametrize("robot", ["puma", "gmf"])
 @pytest.mark.parametrize("gp", [False, True])
 def test_fused_kernel_native_and_vm_agree(puma, gp, robot):
@@ -209,6 +214,7 @@ def test_fused_scalars_agree_with_numpy(puma, gp):
     assert proofs == [True, False]
 
 
+@needs_cc
 def test_small_linear_algebra_c_loops_are_their_scalar_functions(tmp_path, monkeypatch):
     """evaluators/sx_linalg: each C loop compiled in place of CasADi's code gives the bits of the SX Function
     the VM evaluates, and the numbers of numpy/LAPACK to rounding (Cholesky, U⁻ᵀB, G⁻¹B, the projection)."""

@@ -10,7 +10,7 @@ import casadical as cc
 from casadical.compile import join_background
 from casadical.evaluators.gram import positions_jacobian
 from casadical.evaluators.linalg import all_finite
-from casadical.fit_quality import GRAM_RTOL, _position_jacobian, _positions, _range_basis
+from casadical.fit_quality import GRAM_RTOL, _positions, _range_basis
 from casadical.identifiability import NEAR_RTOL
 from casadical.problem import _relative_sv_below, min_relative_sv
 from casadical.solvers import Options, prepare, solve_prepared
@@ -32,7 +32,6 @@ def test_position_jacobian_buffer_and_kernel_match_jacobian_batch(puma):
     pb, Jb = prep.kin.jacobian_batch(eta, prep.Q)  # the buffer call of the densified one
     np.testing.assert_array_equal(Jb, J0)
     np.testing.assert_array_equal(pb, p0)
-    np.testing.assert_array_equal(_position_jacobian(prep.kin, eta, prep.Q), J0)
     got = positions_jacobian(prep, eta)  # the compiled kernel beside the fused iteration's
     assert got is not None
     p, J = got

@@ -85,6 +85,7 @@ class GramKernels:
         sizes = sorted({SMALL, MID, self.chunk}) if self.chunk > MID else sorted({SMALL, self.chunk})
         self.sizes = sizes[::-1]
         self._kin = kin
+        self._stacked: tuple | None = None  # the fused iteration's per-pose Functions (_stacked_pose_functions)
         self.N = kin.position_jacobian.size1_in(1)  # the full model's parameters (the fit statistics' J)
         names = self._names(sizes)
         from ..compile import KernelGroup, kernel_calls
@@ -152,7 +153,7 @@ class GramKernels:
         """The compiled kernel of the fit statistics beside the fused iteration for M poses (padded to a
         multiple of SMALL): ``kind`` "J" (:meth:`_jacobian_function`) or "S" (:func:`.hat.studentize_function`).
         None if M > 64 or it is not compiled (yet): on CasADi's virtual machine a buffer of the densified map
-        is faster (:func:`casadical.fit_quality._position_jacobian`), and numpy than the VM."""
+        is faster (:meth:`casadical.kinematics.Kinematics.jacobian_batch`), and numpy than the VM."""
         F = -(-M // SMALL) * SMALL
         if F not in self._fused:
             return None
@@ -232,7 +233,9 @@ class GramKernels:
         time).
         """
         NR, NT = self.NR, self.NT
-        sA, sB, mask = self._stacked_pose_functions(self._kin.model, self.gp)
+        if self._stacked is None:  # one symbolic build for every capacity
+            self._stacked = self._stacked_pose_functions(self._kin.model, self.gp)
+        sA, sB, mask = self._stacked
         A = sA.map(f"stack_a_f{F}", "serial", F, [0], [])
         B = sB.map(f"{sB.name()}_f{F}", "serial", F, [0, 1], [])
         nA, nB = NT + 1, sB.size1_out(0)
@@ -612,13 +615,9 @@ class _FusedCall:
         cuts = np.cumsum([0, *(max(k, 1) for k in nnz)]).tolist()  # an empty output still gets a buffer entry
         self._slices = [slice(a, a + k) for a, k in zip(cuts[:-1], nnz)]  # Python ints: numpy's index slowly
         self.flat = np.zeros(cuts[-1])
-        self.out = self.slices(self.flat)
+        self.out = [self.flat[s] for s in self._slices]
         for i, o in enumerate(self.out):
             self.buf.set_res(i, memoryview(o))  # type: ignore[call-arg, arg-type]  # casadi's stub: size is optional; numpy's declares __buffer__ for 3.12+ only
-
-    def slices(self, flat: np.ndarray) -> list[np.ndarray]:
-        """The outputs as views of ``flat`` (the output buffer or a copy of it)."""
-        return [flat[s] for s in self._slices]
 
     def __call__(self, r) -> list[np.ndarray]:
         self.r[:] = r
@@ -662,7 +661,7 @@ def _small_kernels(prep: Prepared) -> GramKernels | None:
 
 def positions_jacobian(prep: Prepared, eta_free: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     """Tool positions (M, 3) and position Jacobian (3M × N) at ``eta_free`` (free-model order) for up to 64
-    poses, from the compiled kernel beside the fused iteration's (:meth:`GramKernels.position_jacobian`);
+    poses, from the compiled kernel beside the fused iteration's (:meth:`GramKernels._jacobian_function`);
     None for more poses or where the Gram kernels are not built for ``prep.kin``.
 
     One buffer call for the PUMA's 24 poses (~10 µs with the reshaping, against ~65 µs for the two through

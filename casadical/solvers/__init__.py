@@ -129,8 +129,9 @@ def solve_prepared(
     if res is not None:  # the poses cannot determine the parameters: nothing is solved
         return res
     # kernel builds (a new robot's first run) are compile time, not solve time: timed apart (casadical.compile)
-    # BLAS threads cost more than they gain here (casadical.threads); a small problem calls no threaded BLAS
-    small = blas_small(6 * prep.M + prep.y.size, int(prep.free.sum()))
+    # BLAS threads cost more than they gain here (casadical.threads); a small problem (its stacked rows ×
+    # free parameters², every setup's rows with them) calls no threaded BLAS
+    small = blas_small(prep.n_rows, int(prep.free.sum()))
     with single_thread(not small), compile_timer() as ct:
         if prep.rows is not None and prep.rows.needs_estimate:
             estimate_joint_sigmas(prep, lambda p: _solve_one(p, "two-step", opts), robust=loss != "linear")
